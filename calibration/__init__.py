@@ -1,0 +1,1 @@
+"""Calibration engine (chapters 5-6): pure, no I/O."""
