@@ -1,0 +1,56 @@
+"""The ``parcal`` command.
+
+Each command group lives in its own module with a ``register(app)`` function;
+this module only assembles them, so that groups can be developed separately.
+Bad input ends the command with a one-line reason on stderr and exit code 2
+(see :func:`clients.api.cli_util.fail`), never a traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+app = typer.Typer(
+    name="parcal",
+    help="Calibration of modular reconfigurable parallel robots.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# Modules that contribute commands; each defines register(app: typer.Typer).
+_GROUPS = (
+    "clients.api.offline",  # robot validate, fk, ik, workspace, calibrate, simulate
+    "clients.api.server_cmds",  # serve, db upgrade, worker, beat
+    "clients.api.remote",  # commands that talk to the REST API
+    "clients.powercube.cli",  # controller-sim
+)
+
+
+@app.command()
+def version() -> None:
+    """Print the parcal version."""
+    from importlib.metadata import version as _v
+
+    print(_v("parcal"))
+
+
+def _assemble() -> None:
+    for name in _GROUPS:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # group not written yet
+                continue
+            raise
+        mod.register(app)
+
+
+_assemble()
+
+
+def main() -> None:
+    """Console entry point."""
+    app()
