@@ -1,0 +1,44 @@
+"""Shared fixtures: real servers, skipped when unreachable unless PARCAL_REQUIRE_SERVICES=1."""
+
+from __future__ import annotations
+
+import os
+import socket
+
+import pytest
+
+REQUIRE = os.environ.get("PARCAL_REQUIRE_SERVICES") == "1"
+POSTGRES_URL = os.environ.get(
+    "PARCAL_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+REDIS_URL = os.environ.get("PARCAL_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+
+
+def _reachable(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
+def require_server(name: str, host: str, port: int) -> None:
+    """Skip the test if the server is down, or fail when services are required (CI)."""
+    if _reachable(host, port):
+        return
+    msg = f"{name} at {host}:{port} is unreachable"
+    if REQUIRE:
+        pytest.fail(msg + " and PARCAL_REQUIRE_SERVICES=1")
+    pytest.skip(msg)
+
+
+@pytest.fixture
+def postgres_url() -> str:
+    require_server("PostgreSQL", "127.0.0.1", 5432)
+    return POSTGRES_URL
+
+
+@pytest.fixture
+def redis_url() -> str:
+    require_server("Redis", "127.0.0.1", 6379)
+    return REDIS_URL
