@@ -1,0 +1,1 @@
+"""Alembic migrations of the parcal schema (the only way it is created or changed)."""

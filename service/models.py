@@ -1,0 +1,25 @@
+"""Import every table so that ``Base.metadata`` is complete (for Alembic's env)."""
+
+from service.audit.models import AuditEvent
+from service.auth.models import ApiToken
+from service.db import Base
+from service.jobs.models import IdempotencyRecord, Job, JobProgress
+from service.robots.models import Configuration, RobotRecord
+from service.sessions.models import MeasurementSession
+from service.versions.models import Alias, Deployment, ModelVersion, VersionTag
+
+__all__ = [
+    "Alias",
+    "ApiToken",
+    "AuditEvent",
+    "Base",
+    "Configuration",
+    "Deployment",
+    "IdempotencyRecord",
+    "Job",
+    "JobProgress",
+    "MeasurementSession",
+    "ModelVersion",
+    "RobotRecord",
+    "VersionTag",
+]

@@ -1,0 +1,46 @@
+"""Service settings from the environment (prefix ``PARCAL_``).
+
+``PARCAL_DATABASE_URL`` selects the database (SQLite file in ``PARCAL_DATA_DIR``
+by default, PostgreSQL via ``postgresql+psycopg://...``); the other knobs are
+listed on :class:`Settings` and in docs/operations.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything the service reads from its environment."""
+
+    model_config = SettingsConfigDict(env_prefix="PARCAL_", extra="ignore")
+
+    data_dir: Path = Field(default=Path("./parcal-data"), description="SQLite file, artefacts.")
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; default sqlite:///<data_dir>/parcal.db."
+    )
+    broker_url: str | None = Field(default=None, description="Celery broker (Redis) URL.")
+    result_backend_url: str | None = None
+    controller_url: str | None = Field(default=None, description="PowerCube gateway address.")
+    bootstrap_token: str | None = Field(
+        default=None, description="Admin token inserted on first start if not yet stored."
+    )
+    max_request_bytes: int = Field(default=16 * 1024 * 1024, ge=1024)
+    max_poses: int = Field(default=10_000, ge=1, description="Poses per session / request.")
+    max_kinematics_poses: int = Field(default=2_000, ge=1, description="Poses per FK/IK call.")
+    max_page_size: int = Field(default=200, ge=1)
+    log_format: str = Field(default="json", description="json or text.")
+    log_level: str = "INFO"
+    token_cache_seconds: float = Field(
+        default=5.0, ge=0.0, description="How long a verified token is trusted without a lookup."
+    )
+    sql_echo: bool = False
+
+    def resolved_database_url(self) -> str:
+        """The database URL, defaulting to a SQLite file in the data directory."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'parcal.db').resolve()}"
