@@ -1,0 +1,196 @@
+"""Paden-Kahan subproblems: random cases built with scipy's Rotation as the oracle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from kinematics.paden_kahan import subproblem1, subproblem2, subproblem3, wrap
+
+N = 500
+
+
+def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
+    w = rng.normal(size=(n, 3))
+    return w / np.linalg.norm(w, axis=1, keepdims=True)
+
+
+def _rot(w: np.ndarray, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Oracle: rotate vectors x about unit axes w by theta (scipy)."""
+    return Rotation.from_rotvec(w * theta[:, None]).apply(x)
+
+
+def _angle_close(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.abs(wrap(a - b)) < 1e-9
+
+
+# ---------------------------------------------------------------- subproblem 1
+
+
+def test_sp1_recovers_angle_and_reproduces_target() -> None:
+    rng = np.random.default_rng(1)
+    w = _unit(rng, N) * rng.uniform(0.5, 3.0, size=(N, 1))  # non-unit axes are normalised
+    wu = w / np.linalg.norm(w, axis=1, keepdims=True)
+    r = rng.uniform(-300, 300, size=(N, 3))
+    p = rng.uniform(-500, 500, size=(N, 3))
+    theta = rng.uniform(-np.pi, np.pi, size=N)
+    q = r + _rot(wu, theta, p - r)
+    res = subproblem1(w, p, q, r)
+    assert res.valid.all()
+    assert not res.free.any()
+    assert _angle_close(res.theta, theta).all()
+    back = r + _rot(wu, res.theta, p - r)
+    assert np.abs(back - q).max() < 1e-9
+
+
+def test_sp1_default_axis_point_is_origin_and_broadcasts() -> None:
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(N, 3)) * 100
+    theta = rng.uniform(-np.pi, np.pi, size=N)
+    w = np.array([0.0, 0.0, 1.0])
+    q = _rot(np.tile(w, (N, 1)), theta, p)
+    res = subproblem1(w, p, q)
+    assert res.theta.shape == (N,)
+    assert _angle_close(res.theta, theta).all()
+
+
+def test_sp1_unsolvable_is_nan_and_invalid() -> None:
+    w = np.array([0.0, 0.0, 1.0])
+    p = np.array([[100.0, 0, 0], [100.0, 0, 0]])
+    q = np.array([[0.0, 100.0, 1.0], [0.0, 90.0, 0.0]])  # wrong height / wrong radius
+    res = subproblem1(w, p, q)
+    assert not res.valid.any()
+    assert np.isnan(res.theta).all()
+
+
+def test_sp1_point_on_axis_is_free() -> None:
+    w = np.array([0.0, 1.0, 0.0])
+    r = np.array([5.0, 0.0, 5.0])
+    p = r + np.array([0.0, 30.0, 0.0])
+    res = subproblem1(w, p, p, r)
+    assert res.valid and res.free and res.theta == 0.0
+
+
+# ---------------------------------------------------------------- subproblem 2
+
+
+def _sp2_cases(rng: np.random.Generator, n: int):
+    w1, w2 = _unit(rng, n), _unit(rng, n)
+    r = rng.uniform(-200, 200, size=(n, 3))
+    p = rng.uniform(-400, 400, size=(n, 3))
+    t1 = rng.uniform(-np.pi, np.pi, size=n)
+    t2 = rng.uniform(-np.pi, np.pi, size=n)
+    q = r + _rot(w1, t1, _rot(w2, t2, p - r))
+    return w1, w2, r, p, q, t1, t2
+
+
+def test_sp2_finds_known_solution_and_all_reproduce_target() -> None:
+    rng = np.random.default_rng(3)
+    w1, w2, r, p, q, t1, t2 = _sp2_cases(rng, N)
+    res = subproblem2(w1, w2, p, q, r)
+    assert res.theta1.shape == (N, 2)
+    assert (res.valid.sum(axis=1) == 2).all()  # generic case: two solutions
+    for k in range(2):
+        back = r + _rot(w1, res.theta1[:, k], _rot(w2, res.theta2[:, k], p - r))
+        assert np.abs(back - q).max() < 1e-8
+    known = (_angle_close(res.theta1, t1[:, None]) & _angle_close(res.theta2, t2[:, None])).any(
+        axis=1
+    )
+    assert known.all()
+    # the two solutions are distinct
+    assert (np.abs(wrap(res.theta2[:, 0] - res.theta2[:, 1])) > 1e-6).all()
+
+
+def test_sp2_no_solution_when_radii_differ_or_gamma_imaginary() -> None:
+    w1 = np.array([0.0, 0.0, 1.0])
+    w2 = np.array([0.0, 1.0, 0.0])
+    p = np.array([[100.0, 0.0, 0.0], [0.0, 100.0, 0.0]])
+    # radius mismatch; then: p on axis 2 stays at (0, 100, 0), which axis 1 keeps
+    # at height 0, so q at height 100 cannot be reached although |q| = |p|
+    q = np.array([[0.0, 50.0, 0.0], [0.0, 0.0, 100.0]])
+    res = subproblem2(w1, w2, p, q)
+    assert not res.valid.any()
+    assert np.isnan(res.theta1).all() and np.isnan(res.theta2).all()
+
+
+def test_sp2_single_solution_when_gamma_zero() -> None:
+    # z in the plane of w1, w2: gamma = 0, one solution
+    w1 = np.array([0.0, 0.0, 1.0])
+    w2 = np.array([1.0, 0.0, 0.0])
+    u = np.array([0.0, 0.0, 100.0])  # rotate about x by 30 deg: z = (0, -50, 86.6)
+    t2 = np.deg2rad(30.0)
+    z = Rotation.from_rotvec(w2 * t2).apply(u)
+    # choose z that lies in the span of w1, w2 instead: rotate u about x by 0 -> z = u
+    res = subproblem2(w1, w2, u, u)
+    assert res.valid.sum() == 1 and res.valid[0]
+    assert res.free1  # u on axis 1: the rotation about it is arbitrary
+    res2 = subproblem2(w1, w2, u, z)
+    assert res2.valid.sum() == 2
+
+
+def test_sp2_parallel_axes_invalid() -> None:
+    w = np.array([0.0, 0.0, 1.0])
+    res = subproblem2(w, w, [1.0, 0, 0], [0, 1.0, 0])
+    assert not res.valid.any()
+
+
+# ---------------------------------------------------------------- subproblem 3
+
+
+def test_sp3_two_solutions_reproduce_distance() -> None:
+    rng = np.random.default_rng(4)
+    w = _unit(rng, N)
+    r = rng.uniform(-200, 200, size=(N, 3))
+    p = rng.uniform(-400, 400, size=(N, 3))
+    q = rng.uniform(-400, 400, size=(N, 3))
+    theta = rng.uniform(-np.pi, np.pi, size=N)
+    delta = np.linalg.norm(q - (r + _rot(w, theta, p - r)), axis=1)
+    res = subproblem3(w, p, q, delta, r)
+    assert res.valid.all()
+    for k in range(2):
+        d = np.linalg.norm(q - (r + _rot(w, res.theta[:, k], p - r)), axis=1)
+        assert np.abs(d - delta).max() < 1e-8
+    assert (_angle_close(res.theta, theta[:, None])).any(axis=1).all()
+
+
+def test_sp3_tangent_and_unreachable_counts() -> None:
+    w = np.array([0.0, 0.0, 1.0])
+    p = np.array([100.0, 0.0, 0.0])
+    q = np.array([300.0, 0.0, 40.0])
+    # |u'| = 100, |v'| = 300, height difference 40: reachable delta'
+    # in [200, 400]; delta = sqrt(delta'^2 + 40^2)
+    d_lo = np.hypot(200.0, 40.0)
+    d_hi = np.hypot(400.0, 40.0)
+    deltas = np.array([d_lo, d_hi, d_lo - 1e-3, d_hi + 1e-3, 30.0, 0.5 * (d_lo + d_hi)])
+    res = subproblem3(w, p, q, deltas)
+    assert res.valid.sum(axis=1).tolist() == [1, 1, 0, 0, 0, 2]
+    assert np.isnan(res.theta[~res.valid]).all()
+    assert np.isfinite(res.theta[res.valid]).all()
+    assert abs(wrap(res.theta[0, 0])) < 1e-6  # nearest: p rotated towards q
+    assert abs(abs(res.theta[1, 0]) - np.pi) < 1e-6  # farthest: half turn
+
+
+def test_sp3_point_on_axis_free_or_none() -> None:
+    w = np.array([1.0, 0.0, 0.0])
+    p = np.array([50.0, 0.0, 0.0])  # on the axis
+    q = np.array([0.0, 30.0, 40.0])
+    d = float(np.linalg.norm(q - p))
+    res = subproblem3(w, p, q, [d, d + 1.0])
+    assert res.free.tolist() == [True, False]
+    assert res.valid.sum(axis=1).tolist() == [1, 0]
+
+
+@pytest.mark.parametrize(
+    ("call", "name"),
+    [
+        (lambda: subproblem1([0, 0, 0], [1, 0, 0], [0, 1, 0]), "w"),
+        (lambda: subproblem1([0, 0, 1], [1, 0], [0, 1, 0]), "p"),
+        (lambda: subproblem1([0, 0, 1], [1, 0, 0], [np.nan, 1, 0]), "q"),
+        (lambda: subproblem2([0, 0, 1], [1, 0, 0], [1, 0, 0], [0, 1, 0], r=[1, 2]), "r"),
+        (lambda: subproblem3([0, 0, 1], [1, 0, 0], [0, 1, 0], -1.0), "delta"),
+    ],
+)
+def test_bad_input_names_argument(call, name: str) -> None:
+    with pytest.raises(ValueError, match=f"^{name}:"):
+        call()
