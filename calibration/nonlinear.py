@@ -1,0 +1,602 @@
+"""Nonlinear self-calibration model based on leg-end distances (section 5.3).
+
+The kinematic errors are a left-multiplied se(3) error ``dt_ij`` on every
+dyad's initial pose, ``T0_c = exp(hat(dt_ij)) @ T0`` (expressed in the
+previous frame, frame B for a leg's first dyad, eq. 5.10), and a position
+error ``dp'_i`` of each leg end, ``p'_c = p' + dp'_i``: 6 per dyad plus 3 per
+leg, 63 parameters for the three-legged R-R-R-S robot of section 6.1.
+
+With all joints read (actuated: commanded values, passive: encoders), each
+leg end ``p_i`` in B is an explicit function of the parameters (eq. 5.10). The
+objective (eqs. 5.11-5.15) compares the leg-end distances ``|p_i - p_j|`` at
+every pose with the robot's nominal distances ``a_ij``: the residual per pose
+and leg pair is ``r = |p_i - p_j| - a_ij`` (mm). It has the same zero set as
+eq. 5.11's ``| |p_i - p_j|^2 - a_ij^2 |`` and is smooth there. Unlike the
+thesis (which uses the RMS distance over all poses), the distances are *not*
+free: the nominal distances fix the scale of the identified robot.
+
+Gauge. The distances are unchanged by
+
+- a rigid motion of all leg ends (6 directions: the base is unobservable),
+- for every dyad, a motion that commutes with its joint transform
+  (revolute: rotation about and translation along the axis, 2 directions;
+  prismatic: the three translations and a rotation about the axis, 4),
+  moved from one dyad's ``T0`` into the next one's (or into ``p'``).
+
+These directions are the null space of the residual Jacobian at the nominal
+model (39 of the 63 parameters are observable on the thesis robot). The
+solver works in the orthogonal complement: ``x = B z`` where the columns of
+``B`` are the right singular vectors of the nominal Jacobian with non-zero
+singular values. The identified error is therefore the one with no component
+along the nominal null space. The expected rank follows from the joint types;
+data that reach a lower numerical rank are refused.
+
+The problem is solved by :func:`scipy.optimize.least_squares` (``trf``,
+optional robust loss) with an analytic Jacobian: the derivative of a leg end
+with respect to a left-multiplied twist error, times the left Jacobian of
+SE(3) because the parameters enter through ``exp(hat(dt))``. The left
+Jacobian is summed as the series ``sum ad^k / (k+1)!`` (30 terms, exact to
+machine precision for angles up to pi) rather than the closed form whose
+coefficients cancel badly at the small angles calibration produces; none of
+numpy/scipy/pytransform3d offers it batched.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from calibration.api import (
+    CalibrationError,
+    CalibrationResult,
+    ProgressCallback,
+    ProgressEvent,
+    register,
+    report,
+)
+from calibration.error_model import ParameterLayout, apply, identified_errors
+from calibration.session import Session
+from kinematics import se3
+from kinematics.robot import Robot
+from kinematics.se3 import Array
+
+METHOD = "nonlinear"
+METRIC = "mean_leg_end_distance_error_mm"
+
+_DEFAULTS: dict[str, Any] = {
+    "loss": "linear",  # scipy's loss: linear, soft_l1, huber, cauchy, arctan
+    "f_scale": 1.0,  # mm, residual scale of the robust loss
+    "max_iterations": 50,
+    "ftol": 1e-12,
+    "xtol": 1e-12,
+    "gtol": 1e-12,
+    "rank_tol": 1e-9,  # relative singular value below which a direction is unobservable
+    "outlier_k": 5.0,  # flag poses with residual > median + k * 1.4826 * MAD; 0 disables
+    "outlier_min_mm": 1e-6,  # ... and above this absolute floor
+    "remove_outliers": True,  # re-solve without the flagged poses
+    "max_rotation_rad": 0.5,  # identified |w| of any dyad above this: refused as diverged
+    "max_translation_mm": 100.0,  # identified |v| or |dp'| above this: refused as diverged
+    "min_link_ratio": 0.05,  # a link shorter than this fraction of its nominal length: refused
+    "validation": None,  # optional list of Session for held-out metrics
+}
+
+_LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+
+
+# --------------------------------------------------------------------------- SE(3)
+def ad(xi: Array) -> Array:
+    """Small adjoint of twists ``(v, w)``: (..., 6) -> (..., 6, 6), ``[[w^, v^], [0, w^]]``."""
+    xi = np.asarray(xi, dtype=float)
+    A = np.zeros((*xi.shape[:-1], 6, 6))
+    W = se3.hat3(xi[..., 3:])
+    A[..., :3, :3] = W
+    A[..., 3:, 3:] = W
+    A[..., :3, 3:] = se3.hat3(xi[..., :3])
+    return A
+
+
+def left_jacobian(xi: Array, terms: int = 30) -> Array:
+    """Left Jacobian of SE(3): ``exp(hat(xi + d)) ~ exp(hat(J d)) exp(hat(xi))``.
+
+    Parameters
+    ----------
+    xi : array, shape (..., 6)
+        Twists ``(v, w)``; mm and rad. Exact to machine precision for |w| <= pi.
+    terms : int
+        Number of series terms (``J = sum_k ad(xi)^k / (k+1)!``).
+
+    Returns
+    -------
+    J : array, shape (..., 6, 6)
+    """
+    A = ad(xi)
+    eye = np.eye(6)
+    M = np.broadcast_to(eye, A.shape).copy()
+    for k in range(terms, 0, -1):  # Horner: I + A/2 (I + A/3 (I + ...))
+        M = eye + (A @ M) / (k + 1)
+    return M
+
+
+# ------------------------------------------------------------------- parameters
+def layout_for(robot: Robot) -> ParameterLayout:
+    """The 63-parameter layout of eq. 5.10 (dyad errors, then leg-end errors)."""
+    return ParameterLayout.for_robot(robot)
+
+
+def leg_pairs(robot: Robot) -> tuple[Array, Array, Array]:
+    """Leg pairs ``(i, j)`` of the objective and their nominal distances ``a_ij`` (mm).
+
+    Consecutive pairs (1-2, 2-3, ..., N-1) take :attr:`Robot.distances`; with more
+    than three legs the remaining pairs take the platform-point distances, so that
+    the leg ends of every pose are held to a rigid platform.
+    """
+    N = robot.n_legs
+    ii, jj, aa = [], [], []
+    dist = robot.distances
+    for k in range(N):
+        ii.append(k)
+        jj.append((k + 1) % N)
+        aa.append(float(dist[k]))
+    P = robot.platform_points
+    for i in range(N):
+        for j in range(i + 2, N):
+            if i == 0 and j == N - 1:
+                continue  # already the consecutive pair N-1
+            ii.append(i)
+            jj.append(j)
+            aa.append(float(np.linalg.norm(P[i] - P[j])))
+    return np.array(ii), np.array(jj), np.array(aa)
+
+
+# ------------------------------------------------------------------ the model
+def leg_ends(
+    robot: Robot, x: Array, q: Array, jacobian: bool = False
+) -> tuple[Array, list[Array] | None]:
+    """Leg ends of the robot with errors ``x`` (eq. 5.10) and their Jacobians.
+
+    Parameters
+    ----------
+    robot : Robot
+        Nominal robot (the errors are applied on top).
+    x : array, shape (n_params,)
+        Errors in :func:`layout_for` order (``calibration.error_model``), mm and rad.
+    q : array, shape (P, n_joints)
+        All joint readings, rad / mm.
+    jacobian : bool
+        Also return, per leg, ``d p_i / d (dt_i1, ..., dt_in, dp'_i)``, shape
+        (P, 3, 6 n_i + 3).
+
+    Returns
+    -------
+    p : array, shape (P, N, 3)
+        Leg ends in B, mm.
+    J : list of arrays or None
+    """
+    lay = layout_for(robot)
+    q = np.asarray(q, dtype=float)
+    P = q.shape[0]
+    ends = np.empty((P, robot.n_legs, 3))
+    jacs: list[Array] = []
+    for i, leg in enumerate(robot.legs):
+        n = len(leg.dyads)
+        dts = np.stack([x[lay.dyad_slice(i, j)] for j in range(n)])  # (n, 6)
+        T0c = se3.exp(dts) @ leg.T0s  # (n, 4, 4)
+        qi = q[:, robot.leg_slice(i)]
+        local = T0c @ se3.exp(leg.twists * qi[..., None])  # (P, n, 4, 4)
+        frames = [np.broadcast_to(np.eye(4), (P, 4, 4))]  # F_0 = I, F_j = F_{j-1} local_j
+        for j in range(n):
+            frames.append(frames[-1] @ local[:, j])
+        pend = leg.leg_end + x[lay.leg_end_slice(i)]
+        p = se3.transform_points(frames[-1], pend)
+        ends[:, i] = p
+        if jacobian:
+            Jl = left_jacobian(dts)  # (n, 6, 6)
+            Ji = np.empty((P, 3, 6 * n + 3))
+            for j in range(n):
+                # d p / d(left twist on T0_j) = [R_{j-1}, -hat(p - t_{j-1}) R_{j-1}]
+                R = frames[j][:, :3, :3]
+                y = p - frames[j][:, :3, 3]
+                G = np.concatenate([R, -se3.hat3(y) @ R], axis=-1)  # (P, 3, 6)
+                Ji[:, :, 6 * j : 6 * j + 6] = G @ Jl[j]
+            Ji[:, :, 6 * n :] = frames[-1][:, :3, :3]
+            jacs.append(Ji)
+    return ends, (jacs if jacobian else None)
+
+
+def distance_residuals(
+    robot: Robot, x: Array, q: Array, jacobian: bool = False
+) -> tuple[Array, Array | None]:
+    """Leg-end distance residuals ``|p_i - p_j| - a_ij`` (eqs. 5.11-5.13) and Jacobian.
+
+    Returns
+    -------
+    r : array, shape (P, n_pairs), mm
+    J : array, shape (P * n_pairs, n_params) or None (rows pose-major)
+    """
+    ii, jj, aa = leg_pairs(robot)
+    p, jl = leg_ends(robot, x, q, jacobian)
+    d = p[:, ii] - p[:, jj]  # (P, K, 3)
+    dist = np.linalg.norm(d, axis=-1)
+    r = dist - aa
+    if not jacobian:
+        return r, None
+    assert jl is not None
+    lay = layout_for(robot)
+    P, K = r.shape
+    u = d / np.where(dist > 0, dist, 1.0)[..., None]
+    J = np.zeros((P, K, lay.n_params))
+    for k in range(K):
+        for leg, sign in ((int(ii[k]), 1.0), (int(jj[k]), -1.0)):
+            n = robot.leg_sizes[leg]
+            g = sign * np.einsum("pc,pcm->pm", u[:, k], jl[leg])  # (P, 6 n + 3)
+            s0 = lay.dyad_slice(leg, 0).start
+            J[:, k, s0 : s0 + 6 * n] += g[:, : 6 * n]
+            J[:, k, lay.leg_end_slice(leg)] += g[:, 6 * n :]
+    return r, J.reshape(P * K, lay.n_params)
+
+
+def mean_distance_error(robot: Robot, q: Array) -> float:
+    """Mean absolute leg-end distance error over poses and pairs (eq. 5.34), mm."""
+    x = np.zeros(layout_for(robot).n_params)
+    r, _ = distance_residuals(robot, x, q)
+    return float(np.mean(np.abs(r)))
+
+
+def expected_gauge_dim(robot: Robot) -> int:
+    """Number of unobservable directions: 6 (base) + 2 per revolute / 4 per prismatic dyad."""
+    return 6 + sum(2 if d.revolute else 4 for leg in robot.legs for d in leg.dyads)
+
+
+# ------------------------------------------------------------------ validation
+def _collect_q(robot: Robot, sessions: Sequence[Session], name: str = "sessions") -> Array:
+    if len(sessions) == 0:
+        raise CalibrationError("at least one session is needed", field=name)
+    blocks = []
+    for s, sess in enumerate(sessions):
+        fld = f"{name}[{s}].joint_values"
+        q = np.asarray(sess.q, dtype=float)
+        if q.ndim != 2 or q.shape[1] != robot.n_joints:
+            raise CalibrationError(
+                f"shape {tuple(q.shape)}, must be (poses, {robot.n_joints}) for robot "
+                f"{robot.name or '?'} ({robot.n_legs} legs, {robot.n_joints} joints)",
+                field=fld,
+            )
+        bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
+        if bad.size:
+            raise CalibrationError(
+                f"pose {int(bad[0])} contains NaN or inf ({bad.size} such poses)", field=fld
+            )
+        blocks.append(q)
+    return np.concatenate(blocks, axis=0)
+
+
+def _options(options: dict[str, Any]) -> dict[str, Any]:
+    unknown = sorted(set(options) - set(_DEFAULTS) - {"x0"})
+    if unknown:
+        raise CalibrationError(
+            f"unknown option {unknown[0]!r}; known: {', '.join(sorted(_DEFAULTS))}",
+            field=f"options.{unknown[0]}",
+        )
+    opt = {**_DEFAULTS, **options}
+    if opt["loss"] not in _LOSSES:
+        raise CalibrationError(
+            f"{opt['loss']!r} is not one of {', '.join(_LOSSES)}", field="options.loss"
+        )
+    for key in (
+        "f_scale",
+        "ftol",
+        "xtol",
+        "gtol",
+        "rank_tol",
+        "max_rotation_rad",
+        "max_translation_mm",
+    ):
+        v = opt[key]
+        if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+            raise CalibrationError(f"must be a positive number, got {v!r}", field=f"options.{key}")
+    mi = opt["max_iterations"]
+    if not isinstance(mi, int) or isinstance(mi, bool) or mi < 1:
+        raise CalibrationError(
+            f"must be a positive integer, got {mi!r}", field="options.max_iterations"
+        )
+    for key in ("outlier_k", "outlier_min_mm", "min_link_ratio"):
+        v = opt[key]
+        if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
+            raise CalibrationError(
+                f"must be a non-negative number, got {v!r}", field=f"options.{key}"
+            )
+    return opt
+
+
+# -------------------------------------------------------------------- solver
+@dataclass
+class _Solution:
+    x: Array
+    z: Array
+    residuals: Array  # (P, K)
+    nfev: int
+    njev: int
+    status: int
+    message: str
+    cost: float
+    singular_values: Array
+    rank: int
+    condition: float
+
+
+def observable_basis(J: Array, expected_rank: int, rank_tol: float) -> tuple[Array, Array, int]:
+    """Orthonormal basis of the observable parameter space (row space of J).
+
+    Returns ``(B (n, r), singular values, numerical rank)``; ``r`` is the expected
+    rank (the gauge dimension follows from the joint types).
+    """
+    _, s, Vt = np.linalg.svd(J, full_matrices=True)
+    rank = int(np.sum(s > rank_tol * s[0])) if s.size else 0
+    return Vt[:expected_rank].T, s, rank
+
+
+def _solve(
+    robot: Robot,
+    q: Array,
+    x0: Array,
+    opt: dict[str, Any],
+    history: list[ProgressEvent],
+    progress: ProgressCallback | None,
+    start_iteration: int = 0,
+) -> _Solution:
+    lay = layout_for(robot)
+    n = lay.n_params
+    expected = n - expected_gauge_dim(robot)
+    rows = q.shape[0] * len(leg_pairs(robot)[0])
+    if rows < expected:
+        need = int(np.ceil(expected / len(leg_pairs(robot)[0])))
+        raise CalibrationError(
+            f"{q.shape[0]} poses give {rows} distance equations for {expected} observable "
+            f"parameters; at least {need} poses are needed (30 or more recommended)",
+            field="sessions",
+        )
+    r0, J0 = distance_residuals(robot, x0, q, jacobian=True)
+    assert J0 is not None
+    if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(J0)):
+        raise CalibrationError("the nominal model gives non-finite leg ends", field="robot")
+    B, s, rank = observable_basis(J0, expected, opt["rank_tol"])
+    if rank < expected:
+        raise CalibrationError(
+            f"the poses excite only {rank} of the {expected} observable parameter "
+            f"directions (smallest needed singular value {s[expected - 1]:.3g}, largest "
+            f"{s[0]:.3g}); use more, and more varied, poses",
+            field="sessions",
+        )
+    cache: dict[str, Any] = {}
+    it = [start_iteration]
+
+    def fun(z: Array) -> Array:
+        x = x0 + B @ z
+        r, J = distance_residuals(robot, x, q, jacobian=True)
+        cache["z"] = z.copy()
+        cache["r"] = r
+        cache["J"] = J
+        return r.ravel()
+
+    def jac(z: Array) -> Array:
+        if "z" not in cache or not np.array_equal(cache["z"], z):
+            fun(z)
+        J = cache["J"]
+        # least_squares evaluates the Jacobian once per iteration: report there.
+        report(
+            progress,
+            history,
+            ProgressEvent(METHOD, it[0], METRIC, float(np.mean(np.abs(cache["r"])))),
+        )
+        it[0] += 1
+        return np.asarray(J @ B)
+
+    res = least_squares(
+        fun,
+        np.zeros(B.shape[1]),
+        jac=jac,
+        method="trf",
+        loss=opt["loss"],
+        f_scale=float(opt["f_scale"]),
+        ftol=float(opt["ftol"]),
+        xtol=float(opt["xtol"]),
+        gtol=float(opt["gtol"]),
+        max_nfev=int(opt["max_iterations"]) * 2,
+        x_scale=1.0,
+    )
+    x = x0 + B @ res.x
+    r, _ = distance_residuals(robot, x, q)
+    sv = np.linalg.svd(res.jac, compute_uv=False) if np.all(np.isfinite(res.jac)) else s
+    return _Solution(
+        x=x,
+        z=res.x,
+        residuals=r,
+        nfev=int(res.nfev),
+        njev=int(res.njev or 0),
+        status=int(res.status),
+        message=str(res.message),
+        cost=float(res.cost),
+        singular_values=s,
+        rank=rank,
+        condition=float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
+    )
+
+
+def _check_solution(robot: Robot, sol: _Solution, opt: dict[str, Any]) -> None:
+    """Refuse solutions that diverged or collapse a link (raise CalibrationError)."""
+    lay = layout_for(robot)
+    x = sol.x
+    if not np.all(np.isfinite(x)) or not np.all(np.isfinite(sol.residuals)):
+        raise CalibrationError("the identification diverged (non-finite parameters)", "result")
+    for i, leg in enumerate(robot.legs):
+        for j in range(len(leg.dyads)):
+            dt = x[lay.dyad_slice(i, j)]
+            if np.linalg.norm(dt[3:]) > opt["max_rotation_rad"]:
+                raise CalibrationError(
+                    f"the identification diverged: dyad {j + 1} of leg {i + 1} would be "
+                    f"rotated by {np.linalg.norm(dt[3:]):.3g} rad "
+                    f"(limit options.max_rotation_rad = {opt['max_rotation_rad']})",
+                    "result",
+                )
+            if np.linalg.norm(dt[:3]) > opt["max_translation_mm"]:
+                raise CalibrationError(
+                    f"the identification diverged: dyad {j + 1} of leg {i + 1} would be "
+                    f"moved by {np.linalg.norm(dt[:3]):.3g} mm "
+                    f"(limit options.max_translation_mm = {opt['max_translation_mm']})",
+                    "result",
+                )
+        if np.linalg.norm(x[lay.leg_end_slice(i)]) > opt["max_translation_mm"]:
+            raise CalibrationError(
+                f"the identification diverged: the leg end of leg {i + 1} would move by "
+                f"{np.linalg.norm(x[lay.leg_end_slice(i)]):.3g} mm "
+                f"(limit options.max_translation_mm = {opt['max_translation_mm']})",
+                "result",
+            )
+    cal = apply(robot, x, layout_for(robot))
+    ratio = opt["min_link_ratio"]
+    for i, (leg_n, leg_c) in enumerate(zip(robot.legs, cal.legs, strict=True)):
+        # Link lengths: dyad-frame offsets (the first one includes the base offset) and p'.
+        lengths_n = [np.linalg.norm(d.T0[:3, 3]) for d in leg_n.dyads]
+        lengths_c = [np.linalg.norm(d.T0[:3, 3]) for d in leg_c.dyads]
+        lengths_n.append(np.linalg.norm(leg_n.leg_end))
+        lengths_c.append(np.linalg.norm(leg_c.leg_end))
+        for j, (ln, lc) in enumerate(zip(lengths_n, lengths_c, strict=True)):
+            if ln > 1.0 and lc < ratio * ln:
+                what = "leg end p'" if j == len(leg_n.dyads) else f"link of dyad {j + 1}"
+                raise CalibrationError(
+                    f"the solution shrinks the {what} of leg {i + 1} from {ln:.4g} mm to "
+                    f"{lc:.4g} mm; the data do not fit this robot",
+                    "result",
+                )
+
+
+def flag_outliers(per_pose: Array, k: float, floor: float) -> Array:
+    """Indices of poses whose residual exceeds ``median + k * 1.4826 * MAD`` and ``floor``."""
+    if k <= 0 or per_pose.size < 4:
+        return np.zeros(0, dtype=int)
+    med = float(np.median(per_pose))
+    mad = float(np.median(np.abs(per_pose - med)))
+    thr = max(med + k * 1.4826 * mad, floor)
+    return np.flatnonzero(per_pose > thr)
+
+
+def identify(
+    robot: Robot,
+    q: Array,
+    options: dict[str, Any] | None = None,
+    progress: ProgressCallback | None = None,
+    history: list[ProgressEvent] | None = None,
+) -> tuple[Array, dict[str, Any], Array, list[int]]:
+    """Identify the 63 (in general ``6 sum n_i + 3 N``) errors from joint readings.
+
+    Parameters
+    ----------
+    robot : Robot
+        Nominal robot; its leg-end distances fix the scale.
+    q : array, shape (P, n_joints)
+        Joint readings of all poses (actuated commanded, passive measured).
+    options : dict
+        See ``_DEFAULTS`` in this module.
+
+    Returns
+    -------
+    x : array, shape (n_params,)
+        Identified errors (:func:`layout_for`), gauge: orthogonal to the nominal null space.
+    diagnostics : dict
+    residuals : array, shape (P,)
+        Per-pose RMS distance residual (mm) at the solution, all poses.
+    outliers : list of int
+    """
+    opt = _options(dict(options or {}))
+    hist: list[ProgressEvent] = [] if history is None else history
+    lay = layout_for(robot)
+    x0 = np.zeros(lay.n_params)
+    sol = _solve(robot, q, x0, opt, hist, progress)
+    per_pose = np.sqrt(np.mean(sol.residuals**2, axis=1))
+    outliers = flag_outliers(per_pose, float(opt["outlier_k"]), float(opt["outlier_min_mm"]))
+    iterations = sol.njev
+    if outliers.size and opt["remove_outliers"]:
+        keep = np.setdiff1d(np.arange(q.shape[0]), outliers)
+        sol = _solve(robot, q[keep], x0, opt, hist, progress, start_iteration=len(hist))
+        iterations += sol.njev
+        r_all, _ = distance_residuals(robot, sol.x, q)
+        per_pose = np.sqrt(np.mean(r_all**2, axis=1))
+    _check_solution(robot, sol, opt)
+    n_gauge = expected_gauge_dim(robot)
+    diag = {
+        "n_parameters": lay.n_params,
+        "rank": sol.rank,
+        "expected_rank": lay.n_params - n_gauge,
+        "gauge_dimension": n_gauge,
+        "gauge": (
+            "update orthogonal to the null space of the nominal distance Jacobian "
+            "(base rigid motion; per dyad the motions commuting with its joint); "
+            "scale fixed by the nominal leg-end distances"
+        ),
+        "singular_values": sol.singular_values.tolist(),
+        "condition_number": sol.condition,
+        "iterations": iterations,
+        "function_evaluations": sol.nfev,
+        "status": "converged" if sol.status > 0 else "max_iterations",
+        "solver_message": sol.message,
+        "loss": opt["loss"],
+        "cost": sol.cost,
+    }
+    return sol.x, diag, per_pose, [int(i) for i in outliers]
+
+
+# ------------------------------------------------------------------- method
+@register(METHOD)
+def calibrate_nonlinear(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    """The ``nonlinear`` method (section 5.3): see the module docstring."""
+    opt = _options(dict(options))
+    q = _collect_q(robot, sessions)
+    val = opt.pop("validation")
+    q_val = None
+    if val is not None:
+        if isinstance(val, Session):
+            val = [val]
+        q_val = _collect_q(robot, list(val), name="options.validation")
+    history: list[ProgressEvent] = []
+    t0 = time.perf_counter()
+    x, diag, per_pose, outliers = identify(robot, q, opt, progress, history)
+    t_id = time.perf_counter() - t0
+    cal = apply(robot, x, layout_for(robot))
+    metrics: dict[str, Any] = {
+        "calibration": {
+            "mean_leg_end_distance_error_mm": {
+                "before": mean_distance_error(robot, q),
+                "after": mean_distance_error(cal, q),
+            }
+        }
+    }
+    if q_val is not None:
+        metrics["validation"] = {
+            "mean_leg_end_distance_error_mm": {
+                "before": mean_distance_error(robot, q_val),
+                "after": mean_distance_error(cal, q_val),
+            }
+        }
+    lay = layout_for(robot)
+    return CalibrationResult(
+        method=METHOD,
+        robot=cal,
+        nominal=robot,
+        history=history,
+        metrics=metrics,
+        diagnostics=diag,
+        residuals=per_pose,
+        outliers=outliers,
+        identified=identified_errors(cal, robot).to_dict(),
+        timings={"identification_s": t_id},
+    )
