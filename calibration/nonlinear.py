@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from calibration.api import (
@@ -475,10 +476,10 @@ def _check_solution(robot: Robot, sol: _Solution, opt: dict[str, Any]) -> None:
                 )
 
 
-def flag_outliers(per_pose: Array, k: float, floor: float) -> Array:
+def flag_outliers(per_pose: Array, k: float, floor: float) -> NDArray[np.intp]:
     """Indices of poses whose residual exceeds ``median + k * 1.4826 * MAD`` and ``floor``."""
     if k <= 0 or per_pose.size < 4:
-        return np.zeros(0, dtype=int)
+        return np.zeros(0, dtype=np.intp)
     med = float(np.median(per_pose))
     mad = float(np.median(np.abs(per_pose - med)))
     thr = max(med + k * 1.4826 * mad, floor)
@@ -587,7 +588,6 @@ def calibrate_nonlinear(
                 "after": mean_distance_error(cal, q_val),
             }
         }
-    lay = layout_for(robot)
     return CalibrationResult(
         method=METHOD,
         robot=cal,

@@ -1,0 +1,401 @@
+"""End-effector calibration: T_{B0,B} and T_{A,E} (section 5.6, eqs. 5.50-5.62).
+
+With the platform poses ``T_{B,A}`` of a self-calibrated robot known, the tool
+pose is ``T_{B0,E} = T_{B0,B} T_{B,A} T_{A,E}`` (eq. 5.50). The errors are
+left-multiplied twists ``dt_{B0,B}`` (in B0) and ``dt_{A,E}`` (in A),
+``T <- exp(hat(dt)) T`` (eq. 5.58). Linearising (eqs. 5.52-5.54) gives per pose
+
+    Y = log(T^a_{B0,E} T_{B0,E}^-1)^vee = [I, Ad(T_{B0,A})] (dt_{B0,B}, dt_{A,E})
+
+(eq. 5.55), stacked over the poses (eq. 5.56) and solved by linear least
+squares (eq. 5.57); the estimate is applied (eq. 5.58) and the step repeated
+until ``|X|`` vanishes (Fig. 5.7). The identified errors are
+``log(T_c T_n^-1)`` (eq. 5.59); the quality measures are the mean orientation
+deviation ``|log(R_a R_c^T)^|_F`` (eq. 5.61, the Frobenius norm of the
+skew-symmetric log, i.e. sqrt(2) x the rotation angle) and the mean position
+deviation ``|P_a - P_c|`` (eq. 5.62).
+
+Platform poses come from ``session.T_base_platform`` when given (the setting
+of section 6.1.4), else from the session's joint readings through the
+robot's sensor forward kinematics (``kinematics.fk.forward_sensor``, the
+rigid fit of the platform points onto the leg ends, eqs. 4.22-4.25).
+
+The 12 x 12 linear least-squares solve is numpy's (LAPACK); the loop itself is
+a few lines and written out because it is the thesis's algorithm.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.api import (
+    CalibrationError,
+    CalibrationResult,
+    ProgressCallback,
+    ProgressEvent,
+    register,
+    report,
+)
+from calibration.session import Session
+from kinematics import se3
+from kinematics.robot import Robot
+from kinematics.se3 import Array
+
+METHOD = "end-effector"
+POS_METRIC = "position_deviation_mm"
+ROT_METRIC = "orientation_deviation"
+
+_DEFAULTS: dict[str, Any] = {
+    "max_iterations": 30,
+    "tol": 1e-12,  # stop when |X| (mm / rad mixed, as eq. 5.57) is below this
+    "rank_tol": 1e-10,  # relative singular value of the stacked J below which data are degenerate
+    "outlier_k": 5.0,  # MAD rule on the per-pose deviations; 0 disables
+    "outlier_min_mm": 1e-6,
+    "outlier_min_rad": 1e-9,
+    "remove_outliers": True,
+    "min_poses": 3,  # the thesis's lower bound (section 6.1.4)
+    "validation": None,  # optional list of Session for held-out metrics
+}
+
+
+# -------------------------------------------------------------------- metrics
+def deviations(T_measured: Array, T_model: Array) -> tuple[Array, Array]:
+    """Per-pose orientation and position deviations (eqs. 5.61, 5.62 before the mean).
+
+    Parameters
+    ----------
+    T_measured, T_model : array, shape (P, 4, 4)
+
+    Returns
+    -------
+    rot : array, shape (P,)
+        ``|log(R_a R_c^T)^|_F`` = sqrt(2) x rotation angle, rad.
+    pos : array, shape (P,)
+        ``|P_a - P_c|``, mm.
+    """
+    Ra = T_measured[..., :3, :3]
+    Rc = T_model[..., :3, :3]
+    w = se3.log_so3(Ra @ np.swapaxes(Rc, -1, -2))
+    rot = np.sqrt(2.0) * np.linalg.norm(w, axis=-1)
+    pos = np.linalg.norm(T_measured[..., :3, 3] - T_model[..., :3, 3], axis=-1)
+    return rot, pos
+
+
+def mean_deviations(T_measured: Array, T_model: Array) -> dict[str, float]:
+    """``{"orientation_deviation": eq. 5.61 (rad), "position_deviation_mm": eq. 5.62}``."""
+    rot, pos = deviations(T_measured, T_model)
+    return {ROT_METRIC: float(np.mean(rot)), POS_METRIC: float(np.mean(pos))}
+
+
+# ------------------------------------------------------------ platform poses
+def _kabsch(p_model: Array, p_meas: Array) -> Array:
+    """Least-squares rigid T with T p_model ~ p_meas per pose: (M, 3), (P, M, 3) -> (P, 4, 4)."""
+    cm = p_model.mean(axis=0)
+    cs = p_meas.mean(axis=1)
+    H = np.einsum("mi,pmj->pij", p_model - cm, p_meas - cs[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
+    D = np.zeros_like(H)
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    return se3.make_transform(R, cs - np.einsum("pij,j->pi", R, cm))
+
+
+def platform_poses(robot: Robot, q: Array) -> Array:
+    """T_{B,A} from all joint readings (P, n_joints) -> (P, 4, 4).
+
+    Uses ``kinematics.fk.forward_sensor`` (eqs. 4.22-4.25) when available, else
+    the same least-squares rigid fit of the platform points p''_i onto the leg ends.
+    """
+    try:
+        fk = importlib.import_module("kinematics.fk")
+    except ModuleNotFoundError:
+        fk = None
+    if fk is not None and hasattr(fk, "forward_sensor"):
+        return np.asarray(fk.forward_sensor(robot, q).T_base_platform, dtype=float)
+    return _kabsch(np.asarray(robot.platform_points, dtype=float), robot.leg_end_positions(q))
+
+
+# ------------------------------------------------------------------ checking
+def _positive(opt: dict[str, Any], key: str, allow_zero: bool = False) -> None:
+    v = opt[key]
+    ok = isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)
+    if not ok or v < 0 or (v == 0 and not allow_zero):
+        kind = "non-negative" if allow_zero else "positive"
+        raise CalibrationError(f"must be a {kind} number, got {v!r}", field=f"options.{key}")
+
+
+def _options(options: dict[str, Any]) -> dict[str, Any]:
+    unknown = sorted(set(options) - set(_DEFAULTS))
+    if unknown:
+        raise CalibrationError(
+            f"unknown option {unknown[0]!r}; known: {', '.join(sorted(_DEFAULTS))}",
+            field=f"options.{unknown[0]}",
+        )
+    opt = {**_DEFAULTS, **options}
+    for key in ("tol", "rank_tol"):
+        _positive(opt, key)
+    for key in ("outlier_k", "outlier_min_mm", "outlier_min_rad"):
+        _positive(opt, key, allow_zero=True)
+    for key in ("max_iterations", "min_poses"):
+        v = opt[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise CalibrationError(f"must be a positive integer, got {v!r}", f"options.{key}")
+    return opt
+
+
+def _check_transforms(T: Any, P: int, fld: str) -> Array:
+    A = np.asarray(T, dtype=float)
+    if A.shape != (P, 4, 4):
+        raise CalibrationError(f"shape {tuple(A.shape)}, must be ({P}, 4, 4)", field=fld)
+    finite = np.all(np.isfinite(A), axis=(1, 2))
+    if not np.all(finite):
+        k = int(np.flatnonzero(~finite)[0])
+        raise CalibrationError("contains NaN or inf", field=f"{fld}[{k}]")
+    ortho, det = se3.rotation_error(A[:, :3, :3])
+    last = np.abs(A[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    bad = (ortho > 1e-6) | (det < 0) | (last > 1e-9)
+    if np.any(bad):
+        k = int(np.flatnonzero(bad)[0])
+        reason = se3.check_transform(A[k], tol=1e-6) or "not a rigid transform"
+        raise CalibrationError(reason, field=f"{fld}[{k}]")
+    return A
+
+
+def collect(
+    robot: Robot, sessions: Sequence[Session], name: str = "sessions"
+) -> tuple[Array, Array]:
+    """Platform poses T_{B,A} and measured tool poses T_{B0,E} of all sessions.
+
+    Returns ``(T_base_platform (P, 4, 4), T_world_tool (P, 4, 4))``; raises
+    :class:`CalibrationError` naming the field on bad input.
+    """
+    if len(sessions) == 0:
+        raise CalibrationError("at least one session is needed", field=name)
+    tbp, twt = [], []
+    for s, sess in enumerate(sessions):
+        base = f"{name}[{s}]"
+        q = np.asarray(sess.q, dtype=float)
+        P = int(q.shape[0]) if q.ndim >= 1 else 0
+        if sess.T_world_tool is None:
+            raise CalibrationError(
+                "missing: end-effector calibration needs the measured tool poses T_{B0,E}",
+                field=f"{base}.T_world_tool",
+            )
+        if sess.T_base_platform is not None:
+            P = int(np.asarray(sess.T_base_platform).shape[0])
+            T_ba = _check_transforms(sess.T_base_platform, P, f"{base}.T_base_platform")
+        else:
+            if q.ndim != 2 or q.shape[1] != robot.n_joints:
+                raise CalibrationError(
+                    f"shape {tuple(q.shape)}, must be (poses, {robot.n_joints})",
+                    field=f"{base}.joint_values",
+                )
+            bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
+            if bad.size:
+                raise CalibrationError(
+                    f"pose {int(bad[0])} contains NaN or inf", field=f"{base}.joint_values"
+                )
+            T_ba = platform_poses(robot, q)
+            nonfinite = ~np.all(np.isfinite(T_ba), axis=(1, 2))
+            if np.any(nonfinite):
+                raise CalibrationError(
+                    f"forward kinematics failed at pose {int(np.flatnonzero(nonfinite)[0])}",
+                    field=f"{base}.joint_values",
+                )
+        tbp.append(T_ba)
+        twt.append(_check_transforms(sess.T_world_tool, P, f"{base}.T_world_tool"))
+    return np.concatenate(tbp), np.concatenate(twt)
+
+
+# -------------------------------------------------------------------- solver
+def identify(
+    T_world_base: Array,
+    T_platform_tool: Array,
+    T_base_platform: Array,
+    T_world_tool: Array,
+    max_iterations: int = 30,
+    tol: float = 1e-12,
+    rank_tol: float = 1e-10,
+    progress: ProgressCallback | None = None,
+    history: list[ProgressEvent] | None = None,
+    start_iteration: int = 0,
+) -> tuple[Array, Array, dict[str, Any]]:
+    """Iterative linearised least squares of Fig. 5.7 (eqs. 5.54-5.58).
+
+    Parameters
+    ----------
+    T_world_base, T_platform_tool : array, shape (4, 4)
+        Initial T_{B0,B} and T_{A,E}.
+    T_base_platform : array, shape (P, 4, 4)
+        Platform poses T_{B,A}.
+    T_world_tool : array, shape (P, 4, 4)
+        Measured tool poses T^a_{B0,E}.
+
+    Returns
+    -------
+    T_world_base, T_platform_tool : array, shape (4, 4)
+        Calibrated transforms.
+    diagnostics : dict
+        ``iterations``, ``status``, ``rank``, ``singular_values``, ``condition_number``,
+        ``step_norm``.
+    """
+    hist: list[ProgressEvent] = [] if history is None else history
+    P = T_base_platform.shape[0]
+    Twb = np.array(T_world_base, dtype=float)
+    Tae = np.array(T_platform_tool, dtype=float)
+    J = np.zeros((P, 6, 12))
+    J[:, :, :6] = np.eye(6)
+    status = "max_iterations"
+    step = float("inf")
+    sv: Array = np.zeros(12)
+    it = 0
+    for it in range(max_iterations):
+        T_wa = Twb @ T_base_platform  # T_{B0,A}(q)
+        T_pred = T_wa @ Tae
+        Y = se3.log(T_world_tool @ se3.inv(T_pred))  # eq. 5.54, (P, 6)
+        # eqs. 5.61-5.62 from the same log: its rotation part is log(R_a R_c^T)
+        rot = np.sqrt(2.0) * np.linalg.norm(Y[:, 3:], axis=-1)
+        pos = np.linalg.norm(T_world_tool[:, :3, 3] - T_pred[:, :3, 3], axis=-1)
+        k = start_iteration + it
+        report(progress, hist, ProgressEvent(METHOD, k, POS_METRIC, float(np.mean(pos))))
+        report(progress, hist, ProgressEvent(METHOD, k, ROT_METRIC, float(np.mean(rot))))
+        J[:, :, 6:] = se3.adjoint(T_wa)
+        Jt = J.reshape(6 * P, 12)
+        X, _, rank, s_ = np.linalg.lstsq(Jt, Y.reshape(6 * P), rcond=None)  # eq. 5.57
+        sv = np.asarray(s_, dtype=float)
+        if rank < 12 or sv[-1] < rank_tol * sv[0]:
+            raise CalibrationError(
+                f"the poses determine only {int(np.sum(sv > rank_tol * sv[0]))} of the 12 "
+                "parameters; use poses with different platform orientations",
+                field="sessions",
+            )
+        Twb = se3.exp(X[:6]) @ Twb  # eq. 5.58
+        Tae = se3.exp(X[6:]) @ Tae
+        step = float(np.linalg.norm(X))
+        if not np.isfinite(step):
+            raise CalibrationError("the identification diverged (non-finite step)", "result")
+        if step < tol:
+            status = "converged"
+            break
+    diag = {
+        "n_parameters": 12,
+        "rank": 12,
+        "singular_values": [float(s) for s in sv],
+        "condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
+        "iterations": it + 1,
+        "status": status,
+        "step_norm": step,
+    }
+    return Twb, Tae, diag
+
+
+def _flag(rot: Array, pos: Array, opt: dict[str, Any]) -> NDArray[np.intp]:
+    k = float(opt["outlier_k"])
+    if k <= 0 or rot.size < 4:
+        return np.zeros(0, dtype=np.intp)
+
+    def over(e: Array, floor: float) -> NDArray[np.bool_]:
+        med = float(np.median(e))
+        mad = float(np.median(np.abs(e - med)))
+        return np.asarray(e > max(med + k * 1.4826 * mad, floor))
+
+    return np.flatnonzero(
+        over(rot, float(opt["outlier_min_rad"])) | over(pos, float(opt["outlier_min_mm"]))
+    )
+
+
+@register(METHOD)
+def calibrate_end_effector(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    """The ``end-effector`` method (section 5.6): identify T_{B0,B} and T_{A,E}."""
+    opt = _options(dict(options))
+    T_ba, T_meas = collect(robot, sessions)
+    val = opt.pop("validation")
+    val_data = None
+    if val is not None:
+        val_data = collect(
+            robot, [val] if isinstance(val, Session) else list(val), "options.validation"
+        )
+    P = T_ba.shape[0]
+    if opt["min_poses"] > P:
+        raise CalibrationError(
+            f"{P} poses; end-effector calibration needs at least {opt['min_poses']} "
+            "(more than 10 with measurement noise, section 6.1.4)",
+            field="sessions",
+        )
+    history: list[ProgressEvent] = []
+    t0 = time.perf_counter()
+
+    def run(T_ba_: Array, T_meas_: Array, start: int) -> tuple[Array, Array, dict[str, Any]]:
+        return identify(
+            robot.T_world_base,
+            robot.T_platform_tool,
+            T_ba_,
+            T_meas_,
+            max_iterations=int(opt["max_iterations"]),
+            tol=float(opt["tol"]),
+            rank_tol=float(opt["rank_tol"]),
+            progress=progress,
+            history=history,
+            start_iteration=start,
+        )
+
+    Twb, Tae, diag = run(T_ba, T_meas, 0)
+    rot, pos = deviations(T_meas, Twb @ T_ba @ Tae)
+    outliers = _flag(rot, pos, opt)
+    if outliers.size and opt["remove_outliers"]:
+        keep = np.setdiff1d(np.arange(P), outliers)
+        if keep.size < opt["min_poses"]:
+            raise CalibrationError(
+                f"{outliers.size} of {P} poses are outliers; too few are left", field="sessions"
+            )
+        n_it = diag["iterations"]
+        Twb, Tae, diag = run(T_ba[keep], T_meas[keep], n_it)
+        diag["iterations"] += n_it
+        rot, pos = deviations(T_meas, Twb @ T_ba @ Tae)
+    t_id = time.perf_counter() - t0
+    cal = robot.replace(T_world_base=Twb, T_platform_tool=Tae)
+    before = mean_deviations(T_meas, robot.T_world_base @ T_ba @ robot.T_platform_tool)
+    metrics: dict[str, Any] = {
+        "calibration": {
+            name: {"before": before[name], "after": value}
+            for name, value in mean_deviations(T_meas, Twb @ T_ba @ Tae).items()
+        }
+    }
+    if val_data is not None:
+        vb, vm = val_data
+        b = mean_deviations(vm, robot.T_world_base @ vb @ robot.T_platform_tool)
+        a = mean_deviations(vm, Twb @ vb @ Tae)
+        metrics["validation"] = {name: {"before": b[name], "after": a[name]} for name in a}
+    diag["platform_poses"] = (
+        "given" if all(s.T_base_platform is not None for s in sessions) else "forward_sensor"
+    )
+    identified = {
+        "dt_world_base": se3.log(Twb @ se3.inv(robot.T_world_base)).tolist(),  # eq. 5.59
+        "dt_platform_tool": se3.log(Tae @ se3.inv(robot.T_platform_tool)).tolist(),
+    }
+    return CalibrationResult(
+        method=METHOD,
+        robot=cal,
+        nominal=robot,
+        history=history,
+        metrics=metrics,
+        diagnostics=diag,
+        residuals=pos,
+        outliers=[int(i) for i in outliers],
+        identified=identified,
+        timings={"identification_s": t_id},
+    )
