@@ -1,0 +1,845 @@
+"""Forward kinematics of a modular parallel robot (thesis section 4.2), batched.
+
+Two problems are solved:
+
+- :func:`forward_sensor` -- every joint is known (the passive joints carry
+  encoders): the leg ends follow from eq. 4.8 and the platform pose from a
+  least-squares rigid fit of the platform points p''_i onto them (eqs.
+  4.22-4.25; for three exactly congruent points the fit is the thesis's
+  frame construction of eq. 4.25).
+- :func:`forward` -- only the actuated joints are known: the passive joints
+  are found by Newton-Raphson on the leg-end distance constraints
+  ``|p_i - p_j| = a_ij`` (eqs. 4.16-4.21; Gauss-Newton when there are more
+  constraints than passive joints), then the pose by the same rigid fit.
+
+Conventions
+-----------
+Lengths in mm, angles in rad. Joint vectors are flat ``(..., n_joints)``
+ordered as in :class:`kinematics.robot.Robot`; passive joint vectors are the
+``robot.passive_mask`` entries in that order, actuated vectors the
+``robot.actuated_mask`` entries. The distance constraints are the pairs of
+:func:`constraint_pairs`: first the consecutive pairs (1-2, 2-3, ..., N-1)
+with the distances ``robot.distances`` (the identified ones when present),
+then every other pair (i < j) with the distance of the platform points.
+
+Why hand-written: the problems are small (3..10 unknowns) but come in batches
+of 10^4 poses; LAPACK's batched routines (``np.linalg.svd``/``eigh``/``solve``)
+loop over the matrices in C at ~2-3 us each, so 10^4 SVDs alone take 30 ms.
+The hot path therefore uses closed forms evaluated element-wise over the
+batch: the passive joint's Rodrigues formula with precomputed axis matrices,
+Cramer's rule for the 3x3 Newton step (the thesis notes that J^-1 "can be
+found in symbolic form") and Horn's quaternion method for the rigid fit with
+the largest eigenvalue found by Newton on the characteristic polynomial
+(Theobald's QCP) and the eigenvector from the adjugate. General robots (several
+passive joints in one leg, non-square systems) use the leg chains of
+:meth:`Robot.leg_chain` and a batched SVD.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from kinematics import se3
+from kinematics.robot import Robot
+from kinematics.se3 import Array
+
+STATUSES = ("converged", "max_iterations", "singular", "diverged")
+
+# ----------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class SensorFK:
+    """Result of :func:`forward_sensor`.
+
+    Attributes
+    ----------
+    T_base_platform : array, shape (..., 4, 4)
+        T_B_A, the platform frame A in the base frame B (mm).
+    fit_residual : array, shape (...)
+        RMS distance between the fitted platform points T_B_A p''_i and the
+        leg ends p_i, mm (0 when the leg ends are congruent to p''_i).
+    """
+
+    T_base_platform: Array
+    fit_residual: Array
+
+
+@dataclass(frozen=True)
+class FKResult:
+    """Result of :func:`forward` (numerical forward kinematics).
+
+    Attributes
+    ----------
+    T_base_platform : array, shape (..., 4, 4)
+        T_B_A; NaN where the pose did not converge.
+    q : array, shape (..., n_joints)
+        All joint values: the given actuated ones and the solved passive ones
+        (revolute ones wrapped to (-pi, pi]); passive entries NaN where the
+        pose did not converge.
+    converged : array of bool, shape (...)
+    iterations : array of int, shape (...)
+        Newton steps taken.
+    residual : array, shape (...)
+        Largest distance-constraint error ``max_k | |p_i - p_j| - a_k |`` at
+        the last iterate, mm (kept also for failed poses, as a diagnostic).
+    status : array of str, shape (...)
+        ``"converged"``, ``"max_iterations"``, ``"singular"`` or ``"diverged"``.
+    fit_residual : array, shape (...)
+        RMS residual of the rigid fit, mm (non-zero when the identified leg-end
+        distances disagree with the platform points); NaN where not converged.
+    """
+
+    T_base_platform: Array
+    q: Array
+    converged: NDArray[np.bool_]
+    iterations: NDArray[np.int64]
+    residual: Array
+    status: NDArray[np.str_]
+    fit_residual: Array
+
+
+# ------------------------------------------------------------- validation
+
+
+def _as_batch(x: ArrayLike, name: str, n: int) -> Array:
+    """Float array with last axis n, finite; a clear ValueError naming ``name`` otherwise."""
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: not a numeric array ({exc})") from None
+    if a.ndim == 0 or a.shape[-1] != n:
+        raise ValueError(f"{name}: shape {a.shape}, expected (..., {n})")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return a
+
+
+# -------------------------------------------------------------- rigid fit
+
+
+def _quat_to_matrix(w: Array, x: Array, y: Array, z: Array) -> Array:
+    n = w * w + x * x + y * y + z * z
+    s = 2.0 / n
+    R = np.empty((*w.shape, 3, 3))
+    R[..., 0, 0] = 1.0 - s * (y * y + z * z)
+    R[..., 0, 1] = s * (x * y - w * z)
+    R[..., 0, 2] = s * (x * z + w * y)
+    R[..., 1, 0] = s * (x * y + w * z)
+    R[..., 1, 1] = 1.0 - s * (x * x + z * z)
+    R[..., 1, 2] = s * (y * z - w * x)
+    R[..., 2, 0] = s * (x * z - w * y)
+    R[..., 2, 1] = s * (y * z + w * x)
+    R[..., 2, 2] = 1.0 - s * (x * x + y * y)
+    return R
+
+
+def _adjugate4(a: Array) -> tuple[Array, Array]:
+    """Adjugate and determinant of (..., 4, 4) matrices via 2x2 minors (element-wise)."""
+    s0 = a[..., 0, 0] * a[..., 1, 1] - a[..., 1, 0] * a[..., 0, 1]
+    s1 = a[..., 0, 0] * a[..., 1, 2] - a[..., 1, 0] * a[..., 0, 2]
+    s2 = a[..., 0, 0] * a[..., 1, 3] - a[..., 1, 0] * a[..., 0, 3]
+    s3 = a[..., 0, 1] * a[..., 1, 2] - a[..., 1, 1] * a[..., 0, 2]
+    s4 = a[..., 0, 1] * a[..., 1, 3] - a[..., 1, 1] * a[..., 0, 3]
+    s5 = a[..., 0, 2] * a[..., 1, 3] - a[..., 1, 2] * a[..., 0, 3]
+    c5 = a[..., 2, 2] * a[..., 3, 3] - a[..., 3, 2] * a[..., 2, 3]
+    c4 = a[..., 2, 1] * a[..., 3, 3] - a[..., 3, 1] * a[..., 2, 3]
+    c3 = a[..., 2, 1] * a[..., 3, 2] - a[..., 3, 1] * a[..., 2, 2]
+    c2 = a[..., 2, 0] * a[..., 3, 3] - a[..., 3, 0] * a[..., 2, 3]
+    c1 = a[..., 2, 0] * a[..., 3, 2] - a[..., 3, 0] * a[..., 2, 2]
+    c0 = a[..., 2, 0] * a[..., 3, 1] - a[..., 3, 0] * a[..., 2, 1]
+    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    b = np.empty_like(a)
+    b[..., 0, 0] = a[..., 1, 1] * c5 - a[..., 1, 2] * c4 + a[..., 1, 3] * c3
+    b[..., 0, 1] = -a[..., 0, 1] * c5 + a[..., 0, 2] * c4 - a[..., 0, 3] * c3
+    b[..., 0, 2] = a[..., 3, 1] * s5 - a[..., 3, 2] * s4 + a[..., 3, 3] * s3
+    b[..., 0, 3] = -a[..., 2, 1] * s5 + a[..., 2, 2] * s4 - a[..., 2, 3] * s3
+    b[..., 1, 0] = -a[..., 1, 0] * c5 + a[..., 1, 2] * c2 - a[..., 1, 3] * c1
+    b[..., 1, 1] = a[..., 0, 0] * c5 - a[..., 0, 2] * c2 + a[..., 0, 3] * c1
+    b[..., 1, 2] = -a[..., 3, 0] * s5 + a[..., 3, 2] * s2 - a[..., 3, 3] * s1
+    b[..., 1, 3] = a[..., 2, 0] * s5 - a[..., 2, 2] * s2 + a[..., 2, 3] * s1
+    b[..., 2, 0] = a[..., 1, 0] * c4 - a[..., 1, 1] * c2 + a[..., 1, 3] * c0
+    b[..., 2, 1] = -a[..., 0, 0] * c4 + a[..., 0, 1] * c2 - a[..., 0, 3] * c0
+    b[..., 2, 2] = a[..., 3, 0] * s4 - a[..., 3, 1] * s2 + a[..., 3, 3] * s0
+    b[..., 2, 3] = -a[..., 2, 0] * s4 + a[..., 2, 1] * s2 - a[..., 2, 3] * s0
+    b[..., 3, 0] = -a[..., 1, 0] * c3 + a[..., 1, 1] * c1 - a[..., 1, 2] * c0
+    b[..., 3, 1] = a[..., 0, 0] * c3 - a[..., 0, 1] * c1 + a[..., 0, 2] * c0
+    b[..., 3, 2] = -a[..., 3, 0] * s3 + a[..., 3, 1] * s1 - a[..., 3, 2] * s0
+    b[..., 3, 3] = a[..., 2, 0] * s3 - a[..., 2, 1] * s1 + a[..., 2, 2] * s0
+    return b, det
+
+
+def rigid_fit(source: ArrayLike, target: ArrayLike) -> tuple[Array, Array]:
+    """Least-squares rigid transform T with ``T source_i ~ target_i`` (eqs. 4.22-4.25).
+
+    Minimises ``sum_i |R source_i + t - target_i|^2`` over proper rotations
+    (the Kabsch/Umeyama problem without scale, solved by Horn's quaternion
+    method: the rotation is the eigenvector of the largest eigenvalue of a
+    symmetric 4x4 matrix built from the cross-covariance). For three points
+    that are exactly congruent this equals the frame construction of eq. 4.25.
+
+    Parameters
+    ----------
+    source : array, shape (N, 3) or (..., N, 3)
+        Points in the moving frame (p''_i in A), N >= 3, not collinear.
+    target : array, shape (..., N, 3)
+        The same points in the fixed frame (p_i in B), mm.
+
+    Returns
+    -------
+    T : array, shape (..., 4, 4)
+        T_B_A.
+    rms : array, shape (...)
+        RMS of ``|T source_i - target_i|`` over the points, mm.
+    """
+    X = np.asarray(source, dtype=float)
+    Y = np.asarray(target, dtype=float)
+    batch = np.broadcast_shapes(X.shape[:-2], Y.shape[:-2])
+    xc = X.mean(axis=-2)
+    yc = Y.mean(axis=-2)
+    Xc = X - xc[..., None, :]
+    Yc = Y - yc[..., None, :]
+    # Cross-covariance S_ab = sum_i X_ia Y_ib, shape (..., 3, 3).
+    S = np.broadcast_to(np.swapaxes(Xc, -1, -2) @ Yc, (*batch, 3, 3))
+    Sxx, Sxy, Sxz = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
+    Syx, Syy, Syz = S[..., 1, 0], S[..., 1, 1], S[..., 1, 2]
+    Szx, Szy, Szz = S[..., 2, 0], S[..., 2, 1], S[..., 2, 2]
+    K = np.empty((*batch, 4, 4))
+    K[..., 0, 0] = Sxx + Syy + Szz
+    K[..., 0, 1] = K[..., 1, 0] = Syz - Szy
+    K[..., 0, 2] = K[..., 2, 0] = Szx - Sxz
+    K[..., 0, 3] = K[..., 3, 0] = Sxy - Syx
+    K[..., 1, 1] = Sxx - Syy - Szz
+    K[..., 1, 2] = K[..., 2, 1] = Sxy + Syx
+    K[..., 1, 3] = K[..., 3, 1] = Szx + Sxz
+    K[..., 2, 2] = -Sxx + Syy - Szz
+    K[..., 2, 3] = K[..., 3, 2] = Syz + Szy
+    K[..., 3, 3] = -Sxx - Syy + Szz
+    # Characteristic polynomial l^4 + c2 l^2 + c1 l + c0 (K is traceless).
+    c2 = -2.0 * np.sum(S * S, axis=(-1, -2))
+    c1 = -8.0 * (
+        Sxx * (Syy * Szz - Syz * Szy) - Sxy * (Syx * Szz - Syz * Szx) + Sxz * (Syx * Szy - Syy * Szx)
+    )
+    _, c0 = _adjugate4(K)
+    # lambda_max <= (|X|^2 + |Y|^2) / 2 (the SSE is >= 0); Newton from above
+    # converges monotonically because the quartic is convex beyond its last root.
+    G = 0.5 * (
+        np.broadcast_to(np.sum(Xc * Xc, axis=(-1, -2)), batch)
+        + np.broadcast_to(np.sum(Yc * Yc, axis=(-1, -2)), batch)
+    )
+    lam = G.copy()
+    for _ in range(50):
+        lam2 = lam * lam
+        f = lam2 * lam2 + c2 * lam2 + c1 * lam + c0
+        df = 4.0 * lam2 * lam + 2.0 * c2 * lam + c1
+        safe = np.abs(df) > 1e-300
+        step = np.where(safe, f / np.where(safe, df, 1.0), 0.0)
+        lam = lam - step
+        if not np.any(np.abs(step) > 1e-15 * np.maximum(G, 1e-300)):
+            break
+    A = K - lam[..., None, None] * np.eye(4)
+    adj, _ = _adjugate4(A)
+    # adj(K - lam I) = prod_{k != max}(lam_k - lam) q q^T: its largest column is ~ q.
+    norms = np.sum(adj * adj, axis=-2)
+    j = np.argmax(norms, axis=-1)
+    qv = np.take_along_axis(adj, j[..., None, None], axis=-1)[..., 0]
+    nmax = np.take_along_axis(norms, j[..., None], axis=-1)[..., 0]
+    scale = np.maximum(G, 1e-300) ** 3
+    bad = ~(np.sqrt(nmax) > 1e-10 * scale)
+    if np.any(bad):
+        # Near-degenerate spectrum (e.g. collinear targets): LAPACK on those few.
+        _, vecs = np.linalg.eigh(K[bad])
+        qv = qv.copy()
+        qv[bad] = vecs[..., :, -1]
+    R = _quat_to_matrix(qv[..., 0], qv[..., 1], qv[..., 2], qv[..., 3])
+    t = yc - np.einsum("...ij,...j->...i", R, xc)
+    T = np.zeros((*batch, 4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    fitted = np.einsum("...ij,...nj->...ni", R, X) + t[..., None, :]
+    rms = np.sqrt(np.mean(np.sum((fitted - Y) ** 2, axis=-1), axis=-1))
+    return T, rms
+
+
+# ------------------------------------------------------- constraint layout
+
+
+def constraint_pairs(robot: Robot) -> tuple[NDArray[np.int64], Array]:
+    """Leg-end pairs of the distance constraints and their target distances.
+
+    Returns
+    -------
+    pairs : int array, shape (K, 2)
+        First the consecutive pairs (0, 1), (1, 2), ..., (N-1, 0), then the
+        other pairs (i, j), i < j; K = N (N - 1) / 2.
+    a : array, shape (K,)
+        Target distances a_ij, mm: ``robot.distances`` for the consecutive
+        pairs (identified values when present), ``|p''_i - p''_j|`` otherwise.
+    """
+    N = robot.n_legs
+    cons = [(i, (i + 1) % N) for i in range(N)] if N > 2 else [(0, 1)]
+    seen = {frozenset(p) for p in cons}
+    rest = [(i, j) for i in range(N) for j in range(i + 1, N) if frozenset((i, j)) not in seen]
+    pairs = np.array(cons + rest, dtype=np.int64).reshape(-1, 2)
+    P = np.asarray(robot.platform_points, dtype=float)
+    a = np.linalg.norm(P[pairs[:, 0]] - P[pairs[:, 1]], axis=1)
+    a[: len(cons)] = robot.distances[: len(cons)]
+    return pairs, a
+
+
+def _check_robot(robot: Robot) -> None:
+    N = robot.n_legs
+    if N < 3:
+        raise ValueError(f"robot.legs: {N} legs, forward kinematics needs at least 3")
+    P = np.asarray(robot.platform_points, dtype=float)
+    if P.shape != (N, 3):
+        raise ValueError(f"robot.platform_points: shape {P.shape}, expected ({N}, 3)")
+    Pc = P - P.mean(axis=0)
+    sv = np.linalg.svd(Pc, compute_uv=False)
+    if sv[0] == 0.0 or sv[1] < 1e-9 * sv[0]:
+        raise ValueError("robot.platform_points: collinear, the platform pose is not determined")
+    m = int(np.count_nonzero(robot.passive_mask))
+    if m > 3 * N - 6:
+        raise ValueError(
+            f"robot: {m} passive joints but only {3 * N - 6} independent leg-end distances; "
+            "the actuated joints do not determine the passive ones"
+        )
+
+
+# ---------------------------------------------------- analytic Jacobians
+
+
+def leg_end_jacobian(robot: Robot, q: ArrayLike) -> tuple[Array, Array]:
+    """Leg ends and their derivatives w.r.t. every joint (eqs. 4.8, 4.12).
+
+    ``d p_i / d q_l = (T_B_l hat(s_l) T_B_l^-1) p_i`` (homogeneous), the
+    spatial twist of joint l applied to p_i; zero for joints of other legs.
+
+    Parameters
+    ----------
+    q : array, shape (..., n_joints)
+
+    Returns
+    -------
+    p : array, shape (..., N, 3)
+        Leg ends in B, mm.
+    dp : array, shape (..., N, 3, n_joints)
+        mm/rad (revolute) or mm/mm (prismatic).
+    """
+    q = _as_batch(q, "q", robot.n_joints)
+    p = np.empty((*q.shape[:-1], robot.n_legs, 3))
+    dp = np.zeros((*q.shape[:-1], robot.n_legs, 3, robot.n_joints))
+    for i, leg in enumerate(robot.legs):
+        sl = robot.leg_slice(i)
+        T = robot.leg_chain(i, q[..., sl])  # (..., n_i, 4, 4) = T_B_ij
+        pi = se3.transform_points(T[..., -1, :, :], leg.leg_end)
+        p[..., i, :] = pi
+        R = T[..., :3, :3]
+        w_s = np.einsum("...jab,jb->...ja", R, leg.twists[:, 3:])
+        v_s = np.einsum("...jab,jb->...ja", R, leg.twists[:, :3]) + np.cross(T[..., :3, 3], w_s)
+        d = np.cross(w_s, pi[..., None, :]) + v_s  # (..., n_i, 3)
+        dp[..., i, :, sl] = np.swapaxes(d, -1, -2)
+    return p, dp
+
+
+def _distance_rows(
+    p: Array, dp: Array, pairs: NDArray[np.int64], a: Array
+) -> tuple[Array, Array]:
+    """Residuals |p_i - p_j| - a and their Jacobian rows (eqs. 4.13-4.19)."""
+    d = p[..., pairs[:, 0], :] - p[..., pairs[:, 1], :]
+    L = np.sqrt(np.sum(d * d, axis=-1))
+    e = d / L[..., None]
+    J = np.einsum("...ka,...kaj->...kj", e, dp[..., pairs[:, 0], :, :] - dp[..., pairs[:, 1], :, :])
+    return L - a, J
+
+
+def passive_jacobian(robot: Robot, q: ArrayLike) -> tuple[Array, Array]:
+    """Distance-constraint residuals and their Jacobian w.r.t. the passive joints.
+
+    Row k of J is ``d|p_i - p_j| / d q_passive`` for pair k of
+    :func:`constraint_pairs` -- the matrix J of eq. 4.19 (generalised to N
+    legs and any number of passive joints), analytic via
+    :func:`leg_end_jacobian`.
+
+    Parameters
+    ----------
+    q : array, shape (..., n_joints)
+        All joint values.
+
+    Returns
+    -------
+    residual : array, shape (..., K)
+        ``|p_i - p_j| - a_ij``, mm.
+    J : array, shape (..., K, m)
+        m = number of passive joints, mm/rad.
+    """
+    pairs, a = constraint_pairs(robot)
+    p, dp = leg_end_jacobian(robot, q)
+    r, J = _distance_rows(p, dp[..., robot.passive_mask], pairs, a)
+    return r, J
+
+
+# ------------------------------------------------------------ sensor FK
+
+
+def forward_sensor(robot: Robot, q: ArrayLike) -> SensorFK:
+    """Platform pose from all joint values, measured passive ones included (eqs. 4.8, 4.22-4.25).
+
+    Parameters
+    ----------
+    q : array, shape (..., n_joints)
+        Actuated and passive joint values, rad / mm.
+
+    Returns
+    -------
+    SensorFK
+        ``T_base_platform`` (..., 4, 4) and ``fit_residual`` (...) RMS mm.
+    """
+    _check_robot(robot)
+    qa = _as_batch(q, "q", robot.n_joints)
+    p = _Prepared.of(robot).leg_ends(qa)
+    T, rms = rigid_fit(robot.platform_points, p)
+    return SensorFK(T_base_platform=T, fit_residual=rms)
+
+
+# ------------------------------------------------- precomputed structure
+
+
+@dataclass(frozen=True)
+class _DyadConst:
+    T0: Array  # (4, 4)
+    S1: Array  # hat(s) / omega
+    S2: Array  # S1 @ S1 (zero for prismatic)
+    S3: Array  # S1^3 + S1 (zero for prismatic or pure rotations)
+    omega: float  # |w| (revolute) or 1 (prismatic)
+    revolute: bool
+
+
+def _dyad_const(T0: Array, twist: Array) -> _DyadConst:
+    w = float(np.linalg.norm(twist[3:]))
+    S = se3.hat(twist)
+    if w > 0.5:
+        S1 = S / w
+        S2 = S1 @ S1
+        S3 = S2 @ S1 + S1
+        return _DyadConst(np.asarray(T0, float), S1, S2, S3, w, True)
+    z = np.zeros((4, 4))
+    return _DyadConst(np.asarray(T0, float), S, z, z, 1.0, False)
+
+
+def _coef(q: Array, omega: Array | float, revolute: Array | bool) -> tuple[Array, ...]:
+    """Coefficients of exp(hat(s) q) = I + f1 S1 + f2 S2 + f3 S3 and their q-derivatives."""
+    th = omega * q
+    s, c = np.sin(th), np.cos(th)
+    f1 = np.where(revolute, s, q)
+    f2 = np.where(revolute, 1.0 - c, 0.0)
+    f3 = np.where(revolute, th - s, 0.0)
+    g1 = np.where(revolute, omega * c, 1.0)
+    g2 = np.where(revolute, omega * s, 0.0)
+    g3 = np.where(revolute, omega * (1.0 - c), 0.0)
+    return f1, f2, f3, g1, g2, g3
+
+
+def _mul_exp_right(M: Array, dc: _DyadConst, q: Array) -> Array:
+    """M @ exp(hat(s) q) for M (4, 4) or (P, 4, 4), q (P,): Rodrigues with constant matrices."""
+    f1, f2, f3, *_ = _coef(q, dc.omega, dc.revolute)
+    out = M + f1[:, None, None] * _rmul(M, dc.S1) + f2[:, None, None] * _rmul(M, dc.S2)
+    if dc.revolute and np.any(dc.S3):
+        out = out + f3[:, None, None] * _rmul(M, dc.S3)
+    return np.asarray(out)
+
+
+def _rmul(M: Array, C: Array) -> Array:
+    """M (P, 4, 4) @ C (4, 4) as one GEMM (numpy's stacked matmul loops per matrix)."""
+    return (np.ascontiguousarray(M).reshape(-1, 4) @ C).reshape(M.shape)
+
+
+def _exp_apply(dc: _DyadConst, q: Array, x: Array) -> Array:
+    """exp(hat(s) q) x for homogeneous points x (P, 4) or (4,), q (P,)."""
+    f1, f2, f3, *_ = _coef(q, dc.omega, dc.revolute)
+    out = x + f1[:, None] * (x @ dc.S1.T) + f2[:, None] * (x @ dc.S2.T)
+    if dc.revolute and np.any(dc.S3):
+        out = out + f3[:, None] * (x @ dc.S3.T)
+    return np.asarray(out)
+
+
+class _Prepared:
+    """Per-robot constants of the fast path (cached per robot object)."""
+
+    _cache: weakref.WeakKeyDictionary[Robot, _Prepared] = weakref.WeakKeyDictionary()
+
+    def __init__(self, robot: Robot) -> None:
+        self.robot = robot
+        self.dyads = [
+            [_dyad_const(d.T0, d.twist) for d in leg.dyads] for leg in robot.legs
+        ]
+        self.pairs, self.a = constraint_pairs(robot)
+        passive = robot.passive_mask
+        self.m = int(np.count_nonzero(passive))
+        self.n_act = robot.n_joints - self.m
+        self.act_idx = np.flatnonzero(~passive)
+        self.pas_idx = np.flatnonzero(passive)
+        per_leg = [int(np.count_nonzero(passive[robot.leg_slice(i)])) for i in range(robot.n_legs)]
+        # Fast path: at most one passive joint per leg.
+        self.single = all(k <= 1 for k in per_leg)
+        self.square3 = self.m == 3 and len(self.pairs) == 3
+        self.leg_passive_local = [
+            (int(np.flatnonzero(passive[robot.leg_slice(i)])[0]) if per_leg[i] == 1 else -1)
+            for i in range(robot.n_legs)
+        ]
+        legs_with = [i for i in range(robot.n_legs) if per_leg[i] == 1]
+        self.legs_with = np.array(legs_with, dtype=np.int64)
+        col_of_leg = {leg: c for c, leg in enumerate(legs_with)}
+        K = len(self.pairs)
+        # For the single path: Jacobian entry (k, col) from leg pairs[k, 0] (+) and [k, 1] (-).
+        self.rows_i = np.array([k for k in range(K) if self.pairs[k, 0] in col_of_leg], np.int64)
+        self.cols_i = np.array([col_of_leg[int(self.pairs[k, 0])] for k in self.rows_i], np.int64)
+        self.rows_j = np.array([k for k in range(K) if self.pairs[k, 1] in col_of_leg], np.int64)
+        self.cols_j = np.array([col_of_leg[int(self.pairs[k, 1])] for k in self.rows_j], np.int64)
+        pdc = [self.dyads[i][self.leg_passive_local[i]] for i in legs_with]
+        self.p_omega = np.array([d.omega for d in pdc])
+        self.p_revolute = np.array([d.revolute for d in pdc], dtype=bool)
+        self.p_has_s3 = any(d.revolute and bool(np.any(d.S3)) for d in pdc)
+
+    @classmethod
+    def of(cls, robot: Robot) -> _Prepared:
+        prep = cls._cache.get(robot)
+        if prep is None:
+            prep = cls(robot)
+            cls._cache[robot] = prep
+        return prep
+
+    # -- chain pieces with actuated (known) joints, evaluated once per call
+    def _prefix(self, i: int, q: Array, upto: int) -> Array:
+        """T0_1 E_1 ... T0_upto (frame before joint ``upto``'s exp): (P, 4, 4)."""
+        ds = self.dyads[i]
+        off = self.robot.leg_slice(i).start
+        M: Array = np.broadcast_to(ds[0].T0, (q.shape[0], 4, 4))
+        for j in range(upto):
+            M = _mul_exp_right(M, ds[j], q[:, off + j])
+            M = _rmul(M, ds[j + 1].T0)
+        return M
+
+    def _suffix(self, i: int, q: Array, start: int) -> Array:
+        """T0_start E_start ... T0_n E_n p'_i (homogeneous), dyads start..n-1: (P, 4)."""
+        ds = self.dyads[i]
+        off = self.robot.leg_slice(i).start
+        x: Array = np.broadcast_to(
+            np.append(self.robot.legs[i].leg_end, 1.0), (q.shape[0], 4)
+        )
+        for j in range(len(ds) - 1, start - 1, -1):
+            x = _exp_apply(ds[j], q[:, off + j], x)
+            x = x @ ds[j].T0.T
+        return x
+
+    def leg_ends(self, q: ArrayLike) -> Array:
+        """All leg ends (..., N, 3) from all joints (eq. 4.8), right-to-left on points."""
+        qa = np.asarray(q, dtype=float)
+        lead = qa.shape[:-1]
+        qf = qa.reshape(-1, self.robot.n_joints)
+        p = np.stack([self._suffix(i, qf, 0)[:, :3] for i in range(self.robot.n_legs)], axis=1)
+        return p.reshape(*lead, self.robot.n_legs, 3)
+
+    def single_terms(self, q: Array) -> tuple[Array, Array, Array, Array]:
+        """For legs with one passive joint: p = p0 + f1 A + f2 B + f3 C (each (P, L, 3))."""
+        P = q.shape[0]
+        legs = self.legs_with
+        p0 = np.empty((P, len(legs), 3))
+        A = np.empty_like(p0)
+        B = np.empty_like(p0)
+        C = np.zeros_like(p0)
+        for c, i in enumerate(legs):
+            loc = self.leg_passive_local[int(i)]
+            G = self._prefix(int(i), q, loc)  # includes T0 of the passive dyad
+            g = self._suffix(int(i), q, loc + 1)  # (P, 4)
+            dc = self.dyads[int(i)][loc]
+            R, t = G[:, :3, :3], G[:, :3, 3]
+
+            def rot(v: Array, R: Array = R) -> Array:
+                return np.einsum("pab,pb->pa", R, v)
+
+            p0[:, c] = rot(g[:, :3]) + t
+            A[:, c] = rot((g @ dc.S1.T)[:, :3])
+            B[:, c] = rot((g @ dc.S2.T)[:, :3])
+            if dc.revolute and np.any(dc.S3):
+                C[:, c] = rot((g @ dc.S3.T)[:, :3])
+        return p0, A, B, C
+
+    def fixed_ends(self, q: Array) -> Array:
+        """Leg ends of legs without passive joints: (P, N, 3) with only those filled."""
+        p = np.zeros((q.shape[0], self.robot.n_legs, 3))
+        for i in range(self.robot.n_legs):
+            if self.leg_passive_local[i] < 0:
+                p[:, i] = self._suffix(i, q, 0)[:, :3]
+        return p
+
+
+# ------------------------------------------------------------ evaluators
+
+
+class _SingleEval:
+    """Residuals/Jacobian when every leg has at most one passive joint (closed form).
+
+    With the actuated joints fixed, leg i's end is
+    ``p_i(q) = p0 + f1(q) A + f2(q) B + f3(q) C`` (Rodrigues, eq. 4.6, pushed
+    through the constant parts of eq. 4.8), so both p_i and
+    ``dp_i/dq = T_B_i2 hat(s_i2) T_B_i2^-1 p_i`` (eq. 4.12) cost a few
+    element-wise operations per iteration.
+    """
+
+    def __init__(self, prep: _Prepared, qfull: Array) -> None:
+        self.prep = prep
+        self.p0, self.A, self.B, self.C = prep.single_terms(qfull)
+        self.all_legs = len(prep.legs_with) == prep.robot.n_legs
+        self.pfix = None if self.all_legs else prep.fixed_ends(qfull)
+
+    def take(self, keep: NDArray[np.int64]) -> None:
+        self.p0, self.A, self.B, self.C = (x[keep] for x in (self.p0, self.A, self.B, self.C))
+        if self.pfix is not None:
+            self.pfix = self.pfix[keep]
+
+    def __call__(self, qp: Array) -> tuple[Array, Array, Array]:
+        pr = self.prep
+        f1, f2, f3, g1, g2, g3 = _coef(qp, pr.p_omega, pr.p_revolute)
+        pl = self.p0 + f1[..., None] * self.A + f2[..., None] * self.B
+        dpl = g1[..., None] * self.A + g2[..., None] * self.B
+        if pr.p_has_s3:
+            pl = pl + f3[..., None] * self.C
+            dpl = dpl + g3[..., None] * self.C
+        if self.pfix is None:
+            p = pl
+        else:
+            p = self.pfix.copy()
+            p[:, pr.legs_with] = pl
+        d = p[:, pr.pairs[:, 0]] - p[:, pr.pairs[:, 1]]
+        L = np.sqrt(np.sum(d * d, axis=-1))
+        e = d / L[..., None]
+        n, K = L.shape
+        J = np.zeros((n, K, pr.m))
+        J[:, pr.rows_i, pr.cols_i] = np.sum(e[:, pr.rows_i] * dpl[:, pr.cols_i], axis=-1)
+        J[:, pr.rows_j, pr.cols_j] -= np.sum(e[:, pr.rows_j] * dpl[:, pr.cols_j], axis=-1)
+        return L - pr.a, J, p
+
+
+class _GeneralEval:
+    """Residuals/Jacobian from the full leg chains (any number of passive joints per leg)."""
+
+    def __init__(self, prep: _Prepared, qfull: Array) -> None:
+        self.prep = prep
+        self.q = qfull.copy()
+
+    def take(self, keep: NDArray[np.int64]) -> None:
+        self.q = self.q[keep]
+
+    def __call__(self, qp: Array) -> tuple[Array, Array, Array]:
+        pr = self.prep
+        self.q[:, pr.pas_idx] = qp
+        p, dp = leg_end_jacobian(pr.robot, self.q)
+        r, J = _distance_rows(p, dp[..., pr.pas_idx], pr.pairs, pr.a)
+        return r, J, p
+
+
+def _step_cramer3(J: Array, r: Array) -> tuple[Array, Array]:
+    """Newton step -J^-1 r for (n, 3, 3) J by the adjugate, and 1/cond_F(J)."""
+    a, b, c = J[:, 0, 0], J[:, 0, 1], J[:, 0, 2]
+    d, e, f = J[:, 1, 0], J[:, 1, 1], J[:, 1, 2]
+    g, h, k = J[:, 2, 0], J[:, 2, 1], J[:, 2, 2]
+    A00, A01, A02 = e * k - f * h, c * h - b * k, b * f - c * e
+    A10, A11, A12 = f * g - d * k, a * k - c * g, c * d - a * f
+    A20, A21, A22 = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * A00 + b * A10 + c * A20
+    r0, r1, r2 = r[:, 0], r[:, 1], r[:, 2]
+    adjn = np.sqrt(
+        A00**2 + A01**2 + A02**2 + A10**2 + A11**2 + A12**2 + A20**2 + A21**2 + A22**2
+    )
+    jn = np.sqrt(np.sum(J * J, axis=(1, 2)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rcond = np.abs(det) / (jn * adjn)
+        inv_det = -1.0 / det
+        step = np.stack(
+            [
+                (A00 * r0 + A01 * r1 + A02 * r2) * inv_det,
+                (A10 * r0 + A11 * r1 + A12 * r2) * inv_det,
+                (A20 * r0 + A21 * r1 + A22 * r2) * inv_det,
+            ],
+            axis=1,
+        )
+    return step, np.nan_to_num(rcond, nan=0.0)
+
+
+def _step_lstsq(J: Array, r: Array) -> tuple[Array, Array]:
+    """Gauss-Newton step -J^+ r (batched SVD) and 1/(|J|_F |J^+|_F)."""
+    U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    smax = S[:, :1]
+    ok = S > 1e-300 * np.maximum(smax, 1e-300)
+    Sinv = np.where(ok, 1.0 / np.where(ok, S, 1.0), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rcond = np.where(
+            np.all(ok, axis=1),
+            1.0 / (np.sqrt(np.sum(S * S, axis=1)) * np.sqrt(np.sum(Sinv * Sinv, axis=1))),
+            0.0,
+        )
+    ur = np.einsum("nka,nk->na", U, r)
+    step = -np.einsum("nab,na->nb", Vt, ur * Sinv)
+    return step, rcond
+
+
+# ---------------------------------------------------------- numerical FK
+
+_CONVERGED, _MAXIT, _SINGULAR, _DIVERGED = range(4)
+
+
+def forward(
+    robot: Robot,
+    q_actuated: ArrayLike,
+    q_passive0: ArrayLike | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 50,
+    singular_tol: float = 1e-8,
+    method: Literal["auto", "general"] = "auto",
+) -> FKResult:
+    """Numerical forward kinematics: actuated joints -> passive joints -> platform pose.
+
+    Newton-Raphson ``q_{k+1} = q_k - J^-1 r(q_k)`` on the leg-end distance
+    constraints ``r_k = |p_i - p_j| - a_ij`` (eqs. 4.16-4.21), with the
+    analytic Jacobian of :func:`passive_jacobian`; Gauss-Newton
+    (``-J^+ r``) when there are more constraints than passive joints. Then
+    T_B_A by :func:`rigid_fit` of p''_i onto the leg ends (eqs. 4.22-4.25).
+    Batched and vectorised; poses stop being updated once they are done.
+
+    Parameters
+    ----------
+    robot : Robot
+        N >= 3 legs, at most 3N - 6 passive joints.
+    q_actuated : array, shape (..., n_actuated)
+        Actuated joint values in ``robot.actuated_mask`` order, rad / mm.
+    q_passive0 : array, shape (m,) or (..., m), optional
+        Initial guess of the passive joints (``robot.passive_mask`` order).
+        Default: zeros, i.e. the robot's q = 0 configuration. Newton finds
+        the assembly mode nearest to the guess: pass a home configuration or,
+        along a trajectory, the previous solution.
+    tol : float
+        Convergence when ``max_k |r_k| <= tol`` (mm).
+    max_iter : int
+        Newton steps before giving up (status ``"max_iterations"``).
+    singular_tol : float
+        The pose is reported ``"singular"`` when the reciprocal (Frobenius)
+        condition number ``1 / (|J|_F |J^+|_F)`` of the passive Jacobian drops
+        below this at an iterate or at the solution.
+    method : {"auto", "general"}
+        ``"auto"`` uses the closed-form path when every leg has at most one
+        passive joint; ``"general"`` forces the leg-chain path (same result).
+
+    Returns
+    -------
+    FKResult
+        Status per pose: ``"converged"``; ``"max_iterations"`` (e.g. an
+        unreachable or inconsistent actuated set); ``"singular"`` (Jacobian
+        near-singular, the solution is not locally unique or not reliable);
+        ``"diverged"`` (non-finite values or a residual above 1000 times the
+        largest leg-end distance). Non-converged poses get NaN in
+        ``T_base_platform``, ``fit_residual`` and the passive entries of ``q``.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes or values, naming the argument; a robot whose passive
+        joints are not determined by its actuated ones.
+    """
+    _check_robot(robot)
+    prep = _Prepared.of(robot)
+    qa = _as_batch(q_actuated, "q_actuated", prep.n_act)
+    lead = qa.shape[:-1]
+    qa2 = qa.reshape(-1, prep.n_act)
+    P, m = qa2.shape[0], prep.m
+    if q_passive0 is None:
+        q0 = np.zeros((P, m))
+    else:
+        q0a = _as_batch(q_passive0, "q_passive0", m)
+        try:
+            q0 = np.broadcast_to(q0a, (*lead, m)).reshape(P, m)
+        except ValueError:
+            raise ValueError(
+                f"q_passive0: shape {q0a.shape}, expected ({m},) or {(*lead, m)}"
+            ) from None
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol: {tol!r}, must be a positive number (mm)")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 0:
+        raise ValueError(f"max_iter: {max_iter!r}, must be an integer >= 0")
+    if not (0.0 <= singular_tol < 1.0):
+        raise ValueError(f"singular_tol: {singular_tol!r}, must be in [0, 1)")
+    if method not in ("auto", "general"):
+        raise ValueError(f"method: {method!r}, must be 'auto' or 'general'")
+
+    qfull = np.empty((P, robot.n_joints))
+    qfull[:, prep.act_idx] = qa2
+    qfull[:, prep.pas_idx] = q0
+    ev: _SingleEval | _GeneralEval = (
+        _SingleEval(prep, qfull) if (method == "auto" and prep.single) else _GeneralEval(prep, qfull)
+    )
+    solve = _step_cramer3 if prep.square3 else _step_lstsq
+    div_limit = 1e3 * float(np.max(prep.a))
+
+    code = np.full(P, _MAXIT, dtype=np.int64)
+    iters = np.zeros(P, dtype=np.int64)
+    resid = np.full(P, np.nan)
+    q_out = np.full((P, m), np.nan)
+    p_out = np.full((P, robot.n_legs, 3), np.nan)
+    idx = np.arange(P)
+    qp = q0.astype(float, copy=True)
+    for it in range(max_iter + 1):
+        if idx.size == 0:
+            break
+        r, J, p = ev(qp)
+        with np.errstate(invalid="ignore"):
+            err = np.max(np.abs(r), axis=1)
+        resid[idx] = err
+        iters[idx] = it
+        finite = np.isfinite(err) & np.all(np.isfinite(J), axis=(1, 2))
+        step, rcond = solve(J, r)
+        conv = finite & (err <= tol)
+        div = ~finite | (err > div_limit)
+        sing = ~div & (rcond < singular_tol)
+        done_conv = conv & ~sing
+        if it < max_iter:
+            div |= ~sing & ~conv & ~np.all(np.isfinite(step), axis=1)
+        code[idx[done_conv]] = _CONVERGED
+        q_out[idx[done_conv]] = qp[done_conv]
+        p_out[idx[done_conv]] = p[done_conv]
+        code[idx[sing & ~div]] = _SINGULAR
+        code[idx[div]] = _DIVERGED
+        if it == max_iter:
+            break
+        keep = np.flatnonzero(~(conv | div | sing))
+        if keep.size < idx.size:
+            idx = idx[keep]
+            qp, step = qp[keep], step[keep]
+            ev.take(keep)
+        qp = qp + step
+
+    ok = code == _CONVERGED
+    # Wrap revolute passive joints to (-pi, pi].
+    rev = robot.revolute_mask[prep.pas_idx]
+    q_out[:, rev] = np.pi - np.mod(np.pi - q_out[:, rev], 2.0 * np.pi)
+    q_res = qfull.copy()
+    q_res[:, prep.pas_idx] = q_out
+    T = np.full((P, 4, 4), np.nan)
+    fit = np.full(P, np.nan)
+    if np.any(ok):
+        T[ok], fit[ok] = rigid_fit(robot.platform_points, p_out[ok])
+    names = np.array(STATUSES)
+    return FKResult(
+        T_base_platform=T.reshape(*lead, 4, 4),
+        q=q_res.reshape(*lead, robot.n_joints),
+        converged=ok.reshape(lead),
+        iterations=iters.reshape(lead),
+        residual=resid.reshape(lead),
+        status=names[code].reshape(lead),
+        fit_residual=fit.reshape(lead),
+    )
