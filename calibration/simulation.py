@@ -56,6 +56,7 @@ __all__ = [
     "PoseRanges",
     "TrueErrors",
     "default_home",
+    "fit_platform",
     "make_true_robot",
     "random_true_errors",
     "sample_poses",
@@ -382,14 +383,14 @@ def default_home(robot: Robot) -> tuple[Array, Array]:
         if ok[0]:
             return T, q[0]
     q0 = np.full(robot.n_joints, 0.3)
-    T = _fit_platform(robot, robot.leg_end_positions(q0)[None])[0]
+    T = fit_platform(robot, robot.leg_end_positions(q0)[None])[0]
     q, ok = solve_legs(robot, T[None], q0[None])
     if not ok[0]:
         raise ValueError("home: no consistent home pose found for this robot; give one")
     return T, q[0]
 
 
-def _fit_platform(robot: Robot, p: Array) -> Array:
+def fit_platform(robot: Robot, p: Array) -> Array:
     """Least-squares rigid fit of the platform points onto leg ends p (P, N, 3) -> (P, 4, 4)."""
     A = np.asarray(robot.platform_points, dtype=float)
     ca = A.mean(axis=0)
