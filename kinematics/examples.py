@@ -3,6 +3,8 @@
 - :func:`thesis_robot`: the 6-DOF R-R-R-S robot of section 6.1 (signs restored,
   see ``shared/reference-robot/README.md``), shipped as package data.
 - :func:`thesis_errors`: the preset errors of Tables 6.1-6.2 and a home pose.
+- :func:`section44_robot`: the workspace example of section 4.4 (signs restored,
+  see ``docs/modules.md``).
 """
 
 from __future__ import annotations
@@ -35,3 +37,13 @@ def thesis_robot() -> Robot:
 def thesis_errors() -> dict[str, Any]:
     """Preset errors of Tables 6.1-6.2 (``dt``, ``ds``, ``dq``, ``dp_*``) and the home pose."""
     return json.loads(json.dumps(_load("thesis_errors.json")))
+
+
+def section44_robot() -> Robot:
+    """The workspace example of section 4.4 (revolute-pointer R-R-R-S legs, signs restored).
+
+    Compiled from :func:`kinematics.modules.section44_assembly` and shipped as
+    ``data/section44_robot.json``; docs/modules.md explains the restored signs.
+    Joints i1 and i3 are actuated, i2 (roll about the first link) is passive.
+    """
+    return Robot.from_dict(_load("section44_robot.json"))

@@ -1,0 +1,497 @@
+"""Validation of the exchange documents (parcal.robot/1, parcal.session/1, parcal.poses/1).
+
+The rules are those of ``shared/formats/README.md`` and its JSON Schemas,
+plus the physical conditions the schemas cannot state (docs/formats.md lists
+them all with their tolerances):
+
+- every matrix is a rigid transform: finite, last row ``[0, 0, 0, 1]``
+  (to 1e-12), ``|R^T R - I|_max <= 1e-9`` and ``|det R - 1| <= 1e-9``
+  (robot models; ``1e-6`` for measured or target poses in sessions and pose
+  lists, which come from instruments and spreadsheets);
+- twists are unit joint twists (eq. 4.3): revolute ``|w| = 1`` with zero
+  pitch (``|w . v| <= 1e-9``; the format writes ``v = 0``, an axis off the
+  frame origin with ``v`` perpendicular to ``w`` is accepted), prismatic
+  ``w = 0``, ``|v| = 1``; norms to 1e-9;
+- joint limits ``lo <= hi``; N >= 3 legs, as many platform points; the
+  platform points neither coincide (closer than 1e-6 mm) nor lie on one
+  line (second singular value of the centred points below 1e-9 of the
+  first), else eq. 4.25 has no solution; ``leg_end_distances`` agree with
+  the platform points to 1e-9 mm;
+- the robot can move its platform with 6 DOF (eq. 3.1 and section 3.2, see
+  :func:`kinematics.modules.six_dof_problems`).
+
+Every problem is collected (not only the first) as a :class:`ValidationError`
+whose path names the field the way a user reads it
+(``legs[1].dyads[2].twist``); a document with problems raises
+:class:`ModelValidationError`. Written by hand because the JSON Schemas
+cannot express orthonormality, unit twists or mobility, and jsonschema's
+messages do not name paths this way (the tests use jsonschema as an oracle
+for the structural part).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from kinematics.robot import ROBOT_FORMAT, Robot
+from kinematics.se3 import Array
+
+if TYPE_CHECKING:  # calibration is imported lazily: kinematics must not need it at import
+    from calibration.session import Session
+
+SESSION_FORMAT = "parcal.session/1"
+POSES_FORMAT = "parcal.poses/1"
+SESSION_KINDS = ("self-calibration", "end-effector")
+
+#: Tolerances (see the module docstring and docs/formats.md).
+MODEL_TOL = 1e-9
+MEASURED_TOL = 1e-6
+LAST_ROW_TOL = 1e-12
+TWIST_TOL = 1e-9
+DISTANCE_TOL = 1e-9  # mm
+COINCIDENT_TOL = 1e-6  # mm
+COLLINEAR_TOL = 1e-9  # relative
+
+
+@dataclass(frozen=True)
+class ValidationError:
+    """One problem of a document: ``path`` of the field and the ``reason`` in words."""
+
+    path: str
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.reason}"
+
+
+class ModelValidationError(ValueError):
+    """A document with one or more problems; ``errors`` lists them all."""
+
+    def __init__(self, errors: list[ValidationError]) -> None:
+        self.errors = list(errors)
+        first = str(self.errors[0]) if self.errors else "invalid document"
+        more = len(self.errors) - 1
+        super().__init__(first + (f" (and {more} more)" if more > 0 else ""))
+
+
+class _Errors:
+    """Collects errors; the helpers return None for a bad field so checking continues."""
+
+    def __init__(self) -> None:
+        self.items: list[ValidationError] = []
+
+    def add(self, path: str, reason: str) -> None:
+        self.items.append(ValidationError(path, reason))
+
+    def raise_if_any(self) -> None:
+        if self.items:
+            raise ModelValidationError(self.items)
+
+    # ---------------------------------------------------------- primitives
+    def number(self, x: Any, path: str) -> float | None:
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            self.add(path, f"{_short(x)}, must be a number")
+            return None
+        if not math.isfinite(x):
+            self.add(path, f"{x}, must be finite (no NaN or inf)")
+            return None
+        return float(x)
+
+    def vector(self, x: Any, n: int, path: str) -> Array | None:
+        if not isinstance(x, list):
+            self.add(path, f"{_short(x)}, must be a list of {n} numbers")
+            return None
+        if len(x) != n:
+            self.add(path, f"has {len(x)} entries, must have {n}")
+            return None
+        vals = [self.number(v, f"{path}[{k}]") for k, v in enumerate(x)]
+        if any(v is None for v in vals):
+            return None
+        return np.array(vals, dtype=float)
+
+    def transform(self, x: Any, path: str, tol: float) -> Array | None:
+        """A 4x4 rigid transform, checked for shape, finiteness and SE(3)."""
+        if not isinstance(x, list) or len(x) != 4:
+            n = len(x) if isinstance(x, list) else None
+            self.add(path, f"must be a 4x4 matrix (list of 4 rows), got {_shape_of(x, n)}")
+            return None
+        rows = []
+        for r, row in enumerate(x):
+            if not isinstance(row, list) or len(row) != 4:
+                self.add(f"{path}[{r}]", f"{_short(row)}, must be a row of 4 numbers")
+                return None
+            rows.append(row)
+        bad = False
+        A = np.empty((4, 4))
+        for r in range(4):
+            for c in range(4):
+                v = rows[r][c]
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    self.add(f"{path}[{r}][{c}]", f"{_short(v)}, must be a number")
+                    bad = True
+                elif not math.isfinite(v):
+                    self.add(f"{path}[{r}][{c}]", f"{v}, must be finite (no NaN or inf)")
+                    bad = True
+                else:
+                    A[r, c] = float(v)
+        if bad:
+            return None
+        if np.abs(A[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > LAST_ROW_TOL:
+            self.add(f"{path}[3]", f"last row {A[3].tolist()}, must be [0, 0, 0, 1]")
+            return None
+        R = A[:3, :3]
+        ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+        if ortho > tol:
+            self.add(path, f"rotation is not orthonormal: |R^T R - I| = {ortho:.3g} > {tol:g}")
+            return None
+        if abs(det - 1.0) > tol:
+            self.add(path, f"rotation has det {det:.6g}, must be +1 (a reflection is not a pose)")
+            return None
+        return A
+
+    def transforms(self, x: Any, path: str, n: int | None, tol: float) -> Array | None:
+        """A list of transforms, optionally of length ``n``."""
+        if not isinstance(x, list):
+            self.add(path, f"{_short(x)}, must be a list of 4x4 matrices")
+            return None
+        if n is not None and len(x) != n:
+            self.add(path, f"has {len(x)} poses, joint_values has {n}")
+            return None
+        if len(x) == 0:
+            self.add(path, "must hold at least one pose")
+            return None
+        out = [self.transform(T, f"{path}[{p}]", tol) for p, T in enumerate(x)]
+        if any(T is None for T in out):
+            return None
+        return np.stack([T for T in out if T is not None])
+
+    def header(self, doc: Any, fmt: str) -> bool:
+        if not isinstance(doc, Mapping):
+            self.add("(document)", f"must be a JSON object, got {type(doc).__name__}")
+            return False
+        if "format" not in doc:
+            self.add("format", f"missing, must be {fmt!r}")
+        elif doc["format"] != fmt:
+            self.add("format", f"{_short(doc['format'])}, must be {fmt!r}")
+        return True
+
+    def units(self, doc: Mapping[str, Any], required: bool) -> None:
+        if "units" not in doc:
+            if required:
+                self.add("units", 'missing, must be {"length": "mm", "angle": "rad"}')
+            return
+        u = doc["units"]
+        if not isinstance(u, Mapping):
+            self.add("units", 'must be {"length": "mm", "angle": "rad"}')
+            return
+        for key, want in (("length", "mm"), ("angle", "rad")):
+            if key not in u:
+                if required:
+                    self.add(f"units.{key}", f"missing, must be {want!r}")
+            elif u[key] != want:
+                self.add(f"units.{key}", f"{_short(u[key])}, must be {want!r}")
+
+
+def _short(x: Any) -> str:
+    s = repr(x)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _shape_of(x: Any, n: int | None) -> str:
+    return f"a list of {n}" if n is not None else type(x).__name__
+
+
+# -------------------------------------------------------------------- robot
+def _twist(e: _Errors, x: Any, path: str) -> Array | None:
+    s = e.vector(x, 6, path)
+    if s is None:
+        return None
+    v, w = s[:3], s[3:]
+    nw, nv = float(np.linalg.norm(w)), float(np.linalg.norm(v))
+    if nw > TWIST_TOL:  # revolute
+        if abs(nw - 1.0) > TWIST_TOL:
+            e.add(path, f"|w| = {nw:.6g}, must be 1 (revolute) or 0 (prismatic)")
+            return None
+        pitch = float(np.dot(w, v))
+        if abs(pitch) > TWIST_TOL:
+            e.add(path, f"v . w = {pitch:.3g}: v must be perpendicular to w (revolute, eq. 4.3)")
+            return None
+    else:  # prismatic
+        if abs(nv - 1.0) > TWIST_TOL:
+            e.add(path, f"w = 0 and |v| = {nv:.6g}: a prismatic twist (v, 0) needs |v| = 1")
+            return None
+    return s
+
+
+def _dyad(e: _Errors, d: Any, path: str) -> dict[str, Any] | None:
+    if not isinstance(d, Mapping):
+        e.add(path, "must be an object with T0, twist, actuated")
+        return None
+    ok = True
+    for key in ("T0", "twist", "actuated"):
+        if key not in d:
+            e.add(f"{path}.{key}", "missing")
+            ok = False
+    T0 = e.transform(d["T0"], f"{path}.T0", MODEL_TOL) if "T0" in d else None
+    tw = _twist(e, d["twist"], f"{path}.twist") if "twist" in d else None
+    if "actuated" in d and not isinstance(d["actuated"], bool):
+        e.add(f"{path}.actuated", f"{_short(d['actuated'])}, must be true or false")
+        ok = False
+    lim = None
+    if d.get("limits") is not None:
+        lim = e.vector(d["limits"], 2, f"{path}.limits")
+        if lim is None:
+            ok = False
+        elif lim[0] > lim[1]:
+            e.add(f"{path}.limits", f"lo = {lim[0]:g} > hi = {lim[1]:g}, must be lo <= hi")
+            ok = False
+    if not ok or T0 is None or tw is None:
+        return None
+    return dict(d)
+
+
+def _legs(e: _Errors, legs: Any) -> bool:
+    if not isinstance(legs, list):
+        e.add("legs", f"{_short(legs)}, must be a list of legs")
+        return False
+    if len(legs) < 3:
+        e.add(
+            "legs", f"has {len(legs)} legs, must have at least 3 (spherical end joints, sec. 3.2)"
+        )
+    ok = len(legs) >= 3
+    for i, leg in enumerate(legs):
+        lp = f"legs[{i}]"
+        if not isinstance(leg, Mapping):
+            e.add(lp, "must be an object with dyads and leg_end")
+            ok = False
+            continue
+        if "name" in leg and not isinstance(leg["name"], str):
+            e.add(f"{lp}.name", "must be a string")
+        dyads = leg.get("dyads")
+        if not isinstance(dyads, list) or not dyads:
+            e.add(f"{lp}.dyads", "missing or empty, must be a list of at least one dyad")
+            ok = False
+        else:
+            for j, d in enumerate(dyads):
+                ok = _dyad(e, d, f"{lp}.dyads[{j}]") is not None and ok
+        if "leg_end" not in leg:
+            e.add(f"{lp}.leg_end", "missing")
+            ok = False
+        elif e.vector(leg["leg_end"], 3, f"{lp}.leg_end") is None:
+            ok = False
+    return ok
+
+
+def _platform(e: _Errors, doc: Mapping[str, Any], n_legs: int | None) -> Array | None:
+    if "platform_points" not in doc:
+        e.add("platform_points", "missing")
+        return None
+    pts = doc["platform_points"]
+    if not isinstance(pts, list):
+        e.add("platform_points", f"{_short(pts)}, must be a list of [x, y, z]")
+        return None
+    if n_legs is not None and len(pts) != n_legs:
+        e.add("platform_points", f"has {len(pts)} points, there are {n_legs} legs")
+        return None
+    if len(pts) < 3:
+        e.add("platform_points", f"has {len(pts)} points, must have at least 3")
+        return None
+    vals = [e.vector(p, 3, f"platform_points[{k}]") for k, p in enumerate(pts)]
+    if any(v is None for v in vals):
+        return None
+    P = np.stack([v for v in vals if v is not None])
+    ok = True
+    for a in range(len(P)):
+        for b in range(a + 1, len(P)):
+            dist = float(np.linalg.norm(P[a] - P[b]))
+            if dist < COINCIDENT_TOL:
+                e.add(
+                    f"platform_points[{b}]", f"coincides with platform_points[{a}] ({dist:.3g} mm)"
+                )
+                ok = False
+    if ok:
+        sv = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+        if sv[1] <= COLLINEAR_TOL * sv[0]:
+            e.add(
+                "platform_points",
+                "all points lie on one line: the platform pose (eq. 4.25) is undefined",
+            )
+            ok = False
+    return P if ok else None
+
+
+def _distances(e: _Errors, doc: Mapping[str, Any], P: Array | None) -> None:
+    if doc.get("leg_end_distances") is None:
+        return
+    led = doc["leg_end_distances"]
+    n = len(P) if P is not None else (len(led) if isinstance(led, list) else 0)
+    a = e.vector(led, n, "leg_end_distances")
+    if a is None:
+        return
+    for k, x in enumerate(a):
+        if x <= 0:
+            e.add(f"leg_end_distances[{k}]", f"{x:g}, must be > 0 mm")
+    if P is not None:
+        d = np.linalg.norm(np.roll(P, -1, axis=0) - P, axis=1)
+        for k in range(n):
+            if abs(a[k] - d[k]) > DISTANCE_TOL:
+                nxt = (k + 1) % n
+                e.add(
+                    f"leg_end_distances[{k}]",
+                    f"{a[k]!r} mm, but |platform_points[{nxt}] - platform_points[{k}]| = "
+                    f"{d[k]!r} mm (must agree to {DISTANCE_TOL:g} mm)",
+                )
+
+
+def robot_errors(doc: Any) -> list[ValidationError]:
+    """All problems of a ``parcal.robot/1`` document (empty list: valid)."""
+    e = _Errors()
+    if not e.header(doc, ROBOT_FORMAT):
+        return e.items
+    if "name" in doc and not isinstance(doc["name"], str):
+        e.add("name", f"{_short(doc['name'])}, must be a string")
+    e.units(doc, required=True)
+    legs_ok = "legs" in doc and _legs(e, doc["legs"])
+    if "legs" not in doc:
+        e.add("legs", "missing")
+    n_legs = len(doc["legs"]) if isinstance(doc.get("legs"), list) else None
+    P = _platform(e, doc, n_legs)
+    _distances(e, doc, P)
+    for key in ("T_world_base", "T_platform_tool"):
+        if key not in doc:
+            e.add(key, "missing")
+        else:
+            e.transform(doc[key], key, MODEL_TOL)
+    if legs_ok and not e.items:
+        from kinematics.modules import six_dof_problems  # modules imports robot only
+
+        for path, reason in six_dof_problems(Robot.from_dict(dict(doc))):
+            e.add(path, reason)
+    return e.items
+
+
+def validate_robot_document(doc: Any) -> Robot:
+    """Check a ``parcal.robot/1`` document and build the robot.
+
+    Raises
+    ------
+    ModelValidationError
+        Listing every problem (path and reason).
+    """
+    errors = robot_errors(doc)
+    if errors:
+        raise ModelValidationError(errors)
+    return Robot.from_dict(dict(doc))
+
+
+# ------------------------------------------------------------------ session
+def _joint_values(e: _Errors, x: Any, robot: Robot) -> Array | None:
+    path = "joint_values"
+    if not isinstance(x, list) or not x:
+        e.add(path, "missing or empty, must be [pose][leg][dyad] numbers")
+        return None
+    sizes = robot.leg_sizes
+    q = np.empty((len(x), robot.n_joints))
+    ok = True
+    for p, pose in enumerate(x):
+        pp = f"{path}[{p}]"
+        if not isinstance(pose, list) or len(pose) != robot.n_legs:
+            n = len(pose) if isinstance(pose, list) else _short(pose)
+            e.add(pp, f"has {n} legs, the robot has {robot.n_legs}")
+            ok = False
+            continue
+        for i, legq in enumerate(pose):
+            lp = f"{pp}[{i}]"
+            if not isinstance(legq, list) or len(legq) != sizes[i]:
+                n = len(legq) if isinstance(legq, list) else _short(legq)
+                e.add(lp, f"has {n} joint values, leg {i} has {sizes[i]} joints")
+                ok = False
+                continue
+            vals = [e.number(v, f"{lp}[{j}]") for j, v in enumerate(legq)]
+            if any(v is None for v in vals):
+                ok = False
+                continue
+            q[p, robot.leg_slice(i)] = vals
+        if len(e.items) > 50:  # enough to show; do not drown the user
+            break
+    return q if ok else None
+
+
+def session_errors(doc: Any, robot: Robot) -> tuple[list[ValidationError], dict[str, Any]]:
+    """All problems of a ``parcal.session/1`` document for ``robot``, and the parsed arrays."""
+    e = _Errors()
+    parsed: dict[str, Any] = {}
+    if not e.header(doc, SESSION_FORMAT):
+        return e.items, parsed
+    kind = doc.get("kind")
+    if kind not in SESSION_KINDS:
+        e.add("kind", f"{_short(kind)}, must be one of {', '.join(SESSION_KINDS)}")
+    name = doc.get("robot")
+    if name is not None:
+        if not isinstance(name, str):
+            e.add("robot", f"{_short(name)}, must be a string")
+        elif robot.name and name and name != robot.name:
+            e.add("robot", f"session was taken on {name!r}, the robot is {robot.name!r}")
+    e.units(doc, required=False)
+    q = _joint_values(e, doc.get("joint_values"), robot)
+    n_poses = len(doc["joint_values"]) if isinstance(doc.get("joint_values"), list) else None
+    twt = tbp = None
+    if "T_world_tool" in doc and doc["T_world_tool"] is not None:
+        twt = e.transforms(doc["T_world_tool"], "T_world_tool", n_poses, MEASURED_TOL)
+    elif kind == "end-effector":
+        e.add(
+            "T_world_tool", "missing: an end-effector session needs a measured tool pose per pose"
+        )
+    if "T_base_platform" in doc and doc["T_base_platform"] is not None:
+        tbp = e.transforms(doc["T_base_platform"], "T_base_platform", n_poses, MEASURED_TOL)
+    parsed.update(q=q, T_world_tool=twt, T_base_platform=tbp)
+    return e.items, parsed
+
+
+def validate_session_document(doc: Any, robot: Robot) -> Session:
+    """Check a ``parcal.session/1`` document against ``robot`` and build the session.
+
+    Joint counts per leg and dyad must match the robot, values be finite,
+    ``T_world_tool`` present (end-effector) and every pose in SE(3) with one
+    pose per joint reading; a robot name that differs from ``robot.name`` is
+    an error (sessions of another robot would calibrate nonsense).
+
+    Returns
+    -------
+    calibration.session.Session
+        ``q`` of shape (P, n_joints), poses (P, 4, 4).
+    """
+    from calibration.session import Session  # lazy: kinematics does not need calibration
+
+    errors, parsed = session_errors(doc, robot)
+    if errors:
+        raise ModelValidationError(errors)
+    return Session(
+        kind=doc["kind"],
+        q=parsed["q"],
+        T_world_tool=parsed["T_world_tool"],
+        T_base_platform=parsed["T_base_platform"],
+        robot=str(doc.get("robot", "") or robot.name),
+    )
+
+
+# -------------------------------------------------------------------- poses
+def validate_poses_document(doc: Any) -> Array:
+    """Check a ``parcal.poses/1`` document; return ``T_base_platform`` (P, 4, 4), mm."""
+    e = _Errors()
+    T = None
+    if e.header(doc, POSES_FORMAT):
+        e.units(doc, required=False)
+        if "T_base_platform" not in doc:
+            e.add("T_base_platform", "missing, must be a list of 4x4 platform poses T_{B,A}")
+        else:
+            T = e.transforms(doc["T_base_platform"], "T_base_platform", None, MEASURED_TOL)
+    e.raise_if_any()
+    assert T is not None
+    return T
