@@ -517,16 +517,33 @@ def identify(
     hist: list[ProgressEvent] = [] if history is None else history
     lay = layout_for(robot)
     x0 = np.zeros(lay.n_params)
+    k_out, floor = float(opt["outlier_k"]), float(opt["outlier_min_mm"])
+
+    def pose_rms(x: Array) -> Array:
+        r, _ = distance_residuals(robot, x, q)
+        return np.asarray(np.sqrt(np.mean(r**2, axis=1)))
+
     sol = _solve(robot, q, x0, opt, hist, progress)
-    per_pose = np.sqrt(np.mean(sol.residuals**2, axis=1))
-    outliers = flag_outliers(per_pose, float(opt["outlier_k"]), float(opt["outlier_min_mm"]))
     iterations = sol.njev
-    if outliers.size and opt["remove_outliers"]:
-        keep = np.setdiff1d(np.arange(q.shape[0]), outliers)
-        sol = _solve(robot, q[keep], x0, opt, hist, progress, start_iteration=len(hist))
-        iterations += sol.njev
-        r_all, _ = distance_residuals(robot, sol.x, q)
-        per_pose = np.sqrt(np.mean(r_all**2, axis=1))
+    per_pose = pose_rms(sol.x)
+    outliers = flag_outliers(per_pose, k_out, floor)
+    try:
+        _check_solution(robot, sol, opt)
+        refused = False
+    except CalibrationError:
+        refused = True
+    if opt["remove_outliers"] and k_out > 0 and (refused or outliers.size):
+        if opt["loss"] == "linear":
+            # A few gross errors can drag a plain least-squares fit far away (or refuse
+            # it): find them with a robust fit first, then refit without them.
+            rob = _solve(robot, q, x0, {**opt, "loss": "soft_l1"}, hist, progress, len(hist))
+            iterations += rob.njev
+            outliers = flag_outliers(pose_rms(rob.x), k_out, floor)
+        if outliers.size:
+            keep = np.setdiff1d(np.arange(q.shape[0]), outliers)
+            sol = _solve(robot, q[keep], x0, opt, hist, progress, start_iteration=len(hist))
+            iterations += sol.njev
+            per_pose = pose_rms(sol.x)
     _check_solution(robot, sol, opt)
     n_gauge = expected_gauge_dim(robot)
     diag = {
