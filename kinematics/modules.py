@@ -77,7 +77,7 @@ class AssemblyError(ValueError):
 
 # --------------------------------------------------------------- exact parts
 def cos_sin_deg(deg: float) -> tuple[float, float]:
-    """cos and sin of an angle in degrees, exact (correctly rounded) at multiples of 15 deg.
+    """cos and sin of an angle in degrees, correctly rounded at multiples of 30 and 45 deg.
 
     ``np.cos(np.deg2rad(120))`` is -0.4999999999999998; the hand-written
     robot data use -0.5. Multiples of 30 and 45 degrees are reduced to the
