@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize_scalar
+from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
 from kinematics import se3
@@ -209,7 +209,7 @@ def test_leg_screws_match_finite_differences() -> None:
         (lambda d: d["legs"].pop(), "legs"),
     ],
 )
-def test_bad_assembly_names_the_field(mutate, path: str) -> None:  # type: ignore[no-untyped-def]
+def test_bad_assembly_names_the_field(mutate, path: str) -> None:
     doc = thesis_assembly()
     mutate(doc)
     with pytest.raises(AssemblyError) as exc:
@@ -272,13 +272,14 @@ def test_section44_symmetric_home_pose() -> None:
     angles = []
     for i in range(3):
         target = r.platform_points[i] + [0.0, 0.0, h]
+        radial = target[:2] / np.linalg.norm(target[:2])
 
-        def err(q3: float, i: int = i, target: np.ndarray = target) -> float:
-            return float(np.linalg.norm(r.leg_end_position(i, np.array([0.0, 0.0, q3])) - target))
+        def excess(q3: float, i: int = i, radial: np.ndarray = radial) -> float:
+            p = r.leg_end_position(i, np.array([0.0, 0.0, q3]))
+            return float(p[:2] @ radial - 410.0)
 
-        res = minimize_scalar(
-            err, bounds=(0.0, math.pi), method="bounded", options={"xatol": 1e-12}
-        )
-        assert res.fun < 1e-6
-        angles.append(res.x)
+        q3 = brentq(excess, math.pi / 2, math.pi, xtol=1e-15)
+        p = r.leg_end_position(i, np.array([0.0, 0.0, q3]))
+        assert np.allclose(p, target, atol=1e-9)
+        angles.append(q3)
     assert np.allclose(angles, angles[0], atol=1e-8)
