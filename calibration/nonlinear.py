@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from calibration.api import (
@@ -61,6 +60,7 @@ from calibration.api import (
     report,
 )
 from calibration.error_model import ParameterLayout, apply, identified_errors
+from calibration.gauge import check_geometry, flag_outliers
 from calibration.session import Session
 from kinematics import se3
 from kinematics.robot import Robot
@@ -428,8 +428,16 @@ def _solve(
     )
 
 
-def _check_solution(robot: Robot, sol: _Solution, opt: dict[str, Any]) -> None:
-    """Refuse solutions that diverged or collapse a link (raise CalibrationError)."""
+def _check_solution(
+    robot: Robot, sol: _Solution, opt: dict[str, Any], q: Array | None = None
+) -> dict[str, float]:
+    """Refuse solutions that diverged or collapse a link (raise CalibrationError).
+
+    Checks the size of every identified error, the length of every dyad offset and
+    leg end (``min_link_ratio``), then the gauge-invariant lengths and the global
+    scale with :func:`calibration.gauge.check_geometry` (evaluated at poses ``q``).
+    Returns the latter's ``scale_drift`` and ``min_length_ratio``.
+    """
     lay = layout_for(robot)
     x = sol.x
     if not np.all(np.isfinite(x)) or not np.all(np.isfinite(sol.residuals)):
@@ -474,16 +482,7 @@ def _check_solution(robot: Robot, sol: _Solution, opt: dict[str, Any]) -> None:
                     f"{lc:.4g} mm; the data do not fit this robot",
                     "result",
                 )
-
-
-def flag_outliers(per_pose: Array, k: float, floor: float) -> NDArray[np.intp]:
-    """Indices of poses whose residual exceeds ``median + k * 1.4826 * MAD`` and ``floor``."""
-    if k <= 0 or per_pose.size < 4:
-        return np.zeros(0, dtype=np.intp)
-    med = float(np.median(per_pose))
-    mad = float(np.median(np.abs(per_pose - med)))
-    thr = max(med + k * 1.4826 * mad, floor)
-    return np.flatnonzero(per_pose > thr)
+    return check_geometry(robot, cal, q=None if q is None else q[:20])
 
 
 def identify(
@@ -526,9 +525,11 @@ def identify(
     sol = _solve(robot, q, x0, opt, hist, progress)
     iterations = sol.njev
     per_pose = pose_rms(sol.x)
-    outliers = flag_outliers(per_pose, k_out, floor)
+    outliers = (
+        np.flatnonzero(flag_outliers(per_pose, k_out, floor)) if k_out > 0 else np.zeros(0, int)
+    )
     try:
-        _check_solution(robot, sol, opt)
+        _check_solution(robot, sol, opt, q)
         refused = False
     except CalibrationError:
         refused = True
@@ -538,13 +539,13 @@ def identify(
             # it): find them with a robust fit first, then refit without them.
             rob = _solve(robot, q, x0, {**opt, "loss": "soft_l1"}, hist, progress, len(hist))
             iterations += rob.njev
-            outliers = flag_outliers(pose_rms(rob.x), k_out, floor)
+            outliers = np.flatnonzero(flag_outliers(pose_rms(rob.x), k_out, floor))
         if outliers.size:
             keep = np.setdiff1d(np.arange(q.shape[0]), outliers)
             sol = _solve(robot, q[keep], x0, opt, hist, progress, start_iteration=len(hist))
             iterations += sol.njev
             per_pose = pose_rms(sol.x)
-    _check_solution(robot, sol, opt)
+    geometry = _check_solution(robot, sol, opt, q)
     n_gauge = expected_gauge_dim(robot)
     diag = {
         "n_parameters": lay.n_params,
@@ -564,6 +565,7 @@ def identify(
         "solver_message": sol.message,
         "loss": opt["loss"],
         "cost": sol.cost,
+        "geometry": geometry,
     }
     return sol.x, diag, per_pose, [int(i) for i in outliers]
 
