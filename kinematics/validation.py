@@ -334,18 +334,20 @@ def _distances(e: _Errors, doc: Mapping[str, Any], P: Array | None) -> None:
     a = e.vector(led, n, "leg_end_distances")
     if a is None:
         return
+    positive = True
     for k, x in enumerate(a):
         if x <= 0:
             e.add(f"leg_end_distances[{k}]", f"{x:g}, must be > 0 mm")
-    if P is not None:
+            positive = False
+    if P is not None and positive:
         d = np.linalg.norm(np.roll(P, -1, axis=0) - P, axis=1)
         for k in range(n):
             if abs(a[k] - d[k]) > DISTANCE_TOL:
                 nxt = (k + 1) % n
                 e.add(
                     f"leg_end_distances[{k}]",
-                    f"{a[k]!r} mm, but |platform_points[{nxt}] - platform_points[{k}]| = "
-                    f"{d[k]!r} mm (must agree to {DISTANCE_TOL:g} mm)",
+                    f"{float(a[k])!r} mm, but |platform_points[{nxt}] - platform_points[{k}]| = "
+                    f"{float(d[k])!r} mm (must agree to {DISTANCE_TOL:g} mm)",
                 )
 
 
