@@ -23,6 +23,7 @@ app = typer.Typer(
 # Modules that contribute commands; each defines register(app: typer.Typer).
 _GROUPS = (
     "clients.api.offline",  # robot validate, fk, ik, workspace, calibrate, simulate
+    "clients.api.offline_calib",  # simulate, calibrate
     "clients.api.server_cmds",  # serve, db upgrade, worker, beat
     "clients.api.remote",  # commands that talk to the REST API
     "clients.powercube.cli",  # controller-sim
