@@ -14,9 +14,7 @@ ALIASES = ("candidate", "approved", "deployed")
 
 class ModelVersion(Base):
     __tablename__ = "model_versions"
-    __table_args__ = (
-        UniqueConstraint("configuration_id", "number", name="uq_version_number"),
-    )
+    __table_args__ = (UniqueConstraint("configuration_id", "number", name="uq_version_number"),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), index=True)

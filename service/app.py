@@ -1,0 +1,171 @@
+"""The FastAPI application: :func:`create_app` wires settings, database, routes and middleware.
+
+The schema must exist (``parcal db upgrade``; ``parcal serve`` upgrades on
+start); the app itself never creates tables.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from sqlalchemy import inspect
+
+from service.audit.views import router as audit_router
+from service.auth.service import TokenCache, ensure_bootstrap
+from service.auth.views import router as auth_router
+from service.compute.views import router as compute_router
+from service.db import Database
+from service.jobs.views import router as jobs_router
+from service.ops.middleware import Metrics, RequestMiddleware, configure_logging
+from service.ops.views import router as ops_router
+from service.problems import install_handlers
+from service.robots.views import router as robots_router
+from service.sessions.views import router as sessions_router
+from service.settings import Settings
+from service.versions.views import router as versions_router
+
+PUBLIC_PATHS = ("/health", "/health/live", "/health/ready")
+
+DESCRIPTION = """\
+Calibration service for modular reconfigurable parallel robots: robots and their
+configurations, measurement sessions, calibration jobs and a versioned model registry.
+
+Every route except `/health/*` and the docs needs `Authorization: Bearer <token>`.
+Errors are RFC 9457 `application/problem+json` documents whose `errors` list names each
+offending field. Floats are written with full float64 precision (round trips are exact).
+"""
+
+
+class SchemaMissing(RuntimeError):
+    """The database has no parcal schema: run ``parcal db upgrade`` first."""
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    dispatch_job: Callable[[int], None] | None = None,
+    database: Database | None = None,
+) -> FastAPI:
+    """Build the app for ``settings``.
+
+    ``dispatch_job`` is called with a new job's id after it is committed: the
+    hook for the workers (the default leaves jobs queued for them).
+    """
+    settings = settings or Settings()
+    configure_logging(settings.log_format, settings.log_level)
+    db = database or Database(settings)
+    if not inspect(db.engine).has_table("alembic_version"):
+        raise SchemaMissing(
+            f"no parcal schema in {db.engine.url.render_as_string(hide_password=True)}: "
+            "run `parcal db upgrade` (or `parcal serve`, which upgrades on start)"
+        )
+    if settings.bootstrap_token:
+        with db.transaction() as session:
+            ensure_bootstrap(session, settings.bootstrap_token)
+
+    app = FastAPI(
+        title="parcal",
+        version=_version(),
+        description=DESCRIPTION,
+        openapi_tags=[
+            {"name": "robots", "description": "Robots and configurations (assemblies)"},
+            {"name": "sessions", "description": "Measurement sessions (immutable)"},
+            {"name": "jobs", "description": "Calibration jobs"},
+            {"name": "versions", "description": "Model registry: versions, aliases, tags"},
+            {"name": "kinematics", "description": "FK, IK and workspace on a model"},
+            {"name": "tokens", "description": "API tokens (admin)"},
+            {"name": "audit", "description": "Audit trail"},
+            {"name": "operations", "description": "Health, readiness, metrics"},
+        ],
+    )
+    app.state.settings = settings
+    app.state.db = db
+    app.state.token_cache = TokenCache(settings.token_cache_seconds)
+    app.state.metrics = Metrics()
+    app.state.dispatch_job = dispatch_job
+    app.state.dispatch_deployment = None  # hook for the gateway issue
+    install_handlers(app)
+    for router in (
+        ops_router,
+        auth_router,
+        robots_router,
+        sessions_router,
+        jobs_router,
+        versions_router,
+        compute_router,
+        audit_router,
+    ):
+        app.include_router(router)
+    app.add_middleware(
+        RequestMiddleware, max_body=settings.max_request_bytes, metrics=app.state.metrics
+    )
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+def _version() -> str:
+    from service.versions.service import parcal_version
+
+    return parcal_version()
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(
+        title=app.title,
+        version=app.version,
+        description=app.description,
+        routes=app.routes,
+        tags=app.openapi_tags,
+    )
+    schema.setdefault("components", {})["securitySchemes"] = {
+        "bearer": {"type": "http", "scheme": "bearer", "description": "parcal API token"}
+    }
+    schema["components"].setdefault("schemas", {})["Problem"] = {
+        "type": "object",
+        "description": "RFC 9457 problem details",
+        "properties": {
+            "type": {"type": "string"},
+            "title": {"type": "string"},
+            "status": {"type": "integer"},
+            "detail": {"type": "string"},
+            "instance": {"type": "string"},
+            "request_id": {"type": "string"},
+            "errors": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {"field": {"type": "string"}, "reason": {"type": "string"}},
+                },
+            },
+        },
+        "example": {
+            "type": "https://parcal.dev/problems/invalid-input",
+            "title": "Invalid robot",
+            "status": 422,
+            "detail": "robot.legs[0].dyads[1].T0: rotation is not orthonormal",
+            "errors": [
+                {"field": "robot.legs[0].dyads[1].T0", "reason": "rotation is not orthonormal"}
+            ],
+        },
+    }
+    problem_ref = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for path, ops in schema.get("paths", {}).items():
+        for op in ops.values():
+            if not isinstance(op, dict):
+                continue
+            if path not in PUBLIC_PATHS:
+                op["security"] = [{"bearer": []}]
+                op.setdefault("responses", {}).setdefault(
+                    "401", {"description": "no or unknown token"}
+                )
+            for code, resp in op.get("responses", {}).items():
+                if code[0] in "45" and isinstance(resp, dict):
+                    resp.setdefault("description", "problem")
+                    resp["content"] = problem_ref
+    app.openapi_schema = schema
+    return schema

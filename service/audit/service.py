@@ -1,0 +1,58 @@
+"""Writing and listing audit records (in the same transaction as the change)."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.audit.models import AuditEvent
+from service.auth.service import Principal
+from service.db import dumps
+
+
+def record(
+    db: Session,
+    who: Principal,
+    action: str,
+    resource: str,
+    details: dict[str, Any],
+    request_id: str | None = None,
+) -> AuditEvent:
+    ev = AuditEvent(
+        actor_token_id=who.token_id,
+        actor=who.name,
+        action=action,
+        resource=resource,
+        details_json=dumps(details),
+        request_id=request_id,
+    )
+    db.add(ev)
+    db.flush()
+    return ev
+
+
+def list_events(
+    db: Session, after: int, limit: int, action: str | None = None, resource: str | None = None
+) -> list[AuditEvent]:
+    q = select(AuditEvent).where(AuditEvent.id > after)
+    if action:
+        q = q.where(AuditEvent.action == action)
+    if resource:
+        q = q.where(AuditEvent.resource == resource)
+    return list(db.scalars(q.order_by(AuditEvent.id).limit(limit)))
+
+
+def event_view(ev: AuditEvent) -> dict[str, Any]:
+    return {
+        "id": ev.id,
+        "at": ev.at.isoformat(),
+        "actor": ev.actor,
+        "actor_token_id": ev.actor_token_id,
+        "action": ev.action,
+        "resource": ev.resource,
+        "details": json.loads(ev.details_json),
+        "request_id": ev.request_id,
+    }

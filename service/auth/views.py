@@ -1,0 +1,71 @@
+"""Token management (admin) and ``/tokens/me``."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Request
+from pydantic import BaseModel, Field
+from sqlalchemy import select
+from starlette.responses import Response
+
+from service.audit.service import record
+from service.auth.models import ApiToken
+from service.auth.service import create_token, parse_role, revoke_token, token_view
+from service.common.http import page_response
+from service.common.jsonutil import json_response
+from service.deps import Admin, DbSession, Pagination, RequestId, Viewer
+
+router = APIRouter(tags=["tokens"])
+
+
+class TokenCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200, examples=["ci-pipeline"])
+    role: str = Field(examples=["operator"], description="viewer, operator, deployer or admin")
+
+
+@router.get("/tokens/me", summary="The calling token")
+def me(who: Viewer) -> dict[str, Any]:
+    return {"id": who.token_id, "name": who.name, "role": who.role.name}
+
+
+@router.get("/tokens", summary="List tokens (admin)")
+def list_tokens(db: DbSession, who: Admin, request: Request, page: Pagination) -> Response:
+    rows = list(
+        db.scalars(
+            select(ApiToken).where(ApiToken.id > page.after).order_by(ApiToken.id).limit(page.limit)
+        )
+    )
+    return page_response(
+        request, [token_view(r) for r in rows], page, rows[-1].id if rows else None
+    )
+
+
+@router.post("/tokens", status_code=201, summary="Create a token (admin); the secret is shown once")
+def post_token(
+    db: DbSession,
+    who: Admin,
+    rid: RequestId,
+    body: Annotated[
+        TokenCreate,
+        Body(openapi_examples={"operator": {"value": {"name": "lab-pc", "role": "operator"}}}),
+    ],
+) -> Response:
+    role = parse_role(body.role)
+    row, secret = create_token(db, body.name, role, who)
+    record(db, who, "token.create", f"tokens/{row.id}", {"name": row.name, "role": row.role}, rid)
+    db.commit()
+    return json_response(
+        {**token_view(row), "token": secret}, 201, headers={"Location": f"/tokens/{row.id}"}
+    )
+
+
+@router.delete("/tokens/{token_id}", status_code=204, summary="Revoke a token (admin)")
+def delete_token(
+    token_id: int, db: DbSession, who: Admin, rid: RequestId, request: Request
+) -> Response:
+    row = revoke_token(db, token_id)
+    record(db, who, "token.revoke", f"tokens/{row.id}", {"name": row.name}, rid)
+    db.commit()
+    request.app.state.token_cache.clear()
+    return Response(status_code=204)

@@ -1,0 +1,203 @@
+"""Synchronous kinematics on a configuration or a model version: FK, IK, workspace picture.
+
+Request sizes are bounded (``PARCAL_MAX_KINEMATICS_POSES`` poses per call).
+The numerics are :mod:`kinematics.fk`, :mod:`kinematics.ik` and
+:mod:`kinematics.workspace`; a module that is not installed gives 501.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import re
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Body, Request
+from starlette.responses import Response
+
+from kinematics.robot import Robot
+from service.common.examples import ex
+from service.common.jsonutil import json_response, nan_to_none, require_finite
+from service.deps import AppSettings, DbSession, Viewer
+from service.problems import invalid, not_implemented
+from service.robots.service import get_configuration
+from service.versions.service import get_version
+
+router = APIRouter(tags=["kinematics"])
+
+
+def _mod(name: str) -> Any:
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name == name:
+            raise not_implemented(name) from None
+        raise
+
+
+def _robot(db: Any, target: str, ident: int) -> Robot:
+    if target == "configurations":
+        return Robot.from_dict(json.loads(get_configuration(db, ident).robot_json))
+    return Robot.from_dict(json.loads(get_version(db, ident).robot_json))
+
+
+def _field_from(msg: str, default: str) -> tuple[str, str]:
+    m = re.match(r"^([A-Za-z_][\w.\[\]]*): (.*)$", msg)
+    return (m[1], m[2]) if m else (default, msg)
+
+
+def fk(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    fkm = _mod("kinematics.fk")
+    require_finite(body, "")
+    mode = body.get("mode", "numerical")
+    if mode not in ("numerical", "sensor"):
+        raise invalid("mode", "must be 'numerical' (from the actuated joints) or 'sensor'")
+    nested = body.get("joint_values")
+    if not isinstance(nested, list) or not nested:
+        raise invalid("joint_values", "required: [pose][leg][dyad] joint values")
+    if len(nested) > max_poses:
+        raise invalid("joint_values", f"{len(nested)} poses; at most {max_poses} per request")
+    for p, pose in enumerate(nested):
+        if not isinstance(pose, list) or len(pose) != robot.n_legs:
+            raise invalid(f"joint_values[{p}]", f"must list {robot.n_legs} legs")
+        for i, leg in enumerate(pose):
+            n = robot.leg_sizes[i]
+            if (
+                not isinstance(leg, list)
+                or len(leg) != n
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in leg)
+            ):
+                raise invalid(f"joint_values[{p}][{i}]", f"must be {n} numbers (leg {i + 1})")
+    q = robot.flatten_q(nested)
+    q = np.atleast_2d(q)
+    if mode == "sensor":
+        res = fkm.forward_sensor(robot, q)
+        return {
+            "format": "parcal.fk/1",
+            "mode": "sensor",
+            "T_base_platform": nan_to_none(res.T_base_platform.tolist()),
+            "fit_residual": nan_to_none(res.fit_residual.tolist()),
+        }
+    try:
+        res = fkm.forward(robot, q[:, robot.actuated_mask], q[:, robot.passive_mask])
+    except ValueError as exc:
+        raise invalid(*_field_from(str(exc), "joint_values")) from None
+    return {
+        "format": "parcal.fk/1",
+        "mode": "numerical",
+        "T_base_platform": nan_to_none(res.T_base_platform.tolist()),
+        "joint_values": nan_to_none(robot.nest_q(res.q)),
+        "converged": [bool(x) for x in res.converged],
+        "status": [str(s) for s in res.status],
+        "residual": nan_to_none(np.asarray(res.residual, dtype=float).tolist()),
+        "iterations": [int(x) for x in res.iterations],
+    }
+
+
+def ik(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    ikm = _mod("kinematics.ik")
+    require_finite(body, "")
+    T = body.get("T_base_platform")
+    if not isinstance(T, list) or not T:
+        raise invalid("T_base_platform", "required: one 4x4 pose or a list of them")
+    if np.ndim(T) == 3 and len(T) > max_poses:
+        raise invalid("T_base_platform", f"{len(T)} poses; at most {max_poses} per request")
+    try:
+        A = ikm.check_poses("T_base_platform", T)
+    except ValueError as exc:
+        raise invalid(*_field_from(str(exc), "T_base_platform")) from None
+    res = ikm.inverse(robot, A)
+    solutions = [
+        [robot.nest_q(res.q[p, s]) for s in np.flatnonzero(res.valid[p])] for p in range(A.shape[0])
+    ]
+    return {"format": "parcal.ik/1", "solutions": solutions}
+
+
+def _fk_examples() -> dict[str, Any]:
+    return {
+        "one-pose": ex(
+            "One pose of the section 6.1 robot ([pose][leg][dyad]; passive values = start guess)",
+            {"joint_values": [[[0.0, 0.0, 0.5], [0.0, 0.0, 0.5], [0.0, 0.0, 0.5]]]},
+        )
+    }
+
+
+def _ik_examples() -> dict[str, Any]:
+    T = np.eye(4)
+    T[2, 3] = 650.0
+    return {"home": ex("The home pose", {"T_base_platform": [T.tolist()]})}
+
+
+for target in ("configurations", "versions"):
+
+    def _make(target: str = target) -> None:
+        @router.post(
+            f"/{target}/{{ident}}/fk",
+            summary=f"Forward kinematics on a {target[:-1]} (bounded batch)",
+            name=f"fk_{target}",
+        )
+        def post_fk(
+            ident: int,
+            db: DbSession,
+            who: Viewer,
+            settings: AppSettings,
+            body: Annotated[dict[str, Any], Body(openapi_examples=_fk_examples())],
+        ) -> Response:
+            return json_response(fk(_robot(db, target, ident), body, settings.max_kinematics_poses))
+
+        @router.post(
+            f"/{target}/{{ident}}/ik",
+            summary=f"Inverse kinematics on a {target[:-1]}: every branch (bounded batch)",
+            name=f"ik_{target}",
+        )
+        def post_ik(
+            ident: int,
+            db: DbSession,
+            who: Viewer,
+            settings: AppSettings,
+            body: Annotated[dict[str, Any], Body(openapi_examples=_ik_examples())],
+        ) -> Response:
+            return json_response(ik(_robot(db, target, ident), body, settings.max_kinematics_poses))
+
+        @router.post(
+            f"/{target}/{{ident}}/workspace.png",
+            summary=f"Picture of the positioning workspace of a {target[:-1]}",
+            name=f"workspace_{target}",
+            responses={200: {"content": {"image/png": {}}}},
+        )
+        def post_workspace(
+            ident: int,
+            request: Request,
+            db: DbSession,
+            who: Viewer,
+            body: Annotated[dict[str, Any], Body(openapi_examples={"default": ex("Defaults", {})})],
+        ) -> Response:
+            ws = _mod("kinematics.workspace")
+            require_finite(body, "")
+            robot = _robot(db, target, ident)
+            kwargs = _workspace_args(body)
+            try:
+                png = ws.render_png(robot, **kwargs)
+            except (ValueError, TypeError) as exc:
+                raise invalid(*_field_from(str(exc), "body")) from None
+            return Response(png, media_type="image/png")
+
+    _make()
+
+
+def _workspace_args(body: dict[str, Any]) -> dict[str, Any]:
+    allowed = {"R_base_platform": (3, 3), "resolution": None}
+    out: dict[str, Any] = {}
+    for k, v in body.items():
+        if k not in allowed:
+            raise invalid(k, f"unknown field; known: {', '.join(allowed)}")
+        if k == "R_base_platform":
+            if np.shape(v) != (3, 3):
+                raise invalid(k, "must be a 3x3 rotation matrix")
+            out[k] = np.asarray(v, dtype=float)
+        elif k == "resolution":
+            if not isinstance(v, int) or isinstance(v, bool) or not 4 <= v <= 64:
+                raise invalid(k, "must be an integer from 4 to 64 (grid points per axis)")
+            out[k] = v
+    return out

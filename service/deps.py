@@ -1,0 +1,118 @@
+"""Annotated dependencies: database session, caller, role checks, pagination."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, Query, Request
+from sqlalchemy.orm import Session
+
+from service.auth.models import Role
+from service.auth.service import Principal, TokenCache, hash_token, lookup
+from service.common.http import Page
+from service.db import Database
+from service.problems import Problem
+from service.settings import Settings
+
+_READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+def get_database(request: Request) -> Database:
+    db: Database = request.app.state.db
+    return db
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """A session per request: deferred read transaction for GET, write transaction otherwise.
+
+    Views commit explicitly when their work is done; anything left is rolled back.
+    """
+    db = get_database(request)
+    factory = db.read if request.method in _READ_METHODS else db.write
+    with factory() as session:
+        yield session
+
+
+DbSession = Annotated[Session, Depends(get_session)]
+AppSettings = Annotated[Settings, Depends(get_settings)]
+
+
+def _unauthorized(detail: str) -> Problem:
+    return Problem(
+        401,
+        "Unauthorized",
+        detail,
+        slug="unauthorized",
+        headers={"WWW-Authenticate": 'Bearer realm="parcal"'},
+    )
+
+
+def get_principal(request: Request) -> Principal:
+    header = request.headers.get("authorization")
+    if not header:
+        raise _unauthorized("an API token is required: Authorization: Bearer <token>")
+    scheme, _, token = header.partition(" ")
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token:
+        raise _unauthorized("Authorization must be 'Bearer <token>'")
+    cache: TokenCache = request.app.state.token_cache
+    h = hash_token(token)
+    principal = cache.get(h)
+    if principal is None:
+        with get_database(request).read() as session:
+            principal = lookup(session, token)
+        if principal is None:
+            raise _unauthorized("the API token is unknown or revoked")
+        cache.put(h, principal)
+    request.state.principal = principal
+    return principal
+
+
+def require(role: Role) -> Callable[[Request], Principal]:
+    """A dependency that needs a token with at least ``role``."""
+
+    def dep(request: Request) -> Principal:
+        p = get_principal(request)
+        if not p.allows(role):
+            raise Problem(
+                403,
+                "Forbidden",
+                f"this needs the {role.name} role; the token has {p.role.name}",
+                slug="forbidden",
+            )
+        return p
+
+    dep.__name__ = f"require_{role.name}"
+    return dep
+
+
+Viewer = Annotated[Principal, Depends(require(Role.viewer))]
+Operator = Annotated[Principal, Depends(require(Role.operator))]
+Deployer = Annotated[Principal, Depends(require(Role.deployer))]
+Admin = Annotated[Principal, Depends(require(Role.admin))]
+
+
+def get_page(
+    request: Request,
+    limit: Annotated[int, Query(ge=1, le=1000, description="Page size.")] = 50,
+    after: Annotated[int, Query(ge=0, description="Return items with id > after.")] = 0,
+) -> Page:
+    settings = get_settings(request)
+    return Page(limit=min(limit, settings.max_page_size), after=after)
+
+
+Pagination = Annotated[Page, Depends(get_page)]
+
+
+def request_id(request: Request) -> str | None:
+    rid: str | None = getattr(request.state, "request_id", None)
+    return rid
+
+
+RequestId = Annotated[str | None, Depends(request_id)]

@@ -1,0 +1,423 @@
+"""Calibration jobs: records, cancellation, and :func:`run_job`, the in-process executor.
+
+The API creates a job in state ``queued`` and hands its id to the dispatcher
+hook (``app.state.dispatch_job``; the workers issue plugs Celery in).
+:func:`run_job` executes one job synchronously: it claims the job
+(``running``, attempt + 1, lease and heartbeat), runs
+:func:`calibration.api.calibrate` with a progress callback that stores one
+row per iteration and metric, refreshes the heartbeat and honours cancel
+requests, and on success stores the new model version and the job's final
+state in ONE transaction.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import time
+import traceback
+from collections.abc import Callable
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from calibration.session import Session as MeasSession
+from kinematics.robot import Robot
+from service.auth.service import Principal
+from service.common.jsonutil import dumps, require_finite
+from service.db import utcnow
+from service.jobs.models import TERMINAL, Job, JobProgress
+from service.problems import Problem, invalid, not_found
+from service.robots.models import Configuration
+from service.robots.service import configuration_robot, get_configuration
+from service.sessions.models import MeasurementSession
+from service.versions.models import ModelVersion
+from service.versions.service import create_version
+
+SessionFactory = Callable[[], Session]
+LEASE_SECONDS = 300.0
+
+
+def known_methods() -> list[str]:
+    from calibration.api import methods
+
+    return methods()
+
+
+def _ids(value: Any, field: str, *, required: bool) -> list[int]:
+    if value is None:
+        if required:
+            raise invalid(field, "required: a non-empty list of session ids")
+        return []
+    if not isinstance(value, list) or (required and not value):
+        raise invalid(
+            field, "must be a non-empty list of session ids" if required else "must be a list"
+        )
+    if len(value) > 1000:
+        raise invalid(field, "at most 1000 sessions")
+    out = []
+    for k, x in enumerate(value):
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise invalid(f"{field}[{k}]", "must be an integer session id")
+        out.append(x)
+    if len(set(out)) != len(out):
+        raise invalid(field, "contains duplicate ids")
+    return out
+
+
+def create_job(db: Session, body: Any, who: Principal) -> Job:
+    """Validate a job request and store it as ``queued`` (the caller commits)."""
+    if not isinstance(body, dict):
+        raise invalid("body", "must be a JSON object")
+    unknown = set(body) - {
+        "configuration_id",
+        "session_ids",
+        "validation_session_ids",
+        "method",
+        "options",
+        "base_version_id",
+    }
+    if unknown:
+        raise invalid(sorted(unknown)[0], "unknown field")
+    cid = body.get("configuration_id")
+    if isinstance(cid, bool) or not isinstance(cid, int):
+        raise invalid("configuration_id", "required: an integer configuration id")
+    cfg = db.get(Configuration, cid)
+    if cfg is None:
+        raise invalid("configuration_id", f"configuration {cid} does not exist")
+    method = body.get("method")
+    if not isinstance(method, str) or not method:
+        raise invalid("method", "required: the name of a calibration method")
+    known = known_methods()
+    if method not in known:
+        raise invalid("method", f"unknown method {method!r}; known: {', '.join(known) or 'none'}")
+    options = body.get("options") or {}
+    if not isinstance(options, dict):
+        raise invalid("options", "must be an object")
+    if "validation" in options:
+        raise invalid("options.validation", "give validation data as validation_session_ids")
+    require_finite(options, "options")
+    sids = _ids(body.get("session_ids"), "session_ids", required=True)
+    vids = _ids(body.get("validation_session_ids"), "validation_session_ids", required=False)
+    for field, ids in (("session_ids", sids), ("validation_session_ids", vids)):
+        for k, sid in enumerate(ids):
+            s = db.get(MeasurementSession, sid)
+            if s is None:
+                raise invalid(f"{field}[{k}]", f"session {sid} does not exist")
+            if s.configuration_id != cid:
+                raise invalid(
+                    f"{field}[{k}]",
+                    f"session {sid} belongs to configuration {s.configuration_id}, not {cid}",
+                )
+    if set(sids) & set(vids):
+        raise invalid("validation_session_ids", "must not repeat a calibration session")
+    base = body.get("base_version_id")
+    if base is not None:
+        if isinstance(base, bool) or not isinstance(base, int):
+            raise invalid("base_version_id", "must be an integer version id")
+        bv = db.get(ModelVersion, base)
+        if bv is None or bv.configuration_id != cid:
+            raise invalid("base_version_id", f"configuration {cid} has no version with id {base}")
+    job = Job(
+        configuration_id=cid,
+        method=method,
+        options_json=dumps(options),
+        session_ids_json=dumps(sids),
+        validation_session_ids_json=dumps(vids),
+        base_version_id=base,
+        status="queued",
+        created_by_id=who.token_id,
+    )
+    db.add(job)
+    db.flush()
+    return job
+
+
+def get_job(db: Session, job_id: int) -> Job:
+    row = db.get(Job, job_id)
+    if row is None:
+        raise not_found("job", job_id)
+    return row
+
+
+def list_jobs(
+    db: Session, after: int, limit: int, status: str | None = None, config_id: int | None = None
+) -> list[Job]:
+    q = select(Job).where(Job.id > after)
+    if status:
+        q = q.where(Job.status == status)
+    if config_id is not None:
+        q = q.where(Job.configuration_id == config_id)
+    return list(db.scalars(q.order_by(Job.id).limit(limit)))
+
+
+def cancel_job(db: Session, job_id: int) -> Job:
+    """Cancel a queued job at once; ask a running one to stop at its next iteration."""
+    job = db.scalar(
+        select(Job)
+        .where(Job.id == job_id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    )
+    if job is None:
+        raise not_found("job", job_id)
+    if job.status in TERMINAL:
+        raise Problem(
+            409, "Conflict", f"job {job_id} has already finished ({job.status})", slug="conflict"
+        )
+    job.cancel_requested = True
+    if job.status == "queued":
+        job.status = "cancelled"
+        job.finished_at = utcnow()
+    db.flush()
+    return job
+
+
+def progress_rows(db: Session, job_id: int, after: int, limit: int) -> list[JobProgress]:
+    q = (
+        select(JobProgress)
+        .where(JobProgress.job_id == job_id, JobProgress.id > after)
+        .order_by(JobProgress.id)
+        .limit(limit)
+    )
+    return list(db.scalars(q))
+
+
+def progress_view(p: JobProgress) -> dict[str, Any]:
+    return {
+        "id": p.id,
+        "attempt": p.attempt,
+        "iteration": p.iteration,
+        "metric": p.metric,
+        "value": p.value,
+        "at": p.at.isoformat(),
+    }
+
+
+def _iso(t: dt.datetime | None) -> str | None:
+    return t.isoformat() if t else None
+
+
+def job_view(db: Session, job: Job) -> dict[str, Any]:
+    last = db.scalar(
+        select(JobProgress)
+        .where(JobProgress.job_id == job.id)
+        .order_by(JobProgress.id.desc())
+        .limit(1)
+    )
+    version = db.get(ModelVersion, job.result_version_id) if job.result_version_id else None
+    return {
+        "id": job.id,
+        "configuration_id": job.configuration_id,
+        "method": job.method,
+        "options": json.loads(job.options_json),
+        "session_ids": json.loads(job.session_ids_json),
+        "validation_session_ids": json.loads(job.validation_session_ids_json),
+        "base_version_id": job.base_version_id,
+        "status": job.status,
+        "cancel_requested": job.cancel_requested,
+        "attempt": job.attempt,
+        "progress": {
+            "iteration": last.iteration if last else None,
+            "metric": last.metric if last else None,
+            "value": last.value if last else None,
+            "url": f"/jobs/{job.id}/progress",
+        },
+        "timings": json.loads(job.timings_json),
+        "error": json.loads(job.error_json) if job.error_json else None,
+        "result_version_id": job.result_version_id,
+        "result_version": f"v{version.number}" if version else None,
+        "created_at": _iso(job.created_at),
+        "started_at": _iso(job.started_at),
+        "finished_at": _iso(job.finished_at),
+        "heartbeat_at": _iso(job.heartbeat_at),
+        "lease_owner": job.lease_owner,
+        "lease_expires_at": _iso(job.lease_expires_at),
+    }
+
+
+# ---------------------------------------------------------------------- run
+def _load_sessions(db: Session, ids: list[int], robot: Robot) -> list[MeasSession]:
+    out = []
+    for sid in ids:
+        row = db.get(MeasurementSession, sid)
+        if row is None:
+            raise LookupError(f"session {sid} vanished")
+        out.append(MeasSession.from_dict(json.loads(row.document_json), robot))
+    return out
+
+
+def _finish(
+    session_factory: SessionFactory,
+    job_id: int,
+    status: str,
+    error: dict[str, Any] | None,
+    timings: dict[str, float],
+) -> None:
+    with session_factory() as db, db.begin():
+        job = db.get(Job, job_id, with_for_update=True)
+        assert job is not None
+        job.status = status
+        job.error_json = dumps(error) if error else None
+        job.timings_json = dumps(timings)
+        job.finished_at = utcnow()
+        job.lease_owner = None
+        job.lease_expires_at = None
+
+
+def run_job(session_factory: SessionFactory, job_id: int, worker: str = "inline") -> str:
+    """Execute job ``job_id`` synchronously in this process; returns its final status.
+
+    ``session_factory`` makes sessions for write transactions (``Database.write``).
+    A job that is not ``queued`` is left alone (its status is returned). On
+    success the model version (number allocated under the configuration's
+    counter lock) and the job's ``succeeded`` state are committed together.
+    """
+    from calibration.api import CalibrationError, Cancelled, ProgressEvent, calibrate
+
+    t_start = time.perf_counter()
+    with session_factory() as db, db.begin():
+        job = db.get(Job, job_id, with_for_update=True)
+        if job is None:
+            raise LookupError(f"job {job_id} does not exist")
+        if job.status != "queued":
+            return job.status
+        now = utcnow()
+        queued_s = (now - job.created_at).total_seconds()
+        if job.cancel_requested:
+            job.status, job.finished_at = "cancelled", now
+            return "cancelled"
+        job.status = "running"
+        job.attempt += 1
+        job.started_at = now
+        job.heartbeat_at = now
+        job.lease_owner = worker
+        job.lease_expires_at = now + dt.timedelta(seconds=LEASE_SECONDS)
+        attempt = job.attempt
+        cfg = get_configuration(db, job.configuration_id)
+        if job.base_version_id is not None:
+            base = db.get(ModelVersion, job.base_version_id)
+            assert base is not None
+            robot = Robot.from_dict(json.loads(base.robot_json))
+        else:
+            robot = configuration_robot(cfg)
+        method = job.method
+        options = json.loads(job.options_json)
+        sids = json.loads(job.session_ids_json)
+        vids = json.loads(job.validation_session_ids_json)
+        base_version_id = job.base_version_id
+        created_by = job.created_by_id
+        sessions = _load_sessions(db, sids, robot)
+        validation = _load_sessions(db, vids, robot)
+    timings = {"queued_s": queued_s, "load_s": time.perf_counter() - t_start}
+
+    def progress(ev: ProgressEvent) -> bool:
+        value = float(ev.value)
+        with session_factory() as db, db.begin():
+            db.add(
+                JobProgress(
+                    job_id=job_id,
+                    attempt=attempt,
+                    iteration=int(ev.iteration),
+                    metric=str(ev.metric)[:100],
+                    value=value if math.isfinite(value) else None,
+                )
+            )
+            j = db.get(Job, job_id)
+            assert j is not None
+            now = utcnow()
+            j.heartbeat_at = now
+            j.lease_expires_at = now + dt.timedelta(seconds=LEASE_SECONDS)
+            return not j.cancel_requested
+
+    if validation:
+        options = {**options, "validation": validation}
+    t_cal = time.perf_counter()
+    try:
+        result = calibrate(robot, sessions, method, options, progress)
+    except Cancelled as exc:
+        timings["total_s"] = time.perf_counter() - t_start
+        _finish(
+            session_factory,
+            job_id,
+            "cancelled",
+            {"title": "Cancelled", "detail": str(exc)},
+            timings,
+        )
+        return "cancelled"
+    except CalibrationError as exc:
+        timings["total_s"] = time.perf_counter() - t_start
+        err = {"title": "Calibration failed", "detail": exc.reason, "field": exc.field}
+        _finish(session_factory, job_id, "failed", err, timings)
+        return "failed"
+    except Exception as exc:  # any other failure is recorded, not raised into the worker
+        timings["total_s"] = time.perf_counter() - t_start
+        err = {
+            "title": "Internal error",
+            "detail": f"{type(exc).__name__}: {exc}",
+            "trace": traceback.format_exc(limit=5)[-2000:],
+        }
+        _finish(session_factory, job_id, "failed", err, timings)
+        return "failed"
+    timings["calibrate_s"] = time.perf_counter() - t_cal
+    for name, sec in (result.timings or {}).items():
+        if isinstance(sec, int | float) and math.isfinite(sec):
+            timings[name] = float(sec)
+
+    t_store = time.perf_counter()
+    with session_factory() as db, db.begin():
+        job = db.get(Job, job_id, with_for_update=True)
+        assert job is not None
+        if job.cancel_requested:
+            timings["total_s"] = time.perf_counter() - t_start
+            job.status, job.finished_at = "cancelled", utcnow()
+            job.timings_json = dumps(timings)
+            job.error_json = dumps({"title": "Cancelled", "detail": "cancelled before storing"})
+            return "cancelled"
+        v = create_version(
+            db,
+            job.configuration_id,
+            result.robot,
+            method=method,
+            options={k: o for k, o in options.items() if k != "validation"},
+            parent_version_id=base_version_id,
+            job_id=job_id,
+            session_ids=sids,
+            validation_session_ids=vids,
+            metrics=_jsonable(result.metrics),
+            diagnostics=_jsonable(result.diagnostics),
+            identified=_jsonable(result.identified),
+            created_by_id=created_by,
+        )
+        timings["store_s"] = time.perf_counter() - t_store
+        timings["total_s"] = time.perf_counter() - t_start
+        job.status = "succeeded"
+        job.result_version_id = v.id
+        job.finished_at = utcnow()
+        job.timings_json = dumps(timings)
+        job.lease_owner = None
+        job.lease_expires_at = None
+    return "succeeded"
+
+
+def _jsonable(x: Any) -> Any:
+    """Numpy arrays/scalars to lists/floats, non-finite floats to None, keys to str."""
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return _jsonable(x.item())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if x is None or isinstance(x, bool | int | str):
+        return x
+    if hasattr(x, "__dict__"):
+        return _jsonable(vars(x))
+    return str(x)

@@ -1,0 +1,122 @@
+"""Routes for calibration jobs: start (202, Location, Idempotency-Key), status, progress, cancel."""
+
+from __future__ import annotations
+
+import logging
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Header, Query, Request
+from starlette.responses import Response
+
+from service.common.http import (
+    idempotent_replay,
+    idempotent_store,
+    page_response,
+    request_fingerprint,
+)
+from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.deps import DbSession, Operator, Pagination, Viewer
+from service.jobs import service as svc
+from service.jobs.models import JOB_STATUSES
+from service.problems import invalid
+
+router = APIRouter(tags=["jobs"])
+log = logging.getLogger("parcal.service")
+
+_JOB_EXAMPLES = {
+    "nonlinear": {
+        "summary": "Nonlinear self-calibration with a validation session",
+        "value": {
+            "configuration_id": 1,
+            "session_ids": [1, 2],
+            "validation_session_ids": [3],
+            "method": "nonlinear",
+            "options": {},
+        },
+    }
+}
+
+
+@router.post(
+    "/jobs",
+    status_code=202,
+    summary="Start a calibration job (202 with Location; Idempotency-Key supported)",
+    responses={
+        202: {"description": "queued; poll the Location"},
+        409: {"description": "Idempotency-Key reused for a different request"},
+        422: {"description": "unknown method, sessions of another configuration, ..."},
+    },
+)
+def post_job(
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    body: Annotated[dict[str, Any], Body(openapi_examples=_JOB_EXAMPLES)],
+    idempotency_key: Annotated[
+        str | None, Header(description="Retries with the same key return the first response")
+    ] = None,
+) -> Response:
+    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
+    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
+    if replay is not None:
+        return replay
+    job = svc.create_job(db, body, who)
+    out = svc.job_view(db, job)
+    location = f"/jobs/{job.id}"
+    idempotent_store(
+        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
+    )
+    db.commit()
+    request.app.state.metrics.jobs_created.inc()
+    dispatch = getattr(request.app.state, "dispatch_job", None)
+    if dispatch is not None:  # hook for the workers (Celery send / embedded worker)
+        try:
+            dispatch(job.id)
+        except Exception:  # the job stays queued; the reconciler picks it up
+            log.exception("dispatching job %s failed", job.id)
+    return json_response(out, 202, headers={"Location": location, "Retry-After": "1"})
+
+
+@router.get("/jobs", summary="List jobs")
+def list_jobs(
+    db: DbSession,
+    who: Viewer,
+    request: Request,
+    page: Pagination,
+    status: Annotated[str | None, Query(description=", ".join(JOB_STATUSES))] = None,
+    configuration_id: Annotated[int | None, Query()] = None,
+) -> Response:
+    if status is not None and status not in JOB_STATUSES:
+        raise invalid("query.status", f"must be one of {', '.join(JOB_STATUSES)}")
+    rows = svc.list_jobs(db, page.after, page.limit, status, configuration_id)
+    return page_response(
+        request, [svc.job_view(db, j) for j in rows], page, rows[-1].id if rows else None
+    )
+
+
+@router.get("/jobs/{job_id}", summary="Job status, latest progress, timings, error, result")
+def get_job(job_id: int, db: DbSession, who: Viewer) -> Response:
+    return json_response(svc.job_view(db, svc.get_job(db, job_id)))
+
+
+@router.get("/jobs/{job_id}/progress", summary="Progress per iteration")
+def get_progress(
+    job_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+) -> Response:
+    svc.get_job(db, job_id)
+    rows = svc.progress_rows(db, job_id, page.after, page.limit)
+    return page_response(
+        request, [svc.progress_view(p) for p in rows], page, rows[-1].id if rows else None
+    )
+
+
+@router.post(
+    "/jobs/{job_id}/cancel",
+    status_code=202,
+    summary="Cancel: a queued job at once, a running one at its next iteration",
+    responses={409: {"description": "the job has already finished"}},
+)
+def cancel(job_id: int, db: DbSession, who: Operator) -> Response:
+    job = svc.cancel_job(db, job_id)
+    db.commit()
+    return json_response(svc.job_view(db, job), 202)

@@ -1,0 +1,172 @@
+"""RFC 9457 problem details (``application/problem+json``).
+
+Domain code raises :class:`Problem` (or one of the helpers); the handlers
+installed by :func:`install_handlers` turn it, FastAPI's request validation
+errors and any unexpected exception into a problem document with ``errors``:
+a list of ``{"field": ..., "reason": ...}`` naming what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+PROBLEM_TYPE = "https://parcal.dev/problems/"
+log = logging.getLogger("parcal.service")
+
+
+class Problem(Exception):
+    """An error the client can act on; rendered as problem+json with ``status``."""
+
+    def __init__(
+        self,
+        status: int,
+        title: str,
+        detail: str = "",
+        *,
+        slug: str | None = None,
+        errors: list[dict[str, str]] | None = None,
+        headers: dict[str, str] | None = None,
+        **extra: Any,
+    ) -> None:
+        super().__init__(detail or title)
+        self.status = status
+        self.title = title
+        self.detail = detail or title
+        self.slug = slug or title.lower().replace(" ", "-")
+        self.errors = errors or []
+        self.headers = headers or {}
+        self.extra = extra
+
+    def document(self, instance: str = "", request_id: str | None = None) -> dict[str, Any]:
+        doc: dict[str, Any] = {
+            "type": PROBLEM_TYPE + self.slug,
+            "title": self.title,
+            "status": self.status,
+            "detail": self.detail,
+        }
+        if instance:
+            doc["instance"] = instance
+        if self.errors:
+            doc["errors"] = self.errors
+        if request_id:
+            doc["request_id"] = request_id
+        doc.update(self.extra)
+        return doc
+
+
+def invalid(field: str, reason: str, title: str = "Invalid input") -> Problem:
+    """422 for one bad field."""
+    return Problem(
+        422,
+        title,
+        f"{field}: {reason}",
+        slug="invalid-input",
+        errors=[{"field": field, "reason": reason}],
+    )
+
+
+def invalid_many(errors: list[dict[str, str]], title: str = "Invalid input") -> Problem:
+    first = errors[0]
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return Problem(
+        422,
+        title,
+        f"{first['field']}: {first['reason']}{more}",
+        slug="invalid-input",
+        errors=errors,
+    )
+
+
+def bad_request(field: str, reason: str) -> Problem:
+    return Problem(
+        400,
+        "Bad request",
+        f"{field}: {reason}",
+        slug="bad-request",
+        errors=[{"field": field, "reason": reason}],
+    )
+
+
+def not_found(what: str, ident: Any) -> Problem:
+    return Problem(404, "Not found", f"{what} {ident} does not exist", slug="not-found")
+
+
+def conflict(detail: str, field: str | None = None) -> Problem:
+    errors = [{"field": field, "reason": detail}] if field else None
+    return Problem(409, "Conflict", detail, slug="conflict", errors=errors)
+
+
+def not_implemented(what: str) -> Problem:
+    return Problem(
+        501,
+        "Not implemented",
+        f"{what} is not available in this build yet",
+        slug="not-implemented",
+    )
+
+
+def problem_response(problem: Problem, request: Request) -> Response:
+    rid = getattr(request.state, "request_id", None)
+    body = json.dumps(problem.document(request.url.path, rid), allow_nan=False, default=str)
+    return Response(
+        body,
+        status_code=problem.status,
+        media_type="application/problem+json",
+        headers=problem.headers,
+    )
+
+
+def _loc_to_field(loc: tuple[Any, ...] | list[Any]) -> str:
+    parts = [str(p) for p in loc]
+    if parts and parts[0] in ("body", "query", "path", "header"):
+        where = parts[0]
+        rest = parts[1:]
+        if where == "body":
+            return ".".join(rest) or "body"
+        return f"{where}.{'.'.join(rest)}" if rest else where
+    return ".".join(parts)
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Render every error as problem+json."""
+
+    async def on_problem(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, Problem)
+        return problem_response(exc, request)
+
+    async def on_validation(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, RequestValidationError)
+        errors = [
+            {"field": _loc_to_field(e.get("loc", ())), "reason": str(e.get("msg", "invalid"))}
+            for e in exc.errors()
+        ]
+        if not errors:
+            errors = [{"field": "body", "reason": "invalid request"}]
+        return problem_response(invalid_many(errors), request)
+
+    async def on_http(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, StarletteHTTPException)
+        title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "HTTP error")
+        return problem_response(
+            Problem(exc.status_code, title, str(exc.detail), headers=dict(exc.headers or {})),
+            request,
+        )
+
+    async def on_error(request: Request, exc: Exception) -> Response:
+        log.exception("unhandled error", extra={"path": request.url.path})
+        return problem_response(
+            Problem(500, "Internal server error", "an unexpected error occurred; see the logs"),
+            request,
+        )
+
+    app.add_exception_handler(Problem, on_problem)
+    app.add_exception_handler(RequestValidationError, on_validation)
+    app.add_exception_handler(StarletteHTTPException, on_http)
+    app.add_exception_handler(Exception, on_error)

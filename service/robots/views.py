@@ -1,0 +1,188 @@
+"""Routes for robots and configurations (thin: parse, call robots.service, serialise)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Request
+from starlette.responses import Response
+
+from service.common.examples import ex, robot_doc
+from service.common.http import check_if_match, page_response
+from service.common.jsonutil import RawJSON, json_response
+from service.deps import DbSession, Operator, Pagination, Viewer
+from service.problems import invalid
+from service.robots import service as svc
+
+router = APIRouter(tags=["robots"])
+
+
+def _robot_examples() -> dict[str, Any]:
+    return {
+        "with-model": ex(
+            "A robot with its first configuration (dyad model)",
+            {"name": "cell-3", "description": "lab cell 3", "robot": robot_doc()},
+        ),
+        "bare": ex("A robot without a configuration yet", {"name": "cell-4"}),
+        "parcal.robot/1": ex(
+            "A bare parcal.robot/1 document (name from the document)", robot_doc()
+        ),
+    }
+
+
+@router.post(
+    "/robots",
+    status_code=201,
+    summary="Create a robot (optionally with its first configuration)",
+    responses={201: {"description": "created; Location names the robot"}, 409: {}, 422: {}},
+)
+def create_robot(
+    db: DbSession,
+    who: Operator,
+    body: Annotated[dict[str, Any], Body(openapi_examples=_robot_examples())],
+) -> Response:
+    cfg_body: dict[str, Any] | None
+    if body.get("format") == "parcal.robot/1":
+        name, desc, cfg_body = body.get("name"), "", body
+    else:
+        extra = set(body) - {"name", "description", "robot", "assembly", "label", "valid_from"}
+        if extra:
+            raise invalid(sorted(extra)[0], "unknown field")
+        name, desc = body.get("name"), body.get("description", "")
+        cfg_body = (
+            {k: body[k] for k in ("robot", "assembly", "label", "valid_from") if k in body}
+            if ("robot" in body or "assembly" in body)
+            else None
+        )
+    if not isinstance(desc, str):
+        raise invalid("description", "must be a string")
+    row = svc.create_robot(db, name if isinstance(name, str) else "", desc)
+    cfg = svc.create_configuration(db, row, cfg_body) if cfg_body is not None else None
+    db.commit()
+    out = svc.robot_view(db, row)
+    if cfg is not None:
+        out["configuration"] = svc.configuration_view(db, cfg, full=False)
+    return json_response(
+        out, 201, headers={"Location": f"/robots/{row.id}", "ETag": svc.robot_etag(row)}
+    )
+
+
+@router.get("/robots", summary="List robots")
+def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
+    rows = svc.list_robots(db, page.after, page.limit)
+    return page_response(
+        request, [svc.robot_view(db, r) for r in rows], page, rows[-1].id if rows else None
+    )
+
+
+@router.get("/robots/{robot_id}", summary="A robot")
+def get_robot(robot_id: int, db: DbSession, who: Viewer) -> Response:
+    row = svc.get_robot(db, robot_id)
+    return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
+
+
+@router.patch(
+    "/robots/{robot_id}",
+    summary="Rename or describe a robot (If-Match honoured)",
+    responses={412: {"description": "If-Match does not match the current ETag"}},
+)
+def patch_robot(
+    robot_id: int,
+    db: DbSession,
+    who: Operator,
+    request: Request,
+    body: Annotated[
+        dict[str, Any], Body(openapi_examples={"rename": ex("Rename", {"name": "cell-3b"})})
+    ],
+) -> Response:
+    row = svc.get_robot(db, robot_id)
+    check_if_match(request, svc.robot_etag(row), what=f"robot {robot_id}")
+    extra = set(body) - {"name", "description"}
+    if extra:
+        raise invalid(sorted(extra)[0], "unknown field; robots have name and description")
+    svc.update_robot(db, row, body)
+    db.commit()
+    return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
+
+
+def _config_examples() -> dict[str, Any]:
+    return {
+        "dyad-model": ex(
+            "A configuration given as a dyad model",
+            {"label": "as built", "valid_from": "2026-12-01T08:00:00Z", "robot": robot_doc()},
+        ),
+        "parcal.robot/1": ex("A bare parcal.robot/1 document", robot_doc()),
+    }
+
+
+@router.post(
+    "/robots/{robot_id}/configurations",
+    status_code=201,
+    summary="Add a configuration (a reconfiguration is a new configuration)",
+    responses={422: {"description": "the model fails the kinematics validation"}},
+)
+def create_configuration(
+    robot_id: int,
+    db: DbSession,
+    who: Operator,
+    body: Annotated[dict[str, Any], Body(openapi_examples=_config_examples())],
+) -> Response:
+    robot = svc.get_robot(db, robot_id)
+    cfg = svc.create_configuration(db, robot, body)
+    db.commit()
+    return json_response(
+        svc.configuration_view(db, cfg),
+        201,
+        headers={"Location": f"/configurations/{cfg.id}", "ETag": svc.configuration_etag(cfg)},
+    )
+
+
+@router.get("/robots/{robot_id}/configurations", summary="A robot's configurations")
+def list_configurations(
+    robot_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+) -> Response:
+    svc.get_robot(db, robot_id)
+    rows = svc.list_configurations(db, robot_id, page.after, page.limit)
+    return page_response(
+        request,
+        [svc.configuration_view(db, c, full=False) for c in rows],
+        page,
+        rows[-1].id if rows else None,
+    )
+
+
+@router.get("/configurations/{config_id}", summary="A configuration with its dyad model")
+def get_configuration(config_id: int, db: DbSession, who: Viewer) -> Response:
+    cfg = svc.get_configuration(db, config_id)
+    return json_response(
+        svc.configuration_view(db, cfg), headers={"ETag": svc.configuration_etag(cfg)}
+    )
+
+
+@router.get(
+    "/configurations/{config_id}/robot", summary="The configuration's model as parcal.robot/1"
+)
+def get_configuration_robot(config_id: int, db: DbSession, who: Viewer) -> Response:
+    cfg = svc.get_configuration(db, config_id)
+    return RawJSON(cfg.robot_json)
+
+
+@router.put(
+    "/configurations/{config_id}",
+    summary="Replace an unreferenced configuration's model (If-Match honoured)",
+    responses={409: {"description": "sessions, versions or jobs refer to it"}, 412: {}},
+)
+def put_configuration(
+    config_id: int,
+    db: DbSession,
+    who: Operator,
+    request: Request,
+    body: Annotated[dict[str, Any], Body(openapi_examples=_config_examples())],
+) -> Response:
+    cfg = svc.get_configuration(db, config_id, for_update=True)
+    check_if_match(request, svc.configuration_etag(cfg), what=f"configuration {config_id}")
+    svc.replace_configuration(db, cfg, body)
+    db.commit()
+    return json_response(
+        svc.configuration_view(db, cfg), headers={"ETag": svc.configuration_etag(cfg)}
+    )

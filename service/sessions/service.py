@@ -1,0 +1,233 @@
+"""Measurement sessions: upload (parcal.session/1 or CSV), provenance, read-only afterwards.
+
+A session is validated against its configuration's dyad model (joint counts,
+shapes, SE(3) poses, finiteness, the robot it names) before anything is
+stored; it cannot be changed or deleted afterwards.
+
+CSV layout (one row per pose, a header row first): joint columns ``q<leg>_<dyad>``
+(1-based, every joint of the configuration, in any order), and for
+end-effector sessions ``T_world_tool_<r><c>`` for rows r = 0..2 and columns
+c = 0..3 (the last row is [0, 0, 0, 1]); optional ``T_base_platform_<r><c>``.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import io
+import json
+import math
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from calibration.session import SESSION_FORMAT
+from service.auth.service import Principal
+from service.common.jsonutil import canonical_hash, dumps
+from service.problems import Problem, invalid, not_found
+from service.robots.models import Configuration, RobotRecord
+from service.robots.service import configuration_robot
+from service.robots.validation import validate_session
+from service.sessions.models import MeasurementSession
+
+KINDS = ("self-calibration", "end-effector")
+PROVENANCE = ("device", "operator", "measured_at", "notes")
+
+
+def _provenance(raw: Any) -> dict[str, Any]:
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise invalid("provenance", "must be an object with device, operator, measured_at, notes")
+    out: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k not in PROVENANCE:
+            raise invalid(f"provenance.{k}", f"unknown field; known: {', '.join(PROVENANCE)}")
+        if v is None:
+            continue
+        if not isinstance(v, str):
+            raise invalid(f"provenance.{k}", "must be a string")
+        limit = 10_000 if k == "notes" else 200
+        if len(v) > limit:
+            raise invalid(f"provenance.{k}", f"at most {limit} characters")
+        out[k] = v
+    if "measured_at" in out:
+        try:
+            t = dt.datetime.fromisoformat(out["measured_at"].replace("Z", "+00:00"))
+        except ValueError:
+            raise invalid("provenance.measured_at", "not an ISO 8601 time") from None
+        out["measured_at"] = t if t.tzinfo else t.replace(tzinfo=dt.UTC)
+    return out
+
+
+def split_body(body: Any) -> tuple[Any, dict[str, Any]]:
+    """(session document, provenance) from ``{"session":..., "provenance":...}`` or a bare doc."""
+    if not isinstance(body, dict):
+        raise invalid("body", "must be a JSON object")
+    if body.get("format") == SESSION_FORMAT:
+        return body, {}
+    if "session" not in body:
+        raise invalid("session", "required: a parcal.session/1 document")
+    extra = set(body) - {"session", "provenance"}
+    if extra:
+        raise invalid(sorted(extra)[0], "unknown field; expected 'session' and 'provenance'")
+    return body["session"], _provenance(body.get("provenance"))
+
+
+def create_session(
+    db: Session,
+    config: Configuration,
+    doc: Any,
+    provenance: dict[str, Any],
+    who: Principal,
+    max_poses: int,
+    prefix: str = "session",
+) -> MeasurementSession:
+    robot = configuration_robot(config)
+    robot_row = db.get(RobotRecord, config.robot_id)
+    assert robot_row is not None
+    if isinstance(doc, dict):
+        jv = doc.get("joint_values")
+        if isinstance(jv, list) and len(jv) > max_poses:
+            raise invalid(
+                f"{prefix}.joint_values", f"{len(jv)} poses; at most {max_poses} per session"
+            )
+        named = doc.get("robot")
+        if named not in (None, "", robot.name, robot_row.name):
+            raise invalid(
+                f"{prefix}.robot",
+                f"the session was taken on robot {named!r}, but configuration {config.id} "
+                f"belongs to {robot_row.name!r}",
+                title="Invalid session",
+            )
+    sess = validate_session(doc, robot, prefix=prefix)
+    norm = sess.to_dict(robot)
+    norm["robot"] = robot.name
+    row = MeasurementSession(
+        configuration_id=config.id,
+        kind=sess.kind,
+        device=provenance.get("device", ""),
+        operator=provenance.get("operator", ""),
+        measured_at=provenance.get("measured_at"),
+        notes=provenance.get("notes", ""),
+        n_poses=sess.n_poses,
+        document_json=dumps(norm),
+        content_hash=canonical_hash(norm),
+        created_by_id=who.token_id,
+    )
+    db.add(row)
+    db.flush()
+    return row
+
+
+def csv_to_document(
+    text: str, n_leg_dyads: tuple[int, ...], kind: str, robot: str
+) -> dict[str, Any]:
+    """A ``parcal.session/1`` document from CSV text (see the module docstring)."""
+    if kind not in KINDS:
+        raise invalid("query.kind", f"must be one of {', '.join(KINDS)}")
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise invalid("csv", "empty: a header row is needed") from None
+    if len(set(header)) != len(header):
+        raise invalid("csv.header", "duplicate column names")
+    col = {h: i for i, h in enumerate(header)}
+    q_cols = [[f"q{i + 1}_{j + 1}" for j in range(n)] for i, n in enumerate(n_leg_dyads)]
+    missing = [c for leg in q_cols for c in leg if c not in col]
+    if missing:
+        raise invalid("csv.header", f"missing joint columns {', '.join(missing[:6])}")
+    mats = {
+        name: [[f"{name}_{r}{c}" for c in range(4)] for r in range(3)]
+        for name in ("T_world_tool", "T_base_platform")
+    }
+    present = {name: all(c in col for row in cols for c in row) for name, cols in mats.items()}
+    known = {c for leg in q_cols for c in leg} | {
+        c for cols in mats.values() for row in cols for c in row
+    }
+    unknown = [h for h in header if h not in known]
+    if unknown:
+        raise invalid("csv.header", f"unknown columns {', '.join(unknown[:6])}")
+
+    def num(cells: list[str], name: str, line: int) -> float:
+        raw = cells[col[name]].strip()
+        try:
+            x = float(raw)
+        except ValueError:
+            raise invalid(f"csv line {line}, column {name}", f"not a number: {raw!r}") from None
+        if not math.isfinite(x):
+            raise invalid(f"csv line {line}, column {name}", "must be finite")
+        return x
+
+    jv: list[Any] = []
+    mat_rows: dict[str, list[Any]] = {k: [] for k in mats if present[k]}
+    for line, cells in enumerate(reader, start=2):
+        if not cells or all(not c.strip() for c in cells):
+            continue
+        if len(cells) != len(header):
+            raise invalid(f"csv line {line}", f"{len(cells)} cells, the header has {len(header)}")
+        jv.append([[num(cells, c, line) for c in leg] for leg in q_cols])
+        for name in mat_rows:
+            M = [[num(cells, c, line) for c in row] for row in mats[name]]
+            mat_rows[name].append([*M, [0.0, 0.0, 0.0, 1.0]])
+    if not jv:
+        raise invalid("csv", "no data rows")
+    doc: dict[str, Any] = {
+        "format": SESSION_FORMAT,
+        "kind": kind,
+        "robot": robot,
+        "units": {"length": "mm", "angle": "rad"},
+        "joint_values": jv,
+    }
+    doc.update(mat_rows)
+    return doc
+
+
+def get_session(db: Session, session_id: int) -> MeasurementSession:
+    row = db.get(MeasurementSession, session_id)
+    if row is None:
+        raise not_found("session", session_id)
+    return row
+
+
+def list_sessions(
+    db: Session, config_id: int | None, after: int, limit: int
+) -> list[MeasurementSession]:
+    q = select(MeasurementSession).where(MeasurementSession.id > after)
+    if config_id is not None:
+        q = q.where(MeasurementSession.configuration_id == config_id)
+    return list(db.scalars(q.order_by(MeasurementSession.id).limit(limit)))
+
+
+def immutable() -> Problem:
+    return Problem(
+        409,
+        "Conflict",
+        "measurement sessions are immutable once stored; upload a new one",
+        slug="immutable",
+    )
+
+
+def session_view(row: MeasurementSession, robot_id: int | None = None) -> dict[str, Any]:
+    return {
+        "id": row.id,
+        "configuration_id": row.configuration_id,
+        "robot_id": robot_id,
+        "kind": row.kind,
+        "n_poses": row.n_poses,
+        "provenance": {
+            "device": row.device,
+            "operator": row.operator,
+            "measured_at": row.measured_at.isoformat() if row.measured_at else None,
+            "notes": row.notes,
+        },
+        "content_hash": row.content_hash,
+        "created_at": row.created_at.isoformat(),
+    }
+
+
+def session_document(row: MeasurementSession) -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads(row.document_json)
+    return doc

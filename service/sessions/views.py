@@ -1,0 +1,200 @@
+"""Routes for measurement sessions: upload as parcal.session/1 (JSON) or CSV, read, never change."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, Query, Request
+from starlette.concurrency import run_in_threadpool
+from starlette.responses import Response
+
+from service.common.examples import session_doc
+from service.common.http import (
+    idempotent_replay,
+    idempotent_store,
+    page_response,
+    request_fingerprint,
+)
+from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
+from service.deps import AppSettings, DbSession, Operator, Pagination, RequestId, Viewer
+from service.problems import Problem
+from service.robots.models import Configuration
+from service.robots.service import configuration_robot, get_configuration
+from service.sessions import service as svc
+
+router = APIRouter(tags=["sessions"])
+
+_UPLOAD_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {
+                "schema": {"type": "object"},
+                "examples": {
+                    "wrapped": {
+                        "summary": "A session with provenance",
+                        "value": {
+                            "session": session_doc(),
+                            "provenance": {
+                                "device": "Leica AT960 #2",
+                                "operator": "jdoe",
+                                "measured_at": "2026-12-01T09:30:00Z",
+                                "notes": "after crash",
+                            },
+                        },
+                    },
+                    "bare": {"summary": "A bare parcal.session/1", "value": session_doc()},
+                },
+            },
+            "text/csv": {
+                "schema": {"type": "string"},
+                "example": "q1_1,q1_2,q1_3,q2_1,q2_2,q2_3,q3_1,q3_2,q3_3\n"
+                "0.1,0.2,-0.3,0.0,0.1,0.2,-0.1,0.3,0.1\n",
+            },
+        },
+    }
+}
+
+
+def _store(
+    db: Any,
+    cfg_id: int,
+    raw: bytes,
+    content_type: str,
+    who: Any,
+    request: Request,
+    params: dict[str, Any],
+    max_poses: int,
+    key: str | None,
+    rid: str | None,
+) -> Response:
+    cfg: Configuration = get_configuration(db, cfg_id)
+    fingerprint = request_fingerprint(request, raw + content_type.encode())
+    replay = idempotent_replay(db, request, who.token_id, key, fingerprint)
+    if replay is not None:
+        return replay
+    if content_type.startswith("text/csv"):
+        try:
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            raise Problem(
+                400, "Bad request", "body: CSV must be UTF-8", slug="bad-request"
+            ) from None
+        robot = configuration_robot(cfg)
+        kind = params.get("kind") or ""
+        doc: Any = svc.csv_to_document(text, robot.leg_sizes, kind, robot.name)
+        prov = svc._provenance({k: v for k, v in params.items() if k != "kind" and v is not None})
+        prefix = "csv"
+    elif content_type.startswith("application/json") or not content_type:
+        body = loads_strict(raw)
+        doc, prov = svc.split_body(body)
+        if params.get("kind") and isinstance(doc, dict) and doc.get("kind") != params["kind"]:
+            raise Problem(
+                422,
+                "Invalid input",
+                "kind: the query's kind differs from the document's",
+                slug="invalid-input",
+            )
+        prefix = "session" if isinstance(body, dict) and "session" in body else ""
+    else:
+        raise Problem(
+            415,
+            "Unsupported media type",
+            f"Content-Type {content_type!r}: use application/json or text/csv",
+            slug="unsupported-media-type",
+        )
+    row = svc.create_session(db, cfg, doc, prov, who, max_poses, prefix=prefix or "session")
+    out = svc.session_view(row, cfg.robot_id)
+    location = f"/sessions/{row.id}"
+    idempotent_store(db, request, who.token_id, key, fingerprint, 201, dumps(out), location)
+    db.commit()
+    return json_response(out, 201, headers={"Location": location})
+
+
+@router.post(
+    "/configurations/{config_id}/sessions",
+    status_code=201,
+    summary="Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
+    openapi_extra=_UPLOAD_DOC,
+    responses={
+        201: {"description": "stored; Location names the session"},
+        415: {"description": "neither JSON nor CSV"},
+        422: {"description": "the session fails the kinematics validation"},
+    },
+)
+async def upload_session(
+    config_id: int,
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    settings: AppSettings,
+    rid: RequestId,
+    kind: Annotated[str | None, Query(description="CSV: self-calibration or end-effector")] = None,
+    device: Annotated[str | None, Query(description="CSV: measuring device")] = None,
+    operator: Annotated[str | None, Query(description="CSV: who measured")] = None,
+    measured_at: Annotated[str | None, Query(description="CSV: ISO 8601 time")] = None,
+    notes: Annotated[str | None, Query()] = None,
+    idempotency_key: Annotated[str | None, Header()] = None,
+) -> Response:
+    raw = await request.body()
+    ctype = request.headers.get("content-type", "").lower()
+    params = {
+        "kind": kind,
+        "device": device,
+        "operator": operator,
+        "measured_at": measured_at,
+        "notes": notes,
+    }
+    return await run_in_threadpool(
+        _store,
+        db,
+        config_id,
+        raw,
+        ctype,
+        who,
+        request,
+        params,
+        settings.max_poses,
+        idempotency_key,
+        rid,
+    )
+
+
+@router.get("/configurations/{config_id}/sessions", summary="Sessions of a configuration")
+def list_config_sessions(
+    config_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+) -> Response:
+    cfg = get_configuration(db, config_id)
+    rows = svc.list_sessions(db, config_id, page.after, page.limit)
+    return page_response(
+        request,
+        [svc.session_view(r, cfg.robot_id) for r in rows],
+        page,
+        rows[-1].id if rows else None,
+    )
+
+
+@router.get("/sessions/{session_id}", summary="A session's provenance and summary")
+def get_session(session_id: int, db: DbSession, who: Viewer) -> Response:
+    row = svc.get_session(db, session_id)
+    cfg = get_configuration(db, row.configuration_id)
+    return json_response(
+        svc.session_view(row, cfg.robot_id), headers={"ETag": f'"{row.content_hash[:24]}"'}
+    )
+
+
+@router.get("/sessions/{session_id}/document", summary="The session as parcal.session/1")
+def get_session_document(session_id: int, db: DbSession, who: Viewer) -> Response:
+    row = svc.get_session(db, session_id)
+    return RawJSON(row.document_json, headers={"ETag": f'"{row.content_hash[:24]}"'})
+
+
+@router.api_route(
+    "/sessions/{session_id}",
+    methods=["PUT", "PATCH", "DELETE"],
+    summary="Sessions are immutable (always 409)",
+    responses={409: {}},
+)
+def change_session(session_id: int, db: DbSession, who: Operator) -> Response:
+    svc.get_session(db, session_id)
+    raise svc.immutable()

@@ -1,0 +1,529 @@
+"""The model registry: immutable numbered versions, aliases, tags, diff, export, deployments.
+
+Version numbers are unique and gapless per configuration, also under
+concurrency: :func:`allocate_number` locks the configuration's counter row
+(``SELECT ... FOR UPDATE`` on PostgreSQL; SQLite write transactions start with
+``BEGIN IMMEDIATE`` and are serial), and a unique constraint on
+(configuration, number) backs it up.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as pkg_version
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from kinematics import se3
+from kinematics.robot import Robot
+from service.audit.service import record
+from service.auth.models import Role
+from service.auth.service import Principal
+from service.common.http import check_if_match, check_if_none_match_star, etag
+from service.common.jsonutil import canonical_hash, dumps
+from service.db import utcnow
+from service.problems import Problem, conflict, invalid, not_found
+from service.robots.models import Configuration
+from service.robots.service import get_configuration, robot_document
+from service.versions.models import ALIASES, Alias, Deployment, ModelVersion, VersionTag
+
+TAG_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,99}$")
+
+
+def parcal_version() -> str:
+    try:
+        return pkg_version("parcal")
+    except PackageNotFoundError:  # pragma: no cover - running from a plain checkout
+        return "0+unknown"
+
+
+def allocate_number(db: Session, config_id: int) -> int:
+    """The next version number of a configuration, taken under a row lock."""
+    cfg = db.scalar(
+        select(Configuration)
+        .where(Configuration.id == config_id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    )
+    if cfg is None:
+        raise not_found("configuration", config_id)
+    number = cfg.next_version
+    cfg.next_version = number + 1
+    db.flush()
+    return number
+
+
+def create_version(
+    db: Session,
+    config_id: int,
+    robot: Robot,
+    *,
+    method: str,
+    options: dict[str, Any] | None = None,
+    parent_version_id: int | None = None,
+    job_id: int | None = None,
+    session_ids: list[int] | None = None,
+    validation_session_ids: list[int] | None = None,
+    metrics: dict[str, Any] | None = None,
+    diagnostics: dict[str, Any] | None = None,
+    identified: dict[str, Any] | None = None,
+    note: str = "",
+    created_by_id: int | None = None,
+) -> ModelVersion:
+    """Store a new immutable version of ``config_id`` (in the caller's transaction)."""
+    number = allocate_number(db, config_id)
+    cfg = db.get(Configuration, config_id)
+    assert cfg is not None
+    name = json.loads(cfg.robot_json).get("name", "")
+    doc = robot_document(robot, name)
+    row = ModelVersion(
+        configuration_id=config_id,
+        number=number,
+        robot_json=dumps(doc),
+        content_hash=canonical_hash(doc),
+        parent_version_id=parent_version_id,
+        job_id=job_id,
+        session_ids_json=dumps(session_ids or []),
+        validation_session_ids_json=dumps(validation_session_ids or []),
+        method=method,
+        options_json=dumps(options or {}),
+        parcal_version=parcal_version(),
+        metrics_json=dumps(metrics or {}),
+        diagnostics_json=dumps(diagnostics or {}),
+        identified_json=dumps(identified or {}),
+        note=note,
+        created_by_id=created_by_id,
+    )
+    db.add(row)
+    db.flush()
+    return row
+
+
+def get_version(db: Session, version_id: int) -> ModelVersion:
+    row = db.get(ModelVersion, version_id)
+    if row is None:
+        raise not_found("model version", version_id)
+    return row
+
+
+def resolve(db: Session, config_id: int, ref: str) -> ModelVersion:
+    """A version of a configuration by number (``3`` or ``v3``) or alias name."""
+    m = re.fullmatch(r"v?(\d+)", ref)
+    if m:
+        row = db.scalar(
+            select(ModelVersion).where(
+                ModelVersion.configuration_id == config_id, ModelVersion.number == int(m[1])
+            )
+        )
+        if row is None:
+            get_configuration(db, config_id)
+            raise not_found(f"version of configuration {config_id}", ref)
+        return row
+    alias = db.scalar(select(Alias).where(Alias.configuration_id == config_id, Alias.name == ref))
+    if alias is None:
+        get_configuration(db, config_id)
+        raise not_found(f"alias of configuration {config_id}", ref)
+    return get_version(db, alias.version_id)
+
+
+def list_versions(db: Session, config_id: int, after: int, limit: int) -> list[ModelVersion]:
+    q = (
+        select(ModelVersion)
+        .where(ModelVersion.configuration_id == config_id, ModelVersion.id > after)
+        .order_by(ModelVersion.id)
+        .limit(limit)
+    )
+    return list(db.scalars(q))
+
+
+def version_labels(db: Session, v: ModelVersion) -> tuple[list[str], list[str]]:
+    aliases = list(db.scalars(select(Alias.name).where(Alias.version_id == v.id)))
+    tags = list(db.scalars(select(VersionTag.name).where(VersionTag.version_id == v.id)))
+    return sorted(aliases), sorted(tags)
+
+
+def version_json(db: Session, v: ModelVersion, *, full: bool = True) -> str:
+    """The version as JSON text, built around the stored JSON fragments (no re-parsing)."""
+    aliases, tags = version_labels(db, v)
+    head = {
+        "id": v.id,
+        "configuration_id": v.configuration_id,
+        "number": v.number,
+        "label": f"v{v.number}",
+        "content_hash": v.content_hash,
+        "created_at": v.created_at.isoformat(),
+        "created_by": v.created_by_id,
+        "note": v.note,
+        "aliases": aliases,
+        "tags": tags,
+    }
+    lineage = (
+        '{"parent_version_id":'
+        + dumps(v.parent_version_id)
+        + ',"job_id":'
+        + dumps(v.job_id)
+        + ',"session_ids":'
+        + v.session_ids_json
+        + ',"validation_session_ids":'
+        + v.validation_session_ids_json
+        + ',"method":'
+        + dumps(v.method)
+        + ',"options":'
+        + v.options_json
+        + ',"parcal_version":'
+        + dumps(v.parcal_version)
+        + "}"
+    )
+    parts = [dumps(head)[:-1], ',"lineage":', lineage, ',"metrics":', v.metrics_json]
+    if full:
+        parts += [
+            ',"diagnostics":',
+            v.diagnostics_json,
+            ',"identified":',
+            v.identified_json,
+            ',"robot":',
+            v.robot_json,
+        ]
+    parts.append("}")
+    return "".join(parts)
+
+
+def version_etag(body: str) -> str:
+    import hashlib
+
+    return '"' + hashlib.blake2b(body.encode(), digest_size=12).hexdigest() + '"'
+
+
+# ------------------------------------------------------------------ aliases
+def alias_etag(a: Alias) -> str:
+    return etag("a", a.id, a.revision)
+
+
+def alias_resource(config_id: int, name: str) -> str:
+    return f"configurations/{config_id}/aliases/{name}"
+
+
+def _check_alias_name(name: str) -> None:
+    if name not in ALIASES:
+        raise Problem(
+            404,
+            "Not found",
+            f"alias {name!r} does not exist; aliases are {', '.join(ALIASES)}",
+            slug="not-found",
+        )
+
+
+def _check_alias_role(name: str, who: Principal) -> None:
+    need = Role.deployer if name == "deployed" else Role.operator
+    if not who.allows(need):
+        raise Problem(
+            403,
+            "Forbidden",
+            f"moving the {name!r} alias needs the {need.name} role; the token has {who.role.name}",
+            slug="forbidden",
+        )
+
+
+def get_alias(db: Session, config_id: int, name: str) -> Alias:
+    _check_alias_name(name)
+    get_configuration(db, config_id)
+    row = db.scalar(select(Alias).where(Alias.configuration_id == config_id, Alias.name == name))
+    if row is None:
+        raise not_found(f"alias of configuration {config_id}", name)
+    return row
+
+
+def alias_view(db: Session, a: Alias) -> dict[str, Any]:
+    v = get_version(db, a.version_id)
+    return {
+        "configuration_id": a.configuration_id,
+        "name": a.name,
+        "version_id": v.id,
+        "version": f"v{v.number}",
+        "number": v.number,
+        "updated_at": a.updated_at.isoformat(),
+        "updated_by": a.updated_by_id,
+        "etag": alias_etag(a),
+    }
+
+
+def _version_for_alias(db: Session, config_id: int, body: Any) -> ModelVersion:
+    if not isinstance(body, dict):
+        raise invalid("body", "must be a JSON object with 'version' (number, 'v3') or 'version_id'")
+    if "version_id" in body:
+        vid = body["version_id"]
+        if not isinstance(vid, int) or isinstance(vid, bool):
+            raise invalid("version_id", "must be an integer")
+        v = db.get(ModelVersion, vid)
+        if v is None:
+            raise invalid("version_id", f"model version {vid} does not exist")
+        if v.configuration_id != config_id:
+            raise invalid(
+                "version_id",
+                f"version {vid} belongs to configuration {v.configuration_id}, not {config_id}",
+            )
+        return v
+    ref = body.get("version")
+    if isinstance(ref, bool) or not isinstance(ref, int | str):
+        raise invalid("version", "required: a version number (3) or label ('v3')")
+    m = re.fullmatch(r"v?(\d+)", str(ref))
+    if not m:
+        raise invalid("version", f"not a version number or label: {ref!r}")
+    found = db.scalar(
+        select(ModelVersion).where(
+            ModelVersion.configuration_id == config_id, ModelVersion.number == int(m[1])
+        )
+    )
+    if found is None:
+        raise invalid("version", f"configuration {config_id} has no version v{m[1]}")
+    return found
+
+
+def set_alias(
+    db: Session,
+    config_id: int,
+    name: str,
+    body: Any,
+    who: Principal,
+    if_match_request: Any,
+    request_id: str | None,
+) -> tuple[Alias, bool]:
+    """Point alias ``name`` at a version (If-Match checked, audited). Returns (alias, created)."""
+    _check_alias_name(name)
+    _check_alias_role(name, who)
+    get_configuration(db, config_id, for_update=True)  # serialises moves of this config's aliases
+    v = _version_for_alias(db, config_id, body)
+    row = db.scalar(select(Alias).where(Alias.configuration_id == config_id, Alias.name == name))
+    check_if_none_match_star(if_match_request, row is not None, what=f"alias {name}")
+    check_if_match(if_match_request, alias_etag(row) if row else None, what=f"alias {name}")
+    before = row.version_id if row else None
+    created = row is None
+    if row is None:
+        row = Alias(
+            configuration_id=config_id, name=name, version_id=v.id, updated_by_id=who.token_id
+        )
+        db.add(row)
+    else:
+        row.version_id = v.id
+        row.revision += 1
+        row.updated_at = utcnow()
+        row.updated_by_id = who.token_id
+    db.flush()
+    before_v = db.get(ModelVersion, before) if before else None
+    record(
+        db,
+        who,
+        "alias.move",
+        alias_resource(config_id, name),
+        {
+            "from_version_id": before,
+            "from": f"v{before_v.number}" if before_v else None,
+            "to_version_id": v.id,
+            "to": f"v{v.number}",
+            "reason": (body.get("reason") if isinstance(body.get("reason"), str) else None),
+        },
+        request_id,
+    )
+    return row, created
+
+
+def delete_alias(
+    db: Session, config_id: int, name: str, who: Principal, request: Any, request_id: str | None
+) -> None:
+    _check_alias_role(name, who)
+    get_configuration(db, config_id, for_update=True)
+    row = get_alias(db, config_id, name)
+    check_if_match(request, alias_etag(row), what=f"alias {name}")
+    record(
+        db,
+        who,
+        "alias.delete",
+        alias_resource(config_id, name),
+        {"from_version_id": row.version_id},
+        request_id,
+    )
+    db.delete(row)
+    db.flush()
+
+
+def rollback_alias(
+    db: Session, config_id: int, name: str, who: Principal, request: Any, request_id: str | None
+) -> Alias:
+    """Move the alias back to the version it pointed at before its last move."""
+    from service.audit.models import AuditEvent
+
+    row = get_alias(db, config_id, name)
+    last = db.scalar(
+        select(AuditEvent)
+        .where(
+            AuditEvent.action == "alias.move",
+            AuditEvent.resource == alias_resource(config_id, name),
+        )
+        .order_by(AuditEvent.id.desc())
+        .limit(1)
+    )
+    prev = json.loads(last.details_json).get("from_version_id") if last else None
+    if prev is None:
+        raise conflict(f"alias {name} has no earlier version to roll back to")
+    moved, _ = set_alias(
+        db, config_id, name, {"version_id": prev, "reason": "rollback"}, who, request, request_id
+    )
+    assert moved.id == row.id
+    return moved
+
+
+def list_aliases(db: Session, config_id: int) -> list[Alias]:
+    get_configuration(db, config_id)
+    return list(
+        db.scalars(select(Alias).where(Alias.configuration_id == config_id).order_by(Alias.name))
+    )
+
+
+# ------------------------------------------------------------------ tags
+def add_tag(db: Session, v: ModelVersion, tag: str, who: Principal, request_id: str | None) -> bool:
+    if not TAG_RE.match(tag):
+        raise invalid("tag", "1-100 characters of letters, digits and . _ : - (not first)")
+    exists = db.get(VersionTag, (v.id, tag))
+    if exists is not None:
+        return False
+    db.add(VersionTag(version_id=v.id, name=tag))
+    record(db, who, "tag.add", f"versions/{v.id}", {"tag": tag}, request_id)
+    db.flush()
+    return True
+
+
+def remove_tag(
+    db: Session, v: ModelVersion, tag: str, who: Principal, request_id: str | None
+) -> None:
+    row = db.get(VersionTag, (v.id, tag))
+    if row is None:
+        raise not_found(f"tag of version {v.id}", tag)
+    db.delete(row)
+    record(db, who, "tag.remove", f"versions/{v.id}", {"tag": tag}, request_id)
+    db.flush()
+
+
+# ------------------------------------------------------------------ diff
+def _twist_change(Ta: Any, Tb: Any) -> list[float]:
+    """Twist coordinates (v, w) of the left error: T_b = exp(hat(d)) T_a (as in Table 6.3)."""
+    d = se3.log(np.asarray(Tb) @ se3.inv(np.asarray(Ta)))
+    return [float(x) for x in d]
+
+
+def _flatten_numbers(doc: Any, prefix: str = "") -> dict[str, float]:
+    out: dict[str, float] = {}
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out.update(_flatten_numbers(v, f"{prefix}.{k}" if prefix else str(k)))
+    elif isinstance(doc, int | float) and not isinstance(doc, bool):
+        out[prefix] = float(doc)
+    return out
+
+
+def diff(a: ModelVersion, b: ModelVersion) -> dict[str, Any]:
+    """What changed from version ``a`` to version ``b``.
+
+    Per dyad the change of T(0) as twist coordinates ``d = vee(log(T0_b T0_a^-1))``
+    (mm, rad; the left-multiplied error of eq. 5.8), the twist change, the leg-end
+    change, the fixed transforms T_{B0,B} and T_{A,E} the same way, and the
+    metric deltas (b - a) for every metric present in both.
+    """
+    ra = Robot.from_dict(json.loads(a.robot_json))
+    rb = Robot.from_dict(json.loads(b.robot_json))
+    if ra.leg_sizes != rb.leg_sizes:
+        raise invalid(
+            "other",
+            f"the versions have different structures (dyads per leg {list(ra.leg_sizes)} "
+            f"and {list(rb.leg_sizes)}); only versions of the same structure can be compared",
+        )
+    legs = []
+    for i, (la, lb) in enumerate(zip(ra.legs, rb.legs, strict=True)):
+        dyads = []
+        for j, (da, db_) in enumerate(zip(la.dyads, lb.dyads, strict=True)):
+            d = _twist_change(da.T0, db_.T0)
+            dyads.append(
+                {
+                    "dyad": j,
+                    "T0_change": d,
+                    "translation_mm": float(np.linalg.norm(d[:3])),
+                    "rotation_rad": float(np.linalg.norm(d[3:])),
+                    "twist_change": [float(x) for x in db_.twist - da.twist],
+                }
+            )
+        dl = lb.leg_end - la.leg_end
+        legs.append(
+            {
+                "leg": i,
+                "name": lb.name,
+                "dyads": dyads,
+                "leg_end_change": [float(x) for x in dl],
+                "leg_end_change_mm": float(np.linalg.norm(dl)),
+            }
+        )
+    ma = _flatten_numbers(json.loads(a.metrics_json))
+    mb = _flatten_numbers(json.loads(b.metrics_json))
+    metrics = {
+        k: {"a": ma[k], "b": mb[k], "delta": mb[k] - ma[k]} for k in sorted(ma.keys() & mb.keys())
+    }
+    pp = rb.platform_points - ra.platform_points
+    return {
+        "a": {"id": a.id, "configuration_id": a.configuration_id, "version": f"v{a.number}"},
+        "b": {"id": b.id, "configuration_id": b.configuration_id, "version": f"v{b.number}"},
+        "identical": a.content_hash == b.content_hash,
+        "legs": legs,
+        "T_world_base_change": _twist_change(ra.T_world_base, rb.T_world_base),
+        "T_platform_tool_change": _twist_change(ra.T_platform_tool, rb.T_platform_tool),
+        "platform_points_change": [[float(x) for x in p] for p in pp],
+        "leg_end_distances_change": ([float(x) for x in rb.distances - ra.distances]),
+        "metrics": metrics,
+    }
+
+
+# ------------------------------------------------------------------ deployments
+def create_deployment(
+    db: Session, v: ModelVersion, controller: Any, who: Principal, request_id: str | None
+) -> Deployment:
+    if not isinstance(controller, str) or not controller.strip() or len(controller) > 200:
+        raise invalid("controller", "must be a non-empty controller name or address")
+    row = Deployment(version_id=v.id, controller=controller.strip(), created_by_id=who.token_id)
+    db.add(row)
+    db.flush()
+    record(
+        db,
+        who,
+        "deployment.create",
+        f"versions/{v.id}",
+        {
+            "deployment_id": row.id,
+            "controller": row.controller,
+            "configuration_id": v.configuration_id,
+            "version": f"v{v.number}",
+            "content_hash": v.content_hash,
+        },
+        request_id,
+    )
+    return row
+
+
+def get_deployment(db: Session, deployment_id: int) -> Deployment:
+    row = db.get(Deployment, deployment_id)
+    if row is None:
+        raise not_found("deployment", deployment_id)
+    return row
+
+
+def deployment_view(d: Deployment) -> dict[str, Any]:
+    return {
+        "id": d.id,
+        "version_id": d.version_id,
+        "controller": d.controller,
+        "status": d.status,
+        "detail": d.detail,
+        "created_at": d.created_at.isoformat(),
+        "created_by": d.created_by_id,
+    }

@@ -1,0 +1,315 @@
+"""Routes for the model registry: versions, export, diff, aliases, tags, deployments."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Header, Query, Request
+from starlette.responses import Response
+
+from service.common.examples import ex, robot_doc
+from service.common.http import (
+    idempotent_replay,
+    idempotent_store,
+    page_response,
+    request_fingerprint,
+)
+from service.common.jsonutil import RawJSON, canonical_hash, dumps, json_response, require_finite
+from service.deps import DbSession, Deployer, Operator, Pagination, RequestId, Viewer
+from service.problems import Problem, invalid
+from service.robots.service import get_configuration
+from service.robots.validation import validate_robot
+from service.versions import service as svc
+
+router = APIRouter(tags=["versions"])
+
+IdemKey = Annotated[
+    str | None, Header(description="Retries with the same key return the first response")
+]
+
+
+def _version_response(db: Any, v: Any, request: Request) -> Response:
+    body = svc.version_json(db, v)
+    tag = svc.version_etag(body)
+    if request.headers.get("if-none-match") == tag:
+        return Response(status_code=304, headers={"ETag": tag})
+    return RawJSON(body, headers={"ETag": tag})
+
+
+@router.post(
+    "/configurations/{config_id}/versions",
+    status_code=201,
+    summary="Import a model version (a calibrated model from elsewhere)",
+    responses={422: {"description": "the model fails the kinematics validation"}},
+)
+def import_version(
+    config_id: int,
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    body: Annotated[
+        dict[str, Any],
+        Body(
+            openapi_examples={
+                "import": ex(
+                    "A calibrated model measured elsewhere",
+                    {"robot": robot_doc(), "note": "from the CMM software", "metrics": {}},
+                )
+            }
+        ),
+    ],
+    idempotency_key: IdemKey = None,
+) -> Response:
+    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
+    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
+    if replay is not None:
+        return replay
+    cfg = get_configuration(db, config_id)
+    extra = set(body) - {"robot", "note", "metrics", "parent_version_id", "method"}
+    if extra:
+        raise invalid(sorted(extra)[0], "unknown field")
+    robot = validate_robot(body.get("robot"), "robot")
+    existing = json.loads(cfg.robot_json)
+    if [len(leg["dyads"]) for leg in existing["legs"]] != list(robot.leg_sizes):
+        raise invalid(
+            "robot.legs",
+            f"dyads per leg {list(robot.leg_sizes)} differ from configuration {config_id}'s "
+            f"{[len(leg['dyads']) for leg in existing['legs']]}; a new structure is a new "
+            "configuration",
+        )
+    metrics = body.get("metrics") or {}
+    if not isinstance(metrics, dict):
+        raise invalid("metrics", "must be an object")
+    require_finite(metrics, "metrics")
+    note = body.get("note", "")
+    if not isinstance(note, str):
+        raise invalid("note", "must be a string")
+    parent = body.get("parent_version_id")
+    if parent is not None:
+        pv = db.get(svc.ModelVersion, parent) if isinstance(parent, int) else None
+        if pv is None or pv.configuration_id != config_id:
+            raise invalid("parent_version_id", f"configuration {config_id} has no version {parent}")
+    method = body.get("method", "import")
+    if not isinstance(method, str) or not method:
+        raise invalid("method", "must be a string")
+    v = svc.create_version(
+        db,
+        config_id,
+        robot,
+        method=method,
+        parent_version_id=parent,
+        metrics=metrics,
+        note=note,
+        created_by_id=who.token_id,
+    )
+    out = svc.version_json(db, v)
+    location = f"/versions/{v.id}"
+    idempotent_store(db, request, who.token_id, idempotency_key, fingerprint, 201, out, location)
+    db.commit()
+    return RawJSON(out, status_code=201, headers={"Location": location})
+
+
+@router.get("/configurations/{config_id}/versions", summary="Versions of a configuration")
+def list_versions(
+    config_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+) -> Response:
+    get_configuration(db, config_id)
+    rows = svc.list_versions(db, config_id, page.after, page.limit)
+    items = [json.loads(svc.version_json(db, v, full=False)) for v in rows]
+    return page_response(request, items, page, rows[-1].id if rows else None)
+
+
+@router.get(
+    "/configurations/{config_id}/versions/{ref}",
+    summary="A version by number (3, v3) or alias (candidate, approved, deployed)",
+)
+def get_version_ref(
+    config_id: int, ref: str, db: DbSession, who: Viewer, request: Request
+) -> Response:
+    return _version_response(db, svc.resolve(db, config_id, ref), request)
+
+
+@router.get(
+    "/versions/{version_id}",
+    summary="A model version (ETag; If-None-Match gives 304)",
+    responses={304: {"description": "not modified"}},
+)
+def get_version(version_id: int, db: DbSession, who: Viewer, request: Request) -> Response:
+    return _version_response(db, svc.get_version(db, version_id), request)
+
+
+@router.get("/versions/{version_id}/export", summary="The version's model as parcal.robot/1")
+def export_version(version_id: int, db: DbSession, who: Viewer) -> Response:
+    v = svc.get_version(db, version_id)
+    return RawJSON(
+        v.robot_json,
+        headers={
+            "ETag": f'"{v.content_hash[:32]}"',
+            "Content-Disposition": (
+                f'attachment; filename="config{v.configuration_id}-v{v.number}.robot.json"'
+            ),
+        },
+    )
+
+
+@router.get(
+    "/versions/{version_id}/diff",
+    summary="What changed from this version to another (T0 as twist coordinates, leg ends, ...)",
+)
+def diff_versions(
+    version_id: int,
+    db: DbSession,
+    who: Viewer,
+    other: Annotated[int, Query(description="id of the version to compare with")],
+) -> Response:
+    a = svc.get_version(db, version_id)
+    b = svc.get_version(db, other)
+    return json_response(svc.diff(a, b))
+
+
+@router.api_route(
+    "/versions/{version_id}",
+    methods=["PUT", "PATCH", "DELETE"],
+    summary="Versions are immutable (always 409)",
+    responses={409: {}},
+)
+def change_version(version_id: int, db: DbSession, who: Operator) -> Response:
+    svc.get_version(db, version_id)
+    raise Problem(
+        409,
+        "Conflict",
+        "model versions are immutable; create a new version, or move an alias to roll back",
+        slug="immutable",
+    )
+
+
+# ------------------------------------------------------------------- tags
+@router.put("/versions/{version_id}/tags/{tag}", summary="Add a free tag", status_code=201)
+def put_tag(version_id: int, tag: str, db: DbSession, who: Operator, rid: RequestId) -> Response:
+    v = svc.get_version(db, version_id)
+    created = svc.add_tag(db, v, tag, who, rid)
+    db.commit()
+    _, tags = svc.version_labels(db, v)
+    return json_response({"version_id": v.id, "tags": tags}, 201 if created else 200)
+
+
+@router.delete("/versions/{version_id}/tags/{tag}", status_code=204, summary="Remove a tag")
+def delete_tag(version_id: int, tag: str, db: DbSession, who: Operator, rid: RequestId) -> Response:
+    v = svc.get_version(db, version_id)
+    svc.remove_tag(db, v, tag, who, rid)
+    db.commit()
+    return Response(status_code=204)
+
+
+# ------------------------------------------------------------------- aliases
+@router.get("/configurations/{config_id}/aliases", summary="The configuration's aliases")
+def list_aliases(config_id: int, db: DbSession, who: Viewer) -> Response:
+    return json_response(
+        {"items": [svc.alias_view(db, a) for a in svc.list_aliases(db, config_id)]}
+    )
+
+
+@router.get("/configurations/{config_id}/aliases/{name}", summary="An alias (with its ETag)")
+def get_alias(config_id: int, name: str, db: DbSession, who: Viewer) -> Response:
+    a = svc.get_alias(db, config_id, name)
+    return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
+
+
+@router.put(
+    "/configurations/{config_id}/aliases/{name}",
+    summary="Point an alias at a version (If-Match; 'deployed' needs the deployer role)",
+    responses={
+        200: {"description": "moved"},
+        201: {"description": "created"},
+        403: {"description": "moving 'deployed' needs deployer"},
+        412: {"description": "If-Match does not match the alias's ETag"},
+    },
+)
+def put_alias(
+    config_id: int,
+    name: str,
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    rid: RequestId,
+    body: Annotated[
+        dict[str, Any],
+        Body(
+            openapi_examples={
+                "by-number": ex("Point at v3", {"version": "v3", "reason": "passed validation"}),
+                "by-id": ex("Point at version id 17", {"version_id": 17}),
+            }
+        ),
+    ],
+) -> Response:
+    a, created = svc.set_alias(db, config_id, name, body, who, request, rid)
+    db.commit()
+    return json_response(
+        svc.alias_view(db, a), 201 if created else 200, headers={"ETag": svc.alias_etag(a)}
+    )
+
+
+@router.delete(
+    "/configurations/{config_id}/aliases/{name}", status_code=204, summary="Remove an alias"
+)
+def delete_alias(
+    config_id: int, name: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+) -> Response:
+    svc.delete_alias(db, config_id, name, who, request, rid)
+    db.commit()
+    return Response(status_code=204)
+
+
+@router.post(
+    "/configurations/{config_id}/aliases/{name}/rollback",
+    summary="Move the alias back to where it pointed before its last move (If-Match honoured)",
+)
+def rollback_alias(
+    config_id: int, name: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+) -> Response:
+    a = svc.rollback_alias(db, config_id, name, who, request, rid)
+    db.commit()
+    return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
+
+
+# ------------------------------------------------------------------- deployments
+@router.post(
+    "/versions/{version_id}/deployments",
+    status_code=202,
+    summary="Deploy a version to a robot controller (deployer; Idempotency-Key supported)",
+    responses={202: {"description": "recorded; the gateway pushes it (status in Location)"}},
+)
+def post_deployment(
+    version_id: int,
+    request: Request,
+    db: DbSession,
+    who: Deployer,
+    rid: RequestId,
+    body: Annotated[
+        dict[str, Any],
+        Body(openapi_examples={"ctl": ex("To a controller", {"controller": "cell-3"})}),
+    ],
+    idempotency_key: IdemKey = None,
+) -> Response:
+    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
+    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
+    if replay is not None:
+        return replay
+    v = svc.get_version(db, version_id)
+    d = svc.create_deployment(db, v, body.get("controller"), who, rid)
+    out = svc.deployment_view(d)
+    location = f"/deployments/{d.id}"
+    idempotent_store(
+        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
+    )
+    db.commit()
+    hook = getattr(request.app.state, "dispatch_deployment", None)
+    if hook is not None:
+        hook(d.id)
+    return json_response(out, 202, headers={"Location": location})
+
+
+@router.get("/deployments/{deployment_id}", summary="A deployment")
+def get_deployment(deployment_id: int, db: DbSession, who: Viewer) -> Response:
+    return json_response(svc.deployment_view(svc.get_deployment(db, deployment_id)))
