@@ -45,18 +45,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+from numpy.typing import NDArray
 
 from calibration.api import CalibrationError
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
-#: Default relative rank threshold: singular values of the metric-scaled
-#: Jacobian below ``RANK_RTOL * s_max`` count as zero. The structural null
-#: directions of the section 6.1 robot sit at ~1e-15 relative, the smallest
-#: genuine ones above ~1e-4, so any value in between separates them; 1e-9
-#: leaves room on both sides (and is above the ~1e-8 relative floor of the
-#: Gram-matrix route).
-RANK_RTOL = 1e-7
+#: Default relative rank threshold: singular values of the column-equilibrated,
+#: gauge-restricted Jacobian below ``RANK_RTOL * s_max`` count as zero. On
+#: the section 6.1 robot (model (i), 50-120 poses) the structural null
+#: directions sit at ~2e-16 and the smallest genuine one at ~7e-4, so the
+#: threshold has five orders of magnitude of room on either side. Without the
+#: column equilibration the genuine spectrum reaches down to ~1e-8 (mm and
+#: rad columns differ by the lever arms), which is why it is done.
+RANK_RTOL = 1e-9
 
 #: MAD -> standard deviation factor for a normal distribution.
 MAD_TO_SIGMA = 1.4826
@@ -71,13 +73,19 @@ class StepResult:
     dx : array, shape (n,)
         The step in parameter units (mm, rad).
     rank : int
-        Numerical rank of the metric-scaled, gauge-restricted Jacobian.
+        Numerical rank of the gauge-restricted Jacobian.
     singular_values : array, shape (n - k,)
-        Its singular values, descending (in residual units per metric unit).
+        Singular values of the column-equilibrated, gauge-restricted Jacobian
+        (each column scaled to unit norm), descending, normalised by the largest.
     condition : float
-        ``s_max / s_min`` over the kept singular values.
+        ``s_max / s_min`` over the kept singular values (equilibrated).
     null_dim : int
         Number of directions treated as unobservable (left out of the step).
+    observable : array, shape (n - k, rank) or None
+        Orthonormal basis (gauge coordinates) of the observable subspace:
+        the complement of the numerical null space in the metric.
+    method : str
+        "qr-svd" (accurate rank decision) or "gram" (cached subspace).
     """
 
     dx: Array
@@ -85,6 +93,8 @@ class StepResult:
     singular_values: Array
     condition: float
     null_dim: int
+    observable: Array | None = None
+    method: str = "qr-svd"
 
 
 @dataclass
@@ -118,6 +128,11 @@ class Gauge:
         Z = scipy.linalg.null_space(C * scale[None, :])
         return cls(scale=scale, Z=Z, constraints=C)
 
+    @property
+    def n_free(self) -> int:
+        """Dimension of the gauge-constrained parameter space."""
+        return int(self.Z.shape[1])
+
 
 def scale_constraint(n: int, indices: Array, weights: Array | None = None) -> Array:
     """The scale gauge as one constraint row: ``sum_k w_k dx[indices[k]] = 0``.
@@ -136,20 +151,23 @@ def scale_constraint(n: int, indices: Array, weights: Array | None = None) -> Ar
     return C
 
 
-def solve_step(
-    J: Array,
-    r: Array,
-    gauge: Gauge,
-    rtol: float = RANK_RTOL,
-    method: str = "auto",
-) -> StepResult:
+def _col_norms(A: Array) -> Array:
+    c = np.sqrt(np.einsum("ij,ij->j", A, A))
+    c[c == 0] = 1.0
+    return c
+
+
+def solve_step(J: Array, r: Array, gauge: Gauge, rtol: float = RANK_RTOL) -> StepResult:
     """Gauge-fixed minimum-norm least-squares step (eqs. 5.32 / 5.47 with SVD).
 
-    Solves ``min ||J dx - r||_2`` over ``dx = diag(scale) Z z``, taking the
-    minimum-norm ``z`` and dropping singular values below ``rtol * s_max``.
-    Because ``Z`` is orthonormal, ``dx`` is the minimum-norm solution in the
-    metric ``||dx / scale||`` among all steps that satisfy the gauge
-    constraints: it has no component along the unobservable directions.
+    Solves ``min ||J dx - r||_2`` over ``dx = diag(scale) Z z``. The rank is
+    decided on the column-equilibrated matrix ``A_e = J diag(scale) Z
+    diag(1/c)`` (unit columns) from the SVD of the R factor of a QR
+    decomposition of ``[A_e | r]``: singular values below ``rtol * s_max``
+    are zero. Of all least-squares solutions the one with no component
+    along the numerical null space in the metric (``||dx / scale||``
+    minimal) is returned: the step does not move along unobservable
+    directions.
 
     Parameters
     ----------
@@ -160,11 +178,6 @@ def solve_step(
     gauge : Gauge
     rtol : float
         Relative rank threshold (see :data:`RANK_RTOL`).
-    method : "auto", "qr" or "gram"
-        "qr": SVD of the R factor of ``[J Z | r]`` (accurate, null singular
-        values ~1e-15 relative); "gram": eigen-decomposition of the Gram
-        matrix (2x faster for tall systems, null values ~1e-8 relative);
-        "auto" uses "gram" when ``m > 16 n``.
 
     Returns
     -------
@@ -173,36 +186,106 @@ def solve_step(
     J = np.asarray(J, dtype=float)
     r = np.asarray(r, dtype=float)
     A = (J * gauge.scale[None, :]) @ gauge.Z
-    m, n = A.shape
-    if method == "auto":
-        method = "gram" if m > 16 * n else "qr"
-    if method == "gram":
-        G = A.T @ A
-        b = A.T @ r
-        lam, V = np.linalg.eigh(G)
-        lam = lam[::-1]
-        V = V[:, ::-1]
-        s = np.sqrt(np.clip(lam, 0.0, None))
-        keep = s > rtol * s[0] if s[0] > 0 else np.zeros_like(s, dtype=bool)
-        coef = np.zeros_like(s)
-        coef[keep] = (V[:, keep].T @ b) / lam[keep]
-        z = V @ coef
-    elif method == "qr":
-        R = scipy.linalg.qr(np.column_stack([A, r]), mode="r", check_finite=False)[0]
-        k = min(R.shape[0], n)
-        Rn = R[:k, :n]
-        qtr = R[:k, n]
-        U, s, Vt = np.linalg.svd(Rn, full_matrices=False)
-        keep = s > rtol * s[0] if s[0] > 0 else np.zeros_like(s, dtype=bool)
-        z = Vt[keep].T @ ((U[:, keep].T @ qtr) / s[keep])
-        if s.shape[0] < n:  # fewer rows than unknowns: the rest are null
-            s = np.concatenate([s, np.zeros(n - s.shape[0])])
+    f = A.shape[1]
+    c = _col_norms(A)
+    Ae = A / c[None, :]
+    R: Array = np.asarray(np.linalg.qr(np.column_stack([Ae, r]), mode="r"))
+    k = min(R.shape[0], f)
+    U, s, Vt = np.linalg.svd(R[:k, :f], full_matrices=True)
+    qtr = R[:k, f]
+    if s.shape[0] < f:  # fewer rows than unknowns: the rest is null
+        s = np.concatenate([s, np.zeros(f - s.shape[0])])
+    smax = float(s[0])
+    rank = int(np.count_nonzero(s > rtol * smax)) if smax > 0 else 0
+    ze = Vt[:rank].T @ ((U[:, :rank].T @ qtr) / s[:rank])
+    z = ze / c
+    # null space in the metric coordinates z (z_e = c * z), orthonormalised
+    if rank < f:
+        Nz = np.linalg.qr(Vt[rank:].T / c[:, None])[0]
+        z = z - Nz @ (Nz.T @ z)
+        O = scipy.linalg.null_space(Nz.T)
     else:
-        raise ValueError(f"method must be 'auto', 'qr' or 'gram', got {method!r}")
-    rank = int(np.count_nonzero(s > rtol * s[0])) if s[0] > 0 else 0
+        O = np.eye(f)
     dx = gauge.scale * (gauge.Z @ z)
-    cond = float(s[0] / s[rank - 1]) if rank > 0 else float("inf")
-    return StepResult(dx=dx, rank=rank, singular_values=s, condition=cond, null_dim=n - rank)
+    cond = float(smax / s[rank - 1]) if rank > 0 else float("inf")
+    return StepResult(
+        dx=dx,
+        rank=rank,
+        singular_values=s / smax if smax > 0 else s,
+        condition=cond,
+        null_dim=f - rank,
+        observable=O,
+        method="qr-svd",
+    )
+
+
+class SubspaceSolver:
+    """Gauge-fixed steps for an iteration: one accurate rank decision, cheap steps after.
+
+    The null space of self-calibration Jacobians is structural (it moves by
+    O(step) between iterations), so the first call does the full
+    :func:`solve_step` (QR + SVD) and keeps the observable subspace ``O``;
+    later calls solve the full-rank least-squares problem restricted to ``O``
+    through the Cholesky factor of the column-equilibrated Gram matrix (a
+    matrix product and a rank x rank factorisation: ~10x cheaper for tall
+    systems). If that Gram matrix is no longer well conditioned (its
+    ``sqrt(lambda_min / lambda_max) < gram_rtol``) the solver falls back to a
+    new accurate decision. Steps stay inside the metric complement of the
+    first null space, so they never move along the unobservable directions.
+
+    Parameters
+    ----------
+    gauge : Gauge
+    rtol : float
+        Rank threshold of the accurate decision (:data:`RANK_RTOL`).
+    gram_rtol : float
+        Conditioning limit of the cached route (default 1e-6: well above the
+        1e-8 relative accuracy of a Gram matrix).
+    """
+
+    def __init__(self, gauge: Gauge, rtol: float = RANK_RTOL, gram_rtol: float = 1e-6) -> None:
+        self.gauge = gauge
+        self.rtol = rtol
+        self.gram_rtol = gram_rtol
+        self.M: Array | None = None
+        self.first: StepResult | None = None
+        self.rank = 0
+        self.decisions = 0
+
+    def reset(self) -> None:
+        """Forget the cached subspace (next step decides the rank again)."""
+        self.M = None
+
+    def step(self, J: Array, r: Array) -> StepResult:
+        """One step ``min ||J dx - r||`` (see the class docstring)."""
+        if self.M is None:
+            res = solve_step(J, r, self.gauge, self.rtol)
+            assert res.observable is not None
+            self.M = self.gauge.scale[:, None] * (self.gauge.Z @ res.observable)
+            self.rank = res.rank
+            self.decisions += 1
+            if self.first is None:
+                self.first = res
+            return res
+        A = np.asarray(J, dtype=float) @ self.M
+        c = _col_norms(A)
+        Ae = A / c[None, :]
+        G = Ae.T @ Ae
+        lam = np.linalg.eigvalsh(G)
+        if lam[0] <= (self.gram_rtol**2) * lam[-1]:
+            self.reset()
+            return self.step(J, r)
+        w = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), Ae.T @ r) / c
+        s = np.sqrt(np.clip(lam[::-1], 0.0, None))
+        return StepResult(
+            dx=self.M @ w,
+            rank=self.rank,
+            singular_values=s / s[0],
+            condition=float(s[0] / s[-1]),
+            null_dim=self.gauge.n_free - self.rank,
+            observable=None,
+            method="gram",
+        )
 
 
 # --------------------------------------------------------------------- outliers
@@ -212,7 +295,7 @@ def robust_sigma(e: Array) -> float:
     return float(MAD_TO_SIGMA * np.median(np.abs(e - np.median(e))))
 
 
-def flag_outliers(residuals: Array, k: float = 5.0, floor: float = 0.0) -> Array:
+def flag_outliers(residuals: Array, k: float = 5.0, floor: float = 0.0) -> NDArray[np.bool_]:
     """Per-pose outlier test on nonnegative per-pose residuals (MAD rule).
 
     A pose is an outlier when ``e > median(e) + k * 1.4826 * MAD(e)`` *and*
@@ -239,90 +322,74 @@ def flag_outliers(residuals: Array, k: float = 5.0, floor: float = 0.0) -> Array
         return bad
     med = float(np.median(good))
     thr = max(med + k * robust_sigma(good), floor)
-    out = bad.copy()
+    out: NDArray[np.bool_] = bad.copy()
     out[~bad] = good > thr
     return out
 
 
 # ------------------------------------------------------- invariants and guards
-def _line_distance(p1: Array, d1: Array, p2: Array, d2: Array) -> float:
-    """Distance between the lines p1 + t d1 and p2 + t d2 (unit d)."""
-    c = np.cross(d1, d2)
-    nc = float(np.linalg.norm(c))
-    w = p2 - p1
-    if nc < 1e-9:  # parallel
-        return float(np.linalg.norm(w - np.dot(w, d1) * d1))
-    return float(abs(np.dot(w, c)) / nc)
-
-
-def _point_line_distance(x: Array, p: Array, d: Array) -> float:
-    w = x - p
-    return float(np.linalg.norm(w - np.dot(w, d) * d))
-
-
-def invariant_lengths(robot: Robot) -> tuple[list[str], Array]:
+def invariant_lengths(robot: Robot, q: Array | None = None) -> tuple[list[str], Array]:
     """Gauge-invariant lengths of a robot, mm.
 
-    Unchanged by a rigid motion of the base and by moving frames along /
-    about joint axes, multiplied by s under a uniform scale s:
+    Unchanged by a rigid motion of the base and by moving dyad frames along /
+    about their joint axes (the unobservable directions), multiplied by s
+    under a uniform scale s:
 
-    * per leg, the distance between consecutive revolute joint axes;
-    * per leg, the distance of the leg end from the last revolute axis;
-    * for each pair of legs, the distance between their first joint axes
-      (when revolute);
+    * per leg i and revolute joint j, the distance of the leg end p_i(q) from
+      joint axis j (in the same configuration), averaged over the poses ``q``;
+      e.g. ~305 mm (elbow to sphere) and the shoulder-to-sphere reach on the
+      thesis robot;
     * the leg-end distances ``robot.distances``.
+
+    Point-to-axis distances are used because they are well conditioned; the
+    distance between two nearly parallel axes is not.
+
+    Parameters
+    ----------
+    robot : Robot
+    q : array, shape (P, n_joints), optional
+        Configurations to evaluate in (default: all joints 0).
 
     Returns
     -------
     names : list of str
     values : array, shape (K,)
     """
+    qa = np.zeros((1, robot.n_joints)) if q is None else np.atleast_2d(np.asarray(q, float))
     names: list[str] = []
     vals: list[float] = []
-    first_axes: list[tuple[int, Array, Array] | None] = []
     for i, leg in enumerate(robot.legs):
-        frames = robot.leg_chain(i, np.zeros(len(leg.dyads)))
-        axes: list[tuple[Array, Array] | None] = []
+        frames = robot.leg_chain(i, qa[:, robot.leg_slice(i)])  # (P, n_i, 4, 4)
+        end = np.einsum("pab,b->pa", frames[:, -1, :3, :3], leg.leg_end) + frames[:, -1, :3, 3]
         for j, d in enumerate(leg.dyads):
             if not d.revolute:
-                axes.append(None)
                 continue
             w, v = d.twist[3:], d.twist[:3]
             wn = w / np.linalg.norm(w)
-            q_local = np.cross(w, v) / float(np.dot(w, w))  # point on the axis
-            R, o = frames[j, :3, :3], frames[j, :3, 3]
-            axes.append((R @ q_local + o, R @ wn))
-        for j in range(len(axes) - 1):
-            a0, a1 = axes[j], axes[j + 1]
-            if a0 is not None and a1 is not None:
-                names.append(f"legs[{i}].axis{j + 1}-axis{j + 2}")
-                vals.append(_line_distance(a0[0], a0[1], a1[0], a1[1]))
-        last = axes[-1]
-        if last is not None:
-            end = frames[-1, :3, :3] @ leg.leg_end + frames[-1, :3, 3]
-            names.append(f"legs[{i}].leg_end-axis{len(axes)}")
-            vals.append(_point_line_distance(end, last[0], last[1]))
-        first_axes.append(None if axes[0] is None else (i, axes[0][0], axes[0][1]))
-    for a in range(len(first_axes)):
-        for b in range(a + 1, len(first_axes)):
-            fa, fb = first_axes[a], first_axes[b]
-            if fa is not None and fb is not None:
-                names.append(f"legs[{a}].axis1-legs[{b}].axis1")
-                vals.append(_line_distance(fa[1], fa[2], fb[1], fb[2]))
+            q_local = np.cross(w, v) / float(np.dot(w, w))  # a point on the axis
+            R, o = frames[:, j, :3, :3], frames[:, j, :3, 3]
+            point = R @ q_local + o
+            direc = R @ wn
+            rel = end - point
+            perp = rel - np.sum(rel * direc, axis=1)[:, None] * direc
+            names.append(f"legs[{i}].leg_end-axis{j + 1}")
+            vals.append(float(np.mean(np.linalg.norm(perp, axis=1))))
     for k, a in enumerate(robot.distances):
         names.append(f"leg_end_distances[{k}]")
         vals.append(float(a))
     return names, np.asarray(vals)
 
 
-def scale_drift(reference: Robot, robot: Robot, min_length: float = 1.0) -> float:
+def scale_drift(
+    reference: Robot, robot: Robot, q: Array | None = None, min_length: float = 1.0
+) -> float:
     """Global scale of ``robot`` relative to ``reference`` minus 1.
 
     The median ratio of the :func:`invariant_lengths` longer than
     ``min_length`` mm in the reference; 0 for an unscaled robot.
     """
-    _, ref = invariant_lengths(reference)
-    _, cur = invariant_lengths(robot)
+    _, ref = invariant_lengths(reference, q)
+    _, cur = invariant_lengths(robot, q)
     use = ref > min_length
     return float(np.median(cur[use] / ref[use]) - 1.0)
 
@@ -330,27 +397,38 @@ def scale_drift(reference: Robot, robot: Robot, min_length: float = 1.0) -> floa
 def check_geometry(
     reference: Robot,
     robot: Robot,
+    q: Array | None = None,
     max_scale_drift: float = 0.05,
     min_length_ratio: float = 0.5,
     min_length: float = 1.0,
 ) -> dict[str, float]:
     """Refuse degenerate calibrated robots.
 
+    Parameters
+    ----------
+    reference, robot : Robot
+        The starting (nominal) model and the calibrated one.
+    q : array, shape (P, n_joints), optional
+        Configurations for :func:`invariant_lengths` (e.g. calibration poses).
+    max_scale_drift : float
+        Largest accepted |median length ratio - 1|.
+    min_length_ratio : float
+        A length may shrink to this fraction (or grow to its inverse) at most.
+    min_length : float
+        Lengths shorter than this (mm) in the reference are not checked.
+
     Raises
     ------
     CalibrationError
-        ``field="robot"`` if an invariant length longer than ``min_length`` mm
-        in ``reference`` fell below ``min_length_ratio`` of its reference value
-        (a collapsing link) or grew beyond ``1 / min_length_ratio`` of it, or
-        if the global scale (:func:`scale_drift`) moved by more than
-        ``max_scale_drift``.
+        ``field="robot"`` if an invariant length collapsed (or exploded), or
+        the global scale drifted by more than ``max_scale_drift``.
 
     Returns
     -------
     dict with ``scale_drift`` and ``min_length_ratio`` (the smallest ratio seen).
     """
-    names, ref = invariant_lengths(reference)
-    _, cur = invariant_lengths(robot)
+    names, ref = invariant_lengths(reference, q)
+    _, cur = invariant_lengths(robot, q)
     if not np.all(np.isfinite(cur)):
         raise CalibrationError("calibrated robot has non-finite geometry", field="robot")
     use = ref > min_length

@@ -1,0 +1,756 @@
+"""The two linear self-calibration models (sections 5.4 and 5.5).
+
+``linear-distance`` -- linear model (i), leg-end distance error (eqs.
+5.16-5.34, Fig. 5.4). All joint values are measured (actuated: commanded,
+passive: encoders). With the current model the leg ends p_i are computed
+from the readings; the residual is ``y_k = a_k - |p_{k+1} - p_k|`` for the
+ring of N leg-end distances (1-2, 2-3, ..., N-1); linearised in the 63
+dyad / leg-end errors and the N distances (66 parameters on the thesis
+robot):
+
+    y_k = u_k^T (J_{k+1} t_{k+1} - J_k t_k) - da_k,   u_k = (p_{k+1}-p_k)/|.|
+
+(eqs. 5.22, 5.24-5.30; ``J_i`` from :func:`calibration.error_model.leg_end_jacobian`).
+
+``linear-residue`` -- linear model (ii), passive joint residue (eqs.
+5.35-5.49, Fig. 5.5). The passive angles are *predicted* from the actuated
+values through the closed-loop constraints ``|p_{k+1}-p_k| = a_k`` (batched
+Newton, :func:`predict_passive`), and the residue ``dq = q_measured -
+q_predicted`` (rad) is linearised in the 66 parameters by the implicit
+function theorem: with ``G_q = d g / d q_passive`` (eq. 5.41's ``J_q`` terms)
+and ``G_x = d g / d x`` (the model (i) rows),
+
+    dq ~= K dx,   K = -G_q^+ G_x.
+
+The thesis writes the same equations multiplied by ``G_q`` (``J_q dq = J t``,
+eq. 5.44), i.e. weighted in mm; here the least-squares problem is posed in
+the measured quantity (rad), which is what the encoder noise is specified
+in.
+
+Both iterate per Figs. 5.4 / 5.5: solve (gauge-fixed SVD step, see
+:mod:`calibration.gauge`), update ``T0 <- exp(hat(dt)) T0``, ``p' <- p' + dp``,
+``a <- a + da`` (eqs. 5.33 / 5.48), recompute, until the stopping rule:
+
+* converged when the step is below ``xtol`` in the parameter metric
+  (``max |dx_k / scale_k| <= xtol``, mm and rad x L), or when the tracked
+  metric changed by less than ``ftol`` relatively between two iterations
+  (the noise floor, Fig. 6.5b), or when the metric is below ``atol``;
+* ``status = "max_iterations"`` after ``max_iterations`` steps.
+
+Gauge (see :mod:`calibration.gauge`): steps are minimum-norm in the metric
+(mm, rad x L with L the median link length) so they have no component along
+the unobservable directions (rigid base motion, slides / turns along joint
+axes); when every joint is revolute, the global scale is fixed by keeping
+``sum(a_i)`` -- the perimeter of the leg-end polygon -- at its starting value
+(constraint ``sum(da_i) = 0`` on every step). ``gauge="none"`` drops that
+constraint (for demonstrations: model (i) then shrinks the robot and the
+geometry guard refuses the result).
+
+Outliers: per-pose residual (rms over the pose's equations, mm or rad);
+after convergence, poses above ``median + k * 1.4826 * MAD`` (and above a
+floor) are flagged, left out, and the model re-converged from where it is;
+repeated until the flagged set is stable (``robust=True`` by default).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration import gauge as gg
+from calibration.api import (
+    CalibrationError,
+    CalibrationResult,
+    ProgressCallback,
+    ProgressEvent,
+    register,
+    report,
+)
+from calibration.error_model import (
+    ParameterLayout,
+    apply,
+    identified_errors,
+)
+from calibration.session import Session
+from kinematics.robot import Robot
+from kinematics.se3 import Array
+
+Index = NDArray[np.intp]
+Mask = NDArray[np.bool_]
+
+METRIC_DISTANCE = "mean_leg_end_distance_error_mm"
+METRIC_RESIDUE = "rms_passive_residue_rad"
+
+_DEFAULTS: dict[str, Any] = {
+    "max_iterations": 30,
+    "xtol": 1e-9,
+    "ftol": 1e-6,
+    "atol": 1e-13,
+    "rank_rtol": gg.RANK_RTOL,
+    "length_scale": None,
+    "gauge": "scale",
+    "robust": True,
+    "outlier_k": 5.0,
+    "outlier_floor": None,
+    "max_outlier_fraction": 0.25,
+    "max_outlier_rounds": 5,
+    "max_scale_drift": 0.05,
+    "min_length_ratio": 0.5,
+    "fk_tol": 1e-11,
+    "fk_max_iter": 30,
+}
+
+
+# ----------------------------------------------------------------- helpers
+def _options(options: dict[str, Any]) -> dict[str, Any]:
+    unknown = sorted(set(options) - set(_DEFAULTS))
+    if unknown:
+        raise CalibrationError(
+            f"unknown option(s) {unknown}; known: {sorted(_DEFAULTS)}",
+            field=f"options.{unknown[0]}",
+        )
+    out = {**_DEFAULTS, **options}
+    for key in ("max_iterations", "max_outlier_rounds", "fk_max_iter"):
+        v = out[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise CalibrationError(f"must be a positive integer, got {v!r}", field=f"options.{key}")
+    for key in (
+        "xtol",
+        "ftol",
+        "atol",
+        "rank_rtol",
+        "outlier_k",
+        "max_outlier_fraction",
+        "max_scale_drift",
+        "min_length_ratio",
+        "fk_tol",
+    ):
+        v = out[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
+            raise CalibrationError(
+                f"must be a finite number >= 0, got {v!r}", field=f"options.{key}"
+            )
+    for key in ("length_scale", "outlier_floor"):
+        v = out[key]
+        if v is not None and (
+            isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v <= 0
+        ):
+            raise CalibrationError(f"must be a number > 0, got {v!r}", field=f"options.{key}")
+    if out["gauge"] not in ("scale", "none"):
+        raise CalibrationError(
+            f"must be 'scale' or 'none', got {out['gauge']!r}", field="options.gauge"
+        )
+    if not isinstance(out["robust"], bool):
+        raise CalibrationError(f"must be true or false, got {out['robust']!r}", "options.robust")
+    return out
+
+
+def gather_joint_values(robot: Robot, sessions: Sequence[Session]) -> Array:
+    """Concatenate and validate the sessions' joint readings -> (P, n_joints).
+
+    Raises
+    ------
+    CalibrationError
+        Naming ``sessions[s].joint_values`` (wrong joint count, NaN/inf with the pose).
+    """
+    if len(sessions) == 0:
+        raise CalibrationError("at least one session is needed", field="sessions")
+    blocks = []
+    for s, sess in enumerate(sessions):
+        q = np.asarray(sess.q, dtype=float)
+        name = f"sessions[{s}].joint_values"
+        if q.ndim != 2:
+            raise CalibrationError(f"must be (poses, joints), got shape {q.shape}", field=name)
+        if q.shape[1] != robot.n_joints:
+            raise CalibrationError(
+                f"{q.shape[1]} joint values per pose, robot {robot.name!r} has {robot.n_joints}",
+                field=name,
+            )
+        bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
+        if bad.size:
+            raise CalibrationError("contains NaN or inf", field=f"{name}[{int(bad[0])}]")
+        blocks.append(q)
+    return np.concatenate(blocks, axis=0)
+
+
+def _length_scale(robot: Robot) -> float:
+    """Median link length (|T0 translation|, |p'|), mm: the rad -> mm metric factor L."""
+    lengths = [float(np.linalg.norm(d.T0[:3, 3])) for leg in robot.legs for d in leg.dyads]
+    lengths += [float(np.linalg.norm(leg.leg_end)) for leg in robot.legs]
+    pos = [x for x in lengths if x > 1e-6]
+    return float(np.median(pos)) if pos else 1.0
+
+
+def _metric_scale(layout: ParameterLayout, L: float) -> Array:
+    """Per-parameter metric: 1 for mm entries, L for rad entries (the w part of each dt)."""
+    scale = np.ones(layout.n_params)
+    for i, n in enumerate(layout.leg_sizes):
+        for j in range(n):
+            s = layout.dyad_slice(i, j)
+            scale[s.start + 3 : s.stop] = L
+    return scale
+
+
+def _ring(n: int) -> Index:
+    return (np.arange(n) + 1) % n
+
+
+def _loop_terms(
+    robot: Robot, q: Array, layout: ParameterLayout | None, passive: bool
+) -> tuple[Array, Array | None, Array | None]:
+    """Loop-closure terms of the ring of leg-end distances at joint values ``q``.
+
+    Returns ``y = a_k - |p_{k+1} - p_k|`` (P, N) mm; if ``layout`` is given,
+    ``G_x = d|p_{k+1} - p_k| / dx - d a_k / dx`` (P, N, n) (eqs. 5.22-5.30:
+    ``u_k^T (J_{k+1} t_{k+1} - J_k t_k) - da_k``); if ``passive``,
+    ``G_q = d|p_{k+1} - p_k| / d q_passive`` (P, N, n_passive) (eq. 5.41).
+
+    Same mathematics as :func:`calibration.error_model.leg_end_jacobian` /
+    :func:`~calibration.error_model.joint_jacobian` contracted with the unit
+    vectors u_k, but without the (P, N, 3, n) intermediate: it is the inner
+    loop of both models. With ``u^T hat(a) R = (u x a)^T R`` per dyad frame.
+    """
+    N = robot.n_legs
+    P = q.shape[0]
+    chains = [robot.leg_chain(i, q[:, robot.leg_slice(i)]) for i in range(N)]
+    p = np.stack(
+        [
+            np.einsum("pab,b->pa", c[:, -1, :3, :3], leg.leg_end) + c[:, -1, :3, 3]
+            for c, leg in zip(chains, robot.legs, strict=True)
+        ],
+        axis=1,
+    )
+    nxt = _ring(N)
+    d = p[:, nxt] - p
+    dist = np.linalg.norm(d, axis=-1)
+    u = d / dist[..., None]
+    y = np.asarray(robot.distances, dtype=float)[None, :] - dist
+    rows = None if layout is None else np.zeros((P, N, layout.n_params))
+    pm = robot.passive_mask
+    Gq = np.zeros((P, N, int(pm.sum()))) if passive else None
+    col_p = np.cumsum(pm) - 1  # index among passive joints
+    eye = np.broadcast_to(np.eye(3), (P, 1, 3, 3))
+    for i, (c, leg) in enumerate(zip(chains, robot.legs, strict=True)):
+        prv = (i - 1) % N
+        # leg i enters distance i with -u_i and distance i-1 with +u_{i-1}
+        U = np.stack([-u[:, i], u[:, prv]], axis=1)  # (P, 2, 3)
+        pi = p[:, i]
+        if rows is not None and layout is not None:
+            n = len(leg.dyads)
+            Rprev = np.concatenate([eye, c[:, :-1, :3, :3]], axis=1)  # (P, n, 3, 3)
+            oprev = np.concatenate([np.zeros((P, 1, 3)), c[:, :-1, :3, 3]], axis=1)
+            lever = oprev - pi[:, None, :]  # (P, n, 3)
+            blk = np.empty((P, 2, n, 6))
+            blk[..., :3] = np.einsum("psc,pjcd->psjd", U, Rprev)
+            cr = np.cross(U[:, :, None, :], lever[:, None, :, :])  # (P, 2, n, 3)
+            blk[..., 3:] = np.einsum("psjc,pjcd->psjd", cr, Rprev)
+            s0 = layout.dyad_slice(i, 0).start
+            ls = layout.leg_end_slice(i)
+            blk2 = blk.reshape(P, 2, 6 * n)
+            dp = np.einsum("psc,pcd->psd", U, c[:, -1, :3, :3])
+            rows[:, i, s0 : s0 + 6 * n] += blk2[:, 0]
+            rows[:, prv, s0 : s0 + 6 * n] += blk2[:, 1]
+            rows[:, i, ls] += dp[:, 0]
+            rows[:, prv, ls] += dp[:, 1]
+        if Gq is not None:
+            off = robot.leg_slice(i).start
+            for j, dy in enumerate(leg.dyads):
+                if dy.actuated:
+                    continue
+                R, o = c[:, j, :3, :3], c[:, j, :3, 3]
+                dpdq = R @ dy.twist[:3] + np.cross(R @ dy.twist[3:], pi - o)  # (P, 3)
+                g = np.einsum("psc,pc->ps", U, dpdq)
+                k = col_p[off + j]
+                Gq[:, i, k] += g[:, 0]
+                Gq[:, prv, k] += g[:, 1]
+    if rows is not None and layout is not None:
+        rows[:, :, layout.distances_slice()] -= np.eye(N)[None]
+    return y, rows, Gq
+
+
+def distance_residuals(robot: Robot, q: Array) -> Array:
+    """``a_k - |p_{k+1} - p_k|`` per pose (eq. 5.30's y): (P, n_joints) -> (P, N), mm."""
+    return _loop_terms(robot, np.atleast_2d(np.asarray(q, dtype=float)), None, False)[0]
+
+
+def _distance_rows(robot: Robot, q: Array, layout: ParameterLayout) -> tuple[Array, Array]:
+    """Residual y (P, N) and Jacobian rows (P, N, n) of model (i) (eqs. 5.24-5.30)."""
+    y, rows, _ = _loop_terms(robot, q, layout, False)
+    assert rows is not None
+    return y, rows
+
+
+@dataclass
+class PassivePrediction:
+    """Predicted passive joint values from the actuated ones (closed-loop constraints).
+
+    Attributes
+    ----------
+    q : array, shape (P, n_joints)
+        Actuated values as given, passive ones predicted (NaN where not converged).
+    converged : bool array, shape (P,)
+    residual : array, shape (P,)
+        max |g_k| = max |(|p_{k+1} - p_k| - a_k)| at the end, mm.
+    iterations : int
+    """
+
+    q: Array
+    converged: Mask
+    residual: Array
+    iterations: int
+
+
+def predict_passive(
+    robot: Robot, q: Array, q_passive0: Array | None = None, tol: float = 1e-11, max_iter: int = 30
+) -> PassivePrediction:
+    """Passive joint values such that every leg-end distance equals ``robot.distances``.
+
+    Batched Gauss-Newton on ``g_k(q_p) = |p_{k+1} - p_k| - a_k = 0`` (the closed
+    loops of Fig. 5.3 / eq. 5.40) over the passive joints, actuated joints fixed.
+    For the thesis robot (3 legs, 3 passive joints) this is the numerical
+    forward kinematics of section 4.2.1 with the leg-end triangle as platform.
+
+    Parameters
+    ----------
+    robot : Robot (``robot.distances`` are the a_k)
+    q : array, shape (P, n_joints)
+        Joint values; the actuated entries are used.
+    q_passive0 : array, shape (P, n_passive), optional
+        Starting passive values (default: the passive entries of ``q``).
+    tol : float
+        Convergence: max |g_k| <= tol (mm) and last step <= 1e3 tol (rad).
+
+    Returns
+    -------
+    PassivePrediction
+    """
+    q = np.array(q, dtype=float)
+    pm = robot.passive_mask
+    if q_passive0 is not None:
+        q[:, pm] = q_passive0
+    P = q.shape[0]
+    active: Mask = np.ones(P, dtype=bool)
+    conv: Mask = np.zeros(P, dtype=bool)
+    res = np.full(P, np.inf)
+    it = 0
+    for it in range(1, max_iter + 1):  # noqa: B007 - reported
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        y, _, Gp = _loop_terms(robot, q[idx], None, True)
+        assert Gp is not None
+        res[idx] = np.abs(y).max(axis=1)
+        step = _batched_lstsq(Gp, y)  # g = -y
+        bad = ~np.all(np.isfinite(step), axis=1)
+        step[bad] = 0.0
+        np.clip(step, -0.3, 0.3, out=step)  # trust region: no jumps across branches
+        q_sub = q[idx]
+        q_sub[:, pm] += step
+        q[idx] = q_sub
+        done = (res[idx] <= tol) & (np.abs(step).max(axis=1) <= 1e3 * tol)
+        conv[idx[done]] = True
+        active[idx[done | bad]] = False
+    if active.any():  # last evaluation for those still running
+        idx = np.flatnonzero(active)
+        y = _loop_terms(robot, q[idx], None, False)[0]
+        res[idx] = np.abs(y).max(axis=1)
+        conv[idx] = res[idx] <= tol
+    qn = q.copy()
+    qn[np.ix_(~conv, np.flatnonzero(pm))] = np.nan
+    return PassivePrediction(q=qn, converged=conv, residual=res, iterations=it)
+
+
+def _batched_lstsq(A: Array, b: Array) -> Array:
+    """Solve A x = b per pose (least squares if not square): (P, m, n), (P, m) -> (P, n)."""
+    m, n = A.shape[-2:]
+    if m == n:
+        out = np.full((A.shape[0], n), np.nan)
+        det_ok = np.abs(np.linalg.det(A)) > 1e-300
+        if det_ok.any():
+            out[det_ok] = np.linalg.solve(A[det_ok], b[det_ok][..., None])[..., 0]
+        return out
+    return np.einsum("pnm,pm->pn", np.linalg.pinv(A), b)
+
+
+def _residue_rows(
+    robot: Robot, q_meas: Array, q_pred: Array, layout: ParameterLayout
+) -> tuple[Array, Array]:
+    """Residue dq = q_meas - q_pred (P, n_p) and its Jacobian K (P, n_p, n) (eqs. 5.41-5.45).
+
+    The constraint ``g(q_p, x) = 0`` at the prediction gives ``G_q dq_p + G_x dx = 0``,
+    so ``d q_pred / dx = -G_q^+ G_x`` (implicit function theorem).
+    """
+    pm = robot.passive_mask
+    _, Gx, Gq = _loop_terms(robot, q_pred, layout, True)
+    assert Gx is not None and Gq is not None
+    m, n = Gq.shape[-2:]
+    K = np.asarray(-(np.linalg.solve(Gq, Gx) if m == n else np.linalg.pinv(Gq) @ Gx), float)
+    return q_meas[:, pm] - q_pred[:, pm], K
+
+
+def _platform_from_distances(robot: Robot, a: Array) -> Array:
+    """For N = 3: platform points forming the triangle with sides ``a``, best fitted
+    (Kabsch) onto the current platform points; otherwise the current points."""
+    P0 = np.asarray(robot.platform_points, dtype=float)
+    if robot.n_legs != 3:
+        return P0
+    a01, a12, a20 = (float(x) for x in a)
+    x = (a01**2 + a20**2 - a12**2) / (2 * a01)
+    y2 = a20**2 - x**2
+    if y2 <= 0:
+        raise CalibrationError(
+            f"identified leg-end distances {a.tolist()} violate the triangle inequality",
+            field="robot.leg_end_distances",
+        )
+    T = np.array([[0.0, 0, 0], [a01, 0, 0], [x, np.sqrt(y2), 0]])
+    # Kabsch: rotate/translate T onto P0
+    ct, cp = T.mean(0), P0.mean(0)
+    H = (T - ct).T @ (P0 - cp)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return np.asarray((T - ct) @ R.T + cp)
+
+
+# ------------------------------------------------------------------ engine
+@dataclass
+class _Problem:
+    name: str
+    metric: str
+    robot: Robot  # starting model, with leg_end_distances set
+    nominal: Robot
+    q: Array  # (P, n_joints)
+    layout: ParameterLayout
+    gauge: gg.Gauge
+    opts: dict[str, Any]
+    rows_per_pose: int
+
+
+def _setup(
+    name: str, robot: Robot, sessions: Sequence[Session], options: dict[str, Any]
+) -> _Problem:
+    opts = _options(options)
+    q = gather_joint_values(robot, sessions)
+    start = robot.replace(leg_end_distances=np.asarray(robot.distances, dtype=float).copy())
+    layout = ParameterLayout.for_robot(start, distances=True)
+    L = float(opts["length_scale"] or _length_scale(start))
+    scale = _metric_scale(layout, L)
+    C = None
+    all_revolute = bool(np.all(start.revolute_mask))
+    if opts["gauge"] == "scale" and all_revolute:
+        ds = layout.distances_slice()
+        C = gg.scale_constraint(layout.n_params, np.arange(ds.start, ds.stop))
+    gauge = gg.Gauge.make(scale, C)
+    n_p = int(start.passive_mask.sum())
+    if name == "linear-residue":
+        if n_p == 0:
+            raise CalibrationError("linear-residue needs passive joints with encoders", "robot")
+        if n_p > start.n_legs:
+            raise CalibrationError(
+                f"{n_p} passive joints but only {start.n_legs} leg-end distance constraints: "
+                "the passive angles cannot be predicted",
+                field="robot",
+            )
+    rows = start.n_legs if name == "linear-distance" else n_p
+    n_free = gauge.Z.shape[1]
+    need = int(np.ceil(n_free / rows))
+    if q.shape[0] < need:
+        raise CalibrationError(
+            f"{q.shape[0]} poses give {q.shape[0] * rows} equations for {n_free} free "
+            f"parameters; at least {need} poses are needed",
+            field="sessions",
+        )
+    metric = METRIC_DISTANCE if name == "linear-distance" else METRIC_RESIDUE
+    return _Problem(name, metric, start, robot, q, layout, gauge, opts, rows)
+
+
+class _Engine:
+    """Iterate linearise -> gauge-fixed step -> update (Figs. 5.4 / 5.5)."""
+
+    def __init__(self, prob: _Problem, progress: ProgressCallback | None) -> None:
+        self.prob = prob
+        self.progress = progress
+        self.history: list[ProgressEvent] = []
+        self.iteration = 0
+        self.robot = prob.robot
+        self.q_pred: Array | None = None  # model (ii): last passive prediction (all poses)
+        self.last_step: gg.StepResult | None = None
+        self.status = "converged"
+        self.stop_reason = ""
+        self.fk_failed = np.zeros(prob.q.shape[0], dtype=bool)
+        self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
+
+    # per-pose residual vectors + Jacobian rows for poses `idx`
+    def linearise(self, idx: Index, need_rows: bool = True) -> tuple[Array, Array | None]:
+        prob = self.prob
+        q = prob.q[idx]
+        if prob.name == "linear-distance":
+            if not need_rows:
+                return distance_residuals(self.robot, q), None
+            y, rows = _distance_rows(self.robot, q, prob.layout)
+            return y, rows
+        # model (ii): predict passive values, warm-started from the last prediction
+        if self.q_pred is None:
+            self.q_pred = prob.q.copy()
+        start = self.q_pred[idx][:, self.robot.passive_mask]
+        start = np.where(np.isfinite(start), start, q[:, self.robot.passive_mask])
+        pred = predict_passive(
+            self.robot, q, start, tol=prob.opts["fk_tol"], max_iter=prob.opts["fk_max_iter"]
+        )
+        self.q_pred[idx] = pred.q
+        self.fk_failed[idx] = ~pred.converged
+        pm = self.robot.passive_mask
+        r = np.full((len(idx), int(pm.sum())), np.nan)
+        ok = pred.converged
+        r[ok] = q[ok][:, pm] - pred.q[ok][:, pm]
+        if not need_rows:
+            return r, None
+        rows = np.full((len(idx), r.shape[1], prob.layout.n_params), np.nan)
+        if ok.any():
+            r_ok, K = _residue_rows(self.robot, q[ok], pred.q[ok], prob.layout)
+            rows[ok] = K
+            r[ok] = r_ok
+        return r, rows
+
+    def metric(self, r: Array) -> float:
+        r = r[np.all(np.isfinite(r), axis=1)]
+        if r.size == 0:
+            return float("nan")
+        if self.prob.name == "linear-distance":
+            return float(np.mean(np.abs(r)))  # eq. 5.34
+        return float(np.sqrt(np.mean(r**2)))  # eq. 5.49
+
+    def report(self, value: float) -> None:
+        report(
+            self.progress,
+            self.history,
+            ProgressEvent(self.prob.name, self.iteration, self.prob.metric, value),
+        )
+
+    def converge(self, inliers: Mask) -> Array:
+        """Gauss-Newton on the inlier poses until the stopping rule; returns last residuals."""
+        prob, o = self.prob, self.prob.opts
+        idx = np.flatnonzero(inliers)
+        prev: float | None = None
+        steps = 0
+        while True:
+            r, rows = self.linearise(idx)
+            assert rows is not None
+            ok = np.all(np.isfinite(r), axis=1)
+            if ok.sum() * prob.rows_per_pose < prob.gauge.Z.shape[1]:
+                raise CalibrationError(
+                    f"only {int(ok.sum())} usable poses left (forward kinematics failed or "
+                    "outliers); too few for the parameters",
+                    field="sessions",
+                )
+            value = self.metric(r)
+            self.report(value)
+            if value <= o["atol"]:
+                self.stop_reason = "metric_below_atol"
+                break
+            if (
+                self.last_step is not None
+                and steps > 0
+                and np.max(np.abs(self.last_step.dx) / prob.gauge.scale) <= o["xtol"]
+            ):
+                self.stop_reason = "step_below_xtol"
+                break
+            if prev is not None and abs(prev - value) <= o["ftol"] * max(prev, value):
+                self.stop_reason = "metric_change_below_ftol"
+                break
+            if steps >= o["max_iterations"]:
+                self.status = "max_iterations"
+                self.stop_reason = "max_iterations"
+                break
+            J = rows[ok].reshape(-1, prob.layout.n_params)
+            step = self.solver.step(J, r[ok].reshape(-1))
+            if not np.all(np.isfinite(step.dx)):
+                raise CalibrationError("the identification step is not finite", "sessions")
+            self.robot = apply(self.robot, step.dx, prob.layout)
+            self.last_step = step
+            self.iteration += 1
+            steps += 1
+            prev = value
+        return r
+
+
+def _pose_residual(r: Array) -> Array:
+    """Per-pose rms of the residual vector (NaN if the pose could not be evaluated)."""
+    out = np.sqrt(np.mean(r**2, axis=1))
+    out[~np.all(np.isfinite(r), axis=1)] = np.nan
+    return out
+
+
+def _run(
+    name: str,
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    t_start = time.perf_counter()
+    prob = _setup(name, robot, sessions, options)
+    o = prob.opts
+    eng = _Engine(prob, progress)
+    P = prob.q.shape[0]
+    outliers: Mask = np.zeros(P, dtype=bool)
+    floor = o["outlier_floor"]
+    if floor is None:
+        floor = 1e-3 if name == "linear-distance" else 1e-5  # mm / rad: far above round-off
+    rounds = 0
+    r_in = eng.converge(~outliers)
+    per_pose = np.full(P, np.nan)
+    per_pose[~outliers] = _pose_residual(r_in)
+    if o["robust"]:
+        while rounds < o["max_outlier_rounds"]:
+            rounds += 1
+            if outliers.any():  # residuals of the left-out poses under the current model
+                r_out, _ = eng.linearise(np.flatnonzero(outliers), need_rows=False)
+                per_pose[outliers] = _pose_residual(r_out)
+            new = gg.flag_outliers(per_pose, k=o["outlier_k"], floor=floor)
+            if np.array_equal(new, outliers):
+                break
+            if new.sum() > o["max_outlier_fraction"] * P:
+                raise CalibrationError(
+                    f"{int(new.sum())} of {P} poses look like outliers (limit "
+                    f"{o['max_outlier_fraction']:.0%}); the data or the nominal model is wrong",
+                    field="sessions",
+                )
+            outliers = new
+            r_in = eng.converge(~outliers)
+            per_pose[~outliers] = _pose_residual(r_in)
+    else:
+        # poses whose passive prediction failed are unusable anyway
+        outliers = ~np.isfinite(per_pose)
+    t_ident = time.perf_counter() - t_start
+
+    cal = eng.robot
+    cal = cal.replace(platform_points=_platform_from_distances(cal, np.asarray(cal.distances)))
+    geom = gg.check_geometry(
+        prob.robot,
+        cal,
+        q=prob.q[~outliers][:50],
+        max_scale_drift=o["max_scale_drift"],
+        min_length_ratio=o["min_length_ratio"],
+    )
+    # final per-pose residuals on every pose
+    r_all, _ = eng.linearise(np.arange(P), need_rows=False)
+    per_pose = _pose_residual(r_all)
+    inl = ~outliers
+    metrics = _metrics(prob.robot, cal, prob.q[inl], o)
+    step = eng.last_step
+    ident = identified_errors(
+        cal, prob.nominal.replace(leg_end_distances=np.asarray(prob.nominal.distances, dtype=float))
+    )
+    diagnostics: dict[str, Any] = {
+        "n_params": prob.layout.n_params,
+        "parameter_names": list(prob.layout.names),
+        "n_free": int(prob.gauge.Z.shape[1]),
+        "rank": None if step is None else step.rank,
+        "null_dim": None if step is None else step.null_dim,
+        "condition_number": None if step is None else step.condition,
+        "singular_values": None if step is None else step.singular_values.tolist(),
+        "rank_rtol": o["rank_rtol"],
+        "gauge": (
+            "min-norm steps in the metric (mm, rad x L); scale fixed by sum(leg_end_distances)"
+            if prob.gauge.constraints.shape[0]
+            else "min-norm steps in the metric (mm, rad x L); scale not fixed"
+        ),
+        "length_scale_mm": float(prob.gauge.scale.max()),
+        "fixed_sum_leg_end_distances_mm": float(np.sum(prob.robot.distances)),
+        "iterations": eng.iteration,
+        "status": eng.status,
+        "stop_reason": eng.stop_reason,
+        "outlier_rounds": rounds,
+        "outlier_rule": f"per-pose rms > median + {o['outlier_k']} * 1.4826 * MAD and > {floor}",
+        "residual_units": "mm" if name == "linear-distance" else "rad",
+        "fk_failed": np.flatnonzero(eng.fk_failed).tolist(),
+        "n_poses": P,
+        **geom,
+    }
+    return CalibrationResult(
+        method=name,
+        robot=cal,
+        nominal=robot,
+        history=eng.history,
+        metrics=metrics,
+        diagnostics=diagnostics,
+        residuals=per_pose,
+        outliers=np.flatnonzero(outliers).tolist(),
+        identified=ident.to_dict(),
+        timings={"identification_s": t_ident, "total_s": time.perf_counter() - t_start},
+    )
+
+
+def _metrics(start: Robot, cal: Robot, q: Array, o: dict[str, Any]) -> dict[str, Any]:
+    """Eqs. 5.34 and 5.49 before / after on the (inlier) calibration poses."""
+    out: dict[str, Any] = {}
+    for key, rob in (("before", start), ("after", cal)):
+        dist = distance_residuals(rob, q)
+        m: dict[str, float] = {METRIC_DISTANCE: float(np.mean(np.abs(dist)))}
+        if rob.passive_mask.any() and rob.passive_mask.sum() <= rob.n_legs:
+            pred = predict_passive(rob, q, tol=o["fk_tol"], max_iter=o["fk_max_iter"])
+            ok = pred.converged
+            res = q[ok][:, rob.passive_mask] - pred.q[ok][:, rob.passive_mask]
+            m[METRIC_RESIDUE] = float(np.sqrt(np.mean(res**2))) if ok.any() else float("nan")
+        out[key] = m
+    return {"calibration": out, "validation": {}}
+
+
+@register("linear-distance")
+def linear_distance(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    """Linear model (i): leg-end distance error (section 5.4, Fig. 5.4).
+
+    Parameters
+    ----------
+    robot : Robot
+        Starting (nominal) model; its ``distances`` start the a_i.
+    sessions : list of Session
+        Joint readings ``q`` (P, n_joints), actuated and passive, rad / mm.
+    options : dict
+        See the module docstring and docs/calibration-linear.md.
+    progress : callable, optional
+        Gets one :class:`ProgressEvent` per iteration (``mean_leg_end_distance_error_mm``).
+
+    Returns
+    -------
+    CalibrationResult
+    """
+    return _run("linear-distance", robot, sessions, options, progress)
+
+
+@register("linear-residue")
+def linear_residue(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    """Linear model (ii): passive joint residue (section 5.5, Fig. 5.5).
+
+    Same parameters as :func:`linear_distance`; progress metric
+    ``rms_passive_residue_rad`` (eq. 5.49).
+    """
+    return _run("linear-residue", robot, sessions, options, progress)
+
+
+__all__ = [
+    "METRIC_DISTANCE",
+    "METRIC_RESIDUE",
+    "PassivePrediction",
+    "distance_residuals",
+    "gather_joint_values",
+    "linear_distance",
+    "linear_residue",
+    "predict_passive",
+]
