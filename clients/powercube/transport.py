@@ -1,0 +1,115 @@
+"""CAN transport on python-can buses: the in-process ``virtual`` bus with a bit-rate model.
+
+Everything above this module talks to a :class:`can.BusABC`; what is below it
+is one of
+
+- :func:`open_virtual_bus`: python-can's in-process ``virtual`` bus, wrapped in a
+  :class:`TimedBus` when a bit rate is given (all endpoints of one channel
+  share one :class:`~clients.powercube.bitrate.BusMedium`);
+- :class:`clients.powercube.hub.HubBus`: a cross-process link through a small
+  Unix-domain-socket (or 127.0.0.1 TCP) hub, because there is no kernel CAN
+  (no vcan, no AF_CAN) here;
+- either of them wrapped in :class:`clients.powercube.faults.FaultyBus`.
+
+:class:`WrappedBus` is the base of the wrappers: a real ``BusABC`` subclass
+(``_recv_internal`` / ``send``) that delegates to an inner bus, so that
+``can.Notifier`` and ``isotp.NotifierBasedCanStack`` accept it.
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+from typing import Any
+
+import can
+
+from clients.powercube.bitrate import BusMedium, hold_until
+
+
+class WrappedBus(can.BusABC):
+    """A bus that delegates to ``inner``; subclasses change what passes through."""
+
+    def __init__(self, inner: can.BusABC, **kwargs: Any) -> None:
+        self.inner = inner
+        self.channel_info = f"{type(self).__name__}({inner.channel_info})"
+        super().__init__(channel=str(getattr(inner, "channel_info", "")), **kwargs)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.inner.recv(timeout), False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg, timeout)
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.inner.shutdown()
+
+
+class TimedBus(WrappedBus):
+    """Give an inner bus the timing of a real wire (see :class:`BusMedium`).
+
+    The inner bus must keep the sender's timestamp (the virtual bus with
+    ``preserve_timestamps=True``): ``send`` stamps each frame with its arrival
+    time on the shared medium, ``recv`` holds it until then.
+    """
+
+    def __init__(self, inner: can.BusABC, medium: BusMedium, **kwargs: Any) -> None:
+        self.medium = medium
+        super().__init__(inner, **kwargs)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self.inner.recv(timeout)
+        if msg is not None:
+            hold_until(msg.timestamp)
+        return msg, False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        arrival = self.medium.schedule(msg)
+        out = copy.copy(msg)
+        out.timestamp = arrival
+        self.medium.throttle(arrival)
+        self.inner.send(out, timeout)
+
+
+class CountingBus(WrappedBus):
+    """Count the frames and data bytes sent through ``inner`` (thread-safe)."""
+
+    def __init__(self, inner: can.BusABC, **kwargs: Any) -> None:
+        self._lock = threading.Lock()
+        self.sent_frames = 0
+        self.sent_messages: list[can.Message] | None = None
+        super().__init__(inner, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        with self._lock:
+            self.sent_frames += 1
+            if self.sent_messages is not None:
+                self.sent_messages.append(msg)
+        self.inner.send(msg, timeout)
+
+
+_media: dict[str, BusMedium] = {}
+_media_lock = threading.Lock()
+
+
+def medium_for(channel: str, bitrate: int) -> BusMedium:
+    """The shared medium of an in-process channel (created on first use)."""
+    with _media_lock:
+        m = _media.get(channel)
+        if m is None or m.bitrate != bitrate:
+            m = BusMedium(bitrate)
+            _media[channel] = m
+        return m
+
+
+def open_virtual_bus(channel: str, bitrate: int | None = None) -> can.BusABC:
+    """One endpoint of python-can's in-process ``virtual`` bus ``channel``.
+
+    With ``bitrate`` (bit/s), the endpoint is a :class:`TimedBus` on the
+    channel's shared medium; without, frames are delivered instantly.
+    """
+    inner = can.Bus(interface="virtual", channel=channel, preserve_timestamps=bitrate is not None)
+    if bitrate is None:
+        return inner
+    return TimedBus(inner, medium_for(channel, bitrate))
