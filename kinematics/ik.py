@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from kinematics import se3
 from kinematics.paden_kahan import wrap
@@ -61,7 +61,7 @@ class LegIKResult(NamedTuple):
     """Branches of one leg: ``q`` (P, S, n_i) rad/mm (NaN where invalid), ``valid`` (P, S)."""
 
     q: Array
-    valid: Array
+    valid: NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class IKResult:
     """
 
     q: Array
-    valid: Array
+    valid: NDArray[np.bool_]
     leg_branches: tuple[int, ...]
     methods: tuple[str, ...]
 
@@ -240,7 +240,7 @@ def leg_method(robot: Robot, i: int, tol_axes: float = _TOL_AXES) -> tuple[str, 
 # ------------------------------------------------------------ closed form
 
 
-def _closed_form(cl: _ClosedLeg, P: Array) -> tuple[Array, Array]:
+def _closed_form(cl: _ClosedLeg, P: Array) -> tuple[Array, NDArray[np.bool_]]:
     """All 4 branches of an R-R-R-S leg for targets P (M, 3): q (M, 4, 3), valid (M, 4).
 
     Subproblem 3 (eq. 4.36) gives q3 from ``delta = |p - r|`` alone. For
@@ -347,7 +347,9 @@ def _default_starts(robot: Robot, i: int, n_starts: int, seed: int) -> Array:
     return np.vstack([mid[None, :], rnd])
 
 
-def _wrap_limits(robot: Robot, i: int, q: Array, wrapped: bool = False) -> tuple[Array, Array]:
+def _wrap_limits(
+    robot: Robot, i: int, q: Array, wrapped: bool = False
+) -> tuple[Array, NDArray[np.bool_]]:
     """Wrap revolute joints to (-pi, pi], shift into limits by 2 pi; (q, within_limits).
 
     ``wrapped=True``: q is already wrapped (closed form), only limits are applied.
@@ -381,7 +383,7 @@ def _numerical(
     max_branches: int,
     tol: float,
     max_iter: int,
-) -> tuple[Array, Array]:
+) -> tuple[Array, NDArray[np.bool_]]:
     """Batched Levenberg-Marquardt from every start; (M, max_branches, n) and valid."""
     leg = robot.legs[i]
     n = len(leg.dyads)

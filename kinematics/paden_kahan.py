@@ -34,7 +34,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from kinematics.se3 import Array
 
@@ -56,8 +56,8 @@ class SP1Result(NamedTuple):
     """
 
     theta: Array
-    valid: Array
-    free: Array
+    valid: NDArray[np.bool_]
+    free: NDArray[np.bool_]
 
 
 class SP2Result(NamedTuple):
@@ -78,9 +78,9 @@ class SP2Result(NamedTuple):
 
     theta1: Array
     theta2: Array
-    valid: Array
-    free1: Array
-    free2: Array
+    valid: NDArray[np.bool_]
+    free1: NDArray[np.bool_]
+    free2: NDArray[np.bool_]
 
 
 class SP3Result(NamedTuple):
@@ -99,8 +99,8 @@ class SP3Result(NamedTuple):
     """
 
     theta: Array
-    valid: Array
-    free: Array
+    valid: NDArray[np.bool_]
+    free: NDArray[np.bool_]
 
 
 def wrap(theta: ArrayLike) -> Array:
@@ -137,7 +137,9 @@ def _dot(a: Array, b: Array) -> Array:
     return np.asarray(np.sum(a * b, axis=-1), dtype=float)
 
 
-def _sp1_core(w: Array, u: Array, v: Array, tol: float, scale: Array) -> tuple[Array, Array, Array]:
+def _sp1_core(
+    w: Array, u: Array, v: Array, tol: float, scale: Array
+) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """Subproblem 1 on vectors from a point of the axis: exp(w^ theta) u = v."""
     wu = _dot(w, u)
     wv = _dot(w, v)

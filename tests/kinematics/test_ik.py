@@ -28,7 +28,9 @@ def calibrated() -> Robot:
     rob = thesis_robot()
     dt = thesis_errors()["dt"]
     T0s = [
-        [scipy.linalg.expm(se3.hat(np.array(dt[i][j]))) @ d.T0 for j, d in enumerate(leg.dyads)]
+        np.stack(
+            [scipy.linalg.expm(se3.hat(np.array(dt[i][j]))) @ d.T0 for j, d in enumerate(leg.dyads)]
+        )
         for i, leg in enumerate(rob.legs)
     ]
     return with_T0(rob, T0s)
@@ -66,9 +68,9 @@ def home_q() -> np.ndarray:
 def reachable(
     robot: Robot, q0: np.ndarray, n: int, seed: int, spread: float = 0.1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Poses from random actuated joints near q0 (numerical FK); returns (T, q) of converged ones."""
+    """Poses from random actuated joints near q0 (numerical FK): (T, q) of the converged."""
     rng = np.random.default_rng(seed)
-    act = robot.actuated_mask
+    act = robot.actuated_mask.astype(bool)
     qa = q0[act] + rng.uniform(-spread, spread, size=(n, int(act.sum())))
     res = fk.forward(robot, qa, q_passive0=q0[~act])
     ok = res.converged
@@ -226,7 +228,7 @@ def test_calibrated_legs_fall_back_to_numerical() -> None:
         method, reason = ik.leg_method(calibrated(), i)
         assert method == "numerical"
         assert "do not intersect" in reason
-    with pytest.raises(ValueError, match="^method: leg 0 has no closed form"):
+    with pytest.raises(ValueError, match=r"^method: leg 0 has no closed form"):
         ik.leg_ik(calibrated(), 0, [0.0, 300.0, 600.0], method="closed-form")
 
 
@@ -305,15 +307,15 @@ def test_inverse_bad_pose_raises(T: object, match: str) -> None:
 
 def test_leg_ik_bad_inputs_name_argument() -> None:
     rob = nominal()
-    with pytest.raises(ValueError, match="^p_target: shape"):
+    with pytest.raises(ValueError, match=r"^p_target: shape"):
         ik.leg_ik(rob, 0, np.zeros((5, 2)))
-    with pytest.raises(ValueError, match="^p_target: contains NaN"):
+    with pytest.raises(ValueError, match=r"^p_target: contains NaN"):
         ik.leg_ik(rob, 0, [np.nan, 0, 0])
-    with pytest.raises(ValueError, match="^i: leg index"):
+    with pytest.raises(ValueError, match=r"^i: leg index"):
         ik.leg_ik(rob, 3, [0.0, 0, 0])
-    with pytest.raises(ValueError, match="^robot: expected a Robot"):
+    with pytest.raises(ValueError, match=r"^robot: expected a Robot"):
         ik.inverse("robot", np.eye(4))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="^method:"):
+    with pytest.raises(ValueError, match=r"^method:"):
         ik.leg_ik(rob, 0, [0.0, 0, 0], method="magic")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="^q_start: shape"):
+    with pytest.raises(ValueError, match=r"^q_start: shape"):
         ik.leg_ik(calibrated(), 0, [0.0, 300, 600], q_start=np.zeros((2, 4)))
