@@ -26,7 +26,6 @@ a few lines and written out because it is the thesis's algorithm.
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -44,6 +43,7 @@ from calibration.api import (
 )
 from calibration.session import Session
 from kinematics import se3
+from kinematics.fk import forward_sensor
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
@@ -94,34 +94,13 @@ def mean_deviations(T_measured: Array, T_model: Array) -> dict[str, float]:
 
 
 # ------------------------------------------------------------ platform poses
-def _kabsch(p_model: Array, p_meas: Array) -> Array:
-    """Least-squares rigid T with T p_model ~ p_meas per pose: (M, 3), (P, M, 3) -> (P, 4, 4)."""
-    cm = p_model.mean(axis=0)
-    cs = p_meas.mean(axis=1)
-    H = np.einsum("mi,pmj->pij", p_model - cm, p_meas - cs[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros_like(H)
-    D[:, 0, 0] = 1.0
-    D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    return se3.make_transform(R, cs - np.einsum("pij,j->pi", R, cm))
-
-
 def platform_poses(robot: Robot, q: Array) -> Array:
     """T_{B,A} from all joint readings (P, n_joints) -> (P, 4, 4).
 
-    Uses ``kinematics.fk.forward_sensor`` (eqs. 4.22-4.25) when available, else
-    the same least-squares rigid fit of the platform points p''_i onto the leg ends.
+    :func:`kinematics.fk.forward_sensor`: leg ends by eq. 4.8, then the
+    least-squares rigid fit of the platform points p''_i (eqs. 4.22-4.25).
     """
-    try:
-        fk = importlib.import_module("kinematics.fk")
-    except ModuleNotFoundError:
-        fk = None
-    if fk is not None and hasattr(fk, "forward_sensor"):
-        return np.asarray(fk.forward_sensor(robot, q).T_base_platform, dtype=float)
-    return _kabsch(np.asarray(robot.platform_points, dtype=float), robot.leg_end_positions(q))
+    return np.asarray(forward_sensor(robot, q).T_base_platform, dtype=float)
 
 
 # ------------------------------------------------------------------ checking

@@ -1,0 +1,305 @@
+"""Tests of the end-effector calibration (section 5.6, eqs. 5.50-5.62, Fig. 5.7)."""
+
+from __future__ import annotations
+
+import itertools
+from functools import cache
+
+import numpy as np
+import pytest
+import scipy.linalg
+from scipy.spatial.transform import Rotation
+
+from calibration import end_effector as ee
+from calibration.api import CalibrationError, Cancelled, ProgressEvent, calibrate, methods
+from calibration.session import Session
+from calibration.simulation import (
+    Noise,
+    NoiseModel,
+    make_true_robot,
+    simulate_session,
+    thesis_true_errors,
+)
+from kinematics import se3
+from kinematics.examples import thesis_errors, thesis_robot
+from kinematics.robot import Robot
+
+ERR = thesis_errors()
+DT_WB = np.array(ERR["dt_world_base"])  # Table 6.2
+DT_AE = np.array(ERR["dt_platform_tool"])
+
+
+@cache
+def _robots() -> tuple[Robot, Robot, Robot]:
+    """Nominal, true, and the 'self-calibrated' robot (true legs, nominal T_{B0,B}, T_{A,E})."""
+    nom = thesis_robot()
+    true = make_true_robot(nom, thesis_true_errors())
+    selfcal = true.replace(T_world_base=nom.T_world_base, T_platform_tool=nom.T_platform_tool)
+    return nom, true, selfcal
+
+
+@cache
+def _sessions(noise: bool = False) -> tuple[Session, Session]:
+    _, true, _ = _robots()
+    nm = (
+        NoiseModel(cmm_position=Noise("uniform", 1.0), cmm_orientation=Noise("uniform", 0.001))
+        if noise
+        else None
+    )
+    cal = simulate_session(
+        true, 50, seed=41, kind="end-effector", noise=nm, known_platform_poses=True
+    )
+    val = simulate_session(
+        true, 50, seed=42, kind="end-effector", noise=nm, known_platform_poses=True
+    )
+    return cal, val
+
+
+def test_registered() -> None:
+    assert "end-effector" in methods()
+
+
+# ------------------------------------------------------------------ model
+def test_linearisation_matches_finite_differences() -> None:
+    """d log(T(d) T^-1)^vee / d(d_wb, d_ae) at 0 is [I, Ad(T_{B0,A})] (eqs. 5.53-5.55)."""
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    T_ba = cal.T_base_platform
+    assert T_ba is not None
+    Twb, Tae = nom.T_world_base, nom.T_platform_tool
+    for k in range(3):
+        T0 = Twb @ T_ba[k] @ Tae
+        J = np.hstack([np.eye(6), se3.adjoint(Twb @ T_ba[k])])
+        h = 1e-6
+        Jn = np.empty((6, 12))
+        for c in range(12):
+            d = np.zeros(12)
+            d[c] = h
+
+            def y(
+                s: float, d: np.ndarray = d, Tk: np.ndarray = T_ba[k], T0: np.ndarray = T0
+            ) -> np.ndarray:
+                Ewb = scipy.linalg.expm(se3.hat(s * d[:6]))
+                Eae = scipy.linalg.expm(se3.hat(s * d[6:]))
+                T = Ewb @ Twb @ Tk @ Eae @ Tae
+                return se3.vee(scipy.linalg.logm(T @ np.linalg.inv(T0)).real)
+
+            Jn[:, c] = (y(1.0) - y(-1.0)) / (2 * h)
+        np.testing.assert_allclose(J, Jn, atol=1e-6 * np.abs(J).max())
+
+
+def test_deviation_measures_match_scipy_and_logm() -> None:
+    rng = np.random.default_rng(5)
+    Ta = se3.make_transform(
+        Rotation.random(8, random_state=1).as_matrix(), rng.normal(0, 50, (8, 3))
+    )
+    Tc = se3.exp(rng.normal(0, 0.05, (8, 6))) @ Ta
+    rot, pos = ee.deviations(Ta, Tc)
+    for k in range(8):
+        RaRc = Ta[k, :3, :3] @ Tc[k, :3, :3].T
+        # eq. 5.61 as printed: Frobenius norm of the skew-symmetric log
+        assert rot[k] == pytest.approx(np.linalg.norm(scipy.linalg.logm(RaRc).real), rel=1e-9)
+        ang = Rotation.from_matrix(RaRc).magnitude()
+        assert rot[k] == pytest.approx(np.sqrt(2) * ang, rel=1e-12)
+        assert pos[k] == pytest.approx(np.linalg.norm(Ta[k, :3, 3] - Tc[k, :3, 3]), rel=1e-12)
+    m = ee.mean_deviations(Ta, Tc)
+    assert m[ee.POS_METRIC] == pytest.approx(pos.mean())
+    assert m[ee.ROT_METRIC] == pytest.approx(rot.mean())
+
+
+# ------------------------------------------------------------------ ideal
+def test_ideal_given_platform_poses_recover_table_6_2() -> None:
+    nom, _, _ = _robots()
+    cal, val = _sessions()
+    res = calibrate(nom, [cal], "end-effector", {"validation": [val]})
+    assert np.abs(np.array(res.identified["dt_world_base"]) - DT_WB).max() <= 1e-9
+    assert np.abs(np.array(res.identified["dt_platform_tool"]) - DT_AE).max() <= 1e-9
+    # Table 6.3, calibrated T_{A,E}, to the printed digits
+    Tae = res.robot.T_platform_tool
+    assert Tae[:3, 3] == pytest.approx([8.08728, -3.90732, 201.82], abs=5e-5)
+    assert Tae[0, 0] == pytest.approx(0.9991, abs=5e-5)
+    assert Tae[1, 0] == pytest.approx(0.0304364, abs=5e-8)
+    assert Tae[0, 1] == pytest.approx(-0.0295366, abs=5e-8)
+    # legs untouched
+    np.testing.assert_array_equal(res.robot.legs[0].dyads[0].T0, nom.legs[0].dyads[0].T0)
+    for part in ("calibration", "validation"):
+        m = res.metrics[part]
+        assert m[ee.POS_METRIC]["before"] > 20.0  # thesis: 24.275 mm
+        assert m[ee.POS_METRIC]["after"] < 1e-9
+        assert m[ee.ROT_METRIC]["after"] < 1e-12
+    d = res.diagnostics
+    assert d["status"] == "converged" and d["rank"] == 12 and d["platform_poses"] == "given"
+    assert d["iterations"] <= 8
+    assert res.outliers == [] and res.residuals.shape == (50,)
+    # convergence history (Fig. 6.9a): position deviation falls to ~0
+    pos = [e.value for e in res.history if e.metric == ee.POS_METRIC]
+    assert pos[0] > 20 and pos[-1] < 1e-9
+    assert all(b <= a for a, b in itertools.pairwise(pos))
+
+
+def test_three_poses_suffice_without_noise() -> None:
+    """Section 6.1.4: three poses are the lower bound with perfect data."""
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    res = calibrate(nom, [cal.subset(slice(0, 3))], "end-effector")
+    assert np.abs(np.array(res.identified["dt_world_base"]) - DT_WB).max() <= 1e-9
+    assert np.abs(np.array(res.identified["dt_platform_tool"]) - DT_AE).max() <= 1e-9
+
+
+def test_ideal_from_joint_readings_of_self_calibrated_robot() -> None:
+    """Platform poses from forward_sensor of the (exactly) self-calibrated robot."""
+    nom, _, selfcal = _robots()
+    cal, _ = _sessions()
+    s = Session("end-effector", cal.q, T_world_tool=cal.T_world_tool)
+    res = calibrate(selfcal, [s], "end-effector")
+    assert res.diagnostics["platform_poses"] == "forward_sensor"
+    assert np.abs(np.array(res.identified["dt_world_base"]) - DT_WB).max() <= 1e-9
+    assert np.abs(np.array(res.identified["dt_platform_tool"]) - DT_AE).max() <= 1e-9
+    np.testing.assert_allclose(res.robot.T_world_base, se3.exp(DT_WB) @ nom.T_world_base, atol=1e-9)
+
+
+def test_identify_core_matches_method() -> None:
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    assert cal.T_base_platform is not None and cal.T_world_tool is not None
+    Twb, Tae, diag = ee.identify(
+        nom.T_world_base, nom.T_platform_tool, cal.T_base_platform, cal.T_world_tool
+    )
+    np.testing.assert_allclose(Twb, se3.exp(DT_WB) @ nom.T_world_base, atol=1e-10)
+    np.testing.assert_allclose(Tae, se3.exp(DT_AE) @ nom.T_platform_tool, atol=1e-10)
+    assert diag["step_norm"] < 1e-12
+
+
+# ------------------------------------------------------------------ noise
+def test_cmm_noise_deviations_at_noise_level() -> None:
+    """Eq. 6.1 noise (+-1 mm, +-0.001 rad): held-out deviations at the noise level."""
+    nom, _, _ = _robots()
+    cal, val = _sessions(noise=True)
+    res = calibrate(nom, [cal], "end-effector", {"validation": [val]})
+    v = res.metrics["validation"]
+    # uniform +-1 mm per axis: |noise| ~ 1 mm; plus 0.001 rad at the tool
+    assert v[ee.POS_METRIC]["before"] > 20.0
+    assert v[ee.POS_METRIC]["after"] < 1.5
+    assert v[ee.ROT_METRIC]["after"] < 3e-3
+    dwb = np.array(res.identified["dt_world_base"])
+    dae = np.array(res.identified["dt_platform_tool"])
+    assert np.abs(dwb[:3] - DT_WB[:3]).max() < 1.0 and np.abs(dwb[3:] - DT_WB[3:]).max() < 2e-3
+    assert np.abs(dae[:3] - DT_AE[:3]).max() < 1.0 and np.abs(dae[3:] - DT_AE[3:]).max() < 2e-3
+    assert res.outliers == []
+
+
+def test_outlier_pose_flagged_and_left_out() -> None:
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    assert cal.T_world_tool is not None
+    Tm = cal.T_world_tool.copy()
+    bad = [4, 30]
+    Tm[bad, :3, 3] += 20.0  # a misread CMM pose
+    s = Session("end-effector", cal.q, T_world_tool=Tm, T_base_platform=cal.T_base_platform)
+    res = calibrate(nom, [s], "end-effector")
+    assert res.outliers == bad
+    assert np.abs(np.array(res.identified["dt_world_base"]) - DT_WB).max() <= 1e-9
+    assert res.residuals[bad].min() > 10.0
+    res2 = calibrate(nom, [s], "end-effector", {"remove_outliers": False})
+    assert res2.outliers == bad
+    assert np.abs(np.array(res2.identified["dt_world_base"]) - DT_WB).max() > 1e-3
+
+
+# --------------------------------------------------------------- progress
+def test_progress_and_cancel() -> None:
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    seen: list[ProgressEvent] = []
+
+    def cb(e: ProgressEvent) -> bool:
+        seen.append(e)
+        return not (e.iteration == 1 and e.metric == ee.ROT_METRIC)
+
+    with pytest.raises(Cancelled):
+        calibrate(nom, [cal], "end-effector", progress=cb)
+    assert [(e.iteration, e.metric) for e in seen] == [
+        (0, ee.POS_METRIC),
+        (0, ee.ROT_METRIC),
+        (1, ee.POS_METRIC),
+        (1, ee.ROT_METRIC),
+    ]
+    assert all(e.method == "end-effector" for e in seen)
+
+
+# -------------------------------------------------------------- bad input
+def test_missing_and_bad_tool_poses_name_the_field() -> None:
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    assert cal.T_world_tool is not None
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, [Session("end-effector", cal.q)], "end-effector")
+    assert ei.value.field == "sessions[0].T_world_tool" and "missing" in str(ei.value)
+    Tm = cal.T_world_tool.copy()
+    Tm[3, 0, 0] = np.nan
+    s = Session("end-effector", cal.q, T_world_tool=Tm, T_base_platform=cal.T_base_platform)
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, [cal, s], "end-effector")
+    assert ei.value.field == "sessions[1].T_world_tool[3]" and "NaN" in str(ei.value)
+    Tm = cal.T_world_tool.copy()
+    Tm[6, :3, :3] *= 1.1  # not a rotation
+    s = Session("end-effector", cal.q, T_world_tool=Tm, T_base_platform=cal.T_base_platform)
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, [s], "end-effector")
+    assert ei.value.field == "sessions[0].T_world_tool[6]" and "orthonormal" in str(ei.value)
+    s = Session(
+        "end-effector",
+        cal.q,
+        T_world_tool=cal.T_world_tool[:-1],
+        T_base_platform=cal.T_base_platform,
+    )
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, [s], "end-effector")
+    assert ei.value.field == "sessions[0].T_world_tool" and "(50, 4, 4)" in str(ei.value)
+
+
+def test_bad_joint_readings_name_the_field() -> None:
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    q = cal.q.copy()
+    q[2, 4] = np.inf
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, [Session("end-effector", q, T_world_tool=cal.T_world_tool)], "end-effector")
+    assert ei.value.field == "sessions[0].joint_values" and "pose 2" in str(ei.value)
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(
+            nom, [Session("end-effector", q[:, :7], T_world_tool=cal.T_world_tool)], "end-effector"
+        )
+    assert ei.value.field == "sessions[0].joint_values"
+
+
+def test_too_few_and_degenerate_poses() -> None:
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, [cal.subset(slice(0, 2))], "end-effector")
+    assert ei.value.field == "sessions" and "at least 3" in str(ei.value)
+    # all platform poses with the same orientation: T_{A,E} rotation vs T_{B0,B}
+    # translation cannot be told apart
+    assert cal.T_base_platform is not None
+    T_ba = cal.T_base_platform.copy()
+    T_ba[:, :3, :3] = T_ba[0, :3, :3]
+    _, true, _ = _robots()
+    Tm = true.T_world_base @ T_ba @ true.T_platform_tool
+    s = Session("end-effector", cal.q, T_world_tool=Tm, T_base_platform=T_ba)
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, [s], "end-effector")
+    assert ei.value.field == "sessions" and "different platform orientations" in str(ei.value)
+
+
+def test_bad_options() -> None:
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    for opts, fld in (
+        ({"tol": 0}, "options.tol"),
+        ({"max_iterations": 2.5}, "options.max_iterations"),
+        ({"speed": "fast"}, "options.speed"),
+        ({"outlier_k": -1}, "options.outlier_k"),
+    ):
+        with pytest.raises(CalibrationError) as ei:
+            calibrate(nom, [cal], "end-effector", opts)
+        assert ei.value.field == fld
