@@ -22,12 +22,14 @@ from calibration.session import Session
 from calibration.simulation import (
     Noise,
     NoiseModel,
+    default_home,
     make_true_robot,
     simulate_session,
     thesis_true_errors,
 )
 from kinematics import se3
 from kinematics.examples import thesis_robot
+from kinematics.fk import forward
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
@@ -187,6 +189,19 @@ def test_ideal_data_predicts_held_out_passive_angles() -> None:
     # eq. 5.34 on the held-out poses
     assert nl.mean_distance_error(res.robot, val.q) <= 1e-9
     assert nl.mean_distance_error(nom, val.q) > 10.0
+
+
+def test_held_out_passive_angles_by_numerical_fk() -> None:
+    """Same judgement through kinematics.fk.forward, started at the home pose."""
+    nom, _, _, val = _data()
+    res = _ideal_result()
+    _, q_home = default_home(nom)
+    act, pas = nom.actuated_mask, nom.passive_mask
+    fk = forward(res.robot, val.q[:, act], q_passive0=q_home[pas], tol=1e-12)
+    assert bool(np.all(fk.converged))
+    assert np.abs(fk.q[:, pas] - val.meta["q_true"][:, pas]).max() <= 1e-9
+    fk_nom = forward(nom, val.q[:, act], q_passive0=q_home[pas])
+    assert np.nanmax(np.abs(fk_nom.q[:, pas] - val.meta["q_true"][:, pas])) > 1e-3
 
 
 def test_ideal_result_fields() -> None:
