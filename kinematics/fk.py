@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -123,55 +123,143 @@ def _as_batch(x: ArrayLike, name: str, n: int) -> Array:
 # -------------------------------------------------------------- rigid fit
 
 
+# Layout note: the hot path keeps the pose axis LAST ("pose-last", e.g. points
+# as (3, N, n)), so that every element-wise operation runs over a contiguous
+# row of n poses instead of over tiny trailing axes of size 3 or 4.
+
+
 def _quat_to_matrix(w: Array, x: Array, y: Array, z: Array) -> Array:
-    n = w * w + x * x + y * y + z * z
-    s = 2.0 / n
-    R = np.empty((*w.shape, 3, 3))
-    R[..., 0, 0] = 1.0 - s * (y * y + z * z)
-    R[..., 0, 1] = s * (x * y - w * z)
-    R[..., 0, 2] = s * (x * z + w * y)
-    R[..., 1, 0] = s * (x * y + w * z)
-    R[..., 1, 1] = 1.0 - s * (x * x + z * z)
-    R[..., 1, 2] = s * (y * z - w * x)
-    R[..., 2, 0] = s * (x * z - w * y)
-    R[..., 2, 1] = s * (y * z + w * x)
-    R[..., 2, 2] = 1.0 - s * (x * x + y * y)
-    return R
+    """Rotation matrices (3, 3, ...) from (not necessarily unit) quaternions, pose-last."""
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    return np.array(
+        [
+            [1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
+            [s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)],
+            [s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)],
+        ]
+    )
 
 
-def _adjugate4(a: Array) -> tuple[Array, Array]:
-    """Adjugate and determinant of (..., 4, 4) matrices via 2x2 minors (element-wise)."""
-    s0 = a[..., 0, 0] * a[..., 1, 1] - a[..., 1, 0] * a[..., 0, 1]
-    s1 = a[..., 0, 0] * a[..., 1, 2] - a[..., 1, 0] * a[..., 0, 2]
-    s2 = a[..., 0, 0] * a[..., 1, 3] - a[..., 1, 0] * a[..., 0, 3]
-    s3 = a[..., 0, 1] * a[..., 1, 2] - a[..., 1, 1] * a[..., 0, 2]
-    s4 = a[..., 0, 1] * a[..., 1, 3] - a[..., 1, 1] * a[..., 0, 3]
-    s5 = a[..., 0, 2] * a[..., 1, 3] - a[..., 1, 2] * a[..., 0, 3]
-    c5 = a[..., 2, 2] * a[..., 3, 3] - a[..., 3, 2] * a[..., 2, 3]
-    c4 = a[..., 2, 1] * a[..., 3, 3] - a[..., 3, 1] * a[..., 2, 3]
-    c3 = a[..., 2, 1] * a[..., 3, 2] - a[..., 3, 1] * a[..., 2, 2]
-    c2 = a[..., 2, 0] * a[..., 3, 3] - a[..., 3, 0] * a[..., 2, 3]
-    c1 = a[..., 2, 0] * a[..., 3, 2] - a[..., 3, 0] * a[..., 2, 2]
-    c0 = a[..., 2, 0] * a[..., 3, 1] - a[..., 3, 0] * a[..., 2, 1]
-    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
-    b = np.empty_like(a)
-    b[..., 0, 0] = a[..., 1, 1] * c5 - a[..., 1, 2] * c4 + a[..., 1, 3] * c3
-    b[..., 0, 1] = -a[..., 0, 1] * c5 + a[..., 0, 2] * c4 - a[..., 0, 3] * c3
-    b[..., 0, 2] = a[..., 3, 1] * s5 - a[..., 3, 2] * s4 + a[..., 3, 3] * s3
-    b[..., 0, 3] = -a[..., 2, 1] * s5 + a[..., 2, 2] * s4 - a[..., 2, 3] * s3
-    b[..., 1, 0] = -a[..., 1, 0] * c5 + a[..., 1, 2] * c2 - a[..., 1, 3] * c1
-    b[..., 1, 1] = a[..., 0, 0] * c5 - a[..., 0, 2] * c2 + a[..., 0, 3] * c1
-    b[..., 1, 2] = -a[..., 3, 0] * s5 + a[..., 3, 2] * s2 - a[..., 3, 3] * s1
-    b[..., 1, 3] = a[..., 2, 0] * s5 - a[..., 2, 2] * s2 + a[..., 2, 3] * s1
-    b[..., 2, 0] = a[..., 1, 0] * c4 - a[..., 1, 1] * c2 + a[..., 1, 3] * c0
-    b[..., 2, 1] = -a[..., 0, 0] * c4 + a[..., 0, 1] * c2 - a[..., 0, 3] * c0
-    b[..., 2, 2] = a[..., 3, 0] * s4 - a[..., 3, 1] * s2 + a[..., 3, 3] * s0
-    b[..., 2, 3] = -a[..., 2, 0] * s4 + a[..., 2, 1] * s2 - a[..., 2, 3] * s0
-    b[..., 3, 0] = -a[..., 1, 0] * c3 + a[..., 1, 1] * c1 - a[..., 1, 2] * c0
-    b[..., 3, 1] = a[..., 0, 0] * c3 - a[..., 0, 1] * c1 + a[..., 0, 2] * c0
-    b[..., 3, 2] = -a[..., 3, 0] * s3 + a[..., 3, 1] * s1 - a[..., 3, 2] * s0
-    b[..., 3, 3] = a[..., 2, 0] * s3 - a[..., 2, 1] * s1 + a[..., 2, 2] * s0
-    return b, det
+def _minors4(a: Array) -> tuple[Array, ...]:
+    """The twelve 2x2 minors of rows (0, 1) and rows (2, 3) of pose-last 4x4 matrices."""
+    s0 = a[0, 0] * a[1, 1] - a[1, 0] * a[0, 1]
+    s1 = a[0, 0] * a[1, 2] - a[1, 0] * a[0, 2]
+    s2 = a[0, 0] * a[1, 3] - a[1, 0] * a[0, 3]
+    s3 = a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]
+    s4 = a[0, 1] * a[1, 3] - a[1, 1] * a[0, 3]
+    s5 = a[0, 2] * a[1, 3] - a[1, 2] * a[0, 3]
+    c5 = a[2, 2] * a[3, 3] - a[3, 2] * a[2, 3]
+    c4 = a[2, 1] * a[3, 3] - a[3, 1] * a[2, 3]
+    c3 = a[2, 1] * a[3, 2] - a[3, 1] * a[2, 2]
+    c2 = a[2, 0] * a[3, 3] - a[3, 0] * a[2, 3]
+    c1 = a[2, 0] * a[3, 2] - a[3, 0] * a[2, 2]
+    c0 = a[2, 0] * a[3, 1] - a[3, 0] * a[2, 1]
+    return s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5
+
+
+def _det4(a: Array) -> Array:
+    """Determinant of pose-last 4x4 matrices a (4, 4, ...) by Laplace expansion in 2x2 minors."""
+    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = _minors4(a)
+    return s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+
+
+def _adjugate4_sym(a: Array) -> Array:
+    """Adjugate of symmetric pose-last 4x4 matrices (4, 4, ...): only the upper triangle computed."""
+    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = _minors4(a)
+    b00 = a[1, 1] * c5 - a[1, 2] * c4 + a[1, 3] * c3
+    b01 = -a[0, 1] * c5 + a[0, 2] * c4 - a[0, 3] * c3
+    b02 = a[3, 1] * s5 - a[3, 2] * s4 + a[3, 3] * s3
+    b03 = -a[2, 1] * s5 + a[2, 2] * s4 - a[2, 3] * s3
+    b11 = a[0, 0] * c5 - a[0, 2] * c2 + a[0, 3] * c1
+    b12 = -a[3, 0] * s5 + a[3, 2] * s2 - a[3, 3] * s1
+    b13 = a[2, 0] * s5 - a[2, 2] * s2 + a[2, 3] * s1
+    b22 = a[3, 0] * s4 - a[3, 1] * s2 + a[3, 3] * s0
+    b23 = -a[2, 0] * s4 + a[2, 1] * s2 - a[2, 3] * s0
+    b33 = a[2, 0] * s3 - a[2, 1] * s1 + a[2, 2] * s0
+    return np.array(
+        [[b00, b01, b02, b03], [b01, b11, b12, b13], [b02, b12, b22, b23], [b03, b13, b23, b33]]
+    )
+
+
+def _fit_rotation(S: Array, G: Array) -> Array:
+    """Optimal rotation (3, 3, n) from the cross-covariance S (3, 3, n), pose-last.
+
+    Horn's quaternion method: R(q) maximises ``q^T K q`` for the symmetric
+    traceless 4x4 matrix K built from ``S_ab = sum_i X_ia Y_ib``. The largest
+    eigenvalue is found by Newton on the characteristic polynomial
+    ``l^4 + c2 l^2 + c1 l + c0`` from ``G = (|X|^2 + |Y|^2) / 2 >= l_max``
+    (monotone: the quartic is convex beyond its last root; exact fits start
+    at the root), the eigenvector as the largest column of adj(K - l I).
+    """
+    Sxx, Sxy, Sxz = S[0, 0], S[0, 1], S[0, 2]
+    Syx, Syy, Syz = S[1, 0], S[1, 1], S[1, 2]
+    Szx, Szy, Szz = S[2, 0], S[2, 1], S[2, 2]
+    k01, k02, k03 = Syz - Szy, Szx - Sxz, Sxy - Syx
+    k12, k13, k23 = Sxy + Syx, Szx + Sxz, Syz + Szy
+    k00 = Sxx + Syy + Szz
+    k11 = Sxx - Syy - Szz
+    k22 = -Sxx + Syy - Szz
+    k33 = -Sxx - Syy + Szz
+    K = np.array(
+        [[k00, k01, k02, k03], [k01, k11, k12, k13], [k02, k12, k22, k23], [k03, k13, k23, k33]]
+    )
+    c2 = -2.0 * np.sum(S * S, axis=(0, 1))
+    c1 = -8.0 * (
+        Sxx * (Syy * Szz - Syz * Szy)
+        - Sxy * (Syx * Szz - Syz * Szx)
+        + Sxz * (Syx * Szy - Syy * Szx)
+    )
+    c0 = _det4(K)
+    lam = G.copy()
+    Gs = np.maximum(G, 1e-300)
+    for _ in range(60):
+        lam2 = lam * lam
+        f = lam2 * lam2 + c2 * lam2 + c1 * lam + c0
+        df = 4.0 * lam2 * lam + 2.0 * c2 * lam + c1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(df > 0.0, f / df, 0.0)
+        step = np.maximum(step, 0.0)  # monotone from above; rounding must not push below
+        lam = lam - step
+        if not np.any(step > 1e-15 * Gs):
+            break
+    A = K.copy()
+    for i in range(4):
+        A[i, i] = A[i, i] - lam
+    adj = _adjugate4_sym(A)
+    norms = np.sum(adj * adj, axis=0)  # column norms^2, (4, n)
+    j = np.argmax(norms, axis=0)
+    cols = np.arange(j.size)
+    qv = adj.reshape(4, 4, -1)[:, j.ravel(), cols].reshape(4, *j.shape)
+    nmax = np.sqrt(np.max(norms, axis=0))
+    bad = ~(nmax > 1e-10 * Gs**3)
+    if np.any(bad):
+        # Near-degenerate spectrum (e.g. collinear target points): LAPACK on those few.
+        Kb = np.moveaxis(K[:, :, bad], -1, 0)
+        _, vecs = np.linalg.eigh(Kb)
+        qv = qv.copy()
+        qv[:, bad] = vecs[:, :, -1].T
+    return _quat_to_matrix(qv[0], qv[1], qv[2], qv[3])
+
+
+def _fit_pose_last(X: Array, Y: Array) -> tuple[Array, Array]:
+    """Rigid fit of constant points X (N, 3) onto Y (3, N, n): T (n, 4, 4), RMS (n,)."""
+    N = X.shape[0]
+    xc = X.mean(axis=0)
+    Xc = X - xc
+    yc = Y.mean(axis=1)  # (3, n)
+    Yc = Y - yc[:, None, :]
+    # S_ab = sum_i Xc_ia Yc_bi as one GEMM over (N) x (3 n).
+    S = (Xc.T @ np.ascontiguousarray(Yc.transpose(1, 0, 2)).reshape(N, -1)).reshape(3, 3, -1)
+    G = 0.5 * (np.sum(Xc * Xc) + np.sum(Yc * Yc, axis=(0, 1)))
+    R = _fit_rotation(S, G)
+    t = yc - np.tensordot(xc, R, axes=([0], [1]))  # t_a = yc_a - sum_b R_ab xc_b
+    fitted = np.einsum("abn,ib->ain", R, X) + t[:, None, :]
+    rms = np.sqrt(np.sum((fitted - Y) ** 2, axis=(0, 1)) / N)
+    T = np.zeros((R.shape[-1], 4, 4))
+    T[:, :3, :3] = np.moveaxis(R, -1, 0)
+    T[:, :3, 3] = t.T
+    T[:, 3, 3] = 1.0
+    return T, rms
 
 
 def rigid_fit(source: ArrayLike, target: ArrayLike) -> tuple[Array, Array]:
@@ -179,14 +267,13 @@ def rigid_fit(source: ArrayLike, target: ArrayLike) -> tuple[Array, Array]:
 
     Minimises ``sum_i |R source_i + t - target_i|^2`` over proper rotations
     (the Kabsch/Umeyama problem without scale, solved by Horn's quaternion
-    method: the rotation is the eigenvector of the largest eigenvalue of a
-    symmetric 4x4 matrix built from the cross-covariance). For three points
-    that are exactly congruent this equals the frame construction of eq. 4.25.
+    method, see :func:`_fit_rotation`). For three exactly congruent points
+    this equals the frame construction of eq. 4.25.
 
     Parameters
     ----------
     source : array, shape (N, 3) or (..., N, 3)
-        Points in the moving frame (p''_i in A), N >= 3, not collinear.
+        Points in the moving frame (p''_i in A), N >= 3, not collinear, mm.
     target : array, shape (..., N, 3)
         The same points in the fixed frame (p_i in B), mm.
 
@@ -199,72 +286,31 @@ def rigid_fit(source: ArrayLike, target: ArrayLike) -> tuple[Array, Array]:
     """
     X = np.asarray(source, dtype=float)
     Y = np.asarray(target, dtype=float)
+    if X.ndim < 2 or X.shape[-1] != 3 or X.shape[-2] < 3:
+        raise ValueError(f"source: shape {X.shape}, expected (..., N, 3) with N >= 3")
+    if Y.ndim < 2 or Y.shape[-2:] != X.shape[-2:]:
+        raise ValueError(f"target: shape {Y.shape}, expected (..., {X.shape[-2]}, 3)")
     batch = np.broadcast_shapes(X.shape[:-2], Y.shape[:-2])
-    xc = X.mean(axis=-2)
-    yc = Y.mean(axis=-2)
-    Xc = X - xc[..., None, :]
-    Yc = Y - yc[..., None, :]
-    # Cross-covariance S_ab = sum_i X_ia Y_ib, shape (..., 3, 3).
-    S = np.broadcast_to(np.swapaxes(Xc, -1, -2) @ Yc, (*batch, 3, 3))
-    Sxx, Sxy, Sxz = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
-    Syx, Syy, Syz = S[..., 1, 0], S[..., 1, 1], S[..., 1, 2]
-    Szx, Szy, Szz = S[..., 2, 0], S[..., 2, 1], S[..., 2, 2]
-    K = np.empty((*batch, 4, 4))
-    K[..., 0, 0] = Sxx + Syy + Szz
-    K[..., 0, 1] = K[..., 1, 0] = Syz - Szy
-    K[..., 0, 2] = K[..., 2, 0] = Szx - Sxz
-    K[..., 0, 3] = K[..., 3, 0] = Sxy - Syx
-    K[..., 1, 1] = Sxx - Syy - Szz
-    K[..., 1, 2] = K[..., 2, 1] = Sxy + Syx
-    K[..., 1, 3] = K[..., 3, 1] = Szx + Sxz
-    K[..., 2, 2] = -Sxx + Syy - Szz
-    K[..., 2, 3] = K[..., 3, 2] = Syz + Szy
-    K[..., 3, 3] = -Sxx - Syy + Szz
-    # Characteristic polynomial l^4 + c2 l^2 + c1 l + c0 (K is traceless).
-    c2 = -2.0 * np.sum(S * S, axis=(-1, -2))
-    c1 = -8.0 * (
-        Sxx * (Syy * Szz - Syz * Szy) - Sxy * (Syx * Szz - Syz * Szx) + Sxz * (Syx * Szy - Syy * Szx)
-    )
-    _, c0 = _adjugate4(K)
-    # lambda_max <= (|X|^2 + |Y|^2) / 2 (the SSE is >= 0); Newton from above
-    # converges monotonically because the quartic is convex beyond its last root.
-    G = 0.5 * (
-        np.broadcast_to(np.sum(Xc * Xc, axis=(-1, -2)), batch)
-        + np.broadcast_to(np.sum(Yc * Yc, axis=(-1, -2)), batch)
-    )
-    lam = G.copy()
-    for _ in range(50):
-        lam2 = lam * lam
-        f = lam2 * lam2 + c2 * lam2 + c1 * lam + c0
-        df = 4.0 * lam2 * lam + 2.0 * c2 * lam + c1
-        safe = np.abs(df) > 1e-300
-        step = np.where(safe, f / np.where(safe, df, 1.0), 0.0)
-        lam = lam - step
-        if not np.any(np.abs(step) > 1e-15 * np.maximum(G, 1e-300)):
-            break
-    A = K - lam[..., None, None] * np.eye(4)
-    adj, _ = _adjugate4(A)
-    # adj(K - lam I) = prod_{k != max}(lam_k - lam) q q^T: its largest column is ~ q.
-    norms = np.sum(adj * adj, axis=-2)
-    j = np.argmax(norms, axis=-1)
-    qv = np.take_along_axis(adj, j[..., None, None], axis=-1)[..., 0]
-    nmax = np.take_along_axis(norms, j[..., None], axis=-1)[..., 0]
-    scale = np.maximum(G, 1e-300) ** 3
-    bad = ~(np.sqrt(nmax) > 1e-10 * scale)
-    if np.any(bad):
-        # Near-degenerate spectrum (e.g. collinear targets): LAPACK on those few.
-        _, vecs = np.linalg.eigh(K[bad])
-        qv = qv.copy()
-        qv[bad] = vecs[..., :, -1]
-    R = _quat_to_matrix(qv[..., 0], qv[..., 1], qv[..., 2], qv[..., 3])
-    t = yc - np.einsum("...ij,...j->...i", R, xc)
-    T = np.zeros((*batch, 4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    fitted = np.einsum("...ij,...nj->...ni", R, X) + t[..., None, :]
-    rms = np.sqrt(np.mean(np.sum((fitted - Y) ** 2, axis=-1), axis=-1))
-    return T, rms
+    N = X.shape[-2]
+    if X.ndim == 2:
+        Yl = Y.reshape(-1, N, 3).transpose(2, 1, 0)  # (3, N, n)
+        T, rms = _fit_pose_last(X, Yl)
+        return T.reshape(*batch, 4, 4), rms.reshape(batch)
+    Xb = np.broadcast_to(X, (*batch, N, 3)).reshape(-1, N, 3)
+    Yb = np.broadcast_to(Y, (*batch, N, 3)).reshape(-1, N, 3)
+    xc, yc = Xb.mean(axis=1), Yb.mean(axis=1)
+    Xc, Yc = Xb - xc[:, None], Yb - yc[:, None]
+    S = np.einsum("nia,nib->abn", Xc, Yc)
+    G = 0.5 * (np.sum(Xc * Xc, axis=(1, 2)) + np.sum(Yc * Yc, axis=(1, 2)))
+    R = np.moveaxis(_fit_rotation(S, G), -1, 0)  # (n, 3, 3)
+    t = yc - np.einsum("nab,nb->na", R, xc)
+    fitted = np.einsum("nab,nib->nia", R, Xb) + t[:, None]
+    rms = np.sqrt(np.mean(np.sum((fitted - Yb) ** 2, axis=-1), axis=-1))
+    T = np.zeros((Xb.shape[0], 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = t
+    T[:, 3, 3] = 1.0
+    return T.reshape(*batch, 4, 4), rms.reshape(batch)
 
 
 # ------------------------------------------------------- constraint layout
@@ -348,9 +394,7 @@ def leg_end_jacobian(robot: Robot, q: ArrayLike) -> tuple[Array, Array]:
     return p, dp
 
 
-def _distance_rows(
-    p: Array, dp: Array, pairs: NDArray[np.int64], a: Array
-) -> tuple[Array, Array]:
+def _distance_rows(p: Array, dp: Array, pairs: NDArray[np.int64], a: Array) -> tuple[Array, Array]:
     """Residuals |p_i - p_j| - a and their Jacobian rows (eqs. 4.13-4.19)."""
     d = p[..., pairs[:, 0], :] - p[..., pairs[:, 1], :]
     L = np.sqrt(np.sum(d * d, axis=-1))
@@ -391,6 +435,9 @@ def passive_jacobian(robot: Robot, q: ArrayLike) -> tuple[Array, Array]:
 def forward_sensor(robot: Robot, q: ArrayLike) -> SensorFK:
     """Platform pose from all joint values, measured passive ones included (eqs. 4.8, 4.22-4.25).
 
+    The leg ends p_i follow from eq. 4.8, then T_B_A from the least-squares
+    rigid fit of the platform points p''_i onto them (:func:`rigid_fit`).
+
     Parameters
     ----------
     q : array, shape (..., n_joints)
@@ -403,9 +450,11 @@ def forward_sensor(robot: Robot, q: ArrayLike) -> SensorFK:
     """
     _check_robot(robot)
     qa = _as_batch(q, "q", robot.n_joints)
-    p = _Prepared.of(robot).leg_ends(qa)
-    T, rms = rigid_fit(robot.platform_points, p)
-    return SensorFK(T_base_platform=T, fit_residual=rms)
+    lead = qa.shape[:-1]
+    prep = _Prepared.of(robot)
+    p = prep.leg_ends_last(qa.reshape(-1, robot.n_joints).T)  # (3, N, n)
+    T, rms = _fit_pose_last(np.asarray(robot.platform_points, dtype=float), p)
+    return SensorFK(T_base_platform=T.reshape(*lead, 4, 4), fit_residual=rms.reshape(lead))
 
 
 # ------------------------------------------------- precomputed structure
@@ -416,25 +465,30 @@ class _DyadConst:
     T0: Array  # (4, 4)
     S1: Array  # hat(s) / omega
     S2: Array  # S1 @ S1 (zero for prismatic)
-    S3: Array  # S1^3 + S1 (zero for prismatic or pure rotations)
+    S3: Array  # S1^3 + S1 (zero for prismatic joints and for axes through the origin)
     omega: float  # |w| (revolute) or 1 (prismatic)
     revolute: bool
+    has_s3: bool
 
 
 def _dyad_const(T0: Array, twist: Array) -> _DyadConst:
     w = float(np.linalg.norm(twist[3:]))
     S = se3.hat(twist)
+    T0 = np.asarray(T0, dtype=float)
     if w > 0.5:
         S1 = S / w
         S2 = S1 @ S1
         S3 = S2 @ S1 + S1
-        return _DyadConst(np.asarray(T0, float), S1, S2, S3, w, True)
+        return _DyadConst(T0, S1, S2, S3, w, True, bool(np.any(np.abs(S3) > 0.0)))
     z = np.zeros((4, 4))
-    return _DyadConst(np.asarray(T0, float), S, z, z, 1.0, False)
+    return _DyadConst(T0, S, z, z, 1.0, False, False)
 
 
 def _coef(q: Array, omega: Array | float, revolute: Array | bool) -> tuple[Array, ...]:
-    """Coefficients of exp(hat(s) q) = I + f1 S1 + f2 S2 + f3 S3 and their q-derivatives."""
+    """exp(hat(s) q) = I + f1 S1 + f2 S2 + f3 S3 (eqs. 4.5-4.6) and df/dq.
+
+    Revolute (theta = |w| q): f = (sin, 1 - cos, theta - sin); prismatic: f = (q, 0, 0).
+    """
     th = omega * q
     s, c = np.sin(th), np.cos(th)
     f1 = np.where(revolute, s, q)
@@ -446,44 +500,36 @@ def _coef(q: Array, omega: Array | float, revolute: Array | bool) -> tuple[Array
     return f1, f2, f3, g1, g2, g3
 
 
-def _mul_exp_right(M: Array, dc: _DyadConst, q: Array) -> Array:
-    """M @ exp(hat(s) q) for M (4, 4) or (P, 4, 4), q (P,): Rodrigues with constant matrices."""
+def _exp_apply(dc: _DyadConst, q: Array, x: Array, reps: int = 1) -> Array:
+    """exp(hat(s) q) x for homogeneous points x (4,) constant or (4, reps * n), q (n,)."""
     f1, f2, f3, *_ = _coef(q, dc.omega, dc.revolute)
-    out = M + f1[:, None, None] * _rmul(M, dc.S1) + f2[:, None, None] * _rmul(M, dc.S2)
-    if dc.revolute and np.any(dc.S3):
-        out = out + f3[:, None, None] * _rmul(M, dc.S3)
-    return np.asarray(out)
-
-
-def _rmul(M: Array, C: Array) -> Array:
-    """M (P, 4, 4) @ C (4, 4) as one GEMM (numpy's stacked matmul loops per matrix)."""
-    return (np.ascontiguousarray(M).reshape(-1, 4) @ C).reshape(M.shape)
-
-
-def _exp_apply(dc: _DyadConst, q: Array, x: Array) -> Array:
-    """exp(hat(s) q) x for homogeneous points x (P, 4) or (4,), q (P,)."""
-    f1, f2, f3, *_ = _coef(q, dc.omega, dc.revolute)
-    out = x + f1[:, None] * (x @ dc.S1.T) + f2[:, None] * (x @ dc.S2.T)
-    if dc.revolute and np.any(dc.S3):
-        out = out + f3[:, None] * (x @ dc.S3.T)
-    return np.asarray(out)
+    if reps > 1:
+        f1, f2, f3 = np.tile(f1, reps), np.tile(f2, reps), np.tile(f3, reps)
+    terms = [(f1, dc.S1), (f2, dc.S2)] + ([(f3, dc.S3)] if dc.has_s3 else [])
+    if x.ndim == 1:
+        out = np.broadcast_to(x[:, None], (4, q.size)).copy()
+        for f, Sk in terms:
+            out += (Sk @ x)[:, None] * f
+        return out
+    out = x.copy()
+    for f, Sk in terms:
+        out += (Sk @ x) * f
+    return out
 
 
 class _Prepared:
     """Per-robot constants of the fast path (cached per robot object)."""
 
-    _cache: weakref.WeakKeyDictionary[Robot, _Prepared] = weakref.WeakKeyDictionary()
+    _cache: ClassVar[weakref.WeakKeyDictionary[Robot, _Prepared]] = weakref.WeakKeyDictionary()
 
     def __init__(self, robot: Robot) -> None:
         self.robot = robot
-        self.dyads = [
-            [_dyad_const(d.T0, d.twist) for d in leg.dyads] for leg in robot.legs
-        ]
+        self.dyads = [[_dyad_const(d.T0, d.twist) for d in leg.dyads] for leg in robot.legs]
         self.pairs, self.a = constraint_pairs(robot)
         passive = robot.passive_mask
         self.m = int(np.count_nonzero(passive))
         self.n_act = robot.n_joints - self.m
-        self.act_idx = np.flatnonzero(~passive)
+        self.act_idx = np.flatnonzero(robot.actuated_mask)
         self.pas_idx = np.flatnonzero(passive)
         per_leg = [int(np.count_nonzero(passive[robot.leg_slice(i)])) for i in range(robot.n_legs)]
         # Fast path: at most one passive joint per leg.
@@ -497,15 +543,21 @@ class _Prepared:
         self.legs_with = np.array(legs_with, dtype=np.int64)
         col_of_leg = {leg: c for c, leg in enumerate(legs_with)}
         K = len(self.pairs)
-        # For the single path: Jacobian entry (k, col) from leg pairs[k, 0] (+) and [k, 1] (-).
+        # Single path: J[k, col(leg)] gets +e_k.dp from pairs[k, 0] and -e_k.dp from pairs[k, 1].
         self.rows_i = np.array([k for k in range(K) if self.pairs[k, 0] in col_of_leg], np.int64)
         self.cols_i = np.array([col_of_leg[int(self.pairs[k, 0])] for k in self.rows_i], np.int64)
         self.rows_j = np.array([k for k in range(K) if self.pairs[k, 1] in col_of_leg], np.int64)
         self.cols_j = np.array([col_of_leg[int(self.pairs[k, 1])] for k in self.rows_j], np.int64)
         pdc = [self.dyads[i][self.leg_passive_local[i]] for i in legs_with]
-        self.p_omega = np.array([d.omega for d in pdc])
-        self.p_revolute = np.array([d.revolute for d in pdc], dtype=bool)
-        self.p_has_s3 = any(d.revolute and bool(np.any(d.S3)) for d in pdc)
+        self.p_omega = np.array([d.omega for d in pdc])[:, None]
+        self.p_revolute = np.array([d.revolute for d in pdc], dtype=bool)[:, None]
+        self.p_has_s3 = any(d.has_s3 for d in pdc)
+        self.p_all_revolute = bool(np.all(self.p_revolute))
+        self.p_unit = bool(np.all(self.p_omega == 1.0))
+        self.rows_i_all = bool(np.array_equal(self.rows_i, np.arange(K)))
+        self.rows_j_all = bool(np.array_equal(self.rows_j, np.arange(K)))
+        self.cols_i_ident = bool(np.array_equal(self.cols_i, np.arange(len(self.cols_i))))
+        self.points = np.asarray(robot.platform_points, dtype=float)
 
     @classmethod
     def of(cls, robot: Robot) -> _Prepared:
@@ -515,68 +567,71 @@ class _Prepared:
             cls._cache[robot] = prep
         return prep
 
-    # -- chain pieces with actuated (known) joints, evaluated once per call
-    def _prefix(self, i: int, q: Array, upto: int) -> Array:
-        """T0_1 E_1 ... T0_upto (frame before joint ``upto``'s exp): (P, 4, 4)."""
-        ds = self.dyads[i]
-        off = self.robot.leg_slice(i).start
-        M: Array = np.broadcast_to(ds[0].T0, (q.shape[0], 4, 4))
-        for j in range(upto):
-            M = _mul_exp_right(M, ds[j], q[:, off + j])
-            M = _rmul(M, ds[j + 1].T0)
-        return M
+    # -- chain pieces, pose-last, q as (n_joints, n)
+    def _suffix(self, i: int, qT: Array, start: int) -> Array:
+        """E_start T0_(start+1) ... T0_n E_n p'_i (homogeneous) in frame ``start``: (4, n).
 
-    def _suffix(self, i: int, q: Array, start: int) -> Array:
-        """T0_start E_start ... T0_n E_n p'_i (homogeneous), dyads start..n-1: (P, 4)."""
+        With ``start = -1`` the whole chain including T0_1 (the leg end in B).
+        """
         ds = self.dyads[i]
         off = self.robot.leg_slice(i).start
-        x: Array = np.broadcast_to(
-            np.append(self.robot.legs[i].leg_end, 1.0), (q.shape[0], 4)
-        )
-        for j in range(len(ds) - 1, start - 1, -1):
-            x = _exp_apply(ds[j], q[:, off + j], x)
-            x = x @ ds[j].T0.T
+        x = np.append(self.robot.legs[i].leg_end, 1.0)
+        for j in range(len(ds) - 1, max(start, 0) - 1, -1):
+            x = _exp_apply(ds[j], qT[off + j], x)
+            if j > start:
+                x = ds[j].T0 @ x
+        if x.ndim == 1:
+            x = np.broadcast_to(x[:, None], (4, qT.shape[1]))
         return x
 
-    def leg_ends(self, q: ArrayLike) -> Array:
-        """All leg ends (..., N, 3) from all joints (eq. 4.8), right-to-left on points."""
-        qa = np.asarray(q, dtype=float)
-        lead = qa.shape[:-1]
-        qf = qa.reshape(-1, self.robot.n_joints)
-        p = np.stack([self._suffix(i, qf, 0)[:, :3] for i in range(self.robot.n_legs)], axis=1)
-        return p.reshape(*lead, self.robot.n_legs, 3)
+    def leg_ends_last(self, qT: Array) -> Array:
+        """All leg ends from all joints (eq. 4.8), pose-last: qT (n_joints, n) -> (3, N, n)."""
+        return np.stack([self._suffix(i, qT, -1)[:3] for i in range(self.robot.n_legs)], axis=1)
 
-    def single_terms(self, q: Array) -> tuple[Array, Array, Array, Array]:
-        """For legs with one passive joint: p = p0 + f1 A + f2 B + f3 C (each (P, L, 3))."""
-        P = q.shape[0]
-        legs = self.legs_with
-        p0 = np.empty((P, len(legs), 3))
+    def _prefix_apply(self, i: int, qT: Array, upto: int, V: Array, reps: int) -> Array:
+        """T0_1 E_1 ... E_(upto-1) T0_upto applied to stacked vectors V (4, reps n)."""
+        ds = self.dyads[i]
+        off = self.robot.leg_slice(i).start
+        V = ds[upto].T0 @ V
+        for j in range(upto - 1, -1, -1):
+            V = _exp_apply(ds[j], qT[off + j], V, reps)
+            V = ds[j].T0 @ V
+        return V
+
+    def single_terms(self, qT: Array) -> tuple[Array, Array, Array, Array]:
+        """Legs with one passive joint: p = p0 + f1 A + f2 B + f3 C, each (3, L, n).
+
+        g = leg end in the passive dyad's frame (after its exp); p0, A, B, C
+        are the prefix chain (up to the passive dyad's T0) applied to g,
+        S1 g, S2 g, S3 g -- all stacked and pushed through the chain at once.
+        """
+        n = qT.shape[1]
+        L = len(self.legs_with)
+        p0 = np.empty((3, L, n))
         A = np.empty_like(p0)
         B = np.empty_like(p0)
         C = np.zeros_like(p0)
-        for c, i in enumerate(legs):
-            loc = self.leg_passive_local[int(i)]
-            G = self._prefix(int(i), q, loc)  # includes T0 of the passive dyad
-            g = self._suffix(int(i), q, loc + 1)  # (P, 4)
-            dc = self.dyads[int(i)][loc]
-            R, t = G[:, :3, :3], G[:, :3, 3]
-
-            def rot(v: Array, R: Array = R) -> Array:
-                return np.einsum("pab,pb->pa", R, v)
-
-            p0[:, c] = rot(g[:, :3]) + t
-            A[:, c] = rot((g @ dc.S1.T)[:, :3])
-            B[:, c] = rot((g @ dc.S2.T)[:, :3])
-            if dc.revolute and np.any(dc.S3):
-                C[:, c] = rot((g @ dc.S3.T)[:, :3])
+        for c, i in enumerate(self.legs_with.tolist()):
+            loc = self.leg_passive_local[i]
+            ds = self.dyads[i]
+            g = self._suffix(i, qT, loc + 1)  # (4, n), without T0_(loc+1)
+            g = ds[loc + 1].T0 @ g if loc + 1 < len(ds) else g
+            dc = ds[loc]
+            parts = [g, dc.S1 @ g, dc.S2 @ g] + ([dc.S3 @ g] if dc.has_s3 else [])
+            V = self._prefix_apply(i, qT, loc, np.concatenate(parts, axis=1), len(parts))
+            p0[:, c] = V[:3, :n]
+            A[:, c] = V[:3, n : 2 * n]
+            B[:, c] = V[:3, 2 * n : 3 * n]
+            if dc.has_s3:
+                C[:, c] = V[:3, 3 * n :]
         return p0, A, B, C
 
-    def fixed_ends(self, q: Array) -> Array:
-        """Leg ends of legs without passive joints: (P, N, 3) with only those filled."""
-        p = np.zeros((q.shape[0], self.robot.n_legs, 3))
+    def fixed_ends(self, qT: Array) -> Array:
+        """Leg ends of the legs without passive joints, (3, N, n) (others zero)."""
+        p = np.zeros((3, self.robot.n_legs, qT.shape[1]))
         for i in range(self.robot.n_legs):
             if self.leg_passive_local[i] < 0:
-                p[:, i] = self._suffix(i, q, 0)[:, :3]
+                p[:, i] = self._suffix(i, qT, -1)[:3]
         return p
 
 
@@ -584,100 +639,118 @@ class _Prepared:
 
 
 class _SingleEval:
-    """Residuals/Jacobian when every leg has at most one passive joint (closed form).
+    """Residuals/Jacobian when every leg has at most one passive joint (closed form), pose-last.
 
     With the actuated joints fixed, leg i's end is
     ``p_i(q) = p0 + f1(q) A + f2(q) B + f3(q) C`` (Rodrigues, eq. 4.6, pushed
-    through the constant parts of eq. 4.8), so both p_i and
-    ``dp_i/dq = T_B_i2 hat(s_i2) T_B_i2^-1 p_i`` (eq. 4.12) cost a few
-    element-wise operations per iteration.
+    through the constant parts of eq. 4.8), and
+    ``dp_i/dq = T_B_i hat(s_i) T_B_i^-1 p_i = f1' A + f2' B + f3' C``
+    (eq. 4.12); both cost a few element-wise operations per iteration.
     """
 
-    def __init__(self, prep: _Prepared, qfull: Array) -> None:
+    def __init__(self, prep: _Prepared, qT: Array) -> None:
         self.prep = prep
-        self.p0, self.A, self.B, self.C = prep.single_terms(qfull)
-        self.all_legs = len(prep.legs_with) == prep.robot.n_legs
-        self.pfix = None if self.all_legs else prep.fixed_ends(qfull)
+        self.p0, self.A, self.B, self.C = prep.single_terms(qT)
+        all_legs = len(prep.legs_with) == prep.robot.n_legs
+        self.pfix = None if all_legs else prep.fixed_ends(qT)
 
     def take(self, keep: NDArray[np.int64]) -> None:
-        self.p0, self.A, self.B, self.C = (x[keep] for x in (self.p0, self.A, self.B, self.C))
+        self.p0, self.A, self.B, self.C = (x[..., keep] for x in (self.p0, self.A, self.B, self.C))
         if self.pfix is not None:
-            self.pfix = self.pfix[keep]
+            self.pfix = self.pfix[..., keep]
 
     def __call__(self, qp: Array) -> tuple[Array, Array, Array]:
         pr = self.prep
-        f1, f2, f3, g1, g2, g3 = _coef(qp, pr.p_omega, pr.p_revolute)
-        pl = self.p0 + f1[..., None] * self.A + f2[..., None] * self.B
-        dpl = g1[..., None] * self.A + g2[..., None] * self.B
+        if pr.p_all_revolute:
+            th = qp if pr.p_unit else pr.p_omega * qp
+            sn, cs = np.sin(th), np.cos(th)
+            f1, f2 = sn, 1.0 - cs
+            g1, g2 = (cs, sn) if pr.p_unit else (pr.p_omega * cs, pr.p_omega * sn)
+            f3, g3 = th - sn, (f2 if pr.p_unit else pr.p_omega * f2)
+        else:
+            f1, f2, f3, g1, g2, g3 = _coef(qp, pr.p_omega, pr.p_revolute)
+        pl = self.p0 + f1 * self.A
+        pl += f2 * self.B
+        dpl = g1 * self.A
+        dpl += g2 * self.B
         if pr.p_has_s3:
-            pl = pl + f3[..., None] * self.C
-            dpl = dpl + g3[..., None] * self.C
+            pl += f3 * self.C
+            dpl += g3 * self.C
         if self.pfix is None:
             p = pl
         else:
             p = self.pfix.copy()
             p[:, pr.legs_with] = pl
-        d = p[:, pr.pairs[:, 0]] - p[:, pr.pairs[:, 1]]
-        L = np.sqrt(np.sum(d * d, axis=-1))
-        e = d / L[..., None]
-        n, K = L.shape
-        J = np.zeros((n, K, pr.m))
-        J[:, pr.rows_i, pr.cols_i] = np.sum(e[:, pr.rows_i] * dpl[:, pr.cols_i], axis=-1)
-        J[:, pr.rows_j, pr.cols_j] -= np.sum(e[:, pr.rows_j] * dpl[:, pr.cols_j], axis=-1)
-        return L - pr.a, J, p
+        d = p[:, pr.pairs[:, 0]]
+        d -= p[:, pr.pairs[:, 1]]  # (3, K, n)
+        L = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        d /= L
+        K, n = L.shape
+        J = np.zeros((K, pr.m, n))
+        ei = d if pr.rows_i_all else d[:, pr.rows_i]
+        ej = d if pr.rows_j_all else d[:, pr.rows_j]
+        di = dpl if pr.cols_i_ident else dpl[:, pr.cols_i]
+        J[pr.rows_i, pr.cols_i] = ei[0] * di[0] + ei[1] * di[1] + ei[2] * di[2]
+        dj = dpl[:, pr.cols_j]
+        J[pr.rows_j, pr.cols_j] -= ej[0] * dj[0] + ej[1] * dj[1] + ej[2] * dj[2]
+        L -= pr.a[:, None]
+        return L, J, p
 
 
 class _GeneralEval:
     """Residuals/Jacobian from the full leg chains (any number of passive joints per leg)."""
 
-    def __init__(self, prep: _Prepared, qfull: Array) -> None:
+    def __init__(self, prep: _Prepared, qT: Array) -> None:
         self.prep = prep
-        self.q = qfull.copy()
+        self.q = np.ascontiguousarray(qT.T)
 
     def take(self, keep: NDArray[np.int64]) -> None:
         self.q = self.q[keep]
 
     def __call__(self, qp: Array) -> tuple[Array, Array, Array]:
         pr = self.prep
-        self.q[:, pr.pas_idx] = qp
+        self.q[:, pr.pas_idx] = qp.T
         p, dp = leg_end_jacobian(pr.robot, self.q)
         r, J = _distance_rows(p, dp[..., pr.pas_idx], pr.pairs, pr.a)
-        return r, J, p
+        return r.T, J.transpose(1, 2, 0), p.transpose(2, 1, 0)
 
 
 def _step_cramer3(J: Array, r: Array) -> tuple[Array, Array]:
-    """Newton step -J^-1 r for (n, 3, 3) J by the adjugate, and 1/cond_F(J)."""
-    a, b, c = J[:, 0, 0], J[:, 0, 1], J[:, 0, 2]
-    d, e, f = J[:, 1, 0], J[:, 1, 1], J[:, 1, 2]
-    g, h, k = J[:, 2, 0], J[:, 2, 1], J[:, 2, 2]
+    """Newton step -J^-1 r for pose-last J (3, 3, n) by the adjugate, and 1/cond_F(J)."""
+    a, b, c = J[0, 0], J[0, 1], J[0, 2]
+    d, e, f = J[1, 0], J[1, 1], J[1, 2]
+    g, h, k = J[2, 0], J[2, 1], J[2, 2]
     A00, A01, A02 = e * k - f * h, c * h - b * k, b * f - c * e
     A10, A11, A12 = f * g - d * k, a * k - c * g, c * d - a * f
     A20, A21, A22 = d * h - e * g, b * g - a * h, a * e - b * d
     det = a * A00 + b * A10 + c * A20
-    r0, r1, r2 = r[:, 0], r[:, 1], r[:, 2]
+    r0, r1, r2 = r[0], r[1], r[2]
     adjn = np.sqrt(
-        A00**2 + A01**2 + A02**2 + A10**2 + A11**2 + A12**2 + A20**2 + A21**2 + A22**2
-    )
-    jn = np.sqrt(np.sum(J * J, axis=(1, 2)))
+        A00 * A00 + A01 * A01 + A02 * A02 + A10 * A10 + A11 * A11
+        + A12 * A12 + A20 * A20 + A21 * A21 + A22 * A22
+    )  # fmt: skip
+    jn = np.sqrt(np.sum(J * J, axis=(0, 1)))
     with np.errstate(divide="ignore", invalid="ignore"):
         rcond = np.abs(det) / (jn * adjn)
         inv_det = -1.0 / det
-        step = np.stack(
+        step = np.array(
             [
                 (A00 * r0 + A01 * r1 + A02 * r2) * inv_det,
                 (A10 * r0 + A11 * r1 + A12 * r2) * inv_det,
                 (A20 * r0 + A21 * r1 + A22 * r2) * inv_det,
-            ],
-            axis=1,
+            ]
         )
     return step, np.nan_to_num(rcond, nan=0.0)
 
 
 def _step_lstsq(J: Array, r: Array) -> tuple[Array, Array]:
-    """Gauss-Newton step -J^+ r (batched SVD) and 1/(|J|_F |J^+|_F)."""
-    U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    """Gauss-Newton step -J^+ r (batched SVD) and 1/(|J|_F |J^+|_F), pose-last."""
+    Jn = np.moveaxis(J, -1, 0)  # (n, K, m)
+    if not np.all(np.isfinite(Jn)):
+        Jn = np.nan_to_num(Jn, nan=0.0, posinf=0.0, neginf=0.0)
+    U, S, Vt = np.linalg.svd(Jn, full_matrices=False)
     smax = S[:, :1]
-    ok = S > 1e-300 * np.maximum(smax, 1e-300)
+    ok = smax * 1e-300 < S
     Sinv = np.where(ok, 1.0 / np.where(ok, S, 1.0), 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         rcond = np.where(
@@ -685,8 +758,8 @@ def _step_lstsq(J: Array, r: Array) -> tuple[Array, Array]:
             1.0 / (np.sqrt(np.sum(S * S, axis=1)) * np.sqrt(np.sum(Sinv * Sinv, axis=1))),
             0.0,
         )
-    ur = np.einsum("nka,nk->na", U, r)
-    step = -np.einsum("nab,na->nb", Vt, ur * Sinv)
+    ur = np.einsum("nka,kn->na", U, r)
+    step = -np.einsum("nab,na->bn", Vt, ur * Sinv)
     return step, rcond
 
 
@@ -741,7 +814,7 @@ def forward(
     FKResult
         Status per pose: ``"converged"``; ``"max_iterations"`` (e.g. an
         unreachable or inconsistent actuated set); ``"singular"`` (Jacobian
-        near-singular, the solution is not locally unique or not reliable);
+        near-singular: the solution is not locally unique or not reliable);
         ``"diverged"`` (non-finite values or a residual above 1000 times the
         largest leg-end distance). Non-converged poses get NaN in
         ``T_base_platform``, ``fit_residual`` and the passive entries of ``q``.
@@ -777,11 +850,11 @@ def forward(
     if method not in ("auto", "general"):
         raise ValueError(f"method: {method!r}, must be 'auto' or 'general'")
 
-    qfull = np.empty((P, robot.n_joints))
-    qfull[:, prep.act_idx] = qa2
-    qfull[:, prep.pas_idx] = q0
+    qT = np.empty((robot.n_joints, P))
+    qT[prep.act_idx] = qa2.T
+    qT[prep.pas_idx] = q0.T
     ev: _SingleEval | _GeneralEval = (
-        _SingleEval(prep, qfull) if (method == "auto" and prep.single) else _GeneralEval(prep, qfull)
+        _SingleEval(prep, qT) if (method == "auto" and prep.single) else _GeneralEval(prep, qT)
     )
     solve = _step_cramer3 if prep.square3 else _step_lstsq
     div_limit = 1e3 * float(np.max(prep.a))
@@ -789,54 +862,55 @@ def forward(
     code = np.full(P, _MAXIT, dtype=np.int64)
     iters = np.zeros(P, dtype=np.int64)
     resid = np.full(P, np.nan)
-    q_out = np.full((P, m), np.nan)
-    p_out = np.full((P, robot.n_legs, 3), np.nan)
+    q_out = np.full((m, P), np.nan)
+    p_out = np.full((3, robot.n_legs, P), np.nan)
     idx = np.arange(P)
-    qp = q0.astype(float, copy=True)
+    qp = q0.T.copy()  # (m, n) working set
     for it in range(max_iter + 1):
         if idx.size == 0:
             break
         r, J, p = ev(qp)
         with np.errstate(invalid="ignore"):
-            err = np.max(np.abs(r), axis=1)
+            err = np.max(np.abs(r), axis=0)
         resid[idx] = err
         iters[idx] = it
-        finite = np.isfinite(err) & np.all(np.isfinite(J), axis=(1, 2))
+        finite = np.isfinite(err) & np.all(np.isfinite(J), axis=(0, 1))
         step, rcond = solve(J, r)
         conv = finite & (err <= tol)
         div = ~finite | (err > div_limit)
         sing = ~div & (rcond < singular_tol)
-        done_conv = conv & ~sing
         if it < max_iter:
-            div |= ~sing & ~conv & ~np.all(np.isfinite(step), axis=1)
-        code[idx[done_conv]] = _CONVERGED
-        q_out[idx[done_conv]] = qp[done_conv]
-        p_out[idx[done_conv]] = p[done_conv]
+            div |= ~sing & ~conv & ~np.all(np.isfinite(step), axis=0)
+        good = conv & ~sing & ~div
+        code[idx[good]] = _CONVERGED
+        q_out[:, idx[good]] = qp[:, good]
+        p_out[:, :, idx[good]] = p[:, :, good]
         code[idx[sing & ~div]] = _SINGULAR
         code[idx[div]] = _DIVERGED
         if it == max_iter:
             break
-        keep = np.flatnonzero(~(conv | div | sing))
-        if keep.size < idx.size:
+        done = conv | div | sing
+        if np.any(done):
+            keep = np.flatnonzero(~done)
             idx = idx[keep]
-            qp, step = qp[keep], step[keep]
+            qp, step = qp[:, keep], step[:, keep]
             ev.take(keep)
         qp = qp + step
 
     ok = code == _CONVERGED
-    # Wrap revolute passive joints to (-pi, pi].
+    # Revolute passive joints wrapped to (-pi, pi].
     rev = robot.revolute_mask[prep.pas_idx]
-    q_out[:, rev] = np.pi - np.mod(np.pi - q_out[:, rev], 2.0 * np.pi)
-    q_res = qfull.copy()
-    q_res[:, prep.pas_idx] = q_out
+    q_out[rev] = np.pi - np.mod(np.pi - q_out[rev], 2.0 * np.pi)
+    q_res = qT.copy()
+    q_res[prep.pas_idx] = q_out
     T = np.full((P, 4, 4), np.nan)
     fit = np.full(P, np.nan)
     if np.any(ok):
-        T[ok], fit[ok] = rigid_fit(robot.platform_points, p_out[ok])
+        T[ok], fit[ok] = _fit_pose_last(prep.points, p_out[:, :, ok])
     names = np.array(STATUSES)
     return FKResult(
         T_base_platform=T.reshape(*lead, 4, 4),
-        q=q_res.reshape(*lead, robot.n_joints),
+        q=q_res.T.reshape(*lead, robot.n_joints),
         converged=ok.reshape(lead),
         iterations=iters.reshape(lead),
         residual=resid.reshape(lead),
