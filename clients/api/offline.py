@@ -1,0 +1,251 @@
+"""Offline commands on exchange documents: robot validate/compile, fk, ik, workspace.
+
+As ``shared/formats/README.md`` specifies::
+
+    parcal robot validate ROBOT.json
+    parcal fk ROBOT.json SESSION.json --out FK.json     # numerical FK from the actuated values
+    parcal ik ROBOT.json POSES.json --out IK.json       # all branches
+    parcal workspace ROBOT.json --png OUT.png [--orientation R] [--samples N]
+
+plus ``parcal robot compile ASSEMBLY.json --out ROBOT.json`` (module assembly
+-> ``parcal.robot/1``, docs/modules.md). Each command exits 0 on success and
+prints one summary line; bad input ends it with one line
+``parcal: <file>: <field>: <reason>`` and exit code 2
+(:func:`clients.api.cli_util.fail`), never a traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from clients.api.cli_util import fail, read_json, write_json
+
+robot_app = typer.Typer(
+    name="robot",
+    help="Robot documents: validate, compile module assemblies.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+RobotArg = Annotated[Path, typer.Argument(metavar="ROBOT.json", help="parcal.robot/1 document.")]
+
+
+# ------------------------------------------------------------------ loading
+def load_robot_file(path: Path) -> Any:
+    """Read and validate a robot file (``parcal.robot/1`` or ``parcal.assembly/1``)."""
+    from kinematics.modules import ASSEMBLY_FORMAT, AssemblyError, compile_assembly
+    from kinematics.validation import ModelValidationError, validate_robot_document
+
+    doc = read_json(path)
+    try:
+        if isinstance(doc, dict) and doc.get("format") == ASSEMBLY_FORMAT:
+            doc = compile_assembly(doc).to_dict()
+        return validate_robot_document(doc)
+    except (ModelValidationError, AssemblyError) as exc:
+        fail(f"{path}: {exc}")
+
+
+def _load_session(path: Path, robot: Any) -> Any:
+    from kinematics.validation import ModelValidationError, validate_session_document
+
+    doc = read_json(path)
+    try:
+        return validate_session_document(doc, robot)
+    except ModelValidationError as exc:
+        fail(f"{path}: {exc}")
+
+
+def _load_poses(path: Path) -> Any:
+    from kinematics.validation import ModelValidationError, validate_poses_document
+
+    doc = read_json(path)
+    try:
+        return validate_poses_document(doc)
+    except ModelValidationError as exc:
+        fail(f"{path}: {exc}")
+
+
+def _summary(robot: Any) -> str:
+    from kinematics.modules import mobility
+
+    n_act = int(np.sum(robot.actuated_mask))
+    return (
+        f"{robot.n_legs} legs, {robot.n_joints} joints ({n_act} actuated, "
+        f"{robot.n_joints - n_act} passive), mobility {mobility(robot)} (eq. 3.1)"
+    )
+
+
+# ----------------------------------------------------------------- commands
+@robot_app.command("validate")
+def robot_validate(robot_path: RobotArg) -> None:
+    """Check a robot document (format, SE(3) frames, unit twists, 6-DOF mobility)."""
+    robot = load_robot_file(robot_path)
+    print(f"{robot_path}: valid parcal.robot/1 {robot.name!r}: {_summary(robot)}")
+
+
+@robot_app.command("compile")
+def robot_compile(
+    assembly_path: Annotated[
+        Path, typer.Argument(metavar="ASSEMBLY.json", help="parcal.assembly/1 document.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Where to write the parcal.robot/1 document.")],
+) -> None:
+    """Compile a module assembly (docs/modules.md) into a parcal.robot/1 document."""
+    from kinematics.modules import ASSEMBLY_FORMAT
+
+    doc = read_json(assembly_path)
+    if not isinstance(doc, dict) or doc.get("format") != ASSEMBLY_FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        fail(f"{assembly_path}: format: {got!r}, must be {ASSEMBLY_FORMAT!r}")
+    robot = load_robot_file(assembly_path)
+    write_json(out, robot.to_dict())
+    print(f"{out}: parcal.robot/1 {robot.name!r}: {_summary(robot)}")
+
+
+def fk(
+    robot_path: RobotArg,
+    session_path: Annotated[
+        Path, typer.Argument(metavar="SESSION.json", help="parcal.session/1 document.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Where to write parcal.fk/1.")],
+    start: Annotated[
+        str,
+        typer.Option(
+            "--start",
+            help="Initial guess of the passive joints: 'session' (their encoder readings) "
+            "or 'zero' (the robot's q = 0 configuration).",
+        ),
+    ] = "session",
+) -> None:
+    """Numerical forward kinematics from the actuated values (eqs. 4.16-4.25)."""
+    from kinematics.fk import forward
+    from kinematics.io import fk_document
+
+    if start not in ("session", "zero"):
+        fail(f"--start: {start!r}, must be 'session' or 'zero'")
+    robot = load_robot_file(robot_path)
+    session = _load_session(session_path, robot)
+    q = session.q
+    q0 = q[:, robot.passive_mask] if start == "session" else None
+    try:
+        res = forward(robot, q[:, robot.actuated_mask], q_passive0=q0)
+    except ValueError as exc:
+        fail(f"{robot_path}: {exc}")
+    doc = fk_document(
+        robot,
+        res.T_base_platform,
+        res.q,
+        res.converged,
+        status=[str(s) for s in np.asarray(res.status).ravel()],
+        residual=res.residual,
+    )
+    write_json(out, doc)
+    n = int(np.size(res.converged))
+    ok = int(np.sum(res.converged))
+    print(f"{out}: {n} poses, {ok} converged, {n - ok} not (see 'status')")
+
+
+def ik(
+    robot_path: RobotArg,
+    poses_path: Annotated[
+        Path, typer.Argument(metavar="POSES.json", help="parcal.poses/1 document.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Where to write parcal.ik/1.")],
+) -> None:
+    """Inverse kinematics of platform poses T_{B,A}: every branch (section 4.3)."""
+    from kinematics.ik import inverse
+    from kinematics.io import ik_document
+
+    robot = load_robot_file(robot_path)
+    T = _load_poses(poses_path)
+    try:
+        res = inverse(robot, T)
+    except ValueError as exc:
+        fail(f"{robot_path}: {exc}")
+    doc = ik_document(robot, res.q, res.valid)
+    write_json(out, doc)
+    counts = np.asarray(res.valid).sum(axis=1)
+    print(
+        f"{out}: {len(counts)} poses, {int(np.sum(counts > 0))} reachable, "
+        f"{int(counts.sum())} solutions"
+    )
+
+
+def parse_orientation(text: str) -> np.ndarray:
+    """``--orientation``: 'identity', 'rx,ry,rz' (rotation vector, rad) or 9 numbers (row-major)."""
+    from kinematics import se3
+
+    t = text.strip().lower()
+    if t in ("", "identity", "i"):
+        return np.eye(3)
+    try:
+        vals = [float(x) for x in t.replace(";", ",").split(",")]
+    except ValueError:
+        fail(f"--orientation: {text!r}: expected 'identity', 'rx,ry,rz' (rad) or 9 numbers")
+    if not all(math.isfinite(v) for v in vals):
+        fail(f"--orientation: {text!r}: NaN or inf")
+    if len(vals) == 3:
+        return se3.exp_so3(np.array(vals))
+    if len(vals) == 9:
+        R = np.array(vals).reshape(3, 3)
+        why = se3.check_transform(se3.make_transform(R, None), tol=1e-6)
+        if why is not None:
+            fail(f"--orientation: {why}")
+        return R
+    fail(f"--orientation: {len(vals)} numbers, expected 3 (rotation vector, rad) or 9 (matrix)")
+
+
+def workspace(
+    robot_path: RobotArg,
+    png: Annotated[Path, typer.Option("--png", help="Where to write the picture.")],
+    orientation: Annotated[
+        str,
+        typer.Option(
+            "--orientation",
+            help="Platform orientation R_{B,A}: 'identity', 'rx,ry,rz' rotation vector (rad) "
+            "or 9 numbers (row-major matrix).",
+        ),
+    ] = "identity",
+    samples: Annotated[
+        int, typer.Option("--samples", help="Grid samples per axis (section 4.4).")
+    ] = 40,
+) -> None:
+    """Positioning workspace for a fixed platform orientation (section 4.4), as a PNG."""
+    if samples < 2 or samples > 400:
+        fail(f"--samples: {samples}, must be between 2 and 400")
+    R = parse_orientation(orientation)
+    robot = load_robot_file(robot_path)
+    try:
+        ws_mod = importlib.import_module("kinematics.workspace")
+    except ModuleNotFoundError as exc:
+        if exc.name != "kinematics.workspace":
+            raise
+        fail("workspace: kinematics.workspace is not available in this build")
+    try:
+        ws = ws_mod.positioning_workspace(robot, R, samples=samples)
+        data = ws_mod.render_png(ws)
+    except ValueError as exc:
+        fail(f"{robot_path}: {exc}")
+    try:
+        png.parent.mkdir(parents=True, exist_ok=True)
+        png.write_bytes(data)
+    except OSError as exc:
+        fail(f"{png}: cannot write: {exc.strerror or exc}")
+    volume = getattr(ws, "volume", None)
+    extra = f", volume {float(volume) / 1e9:.4g} m^3" if volume is not None else ""
+    print(f"{png}: positioning workspace of {robot.name!r}{extra}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``robot validate|compile``, ``fk``, ``ik`` and ``workspace`` to ``parcal``."""
+    app.add_typer(robot_app, name="robot")
+    app.command("fk")(fk)
+    app.command("ik")(ik)
+    app.command("workspace")(workspace)
