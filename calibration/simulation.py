@@ -367,8 +367,9 @@ def default_home(robot: Robot) -> tuple[Array, Array]:
 
     For the section 6.1 robot (3 legs of 3 dyads), the home of
     ``thesis_errors.json`` (platform parallel to B at z = 650 mm). For other
-    robots: the platform points fitted to the leg ends at a slightly bent
-    joint configuration, then solved exactly.
+    robots: from 32 seeded joint configurations, the leg ends are moved
+    continuously onto the platform points rigidly fitted to them; the best
+    conditioned closed configuration is the home.
 
     Raises
     ------
@@ -382,12 +383,30 @@ def default_home(robot: Robot) -> tuple[Array, Array]:
         q, ok = solve_legs(robot, T[None], q_home[None])
         if ok[0]:
             return T, q[0]
-    q0 = np.full(robot.n_joints, 0.3)
-    T = fit_platform(robot, robot.leg_end_positions(q0)[None])[0]
-    q, ok = solve_legs(robot, T[None], q0[None])
-    if not ok[0]:
+    # Generic robot: from seeded joint configurations, move the leg ends
+    # continuously onto the platform points fitted to them, and keep the best
+    # conditioned result.
+    rng = np.random.default_rng(0)
+    lo = np.where(np.isfinite(robot.limits[:, 0]), robot.limits[:, 0], -1.0)
+    hi = np.where(np.isfinite(robot.limits[:, 1]), robot.limits[:, 1], 1.0)
+    q = rng.uniform(np.maximum(lo, -1.0), np.minimum(hi, 1.0), (32, robot.n_joints))
+    p0 = robot.leg_end_positions(q)
+    T = fit_platform(robot, p0)
+    p1 = se3.transform_points(T[:, None], np.asarray(robot.platform_points, dtype=float))
+    ok = np.ones(len(q), dtype=bool)
+    for t in np.linspace(0.1, 1.0, 10):
+        q, ok_t = _solve_points(robot, (1 - t) * p0 + t * p1, q, 1e-11, 30)
+        ok &= ok_t
+        q[~ok] = 0.0  # keep dead candidates finite; they are dropped below
+    ok &= np.all((q >= robot.limits[:, 0]) & (q <= robot.limits[:, 1]), axis=1)
+    if not ok.any():
         raise ValueError("home: no consistent home pose found for this robot; give one")
-    return T, q[0]
+    cond = np.full(len(q), np.inf)
+    cond[ok] = _conditioning(robot, q[ok])
+    k = int(np.argmin(cond))
+    if not np.isfinite(cond[k]):
+        raise ValueError("home: every home pose found is singular; give one")
+    return T[k], q[k]
 
 
 def fit_platform(robot: Robot, p: Array) -> Array:
@@ -435,6 +454,17 @@ def solve_legs(
     P = T.shape[0]
     q = np.array(np.broadcast_to(np.asarray(q0, dtype=float), (P, robot.n_joints)))
     target = se3.transform_points(T[:, None], np.asarray(robot.platform_points, dtype=float))
+    return _solve_points(robot, target, q, tol, max_iter)
+
+
+def _solve_points(
+    robot: Robot, target: Array, q: Array, tol: float, max_iter: int
+) -> tuple[Array, NDArray[np.bool_]]:
+    """Newton iteration of every leg towards its target point (P, N, 3), in place on q."""
+    P = q.shape[0]
+    # step caps: 0.5 rad for revolute joints, 50 mm for prismatic ones, so that a
+    # far start does not jump branches
+    cap = np.where(np.asarray(robot.revolute_mask, dtype=bool), 0.5, 50.0)
     err = np.full(P, np.inf)
     for _ in range(max_iter):
         p, Jq = joint_jacobian(robot, q)
@@ -447,9 +477,8 @@ def solve_legs(
             s = robot.leg_slice(i)
             J = Jq[todo, i][..., s]  # (P', 3, n_i)
             step = np.einsum("pij,pj->pi", np.linalg.pinv(J), r[todo, i])
-            # cap steps at 0.5 (rad or mm) so that a far start cannot jump branches
-            big = np.abs(step).max(axis=-1, keepdims=True)
-            step *= np.minimum(1.0, 0.5 / np.maximum(big, 1e-300))
+            ratio = (np.abs(step) / cap[s]).max(axis=-1, keepdims=True)
+            step /= np.maximum(ratio, 1.0)
             q[todo, s] += step
     ok: NDArray[np.bool_] = np.isfinite(err) & (err <= tol * 10) & np.all(np.isfinite(q), axis=1)
     q[~ok] = np.nan

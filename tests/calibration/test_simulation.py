@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from calibration.session import Session
 from calibration.simulation import (
     Noise,
     NoiseModel,
+    PoseRanges,
     TrueErrors,
     cmm_noise,
     default_home,
@@ -23,6 +26,7 @@ from calibration.simulation import (
 )
 from kinematics import se3
 from kinematics.examples import thesis_errors, thesis_robot
+from kinematics.robot import Robot, with_T0
 
 NOMINAL = thesis_robot()
 TRUE = make_true_robot(NOMINAL, thesis_true_errors())
@@ -220,3 +224,38 @@ def test_truth_document() -> None:
     assert doc["format"] == "parcal.truth/1"
     assert doc["true_robot"]["format"] == "parcal.robot/1"
     assert TrueErrors.from_dict(doc["errors"]).dq[0][0] == 0.02
+
+
+def _scaled(robot: Robot, s: float) -> Robot:
+    """The thesis robot shrunk by ``s``: its home (z = 650 mm) is out of reach."""
+    T0s = []
+    for leg in robot.legs:
+        T = leg.T0s.copy()
+        T[:, :3, 3] *= s
+        T0s.append(T)
+    r = with_T0(robot, T0s)
+    legs = tuple(replace(leg, leg_end=leg.leg_end * s) for leg in r.legs)
+    return r.replace(legs=legs, platform_points=robot.platform_points * s)
+
+
+def test_generic_home_and_poses_for_another_robot() -> None:
+    small = _scaled(NOMINAL, 0.5)
+    T, q = default_home(small)
+    assert se3.check_transform(T) is None
+    np.testing.assert_allclose(
+        small.leg_end_positions(q), se3.transform_points(T, small.platform_points), atol=1e-9
+    )
+    Ts, qs = sample_poses(small, 10, seed=0, ranges=PoseRanges((20, 20, 10), (0.1, 0.1, 0.1)))
+    np.testing.assert_allclose(
+        small.leg_end_positions(qs),
+        se3.transform_points(Ts[:, None], small.platform_points),
+        atol=1e-9,
+    )
+
+
+def test_actuated_noise() -> None:
+    noise = NoiseModel(actuated=Noise("gauss", 0.001))
+    s = simulate_session(TRUE, 50, seed=9, noise=noise)
+    d = s.q - s.meta["q_true"]
+    assert np.all(d[:, TRUE.passive_mask] == 0.0)
+    assert 0.0005 < d[:, TRUE.actuated_mask].std() < 0.0015
