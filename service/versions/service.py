@@ -411,7 +411,10 @@ def remove_tag(
 # ------------------------------------------------------------------ diff
 def _twist_change(Ta: Any, Tb: Any) -> list[float]:
     """Twist coordinates (v, w) of the left error: T_b = exp(hat(d)) T_a (as in Table 6.3)."""
-    d = se3.log(np.asarray(Tb) @ se3.inv(np.asarray(Ta)))
+    Ta, Tb = np.asarray(Ta, dtype=float), np.asarray(Tb, dtype=float)
+    if np.array_equal(Ta, Tb):  # unchanged: exactly zero, not the round-off of T T^-1
+        return [0.0] * 6
+    d = se3.log(Tb @ se3.inv(Ta))
     return [float(x) for x in d]
 
 
