@@ -174,3 +174,14 @@ def test_tool_poses() -> None:
     T = se3.make_transform(se3.rot_z(0.3), [1.0, 2.0, 600.0])
     E = tool_poses(ROBOT, np.stack([T, T]))
     np.testing.assert_allclose(E[1], ROBOT.T_world_base @ T @ ROBOT.T_platform_tool)
+
+
+def test_table_6_3_calibrated_tool_frame() -> None:
+    """Table 6.3: the calibrated T_{A,E} is exp(hat((2,2,2,0.03,0.03,0.03))) @ T_{A,E}."""
+    L = ParameterLayout.for_robot(ROBOT, dyads=False, leg_ends=False, platform_tool=True)
+    T = apply(ROBOT, np.array([2.0, 2.0, 2.0, 0.03, 0.03, 0.03]), L).T_platform_tool
+    # printed digits of the thesis (signs restored, shared/reference-robot/README.md)
+    np.testing.assert_allclose(T[:3, 3], [8.08728, -3.90732, 201.82], atol=5e-5)
+    np.testing.assert_allclose(np.diag(T)[:3], 0.9991, atol=5e-5)
+    np.testing.assert_allclose([T[1, 0], T[2, 1], T[0, 2]], 0.0304364, atol=5e-8)
+    np.testing.assert_allclose([T[0, 1], T[1, 2], T[2, 0]], -0.0295366, atol=5e-8)
