@@ -552,6 +552,88 @@ def leg_ik(
     return LegIKResult(q, valid)
 
 
+def _closed_exists(cl: _ClosedLeg, P: Array) -> NDArray[np.bool_]:
+    """Existence of a closed-form branch (no joint limits) for targets P (M, 3): (M,) bool.
+
+    The same tests as :func:`_closed_form` (eq. 4.36 solvable, gamma^2 >= 0
+    of eq. 4.46 for one elbow branch) without computing the angles, and
+    subproblem 2 only where subproblem 3 is solvable.
+    """
+    v1 = P - cl.r
+    d2 = v1[:, 0] ** 2 + v1[:, 1] ** 2 + v1[:, 2] ** 2
+    scale = cl.scale + np.sqrt(d2)
+    num = cl.nu2 + cl.nv2 - (d2 - cl.h2)
+    disc = 4.0 * cl.nu2 * cl.nv2 - num * num
+    ok = disc >= -_TOL_ROOT * scale**4
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return ok
+    a1v = v1[idx] @ cl.w1
+    sc = scale[idx]
+    half = np.arccos(np.clip(num[idx] * cl.inv_den3, -1.0, 1.0))
+    found = np.zeros(idx.size, dtype=bool)
+    for sign in (1.0, -1.0):
+        q3 = cl.theta0 + sign * half
+        cs, sn = np.cos(q3), np.sin(q3)
+        a2u = cl.Ka[1] + cs * cl.Kb[1] + sn * cl.Kc[1]
+        nu1 = cl.n_a + cs * cl.n_ab + sn * cl.n_ac + cl.n_b
+        alpha = (cl.w12 * a2u - a1v) * cl.inv_den2
+        beta = (cl.w12 * a1v - a2u) * cl.inv_den2
+        g2c = nu1 - alpha * alpha - beta * beta - 2.0 * alpha * beta * cl.w12
+        found |= g2c >= -_TOL_ROOT * sc**2
+    ok[idx] = found
+    return ok
+
+
+def leg_reachable(
+    robot: Robot,
+    i: int,
+    p_target: ArrayLike,
+    *,
+    chunk: int = 1 << 16,
+    tol_axes: float = _TOL_AXES,
+    n_starts: int = 16,
+    tol: float = 1e-9,
+    max_iter: int = 100,
+) -> NDArray[np.bool_]:
+    """Can leg i put its sphere centre at each target within its joint limits? (section 4.4).
+
+    Closed-form legs without joint limits use the existence tests of the
+    subproblems only (no angles); closed-form legs with limits compute all
+    4 branches and check the limits; other legs run the numerical
+    :func:`leg_ik` with ``n_starts``, ``tol``, ``max_iter`` (slow for large
+    batches). Processed in chunks of ``chunk`` targets.
+
+    Parameters
+    ----------
+    p_target : array-like, shape (M, 3)
+        Targets in frame B, mm.
+
+    Returns
+    -------
+    bool array, shape (M,)
+    """
+    _check_leg(robot, i)
+    P, single = _targets(p_target)
+    cl, _ = _closed(robot, int(i), tol_axes)
+    out = np.empty(P.shape[0], dtype=bool)
+    limited = any(d.limits is not None for d in robot.legs[i].dyads)
+    for a in range(0, P.shape[0], chunk):
+        part = P[a : a + chunk]
+        if cl is not None and not limited:
+            out[a : a + chunk] = _closed_exists(cl, part)
+        elif cl is not None:
+            q, valid = _closed_form(cl, part)
+            _, in_lim = _wrap_limits(robot, int(i), q, wrapped=True)
+            out[a : a + chunk] = (valid & in_lim).any(axis=1)
+        else:
+            res = leg_ik(
+                robot, i, part, method="numerical", n_starts=n_starts, tol=tol, max_iter=max_iter
+            )
+            out[a : a + chunk] = res.valid.any(axis=1)
+    return out[:1] if single else out
+
+
 def check_poses(name: str, T: ArrayLike, tol: float = 1e-6) -> Array:
     """Validate a batch of rigid transforms (P, 4, 4) or one (4, 4); returns (P, 4, 4).
 
