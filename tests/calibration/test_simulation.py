@@ -259,3 +259,16 @@ def test_actuated_noise() -> None:
     d = s.q - s.meta["q_true"]
     assert np.all(d[:, TRUE.passive_mask] == 0.0)
     assert 0.0005 < d[:, TRUE.actuated_mask].std() < 0.0015
+
+
+def test_solved_joints_are_an_ik_branch_of_kinematics_ik() -> None:
+    """Independent oracle: the Newton solution is one of kinematics.ik's branches."""
+    ik = pytest.importorskip("kinematics.ik")
+    T, q = sample_poses(TRUE, 8, seed=31)
+    res = ik.inverse(TRUE, T)
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    for k in range(len(T)):
+        branches = res.q[k][res.valid[k]]
+        assert len(branches) >= 1
+        gap = np.abs(wrap(branches - q[k])).max(axis=1).min()
+        assert gap < 1e-6
