@@ -101,21 +101,25 @@ def ad(xi: Array) -> Array:
     return A
 
 
-def left_jacobian(xi: Array, terms: int = 30) -> Array:
+def left_jacobian(xi: Array, terms: int | None = None) -> Array:
     """Left Jacobian of SE(3): ``exp(hat(xi + d)) ~ exp(hat(J d)) exp(hat(xi))``.
 
     Parameters
     ----------
     xi : array, shape (..., 6)
         Twists ``(v, w)``; mm and rad. Exact to machine precision for |w| <= pi.
-    terms : int
-        Number of series terms (``J = sum_k ad(xi)^k / (k+1)!``).
+    terms : int, optional
+        Number of series terms (``J = sum_k ad(xi)^k / (k+1)!``); default 14 when
+        every |w| <= 0.25 rad (remainder below 1e-21 relative), else 30.
 
     Returns
     -------
     J : array, shape (..., 6, 6)
     """
     A = ad(xi)
+    if terms is None:
+        theta = np.linalg.norm(np.asarray(xi, dtype=float)[..., 3:], axis=-1)
+        terms = 14 if theta.size == 0 or float(theta.max()) <= 0.25 else 30
     eye = np.eye(6)
     M = np.broadcast_to(eye, A.shape).copy()
     for k in range(terms, 0, -1):  # Horner: I + A/2 (I + A/3 (I + ...))
@@ -524,12 +528,13 @@ def identify(
 
     sol = _solve(robot, q, x0, opt, hist, progress)
     iterations = sol.njev
-    per_pose = pose_rms(sol.x)
+    per_pose = np.sqrt(np.mean(sol.residuals**2, axis=1))
     outliers = (
         np.flatnonzero(flag_outliers(per_pose, k_out, floor)) if k_out > 0 else np.zeros(0, int)
     )
+    geometry: dict[str, float] | None = None
     try:
-        _check_solution(robot, sol, opt, q)
+        geometry = _check_solution(robot, sol, opt, q)
         refused = False
     except CalibrationError:
         refused = True
@@ -545,7 +550,9 @@ def identify(
             sol = _solve(robot, q[keep], x0, opt, hist, progress, start_iteration=len(hist))
             iterations += sol.njev
             per_pose = pose_rms(sol.x)
-    geometry = _check_solution(robot, sol, opt, q)
+            geometry = None
+    if geometry is None:
+        geometry = _check_solution(robot, sol, opt, q)
     n_gauge = expected_gauge_dim(robot)
     diag = {
         "n_parameters": lay.n_params,
