@@ -12,7 +12,9 @@ no noise):
   Fig. 5.7 loop written per pose with ``scipy.linalg.logm`` / ``expm``.
 
 Times are the identification itself (the thesis: 17 h 5 min for the nonlinear
-model with the Complex method).
+model with the Complex method), medians of repeated runs. BLAS is limited to one
+thread (``threadpoolctl``, when installed): the matrices are small and, on a
+shared 2-core machine, OpenBLAS threads only add oversubscription spikes.
 """
 
 from __future__ import annotations
@@ -99,8 +101,10 @@ def main() -> None:
     # nonlinear, 60 poses
     s60 = simulate_session(true, 60, seed=11)
     calibrate(nom, [s60], "nonlinear")  # warm-up
-    t_ours, res = _time(lambda: calibrate(nom, [s60], "nonlinear"), 7)
-    t_id = res.timings["identification_s"]
+    runs = [calibrate(nom, [s60], "nonlinear") for _ in range(7)]
+    res = runs[-1]
+    t_id = statistics.median(r.timings["identification_s"] for r in runs)
+    t_ours, _ = _time(lambda: calibrate(nom, [s60], "nonlinear"), 3)
     t_plain, x_plain = _time(lambda: plain_nonlinear(nom, s60.q), 1)
     err_ours = nl.mean_distance_error(res.robot, s60.q)
     err_plain = nl.mean_distance_error(apply(nom, x_plain), s60.q)
@@ -110,7 +114,8 @@ def main() -> None:
             60,
             t_id,
             t_plain,
-            f"eq. 5.34 after: {err_ours:.1e} vs {err_plain:.1e} mm; calibrate() {t_ours * 1e3:.1f} ms",
+            f"eq. 5.34 after: {err_ours:.1e} vs {err_plain:.1e} mm; "
+            f"calibrate() {t_ours * 1e3:.1f} ms",
         )
     )
 
@@ -148,4 +153,10 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        main()
+    else:
+        with threadpool_limits(limits=1):
+            main()
