@@ -214,12 +214,15 @@ def workspace(
         ),
     ] = "identity",
     samples: Annotated[
-        int, typer.Option("--samples", help="Grid samples per axis (section 4.4).")
-    ] = 40,
+        int,
+        typer.Option(
+            "--samples", help="Random platform positions tried (Monte Carlo, section 4.4)."
+        ),
+    ] = 20_000,
 ) -> None:
     """Positioning workspace for a fixed platform orientation (section 4.4), as a PNG."""
-    if samples < 2 or samples > 400:
-        fail(f"--samples: {samples}, must be between 2 and 400")
+    if samples < 1 or samples > 5_000_000:
+        fail(f"--samples: {samples}, must be between 1 and 5000000")
     R = parse_orientation(orientation)
     robot = load_robot_file(robot_path)
     try:
@@ -229,8 +232,8 @@ def workspace(
             raise
         fail("workspace: kinematics.workspace is not available in this build")
     try:
-        ws = ws_mod.positioning_workspace(robot, R, samples=samples)
-        data = ws_mod.render_png(ws)
+        ws = ws_mod.positioning_workspace(robot, R, n_samples=samples)
+        data = ws_mod.render_png(ws, title=f"{robot.name}: positioning workspace")
     except ValueError as exc:
         fail(f"{robot_path}: {exc}")
     try:
@@ -238,9 +241,10 @@ def workspace(
         png.write_bytes(data)
     except OSError as exc:
         fail(f"{png}: cannot write: {exc.strerror or exc}")
-    volume = getattr(ws, "volume", None)
-    extra = f", volume {float(volume) / 1e9:.4g} m^3" if volume is not None else ""
-    print(f"{png}: positioning workspace of {robot.name!r}{extra}")
+    print(
+        f"{png}: positioning workspace of {robot.name!r}: {int(ws.inside.sum())} of "
+        f"{ws.inside.size} samples inside, volume {ws.volume / 1e9:.4g} m^3"
+    )
 
 
 def register(app: typer.Typer) -> None:
