@@ -164,8 +164,8 @@ def _det4(a: Array) -> Array:
 
 
 def _adjugate4_sym(a: Array) -> Array:
-    """Adjugate of symmetric pose-last 4x4 matrices (4, 4, ...): only the upper triangle computed."""
-    s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = _minors4(a)
+    """Adjugate of symmetric pose-last 4x4 matrices (4, 4, ...), upper triangle computed."""
+    s0, s1, s2, s3, s4, s5, _c0, c1, c2, c3, c4, c5 = _minors4(a)
     b00 = a[1, 1] * c5 - a[1, 2] * c4 + a[1, 3] * c3
     b01 = -a[0, 1] * c5 + a[0, 2] * c4 - a[0, 3] * c3
     b02 = a[3, 1] * s5 - a[3, 2] * s4 + a[3, 3] * s3
@@ -502,10 +502,16 @@ def _coef(q: Array, omega: Array | float, revolute: Array | bool) -> tuple[Array
 
 def _exp_apply(dc: _DyadConst, q: Array, x: Array, reps: int = 1) -> Array:
     """exp(hat(s) q) x for homogeneous points x (4,) constant or (4, reps * n), q (n,)."""
-    f1, f2, f3, *_ = _coef(q, dc.omega, dc.revolute)
     if reps > 1:
-        f1, f2, f3 = np.tile(f1, reps), np.tile(f2, reps), np.tile(f3, reps)
-    terms = [(f1, dc.S1), (f2, dc.S2)] + ([(f3, dc.S3)] if dc.has_s3 else [])
+        q = np.tile(q, reps)
+    if dc.revolute:
+        th = q if dc.omega == 1.0 else dc.omega * q
+        sn = np.sin(th)
+        terms = [(sn, dc.S1), (1.0 - np.cos(th), dc.S2)]
+        if dc.has_s3:
+            terms.append((th - sn, dc.S3))
+    else:
+        terms = [(q, dc.S1)]
     if x.ndim == 1:
         out = np.broadcast_to(x[:, None], (4, q.size)).copy()
         for f, Sk in terms:
@@ -768,6 +774,73 @@ def _step_lstsq(J: Array, r: Array) -> tuple[Array, Array]:
 _CONVERGED, _MAXIT, _SINGULAR, _DIVERGED = range(4)
 
 
+_BLOCK = 2048
+
+
+def _newton_block(
+    prep: _Prepared,
+    qT: Array,
+    use_single: bool,
+    tol: float,
+    max_iter: int,
+    singular_tol: float,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], Array, Array, Array]:
+    """Newton/Gauss-Newton on one block of poses (pose-last), see :func:`forward`.
+
+    Returns status codes, iterations, residuals (n,), the passive joints
+    (m, n) (NaN unless converged, revolute ones wrapped) and the leg ends
+    (3, N, n) of the converged poses.
+    """
+    P = qT.shape[1]
+    ev: _SingleEval | _GeneralEval = _SingleEval(prep, qT) if use_single else _GeneralEval(prep, qT)
+    solve = _step_cramer3 if prep.square3 else _step_lstsq
+    div_limit = 1e3 * float(np.max(prep.a))
+    code = np.full(P, _MAXIT, dtype=np.int64)
+    iters = np.zeros(P, dtype=np.int64)
+    resid = np.full(P, np.nan)
+    q_out = np.full((prep.m, P), np.nan)
+    p_out = np.full((3, prep.robot.n_legs, P), np.nan)
+    idx = np.arange(P)
+    qp = qT[prep.pas_idx].copy()  # (m, n) working set, shrinks as poses finish
+    for it in range(max_iter + 1):
+        if idx.size == 0:
+            break
+        r, J, p = ev(qp)
+        with np.errstate(invalid="ignore"):
+            err = np.max(np.abs(r), axis=0)
+        resid[idx] = err
+        iters[idx] = it
+        finite = np.isfinite(err) & np.all(np.isfinite(J), axis=(0, 1))
+        step, rcond = solve(J, r)
+        conv = finite & (err <= tol)
+        div = ~finite | (err > div_limit)
+        sing = ~div & (rcond < singular_tol)
+        if it < max_iter:
+            div |= ~sing & ~conv & ~np.all(np.isfinite(step), axis=0)
+        done = conv | div | sing
+        if not np.any(done):
+            if it == max_iter:
+                break
+            qp = qp + step
+            continue
+        good = conv & ~sing & ~div
+        code[idx[good]] = _CONVERGED
+        q_out[:, idx[good]] = qp[:, good]
+        p_out[:, :, idx[good]] = p[:, :, good]
+        code[idx[sing & ~div]] = _SINGULAR
+        code[idx[div]] = _DIVERGED
+        if it == max_iter:
+            break
+        keep = np.flatnonzero(~done)
+        idx = idx[keep]
+        qp = qp[:, keep] + step[:, keep]
+        ev.take(keep)
+    # Revolute passive joints wrapped to (-pi, pi].
+    rev = prep.robot.revolute_mask[prep.pas_idx]
+    q_out[rev] = np.pi - np.mod(np.pi - q_out[rev], 2.0 * np.pi)
+    return code, iters, resid, q_out, p_out
+
+
 def forward(
     robot: Robot,
     q_actuated: ArrayLike,
@@ -853,60 +926,24 @@ def forward(
     qT = np.empty((robot.n_joints, P))
     qT[prep.act_idx] = qa2.T
     qT[prep.pas_idx] = q0.T
-    ev: _SingleEval | _GeneralEval = (
-        _SingleEval(prep, qT) if (method == "auto" and prep.single) else _GeneralEval(prep, qT)
-    )
-    solve = _step_cramer3 if prep.square3 else _step_lstsq
-    div_limit = 1e3 * float(np.max(prep.a))
-
-    code = np.full(P, _MAXIT, dtype=np.int64)
-    iters = np.zeros(P, dtype=np.int64)
-    resid = np.full(P, np.nan)
-    q_out = np.full((m, P), np.nan)
-    p_out = np.full((3, robot.n_legs, P), np.nan)
-    idx = np.arange(P)
-    qp = q0.T.copy()  # (m, n) working set
-    for it in range(max_iter + 1):
-        if idx.size == 0:
-            break
-        r, J, p = ev(qp)
-        with np.errstate(invalid="ignore"):
-            err = np.max(np.abs(r), axis=0)
-        resid[idx] = err
-        iters[idx] = it
-        finite = np.isfinite(err) & np.all(np.isfinite(J), axis=(0, 1))
-        step, rcond = solve(J, r)
-        conv = finite & (err <= tol)
-        div = ~finite | (err > div_limit)
-        sing = ~div & (rcond < singular_tol)
-        if it < max_iter:
-            div |= ~sing & ~conv & ~np.all(np.isfinite(step), axis=0)
-        good = conv & ~sing & ~div
-        code[idx[good]] = _CONVERGED
-        q_out[:, idx[good]] = qp[:, good]
-        p_out[:, :, idx[good]] = p[:, :, good]
-        code[idx[sing & ~div]] = _SINGULAR
-        code[idx[div]] = _DIVERGED
-        if it == max_iter:
-            break
-        done = conv | div | sing
-        if np.any(done):
-            keep = np.flatnonzero(~done)
-            idx = idx[keep]
-            qp, step = qp[:, keep], step[:, keep]
-            ev.take(keep)
-        qp = qp + step
-
-    ok = code == _CONVERGED
-    # Revolute passive joints wrapped to (-pi, pi].
-    rev = robot.revolute_mask[prep.pas_idx]
-    q_out[rev] = np.pi - np.mod(np.pi - q_out[rev], 2.0 * np.pi)
-    q_res = qT.copy()
-    q_res[prep.pas_idx] = q_out
+    use_single = method == "auto" and prep.single
+    code = np.empty(P, dtype=np.int64)
+    iters = np.empty(P, dtype=np.int64)
+    resid = np.empty(P)
     T = np.full((P, 4, 4), np.nan)
     fit = np.full(P, np.nan)
-    if np.any(ok):
-        T[ok], fit[ok] = _fit_pose_last(prep.points, p_out[:, :, ok])
+    q_res = qT.copy()
+    # Blocks of poses keep the working arrays in cache (about 2x faster than one 10^4 batch).
+    for b0 in range(0, P, _BLOCK):
+        sl = slice(b0, min(P, b0 + _BLOCK))
+        c, it, res, qo, po = _newton_block(prep, qT[:, sl], use_single, tol, max_iter, singular_tol)
+        code[sl], iters[sl], resid[sl] = c, it, res
+        q_res[prep.pas_idx, sl] = qo
+        ok_b = c == _CONVERGED
+        if np.any(ok_b):
+            Tb, fb = _fit_pose_last(prep.points, po[:, :, ok_b])
+            T[sl][ok_b], fit[sl][ok_b] = Tb, fb
+    ok = code == _CONVERGED
     names = np.array(STATUSES)
     return FKResult(
         T_base_platform=T.reshape(*lead, 4, 4),
