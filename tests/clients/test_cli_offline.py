@@ -66,7 +66,7 @@ def files(tmp_path: Path) -> dict[str, Path]:
     }
 
 
-def _run(*args: str) -> Any:
+def _run(*args: str | Path) -> Any:
     return runner.invoke(app, [str(a) for a in args])
 
 
