@@ -16,14 +16,14 @@ from starlette.responses import Response
 from service.problems import bad_request, invalid
 
 
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not valid JSON (numbers must be finite)")
-
-
 def loads_strict(data: bytes | str, field: str = "body") -> Any:
-    """Parse JSON, refusing NaN/Infinity; a 400 problem names the position on error."""
+    """Parse JSON; a 400 problem names the position on a syntax error.
+
+    ``NaN`` / ``Infinity`` tokens are parsed (as FastAPI does) so that
+    :func:`require_finite` can reject them with the path of the field.
+    """
     try:
-        return json.loads(data, parse_constant=_reject_constant)
+        return json.loads(data)
     except ValueError as exc:
         raise bad_request(field, f"not valid JSON: {exc}") from None
 
