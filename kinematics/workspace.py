@@ -51,8 +51,9 @@ class Workspace:
         Evaluated for every sample (not short-circuited).
     sampling : "random" or "grid"
     grid_shape : (nx, ny, nz) or None
-        For grid sampling, ``points`` is the C-ordered grid
-        ``points.reshape(nx, ny, nz, 3)``.
+        For grid sampling, ``points`` is the C-ordered grid of cell centres
+        ``points.reshape(nx, ny, nz, 3)`` (so that fraction x box volume is
+        the midpoint rule).
     """
 
     R_base_platform: Array
@@ -99,12 +100,12 @@ class Workspace:
     def section(self, z: float, half_thickness: float | None = None) -> Array:
         """Inside points with ``|p_z - z| <= half_thickness``, as xy (K, 2), mm.
 
-        Default thickness: half a grid step for grid sampling (exactly one
+        Default thickness: half a grid cell for grid sampling (exactly one
         grid layer when ``z`` is a grid level), else 1 % of the box height.
         """
         if half_thickness is None:
-            if self.grid_shape is not None and self.grid_shape[2] > 1:
-                half_thickness = 0.5 * (self.hi[2] - self.lo[2]) / (self.grid_shape[2] - 1)
+            if self.grid_shape is not None:
+                half_thickness = 0.5 * (self.hi[2] - self.lo[2]) / self.grid_shape[2]
             else:
                 half_thickness = 0.01 * (self.hi[2] - self.lo[2])
         sel = self.inside & (np.abs(self.points[:, 2] - z) <= half_thickness)
@@ -119,10 +120,13 @@ class Section:
     ----------
     z : float, mm
     x : array, shape (nx,), mm
+        Cell centres in x (nx equal cells across the box).
     y : array, shape (ny,), mm
     inside : bool array, shape (nx, ny)
         ``inside[a, b]`` for the position ``(x[a], y[b], z)``.
     leg_inside : bool array, shape (nx, ny, N)
+    cell : (dx, dy)
+        Cell size, mm.
     """
 
     z: float
@@ -130,15 +134,17 @@ class Section:
     y: Array
     inside: NDArray[np.bool_]
     leg_inside: NDArray[np.bool_]
+    cell: tuple[float, float]
 
     @property
     def area(self) -> float:
         """Area estimate of the section, mm^2 (cells inside x cell area)."""
-        if self.x.size < 2 or self.y.size < 2:
-            return 0.0
-        dx = (self.x[-1] - self.x[0]) / (self.x.size - 1)
-        dy = (self.y[-1] - self.y[0]) / (self.y.size - 1)
-        return float(self.inside.sum()) * dx * dy
+        return float(self.inside.sum()) * self.cell[0] * self.cell[1]
+
+
+def _centres(lo: float, hi: float, n: int) -> Array:
+    """Cell centres of n equal cells on [lo, hi] (midpoint rule: unbiased volume)."""
+    return np.asarray(lo + (np.arange(n) + 0.5) * ((hi - lo) / n), dtype=float)
 
 
 def _rotation(R_base_platform: ArrayLike | None) -> Array:
@@ -320,7 +326,7 @@ def positioning_workspace(
                 raise ValueError(f"grid_shape: must be 3 positive ints, got {grid_shape}")
             shape = (int(grid_shape[0]), int(grid_shape[1]), int(grid_shape[2]))
         assert shape is not None
-        axes = [np.linspace(lo[k], hi[k], shape[k]) for k in range(3)]
+        axes = [_centres(lo[k], hi[k], shape[k]) for k in range(3)]
         X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     else:
         raise ValueError(f"sampling: must be 'random' or 'grid', got {sampling!r}")
@@ -347,12 +353,13 @@ def section(
         raise ValueError("z: must be finite")
     if len(n_xy) != 2 or min(n_xy) < 1:
         raise ValueError(f"n_xy: must be 2 positive ints, got {n_xy}")
-    x = np.linspace(lo[0], hi[0], int(n_xy[0]))
-    y = np.linspace(lo[1], hi[1], int(n_xy[1]))
+    x = _centres(lo[0], hi[0], int(n_xy[0]))
+    y = _centres(lo[1], hi[1], int(n_xy[1]))
     X = np.stack(np.meshgrid(x, y, [float(z)], indexing="ij"), axis=-1).reshape(-1, 3)
     inside, legs = inside_mask(robot, X, R, short_circuit=False)
     nx, ny = x.size, y.size
-    return Section(float(z), x, y, inside.reshape(nx, ny), legs.reshape(nx, ny, robot.n_legs))
+    cell = (float(hi[0] - lo[0]) / nx, float(hi[1] - lo[1]) / ny)
+    return Section(float(z), x, y, inside.reshape(nx, ny), legs.reshape(nx, ny, robot.n_legs), cell)
 
 
 def render_png(
