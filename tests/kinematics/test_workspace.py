@@ -25,7 +25,11 @@ def nominal() -> Robot:
 def limited() -> Robot:
     """Thesis robot with joint limits (yaw +-90 deg, shoulder [-30, 80] deg, elbow +-120 deg)."""
     rob = thesis_robot()
-    lims = [(-np.pi / 2, np.pi / 2), np.deg2rad([-30.0, 80.0]), np.deg2rad([-120.0, 120.0])]
+    lims: list[tuple[float, float]] = [
+        (-np.pi / 2, np.pi / 2),
+        (np.deg2rad(-30.0), np.deg2rad(80.0)),
+        (np.deg2rad(-120.0), np.deg2rad(120.0)),
+    ]
     legs = tuple(
         Leg(
             dyads=tuple(
@@ -43,7 +47,7 @@ def limited() -> Robot:
 def ik_inside(robot: Robot, X: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Oracle: full IK of the pose (R, x) has at least one valid branch."""
     T = se3.make_transform(np.broadcast_to(R, (X.shape[0], 3, 3)), X)
-    return ik.inverse(robot, T).valid.any(axis=1)
+    return np.asarray(ik.inverse(robot, T).valid.any(axis=1))
 
 
 def test_home_inside_far_outside() -> None:
