@@ -1,0 +1,255 @@
+"""Calibration jobs through HTTP and :func:`service.jobs.service.run_job` directly."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from calibration.api import CalibrationResult, register, report
+from calibration.api import ProgressEvent as PE
+from kinematics.robot import Robot
+from service.jobs.models import JobProgress
+from service.jobs.service import run_job
+from service.versions.models import ModelVersion
+from service.versions.service import create_version
+from tests.service.conftest import Backend, make_robot, robot_doc, session_doc, unique
+
+_GATE: dict[str, threading.Event] = {}
+
+
+@register("test-shift")
+def _shift(
+    robot: Robot, sessions: Any, options: dict[str, Any], progress: Any
+) -> CalibrationResult:
+    """A test method: moves leg 1's end by options['dx'] mm over 3 reported iterations."""
+    history: list[PE] = []
+    for k in range(3):
+        gate = _GATE.get(str(options.get("gate")))
+        if gate is not None and k == 1:
+            gate.wait(5)
+        report(progress, history, PE("test-shift", k, "residual_mm", 1.0 / (k + 1)))
+    leg = robot.legs[0]
+    moved = robot.replace(
+        legs=(
+            leg.__class__(leg.dyads, leg.leg_end + [options.get("dx", 0.5), 0, 0], leg.name),
+            *robot.legs[1:],
+        )
+    )
+    return CalibrationResult(
+        method="test-shift",
+        robot=moved,
+        nominal=robot,
+        history=history,
+        metrics={"calibration": {"before": {"r": 1.0}, "after": {"r": 1.0 / 3}}},
+        timings={"identification_s": 0.001},
+    )
+
+
+@register("test-fail")
+def _fail(robot: Robot, sessions: Any, options: dict[str, Any], progress: Any) -> CalibrationResult:
+    from calibration.api import CalibrationError
+
+    raise CalibrationError("rank deficient: 3 of 42 parameters observable", field="sessions")
+
+
+def _setup(backend: Backend, n_sessions: int = 1) -> tuple[int, list[int]]:
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    sids = []
+    for k in range(n_sessions):
+        r = op.post(f"/configurations/{cid}/sessions", json=session_doc(3, seed=k))
+        assert r.status_code == 201, r.text
+        sids.append(r.json()["id"])
+    return cid, sids
+
+
+def test_job_lifecycle_and_idempotency(backend: Backend) -> None:
+    op = backend.as_("operator")
+    cid, sids = _setup(backend, 2)
+    body = {
+        "configuration_id": cid,
+        "session_ids": [sids[0]],
+        "validation_session_ids": [sids[1]],
+        "method": "test-shift",
+        "options": {"dx": 0.25},
+    }
+    key = {"Idempotency-Key": unique("job")}
+    r = op.post("/jobs", json=body, headers=key)
+    assert r.status_code == 202, r.text
+    loc = r.headers["location"]
+    job = r.json()
+    assert job["status"] == "queued" and loc == f"/jobs/{job['id']}"
+    again = op.post("/jobs", json=body, headers=key)
+    assert again.status_code == 202 and again.json()["id"] == job["id"]
+    assert again.headers["idempotent-replayed"] == "true"
+    other = op.post("/jobs", json={**body, "options": {"dx": 1.0}}, headers=key)
+    assert other.status_code == 409
+    assert len(op.get(f"/jobs?configuration_id={cid}").json()["items"]) == 1
+    assert run_job(backend.db.write, job["id"]) == "succeeded"
+    done = op.get(loc).json()
+    assert done["status"] == "succeeded" and done["result_version"] == "v1"
+    assert done["progress"]["iteration"] == 2
+    assert {"queued_s", "load_s", "calibrate_s", "store_s", "total_s", "identification_s"} <= set(
+        done["timings"]
+    )
+    prog = op.get(f"{loc}/progress").json()["items"]
+    assert [p["iteration"] for p in prog] == [0, 1, 2]
+    assert prog[2]["value"] == pytest.approx(1 / 3)
+    v = op.get(f"/versions/{done['result_version_id']}").json()
+    assert v["lineage"]["job_id"] == job["id"] and v["lineage"]["session_ids"] == [sids[0]]
+    assert v["lineage"]["validation_session_ids"] == [sids[1]]
+    assert v["lineage"]["method"] == "test-shift" and v["lineage"]["options"] == {"dx": 0.25}
+    assert v["robot"]["legs"][0]["leg_end"][0] == robot_doc()["legs"][0]["leg_end"][0] + 0.25
+    assert v["metrics"]["calibration"]["after"]["r"] == pytest.approx(1 / 3)
+    # finished: cancel is a conflict, running it again changes nothing
+    assert op.post(f"{loc}/cancel").status_code == 409
+    assert run_job(backend.db.write, job["id"]) == "succeeded"
+    assert op.get(f"/configurations/{cid}/versions").json()["items"][-1]["number"] == 1
+
+
+def test_job_failure_and_cancel_queued(backend: Backend) -> None:
+    op = backend.as_("operator")
+    cid, sids = _setup(backend)
+    r = op.post("/jobs", json={"configuration_id": cid, "session_ids": sids, "method": "test-fail"})
+    jid = r.json()["id"]
+    assert run_job(backend.db.write, jid) == "failed"
+    err = op.get(f"/jobs/{jid}").json()["error"]
+    assert err["field"] == "sessions" and "rank deficient" in err["detail"]
+    r = op.post(
+        "/jobs", json={"configuration_id": cid, "session_ids": sids, "method": "test-shift"}
+    )
+    jid = r.json()["id"]
+    c = op.post(f"/jobs/{jid}/cancel")
+    assert c.status_code == 202 and c.json()["status"] == "cancelled"
+    assert run_job(backend.db.write, jid) == "cancelled"
+    assert op.get(f"/configurations/{cid}/versions").json()["items"] == []
+
+
+def test_cancel_running_job(backend: Backend) -> None:
+    op = backend.as_("operator")
+    cid, sids = _setup(backend)
+    gate = unique("gate")
+    _GATE[gate] = threading.Event()
+    r = op.post(
+        "/jobs",
+        json={
+            "configuration_id": cid,
+            "session_ids": sids,
+            "method": "test-shift",
+            "options": {"gate": gate},
+        },
+    )
+    jid = r.json()["id"]
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(run_job(backend.db.write, jid, worker="t1")))
+    t.start()
+    for _ in range(100):
+        if op.get(f"/jobs/{jid}").json()["status"] == "running":
+            break
+        threading.Event().wait(0.02)
+    running = op.get(f"/jobs/{jid}").json()
+    assert running["status"] == "running" and running["lease_owner"] == "t1"
+    assert op.post(f"/jobs/{jid}/cancel").json()["cancel_requested"] is True
+    _GATE[gate].set()
+    t.join(10)
+    assert out == ["cancelled"]
+    assert op.get(f"/jobs/{jid}").json()["status"] == "cancelled"
+    assert op.get(f"/configurations/{cid}/versions").json()["items"] == []
+
+
+def test_job_request_validation(backend: Backend) -> None:
+    op = backend.as_("operator")
+    cid, sids = _setup(backend)
+    cid2, sids2 = _setup(backend)
+    cases = [
+        ({"configuration_id": cid, "session_ids": sids, "method": "nope"}, "method"),
+        ({"configuration_id": cid, "session_ids": [], "method": "test-shift"}, "session_ids"),
+        ({"configuration_id": cid, "session_ids": sids2, "method": "test-shift"}, "session_ids[0]"),
+        (
+            {"configuration_id": 10**8, "session_ids": sids, "method": "test-shift"},
+            "configuration_id",
+        ),
+        (
+            {
+                "configuration_id": cid,
+                "session_ids": sids,
+                "method": "test-shift",
+                "validation_session_ids": sids,
+            },
+            "validation_session_ids",
+        ),
+    ]
+    for body, field in cases:
+        r = op.post("/jobs", json=body)
+        assert r.status_code == 422, (body, r.text)
+        assert r.json()["errors"][0]["field"] == field
+    assert backend.as_("viewer").post("/jobs", json=cases[0][0]).status_code == 403
+
+
+def test_run_job_with_real_nonlinear_method(backend: Backend) -> None:
+    """The nonlinear self-calibration on simulated sessions of the thesis robot's true errors."""
+    sim = pytest.importorskip("calibration.simulation")
+    from kinematics.examples import thesis_robot
+
+    nominal = thesis_robot()
+    true = sim.make_true_robot(nominal, sim.thesis_true_errors())
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    sids = []
+    for seed, n in ((1, 40), (2, 15)):
+        s = sim.simulate_session(true, n, seed, robot_name=nominal.name)
+        r = op.post(f"/configurations/{cid}/sessions", json=s.to_dict(nominal))
+        assert r.status_code == 201, r.text
+        sids.append(r.json()["id"])
+    r = op.post(
+        "/jobs",
+        json={
+            "configuration_id": cid,
+            "session_ids": [sids[0]],
+            "validation_session_ids": [sids[1]],
+            "method": "nonlinear",
+        },
+    )
+    jid = r.json()["id"]
+    assert run_job(backend.db.write, jid) == "succeeded", op.get(f"/jobs/{jid}").json()["error"]
+    job = op.get(f"/jobs/{jid}").json()
+    v = op.get(f"/versions/{job['result_version_id']}").json()
+    assert "validation" in v["metrics"]
+    assert len(op.get(f"/jobs/{jid}/progress?limit=1000").json()["items"]) >= 1
+    # the calibrated leg-end distances reproduce the true ones far better than the nominal
+    cal = Robot.from_dict(v["robot"])
+    from calibration.nonlinear import mean_distance_error
+
+    q = np.array(s.q)
+    assert mean_distance_error(cal, q) < 0.1 * mean_distance_error(nominal, q)
+
+
+def test_version_numbers_gapless_under_concurrency(backend: Backend) -> None:
+    _, cid = make_robot(backend.as_("operator"))
+    robot = Robot.from_dict(robot_doc())
+    errors: list[BaseException] = []
+
+    def worker() -> None:
+        try:
+            for _ in range(5):
+                with backend.db.transaction() as s:
+                    create_version(s, cid, robot, method="import")
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors, errors
+    with backend.db.read() as s:
+        numbers = sorted(
+            s.scalars(select(ModelVersion.number).where(ModelVersion.configuration_id == cid))
+        )
+        assert s.scalars(select(JobProgress.id).limit(1)) is not None
+    assert numbers == list(range(1, 31))
