@@ -1,0 +1,201 @@
+"""Tokens and roles, audit, migrations, health/readiness/metrics, limits, request ids, OpenAPI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, inspect
+
+from service.app import SchemaMissing, create_app
+from service.db import upgrade
+from service.settings import Settings
+from tests.service.conftest import ADMIN, Api, Backend, make_robot, robot_doc, unique
+
+
+def test_every_route_needs_a_token_except_health_and_docs(backend: Backend) -> None:
+    anon = Api(backend.client, None)
+    for url in ("/health/live", "/health/ready", "/docs", "/openapi.json"):
+        assert anon.get(url).status_code == 200, url
+    for url in ("/robots", "/jobs", "/versions/1", "/metrics", "/tokens/me"):
+        r = anon.get(url)
+        assert r.status_code == 401, url
+        assert r.headers["content-type"] == "application/problem+json"
+        assert r.headers["www-authenticate"].startswith("Bearer")
+    assert Api(backend.client, "pcl_wrong").get("/robots").status_code == 401
+    r = backend.client.get("/robots", headers={"Authorization": "Basic abc"})
+    assert r.status_code == 401
+
+
+def test_roles(backend: Backend) -> None:
+    viewer, op = backend.as_("viewer"), backend.as_("operator")
+    assert viewer.get("/robots").status_code == 200
+    assert viewer.post("/robots", json={"name": unique()}).status_code == 403
+    _, cid = make_robot(op)
+    v = op.post(f"/configurations/{cid}/versions", json={"robot": robot_doc()}).json()
+    assert (
+        viewer.put(f"/configurations/{cid}/aliases/candidate", json={"version": 1}).status_code
+        == 403
+    )
+    assert viewer.put(f"/versions/{v['id']}/tags/x").status_code == 403
+    assert op.put(f"/configurations/{cid}/aliases/approved", json={"version": 1}).status_code == 201
+    assert op.put(f"/configurations/{cid}/aliases/deployed", json={"version": 1}).status_code == 403
+    assert op.get("/tokens").status_code == 403
+    assert backend.as_("deployer").get("/tokens").status_code == 403
+    assert viewer.get("/tokens/me").json()["role"] == "viewer"
+
+
+def test_token_management_and_audit(backend: Backend) -> None:
+    admin = backend.as_("admin")
+    r = admin.post("/tokens", json={"name": "tmp", "role": "deployer"})
+    assert r.status_code == 201
+    tok = r.json()
+    assert tok["token"].startswith("pcl_") and tok["prefix"] == tok["token"][:8]
+    listed = admin.get("/tokens?limit=1000").json()["items"]
+    assert all("token" not in t and "token_hash" not in t for t in listed)
+    new = Api(backend.client, tok["token"])
+    assert new.get("/tokens/me").json()["role"] == "deployer"
+    assert admin.delete(f"/tokens/{tok['id']}").status_code == 204
+    assert new.get("/tokens/me").status_code == 401
+    assert admin.delete(f"/tokens/{tok['id']}").status_code == 409
+    assert admin.post("/tokens", json={"name": "x", "role": "god"}).status_code == 422
+    ev = admin.get("/audit", params={"resource": f"tokens/{tok['id']}"}).json()["items"]
+    assert [e["action"] for e in ev] == ["token.create", "token.revoke"]
+
+
+def test_tokens_are_stored_hashed(backend: Backend) -> None:
+    from sqlalchemy import select
+
+    from service.auth.models import ApiToken
+
+    with backend.db.read() as s:
+        hashes = list(s.scalars(select(ApiToken.token_hash)))
+    assert backend.tokens["operator"] not in hashes
+    import hashlib
+
+    assert hashlib.sha256(backend.tokens["operator"].encode()).hexdigest() in hashes
+
+
+def test_alias_moves_are_audited(backend: Backend) -> None:
+    op, dep = backend.as_("operator"), backend.as_("deployer")
+    _, cid = make_robot(op)
+    for _ in range(2):
+        op.post(f"/configurations/{cid}/versions", json={"robot": robot_doc()})
+    r = dep.put(
+        f"/configurations/{cid}/aliases/deployed",
+        json={"version": 1},
+        headers={"X-Request-ID": "rid-123"},
+    )
+    assert r.headers["x-request-id"] == "rid-123"
+    dep.put(f"/configurations/{cid}/aliases/deployed", json={"version": 2})
+    tag = dep.get(f"/configurations/{cid}/aliases/deployed").headers["etag"]
+    assert (
+        dep.delete(
+            f"/configurations/{cid}/aliases/deployed", headers={"If-Match": '"x"'}
+        ).status_code
+        == 412
+    )
+    assert (
+        dep.delete(f"/configurations/{cid}/aliases/deployed", headers={"If-Match": tag}).status_code
+        == 204
+    )
+    ev = dep.get("/audit", params={"resource": f"configurations/{cid}/aliases/deployed"}).json()[
+        "items"
+    ]
+    assert [(e["action"], e["details"].get("to")) for e in ev] == [
+        ("alias.move", "v1"),
+        ("alias.move", "v2"),
+        ("alias.delete", None),
+    ]
+    assert ev[0]["request_id"] == "rid-123" and ev[1]["details"]["from"] == "v1"
+
+
+def test_migration_creates_the_schema(tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path, bootstrap_token=ADMIN)
+    with pytest.raises(SchemaMissing):
+        create_app(settings)  # the app never creates tables itself
+    upgrade(settings)
+    eng = create_engine(settings.resolved_database_url())
+    names = set(inspect(eng).get_table_names())
+    with eng.connect() as c:
+        mode = c.exec_driver_sql("PRAGMA journal_mode").scalar()
+    eng.dispose()
+    assert {
+        "robots",
+        "configurations",
+        "measurement_sessions",
+        "jobs",
+        "job_progress",
+        "model_versions",
+        "aliases",
+        "version_tags",
+        "api_tokens",
+        "audit_events",
+        "deployments",
+        "idempotency_keys",
+        "alembic_version",
+    } <= names
+    assert mode == "wal"
+    app = create_app(settings)
+    with TestClient(app) as c:
+        assert c.get("/robots", headers={"Authorization": f"Bearer {ADMIN}"}).status_code == 200
+    app.state.db.dispose()
+
+
+def test_ready_metrics_openapi(backend: Backend) -> None:
+    r = backend.client.get("/health/ready")
+    assert r.json()["checks"]["database"]["status"] == "ok"
+    assert r.json()["checks"]["database"]["dialect"] == backend.name
+    m = backend.as_("viewer").get("/metrics")
+    assert m.status_code == 200 and "parcal_http_requests_total" in m.text
+    assert 'route="/robots"' in m.text
+    spec = backend.client.get("/openapi.json").json()
+    assert spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+    paths = spec["paths"]
+    for p in (
+        "/robots",
+        "/jobs",
+        "/versions/{version_id}",
+        "/configurations/{config_id}/aliases/{name}",
+        "/versions/{version_id}/diff",
+        "/configurations/{ident}/fk",
+    ):
+        assert p in paths, p
+    post_robot = paths["/robots"]["post"]
+    assert post_robot["requestBody"]["content"]["application/json"]["examples"]
+    assert "security" not in paths["/health/live"]["get"]
+
+
+def test_ready_reports_broker_down(backend: Backend, tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path, broker_url="redis://127.0.0.1:1/0")
+    upgrade(settings)
+    app = create_app(settings)
+    r = TestClient(app).get("/health/ready")
+    assert r.status_code == 503 and r.json()["checks"]["broker"]["status"] == "down"
+    app.state.db.dispose()
+
+
+def test_fk_ik_on_configuration_and_version(backend: Backend) -> None:
+    pytest.importorskip("kinematics.fk")
+    pytest.importorskip("kinematics.ik")
+    import numpy as np
+
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    v = op.post(f"/configurations/{cid}/versions", json={"robot": robot_doc()}).json()
+    T = np.eye(4)
+    T[2, 3] = 650.0
+    ik = op.post(f"/versions/{v['id']}/ik", json={"T_base_platform": [T.tolist()]})
+    assert ik.status_code == 200, ik.text
+    sols = ik.json()["solutions"][0]
+    assert sols
+    fk = op.post(f"/configurations/{cid}/fk", json={"joint_values": [sols[0]]})
+    assert fk.status_code == 200, fk.text
+    got = fk.json()
+    assert got["converged"] == [True]
+    np.testing.assert_allclose(got["T_base_platform"][0], T, atol=1e-6)
+    bad = T.copy()
+    bad[0, 0] = 3.0
+    r = op.post(f"/versions/{v['id']}/ik", json={"T_base_platform": [bad.tolist()]})
+    assert r.status_code == 422 and r.json()["errors"][0]["field"].startswith("T_base_platform")
