@@ -303,3 +303,18 @@ def test_bad_options() -> None:
         with pytest.raises(CalibrationError) as ei:
             calibrate(nom, [cal], "end-effector", opts)
         assert ei.value.field == fld
+
+
+def test_chain_nonlinear_then_end_effector_predicts_held_out_tool_poses() -> None:
+    """Section 5.1's scheme: self-calibrate, then end-effector from joint readings only."""
+    nom, true, _ = _robots()
+    selfcal = simulate_session(true, 60, seed=43)
+    res = calibrate(nom, [selfcal], "nonlinear")
+    cal, val = _sessions()
+    s = Session("end-effector", cal.q, T_world_tool=cal.T_world_tool)
+    v = Session("end-effector", val.q, T_world_tool=val.T_world_tool)
+    out = calibrate(res.robot, [s], "end-effector", {"validation": [v]})
+    m = out.metrics["validation"]
+    assert m[ee.POS_METRIC]["before"] > 1.0
+    assert m[ee.POS_METRIC]["after"] < 1e-8
+    assert m[ee.ROT_METRIC]["after"] < 1e-10
