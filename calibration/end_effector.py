@@ -64,6 +64,35 @@ _DEFAULTS: dict[str, Any] = {
 }
 
 
+# ---------------------------------------------------------------------- log
+def _log_fast(T: Array) -> Array:
+    """SE(3) log (..., 4, 4) -> (..., 6), as :func:`kinematics.se3.log`, faster for the loop.
+
+    The rotation angle is ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)`` (accurate at
+    small angles, unlike ``arccos``); beyond 3 rad it falls back to ``se3.log``
+    (scipy's quaternion route), which is robust at a half turn. This avoids
+    building scipy ``Rotation`` objects in every iteration (a third of the time).
+    """
+    R = T[..., :3, :3]
+    sv = se3.vee3(R)  # = sin(theta) * axis
+    sn = np.linalg.norm(sv, axis=-1)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    theta = np.arctan2(sn, c)
+    if theta.size and float(theta.max()) > 3.0:
+        return se3.log(T)
+    k = np.where(sn > 0, theta / np.where(sn > 0, sn, 1.0), 1.0)
+    w = k[..., None] * sv
+    small = theta < 1e-4
+    t = np.where(small, 1.0, theta)
+    # V^-1 = I - W/2 + D W^2, D = (1 - (t/2) cot(t/2)) / t^2 (-> 1/12 at 0)
+    D = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, (1.0 - 0.5 * t / np.tan(0.5 * t)) / (t * t))
+    W = se3.hat3(w)
+    p = T[..., :3, 3]
+    v = p - 0.5 * np.einsum("...ij,...j->...i", W, p)
+    v = v + D[..., None] * np.einsum("...ij,...j->...i", W @ W, p)
+    return np.concatenate([v, w], axis=-1)
+
+
 # -------------------------------------------------------------------- metrics
 def deviations(T_measured: Array, T_model: Array) -> tuple[Array, Array]:
     """Per-pose orientation and position deviations (eqs. 5.61, 5.62 before the mean).
@@ -240,7 +269,7 @@ def identify(
     for it in range(max_iterations):
         T_wa = Twb @ T_base_platform  # T_{B0,A}(q)
         T_pred = T_wa @ Tae
-        Y = se3.log(T_world_tool @ se3.inv(T_pred))  # eq. 5.54, (P, 6)
+        Y = _log_fast(T_world_tool @ se3.inv(T_pred))  # eq. 5.54, (P, 6)
         # eqs. 5.61-5.62 from the same log: its rotation part is log(R_a R_c^T)
         rot = np.sqrt(2.0) * np.linalg.norm(Y[:, 3:], axis=-1)
         pos = np.linalg.norm(T_world_tool[:, :3, 3] - T_pred[:, :3, 3], axis=-1)

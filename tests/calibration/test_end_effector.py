@@ -107,6 +107,24 @@ def test_deviation_measures_match_scipy_and_logm() -> None:
     assert m[ee.ROT_METRIC] == pytest.approx(rot.mean())
 
 
+def test_fast_log_matches_se3_log_and_logm() -> None:
+    rng = np.random.default_rng(7)
+    angles = np.array([0.0, 1e-12, 1e-7, 1e-4, 0.02, 0.5, 1.5, 2.9, 3.05, np.pi - 1e-6])
+    axes = rng.normal(size=(angles.size, 3))
+    axes /= np.linalg.norm(axes, axis=1)[:, None]
+    xi = np.concatenate([rng.normal(0, 100, (angles.size, 3)), axes * angles[:, None]], axis=1)
+    T = se3.exp(xi)
+    for k in range(angles.size):  # one at a time (the fallback is per batch)
+        y = ee._log_fast(T[k : k + 1])[0]
+        np.testing.assert_allclose(y, se3.log(T[k]), atol=1e-9, rtol=1e-9)
+        if angles[k] < 3.0:
+            np.testing.assert_allclose(
+                y, se3.vee(scipy.linalg.logm(T[k]).real), atol=1e-7, rtol=1e-8
+            )
+    small = T[angles < 3.0]
+    np.testing.assert_allclose(ee._log_fast(small), se3.log(small), atol=1e-9)
+
+
 # ------------------------------------------------------------------ ideal
 def test_ideal_given_platform_poses_recover_table_6_2() -> None:
     nom, _, _ = _robots()
