@@ -41,11 +41,15 @@ itself is LAPACK through NumPy/SciPy.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
+from threadpoolctl import ThreadpoolController
 
 from calibration.api import CalibrationError
 from kinematics.robot import Robot
@@ -59,6 +63,29 @@ from kinematics.se3 import Array
 #: column equilibration the genuine spectrum reaches down to ~1e-8 (mm and
 #: rad columns differ by the lever arms), which is why it is done.
 RANK_RTOL = 1e-9
+
+_CONTROLLER: list[ThreadpoolController] = []
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Limit BLAS/LAPACK to one thread inside the block (threadpoolctl).
+
+    The identification problems are small (tens of columns, hundreds to a few
+    thousand rows): on a shared 2-core machine OpenBLAS threads only spin and
+    contend (a 360 x 67 QR took 30 ms with 2 threads, 0.3 ms with one). The
+    limit is process-wide while the block runs.
+    """
+    ctx: AbstractContextManager[Any]
+    try:
+        if not _CONTROLLER:
+            _CONTROLLER.append(ThreadpoolController())
+        ctx = _CONTROLLER[0].limit(limits=1, user_api="blas")
+    except Exception:  # no controllable BLAS found: run as is
+        ctx = nullcontext()
+    with ctx:
+        yield
+
 
 #: MAD -> standard deviation factor for a normal distribution.
 MAD_TO_SIGMA = 1.4826
@@ -82,8 +109,11 @@ class StepResult:
     null_dim : int
         Number of directions treated as unobservable (left out of the step).
     observable : array, shape (n - k, rank) or None
-        Orthonormal basis (gauge coordinates) of the observable subspace:
-        the complement of the numerical null space in the metric.
+        Basis (gauge coordinates z) of the observable subspace, the metric
+        complement of the numerical null space: column i is the i-th
+        right singular vector of the equilibrated matrix mapped to z and
+        freed of null components, so ``J diag(scale) Z B`` has the same
+        (good) conditioning as the equilibrated matrix.
     method : str
         "qr-svd" (accurate rank decision) or "gram" (cached subspace).
     """
@@ -199,13 +229,14 @@ def solve_step(J: Array, r: Array, gauge: Gauge, rtol: float = RANK_RTOL) -> Ste
     rank = int(np.count_nonzero(s > rtol * smax)) if smax > 0 else 0
     ze = Vt[:rank].T @ ((U[:, :rank].T @ qtr) / s[:rank])
     z = ze / c
-    # null space in the metric coordinates z (z_e = c * z), orthonormalised
+    # null space in the metric coordinates z (z_e = c * z), orthonormalised;
+    # the observable basis: the equilibrated right singular vectors mapped to z
+    # and freed of null components (well conditioned for the cached route)
+    B = Vt[:rank].T / c[:, None]
     if rank < f:
         Nz = np.linalg.qr(Vt[rank:].T / c[:, None])[0]
         z = z - Nz @ (Nz.T @ z)
-        O = scipy.linalg.null_space(Nz.T)
-    else:
-        O = np.eye(f)
+        B = B - Nz @ (Nz.T @ B)
     dx = gauge.scale * (gauge.Z @ z)
     cond = float(smax / s[rank - 1]) if rank > 0 else float("inf")
     return StepResult(
@@ -214,7 +245,7 @@ def solve_step(J: Array, r: Array, gauge: Gauge, rtol: float = RANK_RTOL) -> Ste
         singular_values=s / smax if smax > 0 else s,
         condition=cond,
         null_dim=f - rank,
-        observable=O,
+        observable=B,
         method="qr-svd",
     )
 
@@ -224,8 +255,8 @@ class SubspaceSolver:
 
     The null space of self-calibration Jacobians is structural (it moves by
     O(step) between iterations), so the first call does the full
-    :func:`solve_step` (QR + SVD) and keeps the observable subspace ``O``;
-    later calls solve the full-rank least-squares problem restricted to ``O``
+    :func:`solve_step` (QR + SVD) and keeps the observable basis ``B``;
+    later calls solve the full-rank least-squares problem restricted to ``B``
     through the Cholesky factor of the column-equilibrated Gram matrix (a
     matrix product and a rank x rank factorisation: ~10x cheaper for tall
     systems). If that Gram matrix is no longer well conditioned (its

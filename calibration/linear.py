@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -71,13 +71,10 @@ from calibration.api import (
     register,
     report,
 )
-from calibration.error_model import (
-    ParameterLayout,
-    apply,
-    identified_errors,
-)
+from calibration.error_model import ParameterLayout, identified_errors
 from calibration.session import Session
-from kinematics.robot import Robot
+from kinematics import se3
+from kinematics.robot import Robot, with_T0
 from kinematics.se3 import Array
 
 Index = NDArray[np.intp]
@@ -89,7 +86,7 @@ METRIC_RESIDUE = "rms_passive_residue_rad"
 _DEFAULTS: dict[str, Any] = {
     "max_iterations": 30,
     "xtol": 1e-9,
-    "ftol": 1e-6,
+    "ftol": 1e-4,
     "atol": 1e-13,
     "rank_rtol": gg.RANK_RTOL,
     "length_scale": None,
@@ -102,7 +99,7 @@ _DEFAULTS: dict[str, Any] = {
     "max_scale_drift": 0.05,
     "min_length_ratio": 0.5,
     "fk_tol": 1e-11,
-    "fk_max_iter": 30,
+    "fk_max_iter": 15,
 }
 
 
@@ -200,8 +197,118 @@ def _ring(n: int) -> Index:
     return (np.arange(n) + 1) % n
 
 
+class _Model:
+    """The parameters being identified, as arrays, with the fixed twist constants.
+
+    The inner loop of both models evaluates leg chains hundreds of times; this
+    avoids rebuilding :class:`Robot` objects and uses the closed-form
+    exponential of a unit twist (``R = I + sin q W + (1 - cos q) W^2``,
+    ``p = (I - R)(w x v) + w w^T v q``; prismatic ``p = v q``), eq. 4.5, for
+    all joints of all legs in one batched evaluation.
+    """
+
+    def __init__(self, robot: Robot) -> None:
+        self.template = robot
+        self.n_legs = robot.n_legs
+        self.sizes = tuple(robot.leg_sizes)
+        self.uniform = len(set(self.sizes)) == 1
+        self.passive_mask = robot.passive_mask
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+        self.T0 = np.concatenate([np.array(leg.T0s) for leg in robot.legs])  # (n_j, 4, 4)
+        self.leg_end = np.stack([np.asarray(leg.leg_end, dtype=float) for leg in robot.legs])
+        self.a = np.asarray(robot.distances, dtype=float).copy()
+        S = np.concatenate([np.array(leg.twists) for leg in robot.legs])  # (n_j, 6)
+        self.twists = S
+        v, w = S[:, :3], S[:, 3:]
+        nw = np.linalg.norm(w, axis=1)
+        self.rev = nw > 0.5
+        self.unit = bool(np.all(np.abs(nw[self.rev] - 1.0) < 1e-12))
+        self.W = se3.hat3(w)
+        self.W2 = self.W @ self.W
+        self.wxv = np.cross(w, v)
+        self.wwv = np.sum(w * v, axis=1)[:, None] * w
+        self.v = v
+        # revolute axes off the frame origin (v != 0) need the translation term
+        self.offset_axes = bool(np.any(np.abs(self.wxv[self.rev]) > 0))
+        # passive joints: (leg, flat joint index), in flat order
+        self.passive = [
+            (i, int(k))
+            for i in range(self.n_legs)
+            for k in range(*self._bounds(i))
+            if self.passive_mask[k]
+        ]
+
+    def _bounds(self, i: int) -> tuple[int, int]:
+        return int(self.offsets[i]), int(self.offsets[i + 1])
+
+    def local(self, q: Array) -> Array:
+        """exp(hat(s_ij) q_ij) for every joint: (P, n_joints) -> (P, n_joints, 4, 4) (eq. 4.5)."""
+        if not self.unit:
+            return se3.exp(self.twists * q[..., None])
+        P, n = q.shape
+        E = np.zeros((P, n, 4, 4))
+        E[..., 3, 3] = 1.0
+        qr = np.where(self.rev, q, 0.0)
+        R = (
+            np.eye(3)
+            + np.sin(qr)[..., None, None] * self.W
+            + (1.0 - np.cos(qr))[..., None, None] * self.W2
+        )
+        E[..., :3, :3] = R
+        # revolute: (I - R)(w x v) + w (w . v) q; prismatic: v q
+        if self.offset_axes:
+            t = self.wxv - (R @ self.wxv[:, :, None])[..., 0] + self.wwv * qr[..., None]
+            E[..., :3, 3] = np.where(self.rev[:, None], t, self.v * q[..., None])
+        elif not np.all(self.rev):
+            E[..., :3, 3] = np.where(self.rev[:, None], 0.0, self.v * q[..., None])
+        return E
+
+    def chains(self, q: Array) -> list[Array]:
+        """Frames T_{B,ij}(q) per leg, (P, n_i, 4, 4) each (eq. 4.7)."""
+        local = self.T0 @ self.local(q)  # (P, n_joints, 4, 4)
+        if self.uniform:
+            n = self.sizes[0]
+            L = local.reshape(q.shape[0], self.n_legs, n, 4, 4)
+            acc = np.empty_like(L)
+            acc[:, :, 0] = L[:, :, 0]
+            for j in range(1, n):
+                acc[:, :, j] = acc[:, :, j - 1] @ L[:, :, j]
+            return [acc[:, i] for i in range(self.n_legs)]
+        out = []
+        for i in range(self.n_legs):
+            lo, hi = self._bounds(i)
+            Li = local[:, lo:hi]
+            acc = np.empty_like(Li)
+            acc[:, 0] = Li[:, 0]
+            for j in range(1, hi - lo):
+                acc[:, j] = acc[:, j - 1] @ Li[:, j]
+            out.append(acc)
+        return out
+
+    def apply(self, dx: Array, layout: ParameterLayout) -> None:
+        """Eqs. 5.33 / 5.48: T0 <- exp(hat(dt)) T0, p' <- p' + dp', a <- a + da (in place)."""
+        s0 = layout.dyad_slice(0, 0).start
+        n_dy = self.T0.shape[0]
+        self.T0 = se3.exp(dx[s0 : s0 + 6 * n_dy].reshape(n_dy, 6)) @ self.T0
+        ls = layout.leg_end_slice(0).start
+        self.leg_end = self.leg_end + dx[ls : ls + 3 * self.n_legs].reshape(self.n_legs, 3)
+        self.a = self.a + dx[layout.distances_slice()]
+
+    def to_robot(self) -> Robot:
+        """The model as a :class:`Robot` (leg_end_distances = the identified a)."""
+        rob = with_T0(self.template, [self.T0[slice(*self._bounds(i))] for i in range(self.n_legs)])
+        legs = tuple(
+            replace(leg, leg_end=np.array(self.leg_end[i])) for i, leg in enumerate(rob.legs)
+        )
+        return rob.replace(legs=legs, leg_end_distances=np.array(self.a))
+
+
+def _as_model(robot: Robot | _Model) -> _Model:
+    return robot if isinstance(robot, _Model) else _Model(robot)
+
+
 def _loop_terms(
-    robot: Robot, q: Array, layout: ParameterLayout | None, passive: bool
+    model: _Model, q: Array, layout: ParameterLayout | None, passive: bool
 ) -> tuple[Array, Array | None, Array | None]:
     """Loop-closure terms of the ring of leg-end distances at joint values ``q``.
 
@@ -212,75 +319,97 @@ def _loop_terms(
 
     Same mathematics as :func:`calibration.error_model.leg_end_jacobian` /
     :func:`~calibration.error_model.joint_jacobian` contracted with the unit
-    vectors u_k, but without the (P, N, 3, n) intermediate: it is the inner
-    loop of both models. With ``u^T hat(a) R = (u x a)^T R`` per dyad frame.
+    vectors u_k (a left-multiplied error in frame i(j-1) moves the leg end by
+    ``R v + (R w) x (p - o)``; ``u^T hat(a) R = (u x a)^T R``), without the
+    (P, N, 3, n) intermediate: it is the inner loop of both models.
     """
-    N = robot.n_legs
+    N = model.n_legs
     P = q.shape[0]
-    chains = [robot.leg_chain(i, q[:, robot.leg_slice(i)]) for i in range(N)]
-    p = np.stack(
-        [
-            np.einsum("pab,b->pa", c[:, -1, :3, :3], leg.leg_end) + c[:, -1, :3, 3]
-            for c, leg in zip(chains, robot.legs, strict=True)
-        ],
-        axis=1,
-    )
+    chains = model.chains(q)
+    C = np.stack(chains, axis=1) if model.uniform else None  # (P, N, n, 4, 4)
+    ends = np.stack([c[:, -1] for c in chains], axis=1)  # (P, N, 4, 4)
+    R_end = ends[..., :3, :3]
+    p = (R_end @ model.leg_end[:, :, None])[..., 0] + ends[..., :3, 3]
     nxt = _ring(N)
+    prv = (np.arange(N) - 1) % N
     d = p[:, nxt] - p
-    dist = np.linalg.norm(d, axis=-1)
+    dist = np.sqrt((d * d).sum(axis=-1))
     u = d / dist[..., None]
-    y = np.asarray(robot.distances, dtype=float)[None, :] - dist
-    rows = None if layout is None else np.zeros((P, N, layout.n_params))
-    pm = robot.passive_mask
-    Gq = np.zeros((P, N, int(pm.sum()))) if passive else None
-    col_p = np.cumsum(pm) - 1  # index among passive joints
-    eye = np.broadcast_to(np.eye(3), (P, 1, 3, 3))
-    for i, (c, leg) in enumerate(zip(chains, robot.legs, strict=True)):
-        prv = (i - 1) % N
-        # leg i enters distance i with -u_i and distance i-1 with +u_{i-1}
-        U = np.stack([-u[:, i], u[:, prv]], axis=1)  # (P, 2, 3)
-        pi = p[:, i]
-        if rows is not None and layout is not None:
-            n = len(leg.dyads)
-            Rprev = np.concatenate([eye, c[:, :-1, :3, :3]], axis=1)  # (P, n, 3, 3)
-            oprev = np.concatenate([np.zeros((P, 1, 3)), c[:, :-1, :3, 3]], axis=1)
-            lever = oprev - pi[:, None, :]  # (P, n, 3)
-            blk = np.empty((P, 2, n, 6))
-            blk[..., :3] = np.einsum("psc,pjcd->psjd", U, Rprev)
-            cr = np.cross(U[:, :, None, :], lever[:, None, :, :])  # (P, 2, n, 3)
-            blk[..., 3:] = np.einsum("psjc,pjcd->psjd", cr, Rprev)
-            s0 = layout.dyad_slice(i, 0).start
-            ls = layout.leg_end_slice(i)
-            blk2 = blk.reshape(P, 2, 6 * n)
-            dp = np.einsum("psc,pcd->psd", U, c[:, -1, :3, :3])
-            rows[:, i, s0 : s0 + 6 * n] += blk2[:, 0]
-            rows[:, prv, s0 : s0 + 6 * n] += blk2[:, 1]
-            rows[:, i, ls] += dp[:, 0]
-            rows[:, prv, ls] += dp[:, 1]
-        if Gq is not None:
-            off = robot.leg_slice(i).start
-            for j, dy in enumerate(leg.dyads):
-                if dy.actuated:
-                    continue
-                R, o = c[:, j, :3, :3], c[:, j, :3, 3]
-                dpdq = R @ dy.twist[:3] + np.cross(R @ dy.twist[3:], pi - o)  # (P, 3)
-                g = np.einsum("psc,pc->ps", U, dpdq)
-                k = col_p[off + j]
-                Gq[:, i, k] += g[:, 0]
-                Gq[:, prv, k] += g[:, 1]
-    if rows is not None and layout is not None:
+    y = model.a[None, :] - dist
+    # leg i enters distance i with -u_i and distance i-1 with +u_{i-1}
+    U = np.stack([-u, u[:, prv]], axis=2)  # (P, N, 2, 3)
+    legs = np.arange(N)
+    rows = None
+    if layout is not None:
+        rows = np.zeros((P, N, layout.n_params))
+        ls = layout.leg_end_slice(0).start
+        dp = U @ R_end  # (P, N, 2, 3)
+        rows_dp = np.zeros((P, N, N, 3))
+        rows_dp[:, legs, legs] = dp[:, :, 0]
+        rows_dp[:, prv, legs] += dp[:, :, 1]
+        rows[:, :, ls : ls + 3 * N] = rows_dp.reshape(P, N, 3 * N)
+        eye = np.eye(3)
+        if C is not None:
+            n = C.shape[2]
+            Rprev = np.empty((P, N, n, 3, 3))
+            Rprev[:, :, 0] = eye
+            Rprev[:, :, 1:] = C[:, :, :-1, :3, :3]
+            lever = -np.broadcast_to(p[:, :, None, :], (P, N, n, 3)).copy()
+            lever[:, :, 1:] += C[:, :, :-1, :3, 3]
+            blk = np.empty((P, N, n, 2, 6))
+            blk[..., :3] = U[:, :, None] @ Rprev  # (P, N, n, 2, 3)
+            cr = np.cross(U[:, :, None, :, :], lever[:, :, :, None, :])  # (P, N, n, 2, 3)
+            blk[..., 3:] = cr @ Rprev
+            blk2 = blk.transpose(0, 1, 3, 2, 4).reshape(P, N, 2, 6 * n)
+            rows_dt = np.zeros((P, N, N, 6 * n))
+            rows_dt[:, legs, legs] = blk2[:, :, 0]
+            rows_dt[:, prv, legs] += blk2[:, :, 1]
+            s0 = layout.dyad_slice(0, 0).start
+            rows[:, :, s0 : s0 + 6 * N * n] = rows_dt.reshape(P, N, 6 * N * n)
+        else:
+            for i, c in enumerate(chains):
+                n = c.shape[1]
+                Rp = np.concatenate([np.broadcast_to(eye, (P, 1, 3, 3)), c[:, :-1, :3, :3]], 1)
+                op = np.concatenate([np.zeros((P, 1, 3)), c[:, :-1, :3, 3]], axis=1)
+                lev = op - p[:, i, None, :]
+                b = np.empty((P, 2, n, 6))
+                b[..., :3] = np.einsum("psc,pjcd->psjd", U[:, i], Rp)
+                b[..., 3:] = np.einsum(
+                    "psjc,pjcd->psjd", np.cross(U[:, i, :, None, :], lev[:, None]), Rp
+                )
+                s0 = layout.dyad_slice(i, 0).start
+                b2 = b.reshape(P, 2, 6 * n)
+                rows[:, i, s0 : s0 + 6 * n] += b2[:, 0]
+                rows[:, prv[i], s0 : s0 + 6 * n] += b2[:, 1]
         rows[:, :, layout.distances_slice()] -= np.eye(N)[None]
+    Gq = None
+    if passive:
+        n_p = len(model.passive)
+        Gq = np.zeros((P, N, n_p))
+        if n_p:
+            leg_of = np.array([i for i, _ in model.passive])
+            loc = [k - model.offsets[i] for i, k in model.passive]
+            F = np.stack([chains[i][:, j] for i, j in zip(leg_of, loc, strict=True)], axis=1)
+            tw = model.twists[[k for _, k in model.passive]]  # (n_p, 6)
+            R, o = F[..., :3, :3], F[..., :3, 3]
+            dpdq = (R @ tw[:, :3, None])[..., 0] + np.cross(
+                (R @ tw[:, 3:, None])[..., 0], p[:, leg_of] - o
+            )  # (P, n_p, 3)
+            g = (U[:, leg_of] @ dpdq[..., None])[..., 0]  # (P, n_p, 2)
+            cols = np.arange(n_p)
+            Gq[:, leg_of, cols] += g[:, :, 0]
+            Gq[:, prv[leg_of], cols] += g[:, :, 1]
     return y, rows, Gq
 
 
-def distance_residuals(robot: Robot, q: Array) -> Array:
+def distance_residuals(robot: Robot | _Model, q: Array) -> Array:
     """``a_k - |p_{k+1} - p_k|`` per pose (eq. 5.30's y): (P, n_joints) -> (P, N), mm."""
-    return _loop_terms(robot, np.atleast_2d(np.asarray(q, dtype=float)), None, False)[0]
+    return _loop_terms(_as_model(robot), np.atleast_2d(np.asarray(q, dtype=float)), None, False)[0]
 
 
-def _distance_rows(robot: Robot, q: Array, layout: ParameterLayout) -> tuple[Array, Array]:
+def _distance_rows(robot: Robot | _Model, q: Array, layout: ParameterLayout) -> tuple[Array, Array]:
     """Residual y (P, N) and Jacobian rows (P, N, n) of model (i) (eqs. 5.24-5.30)."""
-    y, rows, _ = _loop_terms(robot, q, layout, False)
+    y, rows, _ = _loop_terms(_as_model(robot), q, layout, False)
     assert rows is not None
     return y, rows
 
@@ -306,7 +435,11 @@ class PassivePrediction:
 
 
 def predict_passive(
-    robot: Robot, q: Array, q_passive0: Array | None = None, tol: float = 1e-11, max_iter: int = 30
+    robot: Robot | _Model,
+    q: Array,
+    q_passive0: Array | None = None,
+    tol: float = 1e-11,
+    max_iter: int = 30,
 ) -> PassivePrediction:
     """Passive joint values such that every leg-end distance equals ``robot.distances``.
 
@@ -329,8 +462,9 @@ def predict_passive(
     -------
     PassivePrediction
     """
+    model = _as_model(robot)
     q = np.array(q, dtype=float)
-    pm = robot.passive_mask
+    pm = model.passive_mask
     if q_passive0 is not None:
         q[:, pm] = q_passive0
     P = q.shape[0]
@@ -338,13 +472,16 @@ def predict_passive(
     conv: Mask = np.zeros(P, dtype=bool)
     res = np.full(P, np.inf)
     it = 0
-    for it in range(1, max_iter + 1):  # noqa: B007 - reported
+    for it in range(1, max_iter + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        y, _, Gp = _loop_terms(robot, q[idx], None, True)
+        y, _, Gp = _loop_terms(model, q[idx], None, True)
         assert Gp is not None
+        prev = res[idx]
         res[idx] = np.abs(y).max(axis=1)
+        # a pose whose residual stops shrinking has no nearby closure: give up on it
+        stall = (it >= 5) & (res[idx] > 0.5 * prev) & (res[idx] > 1e3 * tol)
         step = _batched_lstsq(Gp, y)  # g = -y
         bad = ~np.all(np.isfinite(step), axis=1)
         step[bad] = 0.0
@@ -354,10 +491,10 @@ def predict_passive(
         q[idx] = q_sub
         done = (res[idx] <= tol) & (np.abs(step).max(axis=1) <= 1e3 * tol)
         conv[idx[done]] = True
-        active[idx[done | bad]] = False
+        active[idx[done | bad | stall]] = False
     if active.any():  # last evaluation for those still running
         idx = np.flatnonzero(active)
-        y = _loop_terms(robot, q[idx], None, False)[0]
+        y = _loop_terms(model, q[idx], None, False)[0]
         res[idx] = np.abs(y).max(axis=1)
         conv[idx] = res[idx] <= tol
     qn = q.copy()
@@ -378,15 +515,15 @@ def _batched_lstsq(A: Array, b: Array) -> Array:
 
 
 def _residue_rows(
-    robot: Robot, q_meas: Array, q_pred: Array, layout: ParameterLayout
+    model: _Model, q_meas: Array, q_pred: Array, layout: ParameterLayout
 ) -> tuple[Array, Array]:
     """Residue dq = q_meas - q_pred (P, n_p) and its Jacobian K (P, n_p, n) (eqs. 5.41-5.45).
 
     The constraint ``g(q_p, x) = 0`` at the prediction gives ``G_q dq_p + G_x dx = 0``,
     so ``d q_pred / dx = -G_q^+ G_x`` (implicit function theorem).
     """
-    pm = robot.passive_mask
-    _, Gx, Gq = _loop_terms(robot, q_pred, layout, True)
+    pm = model.passive_mask
+    _, Gx, Gq = _loop_terms(model, q_pred, layout, True)
     assert Gx is not None and Gq is not None
     m, n = Gq.shape[-2:]
     K = np.asarray(-(np.linalg.solve(Gq, Gx) if m == n else np.linalg.pinv(Gq) @ Gx), float)
@@ -477,12 +614,13 @@ class _Engine:
         self.progress = progress
         self.history: list[ProgressEvent] = []
         self.iteration = 0
-        self.robot = prob.robot
+        self.model = _Model(prob.robot)
         self.q_pred: Array | None = None  # model (ii): last passive prediction (all poses)
         self.last_step: gg.StepResult | None = None
         self.status = "converged"
         self.stop_reason = ""
         self.fk_failed = np.zeros(prob.q.shape[0], dtype=bool)
+        self._warm: tuple[Index, Array] | None = None
         self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
 
     # per-pose residual vectors + Jacobian rows for poses `idx`
@@ -491,20 +629,20 @@ class _Engine:
         q = prob.q[idx]
         if prob.name == "linear-distance":
             if not need_rows:
-                return distance_residuals(self.robot, q), None
-            y, rows = _distance_rows(self.robot, q, prob.layout)
+                return distance_residuals(self.model, q), None
+            y, rows = _distance_rows(self.model, q, prob.layout)
             return y, rows
         # model (ii): predict passive values, warm-started from the last prediction
         if self.q_pred is None:
             self.q_pred = prob.q.copy()
-        start = self.q_pred[idx][:, self.robot.passive_mask]
-        start = np.where(np.isfinite(start), start, q[:, self.robot.passive_mask])
+        pm = self.model.passive_mask
+        start = self.q_pred[idx][:, pm]
+        start = np.where(np.isfinite(start), start, q[:, pm])
         pred = predict_passive(
-            self.robot, q, start, tol=prob.opts["fk_tol"], max_iter=prob.opts["fk_max_iter"]
+            self.model, q, start, tol=prob.opts["fk_tol"], max_iter=prob.opts["fk_max_iter"]
         )
         self.q_pred[idx] = pred.q
         self.fk_failed[idx] = ~pred.converged
-        pm = self.robot.passive_mask
         r = np.full((len(idx), int(pm.sum())), np.nan)
         ok = pred.converged
         r[ok] = q[ok][:, pm] - pred.q[ok][:, pm]
@@ -512,9 +650,10 @@ class _Engine:
             return r, None
         rows = np.full((len(idx), r.shape[1], prob.layout.n_params), np.nan)
         if ok.any():
-            r_ok, K = _residue_rows(self.robot, q[ok], pred.q[ok], prob.layout)
+            r_ok, K = _residue_rows(self.model, q[ok], pred.q[ok], prob.layout)
             rows[ok] = K
             r[ok] = r_ok
+            self._warm = (idx[ok], K)
         return r, rows
 
     def metric(self, r: Array) -> float:
@@ -571,7 +710,15 @@ class _Engine:
             step = self.solver.step(J, r[ok].reshape(-1))
             if not np.all(np.isfinite(step.dx)):
                 raise CalibrationError("the identification step is not finite", "sessions")
-            self.robot = apply(self.robot, step.dx, prob.layout)
+            self.model.apply(step.dx, prob.layout)
+            if self._warm is not None and self.q_pred is not None:
+                # first-order prediction of the new passive values: a warm start
+                # that lets the next forward kinematics converge in ~2 Newton steps
+                w_idx, K = self._warm
+                sub = self.q_pred[w_idx]
+                sub[:, self.model.passive_mask] += K @ step.dx
+                self.q_pred[w_idx] = sub
+                self._warm = None
             self.last_step = step
             self.iteration += 1
             steps += 1
@@ -629,7 +776,7 @@ def _run(
         outliers = ~np.isfinite(per_pose)
     t_ident = time.perf_counter() - t_start
 
-    cal = eng.robot
+    cal = eng.model.to_robot()
     cal = cal.replace(platform_points=_platform_from_distances(cal, np.asarray(cal.distances)))
     geom = gg.check_geometry(
         prob.robot,
@@ -726,7 +873,8 @@ def linear_distance(
     -------
     CalibrationResult
     """
-    return _run("linear-distance", robot, sessions, options, progress)
+    with gg.single_threaded_blas():
+        return _run("linear-distance", robot, sessions, options, progress)
 
 
 @register("linear-residue")
@@ -741,7 +889,8 @@ def linear_residue(
     Same parameters as :func:`linear_distance`; progress metric
     ``rms_passive_residue_rad`` (eq. 5.49).
     """
-    return _run("linear-residue", robot, sessions, options, progress)
+    with gg.single_threaded_blas():
+        return _run("linear-residue", robot, sessions, options, progress)
 
 
 __all__ = [
