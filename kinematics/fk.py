@@ -665,7 +665,7 @@ class _SingleEval:
         if self.pfix is not None:
             self.pfix = self.pfix[..., keep]
 
-    def __call__(self, qp: Array) -> tuple[Array, Array, Array]:
+    def __call__(self, qp: Array) -> tuple[Array, Array, Array, Array]:
         pr = self.prep
         if pr.p_all_revolute:
             th = qp if pr.p_unit else pr.p_omega * qp
@@ -700,7 +700,8 @@ class _SingleEval:
         dj = dpl[:, pr.cols_j]
         J[pr.rows_j, pr.cols_j] -= ej[0] * dj[0] + ej[1] * dj[1] + ej[2] * dj[2]
         L -= pr.a[:, None]
-        return L, J, p
+        dn = np.sqrt(np.sum(dpl * dpl, axis=(0, 1)))
+        return L, J, p, dn
 
 
 class _GeneralEval:
@@ -713,16 +714,18 @@ class _GeneralEval:
     def take(self, keep: NDArray[np.int64]) -> None:
         self.q = self.q[keep]
 
-    def __call__(self, qp: Array) -> tuple[Array, Array, Array]:
+    def __call__(self, qp: Array) -> tuple[Array, Array, Array, Array]:
         pr = self.prep
         self.q[:, pr.pas_idx] = qp.T
         p, dp = leg_end_jacobian(pr.robot, self.q)
-        r, J = _distance_rows(p, dp[..., pr.pas_idx], pr.pairs, pr.a)
-        return r.T, J.transpose(1, 2, 0), p.transpose(2, 1, 0)
+        dpp = dp[..., pr.pas_idx]
+        r, J = _distance_rows(p, dpp, pr.pairs, pr.a)
+        dn = np.sqrt(np.sum(dpp * dpp, axis=(1, 2, 3)))
+        return r.T, J.transpose(1, 2, 0), p.transpose(2, 1, 0), dn
 
 
-def _step_cramer3(J: Array, r: Array) -> tuple[Array, Array]:
-    """Newton step -J^-1 r for pose-last J (3, 3, n) by the adjugate, and 1/cond_F(J)."""
+def _step_cramer3(J: Array, r: Array, dn: Array) -> tuple[Array, Array]:
+    """Newton step -J^-1 r for pose-last J (3, 3, n) by the adjugate, and 1/(dn |J^-1|_F)."""
     a, b, c = J[0, 0], J[0, 1], J[0, 2]
     d, e, f = J[1, 0], J[1, 1], J[1, 2]
     g, h, k = J[2, 0], J[2, 1], J[2, 2]
@@ -735,9 +738,8 @@ def _step_cramer3(J: Array, r: Array) -> tuple[Array, Array]:
         A00 * A00 + A01 * A01 + A02 * A02 + A10 * A10 + A11 * A11
         + A12 * A12 + A20 * A20 + A21 * A21 + A22 * A22
     )  # fmt: skip
-    jn = np.sqrt(np.sum(J * J, axis=(0, 1)))
     with np.errstate(divide="ignore", invalid="ignore"):
-        rcond = np.abs(det) / (jn * adjn)
+        rcond = np.abs(det) / (dn * adjn)
         inv_det = -1.0 / det
         step = np.array(
             [
@@ -749,8 +751,8 @@ def _step_cramer3(J: Array, r: Array) -> tuple[Array, Array]:
     return step, np.nan_to_num(rcond, nan=0.0)
 
 
-def _step_lstsq(J: Array, r: Array) -> tuple[Array, Array]:
-    """Gauss-Newton step -J^+ r (batched SVD) and 1/(|J|_F |J^+|_F), pose-last."""
+def _step_lstsq(J: Array, r: Array, dn: Array) -> tuple[Array, Array]:
+    """Gauss-Newton step -J^+ r (batched SVD) and 1/(dn |J^+|_F), pose-last."""
     Jn = np.moveaxis(J, -1, 0)  # (n, K, m)
     if not np.all(np.isfinite(Jn)):
         Jn = np.nan_to_num(Jn, nan=0.0, posinf=0.0, neginf=0.0)
@@ -761,7 +763,7 @@ def _step_lstsq(J: Array, r: Array) -> tuple[Array, Array]:
     with np.errstate(divide="ignore", invalid="ignore"):
         rcond = np.where(
             np.all(ok, axis=1),
-            1.0 / (np.sqrt(np.sum(S * S, axis=1)) * np.sqrt(np.sum(Sinv * Sinv, axis=1))),
+            1.0 / (dn * np.sqrt(np.sum(Sinv * Sinv, axis=1))),
             0.0,
         )
     ur = np.einsum("nka,kn->na", U, r)
@@ -805,13 +807,14 @@ def _newton_block(
     for it in range(max_iter + 1):
         if idx.size == 0:
             break
-        r, J, p = ev(qp)
+        r, J, p, dn = ev(qp)
         with np.errstate(invalid="ignore"):
             err = np.max(np.abs(r), axis=0)
         resid[idx] = err
         iters[idx] = it
         finite = np.isfinite(err) & np.all(np.isfinite(J), axis=(0, 1))
-        step, rcond = solve(J, r)
+        step, rcond = solve(J, r, dn)
+        rcond = np.nan_to_num(rcond, nan=0.0)
         conv = finite & (err <= tol)
         div = ~finite | (err > div_limit)
         sing = ~div & (rcond < singular_tol)
@@ -847,7 +850,7 @@ def forward(
     q_passive0: ArrayLike | None = None,
     tol: float = 1e-10,
     max_iter: int = 50,
-    singular_tol: float = 1e-8,
+    singular_tol: float = 1e-6,
     method: Literal["auto", "general"] = "auto",
 ) -> FKResult:
     """Numerical forward kinematics: actuated joints -> passive joints -> platform pose.
@@ -875,9 +878,11 @@ def forward(
     max_iter : int
         Newton steps before giving up (status ``"max_iterations"``).
     singular_tol : float
-        The pose is reported ``"singular"`` when the reciprocal (Frobenius)
-        condition number ``1 / (|J|_F |J^+|_F)`` of the passive Jacobian drops
-        below this at an iterate or at the solution.
+        The pose is reported ``"singular"`` when ``1 / (|D|_F |J^+|_F)`` drops
+        below this at an iterate or at the solution; J is the passive
+        Jacobian (eq. 4.19) and D the leg-end velocities ``dp_i/dq`` of the
+        passive joints (the scale J is measured against, so that J -> 0 counts
+        as singular; for a well-conditioned pose the ratio is ~0.1..1).
     method : {"auto", "general"}
         ``"auto"`` uses the closed-form path when every leg has at most one
         passive joint; ``"general"`` forces the leg-chain path (same result).
