@@ -35,9 +35,9 @@ is a few lines of batched LM, with scipy's solvers being per-problem.
 
 from __future__ import annotations
 
-import itertools
 import weakref
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -64,7 +64,7 @@ class LegIKResult(NamedTuple):
     valid: NDArray[np.bool_]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class IKResult:
     """Every branch of the inverse kinematics of a batch of platform poses.
 
@@ -73,20 +73,48 @@ class IKResult:
     q : array, shape (P, S, n_joints)
         Joint values (rad, mm), flat leg by leg; branch ``s`` combines leg
         branches in mixed radix, leg 0 most significant
-        (``s = ((b_0 S_1) + b_1) S_2 + b_2`` for three legs). NaN in every
-        joint of an invalid branch.
+        (``s = (b_0 S_1 + b_1) S_2 + b_2`` for three legs). NaN in every
+        joint of an invalid branch. Assembled from the per-leg branches on
+        first access (a (P, S, n_joints) view of a (P, n_joints, S) array:
+        46 MB for 10,000 poses of the thesis robot), then cached.
     valid : bool array, shape (P, S)
         True where every leg reaches its target within its joint limits.
+    leg_q : tuple of arrays, shape (P, S_i, n_i)
+        Each leg's branches (NaN where invalid), as from :func:`leg_ik`.
+    leg_valid : tuple of bool arrays, shape (P, S_i)
     leg_branches : tuple of int
         Branch slots per leg, S_i (S = prod S_i).
     methods : tuple of str
         ``"closed-form"`` or ``"numerical"`` per leg.
     """
 
-    q: Array
     valid: NDArray[np.bool_]
+    leg_q: tuple[Array, ...]
+    leg_valid: tuple[NDArray[np.bool_], ...]
     leg_branches: tuple[int, ...]
     methods: tuple[str, ...]
+
+    @cached_property
+    def q(self) -> Array:
+        P = self.valid.shape[0]
+        sizes = self.leg_branches
+        N = len(sizes)
+        n = [lq.shape[2] for lq in self.leg_q]
+        n_joints = sum(n)
+        # (P, n_joints, S_0, ..., S_{N-1}): each leg's joints broadcast over the
+        # other legs' branch axes; contiguous runs make this about as fast as
+        # allocating the array
+        out = np.empty((P, n_joints, *sizes))
+        a = 0
+        for k, lq in enumerate(self.leg_q):
+            shape = [P, n[k]] + [1] * N
+            shape[2 + k] = sizes[k]
+            out[:, a : a + n[k]] = np.swapaxes(lq, 1, 2).reshape(shape)
+            a += n[k]
+        q = np.swapaxes(out.reshape(P, n_joints, -1), 1, 2)
+        if not self.valid.all():
+            q[~self.valid] = np.nan  # every joint of an invalid branch
+        return q
 
     @property
     def n_solutions(self) -> Array:
@@ -723,27 +751,21 @@ def inverse(
     sizes = tuple(r.valid.shape[1] for r in legs)
     S = int(np.prod(sizes))
     N = robot.n_legs
-    # gather the combinations: row s = (leg 0 branch b_0, leg 1 branch b_1, ...)
-    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    combo = np.array(list(itertools.product(*[range(n) for n in sizes])), dtype=np.intp)
-    combo = combo + offsets  # (S, N) indices into the stacked leg branches
-    V = np.concatenate([r.valid for r in legs], axis=1)  # (P, sum S_i)
-    valid = V[:, combo[:, 0]]
-    for k in range(1, N):
-        valid = valid & V[:, combo[:, k]]  # (P, S)
-    if len(set(robot.leg_sizes)) == 1:
-        Q = np.concatenate([r.q for r in legs], axis=1)  # (P, sum S_i, n_leg)
-        q = np.take(Q, combo, axis=1).reshape(Pn, S, robot.n_joints)
-    else:
-        q = np.empty((Pn, S, robot.n_joints))
-        for k, r in enumerate(legs):
-            q[:, :, robot.leg_slice(k)] = np.take(r.q, combo[:, k] - offsets[k], axis=1)
-    if not valid.all():
-        q[~valid] = np.nan  # every joint of an invalid branch, not only the failing leg's
+    valid = np.ones((Pn, *sizes), dtype=bool)
+    for k, r in enumerate(legs):
+        shape = [Pn] + [1] * N
+        shape[1 + k] = sizes[k]
+        valid &= r.valid.reshape(shape)
     methods = tuple(
         "closed-form"
         if method != "numerical" and _closed(robot, k, tol_axes)[0] is not None
         else "numerical"
         for k in range(N)
     )
-    return IKResult(q, valid, sizes, methods)
+    return IKResult(
+        valid.reshape(Pn, S),
+        tuple(r.q for r in legs),
+        tuple(r.valid for r in legs),
+        sizes,
+        methods,
+    )
