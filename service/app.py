@@ -25,6 +25,7 @@ from service.problems import install_handlers
 from service.robots.views import router as robots_router
 from service.sessions.views import router as sessions_router
 from service.settings import Settings
+from service.versions.service import VersionCache
 from service.versions.views import router as versions_router
 
 PUBLIC_PATHS = ("/health", "/health/live", "/health/ready")
@@ -85,6 +86,7 @@ def create_app(
     app.state.db = db
     app.state.token_cache = TokenCache(settings.token_cache_seconds)
     app.state.metrics = Metrics()
+    app.state.version_cache = VersionCache()
     app.state.dispatch_job = dispatch_job
     app.state.dispatch_deployment = None  # hook for the gateway issue
     install_handlers(app)

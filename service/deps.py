@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Annotated
 
 from fastapi import Depends, Query, Request
@@ -54,6 +54,11 @@ def _unauthorized(detail: str) -> Problem:
 
 
 def get_principal(request: Request) -> Principal:
+    """The caller's principal from ``Authorization: Bearer``; 401 otherwise.
+
+    Plain function (called from the async dependencies below): a cache hit
+    costs a dict lookup, a miss one indexed query.
+    """
     header = request.headers.get("authorization")
     if not header:
         raise _unauthorized("an API token is required: Authorization: Bearer <token>")
@@ -74,10 +79,13 @@ def get_principal(request: Request) -> Principal:
     return principal
 
 
-def require(role: Role) -> Callable[[Request], Principal]:
-    """A dependency that needs a token with at least ``role``."""
+def require(role: Role) -> Callable[[Request], Awaitable[Principal]]:
+    """A dependency that needs a token with at least ``role``.
 
-    def dep(request: Request) -> Principal:
+    ``async`` so that FastAPI runs it on the event loop instead of a thread hop.
+    """
+
+    async def dep(request: Request) -> Principal:
         p = get_principal(request)
         if not p.allows(role):
             raise Problem(

@@ -189,11 +189,23 @@ def get_session_document(session_id: int, db: DbSession, who: Viewer) -> Respons
     return RawJSON(row.document_json, headers={"ETag": f'"{row.content_hash[:24]}"'})
 
 
-@router.api_route(
+@router.put(
     "/sessions/{session_id}",
-    methods=["PUT", "PATCH", "DELETE"],
     summary="Sessions are immutable (always 409)",
     responses={409: {}},
+    operation_id="put_session",
+)
+@router.patch(
+    "/sessions/{session_id}",
+    summary="Sessions are immutable (always 409)",
+    responses={409: {}},
+    operation_id="patch_session",
+)
+@router.delete(
+    "/sessions/{session_id}",
+    summary="Sessions are immutable (always 409)",
+    responses={409: {}},
+    operation_id="delete_session",
 )
 def change_session(session_id: int, db: DbSession, who: Operator) -> Response:
     svc.get_session(db, session_id)

@@ -16,7 +16,7 @@ from importlib.metadata import version as pkg_version
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import literal, select, union_all
 from sqlalchemy.orm import Session
 
 from kinematics import se3
@@ -142,14 +142,24 @@ def list_versions(db: Session, config_id: int, after: int, limit: int) -> list[M
 
 
 def version_labels(db: Session, v: ModelVersion) -> tuple[list[str], list[str]]:
-    aliases = list(db.scalars(select(Alias.name).where(Alias.version_id == v.id)))
-    tags = list(db.scalars(select(VersionTag.name).where(VersionTag.version_id == v.id)))
+    return labels_of(db.connection(), v.id)
+
+
+def labels_of(conn: Any, version_id: int) -> tuple[list[str], list[str]]:
+    """(aliases, tags) pointing at a version, in one query."""
+    q = union_all(
+        select(literal("a").label("k"), Alias.name).where(Alias.version_id == version_id),
+        select(literal("t").label("k"), VersionTag.name).where(VersionTag.version_id == version_id),
+    )
+    aliases: list[str] = []
+    tags: list[str] = []
+    for kind, name in conn.execute(q):
+        (aliases if kind == "a" else tags).append(name)
     return sorted(aliases), sorted(tags)
 
 
-def version_json(db: Session, v: ModelVersion, *, full: bool = True) -> str:
-    """The version as JSON text, built around the stored JSON fragments (no re-parsing)."""
-    aliases, tags = version_labels(db, v)
+def static_parts(v: ModelVersion, *, full: bool = True) -> tuple[dict[str, Any], str]:
+    """The immutable part of a version's JSON: (head fields, the JSON text after them)."""
     head = {
         "id": v.id,
         "configuration_id": v.configuration_id,
@@ -159,8 +169,6 @@ def version_json(db: Session, v: ModelVersion, *, full: bool = True) -> str:
         "created_at": v.created_at.isoformat(),
         "created_by": v.created_by_id,
         "note": v.note,
-        "aliases": aliases,
-        "tags": tags,
     }
     lineage = (
         '{"parent_version_id":'
@@ -179,7 +187,7 @@ def version_json(db: Session, v: ModelVersion, *, full: bool = True) -> str:
         + dumps(v.parcal_version)
         + "}"
     )
-    parts = [dumps(head)[:-1], ',"lineage":', lineage, ',"metrics":', v.metrics_json]
+    parts = [',"lineage":', lineage, ',"metrics":', v.metrics_json]
     if full:
         parts += [
             ',"diagnostics":',
@@ -190,7 +198,37 @@ def version_json(db: Session, v: ModelVersion, *, full: bool = True) -> str:
             v.robot_json,
         ]
     parts.append("}")
-    return "".join(parts)
+    return head, "".join(parts)
+
+
+def compose(head: dict[str, Any], tail: str, aliases: list[str], tags: list[str]) -> str:
+    return dumps({**head, "aliases": aliases, "tags": tags})[:-1] + tail
+
+
+def version_json(db: Session, v: ModelVersion, *, full: bool = True) -> str:
+    """The version as JSON text, built around the stored JSON fragments (no re-parsing)."""
+    head, tail = static_parts(v, full=full)
+    return compose(head, tail, *version_labels(db, v))
+
+
+class VersionCache:
+    """Immutable parts of recently read versions (versions never change, so no invalidation)."""
+
+    def __init__(self, size: int = 1024) -> None:
+        self.size = size
+        self._data: dict[int, tuple[dict[str, Any], str]] = {}
+
+    def get_json(self, session_factory: Any, version_id: int) -> str:
+        """Full JSON of a version: one labels query on a hit, two queries on a miss."""
+        with session_factory() as db:
+            hit = self._data.get(version_id)
+            if hit is None:
+                v = get_version(db, version_id)
+                hit = static_parts(v)
+                if len(self._data) >= self.size:
+                    self._data.pop(next(iter(self._data)))
+                self._data[version_id] = hit
+            return compose(*hit, *labels_of(db.connection(), version_id))
 
 
 def version_etag(body: str) -> str:

@@ -135,8 +135,14 @@ def get_version_ref(
     summary="A model version (ETag; If-None-Match gives 304)",
     responses={304: {"description": "not modified"}},
 )
-def get_version(version_id: int, db: DbSession, who: Viewer, request: Request) -> Response:
-    return _version_response(db, svc.get_version(db, version_id), request)
+async def get_version(version_id: int, who: Viewer, request: Request) -> Response:
+    # The hot path: async (no thread hop), immutable parts cached, one indexed query.
+    cache: svc.VersionCache = request.app.state.version_cache
+    body = cache.get_json(request.app.state.db.read, version_id)
+    tag = svc.version_etag(body)
+    if request.headers.get("if-none-match") == tag:
+        return Response(status_code=304, headers={"ETag": tag})
+    return RawJSON(body, headers={"ETag": tag})
 
 
 @router.get("/versions/{version_id}/export", summary="The version's model as parcal.robot/1")
@@ -168,11 +174,23 @@ def diff_versions(
     return json_response(svc.diff(a, b))
 
 
-@router.api_route(
+@router.put(
     "/versions/{version_id}",
-    methods=["PUT", "PATCH", "DELETE"],
     summary="Versions are immutable (always 409)",
     responses={409: {}},
+    operation_id="put_version",
+)
+@router.patch(
+    "/versions/{version_id}",
+    summary="Versions are immutable (always 409)",
+    responses={409: {}},
+    operation_id="patch_version",
+)
+@router.delete(
+    "/versions/{version_id}",
+    summary="Versions are immutable (always 409)",
+    responses={409: {}},
+    operation_id="delete_version",
 )
 def change_version(version_id: int, db: DbSession, who: Operator) -> Response:
     svc.get_version(db, version_id)
