@@ -13,6 +13,7 @@ of several repeats (the machine is shared).
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -58,6 +59,7 @@ def _calibrated() -> Robot:
 
 
 def main() -> None:
+    load0 = os.getloadavg()[0]
     rob = thesis_robot()
     rows: list[tuple[str, int, float, int, float]] = []
 
@@ -65,12 +67,14 @@ def main() -> None:
     P = 10_000
     T = _poses(P, 0)
     t_vec = _median_time(lambda: ik.inverse(rob, T), repeat=15)
+    t_vec_q = _median_time(lambda: ik.inverse(rob, T).q, repeat=15)
     n_loop = 1_000
     t0 = time.perf_counter()
     for p in range(n_loop):
-        ik.inverse(rob, T[p])
+        ik.inverse(rob, T[p]).q
     t_loop = time.perf_counter() - t0
-    rows.append(("IK closed form, all 64 branches", P, t_vec, n_loop, t_loop))
+    rows.append(("IK closed form: branches + validity of 64 combos", P, t_vec, n_loop, t_loop))
+    rows.append(("IK closed form: ... + q (P, 64, 9) assembled", P, t_vec_q, n_loop, t_loop))
     res = ik.inverse(rob, T)
     assert res.valid.all()
 
@@ -111,12 +115,16 @@ def main() -> None:
     assert (vec_inside == plain_inside).all()
     rows.append(("workspace membership (10^6 samples)", N, t_ws, n_loop_ws, t_ws_loop))
 
+    print(f"load average before/after: {load0:.2f} / {os.getloadavg()[0]:.2f} (2 cores)")
     print("| case | batch | vectorised (ms) | per item (us) | plain loop per item (us) | ratio |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, n, tv, nl, tl in rows:
         per_v = tv / n * 1e6
         per_l = tl / nl * 1e6
-        print(f"| {name} | {n} | {tv * 1e3:.1f} | {per_v:.3f} | {per_l:.1f} | {per_l / per_v:.0f}x |")
+        print(
+            f"| {name} | {n} | {tv * 1e3:.1f} | {per_v:.3f} | {per_l:.1f} "
+            f"| {per_l / per_v:.0f}x |"
+        )
     print()
     print(f"IK legs only (3 x 10,000 leg solves, no 64-branch array): {t_legs * 1e3:.1f} ms")
     print(
@@ -126,7 +134,8 @@ def main() -> None:
         else ""
     )
     print(
-        f"targets: IK 10,000 poses <= 20 ms: {'met' if t_vec <= 0.020 else 'NOT met'}; "
+        f"targets: IK 10,000 poses <= 20 ms: {'met' if t_vec <= 0.020 else 'NOT met'} "
+        f"(with q assembled: {'met' if t_vec_q <= 0.020 else 'NOT met'}); "
         f"workspace 10^6 <= 2 s: {'met' if t_ws <= 2.0 else 'NOT met'}"
     )
 
