@@ -71,7 +71,7 @@ def main() -> None:
     n_loop = 1_000
     t0 = time.perf_counter()
     for p in range(n_loop):
-        ik.inverse(rob, T[p]).q
+        _ = ik.inverse(rob, T[p]).q
     t_loop = time.perf_counter() - t0
     rows.append(("IK closed form: branches + validity of 64 combos", P, t_vec, n_loop, t_loop))
     rows.append(("IK closed form: ... + q (P, 64, 9) assembled", P, t_vec_q, n_loop, t_loop))
@@ -122,8 +122,7 @@ def main() -> None:
         per_v = tv / n * 1e6
         per_l = tl / nl * 1e6
         print(
-            f"| {name} | {n} | {tv * 1e3:.1f} | {per_v:.3f} | {per_l:.1f} "
-            f"| {per_l / per_v:.0f}x |"
+            f"| {name} | {n} | {tv * 1e3:.1f} | {per_v:.3f} | {per_l:.1f} | {per_l / per_v:.0f}x |"
         )
     print()
     print(f"IK legs only (3 x 10,000 leg solves, no 64-branch array): {t_legs * 1e3:.1f} ms")
