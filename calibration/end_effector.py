@@ -41,6 +41,7 @@ from calibration.api import (
     register,
     report,
 )
+from calibration.gauge import single_threaded_blas
 from calibration.session import Session
 from kinematics import se3
 from kinematics.fk import forward_sensor
@@ -329,6 +330,16 @@ def calibrate_end_effector(
     progress: ProgressCallback | None,
 ) -> CalibrationResult:
     """The ``end-effector`` method (section 5.6): identify T_{B0,B} and T_{A,E}."""
+    with single_threaded_blas():
+        return _run(robot, sessions, options, progress)
+
+
+def _run(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
     opt = _options(dict(options))
     T_ba, T_meas = collect(robot, sessions)
     val = opt.pop("validation")
@@ -376,18 +387,20 @@ def calibrate_end_effector(
         rot, pos = deviations(T_meas, Twb @ T_ba @ Tae)
     t_id = time.perf_counter() - t0
     cal = robot.replace(T_world_base=Twb, T_platform_tool=Tae)
-    before = mean_deviations(T_meas, robot.T_world_base @ T_ba @ robot.T_platform_tool)
+    # same layout as the self-calibration methods
     metrics: dict[str, Any] = {
         "calibration": {
-            name: {"before": before[name], "after": value}
-            for name, value in mean_deviations(T_meas, Twb @ T_ba @ Tae).items()
-        }
+            "before": mean_deviations(T_meas, robot.T_world_base @ T_ba @ robot.T_platform_tool),
+            "after": mean_deviations(T_meas, Twb @ T_ba @ Tae),
+        },
+        "validation": {},
     }
     if val_data is not None:
         vb, vm = val_data
-        b = mean_deviations(vm, robot.T_world_base @ vb @ robot.T_platform_tool)
-        a = mean_deviations(vm, Twb @ vb @ Tae)
-        metrics["validation"] = {name: {"before": b[name], "after": a[name]} for name in a}
+        metrics["validation"] = {
+            "before": mean_deviations(vm, robot.T_world_base @ vb @ robot.T_platform_tool),
+            "after": mean_deviations(vm, Twb @ vb @ Tae),
+        }
     diag["platform_poses"] = (
         "given" if all(s.T_base_platform is not None for s in sessions) else "forward_sensor"
     )

@@ -60,7 +60,7 @@ from calibration.api import (
     report,
 )
 from calibration.error_model import ParameterLayout, apply, identified_errors
-from calibration.gauge import check_geometry, flag_outliers
+from calibration.gauge import check_geometry, flag_outliers, single_threaded_blas
 from calibration.session import Session
 from kinematics import se3
 from kinematics.robot import Robot
@@ -586,6 +586,16 @@ def calibrate_nonlinear(
     progress: ProgressCallback | None,
 ) -> CalibrationResult:
     """The ``nonlinear`` method (section 5.3): see the module docstring."""
+    with single_threaded_blas():
+        return _run(robot, sessions, options, progress)
+
+
+def _run(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
     opt = _options(dict(options))
     q = _collect_q(robot, sessions)
     val = opt.pop("validation")
@@ -599,20 +609,18 @@ def calibrate_nonlinear(
     x, diag, per_pose, outliers = identify(robot, q, opt, progress, history)
     t_id = time.perf_counter() - t0
     cal = apply(robot, x, layout_for(robot))
+    # same layout as the linear models: {"calibration": {"before": {...}, "after": {...}}, ...}
     metrics: dict[str, Any] = {
         "calibration": {
-            "mean_leg_end_distance_error_mm": {
-                "before": mean_distance_error(robot, q),
-                "after": mean_distance_error(cal, q),
-            }
-        }
+            "before": {METRIC: mean_distance_error(robot, q)},
+            "after": {METRIC: mean_distance_error(cal, q)},
+        },
+        "validation": {},
     }
     if q_val is not None:
         metrics["validation"] = {
-            "mean_leg_end_distance_error_mm": {
-                "before": mean_distance_error(robot, q_val),
-                "after": mean_distance_error(cal, q_val),
-            }
+            "before": {METRIC: mean_distance_error(robot, q_val)},
+            "after": {METRIC: mean_distance_error(cal, q_val)},
         }
     return CalibrationResult(
         method=METHOD,

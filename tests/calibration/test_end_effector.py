@@ -142,9 +142,9 @@ def test_ideal_given_platform_poses_recover_table_6_2() -> None:
     np.testing.assert_array_equal(res.robot.legs[0].dyads[0].T0, nom.legs[0].dyads[0].T0)
     for part in ("calibration", "validation"):
         m = res.metrics[part]
-        assert m[ee.POS_METRIC]["before"] > 20.0  # thesis: 24.275 mm
-        assert m[ee.POS_METRIC]["after"] < 1e-9
-        assert m[ee.ROT_METRIC]["after"] < 1e-12
+        assert m["before"][ee.POS_METRIC] > 20.0  # thesis: 24.275 mm
+        assert m["after"][ee.POS_METRIC] < 1e-9
+        assert m["after"][ee.ROT_METRIC] < 1e-12
     d = res.diagnostics
     assert d["status"] == "converged" and d["rank"] == 12 and d["platform_poses"] == "given"
     assert d["iterations"] <= 8
@@ -196,9 +196,9 @@ def test_cmm_noise_deviations_at_noise_level() -> None:
     res = calibrate(nom, [cal], "end-effector", {"validation": [val]})
     v = res.metrics["validation"]
     # uniform +-1 mm per axis: |noise| ~ 1 mm; plus 0.001 rad at the tool
-    assert v[ee.POS_METRIC]["before"] > 20.0
-    assert v[ee.POS_METRIC]["after"] < 1.5
-    assert v[ee.ROT_METRIC]["after"] < 3e-3
+    assert v["before"][ee.POS_METRIC] > 20.0
+    assert v["after"][ee.POS_METRIC] < 1.5
+    assert v["after"][ee.ROT_METRIC] < 3e-3
     dwb = np.array(res.identified["dt_world_base"])
     dae = np.array(res.identified["dt_platform_tool"])
     assert np.abs(dwb[:3] - DT_WB[:3]).max() < 1.0 and np.abs(dwb[3:] - DT_WB[3:]).max() < 2e-3
@@ -333,6 +333,6 @@ def test_chain_nonlinear_then_end_effector_predicts_held_out_tool_poses() -> Non
     v = Session("end-effector", val.q, T_world_tool=val.T_world_tool)
     out = calibrate(res.robot, [s], "end-effector", {"validation": [v]})
     m = out.metrics["validation"]
-    assert m[ee.POS_METRIC]["before"] > 1.0
-    assert m[ee.POS_METRIC]["after"] < 1e-8
-    assert m[ee.ROT_METRIC]["after"] < 1e-10
+    assert m["before"][ee.POS_METRIC] > 1.0
+    assert m["after"][ee.POS_METRIC] < 1e-8
+    assert m["after"][ee.ROT_METRIC] < 1e-10

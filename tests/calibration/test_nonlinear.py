@@ -207,8 +207,9 @@ def test_held_out_passive_angles_by_numerical_fk() -> None:
 def test_ideal_result_fields() -> None:
     res = _ideal_result()
     nom = thesis_robot()
-    m = res.metrics["calibration"]["mean_leg_end_distance_error_mm"]
-    assert m["before"] > 10.0 and m["after"] < 1e-9
+    m = res.metrics["calibration"]
+    assert m["before"][nl.METRIC] > 10.0 and m["after"][nl.METRIC] < 1e-9
+    assert res.metrics["validation"] == {}
     d = res.diagnostics
     assert d["rank"] == 39 and d["expected_rank"] == 39 and d["gauge_dimension"] == 24
     assert d["status"] == "converged"
@@ -266,7 +267,7 @@ def test_encoder_noise_improves_by_an_order_of_magnitude() -> None:
     cal = simulate_session(true, 60, seed=21, noise=noise)
     val = simulate_session(true, 40, seed=22, noise=noise)
     res = calibrate(nom, [cal], "nonlinear", {"validation": [val]})
-    v = res.metrics["validation"]["mean_leg_end_distance_error_mm"]
+    v = {k: d[nl.METRIC] for k, d in res.metrics["validation"].items()}
     # thesis Fig. 6.4: from about 25 mm to about 0.5 mm; 0.002 rad on a ~300 mm lever
     assert v["before"] > 10.0
     assert v["after"] < 0.05 * v["before"]
