@@ -283,3 +283,74 @@ def test_section44_symmetric_home_pose() -> None:
         assert np.allclose(p, target, atol=1e-9)
         angles.append(q3)
     assert np.allclose(angles, angles[0], atol=1e-8)
+
+
+# ------------------------------------------- compiler vs pytransform3d chain
+_AXIS_NAMES = ["+x", "-x", "+y", "-y", "+z", "-z"]
+_part = st.one_of(
+    st.builds(
+        lambda length, along: {"type": "link", "length": length, "along": along},
+        st.floats(0, 500, allow_nan=False),
+        st.sampled_from(_AXIS_NAMES),
+    ),
+    st.builds(
+        lambda rots: {"type": "connector", "rotations": rots},
+        st.lists(
+            st.tuples(st.sampled_from("xyz"), st.sampled_from([-90, 90, 180, 270])).map(list),
+            min_size=1,
+            max_size=3,
+        ),
+    ),
+    st.builds(
+        lambda kind, axis: {"type": kind, "axis": axis},
+        st.sampled_from(["revolute-actuator", "prismatic-actuator", "bend", "roll"]),
+        st.sampled_from(_AXIS_NAMES),
+    ),
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(_part, min_size=1, max_size=8),
+    st.floats(-180, 180, allow_nan=False),
+    st.integers(0, 2**31),
+)
+def test_compiled_leg_matches_an_independent_chain(parts: list, az: float, seed: int) -> None:
+    """Leg end of the compiled dyads == the parts composed one by one with pytransform3d."""
+    from pytransform3d.rotations import active_matrix_from_angle, matrix_from_axis_angle
+    from pytransform3d.transformations import transform_from
+
+    parts = [{"type": "revolute-actuator", "axis": "+z"}, *parts, {"type": "spherical"}]
+    doc = thesis_assembly()
+    doc["legs"][0]["parts"] = parts
+    doc["legs"][0]["mount"] = {"azimuth_deg": az, "radius": 300.0, "height": 20.0}
+    robot = compile_assembly(doc)
+    n = sum(p["type"] not in ("link", "connector", "spherical") for p in parts)
+    assert len(robot.legs[0].dyads) == n
+    q = np.random.default_rng(seed).uniform(-2, 2, n)
+
+    a = math.radians(az)
+    T = transform_from(active_matrix_from_angle(2, a), [300 * math.cos(a), 300 * math.sin(a), 20.0])
+    k = 0
+    for p in parts[:-1]:
+        if p["type"] == "link":
+            T = T @ transform_from(np.eye(3), p["length"] * axis_of(p["along"]))
+        elif p["type"] == "connector":
+            for ax, deg in p["rotations"]:
+                T = T @ transform_from(
+                    active_matrix_from_angle("xyz".index(ax), math.radians(deg)), np.zeros(3)
+                )
+        elif p["type"] == "prismatic-actuator":
+            T = T @ transform_from(np.eye(3), q[k] * axis_of(p["axis"]))
+            k += 1
+        else:
+            R = matrix_from_axis_angle(np.r_[axis_of(p["axis"]), q[k]])
+            T = T @ transform_from(R, np.zeros(3))
+            k += 1
+    assert np.allclose(robot.leg_end_position(0, q), T[:3, 3], atol=1e-9)
+
+
+def axis_of(spec: str) -> np.ndarray:
+    v = np.zeros(3)
+    v["xyz".index(spec[1])] = -1.0 if spec[0] == "-" else 1.0
+    return v
