@@ -13,6 +13,8 @@ from typing import Any
 import jsonschema
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from kinematics import se3
 from kinematics.examples import section44_robot, thesis_robot, thesis_robot_document
@@ -351,3 +353,26 @@ def test_poses_document() -> None:
         validate_poses_document({"format": "parcal.fk/1", "T_base_platform": T.tolist()})
     with pytest.raises(ModelValidationError, match="at least one pose"):
         validate_poses_document({"format": "parcal.poses/1", "T_base_platform": []})
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(0, 2),
+    st.integers(0, 2),
+    st.integers(0, 2),
+    st.integers(0, 2),
+    st.floats(-12, -3),
+)
+def test_rotation_defect_threshold(i: int, j: int, r: int, c: int, log_eps: float) -> None:
+    """A rotation entry off by eps is refused iff the defect exceeds 1e-9 (SE(3) check)."""
+    doc = thesis_robot_document()
+    T = np.array(doc["legs"][i]["dyads"][j]["T0"])
+    T[r, c] += 10.0**log_eps
+    doc["legs"][i]["dyads"][j]["T0"] = T.tolist()
+    R = T[:3, :3]
+    defect = max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0))
+    path = f"legs[{i}].dyads[{j}].T0"
+    if defect > 1.01e-9:
+        assert path in _errors(doc)
+    elif defect < 0.99e-9:
+        assert path not in _errors(doc)
