@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from kinematics.paden_kahan import subproblem1, subproblem2, subproblem3, wrap
@@ -194,3 +196,52 @@ def test_sp3_point_on_axis_free_or_none() -> None:
 def test_bad_input_names_argument(call, name: str) -> None:
     with pytest.raises(ValueError, match=f"^{name}:"):
         call()
+
+
+# ---------------------------------------------------------------- properties
+
+_unit_vec = st.tuples(*[st.floats(-1, 1) for _ in range(3)]).filter(
+    lambda v: float(np.linalg.norm(v)) > 0.2
+)
+_angle = st.floats(-np.pi, np.pi)
+_pt = st.tuples(*[st.floats(-500, 500) for _ in range(3)])
+
+
+@settings(max_examples=150, deadline=None)
+@given(_unit_vec, _unit_vec, _angle, _angle, _pt, _pt)
+def test_sp2_property_known_solution_found(w1, w2, t1, t2, p, r) -> None:
+    a1 = np.array(w1) / np.linalg.norm(w1)
+    a2 = np.array(w2) / np.linalg.norm(w2)
+    assume(np.linalg.norm(np.cross(a1, a2)) > 0.1)
+    p, r = np.array(p), np.array(r)
+    assume(np.linalg.norm(np.cross(p - r, a2)) > 1.0)  # p not (nearly) on axis 2
+    q = r + _rot(a1[None], np.array([t1]), _rot(a2[None], np.array([t2]), (p - r)[None]))[0]
+    res = subproblem2(a1, a2, p, q, r)
+    assert res.valid[0]
+    for k in np.flatnonzero(res.valid):
+        back = (
+            r
+            + _rot(
+                a1[None],
+                res.theta1[k : k + 1],
+                _rot(a2[None], res.theta2[k : k + 1], (p - r)[None]),
+            )[0]
+        )
+        assert np.abs(back - q).max() < 1e-7
+    found = _angle_close(res.theta2, np.array(t2)) & _angle_close(res.theta1, np.array(t1))
+    # a double root is reported once; otherwise the generating pair is among the two
+    if res.valid.sum() == 2:
+        assert found.any()
+
+
+@settings(max_examples=150, deadline=None)
+@given(_unit_vec, _angle, _pt, _pt, _pt)
+def test_sp3_property_distance_reproduced(w, t, p, q, r) -> None:
+    a = np.array(w) / np.linalg.norm(w)
+    p, q, r = np.array(p), np.array(q), np.array(r)
+    delta = float(np.linalg.norm(q - (r + _rot(a[None], np.array([t]), (p - r)[None])[0])))
+    res = subproblem3(a, p, q, delta, r)
+    assert res.valid[0] or res.free
+    for k in np.flatnonzero(res.valid):
+        d = np.linalg.norm(q - (r + _rot(a[None], res.theta[k : k + 1], (p - r)[None])[0]))
+        assert abs(d - delta) < 1e-6
