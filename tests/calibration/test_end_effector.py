@@ -336,3 +336,26 @@ def test_chain_nonlinear_then_end_effector_predicts_held_out_tool_poses() -> Non
     assert m["before"][ee.POS_METRIC] > 1.0
     assert m["after"][ee.POS_METRIC] < 1e-8
     assert m["after"][ee.ROT_METRIC] < 1e-10
+
+
+def test_result_document_is_schema_valid() -> None:
+    import json
+    from pathlib import Path
+
+    import jsonschema
+
+    from calibration.result import from_result_document, to_result_document
+
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    res = calibrate(nom, [cal], "end-effector")
+    path = Path("/work/shared/formats/result.schema.json")
+    if not path.exists():
+        pytest.skip("shared formats not available")
+    schema = json.loads(path.read_text())
+    for full in (False, True):
+        doc = json.loads(json.dumps(to_result_document(res, full=full)))
+        jsonschema.validate(doc, schema)
+        assert doc["method"] == "end-effector"
+    back = from_result_document(doc)
+    np.testing.assert_allclose(back.T_platform_tool, res.robot.T_platform_tool, atol=0)

@@ -396,3 +396,24 @@ def test_data_of_another_robot_are_refused() -> None:
         calibrate(wrong, [cal], "nonlinear")
     assert ei.value.field in ("result", "robot")
     assert any(w in str(ei.value) for w in ("diverged", "shrinks", "degenerate"))
+
+
+def test_result_document_is_schema_valid() -> None:
+    import json
+    from pathlib import Path
+
+    import jsonschema
+
+    from calibration.result import from_result_document, to_result_document
+
+    res = _ideal_result()
+    path = Path("/work/shared/formats/result.schema.json")
+    if not path.exists():
+        pytest.skip("shared formats not available")
+    schema = json.loads(path.read_text())
+    for full in (False, True):
+        doc = json.loads(json.dumps(to_result_document(res, full=full)))
+        jsonschema.validate(doc, schema)
+        assert doc["method"] == "nonlinear"
+    back = from_result_document(doc)
+    np.testing.assert_allclose(back.legs[2].dyads[1].T0, res.robot.legs[2].dyads[1].T0, atol=0)
