@@ -86,7 +86,7 @@ def create_app(
     app.state.db = db
     app.state.token_cache = TokenCache(settings.token_cache_seconds)
     app.state.metrics = Metrics()
-    app.state.version_cache = VersionCache()
+    app.state.version_cache = VersionCache(settings.version_labels_cache_seconds)
     app.state.dispatch_job = dispatch_job
     app.state.dispatch_deployment = None  # hook for the gateway issue
     install_handlers(app)

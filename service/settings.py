@@ -37,6 +37,12 @@ class Settings(BaseSettings):
     token_cache_seconds: float = Field(
         default=5.0, ge=0.0, description="How long a verified token is trusted without a lookup."
     )
+    version_labels_cache_seconds: float = Field(
+        default=1.0,
+        ge=0.0,
+        description="How long GET /versions/{id} may reuse a version's aliases and tags; "
+        "this process's own alias and tag changes take effect at once.",
+    )
     sql_echo: bool = False
 
     def resolved_database_url(self) -> str:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as pkg_version
 from typing import Any
@@ -212,23 +213,46 @@ def version_json(db: Session, v: ModelVersion, *, full: bool = True) -> str:
 
 
 class VersionCache:
-    """Immutable parts of recently read versions (versions never change, so no invalidation)."""
+    """Recently read versions for the hot ``GET /versions/{id}``.
 
-    def __init__(self, size: int = 1024) -> None:
+    The immutable parts never change, so they are kept without invalidation.
+    The labels (aliases, tags) are kept for ``labels_ttl`` seconds and dropped
+    at once when this process changes an alias or a tag
+    (:meth:`invalidate_labels`); another process's change shows after at most
+    ``labels_ttl`` (``PARCAL_VERSION_LABELS_CACHE_SECONDS``; 0 disables it).
+    """
+
+    def __init__(self, labels_ttl: float = 1.0, size: int = 1024) -> None:
         self.size = size
-        self._data: dict[int, tuple[dict[str, Any], str]] = {}
+        self.labels_ttl = labels_ttl
+        self._static: dict[int, tuple[dict[str, Any], str]] = {}
+        self._labels: dict[int, tuple[tuple[list[str], list[str]], float]] = {}
+
+    def invalidate_labels(self) -> None:
+        self._labels = {}
 
     def get_json(self, session_factory: Any, version_id: int) -> str:
-        """Full JSON of a version: one labels query on a hit, two queries on a miss."""
+        """Full JSON of a version (at most two indexed queries; none on a fresh hit)."""
+        now = time.monotonic()
+        hit = self._static.get(version_id)
+        lab = self._labels.get(version_id)
+        if hit is not None and lab is not None and lab[1] > now:
+            return compose(*hit, *lab[0])
+        labels_gen = self._labels
         with session_factory() as db:
-            hit = self._data.get(version_id)
             if hit is None:
                 v = get_version(db, version_id)
                 hit = static_parts(v)
-                if len(self._data) >= self.size:
-                    self._data.pop(next(iter(self._data)))
-                self._data[version_id] = hit
-            return compose(*hit, *labels_of(db.connection(), version_id))
+                if len(self._static) >= self.size:
+                    self._static.pop(next(iter(self._static)))
+                self._static[version_id] = hit
+            labels = labels_of(db.connection(), version_id)
+        # only cache if no invalidation happened while we were reading
+        if self.labels_ttl > 0 and labels_gen is self._labels:
+            if len(self._labels) >= self.size:
+                self._labels = {}
+            self._labels[version_id] = (labels, now + self.labels_ttl)
+        return compose(*hit, *labels)
 
 
 def version_etag(body: str) -> str:

@@ -204,19 +204,25 @@ def change_version(version_id: int, db: DbSession, who: Operator) -> Response:
 
 # ------------------------------------------------------------------- tags
 @router.put("/versions/{version_id}/tags/{tag}", summary="Add a free tag", status_code=201)
-def put_tag(version_id: int, tag: str, db: DbSession, who: Operator, rid: RequestId) -> Response:
+def put_tag(
+    version_id: int, tag: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+) -> Response:
     v = svc.get_version(db, version_id)
     created = svc.add_tag(db, v, tag, who, rid)
     db.commit()
+    request.app.state.version_cache.invalidate_labels()
     _, tags = svc.version_labels(db, v)
     return json_response({"version_id": v.id, "tags": tags}, 201 if created else 200)
 
 
 @router.delete("/versions/{version_id}/tags/{tag}", status_code=204, summary="Remove a tag")
-def delete_tag(version_id: int, tag: str, db: DbSession, who: Operator, rid: RequestId) -> Response:
+def delete_tag(
+    version_id: int, tag: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+) -> Response:
     v = svc.get_version(db, version_id)
     svc.remove_tag(db, v, tag, who, rid)
     db.commit()
+    request.app.state.version_cache.invalidate_labels()
     return Response(status_code=204)
 
 
@@ -263,6 +269,7 @@ def put_alias(
 ) -> Response:
     a, created = svc.set_alias(db, config_id, name, body, who, request, rid)
     db.commit()
+    request.app.state.version_cache.invalidate_labels()
     return json_response(
         svc.alias_view(db, a), 201 if created else 200, headers={"ETag": svc.alias_etag(a)}
     )
@@ -276,6 +283,7 @@ def delete_alias(
 ) -> Response:
     svc.delete_alias(db, config_id, name, who, request, rid)
     db.commit()
+    request.app.state.version_cache.invalidate_labels()
     return Response(status_code=204)
 
 
@@ -288,6 +296,7 @@ def rollback_alias(
 ) -> Response:
     a = svc.rollback_alias(db, config_id, name, who, request, rid)
     db.commit()
+    request.app.state.version_cache.invalidate_labels()
     return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
 
 
