@@ -354,3 +354,44 @@ def axis_of(spec: str) -> np.ndarray:
     v = np.zeros(3)
     v["xyz".index(spec[1])] = -1.0 if spec[0] == "-" else 1.0
     return v
+
+
+def test_section44_uses_closed_form_ik_and_fk_round_trip() -> None:
+    from kinematics.fk import forward
+    from kinematics.ik import inverse, leg_method
+
+    r = section44_robot()
+    assert [leg_method(r, i)[0] for i in range(3)] == ["closed-form"] * 3
+    h = 80.0 + 330.0 + math.sqrt(330.0**2 - 90.0**2)
+    T = se3.make_transform(se3.exp_so3([0.05, -0.05, 0.1]), [20.0, -10.0, h - 60.0])[None]
+    ik = inverse(r, T)
+    assert ik.valid[0].sum() >= 1
+    for s in np.flatnonzero(ik.valid[0]):
+        q = ik.q[0, s]
+        assert np.allclose(
+            r.leg_end_positions(q), se3.transform_points(T[0], r.platform_points), atol=1e-8
+        )
+    q = ik.q[0, np.flatnonzero(ik.valid[0])[0]]
+    fk = forward(r, q[r.actuated_mask][None], q_passive0=q[r.passive_mask][None])
+    assert fk.converged[0]
+    assert np.allclose(fk.T_base_platform[0], T[0], atol=1e-8)
+
+
+def test_section44_home_pose_is_an_fk_singularity() -> None:
+    # At the symmetric home pose, turning the three passive roll joints by the
+    # same small angle moves the leg ends like a rotation of the platform about
+    # z: the leg-end distances change only to second order (a singular passive
+    # Jacobian, eqs. 4.16-4.19). docs/modules.md warns about it.
+    r = section44_robot()
+    q3 = 2.8653660389157807
+    base = np.array([0.0, 0.0, q3] * 3)
+    d0 = np.linalg.norm(np.diff(r.leg_end_positions(base)[[0, 1, 2, 0]], axis=0), axis=1)
+    for eps in (1e-3, 1e-4):
+        q = base.copy()
+        q[[1, 4, 7]] = eps
+        d = np.linalg.norm(np.diff(r.leg_end_positions(q)[[0, 1, 2, 0]], axis=0), axis=1)
+        assert np.abs(d - d0).max() < 100.0 * eps**2  # no first-order change
+    q = base.copy()
+    q[1] = 1e-4  # one roll joint alone does change them to first order
+    d = np.linalg.norm(np.diff(r.leg_end_positions(q)[[0, 1, 2, 0]], axis=0), axis=1)
+    assert np.abs(d - d0).max() > 1e-3
