@@ -12,14 +12,14 @@ the request id (echoed by the reply) or, for CHUNK, the transfer id.
 type    name            body
 ======  ==============  ====================================================================
 0x01    BEGIN           transfer_id u32, total_len u16, model_hash 32B, version (u8 len + UTF-8)
-0x02    CHUNK           offset u16, data (no reply)
+0x02    CHUNK           offset u16 (multiple of BLOCK), data (no reply)
 0x03    COMMIT          transfer_id u32
 0x04    QUERY_ACTIVE    -
 0x05    READ_ENCODERS   -
 0x06    QUERY_TOOL      -
 0x81    BEGIN_OK        transfer_id u32, bytes already held u16
 0x82    ACK             transfer_id u32, active model hash 32B
-0x83    MISSING         transfer_id u32, n u8, n x (offset u16, length u16)
+0x83    MISSING         transfer_id u32, first block u16, count u16, bitmap (bit k: block first+k)
 0x84    ACTIVE          has u8, transfer_id u32, hash 32B, version (u8 len + UTF-8)
 0x85    ENCODERS        n u8, n x f64 (passive joint values, rad/mm)
 0x86    TOOL            ok u8, 12 x f64 (rows 0..2 of T_{B0,E}, mm)
@@ -27,7 +27,8 @@ type    name            body
 ======  ==============  ====================================================================
 
 A push is BEGIN, the CHUNKs, then COMMIT; the controller answers COMMIT with
-MISSING (the byte ranges it lacks) until it holds every byte, then verifies the
+MISSING (a bitmap of the 16-byte blocks it lacks, up to 256 blocks per reply,
+so one small reply describes a whole lossy round) until it holds every byte, then verifies the
 hash, decodes, validates and activates atomically, and answers ACK or NACK.
 Outcomes are kept per transfer id, so a repeated BEGIN/COMMIT of a finished
 transfer returns the same answer (idempotent retries).
@@ -40,7 +41,8 @@ import zlib
 from enum import IntEnum
 
 MAX_MODEL_BYTES = 0xFFFF
-MAX_MISSING_RANGES = 8
+BLOCK = 16
+MAX_BITMAP_BLOCKS = 256
 HEADER = struct.Struct("<BI")
 
 
@@ -128,20 +130,43 @@ CHUNK = struct.Struct("<H")
 RANGE = struct.Struct("<HH")
 
 
-def pack_missing(transfer_id: int, ranges: list[tuple[int, int]]) -> bytes:
-    ranges = ranges[:MAX_MISSING_RANGES]
-    return (
-        TRANSFER.pack(transfer_id)
-        + bytes([len(ranges)])
-        + b"".join(RANGE.pack(o, n) for o, n in ranges)
-    )
+def pack_missing(transfer_id: int, blocks: list[int]) -> bytes:
+    """MISSING body for the sorted missing block indices (the first 256 of them in span)."""
+    if not blocks:
+        raise ValueError("blocks: nothing is missing")
+    first = blocks[0]
+    count = min(blocks[-1] - first + 1, MAX_BITMAP_BLOCKS)
+    bitmap = bytearray((count + 7) // 8)
+    for b in blocks:
+        k = b - first
+        if k >= count:
+            break
+        bitmap[k // 8] |= 1 << (k % 8)
+    return TRANSFER.pack(transfer_id) + RANGE.pack(first, count) + bytes(bitmap)
 
 
-def unpack_missing(body: bytes) -> tuple[int, list[tuple[int, int]]]:
-    if len(body) < 5:
+def unpack_missing(body: bytes) -> tuple[int, list[int]]:
+    """(transfer id, missing block indices) of a MISSING body."""
+    if len(body) < 8:
         raise ProtocolError("MISSING body truncated")
     (tid,) = TRANSFER.unpack(body[:4])
-    n = body[4]
-    if len(body) != 5 + RANGE.size * n:
-        raise ProtocolError("MISSING body length does not match its range count")
-    return tid, [RANGE.unpack(body[5 + 4 * k : 9 + 4 * k]) for k in range(n)]
+    first, count = RANGE.unpack(body[4:8])
+    if count == 0 or count > MAX_BITMAP_BLOCKS or len(body) != 8 + (count + 7) // 8:
+        raise ProtocolError("MISSING bitmap length does not match its block count")
+    bm = body[8:]
+    return tid, [first + k for k in range(count) if bm[k // 8] >> (k % 8) & 1]
+
+
+def blocks_to_ranges(blocks: list[int], total: int) -> list[tuple[int, int]]:
+    """Merge block indices into byte ranges (offset, length), clipped to ``total`` bytes."""
+    out: list[tuple[int, int]] = []
+    for b in sorted(set(blocks)):
+        off = b * BLOCK
+        if off >= total:
+            break
+        n = min(BLOCK, total - off)
+        if out and out[-1][0] + out[-1][1] == off:
+            out[-1] = (out[-1][0], out[-1][1] + n)
+        else:
+            out.append((off, n))
+    return out

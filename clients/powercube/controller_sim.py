@@ -46,6 +46,10 @@ log = logging.getLogger(__name__)
 DEFAULT_GATEWAY_TX = 0x610
 DEFAULT_CONTROLLER_TX = 0x611
 SE3_TOL = 1e-9
+# can-isotp logs every lost segment as a warning; under injected faults that is expected
+# traffic, so its messages go to our own logger, quiet unless asked for.
+ISOTP_LOGGER = "clients.powercube.isotp"
+logging.getLogger(ISOTP_LOGGER).setLevel(logging.ERROR)
 TWIST_TOL = 1e-9
 
 
@@ -61,6 +65,10 @@ def isotp_params(**overrides: Any) -> dict[str, Any]:
         "rx_flowcontrol_timeout": 20,
         "rx_consecutive_frame_timeout": 20,
         "blocking_send": False,
+        # A corrupted flow control can carry any STmin (up to 127 ms per frame); both ends
+        # are ours and want no separation time, so the sender ignores the received one.
+        "override_receiver_stmin": 0.0,
+        "logger_name": ISOTP_LOGGER,
     }
     p.update(overrides)
     return p
@@ -76,8 +84,19 @@ def make_stack(
                 "0x0A0..0x0FF and 0x100"
             )
     addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid)
+    # can-isotp checks its FC/CF timeouts only when its blocking read returns, so the read
+    # timeout must be well below them or a lost flow control costs the read timeout.
+    fc_ms = min(
+        params.get("rx_flowcontrol_timeout", 1000), params.get("rx_consecutive_frame_timeout", 1000)
+    )
+    read_timeout = max(0.001, min(0.02, fc_ms / 2000))
     stack = isotp.NotifierBasedCanStack(
-        bus, notifier, address=addr, params=params, error_handler=_isotp_error, read_timeout=0.02
+        bus,
+        notifier,
+        address=addr,
+        params=params,
+        error_handler=_isotp_error,
+        read_timeout=read_timeout,
     )
     return stack
 
@@ -241,14 +260,18 @@ class _Transfer:
     buf: bytearray
     have: bytearray
 
-    def missing(self) -> list[tuple[int, int]]:
-        h = np.frombuffer(bytes(self.have), dtype=np.uint8)
-        if h.all():
-            return []
-        edges = np.diff(np.concatenate([[1], h, [1]]).astype(np.int8))
-        starts = np.nonzero(edges == -1)[0]
-        ends = np.nonzero(edges == 1)[0]
-        return [(int(s), int(e - s)) for s, e in zip(starts, ends, strict=True)]
+    def missing(self) -> list[int]:
+        """Indices of the blocks not yet received."""
+        return [k for k, h in enumerate(self.have) if not h]
+
+    def put(self, off: int, data: bytes) -> None:
+        end = off + len(data)
+        # Only whole, aligned blocks (or the final short one) count as received.
+        if off % ap.BLOCK or end > self.total or (len(data) % ap.BLOCK and end != self.total):
+            return
+        self.buf[off:end] = data
+        for k in range(off // ap.BLOCK, -(-end // ap.BLOCK)):
+            self.have[k] = 1
 
 
 @dataclass
@@ -458,10 +481,13 @@ class ControllerSim:
                     return self._nack(
                         ident, tid, Nack.DECODE_ERROR, f"total_len: {total} bytes is too short"
                     )
-                t = _Transfer(tid, total, mhash, version, bytearray(total), bytearray(total))
+                n_blocks = -(-total // ap.BLOCK)
+                t = _Transfer(tid, total, mhash, version, bytearray(total), bytearray(n_blocks))
                 self._transfer = t
                 self.stats.pushes_begun += 1
-            held = total - sum(n for _, n in t.missing())
+            held = sum(
+                n for _, n in ap.blocks_to_ranges([k for k, h in enumerate(t.have) if h], total)
+            )
         return ap.pack(MsgType.BEGIN_OK, ident, ap.BEGIN_OK.pack(tid, held))
 
     def _chunk(self, tid: int, body: bytes) -> None:
@@ -471,10 +497,8 @@ class ControllerSim:
         data = body[2:]
         with self._lock:
             t = self._transfer
-            if t is None or t.transfer_id != tid or off + len(data) > t.total:
-                return
-            t.buf[off : off + len(data)] = data
-            t.have[off : off + len(data)] = b"\x01" * len(data)
+            if t is not None and t.transfer_id == tid:
+                t.put(off, data)
 
     def _commit(self, ident: int, tid: int) -> bytes:
         with self._lock:

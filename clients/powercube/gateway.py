@@ -122,10 +122,14 @@ class Gateway:
         The layout (which joints are actuated) for reading joints and sessions.
     module_timeout : float
         Seconds to wait for one module reply.
-    reply_timeout : float
-        Seconds to wait for a controller reply after the request left the bus.
-    chunk_size : int
-        Initial CHUNK payload (bytes); adapted to the observed loss.
+    reply_timeout, min_reply_timeout : float
+        Longest and shortest wait (s) for a controller reply after the request left
+        the bus; in between, the wait adapts to the measured round-trip time.
+    chunk_size, min_chunk : int
+        Initial and smallest CHUNK payload (bytes, multiples of 16); the size adapts to
+        the observed loss.
+    request_tries : int
+        How often one BEGIN or COMMIT is sent before the attempt counts as failed.
     """
 
     def __init__(
@@ -137,13 +141,16 @@ class Gateway:
         reply_timeout: float = 0.1,
         chunk_size: int = 1024,
         min_chunk: int = 16,
+        request_tries: int = 8,
+        min_reply_timeout: float = 0.005,
         txid: int = DEFAULT_GATEWAY_TX,
         rxid: int = DEFAULT_CONTROLLER_TX,
         params: dict[str, Any] | None = None,
     ) -> None:
-        if not (min_chunk >= 1 and chunk_size >= min_chunk):
+        if min_chunk < ap.BLOCK or chunk_size < min_chunk or (chunk_size | min_chunk) % ap.BLOCK:
             raise ValueError(
-                f"chunk_size: need chunk_size >= min_chunk >= 1, got {chunk_size}, {min_chunk}"
+                f"chunk_size: need multiples of {ap.BLOCK} with chunk_size >= min_chunk >= "
+                f"{ap.BLOCK}, got {chunk_size}, {min_chunk}"
             )
         self.bus = bus
         self.robot = robot
@@ -152,6 +159,12 @@ class Gateway:
         self.chunk_size = chunk_size
         self.max_chunk = chunk_size
         self.min_chunk = min_chunk
+        self.request_tries = request_tries
+        self.min_reply_timeout = min(min_reply_timeout, reply_timeout)
+        self._rto = reply_timeout
+        self._srtt: float | None = None
+        self._rttvar = 0.0
+        self._p_frame = 1.0
         self.module_ids: list[int] = []
         self._cond = threading.Condition()
         self._mod_replies: list[pc.Reply] = []
@@ -400,20 +413,46 @@ class Gateway:
         )
 
     def _request_once(
-        self, mtype: MsgType, body: bytes, timeout: float | None = None
+        self, mtype: MsgType, body: bytes, timeout: float | None = None, copies: int = 1
     ) -> tuple[MsgType, bytes] | None:
         rid = next(self._ids) & 0xFFFFFFFF
         p = _Pending()
         with self._cond:
             self._pending[rid] = p
         try:
-            self.stack.send(ap.pack(mtype, rid, body))
+            msg = ap.pack(mtype, rid, body)
+            for _ in range(copies):  # same request id: the first reply wins, others are ignored
+                self.stack.send(msg)
             self._wait_tx(time.time() + 5.0)
-            p.event.wait(self.reply_timeout if timeout is None else timeout)
+            t_sent = time.time()
+            wait = self._rto if timeout is None else timeout
+            p.event.wait(wait)
+            if timeout is None:
+                self._update_rto(None if p.reply is None else time.time() - t_sent)
             return p.reply
         finally:
             with self._cond:
                 self._pending.pop(rid, None)
+
+    def _copies(self) -> int:
+        """On a link seen to lose frames, small requests and the last few chunks go twice:
+        a duplicate costs a few frames, a lost exchange a retransmission timeout."""
+        return 2 if self._p_frame < 0.99 else 1
+
+    def _update_rto(self, sample: float | None) -> None:
+        """Retransmission timeout as in TCP (RFC 6298): srtt + 4 rttvar, doubled after a
+        timeout, within [min_reply_timeout, reply_timeout]. A lost reply then costs a few
+        round trips, not the worst-case timeout."""
+        if sample is None:
+            self._rto = min(self.reply_timeout, 2 * self._rto)
+            return
+        if self._srtt is None:
+            self._srtt, self._rttvar = sample, sample / 2
+        else:
+            self._rttvar = 0.75 * self._rttvar + 0.25 * abs(sample - self._srtt)
+            self._srtt = 0.875 * self._srtt + 0.125 * sample
+        rto = self._srtt + 4 * self._rttvar
+        self._rto = min(self.reply_timeout, max(self.min_reply_timeout, rto))
 
     def _wait_tx(self, deadline: float) -> None:
         while self.stack.transmitting() and time.time() < deadline:
@@ -485,9 +524,13 @@ class Gateway:
 
         while res.attempts <= retries and time.time() < deadline:
             res.attempts += 1
-            rep = self._request_once(MsgType.BEGIN, begin)
+            rep = None
+            for _ in range(self.request_tries):
+                rep = self._request_once(MsgType.BEGIN, begin)
+                if rep is not None or time.time() >= deadline:
+                    break
             if rep is None:
-                last_problem = "no reply to BEGIN"
+                last_problem = f"no reply to BEGIN ({self.request_tries} tries)"
                 continue
             kind, body = rep
             if kind == MsgType.ACK:
@@ -506,11 +549,13 @@ class Gateway:
             while time.time() < deadline:
                 res.rounds += 1
                 sent_chunks = self._send_ranges(blob, ranges, transfer_id, res)
-                rep = self._request_once(MsgType.COMMIT, ap.TRANSFER.pack(transfer_id))
+                rep = self._request_once(
+                    MsgType.COMMIT, ap.TRANSFER.pack(transfer_id), copies=self._copies()
+                )
                 if rep is None:
                     silent += 1
-                    last_problem = "no reply to COMMIT"
-                    if silent >= 3:
+                    last_problem = f"no reply to COMMIT ({silent} tries)"
+                    if silent >= self.request_tries:
                         break
                     ranges = []
                     continue
@@ -518,12 +563,13 @@ class Gateway:
                 kind, body = rep
                 if kind == MsgType.MISSING:
                     try:
-                        _tid, missing = ap.unpack_missing(body)
+                        _tid, blocks = ap.unpack_missing(body)
                     except ap.ProtocolError:
                         ranges = []
                         continue
+                    missing = ap.blocks_to_ranges(blocks, len(blob))
                     self._adapt(missing, ranges, sent_chunks)
-                    ranges = [(o, n) for o, n in missing if o + n <= len(blob)]
+                    ranges = missing
                     continue
                 if kind == MsgType.ACK:
                     return self._verify_ack(body, mhash, transfer_id, finish)
@@ -581,11 +627,14 @@ class Gateway:
     ) -> int:
         n = 0
         size = self.chunk_size
+        copies = self._copies() if sum(-(-ln // size) for _, ln in ranges) <= 4 else 1
         for off, length in ranges:
             end = off + length
             while off < end:
                 piece = blob[off : min(end, off + size)]
-                self.stack.send(ap.pack(MsgType.CHUNK, tid, ap.CHUNK.pack(off) + piece))
+                msg = ap.pack(MsgType.CHUNK, tid, ap.CHUNK.pack(off) + piece)
+                for _ in range(copies):
+                    self.stack.send(msg)
                 res.bytes_sent += len(piece)
                 off += len(piece)
                 n += 1
@@ -594,21 +643,49 @@ class Gateway:
     def _adapt(
         self, missing: list[tuple[int, int]], sent: list[tuple[int, int]], chunks: int
     ) -> None:
-        """Shrink the chunk size when much of a round was lost (fewer frames per chunk), grow it
-        back when nothing was (fewer headers)."""
+        """Re-estimate the frame success rate from a round and pick the best chunk size.
+
+        A chunk of c bytes is an ISO-TP message of F(c) frames including its flow
+        control (:func:`chunk_frames`); it arrives with probability p**F. Each chunk also
+        costs a flow-control round trip (taken as ~4 frame times), so the expected
+        goodput is ``c p**F / (F + 4)``, maximised over c = 16, 32, ... max_chunk.
+        The estimate of p is an average over rounds weighted by their chunk count.
+        """
         sent_bytes = sum(n for _, n in sent)
-        if sent_bytes == 0 or chunks == 0:
+        if chunks < 2 or sent_bytes == 0:  # one chunk says too little about the loss rate
             return
-        lost = min(1.0, sum(n for _, n in missing) / sent_bytes)
-        if lost > 0.5:
-            self.chunk_size = max(self.min_chunk, self.chunk_size // 4)
-        elif lost > 0.2:
-            self.chunk_size = max(self.min_chunk, self.chunk_size // 2)
-        elif lost == 0.0:
-            self.chunk_size = min(self.max_chunk, 2 * self.chunk_size)
-        log.debug(
-            "round lost %.0f%% of %d chunks; chunk size now %d", 100 * lost, chunks, self.chunk_size
+        # Only what was sent in this round can have been lost in it.
+        lost_bytes = sum(
+            max(0, min(o + n, so + sn) - max(o, so)) for o, n in missing for so, sn in sent
         )
+        lost = min(1.0, lost_bytes / sent_bytes)
+        p_round = max(1e-3, 1.0 - lost) ** (1.0 / chunk_frames(self.chunk_size))
+        w = min(1.0, chunks / 20)
+        self._p_frame = (1 - w) * self._p_frame + w * p_round
+        best, best_rate = self.min_chunk, -1.0
+        c = self.min_chunk
+        while c <= self.max_chunk:
+            f = chunk_frames(c)
+            rate = c * self._p_frame**f / (f + 4)
+            if rate > best_rate:
+                best, best_rate = c, rate
+            c *= 2
+        self.chunk_size = best
+        log.debug(
+            "round lost %.0f%% of %d chunks; p_frame %.3f; chunk size now %d",
+            100 * lost,
+            chunks,
+            self._p_frame,
+            self.chunk_size,
+        )
+
+
+def chunk_frames(chunk: int) -> int:
+    """CAN frames of one CHUNK of ``chunk`` data bytes: FF + CFs + the receiver's FC."""
+    n = chunk + 11  # type, transfer id, offset, CRC-32
+    if n <= 7:
+        return 1
+    return 1 + math.ceil((n - 6) / 7) + 1
 
 
 def bus_time_limit(frames: int, bits_per_frame: float, bitrate: float) -> float:
