@@ -417,3 +417,26 @@ def test_result_document_is_schema_valid() -> None:
         assert doc["method"] == "nonlinear"
     back = from_result_document(doc)
     np.testing.assert_allclose(back.legs[2].dyads[1].T0, res.robot.legs[2].dyads[1].T0, atol=0)
+
+
+@pytest.mark.parametrize("robot_name", ["thesis", "section44"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_errors_and_another_robot(robot_name: str, seed: int) -> None:
+    """Random errors of Table 6.1's magnitudes, also on the section 4.4 robot."""
+    from calibration.simulation import random_true_errors
+    from kinematics.examples import section44_robot
+
+    nom = thesis_robot() if robot_name == "thesis" else section44_robot()
+    true = make_true_robot(nom, random_true_errors(nom, seed))
+    cal = simulate_session(true, 60, seed=100 + seed)
+    val = simulate_session(true, 20, seed=200 + seed)
+    res = calibrate(nom, [cal], "nonlinear")
+    assert res.diagnostics["rank"] == res.diagnostics["expected_rank"] == 39
+    assert nl.mean_distance_error(nom, val.q) > 1.0
+    assert nl.mean_distance_error(res.robot, val.q) <= 1e-9
+    pas = nom.passive_mask
+    qt = val.meta["q_true"]
+    start = qt.copy()
+    start[:, pas] += 0.05
+    q_pred = _solve_passive(res.robot, val.q, start)
+    assert np.abs(q_pred[:, pas] - qt[:, pas]).max() <= 1e-9
