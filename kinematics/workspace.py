@@ -50,6 +50,8 @@ class Workspace:
         Per-leg reachability (a leg's translated workspace, Fig. 4.6(a)).
         Evaluated for every sample (not short-circuited).
     sampling : "random" or "grid"
+    per_leg : bool
+        True if ``leg_inside`` was evaluated for every leg at every sample.
     grid_shape : (nx, ny, nz) or None
         For grid sampling, ``points`` is the C-ordered grid of cell centres
         ``points.reshape(nx, ny, nz, 3)`` (so that fraction x box volume is
@@ -63,6 +65,7 @@ class Workspace:
     inside: NDArray[np.bool_]
     leg_inside: NDArray[np.bool_]
     sampling: str
+    per_leg: bool = False
     grid_shape: tuple[int, int, int] | None = None
 
     @property
@@ -97,19 +100,31 @@ class Workspace:
         """Positions inside the workspace, shape (K, 3), mm."""
         return self.points[self.inside]
 
+    def _slab(self, z: float, half_thickness: float | None) -> NDArray[np.bool_]:
+        if half_thickness is None:
+            if self.grid_shape is not None:
+                half_thickness = 0.5 * (self.hi[2] - self.lo[2]) / self.grid_shape[2]
+            else:
+                half_thickness = 0.01 * (self.hi[2] - self.lo[2])
+        return np.asarray(np.abs(self.points[:, 2] - z) <= half_thickness)
+
+    def leg_section(self, i: int, z: float, half_thickness: float | None = None) -> Array:
+        """Points of leg i's translated workspace near height z, xy (K, 2), mm.
+
+        Needs ``per_leg=True`` (Fig. 4.7, left column).
+        """
+        if not self.per_leg:
+            raise ValueError("per_leg: the workspace was sampled without per_leg=True")
+        sel = self.leg_inside[:, i] & self._slab(z, half_thickness)
+        return self.points[sel, :2]
+
     def section(self, z: float, half_thickness: float | None = None) -> Array:
         """Inside points with ``|p_z - z| <= half_thickness``, as xy (K, 2), mm.
 
         Default thickness: half a grid cell for grid sampling (exactly one
         grid layer when ``z`` is a grid level), else 1 % of the box height.
         """
-        if half_thickness is None:
-            if self.grid_shape is not None:
-                half_thickness = 0.5 * (self.hi[2] - self.lo[2]) / self.grid_shape[2]
-            else:
-                half_thickness = 0.01 * (self.hi[2] - self.lo[2])
-        sel = self.inside & (np.abs(self.points[:, 2] - z) <= half_thickness)
-        return self.points[sel, :2]
+        return self.points[self.inside & self._slab(z, half_thickness), :2]
 
 
 @dataclass(frozen=True)
@@ -331,7 +346,7 @@ def positioning_workspace(
     else:
         raise ValueError(f"sampling: must be 'random' or 'grid', got {sampling!r}")
     inside, legs = inside_mask(robot, X, R, short_circuit=not per_leg)
-    return Workspace(R, lo, hi, X, inside, legs, sampling, shape)
+    return Workspace(R, lo, hi, X, inside, legs, sampling, per_leg, shape)
 
 
 def section(
@@ -372,6 +387,9 @@ def render_png(
     title: str | None = None,
 ) -> bytes:
     """A PNG (bytes) with the 3-D point set (like Fig. 4.6) and xy sections (Fig. 4.7).
+
+    When the workspace was sampled with ``per_leg=True`` the sections also
+    show each leg's translated workspace in light colours (Fig. 4.7, left).
 
     Parameters
     ----------
@@ -424,8 +442,13 @@ def render_png(
     ax3.set_title(title or f"Positioning workspace\n{label}", fontsize=10)
     for k, z in enumerate(zs):
         ax = fig.add_subplot(gs[k // ncol, 1 + k % ncol])
+        if ws.per_leg:
+            # each leg's translated workspace in light colours, the intersection on top
+            for i in range(ws.leg_inside.shape[1]):
+                lx = ws.leg_section(i, float(z))
+                ax.scatter(lx[:, 0], lx[:, 1], s=0.5, alpha=0.15, c=f"C{1 + i}")
         xy = ws.section(float(z))
-        ax.scatter(xy[:, 0], xy[:, 1], s=1, c="tab:blue")
+        ax.scatter(xy[:, 0], xy[:, 1], s=1, c="C0")
         ax.set_xlim(ws.lo[0], ws.hi[0])
         ax.set_ylim(ws.lo[1], ws.hi[1])
         ax.set_aspect("equal")

@@ -115,6 +115,9 @@ def test_sections_consistent_with_3d_grid() -> None:
         assert (sec.inside == inside[:, :, k]).all()
         xy = ws.section(z)
         assert xy.shape[0] == int(inside[:, :, k].sum())
+        for i in range(3):
+            leg_xy = ws.leg_section(i, z)
+            assert leg_xy.shape[0] == int(sec.leg_inside[:, :, i].sum()) >= xy.shape[0]
         expected = grid[:, :, k, :2][inside[:, :, k]]
         assert np.allclose(np.sort(xy, axis=0), np.sort(expected, axis=0))
     assert sec.area == pytest.approx(
@@ -123,7 +126,11 @@ def test_sections_consistent_with_3d_grid() -> None:
 
 
 def test_per_leg_workspace_contains_intersection() -> None:
+    fast = ws_mod.positioning_workspace(nominal(), n_samples=50_000)
+    with pytest.raises(ValueError, match=r"^per_leg:"):
+        fast.leg_section(0, 300.0)
     ws = ws_mod.positioning_workspace(nominal(), n_samples=50_000, per_leg=True)
+    assert (ws.inside == fast.inside).all()
     for i in range(3):
         assert ws.leg_inside[:, i].sum() > ws.inside.sum()
     assert (ws.inside == ws.leg_inside.all(axis=1)).all()
@@ -153,6 +160,8 @@ def test_render_png_signature() -> None:
     assert png.startswith(PNG_SIGNATURE)
     assert len(png) > 1000
     assert ws_mod.render_png(ws, dpi=40).startswith(PNG_SIGNATURE)
+    legs = ws_mod.positioning_workspace(limited(), n_samples=20_000, per_leg=True)
+    assert ws_mod.render_png(legs, dpi=40).startswith(PNG_SIGNATURE)
     with pytest.raises(ValueError, match=r"^section_z:"):
         ws_mod.render_png(ws, section_z=[np.nan])
 
