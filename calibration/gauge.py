@@ -187,7 +187,9 @@ def _col_norms(A: Array) -> Array:
     return c
 
 
-def solve_step(J: Array, r: Array, gauge: Gauge, rtol: float = RANK_RTOL) -> StepResult:
+def solve_step(
+    J: Array, r: Array, gauge: Gauge, rtol: float = RANK_RTOL, damping: float = 0.0
+) -> StepResult:
     """Gauge-fixed minimum-norm least-squares step (eqs. 5.32 / 5.47 with SVD).
 
     Solves ``min ||J dx - r||_2`` over ``dx = diag(scale) Z z``. The rank is
@@ -208,6 +210,10 @@ def solve_step(J: Array, r: Array, gauge: Gauge, rtol: float = RANK_RTOL) -> Ste
     gauge : Gauge
     rtol : float
         Relative rank threshold (see :data:`RANK_RTOL`).
+    damping : float
+        Levenberg-Marquardt parameter lambda, relative to the unit column
+        norms of the equilibrated matrix: singular value s_i contributes with
+        the filter factor ``s_i^2 / (s_i^2 + lambda s_max^2)`` (0: Gauss-Newton).
 
     Returns
     -------
@@ -227,7 +233,8 @@ def solve_step(J: Array, r: Array, gauge: Gauge, rtol: float = RANK_RTOL) -> Ste
         s = np.concatenate([s, np.zeros(f - s.shape[0])])
     smax = float(s[0])
     rank = int(np.count_nonzero(s > rtol * smax)) if smax > 0 else 0
-    ze = Vt[:rank].T @ ((U[:, :rank].T @ qtr) / s[:rank])
+    sk = s[:rank]
+    ze = Vt[:rank].T @ ((U[:, :rank].T @ qtr) * (sk / (sk**2 + damping * smax**2)))
     z = ze / c
     # null space in the metric coordinates z (z_e = c * z), orthonormalised;
     # the observable basis: the equilibrated right singular vectors mapped to z
@@ -287,10 +294,14 @@ class SubspaceSolver:
         """Forget the cached subspace (next step decides the rank again)."""
         self.M = None
 
-    def step(self, J: Array, r: Array) -> StepResult:
-        """One step ``min ||J dx - r||`` (see the class docstring)."""
+    def step(self, J: Array, r: Array, damping: float = 0.0) -> StepResult:
+        """One step ``min ||J dx - r||`` (see the class docstring).
+
+        ``damping`` is the Levenberg-Marquardt lambda (relative to the unit
+        diagonal of the equilibrated Gram matrix, scaled by its largest eigenvalue).
+        """
         if self.M is None:
-            res = solve_step(J, r, self.gauge, self.rtol)
+            res = solve_step(J, r, self.gauge, self.rtol, damping)
             assert res.observable is not None
             self.M = self.gauge.scale[:, None] * (self.gauge.Z @ res.observable)
             self.rank = res.rank
@@ -306,6 +317,8 @@ class SubspaceSolver:
         if lam[0] <= (self.gram_rtol**2) * lam[-1]:
             self.reset()
             return self.step(J, r)
+        if damping > 0:
+            G = G + (damping * lam[-1]) * np.eye(G.shape[0])
         w = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), Ae.T @ r) / c
         s = np.sqrt(np.clip(lam[::-1], 0.0, None))
         return StepResult(

@@ -100,6 +100,7 @@ _DEFAULTS: dict[str, Any] = {
     "min_length_ratio": 0.5,
     "fk_tol": 1e-11,
     "fk_max_iter": 15,
+    "damping": 1e-2,
 }
 
 
@@ -126,6 +127,7 @@ def _options(options: dict[str, Any]) -> dict[str, Any]:
         "max_scale_drift",
         "min_length_ratio",
         "fk_tol",
+        "damping",
     ):
         v = out[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
@@ -621,6 +623,7 @@ class _Engine:
         self.stop_reason = ""
         self.fk_failed = np.zeros(prob.q.shape[0], dtype=bool)
         self._warm: tuple[Index, Array] | None = None
+        self.floor = 0.0
         self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
 
     # per-pose residual vectors + Jacobian rows for poses `idx`
@@ -671,19 +674,71 @@ class _Engine:
             ProgressEvent(self.prob.name, self.iteration, self.prob.metric, value),
         )
 
-    def converge(self, inliers: Mask) -> Array:
-        """Gauss-Newton on the inlier poses until the stopping rule; returns last residuals."""
+    def _save(self) -> tuple[Array, Array, Array, Array | None]:
+        m = self.model
+        qp = None if self.q_pred is None else self.q_pred.copy()
+        return m.T0.copy(), m.leg_end.copy(), m.a.copy(), qp
+
+    def _restore(self, saved: tuple[Array, Array, Array, Array | None]) -> None:
+        T0, le, a, qp = saved
+        self.model.T0, self.model.leg_end, self.model.a = T0.copy(), le.copy(), a.copy()
+        self.q_pred = None if qp is None else qp.copy()
+
+    def _take(self, dx: Array, warm: tuple[Index, Array] | None) -> None:
+        """Apply ``dx`` (eqs. 5.33 / 5.48) and warm-start the passive prediction."""
+        self.model.apply(dx, self.prob.layout)
+        if warm is not None and self.q_pred is not None:
+            # first-order prediction of the new passive values: the next forward
+            # kinematics then converges in ~2 Newton steps
+            w_idx, K = warm
+            sub = self.q_pred[w_idx]
+            sub[:, self.model.passive_mask] += K @ dx
+            self.q_pred[w_idx] = sub
+
+    def converge(self, inliers: Mask, trim: bool = False) -> Array:
+        """Gauss-Newton on the inlier poses until the stopping rule; returns last residuals.
+
+        Steps that increase the (weighted) sum of squared residuals, or lose
+        poses to a failing forward kinematics, are halved up to 8 times
+        (backtracking): plain Gauss-Newton diverges on data with gross outliers.
+
+        With ``trim``, every step leaves out the poses that the MAD rule
+        (:func:`calibration.gauge.flag_outliers`) flags at the current model
+        (0/1 weights, re-decided at every iteration): at the nominal model the
+        systematic errors hide all but the worst gross errors, so trimming only
+        after convergence would let the others bend the model first.
+        """
         prob, o = self.prob, self.prob.opts
         idx = np.flatnonzero(inliers)
         prev: float | None = None
         steps = 0
+        saved: tuple[Array, Array, Array, Array | None] | None = None
+        warm: tuple[Index, Array] | None = None
+        dx = np.zeros(prob.layout.n_params)
+        halvings = 0
+        lam = float(o["damping"])
+        J = np.zeros((0, prob.layout.n_params))
+        rw = np.zeros(0)
+        prev_cost, prev_ok = np.inf, 0
+        w = np.ones(idx.size)
         while True:
             r, rows = self.linearise(idx)
             assert rows is not None
             ok = np.all(np.isfinite(r), axis=1)
-            if ok.sum() * prob.rows_per_pose < prob.gauge.Z.shape[1]:
+            cost, n_ok = float(np.sum(w[ok, None] * r[ok] ** 2)), int(ok.sum())
+            worse = n_ok < prev_ok or cost > prev_cost * (1.0 + 1e-10)
+            if saved is not None and worse and halvings < 8:
+                # reject: back to the saved model, more damping (Levenberg-Marquardt)
+                self._restore(saved)
+                halvings += 1
+                lam = max(10.0 * lam, 1e-6)
+                step = self.solver.step(J, rw, damping=lam)
+                dx = step.dx
+                self._take(dx, warm)
+                continue
+            if n_ok * prob.rows_per_pose < prob.gauge.n_free:
                 raise CalibrationError(
-                    f"only {int(ok.sum())} usable poses left (forward kinematics failed or "
+                    f"only {n_ok} usable poses left (forward kinematics failed or "
                     "outliers); too few for the parameters",
                     field="sessions",
                 )
@@ -692,11 +747,7 @@ class _Engine:
             if value <= o["atol"]:
                 self.stop_reason = "metric_below_atol"
                 break
-            if (
-                self.last_step is not None
-                and steps > 0
-                and np.max(np.abs(self.last_step.dx) / prob.gauge.scale) <= o["xtol"]
-            ):
+            if steps > 0 and np.max(np.abs(dx) / prob.gauge.scale) <= o["xtol"]:
                 self.stop_reason = "step_below_xtol"
                 break
             if prev is not None and abs(prev - value) <= o["ftol"] * max(prev, value):
@@ -706,19 +757,23 @@ class _Engine:
                 self.status = "max_iterations"
                 self.stop_reason = "max_iterations"
                 break
-            J = rows[ok].reshape(-1, prob.layout.n_params)
-            step = self.solver.step(J, r[ok].reshape(-1))
+            if trim:
+                e = np.sqrt(np.mean(r[ok] ** 2, axis=1))
+                w = np.zeros(idx.size)
+                w[ok] = ~gg.flag_outliers(e, k=o["outlier_k"], floor=self.floor)
+                cost = float(np.sum(w[ok, None] * r[ok] ** 2))
+            sw = np.sqrt(w[ok])[:, None]
+            J = (rows[ok] * sw[:, :, None]).reshape(-1, prob.layout.n_params)
+            rw = (r[ok] * sw).reshape(-1)
+            step = self.solver.step(J, rw, damping=lam)
             if not np.all(np.isfinite(step.dx)):
                 raise CalibrationError("the identification step is not finite", "sessions")
-            self.model.apply(step.dx, prob.layout)
-            if self._warm is not None and self.q_pred is not None:
-                # first-order prediction of the new passive values: a warm start
-                # that lets the next forward kinematics converge in ~2 Newton steps
-                w_idx, K = self._warm
-                sub = self.q_pred[w_idx]
-                sub[:, self.model.passive_mask] += K @ step.dx
-                self.q_pred[w_idx] = sub
-                self._warm = None
+            saved, warm, dx = self._save(), self._warm, step.dx
+            self._warm = None
+            halvings = 0
+            lam = lam / 100.0 if lam > 1e-9 else 0.0
+            prev_cost, prev_ok = cost, n_ok
+            self._take(dx, warm)
             self.last_step = step
             self.iteration += 1
             steps += 1
@@ -750,7 +805,8 @@ def _run(
     if floor is None:
         floor = 1e-3 if name == "linear-distance" else 1e-5  # mm / rad: far above round-off
     rounds = 0
-    r_in = eng.converge(~outliers)
+    eng.floor = floor
+    r_in = eng.converge(~outliers, trim=bool(o["robust"]))
     per_pose = np.full(P, np.nan)
     per_pose[~outliers] = _pose_residual(r_in)
     if o["robust"]:
