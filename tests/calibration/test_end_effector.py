@@ -8,6 +8,9 @@ from functools import cache
 import numpy as np
 import pytest
 import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 from scipy.spatial.transform import Rotation
 
 from calibration import end_effector as ee
@@ -359,3 +362,16 @@ def test_result_document_is_schema_valid() -> None:
         assert doc["method"] == "end-effector"
     back = from_result_document(doc)
     np.testing.assert_allclose(back.T_platform_tool, res.robot.T_platform_tool, atol=0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    v=hnp.arrays(np.float64, 3, elements=st.floats(-500, 500)),
+    axis=hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)),
+    angle=st.floats(0.0, 3.1),
+)
+def test_fast_log_round_trip(v: np.ndarray, axis: np.ndarray, angle: float) -> None:
+    n = np.linalg.norm(axis)
+    w = axis / n * angle if n > 1e-6 else np.zeros(3)
+    T = se3.exp(np.concatenate([v, w]))
+    np.testing.assert_allclose(se3.exp(ee._log_fast(T[None])[0]), T, atol=1e-9)

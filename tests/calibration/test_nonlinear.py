@@ -8,6 +8,9 @@ from typing import Any
 import numpy as np
 import pytest
 import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from calibration import nonlinear as nl
 from calibration.api import CalibrationError, Cancelled, ProgressEvent, calibrate, methods
@@ -440,3 +443,19 @@ def test_random_errors_and_another_robot(robot_name: str, seed: int) -> None:
     start[:, pas] += 0.05
     q_pred = _solve_passive(res.robot, val.q, start)
     assert np.abs(q_pred[:, pas] - qt[:, pas]).max() <= 1e-9
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    v=hnp.arrays(np.float64, 3, elements=st.floats(-50, 50)),
+    w=hnp.arrays(np.float64, 3, elements=st.floats(-2.0, 2.0)),
+    d=hnp.arrays(np.float64, 6, elements=st.floats(-1, 1)),
+)
+def test_left_jacobian_property(v: Array, w: Array, d: Array) -> None:
+    """exp(hat(xi + h d)) exp(hat(xi))^-1 = exp(hat(h J_l(xi) d)) + O(h^2)."""
+    xi = np.concatenate([v, w])
+    h = 1e-5
+    lhs = se3.exp(xi + h * d) @ se3.inv(se3.exp(xi))
+    rhs = se3.exp(h * nl.left_jacobian(xi) @ d)
+    scale = 1.0 + np.linalg.norm(v)
+    assert np.abs(lhs - rhs).max() < 1e-8 * scale
