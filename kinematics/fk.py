@@ -564,6 +564,13 @@ class _Prepared:
         self.rows_j_all = bool(np.array_equal(self.rows_j, np.arange(K)))
         self.cols_i_ident = bool(np.array_equal(self.cols_i, np.arange(len(self.cols_i))))
         self.points = np.asarray(robot.platform_points, dtype=float)
+        self.cyclic3 = (
+            self.single
+            and robot.n_legs == 3
+            and self.m == 3
+            and self.pairs.tolist() == [[0, 1], [1, 2], [2, 0]]
+        )
+        self.solve = _step_cramer3 if self.square3 else _step_lstsq
 
     @classmethod
     def of(cls, robot: Robot) -> _Prepared:
@@ -665,7 +672,8 @@ class _SingleEval:
         if self.pfix is not None:
             self.pfix = self.pfix[..., keep]
 
-    def __call__(self, qp: Array) -> tuple[Array, Array, Array, Array]:
+    def _legs(self, qp: Array) -> tuple[Array, Array, Array]:
+        """Leg ends p (3, N, n) and dp/dq of the legs with a passive joint (3, L, n)."""
         pr = self.prep
         if pr.p_all_revolute:
             th = qp if pr.p_unit else pr.p_omega * qp
@@ -683,10 +691,15 @@ class _SingleEval:
             pl += f3 * self.C
             dpl += g3 * self.C
         if self.pfix is None:
-            p = pl
-        else:
-            p = self.pfix.copy()
-            p[:, pr.legs_with] = pl
+            return pl, dpl, pl
+        p = self.pfix.copy()
+        p[:, pr.legs_with] = pl
+        return pl, dpl, p
+
+    def __call__(self, qp: Array) -> tuple[Array, Array, Array, Array]:
+        """Residuals (K, n), Jacobian (K, m, n), leg ends (3, N, n), |dp/dq|_F (n,)."""
+        pr = self.prep
+        _, dpl, p = self._legs(qp)
         d = p[:, pr.pairs[:, 0]]
         d -= p[:, pr.pairs[:, 1]]  # (3, K, n)
         L = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
@@ -702,6 +715,48 @@ class _SingleEval:
         L -= pr.a[:, None]
         dn = np.sqrt(np.sum(dpl * dpl, axis=(0, 1)))
         return L, J, p, dn
+
+    def newton(self, qp: Array) -> tuple[Array, Array, Array, Array]:
+        """Residuals (K, n), Newton step (m, n), 1/(|D|_F |J^-1|_F) (n,), leg ends (3, N, n)."""
+        pr = self.prep
+        if not pr.cyclic3:
+            r, J, p, dn = self(qp)
+            step, rcond = pr.solve(J, r, dn)
+            return r, step, rcond, p
+        # Three legs, one passive joint each, pairs (0,1), (1,2), (2,0): row k of J has
+        # a_k = e_k.dp_k in column k and b_k = -e_k.dp_(k+1) in column k+1 (eq. 4.19), so
+        # det J = a0 a1 a2 + b0 b1 b2 and the adjugate has nine short products.
+        _, dp, p = self._legs(qp)
+        d = p - p[:, _NEXT3]
+        L = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        d /= L
+        a = np.sum(d * dp, axis=0)
+        b = -np.sum(d * dp[:, _NEXT3], axis=0)
+        a0, a1, a2 = a
+        b0, b1, b2 = b
+        L -= pr.a[:, None]
+        r0, r1, r2 = L
+        c00, c01, c02 = a1 * a2, -b0 * a2, b0 * b1
+        c10, c11, c12 = b1 * b2, a0 * a2, -a0 * b1
+        c20, c21, c22 = -a1 * b2, b0 * b2, a0 * a1
+        det = a0 * c00 + b0 * c10
+        adjn2 = c00 * c00 + c01 * c01 + c02 * c02 + c10 * c10 + c11 * c11
+        adjn2 += c12 * c12 + c20 * c20 + c21 * c21 + c22 * c22
+        dn2 = np.sum(dp * dp, axis=(0, 1))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rcond = np.abs(det) / np.sqrt(dn2 * adjn2)
+            m = -1.0 / det
+            step = np.array(
+                [
+                    (c00 * r0 + c01 * r1 + c02 * r2) * m,
+                    (c10 * r0 + c11 * r1 + c12 * r2) * m,
+                    (c20 * r0 + c21 * r1 + c22 * r2) * m,
+                ]
+            )
+        return L, step, rcond, p
+
+
+_NEXT3 = np.array([1, 2, 0])
 
 
 class _GeneralEval:
@@ -722,6 +777,12 @@ class _GeneralEval:
         r, J = _distance_rows(p, dpp, pr.pairs, pr.a)
         dn = np.sqrt(np.sum(dpp * dpp, axis=(1, 2, 3)))
         return r.T, J.transpose(1, 2, 0), p.transpose(2, 1, 0), dn
+
+    def newton(self, qp: Array) -> tuple[Array, Array, Array, Array]:
+        """Residuals (K, n), step (m, n), 1/(|D|_F |J^+|_F) (n,), leg ends (3, N, n)."""
+        r, J, p, dn = self(qp)
+        step, rcond = self.prep.solve(J, r, dn)
+        return r, step, rcond, p
 
 
 def _step_cramer3(J: Array, r: Array, dn: Array) -> tuple[Array, Array]:
@@ -795,7 +856,6 @@ def _newton_block(
     """
     P = qT.shape[1]
     ev: _SingleEval | _GeneralEval = _SingleEval(prep, qT) if use_single else _GeneralEval(prep, qT)
-    solve = _step_cramer3 if prep.square3 else _step_lstsq
     div_limit = 1e3 * float(np.max(prep.a))
     code = np.full(P, _MAXIT, dtype=np.int64)
     iters = np.zeros(P, dtype=np.int64)
@@ -807,29 +867,26 @@ def _newton_block(
     for it in range(max_iter + 1):
         if idx.size == 0:
             break
-        r, J, p, dn = ev(qp)
-        with np.errstate(invalid="ignore"):
-            err = np.max(np.abs(r), axis=0)
+        r, step, rcond, p = ev.newton(qp)
+        err = np.max(np.abs(r), axis=0)
         resid[idx] = err
         iters[idx] = it
-        finite = np.isfinite(err) & np.all(np.isfinite(J), axis=(0, 1))
-        step, rcond = solve(J, r, dn)
-        rcond = np.nan_to_num(rcond, nan=0.0)
-        conv = finite & (err <= tol)
-        div = ~finite | (err > div_limit)
-        sing = ~div & (rcond < singular_tol)
+        conv = err <= tol  # False for NaN
+        div = ~(err <= div_limit)  # also NaN / inf
+        sing = ~div & ~(rcond >= singular_tol)  # NaN rcond counts as singular
         if it < max_iter:
-            div |= ~sing & ~conv & ~np.all(np.isfinite(step), axis=0)
+            div |= ~sing & ~conv & ~np.isfinite(step).all(axis=0)
         done = conv | div | sing
-        if not np.any(done):
+        if not done.any():
             if it == max_iter:
                 break
-            qp = qp + step
+            qp += step
             continue
         good = conv & ~sing & ~div
-        code[idx[good]] = _CONVERGED
-        q_out[:, idx[good]] = qp[:, good]
-        p_out[:, :, idx[good]] = p[:, :, good]
+        gi = idx[good]
+        code[gi] = _CONVERGED
+        q_out[:, gi] = qp[:, good]
+        p_out[:, :, gi] = p[:, :, good]
         code[idx[sing & ~div]] = _SINGULAR
         code[idx[div]] = _DIVERGED
         if it == max_iter:
