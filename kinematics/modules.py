@@ -130,15 +130,20 @@ def socket_transform(azimuth_deg: float, radius: float, height: float) -> Array:
 
 # ------------------------------------------------------------------ compiler
 def _num(x: Any, path: str) -> float:
-    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
-        raise AssemblyError(path, f"{x!r}, must be a finite number")
-    return float(x)
+    if not isinstance(x, bool) and isinstance(x, int | float):
+        try:
+            f = float(x)
+        except OverflowError:  # a huge JSON integer
+            f = math.inf
+        if math.isfinite(f):
+            return f
+    raise AssemblyError(path, f"{x!r}, must be a finite number")
 
 
 def _transform(x: Any, path: str) -> Array:
     try:
         T = np.array(x, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise AssemblyError(path, "must be a 4x4 matrix of numbers") from None
     why = se3.check_transform(T, tol=1e-9)
     if why is not None:
@@ -177,7 +182,9 @@ def _part_transform(part: Mapping[str, Any], path: str) -> Array:
     R = np.eye(3)
     for k, rot in enumerate(rotations):
         rp = f"{path}.rotations[{k}]"
-        if not (isinstance(rot, list) and len(rot) == 2 and rot[0] in _AXES):
+        if not (isinstance(rot, list) and len(rot) == 2 and isinstance(rot[0], str)) or (
+            rot[0] not in _AXES
+        ):
             raise AssemblyError(rp, f"{rot!r}, must be [axis, degrees] with axis x, y or z")
         deg = _num(rot[1], rp)
         if deg % 90.0 != 0.0:
@@ -188,6 +195,8 @@ def _part_transform(part: Mapping[str, Any], path: str) -> Array:
 
 def compile_leg(leg: Mapping[str, Any], path: str) -> Leg:
     """One leg of an assembly -> :class:`Leg` (dyads per 1-DOF joint module, eq. 4.2)."""
+    if not isinstance(leg, Mapping):
+        raise AssemblyError(path, "must be an object with 'mount' and 'parts'")
     acc = _mount(leg.get("mount"), f"{path}.mount")
     parts = leg.get("parts")
     if not isinstance(parts, list) or not parts:
@@ -201,6 +210,8 @@ def compile_leg(leg: Mapping[str, Any], path: str) -> Leg:
         if not isinstance(part, Mapping) or "type" not in part:
             raise AssemblyError(pp, "must be an object with a 'type'")
         kind = part["type"]
+        if not isinstance(kind, str):
+            raise AssemblyError(f"{pp}.type", f"{kind!r}, must be a string")
         if kind in FRAME_PARTS:
             acc = acc @ _part_transform(part, pp)
         elif kind in JOINT_MODULES:
@@ -243,7 +254,7 @@ def _platform_points(spec: Any, n_legs: int) -> Array:
     if "points" in spec:
         try:
             P = np.array(spec["points"], dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise AssemblyError(f"{path}.points", "must be a list of [x, y, z]") from None
         if P.shape != (n_legs, 3) or not np.all(np.isfinite(P)):
             raise AssemblyError(f"{path}.points", f"must be {n_legs} finite points [x, y, z]")
@@ -297,7 +308,7 @@ def compile_assembly(doc: Mapping[str, Any]) -> Robot:
     )
     P = _platform_points(doc.get("platform"), len(legs))
     T_wb = _transform(doc["T_world_base"], "T_world_base") if "T_world_base" in doc else np.eye(4)
-    plat = doc.get("platform", {})
+    plat = doc["platform"]  # a Mapping: checked by _platform_points
     T_pt = (
         _transform(plat["T_platform_tool"], "platform.T_platform_tool")
         if "T_platform_tool" in plat

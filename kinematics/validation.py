@@ -56,6 +56,7 @@ TWIST_TOL = 1e-9
 DISTANCE_TOL = 1e-9  # mm
 COINCIDENT_TOL = 1e-6  # mm
 COLLINEAR_TOL = 1e-9  # relative
+LENGTH_LIMIT = 1e9  # mm: larger coordinates are typos and overflow the geometry checks
 
 
 @dataclass(frozen=True)
@@ -97,10 +98,11 @@ class _Errors:
         if isinstance(x, bool) or not isinstance(x, int | float):
             self.add(path, f"{_short(x)}, must be a number")
             return None
-        if not math.isfinite(x):
-            self.add(path, f"{x}, must be finite (no NaN or inf)")
+        f = _as_float(x)
+        if f is None:
+            self.add(path, f"{_short(x)}, must be finite (no NaN or inf)")
             return None
-        return float(x)
+        return f
 
     def vector(self, x: Any, n: int, path: str) -> Array | None:
         if not isinstance(x, list):
@@ -131,23 +133,24 @@ class _Errors:
         for r in range(4):
             for c in range(4):
                 v = rows[r][c]
-                if isinstance(v, bool) or not isinstance(v, int | float):
-                    self.add(f"{path}[{r}][{c}]", f"{_short(v)}, must be a number")
-                    bad = True
-                elif not math.isfinite(v):
-                    self.add(f"{path}[{r}][{c}]", f"{v}, must be finite (no NaN or inf)")
+                f = self.number(v, f"{path}[{r}][{c}]")
+                if f is None:
                     bad = True
                 else:
-                    A[r, c] = float(v)
+                    A[r, c] = f
         if bad:
             return None
         if np.abs(A[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > LAST_ROW_TOL:
             self.add(f"{path}[3]", f"last row {A[3].tolist()}, must be [0, 0, 0, 1]")
             return None
+        if np.abs(A[:3, 3]).max() > LENGTH_LIMIT:
+            self.add(path, f"translation {A[:3, 3].tolist()} exceeds {LENGTH_LIMIT:g} mm")
+            return None
         R = A[:3, :3]
-        ortho = float(np.abs(R.T @ R - np.eye(3)).max())
-        det = float(np.linalg.det(R))
-        if ortho > tol:
+        with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf, refused below
+            ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+            det = float(np.linalg.det(R))
+        if not ortho <= tol:  # also catches inf and NaN
             self.add(path, f"rotation is not orthonormal: |R^T R - I| = {ortho:.3g} > {tol:g}")
             return None
         if abs(det - 1.0) > tol:
@@ -198,6 +201,24 @@ class _Errors:
                 self.add(f"units.{key}", f"{_short(u[key])}, must be {want!r}")
 
 
+def _as_float(x: int | float) -> float | None:
+    """``float(x)`` if finite (a huge JSON integer overflows), else None."""
+    try:
+        f = float(x)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _point(e: _Errors, x: Any, path: str) -> Array | None:
+    """A finite 3-vector within LENGTH_LIMIT mm."""
+    p = e.vector(x, 3, path)
+    if p is not None and np.abs(p).max() > LENGTH_LIMIT:
+        e.add(path, f"{p.tolist()} exceeds {LENGTH_LIMIT:g} mm")
+        return None
+    return p
+
+
 def _short(x: Any) -> str:
     s = repr(x)
     return s if len(s) <= 40 else s[:37] + "..."
@@ -213,6 +234,9 @@ def _twist(e: _Errors, x: Any, path: str) -> Array | None:
     if s is None:
         return None
     v, w = s[:3], s[3:]
+    if np.abs(s).max() > LENGTH_LIMIT:
+        e.add(path, f"entries exceed {LENGTH_LIMIT:g}: not a unit joint twist")
+        return None
     nw, nv = float(np.linalg.norm(w)), float(np.linalg.norm(v))
     if nw > TWIST_TOL:  # revolute
         if abs(nw - 1.0) > TWIST_TOL:
@@ -283,7 +307,7 @@ def _legs(e: _Errors, legs: Any) -> bool:
         if "leg_end" not in leg:
             e.add(f"{lp}.leg_end", "missing")
             ok = False
-        elif e.vector(leg["leg_end"], 3, f"{lp}.leg_end") is None:
+        elif _point(e, leg["leg_end"], f"{lp}.leg_end") is None:
             ok = False
     return ok
 
@@ -302,7 +326,7 @@ def _platform(e: _Errors, doc: Mapping[str, Any], n_legs: int | None) -> Array |
     if len(pts) < 3:
         e.add("platform_points", f"has {len(pts)} points, must have at least 3")
         return None
-    vals = [e.vector(p, 3, f"platform_points[{k}]") for k, p in enumerate(pts)]
+    vals = [_point(e, p, f"platform_points[{k}]") for k, p in enumerate(pts)]
     if any(v is None for v in vals):
         return None
     P = np.stack([v for v in vals if v is not None])
