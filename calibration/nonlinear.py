@@ -281,7 +281,7 @@ def _collect_q(robot: Robot, sessions: Sequence[Session], name: str = "sessions"
 
 
 def _options(options: dict[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(options) - set(_DEFAULTS) - {"x0"})
+    unknown = sorted(set(options) - set(_DEFAULTS))
     if unknown:
         raise CalibrationError(
             f"unknown option {unknown[0]!r}; known: {', '.join(sorted(_DEFAULTS))}",
@@ -337,12 +337,13 @@ class _Solution:
 def observable_basis(J: Array, expected_rank: int, rank_tol: float) -> tuple[Array, Array, int]:
     """Orthonormal basis of the observable parameter space (row space of J).
 
-    Returns ``(B (n, r), singular values, numerical rank)``; ``r`` is the expected
-    rank (the gauge dimension follows from the joint types).
+    Returns ``(B (n, r), singular values, numerical rank)``. ``r`` is the
+    numerical rank when it reaches ``expected_rank`` (the count from the joint
+    types, a lower bound on the gauge: the caller refuses data below it).
     """
     _, s, Vt = np.linalg.svd(J, full_matrices=True)
     rank = int(np.sum(s > rank_tol * s[0])) if s.size else 0
-    return Vt[:expected_rank].T, s, rank
+    return Vt[: max(rank, expected_rank)].T, s, rank
 
 
 def _solve(
