@@ -7,6 +7,7 @@ scaled copies of the thesis robot for the invariants.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -65,7 +66,7 @@ def test_solve_step_null_space_step_has_no_null_component() -> None:
     J = _rank_deficient(rng, 50, 10, 7)
     r = rng.normal(size=50)
     res = gg.solve_step(J, r, gg.Gauge.make(np.ones(10)))
-    _, s, Vt = np.linalg.svd(J)
+    Vt = np.linalg.svd(J)[2]
     null = Vt[7:]
     assert np.abs(null @ res.dx).max() < 1e-10
     assert res.singular_values[0] == pytest.approx(1.0)
@@ -78,7 +79,7 @@ def test_damping_shrinks_the_step_and_zero_is_gauss_newton() -> None:
     r = rng.normal(size=30)
     g = gg.Gauge.make(np.ones(6))
     norms = [np.linalg.norm(gg.solve_step(J, r, g, damping=d).dx) for d in (0, 1e-6, 1e-2, 1)]
-    assert all(a >= b for a, b in zip(norms, norms[1:], strict=False))
+    assert all(a >= b for a, b in itertools.pairwise(norms))
     np.testing.assert_allclose(
         gg.solve_step(J, r, g).dx, np.linalg.lstsq(J, r, rcond=None)[0], atol=1e-8
     )
