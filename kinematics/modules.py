@@ -145,6 +145,9 @@ def _transform(x: Any, path: str) -> Array:
         T = np.array(x, dtype=float)
     except (TypeError, ValueError, OverflowError):
         raise AssemblyError(path, "must be a 4x4 matrix of numbers") from None
+    if T.shape == (4, 4) and np.all(np.isfinite(T)) and np.abs(T).max() > 1e9:
+        # se3.check_transform can miss NaN from inf - inf in R^T R for such entries
+        raise AssemblyError(path, "entries exceed 1e9 (mm): not a pose")
     why = se3.check_transform(T, tol=1e-9)
     if why is not None:
         raise AssemblyError(path, why)
