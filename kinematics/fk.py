@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -140,45 +140,43 @@ def _quat_to_matrix(w: Array, x: Array, y: Array, z: Array) -> Array:
     )
 
 
-def _minors4(a: Array) -> tuple[Array, ...]:
+def _minors4(a: Any) -> tuple[Array, ...]:
     """The twelve 2x2 minors of rows (0, 1) and rows (2, 3) of pose-last 4x4 matrices."""
-    s0 = a[0, 0] * a[1, 1] - a[1, 0] * a[0, 1]
-    s1 = a[0, 0] * a[1, 2] - a[1, 0] * a[0, 2]
-    s2 = a[0, 0] * a[1, 3] - a[1, 0] * a[0, 3]
-    s3 = a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]
-    s4 = a[0, 1] * a[1, 3] - a[1, 1] * a[0, 3]
-    s5 = a[0, 2] * a[1, 3] - a[1, 2] * a[0, 3]
-    c5 = a[2, 2] * a[3, 3] - a[3, 2] * a[2, 3]
-    c4 = a[2, 1] * a[3, 3] - a[3, 1] * a[2, 3]
-    c3 = a[2, 1] * a[3, 2] - a[3, 1] * a[2, 2]
-    c2 = a[2, 0] * a[3, 3] - a[3, 0] * a[2, 3]
-    c1 = a[2, 0] * a[3, 2] - a[3, 0] * a[2, 2]
-    c0 = a[2, 0] * a[3, 1] - a[3, 0] * a[2, 1]
+    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
+    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
+    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
+    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
+    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
+    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
+    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
+    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
+    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
+    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
+    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
+    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
     return s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5
 
 
-def _det4(a: Array) -> Array:
+def _det4(a: Any) -> Array:
     """Determinant of pose-last 4x4 matrices a (4, 4, ...) by Laplace expansion in 2x2 minors."""
     s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5 = _minors4(a)
     return s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
 
 
-def _adjugate4_sym(a: Array) -> Array:
+def _adjugate4_sym(a: Any) -> list[list[Array]]:
     """Adjugate of symmetric pose-last 4x4 matrices (4, 4, ...), upper triangle computed."""
     s0, s1, s2, s3, s4, s5, _c0, c1, c2, c3, c4, c5 = _minors4(a)
-    b00 = a[1, 1] * c5 - a[1, 2] * c4 + a[1, 3] * c3
-    b01 = -a[0, 1] * c5 + a[0, 2] * c4 - a[0, 3] * c3
-    b02 = a[3, 1] * s5 - a[3, 2] * s4 + a[3, 3] * s3
-    b03 = -a[2, 1] * s5 + a[2, 2] * s4 - a[2, 3] * s3
-    b11 = a[0, 0] * c5 - a[0, 2] * c2 + a[0, 3] * c1
-    b12 = -a[3, 0] * s5 + a[3, 2] * s2 - a[3, 3] * s1
-    b13 = a[2, 0] * s5 - a[2, 2] * s2 + a[2, 3] * s1
-    b22 = a[3, 0] * s4 - a[3, 1] * s2 + a[3, 3] * s0
-    b23 = -a[2, 0] * s4 + a[2, 1] * s2 - a[2, 3] * s0
-    b33 = a[2, 0] * s3 - a[2, 1] * s1 + a[2, 2] * s0
-    return np.array(
-        [[b00, b01, b02, b03], [b01, b11, b12, b13], [b02, b12, b22, b23], [b03, b13, b23, b33]]
-    )
+    b00 = a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3
+    b01 = -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3
+    b02 = a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3
+    b03 = -a[2][1] * s5 + a[2][2] * s4 - a[2][3] * s3
+    b11 = a[0][0] * c5 - a[0][2] * c2 + a[0][3] * c1
+    b12 = -a[3][0] * s5 + a[3][2] * s2 - a[3][3] * s1
+    b13 = a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1
+    b22 = a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0
+    b23 = -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0
+    b33 = a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0
+    return [[b00, b01, b02, b03], [b01, b11, b12, b13], [b02, b12, b22, b23], [b03, b13, b23, b33]]
 
 
 def _fit_rotation(S: Array, G: Array) -> Array:
@@ -200,9 +198,8 @@ def _fit_rotation(S: Array, G: Array) -> Array:
     k11 = Sxx - Syy - Szz
     k22 = -Sxx + Syy - Szz
     k33 = -Sxx - Syy + Szz
-    K = np.array(
-        [[k00, k01, k02, k03], [k01, k11, k12, k13], [k02, k12, k22, k23], [k03, k13, k23, k33]]
-    )
+    # Nested lists of (n,) rows, not a stacked array: the 4x4 formulas index K[i][j].
+    K = [[k00, k01, k02, k03], [k01, k11, k12, k13], [k02, k12, k22, k23], [k03, k13, k23, k33]]
     c2 = -2.0 * np.sum(S * S, axis=(0, 1))
     c1 = -8.0 * (
         Sxx * (Syy * Szz - Syz * Szy)
@@ -222,21 +219,17 @@ def _fit_rotation(S: Array, G: Array) -> Array:
         lam = lam - step
         if not np.any(step > 1e-15 * Gs):
             break
-    A = K.copy()
-    for i in range(4):
-        A[i, i] = A[i, i] - lam
+    A = [[K[i][j] - lam if i == j else K[i][j] for j in range(4)] for i in range(4)]
     adj = _adjugate4_sym(A)
-    norms = np.sum(adj * adj, axis=0)  # column norms^2, (4, n)
-    j = np.argmax(norms, axis=0)
-    cols = np.arange(j.size)
-    qv = adj.reshape(4, 4, -1)[:, j.ravel(), cols].reshape(4, *j.shape)
+    norms = np.array([sum(adj[i][j] * adj[i][j] for i in range(4)) for j in range(4)])
+    j = np.argmax(norms, axis=0)  # column norms^2 (4, n): take the largest column
+    qv = np.array([np.choose(j, adj[i]) for i in range(4)])
     nmax = np.sqrt(np.max(norms, axis=0))
     bad = ~(nmax > 1e-10 * Gs**3)
     if np.any(bad):
         # Near-degenerate spectrum (e.g. collinear target points): LAPACK on those few.
-        Kb = np.moveaxis(K[:, :, bad], -1, 0)
+        Kb = np.moveaxis(np.array(K)[:, :, bad], -1, 0)
         _, vecs = np.linalg.eigh(Kb)
-        qv = qv.copy()
         qv[:, bad] = vecs[:, :, -1].T
     return _quat_to_matrix(qv[0], qv[1], qv[2], qv[3])
 
@@ -252,14 +245,18 @@ def _fit_pose_last(X: Array, Y: Array) -> tuple[Array, Array]:
     S = (Xc.T @ np.ascontiguousarray(Yc.transpose(1, 0, 2)).reshape(N, -1)).reshape(3, 3, -1)
     G = 0.5 * (np.sum(Xc * Xc) + np.sum(Yc * Yc, axis=(0, 1)))
     R = _fit_rotation(S, G)
-    t = yc - np.tensordot(xc, R, axes=([0], [1]))  # t_a = yc_a - sum_b R_ab xc_b
-    fitted = np.einsum("abn,ib->ain", R, X) + t[:, None, :]
-    rms = np.sqrt(np.sum((fitted - Y) ** 2, axis=(0, 1)) / N)
-    T = np.zeros((R.shape[-1], 4, 4))
-    T[:, :3, :3] = np.moveaxis(R, -1, 0)
-    T[:, :3, 3] = t.T
+    n = R.shape[-1]
+    T = np.zeros((n, 4, 4))
+    sse = np.zeros(n)
+    for a in range(3):
+        # t_a = yc_a - sum_b R_ab xc_b; residual_a,i = sum_b R_ab Xc_ib - Yc_ai
+        T[:, a, 3] = yc[a] - (R[a, 0] * xc[0] + R[a, 1] * xc[1] + R[a, 2] * xc[2])
+        res = R[a, 0] * Xc[:, 0:1] + R[a, 1] * Xc[:, 1:2] + R[a, 2] * Xc[:, 2:3] - Yc[a]
+        sse += np.sum(res * res, axis=0)
+        for b in range(3):
+            T[:, a, b] = R[a, b]
     T[:, 3, 3] = 1.0
-    return T, rms
+    return T, np.sqrt(sse / N)
 
 
 def rigid_fit(source: ArrayLike, target: ArrayLike) -> tuple[Array, Array]:
@@ -500,10 +497,8 @@ def _coef(q: Array, omega: Array | float, revolute: Array | bool) -> tuple[Array
     return f1, f2, f3, g1, g2, g3
 
 
-def _exp_apply(dc: _DyadConst, q: Array, x: Array, reps: int = 1) -> Array:
-    """exp(hat(s) q) x for homogeneous points x (4,) constant or (4, reps * n), q (n,)."""
-    if reps > 1:
-        q = np.tile(q, reps)
+def _exp_apply(dc: _DyadConst, q: Array, x: Array) -> Array:
+    """exp(hat(s) q) x for homogeneous points x: (4,) constant or (4, ..., n), q (n,)."""
     if dc.revolute:
         th = q if dc.omega == 1.0 else dc.omega * q
         sn = np.sin(th)
@@ -519,8 +514,13 @@ def _exp_apply(dc: _DyadConst, q: Array, x: Array, reps: int = 1) -> Array:
         return out
     out = x.copy()
     for f, Sk in terms:
-        out += (Sk @ x) * f
+        out += _lmul(Sk, x) * f
     return out
+
+
+def _lmul(M: Array, x: Array) -> Array:
+    """M (4, 4) @ x (4, ...) as one GEMM."""
+    return (M @ x.reshape(4, -1)).reshape(x.shape)
 
 
 class _Prepared:
@@ -601,14 +601,14 @@ class _Prepared:
         """All leg ends from all joints (eq. 4.8), pose-last: qT (n_joints, n) -> (3, N, n)."""
         return np.stack([self._suffix(i, qT, -1)[:3] for i in range(self.robot.n_legs)], axis=1)
 
-    def _prefix_apply(self, i: int, qT: Array, upto: int, V: Array, reps: int) -> Array:
-        """T0_1 E_1 ... E_(upto-1) T0_upto applied to stacked vectors V (4, reps n)."""
+    def _prefix_apply(self, i: int, qT: Array, upto: int, V: Array) -> Array:
+        """T0_1 E_1 ... E_(upto-1) T0_upto applied to stacked vectors V (4, k, n)."""
         ds = self.dyads[i]
         off = self.robot.leg_slice(i).start
-        V = ds[upto].T0 @ V
+        V = _lmul(ds[upto].T0, V)
         for j in range(upto - 1, -1, -1):
-            V = _exp_apply(ds[j], qT[off + j], V, reps)
-            V = ds[j].T0 @ V
+            V = _exp_apply(ds[j], qT[off + j], V)
+            V = _lmul(ds[j].T0, V)
         return V
 
     def single_terms(self, qT: Array) -> tuple[Array, Array, Array, Array]:
@@ -631,12 +631,12 @@ class _Prepared:
             g = ds[loc + 1].T0 @ g if loc + 1 < len(ds) else g
             dc = ds[loc]
             parts = [g, dc.S1 @ g, dc.S2 @ g] + ([dc.S3 @ g] if dc.has_s3 else [])
-            V = self._prefix_apply(i, qT, loc, np.concatenate(parts, axis=1), len(parts))
-            p0[:, c] = V[:3, :n]
-            A[:, c] = V[:3, n : 2 * n]
-            B[:, c] = V[:3, 2 * n : 3 * n]
+            V = self._prefix_apply(i, qT, loc, np.stack(parts, axis=1))
+            p0[:, c] = V[:3, 0]
+            A[:, c] = V[:3, 1]
+            B[:, c] = V[:3, 2]
             if dc.has_s3:
-                C[:, c] = V[:3, 3 * n :]
+                C[:, c] = V[:3, 3]
         return p0, A, B, C
 
     def fixed_ends(self, qT: Array) -> Array:
