@@ -61,6 +61,7 @@ _DEFAULTS: dict[str, Any] = {
     "outlier_min_rad": 1e-9,
     "remove_outliers": True,
     "min_poses": 3,  # the thesis's lower bound (section 6.1.4)
+    "max_fit_residual_mm": 0.5,  # warn when forward_sensor's platform fit is worse
     "validation": None,  # optional list of Session for held-out metrics
 }
 
@@ -124,13 +125,16 @@ def mean_deviations(T_measured: Array, T_model: Array) -> dict[str, float]:
 
 
 # ------------------------------------------------------------ platform poses
-def platform_poses(robot: Robot, q: Array) -> Array:
-    """T_{B,A} from all joint readings (P, n_joints) -> (P, 4, 4).
+def platform_poses(robot: Robot, q: Array) -> tuple[Array, Array]:
+    """T_{B,A} from all joint readings (P, n_joints) -> (P, 4, 4), and the fit residual (P,).
 
     :func:`kinematics.fk.forward_sensor`: leg ends by eq. 4.8, then the
-    least-squares rigid fit of the platform points p''_i (eqs. 4.22-4.25).
+    least-squares rigid fit of the platform points p''_i (eqs. 4.22-4.25). The
+    RMS fit residual (mm) is ~0 for a self-calibrated robot: a large one means the
+    legs are not calibrated and the end-effector fit will absorb leg errors.
     """
-    return np.asarray(forward_sensor(robot, q).T_base_platform, dtype=float)
+    fk = forward_sensor(robot, q)
+    return np.asarray(fk.T_base_platform, dtype=float), np.asarray(fk.fit_residual, dtype=float)
 
 
 # ------------------------------------------------------------------ checking
@@ -150,7 +154,7 @@ def _options(options: dict[str, Any]) -> dict[str, Any]:
             field=f"options.{unknown[0]}",
         )
     opt = {**_DEFAULTS, **options}
-    for key in ("tol", "rank_tol"):
+    for key in ("tol", "rank_tol", "max_fit_residual_mm"):
         _positive(opt, key)
     for key in ("outlier_k", "outlier_min_mm", "outlier_min_rad"):
         _positive(opt, key, allow_zero=True)
@@ -181,15 +185,17 @@ def _check_transforms(T: Any, P: int, fld: str) -> Array:
 
 def collect(
     robot: Robot, sessions: Sequence[Session], name: str = "sessions"
-) -> tuple[Array, Array]:
+) -> tuple[Array, Array, Array]:
     """Platform poses T_{B,A} and measured tool poses T_{B0,E} of all sessions.
 
-    Returns ``(T_base_platform (P, 4, 4), T_world_tool (P, 4, 4))``; raises
+    Returns ``(T_base_platform (P, 4, 4), T_world_tool (P, 4, 4), fit_residual (M,))``
+    where ``fit_residual`` (mm) covers the poses computed by
+    :func:`platform_poses` (M = 0 when every session gives its platform poses); raises
     :class:`CalibrationError` naming the field on bad input.
     """
     if len(sessions) == 0:
         raise CalibrationError("at least one session is needed", field=name)
-    tbp, twt = [], []
+    tbp, twt, fits = [], [], []
     for s, sess in enumerate(sessions):
         base = f"{name}[{s}]"
         q = np.asarray(sess.q, dtype=float)
@@ -213,7 +219,8 @@ def collect(
                 raise CalibrationError(
                     f"pose {int(bad[0])} contains NaN or inf", field=f"{base}.joint_values"
                 )
-            T_ba = platform_poses(robot, q)
+            T_ba, fit = platform_poses(robot, q)
+            fits.append(fit)
             nonfinite = ~np.all(np.isfinite(T_ba), axis=(1, 2))
             if np.any(nonfinite):
                 raise CalibrationError(
@@ -222,7 +229,8 @@ def collect(
                 )
         tbp.append(T_ba)
         twt.append(_check_transforms(sess.T_world_tool, P, f"{base}.T_world_tool"))
-    return np.concatenate(tbp), np.concatenate(twt)
+    fit_all = np.concatenate(fits) if fits else np.zeros(0)
+    return np.concatenate(tbp), np.concatenate(twt), fit_all
 
 
 # -------------------------------------------------------------------- solver
@@ -341,7 +349,7 @@ def _run(
     progress: ProgressCallback | None,
 ) -> CalibrationResult:
     opt = _options(dict(options))
-    T_ba, T_meas = collect(robot, sessions)
+    T_ba, T_meas, fit = collect(robot, sessions)
     val = opt.pop("validation")
     val_data = None
     if val is not None:
@@ -396,7 +404,7 @@ def _run(
         "validation": {},
     }
     if val_data is not None:
-        vb, vm = val_data
+        vb, vm, _ = val_data
         metrics["validation"] = {
             "before": mean_deviations(vm, robot.T_world_base @ vb @ robot.T_platform_tool),
             "after": mean_deviations(vm, Twb @ vb @ Tae),
@@ -404,6 +412,15 @@ def _run(
     diag["platform_poses"] = (
         "given" if all(s.T_base_platform is not None for s in sessions) else "forward_sensor"
     )
+    diag["warnings"] = []
+    if fit.size:
+        diag["platform_fit_residual_mm"] = {"mean": float(fit.mean()), "max": float(fit.max())}
+        if float(fit.max()) > opt["max_fit_residual_mm"]:
+            # the robot's leg ends are not congruent with its platform points
+            diag["warnings"].append(
+                f"platform fit residual up to {float(fit.max()):.3g} mm: the robot does not "
+                "look self-calibrated; T_{B0,B} and T_{A,E} will absorb leg errors"
+            )
     identified = {
         "dt_world_base": se3.log(Twb @ se3.inv(robot.T_world_base)).tolist(),  # eq. 5.59
         "dt_platform_tool": se3.log(Tae @ se3.inv(robot.T_platform_tool)).tolist(),

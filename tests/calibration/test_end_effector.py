@@ -174,6 +174,8 @@ def test_ideal_from_joint_readings_of_self_calibrated_robot() -> None:
     s = Session("end-effector", cal.q, T_world_tool=cal.T_world_tool)
     res = calibrate(selfcal, [s], "end-effector")
     assert res.diagnostics["platform_poses"] == "forward_sensor"
+    assert res.diagnostics["platform_fit_residual_mm"]["max"] < 1e-9
+    assert res.diagnostics["warnings"] == []
     assert np.abs(np.array(res.identified["dt_world_base"]) - DT_WB).max() <= 1e-9
     assert np.abs(np.array(res.identified["dt_platform_tool"]) - DT_AE).max() <= 1e-9
     np.testing.assert_allclose(res.robot.T_world_base, se3.exp(DT_WB) @ nom.T_world_base, atol=1e-9)
@@ -375,3 +377,15 @@ def test_fast_log_round_trip(v: np.ndarray, axis: np.ndarray, angle: float) -> N
     w = axis / n * angle if n > 1e-6 else np.zeros(3)
     T = se3.exp(np.concatenate([v, w]))
     np.testing.assert_allclose(se3.exp(ee._log_fast(T[None])[0]), T, atol=1e-9)
+
+
+def test_uncalibrated_legs_are_warned_about() -> None:
+    """Joint readings of the true robot through the NOMINAL legs: leg errors remain."""
+    nom, _, _ = _robots()
+    cal, _ = _sessions()
+    s = Session("end-effector", cal.q, T_world_tool=cal.T_world_tool)
+    res = calibrate(nom, [s], "end-effector")
+    assert res.diagnostics["platform_fit_residual_mm"]["max"] > 0.5
+    assert len(res.diagnostics["warnings"]) == 1
+    assert "self-calibrated" in res.diagnostics["warnings"][0]
+    assert res.metrics["calibration"]["after"][ee.POS_METRIC] > 1.0
