@@ -1,0 +1,121 @@
+"""``parcal controller-sim``: the PowerCube controller simulator as its own process.
+
+It starts a CAN hub (:mod:`clients.powercube.hub`) on a Unix socket or a
+127.0.0.1 TCP port, connects the simulated controller and its modules to it
+and serves until SIGINT/SIGTERM. Gateways in other processes connect with
+``HubBus(address)``. On start it prints one line to stdout::
+
+    parcal controller-sim: ready on /tmp/pc.sock (bitrate 1000000, 6 modules, 3 encoders)
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from clients.api.cli_util import fail, read_json
+
+
+def _true_robot(nominal: Any, errors: str | None) -> Any:
+    if errors is None:
+        return nominal
+    if errors != "thesis":
+        fail(f"--errors: unknown error set {errors!r} (known: thesis)")
+    from clients.powercube.sim import thesis_true_robot
+
+    try:
+        return thesis_true_robot(nominal)
+    except (ValueError, IndexError, KeyError) as exc:
+        fail(f"--errors thesis: does not fit this robot: {exc}")
+
+
+def _home(robot: Any) -> Any:
+    from clients.powercube.sim import home_joints
+
+    return home_joints(robot)
+
+
+def controller_sim(
+    socket_path: str = typer.Option(None, "--socket", help="Unix socket path of the CAN hub."),
+    port: int = typer.Option(None, "--port", help="TCP port on 127.0.0.1 (0 = any free port)."),
+    bitrate: int = typer.Option(
+        None, "--bitrate", help="Simulated bit rate (bit/s, 10k..1M); default: unlimited."
+    ),
+    robot_path: Path = typer.Option(
+        None, "--robot", help="parcal.robot/1 JSON of the robot (default: the thesis robot)."
+    ),
+    errors: str = typer.Option(
+        None, "--errors", help="Build the true robot with this error set ('thesis')."
+    ),
+) -> None:
+    """Run the PowerCube controller simulator behind a CAN hub until interrupted."""
+    from clients.powercube.bitrate import check_bitrate
+    from clients.powercube.controller_sim import ControllerSim
+    from clients.powercube.hub import HubBus, HubServer, parse_address
+    from kinematics.examples import thesis_robot
+
+    try:
+        address = parse_address(socket_path, port)
+        if bitrate is not None:
+            check_bitrate(bitrate)
+    except ValueError as exc:
+        fail(str(exc))
+    if robot_path is None:
+        nominal = thesis_robot()
+    else:
+        from kinematics.io import load_robot
+        from kinematics.validation import ModelValidationError
+
+        doc = read_json(robot_path)
+        try:
+            nominal = load_robot(doc)
+        except ModelValidationError as exc:
+            fail(f"{robot_path}: {exc}")
+    true = _true_robot(nominal, errors)
+    home = _home(nominal)
+    try:
+        hub = HubServer(address, bitrate).start()
+    except OSError as exc:
+        fail(f"{address}: cannot listen: {exc.strerror or exc}")
+    bus = HubBus(hub.address)
+    try:
+        ctl = ControllerSim(
+            bus,
+            true,
+            nominal,
+            q_act0=home[nominal.actuated_mask],
+            q_passive0=home[nominal.passive_mask],
+        ).start()
+    except ValueError as exc:
+        hub.stop()
+        fail(f"robot: {exc}")
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    where = hub.address if isinstance(hub.address, str) else f"127.0.0.1:{hub.address[1]}"
+    n_act = len(ctl.module_ids)
+    print(
+        f"parcal controller-sim: ready on {where} (bitrate {bitrate or 'unlimited'}, "
+        f"{n_act} modules, {nominal.n_joints - n_act} encoders)",
+        flush=True,
+    )
+    while not stop.wait(0.2):
+        pass
+    ctl.stop()
+    bus.shutdown()
+    hub.stop()
+    print("parcal controller-sim: stopped", file=sys.stderr, flush=True)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``controller-sim`` to ``parcal``."""
+    app.command("controller-sim")(controller_sim)
