@@ -389,3 +389,13 @@ def test_uncalibrated_legs_are_warned_about() -> None:
     assert len(res.diagnostics["warnings"]) == 1
     assert "self-calibrated" in res.diagnostics["warnings"][0]
     assert res.metrics["calibration"]["after"][ee.POS_METRIC] > 1.0
+
+
+def test_mixed_sessions_given_and_computed_platform_poses() -> None:
+    _, _, selfcal = _robots()
+    cal, val = _sessions()
+    computed = Session("end-effector", val.q, T_world_tool=val.T_world_tool)
+    res = calibrate(selfcal, [cal, computed], "end-effector")
+    assert res.diagnostics["platform_poses"] == "forward_sensor"
+    assert res.residuals.shape == (100,)
+    assert np.abs(np.array(res.identified["dt_platform_tool"]) - DT_AE).max() <= 1e-9

@@ -459,3 +459,13 @@ def test_left_jacobian_property(v: Array, w: Array, d: Array) -> None:
     rhs = se3.exp(h * nl.left_jacobian(xi) @ d)
     scale = 1.0 + np.linalg.norm(v)
     assert np.abs(lhs - rhs).max() < 1e-8 * scale
+
+
+def test_sessions_are_concatenated() -> None:
+    nom, _, cal, _ = _data()
+    one = calibrate(nom, [cal], "nonlinear")
+    two = calibrate(nom, [cal.subset(slice(0, 25)), cal.subset(slice(25, 60))], "nonlinear")
+    np.testing.assert_allclose(
+        two.robot.legs[1].dyads[1].T0, one.robot.legs[1].dyads[1].T0, atol=1e-9
+    )
+    assert two.residuals.shape == (60,)
