@@ -71,10 +71,14 @@ def main() -> None:
     n_loop = 1_000
     t0 = time.perf_counter()
     for p in range(n_loop):
-        _ = ik.inverse(rob, T[p]).q
+        ik.inverse(rob, T[p])
     t_loop = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for p in range(n_loop):
+        _ = ik.inverse(rob, T[p]).q
+    t_loop_q = time.perf_counter() - t0
     rows.append(("IK closed form: branches + validity of 64 combos", P, t_vec, n_loop, t_loop))
-    rows.append(("IK closed form: ... + q (P, 64, 9) assembled", P, t_vec_q, n_loop, t_loop))
+    rows.append(("IK closed form: ... + q (P, 64, 9) assembled", P, t_vec_q, n_loop, t_loop_q))
     res = ik.inverse(rob, T)
     assert res.valid.all()
 
