@@ -837,7 +837,7 @@ def _step_lstsq(J: Array, r: Array, dn: Array) -> tuple[Array, Array]:
 _CONVERGED, _MAXIT, _SINGULAR, _DIVERGED = range(4)
 
 
-_BLOCK = 2048
+_BLOCK = 4096
 
 
 def _newton_block(
@@ -996,8 +996,9 @@ def forward(
     fit = np.full(P, np.nan)
     q_res = qT.copy()
     # Blocks of poses keep the working arrays in cache (about 2x faster than one 10^4 batch).
-    for b0 in range(0, P, _BLOCK):
-        sl = slice(b0, min(P, b0 + _BLOCK))
+    size = -(-P // max(1, -(-P // _BLOCK)))  # equal blocks of at most _BLOCK poses
+    for b0 in range(0, P, size):
+        sl = slice(b0, min(P, b0 + size))
         c, it, res, qo, po = _newton_block(prep, qT[:, sl], use_single, tol, max_iter, singular_tol)
         code[sl], iters[sl], resid[sl] = c, it, res
         q_res[prep.pas_idx, sl] = qo
