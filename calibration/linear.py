@@ -847,6 +847,7 @@ def _run(
     inl = ~outliers
     metrics = _metrics(prob.robot, cal, prob.q[inl], o)
     step = eng.last_step
+    first = eng.solver.first
     ident = identified_errors(
         cal, prob.nominal.replace(leg_end_distances=np.asarray(prob.nominal.distances, dtype=float))
     )
@@ -854,10 +855,14 @@ def _run(
         "n_params": prob.layout.n_params,
         "parameter_names": list(prob.layout.names),
         "n_free": int(prob.gauge.Z.shape[1]),
-        "rank": None if step is None else step.rank,
-        "null_dim": None if step is None else step.null_dim,
-        "condition_number": None if step is None else step.condition,
-        "singular_values": None if step is None else step.singular_values.tolist(),
+        # the accurate rank decision (QR + SVD of the equilibrated Jacobian)
+        "rank": None if first is None else first.rank,
+        "null_dim": None if first is None else first.null_dim,
+        "condition_number": None if first is None else first.condition,
+        "singular_values": None if first is None else first.singular_values.tolist(),
+        "singular_values_note": "column-equilibrated, gauge-restricted Jacobian, / s_max",
+        "condition_number_final": None if step is None else step.condition,
+        "rank_decisions": eng.solver.decisions,
         "rank_rtol": o["rank_rtol"],
         "gauge": (
             "min-norm steps in the metric (mm, rad x L); scale fixed by sum(leg_end_distances)"
