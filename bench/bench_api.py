@@ -4,9 +4,11 @@ Starts ``parcal serve``'s app (one uvicorn process) on a fresh SQLite data
 directory (or ``--database-url`` for PostgreSQL), stores a robot and one model
 version of the section 6.1 robot through the API, then drives
 ``GET /versions/{id}`` with wrk (Debian package ``wrk``) and reports
-throughput and latency percentiles. For comparison, the same run against
-``GET /health/live`` (no token, no database: the framework's ceiling in this
-process) gives the ratio in the last column.
+throughput and latency percentiles. The plain implementation it is compared
+with (ratio column) is the same version read the ordinary way in the same
+server: ``GET /configurations/{cid}/versions/v1``, a sync route with an ORM
+session per request and both queries every time (no cache). ``/health/live``
+(no token, no database) shows the framework's ceiling.
 
 Run: ``.venv/bin/python bench/bench_api.py [--seconds 10] [--connections 32]``.
 """
@@ -69,7 +71,7 @@ def start_server(data_dir: Path, port: int, database_url: str | None) -> subproc
     raise RuntimeError("server did not start")
 
 
-def seed(base: str) -> int:
+def seed(base: str) -> tuple[int, int]:
     from kinematics.examples import thesis_robot_document
 
     h = {"Authorization": f"Bearer {TOKEN}"}
@@ -84,7 +86,7 @@ def seed(base: str) -> int:
         headers=h,
     )
     r.raise_for_status()
-    return int(r.json()["id"])
+    return cid, int(r.json()["id"])
 
 
 _UNITS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
@@ -126,14 +128,17 @@ def main() -> None:
     proc = start_server(data_dir, port, args.database_url)
     try:
         base = f"http://127.0.0.1:{port}"
-        vid = seed(base)
+        cid, vid = seed(base)
         size = len(
             httpx.get(
                 f"{base}/versions/{vid}", headers={"Authorization": f"Bearer {TOKEN}"}
             ).content
         )
         wrk(f"{base}/versions/{vid}", 2, args.connections, True)  # warm-up
-        plain = wrk(f"{base}/health/live", args.seconds, args.connections, False)
+        live = wrk(f"{base}/health/live", args.seconds, args.connections, False)
+        plain = wrk(
+            f"{base}/configurations/{cid}/versions/v1", args.seconds, args.connections, True
+        )
         ver = wrk(f"{base}/versions/{vid}", args.seconds, args.connections, True)
     finally:
         proc.terminate()
@@ -145,12 +150,17 @@ def main() -> None:
         f"body={size} bytes, 1 uvicorn worker, wrk -t2"
     )
     print(
-        f"{'endpoint':<28}{'req/s':>10}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'non-2xx':>9}"
+        f"{'endpoint':<30}{'req/s':>10}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'non-2xx':>9}"
         f"{'vs plain':>10}"
     )
-    for name, r in (("GET /health/live (plain)", plain), ("GET /versions/{id}", ver)):
+    rows = (
+        ("GET /health/live (ceiling)", live),
+        ("GET .../versions/v1 (plain)", plain),
+        ("GET /versions/{id}", ver),
+    )
+    for name, r in rows:
         print(
-            f"{name:<28}{r['rps']:>10.0f}{r['p50']:>9.2f}{r['p90']:>9.2f}{r['p99']:>9.2f}"
+            f"{name:<30}{r['rps']:>10.0f}{r['p50']:>9.2f}{r['p90']:>9.2f}{r['p99']:>9.2f}"
             f"{r['errors']:>9.0f}{r['rps'] / plain['rps']:>10.2f}"
         )
 

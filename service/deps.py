@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated
 
 from fastapi import Depends, Query, Request
@@ -28,10 +28,14 @@ def get_settings(request: Request) -> Settings:
     return settings
 
 
-def get_session(request: Request) -> Iterator[Session]:
+async def get_session(request: Request) -> AsyncIterator[Session]:
     """A session per request: deferred read transaction for GET, write transaction otherwise.
 
     Views commit explicitly when their work is done; anything left is rolled back.
+    An async generator on purpose: a sync one would need a threadpool thread for
+    its teardown, and under load every thread can be waiting for a pooled
+    connection that only that teardown would return (a deadlock until the pool
+    timeout). Creating a Session does no I/O; closing it returns the connection.
     """
     db = get_database(request)
     factory = db.read if request.method in _READ_METHODS else db.write

@@ -16,7 +16,7 @@ router = APIRouter(tags=["operations"])
 
 
 @router.get("/health/live", summary="Liveness: the process answers (no token needed)")
-def live() -> dict[str, str]:
+async def live() -> dict[str, str]:
     return {"status": "ok"}
 
 
@@ -60,7 +60,7 @@ def ready(request: Request) -> Response:
 
 
 @router.get("/health", summary="Same as /health/live", include_in_schema=False)
-def health() -> dict[str, str]:
+async def health() -> dict[str, str]:
     return {"status": "ok"}
 
 
