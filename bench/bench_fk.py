@@ -11,7 +11,8 @@ Run: ``.venv/bin/python bench/bench_fk.py [--poses 10000] [--loop-poses 300]``
 
 The loops run on a subset (``--loop-poses``) and are scaled to P per pose (the cost is
 linear in P); both implementations' answers are compared. Vectorised times are the best
-of ``--repeat`` runs (the machine is shared).
+of ``--repeat`` runs, wall clock and CPU (process) time: on a shared machine the CPU
+time is the stable measure of the code's own cost.
 """
 
 from __future__ import annotations
@@ -30,13 +31,15 @@ from kinematics import fk
 from kinematics.examples import thesis_errors, thesis_robot
 
 
-def best_of(f: Callable[[], object], repeat: int) -> float:
-    times = []
+def best_of(f: Callable[[], object], repeat: int) -> tuple[float, float]:
+    """Best wall-clock and best CPU (process) time of ``repeat`` runs, s."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         f()
-        times.append(time.perf_counter() - t)
-    return min(times)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return min(wall), min(cpu)
 
 
 def main() -> None:
@@ -97,12 +100,12 @@ def main() -> None:
             Ts[k, 3] = [0, 0, 0, 1]
         return Ts
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     q_loop, T_loop = loop_numerical()
-    t_loop = (time.perf_counter() - t) / L * P
-    t = time.perf_counter()
+    t_loop = ((time.perf_counter() - t) / L * P, (time.process_time() - c) / L * P)
+    t, c = time.perf_counter(), time.process_time()
     T_sloop = loop_sensor()
-    t_sloop = (time.perf_counter() - t) / L * P
+    t_sloop = ((time.perf_counter() - t) / L * P, (time.process_time() - c) / L * P)
 
     dq = np.abs(q_loop - res.q[:L]).max()
     dT = np.abs(T_loop - res.T_base_platform[:L]).max()
@@ -113,11 +116,17 @@ def main() -> None:
     print(f"FK benchmark, thesis robot, {P} poses, {os.cpu_count()} cores, Python {py}")
     print(f"Newton iterations per pose (count by n): {dict(enumerate(its.tolist()))}")
     print()
-    print(f"| {'implementation':<52} | {'time (ms)':>10} | {'us/pose':>8} | {'ratio':>8} |")
-    print(f"|{'-' * 54}|{'-' * 12}|{'-' * 10}|{'-' * 10}|")
+    cols = f"{'wall ms':>9} | {'CPU ms':>9} | {'us/pose':>8} | {'ratio':>7}"
+    head = f"| {'implementation':<56} | {cols} |"
+    print(head)
+    print("|" + "|".join("-" * len(c) for c in head.split("|")[1:-1]) + "|")
 
-    def row(name: str, sec: float, ref: float) -> None:
-        print(f"| {name:<52} | {sec * 1e3:>10.2f} | {sec / P * 1e6:>8.3f} | {ref / sec:>7.0f}x |")
+    def row(name: str, sec: tuple[float, float], ref: tuple[float, float]) -> None:
+        w, c = sec
+        print(
+            f"| {name:<56} | {w * 1e3:>9.2f} | {c * 1e3:>9.2f} | {c / P * 1e6:>8.3f} "
+            f"| {ref[1] / c:>6.0f}x |"
+        )
 
     row("numerical FK, fk.forward (vectorised)", t_fwd, t_loop)
     row("numerical FK, fk.forward(method='general')", t_gen, t_loop)
@@ -126,7 +135,8 @@ def main() -> None:
     row(f"sensor FK, per-pose leg ends + align_vectors (from {L})", t_sloop, t_sloop)
     print()
     print(f"max |q - q_loop| = {dq:.2e} rad, max |T - T_loop| = {dT:.2e}, sensor {dS:.2e}")
-    print(f"target numerical FK <= 20 ms: {'met' if t_fwd <= 0.020 else 'NOT met'}")
+    print("ratio = CPU time of the per-pose loop / CPU time of the row (same run)")
+    print(f"target numerical FK <= 20 ms (CPU): {'met' if t_fwd[1] <= 0.020 else 'NOT met'}")
 
 
 if __name__ == "__main__":
