@@ -41,7 +41,7 @@ from calibration.api import (
     register,
     report,
 )
-from calibration.gauge import single_threaded_blas
+from calibration.gauge import flag_outliers, single_threaded_blas
 from calibration.session import Session
 from kinematics import se3
 from kinematics.fk import forward_sensor
@@ -316,18 +316,14 @@ def identify(
 
 
 def _flag(rot: Array, pos: Array, opt: dict[str, Any]) -> NDArray[np.intp]:
+    """Poses flagged on either deviation by :func:`calibration.gauge.flag_outliers` (MAD)."""
     k = float(opt["outlier_k"])
     if k <= 0 or rot.size < 4:
         return np.zeros(0, dtype=np.intp)
-
-    def over(e: Array, floor: float) -> NDArray[np.bool_]:
-        med = float(np.median(e))
-        mad = float(np.median(np.abs(e - med)))
-        return np.asarray(e > max(med + k * 1.4826 * mad, floor))
-
-    return np.flatnonzero(
-        over(rot, float(opt["outlier_min_rad"])) | over(pos, float(opt["outlier_min_mm"]))
+    bad = flag_outliers(rot, k, float(opt["outlier_min_rad"])) | flag_outliers(
+        pos, k, float(opt["outlier_min_mm"])
     )
+    return np.flatnonzero(bad)
 
 
 @register(METHOD)

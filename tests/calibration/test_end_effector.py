@@ -399,3 +399,19 @@ def test_mixed_sessions_given_and_computed_platform_poses() -> None:
     assert res.diagnostics["platform_poses"] == "forward_sensor"
     assert res.residuals.shape == (100,)
     assert np.abs(np.array(res.identified["dt_platform_tool"]) - DT_AE).max() <= 1e-9
+
+
+@pytest.mark.parametrize(
+    "start",
+    [[500.0, -300.0, 200.0, 1.0, -0.5, 0.7], [0.0, 0.0, 0.0, 2.5, 0.0, 0.0]],
+)
+def test_converges_from_a_far_initial_world_frame(start: list[float]) -> None:
+    """Fig. 5.7's loop from a T_{B0,B} off by up to 2.5 rad and 600 mm."""
+    nom, true, _ = _robots()
+    cal, _ = _sessions()
+    assert cal.T_base_platform is not None and cal.T_world_tool is not None
+    Twb0 = se3.exp(np.array(start)) @ nom.T_world_base
+    Twb, Tae, diag = ee.identify(Twb0, nom.T_platform_tool, cal.T_base_platform, cal.T_world_tool)
+    assert diag["status"] == "converged"
+    np.testing.assert_allclose(Twb, true.T_world_base, atol=1e-9)
+    np.testing.assert_allclose(Tae, true.T_platform_tool, atol=1e-9)
