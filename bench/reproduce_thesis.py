@@ -651,14 +651,14 @@ FIGURES = {
 }
 
 
-def render_plots(st: Study, img_dir: Path) -> list[Path]:
-    """Write every ``repro-*.png`` into ``img_dir``; return the paths."""
+def render_plots(st: Study, img_dir: Path, dpi: int = 90) -> list[Path]:
+    """Write every ``repro-*.png`` into ``img_dir`` (``dpi`` dots per inch); return the paths."""
     img_dir.mkdir(parents=True, exist_ok=True)
     out = []
     for name, make in FIGURES.items():
         fig = make(st)
         path = img_dir / name
-        fig.savefig(path, dpi=90)
+        fig.savefig(path, dpi=dpi)
         plt.close(fig)
         out.append(path)
     return out
