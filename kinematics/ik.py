@@ -55,6 +55,7 @@ CLOSED_FORM_BRANCHES = 4
 
 _TOL_AXES = 1e-9  # mm: axes 1-2 must intersect within this distance for the closed form
 _TOL_ROOT = 64.0 * np.finfo(float).eps
+_NUM_CHUNK = 4096  # targets per call of the numerical solver (memory: x n_starts x n_i frames)
 
 
 class LegIKResult(NamedTuple):
@@ -111,7 +112,7 @@ class IKResult:
             shape[2 + k] = sizes[k]
             out[:, a : a + n[k]] = np.swapaxes(lq, 1, 2).reshape(shape)
             a += n[k]
-        q = np.swapaxes(out.reshape(P, n_joints, -1), 1, 2)
+        q = np.swapaxes(out.reshape(P, n_joints, int(np.prod(sizes))), 1, 2)
         if not self.valid.all():
             q[~self.valid] = np.nan  # every joint of an invalid branch
         return q
@@ -574,7 +575,25 @@ def leg_ik(
             if not np.all(np.isfinite(qs)):
                 raise ValueError("q_start: contains NaN or inf")
             starts = np.concatenate([qs, starts], axis=1)
-        q, valid = _numerical(robot, int(i), P, starts, int(max_branches), tol, max_iter)
+        # in chunks: the solver works on P x n_starts chains at once
+        parts = [
+            _numerical(
+                robot,
+                int(i),
+                P[a : a + _NUM_CHUNK],
+                starts[a : a + _NUM_CHUNK],
+                int(max_branches),
+                tol,
+                max_iter,
+            )
+            for a in range(0, P.shape[0], _NUM_CHUNK)
+        ]
+        if parts:
+            q = np.concatenate([p[0] for p in parts], axis=0)
+            valid = np.concatenate([p[1] for p in parts], axis=0)
+        else:
+            q = np.zeros((0, int(max_branches), n))
+            valid = np.zeros((0, int(max_branches)), dtype=bool)
     if single:
         return LegIKResult(q[0], valid[0])
     return LegIKResult(q, valid)
@@ -646,6 +665,8 @@ def leg_reachable(
     cl, _ = _closed(robot, int(i), tol_axes)
     out = np.empty(P.shape[0], dtype=bool)
     limited = any(d.limits is not None for d in robot.legs[i].dyads)
+    if cl is None:
+        chunk = max(1, min(chunk, _NUM_CHUNK))  # the numerical solver holds n_starts copies
     for a in range(0, P.shape[0], chunk):
         part = P[a : a + chunk]
         if cl is not None and not limited:

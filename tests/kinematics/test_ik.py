@@ -319,3 +319,22 @@ def test_leg_ik_bad_inputs_name_argument() -> None:
         ik.leg_ik(rob, 0, [0.0, 0, 0], method="magic")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"^q_start: shape"):
         ik.leg_ik(calibrated(), 0, [0.0, 300, 600], q_start=np.zeros((2, 4)))
+
+
+def test_empty_batch() -> None:
+    for rob in (nominal(), calibrated()):
+        res = ik.inverse(rob, np.zeros((0, 4, 4)))
+        assert res.q.shape == (0, 64, 9) and res.valid.shape == (0, 64)
+
+
+def test_numerical_chunks_match_single_call() -> None:
+    # more targets than one numerical chunk: same answers as pose-by-pose calls
+    rob = calibrated()
+    T, _ = reachable(rob, home_q(), 4, seed=21, spread=0.05)
+    p = targets(rob, T)[:, 0]
+    many = np.repeat(p, 1100, axis=0)[:4100]
+    q, valid = ik.leg_ik(rob, 0, many, n_starts=4, max_iter=60)
+    q1, v1 = ik.leg_ik(rob, 0, many[[0, 1100, 2200, 3300, 4099]], n_starts=4, max_iter=60)
+    assert (valid[[0, 1100, 2200, 3300, 4099]] == v1).all()
+    both = v1
+    assert np.allclose(q[[0, 1100, 2200, 3300, 4099]][both], q1[both], atol=1e-9)
