@@ -48,7 +48,9 @@ def test_100_pushes_under_loss_and_corruption_end_verified_or_clearly_failed() -
                 assert out.active_hash == pushed[tid].hex()
             else:
                 assert out.detail.startswith("not verified after")
-        faults_c, faults_g = link.controller_bus.stats, link.gateway_bus.inner.stats
+        g_bus = link.gateway_bus.inner
+        assert isinstance(g_bus, FaultyBus)
+        faults_c, faults_g = link.controller_bus.stats, g_bus.stats
         # The faults really happened, at about the configured rates.
         assert 0.03 < faults_c.dropped / faults_c.received < 0.07
         assert faults_c.corrupted > 0 and faults_g.corrupted > 0 and faults_g.dropped > 0

@@ -1,0 +1,139 @@
+"""The cross-process CAN hub and ``parcal controller-sim`` as its own process."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from clients.powercube.controller_sim import tool_pose
+from clients.powercube.gateway import Gateway
+from clients.powercube.hub import HubBus, HubServer, pack_frame, parse_address, unpack_frame
+from clients.powercube.sim import thesis_true_robot
+from kinematics.examples import thesis_robot
+
+PARCAL = str(Path(sys.executable).with_name("parcal"))
+
+
+def test_frame_record_round_trip() -> None:
+    m = can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02\x03", is_extended_id=True)
+    u = unpack_frame(pack_frame(m, 12.5))
+    assert (u.arbitration_id, bytes(u.data), u.is_extended_id, u.timestamp) == (
+        0x1ABCDE,
+        b"\x01\x02\x03",
+        True,
+        12.5,
+    )
+
+
+def test_hub_broadcasts_to_the_other_clients_in_order() -> None:
+    hub = HubServer(("127.0.0.1", 0)).start()
+    a, b, c = HubBus(hub.address), HubBus(hub.address), HubBus(hub.address)
+    try:
+        for k in range(20):
+            a.send(can.Message(arbitration_id=0x300, data=[k], is_extended_id=False))
+        for bus in (b, c):
+            got = [bus.recv(1.0) for _ in range(20)]
+            assert [g.data[0] for g in got if g is not None] == list(range(20))
+        assert a.recv(0.05) is None  # no echo to the sender
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+        hub.stop()
+
+
+def test_hub_applies_the_bit_rate() -> None:
+    with tempfile.TemporaryDirectory() as d:
+        hub = HubServer(os.path.join(d, "hub.sock"), bitrate=125_000).start()
+        a, b = HubBus(hub.address), HubBus(hub.address)
+        assert a.bitrate == 125_000
+        try:
+            t0 = time.time()
+            for k in range(40):
+                a.send(can.Message(arbitration_id=0x300, data=[k] * 8, is_extended_id=False))
+            got = [b.recv(1.0) for _ in range(40)]
+            elapsed = time.time() - t0
+            assert all(g is not None for g in got)
+            assert elapsed >= 40 * 111 / 125_000  # at least the unstuffed frame bits
+        finally:
+            a.shutdown()
+            b.shutdown()
+            hub.stop()
+
+
+def test_address_parsing_is_strict() -> None:
+    assert parse_address("/tmp/x.sock", None) == "/tmp/x.sock"
+    assert parse_address(None, 5000) == ("127.0.0.1", 5000)
+    with pytest.raises(ValueError, match="exactly one"):
+        parse_address("/tmp/x", 5000)
+    with pytest.raises(ValueError, match=r"127\.0\.0\.1 only"):
+        HubServer(("0.0.0.0", 0))
+
+
+def test_controller_sim_process_accepts_a_push_over_the_hub() -> None:
+    with tempfile.TemporaryDirectory() as d:
+        sock = os.path.join(d, "pc.sock")
+        proc = subprocess.Popen(
+            [
+                PARCAL,
+                "controller-sim",
+                "--socket",
+                sock,
+                "--bitrate",
+                "1000000",
+                "--errors",
+                "thesis",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert proc.stdout is not None
+            line = proc.stdout.readline()
+            assert line.startswith("parcal controller-sim: ready on"), line
+            assert "6 modules, 3 encoders" in line
+            bus = HubBus(sock)
+            gw = Gateway(bus, thesis_robot())
+            try:
+                assert gw.connect() == [1, 2, 3, 4, 5, 6]
+                true = thesis_true_robot()
+                out = gw.push_model(true, "cal-x", transfer_id=5, timeout=5.0)
+                assert out.status == "verified", out.detail
+                assert gw.query_active().hash == out.model_hash
+                q = gw.read_joints()
+                np.testing.assert_allclose(gw.query_tool(), tool_pose(true, q), atol=1e-6)
+            finally:
+                gw.close()
+                bus.shutdown()
+        finally:
+            proc.terminate()
+            proc.wait(10)
+        assert proc.returncode == 0
+
+
+def test_controller_sim_bad_options_fail_with_one_line() -> None:
+    r = subprocess.run(
+        [PARCAL, "controller-sim", "--port", "0", "--bitrate", "5000000"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("parcal: bitrate: 5000000") and "\n" not in r.stderr.strip()
+    r = subprocess.run([PARCAL, "controller-sim"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "exactly one of --socket" in r.stderr
+    r = subprocess.run(
+        [PARCAL, "controller-sim", "--port", "0", "--errors", "table9"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "--errors: unknown error set" in r.stderr

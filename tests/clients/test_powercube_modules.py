@@ -1,0 +1,146 @@
+"""PowerCube protocol encoding, module simulator, and module faults seen by the gateway."""
+
+from __future__ import annotations
+
+import struct
+
+import can
+import numpy as np
+import pytest
+
+from clients.powercube import protocol as pc
+from clients.powercube.gateway import GatewayError, ModuleError, ModuleTimeout
+from clients.powercube.module_sim import ModuleFault, ModuleSim
+from clients.powercube.sim import simulated_link, thesis_true_robot
+from kinematics.examples import thesis_robot
+
+
+def test_identifiers_and_payload_layout() -> None:
+    m = pc.get_param(5, pc.PAR_ACT_FPOS)
+    assert (m.arbitration_id, bytes(m.data), m.is_extended_id) == (0x0C5, b"\x0a\x3c", False)
+    m = pc.set_motion(31, 1.25)
+    assert m.arbitration_id == 0x0FF
+    assert bytes(m.data) == b"\x0b\x04" + struct.pack("<f", 1.25)
+    assert bytes(m.data)[2:] == bytes.fromhex("0000a03f")  # 1.25 as little-endian float32
+    m = pc.set_param(2, pc.PAR_ACT_STATE, -2)
+    assert bytes(m.data) == b"\x08\x27" + bytes.fromhex("feffffff")  # int32 little-endian
+    assert pc.command(None, pc.CMD_HALT).arbitration_id == 0x100
+    assert bytes(pc.command(3, pc.CMD_WATCHDOG).data) == b"\x07"
+    with pytest.raises(ValueError, match="module_id"):
+        pc.get_param(32, pc.PAR_ACT_FPOS)
+    with pytest.raises(ValueError, match="value"):
+        pc.set_motion(1, float("nan"))
+    with pytest.raises(ValueError, match="cmd"):
+        pc.command(1, pc.CMD_SET_MOTION)
+
+
+def test_parse_reply_and_state_names() -> None:
+    r = pc.parse_reply(
+        can.Message(
+            arbitration_id=0x0A4,
+            data=b"\x0a\x62" + struct.pack("<f", -0.5) + b"\x09\x00",
+            is_extended_id=False,
+        )
+    )
+    assert r is not None and r.module_id == 4 and r.par == pc.PAR_ACT_FPOSSTATEDIO
+    assert r.fpos_state_dio() == (-0.5, 0x09, 0)
+    assert pc.parse_reply(can.Message(arbitration_id=0x0C4, data=b"\x0a\x3c")) is None
+    assert pc.parse_reply(can.Message(arbitration_id=0x0A0, data=b"\x00")) is None  # id 0
+    assert pc.state_names(pc.STATE_ERROR | pc.STATE_TOW_ERROR) == ["ERROR", "TOW_ERROR"]
+    assert pc.short_state(pc.STATE_HOME_OK | pc.STATE_MOTION) == pc.SHORT_HOME | pc.SHORT_MOTION
+
+
+def test_module_moves_at_its_speed_and_reports_state() -> None:
+    m = ModuleSim(1, position=0.0, max_vel=2.0)
+    ack = m.handle(pc.set_motion(1, 1.0), now=100.0)
+    assert ack is not None and ack[2] & pc.SHORT_MOTION
+    m.update(100.25)
+    assert m.position == pytest.approx(0.5)
+    assert m.state(100.25) & pc.STATE_MOTION
+    assert not m.state(100.6) & pc.STATE_MOTION
+    assert m.position == 1.0 and m.state_bits & pc.STATE_RAMP_END
+    rep = m.handle(pc.get_param(1, pc.PAR_ACT_FPOS), now=101.0)
+    assert rep == b"\x0a\x3c" + struct.pack("<f", 1.0)
+    # beyond the soft limit: refused with ERROR | BEYOND_SOFT, no motion
+    m.handle(pc.set_motion(1, 4.0), now=102.0)
+    assert m.state_bits & pc.STATE_BEYOND_SOFT and m.position == 1.0
+    m.handle(pc.command(1, pc.CMD_RESET), now=102.1)
+    assert not m.state_bits & pc.STATE_ERROR
+    # HALT freezes a motion part way
+    m.handle(pc.set_motion(1, 0.0), now=103.0)
+    m.handle(pc.command(1, pc.CMD_HALT), now=103.1)
+    assert m.position == pytest.approx(0.8) and m.state_bits & pc.STATE_HALTED
+    assert m.handle(pc.set_motion(1, 0.0), now=103.2)[2] & pc.SHORT_HALT  # type: ignore[index]
+
+
+def test_module_watchdog_expiry_halts_with_comm_error() -> None:
+    m = ModuleSim(2, watchdog_timeout=0.1)
+    m.handle(pc.command(2, pc.CMD_WATCHDOG), now=10.0)
+    assert not m.state(10.05) & pc.STATE_ERROR
+    m.handle(pc.command(None, pc.CMD_WATCHDOG), now=10.08)  # broadcast feeds it too
+    assert not m.state(10.15) & pc.STATE_ERROR
+    assert m.state(10.3) & (pc.STATE_COMM_ERROR | pc.STATE_HALTED) == (
+        pc.STATE_COMM_ERROR | pc.STATE_HALTED
+    )
+
+
+def test_collect_session_reads_actuated_and_passive_joints() -> None:
+    true = thesis_true_robot()
+    with simulated_link(controller_kwargs={"module_speed": 8.0}) as link:
+        gw = link.gateway
+        gw.connect()
+        q0 = gw.read_actuated()
+        plan = q0 + np.array([[0.0] * 6, [0.04, -0.03, 0.02, 0.03, -0.02, 0.01], [-0.03] * 6])
+        s = gw.collect_session(plan)
+        assert s.kind == "self-calibration" and s.q.shape == (3, 9)
+        np.testing.assert_allclose(s.q[:, true.actuated_mask], plan, atol=1e-6)  # float32 wire
+        # The passive readings close the TRUE robot's loops: its leg ends form the platform.
+        fk = pytest.importorskip("kinematics.fk")
+        assert np.all(fk.forward_sensor(true, s.q).fit_residual < 1e-6)
+        nominal = thesis_robot()
+        assert np.all(fk.forward_sensor(nominal, s.q).fit_residual > 1e-3)
+        with pytest.raises(ValueError, match="pose_plan"):
+            gw.collect_session(np.zeros((2, 5)))
+
+
+def test_silent_module_is_a_clear_error() -> None:
+    with simulated_link(module_faults={4: ModuleFault(silent=True)}) as link:
+        with pytest.raises(GatewayError, match=r"found 5 \(\[1, 2, 3, 5, 6\]\).*6 actuated"):
+            link.gateway.connect()
+        with pytest.raises(ModuleTimeout, match="module 4: no reply to GET_EXTENDED STATE"):
+            link.gateway.module_state(4)
+
+
+def test_tow_error_during_motion_is_a_clear_error() -> None:
+    with simulated_link(module_faults={2: ModuleFault(tow_error=True)}) as link:
+        gw = link.gateway
+        gw.connect()
+        with pytest.raises(ModuleError, match=r"module 2: .*TOW_ERROR") as err:
+            gw.move_to(gw.read_actuated() + 0.1)
+        assert err.value.state & pc.STATE_TOW_ERROR
+        # RESET clears it and the module moves again
+        gw.module_command(2, pc.CMD_RESET)
+        target = gw.read_actuated() + 0.02
+        np.testing.assert_allclose(gw.move_to(target), target, atol=1e-6)
+
+
+def test_slow_replies_within_and_beyond_the_timeout() -> None:
+    with simulated_link(
+        module_faults={3: ModuleFault(reply_delay=0.03)}, gateway_kwargs={"module_timeout": 0.1}
+    ) as link:
+        assert link.gateway.connect() == [1, 2, 3, 4, 5, 6]
+        assert np.isfinite(link.gateway.read_actuated()).all()
+    with (
+        simulated_link(
+            module_faults={3: ModuleFault(reply_delay=0.2)}, gateway_kwargs={"module_timeout": 0.05}
+        ) as link,
+        pytest.raises(ModuleTimeout, match=r"module 3: no reply .* within 50 ms"),
+    ):
+        link.gateway.module_state(3)
+
+
+def test_module_in_error_at_connect_is_reported() -> None:
+    with simulated_link() as link:
+        link.controller.bank.modules[6].state_bits |= pc.STATE_ERROR | pc.STATE_POWERFAULT
+        with pytest.raises(ModuleError, match=r"module 6: in error state.*POWERFAULT"):
+            link.gateway.connect()
