@@ -90,13 +90,14 @@ def create_app(
     app.state.dispatch_job = dispatch_job
     app.state.dispatch_deployment = None  # hook for the gateway issue
     install_handlers(app)
+    # versions first: GET /versions/{id} is the hot path and routes are matched in order
     for router in (
+        versions_router,
         ops_router,
         auth_router,
         robots_router,
         sessions_router,
         jobs_router,
-        versions_router,
         compute_router,
         audit_router,
     ):

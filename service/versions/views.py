@@ -29,6 +29,21 @@ IdemKey = Annotated[
 ]
 
 
+@router.get(
+    "/versions/{version_id}",
+    summary="A model version (ETag; If-None-Match gives 304)",
+    responses={304: {"description": "not modified"}},
+)
+async def get_version(version_id: int, who: Viewer, request: Request) -> Response:
+    # The hot path: async (no thread hop), immutable parts cached, one indexed query.
+    cache: svc.VersionCache = request.app.state.version_cache
+    body = cache.get_json(request.app.state.db.read, version_id)
+    tag = svc.version_etag(body)
+    if request.headers.get("if-none-match") == tag:
+        return Response(status_code=304, headers={"ETag": tag})
+    return RawJSON(body, headers={"ETag": tag})
+
+
 def _version_response(db: Any, v: Any, request: Request) -> Response:
     body = svc.version_json(db, v)
     tag = svc.version_etag(body)
@@ -128,21 +143,6 @@ def get_version_ref(
     config_id: int, ref: str, db: DbSession, who: Viewer, request: Request
 ) -> Response:
     return _version_response(db, svc.resolve(db, config_id, ref), request)
-
-
-@router.get(
-    "/versions/{version_id}",
-    summary="A model version (ETag; If-None-Match gives 304)",
-    responses={304: {"description": "not modified"}},
-)
-async def get_version(version_id: int, who: Viewer, request: Request) -> Response:
-    # The hot path: async (no thread hop), immutable parts cached, one indexed query.
-    cache: svc.VersionCache = request.app.state.version_cache
-    body = cache.get_json(request.app.state.db.read, version_id)
-    tag = svc.version_etag(body)
-    if request.headers.get("if-none-match") == tag:
-        return Response(status_code=304, headers={"ETag": tag})
-    return RawJSON(body, headers={"ETag": tag})
 
 
 @router.get("/versions/{version_id}/export", summary="The version's model as parcal.robot/1")
