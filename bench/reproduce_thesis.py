@@ -969,8 +969,8 @@ def _section_fig6_3_4(st: Study) -> list[str]:
             f"**Comment.** Before calibration parcal's per-pair errors average "
             f"{_g(_pair_mean(st, 'ideal', 'before'))} mm, larger than the thesis's 'about 20 mm' "
             f"(the pose distribution differs, see the set-up; {_neg_share(st)} of the pose-pair "
-            "errors are negative, i.e. the true leg ends are closer together than the nominal "
-            "model predicts). On ideal data parcal "
+            "errors are negative: fed with the true robot's readings, the nominal model puts "
+            "the leg ends closer together than their true distance). On ideal data parcal "
             f"ends at {_g(_pair_max(st, 'ideal', 'after'))} mm (machine precision; status "
             f"'{run_i['status']}' after {run_i['iterations']} iterations) where the thesis stops "
             "below 0.15 mm: the Complex method is a derivative-free search that stops on a "
@@ -1096,8 +1096,10 @@ def _section_fig6_6(st: Study) -> list[str]:
             f"{_g(smax)} mm, approaching the floor of {_g(st.floors['leg_mm'])} mm set by the "
             "encoder noise of the held-out readings themselves, so 'about 50 poses' is a fair "
             "reading here too. What the thesis could not see: the model's actual error "
-            f"(noise-free held-out) keeps falling, {_g(c50)} -> {_g(cmax)} mm, roughly as "
-            "1/sqrt(poses); the plateau is the measurement, not the model. The linear models "
+            f"(noise-free held-out) keeps falling, {_g(c50)} -> {_g(cmax)} mm (a factor "
+            f"{_g(c50 / cmax)} for {_g(max(ok) / n50)} x the poses; 1/sqrt(poses) would give "
+            f"{_g(np.sqrt(max(ok) / n50))}); the plateau is the measurement, not the model. "
+            "The linear models "
             f"ran from {min(ok)} poses on and refuse fewer (the refusal says why: 3 equations "
             "per pose against 65 free parameters); the nonlinear model has only 39 observable "
             "parameters and runs on fewer poses, where some runs are refused by its divergence "
@@ -1134,18 +1136,21 @@ def _section_fig6_7(st: Study) -> list[str]:
             f"(iteration 1: {_g(hi[1])} vs 0.0101 rad; iteration 2: {_g(hi[2])} vs 0.00265 rad), "
             f"then parcal continues to {_g(hi[-1])} rad where the thesis's plot stops at "
             "iteration 4. The initial residue "
-            f"({_g(hi[0])} rad rms, {_g(ri['cal_before']['residue_mean'])} mean) is within "
-            "10 % of the thesis's 0.0606. With noise parcal stops at "
+            f"({_g(hi[0])} rad rms, {_g(ri['cal_before']['residue_mean'])} mean) is "
+            f"{_pct(hi[0], 0.0606)} (rms) and {_pct(ri['cal_before']['residue_mean'], 0.0606)} "
+            "(mean) off the thesis's 0.0606. With noise parcal stops at "
             f"{_g(hn[-1])} rad rms on the calibration poses "
             f"({_g(rn['cal_after']['residue_mean'])} mean absolute), below the thesis's 0.00142 "
             f"rad: a uniform +-{_g(noise)} rad noise alone has rms {_g(noise / np.sqrt(3))} "
             f"and mean {_g(noise / 2)} rad, and the held-out residue is "
             f"{_g(rn['val_after']['residue_rms'])} rad rms (floor "
-            f"{_g(rn['val_true']['residue_rms'])}). The thesis's 0.00142 is about 1.2-1.4 x the "
-            "noise's own level, which fits a held-out evaluation or a different average (the "
-            "thesis does not define 'average residue' over the three passive joints); parcal's "
-            "model (ii) poses the least squares in rad (the thesis weights by J_q, in mm), "
-            "which favours the residue over the distance error."
+            f"{_g(rn['val_true']['residue_rms'])}). The thesis's 0.00142 is "
+            f"{_g(0.00142 / (noise / np.sqrt(3)))} x the noise's rms and "
+            f"{_g(0.00142 / (noise / 2))} x its mean, which would fit a held-out evaluation or "
+            "a different average (the thesis does not define 'average residue' over the three "
+            "passive joints); we cannot tell which. A further difference: parcal's model (ii) "
+            "poses the least squares in rad, the thesis's eq. 5.44 is weighted by J_q (mm), so "
+            "the two do not weight the poses alike."
         )
         L.append("")
     return L
@@ -1182,11 +1187,15 @@ def _section_fig6_8(st: Study) -> list[str]:
         first, last = min(ok), max(ok)
         a = stats(rows[first], "val_residue_rms")["mean"]
         b = stats(rows[last], "val_residue_rms")["mean"]
+        mid = [n for n in ok if n <= 50]
+        c = stats(rows[max(mid)], "val_residue_rms")["mean"] if mid else float("nan")
+        share = (a - c) / (a - b) if a != b else float("nan")
         L.append(
             f"**Comment.** Same picture as Fig. 6.6: the held-out residue goes from {_g(a)} rad "
             f"({first} poses) to {_g(b)} rad ({last} poses) towards the floor "
-            f"{_g(st.floors['residue_rms'])} rad, most of the gain before about 50 poses, in "
-            "line with the thesis. Model (ii) and model (i) give nearly the same held-out "
+            f"{_g(st.floors['residue_rms'])} rad; {100 * share:.0f} % of that gain is made by "
+            f"{max(mid) if mid else 'n/a'} poses, in line with the thesis's 'about 50'. Model "
+            "(ii) and model (i) give nearly the same held-out "
             "leg-end distance error at every pose count (compare the tables of Fig. 6.6)."
         )
         L.append("")
@@ -1325,12 +1334,19 @@ def _section_fig6_10(st: Study) -> list[str]:
     if n10:
         p10 = stats(st.ee_pose_study[n10[0]], "pos_mm")["mean"]
         p3 = stats(st.ee_pose_study[ns[0]], "pos_mm")["mean"]
+        inside = all(
+            0.001 <= stats(st.ee_pose_study[n], "rot_frob")["mean"] <= 0.005
+            and 1.0 <= stats(st.ee_pose_study[n], "pos_mm")["mean"] <= 6.0
+            for n in n10
+        )
         L.append(
             f"**Comment.** As in the thesis the deviations settle from about 10 poses on "
             f"({_g(p3)} mm at {ns[0]} poses, {_g(p10)} mm at {n10[0]}, floor {_g(fl['pos_mm'])} "
-            "mm) and stay at the order of the injected noise; parcal's values lie inside the "
-            "thesis's axis ranges (0.001-0.005 rad, 1-6 mm). Three poses, the thesis's lower "
-            "bound for perfect data, give a large seed-to-seed spread with noise."
+            "mm) and stay at the order of the injected noise; from 10 poses on parcal's mean "
+            f"values {'lie inside' if inside else 'leave'} the thesis's axis ranges "
+            "(0.001-0.005 rad, 1-6 mm; the thesis plots 10-50 poses). Three poses, the "
+            "thesis's lower bound for perfect data, give a large seed-to-seed spread with "
+            "noise."
         )
         L.append("")
     return L
@@ -1372,16 +1388,19 @@ def _section_validation(st: Study) -> list[str]:
         ],
         rows,
     )
+    noisy_runs = [r for k, r in st.convergence.items() if k.endswith("/noisy")]
+    noisy_val = [r["val_after"]["leg_mm"] for r in noisy_runs] or [float("nan")]
+    noisy_floor = noisy_runs[0]["val_true"]["leg_mm"] if noisy_runs else float("nan")
     L += [
         "",
         "**Comment.** On ideal data every model is exact on unseen poses as well (noise-free "
-        "column; the noisy column is then the floor itself) (the "
+        "column; the noisy column is then the floor itself): the "
         "identified parameters are equivalent to the preset ones up to the unobservable "
         "directions; the thesis: 'the identified errors will not be the same as the preset "
-        "kinematic errors ... However, the overall leg-end distance errors are recovered'). "
-        "With noise the three models are within a few per cent of each other; the held-out "
-        "scores are slightly above the floor, by the identification error that the "
-        "noise-free column shows.",
+        "kinematic errors ... However, the overall leg-end distance errors are recovered'. "
+        f"With noise the models' held-out errors span {_g(min(noisy_val))}-"
+        f"{_g(max(noisy_val))} mm against a floor of {_g(noisy_floor)} mm: above it by the "
+        "identification error that the noise-free column shows.",
         "",
     ]
     return L
@@ -1419,9 +1438,14 @@ def _section_timings(st: Study) -> list[str]:
             ]
         )
     L += _table(["model/data", "poses", "iterations", "identification (s)", "call (s)"], rows)
+    slowest = max(
+        [r["identification_s"] for r in st.convergence.values()]
+        + [e["identification_s"] for e in st.ee.values()]
+    )
     L += [
         "",
-        "**Comment.** Seconds instead of hours: besides 25 years of hardware, parcal "
+        f"**Comment.** At most {_g(slowest)} s per identification instead of hours: besides "
+        "25 years of hardware, parcal "
         "vectorises the model over the poses, uses analytic Jacobians and a gradient-based "
         "solver where the thesis ran an interpreted derivative-free Complex search. The "
         "comparison is only indicative (different data: the thesis's times are for its "
