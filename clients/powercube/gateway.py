@@ -96,6 +96,21 @@ class PushOutcome:
     def ok(self) -> bool:
         return self.status == "verified"
 
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able fields, e.g. for a deployment record."""
+        return {
+            "status": self.status,
+            "attempts": self.attempts,
+            "nack_reason": self.nack_reason,
+            "active_hash": self.active_hash,
+            "model_hash": self.model_hash,
+            "transfer_id": self.transfer_id,
+            "detail": self.detail,
+            "elapsed_s": self.elapsed_s,
+            "rounds": self.rounds,
+            "bytes_sent": self.bytes_sent,
+        }
+
 
 @dataclass(frozen=True)
 class ActiveInfo:

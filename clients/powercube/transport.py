@@ -113,3 +113,31 @@ def open_virtual_bus(channel: str, bitrate: int | None = None) -> can.BusABC:
     if bitrate is None:
         return inner
     return TimedBus(inner, medium_for(channel, bitrate))
+
+
+def open_bus(spec: str) -> can.BusABC:
+    """A bus from a one-string configuration (for services and worker tasks).
+
+    - ``hub:///path/to.sock``: a :class:`~clients.powercube.hub.HubBus` on a Unix socket;
+    - ``hub://127.0.0.1:PORT``: the same over TCP on the loopback interface;
+    - ``virtual://CHANNEL`` or ``virtual://CHANNEL?bitrate=N``: the in-process virtual bus.
+    """
+    from urllib.parse import parse_qs, urlsplit
+
+    from clients.powercube.hub import HubBus
+
+    u = urlsplit(spec)
+    if u.scheme == "hub":
+        if u.netloc and u.port is not None:
+            if u.hostname not in ("127.0.0.1", "localhost"):
+                raise ValueError(f"bus: {spec!r}: the hub listens on 127.0.0.1 only")
+            return HubBus(("127.0.0.1", u.port))
+        if u.path:
+            return HubBus(u.path)
+    if u.scheme == "virtual" and u.netloc:
+        q = parse_qs(u.query)
+        rate = int(q["bitrate"][0]) if "bitrate" in q else None
+        return open_virtual_bus(u.netloc, rate)
+    raise ValueError(
+        f"bus: {spec!r} is not hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL[?bitrate=N]"
+    )

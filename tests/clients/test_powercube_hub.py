@@ -137,3 +137,23 @@ def test_controller_sim_bad_options_fail_with_one_line() -> None:
         timeout=60,
     )
     assert r.returncode == 2 and "--errors: unknown error set" in r.stderr
+
+
+def test_open_bus_specs() -> None:
+    from clients.powercube.transport import TimedBus, open_bus
+
+    hub = HubServer(("127.0.0.1", 0)).start()
+    try:
+        assert isinstance(hub.address, tuple)
+        a = open_bus(f"hub://127.0.0.1:{hub.address[1]}")
+        assert isinstance(a, HubBus)
+        a.shutdown()
+    finally:
+        hub.stop()
+    v = open_bus("virtual://spec-test?bitrate=500000")
+    assert isinstance(v, TimedBus) and v.medium.bitrate == 500_000
+    v.shutdown()
+    with pytest.raises(ValueError, match="bus: 'serial:///dev/ttyS0'"):
+        open_bus("serial:///dev/ttyS0")
+    with pytest.raises(ValueError, match=r"127\.0\.0\.1 only"):
+        open_bus("hub://10.0.0.1:5000")
