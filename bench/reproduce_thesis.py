@@ -1189,12 +1189,17 @@ def _section_fig6_8(st: Study) -> list[str]:
         b = stats(rows[last], "val_residue_rms")["mean"]
         mid = [n for n in ok if n <= 50]
         c = stats(rows[max(mid)], "val_residue_rms")["mean"] if mid else float("nan")
-        share = (a - c) / (a - b) if a != b else float("nan")
+        share = (a - c) / (a - b) if a != b and np.isfinite(c) else float("nan")
+        gain = (
+            f"{100 * share:.0f} % of that gain is made by {max(mid)} poses, in line with the "
+            "thesis's 'about 50'"
+            if np.isfinite(share)
+            else "too few pose counts ran to say where it levels off"
+        )
         L.append(
             f"**Comment.** Same picture as Fig. 6.6: the held-out residue goes from {_g(a)} rad "
             f"({first} poses) to {_g(b)} rad ({last} poses) towards the floor "
-            f"{_g(st.floors['residue_rms'])} rad; {100 * share:.0f} % of that gain is made by "
-            f"{max(mid) if mid else 'n/a'} poses, in line with the thesis's 'about 50'. Model "
+            f"{_g(st.floors['residue_rms'])} rad; {gain}. Model "
             "(ii) and model (i) give nearly the same held-out "
             "leg-end distance error at every pose count (compare the tables of Fig. 6.6)."
         )
