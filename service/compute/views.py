@@ -176,9 +176,9 @@ for target in ("configurations", "versions"):
             ws = _mod("kinematics.workspace")
             require_finite(body, "")
             robot = _robot(db, target, ident)
-            kwargs = _workspace_args(body)
+            kwargs, section_z = _workspace_args(body)
             try:
-                png = ws.render_png(robot, **kwargs)
+                png = ws.render_png(ws.positioning_workspace(robot, **kwargs), section_z)
             except (ValueError, TypeError) as exc:
                 raise invalid(*_field_from(str(exc), "body")) from None
             return Response(png, media_type="image/png")
@@ -186,9 +186,14 @@ for target in ("configurations", "versions"):
     _make()
 
 
-def _workspace_args(body: dict[str, Any]) -> dict[str, Any]:
-    allowed = {"R_base_platform": (3, 3), "resolution": None}
-    out: dict[str, Any] = {}
+MAX_WORKSPACE_SAMPLES = 50_000
+
+
+def _workspace_args(body: dict[str, Any]) -> tuple[dict[str, Any], list[float] | None]:
+    """positioning_workspace keyword arguments and section heights, bounded."""
+    allowed = ("R_base_platform", "n_samples", "seed", "section_z")
+    out: dict[str, Any] = {"n_samples": 20_000}
+    section_z: list[float] | None = None
     for k, v in body.items():
         if k not in allowed:
             raise invalid(k, f"unknown field; known: {', '.join(allowed)}")
@@ -196,8 +201,18 @@ def _workspace_args(body: dict[str, Any]) -> dict[str, Any]:
             if np.shape(v) != (3, 3):
                 raise invalid(k, "must be a 3x3 rotation matrix")
             out[k] = np.asarray(v, dtype=float)
-        elif k == "resolution":
-            if not isinstance(v, int) or isinstance(v, bool) or not 4 <= v <= 64:
-                raise invalid(k, "must be an integer from 4 to 64 (grid points per axis)")
+        elif k in ("n_samples", "seed"):
+            hi = MAX_WORKSPACE_SAMPLES if k == "n_samples" else 2**31 - 1
+            lo = 100 if k == "n_samples" else 0
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise invalid(k, f"must be an integer from {lo} to {hi}")
             out[k] = v
-    return out
+        elif k == "section_z":
+            if (
+                not isinstance(v, list)
+                or not 1 <= len(v) <= 8
+                or not all(isinstance(z, int | float) and not isinstance(z, bool) for z in v)
+            ):
+                raise invalid(k, "must be a list of 1 to 8 heights in mm")
+            section_z = [float(z) for z in v]
+    return out, section_z

@@ -29,9 +29,7 @@ POLICIES = ("propose", "auto-approve", "auto-deploy")
 class JobDispatch(Base):
     __tablename__ = "job_dispatches"
 
-    job_id: Mapped[int] = mapped_column(
-        ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True
-    )
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
     enqueued_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
     dispatch_count: Mapped[int] = mapped_column(Integer, default=0)
     not_before: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
@@ -83,9 +81,7 @@ class AcceptanceRule(Base):
 
     __tablename__ = "acceptance_rules"
 
-    configuration_id: Mapped[int] = mapped_column(
-        ForeignKey("configurations.id"), primary_key=True
-    )
+    configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), primary_key=True)
     alias: Mapped[str] = mapped_column(String(32), default="candidate")
     metric: Mapped[str] = mapped_column(String(200), default="validation.after.mean")
     min_improvement: Mapped[float | None] = mapped_column(Float, nullable=True)

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import struct
+from typing import Any
 
 import numpy as np
 import pytest
 
 from kinematics import se3
-from tests.service.conftest import Backend, make_robot, robot_doc, session_doc, unique
+from tests.service.conftest import Api, Backend, make_robot, robot_doc, session_doc, unique
 
 
 def test_robot_and_configuration_lifecycle(backend: Backend) -> None:
@@ -120,7 +121,7 @@ def test_unreferenced_configuration_can_be_replaced_with_if_match(backend: Backe
     assert r.json()["robot"]["legs"][1]["leg_end"] == [310.0, 0.0, 0.0]
 
 
-def _import(op, cid: int, doc: dict, **extra) -> dict:  # type: ignore[no-untyped-def]
+def _import(op: Api, cid: int, doc: dict[str, Any], **extra: Any) -> dict[str, Any]:
     r = op.post(f"/configurations/{cid}/versions", json={"robot": doc, **extra})
     assert r.status_code == 201, r.text
     return r.json()
@@ -280,3 +281,47 @@ def test_deployment_and_audit(backend: Backend) -> None:
     assert [e["details"]["to"] for e in events["items"]] == ["v1"]
     assert events["items"][0]["actor"] == "test-deployer"
     assert backend.as_("viewer").get("/audit").status_code == 403
+
+
+def test_module_assembly_configuration(backend: Backend) -> None:
+    modules = pytest.importorskip("kinematics.modules")
+    if not hasattr(modules, "thesis_assembly"):
+        pytest.skip("kinematics.modules.thesis_assembly not available")
+    op = backend.as_("operator")
+    r = op.post("/robots", json={"name": unique()})
+    rid = r.json()["id"]
+    asm = modules.thesis_assembly()
+    r = op.post(f"/robots/{rid}/configurations", json={"assembly": asm, "label": "modules"})
+    assert r.status_code == 201, r.text
+    cfg = r.json()
+    assert cfg["source_kind"] == "module-assembly" and cfg["assembly"] == json.loads(
+        json.dumps(asm)
+    )
+    # the compiled model is the thesis robot, bit for bit
+    assert cfg["robot"]["legs"] == robot_doc()["legs"]
+    bad = json.loads(json.dumps(asm))
+    bad["legs"][0]["parts"][2]["rotations"][0] = ["x", 45]
+    r = op.post(f"/robots/{rid}/configurations", json={"assembly": bad})
+    assert r.status_code == 422
+    assert r.json()["errors"][0]["field"].startswith("assembly.legs[0].parts[2]")
+    assert len(op.get(f"/robots/{rid}/configurations").json()["items"]) == 1
+
+
+def test_workspace_picture_or_clear_501(backend: Backend) -> None:
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    r = op.post(f"/configurations/{cid}/workspace.png", json={"n_samples": 2000, "seed": 1})
+    try:
+        import kinematics.workspace  # noqa: F401
+    except ModuleNotFoundError:
+        assert r.status_code == 501
+        assert "kinematics.workspace" in r.json()["detail"]
+    else:
+        assert r.status_code == 200, r.text
+        assert r.headers["content-type"] == "image/png" and r.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert op.post(
+        f"/configurations/{cid}/workspace.png", json={"resolution": 1000}
+    ).status_code in (
+        422,
+        501,
+    )

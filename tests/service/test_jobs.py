@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from calibration.api import CalibrationResult, register, report
-from calibration.api import ProgressEvent as PE
+from calibration.api import CalibrationResult, ProgressEvent, register, report
 from kinematics.robot import Robot
 from service.jobs.models import JobProgress
 from service.jobs.service import run_job
@@ -26,16 +25,18 @@ def _shift(
     robot: Robot, sessions: Any, options: dict[str, Any], progress: Any
 ) -> CalibrationResult:
     """A test method: moves leg 1's end by options['dx'] mm over 3 reported iterations."""
-    history: list[PE] = []
+    history: list[ProgressEvent] = []
     for k in range(3):
         gate = _GATE.get(str(options.get("gate")))
         if gate is not None and k == 1:
             gate.wait(5)
-        report(progress, history, PE("test-shift", k, "residual_mm", 1.0 / (k + 1)))
+        report(progress, history, ProgressEvent("test-shift", k, "residual_mm", 1.0 / (k + 1)))
     leg = robot.legs[0]
     moved = robot.replace(
         legs=(
-            leg.__class__(leg.dyads, leg.leg_end + [options.get("dx", 0.5), 0, 0], leg.name),
+            leg.__class__(
+                leg.dyads, leg.leg_end + np.array([options.get("dx", 0.5), 0.0, 0.0]), leg.name
+            ),
             *robot.legs[1:],
         )
     )
@@ -164,7 +165,7 @@ def test_cancel_running_job(backend: Backend) -> None:
 def test_job_request_validation(backend: Backend) -> None:
     op = backend.as_("operator")
     cid, sids = _setup(backend)
-    cid2, sids2 = _setup(backend)
+    _, sids2 = _setup(backend)
     cases = [
         ({"configuration_id": cid, "session_ids": sids, "method": "nope"}, "method"),
         ({"configuration_id": cid, "session_ids": [], "method": "test-shift"}, "session_ids"),
