@@ -74,15 +74,23 @@ def isotp_params(**overrides: Any) -> dict[str, Any]:
     return p
 
 
-def make_stack(
-    bus: can.BusABC, notifier: can.Notifier, txid: int, rxid: int, params: dict[str, Any]
-) -> isotp.NotifierBasedCanStack:
+def check_isotp_ids(txid: int, rxid: int) -> None:
+    """ISO-TP ids must be 11-bit and outside the PowerCube ranges 0x0A0..0x0FF and 0x100."""
     for name, v in (("txid", txid), ("rxid", rxid)):
         if not (0 <= v <= 0x7FF) or 0x0A0 <= v <= 0x0FF or v == 0x100:
             raise ValueError(
                 f"{name}: 0x{v:03X} must be an 11-bit id outside the module ranges "
                 "0x0A0..0x0FF and 0x100"
             )
+    if txid == rxid:
+        raise ValueError(f"txid, rxid: both are 0x{txid:03X}")
+
+
+def make_stack(
+    bus: can.BusABC, notifier: can.Notifier, txid: int, rxid: int, params: dict[str, Any]
+) -> isotp.NotifierBasedCanStack:
+    """A started-later ISO-TP stack (11-bit normal addressing) reading through ``notifier``."""
+    check_isotp_ids(txid, rxid)
     addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid)
     # can-isotp checks its FC/CF timeouts only when its blocking read returns, so the read
     # timeout must be well below them or a lost flow control costs the read timeout.
@@ -294,8 +302,7 @@ class ControllerSim:
     true_robot : Robot
         The robot as built (its errors included); defines the layout.
     model : Robot, optional
-        The initially active model (default: ``true_robot``'s nominal layout is
-        unknown to the controller, so pass the nominal model).
+        The initially active model, normally the nominal one (default: ``true_robot``).
     q_act0 : (n_act,) array, optional
         Initial module positions (rad / mm).
     q_passive0 : (n_passive,) array, optional
@@ -349,6 +356,7 @@ class ControllerSim:
                 )
             )
         self.bank = ModuleBank(bus, modules)
+        check_isotp_ids(txid, rxid)
         self.txid, self.rxid = txid, rxid
         self.params = isotp_params(**(params or {}))
         self.stats = ControllerStats()

@@ -39,6 +39,7 @@ from clients.powercube.app_protocol import MsgType, Nack
 from clients.powercube.controller_sim import (
     DEFAULT_CONTROLLER_TX,
     DEFAULT_GATEWAY_TX,
+    check_isotp_ids,
     isotp_params,
     make_stack,
 )
@@ -187,6 +188,7 @@ class Gateway:
         self._ids = itertools.count(1)
         self._stop = threading.Event()
         self.corrupt_replies = 0
+        check_isotp_ids(txid, rxid)
         self.notifier = can.Notifier(bus, [self._on_frame], timeout=0.01)
         self.stack = make_stack(bus, self.notifier, txid, rxid, isotp_params(**(params or {})))
         self.stack.start()

@@ -234,3 +234,18 @@ def test_tool_pose_of_controller_equals_model_prediction_after_motion() -> None:
         np.testing.assert_allclose(q[true.actuated_mask], q_act, atol=1e-6)
         np.testing.assert_allclose(gw.query_tool(), tool_pose(true, q), atol=1e-9)
         np.testing.assert_allclose(gw.query_tool(), _oracle_tool(true, q), atol=1e-6)
+
+
+def test_isotp_ids_must_avoid_the_module_ranges() -> None:
+    import can as _can
+
+    from clients.powercube.gateway import Gateway
+
+    bus = _can.Bus(interface="virtual", channel="ids-test")
+    try:
+        with pytest.raises(ValueError, match="txid: 0x0C1"):
+            Gateway(bus, txid=0x0C1)
+        with pytest.raises(ValueError, match="rxid: 0x100"):
+            Gateway(bus, rxid=0x100)
+    finally:
+        bus.shutdown()
