@@ -989,6 +989,8 @@ def forward(
     qT[prep.act_idx] = qa2.T
     qT[prep.pas_idx] = q0.T
     use_single = method == "auto" and prep.single
+    if m == 0:
+        max_iter = 0  # nothing to solve: only the consistency of the actuated set is checked
     code = np.empty(P, dtype=np.int64)
     iters = np.empty(P, dtype=np.int64)
     resid = np.empty(P)

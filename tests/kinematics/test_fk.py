@@ -405,16 +405,20 @@ def test_reparameterised_robot_with_offset_twists_gives_the_same_fk() -> None:
     )
 
 
-def test_prismatic_passive_joint() -> None:
-    """Leg 1's shoulder frozen at its home angle and an extra passive slide along the upper
-    arm: the home configuration stays consistent with slide = 0."""
+def _prismatic_robot() -> tuple[Robot, np.ndarray]:
     leg = ROBOT.legs[0]
     d1, d2, d3 = leg.dyads
     frozen = replace(d2, T0=d2.T0 @ se3.exp(d2.twist * Q_HOME[1]), actuated=True)
     slide = Dyad(T0=np.eye(4), twist=np.array([1.0, 0, 0, 0, 0, 0]), actuated=False)
     leg1 = Leg(dyads=(d1, frozen, slide, d3), leg_end=leg.leg_end, name="leg1")
-    robot = ROBOT.replace(legs=(leg1, *ROBOT.legs[1:]))
     q_home = np.concatenate([[Q_HOME[0], 0.0, 0.0, Q_HOME[2]], Q_HOME[3:]])
+    return ROBOT.replace(legs=(leg1, *ROBOT.legs[1:])), q_home
+
+
+def test_prismatic_passive_joint() -> None:
+    """Leg 1's shoulder frozen at its home angle and an extra passive slide along the upper
+    arm: the home configuration stays consistent with slide = 0."""
+    robot, q_home = _prismatic_robot()
     np.testing.assert_allclose(robot.leg_end_positions(q_home), ROBOT.leg_end_positions(Q_HOME))
     guess = np.array([8.0, Q_HOME[4] + 0.05, Q_HOME[7] - 0.05])
     for method in ("auto", "general"):
@@ -422,6 +426,31 @@ def test_prismatic_passive_joint() -> None:
         assert bool(res.converged), res.status
         np.testing.assert_allclose(res.q, q_home, atol=1e-9)
         np.testing.assert_allclose(res.T_base_platform, T_HOME, atol=1e-9)
+
+
+def test_runaway_iterate_is_reported_diverged() -> None:
+    robot, q_home = _prismatic_robot()
+    res = fk.forward(robot, q_home[robot.actuated_mask], np.array([1e9, 0.4, -0.4]))
+    assert res.status == "diverged" and not res.converged
+    assert np.all(np.isnan(res.T_base_platform)) and np.all(np.isnan(res.q[robot.passive_mask]))
+
+
+def test_robot_without_passive_joints_only_checks_consistency() -> None:
+    robot = ROBOT.replace(
+        legs=tuple(
+            replace(leg, dyads=tuple(replace(d, actuated=True) for d in leg.dyads))
+            for leg in ROBOT.legs
+        )
+    )
+    q = reference_configs()[:2]
+    bad = q[1] + 0.05
+    res = fk.forward(robot, np.stack([q[0], bad]))
+    assert res.status.tolist() == ["converged", "max_iterations"]
+    assert res.iterations.tolist() == [0, 0]
+    np.testing.assert_allclose(
+        res.T_base_platform[0], fk.forward_sensor(ROBOT, q[0]).T_base_platform, atol=1e-9
+    )
+    assert np.all(np.isnan(res.T_base_platform[1]))
 
 
 # ------------------------------------------------------------ bad input
