@@ -279,10 +279,22 @@ class SubspaceSolver:
     gram_rtol : float
         Conditioning limit of the cached route (default 1e-6: well above the
         1e-8 relative accuracy of a Gram matrix).
+    max_rows : int
+        Taller Jacobians get their rank decision from ``max_rows`` evenly
+        spaced rows (the null space is structural; 400 poses of 3 equations
+        see it as well as 1000), the step itself from all rows.
     """
 
-    def __init__(self, gauge: Gauge, rtol: float = RANK_RTOL, gram_rtol: float = 1e-6) -> None:
+    def __init__(
+        self,
+        gauge: Gauge,
+        rtol: float = RANK_RTOL,
+        gram_rtol: float = 1e-6,
+        max_rows: int = 1200,
+    ) -> None:
         self.gauge = gauge
+        self.max_rows = max_rows
+        self.decision_rows = 0
         self.rtol = rtol
         self.gram_rtol = gram_rtol
         self.M: Array | None = None
@@ -300,23 +312,38 @@ class SubspaceSolver:
         ``damping`` is the Levenberg-Marquardt lambda (relative to the unit
         diagonal of the equilibrated Gram matrix, scaled by its largest eigenvalue).
         """
+        fresh = self.M is None
         if self.M is None:
-            res = solve_step(J, r, self.gauge, self.rtol, damping)
+            m = J.shape[0]
+            sub = m > self.max_rows
+            # tall systems: decide the (structural) rank on evenly spaced rows
+            rows = np.linspace(0, m - 1, self.max_rows).astype(int) if sub else slice(None)
+            res = solve_step(J[rows], r[rows], self.gauge, self.rtol, damping)
             assert res.observable is not None
             self.M = self.gauge.scale[:, None] * (self.gauge.Z @ res.observable)
             self.rank = res.rank
             self.decisions += 1
             if self.first is None:
                 self.first = res
-            return res
+                self.decision_rows = m if not sub else self.max_rows
+            if not sub:
+                return res
         A = np.asarray(J, dtype=float) @ self.M
         c = _col_norms(A)
         Ae = A / c[None, :]
         G = Ae.T @ Ae
         lam = np.linalg.eigvalsh(G)
         if lam[0] <= (self.gram_rtol**2) * lam[-1]:
+            if fresh:  # the row subset misjudged the rank: decide on all rows
+                res = solve_step(J, r, self.gauge, self.rtol, damping)
+                assert res.observable is not None
+                self.M = self.gauge.scale[:, None] * (self.gauge.Z @ res.observable)
+                self.rank = res.rank
+                self.first = res
+                self.decision_rows = J.shape[0]
+                return res
             self.reset()
-            return self.step(J, r)
+            return self.step(J, r, damping)
         if damping > 0:
             G = G + (damping * lam[-1]) * np.eye(G.shape[0])
         w = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), Ae.T @ r) / c

@@ -309,6 +309,13 @@ def _as_model(robot: Robot | _Model) -> _Model:
     return robot if isinstance(robot, _Model) else _Model(robot)
 
 
+def _cross(a: Array, b: Array) -> Array:
+    """Broadcasting cross product over the last axis (np.cross without its axis juggling)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _loop_terms(
     model: _Model, q: Array, layout: ParameterLayout | None, passive: bool
 ) -> tuple[Array, Array | None, Array | None]:
@@ -360,7 +367,7 @@ def _loop_terms(
             lever[:, :, 1:] += C[:, :, :-1, :3, 3]
             blk = np.empty((P, N, n, 2, 6))
             blk[..., :3] = U[:, :, None] @ Rprev  # (P, N, n, 2, 3)
-            cr = np.cross(U[:, :, None, :, :], lever[:, :, :, None, :])  # (P, N, n, 2, 3)
+            cr = _cross(U[:, :, None, :, :], lever[:, :, :, None, :])  # (P, N, n, 2, 3)
             blk[..., 3:] = cr @ Rprev
             blk2 = blk.transpose(0, 1, 3, 2, 4).reshape(P, N, 2, 6 * n)
             rows_dt = np.zeros((P, N, N, 6 * n))
@@ -377,7 +384,7 @@ def _loop_terms(
                 b = np.empty((P, 2, n, 6))
                 b[..., :3] = np.einsum("psc,pjcd->psjd", U[:, i], Rp)
                 b[..., 3:] = np.einsum(
-                    "psjc,pjcd->psjd", np.cross(U[:, i, :, None, :], lev[:, None]), Rp
+                    "psjc,pjcd->psjd", _cross(U[:, i, :, None, :], lev[:, None]), Rp
                 )
                 s0 = layout.dyad_slice(i, 0).start
                 b2 = b.reshape(P, 2, 6 * n)
@@ -394,7 +401,7 @@ def _loop_terms(
             F = np.stack([chains[i][:, j] for i, j in zip(leg_of, loc, strict=True)], axis=1)
             tw = model.twists[[k for _, k in model.passive]]  # (n_p, 6)
             R, o = F[..., :3, :3], F[..., :3, 3]
-            dpdq = (R @ tw[:, :3, None])[..., 0] + np.cross(
+            dpdq = (R @ tw[:, :3, None])[..., 0] + _cross(
                 (R @ tw[:, 3:, None])[..., 0], p[:, leg_of] - o
             )  # (P, n_p, 3)
             g = (U[:, leg_of] @ dpdq[..., None])[..., 0]  # (P, n_p, 2)
@@ -428,12 +435,17 @@ class PassivePrediction:
     residual : array, shape (P,)
         max |g_k| = max |(|p_{k+1} - p_k| - a_k)| at the end, mm.
     iterations : int
+    Gx, Gq : arrays (P, N, n) and (P, N, n_passive), or None
+        With a ``layout``: the loop-closure Jacobians of :func:`_loop_terms` at
+        the converged prediction (NaN for poses that did not converge).
     """
 
     q: Array
     converged: Mask
     residual: Array
     iterations: int
+    Gx: Array | None = None
+    Gq: Array | None = None
 
 
 def predict_passive(
@@ -442,6 +454,7 @@ def predict_passive(
     q_passive0: Array | None = None,
     tol: float = 1e-11,
     max_iter: int = 30,
+    layout: ParameterLayout | None = None,
 ) -> PassivePrediction:
     """Passive joint values such that every leg-end distance equals ``robot.distances``.
 
@@ -458,7 +471,10 @@ def predict_passive(
     q_passive0 : array, shape (P, n_passive), optional
         Starting passive values (default: the passive entries of ``q``).
     tol : float
-        Convergence: max |g_k| <= tol (mm) and last step <= 1e3 tol (rad).
+        Convergence: max |g_k| <= tol (mm) at the returned values.
+    layout : ParameterLayout, optional
+        Also return the parameter Jacobian ``Gx`` and ``Gq`` at the solution
+        (computed in the last Newton evaluation, not in an extra one).
 
     Returns
     -------
@@ -473,35 +489,57 @@ def predict_passive(
     active: Mask = np.ones(P, dtype=bool)
     conv: Mask = np.zeros(P, dtype=bool)
     res = np.full(P, np.inf)
+    Gx_all = None if layout is None else np.full((P, model.n_legs, layout.n_params), np.nan)
+    Gq_all = np.full((P, model.n_legs, int(pm.sum())), np.nan)
+    have = np.zeros(P, dtype=bool)  # Jacobians stored at the final point
     it = 0
     for it in range(1, max_iter + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        y, _, Gp = _loop_terms(model, q[idx], None, True)
+        # near the solution (quadratic convergence) the next evaluation is the last:
+        # compute the parameter Jacobian with it
+        want = layout is not None and bool(np.all(res[idx] < 1e-4))
+        y, Gx, Gp = _loop_terms(model, q[idx], layout if want else None, True)
         assert Gp is not None
         prev = res[idx]
         res[idx] = np.abs(y).max(axis=1)
+        done = res[idx] <= tol
+        if done.any():
+            conv[idx[done]] = True
+            Gq_all[idx[done]] = Gp[done]
+            if Gx is not None and Gx_all is not None:
+                Gx_all[idx[done]] = Gx[done]
+                have[idx[done]] = True
         # a pose whose residual stops shrinking has no nearby closure: give up on it
         stall = (it >= 5) & (res[idx] > 0.5 * prev) & (res[idx] > 1e3 * tol)
-        step = _batched_lstsq(Gp, y)  # g = -y
-        bad = ~np.all(np.isfinite(step), axis=1)
-        step[bad] = 0.0
+        step = _batched_lstsq(Gp[~done], y[~done])  # g = -y
+        bad_sub = ~np.all(np.isfinite(step), axis=1)
+        step[bad_sub] = 0.0
         np.clip(step, -0.3, 0.3, out=step)  # trust region: no jumps across branches
-        q_sub = q[idx]
+        moving = idx[~done]
+        q_sub = q[moving]
         q_sub[:, pm] += step
-        q[idx] = q_sub
-        done = (res[idx] <= tol) & (np.abs(step).max(axis=1) <= 1e3 * tol)
-        conv[idx[done]] = True
+        q[moving] = q_sub
+        bad = np.zeros(idx.size, dtype=bool)
+        bad[~done] = bad_sub
         active[idx[done | bad | stall]] = False
     if active.any():  # last evaluation for those still running
         idx = np.flatnonzero(active)
         y = _loop_terms(model, q[idx], None, False)[0]
         res[idx] = np.abs(y).max(axis=1)
-        conv[idx] = res[idx] <= tol
+        ok = res[idx] <= tol
+        conv[idx[ok]] = True
+    missing = np.flatnonzero(conv & ~have) if layout is not None else np.zeros(0, int)
+    if missing.size and Gx_all is not None:
+        _, Gx, Gp = _loop_terms(model, q[missing], layout, True)
+        assert Gx is not None and Gp is not None
+        Gx_all[missing], Gq_all[missing] = Gx, Gp
     qn = q.copy()
     qn[np.ix_(~conv, np.flatnonzero(pm))] = np.nan
-    return PassivePrediction(q=qn, converged=conv, residual=res, iterations=it)
+    return PassivePrediction(
+        q=qn, converged=conv, residual=res, iterations=it, Gx=Gx_all, Gq=Gq_all
+    )
 
 
 def _batched_lstsq(A: Array, b: Array) -> Array:
@@ -514,6 +552,13 @@ def _batched_lstsq(A: Array, b: Array) -> Array:
             out[det_ok] = np.linalg.solve(A[det_ok], b[det_ok][..., None])[..., 0]
         return out
     return np.einsum("pnm,pm->pn", np.linalg.pinv(A), b)
+
+
+def _implicit_jacobian(Gq: Array, Gx: Array) -> Array:
+    """``d q_pred / dx = -G_q^+ G_x`` (implicit function theorem on g(q_p, x) = 0):
+    (P, N, n_p), (P, N, n) -> (P, n_p, n)."""
+    m, n = Gq.shape[-2:]
+    return np.asarray(-(np.linalg.solve(Gq, Gx) if m == n else np.linalg.pinv(Gq) @ Gx), float)
 
 
 def _residue_rows(
@@ -642,7 +687,12 @@ class _Engine:
         start = self.q_pred[idx][:, pm]
         start = np.where(np.isfinite(start), start, q[:, pm])
         pred = predict_passive(
-            self.model, q, start, tol=prob.opts["fk_tol"], max_iter=prob.opts["fk_max_iter"]
+            self.model,
+            q,
+            start,
+            tol=prob.opts["fk_tol"],
+            max_iter=prob.opts["fk_max_iter"],
+            layout=prob.layout if need_rows else None,
         )
         self.q_pred[idx] = pred.q
         self.fk_failed[idx] = ~pred.converged
@@ -653,9 +703,9 @@ class _Engine:
             return r, None
         rows = np.full((len(idx), r.shape[1], prob.layout.n_params), np.nan)
         if ok.any():
-            r_ok, K = _residue_rows(self.model, q[ok], pred.q[ok], prob.layout)
+            assert pred.Gx is not None and pred.Gq is not None
+            K = _implicit_jacobian(pred.Gq[ok], pred.Gx[ok])
             rows[ok] = K
-            r[ok] = r_ok
             self._warm = (idx[ok], K)
         return r, rows
 
@@ -863,6 +913,7 @@ def _run(
         "singular_values_note": "column-equilibrated, gauge-restricted Jacobian, / s_max",
         "condition_number_final": None if step is None else step.condition,
         "rank_decisions": eng.solver.decisions,
+        "rank_decision_rows": eng.solver.decision_rows,
         "rank_rtol": o["rank_rtol"],
         "gauge": (
             "min-norm steps in the metric (mm, rad x L); scale fixed by sum(leg_end_distances)"

@@ -105,6 +105,17 @@ def test_subspace_solver_gram_route_matches_accurate() -> None:
     assert second.rank == first.rank == 9
 
 
+def test_subspace_solver_row_subset_decision_matches_full() -> None:
+    rng = np.random.default_rng(9)
+    J = _rank_deficient(rng, 900, 10, 7)
+    r = rng.normal(size=900)
+    g = gg.Gauge.make(np.ones(10))
+    solver = gg.SubspaceSolver(g, max_rows=60)
+    res = solver.step(J, r)
+    assert res.method == "gram" and solver.decision_rows == 60 and solver.rank == 7
+    np.testing.assert_allclose(res.dx, np.linalg.lstsq(J, r, rcond=None)[0], atol=1e-9)
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     m=st.integers(min_value=10, max_value=40),
