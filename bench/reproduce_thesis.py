@@ -1100,7 +1100,7 @@ def _section_fig6_6(st: Study) -> list[str]:
             f"{_g(c50 / cmax)} for {_g(max(ok) / n50)} x the poses; 1/sqrt(poses) would give "
             f"{_g(np.sqrt(max(ok) / n50))}); the plateau is the measurement, not the model. "
             "The linear models "
-            f"ran from {min(ok)} poses on and refuse fewer (the refusal says why: 3 equations "
+            f"ran from {min(ok)} poses on; below that they refuse, saying why (3 equations "
             "per pose against 65 free parameters); the nonlinear model has only 39 observable "
             "parameters and runs on fewer poses, where some runs are refused by its divergence "
             "guard (table). The thesis's curve starts near 2 mm at its smallest pose count; its "
