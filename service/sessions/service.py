@@ -98,9 +98,11 @@ def create_session(
             raise invalid(
                 f"{prefix}.robot",
                 f"the session was taken on robot {named!r}, but configuration {config.id} "
-                f"belongs to {robot_row.name!r}",
+                f"belongs to {robot_row.name!r} (model {robot.name!r})",
                 title="Invalid session",
             )
+        if named == robot_row.name and robot.name and named != robot.name:
+            doc = {**doc, "robot": robot.name}  # the robot's name in the registry is fine too
     sess = validate_session(doc, robot, prefix=prefix)
     norm = sess.to_dict(robot)
     norm["robot"] = robot.name

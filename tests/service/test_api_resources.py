@@ -325,3 +325,40 @@ def test_workspace_picture_or_clear_501(backend: Backend) -> None:
         422,
         501,
     )
+
+
+def test_session_upload_idempotency_and_registry_name(backend: Backend) -> None:
+    op = backend.as_("operator")
+    name = unique()
+    r = op.post("/robots", json={"name": name, "robot": robot_doc()})
+    cid = r.json()["configuration"]["id"]
+    doc = session_doc(2)
+    doc["robot"] = name  # the registry's name is accepted as well as the model's
+    key = {"Idempotency-Key": unique("s")}
+    a = op.post(f"/configurations/{cid}/sessions", json=doc, headers=key)
+    b = op.post(f"/configurations/{cid}/sessions", json=doc, headers=key)
+    assert a.status_code == b.status_code == 201, a.text
+    assert a.json() == b.json() and b.headers["idempotent-replayed"] == "true"
+    assert len(op.get(f"/configurations/{cid}/sessions").json()["items"]) == 1
+    doc["joint_values"][0][0][0] += 1e-9
+    assert op.post(f"/configurations/{cid}/sessions", json=doc, headers=key).status_code == 409
+    stored = op.get(f"/sessions/{a.json()['id']}/document").json()
+    assert stored["robot"] == robot_doc()["name"]
+
+
+def test_labels_seen_across_processes_within_the_ttl(backend: Backend) -> None:
+    """A second app on the same database (another process) sees alias moves."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from tests.service.conftest import ADMIN
+
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    v = _import(op, cid, robot_doc())
+    other = create_app(backend.settings.model_copy(update={"version_labels_cache_seconds": 0.0}))
+    c2 = Api(TestClient(other), ADMIN)
+    assert c2.get(f"/versions/{v['id']}").json()["aliases"] == []
+    op.put(f"/configurations/{cid}/aliases/candidate", json={"version": 1})
+    assert c2.get(f"/versions/{v['id']}").json()["aliases"] == ["candidate"]
+    other.state.db.dispose()

@@ -199,3 +199,40 @@ def test_fk_ik_on_configuration_and_version(backend: Backend) -> None:
     bad[0, 0] = 3.0
     r = op.post(f"/versions/{v['id']}/ik", json={"T_base_platform": [bad.tolist()]})
     assert r.status_code == 422 and r.json()["errors"][0]["field"].startswith("T_base_platform")
+
+
+def test_json_logs_carry_the_request_id() -> None:
+    import json
+    import logging
+
+    from service.ops.middleware import JsonFormatter
+
+    rec = logging.makeLogRecord(
+        {
+            "name": "parcal.access",
+            "levelname": "INFO",
+            "levelno": 20,
+            "msg": "request",
+            "request_id": "abc",
+            "status": 200,
+            "duration_ms": 1.5,
+        }
+    )
+    doc = json.loads(JsonFormatter().format(rec))
+    assert doc["msg"] == "request" and doc["request_id"] == "abc" and doc["status"] == 200
+    assert doc["level"] == "info" and doc["ts"].endswith("Z")
+
+
+def test_cli_db_upgrade_and_current(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from clients.api.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["db", "current", "--data-dir", str(tmp_path)])
+    assert r.exit_code == 0 and "(empty database)" in r.output
+    r = runner.invoke(app, ["db", "upgrade", "--data-dir", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["db", "current", "--data-dir", str(tmp_path)])
+    assert "up to date" in r.output
+    assert (tmp_path / "parcal.db").exists()

@@ -254,3 +254,23 @@ def test_version_numbers_gapless_under_concurrency(backend: Backend) -> None:
         )
         assert s.scalars(select(JobProgress.id).limit(1)) is not None
     assert numbers == list(range(1, 31))
+
+
+def test_two_workers_running_the_same_job_make_one_version(backend: Backend) -> None:
+    op = backend.as_("operator")
+    cid, sids = _setup(backend)
+    jid = op.post(
+        "/jobs", json={"configuration_id": cid, "session_ids": sids, "method": "test-shift"}
+    ).json()["id"]
+    out: list[str] = []
+    threads = [
+        threading.Thread(target=lambda w=w: out.append(run_job(backend.db.write, jid, worker=w)))
+        for w in ("w1", "w2")
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert "succeeded" in out and len(out) == 2
+    assert len(op.get(f"/configurations/{cid}/versions").json()["items"]) == 1
+    assert op.get(f"/jobs/{jid}").json()["attempt"] == 1
