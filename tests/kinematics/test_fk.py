@@ -536,3 +536,18 @@ def test_screw_twists_with_pitch_use_the_third_rodrigues_term() -> None:
     ok = fast.converged
     np.testing.assert_allclose(fast.q[ok], slow.q[ok], atol=1e-9)
     np.testing.assert_allclose(fast.T_base_platform[ok], slow.T_base_platform[ok], atol=1e-9)
+
+
+@pytest.mark.filterwarnings("ignore:Optimal rotation is not uniquely")
+def test_rigid_fit_degenerate_targets_still_reach_the_optimum() -> None:
+    """Collinear or coincident targets: the rotation is not unique (fallback path), but the
+    returned one must be proper and attain scipy's optimal residual."""
+    X = np.array([[0.0, 0, 0], [100, 0, 0], [0, 100, 0]])
+    Y = np.array([[[0.0, 0, 0], [50, 0, 0], [100, 0, 0]], np.zeros((3, 3))])
+    T, rms = fk.rigid_fit(X, Y)
+    for k in range(2):
+        assert np.linalg.det(T[k, :3, :3]) == pytest.approx(1.0, abs=1e-12)
+        R_ref, _ = Rotation.align_vectors(Y[k] - Y[k].mean(0), X - X.mean(0))
+        fitted = R_ref.apply(X - X.mean(0)) + Y[k].mean(0)
+        rms_ref = np.sqrt(np.mean(np.sum((fitted - Y[k]) ** 2, axis=1)))
+        assert rms[k] == pytest.approx(rms_ref, rel=1e-9)
