@@ -37,6 +37,7 @@ def check_if_match(request: Request, current: str | None, *, what: str) -> None:
             "Precondition failed",
             f"{what} does not exist yet, If-Match cannot match",
             slug="precondition-failed",
+            errors=[{"field": "header.If-Match", "reason": f"{what} does not exist"}],
         )
     if "*" in tags or current in tags or f"W/{current}" in tags:
         return
@@ -46,6 +47,7 @@ def check_if_match(request: Request, current: str | None, *, what: str) -> None:
         f"{what} has changed: its ETag is {current}, the request's If-Match is {header}",
         slug="precondition-failed",
         current_etag=current,
+        errors=[{"field": "header.If-Match", "reason": f"does not match the ETag {current}"}],
     )
 
 
@@ -56,6 +58,7 @@ def check_if_none_match_star(request: Request, exists: bool, *, what: str) -> No
             "Precondition failed",
             f"{what} already exists (If-None-Match: *)",
             slug="precondition-failed",
+            errors=[{"field": "header.If-None-Match", "reason": f"{what} already exists"}],
         )
 
 

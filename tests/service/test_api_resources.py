@@ -50,6 +50,8 @@ def test_robot_patch_etag_if_match(backend: Backend) -> None:
     r = op.patch(f"/robots/{rid}", json={"description": "x"}, headers={"If-Match": '"stale"'})
     assert r.status_code == 412
     assert r.json()["status"] == 412
+    assert r.json()["errors"][0]["field"] == "header.If-Match"
+    assert r.json()["current_etag"] == tag
     r = op.patch(f"/robots/{rid}", json={"description": "x"}, headers={"If-Match": tag})
     assert r.status_code == 200
     assert r.headers["etag"] != tag
