@@ -551,3 +551,33 @@ def test_rigid_fit_degenerate_targets_still_reach_the_optimum() -> None:
         fitted = R_ref.apply(X - X.mean(0)) + Y[k].mean(0)
         rms_ref = np.sqrt(np.mean(np.sum((fitted - Y[k]) ** 2, axis=1)))
         assert rms[k] == pytest.approx(rms_ref, rel=1e-9)
+
+
+def test_two_passive_joints_in_one_leg_use_the_general_path() -> None:
+    """Leg 1 with shoulder and elbow passive, leg 2 fully actuated, leg 3 as in the thesis."""
+    flags = [[True, False, False], [True, True, True], [True, False, True]]
+    robot = ROBOT.replace(
+        legs=tuple(
+            replace(
+                leg, dyads=tuple(replace(d, actuated=f) for d, f in zip(leg.dyads, fl, strict=True))
+            )
+            for leg, fl in zip(ROBOT.legs, flags, strict=True)
+        )
+    )
+    prep = fk._Prepared.of(robot)
+    assert not prep.single and prep.m == 3
+    q = reference_configs()
+    pm = robot.passive_mask
+    _, J = fk.passive_jacobian(robot, q)
+    h = 1e-6
+    for c, k in enumerate(np.flatnonzero(pm)):
+        e = np.zeros(9)
+        e[k] = h
+        fd = (_pair_distances(robot, q + e) - _pair_distances(robot, q - e)) / (2 * h)
+        np.testing.assert_allclose(J[..., c], fd, atol=1e-6, rtol=1e-7)
+    res = fk.forward(robot, q[:, robot.actuated_mask], q[:, pm] + 0.03)
+    assert res.converged.all(), res.status
+    np.testing.assert_allclose(res.q, q, atol=1e-9)
+    np.testing.assert_allclose(
+        res.T_base_platform, fk.forward_sensor(ROBOT, q).T_base_platform, atol=1e-9
+    )
