@@ -46,6 +46,7 @@ from calibration.session import Session
 from calibration.simulation import (
     Noise,
     NoiseModel,
+    PoseRanges,
     make_true_robot,
     simulate_session,
     thesis_true_errors,
@@ -125,6 +126,7 @@ class StudyConfig:
     cmm_orientation: float = 0.001
     seed: int = 1
     methods: tuple[str, ...] = SELF_METHODS
+    range_scales: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 
     @classmethod
     def tiny(cls) -> StudyConfig:
@@ -138,6 +140,7 @@ class StudyConfig:
             ee_poses=12,
             ee_validation_poses=20,
             ee_pose_counts=(3, 20),
+            range_scales=(0.5, 1.0),
         )
 
 
@@ -154,6 +157,7 @@ class Study:
     ee: dict[str, dict[str, Any]] = field(default_factory=dict)
     ee_pose_study: dict[int, list[dict[str, float] | str]] = field(default_factory=dict)
     ee_floor: dict[str, float] = field(default_factory=dict)
+    sensitivity: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
 
 
@@ -377,6 +381,33 @@ def run_study(cfg: StudyConfig | None = None, log: bool = False) -> Study:
             rows.append(_ee_scores(res.robot, ee_vals[s]))
         st.ee_pose_study[n] = rows
     say("end-effector done")
+
+    # --- the unknown pose distribution: scale the sampling box around home
+    base = PoseRanges()
+    for scale in cfg.range_scales:
+        ranges = PoseRanges(
+            position=tuple(scale * x for x in base.position),  # type: ignore[arg-type]
+            rotation=tuple(scale * x for x in base.rotation),  # type: ignore[arg-type]
+        )
+        srow: dict[str, Any] = {"scale": float(scale)}
+        try:
+            cal = simulate_session(
+                true, cfg.linear_poses, cfg.seed, noise=_encoder_noise(cfg), ranges=ranges
+            )
+        except ValueError as exc:
+            srow["error"] = str(exc)
+            st.sensitivity.append(srow)
+            continue
+        srow["before_leg_mm"] = _summ(nominal, [_noise_free(cal)])["leg_mm"]
+        srow["before_residue_rms"] = _summ(nominal, [_noise_free(cal)])["residue_rms"]
+        srow["floor_leg_mm"] = _summ(true, [cal])["leg_mm"]
+        try:
+            res = calibrate(nominal, [cal], "linear-distance")
+            srow["after_leg_mm"] = _summ(res.robot, [cal])["leg_mm"]
+        except CalibrationError as exc:
+            srow["error"] = f"refused: {exc.reason}"
+        st.sensitivity.append(srow)
+    say("pose-distribution sensitivity done")
     st.seconds = time.perf_counter() - t_start
     return st
 
@@ -901,6 +932,7 @@ def render_markdown(st: Study, meta: dict[str, str]) -> str:
     L += _section_fig6_9(st)
     L += _section_fig6_10(st)
     L += _section_validation(st)
+    L += _section_sensitivity(st)
     L += _section_timings(st)
     return "\n".join(L) + "\n"
 
@@ -968,7 +1000,10 @@ def _section_fig6_3_4(st: Study) -> list[str]:
         L.append(
             f"**Comment.** Before calibration parcal's per-pair errors average "
             f"{_g(_pair_mean(st, 'ideal', 'before'))} mm, larger than the thesis's 'about 20 mm' "
-            f"(the pose distribution differs, see the set-up; {_neg_share(st)} of the pose-pair "
+            "(the pose distribution differs, see the set-up and the sensitivity section; the "
+            "thesis's own Fig. 6.5 starts at 29.5 mm with the same preset errors, and its "
+            "noisy Fig. 6.4 at 'about 25 mm', so 'about 20 mm' is a loose reading of a plot; "
+            f"{_neg_share(st)} of the pose-pair "
             "errors are negative: fed with the true robot's readings, the nominal model puts "
             "the leg ends closer together than their true distance). On ideal data parcal "
             f"ends at {_g(_pair_max(st, 'ideal', 'after'))} mm (machine precision; status "
@@ -1280,8 +1315,9 @@ def _section_fig6_9(st: Study) -> list[str]:
         f"0.000422 rad is *below* what its own noise produces: the true transforms score "
         f"{_g(e_n['val_true']['rot_frob'])} (angle {_g(e_n['val_true']['rot_rad'])}) rad on "
         "noisy poses, and a least-squares fit cannot remove zero-mean per-pose noise from the "
-        f"measurements it is scored on. parcal's {_g(e_n['cal_after']['rot_frob'])} rad is at "
-        "the floor; we cannot reproduce 0.000422 with the noise as printed (+-0.001 rad per "
+        f"measurements it is scored on. parcal's {_g(e_n['cal_after']['rot_frob'])} rad "
+        f"(held-out {_g(e_n['val_after']['rot_frob'])}) is close to that floor; we cannot "
+        "reproduce 0.000422 with the noise as printed (+-0.001 rad per "
         "component).",
         "",
     ]
@@ -1408,6 +1444,89 @@ def _section_validation(st: Study) -> list[str]:
         "identification error that the noise-free column shows.",
         "",
     ]
+    return L
+
+
+def _section_sensitivity(st: Study) -> list[str]:
+    cfg = st.config
+    L = ["## Sensitivity to the unknown pose distribution", ""]
+    L.append(
+        "The thesis does not say how its poses were drawn. To show how much that matters, "
+        f"the linear model (i) data set ({cfg.linear_poses} poses, seed {cfg.seed}, "
+        f"+-{_g(cfg.encoder_noise)} rad encoder noise) is drawn again with the sampling box "
+        "around home scaled (1 = the default box of the set-up)."
+    )
+    L.append("")
+    rows = []
+    for r in st.sensitivity:
+        if "before_leg_mm" not in r:
+            rows.append([_g(r["scale"]), r.get("error", ""), "", "", ""])
+            continue
+        rows.append(
+            [
+                _g(r["scale"]),
+                _g(r["before_leg_mm"], 4),
+                _g(r["before_residue_rms"]),
+                _g(r["floor_leg_mm"]),
+                _g(r["after_leg_mm"]) if "after_leg_mm" in r else r.get("error", ""),
+            ]
+        )
+    L += _table(
+        [
+            "box scale",
+            "initial leg-end error, noise-free (mm)",
+            "initial rms residue (rad)",
+            "true robot on the noisy readings (mm)",
+            "linear (i) after, calibration data (mm)",
+        ],
+        rows,
+    )
+    ok = [r for r in st.sensitivity if "before_leg_mm" in r]
+    if ok:
+
+        def span(key: str) -> tuple[float, float]:
+            v = [float(r[key]) for r in ok if key in r]
+            return (min(v), max(v)) if v else (float("nan"), float("nan"))
+
+        def where(x: float, lohi: tuple[float, float]) -> str:
+            return "inside" if lohi[0] <= x <= lohi[1] else "outside"
+
+        b, rr, fl, af = (
+            span("before_leg_mm"),
+            span("before_residue_rms"),
+            span("floor_leg_mm"),
+            span("after_leg_mm"),
+        )
+        best = min(ok, key=lambda r: abs(r["before_leg_mm"] - 29.538))
+        refused = [r for r in st.sensitivity if "error" in r]
+        by_scale = sorted(ok, key=lambda r: r["scale"])
+        small_large = (by_scale[0]["floor_leg_mm"], by_scale[-1]["floor_leg_mm"])
+        L += [
+            "",
+            f"**Comment.** Across these boxes the initial leg-end error spans {_g(b[0], 4)}-"
+            f"{_g(b[1], 4)} mm (thesis 29.538: {where(29.538, b)}), the initial rms residue "
+            f"{_g(rr[0])}-{_g(rr[1])} rad (thesis 0.0606: {where(0.0606, rr)}), the noise "
+            f"floor {_g(fl[0])}-{_g(fl[1])} mm and the calibrated error {_g(af[0])}-"
+            f"{_g(af[1])} mm (thesis 0.469: {where(0.469, af)}). The box closest to the "
+            f"thesis's initial error (scale {_g(best['scale'])}, {_g(best['before_leg_mm'], 4)} "
+            f"mm) gives an rms residue of {_g(best['before_residue_rms'])} rad against the "
+            "thesis's 0.0606 (whose 'average' may be a mean, about 10 % below the rms): no "
+            "single box matches all the thesis's numbers, so its poses were presumably drawn "
+            "differently (e.g. not from a box centred at our home). The floor with the "
+            f"largest box ({_g(small_large[1])} mm) is "
+            f"{'lower' if small_large[1] < small_large[0] else 'higher'} than with the "
+            f"smallest ({_g(small_large[0])} mm); the thesis's 0.469 mm "
+            f"{'is' if where(0.469, fl) == 'inside' else 'is not'} within the floors seen "
+            "here."
+            + (
+                f" With the box scaled by {_g(refused[0]['scale'])} linear model (i) refuses "
+                f"({refused[0]['error'].removeprefix('refused: ')}): poses from a small box "
+                "observe the robot's scale poorly."
+                if refused
+                else ""
+            ),
+            "",
+        ]
     return L
 
 
