@@ -25,6 +25,7 @@ _GROUPS = (
     "clients.api.offline",  # robot validate, fk, ik, workspace, calibrate, simulate
     "clients.api.offline_calib",  # simulate, calibrate
     "clients.api.server_cmds",  # serve, db upgrade, worker, beat
+    "clients.api.worker_cmds",  # worker, beat (and the serve hooks)
     "clients.api.remote",  # commands that talk to the REST API
     "clients.powercube.cli",  # controller-sim
 )

@@ -18,6 +18,9 @@ from clients.api.cli_util import fail
 #: in-process worker (and sets ``app.state.dispatch_job``) when ``serve`` runs without
 #: ``--no-worker``. None means no embedded worker: jobs stay queued for external workers.
 EMBEDDED_WORKER: Callable[[Any, Any], None] | None = None
+#: Hook for ``serve --no-worker``: ``(app, settings) -> None`` that sets only
+#: ``app.state.dispatch_job`` (e.g. Celery send to PARCAL_BROKER_URL for external workers).
+DISPATCHER: Callable[[Any, Any], None] | None = None
 
 db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
 
@@ -86,6 +89,8 @@ def serve(
     app = create_app(settings)
     if not no_worker and EMBEDDED_WORKER is not None:
         EMBEDDED_WORKER(app, settings)
+    elif DISPATCHER is not None:
+        DISPATCHER(app, settings)
     uvicorn.run(app, host=host, port=port, log_level=log_level, access_log=False)
 
 

@@ -1,0 +1,164 @@
+"""The Celery application ``workers.app``: calibration, validation, deployment, reconciler, beat.
+
+Run: ``celery -A workers.app worker`` (or ``parcal worker``) and
+``celery -A workers.app beat`` (or ``parcal beat``), with
+``PARCAL_BROKER_URL=redis://...`` and ``PARCAL_DATABASE_URL`` set.
+
+Messages carry only ids; the database row decides (see :mod:`workers.executor`).
+Tasks are acknowledged late and rejected (re-queued) when the pool child dies,
+one message is prefetched at a time, and every worker also runs the
+reconciler (at start and then every ``reconcile_interval_seconds``), so a
+lost message or a killed worker delays a job but never loses it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import uuid
+from typing import Any
+
+from celery import Celery, signals
+
+from service.db import Database
+from service.settings import Settings
+from workers.settings import WorkerSettings
+
+log = logging.getLogger("parcal.workers")
+
+_wcfg = WorkerSettings()
+BROKER = _wcfg.broker_url or "redis://127.0.0.1:6379/0"
+RUN_JOB = "parcal.run_job"
+
+app = Celery("parcal", broker=BROKER, include=["workers.app"])
+app.conf.update(
+    task_acks_late=True,
+    task_reject_on_worker_lost=True,
+    worker_prefetch_multiplier=1,
+    task_ignore_result=True,
+    task_default_queue="parcal",
+    task_serializer="json",
+    accept_content=["json"],
+    broker_connection_retry_on_startup=True,
+    broker_connection_max_retries=None,
+    # a job's own time limit is enforced per iteration; this is the worker's hard stop
+    task_soft_time_limit=_wcfg.job_time_limit_seconds + 30.0,
+    task_time_limit=_wcfg.job_time_limit_seconds + 60.0,
+    worker_cancel_long_running_tasks_on_connection_loss=False,
+    worker_hijack_root_logger=False,
+    broker_transport_options={"visibility_timeout": 3600},
+    beat_schedule={
+        "parcal-reconcile": {
+            "task": "parcal.reconcile",
+            "schedule": _wcfg.reconcile_interval_seconds,
+        },
+        "parcal-schedules": {
+            "task": "parcal.run_schedules",
+            "schedule": _wcfg.schedule_interval_seconds,
+        },
+    },
+)
+
+_DB: dict[int, Database] = {}
+
+
+def database() -> Database:
+    """This process's database (one engine per process: pool children must not share it)."""
+    pid = os.getpid()
+    if pid not in _DB:
+        _DB.clear()
+        _DB[pid] = Database(Settings())
+    return _DB[pid]
+
+
+def owner_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def send_job(job_id: int) -> None:
+    """Put job ``job_id`` on the broker."""
+    app.send_task(RUN_JOB, args=[job_id])
+
+
+def dispatch(job_id: int) -> None:
+    """Record and send a new job (the API's ``dispatch_job`` hook)."""
+    from workers.reconciler import record_dispatch
+
+    record_dispatch(database(), job_id)
+    send_job(job_id)
+
+
+@app.task(name=RUN_JOB, bind=True, acks_late=True, reject_on_worker_lost=True)
+def run_job(self: Any, job_id: int) -> str:
+    """Claim and run calibration job ``job_id`` (a duplicate delivery does nothing)."""
+    from workers.executor import execute
+
+    outcome = execute(database(), int(job_id), owner_name(), WorkerSettings())
+    log.info("job %s: %s", job_id, outcome)
+    return outcome
+
+
+@app.task(name="parcal.reconcile")
+def reconcile_task() -> dict[str, Any]:
+    from workers.reconciler import reconcile
+
+    return reconcile(database(), WorkerSettings(), send_job)
+
+
+@app.task(name="parcal.run_schedules")
+def run_schedules_task() -> list[int]:
+    from workers.scheduler import run_due
+
+    return run_due(database(), WorkerSettings(), dispatch)
+
+
+@app.task(name="parcal.validate", acks_late=True, reject_on_worker_lost=True)
+def validate_task(version_id: int, session_ids: list[int]) -> dict[str, Any]:
+    """Evaluate a stored version on sessions (metrics recorded in the audit trail)."""
+    from workers.tasks_extra import validate_version
+
+    return validate_version(database(), int(version_id), [int(x) for x in session_ids])
+
+
+@app.task(name="parcal.deploy", acks_late=True, reject_on_worker_lost=True)
+def deploy_task(deployment_id: int) -> str:
+    """Push a deployment's version to its controller through the PowerCube gateway."""
+    from workers.tasks_extra import deploy
+
+    return deploy(database(), int(deployment_id))
+
+
+# --------------------------------------------------------------- worker hooks
+_stop = threading.Event()
+
+
+def _reconcile_loop() -> None:
+    from workers.reconciler import reconcile
+
+    cfg = WorkerSettings()
+    while not _stop.is_set():
+        try:
+            reconcile(database(), cfg, send_job)
+        except Exception:  # keep going: the database or broker may be back next round
+            log.exception("reconciler round failed")
+        _stop.wait(cfg.reconcile_interval_seconds)
+
+
+@signals.worker_ready.connect
+def _on_worker_ready(**_: Any) -> None:
+    threading.Thread(target=_reconcile_loop, name="parcal-reconciler", daemon=True).start()
+
+
+@signals.worker_shutdown.connect
+def _on_worker_shutdown(**_: Any) -> None:
+    _stop.set()
+
+
+@signals.worker_process_init.connect
+def _on_child_start(**_: Any) -> None:
+    _DB.clear()  # never reuse the parent's connections after fork
+    from calibration import api
+
+    api._load_builtin()  # import the methods once, not in the first job

@@ -1,0 +1,208 @@
+"""Scheduled recalibration: due schedules become calibration jobs, once per due time.
+
+Beat only triggers :func:`run_due` every ``schedule_interval_seconds``; the
+schedules themselves live in the database (``schedules``), so a restarted beat
+loses nothing and two beats do not double a run: a run is taken by an atomic
+``UPDATE schedules SET next_run_at = <next> WHERE id = ? AND next_run_at = <due>``
+and recorded in ``schedule_runs`` with a unique (schedule, due time) key, in the
+same transaction as the job it creates.
+
+Times: ``interval_seconds`` (next = due + interval, skipping missed slots) or a
+5-field cron expression in UTC (``minute hour day-of-month month day-of-week``,
+parsed and evaluated with :class:`celery.schedules.crontab`).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError
+
+from service.db import Database, dumps, utcnow
+from service.jobs.models import Job
+from service.schedules.models import Schedule, ScheduleRun
+from service.sessions.models import MeasurementSession
+from workers.settings import WorkerSettings
+
+log = logging.getLogger("parcal.workers")
+
+
+class ScheduleError(ValueError):
+    """A schedule that cannot run, with the reason in plain words."""
+
+
+def parse_cron(expr: str) -> Any:
+    """A :class:`celery.schedules.crontab` from ``"m h dom mon dow"`` (ValueError if malformed)."""
+    from celery.schedules import crontab
+
+    parts = expr.split()
+    if len(parts) != 5:
+        raise ValueError(
+            f"cron: expected 5 fields 'minute hour day-of-month month day-of-week', got {expr!r}"
+        )
+    m, h, dom, mon, dow = parts
+    try:
+        c = crontab(minute=m, hour=h, day_of_month=dom, month_of_year=mon, day_of_week=dow)
+        c.remaining_estimate(utcnow())
+    except Exception as exc:
+        raise ValueError(f"cron: {expr!r} is not a valid expression: {exc}") from None
+    return c
+
+
+def next_after(s: Schedule, after: dt.datetime, now: dt.datetime) -> dt.datetime:
+    """The first due time of ``s`` after both ``after`` and ``now`` (no catch-up burst)."""
+    if s.interval_seconds:
+        step = dt.timedelta(seconds=float(s.interval_seconds))
+        nxt = after + step
+        if nxt <= now:
+            k = int((now - after) / step) + 1
+            nxt = after + k * step
+        return nxt
+    if s.cron:
+        return _cron_next(parse_cron(s.cron), max(after, now))
+    raise ScheduleError("the schedule has neither interval_seconds nor cron")
+
+
+def _cron_next(c: Any, base: dt.datetime) -> dt.datetime:
+    t = base.replace(second=0, microsecond=0) + dt.timedelta(minutes=1)
+    for _ in range(366 * 24 * 60):  # at most a year of minutes
+        if (
+            t.minute in c.minute
+            and t.hour in c.hour
+            and t.day in c.day_of_month
+            and t.month in c.month_of_year
+            and ((t.isoweekday() % 7) in c.day_of_week)
+        ):
+            return t
+        t += dt.timedelta(minutes=1)
+    raise ScheduleError("the cron expression never fires within a year")
+
+
+def _latest_session(s: Any, config_id: int) -> int | None:
+    return s.scalar(
+        select(MeasurementSession.id)
+        .where(MeasurementSession.configuration_id == config_id)
+        .order_by(MeasurementSession.id.desc())
+        .limit(1)
+    )
+
+
+def run_due(
+    db: Database,
+    cfg: WorkerSettings | None = None,
+    dispatch: Callable[[int], None] | None = None,
+    now: dt.datetime | None = None,
+) -> list[int]:
+    """Create the jobs of every due schedule (at most one per schedule and due time)."""
+    now = now or utcnow()
+    with db.read() as s, s.begin():
+        due = s.execute(
+            select(Schedule.id, Schedule.next_run_at).where(
+                Schedule.enabled.is_(True), Schedule.next_run_at <= now
+            )
+        ).all()
+    jobs: list[int] = []
+    for sid, due_at in due:
+        try:
+            job_id = _run_one(db, sid, due_at, now)
+        except IntegrityError:  # another beat recorded this due time first
+            continue
+        if job_id is not None:
+            jobs.append(job_id)
+            if dispatch is not None:
+                try:
+                    dispatch(job_id)
+                except Exception as exc:  # the reconciler sends it later
+                    log.warning("schedule %s: dispatching job %s failed: %s", sid, job_id, exc)
+    return jobs
+
+
+def _run_one(db: Database, sid: int, due_at: dt.datetime, now: dt.datetime) -> int | None:
+    with db.transaction() as s:
+        sch = s.get(Schedule, sid)
+        assert sch is not None
+        try:
+            nxt = next_after(sch, due_at, now)
+        except (ScheduleError, ValueError) as exc:
+            sch.enabled = False
+            sch.last_error = f"disabled: {exc}"
+            return None
+        taken = s.execute(
+            update(Schedule)
+            .where(Schedule.id == sid, Schedule.next_run_at == due_at)
+            .values(next_run_at=nxt, last_run_at=now)
+            .execution_options(synchronize_session=False)
+        ).rowcount  # type: ignore[attr-defined]
+        if taken != 1:
+            return None
+        run = ScheduleRun(schedule_id=sid, due_at=due_at, policy=sch.policy, detail="")
+        s.add(run)
+        s.flush()  # the unique (schedule, due) key: a second beat fails here
+        if sch.source == "gateway":
+            session_id = _collect(s, sch)
+        else:
+            session_id = _latest_session(s, sch.configuration_id)
+        if session_id is None:
+            run.detail = "no measurement session to calibrate from"
+            sch.last_error = f"run for {due_at.isoformat()}: {run.detail}"
+            return None
+        job = Job(
+            configuration_id=sch.configuration_id,
+            method=sch.method,
+            options_json=sch.options_json,
+            session_ids_json=dumps([session_id]),
+            validation_session_ids_json="[]",
+            status="queued",
+            created_by_id=sch.created_by_id,
+        )
+        s.add(job)
+        s.flush()
+        run.job_id = job.id
+        sch.last_job_id = job.id
+        sch.last_error = None
+        return job.id
+
+
+def _collect(s: Any, sch: Schedule) -> int | None:
+    """A fresh session through the PowerCube gateway (the pose plan of the latest session)."""
+    import numpy as np
+
+    from calibration.session import Session as MeasSession
+    from clients.powercube.gateway import Gateway
+    from clients.powercube.transport import open_bus
+    from service.auth.models import Role
+    from service.auth.service import Principal
+    from service.robots.service import configuration_robot, get_configuration
+    from service.sessions.service import create_session
+    from service.settings import Settings
+
+    settings = Settings()
+    if not settings.controller_url:
+        raise ScheduleError("source 'gateway' needs PARCAL_CONTROLLER_URL")
+    conf = get_configuration(s, sch.configuration_id)
+    robot = configuration_robot(conf)
+    opts = json.loads(sch.options_json)
+    plan = opts.get("pose_plan")
+    if plan is None:
+        last = _latest_session(s, sch.configuration_id)
+        if last is None:
+            raise ScheduleError("source 'gateway' needs options.pose_plan or an earlier session")
+        row = s.get(MeasurementSession, last)
+        prev = MeasSession.from_dict(json.loads(row.document_json), robot)
+        plan = prev.q[:, robot.actuated_mask]
+    gw = Gateway(open_bus(settings.controller_url), robot)
+    try:
+        gw.connect()
+        sess = gw.collect_session(np.asarray(plan, dtype=float), robot)
+    finally:
+        gw.close()
+    who = Principal(token_id=sch.created_by_id, name="parcal-beat", role=Role.admin)  # type: ignore[arg-type]
+    row = create_session(
+        s, conf, sess.to_dict(robot), {"device": "powercube-gateway"}, who, settings.max_poses
+    )
+    return int(row.id)
