@@ -1,0 +1,705 @@
+"""Integrated calibration: one estimation of every parameter (chapter 7's proposal).
+
+The thesis calibrates in two stages: self-calibration (leg-end distances from
+the joint readings, sections 5.3-5.5) fixes the legs, then end-effector
+calibration (section 5.6) fixes T_{B0,B} and T_{A,E} with the legs held. The
+first stage leaves scale and leg errors that the second one cannot see, so the
+tool prediction stays several mm off under noise. Here all parameters are
+estimated at once from all sessions, each residual weighted by its noise:
+
+- parameters (:class:`calibration.error_model.ParameterLayout` with platform
+  points, T_{B0,B} and T_{A,E}): dyad errors dt_ij (6 each, eq. 5.10), leg-end
+  errors dp'_i, platform-point errors dp''_i, and the left-multiplied errors
+  of T_{B0,B} and T_{A,E} (eq. 5.58): 84 for the section 6.1 robot;
+- model of a pose: the actuated commands q_a are exact; the passive joints
+  q_p and the platform pose T_{B,A} follow from the closure equations
+  ``p_i(x, q_a, q_p) = T_{B,A} (p''_i + dp''_i)`` (3N equations, eq. 4.8
+  against the platform; the numerical forward kinematics of section 4.2.1
+  written on the platform points instead of the distances);
+- residuals: every pose ``(q_p^meas - q_p(x)) / sigma_passive`` (the
+  self-calibration information: 3 redundant readings per pose on the section
+  6.1 robot); end-effector poses also ``log(T^a_{B0,E} T_{B0,E}(x)^-1)``
+  (eq. 5.54) divided by ``sigma_position`` (v part, mm) and
+  ``sigma_orientation`` (w part, rad) -- the noise model of eq. 6.1, whose
+  twist components are independent. With Gaussian noise this is the maximum
+  likelihood estimate; with the thesis's uniform noise sigma = a / sqrt(3).
+
+The Jacobian of the predicted passive joints and platform pose with respect to
+the parameters is the implicit-function derivative of the closure,
+``dz/dx = -F_z^-1 F_x`` with ``z = (q_p, xi_{B,A})`` (``F_z`` is the
+closed-loop Jacobian, singular exactly at the forward singularities). The
+solver is a Gauss-Newton iteration on the manifold (every step is applied with
+:func:`calibration.error_model.apply`, i.e. left-multiplied twists, and the
+next linearisation is about the updated robot), each step the gauge-fixed
+minimum-norm solution of :func:`calibration.gauge.solve_step` with step halving
+when the cost rises.
+
+Gauge. Unobservable from any data of this kind: a rigid motion of the base
+frame B (6, absorbed by T_{B0,B}), of the platform frame A (6, absorbed by
+T_{A,E}), and per dyad the motions commuting with its joint (2 per revolute,
+4 per prismatic joint): 30 of 84 on the section 6.1 robot, 54 identifiable.
+Every step has no component along the numerical null space (metric: mm, and
+rad times a characteristic length). The scale is fixed by the CMM: unlike the
+self-calibration methods no nominal distance is held.
+
+Hand-written because no calibration library models closed-chain robots with
+mixed joint-reading and external-pose residuals; the linear algebra is LAPACK
+through NumPy, the gauge handling :mod:`calibration.gauge`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.api import (
+    CalibrationError,
+    CalibrationResult,
+    ProgressCallback,
+    ProgressEvent,
+    register,
+    report,
+)
+from calibration.end_effector import _check_transforms, _log_fast, mean_deviations
+from calibration.error_model import ParameterLayout, apply, identified_errors, leg_end_jacobian
+from calibration.error_model import joint_jacobian as _joint_jacobian
+from calibration.gauge import Gauge, flag_outliers, single_threaded_blas, solve_step
+from calibration.session import Session
+from kinematics import se3
+from kinematics.fk import forward_sensor
+from kinematics.robot import Robot
+from kinematics.se3 import Array
+
+__all__ = [
+    "Closure",
+    "Data",
+    "Linearisation",
+    "closure",
+    "collect",
+    "expected_gauge_dim",
+    "layout_for",
+    "linearise",
+    "tool_positions",
+]
+
+METHOD = "integrated"
+METRIC = "weighted_rms_residual"
+
+_DEFAULTS: dict[str, Any] = {
+    # noise of the passive encoders (rad, mm for prismatic), default: uniform +-0.002 rad
+    "sigma_passive": 0.002 / np.sqrt(3.0),
+    # CMM noise per twist component of eq. 6.1, default: uniform +-1 mm / +-0.001 rad
+    "sigma_position_mm": 1.0 / np.sqrt(3.0),
+    "sigma_orientation_rad": 0.001 / np.sqrt(3.0),
+    "max_iterations": 30,
+    "tol": 1e-10,  # stop when the relative cost decrease and the scaled step are below this
+    "rank_rtol": 1e-9,
+    "closure_tol_mm": 1e-10,
+    "closure_max_iter": 30,
+    "outlier_k": 5.0,  # MAD rule on the per-pose weighted RMS residual; 0 disables
+    "remove_outliers": True,
+    "fixed": [],  # parameter names held at their nominal values
+    "validation": None,  # optional list of Session for held-out metrics
+}
+
+
+# ------------------------------------------------------------------ layout
+def layout_for(robot: Robot, fixed: Sequence[str] = ()) -> ParameterLayout:
+    """Dyads, leg ends, platform points, T_{B0,B}, T_{A,E} (84 on the section 6.1 robot)."""
+    return ParameterLayout.for_robot(
+        robot, platform_points=True, world_base=True, platform_tool=True, fixed=fixed
+    )
+
+
+def expected_gauge_dim(robot: Robot) -> int:
+    """Unobservable directions: 6 (base) + 6 (platform) + 2 per revolute / 4 per prismatic dyad."""
+    return 12 + sum(2 if d.revolute else 4 for leg in robot.legs for d in leg.dyads)
+
+
+def _length_scale(robot: Robot) -> float:
+    """Characteristic length (mm) turning rad into mm in the step metric: mean leg-end reach."""
+    pts = np.asarray(robot.platform_points, dtype=float)
+    r = float(np.mean(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))
+    return max(r, 1.0)
+
+
+def _metric_scale(robot: Robot, layout: ParameterLayout) -> Array:
+    L = _length_scale(robot)
+    scale = np.ones(layout.n_params)
+    for k, name in enumerate(layout.names):
+        if name.startswith(("legs[", "T_")) and ".dt[" in name and int(name[-2]) >= 3:
+            scale[k] = L  # rotation components of twists
+    return scale
+
+
+# ----------------------------------------------------------------- closure
+@dataclass(eq=False)
+class Closure:
+    """Solution of the closure equations at P poses.
+
+    Attributes
+    ----------
+    q : array, shape (P, n_joints)
+        Actuated joints as given, passive joints solved (rad / mm).
+    T_base_platform : array, shape (P, 4, 4)
+        T_{B,A}.
+    ok : array, shape (P,) bool
+        Converged to the tolerance.
+    residual : array, shape (P,)
+        Largest closure error, mm.
+    """
+
+    q: Array
+    T_base_platform: Array
+    ok: NDArray[np.bool_]
+    residual: Array
+
+
+def _closure_matrices(
+    robot: Robot, q: Array, T_ba: Array, layout: ParameterLayout | None
+) -> tuple[Array, Array, Array | None]:
+    """F (P, 3N), F_z (P, 3N, n_p + 6) and, with a layout, F_x (P, 3N, n_params)."""
+    P, N = q.shape[0], robot.n_legs
+    pas = np.asarray(robot.passive_mask, dtype=bool)
+    pp = np.asarray(robot.platform_points, dtype=float)
+    y = se3.transform_points(T_ba[:, None], pp)  # (P, N, 3)
+    if layout is None:
+        p, Jq = _joint_jacobian(robot, q)
+        Jx = None
+    else:
+        p, Jx_le = leg_end_jacobian(robot, q, layout)
+        _, Jq = _joint_jacobian(robot, q)
+        Jx = Jx_le.reshape(P, 3 * N, layout.n_params).copy()
+        if layout.platform_points:
+            R = T_ba[:, :3, :3]
+            for i in range(N):
+                Jx[:, 3 * i : 3 * i + 3, layout.platform_point_slice(i)] -= R
+    F = (p - y).reshape(P, 3 * N)
+    n_p = int(pas.sum())
+    Fz = np.empty((P, 3 * N, n_p + 6))
+    Fz[..., :n_p] = Jq.reshape(P, 3 * N, robot.n_joints)[..., pas]
+    # d(exp(xi) T y'')/d xi = [I, -hat(y)]; F = p - y
+    G = np.zeros((P, N, 3, 6))
+    G[..., :3] = np.eye(3)
+    G[..., 3:] = -se3.hat3(y)
+    Fz[..., n_p:] = -G.reshape(P, 3 * N, 6)
+    return F, Fz, Jx
+
+
+def _solve_z(Fz: Array, rhs: Array) -> Array:
+    """Least-squares solve of F_z z = rhs, batched (square: LU, tall: pseudo-inverse)."""
+    if Fz.shape[-2] == Fz.shape[-1]:
+        return np.asarray(np.linalg.solve(Fz, rhs))
+    return np.asarray(np.linalg.pinv(Fz) @ rhs)
+
+
+def closure(
+    robot: Robot,
+    q: Array,
+    T_base_platform0: Array | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 30,
+) -> Closure:
+    """Solve ``p_i(q_a, q_p) = T_{B,A} p''_i`` for q_p and T_{B,A}, batched Newton.
+
+    Parameters
+    ----------
+    robot : Robot
+    q : array, shape (P, n_joints)
+        Actuated joints (exact) and a start for the passive ones (e.g. readings).
+    T_base_platform0 : array, shape (P, 4, 4), optional
+        Start for T_{B,A}; default the rigid fit of the platform points onto the
+        leg ends at ``q`` (:func:`kinematics.fk.forward_sensor`, eqs. 4.22-4.25).
+
+    Returns
+    -------
+    Closure
+    """
+    q = np.array(q, dtype=float)
+    P = q.shape[0]
+    pas = np.asarray(robot.passive_mask, dtype=bool)
+    n_p = int(pas.sum())
+    if T_base_platform0 is None:
+        T = np.asarray(forward_sensor(robot, q).T_base_platform, dtype=float).copy()
+    else:
+        T = np.array(T_base_platform0, dtype=float)
+    err = np.full(P, np.inf)
+    todo = np.ones(P, dtype=bool)
+    for _ in range(max_iter):
+        idx = np.flatnonzero(todo)
+        if idx.size == 0:
+            break
+        F, Fz, _ = _closure_matrices(robot, q[idx], T[idx], None)
+        err[idx] = np.abs(F).max(axis=1)
+        conv = err[idx] <= tol
+        todo[idx[conv]] = False
+        idx = idx[~conv]
+        if idx.size == 0:
+            break
+        with np.errstate(all="ignore"):
+            dz = -_solve_z(Fz[~conv], F[~conv][..., None])[..., 0]
+        bad = ~np.all(np.isfinite(dz), axis=1)
+        dz[bad] = 0.0
+        todo[idx[bad]] = False
+        err[idx[bad]] = np.inf
+        # cap steps (0.3 rad / 30 mm) so that a far start does not jump assembly modes
+        cap = np.maximum(np.abs(dz[:, :n_p]).max(axis=1, initial=0.0) / 0.3, 1.0)
+        cap = np.maximum(cap, np.abs(dz[:, n_p + 3 :]).max(axis=1) / 0.3)
+        cap = np.maximum(cap, np.abs(dz[:, n_p : n_p + 3]).max(axis=1) / 30.0)
+        dz /= np.maximum(cap, 1.0)[:, None]
+        qq = q[idx]
+        qq[:, pas] += dz[:, :n_p]
+        q[idx] = qq
+        T[idx] = se3.exp(dz[:, n_p:]) @ T[idx]
+    ok: NDArray[np.bool_] = np.isfinite(err) & (err <= tol * 10)
+    return Closure(q=q, T_base_platform=T, ok=ok, residual=err)
+
+
+# -------------------------------------------------------------------- data
+@dataclass(eq=False)
+class Data:
+    """All calibration poses of the sessions, concatenated.
+
+    Attributes
+    ----------
+    q : array, shape (P, n_joints)
+        Joint readings.
+    T_world_tool : array, shape (P, 4, 4)
+        Measured tool poses; NaN for poses without one.
+    has_tool : array, shape (P,) bool
+    session : array, shape (P,) int
+        Session index of every pose.
+    """
+
+    q: Array
+    T_world_tool: Array
+    has_tool: NDArray[np.bool_]
+    session: NDArray[np.intp]
+
+    @property
+    def n_poses(self) -> int:
+        return int(self.q.shape[0])
+
+    def subset(self, idx: NDArray[np.intp]) -> Data:
+        return Data(self.q[idx], self.T_world_tool[idx], self.has_tool[idx], self.session[idx])
+
+
+def collect(robot: Robot, sessions: Sequence[Session], name: str = "sessions") -> Data:
+    """Joint readings and tool poses of all sessions; CalibrationError naming the field."""
+    if len(sessions) == 0:
+        raise CalibrationError("at least one session is needed", field=name)
+    qs, ts, hs, ss = [], [], [], []
+    for s, sess in enumerate(sessions):
+        if not isinstance(sess, Session):
+            raise CalibrationError("must be a Session", field=f"{name}[{s}]")
+        fld = f"{name}[{s}].joint_values"
+        q = np.asarray(sess.q, dtype=float)
+        if q.ndim != 2 or q.shape[1] != robot.n_joints or q.shape[0] == 0:
+            raise CalibrationError(
+                f"shape {tuple(q.shape)}, must be (poses >= 1, {robot.n_joints})", field=fld
+            )
+        bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
+        if bad.size:
+            raise CalibrationError(f"pose {int(bad[0])} contains NaN or inf", field=fld)
+        P = q.shape[0]
+        if sess.T_world_tool is not None:
+            T = _check_transforms(sess.T_world_tool, P, f"{name}[{s}].T_world_tool")
+            hs.append(np.ones(P, dtype=bool))
+        else:
+            T = np.full((P, 4, 4), np.nan)
+            hs.append(np.zeros(P, dtype=bool))
+        qs.append(q)
+        ts.append(T)
+        ss.append(np.full(P, s, dtype=np.intp))
+    return Data(np.concatenate(qs), np.concatenate(ts), np.concatenate(hs), np.concatenate(ss))
+
+
+# ------------------------------------------------------------ linearisation
+@dataclass(eq=False)
+class Linearisation:
+    """Weighted residuals and Jacobian of all poses about one robot.
+
+    Attributes
+    ----------
+    r : array, shape (m,)
+        Whitened residuals (measured - predicted) / sigma, rows pose-major:
+        per pose the passive joints, then (end-effector poses) the 6 twist
+        components of eq. 5.54.
+    J : array, shape (m, n_params)
+        Whitened Jacobian: ``r ~ J dx`` for a parameter step ``dx``.
+    pose : array, shape (m,) int
+        Pose of every row.
+    group : array, shape (m,) int
+        0 passive joints, 1 tool position, 2 tool orientation.
+    closure : Closure
+    """
+
+    r: Array
+    J: Array
+    pose: NDArray[np.intp]
+    group: NDArray[np.intp]
+    closure: Closure
+
+    @property
+    def cost(self) -> float:
+        return float(0.5 * self.r @ self.r)
+
+    def pose_rms(self, n_poses: int) -> Array:
+        """Per-pose RMS of the whitened residuals, (n_poses,)."""
+        s = np.bincount(self.pose, self.r**2, minlength=n_poses)
+        c = np.bincount(self.pose, minlength=n_poses)
+        return np.asarray(np.sqrt(s / np.maximum(c, 1)))
+
+
+def _sigmas(opt: dict[str, Any]) -> tuple[float, float, float]:
+    return (
+        float(opt["sigma_passive"]),
+        float(opt["sigma_position_mm"]),
+        float(opt["sigma_orientation_rad"]),
+    )
+
+
+def linearise(
+    robot: Robot,
+    data: Data,
+    layout: ParameterLayout,
+    sigmas: tuple[float, float, float],
+    start: Closure | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 30,
+    jacobian: bool = True,
+) -> Linearisation:
+    """Residuals and Jacobian of the integrated model about ``robot`` (see module docstring).
+
+    Parameters
+    ----------
+    robot : Robot
+        Current model (the parameters are errors on top of it, at 0).
+    data : Data
+    layout : ParameterLayout
+        From :func:`layout_for`; inactive columns are zeroed.
+    sigmas : (sigma_passive, sigma_position_mm, sigma_orientation_rad)
+    start : Closure, optional
+        Warm start of the closure (previous iteration).
+
+    Raises
+    ------
+    CalibrationError
+        If the closure fails at some pose (singular or unreachable).
+    """
+    sp, st, sr = sigmas
+    q0 = data.q if start is None else start.q
+    cl = closure(
+        robot, q0, None if start is None else start.T_base_platform, tol=tol, max_iter=max_iter
+    )
+    if not np.all(cl.ok):
+        k = int(np.flatnonzero(~cl.ok)[0])
+        raise CalibrationError(
+            f"the model does not close at pose {k} (closure error {cl.residual[k]:.3g} mm; "
+            f"{int((~cl.ok).sum())} such poses): singular pose or a model far from the data",
+            field="sessions",
+        )
+    pas = np.asarray(robot.passive_mask, dtype=bool)
+    n_p = int(pas.sum())
+    P = data.n_poses
+    T_ba = cl.T_base_platform
+    e_p = (data.q[:, pas] - cl.q[:, pas]) / sp  # (P, n_p)
+    tool = np.flatnonzero(data.has_tool)
+    T_pred = robot.T_world_base @ T_ba[tool] @ robot.T_platform_tool
+    Y = _log_fast(data.T_world_tool[tool] @ se3.inv(T_pred))  # eq. 5.54
+    Y[:, :3] /= st
+    Y[:, 3:] /= sr
+    rows_p = n_p
+    counts = np.where(data.has_tool, rows_p + 6, rows_p)
+    offs = np.concatenate([[0], np.cumsum(counts)])
+    m = int(offs[-1])
+    r = np.empty(m)
+    pose = np.repeat(np.arange(P), counts)
+    group = np.zeros(m, dtype=np.intp)
+    ip = (offs[:-1, None] + np.arange(rows_p)[None]).reshape(-1)
+    r[ip] = e_p.reshape(-1)
+    it = offs[tool][:, None] + rows_p + np.arange(6)[None]
+    r[it.reshape(-1)] = Y.reshape(-1)
+    group[it[:, :3].reshape(-1)] = 1
+    group[it[:, 3:].reshape(-1)] = 2
+    J = np.zeros((m, layout.n_params)) if jacobian else np.zeros((m, 0))
+    if jacobian:
+        _, Fz, Fx = _closure_matrices(robot, cl.q, T_ba, layout)
+        assert Fx is not None
+        dz = -_solve_z(Fz, Fx)  # (P, n_p + 6, n)
+        J[ip] = (dz[:, :n_p] / sp).reshape(-1, layout.n_params)
+        Jt = np.einsum("ij,pjn->pin", se3.adjoint(robot.T_world_base), dz[tool, n_p:])
+        if layout.world_base:
+            Jt[:, :, layout.world_base_slice()] += np.eye(6)
+        if layout.platform_tool:
+            Jt[:, :, layout.platform_tool_slice()] += se3.adjoint(robot.T_world_base @ T_ba[tool])
+        Jt[:, :3] /= st
+        Jt[:, 3:] /= sr
+        J[it.reshape(-1)] = Jt.reshape(-1, layout.n_params)
+        J[:, np.logical_not(layout.active)] = 0.0
+    return Linearisation(r=r, J=J, pose=pose, group=group, closure=cl)
+
+
+def tool_positions(robot: Robot, q: Array, tol: float = 1e-10) -> tuple[Array, NDArray[np.bool_]]:
+    """Tool poses T_{B0,E} predicted from the actuated joints of ``q`` (passive: start values).
+
+    Returns ``(T (P, 4, 4), ok (P,))``; not-closing poses are NaN.
+    """
+    cl = closure(robot, np.asarray(q, dtype=float), tol=tol)
+    T = robot.T_world_base @ cl.T_base_platform @ robot.T_platform_tool
+    T[~cl.ok] = np.nan
+    return T, cl.ok
+
+
+# ------------------------------------------------------------------ options
+def _options(options: dict[str, Any], robot: Robot) -> dict[str, Any]:
+    unknown = sorted(set(options) - set(_DEFAULTS))
+    if unknown:
+        raise CalibrationError(
+            f"unknown option {unknown[0]!r}; known: {', '.join(sorted(_DEFAULTS))}",
+            field=f"options.{unknown[0]}",
+        )
+    opt = {**_DEFAULTS, **options}
+    for key in (
+        "sigma_passive",
+        "sigma_position_mm",
+        "sigma_orientation_rad",
+        "tol",
+        "rank_rtol",
+        "closure_tol_mm",
+    ):
+        v = opt[key]
+        if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+            raise CalibrationError(f"must be a positive number, got {v!r}", field=f"options.{key}")
+    for key in ("max_iterations", "closure_max_iter"):
+        v = opt[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise CalibrationError(f"must be a positive integer, got {v!r}", f"options.{key}")
+    v = opt["outlier_k"]
+    if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
+        raise CalibrationError(f"must be a non-negative number, got {v!r}", "options.outlier_k")
+    fixed = opt["fixed"]
+    if not isinstance(fixed, list | tuple) or not all(isinstance(n, str) for n in fixed):
+        raise CalibrationError("must be a list of parameter names", field="options.fixed")
+    try:
+        layout_for(robot, fixed)
+    except ValueError as exc:
+        raise CalibrationError(str(exc).split(": ", 1)[-1], field="options.fixed") from None
+    return opt
+
+
+# ------------------------------------------------------------------- solver
+@dataclass(eq=False)
+class Fit:
+    """Outcome of :func:`identify`."""
+
+    robot: Robot
+    lin: Linearisation
+    rank: int
+    singular_values: Array
+    condition: float
+    iterations: int
+    status: str
+
+
+def identify(
+    robot: Robot,
+    data: Data,
+    opt: dict[str, Any],
+    progress: ProgressCallback | None = None,
+    history: list[ProgressEvent] | None = None,
+    start_iteration: int = 0,
+) -> Fit:
+    """Gauss-Newton on the manifold with gauge-fixed minimum-norm steps (module docstring).
+
+    ``robot`` is the start; returns the calibrated robot and the linearisation
+    at it (for covariances, :mod:`calibration.uncertainty`).
+    """
+    hist: list[ProgressEvent] = [] if history is None else history
+    layout = layout_for(robot, opt["fixed"])
+    sig = _sigmas(opt)
+    gauge = Gauge.make(_metric_scale(robot, layout))
+    ctol, cit = float(opt["closure_tol_mm"]), int(opt["closure_max_iter"])
+    lin = linearise(robot, data, layout, sig, tol=ctol, max_iter=cit)
+    expected = layout.n_active - expected_gauge_dim(robot)
+    first = solve_step(lin.J, lin.r, gauge, rtol=float(opt["rank_rtol"]))
+    if first.rank < min(expected, lin.J.shape[0]) or lin.J.shape[0] < expected:
+        raise CalibrationError(
+            f"the poses determine only {first.rank} of the {expected} identifiable parameter "
+            f"combinations ({data.n_poses} poses, {int(data.has_tool.sum())} with tool "
+            "poses); use more and more varied poses, and at least one end-effector session",
+            field="sessions",
+        )
+    status = "max_iterations"
+    it = 0
+    step = first
+    cur = robot
+    for it in range(int(opt["max_iterations"])):
+        rms = float(np.sqrt(np.mean(lin.r**2)))
+        report(progress, hist, ProgressEvent(METHOD, start_iteration + it, METRIC, rms))
+        if it > 0:
+            step = solve_step(lin.J, lin.r, gauge, rtol=float(opt["rank_rtol"]))
+        t = 1.0
+        accepted = False
+        for _ in range(8):  # step halving
+            cand = apply(cur, t * step.dx, layout)
+            try:
+                new = linearise(cand, data, layout, sig, lin.closure, ctol, cit)
+            except CalibrationError:
+                t *= 0.5
+                continue
+            if new.cost <= lin.cost * (1 + 1e-12):
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            status = "converged" if lin.cost < 1e-20 else "stalled"
+            break
+        dec = (lin.cost - new.cost) / max(lin.cost, 1e-300)
+        small = float(np.linalg.norm(t * step.dx / gauge.scale))
+        cur, lin = cand, new
+        if dec < float(opt["tol"]) or small < float(opt["tol"]) * _length_scale(robot):
+            status = "converged"
+            break
+    final = solve_step(lin.J, lin.r, gauge, rtol=float(opt["rank_rtol"]))
+    return Fit(
+        robot=cur,
+        lin=lin,
+        rank=final.rank,
+        singular_values=final.singular_values,
+        condition=final.condition,
+        iterations=it + 1,
+        status=status,
+    )
+
+
+def _finish(nominal: Robot, cal: Robot) -> Robot:
+    """Keep the leg-end distances consistent with the calibrated platform points."""
+    led = None if nominal.leg_end_distances is None else cal.platform_distances
+    return cal.replace(leg_end_distances=led)
+
+
+# ------------------------------------------------------------------- method
+@register(METHOD)
+def calibrate_integrated(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    """The ``integrated`` method: all parameters from all sessions (module docstring)."""
+    with single_threaded_blas():
+        return _run(robot, sessions, options, progress)
+
+
+def _scores(robot: Robot, data: Data, opt: dict[str, Any]) -> dict[str, float]:
+    """Mean absolute passive residue (rad) and tool deviations (eqs. 5.61-5.62) of ``robot``."""
+    layout = layout_for(robot)
+    try:
+        lin = linearise(robot, data, layout, (1.0, 1.0, 1.0), jacobian=False)
+    except CalibrationError:
+        return {"passive_residue_rad": float("nan")}
+    out = {"passive_residue_rad": float(np.mean(np.abs(lin.r[lin.group == 0])))}
+    tool = np.flatnonzero(data.has_tool)
+    if tool.size:
+        T = robot.T_world_base @ lin.closure.T_base_platform[tool] @ robot.T_platform_tool
+        out.update(mean_deviations(data.T_world_tool[tool], T))
+    return out
+
+
+def _run(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    opt = _options(dict(options), robot)
+    data = collect(robot, sessions)
+    if not data.has_tool.any():
+        raise CalibrationError(
+            "integrated calibration needs at least one end-effector session with measured "
+            "tool poses T_{B0,E} (they fix the scale, T_{B0,B} and T_{A,E})",
+            field="sessions",
+        )
+    val = opt.pop("validation")
+    val_data = None
+    if val is not None:
+        val_data = collect(
+            robot, [val] if isinstance(val, Session) else list(val), "options.validation"
+        )
+    history: list[ProgressEvent] = []
+    t0 = time.perf_counter()
+    fit = identify(robot, data, opt, progress, history)
+    outliers = np.zeros(0, dtype=np.intp)
+    per_pose = fit.lin.pose_rms(data.n_poses)
+    if float(opt["outlier_k"]) > 0 and data.n_poses >= 8:
+        outliers = np.flatnonzero(flag_outliers(per_pose, float(opt["outlier_k"]), 1e-9))
+        if outliers.size and opt["remove_outliers"]:
+            keep = np.setdiff1d(np.arange(data.n_poses), outliers)
+            fit = identify(fit.robot, data.subset(keep), opt, progress, history, len(history))
+            layout = layout_for(robot, opt["fixed"])
+            lin_all = linearise(fit.robot, data, layout, _sigmas(opt), jacobian=False)
+            per_pose = lin_all.pose_rms(data.n_poses)
+    t_id = time.perf_counter() - t0
+    cal = _finish(robot, fit.robot)
+    cal = cal.replace(name=robot.name)
+    metrics: dict[str, Any] = {
+        "calibration": {"before": _scores(robot, data, opt), "after": _scores(cal, data, opt)},
+        "validation": {},
+    }
+    if val_data is not None:
+        metrics["validation"] = {
+            "before": _scores(robot, val_data, opt),
+            "after": _scores(cal, val_data, opt),
+        }
+    lin = fit.lin
+    m = lin.r.size
+    dof = max(m - fit.rank, 1)
+    groups = {}
+    for g, name in enumerate(("passive", "tool_position", "tool_orientation")):
+        sel = lin.group == g
+        groups[name] = float(np.sqrt(np.mean(lin.r[sel] ** 2))) if sel.any() else None
+    n_gauge = expected_gauge_dim(robot)
+    layout = layout_for(robot, opt["fixed"])
+    diag: dict[str, Any] = {
+        "n_parameters": layout.n_params,
+        "parameter_names": list(layout.names),
+        "rank": fit.rank,
+        "expected_rank": layout.n_active - n_gauge,
+        "gauge_dimension": n_gauge,
+        "gauge": (
+            "steps orthogonal (metric: mm, rad x characteristic length) to the numerical "
+            "null space: rigid motions of frames B and A, and per dyad the motions "
+            "commuting with its joint; scale fixed by the measured tool poses"
+        ),
+        "singular_values": [float(s) for s in fit.singular_values],
+        "condition_number": fit.condition,
+        "iterations": fit.iterations,
+        "status": fit.status,
+        "noise": {
+            "sigma_passive": float(opt["sigma_passive"]),
+            "sigma_position_mm": float(opt["sigma_position_mm"]),
+            "sigma_orientation_rad": float(opt["sigma_orientation_rad"]),
+        },
+        # a-posteriori variance factor: ~1 when the sigmas describe the data
+        "sigma0": float(np.sqrt(lin.r @ lin.r / dof)),
+        "weighted_rms_by_group": groups,
+        "poses": {"total": data.n_poses, "with_tool": int(data.has_tool.sum())},
+    }
+    return CalibrationResult(
+        method=METHOD,
+        robot=cal,
+        nominal=robot,
+        history=history,
+        metrics=metrics,
+        diagnostics=diag,
+        residuals=per_pose,
+        outliers=[int(i) for i in outliers],
+        identified=identified_errors(cal, robot).to_dict(),
+        timings={"identification_s": time.perf_counter() - t0 if t_id is None else t_id},
+    )
