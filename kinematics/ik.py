@@ -136,6 +136,8 @@ class _ClosedLeg:
     r: Array  # intersection of axes 1 and 2
     # subproblem 3 constants (eqs. 4.31-4.34)
     theta0: float
+    cos0: float
+    sin0: float
     nu2: float
     nv2: float
     h2: float
@@ -211,12 +213,15 @@ def _analyse(robot: Robot, i: int, tol_axes: float) -> tuple[_ClosedLeg | None, 
     c = np.cross(w3, up)
     basis = np.stack([w1, w2, cr], axis=1)
     w12 = float(w1 @ w2)
+    theta0 = float(np.arctan2(w3 @ np.cross(up, vp), up @ vp))
     cl = _ClosedLeg(
         w1=w1.copy(),
         w2=w2.copy(),
         w3=w3.copy(),
         r=r,
-        theta0=float(np.arctan2(w3 @ np.cross(up, vp), up @ vp)),
+        theta0=theta0,
+        cos0=float(np.cos(theta0)),
+        sin0=float(np.sin(theta0)),
         nu2=float(up @ up),
         nv2=float(vp @ vp),
         h2=float((w3 @ (P0 - r)) ** 2),
@@ -291,11 +296,20 @@ def _closed_form(cl: _ClosedLeg, P: Array) -> tuple[Array, NDArray[np.bool_]]:
     num = cl.nu2 + cl.nv2 - (d2 - cl.h2)
     disc = 4.0 * cl.nu2 * cl.nv2 - num * num
     lim = _TOL_ROOT * scale**4
-    half = np.arccos(np.clip(num * cl.inv_den3, -1.0, 1.0))
+    ch = np.clip(num * cl.inv_den3, -1.0, 1.0)  # cos(half)
+    half = np.arccos(ch)
     q3 = np.empty((M, 2))
     q3[:, 0] = cl.theta0 + half
     q3[:, 1] = cl.theta0 - half
-    cs, sn = np.cos(q3), np.sin(q3)
+    # cos/sin(theta0 +- half) by the addition theorem (no trigonometry on (M, 2))
+    sh = np.sqrt(1.0 - ch * ch)
+    c0, s0 = cl.cos0, cl.sin0
+    cs = np.empty((M, 2))
+    sn = np.empty((M, 2))
+    cs[:, 0] = c0 * ch - s0 * sh
+    cs[:, 1] = c0 * ch + s0 * sh
+    sn[:, 0] = s0 * ch + c0 * sh
+    sn[:, 1] = s0 * ch - c0 * sh
     # dot products of u1 with w1, w2, cr and |u1|^2: const + cos * . + sin * .
     Ka, Kb, Kc = cl.Ka, cl.Kb, cl.Kc
     w1u = Ka[0] + cs * Kb[0] + sn * Kc[0]
@@ -617,11 +631,13 @@ def _closed_exists(cl: _ClosedLeg, P: Array) -> NDArray[np.bool_]:
         return ok
     a1v = v1[idx] @ cl.w1
     sc = scale[idx]
-    half = np.arccos(np.clip(num[idx] * cl.inv_den3, -1.0, 1.0))
+    ch = np.clip(num[idx] * cl.inv_den3, -1.0, 1.0)
+    sh = np.sqrt(1.0 - ch * ch)
     found = np.zeros(idx.size, dtype=bool)
     for sign in (1.0, -1.0):
-        q3 = cl.theta0 + sign * half
-        cs, sn = np.cos(q3), np.sin(q3)
+        # cos/sin(theta0 + sign * half), half = acos(ch)
+        cs = cl.cos0 * ch - sign * cl.sin0 * sh
+        sn = cl.sin0 * ch + sign * cl.cos0 * sh
         a2u = cl.Ka[1] + cs * cl.Kb[1] + sn * cl.Kc[1]
         nu1 = cl.n_a + cs * cl.n_ab + sn * cl.n_ac + cl.n_b
         alpha = (cl.w12 * a2u - a1v) * cl.inv_den2
