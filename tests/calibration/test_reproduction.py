@@ -129,3 +129,15 @@ def test_stats_counts_refusals() -> None:
     assert (s["mean"], s["min"], s["max"], s["n"], s["refused"]) == (2.0, 1.0, 3.0, 2, 1)
     empty = R.stats(["refused: no"], "x")
     assert empty["n"] == 0 and empty["refused"] == 1 and np.isnan(empty["mean"])
+
+
+def test_pose_distribution_sensitivity(study: Any) -> None:
+    rows = [r for r in study.sensitivity if "before_leg_mm" in r]
+    assert len(study.sensitivity) == len(study.config.range_scales) and rows
+    for r in rows:
+        assert r["before_leg_mm"] > 10.0
+        assert 0.05 < r["floor_leg_mm"] < 2.0
+        if "after_leg_mm" in r:  # calibrated on noisy data: near the floor, far below the start
+            assert r["after_leg_mm"] < r["before_leg_mm"] / 30
+    # a different sampling box gives different poses, hence a different initial error
+    assert len({round(r["before_leg_mm"], 6) for r in rows}) == len(rows)
