@@ -116,6 +116,102 @@ def controller_sim(
     print("parcal controller-sim: stopped", file=sys.stderr, flush=True)
 
 
+powercube_app = typer.Typer(
+    help="Talk to a PowerCube controller over CAN (e.g. a running controller-sim).",
+    no_args_is_help=True,
+)
+
+_BUS_HELP = "Bus: hub:///PATH, hub://127.0.0.1:PORT (see docs/powercube.md)."
+
+
+def _load_model(path: Path) -> Any:
+    """A robot from a parcal.robot/1 document or the calibrated robot of a parcal.result/1."""
+    from kinematics.io import load_robot
+    from kinematics.validation import ModelValidationError
+
+    doc = read_json(path)
+    if isinstance(doc, dict) and doc.get("format") == "parcal.result/1":
+        doc = doc.get("calibrated_robot")
+        if not isinstance(doc, dict):
+            fail(f"{path}: calibrated_robot: missing or not an object")
+    try:
+        return load_robot(doc)
+    except ModelValidationError as exc:
+        fail(f"{path}: {exc}")
+
+
+def _gateway(bus_spec: str, robot: Any = None) -> Any:
+    import can
+
+    from clients.powercube.gateway import Gateway
+    from clients.powercube.transport import open_bus
+
+    try:
+        bus = open_bus(bus_spec)
+    except ValueError as exc:
+        fail(str(exc))
+    except can.CanError as exc:
+        fail(f"bus: {exc}")
+    return Gateway(bus, robot), bus
+
+
+@powercube_app.command("push")
+def push(
+    model_path: Path = typer.Argument(..., help="parcal.robot/1 or parcal.result/1 JSON."),
+    bus_spec: str = typer.Option(..., "--bus", help=_BUS_HELP),
+    version: str = typer.Option(..., "--version", help="Model version id."),
+    transfer_id: int = typer.Option(..., "--transfer-id", help="u32; reuse it to retry."),
+    timeout: float = typer.Option(10.0, "--timeout", help="Overall deadline, s."),
+    retries: int = typer.Option(3, "--retries", help="Further attempts after the first."),
+) -> None:
+    """Push a model and wait for the verified ACK; print the outcome as JSON.
+
+    Exit 0 when verified, 1 when rejected or failed (the reason is in the JSON).
+    """
+    import json
+
+    from clients.powercube.codec import CodecError
+
+    model = _load_model(model_path)
+    gw, bus = _gateway(bus_spec)
+    try:
+        out = gw.push_model(model, version, transfer_id, timeout=timeout, retries=retries)
+    except (ValueError, CodecError) as exc:
+        fail(f"{model_path}: {exc}")
+    finally:
+        gw.close()
+        bus.shutdown()
+    print(json.dumps(out.to_dict(), indent=1))
+    if not out.ok:
+        raise typer.Exit(1)
+
+
+@powercube_app.command("active")
+def active(bus_spec: str = typer.Option(..., "--bus", help=_BUS_HELP)) -> None:
+    """Print the controller's active model and its tool pose T_{B0,E} (mm) as JSON."""
+    import json
+
+    from clients.powercube.gateway import GatewayError
+
+    gw, bus = _gateway(bus_spec)
+    try:
+        info = gw.query_active()
+        tool = gw.query_tool()
+    except GatewayError as exc:
+        fail(str(exc))
+    finally:
+        gw.close()
+        bus.shutdown()
+    doc = {
+        "transfer_id": info.transfer_id,
+        "hash": info.hash,
+        "version": info.version,
+        "T_world_tool": tool.tolist(),
+    }
+    print(json.dumps(doc, indent=1))
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``controller-sim`` to ``parcal``."""
+    """Add ``controller-sim`` and the ``powercube`` group to ``parcal``."""
     app.command("controller-sim")(controller_sim)
+    app.add_typer(powercube_app, name="powercube")

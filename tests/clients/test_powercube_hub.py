@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -113,6 +114,65 @@ def test_controller_sim_process_accepts_a_push_over_the_hub() -> None:
             finally:
                 gw.close()
                 bus.shutdown()
+            # the CLI client: bad models are refused, the pushed one stays active
+            bad = true.to_dict()
+            bad["legs"][0]["dyads"][1]["T0"][0][0] *= 1.01
+            path = os.path.join(d, "bad.json")
+            Path(path).write_text(json.dumps(bad))
+            r = subprocess.run(
+                [
+                    PARCAL,
+                    "powercube",
+                    "push",
+                    path,
+                    "--bus",
+                    f"hub://{sock}",
+                    "--version",
+                    "bad",
+                    "--transfer-id",
+                    "6",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            # refused locally (the file is not a valid robot): one line, exit 2
+            assert r.returncode == 2 and "legs[0].dyads[1].T0" in r.stderr, r.stderr
+            wrong = true.to_dict()
+            # still 6 actuated joints, but not the ones the controller's modules drive
+            wrong["legs"][0]["dyads"][1]["actuated"] = True
+            wrong["legs"][0]["dyads"][2]["actuated"] = False
+            Path(path).write_text(json.dumps(wrong))
+            r = subprocess.run(
+                [
+                    PARCAL,
+                    "powercube",
+                    "push",
+                    path,
+                    "--bus",
+                    f"hub://{sock}",
+                    "--version",
+                    "w",
+                    "--transfer-id",
+                    "7",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            assert r.returncode == 1, r.stderr
+            doc = json.loads(r.stdout)
+            assert doc["status"] == "rejected" and doc["nack_reason"] == "LAYOUT"
+            assert "joint 1: actuated flag" in doc["detail"]
+            r = subprocess.run(
+                [PARCAL, "powercube", "active", "--bus", f"hub://{sock}"],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            assert r.returncode == 0, r.stderr
+            active = json.loads(r.stdout)
+            assert (active["hash"], active["version"]) == (out.model_hash, "cal-x")
         finally:
             proc.terminate()
             proc.wait(10)
