@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from calibration import metrics
 from calibration.api import calibrate
 from calibration.error_model import ParameterLayout, apply
+from calibration.session import Session
 from calibration.simulation import (
     Noise,
     NoiseModel,
@@ -131,9 +132,11 @@ def main() -> None:
     for method, n, target, full in cases:
         sess = simulate_session(true, n, seed=7, noise=noise)
         res = calibrate(nominal, [sess], method)  # warm-up
-        t_fast = best(
-            lambda s=sess, m=method: calibrate(nominal, [s], m).timings["identification_s"], 15
-        )
+
+        def run(s: Session = sess, m: str = method) -> float:
+            return float(calibrate(nominal, [s], m).timings["identification_s"])
+
+        t_fast = best(run, 15)
         iters = res.diagnostics["iterations"]
         d_fast, ok1 = metrics.passive_residue(res.robot, held.q)
         e_fast = float(np.sqrt(np.mean(d_fast[ok1] ** 2)))
