@@ -27,15 +27,23 @@ from kinematics import workspace as ws_mod
 from kinematics.examples import thesis_errors, thesis_robot
 from kinematics.robot import Robot, with_T0
 
+CPU: dict[float, float] = {}
+
 
 def _median_time(f: Callable[[], object], repeat: int) -> float:
+    """Median wall time (s); the median CPU time of the same runs goes to CPU[wall]."""
     f()  # warm up (caches, page faults)
     ts = []
+    cs = []
     for _ in range(repeat):
         t = time.perf_counter()
+        c = time.process_time()
         f()
+        cs.append(time.process_time() - c)
         ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    wall = statistics.median(ts)
+    CPU[wall] = statistics.median(cs)
+    return wall
 
 
 def _poses(P: int, seed: int) -> np.ndarray:
@@ -120,13 +128,14 @@ def main() -> None:
     rows.append(("workspace membership (10^6 samples)", N, t_ws, n_loop_ws, t_ws_loop))
 
     print(f"load average before/after: {load0:.2f} / {os.getloadavg()[0]:.2f} (2 cores)")
-    print("| case | batch | vectorised (ms) | per item (us) | plain loop per item (us) | ratio |")
+    print("| case | batch | wall ms (CPU ms) | us/item | plain loop us/item | ratio |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, n, tv, nl, tl in rows:
         per_v = tv / n * 1e6
         per_l = tl / nl * 1e6
         print(
-            f"| {name} | {n} | {tv * 1e3:.1f} | {per_v:.3f} | {per_l:.1f} | {per_l / per_v:.0f}x |"
+            f"| {name} | {n} | {tv * 1e3:.1f} ({CPU[tv] * 1e3:.1f}) | {per_v:.3f} "
+            f"| {per_l:.1f} | {per_l / per_v:.0f}x |"
         )
     print()
     print(f"IK legs only (3 x 10,000 leg solves, no 64-branch array): {t_legs * 1e3:.1f} ms")
