@@ -23,9 +23,12 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from kinematics import se3
 from kinematics.se3 import Array
+
+BoolArray = NDArray[np.bool_]
 
 ROBOT_FORMAT = "parcal.robot/1"
 
@@ -129,16 +132,16 @@ class Robot:
         return slice(self._offsets[i], self._offsets[i + 1])
 
     @cached_property
-    def actuated_mask(self) -> Array:
+    def actuated_mask(self) -> BoolArray:
         """Boolean mask over the flat joint vector, shape (n_joints,)."""
         return np.array([d.actuated for leg in self.legs for d in leg.dyads], dtype=bool)
 
     @cached_property
-    def passive_mask(self) -> Array:
+    def passive_mask(self) -> BoolArray:
         return np.logical_not(self.actuated_mask)
 
     @cached_property
-    def revolute_mask(self) -> Array:
+    def revolute_mask(self) -> BoolArray:
         return np.array([d.revolute for leg in self.legs for d in leg.dyads], dtype=bool)
 
     @cached_property

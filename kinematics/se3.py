@@ -234,6 +234,8 @@ def check_transform(T: ArrayLike, tol: float = 1e-6) -> str | None:
     if np.abs(A[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
         return f"last row {A[3].tolist()}, must be [0, 0, 0, 1]"
     ortho, det = rotation_error(A[:3, :3])
+    if not (np.isfinite(ortho) and np.isfinite(det)):
+        return "entries too large to check the rotation"
     if ortho > tol:
         return f"rotation is not orthonormal (|R^T R - I| = {float(ortho):.3g})"
     if det < 0:

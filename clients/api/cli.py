@@ -54,5 +54,28 @@ _assemble()
 
 
 def main() -> None:
-    """Console entry point."""
-    app()
+    """Console entry point: usage errors become one line on stderr, exit code 2."""
+    import sys
+
+    try:  # typer >= 0.25 vendors click as typer._click
+        from typer._click import exceptions as click_exc
+    except ImportError:  # pragma: no cover - older typer uses click itself
+        from click import exceptions as click_exc  # type: ignore[no-redef]
+
+    try:
+        rv = app(standalone_mode=False)
+    except typer.Abort:
+        print("parcal: aborted", file=sys.stderr)
+        sys.exit(130)
+    except click_exc.UsageError as exc:
+        ctx = getattr(exc, "ctx", None)
+        if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:
+            print(ctx.get_help())
+            sys.exit(2)
+        where = f"{ctx.command_path}: " if ctx is not None else ""
+        print(f"parcal: {where}{' '.join(exc.format_message().split())}", file=sys.stderr)
+        sys.exit(exc.exit_code)
+    except click_exc.ClickException as exc:
+        print(f"parcal: {' '.join(exc.format_message().split())}", file=sys.stderr)
+        sys.exit(exc.exit_code)
+    sys.exit(rv if isinstance(rv, int) else 0)
