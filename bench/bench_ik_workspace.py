@@ -7,8 +7,8 @@ materialised as q (P, 64, 9)); workspace from 10^6 samples <= 2 s.
 
 The plain implementation is a per-pose Python loop calling the same solver
 one pose (one sample) at a time; it is timed on a subset and reported per
-pose, the ratio uses the per-pose times. Vectorised timings are the median
-of several repeats (the machine is shared).
+pose; the ratio uses per-item CPU times (robust on the shared machine).
+Vectorised timings are the median of several repeats, wall and CPU.
 """
 
 from __future__ import annotations
@@ -78,13 +78,17 @@ def main() -> None:
     t_vec_q = _median_time(lambda: ik.inverse(rob, T).q, repeat=15)
     n_loop = 1_000
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for p in range(n_loop):
         ik.inverse(rob, T[p])
     t_loop = time.perf_counter() - t0
+    CPU[t_loop] = time.process_time() - c0
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for p in range(n_loop):
         _ = ik.inverse(rob, T[p]).q
     t_loop_q = time.perf_counter() - t0
+    CPU[t_loop_q] = time.process_time() - c0
     rows.append(("IK closed form: branches + validity of 64 combos", P, t_vec, n_loop, t_loop))
     rows.append(("IK closed form: ... + q (P, 64, 9) assembled", P, t_vec_q, n_loop, t_loop_q))
     res = ik.inverse(rob, T)
@@ -106,9 +110,11 @@ def main() -> None:
     t_num = _median_time(lambda: ik.inverse(cal, Tn), repeat=3)
     n_loop_num = 20
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for p in range(n_loop_num):
         ik.inverse(cal, Tn[p])
     t_num_loop = time.perf_counter() - t0
+    CPU[t_num_loop] = time.process_time() - c0
     rows.append(("IK numerical (calibrated robot)", Pn, t_num, n_loop_num, t_num_loop))
 
     # ---- workspace, 10^6 samples
@@ -119,26 +125,34 @@ def main() -> None:
     n_loop_ws = 2_000
     X = lo + (hi - lo) * np.random.default_rng(1).random((n_loop_ws, 3))
     t0 = time.perf_counter()
+    c0 = time.process_time()
     plain_inside = np.empty(n_loop_ws, dtype=bool)
     for k in range(n_loop_ws):
         plain_inside[k] = bool(ik.inverse(rob, se3.make_transform(None, X[k])).valid.any())
     t_ws_loop = time.perf_counter() - t0
+    CPU[t_ws_loop] = time.process_time() - c0
     vec_inside, _ = ws_mod.inside_mask(rob, X)
     assert (vec_inside == plain_inside).all()
     rows.append(("workspace membership (10^6 samples)", N, t_ws, n_loop_ws, t_ws_loop))
 
     print(f"load average before/after: {load0:.2f} / {os.getloadavg()[0]:.2f} (2 cores)")
-    print("| case | batch | wall ms (CPU ms) | us/item | plain loop us/item | ratio |")
+    print(
+        "| case | batch | wall ms (CPU ms) | CPU us/item | plain loop: items, CPU us/item "
+        "| ratio (CPU) |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     for name, n, tv, nl, tl in rows:
-        per_v = tv / n * 1e6
-        per_l = tl / nl * 1e6
+        per_v = CPU[tv] / n * 1e6
+        per_l = CPU[tl] / nl * 1e6
         print(
             f"| {name} | {n} | {tv * 1e3:.1f} ({CPU[tv] * 1e3:.1f}) | {per_v:.3f} "
-            f"| {per_l:.1f} | {per_l / per_v:.0f}x |"
+            f"| {nl}, {per_l:.1f} | {per_l / per_v:.0f}x |"
         )
     print()
-    print(f"IK legs only (3 x 10,000 leg solves, no 64-branch array): {t_legs * 1e3:.1f} ms")
+    print(
+        f"IK legs only (3 x 10,000 leg solves, no 64-branch array): {t_legs * 1e3:.1f} ms "
+        f"(CPU {CPU[t_legs] * 1e3:.1f} ms)"
+    )
     print(
         f"workspace volume {ws.volume / 1e9:.4f} m^3 +- {ws.volume_stderr / 1e9:.4f} "
         f"(fraction {ws.fraction:.4f})"
@@ -146,7 +160,7 @@ def main() -> None:
         else ""
     )
     print(
-        f"targets: IK 10,000 poses <= 20 ms: {'met' if t_vec <= 0.020 else 'NOT met'} "
+        f"targets (wall): IK 10,000 poses <= 20 ms: {'met' if t_vec <= 0.020 else 'NOT met'} "
         f"(with q assembled: {'met' if t_vec_q <= 0.020 else 'NOT met'}); "
         f"workspace 10^6 <= 2 s: {'met' if t_ws <= 2.0 else 'NOT met'}"
     )
