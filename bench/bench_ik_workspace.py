@@ -27,11 +27,11 @@ from kinematics import workspace as ws_mod
 from kinematics.examples import thesis_errors, thesis_robot
 from kinematics.robot import Robot, with_T0
 
-CPU: dict[float, float] = {}
+Timing = tuple[float, float]  # (wall s, CPU s)
 
 
-def _median_time(f: Callable[[], object], repeat: int) -> float:
-    """Median wall time (s); the median CPU time of the same runs goes to CPU[wall]."""
+def _median_time(f: Callable[[], object], repeat: int) -> Timing:
+    """Median wall and median CPU time (s) of ``repeat`` runs after one warm-up."""
     f()  # warm up (caches, page faults)
     ts = []
     cs = []
@@ -41,9 +41,16 @@ def _median_time(f: Callable[[], object], repeat: int) -> float:
         f()
         cs.append(time.process_time() - c)
         ts.append(time.perf_counter() - t)
-    wall = statistics.median(ts)
-    CPU[wall] = statistics.median(cs)
-    return wall
+    return statistics.median(ts), statistics.median(cs)
+
+
+def _loop_time(f: Callable[[int], object], n: int) -> Timing:
+    """Wall and CPU time (s) of the plain loop ``for k in range(n): f(k)``."""
+    t = time.perf_counter()
+    c = time.process_time()
+    for k in range(n):
+        f(k)
+    return time.perf_counter() - t, time.process_time() - c
 
 
 def _poses(P: int, seed: int) -> np.ndarray:
@@ -69,32 +76,33 @@ def _calibrated() -> Robot:
 def main() -> None:
     load0 = os.getloadavg()[0]
     rob = thesis_robot()
-    rows: list[tuple[str, int, float, int, float]] = []
+    rows: list[tuple[str, int, Timing, int, Timing]] = []
 
     # ---- IK, closed form, 10,000 poses
     P = 10_000
     T = _poses(P, 0)
-    t_vec = _median_time(lambda: ik.inverse(rob, T), repeat=15)
-    t_vec_q = _median_time(lambda: ik.inverse(rob, T).q, repeat=15)
+    assert ik.inverse(rob, T).valid.all()
     n_loop = 1_000
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    for p in range(n_loop):
-        ik.inverse(rob, T[p])
-    t_loop = time.perf_counter() - t0
-    CPU[t_loop] = time.process_time() - c0
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    for p in range(n_loop):
-        _ = ik.inverse(rob, T[p]).q
-    t_loop_q = time.perf_counter() - t0
-    CPU[t_loop_q] = time.process_time() - c0
-    rows.append(("IK closed form: branches + validity of 64 combos", P, t_vec, n_loop, t_loop))
-    rows.append(("IK closed form: ... + q (P, 64, 9) assembled", P, t_vec_q, n_loop, t_loop_q))
-    res = ik.inverse(rob, T)
-    assert res.valid.all()
+    rows.append(
+        (
+            "IK closed form: branches + validity of 64 combos",
+            P,
+            _median_time(lambda: ik.inverse(rob, T), repeat=15),
+            n_loop,
+            _loop_time(lambda p: ik.inverse(rob, T[p]), n_loop),
+        )
+    )
+    rows.append(
+        (
+            "IK closed form: ... + q (P, 64, 9) assembled",
+            P,
+            _median_time(lambda: ik.inverse(rob, T).q, repeat=15),
+            n_loop,
+            _loop_time(lambda p: ik.inverse(rob, T[p]).q, n_loop),
+        )
+    )
 
-    # legs only (no materialisation of the 64 combinations), for information
+    # legs only (no 64-branch combination), for information
     targets = np.transpose(T[:, :3, :3] @ rob.platform_points.T, (2, 0, 1)) + T[:, :3, 3]
 
     def legs_only() -> None:
@@ -105,32 +113,29 @@ def main() -> None:
 
     # ---- IK, numerical fallback (calibrated robot), 200 poses
     cal = _calibrated()
-    Pn = 200
-    Tn = T[:Pn]
-    t_num = _median_time(lambda: ik.inverse(cal, Tn), repeat=3)
-    n_loop_num = 20
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    for p in range(n_loop_num):
-        ik.inverse(cal, Tn[p])
-    t_num_loop = time.perf_counter() - t0
-    CPU[t_num_loop] = time.process_time() - c0
-    rows.append(("IK numerical (calibrated robot)", Pn, t_num, n_loop_num, t_num_loop))
+    Tn = T[:200]
+    rows.append(
+        (
+            "IK numerical (calibrated robot, 16 starts/leg)",
+            200,
+            _median_time(lambda: ik.inverse(cal, Tn), repeat=3),
+            20,
+            _loop_time(lambda p: ik.inverse(cal, Tn[p]), 20),
+        )
+    )
 
     # ---- workspace, 10^6 samples
     N = 1_000_000
     t_ws = _median_time(lambda: ws_mod.positioning_workspace(rob, n_samples=N), repeat=5)
     ws = ws_mod.positioning_workspace(rob, n_samples=N)
-    lo, hi = ws.lo, ws.hi
     n_loop_ws = 2_000
-    X = lo + (hi - lo) * np.random.default_rng(1).random((n_loop_ws, 3))
-    t0 = time.perf_counter()
-    c0 = time.process_time()
+    X = ws.lo + (ws.hi - ws.lo) * np.random.default_rng(1).random((n_loop_ws, 3))
     plain_inside = np.empty(n_loop_ws, dtype=bool)
-    for k in range(n_loop_ws):
+
+    def one(k: int) -> None:
         plain_inside[k] = bool(ik.inverse(rob, se3.make_transform(None, X[k])).valid.any())
-    t_ws_loop = time.perf_counter() - t0
-    CPU[t_ws_loop] = time.process_time() - c0
+
+    t_ws_loop = _loop_time(one, n_loop_ws)
     vec_inside, _ = ws_mod.inside_mask(rob, X)
     assert (vec_inside == plain_inside).all()
     rows.append(("workspace membership (10^6 samples)", N, t_ws, n_loop_ws, t_ws_loop))
@@ -141,28 +146,30 @@ def main() -> None:
         "| ratio (CPU) |"
     )
     print("|---|---:|---:|---:|---:|---:|")
-    for name, n, tv, nl, tl in rows:
-        per_v = CPU[tv] / n * 1e6
-        per_l = CPU[tl] / nl * 1e6
+    for name, n, (wv, cv), nl, (_, cl) in rows:
+        per_v = cv / n * 1e6
+        per_l = cl / nl * 1e6
         print(
-            f"| {name} | {n} | {tv * 1e3:.1f} ({CPU[tv] * 1e3:.1f}) | {per_v:.3f} "
+            f"| {name} | {n} | {wv * 1e3:.1f} ({cv * 1e3:.1f}) | {per_v:.3f} "
             f"| {nl}, {per_l:.1f} | {per_l / per_v:.0f}x |"
         )
     print()
     print(
-        f"IK legs only (3 x 10,000 leg solves, no 64-branch array): {t_legs * 1e3:.1f} ms "
-        f"(CPU {CPU[t_legs] * 1e3:.1f} ms)"
+        f"IK legs only (3 x 10,000 leg solves, no 64-branch array): {t_legs[0] * 1e3:.1f} ms "
+        f"(CPU {t_legs[1] * 1e3:.1f} ms)"
     )
+    if ws.volume_stderr is not None:
+        print(
+            f"workspace volume {ws.volume / 1e9:.4f} m^3 +- {ws.volume_stderr / 1e9:.4f} "
+            f"(fraction {ws.fraction:.4f})"
+        )
+    t_vec, t_vec_q = rows[0][2], rows[1][2]
     print(
-        f"workspace volume {ws.volume / 1e9:.4f} m^3 +- {ws.volume_stderr / 1e9:.4f} "
-        f"(fraction {ws.fraction:.4f})"
-        if ws.volume_stderr is not None
-        else ""
-    )
-    print(
-        f"targets (wall): IK 10,000 poses <= 20 ms: {'met' if t_vec <= 0.020 else 'NOT met'} "
-        f"(with q assembled: {'met' if t_vec_q <= 0.020 else 'NOT met'}); "
-        f"workspace 10^6 <= 2 s: {'met' if t_ws <= 2.0 else 'NOT met'}"
+        "targets (wall; CPU): IK 10,000 poses <= 20 ms: "
+        f"{'met' if t_vec[0] <= 0.020 else 'NOT met'}; {'met' if t_vec[1] <= 0.020 else 'NOT met'}"
+        f" (with q assembled: {'met' if t_vec_q[0] <= 0.020 else 'NOT met'}; "
+        f"{'met' if t_vec_q[1] <= 0.020 else 'NOT met'}); workspace 10^6 <= 2 s: "
+        f"{'met' if t_ws[0] <= 2.0 else 'NOT met'}; {'met' if t_ws[1] <= 2.0 else 'NOT met'}"
     )
 
 
