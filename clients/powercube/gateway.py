@@ -188,6 +188,8 @@ class Gateway:
         self._ids = itertools.count(1)
         self._stop = threading.Event()
         self.corrupt_replies = 0
+        self._wd: threading.Thread | None = None
+        self._wd_stop = threading.Event()
         check_isotp_ids(txid, rxid)
         self.notifier = can.Notifier(bus, [self._on_frame], timeout=0.01)
         self.stack = make_stack(bus, self.notifier, txid, rxid, isotp_params(**(params or {})))
@@ -196,7 +198,35 @@ class Gateway:
         self._rx.start()
 
     # -------------------------------------------------------------- lifecycle
+    def start_watchdog(self, period: float = 0.1) -> None:
+        """Broadcast WATCHDOG every ``period`` s. The first one arms the modules' watchdogs;
+        if the feeding stops (this process dies), the modules halt with COMM_ERROR."""
+        if period <= 0 or not math.isfinite(period):
+            raise ValueError(f"period: {period} is not a positive time")
+        self.stop_watchdog()
+        stop = threading.Event()
+
+        def feed() -> None:
+            while not stop.is_set():
+                try:
+                    self.bus.send(pc.command(None, pc.CMD_WATCHDOG))
+                except can.CanError as exc:
+                    log.warning("watchdog: %s", exc)
+                stop.wait(period)
+
+        self._wd_stop = stop
+        self._wd = threading.Thread(target=feed, name="gateway-watchdog", daemon=True)
+        self._wd.start()
+
+    def stop_watchdog(self) -> None:
+        """Stop feeding the watchdog (the modules will halt after their timeout)."""
+        if self._wd is not None:
+            self._wd_stop.set()
+            self._wd.join(1.0)
+            self._wd = None
+
     def close(self) -> None:
+        self.stop_watchdog()
         self._stop.set()
         self._rx.join(1.0)
         self.stack.stop()

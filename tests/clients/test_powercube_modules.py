@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import time
 
 import can
 import numpy as np
@@ -144,3 +145,20 @@ def test_module_in_error_at_connect_is_reported() -> None:
         link.controller.bank.modules[6].state_bits |= pc.STATE_ERROR | pc.STATE_POWERFAULT
         with pytest.raises(ModuleError, match=r"module 6: in error state.*POWERFAULT"):
             link.gateway.connect()
+
+
+def test_gateway_watchdog_keeps_modules_alive_and_its_loss_halts_them() -> None:
+    with simulated_link() as link:
+        gw = link.gateway
+        gw.connect()
+        for m in link.controller.bank.modules.values():
+            m.watchdog_timeout = 0.15
+        gw.start_watchdog(period=0.03)
+        time.sleep(0.4)
+        assert np.isfinite(gw.read_actuated()).all()  # fed: no error
+        gw.stop_watchdog()
+        time.sleep(0.3)
+        with pytest.raises(ModuleError, match=r"module 1: .*COMM_ERROR"):
+            gw.read_actuated()
+        with pytest.raises(ValueError, match="period"):
+            gw.start_watchdog(0.0)
