@@ -1,0 +1,438 @@
+"""Uncertainty of an integrated calibration: parameter covariance and predicted accuracy.
+
+With whitened residuals ``r ~ J dx + e``, ``e ~ N(0, I)`` (the noise model of
+:mod:`calibration.integrated`), the least-squares estimate has the covariance
+
+    Cov(x) = sigma0^2 S (S J^T J S)^+ S,
+
+the pseudo-inverse truncated to the numerical rank: the minimum-norm
+(gauge-fixed) solution in the metric ``S`` (mm; rad x a characteristic
+length) has no component along the null space, so its covariance lives in
+the identifiable subspace. ``sigma0 = 1`` trusts the given noise levels
+(a-priori); ``sigma0^2 = r^T r / (m - rank)`` takes the variance factor from
+the residuals (a-posteriori).
+
+Predicted quantities are gauge-invariant functions of the parameters, so their
+covariance ``G Cov G^T`` does not depend on the gauge:
+
+- tool positions at any pose from its actuated joints: ``G`` from the
+  implicit-function derivative of the closure (the same linearisation as the
+  calibration), ``dp_E = v + w x p_E`` of the left-multiplied tool twist;
+- leg-end distances ``|p_i - p_j|`` at given (all) joint readings: ``G`` from
+  :func:`calibration.error_model.leg_end_jacobian`.
+
+Bounds: per coordinate ``z * sigma`` (normal quantile), and the position
+ellipsoid ``e^T C^-1 e <= chi2_3(level)`` (scipy's chi-square quantile).
+:func:`monte_carlo` re-simulates the measurement noise on fixed poses,
+re-calibrates every trial and counts how often the true value is inside the
+bounds; ``bench/beyond_thesis.py`` runs it at scale.
+
+The linear algebra is NumPy's; nothing here is specific enough for a library.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import stats
+
+from calibration.api import CalibrationError
+from calibration.error_model import ParameterLayout, leg_end_jacobian
+from calibration.gauge import RANK_RTOL, single_threaded_blas
+from calibration.integrated import (
+    Data,
+    _closure_matrices,
+    _metric_scale,
+    _options,
+    _solve_z,
+    closure,
+    collect,
+    identify,
+    layout_for,
+    linearise,
+)
+from calibration.session import Session
+from calibration.simulation import NoiseModel, cmm_noise
+from kinematics import se3
+from kinematics.robot import Robot
+from kinematics.se3 import Array
+
+__all__ = [
+    "Covariance",
+    "MonteCarlo",
+    "Prediction",
+    "covariance",
+    "distance_prediction",
+    "monte_carlo",
+    "tool_prediction",
+]
+
+
+@dataclass(eq=False)
+class Covariance:
+    """Parameter covariance of a calibrated robot.
+
+    Attributes
+    ----------
+    robot : Robot
+        The calibrated robot (the linearisation point).
+    layout : ParameterLayout
+        :func:`calibration.integrated.layout_for` order.
+    cov : array, shape (n_params, n_params)
+        mm^2, mm rad, rad^2; rank ``rank``.
+    sigma0 : float
+        Variance factor used (1 a-priori).
+    sigma0_posterior : float
+        ``sqrt(r^T r / (m - rank))`` at the solution.
+    rank : int
+    dof : int
+        Residuals minus rank.
+    """
+
+    robot: Robot
+    layout: ParameterLayout
+    cov: Array
+    sigma0: float
+    sigma0_posterior: float
+    rank: int
+    dof: int
+
+    def std(self) -> Array:
+        """Standard deviations of the parameters (n_params,); gauge-dependent, see docstring."""
+        return np.asarray(np.sqrt(np.clip(np.diag(self.cov), 0.0, None)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: names, covariance, sigma0, rank, dof."""
+        return {
+            "parameter_names": list(self.layout.names),
+            "covariance": self.cov.tolist(),
+            "sigma0": self.sigma0,
+            "sigma0_posterior": self.sigma0_posterior,
+            "rank": self.rank,
+            "dof": self.dof,
+        }
+
+
+def _cov_from(J: Array, scale: Array, rank: int | None, rtol: float) -> tuple[Array, int]:
+    A = J * scale[None, :]
+    _, s, Vt = np.linalg.svd(A, full_matrices=False)
+    r = int(np.count_nonzero(s > rtol * s[0])) if rank is None else rank
+    V = Vt[:r].T * (1.0 / s[:r])[None, :]
+    C = V @ V.T
+    return scale[:, None] * C * scale[None, :], r
+
+
+def covariance(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any] | None = None,
+    *,
+    posterior: bool = False,
+) -> Covariance:
+    """Covariance of the integrated estimate at ``robot`` from the sessions it was fitted on.
+
+    Parameters
+    ----------
+    robot : Robot
+        The calibrated robot (``result.robot`` of the ``integrated`` method).
+    sessions : list of Session
+        The calibration sessions.
+    options : dict
+        The method's options (noise levels ``sigma_*``, ``fixed``).
+    posterior : bool
+        Scale by the a-posteriori variance factor instead of 1.
+    """
+    opt = _options(dict(options or {}), robot)
+    opt.pop("validation", None)
+    data = collect(robot, sessions)
+    layout = layout_for(robot, opt["fixed"])
+    with single_threaded_blas():
+        lin = linearise(
+            robot,
+            data,
+            layout,
+            (opt["sigma_passive"], opt["sigma_position_mm"], opt["sigma_orientation_rad"]),
+        )
+        cov, rank = _cov_from(lin.J, _metric_scale(robot, layout), None, float(opt["rank_rtol"]))
+    dof = max(lin.r.size - rank, 1)
+    s0p = float(np.sqrt(lin.r @ lin.r / dof))
+    s0 = s0p if posterior else 1.0
+    return Covariance(robot, layout, cov * s0**2, s0, s0p, rank, dof)
+
+
+@dataclass(eq=False)
+class Prediction:
+    """Predicted values with standard deviations and bounds.
+
+    Attributes
+    ----------
+    value : array, shape (P, k)
+        Predicted tool positions (mm, k = 3) or leg-end distances (mm, k = pairs).
+    cov : array, shape (P, k, k)
+    std : array, shape (P, k)
+    bound : array, shape (P, k)
+        Half-width of the per-coordinate interval at ``level`` (``z sigma``).
+    level : float
+    ok : array, shape (P,) bool
+        The model closes at the pose (False: NaN values).
+    """
+
+    value: Array
+    cov: Array
+    std: Array
+    bound: Array
+    level: float
+    ok: NDArray[np.bool_]
+
+    def mahalanobis2(self, truth: Array) -> Array:
+        """``(t - v)^T C^-1 (t - v)`` per pose (P,)."""
+        e = np.asarray(truth, dtype=float) - self.value
+        return np.asarray(np.einsum("pi,pi->p", e, np.linalg.solve(self.cov, e[..., None])[..., 0]))
+
+    def inside_ellipsoid(self, truth: Array) -> NDArray[np.bool_]:
+        """Truth inside the ``level`` confidence ellipsoid (chi-square, k dof), (P,)."""
+        k = self.value.shape[-1]
+        out: NDArray[np.bool_] = self.mahalanobis2(truth) <= stats.chi2.ppf(self.level, k)
+        return out
+
+
+def _check_level(level: float) -> float:
+    if not isinstance(level, int | float) or not 0.0 < float(level) < 1.0:
+        raise ValueError(f"level: {level!r} must be a number in (0, 1)")
+    return float(level)
+
+
+def _check_q(robot: Robot, q: Any) -> Array:
+    qa = np.asarray(q, dtype=float)
+    if qa.ndim != 2 or qa.shape[1] != robot.n_joints:
+        raise ValueError(f"q: shape {qa.shape}, must be (P, {robot.n_joints})")
+    if not np.all(np.isfinite(qa)):
+        raise ValueError("q: contains NaN or inf")
+    return qa
+
+
+def tool_prediction(cov: Covariance, q: Array, level: float = 0.95) -> Prediction:
+    """Tool positions at poses ``q`` (actuated joints used; passive ones as start) with bounds.
+
+    Parameters
+    ----------
+    cov : Covariance
+    q : array, shape (P, n_joints)
+    level : float
+        Confidence level of the bounds (e.g. 0.95).
+    """
+    level = _check_level(level)
+    robot, layout = cov.robot, cov.layout
+    q = _check_q(robot, q)
+    cl = closure(robot, q)
+    n_p = int(np.count_nonzero(robot.passive_mask))
+    T_ba = np.where(cl.ok[:, None, None], cl.T_base_platform, np.eye(4))
+    qq = np.where(cl.ok[:, None], cl.q, q)
+    _, Fz, Fx = _closure_matrices(robot, qq, T_ba, layout)
+    assert Fx is not None
+    with np.errstate(all="ignore"):
+        dz = -_solve_z(Fz, Fx)
+    Jt = np.einsum("ij,pjn->pin", se3.adjoint(robot.T_world_base), dz[:, n_p:])
+    if layout.world_base:
+        Jt[:, :, layout.world_base_slice()] += np.eye(6)
+    T_wa = robot.T_world_base @ T_ba
+    if layout.platform_tool:
+        Jt[:, :, layout.platform_tool_slice()] += se3.adjoint(T_wa)
+    T = T_wa @ robot.T_platform_tool
+    pE = T[:, :3, 3]
+    G = Jt[:, :3] - se3.hat3(pE) @ Jt[:, 3:]  # dp = v + w x p
+    C = G @ cov.cov @ np.swapaxes(G, -1, -2)
+    value = np.where(cl.ok[:, None], pE, np.nan)
+    C[~cl.ok] = np.nan
+    std = np.sqrt(np.clip(np.diagonal(C, axis1=-2, axis2=-1), 0.0, None))
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    return Prediction(value, C, std, z * std, level, cl.ok)
+
+
+def distance_prediction(cov: Covariance, q: Array, level: float = 0.95) -> Prediction:
+    """Leg-end distances ``|p_i - p_j|`` (consecutive pairs 1-2, ..., N-1) at readings ``q``.
+
+    Parameters
+    ----------
+    cov : Covariance
+    q : array, shape (P, n_joints)
+        All joint readings (the distances of eq. 5.34 at those readings).
+    """
+    level = _check_level(level)
+    robot, layout = cov.robot, cov.layout
+    q = _check_q(robot, q)
+    p, J = leg_end_jacobian(robot, q, layout)  # (P, N, 3), (P, N, 3, n)
+    N = robot.n_legs
+    i = np.arange(N)
+    j = (i + 1) % N
+    d = p[:, i] - p[:, j]
+    dist = np.linalg.norm(d, axis=-1)
+    u = d / dist[..., None]
+    G = np.einsum("pkc,pkcn->pkn", u, J[:, i] - J[:, j])
+    C = G @ cov.cov @ np.swapaxes(G, -1, -2)
+    std = np.sqrt(np.clip(np.diagonal(C, axis1=-2, axis2=-1), 0.0, None))
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    return Prediction(dist, C, std, z * std, level, np.ones(q.shape[0], dtype=bool))
+
+
+# ------------------------------------------------------------------ Monte Carlo
+@dataclass(eq=False)
+class MonteCarlo:
+    """Coverage of the predicted bounds over re-simulated noise.
+
+    Attributes
+    ----------
+    trials : int
+    coverage_coordinate : float
+        Fraction of (trial, held-out pose, coordinate) where the true tool position
+        coordinate lies within ``z sigma`` of the prediction.
+    coverage_ellipsoid : float
+        Fraction of (trial, held-out pose) with the true position inside the ellipsoid.
+    coverage_distance : float
+        Fraction of (trial, held-out pose, pair) for the leg-end distances.
+    predicted_rms_mm, actual_rms_mm : float
+        RMS tool position error predicted by the covariance and found in the trials.
+    mean_error_mm : float
+        Mean held-out tool position error over trials.
+    """
+
+    trials: int
+    coverage_coordinate: float
+    coverage_ellipsoid: float
+    coverage_distance: float
+    predicted_rms_mm: float
+    actual_rms_mm: float
+    mean_error_mm: float
+    level: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def _resimulate(
+    true_robot: Robot,
+    sessions: Sequence[Session],
+    rng: np.random.Generator,
+    opt: dict[str, Any],
+    noise: NoiseModel | None,
+) -> Data:
+    """New noise on the sessions' true readings / poses: ``noise`` (e.g. the thesis's
+    uniform noise), or Gaussian with the method's sigmas when None."""
+    qs, ts, hs = [], [], []
+    pas = np.asarray(true_robot.passive_mask, dtype=bool)
+    for s in sessions:
+        if "q_true" not in s.meta or (
+            s.T_world_tool is not None and "T_base_platform_true" not in s.meta
+        ):
+            raise ValueError("sessions: Monte-Carlo needs simulated sessions (meta q_true)")
+        q = np.array(s.meta["q_true"], dtype=float)
+        shape = (q.shape[0], int(pas.sum()))
+        if noise is None:
+            q[:, pas] += rng.normal(0.0, opt["sigma_passive"], shape)
+        else:
+            q[:, pas] += noise.passive.sample(rng, shape)
+        qs.append(q)
+        if s.T_world_tool is not None:
+            T = (
+                true_robot.T_world_base
+                @ np.asarray(s.meta["T_base_platform_true"])
+                @ true_robot.T_platform_tool
+            )
+            if noise is None:
+                t = np.concatenate(
+                    [
+                        rng.normal(0.0, opt["sigma_position_mm"], (q.shape[0], 3)),
+                        rng.normal(0.0, opt["sigma_orientation_rad"], (q.shape[0], 3)),
+                    ],
+                    axis=1,
+                )
+                ts.append(se3.exp(t) @ T)
+            else:
+                ts.append(cmm_noise(T, rng, noise.cmm_position, noise.cmm_orientation))
+            hs.append(np.ones(q.shape[0], dtype=bool))
+        else:
+            ts.append(np.full((q.shape[0], 4, 4), np.nan))
+            hs.append(np.zeros(q.shape[0], dtype=bool))
+    P = sum(len(x) for x in qs)
+    return Data(np.concatenate(qs), np.concatenate(ts), np.concatenate(hs), np.zeros(P, np.intp))
+
+
+def monte_carlo(
+    nominal: Robot,
+    true_robot: Robot,
+    sessions: Sequence[Session],
+    q_heldout: Array,
+    T_world_tool_true: Array,
+    trials: int,
+    seed: int,
+    options: dict[str, Any] | None = None,
+    level: float = 0.95,
+    start: Robot | None = None,
+    noise: NoiseModel | None = None,
+) -> MonteCarlo:
+    """Check the bounds: re-simulate the noise ``trials`` times, re-calibrate, count coverage.
+
+    Every trial draws new noise (``noise``, default Gaussian with the method's
+    sigmas) on the sessions' noise-free readings (``session.meta["q_true"]``) and true tool
+    poses, runs the full nonlinear integrated identification (from ``start``,
+    default ``nominal``), computes the covariance and the predicted tool positions
+    and leg-end distances at the held-out poses, and tests them against the truth.
+
+    Parameters
+    ----------
+    nominal, true_robot : Robot
+    sessions : list of Session
+        Simulated sessions (with ``meta["q_true"]``, ``meta["T_base_platform_true"]``).
+    q_heldout : array, shape (H, n_joints)
+        True joints of the held-out poses (the actuated ones are used).
+    T_world_tool_true : array, shape (H, 4, 4)
+        True tool poses of the held-out poses.
+    """
+    if int(trials) != trials or trials < 1:
+        raise ValueError(f"trials: {trials!r} must be a positive integer")
+    opt = _options(dict(options or {}), nominal)
+    opt.pop("validation", None)
+    opt["outlier_k"] = 0.0
+    level = _check_level(level)
+    rng = np.random.default_rng(seed)
+    layout = layout_for(nominal, opt["fixed"])
+    scale = _metric_scale(nominal, layout)
+    truth_pos = np.asarray(T_world_tool_true, dtype=float)[:, :3, 3]
+    truth_dist = true_robot.platform_distances
+    inside_c, inside_e, inside_d, pred_var, err2, errs = [], [], [], [], [], []
+    with single_threaded_blas():
+        for _ in range(int(trials)):
+            data = _resimulate(true_robot, sessions, rng, opt, noise)
+            try:
+                fit = identify(start or nominal, data, opt)
+            except CalibrationError:
+                continue
+            C, rank = _cov_from(fit.lin.J, scale, None, float(opt.get("rank_rtol", RANK_RTOL)))
+            cv = Covariance(fit.robot, layout, C, 1.0, 1.0, rank, 1)
+            tp = tool_prediction(cv, q_heldout, level)
+            e = truth_pos - tp.value
+            inside_c.append(np.abs(e) <= tp.bound)
+            inside_e.append(tp.inside_ellipsoid(truth_pos))
+            pred_var.append(np.trace(tp.cov, axis1=-2, axis2=-1))
+            err2.append(np.sum(e**2, axis=1))
+            errs.append(np.linalg.norm(e, axis=1))
+            # leg-end distances of the model at the true joints vs the true distances
+            dp = distance_prediction(cv, q_heldout, level)
+            inside_d.append(np.abs(truth_dist[None] - dp.value) <= dp.bound)
+    if not errs:
+        raise CalibrationError("every Monte-Carlo trial was refused", field="trials")
+    return MonteCarlo(
+        trials=len(errs),
+        coverage_coordinate=float(np.mean(inside_c)),
+        coverage_ellipsoid=float(np.mean(inside_e)),
+        coverage_distance=float(np.mean(inside_d)),
+        predicted_rms_mm=float(np.sqrt(np.mean(pred_var))),
+        actual_rms_mm=float(np.sqrt(np.mean(err2))),
+        mean_error_mm=float(np.mean(errs)),
+        level=level,
+    )
+
