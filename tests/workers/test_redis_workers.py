@@ -1,0 +1,178 @@
+"""Real ``celery -A workers.app worker`` processes against Redis: kills, restarts, concurrency.
+
+Jobs are real linear-distance calibrations of a 50-pose session; a test hook
+(``options.test_hooks.sleep_per_iteration_s``, honoured only with
+PARCAL_TEST_HOOKS=1) makes them slow enough to be killed mid-job.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+from sqlalchemy import select
+
+from service.jobs.models import JobProgress
+from service.schedules.models import JobDispatch
+from tests.workers.conftest import World, celery_sender
+from workers.reconciler import record_dispatch
+
+pytestmark = pytest.mark.slow
+SLOW = {"test_hooks": {"sleep_per_iteration_s": 0.4}}
+
+
+def _submit(w: World, cid: int, options: dict | None = None) -> int:
+    job_id = w.create_job(cid, options)
+    record_dispatch(w.db, job_id)
+    celery_sender(w.env["PARCAL_BROKER_URL"])(job_id)
+    return job_id
+
+
+def _progress_rows(w: World, job_id: int) -> int:
+    with w.db.read() as s:
+        return len(list(s.scalars(select(JobProgress.id).where(JobProgress.job_id == job_id))))
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
+    return [int(x) for x in out.stdout.split()]
+
+
+def test_sigkill_worker_group_mid_job_completes_exactly_once(redis_world: World) -> None:
+    w = redis_world
+    cid = w.add_configuration()
+    first = w.start_celery("a")
+    job_id = _submit(w, cid, SLOW)
+    w.wait(lambda: _progress_rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
+    w.kill_group(first)  # main process and pool child: SIGKILL
+    assert w.job(job_id).status == "running"
+    assert w.versions_of_job(job_id) == 0
+    w.start_celery("b")
+    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    assert w.versions_of_job(job_id) == 1
+    assert job.attempt == 2
+    assert w.progress_attempts(job_id) == {1, 2}
+    assert w.numbers(cid) == [1]
+
+
+def test_sigkill_pool_child_mid_job_completes_exactly_once(redis_world: World) -> None:
+    w = redis_world
+    cid = w.add_configuration()
+    main = w.start_celery("c")
+    job_id = _submit(w, cid, SLOW)
+    w.wait(lambda: _progress_rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
+    kids = _children(main.pid)
+    assert kids, "prefork pool child not found"
+    for k in kids:
+        os.kill(k, signal.SIGKILL)  # the main process survives and starts a new child
+    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    assert main.poll() is None
+    assert w.versions_of_job(job_id) == 1
+    assert job.attempt == 2
+    assert w.numbers(cid) == [1]
+
+
+def _redis_up() -> bool:
+    return subprocess.run(["redis-cli", "ping"], capture_output=True).returncode == 0
+
+
+@pytest.fixture
+def restartable_redis() -> Iterator[None]:
+    yield
+    if not _redis_up():
+        subprocess.run(
+            "redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save '' "
+            "--appendonly no",
+            shell=True,
+            check=False,
+        )
+        for _ in range(50):
+            if _redis_up():
+                break
+            time.sleep(0.1)
+    assert _redis_up(), "could not restart redis-server"
+
+
+def test_redis_restart_during_job_loses_nothing(redis_world: World, restartable_redis: None) -> None:
+    w = redis_world
+    cid = w.add_configuration()
+    w.start_celery("d", concurrency=1)
+    running = _submit(w, cid, SLOW)
+    waiting = [_submit(w, cid) for _ in range(3)]  # sit in Redis behind the running job
+    w.wait(lambda: _progress_rows(w, running) >= 2, 40, "the first job running")
+    # restart Redis without persistence: every queued message is gone
+    subprocess.run(["redis-cli", "shutdown", "nosave"], capture_output=True, check=False)
+    time.sleep(0.5)
+    assert not _redis_up()
+    subprocess.run(
+        "redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save '' --appendonly no",
+        shell=True,
+        check=True,
+    )
+    w.wait(_redis_up, 10, "redis back")
+    for job_id in [running, *waiting]:
+        job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+        assert job.status == "succeeded", (job_id, job.error_json, w.logs())
+        assert w.versions_of_job(job_id) == 1
+    assert w.numbers(cid) == [1, 2, 3, 4]
+    with w.db.read() as s:
+        counts = [s.get(JobDispatch, j).dispatch_count for j in waiting]  # type: ignore[union-attr]
+    assert max(counts) >= 2, "no message was lost: the restart did not test recovery"
+
+
+def test_duplicate_delivery_makes_one_version(redis_world: World) -> None:
+    w = redis_world
+    cid = w.add_configuration()
+    w.start_celery("e", concurrency=2)
+    job_id = w.create_job(cid)
+    send = celery_sender(w.env["PARCAL_BROKER_URL"])
+    for _ in range(4):
+        send(job_id)
+    job = w.wait_status(job_id, ("succeeded", "failed"), 40)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    time.sleep(1.0)  # let the duplicates be consumed
+    assert w.versions_of_job(job_id) == 1
+    assert job.attempt == 1
+
+
+def test_bad_data_fails_at_once_with_reason_and_no_version(redis_world: World) -> None:
+    w = redis_world
+    cid = w.add_configuration()
+    w.start_celery("f")
+    job_id = _submit(w, cid, {"no_such_option": 1})
+    job = w.wait_status(job_id, ("succeeded", "failed"), 40)
+    assert job.status == "failed"
+    assert job.attempt == 1  # no retry for bad data
+    assert job.error_json is not None and "no_such_option" in job.error_json
+    assert "Traceback" not in job.error_json
+    assert w.versions_of_job(job_id) == 0 and w.numbers(cid) == []
+
+
+def test_fifty_concurrent_jobs_on_postgresql_gapless_numbers(pg_redis_world: World) -> None:
+    w = pg_redis_world
+    cids = [w.add_configuration(seed=1), w.add_configuration(seed=2)]
+    w.start_celery("g", concurrency=2)
+    w.start_celery("h", concurrency=2)
+    send = celery_sender(w.env["PARCAL_BROKER_URL"])
+
+    def submit(k: int) -> int:
+        job_id = w.create_job(cids[k % 2])
+        record_dispatch(w.db, job_id)
+        send(job_id)
+        return job_id
+
+    with ThreadPoolExecutor(10) as ex:
+        ids = list(ex.map(submit, range(50)))
+    for job_id in ids:
+        job = w.wait_status(job_id, ("succeeded", "failed"), 120)
+        assert job.status == "succeeded", (job.error_json, w.logs())
+        assert w.versions_of_job(job_id) == 1
+    for cid in cids:
+        assert w.numbers(cid) == list(range(1, 26))
