@@ -6,7 +6,7 @@ x-parcal-env: &parcal-env
   PARCAL_DATABASE_URL: postgresql+psycopg://parcal:parcal@postgres:5432/parcal
   PARCAL_BROKER_URL: redis://redis:6379/0
   PARCAL_RESULT_BACKEND_URL: redis://redis:6379/1
-  PARCAL_CONTROLLER_URL: tcp://controller-sim:29536
+  PARCAL_CONTROLLER_URL: hub:///run/parcal/can.sock
   PARCAL_BOOTSTRAP_TOKEN: ${PARCAL_BOOTSTRAP_TOKEN:-change-me-bootstrap-admin-token}
   PARCAL_LOG_FORMAT: json
 
@@ -63,8 +63,12 @@ services:
     command: ["parcal", "worker", "--concurrency", "2"]
     environment:
       <<: *parcal-env
+    volumes:
+      - canbus:/run/parcal
     depends_on:
       api:
+        condition: service_healthy
+      controller-sim:
         condition: service_healthy
     healthcheck:
       test: ["CMD-SHELL", "celery -A workers.app inspect ping -d celery@$$HOSTNAME --timeout 5"]
@@ -85,9 +89,12 @@ services:
 
   controller-sim:
     image: parcal:latest
-    command: ["parcal", "controller-sim", "--host", "0.0.0.0", "--port", "29536", "--errors", "thesis"]
+    # The simulated CAN link is a Unix-socket hub on a volume shared with the worker.
+    command: ["parcal", "controller-sim", "--socket", "/run/parcal/can.sock", "--bitrate", "1000000", "--errors", "thesis"]
+    volumes:
+      - canbus:/run/parcal
     healthcheck:
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 29536), 3)"]
+      test: ["CMD-SHELL", "test -S /run/parcal/can.sock"]
       interval: 10s
       timeout: 5s
       retries: 10
@@ -96,3 +103,4 @@ services:
 volumes:
   pgdata:
   redisdata:
+  canbus:
