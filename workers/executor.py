@@ -407,6 +407,8 @@ def _store(
             identified=_jsonable(result.identified),
             created_by_id=inp.created_by,
         )
+        if inp.hooks.get("fail_after_version_write"):
+            raise RuntimeError("test hook: failure after the version row was written")
         apply_rules(s, job, v, result.robot, inp.sessions)
         timings["store_s"] = time.perf_counter() - t_store
         timings["total_s"] = time.perf_counter() - t_start

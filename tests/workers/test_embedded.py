@@ -1,0 +1,117 @@
+"""The embedded default: ``python -m workers.embedded`` and ``parcal serve`` as real processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.workers.conftest import ADMIN, World, session_document
+
+pytestmark = pytest.mark.slow
+SLOW = {"test_hooks": {"sleep_per_iteration_s": 0.4}}
+
+
+def _rows(w: World, job_id: int) -> int:
+    from sqlalchemy import func, select
+
+    from service.jobs.models import JobProgress
+
+    with w.db.read() as s:
+        return int(
+            s.scalar(select(func.count()).where(JobProgress.job_id == job_id)) or 0
+        )
+
+
+def test_embedded_worker_sigkill_mid_job_completes_exactly_once(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    first = w.start_embedded()
+    job_id = w.create_job(cid, SLOW)
+    w.wait(lambda: _rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
+    w.kill_group(first)
+    assert w.job(job_id).status == "running" and w.versions_of_job(job_id) == 0
+    w.start_embedded()
+    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    assert job.attempt == 2 and w.versions_of_job(job_id) == 1
+    assert w.progress_attempts(job_id) == {1, 2}
+    assert w.numbers(cid) == [1]
+
+
+def test_embedded_failure_in_version_transaction_leaves_no_version(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    w.start_embedded()
+    bad = w.create_job(cid, {"test_hooks": {"fail_after_version_write": True}})
+    job = w.wait_status(bad, ("succeeded", "failed"), 40)
+    assert job.status == "failed" and job.error_json is not None
+    assert "after the version row was written" in job.error_json
+    assert w.versions_of_job(bad) == 0 and w.numbers(cid) == []
+    good = w.create_job(cid)  # the counter was rolled back too: the next number is v1
+    assert w.wait_status(good, ("succeeded", "failed"), 40).status == "succeeded"
+    assert w.numbers(cid) == [1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
+    sqlite_world: World, tmp_path: Path
+) -> None:
+    w = sqlite_world
+    port = _free_port()
+    serve = w.start(
+        [str(Path(sys.executable).parent / "parcal"), "serve", "--port", str(port)],
+        {"PARCAL_BOOTSTRAP_TOKEN": ADMIN},
+    )
+    base = f"http://127.0.0.1:{port}"
+    h = {"Authorization": f"Bearer {ADMIN}"}
+
+    def up() -> bool:
+        try:
+            return httpx.get(f"{base}/health/live", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    w.wait(up, 40, "parcal serve listening")
+    from kinematics.examples import thesis_robot_document
+
+    r = httpx.post(f"{base}/robots", json={"name": "serve-r", "robot": thesis_robot_document()},
+                   headers=h)
+    assert r.status_code == 201, r.text
+    cid = r.json()["configuration"]["id"]
+    r = httpx.post(f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h)
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    body = {"configuration_id": cid, "session_ids": [sid], "method": "linear-distance",
+            "options": SLOW}
+    r = httpx.post(f"{base}/jobs", json=body, headers=h)
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    w.wait(lambda: _rows(w, job_id) >= 2, 40, "the embedded child running the job")
+    kids = subprocess.run(["ps", "-o", "pid=", "--ppid", str(serve.pid)], capture_output=True,
+                          text=True).stdout.split()
+    assert len(kids) == 1, kids
+    os.kill(int(kids[0]), signal.SIGKILL)  # the supervisor starts a new child
+    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    assert job.attempt == 2 and w.versions_of_job(job_id) == 1
+    r = httpx.get(f"{base}/jobs/{job_id}", headers=h)
+    assert r.json()["status"] == "succeeded" and r.json()["result_version"] == "v1"
+    t0 = time.monotonic()
+    r = httpx.post(f"{base}/jobs", json={**body, "options": {}}, headers=h)
+    second = r.json()["id"]
+    assert w.wait_status(second, ("succeeded", "failed"), 30).status == "succeeded"
+    assert time.monotonic() - t0 < 30
+
