@@ -1,0 +1,260 @@
+"""Typed response models of the parcal REST API (pydantic v2).
+
+Each model names the fields the service documents (``docs/api.md``,
+``/openapi.json``) and keeps any further field (``extra="allow"``): a newer
+server that adds a field does not break an older client. Model documents
+(``parcal.robot/1``, ``parcal.session/1``) stay plain dicts: they are exchange
+formats with their own JSON schemas (``shared/formats``), not API records.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Generic, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+T = TypeVar("T")
+
+
+class ApiModel(BaseModel):
+    """Base: unknown fields are kept, field names are the wire names."""
+
+    model_config = ConfigDict(extra="allow", populate_by_name=True, protected_namespaces=())
+
+
+class Page(ApiModel, Generic[T]):
+    """One page of a list: ``items`` and the URL of the next page (None on the last)."""
+
+    items: list[T]
+    next: str | None = None
+
+
+class Health(ApiModel):
+    status: str
+    checks: dict[str, Any] = Field(default_factory=dict)
+
+
+class Me(ApiModel):
+    id: int | None
+    name: str
+    role: str
+
+
+class Token(ApiModel):
+    id: int
+    name: str
+    role: str
+    prefix: str = ""
+    created_at: str = ""
+    created_by: int | None = None
+    revoked_at: str | None = None
+
+
+class TokenCreated(Token):
+    """A new token: ``token`` is the secret, shown only in this response."""
+
+    token: str
+
+
+class References(ApiModel):
+    sessions: int = 0
+    versions: int = 0
+    jobs: int = 0
+
+
+class Configuration(ApiModel):
+    id: int
+    robot_id: int
+    label: str = ""
+    source_kind: str = ""
+    valid_from: str = ""
+    created_at: str = ""
+    n_legs: int = 0
+    n_joints: int = 0
+    content_hash: str = ""
+    immutable: bool = False
+    references: References = Field(default_factory=References)
+    etag: str = ""
+    robot: dict[str, Any] | None = None
+    assembly: dict[str, Any] | None = None
+
+
+class Robot(ApiModel):
+    id: int
+    name: str
+    description: str = ""
+    current_configuration_id: int | None = None
+    created_at: str = ""
+    updated_at: str = ""
+    etag: str = ""
+    configuration: Configuration | None = None
+
+
+class Provenance(ApiModel):
+    device: str = ""
+    operator: str = ""
+    measured_at: str | None = None
+    notes: str = ""
+
+
+class SessionInfo(ApiModel):
+    """A stored measurement session (its document: ``Client.session_document``)."""
+
+    id: int
+    configuration_id: int
+    robot_id: int
+    kind: str
+    n_poses: int
+    provenance: Provenance = Field(default_factory=Provenance)
+    content_hash: str = ""
+    created_at: str = ""
+
+
+class JobProgressSummary(ApiModel):
+    iteration: int | None = None
+    metric: str | None = None
+    value: float | None = None
+    url: str = ""
+
+
+class JobError(ApiModel):
+    title: str = ""
+    detail: str = ""
+    field: str | None = None
+
+
+class Job(ApiModel):
+    id: int
+    configuration_id: int
+    method: str
+    options: dict[str, Any] = Field(default_factory=dict)
+    session_ids: list[int] = Field(default_factory=list)
+    validation_session_ids: list[int] = Field(default_factory=list)
+    base_version_id: int | None = None
+    status: str
+    cancel_requested: bool = False
+    attempt: int = 0
+    progress: JobProgressSummary = Field(default_factory=JobProgressSummary)
+    timings: dict[str, float] = Field(default_factory=dict)
+    error: JobError | None = None
+    result_version_id: int | None = None
+    result_version: str | None = None
+    created_at: str = ""
+    started_at: str | None = None
+    finished_at: str | None = None
+
+    @property
+    def finished(self) -> bool:
+        """True once the job is succeeded, failed or cancelled."""
+        return self.status in ("succeeded", "failed", "cancelled")
+
+
+class ProgressRow(ApiModel):
+    id: int
+    attempt: int = 1
+    iteration: int
+    metric: str
+    value: float | None
+    at: str = ""
+
+
+class Lineage(ApiModel):
+    parent_version_id: int | None = None
+    job_id: int | None = None
+    session_ids: list[int] = Field(default_factory=list)
+    validation_session_ids: list[int] = Field(default_factory=list)
+    method: str | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+    parcal_version: str | None = None
+
+
+class Version(ApiModel):
+    id: int
+    configuration_id: int
+    number: int
+    label: str
+    content_hash: str
+    created_at: str = ""
+    created_by: int | None = None
+    note: str = ""
+    aliases: list[str] = Field(default_factory=list)
+    tags: list[str] = Field(default_factory=list)
+    lineage: Lineage = Field(default_factory=Lineage)
+    metrics: dict[str, Any] = Field(default_factory=dict)
+
+
+class Alias(ApiModel):
+    configuration_id: int
+    name: str
+    version_id: int
+    version: str
+    number: int
+    updated_at: str = ""
+    updated_by: int | None = None
+    etag: str = ""
+
+
+class AliasList(ApiModel):
+    items: list[Alias]
+
+
+class Deployment(ApiModel):
+    id: int
+    version_id: int
+    controller: str
+    status: str
+    detail: str = ""
+    created_at: str = ""
+    created_by: int | None = None
+
+
+class AuditRecord(ApiModel):
+    id: int
+    at: str
+    actor: str
+    actor_token_id: int | None = None
+    action: str
+    resource: str
+    details: dict[str, Any] = Field(default_factory=dict)
+    request_id: str | None = None
+
+
+class Schedule(ApiModel):
+    """A recalibration schedule (fields as the workers' schedules API returns them)."""
+
+    id: int
+    configuration_id: int
+    method: str = ""
+    enabled: bool = True
+
+
+class WorkflowStep(ApiModel):
+    name: str
+    index: int
+    status: str
+    attempt: int = 0
+    started_at: str | None = None
+    finished_at: str | None = None
+    output: dict[str, Any] = Field(default_factory=dict)
+    error: str | None = None
+
+
+class Workflow(ApiModel):
+    """A factory reconfiguration workflow (docs/workflow.md): recorded, resumable steps."""
+
+    id: int
+    kind: str
+    robot_id: int
+    status: str
+    current_step: str | None = None
+    params: dict[str, Any] = Field(default_factory=dict)
+    steps: list[WorkflowStep] = Field(default_factory=list)
+    result: dict[str, Any] = Field(default_factory=dict)
+    error: str | None = None
+    created_at: str = ""
+    updated_at: str = ""
+
+    @property
+    def finished(self) -> bool:
+        """True once the workflow succeeded or failed (``awaiting-approval`` is not finished)."""
+        return self.status in ("succeeded", "failed")
