@@ -18,8 +18,9 @@ estimated at once from all sessions, each residual weighted by its noise:
   written on the platform points instead of the distances);
 - residuals: every pose ``(q_p^meas - q_p(x)) / sigma_passive`` (the
   self-calibration information: 3 redundant readings per pose on the section
-  6.1 robot); end-effector poses also ``log(T^a_{B0,E} T_{B0,E}(x)^-1)``
-  (eq. 5.54) divided by ``sigma_position`` (v part, mm) and
+  6.1 robot); end-effector poses also ``Y = log(T^a_{B0,E} T_{B0,E}(x)^-1)``
+  (eq. 5.54; linearised exactly with the inverse right Jacobian of SE(3),
+  where the thesis's eq. 5.55 takes the identity) divided by ``sigma_position`` (v part, mm) and
   ``sigma_orientation`` (w part, rad) -- the noise model of eq. 6.1, whose
   twist components are independent. With Gaussian noise this is the maximum
   likelihood estimate; with the thesis's uniform noise sigma = a / sqrt(3).
@@ -69,6 +70,7 @@ from calibration.end_effector import _check_transforms, _log_fast, mean_deviatio
 from calibration.error_model import ParameterLayout, apply, identified_errors, leg_end_jacobian
 from calibration.error_model import joint_jacobian as _joint_jacobian
 from calibration.gauge import Gauge, flag_outliers, single_threaded_blas, solve_step
+from calibration.nonlinear import left_jacobian
 from calibration.session import Session
 from kinematics import se3
 from kinematics.fk import forward_sensor
@@ -411,7 +413,8 @@ def linearise(
     e_p = (data.q[:, pas] - cl.q[:, pas]) / sp  # (P, n_p)
     tool = np.flatnonzero(data.has_tool)
     T_pred = robot.T_world_base @ T_ba[tool] @ robot.T_platform_tool
-    Y = _log_fast(data.T_world_tool[tool] @ se3.inv(T_pred))  # eq. 5.54
+    Y_raw = _log_fast(data.T_world_tool[tool] @ se3.inv(T_pred))  # eq. 5.54
+    Y = Y_raw.copy()
     Y[:, :3] /= st
     Y[:, 3:] /= sr
     rows_p = n_p
@@ -438,6 +441,9 @@ def linearise(
             Jt[:, :, layout.world_base_slice()] += np.eye(6)
         if layout.platform_tool:
             Jt[:, :, layout.platform_tool_slice()] += se3.adjoint(robot.T_world_base @ T_ba[tool])
+        # Y(dx) = log(exp(Y0) exp(-Jt dx)) ~ Y0 - Jr^-1(Y0) Jt dx (right Jacobian of SE(3))
+        Jr = left_jacobian(-Y_raw)
+        Jt = np.linalg.solve(Jr, Jt)
         Jt[:, :3] /= st
         Jt[:, 3:] /= sr
         J[it.reshape(-1)] = Jt.reshape(-1, layout.n_params)
