@@ -102,11 +102,21 @@ def create_app(
         audit_router,
     ):
         app.include_router(router)
+    _include_worker_routers(app)
     app.add_middleware(
         RequestMiddleware, max_body=settings.max_request_bytes, metrics=app.state.metrics
     )
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app
+
+
+def _include_worker_routers(app: FastAPI) -> None:
+    """Routes of the workers issue: job event stream, schedules, acceptance rules, drift."""
+    from service.jobs.stream import router as stream_router
+    from service.schedules.views import router as schedules_router
+
+    app.include_router(stream_router)
+    app.include_router(schedules_router)
 
 
 def _version() -> str:

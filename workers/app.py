@@ -82,6 +82,11 @@ def send_job(job_id: int) -> None:
     app.send_task(RUN_JOB, args=[job_id])
 
 
+def send_deploy(deployment_id: int) -> None:
+    """Put deployment ``deployment_id`` on the broker (pushed by :func:`deploy_task`)."""
+    app.send_task("parcal.deploy", args=[deployment_id])
+
+
 def dispatch(job_id: int) -> None:
     """Record and send a new job (the API's ``dispatch_job`` hook)."""
     from workers.reconciler import record_dispatch

@@ -186,15 +186,28 @@ def attach_dispatcher(app: Any, settings: Any) -> None:
 
     db: Database = app.state.db
     if WorkerSettings().broker_url:
-        from workers.app import send_job
+        from workers.app import send_deploy, send_job
 
         def dispatch(job_id: int) -> None:
             record_dispatch(db, job_id)
             send_job(job_id)
 
         app.state.dispatch_job = dispatch
+        app.state.dispatch_deployment = lambda dep_id: send_deploy(dep_id)
     else:
         app.state.dispatch_job = lambda job_id: record_dispatch(db, job_id)
+        app.state.dispatch_deployment = lambda dep_id: threading.Thread(
+            target=_deploy_in_thread, args=(db, dep_id), daemon=True
+        ).start()
+
+
+def _deploy_in_thread(db: Database, deployment_id: int) -> None:
+    from workers.tasks_extra import deploy
+
+    try:
+        deploy(db, deployment_id)
+    except Exception:
+        log.exception("deployment %s failed", deployment_id)
 
 
 def attach(app: Any, settings: Any) -> None:

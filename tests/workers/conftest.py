@@ -10,6 +10,7 @@ their group id at the end.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -121,9 +122,7 @@ class World:
 
     def versions_of_job(self, job_id: int) -> int:
         with self.db.read() as s:
-            return int(
-                s.scalar(select(func.count()).where(ModelVersion.job_id == job_id)) or 0
-            )
+            return int(s.scalar(select(func.count()).where(ModelVersion.job_id == job_id)) or 0)
 
     def numbers(self, cid: int) -> list[int]:
         with self.db.read() as s:
@@ -141,7 +140,7 @@ class World:
             if pred():
                 return
             for p in self.procs:
-                assert p.poll() is None or p.returncode in (-9, 0, -15), f"worker died: {p.args}"
+                assert p.poll() is None or p.returncode in (-9, 0, -15), f"worker died: {p.args!r}"
             time.sleep(0.05)
         raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
@@ -150,7 +149,9 @@ class World:
         return self.job(job_id)
 
     # ------------------------------------------------------------ processes
-    def start(self, cmd: list[str], extra_env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    def start(
+        self, cmd: list[str], extra_env: dict[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
         log = open(self.settings.data_dir / f"proc-{len(self.procs)}.log", "wb")  # noqa: SIM115
         p = subprocess.Popen(
             cmd,
@@ -166,10 +167,23 @@ class World:
     def start_celery(self, name: str, concurrency: int = 1) -> subprocess.Popen[bytes]:
         return self.start(
             [
-                sys.executable, "-m", "celery", "-A", "workers.app", "worker",
-                "--concurrency", str(concurrency), "--pool", "prefork", "--loglevel", "INFO",
-                "-n", f"{name}-{uuid.uuid4().hex[:6]}@%h",
-                "--without-gossip", "--without-mingle", "--without-heartbeat",
+                sys.executable,
+                "-m",
+                "celery",
+                "-A",
+                "workers.app",
+                "worker",
+                "--concurrency",
+                str(concurrency),
+                "--pool",
+                "prefork",
+                "--loglevel",
+                "INFO",
+                "-n",
+                f"{name}-{uuid.uuid4().hex[:6]}@%h",
+                "--without-gossip",
+                "--without-mingle",
+                "--without-heartbeat",
             ]
         )
 
@@ -177,10 +191,8 @@ class World:
         return self.start([sys.executable, "-m", "workers.embedded"])
 
     def kill_group(self, p: subprocess.Popen[bytes]) -> None:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
         p.wait(10)
 
     def stop_all(self) -> None:

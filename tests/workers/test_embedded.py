@@ -25,9 +25,7 @@ def _rows(w: World, job_id: int) -> int:
     from service.jobs.models import JobProgress
 
     with w.db.read() as s:
-        return int(
-            s.scalar(select(func.count()).where(JobProgress.job_id == job_id)) or 0
-        )
+        return int(s.scalar(select(func.count()).where(JobProgress.job_id == job_id)) or 0)
 
 
 def test_embedded_worker_sigkill_mid_job_completes_exactly_once(sqlite_world: World) -> None:
@@ -87,21 +85,27 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     w.wait(up, 40, "parcal serve listening")
     from kinematics.examples import thesis_robot_document
 
-    r = httpx.post(f"{base}/robots", json={"name": "serve-r", "robot": thesis_robot_document()},
-                   headers=h)
+    r = httpx.post(
+        f"{base}/robots", json={"name": "serve-r", "robot": thesis_robot_document()}, headers=h
+    )
     assert r.status_code == 201, r.text
     cid = r.json()["configuration"]["id"]
     r = httpx.post(f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h)
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
-    body = {"configuration_id": cid, "session_ids": [sid], "method": "linear-distance",
-            "options": SLOW}
+    body = {
+        "configuration_id": cid,
+        "session_ids": [sid],
+        "method": "linear-distance",
+        "options": SLOW,
+    }
     r = httpx.post(f"{base}/jobs", json=body, headers=h)
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
     w.wait(lambda: _rows(w, job_id) >= 2, 40, "the embedded child running the job")
-    kids = subprocess.run(["ps", "-o", "pid=", "--ppid", str(serve.pid)], capture_output=True,
-                          text=True).stdout.split()
+    kids = subprocess.run(
+        ["ps", "-o", "pid=", "--ppid", str(serve.pid)], capture_output=True, text=True
+    ).stdout.split()
     assert len(kids) == 1, kids
     os.kill(int(kids[0]), signal.SIGKILL)  # the supervisor starts a new child
     job = w.wait_status(job_id, ("succeeded", "failed"), 60)
@@ -114,4 +118,3 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     second = r.json()["id"]
     assert w.wait_status(second, ("succeeded", "failed"), 30).status == "succeeded"
     assert time.monotonic() - t0 < 30
-

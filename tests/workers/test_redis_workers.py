@@ -88,8 +88,7 @@ def restartable_redis() -> Iterator[None]:
     yield
     if not _redis_up():
         subprocess.run(
-            "redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save '' "
-            "--appendonly no",
+            "redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save '' --appendonly no",
             shell=True,
             check=False,
         )
@@ -100,7 +99,9 @@ def restartable_redis() -> Iterator[None]:
     assert _redis_up(), "could not restart redis-server"
 
 
-def test_redis_restart_during_job_loses_nothing(redis_world: World, restartable_redis: None) -> None:
+def test_redis_restart_during_job_loses_nothing(
+    redis_world: World, restartable_redis: None
+) -> None:
     w = redis_world
     cid = w.add_configuration()
     w.start_celery("d", concurrency=1)

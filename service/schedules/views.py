@@ -1,0 +1,105 @@
+"""Routes: recalibration schedules, acceptance rules, drift flags."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Body
+from sqlalchemy import select
+from starlette.responses import Response
+
+from service.common.jsonutil import json_response
+from service.deps import DbSession, Operator, Viewer
+from service.problems import not_found
+from service.schedules import service as svc
+from service.schedules.models import AcceptanceRule, DriftFlag
+
+router = APIRouter(tags=["schedules"])
+
+
+@router.post(
+    "/configurations/{config_id}/schedules",
+    status_code=201,
+    summary="Create a recalibration schedule (interval or cron; source; policy)",
+)
+def create_schedule(
+    config_id: int, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+) -> Response:
+    row = svc.create_schedule(db, config_id, body, who)
+    db.commit()
+    return json_response(
+        svc.schedule_view(db, row), 201, headers={"Location": f"/schedules/{row.id}"}
+    )
+
+
+@router.get("/configurations/{config_id}/schedules", summary="Schedules of a configuration")
+def list_schedules(config_id: int, db: DbSession, who: Viewer) -> Response:
+    rows = svc.list_schedules(db, config_id)
+    return json_response({"items": [svc.schedule_view(db, r) for r in rows]})
+
+
+@router.get("/schedules/{schedule_id}", summary="A schedule and its recent runs")
+def get_schedule(schedule_id: int, db: DbSession, who: Viewer) -> Response:
+    return json_response(svc.schedule_view(db, svc.get_schedule(db, schedule_id)))
+
+
+@router.patch("/schedules/{schedule_id}", summary="Enable or disable a schedule")
+def patch_schedule(
+    schedule_id: int, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+) -> Response:
+    from service.problems import invalid
+
+    row = svc.get_schedule(db, schedule_id)
+    if set(body) - {"enabled"} or not isinstance(body.get("enabled"), bool):
+        raise invalid("enabled", "only {'enabled': true|false} can be changed")
+    row.enabled = body["enabled"]
+    db.commit()
+    return json_response(svc.schedule_view(db, row))
+
+
+@router.delete("/schedules/{schedule_id}", status_code=204, summary="Delete a schedule")
+def delete_schedule(schedule_id: int, db: DbSession, who: Operator) -> Response:
+    db.delete(svc.get_schedule(db, schedule_id))
+    db.commit()
+    return Response(status_code=204)
+
+
+@router.put(
+    "/configurations/{config_id}/acceptance-rule",
+    summary="Set the rule that moves an alias to a better new version",
+)
+def put_rule(
+    config_id: int, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+) -> Response:
+    row = svc.set_rule(db, config_id, body)
+    db.commit()
+    return json_response(svc.rule_view(row))
+
+
+@router.get("/configurations/{config_id}/acceptance-rule", summary="The acceptance rule")
+def get_rule(config_id: int, db: DbSession, who: Viewer) -> Response:
+    row = db.get(AcceptanceRule, config_id)
+    if row is None:
+        raise not_found("acceptance rule of configuration", config_id)
+    return json_response(svc.rule_view(row))
+
+
+@router.get(
+    "/configurations/{config_id}/drift-flags",
+    summary="Drift flags: new calibrations that move the tool more than the threshold",
+)
+def list_flags(config_id: int, db: DbSession, who: Viewer) -> Response:
+    rows = db.scalars(
+        select(DriftFlag).where(DriftFlag.configuration_id == config_id).order_by(DriftFlag.id)
+    )
+    return json_response({"items": [svc.flag_view(f) for f in rows]})
+
+
+@router.post("/drift-flags/{flag_id}/acknowledge", summary="Acknowledge a drift flag")
+def ack_flag(flag_id: int, db: DbSession, who: Operator) -> Response:
+    row = db.get(DriftFlag, flag_id)
+    if row is None:
+        raise not_found("drift flag", flag_id)
+    row.acknowledged = True
+    db.commit()
+    return json_response(svc.flag_view(row))
