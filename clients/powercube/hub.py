@@ -136,9 +136,13 @@ class HubServer:
             if isinstance(self.address, tuple):
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             rate = 0 if self.medium is None else self.medium.bitrate
-            conn.sendall(_HELLO + struct.pack("<I", rate))
+            # Register before the hello: a client that has its hello must not miss frames
+            # that other clients send right after.
+            lock = threading.Lock()
             with self._lock:
-                self._clients[conn] = threading.Lock()
+                self._clients[conn] = lock
+            with lock:
+                conn.sendall(_HELLO + struct.pack("<I", rate))
             t = threading.Thread(target=self._client_loop, args=(conn,), daemon=True)
             t.start()
             self._threads.append(t)
