@@ -4,7 +4,9 @@ Given the identification Jacobian ``J`` (m residuals x n parameters) of a
 model at a pose set:
 
 1. the columns are equilibrated (unit norm; parameters in mm and rad become
-   comparable, as in :mod:`calibration.gauge`);
+   comparable, as in :mod:`calibration.gauge`); columns below 1e-12 of the
+   largest norm are first-order insensitive and count as zero (equilibrating
+   them would turn rounding noise into a spurious direction);
 2. the SVD gives the numerical rank (singular values above ``rtol * s_max``)
    and the null space: the parameter combinations that no data of this pose
    set can see;
@@ -156,9 +158,11 @@ def analyse(
         raise ValueError("J: contains NaN or inf")
     m, n = A.shape
     c = np.linalg.norm(A, axis=0)
-    live = c > 0
+    # columns at rounding level (e.g. a platform point moved normal to the platform:
+    # the distances change only to second order) are dead, not amplified to unit norm
+    live = c > 1e-12 * (float(c.max()) if c.size else 0.0)
     c = np.where(live, c, 1.0)
-    Ae = A / c[None, :]
+    Ae = np.where(live[None, :], A / c[None, :], 0.0)
     _, s, Vt = np.linalg.svd(Ae, full_matrices=True)
     smax = float(s[0]) if s.size and s[0] > 0 else 1.0
     rank = int(np.count_nonzero(s > rtol * smax)) if s.size else 0
