@@ -71,13 +71,17 @@ def make_engine(settings: Settings) -> Engine:
             url,
             echo=settings.sql_echo,
             connect_args={"check_same_thread": False, "timeout": 30.0},
-            pool_size=8,
-            max_overflow=8,
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
         )
         _configure_sqlite(engine)
         return engine
     return create_engine(
-        url, echo=settings.sql_echo, pool_size=10, max_overflow=10, pool_pre_ping=True
+        url,
+        echo=settings.sql_echo,
+        pool_size=settings.db_pool_size,
+        max_overflow=settings.db_max_overflow,
+        pool_pre_ping=True,
     )
 
 

@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import Depends, Query, Request
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from service.auth.models import Role
 from service.auth.service import Principal, TokenCache, hash_token, lookup
@@ -57,12 +58,7 @@ def _unauthorized(detail: str) -> Problem:
     )
 
 
-def get_principal(request: Request) -> Principal:
-    """The caller's principal from ``Authorization: Bearer``; 401 otherwise.
-
-    Plain function (called from the async dependencies below): a cache hit
-    costs a dict lookup, a miss one indexed query.
-    """
+def _check_header(request: Request) -> str:
     header = request.headers.get("authorization")
     if not header:
         raise _unauthorized("an API token is required: Authorization: Bearer <token>")
@@ -70,12 +66,27 @@ def get_principal(request: Request) -> Principal:
     token = token.strip()
     if scheme.lower() != "bearer" or not token:
         raise _unauthorized("Authorization must be 'Bearer <token>'")
+    return token
+
+
+def _lookup(request: Request, token: str) -> Principal | None:
+    with get_database(request).read() as session:
+        return lookup(session, token)
+
+
+async def get_principal(request: Request) -> Principal:
+    """The caller's principal from ``Authorization: Bearer``; 401 otherwise.
+
+    A cache hit costs a dict lookup on the event loop. A miss queries the
+    database in the threadpool: blocking the loop on a pooled connection could
+    deadlock, because the loop is what returns connections (session teardown).
+    """
+    token = _check_header(request)
     cache: TokenCache = request.app.state.token_cache
     h = hash_token(token)
     principal = cache.get(h)
     if principal is None:
-        with get_database(request).read() as session:
-            principal = lookup(session, token)
+        principal = await run_in_threadpool(_lookup, request, token)
         if principal is None:
             raise _unauthorized("the API token is unknown or revoked")
         cache.put(h, principal)
@@ -90,7 +101,7 @@ def require(role: Role) -> Callable[[Request], Awaitable[Principal]]:
     """
 
     async def dep(request: Request) -> Principal:
-        p = get_principal(request)
+        p = await get_principal(request)
         if not p.allows(role):
             raise Problem(
                 403,

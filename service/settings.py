@@ -43,6 +43,8 @@ class Settings(BaseSettings):
         description="How long GET /versions/{id} may reuse a version's aliases and tags; "
         "this process's own alias and tag changes take effect at once.",
     )
+    db_pool_size: int = Field(default=10, ge=1, description="Pooled database connections.")
+    db_max_overflow: int = Field(default=10, ge=0, description="Extra connections under load.")
     sql_echo: bool = False
 
     def resolved_database_url(self) -> str:

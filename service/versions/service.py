@@ -231,13 +231,21 @@ class VersionCache:
     def invalidate_labels(self) -> None:
         self._labels = {}
 
-    def get_json(self, session_factory: Any, version_id: int) -> str:
-        """Full JSON of a version (at most two indexed queries; none on a fresh hit)."""
-        now = time.monotonic()
+    def get_cached(self, version_id: int) -> str | None:
+        """The version's JSON if everything is cached and fresh (no I/O), else None."""
         hit = self._static.get(version_id)
         lab = self._labels.get(version_id)
-        if hit is not None and lab is not None and lab[1] > now:
+        if hit is not None and lab is not None and lab[1] > time.monotonic():
             return compose(*hit, *lab[0])
+        return None
+
+    def get_json(self, session_factory: Any, version_id: int) -> str:
+        """Full JSON of a version (at most two indexed queries; none on a fresh hit)."""
+        cached = self.get_cached(version_id)
+        if cached is not None:
+            return cached
+        now = time.monotonic()
+        hit = self._static.get(version_id)
         labels_gen = self._labels
         with session_factory() as db:
             if hit is None:
@@ -591,4 +599,16 @@ def deployment_view(d: Deployment) -> dict[str, Any]:
         "detail": d.detail,
         "created_at": d.created_at.isoformat(),
         "created_by": d.created_by_id,
+        # the gateway's outcome (service/deployments/service.py writes these)
+        "attempts": d.attempts or 0,
+        "nack_reason": d.nack_reason,
+        "model_hash": d.model_hash,
+        "active_hash": d.active_hash,
+        "previous_hash": d.previous_hash,
+        "transfer_id": d.transfer_id,
+        "version_label": d.version_label,
+        "move_alias": d.move_alias,
+        "started_at": d.started_at.isoformat() if d.started_at else None,
+        "finished_at": d.finished_at.isoformat() if d.finished_at else None,
+        "outcome": json.loads(d.outcome_json or "{}"),
     }

@@ -6,6 +6,7 @@ import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Query, Request
+from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from service.common.examples import ex, robot_doc
@@ -36,8 +37,11 @@ IdemKey = Annotated[
 )
 async def get_version(version_id: int, who: Viewer, request: Request) -> Response:
     # The hot path: async (no thread hop), immutable parts cached, one indexed query.
+    # A miss reads in the threadpool: never block the loop on a pooled connection.
     cache: svc.VersionCache = request.app.state.version_cache
-    body = cache.get_json(request.app.state.db.read, version_id)
+    body = cache.get_cached(version_id)
+    if body is None:
+        body = await run_in_threadpool(cache.get_json, request.app.state.db.read, version_id)
     tag = svc.version_etag(body)
     if request.headers.get("if-none-match") == tag:
         return Response(status_code=304, headers={"ETag": tag})

@@ -1,0 +1,71 @@
+"""A real uvicorn server under concurrent load with a tiny connection pool: no deadlock.
+
+Regression test: async code must never wait for a pooled connection on the event
+loop (the loop is what returns connections), so token lookups and version-cache
+misses go through the threadpool.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import uvicorn
+
+from service.app import create_app
+from service.db import upgrade
+from service.settings import Settings
+from tests.service.conftest import ADMIN, robot_doc
+
+
+def test_concurrent_requests_with_a_small_pool_do_not_deadlock(tmp_path: Path) -> None:
+    settings = Settings(
+        data_dir=tmp_path,
+        bootstrap_token=ADMIN,
+        log_level="WARNING",
+        db_pool_size=2,
+        db_max_overflow=0,
+        token_cache_seconds=0.0,
+        version_labels_cache_seconds=0.0,
+    )
+    upgrade(settings)
+    app = create_app(settings)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    base = f"http://127.0.0.1:{port}"
+    h = {"Authorization": f"Bearer {ADMIN}"}
+    for _ in range(100):
+        if server.started:
+            break
+        time.sleep(0.05)
+    try:
+        r = httpx.post(f"{base}/robots", json={"name": "load", "robot": robot_doc()}, headers=h)
+        cid = r.json()["configuration"]["id"]
+        vid = httpx.post(
+            f"{base}/configurations/{cid}/versions", json={"robot": robot_doc()}, headers=h
+        ).json()["id"]
+        urls = [
+            f"{base}/versions/{vid}",
+            f"{base}/configurations/{cid}/versions/v1",
+            f"{base}/robots",
+        ] * 40
+        t0 = time.perf_counter()
+        with (
+            httpx.Client(timeout=10.0, limits=httpx.Limits(max_connections=32)) as client,
+            ThreadPoolExecutor(32) as pool,
+        ):
+            codes = list(pool.map(lambda u: client.get(u, headers=h).status_code, urls))
+        assert codes == [200] * len(urls)
+        assert time.perf_counter() - t0 < 10.0
+    finally:
+        server.should_exit = True
+        th.join(10)
+        app.state.db.dispose()
