@@ -2,7 +2,9 @@
 
 Run: ``.venv/bin/python bench/bench_linear.py`` (about a minute).
 
-Times the identification itself (``result.timings["identification_s"]``:
+Times the identification itself (``result.timings["identification_s"]``, wall
+clock, and ``identification_cpu_s``, process CPU time, which is less sensitive
+to other processes on the shared machine:
 input checks, Gauss-Newton / Levenberg-Marquardt iterations to the stopping
 rule, the robust pass; not the before/after metrics) on the section 6.1 robot
 with the Table 6.1 preset errors and +-0.002 rad uniform passive-encoder
@@ -126,7 +128,7 @@ def main() -> None:
         ("linear-residue", 120, 20.0, False),
     ]
     print(
-        f"{'method':16s} {'poses':>5s} {'iter':>4s} {'fast ms':>8s} {'target':>7s} "
+        f"{'method':16s} {'poses':>5s} {'iter':>4s} {'fast ms':>8s} {'cpu ms':>7s} {'target':>7s} "
         f"{'plain ms':>9s} {'ratio':>7s}  held-out passive rms (rad) fast / plain"
     )
     for method, n, target, full in cases:
@@ -136,7 +138,11 @@ def main() -> None:
         def run(s: Session = sess, m: str = method) -> float:
             return float(calibrate(nominal, [s], m).timings["identification_s"])
 
+        def run_cpu(s: Session = sess, m: str = method) -> float:
+            return float(calibrate(nominal, [s], m).timings["identification_cpu_s"])
+
         t_fast = best(run, 15)
+        c_fast = best(run_cpu, 15)
         iters = res.diagnostics["iterations"]
         d_fast, ok1 = metrics.passive_residue(res.robot, held.q)
         e_fast = float(np.sqrt(np.mean(d_fast[ok1] ** 2)))
@@ -151,8 +157,9 @@ def main() -> None:
         else:
             e_plain = "(1 step x iterations)"
         print(
-            f"{method:16s} {n:5d} {iters:4d} {1e3 * t_fast:8.2f} {target:7.1f} "
-            f"{1e3 * t_plain:9.0f} {t_plain / t_fast:7.0f}  {e_fast:.3e} / {e_plain}"
+            f"{method:16s} {n:5d} {iters:4d} {1e3 * t_fast:8.2f} {1e3 * c_fast:7.2f} "
+            f"{target:7.1f} {1e3 * t_plain:9.0f} {t_plain / t_fast:7.0f}  "
+            f"{e_fast:.3e} / {e_plain}"
         )
 
 

@@ -264,7 +264,7 @@ class SubspaceSolver:
     O(step) between iterations), so the first call does the full
     :func:`solve_step` (QR + SVD) and keeps the observable basis ``B``;
     later calls solve the full-rank least-squares problem restricted to ``B``
-    through the Cholesky factor of the column-equilibrated Gram matrix (a
+    through the column-equilibrated Gram (normal-equation) matrix (a
     matrix product and a rank x rank factorisation: ~10x cheaper for tall
     systems). If that Gram matrix is no longer well conditioned (its
     ``sqrt(lambda_min / lambda_max) < gram_rtol``) the solver falls back to a
@@ -346,7 +346,7 @@ class SubspaceSolver:
             return self.step(J, r, damping)
         if damping > 0:
             G = G + (damping * lam[-1]) * np.eye(G.shape[0])
-        w = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), Ae.T @ r) / c
+        w = np.linalg.solve(G, Ae.T @ r) / c  # G is SPD and well conditioned here
         s = np.sqrt(np.clip(lam[::-1], 0.0, None))
         return StepResult(
             dx=self.M @ w,

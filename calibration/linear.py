@@ -86,7 +86,7 @@ METRIC_RESIDUE = "rms_passive_residue_rad"
 _DEFAULTS: dict[str, Any] = {
     "max_iterations": 30,
     "xtol": 1e-9,
-    "ftol": 1e-4,
+    "ftol": 1e-3,
     "atol": 1e-13,
     "rank_rtol": gg.RANK_RTOL,
     "length_scale": None,
@@ -812,9 +812,12 @@ class _Engine:
                 w = np.zeros(idx.size)
                 w[ok] = ~gg.flag_outliers(e, k=o["outlier_k"], floor=self.floor)
                 cost = float(np.sum(w[ok, None] * r[ok] ** 2))
-            sw = np.sqrt(w[ok])[:, None]
-            J = (rows[ok] * sw[:, :, None]).reshape(-1, prob.layout.n_params)
-            rw = (r[ok] * sw).reshape(-1)
+            if ok.all() and np.all(w == 1.0):  # the common case: no copies
+                J, rw = rows.reshape(-1, prob.layout.n_params), r.reshape(-1)
+            else:
+                sw = np.sqrt(w[ok])[:, None]
+                J = (rows[ok] * sw[:, :, None]).reshape(-1, prob.layout.n_params)
+                rw = (r[ok] * sw).reshape(-1)
             step = self.solver.step(J, rw, damping=lam)
             if not np.all(np.isfinite(step.dx)):
                 raise CalibrationError("the identification step is not finite", "sessions")
@@ -846,6 +849,7 @@ def _run(
     progress: ProgressCallback | None,
 ) -> CalibrationResult:
     t_start = time.perf_counter()
+    c_start = time.process_time()
     prob = _setup(name, robot, sessions, options)
     o = prob.opts
     eng = _Engine(prob, progress)
@@ -881,6 +885,7 @@ def _run(
         # poses whose passive prediction failed are unusable anyway
         outliers = ~np.isfinite(per_pose)
     t_ident = time.perf_counter() - t_start
+    c_ident = time.process_time() - c_start
 
     cal = eng.model.to_robot()
     cal = cal.replace(platform_points=_platform_from_distances(cal, np.asarray(cal.distances)))
@@ -942,7 +947,11 @@ def _run(
         residuals=per_pose,
         outliers=np.flatnonzero(outliers).tolist(),
         identified=ident.to_dict(),
-        timings={"identification_s": t_ident, "total_s": time.perf_counter() - t_start},
+        timings={
+            "identification_s": t_ident,
+            "identification_cpu_s": c_ident,
+            "total_s": time.perf_counter() - t_start,
+        },
     )
 
 
