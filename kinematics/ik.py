@@ -274,6 +274,15 @@ def leg_method(robot: Robot, i: int, tol_axes: float = _TOL_AXES) -> tuple[str, 
 # ------------------------------------------------------------ closed form
 
 
+def _perp2(v: Array, w: Array) -> Array:
+    """|v x w|^2 for unit w, (M, 3) -> (M,): the squared distance of v from the axis w,
+    computed without the cancellation of |v|^2 - (w . v)^2."""
+    cx = v[:, 1] * w[2] - v[:, 2] * w[1]
+    cy = v[:, 2] * w[0] - v[:, 0] * w[2]
+    cz = v[:, 0] * w[1] - v[:, 1] * w[0]
+    return np.asarray(cx * cx + cy * cy + cz * cz)
+
+
 def _closed_form(cl: _ClosedLeg, P: Array) -> tuple[Array, NDArray[np.bool_]]:
     """All 4 branches of an R-R-R-S leg for targets P (M, 3): q (M, 4, 3), valid (M, 4).
 
@@ -291,11 +300,11 @@ def _closed_form(cl: _ClosedLeg, P: Array) -> tuple[Array, NDArray[np.bool_]]:
     d2 = v1[:, 0] ** 2 + v1[:, 1] ** 2 + v1[:, 2] ** 2
     V = v1 @ cl.basis  # (M, 3): w1.v1, w2.v1, cr.v1
     a1v, w2v, crv = V[:, 0:1], V[:, 1:2], V[:, 2:3]
-    scale = cl.scale + np.sqrt(d2)
     # subproblem 3 (eq. 4.36): only delta = |p - r| varies
     num = cl.nu2 + cl.nv2 - (d2 - cl.h2)
     disc = 4.0 * cl.nu2 * cl.nv2 - num * num
-    lim = _TOL_ROOT * scale**4
+    # rounding level of disc and of gamma^2 |w1 x w2|^2: double roots within it
+    lim = _TOL_ROOT * (4.0 * cl.nu2 * cl.nv2 + num * num)
     ch = np.clip(num * cl.inv_den3, -1.0, 1.0)  # cos(half)
     half = np.arccos(ch)
     q3 = np.empty((M, 2))
@@ -315,13 +324,20 @@ def _closed_form(cl: _ClosedLeg, P: Array) -> tuple[Array, NDArray[np.bool_]]:
     w1u = Ka[0] + cs * Kb[0] + sn * Kc[0]
     a2u = Ka[1] + cs * Kb[1] + sn * Kc[1]
     cru = Ka[2] + cs * Kb[2] + sn * Kc[2]
-    nu1 = cl.n_a + cs * cl.n_ab + sn * cl.n_ac + cl.n_b  # |u1|^2 (|b| = |c|, b . c = 0)
     # subproblem 2 (eqs. 4.43-4.46)
     w12 = cl.w12
     alpha = (w12 * a2u - a1v) * cl.inv_den2
     beta = (w12 * a1v - a2u) * cl.inv_den2
-    g2c = nu1 - alpha * alpha - beta * beta - 2.0 * alpha * beta * w12
-    lim2 = _TOL_ROOT * scale[:, None] ** 2
+    # gamma^2 |w1 x w2|^2 of eq. 4.46, in a cancellation-free form: the part of
+    # z = alpha w1 + beta w2 + gamma (w1 x w2) normal to w1 is
+    # beta (w2 - (w1.w2) w1) + gamma (w1 x w2), of squared norm
+    # (beta^2 + gamma^2) |w1 x w2|^2, and equals that of v1 (a rotation about w1
+    # maps z onto v1), so gamma^2 |w1 x w2|^2 = |v1 x w1|^2 - beta^2 |w1 x w2|^2.
+    # Same value as eq. 4.46 (|u1| = |v1| by subproblem 3), but accurate near axis 1.
+    hv2 = _perp2(v1, cl.w1)[:, None]
+    bc = beta * beta * cl.c2
+    g2c = hv2 - bc
+    lim2 = _TOL_ROOT * (hv2 + bc)
     gamma = np.sqrt(np.maximum(g2c, 0.0) * cl.inv_c2)
     # q2 = atan2(w2.(u1 x z), u1.z - (w2.u1)(w2.z)), z = alpha w1 + beta w2 + s gamma cr:
     #    = atan2(alpha cr.u1 - s gamma k2, alpha k2 + s gamma cr.u1), k2 = w1.u1 - w12 w2.u1
@@ -345,8 +361,8 @@ def _closed_form(cl: _ClosedLeg, P: Array) -> tuple[Array, NDArray[np.bool_]]:
     ok3b = disc > lim
     valid[:, 0, 0] = ok3a & (g2c[:, 0] >= -lim2[:, 0])
     valid[:, 0, 1] = ok3a & (g2c[:, 0] > lim2[:, 0])
-    valid[:, 1, 0] = ok3b & (g2c[:, 1] >= -lim2[:, 0])
-    valid[:, 1, 1] = ok3b & (g2c[:, 1] > lim2[:, 0])
+    valid[:, 1, 0] = ok3b & (g2c[:, 1] >= -lim2[:, 1])
+    valid[:, 1, 1] = ok3b & (g2c[:, 1] > lim2[:, 1])
     return q.reshape(M, 4, 3), valid.reshape(M, 4)
 
 
@@ -622,28 +638,26 @@ def _closed_exists(cl: _ClosedLeg, P: Array) -> NDArray[np.bool_]:
     """
     v1 = P - cl.r
     d2 = v1[:, 0] ** 2 + v1[:, 1] ** 2 + v1[:, 2] ** 2
-    scale = cl.scale + np.sqrt(d2)
     num = cl.nu2 + cl.nv2 - (d2 - cl.h2)
     disc = 4.0 * cl.nu2 * cl.nv2 - num * num
-    ok = disc >= -_TOL_ROOT * scale**4
+    ok = disc >= -_TOL_ROOT * (4.0 * cl.nu2 * cl.nv2 + num * num)
     idx = np.flatnonzero(ok)
     if idx.size == 0:
         return ok
     a1v = v1[idx] @ cl.w1
-    sc = scale[idx]
     ch = np.clip(num[idx] * cl.inv_den3, -1.0, 1.0)
     sh = np.sqrt(1.0 - ch * ch)
     found = np.zeros(idx.size, dtype=bool)
+    hv2 = _perp2(v1[idx], cl.w1)
+
     for sign in (1.0, -1.0):
         # cos/sin(theta0 + sign * half), half = acos(ch)
         cs = cl.cos0 * ch - sign * cl.sin0 * sh
         sn = cl.sin0 * ch + sign * cl.cos0 * sh
         a2u = cl.Ka[1] + cs * cl.Kb[1] + sn * cl.Kc[1]
-        nu1 = cl.n_a + cs * cl.n_ab + sn * cl.n_ac + cl.n_b
-        alpha = (cl.w12 * a2u - a1v) * cl.inv_den2
         beta = (cl.w12 * a1v - a2u) * cl.inv_den2
-        g2c = nu1 - alpha * alpha - beta * beta - 2.0 * alpha * beta * cl.w12
-        found |= g2c >= -_TOL_ROOT * sc**2
+        bc = beta * beta * cl.c2
+        found |= hv2 - bc >= -_TOL_ROOT * (hv2 + bc)
     ok[idx] = found
     return ok
 

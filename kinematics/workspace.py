@@ -190,8 +190,10 @@ def default_bounds(robot: Robot, R_base_platform: ArrayLike | None = None) -> tu
     legs centred at the axes 1-2 intersection r with radius
     ``sqrt((|u'| + |v'|)^2 + h^2)`` (the largest ``|p - r|`` of eq. 4.36),
     otherwise centred at the first joint frame with radius the sum of the
-    link offsets, the leg end and the prismatic strokes -- translated by
-    ``-R p''_i``; the box is the intersection of the legs' boxes.
+    link offsets, the leg end, the prismatic strokes and the offsets of the
+    revolute axes -- translated by ``-R p''_i``; the box is the intersection
+    of the legs' boxes. A prismatic joint without limits makes this a guess
+    (its stroke is taken as the rest of the radius): pass ``bounds`` then.
     """
     R = _rotation(R_base_platform)
     off = _offsets(robot, R)
@@ -208,9 +210,15 @@ def default_bounds(robot: Robot, R_base_platform: ArrayLike | None = None) -> tu
             for d in leg.dyads[1:]:
                 radius += float(np.linalg.norm(d.T0[:3, 3]))
             for d in leg.dyads:
-                if not d.revolute:
+                v, w = d.twist[:3], d.twist[3:]
+                if d.revolute:
+                    # exp of a revolute twist whose axis misses the frame origin also
+                    # translates: by (I - R) (w x v) / |w|^2, at most 2 |w x v| / |w|^2
+                    radius += 2.0 * float(np.linalg.norm(np.cross(w, v)) / (w @ w))
+                else:
+                    # unlimited slider: the link lengths are only a guess, pass bounds
                     lim = d.limits if d.limits is not None else (-radius, radius)
-                    radius += float(max(abs(lim[0]), abs(lim[1])))
+                    radius += float(max(abs(lim[0]), abs(lim[1])) * np.linalg.norm(v))
         lo = np.maximum(lo, centre - radius - off[i])
         hi = np.minimum(hi, centre + radius - off[i])
     return lo, hi

@@ -177,7 +177,29 @@ def test_workspace_boundary_single_elbow_branch() -> None:
     p = rob.leg_end_position(0, np.array([0.3, 0.2, 0.0]))
     q, valid = ik.leg_ik(rob, 0, p)
     assert valid.sum() == 2
-    assert np.abs(rob.leg_end_position(0, q[valid]) - p).max() < 1e-6
+    assert np.abs(rob.leg_end_position(0, q[valid]) - p).max() < TOL_MM
+
+
+def test_near_singular_targets_stay_exact() -> None:
+    # targets a hair off the yaw axis and just inside the stretched boundary:
+    # every branch still reproduces its target to 1e-9 mm; just outside: invalid
+    rob = nominal()
+    r = rob.leg_chain(0, np.zeros(3))[1, :3, 3]
+    offs = np.array([1e-1, 1e-3, 1e-5, 1e-7, 1e-9, 1e-12])
+    near_axis = r + np.array([0.0, 0.0, 400.0]) + offs[:, None] * np.array([1.0, 0.3, 0.0])
+    q, valid = ik.leg_ik(rob, 0, near_axis)
+    assert (valid.sum(axis=1) == 4).all()
+    p = rob.leg_end_position(0, np.array([0.3, 0.2, 0.0]))  # stretched (q3 = 0)
+    d = (p - r) / np.linalg.norm(p - r)
+    inner = p - np.array([1e-9, 1e-6, 1e-3])[:, None] * d
+    outer = p + np.array([1e-8, 1e-6, 1e-3])[:, None] * d
+    qi, vi = ik.leg_ik(rob, 0, inner)
+    assert (vi.sum(axis=1) == 4).all()
+    for qq, vv, tg in ((q, valid, near_axis), (qi, vi, inner)):
+        got = rob.leg_end_position(0, qq[vv])
+        want = np.broadcast_to(tg[:, None], (*vv.shape, 3))[vv]
+        assert np.abs(got - want).max() < TOL_MM
+    assert not ik.leg_ik(rob, 0, outer).valid.any()
 
 
 def test_joint_limits_remove_branches_thesis_count_8() -> None:
@@ -338,3 +360,14 @@ def test_numerical_chunks_match_single_call() -> None:
     assert (valid[[0, 1100, 2200, 3300, 4099]] == v1).all()
     both = v1
     assert np.allclose(q[[0, 1100, 2200, 3300, 4099]][both], q1[both], atol=1e-9)
+
+
+def test_target_on_yaw_axis_is_solved_with_q1_zero() -> None:
+    # leg end straight above the shoulder: q1 is arbitrary (reported 0), gamma = 0
+    rob = nominal()
+    cl_r = rob.leg_chain(0, np.zeros(3))[1, :3, 3]  # shoulder point (axes 1-2 intersection)
+    p = cl_r + np.array([0.0, 0.0, 400.0])
+    q, valid = ik.leg_ik(rob, 0, p)
+    assert valid.sum() == 2  # the two elbow branches, no yaw twin
+    assert np.allclose(q[valid][:, 0], 0.0)
+    assert np.abs(rob.leg_end_position(0, q[valid]) - p).max() < TOL_MM

@@ -184,3 +184,17 @@ def test_bad_inputs_name_argument() -> None:
         ws_mod.inside_mask(rob, np.zeros((3, 2)))
     with pytest.raises(ValueError, match=r"^robot:"):
         ws_mod.positioning_workspace("robot")  # type: ignore[arg-type]
+
+
+def test_default_bounds_contain_prismatic_workspace() -> None:
+    from tests.kinematics.test_ik import prismatic  # the R-R-P-S test robot
+
+    rob = prismatic()
+    lo, hi = ws_mod.default_bounds(rob)
+    span = hi - lo
+    big = ws_mod.positioning_workspace(
+        rob, n_samples=600, bounds=[lo - 0.3 * span, hi + 0.3 * span], seed=3
+    )
+    pts = big.inside_points
+    assert pts.shape[0] > 5
+    assert ((pts >= lo) & (pts <= hi)).all()
