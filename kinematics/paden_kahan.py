@@ -24,9 +24,13 @@ Tolerances: ``tol`` is relative to the size of the problem
 (``scale = 1 + |p - r| + |q - r|``, so an absolute length tolerance in mm is
 ``tol * scale``). Conditions that must hold exactly for a solution (equal
 heights along the axis, equal radii) are accepted within ``tol * scale``.
-Double roots (tangent circles) are detected on the squared discriminant
-within ``tol_root * scale**2`` (default ~64 machine epsilons), so two
-numerically indistinguishable solutions are reported once.
+Double roots (tangent circles, gamma = 0) are detected on the squared
+discriminant within ``tol_root`` (default 64 machine epsilons) times the
+size of its terms, i.e. at rounding level, so two numerically
+indistinguishable solutions are reported once. gamma^2 of eq. 4.46 is
+evaluated as ``|v x w1|^2 - beta^2 |w1 x w2|^2`` (the same quantity without
+the cancellation of two squared lengths), which keeps the solutions exact
+for points near axis 1.
 """
 
 from __future__ import annotations
@@ -243,8 +247,14 @@ def _sp2_core(
     beta = (w12 * a1v - a2u) / den
     nu2 = _dot(u, u)
     nv2 = _dot(v, v)
-    g2c = nu2 - alpha**2 - beta**2 - 2.0 * alpha * beta * w12  # gamma^2 |w1 x w2|^2
-    lim_root = tol_root * scale**2
+    # gamma^2 |w1 x w2|^2 (eq. 4.46) without its cancellation: the part of z
+    # normal to w1 has squared norm (beta^2 + gamma^2) |w1 x w2|^2 and equals that
+    # of v (a rotation about w1 maps z onto v)
+    vx = np.cross(v, a1)
+    hv2 = _dot(vx, vx)
+    bc = beta**2 * np.where(nonpar, c2, 1.0)
+    g2c = hv2 - bc
+    lim_root = tol_root * (hv2 + bc)
     radii_ok = np.abs(np.sqrt(nu2) - np.sqrt(nv2)) <= tol * scale
     exists = nonpar & radii_ok & (g2c >= -lim_root)
     two = exists & (g2c > lim_root)
@@ -327,7 +337,7 @@ def _sp3_core(
     num = nu2 + nv2 - dp2
     den2 = 4.0 * nu2 * nv2
     disc = den2 - num * num  # (2|u'||v'| sin)^2, >= 0 when solvable
-    lim_root = tol_root * scale**4
+    lim_root = tol_root * (den2 + num * num)
     lim = tol * scale
     dp_ok = dp2 >= -lim * scale
     # Axis through p or q: the distance does not depend on theta.

@@ -245,3 +245,20 @@ def test_sp3_property_distance_reproduced(w, t, p, q, r) -> None:
     for k in np.flatnonzero(res.valid):
         d = np.linalg.norm(q - (r + _rot(a[None], res.theta[k : k + 1], (p - r)[None])[0]))
         assert abs(d - delta) < 1e-6
+
+
+def test_sp2_near_axis_one_stays_exact() -> None:
+    # q a hair off axis 1: two genuine solutions (theta1 differing by ~pi), both exact
+    w1 = np.array([0.0, 0.0, 1.0])
+    w2 = np.array([1.0, 0.0, 0.0])
+    p = np.array([0.0, 300.0, 200.0])
+    radius = float(np.linalg.norm(p))
+    for e in (1e-3, 1e-5, 2e-6):  # above tol * scale = 7e-7 mm, the on-axis ("free") limit
+        q = np.array([e, 0.0, np.sqrt(radius**2 - e**2)])
+        res = subproblem2(w1, w2, p, q)
+        assert res.valid.sum() == 2
+        for k in range(2):
+            back = _rot(
+                w1[None], res.theta1[k : k + 1], _rot(w2[None], res.theta2[k : k + 1], p[None])
+            )
+            assert np.abs(back[0] - q).max() < 1e-9
