@@ -649,23 +649,19 @@ class Calls:
         return Call("GET", "/audit", _page(m.AuditRecord), params=params)
 
     # schedules
-    def create_schedule(self, body: dict[str, Any]) -> Call[dict[str, Any]]:
-        return Call("POST", "/schedules", _json, json=body)
+    def create_schedule(self, config_id: int, body: dict[str, Any]) -> Call[m.Schedule]:
+        return Call("POST", f"/configurations/{config_id}/schedules", _model(m.Schedule), json=body)
 
-    def list_schedules(
-        self,
-        configuration_id: int | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> Call[dict[str, Any]]:
-        params = {"configuration_id": configuration_id, "limit": limit, "after": after}
-        return Call("GET", "/schedules", _json, params=params)
+    def list_schedules(self, config_id: int) -> Call[m.ScheduleList]:
+        return Call("GET", f"/configurations/{config_id}/schedules", _model(m.ScheduleList))
 
-    def get_schedule(self, schedule_id: int) -> Call[dict[str, Any]]:
-        return Call("GET", f"/schedules/{schedule_id}", _json)
+    def get_schedule(self, schedule_id: int) -> Call[m.Schedule]:
+        return Call("GET", f"/schedules/{schedule_id}", _model(m.Schedule))
 
-    def update_schedule(self, schedule_id: int, body: dict[str, Any]) -> Call[dict[str, Any]]:
-        return Call("PATCH", f"/schedules/{schedule_id}", _json, json=body)
+    def set_schedule_enabled(self, schedule_id: int, enabled: bool) -> Call[m.Schedule]:
+        return Call(
+            "PATCH", f"/schedules/{schedule_id}", _model(m.Schedule), json={"enabled": enabled}
+        )
 
     def delete_schedule(self, schedule_id: int) -> Call[None]:
         return Call("DELETE", f"/schedules/{schedule_id}", _none)
@@ -1169,26 +1165,21 @@ class Client(_Base):
         """See :meth:`Calls.audit`."""
         return self.send(self.calls.audit(action, resource, limit, after))
 
-    def create_schedule(self, body: dict[str, Any]) -> dict[str, Any]:
+    def create_schedule(self, config_id: int, body: dict[str, Any]) -> m.Schedule:
         """See :meth:`Calls.create_schedule`."""
-        return self.send(self.calls.create_schedule(body))
+        return self.send(self.calls.create_schedule(config_id, body))
 
-    def list_schedules(
-        self,
-        configuration_id: int | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> dict[str, Any]:
+    def list_schedules(self, config_id: int) -> m.ScheduleList:
         """See :meth:`Calls.list_schedules`."""
-        return self.send(self.calls.list_schedules(configuration_id, limit, after))
+        return self.send(self.calls.list_schedules(config_id))
 
-    def get_schedule(self, schedule_id: int) -> dict[str, Any]:
+    def get_schedule(self, schedule_id: int) -> m.Schedule:
         """See :meth:`Calls.get_schedule`."""
         return self.send(self.calls.get_schedule(schedule_id))
 
-    def update_schedule(self, schedule_id: int, body: dict[str, Any]) -> dict[str, Any]:
-        """See :meth:`Calls.update_schedule`."""
-        return self.send(self.calls.update_schedule(schedule_id, body))
+    def set_schedule_enabled(self, schedule_id: int, enabled: bool) -> m.Schedule:
+        """See :meth:`Calls.set_schedule_enabled`."""
+        return self.send(self.calls.set_schedule_enabled(schedule_id, enabled))
 
     def delete_schedule(self, schedule_id: int) -> None:
         """See :meth:`Calls.delete_schedule`."""
@@ -1611,26 +1602,21 @@ class AsyncClient(_Base):
         """See :meth:`Calls.audit`."""
         return await self.send(self.calls.audit(action, resource, limit, after))
 
-    async def create_schedule(self, body: dict[str, Any]) -> dict[str, Any]:
+    async def create_schedule(self, config_id: int, body: dict[str, Any]) -> m.Schedule:
         """See :meth:`Calls.create_schedule`."""
-        return await self.send(self.calls.create_schedule(body))
+        return await self.send(self.calls.create_schedule(config_id, body))
 
-    async def list_schedules(
-        self,
-        configuration_id: int | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> dict[str, Any]:
+    async def list_schedules(self, config_id: int) -> m.ScheduleList:
         """See :meth:`Calls.list_schedules`."""
-        return await self.send(self.calls.list_schedules(configuration_id, limit, after))
+        return await self.send(self.calls.list_schedules(config_id))
 
-    async def get_schedule(self, schedule_id: int) -> dict[str, Any]:
+    async def get_schedule(self, schedule_id: int) -> m.Schedule:
         """See :meth:`Calls.get_schedule`."""
         return await self.send(self.calls.get_schedule(schedule_id))
 
-    async def update_schedule(self, schedule_id: int, body: dict[str, Any]) -> dict[str, Any]:
-        """See :meth:`Calls.update_schedule`."""
-        return await self.send(self.calls.update_schedule(schedule_id, body))
+    async def set_schedule_enabled(self, schedule_id: int, enabled: bool) -> m.Schedule:
+        """See :meth:`Calls.set_schedule_enabled`."""
+        return await self.send(self.calls.set_schedule_enabled(schedule_id, enabled))
 
     async def delete_schedule(self, schedule_id: int) -> None:
         """See :meth:`Calls.delete_schedule`."""

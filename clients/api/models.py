@@ -220,12 +220,26 @@ class AuditRecord(ApiModel):
 
 
 class Schedule(ApiModel):
-    """A recalibration schedule (fields as the workers' schedules API returns them)."""
+    """A recalibration schedule (interval or cron, source, acceptance policy)."""
 
     id: int
     configuration_id: int
+    name: str = ""
+    interval_seconds: float | None = None
+    cron: str | None = None
     method: str = ""
+    options: dict[str, Any] = Field(default_factory=dict)
+    source: str = ""
+    policy: str = ""
     enabled: bool = True
+    next_run_at: str | None = None
+    last_run_at: str | None = None
+    last_job_id: int | None = None
+    last_error: str | None = None
+
+
+class ScheduleList(ApiModel):
+    items: list[Schedule]
 
 
 class WorkflowStep(ApiModel):

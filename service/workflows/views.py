@@ -1,0 +1,130 @@
+"""Routes of the factory reconfiguration workflow (``/workflows``), see docs/workflow.md.
+
+``POST /workflows/reconfigure`` stores the workflow and its steps and starts a
+runner (``app.state.dispatch_workflow(workflow_id)`` if set, else a thread of
+this process); ``GET /workflows/{id}`` shows every step's state and output;
+``POST /workflows/{id}/resume`` takes back a failed or abandoned workflow;
+``POST /workflows/{id}/approve`` approves a validated model (approval ``manual``).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Header, Request
+from starlette.responses import Response
+
+from service.common.http import (
+    idempotent_replay,
+    idempotent_store,
+    page_response,
+    request_fingerprint,
+)
+from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.deps import AppSettings, DbSession, Deployer, Operator, Pagination, Viewer
+from service.workflows import service as svc
+
+router = APIRouter(tags=["workflows"])
+
+_EXAMPLE = {
+    "summary": "Rebuild cell 3 and deploy its calibrated model",
+    "value": {
+        "robot_id": 1,
+        "assembly": {"format": "parcal.assembly/1", "name": "cell-3", "legs": ["..."]},
+        "label": "after rebuild",
+        "controller": "hub:///tmp/parcal-controller.sock",
+        "tracker": "simulated:thesis",
+        "plan": {"calibration_poses": 30, "end_effector_poses": 15, "validation_poses": 10},
+        "approval": "auto",
+    },
+}
+
+
+def _dispatch(request: Request, workflow_id: int) -> None:
+    hook = getattr(request.app.state, "dispatch_workflow", None)
+    if hook is not None:
+        hook(workflow_id)
+        return
+    settings = request.app.state.settings
+    svc.start_background(
+        request.app.state.db, workflow_id, svc.Runtime(max_poses=settings.max_poses)
+    )
+
+
+@router.post(
+    "/workflows/reconfigure",
+    status_code=202,
+    summary="Start a factory reconfiguration workflow (deployer; Idempotency-Key supported)",
+    responses={
+        202: {"description": "queued; poll the Location"},
+        403: {"description": "needs the deployer role (the workflow deploys)"},
+        422: {"description": "a field is missing or wrong"},
+    },
+)
+def start(
+    request: Request,
+    db: DbSession,
+    who: Deployer,
+    settings: AppSettings,
+    body: Annotated[dict[str, Any], Body(openapi_examples={"reconfigure": _EXAMPLE})],
+    idempotency_key: Annotated[str | None, Header()] = None,
+) -> Response:
+    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
+    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
+    if replay is not None:
+        return replay
+    wf = svc.create(db, body, who)
+    out = svc.view(db, wf)
+    location = f"/workflows/{wf.id}"
+    idempotent_store(
+        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
+    )
+    db.commit()
+    _dispatch(request, wf.id)
+    return json_response(out, 202, headers={"Location": location, "Retry-After": "1"})
+
+
+@router.get("/workflows", summary="List workflows")
+def list_workflows(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
+    rows = svc.list_workflows(db, page.after, page.limit)
+    return page_response(
+        request, [svc.view(db, w) for w in rows], page, rows[-1].id if rows else None
+    )
+
+
+@router.get("/workflows/{workflow_id}", summary="A workflow with every step's state and output")
+def get_workflow(workflow_id: int, db: DbSession, who: Viewer) -> Response:
+    return json_response(svc.view(db, svc.get(db, workflow_id)))
+
+
+@router.post(
+    "/workflows/{workflow_id}/resume",
+    status_code=202,
+    summary="Resume a failed or abandoned workflow from its first unfinished step",
+    responses={409: {"description": "running (its runner holds the lease) or finished"}},
+)
+def resume(workflow_id: int, request: Request, db: DbSession, who: Operator) -> Response:
+    wf = svc.resume(db, workflow_id)
+    db.commit()
+    _dispatch(request, wf.id)
+    return json_response(svc.view(db, wf), 202)
+
+
+@router.post(
+    "/workflows/{workflow_id}/approve",
+    status_code=202,
+    summary="Approve the validated model of a workflow awaiting approval (deployer)",
+    responses={409: {"description": "the workflow does not await approval"}},
+)
+def approve(
+    workflow_id: int,
+    request: Request,
+    db: DbSession,
+    who: Deployer,
+    body: Annotated[dict[str, Any] | None, Body()] = None,
+) -> Response:
+    reason = (body or {}).get("reason")
+    wf = svc.approve(db, workflow_id, who, reason if isinstance(reason, str) else None)
+    db.commit()
+    _dispatch(request, wf.id)
+    return json_response(svc.view(db, wf), 202)
