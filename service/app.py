@@ -18,6 +18,7 @@ from service.auth.service import TokenCache, ensure_bootstrap
 from service.auth.views import router as auth_router
 from service.compute.views import router as compute_router
 from service.db import Database
+from service.deployments.views import router as deployments_router
 from service.jobs.views import router as jobs_router
 from service.ops.middleware import Metrics, RequestMiddleware, configure_logging
 from service.ops.views import router as ops_router
@@ -76,6 +77,7 @@ def create_app(
             {"name": "sessions", "description": "Measurement sessions (immutable)"},
             {"name": "jobs", "description": "Calibration jobs"},
             {"name": "versions", "description": "Model registry: versions, aliases, tags"},
+            {"name": "deployments", "description": "Deployments to controllers, collections"},
             {"name": "kinematics", "description": "FK, IK and workspace on a model"},
             {"name": "tokens", "description": "API tokens (admin)"},
             {"name": "audit", "description": "Audit trail"},
@@ -100,6 +102,7 @@ def create_app(
         jobs_router,
         compute_router,
         audit_router,
+        deployments_router,
     ):
         app.include_router(router)
     _include_worker_routers(app)

@@ -3,6 +3,7 @@
 from service.audit.models import AuditEvent
 from service.auth.models import ApiToken
 from service.db import Base
+from service.deployments.models import Collection
 from service.jobs.models import IdempotencyRecord, Job, JobProgress
 from service.robots.models import Configuration, RobotRecord
 from service.sessions.models import MeasurementSession
@@ -13,6 +14,7 @@ __all__ = [
     "ApiToken",
     "AuditEvent",
     "Base",
+    "Collection",
     "Configuration",
     "Deployment",
     "IdempotencyRecord",

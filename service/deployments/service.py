@@ -1,0 +1,721 @@
+"""Deployments and collections through the PowerCube gateway (the domain logic).
+
+Any worker runs these functions: the Celery tasks in :mod:`workers.deploy_tasks`,
+the ``parcal serve`` thread runner, or a test calling them directly.
+
+* :func:`create_deployment` records a request to put a version on a controller
+  (validation and the ``deployment.create`` audit row by
+  :func:`service.versions.service.create_deployment`, plus the version label
+  and the transfer id). The deployment id is the transfer id, so a re-delivered
+  task re-pushes idempotently on the controller.
+* :func:`run_deployment` claims the record with one atomic UPDATE
+  (``pending``, or ``pushing`` with an expired lease -> ``pushing``), pushes
+  the model with :meth:`clients.powercube.gateway.Gateway.push_model` outside
+  any transaction and writes the outcome fenced by the lease owner:
+  ``deployed`` (ACK verified: the controller's active hash equals the model
+  hash), ``rejected`` (final NACK: its reason and detail, and the controller's
+  active hash, which is still the previous model's) or ``failed``. After a
+  verified push the controller's tool pose is compared with the pose the
+  pushed model predicts at the controller's own joint readings
+  (:func:`kinematics.fk.forward_sensor`, eqs. 4.22-4.25). A verified
+  deployment moves the configuration's ``deployed`` alias (audited).
+* :func:`create_collection` / :func:`run_collection`: drive the robot through
+  a pose plan (explicit actuated targets, or ``n_poses`` sampled inside the
+  workspace by :func:`calibration.simulation.sample_poses`) and store the
+  readings as an immutable self-calibration session.
+
+Every finish writes an audit row (``deployment.finish`` / ``collection.finish``).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import math
+import socket
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
+from typing import Any, Protocol
+from urllib.parse import urlsplit
+
+import numpy as np
+from sqlalchemy import and_, or_, select, update
+from sqlalchemy.orm import Session
+
+from kinematics.robot import Robot
+from kinematics.se3 import Array
+from service.audit.service import record
+from service.auth.models import ApiToken, Role
+from service.auth.service import Principal
+from service.db import dumps, utcnow
+from service.deployments.models import Collection, Deployment
+from service.problems import Problem, invalid, not_found
+from service.robots.models import Configuration
+from service.robots.service import configuration_robot, get_configuration
+from service.sessions.service import create_session
+from service.versions import service as versions
+from service.versions.models import Alias, ModelVersion
+
+log = logging.getLogger("parcal.deployments")
+
+SessionFactory = Callable[[], Session]
+#: ``(controller address, robot layout) -> context manager yielding a Gateway``.
+GatewayFactory = Callable[[str, Robot], AbstractContextManager[Any]]
+
+#: The gateway account in the audit trail when no token is attached.
+SYSTEM = Principal(token_id=None, name="parcal-gateway", role=Role.admin)  # type: ignore[arg-type]
+LEASE_SECONDS = 120.0
+MAX_PLANNED_POSES = 500
+
+
+class DeploymentRetry(RuntimeError):
+    """A transient failure before anything was pushed; the record is ``pending`` again."""
+
+
+class _Gateway(Protocol):  # the part of clients.powercube.gateway.Gateway used here
+    def push_model(
+        self, robot: Robot, version: str, transfer_id: int, timeout: float = ..., retries: int = ...
+    ) -> Any: ...
+    def query_active(self) -> Any: ...
+    def query_tool(self) -> Array: ...
+    def read_joints(self) -> Array: ...
+
+
+# ------------------------------------------------------------------ controller address
+def check_controller(value: Any, field: str = "controller") -> str:
+    """A controller address ``hub:///PATH``, ``hub://127.0.0.1:PORT`` or ``virtual://CHANNEL``.
+
+    Raises a 422 :class:`Problem` naming ``field`` otherwise.
+    """
+    if not isinstance(value, str) or not value.strip():
+        raise invalid(field, "required: hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL")
+    value = value.strip()
+    if len(value) > 200:
+        raise invalid(field, "at most 200 characters")
+    try:
+        u = urlsplit(value)
+        port = u.port if u.netloc else None
+    except ValueError as exc:
+        raise invalid(field, f"not an address: {exc}") from None
+    ok = (
+        (u.scheme == "hub" and u.netloc and port is not None and u.hostname in ("127.0.0.1", "localhost"))
+        or (u.scheme == "hub" and not u.netloc and bool(u.path))
+        or (u.scheme == "virtual" and bool(u.netloc))
+    )
+    if not ok:
+        raise invalid(
+            field,
+            f"{value!r} is not hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL[?bitrate=N]",
+        )
+    return value
+
+
+def resolve_controller(value: Any, default: str | None, field: str = "controller") -> str:
+    """``value`` if given, else the ``PARCAL_CONTROLLER_URL`` default; checked."""
+    if value is None:
+        if not default:
+            raise invalid(field, "required (no PARCAL_CONTROLLER_URL default is configured)")
+        value = default
+    return check_controller(value, field)
+
+
+@contextmanager
+def open_gateway(controller: str, layout: Robot) -> Iterator[Any]:
+    """The default gateway factory: a bus from ``controller`` and a :class:`Gateway` on it.
+
+    The gateway and then the bus are closed on exit (the gateway does not own its bus).
+    """
+    from clients.powercube.gateway import Gateway
+    from clients.powercube.transport import open_bus
+
+    bus = open_bus(controller)
+    try:
+        gw = Gateway(bus, layout)
+        try:
+            yield gw
+        finally:
+            gw.close()
+    finally:
+        bus.shutdown()
+
+
+def version_label(v: ModelVersion) -> str:
+    """The version id sent to the controller (QUERY_ACTIVE reports it): ``config<C>-v<N>``."""
+    return f"config{v.configuration_id}-v{v.number}"
+
+
+def model_hash(robot: Robot, label: str) -> str:
+    """SHA-256 (hex) of the ``PCRM`` blob the gateway pushes for ``robot`` as ``label``."""
+    from clients.powercube import codec
+
+    return codec.model_hash(codec.encode(robot, label)).hex()
+
+
+# ------------------------------------------------------------------ deployments
+def create_deployment(
+    db: Session,
+    v: ModelVersion,
+    controller: str,
+    who: Principal,
+    request_id: str | None = None,
+    *,
+    move_alias: bool = True,
+) -> Deployment:
+    """Record a deployment of version ``v`` to ``controller`` (audited; deployer role).
+
+    The caller commits and then dispatches ``row.id`` to a worker.
+    """
+    if not who.allows(Role.deployer):
+        raise Problem(
+            403,
+            "Forbidden",
+            f"deploying needs the deployer role; the token has {who.role.name}",
+            slug="forbidden",
+        )
+    controller = check_controller(controller)
+    row = versions.create_deployment(db, v, controller, who, request_id)
+    row.version_label = version_label(v)
+    row.transfer_id = row.id & 0xFFFFFFFF
+    row.move_alias = bool(move_alias)
+    db.flush()
+    return row
+
+
+def list_deployments(
+    db: Session,
+    after: int,
+    limit: int,
+    *,
+    version_id: int | None = None,
+    configuration_id: int | None = None,
+    status: str | None = None,
+) -> list[Deployment]:
+    q = select(Deployment).where(Deployment.id > after)
+    if version_id is not None:
+        q = q.where(Deployment.version_id == version_id)
+    if configuration_id is not None:
+        q = q.where(
+            Deployment.version_id.in_(
+                select(ModelVersion.id).where(ModelVersion.configuration_id == configuration_id)
+            )
+        )
+    if status is not None:
+        q = q.where(Deployment.status == status)
+    return list(db.scalars(q.order_by(Deployment.id).limit(limit)))
+
+
+def pending_deployments(db: Session, now: dt.datetime | None = None) -> list[int]:
+    """Ids of deployments a worker may claim now (pending, or pushing with an expired lease)."""
+    now = now or utcnow()
+    return list(db.scalars(select(Deployment.id).where(_claimable(Deployment, "pushing", now))))
+
+
+def _claimable(table: Any, busy: str, now: dt.datetime) -> Any:
+    return or_(
+        table.status == "pending",
+        and_(
+            table.status == busy,
+            or_(table.lease_expires_at.is_(None), table.lease_expires_at < now),
+        ),
+    )
+
+
+def _claim(
+    s: Session, table: Any, row_id: int, busy: str, owner: str, lease: float
+) -> bool:
+    now = utcnow()
+    taken = s.execute(
+        update(table)
+        .where(table.id == row_id, _claimable(table, busy, now))
+        .values(
+            status=busy,
+            lease_owner=owner,
+            lease_expires_at=now + dt.timedelta(seconds=lease),
+            started_at=now,
+            tries=table.tries + 1,
+        )
+        .execution_options(synchronize_session=False)
+    ).rowcount  # type: ignore[attr-defined]
+    return bool(taken == 1)
+
+
+def default_owner() -> str:
+    import os
+    import uuid
+
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def _principal(s: Session, token_id: int | None) -> Principal:
+    """The creator's principal (for audit rows written by the worker), else the system."""
+    if token_id is None:
+        return SYSTEM
+    tok = s.get(ApiToken, token_id)
+    if tok is None:
+        return SYSTEM
+    return Principal(tok.id, tok.name, Role[tok.role])
+
+
+def _matrix(T: Array) -> list[list[float]]:
+    return [[float(x) for x in row] for row in np.asarray(T, dtype=float)]
+
+
+def predicted_tool_pose(model: Robot, q: Array) -> Array:
+    """T_{world,tool} (4, 4), mm, that ``model`` predicts for all joint values ``q`` (n_joints,).
+
+    T_world_tool = T_world_base · T_base_platform(q) · T_platform_tool, with
+    T_base_platform the least-squares rigid fit of the platform points onto
+    the leg ends (eqs. 4.22-4.25, :func:`kinematics.fk.forward_sensor`).
+    """
+    from kinematics.fk import forward_sensor
+
+    T_bp = forward_sensor(model, np.asarray(q, dtype=float)[None]).T_base_platform[0]
+    return np.asarray(model.T_world_base @ T_bp @ model.T_platform_tool)
+
+
+def pose_difference(Ta: Array, Tb: Array) -> tuple[float, float]:
+    """(translation distance mm, rotation angle rad) between two poses."""
+    from kinematics.se3 import log_so3
+
+    dp = float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]))
+    dR = Ta[:3, :3].T @ Tb[:3, :3]
+    return dp, float(np.linalg.norm(log_so3(dR)))
+
+
+def _tool_check(gw: _Gateway, model: Robot, tool_before: Array | None) -> dict[str, Any]:
+    """Where the controller puts the tool after activation vs. where ``model`` predicts it."""
+    q = gw.read_joints()
+    after = gw.query_tool()
+    pred = predicted_tool_pose(model, q)
+    err_mm, err_rad = pose_difference(after, pred)
+    out: dict[str, Any] = {
+        "q": [float(x) for x in q],
+        "tool_after": _matrix(after),
+        "tool_predicted": _matrix(pred),
+        "tool_error_mm": err_mm,
+        "tool_error_rad": err_rad,
+    }
+    if tool_before is not None:
+        out["tool_before"] = _matrix(tool_before)
+        out["tool_change_mm"], out["tool_change_rad"] = pose_difference(tool_before, after)
+    return out
+
+
+def _transient(exc: BaseException) -> bool:
+    """Worth a retry: the controller or its hub was not reachable (nothing was pushed)."""
+    from clients.powercube.gateway import ControllerTimeout
+
+    return isinstance(exc, OSError | ControllerTimeout | ConnectionError)
+
+
+def run_deployment(
+    session_factory: SessionFactory,
+    deployment_id: int,
+    gateway_factory: GatewayFactory = open_gateway,
+    *,
+    owner: str | None = None,
+    lease_seconds: float = LEASE_SECONDS,
+    final: bool = True,
+    push_timeout: float = 20.0,
+    push_retries: int = 3,
+) -> str:
+    """Claim, push and record deployment ``deployment_id``; returns its status.
+
+    A deployment that another worker holds (or that is finished) is not touched;
+    its current status is returned. With ``final=False`` a transient failure
+    before the push (hub unreachable, controller silent) puts the record back to
+    ``pending`` and raises :class:`DeploymentRetry` so that the caller retries
+    later; with ``final=True`` it records ``failed``.
+
+    Raises
+    ------
+    LookupError
+        If the deployment does not exist.
+    """
+    owner = owner or default_owner()
+    with session_factory() as s, s.begin():
+        taken = _claim(s, Deployment, deployment_id, "pushing", owner, lease_seconds)
+        d = s.get(Deployment, deployment_id)
+        if d is None:
+            raise LookupError(f"deployment {deployment_id} does not exist")
+        if not taken:
+            return d.status
+        v = s.get(ModelVersion, d.version_id)
+        assert v is not None
+        cfg = s.get(Configuration, v.configuration_id)
+        assert cfg is not None
+        model = Robot.from_dict(json.loads(v.robot_json))
+        layout = configuration_robot(cfg)
+        label = d.version_label or version_label(v)
+        transfer_id = int(d.transfer_id if d.transfer_id is not None else deployment_id) & 0xFFFFFFFF
+        controller = d.controller
+        config_id, vid = v.configuration_id, v.id
+
+    fields: dict[str, Any] = {"version_label": label, "transfer_id": transfer_id}
+    outcome: dict[str, Any] = {}
+    try:
+        check_controller(controller)
+        with gateway_factory(controller, layout) as gw:
+            before = gw.query_active()
+            fields["previous_hash"] = before.hash
+            try:
+                tool_before: Array | None = gw.query_tool()
+            except Exception as exc:  # the tool pose is a check, not a precondition
+                tool_before, outcome["tool_before_error"] = None, str(exc)
+            out = gw.push_model(
+                model, label, transfer_id=transfer_id, timeout=push_timeout, retries=push_retries
+            )
+            outcome.update(
+                {k: out.to_dict()[k] for k in ("elapsed_s", "rounds", "bytes_sent", "detail")}
+            )
+            fields.update(attempts=out.attempts, nack_reason=out.nack_reason, model_hash=out.model_hash)
+            status = {"verified": "deployed", "rejected": "rejected"}.get(out.status, "failed")
+            active = out.active_hash
+            if out.status != "verified":
+                try:  # the controller's active model after a refusal (the previous one)
+                    active = gw.query_active().hash
+                except Exception as exc:
+                    outcome["active_query_error"] = str(exc)
+            fields["active_hash"] = active
+            detail = out.detail if out.status == "verified" else (
+                f"{out.nack_reason}: {out.detail}" if out.nack_reason else out.detail
+            )
+            if status == "deployed":
+                try:
+                    outcome.update(_tool_check(gw, model, tool_before))
+                except Exception as exc:
+                    outcome["tool_check_error"] = str(exc)
+    except Problem as exc:
+        status, detail = "failed", f"controller: {exc.detail}"
+    except Exception as exc:
+        if not final and _transient(exc):
+            _release(session_factory, Deployment, deployment_id, owner)
+            raise DeploymentRetry(f"deployment {deployment_id}: {controller}: {exc}") from exc
+        status, detail = "failed", f"could not push to {controller}: {exc}"
+    return _finish_deployment(
+        session_factory, deployment_id, owner, status, detail, fields, outcome, config_id, vid
+    )
+
+
+def _release(session_factory: SessionFactory, table: Any, row_id: int, owner: str) -> None:
+    with session_factory() as s, s.begin():
+        s.execute(
+            update(table)
+            .where(table.id == row_id, table.lease_owner == owner)
+            .values(status="pending", lease_owner=None, lease_expires_at=None)
+            .execution_options(synchronize_session=False)
+        )
+
+
+def _finish_deployment(
+    session_factory: SessionFactory,
+    deployment_id: int,
+    owner: str,
+    status: str,
+    detail: str,
+    fields: dict[str, Any],
+    outcome: dict[str, Any],
+    config_id: int,
+    version_id: int,
+) -> str:
+    with session_factory() as s, s.begin():
+        d = s.get(Deployment, deployment_id)
+        assert d is not None
+        if d.lease_owner != owner or d.status != "pushing":
+            log.warning("deployment %s: lease lost to %s; outcome dropped", deployment_id, d.lease_owner)
+            return d.status
+        for k, val in fields.items():
+            setattr(d, k, val)
+        d.status, d.detail = status, detail[:2000]
+        d.outcome_json = dumps(outcome)
+        d.finished_at = utcnow()
+        d.lease_owner, d.lease_expires_at = None, None
+        who = _principal(s, d.created_by_id)
+        record(
+            s,
+            who,
+            "deployment.finish",
+            f"deployments/{deployment_id}",
+            {
+                "version_id": version_id,
+                "controller": d.controller,
+                "status": status,
+                "attempts": d.attempts,
+                "nack_reason": d.nack_reason,
+                "model_hash": d.model_hash,
+                "active_hash": d.active_hash,
+                "previous_hash": d.previous_hash,
+                "detail": d.detail,
+            },
+        )
+        if status == "deployed" and d.move_alias:
+            _move_deployed_alias(s, config_id, version_id, who, deployment_id)
+    return status
+
+
+def _move_deployed_alias(
+    s: Session, config_id: int, version_id: int, who: Principal, deployment_id: int
+) -> None:
+    """Point ``deployed`` at the version now active on the controller (audited)."""
+    get_configuration(s, config_id, for_update=True)  # serialises alias moves
+    row = s.scalar(
+        select(Alias).where(Alias.configuration_id == config_id, Alias.name == "deployed")
+    )
+    before = row.version_id if row else None
+    if before == version_id:
+        return
+    if row is None:
+        row = Alias(
+            configuration_id=config_id,
+            name="deployed",
+            version_id=version_id,
+            updated_by_id=who.token_id,
+        )
+        s.add(row)
+    else:
+        row.version_id = version_id
+        row.revision += 1
+        row.updated_at = utcnow()
+        row.updated_by_id = who.token_id
+    s.flush()
+    before_v = s.get(ModelVersion, before) if before else None
+    v = s.get(ModelVersion, version_id)
+    assert v is not None
+    record(
+        s,
+        who,
+        "alias.move",
+        versions.alias_resource(config_id, "deployed"),
+        {
+            "from_version_id": before,
+            "from": f"v{before_v.number}" if before_v else None,
+            "to_version_id": version_id,
+            "to": f"v{v.number}",
+            "reason": f"deployment {deployment_id} verified by the controller",
+        },
+    )
+
+
+# ------------------------------------------------------------------ collections
+def parse_plan(body: dict[str, Any], layout: Robot, max_poses: int) -> tuple[Array, str]:
+    """The pose plan (P, n_act) of a collection request and its source.
+
+    ``{"poses": [[q_act...], ...]}`` gives actuated targets (rad / mm) directly;
+    ``{"plan": {"n_poses": N, "seed": S}}`` samples N reachable, well-conditioned
+    platform poses inside the workspace (:func:`calibration.simulation.sample_poses`)
+    and takes their actuated joints.
+    """
+    n_act = int(np.sum(layout.actuated_mask))
+    if ("poses" in body) == ("plan" in body):
+        raise invalid("poses", "give exactly one of 'poses' (actuated targets) or 'plan'")
+    if "poses" in body:
+        raw = body["poses"]
+        if not isinstance(raw, list) or not raw:
+            raise invalid("poses", f"must be a non-empty list of [{n_act} actuated values]")
+        if len(raw) > max_poses:
+            raise invalid("poses", f"{len(raw)} poses; at most {max_poses}")
+        lim = layout.limits[layout.actuated_mask]
+        plan = np.empty((len(raw), n_act))
+        for k, pose in enumerate(raw):
+            if not isinstance(pose, list) or len(pose) != n_act:
+                raise invalid(f"poses[{k}]", f"must be a list of {n_act} numbers (actuated joints)")
+            for j, x in enumerate(pose):
+                if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+                    raise invalid(f"poses[{k}][{j}]", "must be a finite number (rad or mm)")
+                if not lim[j, 0] <= x <= lim[j, 1]:
+                    raise invalid(
+                        f"poses[{k}][{j}]",
+                        f"{x} is outside the joint limits [{lim[j, 0]}, {lim[j, 1]}]",
+                    )
+                plan[k, j] = float(x)
+        return plan, "explicit"
+    spec = body["plan"]
+    if not isinstance(spec, dict):
+        raise invalid("plan", "must be an object {'n_poses': N, 'seed': S}")
+    extra = set(spec) - {"n_poses", "seed"}
+    if extra:
+        raise invalid(f"plan.{sorted(extra)[0]}", "unknown field")
+    n = spec.get("n_poses")
+    limit = min(max_poses, MAX_PLANNED_POSES)
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= limit:
+        raise invalid("plan.n_poses", f"must be an integer in 1..{limit}")
+    seed = spec.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise invalid("plan.seed", "must be a non-negative integer")
+    from calibration.simulation import sample_poses
+
+    try:
+        _, q = sample_poses(layout, n, seed)
+    except ValueError as exc:
+        raise invalid("plan.n_poses", str(exc)) from None
+    return np.asarray(q[:, layout.actuated_mask], dtype=float), "sampled"
+
+
+def create_collection(
+    db: Session,
+    config_id: int,
+    body: Any,
+    who: Principal,
+    default_controller: str | None,
+    max_poses: int,
+    request_id: str | None = None,
+) -> Collection:
+    """Record a collection job on configuration ``config_id`` (audited)."""
+    if not isinstance(body, dict):
+        raise invalid("body", "must be a JSON object")
+    extra = set(body) - {"controller", "poses", "plan"}
+    if extra:
+        raise invalid(sorted(extra)[0], "unknown field; known: controller, poses, plan")
+    cfg = get_configuration(db, config_id)
+    controller = resolve_controller(body.get("controller"), default_controller)
+    plan, source = parse_plan(body, configuration_robot(cfg), max_poses)
+    row = Collection(
+        configuration_id=cfg.id,
+        controller=controller,
+        plan_json=dumps(plan.tolist()),
+        plan_source=source,
+        n_poses=int(plan.shape[0]),
+        created_by_id=who.token_id,
+    )
+    db.add(row)
+    db.flush()
+    record(
+        db,
+        who,
+        "collection.create",
+        f"collections/{row.id}",
+        {"configuration_id": cfg.id, "controller": controller, "n_poses": row.n_poses,
+         "plan_source": source},
+        request_id,
+    )
+    return row
+
+
+def get_collection(db: Session, collection_id: int) -> Collection:
+    row = db.get(Collection, collection_id)
+    if row is None:
+        raise not_found("collection", collection_id)
+    return row
+
+
+def list_collections(
+    db: Session, after: int, limit: int, configuration_id: int | None = None
+) -> list[Collection]:
+    q = select(Collection).where(Collection.id > after)
+    if configuration_id is not None:
+        q = q.where(Collection.configuration_id == configuration_id)
+    return list(db.scalars(q.order_by(Collection.id).limit(limit)))
+
+
+def pending_collections(db: Session, now: dt.datetime | None = None) -> list[int]:
+    now = now or utcnow()
+    return list(db.scalars(select(Collection.id).where(_claimable(Collection, "running", now))))
+
+
+def collection_view(c: Collection, *, with_plan: bool = False) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "id": c.id,
+        "configuration_id": c.configuration_id,
+        "controller": c.controller,
+        "status": c.status,
+        "n_poses": c.n_poses,
+        "plan_source": c.plan_source,
+        "session_id": c.session_id,
+        "detail": c.detail,
+        "tries": c.tries,
+        "created_at": c.created_at.isoformat(),
+        "created_by": c.created_by_id,
+        "started_at": c.started_at.isoformat() if c.started_at else None,
+        "finished_at": c.finished_at.isoformat() if c.finished_at else None,
+    }
+    if with_plan:
+        out["poses"] = json.loads(c.plan_json)
+    return out
+
+
+def run_collection(
+    session_factory: SessionFactory,
+    collection_id: int,
+    gateway_factory: GatewayFactory = open_gateway,
+    *,
+    owner: str | None = None,
+    lease_seconds: float = LEASE_SECONDS,
+    final: bool = True,
+    timeout_per_pose: float = 10.0,
+    max_poses: int = 10_000,
+) -> str:
+    """Claim collection ``collection_id``, drive the pose plan, store the session.
+
+    Returns the status (``done`` with ``session_id`` set, or ``failed`` with the
+    reason in ``detail``). Transient failures with ``final=False`` release the
+    claim and raise :class:`DeploymentRetry`.
+    """
+    owner = owner or default_owner()
+    with session_factory() as s, s.begin():
+        taken = _claim(s, Collection, collection_id, "running", owner, lease_seconds)
+        c = s.get(Collection, collection_id)
+        if c is None:
+            raise LookupError(f"collection {collection_id} does not exist")
+        if not taken:
+            return c.status
+        cfg = s.get(Configuration, c.configuration_id)
+        assert cfg is not None
+        layout = configuration_robot(cfg)
+        plan = np.asarray(json.loads(c.plan_json), dtype=float)
+        controller = c.controller
+    sess = None
+    try:
+        check_controller(controller)
+        with gateway_factory(controller, layout) as gw:
+            gw.connect()
+            sess = gw.collect_session(plan, timeout_per_pose=timeout_per_pose)
+        status, detail = "done", f"{plan.shape[0]} poses measured on {controller}"
+    except Problem as exc:
+        status, detail = "failed", f"controller: {exc.detail}"
+    except Exception as exc:
+        if not final and _transient(exc):
+            _release(session_factory, Collection, collection_id, owner)
+            raise DeploymentRetry(f"collection {collection_id}: {controller}: {exc}") from exc
+        status, detail = "failed", f"collection on {controller} failed: {exc}"
+    with session_factory() as s, s.begin():
+        c = s.get(Collection, collection_id)
+        assert c is not None
+        if c.lease_owner != owner or c.status != "running":
+            log.warning("collection %s: lease lost; readings dropped", collection_id)
+            return c.status
+        who = _principal(s, c.created_by_id)
+        if sess is not None:
+            cfg = s.get(Configuration, c.configuration_id)
+            assert cfg is not None
+            doc = sess.to_dict(layout)
+            doc["robot"] = layout.name
+            try:
+                row = create_session(
+                    s,
+                    cfg,
+                    doc,
+                    {
+                        "device": f"powercube-gateway {controller}",
+                        "operator": who.name,
+                        "measured_at": utcnow(),
+                        "notes": f"collection {collection_id}: {c.plan_source} plan of "
+                        f"{c.n_poses} poses",
+                    },
+                    who,
+                    max_poses,
+                )
+                c.session_id = row.id
+            except Problem as exc:
+                status, detail = "failed", f"the readings do not form a valid session: {exc.detail}"
+        c.status, c.detail = status, detail[:2000]
+        c.finished_at = utcnow()
+        c.lease_owner, c.lease_expires_at = None, None
+        record(
+            s,
+            who,
+            "collection.finish",
+            f"collections/{collection_id}",
+            {"status": status, "session_id": c.session_id, "detail": c.detail},
+        )
+    return status

@@ -1,0 +1,199 @@
+"""Routes for deployments (version -> controller) and collection jobs (pose plan -> session).
+
+``POST /versions/{id}/deployments`` and ``GET /deployments/{id}`` are the
+registry's routes (:mod:`service.versions.views`); this router adds deploying
+by reference (``approved``, ``v3``) with the configured default controller,
+listing, and the collection jobs. New records are dispatched to a worker
+through ``app.state.dispatch_deployment`` / ``app.state.dispatch_collection``
+after the commit (see :mod:`workers.deploy_tasks`).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Header, Query, Request
+from starlette.responses import Response
+
+from service.common.examples import ex
+from service.common.http import (
+    idempotent_replay,
+    idempotent_store,
+    page_response,
+    request_fingerprint,
+)
+from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.deployments import service as dsvc
+from service.deployments.models import COLLECTION_STATES, DEPLOYMENT_STATES
+from service.deps import AppSettings, DbSession, Deployer, Operator, Pagination, RequestId, Viewer
+from service.problems import invalid
+from service.robots.service import get_configuration
+from service.versions import service as vsvc
+
+router = APIRouter(tags=["deployments"])
+
+IdemKey = Annotated[
+    str | None, Header(description="Retries with the same key return the first response")
+]
+
+
+def _dispatch(request: Request, hook: str, ident: int) -> None:
+    fn = getattr(request.app.state, hook, None)
+    if fn is not None:
+        fn(ident)
+
+
+@router.post(
+    "/configurations/{config_id}/deployments",
+    status_code=202,
+    summary="Deploy a version (number, 'v3' or alias) to a controller (deployer)",
+    responses={
+        202: {"description": "recorded; a worker pushes it (status at Location)"},
+        403: {"description": "deploying needs the deployer role"},
+    },
+)
+def post_configuration_deployment(
+    config_id: int,
+    request: Request,
+    db: DbSession,
+    who: Deployer,
+    rid: RequestId,
+    settings: AppSettings,
+    body: Annotated[
+        dict[str, Any],
+        Body(
+            openapi_examples={
+                "approved": ex(
+                    "Deploy what 'approved' points at",
+                    {"version": "approved", "controller": "hub:///run/parcal/cell3.sock"},
+                ),
+                "default": ex("Version 3 to PARCAL_CONTROLLER_URL", {"version": "v3"}),
+            }
+        ),
+    ],
+    idempotency_key: IdemKey = None,
+) -> Response:
+    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
+    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
+    if replay is not None:
+        return replay
+    extra = set(body) - {"version", "controller", "move_alias", "reason"}
+    if extra:
+        raise invalid(sorted(extra)[0], "unknown field; known: version, controller, move_alias")
+    ref = body.get("version")
+    if isinstance(ref, bool) or not isinstance(ref, int | str):
+        raise invalid("version", "required: a version number (3), label ('v3') or alias")
+    get_configuration(db, config_id)
+    v = vsvc.resolve(db, config_id, str(ref))
+    move_alias = body.get("move_alias", True)
+    if not isinstance(move_alias, bool):
+        raise invalid("move_alias", "must be true or false")
+    controller = dsvc.resolve_controller(body.get("controller"), settings.controller_url)
+    d = dsvc.create_deployment(db, v, controller, who, rid, move_alias=move_alias)
+    out = vsvc.deployment_view(d)
+    location = f"/deployments/{d.id}"
+    idempotent_store(
+        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
+    )
+    db.commit()
+    _dispatch(request, "dispatch_deployment", d.id)
+    return json_response(out, 202, headers={"Location": location})
+
+
+@router.get("/deployments", summary="Deployments, newest last (filter by version, configuration, status)")
+def list_deployments(
+    db: DbSession,
+    who: Viewer,
+    request: Request,
+    page: Pagination,
+    version_id: Annotated[int | None, Query(ge=1)] = None,
+    configuration_id: Annotated[int | None, Query(ge=1)] = None,
+    status: Annotated[str | None, Query(description=", ".join(DEPLOYMENT_STATES))] = None,
+) -> Response:
+    if status is not None and status not in DEPLOYMENT_STATES:
+        raise invalid("query.status", f"must be one of {', '.join(DEPLOYMENT_STATES)}")
+    rows = dsvc.list_deployments(
+        db,
+        page.after,
+        page.limit,
+        version_id=version_id,
+        configuration_id=configuration_id,
+        status=status,
+    )
+    items = [vsvc.deployment_view(d) for d in rows]
+    return page_response(request, items, page, rows[-1].id if rows else None)
+
+
+@router.post(
+    "/configurations/{config_id}/collections",
+    status_code=202,
+    summary="Measure a session through the gateway: explicit poses or N planned poses (operator)",
+    responses={202: {"description": "recorded; a worker drives the robot (status at Location)"}},
+)
+def post_collection(
+    config_id: int,
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    rid: RequestId,
+    settings: AppSettings,
+    body: Annotated[
+        dict[str, Any],
+        Body(
+            openapi_examples={
+                "planned": ex(
+                    "30 poses sampled inside the workspace",
+                    {"plan": {"n_poses": 30, "seed": 1}, "controller": "hub:///tmp/pc.sock"},
+                ),
+                "explicit": ex(
+                    "Actuated joint targets (rad)",
+                    {"poses": [[0.1, -0.2, 0.0, 0.1, 0.2, -0.1]]},
+                ),
+            }
+        ),
+    ],
+    idempotency_key: IdemKey = None,
+) -> Response:
+    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
+    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
+    if replay is not None:
+        return replay
+    c = dsvc.create_collection(
+        db, config_id, body, who, settings.controller_url, settings.max_poses, rid
+    )
+    out = dsvc.collection_view(c)
+    location = f"/collections/{c.id}"
+    idempotent_store(
+        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
+    )
+    db.commit()
+    _dispatch(request, "dispatch_collection", c.id)
+    return json_response(out, 202, headers={"Location": location})
+
+
+@router.get("/collections/{collection_id}", summary="A collection job (session_id once done)")
+def get_collection(
+    collection_id: int,
+    db: DbSession,
+    who: Viewer,
+    poses: Annotated[bool, Query(description="include the pose plan")] = False,
+) -> Response:
+    return json_response(
+        dsvc.collection_view(dsvc.get_collection(db, collection_id), with_plan=poses)
+    )
+
+
+@router.get("/collections", summary="Collection jobs, newest last")
+def list_collections(
+    db: DbSession,
+    who: Viewer,
+    request: Request,
+    page: Pagination,
+    configuration_id: Annotated[int | None, Query(ge=1)] = None,
+) -> Response:
+    rows = dsvc.list_collections(db, page.after, page.limit, configuration_id)
+    items = [dsvc.collection_view(c) for c in rows]
+    return page_response(request, items, page, rows[-1].id if rows else None)
+
+
+__all__ = ["COLLECTION_STATES", "router"]
