@@ -371,3 +371,26 @@ def test_target_on_yaw_axis_is_solved_with_q1_zero() -> None:
     assert valid.sum() == 2  # the two elbow branches, no yaw twin
     assert np.allclose(q[valid][:, 0], 0.0)
     assert np.abs(rob.leg_end_position(0, q[valid]) - p).max() < TOL_MM
+
+
+def test_mixed_leg_sizes_assemble() -> None:
+    # leg 2 gets an extra (redundant) wrist joint: 3 + 3 + 4 joints, numerical on leg 2
+    rob = nominal()
+    leg = rob.legs[2]
+    extra = Dyad(se3.make_transform(None, [100.0, 0.0, 0.0]), np.array([0, 0, 0, 0, 1.0, 0]), True)
+    end = leg.leg_end - np.array([100.0, 0.0, 0.0])
+    legs = (*rob.legs[:2], Leg(dyads=(*leg.dyads, extra), leg_end=end, name="leg3"))
+    mixed = rob.replace(legs=legs)
+    assert mixed.leg_sizes == (3, 3, 4)
+    assert ik.leg_method(mixed, 2)[0] == "numerical"
+    T = home_T()[None]
+    res = ik.inverse(mixed, T)
+    assert res.q.shape == (1, 64, 10)
+    assert res.valid.any()
+    assert_branches_exact(mixed, T, res)
+    # leg 0/1 slices of every valid branch are closed-form branches of those legs
+    for k in (0, 1):
+        sl = mixed.leg_slice(k)
+        lq = res.leg_q[k][0]
+        d = np.abs(wrap(res.q[0][res.valid[0]][:, None, sl] - lq[None])).max(axis=2)
+        assert (np.nanmin(d, axis=1) == 0).all()
