@@ -115,15 +115,16 @@ def tool_pose_change(
 
 
 def _system(job: Job, why: str) -> Principal:
+    """The actor of automatic changes: the job's creator token (may be None), admin rights."""
     return Principal(
-        token_id=job.created_by_id or 0, name=f"parcal-worker ({why})", role=Role.admin
+        token_id=job.created_by_id,  # type: ignore[arg-type]
+        name=f"parcal-worker ({why})",
+        role=Role.admin,
     )
 
 
 def _move(s: Session, job: Job, v: ModelVersion, alias: str, reason: str) -> None:
     who = _system(job, reason)
-    if who.token_id == 0:
-        who = Principal(token_id=None, name=who.name, role=Role.admin)  # type: ignore[arg-type]
     set_alias(
         s,
         v.configuration_id,

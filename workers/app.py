@@ -32,7 +32,7 @@ _wcfg = WorkerSettings()
 BROKER = _wcfg.broker_url or "redis://127.0.0.1:6379/0"
 RUN_JOB = "parcal.run_job"
 
-app = Celery("parcal", broker=BROKER, include=["workers.app"])
+app = Celery("parcal", broker=BROKER, include=["workers.app", "workers.deploy_tasks"])
 app.conf.update(
     task_acks_late=True,
     task_reject_on_worker_lost=True,

@@ -355,12 +355,13 @@ def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = 
 
 
 def _guard(fn: Any, outcome: str) -> str:
+    """Run the final write ``fn``; its own outcome (if it returns one) wins over ``outcome``."""
     try:
-        fn()
+        got = fn()
     except LeaseLost as exc:
         log.warning("%s", exc)
         return "lost"
-    return outcome
+    return got if isinstance(got, str) else outcome
 
 
 def _is_soft_time_limit(exc: BaseException) -> bool:

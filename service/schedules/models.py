@@ -74,16 +74,19 @@ class AcceptanceRule(Base):
     """Move ``alias`` to a new version when its validation metric passes both limits.
 
     ``metric`` names a number in the version's metrics (dotted path, default
-    ``validation.after.mean``); ``min_improvement`` is how much lower it must be
-    than the same metric of the version the alias points at now, ``max_value``
-    an absolute ceiling (both in the metric's unit, mm for the default).
+    ``validation.after.leg_end_distance_error_mm.mean``); ``min_improvement`` is
+    how much lower it must be than the same metric of the version the alias
+    points at now, ``max_value`` an absolute ceiling (both in the metric's
+    unit, mm for the default).
     """
 
     __tablename__ = "acceptance_rules"
 
     configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), primary_key=True)
     alias: Mapped[str] = mapped_column(String(32), default="candidate")
-    metric: Mapped[str] = mapped_column(String(200), default="validation.after.mean")
+    metric: Mapped[str] = mapped_column(
+        String(200), default="validation.after.leg_end_distance_error_mm.mean"
+    )
     min_improvement: Mapped[float | None] = mapped_column(Float, nullable=True)
     max_value: Mapped[float | None] = mapped_column(Float, nullable=True)
     drift_threshold_mm: Mapped[float | None] = mapped_column(Float, nullable=True)

@@ -1,0 +1,351 @@
+"""The executor, reconciler, acceptance rules, drift, scheduler and event stream, in-process.
+
+These call :func:`workers.executor.execute` directly on a real SQLite
+database (the real-process tests are in test_redis_workers / test_embedded).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import threading
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select, update
+
+from service.jobs.models import Job
+from service.schedules.models import AcceptanceRule, DriftFlag, JobDispatch, Schedule, ScheduleRun
+from service.versions.models import Alias
+from tests.workers.conftest import ADMIN, World
+from workers.executor import claim, execute
+from workers.reconciler import reconcile
+from workers.settings import WorkerSettings
+
+CFG = WorkerSettings(
+    lease_seconds=2.0, retry_backoff_seconds=0.0, requeue_after_seconds=1.0, test_hooks=True
+)
+
+
+def test_claim_is_exclusive_and_duplicates_do_nothing(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid)
+    wins: list[Any] = []
+    barrier = threading.Barrier(4)
+
+    def go(k: int) -> None:
+        barrier.wait()
+        wins.append(claim(w.db, job_id, f"w{k}", CFG))
+
+    ts = [threading.Thread(target=go, args=(k,)) for k in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert sum(c is not None for c in wins) == 1
+    assert w.job(job_id).attempt == 1 and w.job(job_id).status == "running"
+    assert execute(w.db, job_id, "late", CFG) == "skipped"  # owned, lease alive
+
+
+def test_success_writes_one_version_with_lineage_and_metrics(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid)
+    assert execute(w.db, job_id, "w", CFG) == "succeeded"
+    assert execute(w.db, job_id, "w2", CFG) == "skipped"  # a second delivery
+    from service.versions.models import ModelVersion
+
+    with w.db.read() as s:
+        v = s.scalar(select(ModelVersion).where(ModelVersion.job_id == job_id))
+        assert v is not None and v.number == 1
+        assert json.loads(v.session_ids_json) == [w.sessions[cid]]
+        m = json.loads(v.metrics_json)
+        before = m["calibration"]["before"]["mean_leg_end_distance_error_mm"]
+        after = m["calibration"]["after"]["mean_leg_end_distance_error_mm"]
+        assert after < 0.01 * before  # the preset errors are identified
+    assert w.progress_attempts(job_id) == {1}
+
+
+def test_lease_taken_over_means_no_write(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid, {"test_hooks": {"sleep_per_iteration_s": 0.3}})
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "old", CFG)))
+    t.start()
+    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    # another worker's reconciler decided the lease expired and a new owner took it
+    with w.db.transaction() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(lease_owner="new", attempt=2))
+    t.join(20)
+    assert out == ["lost"]
+    assert w.versions_of_job(job_id) == 0 and w.job(job_id).lease_owner == "new"
+
+
+def test_cancel_stops_at_next_iteration(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid, {"test_hooks": {"sleep_per_iteration_s": 0.3}})
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "w", CFG)))
+    t.start()
+    w.wait(lambda: len(w.progress_attempts(job_id)) > 0, 10, "first iteration")
+    with w.db.transaction() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
+    t.join(20)
+    assert out == ["cancelled"] and w.job(job_id).status == "cancelled"
+    assert w.versions_of_job(job_id) == 0
+
+
+def test_time_limit_fails_with_reason(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    opts = {"time_limit_s": 0.5, "test_hooks": {"sleep_per_iteration_s": 0.3}}
+    job_id = w.create_job(cid, opts)
+    assert execute(w.db, job_id, "w", CFG) == "failed"
+    err = json.loads(w.job(job_id).error_json or "{}")
+    assert err["title"] == "Time limit exceeded" and "0.5 s" in err["detail"]
+    assert w.versions_of_job(job_id) == 0
+
+
+def test_transient_failure_retries_with_backoff_then_succeeds(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid, {"test_hooks": {"transient_failures": 1}})
+    slow = WorkerSettings(retry_backoff_seconds=30.0, test_hooks=True)
+    assert execute(w.db, job_id, "w", slow) == "retry"
+    assert w.job(job_id).status == "queued"
+    assert execute(w.db, job_id, "w", slow) == "skipped"  # backing off
+    with w.db.transaction() as s:
+        d = s.get(JobDispatch, job_id)
+        assert d is not None and d.not_before is not None and d.last_error
+        d.not_before = d.not_before - dt.timedelta(seconds=31)
+    assert execute(w.db, job_id, "w", slow) == "succeeded"
+    assert w.job(job_id).attempt == 2 and w.versions_of_job(job_id) == 1
+
+
+def test_transient_failures_exhaust_attempts(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid, {"test_hooks": {"transient_failures": 9}})
+    outs = [execute(w.db, job_id, "w", CFG) for _ in range(3)]
+    assert outs == ["retry", "retry", "failed"]
+    err = json.loads(w.job(job_id).error_json or "{}")
+    assert "3 attempts" in err["detail"] and "simulated outage" in err["detail"]
+
+
+def test_reconciler_requeues_expired_lease_and_gives_up_after_max(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid)
+    past = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=5)
+    sent: list[int] = []
+    for attempt in (1, 2):
+        with w.db.transaction() as s:
+            s.execute(
+                update(Job)
+                .where(Job.id == job_id)
+                .values(
+                    status="running", attempt=attempt, lease_owner="dead", lease_expires_at=past
+                )
+            )
+        r = reconcile(w.db, CFG, sent.append)
+        assert r["requeued"] == 1 and w.job(job_id).status == "queued"
+        assert job_id in r["sent"]
+    with w.db.transaction() as s:
+        s.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(status="running", attempt=3, lease_owner="dead", lease_expires_at=past)
+        )
+    assert reconcile(w.db, CFG, sent.append)["failed"] == 1
+    job = w.job(job_id)
+    assert job.status == "failed" and "stopped renewing its lease" in (job.error_json or "")
+    assert sent.count(job_id) == 2
+
+
+def test_reconciler_resends_unsent_queued_jobs_once_per_period(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid)  # never dispatched (e.g. the API crashed before sending)
+    sent: list[int] = []
+    reconcile(w.db, CFG, sent.append)
+    reconcile(w.db, CFG, sent.append)  # within requeue_after: not again
+    assert sent == [job_id]
+
+
+def _rule(w: World, cid: int, **kw: Any) -> None:
+    with w.db.transaction() as s:
+        s.merge(AcceptanceRule(configuration_id=cid, **kw))
+
+
+def _alias(w: World, cid: int, name: str) -> int | None:
+    with w.db.read() as s:
+        a = s.scalar(select(Alias).where(Alias.configuration_id == cid, Alias.name == name))
+        return a.version_id if a else None
+
+
+def test_acceptance_rule_moves_alias_only_when_it_passes(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    metric = "calibration.after.mean_leg_end_distance_error_mm"
+    _rule(w, cid, alias="candidate", metric=metric, max_value=-1.0)  # unreachable: errors are >= 0
+    j1 = w.create_job(cid)
+    assert execute(w.db, j1, "w", CFG) == "succeeded"
+    assert _alias(w, cid, "candidate") is None
+    _rule(w, cid, alias="candidate", metric=metric, max_value=0.1)
+    j2 = w.create_job(cid)
+    execute(w.db, j2, "w", CFG)
+    v2 = w.job(j2).result_version_id
+    assert _alias(w, cid, "candidate") == v2
+    # the same data again: no improvement of at least 0.01 mm -> the alias stays
+    _rule(w, cid, alias="candidate", metric=metric, max_value=0.1, min_improvement=0.01)
+    j3 = w.create_job(cid)
+    execute(w.db, j3, "w", CFG)
+    assert _alias(w, cid, "candidate") == v2
+
+
+def test_tool_pose_change_matches_a_known_tool_offset() -> None:
+    from kinematics.examples import thesis_robot
+    from workers.acceptance import tool_pose_change
+
+    r = thesis_robot()
+    T = np.array(r.T_platform_tool, dtype=float).copy()
+    T[:3, 3] += [0.3, -0.4, 0.0]  # 0.5 mm in the platform frame: the same at every pose
+    moved = r.replace(T_platform_tool=T)
+    rng = np.random.default_rng(3)
+    qa = rng.uniform(-0.2, 0.2, (6, int(np.sum(r.actuated_mask))))
+    ch = tool_pose_change(r, moved, qa)
+    assert ch["n_poses"] > 0
+    assert ch["max_translation_mm"] == pytest.approx(0.5, abs=1e-9)
+    assert ch["max_rotation_rad"] == pytest.approx(0.0, abs=1e-7)
+    same = tool_pose_change(r, r, qa)
+    assert same["max_translation_mm"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_drift_flag_against_deployed_version(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    from kinematics.examples import thesis_robot
+    from service.versions.service import create_version
+
+    with w.db.transaction() as s:  # deploy the nominal model
+        v = create_version(s, cid, thesis_robot(), method="nominal")
+        s.add(Alias(configuration_id=cid, name="deployed", version_id=v.id))
+    _rule(w, cid, alias="candidate", metric="none", drift_threshold_mm=0.05)
+    job_id = w.create_job(cid)
+    assert execute(w.db, job_id, "w", CFG) == "succeeded"
+    with w.db.read() as s:
+        flags = list(s.scalars(select(DriftFlag).where(DriftFlag.configuration_id == cid)))
+    assert len(flags) == 1
+    assert flags[0].max_translation_mm > 0.05 and flags[0].deployed_version_id == v.id
+    assert "against the deployed v1" in flags[0].detail
+
+
+def test_schedule_two_beats_create_one_job_per_due_time(sqlite_world: World) -> None:
+    from workers.scheduler import run_due
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    due = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)
+    with w.db.transaction() as s:
+        sch = Schedule(
+            configuration_id=cid,
+            interval_seconds=3600.0,
+            method="linear-distance",
+            options_json="{}",
+            source="latest-session",
+            policy="auto-approve",
+            enabled=True,
+            next_run_at=due,
+        )
+        s.add(sch)
+        s.flush()
+        sid = sch.id
+    out: list[list[int]] = []
+    barrier = threading.Barrier(2)
+
+    def beat() -> None:
+        barrier.wait()
+        out.append(run_due(w.db, CFG))
+
+    ts = [threading.Thread(target=beat) for _ in range(2)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    jobs = [j for o in out for j in o]
+    assert len(jobs) == 1
+    with w.db.read() as s:
+        assert len(list(s.scalars(select(ScheduleRun).where(ScheduleRun.schedule_id == sid)))) == 1
+        nxt = s.get(Schedule, sid).next_run_at  # type: ignore[union-attr]
+    assert nxt == due + dt.timedelta(hours=1)
+    assert run_due(w.db, CFG) == []  # restarted beat: nothing new is due
+    assert execute(w.db, jobs[0], "w", CFG) == "succeeded"
+    assert _alias(w, cid, "approved") == w.job(jobs[0]).result_version_id
+
+
+def test_cron_next_and_bad_cron() -> None:
+    from workers.scheduler import _cron_next, parse_cron
+
+    base = dt.datetime(2026, 12, 14, 5, 7, 30, tzinfo=dt.UTC)  # a Monday
+    assert _cron_next(parse_cron("*/15 * * * *"), base) == base.replace(minute=15, second=0)
+    assert _cron_next(parse_cron("0 3 * * 0"), base) == dt.datetime(
+        2026, 12, 20, 3, 0, tzinfo=dt.UTC
+    )
+    with pytest.raises(ValueError, match="5 fields"):
+        parse_cron("0 3 * *")
+    with pytest.raises(ValueError, match="not a valid"):
+        parse_cron("99 3 * * *")
+
+
+def test_schedule_api_and_event_stream(sqlite_world: World) -> None:
+    from service.app import create_app
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    app = create_app(w.settings, database=w.db)
+    h = {"Authorization": f"Bearer {ADMIN}"}
+    with TestClient(app) as c:
+        r = c.post(
+            f"/configurations/{cid}/schedules",
+            headers=h,
+            json={"cron": "0 3 * * *", "method": "linear-distance"},
+        )
+        assert r.status_code == 201, r.text
+        assert r.json()["next_run_at"].endswith("03:00:00+00:00")
+        for body, field in (
+            ({"method": "linear-distance"}, "interval_seconds"),
+            ({"interval_seconds": 5, "method": "linear-distance"}, "interval_seconds"),
+            ({"cron": "x", "method": "linear-distance"}, "cron"),
+            ({"interval_seconds": 600, "method": "nope"}, "method"),
+            ({"interval_seconds": 600, "method": "linear-distance", "policy": "x"}, "policy"),
+        ):
+            r = c.post(f"/configurations/{cid}/schedules", headers=h, json=body)
+            assert r.status_code == 422, body
+            assert r.json()["errors"][0]["field"] == field
+        r = c.put(f"/configurations/{cid}/acceptance-rule", headers=h, json={"alias": "deployed"})
+        assert r.status_code == 422
+        r = c.put(
+            f"/configurations/{cid}/acceptance-rule",
+            headers=h,
+            json={"max_value": 0.1, "drift_threshold_mm": 0.5},
+        )
+        assert r.status_code == 200 and r.json()["alias"] == "candidate"
+        job_id = w.create_job(cid)
+        assert execute(w.db, job_id, "w", CFG) == "succeeded"
+        r = c.get(f"/jobs/{job_id}/events", headers=h)
+        assert r.headers["content-type"].startswith("text/event-stream")
+        events = [b for b in r.text.split("\n\n") if b.strip()]
+        progress = [json.loads(b.split("data: ", 1)[1]) for b in events if "event: progress" in b]
+        assert len(progress) >= 3
+        assert [p["iteration"] for p in progress] == sorted(p["iteration"] for p in progress)
+        assert "event: status" in events[-1] and '"succeeded"' in events[-1]
+        last = progress[1]["id"]
+        r = c.get(f"/jobs/{job_id}/events", headers={**h, "Last-Event-ID": str(last)})
+        again = [b for b in r.text.split("\n\n") if "event: progress" in b]
+        assert len(again) == len(progress) - 2
+        assert c.get("/jobs/999999/events", headers=h).status_code == 404

@@ -1,0 +1,204 @@
+"""Celery tasks and dispatch hooks for deployments and collections (PowerCube gateway).
+
+The bodies are :func:`service.deployments.service.run_deployment` and
+:func:`~service.deployments.service.run_collection`; this module only wires them
+into the workers, following :mod:`workers.app`:
+
+* messages carry only the record id; the task claims the row with one atomic
+  UPDATE, so a duplicate or late delivery does nothing (the record says what
+  happened), and a delivery after a worker died (expired lease) takes over;
+* ``acks_late`` and ``reject_on_worker_lost``: a killed worker's message is
+  re-delivered. The deployment id is the controller transfer id, so a re-push
+  is idempotent on the controller;
+* a transient failure before anything was pushed (hub unreachable, controller
+  silent) puts the record back to ``pending`` and the task retries with
+  exponential backoff; the last retry records ``failed`` with the reason;
+* every Celery worker also sweeps for pending or abandoned records (at start
+  and then every ``reconcile_interval_seconds``) and re-sends them, so a lost
+  message delays a deployment but never loses it.
+
+Without a broker (``parcal serve``'s embedded mode), :func:`attach_dispatcher`
+runs each new record in a daemon thread of the API process (a push takes
+tens of milliseconds; the controller work is I/O).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from celery import signals
+
+from service.db import Database, utcnow
+from service.deployments import service as dsvc
+from service.deployments.models import Collection, Deployment
+from workers.app import app, database, owner_name
+from workers.settings import WorkerSettings
+
+log = logging.getLogger("parcal.workers")
+
+RUN_DEPLOYMENT = "parcal.run_deployment"
+RUN_COLLECTION = "parcal.run_collection"
+MAX_RETRIES = 5
+
+
+def _backoff(retries: int, cfg: WorkerSettings) -> float:
+    return float(min(cfg.retry_backoff_max_seconds, cfg.retry_backoff_seconds * 2**retries))
+
+
+@app.task(
+    name=RUN_DEPLOYMENT, bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None
+)
+def run_deployment_task(self: Any, deployment_id: int) -> str:
+    """Claim and push deployment ``deployment_id`` (a duplicate delivery does nothing)."""
+    cfg = WorkerSettings()
+    retries = int(self.request.retries or 0)
+    try:
+        status = dsvc.run_deployment(
+            database().write,
+            int(deployment_id),
+            owner=owner_name(),
+            final=retries >= MAX_RETRIES,
+        )
+    except dsvc.DeploymentRetry as exc:
+        log.warning("%s; retry %d in %.1f s", exc, retries + 1, _backoff(retries, cfg))
+        raise self.retry(exc=exc, countdown=_backoff(retries, cfg)) from exc
+    log.info("deployment %s: %s", deployment_id, status)
+    return status
+
+
+@app.task(
+    name=RUN_COLLECTION, bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None
+)
+def run_collection_task(self: Any, collection_id: int) -> str:
+    """Claim collection ``collection_id``, drive the pose plan, store the session."""
+    cfg = WorkerSettings()
+    retries = int(self.request.retries or 0)
+    try:
+        status = dsvc.run_collection(
+            database().write,
+            int(collection_id),
+            owner=owner_name(),
+            final=retries >= MAX_RETRIES,
+        )
+    except dsvc.DeploymentRetry as exc:
+        raise self.retry(exc=exc, countdown=_backoff(retries, cfg)) from exc
+    log.info("collection %s: %s", collection_id, status)
+    return status
+
+
+def send_deployment(deployment_id: int) -> None:
+    app.send_task(RUN_DEPLOYMENT, args=[deployment_id])
+
+
+def send_collection(collection_id: int) -> None:
+    app.send_task(RUN_COLLECTION, args=[collection_id])
+
+
+def sweep(
+    db: Database,
+    send_deployment: Callable[[int], None],
+    send_collection: Callable[[int], None],
+    older_than_seconds: float = 0.0,
+) -> dict[str, list[int]]:
+    """Re-send every deployment and collection a worker may claim now.
+
+    Records created less than ``older_than_seconds`` ago are left to their
+    first message. Re-sending is harmless: the claim lets one delivery win.
+    """
+    cutoff = utcnow() - dt.timedelta(seconds=older_than_seconds)
+    with db.read() as s, s.begin():
+        deps = [
+            i
+            for i in dsvc.pending_deployments(s)
+            if (d := s.get(Deployment, i)) is not None and d.created_at <= cutoff
+        ]
+        cols = [
+            i
+            for i in dsvc.pending_collections(s)
+            if (c := s.get(Collection, i)) is not None and c.created_at <= cutoff
+        ]
+    for i in deps:
+        send_deployment(i)
+    for i in cols:
+        send_collection(i)
+    return {"deployments": deps, "collections": cols}
+
+
+# --------------------------------------------------------------- dispatch hooks
+class ThreadRunner:
+    """Runs deployments and collections in daemon threads of this process (no broker)."""
+
+    def __init__(self, db: Database, gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway):
+        self.db = db
+        self.gateway_factory = gateway_factory
+        self.threads: list[threading.Thread] = []
+
+    def _start(self, fn: Callable[..., str], ident: int, what: str) -> None:
+        def body() -> None:
+            try:
+                fn(self.db.write, ident, self.gateway_factory)
+            except Exception:  # the record keeps the state; log what escaped
+                log.exception("%s %s: runner failed", what, ident)
+
+        t = threading.Thread(target=body, name=f"parcal-{what}-{ident}", daemon=True)
+        self.threads = [x for x in self.threads if x.is_alive()] + [t]
+        t.start()
+
+    def deployment(self, deployment_id: int) -> None:
+        self._start(dsvc.run_deployment, deployment_id, "deployment")
+
+    def collection(self, collection_id: int) -> None:
+        self._start(dsvc.run_collection, collection_id, "collection")
+
+    def join(self, timeout: float = 30.0) -> None:
+        for t in list(self.threads):
+            t.join(timeout)
+
+
+def attach_dispatcher(app_: Any, settings: Any) -> None:
+    """Set ``app.state.dispatch_deployment`` and ``dispatch_collection``.
+
+    With ``PARCAL_BROKER_URL``: Celery messages to the workers. Without: a
+    :class:`ThreadRunner` in the API process, which also picks up the records
+    left pending by a previous run.
+    """
+    if WorkerSettings().broker_url:
+        app_.state.dispatch_deployment = send_deployment
+        app_.state.dispatch_collection = send_collection
+        return
+    runner = ThreadRunner(app_.state.db)
+    app_.state.deployment_runner = runner
+    app_.state.dispatch_deployment = runner.deployment
+    app_.state.dispatch_collection = runner.collection
+    try:
+        sweep(app_.state.db, runner.deployment, runner.collection)
+    except Exception:  # an old schema or a busy database must not stop the API
+        log.exception("deployment sweep at start failed")
+
+
+# --------------------------------------------------------------- worker hooks
+_stop = threading.Event()
+
+
+def _sweep_loop() -> None:
+    cfg = WorkerSettings()
+    while not _stop.is_set():
+        try:
+            sweep(database(), send_deployment, send_collection, cfg.requeue_after_seconds)
+        except Exception:  # the database or broker may be back next round
+            log.exception("deployment sweep failed")
+        _stop.wait(cfg.reconcile_interval_seconds)
+
+
+@signals.worker_ready.connect
+def _on_worker_ready(**_: Any) -> None:
+    threading.Thread(target=_sweep_loop, name="parcal-deploy-sweep", daemon=True).start()
+
+
+@signals.worker_shutdown.connect
+def _on_worker_shutdown(**_: Any) -> None:
+    _stop.set()
