@@ -90,6 +90,15 @@ GatewayFactory = Callable[[str, Robot], Any]
 Tracker = Callable[[np.ndarray], np.ndarray]
 
 
+class _NoHeaders:
+    """Stands in for a request without conditional headers (set_alias checks If-Match)."""
+
+    headers: dict[str, str] = {}
+
+
+_NO_HEADERS = _NoHeaders()
+
+
 class SimulatedCrash(RuntimeError):
     """Raised by :func:`run` after a step when ``crash_after`` names it (tests, demos)."""
 
@@ -321,7 +330,7 @@ def approve(db: Session, workflow_id: int, who: Principal, reason: str | None) -
         "approved",
         {"version": out["version"], "reason": reason or f"workflow {wf.id} approved"},
         who,
-        None,
+        _NO_HEADERS,
         None,
     )
     out.update({"approved": True, "approved_by": who.name})
@@ -831,7 +840,13 @@ def _approval(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
     version = outs["validation"]["version"]
     with db.transaction() as s:
         set_alias(
-            s, cid, "candidate", {"version": version, "reason": f"workflow {wid}"}, who, None, None
+            s,
+            cid,
+            "candidate",
+            {"version": version, "reason": f"workflow {wid}"},
+            who,
+            _NO_HEADERS,
+            None,
         )
         out = {
             "configuration_id": cid,
@@ -845,7 +860,7 @@ def _approval(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
                 "approved",
                 {"version": version, "reason": f"workflow {wid}: validation passed (auto)"},
                 who,
-                None,
+                _NO_HEADERS,
                 None,
             )
             out.update({"approved": True, "approved_by": "auto"})
@@ -875,7 +890,7 @@ def _deploy(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
                 "deployed",
                 {"version": f"v{v.number}", "reason": f"workflow {wid}"},
                 who,
-                None,
+                _NO_HEADERS,
                 None,
             )
             dep_id = create_deployment(s, v, params["controller"], who, None).id
