@@ -364,3 +364,31 @@ def test_labels_seen_across_processes_within_the_ttl(backend: Backend) -> None:
     op.put(f"/configurations/{cid}/aliases/candidate", json={"version": 1})
     assert c2.get(f"/versions/{v['id']}").json()["aliases"] == ["candidate"]
     other.state.db.dispose()
+
+
+def test_concurrent_alias_moves_with_the_same_etag_one_wins(backend: Backend) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    for _ in range(3):
+        _import(op, cid, robot_doc())
+    tag = op.put(f"/configurations/{cid}/aliases/approved", json={"version": 1}).headers["etag"]
+
+    def move(n: int) -> int:
+        r = op.put(
+            f"/configurations/{cid}/aliases/approved",
+            json={"version": n},
+            headers={"If-Match": tag},
+        )
+        return r.status_code
+
+    with ThreadPoolExecutor(4) as pool:
+        codes = sorted(pool.map(move, [2, 3, 2, 3]))
+    assert codes == [200, 412, 412, 412]
+    moves = (
+        backend.as_("deployer")
+        .get("/audit", params={"resource": f"configurations/{cid}/aliases/approved"})
+        .json()["items"]
+    )
+    assert len(moves) == 2  # the create and the one successful move
