@@ -160,19 +160,20 @@ class ThreadRunner:
 
 
 def attach_dispatcher(app_: Any, settings: Any) -> None:
-    """Set ``app.state.dispatch_deployment`` and ``dispatch_collection``.
+    """Set ``app.state.dispatch_collection`` (and ``dispatch_deployment`` unless set).
 
     With ``PARCAL_BROKER_URL``: Celery messages to the workers. Without: a
     :class:`ThreadRunner` in the API process, which also picks up the records
     left pending by a previous run.
     """
+    keep = getattr(app_.state, "dispatch_deployment", None)  # workers.embedded's, if set
     if WorkerSettings().broker_url:
-        app_.state.dispatch_deployment = send_deployment
+        app_.state.dispatch_deployment = keep or send_deployment
         app_.state.dispatch_collection = send_collection
         return
     runner = ThreadRunner(app_.state.db)
     app_.state.deployment_runner = runner
-    app_.state.dispatch_deployment = runner.deployment
+    app_.state.dispatch_deployment = keep or runner.deployment
     app_.state.dispatch_collection = runner.collection
     try:
         sweep(app_.state.db, runner.deployment, runner.collection)

@@ -199,6 +199,9 @@ def attach_dispatcher(app: Any, settings: Any) -> None:
         app.state.dispatch_deployment = lambda dep_id: threading.Thread(
             target=_deploy_in_thread, args=(db, dep_id), daemon=True
         ).start()
+    from workers.deploy_tasks import attach_dispatcher as attach_gateway_dispatcher
+
+    attach_gateway_dispatcher(app, settings)  # collection jobs; sweeps pending records
 
 
 def _deploy_in_thread(db: Database, deployment_id: int) -> None:

@@ -14,15 +14,13 @@ import json
 from collections.abc import Callable
 from typing import Any
 
-from sqlalchemy import update
-
 from kinematics.robot import Robot
 from service.audit.service import record
 from service.auth.models import Role
 from service.auth.service import Principal
 from service.db import Database
 from service.jobs.service import _jsonable, _load_sessions
-from service.versions.models import Deployment, ModelVersion
+from service.versions.models import ModelVersion
 
 SYSTEM = Principal(token_id=None, name="parcal-worker", role=Role.admin)  # type: ignore[arg-type]
 GatewayFactory = Callable[[str, Robot], Any]
@@ -56,36 +54,14 @@ def _default_gateway(controller: str, robot: Robot) -> Any:
 
 
 def deploy(db: Database, deployment_id: int, gateway: GatewayFactory | None = None) -> str:
-    """Push deployment ``deployment_id``; returns its final status (``deployed`` / ``failed``)."""
-    with db.transaction() as s:
-        taken = s.execute(
-            update(Deployment)
-            .where(Deployment.id == deployment_id, Deployment.status.in_(("pending", "pushing")))
-            .values(status="pushing")
-            .execution_options(synchronize_session=False)
-        ).rowcount  # type: ignore[attr-defined]
-        d = s.get(Deployment, deployment_id)
-        if d is None:
-            raise LookupError(f"deployment {deployment_id} does not exist")
-        if taken != 1:
-            return d.status
-        v = s.get(ModelVersion, d.version_id)
-        assert v is not None
-        robot = Robot.from_dict(json.loads(v.robot_json))
-        controller, label = d.controller, f"v{v.number}"
-    gw = None
-    try:
-        gw = (gateway or _default_gateway)(controller, robot)
-        out = gw.push_model(robot, label, transfer_id=deployment_id & 0xFFFFFFFF)
-        status = "deployed" if out.status == "verified" else "failed"
-        detail = out.detail or (out.nack_reason or "") or f"controller reports {out.active_hash}"
-    except Exception as exc:
-        status, detail = "failed", f"could not push to {controller}: {exc}"
-    finally:
-        if gw is not None and hasattr(gw, "close"):
-            gw.close()
-    with db.transaction() as s:
-        d = s.get(Deployment, deployment_id)
-        assert d is not None
-        d.status, d.detail = status, detail[:2000]
-    return status
+    """Push deployment ``deployment_id``; returns its final status.
+
+    The body is :func:`service.deployments.service.run_deployment` (claim, push,
+    outcome with attempts / NACK reason / active hash, tool check, ``deployed``
+    alias, audit): ``deployed``, ``rejected`` or ``failed``, or the current
+    status when another worker holds the record.
+    """
+    from service.deployments.service import open_gateway, plain_factory, run_deployment
+
+    factory = open_gateway if gateway is None else plain_factory(gateway)
+    return run_deployment(db.write, deployment_id, factory)

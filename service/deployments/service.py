@@ -99,7 +99,12 @@ def check_controller(value: Any, field: str = "controller") -> str:
     except ValueError as exc:
         raise invalid(field, f"not an address: {exc}") from None
     ok = (
-        (u.scheme == "hub" and u.netloc and port is not None and u.hostname in ("127.0.0.1", "localhost"))
+        (
+            u.scheme == "hub"
+            and u.netloc
+            and port is not None
+            and u.hostname in ("127.0.0.1", "localhost")
+        )
         or (u.scheme == "hub" and not u.netloc and bool(u.path))
         or (u.scheme == "virtual" and bool(u.netloc))
     )
@@ -141,8 +146,26 @@ def open_gateway(controller: str, layout: Robot) -> Iterator[Any]:
 
 
 def version_label(v: ModelVersion) -> str:
-    """The version id sent to the controller (QUERY_ACTIVE reports it): ``config<C>-v<N>``."""
-    return f"config{v.configuration_id}-v{v.number}"
+    """The version id sent to the controller (QUERY_ACTIVE reports it): ``v<N>``."""
+    return f"v{v.number}"
+
+
+def plain_factory(make: Callable[[str, Robot], Any]) -> GatewayFactory:
+    """A :data:`GatewayFactory` from ``make(controller, layout) -> Gateway``.
+
+    The gateway is closed on exit (if it has ``close``); its bus is the maker's.
+    """
+
+    @contextmanager
+    def factory(controller: str, layout: Robot) -> Iterator[Any]:
+        gw = make(controller, layout)
+        try:
+            yield gw
+        finally:
+            if hasattr(gw, "close"):
+                gw.close()
+
+    return factory
 
 
 def model_hash(robot: Robot, label: str) -> str:
@@ -221,9 +244,7 @@ def _claimable(table: Any, busy: str, now: dt.datetime) -> Any:
     )
 
 
-def _claim(
-    s: Session, table: Any, row_id: int, busy: str, owner: str, lease: float
-) -> bool:
+def _claim(s: Session, table: Any, row_id: int, busy: str, owner: str, lease: float) -> bool:
     now = utcnow()
     taken = s.execute(
         update(table)
@@ -348,7 +369,9 @@ def run_deployment(
         model = Robot.from_dict(json.loads(v.robot_json))
         layout = configuration_robot(cfg)
         label = d.version_label or version_label(v)
-        transfer_id = int(d.transfer_id if d.transfer_id is not None else deployment_id) & 0xFFFFFFFF
+        transfer_id = (
+            int(d.transfer_id if d.transfer_id is not None else deployment_id) & 0xFFFFFFFF
+        )
         controller = d.controller
         config_id, vid = v.configuration_id, v.id
 
@@ -369,7 +392,9 @@ def run_deployment(
             outcome.update(
                 {k: out.to_dict()[k] for k in ("elapsed_s", "rounds", "bytes_sent", "detail")}
             )
-            fields.update(attempts=out.attempts, nack_reason=out.nack_reason, model_hash=out.model_hash)
+            fields.update(
+                attempts=out.attempts, nack_reason=out.nack_reason, model_hash=out.model_hash
+            )
             status = {"verified": "deployed", "rejected": "rejected"}.get(out.status, "failed")
             active = out.active_hash
             if out.status != "verified":
@@ -378,8 +403,10 @@ def run_deployment(
                 except Exception as exc:
                     outcome["active_query_error"] = str(exc)
             fields["active_hash"] = active
-            detail = out.detail if out.status == "verified" else (
-                f"{out.nack_reason}: {out.detail}" if out.nack_reason else out.detail
+            detail = (
+                out.detail
+                if out.status == "verified"
+                else (f"{out.nack_reason}: {out.detail}" if out.nack_reason else out.detail)
             )
             if status == "deployed":
                 try:
@@ -423,7 +450,9 @@ def _finish_deployment(
         d = s.get(Deployment, deployment_id)
         assert d is not None
         if d.lease_owner != owner or d.status != "pushing":
-            log.warning("deployment %s: lease lost to %s; outcome dropped", deployment_id, d.lease_owner)
+            log.warning(
+                "deployment %s: lease lost to %s; outcome dropped", deployment_id, d.lease_owner
+            )
             return d.status
         for k, val in fields.items():
             setattr(d, k, val)
@@ -585,8 +614,12 @@ def create_collection(
         who,
         "collection.create",
         f"collections/{row.id}",
-        {"configuration_id": cfg.id, "controller": controller, "n_poses": row.n_poses,
-         "plan_source": source},
+        {
+            "configuration_id": cfg.id,
+            "controller": controller,
+            "n_poses": row.n_poses,
+            "plan_source": source,
+        },
         request_id,
     )
     return row
