@@ -61,6 +61,29 @@ app.conf.update(
     },
 )
 
+
+def _embedded_transport_options(broker: str) -> dict[str, Any]:
+    """Options of Celery's own embedded transports (measured as candidates, docs/workers.md)."""
+    poll = _wcfg.poll_interval_seconds
+    if broker.startswith("filesystem://"):
+        from pathlib import Path
+
+        folder = Path(os.environ.get("PARCAL_DATA_DIR", "./parcal-data")) / "broker"
+        folder.mkdir(parents=True, exist_ok=True)
+        return {
+            "data_folder_in": str(folder),
+            "data_folder_out": str(folder),
+            "store_processed": False,
+            "polling_interval": poll,
+        }
+    if broker.startswith("sqla+"):
+        return {"polling_interval": poll}
+    return {}
+
+
+if _embedded_transport_options(BROKER):
+    app.conf.broker_transport_options = _embedded_transport_options(BROKER)
+
 _DB: dict[int, Database] = {}
 
 
