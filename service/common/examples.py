@@ -25,3 +25,160 @@ def session_doc() -> dict[str, Any]:
 
 def ex(summary: str, value: Any) -> dict[str, Any]:
     return {"summary": summary, "value": value}
+
+
+def ok(example: Any, status: int = 200, description: str = "OK") -> dict[int | str, Any]:
+    """An OpenAPI ``responses`` entry with a JSON example."""
+    return {
+        status: {"description": description, "content": {"application/json": {"example": example}}}
+    }
+
+
+ROBOT_OUT = {
+    "id": 1,
+    "name": "cell-3",
+    "description": "",
+    "current_configuration_id": 1,
+    "created_at": "2026-12-14T04:51:18.418116+00:00",
+    "updated_at": "2026-12-14T04:51:18.418123+00:00",
+    "etag": '"r1.1"',
+}
+CONFIG_OUT = {
+    "id": 1,
+    "robot_id": 1,
+    "label": "as built",
+    "source_kind": "dyad-model",
+    "valid_from": "2026-12-01T08:00:00+00:00",
+    "created_at": "2026-12-14T04:51:18+00:00",
+    "n_legs": 3,
+    "n_joints": 9,
+    "content_hash": "63d42f2b...",
+    "immutable": True,
+    "references": {"sessions": 2, "versions": 1, "jobs": 1},
+    "etag": '"c1.1"',
+    "robot": {"format": "parcal.robot/1", "name": "thesis-6.1-rrrs", "legs": ["..."]},
+}
+SESSION_OUT = {
+    "id": 1,
+    "configuration_id": 1,
+    "robot_id": 1,
+    "kind": "self-calibration",
+    "n_poses": 40,
+    "provenance": {
+        "device": "encoders",
+        "operator": "jdoe",
+        "measured_at": "2026-12-01T09:30:00+00:00",
+        "notes": "",
+    },
+    "content_hash": "84bf046c...",
+    "created_at": "2026-12-14T04:51:18+00:00",
+}
+JOB_OUT = {
+    "id": 1,
+    "configuration_id": 1,
+    "method": "nonlinear",
+    "options": {},
+    "session_ids": [1],
+    "validation_session_ids": [2],
+    "base_version_id": None,
+    "status": "succeeded",
+    "cancel_requested": False,
+    "attempt": 1,
+    "progress": {
+        "iteration": 6,
+        "metric": "mean_leg_end_distance_error_mm",
+        "value": 0.0021,
+        "url": "/jobs/1/progress",
+    },
+    "timings": {
+        "queued_s": 0.4,
+        "load_s": 0.01,
+        "calibrate_s": 0.9,
+        "identification_s": 0.85,
+        "store_s": 0.01,
+        "total_s": 0.93,
+    },
+    "error": None,
+    "result_version_id": 3,
+    "result_version": "v3",
+    "created_at": "2026-12-14T04:51:18+00:00",
+    "started_at": "2026-12-14T04:51:19+00:00",
+    "finished_at": "2026-12-14T04:51:20+00:00",
+    "heartbeat_at": "2026-12-14T04:51:20+00:00",
+    "lease_owner": None,
+    "lease_expires_at": None,
+}
+VERSION_OUT = {
+    "id": 3,
+    "configuration_id": 1,
+    "number": 3,
+    "label": "v3",
+    "content_hash": "9b1c...",
+    "created_at": "2026-12-14T04:51:20+00:00",
+    "created_by": 2,
+    "note": "",
+    "aliases": ["candidate"],
+    "tags": ["lab-ok"],
+    "lineage": {
+        "parent_version_id": None,
+        "job_id": 1,
+        "session_ids": [1],
+        "validation_session_ids": [2],
+        "method": "nonlinear",
+        "options": {},
+        "parcal_version": "0.1.0",
+    },
+    "metrics": {
+        "calibration": {
+            "before": {"mean_leg_end_distance_error_mm": 39.2},
+            "after": {"mean_leg_end_distance_error_mm": 0.0021},
+        },
+        "validation": {"before": {}, "after": {}},
+    },
+    "diagnostics": {"rank": 39},
+    "identified": {},
+    "robot": {"format": "parcal.robot/1", "name": "thesis-6.1-rrrs", "legs": ["..."]},
+}
+ALIAS_OUT = {
+    "configuration_id": 1,
+    "name": "deployed",
+    "version_id": 3,
+    "version": "v3",
+    "number": 3,
+    "updated_at": "2026-12-14T04:51:26+00:00",
+    "updated_by": 3,
+    "etag": '"a1.2"',
+}
+DIFF_OUT = {
+    "a": {"id": 1, "configuration_id": 1, "version": "v1"},
+    "b": {"id": 3, "configuration_id": 1, "version": "v3"},
+    "identical": False,
+    "legs": [
+        {
+            "leg": 0,
+            "name": "leg1",
+            "leg_end_change": [0.25, 0.0, 0.0],
+            "leg_end_change_mm": 0.25,
+            "dyads": [
+                {
+                    "dyad": 0,
+                    "T0_change": [0.5, -0.2, 0.1, 0.001, -0.002, 0.003],
+                    "translation_mm": 0.548,
+                    "rotation_rad": 0.0037,
+                    "twist_change": [0, 0, 0, 0, 0, 0],
+                }
+            ],
+        }
+    ],
+    "T_world_base_change": [0, 0, 0, 0, 0, 0],
+    "T_platform_tool_change": [2, 2, 2, 0.03, 0.03, 0.03],
+    "platform_points_change": [[0, 0, 0]],
+    "leg_end_distances_change": [0.1, -0.05, 0.02],
+    "metrics": {
+        "calibration.after.mean_leg_end_distance_error_mm": {
+            "a": 39.2,
+            "b": 0.0021,
+            "delta": -39.1979,
+        }
+    },
+}

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Header, Query, Request
 from starlette.responses import Response
 
+from service.common.examples import JOB_OUT, ok
 from service.common.http import (
     idempotent_replay,
     idempotent_store,
@@ -42,7 +43,7 @@ _JOB_EXAMPLES = {
     status_code=202,
     summary="Start a calibration job (202 with Location; Idempotency-Key supported)",
     responses={
-        202: {"description": "queued; poll the Location"},
+        **ok({**JOB_OUT, "status": "queued"}, 202, "queued; poll the Location"),
         409: {"description": "Idempotency-Key reused for a different request"},
         422: {"description": "unknown method, sessions of another configuration, ..."},
     },
@@ -94,7 +95,11 @@ def list_jobs(
     )
 
 
-@router.get("/jobs/{job_id}", summary="Job status, latest progress, timings, error, result")
+@router.get(
+    "/jobs/{job_id}",
+    summary="Job status, latest progress, timings, error, result",
+    responses=ok(JOB_OUT),
+)
 def get_job(job_id: int, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.job_view(db, svc.get_job(db, job_id)))
 

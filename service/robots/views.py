@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
-from service.common.examples import ex, robot_doc
+from service.common.examples import CONFIG_OUT, ROBOT_OUT, ex, ok, robot_doc
 from service.common.http import check_if_match, page_response
 from service.common.jsonutil import RawJSON, json_response
 from service.deps import DbSession, Operator, Pagination, Viewer
@@ -34,7 +34,7 @@ def _robot_examples() -> dict[str, Any]:
     "/robots",
     status_code=201,
     summary="Create a robot (optionally with its first configuration)",
-    responses={201: {"description": "created; Location names the robot"}, 409: {}, 422: {}},
+    responses={**ok(ROBOT_OUT, 201, "created; Location names the robot"), 409: {}, 422: {}},
 )
 def create_robot(
     db: DbSession,
@@ -75,7 +75,7 @@ def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) 
     )
 
 
-@router.get("/robots/{robot_id}", summary="A robot")
+@router.get("/robots/{robot_id}", summary="A robot", responses=ok(ROBOT_OUT))
 def get_robot(robot_id: int, db: DbSession, who: Viewer) -> Response:
     row = svc.get_robot(db, robot_id)
     return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
@@ -119,7 +119,10 @@ def _config_examples() -> dict[str, Any]:
     "/robots/{robot_id}/configurations",
     status_code=201,
     summary="Add a configuration (a reconfiguration is a new configuration)",
-    responses={422: {"description": "the model fails the kinematics validation"}},
+    responses={
+        **ok(CONFIG_OUT, 201, "created"),
+        422: {"description": "the model fails the kinematics validation"},
+    },
 )
 def create_configuration(
     robot_id: int,
@@ -151,7 +154,11 @@ def list_configurations(
     )
 
 
-@router.get("/configurations/{config_id}", summary="A configuration with its dyad model")
+@router.get(
+    "/configurations/{config_id}",
+    summary="A configuration with its dyad model",
+    responses=ok(CONFIG_OUT),
+)
 def get_configuration(config_id: int, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)
     return json_response(

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.common.examples import session_doc
+from service.common.examples import SESSION_OUT, ok, session_doc
 from service.common.http import (
     idempotent_replay,
     idempotent_store,
@@ -117,7 +117,7 @@ def _store(
     summary="Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
     openapi_extra=_UPLOAD_DOC,
     responses={
-        201: {"description": "stored; Location names the session"},
+        **ok(SESSION_OUT, 201, "stored; Location names the session"),
         415: {"description": "neither JSON nor CSV"},
         422: {"description": "the session fails the kinematics validation"},
     },

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Body, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.common.examples import ex, robot_doc
+from service.common.examples import ALIAS_OUT, DIFF_OUT, VERSION_OUT, ex, ok, robot_doc
 from service.common.http import (
     idempotent_replay,
     idempotent_store,
@@ -33,7 +33,7 @@ IdemKey = Annotated[
 @router.get(
     "/versions/{version_id}",
     summary="A model version (ETag; If-None-Match gives 304)",
-    responses={304: {"description": "not modified"}},
+    responses={**ok(VERSION_OUT), 304: {"description": "not modified"}},
 )
 async def get_version(version_id: int, who: Viewer, request: Request) -> Response:
     # The hot path: async (no thread hop), immutable parts cached, one indexed query.
@@ -166,6 +166,7 @@ def export_version(version_id: int, db: DbSession, who: Viewer) -> Response:
 @router.get(
     "/versions/{version_id}/diff",
     summary="What changed from this version to another (T0 as twist coordinates, leg ends, ...)",
+    responses=ok(DIFF_OUT),
 )
 def diff_versions(
     version_id: int,
@@ -248,7 +249,7 @@ def get_alias(config_id: int, name: str, db: DbSession, who: Viewer) -> Response
     "/configurations/{config_id}/aliases/{name}",
     summary="Point an alias at a version (If-Match; 'deployed' needs the deployer role)",
     responses={
-        200: {"description": "moved"},
+        **ok(ALIAS_OUT, 200, "moved"),
         201: {"description": "created"},
         403: {"description": "moving 'deployed' needs deployer"},
         412: {"description": "If-Match does not match the alias's ETag"},

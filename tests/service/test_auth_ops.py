@@ -236,3 +236,15 @@ def test_cli_db_upgrade_and_current(tmp_path: Path) -> None:
     r = runner.invoke(app, ["db", "current", "--data-dir", str(tmp_path)])
     assert "up to date" in r.output
     assert (tmp_path / "parcal.db").exists()
+
+
+def test_openapi_has_response_examples_and_problem_schema(backend: Backend) -> None:
+    spec = backend.client.get("/openapi.json").json()
+    get_v = spec["paths"]["/versions/{version_id}"]["get"]["responses"]
+    assert get_v["200"]["content"]["application/json"]["example"]["label"] == "v3"
+    post_job = spec["paths"]["/jobs"]["post"]["responses"]
+    assert post_job["202"]["content"]["application/json"]["example"]["status"] == "queued"
+    assert post_job["422"]["content"]["application/problem+json"]["schema"]["$ref"].endswith(
+        "/Problem"
+    )
+    assert spec["components"]["schemas"]["Problem"]["example"]["errors"][0]["field"]
