@@ -360,21 +360,22 @@ def _loop_terms(
         eye = np.eye(3)
         if C is not None:
             n = C.shape[2]
-            Rprev = np.empty((P, N, n, 3, 3))
-            Rprev[:, :, 0] = eye
-            Rprev[:, :, 1:] = C[:, :, :-1, :3, :3]
+            # row of dyad j (error in the frame before it, R, o): u^T R v + u^T hat(o - p) R w
+            # = (R^T u) . v + (R^T (u x (o - p))) . w -- one 3x3 @ 3x4 product per dyad
             lever = -np.broadcast_to(p[:, :, None, :], (P, N, n, 3)).copy()
             lever[:, :, 1:] += C[:, :, :-1, :3, 3]
-            blk = np.empty((P, N, n, 2, 6))
-            blk[..., :3] = U[:, :, None] @ Rprev  # (P, N, n, 2, 3)
-            cr = _cross(U[:, :, None, :, :], lever[:, :, :, None, :])  # (P, N, n, 2, 3)
-            blk[..., 3:] = cr @ Rprev
-            blk2 = blk.transpose(0, 1, 3, 2, 4).reshape(P, N, 2, 6 * n)
-            rows_dt = np.zeros((P, N, N, 6 * n))
-            rows_dt[:, legs, legs] = blk2[:, :, 0]
-            rows_dt[:, prv, legs] += blk2[:, :, 1]
+            V = np.empty((P, N, n, 3, 4))
+            V[..., :2] = np.swapaxes(U, -1, -2)[:, :, None]
+            V[..., 2:] = np.swapaxes(_cross(U[:, :, None, :, :], lever[:, :, :, None, :]), -1, -2)
+            X = V  # frame B before the first dyad: R = I
+            X[:, :, 1:] = np.swapaxes(C[:, :, :-1, :3, :3], -1, -2) @ V[:, :, 1:]
+            # (P, N, n, comp, kind, s) -> (P, N, s, n * 6) with dyad-major (v, w) columns
+            blk2 = X.reshape(P, N, n, 3, 2, 2).transpose(0, 1, 5, 2, 4, 3).reshape(P, N, 2, 6 * n)
             s0 = layout.dyad_slice(0, 0).start
-            rows[:, :, s0 : s0 + 6 * N * n] = rows_dt.reshape(P, N, 6 * N * n)
+            for i in range(N):
+                cols = slice(s0 + 6 * n * i, s0 + 6 * n * (i + 1))
+                rows[:, i, cols] += blk2[:, i, 0]
+                rows[:, prv[i], cols] += blk2[:, i, 1]
         else:
             for i, c in enumerate(chains):
                 n = c.shape[1]
@@ -405,9 +406,9 @@ def _loop_terms(
                 (R @ tw[:, 3:, None])[..., 0], p[:, leg_of] - o
             )  # (P, n_p, 3)
             g = (U[:, leg_of] @ dpdq[..., None])[..., 0]  # (P, n_p, 2)
-            cols = np.arange(n_p)
-            Gq[:, leg_of, cols] += g[:, :, 0]
-            Gq[:, prv[leg_of], cols] += g[:, :, 1]
+            pcols = np.arange(n_p)
+            Gq[:, leg_of, pcols] += g[:, :, 0]
+            Gq[:, prv[leg_of], pcols] += g[:, :, 1]
     return y, rows, Gq
 
 
