@@ -114,7 +114,7 @@ def start_server(data_dir: Path, token: str = DEMO_TOKEN, port: int | None = Non
     port = port or free_port()
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
     server = uvicorn.Server(config)
-    server.install_signal_handlers = lambda: None  # type: ignore[method-assign]
+    # uvicorn installs signal handlers only in the main thread: none here
     thread = threading.Thread(target=server.run, name="parcal-demo-api", daemon=True)
     thread.start()
     t_end = time.monotonic() + 20
@@ -176,9 +176,8 @@ def run_demo(
             for st in w.steps:
                 if st.status in ("succeeded", "failed", "waiting") and st.name not in seen:
                     seen.add(st.name)
-                    echo(
-                        f"  [{st.status:>9}] {st.name:<17} {_step_note(st.name, st.output, st.error)}"
-                    )
+                    note = _step_note(st.name, st.output, st.error)
+                    echo(f"  [{st.status:>9}] {st.name:<17} {note}")
 
         final = client.wait_workflow(wf.id, timeout=300, on_update=show)
         show(final)
@@ -192,7 +191,8 @@ def run_demo(
         echo(f"  after  (calibrated model): {_fmt(acc['after'], 'tool_position_deviation_mm')}")
         echo(
             f"deployed {final.result['version']} to the simulated controller: active model "
-            f"{active[:16]} (was {initial_hash[:16]}); matches: {active == final.result['active_hash']}"
+            f"{active[:16]} (was {initial_hash[:16]}); "
+            f"matches the workflow's record: {active == final.result['active_hash']}"
         )
         seconds = time.perf_counter() - t0
         echo(f"done in {seconds:.1f} s")
@@ -212,9 +212,13 @@ def _step_note(name: str, out: dict[str, Any], error: str | None) -> str:
         return error
     try:
         if name == "configure":
-            return f"configuration {out['configuration_id']} ({out['n_legs']} legs, {out['n_joints']} joints)"
+            return (
+                f"configuration {out['configuration_id']} "
+                f"({out['n_legs']} legs, {out['n_joints']} joints)"
+            )
         if name == "check":
-            return f"mobility {out['mobility']}, workspace {out['workspace_volume_mm3'] / 1e9:.3g} dm^3"
+            vol = out["workspace_volume_mm3"] / 1e6
+            return f"mobility {out['mobility']}, workspace {vol:.4g} dm^3 at home orientation"
         if name == "plan":
             return f"{out['n_poses']} poses inside the workspace"
         if name == "collect":
@@ -231,7 +235,10 @@ def _step_note(name: str, out: dict[str, Any], error: str | None) -> str:
         if name == "approval":
             return f"{out['version']} approved by {out.get('approved_by', '-')}"
         if name == "deploy":
-            return f"deployment {out['deployment_id']}: {out['status']}, active {out['active_hash'][:12]}"
+            return (
+                f"deployment {out['deployment_id']}: {out['status']}, "
+                f"controller's active model {out['active_hash'][:12]}"
+            )
     except (KeyError, TypeError):
         pass
     return ""

@@ -93,7 +93,8 @@ Tracker = Callable[[np.ndarray], np.ndarray]
 class _NoHeaders:
     """Stands in for a request without conditional headers (set_alias checks If-Match)."""
 
-    headers: dict[str, str] = {}
+    def __init__(self) -> None:
+        self.headers: dict[str, str] = {}
 
 
 _NO_HEADERS = _NoHeaders()
