@@ -281,7 +281,7 @@ class SubspaceSolver:
         1e-8 relative accuracy of a Gram matrix).
     max_rows : int
         Taller Jacobians get their rank decision from ``max_rows`` evenly
-        spaced rows (the null space is structural; 400 poses of 3 equations
+        spaced rows (the null space is structural; 200 poses of 3 equations
         see it as well as 1000), the step itself from all rows.
     """
 
@@ -290,7 +290,7 @@ class SubspaceSolver:
         gauge: Gauge,
         rtol: float = RANK_RTOL,
         gram_rtol: float = 1e-6,
-        max_rows: int = 1200,
+        max_rows: int = 600,
     ) -> None:
         self.gauge = gauge
         self.max_rows = max_rows
