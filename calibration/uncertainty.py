@@ -68,6 +68,7 @@ __all__ = [
     "covariance",
     "distance_prediction",
     "monte_carlo",
+    "tool_jacobian",
     "tool_prediction",
 ]
 
@@ -226,8 +227,25 @@ def tool_prediction(cov: Covariance, q: Array, level: float = 0.95) -> Predictio
         Confidence level of the bounds (e.g. 0.95).
     """
     level = _check_level(level)
-    robot, layout = cov.robot, cov.layout
-    q = _check_q(robot, q)
+    q = _check_q(cov.robot, q)
+    pE, G, ok = tool_jacobian(cov.robot, cov.layout, q)
+    C = G @ cov.cov @ np.swapaxes(G, -1, -2)
+    value = np.where(ok[:, None], pE, np.nan)
+    C[~ok] = np.nan
+    std = np.sqrt(np.clip(np.diagonal(C, axis1=-2, axis2=-1), 0.0, None))
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    return Prediction(value, C, std, z * std, level, ok)
+
+
+def tool_jacobian(
+    robot: Robot, layout: ParameterLayout, q: Array
+) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Tool positions from the actuated joints of ``q`` and their parameter derivative.
+
+    Returns ``(p_E (P, 3) mm, G (P, 3, n_params), ok (P,))``; ``G`` is the
+    implicit-function derivative through the closure, ``dp_E = v + w x p_E`` of
+    the left-multiplied tool twist.
+    """
     cl = closure(robot, q)
     n_p = int(np.count_nonzero(robot.passive_mask))
     T_ba = np.where(cl.ok[:, None, None], cl.T_base_platform, np.eye(4))
@@ -245,12 +263,7 @@ def tool_prediction(cov: Covariance, q: Array, level: float = 0.95) -> Predictio
     T = T_wa @ robot.T_platform_tool
     pE = T[:, :3, 3]
     G = Jt[:, :3] - se3.hat3(pE) @ Jt[:, 3:]  # dp = v + w x p
-    C = G @ cov.cov @ np.swapaxes(G, -1, -2)
-    value = np.where(cl.ok[:, None], pE, np.nan)
-    C[~cl.ok] = np.nan
-    std = np.sqrt(np.clip(np.diagonal(C, axis1=-2, axis2=-1), 0.0, None))
-    z = float(stats.norm.ppf(0.5 + level / 2))
-    return Prediction(value, C, std, z * std, level, cl.ok)
+    return pE, G, cl.ok
 
 
 def distance_prediction(cov: Covariance, q: Array, level: float = 0.95) -> Prediction:
