@@ -285,7 +285,7 @@ class Plan:
 
 def _spectrum(Jr: Array, idx: NDArray[np.intp]) -> dict[str, float]:
     A = Jr[idx].reshape(-1, Jr.shape[-1])
-    s = np.linalg.svd(A, compute_uv=False)
+    s = np.asarray(np.linalg.svd(A, compute_uv=False), dtype=float)
     return observability(s, int(np.count_nonzero(s > 1e-12 * s[0])), A.shape[0])
 
 
