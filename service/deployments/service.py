@@ -325,9 +325,11 @@ def _tool_check(gw: _Gateway, model: Robot, tool_before: Array | None) -> dict[s
 
 def _transient(exc: BaseException) -> bool:
     """Worth a retry: the controller or its hub was not reachable (nothing was pushed)."""
+    import can
+
     from clients.powercube.gateway import ControllerTimeout
 
-    return isinstance(exc, OSError | ControllerTimeout | ConnectionError)
+    return isinstance(exc, OSError | ControllerTimeout | can.CanInitializationError)
 
 
 def run_deployment(
@@ -527,6 +529,18 @@ def _move_deployed_alias(
 
 
 # ------------------------------------------------------------------ collections
+def module_limits(layout: Robot) -> Array:
+    """Target range (n_act, 2) of each module: the joint limits, or +-pi for an unlimited
+    revolute joint (one turn, as a PowerCube rotary module's soft limits)."""
+    lim = np.array(layout.limits[layout.actuated_mask], dtype=float)
+    revolute = np.array(
+        [np.linalg.norm(d.twist[3:]) > 0.5 for leg in layout.legs for d in leg.dyads]
+    )[layout.actuated_mask]
+    lim[:, 0] = np.where(np.isinf(lim[:, 0]) & revolute, -np.pi, lim[:, 0])
+    lim[:, 1] = np.where(np.isinf(lim[:, 1]) & revolute, np.pi, lim[:, 1])
+    return lim
+
+
 def parse_plan(body: dict[str, Any], layout: Robot, max_poses: int) -> tuple[Array, str]:
     """The pose plan (P, n_act) of a collection request and its source.
 
@@ -544,7 +558,7 @@ def parse_plan(body: dict[str, Any], layout: Robot, max_poses: int) -> tuple[Arr
             raise invalid("poses", f"must be a non-empty list of [{n_act} actuated values]")
         if len(raw) > max_poses:
             raise invalid("poses", f"{len(raw)} poses; at most {max_poses}")
-        lim = layout.limits[layout.actuated_mask]
+        lim = module_limits(layout)
         plan = np.empty((len(raw), n_act))
         for k, pose in enumerate(raw):
             if not isinstance(pose, list) or len(pose) != n_act:

@@ -1,0 +1,498 @@
+"""Deployments and collections through the PowerCube gateway, against controller simulators.
+
+The controller runs in-process on a fresh python-can ``virtual`` channel (the
+service opens its own gateway with ``virtual://CHANNEL``) and, once, as a real
+``parcal controller-sim`` subprocess behind the cross-process hub. The true
+robot is the thesis robot with the Table 6.1-6.2 errors; the initially active
+model is the nominal one. The expected model hashes are computed here from the
+codec, the expected tool poses from :func:`kinematics.fk.forward_sensor`
+(independent of the controller's own rigid fit).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from clients.powercube import codec
+from clients.powercube.controller_sim import ControllerSim
+from clients.powercube.sim import home_joints, thesis_true_robot
+from clients.powercube.transport import open_virtual_bus
+from kinematics.examples import thesis_robot
+from kinematics.fk import forward_sensor
+from kinematics.robot import Robot
+from service.audit.models import AuditEvent
+from service.auth.models import Role
+from service.deployments import service as dsvc
+from tests.service.conftest import Api, Backend, make_robot, robot_doc
+
+PARCAL = str(Path(sys.executable).with_name("parcal"))
+
+
+@dataclass
+class Controller:
+    sim: ControllerSim
+    url: str
+
+    @property
+    def active_hash(self) -> str:
+        return self.sim.active.hash.hex()
+
+
+@contextmanager
+def virtual_controller() -> Iterator[Controller]:
+    nominal = thesis_robot()
+    true = thesis_true_robot(nominal)
+    home = home_joints(nominal)
+    channel = f"dep-{uuid.uuid4().hex[:10]}"
+    bus = open_virtual_bus(channel)
+    sim = ControllerSim(
+        bus,
+        true,
+        nominal,
+        q_act0=home[nominal.actuated_mask],
+        q_passive0=home[nominal.passive_mask],
+    ).start()
+    try:
+        yield Controller(sim, f"virtual://{channel}")
+    finally:
+        sim.stop()
+        bus.shutdown()
+
+
+@pytest.fixture
+def controller() -> Iterator[Controller]:
+    with virtual_controller() as c:
+        yield c
+
+
+@pytest.fixture
+def sync(backend: Backend) -> Iterator[Backend]:
+    """Run dispatched deployments / collections synchronously (the worker's function)."""
+    app = backend.app
+    saved = (
+        getattr(app.state, "dispatch_deployment", None),
+        getattr(app.state, "dispatch_collection", None),
+    )
+    db = backend.db
+    app.state.dispatch_deployment = lambda i: dsvc.run_deployment(db.write, i)
+    app.state.dispatch_collection = lambda i: dsvc.run_collection(db.write, i)
+    yield backend
+    app.state.dispatch_deployment, app.state.dispatch_collection = saved
+
+
+def true_model() -> Robot:
+    return thesis_true_robot(thesis_robot())
+
+
+def import_version(api: Api, cid: int, robot: dict[str, Any]) -> dict[str, Any]:
+    r = api.post(f"/configurations/{cid}/versions", json={"robot": robot, "note": "test"})
+    assert r.status_code == 201, r.text
+    body: dict[str, Any] = r.json()
+    return body
+
+
+def expected_hash(api: Api, version_id: int) -> str:
+    """SHA-256 of the PCRM blob of the stored version (its export), labelled ``v<number>``."""
+    v = api.get(f"/versions/{version_id}").json()
+    doc = api.get(f"/versions/{version_id}/export").json()
+    return codec.model_hash(codec.encode(Robot.from_dict(doc), f"v{v['number']}")).hex()
+
+
+def deploy(api: Api, cid: int, version: str, url: str, **extra: Any) -> dict[str, Any]:
+    r = api.post(
+        f"/configurations/{cid}/deployments",
+        json={"version": version, "controller": url, **extra},
+    )
+    assert r.status_code == 202, r.text
+    assert r.headers["location"] == f"/deployments/{r.json()['id']}"
+    got = api.get(r.headers["location"])
+    assert got.status_code == 200, got.text
+    body: dict[str, Any] = got.json()
+    return body
+
+
+def audit(backend: Backend, resource: str) -> list[AuditEvent]:
+    with backend.db.read() as s:
+        return list(
+            s.scalars(
+                select(AuditEvent).where(AuditEvent.resource == resource).order_by(AuditEvent.id)
+            )
+        )
+
+
+def swapped_layout() -> dict[str, Any]:
+    """The true model with leg 1's first two actuated flags swapped (6 actuated joints)."""
+    doc = true_model().to_dict()
+    doc["legs"][0]["dyads"][0]["actuated"] = False
+    doc["legs"][0]["dyads"][1]["actuated"] = True
+    return doc
+
+
+# ---------------------------------------------------------------- deploy
+def test_deployment_is_verified_and_moves_the_tool_as_the_model_predicts(
+    sync: Backend, controller: Controller
+) -> None:
+    api = sync.as_("deployer")
+    _, cid = make_robot(api)
+    doc = true_model().to_dict()
+    v = import_version(api, cid, doc)
+    initial = controller.active_hash
+    tool_before = controller.sim.tool_pose()
+
+    d = deploy(api, cid, "v1", controller.url)
+
+    assert d["status"] == "deployed", d
+    assert d["attempts"] >= 1
+    assert d["nack_reason"] is None
+    want = expected_hash(api, v["id"])
+    assert d["model_hash"] == want
+    assert d["active_hash"] == want == controller.active_hash
+    assert d["previous_hash"] == initial != want
+    assert d["transfer_id"] == d["id"] and d["version_label"] == "v1"
+    assert controller.sim.active.version == "v1"
+    # The controller's tool pose is where the deployed model puts it at the controller's
+    # own readings (our FK, not the controller's), and it moved by millimetres.
+    q = controller.sim.joint_values()
+    model = true_model()
+    T_pred = model.T_world_base @ forward_sensor(model, q[None]).T_base_platform[0]
+    T_pred = T_pred @ model.T_platform_tool
+    np.testing.assert_allclose(controller.sim.tool_pose(), T_pred, atol=1e-9)
+    out = d["outcome"]
+    np.testing.assert_allclose(np.array(out["tool_after"]), T_pred, atol=1e-9)
+    np.testing.assert_allclose(np.array(out["tool_before"]), tool_before, atol=1e-9)
+    np.testing.assert_allclose(np.array(out["q"]), q, atol=1e-12)
+    assert out["tool_error_mm"] < 1e-9 and out["tool_error_rad"] < 1e-9
+    change = float(np.linalg.norm(T_pred[:3, 3] - tool_before[:3, 3]))
+    assert change > 0.5  # the thesis errors move the tool by millimetres
+    assert out["tool_change_mm"] == pytest.approx(change, rel=1e-9)
+
+    # the deployed alias follows, and every step is audited
+    alias = api.get(f"/configurations/{cid}/aliases/deployed").json()
+    assert alias["version_id"] == v["id"]
+    actions = [e.action for e in audit(sync, f"deployments/{d['id']}")]
+    assert actions == ["deployment.finish"]
+    created = [
+        e
+        for e in audit(sync, f"versions/{v['id']}")
+        if e.action == "deployment.create"
+        and json.loads(e.details_json)["deployment_id"] == d["id"]
+    ]
+    assert len(created) == 1
+    moves = audit(sync, f"configurations/{cid}/aliases/deployed")
+    assert [json.loads(m.details_json)["to_version_id"] for m in moves] == [v["id"]]
+
+    # a second delivery of the same deployment changes nothing
+    n = len(controller.sim.activation_log)
+    assert dsvc.run_deployment(sync.db.write, d["id"]) == "deployed"
+    assert len(controller.sim.activation_log) == n
+    assert api.get(f"/deployments/{d['id']}").json()["attempts"] == d["attempts"]
+
+
+def test_rejected_model_keeps_the_previous_one_and_shows_the_reason(
+    sync: Backend, controller: Controller
+) -> None:
+    api = sync.as_("deployer")
+    _, cid = make_robot(api)
+    good = import_version(api, cid, true_model().to_dict())
+    first = deploy(api, cid, "v1", controller.url)
+    assert first["status"] == "deployed"
+    good_hash = controller.active_hash
+    tool = controller.sim.tool_pose()
+
+    bad = import_version(api, cid, swapped_layout())  # valid kinematics, wrong wiring
+    d = deploy(api, cid, f"v{bad['number']}", controller.url)
+
+    assert d["status"] == "rejected", d
+    assert d["nack_reason"] == "LAYOUT"
+    assert "joint 0" in d["detail"] and "actuated" in d["detail"]
+    assert d["attempts"] == 1  # a final NACK is not retried
+    assert d["active_hash"] == good_hash == d["previous_hash"] == controller.active_hash
+    assert d["model_hash"] == expected_hash(api, bad["id"]) != good_hash
+    np.testing.assert_allclose(controller.sim.tool_pose(), tool, atol=1e-12)
+    assert "tool_after" not in d["outcome"]
+    alias = api.get(f"/configurations/{cid}/aliases/deployed").json()
+    assert alias["version_id"] == good["id"]  # not moved
+    (fin,) = audit(sync, f"deployments/{d['id']}")
+    det = json.loads(fin.details_json)
+    assert (det["status"], det["nack_reason"]) == ("rejected", "LAYOUT")
+    listed = api.get(f"/deployments?configuration_id={cid}&status=rejected").json()["items"]
+    assert [x["id"] for x in listed] == [d["id"]]
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [("twist", "BAD_TWIST"), ("modules", "MODULE_COUNT")],
+)
+def test_models_refused_at_the_codec_level_are_rejected(
+    sqlite_backend: Backend, controller: Controller, change: str, reason: str
+) -> None:
+    """Versions the API would refuse (stored by other means) are refused by the controller."""
+    from service.auth.service import Principal
+    from service.versions.service import create_version, get_version
+
+    b = sqlite_backend
+    _, cid = make_robot(b.as_("admin"))
+    doc = copy.deepcopy(robot_doc())
+    if change == "twist":
+        doc["legs"][1]["dyads"][2]["twist"] = [0.0, 0.0, 0.0, 0.0, 0.0, 2.0]
+    else:
+        doc["legs"][2]["dyads"][1]["actuated"] = True  # 7 actuated joints, 6 modules
+    who = Principal(1, "test-admin", Role.admin)
+    with b.db.transaction() as s:
+        v = create_version(s, cid, Robot.from_dict(doc), method="import", created_by_id=1)
+        d = dsvc.create_deployment(s, get_version(s, v.id), controller.url, who)
+        did = d.id
+    before = controller.active_hash
+    assert dsvc.run_deployment(b.db.write, did) == "rejected"
+    got = b.as_("viewer").get(f"/deployments/{did}").json()
+    assert got["nack_reason"] == reason
+    assert got["active_hash"] == before == controller.active_hash
+
+
+def test_deploying_needs_the_deployer_role(sync: Backend, controller: Controller) -> None:
+    admin = sync.as_("admin")
+    _, cid = make_robot(admin)
+    v = import_version(admin, cid, true_model().to_dict())
+    for role in ("viewer", "operator"):
+        api = sync.as_(role)
+        r = api.post(
+            f"/configurations/{cid}/deployments",
+            json={"version": "v1", "controller": controller.url},
+        )
+        assert r.status_code == 403, r.text
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert "deployer" in r.json()["detail"]
+        r = api.post(f"/versions/{v['id']}/deployments", json={"controller": controller.url})
+        assert r.status_code == 403, r.text
+        r = api.put(f"/configurations/{cid}/aliases/deployed", json={"version": "v1"})
+        assert r.status_code == 403, r.text
+    assert api.get(f"/deployments?version_id={v['id']}").json()["items"] == []
+    assert controller.sim.activation_log == []
+    # the domain function refuses too (a worker or script cannot bypass the role)
+    from service.auth.service import Principal
+    from service.problems import Problem
+    from service.versions.service import get_version
+
+    with sync.db.transaction() as s, pytest.raises(Problem) as exc:
+        dsvc.create_deployment(
+            s, get_version(s, v["id"]), controller.url, Principal(9, "op", Role.operator)
+        )
+    assert exc.value.status == 403
+
+
+def test_registry_route_runs_the_same_deployment(sync: Backend, controller: Controller) -> None:
+    api = sync.as_("deployer")
+    _, cid = make_robot(api)
+    doc = true_model().to_dict()
+    v = import_version(api, cid, doc)
+    r = api.post(f"/versions/{v['id']}/deployments", json={"controller": controller.url})
+    assert r.status_code == 202, r.text
+    d = api.get(r.headers["location"]).json()
+    assert d["status"] == "deployed", d
+    assert d["active_hash"] == expected_hash(api, v["id"]) == controller.active_hash
+
+
+def test_deployment_bad_input(sync: Backend, controller: Controller) -> None:
+    api = sync.as_("deployer")
+    _, cid = make_robot(api)
+    import_version(api, cid, true_model().to_dict())
+    url = f"/configurations/{cid}/deployments"
+    cases: list[tuple[dict[str, Any], str]] = [
+        ({"version": "v1", "controller": "cell-3"}, "controller"),
+        ({"version": "v1", "controller": "hub://10.0.0.1:5000"}, "controller"),
+        ({"version": "v1"}, "controller"),  # no PARCAL_CONTROLLER_URL in the test settings
+        ({"controller": controller.url}, "version"),
+        ({"version": True, "controller": controller.url}, "version"),
+        ({"version": "v1", "controller": controller.url, "move_alias": "yes"}, "move_alias"),
+        ({"version": "v1", "controller": controller.url, "target": 1}, "target"),
+    ]
+    for body, field in cases:
+        r = api.post(url, json=body)
+        assert r.status_code == 422, (body, r.text)
+        assert r.json()["errors"][0]["field"] == field, r.json()
+    assert api.post(url, json={"version": "v9", "controller": controller.url}).status_code == 404
+    assert api.get(f"/deployments?configuration_id={cid}").json()["items"] == []
+    assert api.get("/deployments?status=bogus").status_code == 422
+    assert controller.sim.activation_log == []
+
+
+def test_unreachable_controller_fails_with_the_reason(sqlite_backend: Backend) -> None:
+    b = sqlite_backend
+    api = b.as_("deployer")
+    _, cid = make_robot(api)
+    import_version(api, cid, true_model().to_dict())
+    sock = os.path.join(tempfile.gettempdir(), f"parcal-none-{uuid.uuid4().hex}.sock")
+    r = api.post(
+        f"/configurations/{cid}/deployments", json={"version": "v1", "controller": f"hub://{sock}"}
+    )
+    did = r.json()["id"]
+    with pytest.raises(dsvc.DeploymentRetry):
+        dsvc.run_deployment(b.db.write, did, final=False)
+    assert api.get(f"/deployments/{did}").json()["status"] == "pending"  # back for a retry
+    assert dsvc.run_deployment(b.db.write, did, final=True) == "failed"
+    d = api.get(f"/deployments/{did}").json()
+    assert d["status"] == "failed" and sock in d["detail"]
+    assert d["active_hash"] is None
+
+
+# ---------------------------------------------------------------- collections
+def test_planned_collection_stores_an_immutable_session(
+    sync: Backend, controller: Controller
+) -> None:
+    api = sync.as_("operator")
+    _, cid = make_robot(api)
+    r = api.post(
+        f"/configurations/{cid}/collections",
+        json={"plan": {"n_poses": 4, "seed": 3}, "controller": controller.url},
+    )
+    assert r.status_code == 202, r.text
+    c = api.get(r.headers["location"] + "?poses=true").json()
+    assert c["status"] == "done", c
+    assert c["plan_source"] == "sampled" and c["n_poses"] == 4
+    plan = np.array(c["poses"])
+    nominal = thesis_robot()
+    assert plan.shape == (4, int(nominal.actuated_mask.sum()))
+
+    sid = c["session_id"]
+    meta = api.get(f"/sessions/{sid}").json()
+    assert meta["configuration_id"] == cid and meta["n_poses"] == 4
+    assert meta["kind"] == "self-calibration"
+    doc = api.get(f"/sessions/{sid}/document").json()
+    jv = doc["joint_values"]
+    assert len(jv) == 4
+    assert all([len(leg) for leg in pose] == [3, 3, 3] for pose in jv)
+    q = np.array([nominal.flatten_q(pose) for pose in jv])
+    # the modules reached the plan (float32 positions on the wire) ...
+    np.testing.assert_allclose(q[:, nominal.actuated_mask], plan, atol=1e-6)
+    # ... and the encoders close the TRUE robot's loops: its leg ends form the platform
+    true = true_model()
+    ends = true.leg_end_positions(q)
+    P = true.platform_points
+    for i, k in [(0, 1), (0, 2), (1, 2)]:
+        np.testing.assert_allclose(
+            np.linalg.norm(ends[:, i] - ends[:, k], axis=-1),
+            np.linalg.norm(P[i] - P[k]),
+            atol=1e-6,
+        )
+    assert api.put(f"/sessions/{sid}", json=doc).status_code == 409
+    assert api.delete(f"/sessions/{sid}").status_code == 409
+    assert [e.action for e in audit(sync, f"collections/{c['id']}")] == [
+        "collection.create",
+        "collection.finish",
+    ]
+    listed = api.get(f"/collections?configuration_id={cid}").json()["items"]
+    assert [x["id"] for x in listed] == [c["id"]]
+
+
+def test_explicit_collection_and_bad_plans(sync: Backend, controller: Controller) -> None:
+    api = sync.as_("operator")
+    _, cid = make_robot(api)
+    home = home_joints(thesis_robot())[thesis_robot().actuated_mask]
+    poses = [(home + d).tolist() for d in (0.0, 0.02, -0.02)]
+    r = api.post(
+        f"/configurations/{cid}/collections", json={"poses": poses, "controller": controller.url}
+    )
+    assert r.status_code == 202, r.text
+    c = api.get(r.headers["location"]).json()
+    assert c["status"] == "done" and c["plan_source"] == "explicit", c
+    doc = api.get(f"/sessions/{c['session_id']}/document").json()
+    q = np.array([thesis_robot().flatten_q(p) for p in doc["joint_values"]])
+    np.testing.assert_allclose(q[:, thesis_robot().actuated_mask], poses, atol=1e-6)
+
+    url = f"/configurations/{cid}/collections"
+    bad: list[tuple[dict[str, Any], str]] = [
+        ({"controller": controller.url}, "poses"),
+        ({"poses": poses, "plan": {"n_poses": 2}, "controller": controller.url}, "poses"),
+        ({"poses": [[0.1] * 5], "controller": controller.url}, "poses[0]"),
+        ({"poses": [[*poses[0][:5], 99.0]], "controller": controller.url}, "poses[0][5]"),
+        ({"poses": [[*poses[0][:5], "x"]], "controller": controller.url}, "poses[0][5]"),
+        ({"plan": {"n_poses": 0}, "controller": controller.url}, "plan.n_poses"),
+        ({"plan": {"n_poses": 2, "seed": -1}, "controller": controller.url}, "plan.seed"),
+        ({"plan": {"n_poses": 2, "speed": 1}, "controller": controller.url}, "plan.speed"),
+        ({"plan": {"n_poses": 2}, "controller": "somewhere"}, "controller"),
+        ({"plan": {"n_poses": 2}, "controller": controller.url, "x": 1}, "x"),
+    ]
+    for body, field in bad:
+        r = api.post(url, json=body)
+        assert r.status_code == 422, (body, r.text)
+        assert r.json()["errors"][0]["field"] == field, (body, r.json())
+    assert sync.as_("viewer").post(url, json={"plan": {"n_poses": 2}}).status_code == 403
+    assert len(api.get(f"/collections?configuration_id={cid}").json()["items"]) == 1
+
+
+# ---------------------------------------------------------------- cross-process
+def test_deploy_to_a_controller_sim_process_over_the_hub(sqlite_backend: Backend) -> None:
+    """The service's own gateway talks to ``parcal controller-sim`` in another process."""
+    b = sqlite_backend
+    api = b.as_("deployer")
+    _, cid = make_robot(api)
+    good = import_version(api, cid, true_model().to_dict())
+    import_version(api, cid, swapped_layout())
+    with tempfile.TemporaryDirectory() as d:
+        sock = os.path.join(d, "pc.sock")
+        proc = subprocess.Popen(
+            [
+                PARCAL,
+                "controller-sim",
+                "--socket",
+                sock,
+                "--bitrate",
+                "1000000",
+                "--errors",
+                "thesis",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        try:
+            assert proc.stdout is not None
+            line = proc.stdout.readline()
+            assert line.startswith("parcal controller-sim: ready on"), line
+            url = f"hub://{sock}"
+            ids = []
+            for ref in ("v1", "v2"):
+                r = api.post(
+                    f"/configurations/{cid}/deployments", json={"version": ref, "controller": url}
+                )
+                assert r.status_code == 202, r.text
+                ids.append(r.json()["id"])
+                dsvc.run_deployment(b.db.write, ids[-1])
+            ok, rejected = (api.get(f"/deployments/{i}").json() for i in ids)
+            assert ok["status"] == "deployed", ok
+            assert ok["active_hash"] == expected_hash(api, good["id"])
+            assert ok["outcome"]["tool_error_mm"] < 1e-6
+            assert ok["outcome"]["tool_change_mm"] > 0.5
+            assert rejected["status"] == "rejected" and rejected["nack_reason"] == "LAYOUT"
+            assert rejected["active_hash"] == ok["active_hash"]
+            # and the controller process itself reports the first model as active
+            from clients.powercube.gateway import Gateway
+            from clients.powercube.hub import HubBus
+
+            bus = HubBus(sock)
+            try:
+                with Gateway(bus, thesis_robot()) as gw:
+                    active = gw.query_active()
+            finally:
+                bus.shutdown()
+            assert (active.hash, active.version) == (ok["active_hash"], "v1")
+        finally:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(10)
