@@ -10,7 +10,7 @@ robot):
 
     y_k = u_k^T (J_{k+1} t_{k+1} - J_k t_k) - da_k,   u_k = (p_{k+1}-p_k)/|.|
 
-(eqs. 5.22, 5.24-5.30; ``J_i`` from :func:`calibration.error_model.leg_end_jacobian`).
+(eqs. 5.22, 5.24-5.30; ``J_i`` as in :func:`calibration.error_model.leg_end_jacobian`).
 
 ``linear-residue`` -- linear model (ii), passive joint residue (eqs.
 5.35-5.49, Fig. 5.5). The passive angles are *predicted* from the actuated
@@ -28,8 +28,9 @@ the measured quantity (rad), which is what the encoder noise is specified
 in.
 
 Both iterate per Figs. 5.4 / 5.5: solve (gauge-fixed SVD step, see
-:mod:`calibration.gauge`), update ``T0 <- exp(hat(dt)) T0``, ``p' <- p' + dp``,
-``a <- a + da`` (eqs. 5.33 / 5.48), recompute, until the stopping rule:
+:mod:`calibration.gauge`, Levenberg-Marquardt damped with backtracking),
+update ``T0 <- exp(hat(dt)) T0``, ``p' <- p' + dp``, ``a <- a + da`` (eqs.
+5.33 / 5.48), recompute, until the stopping rule:
 
 * converged when the step is below ``xtol`` in the parameter metric
   (``max |dx_k / scale_k| <= xtol``, mm and rad x L), or when the tracked
@@ -47,9 +48,16 @@ constraint (for demonstrations: model (i) then shrinks the robot and the
 geometry guard refuses the result).
 
 Outliers: per-pose residual (rms over the pose's equations, mm or rad);
-after convergence, poses above ``median + k * 1.4826 * MAD`` (and above a
-floor) are flagged, left out, and the model re-converged from where it is;
-repeated until the flagged set is stable (``robust=True`` by default).
+poses above ``median + k * 1.4826 * MAD`` (and above a floor) are left out of
+each step of the first convergence, then flagged on all poses after
+convergence, left out, and the model re-converged from where it is, until
+the flagged set is stable (``robust=True`` by default).
+
+The inner loop (leg chains, loop-closure Jacobians, passive prediction) is
+written here on arrays (:class:`_Model`, :func:`_loop_terms`) rather than
+through :mod:`calibration.error_model`, whose general (P, N, 3, n) Jacobians
+it reproduces (tested) at a fraction of the cost; parameter layout, update
+and identified errors are those of :mod:`calibration.error_model`.
 """
 
 from __future__ import annotations
@@ -573,9 +581,7 @@ def _residue_rows(
     pm = model.passive_mask
     _, Gx, Gq = _loop_terms(model, q_pred, layout, True)
     assert Gx is not None and Gq is not None
-    m, n = Gq.shape[-2:]
-    K = np.asarray(-(np.linalg.solve(Gq, Gx) if m == n else np.linalg.pinv(Gq) @ Gx), float)
-    return q_meas[:, pm] - q_pred[:, pm], K
+    return q_meas[:, pm] - q_pred[:, pm], _implicit_jacobian(Gq, Gx)
 
 
 def _platform_from_distances(robot: Robot, a: Array) -> Array:
