@@ -123,9 +123,28 @@ def test_redis_restart_during_job_loses_nothing(
         assert job.status == "succeeded", (job_id, job.error_json, w.logs())
         assert w.versions_of_job(job_id) == 1
     assert w.numbers(cid) == [1, 2, 3, 4]
+
+
+def test_lost_messages_are_resent_by_the_reconciler(redis_world: World) -> None:
+    """Messages gone from Redis (restart without persistence, flush) before any worker ran."""
+    import redis
+
+    w = redis_world
+    cid = w.add_configuration()
+    ids = [_submit(w, cid) for _ in range(3)]
+    r = redis.Redis.from_url(w.env["PARCAL_BROKER_URL"])
+    assert r.llen("parcal") == 3
+    r.flushdb()  # the broker forgot every message; the database did not
+    r.close()
+    w.start_celery("lost")
+    for job_id in ids:
+        job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+        assert job.status == "succeeded", (job.error_json, w.logs())
+        assert w.versions_of_job(job_id) == 1
     with w.db.read() as s:
-        counts = [s.get(JobDispatch, j).dispatch_count for j in waiting]  # type: ignore[union-attr]
-    assert max(counts) >= 2, "no message was lost: the restart did not test recovery"
+        counts = [s.get(JobDispatch, j).dispatch_count for j in ids]  # type: ignore[union-attr]
+    assert min(counts) >= 2  # each was sent again by a reconciler
+    assert w.numbers(cid) == [1, 2, 3]
 
 
 def test_duplicate_delivery_makes_one_version(redis_world: World) -> None:

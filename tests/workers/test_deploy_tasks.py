@@ -1,0 +1,230 @@
+"""Deployment and collection tasks in real worker processes against a real controller process.
+
+A ``celery -A workers.app worker`` subprocess (Redis broker, dedicated test db)
+and a ``parcal controller-sim`` subprocess on a Unix-socket hub: the worker's
+own gateway pushes the model across processes. Without a broker,
+:func:`workers.deploy_tasks.attach_dispatcher` runs records in threads of the
+API process (``parcal serve``'s embedded mode).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from clients.powercube import codec
+from clients.powercube.sim import thesis_true_robot
+from kinematics.examples import thesis_robot
+from kinematics.robot import Robot
+from service.app import create_app
+from service.deployments.models import Collection, Deployment
+from tests.workers.conftest import ADMIN, World
+
+PARCAL = str(Path(sys.executable).with_name("parcal"))
+H = {"Authorization": f"Bearer {ADMIN}"}
+
+
+@contextmanager
+def controller_process(sock: str) -> Iterator[subprocess.Popen[str]]:
+    proc = subprocess.Popen(
+        [PARCAL, "controller-sim", "--socket", sock, "--errors", "thesis"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("parcal controller-sim: ready on"), line
+        yield proc
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(10)
+
+
+def client(w: World) -> TestClient:
+    return TestClient(create_app(w.settings, database=w.db))
+
+
+def add_version(c: TestClient, cid: int, robot: dict[str, Any]) -> dict[str, Any]:
+    r = c.post(f"/configurations/{cid}/versions", json={"robot": robot}, headers=H)
+    assert r.status_code == 201, r.text
+    body: dict[str, Any] = r.json()
+    return body
+
+
+def expected_hash(c: TestClient, version_id: int) -> str:
+    v = c.get(f"/versions/{version_id}", headers=H).json()
+    doc = c.get(f"/versions/{version_id}/export", headers=H).json()
+    return codec.model_hash(codec.encode(Robot.from_dict(doc), f"v{v['number']}")).hex()
+
+
+def deployment(w: World, did: int) -> Deployment:
+    with w.db.read() as s:
+        d = s.get(Deployment, did)
+        assert d is not None
+        return d
+
+
+def collection(w: World, cid: int) -> Collection:
+    with w.db.read() as s:
+        c = s.get(Collection, cid)
+        assert c is not None
+        return c
+
+
+def sender(broker: str, task: str) -> Any:
+    from celery import Celery
+
+    app = Celery("parcal-test-deploy-client", broker=broker)
+    app.conf.task_default_queue = "parcal"
+    return lambda ident: app.send_task(task, args=[ident], queue="parcal")
+
+
+def test_worker_retries_until_the_controller_is_up_then_deploys(
+    redis_world: World, tmp_path: Path
+) -> None:
+    w = redis_world
+    cid = w.add_configuration(n_poses=10)
+    sock = str(tmp_path / "pc.sock")
+    with client(w) as c:
+        v = add_version(c, cid, thesis_true_robot(thesis_robot()).to_dict())
+        r = c.post(
+            f"/configurations/{cid}/deployments",
+            json={"version": "v1", "controller": f"hub://{sock}"},
+            headers=H,
+        )
+        assert r.status_code == 202, r.text
+        did = r.json()["id"]
+        want = expected_hash(c, v["id"])
+    w.start_celery("deploy")
+    sender(w.env["PARCAL_BROKER_URL"], "parcal.run_deployment")(did)
+    # no controller yet: the task finds the hub missing and retries with backoff
+    w.wait(lambda: deployment(w, did).tries >= 2, 30.0, "two delivery attempts")
+    assert deployment(w, did).status in ("pending", "pushing")
+    with controller_process(sock):
+        w.wait(lambda: deployment(w, did).status == "deployed", 30.0, "deployed\n" + w.logs())
+        d = deployment(w, did)
+        assert d.active_hash == d.model_hash == want
+        assert d.attempts >= 1 and d.nack_reason is None
+        # a duplicate message does nothing (the claim refuses a finished record)
+        tries = d.tries
+        sender(w.env["PARCAL_BROKER_URL"], "parcal.run_deployment")(did)
+        sender(w.env["PARCAL_BROKER_URL"], "parcal.deploy")(did)  # W1's task, same body
+        time.sleep(1.5)
+        assert deployment(w, did).tries == tries
+        assert deployment(w, did).status == "deployed"
+
+
+def test_worker_sweeps_pending_records_and_collects_a_session(
+    redis_world: World, tmp_path: Path
+) -> None:
+    """Records whose message never arrived are found by the worker's sweep."""
+    w = redis_world
+    cid = w.add_configuration(n_poses=10)
+    sock = str(tmp_path / "pc.sock")
+    with controller_process(sock), client(w) as c:
+        add_version(c, cid, thesis_true_robot(thesis_robot()).to_dict())
+        bad = thesis_true_robot(thesis_robot()).to_dict()
+        bad["legs"][2]["dyads"][0]["actuated"] = False
+        bad["legs"][2]["dyads"][1]["actuated"] = True
+        add_version(c, cid, bad)
+        ids = []
+        for ref in ("v1", "v2"):  # no dispatch hook: nothing is sent
+            r = c.post(
+                f"/configurations/{cid}/deployments",
+                json={"version": ref, "controller": f"hub://{sock}"},
+                headers=H,
+            )
+            assert r.status_code == 202, r.text
+            ids.append(r.json()["id"])
+        r = c.post(
+            f"/configurations/{cid}/collections",
+            json={"plan": {"n_poses": 3, "seed": 2}, "controller": f"hub://{sock}"},
+            headers=H,
+        )
+        assert r.status_code == 202, r.text
+        col = r.json()["id"]
+        w.start_celery("sweep")
+        w.wait(
+            lambda: (
+                all(deployment(w, i).status in ("deployed", "rejected") for i in ids)
+                and collection(w, col).status in ("done", "failed")
+            ),
+            60.0,
+            "swept records finished\n" + w.logs(),
+        )
+        ok, rejected = (deployment(w, i) for i in ids)
+        # the sweep may send v2 before v1: whatever the order, v1's model is active at the end
+        assert ok.status == "deployed"
+        assert rejected.status == "rejected" and rejected.nack_reason == "LAYOUT"
+        assert rejected.active_hash in (ok.model_hash, ok.previous_hash)
+        done = collection(w, col)
+        assert done.status == "done", done.detail
+        doc = c.get(f"/sessions/{done.session_id}/document", headers=H).json()
+        assert [len(leg) for leg in doc["joint_values"][0]] == [3, 3, 3]
+        assert len(doc["joint_values"]) == 3
+
+
+def test_embedded_dispatcher_runs_records_in_threads(sqlite_world: World) -> None:
+    from clients.powercube.controller_sim import ControllerSim
+    from clients.powercube.sim import home_joints
+    from clients.powercube.transport import open_virtual_bus
+    from workers.deploy_tasks import ThreadRunner, attach_dispatcher
+
+    w = sqlite_world
+    if os.environ.get("PARCAL_BROKER_URL"):
+        pytest.skip("PARCAL_BROKER_URL is set: the dispatcher would use Celery")
+    cid = w.add_configuration(n_poses=10)
+    nominal = thesis_robot()
+    home = home_joints(nominal)
+    channel = f"emb-{uuid.uuid4().hex[:8]}"
+    bus = open_virtual_bus(channel)
+    sim = ControllerSim(
+        bus,
+        thesis_true_robot(nominal),
+        nominal,
+        q_act0=home[nominal.actuated_mask],
+        q_passive0=home[nominal.passive_mask],
+    ).start()
+    try:
+        app = create_app(w.settings, database=w.db)
+        with TestClient(app) as c:
+            add_version(c, cid, thesis_true_robot(nominal).to_dict())
+            attach_dispatcher(app, w.settings)
+            runner = app.state.deployment_runner
+            assert isinstance(runner, ThreadRunner)
+            r = c.post(
+                f"/configurations/{cid}/deployments",
+                json={"version": "v1", "controller": f"virtual://{channel}"},
+                headers=H,
+            )
+            assert r.status_code == 202, r.text
+            r2 = c.post(
+                f"/configurations/{cid}/collections",
+                json={"plan": {"n_poses": 2, "seed": 5}, "controller": f"virtual://{channel}"},
+                headers=H,
+            )
+            assert r2.status_code == 202, r2.text
+            runner.join(60.0)
+            d = c.get(r.headers["location"], headers=H).json()
+            assert d["status"] == "deployed", d
+            assert d["active_hash"] == sim.active.hash.hex()
+            col = c.get(r2.headers["location"], headers=H).json()
+            assert col["status"] == "done", col
+            assert c.get(f"/sessions/{col['session_id']}", headers=H).json()["n_poses"] == 2
+    finally:
+        sim.stop()
+        bus.shutdown()
