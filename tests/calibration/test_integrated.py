@@ -150,7 +150,7 @@ def test_progress_and_cancel() -> None:
     nom, _ = _robots()
     sc, ee, _ = _scenario(True)
     seen: list[ProgressEvent] = []
-    res = calibrate(nom, [sc, ee], "integrated", progress=lambda e: seen.append(e) is None)
+    res = calibrate(nom, [sc, ee], "integrated", progress=seen.append)
     assert seen and all(e.method == "integrated" for e in seen)
     assert seen[-1].value < seen[0].value / 20
     assert res.diagnostics["sigma0"] == pytest.approx(1.0, abs=0.15)  # sigmas describe the data
@@ -171,6 +171,7 @@ def test_result_document_is_json() -> None:
 def test_outlier_pose_is_flagged_and_left_out() -> None:
     nom, _ = _robots()
     sc, ee, ho = _scenario(True)
+    assert ee.T_world_tool is not None
     T = ee.T_world_tool.copy()
     T[7, :3, 3] += 25.0  # a gross CMM error
     bad = Session("end-effector", ee.q, T_world_tool=T)
