@@ -69,9 +69,7 @@ def upgrade() -> None:
         sa.PrimaryKeyConstraint("id"),
     )
     with op.batch_alter_table("collections", schema=None) as batch_op:
-        batch_op.create_index(
-            "ix_collections_configuration_id", ["configuration_id"], unique=False
-        )
+        batch_op.create_index("ix_collections_configuration_id", ["configuration_id"], unique=False)
         batch_op.create_index("ix_collections_status", ["status"], unique=False)
 
 

@@ -100,7 +100,9 @@ def post_configuration_deployment(
     return json_response(out, 202, headers={"Location": location})
 
 
-@router.get("/deployments", summary="Deployments, newest last (filter by version, configuration, status)")
+@router.get(
+    "/deployments", summary="Deployments, newest last (filter by version, configuration, status)"
+)
 def list_deployments(
     db: DbSession,
     who: Viewer,
