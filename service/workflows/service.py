@@ -572,7 +572,7 @@ def _check(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
 
 
 def _plan(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
-    from calibration.simulation import sample_poses
+    from calibration.simulation import default_home, sample_poses
     from kinematics.workspace import inside_mask
 
     params, outs, _ = _outputs(db, wid)
@@ -590,8 +590,11 @@ def _plan(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
     if not ok.all():
         raise StepFailed(f"plan: poses {np.flatnonzero(~ok).tolist()} are outside the workspace")
     act = q[:, robot.actuated_mask]
+    _, q_home = default_home(robot)
     cuts = np.cumsum(sizes)[:-1]
-    parts = np.split(act, cuts)
+    # each part is driven from home in nearest-neighbour order: short moves keep the
+    # controller's closure solution on the assembly mode of the home pose
+    parts = [_nearest_order(x, q_home[robot.actuated_mask]) for x in np.split(act, cuts)]
     with db.transaction() as s:
         _finish_step(
             s,
@@ -601,6 +604,7 @@ def _plan(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
                 "seed": p["seed"],
                 "n_poses": len(T),
                 "inside_workspace": True,
+                "home": [float(x) for x in q_home[robot.actuated_mask]],
                 "calibration": parts[0].tolist(),
                 "end_effector": parts[1].tolist(),
                 "validation": parts[2].tolist(),
@@ -609,11 +613,26 @@ def _plan(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
     return "succeeded"
 
 
+def _nearest_order(targets: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """``targets`` (P, n) reordered greedily: each next one the nearest to the last."""
+    left = list(range(len(targets)))
+    order: list[int] = []
+    cur = start
+    while left:
+        k = min(left, key=lambda i: float(np.linalg.norm(targets[i] - cur)))
+        order.append(k)
+        left.remove(k)
+        cur = targets[k]
+    out: np.ndarray = targets[order]
+    return out
+
+
 def default_gateway(controller: str, robot: Robot) -> Any:
+    """A gateway on ``controller`` (``hub://...``); module replies may take 0.5 s under load."""
     from clients.powercube.gateway import Gateway
     from clients.powercube.transport import open_bus
 
-    return Gateway(open_bus(controller), robot)
+    return Gateway(open_bus(controller), robot, module_timeout=0.5)
 
 
 def simulated_tracker(spec: str, nominal: Robot) -> Tracker:
@@ -646,11 +665,18 @@ def _collect(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
     t0 = time.perf_counter()
     gw = (rt.gateway_factory or default_gateway)(params["controller"], robot)
     try:
-        s_cal = gw.collect_session(np.array(plan["calibration"]), robot)
-        s_ee = gw.collect_session(np.array(plan["end_effector"]), robot)
+        home = np.array(plan["home"])
+
+        def from_home(targets: list[list[float]]) -> Any:
+            gw.robot = robot
+            gw.move_to(home)
+            return gw.collect_session(np.array(targets), robot)
+
+        s_cal = from_home(plan["calibration"])
+        s_ee = from_home(plan["end_effector"])
         if crash:
             raise SimulatedCrash("simulated crash during collect")
-        s_val = gw.collect_session(np.array(plan["validation"]), robot)
+        s_val = from_home(plan["validation"])
     finally:
         if hasattr(gw, "close"):
             gw.close()
