@@ -73,6 +73,8 @@ class Identifiability:
         ``{name: coefficient}`` of its largest entries (up to 8).
     indices : dict
         Observability indices (``d_optimality``, ``o1``, ``condition``, ``e_optimality``).
+    null_basis : array, shape (n, n - rank)
+        The null space in full (unit columns, parameter units).
     gauge : str
         The gauge parcal fixes for this model.
     """
@@ -85,6 +87,7 @@ class Identifiability:
     regrouped: dict[str, dict[str, float]]
     null_space: list[dict[str, float]]
     indices: dict[str, float]
+    null_basis: Array
     gauge: str
 
     @property
@@ -182,9 +185,11 @@ def analyse(
                 names[base_idx[i]]: float(b[i]) for i in order if abs(b[i]) > 1e-6
             }
     null: list[dict[str, float]] = []
-    for v in Vt[rank:]:
-        x = v / c  # back to parameter units
+    basis = np.zeros((n, n - rank))
+    for col, v in enumerate(Vt[rank:]):
+        x = np.where(live, v / c, v)  # back to parameter units
         x = x / np.linalg.norm(x)
+        basis[:, col] = x
         order = np.argsort(-np.abs(x))[:8]
         null.append({names[i]: float(x[i]) for i in order if abs(x[i]) > 1e-6})
     return Identifiability(
@@ -196,6 +201,7 @@ def analyse(
         regrouped=regrouped,
         null_space=null,
         indices=observability(s, rank, m),
+        null_basis=basis,
         gauge=gauge,
     )
 
