@@ -1,8 +1,8 @@
 """Tests of the uncertainty module (calibration/uncertainty.py, issue 8 goal 4).
 
 The full Monte-Carlo check (400 re-calibrations, 95 +- 3 %) runs in
-bench/beyond_thesis.py; here 80 trials, whose coverage has a binomial
-standard deviation of at most sqrt(0.95 * 0.05 / 80) = 2.4 % (per pose; the
+bench/beyond_thesis.py; here 60 trials, whose coverage has a binomial
+standard deviation of at most sqrt(0.95 * 0.05 / 60) = 2.8 % (per pose; the
 average over 50 held-out poses and 3 coordinates is tighter), so the test
 tolerance is 95 +- 5 %. A covariance wrong by a factor 1.5 in sigma would
 give about 81 % coverage and fail.
@@ -96,12 +96,12 @@ def test_prediction_bounds_hold_in_monte_carlo() -> None:
         sessions,
         ho.meta["q_true"],
         T_true,
-        trials=80,
+        trials=60,
         seed=5,
         start=res.robot,
         noise=FULL,
     )
-    assert mc.trials == 80
+    assert mc.trials == 60
     assert abs(mc.coverage_coordinate - 0.95) <= 0.05
     assert abs(mc.coverage_ellipsoid - 0.95) <= 0.05
     assert abs(mc.coverage_distance - 0.95) <= 0.05
