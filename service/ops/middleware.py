@@ -100,18 +100,27 @@ class RequestMiddleware:
 
         seen = 0
         limit = self.max_body
+        too_large = False
 
         async def limited_receive() -> Any:
-            nonlocal seen
+            nonlocal seen, too_large
             msg = await receive()
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > limit:
+                    too_large = True
                     raise _TooLarge()
             return msg
 
         async def send_wrapper(message: Any) -> None:
             nonlocal status, started
+            if too_large:
+                # the app caught the overflow (e.g. FastAPI's "error parsing the body"):
+                # answer 413 instead of whatever it made of it
+                if message["type"] == "http.response.start" and not started:
+                    started = True
+                    await self._send_413(send, rid_header, rid)
+                return
             if message["type"] == "http.response.start":
                 started = True
                 status = message["status"]
@@ -124,8 +133,9 @@ class RequestMiddleware:
         except _TooLarge:
             if not started:
                 await self._send_413(send, rid_header, rid)
-            status = 413
         finally:
+            if too_large:
+                status = 413
             self._observe(scope, status, t0, rid)
 
     async def _send_413(self, send: Any, rid_header: tuple[bytes, bytes], rid: str) -> None:

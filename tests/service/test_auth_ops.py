@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -248,3 +249,26 @@ def test_openapi_has_response_examples_and_problem_schema(backend: Backend) -> N
         "/Problem"
     )
     assert spec["components"]["schemas"]["Problem"]["example"]["errors"][0]["field"]
+
+
+def test_streamed_bodies_over_the_limit_get_413(tmp_path: Path) -> None:
+    """Without Content-Length (chunked) the limit is enforced while reading, on every route."""
+    settings = Settings(
+        data_dir=tmp_path, bootstrap_token=ADMIN, max_request_bytes=2048, log_level="WARNING"
+    )
+    upgrade(settings)
+    app = create_app(settings)
+    api = Api(TestClient(app), ADMIN)
+
+    def chunks() -> Iterator[bytes]:
+        for _ in range(10):
+            yield b" " * 1000
+
+    for url in ("/robots", "/jobs", "/configurations/1/sessions"):
+        r = api.post(url, content=chunks(), headers={"Content-Type": "application/json"})
+        assert r.status_code == 413, (url, r.text)
+        assert r.json()["errors"][0]["field"] == "body"
+    small = api.post("/robots", json={"name": "fits"})
+    assert small.status_code == 201
+    assert [x["name"] for x in api.get("/robots").json()["items"]] == ["fits"]
+    app.state.db.dispose()
