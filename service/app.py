@@ -106,6 +106,9 @@ def create_app(
     ):
         app.include_router(router)
     _include_worker_routers(app)
+    from service.workflows.views import router as workflows_router  # reconfiguration workflow
+
+    app.include_router(workflows_router)
     app.add_middleware(
         RequestMiddleware, max_body=settings.max_request_bytes, metrics=app.state.metrics
     )
