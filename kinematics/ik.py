@@ -782,8 +782,9 @@ def inverse(
         raise ValueError(f"robot: expected a Robot, got {type(robot).__name__}")
     T = check_poses("T_base_platform", T_base_platform)
     Pn = T.shape[0]
-    # leg-end targets p_i = R p''_i + t (eq. 4.22): (N, P, 3)
-    targets = np.transpose(T[:, :3, :3] @ robot.platform_points.T, (2, 0, 1)) + T[:, :3, 3]
+    # leg-end targets p_i = R p''_i + t (eq. 4.22), contiguous (P, 3) per leg
+    targets = np.ascontiguousarray(np.transpose(T[:, :3, :3] @ robot.platform_points.T, (2, 0, 1)))
+    targets += T[:, :3, 3]  # (N, P, 3)
     legs = [
         leg_ik(
             robot,
