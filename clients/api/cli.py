@@ -24,6 +24,7 @@ app = typer.Typer(
 _GROUPS = (
     "clients.api.offline",  # robot validate, fk, ik, workspace, calibrate, simulate
     "clients.api.offline_calib",  # simulate, calibrate
+    "clients.api.offline_beyond",  # identifiability, plan, uncertainty, singularity
     "clients.api.server_cmds",  # serve, db upgrade, worker, beat
     "clients.api.worker_cmds",  # worker, beat (and the serve hooks)
     "clients.api.remote",  # commands that talk to the REST API
