@@ -439,12 +439,15 @@ class Calls:
                 content=csv.encode(),
                 headers=headers,
             )
+        # JSON: provenance travels in the body ({"session", "provenance"}), not the query
+        prov = _drop_none({k: v for k, v in params.items() if k != "kind"})
+        body = {"session": document, "provenance": prov} if prov else document
         return Call(
             "POST",
             f"/configurations/{config_id}/sessions",
             _model(m.SessionInfo),
-            params=params,
-            json=document,
+            params={"kind": kind},
+            json=body,
             headers=headers,
         )
 
