@@ -109,6 +109,7 @@ _DEFAULTS: dict[str, Any] = {
     "fk_tol": 1e-11,
     "fk_max_iter": 15,
     "damping": 1e-2,
+    "passive_update": "one-step",
 }
 
 
@@ -151,6 +152,11 @@ def _options(options: dict[str, Any]) -> dict[str, Any]:
     if out["gauge"] not in ("scale", "none"):
         raise CalibrationError(
             f"must be 'scale' or 'none', got {out['gauge']!r}", field="options.gauge"
+        )
+    if out["passive_update"] not in ("one-step", "newton"):
+        raise CalibrationError(
+            f"must be 'one-step' or 'newton', got {out['passive_update']!r}",
+            field="options.passive_update",
         )
     if not isinstance(out["robust"], bool):
         raise CalibrationError(f"must be true or false, got {out['robust']!r}", "options.robust")
@@ -674,7 +680,8 @@ class _Engine:
         self.status = "converged"
         self.stop_reason = ""
         self.fk_failed = np.zeros(prob.q.shape[0], dtype=bool)
-        self._warm: tuple[Index, Array] | None = None
+        self._warm: tuple[Index, Array, Array] | None = None
+        self._primed = False
         self.floor = 0.0
         self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
 
@@ -691,6 +698,13 @@ class _Engine:
         if self.q_pred is None:
             self.q_pred = prob.q.copy()
         pm = self.model.passive_mask
+        if need_rows and prob.opts["passive_update"] == "one-step":
+            if not self._primed:
+                # converge the forward kinematics once, so that the reported starting
+                # value is the exact eq. 5.49 (and the Newton corrections start at 0)
+                self._primed = True
+                self.linearise(idx, need_rows=False)
+            return self._one_step_rows(idx)
         start = self.q_pred[idx][:, pm]
         start = np.where(np.isfinite(start), start, q[:, pm])
         pred = predict_passive(
@@ -713,7 +727,55 @@ class _Engine:
             assert pred.Gx is not None and pred.Gq is not None
             K = _implicit_jacobian(pred.Gq[ok], pred.Gx[ok])
             rows[ok] = K
-            self._warm = (idx[ok], K)
+            self._warm = (idx[ok], K, np.zeros((int(ok.sum()), int(pm.sum()))))
+        return r, rows
+
+    def exact(self, inliers: Mask, r: Array) -> Array:
+        """Residuals of the inlier poses with the passive values solved exactly.
+
+        ``r`` from :meth:`converge` is exact for model (i) and for the "newton"
+        passive update; with "one-step" it is the first-order estimate, so the
+        forward kinematics is converged here (warm-started: ~2 evaluations).
+        """
+        if self.prob.name == "linear-distance" or self.prob.opts["passive_update"] == "newton":
+            return r
+        return self.linearise(np.flatnonzero(inliers), need_rows=False)[0]
+
+    def _one_step_rows(self, idx: Index) -> tuple[Array, Array]:
+        """Model (ii) linearised at the current passive estimates, one Newton step for them.
+
+        At (q_p, x) with constraint value g = |d| - a (not yet 0), the linearised
+        constraint ``g + G_q dq_p + G_x dx = 0`` gives ``dq_p = c + K dx`` with the
+        Newton correction ``c = -G_q^+ g`` and ``K = -G_q^+ G_x``, so the residue
+        after the step is ``(q_meas - q_p - c) - K dx``: one evaluation per
+        iteration instead of a converged forward kinematics (Gauss-Newton on
+        passive values and parameters together; same fixed point, where g = 0).
+        The passive values move by ``c + K dx`` with the step.
+        """
+        prob = self.prob
+        assert self.q_pred is not None
+        pm = self.model.passive_mask
+        q = prob.q[idx]
+        qp = self.q_pred[idx].copy()
+        qp[:, pm] = np.where(np.isfinite(qp[:, pm]), qp[:, pm], q[:, pm])
+        y, Gx, Gq = _loop_terms(self.model, qp, prob.layout, True)
+        assert Gx is not None and Gq is not None
+        corr = _batched_lstsq(Gq, y)  # -G_q^+ g, with g = -y
+        fin = np.all(np.isfinite(corr), axis=1)
+        corr[~fin] = 0.0
+        # far from closing (a bad start or no closure nearby): Newton only, not in the step
+        ok = fin & (np.abs(corr).max(axis=1) <= 0.3)
+        n_p = int(pm.sum())
+        K = np.zeros((len(idx), n_p, prob.layout.n_params))
+        if ok.any():
+            K[ok] = _implicit_jacobian(Gq[ok], Gx[ok])
+        r = np.full((len(idx), n_p), np.nan)
+        r[ok] = q[ok][:, pm] - qp[ok][:, pm] - corr[ok]
+        rows = np.full_like(K, np.nan)
+        rows[ok] = K[ok]
+        self.q_pred[idx] = qp
+        self.fk_failed[idx] = ~ok
+        self._warm = (idx, K, np.clip(corr, -0.3, 0.3))
         return r, rows
 
     def metric(self, r: Array) -> float:
@@ -741,15 +803,15 @@ class _Engine:
         self.model.T0, self.model.leg_end, self.model.a = T0.copy(), le.copy(), a.copy()
         self.q_pred = None if qp is None else qp.copy()
 
-    def _take(self, dx: Array, warm: tuple[Index, Array] | None) -> None:
-        """Apply ``dx`` (eqs. 5.33 / 5.48) and warm-start the passive prediction."""
+    def _take(self, dx: Array, warm: tuple[Index, Array, Array] | None) -> None:
+        """Apply ``dx`` (eqs. 5.33 / 5.48) and move the passive estimates with it."""
         self.model.apply(dx, self.prob.layout)
         if warm is not None and self.q_pred is not None:
-            # first-order prediction of the new passive values: the next forward
-            # kinematics then converges in ~2 Newton steps
-            w_idx, K = warm
+            # first-order prediction of the new passive values (plus the pending
+            # Newton correction): the next forward kinematics starts close
+            w_idx, K, corr = warm
             sub = self.q_pred[w_idx]
-            sub[:, self.model.passive_mask] += K @ dx
+            sub[:, self.model.passive_mask] += K @ dx + corr
             self.q_pred[w_idx] = sub
 
     def converge(self, inliers: Mask, trim: bool = False) -> Array:
@@ -770,7 +832,7 @@ class _Engine:
         prev: float | None = None
         steps = 0
         saved: tuple[Array, Array, Array, Array | None] | None = None
-        warm: tuple[Index, Array] | None = None
+        warm: tuple[Index, Array, Array] | None = None
         dx = np.zeros(prob.layout.n_params)
         halvings = 0
         lam = float(o["damping"])
@@ -817,7 +879,7 @@ class _Engine:
             if trim:
                 e = np.sqrt(np.mean(r[ok] ** 2, axis=1))
                 w = np.zeros(idx.size)
-                w[ok] = ~gg.flag_outliers(e, k=o["outlier_k"], floor=self.floor)
+                w[ok] = ~gg.flag_outliers(e, k=2.0 * o["outlier_k"], floor=self.floor)
                 cost = float(np.sum(w[ok, None] * r[ok] ** 2))
             if ok.all() and np.all(w == 1.0):  # the common case: no copies
                 J, rw = rows.reshape(-1, prob.layout.n_params), r.reshape(-1)
@@ -869,7 +931,7 @@ def _run(
     eng.floor = floor
     r_in = eng.converge(~outliers, trim=bool(o["robust"]))
     per_pose = np.full(P, np.nan)
-    per_pose[~outliers] = _pose_residual(r_in)
+    per_pose[~outliers] = _pose_residual(eng.exact(~outliers, r_in))
     if o["robust"]:
         while rounds < o["max_outlier_rounds"]:
             rounds += 1
@@ -887,7 +949,7 @@ def _run(
                 )
             outliers = new
             r_in = eng.converge(~outliers)
-            per_pose[~outliers] = _pose_residual(r_in)
+            per_pose[~outliers] = _pose_residual(eng.exact(~outliers, r_in))
     else:
         # poses whose passive prediction failed are unusable anyway
         outliers = ~np.isfinite(per_pose)
