@@ -403,3 +403,22 @@ def test_result_fields_and_document(ideal_results: dict[str, Any], data: Data) -
     assert m["after"][METRIC_RESIDUE] < 1e-9
     doc = to_result_document(res, full=True)
     assert doc["format"] == "parcal.result/1"
+
+
+def test_residue_passive_update_modes_agree(data: Data) -> None:
+    one = calibrate(data.nominal, [data.noisy], "linear-residue")
+    newton = calibrate(data.nominal, [data.noisy], "linear-residue", {"passive_update": "newton"})
+    for res in (one, newton):
+        # the first progress value is the exact eq. 5.49 of the starting model
+        assert res.history[0].value == pytest.approx(
+            res.metrics["calibration"]["before"][METRIC_RESIDUE], rel=1e-9
+        )
+        assert res.history[-1].value == pytest.approx(
+            res.metrics["calibration"]["after"][METRIC_RESIDUE], rel=1e-6
+        )
+    a = metrics.passive_residue(one.robot, data.held.q)[0]
+    b = metrics.passive_residue(newton.robot, data.held.q)[0]
+    np.testing.assert_allclose(a, b, atol=1e-7)
+    with pytest.raises(CalibrationError) as exc:
+        calibrate(data.nominal, [data.noisy], "linear-residue", {"passive_update": "exact"})
+    assert exc.value.field == "options.passive_update"
