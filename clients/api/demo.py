@@ -233,6 +233,8 @@ def _step_note(name: str, out: dict[str, Any], error: str | None) -> str:
             a = out["accuracy"]["after"]["tool_position_deviation_mm"]["rms"]
             return f"tool position rms {b:.3g} mm -> {a:.3g} mm"
         if name == "approval":
+            if not out.get("approved"):
+                return f"{out['version']} is the candidate, waiting for approval"
             return f"{out['version']} approved by {out.get('approved_by', '-')}"
         if name == "deploy":
             return (

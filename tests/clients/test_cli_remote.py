@@ -1,0 +1,523 @@
+"""Every remote ``parcal`` command against a live server (uvicorn thread, SQLite), via CliRunner.
+
+``PARCAL_URL`` / ``PARCAL_TOKEN`` point at the test server. Jobs run in a thread
+of the server process (standing in for the worker), deployments are pushed to
+an in-process controller simulator through the workers' deployment task.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import tempfile
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from clients.api.cli import app
+from clients.api.demo import ControllerSimHandle, ServerHandle, controller_sim, start_server
+from kinematics.examples import thesis_robot_document
+from kinematics.modules import thesis_assembly
+
+ADMIN = "pcl_cli-remote-test-admin-token-0123456789"
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def sim() -> Iterator[ControllerSimHandle]:
+    with tempfile.TemporaryDirectory(prefix="pcr-") as d, controller_sim(Path(d) / "c.sock") as h:
+        yield h
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
+    from service.jobs.service import run_job
+    from workers.tasks_extra import deploy
+
+    srv = start_server(tmp_path_factory.mktemp("cli-api"), ADMIN)
+    db = srv.app.state.db
+
+    def in_thread(fn: Any, *args: Any) -> None:
+        threading.Thread(target=fn, args=args, daemon=True).start()
+
+    srv.app.state.dispatch_job = lambda jid: in_thread(run_job, db.write, jid)
+    srv.app.state.dispatch_deployment = lambda did: in_thread(deploy, db, did)
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def env(server: ServerHandle) -> dict[str, str]:
+    return {"PARCAL_URL": server.url, "PARCAL_TOKEN": ADMIN}
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    from calibration.simulation import make_true_robot, simulate_session, thesis_true_errors
+    from kinematics.examples import thesis_robot
+
+    d = tmp_path_factory.mktemp("cli-files")
+    nominal = thesis_robot()
+    true = make_true_robot(nominal, thesis_true_errors())
+    out = {"robot": d / "robot.json", "assembly": d / "assembly.json"}
+    out["robot"].write_text(json.dumps(thesis_robot_document()))
+    out["assembly"].write_text(json.dumps(thesis_assembly()))
+    for k, (n, seed) in {"s1": (20, 1), "s2": (8, 2)}.items():
+        out[k] = d / f"{k}.json"
+        out[k].write_text(
+            json.dumps(simulate_session(true, n, seed, robot_name=nominal.name).to_dict(nominal))
+        )
+    q = simulate_session(true, 5, 3).q
+    out["csv"] = d / "s.csv"
+    header = ",".join(f"q{i}_{j}" for i in (1, 2, 3) for j in (1, 2, 3))
+    out["csv"].write_text(
+        header + "\n" + "\n".join(",".join(repr(float(x)) for x in row) for row in q) + "\n"
+    )
+    return out
+
+
+_n = iter(range(100_000))
+
+
+def run(env: dict[str, str], *args: str, code: int = 0) -> Any:
+    r = runner.invoke(app, list(args), env=env)
+    assert r.exit_code == code, f"{args}: exit {r.exit_code}\n{r.output}\n{r.exception!r}"
+    return r
+
+
+def run_json(env: dict[str, str], *args: str) -> Any:
+    return json.loads(run(env, *args).stdout)
+
+
+@pytest.fixture(scope="module")
+def robot(env: dict[str, str], files: dict[str, Path]) -> dict[str, Any]:
+    out: dict[str, Any] = run_json(
+        env, "robots", "create", f"cli-{next(_n)}", "--robot", str(files["robot"])
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def calibrated(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path]
+) -> dict[str, Any]:
+    cid = robot["configuration"]["id"]
+    s1 = run_json(env, "sessions", "upload", str(cid), str(files["s1"]), "--device", "sim")
+    s2 = run_json(env, "sessions", "upload", str(cid), str(files["s2"]))
+    r = run(env, "jobs", "submit", str(cid), "-s", str(s1["id"]), "--method", "nonlinear", "--wait")
+    m = re.search(r"job (\d+) succeeded: version v1 \(id (\d+)\)", r.stdout)
+    assert m, r.output
+    j2 = run_json(
+        env,
+        "jobs",
+        "submit",
+        str(cid),
+        "-s",
+        str(s1["id"]),
+        "--validate",
+        str(s2["id"]),
+        "--method",
+        "nonlinear",
+        "--option",
+        "max_iterations=50",
+    )
+    run(env, "jobs", "wait", str(j2["id"]))
+    return {
+        "cid": cid,
+        "s1": s1,
+        "s2": s2,
+        "job1": int(m.group(1)),
+        "v1": int(m.group(2)),
+        "job2": j2["id"],
+    }
+
+
+# -------------------------------------------------------------------- basics
+def test_health(env: dict[str, str]) -> None:
+    out = run_json(env, "health")
+    assert out["status"] == "ok" and out["checks"]["database"]["status"] == "ok"
+
+
+def test_url_and_token_options_override_env(server: ServerHandle) -> None:
+    r = runner.invoke(app, ["tokens", "me", "--url", server.url, "--token", ADMIN], env={})
+    assert r.exit_code == 0 and json.loads(r.stdout)["role"] == "admin"
+
+
+def test_no_server_is_one_line_exit_1() -> None:
+    r = runner.invoke(
+        app, ["robots", "list"], env={"PARCAL_URL": "http://127.0.0.1:9", "PARCAL_TOKEN": "x"}
+    )
+    assert r.exit_code == 1
+    assert r.stderr.startswith("parcal: http://127.0.0.1:9: cannot connect")
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.output
+
+
+def test_problem_is_one_line_exit_2(env: dict[str, str]) -> None:
+    r = run(env, "robots", "show", "987654", code=2)
+    assert r.stderr.strip() == "parcal: 404 Not found: robot 987654 does not exist"
+    r2 = runner.invoke(app, ["tokens", "me"], env={**env, "PARCAL_TOKEN": "nope"})
+    assert r2.exit_code == 2 and r2.stderr.startswith("parcal: 401 Unauthorized")
+
+
+def test_offline_commands_need_no_server(tmp_path: Path) -> None:
+    doc = tmp_path / "r.json"
+    doc.write_text(json.dumps(thesis_robot_document()))
+    r = runner.invoke(
+        app, ["robot", "validate", str(doc)], env={"PARCAL_URL": "http://127.0.0.1:9"}
+    )
+    assert r.exit_code == 0, r.output
+
+
+# -------------------------------------------------------------------- robots
+def test_robots_commands(env: dict[str, str], files: dict[str, Path]) -> None:
+    name = f"cli-r-{next(_n)}"
+    made = run_json(
+        env, "robots", "create", name, "--assembly", str(files["assembly"]), "--description", "d"
+    )
+    assert made["name"] == name and made["configuration"]["source_kind"] == "module-assembly"
+    assert run_json(env, "robots", "show", str(made["id"]))["description"] == "d"
+    table = run(env, "robots", "list", "--limit", "200").stdout
+    assert name in table and "robots" in table
+    page = run_json(env, "robots", "list", "--json", "--limit", "200")
+    assert made["id"] in [x["id"] for x in page["items"]]
+    renamed = run_json(
+        env, "robots", "rename", str(made["id"]), name + "-b", "--if-match", made["etag"]
+    )
+    assert renamed["name"] == name + "-b"
+    stale = run(
+        env, "robots", "rename", str(made["id"]), name + "-c", "--if-match", made["etag"], code=2
+    )
+    assert stale.stderr.startswith("parcal: 412 Precondition failed")
+    both = run(
+        env,
+        "robots",
+        "create",
+        "x",
+        "--robot",
+        str(files["robot"]),
+        "--assembly",
+        str(files["assembly"]),
+        code=2,
+    )
+    assert "give one of them" in both.stderr
+
+
+# ------------------------------------------------------------ configurations
+def test_configs_commands(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], tmp_path: Path
+) -> None:
+    rid = robot["id"]
+    c = run_json(
+        env,
+        "configs",
+        "create",
+        str(rid),
+        "--assembly",
+        str(files["assembly"]),
+        "--label",
+        "rebuilt",
+    )
+    assert c["label"] == "rebuilt" and c["robot_id"] == rid
+    assert "rebuilt" in run(env, "configs", "list", str(rid)).stdout
+    shown = run_json(env, "configs", "show", str(c["id"]))
+    assert shown["assembly"]["format"] == "parcal.assembly/1"
+    out = tmp_path / "cfg.robot.json"
+    run(env, "configs", "export", str(c["id"]), "--out", str(out))
+    exported = json.loads(out.read_text())
+    assert exported["format"] == "parcal.robot/1" and exported == shown["robot"]
+    assert "one is required" in run(env, "configs", "create", str(rid), code=2).stderr
+
+
+# ------------------------------------------------------------------ sessions
+def test_sessions_commands(
+    env: dict[str, str], calibrated: dict[str, Any], files: dict[str, Path], tmp_path: Path
+) -> None:
+    cid = calibrated["cid"]
+    assert calibrated["s1"]["provenance"]["device"] == "sim"
+    csv = run_json(
+        env,
+        "sessions",
+        "upload",
+        str(cid),
+        str(files["csv"]),
+        "--kind",
+        "self-calibration",
+        "--operator",
+        "jdoe",
+    )
+    assert csv["n_poses"] == 5 and csv["provenance"]["operator"] == "jdoe"
+    listing = run(env, "sessions", "list", str(cid)).stdout
+    assert "jdoe" in listing and "self-calibration" in listing
+    assert run_json(env, "sessions", "show", str(csv["id"]))["n_poses"] == 5
+    out = tmp_path / "down.json"
+    run(env, "sessions", "download", str(calibrated["s1"]["id"]), "--out", str(out))
+    assert json.loads(out.read_text()) == json.loads(files["s1"].read_text())
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert "not valid JSON" in run(env, "sessions", "upload", str(cid), str(bad), code=2).stderr
+    wrong_kind = run(env, "sessions", "upload", str(cid), str(files["csv"]), code=2)
+    assert wrong_kind.stderr.startswith("parcal: 422")
+
+
+# ---------------------------------------------------------------------- jobs
+def test_jobs_commands(env: dict[str, str], calibrated: dict[str, Any]) -> None:
+    j1 = calibrated["job1"]
+    shown = run_json(env, "jobs", "show", str(j1))
+    assert shown["status"] == "succeeded" and shown["result_version"] == "v1"
+    prog = run(env, "jobs", "progress", str(j1)).stdout
+    assert "mean_leg_end_distance_error_mm" in prog
+    rows = run_json(env, "jobs", "progress", str(j1), "--json")["items"]
+    assert rows[-1]["value"] < rows[0]["value"]
+    listed = run(
+        env, "jobs", "list", "--config", str(calibrated["cid"]), "--status", "succeeded"
+    ).stdout
+    assert str(j1) in listed and "nonlinear" in listed
+    cancel = run(env, "jobs", "cancel", str(j1), code=2)
+    assert cancel.stderr.startswith("parcal: 409")
+    waited = run(env, "jobs", "wait", str(calibrated["job2"]))
+    assert "succeeded: version v2" in waited.stdout
+    bad = run(env, "jobs", "submit", str(calibrated["cid"]), "-s", "1", "--method", "nope", code=2)
+    assert "unknown method" in bad.stderr
+    assert (
+        "KEY=VALUE"
+        in run(
+            env, "jobs", "submit", "1", "-s", "1", "--method", "m", "--option", "x", code=2
+        ).stderr
+    )
+
+
+def test_jobs_submit_wait_shows_live_progress(
+    env: dict[str, str], calibrated: dict[str, Any]
+) -> None:
+    r = run(
+        env,
+        "jobs",
+        "submit",
+        str(calibrated["cid"]),
+        "-s",
+        str(calibrated["s1"]["id"]),
+        "--method",
+        "nonlinear",
+        "--wait",
+    )
+    assert re.search(r"job \d+ succeeded: version v\d+", r.stdout)
+    assert "iteration" in r.stderr and "mean_leg_end_distance_error_mm" in r.stderr  # the bar
+
+
+# ------------------------------------------------------------------ versions
+def test_versions_commands(env: dict[str, str], calibrated: dict[str, Any], tmp_path: Path) -> None:
+    cid = str(calibrated["cid"])
+    page = run_json(env, "versions", "list", cid, "--json")
+    ids = [v["id"] for v in page["items"]]
+    assert [v["label"] for v in page["items"]][:2] == ["v1", "v2"]
+    assert "v1" in run(env, "versions", "list", cid).stdout
+    v1, v2 = ids[0], ids[1]
+    assert run_json(env, "versions", "show", str(v1))["lineage"]["job_id"] == calibrated["job1"]
+    assert run_json(env, "versions", "resolve", cid, "v2")["id"] == v2
+    d = run_json(env, "versions", "diff", str(v1), str(v2))
+    assert isinstance(d, dict) and d
+    a = run_json(env, "versions", "alias", cid, "candidate", "v1", "--reason", "first")
+    assert a["version"] == "v1"
+    run_json(env, "versions", "alias", cid, "candidate", "v2", "--if-match", a["etag"])
+    assert "candidate" in run(env, "versions", "aliases", cid).stdout
+    back = run_json(env, "versions", "rollback", cid, "candidate")
+    assert back["version"] == "v1"
+    out = tmp_path / "v1.robot.json"
+    run(env, "versions", "export", str(v1), "--out", str(out))
+    assert json.loads(out.read_text())["format"] == "parcal.robot/1"
+    assert "tagged" in run(env, "versions", "tag", str(v1), "golden").stdout
+    assert "golden" in run_json(env, "versions", "show", str(v1))["tags"]
+    run(env, "versions", "tag", str(v1), "golden", "--remove")
+    assert "golden" not in run_json(env, "versions", "show", str(v1))["tags"]
+    # the exported model works with the offline commands
+    assert runner.invoke(app, ["robot", "validate", str(out)]).exit_code == 0
+
+
+# -------------------------------------------------------------------- deploy
+def test_deploy_commands(
+    env: dict[str, str], calibrated: dict[str, Any], sim: ControllerSimHandle, tmp_path: Path
+) -> None:
+    from clients.powercube import codec
+    from kinematics.robot import Robot
+
+    v1 = calibrated["v1"]
+    d = run_json(
+        env, "deploy", "push", str(v1), "--controller", sim.bus_spec, "--wait", "--timeout", "30"
+    )
+    assert d["status"] == "deployed", d
+    assert run_json(env, "deploy", "show", str(d["id"]))["status"] == "deployed"
+    label = run_json(env, "versions", "show", str(v1))["label"]
+    run(env, "versions", "export", str(v1), "--out", str(tmp_path / "v.json"))
+    robot_doc = json.loads((tmp_path / "v.json").read_text())
+    expected = codec.model_hash(codec.encode(Robot.from_dict(robot_doc), label)).hex()
+    assert sim.active_hash() == expected
+    nowait = run_json(env, "deploy", "push", str(v1), "--controller", sim.bus_spec)
+    assert nowait["status"] in ("pending", "pushing", "deployed")
+
+
+# ----------------------------------------------------------------- schedules
+def test_schedules_commands(env: dict[str, str], calibrated: dict[str, Any]) -> None:
+    cid = str(calibrated["cid"])
+    s = run_json(
+        env,
+        "schedules",
+        "create",
+        cid,
+        "--method",
+        "nonlinear",
+        "--interval",
+        "3600",
+        "--name",
+        "hourly",
+    )
+    assert s["interval_seconds"] == 3600 and s["enabled"] is True
+    assert "hourly" in run(env, "schedules", "list", cid).stdout
+    assert s["id"] in [x["id"] for x in run_json(env, "schedules", "list", cid, "--json")["items"]]
+    assert run_json(env, "schedules", "show", str(s["id"]))["name"] == "hourly"
+    assert run_json(env, "schedules", "disable", str(s["id"]))["enabled"] is False
+    assert run_json(env, "schedules", "enable", str(s["id"]))["enabled"] is True
+    assert "deleted" in run(env, "schedules", "delete", str(s["id"])).stdout
+    assert run(env, "schedules", "show", str(s["id"]), code=2).stderr.startswith("parcal: 404")
+    both = run(env, "schedules", "create", cid, "--method", "nonlinear", code=2)
+    assert "interval_seconds" in both.stderr
+
+
+# -------------------------------------------------------------------- tokens
+def test_tokens_commands(env: dict[str, str]) -> None:
+    assert run_json(env, "tokens", "me")["name"] == "bootstrap"
+    t = run_json(env, "tokens", "create", f"lab-{next(_n)}", "--role", "viewer")
+    assert t["token"].startswith("pcl_")
+    assert t["name"] in run(env, "tokens", "list", "--limit", "200").stdout
+    viewer = {**env, "PARCAL_TOKEN": t["token"]}
+    assert run_json(viewer, "tokens", "me")["role"] == "viewer"
+    assert run(viewer, "tokens", "list", code=2).stderr.startswith("parcal: 403")
+    assert "revoked" in run(env, "tokens", "revoke", str(t["id"])).stdout
+    assert run(viewer, "tokens", "me", code=2).stderr.startswith("parcal: 401")
+
+
+# ------------------------------------------------------------------ workflow
+PLAN_ARGS = ("--calibration-poses", "20", "--end-effector-poses", "8", "--validation-poses", "6")
+
+
+def test_workflow_reconfigure_show_list(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], sim: ControllerSimHandle
+) -> None:
+    r = run(
+        env,
+        "workflow",
+        "reconfigure",
+        str(robot["id"]),
+        "--assembly",
+        str(files["assembly"]),
+        "--controller",
+        sim.bus_spec,
+        *PLAN_ARGS,
+    )
+    out = r.stdout
+    for step in (
+        "configure",
+        "check",
+        "plan",
+        "collect",
+        "self_calibration",
+        "end_effector",
+        "validation",
+        "approval",
+        "deploy",
+    ):
+        assert re.search(rf"\[succeeded\] {step}\b", out), out
+    m = re.search(r"tool position rms ([0-9.e+-]+) mm before, ([0-9.e+-]+) mm after", out)
+    assert m and float(m.group(1)) > 1.0 and float(m.group(2)) < 1e-3
+    wid = int(re.search(r"workflow (\d+) started", out).group(1))  # type: ignore[union-attr]
+    shown = run_json(env, "workflow", "show", str(wid))
+    assert shown["status"] == "succeeded" and shown["result"]["active_hash"] == sim.active_hash()
+    assert str(wid) in run(env, "workflow", "list", "--limit", "200").stdout
+
+
+def test_workflow_manual_approval(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], sim: ControllerSimHandle
+) -> None:
+    r = run(
+        env,
+        "workflow",
+        "reconfigure",
+        str(robot["id"]),
+        "--assembly",
+        str(files["assembly"]),
+        "--controller",
+        sim.bus_spec,
+        "--approval",
+        "manual",
+        *PLAN_ARGS,
+    )
+    wid = int(re.search(r"workflow (\d+) awaits approval", r.stdout).group(1))  # type: ignore[union-attr]
+    assert "[  waiting] approval          v2 is the candidate, waiting for approval" in r.stdout
+    before = sim.active_hash()
+    approved = run(env, "workflow", "approve", str(wid), "--reason", "report checked")
+    assert f"workflow {wid} succeeded" in approved.stdout
+    assert sim.active_hash() != before
+    again = run(env, "workflow", "approve", str(wid), code=2)
+    assert again.stderr.startswith("parcal: 409")
+
+
+def test_workflow_resume_after_failure(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], tmp_path: Path
+) -> None:
+    sock = tmp_path / "late.sock"
+    r = run(
+        env,
+        "workflow",
+        "reconfigure",
+        str(robot["id"]),
+        "--assembly",
+        str(files["assembly"]),
+        "--controller",
+        f"hub://{sock}",
+        *PLAN_ARGS,
+        code=1,
+    )
+    assert "[   failed] collect" in r.stdout
+    wid = int(re.search(r"workflow (\d+) started", r.stdout).group(1))  # type: ignore[union-attr]
+    with controller_sim(sock) as late:
+        resumed = run(env, "workflow", "resume", str(wid))
+        assert f"workflow {wid} succeeded" in resumed.stdout
+        assert (
+            run_json(env, "workflow", "show", str(wid))["result"]["active_hash"]
+            == late.active_hash()
+        )
+    assert run(env, "workflow", "resume", str(wid), code=2).stderr.startswith("parcal: 409")
+
+
+def test_workflow_no_wait_and_bad_assembly(
+    env: dict[str, str], robot: dict[str, Any], tmp_path: Path
+) -> None:
+    bad = tmp_path / "a.json"
+    bad.write_text("[1, 2]")
+    r = run(
+        env,
+        "workflow",
+        "reconfigure",
+        str(robot["id"]),
+        "--assembly",
+        str(bad),
+        "--controller",
+        "hub:///x",
+        code=2,
+    )
+    assert "must be a JSON object" in r.stderr
+    missing = run(
+        env,
+        "workflow",
+        "reconfigure",
+        str(robot["id"]),
+        "--assembly",
+        str(tmp_path / "no.json"),
+        "--controller",
+        "x",
+        code=2,
+    )
+    assert "cannot read" in missing.stderr
