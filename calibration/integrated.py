@@ -76,6 +76,7 @@ from kinematics import se3
 from kinematics.fk import forward_sensor
 from kinematics.robot import Robot
 from kinematics.se3 import Array
+from kinematics.singularity import MAX_CONDITION, flag_poses
 
 __all__ = [
     "Closure",
@@ -603,14 +604,34 @@ def calibrate_integrated(
         return _run(robot, sessions, options, progress)
 
 
+def _pose_rms(robot: Robot, data: Data, opt: dict[str, Any]) -> Array:
+    """Per-pose weighted RMS residual of all poses (NaN where ``robot`` does not close)."""
+    out = np.full(data.n_poses, np.nan)
+    cl = closure(robot, data.q, tol=float(opt["closure_tol_mm"]))
+    ok = np.flatnonzero(cl.ok)
+    if ok.size:
+        layout = layout_for(robot, opt["fixed"])
+        lin = linearise(robot, data.subset(ok), layout, _sigmas(opt), jacobian=False)
+        out[ok] = lin.pose_rms(ok.size)
+    return out
+
+
 def _scores(robot: Robot, data: Data, opt: dict[str, Any]) -> dict[str, float]:
-    """Mean absolute passive residue (rad) and tool deviations (eqs. 5.61-5.62) of ``robot``."""
+    """Mean absolute passive residue (rad) and tool deviations (eqs. 5.61-5.62) of ``robot``.
+
+    Over the poses ``robot`` closes at (``closing_poses`` of them).
+    """
     layout = layout_for(robot)
+    ok = np.flatnonzero(closure(robot, data.q).ok)
+    data = data.subset(ok)
     try:
         lin = linearise(robot, data, layout, (1.0, 1.0, 1.0), jacobian=False)
     except CalibrationError:
         return {"passive_residue_rad": float("nan")}
-    out = {"passive_residue_rad": float(np.mean(np.abs(lin.r[lin.group == 0])))}
+    out = {
+        "passive_residue_rad": float(np.mean(np.abs(lin.r[lin.group == 0]))),
+        "closing_poses": float(ok.size),
+    }
     tool = np.flatnonzero(data.has_tool)
     if tool.size:
         T = robot.T_world_base @ lin.closure.T_base_platform[tool] @ robot.T_platform_tool
@@ -640,17 +661,26 @@ def _run(
         )
     history: list[ProgressEvent] = []
     t0 = time.perf_counter()
-    fit = identify(robot, data, opt, progress, history)
-    outliers = np.zeros(0, dtype=np.intp)
-    per_pose = fit.lin.pose_rms(data.n_poses)
-    if float(opt["outlier_k"]) > 0 and data.n_poses >= 8:
-        outliers = np.flatnonzero(flag_outliers(per_pose, float(opt["outlier_k"]), 1e-9))
-        if outliers.size and opt["remove_outliers"]:
-            keep = np.setdiff1d(np.arange(data.n_poses), outliers)
+    # poses the starting model cannot close (beyond its workspace, singular) are left out
+    cl0 = closure(robot, data.q, tol=float(opt["closure_tol_mm"]))
+    keep = np.flatnonzero(cl0.ok)
+    unclosed = np.flatnonzero(~cl0.ok)
+    if unclosed.size > 0.1 * data.n_poses:
+        raise CalibrationError(
+            f"the model does not close at {unclosed.size} of {data.n_poses} poses (first: "
+            f"{int(unclosed[0])}); the robot does not fit the data or the poses are singular",
+            field="sessions",
+        )
+    fit = identify(robot, data.subset(keep), opt, progress, history)
+    outliers = unclosed
+    if float(opt["outlier_k"]) > 0 and keep.size >= 8:
+        rms = fit.lin.pose_rms(keep.size)
+        flagged = keep[flag_outliers(rms, float(opt["outlier_k"]), 1e-9)]
+        outliers = np.union1d(unclosed, flagged)
+        if flagged.size and opt["remove_outliers"]:
+            keep = np.setdiff1d(keep, flagged)
             fit = identify(fit.robot, data.subset(keep), opt, progress, history, len(history))
-            layout = layout_for(robot, opt["fixed"])
-            lin_all = linearise(fit.robot, data, layout, _sigmas(opt), jacobian=False)
-            per_pose = lin_all.pose_rms(data.n_poses)
+    per_pose = _pose_rms(fit.robot, data, opt)
     t_id = time.perf_counter() - t0
     cal = _finish(robot, fit.robot)
     cal = cal.replace(name=robot.name)
@@ -696,7 +726,22 @@ def _run(
         "sigma0": float(np.sqrt(lin.r @ lin.r / dof)),
         "weighted_rms_by_group": groups,
         "poses": {"total": data.n_poses, "with_tool": int(data.has_tool.sum())},
+        "warnings": [],
     }
+    # poses near a singularity (chapter 7): kappa of the platform Jacobian at the solution
+    cl_all = closure(cal, data.q)
+    flag, pj = flag_poses(cal, np.where(cl_all.ok[:, None], cl_all.q, data.q))
+    flag |= ~cl_all.ok
+    diag["near_singular_poses"] = [int(i) for i in np.flatnonzero(flag)]
+    diag["platform_condition"] = {
+        "median": float(np.median(pj.condition)),
+        "max": float(np.max(pj.condition)),
+    }
+    if flag.any():
+        diag["warnings"].append(
+            f"{int(flag.sum())} calibration pose(s) near a singularity "
+            f"(platform-Jacobian condition > {MAX_CONDITION:g}): {diag['near_singular_poses'][:10]}"
+        )
     return CalibrationResult(
         method=METHOD,
         robot=cal,

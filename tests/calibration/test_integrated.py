@@ -212,3 +212,25 @@ def test_bad_input(sessions: str, options: dict[str, object], field: str) -> Non
     with pytest.raises(CalibrationError) as exc:
         calibrate(nom, ss, "integrated", options)
     assert exc.value.field == field
+
+
+def test_near_singular_calibration_pose_is_flagged() -> None:
+    """A pose at the z = 260 mm singularity (platform level with the shoulders) is flagged."""
+    from scipy.optimize import least_squares
+
+    nom, true = _robots()
+    sc, ee, _ = _scenario(False)
+    T = se3.make_transform(np.eye(3), [0.0, 0.0, 262.0])
+    targets = se3.transform_points(T, true.platform_points)
+    q = sc.q[0].copy()
+    for i in range(3):
+        sl = true.leg_slice(i)
+        q[sl] = least_squares(
+            lambda x, i=i: true.leg_end_position(i, x) - targets[i], q[sl], method="lm"
+        ).x
+    s2 = Session("self-calibration", np.vstack([sc.q, q]))
+    res = calibrate(nom, [s2, ee], "integrated", {"outlier_k": 0.0})
+    assert 50 in res.diagnostics["near_singular_poses"] and 50 in res.outliers
+    assert any("singularity" in w for w in res.diagnostics["warnings"])
+    clean = calibrate(nom, [sc, ee], "integrated")
+    assert clean.diagnostics["near_singular_poses"] == []
