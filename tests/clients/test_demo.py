@@ -1,0 +1,70 @@
+"""``parcal demo``: the whole workflow against the simulators in under a minute."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+from sqlalchemy import select
+from typer.testing import CliRunner
+
+from clients.api.cli import app
+from clients.api.demo import run_demo
+from clients.powercube import codec
+from kinematics.robot import Robot
+from service.db import Database
+from service.settings import Settings
+from service.versions.models import Alias, Deployment, ModelVersion
+
+
+def test_parcal_demo_command_under_a_minute() -> None:
+    t0 = time.perf_counter()
+    r = CliRunner().invoke(app, ["demo"], env={"PARCAL_URL": "http://127.0.0.1:9"})
+    seconds = time.perf_counter() - t0
+    assert r.exit_code == 0, r.output
+    assert seconds < 60.0
+    out = r.stdout
+    before = re.search(r"before \(nominal model\):\s+mean \S+\s+rms (\S+)", out)
+    after = re.search(r"after  \(calibrated model\):\s+mean \S+\s+rms (\S+)", out)
+    assert before and after, out
+    assert float(before.group(1)) > 1.0  # the thesis errors move the tool by mm
+    assert float(after.group(1)) < 1e-3 * float(before.group(1))
+    assert "deployed v2 to the simulated controller" in out
+    assert "matches the workflow's record: True" in out
+    for step in ("configure", "collect", "self_calibration", "end_effector", "deploy"):
+        assert re.search(rf"\[succeeded\] {step}\b", out)
+
+
+def test_demo_deployment_confirmed_by_the_controller(tmp_path: Path) -> None:
+    lines: list[str] = []
+    res = run_demo(
+        tmp_path,
+        plan={"calibration_poses": 20, "end_effector_poses": 8, "validation_poses": 6},
+        echo=lines.append,
+    )
+    assert res["active_hash"] != res["initial_hash"]
+    assert res["active_hash"] == res["reported_hash"]
+    # independently: the controller runs exactly the deployed version's model
+    db = Database(Settings(data_dir=tmp_path))
+    try:
+        with db.read() as s, s.begin():
+            dep = s.scalars(select(Deployment)).one()
+            v = s.get(ModelVersion, dep.version_id)
+            assert v is not None
+            deployed_alias = s.scalars(
+                select(Alias).where(
+                    Alias.configuration_id == v.configuration_id, Alias.name == "deployed"
+                )
+            ).one()
+            robot = Robot.from_dict(json.loads(v.robot_json))
+            label = f"v{v.number}"
+            assert dep.status == "deployed" and deployed_alias.version_id == v.id
+    finally:
+        db.dispose()
+    assert codec.model_hash(codec.encode(robot, label)).hex() == res["active_hash"]
+    acc = res["accuracy"]
+    assert acc["before"]["tool_position_deviation_mm"]["rms"] > 1.0
+    assert acc["after"]["tool_position_deviation_mm"]["rms"] < 1e-6
+    assert any("accuracy on the held-out poses" in x for x in lines)
