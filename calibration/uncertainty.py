@@ -448,4 +448,3 @@ def monte_carlo(
         mean_error_mm=float(np.mean(errs)),
         level=level,
     )
-
