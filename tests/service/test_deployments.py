@@ -496,3 +496,128 @@ def test_deploy_to_a_controller_sim_process_over_the_hub(sqlite_backend: Backend
         finally:
             os.killpg(proc.pid, signal.SIGTERM)
             proc.wait(10)
+
+
+# ---------------------------------------------------------------- leases, faults, defaults
+def test_lease_takeover_and_fenced_outcome(sqlite_backend: Backend, controller: Controller) -> None:
+    """A worker that died mid-push is taken over after its lease; its late write is dropped."""
+    import datetime as dt
+
+    from service.db import utcnow
+    from service.deployments.models import Deployment
+
+    b = sqlite_backend
+    api = b.as_("deployer")
+    _, cid = make_robot(api)
+    import_version(api, cid, true_model().to_dict())
+    r = api.post(
+        f"/configurations/{cid}/deployments", json={"version": "v1", "controller": controller.url}
+    )
+    did = r.json()["id"]
+    with b.db.transaction() as s:  # worker A claims it and dies
+        assert dsvc._claim(s, Deployment, did, "pushing", "worker-A", 60.0)
+    # B's delivery while A's lease runs: nothing happens
+    assert dsvc.run_deployment(b.db.write, did, owner="worker-B") == "pushing"
+    assert controller.sim.activation_log == []
+    with b.db.transaction() as s:
+        d = s.get(Deployment, did)
+        assert d is not None and d.lease_owner == "worker-A"
+        d.lease_expires_at = utcnow() - dt.timedelta(seconds=1)
+    assert dsvc.run_deployment(b.db.write, did, owner="worker-B") == "deployed"
+    # A wakes up and tries to write "failed": fenced out, the record keeps B's outcome
+    late = dsvc._finish_deployment(
+        b.db.write, did, "worker-A", "failed", "late", {"attempts": 9}, {}, cid, 0
+    )
+    assert late == "deployed"
+    got = api.get(f"/deployments/{did}").json()
+    assert got["status"] == "deployed" and got["detail"] == "ACK"
+    assert got["attempts"] == 1 and got["active_hash"] == controller.active_hash
+    assert len(controller.sim.activation_log) == 1
+    with b.db.read() as s:
+        d = s.get(Deployment, did)
+        assert d is not None and d.tries == 2 and d.lease_owner is None
+
+
+def test_deployment_over_a_lossy_link(sqlite_backend: Backend) -> None:
+    """Frames lost both ways: the gateway retransmits; the record shows the rounds it took."""
+    from contextlib import nullcontext
+
+    from clients.powercube.faults import FaultConfig
+    from clients.powercube.sim import simulated_link
+
+    b = sqlite_backend
+    api = b.as_("deployer")
+    _, cid = make_robot(api)
+    v = import_version(api, cid, true_model().to_dict())
+    r = api.post(
+        f"/configurations/{cid}/deployments",
+        json={"version": "v1", "controller": "virtual://lossy"},
+    )
+    did = r.json()["id"]
+    faults = FaultConfig(drop=0.05, seed=7)
+    with simulated_link(
+        controller_faults=faults, gateway_faults=FaultConfig(drop=0.05, seed=8)
+    ) as link:
+        status = dsvc.run_deployment(b.db.write, did, lambda url, layout: nullcontext(link.gateway))
+        active = link.controller.active.hash.hex()
+    d = api.get(f"/deployments/{did}").json()
+    assert status == d["status"] == "deployed", d
+    assert d["active_hash"] == active == expected_hash(api, v["id"])
+    assert d["outcome"]["rounds"] >= 2  # the first round lost chunks
+    assert d["outcome"]["bytes_sent"] > 1700
+
+
+def test_controller_default_from_settings(
+    sync: Backend, controller: Controller, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sync.app.state.settings, "controller_url", controller.url)
+    api = sync.as_("deployer")
+    _, cid = make_robot(api)
+    import_version(api, cid, true_model().to_dict())
+    r = api.post(f"/configurations/{cid}/deployments", json={"version": "v1"})
+    assert r.status_code == 202, r.text
+    d = api.get(r.headers["location"]).json()
+    assert d["controller"] == controller.url and d["status"] == "deployed", d
+    # Idempotency-Key: the retry replays the first answer and pushes nothing new
+    h = {"Idempotency-Key": f"k-{uuid.uuid4().hex}"}
+    r1 = api.post(f"/configurations/{cid}/deployments", json={"version": "v1"}, headers=h)
+    n = len(controller.sim.activation_log)
+    r2 = api.post(f"/configurations/{cid}/deployments", json={"version": "v1"}, headers=h)
+    assert r1.status_code == r2.status_code == 202
+    assert r1.json()["id"] == r2.json()["id"]
+    assert len(controller.sim.activation_log) == n
+
+
+def test_collection_with_a_module_fault_fails_and_stores_nothing(sqlite_backend: Backend) -> None:
+    from clients.powercube.module_sim import ModuleFault
+
+    b = sqlite_backend
+    api = b.as_("operator")
+    _, cid = make_robot(api)
+    nominal = thesis_robot()
+    home = home_joints(nominal)
+    channel = f"tow-{uuid.uuid4().hex[:8]}"
+    bus = open_virtual_bus(channel)
+    sim = ControllerSim(
+        bus,
+        true_model(),
+        nominal,
+        q_act0=home[nominal.actuated_mask],
+        q_passive0=home[nominal.passive_mask],
+        module_faults={3: ModuleFault(tow_error=True)},
+    ).start()
+    try:
+        target = home[nominal.actuated_mask] + 0.05
+        r = api.post(
+            f"/configurations/{cid}/collections",
+            json={"poses": [target.tolist()], "controller": f"virtual://{channel}"},
+        )
+        cid_ = r.json()["id"]
+        assert dsvc.run_collection(b.db.write, cid_) == "failed"
+    finally:
+        sim.stop()
+        bus.shutdown()
+    c = api.get(f"/collections/{cid_}").json()
+    assert c["status"] == "failed" and c["session_id"] is None
+    assert "module 3" in c["detail"] and "TOW_ERROR" in c["detail"], c["detail"]
+    assert api.get(f"/configurations/{cid}/sessions").json()["items"] == []
