@@ -601,6 +601,7 @@ def deployment_view(d: Deployment) -> dict[str, Any]:
         "created_by": d.created_by_id,
         # the gateway's outcome (service/deployments/service.py writes these)
         "attempts": d.attempts or 0,
+        "tries": d.tries or 0,
         "nack_reason": d.nack_reason,
         "model_hash": d.model_hash,
         "active_hash": d.active_hash,

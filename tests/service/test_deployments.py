@@ -532,6 +532,7 @@ def test_lease_takeover_and_fenced_outcome(sqlite_backend: Backend, controller: 
     got = api.get(f"/deployments/{did}").json()
     assert got["status"] == "deployed" and got["detail"] == "ACK"
     assert got["attempts"] == 1 and got["active_hash"] == controller.active_hash
+    assert got["tries"] == 2  # A's claim and B's
     assert len(controller.sim.activation_log) == 1
     with b.db.read() as s:
         d = s.get(Deployment, did)
