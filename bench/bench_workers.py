@@ -24,6 +24,7 @@ Run: ``.venv/bin/python bench/bench_workers.py [--jobs 30] [--throughput-jobs 40
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -232,10 +233,8 @@ def wait_done(st: Setup, ids: list[int], timeout: float = 300.0) -> None:
 
 def stop(procs: list[subprocess.Popen[bytes]]) -> None:
     for p in procs:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
         p.wait(10)
 
 
@@ -338,12 +337,13 @@ def main() -> None:
         ref = plain(base, 10)
     finally:
         base.close()
-    configs = [(k, None) for k in args.kinds.split(",")]
+    configs: list[tuple[str, str | None]] = [(k, None) for k in args.kinds.split(",")]
     if args.postgres:
         configs.insert(1, ("redis", PG))
     losses: dict[str, str] = {}
     for kind, db_url in configs:
         st = Setup(db_url)
+        print(f"... {kind} on {'PostgreSQL' if db_url else 'SQLite'}", file=sys.stderr, flush=True)
         try:
             m = measure(kind, st, args.jobs, args.throughput_jobs)
             if args.loss_check and db_url is None:

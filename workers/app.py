@@ -77,11 +77,15 @@ def _embedded_transport_options(broker: str) -> dict[str, Any]:
             "polling_interval": poll,
         }
     if broker.startswith("sqla+"):
-        return {"polling_interval": poll}
+        # kombu's SQLAlchemy transport hands its options to create_engine, which refuses
+        # polling_interval: set the transport's class default instead
+        from kombu.transport import sqlalchemy as kombu_sqla
+
+        kombu_sqla.Transport.polling_interval = poll
     return {}
 
 
-if _embedded_transport_options(BROKER):
+if not BROKER.startswith(("redis://", "rediss://")):
     app.conf.broker_transport_options = _embedded_transport_options(BROKER)
 
 _DB: dict[int, Database] = {}
