@@ -1016,17 +1016,37 @@ def start_background(
     return t
 
 
+def _owner_dead(owner: str | None) -> bool:
+    """True if ``owner`` is a runner of a process on this host that no longer exists."""
+    parts = (owner or "").split(":")
+    if len(parts) < 3 or parts[0] != "workflow" or parts[1] != socket.gethostname():
+        return False
+    try:
+        pid = int(parts[2])
+    except ValueError:
+        return False
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
 def abandoned(db: Database) -> list[int]:
-    """Workflows to resume at start-up: queued, or running with an expired lease."""
+    """Workflows to resume at start-up: queued, running with an expired lease, or running
+    under a runner process of this host that has died (its lease is then given up)."""
     now = utcnow()
-    with db.read() as s, s.begin():
-        return list(
-            s.scalars(
-                select(Workflow.id).where(
-                    or_(
-                        Workflow.status == "queued",
-                        (Workflow.status == "running") & (Workflow.lease_expires_at < now),
-                    )
-                )
-            )
-        )
+    with db.transaction() as s:
+        rows = list(s.scalars(select(Workflow).where(Workflow.status.in_(("queued", "running")))))
+        out = []
+        for w in rows:
+            expired = w.lease_expires_at is None or w.lease_expires_at < now
+            if w.status == "queued" or expired or _owner_dead(w.lease_owner):
+                if w.status == "running":
+                    w.status, w.lease_owner, w.lease_expires_at = "queued", None, None
+                out.append(w.id)
+        return out

@@ -9,9 +9,12 @@ this process); ``GET /workflows/{id}`` shows every step's state and output;
 
 from __future__ import annotations
 
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Header, Request
+from fastapi import APIRouter, Body, FastAPI, Header, Request
 from starlette.responses import Response
 
 from service.common.http import (
@@ -24,7 +27,22 @@ from service.common.jsonutil import canonical_hash, dumps, json_response
 from service.deps import AppSettings, DbSession, Deployer, Operator, Pagination, Viewer
 from service.workflows import service as svc
 
-router = APIRouter(tags=["workflows"])
+log = logging.getLogger("parcal.workflows")
+
+
+@asynccontextmanager
+async def _resume_on_start(app: FastAPI) -> AsyncIterator[None]:
+    """At start-up, take back the workflows a stopped or crashed server left unfinished."""
+    try:
+        for wid in svc.abandoned(app.state.db):
+            log.warning("workflow %s was left unfinished: resuming it", wid)
+            _dispatch_app(app, wid)
+    except Exception:  # never keep the API from starting
+        log.exception("resuming unfinished workflows failed")
+    yield
+
+
+router = APIRouter(tags=["workflows"], lifespan=_resume_on_start)
 
 _EXAMPLE = {
     "summary": "Rebuild cell 3 and deploy its calibrated model",
@@ -40,15 +58,17 @@ _EXAMPLE = {
 }
 
 
-def _dispatch(request: Request, workflow_id: int) -> None:
-    hook = getattr(request.app.state, "dispatch_workflow", None)
+def _dispatch_app(app: Any, workflow_id: int) -> None:
+    hook = getattr(app.state, "dispatch_workflow", None)
     if hook is not None:
         hook(workflow_id)
         return
-    settings = request.app.state.settings
-    svc.start_background(
-        request.app.state.db, workflow_id, svc.Runtime(max_poses=settings.max_poses)
-    )
+    settings = app.state.settings
+    svc.start_background(app.state.db, workflow_id, svc.Runtime(max_poses=settings.max_poses))
+
+
+def _dispatch(request: Request, workflow_id: int) -> None:
+    _dispatch_app(request.app, workflow_id)
 
 
 @router.post(

@@ -418,3 +418,43 @@ def test_steps_table_has_one_row_per_step(db: Database, sim: ControllerSimHandle
     wid = _new(db, _body(_robot(db), sim))
     assert _count(db, WorkflowStep, workflow_id=wid) == len(wf.STEPS)
     assert wf.abandoned(db).count(wid) == 1  # queued: a restarted server would pick it up
+
+
+def test_server_start_resumes_workflows_of_a_dead_runner(
+    app: Any, db: Database, sim: ControllerSimHandle
+) -> None:
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    wid = _new(db, _body(_robot(db), sim))
+    live = _new(db, _body(_robot(db), sim))
+    with db.transaction() as s:
+        for w, owner in ((wid, int(dead.stdout)), (live, os.getpid())):
+            row = s.get(Workflow, w)
+            assert row is not None
+            row.status = "running"
+            row.lease_owner = f"workflow:{socket.gethostname()}:{owner}:1"
+            row.lease_expires_at = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=600)
+    dispatched: list[int] = []
+    app.state.dispatch_workflow = dispatched.append
+    try:
+        with TestClient(app):  # the lifespan start-up takes the dead runner's workflow back
+            pass
+    finally:
+        app.state.dispatch_workflow = None
+    assert wid in dispatched and live not in dispatched
+    assert _view(db, wid)["status"] == "queued"
+    assert _view(db, live)["status"] == "running"  # its runner (this process) still lives
+    assert wf.run(db, wid) == "succeeded"
+    with db.transaction() as s:  # leave nothing half-running for other tests
+        row = s.get(Workflow, live)
+        assert row is not None
+        row.status, row.lease_owner, row.lease_expires_at = "failed", None, None
