@@ -851,7 +851,10 @@ def _print_steps(w: Any, seen: set[tuple[str, str]]) -> None:
 def workflow_reconfigure(
     robot_id: int,
     assembly: Annotated[Path, typer.Option(help="parcal.assembly/1 JSON of the new build")],
-    controller: Annotated[str, typer.Option(help="Controller bus, e.g. hub:///tmp/pc.sock")],
+    controller: Annotated[
+        str | None,
+        typer.Option(help="Controller bus, e.g. hub:///tmp/pc.sock (default: the server's)"),
+    ] = None,
     label: Annotated[str, typer.Option(help="Label of the new configuration")] = "reconfiguration",
     tracker: Annotated[
         str, typer.Option(help="Measuring device for tool poses")
@@ -878,7 +881,6 @@ def workflow_reconfigure(
         "robot_id": robot_id,
         "assembly": asm,
         "label": label,
-        "controller": controller,
         "tracker": tracker,
         "plan": {
             "calibration_poses": calibration_poses,
@@ -888,6 +890,8 @@ def workflow_reconfigure(
         },
         "approval": approval,
     }
+    if controller is not None:
+        body["controller"] = controller
     if max_rms_mm is not None:
         body["acceptance"] = {"max_tool_position_rms_mm": max_rms_mm}
     with _client(url, token) as c:
@@ -923,6 +927,17 @@ def _workflow_outcome(w: Any) -> None:
     else:
         print(f"workflow {w.id} {w.status}: {w.error}")
         raise typer.Exit(1)
+
+
+@workflow_app.command("example-assembly")
+def workflow_example_assembly(
+    out: Annotated[Path, typer.Option("--out", help="Where to write parcal.assembly/1")],
+) -> None:
+    """Write the module assembly of the thesis robot (section 6.1), a starting point."""
+    from kinematics.modules import thesis_assembly
+
+    write_json(out, thesis_assembly())
+    print(f"wrote {out}")
 
 
 @workflow_app.command("show")

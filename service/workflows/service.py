@@ -151,7 +151,11 @@ def check_params(body: Any) -> dict[str, Any]:
         raise invalid("assembly", "required: a parcal.assembly/1 module assembly")
     ctl = body.get("controller")
     if not isinstance(ctl, str) or not ctl.strip():
-        raise invalid("controller", "required: the controller bus, e.g. hub:///tmp/pc.sock")
+        raise invalid(
+            "controller",
+            "required (the server has no PARCAL_CONTROLLER_URL): the controller bus, "
+            "e.g. hub:///tmp/pc.sock",
+        )
     tracker = body.get("tracker", "simulated:thesis")
     if not isinstance(tracker, str) or not tracker.startswith("simulated:"):
         raise invalid("tracker", "only simulated trackers are available: 'simulated:thesis'")

@@ -93,6 +93,8 @@ def start(
     replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
     if replay is not None:
         return replay
+    if isinstance(body, dict) and "controller" not in body and settings.controller_url:
+        body = {**body, "controller": settings.controller_url}  # the server's controller
     wf = svc.create(db, body, who)
     out = svc.view(db, wf)
     location = f"/workflows/{wf.id}"

@@ -521,3 +521,15 @@ def test_workflow_no_wait_and_bad_assembly(
         code=2,
     )
     assert "cannot read" in missing.stderr
+
+
+def test_workflow_example_assembly_and_default_controller(
+    env: dict[str, str], robot: dict[str, Any], tmp_path: Path
+) -> None:
+    out = tmp_path / "thesis.assembly.json"
+    r = runner.invoke(app, ["workflow", "example-assembly", "--out", str(out)])  # offline
+    assert r.exit_code == 0, r.output
+    assert json.loads(out.read_text()) == json.loads(json.dumps(thesis_assembly()))
+    # the test server has no PARCAL_CONTROLLER_URL: --controller is then required
+    r2 = run(env, "workflow", "reconfigure", str(robot["id"]), "--assembly", str(out), code=2)
+    assert "PARCAL_CONTROLLER_URL" in r2.stderr and r2.stderr.startswith("parcal: 422")
