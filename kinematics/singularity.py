@@ -10,8 +10,10 @@ origin). Stacked over the legs, ``A (dq_p, xi) = -B dq_a`` where
     A = [Jp_p, -[I, -hat(p_i)]]   (3N x (n_p + 6)),   B = Jp_a   (3N x n_a).
 
 ``A`` singular is a *forward* (direct-kinematic) singularity: the platform
-moves with the actuators locked; ``B`` losing rank is an *inverse* one (a leg
-at the boundary of its workspace). Where ``A`` is invertible the platform
+moves with the actuators locked; a leg whose own Jacobian ``dp_i / dq_i``
+loses rank gives an *inverse* one (an actuator motion is taken up by the
+passive joint and does not reach the platform; the leg is at the boundary of
+its workspace). Where ``A`` is invertible the platform
 Jacobian is ``J = -(A^-1 B)[n_p:]`` (6 x n_a, actuator rates to platform
 twist). parcal takes the twist about the platform centre ``c`` (``v_c = v + w
 x c``) and scales the angular rows by a characteristic length L (the platform
@@ -76,9 +78,15 @@ class PlatformJacobian:
     condition : array, shape (P,)
         ``cond(diag(I, L I) J)``; inf where singular.
     closure_condition : array, shape (P,)
-        Column-equilibrated condition number of A (forward singularity measure).
+        Condition number of A (forward singularity measure), columns in mm per rad
+        (platform translation columns times L, prismatic joints times L).
     inverse_condition : array, shape (P,)
-        Column-equilibrated condition number of B (inverse singularity measure).
+        Condition number of B (same column units).
+    leg_condition : array, shape (P,)
+        Worst condition number of the legs' own Jacobians
+        ``dp_i / dq_i`` (3 x n_i): large where a leg is singular, i.e. an actuator
+        motion is absorbed by the leg's passive joints and does not reach the platform
+        (an inverse singularity that neither A nor B shows on its own).
     length : float
         L, mm.
     """
@@ -87,6 +95,7 @@ class PlatformJacobian:
     condition: Array
     closure_condition: Array
     inverse_condition: Array
+    leg_condition: Array
     length: float
 
     @property
@@ -150,22 +159,33 @@ def platform_jacobian(robot: Robot, q: ArrayLike) -> PlatformJacobian:
     G[..., 3:] = -se3.hat3(p)
     A[..., n_p:] = -G.reshape(P, 3 * N, 6)
     B = D[..., act]
-    cA = _cond(A)
-    cB = _cond(B)
+    # unit-consistent columns (mm per rad, or per mm / L) instead of equilibration,
+    # which would blow a vanishing column (the singularity itself) up to unit norm
+    L = characteristic_length(robot)
+    jscale = np.where(np.asarray(robot.revolute_mask, dtype=bool), 1.0, L)
+    As = A.copy()
+    As[..., :n_p] *= jscale[pas]
+    As[..., n_p : n_p + 3] *= L
+    cA = _cond(As, equilibrate=False)
+    cB = _cond(B * jscale[act], equilibrate=False)
+    cL = np.zeros(P)
+    for i in range(N):
+        sl = robot.leg_slice(i)
+        cL = np.maximum(cL, _cond(dp[:, i][..., sl] * jscale[sl], equilibrate=False))
     with np.errstate(all="ignore"):
         X = -(np.linalg.pinv(A) @ B)  # (P, n_p + 6, n_a)
     Jx = X[:, n_p:]
     c = p.mean(axis=1)  # platform centre (leg-end centroid), B
     Jc = Jx.copy()
     Jc[:, :3] = Jx[:, :3] - se3.hat3(c) @ Jx[:, 3:]  # v_c = v + w x c = v - c x w
-    L = characteristic_length(robot)
     Js = Jc.copy()
     Js[:, 3:] *= L
+    Js = Js / jscale[act][None, None, :]  # prismatic actuators in mm / L
     kappa = _cond(Js, equilibrate=False)
     sing = ~np.isfinite(cA) | (cA > 1e12) | ~np.isfinite(cB) | (cB > 1e12)
     kappa = np.where(sing, np.inf, kappa)
     Jc[sing] = np.nan
-    return PlatformJacobian(Jc, kappa, cA, cB, L)
+    return PlatformJacobian(Jc, kappa, cA, cB, cL, L)
 
 
 def flag_poses(

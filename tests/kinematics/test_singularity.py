@@ -106,3 +106,14 @@ def test_bad_input() -> None:
         sg.condition_map(ROBOT, 600.0, [0.0], [0.0], R_base_platform=np.ones((3, 3)))
     with pytest.raises(ValueError, match="maps"):
         sg.render_png([])
+
+
+def test_leg_singularity_leg_end_on_the_yaw_axis() -> None:
+    """Platform at x = 162.5 mm: leg 2's sphere centre (x = 162.5 + 187.5 = 350 mm) lies on
+    its yaw axis, so the yaw actuator cannot move the platform (an inverse singularity)."""
+    q = _closed(se3.make_transform(np.eye(3), [162.5, 0.0, 650.0]))
+    flag, pj = sg.flag_poses(ROBOT, q)
+    assert flag[0] and pj.condition[0] > 1e3
+    assert pj.leg_condition[0] > 1e3 and pj.closure_condition[0] < 1e3
+    away = sg.platform_jacobian(ROBOT, _closed(se3.make_transform(np.eye(3), [100, 0, 650.0])))
+    assert away.leg_condition[0] < 50
