@@ -54,12 +54,13 @@ from calibration.session import Session
 from calibration.simulation import (
     Noise,
     NoiseModel,
+    PoseRanges,
     make_true_robot,
     sample_poses,
     simulate_session,
     thesis_true_errors,
 )
-from kinematics import fk
+from kinematics import fk, se3
 from kinematics import singularity as sg
 from kinematics.examples import thesis_errors, thesis_robot
 from kinematics.robot import Robot
@@ -219,11 +220,24 @@ def goal5(nom: Robot) -> dict[str, Any]:
     xs = np.linspace(-220, 220, 45)
     maps = [sg.condition_map(nom, z, xs, xs, q_ref=q_home) for z in (450.0, 550.0, 650.0, 750.0)]
     png = sg.render_png(maps, title="section 6.1 robot, platform parallel to B")
-    # the analytic singularity: platform level with the shoulders (z = 260 mm)
-    _, q = sample_poses(nom, 300, 77, max_cond=1e9)
+    # poses sampled in a wide box without the conditioning filter: how many are flagged
+    wide = PoseRanges(position=(200.0, 200.0, 300.0), rotation=(0.4, 0.4, 0.6))
+    _, q = sample_poses(nom, 300, 77, ranges=wide, max_cond=1e12)
     flag, pj = sg.flag_poses(nom, q)
+    # sweeps through the two singularities: down the axis towards z = 260 mm (the
+    # platform level with the shoulders) and out to x = 162.5 mm (leg 2's sphere centre
+    # on its yaw axis)
+    sweeps = []
+    for label, pts in (
+        ("x = y = 0, z (mm)", [(0.0, 0.0, z) for z in (650.0, 450.0, 350.0, 300.0, 280.0, 265.0)]),
+        ("y = 0, z = 650, x (mm)", [(x, 0.0, 650.0) for x in (0.0, 100.0, 140.0, 155.0, 162.5)]),
+    ):
+        T = np.stack([se3.make_transform(np.eye(3), p) for p in pts])
+        qq, ok = sg._nearest_branch(nom, T, q_home)
+        pjs = sg.platform_jacobian(nom, qq[ok])
+        sweeps.append((label, [p for p, o in zip(pts, ok, strict=True) if o], pjs))
     return {"maps": maps, "png": png, "sampled": len(q), "flagged": int(flag.sum()),
-            "cond": pj.condition}  # fmt: skip
+            "cond": pj.condition, "sweeps": sweeps}  # fmt: skip
 
 
 def timing(nom: Robot, true: Robot) -> list[tuple[str, float, float]]:
@@ -335,9 +349,11 @@ def render(
         "",
         f"**Goal (<= 0.5 mm): met.** The integrated estimate reaches {_g(integ)} mm, "
         f"{_g(two / integ)} x better than the thesis's two-stage route on the same data "
-        f"({_g(two)} mm; the issue's 3-6 mm came from a different run, the gap is the same "
-        "kind), and close to the end-effector calibration that is given the exact legs and "
-        f"platform poses. Mean wall time of one integrated calibration: "
+        f"({_g(two)} mm mean, up to "
+        f"{_g(max(x for _, x in g1['rows']['two-stage: linear-distance + end-effector']))} mm "
+        "at single poses; the issue quotes 3-6 mm for its own run), and as good as the "
+        "end-effector calibration that is given the exact legs and platform poses (the "
+        "issue's ~0.2 mm reference). Mean wall time of one integrated calibration: "
         f"{_g(np.mean(g1['times']))} s. Test: `tests/calibration/test_integrated.py::"
         "test_goal_noisy_scenario_heldout_tool_error_below_half_mm`.",
         "",
@@ -449,11 +465,30 @@ def render(
         )
     L += [
         "",
-        f"Of {g5['sampled']} poses sampled without the conditioning filter, "
-        f"{g5['flagged']} are flagged. The plans drop flagged candidates; "
-        "`parcal singularity ROBOT.json --session S.json` flags the poses of a measurement "
-        "session. The analytic singularity (platform level with the shoulders, z = 260 mm) "
-        "is flagged in `tests/kinematics/test_singularity.py`.",
+        f"Of {g5['sampled']} poses sampled in a wide box (+-200, +-200, +-300 mm, "
+        f"+-0.4, +-0.4, +-0.6 rad) without the conditioning filter, {g5['flagged']} are "
+        "flagged (condition > 100). The plans drop flagged candidates, the integrated "
+        "method lists flagged calibration poses in `diagnostics.near_singular_poses`, and "
+        "`parcal singularity ROBOT.json --session S.json` flags the poses of a session.",
+        "",
+        "Sweeps through the two singularities of this robot (condition of the platform "
+        "Jacobian / of the closure matrix A / worst leg Jacobian):",
+        "",
+    ]
+    for label, pts, pj in g5["sweeps"]:
+        L.append(f"- {label}: " + "; ".join(
+            f"{p[2] if label.startswith('x = y') else p[0]:g}: {_g(c)} / {_g(a)} / {_g(lg)}"
+            for p, c, a, lg in zip(pts, pj.condition, pj.closure_condition, pj.leg_condition,
+                                   strict=True)
+        ))  # fmt: skip
+    L += [
+        "",
+        "Down the axis the closure matrix A degenerates (a forward singularity at z = 260 "
+        "mm: every shoulder-to-leg-end line horizontal, the platform can move with the "
+        "actuators locked); out along x the leg Jacobian of leg 2 degenerates (its sphere "
+        "centre reaches its yaw axis at x = 162.5 mm, the yaw actuator no longer moves the "
+        "platform, an inverse singularity). The ring of high condition in the maps is the "
+        "latter for the three legs. Both are flagged in `tests/kinematics/test_singularity.py`.",
         "",
         "![singularity](img/beyond-singularity.png)",
         "",
