@@ -10,6 +10,7 @@ from service.db import Base
 from service.settings import Settings
 
 config = context.config
+_LOCK_KEY = 7_272_747  # pg advisory lock id of parcal migrations
 target_metadata = Base.metadata
 
 
@@ -40,6 +41,10 @@ def run_migrations_online() -> None:
             render_as_batch=url.startswith("sqlite"),
         )
         with context.begin_transaction():
+            if connection.dialect.name == "postgresql":
+                # several processes may start at once (api, workers): one migrates, the
+                # others wait for the lock and then find the schema at head
+                connection.exec_driver_sql(f"SELECT pg_advisory_xact_lock({_LOCK_KEY})")
             context.run_migrations()
     engine.dispose()
 

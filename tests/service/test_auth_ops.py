@@ -272,3 +272,38 @@ def test_streamed_bodies_over_the_limit_get_413(tmp_path: Path) -> None:
     assert small.status_code == 201
     assert [x["name"] for x in api.get("/robots").json()["items"]] == ["fits"]
     app.state.db.dispose()
+
+
+def test_concurrent_upgrades_on_postgresql(postgres_url: str) -> None:
+    """Three processes upgrading one empty database at once (api, workers starting together)."""
+    import os
+    import subprocess
+    import sys
+    import uuid
+
+    from sqlalchemy import text
+
+    from service.db import current_revision, head_revision
+
+    name = f"parcal_mig_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(postgres_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        url = postgres_url.rsplit("/", 1)[0] + "/" + name
+        env = {**os.environ, "PARCAL_DATABASE_URL": url}
+        code = (
+            "from service.db import upgrade; from service.settings import Settings; "
+            "upgrade(Settings())"
+        )
+        procs = [
+            subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE)
+            for _ in range(3)
+        ]
+        results = [(p.wait(60), p.stderr.read().decode()[-500:] if p.stderr else "") for p in procs]
+        assert all(rc == 0 for rc, _ in results), results
+        assert current_revision(Settings(database_url=url)) == head_revision()
+    finally:
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
