@@ -161,10 +161,12 @@ class RequestMiddleware:
         self.metrics.requests.labels(method, template, str(status)).inc()
         self.metrics.latency.labels(method, template).observe(dt)
         if log.isEnabledFor(logging.INFO):
+            principal = scope.get("state", {}).get("principal")
             log.info(
                 "request",
                 extra={
                     "request_id": rid,
+                    "actor": getattr(principal, "name", None),
                     "method": method,
                     "path": scope.get("path", ""),
                     "route": template,

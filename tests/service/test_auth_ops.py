@@ -307,3 +307,43 @@ def test_concurrent_upgrades_on_postgresql(postgres_url: str) -> None:
         with admin.connect() as c:
             c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+def test_revoked_bootstrap_token_stays_revoked(tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path, bootstrap_token=ADMIN, log_level="WARNING")
+    upgrade(settings)
+    app = create_app(settings)
+    admin = Api(TestClient(app), ADMIN)
+    other = admin.post("/tokens", json={"name": "second-admin", "role": "admin"}).json()
+    boot_id = admin.get("/tokens/me").json()["id"]
+    assert Api(TestClient(app), other["token"]).delete(f"/tokens/{boot_id}").status_code == 204
+    app.state.db.dispose()
+    app2 = create_app(settings)  # a restart with the same environment
+    assert Api(TestClient(app2), ADMIN).get("/robots").status_code == 401
+    assert Api(TestClient(app2), other["token"]).get("/robots").status_code == 200
+    app2.state.db.dispose()
+
+
+def test_access_log_line_has_request_id_and_actor(backend: Backend) -> None:
+    import io
+    import json
+    import logging
+
+    from service.ops.middleware import JsonFormatter
+
+    buf = io.StringIO()
+    handler = logging.StreamHandler(buf)
+    handler.setFormatter(JsonFormatter())
+    lg = logging.getLogger("parcal.access")
+    old_level = lg.level
+    lg.addHandler(handler)
+    lg.setLevel(logging.INFO)
+    try:
+        backend.as_("viewer").get("/robots", headers={"X-Request-ID": "log-test-1"})
+    finally:
+        lg.removeHandler(handler)
+        lg.setLevel(old_level)
+    lines = [json.loads(x) for x in buf.getvalue().splitlines()]
+    line = next(x for x in lines if x.get("request_id") == "log-test-1")
+    assert line["actor"] == "test-viewer" and line["status"] == 200
+    assert line["route"] == "/robots" and line["duration_ms"] >= 0
