@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -196,3 +197,67 @@ def test_fifty_concurrent_jobs_on_postgresql_gapless_numbers(pg_redis_world: Wor
         assert w.versions_of_job(job_id) == 1
     for cid in cids:
         assert w.numbers(cid) == list(range(1, 26))
+    # a job failing inside its version transaction leaves no version and no used number
+    bad = _submit(w, cids[0], {"test_hooks": {"fail_after_version_write": True}})
+    job = w.wait_status(bad, ("succeeded", "failed"), 60)
+    assert job.status == "failed" and w.versions_of_job(bad) == 0
+    good = _submit(w, cids[0])
+    assert w.wait_status(good, ("succeeded", "failed"), 60).status == "succeeded"
+    assert w.numbers(cids[0]) == list(range(1, 27))
+
+
+def test_two_beats_and_a_worker_run_a_due_schedule_once(redis_world: World) -> None:
+    import datetime as dt
+
+    from service.schedules.models import Schedule, ScheduleRun
+    from service.versions.models import Alias
+
+    w = redis_world
+    cid = w.add_configuration()
+    with w.db.transaction() as s:
+        sch = Schedule(
+            configuration_id=cid,
+            interval_seconds=3600.0,
+            method="linear-distance",
+            options_json="{}",
+            source="latest-session",
+            policy="auto-approve",
+            enabled=True,
+            next_run_at=dt.datetime.now(dt.UTC),
+        )
+        s.add(sch)
+        s.flush()
+        sid = sch.id
+    fast = {"PARCAL_SCHEDULE_INTERVAL_SECONDS": "0.3"}
+    for k in range(2):
+        w.start(
+            [
+                sys.executable,
+                "-m",
+                "celery",
+                "-A",
+                "workers.app",
+                "beat",
+                "--loglevel",
+                "INFO",
+                "--schedule",
+                str(w.settings.data_dir / f"beat-{k}"),
+            ],
+            fast,
+        )
+    w.start_celery("sched", concurrency=2)
+
+    def runs() -> list[ScheduleRun]:
+        with w.db.read() as s:
+            return list(s.scalars(select(ScheduleRun).where(ScheduleRun.schedule_id == sid)))
+
+    w.wait(lambda: any(r.job_id for r in runs()), 60, "the schedule's job")
+    job_id = runs()[0].job_id
+    assert job_id is not None
+    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    time.sleep(2.0)  # both beats keep scanning: nothing more is due
+    assert len(runs()) == 1 and w.versions_of_job(job_id) == 1
+    with w.db.read() as s:
+        a = s.scalar(select(Alias).where(Alias.configuration_id == cid, Alias.name == "approved"))
+        assert a is not None and a.version_id == job.result_version_id
