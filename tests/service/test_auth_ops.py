@@ -347,3 +347,44 @@ def test_access_log_line_has_request_id_and_actor(backend: Backend) -> None:
     line = next(x for x in lines if x.get("request_id") == "log-test-1")
     assert line["actor"] == "test-viewer" and line["status"] == 200
     assert line["route"] == "/robots" and line["duration_ms"] >= 0
+
+
+def test_migrations_match_the_models(tmp_path: Path) -> None:
+    """Alembic's autogenerate finds nothing to change in this issue's tables after upgrade."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+
+    import service.models  # noqa: F401
+    from service.db import Base
+
+    mine = {
+        "api_tokens",
+        "audit_events",
+        "robots",
+        "configurations",
+        "measurement_sessions",
+        "jobs",
+        "job_progress",
+        "idempotency_keys",
+        "model_versions",
+        "aliases",
+        "version_tags",
+    }  # deployments is shared with the gateway issue's migration
+
+    def table_of(diff: object) -> str | None:
+        if isinstance(diff, list):  # modify_* entries: (op, schema, table, column, ...)
+            return str(diff[0][2])
+        assert isinstance(diff, tuple)
+        if len(diff) > 2 and isinstance(diff[2], str):  # add_column: (op, schema, table, col)
+            return diff[2]
+        obj = diff[1]
+        table = getattr(obj, "table", obj)
+        return getattr(table, "name", None)
+
+    settings = Settings(data_dir=tmp_path)
+    upgrade(settings)
+    eng = create_engine(settings.resolved_database_url())
+    with eng.connect() as conn:
+        diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    eng.dispose()
+    assert [d for d in diffs if table_of(d) in mine] == []
