@@ -656,6 +656,36 @@ def simulated_tracker(spec: str, nominal: Robot) -> Tracker:
     return measure
 
 
+#: Largest actuated joint change between two readings while driving (rad, mm): the
+#: controller solves the closure from its previous solution, so short moves keep the
+#: robot on one assembly mode (a long jump can land the solver on the flipped one).
+MAX_STEP = {"revolute": 0.1, "prismatic": 5.0}
+
+
+def drive_and_read(gw: Any, robot: Robot, start: np.ndarray, targets: Any) -> np.ndarray:
+    """Drive the robot from ``start`` through ``targets`` (P, n_act) and read every joint.
+
+    Between two poses the motion is cut into steps of at most :data:`MAX_STEP` per
+    joint, with an encoder reading after each (what a controller that follows the
+    motion continuously does). Returns the joint readings (P, n_joints).
+    """
+    act = np.asarray(robot.actuated_mask, dtype=bool)
+    twists = np.array([d.twist for leg in robot.legs for d in leg.dyads])[act]
+    revolute = np.linalg.norm(twists[:, 3:], axis=1) > 0.5
+    limit = np.where(revolute, MAX_STEP["revolute"], MAX_STEP["prismatic"])
+    cur = np.asarray(start, dtype=float)
+    out = []
+    for target in np.asarray(targets, dtype=float):
+        n = max(1, int(np.ceil(np.max(np.abs(target - cur) / limit))))
+        for k in range(1, n):
+            gw.move_to(cur + (target - cur) * (k / n))
+            gw.read_encoders()
+        gw.move_to(target)
+        out.append(gw.read_joints())
+        cur = target
+    return np.array(out)
+
+
 def _collect(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
     from calibration.session import Session as MeasSession
     from service.robots.service import get_configuration
@@ -674,7 +704,7 @@ def _collect(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
         def from_home(targets: list[list[float]]) -> Any:
             gw.robot = robot
             gw.move_to(home)
-            return gw.collect_session(np.array(targets), robot)
+            return MeasSession("self-calibration", drive_and_read(gw, robot, home, targets))
 
         s_cal = from_home(plan["calibration"])
         s_ee = from_home(plan["end_effector"])

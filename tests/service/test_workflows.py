@@ -458,3 +458,28 @@ def test_server_start_resumes_workflows_of_a_dead_runner(
         row = s.get(Workflow, live)
         assert row is not None
         row.status, row.lease_owner, row.lease_expires_at = "failed", None, None
+
+
+def test_drive_and_read_stays_on_the_assembly_mode_of_home() -> None:
+    import numpy as np
+
+    from calibration.metrics import leg_end_distance_errors
+    from calibration.simulation import default_home, sample_poses
+    from clients.powercube.sim import simulated_link, thesis_true_robot
+    from kinematics.examples import thesis_robot
+
+    nominal = thesis_robot()
+    act = nominal.actuated_mask
+    _, q_home = default_home(nominal)
+    _, q_plan = sample_poses(nominal, 12, 5)
+    order = wf._nearest_order(q_plan[:, act], q_home[act])
+    idx = [int(np.argmin(np.linalg.norm(q_plan[:, act] - x, axis=1))) for x in order]
+    with simulated_link() as link:
+        link.gateway.move_to(q_home[act])
+        q = wf.drive_and_read(link.gateway, nominal, q_home[act], order)
+    assert q.shape == (12, 9)
+    np.testing.assert_allclose(q[:, act], order, atol=1e-6)  # float32 module positions
+    # the readings close the loops of the true robot (eq. 5.34 residual ~ 0) ...
+    assert np.abs(leg_end_distance_errors(thesis_true_robot(nominal), q)).max() < 1e-6
+    # ... on the assembly mode of the plan: passive values within the size of the errors
+    assert np.abs(q[:, ~act] - q_plan[idx][:, ~act]).max() < 0.3
