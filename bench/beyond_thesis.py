@@ -291,9 +291,10 @@ def _fig_goal4(g4: dict[str, Any]) -> plt.Figure:
     from scipy import stats
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
-    d2 = g4["d2"]
-    ax.hist(d2, bins=20, density=True, alpha=0.6, label="held-out poses, one calibration")
-    x = np.linspace(0, max(12.0, float(d2.max())), 200)
+    d2 = g4["uniform"].mahalanobis2.ravel()
+    ax.hist(d2, bins=60, range=(0, 15), density=True, alpha=0.6,
+            label=f"{g4['uniform'].trials} trials x 50 held-out poses")  # fmt: skip
+    x = np.linspace(0, 15, 300)
     ax.plot(x, stats.chi2.pdf(x, 3), "k-", label="chi-square, 3 dof")
     ax.axvline(stats.chi2.ppf(0.95, 3), color="r", ls="--", label="95 % bound")
     ax.set_xlabel("Mahalanobis distance^2 of the tool position error")

@@ -33,7 +33,7 @@ The linear algebra is NumPy's; nothing here is specific enough for a library.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -311,6 +311,9 @@ class MonteCarlo:
         RMS tool position error predicted by the covariance and found in the trials.
     mean_error_mm : float
         Mean held-out tool position error over trials.
+    mahalanobis2 : array, shape (trials, H)
+        ``e^T C^-1 e`` of every trial and held-out pose (chi-square with 3 dof if the
+        covariance is right).
     """
 
     trials: int
@@ -321,9 +324,11 @@ class MonteCarlo:
     actual_rms_mm: float
     mean_error_mm: float
     level: float
+    mahalanobis2: Array = field(default_factory=lambda: np.zeros((0, 0)))
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        """The scalar statistics (without the per-trial ``mahalanobis2``)."""
+        return {k: v for k, v in self.__dict__.items() if k != "mahalanobis2"}
 
 
 def _resimulate(
@@ -416,7 +421,7 @@ def monte_carlo(
     scale = _metric_scale(nominal, layout)
     truth_pos = np.asarray(T_world_tool_true, dtype=float)[:, :3, 3]
     truth_dist = true_robot.platform_distances
-    inside_c, inside_e, inside_d, pred_var, err2, errs = [], [], [], [], [], []
+    inside_c, inside_e, inside_d, pred_var, err2, errs, d2s = [], [], [], [], [], [], []
     with single_threaded_blas():
         for _ in range(int(trials)):
             data = _resimulate(true_robot, sessions, rng, opt, noise)
@@ -430,6 +435,7 @@ def monte_carlo(
             e = truth_pos - tp.value
             inside_c.append(np.abs(e) <= tp.bound)
             inside_e.append(tp.inside_ellipsoid(truth_pos))
+            d2s.append(tp.mahalanobis2(truth_pos))
             pred_var.append(np.trace(tp.cov, axis1=-2, axis2=-1))
             err2.append(np.sum(e**2, axis=1))
             errs.append(np.linalg.norm(e, axis=1))
@@ -447,4 +453,5 @@ def monte_carlo(
         actual_rms_mm=float(np.sqrt(np.mean(err2))),
         mean_error_mm=float(np.mean(errs)),
         level=level,
+        mahalanobis2=np.asarray(d2s),
     )

@@ -101,11 +101,13 @@ def test_prediction_bounds_hold_in_monte_carlo() -> None:
         start=res.robot,
         noise=FULL,
     )
-    assert mc.trials == 60
+    assert mc.trials == 60 and mc.mahalanobis2.shape == (60, 50)
     assert abs(mc.coverage_coordinate - 0.95) <= 0.05
     assert abs(mc.coverage_ellipsoid - 0.95) <= 0.05
     assert abs(mc.coverage_distance - 0.95) <= 0.05
     assert mc.predicted_rms_mm == pytest.approx(mc.actual_rms_mm, rel=0.2)
+    # chi-square with 3 dof has mean 3; a sigma off by 1.5 would give 6.75
+    assert abs(float(mc.mahalanobis2.mean()) - 3.0) < 0.75
 
 
 def test_bounds_of_a_wrong_covariance_fail() -> None:
