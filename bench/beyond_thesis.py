@@ -334,7 +334,37 @@ def render(
         f"(seeds {seeds}). Held-out error: mean |p_E predicted - p_E true| of the tool "
         "position predicted from the exact actuated commands by `kinematics.fk.forward`."
     )
-    L += ["", "## 1. Integrated calibration", ""]
+    L += [
+        "",
+        "## Using it",
+        "",
+        "```",
+        "parcal calibrate ROBOT.json SELF.json EE.json --method integrated --out RESULT.json "
+        "--full",
+        "parcal identifiability ROBOT.json SELF.json EE.json [--model nonlinear] --out ID.json",
+        "parcal plan ROBOT.json --poses 20 --candidates 400 --seed 0 [--criterion D|A|I] "
+        "--out POSES.json",
+        "parcal uncertainty ROBOT.json RESULT.json SELF.json EE.json [--at HELDOUT.json] "
+        "--out UNC.json",
+        "parcal singularity ROBOT.json --png MAPS.png [--z 650 ...] [--session S.json]",
+        "```",
+        "",
+        "Method `integrated` (`calibration/integrated.py`) takes self-calibration sessions "
+        "(joint readings) and end-effector sessions (joint readings + CMM tool poses, at "
+        "least one); options: `sigma_passive` (rad, default 0.002/sqrt 3), "
+        "`sigma_position_mm` (1/sqrt 3), `sigma_orientation_rad` (0.001/sqrt 3), `fixed` "
+        "(parameter names held nominal), `outlier_k`, `max_iterations`, `tol`, "
+        "`validation`. Diagnostics: rank / expected rank / gauge, singular values, "
+        "`sigma0` (a-posteriori variance factor, ~1 when the sigmas fit the data), RMS "
+        "weighted residual per group, `near_singular_poses`. Python: "
+        "`calibration.identifiability.for_sessions`, `calibration.planning.candidates / plan "
+        "/ session_at`, `calibration.uncertainty.covariance / tool_prediction / "
+        "distance_prediction / monte_carlo`, `kinematics.singularity.platform_jacobian / "
+        "flag_poses / condition_map / render_png`.",
+        "",
+        "## 1. Integrated calibration",
+        "",
+    ]
     L.append("| method | held-out mean (mm) | held-out max (mm) | per seed, mean (mm) |")
     L.append("|---|---|---|---|")
     for k, v in g1["rows"].items():
