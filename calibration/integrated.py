@@ -43,6 +43,12 @@ Every step has no component along the numerical null space (metric: mm, and
 rad times a characteristic length). The scale is fixed by the CMM: unlike the
 self-calibration methods no nominal distance is held.
 
+Poses the starting model cannot close are left out (listed as outliers;
+more than 10 % refuse the data); poses with a large weighted residual are
+flagged by the MAD rule and the fit is repeated without them; calibration
+poses near a singularity (:func:`kinematics.singularity.flag_poses` at the
+solution) are listed in ``diagnostics["near_singular_poses"]`` with a warning.
+
 Hand-written because no calibration library models closed-chain robots with
 mixed joint-reading and external-pose residuals; the linear algebra is LAPACK
 through NumPy, the gauge handling :mod:`calibration.gauge`.
