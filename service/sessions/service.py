@@ -61,18 +61,33 @@ def _provenance(raw: Any) -> dict[str, Any]:
     return out
 
 
-def split_body(body: Any) -> tuple[Any, dict[str, Any]]:
-    """(session document, provenance) from ``{"session":..., "provenance":...}`` or a bare doc."""
+def split_body(body: Any, prefix: str = "") -> tuple[Any, dict[str, Any]]:
+    """(session document, provenance) from ``{"session":..., "provenance":...}`` or a bare doc.
+
+    ``prefix`` names where the body sits in the request (``sessions[2]`` in a bulk upload).
+    """
+
+    def at(name: str) -> str:
+        return f"{prefix}.{name}" if prefix else name
+
     if not isinstance(body, dict):
-        raise invalid("body", "must be a JSON object")
+        raise invalid(prefix or "body", "must be a JSON object")
     if body.get("format") == SESSION_FORMAT:
         return body, {}
     if "session" not in body:
-        raise invalid("session", "required: a parcal.session/1 document")
+        raise invalid(at("session"), "required: a parcal.session/1 document")
     extra = set(body) - {"session", "provenance"}
     if extra:
-        raise invalid(sorted(extra)[0], "unknown field; expected 'session' and 'provenance'")
-    return body["session"], _provenance(body.get("provenance"))
+        raise invalid(at(sorted(extra)[0]), "unknown field; expected 'session' and 'provenance'")
+    try:
+        prov = _provenance(body.get("provenance"))
+    except Problem as exc:
+        if prefix:
+            for e in exc.errors:
+                e["field"] = at(e["field"])
+            exc.detail = f"{prefix}.{exc.detail}"
+        raise
+    return body["session"], prov
 
 
 def create_session(

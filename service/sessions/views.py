@@ -23,6 +23,7 @@ from service.robots.service import configuration_robot, get_configuration
 from service.sessions import service as svc
 
 router = APIRouter(tags=["sessions"])
+MAX_BULK = 100
 
 _UPLOAD_DOC = {
     "requestBody": {
@@ -44,6 +45,10 @@ _UPLOAD_DOC = {
                         },
                     },
                     "bare": {"summary": "A bare parcal.session/1", "value": session_doc()},
+                    "bulk": {
+                        "summary": "Several sessions at once (all or none are stored)",
+                        "value": {"sessions": [session_doc(), {"session": session_doc()}]},
+                    },
                 },
             },
             "text/csv": {
@@ -87,6 +92,8 @@ def _store(
         prefix = "csv"
     elif content_type.startswith("application/json") or not content_type:
         body = loads_strict(raw)
+        if isinstance(body, dict) and "sessions" in body:
+            return _store_many(db, cfg, body, who, request, max_poses, key, fingerprint)
         doc, prov = svc.split_body(body)
         if params.get("kind") and isinstance(doc, dict) and doc.get("kind") != params["kind"]:
             raise Problem(
@@ -109,6 +116,46 @@ def _store(
     idempotent_store(db, request, who.token_id, key, fingerprint, 201, dumps(out), location)
     db.commit()
     return json_response(out, 201, headers={"Location": location})
+
+
+def _store_many(
+    db: Any,
+    cfg: Configuration,
+    body: dict[str, Any],
+    who: Any,
+    request: Request,
+    max_poses: int,
+    key: str | None,
+    fingerprint: str,
+) -> Response:
+    """Bulk upload: all sessions are stored in one transaction, or none (422 names which)."""
+    items = body["sessions"]
+    if set(body) != {"sessions"}:
+        raise Problem(
+            422,
+            "Invalid input",
+            "a bulk upload has only the field 'sessions'",
+            slug="invalid-input",
+            errors=[{"field": sorted(set(body) - {"sessions"})[0], "reason": "unknown field"}],
+        )
+    if not isinstance(items, list) or not 1 <= len(items) <= MAX_BULK:
+        raise Problem(
+            422,
+            "Invalid input",
+            f"sessions: a list of 1 to {MAX_BULK} sessions",
+            slug="invalid-input",
+            errors=[{"field": "sessions", "reason": f"must list 1 to {MAX_BULK} sessions"}],
+        )
+    rows = []
+    for k, item in enumerate(items):
+        doc, prov = svc.split_body(item, prefix=f"sessions[{k}]")
+        inner = isinstance(item, dict) and "session" in item
+        prefix = f"sessions[{k}].session" if inner else f"sessions[{k}]"
+        rows.append(svc.create_session(db, cfg, doc, prov, who, max_poses, prefix=prefix))
+    out = {"items": [svc.session_view(r, cfg.robot_id) for r in rows]}
+    idempotent_store(db, request, who.token_id, key, fingerprint, 201, dumps(out), None)
+    db.commit()
+    return json_response(out, 201)
 
 
 @router.post(

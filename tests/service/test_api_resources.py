@@ -392,3 +392,33 @@ def test_concurrent_alias_moves_with_the_same_etag_one_wins(backend: Backend) ->
         .json()["items"]
     )
     assert len(moves) == 2  # the create and the one successful move
+
+
+def test_bulk_session_upload_is_all_or_nothing(backend: Backend) -> None:
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    good = [
+        session_doc(2, seed=1),
+        {"session": session_doc(3, seed=2), "provenance": {"operator": "jdoe"}},
+    ]
+    r = op.post(f"/configurations/{cid}/sessions", json={"sessions": good})
+    assert r.status_code == 201, r.text
+    items = r.json()["items"]
+    assert [s["n_poses"] for s in items] == [2, 3]
+    assert items[1]["provenance"]["operator"] == "jdoe"
+    bad = session_doc(2, seed=3)
+    bad["joint_values"][1][1] = [0.0]
+    r = op.post(
+        f"/configurations/{cid}/sessions",
+        json={"sessions": [session_doc(2, seed=4), {"session": bad}]},
+    )
+    assert r.status_code == 422
+    assert r.json()["errors"][0]["field"] == "sessions[1].session.joint_values[1][1]"
+    r = op.post(
+        f"/configurations/{cid}/sessions",
+        json={"sessions": [{"session": session_doc(1), "provenance": {"when": "x"}}]},
+    )
+    assert r.status_code == 422
+    assert r.json()["errors"][0]["field"] == "sessions[0].provenance.when"
+    assert len(op.get(f"/configurations/{cid}/sessions").json()["items"]) == 2  # only the good
+    assert op.post(f"/configurations/{cid}/sessions", json={"sessions": []}).status_code == 422
