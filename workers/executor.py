@@ -181,8 +181,9 @@ def _load(db: Database, c: Claim, cfg: WorkerSettings) -> _Inputs:
             base_version_id=job.base_version_id,
             created_by=job.created_by_id,
             configuration_id=job.configuration_id,
-            time_limit_s=float(limit)
-            if isinstance(limit, int | float)
+            # a job may ask for less time than the worker's limit, never more
+            time_limit_s=min(float(limit), cfg.job_time_limit_seconds)
+            if isinstance(limit, int | float) and not isinstance(limit, bool) and limit > 0
             else cfg.job_time_limit_seconds,
         )
 

@@ -204,7 +204,7 @@ class World:
                     continue
         for p in self.procs:
             try:
-                p.wait(8)
+                p.wait(3)
             except subprocess.TimeoutExpired:
                 self.kill_group(p)
 

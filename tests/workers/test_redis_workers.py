@@ -14,6 +14,7 @@ import sys
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import pytest
 from sqlalchemy import select
@@ -151,7 +152,8 @@ def test_lost_messages_are_resent_by_the_reconciler(redis_world: World) -> None:
 def test_duplicate_delivery_makes_one_version(redis_world: World) -> None:
     w = redis_world
     cid = w.add_configuration()
-    w.start_celery("e", concurrency=2)
+    # through the CLI: `parcal worker` runs `celery -A workers.app worker` when a broker is set
+    w.start([str(Path(sys.executable).parent / "parcal"), "worker", "--concurrency", "2"])
     job_id = w.create_job(cid)
     send = celery_sender(w.env["PARCAL_BROKER_URL"])
     for _ in range(4):
