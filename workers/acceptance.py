@@ -6,7 +6,8 @@ the validation leg-end distance error, mm - is at most ``max_value`` and at
 least ``min_improvement`` below the metric of the version the alias points at
 now) or when the job was started by a schedule whose policy says so
 (``propose`` -> candidate, ``auto-approve`` -> approved, ``auto-deploy`` ->
-approved and deployed plus a deployment request for the gateway).
+approved plus a deployment request that the gateway workers push; they move
+``deployed`` once the controller has verified the model).
 
 Drift: the predicted tool pose T_world_tool = T_world_base T_base_platform(q)
 T_platform_tool of the new model is compared with that of the deployed
@@ -35,7 +36,7 @@ from service.auth.service import Principal
 from service.jobs.models import Job
 from service.schedules.models import AcceptanceRule, DriftFlag, ScheduleRun
 from service.versions.models import Alias, ModelVersion
-from service.versions.service import create_deployment, set_alias
+from service.versions.service import set_alias
 
 log = logging.getLogger("parcal.workers")
 MAX_WORKING_POSES = 200
@@ -136,6 +137,25 @@ def _move(s: Session, job: Job, v: ModelVersion, alias: str, reason: str) -> Non
     )
 
 
+def _auto_deploy(s: Session, job: Job, v: ModelVersion) -> Any:
+    """A pending deployment of ``v`` (pushed by the gateway workers, which move ``deployed``).
+
+    Returns its id, or the reason in words when none could be made (no controller).
+    """
+    from service.deployments.service import create_deployment as create_gateway_deployment
+    from service.problems import Problem
+    from service.settings import Settings
+
+    controller = Settings().controller_url
+    if not controller:
+        return "not deployed: PARCAL_CONTROLLER_URL is not set"
+    try:
+        row = create_gateway_deployment(s, v, controller, _system(job, "auto-deploy"), None)
+    except Problem as exc:  # an invalid controller address: keep the version, say why
+        return f"not deployed: {exc.detail}"
+    return int(row.id)
+
+
 def apply_rules(
     s: Session, job: Job, v: ModelVersion, robot: Robot, sessions: list[MeasSession]
 ) -> list[dict[str, Any]]:
@@ -163,16 +183,18 @@ def apply_rules(
         targets = {
             "propose": ["candidate"],
             "auto-approve": ["approved"],
-            "auto-deploy": ["approved", "deployed"],
+            "auto-deploy": ["approved"],
         }.get(run.policy, [])
         for alias in targets:
             _move(s, job, v, alias, f"schedule {run.schedule_id} policy {run.policy}")
+        decision: dict[str, Any] = {
+            "schedule": run.schedule_id,
+            "policy": run.policy,
+            "aliases": targets,
+        }
         if run.policy == "auto-deploy":
-            from service.settings import Settings
-
-            controller = Settings().controller_url or "default"
-            create_deployment(s, v, controller, _system(job, "auto-deploy"), None)
-        decisions.append({"schedule": run.schedule_id, "policy": run.policy, "aliases": targets})
+            decision["deployment"] = _auto_deploy(s, job, v)
+        decisions.append(decision)
     if rule is not None and (
         rule.drift_threshold_mm is not None or rule.drift_threshold_rad is not None
     ):

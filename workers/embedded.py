@@ -72,6 +72,7 @@ def run(
     from workers.scheduler import run_due
 
     next_reconcile = 0.0
+    runner = _gateway_runner(db)
     while not stop.is_set():
         if parent_pid is not None and os.getppid() != parent_pid:
             log.warning("embedded worker: parent %s is gone, exiting", parent_pid)
@@ -80,6 +81,10 @@ def run(
             if time.monotonic() >= next_reconcile:
                 reconcile(db, cfg, None)
                 run_due(db, cfg, None)
+                if runner is not None:  # deployments / collections left pending (auto-deploy)
+                    from workers.deploy_tasks import sweep
+
+                    sweep(db, runner.deployment, runner.collection, cfg.requeue_after_seconds)
                 next_reconcile = time.monotonic() + cfg.reconcile_interval_seconds
             job_id = next_job(db)
             if job_id is None:
@@ -90,6 +95,15 @@ def run(
         except Exception:  # database briefly gone: wait and try again
             log.exception("embedded worker round failed")
             stop.wait(1.0)
+
+
+def _gateway_runner(db: Database) -> Any:
+    """The gateway issue's thread runner for deployments and collections (None if absent)."""
+    try:
+        from workers.deploy_tasks import ThreadRunner
+    except ImportError:  # pragma: no cover - the gateway part is not installed
+        return None
+    return ThreadRunner(db)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -349,3 +349,87 @@ def test_schedule_api_and_event_stream(sqlite_world: World) -> None:
         again = [b for b in r.text.split("\n\n") if "event: progress" in b]
         assert len(again) == len(progress) - 2
         assert c.get("/jobs/999999/events", headers=h).status_code == 404
+
+
+def _scheduled_job(w: World, cid: int, policy: str) -> int:
+    from workers.scheduler import run_due
+
+    with w.db.transaction() as s:
+        s.add(
+            Schedule(
+                configuration_id=cid,
+                interval_seconds=3600.0,
+                method="linear-distance",
+                options_json="{}",
+                source="latest-session",
+                policy=policy,
+                enabled=True,
+                next_run_at=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1),
+            )
+        )
+    (job_id,) = run_due(w.db, CFG)
+    return job_id
+
+
+def test_auto_deploy_policy_requests_a_deployment(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.audit.models import AuditEvent
+    from service.versions.models import Deployment
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    monkeypatch.delenv("PARCAL_CONTROLLER_URL", raising=False)
+    j1 = _scheduled_job(w, cid, "auto-deploy")
+    assert execute(w.db, j1, "w", CFG) == "succeeded"  # no controller: approved, not deployed
+    v1 = w.job(j1).result_version_id
+    assert _alias(w, cid, "approved") == v1 and _alias(w, cid, "deployed") is None
+    with w.db.read() as s:
+        ev = s.scalar(select(AuditEvent).where(AuditEvent.action == "version.acceptance"))
+        assert ev is not None and "PARCAL_CONTROLLER_URL is not set" in ev.details_json
+        assert list(s.scalars(select(Deployment))) == []
+    monkeypatch.setenv("PARCAL_CONTROLLER_URL", "hub://127.0.0.1:9")
+    with w.db.transaction() as s:  # the next due time
+        s.execute(update(Schedule).values(next_run_at=dt.datetime.now(dt.UTC)))
+    from workers.scheduler import run_due
+
+    (j2,) = run_due(w.db, CFG)
+    assert execute(w.db, j2, "w", CFG) == "succeeded"
+    v2 = w.job(j2).result_version_id
+    with w.db.read() as s:
+        deps = list(s.scalars(select(Deployment)))
+    assert [(d.version_id, d.status, d.controller) for d in deps] == [
+        (v2, "pending", "hub://127.0.0.1:9")
+    ]
+    assert _alias(w, cid, "deployed") is None  # moved by the gateway worker after the ACK
+
+
+def test_event_stream_is_live_while_the_job_runs(sqlite_world: World) -> None:
+    from service.app import create_app
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid, {"test_hooks": {"sleep_per_iteration_s": 0.25}})
+    app = create_app(w.settings, database=w.db)
+    t = threading.Thread(target=lambda: execute(w.db, job_id, "w", CFG))
+    seen: list[tuple[str, str]] = []
+    with (
+        TestClient(app) as c,
+        c.stream(
+            "GET", f"/jobs/{job_id}/events?poll=0.05", headers={"Authorization": f"Bearer {ADMIN}"}
+        ) as r,
+    ):
+        t.start()
+        event = ""
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: ") and event == "progress":
+                seen.append((event, w.job(job_id).status))  # the job's state on arrival
+            elif line.startswith("data: "):
+                seen.append((event, json.loads(line[6:])["status"]))
+    t.join(20)
+    progress_states = [st for ev, st in seen if ev == "progress"]
+    assert len(progress_states) >= 3
+    assert progress_states[0] == "running"  # delivered before the job finished
+    assert seen[-1] == ("status", "succeeded")
