@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -76,6 +78,67 @@ def controller_sim(socket_path: str | Path) -> Iterator[ControllerSimHandle]:
         yield h
     finally:
         h.stop()
+
+
+@dataclass
+class ControllerSimProcess:
+    """``parcal controller-sim --errors thesis`` as a child process (``parcal serve``)."""
+
+    process: subprocess.Popen[str]
+    socket_path: str
+    bus_spec: str
+
+    def stop(self, timeout: float = 10.0) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(timeout)
+
+
+def spawn_controller_sim(socket_path: str | Path, timeout: float = 30.0) -> ControllerSimProcess:
+    """Start the controller simulator (thesis robot with the Table 6.1-6.2 errors) as a
+    child process on a Unix socket; returns once it reports ready.
+
+    Raises
+    ------
+    RuntimeError
+        If it exits or does not report ready within ``timeout`` seconds.
+    """
+    path = str(socket_path)
+    cmd = [
+        sys.executable,
+        "-c",
+        "from clients.api.cli import main; main()",
+        "controller-sim",
+        "--socket",
+        path,
+        "--errors",
+        "thesis",
+    ]
+    # stderr merged into stdout, drained by a thread: the child never blocks on a full pipe
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+
+    threading.Thread(target=read, name="controller-sim-stdout", daemon=True).start()
+    t_end = time.monotonic() + timeout
+    while not any("ready on" in x for x in lines):
+        if proc.poll() is not None:
+            time.sleep(0.1)  # let the reader thread take the last lines
+            err = "".join(lines).strip()[-500:]
+            raise RuntimeError(f"controller-sim exited ({proc.returncode}): {err}")
+        if time.monotonic() > t_end:
+            proc.kill()
+            raise RuntimeError(f"controller-sim did not report ready within {timeout:.0f} s")
+        time.sleep(0.05)
+    return ControllerSimProcess(proc, path, f"hub://{path}")
 
 
 def free_port() -> int:

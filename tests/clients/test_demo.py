@@ -68,3 +68,33 @@ def test_demo_deployment_confirmed_by_the_controller(tmp_path: Path) -> None:
     assert acc["before"]["tool_position_deviation_mm"]["rms"] > 1.0
     assert acc["after"]["tool_position_deviation_mm"]["rms"] < 1e-6
     assert any("accuracy on the held-out poses" in x for x in lines)
+
+
+def test_spawned_controller_sim_answers_and_stops(tmp_path: Path) -> None:
+    from clients.api.demo import spawn_controller_sim
+    from clients.powercube.gateway import Gateway
+    from clients.powercube.transport import open_bus
+    from kinematics.examples import thesis_robot
+
+    sim = spawn_controller_sim(tmp_path / "c.sock")
+    try:
+        assert sim.bus_spec == f"hub://{tmp_path / 'c.sock'}"
+        gw = Gateway(open_bus(sim.bus_spec), thesis_robot(), module_timeout=0.5)
+        try:
+            active = gw.query_active()
+            assert active.version == "initial" and len(active.hash) == 64
+            assert gw.read_joints().shape == (9,)
+        finally:
+            gw.close()
+    finally:
+        sim.stop()
+    assert sim.process.poll() is not None
+
+
+def test_spawned_controller_sim_failure_is_reported(tmp_path: Path) -> None:
+    import pytest
+
+    from clients.api.demo import spawn_controller_sim
+
+    with pytest.raises(RuntimeError, match="controller-sim exited"):
+        spawn_controller_sim(tmp_path / "no-such-dir" / "c.sock")
