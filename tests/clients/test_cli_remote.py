@@ -533,3 +533,30 @@ def test_workflow_example_assembly_and_default_controller(
     # the test server has no PARCAL_CONTROLLER_URL: --controller is then required
     r2 = run(env, "workflow", "reconfigure", str(robot["id"]), "--assembly", str(out), code=2)
     assert "PARCAL_CONTROLLER_URL" in r2.stderr and r2.stderr.startswith("parcal: 422")
+
+
+def test_every_remote_command_is_tested_here() -> None:
+    """Each command of clients/api/remote.py is invoked by a test of this file (or test_demo)."""
+    from clients.api import remote
+
+    here = re.sub(r"\s+", " ", Path(__file__).read_text())  # calls split over lines
+    groups = {
+        "robots": remote.robots_app,
+        "configs": remote.configs_app,
+        "sessions": remote.sessions_app,
+        "jobs": remote.jobs_app,
+        "versions": remote.versions_app,
+        "deploy": remote.deploy_app,
+        "schedules": remote.schedules_app,
+        "tokens": remote.tokens_app,
+        "workflow": remote.workflow_app,
+    }
+    missing = []
+    for group, typer_app in groups.items():
+        for cmd in typer_app.registered_commands:
+            name = cmd.name or ""
+            if f'"{group}", "{name}"' not in here and f'["{group}", "{name}"' not in here:
+                missing.append(f"{group} {name}")
+    assert not missing, missing
+    assert '"health"' in here
+    assert '["demo"]' in (Path(__file__).parent / "test_demo.py").read_text()
