@@ -7,6 +7,13 @@ loses nothing and two beats do not double a run: a run is taken by an atomic
 and recorded in ``schedule_runs`` with a unique (schedule, due time) key, in the
 same transaction as the job it creates.
 
+Source ``latest-session`` starts the job at once. Source ``gateway`` first
+records a collection (:func:`service.deployments.service.create_collection`:
+``options.collection`` = ``{"poses": [...]}`` or ``{"plan": {"n_poses": N}}``,
+default 50 sampled poses) that the gateway workers run and sweep; a later
+:func:`run_due` (:func:`follow_collections`) starts the calibration job once the
+collection's session exists - again guarded, so exactly one job per run.
+
 Times: ``interval_seconds`` (next = due + interval, skipping missed slots) or a
 5-field cron expression in UTC (``minute hour day-of-month month day-of-week``,
 parsed and evaluated with :class:`celery.schedules.crontab`).
@@ -106,12 +113,13 @@ def run_due(
                 Schedule.enabled.is_(True), Schedule.next_run_at <= now
             )
         ).all()
-    jobs: list[int] = []
+    jobs: list[int] = follow_collections(db, dispatch)
     for sid, due_at in due:
         try:
             job_id = _run_one(db, sid, due_at, now)
         except IntegrityError:  # another beat recorded this due time first
             continue
+
         if job_id is not None:
             jobs.append(job_id)
             if dispatch is not None:
@@ -144,65 +152,102 @@ def _run_one(db: Database, sid: int, due_at: dt.datetime, now: dt.datetime) -> i
         s.add(run)
         s.flush()  # the unique (schedule, due) key: a second beat fails here
         if sch.source == "gateway":
-            session_id = _collect(s, sch)
-        else:
-            session_id = _latest_session(s, sch.configuration_id)
+            try:
+                run.collection_id = _request_collection(s, sch, due_at)
+            except ScheduleError as exc:  # this due time is skipped, the next one is kept
+                run.detail = str(exc)[:2000]
+                sch.last_error = f"run for {due_at.isoformat()}: {run.detail}"
+                return None
+            run.detail = f"waiting for collection {run.collection_id}"
+            return None
+        session_id = _latest_session(s, sch.configuration_id)
         if session_id is None:
             run.detail = "no measurement session to calibrate from"
             sch.last_error = f"run for {due_at.isoformat()}: {run.detail}"
             return None
-        job = Job(
-            configuration_id=sch.configuration_id,
-            method=sch.method,
-            options_json=sch.options_json,
-            session_ids_json=dumps([session_id]),
-            validation_session_ids_json="[]",
-            status="queued",
-            created_by_id=sch.created_by_id,
-        )
-        s.add(job)
-        s.flush()
-        run.job_id = job.id
-        sch.last_job_id = job.id
-        sch.last_error = None
-        return job.id
+        return _start_job(s, sch, run, session_id)
 
 
-def _collect(s: Any, sch: Schedule) -> int | None:
-    """A fresh session through the PowerCube gateway (the pose plan of the latest session)."""
-    import numpy as np
+def _job_options(sch: Schedule) -> str:
+    opts = json.loads(sch.options_json)
+    opts.pop("collection", None)  # the gateway request, not a calibration option
+    return dumps(opts)
 
-    from calibration.session import Session as MeasSession
-    from clients.powercube.gateway import Gateway
-    from clients.powercube.transport import open_bus
+
+def _start_job(s: Any, sch: Schedule, run: ScheduleRun, session_id: int) -> int:
+    job = Job(
+        configuration_id=sch.configuration_id,
+        method=sch.method,
+        options_json=_job_options(sch),
+        session_ids_json=dumps([session_id]),
+        validation_session_ids_json="[]",
+        status="queued",
+        created_by_id=sch.created_by_id,
+    )
+    s.add(job)
+    s.flush()
+    run.job_id = job.id
+    run.detail = f"calibrating session {session_id}"
+    sch.last_job_id = job.id
+    sch.last_error = None
+    return int(job.id)
+
+
+def _request_collection(s: Any, sch: Schedule, due_at: dt.datetime) -> int:
+    """A pending gateway collection (run by the gateway workers) for this due time."""
     from service.auth.models import Role
     from service.auth.service import Principal
-    from service.robots.service import configuration_robot, get_configuration
-    from service.sessions.service import create_session
+    from service.deployments.service import create_collection
+    from service.problems import Problem
     from service.settings import Settings
 
     settings = Settings()
-    if not settings.controller_url:
-        raise ScheduleError("source 'gateway' needs PARCAL_CONTROLLER_URL")
-    conf = get_configuration(s, sch.configuration_id)
-    robot = configuration_robot(conf)
-    opts = json.loads(sch.options_json)
-    plan = opts.get("pose_plan")
-    if plan is None:
-        last = _latest_session(s, sch.configuration_id)
-        if last is None:
-            raise ScheduleError("source 'gateway' needs options.pose_plan or an earlier session")
-        row = s.get(MeasurementSession, last)
-        prev = MeasSession.from_dict(json.loads(row.document_json), robot)
-        plan = prev.q[:, robot.actuated_mask]
-    gw = Gateway(open_bus(settings.controller_url), robot)
-    try:
-        gw.connect()
-        sess = gw.collect_session(np.asarray(plan, dtype=float), robot)
-    finally:
-        gw.close()
+    body = json.loads(sch.options_json).get("collection") or {
+        "plan": {"n_poses": 50, "seed": int(due_at.timestamp()) % 1_000_000}
+    }
     who = Principal(token_id=sch.created_by_id, name="parcal-beat", role=Role.admin)  # type: ignore[arg-type]
-    row = create_session(
-        s, conf, sess.to_dict(robot), {"device": "powercube-gateway"}, who, settings.max_poses
-    )
+    try:
+        row = create_collection(
+            s, sch.configuration_id, body, who, settings.controller_url, settings.max_poses
+        )
+    except Problem as exc:
+        raise ScheduleError(f"cannot request a collection: {exc.detail}") from None
     return int(row.id)
+
+
+def follow_collections(db: Database, dispatch: Callable[[int], None] | None = None) -> list[int]:
+    """Start the jobs of gateway runs whose collection is done (once: guarded by job_id)."""
+    from service.deployments.models import Collection
+
+    with db.read() as s, s.begin():
+        waiting = s.execute(
+            select(ScheduleRun.id, Collection.status, Collection.session_id, Collection.detail)
+            .join(Collection, Collection.id == ScheduleRun.collection_id)
+            .where(ScheduleRun.job_id.is_(None), ScheduleRun.collection_id.is_not(None))
+            .where(~ScheduleRun.detail.startswith("collection failed"))
+        ).all()
+    jobs = []
+    for run_id, status, session_id, detail in waiting:
+        with db.transaction() as s:
+            run = s.scalar(
+                select(ScheduleRun)
+                .where(ScheduleRun.id == run_id, ScheduleRun.job_id.is_(None))
+                .with_for_update()
+            )
+            if run is None:
+                continue
+            sch = s.get(Schedule, run.schedule_id)
+            if sch is None:
+                continue
+            if status == "done" and session_id is not None:
+                jobs.append(_start_job(s, sch, run, int(session_id)))
+            elif status in ("failed", "rejected", "cancelled"):
+                run.detail = f"collection failed: {detail}"[:2000]
+                sch.last_error = f"run for {run.due_at.isoformat()}: {run.detail}"
+    for job_id in jobs:
+        if dispatch is not None:
+            try:
+                dispatch(job_id)
+            except Exception as exc:  # the reconciler sends it later
+                log.warning("dispatching job %s failed: %s", job_id, exc)
+    return jobs

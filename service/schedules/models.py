@@ -65,6 +65,8 @@ class ScheduleRun(Base):
     schedule_id: Mapped[int] = mapped_column(ForeignKey("schedules.id", ondelete="CASCADE"))
     due_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
     job_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    #: source 'gateway': the collection this run waits for (migration 0005)
+    collection_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     policy: Mapped[str] = mapped_column(String(20))
     detail: Mapped[str] = mapped_column(Text, default="")
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)

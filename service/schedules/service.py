@@ -99,6 +99,13 @@ def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> S
     source = body.get("source", "latest-session")
     if source not in SOURCES:
         raise invalid("source", f"must be one of {', '.join(SOURCES)}")
+    if "collection" in options and (
+        source != "gateway" or not isinstance(options["collection"], dict)
+    ):
+        raise invalid(
+            "options.collection",
+            "only with source 'gateway': {'poses': [[...], ...]} or {'plan': {'n_poses': N}}",
+        )
     policy = body.get("policy", "propose")
     if policy not in POLICIES:
         raise invalid("policy", f"must be one of {', '.join(POLICIES)}")

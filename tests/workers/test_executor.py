@@ -433,3 +433,75 @@ def test_event_stream_is_live_while_the_job_runs(sqlite_world: World) -> None:
     assert len(progress_states) >= 3
     assert progress_states[0] == "running"  # delivered before the job finished
     assert seen[-1] == ("status", "succeeded")
+
+
+def test_gateway_schedule_waits_for_its_collection_then_starts_one_job(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.deployments.models import Collection
+    from workers.scheduler import run_due
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    monkeypatch.setenv("PARCAL_CONTROLLER_URL", "hub://127.0.0.1:9")
+    with w.db.transaction() as s:
+        sch = Schedule(
+            configuration_id=cid,
+            interval_seconds=3600.0,
+            method="linear-distance",
+            options_json=json.dumps({"collection": {"plan": {"n_poses": 5}}}),
+            source="gateway",
+            policy="propose",
+            enabled=True,
+            next_run_at=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1),
+        )
+        s.add(sch)
+        s.flush()
+        sid = sch.id
+    assert run_due(w.db, CFG) == []  # a collection is requested, no job yet
+    with w.db.read() as s:
+        (run,) = s.scalars(select(ScheduleRun).where(ScheduleRun.schedule_id == sid))
+        col = s.get(Collection, run.collection_id)
+        assert col is not None and col.status == "pending" and col.n_poses == 5
+    assert run_due(w.db, CFG) == []  # still collecting
+    with w.db.transaction() as s:  # the gateway worker finished: a session exists
+        c = s.get(Collection, run.collection_id)
+        assert c is not None
+        c.status, c.session_id = "done", w.sessions[cid]
+    jobs = run_due(w.db, CFG) + run_due(w.db, CFG)
+    assert len(jobs) == 1
+    job = w.job(jobs[0])
+    assert json.loads(job.session_ids_json) == [w.sessions[cid]]
+    assert "collection" not in json.loads(job.options_json)
+    assert execute(w.db, jobs[0], "w", CFG) == "succeeded"
+    assert _alias(w, cid, "candidate") == w.job(jobs[0]).result_version_id
+
+
+def test_gateway_schedule_without_controller_records_why(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from workers.scheduler import run_due
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    monkeypatch.delenv("PARCAL_CONTROLLER_URL", raising=False)
+    due = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)
+    with w.db.transaction() as s:
+        sch = Schedule(
+            configuration_id=cid,
+            interval_seconds=3600.0,
+            method="linear-distance",
+            options_json="{}",
+            source="gateway",
+            policy="propose",
+            enabled=True,
+            next_run_at=due,
+        )
+        s.add(sch)
+        s.flush()
+        sid = sch.id
+    assert run_due(w.db, CFG) == []
+    with w.db.read() as s:
+        sch2 = s.get(Schedule, sid)
+        assert sch2 is not None and sch2.last_error and "collection" in sch2.last_error
+        assert sch2.next_run_at == due + dt.timedelta(hours=1)  # the next slot is kept
