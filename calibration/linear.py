@@ -63,7 +63,7 @@ and identified errors are those of :mod:`calibration.error_model`.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -281,15 +281,10 @@ class _Model:
 
     def chains(self, q: Array) -> list[Array]:
         """Frames T_{B,ij}(q) per leg, (P, n_i, 4, 4) each (eq. 4.7)."""
-        local = self.T0 @ self.local(q)  # (P, n_joints, 4, 4)
         if self.uniform:
-            n = self.sizes[0]
-            L = local.reshape(q.shape[0], self.n_legs, n, 4, 4)
-            acc = np.empty_like(L)
-            acc[:, :, 0] = L[:, :, 0]
-            for j in range(1, n):
-                acc[:, :, j] = acc[:, :, j - 1] @ L[:, :, j]
+            acc = self.uniform_chains(q)
             return [acc[:, i] for i in range(self.n_legs)]
+        local = self.T0 @ self.local(q)  # (P, n_joints, 4, 4)
         out = []
         for i in range(self.n_legs):
             lo, hi = self._bounds(i)
@@ -300,6 +295,16 @@ class _Model:
                 acc[:, j] = acc[:, j - 1] @ Li[:, j]
             out.append(acc)
         return out
+
+    def uniform_chains(self, q: Array) -> Array:
+        """All frames T_{B,ij}(q) as one (P, N, n, 4, 4) array (every leg has n dyads)."""
+        local = self.T0 @ self.local(q)  # (P, n_joints, 4, 4)
+        n = self.sizes[0]
+        acc = local.reshape(q.shape[0], self.n_legs, n, 4, 4)
+        # in place: frame j needs the product up to j-1 and the local frame j only
+        for j in range(1, n):
+            acc[:, :, j] = acc[:, :, j - 1] @ acc[:, :, j]
+        return acc
 
     def apply(self, dx: Array, layout: ParameterLayout) -> None:
         """Eqs. 5.33 / 5.48: T0 <- exp(hat(dt)) T0, p' <- p' + dp', a <- a + da (in place)."""
@@ -330,6 +335,142 @@ def _cross(a: Array, b: Array) -> Array:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
+@dataclass
+class _LoopState:
+    """Leg chains and ring geometry of :func:`_loop_terms` at one set of joint values.
+
+    Kept so that the Jacobian rows can be built later from the same evaluation
+    (only when a step is actually taken) and for a subset of the poses (the
+    re-solve after outliers are flagged starts at the model just evaluated).
+    """
+
+    chains: list[Array]  # (P, n_i, 4, 4) per leg
+    C: Array | None  # (P, N, n, 4, 4) when every leg has n dyads
+    R_end: Array  # (P, N, 3, 3)
+    p: Array  # (P, N, 3) leg ends
+    U: Array  # (P, N, 2, 3): -u_i, +u_{i-1}
+    y: Array  # (P, N) a_k - |p_{k+1} - p_k|
+
+    def take(self, sel: Index) -> _LoopState:
+        """The state of the poses ``sel`` (positions in this state's batch)."""
+        return _LoopState(
+            chains=[c[sel] for c in self.chains],
+            C=None if self.C is None else self.C[sel],
+            R_end=self.R_end[sel],
+            p=self.p[sel],
+            U=self.U[sel],
+            y=self.y[sel],
+        )
+
+
+def _loop_state(model: _Model, q: Array) -> _LoopState:
+    """Chains, leg ends, unit vectors and residuals y of the leg-end ring at ``q``."""
+    N = model.n_legs
+    if model.uniform:
+        C: Array | None = model.uniform_chains(q)  # (P, N, n, 4, 4)
+        assert C is not None
+        chains = [C[:, i] for i in range(N)]
+        ends = C[:, :, -1]  # (P, N, 4, 4)
+    else:
+        C = None
+        chains = model.chains(q)
+        ends = np.stack([c[:, -1] for c in chains], axis=1)
+    R_end = ends[..., :3, :3]
+    p = (R_end @ model.leg_end[:, :, None])[..., 0] + ends[..., :3, 3]
+    nxt = _ring(N)
+    prv = (np.arange(N) - 1) % N
+    d = p[:, nxt] - p
+    dist = np.sqrt((d * d).sum(axis=-1))
+    u = d / dist[..., None]
+    y = model.a[None, :] - dist
+    # leg i enters distance i with -u_i and distance i-1 with +u_{i-1}
+    U = np.stack([-u, u[:, prv]], axis=2)  # (P, N, 2, 3)
+    return _LoopState(chains, C, R_end, p, U, y)
+
+
+def _state_rows(model: _Model, st: _LoopState, layout: ParameterLayout) -> Array:
+    """``G_x`` (P, N, n) of :func:`_loop_terms` from an evaluated state (eqs. 5.22-5.30)."""
+    N = model.n_legs
+    chains, C, R_end, p, U = st.chains, st.C, st.R_end, st.p, st.U
+    P = p.shape[0]
+    prv = (np.arange(N) - 1) % N
+    rows = np.zeros((P, N, layout.n_params))
+    ls = layout.leg_end_slice(0).start
+    dp = U @ R_end  # (P, N, 2, 3)
+    for i in range(N):  # leg end i: +dp in distance i, and in distance i-1
+        cols = slice(ls + 3 * i, ls + 3 * i + 3)
+        rows[:, i, cols] = dp[:, i, 0]
+        rows[:, prv[i], cols] += dp[:, i, 1]
+    eye = np.eye(3)
+    if C is not None:
+        n = C.shape[2]
+        # row of dyad j (error in the frame before it, R, o): u^T R v + u^T hat(o - p) R w
+        # = (R^T u) . v + (R^T (u x (o - p))) . w -- one 3x3 @ 3x4 product per dyad
+        lever = np.empty((P, N, n, 3))
+        lever[:, :, 0] = -p
+        np.subtract(C[:, :, :-1, :3, 3], p[:, :, None, :], out=lever[:, :, 1:])
+        V = np.empty((P, N, n, 3, 4))
+        Ub = np.swapaxes(U, -1, -2)[:, :, None]  # (P, N, 1, comp, s)
+        V[..., :2] = Ub
+        # V[..., c, 2 + s] = (u_s x lever)_c, written per component (no np.cross copies)
+        lv = lever[..., None]  # (P, N, n, comp, 1)
+        for comp, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+            np.subtract(
+                Ub[..., a, :] * lv[..., b, :], Ub[..., b, :] * lv[..., a, :], out=V[..., comp, 2:]
+            )
+        X = V  # frame B before the first dyad: R = I
+        X[:, :, 1:] = np.swapaxes(C[:, :, :-1, :3, :3], -1, -2) @ V[:, :, 1:]
+        # (P, N, n, comp, kind, s) -> per s a (P, N, n, kind, comp) view: the dyad-major
+        # (v, w) columns of leg i, written into rows without an intermediate copy
+        blk = X.reshape(P, N, n, 3, 2, 2).transpose(0, 1, 5, 2, 4, 3)
+        s0 = layout.dyad_slice(0, 0).start
+        for i in range(N):
+            cols = slice(s0 + 6 * n * i, s0 + 6 * n * (i + 1))
+            own, prev = rows[:, i, cols], rows[:, prv[i], cols]
+            own.shape = prev.shape = (P, n, 2, 3)  # views (raises rather than copy)
+            own[...] = blk[:, i, 0]
+            prev += blk[:, i, 1]
+    else:
+        for i, c in enumerate(chains):
+            n = c.shape[1]
+            Rp = np.concatenate([np.broadcast_to(eye, (P, 1, 3, 3)), c[:, :-1, :3, :3]], 1)
+            op = np.concatenate([np.zeros((P, 1, 3)), c[:, :-1, :3, 3]], axis=1)
+            lev = op - p[:, i, None, :]
+            b = np.empty((P, 2, n, 6))
+            b[..., :3] = np.einsum("psc,pjcd->psjd", U[:, i], Rp)
+            b[..., 3:] = np.einsum("psjc,pjcd->psjd", _cross(U[:, i, :, None, :], lev[:, None]), Rp)
+            s0 = layout.dyad_slice(i, 0).start
+            b2 = b.reshape(P, 2, 6 * n)
+            rows[:, i, s0 : s0 + 6 * n] += b2[:, 0]
+            rows[:, prv[i], s0 : s0 + 6 * n] += b2[:, 1]
+    rows[:, :, layout.distances_slice()] -= np.eye(N)[None]
+    return rows
+
+
+def _state_gq(model: _Model, st: _LoopState) -> Array:
+    """``G_q`` (P, N, n_passive) of :func:`_loop_terms` from an evaluated state (eq. 5.41)."""
+    N = model.n_legs
+    chains, p, U = st.chains, st.p, st.U
+    P = p.shape[0]
+    prv = (np.arange(N) - 1) % N
+    n_p = len(model.passive)
+    Gq = np.zeros((P, N, n_p))
+    if n_p:
+        leg_of = np.array([i for i, _ in model.passive])
+        loc = [k - model.offsets[i] for i, k in model.passive]
+        F = np.stack([chains[i][:, j] for i, j in zip(leg_of, loc, strict=True)], axis=1)
+        tw = model.twists[[k for _, k in model.passive]]  # (n_p, 6)
+        R, o = F[..., :3, :3], F[..., :3, 3]
+        dpdq = (R @ tw[:, :3, None])[..., 0] + _cross(
+            (R @ tw[:, 3:, None])[..., 0], p[:, leg_of] - o
+        )  # (P, n_p, 3)
+        g = (U[:, leg_of] @ dpdq[..., None])[..., 0]  # (P, n_p, 2)
+        pcols = np.arange(n_p)
+        Gq[:, leg_of, pcols] += g[:, :, 0]
+        Gq[:, prv[leg_of], pcols] += g[:, :, 1]
+    return Gq
+
+
 def _loop_terms(
     model: _Model, q: Array, layout: ParameterLayout | None, passive: bool
 ) -> tuple[Array, Array | None, Array | None]:
@@ -346,84 +487,10 @@ def _loop_terms(
     ``R v + (R w) x (p - o)``; ``u^T hat(a) R = (u x a)^T R``), without the
     (P, N, 3, n) intermediate: it is the inner loop of both models.
     """
-    N = model.n_legs
-    P = q.shape[0]
-    chains = model.chains(q)
-    C = np.stack(chains, axis=1) if model.uniform else None  # (P, N, n, 4, 4)
-    ends = np.stack([c[:, -1] for c in chains], axis=1)  # (P, N, 4, 4)
-    R_end = ends[..., :3, :3]
-    p = (R_end @ model.leg_end[:, :, None])[..., 0] + ends[..., :3, 3]
-    nxt = _ring(N)
-    prv = (np.arange(N) - 1) % N
-    d = p[:, nxt] - p
-    dist = np.sqrt((d * d).sum(axis=-1))
-    u = d / dist[..., None]
-    y = model.a[None, :] - dist
-    # leg i enters distance i with -u_i and distance i-1 with +u_{i-1}
-    U = np.stack([-u, u[:, prv]], axis=2)  # (P, N, 2, 3)
-    legs = np.arange(N)
-    rows = None
-    if layout is not None:
-        rows = np.zeros((P, N, layout.n_params))
-        ls = layout.leg_end_slice(0).start
-        dp = U @ R_end  # (P, N, 2, 3)
-        rows_dp = np.zeros((P, N, N, 3))
-        rows_dp[:, legs, legs] = dp[:, :, 0]
-        rows_dp[:, prv, legs] += dp[:, :, 1]
-        rows[:, :, ls : ls + 3 * N] = rows_dp.reshape(P, N, 3 * N)
-        eye = np.eye(3)
-        if C is not None:
-            n = C.shape[2]
-            # row of dyad j (error in the frame before it, R, o): u^T R v + u^T hat(o - p) R w
-            # = (R^T u) . v + (R^T (u x (o - p))) . w -- one 3x3 @ 3x4 product per dyad
-            lever = -np.broadcast_to(p[:, :, None, :], (P, N, n, 3)).copy()
-            lever[:, :, 1:] += C[:, :, :-1, :3, 3]
-            V = np.empty((P, N, n, 3, 4))
-            V[..., :2] = np.swapaxes(U, -1, -2)[:, :, None]
-            V[..., 2:] = np.swapaxes(_cross(U[:, :, None, :, :], lever[:, :, :, None, :]), -1, -2)
-            X = V  # frame B before the first dyad: R = I
-            X[:, :, 1:] = np.swapaxes(C[:, :, :-1, :3, :3], -1, -2) @ V[:, :, 1:]
-            # (P, N, n, comp, kind, s) -> (P, N, s, n * 6) with dyad-major (v, w) columns
-            blk2 = X.reshape(P, N, n, 3, 2, 2).transpose(0, 1, 5, 2, 4, 3).reshape(P, N, 2, 6 * n)
-            s0 = layout.dyad_slice(0, 0).start
-            for i in range(N):
-                cols = slice(s0 + 6 * n * i, s0 + 6 * n * (i + 1))
-                rows[:, i, cols] += blk2[:, i, 0]
-                rows[:, prv[i], cols] += blk2[:, i, 1]
-        else:
-            for i, c in enumerate(chains):
-                n = c.shape[1]
-                Rp = np.concatenate([np.broadcast_to(eye, (P, 1, 3, 3)), c[:, :-1, :3, :3]], 1)
-                op = np.concatenate([np.zeros((P, 1, 3)), c[:, :-1, :3, 3]], axis=1)
-                lev = op - p[:, i, None, :]
-                b = np.empty((P, 2, n, 6))
-                b[..., :3] = np.einsum("psc,pjcd->psjd", U[:, i], Rp)
-                b[..., 3:] = np.einsum(
-                    "psjc,pjcd->psjd", _cross(U[:, i, :, None, :], lev[:, None]), Rp
-                )
-                s0 = layout.dyad_slice(i, 0).start
-                b2 = b.reshape(P, 2, 6 * n)
-                rows[:, i, s0 : s0 + 6 * n] += b2[:, 0]
-                rows[:, prv[i], s0 : s0 + 6 * n] += b2[:, 1]
-        rows[:, :, layout.distances_slice()] -= np.eye(N)[None]
-    Gq = None
-    if passive:
-        n_p = len(model.passive)
-        Gq = np.zeros((P, N, n_p))
-        if n_p:
-            leg_of = np.array([i for i, _ in model.passive])
-            loc = [k - model.offsets[i] for i, k in model.passive]
-            F = np.stack([chains[i][:, j] for i, j in zip(leg_of, loc, strict=True)], axis=1)
-            tw = model.twists[[k for _, k in model.passive]]  # (n_p, 6)
-            R, o = F[..., :3, :3], F[..., :3, 3]
-            dpdq = (R @ tw[:, :3, None])[..., 0] + _cross(
-                (R @ tw[:, 3:, None])[..., 0], p[:, leg_of] - o
-            )  # (P, n_p, 3)
-            g = (U[:, leg_of] @ dpdq[..., None])[..., 0]  # (P, n_p, 2)
-            pcols = np.arange(n_p)
-            Gq[:, leg_of, pcols] += g[:, :, 0]
-            Gq[:, prv[leg_of], pcols] += g[:, :, 1]
-    return y, rows, Gq
+    st = _loop_state(model, q)
+    rows = None if layout is None else _state_rows(model, st, layout)
+    Gq = _state_gq(model, st) if passive else None
+    return st.y, rows, Gq
 
 
 def distance_residuals(robot: Robot | _Model, q: Array) -> Array:
@@ -682,8 +749,41 @@ class _Engine:
         self.fk_failed = np.zeros(prob.q.shape[0], dtype=bool)
         self._warm: tuple[Index, Array, Array] | None = None
         self._primed = False
+        # model (i): the last evaluation (model version, poses, state), so that a
+        # re-solve on a subset of those poses at the same model does not repeat it
+        self._version = 0
+        self._state: tuple[int, Index, _LoopState] | None = None
         self.floor = 0.0
         self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
+
+    def _distance_state(self, idx: Index) -> _LoopState:
+        """Model (i) state at poses ``idx`` (sorted), from the cache when it covers them."""
+        if self._state is not None and self._state[0] == self._version:
+            cidx, st = self._state[1], self._state[2]
+            if np.array_equal(cidx, idx):
+                return st
+            pos = np.searchsorted(cidx, idx)
+            if np.all(pos < cidx.size) and np.array_equal(cidx[pos], idx):
+                return st.take(pos)
+        st = _loop_state(self.model, self.prob.q[idx])
+        self._state = (self._version, idx.copy(), st)
+        return st
+
+    def linearise_lazy(self, idx: Index) -> tuple[Array, Callable[[], Array]]:
+        """Residuals at poses ``idx`` and a function giving their Jacobian rows.
+
+        For model (i) the rows (most of the cost of an evaluation) are built only
+        when asked for: not after the last iteration, whose residuals only decide
+        to stop, nor for a rejected step; they come from the same evaluation
+        (same numbers as :meth:`linearise`).
+        """
+        if self.prob.name == "linear-distance":
+            st = self._distance_state(idx)
+            model, layout = self.model, self.prob.layout
+            return st.y, lambda: _state_rows(model, st, layout)
+        r, rows = self.linearise(idx)
+        assert rows is not None
+        return r, lambda: rows
 
     # per-pose residual vectors + Jacobian rows for poses `idx`
     def linearise(self, idx: Index, need_rows: bool = True) -> tuple[Array, Array | None]:
@@ -801,11 +901,13 @@ class _Engine:
     def _restore(self, saved: tuple[Array, Array, Array, Array | None]) -> None:
         T0, le, a, qp = saved
         self.model.T0, self.model.leg_end, self.model.a = T0.copy(), le.copy(), a.copy()
+        self._version += 1
         self.q_pred = None if qp is None else qp.copy()
 
     def _take(self, dx: Array, warm: tuple[Index, Array, Array] | None) -> None:
         """Apply ``dx`` (eqs. 5.33 / 5.48) and move the passive estimates with it."""
         self.model.apply(dx, self.prob.layout)
+        self._version += 1
         if warm is not None and self.q_pred is not None:
             # first-order prediction of the new passive values (plus the pending
             # Newton correction): the next forward kinematics starts close
@@ -841,8 +943,7 @@ class _Engine:
         prev_cost, prev_ok = np.inf, 0
         w = np.ones(idx.size)
         while True:
-            r, rows = self.linearise(idx)
-            assert rows is not None
+            r, rows_of = self.linearise_lazy(idx)
             ok = np.all(np.isfinite(r), axis=1)
             cost, n_ok = float(np.sum(w[ok, None] * r[ok] ** 2)), int(ok.sum())
             worse = n_ok < prev_ok or cost > prev_cost * (1.0 + 1e-10)
@@ -876,6 +977,7 @@ class _Engine:
                 self.status = "max_iterations"
                 self.stop_reason = "max_iterations"
                 break
+            rows = rows_of()
             if trim:
                 e = np.sqrt(np.mean(r[ok] ** 2, axis=1))
                 w = np.zeros(idx.size)
@@ -883,6 +985,10 @@ class _Engine:
                 cost = float(np.sum(w[ok, None] * r[ok] ** 2))
             if ok.all() and np.all(w == 1.0):  # the common case: no copies
                 J, rw = rows.reshape(-1, prob.layout.n_params), r.reshape(-1)
+            elif ok.all():  # trimmed poses only: weight without the boolean-index copies
+                sw = np.sqrt(w)[:, None]
+                J = (rows * sw[:, :, None]).reshape(-1, prob.layout.n_params)
+                rw = (r * sw).reshape(-1)
             else:
                 sw = np.sqrt(w[ok])[:, None]
                 J = (rows[ok] * sw[:, :, None]).reshape(-1, prob.layout.n_params)
