@@ -414,9 +414,11 @@ def _state_rows(model: _Model, st: _LoopState, layout: ParameterLayout) -> Array
         V[..., :2] = Ub
         # V[..., c, 2 + s] = (u_s x lever)_c, written per component (no np.cross copies)
         lv = lever[..., None]  # (P, N, n, comp, 1)
-        for comp, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        for comp, (ia, ib) in enumerate(((1, 2), (2, 0), (0, 1))):
             np.subtract(
-                Ub[..., a, :] * lv[..., b, :], Ub[..., b, :] * lv[..., a, :], out=V[..., comp, 2:]
+                Ub[..., ia, :] * lv[..., ib, :],
+                Ub[..., ib, :] * lv[..., ia, :],
+                out=V[..., comp, 2:],
             )
         X = V  # frame B before the first dyad: R = I
         X[:, :, 1:] = np.swapaxes(C[:, :, :-1, :3, :3], -1, -2) @ V[:, :, 1:]
