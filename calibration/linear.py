@@ -296,9 +296,13 @@ class _Model:
             out.append(acc)
         return out
 
-    def uniform_chains(self, q: Array) -> Array:
-        """All frames T_{B,ij}(q) as one (P, N, n, 4, 4) array (every leg has n dyads)."""
-        local = self.T0 @ self.local(q)  # (P, n_joints, 4, 4)
+    def uniform_chains(self, q: Array, E: Array | None = None) -> Array:
+        """All frames T_{B,ij}(q) as one (P, N, n, 4, 4) array (every leg has n dyads).
+
+        ``E`` = :meth:`local` (q) when already known: it depends on the joint
+        values and the (fixed) twists only, not on the identified T0.
+        """
+        local = self.T0 @ (self.local(q) if E is None else E)  # (P, n_joints, 4, 4)
         n = self.sizes[0]
         acc = local.reshape(q.shape[0], self.n_legs, n, 4, 4)
         # in place: frame j needs the product up to j-1 and the local frame j only
@@ -351,7 +355,7 @@ class _LoopState:
     U: Array  # (P, N, 2, 3): -u_i, +u_{i-1}
     y: Array  # (P, N) a_k - |p_{k+1} - p_k|
 
-    def take(self, sel: Index) -> _LoopState:
+    def take(self, sel: Index | slice) -> _LoopState:
         """The state of the poses ``sel`` (positions in this state's batch)."""
         return _LoopState(
             chains=[c[sel] for c in self.chains],
@@ -363,11 +367,14 @@ class _LoopState:
         )
 
 
-def _loop_state(model: _Model, q: Array) -> _LoopState:
-    """Chains, leg ends, unit vectors and residuals y of the leg-end ring at ``q``."""
+def _loop_state(model: _Model, q: Array, E: Array | None = None) -> _LoopState:
+    """Chains, leg ends, unit vectors and residuals y of the leg-end ring at ``q``.
+
+    ``E``: the joint exponentials ``model.local(q)`` if known (uniform legs only).
+    """
     N = model.n_legs
     if model.uniform:
-        C: Array | None = model.uniform_chains(q)  # (P, N, n, 4, 4)
+        C: Array | None = model.uniform_chains(q, E)  # (P, N, n, 4, 4)
         assert C is not None
         chains = [C[:, i] for i in range(N)]
         ends = C[:, :, -1]  # (P, N, 4, 4)
@@ -755,6 +762,7 @@ class _Engine:
         # re-solve on a subset of those poses at the same model does not repeat it
         self._version = 0
         self._state: tuple[int, Index, _LoopState] | None = None
+        self._local: Array | None = None  # model (i): model.local(prob.q), see _distance_state
         self.floor = 0.0
         self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
 
@@ -767,7 +775,15 @@ class _Engine:
             pos = np.searchsorted(cidx, idx)
             if np.all(pos < cidx.size) and np.array_equal(cidx[pos], idx):
                 return st.take(pos)
-        st = _loop_state(self.model, self.prob.q[idx])
+        q = self.prob.q[idx]
+        E = None
+        if self.model.uniform:
+            # the joint exponentials of the readings do not change between iterations
+            # (only T0, p', a are identified): computed once for all poses
+            if self._local is None:
+                self._local = self.model.local(self.prob.q)
+            E = self._local if idx.size == self.prob.q.shape[0] else self._local[idx]
+        st = _loop_state(self.model, q, E)
         self._state = (self._version, idx.copy(), st)
         return st
 
