@@ -50,11 +50,11 @@ def _expire_leases(db: Database, cfg: WorkerSettings, now: dt.datetime) -> tuple
     requeued = failed = 0
     with db.read() as s, s.begin():
         rows = s.execute(
-            select(Job.id, Job.attempt, Job.max_attempts, Job.lease_owner)
+            select(Job.id, Job.attempt, Job.max_attempts, Job.lease_owner, Job.cancel_requested)
             .where(Job.status == "running", Job.lease_expires_at < now)
             .limit(BATCH)
         ).all()
-    for job_id, attempt, max_attempts, owner in rows:
+    for job_id, attempt, max_attempts, owner, cancel in rows:
         guard = and_(
             Job.id == job_id,
             Job.status == "running",
@@ -62,6 +62,24 @@ def _expire_leases(db: Database, cfg: WorkerSettings, now: dt.datetime) -> tuple
             Job.lease_expires_at < now,
         )
         with db.transaction() as s:
+            if cancel:  # the cancel was asked for; its worker died before it could stop
+                err = {
+                    "title": "Cancelled",
+                    "detail": f"cancelled; the worker ({owner}) stopped before finishing",
+                }
+                s.execute(
+                    update(Job)
+                    .where(guard)
+                    .values(
+                        status="cancelled",
+                        error_json=dumps(err),
+                        finished_at=now,
+                        lease_owner=None,
+                        lease_expires_at=None,
+                    )
+                    .execution_options(synchronize_session=False)
+                )
+                continue
             if attempt >= max_attempts:
                 err = {
                     "title": "The worker stopped responding",

@@ -505,3 +505,27 @@ def test_gateway_schedule_without_controller_records_why(
         sch2 = s.get(Schedule, sid)
         assert sch2 is not None and sch2.last_error and "collection" in sch2.last_error
         assert sch2.next_run_at == due + dt.timedelta(hours=1)  # the next slot is kept
+
+
+def test_reconciler_cancels_a_dead_workers_job_with_a_pending_cancel(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid)
+    past = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=5)
+    with w.db.transaction() as s:
+        s.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(
+                status="running",
+                attempt=1,
+                lease_owner="dead",
+                lease_expires_at=past,
+                cancel_requested=True,
+            )
+        )
+    sent: list[int] = []
+    reconcile(w.db, CFG, sent.append)
+    job = w.job(job_id)
+    assert job.status == "cancelled" and sent == [] and job.finished_at is not None
+    assert "stopped before finishing" in (job.error_json or "")
