@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration import checks
 from calibration.api import (
     CalibrationError,
     CalibrationResult,
@@ -41,7 +42,7 @@ from calibration.api import (
     register,
     report,
 )
-from calibration.gauge import flag_outliers, single_threaded_blas
+from calibration.gauge import flag_outliers
 from calibration.session import Session
 from kinematics import se3
 from kinematics.fk import forward_sensor
@@ -138,30 +139,14 @@ def platform_poses(robot: Robot, q: Array) -> tuple[Array, Array]:
 
 
 # ------------------------------------------------------------------ checking
-def _positive(opt: dict[str, Any], key: str, allow_zero: bool = False) -> None:
-    v = opt[key]
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)
-    if not ok or v < 0 or (v == 0 and not allow_zero):
-        kind = "non-negative" if allow_zero else "positive"
-        raise CalibrationError(f"must be a {kind} number, got {v!r}", field=f"options.{key}")
-
-
 def _options(options: dict[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(options) - set(_DEFAULTS))
-    if unknown:
-        raise CalibrationError(
-            f"unknown option {unknown[0]!r}; known: {', '.join(sorted(_DEFAULTS))}",
-            field=f"options.{unknown[0]}",
-        )
-    opt = {**_DEFAULTS, **options}
+    opt = checks.merge_options(options, _DEFAULTS)
     for key in ("tol", "rank_tol", "max_fit_residual_mm"):
-        _positive(opt, key)
+        checks.positive_number(opt, key)
     for key in ("outlier_k", "outlier_min_mm", "outlier_min_rad"):
-        _positive(opt, key, allow_zero=True)
+        checks.non_negative_number(opt, key)
     for key in ("max_iterations", "min_poses"):
-        v = opt[key]
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise CalibrationError(f"must be a positive integer, got {v!r}", f"options.{key}")
+        checks.positive_int(opt, key)
     return opt
 
 
@@ -193,8 +178,7 @@ def collect(
     :func:`platform_poses` (M = 0 when every session gives its platform poses); raises
     :class:`CalibrationError` naming the field on bad input.
     """
-    if len(sessions) == 0:
-        raise CalibrationError("at least one session is needed", field=name)
+    checks.require_sessions(sessions, name)
     tbp, twt, fits = [], [], []
     for s, sess in enumerate(sessions):
         base = f"{name}[{s}]"
@@ -209,16 +193,7 @@ def collect(
             P = int(np.asarray(sess.T_base_platform).shape[0])
             T_ba = _check_transforms(sess.T_base_platform, P, f"{base}.T_base_platform")
         else:
-            if q.ndim != 2 or q.shape[1] != robot.n_joints:
-                raise CalibrationError(
-                    f"shape {tuple(q.shape)}, must be (poses, {robot.n_joints})",
-                    field=f"{base}.joint_values",
-                )
-            bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
-            if bad.size:
-                raise CalibrationError(
-                    f"pose {int(bad[0])} contains NaN or inf", field=f"{base}.joint_values"
-                )
+            q = checks.joint_matrix(robot, q, f"{base}.joint_values")
             T_ba, fit = platform_poses(robot, q)
             fits.append(fit)
             nonfinite = ~np.all(np.isfinite(T_ba), axis=(1, 2))
@@ -327,6 +302,7 @@ def _flag(rot: Array, pos: Array, opt: dict[str, Any]) -> NDArray[np.intp]:
 
 
 @register(METHOD)
+@checks.single_threaded
 def calibrate_end_effector(
     robot: Robot,
     sessions: Sequence[Session],
@@ -334,24 +310,10 @@ def calibrate_end_effector(
     progress: ProgressCallback | None,
 ) -> CalibrationResult:
     """The ``end-effector`` method (section 5.6): identify T_{B0,B} and T_{A,E}."""
-    with single_threaded_blas():
-        return _run(robot, sessions, options, progress)
-
-
-def _run(
-    robot: Robot,
-    sessions: Sequence[Session],
-    options: dict[str, Any],
-    progress: ProgressCallback | None,
-) -> CalibrationResult:
     opt = _options(dict(options))
     T_ba, T_meas, fit = collect(robot, sessions)
-    val = opt.pop("validation")
-    val_data = None
-    if val is not None:
-        val_data = collect(
-            robot, [val] if isinstance(val, Session) else list(val), "options.validation"
-        )
+    val = checks.validation_sessions(opt.pop("validation"))
+    val_data = None if val is None else collect(robot, val, "options.validation")
     P = T_ba.shape[0]
     if opt["min_poses"] > P:
         raise CalibrationError(
@@ -391,20 +353,16 @@ def _run(
         rot, pos = deviations(T_meas, Twb @ T_ba @ Tae)
     t_id = time.perf_counter() - t0
     cal = robot.replace(T_world_base=Twb, T_platform_tool=Tae)
+
+    def deviation_pair(T_ba_: Array, T_meas_: Array) -> tuple[dict[str, Any], dict[str, Any]]:
+        nominal = robot.T_world_base @ T_ba_ @ robot.T_platform_tool
+        return mean_deviations(T_meas_, nominal), mean_deviations(T_meas_, Twb @ T_ba_ @ Tae)
+
     # same layout as the self-calibration methods
-    metrics: dict[str, Any] = {
-        "calibration": {
-            "before": mean_deviations(T_meas, robot.T_world_base @ T_ba @ robot.T_platform_tool),
-            "after": mean_deviations(T_meas, Twb @ T_ba @ Tae),
-        },
-        "validation": {},
-    }
-    if val_data is not None:
-        vb, vm, _ = val_data
-        metrics["validation"] = {
-            "before": mean_deviations(vm, robot.T_world_base @ vb @ robot.T_platform_tool),
-            "after": mean_deviations(vm, Twb @ vb @ Tae),
-        }
+    metrics = checks.before_after(
+        deviation_pair(T_ba, T_meas),
+        None if val_data is None else deviation_pair(val_data[0], val_data[1]),
+    )
     diag["platform_poses"] = (
         "given" if all(s.T_base_platform is not None for s in sessions) else "forward_sensor"
     )

@@ -70,6 +70,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration import checks
 from calibration import gauge as gg
 from calibration.api import (
     CalibrationError,
@@ -123,9 +124,7 @@ def _options(options: dict[str, Any]) -> dict[str, Any]:
         )
     out = {**_DEFAULTS, **options}
     for key in ("max_iterations", "max_outlier_rounds", "fk_max_iter"):
-        v = out[key]
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise CalibrationError(f"must be a positive integer, got {v!r}", field=f"options.{key}")
+        checks.positive_int(out, key)
     for key in (
         "xtol",
         "ftol",
@@ -169,26 +168,10 @@ def gather_joint_values(robot: Robot, sessions: Sequence[Session]) -> Array:
     Raises
     ------
     CalibrationError
-        Naming ``sessions[s].joint_values`` (wrong joint count, NaN/inf with the pose).
+        Naming ``sessions[s].joint_values`` (wrong joint count) or
+        ``sessions[s].joint_values[k]`` (pose k has NaN/inf).
     """
-    if len(sessions) == 0:
-        raise CalibrationError("at least one session is needed", field="sessions")
-    blocks = []
-    for s, sess in enumerate(sessions):
-        q = np.asarray(sess.q, dtype=float)
-        name = f"sessions[{s}].joint_values"
-        if q.ndim != 2:
-            raise CalibrationError(f"must be (poses, joints), got shape {q.shape}", field=name)
-        if q.shape[1] != robot.n_joints:
-            raise CalibrationError(
-                f"{q.shape[1]} joint values per pose, robot {robot.name!r} has {robot.n_joints}",
-                field=name,
-            )
-        bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
-        if bad.size:
-            raise CalibrationError("contains NaN or inf", field=f"{name}[{int(bad[0])}]")
-        blocks.append(q)
-    return np.concatenate(blocks, axis=0)
+    return checks.joint_values(robot, sessions, style="pose-in-field")
 
 
 def _length_scale(robot: Robot) -> float:
@@ -1160,10 +1143,11 @@ def _metrics(start: Robot, cal: Robot, q: Array, o: dict[str, Any]) -> dict[str,
             res = q[ok][:, rob.passive_mask] - pred.q[ok][:, rob.passive_mask]
             m[METRIC_RESIDUE] = float(np.sqrt(np.mean(res**2))) if ok.any() else float("nan")
         out[key] = m
-    return {"calibration": out, "validation": {}}
+    return checks.before_after((out["before"], out["after"]))
 
 
 @register("linear-distance")
+@checks.single_threaded
 def linear_distance(
     robot: Robot,
     sessions: Sequence[Session],
@@ -1187,11 +1171,11 @@ def linear_distance(
     -------
     CalibrationResult
     """
-    with gg.single_threaded_blas():
-        return _run("linear-distance", robot, sessions, options, progress)
+    return _run("linear-distance", robot, sessions, options, progress)
 
 
 @register("linear-residue")
+@checks.single_threaded
 def linear_residue(
     robot: Robot,
     sessions: Sequence[Session],
@@ -1203,8 +1187,7 @@ def linear_residue(
     Same parameters as :func:`linear_distance`; progress metric
     ``rms_passive_residue_rad`` (eq. 5.49).
     """
-    with gg.single_threaded_blas():
-        return _run("linear-residue", robot, sessions, options, progress)
+    return _run("linear-residue", robot, sessions, options, progress)
 
 
 __all__ = [

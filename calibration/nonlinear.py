@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
+from calibration import checks
 from calibration.api import (
     CalibrationError,
     CalibrationResult,
@@ -60,7 +61,7 @@ from calibration.api import (
     report,
 )
 from calibration.error_model import ParameterLayout, apply, identified_errors
-from calibration.gauge import check_geometry, flag_outliers, single_threaded_blas
+from calibration.gauge import check_geometry, flag_outliers
 from calibration.session import Session
 from kinematics import se3
 from kinematics.robot import Robot
@@ -259,35 +260,11 @@ def expected_gauge_dim(robot: Robot) -> int:
 
 # ------------------------------------------------------------------ validation
 def _collect_q(robot: Robot, sessions: Sequence[Session], name: str = "sessions") -> Array:
-    if len(sessions) == 0:
-        raise CalibrationError("at least one session is needed", field=name)
-    blocks = []
-    for s, sess in enumerate(sessions):
-        fld = f"{name}[{s}].joint_values"
-        q = np.asarray(sess.q, dtype=float)
-        if q.ndim != 2 or q.shape[1] != robot.n_joints:
-            raise CalibrationError(
-                f"shape {tuple(q.shape)}, must be (poses, {robot.n_joints}) for robot "
-                f"{robot.name or '?'} ({robot.n_legs} legs, {robot.n_joints} joints)",
-                field=fld,
-            )
-        bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
-        if bad.size:
-            raise CalibrationError(
-                f"pose {int(bad[0])} contains NaN or inf ({bad.size} such poses)", field=fld
-            )
-        blocks.append(q)
-    return np.concatenate(blocks, axis=0)
+    return checks.joint_values(robot, sessions, name, detail=True)
 
 
 def _options(options: dict[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(options) - set(_DEFAULTS))
-    if unknown:
-        raise CalibrationError(
-            f"unknown option {unknown[0]!r}; known: {', '.join(sorted(_DEFAULTS))}",
-            field=f"options.{unknown[0]}",
-        )
-    opt = {**_DEFAULTS, **options}
+    opt = checks.merge_options(options, _DEFAULTS)
     if opt["loss"] not in _LOSSES:
         raise CalibrationError(
             f"{opt['loss']!r} is not one of {', '.join(_LOSSES)}", field="options.loss"
@@ -301,20 +278,10 @@ def _options(options: dict[str, Any]) -> dict[str, Any]:
         "max_rotation_rad",
         "max_translation_mm",
     ):
-        v = opt[key]
-        if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
-            raise CalibrationError(f"must be a positive number, got {v!r}", field=f"options.{key}")
-    mi = opt["max_iterations"]
-    if not isinstance(mi, int) or isinstance(mi, bool) or mi < 1:
-        raise CalibrationError(
-            f"must be a positive integer, got {mi!r}", field="options.max_iterations"
-        )
+        checks.positive_number(opt, key)
+    checks.positive_int(opt, "max_iterations")
     for key in ("outlier_k", "outlier_min_mm", "min_link_ratio"):
-        v = opt[key]
-        if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
-            raise CalibrationError(
-                f"must be a non-negative number, got {v!r}", field=f"options.{key}"
-            )
+        checks.non_negative_number(opt, key)
     return opt
 
 
@@ -580,6 +547,7 @@ def identify(
 
 # ------------------------------------------------------------------- method
 @register(METHOD)
+@checks.single_threaded
 def calibrate_nonlinear(
     robot: Robot,
     sessions: Sequence[Session],
@@ -587,42 +555,21 @@ def calibrate_nonlinear(
     progress: ProgressCallback | None,
 ) -> CalibrationResult:
     """The ``nonlinear`` method (section 5.3): see the module docstring."""
-    with single_threaded_blas():
-        return _run(robot, sessions, options, progress)
-
-
-def _run(
-    robot: Robot,
-    sessions: Sequence[Session],
-    options: dict[str, Any],
-    progress: ProgressCallback | None,
-) -> CalibrationResult:
     opt = _options(dict(options))
     q = _collect_q(robot, sessions)
-    val = opt.pop("validation")
-    q_val = None
-    if val is not None:
-        if isinstance(val, Session):
-            val = [val]
-        q_val = _collect_q(robot, list(val), name="options.validation")
+    val = checks.validation_sessions(opt.pop("validation"))
+    q_val = None if val is None else _collect_q(robot, val, name="options.validation")
     history: list[ProgressEvent] = []
     t0 = time.perf_counter()
     x, diag, per_pose, outliers = identify(robot, q, opt, progress, history)
     t_id = time.perf_counter() - t0
     cal = apply(robot, x, layout_for(robot))
+
+    def metric_pair(q_: Array) -> tuple[dict[str, Any], dict[str, Any]]:
+        return {METRIC: mean_distance_error(robot, q_)}, {METRIC: mean_distance_error(cal, q_)}
+
     # same layout as the linear models: {"calibration": {"before": {...}, "after": {...}}, ...}
-    metrics: dict[str, Any] = {
-        "calibration": {
-            "before": {METRIC: mean_distance_error(robot, q)},
-            "after": {METRIC: mean_distance_error(cal, q)},
-        },
-        "validation": {},
-    }
-    if q_val is not None:
-        metrics["validation"] = {
-            "before": {METRIC: mean_distance_error(robot, q_val)},
-            "after": {METRIC: mean_distance_error(cal, q_val)},
-        }
+    metrics = checks.before_after(metric_pair(q), None if q_val is None else metric_pair(q_val))
     return CalibrationResult(
         method=METHOD,
         robot=cal,
