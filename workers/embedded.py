@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import logging
 import os
 import signal
@@ -65,8 +66,14 @@ def run(
     stop: threading.Event,
     owner: str,
     parent_pid: int | None = None,
+    wake_fd: int | None = None,
 ) -> None:
-    """Poll, claim and execute jobs until ``stop`` is set (or the parent process is gone)."""
+    """Poll, claim and execute jobs until ``stop`` is set (or the parent process is gone).
+
+    ``wake_fd``: a pipe the parent writes a byte to for every new job (``parcal
+    serve``), so an idle worker starts at once instead of at its next poll; its
+    end of file means the parent is gone.
+    """
     from workers.executor import execute
     from workers.reconciler import reconcile
     from workers.scheduler import run_due
@@ -88,13 +95,27 @@ def run(
                 next_reconcile = time.monotonic() + cfg.reconcile_interval_seconds
             job_id = next_job(db)
             if job_id is None:
-                stop.wait(cfg.poll_interval_seconds)
+                if wake_fd is None:
+                    stop.wait(cfg.poll_interval_seconds)
+                elif not _wait_for_wake(wake_fd, cfg.poll_interval_seconds):
+                    log.warning("embedded worker: the parent closed the wake pipe, exiting")
+                    return
                 continue
             outcome = execute(db, job_id, owner, cfg)
             log.info("job %s: %s", job_id, outcome)
         except Exception:  # database briefly gone: wait and try again
             log.exception("embedded worker round failed")
             stop.wait(1.0)
+
+
+def _wait_for_wake(fd: int, timeout: float) -> bool:
+    """Wait up to ``timeout`` s for a wake byte on ``fd``; False on end of file."""
+    import select
+
+    ready, _, _ = select.select([fd], [], [], timeout)
+    if ready:
+        return os.read(fd, 4096) != b""
+    return True
 
 
 def _gateway_runner(db: Database) -> Any:
@@ -112,6 +133,9 @@ def main(argv: list[str] | None = None) -> None:
 
     p = argparse.ArgumentParser(prog="python -m workers.embedded")
     p.add_argument("--parent", type=int, default=None, help="exit when this parent exits")
+    p.add_argument(
+        "--wake-stdin", action="store_true", help="a byte on stdin means: look for a job now"
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=os.environ.get("PARCAL_LOG_LEVEL", "INFO"))
     from calibration import api
@@ -123,7 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     db = Database(Settings())
     owner = f"embedded:{socket.gethostname()}:{os.getpid()}"
     try:
-        run(db, WorkerSettings(), stop, owner, args.parent)
+        wake = sys.stdin.fileno() if args.wake_stdin else None
+        run(db, WorkerSettings(), stop, owner, args.parent, wake)
     finally:
         db.dispose()
 
@@ -132,9 +157,16 @@ def main(argv: list[str] | None = None) -> None:
 class Supervisor:
     """Keep ``concurrency`` worker child processes alive (restart after a crash or SIGKILL)."""
 
-    def __init__(self, cmd: list[str], concurrency: int = 1, env: dict[str, str] | None = None):
+    def __init__(
+        self,
+        cmd: list[str],
+        concurrency: int = 1,
+        env: dict[str, str] | None = None,
+        wake: bool = False,
+    ):
         self.cmd = cmd
         self.env = env
+        self.wake_pipe = wake
         self.procs: list[subprocess.Popen[bytes] | None] = [None] * concurrency
         self.restarts = 0
         self._stop = threading.Event()
@@ -148,7 +180,19 @@ class Supervisor:
         return self
 
     def _spawn(self) -> subprocess.Popen[bytes]:
-        return subprocess.Popen(self.cmd, env=self.env)
+        if not self.wake_pipe:
+            return subprocess.Popen(self.cmd, env=self.env)
+        p = subprocess.Popen(self.cmd, env=self.env, stdin=subprocess.PIPE)
+        assert p.stdin is not None
+        os.set_blocking(p.stdin.fileno(), False)  # a busy child must never block the API
+        return p
+
+    def wake(self) -> None:
+        """Tell idle children that a job is waiting (one byte each; a full pipe is fine)."""
+        for p in self.procs:
+            if p is not None and p.stdin is not None and p.poll() is None:
+                with contextlib.suppress(BlockingIOError, BrokenPipeError, OSError):
+                    os.write(p.stdin.fileno(), b"j")
 
     def _loop(self) -> None:
         while not self._stop.wait(0.5):
@@ -191,7 +235,14 @@ def worker_command(settings: Any) -> list[str]:
             "-n",
             f"embedded-{os.getpid()}@%h",
         ]
-    return [sys.executable, "-m", "workers.embedded", "--parent", str(os.getpid())]
+    return [
+        sys.executable,
+        "-m",
+        "workers.embedded",
+        "--parent",
+        str(os.getpid()),
+        "--wake-stdin",
+    ]
 
 
 def attach_dispatcher(app: Any, settings: Any) -> None:
@@ -235,7 +286,17 @@ def attach(app: Any, settings: Any) -> None:
         env.setdefault("PARCAL_DATA_DIR", str(settings.data_dir))
     if settings.database_url:
         env.setdefault("PARCAL_DATABASE_URL", settings.database_url)
-    app.state.worker_supervisor = Supervisor(worker_command(settings), 1, env).start()
+    embedded = not WorkerSettings().broker_url
+    sup = Supervisor(worker_command(settings), 1, env, wake=embedded).start()
+    app.state.worker_supervisor = sup
+    if embedded:
+        record = app.state.dispatch_job
+
+        def dispatch(job_id: int) -> None:
+            record(job_id)
+            sup.wake()
+
+        app.state.dispatch_job = dispatch
 
 
 if __name__ == "__main__":
