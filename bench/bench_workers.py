@@ -7,7 +7,8 @@ the broker); "result" is the moment the job row reads ``succeeded`` (polled
 every 2 ms). Real worker processes:
 
 * ``redis``     - ``celery -A workers.app worker`` on Redis (production), SQLite or PostgreSQL;
-* ``embedded``  - ``python -m workers.embedded``, the database-polling default;
+* ``embedded``  - ``python -m workers.embedded --wake-stdin``, the database-polling
+  default as ``parcal serve`` runs it (woken through a pipe for every new job);
 * ``celery-sqla`` / ``celery-fs`` - Celery on kombu's SQLAlchemy / filesystem
   transports (the embedded candidates that were not chosen).
 
@@ -156,8 +157,8 @@ def start_workers(kind: str, st: Setup, n: int, **extra: str) -> list[subprocess
     }[kind]
     procs = []
     for k in range(n):
-        if kind == "embedded":
-            cmd = [sys.executable, "-m", "workers.embedded"]
+        if kind == "embedded":  # as `parcal serve` runs it: woken through stdin per job
+            cmd = [sys.executable, "-m", "workers.embedded", "--wake-stdin"]
         else:
             cmd = [
                 sys.executable,
@@ -183,17 +184,38 @@ def start_workers(kind: str, st: Setup, n: int, **extra: str) -> list[subprocess
                 env=st.env(broker, **extra),
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
+                stdin=subprocess.PIPE if kind == "embedded" else subprocess.DEVNULL,
                 start_new_session=True,
             )
         )
+    if kind == "embedded":
+        for p in procs:
+            assert p.stdin is not None
+            os.set_blocking(p.stdin.fileno(), False)
+        WAKE[:] = procs
     return procs
+
+
+WAKE: list[subprocess.Popen[bytes]] = []
+
+
+def _wake() -> None:
+    for p in WAKE:
+        if p.stdin is not None and p.poll() is None:
+            with contextlib.suppress(OSError):
+                os.write(p.stdin.fileno(), b"j")
 
 
 def sender(kind: str, st: Setup) -> Callable[[int], None]:
     from workers.reconciler import record_dispatch
 
     if kind == "embedded":
-        return lambda job_id: record_dispatch(st.db, job_id)
+
+        def record_and_wake(job_id: int) -> None:
+            record_dispatch(st.db, job_id)
+            _wake()
+
+        return record_and_wake
     from celery import Celery
 
     broker = {
