@@ -532,6 +532,14 @@ def joint_jacobian(robot: Robot, q: ArrayLike) -> tuple[Array, Array]:
     -------
     p : array, shape (..., N, 3), mm
     Jq : array, shape (..., N, 3, n_joints), mm per rad (or mm per mm)
+
+    Notes
+    -----
+    The same quantity as :func:`kinematics.fk.leg_end_jacobian` (tested equal),
+    kept here because the calibration loops call it on candidate sets whose
+    failed poses are NaN (it propagates them; the kinematics function rejects
+    non-finite input, as a public entry point should) and because it is
+    about 20 % (1000 poses) to 35 % (50 poses) faster on the section 6.1 robot.
     """
     qf, lead = _as_poses(robot, q)
     P, N = qf.shape[0], robot.n_legs

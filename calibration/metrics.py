@@ -18,10 +18,28 @@
   (see ``shared/reference-robot/README.md``); both are reported.
 
 Every metric is given as ``{"mean", "max", "rms"}`` over the poses (and legs
-or joints). The forward-kinematics solver here is a small batched Newton
-iteration on the analytic joint Jacobian of :mod:`calibration.error_model`,
-kept local so that the metrics are an independent check of the project's
-:mod:`kinematics.fk`.
+or joints). The platform fit is :func:`kinematics.fk.rigid_fit` (through
+:func:`calibration.simulation.fit_platform`). The passive prediction of eq.
+5.49 (:func:`predict_passive`) is a small batched Gauss-Newton iteration on
+the analytic joint Jacobian of :mod:`calibration.error_model` rather than
+:func:`kinematics.fk.forward`, because the two solve different problems
+whenever it matters:
+
+- it keeps to the branch of the readings: steps are capped at 0.5 rad,
+  while ``fk.forward`` takes full Newton steps -- started 0.3 rad away from
+  the closure it lands on another assembly mode for a few poses in 300
+  (passive angles 2.8 rad apart, measured on the section 6.1 robot); on
+  data near the closure both agree to 1e-15 rad;
+- it closes the model's ring of leg-end distances ``a_i`` only (the ones the
+  linear models identify, eq. 5.49), while ``fk.forward`` also closes the
+  non-consecutive pairs with the platform-point distances (N > 3);
+- a pose counts as solved when the ring closes to ``10 tol`` (no
+  singularity rule: the residue is reported wherever the loops close).
+
+:func:`calibration.linear.predict_passive` is not used either: it gives up on
+poses whose residual stalls and clips each joint at 0.3 rad per step (made
+for the inner loop of the identification), so far from the closure it fails
+on other poses than this one.
 """
 
 from __future__ import annotations
@@ -112,6 +130,8 @@ def predict_passive(
         ``q`` with the passive entries replaced; NaN where not converged.
     converged : array of bool, shape (P,)
     """
+    # Not kinematics.fk.forward: capped steps keep the readings' branch, ring pairs
+    # only, no singularity rule (see the module docstring for the measured difference).
     qa = _check_q(robot, q).copy()
     pas = np.asarray(robot.passive_mask, dtype=bool)
     a = np.asarray(robot.distances, dtype=float)

@@ -30,9 +30,15 @@ poses get eq. 6.1's noise ``T_a = exp(hat(t)) T`` with ``t`` drawn per
 component (position mm, orientation rad). The true platform poses, the
 noise-free readings and the seed are kept in ``session.meta`` for validation.
 
-The Newton solver is written here (a few lines) rather than taken from
-:mod:`kinematics.ik` so that the simulator depends only on the model classes
-and picks the branch continuously from the home pose.
+The Newton solver (:func:`solve_legs`) is written here rather than taken from
+:mod:`kinematics.ik` on purpose: it follows the branch of the home pose
+continuously (a warm start from the home joints with capped steps), the same
+for every leg type, whereas :func:`kinematics.ik.leg_ik` returns every branch
+and is closed-form only for legs whose first two axes intersect -- on the
+*true* robot the perturbed twists no longer intersect, so it would fall back
+to its multi-start numerical solver and the branch would have to be picked
+afterwards (a different rule, and different simulated data for a seed). The
+platform fit is :func:`kinematics.fk.rigid_fit` (:func:`fit_platform`).
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from calibration.error_model import joint_jacobian
 from calibration.session import Session, SessionKind
 from kinematics import se3
 from kinematics.examples import thesis_errors
+from kinematics.fk import rigid_fit
 from kinematics.robot import Dyad, Leg, Robot
 from kinematics.se3 import Array
 
@@ -410,19 +417,13 @@ def default_home(robot: Robot) -> tuple[Array, Array]:
 
 
 def fit_platform(robot: Robot, p: Array) -> Array:
-    """Least-squares rigid fit of the platform points onto leg ends p (P, N, 3) -> (P, 4, 4)."""
-    A = np.asarray(robot.platform_points, dtype=float)
-    ca = A.mean(axis=0)
-    cp = p.mean(axis=1)
-    H = np.einsum("ni,pnj->pij", A - ca, p - cp[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros_like(H)
-    D[:, 0, 0] = 1.0
-    D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    return se3.make_transform(R, cp - np.einsum("pij,j->pi", R, ca))
+    """Least-squares rigid fit of the platform points onto leg ends p (P, N, 3) -> (P, 4, 4).
+
+    T_{B,A} of eqs. 4.22-4.25: :func:`kinematics.fk.rigid_fit` of ``p''_i`` onto ``p``
+    (kept under this name for :mod:`calibration.metrics` and the service).
+    """
+    T, _ = rigid_fit(np.asarray(robot.platform_points, dtype=float), np.asarray(p, dtype=float))
+    return T
 
 
 def solve_legs(
@@ -450,6 +451,7 @@ def solve_legs(
     ok : array, shape (P,) bool
         Converged to ``tol`` mm on every leg.
     """
+    # Not kinematics.ik: a warm start from q0 keeps its branch (module docstring).
     T = np.asarray(T_base_platform, dtype=float)
     P = T.shape[0]
     q = np.array(np.broadcast_to(np.asarray(q0, dtype=float), (P, robot.n_joints)))

@@ -170,6 +170,22 @@ def test_joint_jacobian_vs_finite_differences() -> None:
         np.testing.assert_allclose(Jq[..., k], fd, atol=1e-6)
 
 
+def test_joint_jacobian_equals_kinematics_leg_end_jacobian() -> None:
+    """The calibration copy computes what kinematics.fk does, and also propagates NaN."""
+    from kinematics import fk
+
+    q = _poses(7, 11)
+    p, Jq = joint_jacobian(ROBOT, q)
+    p2, Jq2 = fk.leg_end_jacobian(ROBOT, q)
+    np.testing.assert_allclose(p, p2, atol=1e-9)
+    np.testing.assert_allclose(Jq, Jq2, atol=1e-9)
+    bad = q.copy()
+    bad[2, 4] = np.nan
+    pb, Jb = joint_jacobian(ROBOT, bad)
+    assert np.isnan(pb[2]).any() and np.all(np.isfinite(pb[[0, 1, 3]]))
+    np.testing.assert_allclose(Jb[3], Jq[3])
+
+
 def test_tool_poses() -> None:
     T = se3.make_transform(se3.rot_z(0.3), [1.0, 2.0, 600.0])
     E = tool_poses(ROBOT, np.stack([T, T]))
