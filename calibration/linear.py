@@ -553,6 +553,15 @@ def predict_passive(
     Returns
     -------
     PassivePrediction
+
+    Notes
+    -----
+    Not :func:`kinematics.fk.forward` (tested to agree where both converge):
+    this one is warm-started from the last prediction inside the iteration,
+    returns the parameter Jacobian from its last evaluation, clips steps at
+    0.3 rad so that a start from the readings keeps their branch, and gives up
+    on poses whose residual stalls (outliers: no nearby closure) instead of
+    iterating them to ``max_iter``.
     """
     model = _as_model(robot)
     q = np.array(q, dtype=float)
