@@ -330,7 +330,8 @@ class SubspaceSolver:
                 return res
         A = np.asarray(J, dtype=float) @ self.M
         c = _col_norms(A)
-        Ae = A / c[None, :]
+        Ae = A  # equilibrated in place: A is a fresh product, not used after
+        Ae /= c[None, :]
         G = Ae.T @ Ae
         lam = np.linalg.eigvalsh(G)
         if lam[0] <= (self.gram_rtol**2) * lam[-1]:

@@ -378,13 +378,22 @@ def _loop_state(model: _Model, q: Array, E: Array | None = None) -> _LoopState:
     return _LoopState(chains, C, R_end, p, U, y)
 
 
-def _state_rows(model: _Model, st: _LoopState, layout: ParameterLayout) -> Array:
-    """``G_x`` (P, N, n) of :func:`_loop_terms` from an evaluated state (eqs. 5.22-5.30)."""
+def _state_rows(
+    model: _Model, st: _LoopState, layout: ParameterLayout, out: Array | None = None
+) -> Array:
+    """``G_x`` (P, N, n) of :func:`_loop_terms` from an evaluated state (eqs. 5.22-5.30).
+
+    ``out``: a (P, N, n) buffer to fill (overwritten) instead of a new array.
+    """
     N = model.n_legs
     chains, C, R_end, p, U = st.chains, st.C, st.R_end, st.p, st.U
     P = p.shape[0]
     prv = (np.arange(N) - 1) % N
-    rows = np.zeros((P, N, layout.n_params))
+    if out is not None and out.shape == (P, N, layout.n_params):
+        rows = out
+        rows.fill(0.0)
+    else:
+        rows = np.zeros((P, N, layout.n_params))
     ls = layout.leg_end_slice(0).start
     dp = U @ R_end  # (P, N, 2, 3)
     for i in range(N):  # leg end i: +dp in distance i, and in distance i-1
@@ -755,6 +764,7 @@ class _Engine:
         self._version = 0
         self._state: tuple[int, Index, _LoopState] | None = None
         self._local: Array | None = None  # model (i): model.local(prob.q), see _distance_state
+        self._rows_buf: Array | None = None  # model (i): Jacobian rows, see linearise_lazy
         self.floor = 0.0
         self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
 
@@ -790,7 +800,14 @@ class _Engine:
         if self.prob.name == "linear-distance":
             st = self._distance_state(idx)
             model, layout = self.model, self.prob.layout
-            return st.y, lambda: _state_rows(model, st, layout)
+
+            def rows_of() -> Array:
+                # one buffer for all iterations (no fresh pages per call): the rows of
+                # the previous step are dead once new ones are asked for (converge)
+                self._rows_buf = _state_rows(model, st, layout, self._rows_buf)
+                return self._rows_buf
+
+            return st.y, rows_of
         r, rows = self.linearise(idx)
         assert rows is not None
         return r, lambda: rows
@@ -995,9 +1012,10 @@ class _Engine:
                 cost = float(np.sum(w[ok, None] * r[ok] ** 2))
             if ok.all() and np.all(w == 1.0):  # the common case: no copies
                 J, rw = rows.reshape(-1, prob.layout.n_params), r.reshape(-1)
-            elif ok.all():  # trimmed poses only: weight without the boolean-index copies
+            elif ok.all():  # trimmed poses only: weight in place (rows are not used after)
                 sw = np.sqrt(w)[:, None]
-                J = (rows * sw[:, :, None]).reshape(-1, prob.layout.n_params)
+                rows *= sw[:, :, None]
+                J = rows.reshape(-1, prob.layout.n_params)
                 rw = (r * sw).reshape(-1)
             else:
                 sw = np.sqrt(w[ok])[:, None]
