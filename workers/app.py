@@ -73,6 +73,8 @@ def _embedded_transport_options(broker: str) -> dict[str, Any]:
         return {
             "data_folder_in": str(folder),
             "data_folder_out": str(folder),
+            # kombu's default control folder is ./control in the working directory
+            "control_folder": str(folder / "control"),
             "store_processed": False,
             "polling_interval": poll,
         }
