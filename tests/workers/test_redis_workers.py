@@ -81,6 +81,23 @@ def test_sigkill_pool_child_mid_job_completes_exactly_once(redis_world: World) -
     assert w.numbers(cid) == [1]
 
 
+def test_sigkill_main_process_only_mid_job_completes_exactly_once(redis_world: World) -> None:
+    """The orphaned pool child may finish the job or be fenced off: one version either way."""
+    w = redis_world
+    cid = w.add_configuration()
+    main = w.start_celery("m")
+    job_id = _submit(w, cid, SLOW)
+    w.wait(lambda: _progress_rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
+    os.kill(main.pid, signal.SIGKILL)
+    main.wait(10)
+    w.start_celery("m2")
+    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    time.sleep(1.0)  # an orphan that lost its lease must not write afterwards
+    assert w.versions_of_job(job_id) == 1
+    assert w.numbers(cid) == [1]
+
+
 def _redis_up() -> bool:
     return subprocess.run(["redis-cli", "ping"], capture_output=True).returncode == 0
 
