@@ -248,22 +248,22 @@ def test_two_beats_and_a_worker_run_a_due_schedule_once(redis_world: World) -> N
         s.flush()
         sid = sch.id
     fast = {"PARCAL_SCHEDULE_INTERVAL_SECONDS": "0.3"}
-    for k in range(2):
-        w.start(
-            [
-                sys.executable,
-                "-m",
-                "celery",
-                "-A",
-                "workers.app",
-                "beat",
-                "--loglevel",
-                "INFO",
-                "--schedule",
-                str(w.settings.data_dir / f"beat-{k}"),
-            ],
-            fast,
-        )
+    w.start([str(Path(sys.executable).parent / "parcal"), "beat"], fast)  # the CLI
+    w.start(
+        [
+            sys.executable,
+            "-m",
+            "celery",
+            "-A",
+            "workers.app",
+            "beat",
+            "--loglevel",
+            "INFO",
+            "--schedule",
+            str(w.settings.data_dir / "beat-2"),
+        ],
+        fast,
+    )
     w.start_celery("sched", concurrency=2)
 
     def runs() -> list[ScheduleRun]:
@@ -276,6 +276,7 @@ def test_two_beats_and_a_worker_run_a_due_schedule_once(redis_world: World) -> N
     job = w.wait_status(job_id, ("succeeded", "failed"), 60)
     assert job.status == "succeeded", (job.error_json, w.logs())
     time.sleep(2.0)  # both beats keep scanning: nothing more is due
+    assert w.procs[0].poll() is None and w.procs[1].poll() is None, w.logs()  # both beats up
     assert len(runs()) == 1 and w.versions_of_job(job_id) == 1
     with w.db.read() as s:
         a = s.scalar(select(Alias).where(Alias.configuration_id == cid, Alias.name == "approved"))
