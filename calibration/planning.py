@@ -3,10 +3,18 @@
 Choose k poses out of M candidates inside the workspace so that the
 identification is as well determined as possible:
 
-- candidates: platform poses sampled around the home pose and solved on the
-  *nominal* robot (:func:`calibration.simulation.sample_poses`), poses near a
-  singularity dropped (:func:`kinematics.singularity.flag_poses`: platform
-  Jacobian condition and closure condition);
+- candidates: platform poses sampled in a box around the home pose (by
+  default :data:`WIDE_RANGES`, twice the scenario box of
+  :class:`calibration.simulation.PoseRanges`: an optimal design wants the
+  extremes of position and orientation, which decorrelate the base offset
+  T_{B0,B} from the tool offset T_{A,E}) and solved on the *nominal* robot
+  (:func:`calibration.simulation.solve_legs`, joint limits); poses near a
+  singularity are dropped (:func:`kinematics.singularity.flag_poses`: platform
+  Jacobian condition and closure condition), and so are poses that one of
+  ``margin_models`` robots with random errors of twice the table magnitudes
+  cannot reach (the errors are not known yet);
+- reference poses: where the accuracy matters (the working region, by
+  default the scenario box), for the I criterion;
 - information: per candidate the whitened Jacobian rows ``J_k`` of an
   end-effector pose of :func:`calibration.integrated.linearise` (passive
   encoders + the CMM tool pose), about the nominal robot, projected onto the
@@ -17,19 +25,26 @@ identification is as well determined as possible:
   a fixed number of rows this is also the O1 index of Borm and Menq, the
   geometric mean of the singular values, which is reported); ``A``: minimise
   ``trace((sum J_k^T J_k)^-1)``; ``I``: minimise the mean predicted variance of
-  the tool position over the candidates (I-optimality, ``trace(W M^-1)`` with
-  ``W`` the mean of ``G^T G`` of the tool-position Jacobians), the quantity the
-  held-out accuracy measures;
-- search: greedy forward selection (matrix determinant lemma,
-  ``det(M + J^T J) = det M det(I + J M^-1 J^T)``, all candidates at once),
-  then Fedorov exchange passes until no swap improves.
+  the tool position over the reference poses (I- or V-optimality,
+  ``trace(W M^-1)`` with ``W`` the mean of ``G^T G`` of the tool-position
+  Jacobians of :func:`calibration.uncertainty.tool_jacobian`), the quantity
+  the held-out accuracy measures: ``sqrt(trace(W M^-1))`` is the predicted RMS
+  held-out tool-position error in mm;
+- search: the continuous relaxation (weights on the candidates, multiplicative
+  algorithm of Titterington / Yu 2010, ``w_i <- w_i d_i^rho``, convex, so its
+  optimum is a *bound* no k-pose design can beat), then two starts -- the k
+  largest weights and greedy forward selection (matrix determinant lemma /
+  Sherman-Morrison-Woodbury for all candidates at once) -- each improved by
+  Fedorov exchange passes until no swap improves; the better one is returned
+  with the bound.
 
 :func:`session_at` simulates the measurements of a plan on a (virtual) true
 robot: the planned actuated commands are executed, the true passive joints
 and platform pose follow from the true robot's closure.
 
 Hand-written because the criterion lives on parcal's gauge-reduced model;
-the greedy / exchange algorithm is the textbook one (Fedorov 1972).
+the relaxation, greedy and exchange algorithms are the textbook ones
+(Fedorov 1972, Atkinson-Donev-Tobias 2007 ch. 12).
 """
 
 from __future__ import annotations
@@ -57,18 +72,36 @@ from calibration.simulation import (
     NoiseModel,
     PoseRanges,
     cmm_noise,
+    default_home,
     make_true_robot,
     random_true_errors,
     sample_poses,
+    solve_legs,
 )
 from calibration.uncertainty import tool_jacobian
+from kinematics import se3
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 from kinematics.singularity import MAX_CONDITION, flag_poses
 
-__all__ = ["Candidates", "Plan", "candidates", "information", "plan", "session_at"]
+__all__ = [
+    "WIDE_RANGES",
+    "Candidates",
+    "Plan",
+    "candidates",
+    "design_matrices",
+    "information",
+    "plan",
+    "predicted_rms",
+    "relaxation",
+    "session_at",
+]
 
 Criterion = Literal["D", "A", "I"]
+
+
+#: Candidate box around home: twice the scenario box (position mm, rotation vector rad).
+WIDE_RANGES = PoseRanges(position=(160.0, 160.0, 120.0), rotation=(0.5, 0.5, 0.8))
 
 
 @dataclass(eq=False)
@@ -83,17 +116,47 @@ class Candidates:
     condition : array, shape (M,)
         Platform-Jacobian condition number.
     dropped : int
-        Sampled poses dropped as near-singular.
+        Sampled poses dropped (unreachable, outside the joint limits, near-singular,
+        or not reached by one of the margin robots).
+    reference_q : array, shape (R, n_joints), optional
+        Reference poses of the working region (the I criterion averages the
+        predicted tool-position variance over them); ``None``: the candidates.
     """
 
     T_base_platform: Array
     q: Array
     condition: Array
     dropped: int
+    reference_q: Array | None = None
 
     @property
     def n(self) -> int:
         return int(self.q.shape[0])
+
+
+def _sample_box(
+    robot: Robot,
+    m: int,
+    rng: np.random.Generator,
+    ranges: PoseRanges,
+    home: tuple[Array, Array],
+) -> tuple[Array, Array]:
+    """``m`` platform poses uniform in the box around home, solved on ``robot``; the valid ones.
+
+    Same distribution as :func:`calibration.simulation.sample_poses`, without
+    its requirement that (almost) all draws be valid: in a box wider than the
+    workspace most are not.
+    """
+    T_home, q_home = home
+    lo, hi = robot.limits[:, 0], robot.limits[:, 1]
+    dp = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.position)
+    dr = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.rotation)
+    T = np.broadcast_to(T_home, (m, 4, 4)).copy()
+    T[:, :3, :3] = se3.exp_so3(dr) @ T_home[:3, :3]
+    T[:, :3, 3] += dp
+    q, ok = solve_legs(robot, T, q_home)
+    ok &= np.all((q >= lo) & (q <= hi), axis=1, where=np.isfinite(q))
+    return T[ok], q[ok]
 
 
 def candidates(
@@ -103,38 +166,52 @@ def candidates(
     *,
     ranges: PoseRanges | None = None,
     max_condition: float = MAX_CONDITION,
-    margin_models: int = 4,
+    margin_models: int = 8,
     margin_scale: float = 2.0,
+    n_reference: int = 200,
+    reference_ranges: PoseRanges | None = None,
+    max_rounds: int = 64,
 ) -> Candidates:
     """``n`` reachable, well-conditioned candidate poses (seeded) of the nominal ``robot``.
 
-    ``margin_models`` robots with random errors of ``margin_scale`` times the
-    magnitudes of Tables 6.1-6.2 (:func:`calibration.simulation.random_true_errors`)
-    must also close
-    at the commanded joints: a pose the real robot may not reach (near the
-    workspace boundary) is dropped, since its errors are not known yet.
+    Poses are drawn uniformly in ``ranges`` (default :data:`WIDE_RANGES`) around
+    the home pose. ``margin_models`` robots with random errors of
+    ``margin_scale`` times the magnitudes of Tables 6.1-6.2
+    (:func:`calibration.simulation.random_true_errors`) must also close at the
+    commanded joints: a pose the real robot may not reach (near the workspace
+    boundary) is dropped, since its errors are not known yet. ``n_reference``
+    reference poses are sampled in ``reference_ranges`` (default the scenario
+    box, :class:`calibration.simulation.PoseRanges`) by
+    :func:`calibration.simulation.sample_poses`.
 
     Raises
     ------
     ValueError
-        ``n`` < 1, or not enough poses found (message names the parameter).
+        ``n`` or ``n_reference`` < 1, or not enough poses found (message names the parameter).
     """
     if int(n) != n or n < 1:
         raise ValueError(f"candidates: {n!r} must be a positive integer")
+    if int(n_reference) != n_reference or n_reference < 1:
+        raise ValueError(f"n_reference: {n_reference!r} must be a positive integer")
+    ranges = ranges or WIDE_RANGES
     others = [
         make_true_robot(
             robot, random_true_errors(robot, seed=10_000 * (seed + 1) + m, scale=margin_scale)
         )
         for m in range(int(margin_models))
     ]
+    home = default_home(robot)
+    rng = np.random.default_rng([seed, 7919])
     Ts, qs, conds, dropped = [], [], [], 0
     have = 0
-    for rnd in range(8):  # draw until enough survive
-        m = max(int(1.5 * (n - have)) + 8, 8)
-        T, q = sample_poses(robot, m, seed + 7919 * rnd, ranges=ranges)
+    for _ in range(int(max_rounds)):  # draw batches of 256 until enough survive
+        m = 256
+        T, q = _sample_box(robot, m, rng, ranges, home)
+        dropped += m - T.shape[0]
         flag, pj = flag_poses(robot, q, max_condition=max_condition)
         for other in others:
-            flag |= ~closure(other, q).ok
+            idx = np.flatnonzero(~flag)
+            flag[idx[~closure(other, q[idx]).ok]] = True
         dropped += int(flag.sum())
         Ts.append(T[~flag])
         qs.append(q[~flag])
@@ -143,14 +220,14 @@ def candidates(
         if have >= n:
             break
     T, q, cond = np.concatenate(Ts), np.concatenate(qs), np.concatenate(conds)
-    keep = np.arange(T.shape[0])
-    if keep.size < n:
+    if T.shape[0] < n:
         raise ValueError(
-            f"candidates: only {keep.size} of {n} poses are away from singularities and "
-            "the workspace boundary; widen the ranges or raise max_condition"
+            f"candidates: only {T.shape[0]} of {n} poses are reachable, away from "
+            "singularities and the workspace boundary; narrow the ranges or raise max_condition"
         )
-    keep = keep[: int(n)]
-    return Candidates(T[keep], q[keep], cond[keep], dropped)
+    _, q_ref = sample_poses(robot, int(n_reference), seed + 104_729, ranges=reference_ranges)
+    k = int(n)
+    return Candidates(T[:k], q[:k], cond[:k], dropped, q_ref)
 
 
 def _prior_information(
@@ -215,6 +292,7 @@ def _logdet(M: Array) -> float:
 
 
 def _score(Mx: Array, criterion: Criterion, W: Array | None) -> float:
+    """Criterion to maximise: log det M (D), -trace(W M^-1) (I; W = identity for A)."""
     if criterion == "D":
         return _logdet(Mx)
     try:
@@ -239,6 +317,104 @@ def _gains(Minv: Array, Jr: Array, criterion: Criterion, W: Array | None) -> Arr
     return np.asarray(np.einsum("mrk,mrk->m", X, KW))
 
 
+def relaxation(
+    info: Array,
+    k: int,
+    criterion: Criterion,
+    W: Array | None = None,
+    prior: Array | None = None,
+    *,
+    max_iter: int = 2000,
+    tol: float = 1e-3,
+) -> tuple[Array, float, float]:
+    """Continuous design: weights ``w >= 0``, ``sum w = 1``, on the candidates, information
+    ``P + k sum_i w_i I_i``; optimum of the criterion (a bound for every k-pose design).
+
+    Multiplicative algorithm ``w_i <- w_i d_i^rho / sum_j w_j d_j^rho`` with
+    ``d_i`` the derivative of the criterion along candidate i (D:
+    ``tr(I_i M^-1)``, rho = 1; A / I: ``tr(I_i M^-1 W M^-1)``, rho = 1/2,
+    Yu 2010). Both criteria are concave in ``w``, so the optimum is global;
+    stopped when the equivalence-theorem gap
+    ``max_i d_i / sum_j w_j d_j`` is below ``1 + tol``.
+
+    Parameters
+    ----------
+    info : array, shape (M, r, r)
+        Per-candidate information ``J_i^T J_i``.
+    k : int
+        Number of poses (scales the information).
+    W : array, shape (r, r), optional
+        Weight of the I criterion (``None``: A).
+    prior : array, shape (r, r), optional
+        Information measured anyway (e.g. self-calibration poses).
+
+    Returns
+    -------
+    w : array, shape (M,)
+    bound : float
+        Upper bound of the criterion (log det, or -trace) over all continuous
+        designs, hence over every design of ``k`` of the candidates: the
+        value at ``w`` plus the Frank-Wolfe gap ``k (max_i d_i - w . d)``
+        (the criterion is concave in ``w``).
+    gap : float
+        Equivalence-theorem ratio reached (1 at the optimum).
+    """
+    m, r = info.shape[0], info.shape[-1]
+    P = np.zeros((r, r)) if prior is None else np.asarray(prior, dtype=float)
+    rho = 1.0 if criterion == "D" else 0.5
+    w = np.full(m, 1.0 / m)
+    gap = np.inf
+    for _ in range(int(max_iter)):
+        Mx = P + k * np.einsum("m,mkl->kl", w, info)
+        Minv = np.linalg.inv(Mx)
+        A = Minv if criterion == "D" else Minv @ (np.eye(r) if W is None else W) @ Minv
+        d = np.maximum(np.einsum("mkl,lk->m", info, A), 0.0)
+        wd = float(w @ d)
+        gap = float(d.max() / wd)
+        if gap < 1.0 + tol:
+            break
+        w = w * d**rho
+        w /= w.sum()
+    Mx = P + k * np.einsum("m,mkl->kl", w, info)
+    Minv = np.linalg.inv(Mx)
+    A = Minv if criterion == "D" else Minv @ (np.eye(r) if W is None else W) @ Minv
+    d = np.maximum(np.einsum("mkl,lk->m", info, A), 0.0)
+    # concavity: f(w*) <= f(w) + max_i df/dw_i - w . grad f (the Frank-Wolfe gap)
+    bound = _score(Mx, criterion, W) + k * float(d.max() - w @ d)
+    return w, bound, float(d.max() / (w @ d))
+
+
+def _exchange(
+    chosen: list[int],
+    Mx: Array,
+    info: Array,
+    Jr: Array,
+    criterion: Criterion,
+    W: Array | None,
+    max_passes: int,
+) -> tuple[list[int], Array, int]:
+    """Fedorov exchange: swap a chosen pose for the best other candidate while it improves."""
+    chosen = list(chosen)
+    swaps = 0
+    for _ in range(max_passes):
+        improved = False
+        for pos in range(len(chosen)):
+            base = Mx - info[chosen[pos]]
+            cur = _score(Mx, criterion, W)
+            g = _gains(np.linalg.inv(base), Jr, criterion, W)
+            g[chosen] = -np.inf
+            j = int(np.argmax(g))
+            cand = base + info[j]
+            if _score(cand, criterion, W) > cur + 1e-9 * abs(cur):
+                chosen[pos] = j
+                Mx = cand
+                swaps += 1
+                improved = True
+        if not improved:
+            break
+    return chosen, Mx, swaps
+
+
 @dataclass(eq=False)
 class Plan:
     """A planned pose set.
@@ -251,11 +427,17 @@ class Plan:
         Nominal poses and joints (the actuated ones are the commands).
     criterion : str
     value : float
-        Criterion value (log det for D, -trace of the inverse for A).
+        Criterion value (log det for D, -trace(W M^-1) for I, -trace of the inverse for A).
     indices_observability : dict
         D-optimality, O1, condition, E-optimality of the chosen set.
     swaps : int
-        Exchanges made after the greedy pass.
+        Exchanges made after the starts.
+    bound : float
+        Criterion value of the continuous relaxation: no k-pose design of these
+        candidates scores higher (up to the relaxation's gap).
+    predicted_rms_mm : float
+        ``sqrt(trace(W M^-1))``: predicted RMS tool-position error (mm) over the
+        reference poses, the noise sigmas of the options.
     """
 
     indices: NDArray[np.intp]
@@ -265,6 +447,8 @@ class Plan:
     value: float
     indices_observability: dict[str, float]
     swaps: int
+    bound: float = float("nan")
+    predicted_rms_mm: float = float("nan")
 
     def to_document(self, robot: Robot) -> dict[str, Any]:
         """A ``parcal.poses/1``-style document: platform poses and nominal joints."""
@@ -277,6 +461,8 @@ class Plan:
             "plan": {
                 "criterion": self.criterion,
                 "value": self.value,
+                "bound": self.bound,
+                "predicted_rms_mm": self.predicted_rms_mm,
                 "indices": self.indices_observability,
                 "candidate_indices": [int(i) for i in self.indices],
             },
@@ -289,17 +475,60 @@ def _spectrum(Jr: Array, idx: NDArray[np.intp]) -> dict[str, float]:
     return observability(s, int(np.count_nonzero(s > 1e-12 * s[0])), A.shape[0])
 
 
+def design_matrices(
+    robot: Robot,
+    cands: Candidates,
+    options: dict[str, Any] | None = None,
+    prior_q: Array | None = None,
+) -> tuple[Array, Array, Array, Array, Array]:
+    """Per-candidate reduced Jacobians and information, the I weight and the prior.
+
+    Returns
+    -------
+    Jr : array (M, rows, r)
+    info : array (M, r, r)
+        ``Jr^T Jr``.
+    W : array (r, r)
+        Mean of ``(G B)^T (G B)`` over the reference poses (tool-position
+        Jacobians ``G``, (R, 3, n_params)).
+    prior : array (r, r)
+        Information of the ``prior_q`` self-calibration poses (zero if none).
+    B : array (n_params, r)
+        Basis of the identifiable subspace.
+    """
+    Jr, B = information(robot, cands.q, options)
+    info = np.einsum("mrk,mrl->mkl", Jr, Jr)
+    opt = _options(dict(options or {}), robot)
+    q_ref = cands.q if cands.reference_q is None else cands.reference_q
+    _, G, ok = tool_jacobian(robot, layout_for(robot, opt["fixed"]), q_ref)
+    if not np.all(ok):
+        raise ValueError(f"reference_q: pose {int(np.flatnonzero(~ok)[0])} does not close")
+    GB = G @ B  # (R, 3, r)
+    W = np.einsum("mck,mcl->kl", GB, GB) / q_ref.shape[0]
+    r = B.shape[1]
+    prior = np.zeros((r, r)) if prior_q is None else _prior_information(robot, prior_q, B, options)
+    return Jr, info, W, prior, B
+
+
+def predicted_rms(
+    info: Array, W: Array, idx: NDArray[np.intp], prior: Array | None = None
+) -> float:
+    """Predicted RMS tool-position error (mm) of the design ``idx``, ``sqrt(tr(W M^-1))``."""
+    Mx = info[idx].sum(axis=0) + (0.0 if prior is None else prior)
+    return float(np.sqrt(np.trace(W @ np.linalg.inv(Mx))))
+
+
 def plan(
     robot: Robot,
     cands: Candidates,
     k: int,
     *,
-    criterion: Criterion = "D",
+    criterion: Criterion = "I",
     options: dict[str, Any] | None = None,
-    max_passes: int = 5,
+    max_passes: int = 10,
     prior_q: Array | None = None,
 ) -> Plan:
-    """Choose ``k`` of the candidates maximising the criterion (greedy + exchange).
+    """Choose ``k`` of the candidates optimising the criterion (relaxation + greedy + exchange).
 
     ``prior_q`` (P0, n_joints): closed configurations of self-calibration poses
     taken in any case (encoder readings only, no CMM); their information is
@@ -317,49 +546,40 @@ def plan(
     M = cands.n
     if int(k) != k or not 1 <= k <= M:
         raise ValueError(f"poses: {k!r} must be an integer in [1, {M}] (the candidates)")
+    k = int(k)
     with single_threaded_blas():
-        Jr, B = information(robot, cands.q, options)
-        info = np.einsum("mrk,mrl->mkl", Jr, Jr)  # (M, r, r)
-        W = None
-        if criterion == "I":
-            # mean tool-position variance over the candidates (the working region)
-            opt = _options(dict(options or {}), robot)
-            _, G, _ = tool_jacobian(robot, layout_for(robot, opt["fixed"]), cands.q)
-            GB = G @ B  # (M, 3, r)
-            W = np.einsum("mck,mcl->kl", GB, GB) / cands.n
+        Jr, info, Wref, prior, _ = design_matrices(robot, cands, options, prior_q)
+        W = Wref if criterion == "I" else None
         r = Jr.shape[-1]
         # regularisation for the first picks, far below the information of one pose
         eps = 1e-9 * float(np.trace(info.sum(axis=0))) / r
-        Mx = eps * np.eye(r)
-        if prior_q is not None:
-            # self-calibration poses measured anyway (encoders only): plan on top of them
-            Mx = Mx + _prior_information(robot, prior_q, B, options)
+        M0 = eps * np.eye(r) + prior
+        starts: list[list[int]] = []
+        # start 1: greedy forward selection
         chosen: list[int] = []
-        for _ in range(int(k)):
+        Mx = M0.copy()
+        for _ in range(k):
             g = _gains(np.linalg.inv(Mx), Jr, criterion, W)
             g[chosen] = -np.inf
             j = int(np.argmax(g))
             chosen.append(j)
             Mx = Mx + info[j]
-        swaps = 0
-        for _ in range(max_passes):
-            improved = False
-            for pos in range(len(chosen)):
-                base = Mx - info[chosen[pos]]
-                cur = _score(Mx, criterion, W)
-                g = _gains(np.linalg.inv(base), Jr, criterion, W)
-                g[chosen] = -np.inf
-                j = int(np.argmax(g))
-                cand = base + info[j]
-                if _score(cand, criterion, W) > cur + 1e-9 * abs(cur):
-                    chosen[pos] = j
-                    Mx = cand
-                    swaps += 1
-                    improved = True
-            if not improved:
-                break
+        starts.append(chosen)
+        # start 2: the k largest weights of the continuous optimum
+        w, bound, _ = relaxation(info, k, criterion, W, prior if prior_q is not None else None)
+        starts.append([int(i) for i in np.argsort(-w, kind="stable")[:k]])
+        best: tuple[float, list[int], Array, int] | None = None
+        for st in starts:
+            Ms = M0 + info[st].sum(axis=0)
+            ch, Ms, sw = _exchange(st, Ms, info, Jr, criterion, W, max_passes)
+            sc = _score(Ms, criterion, W)
+            if best is None or sc > best[0]:
+                best = (sc, ch, Ms, sw)
+        assert best is not None
+        _, chosen, Mx, swaps = best
         idx = np.array(chosen, dtype=np.intp)
         spec = _spectrum(Jr, idx)
+        rms = predicted_rms(info, Wref, idx, prior)
     return Plan(
         indices=idx,
         T_base_platform=cands.T_base_platform[idx],
@@ -368,6 +588,8 @@ def plan(
         value=_score(Mx - eps * np.eye(r), criterion, W),
         indices_observability=spec,
         swaps=swaps,
+        bound=bound,
+        predicted_rms_mm=rms,
     )
 
 
