@@ -97,6 +97,8 @@ def database() -> Database:
     """This process's database (one engine per process: pool children must not share it)."""
     pid = os.getpid()
     if pid not in _DB:
+        for db in _DB.values():  # inherited through fork: drop without closing
+            db.engine.dispose(close=False)
         _DB.clear()
         _DB[pid] = Database(Settings())
     return _DB[pid]
@@ -192,7 +194,11 @@ def _on_worker_shutdown(**_: Any) -> None:
 
 @signals.worker_process_init.connect
 def _on_child_start(**_: Any) -> None:
-    _DB.clear()  # never reuse the parent's connections after fork
+    # never reuse the parent's connections after fork, and never close them from here
+    # (closing would end the parent's sessions on the shared sockets)
+    for db in _DB.values():
+        db.engine.dispose(close=False)
+    _DB.clear()
     from calibration import api
 
     api._load_builtin()  # import the methods once, not in the first job
