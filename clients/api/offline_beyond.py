@@ -4,8 +4,11 @@
   [--option K=V] [--out REPORT.json]``: base parameters, gauge, singular values
   (:mod:`calibration.identifiability`).
 - ``parcal plan ROBOT.json --poses K --candidates M --seed S --out POSES.json
-  [--criterion D|A|I]``: k poses out of M candidates (:mod:`calibration.planning`),
+  [--criterion i|d|a]``: k poses out of M candidates (:mod:`calibration.planning`),
   written as ``parcal.poses/1`` with the nominal joints and the plan's indices.
+  Default ``i`` (I-optimal: least mean predicted tool-position variance over the
+  working region; as good as or better than ``d`` on held-out poses,
+  docs/beyond-thesis.md section 3).
 - ``parcal uncertainty ROBOT.json RESULT.json SESSION.json... [--at SESSION.json]
   [--level 0.95] [--option K=V] --out UNC.json``: parameter standard deviations
   of an integrated calibration and the predicted tool positions / leg-end
@@ -81,7 +84,14 @@ def plan(
     out: Annotated[Path, typer.Option("--out", help="POSES.json to write.")],
     candidates: Annotated[int, typer.Option("--candidates", help="Candidates (M).")] = 400,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the candidates.")] = 0,
-    criterion: Annotated[str, typer.Option("--criterion", help="D, A or I.")] = "D",
+    criterion: Annotated[
+        str,
+        typer.Option(
+            "--criterion",
+            help="i: I-optimal (mean predicted tool-position variance, default), "
+            "d: D-optimal (log det), a: A-optimal.",
+        ),
+    ] = "i",
     max_condition: Annotated[
         float, typer.Option("--max-condition", help="Drop candidates above this condition.")
     ] = 100.0,
@@ -90,8 +100,9 @@ def plan(
     from calibration.planning import candidates as make_candidates
     from calibration.planning import plan as make_plan
 
-    if criterion not in ("D", "A", "I"):
-        fail(f"--criterion: {criterion!r} must be D, A or I")
+    crit = criterion.upper()
+    if crit not in ("D", "A", "I"):
+        fail(f"--criterion: {criterion!r} must be i, d or a")
     if candidates < 1:
         fail(f"--candidates: {candidates} must be a positive integer")
     if not 1 <= poses <= candidates:
@@ -101,7 +112,7 @@ def plan(
     robot = _load_robot(robot_path)
     try:
         c = make_candidates(robot, candidates, seed, max_condition=max_condition)
-        p = make_plan(robot, c, poses, criterion=criterion)  # type: ignore[arg-type]
+        p = make_plan(robot, c, poses, criterion=crit)  # type: ignore[arg-type]
     except ValueError as exc:
         fail(f"{robot_path}: {exc}")
     doc = p.to_document(robot)
@@ -111,7 +122,8 @@ def plan(
     write_json(out, doc)
     ob = p.indices_observability
     print(
-        f"plan: {poses} of {c.n} candidates ({criterion}-optimal, {p.swaps} exchanges); "
+        f"plan: {poses} of {c.n} candidates ({crit}-optimal, {p.swaps} exchanges); "
+        f"predicted RMS tool error {p.predicted_rms_mm:.3g} mm; "
         f"O1 {ob['o1']:.4g}, condition {ob['condition']:.4g}; wrote {out}"
     )
 

@@ -66,20 +66,36 @@ def test_identifiability(files: dict[str, Path]) -> None:
     assert r.exit_code == 0 and "39 of 63" in r.output
 
 
-def test_plan(files: dict[str, Path]) -> None:
-    out = files["dir"] / "poses.json"
+@pytest.mark.parametrize("criterion", [None, "d", "I"])
+def test_plan(files: dict[str, Path], criterion: str | None) -> None:
+    out = files["dir"] / f"poses-{criterion}.json"
+    extra = [] if criterion is None else ["--criterion", criterion]
     r = runner.invoke(
         app,
         [
             "plan", str(files["robot"]), "--poses", "12", "--candidates", "80",
-            "--seed", "3", "--out", str(out),
+            "--seed", "3", "--out", str(out), *extra,
         ],
     )  # fmt: skip
     assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
     T = validate_poses_document(doc)
     assert T.shape == (12, 4, 4)
-    assert len(doc["joint_values"]) == 12 and doc["plan"]["criterion"] == "D"
+    want = "I" if criterion is None else criterion.upper()  # default: I-optimal
+    assert len(doc["joint_values"]) == 12 and doc["plan"]["criterion"] == want
+    assert 0 < doc["plan"]["predicted_rms_mm"] < 5.0
+    assert "predicted RMS tool error" in r.output
+
+
+def test_plan_bad_criterion(files: dict[str, Path]) -> None:
+    r = runner.invoke(
+        app,
+        [
+            "plan", str(files["robot"]), "--poses", "5", "--candidates", "20",
+            "--criterion", "e", "--out", str(files["dir"] / "x.json"),
+        ],
+    )  # fmt: skip
+    assert r.exit_code == 2 and "--criterion" in r.output and "Traceback" not in r.output
 
 
 def test_uncertainty(files: dict[str, Path]) -> None:
