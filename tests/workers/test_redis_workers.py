@@ -64,7 +64,15 @@ def test_sigkill_worker_group_mid_job_completes_exactly_once(redis_world: World)
 
 
 def test_sigkill_pool_child_mid_job_completes_exactly_once(redis_world: World) -> None:
-    w = redis_world
+    _pool_child_case(redis_world)
+
+
+def test_sigkill_pool_child_on_postgresql(pg_redis_world: World) -> None:
+    """The restarted child forks from a main process that holds PostgreSQL connections."""
+    _pool_child_case(pg_redis_world)
+
+
+def _pool_child_case(w: World) -> None:
     cid = w.add_configuration()
     main = w.start_celery("c")
     job_id = _submit(w, cid, SLOW)
