@@ -529,3 +529,44 @@ def test_reconciler_cancels_a_dead_workers_job_with_a_pending_cancel(sqlite_worl
     job = w.job(job_id)
     assert job.status == "cancelled" and sent == [] and job.finished_at is not None
     assert "stopped before finishing" in (job.error_json or "")
+
+
+def test_schedule_rule_and_drift_routes(sqlite_world: World) -> None:
+    from kinematics.examples import thesis_robot
+    from service.app import create_app
+    from service.versions.service import create_version
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    app = create_app(w.settings, database=w.db)
+    h = {"Authorization": f"Bearer {ADMIN}"}
+    with TestClient(app) as c:
+        assert c.get(f"/configurations/{cid}/acceptance-rule", headers=h).status_code == 404
+        r = c.post(
+            f"/configurations/{cid}/schedules",
+            headers=h,
+            json={"interval_seconds": 600, "method": "linear-distance", "name": "ten"},
+        )
+        sid = r.json()["id"]
+        items = c.get(f"/configurations/{cid}/schedules", headers=h).json()["items"]
+        assert [s["name"] for s in items] == ["ten"]
+        r = c.patch(f"/schedules/{sid}", headers=h, json={"enabled": False})
+        assert r.status_code == 200 and r.json()["enabled"] is False
+        assert c.patch(f"/schedules/{sid}", headers=h, json={"cron": "x"}).status_code == 422
+        assert c.get(f"/schedules/{sid}", headers={}).status_code == 401
+        assert c.delete(f"/schedules/{sid}", headers=h).status_code == 204
+        assert c.get(f"/schedules/{sid}", headers=h).status_code == 404
+        with w.db.transaction() as s:
+            v = create_version(s, cid, thesis_robot(), method="nominal")
+            s.add(Alias(configuration_id=cid, name="deployed", version_id=v.id))
+        r = c.put(
+            f"/configurations/{cid}/acceptance-rule", headers=h, json={"drift_threshold_mm": 0.01}
+        )
+        assert r.status_code == 200
+        job_id = w.create_job(cid)
+        assert execute(w.db, job_id, "w", CFG) == "succeeded"
+        flags = c.get(f"/configurations/{cid}/drift-flags", headers=h).json()["items"]
+        assert len(flags) == 1 and flags[0]["acknowledged"] is False
+        r = c.post(f"/drift-flags/{flags[0]['id']}/acknowledge", headers=h)
+        assert r.status_code == 200 and r.json()["acknowledged"] is True
+        assert c.post("/drift-flags/99999/acknowledge", headers=h).status_code == 404
