@@ -118,3 +118,62 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     second = r.json()["id"]
     assert w.wait_status(second, ("succeeded", "failed"), 30).status == "succeeded"
     assert time.monotonic() - t0 < 30
+
+
+def test_production_topology_serve_no_worker_celery_redis_postgresql(
+    pg_redis_world: World,
+) -> None:
+    """`parcal serve --no-worker` + `parcal worker` on Redis + PostgreSQL, through HTTP + SSE."""
+    w = pg_redis_world
+    port = _free_port()
+    bin_dir = Path(sys.executable).parent
+    w.start(
+        [str(bin_dir / "parcal"), "serve", "--no-worker", "--port", str(port)],
+        {"PARCAL_BOOTSTRAP_TOKEN": ADMIN},
+    )
+    # the worker's reconciler runs only at its start: the job must come through the API's send
+    w.start(
+        [str(bin_dir / "parcal"), "worker", "--concurrency", "1"],
+        {"PARCAL_RECONCILE_INTERVAL_SECONDS": "1000", "PARCAL_REQUEUE_AFTER_SECONDS": "1000"},
+    )
+    log = w.settings.data_dir / f"proc-{len(w.procs) - 1}.log"
+    w.wait(lambda: b" ready." in log.read_bytes(), 60, "the Celery worker ready")
+    base = f"http://127.0.0.1:{port}"
+    h = {"Authorization": f"Bearer {ADMIN}"}
+
+    def up() -> bool:
+        try:
+            return httpx.get(f"{base}/health/live", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    w.wait(up, 40, "parcal serve listening")
+    from kinematics.examples import thesis_robot_document
+
+    r = httpx.post(
+        f"{base}/robots", json={"name": "prod-r", "robot": thesis_robot_document()}, headers=h
+    )
+    cid = r.json()["configuration"]["id"]
+    r = httpx.post(f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h)
+    sid = r.json()["id"]
+    body = {"configuration_id": cid, "session_ids": [sid], "method": "linear-distance"}
+    t0 = time.monotonic()
+    r = httpx.post(f"{base}/jobs", json=body, headers=h)
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    events: list[str] = []
+    with httpx.stream("GET", f"{base}/jobs/{job_id}/events", headers=h, timeout=60) as s:
+        for line in s.iter_lines():
+            if line.startswith("event: "):
+                events.append(line[7:])
+    assert events.count("progress") >= 3 and events[-1] == "status"
+    job = w.wait_status(job_id, ("succeeded", "failed"), 30)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    assert time.monotonic() - t0 < 15
+    with w.db.read() as s2:
+        from service.schedules.models import JobDispatch
+
+        d = s2.get(JobDispatch, job_id)
+        assert d is not None and d.dispatch_count == 1  # sent once by the API
+    r = httpx.get(f"{base}/jobs/{job_id}", headers=h)
+    assert r.json()["result_version"] == "v1"
