@@ -11,8 +11,8 @@ identification is as well determined as possible:
   (:func:`calibration.simulation.solve_legs`, joint limits); poses near a
   singularity are dropped (:func:`kinematics.singularity.flag_poses`: platform
   Jacobian condition and closure condition), and so are poses that one of
-  ``margin_models`` robots with random errors of twice the table magnitudes
-  cannot reach (the errors are not known yet);
+  ``margin_models`` robots with random errors of three times the table
+  magnitudes cannot reach (the errors are not known yet);
 - reference poses: where the accuracy matters (the working region, by
   default the scenario box), for the I criterion;
 - information: per candidate the whitened Jacobian rows ``J_k`` of an
@@ -166,8 +166,8 @@ def candidates(
     *,
     ranges: PoseRanges | None = None,
     max_condition: float = MAX_CONDITION,
-    margin_models: int = 8,
-    margin_scale: float = 2.0,
+    margin_models: int = 16,
+    margin_scale: float = 3.0,
     n_reference: int = 200,
     reference_ranges: PoseRanges | None = None,
     max_rounds: int = 64,
@@ -566,17 +566,20 @@ def plan(
             Mx = Mx + info[j]
         starts.append(chosen)
         # start 2: the k largest weights of the continuous optimum
-        w, bound, _ = relaxation(info, k, criterion, W, prior if prior_q is not None else None)
+        w, bound, _ = relaxation(info, k, criterion, W, prior)
         starts.append([int(i) for i in np.argsort(-w, kind="stable")[:k]])
+        # exchange on the unregularised information once a design minus one pose has
+        # full rank: eps can dominate the weakest direction of k poses and mislead D
+        M1 = prior if (k - 1) * Jr.shape[1] >= r else M0
         best: tuple[float, list[int], Array, int] | None = None
         for st in starts:
-            Ms = M0 + info[st].sum(axis=0)
+            Ms = M1 + info[st].sum(axis=0)
             ch, Ms, sw = _exchange(st, Ms, info, Jr, criterion, W, max_passes)
             sc = _score(Ms, criterion, W)
             if best is None or sc > best[0]:
                 best = (sc, ch, Ms, sw)
         assert best is not None
-        _, chosen, Mx, swaps = best
+        _, chosen, _, swaps = best
         idx = np.array(chosen, dtype=np.intp)
         spec = _spectrum(Jr, idx)
         rms = predicted_rms(info, Wref, idx, prior)
@@ -585,7 +588,7 @@ def plan(
         T_base_platform=cands.T_base_platform[idx],
         q=cands.q[idx],
         criterion=criterion,
-        value=_score(Mx - eps * np.eye(r), criterion, W),
+        value=_score(info[idx].sum(axis=0) + prior, criterion, W),
         indices_observability=spec,
         swaps=swaps,
         bound=bound,
