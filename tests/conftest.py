@@ -42,3 +42,14 @@ def postgres_url() -> str:
 def redis_url() -> str:
     require_server("Redis", "127.0.0.1", 6379)
     return REDIS_URL
+
+
+# Tests that use the real Redis broker share one server (and one of them restarts it), so
+# they run one after another on a single xdist worker (`--dist loadgroup`).
+_REDIS_FIXTURES = {"redis_url", "redis_world", "pg_redis_world"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if _REDIS_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group(name="redis"))
