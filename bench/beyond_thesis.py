@@ -66,6 +66,9 @@ from kinematics.examples import thesis_errors, thesis_robot
 from kinematics.robot import Robot
 
 REPO = Path(__file__).resolve().parents[1]
+#: Three times the scenario box: about 1 % of its samples are usable (reachable, well
+#: conditioned, reached by the margin robots); a 4 x box gave the same bound within 1 %.
+WORKSPACE = PoseRanges(position=(240.0, 240.0, 180.0), rotation=(0.75, 0.75, 1.2))
 ENC = NoiseModel(passive=Noise("uniform", 0.002))
 FULL = NoiseModel(
     passive=Noise("uniform", 0.002),
@@ -84,7 +87,27 @@ def heldout_error(robot: Robot, true: Robot, ho: Session) -> tuple[float, float]
     return float(np.nanmean(e)), float(np.nanmax(e))
 
 
+def heldout_vs_cmm(robot: Robot, ho: Session) -> float:
+    """Mean |p_E predicted - p_E measured| (mm) against the noisy CMM tool positions of ``ho``.
+
+    The deviation of eq. 5.62 on held-out poses: it contains the CMM noise
+    (the thesis's section 6.1.4 numbers are of this kind, on calibration poses).
+    """
+    assert ho.T_world_tool is not None
+    act = robot.actuated_mask
+    res = fk.forward(robot, ho.q[:, act], ho.q[:, ~act])
+    T = robot.T_world_base @ res.T_base_platform @ robot.T_platform_tool
+    e = np.linalg.norm(T[:, :3, 3] - ho.T_world_tool[:, :3, 3], axis=1)
+    return float(np.nanmean(e))
+
+
 def goal1(nom: Robot, true: Robot, seeds: list[int]) -> dict[str, Any]:
+    """Held-out tool errors of the two-stage routes, the thesis's 6.1.4 setting and integrated.
+
+    Returns ``rows`` (label -> per seed (mean, max) mm against the true tool
+    positions), ``cmm`` (label -> per seed mean mm against the noisy CMM
+    positions) and ``times`` (s per integrated calibration).
+    """
     rows: dict[str, list[tuple[float, float]]] = {
         "nominal": [],
         "two-stage: linear-distance + end-effector": [],
@@ -92,20 +115,21 @@ def goal1(nom: Robot, true: Robot, seeds: list[int]) -> dict[str, Any]:
         "end-effector with exact platform poses (true legs)": [],
         "integrated": [],
     }
+    cmm: dict[str, list[float]] = {k: [] for k in rows}
     times: list[float] = []
     for s in seeds:
         sc = simulate_session(true, 50, s, noise=ENC)
         ee = simulate_session(true, 50, s + 100, kind="end-effector", noise=FULL)
         ho = simulate_session(true, 50, s + 1000, kind="end-effector", noise=FULL)
-        rows["nominal"].append(heldout_error(nom, true, ho))
+        robots: dict[str, Robot] = {"nominal": nom}
         r1 = calibrate(nom, [sc], "linear-distance")
-        rows["two-stage: linear-distance + end-effector"].append(
-            heldout_error(calibrate(r1.robot, [ee], "end-effector").robot, true, ho)
-        )
+        robots["two-stage: linear-distance + end-effector"] = calibrate(
+            r1.robot, [ee], "end-effector"
+        ).robot
         r2 = calibrate(nom, [sc], "nonlinear")
-        rows["two-stage: nonlinear + end-effector"].append(
-            heldout_error(calibrate(r2.robot, [ee], "end-effector").robot, true, ho)
-        )
+        robots["two-stage: nonlinear + end-effector"] = calibrate(
+            r2.robot, [ee], "end-effector"
+        ).robot
         # section 6.1.4: legs known exactly, platform poses given; the held-out prediction
         # uses the true legs as well (the ~0.2 mm reference of the issue)
         ee_known = Session(
@@ -113,14 +137,15 @@ def goal1(nom: Robot, true: Robot, seeds: list[int]) -> dict[str, Any]:
         )
         legs_true = true.replace(T_world_base=nom.T_world_base, T_platform_tool=nom.T_platform_tool)
         rk = calibrate(legs_true, [ee_known], "end-effector")
-        rows["end-effector with exact platform poses (true legs)"].append(
-            heldout_error(rk.robot, true, ho)
-        )
+        robots["end-effector with exact platform poses (true legs)"] = rk.robot
         t0 = time.perf_counter()
         ri = calibrate(nom, [sc, ee], "integrated")
         times.append(time.perf_counter() - t0)
-        rows["integrated"].append(heldout_error(ri.robot, true, ho))
-    return {"rows": rows, "times": times}
+        robots["integrated"] = ri.robot
+        for k, rob in robots.items():
+            rows[k].append(heldout_error(rob, true, ho))
+            cmm[k].append(heldout_vs_cmm(rob, ho))
+    return {"rows": rows, "cmm": cmm, "times": times}
 
 
 def goal2(nom: Robot, true: Robot) -> list[tuple[str, Any]]:
@@ -142,56 +167,90 @@ def goal2(nom: Robot, true: Robot) -> list[tuple[str, Any]]:
 
 
 def goal3(nom: Robot, true: Robot, reps: int) -> dict[str, Any]:
-    c = pl.candidates(nom, 400, 5)
-    Jr, B = pl.information(nom, c.q)
-    info = np.einsum("mrk,mrl->mkl", Jr, Jr)
-    _, qh = sample_poses(nom, 200, 1001)
-    _, G, _ = un.tool_jacobian(nom, ig.layout_for(nom), qh)
-    GB = G @ B
-    W = np.einsum("mck,mcl->kl", GB, GB) / len(qh)
+    """Pose planning: predicted and re-calibrated held-out errors, planned vs random designs.
 
-    def rms(idx: np.ndarray) -> float:
-        return float(np.sqrt(np.trace(W @ np.linalg.inv(info[idx].sum(axis=0)))))
+    Protocol (like for like): every design is one end-effector session, the
+    passive encoders and the CMM tool pose at each of its k poses; protocol A
+    uses that session alone, protocol B adds the same 50-pose self-calibration
+    session (encoders only) to every design. Random designs are the scenario's
+    poses (:func:`calibration.simulation.simulate_session`, scenario box);
+    planned ones are chosen on the nominal robot from candidates in a box twice
+    as wide (:data:`calibration.planning.WIDE_RANGES`) and executed on the true
+    robot (poses it cannot reach are skipped). Held-out: 50 new scenario poses
+    per noise draw.
+    """
+    c = pl.candidates(nom, 400, 5)
+    ws = pl.candidates(nom, 300, 6, ranges=WORKSPACE, max_rounds=300)
+    T_box, q_box = sample_poses(nom, 300, 11)  # pool of the scenario's random poses
+    n_c, n_w = c.n, ws.n
+    both = pl.Candidates(
+        np.concatenate([c.T_base_platform, ws.T_base_platform, T_box]),
+        np.concatenate([c.q, ws.q, q_box]),
+        np.zeros(n_c + n_w + 300),
+        0,
+        c.reference_q,
+    )
+    _, info_all, W, _, _ = pl.design_matrices(nom, both)  # one basis for all designs
+    info, info_ws, info_box = info_all[:n_c], info_all[n_c : n_c + n_w], info_all[n_c + n_w :]
 
     rng = np.random.default_rng(0)
-    ks = [20, 25, 30, 35, 40, 45, 50]
-    pred: dict[str, list[float]] = {"random": [], "D": [], "I": []}
+
+    def rnd(inf: np.ndarray, k: int) -> float:
+        draws = [rng.choice(len(inf), k, replace=False) for _ in range(30)]
+        return float(np.mean([pl.predicted_rms(inf, W, idx) for idx in draws]))
+
+    ks = [10, 15, 20, 25, 30, 40, 50]
+    keys = ["random", "random candidates", "D", "I", "bound", "bound workspace"]
+    pred: dict[str, list[float]] = {key: [] for key in keys}
     plans: dict[tuple[str, int], pl.Plan] = {}
     for k in ks:
-        pred["random"].append(
-            float(np.mean([rms(rng.choice(c.n, k, replace=False)) for _ in range(30)]))
-        )
+        pred["random"].append(rnd(info_box, k))
+        pred["random candidates"].append(rnd(info, k))
         for crit in ("D", "I"):
             p = pl.plan(nom, c, k, criterion=crit)
             plans[(crit, k)] = p
-            pred[crit].append(rms(p.indices))
-    # re-calibrations: planned 20 (D) vs random 50 / random 20, end-effector poses only
-    ho = simulate_session(true, 50, 1001, kind="end-effector", noise=FULL)
-    actual: dict[str, list[float]] = {"planned 20 (D)": [], "random 20": [], "random 50": []}
-    unreachable = 0
+            pred[crit].append(pl.predicted_rms(info, W, p.indices))
+        pred["bound"].append(float(np.sqrt(-pl.relaxation(info, k, "I", W)[1])))
+        pred["bound workspace"].append(float(np.sqrt(-pl.relaxation(info_ws, k, "I", W)[1])))
+    p_ws = pl.plan(nom, ws, 20, criterion="I")
+    pred_ws20 = pl.predicted_rms(info_ws, W, p_ws.indices)
+
+    # re-calibrations on the true robot, both protocols, paired noise draws
+    designs = ["planned 20 (I)", "planned 20 (D)", "random 20", "random 50"]
+    actual: dict[str, dict[str, list[float]]] = {
+        proto: {d: [] for d in designs} for proto in ("A", "B")
+    }
+    unreachable = {d: 0 for d in designs[:2]}
     for r in range(reps):
-        sp = pl.session_at(true, plans[("D", 20)].q, 500 + r, noise=FULL)
-        unreachable += len(sp.meta["unreachable"])
-        actual["planned 20 (D)"].append(
-            heldout_error(calibrate(nom, [sp], "integrated").robot, true, ho)[0]
-        )
+        ho = simulate_session(true, 50, 5000 + r, kind="end-effector", noise=FULL)
+        sc = simulate_session(true, 50, 7000 + r, noise=ENC)
+        sessions: dict[str, Session] = {}
+        for d, crit in (("planned 20 (I)", "I"), ("planned 20 (D)", "D")):
+            sessions[d] = pl.session_at(true, plans[(crit, 20)].q, 500 + r, noise=FULL)
+            unreachable[d] += len(sessions[d].meta["unreachable"])
         for k in (20, 50):
-            idx = rng.choice(c.n, k, replace=False)
-            s = pl.session_at(true, c.q[idx], 600 + r, noise=FULL)
-            actual[f"random {k}"].append(
-                heldout_error(calibrate(nom, [s], "integrated").robot, true, ho)[0]
+            sessions[f"random {k}"] = simulate_session(
+                true, k, 600 + 7 * r + k, kind="end-effector", noise=FULL
             )
+        for proto, extra in (("A", []), ("B", [sc])):
+            for d in designs:
+                res = calibrate(nom, [*extra, sessions[d]], "integrated")
+                actual[proto][d].append(heldout_error(res.robot, true, ho)[0])
     # offset floor: every CMM pose sees the T_{B0,B} translation with the same noise
     floor20 = (1.0 / np.sqrt(3.0)) * np.sqrt(3.0 / 20.0)
     return {
         "ks": ks,
         "pred": pred,
+        "pred_ws20": pred_ws20,
         "actual": actual,
         "candidates": c.n,
         "dropped": c.dropped,
+        "ws_candidates": ws.n,
+        "ws_dropped": ws.dropped,
         "unreachable": unreachable,
         "floor20": floor20,
         "reps": reps,
+        "swaps": plans[("I", 20)].swaps,
     }
 
 
@@ -275,14 +334,23 @@ def _fig_goal1(g1: dict[str, Any]) -> plt.Figure:
 
 
 def _fig_goal3(g3: dict[str, Any]) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    for key, style in (("random", "o-"), ("D", "s-"), ("I", "^--")):
-        lab = "random (mean of 30 draws)" if key == "random" else f"planned, {key}-optimal"
-        ax.plot(g3["ks"], g3["pred"][key], style, label=lab)
-    ax.axhline(g3["pred"]["random"][-1], color="grey", ls=":", lw=1, label="random 50")
-    ax.set_xlabel("CMM poses k")
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for key, style, lab in (
+        ("random", "o-", "random scenario poses (mean of 30 draws)"),
+        ("random candidates", "o:", "random candidates (mean of 30 draws)"),
+        ("D", "s-", "planned, D-optimal"),
+        ("I", "^-", "planned, I-optimal"),
+        ("bound", "k--", "bound: best continuous design, candidates"),
+        ("bound workspace", "k:", "bound: best continuous design, 3 x box"),
+    ):
+        ax.plot(g3["ks"], g3["pred"][key], style, label=lab, ms=4)
+    i50 = g3["ks"].index(50)
+    ax.axhline(g3["pred"]["random"][i50], color="grey", ls=":", lw=1, label="random 50")
+    ax.axvline(20, color="grey", lw=0.5)
+    ax.set_xlabel("end-effector poses k (encoders + CMM)")
     ax.set_ylabel("predicted held-out RMS tool error (mm)")
-    ax.legend(fontsize=8)
+    ax.set_ylim(0, None)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
 
@@ -305,6 +373,134 @@ def _fig_goal4(g4: dict[str, Any]) -> plt.Figure:
 
 def _g(x: float) -> str:
     return f"{x:.3g}"
+
+
+def _mean_se(v: list[float]) -> tuple[float, float]:
+    a = np.asarray(v, dtype=float)
+    return float(a.mean()), float(a.std(ddof=1) / np.sqrt(a.size)) if a.size > 1 else 0.0
+
+
+def _section3(g3: dict[str, Any]) -> list[str]:
+    ks = g3["ks"]
+    i20, i50 = ks.index(20), ks.index(50)
+    pr = g3["pred"]
+    L = [
+        "## 3. Pose planning",
+        "",
+        "**Protocol (like for like).** A design of k poses is one end-effector session: at "
+        "each pose the passive encoders are read and the CMM measures the tool pose, "
+        "exactly as at each of the random poses. Random designs are the scenario's poses "
+        "(`simulate_session`, the box +-80, +-80, +-60 mm, +-0.25, +-0.25, +-0.4 rad). "
+        "Planned designs are chosen on the nominal robot (the errors are unknown before "
+        f"calibrating) from {g3['candidates']} candidates in a box twice as wide "
+        "(`calibration.planning.WIDE_RANGES`; "
+        f"{g3['dropped']} sampled poses dropped as unreachable, outside the joint limits, "
+        "near-singular - platform-Jacobian condition > 100 or closure condition too high - "
+        "or not reached by one of 16 robots with 3 x the table errors), and executed on "
+        "the true robot; a planned pose the true robot cannot reach is skipped, so the "
+        "planned design has at most k poses. Held-out: 50 new scenario poses per noise "
+        "draw. Protocol A: the end-effector session alone; protocol B: plus the same "
+        "50-pose self-calibration session (encoders only) for every design.",
+        "",
+        "**Criterion.** I-optimality (V-optimality): minimise the mean predicted variance "
+        "of the tool position over 200 reference scenario poses, trace(W M^-1) with "
+        "W = mean G^T G of the tool-position Jacobians and M the information of the "
+        "design (linearised covariance of section 4, whitened encoder and CMM rows of the "
+        "integrated model); sqrt(trace(W M^-1)) is the predicted held-out RMS tool error. "
+        "Search: the continuous relaxation (multiplicative algorithm; convex, so its "
+        "optimum plus the Frank-Wolfe gap is an upper bound for the criterion of *every* "
+        "k-pose design: the 'bound' rows), then the k largest weights and greedy forward "
+        "selection (determinant lemma / Sherman-Morrison-Woodbury rank-one updates) as two "
+        "starts, each improved by Fedorov exchange; D-optimality (log det M) for comparison.",
+        "",
+        "Predicted held-out RMS tool error (mm) against the number of end-effector poses "
+        "(protocol A):",
+        "",
+        "| k | " + " | ".join(str(k) for k in ks) + " |",
+        "|---|" + "---|" * len(ks),
+    ]
+    for key, lab in (
+        ("random", "random scenario poses (30 draws)"),
+        ("random candidates", "random candidates, wide box (30 draws)"),
+        ("D", "planned D"),
+        ("I", "planned I"),
+        ("bound", "lower bound, any k of the candidates"),
+        ("bound workspace", "lower bound, any k of the 3 x box"),
+    ):
+        L.append(f"| {lab} | " + " | ".join(_g(v) for v in pr[key]) + " |")
+    L += [
+        "",
+        f"Whole workspace: {g3['ws_candidates']} candidates in a box three times the "
+        "scenario box (+-240, +-240, +-180 mm, +-0.75, +-0.75, +-1.2 rad; "
+        f"{g3['ws_dropped']} sampled poses dropped; a 4 x box gave the same bound within "
+        "1 % in a trial run); planned I with 20 of them: "
+        f"{_g(g3['pred_ws20'])} mm predicted.",
+        "",
+        f"Re-calibrations on the true robot ({g3['reps']} paired noise draws, full "
+        "nonlinear integrated calibration, mean held-out tool position error in mm, "
+        "+- standard error):",
+        "",
+        "| design | protocol A: end-effector session only | protocol B: + 50 self-calibration |",
+        "|---|---|---|",
+    ]
+    act = g3["actual"]
+    for d in act["A"]:
+        cells = []
+        for proto in ("A", "B"):
+            m, se = _mean_se(act[proto][d])
+            cells.append(f"{_g(m)} +- {_g(se)}")
+        L.append(f"| {d} | " + " | ".join(cells) + " |")
+    unr = ", ".join(f"{k}: {v}" for k, v in g3["unreachable"].items())
+    diffs = {
+        proto: _mean_se(list(np.subtract(act[proto]["planned 20 (I)"], act[proto]["random 50"])))
+        for proto in ("A", "B")
+    }
+    met_pred = pr["I"][i20] <= pr["random"][i50]
+    met_act = all(diffs[p][0] <= 0 for p in ("A", "B"))
+    verdict = "met" if (met_pred and met_act) else "not met"
+    L += [
+        "",
+        f"Planned poses the true robot could not reach (skipped, over all draws): {unr}.",
+        "",
+        f"**Goal (20 planned at least as good as 50 random): {verdict}.** Planned 20 (I) "
+        f"predict {_g(pr['I'][i20])} mm against {_g(pr['random'][i50])} mm for 50 random "
+        f"scenario poses and {_g(pr['random'][i20])} mm for 20; in the re-calibrations "
+        f"planned 20 - random 50 = {_g(diffs['A'][0])} +- {_g(diffs['A'][1])} mm "
+        f"(protocol A) and {_g(diffs['B'][0])} +- {_g(diffs['B'][1])} mm (protocol B). "
+        "Planning does what it can: 20 planned poses are worth about "
+        f"{_g(_equivalent(pr['random'], ks, pr['I'][i20]))} random ones, and I and D "
+        f"designs are close (D: {_g(pr['D'][i20])} mm) and within "
+        f"{_g(100 * (pr['I'][i20] / pr['bound'][i20] - 1))} % of the bound. "
+        "Why 50 random poses stay out of reach: the bound is a certificate, not a search "
+        f"result - no design of 20 candidates can predict better than {_g(pr['bound'][i20])} "
+        f"mm, and none of 20 poses of the 3 x box (essentially the reachable workspace) "
+        "better than "
+        f"{_g(pr['bound workspace'][i20])} mm (continuous relaxation, which only "
+        "over-estimates what 20 discrete poses can do), both above the "
+        f"{_g(pr['random'][i50])} mm of 50 random poses. The bound is not the offset floor "
+        f"(sigma^2 3 / 20 for the T_{{B0,B}} translation alone, {_g(g3['floor20'])} mm): all "
+        "13 directions that only the CMM sees (T_{B0,B}, T_{A,E}, the scale) compete for "
+        "the same 6 CMM rows per pose, and the tool offset T_{A,E} is separated from "
+        "T_{B0,B} only by changes of the platform orientation, which the workspace limits "
+        "(+-1 rad at best, far less in most directions). With 50 planned poses the bound "
+        f"is {_g(pr['bound'][i50])} mm and the plan {_g(pr['I'][i50])} mm: planning pays "
+        "off at equal pose counts, it cannot buy 2.5 x fewer CMM poses on this robot. "
+        "Tests: `tests/calibration/test_planning.py` "
+        "(`test_goal3_relaxation_bound_above_random_50`, "
+        "`test_planned_20_beat_random_20`, `test_planned_20_within_20_percent_of_random_50`, "
+        "`test_recalibration_planned_20_beat_random_20`, `test_relaxation_matches_scipy`, "
+        "`test_plans_respect_the_relaxation_bound`).",
+        "",
+        "![planning](img/beyond-goal3.png)",
+        "",
+    ]
+    return L
+
+
+def _equivalent(rand: list[float], ks: list[int], value: float) -> float:
+    """Number of random poses with the same predicted RMS (log-log interpolation)."""
+    x, y = np.log(np.asarray(ks, float)), np.log(np.asarray(rand, float))
+    return float(np.exp(np.interp(-np.log(value), -y, x)))
 
 
 def render(
@@ -342,7 +538,7 @@ def render(
         "parcal calibrate ROBOT.json SELF.json EE.json --method integrated --out RESULT.json "
         "--full",
         "parcal identifiability ROBOT.json SELF.json EE.json [--model nonlinear] --out ID.json",
-        "parcal plan ROBOT.json --poses 20 --candidates 400 --seed 0 [--criterion D|A|I] "
+        "parcal plan ROBOT.json --poses 20 --candidates 400 --seed 0 [--criterion i|d|a] "
         "--out POSES.json",
         "parcal uncertainty ROBOT.json RESULT.json SELF.json EE.json [--at HELDOUT.json] "
         "--out UNC.json",
@@ -420,39 +616,7 @@ def render(
         "parameters (QR with column pivoting), the regrouping of the others and the null "
         "space.",
         "",
-        "## 3. Pose planning",
-        "",
-        f"{g3['candidates']} candidates inside the workspace ({g3['dropped']} sampled poses "
-        "dropped as near-singular or unreachable by robots with twice the table errors), "
-        "predicted held-out RMS tool error (covariance of section 4, validated there):",
-        "",
-        "| k | " + " | ".join(str(k) for k in g3["ks"]) + " |",
-        "|---|" + "---|" * len(g3["ks"]),
-    ]
-    for key, lab in (("random", "random (30 draws)"), ("D", "planned D"), ("I", "planned I")):
-        L.append(f"| {lab} | " + " | ".join(_g(v) for v in g3["pred"][key]) + " |")
-    act = {k: float(np.mean(v)) for k, v in g3["actual"].items()}
-    L += [
-        "",
-        f"Re-calibrations ({g3['reps']} noise draws each, end-effector poses only, mean "
-        "held-out error in mm): "
-        + ", ".join(f"{k}: {_g(v)}" for k, v in act.items())
-        + f" ({g3['unreachable']} planned poses in total were unreachable for the true robot "
-        "and skipped).",
-        "",
-        f"**Goal (20 planned >= 50 random): not met.** Planned 20 poses beat random 20 by "
-        f"a factor {_g(g3['pred']['random'][0] / g3['pred']['D'][0])}, but random 50 stay "
-        f"better ({_g(g3['pred']['random'][-1])} vs {_g(g3['pred']['D'][0])} mm predicted); "
-        "about 40 planned poses match 50 random ones. The reason is structural: every CMM "
-        "pose measures the tool offset (the translation of T_{B0,B}) with the same noise, "
-        "so no choice of 20 poses can determine it better than sigma / sqrt(20) "
-        f"(a floor of {_g(g3['floor20'])} mm RMS on its own), and the remaining "
-        "parameters need well-spread poses, which random draws of 50 already give. "
-        "Tests: `tests/calibration/test_planning.py` (planned 20 < 0.85 x random 20; "
-        "planned 40 <= random 50).",
-        "",
-        "![planning](img/beyond-goal3.png)",
-        "",
+        *_section3(g3),
         "## 4. Uncertainty",
         "",
     ]
@@ -548,8 +712,12 @@ def main(argv: list[str] | None = None) -> int:
         "goal 1:", {k: round(float(np.mean([m for m, _ in v])), 4) for k, v in g1["rows"].items()}
     )
     g2 = goal2(nom, true)
-    g3 = goal3(nom, true, 2 if a.quick else 10)
-    print("goal 3:", g3["pred"], {k: np.mean(v) for k, v in g3["actual"].items()})
+    g3 = goal3(nom, true, 2 if a.quick else 40)
+    print(
+        "goal 3:",
+        g3["pred"],
+        {p: {k: np.mean(v) for k, v in d.items()} for p, d in g3["actual"].items()},
+    )
     g4 = goal4(nom, true, 40 if a.quick else 400)
     print("goal 4:", g4["uniform"].to_dict(), g4["gauss"].to_dict())
     g5 = goal5(nom)

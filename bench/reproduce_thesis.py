@@ -158,6 +158,7 @@ class Study:
     ee_pose_study: dict[int, list[dict[str, float] | str]] = field(default_factory=dict)
     ee_floor: dict[str, float] = field(default_factory=dict)
     sensitivity: list[dict[str, Any]] = field(default_factory=list)
+    beyond: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
 
 
@@ -408,8 +409,27 @@ def run_study(cfg: StudyConfig | None = None, log: bool = False) -> Study:
             srow["error"] = f"refused: {exc.reason}"
         st.sensitivity.append(srow)
     say("pose-distribution sensitivity done")
+
+    # --- beyond the thesis: the same data routes as bench/beyond_thesis.py goal 1
+    st.beyond = _beyond_module().goal1(nominal, true, list(cfg.seeds))
+    say("integrated calibration (beyond the thesis) done")
     st.seconds = time.perf_counter() - t_start
     return st
+
+
+def _beyond_module() -> Any:
+    """``bench/beyond_thesis.py`` as a module (bench/ is not a package)."""
+    import importlib.util
+
+    name = "beyond_thesis"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def stats(rows: Sequence[dict[str, float] | str], key: str) -> dict[str, float]:
@@ -933,6 +953,7 @@ def render_markdown(st: Study, meta: dict[str, str]) -> str:
     L += _section_fig6_10(st)
     L += _section_validation(st)
     L += _section_sensitivity(st)
+    L += _section_beyond(st)
     L += _section_timings(st)
     return "\n".join(L) + "\n"
 
@@ -1529,6 +1550,88 @@ def _section_sensitivity(st: Study) -> list[str]:
             ),
             "",
         ]
+    return L
+
+
+def _section_beyond(st: Study) -> list[str]:
+    """Two-stage (the thesis's route) against integrated calibration, held-out tool errors."""
+    b = st.beyond
+    if not b:
+        return []
+    seeds = list(st.config.seeds)
+    thesis = {
+        "nominal": "26.228 mm (initial deviation, noisy end-effector data)",
+        "two-stage: linear-distance + end-effector": "self-calibration 0.469 mm (leg-end "
+        "distances, linear (i)); end-effector not run on self-calibrated legs",
+        "two-stage: nonlinear + end-effector": "self-calibration about 0.5 mm (leg-end "
+        "distances); end-effector not run on self-calibrated legs",
+        "end-effector with exact platform poses (true legs)": "1.0506 mm (section 6.1.4, "
+        "calibration poses, against the noisy CMM)",
+        "integrated": "- (not in the thesis)",
+    }
+    rows = []
+    for label, v in b["rows"].items():
+        means = [m for m, _ in v]
+        rows.append(
+            [
+                label,
+                thesis.get(label, "-"),
+                f"{_g(float(np.mean(means)))} (per seed {_seq(means)})",
+                _g(float(np.max([x for _, x in v]))),
+                _g(float(np.mean(b["cmm"][label]))),
+            ]
+        )
+    two = float(np.mean([m for m, _ in b["rows"]["two-stage: linear-distance + end-effector"]]))
+    integ = float(np.mean([m for m, _ in b["rows"]["integrated"]]))
+    known = float(
+        np.mean([m for m, _ in b["rows"]["end-effector with exact platform poses (true legs)"]])
+    )
+    L = [
+        "## Beyond the thesis: integrated calibration",
+        "",
+        "The thesis calibrates in two stages: self-calibration of the legs from the passive "
+        "encoders (sections 5.2-5.3), then the end-effector transforms T_B0,B and T_A,E from "
+        "CMM tool poses with the platform poses computed by the self-calibrated legs "
+        "(section 5.4); its simulation of the second stage (section 6.1.4) gives it the "
+        "exact platform poses. parcal's `integrated` method "
+        "(`calibration/integrated.py`) estimates all 84 parameters at once from both kinds "
+        "of data. Same scenario as above (section 6.1 robot, preset errors, +-0.002 rad "
+        "encoders, eq. 6.1 CMM noise +-1 mm / +-0.001 rad); per seed s in "
+        f"{seeds}: 50 self-calibration poses (seed s), 50 end-effector poses (seed s + 100), "
+        "50 held-out end-effector poses (seed s + 1000); tool positions predicted from the "
+        "exact actuated commands by `kinematics.fk.forward`. Computed by `goal1` of "
+        "`bench/beyond_thesis.py` (the same function that report uses, docs/beyond-thesis.md "
+        "section 1).",
+        "",
+    ]
+    L += _table(
+        [
+            "route",
+            "thesis (section 6.1)",
+            "held-out tool position vs true, mean (mm)",
+            "max (mm)",
+            "vs noisy CMM, mean (mm)",
+        ],
+        rows,
+    )
+    L += [
+        "",
+        f"**Comment.** On the thesis's own route parcal's held-out tool error is {_g(two)} mm: "
+        "the self-calibration fixes the scale with the nominal leg-end distances and cannot "
+        "see the leg errors that change no distance but move the platform, and the 12 "
+        "end-effector parameters absorb only part of that. The thesis never measures this: "
+        "its 1.0506 mm is the second stage alone, with exact platform poses, scored against "
+        "the noisy CMM poses it was fitted to (parcal's counterpart: "
+        f"{_g(known)} mm against the truth; against the noisy held-out CMM poses, the last "
+        "column, every good model scores about the CMM noise itself: "
+        f"{_g(float(np.mean(b['cmm']['integrated'])))} mm for the integrated one). "
+        "The integrated "
+        f"estimate reaches {_g(integ)} mm, {_g(two / integ)} x better than the two-stage "
+        "route and as good as the second stage given the exact legs and platform poses. "
+        "Pose planning, identifiability, uncertainty and singularities: "
+        "docs/beyond-thesis.md.",
+        "",
+    ]
     return L
 
 
