@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -53,3 +54,15 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if _REDIS_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.xdist_group(name="redis"))
+
+
+def _shared_dir() -> Path:
+    """The project's shared/ folder: beside the checkout (CI), else the workplace copy."""
+    here = Path(__file__).resolve().parents[1]
+    for candidate in (here.parent / "shared", Path("/work/shared")):
+        if (candidate / "formats").is_dir():
+            return candidate
+    return here.parent / "shared"
+
+
+SHARED = _shared_dir()

@@ -26,6 +26,7 @@ from calibration.simulation import (
 from kinematics import se3
 from kinematics.examples import thesis_errors, thesis_robot
 from kinematics.robot import Robot
+from tests.conftest import SHARED
 
 ERR = thesis_errors()
 DT_WB = np.array(ERR["dt_world_base"])  # Table 6.2
@@ -345,7 +346,6 @@ def test_chain_nonlinear_then_end_effector_predicts_held_out_tool_poses() -> Non
 
 def test_result_document_is_schema_valid() -> None:
     import json
-    from pathlib import Path
 
     import jsonschema
 
@@ -354,7 +354,7 @@ def test_result_document_is_schema_valid() -> None:
     nom, _, _ = _robots()
     cal, _ = _sessions()
     res = calibrate(nom, [cal], "end-effector")
-    path = Path("/work/shared/formats/result.schema.json")
+    path = SHARED / "formats" / "result.schema.json"
     if not path.exists():
         pytest.skip("shared formats not available")
     schema = json.loads(path.read_text())

@@ -35,6 +35,7 @@ from kinematics.examples import thesis_robot
 from kinematics.fk import forward
 from kinematics.robot import Robot
 from kinematics.se3 import Array
+from tests.conftest import SHARED
 
 
 @cache
@@ -403,14 +404,13 @@ def test_data_of_another_robot_are_refused() -> None:
 
 def test_result_document_is_schema_valid() -> None:
     import json
-    from pathlib import Path
 
     import jsonschema
 
     from calibration.result import from_result_document, to_result_document
 
     res = _ideal_result()
-    path = Path("/work/shared/formats/result.schema.json")
+    path = SHARED / "formats" / "result.schema.json"
     if not path.exists():
         pytest.skip("shared formats not available")
     schema = json.loads(path.read_text())

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
 import jsonschema
@@ -20,8 +19,9 @@ from calibration.result import (
 )
 from calibration.simulation import make_true_robot, simulate_session, thesis_true_errors
 from kinematics.examples import thesis_robot
+from tests.conftest import SHARED
 
-SHARED_SCHEMA = Path("/work/shared/formats/result.schema.json")
+SHARED_SCHEMA = SHARED / "formats" / "result.schema.json"
 # verbatim copy of shared/formats/result.schema.json (checked below when the file is present)
 SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",

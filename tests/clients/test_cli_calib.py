@@ -16,8 +16,9 @@ from clients.api.cli import app
 from kinematics import se3
 from kinematics.examples import thesis_robot_document
 from kinematics.robot import Robot
+from tests.conftest import SHARED
 
-FORMATS = Path("/work/shared/formats")
+FORMATS = SHARED / "formats"
 runner = CliRunner()
 
 

@@ -7,7 +7,6 @@ import json
 import subprocess
 import sys
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import jsonschema
@@ -26,8 +25,9 @@ from kinematics.validation import (
     validate_robot_document,
     validate_session_document,
 )
+from tests.conftest import SHARED
 
-FORMATS = Path("/work/shared/formats")
+FORMATS = SHARED / "formats"
 NAN = float("nan")
 
 
