@@ -455,6 +455,9 @@ def _section3(g3: dict[str, Any]) -> list[str]:
         proto: _mean_se(list(np.subtract(act[proto]["planned 20 (I)"], act[proto]["random 50"])))
         for proto in ("A", "B")
     }
+    di, se_i = _mean_se(list(np.subtract(act["A"]["planned 20 (I)"], act["A"]["planned 20 (D)"])))
+    sig = "significant" if abs(di) > 2 * se_i else "not significant at 2 standard errors"
+    lead = "D" if di > 0 else "I"
     met_pred = pr["I"][i20] <= pr["random"][i50]
     met_act = all(diffs[p][0] <= 0 for p in ("A", "B"))
     verdict = "met" if (met_pred and met_act) else "not met"
@@ -468,9 +471,14 @@ def _section3(g3: dict[str, Any]) -> list[str]:
         f"planned 20 - random 50 = {_g(diffs['A'][0])} +- {_g(diffs['A'][1])} mm "
         f"(protocol A) and {_g(diffs['B'][0])} +- {_g(diffs['B'][1])} mm (protocol B). "
         "Planning does what it can: 20 planned poses are worth about "
-        f"{_g(_equivalent(pr['random'], ks, pr['I'][i20]))} random ones, and I and D "
-        f"designs are close (D: {_g(pr['D'][i20])} mm) and within "
-        f"{_g(100 * (pr['I'][i20] / pr['bound'][i20] - 1))} % of the bound. "
+        f"{_g(_equivalent(pr['random'], ks, pr['I'][i20]))} random scenario poses; the I "
+        f"design is within {_g(100 * (pr['I'][i20] / pr['bound'][i20] - 1))} % of the bound "
+        f"of its candidates, the D design predicts {_g(pr['D'][i20])} mm. "
+        "`parcal plan` uses I by default: it predicts better at every k of the table; in the "
+        f"re-calibrations {lead} is ahead by {_g(abs(di))} +- {_g(se_i)} mm (protocol A, "
+        f"paired, {sig}), the I plan having lost "
+        f"{_g(g3['unreachable']['planned 20 (I)'] / g3['reps'])} pose(s) per draw that the "
+        "true robot could not reach (`--criterion d` for D). "
         "Why 50 random poses stay out of reach: the bound is a certificate, not a search "
         f"result - no design of 20 candidates can predict better than {_g(pr['bound'][i20])} "
         f"mm, and none of 20 poses of the 3 x box (essentially the reachable workspace) "
@@ -478,11 +486,12 @@ def _section3(g3: dict[str, Any]) -> list[str]:
         f"{_g(pr['bound workspace'][i20])} mm (continuous relaxation, which only "
         "over-estimates what 20 discrete poses can do), both above the "
         f"{_g(pr['random'][i50])} mm of 50 random poses. The bound is not the offset floor "
-        f"(sigma^2 3 / 20 for the T_{{B0,B}} translation alone, {_g(g3['floor20'])} mm): all "
+        f"(sqrt(3 sigma^2 / 20) for the T_{{B0,B}} translation alone, {_g(g3['floor20'])} "
+        "mm): all "
         "13 directions that only the CMM sees (T_{B0,B}, T_{A,E}, the scale) compete for "
         "the same 6 CMM rows per pose, and the tool offset T_{A,E} is separated from "
-        "T_{B0,B} only by changes of the platform orientation, which the workspace limits "
-        "(+-1 rad at best, far less in most directions). With 50 planned poses the bound "
+        "T_{B0,B} only by changes of the platform orientation, which the workspace limits. "
+        "With 50 planned poses the bound "
         f"is {_g(pr['bound'][i50])} mm and the plan {_g(pr['I'][i50])} mm: planning pays "
         "off at equal pose counts, it cannot buy 2.5 x fewer CMM poses on this robot. "
         "Tests: `tests/calibration/test_planning.py` "

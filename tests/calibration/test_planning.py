@@ -218,9 +218,9 @@ def _heldout(robot: Robot, true: Robot, ho: object) -> float:
 def test_recalibration_planned_20_beat_random_20() -> None:
     """Integrated re-calibrations on the true robot (6 paired noise draws and held-out sets).
 
-    bench/beyond_thesis.py (40 draws): planned 20 0.31 mm, random 20 0.45 mm,
-    random 50 0.27 mm; the per-draw difference planned - random 20 is about
-    -0.14 +- 0.1 mm, so 6 draws give a margin of about 3 standard errors.
+    bench/beyond_thesis.py (40 draws, docs/beyond-thesis.md section 3): planned 20 (I)
+    0.33 mm, random 20 0.45 mm, random 50 0.27 mm; the per-draw difference planned -
+    random 20 is about -0.12 +- 0.1 mm, so 6 draws give a margin of about 3 standard errors.
     """
     nom, *_ = _setup()
     true = make_true_robot(nom, thesis_true_errors())
