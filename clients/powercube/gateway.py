@@ -138,6 +138,9 @@ class Gateway:
         The layout (which joints are actuated) for reading joints and sessions.
     module_timeout : float
         Seconds to wait for one module reply.
+    module_tries : int
+        How often one module request is sent before :class:`ModuleTimeout` (every
+        module command parcal sends is idempotent, so a lost frame is simply resent).
     reply_timeout, min_reply_timeout : float
         Longest and shortest wait (s) for a controller reply after the request left
         the bus; in between, the wait adapts to the measured round-trip time.
@@ -154,6 +157,7 @@ class Gateway:
         robot: Robot | None = None,
         *,
         module_timeout: float = 0.05,
+        module_tries: int = 3,
         reply_timeout: float = 0.1,
         chunk_size: int = 1024,
         min_chunk: int = 16,
@@ -170,7 +174,10 @@ class Gateway:
             )
         self.bus = bus
         self.robot = robot
+        if module_tries < 1:
+            raise ValueError(f"module_tries: must be >= 1, got {module_tries}")
         self.module_timeout = module_timeout
+        self.module_tries = module_tries
         self.reply_timeout = reply_timeout
         self.chunk_size = chunk_size
         self.max_chunk = chunk_size
@@ -271,39 +278,47 @@ class Gateway:
 
         with self._cond:
             self._mod_replies = [r for r in self._mod_replies if not match(r)]
-        self.bus.send(msg)
-        deadline = time.time() + self.module_timeout
-        with self._cond:
-            while True:
-                for k, r in enumerate(self._mod_replies):
-                    if match(r):
-                        return self._mod_replies.pop(k)
-                left = deadline - time.time()
-                if left <= 0:
-                    raise ModuleTimeout(module_id, what, self.module_timeout)
-                self._cond.wait(left)
+        for _ in range(self.module_tries):
+            self.bus.send(msg)
+            deadline = time.time() + self.module_timeout
+            with self._cond:
+                while True:
+                    for k, r in enumerate(self._mod_replies):
+                        if match(r):
+                            return self._mod_replies.pop(k)
+                    left = deadline - time.time()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+        raise ModuleTimeout(module_id, f"{what} ({self.module_tries} tries)", self.module_timeout)
 
     def discover(
         self, ids: Iterable[int] = pc.MODULE_IDS, timeout: float | None = None
     ) -> list[int]:
-        """Ask every id for its state; return the ids that answered, sorted."""
+        """Ask every id for its state; return the ids that answered, sorted.
+
+        Ids that stay silent are asked again, up to ``module_tries`` rounds in all, so a
+        lost frame does not hide a module.
+        """
         ids = list(ids)
-        with self._cond:
-            self._mod_replies.clear()
-        for mid in ids:
-            self.bus.send(pc.get_param(mid, pc.PAR_ACT_STATE))
-        time.sleep(self.module_timeout if timeout is None else timeout)
-        with self._cond:
-            found = sorted(
-                {
+        found: set[int] = set()
+        for _ in range(self.module_tries):
+            missing = [mid for mid in ids if mid not in found]
+            if not missing:
+                break
+            with self._cond:
+                self._mod_replies.clear()
+            for mid in missing:
+                self.bus.send(pc.get_param(mid, pc.PAR_ACT_STATE))
+            time.sleep(self.module_timeout if timeout is None else timeout)
+            with self._cond:
+                found |= {
                     r.module_id
                     for r in self._mod_replies
                     if r.cmd == pc.CMD_GET_EXTENDED and r.par == pc.PAR_ACT_STATE
-                }
-                & set(ids)
-            )
-            self._mod_replies.clear()
-        return found
+                } & set(missing)
+                self._mod_replies.clear()
+        return sorted(found)
 
     def connect(self, expected: int | None = None) -> list[int]:
         """Discover the modules and check them: count (if known) and no error state.

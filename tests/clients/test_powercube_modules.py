@@ -162,3 +162,30 @@ def test_gateway_watchdog_keeps_modules_alive_and_its_loss_halts_them() -> None:
             gw.read_actuated()
         with pytest.raises(ValueError, match="period"):
             gw.start_watchdog(0.0)
+
+
+def test_lost_module_frames_are_resent() -> None:
+    """A lost request or reply is resent (module commands are idempotent); one try is not enough."""
+    from clients.powercube.faults import FaultConfig
+
+    lossy = FaultConfig(drop=0.2, seed=3)
+    with simulated_link(
+        gateway_faults=lossy, gateway_kwargs={"module_timeout": 0.02, "module_tries": 8}
+    ) as link:
+        link.gateway.connect()
+        for _ in range(20):
+            assert np.isfinite(link.gateway.read_actuated()).all()
+    with (
+        simulated_link(
+            gateway_faults=lossy, gateway_kwargs={"module_timeout": 0.02, "module_tries": 1}
+        ) as link,
+        pytest.raises((ModuleTimeout, GatewayError)),
+    ):
+        link.gateway.connect()
+        for _ in range(20):
+            link.gateway.read_actuated()
+    with (
+        pytest.raises(ValueError, match="module_tries"),
+        simulated_link(gateway_kwargs={"module_tries": 0}),
+    ):
+        pass
