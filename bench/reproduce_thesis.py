@@ -1562,9 +1562,9 @@ def _section_beyond(st: Study) -> list[str]:
     thesis = {
         "nominal": "26.228 mm (initial deviation, noisy end-effector data)",
         "two-stage: linear-distance + end-effector": "self-calibration 0.469 mm (leg-end "
-        "distances, linear (i)); end-effector not run on self-calibrated legs",
+        "distances, linear (i)); its end-effector stage assumes exact platform poses",
         "two-stage: nonlinear + end-effector": "self-calibration about 0.5 mm (leg-end "
-        "distances); end-effector not run on self-calibrated legs",
+        "distances); its end-effector stage assumes exact platform poses",
         "end-effector with exact platform poses (true legs)": "1.0506 mm (section 6.1.4, "
         "calibration poses, against the noisy CMM)",
         "integrated": "- (not in the thesis)",
@@ -1592,8 +1592,9 @@ def _section_beyond(st: Study) -> list[str]:
         "The thesis calibrates in two stages: self-calibration of the legs from the passive "
         "encoders (sections 5.2-5.3), then the end-effector transforms T_B0,B and T_A,E from "
         "CMM tool poses with the platform poses computed by the self-calibrated legs "
-        "(section 5.4); its simulation of the second stage (section 6.1.4) gives it the "
-        "exact platform poses. parcal's `integrated` method "
+        "(section 5.4); its simulation of the second stage (section 6.1.4: 'once the "
+        "parallel robot is self-calibrated', 50 platform poses T_B,A) uses the exact "
+        "platform poses. parcal's `integrated` method "
         "(`calibration/integrated.py`) estimates all 84 parameters at once from both kinds "
         "of data. Same scenario as above (section 6.1 robot, preset errors, +-0.002 rad "
         "encoders, eq. 6.1 CMM noise +-1 mm / +-0.001 rad); per seed s in "
