@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 serve: $(STAMP)
-	$(BIN)/parcal serve
+	$(BIN)/parcal serve --with-controller-sim
 
 test: $(STAMP)
 	$(BIN)/ruff check .

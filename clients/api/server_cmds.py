@@ -64,6 +64,60 @@ def db_current(
     print(f"current: {cur or '(empty database)'}  head: {head}  ({state})")
 
 
+def _first_start_token(settings: Any) -> Any:
+    """Without PARCAL_BOOTSTRAP_TOKEN, make (once) and reuse an admin token in the data dir.
+
+    The token is written to ``<data_dir>/admin-token`` (mode 0600) and printed, so a fresh
+    ``parcal serve`` can be used at once; set PARCAL_BOOTSTRAP_TOKEN to choose it yourself.
+    """
+    import os
+    import secrets
+
+    if settings.bootstrap_token:
+        return settings
+    path = Path(settings.data_dir) / "admin-token"
+    if path.is_file():
+        token = path.read_text().strip()
+    else:
+        token = "pcl_" + secrets.token_urlsafe(32)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(token + "\n")
+    print(f"parcal serve: admin token {token} (stored in {path})", flush=True)
+    os.environ["PARCAL_BOOTSTRAP_TOKEN"] = token  # the embedded worker child inherits it
+    return settings.model_copy(update={"bootstrap_token": token})
+
+
+def _start_controller_sim(settings: Any) -> tuple[Any, Any]:
+    """Run ``parcal controller-sim`` as a child on a socket in the data dir; wait until ready."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    sock = (Path(settings.data_dir) / "can.sock").resolve()
+    sock.parent.mkdir(parents=True, exist_ok=True)
+    if sock.exists():
+        sock.unlink()  # a stale socket of an earlier run
+    exe = Path(sys.executable).with_name("parcal")
+    cmd = [str(exe) if exe.exists() else "parcal", "controller-sim", "--socket", str(sock)]
+    cmd += ["--bitrate", "1000000", "--errors", "thesis"]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+    deadline = time.monotonic() + 30.0
+    while not sock.exists():
+        if proc.poll() is not None:
+            fail(f"controller-sim: exited with code {proc.returncode} before it was ready")
+        if time.monotonic() > deadline:
+            proc.kill()
+            fail(f"controller-sim: not ready on {sock} after 30 s")
+        time.sleep(0.05)
+    url = f"hub://{sock}"
+    os.environ["PARCAL_CONTROLLER_URL"] = url  # for the embedded worker child
+    print(f"parcal serve: controller simulator on {url}", flush=True)
+    return proc, settings.model_copy(update={"controller_url": url})
+
+
 def serve(
     host: Annotated[str, typer.Option(help="Bind address")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port")] = 8000,
@@ -73,25 +127,50 @@ def serve(
     no_worker: Annotated[
         bool, typer.Option("--no-worker", help="Do not start the embedded worker")
     ] = False,
+    with_controller_sim: Annotated[
+        bool,
+        typer.Option(
+            "--with-controller-sim",
+            help="Also run the PowerCube controller simulator (thesis robot with its errors) "
+            "and deploy to it by default",
+        ),
+    ] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "warning",
 ) -> None:
     """Upgrade the database, then serve the API (PARCAL_* environment variables configure it)."""
+    import os
+
     import uvicorn
 
     from service.app import create_app
     from service.db import upgrade
 
     settings = _settings(data_dir)
+    if data_dir is not None:
+        os.environ["PARCAL_DATA_DIR"] = str(data_dir)  # children (worker, simulator) agree
     try:
         upgrade(settings)
     except Exception as exc:
         fail(f"database: upgrade failed: {exc}")
-    app = create_app(settings)
-    if not no_worker and EMBEDDED_WORKER is not None:
-        EMBEDDED_WORKER(app, settings)
-    elif DISPATCHER is not None:
-        DISPATCHER(app, settings)
-    uvicorn.run(app, host=host, port=port, log_level=log_level, access_log=False)
+    settings = _first_start_token(settings)
+    sim = None
+    if with_controller_sim:
+        sim, settings = _start_controller_sim(settings)
+    try:
+        app = create_app(settings)
+        if not no_worker and EMBEDDED_WORKER is not None:
+            EMBEDDED_WORKER(app, settings)
+        elif DISPATCHER is not None:
+            DISPATCHER(app, settings)
+        print(f"parcal serve: API on http://{host}:{port} (OpenAPI at /docs)", flush=True)
+        uvicorn.run(app, host=host, port=port, log_level=log_level, access_log=False)
+    finally:
+        if sim is not None:
+            sim.terminate()
+            try:
+                sim.wait(10)
+            except Exception:
+                sim.kill()
 
 
 def register(app: typer.Typer) -> None:
