@@ -621,6 +621,43 @@ class Calls:
             headers=_headers(idempotency_key=key),
         )
 
+    def deploy_ref(
+        self,
+        config_id: int,
+        version: str,
+        controller: str | None = None,
+        move_alias: bool | None = None,
+        idempotency_key: str | None = None,
+    ) -> Call[m.Deployment]:
+        """Deploy a configuration's version by reference (``3``, ``v3``, ``approved``);
+        without ``controller`` the server's PARCAL_CONTROLLER_URL."""
+        key = _idem(idempotency_key, self.auto_idempotency)
+        body = _drop_none({"version": version, "controller": controller, "move_alias": move_alias})
+        return Call(
+            "POST",
+            f"/configurations/{config_id}/deployments",
+            _model(m.Deployment),
+            json=body,
+            headers=_headers(idempotency_key=key),
+        )
+
+    def list_deployments(
+        self,
+        version_id: int | None = None,
+        configuration_id: int | None = None,
+        status: str | None = None,
+        limit: int | None = None,
+        after: int | None = None,
+    ) -> Call[m.Page[m.Deployment]]:
+        params = {
+            "version_id": version_id,
+            "configuration_id": configuration_id,
+            "status": status,
+            "limit": limit,
+            "after": after,
+        }
+        return Call("GET", "/deployments", _page(m.Deployment), params=params)
+
     def get_deployment(self, deployment_id: int) -> Call[m.Deployment]:
         return Call("GET", f"/deployments/{deployment_id}", _model(m.Deployment))
 
@@ -1142,6 +1179,32 @@ class Client(_Base):
         """See :meth:`Calls.deploy`."""
         return self.send(self.calls.deploy(version_id, controller, idempotency_key))
 
+    def deploy_ref(
+        self,
+        config_id: int,
+        version: str,
+        controller: str | None = None,
+        move_alias: bool | None = None,
+        idempotency_key: str | None = None,
+    ) -> m.Deployment:
+        """See :meth:`Calls.deploy_ref`."""
+        return self.send(
+            self.calls.deploy_ref(config_id, version, controller, move_alias, idempotency_key)
+        )
+
+    def list_deployments(
+        self,
+        version_id: int | None = None,
+        configuration_id: int | None = None,
+        status: str | None = None,
+        limit: int | None = None,
+        after: int | None = None,
+    ) -> m.Page[m.Deployment]:
+        """See :meth:`Calls.list_deployments`."""
+        return self.send(
+            self.calls.list_deployments(version_id, configuration_id, status, limit, after)
+        )
+
     def get_deployment(self, deployment_id: int) -> m.Deployment:
         """See :meth:`Calls.get_deployment`."""
         return self.send(self.calls.get_deployment(deployment_id))
@@ -1572,6 +1635,32 @@ class AsyncClient(_Base):
     ) -> m.Deployment:
         """See :meth:`Calls.deploy`."""
         return await self.send(self.calls.deploy(version_id, controller, idempotency_key))
+
+    async def deploy_ref(
+        self,
+        config_id: int,
+        version: str,
+        controller: str | None = None,
+        move_alias: bool | None = None,
+        idempotency_key: str | None = None,
+    ) -> m.Deployment:
+        """See :meth:`Calls.deploy_ref`."""
+        return await self.send(
+            self.calls.deploy_ref(config_id, version, controller, move_alias, idempotency_key)
+        )
+
+    async def list_deployments(
+        self,
+        version_id: int | None = None,
+        configuration_id: int | None = None,
+        status: str | None = None,
+        limit: int | None = None,
+        after: int | None = None,
+    ) -> m.Page[m.Deployment]:
+        """See :meth:`Calls.list_deployments`."""
+        return await self.send(
+            self.calls.list_deployments(version_id, configuration_id, status, limit, after)
+        )
 
     async def get_deployment(self, deployment_id: int) -> m.Deployment:
         """See :meth:`Calls.get_deployment`."""

@@ -8,7 +8,7 @@ Groups (docs/cli.md)::
     parcal sessions   upload | list | show | download
     parcal jobs       submit [--wait] | list | show | progress | wait | cancel
     parcal versions   list | show | resolve | diff | aliases | alias | rollback | export | tag
-    parcal deploy     push [--wait] | show
+    parcal deploy     push [--wait] | list | show
     parcal schedules  create | list | show | enable | disable | delete
     parcal tokens     me | list | create | revoke
     parcal workflow   reconfigure [--wait] | show | list | resume | approve
@@ -664,16 +664,27 @@ deploy_app = typer.Typer(help="Deploy versions to robot controllers.", no_args_i
 @deploy_app.command("push")
 def deploy_push(
     version_id: int,
-    controller: Annotated[str, typer.Option(help="Controller bus, e.g. hub:///tmp/pc.sock")],
+    controller: Annotated[
+        str | None,
+        typer.Option(help="Controller bus, e.g. hub:///tmp/pc.sock (default: the server's)"),
+    ] = None,
     wait: Annotated[bool, typer.Option("--wait", help="Wait until it is pushed")] = False,
     timeout: Annotated[float, typer.Option(help="--wait: give up after seconds")] = 60.0,
     idempotency_key: Annotated[str | None, typer.Option(help="Retry-safe key")] = None,
     url: Url = DEFAULT_URL,
     token: Token = None,
 ) -> None:
-    """Deploy version VERSION_ID to a controller (the gateway workers push it)."""
+    """Deploy version VERSION_ID to a controller (a worker pushes it).
+
+    Without --controller the server's PARCAL_CONTROLLER_URL is used and the
+    ``deployed`` alias moves with the deployment.
+    """
     with _client(url, token) as c:
-        d = c.deploy(version_id, controller, idempotency_key=idempotency_key)
+        if controller is not None:
+            d = c.deploy(version_id, controller, idempotency_key=idempotency_key)
+        else:
+            v = c.get_version(version_id)
+            d = c.deploy_ref(v.configuration_id, v.label, idempotency_key=idempotency_key)
         if wait:
             try:
                 d = c.wait_deployment(d.id, timeout=timeout)
@@ -682,6 +693,29 @@ def deploy_push(
         _dump(d)
     if wait and d.status != "deployed":
         raise typer.Exit(1)
+
+
+@deploy_app.command("list")
+def deploy_list(
+    version: Annotated[int | None, typer.Option("--version", help="Version id")] = None,
+    config: Annotated[int | None, typer.Option("--config", help="Configuration id")] = None,
+    status: Annotated[str | None, typer.Option(help="pending, pushing, deployed, ...")] = None,
+    url: Url = DEFAULT_URL,
+    token: Token = None,
+    limit: Limit = 50,
+    after: After = 0,
+    as_json: AsJson = False,
+) -> None:
+    """List deployments."""
+    with _client(url, token) as c:
+        page = c.list_deployments(version, config, status, limit, after)
+    _page_out(
+        page,
+        as_json,
+        "deployments",
+        ["id", "version", "controller", "status", "detail", "created"],
+        lambda d: [d.id, d.version_id, d.controller, d.status, d.detail[:60], d.created_at],
+    )
 
 
 @deploy_app.command("show")

@@ -163,6 +163,11 @@ def serve(
         elif DISPATCHER is not None:
             DISPATCHER(app, settings)
         print(f"parcal serve: API on http://{host}:{port} (OpenAPI at /docs)", flush=True)
+        if sim is not None:  # uvicorn re-raises SIGTERM after its shutdown: exit through
+            import signal  # `finally` so that the simulator child is stopped too
+            import sys
+
+            signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
         uvicorn.run(app, host=host, port=port, log_level=log_level, access_log=False)
     finally:
         if sim is not None:

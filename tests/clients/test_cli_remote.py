@@ -357,6 +357,28 @@ def test_deploy_commands(
     assert sim.active_hash() == expected
     nowait = run_json(env, "deploy", "push", str(v1), "--controller", sim.bus_spec)
     assert nowait["status"] in ("pending", "pushing", "deployed")
+    listed = run_json(env, "deploy", "list", "--version", str(v1), "--json")["items"]
+    assert {d["id"], nowait["id"]} <= {x["id"] for x in listed}
+    assert str(d["id"]) in run(env, "deploy", "list", "--config", str(calibrated["cid"])).stdout
+
+
+def test_deploy_push_to_the_servers_controller(
+    env: dict[str, str], calibrated: dict[str, Any], sim: ControllerSimHandle, server: ServerHandle
+) -> None:
+    settings = server.app.state.settings
+    v2 = run_json(env, "versions", "resolve", str(calibrated["cid"]), "v2")
+    assert settings.controller_url is None
+    refused = run(env, "deploy", "push", str(v2["id"]), code=2)
+    assert refused.stderr.startswith("parcal: 422") and "controller" in refused.stderr
+    settings.controller_url = sim.bus_spec  # what parcal serve --with-controller-sim sets
+    try:
+        d = run_json(env, "deploy", "push", str(v2["id"]), "--wait", "--timeout", "30")
+    finally:
+        settings.controller_url = None
+    assert d["status"] == "deployed" and d["controller"] == sim.bus_spec
+    assert (
+        run_json(env, "versions", "resolve", str(calibrated["cid"]), "deployed")["id"] == v2["id"]
+    )
 
 
 # ----------------------------------------------------------------- schedules
@@ -560,3 +582,63 @@ def test_every_remote_command_is_tested_here() -> None:
     assert not missing, missing
     assert '"health"' in here
     assert '["demo"]' in (Path(__file__).parent / "test_demo.py").read_text()
+
+
+def test_serve_with_controller_sim_runs_the_quickstart(tmp_path: Path) -> None:
+    """``parcal serve --with-controller-sim`` as a real process, then the Quickstart commands."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    import kinematics
+    from clients.api.client import Client, ConnectionFailed
+    from clients.api.demo import free_port
+
+    token = "pcl_quickstart-admin-token-0123456789"
+    port = free_port()
+    data = tmp_path / "parcal-data"
+    proc_env = {
+        **os.environ,
+        "PARCAL_DATA_DIR": str(data),
+        "PARCAL_BOOTSTRAP_TOKEN": token,
+        "PARCAL_LOG_LEVEL": "WARNING",
+    }
+    proc_env.pop("PARCAL_CONTROLLER_URL", None)
+    cmd = [sys.executable, "-c", "from clients.api.cli import main; main()", "serve"]
+    proc = subprocess.Popen(
+        [*cmd, "--port", str(port), "--with-controller-sim"],
+        env=proc_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        with Client(url, token) as c:
+            t_end = time.monotonic() + 60
+            while True:
+                try:
+                    c.health_live()
+                    break
+                except ConnectionFailed:
+                    assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+                    assert time.monotonic() < t_end, "serve did not start"
+                    time.sleep(0.2)
+        env = {"PARCAL_URL": url, "PARCAL_TOKEN": token}
+        robot_json = Path(kinematics.__file__).parent / "data" / "thesis_robot.json"
+        assert run_json(env, "robots", "create", "cell-3", "--robot", str(robot_json))["id"] == 1
+        asm = tmp_path / "cell-3.assembly.json"
+        run(env, "workflow", "example-assembly", "--out", str(asm))
+        r = run(env, "workflow", "reconfigure", "1", "--assembly", str(asm), *PLAN_ARGS)
+        assert "workflow 1 succeeded: v2 deployed" in r.stdout
+        shown = run_json(env, "workflow", "show", "1")
+        assert shown["params"]["controller"].startswith("hub://")
+        versions = run(env, "versions", "list", "2").stdout
+        assert "deployed" in versions and "end-effector" in versions
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=30)[0]
+    assert "controller simulator on hub://" in out
+    sock = Path(shown["params"]["controller"].removeprefix("hub://"))
+    assert not sock.exists()  # the simulator child stopped with the server
