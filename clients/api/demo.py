@@ -141,34 +141,6 @@ def spawn_controller_sim(socket_path: str | Path, timeout: float = 30.0) -> Cont
     return ControllerSimProcess(proc, path, f"hub://{path}")
 
 
-def attach_controller_sim(settings: Any) -> ControllerSimProcess:
-    """For ``parcal serve --with-controller-sim``: spawn the simulator, point the settings
-    (and ``PARCAL_CONTROLLER_URL`` for the worker children) at it, stop it at exit.
-
-    The socket is ``<data_dir>/controller.sock``, or a temporary directory when that
-    path is too long for a Unix socket (108 bytes).
-    """
-    import atexit
-    import os
-
-    data_dir = Path(settings.data_dir).resolve()
-    data_dir.mkdir(parents=True, exist_ok=True)
-    path = data_dir / "controller.sock"
-    if len(str(path)) > 100:
-        path = Path(tempfile.mkdtemp(prefix="parcal-ctl-")) / "controller.sock"
-    sim = spawn_controller_sim(path)
-    atexit.register(sim.stop)
-    settings.controller_url = sim.bus_spec
-    os.environ["PARCAL_CONTROLLER_URL"] = sim.bus_spec
-    print(
-        f"parcal serve: controller simulator on {sim.bus_spec} "
-        "(thesis robot with the Table 6.1-6.2 errors; PARCAL_CONTROLLER_URL)",
-        file=sys.stderr,
-        flush=True,
-    )
-    return sim
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
