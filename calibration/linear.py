@@ -111,6 +111,7 @@ _DEFAULTS: dict[str, Any] = {
     "fk_max_iter": 15,
     "damping": 1e-2,
     "passive_update": "one-step",
+    "validation": None,  # optional list of Session for held-out metrics
 }
 
 
@@ -703,6 +704,7 @@ class _Problem:
     gauge: gg.Gauge
     opts: dict[str, Any]
     rows_per_pose: int
+    q_val: Array | None = None  # held-out joint readings (options.validation)
 
 
 def _setup(
@@ -710,6 +712,12 @@ def _setup(
 ) -> _Problem:
     opts = _options(options)
     q = gather_joint_values(robot, sessions)
+    val = checks.validation_sessions(opts["validation"])
+    q_val = (
+        None
+        if val is None
+        else checks.joint_values(robot, val, name="options.validation", style="pose-in-field")
+    )
     start = robot.replace(leg_end_distances=np.asarray(robot.distances, dtype=float).copy())
     layout = ParameterLayout.for_robot(start, distances=True)
     L = float(opts["length_scale"] or _length_scale(start))
@@ -740,7 +748,7 @@ def _setup(
             field="sessions",
         )
     metric = METRIC_DISTANCE if name == "linear-distance" else METRIC_RESIDUE
-    return _Problem(name, metric, start, robot, q, layout, gauge, opts, rows)
+    return _Problem(name, metric, start, robot, q, layout, gauge, opts, rows, q_val)
 
 
 class _Engine:
@@ -1103,7 +1111,7 @@ def _run(
     r_all, _ = eng.linearise(np.arange(P), need_rows=False)
     per_pose = _pose_residual(r_all)
     inl = ~outliers
-    metrics = _metrics(prob.robot, cal, prob.q[inl], o)
+    metrics = _metrics(prob.robot, cal, prob.q[inl], o, prob.q_val)
     step = eng.last_step
     first = eng.solver.first
     ident = identified_errors(
@@ -1158,19 +1166,26 @@ def _run(
     )
 
 
-def _metrics(start: Robot, cal: Robot, q: Array, o: dict[str, Any]) -> dict[str, Any]:
-    """Eqs. 5.34 and 5.49 before / after on the (inlier) calibration poses."""
-    out: dict[str, Any] = {}
-    for key, rob in (("before", start), ("after", cal)):
-        dist = distance_residuals(rob, q)
-        m: dict[str, float] = {METRIC_DISTANCE: float(np.mean(np.abs(dist)))}
-        if rob.passive_mask.any() and rob.passive_mask.sum() <= rob.n_legs:
-            pred = predict_passive(rob, q, tol=o["fk_tol"], max_iter=o["fk_max_iter"])
-            ok = pred.converged
-            res = q[ok][:, rob.passive_mask] - pred.q[ok][:, rob.passive_mask]
-            m[METRIC_RESIDUE] = float(np.sqrt(np.mean(res**2))) if ok.any() else float("nan")
-        out[key] = m
-    return checks.before_after((out["before"], out["after"]))
+def _metrics(
+    start: Robot, cal: Robot, q: Array, o: dict[str, Any], q_val: Array | None = None
+) -> dict[str, Any]:
+    """Eqs. 5.34 and 5.49 before / after on the (inlier) calibration poses and, when
+    validation sessions are given, on those held-out poses."""
+
+    def pair(qq: Array) -> tuple[dict[str, float], dict[str, float]]:
+        out: dict[str, dict[str, float]] = {}
+        for key, rob in (("before", start), ("after", cal)):
+            dist = distance_residuals(rob, qq)
+            m: dict[str, float] = {METRIC_DISTANCE: float(np.mean(np.abs(dist)))}
+            if rob.passive_mask.any() and rob.passive_mask.sum() <= rob.n_legs:
+                pred = predict_passive(rob, qq, tol=o["fk_tol"], max_iter=o["fk_max_iter"])
+                ok = pred.converged
+                res = qq[ok][:, rob.passive_mask] - pred.q[ok][:, rob.passive_mask]
+                m[METRIC_RESIDUE] = float(np.sqrt(np.mean(res**2))) if ok.any() else float("nan")
+            out[key] = m
+        return out["before"], out["after"]
+
+    return checks.before_after(pair(q), None if q_val is None else pair(q_val))
 
 
 @register("linear-distance")

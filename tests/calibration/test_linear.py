@@ -422,3 +422,20 @@ def test_residue_passive_update_modes_agree(data: Data) -> None:
     with pytest.raises(CalibrationError) as exc:
         calibrate(data.nominal, [data.noisy], "linear-residue", {"passive_update": "exact"})
     assert exc.value.field == "options.passive_update"
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_validation_sessions_give_held_out_metrics(data: Data, method: str) -> None:
+    """``options.validation`` (as the service's jobs pass it) adds held-out metrics that
+    agree with the independent metrics module; bad held-out data names the field."""
+    res = calibrate(data.nominal, [data.ideal], method, {"validation": [data.held]})
+    val = res.metrics["validation"]
+    assert set(val) == {"before", "after"}
+    before = val["before"]["mean_leg_end_distance_error_mm"]
+    after = val["after"]["mean_leg_end_distance_error_mm"]
+    assert before > 1.0 and after < 1e-6
+    independent = metrics.evaluate(res.robot, [data.held])
+    assert after == pytest.approx(independent["leg_end_distance_error_mm"]["mean"], abs=1e-9)
+    bad = Session(kind="self-calibration", q=data.held.q[:, :5])
+    with pytest.raises(CalibrationError, match=r"options\.validation\[0\]\.joint_values"):
+        calibrate(data.nominal, [data.ideal], method, {"validation": [bad]})

@@ -191,8 +191,10 @@ def test_job_request_validation(backend: Backend) -> None:
     assert backend.as_("viewer").post("/jobs", json=cases[0][0]).status_code == 403
 
 
-def test_run_job_with_real_nonlinear_method(backend: Backend) -> None:
-    """The nonlinear self-calibration on simulated sessions of the thesis robot's true errors."""
+@pytest.mark.parametrize("method", ["nonlinear", "linear-distance", "linear-residue"])
+def test_run_job_with_real_self_calibration_method(backend: Backend, method: str) -> None:
+    """Each self-calibration method on simulated sessions of the thesis robot's true errors,
+    with a held-out validation session."""
     sim = pytest.importorskip("calibration.simulation")
     from kinematics.examples import thesis_robot
 
@@ -212,14 +214,18 @@ def test_run_job_with_real_nonlinear_method(backend: Backend) -> None:
             "configuration_id": cid,
             "session_ids": [sids[0]],
             "validation_session_ids": [sids[1]],
-            "method": "nonlinear",
+            "method": method,
         },
     )
     jid = r.json()["id"]
     assert run_job(backend.db.write, jid) == "succeeded", op.get(f"/jobs/{jid}").json()["error"]
     job = op.get(f"/jobs/{jid}").json()
     v = op.get(f"/versions/{job['result_version_id']}").json()
-    assert "validation" in v["metrics"]
+    held_out = v["metrics"]["validation"]
+    assert (
+        held_out["after"]["mean_leg_end_distance_error_mm"]
+        < 0.1 * (held_out["before"]["mean_leg_end_distance_error_mm"])
+    )
     assert len(op.get(f"/jobs/{jid}/progress?limit=1000").json()["items"]) >= 1
     # the calibrated leg-end distances reproduce the true ones far better than the nominal
     cal = Robot.from_dict(v["robot"])
