@@ -177,6 +177,25 @@ def solve_passive(robot: Robot, q_act: Array, q_passive0: Array) -> Array:
     return np.asarray(sol.x, dtype=float)
 
 
+def solve_passive_path(
+    robot: Robot, q_from: Array, q_to: Array, q_passive0: Array, max_step: float = 0.05
+) -> Array:
+    """Passive values at ``q_to``, followed continuously from ``(q_from, q_passive0)``.
+
+    A real mechanism cannot jump to another assembly mode on the way, but a single
+    solve from the old passive values can after a long move; so the actuated values
+    are walked in steps of at most ``max_step`` (rad or mm), each solve warm-started
+    from the previous one.
+    """
+    q_from = np.asarray(q_from, dtype=float)
+    q_to = np.asarray(q_to, dtype=float)
+    n = max(1, int(np.ceil(float(np.max(np.abs(q_to - q_from), initial=0.0)) / max_step)))
+    qp = np.asarray(q_passive0, dtype=float)
+    for k in range(1, n + 1):
+        qp = solve_passive(robot, q_from + (q_to - q_from) * (k / n), qp)
+    return qp
+
+
 def true_robot_from_errors(robot: Robot, errors: dict[str, Any]) -> Robot:
     """A simulated true robot: ``T0_true = expm(hat(dt)) T0`` for every dyad (thesis Table 6.1).
 
@@ -373,6 +392,8 @@ class ControllerSim:
         self.notifier: can.Notifier | None = None
         self.stack: isotp.NotifierBasedCanStack | None = None
         self._q_cache: tuple[tuple[float, ...], Array] | None = None
+        # actuated values of the last passive solve, the start of the next continuation
+        self._q_act_solved: Array | None = None
 
     # -------------------------------------------------------------- lifecycle
     def start(self) -> ControllerSim:
@@ -407,8 +428,12 @@ class ControllerSim:
         key = tuple(q_act.tolist())
         if self._q_cache is not None and self._q_cache[0] == key:
             return self._q_cache[1].copy()
-        qp = solve_passive(self.true_robot, q_act, self._q_passive)
+        if self._q_act_solved is None:
+            qp = solve_passive(self.true_robot, q_act, self._q_passive)
+        else:
+            qp = solve_passive_path(self.true_robot, self._q_act_solved, q_act, self._q_passive)
         self._q_passive = qp
+        self._q_act_solved = q_act
         q = np.empty(self.true_robot.n_joints)
         q[self.true_robot.actuated_mask] = q_act
         q[self.true_robot.passive_mask] = qp

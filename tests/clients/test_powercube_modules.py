@@ -189,3 +189,38 @@ def test_lost_module_frames_are_resent() -> None:
         simulated_link(gateway_kwargs={"module_tries": 0}),
     ):
         pass
+
+
+def test_encoder_readings_follow_the_mechanism_continuously() -> None:
+    """After a long move the simulated encoders stay on the assembly mode the robot started
+    in: the coarse continuation agrees with a fine one, and the loops close."""
+    from clients.powercube.controller_sim import solve_passive, solve_passive_path
+    from kinematics.examples import thesis_errors
+
+    robot = thesis_robot()
+    home = robot.flatten_q(thesis_errors()["home"]["joint_values"])
+    act, pas = robot.actuated_mask, robot.passive_mask
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        target = home[act] + rng.uniform(-0.35, 0.35, act.sum())
+        coarse = solve_passive_path(robot, home[act], target, home[pas])
+        fine = solve_passive_path(robot, home[act], target, home[pas], max_step=0.005)
+        np.testing.assert_allclose(coarse, fine, atol=1e-9)
+        q = home.copy()
+        q[act], q[pas] = target, coarse
+        ends = robot.leg_end_positions(q)
+        d = np.linalg.norm(np.roll(ends, -1, axis=0) - ends, axis=1)
+        np.testing.assert_allclose(d, robot.platform_distances, atol=1e-8)
+    # a long move on which one solve from the old readings jumps to another assembly mode
+    target = home[act] + np.array([0.379, 0.001, -0.846, -0.023, -0.574, -0.735])
+    fine = solve_passive_path(robot, home[act], target, home[pas], max_step=0.005)
+    coarse = solve_passive_path(robot, home[act], target, home[pas])
+    np.testing.assert_allclose(coarse, fine, atol=1e-9)
+    jumped = solve_passive(robot, target, home[pas])
+    assert np.max(np.abs(jumped - fine)) > 0.5
+    # zero-length move: the plain solve
+    np.testing.assert_allclose(
+        solve_passive_path(robot, home[act], home[act], home[pas]),
+        solve_passive(robot, home[act], home[pas]),
+        atol=1e-12,
+    )
