@@ -337,7 +337,9 @@ def _sp3_core(
     num = nu2 + nv2 - dp2
     den2 = 4.0 * nu2 * nv2
     disc = den2 - num * num  # (2|u'||v'| sin)^2, >= 0 when solvable
-    lim_root = tol_root * (den2 + num * num)
+    # disc = den2 - num^2 inherits the rounding of num (~eps (|u'|^2 + |v'|^2 + delta^2))
+    # amplified by 2 |num|: a tangent case must not be lost to it
+    lim_root = tol_root * (den2 + num * num + 2.0 * np.abs(num) * (nu2 + nv2 + delta**2))
     lim = tol * scale
     dp_ok = dp2 >= -lim * scale
     # Axis through p or q: the distance does not depend on theta.

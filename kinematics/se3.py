@@ -80,8 +80,13 @@ def _coeffs(theta: Array) -> tuple[Array, Array, Array]:
     t = np.where(small, 1.0, theta)
     t2 = t * t
     A = np.where(small, 1.0 - theta**2 / 6.0, np.sin(t) / t)
-    B = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(t)) / t2)
-    C = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (t - np.sin(t)) / (t2 * t))
+    # 1 - cos t = 2 sin^2(t/2): no cancellation at small angles (B multiplies w^ in the
+    # translation, so its relative error would be amplified by 1/t there)
+    B = np.where(small, 0.5 - theta**2 / 24.0, 2.0 * np.sin(0.5 * t) ** 2 / t2)
+    # t - sin t cancels below ~0.05 rad: use the series there (truncation < 1e-18)
+    th2 = theta * theta
+    C_series = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0 - th2 * th2 * th2 / 362880.0
+    C = np.where(theta < 0.05, C_series, (t - np.sin(t)) / (t2 * t))
     return A, B, C
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -236,6 +236,8 @@ def test_sp2_property_known_solution_found(w1, w2, t1, t2, p, r) -> None:
 
 @settings(max_examples=150, deadline=None)
 @given(_unit_vec, _angle, _pt, _pt, _pt)
+# a tangent case (theta = 0 is a double root) once lost to rounding of delta
+@example(w=(0.0, 1.0, 1.0), t=0.0, p=(0.0, 0.0, 0.0), q=(0.0, 0.0, 164.0), r=(0.0, 1.0, 0.0))
 def test_sp3_property_distance_reproduced(w, t, p, q, r) -> None:
     a = np.array(w) / np.linalg.norm(w)
     p, q, r = np.array(p), np.array(q), np.array(r)

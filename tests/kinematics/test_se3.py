@@ -245,3 +245,15 @@ def test_check_transform_reasons() -> None:
     nearly[:3, :3] *= 1 + 1e-9
     assert se3.check_transform(nearly) is None
     assert se3.check_transform(nearly, tol=1e-12) is not None
+
+
+@pytest.mark.parametrize("angle", [1e-8, 1e-7, 1e-6, 3e-6, 1e-5, 1e-4, 1e-3, 0.049, 0.051])
+def test_exp_translation_accurate_at_small_angles(angle: float) -> None:
+    """The translation of exp must not lose digits to 1 - cos t or t - sin t cancellation
+    (the error was ~eps |v| / t before the half-angle form), oracle scipy.linalg.expm."""
+    from scipy.linalg import expm
+
+    rng = np.random.default_rng(7)
+    axis = rng.normal(size=3)
+    xi = np.concatenate([rng.uniform(-500, 500, 3), axis / np.linalg.norm(axis) * angle])
+    np.testing.assert_allclose(se3.exp(xi), expm(se3.hat(xi)), rtol=0, atol=1e-12)
