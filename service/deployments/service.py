@@ -136,7 +136,8 @@ def open_gateway(controller: str, layout: Robot) -> Iterator[Any]:
 
     bus = open_bus(controller)
     try:
-        gw = Gateway(bus, layout)
+        # generous: a worker on a loaded host may be scheduled late; lost frames are resent
+        gw = Gateway(bus, layout, module_timeout=0.25)
         try:
             yield gw
         finally:
