@@ -66,3 +66,12 @@ def _shared_dir() -> Path:
 
 
 SHARED = _shared_dir()
+
+
+# CI runs hypothesis derandomized (the same examples on every run, so a submission's CI
+# result is reproducible); local runs keep exploring new examples.
+from hypothesis import settings as _hyp_settings  # noqa: E402
+
+_hyp_settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI") == "true":
+    _hyp_settings.load_profile("ci")
