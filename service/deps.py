@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated
 
-from fastapi import Depends, Query, Request
+from fastapi import Depends, Header, Query, Request
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -139,3 +139,10 @@ def request_id(request: Request) -> str | None:
 
 
 RequestId = Annotated[str | None, Depends(request_id)]
+
+
+#: The Idempotency-Key header of the POSTs that start work (sessions, jobs, versions,
+#: deployments, workflows).
+IdemKey = Annotated[
+    str | None, Header(description="Retries with the same key return the first response")
+]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Header, Query, Request
+from fastapi import APIRouter, Body, Query, Request
 from starlette.responses import Response
 
 from service.common.examples import ex
@@ -25,16 +25,21 @@ from service.common.http import (
 from service.common.jsonutil import canonical_hash, dumps, json_response
 from service.deployments import service as dsvc
 from service.deployments.models import COLLECTION_STATES, DEPLOYMENT_STATES
-from service.deps import AppSettings, DbSession, Deployer, Operator, Pagination, RequestId, Viewer
+from service.deps import (
+    AppSettings,
+    DbSession,
+    Deployer,
+    IdemKey,
+    Operator,
+    Pagination,
+    RequestId,
+    Viewer,
+)
 from service.problems import invalid
 from service.robots.service import get_configuration
 from service.versions import service as vsvc
 
 router = APIRouter(tags=["deployments"])
-
-IdemKey = Annotated[
-    str | None, Header(description="Retries with the same key return the first response")
-]
 
 
 def _dispatch(request: Request, hook: str, ident: int) -> None:

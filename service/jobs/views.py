@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Header, Query, Request
+from fastapi import APIRouter, Body, Query, Request
 from starlette.responses import Response
 
 from service.common.examples import JOB_OUT, ok
@@ -16,7 +16,7 @@ from service.common.http import (
     request_fingerprint,
 )
 from service.common.jsonutil import canonical_hash, dumps, json_response
-from service.deps import DbSession, Operator, Pagination, Viewer
+from service.deps import DbSession, IdemKey, Operator, Pagination, Viewer
 from service.jobs import service as svc
 from service.jobs.models import JOB_STATUSES
 from service.problems import invalid
@@ -53,9 +53,7 @@ def post_job(
     db: DbSession,
     who: Operator,
     body: Annotated[dict[str, Any], Body(openapi_examples=_JOB_EXAMPLES)],
-    idempotency_key: Annotated[
-        str | None, Header(description="Retries with the same key return the first response")
-    ] = None,
+    idempotency_key: IdemKey = None,
 ) -> Response:
     fingerprint = request_fingerprint(request, canonical_hash(body).encode())
     replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)

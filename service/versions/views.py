@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Header, Query, Request
+from fastapi import APIRouter, Body, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
@@ -17,17 +17,13 @@ from service.common.http import (
     request_fingerprint,
 )
 from service.common.jsonutil import RawJSON, canonical_hash, dumps, json_response, require_finite
-from service.deps import DbSession, Deployer, Operator, Pagination, RequestId, Viewer
+from service.deps import DbSession, Deployer, IdemKey, Operator, Pagination, RequestId, Viewer
 from service.problems import Problem, invalid
 from service.robots.service import get_configuration
 from service.robots.validation import validate_robot
 from service.versions import service as svc
 
 router = APIRouter(tags=["versions"])
-
-IdemKey = Annotated[
-    str | None, Header(description="Retries with the same key return the first response")
-]
 
 
 @router.get(
