@@ -1,27 +1,62 @@
 # Quickstart targets: `make serve` (set up + run the service), `make test` (set up + run the tests).
+# Every install comes from the lock files: uv.lock (runtime + dev, all tools) and
+# tools/uv.lock (uv itself, hash-pinned). Refresh them with `make lock`.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+TOOLS := .tools
+UV := $(TOOLS)/bin/uv
+export UV_PROJECT_ENVIRONMENT := $(VENV)
+export UV_PYTHON := $(PY)
+export UV_PYTHON_DOWNLOADS := never
+export UV_NO_PROGRESS := 1
 
-.PHONY: setup serve test lint bench
+.PHONY: setup setup-runtime serve test lint lock lock-check fuzz chaos bench
 
-$(STAMP): pyproject.toml
-	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
-	touch $(STAMP)
+$(UV): tools/uv.lock
+	$(PY) -m venv $(TOOLS)
+	$(TOOLS)/bin/pip install -q --require-hashes --no-deps -r tools/uv.lock
+	touch $(UV)
 
-setup: $(STAMP)
+$(VENV)/.dev: $(UV) uv.lock pyproject.toml
+	$(UV) sync --locked --extra dev -q
+	touch $@
 
-serve: $(STAMP)
+setup: $(VENV)/.dev
+
+# Runtime dependencies only (what the Dockerfile installs too).
+setup-runtime: $(UV)
+	$(UV) sync --locked -q
+
+serve: $(VENV)/.dev
 	$(BIN)/parcal serve --with-controller-sim
 
-test: $(STAMP)
+# Fails when pyproject.toml and uv.lock disagree.
+lock-check: $(UV)
+	$(UV) lock --check
+
+lock: $(UV)
+	$(UV) lock --upgrade
+
+test: $(VENV)/.dev lock-check
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+
 	$(BIN)/pytest -n 2 --dist loadgroup -q
 
-lint: $(STAMP)
+lint: $(VENV)/.dev
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+
+
+# Hypothesis at random with many examples (CI replays derandomised examples), plus a
+# bounded schemathesis run against the OpenAPI document.
+fuzz: $(VENV)/.dev
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest -n 2 -q -m "not slow" -p no:cacheprovider tests/kinematics tests/calibration
+	$(BIN)/python -m bench.fuzz_api
+
+chaos: $(VENV)/.dev
+	$(BIN)/python -m bench.chaos
+
+bench: $(VENV)/.dev
+	$(BIN)/python -m bench.run_all

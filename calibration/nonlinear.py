@@ -67,6 +67,8 @@ from kinematics import se3
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
+IntArray = np.ndarray[Any, np.dtype[np.intp]]
+
 METHOD = "nonlinear"
 METRIC = "mean_leg_end_distance_error_mm"
 
@@ -134,7 +136,7 @@ def layout_for(robot: Robot) -> ParameterLayout:
     return ParameterLayout.for_robot(robot)
 
 
-def leg_pairs(robot: Robot) -> tuple[Array, Array, Array]:
+def leg_pairs(robot: Robot) -> tuple[IntArray, IntArray, Array]:
     """Leg pairs ``(i, j)`` of the objective and their nominal distances ``a_ij`` (mm).
 
     Consecutive pairs (1-2, 2-3, ..., N-1) take :attr:`Robot.distances`; with more
@@ -156,7 +158,7 @@ def leg_pairs(robot: Robot) -> tuple[Array, Array, Array]:
             ii.append(i)
             jj.append(j)
             aa.append(float(np.linalg.norm(P[i] - P[j])))
-    return np.array(ii), np.array(jj), np.array(aa)
+    return np.array(ii, dtype=np.intp), np.array(jj, dtype=np.intp), np.array(aa, dtype=float)
 
 
 # ------------------------------------------------------------------ the model
@@ -308,7 +310,11 @@ def observable_basis(J: Array, expected_rank: int, rank_tol: float) -> tuple[Arr
     numerical rank when it reaches ``expected_rank`` (the count from the joint
     types, a lower bound on the gauge: the caller refuses data below it).
     """
-    _, s, Vt = np.linalg.svd(J, full_matrices=True)
+    # The right singular vectors of J are those of its triangular factor R (n x n): a
+    # reduced QR keeps the memory linear in the poses, where a full SVD of J would
+    # build a (rows x rows) U that is never used.
+    R = np.linalg.qr(J, mode="r") if J.shape[0] > J.shape[1] else J
+    _, s, Vt = np.linalg.svd(R, full_matrices=True)
     rank = int(np.sum(s > rank_tol * s[0])) if s.size else 0
     return Vt[: max(rank, expected_rank)].T, s, rank
 
