@@ -166,7 +166,10 @@ def analyse(
     live = c > 1e-12 * (float(c.max()) if c.size else 0.0)
     c = np.where(live, c, 1.0)
     Ae = np.where(live[None, :], A / c[None, :], 0.0)
-    _, s, Vt = np.linalg.svd(Ae, full_matrices=True)
+    # singular values and right vectors of Ae are those of its n x n triangular factor:
+    # memory linear in the rows (a full SVD of Ae would build an m x m U)
+    Rf = np.linalg.qr(Ae, mode="r") if m > n else Ae
+    _, s, Vt = np.linalg.svd(Rf, full_matrices=True)
     smax = float(s[0]) if s.size and s[0] > 0 else 1.0
     rank = int(np.count_nonzero(s > rtol * smax)) if s.size else 0
     sv = s / smax
