@@ -14,7 +14,7 @@ from fastapi.openapi.utils import get_openapi
 from sqlalchemy import inspect
 
 from service.audit.views import router as audit_router
-from service.auth.service import TokenCache, ensure_bootstrap
+from service.auth.authn import Authenticator, FailureLimiter, TokenCache, install_bootstrap
 from service.auth.views import router as auth_router
 from service.compute.views import router as compute_router
 from service.db import Database
@@ -64,9 +64,14 @@ def create_app(
             f"no parcal schema in {db.engine.url.render_as_string(hide_password=True)}: "
             "run `parcal db upgrade` (or `parcal serve`, which upgrades on start)"
         )
+    auth = Authenticator(
+        TokenCache(settings.token_cache_seconds),
+        FailureLimiter(settings.auth_failure_burst, settings.auth_failure_rate),
+    )
     if settings.bootstrap_token:
         with db.transaction() as session:
-            ensure_bootstrap(session, settings.bootstrap_token)
+            boot_id = install_bootstrap(session, settings.bootstrap_token)
+        auth.set_bootstrap(settings.bootstrap_token, boot_id)
 
     app = FastAPI(
         title="parcal",
@@ -86,7 +91,8 @@ def create_app(
     )
     app.state.settings = settings
     app.state.db = db
-    app.state.token_cache = TokenCache(settings.token_cache_seconds)
+    app.state.auth = auth
+    app.state.token_cache = auth.cache
     app.state.metrics = Metrics()
     app.state.version_cache = VersionCache(settings.version_labels_cache_seconds)
     app.state.dispatch_job = dispatch_job

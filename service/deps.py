@@ -9,8 +9,9 @@ from fastapi import Depends, Header, Query, Request
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
+from service.auth.authn import Authenticator, too_many
 from service.auth.models import Role
-from service.auth.service import Principal, TokenCache, hash_token, lookup
+from service.auth.service import Principal, hash_token
 from service.common.http import Page
 from service.db import Database
 from service.problems import Problem
@@ -69,27 +70,37 @@ def _check_header(request: Request) -> str:
     return token
 
 
-def _lookup(request: Request, token: str) -> Principal | None:
+def _verify(request: Request, token: str) -> Principal | None:
+    auth: Authenticator = request.app.state.auth
     with get_database(request).read() as session:
-        return lookup(session, token)
+        return auth.verify(session, token)
 
 
 async def get_principal(request: Request) -> Principal:
     """The caller's principal from ``Authorization: Bearer``; 401 otherwise.
 
-    A cache hit costs a dict lookup on the event loop. A miss queries the
-    database in the threadpool: blocking the loop on a pooled connection could
-    deadlock, because the loop is what returns connections (session teardown).
+    A cache hit costs a dict lookup on the event loop. Otherwise the client
+    address's failed-auth bucket is checked (429 when empty), a malformed token
+    is refused without a lookup, and a well-formed one is verified in the
+    threadpool: blocking the loop on a pooled connection could deadlock, because
+    the loop is what returns connections (session teardown). See
+    :mod:`service.auth.authn`.
     """
     token = _check_header(request)
-    cache: TokenCache = request.app.state.token_cache
+    auth: Authenticator = request.app.state.auth
     h = hash_token(token)
-    principal = cache.get(h)
+    principal = auth.cache.get(h)
     if principal is None:
-        principal = await run_in_threadpool(_lookup, request, token)
+        address = request.client.host if request.client else "unknown"
+        wait = auth.limiter.retry_after(address)
+        if wait is not None:
+            raise too_many(wait)
+        if auth.well_formed(token):
+            principal = await run_in_threadpool(_verify, request, token)
         if principal is None:
+            auth.limiter.failed(address)
             raise _unauthorized("the API token is unknown or revoked")
-        cache.put(h, principal)
+        auth.cache.put(h, principal)
     request.state.principal = principal
     return principal
 

@@ -26,7 +26,9 @@ class Settings(BaseSettings):
     result_backend_url: str | None = None
     controller_url: str | None = Field(default=None, description="PowerCube gateway address.")
     bootstrap_token: str | None = Field(
-        default=None, description="Admin token inserted on first start if not yet stored."
+        default=None,
+        description="Admin token installed at start (salted scrypt hash) if not yet stored, "
+        "and again if no active admin token exists (docs/operations.md, Security).",
     )
     max_request_bytes: int = Field(default=16 * 1024 * 1024, ge=1024)
     max_poses: int = Field(default=10_000, ge=1, description="Poses per session / request.")
@@ -36,6 +38,15 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
     token_cache_seconds: float = Field(
         default=5.0, ge=0.0, description="How long a verified token is trusted without a lookup."
+    )
+    auth_failure_burst: int = Field(
+        default=20,
+        ge=0,
+        description="Failed authentications a client address may make in a row before 429 "
+        "(token bucket; 0 turns the limiter off).",
+    )
+    auth_failure_rate: float = Field(
+        default=1.0, gt=0.0, description="Failed authentications per second an address regains."
     )
     version_labels_cache_seconds: float = Field(
         default=1.0,

@@ -64,27 +64,48 @@ def db_current(
     print(f"current: {cur or '(empty database)'}  head: {head}  ({state})")
 
 
+def _private_dir(path: Path) -> None:
+    """Create ``path`` (and its parents) with mode 0700 if it does not exist yet."""
+    if not path.exists():
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+
+
 def _first_start_token(settings: Any) -> Any:
     """Without PARCAL_BOOTSTRAP_TOKEN, make (once) and reuse an admin token in the data dir.
 
-    The token is written to ``<data_dir>/admin-token`` (mode 0600) and printed, so a fresh
-    ``parcal serve`` can be used at once; set PARCAL_BOOTSTRAP_TOKEN to choose it yourself.
+    The token is written to ``<data_dir>/admin-token`` (mode 0600, in a 0700 directory
+    when serve creates it) and printed once, when it is generated, so that a fresh
+    ``parcal serve`` can be used at once. A later start reuses the file and prints only
+    where the token is kept, never the token (docs/operations.md, "Security"). Set
+    PARCAL_BOOTSTRAP_TOKEN to choose the token yourself.
     """
     import os
-    import secrets
+    import stat
+
+    from service.auth.service import new_token
 
     if settings.bootstrap_token:
         return settings
     path = Path(settings.data_dir) / "admin-token"
     if path.is_file():
         token = path.read_text().strip()
+        mode = stat.S_IMODE(path.stat().st_mode)
+        if mode & 0o077:
+            os.chmod(path, 0o600)
+            print(f"parcal serve: {path} was readable by others; now mode 0600", flush=True)
+        print(f"parcal serve: using the admin token kept in {path}", flush=True)
     else:
-        token = "pcl_" + secrets.token_urlsafe(32)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        token = new_token()
+        _private_dir(path.parent)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "w") as fh:
             fh.write(token + "\n")
-    print(f"parcal serve: admin token {token} (stored in {path})", flush=True)
+        os.chmod(path, 0o600)  # whatever the umask
+        print(
+            f"parcal serve: generated an admin token (shown only this once; kept in {path}, "
+            f"mode 0600): {token}",
+            flush=True,
+        )
     os.environ["PARCAL_BOOTSTRAP_TOKEN"] = token  # the embedded worker child inherits it
     return settings.model_copy(update={"bootstrap_token": token})
 
@@ -148,6 +169,7 @@ def serve(
     settings = _settings(data_dir)
     if data_dir is not None:
         os.environ["PARCAL_DATA_DIR"] = str(data_dir)  # children (worker, simulator) agree
+    _private_dir(Path(settings.data_dir))  # 0700 when serve creates it (the admin token)
     try:
         upgrade(settings)
     except Exception as exc:

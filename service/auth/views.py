@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Request
+from fastapi import APIRouter, Body, Path, Request
 from pydantic import BaseModel, Field
 from sqlalchemy import select
 from starlette.responses import Response
@@ -17,6 +17,13 @@ from service.common.jsonutil import json_response
 from service.deps import Admin, DbSession, Pagination, RequestId, Viewer
 
 router = APIRouter(tags=["tokens"])
+
+#: A canonical positive integer id: no sign, no leading zero, no spaces or decimals
+#: (``1.0``, `` 1``, ``+1`` and ``01`` are not token 1).
+TOKEN_ID_PATTERN = r"^[1-9][0-9]{0,9}$"
+TokenId = Annotated[
+    str, Path(pattern=TOKEN_ID_PATTERN, description="Token id (a positive integer)")
+]
 
 
 class TokenCreate(BaseModel):
@@ -60,11 +67,15 @@ def post_token(
     )
 
 
-@router.delete("/tokens/{token_id}", status_code=204, summary="Revoke a token (admin)")
+@router.delete(
+    "/tokens/{token_id}",
+    status_code=204,
+    summary="Revoke a token (admin); the last active admin token cannot be revoked (409)",
+)
 def delete_token(
-    token_id: int, db: DbSession, who: Admin, rid: RequestId, request: Request
+    token_id: TokenId, db: DbSession, who: Admin, rid: RequestId, request: Request
 ) -> Response:
-    row = revoke_token(db, token_id)
+    row = revoke_token(db, int(token_id))
     record(db, who, "token.revoke", f"tokens/{row.id}", {"name": row.name}, rid)
     db.commit()
     request.app.state.token_cache.clear()

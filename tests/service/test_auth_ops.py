@@ -52,7 +52,8 @@ def test_token_management_and_audit(backend: Backend) -> None:
     r = admin.post("/tokens", json={"name": "tmp", "role": "deployer"})
     assert r.status_code == 201
     tok = r.json()
-    assert tok["token"].startswith("pcl_") and tok["prefix"] == tok["token"][:8]
+    # pcl_<public id>_<secret>: the listed prefix is the public id, no part of the secret
+    assert tok["token"].startswith("pcl_") and tok["prefix"] == tok["token"][:20]
     listed = admin.get("/tokens?limit=1000").json()["items"]
     assert all("token" not in t and "token_hash" not in t for t in listed)
     new = Api(backend.client, tok["token"])
@@ -66,16 +67,24 @@ def test_token_management_and_audit(backend: Backend) -> None:
 
 
 def test_tokens_are_stored_hashed(backend: Backend) -> None:
+    import hashlib
+    import hmac
+
     from sqlalchemy import select
 
     from service.auth.models import ApiToken
 
     with backend.db.read() as s:
-        hashes = list(s.scalars(select(ApiToken.token_hash)))
-    assert backend.tokens["operator"] not in hashes
-    import hashlib
-
-    assert hashlib.sha256(backend.tokens["operator"].encode()).hexdigest() in hashes
+        rows = list(s.scalars(select(ApiToken)))
+    hashes = [r.token_hash for r in rows]
+    op = backend.tokens["operator"]
+    assert op not in hashes
+    assert hashlib.sha256(op.encode()).hexdigest() not in hashes  # salted, not bare SHA-256
+    _, public_id, secret = op.split("_", 2)
+    row = next(r for r in rows if r.lookup_key == public_id)
+    assert row.kdf == "hmac-sha256" and row.salt
+    salt = bytes.fromhex(row.salt)
+    assert row.token_hash == hmac.new(salt, secret.encode(), hashlib.sha256).hexdigest()
 
 
 def test_alias_moves_are_audited(backend: Backend) -> None:
