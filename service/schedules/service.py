@@ -27,6 +27,8 @@ from service.schedules.models import (
 from service.versions.models import ALIASES
 
 MIN_INTERVAL_S = 60.0
+#: At most one year between runs (larger values overflowed the due-time arithmetic: 500).
+MAX_INTERVAL_S = 366 * 86_400.0
 
 
 def _iso(t: dt.datetime | None) -> str | None:
@@ -37,7 +39,13 @@ def _number(body: dict[str, Any], key: str, *, positive: bool = False) -> float 
     v = body.get(key)
     if v is None:
         return None
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise invalid(key, "must be a finite number")
+    try:
+        finite = math.isfinite(v)
+    except OverflowError:  # an integer beyond float range
+        finite = False
+    if not finite:
         raise invalid(key, "must be a finite number")
     if positive and v <= 0:
         raise invalid(key, "must be positive")
@@ -68,8 +76,10 @@ def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> S
     cron = body.get("cron")
     if (interval is None) == (cron is None):
         raise invalid("interval_seconds", "give exactly one of interval_seconds and cron")
-    if interval is not None and interval < MIN_INTERVAL_S:
-        raise invalid("interval_seconds", f"at least {MIN_INTERVAL_S:g} s")
+    if interval is not None and not MIN_INTERVAL_S <= interval <= MAX_INTERVAL_S:
+        raise invalid(
+            "interval_seconds", f"must be between {MIN_INTERVAL_S:g} and {MAX_INTERVAL_S:g} s"
+        )
     now = utcnow()
     if cron is not None:
         if not isinstance(cron, str):
@@ -109,10 +119,7 @@ def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> S
     policy = body.get("policy", "propose")
     if policy not in POLICIES:
         raise invalid("policy", f"must be one of {', '.join(POLICIES)}")
-    if policy == "auto-deploy" and not who.allows(Role.deployer):
-        raise Problem(
-            403, "Forbidden", "policy auto-deploy needs the deployer role", slug="forbidden"
-        )
+    require_policy_role(policy, who)
     enabled = body.get("enabled", True)
     if not isinstance(enabled, bool):
         raise invalid("enabled", "must be true or false")
@@ -135,6 +142,41 @@ def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> S
     db.add(row)
     db.flush()
     return row
+
+
+def require_policy_role(policy: str, who: Principal, action: str = "") -> None:
+    """An ``auto-deploy`` schedule needs the deployer role to create, change or delete (403)."""
+    if policy == "auto-deploy" and not who.allows(Role.deployer):
+        what = f"{action} a schedule with policy auto-deploy" if action else "policy auto-deploy"
+        raise Problem(
+            403,
+            "Forbidden",
+            f"{what} needs the deployer role; the token has {who.role.name}",
+            slug="forbidden",
+        )
+
+
+def set_enabled(db: Session, schedule_id: int, body: Any, who: Principal) -> Schedule:
+    """PATCH ``{"enabled": bool}``; the same role rule as creation (auto-deploy: deployer)."""
+    row = get_schedule(db, schedule_id)
+    if (
+        not isinstance(body, dict)
+        or set(body) - {"enabled"}
+        or not isinstance(body.get("enabled"), bool)
+    ):
+        raise invalid("enabled", "only {'enabled': true|false} can be changed")
+    require_policy_role(row.policy, who, "changing")
+    row.enabled = body["enabled"]
+    db.flush()
+    return row
+
+
+def delete_schedule(db: Session, schedule_id: int, who: Principal) -> None:
+    """Delete a schedule; the same role rule as creation (auto-deploy: deployer)."""
+    row = get_schedule(db, schedule_id)
+    require_policy_role(row.policy, who, "deleting")
+    db.delete(row)
+    db.flush()
 
 
 def get_schedule(db: Session, schedule_id: int) -> Schedule:

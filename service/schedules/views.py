@@ -43,23 +43,25 @@ def get_schedule(schedule_id: int, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.schedule_view(db, svc.get_schedule(db, schedule_id)))
 
 
-@router.patch("/schedules/{schedule_id}", summary="Enable or disable a schedule")
+@router.patch(
+    "/schedules/{schedule_id}",
+    summary="Enable or disable a schedule (auto-deploy schedules: deployer role)",
+)
 def patch_schedule(
     schedule_id: int, db: DbSession, who: Operator, body: dict[str, Any] = Body()
 ) -> Response:
-    from service.problems import invalid
-
-    row = svc.get_schedule(db, schedule_id)
-    if set(body) - {"enabled"} or not isinstance(body.get("enabled"), bool):
-        raise invalid("enabled", "only {'enabled': true|false} can be changed")
-    row.enabled = body["enabled"]
+    row = svc.set_enabled(db, schedule_id, body, who)
     db.commit()
     return json_response(svc.schedule_view(db, row))
 
 
-@router.delete("/schedules/{schedule_id}", status_code=204, summary="Delete a schedule")
+@router.delete(
+    "/schedules/{schedule_id}",
+    status_code=204,
+    summary="Delete a schedule (auto-deploy schedules: deployer role)",
+)
 def delete_schedule(schedule_id: int, db: DbSession, who: Operator) -> Response:
-    db.delete(svc.get_schedule(db, schedule_id))
+    svc.delete_schedule(db, schedule_id, who)
     db.commit()
     return Response(status_code=204)
 
