@@ -4,12 +4,16 @@
 ``PARCAL_BROKER_URL`` is set, else the embedded database-polling worker
 (``--embedded`` forces it). ``parcal beat`` runs celery beat (the reconciler and
 the recalibration schedules).
+
+Both *become* Celery (``os.execv``): same process id, so SIGTERM / SIGINT from
+a terminal, systemd or ``docker stop`` reach Celery itself (warm shutdown) and
+no Celery process is left behind re-parented to PID 1.
 """
 
 from __future__ import annotations
 
 import os
-import subprocess
+import signal
 import sys
 from typing import Annotated, Any
 
@@ -39,6 +43,9 @@ def worker(
         sup = Supervisor(
             [sys.executable, "-m", "workers.embedded", "--parent", str(os.getpid())], concurrency
         ).start()
+        # SIGTERM like Ctrl-C: stop the children (they finish nothing half-way: a running
+        # job's lease lapses and the reconciler hands it to another worker)
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
         try:
             sup._thread.join()
         except KeyboardInterrupt:
@@ -56,7 +63,14 @@ def worker(
         "--loglevel",
         loglevel,
     ]
-    raise typer.Exit(subprocess.call(cmd))
+    _become(cmd)
+
+
+def _become(cmd: list[str]) -> None:
+    """Replace this process by ``cmd`` (signals then go straight to it; nothing to forward)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(cmd[0], cmd)
 
 
 def beat(
@@ -80,7 +94,7 @@ def beat(
         "--schedule",
         sched,
     ]
-    raise typer.Exit(subprocess.call(cmd))
+    _become(cmd)
 
 
 def register(app: typer.Typer) -> None:
