@@ -24,13 +24,21 @@ Tolerances: ``tol`` is relative to the size of the problem
 (``scale = 1 + |p - r| + |q - r|``, so an absolute length tolerance in mm is
 ``tol * scale``). Conditions that must hold exactly for a solution (equal
 heights along the axis, equal radii) are accepted within ``tol * scale``.
-Double roots (tangent circles, gamma = 0) are detected on the squared
-discriminant within ``tol_root`` (default 64 machine epsilons) times the
-size of its terms, i.e. at rounding level, so two numerically
-indistinguishable solutions are reported once. gamma^2 of eq. 4.46 is
-evaluated as ``|v x w1|^2 - beta^2 |w1 x w2|^2`` (the same quantity without
-the cancellation of two squared lengths), which keeps the solutions exact
-for points near axis 1.
+Double roots (gamma = 0 in subproblem 2, tangent circles in subproblem 3)
+are detected within ``tol_root`` (default 64 machine epsilons) times a
+first-order bound of the rounding of the quantity tested, i.e. at rounding
+level, so two numerically indistinguishable solutions are reported once, at
+the exact double-root angle. The bound is first order in the rounding of the
+lengths (``eps |u|``), not the size of the squared terms: a squared
+discriminant ``m^2 - n^2`` has rounding ``~eps (m + n) L``, not
+``eps (m^2 + n^2)``, which is what splits a double root or merges two roots
+a few micrometres apart on a 500 mm circle. gamma^2 of eq. 4.46 is evaluated
+as ``|v x w1|^2 - beta^2 |w1 x w2|^2`` (the same quantity without the
+cancellation of two squared lengths), which keeps the solutions exact for
+points near axis 1; the half angle of eq. 4.36 as
+``2 atan2(sqrt(lo), sqrt(hi))`` with ``lo = delta'^2 - (|u'| - |v'|)^2`` and
+``hi = (|u'| + |v'|)^2 - delta'^2`` (no acos next to +-1, which lost half of
+the digits of a small angle).
 """
 
 from __future__ import annotations
@@ -240,25 +248,41 @@ def _sp2_core(
     cr = np.cross(a1, a2)
     c2 = _dot(cr, cr)
     nonpar = c2 > 1e-12
-    den = np.where(nonpar, w12 * w12 - 1.0, -1.0)
+    c2s = np.where(nonpar, c2, 1.0)
+    s = np.sqrt(c2s)  # |w1 x w2| = sin of the angle between the axes
+    # eq. 4.45 with its denominator (w1.w2)^2 - 1 = -|w1 x w2|^2 taken from the cross
+    # product: relative rounding eps / |w1 x w2| instead of eps / |w1 x w2|^2
     a2u = _dot(a2, u)
     a1v = _dot(a1, v)
-    alpha = (w12 * a2u - a1v) / den
-    beta = (w12 * a1v - a2u) / den
+    alpha = (w12 * a2u - a1v) / -c2s
+    nb = w12 * a1v - a2u  # beta = -nb / |w1 x w2|^2
+    beta = nb / -c2s
     nu2 = _dot(u, u)
     nv2 = _dot(v, v)
     # gamma^2 |w1 x w2|^2 (eq. 4.46) without its cancellation: the part of z
     # normal to w1 has squared norm (beta^2 + gamma^2) |w1 x w2|^2 and equals that
-    # of v (a rotation about w1 maps z onto v)
+    # of v (a rotation about w1 maps z onto v): g2c = m^2 - n^2 with m = |v x w1|,
+    # n = |beta| |w1 x w2| = |nb| / |w1 x w2|.
     vx = np.cross(v, a1)
     hv2 = _dot(vx, vx)
-    bc = beta**2 * np.where(nonpar, c2, 1.0)
+    bc = nb * nb / c2s
     g2c = hv2 - bc
-    lim_root = tol_root * (hv2 + bc)
-    radii_ok = np.abs(np.sqrt(nu2) - np.sqrt(nv2)) <= tol * scale
+    # Double root (gamma = 0) within rounding, by first-order error propagation:
+    # err(m) <~ 3 eps |v| (cross product of v with a rounded unit axis) and
+    # err(n) <~ eps (3 (|u| + |v|) + 4 |v|) / |w1 x w2| (nb cancels; |w1 x w2| has
+    # absolute error ~2 eps), so err(m^2 - n^2) = 2 m err(m) + 2 n err(n)
+    # <= 14 eps (m + n) (|u| + |v|) / |w1 x w2|. The limit is tol_root (64 eps by default,
+    # ~9x that bound) times (m + n) 2 (|u| + |v|) / |w1 x w2|. It scales with the first
+    # power of the lengths' rounding, not with the size of m^2 and n^2: near-parallel axes
+    # or a point near axis 1 make n large, and its rounding is what splits a double root.
+    nu = np.sqrt(nu2)
+    nv = np.sqrt(nv2)
+    lim_root = tol_root * (np.sqrt(hv2) + np.sqrt(bc)) * 2.0 * (nu + nv) / s
+    radii_ok = np.abs(nu - nv) <= tol * scale
     exists = nonpar & radii_ok & (g2c >= -lim_root)
     two = exists & (g2c > lim_root)
-    gamma = np.sqrt(np.maximum(g2c, 0.0) / np.where(nonpar, c2, 1.0))
+    # a double root is reported at gamma = 0 exactly (not at +-sqrt of its rounding)
+    gamma = np.where(two, np.sqrt(np.maximum(g2c, 0.0) / c2s), 0.0)
     shape = np.broadcast_shapes(alpha.shape, gamma.shape)
     t1 = np.full((*shape, 2), np.nan)
     t2 = np.full((*shape, 2), np.nan)
@@ -320,11 +344,18 @@ def subproblem3(
         raise ValueError("delta: must be >= 0")
     u, v = pv - rv, qv - rv
     scale = 1.0 + np.linalg.norm(u, axis=-1) + np.linalg.norm(v, axis=-1)
-    return _sp3_core(wn, u, v, d, scale, tol, tol_root)
+    return _sp3_core(wn, u, v, pv - qv, d, scale, tol, tol_root)
 
 
 def _sp3_core(
-    w: Array, u: Array, v: Array, delta: Array, scale: Array, tol: float, tol_root: float
+    w: Array,
+    u: Array,
+    v: Array,
+    pq: Array,
+    delta: Array,
+    scale: Array,
+    tol: float,
+    tol_root: float,
 ) -> SP3Result:
     wu = _dot(w, u)
     wv = _dot(w, v)
@@ -332,24 +363,49 @@ def _sp3_core(
     vp = v - w * wv[..., None]
     nu2 = _dot(up, up)
     nv2 = _dot(vp, vp)
-    dp2 = delta**2 - (wu - wv) ** 2  # eq. 4.34
+    a = np.sqrt(nu2)  # |u'|
+    b = np.sqrt(nv2)  # |v'|
+    # height difference along the axis from p - q itself (relative rounding only,
+    # where wu - wv would carry the rounding of |u| + |v|)
+    h = np.abs(_dot(w, pq))
+    dp2 = (delta - h) * (delta + h)  # delta'^2, eq. 4.34, factored
     theta0 = np.arctan2(_dot(w, np.cross(up, vp)), _dot(up, vp))
-    num = nu2 + nv2 - dp2
-    den2 = 4.0 * nu2 * nv2
-    disc = den2 - num * num  # (2|u'||v'| sin)^2, >= 0 when solvable
-    # disc = den2 - num^2 inherits the rounding of num (~eps (|u'|^2 + |v'|^2 + delta^2))
-    # amplified by 2 |num|: a tangent case must not be lost to it
-    lim_root = tol_root * (den2 + num * num + 2.0 * np.abs(num) * (nu2 + nv2 + delta**2))
+    # eq. 4.36 as cos(half) = (a^2 + b^2 - delta'^2) / (2 a b), in the factored form
+    #   lo = 2ab (1 - cos half) = delta'^2 - (a - b)^2,
+    #   hi = 2ab (1 + cos half) = (a + b)^2 - delta'^2,
+    # half = 2 atan2(sqrt(lo), sqrt(hi)): no acos of a number next to +-1, so a small
+    # half angle (a small delta' - |a - b|) keeps its relative accuracy.
+    dp2c = np.maximum(dp2, 0.0)
+    lo = dp2c - (a - b) ** 2
+    hi = (a + b) ** 2 - dp2c
+    # Tangent circles (lo = 0 or hi = 0) within rounding, by first-order error
+    # propagation: err(h) <~ 4 eps |p - q|, so err(delta'^2) <~ eps (delta + h)
+    # (delta + h + 4 |p - q|); a and b are projections of u and v, err(a), err(b) <~
+    # 3 eps |u|, 3 eps |v|, so err((a -+ b)^2) <~ 6 eps |a -+ b| (|u| + |v|). tol_root
+    # (64 eps by default) times E_dp + 2 |a -+ b| L with L = |u| + |v| is ~10x that
+    # bound; (tol_root L)^2 covers a - b = 0 computed for a nonzero one. Like the
+    # errors, the limits are first order in the lengths' rounding, not in lo and hi's
+    # squared terms (a distance delta' of 3e-5 mm on circles of radius 550 mm is
+    # 3e-5 mm, not rounding).
+    nuf = np.linalg.norm(u, axis=-1)
+    nvf = np.linalg.norm(v, axis=-1)
+    big = nuf + nvf
+    e_dp = (delta + h) * (delta + h + 4.0 * np.linalg.norm(pq, axis=-1))
+    lim_lo = tol_root * (e_dp + 2.0 * np.abs(a - b) * big) + (tol_root * big) ** 2
+    lim_hi = tol_root * (e_dp + 2.0 * (a + b) * big) + (tol_root * big) ** 2
     lim = tol * scale
     dp_ok = dp2 >= -lim * scale
     # Axis through p or q: the distance does not depend on theta.
-    degen = (np.sqrt(nu2) <= lim) | (np.sqrt(nv2) <= lim)
-    free = dp_ok & degen & (np.abs(np.sqrt(np.maximum(dp2, 0.0)) - np.sqrt(nu2 + nv2)) <= lim)
-    exists = dp_ok & ~degen & (disc >= -lim_root)
-    two = exists & (disc > lim_root)
-    c = np.clip(num / np.where(degen, 1.0, np.sqrt(np.maximum(den2, 1e-300))), -1.0, 1.0)
-    half = np.arccos(c)
-    shape = np.broadcast_shapes(theta0.shape, c.shape)
+    degen = (a <= lim) | (b <= lim)
+    free = dp_ok & degen & (np.abs(np.sqrt(dp2c) - np.sqrt(nu2 + nv2)) <= lim)
+    exists = dp_ok & ~degen & (lo >= -lim_lo) & (hi >= -lim_hi)
+    tan_lo = np.abs(lo) <= lim_lo
+    tan_hi = np.abs(hi) <= lim_hi
+    two = exists & ~tan_lo & ~tan_hi
+    half = 2.0 * np.arctan2(np.sqrt(np.maximum(lo, 0.0)), np.sqrt(np.maximum(hi, 0.0)))
+    # a tangent (double) solution at its exact angle, not at +-sqrt of the rounding
+    half = np.where(tan_lo, 0.0, np.where(tan_hi, np.pi, half))
+    shape = np.broadcast_shapes(theta0.shape, half.shape)
     theta = np.full((*shape, 2), np.nan)
     valid = np.zeros((*shape, 2), dtype=bool)
     ok0 = exists | free

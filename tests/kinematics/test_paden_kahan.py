@@ -11,6 +11,10 @@ from scipy.spatial.transform import Rotation
 from kinematics.paden_kahan import subproblem1, subproblem2, subproblem3, wrap
 
 N = 500
+EPS = float(np.finfo(float).eps)
+# Rounding-level tolerances below are TOL_ROOT (the solvers' own 64 eps) times a first-order
+# bound of the error of the quantity checked, in units of eps.
+TOL_ROOT = 64.0 * EPS
 
 
 def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -209,6 +213,25 @@ _pt = st.tuples(*[st.floats(-500, 500) for _ in range(3)])
 
 @settings(max_examples=150, deadline=None)
 @given(_unit_vec, _unit_vec, _angle, _angle, _pt, _pt)
+# hypothesis finds (issue 11): a zero rotation with p - r in the plane of the axes is a
+# double root (gamma = 0); it was lost (g2c = -326 eps below a limit of 256 eps) ...
+@example(
+    w1=(0.0, -0.25, -1.0),
+    w2=(0.0, 0.0, 1.0),
+    t1=0.0,
+    t2=0.0,
+    p=(0.0, 0.0, 0.0),
+    r=(0.0, -18.0, -78.0),
+)
+# ... or split into two roots +-6e-7 rad apart (neither the generating pair)
+@example(
+    w1=(0.0, -0.25, -1.0),
+    w2=(0.0, 0.0, 1.0),
+    t1=0.0,
+    t2=0.0,
+    p=(0.0, 0.0, 0.0),
+    r=(0.0, -19.0, -77.0),
+)
 def test_sp2_property_known_solution_found(w1, w2, t1, t2, p, r) -> None:
     a1 = np.array(w1) / np.linalg.norm(w1)
     a2 = np.array(w2) / np.linalg.norm(w2)
@@ -238,15 +261,25 @@ def test_sp2_property_known_solution_found(w1, w2, t1, t2, p, r) -> None:
 @given(_unit_vec, _angle, _pt, _pt, _pt)
 # a tangent case (theta = 0 is a double root) once lost to rounding of delta
 @example(w=(0.0, 1.0, 1.0), t=0.0, p=(0.0, 0.0, 0.0), q=(0.0, 0.0, 164.0), r=(0.0, 1.0, 0.0))
+# hypothesis find (issue 11): p = q, a 3.3e-5 mm distance on a 552 mm circle; the acos of
+# eq. 4.36 next to 1 merged the two roots +-5.96e-8 rad into one at 5.77e-8 (1.04e-6 mm off)
+@example(
+    w=(1.0, 0.0, 1.0), t=5.96e-8, p=(-10.0, 0.0, 0.0), q=(-10.0, 0.0, 0.0), r=(0.0, 500.0, -320.0)
+)
 def test_sp3_property_distance_reproduced(w, t, p, q, r) -> None:
     a = np.array(w) / np.linalg.norm(w)
     p, q, r = np.array(p), np.array(q), np.array(r)
     delta = float(np.linalg.norm(q - (r + _rot(a[None], np.array([t]), (p - r)[None])[0])))
     res = subproblem3(a, p, q, delta, r)
     assert res.valid[0] or res.free
+    # |d(theta) - delta| <= 16 TOL_ROOT L: the distance's slope in theta is at most
+    # min(|u'|, |v'|), so angle errors of eps (|u| / |u'| + |v| / |v'|) cost eps (|u| + |v|);
+    # a tangent root placed at its exact angle moves d by lim / delta <= 11 TOL_ROOT L (the
+    # solver's tangent limit); the oracle's own rounding is a few eps L.
+    L = float(np.linalg.norm(p) + np.linalg.norm(q) + 2.0 * np.linalg.norm(r) + delta)
     for k in np.flatnonzero(res.valid):
         d = np.linalg.norm(q - (r + _rot(a[None], res.theta[k : k + 1], (p - r)[None])[0]))
-        assert abs(d - delta) < 1e-6
+        assert abs(d - delta) <= 16.0 * TOL_ROOT * L
 
 
 def test_sp2_near_axis_one_stays_exact() -> None:
@@ -264,3 +297,79 @@ def test_sp2_near_axis_one_stays_exact() -> None:
                 w1[None], res.theta1[k : k + 1], _rot(w2[None], res.theta2[k : k + 1], p[None])
             )
             assert np.abs(back[0] - q).max() < 1e-9
+
+
+# ---------------------------------------------------------------- double roots (issue 11)
+
+
+@pytest.mark.parametrize("r", [(0.0, -18.0, -78.0), (0.0, -19.0, -77.0)])
+def test_sp2_double_root_once_and_exact(r) -> None:
+    # p = q with p - r in the plane of both axes: theta1 = theta2 = 0 is a double root
+    w1 = np.array([0.0, -0.25, -1.0])
+    w2 = np.array([0.0, 0.0, 1.0])
+    p = np.zeros(3)
+    res = subproblem2(w1, w2, p, p, r)
+    assert res.valid.tolist() == [True, False]
+    a1 = w1 / np.linalg.norm(w1)
+    u = p - np.array(r)
+    s = float(np.linalg.norm(np.cross(a1, w2)))
+    m = float(np.linalg.norm(np.cross(u, a1)))  # radius of q about axis 1
+    rho2 = float(np.linalg.norm(np.cross(u, w2)))  # radius of p about axis 2
+    # angle error <= eps (|u| + |v|) / (|w1 x w2| min(radius)) per first-order propagation
+    # (z from alpha, beta has error eps (|u| + |v|) / |w1 x w2|), times TOL_ROOT
+    tol = TOL_ROOT * 2.0 * float(np.linalg.norm(u)) / (s * min(m, rho2))
+    assert abs(res.theta1[0]) <= tol and abs(res.theta2[0]) <= tol  # was +-6e-7 or NaN
+
+
+def test_sp2_double_roots_batch_once_at_generating_angles() -> None:
+    # z in the span of w1, w2 (gamma = 0): u = exp(-xi2 t2) z, v = exp(xi1 t1) z
+    rng = np.random.default_rng(11)
+    w1, w2 = _unit(rng, 4 * N), _unit(rng, 4 * N)
+    s = np.linalg.norm(np.cross(w1, w2), axis=1)
+    keep = s > 0.1
+    w1, w2, s = w1[keep][:N], w2[keep][:N], s[keep][:N]
+    n = len(s)
+    z = rng.uniform(-300, 300, size=(n, 1)) * w1 + rng.uniform(-300, 300, size=(n, 1)) * w2
+    t1 = rng.uniform(-np.pi, np.pi, size=n)
+    t2 = rng.uniform(-np.pi, np.pi, size=n)
+    r = rng.uniform(-200, 200, size=(n, 3))
+    u, v = _rot(w2, -t2, z), _rot(w1, t1, z)
+    res = subproblem2(w1, w2, r + u, r + v, r)
+    assert (res.valid.sum(axis=1) == 1).all() and res.valid[:, 0].all()
+    m = np.linalg.norm(np.cross(v, w1), axis=1)
+    rho2 = np.linalg.norm(np.cross(u, w2), axis=1)
+    lengths = np.linalg.norm(u, axis=1) + np.linalg.norm(v, axis=1)
+    # as above: eps (|u| + |v|) / (|w1 x w2| min(radius)), times TOL_ROOT (measured: ~1.5 eps)
+    tol = TOL_ROOT * lengths / (s * np.minimum(m, rho2))
+    assert (np.abs(wrap(res.theta1[:, 0] - t1)) <= tol).all()
+    assert (np.abs(wrap(res.theta2[:, 0] - t2)) <= tol).all()
+
+
+def test_sp3_small_distance_two_roots_exact() -> None:
+    # the find: p = q rotated by +-5.96e-8 rad on a 552 mm circle is at 3.3e-5 mm
+    w = np.array([1.0, 0.0, 1.0])
+    p = np.array([-10.0, 0.0, 0.0])
+    r = np.array([0.0, 500.0, -320.0])
+    a = w / np.linalg.norm(w)
+    t = 5.96e-8
+    delta = float(np.linalg.norm(p - (r + _rot(a[None], np.array([t]), (p - r)[None])[0])))
+    res = subproblem3(w, p, p, delta, r)
+    assert res.valid.tolist() == [True, True]
+    rho = float(np.linalg.norm(np.cross(p - r, a)))
+    # d theta = d delta / rho: delta and the lengths carry eps (2 |p - r| + delta)
+    tol = TOL_ROOT * (2.0 * float(np.linalg.norm(p - r)) + delta) / rho
+    assert abs(res.theta[0] - t) <= tol and abs(res.theta[1] + t) <= tol  # was one root, 5.77e-8
+
+
+def test_sp3_small_angles_batch_two_roots_exact() -> None:
+    rng = np.random.default_rng(12)
+    w = _unit(rng, N)
+    p = rng.uniform(-500, 500, size=(N, 3))
+    r = rng.uniform(-500, 500, size=(N, 3))
+    t = 10.0 ** rng.uniform(-10, -1, size=N)
+    delta = np.linalg.norm(p - (r + _rot(w, t, p - r)), axis=1)
+    res = subproblem3(w, p, p, delta, r)
+    assert res.valid.all()
+    rho = np.linalg.norm(np.cross(p - r, w), axis=1)
+    tol = TOL_ROOT * (2.0 * np.linalg.norm(p - r, axis=1) + delta) / rho  # as above
+    assert (np.abs(res.theta - np.stack([t, -t], axis=1)) <= tol[:, None]).all()
