@@ -632,11 +632,31 @@ def _nearest_order(targets: np.ndarray, start: np.ndarray) -> np.ndarray:
 
 
 def default_gateway(controller: str, robot: Robot) -> Any:
-    """A gateway on ``controller`` (``hub://...``); module replies may take 0.5 s under load."""
+    """A gateway on ``controller`` (``hub://...``); module replies may take 0.5 s under load.
+
+    The gateway owns the bus it opens here: its ``close()`` also shuts the bus down (a
+    Gateway never closes the bus it is given), so no socket or reader thread outlives a
+    step, and no ``HubBus was not properly shut down`` warning appears at exit.
+    """
     from clients.powercube.gateway import Gateway
     from clients.powercube.transport import open_bus
 
-    return Gateway(open_bus(controller), robot, module_timeout=0.5)
+    bus = open_bus(controller)
+    try:
+        gw = Gateway(bus, robot, module_timeout=0.5)
+    except BaseException:
+        bus.shutdown()
+        raise
+    close_gateway = gw.close
+
+    def close() -> None:
+        try:
+            close_gateway()
+        finally:
+            bus.shutdown()
+
+    gw.close = close  # type: ignore[method-assign]
+    return gw
 
 
 def simulated_tracker(spec: str, nominal: Robot) -> Tracker:
