@@ -50,7 +50,9 @@ def _child(method: str, data: str) -> None:
         res = calibrate(robot, sessions, method)
     dt = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print(json.dumps({"base_mb": base, "peak_mb": peak, "s": dt, "status": str(res.diagnostics.get("stop_reason", res.diagnostics.get("message", "ok")))[:40]}))
+    d = res.diagnostics
+    status = str(d.get("stop_reason", d.get("message", "ok")))[:40]
+    print(json.dumps({"base_mb": base, "peak_mb": peak, "s": dt, "status": status}))
 
 
 def _make(method: str, n: int, path: Path) -> None:
@@ -90,7 +92,7 @@ def main() -> None:
         return
     print(f"# {time.strftime('%Y-%m-%d')}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cores, Python {platform.python_version()}, BLAS 1 thread")
-    print(f"| method | poses | baseline MB | peak RSS MB | growth MB | time s | status |")
+    print("| method | poses | baseline MB | peak RSS MB | growth MB | time s | status |")
     print("|---|---:|---:|---:|---:|---:|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for method in a.methods:
