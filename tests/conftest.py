@@ -68,10 +68,51 @@ def _shared_dir() -> Path:
 SHARED = _shared_dir()
 
 
-# CI runs hypothesis derandomized (the same examples on every run, so a submission's CI
-# result is reproducible); local runs keep exploring new examples.
+# Hypothesis profiles (docs/testing.md). CI runs hypothesis derandomized (the same examples
+# on every run, so a submission's CI result is reproducible); local runs keep exploring new
+# examples; `make fuzz` (HYPOTHESIS_PROFILE=fuzz) explores at random with FUZZ_SCALE times
+# the examples. HYPOTHESIS_PROFILE, when set, names the profile to load (an unknown name
+# fails); otherwise CI=true loads "ci".
 from hypothesis import settings as _hyp_settings  # noqa: E402
 
+FUZZ_SCALE = 20
 _hyp_settings.register_profile("ci", derandomize=True, print_blob=True)
-if os.environ.get("CI") == "true":
-    _hyp_settings.load_profile("ci")
+_hyp_settings.register_profile(
+    "fuzz",
+    derandomize=False,
+    max_examples=FUZZ_SCALE * _hyp_settings().max_examples,  # 20 x 100
+    deadline=None,
+    print_blob=True,
+)
+_HYP_PROFILE = os.environ.get("HYPOTHESIS_PROFILE") or (
+    "ci" if os.environ.get("CI") == "true" else None
+)
+if _HYP_PROFILE:
+    _hyp_settings.load_profile(_HYP_PROFILE)
+
+
+def pytest_itemcollected(item: pytest.Item) -> None:
+    """Under the fuzz profile, scale a test's own ``@settings(max_examples=n)`` too.
+
+    A test's explicit settings win over the loaded profile, and the explicit budgets differ
+    on purpose (an example costs ~5 ms in a Paden-Kahan property, ~50 ms in a fuzzed robot
+    document), so the fuzz profile multiplies each budget by FUZZ_SCALE rather than setting
+    one number, and turns derandomisation off where a test asked for it.
+    """
+    if _HYP_PROFILE != "fuzz":
+        return
+    fn = getattr(item, "obj", None)
+    if fn is None or not getattr(fn, "is_hypothesis_test", False):
+        return
+    # @given and @settings keep the test's settings in this attribute (hypothesis 6)
+    own = getattr(fn, "_hypothesis_internal_use_settings", None)
+    if own is None:
+        raise RuntimeError(
+            f"{item.nodeid}: hypothesis keeps no settings on the test any more; "
+            "update the fuzz scaling in tests/conftest.py"
+        )
+    profile_n = _hyp_settings().max_examples  # the fuzz profile's
+    if own.max_examples == profile_n and not own.derandomize:
+        return  # no budget of its own: already the profile's
+    n = own.max_examples * (1 if own.max_examples == profile_n else FUZZ_SCALE)
+    fn._hypothesis_internal_use_settings = _hyp_settings(own, max_examples=n, derandomize=False)

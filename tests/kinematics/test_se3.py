@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from kinematics import se3
 
-SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
+SETTINGS = settings(max_examples=60, deadline=None)  # derandomised in CI by the ci profile
 finite = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 
 
