@@ -25,12 +25,21 @@ class Settings(BaseSettings):
     broker_url: str | None = Field(default=None, description="Celery broker (Redis) URL.")
     result_backend_url: str | None = None
     controller_url: str | None = Field(default=None, description="PowerCube gateway address.")
+    controllers: str | None = Field(
+        default=None,
+        description="Comma-separated controller bus URLs that requests may name (plus "
+        "controller_url); unset: hub://<data_dir>/can.sock (the simulator of parcal serve "
+        "--with-controller-sim); '*': any address (development only).",
+    )
     bootstrap_token: str | None = Field(
         default=None,
         description="Admin token installed at start (salted scrypt hash) if not yet stored, "
         "and again if no active admin token exists (docs/operations.md, Security).",
     )
     max_request_bytes: int = Field(default=16 * 1024 * 1024, ge=1024)
+    body_timeout_seconds: float = Field(
+        default=30.0, gt=0.0, description="Time to receive a request body, else 408."
+    )
     max_poses: int = Field(default=10_000, ge=1, description="Poses per session / request.")
     max_kinematics_poses: int = Field(default=2_000, ge=1, description="Poses per FK/IK call.")
     max_page_size: int = Field(default=200, ge=1)

@@ -13,6 +13,10 @@ POSTGRES_URL = os.environ.get(
     "PARCAL_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
 REDIS_URL = os.environ.get("PARCAL_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+# The tests run controller simulators on fresh virtual channels and temporary sockets; the
+# allow-list (PARCAL_CONTROLLERS, default: the data dir's can.sock) is off for them and
+# tested on its own in tests/service/test_security.py (which passes its own settings).
+os.environ.setdefault("PARCAL_CONTROLLERS", "*")
 
 
 def _reachable(host: str, port: int) -> bool:

@@ -227,7 +227,10 @@ class HubBus(can.BusABC):
                         f"hub {address}: cannot connect: {last}"
                     ) from exc
                 time.sleep(0.05)
+        # a listener that is not a hub may never send a hello: do not wait forever
+        self._sock.settimeout(max(1.0, deadline - time.time()))
         hello = _recv_exact(self._sock, 8)
+        self._sock.settimeout(None)
         if hello is None or hello[:4] != _HELLO:
             self._sock.close()
             raise can.CanInitializationError(f"hub {address}: not a parcal CAN hub")

@@ -34,7 +34,7 @@ import json
 import logging
 import math
 import socket
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from typing import Any, Protocol
 from urllib.parse import urlsplit
@@ -83,46 +83,109 @@ class _Gateway(Protocol):  # the part of clients.powercube.gateway.Gateway used 
 
 
 # ------------------------------------------------------------------ controller address
-def check_controller(value: Any, field: str = "controller") -> str:
+_ADDRESS_FORMS = "hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL[?bitrate=N]"
+#: Any API user error about a controller connection says only this (details: server log).
+UNREACHABLE = "controller unreachable"
+
+
+def check_controller(
+    value: Any, field: str = "controller", allowed: Sequence[str] | None = None
+) -> str:
     """A controller address ``hub:///PATH``, ``hub://127.0.0.1:PORT`` or ``virtual://CHANNEL``.
 
-    Raises a 422 :class:`Problem` naming ``field`` otherwise.
+    With ``allowed`` (see :func:`allowed_controllers`), the address must also be
+    one of those (``PARCAL_CONTROLLERS``). Raises a 422 :class:`Problem` naming
+    ``field`` otherwise; the message never tells whether something listens there.
     """
     if not isinstance(value, str) or not value.strip():
-        raise invalid(field, "required: hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL")
+        raise invalid(field, f"required: {_ADDRESS_FORMS}")
     value = value.strip()
     if len(value) > 200:
         raise invalid(field, "at most 200 characters")
-    try:
-        u = urlsplit(value)
-        port = u.port if u.netloc else None
-    except ValueError as exc:
-        raise invalid(field, f"not an address: {exc}") from None
-    ok = (
-        (
-            u.scheme == "hub"
-            and u.netloc
-            and port is not None
-            and u.hostname in ("127.0.0.1", "localhost")
-        )
-        or (u.scheme == "hub" and not u.netloc and bool(u.path))
-        or (u.scheme == "virtual" and bool(u.netloc))
-    )
-    if not ok:
+    norm = normalize_controller(value)
+    if norm is None:
+        raise invalid(field, f"{value!r} is not {_ADDRESS_FORMS}")
+    if allowed is not None and norm not in allowed:
         raise invalid(
             field,
-            f"{value!r} is not hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL[?bitrate=N]",
+            f"{value!r} is not one of the server's controllers (PARCAL_CONTROLLERS)",
         )
     return value
 
 
-def resolve_controller(value: Any, default: str | None, field: str = "controller") -> str:
+def normalize_controller(value: str) -> str | None:
+    """The canonical form of a well-formed controller address, or None.
+
+    ``hub://127.0.0.1:PORT`` (no other host name: the hub listens on 127.0.0.1
+    only), ``hub:///ABSOLUTE/PATH`` (no ``..``, query or fragment; normalised),
+    ``virtual://CHANNEL[?bitrate=N]``.
+    """
+    import posixpath
+
+    if any(c in value for c in "\x00\r\n\t ") or len(value) > 200:
+        return None
+    try:
+        u = urlsplit(value)
+        port = u.port if u.netloc else None
+    except ValueError:
+        return None
+    if u.scheme == "hub" and u.netloc:
+        if u.hostname != "127.0.0.1" or port is None or port == 0 or u.path or u.query:
+            return None
+        if u.netloc != f"127.0.0.1:{port}" or u.fragment:
+            return None
+        return f"hub://127.0.0.1:{port}"
+    if u.scheme == "hub":
+        path = u.path
+        if not path.startswith("/") or u.query or u.fragment or ".." in path.split("/"):
+            return None
+        return "hub://" + posixpath.normpath(path)
+    if u.scheme == "virtual" and u.netloc and not u.path and not u.fragment:
+        return value
+    return None
+
+
+def allowed_controllers(settings: Any) -> list[str] | None:
+    """The canonical addresses an API request may name as ``controller``; None: any.
+
+    ``PARCAL_CONTROLLERS`` (comma-separated bus URLs; ``*`` turns the list off,
+    for development only); unset, the local simulator that
+    ``parcal serve --with-controller-sim`` runs (``hub://<data dir>/can.sock``).
+    ``PARCAL_CONTROLLER_URL``, the server's own default, is always allowed.
+    """
+    from pathlib import Path
+
+    raw = getattr(settings, "controllers", None)
+    if raw is None:
+        entries = [f"hub://{(Path(settings.data_dir) / 'can.sock').resolve()}"]
+    else:
+        entries = [e.strip() for e in str(raw).split(",") if e.strip()]
+    if "*" in entries:
+        return None
+    if getattr(settings, "controller_url", None):
+        entries.append(settings.controller_url)
+    out = [n for e in entries if (n := normalize_controller(e)) is not None]
+    return out
+
+
+def resolve_controller(
+    value: Any,
+    default: str | None,
+    field: str = "controller",
+    allowed: Sequence[str] | None = None,
+) -> str:
     """``value`` if given, else the ``PARCAL_CONTROLLER_URL`` default; checked."""
     if value is None:
         if not default:
             raise invalid(field, "required (no PARCAL_CONTROLLER_URL default is configured)")
         value = default
-    return check_controller(value, field)
+    return check_controller(value, field, allowed)
+
+
+def unreachable(what: str, controller: str, exc: BaseException) -> str:
+    """Log why ``controller`` could not be used; the uniform text for the API user."""
+    log.warning("%s: controller %s unreachable: %s", what, controller, exc)
+    return UNREACHABLE
 
 
 @contextmanager
@@ -333,6 +396,13 @@ def _transient(exc: BaseException) -> bool:
     return isinstance(exc, OSError | ControllerTimeout | can.CanInitializationError)
 
 
+def _connection_error(exc: BaseException) -> bool:
+    """The controller could not be reached or is not a parcal hub (reported uniformly)."""
+    import can
+
+    return _transient(exc) or isinstance(exc, can.CanOperationError)
+
+
 def run_deployment(
     session_factory: SessionFactory,
     deployment_id: int,
@@ -422,7 +492,10 @@ def run_deployment(
         if not final and _transient(exc):
             _release(session_factory, Deployment, deployment_id, owner)
             raise DeploymentRetry(f"deployment {deployment_id}: {controller}: {exc}") from exc
-        status, detail = "failed", f"could not push to {controller}: {exc}"
+        if _connection_error(exc):  # one message for the API user; the reason in the log
+            status, detail = "failed", unreachable(f"deployment {deployment_id}", controller, exc)
+        else:
+            status, detail = "failed", f"could not push to {controller}: {exc}"
     return _finish_deployment(
         session_factory, deployment_id, owner, status, detail, fields, outcome, config_id, vid
     )
@@ -604,15 +677,20 @@ def create_collection(
     default_controller: str | None,
     max_poses: int,
     request_id: str | None = None,
+    *,
+    allowed: Sequence[str] | None = None,
 ) -> Collection:
-    """Record a collection job on configuration ``config_id`` (audited)."""
+    """Record a collection job on configuration ``config_id`` (audited).
+
+    ``allowed``: the controllers a request may name (:func:`allowed_controllers`).
+    """
     if not isinstance(body, dict):
         raise invalid("body", "must be a JSON object")
     extra = set(body) - {"controller", "poses", "plan"}
     if extra:
         raise invalid(sorted(extra)[0], "unknown field; known: controller, poses, plan")
     cfg = get_configuration(db, config_id)
-    controller = resolve_controller(body.get("controller"), default_controller)
+    controller = resolve_controller(body.get("controller"), default_controller, allowed=allowed)
     plan, source = parse_plan(body, configuration_robot(cfg), max_poses)
     row = Collection(
         configuration_id=cfg.id,
@@ -725,7 +803,10 @@ def run_collection(
         if not final and _transient(exc):
             _release(session_factory, Collection, collection_id, owner)
             raise DeploymentRetry(f"collection {collection_id}: {controller}: {exc}") from exc
-        status, detail = "failed", f"collection on {controller} failed: {exc}"
+        if _connection_error(exc):  # one message for the API user; the reason in the log
+            status, detail = "failed", unreachable(f"collection {collection_id}", controller, exc)
+        else:
+            status, detail = "failed", f"collection on {controller} failed: {exc}"
     with session_factory() as s, s.begin():
         c = s.get(Collection, collection_id)
         assert c is not None

@@ -23,6 +23,8 @@ from service.common.http import (
     request_fingerprint,
 )
 from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.common.routing import StrictRoute
+from service.common.types import PathId, QueryId, Text
 from service.deployments import service as dsvc
 from service.deployments.models import COLLECTION_STATES, DEPLOYMENT_STATES
 from service.deps import (
@@ -39,7 +41,7 @@ from service.problems import invalid
 from service.robots.service import get_configuration
 from service.versions import service as vsvc
 
-router = APIRouter(tags=["deployments"])
+router = APIRouter(tags=["deployments"], route_class=StrictRoute)
 
 
 def _dispatch(request: Request, hook: str, ident: int) -> None:
@@ -58,7 +60,7 @@ def _dispatch(request: Request, hook: str, ident: int) -> None:
     },
 )
 def post_configuration_deployment(
-    config_id: int,
+    config_id: PathId,
     request: Request,
     db: DbSession,
     who: Deployer,
@@ -93,7 +95,9 @@ def post_configuration_deployment(
     move_alias = body.get("move_alias", True)
     if not isinstance(move_alias, bool):
         raise invalid("move_alias", "must be true or false")
-    controller = dsvc.resolve_controller(body.get("controller"), settings.controller_url)
+    controller = dsvc.resolve_controller(
+        body.get("controller"), settings.controller_url, allowed=dsvc.allowed_controllers(settings)
+    )
     d = dsvc.create_deployment(db, v, controller, who, rid, move_alias=move_alias)
     out = vsvc.deployment_view(d)
     location = f"/deployments/{d.id}"
@@ -113,9 +117,9 @@ def list_deployments(
     who: Viewer,
     request: Request,
     page: Pagination,
-    version_id: Annotated[int | None, Query(ge=1)] = None,
-    configuration_id: Annotated[int | None, Query(ge=1)] = None,
-    status: Annotated[str | None, Query(description=", ".join(DEPLOYMENT_STATES))] = None,
+    version_id: QueryId = None,
+    configuration_id: QueryId = None,
+    status: Annotated[Text | None, Query(description=", ".join(DEPLOYMENT_STATES))] = None,
 ) -> Response:
     if status is not None and status not in DEPLOYMENT_STATES:
         raise invalid("query.status", f"must be one of {', '.join(DEPLOYMENT_STATES)}")
@@ -138,7 +142,7 @@ def list_deployments(
     responses={202: {"description": "recorded; a worker drives the robot (status at Location)"}},
 )
 def post_collection(
-    config_id: int,
+    config_id: PathId,
     request: Request,
     db: DbSession,
     who: Operator,
@@ -166,7 +170,14 @@ def post_collection(
     if replay is not None:
         return replay
     c = dsvc.create_collection(
-        db, config_id, body, who, settings.controller_url, settings.max_poses, rid
+        db,
+        config_id,
+        body,
+        who,
+        settings.controller_url,
+        settings.max_poses,
+        rid,
+        allowed=dsvc.allowed_controllers(settings),
     )
     out = dsvc.collection_view(c)
     location = f"/collections/{c.id}"
@@ -180,7 +191,7 @@ def post_collection(
 
 @router.get("/collections/{collection_id}", summary="A collection job (session_id once done)")
 def get_collection(
-    collection_id: int,
+    collection_id: PathId,
     db: DbSession,
     who: Viewer,
     poses: Annotated[bool, Query(description="include the pose plan")] = False,
@@ -196,7 +207,7 @@ def list_collections(
     who: Viewer,
     request: Request,
     page: Pagination,
-    configuration_id: Annotated[int | None, Query(ge=1)] = None,
+    configuration_id: QueryId = None,
 ) -> Response:
     rows = dsvc.list_collections(db, page.after, page.limit, configuration_id)
     items = [dsvc.collection_view(c) for c in rows]

@@ -17,13 +17,24 @@ from service.common.http import (
     request_fingerprint,
 )
 from service.common.jsonutil import RawJSON, canonical_hash, dumps, json_response, require_finite
-from service.deps import DbSession, Deployer, IdemKey, Operator, Pagination, RequestId, Viewer
+from service.common.routing import StrictRoute
+from service.common.types import MAX_ID, PathId, Text
+from service.deps import (
+    AppSettings,
+    DbSession,
+    Deployer,
+    IdemKey,
+    Operator,
+    Pagination,
+    RequestId,
+    Viewer,
+)
 from service.problems import Problem, invalid
 from service.robots.service import get_configuration
 from service.robots.validation import validate_robot
 from service.versions import service as svc
 
-router = APIRouter(tags=["versions"])
+router = APIRouter(tags=["versions"], route_class=StrictRoute)
 
 
 @router.get(
@@ -31,7 +42,7 @@ router = APIRouter(tags=["versions"])
     summary="A model version (ETag; If-None-Match gives 304)",
     responses={**ok(VERSION_OUT), 304: {"description": "not modified"}},
 )
-async def get_version(version_id: int, who: Viewer, request: Request) -> Response:
+async def get_version(version_id: PathId, who: Viewer, request: Request) -> Response:
     # The hot path: async (no thread hop), immutable parts cached, one indexed query.
     # A miss reads in the threadpool: never block the loop on a pooled connection.
     cache: svc.VersionCache = request.app.state.version_cache
@@ -59,7 +70,7 @@ def _version_response(db: Any, v: Any, request: Request) -> Response:
     responses={422: {"description": "the model fails the kinematics validation"}},
 )
 def import_version(
-    config_id: int,
+    config_id: PathId,
     request: Request,
     db: DbSession,
     who: Operator,
@@ -127,7 +138,7 @@ def import_version(
 
 @router.get("/configurations/{config_id}/versions", summary="Versions of a configuration")
 def list_versions(
-    config_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+    config_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
     get_configuration(db, config_id)
     rows = svc.list_versions(db, config_id, page.after, page.limit)
@@ -140,13 +151,13 @@ def list_versions(
     summary="A version by number (3, v3) or alias (candidate, approved, deployed)",
 )
 def get_version_ref(
-    config_id: int, ref: str, db: DbSession, who: Viewer, request: Request
+    config_id: PathId, ref: Text, db: DbSession, who: Viewer, request: Request
 ) -> Response:
     return _version_response(db, svc.resolve(db, config_id, ref), request)
 
 
 @router.get("/versions/{version_id}/export", summary="The version's model as parcal.robot/1")
-def export_version(version_id: int, db: DbSession, who: Viewer) -> Response:
+def export_version(version_id: PathId, db: DbSession, who: Viewer) -> Response:
     v = svc.get_version(db, version_id)
     return RawJSON(
         v.robot_json,
@@ -165,10 +176,10 @@ def export_version(version_id: int, db: DbSession, who: Viewer) -> Response:
     responses=ok(DIFF_OUT),
 )
 def diff_versions(
-    version_id: int,
+    version_id: PathId,
     db: DbSession,
     who: Viewer,
-    other: Annotated[int, Query(description="id of the version to compare with")],
+    other: Annotated[int, Query(ge=1, le=MAX_ID, description="id of the version to compare with")],
 ) -> Response:
     a = svc.get_version(db, version_id)
     b = svc.get_version(db, other)
@@ -193,7 +204,7 @@ def diff_versions(
     responses={409: {}},
     operation_id="delete_version",
 )
-def change_version(version_id: int, db: DbSession, who: Operator) -> Response:
+def change_version(version_id: PathId, db: DbSession, who: Operator) -> Response:
     svc.get_version(db, version_id)
     raise Problem(
         409,
@@ -206,7 +217,7 @@ def change_version(version_id: int, db: DbSession, who: Operator) -> Response:
 # ------------------------------------------------------------------- tags
 @router.put("/versions/{version_id}/tags/{tag}", summary="Add a free tag", status_code=201)
 def put_tag(
-    version_id: int, tag: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+    version_id: PathId, tag: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
 ) -> Response:
     v = svc.get_version(db, version_id)
     created = svc.add_tag(db, v, tag, who, rid)
@@ -218,7 +229,7 @@ def put_tag(
 
 @router.delete("/versions/{version_id}/tags/{tag}", status_code=204, summary="Remove a tag")
 def delete_tag(
-    version_id: int, tag: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+    version_id: PathId, tag: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
 ) -> Response:
     v = svc.get_version(db, version_id)
     svc.remove_tag(db, v, tag, who, rid)
@@ -229,14 +240,14 @@ def delete_tag(
 
 # ------------------------------------------------------------------- aliases
 @router.get("/configurations/{config_id}/aliases", summary="The configuration's aliases")
-def list_aliases(config_id: int, db: DbSession, who: Viewer) -> Response:
+def list_aliases(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(
         {"items": [svc.alias_view(db, a) for a in svc.list_aliases(db, config_id)]}
     )
 
 
 @router.get("/configurations/{config_id}/aliases/{name}", summary="An alias (with its ETag)")
-def get_alias(config_id: int, name: str, db: DbSession, who: Viewer) -> Response:
+def get_alias(config_id: PathId, name: Text, db: DbSession, who: Viewer) -> Response:
     a = svc.get_alias(db, config_id, name)
     return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
 
@@ -252,8 +263,8 @@ def get_alias(config_id: int, name: str, db: DbSession, who: Viewer) -> Response
     },
 )
 def put_alias(
-    config_id: int,
-    name: str,
+    config_id: PathId,
+    name: Text,
     request: Request,
     db: DbSession,
     who: Operator,
@@ -280,7 +291,7 @@ def put_alias(
     "/configurations/{config_id}/aliases/{name}", status_code=204, summary="Remove an alias"
 )
 def delete_alias(
-    config_id: int, name: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+    config_id: PathId, name: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
 ) -> Response:
     svc.delete_alias(db, config_id, name, who, request, rid)
     db.commit()
@@ -293,7 +304,7 @@ def delete_alias(
     summary="Move the alias back to where it pointed before its last move (If-Match honoured)",
 )
 def rollback_alias(
-    config_id: int, name: str, request: Request, db: DbSession, who: Operator, rid: RequestId
+    config_id: PathId, name: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
 ) -> Response:
     a = svc.rollback_alias(db, config_id, name, who, request, rid)
     db.commit()
@@ -309,21 +320,31 @@ def rollback_alias(
     responses={202: {"description": "recorded; the gateway pushes it (status in Location)"}},
 )
 def post_deployment(
-    version_id: int,
+    version_id: PathId,
     request: Request,
     db: DbSession,
     who: Deployer,
     rid: RequestId,
+    settings: AppSettings,
     body: Annotated[
         dict[str, Any],
-        Body(openapi_examples={"ctl": ex("To a controller", {"controller": "cell-3"})}),
+        Body(
+            openapi_examples={
+                "ctl": ex("To a controller", {"controller": "hub:///run/parcal/cell3.sock"})
+            }
+        ),
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
+    from service.deployments.service import allowed_controllers, check_controller
+
     fingerprint = request_fingerprint(request, canonical_hash(body).encode())
     replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
     if replay is not None:
         return replay
+    allowed = allowed_controllers(settings)
+    if allowed is not None:  # PARCAL_CONTROLLERS: only the server's controllers
+        check_controller(body.get("controller"), "controller", allowed)
     v = svc.get_version(db, version_id)
     d = svc.create_deployment(db, v, body.get("controller"), who, rid)
     out = svc.deployment_view(d)
@@ -339,5 +360,5 @@ def post_deployment(
 
 
 @router.get("/deployments/{deployment_id}", summary="A deployment")
-def get_deployment(deployment_id: int, db: DbSession, who: Viewer) -> Response:
+def get_deployment(deployment_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.deployment_view(svc.get_deployment(db, deployment_id)))

@@ -24,6 +24,9 @@ from service.common.http import (
     request_fingerprint,
 )
 from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.common.routing import StrictRoute
+from service.common.types import PathId
+from service.deployments.service import allowed_controllers, check_controller
 from service.deps import AppSettings, DbSession, Deployer, Operator, Pagination, Viewer
 from service.workflows import service as svc
 
@@ -42,7 +45,7 @@ async def _resume_on_start(app: FastAPI) -> AsyncIterator[None]:
     yield
 
 
-router = APIRouter(tags=["workflows"], lifespan=_resume_on_start)
+router = APIRouter(tags=["workflows"], lifespan=_resume_on_start, route_class=StrictRoute)
 
 _EXAMPLE = {
     "summary": "Rebuild cell 3 and deploy its calibrated model",
@@ -95,6 +98,9 @@ def start(
         return replay
     if isinstance(body, dict) and "controller" not in body and settings.controller_url:
         body = {**body, "controller": settings.controller_url}  # the server's controller
+    allowed = allowed_controllers(settings)
+    if isinstance(body, dict) and allowed is not None and "controller" in body:
+        check_controller(body["controller"], "controller", allowed)  # PARCAL_CONTROLLERS
     wf = svc.create(db, body, who)
     out = svc.view(db, wf)
     location = f"/workflows/{wf.id}"
@@ -115,7 +121,7 @@ def list_workflows(db: DbSession, who: Viewer, request: Request, page: Paginatio
 
 
 @router.get("/workflows/{workflow_id}", summary="A workflow with every step's state and output")
-def get_workflow(workflow_id: int, db: DbSession, who: Viewer) -> Response:
+def get_workflow(workflow_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.view(db, svc.get(db, workflow_id)))
 
 
@@ -125,7 +131,7 @@ def get_workflow(workflow_id: int, db: DbSession, who: Viewer) -> Response:
     summary="Resume a failed or abandoned workflow from its first unfinished step",
     responses={409: {"description": "running (its runner holds the lease) or finished"}},
 )
-def resume(workflow_id: int, request: Request, db: DbSession, who: Operator) -> Response:
+def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) -> Response:
     wf = svc.resume(db, workflow_id)
     db.commit()
     _dispatch(request, wf.id)
@@ -139,7 +145,7 @@ def resume(workflow_id: int, request: Request, db: DbSession, who: Operator) -> 
     responses={409: {"description": "the workflow does not await approval"}},
 )
 def approve(
-    workflow_id: int,
+    workflow_id: PathId,
     request: Request,
     db: DbSession,
     who: Deployer,

@@ -347,7 +347,8 @@ def test_unreachable_controller_fails_with_the_reason(sqlite_backend: Backend) -
     assert api.get(f"/deployments/{did}").json()["status"] == "pending"  # back for a retry
     assert dsvc.run_deployment(b.db.write, did, final=True) == "failed"
     d = api.get(f"/deployments/{did}").json()
-    assert d["status"] == "failed" and sock in d["detail"]
+    # one message for every connection failure (the reason is in the server log only)
+    assert d["status"] == "failed" and d["detail"] == dsvc.UNREACHABLE
     assert d["active_hash"] is None
 
 
