@@ -592,6 +592,7 @@ class Stack:
         """Everything in parallel where it can be (each CLI start costs seconds of imports)."""
         from sqlalchemy import text
 
+        t_begin = time.monotonic()
         eng = self.admin_engine()
         with eng.connect() as c:
             c.execute(text(f'CREATE DATABASE "{self.db_name}"'))
@@ -605,12 +606,19 @@ class Stack:
             check=True,
             capture_output=True,
         )
+        t0 = time.monotonic()
         self.api.start()
         for w in self.workers:
             w.start()
         wait_for(self.redis_up, 30, "redis-server")
         wait_for(self._sim_ready, 60, "the controller simulator")
+        t_sim = time.monotonic() - t0
         wait_for(self._api_ready, 90, "the API")
+        print(
+            f"chaos: migrations {t0 - t_begin:.1f} s, simulator ready +{t_sim:.1f} s, "
+            f"API ready +{time.monotonic() - t0:.1f} s",
+            flush=True,
+        )
 
     def _api_ready(self) -> bool:
         import httpx
