@@ -13,8 +13,21 @@ tool pose. Everything blocks with explicit timeouts and raises
 ``push_model`` never raises for a failed push: the outcome says ``verified``
 (ACK received and the controller's active hash equals the pushed model's),
 ``rejected`` (NACK with a final reason) or ``failed`` (no verified answer
-within the timeout and retries). Retries reuse the transfer id, so they are
-idempotent on the controller.
+within the deadline). Retries reuse the transfer id, so they are idempotent on
+the controller.
+
+**One deadline, retries with backoff.** Every request (module reads and
+commands, QUERY_ACTIVE, READ_ENCODERS, QUERY_TOOL, BEGIN, COMMIT, the model
+transfer) is sent again until it is answered or a deadline passes: the
+deadline of the enclosing :meth:`Gateway.deadline` block (one for a whole
+deployment or collection), else ``deadline`` seconds for that one operation.
+Each try waits longer than the one before (x ``backoff``, +-``jitter``, at most
+``max_try_timeout``); a resent controller request keeps its request id, so a
+late reply to an earlier copy still counts (a slow host is waited for, not
+given up on). Everything sent again is idempotent: module reads and
+``SET_MOTION`` to the same target, queries, and BEGIN/CHUNK/COMMIT under one
+transfer id and model hash (the controller remembers the final answer per
+transfer id and activates only a whole model with the announced SHA-256).
 """
 
 from __future__ import annotations
@@ -22,9 +35,11 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import random
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -56,9 +71,20 @@ class GatewayError(RuntimeError):
 class ModuleTimeout(GatewayError):
     """A module did not answer in time (silent or too slow)."""
 
-    def __init__(self, module_id: int, what: str, timeout: float) -> None:
+    def __init__(self, module_id: int, what: str, waited: float, tries: int) -> None:
         self.module_id = module_id
-        super().__init__(f"module {module_id}: no reply to {what} within {timeout * 1000:.0f} ms")
+        self.tries = tries
+        super().__init__(
+            f"module {module_id}: no reply to {what} within {_fmt_s(waited)} ({_tries(tries)})"
+        )
+
+
+def _tries(n: int) -> str:
+    return "1 try" if n == 1 else f"{n} tries"
+
+
+def _fmt_s(seconds: float) -> str:
+    return f"{seconds * 1000:.0f} ms" if seconds < 1.0 else f"{seconds:.2f} s"
 
 
 class ModuleError(GatewayError):
@@ -136,19 +162,28 @@ class Gateway:
     bus : can.BusABC
     robot : Robot, optional
         The layout (which joints are actuated) for reading joints and sessions.
+    deadline : float
+        Seconds one operation (a module or controller request, a push) keeps retrying
+        when no :meth:`deadline` block is open. Default 10 s.
     module_timeout : float
-        Seconds to wait for one module reply.
-    module_tries : int
-        How often one module request is sent before :class:`ModuleTimeout` (every
-        module command parcal sends is idempotent, so a lost frame is simply resent).
+        Seconds to wait for the first try of a module request; later tries wait longer.
+    module_tries : int, optional
+        At most this many tries of one module request (and rounds of discovery); by
+        default the deadline alone ends the retries (every module command parcal sends
+        is idempotent, so a lost frame is simply resent).
     reply_timeout, min_reply_timeout : float
-        Longest and shortest wait (s) for a controller reply after the request left
-        the bus; in between, the wait adapts to the measured round-trip time.
+        Longest and shortest first-try wait (s) for a controller reply after the request
+        left the bus; in between, the wait adapts to the measured round-trip time.
+    max_try_timeout, backoff, jitter : float
+        Per-try waits grow by ``backoff`` (randomised by +-``jitter``) up to
+        ``max_try_timeout`` seconds.
     chunk_size, min_chunk : int
         Initial and smallest CHUNK payload (bytes, multiples of 16); the size adapts to
         the observed loss.
-    request_tries : int
-        How often one BEGIN or COMMIT is sent before the attempt counts as failed.
+    request_tries : int, optional
+        At most this many tries of one controller request (default: until the deadline).
+    seed : int, optional
+        Seed of the jitter.
     """
 
     def __init__(
@@ -156,13 +191,18 @@ class Gateway:
         bus: can.BusABC,
         robot: Robot | None = None,
         *,
+        deadline: float = 10.0,
         module_timeout: float = 0.05,
-        module_tries: int = 3,
+        module_tries: int | None = None,
         reply_timeout: float = 0.1,
+        max_try_timeout: float = 0.5,
+        backoff: float = 2.0,
+        jitter: float = 0.2,
         chunk_size: int = 1024,
         min_chunk: int = 16,
-        request_tries: int = 8,
+        request_tries: int | None = None,
         min_reply_timeout: float = 0.005,
+        seed: int | None = None,
         txid: int = DEFAULT_GATEWAY_TX,
         rxid: int = DEFAULT_CONTROLLER_TX,
         params: dict[str, Any] | None = None,
@@ -174,10 +214,29 @@ class Gateway:
             )
         self.bus = bus
         self.robot = robot
-        if module_tries < 1:
-            raise ValueError(f"module_tries: must be >= 1, got {module_tries}")
+        for name, n in (("module_tries", module_tries), ("request_tries", request_tries)):
+            if n is not None and n < 1:
+                raise ValueError(f"{name}: must be >= 1, got {n}")
+        for name, t in (
+            ("deadline", deadline),
+            ("module_timeout", module_timeout),
+            ("reply_timeout", reply_timeout),
+            ("max_try_timeout", max_try_timeout),
+        ):
+            if not (t > 0 and math.isfinite(t)):
+                raise ValueError(f"{name}: {t} is not a positive time")
+        if not (backoff >= 1.0 and 0.0 <= jitter < 1.0):
+            raise ValueError(
+                f"backoff, jitter: need backoff >= 1, 0 <= jitter < 1, got {backoff}, {jitter}"
+            )
+        self.default_deadline = deadline
         self.module_timeout = module_timeout
         self.module_tries = module_tries
+        self.max_try_timeout = max(max_try_timeout, module_timeout, reply_timeout)
+        self.backoff = backoff
+        self.jitter = jitter
+        self._rng = random.Random(seed)
+        self._until_stack: list[float] = []
         self.reply_timeout = reply_timeout
         self.chunk_size = chunk_size
         self.max_chunk = chunk_size
@@ -203,6 +262,56 @@ class Gateway:
         self.stack.start()
         self._rx = threading.Thread(target=self._rx_loop, name="gateway-rx", daemon=True)
         self._rx.start()
+
+    # -------------------------------------------------------------- deadlines
+    @contextmanager
+    def deadline(self, seconds: float) -> Iterator[float]:
+        """One deadline for everything inside the block: every request retries until it.
+
+        Nested blocks never extend an outer deadline. Yields the deadline
+        (``time.monotonic()`` clock).
+        """
+        if not (seconds > 0 and math.isfinite(seconds)):
+            raise ValueError(f"deadline: {seconds} is not a positive time")
+        with self._deadline_at(time.monotonic() + seconds) as until:
+            yield until
+
+    @contextmanager
+    def _deadline_at(self, until: float) -> Iterator[float]:
+        if self._until_stack:
+            until = min(until, self._until_stack[-1])
+        self._until_stack.append(until)
+        try:
+            yield until
+        finally:
+            self._until_stack.pop()
+
+    def _until(self) -> float:
+        """The deadline of the current operation (monotonic clock)."""
+        if self._until_stack:
+            return self._until_stack[-1]
+        return time.monotonic() + self.default_deadline
+
+    def time_left(self) -> float | None:
+        """Seconds left in the open :meth:`deadline` block (None outside any)."""
+        if not self._until_stack:
+            return None
+        return max(0.0, self._until_stack[-1] - time.monotonic())
+
+    def _waits(self, first: float, until: float, cap: int | None) -> Iterator[float]:
+        """Per-try waits: ``first``, then x ``backoff`` each try (+-``jitter``), at most
+        ``max_try_timeout`` and never past ``until``; stops at ``until`` or after ``cap``
+        tries."""
+        k = 0
+        nominal = first
+        while cap is None or k < cap:
+            left = until - time.monotonic()
+            if left <= 0:
+                return
+            j = self._rng.uniform(1.0 - self.jitter, 1.0 + self.jitter) if k else 1.0
+            yield min(left, nominal * j, self.max_try_timeout)
+            k += 1
+            nominal = min(self.max_try_timeout, nominal * self.backoff)
 
     # -------------------------------------------------------------- lifecycle
     def start_watchdog(self, period: float = 0.1) -> None:
@@ -273,36 +382,50 @@ class Gateway:
     def _module_call(
         self, module_id: int, msg: can.Message, cmd: int, par: int | None, what: str
     ) -> pc.Reply:
+        """Send ``msg`` until the module answers (``cmd``, ``par``) or the deadline passes.
+
+        A late reply to an earlier try counts: every try asks the same (idempotent) thing.
+        """
+
         def match(r: pc.Reply) -> bool:
             return r.module_id == module_id and r.cmd == cmd and (par is None or r.par == par)
 
         with self._cond:
             self._mod_replies = [r for r in self._mod_replies if not match(r)]
-        for _ in range(self.module_tries):
+        t0 = time.monotonic()
+        tries = 0
+        for wait in self._waits(self.module_timeout, self._until(), self.module_tries):
+            tries += 1
             self.bus.send(msg)
-            deadline = time.time() + self.module_timeout
+            end = time.monotonic() + wait
             with self._cond:
                 while True:
                     for k, r in enumerate(self._mod_replies):
                         if match(r):
                             return self._mod_replies.pop(k)
-                    left = deadline - time.time()
+                    left = end - time.monotonic()
                     if left <= 0:
                         break
                     self._cond.wait(left)
-        raise ModuleTimeout(module_id, f"{what} ({self.module_tries} tries)", self.module_timeout)
+        raise ModuleTimeout(module_id, what, time.monotonic() - t0, tries)
 
     def discover(
-        self, ids: Iterable[int] = pc.MODULE_IDS, timeout: float | None = None
+        self,
+        ids: Iterable[int] = pc.MODULE_IDS,
+        timeout: float | None = None,
+        rounds: int | None = None,
     ) -> list[int]:
         """Ask every id for its state; return the ids that answered, sorted.
 
-        Ids that stay silent are asked again, up to ``module_tries`` rounds in all, so a
-        lost frame does not hide a module.
+        Ids that stay silent are asked again, ``rounds`` rounds in all (default
+        ``module_tries``, else 3), each waiting longer than the one before (from
+        ``timeout``, default ``module_timeout``), so a lost frame does not hide a module.
         """
         ids = list(ids)
         found: set[int] = set()
-        for _ in range(self.module_tries):
+        n_rounds = rounds or self.module_tries or 3
+        first = self.module_timeout if timeout is None else timeout
+        for wait in self._waits(first, self._until(), n_rounds):
             missing = [mid for mid in ids if mid not in found]
             if not missing:
                 break
@@ -310,7 +433,7 @@ class Gateway:
                 self._mod_replies.clear()
             for mid in missing:
                 self.bus.send(pc.get_param(mid, pc.PAR_ACT_STATE))
-            time.sleep(self.module_timeout if timeout is None else timeout)
+            time.sleep(wait)
             with self._cond:
                 found |= {
                     r.module_id
@@ -328,6 +451,20 @@ class Gateway:
         if expected is None and self.robot is not None:
             expected = int(np.sum(self.robot.actuated_mask))
         found = self.discover()
+        # Fewer than expected: ask the silent ids again until the deadline (a lossy link
+        # can hide a module for a few rounds).
+        until = self._until()
+        rounds = 0
+        while (
+            expected is not None
+            and len(found) < expected
+            and time.monotonic() < until
+            and (self.module_tries is None or rounds < self.module_tries)
+        ):
+            rounds += 1
+            silent = [mid for mid in pc.MODULE_IDS if mid not in found]
+            wait = min(self.max_try_timeout, self.module_timeout * self.backoff**rounds)
+            found = sorted(set(found) | set(self.discover(silent, timeout=wait, rounds=1)))
         if expected is not None and len(found) != expected:
             raise GatewayError(
                 f"modules: found {len(found)} ({found}), the robot has {expected} actuated joints"
@@ -382,7 +519,7 @@ class Gateway:
 
     def read_encoders(self) -> Array:
         robot = self._require_layout()
-        rep = self._request(MsgType.READ_ENCODERS, b"", {MsgType.ENCODERS}, retries=3)
+        rep = self._request(MsgType.READ_ENCODERS, b"", {MsgType.ENCODERS})
         body = rep[1]
         n = body[0] if body else -1
         if n != int(np.sum(robot.passive_mask)) or len(body) != 1 + 8 * n:
@@ -414,7 +551,7 @@ class Gateway:
             )
             if r.payload and r.payload[0] & (pc.SHORT_ERROR | pc.SHORT_HALT):
                 raise ModuleError(mid, self.module_state(mid), f"refused SET_MOTION to {x:.6g}")
-        deadline = time.time() + timeout
+        deadline = time.monotonic() + timeout
         while True:
             moving = []
             pos = []
@@ -425,7 +562,7 @@ class Gateway:
                     moving.append(mid)
             if not moving:
                 return np.array(pos)
-            if time.time() > deadline:
+            if time.monotonic() > deadline:
                 raise GatewayError(f"modules {moving}: still in motion after {timeout:.1f} s")
             time.sleep(poll)
 
@@ -455,43 +592,58 @@ class Gateway:
         )
 
     # ------------------------------------------------------------- controller
-    def _request(
+    def _request(self, mtype: MsgType, body: bytes, expect: set[MsgType]) -> tuple[MsgType, bytes]:
+        """Send one request until its reply (matched by request id) or the deadline."""
+        t0 = time.monotonic()
+        rep, tries = self._exchange(mtype, body, expect, self._until())
+        if rep is None:
+            raise ControllerTimeout(
+                f"controller: no reply to {mtype.name} within "
+                f"{_fmt_s(time.monotonic() - t0)} ({_tries(tries)})"
+            )
+        return rep
+
+    def _exchange(
         self,
         mtype: MsgType,
         body: bytes,
         expect: set[MsgType],
-        retries: int = 0,
-        timeout: float | None = None,
-    ) -> tuple[MsgType, bytes]:
-        """Send one request, wait for its reply (matched by request id); raise on timeout."""
-        for _ in range(retries + 1):
-            rep = self._request_once(mtype, body, timeout)
-            if rep is not None and rep[0] in expect | {MsgType.NACK}:
-                return rep
-        raise ControllerTimeout(
-            f"controller: no reply to {mtype.name} within "
-            f"{(timeout or self.reply_timeout) * 1000:.0f} ms"
-            f" ({retries + 1} attempts)"
-        )
+        until: float,
+        copies: int = 1,
+    ) -> tuple[tuple[MsgType, bytes] | None, int]:
+        """Send ``mtype`` until a reply of a type in ``expect`` (or NACK) or ``until``.
 
-    def _request_once(
-        self, mtype: MsgType, body: bytes, timeout: float | None = None, copies: int = 1
-    ) -> tuple[MsgType, bytes] | None:
+        Every try resends the same message under the same request id, so a reply to
+        any earlier copy counts. The first try waits the adaptive RTO, each further
+        one longer (:meth:`_waits`). Returns (reply or None, tries).
+        """
         rid = next(self._ids) & 0xFFFFFFFF
         p = _Pending()
         with self._cond:
             self._pending[rid] = p
+        want = expect | {MsgType.NACK}
+        tries = 0
         try:
             msg = ap.pack(mtype, rid, body)
-            for _ in range(copies):  # same request id: the first reply wins, others are ignored
-                self.stack.send(msg)
-            self._wait_tx(time.time() + 5.0)
-            t_sent = time.time()
-            wait = self._rto if timeout is None else timeout
-            p.event.wait(wait)
-            if timeout is None:
-                self._update_rto(None if p.reply is None else time.time() - t_sent)
-            return p.reply
+            for wait in self._waits(self._rto, until, self.request_tries):
+                tries += 1
+                for _ in range(copies):  # same request id: the first reply wins
+                    self.stack.send(msg)
+                self._wait_tx(min(until, time.monotonic() + 5.0))
+                t_sent = time.monotonic()
+                p.event.wait(max(0.0, min(wait, until - t_sent)))
+                with self._cond:
+                    rep = p.reply
+                    if rep is not None and rep[0] not in want:
+                        p.reply = None  # not an answer to this request: keep waiting
+                        p.event.clear()
+                        rep = None
+                if rep is not None:
+                    if tries == 1:  # Karn: only an unambiguous round trip is a sample
+                        self._update_rto(time.monotonic() - t_sent)
+                    return rep, tries
+                self._update_rto(None)
+            return None, tries
         finally:
             with self._cond:
                 self._pending.pop(rid, None)
@@ -517,12 +669,12 @@ class Gateway:
         self._rto = min(self.reply_timeout, max(self.min_reply_timeout, rto))
 
     def _wait_tx(self, deadline: float) -> None:
-        while self.stack.transmitting() and time.time() < deadline:
+        while self.stack.transmitting() and time.monotonic() < deadline:
             time.sleep(0.0003)
 
     def query_active(self) -> ActiveInfo:
         """The controller's active model (transfer id, hash hex, version id)."""
-        t, body = self._request(MsgType.QUERY_ACTIVE, b"", {MsgType.ACTIVE}, retries=3)
+        t, body = self._request(MsgType.QUERY_ACTIVE, b"", {MsgType.ACTIVE})
         if t != MsgType.ACTIVE or len(body) < ap.ACTIVE.size + 1:
             raise GatewayError("controller: malformed ACTIVE reply")
         _, tid, h = ap.ACTIVE.unpack(body[: ap.ACTIVE.size])
@@ -531,7 +683,7 @@ class Gateway:
 
     def query_tool(self) -> Array:
         """Where the controller believes the tool is: T_{B0,E} (4, 4), mm, by its active model."""
-        t, body = self._request(MsgType.QUERY_TOOL, b"", {MsgType.TOOL}, retries=3)
+        t, body = self._request(MsgType.QUERY_TOOL, b"", {MsgType.TOOL})
         if t != MsgType.TOOL or len(body) != 1 + 96:
             raise GatewayError("controller: malformed TOOL reply")
         if not body[0]:
@@ -545,8 +697,8 @@ class Gateway:
         robot: Robot,
         version: str,
         transfer_id: int,
-        timeout: float = 10.0,
-        retries: int = 3,
+        timeout: float | None = None,
+        retries: int | None = None,
     ) -> PushOutcome:
         """Push ``robot`` as ``version`` and wait for the verified ACK.
 
@@ -558,19 +710,41 @@ class Gateway:
             Model version id (stored in the blob, reported by QUERY_ACTIVE).
         transfer_id : int
             u32; the same id makes a retry idempotent on the controller.
-        timeout : float
-            Overall deadline (s) over all attempts.
-        retries : int
-            Further attempts (BEGIN .. COMMIT) after the first.
+        timeout : float, optional
+            Overall deadline (s) over all attempts; default: the open :meth:`deadline`
+            block, else ``deadline``. Never beyond an open block's deadline.
+        retries : int, optional
+            At most this many further attempts (BEGIN .. COMMIT) after the first;
+            default: as many as the deadline allows.
+
+        The last part of the time (15 %, at least 0.3 s) is kept for QUERY_ACTIVE when
+        no ACK came: an ACK lost after the activation still ends ``verified``.
         """
-        t0 = time.time()
+        t0 = time.monotonic()
         if not (0 <= transfer_id <= 0xFFFFFFFF):
             raise ValueError(f"transfer_id: {transfer_id} is not a u32")
+        if timeout is not None and not (timeout > 0 and math.isfinite(timeout)):
+            raise ValueError(f"timeout: {timeout} is not a positive time")
         blob = codec.encode(robot, version)
         if len(blob) > ap.MAX_MODEL_BYTES:
             raise ValueError(f"model: encoded size {len(blob)} exceeds {ap.MAX_MODEL_BYTES} bytes")
         mhash = codec.model_hash(blob)
-        deadline = t0 + timeout
+        until = self._until() if timeout is None else t0 + timeout
+        with self._deadline_at(until) as until:
+            budget = max(0.0, until - t0)
+            push_until = until - min(0.5 * budget, max(0.3, 0.15 * budget))
+            return self._push(blob, mhash, version, transfer_id, retries, t0, push_until)
+
+    def _push(
+        self,
+        blob: bytes,
+        mhash: bytes,
+        version: str,
+        transfer_id: int,
+        retries: int | None,
+        t0: float,
+        push_until: float,
+    ) -> PushOutcome:
         res = PushOutcome("failed", 0, None, None, mhash.hex(), transfer_id)
         begin = ap.BEGIN.pack(transfer_id, len(blob), mhash) + ap.text(version)
         last_problem = "no reply"
@@ -581,21 +755,23 @@ class Gateway:
             res.status, res.detail = status, detail
             res.nack_reason = reason
             res.active_hash = None if active is None else active.hex()
-            res.elapsed_s = time.time() - t0
+            res.elapsed_s = time.monotonic() - t0
             return res
 
-        while res.attempts <= retries and time.time() < deadline:
+        while time.monotonic() < push_until and (retries is None or res.attempts <= retries):
             res.attempts += 1
-            rep = None
-            for _ in range(self.request_tries):
-                rep = self._request_once(MsgType.BEGIN, begin)
-                if rep is not None or time.time() >= deadline:
-                    break
+            rep, n = self._exchange(
+                MsgType.BEGIN,
+                begin,
+                {MsgType.BEGIN_OK, MsgType.ACK},
+                push_until,
+                copies=self._copies(),
+            )
             if rep is None:
-                last_problem = f"no reply to BEGIN ({self.request_tries} tries)"
+                last_problem = f"no reply to BEGIN ({_tries(n)})"
                 continue
             kind, body = rep
-            if kind == MsgType.ACK:
+            if kind == MsgType.ACK:  # this transfer is already active (an earlier try)
                 return self._verify_ack(body, mhash, transfer_id, finish)
             if kind == MsgType.NACK:
                 code, detail = self._nack(body)
@@ -603,25 +779,22 @@ class Gateway:
                     last_problem = f"NACK {code.name}: {detail}"
                     continue
                 return finish("rejected", detail, None, code.name)
-            if kind != MsgType.BEGIN_OK:
-                last_problem = f"unexpected {kind.name} to BEGIN"
-                continue
-            ranges = [(0, len(blob))]
-            silent = 0
-            while time.time() < deadline:
+            held = ap.BEGIN_OK.unpack(body[: ap.BEGIN_OK.size])[1] if len(body) >= 6 else 0
+            # A resumed transfer: ask what is missing instead of sending everything again.
+            ranges = [] if held else [(0, len(blob))]
+            while True:
                 res.rounds += 1
                 sent_chunks = self._send_ranges(blob, ranges, transfer_id, res)
-                rep = self._request_once(
-                    MsgType.COMMIT, ap.TRANSFER.pack(transfer_id), copies=self._copies()
+                rep, n = self._exchange(
+                    MsgType.COMMIT,
+                    ap.TRANSFER.pack(transfer_id),
+                    {MsgType.MISSING, MsgType.ACK},
+                    push_until,
+                    copies=self._copies(),
                 )
                 if rep is None:
-                    silent += 1
-                    last_problem = f"no reply to COMMIT ({silent} tries)"
-                    if silent >= self.request_tries:
-                        break
-                    ranges = []
-                    continue
-                silent = 0
+                    last_problem = f"no reply to COMMIT ({_tries(n)})"
+                    break
                 kind, body = rep
                 if kind == MsgType.MISSING:
                     try:
@@ -632,32 +805,34 @@ class Gateway:
                     missing = ap.blocks_to_ranges(blocks, len(blob))
                     self._adapt(missing, ranges, sent_chunks)
                     ranges = missing
+                    if time.monotonic() >= push_until:
+                        last_problem = f"{len(blocks)} blocks still missing"
+                        break
                     continue
                 if kind == MsgType.ACK:
                     return self._verify_ack(body, mhash, transfer_id, finish)
-                if kind == MsgType.NACK:
-                    code, detail = self._nack(body)
-                    if code in ap.RETRYABLE:
-                        last_problem = f"NACK {code.name}: {detail}"
-                        break
-                    return finish("rejected", detail, None, code.name)
-                last_problem = f"unexpected {kind.name} to COMMIT"
-        # No verified answer: the ACK may have been lost after activation.
+                code, detail = self._nack(body)
+                if code in ap.RETRYABLE:
+                    last_problem = f"NACK {code.name}: {detail}"
+                    break
+                return finish("rejected", detail, None, code.name)
+        # No verified answer: the ACK may have been lost after activation (the time after
+        # push_until is kept for this query).
+        head = (
+            f"not verified after {res.attempts} attempts in {time.monotonic() - t0:.2f} s "
+            f"(last: {last_problem})"
+        )
         try:
             active = self.query_active()
-            if active.hash == mhash.hex():
-                return finish("verified", "ACK lost; QUERY_ACTIVE shows the model active", mhash)
-            return finish(
-                "failed",
-                f"not verified after {res.attempts} attempts in {time.time() - t0:.2f} s "
-                f"(last: {last_problem}); the active model is still {active.hash[:16]}",
-                bytes.fromhex(active.hash),
-            )
         except GatewayError as exc:
-            return finish(
-                "failed",
-                f"not verified after {res.attempts} attempts (last: {last_problem}); {exc}",
-            )
+            return finish("failed", f"{head}; the active model is unknown: {exc}")
+        if active.hash == mhash.hex():
+            return finish("verified", "ACK lost; QUERY_ACTIVE shows the model active", mhash)
+        return finish(
+            "failed",
+            f"{head}; the active model is still {active.hash[:16]}",
+            bytes.fromhex(active.hash),
+        )
 
     def _verify_ack(self, body: bytes, mhash: bytes, tid: int, finish: Any) -> PushOutcome:
         if len(body) != ap.ACK.size:

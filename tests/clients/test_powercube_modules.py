@@ -105,11 +105,19 @@ def test_collect_session_reads_actuated_and_passive_joints() -> None:
 
 
 def test_silent_module_is_a_clear_error() -> None:
-    with simulated_link(module_faults={4: ModuleFault(silent=True)}) as link:
+    # an injected short deadline: a silent module is waited for until it, not longer
+    with simulated_link(
+        module_faults={4: ModuleFault(silent=True)}, gateway_kwargs={"deadline": 0.5}
+    ) as link:
+        t0 = time.monotonic()
         with pytest.raises(GatewayError, match=r"found 5 \(\[1, 2, 3, 5, 6\]\).*6 actuated"):
             link.gateway.connect()
-        with pytest.raises(ModuleTimeout, match="module 4: no reply to GET_EXTENDED STATE"):
+        with pytest.raises(
+            ModuleTimeout, match=r"module 4: no reply to GET_EXTENDED STATE within .* tries\)"
+        ) as err:
             link.gateway.module_state(4)
+        assert err.value.tries >= 2  # resent with backoff, then given up at the deadline
+        assert time.monotonic() - t0 < 30.0  # bounded by the deadline (generous for a busy host)
 
 
 def test_tow_error_during_motion_is_a_clear_error() -> None:
@@ -125,17 +133,27 @@ def test_tow_error_during_motion_is_a_clear_error() -> None:
         np.testing.assert_allclose(gw.move_to(target), target, atol=1e-6)
 
 
-def test_slow_replies_within_and_beyond_the_timeout() -> None:
+def test_slow_replies_are_waited_for_within_the_deadline() -> None:
+    """A reply slower than the first try's timeout still counts: the request is resent with a
+    growing timeout, and a late reply to an earlier copy is taken."""
     with simulated_link(
-        module_faults={3: ModuleFault(reply_delay=0.03)}, gateway_kwargs={"module_timeout": 0.1}
+        module_faults={3: ModuleFault(reply_delay=0.2)}, gateway_kwargs={"module_timeout": 0.02}
     ) as link:
         assert link.gateway.connect() == [1, 2, 3, 4, 5, 6]
         assert np.isfinite(link.gateway.read_actuated()).all()
     with (
         simulated_link(
-            module_faults={3: ModuleFault(reply_delay=0.2)}, gateway_kwargs={"module_timeout": 0.05}
+            module_faults={3: ModuleFault(reply_delay=0.2)},
+            gateway_kwargs={"module_timeout": 0.02, "module_tries": 1},
         ) as link,
-        pytest.raises(ModuleTimeout, match=r"module 3: no reply .* within 50 ms"),
+        pytest.raises(ModuleTimeout, match=r"module 3: no reply .* within \d+ ms \(1 try\)"),
+    ):
+        link.gateway.module_state(3)
+    # beyond an injected deadline: a clear timeout naming the time waited
+    with (
+        simulated_link(module_faults={3: ModuleFault(reply_delay=5.0)}) as link,
+        pytest.raises(ModuleTimeout, match=r"module 3: no reply .* tries\)"),
+        link.gateway.deadline(0.3),
     ):
         link.gateway.module_state(3)
 

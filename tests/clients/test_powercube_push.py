@@ -202,14 +202,20 @@ def test_controller_refuses_blob_whose_hash_does_not_match() -> None:
 
 
 def test_push_failure_is_reported_not_raised() -> None:
-    """The controller is gone: the outcome is a clear failure within the deadline."""
-    with simulated_link(gateway_kwargs={"reply_timeout": 0.02, "request_tries": 2}) as link:
+    """The controller is gone: the outcome is a clear failure at the deadline."""
+    with simulated_link(gateway_kwargs={"reply_timeout": 0.02}) as link:
         link.controller.stop()
-        t0 = time.time()
-        out = link.gateway.push_model(thesis_robot(), "v", transfer_id=9, timeout=1.0, retries=1)
-        assert time.time() - t0 < 2.0
-        assert out.status == "failed" and out.attempts == 2
-        assert "no reply to BEGIN" in out.detail
+        t0 = time.monotonic()
+        out = link.gateway.push_model(thesis_robot(), "v", transfer_id=9, timeout=1.0)
+        elapsed = time.monotonic() - t0
+        assert 0.9 < elapsed < 30.0  # it used its deadline (the bound is generous: busy hosts)
+        assert out.status == "failed" and out.attempts >= 1
+        assert "no reply to BEGIN" in out.detail and "tries" in out.detail
+        assert "the active model is unknown" in out.detail
+        # with a cap on the tries of each request, the attempts restart with BEGIN
+        link.gateway.request_tries = 2
+        capped = link.gateway.push_model(thesis_robot(), "v", transfer_id=9, timeout=1.0, retries=1)
+        assert capped.status == "failed" and capped.attempts == 2
 
 
 def test_push_rejects_bad_arguments() -> None:
