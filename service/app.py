@@ -116,7 +116,10 @@ def create_app(
 
     app.include_router(workflows_router)
     app.add_middleware(
-        RequestMiddleware, max_body=settings.max_request_bytes, metrics=app.state.metrics
+        RequestMiddleware,
+        max_body=settings.max_request_bytes,
+        metrics=app.state.metrics,
+        body_timeout=settings.body_timeout_seconds,
     )
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

@@ -13,6 +13,7 @@ from service.auth.authn import Authenticator, too_many
 from service.auth.models import Role
 from service.auth.service import Principal, hash_token
 from service.common.http import Page
+from service.common.types import MAX_ID
 from service.db import Database
 from service.problems import Problem
 from service.settings import Settings
@@ -135,7 +136,9 @@ Admin = Annotated[Principal, Depends(require(Role.admin))]
 def get_page(
     request: Request,
     limit: Annotated[int, Query(ge=1, le=1000, description="Page size.")] = 50,
-    after: Annotated[int, Query(ge=0, description="Return items with id > after.")] = 0,
+    after: Annotated[
+        int, Query(ge=0, le=MAX_ID, description="Return items with id > after.")
+    ] = 0,
 ) -> Page:
     settings = get_settings(request)
     return Page(limit=min(limit, settings.max_page_size), after=after)

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from sqlalchemy.exc import DataError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
@@ -134,6 +136,35 @@ def _loc_to_field(loc: tuple[Any, ...] | list[Any]) -> str:
     return ".".join(parts)
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """Every method of the routes whose path matches the request's (for ``Allow``).
+
+    From the OpenAPI document's paths (every API route) plus the app's own plain
+    routes (docs, health); built once per app.
+    """
+    app = request.app
+    table: list[tuple[re.Pattern[str], set[str]]] | None = getattr(app.state, "allow_table", None)
+    if table is None:
+        table = []
+        for path, ops in app.openapi().get("paths", {}).items():
+            parts = re.split(r"(\{[^}]+\})", path)
+            rx = "".join("[^/]+" if p.startswith("{") else re.escape(p) for p in parts)
+            table.append((re.compile(f"^{rx}$"), {m.upper() for m in ops}))
+        for route in app.router.routes:
+            route_methods = getattr(route, "methods", None)
+            route_regex = getattr(route, "path_regex", None)
+            if route_methods and route_regex is not None:
+                table.append((route_regex, set(route_methods)))
+        app.state.allow_table = table
+    path = request.url.path
+    methods: set[str] = set()
+    for pattern, ms in table:
+        if pattern.match(path):
+            methods |= ms
+    order = ["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"]
+    return sorted(methods, key=lambda m: (order.index(m) if m in order else len(order), m))
+
+
 def install_handlers(app: FastAPI) -> None:
     """Render every error as problem+json."""
 
@@ -153,9 +184,41 @@ def install_handlers(app: FastAPI) -> None:
 
     async def on_http(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, StarletteHTTPException)
+        problem = getattr(exc, "problem", None)  # service.common.routing.BodyProblem
+        if isinstance(problem, Problem):
+            return problem_response(problem, request)
         title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "HTTP error")
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # the router answers from the first route whose path matches: list the methods
+            # of every route of this path
+            allowed = allowed_methods(request)
+            headers["Allow"] = ", ".join(allowed)
+            detail = f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"
+        else:
+            detail = str(exc.detail)
         return problem_response(
-            Problem(exc.status_code, title, str(exc.detail), headers=dict(exc.headers or {})),
+            Problem(
+                exc.status_code,
+                title,
+                detail,
+                slug=title.lower().replace(" ", "-"),
+                headers=headers,
+            ),
+            request,
+        )
+
+    async def on_data_error(request: Request, exc: Exception) -> Response:
+        # a backstop: the views bound ids, numbers and text, so this is a missed check
+        log.warning("database refused a value: %s", exc, extra={"path": request.url.path})
+        return problem_response(
+            Problem(
+                422,
+                "Invalid input",
+                "a value is out of range or not storable",
+                slug="invalid-input",
+                errors=[{"field": "body", "reason": "a value is out of range or not storable"}],
+            ),
             request,
         )
 
@@ -169,4 +232,5 @@ def install_handlers(app: FastAPI) -> None:
     app.add_exception_handler(Problem, on_problem)
     app.add_exception_handler(RequestValidationError, on_validation)
     app.add_exception_handler(StarletteHTTPException, on_http)
+    app.add_exception_handler(DataError, on_data_error)
     app.add_exception_handler(Exception, on_error)

@@ -9,9 +9,11 @@ from starlette.responses import Response
 
 from service.audit.service import event_view, list_events
 from service.common.http import page_response
+from service.common.routing import StrictRoute
+from service.common.types import Text
 from service.deps import DbSession, Deployer, Pagination
 
-router = APIRouter(tags=["audit"])
+router = APIRouter(tags=["audit"], route_class=StrictRoute)
 
 
 @router.get("/audit", summary="Audit records: alias moves, deployments, token changes")
@@ -20,8 +22,8 @@ def get_audit(
     who: Deployer,
     request: Request,
     page: Pagination,
-    action: Annotated[str | None, Query(examples=["alias.move"])] = None,
-    resource: Annotated[str | None, Query(examples=["configurations/1/aliases/deployed"])] = None,
+    action: Annotated[Text | None, Query(examples=["alias.move"])] = None,
+    resource: Annotated[Text | None, Query(examples=["configurations/1/aliases/deployed"])] = None,
 ) -> Response:
     rows = list_events(db, page.after, page.limit, action, resource)
     return page_response(

@@ -14,9 +14,11 @@ from service.auth.models import ApiToken
 from service.auth.service import create_token, parse_role, revoke_token, token_view
 from service.common.http import page_response
 from service.common.jsonutil import json_response
+from service.common.routing import StrictRoute
+from service.common.types import check_id
 from service.deps import Admin, DbSession, Pagination, RequestId, Viewer
 
-router = APIRouter(tags=["tokens"])
+router = APIRouter(tags=["tokens"], route_class=StrictRoute)
 
 #: A canonical positive integer id: no sign, no leading zero, no spaces or decimals
 #: (``1.0``, `` 1``, ``+1`` and ``01`` are not token 1).
@@ -75,7 +77,7 @@ def post_token(
 def delete_token(
     token_id: TokenId, db: DbSession, who: Admin, rid: RequestId, request: Request
 ) -> Response:
-    row = revoke_token(db, int(token_id))
+    row = revoke_token(db, check_id(int(token_id), "path.token_id"))
     record(db, who, "token.revoke", f"tokens/{row.id}", {"name": row.name}, rid)
     db.commit()
     request.app.state.token_cache.clear()

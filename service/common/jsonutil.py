@@ -15,17 +15,92 @@ from starlette.responses import Response
 
 from service.problems import bad_request, invalid
 
+#: How deeply a request's JSON may nest (the deepest document, a bulk session upload,
+#: nests 7 levels).
+MAX_DEPTH = 64
 
-def loads_strict(data: bytes | str, field: str = "body") -> Any:
-    """Parse JSON; a 400 problem names the position on a syntax error.
 
-    ``NaN`` / ``Infinity`` tokens are parsed (as FastAPI does) so that
-    :func:`require_finite` can reject them with the path of the field.
+def parse_json(data: bytes | str, field: str = "body", max_depth: int = MAX_DEPTH) -> Any:
+    """The one parser of request JSON: syntax, depth, finite numbers, storable text.
+
+    A syntax error (or invalid UTF-8) is a 400 naming the position, nesting deeper than
+    ``max_depth`` a 400, and a NaN / Infinity token or a number too large for a float
+    (``1e999``), a NUL character or a lone surrogate in a string or a key a 422 naming
+    the path of the value (``session.joint_values[1][0][2]``).
     """
     try:
-        return json.loads(data)
-    except ValueError as exc:
+        doc = json.loads(data)
+    except RecursionError:
+        raise bad_request(field, f"JSON nested deeper than {max_depth} levels") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, int digits limit
         raise bad_request(field, f"not valid JSON: {exc}") from None
+    check_tree(doc, field, max_depth)
+    return doc
+
+
+def check_tree(doc: Any, field: str = "body", max_depth: int = MAX_DEPTH) -> None:
+    """Depth, finite numbers and storable text of a parsed document (see :func:`parse_json`)."""
+    from service.common.types import text_problem
+
+    # paths are linked (parent, key) pairs, formatted only for an error
+    stack: list[tuple[Any, Any, int]] = [(doc, None, 0)]
+    while stack:
+        node, where, depth = stack.pop()
+        if depth >= max_depth:
+            raise bad_request(field, f"JSON nested deeper than {max_depth} levels")
+        if isinstance(node, dict):
+            for k, v in node.items():
+                reason = text_problem(k)
+                if reason is not None:
+                    safe = k.encode("utf-8", "backslashreplace").decode()
+                    raise invalid(_path((where, safe), field), f"key {reason}")
+                if isinstance(v, dict | list):
+                    stack.append((v, (where, k), depth + 1))
+                else:
+                    _check_scalar(v, (where, k), field)
+        elif isinstance(node, list):
+            try:  # fast path: a list of numbers whose sum is finite has only finite numbers
+                if math.isfinite(sum(node)):
+                    continue
+            except (TypeError, OverflowError):
+                pass
+            for i, v in enumerate(node):
+                if isinstance(v, dict | list):
+                    stack.append((v, (where, i), depth + 1))
+                else:
+                    _check_scalar(v, (where, i), field)
+        else:
+            _check_scalar(node, where, field)
+
+
+def _path(where: Any, field: str) -> str:
+    keys: list[Any] = []
+    while where is not None:
+        where, key = where
+        keys.append(key)
+    out = ""
+    for key in reversed(keys):
+        out += f"[{key}]" if isinstance(key, int) else (f".{key}" if out else str(key))
+    return out or field
+
+
+def _check_scalar(v: Any, where: Any, field: str) -> None:
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise invalid(
+                _path(where, field), "must be a finite number (NaN and infinity are not allowed)"
+            )
+    elif isinstance(v, str):
+        from service.common.types import text_problem
+
+        reason = text_problem(v)
+        if reason is not None:
+            raise invalid(_path(where, field), reason)
+
+
+def loads_strict(data: bytes | str, field: str = "body") -> Any:
+    """Same as :func:`parse_json` (the name the views used first)."""
+    return parse_json(data, field)
 
 
 def find_nonfinite(doc: Any, path: str = "") -> str | None:

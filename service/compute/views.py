@@ -19,12 +19,14 @@ from starlette.responses import Response
 from kinematics.robot import Robot
 from service.common.examples import ex
 from service.common.jsonutil import json_response, nan_to_none, require_finite
+from service.common.routing import StrictRoute
+from service.common.types import PathId
 from service.deps import AppSettings, DbSession, Viewer
 from service.problems import invalid, not_implemented
 from service.robots.service import get_configuration
 from service.versions.service import get_version
 
-router = APIRouter(tags=["kinematics"])
+router = APIRouter(tags=["kinematics"], route_class=StrictRoute)
 
 
 def _mod(name: str) -> Any:
@@ -138,7 +140,7 @@ for target in ("configurations", "versions"):
             name=f"fk_{target}",
         )
         def post_fk(
-            ident: int,
+            ident: PathId,
             db: DbSession,
             who: Viewer,
             settings: AppSettings,
@@ -152,7 +154,7 @@ for target in ("configurations", "versions"):
             name=f"ik_{target}",
         )
         def post_ik(
-            ident: int,
+            ident: PathId,
             db: DbSession,
             who: Viewer,
             settings: AppSettings,
@@ -167,7 +169,7 @@ for target in ("configurations", "versions"):
             responses={200: {"content": {"image/png": {}}}},
         )
         def post_workspace(
-            ident: int,
+            ident: PathId,
             request: Request,
             db: DbSession,
             who: Viewer,

@@ -27,6 +27,7 @@ from calibration.session import Session as MeasSession
 from kinematics.robot import Robot
 from service.auth.service import Principal
 from service.common.jsonutil import dumps, require_finite
+from service.common.types import check_id, is_id
 from service.db import utcnow
 from service.jobs.models import TERMINAL, Job, JobProgress
 from service.problems import Problem, invalid, not_found
@@ -59,8 +60,8 @@ def _ids(value: Any, field: str, *, required: bool) -> list[int]:
         raise invalid(field, "at most 1000 sessions")
     out = []
     for k, x in enumerate(value):
-        if isinstance(x, bool) or not isinstance(x, int):
-            raise invalid(f"{field}[{k}]", "must be an integer session id")
+        if not is_id(x):
+            raise invalid(f"{field}[{k}]", "must be a session id (an integer from 1 to 2^31-1)")
         out.append(x)
     if len(set(out)) != len(out):
         raise invalid(field, "contains duplicate ids")
@@ -82,8 +83,7 @@ def create_job(db: Session, body: Any, who: Principal) -> Job:
     if unknown:
         raise invalid(sorted(unknown)[0], "unknown field")
     cid = body.get("configuration_id")
-    if isinstance(cid, bool) or not isinstance(cid, int):
-        raise invalid("configuration_id", "required: an integer configuration id")
+    cid = check_id(cid, "configuration_id", "a configuration id (required)")
     cfg = db.get(Configuration, cid)
     if cfg is None:
         raise invalid("configuration_id", f"configuration {cid} does not exist")
@@ -115,8 +115,7 @@ def create_job(db: Session, body: Any, who: Principal) -> Job:
         raise invalid("validation_session_ids", "must not repeat a calibration session")
     base = body.get("base_version_id")
     if base is not None:
-        if isinstance(base, bool) or not isinstance(base, int):
-            raise invalid("base_version_id", "must be an integer version id")
+        base = check_id(base, "base_version_id", "a version id")
         bv = db.get(ModelVersion, base)
         if bv is None or bv.configuration_id != cid:
             raise invalid("base_version_id", f"configuration {cid} has no version with id {base}")

@@ -19,13 +19,15 @@ from fastapi import APIRouter, Header, Query, Request
 from sqlalchemy import select
 from starlette.responses import StreamingResponse
 
+from service.common.routing import StrictRoute
+from service.common.types import MAX_ID, PathId
 from service.db import Database
 from service.deps import Viewer
 from service.jobs.models import TERMINAL, Job, JobProgress
 from service.jobs.service import progress_view
 from service.problems import not_found
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], route_class=StrictRoute)
 
 
 def _poll(db: Database, job_id: int, after: int) -> tuple[str, str | None, list[JobProgress]]:
@@ -56,11 +58,11 @@ def _event(name: str, data: object, event_id: int | None = None) -> str:
     responses={200: {"content": {"text/event-stream": {}}}},
 )
 async def job_events(
-    job_id: int,
+    job_id: PathId,
     request: Request,
     who: Viewer,
     poll: Annotated[float, Query(ge=0.05, le=10.0, description="Poll period, s")] = 0.2,
-    last_event_id: Annotated[int | None, Header(alias="Last-Event-ID")] = None,
+    last_event_id: Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=MAX_ID)] = None,
 ) -> StreamingResponse:
     db: Database = request.app.state.db
     status, _, _ = await asyncio.to_thread(_poll, db, job_id, 0)  # 404 before streaming

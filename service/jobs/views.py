@@ -16,12 +16,14 @@ from service.common.http import (
     request_fingerprint,
 )
 from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.common.routing import StrictRoute
+from service.common.types import PathId, QueryId, Text
 from service.deps import DbSession, IdemKey, Operator, Pagination, Viewer
 from service.jobs import service as svc
 from service.jobs.models import JOB_STATUSES
 from service.problems import invalid
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], route_class=StrictRoute)
 log = logging.getLogger("parcal.service")
 
 _JOB_EXAMPLES = {
@@ -82,8 +84,8 @@ def list_jobs(
     who: Viewer,
     request: Request,
     page: Pagination,
-    status: Annotated[str | None, Query(description=", ".join(JOB_STATUSES))] = None,
-    configuration_id: Annotated[int | None, Query()] = None,
+    status: Annotated[Text | None, Query(description=", ".join(JOB_STATUSES))] = None,
+    configuration_id: QueryId = None,
 ) -> Response:
     if status is not None and status not in JOB_STATUSES:
         raise invalid("query.status", f"must be one of {', '.join(JOB_STATUSES)}")
@@ -98,13 +100,13 @@ def list_jobs(
     summary="Job status, latest progress, timings, error, result",
     responses=ok(JOB_OUT),
 )
-def get_job(job_id: int, db: DbSession, who: Viewer) -> Response:
+def get_job(job_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.job_view(db, svc.get_job(db, job_id)))
 
 
 @router.get("/jobs/{job_id}/progress", summary="Progress per iteration")
 def get_progress(
-    job_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+    job_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
     svc.get_job(db, job_id)
     rows = svc.progress_rows(db, job_id, page.after, page.limit)
@@ -119,7 +121,7 @@ def get_progress(
     summary="Cancel: a queued job at once, a running one at its next iteration",
     responses={409: {"description": "the job has already finished"}},
 )
-def cancel(job_id: int, db: DbSession, who: Operator) -> Response:
+def cancel(job_id: PathId, db: DbSession, who: Operator) -> Response:
     job = svc.cancel_job(db, job_id)
     db.commit()
     return json_response(svc.job_view(db, job), 202)

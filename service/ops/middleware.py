@@ -1,4 +1,5 @@
-"""ASGI middleware: request ids, request size limit, structured access logs, metrics.
+"""ASGI middleware: request ids, request size limit, body read timeout, security headers,
+structured access logs, metrics.
 
 Written as plain ASGI (not ``BaseHTTPMiddleware``) to keep the per-request
 overhead to a few microseconds.
@@ -6,8 +7,12 @@ overhead to a few microseconds.
 
 from __future__ import annotations
 
+import asyncio
+import base64
+import hashlib
 import json
 import logging
+import re
 import time
 import uuid
 from typing import Any
@@ -49,6 +54,10 @@ class _TooLarge(Exception):
     pass
 
 
+class _BodyTimeout(Exception):
+    pass
+
+
 def _problem_413(limit: int, rid: str) -> bytes:
     return json.dumps(
         {
@@ -62,13 +71,65 @@ def _problem_413(limit: int, rid: str) -> bytes:
     ).encode()
 
 
+def _problem_408(timeout: float, rid: str) -> bytes:
+    return json.dumps(
+        {
+            "type": PROBLEM_TYPE + "request-timeout",
+            "title": "Request timeout",
+            "status": 408,
+            "detail": f"the request body did not arrive within {timeout:g} s "
+            "(PARCAL_BODY_TIMEOUT_SECONDS)",
+            "errors": [{"field": "body", "reason": f"not received within {timeout:g} s"}],
+            "request_id": rid,
+        }
+    ).encode()
+
+
+#: Headers on every response. The API serves JSON (and PNG, CSV, SSE): nothing on it may
+#: load, run or frame anything.
+SECURITY_HEADERS: tuple[tuple[bytes, bytes], ...] = (
+    (b"x-content-type-options", b"nosniff"),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"cross-origin-resource-policy", b"same-origin"),
+)
+API_CSP = "default-src 'none'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+
+#: /docs (Swagger UI) and /redoc load their scripts, styles and fonts from CDNs; their
+#: inline scripts are allowed by hash (computed from the page served).
+DOCS_PATHS = frozenset({"/docs", "/redoc", "/docs/oauth2-redirect"})
+DOCS_CSP = (
+    "default-src 'none'; "
+    "script-src 'self' https://cdn.jsdelivr.net{hashes}; "
+    "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net https://fonts.googleapis.com; "
+    "font-src 'self' https://fonts.gstatic.com; "
+    "img-src 'self' data: https://fastapi.tiangolo.com https://cdn.redoc.ly; "
+    "connect-src 'self'; worker-src 'self' blob:; "
+    "frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
+)
+_INLINE_SCRIPT = re.compile(rb"<script>(.*?)</script>", re.S)
+
+
+def docs_csp(html: bytes) -> bytes:
+    """The docs pages' CSP, with the sha256 of each inline script of ``html``."""
+    hashes = "".join(
+        f" 'sha256-{base64.b64encode(hashlib.sha256(m[1]).digest()).decode()}'"
+        for m in _INLINE_SCRIPT.finditer(html)
+    )
+    return DOCS_CSP.format(hashes=hashes).encode()
+
+
 class RequestMiddleware:
     """Request id (``X-Request-ID``), body size limit, access log and metrics."""
 
-    def __init__(self, app: ASGIApp, max_body: int, metrics: Metrics) -> None:
+    def __init__(
+        self, app: ASGIApp, max_body: int, metrics: Metrics, body_timeout: float = 30.0
+    ) -> None:
         self.app = app
         self.max_body = max_body
         self.metrics = metrics
+        self.body_timeout = body_timeout
+        self._api_headers = [*SECURITY_HEADERS, (b"content-security-policy", API_CSP.encode())]
 
     async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -86,6 +147,7 @@ class RequestMiddleware:
         rid_header = (b"x-request-id", rid.encode("latin-1"))
         status = 500
         started = False
+        extra_headers = [rid_header, *self._api_headers]
 
         for k, v in scope.get("headers", ()):
             if k == b"content-length":
@@ -94,60 +156,102 @@ class RequestMiddleware:
                 except ValueError:
                     too_big = False
                 if too_big:
-                    await self._send_413(send, rid_header, rid)
+                    await self._send_error(
+                        send, 413, _problem_413(self.max_body, rid), extra_headers
+                    )
                     self._observe(scope, 413, t0, rid)
                     return
 
         seen = 0
         limit = self.max_body
         too_large = False
+        timed_out = False
+        body_done = False
+        deadline = time.monotonic() + self.body_timeout
 
         async def limited_receive() -> Any:
-            nonlocal seen, too_large
-            msg = await receive()
+            nonlocal seen, too_large, timed_out, body_done
+            if body_done:  # e.g. waiting for http.disconnect: no deadline
+                return await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), max(deadline - time.monotonic(), 0.0))
+            except TimeoutError:
+                timed_out = True
+                raise _BodyTimeout() from None
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > limit:
                     too_large = True
                     raise _TooLarge()
+                if not msg.get("more_body", False):
+                    body_done = True
+            else:
+                body_done = True
             return msg
 
-        async def send_wrapper(message: Any) -> None:
-            nonlocal status, started
+        async def send_error() -> None:
             if too_large:
-                # the app caught the overflow (e.g. FastAPI's "error parsing the body"):
-                # answer 413 instead of whatever it made of it
+                await self._send_error(send, 413, _problem_413(self.max_body, rid), extra_headers)
+            else:
+                await self._send_error(
+                    send, 408, _problem_408(self.body_timeout, rid), extra_headers
+                )
+
+        docs_start: dict[str, Any] | None = None
+
+        async def send_wrapper(message: Any) -> None:
+            nonlocal status, started, docs_start
+            if too_large or timed_out:
+                # the app caught the overflow or timeout (e.g. FastAPI's "error parsing the
+                # body"): answer 413 / 408 instead of whatever it made of it
                 if message["type"] == "http.response.start" and not started:
                     started = True
-                    await self._send_413(send, rid_header, rid)
+                    await send_error()
                 return
             if message["type"] == "http.response.start":
                 started = True
                 status = message["status"]
-                message.setdefault("headers", [])
-                message["headers"] = [*message["headers"], rid_header]
+                if scope.get("path") in DOCS_PATHS:
+                    docs_start = message  # the CSP needs the page's inline scripts
+                    return
+                message["headers"] = [*message.get("headers", []), *extra_headers]
+            elif docs_start is not None:
+                start, docs_start = docs_start, None
+                csp = docs_csp(message.get("body", b""))
+                start["headers"] = [
+                    *start.get("headers", []),
+                    rid_header,
+                    *SECURITY_HEADERS,
+                    (b"content-security-policy", csp),
+                ]
+                await send(start)
             await send(message)
 
         try:
             await self.app(scope, limited_receive, send_wrapper)
-        except _TooLarge:
+        except (_TooLarge, _BodyTimeout):
             if not started:
-                await self._send_413(send, rid_header, rid)
+                started = True
+                await send_error()
         finally:
             if too_large:
                 status = 413
+            elif timed_out:
+                status = 408
             self._observe(scope, status, t0, rid)
 
-    async def _send_413(self, send: Any, rid_header: tuple[bytes, bytes], rid: str) -> None:
-        body = _problem_413(self.max_body, rid)
+    async def _send_error(
+        self, send: Any, status: int, body: bytes, headers: list[tuple[bytes, bytes]]
+    ) -> None:
         await send(
             {
                 "type": "http.response.start",
-                "status": 413,
+                "status": status,
                 "headers": [
                     (b"content-type", b"application/problem+json"),
                     (b"content-length", str(len(body)).encode()),
-                    rid_header,
+                    (b"connection", b"close"),
+                    *headers,
                 ],
             }
         )

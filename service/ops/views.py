@@ -10,9 +10,10 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.responses import Response
 
 from service.common.jsonutil import json_response
+from service.common.routing import StrictRoute
 from service.deps import Viewer
 
-router = APIRouter(tags=["operations"])
+router = APIRouter(tags=["operations"], route_class=StrictRoute)
 
 
 @router.get("/health/live", summary="Liveness: the process answers (no token needed)")

@@ -10,11 +10,13 @@ from starlette.responses import Response
 from service.common.examples import CONFIG_OUT, ROBOT_OUT, ex, ok, robot_doc
 from service.common.http import check_if_match, page_response
 from service.common.jsonutil import RawJSON, json_response
+from service.common.routing import StrictRoute
+from service.common.types import PathId
 from service.deps import DbSession, Operator, Pagination, Viewer
 from service.problems import invalid
 from service.robots import service as svc
 
-router = APIRouter(tags=["robots"])
+router = APIRouter(tags=["robots"], route_class=StrictRoute)
 
 
 def _robot_examples() -> dict[str, Any]:
@@ -76,7 +78,7 @@ def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) 
 
 
 @router.get("/robots/{robot_id}", summary="A robot", responses=ok(ROBOT_OUT))
-def get_robot(robot_id: int, db: DbSession, who: Viewer) -> Response:
+def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_robot(db, robot_id)
     return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
 
@@ -87,7 +89,7 @@ def get_robot(robot_id: int, db: DbSession, who: Viewer) -> Response:
     responses={412: {"description": "If-Match does not match the current ETag"}},
 )
 def patch_robot(
-    robot_id: int,
+    robot_id: PathId,
     db: DbSession,
     who: Operator,
     request: Request,
@@ -125,7 +127,7 @@ def _config_examples() -> dict[str, Any]:
     },
 )
 def create_configuration(
-    robot_id: int,
+    robot_id: PathId,
     db: DbSession,
     who: Operator,
     body: Annotated[dict[str, Any], Body(openapi_examples=_config_examples())],
@@ -142,7 +144,7 @@ def create_configuration(
 
 @router.get("/robots/{robot_id}/configurations", summary="A robot's configurations")
 def list_configurations(
-    robot_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+    robot_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
     svc.get_robot(db, robot_id)
     rows = svc.list_configurations(db, robot_id, page.after, page.limit)
@@ -159,7 +161,7 @@ def list_configurations(
     summary="A configuration with its dyad model",
     responses=ok(CONFIG_OUT),
 )
-def get_configuration(config_id: int, db: DbSession, who: Viewer) -> Response:
+def get_configuration(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)
     return json_response(
         svc.configuration_view(db, cfg), headers={"ETag": svc.configuration_etag(cfg)}
@@ -169,7 +171,7 @@ def get_configuration(config_id: int, db: DbSession, who: Viewer) -> Response:
 @router.get(
     "/configurations/{config_id}/robot", summary="The configuration's model as parcal.robot/1"
 )
-def get_configuration_robot(config_id: int, db: DbSession, who: Viewer) -> Response:
+def get_configuration_robot(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)
     return RawJSON(cfg.robot_json)
 
@@ -180,7 +182,7 @@ def get_configuration_robot(config_id: int, db: DbSession, who: Viewer) -> Respo
     responses={409: {"description": "sessions, versions or jobs refer to it"}, 412: {}},
 )
 def put_configuration(
-    config_id: int,
+    config_id: PathId,
     db: DbSession,
     who: Operator,
     request: Request,

@@ -9,12 +9,14 @@ from sqlalchemy import select
 from starlette.responses import Response
 
 from service.common.jsonutil import json_response
+from service.common.routing import StrictRoute
+from service.common.types import PathId
 from service.deps import DbSession, Operator, Viewer
 from service.problems import not_found
 from service.schedules import service as svc
 from service.schedules.models import AcceptanceRule, DriftFlag
 
-router = APIRouter(tags=["schedules"])
+router = APIRouter(tags=["schedules"], route_class=StrictRoute)
 
 
 @router.post(
@@ -23,7 +25,7 @@ router = APIRouter(tags=["schedules"])
     summary="Create a recalibration schedule (interval or cron; source; policy)",
 )
 def create_schedule(
-    config_id: int, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+    config_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
 ) -> Response:
     row = svc.create_schedule(db, config_id, body, who)
     db.commit()
@@ -33,13 +35,13 @@ def create_schedule(
 
 
 @router.get("/configurations/{config_id}/schedules", summary="Schedules of a configuration")
-def list_schedules(config_id: int, db: DbSession, who: Viewer) -> Response:
+def list_schedules(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     rows = svc.list_schedules(db, config_id)
     return json_response({"items": [svc.schedule_view(db, r) for r in rows]})
 
 
 @router.get("/schedules/{schedule_id}", summary="A schedule and its recent runs")
-def get_schedule(schedule_id: int, db: DbSession, who: Viewer) -> Response:
+def get_schedule(schedule_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.schedule_view(db, svc.get_schedule(db, schedule_id)))
 
 
@@ -48,7 +50,7 @@ def get_schedule(schedule_id: int, db: DbSession, who: Viewer) -> Response:
     summary="Enable or disable a schedule (auto-deploy schedules: deployer role)",
 )
 def patch_schedule(
-    schedule_id: int, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+    schedule_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
 ) -> Response:
     row = svc.set_enabled(db, schedule_id, body, who)
     db.commit()
@@ -60,7 +62,7 @@ def patch_schedule(
     status_code=204,
     summary="Delete a schedule (auto-deploy schedules: deployer role)",
 )
-def delete_schedule(schedule_id: int, db: DbSession, who: Operator) -> Response:
+def delete_schedule(schedule_id: PathId, db: DbSession, who: Operator) -> Response:
     svc.delete_schedule(db, schedule_id, who)
     db.commit()
     return Response(status_code=204)
@@ -71,7 +73,7 @@ def delete_schedule(schedule_id: int, db: DbSession, who: Operator) -> Response:
     summary="Set the rule that moves an alias to a better new version",
 )
 def put_rule(
-    config_id: int, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+    config_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
 ) -> Response:
     row = svc.set_rule(db, config_id, body)
     db.commit()
@@ -79,7 +81,7 @@ def put_rule(
 
 
 @router.get("/configurations/{config_id}/acceptance-rule", summary="The acceptance rule")
-def get_rule(config_id: int, db: DbSession, who: Viewer) -> Response:
+def get_rule(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = db.get(AcceptanceRule, config_id)
     if row is None:
         raise not_found("acceptance rule of configuration", config_id)
@@ -90,7 +92,7 @@ def get_rule(config_id: int, db: DbSession, who: Viewer) -> Response:
     "/configurations/{config_id}/drift-flags",
     summary="Drift flags: new calibrations that move the tool more than the threshold",
 )
-def list_flags(config_id: int, db: DbSession, who: Viewer) -> Response:
+def list_flags(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     rows = db.scalars(
         select(DriftFlag).where(DriftFlag.configuration_id == config_id).order_by(DriftFlag.id)
     )
@@ -98,7 +100,7 @@ def list_flags(config_id: int, db: DbSession, who: Viewer) -> Response:
 
 
 @router.post("/drift-flags/{flag_id}/acknowledge", summary="Acknowledge a drift flag")
-def ack_flag(flag_id: int, db: DbSession, who: Operator) -> Response:
+def ack_flag(flag_id: PathId, db: DbSession, who: Operator) -> Response:
     row = db.get(DriftFlag, flag_id)
     if row is None:
         raise not_found("drift flag", flag_id)

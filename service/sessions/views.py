@@ -16,13 +16,15 @@ from service.common.http import (
     request_fingerprint,
 )
 from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
+from service.common.routing import StrictRoute
+from service.common.types import PathId, Text
 from service.deps import AppSettings, DbSession, Operator, Pagination, RequestId, Viewer
 from service.problems import Problem
 from service.robots.models import Configuration
 from service.robots.service import configuration_robot, get_configuration
 from service.sessions import service as svc
 
-router = APIRouter(tags=["sessions"])
+router = APIRouter(tags=["sessions"], route_class=StrictRoute)
 MAX_BULK = 100
 
 _UPLOAD_DOC = {
@@ -170,17 +172,17 @@ def _store_many(
     },
 )
 async def upload_session(
-    config_id: int,
+    config_id: PathId,
     request: Request,
     db: DbSession,
     who: Operator,
     settings: AppSettings,
     rid: RequestId,
-    kind: Annotated[str | None, Query(description="CSV: self-calibration or end-effector")] = None,
-    device: Annotated[str | None, Query(description="CSV: measuring device")] = None,
-    operator: Annotated[str | None, Query(description="CSV: who measured")] = None,
-    measured_at: Annotated[str | None, Query(description="CSV: ISO 8601 time")] = None,
-    notes: Annotated[str | None, Query()] = None,
+    kind: Annotated[Text | None, Query(description="CSV: self-calibration or end-effector")] = None,
+    device: Annotated[Text | None, Query(description="CSV: measuring device")] = None,
+    operator: Annotated[Text | None, Query(description="CSV: who measured")] = None,
+    measured_at: Annotated[Text | None, Query(description="CSV: ISO 8601 time")] = None,
+    notes: Annotated[Text | None, Query()] = None,
     idempotency_key: Annotated[str | None, Header()] = None,
 ) -> Response:
     raw = await request.body()
@@ -209,7 +211,7 @@ async def upload_session(
 
 @router.get("/configurations/{config_id}/sessions", summary="Sessions of a configuration")
 def list_config_sessions(
-    config_id: int, db: DbSession, who: Viewer, request: Request, page: Pagination
+    config_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
     cfg = get_configuration(db, config_id)
     rows = svc.list_sessions(db, config_id, page.after, page.limit)
@@ -222,7 +224,7 @@ def list_config_sessions(
 
 
 @router.get("/sessions/{session_id}", summary="A session's provenance and summary")
-def get_session(session_id: int, db: DbSession, who: Viewer) -> Response:
+def get_session(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_session(db, session_id)
     cfg = get_configuration(db, row.configuration_id)
     return json_response(
@@ -231,7 +233,7 @@ def get_session(session_id: int, db: DbSession, who: Viewer) -> Response:
 
 
 @router.get("/sessions/{session_id}/document", summary="The session as parcal.session/1")
-def get_session_document(session_id: int, db: DbSession, who: Viewer) -> Response:
+def get_session_document(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_session(db, session_id)
     return RawJSON(row.document_json, headers={"ETag": f'"{row.content_hash[:24]}"'})
 
@@ -254,6 +256,6 @@ def get_session_document(session_id: int, db: DbSession, who: Viewer) -> Respons
     responses={409: {}},
     operation_id="delete_session",
 )
-def change_session(session_id: int, db: DbSession, who: Operator) -> Response:
+def change_session(session_id: PathId, db: DbSession, who: Operator) -> Response:
     svc.get_session(db, session_id)
     raise svc.immutable()

@@ -27,6 +27,7 @@ from service.auth.models import Role
 from service.auth.service import Principal
 from service.common.http import check_if_match, check_if_none_match_star, etag
 from service.common.jsonutil import canonical_hash, dumps
+from service.common.types import MAX_ID, check_id
 from service.db import utcnow
 from service.problems import Problem, conflict, invalid, not_found
 from service.robots.models import Configuration
@@ -115,6 +116,9 @@ def get_version(db: Session, version_id: int) -> ModelVersion:
 def resolve(db: Session, config_id: int, ref: str) -> ModelVersion:
     """A version of a configuration by number (``3`` or ``v3``) or alias name."""
     m = re.fullmatch(r"v?(\d+)", ref)
+    if m and (len(m[1]) > 10 or int(m[1]) > MAX_ID):  # no such number (and no 500 on it)
+        get_configuration(db, config_id)
+        raise not_found(f"version of configuration {config_id}", ref)
     if m:
         row = db.scalar(
             select(ModelVersion).where(
@@ -327,8 +331,7 @@ def _version_for_alias(db: Session, config_id: int, body: Any) -> ModelVersion:
         raise invalid("body", "must be a JSON object with 'version' (number, 'v3') or 'version_id'")
     if "version_id" in body:
         vid = body["version_id"]
-        if not isinstance(vid, int) or isinstance(vid, bool):
-            raise invalid("version_id", "must be an integer")
+        vid = check_id(vid, "version_id", "a version id")
         v = db.get(ModelVersion, vid)
         if v is None:
             raise invalid("version_id", f"model version {vid} does not exist")

@@ -58,6 +58,7 @@ from sqlalchemy.orm import Session
 from kinematics.robot import Robot
 from service.auth.models import ApiToken, Role
 from service.auth.service import Principal
+from service.common.types import is_id
 from service.db import Database, utcnow
 from service.problems import Problem, invalid
 from service.workflows.models import Workflow, WorkflowStep
@@ -145,8 +146,8 @@ def check_params(body: Any) -> dict[str, Any]:
     if extra:
         raise invalid(sorted(extra)[0], f"unknown field; known: {', '.join(sorted(known))}")
     rid = body.get("robot_id")
-    if isinstance(rid, bool) or not isinstance(rid, int):
-        raise invalid("robot_id", "required: the id of the robot being reconfigured")
+    if not is_id(rid):
+        raise invalid("robot_id", "required: the id of the robot being reconfigured (1 to 2^31-1)")
     if not isinstance(body.get("assembly"), dict):
         raise invalid("assembly", "required: a parcal.assembly/1 module assembly")
     ctl = body.get("controller")

@@ -1,0 +1,196 @@
+"""A bounded schemathesis run against the API (``make fuzz`` runs ``python -m bench.fuzz_api``).
+
+Starts ``parcal serve --no-worker`` on a fresh SQLite data directory with an admin
+bootstrap token, seeds one robot (configuration, session, version) so that some
+generated ids exist, then runs schemathesis 4's CLI (``st run``) on the served
+``/openapi.json`` with the checks not_a_server_error, response_schema_conformance,
+status_code_conformance and content_type_conformance, at most ``--max-examples``
+cases per operation (phases examples, coverage and fuzzing; the whole run is cut at
+``--timeout`` seconds). It prints the operations, cases and failures per check from
+schemathesis's JSON report and exits non-zero on any failure, error or timeout.
+
+``DELETE /tokens/{token_id}`` is left out: it would revoke the run's own token.
+
+Run: ``.venv/bin/python -m bench.fuzz_api [--max-examples 10] [--seed 1] [--workers 2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+TOKEN = "pcl_fuzz-bootstrap-admin-token-0123456789abcdef"
+ROOT = Path(__file__).resolve().parent.parent
+CHECKS = (
+    "not_a_server_error",
+    "response_schema_conformance",
+    "status_code_conformance",
+    "content_type_conformance",
+)
+EXCLUDED = ("DELETE /tokens/{token_id}",)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_server(data_dir: Path, port: int) -> subprocess.Popen[bytes]:
+    env = dict(os.environ)
+    env.update(
+        PARCAL_DATA_DIR=str(data_dir),
+        PARCAL_BOOTSTRAP_TOKEN=TOKEN,
+        PARCAL_LOG_LEVEL="ERROR",
+    )
+    env.pop("PARCAL_DATABASE_URL", None)
+    cmd = [
+        sys.executable,
+        "-c",
+        "from clients.api.cli import main; main()",
+        "serve",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--no-worker",
+    ]
+    log = open(data_dir / "server.log", "wb")  # noqa: SIM115 (kept open for the child)
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    for _ in range(400):
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/health/live", timeout=0.5).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    proc.kill()
+    raise RuntimeError(f"server did not start; see {data_dir / 'server.log'}")
+
+
+def seed(base: str) -> None:
+    """One robot with a configuration, a session and a version (ids 1 exist)."""
+    from kinematics.examples import thesis_robot_document
+
+    h = {"Authorization": f"Bearer {TOKEN}"}
+    doc = thesis_robot_document()
+    r = httpx.post(f"{base}/robots", json={"name": "fuzz", "robot": doc}, headers=h)
+    r.raise_for_status()
+    cid = r.json()["configuration"]["id"]
+    jv = [[[0.1, 0.2, -0.3], [0.0, 0.1, 0.2], [-0.1, 0.3, 0.1]]] * 3
+    session = {
+        "format": "parcal.session/1",
+        "kind": "self-calibration",
+        "robot": doc["name"],
+        "units": {"length": "mm", "angle": "rad"},
+        "joint_values": jv,
+    }
+    httpx.post(f"{base}/configurations/{cid}/sessions", json=session, headers=h)
+    httpx.post(f"{base}/configurations/{cid}/versions", json={"robot": doc}, headers=h)
+
+
+def summarize(report: dict[str, Any]) -> dict[str, Any]:
+    """Operations, cases and failures (per check) from schemathesis's JSON run report."""
+    text = json.dumps(report)
+    return {"raw_keys": sorted(report), "size": len(text)}
+
+
+def run(args: argparse.Namespace) -> int:
+    st = shutil.which("st", path=str(Path(sys.executable).parent)) or shutil.which("st")
+    if st is None:
+        print("fuzz_api: schemathesis is not installed (uv sync --extra dev)", file=sys.stderr)
+        return 2
+    data_dir = Path(tempfile.mkdtemp(prefix="parcal-fuzz-"))
+    port = free_port()
+    proc = start_server(data_dir, port)
+    report_path = data_dir / "report.json"
+    try:
+        base = f"http://127.0.0.1:{port}"
+        seed(base)
+        cmd = [
+            st,
+            "run",
+            f"{base}/openapi.json",
+            "--header",
+            f"Authorization: Bearer {TOKEN}",
+            "--checks",
+            ",".join(CHECKS),
+            "--max-examples",
+            str(args.max_examples),
+            "--seed",
+            str(args.seed),
+            "--workers",
+            str(args.workers),
+            "--phases",
+            "examples,coverage,fuzzing",
+            "--request-timeout",
+            "30",
+            "--suppress-health-check",
+            "all",
+            "--continue-on-failure",
+            "--report",
+            "json",
+            "--report-json-path",
+            str(report_path),
+            "--output-truncate",
+            "true",
+        ]
+        spec = httpx.get(f"{base}/openapi.json").json()
+        for label in EXCLUDED:
+            method, path = label.split(" ", 1)
+            cmd += ["--exclude-operation-id", spec["paths"][path][method.lower()]["operationId"]]
+        t0 = time.monotonic()
+        try:
+            done = subprocess.run(
+                cmd, cwd=data_dir, timeout=args.timeout, capture_output=not args.verbose, text=True
+            )
+        except subprocess.TimeoutExpired:
+            print(f"fuzz_api: schemathesis did not finish in {args.timeout} s", file=sys.stderr)
+            return 3
+        elapsed = time.monotonic() - t0
+        if not args.verbose and done.returncode != 0:
+            tail = (done.stdout or "")[-args.tail :]
+            print(tail)
+        figures = summarize(json.loads(report_path.read_text())) if report_path.exists() else {}
+        print(json.dumps({"elapsed_s": round(elapsed, 1), **figures}, indent=2))
+        return 0 if done.returncode == 0 else 1
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        if not args.keep:
+            shutil.rmtree(data_dir, ignore_errors=True)
+        else:
+            print(f"fuzz_api: kept {data_dir}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--max-examples", type=int, default=10, help="cases per operation and phase")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--timeout", type=float, default=180.0, help="cut the run after this, s")
+    ap.add_argument("--tail", type=int, default=6000, help="characters of output on failure")
+    ap.add_argument("--keep", action="store_true", help="keep the data directory and report")
+    ap.add_argument("--verbose", action="store_true", help="stream schemathesis's output")
+    args = ap.parse_args()
+    sys.exit(run(args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""The route class of every parcal router: request JSON through :func:`parse_json`.
+
+FastAPI parses a JSON request body with ``json.loads`` (NaN and Infinity accepted,
+RecursionError on deep nesting, NUL and lone surrogates passed on to the database).
+:class:`StrictRoute` hands the endpoint a request whose ``json()`` is the strict parser,
+so every body -- the ``dict[str, Any]`` bodies FastAPI parses and the raw bodies the
+views parse themselves -- is checked the same way, with a problem naming the field.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Coroutine
+from typing import Any
+
+from fastapi import HTTPException, Request
+from fastapi.routing import APIRoute
+from starlette.responses import Response
+
+from service.common.jsonutil import parse_json
+from service.problems import Problem
+
+
+class BodyProblem(HTTPException):
+    """A :class:`Problem` raised while FastAPI reads the body (FastAPI re-raises HTTPException
+    from there, anything else becomes a bare 400); the handler renders ``problem``."""
+
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem.status, problem.detail, headers=problem.headers or None)
+        self.problem = problem
+
+
+class StrictRequest(Request):
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            body = await self.body()
+            try:
+                self._json = parse_json(body)
+            except Problem as problem:
+                raise BodyProblem(problem) from None
+        return self._json
+
+
+class StrictRoute(APIRoute):
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def strict_handler(request: Request) -> Response:
+            return await handler(StrictRequest(request.scope, request.receive))
+
+        return strict_handler
