@@ -1,13 +1,25 @@
 # Production-like stack: PostgreSQL + Redis, the API, a Celery worker, celery beat and the
 # PowerCube controller simulator. Configuration is by PARCAL_* environment variables.
+#
+# Two secrets are required and have no default (compose refuses to start without them):
+#   PARCAL_BOOTSTRAP_TOKEN    the first admin token (e.g. `pcl_$(openssl rand -hex 32)`)
+#   PARCAL_POSTGRES_PASSWORD  the database password (URL-safe: `openssl rand -hex 24`)
+# Put them in a .env file beside this one (mode 0600) or in the environment; see
+# docs/operations.md, "Docker Compose".
 name: parcal
 
+# Every parcal service runs the one image built from the Dockerfile here.
+x-parcal-image: &parcal-image
+  build:
+    context: .
+    dockerfile: Dockerfile
+  image: parcal:${PARCAL_IMAGE_TAG:-latest}
+
 x-parcal-env: &parcal-env
-  PARCAL_DATABASE_URL: postgresql+psycopg://parcal:parcal@postgres:5432/parcal
+  PARCAL_DATABASE_URL: postgresql+psycopg://parcal:${PARCAL_POSTGRES_PASSWORD:?set PARCAL_POSTGRES_PASSWORD (URL-safe, e.g. openssl rand -hex 24)}@postgres:5432/parcal
   PARCAL_BROKER_URL: redis://redis:6379/0
   PARCAL_RESULT_BACKEND_URL: redis://redis:6379/1
   PARCAL_CONTROLLER_URL: hub:///run/parcal/can.sock
-  PARCAL_BOOTSTRAP_TOKEN: ${PARCAL_BOOTSTRAP_TOKEN:-change-me-bootstrap-admin-token}
   PARCAL_LOG_FORMAT: json
 
 services:
@@ -15,10 +27,11 @@ services:
     image: postgres:15
     environment:
       POSTGRES_USER: parcal
-      POSTGRES_PASSWORD: parcal
+      POSTGRES_PASSWORD: ${PARCAL_POSTGRES_PASSWORD:?set PARCAL_POSTGRES_PASSWORD (URL-safe, e.g. openssl rand -hex 24)}
       POSTGRES_DB: parcal
     volumes:
       - pgdata:/var/lib/postgresql/data
+    networks: [backend]
     healthcheck:
       test: ["CMD-SHELL", "pg_isready -U parcal -d parcal"]
       interval: 5s
@@ -26,11 +39,14 @@ services:
       retries: 20
     restart: unless-stopped
 
+  # No password: Redis is reachable only on the internal backend network (no published
+  # port), by the parcal services.
   redis:
     image: redis:7
     command: ["redis-server", "--appendonly", "yes"]
     volumes:
       - redisdata:/data
+    networks: [backend]
     healthcheck:
       test: ["CMD", "redis-cli", "ping"]
       interval: 5s
@@ -39,13 +55,15 @@ services:
     restart: unless-stopped
 
   api:
-    build: .
-    image: parcal:latest
+    <<: *parcal-image
     command: ["parcal", "serve", "--host", "0.0.0.0", "--port", "8000", "--no-worker"]
     environment:
       <<: *parcal-env
+      # only the API reads it (stored as a hash at start); no default: compose refuses
+      PARCAL_BOOTSTRAP_TOKEN: ${PARCAL_BOOTSTRAP_TOKEN:?set PARCAL_BOOTSTRAP_TOKEN (the first admin token)}
     ports:
-      - "8000:8000"
+      - "${PARCAL_API_PORT:-8000}:8000"
+    networks: [backend, frontend]
     depends_on:
       postgres:
         condition: service_healthy
@@ -59,12 +77,13 @@ services:
     restart: unless-stopped
 
   worker:
-    image: parcal:latest
+    <<: *parcal-image
     command: ["parcal", "worker", "--concurrency", "2"]
     environment:
       <<: *parcal-env
     volumes:
       - canbus:/run/parcal
+    networks: [backend]
     depends_on:
       api:
         condition: service_healthy
@@ -78,21 +97,26 @@ services:
     restart: unless-stopped
 
   beat:
-    image: parcal:latest
+    <<: *parcal-image
     command: ["parcal", "beat"]
     environment:
       <<: *parcal-env
+    volumes:
+      - beatdata:/data
+    networks: [backend]
     depends_on:
       api:
         condition: service_healthy
     restart: unless-stopped
 
   controller-sim:
-    image: parcal:latest
-    # The simulated CAN link is a Unix-socket hub on a volume shared with the worker.
+    <<: *parcal-image
+    # The simulated CAN link is a Unix-socket hub on a volume shared with the worker; the
+    # simulator needs no network at all.
     command: ["parcal", "controller-sim", "--socket", "/run/parcal/can.sock", "--bitrate", "1000000", "--errors", "thesis"]
     volumes:
       - canbus:/run/parcal
+    network_mode: none
     healthcheck:
       test: ["CMD-SHELL", "test -S /run/parcal/can.sock"]
       interval: 10s
@@ -100,7 +124,15 @@ services:
       retries: 10
     restart: unless-stopped
 
+networks:
+  # PostgreSQL, Redis and the workers: no route out, nothing published
+  backend:
+    internal: true
+  # the API's published port
+  frontend: {}
+
 volumes:
   pgdata:
   redisdata:
   canbus:
+  beatdata:
