@@ -161,8 +161,16 @@ class ServerHandle:
         self.app.state.db.dispose()
 
 
-def start_server(data_dir: Path, token: str = DEMO_TOKEN, port: int | None = None) -> ServerHandle:
-    """Upgrade the database in ``data_dir`` and serve the API in a thread (127.0.0.1)."""
+def start_server(
+    data_dir: Path,
+    token: str = DEMO_TOKEN,
+    port: int | None = None,
+    controllers: str | None = None,
+) -> ServerHandle:
+    """Upgrade the database in ``data_dir`` and serve the API in a thread (127.0.0.1).
+
+    ``controllers``: the PARCAL_CONTROLLERS allow-list (default: the environment's).
+    """
     import uvicorn
 
     from service.app import create_app
@@ -172,6 +180,8 @@ def start_server(data_dir: Path, token: str = DEMO_TOKEN, port: int | None = Non
     settings = Settings(
         data_dir=data_dir, bootstrap_token=token, log_level="WARNING", log_format="text"
     )
+    if controllers is not None:
+        settings = settings.model_copy(update={"controllers": controllers})
     upgrade(settings)
     app = create_app(settings)
     port = port or free_port()
@@ -214,7 +224,7 @@ def run_demo(
         sim = stack.enter_context(controller_sim(sock_dir / "controller.sock"))
         initial_hash = sim.active_hash()
         echo(f"controller simulator on {sim.bus_spec} (thesis robot with the Table 6.1-6.2 errors)")
-        srv = start_server(data_dir)
+        srv = start_server(data_dir, controllers=sim.bus_spec)  # the demo's one controller
         stack.callback(srv.stop)
         echo(f"API on {srv.url} (data in {data_dir})")
         client = stack.enter_context(Client(srv.url, DEMO_TOKEN))

@@ -44,7 +44,9 @@ class Token(ApiModel):
     id: int
     name: str
     role: str
-    prefix: str = ""
+    kind: str = "generated"
+    #: ``pcl_<public id>`` of a generated token; None for a bootstrap token
+    prefix: str | None = None
     created_at: str = ""
     created_by: int | None = None
     revoked_at: str | None = None
