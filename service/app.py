@@ -140,6 +140,53 @@ def _version() -> str:
     return parcal_version()
 
 
+def _route_roles(app: FastAPI) -> dict[tuple[str, str], str] | None:
+    """(path, method) -> the role a route needs ("viewer", ...), None if unknown."""
+    try:
+        from fastapi.routing import APIRoute, iter_route_contexts
+    except ImportError:  # pragma: no cover - FastAPI internals moved: declare 403 everywhere
+        return None
+    out: dict[tuple[str, str], str] = {}
+    for rc in iter_route_contexts(app.routes):
+        route = rc.original_route
+        if not isinstance(route, APIRoute):
+            continue
+        for dep in route.dependant.dependencies:
+            name = getattr(dep.call, "__name__", "")
+            if name.startswith("require_"):
+                for m in route.methods or ():
+                    out[(str(rc.path), m.lower())] = name.removeprefix("require_")
+    return out
+
+
+def _problem_codes(
+    path: str, method: str, op: dict[str, Any], roles: dict[tuple[str, str], str] | None
+) -> list[tuple[str, str]]:
+    """The problem responses an operation can give, from what it takes."""
+    codes: list[tuple[str, str]] = []
+    params = op.get("parameters", [])
+    if op.get("requestBody"):
+        codes += [
+            ("400", "the body is not valid JSON (or nests deeper than 64 levels)"),
+            ("408", "the body did not arrive within PARCAL_BODY_TIMEOUT_SECONDS"),
+            ("413", "the body is larger than PARCAL_MAX_REQUEST_BYTES"),
+        ]
+    if path not in PUBLIC_PATHS:
+        codes.append(("401", "no or unknown token"))
+        role = roles.get((path, method)) if roles is not None else "unknown"
+        if role != "viewer":
+            codes.append(("403", f"the token's role is below {role or 'the one needed'}"))
+    if "{" in path:
+        codes.append(("404", "a resource named in the path does not exist"))
+    if any(
+        p.get("in") == "header" and p.get("name", "").lower() == "idempotency-key" for p in params
+    ):
+        codes.append(("409", "the Idempotency-Key was used for another request"))
+    if params or op.get("requestBody"):
+        codes.append(("422", "invalid input: the errors name each field and the reason"))
+    return codes
+
+
 def _openapi(app: FastAPI) -> dict[str, Any]:
     if app.openapi_schema:
         return app.openapi_schema
@@ -182,18 +229,21 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         },
     }
     problem_ref = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    roles = _route_roles(app)
     for path, ops in schema.get("paths", {}).items():
-        for op in ops.values():
+        for method, op in ops.items():
             if not isinstance(op, dict):
                 continue
+            responses = op.setdefault("responses", {})
+            for code, description in _problem_codes(path, method, op, roles):
+                responses.setdefault(code, {"description": description})
             if path not in PUBLIC_PATHS:
                 op["security"] = [{"bearer": []}]
-                op.setdefault("responses", {}).setdefault(
-                    "401", {"description": "no or unknown token"}
-                )
-            for code, resp in op.get("responses", {}).items():
+            for code, resp in responses.items():
                 if code[0] in "45" and isinstance(resp, dict):
                     resp.setdefault("description", "problem")
                     resp["content"] = problem_ref
+    for name in ("HTTPValidationError", "ValidationError"):  # replaced by Problem
+        schema["components"]["schemas"].pop(name, None)
     app.openapi_schema = schema
     return schema

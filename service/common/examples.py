@@ -182,3 +182,42 @@ DIFF_OUT = {
         }
     },
 }
+
+
+# ------------------------------------------------------------------ request bodies
+#: JSON Schema pieces for the free-form (``dict[str, Any]``) request bodies.
+ID = {"type": "integer", "minimum": 1, "maximum": 2**31 - 1}
+IDS = {"type": "array", "items": ID, "minItems": 1, "maxItems": 1000, "uniqueItems": True}
+TEXT = {"type": "string"}
+OBJ = {"type": "object"}
+VERSION_REF = {
+    "oneOf": [
+        {"type": "integer", "minimum": 1, "maximum": 2**31 - 1},
+        {"type": "string", "minLength": 1, "description": "3, v3 or an alias"},
+    ]
+}
+
+
+def body_schema(
+    properties: dict[str, Any],
+    required: tuple[str, ...] = (),
+    *,
+    one_of: tuple[tuple[str, ...], ...] = (),
+    additional: bool = False,
+    description: str = "",
+) -> dict[str, Any]:
+    """``openapi_extra`` declaring a ``dict[str, Any]`` body's top-level fields.
+
+    The views validate the body themselves (problems naming the field); this makes the
+    document say which fields exist and which are required, so that a client (or a
+    fuzzer) generating from the schema sends what the route expects.
+    """
+    schema: dict[str, Any] = {"type": "object", "properties": properties}
+    if required:
+        schema["required"] = list(required)
+    if one_of:
+        schema["oneOf"] = [{"required": list(r)} for r in one_of]
+    schema["additionalProperties"] = additional
+    if description:
+        schema["description"] = description
+    return {"requestBody": {"content": {"application/json": {"schema": schema}}}}

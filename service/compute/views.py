@@ -17,7 +17,7 @@ from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
 from kinematics.robot import Robot
-from service.common.examples import ex
+from service.common.examples import body_schema, ex
 from service.common.jsonutil import json_response, nan_to_none, require_finite
 from service.common.routing import StrictRoute
 from service.common.types import PathId
@@ -131,6 +131,43 @@ def _ik_examples() -> dict[str, Any]:
     return {"home": ex("The home pose", {"T_base_platform": [T.tolist()]})}
 
 
+_NUMBERS = {"type": "array", "items": {"type": "number"}}
+_FK_BODY = body_schema(
+    {
+        "joint_values": {
+            "type": "array",
+            "minItems": 1,
+            "items": {"type": "array", "items": _NUMBERS},
+            "description": "[pose][leg][dyad] joint values (rad, mm)",
+        },
+        "mode": {"enum": ["numerical", "sensor"]},
+    },
+    ("joint_values",),
+)
+_IK_BODY = body_schema(
+    {
+        "T_base_platform": {
+            "type": "array",
+            "minItems": 1,
+            "description": "one 4x4 pose or a list of them",
+        }
+    },
+    ("T_base_platform",),
+)
+_WORKSPACE_BODY = body_schema(
+    {
+        "R_base_platform": {
+            "type": "array",
+            "minItems": 3,
+            "maxItems": 3,
+            "items": {**_NUMBERS, "minItems": 3, "maxItems": 3},
+        },
+        "n_samples": {"type": "integer", "minimum": 100, "maximum": 50_000},
+        "seed": {"type": "integer", "minimum": 0, "maximum": 2**31 - 1},
+        "section_z": {**_NUMBERS, "minItems": 1, "maxItems": 8},
+    }
+)
+
 for target in ("configurations", "versions"):
 
     def _make(target: str = target) -> None:
@@ -138,6 +175,7 @@ for target in ("configurations", "versions"):
             f"/{target}/{{ident}}/fk",
             summary=f"Forward kinematics on a {target[:-1]} (bounded batch)",
             name=f"fk_{target}",
+            openapi_extra=_FK_BODY,
         )
         def post_fk(
             ident: PathId,
@@ -152,6 +190,7 @@ for target in ("configurations", "versions"):
             f"/{target}/{{ident}}/ik",
             summary=f"Inverse kinematics on a {target[:-1]}: every branch (bounded batch)",
             name=f"ik_{target}",
+            openapi_extra=_IK_BODY,
         )
         def post_ik(
             ident: PathId,
@@ -166,7 +205,9 @@ for target in ("configurations", "versions"):
             f"/{target}/{{ident}}/workspace.png",
             summary=f"Picture of the positioning workspace of a {target[:-1]}",
             name=f"workspace_{target}",
-            responses={200: {"content": {"image/png": {}}}},
+            response_class=Response,
+            responses={200: {"content": {"image/png": {"schema": {"type": "string"}}}}},
+            openapi_extra=_WORKSPACE_BODY,
         )
         def post_workspace(
             ident: PathId,

@@ -15,7 +15,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Query, Request
 from starlette.responses import Response
 
-from service.common.examples import ex
+from service.common.examples import OBJ, TEXT, VERSION_REF, body_schema, ex
 from service.common.http import (
     idempotent_replay,
     idempotent_store,
@@ -58,6 +58,15 @@ def _dispatch(request: Request, hook: str, ident: int) -> None:
         202: {"description": "recorded; a worker pushes it (status at Location)"},
         403: {"description": "deploying needs the deployer role"},
     },
+    openapi_extra=body_schema(
+        {
+            "version": VERSION_REF,
+            "controller": {**TEXT, "minLength": 1, "maxLength": 200},
+            "move_alias": {"type": "boolean"},
+            "reason": TEXT,
+        },
+        ("version",),
+    ),
 )
 def post_configuration_deployment(
     config_id: PathId,
@@ -140,6 +149,25 @@ def list_deployments(
     status_code=202,
     summary="Measure a session through the gateway: explicit poses or N planned poses (operator)",
     responses={202: {"description": "recorded; a worker drives the robot (status at Location)"}},
+    openapi_extra=body_schema(
+        {
+            "controller": {**TEXT, "minLength": 1},
+            "poses": {
+                "type": "array",
+                "minItems": 1,
+                "items": {"type": "array", "items": {"type": "number"}},
+                "description": "actuated joint targets per pose",
+            },
+            "plan": {
+                **OBJ,
+                "properties": {
+                    "n_poses": {"type": "integer", "minimum": 1},
+                    "seed": {"type": "integer", "minimum": 0, "maximum": 2**31 - 1},
+                },
+            },
+        },
+        one_of=(("poses",), ("plan",)),
+    ),
 )
 def post_collection(
     config_id: PathId,

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Query, Request
 from starlette.responses import Response
 
-from service.common.examples import JOB_OUT, ok
+from service.common.examples import ID, IDS, JOB_OUT, OBJ, TEXT, body_schema, ok
 from service.common.http import (
     idempotent_replay,
     idempotent_store,
@@ -49,6 +49,17 @@ _JOB_EXAMPLES = {
         409: {"description": "Idempotency-Key reused for a different request"},
         422: {"description": "unknown method, sessions of another configuration, ..."},
     },
+    openapi_extra=body_schema(
+        {
+            "configuration_id": ID,
+            "session_ids": IDS,
+            "validation_session_ids": {**IDS, "minItems": 0},
+            "method": {**TEXT, "minLength": 1, "examples": ["nonlinear", "linear-distance"]},
+            "options": OBJ,
+            "base_version_id": ID,
+        },
+        ("configuration_id", "session_ids", "method"),
+    ),
 )
 def post_job(
     request: Request,

@@ -65,7 +65,17 @@ async def health() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/metrics", summary="Prometheus metrics (viewer token)")
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics (viewer token)",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "Prometheus text exposition format",
+            "content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}},
+        }
+    },
+)
 def metrics(request: Request, _who: Viewer) -> Response:
     reg = request.app.state.metrics.registry
     return Response(generate_latest(reg), media_type=CONTENT_TYPE_LATEST)

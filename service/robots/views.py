@@ -7,7 +7,16 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
-from service.common.examples import CONFIG_OUT, ROBOT_OUT, ex, ok, robot_doc
+from service.common.examples import (
+    CONFIG_OUT,
+    OBJ,
+    ROBOT_OUT,
+    TEXT,
+    body_schema,
+    ex,
+    ok,
+    robot_doc,
+)
 from service.common.http import check_if_match, page_response
 from service.common.jsonutil import RawJSON, json_response
 from service.common.routing import StrictRoute
@@ -17,6 +26,28 @@ from service.problems import invalid
 from service.robots import service as svc
 
 router = APIRouter(tags=["robots"], route_class=StrictRoute)
+
+_ROBOT_FIELDS = {
+    "name": {**TEXT, "minLength": 1, "description": "unique robot name"},
+    "description": TEXT,
+    "robot": {**OBJ, "description": "parcal.robot/1 (the first configuration)"},
+    "assembly": {**OBJ, "description": "parcal.assembly/1 (the first configuration)"},
+    "label": TEXT,
+    "valid_from": {**TEXT, "format": "date-time"},
+    "format": {"const": "parcal.robot/1", "description": "a bare parcal.robot/1 document"},
+}
+_CONFIG_BODY = body_schema(
+    {
+        "robot": {**OBJ, "description": "parcal.robot/1"},
+        "assembly": {**OBJ, "description": "parcal.assembly/1"},
+        "label": TEXT,
+        "valid_from": {**TEXT, "format": "date-time"},
+        "format": {"const": "parcal.robot/1", "description": "a bare parcal.robot/1 document"},
+    },
+    one_of=(("robot",), ("assembly",), ("format",)),
+    additional=True,
+    description="{robot}, {assembly} or a bare parcal.robot/1 document, with label, valid_from",
+)
 
 
 def _robot_examples() -> dict[str, Any]:
@@ -37,6 +68,7 @@ def _robot_examples() -> dict[str, Any]:
     status_code=201,
     summary="Create a robot (optionally with its first configuration)",
     responses={**ok(ROBOT_OUT, 201, "created; Location names the robot"), 409: {}, 422: {}},
+    openapi_extra=body_schema(_ROBOT_FIELDS, ("name",), additional=True),
 )
 def create_robot(
     db: DbSession,
@@ -86,7 +118,11 @@ def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
 @router.patch(
     "/robots/{robot_id}",
     summary="Rename or describe a robot (If-Match honoured)",
-    responses={412: {"description": "If-Match does not match the current ETag"}},
+    responses={
+        409: {"description": "the name is taken"},
+        412: {"description": "If-Match does not match the current ETag"},
+    },
+    openapi_extra=body_schema({"name": {**TEXT, "minLength": 1}, "description": TEXT}),
 )
 def patch_robot(
     robot_id: PathId,
@@ -125,6 +161,7 @@ def _config_examples() -> dict[str, Any]:
         **ok(CONFIG_OUT, 201, "created"),
         422: {"description": "the model fails the kinematics validation"},
     },
+    openapi_extra=_CONFIG_BODY,
 )
 def create_configuration(
     robot_id: PathId,
@@ -180,6 +217,7 @@ def get_configuration_robot(config_id: PathId, db: DbSession, who: Viewer) -> Re
     "/configurations/{config_id}",
     summary="Replace an unreferenced configuration's model (If-Match honoured)",
     responses={409: {"description": "sessions, versions or jobs refer to it"}, 412: {}},
+    openapi_extra=_CONFIG_BODY,
 )
 def put_configuration(
     config_id: PathId,

@@ -8,13 +8,14 @@ from fastapi import APIRouter, Body
 from sqlalchemy import select
 from starlette.responses import Response
 
+from service.common.examples import OBJ, TEXT, body_schema
 from service.common.jsonutil import json_response
 from service.common.routing import StrictRoute
 from service.common.types import PathId
 from service.deps import DbSession, Operator, Viewer
 from service.problems import not_found
 from service.schedules import service as svc
-from service.schedules.models import AcceptanceRule, DriftFlag
+from service.schedules.models import POLICIES, SOURCES, AcceptanceRule, DriftFlag
 
 router = APIRouter(tags=["schedules"], route_class=StrictRoute)
 
@@ -23,6 +24,25 @@ router = APIRouter(tags=["schedules"], route_class=StrictRoute)
     "/configurations/{config_id}/schedules",
     status_code=201,
     summary="Create a recalibration schedule (interval or cron; source; policy)",
+    openapi_extra=body_schema(
+        {
+            "name": {**TEXT, "maxLength": 200},
+            "interval_seconds": {
+                "type": "number",
+                "minimum": svc.MIN_INTERVAL_S,
+                "maximum": svc.MAX_INTERVAL_S,
+            },
+            "cron": {**TEXT, "description": "minute hour day-of-month month day-of-week"},
+            "method": TEXT,
+            "options": OBJ,
+            "source": {"enum": list(SOURCES)},
+            "policy": {"enum": list(POLICIES)},
+            "enabled": {"type": "boolean"},
+            "start_at": {**TEXT, "format": "date-time"},
+        },
+        ("method",),
+        one_of=(("interval_seconds",), ("cron",)),
+    ),
 )
 def create_schedule(
     config_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
@@ -48,6 +68,7 @@ def get_schedule(schedule_id: PathId, db: DbSession, who: Viewer) -> Response:
 @router.patch(
     "/schedules/{schedule_id}",
     summary="Enable or disable a schedule (auto-deploy schedules: deployer role)",
+    openapi_extra=body_schema({"enabled": {"type": "boolean"}}, ("enabled",)),
 )
 def patch_schedule(
     schedule_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
@@ -71,6 +92,17 @@ def delete_schedule(schedule_id: PathId, db: DbSession, who: Operator) -> Respon
 @router.put(
     "/configurations/{config_id}/acceptance-rule",
     summary="Set the rule that moves an alias to a better new version",
+    openapi_extra=body_schema(
+        {
+            "alias": TEXT,
+            "metric": TEXT,
+            "min_improvement": {"type": "number"},
+            "max_value": {"type": "number"},
+            "drift_threshold_mm": {"type": "number", "exclusiveMinimum": 0},
+            "drift_threshold_rad": {"type": "number", "exclusiveMinimum": 0},
+            "working_poses": {"type": "array", "items": {"type": "array"}},
+        }
+    ),
 )
 def put_rule(
     config_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()

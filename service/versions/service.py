@@ -347,6 +347,8 @@ def _version_for_alias(db: Session, config_id: int, body: Any) -> ModelVersion:
     m = re.fullmatch(r"v?(\d+)", str(ref))
     if not m:
         raise invalid("version", f"not a version number or label: {ref!r}")
+    if len(m[1]) > 10 or int(m[1]) > MAX_ID:
+        raise invalid("version", f"configuration {config_id} has no version v{m[1][:12]}")
     found = db.scalar(
         select(ModelVersion).where(
             ModelVersion.configuration_id == config_id, ModelVersion.number == int(m[1])

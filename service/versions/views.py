@@ -9,7 +9,19 @@ from fastapi import APIRouter, Body, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.common.examples import ALIAS_OUT, DIFF_OUT, VERSION_OUT, ex, ok, robot_doc
+from service.common.examples import (
+    ALIAS_OUT,
+    DIFF_OUT,
+    ID,
+    OBJ,
+    TEXT,
+    VERSION_OUT,
+    VERSION_REF,
+    body_schema,
+    ex,
+    ok,
+    robot_doc,
+)
 from service.common.http import (
     idempotent_replay,
     idempotent_store,
@@ -18,7 +30,7 @@ from service.common.http import (
 )
 from service.common.jsonutil import RawJSON, canonical_hash, dumps, json_response, require_finite
 from service.common.routing import StrictRoute
-from service.common.types import MAX_ID, PathId, Text
+from service.common.types import MAX_ID, PathId, Text, check_id
 from service.deps import (
     AppSettings,
     DbSession,
@@ -68,6 +80,16 @@ def _version_response(db: Any, v: Any, request: Request) -> Response:
     status_code=201,
     summary="Import a model version (a calibrated model from elsewhere)",
     responses={422: {"description": "the model fails the kinematics validation"}},
+    openapi_extra=body_schema(
+        {
+            "robot": {**OBJ, "description": "parcal.robot/1 of the configuration's structure"},
+            "note": TEXT,
+            "metrics": {**OBJ, "additionalProperties": True},
+            "parent_version_id": ID,
+            "method": {**TEXT, "minLength": 1},
+        },
+        ("robot",),
+    ),
 )
 def import_version(
     config_id: PathId,
@@ -113,7 +135,8 @@ def import_version(
         raise invalid("note", "must be a string")
     parent = body.get("parent_version_id")
     if parent is not None:
-        pv = db.get(svc.ModelVersion, parent) if isinstance(parent, int) else None
+        parent = check_id(parent, "parent_version_id", "a version id of this configuration")
+        pv = db.get(svc.ModelVersion, parent)
         if pv is None or pv.configuration_id != config_id:
             raise invalid("parent_version_id", f"configuration {config_id} has no version {parent}")
     method = body.get("method", "import")
@@ -261,6 +284,10 @@ def get_alias(config_id: PathId, name: Text, db: DbSession, who: Viewer) -> Resp
         403: {"description": "moving 'deployed' needs deployer"},
         412: {"description": "If-Match does not match the alias's ETag"},
     },
+    openapi_extra=body_schema(
+        {"version": VERSION_REF, "version_id": ID, "reason": TEXT},
+        one_of=(("version",), ("version_id",)),
+    ),
 )
 def put_alias(
     config_id: PathId,
@@ -288,7 +315,10 @@ def put_alias(
 
 
 @router.delete(
-    "/configurations/{config_id}/aliases/{name}", status_code=204, summary="Remove an alias"
+    "/configurations/{config_id}/aliases/{name}",
+    status_code=204,
+    summary="Remove an alias (If-Match honoured)",
+    responses={412: {"description": "If-Match does not match the alias's ETag"}},
 )
 def delete_alias(
     config_id: PathId, name: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
@@ -302,6 +332,10 @@ def delete_alias(
 @router.post(
     "/configurations/{config_id}/aliases/{name}/rollback",
     summary="Move the alias back to where it pointed before its last move (If-Match honoured)",
+    responses={
+        409: {"description": "the alias has no earlier position"},
+        412: {"description": "If-Match does not match the alias's ETag"},
+    },
 )
 def rollback_alias(
     config_id: PathId, name: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
@@ -318,6 +352,9 @@ def rollback_alias(
     status_code=202,
     summary="Deploy a version to a robot controller (deployer; Idempotency-Key supported)",
     responses={202: {"description": "recorded; the gateway pushes it (status in Location)"}},
+    openapi_extra=body_schema(
+        {"controller": {**TEXT, "minLength": 1, "maxLength": 200}}, ("controller",)
+    ),
 )
 def post_deployment(
     version_id: PathId,

@@ -17,6 +17,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, FastAPI, Header, Request
 from starlette.responses import Response
 
+from service.common.examples import ID, OBJ, TEXT, body_schema
 from service.common.http import (
     idempotent_replay,
     idempotent_store,
@@ -83,6 +84,20 @@ def _dispatch(request: Request, workflow_id: int) -> None:
         403: {"description": "needs the deployer role (the workflow deploys)"},
         422: {"description": "a field is missing or wrong"},
     },
+    openapi_extra=body_schema(
+        {
+            "robot_id": ID,
+            "assembly": {**OBJ, "description": "parcal.assembly/1 of the rebuilt robot"},
+            "label": TEXT,
+            "controller": {**TEXT, "description": "default PARCAL_CONTROLLER_URL"},
+            "tracker": TEXT,
+            "plan": OBJ,
+            "methods": OBJ,
+            "approval": {"enum": ["auto", "manual"]},
+            "acceptance": OBJ,
+        },
+        ("robot_id", "assembly"),
+    ),
 )
 def start(
     request: Request,
@@ -143,6 +158,7 @@ def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) 
     status_code=202,
     summary="Approve the validated model of a workflow awaiting approval (deployer)",
     responses={409: {"description": "the workflow does not await approval"}},
+    openapi_extra=body_schema({"reason": TEXT}),
 )
 def approve(
     workflow_id: PathId,
