@@ -80,6 +80,7 @@ class JobRec:
     status: str
     configuration_id: int
     result_version_id: int | None = None
+    error: str = ""  # the error's title and detail (failed jobs)
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,8 @@ class DeploymentRec:
     active_hash: str | None = None
     started_at: float | None = None  # epoch seconds (the last claim)
     finished_at: float | None = None
+    detail: str = ""
+    tries: int = 0
 
 
 @dataclass(frozen=True)
@@ -153,6 +156,7 @@ class Observed:
     controller_boot_hash: str | None = None
     controller_restarts: list[float] = field(default_factory=list)  # epoch s of each (re)start
     workflows: dict[int, str] = field(default_factory=dict)
+    workflow_errors: dict[int, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -730,6 +734,7 @@ class Recorder:
         self.responses: list[ResponseRec] = []
         self.writes: list[WriteRec] = []
         self.manual_version_ids: set[int] = set()
+        self.job_kinds: dict[int, str] = {}
         self.ops: Counter[str] = Counter()
         self.notes: list[str] = []
 
@@ -958,6 +963,8 @@ class Workload:
         job_id = int(r.json()["id"])
         with self.shared.lock:
             self.shared.jobs.append(job_id)
+        with self.rec.lock:
+            self.rec.job_kinds[job_id] = kind
         if kind == "cancel":
             time.sleep(rng.uniform(0.0, 1.5))
             api.call(
@@ -1086,7 +1093,7 @@ class Workload:
                 "controller": self.stack.controller,
                 "tracker": "simulated:thesis",
                 "plan": {
-                    "calibration_poses": 12,
+                    "calibration_poses": 16,
                     "end_effector_poses": 8,
                     "validation_poses": 6,
                     "seed": rng.randrange(1000),
@@ -1139,7 +1146,7 @@ class Workload:
         "alias": 6,
         "tag": 3,
         "manual_version": 1,
-        "deploy": 3,
+        "deploy": 4,
         "workflow": 1,
     }
 
@@ -1305,6 +1312,16 @@ def _epoch(x: dt.datetime | None) -> float | None:
     return x.timestamp()
 
 
+def _job_error(error_json: str | None) -> str:
+    if not error_json:
+        return ""
+    try:
+        e = json.loads(error_json)
+    except ValueError:
+        return error_json[:200]
+    return f"{e.get('title', '')}: {e.get('detail', '')}"[:300]
+
+
 @contextlib.contextmanager
 def read_only_session(url: str) -> Iterator[Any]:
     from sqlalchemy import create_engine
@@ -1329,7 +1346,9 @@ def read_database(url: str) -> Observed:
     o = Observed()
     with read_only_session(url) as s:
         o.jobs = [
-            JobRec(j.id, j.status, j.configuration_id, j.result_version_id)
+            JobRec(
+                j.id, j.status, j.configuration_id, j.result_version_id, _job_error(j.error_json)
+            )
             for j in s.scalars(select(Job).order_by(Job.id))
         ]
         o.versions = [
@@ -1344,6 +1363,8 @@ def read_database(url: str) -> Observed:
                 d.active_hash,
                 _epoch(d.started_at),
                 _epoch(d.finished_at),
+                d.detail or "",
+                d.tries or 0,
             )
             for d in s.scalars(select(Deployment).order_by(Deployment.id))
         ]
@@ -1351,7 +1372,10 @@ def read_database(url: str) -> Observed:
             AuditRec(a.id, a.action, a.resource, a.request_id, json.loads(a.details_json or "{}"))
             for a in s.scalars(select(AuditEvent).order_by(AuditEvent.id))
         ]
-        o.workflows = {w.id: w.status for w in s.scalars(select(Workflow).order_by(Workflow.id))}
+        for w in s.scalars(select(Workflow).order_by(Workflow.id)):
+            o.workflows[w.id] = w.status
+            if w.error:
+                o.workflow_errors[w.id] = w.error[:300]
     return o
 
 
@@ -1417,10 +1441,26 @@ def summarize(
         "requests_by_route": {k: dict(sorted(v.items())) for k, v in sorted(by_route.items())},
         "operations": dict(sorted(rec.ops.items())),
         "jobs_by_state": dict(sorted(Counter(j.status for j in o.jobs).items())),
+        "jobs_by_kind_and_state": dict(
+            sorted(
+                Counter(f"{rec.job_kinds.get(j.id, 'workflow')}:{j.status}" for j in o.jobs).items()
+            )
+        ),
+        "unexpected_job_failures": [
+            f"job {j.id} ({rec.job_kinds.get(j.id, 'workflow')}): {j.error}"
+            for j in o.jobs
+            if j.status == "failed" and rec.job_kinds.get(j.id) != "bad"
+        ],
+        "deployments_not_deployed": [
+            f"deployment {d.id}: {d.status} after {d.tries} claims: {d.detail}"
+            for d in o.deployments
+            if d.status != "deployed"
+        ],
         "versions": len(o.versions),
         "manual_versions": len(o.manual_version_ids),
         "deployments_by_state": dict(sorted(Counter(d.status for d in o.deployments).items())),
         "workflows_by_state": dict(sorted(Counter(o.workflows.values()).items())),
+        "workflow_errors": {str(k): v for k, v in o.workflow_errors.items()},
         "faults_by_kind": dict(sorted(Counter(f.kind for f in o.faults).items())),
         "faults": [asdict(f) | {"t0": _clock(f.t0), "t1": _clock(f.t1)} for f in o.faults],
         "audited_writes": len(o.writes),
@@ -1447,9 +1487,16 @@ def print_summary(s: dict[str, Any]) -> None:
     line("requests by status", s["requests_by_status"])
     line("operations", s["operations"])
     line("jobs by state", s["jobs_by_state"])
+    line("jobs by kind:state", s["jobs_by_kind_and_state"])
+    for j in s["unexpected_job_failures"][:10]:
+        print(f"  unexpected failure: {j}")
     print(f"{'versions':<22} {s['versions']} ({s['manual_versions']} manual uploads)")
     line("deployments by state", s["deployments_by_state"])
+    for d in s["deployments_not_deployed"][:10]:
+        print(f"  {d}")
     line("workflows by state", s["workflows_by_state"])
+    for k, v in s["workflow_errors"].items():
+        print(f"  workflow {k}: {v}")
     line("faults by kind", s["faults_by_kind"])
     print(
         f"{'audit':<22} {s['audited_writes']} audited writes by the workload, "
@@ -1487,7 +1534,7 @@ def main(argv: list[str] | None = None) -> int:
     duration = a.duration if a.duration is not None else (25.0 if a.quick else 160.0)
     drain_s = a.drain if a.drain is not None else (40.0 if a.quick else 130.0)
     gap = (2.0, 5.0) if a.quick else (3.0, 9.0)
-    workflows = 1 if a.quick else 3
+    workflows = 1 if a.quick else 2
 
     t_start = time.monotonic()
     work = Path(tempfile.mkdtemp(prefix="parcal-chaos-"))
