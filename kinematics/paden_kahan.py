@@ -107,7 +107,9 @@ class SP3Result(NamedTuple):
         A tangent (double) solution is reported once, in slot 0.
     free : bool array, shape (...)
         True where the distance does not depend on theta (p or q on the
-        axis) and equals delta: every angle solves it, reported as 0.
+        axis, within ``tol * scale``) and equals delta: every angle solves
+        it; ``theta`` is then the exact solution where one exists and p, q
+        are off the axis by more than rounding, else 0.
     """
 
     theta: Array
@@ -397,19 +399,27 @@ def _sp3_core(
     dp_ok = dp2 >= -lim * scale
     # Axis through p or q: the distance does not depend on theta.
     degen = (a <= lim) | (b <= lim)
-    free = dp_ok & degen & (np.abs(np.sqrt(dp2c) - np.sqrt(nu2 + nv2)) <= lim)
-    exists = dp_ok & ~degen & (lo >= -lim_lo) & (hi >= -lim_hi)
+    # p or q within tol * scale of the axis: over a turn the distance sweeps the band
+    # [|a - b|, a + b], of width 2 min(a, b) <= 2 lim, so every angle solves it if delta'
+    # is in the band (within lim). (Comparing delta' with the band's inner point
+    # sqrt(a^2 + b^2) instead missed reachable distances: delta = 0 for p = q.)
+    dpr = np.sqrt(dp2c)
+    free = dp_ok & degen & (dpr >= np.abs(a - b) - lim) & (dpr <= a + b + lim)
+    exists = dp_ok & (lo >= -lim_lo) & (hi >= -lim_hi)
     tan_lo = np.abs(lo) <= lim_lo
     tan_hi = np.abs(hi) <= lim_hi
-    two = exists & ~tan_lo & ~tan_hi
+    two = exists & ~degen & ~tan_lo & ~tan_hi
+    # the angle reported for a free case: the exact solution where one exists and theta0
+    # is defined (p and q off the axis by more than the rounding of u', v'), else 0
+    exact = exists & (np.minimum(a, b) > tol_root * big)
     half = 2.0 * np.arctan2(np.sqrt(np.maximum(lo, 0.0)), np.sqrt(np.maximum(hi, 0.0)))
     # a tangent (double) solution at its exact angle, not at +-sqrt of the rounding
     half = np.where(tan_lo, 0.0, np.where(tan_hi, np.pi, half))
     shape = np.broadcast_shapes(theta0.shape, half.shape)
     theta = np.full((*shape, 2), np.nan)
     valid = np.zeros((*shape, 2), dtype=bool)
-    ok0 = exists | free
-    theta[..., 0] = np.where(ok0, wrap(np.where(free, 0.0, theta0 + half)), np.nan)
+    ok0 = (exists & ~degen) | free
+    theta[..., 0] = np.where(ok0, wrap(np.where(free & ~exact, 0.0, theta0 + half)), np.nan)
     theta[..., 1] = np.where(two, wrap(theta0 - half), np.nan)
     valid[..., 0] = ok0
     valid[..., 1] = two
