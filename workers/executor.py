@@ -42,6 +42,7 @@ from typing import Any
 from sqlalchemy import and_, exists, or_, select, update
 from sqlalchemy.exc import DBAPIError, OperationalError
 
+from calibration.api import CalibrationError, Cancelled
 from calibration.session import Session as MeasSession
 from kinematics.robot import Robot
 from service.common.jsonutil import dumps
@@ -236,67 +237,26 @@ def _requeue(db: Database, c: Claim, cfg: WorkerSettings, reason: str, timings: 
     return "retry"
 
 
-def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = None) -> str:
-    """Claim and run job ``job_id``; returns the outcome.
+def _compute(inp: _Inputs, sleep_s: float, block_s: float, emit: Any) -> tuple[Any, ...]:
+    """The computation (runs in the forked child): identification plus validation metrics.
 
-    Outcomes: ``succeeded``, ``failed``, ``cancelled``, ``retry`` (queued again
-    with backoff), ``skipped`` (not claimable: a duplicate delivery, finished,
-    owned by a live worker or backing off) and ``lost`` (the lease was taken
-    over while running; nothing was written).
+    Returns ``("ok", result, metrics, timings)`` or ``("calibration_error", reason,
+    field)``; progress events go to the parent through ``emit``.
     """
-    from calibration.api import CalibrationError, Cancelled, ProgressEvent, calibrate
+    from calibration.api import ProgressEvent, calibrate
 
-    cfg = cfg or WorkerSettings()
-    c = claim(db, job_id, owner, cfg)
-    if c is None:
-        return "skipped"
-    t_start = time.perf_counter()
-    timings: dict[str, float] = {}
-    state = {"timed_out": False}
+    def progress(ev: ProgressEvent) -> bool:
+        emit((int(ev.iteration), str(ev.metric)[:100], float(ev.value)))
+        if sleep_s > 0:
+            time.sleep(sleep_s)
+        return True  # the parent stops this process itself (SIGKILL) when it must
+
     try:
-        inp = _load(db, c, cfg)
-        timings["load_s"] = time.perf_counter() - t_start
-        deadline = t_start + inp.time_limit_s
-        sleep_s = float(inp.hooks.get("sleep_per_iteration_s", 0.0) or 0.0)
-        fail_n = int(inp.hooks.get("transient_failures", 0) or 0)
-        if c.attempt <= fail_n:
-            raise ConnectionError(f"test hook: simulated outage on attempt {c.attempt}")
-
-        def progress(ev: ProgressEvent) -> bool:
-            value = float(ev.value)
-            now = utcnow()
-            with db.transaction() as s:
-                n = s.execute(
-                    update(Job)
-                    .where(_fenced(c))
-                    .values(
-                        heartbeat_at=now,
-                        lease_expires_at=now + dt.timedelta(seconds=cfg.lease_seconds),
-                    )
-                    .execution_options(synchronize_session=False)
-                ).rowcount  # type: ignore[attr-defined]
-                if n != 1:
-                    raise LeaseLost(f"job {job_id}: lease lost at iteration {ev.iteration}")
-                s.add(
-                    JobProgress(
-                        job_id=job_id,
-                        attempt=c.attempt,
-                        iteration=int(ev.iteration),
-                        metric=str(ev.metric)[:100],
-                        value=value if math.isfinite(value) else None,
-                    )
-                )
-                cancel = bool(s.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
-            if sleep_s > 0:
-                time.sleep(sleep_s)
-            if time.perf_counter() > deadline:
-                state["timed_out"] = True
-                return False
-            return not cancel
-
+        if block_s > 0:  # test hook: a long step before the first iteration (cf. the SVD)
+            time.sleep(block_s)
         t_cal = time.perf_counter()
         result = calibrate(inp.robot, inp.sessions, inp.method, inp.options, progress)
-        timings["calibrate_s"] = time.perf_counter() - t_cal
+        timings = {"calibrate_s": time.perf_counter() - t_cal}
         for name, sec in (result.timings or {}).items():
             if isinstance(sec, int | float) and math.isfinite(sec):
                 timings[name] = float(sec)
@@ -307,12 +267,130 @@ def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = 
             metrics["validation"] = _jsonable(
                 evaluate_before_after(inp.robot, result.robot, inp.validation)
             )
-        if time.perf_counter() > deadline:
-            state["timed_out"] = True
-            raise Cancelled("time limit reached after the last iteration")
+    except CalibrationError as exc:
+        return ("calibration_error", exc.reason, exc.field)
+    return ("ok", result, metrics, timings)
+
+
+class _Heartbeat:
+    """Lease renewal of one claim, by fenced UPDATE, plus the progress rows and the cancel flag."""
+
+    def __init__(self, db: Database, c: Claim, cfg: WorkerSettings) -> None:
+        self.db, self.c, self.cfg = db, c, cfg
+        self.interval = cfg.heartbeat_interval()
+        self.renewed_at = time.monotonic()  # the claim itself granted a full lease
+        self.pending: list[tuple[int, str, float]] = []
+
+    def beat(self, events: list[tuple[int, str, float]]) -> bool:
+        """Renew the lease and store ``events``; True if a cancel was requested.
+
+        Raises :class:`LeaseLost` when the fence fails (another worker owns the
+        job, or the reconciler ended it), or when the database could not be
+        reached for longer than the lease (someone may have taken the job over).
+        """
+        self.pending.extend(events)
+        c, now = self.c, utcnow()
+        t0 = time.monotonic()
+        try:
+            with self.db.transaction() as s:
+                n = s.execute(
+                    update(Job)
+                    .where(_fenced(c))
+                    .values(
+                        heartbeat_at=now,
+                        lease_expires_at=now + dt.timedelta(seconds=self.cfg.lease_seconds),
+                    )
+                    .execution_options(synchronize_session=False)
+                ).rowcount  # type: ignore[attr-defined]
+                if n != 1:
+                    last = self.pending[-1][0] if self.pending else None
+                    where = f"at iteration {last}" if last is not None else "before iteration 0"
+                    raise LeaseLost(f"job {c.job_id}: lease lost {where} (heartbeat)")
+                for it, metric, value in self.pending:
+                    s.add(
+                        JobProgress(
+                            job_id=c.job_id,
+                            attempt=c.attempt,
+                            iteration=it,
+                            metric=metric,
+                            value=value if math.isfinite(value) else None,
+                        )
+                    )
+                cancel = bool(s.scalar(select(Job.cancel_requested).where(Job.id == c.job_id)))
+        except TRANSIENT as exc:
+            if time.monotonic() - self.renewed_at > self.cfg.lease_seconds:
+                raise LeaseLost(
+                    f"job {c.job_id}: could not renew the lease for "
+                    f"{time.monotonic() - self.renewed_at:.0f} s ({exc})"
+                ) from exc
+            log.warning("job %s: heartbeat failed, retrying: %s", c.job_id, exc)
+            return False
+        self.pending.clear()
+        self.renewed_at = t0
+        return cancel
+
+
+def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = None) -> str:
+    """Claim and run job ``job_id``; returns the outcome.
+
+    Outcomes: ``succeeded``, ``failed``, ``cancelled``, ``retry`` (queued again
+    with backoff), ``skipped`` (not claimable: a duplicate delivery, finished,
+    owned by a live worker or backing off) and ``lost`` (the lease was taken
+    over while running; nothing was written).
+
+    The computation runs in a forked child (:class:`workers.isolate.Isolated`);
+    this process is the heartbeat: every ``heartbeat_interval()`` s, and at
+    every progress event, it renews the lease by a fenced UPDATE, stores the
+    events and reads the cancel flag. A lost lease, a cancel or the time limit
+    SIGKILLs the child at once.
+    """
+    from workers.isolate import ChildCrashed, ChildDied, Isolated
+
+    cfg = cfg or WorkerSettings()
+    c = claim(db, job_id, owner, cfg)
+    if c is None:
+        return "skipped"
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    state = {"timed_out": False}
+    child: Isolated | None = None
+    try:
+        inp = _load(db, c, cfg)
+        timings["load_s"] = time.perf_counter() - t_start
+        deadline = time.monotonic() - (time.perf_counter() - t_start) + inp.time_limit_s
+        sleep_s = float(inp.hooks.get("sleep_per_iteration_s", 0.0) or 0.0)
+        block_s = float(inp.hooks.get("block_before_calibrate_s", 0.0) or 0.0)
+        fail_n = int(inp.hooks.get("transient_failures", 0) or 0)
+        if c.attempt <= fail_n:
+            raise ConnectionError(f"test hook: simulated outage on attempt {c.attempt}")
+
+        hb = _Heartbeat(db, c, cfg)
+        child = Isolated(lambda emit: _compute(inp, sleep_s, block_s, emit))
+        next_beat = time.monotonic() + hb.interval
+        answer: tuple[Any, ...] | None = None
+        while answer is None:
+            wait = min(next_beat, deadline) - time.monotonic()
+            msgs = child.receive(wait)
+            events = [m[1] for m in msgs if m[0] == "event"]
+            answer = next((m[1] for m in msgs if m[0] == "done"), None)
+            if events or time.monotonic() >= next_beat:
+                if hb.beat(events):
+                    child.kill()
+                    raise Cancelled("cancel requested")
+                next_beat = time.monotonic() + hb.interval
+            if answer is None and time.monotonic() > deadline:
+                child.kill()
+                state["timed_out"] = True
+                raise Cancelled("stopped at the time limit")
+        if hb.pending:
+            hb.beat([])
+        if answer[0] == "calibration_error":
+            raise CalibrationError(answer[1], answer[2])
+        _, result, metrics, child_timings = answer
+        timings.update(child_timings)
         return _store(db, c, inp, result, metrics, timings, t_start)
     except LeaseLost as exc:
-        log.warning("%s", exc)
+        log.warning("%s; the computation was stopped", exc)
         return "lost"
     except Cancelled as exc:
         timings["total_s"] = time.perf_counter() - t_start
@@ -334,6 +412,14 @@ def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = 
         timings["total_s"] = time.perf_counter() - t_start
         reason = f"{type(exc).__name__}: {exc}"
         return _guard(lambda: _requeue(db, c, cfg, reason, timings), "retry")
+    except (ChildCrashed, ChildDied) as exc:
+        log.error("job %s: %s", job_id, exc)
+        timings["total_s"] = time.perf_counter() - t_start
+        err = {
+            "title": "Internal error",
+            "detail": "the calibration stopped on an unexpected error: " + str(exc).splitlines()[0],
+        }
+        return _guard(lambda: _finish(db, c, "failed", err, timings), "failed")
     except Exception as exc:
         if _is_soft_time_limit(exc):
             timings["total_s"] = time.perf_counter() - t_start
@@ -353,6 +439,9 @@ def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = 
             f"{type(exc).__name__}: {exc}",
         }
         return _guard(lambda: _finish(db, c, "failed", err, timings), "failed")
+    finally:
+        if child is not None:
+            child.kill()  # never leave a computation running (soft time limit, any error)
 
 
 def _guard(fn: Any, outcome: str) -> str:

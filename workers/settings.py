@@ -17,7 +17,12 @@ class WorkerSettings(BaseSettings):
 
     broker_url: str | None = Field(default=None, description="Celery broker, e.g. redis://...")
     lease_seconds: float = Field(
-        default=60.0, gt=0, description="A running job's lease; each iteration renews it."
+        default=60.0, gt=0, description="A running job's lease; the worker's heartbeat renews it."
+    )
+    heartbeat_seconds: float | None = Field(
+        default=None,
+        gt=0,
+        description="How often a worker renews the lease of its running job (default lease/4).",
     )
     job_time_limit_seconds: float = Field(
         default=1800.0, gt=0, description="Default per-job wall-clock limit (options.time_limit_s)."
@@ -41,3 +46,8 @@ class WorkerSettings(BaseSettings):
     test_hooks: bool = Field(
         default=False, description="Honour options.test_hooks (slow iterations) - tests only."
     )
+
+    def heartbeat_interval(self) -> float:
+        """Seconds between lease renewals: ``heartbeat_seconds``, else a quarter of the lease."""
+        hb = self.heartbeat_seconds or self.lease_seconds / 4.0
+        return max(min(hb, self.lease_seconds / 2.0), 0.02)

@@ -570,3 +570,146 @@ def test_schedule_rule_and_drift_routes(sqlite_world: World) -> None:
         r = c.post(f"/drift-flags/{flags[0]['id']}/acknowledge", headers=h)
         assert r.status_code == 200 and r.json()["acknowledged"] is True
         assert c.post("/drift-flags/99999/acknowledge", headers=h).status_code == 404
+
+
+# ------------------------------------------------- heartbeat independent of iterations
+HB = WorkerSettings(
+    lease_seconds=1.0,
+    heartbeat_seconds=0.1,
+    retry_backoff_seconds=0.0,
+    requeue_after_seconds=1.0,
+    test_hooks=True,
+)
+
+
+def _children() -> list[int]:
+    """Live (non-zombie) child processes of this test process."""
+    import os
+    from pathlib import Path
+
+    me, out = os.getpid(), []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2 :].split()
+            if fields[0] != "Z" and int(fields[1]) == me:
+                out.append(int(d))
+    return out
+
+
+def _slow_first_step(monkeypatch: pytest.MonkeyPatch, seconds: float) -> None:
+    """Make identification spend ``seconds`` before its first iteration (cf. the nonlinear SVD)."""
+    import time
+
+    import calibration.api as api
+
+    real = api.calibrate
+
+    def slow(*args: Any, **kw: Any) -> Any:
+        time.sleep(seconds)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(api, "calibrate", slow)
+
+
+def test_compute_longer_than_the_lease_runs_once_and_succeeds(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A step before iteration 0 lasting 3 leases: the heartbeat keeps the job; nobody steals it.
+
+    Before: the lease was renewed only at iterations, so the reconciler re-queued the
+    job, a second worker ran it at the same time and the first one lost it.
+    """
+    w = sqlite_world
+    cid = w.add_configuration()
+    _slow_first_step(monkeypatch, 3.0)
+    job_id = w.create_job(cid)
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "first", HB)))
+    t.start()
+    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    others: list[str] = []
+    while t.is_alive():  # other workers and their reconcilers, as fast as they like
+        reconcile(w.db, HB, None)
+        others.append(execute(w.db, job_id, "second", HB))
+        t.join(0.1)
+    assert out == ["succeeded"], w.job(job_id).error_json
+    assert set(others) <= {"skipped"}
+    job = w.job(job_id)
+    assert job.status == "succeeded" and job.attempt == 1
+    assert w.versions_of_job(job_id) == 1 and w.progress_attempts(job_id) == {1}
+
+
+def test_stolen_lease_kills_the_computation_within_a_heartbeat(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The copy that lost its lease stops at once, even in a step before any iteration."""
+    import time
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    _slow_first_step(monkeypatch, 600.0)
+    job_id = w.create_job(cid)
+    before = set(_children())
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "old", HB)))
+    t.start()
+    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    time.sleep(0.5)  # a few heartbeats
+    assert w.job(job_id).lease_owner == "old"
+    with w.db.transaction() as s:  # another worker took it over
+        s.execute(update(Job).where(Job.id == job_id).values(lease_owner="new", attempt=2))
+    t0 = time.monotonic()
+    t.join(30)
+    took = time.monotonic() - t0
+    assert out == ["lost"]
+    assert took < 10, took  # a heartbeat is 0.1 s; generous for a loaded host
+    assert not set(_children()) - before  # the computation process is gone
+    assert w.versions_of_job(job_id) == 0 and w.job(job_id).lease_owner == "new"
+
+
+def test_cancel_kills_a_computation_between_iterations(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid, {"test_hooks": {"block_before_calibrate_s": 600.0}})
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "w", HB)))
+    t.start()
+    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    with w.db.transaction() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
+    t.join(30)
+    assert out == ["cancelled"] and w.job(job_id).status == "cancelled"
+
+
+def test_time_limit_kills_a_computation_between_iterations(sqlite_world: World) -> None:
+    w = sqlite_world
+    cid = w.add_configuration()
+    opts = {"time_limit_s": 1.0, "test_hooks": {"block_before_calibrate_s": 600.0}}
+    job_id = w.create_job(cid, opts)
+    assert execute(w.db, job_id, "w", HB) == "failed"
+    err = json.loads(w.job(job_id).error_json or "{}")
+    assert err["title"] == "Time limit exceeded" and "1 s" in err["detail"]
+
+
+def test_crashed_computation_fails_the_job_with_a_reason(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+    import signal
+
+    import workers.executor as ex
+
+    def die(*_: Any) -> Any:
+        os.kill(os.getpid(), signal.SIGKILL)  # e.g. the kernel's OOM killer
+
+    monkeypatch.setattr(ex, "_compute", die)
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid)
+    assert execute(w.db, job_id, "w", HB) == "failed"
+    err = json.loads(w.job(job_id).error_json or "{}")
+    assert "killed by signal 9" in err["detail"], err
