@@ -104,6 +104,15 @@ class DeploymentRec:
 
 
 @dataclass(frozen=True)
+class ActivationRec:
+    """One model activation by the controller (``controller-sim --activation-log``)."""
+
+    transfer_id: int
+    hash: str
+    version: str = ""
+
+
+@dataclass(frozen=True)
 class AuditRec:
     id: int
     action: str
@@ -157,6 +166,7 @@ class Observed:
     controller_restarts: list[float] = field(default_factory=list)  # epoch s of each (re)start
     workflows: dict[int, str] = field(default_factory=dict)
     workflow_errors: dict[int, str] = field(default_factory=dict)
+    activations: list[ActivationRec] | None = None  # None: the simulator has no log
 
 
 @dataclass
@@ -282,6 +292,41 @@ def check_deployments(
     return InvariantResult("deployments ended, controller hash", not bad, len(deployments), bad)
 
 
+def check_activations(
+    activations: Iterable[ActivationRec], deployments: Iterable[DeploymentRec]
+) -> InvariantResult:
+    """Every model the controller activated was sent by a deployment (transfer id =
+    deployment id) with that hash and is recorded as ``deployed``; every ``deployed``
+    record was activated."""
+    activations, deployments = list(activations), list(deployments)
+    by_tid = {d.id & 0xFFFFFFFF: d for d in deployments}
+    bad: list[str] = []
+    activated: set[int] = set()
+    for a in activations:
+        d = by_tid.get(a.transfer_id)
+        if d is None:
+            bad.append(
+                f"controller activated transfer {a.transfer_id} ({a.hash[:16]}, {a.version}) "
+                "that no deployment sent"
+            )
+            continue
+        activated.add(d.id)
+        if d.model_hash and a.hash != d.model_hash:
+            bad.append(
+                f"deployment {d.id}: controller activated {a.hash[:16]}, the record says "
+                f"{d.model_hash[:16]}"
+            )
+        if d.status != "deployed":
+            bad.append(
+                f"deployment {d.id}: the controller activated its model ({a.hash[:16]}), "
+                f"but it is recorded as {d.status!r}: {d.detail}".rstrip(": ")
+            )
+    for d in deployments:
+        if d.status == "deployed" and d.id not in activated:
+            bad.append(f"deployment {d.id}: recorded as deployed, never activated")
+    return InvariantResult("activations recorded", not bad, len(activations), bad)
+
+
 def in_outage(t: float, faults: Iterable[Fault], grace: float) -> bool:
     return any(f.t0 - 1.0 <= t <= f.t1 + grace for f in faults)
 
@@ -356,6 +401,7 @@ def check_invariants(o: Observed, grace: float = 15.0) -> list[InvariantResult]:
         ),
         check_responses(o.responses, o.faults, grace),
         check_audit(o.writes, o.audit_db, o.deployments, o.audit_api),
+        *([check_activations(o.activations, o.deployments)] if o.activations is not None else []),
     ]
 
 
@@ -459,8 +505,8 @@ def wait_for(pred: Callable[[], bool], timeout: float, what: str, step: float = 
     raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-def sim_fault_options(env: dict[str, str]) -> dict[str, str]:
-    """The link-fault options ``parcal controller-sim`` offers (name -> probability flag)."""
+def sim_options(env: dict[str, str]) -> set[str]:
+    """The link-fault and logging options ``parcal controller-sim`` offers (flag names)."""
     out = subprocess.run(
         [str(BIN / "parcal"), "controller-sim", "--help"],
         capture_output=True,
@@ -468,7 +514,17 @@ def sim_fault_options(env: dict[str, str]) -> dict[str, str]:
         env={**env, "COLUMNS": "200"},
         cwd=ROOT,
     ).stdout
-    return {k: f"--{k}" for k in ("loss", "drop", "corrupt") if re.search(rf"--{k}\b", out)}
+    known = ("loss", "corrupt", "duplicate", "delay-ms", "fault-seed", "activation-log")
+    return {k for k in known if re.search(rf"--{k}\b", out)}
+
+
+#: Ranges of the link faults of a degraded period (drawn by the chaos RNG).
+LINK_FAULTS = {
+    "loss": (0.02, 0.15),
+    "corrupt": (0.0, 0.05),
+    "duplicate": (0.0, 0.05),
+    "delay-ms": (0.0, 5.0),
+}
 
 
 # =========================================================================== the stack
@@ -511,7 +567,10 @@ class Stack:
         )
         (work / "data").mkdir(exist_ok=True)
         self.env = env
-        self.fault_opts = sim_fault_options(env)
+        opts = sim_options(env)
+        self.fault_opts = sorted(k for k in LINK_FAULTS if k in opts)
+        self.fault_seed = "fault-seed" in opts
+        self.activation_log = work / "activations.jsonl" if "activation-log" in opts else None
         parcal = str(BIN / "parcal")
         self.redis = Proc(
             "redis",
@@ -541,6 +600,8 @@ class Stack:
             "--errors",
             "thesis",
         ]
+        if self.activation_log is not None:
+            self.sim_base_cmd += ["--activation-log", str(self.activation_log)]
         self.sim = Proc("controller-sim", list(self.sim_base_cmd), env, self.logdir)
         self.api = Proc(
             "api",
@@ -1202,7 +1263,8 @@ class Chaos:
         self.faults: list[Fault] = []
         self.kinds = {"worker_kill": 2, "redis_restart": 1, "pg_terminate": 2}
         if stack.fault_opts:
-            self.kinds["can_degrade"] = 1
+            self.kinds["can_degrade"] = 2
+            self.kinds["can_freeze"] = 1
         else:
             self.kinds["can_freeze"] = 1
             self.kinds["can_restart"] = 1
@@ -1277,16 +1339,19 @@ class Chaos:
     def can_degrade(self) -> str:
         opts: list[str] = []
         desc = []
-        for k, flag in self.stack.fault_opts.items():
-            p = round(self.rng.uniform(0.02, 0.2), 3)
-            opts += [flag, str(p)]
+        for k in self.stack.fault_opts:
+            lo, hi = LINK_FAULTS[k]
+            p = round(self.rng.uniform(lo, hi), 3)
+            opts += [f"--{k}", str(p)]
             desc.append(f"{k}={p}")
+        if self.stack.fault_seed:
+            opts += ["--fault-seed", str(self.rng.randrange(2**31))]
         self.stack.sim.kill()
         self.stack.start_sim(opts)
-        d = self._sleep(5.0, 12.0)
+        d = self._sleep(6.0, 15.0)
         self.stack.sim.kill()
         self.stack.start_sim()
-        return f"controller restarted with {' '.join(desc)} for {d:.1f} s"
+        return f"controller restarted with {' '.join(desc)} for {d:.1f} s, then restarted clean"
 
     def can_freeze(self) -> str:
         self.stack.sim.signal_group(signal.SIGSTOP)
@@ -1379,6 +1444,19 @@ def read_database(url: str) -> Observed:
     return o
 
 
+def read_activations(path: Path | None) -> list[ActivationRec] | None:
+    if path is None:
+        return None
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            a = json.loads(line)
+            out.append(ActivationRec(int(a["transfer_id"]), a["hash"], a.get("version", "")))
+    return out
+
+
 def read_audit_api(api: Api, token: str) -> list[AuditRec]:
     out: list[AuditRec] = []
     after = 0
@@ -1466,6 +1544,7 @@ def summarize(
         "audited_writes": len(o.writes),
         "audit_records": len(o.audit_db),
         "controller": {
+            "activations": None if o.activations is None else len(o.activations),
             "active_hash": o.controller_hash,
             "boot_hash": o.controller_boot_hash,
             "restarts": len(o.controller_restarts) - 1,
@@ -1505,7 +1584,8 @@ def print_summary(s: dict[str, Any]) -> None:
     c = s["controller"]
     print(
         f"{'controller':<22} active {str(c['active_hash'])[:16]}, boot "
-        f"{str(c['boot_hash'])[:16]}, {c['restarts']} restarts"
+        f"{str(c['boot_hash'])[:16]}, {c['restarts']} restarts, "
+        f"{c['activations']} activations logged"
     )
     for route, d in s["requests_by_route"].items():
         if any(k.startswith("5") or k == "0" for k in d):
@@ -1543,7 +1623,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"chaos: work dir {work}, database {stack.db_name}, redis port {stack.redis_port}, "
         f"controller {stack.controller}, CAN fault options: "
-        f"{sorted(stack.fault_opts) or 'none (freeze / restart the simulator)'}",
+        f"{stack.fault_opts or 'none (freeze / restart the simulator)'}, activation log "
+        f"{'yes' if stack.activation_log else 'no'}",
         flush=True,
     )
     o = Observed()
@@ -1594,6 +1675,7 @@ def main(argv: list[str] | None = None) -> int:
         o.controller_hash = active["hash"] if active else None
         o.controller_boot_hash = boot["hash"] if boot else None
         o.controller_restarts = stack.sim_restarts
+        o.activations = read_activations(stack.activation_log)
         results = check_invariants(o)
         summary = summarize(
             o,

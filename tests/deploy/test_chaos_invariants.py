@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from bench.chaos import (
+    ActivationRec,
     AuditRec,
     DeploymentRec,
     Fault,
@@ -11,6 +12,7 @@ from bench.chaos import (
     ResponseRec,
     VersionRec,
     WriteRec,
+    check_activations,
     check_audit,
     check_deployments,
     check_invariants,
@@ -245,3 +247,20 @@ def test_check_invariants_on_a_clean_run() -> None:
     assert all(r.ok for r in results), [r.violations for r in results]
     o.controller_hash = "boot"
     assert [r.ok for r in check_invariants(o)] == [True, True, False, True, True]
+
+
+# ------------------------------------------------------------------ activations
+def test_every_activation_belongs_to_a_deployed_record_with_its_hash() -> None:
+    deps = _deps()
+    acts = [ActivationRec(1, "aa", "v1"), ActivationRec(3, "cc", "v3")]
+    assert check_activations(acts, deps).ok
+    r = check_activations([*acts, ActivationRec(4, "dd"), ActivationRec(77, "zz", "v9")], deps)
+    assert r.violations == [
+        "deployment 4: the controller activated its model (dd), but it is recorded as 'failed'",
+        "controller activated transfer 77 (zz, v9) that no deployment sent",
+    ]
+    r = check_activations([ActivationRec(1, "xx")], deps)
+    assert r.violations == [
+        "deployment 1: controller activated xx, the record says aa",
+        "deployment 3: recorded as deployed, never activated",
+    ]
