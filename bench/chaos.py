@@ -167,6 +167,8 @@ class Observed:
     workflows: dict[int, str] = field(default_factory=dict)
     workflow_errors: dict[int, str] = field(default_factory=dict)
     activations: list[ActivationRec] | None = None  # None: the simulator has no log
+    api_jobs: dict[int, str] | None = None  # id -> status as GET /jobs lists them
+    api_deployments: dict[int, str] | None = None
 
 
 @dataclass
@@ -327,6 +329,24 @@ def check_activations(
     return InvariantResult("activations recorded", not bad, len(activations), bad)
 
 
+def check_api_agrees(
+    jobs: Iterable[JobRec],
+    deployments: Iterable[DeploymentRec],
+    api_jobs: dict[int, str],
+    api_deployments: dict[int, str],
+) -> InvariantResult:
+    """The API lists the same jobs and deployments, in the same states, as the tables."""
+    bad: list[str] = []
+    n = 0
+    for what, rows, api in (("job", jobs, api_jobs), ("deployment", deployments, api_deployments)):
+        db = {r.id: r.status for r in rows}
+        n += len(db)
+        for i in sorted(db.keys() | api.keys()):
+            if db.get(i) != api.get(i):
+                bad.append(f"{what} {i}: table says {db.get(i)!r}, the API {api.get(i)!r}")
+    return InvariantResult("API agrees with the tables", not bad, n, bad)
+
+
 def in_outage(t: float, faults: Iterable[Fault], grace: float) -> bool:
     return any(f.t0 - 1.0 <= t <= f.t1 + grace for f in faults)
 
@@ -402,7 +422,29 @@ def check_invariants(o: Observed, grace: float = 15.0) -> list[InvariantResult]:
         check_responses(o.responses, o.faults, grace),
         check_audit(o.writes, o.audit_db, o.deployments, o.audit_api),
         *([check_activations(o.activations, o.deployments)] if o.activations is not None else []),
+        *(
+            [check_api_agrees(o.jobs, o.deployments, o.api_jobs, o.api_deployments)]
+            if o.api_jobs is not None and o.api_deployments is not None
+            else []
+        ),
     ]
+
+
+def _git_revision() -> str:
+    """The commit under test, ``+dirty`` when the work tree has uncommitted changes."""
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return rev + ("+dirty" if dirty else "")
 
 
 def _clock(t: float) -> str:
@@ -1457,6 +1499,22 @@ def read_activations(path: Path | None) -> list[ActivationRec] | None:
     return out
 
 
+def read_api_list(api: Api, token: str, path: str) -> dict[int, str]:
+    """id -> status of every item of a paged list route."""
+    out: dict[int, str] = {}
+    after = 0
+    while True:
+        r = api.call("GET", path, path, token, params={"after": after, "limit": 200})
+        if r is None or r.status_code != 200:
+            raise RuntimeError(f"GET {path}: {r and r.status_code}")
+        items = r.json()["items"]
+        for it in items:
+            out[int(it["id"])] = str(it["status"])
+        if not items or not r.json().get("next"):
+            return out
+        after = items[-1]["id"]
+
+
 def read_audit_api(api: Api, token: str) -> list[AuditRec]:
     out: list[AuditRec] = []
     after = 0
@@ -1665,10 +1723,13 @@ def main(argv: list[str] | None = None) -> int:
         api = Api(stack.base, Recorder())  # the checker's own requests are not counted
         try:
             audit_api = read_audit_api(api, stack.admin_token)
+            api_jobs = read_api_list(api, stack.admin_token, "/jobs")
+            api_deps = read_api_list(api, stack.admin_token, "/deployments")
         finally:
             api.close()
         o = db
         o.audit_api = audit_api
+        o.api_jobs, o.api_deployments = api_jobs, api_deps
         o.responses, o.writes = rec.responses, rec.writes
         o.manual_version_ids = rec.manual_version_ids
         o.faults = chaos.faults
@@ -1690,6 +1751,7 @@ def main(argv: list[str] | None = None) -> int:
                 "total_s": time.monotonic() - t_start,
                 "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
                 "cpus": os.cpu_count(),
+                "commit": _git_revision(),
             },
         )
         print_summary(summary)

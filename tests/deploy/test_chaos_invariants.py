@@ -13,6 +13,7 @@ from bench.chaos import (
     VersionRec,
     WriteRec,
     check_activations,
+    check_api_agrees,
     check_audit,
     check_deployments,
     check_invariants,
@@ -263,4 +264,19 @@ def test_every_activation_belongs_to_a_deployed_record_with_its_hash() -> None:
     assert r.violations == [
         "deployment 1: controller activated xx, the record says aa",
         "deployment 3: recorded as deployed, never activated",
+    ]
+
+
+def test_the_api_must_list_the_same_states_as_the_tables() -> None:
+    jobs, _ = _jobs_and_versions()
+    api_jobs = {j.id: j.status for j in jobs}
+    api_deps = {d.id: d.status for d in _deps()}
+    assert check_api_agrees(jobs, _deps(), api_jobs, api_deps).ok
+    r = check_api_agrees(jobs, _deps(), {**api_jobs, 3: "running", 99: "queued"}, {1: "deployed"})
+    assert r.violations == [
+        "job 3: table says 'failed', the API 'running'",
+        "job 99: table says None, the API 'queued'",
+        "deployment 2: table says 'rejected', the API None",
+        "deployment 3: table says 'deployed', the API None",
+        "deployment 4: table says 'failed', the API None",
     ]
