@@ -89,11 +89,14 @@ services:
         condition: service_healthy
       controller-sim:
         condition: service_healthy
+    # `inspect ping` waits its --timeout for replies, after importing the app (seconds on a
+    # busy host): the check's own timeout leaves room for both.
     healthcheck:
-      test: ["CMD-SHELL", "celery -A workers.app inspect ping -d celery@$$HOSTNAME --timeout 5"]
+      test: ["CMD-SHELL", "celery -A workers.app inspect ping -d celery@$$HOSTNAME --timeout 3"]
       interval: 30s
-      timeout: 10s
+      timeout: 30s
       retries: 5
+      start_period: 30s
     restart: unless-stopped
 
   beat:
