@@ -31,6 +31,17 @@ class Settings(BaseSettings):
         "controller_url); unset: hub://<data_dir>/can.sock (the simulator of parcal serve "
         "--with-controller-sim); '*': any address (development only).",
     )
+    deploy_deadline_s: float = Field(
+        default=10.0,
+        gt=0.0,
+        description="One deadline for a whole deployment run: every gateway request "
+        "retries (with backoff) until it (docs/deployments.md).",
+    )
+    collect_deadline_s: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="One deadline for a whole collection run; default 10 s + 5 s per pose.",
+    )
     bootstrap_token: str | None = Field(
         default=None,
         description="Admin token installed at start (salted scrypt hash) if not yet stored, "
@@ -66,6 +77,12 @@ class Settings(BaseSettings):
     db_pool_size: int = Field(default=10, ge=1, description="Pooled database connections.")
     db_max_overflow: int = Field(default=10, ge=0, description="Extra connections under load.")
     sql_echo: bool = False
+    compute_workers: int = Field(
+        default=2, ge=1, description="Processes for the FK/IK/workspace routes (busy: 503)."
+    )
+    compute_timeout_s: float = Field(
+        default=60.0, gt=0.0, description="Time limit of one FK/IK/workspace request (504)."
+    )
 
     def resolved_database_url(self) -> str:
         """The database URL, defaulting to a SQLite file in the data directory."""

@@ -114,8 +114,11 @@ def send_job(job_id: int) -> None:
 
 
 def send_deploy(deployment_id: int) -> None:
-    """Put deployment ``deployment_id`` on the broker (pushed by :func:`deploy_task`)."""
-    app.send_task("parcal.deploy", args=[deployment_id])
+    """Put deployment ``deployment_id`` on the broker: the one deployment task,
+    ``parcal.run_deployment`` (:mod:`workers.deploy_tasks`, retries with backoff)."""
+    from workers.deploy_tasks import send_deployment
+
+    send_deployment(deployment_id)
 
 
 def dispatch(job_id: int) -> None:
@@ -156,14 +159,6 @@ def validate_task(version_id: int, session_ids: list[int]) -> dict[str, Any]:
     from workers.tasks_extra import validate_version
 
     return validate_version(database(), int(version_id), [int(x) for x in session_ids])
-
-
-@app.task(name="parcal.deploy", acks_late=True, reject_on_worker_lost=True)
-def deploy_task(deployment_id: int) -> str:
-    """Push a deployment's version to its controller through the PowerCube gateway."""
-    from workers.tasks_extra import deploy
-
-    return deploy(database(), int(deployment_id))
 
 
 # --------------------------------------------------------------- worker hooks

@@ -10,9 +10,14 @@ into the workers, following :mod:`workers.app`:
 * ``acks_late`` and ``reject_on_worker_lost``: a killed worker's message is
   re-delivered. The deployment id is the controller transfer id, so a re-push
   is idempotent on the controller;
-* a transient failure before anything was pushed (hub unreachable, controller
-  silent) puts the record back to ``pending`` and the task retries with
-  exponential backoff; the last retry records ``failed`` with the reason;
+* a transient failure (hub unreachable, controller silent, a push without a
+  verified answer by the deadline) puts the record back to ``pending`` and the
+  task retries with exponential backoff and jitter, up to :data:`MAX_RETRIES`
+  times; the last retry records ``failed`` with the reason. There is one
+  deployment task, ``parcal.run_deployment``: the API's Celery dispatch
+  (:func:`send_deployment`, also behind ``workers.app.send_deploy``) sends it,
+  and the broker-less paths (:class:`ThreadRunner`, :func:`deploy_with_retries`,
+  ``workers.tasks_extra.deploy``) run the same retries in their thread;
 * every Celery worker also sweeps for pending or abandoned records (at start
   and then every ``reconcile_interval_seconds``) and re-sends them, so a lost
   message delays a deployment but never loses it.
@@ -26,7 +31,9 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import random
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -45,8 +52,86 @@ RUN_COLLECTION = "parcal.run_collection"
 MAX_RETRIES = 5
 
 
-def _backoff(retries: int, cfg: WorkerSettings) -> float:
-    return float(min(cfg.retry_backoff_max_seconds, cfg.retry_backoff_seconds * 2**retries))
+def _backoff(retries: int, cfg: WorkerSettings, rng: random.Random | None = None) -> float:
+    """Delay before retry ``retries + 1``: ``PARCAL_RETRY_BACKOFF_SECONDS`` x 2^retries,
+    at most ``PARCAL_RETRY_BACKOFF_MAX_SECONDS``, times a jitter in [0.8, 1.2] (so the
+    retries of many records do not arrive together)."""
+    base = min(cfg.retry_backoff_max_seconds, cfg.retry_backoff_seconds * 2**retries)
+    jitter = (rng or random).uniform(0.8, 1.2)
+    return float(min(cfg.retry_backoff_max_seconds, base * jitter))
+
+
+def _with_retries(
+    fn: Callable[..., str],
+    db: Database,
+    ident: int,
+    gateway_factory: dsvc.GatewayFactory,
+    what: str,
+    *,
+    max_retries: int = MAX_RETRIES,
+    sleep: Callable[[float], Any] = time.sleep,
+    cfg: WorkerSettings | None = None,
+) -> str:
+    cfg = cfg or WorkerSettings()
+    for retries in range(max_retries + 1):
+        try:
+            return fn(
+                db.write, ident, gateway_factory, owner=owner_name(), final=retries >= max_retries
+            )
+        except dsvc.DeploymentRetry as exc:
+            delay = _backoff(retries, cfg)
+            log.warning("%s; retry %d of %d in %.1f s", exc, retries + 1, max_retries, delay)
+            sleep(delay)
+    raise AssertionError(f"{what} {ident}: the last try is final")  # pragma: no cover
+
+
+def deploy_with_retries(
+    db: Database,
+    deployment_id: int,
+    gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway,
+    *,
+    max_retries: int = MAX_RETRIES,
+    sleep: Callable[[float], Any] = time.sleep,
+    cfg: WorkerSettings | None = None,
+) -> str:
+    """Run deployment ``deployment_id`` here, with the Celery task's retries and backoff.
+
+    For the paths without a broker (``parcal serve``'s threads, workflows): a
+    transient failure is retried after :func:`_backoff`, up to ``max_retries``
+    times; the last try records ``failed``. Returns the status.
+    """
+    return _with_retries(
+        dsvc.run_deployment,
+        db,
+        deployment_id,
+        gateway_factory,
+        "deployment",
+        max_retries=max_retries,
+        sleep=sleep,
+        cfg=cfg,
+    )
+
+
+def collect_with_retries(
+    db: Database,
+    collection_id: int,
+    gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway,
+    *,
+    max_retries: int = MAX_RETRIES,
+    sleep: Callable[[float], Any] = time.sleep,
+    cfg: WorkerSettings | None = None,
+) -> str:
+    """:func:`deploy_with_retries` for a collection."""
+    return _with_retries(
+        dsvc.run_collection,
+        db,
+        collection_id,
+        gateway_factory,
+        "collection",
+        max_retries=max_retries,
+        sleep=sleep,
+        cfg=cfg,
+    )
 
 
 @app.task(
@@ -130,7 +215,8 @@ def sweep(
 
 # --------------------------------------------------------------- dispatch hooks
 class ThreadRunner:
-    """Runs deployments and collections in daemon threads of this process (no broker)."""
+    """Runs deployments and collections in daemon threads of this process (no broker),
+    with the Celery task's retries and backoff (:func:`deploy_with_retries`)."""
 
     def __init__(self, db: Database, gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway):
         self.db = db
@@ -140,7 +226,7 @@ class ThreadRunner:
     def _start(self, fn: Callable[..., str], ident: int, what: str) -> None:
         def body() -> None:
             try:
-                fn(self.db.write, ident, self.gateway_factory)
+                fn(self.db, ident, self.gateway_factory)
             except Exception:  # the record keeps the state; log what escaped
                 log.exception("%s %s: runner failed", what, ident)
 
@@ -149,10 +235,10 @@ class ThreadRunner:
         t.start()
 
     def deployment(self, deployment_id: int) -> None:
-        self._start(dsvc.run_deployment, deployment_id, "deployment")
+        self._start(deploy_with_retries, deployment_id, "deployment")
 
     def collection(self, collection_id: int) -> None:
-        self._start(dsvc.run_collection, collection_id, "collection")
+        self._start(collect_with_retries, collection_id, "collection")
 
     def join(self, timeout: float = 30.0) -> None:
         for t in list(self.threads):

@@ -2,10 +2,11 @@
 
 * :func:`validate_version` - metrics of a stored version on measurement sessions
   (:func:`calibration.metrics.evaluate`), recorded in the audit trail.
-* :func:`deploy` - push a deployment's version to the robot controller through
-  :meth:`clients.powercube.gateway.Gateway.push_model`; the deployment id is the
-  transfer id, so a re-delivered task re-pushes idempotently, and a finished
-  deployment is never pushed again.
+* :func:`deploy` - push a deployment's version to the robot controller: the
+  deployment task's body with its retries and backoff
+  (:func:`workers.deploy_tasks.deploy_with_retries`); the deployment id is the
+  transfer id, so a retry re-pushes idempotently, and a finished deployment is
+  never pushed again.
 """
 
 from __future__ import annotations
@@ -46,22 +47,19 @@ def validate_version(db: Database, version_id: int, session_ids: list[int]) -> d
     return dict(metrics)
 
 
-def _default_gateway(controller: str, robot: Robot) -> Any:
-    from clients.powercube.gateway import Gateway
-    from clients.powercube.transport import open_bus
-
-    return Gateway(open_bus(controller), robot)
-
-
 def deploy(db: Database, deployment_id: int, gateway: GatewayFactory | None = None) -> str:
-    """Push deployment ``deployment_id``; returns its final status.
+    """Push deployment ``deployment_id`` here, retrying transient failures; returns its status.
 
     The body is :func:`service.deployments.service.run_deployment` (claim, push,
     outcome with attempts / NACK reason / active hash, tool check, ``deployed``
-    alias, audit): ``deployed``, ``rejected`` or ``failed``, or the current
-    status when another worker holds the record.
+    alias, audit), run by :func:`workers.deploy_tasks.deploy_with_retries`: a
+    transient failure (controller silent, hub gone, push not verified by the
+    deadline) is retried with backoff, up to 5 times. Returns ``deployed``,
+    ``rejected`` or ``failed``, or the current status when another worker holds
+    the record. ``gateway`` is a plain ``(controller, robot) -> Gateway`` maker.
     """
-    from service.deployments.service import open_gateway, plain_factory, run_deployment
+    from service.deployments.service import open_gateway, plain_factory
+    from workers.deploy_tasks import deploy_with_retries
 
     factory = open_gateway if gateway is None else plain_factory(gateway)
-    return run_deployment(db.write, deployment_id, factory)
+    return deploy_with_retries(db, deployment_id, factory)

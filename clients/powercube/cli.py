@@ -40,6 +40,29 @@ def _home(robot: Any) -> Any:
     return home_joints(robot)
 
 
+def _activation_logger(path: Path) -> Any:
+    """An ``on_activate`` listener appending JSON lines to ``path``."""
+    import hashlib
+    import json
+
+    lock = threading.Lock()
+
+    def on_activate(tid: int, model_hash: bytes, blob: bytes, version: str) -> None:
+        line = {
+            "transfer_id": tid,
+            "hash": model_hash.hex(),
+            "blob_sha256": hashlib.sha256(blob[:-32]).hexdigest(),
+            "blob_trailer": blob[-32:].hex(),
+            "blob_bytes": len(blob),
+            "version": version,
+        }
+        with lock, path.open("a", encoding="utf-8") as f:
+            f.write(json.dumps(line) + "\n")
+            f.flush()
+
+    return on_activate
+
+
 def controller_sim(
     socket_path: str = typer.Option(None, "--socket", help="Unix socket path of the CAN hub."),
     port: int = typer.Option(None, "--port", help="TCP port on 127.0.0.1 (0 = any free port)."),
@@ -52,19 +75,55 @@ def controller_sim(
     errors: str = typer.Option(
         None, "--errors", help="Build the true robot with this error set ('thesis')."
     ),
+    loss: float = typer.Option(
+        0.0, "--loss", help="Link: probability that a frame is lost (per frame and receiver)."
+    ),
+    corrupt: float = typer.Option(
+        0.0, "--corrupt", help="Link: probability that one data bit of a frame is flipped."
+    ),
+    duplicate: float = typer.Option(
+        0.0, "--duplicate", help="Link: probability that a frame arrives twice."
+    ),
+    delay_ms: float = typer.Option(
+        0.0, "--delay-ms", help="Link: extra latency of every frame, ms."
+    ),
+    fault_seed: int = typer.Option(0, "--fault-seed", help="Seed of the link faults."),
+    activation_log: Path = typer.Option(
+        None,
+        "--activation-log",
+        help="Append one JSON line per model activation (transfer id, hashes, version).",
+    ),
 ) -> None:
-    """Run the PowerCube controller simulator behind a CAN hub until interrupted."""
+    """Run the PowerCube controller simulator behind a CAN hub until interrupted.
+
+    With --loss / --corrupt / --duplicate / --delay-ms the hub applies the faults to
+    every frame it forwards, in both directions (see docs/powercube.md).
+    """
     from clients.powercube.bitrate import check_bitrate
     from clients.powercube.controller_sim import ControllerSim
+    from clients.powercube.faults import FaultConfig
     from clients.powercube.hub import HubBus, HubServer, parse_address
     from kinematics.examples import thesis_robot
 
+    faults: FaultConfig | None = None
     try:
         address = parse_address(socket_path, port)
         if bitrate is not None:
             check_bitrate(bitrate)
+        if not (0.0 <= delay_ms <= 10_000.0):
+            raise ValueError(f"--delay-ms: {delay_ms} is outside 0..10000")
+        if loss or corrupt or duplicate or delay_ms:
+            d = delay_ms / 1000.0
+            faults = FaultConfig(
+                drop=loss,
+                corrupt=corrupt,
+                duplicate=duplicate,
+                delay=1.0 if d else 0.0,
+                delay_range=(d, d),
+                seed=fault_seed,
+            )
     except ValueError as exc:
-        fail(str(exc))
+        fail(str(exc).replace("faults.drop", "--loss").replace("faults.", "--"))
     if robot_path is None:
         nominal = thesis_robot()
     else:
@@ -79,7 +138,7 @@ def controller_sim(
     true = _true_robot(nominal, errors)
     home = _home(nominal)
     try:
-        hub = HubServer(address, bitrate).start()
+        hub = HubServer(address, bitrate, faults).start()
     except OSError as exc:
         fail(f"{address}: cannot listen: {exc.strerror or exc}")
     bus = HubBus(hub.address)
@@ -90,6 +149,7 @@ def controller_sim(
             nominal,
             q_act0=home[nominal.actuated_mask],
             q_passive0=home[nominal.passive_mask],
+            on_activate=None if activation_log is None else _activation_logger(activation_log),
         ).start()
     except ValueError as exc:
         hub.stop()
@@ -103,9 +163,15 @@ def controller_sim(
     signal.signal(signal.SIGINT, _on_signal)
     where = hub.address if isinstance(hub.address, str) else f"127.0.0.1:{hub.address[1]}"
     n_act = len(ctl.module_ids)
+    link = ""
+    if faults is not None:
+        link = (
+            f"; link faults: loss {loss:g}, corrupt {corrupt:g}, duplicate {duplicate:g}, "
+            f"delay {delay_ms:g} ms, seed {fault_seed}"
+        )
     print(
         f"parcal controller-sim: ready on {where} (bitrate {bitrate or 'unlimited'}, "
-        f"{n_act} modules, {nominal.n_joints - n_act} encoders)",
+        f"{n_act} modules, {nominal.n_joints - n_act} encoders{link})",
         flush=True,
     )
     while not stop.wait(0.2):

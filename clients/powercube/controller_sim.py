@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -327,6 +328,9 @@ class ControllerSim:
     q_passive0 : (n_passive,) array, optional
         Start value for the loop-closure solve (e.g. the home pose).
     module_faults : dict module id -> ModuleFault, optional
+    on_activate : callable, optional
+        Called as ``on_activate(transfer_id, model_hash, blob, version)`` after each
+        activation (e.g. ``parcal controller-sim --activation-log``).
     """
 
     def __init__(
@@ -342,8 +346,10 @@ class ControllerSim:
         rxid: int = DEFAULT_GATEWAY_TX,
         params: dict[str, Any] | None = None,
         module_speed: float = 4.0,
+        on_activate: Callable[[int, bytes, bytes, str], None] | None = None,
     ) -> None:
         self.bus = bus
+        self.on_activate = on_activate
         self.true_robot = true_robot
         n_act = int(np.sum(true_robot.actuated_mask))
         if n_act > 31:
@@ -583,4 +589,9 @@ class ControllerSim:
         self.activation_log.append((tid, decoded.hash, blob))
         self.stats.activations += 1
         self.stats.log.append(f"transfer {tid}: activated {t.version} {decoded.hash.hex()[:16]}")
+        if self.on_activate is not None:
+            try:
+                self.on_activate(tid, decoded.hash, blob, t.version)
+            except Exception:  # a listener must not break the controller
+                log.exception("controller: activation listener failed")
         return MsgType.ACK, ap.ACK.pack(tid, decoded.hash)

@@ -7,6 +7,14 @@ controller firmware): ISO-TP detects neither lost nor corrupted frames, which
 is why the application protocol carries its own CRC and hash.
 All randomness comes from one ``random.Random(seed)``, so a run is reproducible
 for a given order of frames.
+
+:class:`LinkFaults` applies the same faults on the cross-process link instead:
+the hub (:class:`clients.powercube.hub.HubServer`) draws them for every frame
+and every receiver it forwards to (``parcal controller-sim --loss 0.1
+--corrupt 0.02``), so both directions of a gateway <-> controller link are
+lossy without any change in either process. A delay there is added to the
+frame's arrival time, and a receiver delivers in order, so it holds back the
+frames behind it too (link latency, not reordering).
 """
 
 from __future__ import annotations
@@ -129,3 +137,42 @@ class FaultyBus(WrappedBus):
             s.reordered += 1
             self._held = out.pop(0)
         self._ready.extend(out)
+
+
+class LinkFaults:
+    """:class:`FaultConfig` for a forwarding link (the hub): drop, duplicate, corrupt, delay.
+
+    :meth:`apply` returns what to deliver for one frame to one receiver: zero, one or
+    two ``(frame, extra delay s)`` pairs. Reordering is not modelled here. Thread-safe.
+    """
+
+    def __init__(self, config: FaultConfig) -> None:
+        if config.reorder:
+            raise ValueError("faults.reorder: not supported on the hub link")
+        self.config = config
+        self.stats = FaultStats()
+        self._rng = random.Random(config.seed)
+
+    def apply(self, msg: can.Message) -> list[tuple[can.Message, float]]:
+        c, rng, s = self.config, self._rng, self.stats
+        with s.lock:
+            s.received += 1
+            if c.drop and rng.random() < c.drop:
+                s.dropped += 1
+                return []
+            if c.corrupt and len(msg.data) > 0 and rng.random() < c.corrupt:
+                msg = copy.copy(msg)
+                data = bytearray(msg.data)
+                bit = rng.randrange(8 * len(data))
+                data[bit // 8] ^= 1 << (bit % 8)
+                msg.data = data
+                s.corrupted += 1
+            extra = 0.0
+            if c.delay and rng.random() < c.delay:
+                s.delayed += 1
+                extra = rng.uniform(*c.delay_range)
+            out = [(msg, extra)]
+            if c.duplicate and rng.random() < c.duplicate:
+                s.duplicated += 1
+                out.append((copy.copy(msg), extra))
+            return out

@@ -195,7 +195,7 @@ class Gateway:
         module_timeout: float = 0.05,
         module_tries: int | None = None,
         reply_timeout: float = 0.1,
-        max_try_timeout: float = 0.5,
+        max_try_timeout: float = 0.25,
         backoff: float = 2.0,
         jitter: float = 0.2,
         chunk_size: int = 1024,
@@ -247,6 +247,7 @@ class Gateway:
         self._srtt: float | None = None
         self._rttvar = 0.0
         self._p_frame = 1.0
+        self._try_loss = 0.0  # running share of controller tries that got no reply
         self.module_ids: list[int] = []
         self._cond = threading.Condition()
         self._mod_replies: list[pc.Reply] = []
@@ -609,13 +610,14 @@ class Gateway:
         body: bytes,
         expect: set[MsgType],
         until: float,
-        copies: int = 1,
+        copies: int | None = None,
     ) -> tuple[tuple[MsgType, bytes] | None, int]:
         """Send ``mtype`` until a reply of a type in ``expect`` (or NACK) or ``until``.
 
         Every try resends the same message under the same request id, so a reply to
         any earlier copy counts. The first try waits the adaptive RTO, each further
-        one longer (:meth:`_waits`). Returns (reply or None, tries).
+        one longer (:meth:`_waits`). On a link seen to lose exchanges every try
+        sends ``copies`` copies (default :meth:`_copies`). Returns (reply or None, tries).
         """
         rid = next(self._ids) & 0xFFFFFFFF
         p = _Pending()
@@ -627,7 +629,9 @@ class Gateway:
             msg = ap.pack(mtype, rid, body)
             for wait in self._waits(self._rto, until, self.request_tries):
                 tries += 1
-                for _ in range(copies):  # same request id: the first reply wins
+                for _ in range(
+                    self._copies() if copies is None else copies
+                ):  # same request id: the first reply wins
                     self.stack.send(msg)
                 self._wait_tx(min(until, time.monotonic() + 5.0))
                 t_sent = time.monotonic()
@@ -641,25 +645,28 @@ class Gateway:
                 if rep is not None:
                     if tries == 1:  # Karn: only an unambiguous round trip is a sample
                         self._update_rto(time.monotonic() - t_sent)
+                    self._try_loss *= 0.9
                     return rep, tries
-                self._update_rto(None)
+                self._try_loss = 0.9 * self._try_loss + 0.1
             return None, tries
         finally:
             with self._cond:
                 self._pending.pop(rid, None)
 
     def _copies(self) -> int:
-        """On a link seen to lose frames, small requests and the last few chunks go twice:
-        a duplicate costs a few frames, a lost exchange a retransmission timeout."""
-        return 2 if self._p_frame < 0.99 else 1
+        """On a link seen to lose frames or exchanges, requests and the last few chunks go
+        twice (three times when most tries are lost): a duplicate costs a few frames, a
+        lost exchange a retransmission timeout. Every copy is the same idempotent message."""
+        if self._try_loss > 0.5:
+            return 3
+        return 2 if self._p_frame < 0.99 or self._try_loss > 0.1 else 1
 
-    def _update_rto(self, sample: float | None) -> None:
-        """Retransmission timeout as in TCP (RFC 6298): srtt + 4 rttvar, doubled after a
-        timeout, within [min_reply_timeout, reply_timeout]. A lost reply then costs a few
-        round trips, not the worst-case timeout."""
-        if sample is None:
-            self._rto = min(self.reply_timeout, 2 * self._rto)
-            return
+    def _update_rto(self, sample: float) -> None:
+        """First-try timeout as in TCP (RFC 6298): srtt + 4 rttvar, within
+        [min_reply_timeout, reply_timeout]. Unlike TCP a timeout does not raise it for
+        the next request (there is no congestion to back off from on a CAN link): the
+        tries of one request grow instead (:meth:`_waits`), and a late reply to an earlier
+        copy counts, so a lost reply costs a few round trips, a slow host nothing extra."""
         if self._srtt is None:
             self._srtt, self._rttvar = sample, sample / 2
         else:
@@ -746,6 +753,10 @@ class Gateway:
         push_until: float,
     ) -> PushOutcome:
         res = PushOutcome("failed", 0, None, None, mhash.hex(), transfer_id)
+        if self._p_frame >= 0.99 and self._try_loss > 0.1:
+            # no chunk round yet, but the requests before were lost: a 1 KiB chunk (150
+            # frames) would not get through; start small and let _adapt find the size
+            self.chunk_size = min(self.chunk_size, max(self.min_chunk, 64))
         begin = ap.BEGIN.pack(transfer_id, len(blob), mhash) + ap.text(version)
         last_problem = "no reply"
 

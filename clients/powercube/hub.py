@@ -15,6 +15,9 @@ Wire format (little-endian), one 24-byte record per frame::
     u8  data[8]
 
 On connect the hub sends a hello: ``b"PCHB"`` + u32 bit rate (0 = unlimited).
+With ``faults`` (:class:`~clients.powercube.faults.FaultConfig`) the hub loses,
+corrupts, duplicates or delays each frame it forwards, independently per
+receiver (:class:`~clients.powercube.faults.LinkFaults`).
 With a bit rate the hub owns the one :class:`~clients.powercube.bitrate.BusMedium`
 and stamps each frame with its arrival time; clients hold frames until then
 and throttle their own sending to the same rate. python-can-remote was not
@@ -36,6 +39,7 @@ from typing import Any
 import can
 
 from clients.powercube.bitrate import BusMedium, hold_until
+from clients.powercube.faults import FaultConfig, LinkFaults
 
 Address = str | tuple[str, int]
 
@@ -95,12 +99,16 @@ class HubServer:
     """Broadcast hub; ``address`` is a socket path or ``("127.0.0.1", port)`` (port 0 = any).
 
     ``bitrate`` (bit/s) enables the shared wire model; None delivers at once.
+    ``faults`` makes the link lossy: drawn per forwarded frame and receiver.
     """
 
-    def __init__(self, address: Address, bitrate: int | None = None) -> None:
+    def __init__(
+        self, address: Address, bitrate: int | None = None, faults: FaultConfig | None = None
+    ) -> None:
         if not isinstance(address, str) and address[0] not in ("127.0.0.1", "localhost"):
             raise ValueError(f"address: the hub binds to 127.0.0.1 only, got {address[0]!r}")
         self.medium = None if bitrate is None else BusMedium(bitrate)
+        self.faults = None if faults is None else LinkFaults(faults)
         self._requested = address
         self._sock = _make_socket(address)
         self._clients: dict[socket.socket, threading.Lock] = {}
@@ -158,9 +166,14 @@ class HubServer:
             with self._lock:
                 targets = [(c, lk) for c, lk in self._clients.items() if c is not conn]
             for c, lk in targets:
+                if self.faults is None:
+                    records = [out]
+                else:
+                    records = [pack_frame(m, ts + extra) for m, extra in self.faults.apply(msg)]
                 try:
                     with lk:
-                        c.sendall(out)
+                        for r in records:
+                            c.sendall(r)
                 except OSError:
                     self._drop(c)
         self._drop(conn)

@@ -34,6 +34,7 @@ import json
 import logging
 import math
 import socket
+import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from typing import Any, Protocol
@@ -75,8 +76,14 @@ class DeploymentRetry(RuntimeError):
 
 class _Gateway(Protocol):  # the part of clients.powercube.gateway.Gateway used here
     def push_model(
-        self, robot: Robot, version: str, transfer_id: int, timeout: float = ..., retries: int = ...
+        self,
+        robot: Robot,
+        version: str,
+        transfer_id: int,
+        timeout: float | None = ...,
+        retries: int | None = ...,
     ) -> Any: ...
+    def deadline(self, seconds: float) -> AbstractContextManager[Any]: ...
     def query_active(self) -> Any: ...
     def query_tool(self) -> Array: ...
     def read_joints(self) -> Array: ...
@@ -403,6 +410,42 @@ def _connection_error(exc: BaseException) -> bool:
     return _transient(exc) or isinstance(exc, can.CanOperationError)
 
 
+def deploy_deadline() -> float:
+    """``PARCAL_DEPLOY_DEADLINE_S``: one deadline (s) for a whole deployment run."""
+    from service.settings import Settings
+
+    return float(Settings().deploy_deadline_s)
+
+
+def collect_deadline(n_poses: int) -> float:
+    """``PARCAL_COLLECT_DEADLINE_S``, else 10 s + 5 s per pose: one deadline for a collection."""
+    from service.settings import Settings
+
+    cfg = Settings()
+    if cfg.collect_deadline_s is not None:
+        return float(cfg.collect_deadline_s)
+    return 10.0 + 5.0 * n_poses
+
+
+def _deadline(gw: Any, seconds: float) -> AbstractContextManager[Any]:
+    """``gw.deadline(seconds)`` (a gateway without deadlines: no limit of ours)."""
+    from contextlib import nullcontext
+
+    fn = getattr(gw, "deadline", None)
+    return fn(max(seconds, 1e-3)) if callable(fn) else nullcontext()
+
+
+def _deadline_until(gw: Any, until: float) -> AbstractContextManager[Any]:
+    """:func:`_deadline` ending at ``until`` (``time.monotonic()`` clock)."""
+    return _deadline(gw, until - time.monotonic())
+
+
+#: Share of a deployment's deadline the tool pose before the push may take (a check).
+TOOL_BEFORE_SHARE = 0.15
+#: Share of the deadline (at most 0.5 s) kept for writing the outcome.
+FINISH_SHARE = 0.05
+
+
 def run_deployment(
     session_factory: SessionFactory,
     deployment_id: int,
@@ -411,16 +454,24 @@ def run_deployment(
     owner: str | None = None,
     lease_seconds: float = LEASE_SECONDS,
     final: bool = True,
-    push_timeout: float = 20.0,
-    push_retries: int = 3,
+    deadline_s: float | None = None,
+    push_retries: int | None = None,
 ) -> str:
     """Claim, push and record deployment ``deployment_id``; returns its status.
 
+    Everything the run asks the controller and the modules (QUERY_ACTIVE, the tool
+    pose, BEGIN/CHUNK/COMMIT, the tool check) retries with backoff within one
+    deadline, ``deadline_s`` (default ``PARCAL_DEPLOY_DEADLINE_S``, 10 s).
+
     A deployment that another worker holds (or that is finished) is not touched;
     its current status is returned. With ``final=False`` a transient failure
-    before the push (hub unreachable, controller silent) puts the record back to
-    ``pending`` and raises :class:`DeploymentRetry` so that the caller retries
-    later; with ``final=True`` it records ``failed``.
+    (hub unreachable, controller silent before the push, or a push without a
+    verified answer by the deadline) puts the record back to ``pending`` and
+    raises :class:`DeploymentRetry` so that the caller retries later: the retry
+    pushes under the same transfer id and model hash, which the controller
+    treats as the same transfer (an activation whose ACK was lost is answered
+    again, a half-sent model resumes). With ``final=True`` it records
+    ``failed`` with the reason. A NACK (``rejected``) is never retried.
 
     Raises
     ------
@@ -428,6 +479,12 @@ def run_deployment(
         If the deployment does not exist.
     """
     owner = owner or default_owner()
+    budget = deploy_deadline() if deadline_s is None else float(deadline_s)
+    if not (budget > 0 and math.isfinite(budget)):
+        raise ValueError(f"deadline_s: {budget} is not a positive time")
+    # The deadline counts from here: claiming, opening the gateway and writing the outcome
+    # are part of the run (a share is kept for the outcome write).
+    until = time.monotonic() + budget - min(0.5, FINISH_SHARE * budget)
     with session_factory() as s, s.begin():
         taken = _claim(s, Deployment, deployment_id, "pushing", owner, lease_seconds)
         d = s.get(Deployment, deployment_id)
@@ -450,18 +507,18 @@ def run_deployment(
 
     fields: dict[str, Any] = {"version_label": label, "transfer_id": transfer_id}
     outcome: dict[str, Any] = {}
+    not_verified: str | None = None
     try:
         check_controller(controller)
-        with gateway_factory(controller, layout) as gw:
+        with gateway_factory(controller, layout) as gw, _deadline_until(gw, until):
             before = gw.query_active()
             fields["previous_hash"] = before.hash
             try:
-                tool_before: Array | None = gw.query_tool()
+                with _deadline(gw, TOOL_BEFORE_SHARE * budget):
+                    tool_before: Array | None = gw.query_tool()
             except Exception as exc:  # the tool pose is a check, not a precondition
                 tool_before, outcome["tool_before_error"] = None, str(exc)
-            out = gw.push_model(
-                model, label, transfer_id=transfer_id, timeout=push_timeout, retries=push_retries
-            )
+            out = gw.push_model(model, label, transfer_id=transfer_id, retries=push_retries)
             outcome.update(
                 {k: out.to_dict()[k] for k in ("elapsed_s", "rounds", "bytes_sent", "detail")}
             )
@@ -486,6 +543,8 @@ def run_deployment(
                     outcome.update(_tool_check(gw, model, tool_before))
                 except Exception as exc:
                     outcome["tool_check_error"] = str(exc)
+            elif status == "failed":
+                not_verified = detail
     except Problem as exc:
         status, detail = "failed", f"controller: {exc.detail}"
     except Exception as exc:
@@ -496,6 +555,9 @@ def run_deployment(
             status, detail = "failed", unreachable(f"deployment {deployment_id}", controller, exc)
         else:
             status, detail = "failed", f"could not push to {controller}: {exc}"
+    if not_verified is not None and not final:  # retry: same transfer id, idempotent
+        _release(session_factory, Deployment, deployment_id, owner)
+        raise DeploymentRetry(f"deployment {deployment_id}: {controller}: {not_verified}")
     return _finish_deployment(
         session_factory, deployment_id, owner, status, detail, fields, outcome, config_id, vid
     )
@@ -770,12 +832,15 @@ def run_collection(
     final: bool = True,
     timeout_per_pose: float = 10.0,
     max_poses: int = 10_000,
+    deadline_s: float | None = None,
 ) -> str:
     """Claim collection ``collection_id``, drive the pose plan, store the session.
 
-    Returns the status (``done`` with ``session_id`` set, or ``failed`` with the
-    reason in ``detail``). Transient failures with ``final=False`` release the
-    claim and raise :class:`DeploymentRetry`.
+    Every module and controller request of the run retries with backoff within
+    one deadline, ``deadline_s`` (default :func:`collect_deadline`). Returns the
+    status (``done`` with ``session_id`` set, or ``failed`` with the reason in
+    ``detail``). Transient failures with ``final=False`` release the claim and
+    raise :class:`DeploymentRetry`.
     """
     owner = owner or default_owner()
     with session_factory() as s, s.begin():
@@ -793,7 +858,8 @@ def run_collection(
     sess = None
     try:
         check_controller(controller)
-        with gateway_factory(controller, layout) as gw:
+        budget = collect_deadline(plan.shape[0]) if deadline_s is None else float(deadline_s)
+        with gateway_factory(controller, layout) as gw, _deadline(gw, budget):
             gw.connect()
             sess = gw.collect_session(plan, timeout_per_pose=timeout_per_pose)
         status, detail = "done", f"{plan.shape[0]} poses measured on {controller}"

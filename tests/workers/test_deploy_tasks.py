@@ -112,17 +112,17 @@ def test_worker_retries_until_the_controller_is_up_then_deploys(
     w.start_celery("deploy")
     sender(w.env["PARCAL_BROKER_URL"], "parcal.run_deployment")(did)
     # no controller yet: the task finds the hub missing and retries with backoff
-    w.wait(lambda: deployment(w, did).tries >= 2, 30.0, "two delivery attempts")
+    # generous waits: a worker process on a loaded host starts and connects slowly
+    w.wait(lambda: deployment(w, did).tries >= 2, 120.0, "two delivery attempts")
     assert deployment(w, did).status in ("pending", "pushing")
     with controller_process(sock):
-        w.wait(lambda: deployment(w, did).status == "deployed", 30.0, "deployed\n" + w.logs())
+        w.wait(lambda: deployment(w, did).status == "deployed", 120.0, "deployed\n" + w.logs())
         d = deployment(w, did)
         assert d.active_hash == d.model_hash == want
         assert d.attempts >= 1 and d.nack_reason is None
         # a duplicate message does nothing (the claim refuses a finished record)
         tries = d.tries
         sender(w.env["PARCAL_BROKER_URL"], "parcal.run_deployment")(did)
-        sender(w.env["PARCAL_BROKER_URL"], "parcal.deploy")(did)  # W1's task, same body
         time.sleep(1.5)
         assert deployment(w, did).tries == tries
         assert deployment(w, did).status == "deployed"
@@ -163,7 +163,7 @@ def test_worker_sweeps_pending_records_and_collects_a_session(
                 all(deployment(w, i).status in ("deployed", "rejected") for i in ids)
                 and collection(w, col).status in ("done", "failed")
             ),
-            60.0,
+            180.0,
             "swept records finished\n" + w.logs(),
         )
         ok, rejected = (deployment(w, i) for i in ids)
@@ -228,3 +228,146 @@ def test_embedded_dispatcher_runs_records_in_threads(sqlite_world: World) -> Non
     finally:
         sim.stop()
         bus.shutdown()
+
+
+# --------------------------------------------------------------- one deployment task
+def test_there_is_one_deployment_task_and_the_api_dispatch_sends_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The API's Celery dispatch (``workers.app.send_deploy``) sends the retrying task."""
+    import workers.app as wapp
+    import workers.deploy_tasks as dt
+
+    assert "parcal.deploy" not in wapp.app.tasks  # the duplicate without retries is gone
+    task = wapp.app.tasks["parcal.run_deployment"]
+    assert task.acks_late and task.reject_on_worker_lost
+    sent: list[tuple[str, list[int]]] = []
+    monkeypatch.setattr(dt.app, "send_task", lambda name, args: sent.append((name, args)))
+    wapp.send_deploy(7)
+    assert sent == [("parcal.run_deployment", [7])]
+
+
+def test_backoff_is_exponential_with_jitter_and_capped() -> None:
+    import random
+
+    from workers.deploy_tasks import _backoff
+    from workers.settings import WorkerSettings
+
+    cfg = WorkerSettings(retry_backoff_seconds=1.0, retry_backoff_max_seconds=10.0)
+    rng = random.Random(1)
+    delays = [[_backoff(r, cfg, rng) for r in range(6)] for _ in range(50)]
+    for row in delays:
+        for r, d in enumerate(row):
+            assert 0.8 * min(10.0, 2.0**r) <= d <= min(10.0, 1.2 * 2.0**r)
+    assert len({row[2] for row in delays}) > 10  # jittered
+
+
+class _DownThenUp:
+    """A gateway factory whose controller is unreachable for the first ``down`` tries."""
+
+    def __init__(self, url: str, down: int) -> None:
+        from service.deployments.service import open_gateway
+
+        self.url, self.down, self.calls = url, down, 0
+        self.real = open_gateway
+
+    def __call__(self, controller: str, layout: Robot) -> Any:
+        self.calls += 1
+        if self.calls <= self.down:
+            raise ConnectionRefusedError(f"{controller}: hub not listening (try {self.calls})")
+        return self.real(self.url, layout)
+
+
+@pytest.mark.parametrize("via", ["deploy_with_retries", "tasks_extra.deploy", "ThreadRunner"])
+def test_transient_failure_is_retried_until_deployed(
+    sqlite_world: World, via: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Controller down for two tries, then up: the record ends deployed with tries = 3."""
+    from clients.powercube.controller_sim import ControllerSim
+    from clients.powercube.sim import home_joints
+    from clients.powercube.transport import open_virtual_bus
+    from workers import deploy_tasks
+    from workers.settings import WorkerSettings
+
+    w = sqlite_world
+    monkeypatch.setenv("PARCAL_RETRY_BACKOFF_SECONDS", "0.01")
+    cid = w.add_configuration(n_poses=10)
+    nominal = thesis_robot()
+    home = home_joints(nominal)
+    channel = f"retry-{uuid.uuid4().hex[:8]}"
+    bus = open_virtual_bus(channel)
+    sim = ControllerSim(
+        bus,
+        thesis_true_robot(nominal),
+        nominal,
+        q_act0=home[nominal.actuated_mask],
+        q_passive0=home[nominal.passive_mask],
+    ).start()
+    factory = _DownThenUp(f"virtual://{channel}", down=2)
+    slept: list[float] = []
+    try:
+        with client(w) as c:
+            add_version(c, cid, thesis_true_robot(nominal).to_dict())
+            r = c.post(
+                f"/configurations/{cid}/deployments",
+                json={"version": "v1", "controller": f"virtual://{channel}"},
+                headers=H,
+            )
+            assert r.status_code == 202, r.text
+            did = r.json()["id"]
+        if via == "deploy_with_retries":
+            cfg = WorkerSettings(retry_backoff_seconds=0.5, retry_backoff_max_seconds=60.0)
+            status = deploy_tasks.deploy_with_retries(
+                w.db, did, factory, sleep=slept.append, cfg=cfg
+            )
+            assert len(slept) == 2 and 0.4 <= slept[0] <= 0.6 and 0.8 <= slept[1] <= 1.2
+        elif via == "tasks_extra.deploy":
+            from contextlib import contextmanager
+
+            from workers.tasks_extra import deploy
+
+            @contextmanager
+            def plain(controller: str, layout: Robot) -> Iterator[Any]:
+                with factory(controller, layout) as gw:
+                    yield gw
+
+            monkeypatch.setattr("service.deployments.service.open_gateway", plain)
+            status = deploy(w.db, did)
+        else:
+            runner = deploy_tasks.ThreadRunner(w.db, factory)
+            runner.deployment(did)
+            runner.join(120.0)
+            status = deployment(w, did).status
+        d = deployment(w, did)
+        assert status == d.status == "deployed", d.detail
+        assert d.tries == 3 and factory.calls == 3
+        assert d.active_hash == d.model_hash == sim.active.hash.hex()
+        assert len(sim.activation_log) == 1
+    finally:
+        sim.stop()
+        bus.shutdown()
+
+
+def test_retries_end_failed_with_the_reason_after_the_last(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from workers import deploy_tasks
+    from workers.settings import WorkerSettings
+
+    w = sqlite_world
+    cid = w.add_configuration(n_poses=10)
+    with client(w) as c:
+        add_version(c, cid, thesis_true_robot(thesis_robot()).to_dict())
+        r = c.post(
+            f"/configurations/{cid}/deployments",
+            json={"version": "v1", "controller": "virtual://never-up"},
+            headers=H,
+        )
+        did = r.json()["id"]
+    factory = _DownThenUp("virtual://never-up", down=100)
+    cfg = WorkerSettings(retry_backoff_seconds=0.0)
+    status = deploy_tasks.deploy_with_retries(w.db, did, factory, sleep=lambda s: None, cfg=cfg)
+    d = deployment(w, did)
+    assert status == d.status == "failed"
+    assert d.tries == deploy_tasks.MAX_RETRIES + 1 == factory.calls
+    assert d.detail  # the reason (the API's uniform 'unreachable' text)
