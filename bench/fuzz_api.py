@@ -103,9 +103,24 @@ def seed(base: str) -> None:
 
 
 def summarize(report: dict[str, Any]) -> dict[str, Any]:
-    """Operations, cases and failures (per check) from schemathesis's JSON run report."""
-    text = json.dumps(report)
-    return {"raw_keys": sorted(report), "size": len(text)}
+    """Operations, cases and failures (per kind, with the operations) from the JSON report."""
+    ops = report.get("operations", {})
+    cases = report.get("test_cases", {})
+    return {
+        "operations": {k: ops.get(k) for k in ("total", "selected", "tested", "errored")},
+        "cases": {k: cases.get(k) for k in ("generated", "with_failures", "unique_failures")},
+        "failures": [
+            {
+                "code": f.get("code"),
+                "title": f.get("title"),
+                "count": f.get("count"),
+                "operations": f.get("operations", []),
+            }
+            for f in report.get("failures", [])
+        ],
+        "errors": report.get("errors", []),
+        "running_time_s": round(float(report.get("running_time", 0.0)), 1),
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -164,9 +179,19 @@ def run(args: argparse.Namespace) -> int:
         if not args.verbose and done.returncode != 0:
             tail = (done.stdout or "")[-args.tail :]
             print(tail)
-        figures = summarize(json.loads(report_path.read_text())) if report_path.exists() else {}
+        if not report_path.exists():
+            print("fuzz_api: schemathesis wrote no report", file=sys.stderr)
+            return 1
+        figures = summarize(json.loads(report_path.read_text()))
         print(json.dumps({"elapsed_s": round(elapsed, 1), **figures}, indent=2))
-        return 0 if done.returncode == 0 else 1
+        failed = done.returncode != 0 or figures["failures"] or figures["errors"]
+        ops, cases = figures["operations"], figures["cases"]
+        print(
+            f"fuzz_api: {ops['tested']} operations, {cases['generated']} cases, "
+            f"{cases['unique_failures']} unique failures in {cases['with_failures']} cases, "
+            f"{len(figures['errors'])} errors, {elapsed:.0f} s"
+        )
+        return 1 if failed else 0
     finally:
         proc.terminate()
         try:

@@ -149,12 +149,17 @@ class RequestMiddleware:
         started = False
         extra_headers = [rid_header, *self._api_headers]
 
+        has_body = False  # only a declared body is read against the deadline
         for k, v in scope.get("headers", ()):
-            if k == b"content-length":
+            if k == b"transfer-encoding":
+                has_body = True
+            elif k == b"content-length":
                 try:
                     too_big = int(v) > self.max_body
+                    has_body = has_body or int(v) > 0
                 except ValueError:
                     too_big = False
+                    has_body = True
                 if too_big:
                     await self._send_error(
                         send, 413, _problem_413(self.max_body, rid), extra_headers
@@ -166,12 +171,12 @@ class RequestMiddleware:
         limit = self.max_body
         too_large = False
         timed_out = False
-        body_done = False
+        body_done = not has_body
         deadline = time.monotonic() + self.body_timeout
 
         async def limited_receive() -> Any:
             nonlocal seen, too_large, timed_out, body_done
-            if body_done:  # e.g. waiting for http.disconnect: no deadline
+            if body_done:  # no body, or all of it (e.g. waiting for http.disconnect)
                 return await receive()
             try:
                 msg = await asyncio.wait_for(receive(), max(deadline - time.monotonic(), 0.0))

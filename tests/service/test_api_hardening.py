@@ -337,6 +337,31 @@ def test_slow_body_gets_408(backend: Backend) -> None:
     app.state.db.dispose()
 
 
+def test_body_timeout_only_for_a_declared_body() -> None:
+    """A request without a body (an SSE stream waiting for the disconnect) has no deadline."""
+    from service.ops.middleware import Metrics, RequestMiddleware
+
+    async def inner(scope: Any, receive: Any, send: Any) -> None:
+        await asyncio.sleep(0.3)  # past the deadline, then wait for the client
+        msg = await receive()
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": msg["type"].encode()})
+
+    async def receive() -> dict[str, Any]:
+        await asyncio.sleep(0.05)
+        return {"type": "http.disconnect"}
+
+    out: list[dict[str, Any]] = []
+
+    async def send(message: dict[str, Any]) -> None:
+        out.append(message)
+
+    mw = RequestMiddleware(inner, max_body=1024, metrics=Metrics(), body_timeout=0.1)
+    scope = {"type": "http", "method": "GET", "path": "/jobs/1/events", "headers": []}
+    asyncio.run(mw(scope, receive, send))
+    assert out[0]["status"] == 200 and out[1]["body"] == b"http.disconnect"
+
+
 # ------------------------------------------------------------------ headers
 def test_security_headers(backend: Backend) -> None:
     api = backend.as_("viewer")
@@ -432,3 +457,73 @@ def test_every_id_parameter_is_bounded(backend: Backend) -> None:
 
 def test_unique_helper_used() -> None:
     assert unique("x").startswith("x-")
+
+
+# ------------------------------------------------------------------ schemathesis
+def test_schemathesis_bounded_pass(tmp_path: Any) -> None:
+    """A few generated cases per operation (positive and negative), in-process, on a fresh
+    SQLite app: no 500, every status code, content type and body as documented.
+    ``make fuzz`` (bench/fuzz_api.py) runs the larger pass over HTTP."""
+    from hypothesis import HealthCheck, Phase, given, settings
+    from schemathesis import GenerationMode
+    from schemathesis.checks import not_a_server_error
+    from schemathesis.openapi import from_asgi
+    from schemathesis.specs.openapi.checks import (
+        content_type_conformance,
+        response_schema_conformance,
+        status_code_conformance,
+    )
+
+    from service.app import create_app
+    from service.db import upgrade
+    from service.settings import Settings
+    from tests.service.conftest import ADMIN, Api
+
+    cfg = Settings(data_dir=tmp_path, bootstrap_token=ADMIN, log_level="CRITICAL")
+    upgrade(cfg)
+    app = create_app(cfg)
+    from fastapi.testclient import TestClient
+
+    with TestClient(app) as client:
+        make_robot(Api(client, ADMIN))  # robot 1, configuration 1 exist
+    schema = from_asgi("/openapi.json", app)
+    checks = [
+        not_a_server_error,
+        status_code_conformance,
+        content_type_conformance,
+        response_schema_conformance,
+    ]
+    auth = {"Authorization": f"Bearer {ADMIN}"}
+    failures: list[str] = []
+    n_ops = n_cases = 0
+    t0 = time.monotonic()
+    for result in schema.get_all_operations():
+        op = result.ok()
+        if op.label == "DELETE /tokens/{token_id}":  # would revoke the run's own token
+            continue
+        n_ops += 1
+        for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
+
+            @settings(
+                max_examples=2,
+                deadline=None,
+                database=None,
+                derandomize=True,
+                phases=[Phase.explicit, Phase.generate],
+                suppress_health_check=list(HealthCheck),
+            )
+            @given(case=op.as_strategy(generation_mode=mode))
+            def run(case: Any) -> None:
+                nonlocal n_cases
+                n_cases += 1
+                case.call_and_validate(headers=auth, checks=checks)
+
+            try:
+                run()
+            except Exception as exc:
+                failures.append(f"{op.label} ({mode.value}): {str(exc)[:600]}")
+    dt = time.monotonic() - t0
+    app.state.db.dispose()
+    assert n_ops >= 70 and n_cases >= 150, (n_ops, n_cases)
+    assert dt < 60, dt
+    assert not failures, "\n\n".join(failures)
