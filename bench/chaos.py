@@ -1184,7 +1184,7 @@ class Workload:
 
     def op_workflow(self, api: Api, rng: random.Random, cid: int) -> None:
         with self.shared.lock:
-            if len(self.shared.workflows) >= self.max_workflows or self.deploys_done < 2:
+            if len(self.shared.workflows) >= self.max_workflows or self.deploys_done < 1:
                 return  # deployments first: a workflow holds the controller for a minute
         if not self.shared.gateway.acquire(blocking=False):
             return
