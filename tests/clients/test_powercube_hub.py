@@ -217,3 +217,61 @@ def test_open_bus_specs() -> None:
         open_bus("serial:///dev/ttyS0")
     with pytest.raises(ValueError, match=r"127\.0\.0\.1 only"):
         open_bus("hub://10.0.0.1:5000")
+
+
+def test_hub_link_faults_drop_corrupt_and_delay_per_receiver() -> None:
+    from clients.powercube.faults import FaultConfig
+
+    faults = FaultConfig(drop=0.2, corrupt=0.1, seed=5)
+    hub = HubServer(("127.0.0.1", 0), faults=faults).start()
+    a, b, c = HubBus(hub.address), HubBus(hub.address), HubBus(hub.address)
+    try:
+        sent = [bytes([k % 256, 0, 0, 0, 0, 0, 0, 0]) for k in range(500)]
+        for data in sent:
+            a.send(can.Message(arbitration_id=0x300, data=data, is_extended_id=False))
+        got_b = [bytes(m.data) for m in iter(lambda: b.recv(1.0), None)]
+        got_c = [bytes(m.data) for m in iter(lambda: c.recv(0.2), None)]
+        for got in (got_b, got_c):
+            assert 0.7 < len(got) / 500 < 0.9  # about 20 % lost
+            bad = sum(1 for g in got if g not in sent)
+            assert 0.05 < bad / len(got) < 0.15  # about 10 % with one bit flipped
+        assert got_b != got_c  # each receiver has its own faults
+        st = hub.faults.stats if hub.faults is not None else None
+        assert st is not None and st.received == 1000 and st.dropped > 100
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+        hub.stop()
+    # a delay is added to the arrival time of every frame
+    hub = HubServer(
+        ("127.0.0.1", 0), faults=FaultConfig(delay=1.0, delay_range=(0.05, 0.05))
+    ).start()
+    a, b = HubBus(hub.address), HubBus(hub.address)
+    try:
+        t0 = time.time()
+        a.send(can.Message(arbitration_id=0x300, data=b"x", is_extended_id=False))
+        m = b.recv(5.0)
+        assert m is not None and time.time() - t0 >= 0.049
+    finally:
+        a.shutdown()
+        b.shutdown()
+        hub.stop()
+    with pytest.raises(ValueError, match="reorder"):
+        HubServer(("127.0.0.1", 0), faults=FaultConfig(reorder=0.1))
+
+
+def test_controller_sim_link_fault_options() -> None:
+    r = subprocess.run(
+        [PARCAL, "controller-sim", "--port", "0", "--loss", "1.5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "--loss: probability 1.5 is outside [0, 1]" in r.stderr, r.stderr
+    r = subprocess.run(
+        [PARCAL, "controller-sim", "--port", "0", "--delay-ms", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "--delay-ms" in r.stderr

@@ -255,3 +255,54 @@ def test_isotp_ids_must_avoid_the_module_ranges() -> None:
             Gateway(bus, rxid=0x100)
     finally:
         bus.shutdown()
+
+
+def test_lost_ack_then_retried_commit_activates_once() -> None:
+    """The controller activates and its ACK is lost: the gateway resends COMMIT (same
+    request id) within the deadline and gets the remembered ACK; no second activation."""
+    with simulated_link() as link:
+        gw, ctl = link.gateway, link.controller
+        handle = ctl._handle
+        dropped: list[int] = []
+
+        def lossy_handle(mtype, ident, body):  # type: ignore[no-untyped-def]
+            out = handle(mtype, ident, body)
+            if mtype == ap.MsgType.COMMIT and not dropped and ctl.stats.activations == 1:
+                dropped.append(ident)
+                return None  # the ACK of the activating COMMIT never reaches the gateway
+            return out
+
+        ctl._handle = lossy_handle  # type: ignore[method-assign]
+        m = thesis_true_robot()
+        out = gw.push_model(m, "v1", transfer_id=31, timeout=30.0)
+        assert dropped, "the ACK was not dropped"
+        assert out.status == "verified" and out.detail == "ACK", out
+        assert out.active_hash == codec.model_hash(codec.encode(m, "v1")).hex()
+        assert ctl.stats.activations == 1 and len(ctl.activation_log) == 1
+
+
+def test_slow_controller_replies_are_waited_for_within_the_deadline() -> None:
+    """A READ_ENCODERS that takes 0.6 s on a busy controller (the demo's flake: 4 x 100 ms
+    were given up on) is answered: the request is resent with growing timeouts and the late
+    reply to the first copy counts."""
+    with simulated_link() as link:
+        gw, ctl = link.gateway, link.controller
+        gw.connect()
+        slow = ctl.joint_values
+
+        def busy():  # type: ignore[no-untyped-def]
+            time.sleep(0.6)
+            return slow()
+
+        ctl.joint_values = busy  # type: ignore[method-assign]
+        q = gw.read_encoders()
+        assert q.shape == (3,) and np.isfinite(q).all()
+        # and beyond an (injected) deadline it is a clear timeout naming the tries
+        ctl.joint_values = lambda: (time.sleep(3.0), slow())[1]  # type: ignore[method-assign]
+        from clients.powercube.gateway import ControllerTimeout
+
+        with (
+            pytest.raises(ControllerTimeout, match=r"no reply to READ_ENCODERS within .* tries"),
+            gw.deadline(0.5),
+        ):
+            gw.read_encoders()
