@@ -26,7 +26,7 @@ invariants are checked by reading the database directly (SQLAlchemy, read-only
 transactions) and through the API (see :func:`check_invariants`); the counts are
 printed and the exit status is 1 when an invariant fails.
 
-    .venv/bin/python -m bench.chaos                # ~160 s of chaos + drain (<= 5 min)
+    .venv/bin/python -m bench.chaos                # ~180 s of chaos + drain (<= 5 min)
     .venv/bin/python -m bench.chaos --quick        # ~40 s smoke run
     .venv/bin/python -m bench.chaos --seed 7 --json out.json
 
@@ -65,6 +65,9 @@ PG_ADMIN_URL = os.environ.get(
 JOB_TERMINAL = ("succeeded", "failed", "cancelled")
 DEPLOYMENT_TERMINAL = ("deployed", "rejected", "failed")
 WORKFLOW_TERMINAL = ("succeeded", "failed")
+#: Seconds kept free in the budget for the drain (it usually takes 5-20 s; a deployment
+#: whose worker was SIGKILLed mid-push waits for its 120 s lease, up to --drain).
+DRAIN_RESERVE_S = 30.0
 #: Routes whose 503 is the designed answer to an outage (a health check, not a request).
 HEALTH_ROUTES = ("GET /health/ready",)
 
@@ -1227,9 +1230,10 @@ class Workload:
                 if st == "succeeded":
                     return
                 if st == "failed":
-                    if resumes >= 3 or self.stop.is_set():
+                    if resumes >= 4 or self.stop.is_set():
                         return
                     resumes += 1
+                    time.sleep(5.0 * resumes)  # as an operator would: the outage may last
                     self.rec.note(f"workflow {wid} failed ({g.json().get('error')}); resume")
                     api.call(
                         "POST",
@@ -1305,7 +1309,7 @@ class Chaos:
         self.faults: list[Fault] = []
         self.kinds = {"worker_kill": 2, "redis_restart": 1, "pg_terminate": 2}
         if stack.fault_opts:
-            self.kinds["can_degrade"] = 2
+            self.kinds["can_degrade"] = 2  # on, off
             self.kinds["can_freeze"] = 1
         else:
             self.kinds["can_freeze"] = 1
@@ -1379,6 +1383,12 @@ class Chaos:
         return f"{n} connections terminated"
 
     def can_degrade(self) -> str:
+        """Restart the simulator with link faults; the next ``can_degrade`` (or the end of
+        the chaos phase) restarts it with a clean link. Each restart resets its model."""
+        if self.stack.sim.cmd != self.stack.sim_base_cmd:
+            self.stack.sim.kill()
+            self.stack.start_sim()
+            return "controller restarted with a clean link"
         opts: list[str] = []
         desc = []
         for k in self.stack.fault_opts:
@@ -1390,10 +1400,7 @@ class Chaos:
             opts += ["--fault-seed", str(self.rng.randrange(2**31))]
         self.stack.sim.kill()
         self.stack.start_sim(opts)
-        d = self._sleep(6.0, 15.0)
-        self.stack.sim.kill()
-        self.stack.start_sim()
-        return f"controller restarted with {' '.join(desc)} for {d:.1f} s, then restarted clean"
+        return f"controller restarted with {' '.join(desc)} (until the next can_degrade)"
 
     def can_freeze(self) -> str:
         self.stack.sim.signal_group(signal.SIGSTOP)
@@ -1662,14 +1669,22 @@ def print_summary(s: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.chaos", description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--duration", type=float, default=None, help="seconds of chaos (160)")
+    ap.add_argument(
+        "--duration", type=float, default=None, help="seconds of chaos (180; quick: 25)"
+    )
     ap.add_argument("--drain", type=float, default=None, help="drain bound, s (130)")
     ap.add_argument("--quick", action="store_true", help="~40 s smoke run")
     ap.add_argument("--threads", type=int, default=3, help="workload threads")
+    ap.add_argument(
+        "--budget",
+        type=float,
+        default=300.0,
+        help="total seconds (soft): a slow setup shortens the chaos phase; 0: no budget",
+    )
     ap.add_argument("--json", type=Path, default=None, help="write the summary here")
     ap.add_argument("--keep", action="store_true", help="keep the logs and the database")
     a = ap.parse_args(argv)
-    duration = a.duration if a.duration is not None else (25.0 if a.quick else 160.0)
+    duration = a.duration if a.duration is not None else (25.0 if a.quick else 180.0)
     drain_s = a.drain if a.drain is not None else (40.0 if a.quick else 130.0)
     gap = (2.0, 5.0) if a.quick else (3.0, 9.0)
     workflows = 1 if a.quick else 2
@@ -1693,10 +1708,17 @@ def main(argv: list[str] | None = None) -> int:
         o.controller_boot_hash = boot["hash"] if boot else None
         wl = Workload(stack, rec, a.seed, threading.Event(), workflows=workflows)
         wl.setup()
-        print(
-            f"chaos: stack up in {time.monotonic() - t_start:.1f} s; {duration:.0f} s of chaos",
-            flush=True,
-        )
+        setup_s = time.monotonic() - t_start
+        if a.budget > 0 and a.duration is None:  # keep `make chaos` within its budget
+            fit = a.budget - setup_s - DRAIN_RESERVE_S
+            floor = 20.0 if a.quick else 60.0
+            if fit < duration:
+                duration = max(floor, fit)
+                rec.note(
+                    f"setup took {setup_s:.0f} s: chaos shortened to {duration:.0f} s "
+                    f"(budget {a.budget:.0f} s)"
+                )
+        print(f"chaos: stack up in {setup_s:.1f} s; {duration:.0f} s of chaos", flush=True)
         stop_chaos = threading.Event()
         chaos = Chaos(stack, a.seed, stop_chaos, gap, a.quick)
         threads = [
