@@ -623,3 +623,49 @@ def test_collection_with_a_module_fault_fails_and_stores_nothing(sqlite_backend:
     assert c["status"] == "failed" and c["session_id"] is None
     assert "module 3" in c["detail"] and "TOW_ERROR" in c["detail"], c["detail"]
     assert api.get(f"/configurations/{cid}/sessions").json()["items"] == []
+
+
+def test_one_deadline_for_the_run_and_an_unverified_push_is_retried(
+    sqlite_backend: Backend, controller: Controller
+) -> None:
+    """The controller answers queries but never COMMIT: the run ends at its deadline with
+    the reason; not final, it goes back to pending, and the retry (same transfer id) deploys
+    once the controller answers again, with a single activation."""
+    import time
+
+    from clients.powercube import app_protocol as ap
+
+    b = sqlite_backend
+    api = b.as_("deployer")
+    _, cid = make_robot(api)
+    v = import_version(api, cid, true_model().to_dict())
+    r = api.post(
+        f"/configurations/{cid}/deployments", json={"version": "v1", "controller": controller.url}
+    )
+    did = r.json()["id"]
+    sim = controller.sim
+    handle = sim._handle
+    sim._handle = lambda t, i, body: None if t == ap.MsgType.COMMIT else handle(t, i, body)  # type: ignore[method-assign]
+    t0 = time.monotonic()
+    with pytest.raises(dsvc.DeploymentRetry, match="not verified"):
+        dsvc.run_deployment(b.db.write, did, final=False, deadline_s=1.5)
+    assert 1.0 < time.monotonic() - t0 < 60.0  # it used its deadline, then gave up
+    assert api.get(f"/deployments/{did}").json()["status"] == "pending"
+    sim._handle = handle  # type: ignore[method-assign]
+    assert dsvc.run_deployment(b.db.write, did, final=False, deadline_s=30.0) == "deployed"
+    d = api.get(f"/deployments/{did}").json()
+    assert d["tries"] == 2 and d["active_hash"] == expected_hash(api, v["id"])
+    assert len(sim.activation_log) == 1
+    # final: the same silence ends "failed", with the reason and the active model (another
+    # version: the same model again would be found active and count as verified)
+    import_version(api, cid, thesis_robot().to_dict())
+    r = api.post(
+        f"/configurations/{cid}/deployments", json={"version": "v2", "controller": controller.url}
+    )
+    did2 = r.json()["id"]
+    sim._handle = lambda t, i, body: None if t == ap.MsgType.COMMIT else handle(t, i, body)  # type: ignore[method-assign]
+    assert dsvc.run_deployment(b.db.write, did2, final=True, deadline_s=1.5) == "failed"
+    d2 = api.get(f"/deployments/{did2}").json()
+    assert d2["detail"].startswith("not verified after") and "COMMIT" in d2["detail"], d2
+    assert d2["active_hash"] == d["active_hash"]  # the previous model is still active
+    assert len(sim.activation_log) == 1
