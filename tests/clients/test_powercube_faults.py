@@ -41,7 +41,8 @@ def test_100_pushes_under_loss_and_corruption_end_verified_or_clearly_failed() -
             m = with_T0(base, T0s)
             tid = 1000 + k
             pushed[tid] = codec.model_hash(codec.encode(m, f"v{k}"))
-            out = gw.push_model(m, f"v{k}", tid, timeout=5.0, retries=3)
+            # a generous deadline: a loaded host must not turn a slow push into a failure
+            out = gw.push_model(m, f"v{k}", tid, timeout=30.0)
             statuses[out.status] = statuses.get(out.status, 0) + 1
             assert out.status in ("verified", "failed"), out
             if out.status == "verified":

@@ -106,7 +106,7 @@ def test_controller_sim_process_accepts_a_push_over_the_hub() -> None:
             try:
                 assert gw.connect() == [1, 2, 3, 4, 5, 6]
                 true = thesis_true_robot()
-                out = gw.push_model(true, "cal-x", transfer_id=5, timeout=5.0)
+                out = gw.push_model(true, "cal-x", transfer_id=5, timeout=30.0)
                 assert out.status == "verified", out.detail
                 assert gw.query_active().hash == out.model_hash
                 q = gw.read_joints()

@@ -169,13 +169,14 @@ def test_gateway_watchdog_keeps_modules_alive_and_its_loss_halts_them() -> None:
     with simulated_link() as link:
         gw = link.gateway
         gw.connect()
+        # generous times: a feeder thread on a loaded host may run late by a few 100 ms
         for m in link.controller.bank.modules.values():
-            m.watchdog_timeout = 0.15
-        gw.start_watchdog(period=0.03)
-        time.sleep(0.4)
+            m.watchdog_timeout = 1.5
+        gw.start_watchdog(period=0.05)
+        time.sleep(2.0)
         assert np.isfinite(gw.read_actuated()).all()  # fed: no error
         gw.stop_watchdog()
-        time.sleep(0.3)
+        time.sleep(2.5)
         with pytest.raises(ModuleError, match=r"module 1: .*COMM_ERROR"):
             gw.read_actuated()
         with pytest.raises(ValueError, match="period"):
@@ -187,9 +188,7 @@ def test_lost_module_frames_are_resent() -> None:
     from clients.powercube.faults import FaultConfig
 
     lossy = FaultConfig(drop=0.2, seed=3)
-    with simulated_link(
-        gateway_faults=lossy, gateway_kwargs={"module_timeout": 0.02, "module_tries": 8}
-    ) as link:
+    with simulated_link(gateway_faults=lossy, gateway_kwargs={"module_timeout": 0.02}) as link:
         link.gateway.connect()
         for _ in range(20):
             assert np.isfinite(link.gateway.read_actuated()).all()

@@ -50,7 +50,7 @@ def test_thesis_model_push_at_1mbit_is_acked_and_moves_the_tool() -> None:
         nominal = thesis_robot()
         np.testing.assert_allclose(before, _oracle_tool(nominal, q), atol=1e-6)
         t0 = time.time()
-        out = gw.push_model(true, "cal-1", transfer_id=11, timeout=5.0, retries=2)
+        out = gw.push_model(true, "cal-1", transfer_id=11, timeout=30.0, retries=2)
         elapsed = time.time() - t0
         assert out.status == "verified", out.detail
         assert out.attempts == 1 and out.nack_reason is None

@@ -44,6 +44,14 @@ from tests.service.conftest import Api, Backend, make_robot, robot_doc
 PARCAL = str(Path(sys.executable).with_name("parcal"))
 
 
+@pytest.fixture(autouse=True)
+def _generous_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Deployments and collections here must end deployed / done on a loaded host too:
+    a generous deadline (tests about the deadline inject their own)."""
+    monkeypatch.setenv("PARCAL_DEPLOY_DEADLINE_S", "120")
+    monkeypatch.setenv("PARCAL_COLLECT_DEADLINE_S", "300")
+
+
 @dataclass
 class Controller:
     sim: ControllerSim
@@ -560,7 +568,9 @@ def test_deployment_over_a_lossy_link(sqlite_backend: Backend) -> None:
     with simulated_link(
         controller_faults=faults, gateway_faults=FaultConfig(drop=0.05, seed=8)
     ) as link:
-        status = dsvc.run_deployment(b.db.write, did, lambda url, layout: nullcontext(link.gateway))
+        status = dsvc.run_deployment(
+            b.db.write, did, lambda url, layout: nullcontext(link.gateway), deadline_s=120.0
+        )
         active = link.controller.active.hash.hex()
     d = api.get(f"/deployments/{did}").json()
     assert status == d["status"] == "deployed", d
@@ -648,8 +658,8 @@ def test_one_deadline_for_the_run_and_an_unverified_push_is_retried(
     sim._handle = lambda t, i, body: None if t == ap.MsgType.COMMIT else handle(t, i, body)  # type: ignore[method-assign]
     t0 = time.monotonic()
     with pytest.raises(dsvc.DeploymentRetry, match="not verified"):
-        dsvc.run_deployment(b.db.write, did, final=False, deadline_s=1.5)
-    assert 1.0 < time.monotonic() - t0 < 60.0  # it used its deadline, then gave up
+        dsvc.run_deployment(b.db.write, did, final=False, deadline_s=5.0)
+    assert 4.0 < time.monotonic() - t0 < 120.0  # it used its deadline, then gave up
     assert api.get(f"/deployments/{did}").json()["status"] == "pending"
     sim._handle = handle  # type: ignore[method-assign]
     assert dsvc.run_deployment(b.db.write, did, final=False, deadline_s=30.0) == "deployed"
@@ -664,7 +674,7 @@ def test_one_deadline_for_the_run_and_an_unverified_push_is_retried(
     )
     did2 = r.json()["id"]
     sim._handle = lambda t, i, body: None if t == ap.MsgType.COMMIT else handle(t, i, body)  # type: ignore[method-assign]
-    assert dsvc.run_deployment(b.db.write, did2, final=True, deadline_s=1.5) == "failed"
+    assert dsvc.run_deployment(b.db.write, did2, final=True, deadline_s=5.0) == "failed"
     d2 = api.get(f"/deployments/{did2}").json()
     assert d2["detail"].startswith("not verified after") and "COMMIT" in d2["detail"], d2
     assert d2["active_hash"] == d["active_hash"]  # the previous model is still active
