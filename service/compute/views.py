@@ -241,8 +241,17 @@ def _workspace_args(body: dict[str, Any]) -> tuple[dict[str, Any], list[float] |
         if k not in allowed:
             raise invalid(k, f"unknown field; known: {', '.join(allowed)}")
         if k == "R_base_platform":
-            if np.shape(v) != (3, 3):
-                raise invalid(k, "must be a 3x3 rotation matrix")
+            if not (
+                isinstance(v, list)
+                and len(v) == 3
+                and all(
+                    isinstance(row, list)
+                    and len(row) == 3
+                    and all(isinstance(x, int | float) and not isinstance(x, bool) for x in row)
+                    for row in v
+                )
+            ):
+                raise invalid(k, "must be a 3x3 rotation matrix (3 lists of 3 numbers)")
             out[k] = np.asarray(v, dtype=float)
         elif k in ("n_samples", "seed"):
             hi = MAX_WORKSPACE_SAMPLES if k == "n_samples" else 2**31 - 1

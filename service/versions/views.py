@@ -238,7 +238,15 @@ def change_version(version_id: PathId, db: DbSession, who: Operator) -> Response
 
 
 # ------------------------------------------------------------------- tags
-@router.put("/versions/{version_id}/tags/{tag}", summary="Add a free tag", status_code=201)
+@router.put(
+    "/versions/{version_id}/tags/{tag}",
+    summary="Add a free tag",
+    status_code=201,
+    responses={
+        200: {"description": "the version had the tag already"},
+        201: {"description": "added"},
+    },
+)
 def put_tag(
     version_id: PathId, tag: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
 ) -> Response:

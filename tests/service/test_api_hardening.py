@@ -220,6 +220,25 @@ def test_non_finite_numbers_refused(backend: Backend, token: str) -> None:
     assert op.get(f"/configurations/{cid}/versions").json()["items"] == []
 
 
+def test_workspace_rotation_shape(backend: Backend) -> None:
+    """A ragged or non-numeric R_base_platform is a 422, not a numpy error (fuzz find)."""
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    for bad in ([[1, 0, 0], [0, 1], [0, 0, 1]], [[1, 0, 0], [0, 1, 0], [0, 0, {}]], [1, 2, 3]):
+        r = op.post(f"/configurations/{cid}/workspace.png", json={"R_base_platform": bad})
+        _problem(r, (422,), "R_base_platform")
+
+
+def test_tag_put_twice_is_documented(backend: Backend) -> None:
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    vid = op.post(f"/configurations/{cid}/versions", json={"robot": robot_doc()}).json()["id"]
+    assert op.put(f"/versions/{vid}/tags/t").status_code == 201
+    assert op.put(f"/versions/{vid}/tags/t").status_code == 200
+    responses = _spec(backend)["paths"]["/versions/{version_id}/tags/{tag}"]["put"]["responses"]
+    assert {"200", "201"} <= set(responses)
+
+
 def test_schedule_interval_bounded(backend: Backend) -> None:
     op = backend.as_("operator")
     _, cid = make_robot(op)
