@@ -114,6 +114,13 @@ def not_implemented(what: str) -> Problem:
     )
 
 
+def unavailable(detail: str, retry_after_s: int, title: str = "Service unavailable") -> Problem:
+    """503 with ``Retry-After`` (seconds): the server is busy, try again later."""
+    return Problem(
+        503, title, detail, slug="unavailable", headers={"Retry-After": str(int(retry_after_s))}
+    )
+
+
 def problem_response(problem: Problem, request: Request) -> Response:
     rid = getattr(request.state, "request_id", None)
     body = json.dumps(problem.document(request.url.path, rid), allow_nan=False, default=str)

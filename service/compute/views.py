@@ -1,8 +1,15 @@
 """Synchronous kinematics on a configuration or a model version: FK, IK, workspace picture.
 
-Request sizes are bounded (``PARCAL_MAX_KINEMATICS_POSES`` poses per call).
-The numerics are :mod:`kinematics.fk`, :mod:`kinematics.ik` and
-:mod:`kinematics.workspace`; a module that is not installed gives 501.
+Request sizes are bounded (``PARCAL_MAX_KINEMATICS_POSES`` poses per call,
+``MAX_WORKSPACE_SAMPLES`` samples). The numerics are :mod:`kinematics.fk`,
+:mod:`kinematics.ik` and :mod:`kinematics.workspace`; a module that is not
+installed gives 501.
+
+A route reads the model in a short read transaction, ends it, and only then
+computes - in the bounded process pool of :mod:`service.compute.pool`, never
+inside a database transaction (a POST used to hold SQLite's write lock while it
+computed, and every writer of the service waited). All processes busy: 503 with
+``Retry-After``; past ``PARCAL_COMPUTE_TIMEOUT_S``: the work is killed, 504.
 """
 
 from __future__ import annotations
@@ -21,8 +28,10 @@ from service.common.examples import body_schema, ex
 from service.common.jsonutil import json_response, nan_to_none, require_finite
 from service.common.routing import StrictRoute
 from service.common.types import PathId
-from service.deps import AppSettings, DbSession, Viewer
-from service.problems import invalid, not_implemented
+from service.compute.pool import ComputeCrashed, ComputeTimeout, PoolFull, pool_for
+from service.db import Database
+from service.deps import AppSettings, Viewer
+from service.problems import Problem, invalid, not_implemented, unavailable
 from service.robots.service import get_configuration
 from service.versions.service import get_version
 
@@ -39,9 +48,71 @@ def _mod(name: str) -> Any:
 
 
 def _robot(db: Any, target: str, ident: int) -> Robot:
+    return Robot.from_dict(json.loads(_robot_json(db, target, ident)))
+
+
+def _robot_json(db: Any, target: str, ident: int) -> str:
     if target == "configurations":
-        return Robot.from_dict(json.loads(get_configuration(db, ident).robot_json))
-    return Robot.from_dict(json.loads(get_version(db, ident).robot_json))
+        return str(get_configuration(db, ident).robot_json)
+    return str(get_version(db, ident).robot_json)
+
+
+def _read_robot(request: Request, target: str, ident: int) -> str:
+    """The model's document, read in a short read transaction that ends here."""
+    db: Database = request.app.state.db
+    with db.read() as s, s.begin():
+        return _robot_json(s, target, ident)
+
+
+#: What the compute processes run ("module:function"; tests swap in slow ones).
+TARGETS = {
+    "fk": "service.compute.views:fk_job",
+    "ik": "service.compute.views:ik_job",
+    "workspace": "service.compute.views:workspace_job",
+}
+
+
+def _compute(request: Request, kind: str, *args: Any) -> Any:
+    pool = pool_for(request.app)
+    try:
+        return pool.run(TARGETS[kind], *args)
+    except PoolFull:
+        raise unavailable(
+            f"all {pool.size} compute processes are busy; try again shortly", 2
+        ) from None
+    except ComputeTimeout:
+        raise Problem(
+            504,
+            "Computation timed out",
+            f"the computation was stopped at the time limit of {pool.timeout_s:g} s; "
+            "ask for fewer poses or samples",
+            slug="compute-timeout",
+        ) from None
+    except ComputeCrashed as exc:
+        raise unavailable(f"the computation failed: {exc}; try again", 2) from None
+
+
+def fk_job(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    """In a compute process: :func:`fk` on the stored model."""
+    return fk(Robot.from_dict(json.loads(robot_json)), body, max_poses)
+
+
+def ik_job(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    """In a compute process: :func:`ik` on the stored model."""
+    return ik(Robot.from_dict(json.loads(robot_json)), body, max_poses)
+
+
+def workspace_job(robot_json: str, body: dict[str, Any]) -> bytes:
+    """In a compute process: the workspace picture (PNG bytes)."""
+    ws = _mod("kinematics.workspace")
+    require_finite(body, "")
+    kwargs, section_z = _workspace_args(body)
+    robot = Robot.from_dict(json.loads(robot_json))
+    try:
+        w = ws.positioning_workspace(robot, **kwargs)
+        return bytes(ws.render_png(w, section_z, max_points=MAX_DRAWN_POINTS))
+    except (ValueError, TypeError) as exc:
+        raise invalid(*_field_from(str(exc), "body")) from None
 
 
 def _field_from(msg: str, default: str) -> tuple[str, str]:
@@ -168,6 +239,11 @@ _WORKSPACE_BODY = body_schema(
     }
 )
 
+BUSY: dict[int | str, dict[str, Any]] = {
+    503: {"description": "every compute process is busy (see Retry-After)"},
+    504: {"description": "the computation was stopped at PARCAL_COMPUTE_TIMEOUT_S"},
+}
+
 for target in ("configurations", "versions"):
 
     def _make(target: str = target) -> None:
@@ -176,60 +252,60 @@ for target in ("configurations", "versions"):
             summary=f"Forward kinematics on a {target[:-1]} (bounded batch)",
             name=f"fk_{target}",
             openapi_extra=_FK_BODY,
+            responses=BUSY,
         )
         def post_fk(
             ident: PathId,
-            db: DbSession,
+            request: Request,
             who: Viewer,
             settings: AppSettings,
             body: Annotated[dict[str, Any], Body(openapi_examples=_fk_examples())],
         ) -> Response:
-            return json_response(fk(_robot(db, target, ident), body, settings.max_kinematics_poses))
+            doc = _read_robot(request, target, ident)
+            return json_response(_compute(request, "fk", doc, body, settings.max_kinematics_poses))
 
         @router.post(
             f"/{target}/{{ident}}/ik",
             summary=f"Inverse kinematics on a {target[:-1]}: every branch (bounded batch)",
             name=f"ik_{target}",
             openapi_extra=_IK_BODY,
+            responses=BUSY,
         )
         def post_ik(
             ident: PathId,
-            db: DbSession,
+            request: Request,
             who: Viewer,
             settings: AppSettings,
             body: Annotated[dict[str, Any], Body(openapi_examples=_ik_examples())],
         ) -> Response:
-            return json_response(ik(_robot(db, target, ident), body, settings.max_kinematics_poses))
+            doc = _read_robot(request, target, ident)
+            return json_response(_compute(request, "ik", doc, body, settings.max_kinematics_poses))
 
         @router.post(
             f"/{target}/{{ident}}/workspace.png",
             summary=f"Picture of the positioning workspace of a {target[:-1]}",
             name=f"workspace_{target}",
             response_class=Response,
-            responses={200: {"content": {"image/png": {"schema": {"type": "string"}}}}},
+            responses={200: {"content": {"image/png": {"schema": {"type": "string"}}}}, **BUSY},
             openapi_extra=_WORKSPACE_BODY,
         )
         def post_workspace(
             ident: PathId,
             request: Request,
-            db: DbSession,
             who: Viewer,
             body: Annotated[dict[str, Any], Body(openapi_examples={"default": ex("Defaults", {})})],
         ) -> Response:
-            ws = _mod("kinematics.workspace")
             require_finite(body, "")
-            robot = _robot(db, target, ident)
-            kwargs, section_z = _workspace_args(body)
-            try:
-                png = ws.render_png(ws.positioning_workspace(robot, **kwargs), section_z)
-            except (ValueError, TypeError) as exc:
-                raise invalid(*_field_from(str(exc), "body")) from None
-            return Response(png, media_type="image/png")
+            _workspace_args(body)  # bad input: 422 before a compute process is taken
+            doc = _read_robot(request, target, ident)
+            return Response(_compute(request, "workspace", doc, body), media_type="image/png")
 
     _make()
 
 
 MAX_WORKSPACE_SAMPLES = 50_000
+#: At most this many inside points are drawn in the 3-D view (drawing is most of the time).
+MAX_DRAWN_POINTS = 5_000
 
 
 def _workspace_args(body: dict[str, Any]) -> tuple[dict[str, Any], list[float] | None]:

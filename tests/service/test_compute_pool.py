@@ -1,0 +1,199 @@
+"""The FK/IK/workspace routes compute outside any transaction, in a bounded process pool.
+
+Regression tests: a viewer's ``POST .../workspace.png`` used to hold SQLite's
+write lock (``BEGIN IMMEDIATE``) while it computed, so every write of the
+service waited for it and failed with ``database is locked`` after 30 s.
+
+A real uvicorn server on a real SQLite file; the slow computations are
+injected (``service.compute.views.TARGETS`` names a function of this module,
+which the compute processes import), so nothing depends on the host's speed.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+
+from service.app import create_app
+from service.db import upgrade
+from service.settings import Settings
+from tests.service.conftest import ADMIN, robot_doc
+
+H = {"Authorization": f"Bearer {ADMIN}"}
+SLOW = "tests.service.test_compute_pool:slow_fk"
+
+
+def slow_fk(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    """Runs in a compute process: sleep ``body['sleep_s']``, then answer."""
+    time.sleep(float(body["sleep_s"]))
+    return {"slept": body["sleep_s"], "pid": __import__("os").getpid()}
+
+
+@dataclass
+class Server:
+    base: str
+    app: Any
+    cid: int
+    rid: int
+
+    def post_fk(self, body: dict[str, Any], timeout: float = 120) -> httpx.Response:
+        return httpx.post(
+            f"{self.base}/configurations/{self.cid}/fk", json=body, headers=H, timeout=timeout
+        )
+
+    def wait_busy(self, n: int, timeout: float = 60) -> None:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            pool = getattr(self.app.state, "compute_pool", None)
+            if pool is not None and pool.busy() >= n:
+                return
+            time.sleep(0.02)
+        raise AssertionError(f"{n} compute processes never became busy")
+
+
+def _serve(tmp_path: Path, **settings: Any) -> Iterator[Server]:
+    s = Settings(data_dir=tmp_path, bootstrap_token=ADMIN, log_level="WARNING", **settings)
+    upgrade(s)
+    app = create_app(s)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    for _ in range(400):
+        if server.started:
+            break
+        time.sleep(0.05)
+    base = f"http://127.0.0.1:{port}"
+    r = httpx.post(f"{base}/robots", json={"name": "pool", "robot": robot_doc()}, headers=H)
+    assert r.status_code == 201, r.text
+    srv = Server(base, app, int(r.json()["configuration"]["id"]), int(r.json()["id"]))
+    try:
+        yield srv
+    finally:
+        pool = getattr(app.state, "compute_pool", None)
+        if pool is not None:
+            pool.close()
+        server.should_exit = True
+        th.join(10)
+        app.state.db.dispose()
+
+
+@pytest.fixture
+def server(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Server]:
+    import service.compute.views as views
+
+    monkeypatch.setitem(views.TARGETS, "fk", SLOW)
+    yield from _serve(tmp_path, compute_workers=1, compute_timeout_s=600.0)
+
+
+def _in_thread(fn: Any) -> tuple[threading.Thread, list[Any]]:
+    out: list[Any] = []
+    t = threading.Thread(target=lambda: out.append(fn()), daemon=True)
+    t.start()
+    return t, out
+
+
+def test_slow_compute_does_not_block_a_write_on_sqlite(server: Server) -> None:
+    t, out = _in_thread(lambda: server.post_fk({"sleep_s": 30}))
+    server.wait_busy(1)  # the computation runs now
+    t0 = time.monotonic()
+    r = httpx.patch(
+        f"{server.base}/robots/{server.rid}", json={"description": "moved"}, headers=H, timeout=60
+    )
+    took = time.monotonic() - t0
+    assert r.status_code == 200, r.text
+    assert t.is_alive(), "the computation should still be running"
+    assert took < 10, took  # before: waited for the computation's write lock (30 s, then 500)
+    server.app.state.compute_pool.close()  # end the slow computation; the request gets 503
+    t.join(30)
+    assert out and out[0].status_code == 503
+
+
+def test_full_pool_answers_503_with_retry_after(server: Server) -> None:
+    t, _ = _in_thread(lambda: server.post_fk({"sleep_s": 30}))
+    server.wait_busy(1)
+    r = server.post_fk({"sleep_s": 0})
+    assert r.status_code == 503, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert int(r.headers["retry-after"]) >= 1
+    assert "busy" in r.json()["detail"]
+    # a cheap read is not affected
+    assert httpx.get(f"{server.base}/robots/{server.rid}", headers=H).status_code == 200
+    server.app.state.compute_pool.close()
+    t.join(30)
+
+
+def test_time_limit_kills_an_over_long_request(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.compute.views as views
+
+    monkeypatch.setitem(views.TARGETS, "fk", SLOW)
+    for srv in _serve(tmp_path, compute_workers=1, compute_timeout_s=600.0):
+        r = srv.post_fk({"sleep_s": 0})  # the process is up and has imported this module
+        assert r.status_code == 200, r.text
+        first = r.json()["pid"]
+        srv.app.state.compute_pool.timeout_s = 1.0  # now a short limit
+        t0 = time.monotonic()
+        r = srv.post_fk({"sleep_s": 600})
+        took = time.monotonic() - t0
+        assert r.status_code == 504, r.text
+        assert "1 s" in r.json()["detail"]
+        assert took < 60, took
+        assert first not in srv.app.state.compute_pool.pids()  # killed, not left running
+        with pytest.raises(ProcessLookupError):
+            __import__("os").kill(first, 0)
+        srv.app.state.compute_pool.timeout_s = 600.0  # the fresh process imports this module
+        r = srv.post_fk({"sleep_s": 0})  # a fresh process serves the next request
+        assert r.status_code == 200 and r.json()["pid"] != first
+
+
+def test_real_routes_through_the_pool(tmp_path: Path) -> None:
+    for srv in _serve(tmp_path, compute_workers=2, compute_timeout_s=120.0):
+        q = [[[0.0, 0.0, 0.5], [0.0, 0.0, 0.5], [0.0, 0.0, 0.5]]]
+        r = srv.post_fk({"joint_values": q})
+        assert r.status_code == 200, r.text
+        assert r.json()["format"] == "parcal.fk/1"
+        r = srv.post_fk({"joint_values": [[[0.0]]]})  # validation in the compute process: 422
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == "joint_values[0]"
+        r = httpx.post(
+            f"{srv.base}/configurations/{srv.cid}/workspace.png",
+            json={"n_samples": 100_000},
+            headers=H,
+        )
+        assert r.status_code == 422  # bounded before a process is taken
+        r = httpx.post(f"{srv.base}/configurations/999999/fk", json={}, headers=H)
+        assert r.status_code == 404
+
+
+def test_pool_outlives_the_request_thread_that_started_it() -> None:
+    """The pool starts in whichever request thread comes first; that thread may end at once."""
+    import json
+
+    from kinematics.examples import thesis_robot_document
+    from service.compute.pool import ComputePool
+
+    made: list[ComputePool] = []
+    t = threading.Thread(target=lambda: made.append(ComputePool(1, 120.0)))
+    t.start()
+    t.join()
+    pool = made[0]
+    try:
+        time.sleep(1.0)
+        doc = json.dumps(thesis_robot_document())
+        q = [[[0.0, 0.0, 0.5], [0.0, 0.0, 0.5], [0.0, 0.0, 0.5]]]
+        out = pool.run("service.compute.views:fk_job", doc, {"joint_values": q}, 10)
+        assert out["converged"] == [True]
+    finally:
+        pool.close()
