@@ -709,24 +709,17 @@ class Stack:
         eng.dispose()
         self.redis.start()
         self._start_sim_proc()
-        subprocess.run(
-            [str(BIN / "parcal"), "db", "upgrade"],
-            env=self.env,
-            cwd=ROOT,
-            check=True,
-            capture_output=True,
-        )
         t0 = time.monotonic()
-        self.api.start()
-        for w in self.workers:
-            w.start()
+        self.api.start()  # `parcal serve` runs the migrations before it serves
         wait_for(self.redis_up, 30, "redis-server")
-        wait_for(self._sim_ready, 60, "the controller simulator")
+        wait_for(self._sim_ready, 90, "the controller simulator")
         t_sim = time.monotonic() - t0
-        wait_for(self._api_ready, 90, "the API")
+        wait_for(self._api_ready, 120, "the API")
+        for w in self.workers:  # after the migrations; jobs sent before they are up wait
+            w.start()
         print(
-            f"chaos: migrations {t0 - t_begin:.1f} s, simulator ready +{t_sim:.1f} s, "
-            f"API ready +{time.monotonic() - t0:.1f} s",
+            f"chaos: database created in {t0 - t_begin:.1f} s, simulator ready "
+            f"+{t_sim:.1f} s, API ready (migrated) +{time.monotonic() - t0:.1f} s",
             flush=True,
         )
 
@@ -955,9 +948,12 @@ class Workload:
         self.assembly: dict[str, Any] = {}
         self.robot_ids: list[int] = []
         self.deploys_done = 0
+        self.workflow_waiting = False
+        self.workflows_from = float("inf")  # monotonic time from which workflows may start
 
     # ------------------------------------------------------------------ setup
-    def setup(self) -> None:
+    def prepare(self) -> None:
+        """The documents (simulated sessions of the thesis robot); no server needed."""
         from calibration.simulation import make_true_robot, simulate_session, thesis_true_errors
         from kinematics.examples import thesis_robot, thesis_robot_document
         from kinematics.modules import thesis_assembly
@@ -970,6 +966,10 @@ class Workload:
             self.session_docs.append(doc)
         self.robot_doc = thesis_robot_document()
         self.assembly = thesis_assembly()
+
+    def setup(self) -> None:
+        if not self.session_docs:
+            self.prepare()
         api = Api(self.stack.base, self.rec)
         try:
             for role in ("operator", "deployer"):
@@ -1143,7 +1143,7 @@ class Workload:
 
     def op_deploy(self, api: Api, rng: random.Random, cid: int) -> None:
         v = self._pick_version(rng, cid)
-        if v is None or not self.shared.gateway.acquire(blocking=False):
+        if v is None or self.workflow_waiting or not self.shared.gateway.acquire(blocking=False):
             return
         try:
             r = api.call(
@@ -1187,9 +1187,19 @@ class Workload:
 
     def op_workflow(self, api: Api, rng: random.Random, cid: int) -> None:
         with self.shared.lock:
-            if len(self.shared.workflows) >= self.max_workflows or self.deploys_done < 1:
+            if (
+                len(self.shared.workflows) >= self.max_workflows
+                or self.workflow_waiting
+                or time.monotonic() < self.workflows_from
+            ):
                 return  # deployments first: a workflow holds the controller for a minute
-        if not self.shared.gateway.acquire(blocking=False):
+            self.workflow_waiting = True  # deployments step aside until it got the controller
+        try:
+            got = self.shared.gateway.acquire(timeout=150)
+        finally:
+            with self.shared.lock:
+                self.workflow_waiting = False
+        if not got:
             return
         try:
             body = {
@@ -1703,10 +1713,13 @@ def main(argv: list[str] | None = None) -> int:
     o = Observed()
     rc = 2
     try:
+        wl = Workload(stack, rec, a.seed, threading.Event(), workflows=workflows)
+        prep = threading.Thread(target=wl.prepare, daemon=True)
+        prep.start()  # while the processes start
         stack.start()
         boot = stack.controller_active()
         o.controller_boot_hash = boot["hash"] if boot else None
-        wl = Workload(stack, rec, a.seed, threading.Event(), workflows=workflows)
+        prep.join()
         wl.setup()
         setup_s = time.monotonic() - t_start
         if a.budget > 0 and a.duration is None:  # keep `make chaos` within its budget
@@ -1728,6 +1741,7 @@ def main(argv: list[str] | None = None) -> int:
         for th in [*threads, ct]:
             th.start()
         t_chaos = time.monotonic()
+        wl.workflows_from = t_chaos + 0.2 * duration
         while time.monotonic() - t_chaos < duration:
             time.sleep(1.0)
         stop_chaos.set()
