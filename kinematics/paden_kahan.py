@@ -403,9 +403,13 @@ def _sp3_core(
     # [|a - b|, a + b], of width 2 min(a, b) <= 2 lim, so every angle solves it if delta'
     # is in the band (within lim). (Comparing delta' with the band's inner point
     # sqrt(a^2 + b^2) instead missed reachable distances: delta = 0 for p = q.)
+    # delta' = sqrt(delta^2 - h^2) is ill-conditioned where delta ~ h (q nearly straight
+    # along the axis from p): its rounding eps (delta + h)^2 can exceed a small b^2, so
+    # the band is also accepted to rounding on the squared form (lo, hi; "exists").
     dpr = np.sqrt(dp2c)
-    free = dp_ok & degen & (dpr >= np.abs(a - b) - lim) & (dpr <= a + b + lim)
     exists = dp_ok & (lo >= -lim_lo) & (hi >= -lim_hi)
+    band = (dpr >= np.abs(a - b) - lim) & (dpr <= a + b + lim)
+    free = dp_ok & degen & (band | exists)
     tan_lo = np.abs(lo) <= lim_lo
     tan_hi = np.abs(hi) <= lim_hi
     two = exists & ~degen & ~tan_lo & ~tan_hi

@@ -315,6 +315,9 @@ def _sp2_angle_tol(
 @example(
     w=(0.0, 1.0, 0.0), t=1.0, p=(0.0, 0.0, 0.0), q=(0.0, 0.0, 0.0), r=(0.0, 60.0, 1.192092896e-07)
 )
+# fuzz find: p on the axis, q 1 mm from it nearly along the axis (4e-9 mm off): delta' =
+# sqrt(delta^2 - h^2) rounds to 0 < the band [4e-9, 4e-9] - tol: refused
+@example(w=(0.25, 0.0, 1e-09), t=0.0, p=(0.0, 0.0, 0.0), q=(1.0, 0.0, 0.0), r=(0.0, 0.0, 0.0))
 def test_sp3_property_distance_reproduced(w, t, p, q, r) -> None:
     a = np.array(w) / np.linalg.norm(w)
     p, q, r = np.array(p), np.array(q), np.array(r)
@@ -440,3 +443,15 @@ def test_sp3_point_within_tol_of_axis_free_with_exact_angle() -> None:
     # out of the band [|a - b|, a + b] = [0, 2a] by more than tol * scale: no solution
     res = subproblem3(w, p, p, 2.0 * a + 2e-7, r)
     assert not res.valid.any() and not res.free
+
+
+def test_sp3_point_on_axis_target_nearly_along_axis_is_free() -> None:
+    # p on the axis; q 1 mm away, 4e-9 mm off the axis: |q - p| = 1 + 8e-18 rounds to 1, so
+    # delta' = sqrt(delta^2 - h^2) = 0 although b = 4e-9 > tol * scale = 2e-9. Every angle
+    # gives the distance 1 (to rounding): free, reported as 0.
+    w = np.array([0.25, 0.0, 1e-9])
+    p = np.zeros(3)
+    q = np.array([1.0, 0.0, 0.0])
+    res = subproblem3(w, p, q, 1.0)
+    assert bool(res.free) and res.valid.tolist() == [True, False]
+    assert res.theta[0] == 0.0
