@@ -61,8 +61,9 @@ services:
       <<: *parcal-env
       # only the API reads it (stored as a hash at start); no default: compose refuses
       PARCAL_BOOTSTRAP_TOKEN: ${PARCAL_BOOTSTRAP_TOKEN:?set PARCAL_BOOTSTRAP_TOKEN (the first admin token)}
+    # plain HTTP: published on the host's loopback only, for a TLS reverse proxy in front
     ports:
-      - "${PARCAL_API_PORT:-8000}:8000"
+      - "${PARCAL_API_BIND:-127.0.0.1}:${PARCAL_API_PORT:-8000}:8000"
     networks: [backend, frontend]
     depends_on:
       postgres:

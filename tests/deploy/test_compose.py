@@ -152,7 +152,7 @@ def test_interpolated_file() -> None:
         "postgresql+psycopg://parcal:pw0123@postgres:5432/parcal"
     )
     assert doc["services"]["postgres"]["environment"]["POSTGRES_PASSWORD"] == "pw0123"
-    assert api["ports"] == ["8000:8000"] and api["image"] == "parcal:latest"
+    assert api["ports"] == ["127.0.0.1:8000:8000"] and api["image"] == "parcal:latest"
     # $$ reaches the container's shell as $ (its HOSTNAME, the celery node name)
     assert "celery@$HOSTNAME" in doc["services"]["worker"]["healthcheck"]["test"][1]
     assert not any("${" in s for s in _strings(doc))
