@@ -950,6 +950,7 @@ class Workload:
         self.deploys_done = 0
         self.workflow_waiting = False
         self.workflows_from = float("inf")  # monotonic time from which workflows may start
+        self.workflows_late = float("inf")  # ... even if no deployment has ended yet
 
     # ------------------------------------------------------------------ setup
     def prepare(self) -> None:
@@ -1191,6 +1192,7 @@ class Workload:
                 len(self.shared.workflows) >= self.max_workflows
                 or self.workflow_waiting
                 or time.monotonic() < self.workflows_from
+                or (self.deploys_done < 1 and time.monotonic() < self.workflows_late)
             ):
                 return  # deployments first: a workflow holds the controller for a minute
             self.workflow_waiting = True  # deployments step aside until it got the controller
@@ -1742,6 +1744,7 @@ def main(argv: list[str] | None = None) -> int:
             th.start()
         t_chaos = time.monotonic()
         wl.workflows_from = t_chaos + 0.2 * duration
+        wl.workflows_late = t_chaos + 0.6 * duration
         while time.monotonic() - t_chaos < duration:
             time.sleep(1.0)
         stop_chaos.set()
