@@ -724,7 +724,7 @@ class Gateway:
             At most this many further attempts (BEGIN .. COMMIT) after the first;
             default: as many as the deadline allows.
 
-        The last part of the time (15 %, at least 0.3 s) is kept for QUERY_ACTIVE when
+        The last part of the time (10 %, at least 0.3 s) is kept for QUERY_ACTIVE when
         no ACK came: an ACK lost after the activation still ends ``verified``.
         """
         t0 = time.monotonic()
@@ -739,7 +739,7 @@ class Gateway:
         until = self._until() if timeout is None else t0 + timeout
         with self._deadline_at(until) as until:
             budget = max(0.0, until - t0)
-            push_until = until - min(0.5 * budget, max(0.3, 0.15 * budget))
+            push_until = until - min(0.5 * budget, max(0.3, 0.10 * budget))
             return self._push(blob, mhash, version, transfer_id, retries, t0, push_until)
 
     def _push(
@@ -756,7 +756,8 @@ class Gateway:
         if self._p_frame >= 0.99 and self._try_loss > 0.1:
             # no chunk round yet, but the requests before were lost: a 1 KiB chunk (150
             # frames) would not get through; start small and let _adapt find the size
-            self.chunk_size = min(self.chunk_size, max(self.min_chunk, 64))
+            first = 32 if self._try_loss > 0.4 else 64
+            self.chunk_size = min(self.chunk_size, max(self.min_chunk, first))
         begin = ap.BEGIN.pack(transfer_id, len(blob), mhash) + ap.text(version)
         last_problem = "no reply"
 

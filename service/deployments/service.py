@@ -440,8 +440,9 @@ def _deadline_until(gw: Any, until: float) -> AbstractContextManager[Any]:
     return _deadline(gw, until - time.monotonic())
 
 
-#: Share of a deployment's deadline the tool pose before the push may take (a check).
-TOOL_BEFORE_SHARE = 0.15
+#: Share of a deployment's deadline the tool pose before the push may take (a check: on a
+#: lossy link its 16-frame reply often needs many tries, and the push needs the time more).
+TOOL_BEFORE_SHARE = 0.05
 #: Share of the deadline (at most 0.5 s) kept for writing the outcome.
 FINISH_SHARE = 0.05
 
