@@ -74,6 +74,9 @@ class ModuleTimeout(GatewayError):
     def __init__(self, module_id: int, what: str, waited: float, tries: int) -> None:
         self.module_id = module_id
         self.tries = tries
+        if tries == 0:
+            super().__init__(f"module {module_id}: the deadline passed before {what} was sent")
+            return
         super().__init__(
             f"module {module_id}: no reply to {what} within {_fmt_s(waited)} ({_tries(tries)})"
         )
@@ -597,6 +600,8 @@ class Gateway:
         """Send one request until its reply (matched by request id) or the deadline."""
         t0 = time.monotonic()
         rep, tries = self._exchange(mtype, body, expect, self._until())
+        if rep is None and tries == 0:
+            raise ControllerTimeout(f"controller: the deadline passed before {mtype.name}")
         if rep is None:
             raise ControllerTimeout(
                 f"controller: no reply to {mtype.name} within "

@@ -241,3 +241,21 @@ def test_encoder_readings_follow_the_mechanism_continuously() -> None:
         solve_passive(robot, home[act], home[pas]),
         atol=1e-12,
     )
+
+
+def test_nothing_is_sent_after_the_deadline() -> None:
+    from clients.powercube.gateway import ControllerTimeout
+
+    with simulated_link() as link:
+        gw = link.gateway
+        gw.connect()
+        with gw.deadline(0.05):
+            time.sleep(0.1)
+            with pytest.raises(ModuleTimeout, match="module 1: the deadline passed before"):
+                gw.read_actuated()
+            with pytest.raises(ControllerTimeout, match="the deadline passed before READ_ENC"):
+                gw.read_encoders()
+            assert gw.time_left() == 0.0
+        assert gw.time_left() is None
+        with pytest.raises(ValueError, match="deadline"):
+            gw.deadline(0.0).__enter__()
