@@ -1,4 +1,4 @@
-"""``parcal demo``: the whole workflow against the simulators (about 30 s on an idle machine)."""
+"""``parcal demo``: the whole workflow against the simulators."""
 
 from __future__ import annotations
 
@@ -29,8 +29,8 @@ def test_parcal_demo_command_runs_the_whole_workflow() -> None:
     r = CliRunner().invoke(app, ["demo"], env={"PARCAL_URL": "http://127.0.0.1:9", **GENEROUS})
     seconds = time.perf_counter() - t0
     assert r.exit_code == 0, r.output
-    # about 30 s on an idle 2-core machine (docs/benchmarks.md); this bound only catches a
-    # hang, it does not ask a loaded host to be fast
+    # the demo prints its time ("done in ... s"); this bound only catches a hang, it does
+    # not ask a loaded host to be fast
     assert seconds < 900.0
     out = r.stdout
     before = re.search(r"before \(nominal model\):\s+mean \S+\s+rms (\S+)", out)
