@@ -365,7 +365,7 @@ def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = 
             raise ConnectionError(f"test hook: simulated outage on attempt {c.attempt}")
 
         hb = _Heartbeat(db, c, cfg)
-        child = Isolated(lambda emit: _compute(inp, sleep_s, block_s, emit))
+        child = Isolated(lambda emit: _compute(inp, sleep_s, block_s, emit), cfg.compute_nice)
         next_beat = time.monotonic() + hb.interval
         answer: tuple[Any, ...] | None = None
         while answer is None:

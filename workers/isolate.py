@@ -13,6 +13,8 @@ moment the lease is lost, a cancel is requested or the time limit passes.
   through the pipe (pickled). The child never touches the database and leaves
   with ``os._exit`` (no atexit handlers, no finalizers of inherited
   connections).
+* The child runs at a lower CPU priority (``nice``): on a shared host the API's
+  cheap reads and the worker's own heartbeat come first.
 * The child dies with its parent (``PR_SET_PDEATHSIG`` on Linux): a SIGKILLed
   worker leaves no orphan computing on.
 """
@@ -60,7 +62,7 @@ class Isolated:
     message raises :class:`ChildDied`.
     """
 
-    def __init__(self, fn: Callable[[Emit], Any]) -> None:
+    def __init__(self, fn: Callable[[Emit], Any], nice: int = 0) -> None:
         parent = os.getpid()
         r, w = os.pipe()
         pid = os.fork()
@@ -69,6 +71,9 @@ class Isolated:
             try:
                 os.close(r)
                 _die_with_parent(parent)
+                if nice > 0:  # the API and the heartbeat first, the long computation after
+                    with contextlib.suppress(OSError):
+                        os.nice(nice)
                 for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGHUP):
                     signal.signal(sig, signal.SIG_DFL)
                 signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides

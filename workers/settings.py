@@ -40,6 +40,12 @@ class WorkerSettings(BaseSettings):
     schedule_interval_seconds: float = Field(
         default=30.0, gt=0, description="How often beat looks for due recalibration schedules."
     )
+    compute_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="Niceness of a job's computation process (the API and heartbeats first).",
+    )
     poll_interval_seconds: float = Field(
         default=0.05, gt=0, description="Embedded worker: database poll period when idle."
     )

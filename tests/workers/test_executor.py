@@ -713,3 +713,23 @@ def test_crashed_computation_fails_the_job_with_a_reason(
     assert execute(w.db, job_id, "w", HB) == "failed"
     err = json.loads(w.job(job_id).error_json or "{}")
     assert "killed by signal 9" in err["detail"], err
+
+
+def test_computation_runs_at_a_lower_cpu_priority(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Cheap API reads and heartbeats come before a long identification on a shared host."""
+    import os
+
+    import calibration.api as api
+
+    def report(*_: Any, **__: Any) -> Any:
+        raise api.CalibrationError(f"nice={os.nice(0)}")
+
+    monkeypatch.setattr(api, "calibrate", report)
+    w = sqlite_world
+    cid = w.add_configuration()
+    job_id = w.create_job(cid)
+    assert execute(w.db, job_id, "w", HB) == "failed"
+    err = json.loads(w.job(job_id).error_json or "{}")
+    assert err["detail"] == f"nice={min(os.nice(0) + HB.compute_nice, 19)}", err
