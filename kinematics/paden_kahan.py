@@ -240,11 +240,29 @@ def subproblem2(
     pv, qv, rv = _vec("p", p), _vec("q", q), _point("r", r)
     u, v = pv - rv, qv - rv
     scale = 1.0 + np.linalg.norm(u, axis=-1) + np.linalg.norm(v, axis=-1)
-    return _sp2_core(a1, a2, u, v, scale, tol, tol_root)
+    return _sp2_core(a1, a2, u, v, scale, _size(pv, qv, rv), tol, tol_root)
+
+
+def _size(p: Array, q: Array, r: Array) -> Array:
+    """``|p| + |q| + 2 |r|`` (mm): the rounding-level length of a subproblem's data.
+
+    The coordinates are known to ``eps`` times their size, so ``u = p - r`` and
+    ``v = q - r`` to ``eps`` times this (>= ``|u| + |v|``): a double root that holds for
+    data perturbed that little is one (backward error), whatever the frame's origin.
+    """
+    n = np.linalg.norm
+    return np.asarray(n(p, axis=-1) + n(q, axis=-1) + 2.0 * n(r, axis=-1), dtype=float)
 
 
 def _sp2_core(
-    a1: Array, a2: Array, u: Array, v: Array, scale: Array, tol: float, tol_root: float
+    a1: Array,
+    a2: Array,
+    u: Array,
+    v: Array,
+    scale: Array,
+    size: Array,
+    tol: float,
+    tol_root: float,
 ) -> SP2Result:
     w12 = _dot(a1, a2)
     cr = np.cross(a1, a2)
@@ -269,17 +287,18 @@ def _sp2_core(
     hv2 = _dot(vx, vx)
     bc = nb * nb / c2s
     g2c = hv2 - bc
-    # Double root (gamma = 0) within rounding, by first-order error propagation:
-    # err(m) <~ 3 eps |v| (cross product of v with a rounded unit axis) and
-    # err(n) <~ eps (3 (|u| + |v|) + 4 |v|) / |w1 x w2| (nb cancels; |w1 x w2| has
-    # absolute error ~2 eps), so err(m^2 - n^2) = 2 m err(m) + 2 n err(n)
-    # <= 14 eps (m + n) (|u| + |v|) / |w1 x w2|. The limit is tol_root (64 eps by default,
-    # ~9x that bound) times (m + n) 2 (|u| + |v|) / |w1 x w2|. It scales with the first
-    # power of the lengths' rounding, not with the size of m^2 and n^2: near-parallel axes
-    # or a point near axis 1 make n large, and its rounding is what splits a double root.
+    # Double root (gamma = 0) within rounding, by first-order error propagation, with
+    # S = |p| + |q| + 2 |r| >= |u| + |v| the size of the data (u and v are known to eps S):
+    # err(m) <~ 3 eps S (cross product of v with a rounded unit axis) and
+    # err(n) <~ 7 eps S / |w1 x w2| (nb cancels; |w1 x w2| has absolute error ~2 eps),
+    # so err(m^2 - n^2) = 2 m err(m) + 2 n err(n) <= 14 eps (m + n) S / |w1 x w2|. The
+    # limit is tol_root (64 eps by default, ~9x that bound) times (m + n) 2 S / |w1 x w2|.
+    # It scales with the first power of the lengths' rounding, not with the size of m^2
+    # and n^2: near-parallel axes or a point near axis 1 make n large, and its rounding is
+    # what splits a double root.
     nu = np.sqrt(nu2)
     nv = np.sqrt(nv2)
-    lim_root = tol_root * (np.sqrt(hv2) + np.sqrt(bc)) * 2.0 * (nu + nv) / s
+    lim_root = tol_root * (np.sqrt(hv2) + np.sqrt(bc)) * 2.0 * size / s
     radii_ok = np.abs(nu - nv) <= tol * scale
     exists = nonpar & radii_ok & (g2c >= -lim_root)
     two = exists & (g2c > lim_root)
@@ -346,7 +365,7 @@ def subproblem3(
         raise ValueError("delta: must be >= 0")
     u, v = pv - rv, qv - rv
     scale = 1.0 + np.linalg.norm(u, axis=-1) + np.linalg.norm(v, axis=-1)
-    return _sp3_core(wn, u, v, pv - qv, d, scale, tol, tol_root)
+    return _sp3_core(wn, u, v, pv - qv, d, scale, _size(pv, qv, rv), tol, tol_root)
 
 
 def _sp3_core(
@@ -356,6 +375,7 @@ def _sp3_core(
     pq: Array,
     delta: Array,
     scale: Array,
+    size: Array,
     tol: float,
     tol_root: float,
 ) -> SP3Result:
@@ -381,18 +401,16 @@ def _sp3_core(
     lo = dp2c - (a - b) ** 2
     hi = (a + b) ** 2 - dp2c
     # Tangent circles (lo = 0 or hi = 0) within rounding, by first-order error
-    # propagation: err(h) <~ 4 eps |p - q|, so err(delta'^2) <~ eps (delta + h)
-    # (delta + h + 4 |p - q|); a and b are projections of u and v, err(a), err(b) <~
-    # 3 eps |u|, 3 eps |v|, so err((a -+ b)^2) <~ 6 eps |a -+ b| (|u| + |v|). tol_root
-    # (64 eps by default) times E_dp + 2 |a -+ b| L with L = |u| + |v| is ~10x that
-    # bound; (tol_root L)^2 covers a - b = 0 computed for a nonzero one. Like the
-    # errors, the limits are first order in the lengths' rounding, not in lo and hi's
-    # squared terms (a distance delta' of 3e-5 mm on circles of radius 550 mm is
-    # 3e-5 mm, not rounding).
-    nuf = np.linalg.norm(u, axis=-1)
-    nvf = np.linalg.norm(v, axis=-1)
-    big = nuf + nvf
-    e_dp = (delta + h) * (delta + h + 4.0 * np.linalg.norm(pq, axis=-1))
+    # propagation, with S = |p| + |q| + 2 |r| the size of the data (p, q, r and so u, v
+    # are known to eps S): err(h) <~ 4 eps S, so err(delta'^2) <~ eps (delta + h)
+    # (delta + h + 4 S); a and b are projections of u and v, err(a), err(b) <~ 3 eps S,
+    # so err((a -+ b)^2) <~ 6 eps |a -+ b| S. tol_root (64 eps by default) times
+    # E_dp + 2 |a -+ b| S is ~10x that bound; (tol_root S)^2 covers a - b = 0 computed for
+    # a nonzero one. Like the errors, the limits are first order in the lengths' rounding,
+    # not in lo and hi's squared terms (a distance delta' of 3e-5 mm on circles of radius
+    # 550 mm is 3e-5 mm, not rounding).
+    big = size
+    e_dp = (delta + h) * (delta + h + 4.0 * big)
     lim_lo = tol_root * (e_dp + 2.0 * np.abs(a - b) * big) + (tol_root * big) ** 2
     lim_hi = tol_root * (e_dp + 2.0 * (a + b) * big) + (tol_root * big) ** 2
     lim = tol * scale
