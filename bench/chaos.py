@@ -1556,6 +1556,7 @@ def read_audit_api(api: Api, token: str) -> list[AuditRec]:
 def drain(stack: Stack, timeout: float, rec: Recorder) -> tuple[bool, float]:
     """Wait until no job, deployment or workflow is unfinished (bounded); (done, seconds)."""
     t0 = time.monotonic()
+    next_note = t0 + 10.0
     last = ""
     while time.monotonic() - t0 < timeout:
         try:
@@ -1574,6 +1575,9 @@ def drain(stack: Stack, timeout: float, rec: Recorder) -> tuple[bool, float]:
         last = f"jobs {open_jobs[:10]}, deployments {open_deps}, workflows {open_wfs}"
         if not (open_jobs or open_deps or open_wfs):
             return True, time.monotonic() - t0
+        if time.monotonic() >= next_note:  # what the drain waits for, every 20 s
+            rec.note(f"drain +{time.monotonic() - t0:.0f} s: open {last}")
+            next_note += 20.0
         stack.ensure_all_up()
         time.sleep(1.0)
     rec.note(f"drain timed out after {timeout:.0f} s; still open: {last}")
