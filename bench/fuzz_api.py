@@ -2,12 +2,14 @@
 
 Starts ``parcal serve --no-worker`` on a fresh SQLite data directory with an admin
 bootstrap token, seeds one robot (configuration, session, version) so that some
-generated ids exist, then runs schemathesis 4's CLI (``st run``) on the served
-``/openapi.json`` with the checks not_a_server_error, response_schema_conformance,
-status_code_conformance and content_type_conformance, at most ``--max-examples``
-cases per operation (phases examples, coverage and fuzzing; the whole run is cut at
-``--timeout`` seconds). It prints the operations, cases and failures per check from
-schemathesis's JSON report and exits non-zero on any failure, error or timeout.
+generated ids exist, and warms the compute pool (one process more than schemathesis's
+workers, so that FK/IK/workspace do not answer 503 "busy" to our own load). Then it
+runs schemathesis 4's CLI (``st run``) on the served ``/openapi.json`` with the checks
+not_a_server_error, response_schema_conformance, status_code_conformance and
+content_type_conformance, at most ``--max-examples`` cases per operation (phases
+examples, coverage and fuzzing; the whole run is cut at ``--timeout`` seconds). It
+prints the operations, cases and failures per check from schemathesis's JSON report
+and exits non-zero on any failure, error or timeout.
 
 ``DELETE /tokens/{token_id}`` is left out: it would revoke the run's own token.
 
@@ -47,7 +49,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(data_dir: Path, port: int) -> subprocess.Popen[bytes]:
+def start_server(data_dir: Path, port: int, workers: int) -> subprocess.Popen[bytes]:
     env = dict(os.environ)
     env.update(
         PARCAL_DATA_DIR=str(data_dir),
@@ -55,6 +57,8 @@ def start_server(data_dir: Path, port: int) -> subprocess.Popen[bytes]:
         PARCAL_LOG_LEVEL="ERROR",
     )
     env.pop("PARCAL_DATABASE_URL", None)
+    # one compute process more than concurrent requests: a 503 "busy" is not what we test
+    env["PARCAL_COMPUTE_WORKERS"] = str(workers + 1)
     cmd = [
         sys.executable,
         "-c",
@@ -100,6 +104,9 @@ def seed(base: str) -> None:
     }
     httpx.post(f"{base}/configurations/{cid}/sessions", json=session, headers=h)
     httpx.post(f"{base}/configurations/{cid}/versions", json={"robot": doc}, headers=h)
+    # start the compute processes (their first import takes seconds on a loaded machine)
+    fk = {"joint_values": [[[0.0, 0.0, 0.5], [0.0, 0.0, 0.5], [0.0, 0.0, 0.5]]]}
+    httpx.post(f"{base}/configurations/{cid}/fk", json=fk, headers=h, timeout=120)
 
 
 def summarize(report: dict[str, Any]) -> dict[str, Any]:
@@ -130,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     data_dir = Path(tempfile.mkdtemp(prefix="parcal-fuzz-"))
     port = free_port()
-    proc = start_server(data_dir, port)
+    proc = start_server(data_dir, port, args.workers)
     report_path = data_dir / "report.json"
     try:
         base = f"http://127.0.0.1:{port}"
@@ -167,18 +174,26 @@ def run(args: argparse.Namespace) -> int:
         for label in EXCLUDED:
             method, path = label.split(" ", 1)
             cmd += ["--exclude-operation-id", spec["paths"][path][method.lower()]["operationId"]]
+        if args.include_path_regex:
+            cmd += ["--include-path-regex", args.include_path_regex]
+        log_path = data_dir / "schemathesis.log"
         t0 = time.monotonic()
         try:
-            done = subprocess.run(
-                cmd, cwd=data_dir, timeout=args.timeout, capture_output=not args.verbose, text=True
-            )
+            with open(log_path, "w") as log:
+                done = subprocess.run(
+                    cmd,
+                    cwd=data_dir,
+                    timeout=args.timeout,
+                    stdout=None if args.verbose else log,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                )
         except subprocess.TimeoutExpired:
             print(f"fuzz_api: schemathesis did not finish in {args.timeout} s", file=sys.stderr)
             return 3
         elapsed = time.monotonic() - t0
         if not args.verbose and done.returncode != 0:
-            tail = (done.stdout or "")[-args.tail :]
-            print(tail)
+            print(log_path.read_text()[-args.tail :])
         if not report_path.exists():
             print("fuzz_api: schemathesis wrote no report", file=sys.stderr)
             return 1
@@ -211,7 +226,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=180.0, help="cut the run after this, s")
     ap.add_argument("--tail", type=int, default=6000, help="characters of output on failure")
-    ap.add_argument("--keep", action="store_true", help="keep the data directory and report")
+    ap.add_argument("--include-path-regex", default=None, help="only these operations")
+    ap.add_argument("--keep", action="store_true", help="keep the data directory (report, logs)")
     ap.add_argument("--verbose", action="store_true", help="stream schemathesis's output")
     args = ap.parse_args()
     sys.exit(run(args))
