@@ -14,11 +14,11 @@ runs against the API while a chaos thread, with its own seeded RNG, at random
 * restarts Redis (SIGKILL, no persistence, down for a few seconds),
 * terminates the PostgreSQL connections of the run's database
   (``pg_terminate_backend``),
-* degrades the CAN link: with fault options of ``parcal controller-sim``
-  (``--loss`` / ``--drop`` / ``--corrupt``, when the simulator has them) it
-  restarts the simulator with them for a while; otherwise it freezes the
-  simulator (SIGSTOP/SIGCONT: a silent controller) or kills it for a few
-  seconds and starts it again.
+* degrades the CAN link: with the link-fault options of ``parcal controller-sim``
+  (``--loss`` / ``--corrupt`` / ``--duplicate`` / ``--delay-ms``, when the
+  simulator has them) it restarts the simulator with them until the next
+  toggle; it also freezes the simulator (SIGSTOP/SIGCONT: a silent controller),
+  and without fault options kills it for a few seconds and starts it again.
 
 After ``--duration`` seconds the faults stop, every process is brought back and
 a bounded drain waits for every job, deployment and workflow to end. Then the
@@ -26,8 +26,8 @@ invariants are checked by reading the database directly (SQLAlchemy, read-only
 transactions) and through the API (see :func:`check_invariants`); the counts are
 printed and the exit status is 1 when an invariant fails.
 
-    .venv/bin/python -m bench.chaos                # ~180 s of chaos + drain (<= 5 min)
-    .venv/bin/python -m bench.chaos --quick        # ~40 s smoke run
+    .venv/bin/python -m bench.chaos                # ~180 s of chaos + drain (budget 300 s)
+    .venv/bin/python -m bench.chaos --quick        # 25 s of chaos, ~2 min in all
     .venv/bin/python -m bench.chaos --seed 7 --json out.json
 
 See docs/chaos.md.
