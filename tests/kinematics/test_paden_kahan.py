@@ -487,3 +487,70 @@ def test_sp3_tangent_limit_scales_with_the_coordinates() -> None:
     size = 2.0 * float(np.linalg.norm(p)) + 2.0 * float(np.linalg.norm(r))
     lim_hi = TOL_ROOT * (delta * (delta + 4.0 * size) + 4.0 * rad * size) + (TOL_ROOT * size) ** 2
     assert abs(wrap(abs(res.theta[0]) - 3.14159)) <= np.sqrt(lim_hi) / rad
+
+
+# Hypothesis draws simple values (0, +-1, powers of 2, tiny numbers) and coordinates shared
+# between points; the same kind of inputs, numpy-batched, reach many more such corners
+# (find 8 of docs/testing.md came from a 4e5-input run of this; these fail on the code
+# before issue 11).
+_POOL = np.array(
+    [0, 0, 0, 1, -1, 0.5, 2, 1e-9, -1e-9, 1.19e-7, 6.79e-5, 1e-3, 10, -10, 60, 500, -320, 0.25]
+)
+
+
+def _structured(rng: np.random.Generator, n: int, lim: float) -> np.ndarray:
+    c = rng.choice(_POOL, size=(n, 3))
+    mix = rng.random((n, 3))
+    c = np.where(mix < 0.3, rng.uniform(-lim, lim, size=(n, 3)), c)
+    c = np.where((mix > 0.3) & (mix < 0.4), np.round(rng.uniform(-lim, lim, size=(n, 3))), c)
+    return np.clip(c, -lim, lim)
+
+
+def _structured_angles(rng: np.random.Generator, n: int) -> np.ndarray:
+    special = np.array([0.0, 1.0, -1.0, np.pi, -np.pi, 3.14159, 5.96e-8, 1e-12, np.pi / 2])
+    return np.where(
+        rng.random(n) < 0.5, rng.choice(special, size=n), rng.uniform(-np.pi, np.pi, size=n)
+    )
+
+
+def test_sp3_structured_inputs_batch() -> None:
+    rng = np.random.default_rng(13)
+    n = 40_000
+    w, p, q, r = (_structured(rng, n, lim) for lim in (1.0, 500.0, 500.0, 500.0))
+    keep = np.linalg.norm(w, axis=1) > 0.2
+    q = np.where(rng.random((n, 1)) < 0.3, p, q)  # p = q: small distances, tangents
+    t = _structured_angles(rng, n)
+    w, p, q, r, t = w[keep], p[keep], q[keep], r[keep], t[keep]
+    a = w / np.linalg.norm(w, axis=1, keepdims=True)
+    delta = np.linalg.norm(q - (r + _rot(a, t, p - r)), axis=1)
+    res = subproblem3(a, p, q, delta, r)
+    assert (res.valid[:, 0] | res.free).all()
+    size = np.linalg.norm(p, axis=1) + np.linalg.norm(q, axis=1) + 2.0 * np.linalg.norm(r, axis=1)
+    for k in range(2):
+        m = res.valid[:, k]
+        d = np.linalg.norm(q[m] - (r[m] + _rot(a[m], res.theta[m, k], p[m] - r[m])), axis=1)
+        # as in test_sp3_property_distance_reproduced: 16 TOL_ROOT L
+        assert (np.abs(d - delta[m]) <= 16.0 * TOL_ROOT * (size[m] + delta[m])).all()
+
+
+def test_sp2_structured_inputs_batch() -> None:
+    rng = np.random.default_rng(14)
+    n = 40_000
+    w1, w2, p, r = (_structured(rng, n, lim) for lim in (1.0, 1.0, 500.0, 500.0))
+    t1, t2 = _structured_angles(rng, n), _structured_angles(rng, n)
+    ok = (np.linalg.norm(w1, axis=1) > 0.2) & (np.linalg.norm(w2, axis=1) > 0.2)
+    w1, w2, p, r, t1, t2 = w1[ok], w2[ok], p[ok], r[ok], t1[ok], t2[ok]
+    a1 = w1 / np.linalg.norm(w1, axis=1, keepdims=True)
+    a2 = w2 / np.linalg.norm(w2, axis=1, keepdims=True)
+    # as the property: axes not nearly parallel, p not nearly on axis 2
+    ok = (np.linalg.norm(np.cross(a1, a2), axis=1) > 0.1) & (
+        np.linalg.norm(np.cross(p - r, a2), axis=1) > 1.0
+    )
+    a1, a2, p, r, t1, t2 = a1[ok], a2[ok], p[ok], r[ok], t1[ok], t2[ok]
+    q = r + _rot(a1, t1, _rot(a2, t2, p - r))
+    res = subproblem2(a1, a2, p, q, r)
+    assert res.valid[:, 0].all()
+    for k in range(2):
+        m = res.valid[:, k]
+        back = r[m] + _rot(a1[m], res.theta1[m, k], _rot(a2[m], res.theta2[m, k], p[m] - r[m]))
+        assert np.abs(back - q[m]).max() < 1e-7  # as the property
