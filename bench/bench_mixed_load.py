@@ -75,7 +75,7 @@ def session_document(n_poses: int, seed: int) -> dict[str, Any]:
     return doc
 
 
-def seed(base: str, n_poses: int) -> tuple[int, int, int]:
+def seed(base: str, n_poses: int) -> tuple[int, int, int, int]:
     from kinematics.examples import thesis_robot_document
 
     r = httpx.post(
@@ -85,7 +85,7 @@ def seed(base: str, n_poses: int) -> tuple[int, int, int]:
         timeout=60,
     )
     r.raise_for_status()
-    cid = r.json()["configuration"]["id"]
+    cid, rid = r.json()["configuration"]["id"], int(r.json()["id"])
     r = httpx.post(
         f"{base}/configurations/{cid}/versions",
         json={"robot": thesis_robot_document(), "note": "bench"},
@@ -101,7 +101,7 @@ def seed(base: str, n_poses: int) -> tuple[int, int, int]:
         timeout=120,
     )
     r.raise_for_status()
-    return cid, vid, int(r.json()["id"])
+    return cid, vid, int(r.json()["id"]), rid
 
 
 def load(url: str, clients: int, seconds: float) -> dict[str, float]:
@@ -173,7 +173,7 @@ class Feeder:
 
 
 def measure(base: str, args: argparse.Namespace, workers: int) -> dict[str, Any]:
-    cid, vid, sid = seed(base, args.poses)
+    cid, vid, sid, _ = seed(base, args.poses)
     url = f"{base}/versions/{vid}"
     load(url, args.clients, 2)  # warm-up
     idle = load(url, args.clients, args.seconds)
@@ -195,6 +195,7 @@ def run_sqlite(args: argparse.Namespace) -> dict[str, Any]:
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
     env.update(PARCAL_DATA_DIR=str(data), PARCAL_BOOTSTRAP_TOKEN=TOKEN, PARCAL_LOG_LEVEL="WARNING")
+    env["PARCAL_COMPUTE_NICE"] = str(args.nice)
     p = subprocess.Popen(
         [PARCAL, "serve", "--host", "127.0.0.1", "--port", str(port)],
         env=env,
@@ -233,6 +234,7 @@ def run_pg(args: argparse.Namespace) -> dict[str, Any]:
         PARCAL_LOG_LEVEL="WARNING",
         PARCAL_DATABASE_URL=url,
         PARCAL_BROKER_URL=REDIS,
+        PARCAL_COMPUTE_NICE=str(args.nice),
     )
     procs: list[subprocess.Popen[bytes]] = []
     try:
@@ -269,13 +271,72 @@ def run_pg(args: argparse.Namespace) -> dict[str, Any]:
         shutil.rmtree(data, ignore_errors=True)
 
 
+def writes_during_workspace(args: argparse.Namespace) -> None:
+    """Issue 11's finding: a viewer's workspace picture and three concurrent PATCH /robots."""
+    data = Path(tempfile.mkdtemp(prefix="parcal-mixed-ws-"))
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
+    env.update(PARCAL_DATA_DIR=str(data), PARCAL_BOOTSTRAP_TOKEN=TOKEN, PARCAL_LOG_LEVEL="WARNING")
+    p = subprocess.Popen(
+        [PARCAL, "serve", "--no-worker", "--host", "127.0.0.1", "--port", str(port)],
+        env=env,
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=open(data / "serve.log", "wb"),  # noqa: SIM115
+    )
+    try:
+        base = f"http://127.0.0.1:{port}"
+        wait_up(base, [p])
+        _, vid, _, rid = seed(base, 20)
+        out: dict[str, Any] = {}
+
+        def ws() -> None:
+            t0 = time.perf_counter()
+            r = httpx.post(f"{base}/versions/{vid}/workspace.png", json={}, headers=H, timeout=600)
+            out["ws"] = (r.status_code, time.perf_counter() - t0)
+
+        def patch(k: int) -> None:
+            t0 = time.perf_counter()
+            r = httpx.patch(
+                f"{base}/robots/{rid}", json={"description": f"p{k}"}, headers=H, timeout=600
+            )
+            out[f"patch{k}"] = (r.status_code, time.perf_counter() - t0)
+
+        t = threading.Thread(target=ws)
+        t.start()
+        time.sleep(0.5)
+        ps = [threading.Thread(target=patch, args=(k,)) for k in range(3)]
+        for x in ps:
+            x.start()
+        for x in [*ps, t]:
+            x.join()
+        for k, (code, sec) in sorted(out.items()):
+            print(f"  {k:<8} {code}  {sec:7.2f} s")
+    finally:
+        os.killpg(p.pid, 15)
+        p.wait(30)
+        shutil.rmtree(data, ignore_errors=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--topology", choices=("sqlite", "pg", "both"), default="both")
+    ap.add_argument(
+        "--workspace-vs-patch",
+        action="store_true",
+        help="only: POST workspace.png {} and three concurrent PATCH /robots (SQLite)",
+    )
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--poses", type=int, default=500, help="poses of the calibration session")
+    ap.add_argument(
+        "--nice", default="10", help="PARCAL_COMPUTE_NICE of the workers; '0,10': both, in turn"
+    )
     args = ap.parse_args()
+    if args.workspace_vs_patch:
+        writes_during_workspace(args)
+        return
     with open("/proc/loadavg") as f:
         print(f"load average at start: {f.read().split()[0]}; cores: {os.cpu_count()}")
     print(
@@ -283,11 +344,13 @@ def main() -> None:
         f"nonlinear jobs on {args.poses} poses"
     )
     print(
-        f"{'topology':<34}{'phase':<6}{'req/s':>8}{'p50 ms':>8}{'p95 ms':>8}{'p99 ms':>8}"
-        f"{'max ms':>8}{'errors':>7}{'jobs':>6}"
+        f"{'topology':<36}{'nice':>5} {'phase':<6}{'req/s':>8}{'p50 ms':>8}{'p95 ms':>8}"
+        f"{'p99 ms':>8}{'max ms':>8}{'errors':>7}{'jobs':>6}"
     )
     tops = ("sqlite", "pg") if args.topology == "both" else (args.topology,)
-    for top in tops:
+    nices = [int(x) for x in str(args.nice).split(",")]
+    for top, nice in [(t, n) for t in tops for n in nices]:
+        args.nice = nice
         res = run_sqlite(args) if top == "sqlite" else run_pg(args)
         label = (
             "SQLite, serve + embedded worker"
@@ -298,7 +361,7 @@ def main() -> None:
             r = res[phase]
             jobs = str(res["jobs_done"]) if phase == "busy" else "-"
             print(
-                f"{label:<34}{phase:<6}{r['rps']:>8.0f}{r['p50']:>8.1f}{r['p95']:>8.1f}"
+                f"{label:<36}{nice:>5} {phase:<6}{r['rps']:>8.0f}{r['p50']:>8.1f}{r['p95']:>8.1f}"
                 f"{r['p99']:>8.1f}{r['max']:>8.0f}{r['errors']:>7.0f}{jobs:>6}"
             )
         sys.stdout.flush()

@@ -13,8 +13,9 @@ moment the lease is lost, a cancel is requested or the time limit passes.
   through the pipe (pickled). The child never touches the database and leaves
   with ``os._exit`` (no atexit handlers, no finalizers of inherited
   connections).
-* The child runs at a lower CPU priority (``nice``): on a shared host the API's
-  cheap reads and the worker's own heartbeat come first.
+* The child runs at a lower CPU priority (``nice``, its own session and
+  autogroup): on a shared host the API's cheap reads and the worker's own
+  heartbeat come first.
 * The child dies with its parent (``PR_SET_PDEATHSIG`` on Linux): a SIGKILLed
   worker leaves no orphan computing on.
 """
@@ -53,6 +54,22 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+def _lower_priority(nice: int) -> None:
+    """Run this process at ``nice`` - also against other sessions' processes.
+
+    With the kernel's autogroup scheduling (Linux desktop and many server kernels)
+    a nice value only counts inside its session's group; the API in another session
+    would still share the CPU half and half with this group. So the child starts its
+    own session (its own autogroup) and lowers the group's priority as well.
+    """
+    with contextlib.suppress(OSError):
+        os.setsid()  # the parent kills it by pid, and it dies with the parent
+    with contextlib.suppress(OSError), open("/proc/self/autogroup", "w") as f:
+        f.write(str(nice))
+    with contextlib.suppress(OSError):
+        os.nice(nice)
+
+
 class Isolated:
     """``fn(emit)`` running in a forked child; ``emit(obj)`` streams ``obj`` to the parent.
 
@@ -72,8 +89,7 @@ class Isolated:
                 os.close(r)
                 _die_with_parent(parent)
                 if nice > 0:  # the API and the heartbeat first, the long computation after
-                    with contextlib.suppress(OSError):
-                        os.nice(nice)
+                    _lower_priority(nice)
                 for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGHUP):
                     signal.signal(sig, signal.SIG_DFL)
                 signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides

@@ -724,7 +724,10 @@ def test_computation_runs_at_a_lower_cpu_priority(
     import calibration.api as api
 
     def report(*_: Any, **__: Any) -> Any:
-        raise api.CalibrationError(f"nice={os.nice(0)}")
+        group = "-"
+        if os.path.exists("/proc/self/autogroup"):  # autogroup kernels: the group's nice too
+            group = open("/proc/self/autogroup").read().split()[-1]  # noqa: SIM115
+        raise api.CalibrationError(f"nice={os.nice(0)} group={group}")
 
     monkeypatch.setattr(api, "calibrate", report)
     w = sqlite_world
@@ -732,4 +735,7 @@ def test_computation_runs_at_a_lower_cpu_priority(
     job_id = w.create_job(cid)
     assert execute(w.db, job_id, "w", HB) == "failed"
     err = json.loads(w.job(job_id).error_json or "{}")
-    assert err["detail"] == f"nice={min(os.nice(0) + HB.compute_nice, 19)}", err
+    nice, group = err["detail"].split()
+    assert nice == f"nice={min(os.nice(0) + HB.compute_nice, 19)}", err
+    if os.path.exists("/proc/self/autogroup"):
+        assert group == f"group={HB.compute_nice}", err
