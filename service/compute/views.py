@@ -220,6 +220,7 @@ _IK_BODY = body_schema(
         "T_base_platform": {
             "type": "array",
             "minItems": 1,
+            "items": {"type": "array", "items": {"type": ["number", "array"]}},
             "description": "one 4x4 pose or a list of them",
         }
     },
