@@ -303,16 +303,19 @@ def writes_during_workspace(args: argparse.Namespace) -> None:
             )
             out[f"patch{k}"] = (r.status_code, time.perf_counter() - t0)
 
-        t = threading.Thread(target=ws)
-        t.start()
-        time.sleep(0.5)
-        ps = [threading.Thread(target=patch, args=(k,)) for k in range(3)]
-        for x in ps:
-            x.start()
-        for x in [*ps, t]:
-            x.join()
-        for k, (code, sec) in sorted(out.items()):
-            print(f"  {k:<8} {code}  {sec:7.2f} s")
+        for round_ in ("first (cold)", "second"):
+            out.clear()
+            t = threading.Thread(target=ws)
+            t.start()
+            time.sleep(0.5)
+            ps = [threading.Thread(target=patch, args=(k,)) for k in range(3)]
+            for x in ps:
+                x.start()
+            for x in [*ps, t]:
+                x.join()
+            print(f" {round_}")
+            for k, (code, sec) in sorted(out.items()):
+                print(f"  {k:<8} {code}  {sec:7.2f} s")
     finally:
         os.killpg(p.pid, 15)
         p.wait(30)
