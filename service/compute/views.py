@@ -168,12 +168,35 @@ def fk(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
     }
 
 
-def ik(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
-    ikm = _mod("kinematics.ik")
-    require_finite(body, "")
+def _is_pose(m: Any) -> bool:
+    return (
+        isinstance(m, list)
+        and len(m) == 4
+        and all(
+            isinstance(row, list)
+            and len(row) == 4
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in row)
+            for row in m
+        )
+    )
+
+
+def _ik_poses(body: dict[str, Any]) -> list[Any]:
+    """``T_base_platform``: one 4x4 pose or a non-empty list of them (a ragged one is a 422)."""
     T = body.get("T_base_platform")
     if not isinstance(T, list) or not T:
         raise invalid("T_base_platform", "required: one 4x4 pose or a list of them")
+    if not _is_pose(T):
+        for p, pose in enumerate(T):
+            if not _is_pose(pose):
+                raise invalid(f"T_base_platform[{p}]", "must be a 4x4 matrix of numbers")
+    return T
+
+
+def ik(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    ikm = _mod("kinematics.ik")
+    require_finite(body, "")
+    T = _ik_poses(body)
     if np.ndim(T) == 3 and len(T) > max_poses:
         raise invalid("T_base_platform", f"{len(T)} poses; at most {max_poses} per request")
     try:
@@ -215,12 +238,12 @@ _FK_BODY = body_schema(
     },
     ("joint_values",),
 )
+_ROW4 = {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4}
+_POSE = {"type": "array", "items": _ROW4, "minItems": 4, "maxItems": 4}
 _IK_BODY = body_schema(
     {
         "T_base_platform": {
-            "type": "array",
-            "minItems": 1,
-            "items": {"type": "array", "items": {"type": ["number", "array"]}},
+            "oneOf": [_POSE, {"type": "array", "minItems": 1, "items": _POSE}],
             "description": "one 4x4 pose or a list of them",
         }
     },
@@ -279,6 +302,7 @@ for target in ("configurations", "versions"):
             settings: AppSettings,
             body: Annotated[dict[str, Any], Body(openapi_examples=_ik_examples())],
         ) -> Response:
+            _ik_poses(body)  # bad input: 422 before a compute process is taken
             doc = _read_robot(request, target, ident)
             return json_response(_compute(request, "ik", doc, body, settings.max_kinematics_poses))
 

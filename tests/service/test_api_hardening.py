@@ -229,6 +229,19 @@ def test_workspace_rotation_shape(backend: Backend) -> None:
         _problem(r, (422,), "R_base_platform")
 
 
+def test_ik_ragged_poses(backend: Backend) -> None:
+    """A ragged T_base_platform is a 422 naming the pose, not a numpy error (fuzz find)."""
+    op = backend.as_("operator")
+    _, cid = make_robot(op)
+    eye = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 650.0], [0, 0, 0, 1]]
+    ragged = [[0.0] * 5, [0.0] * 4, [0.0] * 4, [0.0] * 4]
+    for bad, field in (([ragged], "T_base_platform[0]"), ([eye, [1, 2]], "T_base_platform[1]")):
+        r = op.post(f"/configurations/{cid}/ik", json={"T_base_platform": bad})
+        _problem(r, (422,), field)
+    r = op.post(f"/configurations/{cid}/ik", json={"T_base_platform": eye})
+    assert r.status_code == 200, r.text
+
+
 def test_tag_put_twice_is_documented(backend: Backend) -> None:
     op = backend.as_("operator")
     _, cid = make_robot(op)
