@@ -38,8 +38,8 @@ lock-check: $(UV)
 # Refresh every lock: the project's (uv.lock), uv's own and the Dockerfile's build backend.
 lock: $(UV)
 	$(UV) lock --upgrade
-	$(UV) pip compile tools/uv.in --generate-hashes --universal -q -o tools/uv.lock
-	$(UV) pip compile tools/build.in --generate-hashes --universal -q -o tools/build.lock
+	$(UV) pip compile tools/uv.in --upgrade --generate-hashes --universal -q -o tools/uv.lock
+	$(UV) pip compile tools/build.in --upgrade --generate-hashes --universal -q -o tools/build.lock
 
 test: $(VENV)/.dev lock-check
 	$(BIN)/ruff check .
