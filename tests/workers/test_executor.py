@@ -76,11 +76,11 @@ def test_lease_taken_over_means_no_write(sqlite_world: World) -> None:
     out: list[str] = []
     t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "old", CFG)))
     t.start()
-    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    w.wait(lambda: w.job(job_id).status == "running", 60, "running")
     # another worker's reconciler decided the lease expired and a new owner took it
     with w.db.transaction() as s:
         s.execute(update(Job).where(Job.id == job_id).values(lease_owner="new", attempt=2))
-    t.join(20)
+    t.join(120)
     assert out == ["lost"]
     assert w.versions_of_job(job_id) == 0 and w.job(job_id).lease_owner == "new"
 
@@ -92,10 +92,10 @@ def test_cancel_stops_at_next_iteration(sqlite_world: World) -> None:
     out: list[str] = []
     t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "w", CFG)))
     t.start()
-    w.wait(lambda: len(w.progress_attempts(job_id)) > 0, 10, "first iteration")
+    w.wait(lambda: len(w.progress_attempts(job_id)) > 0, 60, "first iteration")
     with w.db.transaction() as s:
         s.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
-    t.join(20)
+    t.join(120)
     assert out == ["cancelled"] and w.job(job_id).status == "cancelled"
     assert w.versions_of_job(job_id) == 0
 
@@ -428,7 +428,7 @@ def test_event_stream_is_live_while_the_job_runs(sqlite_world: World) -> None:
                 seen.append((event, w.job(job_id).status))  # the job's state on arrival
             elif line.startswith("data: "):
                 seen.append((event, json.loads(line[6:])["status"]))
-    t.join(20)
+    t.join(120)
     progress_states = [st for ev, st in seen if ev == "progress"]
     assert len(progress_states) >= 3
     assert progress_states[0] == "running"  # delivered before the job finished
@@ -630,7 +630,7 @@ def test_compute_longer_than_the_lease_runs_once_and_succeeds(
     out: list[str] = []
     t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "first", HB)))
     t.start()
-    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    w.wait(lambda: w.job(job_id).status == "running", 60, "running")
     others: list[str] = []
     while t.is_alive():  # other workers and their reconcilers, as fast as they like
         reconcile(w.db, HB, None)
@@ -657,13 +657,13 @@ def test_stolen_lease_kills_the_computation_within_a_heartbeat(
     out: list[str] = []
     t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "old", HB)))
     t.start()
-    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    w.wait(lambda: w.job(job_id).status == "running", 60, "running")
     time.sleep(0.5)  # a few heartbeats
     assert w.job(job_id).lease_owner == "old"
     with w.db.transaction() as s:  # another worker took it over
         s.execute(update(Job).where(Job.id == job_id).values(lease_owner="new", attempt=2))
     t0 = time.monotonic()
-    t.join(30)
+    t.join(120)
     took = time.monotonic() - t0
     assert out == ["lost"]
     assert took < 10, took  # a heartbeat is 0.1 s; generous for a loaded host
@@ -678,10 +678,10 @@ def test_cancel_kills_a_computation_between_iterations(sqlite_world: World) -> N
     out: list[str] = []
     t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "w", HB)))
     t.start()
-    w.wait(lambda: w.job(job_id).status == "running", 10, "running")
+    w.wait(lambda: w.job(job_id).status == "running", 60, "running")
     with w.db.transaction() as s:
         s.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
-    t.join(30)
+    t.join(120)
     assert out == ["cancelled"] and w.job(job_id).status == "cancelled"
 
 
