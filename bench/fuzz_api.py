@@ -13,7 +13,7 @@ and exits non-zero on any failure, error or timeout.
 
 ``DELETE /tokens/{token_id}`` is left out: it would revoke the run's own token.
 
-Run: ``.venv/bin/python -m bench.fuzz_api [--max-examples 6] [--seed 1] [--workers 2]``.
+Run: ``.venv/bin/python -m bench.fuzz_api [--max-examples 6] [--seed 1] [--workers 1]``.
 """
 
 from __future__ import annotations
@@ -223,7 +223,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--max-examples", type=int, default=6, help="cases per operation and phase")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--workers", type=int, default=2)
+    # one worker: with two, hypothesis's ast.parse in two threads trips CPython 3.11's
+    # "AST constructor recursion depth mismatch" (SystemError) - an error of the fuzzer
+    ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--timeout", type=float, default=180.0, help="cut the run after this, s")
     ap.add_argument("--tail", type=int, default=6000, help="characters of output on failure")
     ap.add_argument("--include-path-regex", default=None, help="only these operations")
