@@ -55,7 +55,7 @@ lint: $(VENV)/.dev
 # Hypothesis at random with many examples (CI replays derandomised examples), plus a
 # bounded schemathesis run against the OpenAPI document.
 fuzz: $(VENV)/.dev
-	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest -n 2 -q -m "not slow" -p no:cacheprovider tests/kinematics tests/calibration
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest -n 2 -q -m hypothesis -p no:cacheprovider tests
 	$(BIN)/python -m bench.fuzz_api
 
 chaos: $(VENV)/.dev
