@@ -47,8 +47,8 @@ def test_parcal_demo_command_runs_the_whole_workflow() -> None:
 def test_demo_deployment_confirmed_by_the_controller(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    for k, v in GENEROUS.items():
-        monkeypatch.setenv(k, v)
+    for name, value in GENEROUS.items():
+        monkeypatch.setenv(name, value)
     lines: list[str] = []
     res = run_demo(
         tmp_path,

@@ -265,7 +265,7 @@ def test_lost_ack_then_retried_commit_activates_once() -> None:
         handle = ctl._handle
         dropped: list[int] = []
 
-        def lossy_handle(mtype, ident, body):  # type: ignore[no-untyped-def]
+        def lossy_handle(mtype: ap.MsgType, ident: int, body: bytes) -> bytes | None:
             out = handle(mtype, ident, body)
             if mtype == ap.MsgType.COMMIT and not dropped and ctl.stats.activations == 1:
                 dropped.append(ident)
@@ -290,15 +290,20 @@ def test_slow_controller_replies_are_waited_for_within_the_deadline() -> None:
         gw.connect()
         slow = ctl.joint_values
 
-        def busy():  # type: ignore[no-untyped-def]
+        def busy() -> np.ndarray:
             time.sleep(0.6)
             return slow()
 
         ctl.joint_values = busy  # type: ignore[method-assign]
         q = gw.read_encoders()
         assert q.shape == (3,) and np.isfinite(q).all()
+
         # and beyond an (injected) deadline it is a clear timeout naming the tries
-        ctl.joint_values = lambda: (time.sleep(3.0), slow())[1]  # type: ignore[method-assign]
+        def very_busy() -> np.ndarray:
+            time.sleep(3.0)
+            return slow()
+
+        ctl.joint_values = very_busy  # type: ignore[method-assign]
         from clients.powercube.gateway import ControllerTimeout
 
         with (

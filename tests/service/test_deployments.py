@@ -655,7 +655,9 @@ def test_one_deadline_for_the_run_and_an_unverified_push_is_retried(
     did = r.json()["id"]
     sim = controller.sim
     handle = sim._handle
-    sim._handle = lambda t, i, body: None if t == ap.MsgType.COMMIT else handle(t, i, body)  # type: ignore[method-assign]
+    sim._handle = lambda mtype, ident, body: (  # type: ignore[method-assign]
+        None if mtype == ap.MsgType.COMMIT else handle(mtype, ident, body)
+    )
     t0 = time.monotonic()
     with pytest.raises(dsvc.DeploymentRetry, match="not verified"):
         dsvc.run_deployment(b.db.write, did, final=False, deadline_s=5.0)
@@ -673,7 +675,9 @@ def test_one_deadline_for_the_run_and_an_unverified_push_is_retried(
         f"/configurations/{cid}/deployments", json={"version": "v2", "controller": controller.url}
     )
     did2 = r.json()["id"]
-    sim._handle = lambda t, i, body: None if t == ap.MsgType.COMMIT else handle(t, i, body)  # type: ignore[method-assign]
+    sim._handle = lambda mtype, ident, body: (  # type: ignore[method-assign]
+        None if mtype == ap.MsgType.COMMIT else handle(mtype, ident, body)
+    )
     assert dsvc.run_deployment(b.db.write, did2, final=True, deadline_s=5.0) == "failed"
     d2 = api.get(f"/deployments/{did2}").json()
     assert d2["detail"].startswith("not verified after") and "COMMIT" in d2["detail"], d2
