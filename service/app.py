@@ -184,6 +184,18 @@ def _problem_codes(
         codes.append(("409", "the Idempotency-Key was used for another request"))
     if params or op.get("requestBody"):
         codes.append(("422", "invalid input: the errors name each field and the reason"))
+    if path not in PUBLIC_PATHS:
+        # the failed-auth limiter (service.auth.authn): before the token is looked up
+        codes.append(("429", "too many failed authentications from this address (Retry-After)"))
+    if path not in PUBLIC_PATHS or path == "/health/ready":
+        # every authenticated operation reads the database (at least the token)
+        codes.append(
+            (
+                "503",
+                "the database connection was lost or refused, or a dependency is busy "
+                "(Retry-After)",
+            )
+        )
     return codes
 
 
@@ -229,6 +241,10 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         },
     }
     problem_ref = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    retry_after = {
+        "description": "seconds to wait before trying again",
+        "schema": {"type": "integer", "minimum": 0},
+    }
     roles = _route_roles(app)
     for path, ops in schema.get("paths", {}).items():
         for method, op in ops.items():
@@ -243,6 +259,8 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
                 if code[0] in "45" and isinstance(resp, dict):
                     resp.setdefault("description", "problem")
                     resp["content"] = problem_ref
+                    if code in ("429", "503"):
+                        resp.setdefault("headers", {})["Retry-After"] = retry_after
     for name in ("HTTPValidationError", "ValidationError"):  # replaced by Problem
         schema["components"]["schemas"].pop(name, None)
     app.openapi_schema = schema

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import DateTime, Engine, create_engine, event, text
+from sqlalchemy.engine import ExceptionContext
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
@@ -76,13 +77,34 @@ def make_engine(settings: Settings) -> Engine:
         )
         _configure_sqlite(engine)
         return engine
-    return create_engine(
+    engine = create_engine(
         url,
         echo=settings.sql_echo,
         pool_size=settings.db_pool_size,
         max_overflow=settings.db_max_overflow,
         pool_pre_ping=True,
     )
+    event.listen(engine, "handle_error", _mark_disconnect)
+    return engine
+
+
+def _mark_disconnect(ctx: ExceptionContext) -> None:
+    """Treat a cut connection as a disconnect, so the pool drops it and reconnects.
+
+    psycopg 3 reports ``pg_terminate_backend`` as ``AdminShutdown`` (SQLSTATE
+    57P01) on a connection it does not yet mark broken; SQLAlchemy's dialect
+    then keeps the connection. Marking it a disconnect invalidates it and every
+    older pooled connection (pre-ping would find each one dead, one by one).
+    """
+    from service.problems import db_connection_lost
+
+    if ctx.is_disconnect or ctx.original_exception is None:
+        return
+    orig = ctx.original_exception
+    state = getattr(orig, "sqlstate", None)
+    lost = isinstance(state, str) and state.startswith(("08", "57P01", "57P02", "57P03"))
+    if lost or (state is None and db_connection_lost(orig)):
+        ctx.is_disconnect = True
 
 
 def _configure_sqlite(engine: Engine) -> None:

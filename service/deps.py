@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated
 
@@ -15,9 +17,10 @@ from service.auth.service import Principal, hash_token
 from service.common.http import Page
 from service.common.types import MAX_ID
 from service.db import Database
-from service.problems import Problem
+from service.problems import Problem, db_connection_lost
 from service.settings import Settings
 
+log = logging.getLogger("parcal.service")
 _READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 
@@ -42,8 +45,31 @@ async def get_session(request: Request) -> AsyncIterator[Session]:
     """
     db = get_database(request)
     factory = db.read if request.method in _READ_METHODS else db.write
-    with factory() as session:
+    session = factory()
+    try:
         yield session
+    finally:
+        _close(session)
+
+
+def _close(session: Session) -> None:
+    """Close ``session``; a failure here must not escape.
+
+    The teardown runs after the response is sent: an error raised now (the rollback
+    of a connection that ``pg_terminate_backend`` cut after the commit) cannot become a
+    problem response, and uvicorn would close the keep-alive connection under the
+    client's next request instead (docs/chaos.md, finding 1). The connection is
+    invalidated, so the pool opens a fresh one.
+    """
+    try:
+        session.close()
+    except Exception as exc:
+        if db_connection_lost(exc):
+            log.warning("database connection lost at the end of a request: %s", exc)
+        else:
+            log.exception("closing a database session failed")
+        with contextlib.suppress(Exception):
+            session.invalidate()
 
 
 DbSession = Annotated[Session, Depends(get_session)]

@@ -15,7 +15,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from sqlalchemy.exc import DataError
+from sqlalchemy.exc import DataError, DBAPIError, InterfaceError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
@@ -118,6 +118,41 @@ def unavailable(detail: str, retry_after_s: int, title: str = "Service unavailab
     """503 with ``Retry-After`` (seconds): the server is busy, try again later."""
     return Problem(
         503, title, detail, slug="unavailable", headers={"Retry-After": str(int(retry_after_s))}
+    )
+
+
+#: Retry-After (seconds) of a 503 for a lost or refused database connection.
+DB_RETRY_AFTER_S = 1
+
+#: SQLSTATE classes of a lost connection: 08 connection exception, 57P01-03 admin /
+#: crash shutdown, cannot connect now (PostgreSQL's pg_terminate_backend is 57P01).
+_LOST_SQLSTATES = ("08", "57P01", "57P02", "57P03")
+
+
+def db_connection_lost(exc: BaseException) -> bool:
+    """True for a database error that a retry on a fresh connection can fix.
+
+    ``DBAPIError.connection_invalidated`` (SQLAlchemy saw a disconnect), any
+    ``InterfaceError`` or ``OperationalError`` (connection cut, server shutting
+    down, SQLite busy), and a DBAPI error whose SQLSTATE names a lost connection.
+    """
+    if isinstance(exc, DBAPIError):
+        if exc.connection_invalidated or isinstance(exc, InterfaceError | OperationalError):
+            return True
+        exc = exc.orig if isinstance(exc.orig, BaseException) else exc
+    state = getattr(exc, "sqlstate", None) or getattr(exc, "pgcode", None)
+    if isinstance(state, str) and state.startswith(_LOST_SQLSTATES):
+        return True
+    return type(exc).__name__ in ("OperationalError", "InterfaceError") and type(
+        exc
+    ).__module__.startswith(("psycopg", "sqlite3"))
+
+
+def db_unavailable() -> Problem:
+    return unavailable(
+        "the database connection was lost or refused; try again shortly",
+        DB_RETRY_AFTER_S,
+        title="Database unavailable",
     )
 
 
@@ -229,7 +264,21 @@ def install_handlers(app: FastAPI) -> None:
             request,
         )
 
+    async def on_db_error(request: Request, exc: Exception) -> Response:
+        if db_connection_lost(exc):
+            # the engine invalidated the connection (service.db: handle_error), so the
+            # pool reconnects; the client retries after Retry-After
+            log.warning(
+                "database connection lost: %s",
+                str(exc).partition("\n")[0],
+                extra={"path": request.url.path},
+            )
+            return problem_response(db_unavailable(), request)
+        return await on_error(request, exc)
+
     async def on_error(request: Request, exc: Exception) -> Response:
+        if db_connection_lost(exc):  # a raw DBAPI error (not wrapped by SQLAlchemy)
+            return await on_db_error(request, exc)
         log.exception("unhandled error", extra={"path": request.url.path})
         return problem_response(
             Problem(500, "Internal server error", "an unexpected error occurred; see the logs"),
@@ -240,4 +289,11 @@ def install_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, on_validation)
     app.add_exception_handler(StarletteHTTPException, on_http)
     app.add_exception_handler(DataError, on_data_error)
+    app.add_exception_handler(DBAPIError, on_db_error)
+    try:  # a raw driver error that escaped SQLAlchemy's wrapping
+        import psycopg
+    except ImportError:  # pragma: no cover - SQLite-only install
+        pass
+    else:
+        app.add_exception_handler(psycopg.Error, on_db_error)
     app.add_exception_handler(Exception, on_error)

@@ -83,6 +83,11 @@ class Settings(BaseSettings):
     compute_timeout_s: float = Field(
         default=60.0, gt=0.0, description="Time limit of one FK/IK/workspace request (504)."
     )
+    compute_prewarm: bool = Field(
+        default=True,
+        description="Start the compute processes when the server starts (their imports take "
+        "seconds), not on the first FK/IK/workspace request; tests turn it off.",
+    )
 
     def resolved_database_url(self) -> str:
         """The database URL, defaulting to a SQLite file in the data directory."""

@@ -9,6 +9,7 @@ views parse themselves -- is checked the same way, with a problem naming the fie
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Coroutine
 from typing import Any
 
@@ -17,7 +18,10 @@ from fastapi.routing import APIRoute
 from starlette.responses import Response
 
 from service.common.jsonutil import parse_json
-from service.problems import Problem
+from service.problems import Problem, db_connection_lost
+
+log = logging.getLogger("parcal.service")
+_RETRY_METHODS = frozenset({"GET", "HEAD"})
 
 
 class BodyProblem(HTTPException):
@@ -45,6 +49,15 @@ class StrictRoute(APIRoute):
         handler = super().get_route_handler()
 
         async def strict_handler(request: Request) -> Response:
+            try:
+                return await handler(StrictRequest(request.scope, request.receive))
+            except Exception as exc:
+                # a read that lost its database connection (pg_terminate_backend, a
+                # failover) is repeated once on a fresh one; a write is not (it may
+                # have committed): the handlers answer 503 with Retry-After
+                if request.method not in _RETRY_METHODS or not db_connection_lost(exc):
+                    raise
+                log.warning("database connection lost; repeating %s once", request.url.path)
             return await handler(StrictRequest(request.scope, request.receive))
 
         return strict_handler

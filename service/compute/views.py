@@ -264,7 +264,10 @@ _WORKSPACE_BODY = body_schema(
 )
 
 BUSY: dict[int | str, dict[str, Any]] = {
-    503: {"description": "every compute process is busy (see Retry-After)"},
+    503: {
+        "description": "every compute process is busy, a compute process died, or the "
+        "database connection was lost (see Retry-After)"
+    },
     504: {"description": "the computation was stopped at PARCAL_COMPUTE_TIMEOUT_S"},
 }
 
