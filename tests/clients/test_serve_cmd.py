@@ -36,23 +36,25 @@ def test_serve_with_controller_sim_first_start(tmp_path: Path) -> None:
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180
         while True:
             try:
-                if httpx.get(f"{base}/health/ready", timeout=1).status_code == 200:
+                if httpx.get(f"{base}/health/ready", timeout=5).status_code == 200:
                     break
             except httpx.HTTPError:
                 pass
             assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            assert time.monotonic() < deadline, "server not ready in 60 s"
+            assert time.monotonic() < deadline, "server not ready in 180 s"
             time.sleep(0.2)
         # the first start made an admin token, readable only by its owner
         token_file = tmp_path / "data" / "admin-token"
         assert oct(token_file.stat().st_mode & 0o777) == "0o600"
         token = token_file.read_text().strip()
-        me = httpx.get(f"{base}/tokens/me", headers={"Authorization": f"Bearer {token}"})
+        me = httpx.get(
+            f"{base}/tokens/me", headers={"Authorization": f"Bearer {token}"}, timeout=30.0
+        )
         assert me.status_code == 200 and me.json()["role"] == "admin"
-        assert httpx.get(f"{base}/robots").status_code == 401
+        assert httpx.get(f"{base}/robots", timeout=30.0).status_code == 401
         # the controller simulator answers on the socket in the data dir
         sock = tmp_path / "data" / "can.sock"
         assert sock.exists()

@@ -404,7 +404,9 @@ def test_every_service_starts_as_compose_would_run_it(
         ready = httpx.get(f"{base}/health/ready", timeout=10).json()
         assert ready["checks"]["database"]["dialect"] == "postgresql", ready
         assert ready["checks"]["broker"]["status"] == "ok", ready
-        me = httpx.get(f"{base}/tokens/me", headers={"Authorization": f"Bearer {TOKEN}"})
+        me = httpx.get(
+            f"{base}/tokens/me", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30.0
+        )
         assert me.status_code == 200 and me.json()["role"] == "admin", me.text
     finally:
         results = {c.name: stack.stop(c) for c in reversed(started)}

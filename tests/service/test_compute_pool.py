@@ -75,7 +75,9 @@ def _serve(tmp_path: Path, **settings: Any) -> Iterator[Server]:
             break
         time.sleep(0.05)
     base = f"http://127.0.0.1:{port}"
-    r = httpx.post(f"{base}/robots", json={"name": "pool", "robot": robot_doc()}, headers=H)
+    r = httpx.post(
+        f"{base}/robots", json={"name": "pool", "robot": robot_doc()}, headers=H, timeout=30.0
+    )
     assert r.status_code == 201, r.text
     srv = Server(base, app, int(r.json()["configuration"]["id"]), int(r.json()["id"]))
     try:
@@ -129,7 +131,9 @@ def test_full_pool_answers_503_with_retry_after(server: Server) -> None:
     assert int(r.headers["retry-after"]) >= 1
     assert "busy" in r.json()["detail"]
     # a cheap read is not affected
-    assert httpx.get(f"{server.base}/robots/{server.rid}", headers=H).status_code == 200
+    assert (
+        httpx.get(f"{server.base}/robots/{server.rid}", headers=H, timeout=30.0).status_code == 200
+    )
     server.app.state.compute_pool.close()
     t.join(30)
 
@@ -171,9 +175,10 @@ def test_real_routes_through_the_pool(tmp_path: Path) -> None:
             f"{srv.base}/configurations/{srv.cid}/workspace.png",
             json={"n_samples": 100_000},
             headers=H,
+            timeout=30.0,
         )
         assert r.status_code == 422  # bounded before a process is taken
-        r = httpx.post(f"{srv.base}/configurations/999999/fk", json={}, headers=H)
+        r = httpx.post(f"{srv.base}/configurations/999999/fk", json={}, headers=H, timeout=30.0)
         assert r.status_code == 404
 
 

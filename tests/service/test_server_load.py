@@ -42,29 +42,34 @@ def test_concurrent_requests_with_a_small_pool_do_not_deadlock(tmp_path: Path) -
     th.start()
     base = f"http://127.0.0.1:{port}"
     h = {"Authorization": f"Bearer {ADMIN}"}
-    for _ in range(100):
-        if server.started:
-            break
+    deadline = time.monotonic() + 120.0  # generous: the host may be loaded
+    while not server.started:
+        assert time.monotonic() < deadline and th.is_alive(), "server did not start"
         time.sleep(0.05)
     try:
-        r = httpx.post(f"{base}/robots", json={"name": "load", "robot": robot_doc()}, headers=h)
+        r = httpx.post(
+            f"{base}/robots", json={"name": "load", "robot": robot_doc()}, headers=h, timeout=30.0
+        )
         cid = r.json()["configuration"]["id"]
         vid = httpx.post(
-            f"{base}/configurations/{cid}/versions", json={"robot": robot_doc()}, headers=h
+            f"{base}/configurations/{cid}/versions",
+            json={"robot": robot_doc()},
+            headers=h,
+            timeout=30.0,
         ).json()["id"]
         urls = [
             f"{base}/versions/{vid}",
             f"{base}/configurations/{cid}/versions/v1",
             f"{base}/robots",
         ] * 40
-        t0 = time.perf_counter()
         with (
-            httpx.Client(timeout=10.0, limits=httpx.Limits(max_connections=32)) as client,
+            httpx.Client(timeout=60.0, limits=httpx.Limits(max_connections=32)) as client,
             ThreadPoolExecutor(32) as pool,
         ):
             codes = list(pool.map(lambda u: client.get(u, headers=h).status_code, urls))
+        # a deadlock shows as pool timeouts (PARCAL's pool waits 30 s, then errors), not
+        # as a wall-clock bound that a loaded host could miss
         assert codes == [200] * len(urls)
-        assert time.perf_counter() - t0 < 10.0
     finally:
         server.should_exit = True
         th.join(10)

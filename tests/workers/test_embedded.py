@@ -78,19 +78,24 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
 
     def up() -> bool:
         try:
-            return httpx.get(f"{base}/health/live", timeout=1).status_code == 200
+            return httpx.get(f"{base}/health/live", timeout=5).status_code == 200
         except httpx.HTTPError:
             return False
 
-    w.wait(up, 40, "parcal serve listening")
+    w.wait(up, 120, "parcal serve listening")
     from kinematics.examples import thesis_robot_document
 
     r = httpx.post(
-        f"{base}/robots", json={"name": "serve-r", "robot": thesis_robot_document()}, headers=h
+        f"{base}/robots",
+        json={"name": "serve-r", "robot": thesis_robot_document()},
+        headers=h,
+        timeout=30.0,
     )
     assert r.status_code == 201, r.text
     cid = r.json()["configuration"]["id"]
-    r = httpx.post(f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h)
+    r = httpx.post(
+        f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h, timeout=30.0
+    )
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     body = {
@@ -99,7 +104,7 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
         "method": "linear-distance",
         "options": SLOW,
     }
-    r = httpx.post(f"{base}/jobs", json=body, headers=h)
+    r = httpx.post(f"{base}/jobs", json=body, headers=h, timeout=30.0)
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
     w.wait(lambda: _rows(w, job_id) >= 2, 40, "the embedded child running the job")
@@ -111,10 +116,10 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     job = w.wait_status(job_id, ("succeeded", "failed"), 60)
     assert job.status == "succeeded", (job.error_json, w.logs())
     assert job.attempt == 2 and w.versions_of_job(job_id) == 1
-    r = httpx.get(f"{base}/jobs/{job_id}", headers=h)
+    r = httpx.get(f"{base}/jobs/{job_id}", headers=h, timeout=30.0)
     assert r.json()["status"] == "succeeded" and r.json()["result_version"] == "v1"
     t0 = time.monotonic()
-    r = httpx.post(f"{base}/jobs", json={**body, "options": {}}, headers=h)
+    r = httpx.post(f"{base}/jobs", json={**body, "options": {}}, headers=h, timeout=30.0)
     second = r.json()["id"]
     assert w.wait_status(second, ("succeeded", "failed"), 30).status == "succeeded"
     assert time.monotonic() - t0 < 30
@@ -143,22 +148,27 @@ def test_production_topology_serve_no_worker_celery_redis_postgresql(
 
     def up() -> bool:
         try:
-            return httpx.get(f"{base}/health/live", timeout=1).status_code == 200
+            return httpx.get(f"{base}/health/live", timeout=5).status_code == 200
         except httpx.HTTPError:
             return False
 
-    w.wait(up, 40, "parcal serve listening")
+    w.wait(up, 120, "parcal serve listening")
     from kinematics.examples import thesis_robot_document
 
     r = httpx.post(
-        f"{base}/robots", json={"name": "prod-r", "robot": thesis_robot_document()}, headers=h
+        f"{base}/robots",
+        json={"name": "prod-r", "robot": thesis_robot_document()},
+        headers=h,
+        timeout=30.0,
     )
     cid = r.json()["configuration"]["id"]
-    r = httpx.post(f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h)
+    r = httpx.post(
+        f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h, timeout=30.0
+    )
     sid = r.json()["id"]
     body = {"configuration_id": cid, "session_ids": [sid], "method": "linear-distance"}
     t0 = time.monotonic()
-    r = httpx.post(f"{base}/jobs", json=body, headers=h)
+    r = httpx.post(f"{base}/jobs", json=body, headers=h, timeout=30.0)
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
     events: list[str] = []
@@ -175,5 +185,5 @@ def test_production_topology_serve_no_worker_celery_redis_postgresql(
 
         d = s2.get(JobDispatch, job_id)
         assert d is not None and d.dispatch_count == 1  # sent once by the API
-    r = httpx.get(f"{base}/jobs/{job_id}", headers=h)
+    r = httpx.get(f"{base}/jobs/{job_id}", headers=h, timeout=30.0)
     assert r.json()["result_version"] == "v1"

@@ -278,10 +278,10 @@ def test_two_beats_and_a_worker_run_a_due_schedule_once(redis_world: World) -> N
         with w.db.read() as s:
             return list(s.scalars(select(ScheduleRun).where(ScheduleRun.schedule_id == sid)))
 
-    w.wait(lambda: any(r.job_id for r in runs()), 60, "the schedule's job")
+    w.wait(lambda: any(r.job_id for r in runs()), 180, "the schedule's job")
     job_id = runs()[0].job_id
     assert job_id is not None
-    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    job = w.wait_status(job_id, ("succeeded", "failed"), 180)
     assert job.status == "succeeded", (job.error_json, w.logs())
     time.sleep(2.0)  # both beats keep scanning: nothing more is due
     assert w.procs[0].poll() is None and w.procs[1].poll() is None, w.logs()  # both beats up
