@@ -49,6 +49,10 @@ class ComputeCrashed(RuntimeError):
     """The compute process died (or failed to start) while serving the request."""
 
 
+class ComputeFailed(RuntimeError):
+    """The computation raised an unexpected error (its text and traceback in ``args[0]``)."""
+
+
 class _Slot:
     def __init__(self, env: dict[str, str]) -> None:
         self.env = env
@@ -110,7 +114,7 @@ class _Slot:
         if kind == "problem":
             status, title, detail, slug, errors, headers, extra = msg[1:]
             raise Problem(status, title, detail, slug=slug, errors=errors, headers=headers, **extra)
-        raise RuntimeError(f"compute process: {msg[1]}")
+        raise ComputeFailed(f"compute process: {msg[1]}")
 
 
 class ComputePool:
@@ -146,7 +150,8 @@ class ComputePool:
     def run(self, target: str, *args: Any, timeout_s: float | None = None) -> Any:
         """``target(*args)`` in a compute process; raises PoolFull, ComputeTimeout, ComputeCrashed.
 
-        A :class:`service.problems.Problem` raised by ``target`` is raised here.
+        A :class:`service.problems.Problem` raised by ``target`` is raised here, and so is
+        a 422 for its ``ValueError`` (input errors); anything else is :class:`ComputeFailed`.
         """
         slot = self._acquire()
         limit = self.timeout_s if timeout_s is None else timeout_s

@@ -14,9 +14,12 @@ computed, and every writer of the service waited). All processes busy: 503 with
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
+import logging
 import re
+from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 import numpy as np
@@ -28,14 +31,43 @@ from service.common.examples import body_schema, ex
 from service.common.jsonutil import json_response, nan_to_none, require_finite
 from service.common.routing import StrictRoute
 from service.common.types import PathId
-from service.compute.pool import ComputeCrashed, ComputeTimeout, PoolFull, pool_for
+from service.compute.pool import (
+    ComputeCrashed,
+    ComputeFailed,
+    ComputeTimeout,
+    PoolFull,
+    pool_for,
+)
 from service.db import Database
 from service.deps import AppSettings, Viewer
 from service.problems import Problem, invalid, not_implemented, unavailable
 from service.robots.service import get_configuration
 from service.versions.service import get_version
 
-router = APIRouter(tags=["kinematics"], route_class=StrictRoute)
+log = logging.getLogger("parcal.service")
+
+
+@contextlib.asynccontextmanager
+async def _prewarm(app: Any) -> AsyncIterator[None]:
+    """Start the compute processes with the server (``PARCAL_COMPUTE_PREWARM``).
+
+    Their imports (numpy, the kinematics, matplotlib) took 21 s on a cold, loaded
+    host; started here they import while the server comes up, and the first FK/IK
+    request does not wait. ``pool_for`` only spawns them (no waiting here). Off,
+    the pool starts on the first compute request, as before.
+    """
+    if app.state.settings.compute_prewarm:
+        pool_for(app)
+    try:
+        yield
+    finally:
+        pool = getattr(app.state, "compute_pool", None)
+        if pool is not None:
+            pool.close()
+            app.state.compute_pool = None
+
+
+router = APIRouter(tags=["kinematics"], route_class=StrictRoute, lifespan=_prewarm)
 
 
 def _mod(name: str) -> Any:
@@ -90,6 +122,11 @@ def _compute(request: Request, kind: str, *args: Any) -> Any:
         ) from None
     except ComputeCrashed as exc:
         raise unavailable(f"the computation failed: {exc}; try again", 2) from None
+    except ComputeFailed as exc:  # a bug, not the input (input errors are 422s)
+        log.error("compute %s failed: %s", kind, exc, extra={"path": request.url.path})
+        raise Problem(
+            500, "Internal server error", "the computation failed unexpectedly; see the logs"
+        ) from None
 
 
 def fk_job(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:

@@ -2,7 +2,9 @@
 
 Reads ``("module:function", args)`` from the socket ``FD``, answers ``("ok",
 value)``, ``("problem", ...)`` (a :class:`service.problems.Problem`, field by
-field: exceptions with keyword arguments do not pickle) or ``("error", text)``.
+field: exceptions with keyword arguments do not pickle; a ``ValueError`` -- the
+kinematics' and calibration's input errors, ``CalibrationError`` among them -- is a
+422 naming its field) or ``("error", text)`` for anything unexpected (a 500).
 Exits at end of file (the API process is gone) and when its parent dies.
 """
 
@@ -11,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import os
+import re
 import signal
 import sys
 import threading
@@ -53,6 +56,24 @@ def _resolve(target: str) -> Any:
     return getattr(importlib.import_module(module), name)
 
 
+def input_error_field(exc: ValueError) -> tuple[str, str]:
+    """(field, reason) of an input error raised by the kinematics or calibration code.
+
+    ``CalibrationError`` and friends carry ``field`` and ``reason``; a plain
+    ``ValueError("joint_values[0]: ...")`` names the field in its message; anything
+    else is about the request ``body``.
+    """
+    field = getattr(exc, "field", "") or ""
+    reason = getattr(exc, "reason", "") or ""
+    msg = str(exc)
+    if field and reason:
+        return str(field), str(reason)
+    m = re.match(r"^([A-Za-z_][\w.\[\]]*): (.*)$", msg, re.S)
+    if m:
+        return m[1], m[2]
+    return (str(field) or "body"), msg or type(exc).__name__
+
+
 def serve(conn: Connection) -> None:
     from service.problems import Problem
 
@@ -66,6 +87,18 @@ def serve(conn: Connection) -> None:
             out: tuple[Any, ...] = ("ok", _resolve(target)(*args))
         except Problem as p:
             out = ("problem", p.status, p.title, p.detail, p.slug, p.errors, p.headers, p.extra)
+        except ValueError as exc:  # CalibrationError, ModelValidationError, ...: bad input
+            field, reason = input_error_field(exc)
+            out = (
+                "problem",
+                422,
+                "Invalid input",
+                f"{field}: {reason}",
+                "invalid-input",
+                [{"field": field, "reason": reason}],
+                {},
+                {},
+            )
         except Exception as exc:
             out = ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=5)}")
         conn.send(out)

@@ -8,6 +8,7 @@ migrations only. Tests use unique robot names, so they do not depend on order.
 from __future__ import annotations
 
 import copy
+import os
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -24,6 +25,10 @@ from service.settings import Settings
 from tests.conftest import POSTGRES_URL, require_server
 
 ADMIN = "pcl_test-bootstrap-admin-token-0123456789"
+
+# the apps of the tests start their compute processes on the first compute request, not
+# at every TestClient/uvicorn start-up (tests that test the prewarm pass it explicitly)
+os.environ.setdefault("PARCAL_COMPUTE_PREWARM", "0")
 
 
 @dataclass

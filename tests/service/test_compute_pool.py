@@ -32,6 +32,19 @@ H = {"Authorization": f"Bearer {ADMIN}"}
 SLOW = "tests.service.test_compute_pool:slow_fk"
 
 
+def bad_input_fk(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    """Runs in a compute process: the input errors the numerics raise."""
+    from calibration.api import CalibrationError
+
+    if body["raise"] == "calibration":
+        raise CalibrationError("5 poses are too few", field="sessions")
+    if body["raise"] == "value-with-field":
+        raise ValueError("joint_values[2][1]: outside the joint limits")
+    if body["raise"] == "value":
+        raise ValueError("the leg cannot reach the platform")
+    raise KeyError("a bug")
+
+
 def slow_fk(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
     """Runs in a compute process: sleep ``body['sleep_s']``, then answer."""
     time.sleep(float(body["sleep_s"]))
@@ -70,9 +83,9 @@ def _serve(tmp_path: Path, **settings: Any) -> Iterator[Server]:
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
-    for _ in range(400):
-        if server.started:
-            break
+    deadline = time.monotonic() + 120.0  # generous: the host may be loaded
+    while not server.started:
+        assert time.monotonic() < deadline and th.is_alive(), "server did not start"
         time.sleep(0.05)
     base = f"http://127.0.0.1:{port}"
     r = httpx.post(
@@ -202,3 +215,41 @@ def test_pool_outlives_the_request_thread_that_started_it() -> None:
         assert out["converged"] == [True]
     finally:
         pool.close()
+
+
+def test_input_errors_in_a_compute_process_are_422_naming_the_field(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.compute.views as views
+
+    monkeypatch.setitem(views.TARGETS, "fk", "tests.service.test_compute_pool:bad_input_fk")
+    for srv in _serve(tmp_path, compute_workers=1, compute_timeout_s=600.0):
+        for kind, field, reason in [
+            ("calibration", "sessions", "5 poses are too few"),
+            ("value-with-field", "joint_values[2][1]", "outside the joint limits"),
+            ("value", "body", "the leg cannot reach the platform"),
+        ]:
+            r = srv.post_fk({"raise": kind})
+            assert r.status_code == 422, r.text  # before: RuntimeError -> 500
+            assert r.headers["content-type"].startswith("application/problem+json")
+            assert r.json()["errors"] == [{"field": field, "reason": reason}]
+        r = srv.post_fk({"raise": "bug"})  # genuinely unexpected: still a 500 problem
+        assert r.status_code == 500, r.text
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert "KeyError" not in r.text  # the traceback goes to the log, not the client
+
+
+@pytest.mark.parametrize("prewarm", [True, False])
+def test_the_pool_is_started_with_the_server_when_prewarm_is_on(
+    tmp_path: Path, prewarm: bool
+) -> None:
+    for srv in _serve(tmp_path, compute_workers=1, compute_prewarm=prewarm):
+        pool = getattr(srv.app.state, "compute_pool", None)
+        if prewarm:
+            assert pool is not None and len(pool.pids()) == 1  # before any compute request
+        else:
+            assert pool is None
+
+
+def test_serve_turns_prewarm_on_by_default() -> None:
+    assert Settings.model_fields["compute_prewarm"].default is True
