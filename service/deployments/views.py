@@ -10,6 +10,7 @@ after the commit (see :mod:`workers.deploy_tasks`).
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Query, Request
@@ -42,12 +43,24 @@ from service.robots.service import get_configuration
 from service.versions import service as vsvc
 
 router = APIRouter(tags=["deployments"], route_class=StrictRoute)
+log = logging.getLogger("parcal.deployments")
 
 
-def _dispatch(request: Request, hook: str, ident: int) -> None:
+def dispatch(request: Request, hook: str, ident: int) -> None:
+    """Hand record ``ident`` to a worker through ``app.state.<hook>``, after the commit.
+
+    The record is the system of record: a failed send (broker down) is logged and
+    the request still answers with the stored record; the record stays ``pending``
+    and a worker's sweep (``workers.deploy_tasks.sweep``) runs it later.
+    """
     fn = getattr(request.app.state, hook, None)
-    if fn is not None:
+    if fn is None:
+        return
+    try:
         fn(ident)
+    except Exception:  # the record stays pending; the worker sweep picks it up
+        log.exception("%s %s: sending to the workers failed; left to the sweep", hook, ident)
+
 
 
 @router.post(
@@ -114,7 +127,7 @@ def post_configuration_deployment(
         db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
     )
     db.commit()
-    _dispatch(request, "dispatch_deployment", d.id)
+    dispatch(request, "dispatch_deployment", d.id)
     return json_response(out, 202, headers={"Location": location})
 
 
@@ -213,7 +226,7 @@ def post_collection(
         db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
     )
     db.commit()
-    _dispatch(request, "dispatch_collection", c.id)
+    dispatch(request, "dispatch_collection", c.id)
     return json_response(out, 202, headers={"Location": location})
 
 

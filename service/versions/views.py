@@ -31,6 +31,7 @@ from service.common.http import (
 from service.common.jsonutil import RawJSON, canonical_hash, dumps, json_response, require_finite
 from service.common.routing import StrictRoute
 from service.common.types import MAX_ID, PathId, Text, check_id
+from service.deployments.views import dispatch
 from service.deps import (
     AppSettings,
     DbSession,
@@ -398,9 +399,7 @@ def post_deployment(
         db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
     )
     db.commit()
-    hook = getattr(request.app.state, "dispatch_deployment", None)
-    if hook is not None:
-        hook(d.id)
+    dispatch(request, "dispatch_deployment", d.id)  # a broker outage is logged, not raised
     return json_response(out, 202, headers={"Location": location})
 
 

@@ -683,3 +683,76 @@ def test_one_deadline_for_the_run_and_an_unverified_push_is_retried(
     assert d2["detail"].startswith("not verified after") and "COMMIT" in d2["detail"], d2
     assert d2["active_hash"] == d["active_hash"]  # the previous model is still active
     assert len(sim.activation_log) == 1
+
+
+# ---------------------------------------------------------------- broker outage
+def closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:  # bound and closed again: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+    return port
+
+
+def test_broker_outage_answers_202_and_the_sweep_runs_the_records_later(
+    sqlite_backend: Backend, controller: Controller
+) -> None:
+    """The record is the system of record: a send the broker refuses is logged, the
+    request answers 202 with the pending record, and the worker sweep runs it later."""
+    from celery import Celery
+
+    from workers.deploy_tasks import RUN_COLLECTION, RUN_DEPLOYMENT, sweep
+
+    b = sqlite_backend
+    broker = Celery("refused", broker=f"redis://127.0.0.1:{closed_port()}/0")
+    broker.conf.broker_connection_retry = False
+    app = b.app
+    saved = (
+        getattr(app.state, "dispatch_deployment", None),
+        getattr(app.state, "dispatch_collection", None),
+    )
+    app.state.dispatch_deployment = lambda i: broker.send_task(
+        RUN_DEPLOYMENT, args=[i], retry=False
+    )
+    app.state.dispatch_collection = lambda i: broker.send_task(
+        RUN_COLLECTION, args=[i], retry=False
+    )
+    try:
+        from kombu.exceptions import OperationalError
+
+        with pytest.raises(OperationalError):  # the broker really refuses
+            app.state.dispatch_deployment(0)
+        api = b.as_("deployer")
+        _, cid = make_robot(api)
+        v = import_version(api, cid, true_model().to_dict())
+        made = [
+            api.post(
+                f"/configurations/{cid}/deployments",
+                json={"version": "v1", "controller": controller.url},
+            ),
+            api.post(f"/versions/{v['id']}/deployments", json={"controller": controller.url}),
+        ]
+        col = b.as_("operator").post(
+            f"/configurations/{cid}/collections",
+            json={"poses": [[0.0] * 6], "controller": controller.url},
+        )
+        for r in [*made, col]:
+            assert r.status_code == 202, r.text
+            assert r.json()["status"] == "pending"
+            assert api.get(r.headers["location"]).json()["status"] == "pending"
+    finally:
+        app.state.dispatch_deployment, app.state.dispatch_collection = saved
+    assert controller.sim.activation_log == []
+    def run_deployment(i: int) -> None:
+        dsvc.run_deployment(b.db.write, i)
+
+    def run_collection(i: int) -> None:
+        dsvc.run_collection(b.db.write, i)
+
+    found = sweep(b.db, run_deployment, run_collection)
+    assert sorted(found["deployments"]) == sorted(r.json()["id"] for r in made)
+    assert found["collections"] == [col.json()["id"]]
+    for r in made:
+        assert api.get(r.headers["location"]).json()["status"] == "deployed"
+    assert api.get(col.headers["location"]).json()["status"] == "done"
