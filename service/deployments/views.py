@@ -62,7 +62,6 @@ def dispatch(request: Request, hook: str, ident: int) -> None:
         log.exception("%s %s: sending to the workers failed; left to the sweep", hook, ident)
 
 
-
 @router.post(
     "/configurations/{config_id}/deployments",
     status_code=202,

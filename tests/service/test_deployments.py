@@ -744,6 +744,7 @@ def test_broker_outage_answers_202_and_the_sweep_runs_the_records_later(
     finally:
         app.state.dispatch_deployment, app.state.dispatch_collection = saved
     assert controller.sim.activation_log == []
+
     def run_deployment(i: int) -> None:
         dsvc.run_deployment(b.db.write, i)
 
