@@ -68,6 +68,22 @@ def _ids(value: Any, field: str, *, required: bool) -> list[int]:
     return out
 
 
+def _check_enough_poses(
+    db: Session, cfg: Configuration, method: str, options: dict[str, Any], sids: list[int]
+) -> None:
+    """422 on ``session_ids`` when the sessions have too few poses for ``method`` on this
+    robot: the refusal the calibration would give after running (service.jobs.poses)."""
+    from service.jobs.poses import pose_shortfall
+
+    n = 0
+    for sid in sids:  # each one exists (checked by the caller)
+        row = db.get(MeasurementSession, sid)
+        n += int(row.n_poses) if row is not None else 0
+    reason = pose_shortfall(configuration_robot(cfg), method, n, options)
+    if reason is not None:
+        raise invalid("session_ids", reason)
+
+
 def create_job(db: Session, body: Any, who: Principal) -> Job:
     """Validate a job request and store it as ``queued`` (the caller commits)."""
     if not isinstance(body, dict):
@@ -113,6 +129,7 @@ def create_job(db: Session, body: Any, who: Principal) -> Job:
                 )
     if set(sids) & set(vids):
         raise invalid("validation_session_ids", "must not repeat a calibration session")
+    _check_enough_poses(db, cfg, method, options, sids)
     base = body.get("base_version_id")
     if base is not None:
         base = check_id(base, "base_version_id", "a version id")

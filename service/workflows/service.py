@@ -200,6 +200,27 @@ def check_params(body: Any) -> dict[str, Any]:
     }
 
 
+def _check_plan_poses(params: dict[str, Any]) -> None:
+    """422 on ``plan.calibration_poses`` / ``plan.end_effector_poses`` when the plan has
+    too few poses for the chosen methods on this assembly (docs/chaos.md finding 4: the
+    workflow used to collect, then fail, and fail again on every resume)."""
+    from service.jobs.poses import pose_shortfall
+    from service.robots.validation import assembly_to_robot
+
+    try:
+        robot = assembly_to_robot(params["assembly"])
+    except Problem:  # the configure step reports a bad assembly with its field
+        return
+    plan, methods = params["plan"], params["methods"]
+    for step, key in (
+        ("self_calibration", "calibration_poses"),
+        ("end_effector", "end_effector_poses"),
+    ):
+        reason = pose_shortfall(robot, str(methods[step]), int(plan[key]))
+        if reason is not None:
+            raise invalid(f"plan.{key}", f"{reason} for methods.{step} {methods[step]!r}")
+
+
 # ------------------------------------------------------------------ records
 def create(db: Session, body: Any, who: Principal) -> Workflow:
     """Store a new workflow (``queued``) with its pending steps; the caller commits."""
@@ -214,6 +235,7 @@ def create(db: Session, body: Any, who: Principal) -> Workflow:
             slug="forbidden",
         )
     get_robot(db, params["robot_id"])
+    _check_plan_poses(params)
     wf = Workflow(
         kind=KIND,
         robot_id=params["robot_id"],

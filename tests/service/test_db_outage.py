@@ -148,7 +148,7 @@ def test_a_read_that_loses_its_connection_is_repeated_once(pg_app: Any) -> None:
 def test_a_write_that_loses_its_connection_gets_503_with_retry_after(pg_app: Any) -> None:
     _app, client, cutter = pg_app
     _, cid = _robot(client)
-    r = client.post(f"/configurations/{cid}/sessions", json=session_doc(20), headers=H)
+    r = client.post(f"/configurations/{cid}/sessions", json=session_doc(30), headers=H)
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     body = {"configuration_id": cid, "session_ids": [sid], "method": "linear-distance"}
@@ -209,7 +209,7 @@ def test_terminated_backends_under_keep_alive_load_never_give_500(
             cid = c.post("/robots", json={"name": unique(), "robot": robot_doc()}).json()[
                 "configuration"
             ]["id"]
-            sid = c.post(f"/configurations/{cid}/sessions", json=session_doc(20)).json()["id"]
+            sid = c.post(f"/configurations/{cid}/sessions", json=session_doc(30)).json()["id"]
         job = {"configuration_id": cid, "session_ids": [sid], "method": "linear-distance"}
         stop = threading.Event()
         seen: Counter[str] = Counter()

@@ -483,3 +483,32 @@ def test_drive_and_read_stays_on_the_assembly_mode_of_home() -> None:
     assert np.abs(leg_end_distance_errors(thesis_true_robot(nominal), q)).max() < 1e-6
     # ... on the assembly mode of the plan: passive values within the size of the errors
     assert np.abs(q[:, ~act] - q_plan[idx][:, ~act]).max() < 0.3
+
+
+@pytest.mark.parametrize(
+    ("methods", "poses", "need"),
+    [({}, 12, 13), ({"self_calibration": "linear-distance"}, 21, 22)],
+)
+def test_http_plan_with_too_few_calibration_poses_is_refused(
+    http: tuple[TestClient, list[int]],
+    db: Database,
+    methods: dict[str, str],
+    poses: int,
+    need: int,
+) -> None:
+    """docs/chaos.md finding 4: the workflow used to collect, then fail at self_calibration,
+    and make another failed job on every resume."""
+    c, dispatched = http
+    before, sent = _count(db, Workflow), len(dispatched)  # (start-up resumes queued ones)
+    plan = {**PLAN, "calibration_poses": poses}
+    body = _body(_robot(db), None, controller="hub:///tmp/x.sock", plan=plan, methods=methods)
+    r = c.post("/workflows/reconfigure", json=body)
+    assert r.status_code == 422, r.text
+    err = r.json()["errors"][0]
+    assert err["field"] == "plan.calibration_poses"
+    assert f"{poses} poses give" in err["reason"]
+    assert f"at least {need} poses are needed" in err["reason"]
+    assert len(dispatched) == sent and _count(db, Workflow) == before
+    body["plan"]["calibration_poses"] = need  # the minimum itself is accepted
+    r = c.post("/workflows/reconfigure", json=body)
+    assert r.status_code == 202, r.text
