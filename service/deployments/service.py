@@ -33,7 +33,9 @@ import datetime as dt
 import json
 import logging
 import math
+import os
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
@@ -66,12 +68,166 @@ GatewayFactory = Callable[[str, Robot], AbstractContextManager[Any]]
 
 #: The gateway account in the audit trail when no token is attached.
 SYSTEM = Principal(token_id=None, name="parcal-gateway", role=Role.admin)  # type: ignore[arg-type]
-LEASE_SECONDS = 120.0
+#: The lease of a claimed deployment / collection when neither ``PARCAL_DEPLOY_LEASE_S`` nor
+#: ``PARCAL_LEASE_SECONDS`` is set (the job lease's default); a heartbeat renews it.
+DEFAULT_LEASE_SECONDS = 60.0
 MAX_PLANNED_POSES = 500
 
 
 class DeploymentRetry(RuntimeError):
     """A transient failure before anything was pushed; the record is ``pending`` again."""
+
+
+class LeaseLost(RuntimeError):
+    """This worker no longer holds the record's lease: it stops and writes nothing."""
+
+
+def deploy_lease() -> float:
+    """The lease (s) of a claimed deployment or collection.
+
+    ``PARCAL_DEPLOY_LEASE_S``, else ``PARCAL_LEASE_SECONDS`` (the job lease), else
+    :data:`DEFAULT_LEASE_SECONDS`. A worker's heartbeat renews it every quarter
+    lease while the run lasts, so a run may outlast it; a killed worker's record
+    is claimable again about one lease after its last renewal.
+    """
+    for name in ("PARCAL_DEPLOY_LEASE_S", "PARCAL_LEASE_SECONDS"):
+        raw = os.environ.get(name, "").strip()
+        if raw:
+            try:
+                value = float(raw)
+            except ValueError:
+                raise ValueError(f"{name}: {raw!r} is not a number of seconds") from None
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name}: {raw!r} is not a positive time")
+            return value
+    return DEFAULT_LEASE_SECONDS
+
+
+class Heartbeat:
+    """Renews a claimed record's lease by a fenced UPDATE every ``interval`` (lease / 4).
+
+    The UPDATE matches only while this worker is the owner and the record is
+    still ``busy``; when it matches nothing the lease is lost (:attr:`lost`).
+    :meth:`alive` is also false once the lease may have run out locally (the
+    renewals failed, e.g. the database was unreachable for a whole lease), since
+    another worker may have claimed the record by then. :meth:`fence` renews
+    once synchronously: the check before an irreversible step (the COMMIT that
+    activates a model on the controller).
+    """
+
+    def __init__(
+        self,
+        session_factory: SessionFactory,
+        table: Any,
+        row_id: int,
+        busy: str,
+        owner: str,
+        lease: float,
+        *,
+        claimed_at: float,
+        interval: float | None = None,
+    ) -> None:
+        self.session_factory, self.table, self.row_id = session_factory, table, row_id
+        self.busy, self.owner, self.lease = busy, owner, float(lease)
+        self.interval = max(0.01, float(interval) if interval else self.lease / 4.0)
+        self._valid_until = claimed_at + self.lease  # time.monotonic() clock
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.lost = threading.Event()
+        self.renewals = 0
+        self._thread: threading.Thread | None = None
+
+    def renew(self) -> bool:
+        """One fenced renewal; False (and :attr:`lost` set) if the record is not ours."""
+        t0 = time.monotonic()
+        with self.session_factory() as s, s.begin():
+            n = s.execute(
+                update(self.table)
+                .where(
+                    self.table.id == self.row_id,
+                    self.table.lease_owner == self.owner,
+                    self.table.status == self.busy,
+                )
+                .values(lease_expires_at=utcnow() + dt.timedelta(seconds=self.lease))
+                .execution_options(synchronize_session=False)
+            ).rowcount  # type: ignore[attr-defined]
+        if n != 1:
+            self.lost.set()
+            return False
+        with self._lock:
+            self._valid_until = max(self._valid_until, t0 + self.lease)
+            self.renewals += 1
+        return True
+
+    def alive(self) -> bool:
+        with self._lock:
+            valid = time.monotonic() < self._valid_until
+        return valid and not self.lost.is_set()
+
+    def check(self) -> None:
+        """Raise :class:`LeaseLost` unless the lease is (locally) still ours."""
+        if not self.alive():
+            self.lost.set()
+            raise LeaseLost(f"{self.table.__tablename__} {self.row_id}: lease lost")
+
+    def fence(self) -> None:
+        """Renew now and raise :class:`LeaseLost` unless this worker still holds the record."""
+        self.check()
+        try:
+            ok = self.renew()
+        except Exception as exc:  # cannot prove we hold it: do not take the step
+            raise LeaseLost(f"{self.table.__tablename__} {self.row_id}: {exc}") from exc
+        if not ok:
+            raise LeaseLost(f"{self.table.__tablename__} {self.row_id}: lease taken over")
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            try:
+                if not self.renew():
+                    log.warning(
+                        "%s %s: lease lost to another worker",
+                        self.table.__tablename__,
+                        self.row_id,
+                    )
+                    return
+            except Exception as exc:  # the database may be back before the lease runs out
+                log.warning(
+                    "%s %s: lease renewal failed: %s", self.table.__tablename__, self.row_id, exc
+                )
+
+    def __enter__(self) -> Heartbeat:
+        self._thread = threading.Thread(
+            target=self._run, name=f"parcal-lease-{self.row_id}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+
+def _fence_gateway(gw: Any, hb: Heartbeat) -> None:
+    """Make ``gw`` check the lease before every controller request, and renew it (fenced)
+    before each COMMIT: a worker that lost its lease never activates a model.
+
+    Hooks the gateway's request method (:meth:`clients.powercube.gateway.Gateway._exchange`)
+    on this instance; a gateway without it (a test double) is left as it is.
+    """
+    inner = getattr(gw, "_exchange", None)
+    if not callable(inner):
+        return
+    from clients.powercube.app_protocol import MsgType
+
+    def guarded(mtype: Any, *args: Any, **kwargs: Any) -> Any:
+        if mtype == MsgType.COMMIT:
+            hb.fence()
+        else:
+            hb.check()
+        return inner(mtype, *args, **kwargs)
+
+    gw._exchange = guarded
 
 
 class _Gateway(Protocol):  # the part of clients.powercube.gateway.Gateway used here
@@ -453,10 +609,11 @@ def run_deployment(
     gateway_factory: GatewayFactory = open_gateway,
     *,
     owner: str | None = None,
-    lease_seconds: float = LEASE_SECONDS,
+    lease_seconds: float | None = None,
     final: bool = True,
     deadline_s: float | None = None,
     push_retries: int | None = None,
+    heartbeat_s: float | None = None,
 ) -> str:
     """Claim, push and record deployment ``deployment_id``; returns its status.
 
@@ -474,6 +631,12 @@ def run_deployment(
     again, a half-sent model resumes). With ``final=True`` it records
     ``failed`` with the reason. A NACK (``rejected``) is never retried.
 
+    The claim's lease is ``lease_seconds`` (default :func:`deploy_lease`); a
+    :class:`Heartbeat` renews it every ``heartbeat_s`` (lease / 4) while the run
+    lasts, and the lease is renewed (fenced) before each COMMIT to the
+    controller. A worker that lost its lease stops before the COMMIT and writes
+    nothing; the record's current status is returned.
+
     Raises
     ------
     LookupError
@@ -485,9 +648,11 @@ def run_deployment(
         raise ValueError(f"deadline_s: {budget} is not a positive time")
     # The deadline counts from here: claiming, opening the gateway and writing the outcome
     # are part of the run (a share is kept for the outcome write).
-    until = time.monotonic() + budget - min(0.5, FINISH_SHARE * budget)
+    lease = deploy_lease() if lease_seconds is None else float(lease_seconds)
+    claimed_at = time.monotonic()
+    until = claimed_at + budget - min(0.5, FINISH_SHARE * budget)
     with session_factory() as s, s.begin():
-        taken = _claim(s, Deployment, deployment_id, "pushing", owner, lease_seconds)
+        taken = _claim(s, Deployment, deployment_id, "pushing", owner, lease)
         d = s.get(Deployment, deployment_id)
         if d is None:
             raise LookupError(f"deployment {deployment_id} does not exist")
@@ -509,9 +674,20 @@ def run_deployment(
     fields: dict[str, Any] = {"version_label": label, "transfer_id": transfer_id}
     outcome: dict[str, Any] = {}
     not_verified: str | None = None
+    hb = Heartbeat(
+        session_factory,
+        Deployment,
+        deployment_id,
+        "pushing",
+        owner,
+        lease,
+        claimed_at=claimed_at,
+        interval=heartbeat_s,
+    )
     try:
         check_controller(controller)
-        with gateway_factory(controller, layout) as gw, _deadline_until(gw, until):
+        with hb, gateway_factory(controller, layout) as gw, _deadline_until(gw, until):
+            _fence_gateway(gw, hb)
             before = gw.query_active()
             fields["previous_hash"] = before.hash
             try:
@@ -519,6 +695,7 @@ def run_deployment(
                     tool_before: Array | None = gw.query_tool()
             except Exception as exc:  # the tool pose is a check, not a precondition
                 tool_before, outcome["tool_before_error"] = None, str(exc)
+            hb.check()
             out = gw.push_model(model, label, transfer_id=transfer_id, retries=push_retries)
             outcome.update(
                 {k: out.to_dict()[k] for k in ("elapsed_s", "rounds", "bytes_sent", "detail")}
@@ -546,9 +723,13 @@ def run_deployment(
                     outcome["tool_check_error"] = str(exc)
             elif status == "failed":
                 not_verified = detail
+    except LeaseLost as exc:
+        return _lease_lost(session_factory, Deployment, deployment_id, exc)
     except Problem as exc:
         status, detail = "failed", f"controller: {exc.detail}"
     except Exception as exc:
+        if hb.lost.is_set():  # the failure came after the lease was lost: not ours to record
+            return _lease_lost(session_factory, Deployment, deployment_id, exc)
         if not final and _transient(exc):
             _release(session_factory, Deployment, deployment_id, owner)
             raise DeploymentRetry(f"deployment {deployment_id}: {controller}: {exc}") from exc
@@ -562,6 +743,17 @@ def run_deployment(
     return _finish_deployment(
         session_factory, deployment_id, owner, status, detail, fields, outcome, config_id, vid
     )
+
+
+def _lease_lost(
+    session_factory: SessionFactory, table: Any, row_id: int, exc: BaseException
+) -> str:
+    """Log that this worker stopped because its lease was lost; the record's status."""
+    log.warning("%s %s: stopped, nothing written: %s", table.__tablename__, row_id, exc)
+    with session_factory() as s, s.begin():
+        row = s.get(table, row_id)
+        assert row is not None
+        return str(row.status)
 
 
 def _release(session_factory: SessionFactory, table: Any, row_id: int, owner: str) -> None:
@@ -586,7 +778,8 @@ def _finish_deployment(
     version_id: int,
 ) -> str:
     with session_factory() as s, s.begin():
-        d = s.get(Deployment, deployment_id)
+        # fenced: the row is locked (PostgreSQL) before the owner is compared
+        d = s.get(Deployment, deployment_id, with_for_update=True, populate_existing=True)
         assert d is not None
         if d.lease_owner != owner or d.status != "pushing":
             log.warning(
@@ -829,11 +1022,12 @@ def run_collection(
     gateway_factory: GatewayFactory = open_gateway,
     *,
     owner: str | None = None,
-    lease_seconds: float = LEASE_SECONDS,
+    lease_seconds: float | None = None,
     final: bool = True,
     timeout_per_pose: float = 10.0,
     max_poses: int = 10_000,
     deadline_s: float | None = None,
+    heartbeat_s: float | None = None,
 ) -> str:
     """Claim collection ``collection_id``, drive the pose plan, store the session.
 
@@ -841,11 +1035,14 @@ def run_collection(
     one deadline, ``deadline_s`` (default :func:`collect_deadline`). Returns the
     status (``done`` with ``session_id`` set, or ``failed`` with the reason in
     ``detail``). Transient failures with ``final=False`` release the claim and
-    raise :class:`DeploymentRetry`.
+    raise :class:`DeploymentRetry`. The lease and its heartbeat are those of
+    :func:`run_deployment`; a worker that lost its lease stops and stores nothing.
     """
     owner = owner or default_owner()
+    lease = deploy_lease() if lease_seconds is None else float(lease_seconds)
+    claimed_at = time.monotonic()
     with session_factory() as s, s.begin():
-        taken = _claim(s, Collection, collection_id, "running", owner, lease_seconds)
+        taken = _claim(s, Collection, collection_id, "running", owner, lease)
         c = s.get(Collection, collection_id)
         if c is None:
             raise LookupError(f"collection {collection_id} does not exist")
@@ -857,16 +1054,31 @@ def run_collection(
         plan = np.asarray(json.loads(c.plan_json), dtype=float)
         controller = c.controller
     sess = None
+    hb = Heartbeat(
+        session_factory,
+        Collection,
+        collection_id,
+        "running",
+        owner,
+        lease,
+        claimed_at=claimed_at,
+        interval=heartbeat_s,
+    )
     try:
         check_controller(controller)
         budget = collect_deadline(plan.shape[0]) if deadline_s is None else float(deadline_s)
-        with gateway_factory(controller, layout) as gw, _deadline(gw, budget):
+        with hb, gateway_factory(controller, layout) as gw, _deadline(gw, budget):
+            _fence_gateway(gw, hb)
             gw.connect()
             sess = gw.collect_session(plan, timeout_per_pose=timeout_per_pose)
         status, detail = "done", f"{plan.shape[0]} poses measured on {controller}"
+    except LeaseLost as exc:
+        return _lease_lost(session_factory, Collection, collection_id, exc)
     except Problem as exc:
         status, detail = "failed", f"controller: {exc.detail}"
     except Exception as exc:
+        if hb.lost.is_set():
+            return _lease_lost(session_factory, Collection, collection_id, exc)
         if not final and _transient(exc):
             _release(session_factory, Collection, collection_id, owner)
             raise DeploymentRetry(f"collection {collection_id}: {controller}: {exc}") from exc
@@ -875,7 +1087,7 @@ def run_collection(
         else:
             status, detail = "failed", f"collection on {controller} failed: {exc}"
     with session_factory() as s, s.begin():
-        c = s.get(Collection, collection_id)
+        c = s.get(Collection, collection_id, with_for_update=True, populate_existing=True)
         assert c is not None
         if c.lease_owner != owner or c.status != "running":
             log.warning("collection %s: lease lost; readings dropped", collection_id)

@@ -757,3 +757,149 @@ def test_broker_outage_answers_202_and_the_sweep_runs_the_records_later(
     for r in made:
         assert api.get(r.headers["location"]).json()["status"] == "deployed"
     assert api.get(col.headers["location"]).json()["status"] == "done"
+
+
+# ---------------------------------------------------------------- lease from settings, heartbeat
+def new_deployment(b: Backend, controller: Controller) -> tuple[int, int]:
+    api = b.as_("deployer")
+    _, cid = make_robot(api)
+    import_version(api, cid, true_model().to_dict())
+    r = api.post(
+        f"/configurations/{cid}/deployments", json={"version": "v1", "controller": controller.url}
+    )
+    assert r.status_code == 202, r.text
+    return cid, int(r.json()["id"])
+
+
+def test_the_deployment_lease_comes_from_the_settings(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("PARCAL_DEPLOY_LEASE_S", raising=False)
+    monkeypatch.delenv("PARCAL_LEASE_SECONDS", raising=False)
+    assert dsvc.deploy_lease() == dsvc.DEFAULT_LEASE_SECONDS
+    monkeypatch.setenv("PARCAL_LEASE_SECONDS", "7")  # the job lease
+    assert dsvc.deploy_lease() == 7.0
+    monkeypatch.setenv("PARCAL_DEPLOY_LEASE_S", "0.5")  # its own, first
+    assert dsvc.deploy_lease() == 0.5
+    monkeypatch.setenv("PARCAL_DEPLOY_LEASE_S", "-1")
+    with pytest.raises(ValueError, match="PARCAL_DEPLOY_LEASE_S"):
+        dsvc.deploy_lease()
+
+
+def test_a_dead_workers_deployment_is_taken_over_after_one_short_lease(
+    sqlite_backend: Backend, controller: Controller, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Claimed by a worker that died (its lease never renewed): claimable again once the
+    (injected, short) lease has run out, not after a fixed two minutes."""
+    import time as _time
+
+    from service.deployments.models import Deployment
+
+    monkeypatch.setenv("PARCAL_DEPLOY_LEASE_S", "0.3")
+    b = sqlite_backend
+    _, did = new_deployment(b, controller)
+    with b.db.transaction() as s:  # worker A claims it with the configured lease, then dies
+        assert dsvc._claim(s, Deployment, did, "pushing", "worker-A", dsvc.deploy_lease())
+    with b.db.read() as s:
+        d = s.get(Deployment, did)
+        assert d is not None and d.lease_expires_at is not None and d.started_at is not None
+        assert (d.lease_expires_at - d.started_at).total_seconds() == pytest.approx(0.3)
+        expires = d.lease_expires_at
+    # the lease runs: another worker's delivery does nothing (unless the host stalled past it)
+    from service.db import utcnow
+
+    if utcnow() < expires:
+        assert dsvc.run_deployment(b.db.write, did, owner="worker-B") == "pushing"
+    while utcnow() <= expires:
+        _time.sleep(0.02)
+    assert dsvc.run_deployment(b.db.write, did, owner="worker-B") == "deployed"
+    assert len(controller.sim.activation_log) == 1
+
+
+def test_a_live_push_longer_than_the_lease_is_not_taken_over(
+    sqlite_backend: Backend, controller: Controller, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The heartbeat renews the lease while the push runs: a delivery to another worker
+    after the first lease has run out finds the record still held."""
+    import time as _time
+
+    from service.db import utcnow
+    from service.deployments.models import Deployment
+
+    lease = 1.0
+    monkeypatch.setenv("PARCAL_DEPLOY_LEASE_S", str(lease))
+    b = sqlite_backend
+    _, did = new_deployment(b, controller)
+    seen: dict[str, Any] = {}
+
+    def row() -> Deployment:
+        with b.db.read() as s:
+            d = s.get(Deployment, did)
+            assert d is not None
+            return d
+
+    class SlowPush:
+        """The real gateway, but the push starts only after the first lease ran out."""
+
+        def __init__(self, gw: Any) -> None:
+            self.gw = gw
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(self.gw, name)
+
+        def push_model(self, *args: Any, **kwargs: Any) -> Any:
+            first = row()
+            assert first.lease_expires_at is not None and first.started_at is not None
+            seen["lease"] = (first.lease_expires_at - first.started_at).total_seconds()
+            t_end = _time.monotonic() + 60.0
+            while _time.monotonic() < t_end:  # past the first expiry, just renewed
+                d, now = row(), utcnow()
+                assert d.lease_expires_at is not None
+                if now > first.lease_expires_at and (d.lease_expires_at - now).total_seconds() > (
+                    lease / 2
+                ):
+                    break
+                _time.sleep(0.02)
+            seen["renewed"] = row().lease_expires_at
+            seen["other"] = dsvc.run_deployment(b.db.write, did, owner="worker-B")
+            return self.gw.push_model(*args, **kwargs)
+
+    @contextmanager
+    def factory(url: str, layout: Robot) -> Iterator[Any]:
+        with dsvc.open_gateway(url, layout) as gw:
+            yield SlowPush(gw)
+
+    assert dsvc.run_deployment(b.db.write, did, factory, owner="worker-A") == "deployed"
+    assert seen["lease"] == pytest.approx(lease)  # the configured lease, renewed
+    assert seen["renewed"] > row().started_at
+    assert seen["other"] == "pushing"
+    d = row()
+    assert d.tries == 1 and d.lease_owner is None
+    assert len(controller.sim.activation_log) == 1
+
+
+def test_a_worker_that_lost_its_lease_stops_before_commit(
+    sqlite_backend: Backend, controller: Controller
+) -> None:
+    """The lease is renewed (fenced) before the COMMIT: once another worker holds the
+    record, this one never activates its transfer and writes nothing."""
+    from service.deployments.models import Deployment
+
+    b = sqlite_backend
+    _, did = new_deployment(b, controller)
+
+    @contextmanager
+    def stolen(url: str, layout: Robot) -> Iterator[Any]:
+        with dsvc.open_gateway(url, layout) as gw:
+            with b.db.transaction() as s:  # worker B takes the record over meanwhile
+                d = s.get(Deployment, did)
+                assert d is not None and d.lease_owner == "worker-A"
+                d.lease_owner = "worker-B"
+            yield gw
+
+    assert dsvc.run_deployment(b.db.write, did, stolen, owner="worker-A", heartbeat_s=60) == (
+        "pushing"
+    )
+    assert controller.sim.activation_log == []
+    with b.db.read() as s:
+        d = s.get(Deployment, did)
+        assert d is not None and d.lease_owner == "worker-B" and d.status == "pushing"
+        assert d.finished_at is None and not d.attempts and d.model_hash is None
