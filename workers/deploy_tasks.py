@@ -20,7 +20,10 @@ into the workers, following :mod:`workers.app`:
   ``workers.tasks_extra.deploy``) run the same retries in their thread;
 * every Celery worker also sweeps for pending or abandoned records (at start
   and then every ``reconcile_interval_seconds``) and re-sends them, so a lost
-  message delays a deployment but never loses it.
+  message delays a deployment but never loses it; a record waiting out its
+  retry backoff is left to its retry (:func:`backing_off`);
+* the API sends after its commit and logs a failed send (broker down): the
+  record stays ``pending`` and the sweep sends it later.
 
 Without a broker (``parcal serve``'s embedded mode), :func:`attach_dispatcher`
 runs each new record in a daemon thread of the API process (a push takes
@@ -59,6 +62,28 @@ def _backoff(retries: int, cfg: WorkerSettings, rng: random.Random | None = None
     base = min(cfg.retry_backoff_max_seconds, cfg.retry_backoff_seconds * 2**retries)
     jitter = (rng or random).uniform(0.8, 1.2)
     return float(min(cfg.retry_backoff_max_seconds, base * jitter))
+
+
+def _backoff_bound(retries: int, cfg: WorkerSettings) -> float:
+    """The longest :func:`_backoff` can be for retry ``retries + 1`` (the top of the jitter)."""
+    base = min(cfg.retry_backoff_max_seconds, cfg.retry_backoff_seconds * 2**retries)
+    return float(min(cfg.retry_backoff_max_seconds, base * 1.2))
+
+
+def backing_off(row: Any, now: dt.datetime, deadline_s: float, cfg: WorkerSettings) -> bool:
+    """Is ``row`` a ``pending`` record released for a retry that is still due?
+
+    A transient failure puts the record back to ``pending`` and its retry chain
+    (Celery countdown, or the runner thread's sleep) comes back after the
+    backoff. No column records when (that would need a migration): the record's
+    last claim (``started_at``) plus the run's deadline, the longest backoff for
+    its try count and ``PARCAL_REQUEUE_AFTER_SECONDS`` bound it. Past that, a
+    still-pending record's retry was lost and the sweep sends it again.
+    """
+    if row.status != "pending" or not row.tries or row.started_at is None:
+        return False
+    wait = deadline_s + _backoff_bound(max(0, int(row.tries) - 1), cfg) + cfg.requeue_after_seconds
+    return bool(now < row.started_at + dt.timedelta(seconds=wait))
 
 
 def _with_retries(
@@ -188,23 +213,35 @@ def sweep(
     send_deployment: Callable[[int], None],
     send_collection: Callable[[int], None],
     older_than_seconds: float = 0.0,
+    *,
+    respect_backoff: bool = False,
+    cfg: WorkerSettings | None = None,
 ) -> dict[str, list[int]]:
     """Re-send every deployment and collection a worker may claim now.
 
     Records created less than ``older_than_seconds`` ago are left to their
-    first message. Re-sending is harmless: the claim lets one delivery win.
+    first message. With ``respect_backoff`` (the workers' periodic sweep), a
+    record waiting out its retry backoff (:func:`backing_off`) is left to its
+    retry chain too, so the sweep does not start a second chain for it.
+    Re-sending is harmless either way: the claim lets one delivery win.
     """
-    cutoff = utcnow() - dt.timedelta(seconds=older_than_seconds)
+    now = utcnow()
+    cutoff = now - dt.timedelta(seconds=older_than_seconds)
+    cfg = cfg or WorkerSettings()
     with db.read() as s, s.begin():
         deps = [
             i
             for i in dsvc.pending_deployments(s)
-            if (d := s.get(Deployment, i)) is not None and d.created_at <= cutoff
+            if (d := s.get(Deployment, i)) is not None
+            and d.created_at <= cutoff
+            and not (respect_backoff and backing_off(d, now, dsvc.deploy_deadline(), cfg))
         ]
         cols = [
             i
             for i in dsvc.pending_collections(s)
-            if (c := s.get(Collection, i)) is not None and c.created_at <= cutoff
+            if (c := s.get(Collection, i)) is not None
+            and c.created_at <= cutoff
+            and not (respect_backoff and backing_off(c, now, dsvc.collect_deadline(c.n_poses), cfg))
         ]
     for i in deps:
         send_deployment(i)
@@ -275,7 +312,14 @@ def _sweep_loop() -> None:
     cfg = WorkerSettings()
     while not _stop.is_set():
         try:
-            sweep(database(), send_deployment, send_collection, cfg.requeue_after_seconds)
+            sweep(
+                database(),
+                send_deployment,
+                send_collection,
+                cfg.requeue_after_seconds,
+                respect_backoff=True,
+                cfg=cfg,
+            )
         except Exception:  # the database or broker may be back next round
             log.exception("deployment sweep failed")
         _stop.wait(cfg.reconcile_interval_seconds)

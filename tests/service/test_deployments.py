@@ -903,3 +903,43 @@ def test_a_worker_that_lost_its_lease_stops_before_commit(
         d = s.get(Deployment, did)
         assert d is not None and d.lease_owner == "worker-B" and d.status == "pushing"
         assert d.finished_at is None and not d.attempts and d.model_hash is None
+
+
+def test_the_periodic_sweep_leaves_a_record_in_its_retry_backoff_to_its_retry(
+    sqlite_backend: Backend, controller: Controller, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A record released for a retry is ``pending``; the workers' periodic sweep does not
+    start a second retry chain for it while its backoff runs, but sends it once the
+    retry is overdue (lost). The sweep at start (no backoff regard) sends it."""
+    import datetime as dt
+
+    from service.db import utcnow
+    from service.deployments.models import Deployment
+    from workers.deploy_tasks import sweep
+    from workers.settings import WorkerSettings
+
+    monkeypatch.setenv("PARCAL_DEPLOY_DEADLINE_S", "10")
+    cfg = WorkerSettings(
+        retry_backoff_seconds=5.0, retry_backoff_max_seconds=300.0, requeue_after_seconds=30.0
+    )
+    b = sqlite_backend
+    _, did = new_deployment(b, controller)
+    _, fresh = new_deployment(b, controller)  # never tried: always swept
+    with b.db.transaction() as s:  # tried once, released for a retry just now
+        d = s.get(Deployment, did)
+        assert d is not None
+        d.tries, d.started_at = 1, utcnow()
+    sent: list[int] = []
+
+    def swept(**kw: Any) -> list[int]:
+        sent.clear()
+        sweep(b.db, sent.append, lambda i: None, cfg=cfg, **kw)
+        return sorted(sent)
+
+    assert swept(respect_backoff=True) == [fresh]
+    assert swept() == sorted([did, fresh])  # the sweep at start sends everything
+    with b.db.transaction() as s:  # the retry is overdue: its message was lost
+        d = s.get(Deployment, did)
+        assert d is not None and d.started_at is not None
+        d.started_at -= dt.timedelta(seconds=10 + 1.2 * 5 + 30 + 1)  # deadline 10 s
+    assert swept(respect_backoff=True) == sorted([did, fresh])
