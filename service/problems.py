@@ -127,6 +127,8 @@ DB_RETRY_AFTER_S = 1
 #: SQLSTATE classes of a lost connection: 08 connection exception, 57P01-03 admin /
 #: crash shutdown, cannot connect now (PostgreSQL's pg_terminate_backend is 57P01).
 _LOST_SQLSTATES = ("08", "57P01", "57P02", "57P03")
+#: SQLite OperationalErrors that a retry can fix.
+_SQLITE_TRANSIENT = ("locked", "busy", "disk i/o", "unable to open")
 
 
 def db_connection_lost(exc: BaseException) -> bool:
@@ -137,15 +139,21 @@ def db_connection_lost(exc: BaseException) -> bool:
     down, SQLite busy), and a DBAPI error whose SQLSTATE names a lost connection.
     """
     if isinstance(exc, DBAPIError):
-        if exc.connection_invalidated or isinstance(exc, InterfaceError | OperationalError):
+        if exc.connection_invalidated or isinstance(exc, InterfaceError):
             return True
-        exc = exc.orig if isinstance(exc.orig, BaseException) else exc
+        orig = exc.orig
+        if isinstance(exc, OperationalError):
+            # SQLite's OperationalError is also "no such table" (a bug, not an outage)
+            if type(orig).__module__ != "sqlite3":
+                return True
+            return any(w in str(orig).lower() for w in _SQLITE_TRANSIENT)
+        exc = orig if isinstance(orig, BaseException) else exc
     state = getattr(exc, "sqlstate", None) or getattr(exc, "pgcode", None)
     if isinstance(state, str) and state.startswith(_LOST_SQLSTATES):
         return True
     return type(exc).__name__ in ("OperationalError", "InterfaceError") and type(
         exc
-    ).__module__.startswith(("psycopg", "sqlite3"))
+    ).__module__.startswith("psycopg")
 
 
 def db_unavailable() -> Problem:

@@ -42,3 +42,26 @@ def test_the_limiter_answers_429_with_retry_after(sqlite_backend: Backend) -> No
     assert codes[-1] == 429
     r = client.get("/robots", headers={"Authorization": "Bearer pcl_wrong-token-000"})
     assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
+
+
+def test_which_database_errors_count_as_a_lost_connection() -> None:
+    import sqlite3
+
+    from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
+
+    from service.problems import db_connection_lost
+
+    def wrap(cls: type, orig: Exception) -> Exception:
+        return cls("SELECT 1", {}, orig)
+
+    assert db_connection_lost(wrap(OperationalError, Exception("terminating connection")))
+    assert db_connection_lost(wrap(InterfaceError, Exception("connection already closed")))
+    assert db_connection_lost(
+        wrap(OperationalError, sqlite3.OperationalError("database is locked"))
+    )
+    # SQLite reports a schema bug as OperationalError too: that stays a 500
+    assert not db_connection_lost(
+        wrap(OperationalError, sqlite3.OperationalError("no such table: x"))
+    )
+    assert not db_connection_lost(wrap(IntegrityError, Exception("duplicate key")))
+    assert not db_connection_lost(ValueError("not a database error"))
