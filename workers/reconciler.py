@@ -37,13 +37,21 @@ BATCH = 500
 def record_dispatch(db: Database, job_id: int) -> None:
     """Note that job ``job_id`` is being sent now (before the broker send)."""
     now = utcnow()
+    bump = (
+        update(JobDispatch)
+        .where(JobDispatch.job_id == job_id)
+        .values(enqueued_at=now, dispatch_count=JobDispatch.dispatch_count + 1)
+    )
     with db.transaction() as s:
-        d = s.get(JobDispatch, job_id)
-        if d is None:
+        if s.execute(bump).rowcount:  # type: ignore[attr-defined]
+            return
+    try:
+        with db.transaction() as s:
             s.add(JobDispatch(job_id=job_id, enqueued_at=now, dispatch_count=1))
-        else:
-            d.enqueued_at = now
-            d.dispatch_count += 1
+    except IntegrityError:
+        # a reconciler inserted the job's placeholder row between the two statements
+        with db.transaction() as s:
+            s.execute(bump)
 
 
 def _expire_leases(db: Database, cfg: WorkerSettings, now: dt.datetime) -> tuple[int, int]:

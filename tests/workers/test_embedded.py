@@ -108,10 +108,12 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
     w.wait(lambda: _rows(w, job_id) >= 2, 40, "the embedded child running the job")
-    kids = subprocess.run(
-        ["ps", "-o", "pid=", "--ppid", str(serve.pid)], capture_output=True, text=True
-    ).stdout.split()
-    assert len(kids) == 1, kids
+    # serve's children: the embedded worker and the compute pool's processes
+    ps = subprocess.run(
+        ["ps", "-o", "pid=,args=", "--ppid", str(serve.pid)], capture_output=True, text=True
+    ).stdout.splitlines()
+    kids = [line.split()[0] for line in ps if "workers.embedded" in line]
+    assert len(kids) == 1, ps
     os.kill(int(kids[0]), signal.SIGKILL)  # the supervisor starts a new child
     job = w.wait_status(job_id, ("succeeded", "failed"), 60)
     assert job.status == "succeeded", (job.error_json, w.logs())

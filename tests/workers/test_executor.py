@@ -739,3 +739,37 @@ def test_computation_runs_at_a_lower_cpu_priority(
     assert nice == f"nice={min(os.nice(0) + HB.compute_nice, 19)}", err
     if os.path.exists("/proc/self/autogroup"):
         assert group == f"group={HB.compute_nice}", err
+
+
+def test_record_dispatch_survives_a_reconciler_inserting_the_row_meanwhile(
+    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A reconciler sweep inserts the placeholder dispatch row between record_dispatch's
+    look-up and its insert. The old look-up-then-insert failed with UniqueViolation in
+    test_fifty_concurrent_jobs_on_postgresql_gapless_numbers; this pins the window of the
+    update-then-insert form deterministically."""
+    from contextlib import contextmanager
+
+    from service.schedules.models import JobDispatch
+    from workers.reconciler import record_dispatch
+
+    w = sqlite_world
+    job_id = w.create_job(w.add_configuration())
+    real = type(w.db).transaction
+    calls = {"n": 0}
+
+    @contextmanager
+    def racing(self: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 2:  # just before record_dispatch's insert: the sweep's insert
+            with real(self) as s:
+                s.add(JobDispatch(job_id=job_id, enqueued_at=None, dispatch_count=0))
+        with real(self) as s:
+            yield s
+
+    monkeypatch.setattr(type(w.db), "transaction", racing)
+    record_dispatch(w.db, job_id)
+    monkeypatch.undo()
+    with w.db.read() as s:
+        d = s.get(JobDispatch, job_id)
+        assert d is not None and d.dispatch_count == 1 and d.enqueued_at is not None
