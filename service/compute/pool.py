@@ -90,21 +90,24 @@ class _Slot:
         if self.proc is None or self.proc.poll() is not None:
             self.kill()
             self.spawn()
-        assert self.conn is not None
+        # a local reference: close() from another thread (shutdown) sets self.conn to None,
+        # and the waiting request must then end as a crash (503), not an AttributeError
+        conn = self.conn
+        assert conn is not None
         try:
             if not self.ready:
-                if not self.conn.poll(startup):
+                if not conn.poll(startup):
                     self.kill()
                     raise ComputeCrashed(f"a compute process did not start within {startup:g} s")
-                if self.conn.recv() != "ready":
+                if conn.recv() != "ready":
                     self.kill()
                     raise ComputeCrashed("a compute process failed to start")
                 self.ready = True
-            self.conn.send((target, args))
-            if not self.conn.poll(timeout):
+            conn.send((target, args))
+            if not conn.poll(timeout):
                 self.kill()  # the only way to stop the work; a fresh process comes next time
                 raise ComputeTimeout(f"stopped after {timeout:g} s")
-            msg = self.conn.recv()
+            msg = conn.recv()
         except (EOFError, OSError, BrokenPipeError) as exc:
             self.kill()
             raise ComputeCrashed(f"the compute process died ({type(exc).__name__})") from None
