@@ -46,7 +46,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
 
 @pytest.fixture(scope="module")
 def admin(server: ServerHandle) -> Iterator[Client]:
-    with Client(server.url, ADMIN, retry=RetryPolicy(retries=0)) as c:
+    # generous: the first compute request may start the compute pool on a loaded host
+    with Client(server.url, ADMIN, retry=RetryPolicy(retries=0), timeout=180.0) as c:
         yield c
 
 
