@@ -135,7 +135,7 @@ def test_sigterm_after_a_workflow_leaves_no_bus_open(tmp_path: Path) -> None:
             "--assembly",
             str(asm),
             "--calibration-poses",
-            "12",
+            "13",  # the fewest the nonlinear model of this assembly accepts
             "--end-effector-poses",
             "6",
             "--validation-poses",

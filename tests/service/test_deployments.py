@@ -752,8 +752,9 @@ def test_broker_outage_answers_202_and_the_sweep_runs_the_records_later(
         dsvc.run_collection(b.db.write, i)
 
     found = sweep(b.db, run_deployment, run_collection)
-    assert sorted(found["deployments"]) == sorted(r.json()["id"] for r in made)
-    assert found["collections"] == [col.json()["id"]]
+    # the backend is shared by the module's tests: other pending records may be swept too
+    assert {r.json()["id"] for r in made} <= set(found["deployments"])
+    assert col.json()["id"] in found["collections"]
     for r in made:
         assert api.get(r.headers["location"]).json()["status"] == "deployed"
     assert api.get(col.headers["location"]).json()["status"] == "done"
