@@ -45,7 +45,7 @@ test: $(VENV)/.dev lock-check
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
-	$(BIN)/pytest -n 2 --dist loadgroup -q
+	$(BIN)/pytest -n 4 --dist loadgroup -q
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check .

@@ -226,7 +226,8 @@ def main() -> None:
     # one worker: with two, hypothesis's ast.parse in two threads trips CPython 3.11's
     # "AST constructor recursion depth mismatch" (SystemError) - an error of the fuzzer
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--timeout", type=float, default=180.0, help="cut the run after this, s")
+    # ~3 min on 2 idle cores; the bound leaves room for a loaded host
+    ap.add_argument("--timeout", type=float, default=600.0, help="cut the run after this, s")
     ap.add_argument("--tail", type=int, default=6000, help="characters of output on failure")
     ap.add_argument("--include-path-regex", default=None, help="only these operations")
     ap.add_argument("--keep", action="store_true", help="keep the data directory (report, logs)")
