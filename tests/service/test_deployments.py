@@ -935,7 +935,8 @@ def test_the_periodic_sweep_leaves_a_record_in_its_retry_backoff_to_its_retry(
     def swept(**kw: Any) -> list[int]:
         sent.clear()
         sweep(b.db, sent.append, lambda i: None, cfg=cfg, **kw)
-        return sorted(sent)
+        # the backend is shared by the module's tests: look only at this test's records
+        return sorted(i for i in sent if i in (did, fresh))
 
     assert swept(respect_backoff=True) == [fresh]
     assert swept() == sorted([did, fresh])  # the sweep at start sends everything

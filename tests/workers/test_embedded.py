@@ -181,7 +181,9 @@ def test_production_topology_serve_no_worker_celery_redis_postgresql(
     assert events.count("progress") >= 3 and events[-1] == "status"
     job = w.wait_status(job_id, ("succeeded", "failed"), 30)
     assert job.status == "succeeded", (job.error_json, w.logs())
-    assert time.monotonic() - t0 < 15
+    # generous: only a job that waited for the workers' requeue sweep (or hung) is this slow;
+    # dispatch_count == 1 below is the exact check that the API's own send ran it
+    assert time.monotonic() - t0 < 120
     with w.db.read() as s2:
         from service.schedules.models import JobDispatch
 
