@@ -30,6 +30,7 @@ RUN /opt/uv/bin/uv sync --locked --no-dev --no-editable --no-install-project
 COPY README.md alembic.ini ./
 COPY kinematics kinematics
 COPY calibration calibration
+COPY devices devices
 COPY service service
 COPY workers workers
 COPY clients clients

@@ -101,7 +101,7 @@ class LossyResult:
 
 def _models(n: int, seed: int) -> list[Any]:
     """``n`` different calibrated models: the thesis true robot with small frame errors."""
-    from clients.powercube.sim import thesis_true_robot
+    from devices.powercube.sim import thesis_true_robot
     from kinematics import se3
     from kinematics.robot import with_T0
 
@@ -160,7 +160,7 @@ def run_lossy(
     """``n`` deployments through the service over a lossy cross-process link."""
     from fastapi.testclient import TestClient
 
-    from clients.powercube import codec
+    from devices.powercube import codec
     from kinematics.examples import thesis_robot_document
     from kinematics.robot import Robot
     from service.app import create_app

@@ -22,12 +22,12 @@ import uuid
 
 import can
 
-from clients.powercube import codec
-from clients.powercube.bitrate import frame_bits_worst
-from clients.powercube.controller_sim import isotp_params, make_stack
-from clients.powercube.faults import FaultConfig
-from clients.powercube.sim import simulated_link, thesis_true_robot
-from clients.powercube.transport import medium_for, open_virtual_bus
+from devices.powercube import codec
+from devices.powercube.bitrate import frame_bits_worst
+from devices.powercube.controller_sim import isotp_params, make_stack
+from devices.powercube.faults import FaultConfig
+from devices.powercube.sim import simulated_link, thesis_true_robot
+from devices.powercube.transport import medium_for, open_virtual_bus
 
 
 def bench_push(bitrate: int, n: int, faults: FaultConfig | None = None) -> dict[str, float]:

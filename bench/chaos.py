@@ -799,8 +799,8 @@ class Stack:
     def controller_active(self) -> dict[str, Any] | None:
         """The controller's active model, as ``parcal powercube active --bus hub://...`` and
         the service's own verification read it (``Gateway.query_active`` over the hub)."""
-        from clients.powercube.gateway import Gateway
-        from clients.powercube.transport import open_bus
+        from devices.powercube.gateway import Gateway
+        from devices.powercube.transport import open_bus
 
         last = ""
         for _ in range(5):

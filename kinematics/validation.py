@@ -1,4 +1,7 @@
-"""Validation of the exchange documents (parcal.robot/1, parcal.session/1, parcal.poses/1).
+"""Validation of the kinematic exchange documents (parcal.robot/1, parcal.poses/1).
+
+Sessions (parcal.session/1) are validated by :mod:`calibration.validation`, with the
+same :class:`Errors` collector, because a session builds a :class:`calibration.session.Session`.
 
 The rules are those of ``shared/formats/README.md`` and its JSON Schemas,
 plus the physical conditions the schemas cannot state (docs/formats.md lists
@@ -34,19 +37,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from kinematics.robot import ROBOT_FORMAT, Robot
 from kinematics.se3 import Array
 
-if TYPE_CHECKING:  # calibration is imported lazily: kinematics must not need it at import
-    from calibration.session import Session
-
-SESSION_FORMAT = "parcal.session/1"
 POSES_FORMAT = "parcal.poses/1"
-SESSION_KINDS = ("self-calibration", "end-effector")
 
 #: Tolerances (see the module docstring and docs/formats.md).
 MODEL_TOL = 1e-9
@@ -80,7 +78,7 @@ class ModelValidationError(ValueError):
         super().__init__(first + (f" (and {more} more)" if more > 0 else ""))
 
 
-class _Errors:
+class Errors:
     """Collects errors; the helpers return None for a bad field so checking continues."""
 
     def __init__(self) -> None:
@@ -96,17 +94,17 @@ class _Errors:
     # ---------------------------------------------------------- primitives
     def number(self, x: Any, path: str) -> float | None:
         if isinstance(x, bool) or not isinstance(x, int | float):
-            self.add(path, f"{_short(x)}, must be a number")
+            self.add(path, f"{short_repr(x)}, must be a number")
             return None
         f = _as_float(x)
         if f is None:
-            self.add(path, f"{_short(x)}, must be finite (no NaN or inf)")
+            self.add(path, f"{short_repr(x)}, must be finite (no NaN or inf)")
             return None
         return f
 
     def vector(self, x: Any, n: int, path: str) -> Array | None:
         if not isinstance(x, list):
-            self.add(path, f"{_short(x)}, must be a list of {n} numbers")
+            self.add(path, f"{short_repr(x)}, must be a list of {n} numbers")
             return None
         if len(x) != n:
             self.add(path, f"has {len(x)} entries, must have {n}")
@@ -125,7 +123,7 @@ class _Errors:
         rows = []
         for r, row in enumerate(x):
             if not isinstance(row, list) or len(row) != 4:
-                self.add(f"{path}[{r}]", f"{_short(row)}, must be a row of 4 numbers")
+                self.add(f"{path}[{r}]", f"{short_repr(row)}, must be a row of 4 numbers")
                 return None
             rows.append(row)
         bad = False
@@ -161,7 +159,7 @@ class _Errors:
     def transforms(self, x: Any, path: str, n: int | None, tol: float) -> Array | None:
         """A list of transforms, optionally of length ``n``."""
         if not isinstance(x, list):
-            self.add(path, f"{_short(x)}, must be a list of 4x4 matrices")
+            self.add(path, f"{short_repr(x)}, must be a list of 4x4 matrices")
             return None
         if n is not None and len(x) != n:
             self.add(path, f"has {len(x)} poses, joint_values has {n}")
@@ -181,7 +179,7 @@ class _Errors:
         if "format" not in doc:
             self.add("format", f"missing, must be {fmt!r}")
         elif doc["format"] != fmt:
-            self.add("format", f"{_short(doc['format'])}, must be {fmt!r}")
+            self.add("format", f"{short_repr(doc['format'])}, must be {fmt!r}")
         return True
 
     def units(self, doc: Mapping[str, Any], required: bool) -> None:
@@ -198,7 +196,7 @@ class _Errors:
                 if required:
                     self.add(f"units.{key}", f"missing, must be {want!r}")
             elif u[key] != want:
-                self.add(f"units.{key}", f"{_short(u[key])}, must be {want!r}")
+                self.add(f"units.{key}", f"{short_repr(u[key])}, must be {want!r}")
 
 
 def _as_float(x: int | float) -> float | None:
@@ -210,7 +208,7 @@ def _as_float(x: int | float) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def _point(e: _Errors, x: Any, path: str) -> Array | None:
+def _point(e: Errors, x: Any, path: str) -> Array | None:
     """A finite 3-vector within LENGTH_LIMIT mm."""
     p = e.vector(x, 3, path)
     if p is not None and np.abs(p).max() > LENGTH_LIMIT:
@@ -219,7 +217,7 @@ def _point(e: _Errors, x: Any, path: str) -> Array | None:
     return p
 
 
-def _short(x: Any) -> str:
+def short_repr(x: Any) -> str:
     s = repr(x)
     return s if len(s) <= 40 else s[:37] + "..."
 
@@ -229,7 +227,7 @@ def _shape_of(x: Any, n: int | None) -> str:
 
 
 # -------------------------------------------------------------------- robot
-def _twist(e: _Errors, x: Any, path: str) -> Array | None:
+def _twist(e: Errors, x: Any, path: str) -> Array | None:
     s = e.vector(x, 6, path)
     if s is None:
         return None
@@ -253,7 +251,7 @@ def _twist(e: _Errors, x: Any, path: str) -> Array | None:
     return s
 
 
-def _dyad(e: _Errors, d: Any, path: str) -> dict[str, Any] | None:
+def _dyad(e: Errors, d: Any, path: str) -> dict[str, Any] | None:
     if not isinstance(d, Mapping):
         e.add(path, "must be an object with T0, twist, actuated")
         return None
@@ -265,7 +263,7 @@ def _dyad(e: _Errors, d: Any, path: str) -> dict[str, Any] | None:
     T0 = e.transform(d["T0"], f"{path}.T0", MODEL_TOL) if "T0" in d else None
     tw = _twist(e, d["twist"], f"{path}.twist") if "twist" in d else None
     if "actuated" in d and not isinstance(d["actuated"], bool):
-        e.add(f"{path}.actuated", f"{_short(d['actuated'])}, must be true or false")
+        e.add(f"{path}.actuated", f"{short_repr(d['actuated'])}, must be true or false")
         ok = False
     lim = None
     if d.get("limits") is not None:
@@ -280,9 +278,9 @@ def _dyad(e: _Errors, d: Any, path: str) -> dict[str, Any] | None:
     return dict(d)
 
 
-def _legs(e: _Errors, legs: Any) -> bool:
+def _legs(e: Errors, legs: Any) -> bool:
     if not isinstance(legs, list):
-        e.add("legs", f"{_short(legs)}, must be a list of legs")
+        e.add("legs", f"{short_repr(legs)}, must be a list of legs")
         return False
     if len(legs) < 3:
         e.add(
@@ -312,13 +310,13 @@ def _legs(e: _Errors, legs: Any) -> bool:
     return ok
 
 
-def _platform(e: _Errors, doc: Mapping[str, Any], n_legs: int | None) -> Array | None:
+def _platform(e: Errors, doc: Mapping[str, Any], n_legs: int | None) -> Array | None:
     if "platform_points" not in doc:
         e.add("platform_points", "missing")
         return None
     pts = doc["platform_points"]
     if not isinstance(pts, list):
-        e.add("platform_points", f"{_short(pts)}, must be a list of [x, y, z]")
+        e.add("platform_points", f"{short_repr(pts)}, must be a list of [x, y, z]")
         return None
     if n_legs is not None and len(pts) != n_legs:
         e.add("platform_points", f"has {len(pts)} points, there are {n_legs} legs")
@@ -350,7 +348,7 @@ def _platform(e: _Errors, doc: Mapping[str, Any], n_legs: int | None) -> Array |
     return P if ok else None
 
 
-def _distances(e: _Errors, doc: Mapping[str, Any], P: Array | None) -> None:
+def _distances(e: Errors, doc: Mapping[str, Any], P: Array | None) -> None:
     if doc.get("leg_end_distances") is None:
         return
     led = doc["leg_end_distances"]
@@ -377,11 +375,11 @@ def _distances(e: _Errors, doc: Mapping[str, Any], P: Array | None) -> None:
 
 def robot_errors(doc: Any) -> list[ValidationError]:
     """All problems of a ``parcal.robot/1`` document (empty list: valid)."""
-    e = _Errors()
+    e = Errors()
     if not e.header(doc, ROBOT_FORMAT):
         return e.items
     if "name" in doc and not isinstance(doc["name"], str):
-        e.add("name", f"{_short(doc['name'])}, must be a string")
+        e.add("name", f"{short_repr(doc['name'])}, must be a string")
     e.units(doc, required=True)
     legs_ok = "legs" in doc and _legs(e, doc["legs"])
     if "legs" not in doc:
@@ -417,100 +415,10 @@ def validate_robot_document(doc: Any) -> Robot:
 
 
 # ------------------------------------------------------------------ session
-def _joint_values(e: _Errors, x: Any, robot: Robot) -> Array | None:
-    path = "joint_values"
-    if not isinstance(x, list) or not x:
-        e.add(path, "missing or empty, must be [pose][leg][dyad] numbers")
-        return None
-    sizes = robot.leg_sizes
-    q = np.empty((len(x), robot.n_joints))
-    ok = True
-    for p, pose in enumerate(x):
-        pp = f"{path}[{p}]"
-        if not isinstance(pose, list) or len(pose) != robot.n_legs:
-            n = len(pose) if isinstance(pose, list) else _short(pose)
-            e.add(pp, f"has {n} legs, the robot has {robot.n_legs}")
-            ok = False
-            continue
-        for i, legq in enumerate(pose):
-            lp = f"{pp}[{i}]"
-            if not isinstance(legq, list) or len(legq) != sizes[i]:
-                n = len(legq) if isinstance(legq, list) else _short(legq)
-                e.add(lp, f"has {n} joint values, leg {i} has {sizes[i]} joints")
-                ok = False
-                continue
-            vals = [e.number(v, f"{lp}[{j}]") for j, v in enumerate(legq)]
-            if any(v is None for v in vals):
-                ok = False
-                continue
-            q[p, robot.leg_slice(i)] = vals
-        if len(e.items) > 50:  # enough to show; do not drown the user
-            break
-    return q if ok else None
-
-
-def session_errors(doc: Any, robot: Robot) -> tuple[list[ValidationError], dict[str, Any]]:
-    """All problems of a ``parcal.session/1`` document for ``robot``, and the parsed arrays."""
-    e = _Errors()
-    parsed: dict[str, Any] = {}
-    if not e.header(doc, SESSION_FORMAT):
-        return e.items, parsed
-    kind = doc.get("kind")
-    if kind not in SESSION_KINDS:
-        e.add("kind", f"{_short(kind)}, must be one of {', '.join(SESSION_KINDS)}")
-    name = doc.get("robot")
-    if name is not None:
-        if not isinstance(name, str):
-            e.add("robot", f"{_short(name)}, must be a string")
-        elif robot.name and name and name != robot.name:
-            e.add("robot", f"session was taken on {name!r}, the robot is {robot.name!r}")
-    e.units(doc, required=False)
-    q = _joint_values(e, doc.get("joint_values"), robot)
-    n_poses = len(doc["joint_values"]) if isinstance(doc.get("joint_values"), list) else None
-    twt = tbp = None
-    if "T_world_tool" in doc and doc["T_world_tool"] is not None:
-        twt = e.transforms(doc["T_world_tool"], "T_world_tool", n_poses, MEASURED_TOL)
-    elif kind == "end-effector":
-        e.add(
-            "T_world_tool", "missing: an end-effector session needs a measured tool pose per pose"
-        )
-    if "T_base_platform" in doc and doc["T_base_platform"] is not None:
-        tbp = e.transforms(doc["T_base_platform"], "T_base_platform", n_poses, MEASURED_TOL)
-    parsed.update(q=q, T_world_tool=twt, T_base_platform=tbp)
-    return e.items, parsed
-
-
-def validate_session_document(doc: Any, robot: Robot) -> Session:
-    """Check a ``parcal.session/1`` document against ``robot`` and build the session.
-
-    Joint counts per leg and dyad must match the robot, values be finite,
-    ``T_world_tool`` present (end-effector) and every pose in SE(3) with one
-    pose per joint reading; a robot name that differs from ``robot.name`` is
-    an error (sessions of another robot would calibrate nonsense).
-
-    Returns
-    -------
-    calibration.session.Session
-        ``q`` of shape (P, n_joints), poses (P, 4, 4).
-    """
-    from calibration.session import Session  # lazy: kinematics does not need calibration
-
-    errors, parsed = session_errors(doc, robot)
-    if errors:
-        raise ModelValidationError(errors)
-    return Session(
-        kind=doc["kind"],
-        q=parsed["q"],
-        T_world_tool=parsed["T_world_tool"],
-        T_base_platform=parsed["T_base_platform"],
-        robot=str(doc.get("robot", "") or robot.name),
-    )
-
-
 # -------------------------------------------------------------------- poses
 def validate_poses_document(doc: Any) -> Array:
     """Check a ``parcal.poses/1`` document; return ``T_base_platform`` (P, 4, 4), mm."""
-    e = _Errors()
+    e = Errors()
     T = None
     if e.header(doc, POSES_FORMAT):
         e.units(doc, required=False)

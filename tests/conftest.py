@@ -54,10 +54,31 @@ def redis_url() -> str:
 _REDIS_FIXTURES = {"redis_url", "redis_world", "pg_redis_world"}
 
 
+# Modules whose tests share an expensive cached set-up (a module-level ``lru_cache``: the
+# planning candidates, a calibrated robot, ...) run on one xdist worker, so the set-up is
+# computed once instead of once per worker (test_planning: 115 s serial, 290 s spread).
+_SHARED_SETUP = {
+    "test_planning",
+    "test_uncertainty",
+    "test_integrated",
+    "test_identifiability",
+    "test_nonlinear",
+    "test_end_effector",
+    "test_ik",
+    "test_fk",
+    "test_workspace",
+}
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         if _REDIS_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.xdist_group(name="redis"))
+        elif item.path.stem in _SHARED_SETUP and item.path.parent.name in (
+            "calibration",
+            "kinematics",
+        ):
+            item.add_marker(pytest.mark.xdist_group(name=item.path.stem))
 
 
 def _shared_dir() -> Path:

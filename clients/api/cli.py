@@ -28,7 +28,7 @@ _GROUPS = (
     "clients.api.server_cmds",  # serve, db upgrade, worker, beat
     "clients.api.worker_cmds",  # worker, beat (and the serve hooks)
     "clients.api.remote",  # commands that talk to the REST API
-    "clients.powercube.cli",  # controller-sim
+    "clients.api.device_cmds",  # controller-sim
 )
 
 

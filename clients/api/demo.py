@@ -3,7 +3,7 @@
 It starts, in this process and on a fresh temporary data directory:
 
 1. the PowerCube controller simulator behind a CAN hub on a Unix socket
-   (the same :class:`~clients.powercube.controller_sim.ControllerSim` as
+   (the same :class:`~devices.powercube.controller_sim.ControllerSim` as
    ``parcal controller-sim --errors thesis``: the real robot is the thesis
    robot with the errors of Tables 6.1-6.2, its controller starts with the
    nominal model);
@@ -56,9 +56,9 @@ class ControllerSimHandle:
 @contextlib.contextmanager
 def controller_sim(socket_path: str | Path) -> Iterator[ControllerSimHandle]:
     """Run the thesis controller simulator (true robot with the thesis errors) on a socket."""
-    from clients.powercube.controller_sim import ControllerSim
-    from clients.powercube.hub import HubBus, HubServer
-    from clients.powercube.sim import home_joints, thesis_true_robot
+    from devices.powercube.controller_sim import ControllerSim
+    from devices.powercube.hub import HubBus, HubServer
+    from devices.powercube.sim import home_joints, thesis_true_robot
     from kinematics.examples import thesis_robot
 
     nominal = thesis_robot()

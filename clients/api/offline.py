@@ -53,7 +53,7 @@ def load_robot_file(path: Path) -> Any:
 
 
 def _load_session(path: Path, robot: Any) -> Any:
-    from kinematics.validation import ModelValidationError, validate_session_document
+    from calibration.validation import ModelValidationError, validate_session_document
 
     doc = read_json(path)
     try:

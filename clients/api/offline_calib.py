@@ -44,7 +44,7 @@ def _load_robot(path: Path) -> Any:
 
 
 def _load_session(path: Path, robot: Any) -> Any:
-    from kinematics.validation import ModelValidationError, validate_session_document
+    from calibration.validation import ModelValidationError, validate_session_document
 
     doc = read_json(path)
     try:

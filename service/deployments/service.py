@@ -10,7 +10,7 @@ the ``parcal serve`` thread runner, or a test calling them directly.
   task re-pushes idempotently on the controller.
 * :func:`run_deployment` claims the record with one atomic UPDATE
   (``pending``, or ``pushing`` with an expired lease -> ``pushing``), pushes
-  the model with :meth:`clients.powercube.gateway.Gateway.push_model` outside
+  the model with :meth:`devices.powercube.gateway.Gateway.push_model` outside
   any transaction and writes the outcome fenced by the lease owner:
   ``deployed`` (ACK verified: the controller's active hash equals the model
   hash), ``rejected`` (final NACK: its reason and detail, and the controller's
@@ -212,13 +212,13 @@ def _fence_gateway(gw: Any, hb: Heartbeat) -> None:
     """Make ``gw`` check the lease before every controller request, and renew it (fenced)
     before each COMMIT: a worker that lost its lease never activates a model.
 
-    Hooks the gateway's request method (:meth:`clients.powercube.gateway.Gateway._exchange`)
+    Hooks the gateway's request method (:meth:`devices.powercube.gateway.Gateway._exchange`)
     on this instance; a gateway without it (a test double) is left as it is.
     """
     inner = getattr(gw, "_exchange", None)
     if not callable(inner):
         return
-    from clients.powercube.app_protocol import MsgType
+    from devices.powercube.app_protocol import MsgType
 
     def guarded(mtype: Any, *args: Any, **kwargs: Any) -> Any:
         if mtype == MsgType.COMMIT:
@@ -230,7 +230,7 @@ def _fence_gateway(gw: Any, hb: Heartbeat) -> None:
     gw._exchange = guarded
 
 
-class _Gateway(Protocol):  # the part of clients.powercube.gateway.Gateway used here
+class _Gateway(Protocol):  # the part of devices.powercube.gateway.Gateway used here
     def push_model(
         self,
         robot: Robot,
@@ -357,8 +357,8 @@ def open_gateway(controller: str, layout: Robot) -> Iterator[Any]:
 
     The gateway and then the bus are closed on exit (the gateway does not own its bus).
     """
-    from clients.powercube.gateway import Gateway
-    from clients.powercube.transport import open_bus
+    from devices.powercube.gateway import Gateway
+    from devices.powercube.transport import open_bus
 
     bus = open_bus(controller)
     try:
@@ -397,7 +397,7 @@ def plain_factory(make: Callable[[str, Robot], Any]) -> GatewayFactory:
 
 def model_hash(robot: Robot, label: str) -> str:
     """SHA-256 (hex) of the ``PCRM`` blob the gateway pushes for ``robot`` as ``label``."""
-    from clients.powercube import codec
+    from devices.powercube import codec
 
     return codec.model_hash(codec.encode(robot, label)).hex()
 
@@ -554,7 +554,7 @@ def _transient(exc: BaseException) -> bool:
     """Worth a retry: the controller or its hub was not reachable (nothing was pushed)."""
     import can
 
-    from clients.powercube.gateway import ControllerTimeout
+    from devices.powercube.gateway import ControllerTimeout
 
     return isinstance(exc, OSError | ControllerTimeout | can.CanInitializationError)
 

@@ -70,7 +70,7 @@ def validate_session(doc: Any, robot: Robot, prefix: str = "session") -> Session
     if not isinstance(doc, dict):
         raise invalid(prefix, "must be a parcal.session/1 JSON object")
     require_finite(doc, prefix)
-    mod = _module("kinematics.validation", "session validation (kinematics.validation)")
+    mod = _module("calibration.validation", "session validation (calibration.validation)")
     try:
         session: Session = mod.validate_session_document(doc, robot)
     except mod.ModelValidationError as exc:

@@ -661,8 +661,8 @@ def default_gateway(controller: str, robot: Robot) -> Any:
     Gateway never closes the bus it is given), so no socket or reader thread outlives a
     step, and no ``HubBus was not properly shut down`` warning appears at exit.
     """
-    from clients.powercube.gateway import Gateway
-    from clients.powercube.transport import open_bus
+    from devices.powercube.gateway import Gateway
+    from devices.powercube.transport import open_bus
 
     bus = open_bus(controller)
     try:
@@ -1015,7 +1015,7 @@ def _deploy(db: Database, wid: int, rt: Runtime, crash: bool) -> str:
     finally:
         if hasattr(gw, "close"):
             gw.close()
-    from clients.powercube import codec
+    from devices.powercube import codec
 
     expected = codec.model_hash(codec.encode(robot, label)).hex()
     with db.transaction() as s:

@@ -341,7 +341,7 @@ def test_versions_commands(env: dict[str, str], calibrated: dict[str, Any], tmp_
 def test_deploy_commands(
     env: dict[str, str], calibrated: dict[str, Any], sim: ControllerSimHandle, tmp_path: Path
 ) -> None:
-    from clients.powercube import codec
+    from devices.powercube import codec
     from kinematics.robot import Robot
 
     v1 = calibrated["v1"]

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from clients.api.cli import app
 from clients.api.demo import run_demo
-from clients.powercube import codec
+from devices.powercube import codec
 from kinematics.robot import Robot
 from service.db import Database
 from service.settings import Settings
@@ -83,8 +83,8 @@ def test_demo_deployment_confirmed_by_the_controller(
 
 def test_spawned_controller_sim_answers_and_stops(tmp_path: Path) -> None:
     from clients.api.demo import spawn_controller_sim
-    from clients.powercube.gateway import Gateway
-    from clients.powercube.transport import open_bus
+    from devices.powercube.gateway import Gateway
+    from devices.powercube.transport import open_bus
     from kinematics.examples import thesis_robot
 
     sim = spawn_controller_sim(tmp_path / "c.sock")

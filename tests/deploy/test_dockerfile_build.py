@@ -91,6 +91,8 @@ def test_build_stage_makes_a_working_virtualenv_from_the_locks(tmp_path: Path) -
     env.update({k: m(v) for k, v in stage.env.items()})
     env["PATH"] = f"{shim}:{env.get('PATH', '')}"
     env["UV_NO_CACHE"] = "0"  # reuse this machine's uv cache (the image build has none)
+    # byte-compiling site-packages is most of the run's CPU and not what is checked here
+    env["UV_COMPILE_BYTECODE"] = "0"
     patterns = dockerignore_patterns((ROOT / ".dockerignore").read_text())
     workdir = Path(m(stage.workdir))
     workdir.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""Validation of parcal.robot/1, parcal.session/1 and parcal.poses/1 documents."""
+"""Validation of parcal.robot/1, parcal.poses/1 (kinematics) and parcal.session/1 (calibration)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from calibration.validation import validate_session_document
 from kinematics import se3
 from kinematics.examples import section44_robot, thesis_robot, thesis_robot_document
 from kinematics.validation import (
@@ -23,7 +24,6 @@ from kinematics.validation import (
     robot_errors,
     validate_poses_document,
     validate_robot_document,
-    validate_session_document,
 )
 from tests.conftest import SHARED
 

@@ -29,10 +29,10 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from clients.powercube import codec
-from clients.powercube.controller_sim import ControllerSim
-from clients.powercube.sim import home_joints, thesis_true_robot
-from clients.powercube.transport import open_virtual_bus
+from devices.powercube import codec
+from devices.powercube.controller_sim import ControllerSim
+from devices.powercube.sim import home_joints, thesis_true_robot
+from devices.powercube.transport import open_virtual_bus
 from kinematics.examples import thesis_robot
 from kinematics.fk import forward_sensor
 from kinematics.robot import Robot
@@ -492,8 +492,8 @@ def test_deploy_to_a_controller_sim_process_over_the_hub(sqlite_backend: Backend
             assert rejected["status"] == "rejected" and rejected["nack_reason"] == "LAYOUT"
             assert rejected["active_hash"] == ok["active_hash"]
             # and the controller process itself reports the first model as active
-            from clients.powercube.gateway import Gateway
-            from clients.powercube.hub import HubBus
+            from devices.powercube.gateway import Gateway
+            from devices.powercube.hub import HubBus
 
             bus = HubBus(sock)
             try:
@@ -552,8 +552,8 @@ def test_deployment_over_a_lossy_link(sqlite_backend: Backend) -> None:
     """Frames lost both ways: the gateway retransmits; the record shows the rounds it took."""
     from contextlib import nullcontext
 
-    from clients.powercube.faults import FaultConfig
-    from clients.powercube.sim import simulated_link
+    from devices.powercube.faults import FaultConfig
+    from devices.powercube.sim import simulated_link
 
     b = sqlite_backend
     api = b.as_("deployer")
@@ -601,7 +601,7 @@ def test_controller_default_from_settings(
 
 
 def test_collection_with_a_module_fault_fails_and_stores_nothing(sqlite_backend: Backend) -> None:
-    from clients.powercube.module_sim import ModuleFault
+    from devices.powercube.module_sim import ModuleFault
 
     b = sqlite_backend
     api = b.as_("operator")
@@ -643,7 +643,7 @@ def test_one_deadline_for_the_run_and_an_unverified_push_is_retried(
     once the controller answers again, with a single activation."""
     import time
 
-    from clients.powercube import app_protocol as ap
+    from devices.powercube import app_protocol as ap
 
     b = sqlite_backend
     api = b.as_("deployer")

@@ -20,7 +20,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from clients.api.demo import ControllerSimHandle, controller_sim
-from clients.powercube import codec
+from devices.powercube import codec
 from kinematics.examples import thesis_robot_document
 from kinematics.modules import thesis_assembly
 from kinematics.robot import Robot
@@ -465,7 +465,7 @@ def test_drive_and_read_stays_on_the_assembly_mode_of_home() -> None:
 
     from calibration.metrics import leg_end_distance_errors
     from calibration.simulation import default_home, sample_poses
-    from clients.powercube.sim import simulated_link, thesis_true_robot
+    from devices.powercube.sim import simulated_link, thesis_true_robot
     from kinematics.examples import thesis_robot
 
     nominal = thesis_robot()

@@ -23,8 +23,8 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.powercube import codec
-from clients.powercube.sim import thesis_true_robot
+from devices.powercube import codec
+from devices.powercube.sim import thesis_true_robot
 from kinematics.examples import thesis_robot
 from kinematics.robot import Robot
 from service.app import create_app
@@ -179,9 +179,9 @@ def test_worker_sweeps_pending_records_and_collects_a_session(
 
 
 def test_embedded_dispatcher_runs_records_in_threads(sqlite_world: World) -> None:
-    from clients.powercube.controller_sim import ControllerSim
-    from clients.powercube.sim import home_joints
-    from clients.powercube.transport import open_virtual_bus
+    from devices.powercube.controller_sim import ControllerSim
+    from devices.powercube.sim import home_joints
+    from devices.powercube.transport import open_virtual_bus
     from workers.deploy_tasks import ThreadRunner, attach_dispatcher
 
     w = sqlite_world
@@ -283,9 +283,9 @@ def test_transient_failure_is_retried_until_deployed(
     sqlite_world: World, via: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Controller down for two tries, then up: the record ends deployed with tries = 3."""
-    from clients.powercube.controller_sim import ControllerSim
-    from clients.powercube.sim import home_joints
-    from clients.powercube.transport import open_virtual_bus
+    from devices.powercube.controller_sim import ControllerSim
+    from devices.powercube.sim import home_joints
+    from devices.powercube.transport import open_virtual_bus
     from workers import deploy_tasks
     from workers.settings import WorkerSettings
 

@@ -1,6 +1,6 @@
 """``parcal controller-sim``: the PowerCube controller simulator as its own process.
 
-It starts a CAN hub (:mod:`clients.powercube.hub`) on a Unix socket or a
+It starts a CAN hub (:mod:`devices.powercube.hub`) on a Unix socket or a
 127.0.0.1 TCP port, connects the simulated controller and its modules to it
 and serves until SIGINT/SIGTERM. Gateways in other processes connect with
 ``HubBus(address)``. On start it prints one line to stdout::
@@ -26,7 +26,7 @@ def _true_robot(nominal: Any, errors: str | None) -> Any:
         return nominal
     if errors != "thesis":
         fail(f"--errors: unknown error set {errors!r} (known: thesis)")
-    from clients.powercube.sim import thesis_true_robot
+    from devices.powercube.sim import thesis_true_robot
 
     try:
         return thesis_true_robot(nominal)
@@ -35,7 +35,7 @@ def _true_robot(nominal: Any, errors: str | None) -> Any:
 
 
 def _home(robot: Any) -> Any:
-    from clients.powercube.sim import home_joints
+    from devices.powercube.sim import home_joints
 
     return home_joints(robot)
 
@@ -99,10 +99,10 @@ def controller_sim(
     With --loss / --corrupt / --duplicate / --delay-ms the hub applies the faults to
     every frame it forwards, in both directions (see docs/powercube.md).
     """
-    from clients.powercube.bitrate import check_bitrate
-    from clients.powercube.controller_sim import ControllerSim
-    from clients.powercube.faults import FaultConfig
-    from clients.powercube.hub import HubBus, HubServer, parse_address
+    from devices.powercube.bitrate import check_bitrate
+    from devices.powercube.controller_sim import ControllerSim
+    from devices.powercube.faults import FaultConfig
+    from devices.powercube.hub import HubBus, HubServer, parse_address
     from kinematics.examples import thesis_robot
 
     faults: FaultConfig | None = None
@@ -209,8 +209,8 @@ def _load_model(path: Path) -> Any:
 def _gateway(bus_spec: str, robot: Any = None) -> Any:
     import can
 
-    from clients.powercube.gateway import Gateway
-    from clients.powercube.transport import open_bus
+    from devices.powercube.gateway import Gateway
+    from devices.powercube.transport import open_bus
 
     try:
         bus = open_bus(bus_spec)
@@ -236,7 +236,7 @@ def push(
     """
     import json
 
-    from clients.powercube.codec import CodecError
+    from devices.powercube.codec import CodecError
 
     model = _load_model(model_path)
     gw, bus = _gateway(bus_spec)
@@ -257,7 +257,7 @@ def active(bus_spec: str = typer.Option(..., "--bus", help=_BUS_HELP)) -> None:
     """Print the controller's active model and its tool pose T_{B0,E} (mm) as JSON."""
     import json
 
-    from clients.powercube.gateway import GatewayError
+    from devices.powercube.gateway import GatewayError
 
     gw, bus = _gateway(bus_spec)
     try:

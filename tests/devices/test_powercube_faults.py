@@ -9,10 +9,10 @@ import can
 import numpy as np
 import pytest
 
-from clients.powercube import codec
-from clients.powercube.faults import FaultConfig, FaultyBus
-from clients.powercube.sim import simulated_link, thesis_true_robot
-from clients.powercube.transport import open_virtual_bus
+from devices.powercube import codec
+from devices.powercube.faults import FaultConfig, FaultyBus
+from devices.powercube.sim import simulated_link, thesis_true_robot
+from devices.powercube.transport import open_virtual_bus
 from kinematics import se3
 from kinematics.robot import with_T0
 

@@ -5,11 +5,11 @@ is one of
 
 - :func:`open_virtual_bus`: python-can's in-process ``virtual`` bus, wrapped in a
   :class:`TimedBus` when a bit rate is given (all endpoints of one channel
-  share one :class:`~clients.powercube.bitrate.BusMedium`);
-- :class:`clients.powercube.hub.HubBus`: a cross-process link through a small
+  share one :class:`~devices.powercube.bitrate.BusMedium`);
+- :class:`devices.powercube.hub.HubBus`: a cross-process link through a small
   Unix-domain-socket (or 127.0.0.1 TCP) hub, because there is no kernel CAN
   (no vcan, no AF_CAN) here;
-- either of them wrapped in :class:`clients.powercube.faults.FaultyBus`.
+- either of them wrapped in :class:`devices.powercube.faults.FaultyBus`.
 
 :class:`WrappedBus` is the base of the wrappers: a real ``BusABC`` subclass
 (``_recv_internal`` / ``send``) that delegates to an inner bus, so that
@@ -24,7 +24,7 @@ from typing import Any
 
 import can
 
-from clients.powercube.bitrate import BusMedium, hold_until
+from devices.powercube.bitrate import BusMedium, hold_until
 
 
 class WrappedBus(can.BusABC):
@@ -118,13 +118,13 @@ def open_virtual_bus(channel: str, bitrate: int | None = None) -> can.BusABC:
 def open_bus(spec: str) -> can.BusABC:
     """A bus from a one-string configuration (for services and worker tasks).
 
-    - ``hub:///path/to.sock``: a :class:`~clients.powercube.hub.HubBus` on a Unix socket;
+    - ``hub:///path/to.sock``: a :class:`~devices.powercube.hub.HubBus` on a Unix socket;
     - ``hub://127.0.0.1:PORT``: the same over TCP on the loopback interface;
     - ``virtual://CHANNEL`` or ``virtual://CHANNEL?bitrate=N``: the in-process virtual bus.
     """
     from urllib.parse import parse_qs, urlsplit
 
-    from clients.powercube.hub import HubBus
+    from devices.powercube.hub import HubBus
 
     u = urlsplit(spec)
     if u.scheme == "hub":

@@ -15,10 +15,10 @@ Wire format (little-endian), one 24-byte record per frame::
     u8  data[8]
 
 On connect the hub sends a hello: ``b"PCHB"`` + u32 bit rate (0 = unlimited).
-With ``faults`` (:class:`~clients.powercube.faults.FaultConfig`) the hub loses,
+With ``faults`` (:class:`~devices.powercube.faults.FaultConfig`) the hub loses,
 corrupts, duplicates or delays each frame it forwards, independently per
-receiver (:class:`~clients.powercube.faults.LinkFaults`).
-With a bit rate the hub owns the one :class:`~clients.powercube.bitrate.BusMedium`
+receiver (:class:`~devices.powercube.faults.LinkFaults`).
+With a bit rate the hub owns the one :class:`~devices.powercube.bitrate.BusMedium`
 and stamps each frame with its arrival time; clients hold frames until then
 and throttle their own sending to the same rate. python-can-remote was not
 used because it is not installed and would add a websocket server for what
@@ -38,8 +38,8 @@ from typing import Any
 
 import can
 
-from clients.powercube.bitrate import BusMedium, hold_until
-from clients.powercube.faults import FaultConfig, LinkFaults
+from devices.powercube.bitrate import BusMedium, hold_until
+from devices.powercube.faults import FaultConfig, LinkFaults
 
 Address = str | tuple[str, int]
 

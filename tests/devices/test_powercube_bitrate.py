@@ -10,7 +10,7 @@ import can
 import numpy as np
 import pytest
 
-from clients.powercube.bitrate import (
+from devices.powercube.bitrate import (
     BusMedium,
     check_bitrate,
     crc15,
@@ -18,7 +18,7 @@ from clients.powercube.bitrate import (
     frame_bits_worst,
     stuff_bit_count,
 )
-from clients.powercube.transport import open_virtual_bus
+from devices.powercube.transport import open_virtual_bus
 
 
 def _stuff(bits: list[int]) -> list[int]:

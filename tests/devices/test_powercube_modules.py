@@ -9,10 +9,10 @@ import can
 import numpy as np
 import pytest
 
-from clients.powercube import protocol as pc
-from clients.powercube.gateway import GatewayError, ModuleError, ModuleTimeout
-from clients.powercube.module_sim import ModuleFault, ModuleSim
-from clients.powercube.sim import simulated_link, thesis_true_robot
+from devices.powercube import protocol as pc
+from devices.powercube.gateway import GatewayError, ModuleError, ModuleTimeout
+from devices.powercube.module_sim import ModuleFault, ModuleSim
+from devices.powercube.sim import simulated_link, thesis_true_robot
 from kinematics.examples import thesis_robot
 
 
@@ -185,7 +185,7 @@ def test_gateway_watchdog_keeps_modules_alive_and_its_loss_halts_them() -> None:
 
 def test_lost_module_frames_are_resent() -> None:
     """A lost request or reply is resent (module commands are idempotent); one try is not enough."""
-    from clients.powercube.faults import FaultConfig
+    from devices.powercube.faults import FaultConfig
 
     lossy = FaultConfig(drop=0.2, seed=3)
     with simulated_link(gateway_faults=lossy, gateway_kwargs={"module_timeout": 0.02}) as link:
@@ -211,7 +211,7 @@ def test_lost_module_frames_are_resent() -> None:
 def test_encoder_readings_follow_the_mechanism_continuously() -> None:
     """After a long move the simulated encoders stay on the assembly mode the robot started
     in: the coarse continuation agrees with a fine one, and the loops close."""
-    from clients.powercube.controller_sim import solve_passive, solve_passive_path
+    from devices.powercube.controller_sim import solve_passive, solve_passive_path
     from kinematics.examples import thesis_errors
 
     robot = thesis_robot()
@@ -244,7 +244,7 @@ def test_encoder_readings_follow_the_mechanism_continuously() -> None:
 
 
 def test_nothing_is_sent_after_the_deadline() -> None:
-    from clients.powercube.gateway import ControllerTimeout
+    from devices.powercube.gateway import ControllerTimeout
 
     with simulated_link() as link:
         gw = link.gateway

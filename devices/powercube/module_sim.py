@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from clients.powercube import protocol as pc
+from devices.powercube import protocol as pc
 
 
 @dataclass

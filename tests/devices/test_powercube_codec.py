@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from clients.powercube import app_protocol as ap
-from clients.powercube import codec
-from clients.powercube.sim import thesis_true_robot
+from devices.powercube import app_protocol as ap
+from devices.powercube import codec
+from devices.powercube.sim import thesis_true_robot
 from kinematics.examples import thesis_robot
 from kinematics.robot import Dyad, Robot
 

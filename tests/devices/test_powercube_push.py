@@ -7,11 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from clients.powercube import app_protocol as ap
-from clients.powercube import codec
-from clients.powercube.bitrate import message_bits
-from clients.powercube.controller_sim import rigid_fit, tool_pose
-from clients.powercube.sim import simulated_link, thesis_true_robot
+from devices.powercube import app_protocol as ap
+from devices.powercube import codec
+from devices.powercube.bitrate import message_bits
+from devices.powercube.controller_sim import rigid_fit, tool_pose
+from devices.powercube.sim import simulated_link, thesis_true_robot
 from kinematics.examples import thesis_robot
 from kinematics.robot import Dyad, with_T0
 
@@ -245,7 +245,7 @@ def test_tool_pose_of_controller_equals_model_prediction_after_motion() -> None:
 def test_isotp_ids_must_avoid_the_module_ranges() -> None:
     import can as _can
 
-    from clients.powercube.gateway import Gateway
+    from devices.powercube.gateway import Gateway
 
     bus = _can.Bus(interface="virtual", channel="ids-test")
     try:
@@ -304,7 +304,7 @@ def test_slow_controller_replies_are_waited_for_within_the_deadline() -> None:
             return slow()
 
         ctl.joint_values = very_busy  # type: ignore[method-assign]
-        from clients.powercube.gateway import ControllerTimeout
+        from devices.powercube.gateway import ControllerTimeout
 
         with (
             pytest.raises(ControllerTimeout, match=r"no reply to READ_ENCODERS within .* tries"),

@@ -14,10 +14,10 @@ import can
 import numpy as np
 import pytest
 
-from clients.powercube.controller_sim import tool_pose
-from clients.powercube.gateway import Gateway
-from clients.powercube.hub import HubBus, HubServer, pack_frame, parse_address, unpack_frame
-from clients.powercube.sim import thesis_true_robot
+from devices.powercube.controller_sim import tool_pose
+from devices.powercube.gateway import Gateway
+from devices.powercube.hub import HubBus, HubServer, pack_frame, parse_address, unpack_frame
+from devices.powercube.sim import thesis_true_robot
 from kinematics.examples import thesis_robot
 
 PARCAL = str(Path(sys.executable).with_name("parcal"))
@@ -200,7 +200,7 @@ def test_controller_sim_bad_options_fail_with_one_line() -> None:
 
 
 def test_open_bus_specs() -> None:
-    from clients.powercube.transport import TimedBus, open_bus
+    from devices.powercube.transport import TimedBus, open_bus
 
     hub = HubServer(("127.0.0.1", 0)).start()
     try:
@@ -220,7 +220,7 @@ def test_open_bus_specs() -> None:
 
 
 def test_hub_link_faults_drop_corrupt_and_delay_per_receiver() -> None:
-    from clients.powercube.faults import FaultConfig
+    from devices.powercube.faults import FaultConfig
 
     faults = FaultConfig(drop=0.2, corrupt=0.1, seed=5)
     hub = HubServer(("127.0.0.1", 0), faults=faults).start()

@@ -9,7 +9,7 @@ All randomness comes from one ``random.Random(seed)``, so a run is reproducible
 for a given order of frames.
 
 :class:`LinkFaults` applies the same faults on the cross-process link instead:
-the hub (:class:`clients.powercube.hub.HubServer`) draws them for every frame
+the hub (:class:`devices.powercube.hub.HubServer`) draws them for every frame
 and every receiver it forwards to (``parcal controller-sim --loss 0.1
 --corrupt 0.02``), so both directions of a gateway <-> controller link are
 lossy without any change in either process. A delay there is added to the
@@ -30,7 +30,7 @@ from typing import Any
 
 import can
 
-from clients.powercube.transport import WrappedBus
+from devices.powercube.transport import WrappedBus
 
 
 @dataclass(frozen=True)

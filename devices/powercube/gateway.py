@@ -47,11 +47,11 @@ import can
 import numpy as np
 
 from calibration.session import Session
-from clients.powercube import app_protocol as ap
-from clients.powercube import codec
-from clients.powercube import protocol as pc
-from clients.powercube.app_protocol import MsgType, Nack
-from clients.powercube.controller_sim import (
+from devices.powercube import app_protocol as ap
+from devices.powercube import codec
+from devices.powercube import protocol as pc
+from devices.powercube.app_protocol import MsgType, Nack
+from devices.powercube.controller_sim import (
     DEFAULT_CONTROLLER_TX,
     DEFAULT_GATEWAY_TX,
     check_isotp_ids,

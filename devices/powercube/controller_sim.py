@@ -34,10 +34,10 @@ import isotp
 import numpy as np
 from scipy.optimize import least_squares
 
-from clients.powercube import app_protocol as ap
-from clients.powercube import codec
-from clients.powercube.app_protocol import MsgType, Nack
-from clients.powercube.module_sim import ModuleBank, ModuleFault, ModuleSim
+from devices.powercube import app_protocol as ap
+from devices.powercube import codec
+from devices.powercube.app_protocol import MsgType, Nack
+from devices.powercube.module_sim import ModuleBank, ModuleFault, ModuleSim
 from kinematics import se3
 from kinematics.robot import Robot, with_T0
 from kinematics.se3 import Array
@@ -49,7 +49,7 @@ DEFAULT_CONTROLLER_TX = 0x611
 SE3_TOL = 1e-9
 # can-isotp logs every lost segment as a warning; under injected faults that is expected
 # traffic, so its messages go to our own logger, quiet unless asked for.
-ISOTP_LOGGER = "clients.powercube.isotp"
+ISOTP_LOGGER = "devices.powercube.isotp"
 logging.getLogger(ISOTP_LOGGER).setLevel(logging.ERROR)
 TWIST_TOL = 1e-9
 

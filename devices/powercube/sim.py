@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from clients.powercube.controller_sim import ControllerSim
-from clients.powercube.faults import FaultConfig, FaultyBus
-from clients.powercube.gateway import Gateway
-from clients.powercube.module_sim import ModuleFault
-from clients.powercube.transport import CountingBus, medium_for, open_virtual_bus
+from devices.powercube.controller_sim import ControllerSim
+from devices.powercube.faults import FaultConfig, FaultyBus
+from devices.powercube.gateway import Gateway
+from devices.powercube.module_sim import ModuleFault
+from devices.powercube.transport import CountingBus, medium_for, open_virtual_bus
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
@@ -40,7 +40,7 @@ def thesis_true_robot(nominal: Robot | None = None) -> Robot:
 
         return make_true_robot(nominal, thesis_true_errors())
     except ImportError:  # pragma: no cover - calibration.simulation ships with parcal
-        from clients.powercube.controller_sim import true_robot_from_errors
+        from devices.powercube.controller_sim import true_robot_from_errors
         from kinematics.examples import thesis_errors
 
         return true_robot_from_errors(nominal, thesis_errors())

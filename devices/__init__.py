@@ -1,0 +1,1 @@
+"""Below the service: device transports, protocols, gateways and simulators (no service imports)."""
