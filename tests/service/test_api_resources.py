@@ -263,21 +263,19 @@ def test_deployment_and_audit(backend: Backend) -> None:
     op, dep = backend.as_("operator"), backend.as_("deployer")
     _, cid = make_robot(op)
     v = _import(op, cid, robot_doc())
-    assert (
-        op.post(f"/versions/{v['id']}/deployments", json={"controller": "cell-3"}).status_code
-        == 403
-    )
+    ctl = "hub:///run/parcal/cell3.sock"  # a well-formed address (the service checks it)
+    assert op.post(f"/versions/{v['id']}/deployments", json={"controller": ctl}).status_code == 403
     key = {"Idempotency-Key": unique("dep")}
-    r1 = dep.post(f"/versions/{v['id']}/deployments", json={"controller": "cell-3"}, headers=key)
+    r1 = dep.post(f"/versions/{v['id']}/deployments", json={"controller": ctl}, headers=key)
     assert r1.status_code == 202, r1.text
-    r2 = dep.post(f"/versions/{v['id']}/deployments", json={"controller": "cell-3"}, headers=key)
+    r2 = dep.post(f"/versions/{v['id']}/deployments", json={"controller": ctl}, headers=key)
     assert r2.status_code == 202 and r2.json() == r1.json()
     assert r2.headers["location"] == r1.headers["location"]
     assert dep.get(r1.headers["location"]).json()["status"] == "pending"
     events = dep.get(
         "/audit", params={"resource": f"versions/{v['id']}", "action": "deployment.create"}
     ).json()["items"]
-    assert len(events) == 1 and events[0]["details"]["controller"] == "cell-3"
+    assert len(events) == 1 and events[0]["details"]["controller"] == ctl
     dep.put(f"/configurations/{cid}/aliases/deployed", json={"version": 1})
     events = dep.get("/audit", params={"resource": f"configurations/{cid}/aliases/deployed"}).json()
     assert [e["details"]["to"] for e in events["items"]] == ["v1"]
@@ -309,7 +307,10 @@ def test_module_assembly_configuration(backend: Backend) -> None:
     assert len(op.get(f"/robots/{rid}/configurations").json()["items"]) == 1
 
 
-def test_workspace_picture_or_clear_501(backend: Backend) -> None:
+def test_workspace_picture_or_clear_501(sqlite_backend: Backend) -> None:
+    # compute-bound and database-independent: once, on SQLite (the routes' storage is
+    # tested on both backends elsewhere)
+    backend = sqlite_backend
     op = backend.as_("operator")
     _, cid = make_robot(op)
     r = op.post(f"/configurations/{cid}/workspace.png", json={"n_samples": 2000, "seed": 1})

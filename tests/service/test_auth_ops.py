@@ -186,7 +186,10 @@ def test_ready_reports_broker_down(backend: Backend, tmp_path: Path) -> None:
     app.state.db.dispose()
 
 
-def test_fk_ik_on_configuration_and_version(backend: Backend) -> None:
+def test_fk_ik_on_configuration_and_version(sqlite_backend: Backend) -> None:
+    # compute-bound and database-independent: once, on SQLite (the routes' storage is
+    # tested on both backends elsewhere)
+    backend = sqlite_backend
     pytest.importorskip("kinematics.fk")
     pytest.importorskip("kinematics.ik")
     import numpy as np

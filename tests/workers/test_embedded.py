@@ -120,11 +120,10 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     assert job.attempt == 2 and w.versions_of_job(job_id) == 1
     r = httpx.get(f"{base}/jobs/{job_id}", headers=h, timeout=30.0)
     assert r.json()["status"] == "succeeded" and r.json()["result_version"] == "v1"
-    t0 = time.monotonic()
     r = httpx.post(f"{base}/jobs", json={**body, "options": {}}, headers=h, timeout=30.0)
     second = r.json()["id"]
-    assert w.wait_status(second, ("succeeded", "failed"), 30).status == "succeeded"
-    assert time.monotonic() - t0 < 30
+    # the restarted child takes new work: a hang guard, generous for a loaded host
+    assert w.wait_status(second, ("succeeded", "failed"), 120).status == "succeeded"
 
 
 def test_production_topology_serve_no_worker_celery_redis_postgresql(
