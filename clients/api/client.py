@@ -1,11 +1,23 @@
 """Typed HTTP client of the parcal REST API: :class:`Client` (sync) and :class:`AsyncClient`.
 
-Both are thin layers over httpx. Every endpoint is described once, as a
-:class:`Call` built by :class:`Calls` (method, path, query, body, headers and
-the parser of the answer); :class:`Client` sends it with ``httpx.Client`` and
-:class:`AsyncClient` with ``httpx.AsyncClient``, so the two cannot disagree on
-what is sent (``tests/clients/test_client.py`` checks that they offer the same
-methods with the same signatures).
+Every endpoint is written once, in :class:`_Endpoints` (the endpoint table): a
+method decorated with :func:`endpoint` whose signature is the client method's
+signature and whose body builds the request, a :class:`Call` (method, path
+template, query, body, headers, the parser of the answer into a response
+model, the non-2xx statuses that are answers). The same row is read three
+ways:
+
+- ``Calls().get_robot(1)`` returns the :class:`Call` (nothing is sent);
+- ``Client(...).get_robot(1)`` sends it with ``httpx.Client`` and returns the
+  parsed answer (``models.Robot``);
+- ``await AsyncClient(...).get_robot(1)`` sends it with ``httpx.AsyncClient``.
+
+The retry loop and the ``wait_*`` helpers are also written once, as
+generators of I/O steps (a :class:`Call` to send, or seconds to sleep); a
+small driver per client runs them with blocking or awaited I/O. So the two
+clients cannot disagree on what is sent, how errors are raised or when a call
+is retried; mypy sees the precise signature and return type of every method
+of both clients (``_Op.__get__``).
 
 Errors: a non-2xx answer raises a :class:`ParcalError` subclass chosen by the
 status (:class:`NotFound`, :class:`Conflict`, :class:`InvalidInput`, ...),
@@ -19,8 +31,9 @@ honoured up to ``max_backoff``) after a transport error or a 502/503/504/429
 only if it is idempotent: GET, HEAD, PUT, DELETE, and POST requests that
 carry an ``Idempotency-Key`` (the server replays the first answer). The
 client puts a fresh key on the POSTs that accept one (sessions, jobs,
-versions, deployments) unless the caller gives one, so those are retried
-safely too. Other POSTs (create a robot, cancel a job, ...) are sent once.
+versions, deployments, workflows) unless the caller gives one, so those are
+retried safely too. Other POSTs (create a robot, cancel a job, ...) are sent
+once.
 
 httpx has no retry policy for answers (its transport ``retries`` covers only
 connection attempts), hence the few lines here.
@@ -30,12 +43,25 @@ from __future__ import annotations
 
 import asyncio
 import email.utils
+import inspect
 import random
 import time
+import types
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine, Generator
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import (
+    Any,
+    ClassVar,
+    Concatenate,
+    Generic,
+    ParamSpec,
+    Protocol,
+    TypeVar,
+    get_args,
+    get_type_hints,
+    overload,
+)
 
 import httpx
 from pydantic import BaseModel
@@ -44,6 +70,7 @@ from clients.api import models as m
 
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
+P = ParamSpec("P")
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 RETRY_STATUSES = frozenset({429, 502, 503, 504})
@@ -288,38 +315,159 @@ def _drop_none(d: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in d.items() if v is not None}
 
 
-class Calls:
-    """The requests of every endpoint (shared by :class:`Client` and :class:`AsyncClient`)."""
+# -------------------------------------------------------- one table, three readings
+#: An operation as I/O steps: it yields a :class:`Call` to send (and is sent back the
+#: ``httpx.Response``, or has the ``httpx.TransportError`` thrown in) or a float (seconds
+#: to sleep), and returns its result. Written once, run by :meth:`Client._run` or
+#: :meth:`AsyncClient._arun`.
+Steps = Generator[Call[Any] | float, Any, T]
 
-    def __init__(self, auto_idempotency: bool = True) -> None:
-        self.auto_idempotency = auto_idempotency
+
+class _Op(Generic[P, T]):
+    """One client operation, written once and read as a method of each client class.
+
+    Read from a :class:`Calls` it is the endpoint's request builder (returns the
+    :class:`Call`); from a :class:`Client`, a method that runs the operation with
+    blocking I/O and returns ``T``; from an :class:`AsyncClient`, a coroutine method.
+    Which one is chosen by the reading class's ``_mode``. The methods carry the
+    builder's name, docstring and signature (with the return type ``T``), so
+    ``help(Client.get_robot)`` and ``inspect.signature`` show the real method.
+    """
+
+    def __init__(
+        self,
+        steps: Callable[Concatenate[Any, P], Steps[T]],
+        template: Callable[..., Any],
+        build: Callable[Concatenate[Any, P], Call[T]] | None = None,
+    ) -> None:
+        hints = get_type_hints(template)
+        result = get_args(hints["return"])[-1]  # T of Call[T] or of Generator[..., ..., T]
+
+        def run(client: Any, *args: Any, **kwargs: Any) -> Any:
+            return client._run(steps(client, *args, **kwargs))
+
+        async def arun(client: Any, *args: Any, **kwargs: Any) -> Any:
+            return await client._arun(steps(client, *args, **kwargs))
+
+        self._by_mode: dict[str, Callable[..., Any]] = {
+            "sync": _dressed(run, template, hints, result),
+            "async": _dressed(arun, template, hints, result),
+        }
+        if build is not None:
+            self._by_mode["build"] = build
+
+    @overload
+    def __get__(self, obj: None, owner: type[Any] | None = None) -> Callable[..., Any]: ...
+    @overload
+    def __get__(self, obj: Calls, owner: type[Any] | None = None) -> Callable[P, Call[T]]: ...
+    @overload
+    def __get__(self, obj: Client, owner: type[Any] | None = None) -> Callable[P, T]: ...
+    @overload
+    def __get__(
+        self, obj: AsyncClient, owner: type[Any] | None = None
+    ) -> Callable[P, Coroutine[Any, Any, T]]: ...
+    def __get__(self, obj: Any, owner: type[Any] | None = None) -> Any:
+        cls = type(obj) if obj is not None else owner
+        fn = self._by_mode.get(getattr(cls, "_mode", ""))
+        if fn is None:  # read from a base class: the descriptor itself
+            return self
+        return fn if obj is None else types.MethodType(fn, obj)
+
+
+def _dressed(
+    fn: Callable[..., Any], template: Callable[..., Any], hints: dict[str, Any], result: Any
+) -> Callable[..., Any]:
+    """``fn`` with the name, docstring and signature of ``template``, returning ``result``."""
+    fn.__name__ = template.__name__
+    fn.__qualname__ = template.__qualname__
+    fn.__doc__ = template.__doc__
+    fn.__module__ = template.__module__
+    fn.__annotations__ = {**hints, "return": result}
+    fn.__signature__ = inspect.signature(template).replace(  # type: ignore[attr-defined]
+        return_annotation=result
+    )
+    return fn
+
+
+def endpoint(build: Callable[Concatenate[Any, P], Call[T]]) -> _Op[P, T]:
+    """Declare an endpoint by its request builder: one row of the endpoint table.
+
+    The clients send the built :class:`Call` through their retry loop
+    (:meth:`_Base._exchange`) and return its parsed answer.
+    """
+
+    def steps(client: Any, /, *args: Any, **kwargs: Any) -> Steps[T]:
+        out: Steps[T] = client._exchange(build(client, *args, **kwargs))
+        return out
+
+    return _Op(steps, build, build)
+
+
+def procedure(steps: Callable[Concatenate[Any, P], Steps[T]]) -> _Op[P, T]:
+    """Declare a client operation made of several requests and pauses (the ``wait_*``)."""
+    return _Op(steps, steps)
+
+
+class _Endpoints:
+    """The endpoint table: every endpoint once (see the module docstring).
+
+    Adding an endpoint: write its builder here, under :func:`endpoint`, with the
+    client method's signature, a one-line docstring naming the route, and a body
+    that returns ``Call(method, path, parser, params=..., json=..., headers=...)``;
+    add its response model to ``clients/api/models.py`` if it returns a record.
+    ``Client`` and ``AsyncClient`` have the method from then on.
+    """
+
+    #: which reading of the table a class is: "build", "sync" or "async" (:class:`_Op`)
+    _mode: ClassVar[str] = ""
+    auto_idempotency: bool = True
+
+    def _key(self, key: str | None) -> str | None:
+        """The Idempotency-Key to send: the caller's, else a fresh one if automatic."""
+        return _idem(key, self.auto_idempotency)
 
     # operations
+    @endpoint
     def health_live(self) -> Call[m.Health]:
+        """``GET /health/live``: the process answers."""
         return Call("GET", "/health/live", _model(m.Health))
 
+    @endpoint
     def health_ready(self) -> Call[m.Health]:
+        """``GET /health/ready``: database and broker checks (a 503 answer is returned, not
+        raised)."""
         return Call("GET", "/health/ready", _model(m.Health), ok=(503,))
 
+    @endpoint
     def metrics(self) -> Call[str]:
+        """``GET /metrics``: Prometheus text."""
         return Call("GET", "/metrics", _text)
 
     # tokens
+    @endpoint
     def me(self) -> Call[m.Me]:
+        """``GET /tokens/me``: the caller's token name and role."""
         return Call("GET", "/tokens/me", _model(m.Me))
 
+    @endpoint
     def list_tokens(
         self, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Token]]:
+        """``GET /tokens``: one page of tokens (admin)."""
         return Call("GET", "/tokens", _page(m.Token), params={"limit": limit, "after": after})
 
+    @endpoint
     def create_token(self, name: str, role: str) -> Call[m.TokenCreated]:
+        """``POST /tokens``: a new token; its secret is in this answer only (admin)."""
         return Call("POST", "/tokens", _model(m.TokenCreated), json={"name": name, "role": role})
 
+    @endpoint
     def revoke_token(self, token_id: int) -> Call[None]:
+        """``DELETE /tokens/{token_id}`` (admin)."""
         return Call("DELETE", f"/tokens/{token_id}", _none)
 
     # robots and configurations
+    @endpoint
     def create_robot(
         self,
         name: str,
@@ -328,6 +476,8 @@ class Calls:
         description: str | None = None,
         label: str | None = None,
     ) -> Call[m.Robot]:
+        """``POST /robots``: a robot and its first configuration (a dyad model or a module
+        assembly)."""
         body = _drop_none(
             {
                 "name": name,
@@ -339,14 +489,19 @@ class Calls:
         )
         return Call("POST", "/robots", _model(m.Robot), json=body)
 
+    @endpoint
     def list_robots(
         self, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Robot]]:
+        """``GET /robots``: one page of robots."""
         return Call("GET", "/robots", _page(m.Robot), params={"limit": limit, "after": after})
 
+    @endpoint
     def get_robot(self, robot_id: int) -> Call[m.Robot]:
+        """``GET /robots/{robot_id}``."""
         return Call("GET", f"/robots/{robot_id}", _model(m.Robot))
 
+    @endpoint
     def update_robot(
         self,
         robot_id: int,
@@ -354,6 +509,7 @@ class Calls:
         description: str | None = None,
         if_match: str | None = None,
     ) -> Call[m.Robot]:
+        """``PATCH /robots/{robot_id}``: rename or describe (``if_match``: the robot's ETag)."""
         body = _drop_none({"name": name, "description": description})
         return Call(
             "PATCH",
@@ -363,6 +519,7 @@ class Calls:
             headers=_headers(if_match=if_match),
         )
 
+    @endpoint
     def create_configuration(
         self,
         robot_id: int,
@@ -371,6 +528,7 @@ class Calls:
         label: str | None = None,
         valid_from: str | None = None,
     ) -> Call[m.Configuration]:
+        """``POST /robots/{robot_id}/configurations``: a reconfiguration."""
         body = _drop_none(
             {"robot": robot, "assembly": assembly, "label": label, "valid_from": valid_from}
         )
@@ -378,9 +536,11 @@ class Calls:
             "POST", f"/robots/{robot_id}/configurations", _model(m.Configuration), json=body
         )
 
+    @endpoint
     def list_configurations(
         self, robot_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Configuration]]:
+        """``GET /robots/{robot_id}/configurations``: one page, oldest first."""
         return Call(
             "GET",
             f"/robots/{robot_id}/configurations",
@@ -388,12 +548,16 @@ class Calls:
             params={"limit": limit, "after": after},
         )
 
+    @endpoint
     def get_configuration(self, config_id: int) -> Call[m.Configuration]:
+        """``GET /configurations/{config_id}``: with its model and assembly."""
         return Call("GET", f"/configurations/{config_id}", _model(m.Configuration))
 
+    @endpoint
     def replace_configuration(
         self, config_id: int, body: dict[str, Any], if_match: str | None = None
     ) -> Call[m.Configuration]:
+        """``PUT /configurations/{config_id}``: replace the model of an unused configuration."""
         return Call(
             "PUT",
             f"/configurations/{config_id}",
@@ -402,10 +566,13 @@ class Calls:
             headers=_headers(if_match=if_match),
         )
 
+    @endpoint
     def configuration_robot(self, config_id: int) -> Call[dict[str, Any]]:
+        """``GET /configurations/{config_id}/robot``: the ``parcal.robot/1`` document."""
         return Call("GET", f"/configurations/{config_id}/robot", _json)
 
     # sessions
+    @endpoint
     def upload_session(
         self,
         config_id: int,
@@ -418,9 +585,11 @@ class Calls:
         notes: str | None = None,
         idempotency_key: str | None = None,
     ) -> Call[m.SessionInfo]:
+        """``POST /configurations/{config_id}/sessions``: a ``parcal.session/1`` document or a
+        CSV (exactly one)."""
         if (document is None) == (csv is None):
             raise ValueError("upload_session: give exactly one of document or csv")
-        key = _idem(idempotency_key, self.auto_idempotency)
+        key = self._key(idempotency_key)
         headers = _headers(idempotency_key=key)
         params = {
             "kind": kind,
@@ -451,9 +620,11 @@ class Calls:
             headers=headers,
         )
 
+    @endpoint
     def list_sessions(
         self, config_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.SessionInfo]]:
+        """``GET /configurations/{config_id}/sessions``: one page of sessions."""
         return Call(
             "GET",
             f"/configurations/{config_id}/sessions",
@@ -461,13 +632,18 @@ class Calls:
             params={"limit": limit, "after": after},
         )
 
+    @endpoint
     def get_session(self, session_id: int) -> Call[m.SessionInfo]:
+        """``GET /sessions/{session_id}``: the record, without the measurements."""
         return Call("GET", f"/sessions/{session_id}", _model(m.SessionInfo))
 
+    @endpoint
     def session_document(self, session_id: int) -> Call[dict[str, Any]]:
+        """``GET /sessions/{session_id}/document``: the ``parcal.session/1`` document."""
         return Call("GET", f"/sessions/{session_id}/document", _json)
 
     # jobs
+    @endpoint
     def submit_job(
         self,
         configuration_id: int,
@@ -478,6 +654,7 @@ class Calls:
         base_version_id: int | None = None,
         idempotency_key: str | None = None,
     ) -> Call[m.Job]:
+        """``POST /jobs``: queue a calibration job."""
         body = _drop_none(
             {
                 "configuration_id": configuration_id,
@@ -488,11 +665,12 @@ class Calls:
                 "base_version_id": base_version_id,
             }
         )
-        key = _idem(idempotency_key, self.auto_idempotency)
+        key = self._key(idempotency_key)
         return Call(
             "POST", "/jobs", _model(m.Job), json=body, headers=_headers(idempotency_key=key)
         )
 
+    @endpoint
     def list_jobs(
         self,
         status: str | None = None,
@@ -500,6 +678,7 @@ class Calls:
         limit: int | None = None,
         after: int | None = None,
     ) -> Call[m.Page[m.Job]]:
+        """``GET /jobs``: one page of jobs, filtered by status and configuration."""
         params = {
             "status": status,
             "configuration_id": configuration_id,
@@ -508,12 +687,16 @@ class Calls:
         }
         return Call("GET", "/jobs", _page(m.Job), params=params)
 
+    @endpoint
     def get_job(self, job_id: int) -> Call[m.Job]:
+        """``GET /jobs/{job_id}``."""
         return Call("GET", f"/jobs/{job_id}", _model(m.Job))
 
+    @endpoint
     def job_progress(
         self, job_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.ProgressRow]]:
+        """``GET /jobs/{job_id}/progress``: one page of per-iteration rows."""
         return Call(
             "GET",
             f"/jobs/{job_id}/progress",
@@ -521,14 +704,18 @@ class Calls:
             params={"limit": limit, "after": after},
         )
 
+    @endpoint
     def cancel_job(self, job_id: int) -> Call[m.Job]:
+        """``POST /jobs/{job_id}/cancel`` (a 409 once the job has finished)."""
         return Call("POST", f"/jobs/{job_id}/cancel", _model(m.Job))
 
     # versions
+    @endpoint
     def import_version(
         self, config_id: int, body: dict[str, Any], idempotency_key: str | None = None
     ) -> Call[m.Version]:
-        key = _idem(idempotency_key, self.auto_idempotency)
+        """``POST /configurations/{config_id}/versions``: store a calibrated model as a version."""
+        key = self._key(idempotency_key)
         return Call(
             "POST",
             f"/configurations/{config_id}/versions",
@@ -537,9 +724,11 @@ class Calls:
             headers=_headers(idempotency_key=key),
         )
 
+    @endpoint
     def list_versions(
         self, config_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Version]]:
+        """``GET /configurations/{config_id}/versions``: one page, oldest first."""
         return Call(
             "GET",
             f"/configurations/{config_id}/versions",
@@ -547,31 +736,49 @@ class Calls:
             params={"limit": limit, "after": after},
         )
 
+    @endpoint
     def get_version(self, version_id: int) -> Call[m.Version]:
+        """``GET /versions/{version_id}``."""
         return Call("GET", f"/versions/{version_id}", _model(m.Version))
 
+    @endpoint
     def resolve_version(self, config_id: int, ref: str) -> Call[m.Version]:
+        """``GET /configurations/{config_id}/versions/{ref}``: ``ref`` is ``3``, ``v3`` or an
+        alias."""
         return Call("GET", f"/configurations/{config_id}/versions/{ref}", _model(m.Version))
 
+    @endpoint
     def export_version(self, version_id: int) -> Call[dict[str, Any]]:
+        """``GET /versions/{version_id}/export``: the version's ``parcal.robot/1`` document."""
         return Call("GET", f"/versions/{version_id}/export", _json)
 
+    @endpoint
     def diff_versions(self, version_id: int, other: int) -> Call[dict[str, Any]]:
+        """``GET /versions/{version_id}/diff?other=``: T0 changes, leg ends, metrics."""
         return Call("GET", f"/versions/{version_id}/diff", _json, params={"other": other})
 
+    @endpoint
     def add_tag(self, version_id: int, tag: str) -> Call[dict[str, Any]]:
+        """``PUT /versions/{version_id}/tags/{tag}``."""
         return Call("PUT", f"/versions/{version_id}/tags/{tag}", _json)
 
+    @endpoint
     def remove_tag(self, version_id: int, tag: str) -> Call[None]:
+        """``DELETE /versions/{version_id}/tags/{tag}``."""
         return Call("DELETE", f"/versions/{version_id}/tags/{tag}", _none)
 
     # aliases
+    @endpoint
     def list_aliases(self, config_id: int) -> Call[m.AliasList]:
+        """``GET /configurations/{config_id}/aliases``."""
         return Call("GET", f"/configurations/{config_id}/aliases", _model(m.AliasList))
 
+    @endpoint
     def get_alias(self, config_id: int, name: str) -> Call[m.Alias]:
+        """``GET /configurations/{config_id}/aliases/{name}``."""
         return Call("GET", f"/configurations/{config_id}/aliases/{name}", _model(m.Alias))
 
+    @endpoint
     def set_alias(
         self,
         config_id: int,
@@ -581,6 +788,8 @@ class Calls:
         if_match: str | None = None,
         if_none_match: str | None = None,
     ) -> Call[m.Alias]:
+        """``PUT /configurations/{config_id}/aliases/{name}``: point an alias at a version
+        (``if_none_match='*'``: only if new)."""
         body = _drop_none({"version": version, "reason": reason})
         return Call(
             "PUT",
@@ -590,7 +799,9 @@ class Calls:
             headers=_headers(if_match=if_match, if_none_match=if_none_match),
         )
 
+    @endpoint
     def delete_alias(self, config_id: int, name: str, if_match: str | None = None) -> Call[None]:
+        """``DELETE /configurations/{config_id}/aliases/{name}``."""
         return Call(
             "DELETE",
             f"/configurations/{config_id}/aliases/{name}",
@@ -598,9 +809,12 @@ class Calls:
             headers=_headers(if_match=if_match),
         )
 
+    @endpoint
     def rollback_alias(
         self, config_id: int, name: str, if_match: str | None = None
     ) -> Call[m.Alias]:
+        """``POST /configurations/{config_id}/aliases/{name}/rollback``: back to its previous
+        version."""
         return Call(
             "POST",
             f"/configurations/{config_id}/aliases/{name}/rollback",
@@ -609,10 +823,12 @@ class Calls:
         )
 
     # deployments
+    @endpoint
     def deploy(
         self, version_id: int, controller: str, idempotency_key: str | None = None
     ) -> Call[m.Deployment]:
-        key = _idem(idempotency_key, self.auto_idempotency)
+        """``POST /versions/{version_id}/deployments``: push a version to a controller."""
+        key = self._key(idempotency_key)
         return Call(
             "POST",
             f"/versions/{version_id}/deployments",
@@ -621,6 +837,7 @@ class Calls:
             headers=_headers(idempotency_key=key),
         )
 
+    @endpoint
     def deploy_ref(
         self,
         config_id: int,
@@ -631,7 +848,7 @@ class Calls:
     ) -> Call[m.Deployment]:
         """Deploy a configuration's version by reference (``3``, ``v3``, ``approved``);
         without ``controller`` the server's PARCAL_CONTROLLER_URL."""
-        key = _idem(idempotency_key, self.auto_idempotency)
+        key = self._key(idempotency_key)
         body = _drop_none({"version": version, "controller": controller, "move_alias": move_alias})
         return Call(
             "POST",
@@ -641,6 +858,7 @@ class Calls:
             headers=_headers(idempotency_key=key),
         )
 
+    @endpoint
     def list_deployments(
         self,
         version_id: int | None = None,
@@ -649,6 +867,7 @@ class Calls:
         limit: int | None = None,
         after: int | None = None,
     ) -> Call[m.Page[m.Deployment]]:
+        """``GET /deployments``: one page, filtered by version, configuration, status."""
         params = {
             "version_id": version_id,
             "configuration_id": configuration_id,
@@ -658,26 +877,36 @@ class Calls:
         }
         return Call("GET", "/deployments", _page(m.Deployment), params=params)
 
+    @endpoint
     def get_deployment(self, deployment_id: int) -> Call[m.Deployment]:
+        """``GET /deployments/{deployment_id}``."""
         return Call("GET", f"/deployments/{deployment_id}", _model(m.Deployment))
 
     # kinematics (``on`` is "configurations" or "versions")
+    @endpoint
     def fk(
         self, ident: int, body: dict[str, Any], on: str = "configurations"
     ) -> Call[dict[str, Any]]:
+        """``POST /{on}/{ident}/fk``: forward kinematics on a configuration's or a version's
+        model."""
         return Call("POST", f"/{_on(on)}/{ident}/fk", _json, json=body)
 
+    @endpoint
     def ik(
         self, ident: int, body: dict[str, Any], on: str = "configurations"
     ) -> Call[dict[str, Any]]:
+        """``POST /{on}/{ident}/ik``: inverse kinematics, every branch."""
         return Call("POST", f"/{_on(on)}/{ident}/ik", _json, json=body)
 
+    @endpoint
     def workspace_png(
         self, ident: int, body: dict[str, Any], on: str = "configurations"
     ) -> Call[bytes]:
+        """``POST /{on}/{ident}/workspace.png``: a rendered workspace section."""
         return Call("POST", f"/{_on(on)}/{ident}/workspace.png", _bytes, json=body)
 
     # audit
+    @endpoint
     def audit(
         self,
         action: str | None = None,
@@ -685,32 +914,45 @@ class Calls:
         limit: int | None = None,
         after: int | None = None,
     ) -> Call[m.Page[m.AuditRecord]]:
+        """``GET /audit``: one page of audit records."""
         params = {"action": action, "resource": resource, "limit": limit, "after": after}
         return Call("GET", "/audit", _page(m.AuditRecord), params=params)
 
     # schedules
+    @endpoint
     def create_schedule(self, config_id: int, body: dict[str, Any]) -> Call[m.Schedule]:
+        """``POST /configurations/{config_id}/schedules``: a recalibration schedule."""
         return Call("POST", f"/configurations/{config_id}/schedules", _model(m.Schedule), json=body)
 
+    @endpoint
     def list_schedules(self, config_id: int) -> Call[m.ScheduleList]:
+        """``GET /configurations/{config_id}/schedules``."""
         return Call("GET", f"/configurations/{config_id}/schedules", _model(m.ScheduleList))
 
+    @endpoint
     def get_schedule(self, schedule_id: int) -> Call[m.Schedule]:
+        """``GET /schedules/{schedule_id}``."""
         return Call("GET", f"/schedules/{schedule_id}", _model(m.Schedule))
 
+    @endpoint
     def set_schedule_enabled(self, schedule_id: int, enabled: bool) -> Call[m.Schedule]:
+        """``PATCH /schedules/{schedule_id}``: enable or disable."""
         return Call(
             "PATCH", f"/schedules/{schedule_id}", _model(m.Schedule), json={"enabled": enabled}
         )
 
+    @endpoint
     def delete_schedule(self, schedule_id: int) -> Call[None]:
+        """``DELETE /schedules/{schedule_id}``."""
         return Call("DELETE", f"/schedules/{schedule_id}", _none)
 
     # workflows
+    @endpoint
     def start_reconfigure(
         self, body: dict[str, Any], idempotency_key: str | None = None
     ) -> Call[m.Workflow]:
-        key = _idem(idempotency_key, self.auto_idempotency)
+        """``POST /workflows/reconfigure``: start the factory reconfiguration workflow."""
+        key = self._key(idempotency_key)
         return Call(
             "POST",
             "/workflows/reconfigure",
@@ -719,18 +961,26 @@ class Calls:
             headers=_headers(idempotency_key=key),
         )
 
+    @endpoint
     def list_workflows(
         self, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Workflow]]:
+        """``GET /workflows``: one page of workflows."""
         return Call("GET", "/workflows", _page(m.Workflow), params={"limit": limit, "after": after})
 
+    @endpoint
     def get_workflow(self, workflow_id: int) -> Call[m.Workflow]:
+        """``GET /workflows/{workflow_id}``: every step's state."""
         return Call("GET", f"/workflows/{workflow_id}", _model(m.Workflow))
 
+    @endpoint
     def resume_workflow(self, workflow_id: int) -> Call[m.Workflow]:
+        """``POST /workflows/{workflow_id}/resume``: resume a failed or abandoned workflow."""
         return Call("POST", f"/workflows/{workflow_id}/resume", _model(m.Workflow))
 
+    @endpoint
     def approve_workflow(self, workflow_id: int, reason: str | None = None) -> Call[m.Workflow]:
+        """``POST /workflows/{workflow_id}/approve``: approve the validated model (deployer)."""
         return Call(
             "POST",
             f"/workflows/{workflow_id}/approve",
@@ -769,7 +1019,26 @@ class RetryPolicy:
         return base * (0.5 + random.random() / 2)  # jitter, not crypto
 
 
-class _Base:
+class Calls(_Endpoints):
+    """The endpoint table read as request builders: ``Calls().get_robot(1)`` is the
+    :class:`Call` a client would send (nothing is sent)."""
+
+    _mode = "build"
+
+    def __init__(self, auto_idempotency: bool = True) -> None:
+        self.auto_idempotency = auto_idempotency
+
+
+class _Stateful(Protocol):
+    status: str
+
+
+S = TypeVar("S", bound=_Stateful)
+
+
+class _Base(_Endpoints):
+    """What both clients share: settings, the retry loop and the waits, as I/O steps."""
+
     def __init__(
         self,
         base_url: str | None,
@@ -780,7 +1049,12 @@ class _Base:
         self.base_url = (base_url or DEFAULT_URL).rstrip("/")
         self.token = token
         self.retry = retry or RetryPolicy()
-        self.calls = Calls(auto_idempotency)
+        self.auto_idempotency = auto_idempotency
+
+    @property
+    def calls(self) -> Calls:
+        """The endpoint table as request builders, with this client's idempotency setting."""
+        return Calls(self.auto_idempotency)
 
     def _auth_headers(self) -> dict[str, str]:
         h = {"Accept": "application/json, application/problem+json"}
@@ -807,6 +1081,95 @@ class _Base:
             url=f"{self.base_url}{call.path}",
         )
 
+    def _exchange(self, call: Call[T]) -> Steps[T]:
+        """Send ``call`` (again, after a pause, while it is idempotent and retryable)."""
+        attempt = 0
+        while True:
+            r: httpx.Response | None = None
+            try:
+                r = yield call
+            except httpx.TransportError as exc:
+                if not self._should_retry(call, attempt, None):
+                    raise self._connection_failed(call, exc) from exc
+            if r is not None and not self._should_retry(call, attempt, r):
+                return self._finish(call, r)
+            yield self.retry.delay(attempt, r)
+            attempt += 1
+
+    def _poll(
+        self,
+        call: Call[S],
+        done: Callable[[S], bool],
+        what: str,
+        poll: float,
+        timeout: float | None,
+        on_update: Callable[[S], None] | None = None,
+    ) -> Steps[S]:
+        """GET ``call`` every ``poll`` s until ``done``; TimeoutError after ``timeout`` s."""
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            x = yield from self._exchange(call)
+            if on_update is not None:
+                on_update(x)
+            if done(x):
+                return x
+            if t_end is not None and time.monotonic() > t_end:
+                raise TimeoutError(f"{what}: still {x.status} after {timeout} s")
+            yield poll
+
+    # ---- waiting helpers
+    @procedure
+    def wait_job(
+        self,
+        job_id: int,
+        *,
+        poll: float = 0.2,
+        timeout: float | None = None,
+        on_update: Callable[[m.Job], None] | None = None,
+    ) -> Steps[m.Job]:
+        """Poll job ``job_id`` until it has finished; ``on_update`` sees every state."""
+        return self._poll(
+            self.calls.get_job(job_id),
+            lambda j: j.finished,
+            f"job {job_id}",
+            poll,
+            timeout,
+            on_update,
+        )
+
+    @procedure
+    def wait_deployment(
+        self, deployment_id: int, *, poll: float = 0.2, timeout: float | None = None
+    ) -> Steps[m.Deployment]:
+        """Poll a deployment until it is neither pending nor pushing."""
+        return self._poll(
+            self.calls.get_deployment(deployment_id),
+            lambda d: d.status not in ("pending", "pushing"),
+            f"deployment {deployment_id}",
+            poll,
+            timeout,
+        )
+
+    @procedure
+    def wait_workflow(
+        self,
+        workflow_id: int,
+        *,
+        poll: float = 0.2,
+        timeout: float | None = None,
+        on_update: Callable[[m.Workflow], None] | None = None,
+        until_approval: bool = True,
+    ) -> Steps[m.Workflow]:
+        """Poll a workflow until it has finished (or waits for approval, if ``until_approval``)."""
+        return self._poll(
+            self.calls.get_workflow(workflow_id),
+            lambda w: w.finished or (until_approval and w.status == "awaiting-approval"),
+            f"workflow {workflow_id}",
+            poll,
+            timeout,
+            on_update,
+        )
+
 
 class Client(_Base):
     """Synchronous client: ``Client(url, token).get_robot(1) -> models.Robot``.
@@ -824,7 +1187,11 @@ class Client(_Base):
         E.g. ``httpx.MockTransport`` or an ASGI app's transport in tests.
     auto_idempotency : bool
         Put a fresh Idempotency-Key on the POSTs that accept one (makes them retryable).
+    sleep : callable
+        The pause between attempts and polls (tests record it instead of sleeping).
     """
+
+    _mode = "sync"
 
     def __init__(
         self,
@@ -857,429 +1224,32 @@ class Client(_Base):
 
     def send(self, call: Call[T]) -> T:
         """Send ``call`` (with retries when it is idempotent) and parse the answer."""
-        attempt = 0
+        return self._run(self._exchange(call))
+
+    def _run(self, steps: Steps[T]) -> T:
+        """Run an operation's steps with blocking I/O (``httpx.Client``, ``sleep``)."""
+        reply: httpx.Response | None = None
+        error: httpx.TransportError | None = None
         while True:
-            r: httpx.Response | None = None
             try:
-                r = self.http.request(call.method, call.path, **call.request_kwargs())
-            except httpx.TransportError as exc:
-                if not self._should_retry(call, attempt, None):
-                    raise self._connection_failed(call, exc) from exc
-            if r is not None and not self._should_retry(call, attempt, r):
-                return self._finish(call, r)
-            self._sleep(self.retry.delay(attempt, r))
-            attempt += 1
-
-    # ---- waiting helpers
-    def wait_job(
-        self,
-        job_id: int,
-        *,
-        poll: float = 0.2,
-        timeout: float | None = None,
-        on_update: Callable[[m.Job], None] | None = None,
-    ) -> m.Job:
-        """Poll job ``job_id`` until it has finished; ``on_update`` sees every state."""
-        t_end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = self.get_job(job_id)
-            if on_update is not None:
-                on_update(job)
-            if job.finished:
-                return job
-            if t_end is not None and time.monotonic() > t_end:
-                raise TimeoutError(f"job {job_id}: still {job.status} after {timeout} s")
-            self._sleep(poll)
-
-    def wait_deployment(
-        self, deployment_id: int, *, poll: float = 0.2, timeout: float | None = None
-    ) -> m.Deployment:
-        """Poll a deployment until it is neither pending nor pushing."""
-        t_end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            d = self.get_deployment(deployment_id)
-            if d.status not in ("pending", "pushing"):
-                return d
-            if t_end is not None and time.monotonic() > t_end:
-                raise TimeoutError(
-                    f"deployment {deployment_id}: still {d.status} after {timeout} s"
-                )
-            self._sleep(poll)
-
-    def wait_workflow(
-        self,
-        workflow_id: int,
-        *,
-        poll: float = 0.2,
-        timeout: float | None = None,
-        on_update: Callable[[m.Workflow], None] | None = None,
-        until_approval: bool = True,
-    ) -> m.Workflow:
-        """Poll a workflow until it has finished (or waits for approval, if ``until_approval``)."""
-        t_end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            w = self.get_workflow(workflow_id)
-            if on_update is not None:
-                on_update(w)
-            if w.finished or (until_approval and w.status == "awaiting-approval"):
-                return w
-            if t_end is not None and time.monotonic() > t_end:
-                raise TimeoutError(f"workflow {workflow_id}: still {w.status} after {timeout} s")
-            self._sleep(poll)
-
-    # ---- endpoints (generated from Calls; keep in step with AsyncClient)
-    # BEGIN SYNC
-    def health_live(self) -> m.Health:
-        """See :meth:`Calls.health_live`."""
-        return self.send(self.calls.health_live())
-
-    def health_ready(self) -> m.Health:
-        """See :meth:`Calls.health_ready`."""
-        return self.send(self.calls.health_ready())
-
-    def metrics(self) -> str:
-        """See :meth:`Calls.metrics`."""
-        return self.send(self.calls.metrics())
-
-    def me(self) -> m.Me:
-        """See :meth:`Calls.me`."""
-        return self.send(self.calls.me())
-
-    def list_tokens(self, limit: int | None = None, after: int | None = None) -> m.Page[m.Token]:
-        """See :meth:`Calls.list_tokens`."""
-        return self.send(self.calls.list_tokens(limit, after))
-
-    def create_token(self, name: str, role: str) -> m.TokenCreated:
-        """See :meth:`Calls.create_token`."""
-        return self.send(self.calls.create_token(name, role))
-
-    def revoke_token(self, token_id: int) -> None:
-        """See :meth:`Calls.revoke_token`."""
-        return self.send(self.calls.revoke_token(token_id))
-
-    def create_robot(
-        self,
-        name: str,
-        robot: dict[str, Any] | None = None,
-        assembly: dict[str, Any] | None = None,
-        description: str | None = None,
-        label: str | None = None,
-    ) -> m.Robot:
-        """See :meth:`Calls.create_robot`."""
-        return self.send(self.calls.create_robot(name, robot, assembly, description, label))
-
-    def list_robots(self, limit: int | None = None, after: int | None = None) -> m.Page[m.Robot]:
-        """See :meth:`Calls.list_robots`."""
-        return self.send(self.calls.list_robots(limit, after))
-
-    def get_robot(self, robot_id: int) -> m.Robot:
-        """See :meth:`Calls.get_robot`."""
-        return self.send(self.calls.get_robot(robot_id))
-
-    def update_robot(
-        self,
-        robot_id: int,
-        name: str | None = None,
-        description: str | None = None,
-        if_match: str | None = None,
-    ) -> m.Robot:
-        """See :meth:`Calls.update_robot`."""
-        return self.send(self.calls.update_robot(robot_id, name, description, if_match))
-
-    def create_configuration(
-        self,
-        robot_id: int,
-        robot: dict[str, Any] | None = None,
-        assembly: dict[str, Any] | None = None,
-        label: str | None = None,
-        valid_from: str | None = None,
-    ) -> m.Configuration:
-        """See :meth:`Calls.create_configuration`."""
-        return self.send(
-            self.calls.create_configuration(robot_id, robot, assembly, label, valid_from)
-        )
-
-    def list_configurations(
-        self, robot_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Configuration]:
-        """See :meth:`Calls.list_configurations`."""
-        return self.send(self.calls.list_configurations(robot_id, limit, after))
-
-    def get_configuration(self, config_id: int) -> m.Configuration:
-        """See :meth:`Calls.get_configuration`."""
-        return self.send(self.calls.get_configuration(config_id))
-
-    def replace_configuration(
-        self, config_id: int, body: dict[str, Any], if_match: str | None = None
-    ) -> m.Configuration:
-        """See :meth:`Calls.replace_configuration`."""
-        return self.send(self.calls.replace_configuration(config_id, body, if_match))
-
-    def configuration_robot(self, config_id: int) -> dict[str, Any]:
-        """See :meth:`Calls.configuration_robot`."""
-        return self.send(self.calls.configuration_robot(config_id))
-
-    def upload_session(
-        self,
-        config_id: int,
-        document: dict[str, Any] | None = None,
-        csv: str | None = None,
-        kind: str | None = None,
-        device: str | None = None,
-        operator: str | None = None,
-        measured_at: str | None = None,
-        notes: str | None = None,
-        idempotency_key: str | None = None,
-    ) -> m.SessionInfo:
-        """See :meth:`Calls.upload_session`."""
-        return self.send(
-            self.calls.upload_session(
-                config_id,
-                document,
-                csv,
-                kind,
-                device,
-                operator,
-                measured_at,
-                notes,
-                idempotency_key,
-            )
-        )
-
-    def list_sessions(
-        self, config_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.SessionInfo]:
-        """See :meth:`Calls.list_sessions`."""
-        return self.send(self.calls.list_sessions(config_id, limit, after))
-
-    def get_session(self, session_id: int) -> m.SessionInfo:
-        """See :meth:`Calls.get_session`."""
-        return self.send(self.calls.get_session(session_id))
-
-    def session_document(self, session_id: int) -> dict[str, Any]:
-        """See :meth:`Calls.session_document`."""
-        return self.send(self.calls.session_document(session_id))
-
-    def submit_job(
-        self,
-        configuration_id: int,
-        session_ids: list[int],
-        method: str,
-        validation_session_ids: list[int] | None = None,
-        options: dict[str, Any] | None = None,
-        base_version_id: int | None = None,
-        idempotency_key: str | None = None,
-    ) -> m.Job:
-        """See :meth:`Calls.submit_job`."""
-        return self.send(
-            self.calls.submit_job(
-                configuration_id,
-                session_ids,
-                method,
-                validation_session_ids,
-                options,
-                base_version_id,
-                idempotency_key,
-            )
-        )
-
-    def list_jobs(
-        self,
-        status: str | None = None,
-        configuration_id: int | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> m.Page[m.Job]:
-        """See :meth:`Calls.list_jobs`."""
-        return self.send(self.calls.list_jobs(status, configuration_id, limit, after))
-
-    def get_job(self, job_id: int) -> m.Job:
-        """See :meth:`Calls.get_job`."""
-        return self.send(self.calls.get_job(job_id))
-
-    def job_progress(
-        self, job_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.ProgressRow]:
-        """See :meth:`Calls.job_progress`."""
-        return self.send(self.calls.job_progress(job_id, limit, after))
-
-    def cancel_job(self, job_id: int) -> m.Job:
-        """See :meth:`Calls.cancel_job`."""
-        return self.send(self.calls.cancel_job(job_id))
-
-    def import_version(
-        self, config_id: int, body: dict[str, Any], idempotency_key: str | None = None
-    ) -> m.Version:
-        """See :meth:`Calls.import_version`."""
-        return self.send(self.calls.import_version(config_id, body, idempotency_key))
-
-    def list_versions(
-        self, config_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Version]:
-        """See :meth:`Calls.list_versions`."""
-        return self.send(self.calls.list_versions(config_id, limit, after))
-
-    def get_version(self, version_id: int) -> m.Version:
-        """See :meth:`Calls.get_version`."""
-        return self.send(self.calls.get_version(version_id))
-
-    def resolve_version(self, config_id: int, ref: str) -> m.Version:
-        """See :meth:`Calls.resolve_version`."""
-        return self.send(self.calls.resolve_version(config_id, ref))
-
-    def export_version(self, version_id: int) -> dict[str, Any]:
-        """See :meth:`Calls.export_version`."""
-        return self.send(self.calls.export_version(version_id))
-
-    def diff_versions(self, version_id: int, other: int) -> dict[str, Any]:
-        """See :meth:`Calls.diff_versions`."""
-        return self.send(self.calls.diff_versions(version_id, other))
-
-    def add_tag(self, version_id: int, tag: str) -> dict[str, Any]:
-        """See :meth:`Calls.add_tag`."""
-        return self.send(self.calls.add_tag(version_id, tag))
-
-    def remove_tag(self, version_id: int, tag: str) -> None:
-        """See :meth:`Calls.remove_tag`."""
-        return self.send(self.calls.remove_tag(version_id, tag))
-
-    def list_aliases(self, config_id: int) -> m.AliasList:
-        """See :meth:`Calls.list_aliases`."""
-        return self.send(self.calls.list_aliases(config_id))
-
-    def get_alias(self, config_id: int, name: str) -> m.Alias:
-        """See :meth:`Calls.get_alias`."""
-        return self.send(self.calls.get_alias(config_id, name))
-
-    def set_alias(
-        self,
-        config_id: int,
-        name: str,
-        version: str,
-        reason: str | None = None,
-        if_match: str | None = None,
-        if_none_match: str | None = None,
-    ) -> m.Alias:
-        """See :meth:`Calls.set_alias`."""
-        return self.send(
-            self.calls.set_alias(config_id, name, version, reason, if_match, if_none_match)
-        )
-
-    def delete_alias(self, config_id: int, name: str, if_match: str | None = None) -> None:
-        """See :meth:`Calls.delete_alias`."""
-        return self.send(self.calls.delete_alias(config_id, name, if_match))
-
-    def rollback_alias(self, config_id: int, name: str, if_match: str | None = None) -> m.Alias:
-        """See :meth:`Calls.rollback_alias`."""
-        return self.send(self.calls.rollback_alias(config_id, name, if_match))
-
-    def deploy(
-        self, version_id: int, controller: str, idempotency_key: str | None = None
-    ) -> m.Deployment:
-        """See :meth:`Calls.deploy`."""
-        return self.send(self.calls.deploy(version_id, controller, idempotency_key))
-
-    def deploy_ref(
-        self,
-        config_id: int,
-        version: str,
-        controller: str | None = None,
-        move_alias: bool | None = None,
-        idempotency_key: str | None = None,
-    ) -> m.Deployment:
-        """See :meth:`Calls.deploy_ref`."""
-        return self.send(
-            self.calls.deploy_ref(config_id, version, controller, move_alias, idempotency_key)
-        )
-
-    def list_deployments(
-        self,
-        version_id: int | None = None,
-        configuration_id: int | None = None,
-        status: str | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> m.Page[m.Deployment]:
-        """See :meth:`Calls.list_deployments`."""
-        return self.send(
-            self.calls.list_deployments(version_id, configuration_id, status, limit, after)
-        )
-
-    def get_deployment(self, deployment_id: int) -> m.Deployment:
-        """See :meth:`Calls.get_deployment`."""
-        return self.send(self.calls.get_deployment(deployment_id))
-
-    def fk(self, ident: int, body: dict[str, Any], on: str = "configurations") -> dict[str, Any]:
-        """See :meth:`Calls.fk`."""
-        return self.send(self.calls.fk(ident, body, on))
-
-    def ik(self, ident: int, body: dict[str, Any], on: str = "configurations") -> dict[str, Any]:
-        """See :meth:`Calls.ik`."""
-        return self.send(self.calls.ik(ident, body, on))
-
-    def workspace_png(self, ident: int, body: dict[str, Any], on: str = "configurations") -> bytes:
-        """See :meth:`Calls.workspace_png`."""
-        return self.send(self.calls.workspace_png(ident, body, on))
-
-    def audit(
-        self,
-        action: str | None = None,
-        resource: str | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> m.Page[m.AuditRecord]:
-        """See :meth:`Calls.audit`."""
-        return self.send(self.calls.audit(action, resource, limit, after))
-
-    def create_schedule(self, config_id: int, body: dict[str, Any]) -> m.Schedule:
-        """See :meth:`Calls.create_schedule`."""
-        return self.send(self.calls.create_schedule(config_id, body))
-
-    def list_schedules(self, config_id: int) -> m.ScheduleList:
-        """See :meth:`Calls.list_schedules`."""
-        return self.send(self.calls.list_schedules(config_id))
-
-    def get_schedule(self, schedule_id: int) -> m.Schedule:
-        """See :meth:`Calls.get_schedule`."""
-        return self.send(self.calls.get_schedule(schedule_id))
-
-    def set_schedule_enabled(self, schedule_id: int, enabled: bool) -> m.Schedule:
-        """See :meth:`Calls.set_schedule_enabled`."""
-        return self.send(self.calls.set_schedule_enabled(schedule_id, enabled))
-
-    def delete_schedule(self, schedule_id: int) -> None:
-        """See :meth:`Calls.delete_schedule`."""
-        return self.send(self.calls.delete_schedule(schedule_id))
-
-    def start_reconfigure(
-        self, body: dict[str, Any], idempotency_key: str | None = None
-    ) -> m.Workflow:
-        """See :meth:`Calls.start_reconfigure`."""
-        return self.send(self.calls.start_reconfigure(body, idempotency_key))
-
-    def list_workflows(
-        self, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Workflow]:
-        """See :meth:`Calls.list_workflows`."""
-        return self.send(self.calls.list_workflows(limit, after))
-
-    def get_workflow(self, workflow_id: int) -> m.Workflow:
-        """See :meth:`Calls.get_workflow`."""
-        return self.send(self.calls.get_workflow(workflow_id))
-
-    def resume_workflow(self, workflow_id: int) -> m.Workflow:
-        """See :meth:`Calls.resume_workflow`."""
-        return self.send(self.calls.resume_workflow(workflow_id))
-
-    def approve_workflow(self, workflow_id: int, reason: str | None = None) -> m.Workflow:
-        """See :meth:`Calls.approve_workflow`."""
-        return self.send(self.calls.approve_workflow(workflow_id, reason))
-
-    # END SYNC
+                step = steps.send(reply) if error is None else steps.throw(error)
+            except StopIteration as stop:
+                result: T = stop.value
+                return result
+            reply, error = None, None
+            if isinstance(step, Call):
+                try:
+                    reply = self.http.request(step.method, step.path, **step.request_kwargs())
+                except httpx.TransportError as exc:
+                    error = exc
+            else:
+                self._sleep(step)
 
 
 class AsyncClient(_Base):
     """Asynchronous client with the same methods as :class:`Client` (``await ac.get_robot(1)``)."""
+
+    _mode = "async"
 
     def __init__(
         self,
@@ -1310,432 +1280,23 @@ class AsyncClient(_Base):
 
     async def send(self, call: Call[T]) -> T:
         """Send ``call`` (with retries when it is idempotent) and parse the answer."""
-        attempt = 0
+        return await self._arun(self._exchange(call))
+
+    async def _arun(self, steps: Steps[T]) -> T:
+        """Run an operation's steps with awaited I/O (``httpx.AsyncClient``, ``asyncio.sleep``)."""
+        reply: httpx.Response | None = None
+        error: httpx.TransportError | None = None
         while True:
-            r: httpx.Response | None = None
             try:
-                r = await self.http.request(call.method, call.path, **call.request_kwargs())
-            except httpx.TransportError as exc:
-                if not self._should_retry(call, attempt, None):
-                    raise self._connection_failed(call, exc) from exc
-            if r is not None and not self._should_retry(call, attempt, r):
-                return self._finish(call, r)
-            await asyncio.sleep(self.retry.delay(attempt, r))
-            attempt += 1
-
-    async def wait_job(
-        self,
-        job_id: int,
-        *,
-        poll: float = 0.2,
-        timeout: float | None = None,
-        on_update: Callable[[m.Job], None] | None = None,
-    ) -> m.Job:
-        """Poll job ``job_id`` until it has finished; ``on_update`` sees every state."""
-        t_end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = await self.get_job(job_id)
-            if on_update is not None:
-                on_update(job)
-            if job.finished:
-                return job
-            if t_end is not None and time.monotonic() > t_end:
-                raise TimeoutError(f"job {job_id}: still {job.status} after {timeout} s")
-            await asyncio.sleep(poll)
-
-    async def wait_deployment(
-        self, deployment_id: int, *, poll: float = 0.2, timeout: float | None = None
-    ) -> m.Deployment:
-        """Poll a deployment until it is neither pending nor pushing."""
-        t_end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            d = await self.get_deployment(deployment_id)
-            if d.status not in ("pending", "pushing"):
-                return d
-            if t_end is not None and time.monotonic() > t_end:
-                raise TimeoutError(
-                    f"deployment {deployment_id}: still {d.status} after {timeout} s"
-                )
-            await asyncio.sleep(poll)
-
-    async def wait_workflow(
-        self,
-        workflow_id: int,
-        *,
-        poll: float = 0.2,
-        timeout: float | None = None,
-        on_update: Callable[[m.Workflow], None] | None = None,
-        until_approval: bool = True,
-    ) -> m.Workflow:
-        """Poll a workflow until it has finished (or waits for approval, if ``until_approval``)."""
-        t_end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            w = await self.get_workflow(workflow_id)
-            if on_update is not None:
-                on_update(w)
-            if w.finished or (until_approval and w.status == "awaiting-approval"):
-                return w
-            if t_end is not None and time.monotonic() > t_end:
-                raise TimeoutError(f"workflow {workflow_id}: still {w.status} after {timeout} s")
-            await asyncio.sleep(poll)
-
-    # BEGIN ASYNC
-    async def health_live(self) -> m.Health:
-        """See :meth:`Calls.health_live`."""
-        return await self.send(self.calls.health_live())
-
-    async def health_ready(self) -> m.Health:
-        """See :meth:`Calls.health_ready`."""
-        return await self.send(self.calls.health_ready())
-
-    async def metrics(self) -> str:
-        """See :meth:`Calls.metrics`."""
-        return await self.send(self.calls.metrics())
-
-    async def me(self) -> m.Me:
-        """See :meth:`Calls.me`."""
-        return await self.send(self.calls.me())
-
-    async def list_tokens(
-        self, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Token]:
-        """See :meth:`Calls.list_tokens`."""
-        return await self.send(self.calls.list_tokens(limit, after))
-
-    async def create_token(self, name: str, role: str) -> m.TokenCreated:
-        """See :meth:`Calls.create_token`."""
-        return await self.send(self.calls.create_token(name, role))
-
-    async def revoke_token(self, token_id: int) -> None:
-        """See :meth:`Calls.revoke_token`."""
-        return await self.send(self.calls.revoke_token(token_id))
-
-    async def create_robot(
-        self,
-        name: str,
-        robot: dict[str, Any] | None = None,
-        assembly: dict[str, Any] | None = None,
-        description: str | None = None,
-        label: str | None = None,
-    ) -> m.Robot:
-        """See :meth:`Calls.create_robot`."""
-        return await self.send(self.calls.create_robot(name, robot, assembly, description, label))
-
-    async def list_robots(
-        self, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Robot]:
-        """See :meth:`Calls.list_robots`."""
-        return await self.send(self.calls.list_robots(limit, after))
-
-    async def get_robot(self, robot_id: int) -> m.Robot:
-        """See :meth:`Calls.get_robot`."""
-        return await self.send(self.calls.get_robot(robot_id))
-
-    async def update_robot(
-        self,
-        robot_id: int,
-        name: str | None = None,
-        description: str | None = None,
-        if_match: str | None = None,
-    ) -> m.Robot:
-        """See :meth:`Calls.update_robot`."""
-        return await self.send(self.calls.update_robot(robot_id, name, description, if_match))
-
-    async def create_configuration(
-        self,
-        robot_id: int,
-        robot: dict[str, Any] | None = None,
-        assembly: dict[str, Any] | None = None,
-        label: str | None = None,
-        valid_from: str | None = None,
-    ) -> m.Configuration:
-        """See :meth:`Calls.create_configuration`."""
-        return await self.send(
-            self.calls.create_configuration(robot_id, robot, assembly, label, valid_from)
-        )
-
-    async def list_configurations(
-        self, robot_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Configuration]:
-        """See :meth:`Calls.list_configurations`."""
-        return await self.send(self.calls.list_configurations(robot_id, limit, after))
-
-    async def get_configuration(self, config_id: int) -> m.Configuration:
-        """See :meth:`Calls.get_configuration`."""
-        return await self.send(self.calls.get_configuration(config_id))
-
-    async def replace_configuration(
-        self, config_id: int, body: dict[str, Any], if_match: str | None = None
-    ) -> m.Configuration:
-        """See :meth:`Calls.replace_configuration`."""
-        return await self.send(self.calls.replace_configuration(config_id, body, if_match))
-
-    async def configuration_robot(self, config_id: int) -> dict[str, Any]:
-        """See :meth:`Calls.configuration_robot`."""
-        return await self.send(self.calls.configuration_robot(config_id))
-
-    async def upload_session(
-        self,
-        config_id: int,
-        document: dict[str, Any] | None = None,
-        csv: str | None = None,
-        kind: str | None = None,
-        device: str | None = None,
-        operator: str | None = None,
-        measured_at: str | None = None,
-        notes: str | None = None,
-        idempotency_key: str | None = None,
-    ) -> m.SessionInfo:
-        """See :meth:`Calls.upload_session`."""
-        return await self.send(
-            self.calls.upload_session(
-                config_id,
-                document,
-                csv,
-                kind,
-                device,
-                operator,
-                measured_at,
-                notes,
-                idempotency_key,
-            )
-        )
-
-    async def list_sessions(
-        self, config_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.SessionInfo]:
-        """See :meth:`Calls.list_sessions`."""
-        return await self.send(self.calls.list_sessions(config_id, limit, after))
-
-    async def get_session(self, session_id: int) -> m.SessionInfo:
-        """See :meth:`Calls.get_session`."""
-        return await self.send(self.calls.get_session(session_id))
-
-    async def session_document(self, session_id: int) -> dict[str, Any]:
-        """See :meth:`Calls.session_document`."""
-        return await self.send(self.calls.session_document(session_id))
-
-    async def submit_job(
-        self,
-        configuration_id: int,
-        session_ids: list[int],
-        method: str,
-        validation_session_ids: list[int] | None = None,
-        options: dict[str, Any] | None = None,
-        base_version_id: int | None = None,
-        idempotency_key: str | None = None,
-    ) -> m.Job:
-        """See :meth:`Calls.submit_job`."""
-        return await self.send(
-            self.calls.submit_job(
-                configuration_id,
-                session_ids,
-                method,
-                validation_session_ids,
-                options,
-                base_version_id,
-                idempotency_key,
-            )
-        )
-
-    async def list_jobs(
-        self,
-        status: str | None = None,
-        configuration_id: int | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> m.Page[m.Job]:
-        """See :meth:`Calls.list_jobs`."""
-        return await self.send(self.calls.list_jobs(status, configuration_id, limit, after))
-
-    async def get_job(self, job_id: int) -> m.Job:
-        """See :meth:`Calls.get_job`."""
-        return await self.send(self.calls.get_job(job_id))
-
-    async def job_progress(
-        self, job_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.ProgressRow]:
-        """See :meth:`Calls.job_progress`."""
-        return await self.send(self.calls.job_progress(job_id, limit, after))
-
-    async def cancel_job(self, job_id: int) -> m.Job:
-        """See :meth:`Calls.cancel_job`."""
-        return await self.send(self.calls.cancel_job(job_id))
-
-    async def import_version(
-        self, config_id: int, body: dict[str, Any], idempotency_key: str | None = None
-    ) -> m.Version:
-        """See :meth:`Calls.import_version`."""
-        return await self.send(self.calls.import_version(config_id, body, idempotency_key))
-
-    async def list_versions(
-        self, config_id: int, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Version]:
-        """See :meth:`Calls.list_versions`."""
-        return await self.send(self.calls.list_versions(config_id, limit, after))
-
-    async def get_version(self, version_id: int) -> m.Version:
-        """See :meth:`Calls.get_version`."""
-        return await self.send(self.calls.get_version(version_id))
-
-    async def resolve_version(self, config_id: int, ref: str) -> m.Version:
-        """See :meth:`Calls.resolve_version`."""
-        return await self.send(self.calls.resolve_version(config_id, ref))
-
-    async def export_version(self, version_id: int) -> dict[str, Any]:
-        """See :meth:`Calls.export_version`."""
-        return await self.send(self.calls.export_version(version_id))
-
-    async def diff_versions(self, version_id: int, other: int) -> dict[str, Any]:
-        """See :meth:`Calls.diff_versions`."""
-        return await self.send(self.calls.diff_versions(version_id, other))
-
-    async def add_tag(self, version_id: int, tag: str) -> dict[str, Any]:
-        """See :meth:`Calls.add_tag`."""
-        return await self.send(self.calls.add_tag(version_id, tag))
-
-    async def remove_tag(self, version_id: int, tag: str) -> None:
-        """See :meth:`Calls.remove_tag`."""
-        return await self.send(self.calls.remove_tag(version_id, tag))
-
-    async def list_aliases(self, config_id: int) -> m.AliasList:
-        """See :meth:`Calls.list_aliases`."""
-        return await self.send(self.calls.list_aliases(config_id))
-
-    async def get_alias(self, config_id: int, name: str) -> m.Alias:
-        """See :meth:`Calls.get_alias`."""
-        return await self.send(self.calls.get_alias(config_id, name))
-
-    async def set_alias(
-        self,
-        config_id: int,
-        name: str,
-        version: str,
-        reason: str | None = None,
-        if_match: str | None = None,
-        if_none_match: str | None = None,
-    ) -> m.Alias:
-        """See :meth:`Calls.set_alias`."""
-        return await self.send(
-            self.calls.set_alias(config_id, name, version, reason, if_match, if_none_match)
-        )
-
-    async def delete_alias(self, config_id: int, name: str, if_match: str | None = None) -> None:
-        """See :meth:`Calls.delete_alias`."""
-        return await self.send(self.calls.delete_alias(config_id, name, if_match))
-
-    async def rollback_alias(
-        self, config_id: int, name: str, if_match: str | None = None
-    ) -> m.Alias:
-        """See :meth:`Calls.rollback_alias`."""
-        return await self.send(self.calls.rollback_alias(config_id, name, if_match))
-
-    async def deploy(
-        self, version_id: int, controller: str, idempotency_key: str | None = None
-    ) -> m.Deployment:
-        """See :meth:`Calls.deploy`."""
-        return await self.send(self.calls.deploy(version_id, controller, idempotency_key))
-
-    async def deploy_ref(
-        self,
-        config_id: int,
-        version: str,
-        controller: str | None = None,
-        move_alias: bool | None = None,
-        idempotency_key: str | None = None,
-    ) -> m.Deployment:
-        """See :meth:`Calls.deploy_ref`."""
-        return await self.send(
-            self.calls.deploy_ref(config_id, version, controller, move_alias, idempotency_key)
-        )
-
-    async def list_deployments(
-        self,
-        version_id: int | None = None,
-        configuration_id: int | None = None,
-        status: str | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> m.Page[m.Deployment]:
-        """See :meth:`Calls.list_deployments`."""
-        return await self.send(
-            self.calls.list_deployments(version_id, configuration_id, status, limit, after)
-        )
-
-    async def get_deployment(self, deployment_id: int) -> m.Deployment:
-        """See :meth:`Calls.get_deployment`."""
-        return await self.send(self.calls.get_deployment(deployment_id))
-
-    async def fk(
-        self, ident: int, body: dict[str, Any], on: str = "configurations"
-    ) -> dict[str, Any]:
-        """See :meth:`Calls.fk`."""
-        return await self.send(self.calls.fk(ident, body, on))
-
-    async def ik(
-        self, ident: int, body: dict[str, Any], on: str = "configurations"
-    ) -> dict[str, Any]:
-        """See :meth:`Calls.ik`."""
-        return await self.send(self.calls.ik(ident, body, on))
-
-    async def workspace_png(
-        self, ident: int, body: dict[str, Any], on: str = "configurations"
-    ) -> bytes:
-        """See :meth:`Calls.workspace_png`."""
-        return await self.send(self.calls.workspace_png(ident, body, on))
-
-    async def audit(
-        self,
-        action: str | None = None,
-        resource: str | None = None,
-        limit: int | None = None,
-        after: int | None = None,
-    ) -> m.Page[m.AuditRecord]:
-        """See :meth:`Calls.audit`."""
-        return await self.send(self.calls.audit(action, resource, limit, after))
-
-    async def create_schedule(self, config_id: int, body: dict[str, Any]) -> m.Schedule:
-        """See :meth:`Calls.create_schedule`."""
-        return await self.send(self.calls.create_schedule(config_id, body))
-
-    async def list_schedules(self, config_id: int) -> m.ScheduleList:
-        """See :meth:`Calls.list_schedules`."""
-        return await self.send(self.calls.list_schedules(config_id))
-
-    async def get_schedule(self, schedule_id: int) -> m.Schedule:
-        """See :meth:`Calls.get_schedule`."""
-        return await self.send(self.calls.get_schedule(schedule_id))
-
-    async def set_schedule_enabled(self, schedule_id: int, enabled: bool) -> m.Schedule:
-        """See :meth:`Calls.set_schedule_enabled`."""
-        return await self.send(self.calls.set_schedule_enabled(schedule_id, enabled))
-
-    async def delete_schedule(self, schedule_id: int) -> None:
-        """See :meth:`Calls.delete_schedule`."""
-        return await self.send(self.calls.delete_schedule(schedule_id))
-
-    async def start_reconfigure(
-        self, body: dict[str, Any], idempotency_key: str | None = None
-    ) -> m.Workflow:
-        """See :meth:`Calls.start_reconfigure`."""
-        return await self.send(self.calls.start_reconfigure(body, idempotency_key))
-
-    async def list_workflows(
-        self, limit: int | None = None, after: int | None = None
-    ) -> m.Page[m.Workflow]:
-        """See :meth:`Calls.list_workflows`."""
-        return await self.send(self.calls.list_workflows(limit, after))
-
-    async def get_workflow(self, workflow_id: int) -> m.Workflow:
-        """See :meth:`Calls.get_workflow`."""
-        return await self.send(self.calls.get_workflow(workflow_id))
-
-    async def resume_workflow(self, workflow_id: int) -> m.Workflow:
-        """See :meth:`Calls.resume_workflow`."""
-        return await self.send(self.calls.resume_workflow(workflow_id))
-
-    async def approve_workflow(self, workflow_id: int, reason: str | None = None) -> m.Workflow:
-        """See :meth:`Calls.approve_workflow`."""
-        return await self.send(self.calls.approve_workflow(workflow_id, reason))
-
-    # END ASYNC
+                step = steps.send(reply) if error is None else steps.throw(error)
+            except StopIteration as stop:
+                result: T = stop.value
+                return result
+            reply, error = None, None
+            if isinstance(step, Call):
+                try:
+                    reply = await self.http.request(step.method, step.path, **step.request_kwargs())
+                except httpx.TransportError as exc:
+                    error = exc
+            else:
+                await asyncio.sleep(step)
