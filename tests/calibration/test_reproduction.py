@@ -1,4 +1,5 @@
-"""Smoke test of the section 6.1 reproduction report (``bench/reproduce_thesis.py``).
+"""Smoke test of the section 6.1 reproduction report (``bench/thesis``, run by
+``bench/reproduce_thesis.py``).
 
 Runs the report's computation on a tiny configuration (a few seconds) and checks
 properties that the full report relies on: ideal data are recovered exactly,
@@ -9,36 +10,22 @@ with the independent metrics, and the report and its plots are written.
 
 from __future__ import annotations
 
-import importlib.util
+import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _load() -> ModuleType:
-    name = "reproduce_thesis"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / "reproduce_thesis.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # dataclasses look the module up while the class is built
-    spec.loader.exec_module(mod)
-    return mod
-
-
-R = _load()
+from bench.thesis.plots import FIGURES, render_plots
+from bench.thesis.report import render_markdown
+from bench.thesis.study import LEG_H, RES_H, StudyConfig, run_study, stats
 
 
 @pytest.fixture(scope="module")
 def study() -> Any:
-    return R.run_study(R.StudyConfig.tiny())
+    return run_study(StudyConfig.tiny())
 
 
 def test_ideal_data_are_recovered_exactly(study: Any) -> None:
@@ -71,11 +58,11 @@ def test_histories_agree_with_the_metrics(study: Any) -> None:
     # the methods' own first history value is the nominal model's metric (independent code)
     for key in ("nonlinear/ideal", "linear-distance/noisy"):
         run = study.convergence[key]
-        h = run["history"][R.LEG_H]
+        h = run["history"][LEG_H]
         assert h[0] == pytest.approx(run["cal_before"]["leg_mm"], rel=1e-9)
         assert h[-1] == pytest.approx(run["cal_after"]["leg_mm"], rel=1e-6, abs=1e-12)
     run = study.convergence["linear-residue/ideal"]
-    h = run["history"][R.RES_H]
+    h = run["history"][RES_H]
     assert h[0] == pytest.approx(run["cal_before"]["residue_rms"], rel=1e-6)
     assert h[-1] < 1e-9
 
@@ -83,12 +70,12 @@ def test_histories_agree_with_the_metrics(study: Any) -> None:
 def test_more_poses_help(study: Any) -> None:
     counts = sorted(study.config.pose_counts)
     rows = study.pose_study["nonlinear"]
-    few = R.stats(rows[counts[0]], "clean_leg_mm")
-    many = R.stats(rows[counts[-1]], "clean_leg_mm")
+    few = stats(rows[counts[0]], "clean_leg_mm")
+    many = stats(rows[counts[-1]], "clean_leg_mm")
     assert few["n"] > 0 and many["n"] == len(study.config.seeds)
     assert many["mean"] < few["mean"]
     for method in study.config.methods:  # every method runs on the largest count
-        assert R.stats(study.pose_study[method][counts[-1]], "val_leg_mm")["refused"] == 0
+        assert stats(study.pose_study[method][counts[-1]], "val_leg_mm")["refused"] == 0
 
 
 def test_end_effector(study: Any) -> None:
@@ -102,18 +89,18 @@ def test_end_effector(study: Any) -> None:
     for scores in (noisy["cal_before"], noisy["val_after"]):
         assert scores["rot_frob"] == pytest.approx(np.sqrt(2) * scores["rot_rad"], rel=1e-9)
     counts = sorted(study.ee_pose_study)
-    first = R.stats(study.ee_pose_study[counts[0]], "pos_mm")["mean"]
-    last = R.stats(study.ee_pose_study[counts[-1]], "pos_mm")["mean"]
+    first = stats(study.ee_pose_study[counts[0]], "pos_mm")["mean"]
+    last = stats(study.ee_pose_study[counts[-1]], "pos_mm")["mean"]
     assert last < first
 
 
 def test_report_and_plots(study: Any, tmp_path: Path) -> None:
-    paths = R.render_plots(study, tmp_path / "img", dpi=30)
-    assert sorted(p.name for p in paths) == sorted(R.FIGURES)
+    paths = render_plots(study, tmp_path / "img", dpi=30)
+    assert sorted(p.name for p in paths) == sorted(FIGURES)
     for p in paths:
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2_000
-    md = R.render_markdown(
+    md = render_markdown(
         study, {"date": "2026-12-14", "commit": "abc123", "dirty": "", "machine": "test"}
     )
     for n in range(3, 11):
@@ -125,9 +112,9 @@ def test_report_and_plots(study: Any, tmp_path: Path) -> None:
 
 
 def test_stats_counts_refusals() -> None:
-    s = R.stats([{"x": 1.0}, "refused: too few poses", {"x": 3.0}], "x")
+    s = stats([{"x": 1.0}, "refused: too few poses", {"x": 3.0}], "x")
     assert (s["mean"], s["min"], s["max"], s["n"], s["refused"]) == (2.0, 1.0, 3.0, 2, 1)
-    empty = R.stats(["refused: no"], "x")
+    empty = stats(["refused: no"], "x")
     assert empty["n"] == 0 and empty["refused"] == 1 and np.isnan(empty["mean"])
 
 
@@ -141,3 +128,14 @@ def test_pose_distribution_sensitivity(study: Any) -> None:
             assert r["after_leg_mm"] < r["before_leg_mm"] / 30
     # a different sampling box gives different poses, hence a different initial error
     assert len({round(r["before_leg_mm"], 6) for r in rows}) == len(rows)
+
+
+@pytest.mark.parametrize("how", [["bench/reproduce_thesis.py"], ["-m", "bench.reproduce_thesis"]])
+def test_command_runs_as_a_file_and_as_a_module(how: list[str]) -> None:
+    # the documented command runs the file directly, where bench/ is not on sys.path
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, *how, "--help"], cwd=root, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert "--quick" in out.stdout and "--out-dir" in out.stdout
