@@ -65,9 +65,11 @@ PG_ADMIN_URL = os.environ.get(
 JOB_TERMINAL = ("succeeded", "failed", "cancelled")
 DEPLOYMENT_TERMINAL = ("deployed", "rejected", "failed")
 WORKFLOW_TERMINAL = ("succeeded", "failed")
-#: Seconds kept free in the budget for the drain (it usually takes 5-20 s; a deployment
-#: whose worker was SIGKILLed mid-push waits for its 120 s lease, up to --drain).
-DRAIN_RESERVE_S = 30.0
+#: Seconds kept free in the budget after the chaos phase: the drain (5-55 s in the runs of
+#: docs/chaos.md) and stopping the stack and checking the invariants (about 30 s).
+DRAIN_RESERVE_S = 80.0
+#: Seconds the budget keeps for stopping the stack and checking, when it bounds the drain.
+TEARDOWN_S = 25.0
 #: Routes whose 503 is the designed answer to an outage (a health check, not a request).
 HEALTH_ROUTES = ("GET /health/ready",)
 
@@ -1465,8 +1467,9 @@ def read_database(url: str) -> Observed:
     from sqlalchemy import select
 
     from service.audit.models import AuditEvent
+    from service.deployments.models import Deployment
     from service.jobs.models import Job
-    from service.versions.models import Deployment, ModelVersion
+    from service.versions.models import ModelVersion
     from service.workflows.models import Workflow
 
     o = Observed()
@@ -1759,6 +1762,8 @@ def main(argv: list[str] | None = None) -> int:
         for th in threads:
             th.join(10)
         print(f"chaos: {len(chaos.faults)} faults injected; draining", flush=True)
+        if a.budget > 0 and a.drain is None:  # the drain too stays within the budget
+            drain_s = min(drain_s, max(40.0, a.budget - (time.monotonic() - t_start) - TEARDOWN_S))
         drained, drain_took = drain(stack, drain_s, rec)
         time.sleep(1.0)  # a late writer (a fenced-off orphan) would show now
         db = read_database(stack.db_url)
