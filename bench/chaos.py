@@ -134,6 +134,7 @@ class ResponseRec:
     retry_after: bool = False
     request_id: str = ""
     error: str = ""
+    seconds: float = 0.0  # time from sending to the answer (or the failure)
 
 
 @dataclass(frozen=True)
@@ -893,20 +894,31 @@ class Api:
         label = f"{method} {route}"
         r: httpx.Response | None = None
         for k in range(tries):
+            t_send = time.monotonic()
             try:
                 r = self.c.request(method, path, json=json_body, headers=headers, params=params)
             except httpx.HTTPError as exc:
+                took = time.monotonic() - t_send
                 self.rec.response(
-                    ResponseRec(time.time(), label, 0, False, rid, f"{type(exc).__name__}: {exc}")
+                    ResponseRec(
+                        time.time(), label, 0, False, rid, f"{type(exc).__name__}: {exc}", took
+                    )
                 )
                 r = None
             else:
                 err = ""
                 if r.status_code >= 500:
                     err = r.text[:300].replace("\n", " ")
+                took = time.monotonic() - t_send
                 self.rec.response(
                     ResponseRec(
-                        time.time(), label, r.status_code, "retry-after" in r.headers, rid, err
+                        time.time(),
+                        label,
+                        r.status_code,
+                        "retry-after" in r.headers,
+                        rid,
+                        err,
+                        took,
                     )
                 )
                 if r.status_code < 500:
@@ -1590,6 +1602,35 @@ def drain(stack: Stack, timeout: float, rec: Recorder) -> tuple[bool, float]:
 # =========================================================================== main
 
 
+#: The cheap read whose latency the run reports (issue 11: p99 <= 100 ms while both
+#: workers calibrate).
+READ_ROUTE = "GET /versions/{id}"
+
+
+def read_latency(o: Observed) -> dict[str, Any]:
+    """p50 / p99 / max (ms) of the successful cheap reads: all, and outside every fault window
+    (a fault plus 5 s after it: a PostgreSQL or Redis outage stalls a read by design)."""
+    import numpy as np
+
+    windows = [(f.t0, f.t1 + 5.0) for f in o.faults]
+    reads = [r for r in o.responses if r.route == READ_ROUTE and r.status == 200]
+    calm = [r for r in reads if not any(a <= r.t <= b for a, b in windows)]
+
+    def pct(rs: list[ResponseRec]) -> dict[str, Any]:
+        if not rs:
+            return {"n": 0}
+        ms = np.array([r.seconds for r in rs]) * 1e3
+        q50, q99 = np.percentile(ms, [50, 99])
+        return {
+            "n": len(rs),
+            "p50": round(float(q50), 1),
+            "p99": round(float(q99), 1),
+            "max": round(float(ms.max()), 1),
+        }
+
+    return {"all": pct(reads), "outside_faults": pct(calm)}
+
+
 def summarize(
     o: Observed, results: list[InvariantResult], rec: Recorder, extra: dict[str, Any]
 ) -> dict[str, Any]:
@@ -1599,6 +1640,7 @@ def summarize(
         by_route.setdefault(r.route, Counter())[str(r.status)] += 1
     return {
         **extra,
+        "read_latency_ms": read_latency(o),
         "requests_by_status": dict(sorted(by_status.items())),
         "requests_by_route": {k: dict(sorted(v.items())) for k, v in sorted(by_route.items())},
         "operations": dict(sorted(rec.ops.items())),
@@ -1648,6 +1690,10 @@ def print_summary(s: dict[str, Any]) -> None:
         f" ({'complete' if s['drained'] else 'TIMED OUT'}), total {s['total_s']:.0f} s"
     )
     line("requests by status", s["requests_by_status"])
+    lat = s["read_latency_ms"]
+    line(
+        f"{READ_ROUTE} ms", {k: "; ".join(f"{a} {b}" for a, b in v.items()) for k, v in lat.items()}
+    )
     line("operations", s["operations"])
     line("jobs by state", s["jobs_by_state"])
     line("jobs by kind:state", s["jobs_by_kind_and_state"])
