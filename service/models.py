@@ -3,11 +3,11 @@
 from service.audit.models import AuditEvent
 from service.auth.models import ApiToken
 from service.db import Base
-from service.deployments.models import Collection
+from service.deployments.models import Collection, Deployment
 from service.jobs.models import IdempotencyRecord, Job, JobProgress
 from service.robots.models import Configuration, RobotRecord
 from service.sessions.models import MeasurementSession
-from service.versions.models import Alias, Deployment, ModelVersion, VersionTag
+from service.versions.models import Alias, ModelVersion, VersionTag
 
 __all__ = [
     "Alias",

@@ -16,8 +16,8 @@ into the workers, following :mod:`workers.app`:
   times; the last retry records ``failed`` with the reason. There is one
   deployment task, ``parcal.run_deployment``: the API's Celery dispatch
   (:func:`send_deployment`, also behind ``workers.app.send_deploy``) sends it,
-  and the broker-less paths (:class:`ThreadRunner`, :func:`deploy_with_retries`,
-  ``workers.tasks_extra.deploy``) run the same retries in their thread;
+  and the broker-less worker (:class:`ThreadRunner` in the embedded worker
+  process, :func:`deploy_with_retries`) runs the same retries in its thread;
 * every Celery worker also sweeps for pending or abandoned records (at start
   and then every ``reconcile_interval_seconds``) and re-sends them, so a lost
   message delays a deployment but never loses it; a record waiting out its
@@ -25,9 +25,9 @@ into the workers, following :mod:`workers.app`:
 * the API sends after its commit and logs a failed send (broker down): the
   record stays ``pending`` and the sweep sends it later.
 
-Without a broker (``parcal serve``'s embedded mode), :func:`attach_dispatcher`
-runs each new record in a daemon thread of the API process (a push takes
-tens of milliseconds; the controller work is I/O).
+Without a broker (``parcal serve``'s embedded mode) the API only stores the
+record (:func:`left_to_worker`); the embedded worker process sweeps for pending
+records and runs them. The API process never opens a controller bus.
 """
 
 from __future__ import annotations
@@ -252,8 +252,12 @@ def sweep(
 
 # --------------------------------------------------------------- dispatch hooks
 class ThreadRunner:
-    """Runs deployments and collections in daemon threads of this process (no broker),
-    with the Celery task's retries and backoff (:func:`deploy_with_retries`)."""
+    """Runs deployments and collections in daemon threads of a worker process (no broker),
+    with the Celery task's retries and backoff (:func:`deploy_with_retries`).
+
+    The embedded worker process (:mod:`workers.embedded`) feeds it from :func:`sweep`;
+    the API process never runs one (:func:`attach_dispatcher`).
+    """
 
     def __init__(self, db: Database, gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway):
         self.db = db
@@ -282,26 +286,29 @@ class ThreadRunner:
             t.join(timeout)
 
 
+def left_to_worker(ident: int) -> None:
+    """The broker-less dispatch: nothing to send, the stored ``pending`` record is the queue.
+
+    A worker process (the embedded worker's :func:`sweep`) claims and runs it;
+    the API process never pushes to a controller itself.
+    """
+    log.debug("record %s left pending for the worker process", ident)
+
+
 def attach_dispatcher(app_: Any, settings: Any) -> None:
     """Set ``app.state.dispatch_collection`` (and ``dispatch_deployment`` unless set).
 
-    With ``PARCAL_BROKER_URL``: Celery messages to the workers. Without: a
-    :class:`ThreadRunner` in the API process, which also picks up the records
-    left pending by a previous run.
+    With ``PARCAL_BROKER_URL``: Celery messages to the workers. Without:
+    :func:`left_to_worker`; the record stays ``pending`` in the database until
+    a worker process's :func:`sweep` runs it (long work never runs in the API).
     """
     keep = getattr(app_.state, "dispatch_deployment", None)  # workers.embedded's, if set
     if WorkerSettings().broker_url:
         app_.state.dispatch_deployment = keep or send_deployment
         app_.state.dispatch_collection = send_collection
         return
-    runner = ThreadRunner(app_.state.db)
-    app_.state.deployment_runner = runner
-    app_.state.dispatch_deployment = keep or runner.deployment
-    app_.state.dispatch_collection = runner.collection
-    try:
-        sweep(app_.state.db, runner.deployment, runner.collection)
-    except Exception:  # an old schema or a busy database must not stop the API
-        log.exception("deployment sweep at start failed")
+    app_.state.dispatch_deployment = keep or left_to_worker
+    app_.state.dispatch_collection = left_to_worker
 
 
 # --------------------------------------------------------------- worker hooks

@@ -38,7 +38,7 @@ import math
 import random
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -187,6 +187,10 @@ class Gateway:
         At most this many tries of one controller request (default: until the deadline).
     seed : int, optional
         Seed of the jitter.
+    before_request : callable, optional
+        Called with the message type before every controller request
+        (:attr:`before_request`); an exception it raises stops the request
+        before anything is sent. A deployment worker checks its lease there.
     """
 
     def __init__(
@@ -209,6 +213,7 @@ class Gateway:
         txid: int = DEFAULT_GATEWAY_TX,
         rxid: int = DEFAULT_CONTROLLER_TX,
         params: dict[str, Any] | None = None,
+        before_request: Callable[[MsgType], None] | None = None,
     ) -> None:
         if min_chunk < ap.BLOCK or chunk_size < min_chunk or (chunk_size | min_chunk) % ap.BLOCK:
             raise ValueError(
@@ -217,6 +222,8 @@ class Gateway:
             )
         self.bus = bus
         self.robot = robot
+        #: ``(message type) -> None``, run before each controller request (may raise to stop it)
+        self.before_request = before_request
         for name, n in (("module_tries", module_tries), ("request_tries", request_tries)):
             if n is not None and n < 1:
                 raise ValueError(f"{name}: must be >= 1, got {n}")
@@ -623,7 +630,10 @@ class Gateway:
         any earlier copy counts. The first try waits the adaptive RTO, each further
         one longer (:meth:`_waits`). On a link seen to lose exchanges every try
         sends ``copies`` copies (default :meth:`_copies`). Returns (reply or None, tries).
+        :attr:`before_request` runs first (its exception propagates; nothing is sent).
         """
+        if self.before_request is not None:
+            self.before_request(mtype)
         rid = next(self._ids) & 0xFFFFFFFF
         p = _Pending()
         with self._cond:

@@ -1,19 +1,18 @@
-"""Collection jobs: drive the robot through a pose plan and store the measured session.
+"""Deployments (a version pushed to a controller) and collection jobs (a pose plan measured).
 
-The deployment record itself is :class:`service.versions.models.Deployment`
-(the registry's table, extended by migration ``0003_deployments`` with the
-gateway's outcome: attempts, NACK reason, model and active hashes, lease).
+:class:`Deployment` is the ``deployments`` table of the initial schema,
+extended by migration ``0003_deployments`` with the gateway's outcome
+(attempts, NACK reason, model and active hashes, lease).
 """
 
 from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import ForeignKey, Integer, String, Text
+from sqlalchemy import BigInteger, Boolean, ForeignKey, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, utcnow
-from service.versions.models import Deployment
 
 __all__ = ["COLLECTION_STATES", "DEPLOYMENT_STATES", "Collection", "Deployment"]
 
@@ -47,3 +46,32 @@ class Collection(Base):
     created_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
     started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class Deployment(Base):
+    """A request to put a version on a robot controller (pushed by the gateway workers)."""
+
+    __tablename__ = "deployments"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    version_id: Mapped[int] = mapped_column(ForeignKey("model_versions.id"), index=True)
+    controller: Mapped[str] = mapped_column(String(200))
+    status: Mapped[str] = mapped_column(String(20), default="pending")
+    detail: Mapped[str] = mapped_column(Text, default="")
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
+    # The gateway's outcome (migration 0003_deployments; written by service.py here).
+    attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    tries: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    nack_reason: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    model_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    active_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    previous_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    transfer_id: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    version_label: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    move_alias: Mapped[bool] = mapped_column(Boolean, default=True, server_default="1")
+    lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    lease_expires_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    outcome_json: Mapped[str] = mapped_column(Text, default="{}", server_default="{}")

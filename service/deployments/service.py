@@ -1,13 +1,13 @@
 """Deployments and collections through the PowerCube gateway (the domain logic).
 
-Any worker runs these functions: the Celery tasks in :mod:`workers.deploy_tasks`,
-the ``parcal serve`` thread runner, or a test calling them directly.
+Workers run :func:`run_deployment` and :func:`run_collection`: the Celery tasks in
+:mod:`workers.deploy_tasks` or the embedded worker process, never the API process.
 
-* :func:`create_deployment` records a request to put a version on a controller
-  (validation and the ``deployment.create`` audit row by
-  :func:`service.versions.service.create_deployment`, plus the version label
-  and the transfer id). The deployment id is the transfer id, so a re-delivered
-  task re-pushes idempotently on the controller.
+* :func:`create_deployment` records a request to put a version on a controller:
+  the one place a deployment is created (deployer role, controller check, the
+  ``deployment.create`` audit row, the version label and the transfer id). The
+  deployment id is the transfer id, so a re-delivered task re-pushes
+  idempotently on the controller.
 * :func:`run_deployment` claims the record with one atomic UPDATE
   (``pending``, or ``pushing`` with an expired lease -> ``pushing``), pushes
   the model with :meth:`devices.powercube.gateway.Gateway.push_model` outside
@@ -212,22 +212,20 @@ def _fence_gateway(gw: Any, hb: Heartbeat) -> None:
     """Make ``gw`` check the lease before every controller request, and renew it (fenced)
     before each COMMIT: a worker that lost its lease never activates a model.
 
-    Hooks the gateway's request method (:meth:`devices.powercube.gateway.Gateway._exchange`)
-    on this instance; a gateway without it (a test double) is left as it is.
+    Sets the gateway's public hook :attr:`devices.powercube.gateway.Gateway.before_request`;
+    a gateway without it (a test double) is left as it is.
     """
-    inner = getattr(gw, "_exchange", None)
-    if not callable(inner):
+    if not hasattr(gw, "before_request"):
         return
     from devices.powercube.app_protocol import MsgType
 
-    def guarded(mtype: Any, *args: Any, **kwargs: Any) -> Any:
+    def guard(mtype: MsgType) -> None:
         if mtype == MsgType.COMMIT:
             hb.fence()
         else:
             hb.check()
-        return inner(mtype, *args, **kwargs)
 
-    gw._exchange = guarded
+    gw.before_request = guard
 
 
 class _Gateway(Protocol):  # the part of devices.powercube.gateway.Gateway used here
@@ -403,19 +401,8 @@ def model_hash(robot: Robot, label: str) -> str:
 
 
 # ------------------------------------------------------------------ deployments
-def create_deployment(
-    db: Session,
-    v: ModelVersion,
-    controller: str,
-    who: Principal,
-    request_id: str | None = None,
-    *,
-    move_alias: bool = True,
-) -> Deployment:
-    """Record a deployment of version ``v`` to ``controller`` (audited; deployer role).
-
-    The caller commits and then dispatches ``row.id`` to a worker.
-    """
+def check_deployer(who: Principal) -> None:
+    """Raise the 403 problem unless ``who`` may deploy (the deployer role, or admin)."""
     if not who.allows(Role.deployer):
         raise Problem(
             403,
@@ -423,13 +410,88 @@ def create_deployment(
             f"deploying needs the deployer role; the token has {who.role.name}",
             slug="forbidden",
         )
-    controller = check_controller(controller)
-    row = versions.create_deployment(db, v, controller, who, request_id)
-    row.version_label = version_label(v)
+
+
+def create_deployment(
+    db: Session,
+    v: ModelVersion,
+    controller: Any,
+    who: Principal,
+    request_id: str | None = None,
+    *,
+    move_alias: bool = True,
+    allowed: Sequence[str] | None = None,
+) -> Deployment:
+    """Record a deployment of version ``v`` to ``controller`` (audited; deployer role).
+
+    The one place a deployment is created (both API routes, workflows,
+    auto-deploy): the role is checked (403), the controller address is checked
+    (422 on ``controller``; with ``allowed`` it must also be one of the
+    server's controllers, :func:`allowed_controllers`), and the
+    ``deployment.create`` audit row is written on ``versions/<id>``. The
+    deployment id is the transfer id. The caller commits and then dispatches
+    ``row.id`` to a worker.
+    """
+    check_deployer(who)
+    controller = check_controller(controller, "controller", allowed)
+    row = Deployment(
+        version_id=v.id,
+        controller=controller,
+        created_by_id=who.token_id,
+        version_label=version_label(v),
+        move_alias=bool(move_alias),
+    )
+    db.add(row)
+    db.flush()
     row.transfer_id = row.id & 0xFFFFFFFF
-    row.move_alias = bool(move_alias)
+    record(
+        db,
+        who,
+        "deployment.create",
+        f"versions/{v.id}",
+        {
+            "deployment_id": row.id,
+            "controller": row.controller,
+            "configuration_id": v.configuration_id,
+            "version": f"v{v.number}",
+            "content_hash": v.content_hash,
+        },
+        request_id,
+    )
     db.flush()
     return row
+
+
+def get_deployment(db: Session, deployment_id: int) -> Deployment:
+    row = db.get(Deployment, deployment_id)
+    if row is None:
+        raise not_found("deployment", deployment_id)
+    return row
+
+
+def deployment_view(d: Deployment) -> dict[str, Any]:
+    """The API's JSON of a deployment record (with the gateway's outcome once there is one)."""
+    return {
+        "id": d.id,
+        "version_id": d.version_id,
+        "controller": d.controller,
+        "status": d.status,
+        "detail": d.detail,
+        "created_at": d.created_at.isoformat(),
+        "created_by": d.created_by_id,
+        "attempts": d.attempts or 0,
+        "tries": d.tries or 0,
+        "nack_reason": d.nack_reason,
+        "model_hash": d.model_hash,
+        "active_hash": d.active_hash,
+        "previous_hash": d.previous_hash,
+        "transfer_id": d.transfer_id,
+        "version_label": d.version_label,
+        "move_alias": d.move_alias,
+        "started_at": d.started_at.isoformat() if d.started_at else None,
+        "finished_at": d.finished_at.isoformat() if d.finished_at else None,
+        "outcome": json.loads(d.outcome_json or "{}"),
+    }
 
 
 def list_deployments(

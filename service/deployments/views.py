@@ -1,11 +1,12 @@
 """Routes for deployments (version -> controller) and collection jobs (pose plan -> session).
 
-``POST /versions/{id}/deployments`` and ``GET /deployments/{id}`` are the
-registry's routes (:mod:`service.versions.views`); this router adds deploying
-by reference (``approved``, ``v3``) with the configured default controller,
-listing, and the collection jobs. New records are dispatched to a worker
-through ``app.state.dispatch_deployment`` / ``app.state.dispatch_collection``
-after the commit (see :mod:`workers.deploy_tasks`).
+Deploying by version id (``POST /versions/{id}/deployments``) or by reference
+(``POST /configurations/{cid}/deployments``: ``approved``, ``v3``, with the
+configured default controller) both go through
+:func:`service.deployments.service.create_deployment` (deployer role,
+controller check). New records are dispatched to a worker through
+``app.state.dispatch_deployment`` / ``app.state.dispatch_collection`` after the
+commit (see :mod:`workers.deploy_tasks`).
 """
 
 from __future__ import annotations
@@ -116,11 +117,10 @@ def post_configuration_deployment(
     move_alias = body.get("move_alias", True)
     if not isinstance(move_alias, bool):
         raise invalid("move_alias", "must be true or false")
-    controller = dsvc.resolve_controller(
-        body.get("controller"), settings.controller_url, allowed=dsvc.allowed_controllers(settings)
-    )
-    d = dsvc.create_deployment(db, v, controller, who, rid, move_alias=move_alias)
-    out = vsvc.deployment_view(d)
+    allowed = dsvc.allowed_controllers(settings)
+    controller = dsvc.resolve_controller(body.get("controller"), settings.controller_url)
+    d = dsvc.create_deployment(db, v, controller, who, rid, move_alias=move_alias, allowed=allowed)
+    out = dsvc.deployment_view(d)
     location = f"/deployments/{d.id}"
     idempotent_store(
         db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
@@ -128,6 +128,58 @@ def post_configuration_deployment(
     db.commit()
     dispatch(request, "dispatch_deployment", d.id)
     return json_response(out, 202, headers={"Location": location})
+
+
+@router.post(
+    "/versions/{version_id}/deployments",
+    status_code=202,
+    summary="Deploy a version to a robot controller (deployer; Idempotency-Key supported)",
+    responses={
+        202: {"description": "recorded; the gateway pushes it (status in Location)"},
+        403: {"description": "deploying needs the deployer role"},
+    },
+    openapi_extra=body_schema(
+        {"controller": {**TEXT, "minLength": 1, "maxLength": 200}}, ("controller",)
+    ),
+)
+def post_version_deployment(
+    version_id: PathId,
+    request: Request,
+    db: DbSession,
+    who: Deployer,
+    rid: RequestId,
+    settings: AppSettings,
+    body: Annotated[
+        dict[str, Any],
+        Body(
+            openapi_examples={
+                "ctl": ex("To a controller", {"controller": "hub:///run/parcal/cell3.sock"})
+            }
+        ),
+    ],
+    idempotency_key: IdemKey = None,
+) -> Response:
+    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
+    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
+    if replay is not None:
+        return replay
+    v = vsvc.get_version(db, version_id)
+    d = dsvc.create_deployment(
+        db, v, body.get("controller"), who, rid, allowed=dsvc.allowed_controllers(settings)
+    )
+    out = dsvc.deployment_view(d)
+    location = f"/deployments/{d.id}"
+    idempotent_store(
+        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
+    )
+    db.commit()
+    dispatch(request, "dispatch_deployment", d.id)  # a broker outage is logged, not raised
+    return json_response(out, 202, headers={"Location": location})
+
+
+@router.get("/deployments/{deployment_id}", summary="A deployment")
+def get_deployment(deployment_id: PathId, db: DbSession, who: Viewer) -> Response:
+    return json_response(dsvc.deployment_view(dsvc.get_deployment(db, deployment_id)))
 
 
 @router.get(
@@ -152,7 +204,7 @@ def list_deployments(
         configuration_id=configuration_id,
         status=status,
     )
-    items = [vsvc.deployment_view(d) for d in rows]
+    items = [dsvc.deployment_view(d) for d in rows]
     return page_response(request, items, page, rows[-1].id if rows else None)
 
 

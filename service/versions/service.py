@@ -1,4 +1,6 @@
-"""The model registry: immutable numbered versions, aliases, tags, diff, export, deployments.
+"""The model registry: immutable numbered versions, aliases, tags, diff, export.
+
+Deploying a version is :mod:`service.deployments.service`'s.
 
 Version numbers are unique and gapless per configuration, also under
 concurrency: :func:`allocate_number` locks the configuration's counter row
@@ -32,7 +34,7 @@ from service.db import utcnow
 from service.problems import Problem, conflict, invalid, not_found
 from service.robots.models import Configuration
 from service.robots.service import get_configuration, robot_document
-from service.versions.models import ALIASES, Alias, Deployment, ModelVersion, VersionTag
+from service.versions.models import ALIASES, Alias, ModelVersion, VersionTag
 
 TAG_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,99}$")
 
@@ -561,60 +563,3 @@ def diff(a: ModelVersion, b: ModelVersion) -> dict[str, Any]:
         "metrics": metrics,
     }
 
-
-# ------------------------------------------------------------------ deployments
-def create_deployment(
-    db: Session, v: ModelVersion, controller: Any, who: Principal, request_id: str | None
-) -> Deployment:
-    if not isinstance(controller, str) or not controller.strip() or len(controller) > 200:
-        raise invalid("controller", "must be a non-empty controller name or address")
-    row = Deployment(version_id=v.id, controller=controller.strip(), created_by_id=who.token_id)
-    db.add(row)
-    db.flush()
-    record(
-        db,
-        who,
-        "deployment.create",
-        f"versions/{v.id}",
-        {
-            "deployment_id": row.id,
-            "controller": row.controller,
-            "configuration_id": v.configuration_id,
-            "version": f"v{v.number}",
-            "content_hash": v.content_hash,
-        },
-        request_id,
-    )
-    return row
-
-
-def get_deployment(db: Session, deployment_id: int) -> Deployment:
-    row = db.get(Deployment, deployment_id)
-    if row is None:
-        raise not_found("deployment", deployment_id)
-    return row
-
-
-def deployment_view(d: Deployment) -> dict[str, Any]:
-    return {
-        "id": d.id,
-        "version_id": d.version_id,
-        "controller": d.controller,
-        "status": d.status,
-        "detail": d.detail,
-        "created_at": d.created_at.isoformat(),
-        "created_by": d.created_by_id,
-        # the gateway's outcome (service/deployments/service.py writes these)
-        "attempts": d.attempts or 0,
-        "tries": d.tries or 0,
-        "nack_reason": d.nack_reason,
-        "model_hash": d.model_hash,
-        "active_hash": d.active_hash,
-        "previous_hash": d.previous_hash,
-        "transfer_id": d.transfer_id,
-        "version_label": d.version_label,
-        "move_alias": d.move_alias,
-        "started_at": d.started_at.isoformat() if d.started_at else None,
-        "finished_at": d.finished_at.isoformat() if d.finished_at else None,
-        "outcome": json.loads(d.outcome_json or "{}"),
-    }

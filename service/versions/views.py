@@ -1,4 +1,8 @@
-"""Routes for the model registry: versions, export, diff, aliases, tags, deployments."""
+"""Routes for the model registry: versions, export, diff, aliases, tags.
+
+The deployment routes (``POST /versions/{id}/deployments`` among them) are
+:mod:`service.deployments.views`'.
+"""
 
 from __future__ import annotations
 
@@ -28,14 +32,11 @@ from service.common.http import (
     page_response,
     request_fingerprint,
 )
-from service.common.jsonutil import RawJSON, canonical_hash, dumps, json_response, require_finite
+from service.common.jsonutil import RawJSON, canonical_hash, json_response, require_finite
 from service.common.routing import StrictRoute
 from service.common.types import MAX_ID, PathId, Text, check_id
-from service.deployments.views import dispatch
 from service.deps import (
-    AppSettings,
     DbSession,
-    Deployer,
     IdemKey,
     Operator,
     Pagination,
@@ -354,55 +355,3 @@ def rollback_alias(
     request.app.state.version_cache.invalidate_labels()
     return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
 
-
-# ------------------------------------------------------------------- deployments
-@router.post(
-    "/versions/{version_id}/deployments",
-    status_code=202,
-    summary="Deploy a version to a robot controller (deployer; Idempotency-Key supported)",
-    responses={202: {"description": "recorded; the gateway pushes it (status in Location)"}},
-    openapi_extra=body_schema(
-        {"controller": {**TEXT, "minLength": 1, "maxLength": 200}}, ("controller",)
-    ),
-)
-def post_deployment(
-    version_id: PathId,
-    request: Request,
-    db: DbSession,
-    who: Deployer,
-    rid: RequestId,
-    settings: AppSettings,
-    body: Annotated[
-        dict[str, Any],
-        Body(
-            openapi_examples={
-                "ctl": ex("To a controller", {"controller": "hub:///run/parcal/cell3.sock"})
-            }
-        ),
-    ],
-    idempotency_key: IdemKey = None,
-) -> Response:
-    from service.deployments.service import allowed_controllers, check_controller
-
-    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
-    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
-    if replay is not None:
-        return replay
-    allowed = allowed_controllers(settings)
-    if allowed is not None:  # PARCAL_CONTROLLERS: only the server's controllers
-        check_controller(body.get("controller"), "controller", allowed)
-    v = svc.get_version(db, version_id)
-    d = svc.create_deployment(db, v, body.get("controller"), who, rid)
-    out = svc.deployment_view(d)
-    location = f"/deployments/{d.id}"
-    idempotent_store(
-        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
-    )
-    db.commit()
-    dispatch(request, "dispatch_deployment", d.id)  # a broker outage is logged, not raised
-    return json_response(out, 202, headers={"Location": location})
-
-
-@router.get("/deployments/{deployment_id}", summary="A deployment")
-def get_deployment(deployment_id: PathId, db: DbSession, who: Viewer) -> Response:
-    return json_response(svc.deployment_view(svc.get_deployment(db, deployment_id)))

@@ -16,8 +16,9 @@ from clients.api.demo import run_demo
 from devices.powercube import codec
 from kinematics.robot import Robot
 from service.db import Database
+from service.deployments.models import Deployment
 from service.settings import Settings
-from service.versions.models import Alias, Deployment, ModelVersion
+from service.versions.models import Alias, ModelVersion
 
 #: Generous deadlines: the demo must succeed on a loaded host, only slower (every gateway
 #: request retries until its deadline; see docs/powercube.md, "Testing under load").

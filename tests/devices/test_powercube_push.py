@@ -311,3 +311,31 @@ def test_slow_controller_replies_are_waited_for_within_the_deadline() -> None:
             gw.deadline(0.5),
         ):
             gw.read_encoders()
+
+
+def test_before_request_sees_every_controller_request_and_can_stop_the_commit() -> None:
+    """The public hook runs before each controller request; raising stops it unsent
+    (a deployment worker that lost its lease never sends the COMMIT)."""
+    true = thesis_true_robot()
+    with simulated_link(bitrate=1_000_000) as link:
+        gw, ctl = link.gateway, link.controller
+        seen: list[ap.MsgType] = []
+        gw.before_request = seen.append
+        before = gw.query_active()
+        assert seen == [ap.MsgType.QUERY_ACTIVE]
+
+        class Stop(RuntimeError):
+            pass
+
+        def stop_at_commit(mtype: ap.MsgType) -> None:
+            seen.append(mtype)
+            if mtype == ap.MsgType.COMMIT:
+                raise Stop("lease lost")
+
+        gw.before_request = stop_at_commit
+        with pytest.raises(Stop):
+            gw.push_model(true, "cal-x", transfer_id=21, timeout=30.0, retries=0)
+        assert seen[1] == ap.MsgType.BEGIN and seen[-1] == ap.MsgType.COMMIT
+        assert ctl.stats.activations == 0
+        gw.before_request = None
+        assert gw.query_active().hash == before.hash  # nothing was activated

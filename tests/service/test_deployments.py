@@ -286,8 +286,11 @@ def test_deploying_needs_the_deployer_role(sync: Backend, controller: Controller
         assert r.status_code == 403, r.text
         assert r.headers["content-type"].startswith("application/problem+json")
         assert "deployer" in r.json()["detail"]
-        r = api.post(f"/versions/{v['id']}/deployments", json={"controller": controller.url})
-        assert r.status_code == 403, r.text
+        r2 = api.post(f"/versions/{v['id']}/deployments", json={"controller": controller.url})
+        assert r2.status_code == 403, r2.text
+        # the registry's route refuses with the same problem as the configuration's route
+        same = ("type", "title", "status", "detail")
+        assert {k: r2.json()[k] for k in same} == {k: r.json()[k] for k in same}
         r = api.put(f"/configurations/{cid}/aliases/deployed", json={"version": "v1"})
         assert r.status_code == 403, r.text
     assert api.get(f"/deployments?version_id={v['id']}").json()["items"] == []
@@ -334,6 +337,12 @@ def test_deployment_bad_input(sync: Backend, controller: Controller) -> None:
         r = api.post(url, json=body)
         assert r.status_code == 422, (body, r.text)
         assert r.json()["errors"][0]["field"] == field, r.json()
+    # the registry's route checks the controller address the same way (one service)
+    vid = api.get(f"/configurations/{cid}/versions").json()["items"][0]["id"]
+    for ctl in ("cell-3", "hub://10.0.0.1:5000", None, 7):
+        r = api.post(f"/versions/{vid}/deployments", json={"controller": ctl})
+        assert r.status_code == 422, (ctl, r.text)
+        assert r.json()["errors"][0]["field"] == "controller", r.json()
     assert api.post(url, json={"version": "v9", "controller": controller.url}).status_code == 404
     assert api.get(f"/deployments?configuration_id={cid}").json()["items"] == []
     assert api.get("/deployments?status=bogus").status_code == 422

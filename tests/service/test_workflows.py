@@ -28,12 +28,13 @@ from service.app import create_app
 from service.auth.models import Role
 from service.auth.service import Principal
 from service.db import Database, upgrade
+from service.deployments.models import Deployment
 from service.problems import Problem
 from service.robots.models import Configuration
 from service.robots.service import create_configuration, create_robot
 from service.sessions.models import MeasurementSession
 from service.settings import Settings
-from service.versions.models import Alias, Deployment, ModelVersion
+from service.versions.models import Alias, ModelVersion
 from service.workflows import service as wf
 from service.workflows.models import Workflow, WorkflowStep
 

@@ -3,8 +3,9 @@
 A ``celery -A workers.app worker`` subprocess (Redis broker, dedicated test db)
 and a ``parcal controller-sim`` subprocess on a Unix-socket hub: the worker's
 own gateway pushes the model across processes. Without a broker,
-:func:`workers.deploy_tasks.attach_dispatcher` runs records in threads of the
-API process (``parcal serve``'s embedded mode).
+:func:`workers.deploy_tasks.attach_dispatcher` leaves the records pending and a
+worker process's sweep runs them (``parcal serve``'s embedded mode); the API
+process never runs one.
 """
 
 from __future__ import annotations
@@ -178,11 +179,17 @@ def test_worker_sweeps_pending_records_and_collects_a_session(
         assert len(doc["joint_values"]) == 3
 
 
-def test_embedded_dispatcher_runs_records_in_threads(sqlite_world: World) -> None:
+def test_without_a_broker_the_api_stores_and_a_worker_sweep_runs_the_records(
+    sqlite_world: World,
+) -> None:
+    """The API's broker-less dispatch runs nothing (no thread, no bus); the records stay
+    pending until a worker process sweeps them (as the embedded worker does)."""
+    import threading
+
     from devices.powercube.controller_sim import ControllerSim
     from devices.powercube.sim import home_joints
     from devices.powercube.transport import open_virtual_bus
-    from workers.deploy_tasks import ThreadRunner, attach_dispatcher
+    from workers.deploy_tasks import ThreadRunner, attach_dispatcher, left_to_worker, sweep
 
     w = sqlite_world
     if os.environ.get("PARCAL_BROKER_URL"):
@@ -204,8 +211,9 @@ def test_embedded_dispatcher_runs_records_in_threads(sqlite_world: World) -> Non
         with TestClient(app) as c:
             add_version(c, cid, thesis_true_robot(nominal).to_dict())
             attach_dispatcher(app, w.settings)
-            runner = app.state.deployment_runner
-            assert isinstance(runner, ThreadRunner)
+            assert app.state.dispatch_deployment is left_to_worker
+            assert app.state.dispatch_collection is left_to_worker
+            before = {t.name for t in threading.enumerate()}
             r = c.post(
                 f"/configurations/{cid}/deployments",
                 json={"version": "v1", "controller": f"virtual://{channel}"},
@@ -218,6 +226,15 @@ def test_embedded_dispatcher_runs_records_in_threads(sqlite_world: World) -> Non
                 headers=H,
             )
             assert r2.status_code == 202, r2.text
+            started = {t.name for t in threading.enumerate()} - before
+            assert not [n for n in started if n.startswith("parcal-")], started
+            assert c.get(r.headers["location"], headers=H).json()["status"] == "pending"
+            assert c.get(r2.headers["location"], headers=H).json()["status"] == "pending"
+            assert sim.activation_log == []
+            # the worker side: what the embedded worker process does each round
+            runner = ThreadRunner(w.db)
+            sent = sweep(w.db, runner.deployment, runner.collection)
+            assert sent == {"deployments": [r.json()["id"]], "collections": [r2.json()["id"]]}
             runner.join(60.0)
             d = c.get(r.headers["location"], headers=H).json()
             assert d["status"] == "deployed", d
