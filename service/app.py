@@ -17,6 +17,8 @@ from service.audit.views import router as audit_router
 from service.auth.authn import Authenticator, FailureLimiter, TokenCache, install_bootstrap
 from service.auth.views import router as auth_router
 from service.compute.views import router as compute_router
+from service.console.views import mount_static as mount_console_static
+from service.console.views import router as console_router
 from service.db import Database
 from service.deployments.views import router as deployments_router
 from service.jobs.views import router as jobs_router
@@ -77,6 +79,8 @@ def create_app(
         title="parcal",
         version=_version(),
         description=DESCRIPTION,
+        docs_url=None,  # /docs and /redoc: the console's routes, from vendored assets
+        redoc_url=None,
         openapi_tags=[
             {"name": "robots", "description": "Robots and configurations (assemblies)"},
             {"name": "sessions", "description": "Measurement sessions (immutable)"},
@@ -115,6 +119,8 @@ def create_app(
     from service.workflows.views import router as workflows_router  # reconfiguration workflow
 
     app.include_router(workflows_router)
+    app.include_router(console_router)  # the operator console at / and the API docs
+    mount_console_static(app)
     app.add_middleware(
         RequestMiddleware,
         max_body=settings.max_request_bytes,

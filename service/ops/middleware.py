@@ -95,18 +95,33 @@ SECURITY_HEADERS: tuple[tuple[bytes, bytes], ...] = (
 )
 API_CSP = "default-src 'none'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
 
-#: /docs (Swagger UI) and /redoc load their scripts, styles and fonts from CDNs; their
-#: inline scripts are allowed by hash (computed from the page served).
+#: /docs (Swagger UI) and /redoc load their scripts and styles from the console's vendored
+#: copies (service/console/static/vendor: no CDN, the docs work offline); their inline
+#: scripts are allowed by hash (computed from the page served), their inline styles are
+#: the libraries' own (styled components), ReDoc's search runs in a blob: worker.
 DOCS_PATHS = frozenset({"/docs", "/redoc", "/docs/oauth2-redirect"})
 DOCS_CSP = (
     "default-src 'none'; "
-    "script-src 'self' https://cdn.jsdelivr.net{hashes}; "
-    "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net https://fonts.googleapis.com; "
-    "font-src 'self' https://fonts.gstatic.com; "
-    "img-src 'self' data: https://fastapi.tiangolo.com https://cdn.redoc.ly; "
+    "script-src 'self'{hashes}; "
+    "style-src 'self' 'unsafe-inline'; "
+    "font-src 'self'; "
+    "img-src 'self' data:; "
     "connect-src 'self'; worker-src 'self' blob:; "
     "frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
 )
+#: The operator console (``/`` and ``/console/...``): its own scripts, styles and images
+#: only, no inline script or style at all, forms post back to it.
+CONSOLE_CSP = (
+    "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
+)
+
+
+def is_console_path(path: str) -> bool:
+    """The console's pages and assets (no API route is ``/`` or starts with ``/console/``)."""
+    return path == "/" or path.startswith("/console/")
+
+
 _INLINE_SCRIPT = re.compile(rb"<script>(.*?)</script>", re.S)
 
 
@@ -130,6 +145,10 @@ class RequestMiddleware:
         self.metrics = metrics
         self.body_timeout = body_timeout
         self._api_headers = [*SECURITY_HEADERS, (b"content-security-policy", API_CSP.encode())]
+        self._console_headers = [
+            *SECURITY_HEADERS,
+            (b"content-security-policy", CONSOLE_CSP.encode()),
+        ]
 
     async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -147,7 +166,8 @@ class RequestMiddleware:
         rid_header = (b"x-request-id", rid.encode("latin-1"))
         status = 500
         started = False
-        extra_headers = [rid_header, *self._api_headers]
+        console = is_console_path(scope.get("path", ""))
+        extra_headers = [rid_header, *(self._console_headers if console else self._api_headers)]
 
         has_body = False  # only a declared body is read against the deadline
         for k, v in scope.get("headers", ()):

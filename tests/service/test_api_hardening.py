@@ -412,7 +412,9 @@ def test_security_headers(backend: Backend) -> None:
         r = backend.client.get(path)
         assert r.status_code == 200
         csp = r.headers["content-security-policy"]
-        assert "cdn.jsdelivr.net" in csp and "frame-ancestors 'none'" in csp
+        # the docs load the console's vendored assets: no CDN (they work offline)
+        assert "https:" not in csp and "script-src 'self'" in csp
+        assert "frame-ancestors 'none'" in csp
         assert r.headers["x-content-type-options"] == "nosniff"
 
 
