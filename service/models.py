@@ -2,9 +2,10 @@
 
 from service.audit.models import AuditEvent
 from service.auth.models import ApiToken
+from service.common.idempotency import IdempotencyRecord
 from service.db import Base
 from service.deployments.models import Collection, Deployment
-from service.jobs.models import IdempotencyRecord, Job, JobProgress
+from service.jobs.models import Job, JobDispatch, JobProgress
 from service.robots.models import Configuration, RobotRecord
 from service.sessions.models import MeasurementSession
 from service.versions.models import Alias, ModelVersion, VersionTag
@@ -19,6 +20,7 @@ __all__ = [
     "Deployment",
     "IdempotencyRecord",
     "Job",
+    "JobDispatch",
     "JobProgress",
     "MeasurementSession",
     "ModelVersion",

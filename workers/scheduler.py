@@ -15,8 +15,8 @@ default 50 sampled poses) that the gateway workers run and sweep; a later
 collection's session exists - again guarded, so exactly one job per run.
 
 Times: ``interval_seconds`` (next = due + interval, skipping missed slots) or a
-5-field cron expression in UTC (``minute hour day-of-month month day-of-week``,
-parsed and evaluated with :class:`celery.schedules.crontab`).
+5-field cron expression in UTC (``minute hour day-of-month month day-of-week``);
+the schedules domain computes them (:func:`service.schedules.cron.next_due`).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from sqlalchemy.exc import IntegrityError
 
 from service.db import Database, dumps, utcnow
 from service.jobs.models import Job
+from service.schedules.cron import next_due
 from service.schedules.models import Schedule, ScheduleRun
 from service.sessions.models import MeasurementSession
 from workers.settings import WorkerSettings
@@ -41,53 +42,6 @@ log = logging.getLogger("parcal.workers")
 
 class ScheduleError(ValueError):
     """A schedule that cannot run, with the reason in plain words."""
-
-
-def parse_cron(expr: str) -> Any:
-    """A :class:`celery.schedules.crontab` from ``"m h dom mon dow"`` (ValueError if malformed)."""
-    from celery.schedules import crontab
-
-    parts = expr.split()
-    if len(parts) != 5:
-        raise ValueError(
-            f"cron: expected 5 fields 'minute hour day-of-month month day-of-week', got {expr!r}"
-        )
-    m, h, dom, mon, dow = parts
-    try:
-        c = crontab(minute=m, hour=h, day_of_month=dom, month_of_year=mon, day_of_week=dow)
-        c.remaining_estimate(utcnow())
-    except Exception as exc:
-        raise ValueError(f"cron: {expr!r} is not a valid expression: {exc}") from None
-    return c
-
-
-def next_after(s: Schedule, after: dt.datetime, now: dt.datetime) -> dt.datetime:
-    """The first due time of ``s`` after both ``after`` and ``now`` (no catch-up burst)."""
-    if s.interval_seconds:
-        step = dt.timedelta(seconds=float(s.interval_seconds))
-        nxt = after + step
-        if nxt <= now:
-            k = int((now - after) / step) + 1
-            nxt = after + k * step
-        return nxt
-    if s.cron:
-        return _cron_next(parse_cron(s.cron), max(after, now))
-    raise ScheduleError("the schedule has neither interval_seconds nor cron")
-
-
-def _cron_next(c: Any, base: dt.datetime) -> dt.datetime:
-    t = base.replace(second=0, microsecond=0) + dt.timedelta(minutes=1)
-    for _ in range(366 * 24 * 60):  # at most a year of minutes
-        if (
-            t.minute in c.minute
-            and t.hour in c.hour
-            and t.day in c.day_of_month
-            and t.month in c.month_of_year
-            and ((t.isoweekday() % 7) in c.day_of_week)
-        ):
-            return t
-        t += dt.timedelta(minutes=1)
-    raise ScheduleError("the cron expression never fires within a year")
 
 
 def _latest_session(s: Any, config_id: int) -> int | None:
@@ -135,8 +89,8 @@ def _run_one(db: Database, sid: int, due_at: dt.datetime, now: dt.datetime) -> i
         sch = s.get(Schedule, sid)
         assert sch is not None
         try:
-            nxt = next_after(sch, due_at, now)
-        except (ScheduleError, ValueError) as exc:
+            nxt = next_due(sch.interval_seconds, sch.cron, due_at, now)
+        except ValueError as exc:  # a malformed or never-firing cron
             sch.enabled = False
             sch.last_error = f"disabled: {exc}"
             return None

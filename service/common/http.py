@@ -2,18 +2,27 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from typing import Any
 
 from fastapi import Request
-from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from starlette.responses import Response
 
+from service.common.idempotency import IdempotentPost, request_fingerprint
 from service.common.jsonutil import RawJSON, dumps
 from service.problems import Problem
+
+__all__ = [
+    "Page",
+    "check_if_match",
+    "check_if_none_match_star",
+    "etag",
+    "idempotent_replay",
+    "idempotent_store",
+    "page_response",
+    "request_fingerprint",
+]
 
 
 def etag(kind: str, ident: int, revision: int) -> str:
@@ -81,54 +90,13 @@ def page_response(
 
 
 # ---------------------------------------------------------------- idempotency
-def request_fingerprint(request: Request, body: bytes) -> str:
-    h = hashlib.sha256()
-    h.update(request.method.encode())
-    h.update(b"\0")
-    h.update(request.url.path.encode())
-    h.update(b"\0")
-    h.update(body)
-    return h.hexdigest()
-
-
+# The views of jobs and workflows still call these two; the others use
+# service.common.idempotency.IdempotentPost directly (which these delegate to).
 def idempotent_replay(
     db: Session, request: Request, token_id: int, key: str | None, fingerprint: str
 ) -> Response | None:
-    """The stored response for ``key`` if this request was seen before, else None.
-
-    The same key with a different request is a 409 (the key must not be reused).
-    """
-    if not key:
-        return None
-    from service.jobs.models import IdempotencyRecord
-
-    if len(key) > 200:
-        raise Problem(
-            400,
-            "Bad request",
-            "Idempotency-Key: at most 200 characters",
-            slug="bad-request",
-            errors=[{"field": "header.Idempotency-Key", "reason": "at most 200 characters"}],
-        )
-    rec = db.scalar(
-        select(IdempotencyRecord).where(
-            IdempotencyRecord.token_id == token_id, IdempotencyRecord.key == key
-        )
-    )
-    if rec is None:
-        return None
-    if rec.request_hash != fingerprint or rec.path != request.url.path:
-        raise Problem(
-            409,
-            "Conflict",
-            "Idempotency-Key was already used for a different request",
-            slug="idempotency-key-reused",
-            errors=[{"field": "header.Idempotency-Key", "reason": "reused with another request"}],
-        )
-    headers = {"Idempotent-Replayed": "true"}
-    if rec.location:
-        headers["Location"] = rec.location
-    return RawJSON(rec.response_body, status_code=rec.status_code, headers=headers)
+    """:meth:`IdempotentPost.replay` for a precomputed ``fingerprint``."""
+    return IdempotentPost.with_fingerprint(db, request, token_id, key, fingerprint).replay()
 
 
 def idempotent_store(
@@ -141,29 +109,7 @@ def idempotent_store(
     body: str,
     location: str | None,
 ) -> None:
-    """Remember the response (in the same transaction as the work it describes)."""
-    if not key:
-        return
-    from service.jobs.models import IdempotencyRecord
-
-    db.add(
-        IdempotencyRecord(
-            token_id=token_id,
-            key=key,
-            method=request.method,
-            path=request.url.path,
-            request_hash=fingerprint,
-            status_code=status_code,
-            response_body=body,
-            location=location,
-        )
+    """:meth:`IdempotentPost.store` for a precomputed ``fingerprint``."""
+    IdempotentPost.with_fingerprint(db, request, token_id, key, fingerprint).store(
+        status_code, body, location
     )
-    try:
-        db.flush()
-    except IntegrityError:  # a concurrent request with the same key won the race
-        raise Problem(
-            409,
-            "Conflict",
-            "a request with this Idempotency-Key is already being processed",
-            slug="idempotency-key-in-use",
-        ) from None

@@ -18,13 +18,9 @@ from fastapi import APIRouter, Body, Query, Request
 from starlette.responses import Response
 
 from service.common.examples import OBJ, TEXT, VERSION_REF, body_schema, ex
-from service.common.http import (
-    idempotent_replay,
-    idempotent_store,
-    page_response,
-    request_fingerprint,
-)
-from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.common.http import page_response
+from service.common.idempotency import IdempotentPost
+from service.common.jsonutil import dumps, json_response
 from service.common.routing import StrictRoute
 from service.common.types import PathId, QueryId, Text
 from service.deployments import service as dsvc
@@ -102,9 +98,8 @@ def post_configuration_deployment(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
-    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
-    if replay is not None:
+    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    if (replay := idem.replay()) is not None:
         return replay
     extra = set(body) - {"version", "controller", "move_alias", "reason"}
     if extra:
@@ -122,9 +117,7 @@ def post_configuration_deployment(
     d = dsvc.create_deployment(db, v, controller, who, rid, move_alias=move_alias, allowed=allowed)
     out = dsvc.deployment_view(d)
     location = f"/deployments/{d.id}"
-    idempotent_store(
-        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
-    )
+    idem.store(202, dumps(out), location)
     db.commit()
     dispatch(request, "dispatch_deployment", d.id)
     return json_response(out, 202, headers={"Location": location})
@@ -159,9 +152,8 @@ def post_version_deployment(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
-    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
-    if replay is not None:
+    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    if (replay := idem.replay()) is not None:
         return replay
     v = vsvc.get_version(db, version_id)
     d = dsvc.create_deployment(
@@ -169,9 +161,7 @@ def post_version_deployment(
     )
     out = dsvc.deployment_view(d)
     location = f"/deployments/{d.id}"
-    idempotent_store(
-        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
-    )
+    idem.store(202, dumps(out), location)
     db.commit()
     dispatch(request, "dispatch_deployment", d.id)  # a broker outage is logged, not raised
     return json_response(out, 202, headers={"Location": location})
@@ -257,9 +247,8 @@ def post_collection(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
-    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
-    if replay is not None:
+    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    if (replay := idem.replay()) is not None:
         return replay
     c = dsvc.create_collection(
         db,
@@ -273,9 +262,7 @@ def post_collection(
     )
     out = dsvc.collection_view(c)
     location = f"/collections/{c.id}"
-    idempotent_store(
-        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
-    )
+    idem.store(202, dumps(out), location)
     db.commit()
     dispatch(request, "dispatch_collection", c.id)
     return json_response(out, 202, headers={"Location": location})

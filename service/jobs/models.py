@@ -1,4 +1,6 @@
-"""Calibration job records, their per-iteration progress and idempotency keys.
+"""Calibration job records, their per-iteration progress and their dispatch bookkeeping.
+
+(Idempotency keys are :class:`service.common.idempotency.IdempotencyRecord`.)
 
 The lease/heartbeat/attempt columns are for the workers' reconciler (a job
 whose lease expired without a heartbeat is re-queued or failed).
@@ -8,7 +10,7 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import Boolean, Float, ForeignKey, Integer, String, Text, UniqueConstraint
+from sqlalchemy import Boolean, Float, ForeignKey, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, utcnow
@@ -61,19 +63,19 @@ class JobProgress(Base):
     at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
-class IdempotencyRecord(Base):
-    """The first response to a POST with an Idempotency-Key, replayed on retries."""
+class JobDispatch(Base):
+    """When a job id was last handed to the broker, how often, and the earliest time of
+    its next try (backoff after a transient failure).
 
-    __tablename__ = "idempotency_keys"
-    __table_args__ = (UniqueConstraint("token_id", "key", name="uq_idempotency_token_key"),)
+    The broker only carries job ids; this row lets the reconciler re-enqueue jobs
+    whose message was lost (Redis restart, SIGKILLed worker on an embedded
+    transport) without flooding the queue.
+    """
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    token_id: Mapped[int] = mapped_column(ForeignKey("api_tokens.id"))
-    key: Mapped[str] = mapped_column(String(200))
-    method: Mapped[str] = mapped_column(String(10))
-    path: Mapped[str] = mapped_column(String(500))
-    request_hash: Mapped[str] = mapped_column(String(64))
-    status_code: Mapped[int] = mapped_column(Integer)
-    response_body: Mapped[str] = mapped_column(Text)
-    location: Mapped[str | None] = mapped_column(String(500), nullable=True)
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    __tablename__ = "job_dispatches"
+
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    enqueued_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    dispatch_count: Mapped[int] = mapped_column(Integer, default=0)
+    not_before: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    last_error: Mapped[str | None] = mapped_column(Text, nullable=True)

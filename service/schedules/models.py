@@ -1,10 +1,8 @@
-"""Tables of the workers issue: job dispatch bookkeeping, schedules, acceptance rules, drift flags.
+"""Tables of schedules, acceptance rules and drift flags.
 
-* ``job_dispatches``: when a job id was last handed to the broker, how often, and
-  the earliest time of its next try (backoff after a transient failure). The
-  broker only carries job ids; this row lets the reconciler re-enqueue jobs
-  whose message was lost (Redis restart, SIGKILLed worker on an embedded
-  transport) without flooding the queue.
+(The job dispatch bookkeeping, ``job_dispatches``, is
+:class:`service.jobs.models.JobDispatch`.)
+
 * ``schedules`` / ``schedule_runs``: scheduled recalibration per configuration.
   A run is keyed by (schedule, due time) with a unique constraint, so two beat
   processes (or one restarted) create at most one job per due time.
@@ -24,16 +22,6 @@ from service.db import Base, UTCDateTime, utcnow
 
 SOURCES = ("latest-session", "gateway")
 POLICIES = ("propose", "auto-approve", "auto-deploy")
-
-
-class JobDispatch(Base):
-    __tablename__ = "job_dispatches"
-
-    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
-    enqueued_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    dispatch_count: Mapped[int] = mapped_column(Integer, default=0)
-    not_before: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    last_error: Mapped[str | None] = mapped_column(Text, nullable=True)
 
 
 class Schedule(Base):

@@ -16,6 +16,7 @@ from service.common.jsonutil import dumps, require_finite
 from service.db import utcnow
 from service.problems import Problem, invalid, not_found
 from service.robots.service import get_configuration
+from service.schedules.cron import cron_next, parse_cron
 from service.schedules.models import (
     POLICIES,
     SOURCES,
@@ -54,7 +55,6 @@ def _number(body: dict[str, Any], key: str, *, positive: bool = False) -> float 
 
 def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> Schedule:
     from service.jobs.service import known_methods
-    from workers.scheduler import _cron_next, parse_cron
 
     get_configuration(db, config_id)
     if not isinstance(body, dict):
@@ -85,7 +85,7 @@ def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> S
         if not isinstance(cron, str):
             raise invalid("cron", "must be a string 'minute hour day-of-month month day-of-week'")
         try:
-            first = _cron_next(parse_cron(cron), now)
+            first = cron_next(parse_cron(cron), now)
         except ValueError as exc:
             raise invalid("cron", str(exc).removeprefix("cron: ")) from None
     else:

@@ -9,12 +9,8 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from service.common.examples import SESSION_OUT, ok, session_doc
-from service.common.http import (
-    idempotent_replay,
-    idempotent_store,
-    page_response,
-    request_fingerprint,
-)
+from service.common.http import page_response
+from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
 from service.common.routing import StrictRoute
 from service.common.types import PathId, Text
@@ -76,9 +72,8 @@ def _store(
     rid: str | None,
 ) -> Response:
     cfg: Configuration = get_configuration(db, cfg_id)
-    fingerprint = request_fingerprint(request, raw + content_type.encode())
-    replay = idempotent_replay(db, request, who.token_id, key, fingerprint)
-    if replay is not None:
+    idem = IdempotentPost(db, request, who.token_id, key, raw + content_type.encode())
+    if (replay := idem.replay()) is not None:
         return replay
     if content_type.startswith("text/csv"):
         try:
@@ -95,7 +90,7 @@ def _store(
     elif content_type.startswith("application/json") or not content_type:
         body = loads_strict(raw)
         if isinstance(body, dict) and "sessions" in body:
-            return _store_many(db, cfg, body, who, request, max_poses, key, fingerprint)
+            return _store_many(db, cfg, body, who, max_poses, idem)
         doc, prov = svc.split_body(body)
         if params.get("kind") and isinstance(doc, dict) and doc.get("kind") != params["kind"]:
             raise Problem(
@@ -115,7 +110,7 @@ def _store(
     row = svc.create_session(db, cfg, doc, prov, who, max_poses, prefix=prefix or "session")
     out = svc.session_view(row, cfg.robot_id)
     location = f"/sessions/{row.id}"
-    idempotent_store(db, request, who.token_id, key, fingerprint, 201, dumps(out), location)
+    idem.store(201, dumps(out), location)
     db.commit()
     return json_response(out, 201, headers={"Location": location})
 
@@ -125,10 +120,8 @@ def _store_many(
     cfg: Configuration,
     body: dict[str, Any],
     who: Any,
-    request: Request,
     max_poses: int,
-    key: str | None,
-    fingerprint: str,
+    idem: IdempotentPost,
 ) -> Response:
     """Bulk upload: all sessions are stored in one transaction, or none (422 names which)."""
     items = body["sessions"]
@@ -155,7 +148,7 @@ def _store_many(
         prefix = f"sessions[{k}].session" if inner else f"sessions[{k}]"
         rows.append(svc.create_session(db, cfg, doc, prov, who, max_poses, prefix=prefix))
     out = {"items": [svc.session_view(r, cfg.robot_id) for r in rows]}
-    idempotent_store(db, request, who.token_id, key, fingerprint, 201, dumps(out), None)
+    idem.store(201, dumps(out))
     db.commit()
     return json_response(out, 201)
 

@@ -26,13 +26,9 @@ from service.common.examples import (
     ok,
     robot_doc,
 )
-from service.common.http import (
-    idempotent_replay,
-    idempotent_store,
-    page_response,
-    request_fingerprint,
-)
-from service.common.jsonutil import RawJSON, canonical_hash, json_response, require_finite
+from service.common.http import page_response
+from service.common.idempotency import IdempotentPost
+from service.common.jsonutil import RawJSON, json_response, require_finite
 from service.common.routing import StrictRoute
 from service.common.types import MAX_ID, PathId, Text, check_id
 from service.deps import (
@@ -111,9 +107,8 @@ def import_version(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
-    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
-    if replay is not None:
+    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    if (replay := idem.replay()) is not None:
         return replay
     cfg = get_configuration(db, config_id)
     extra = set(body) - {"robot", "note", "metrics", "parent_version_id", "method"}
@@ -156,7 +151,7 @@ def import_version(
     )
     out = svc.version_json(db, v)
     location = f"/versions/{v.id}"
-    idempotent_store(db, request, who.token_id, idempotency_key, fingerprint, 201, out, location)
+    idem.store(201, out, location)
     db.commit()
     return RawJSON(out, status_code=201, headers={"Location": location})
 

@@ -184,7 +184,7 @@ def test_production_topology_serve_no_worker_celery_redis_postgresql(
     # dispatch_count == 1 below is the exact check that the API's own send ran it
     assert time.monotonic() - t0 < 120
     with w.db.read() as s2:
-        from service.schedules.models import JobDispatch
+        from service.jobs.models import JobDispatch
 
         d = s2.get(JobDispatch, job_id)
         assert d is not None and d.dispatch_count == 1  # sent once by the API

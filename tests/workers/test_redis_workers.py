@@ -19,8 +19,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from service.jobs.models import JobProgress
-from service.schedules.models import JobDispatch
+from service.jobs.models import JobDispatch, JobProgress
 from tests.workers.conftest import World, celery_sender
 from workers.reconciler import record_dispatch
 
