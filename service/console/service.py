@@ -145,7 +145,7 @@ def fleet(db: Session, after: int, search: str) -> tuple[list[FleetRow], int | N
             select(Alias, ModelVersion)
             .join(ModelVersion, ModelVersion.id == Alias.version_id)
             .where(Alias.configuration_id.in_(cids), Alias.name == "deployed")
-        ).tuples():
+        ):
             deployed[alias.configuration_id] = version
         for cid in cids:
             v = db.scalar(
