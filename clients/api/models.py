@@ -1,10 +1,16 @@
 """Typed response models of the parcal REST API (pydantic v2).
 
-Each model names the fields the service documents (``docs/api.md``,
-``/openapi.json``) and keeps any further field (``extra="allow"``): a newer
-server that adds a field does not break an older client. Model documents
-(``parcal.robot/1``, ``parcal.session/1``) stay plain dicts: they are exchange
-formats with their own JSON schemas (``shared/formats``), not API records.
+Each model names every field the service sends today
+(``tests/clients/test_client.py::test_models_name_every_field_the_server_sends``
+checks it against a live server) and keeps any further field
+(``extra="allow"``): a newer server that adds a field does not break an older
+client, and ``parcal ... --json`` (``model_dump``) still shows the new field.
+Fields are declared in the order the server sends them, so a dump reads
+like the answer. The list shapes are written once (:class:`Items`,
+:class:`Page`). The models are self-contained: the SDK does not import the
+server. Model documents (``parcal.robot/1``, ``parcal.session/1``) stay plain
+dicts: they are exchange formats with their own JSON schemas
+(``shared/formats``), not API records.
 """
 
 from __future__ import annotations
@@ -22,10 +28,15 @@ class ApiModel(BaseModel):
     model_config = ConfigDict(extra="allow", populate_by_name=True, protected_namespaces=())
 
 
-class Page(ApiModel, Generic[T]):
-    """One page of a list: ``items`` and the URL of the next page (None on the last)."""
+class Items(ApiModel, Generic[T]):
+    """A whole list: ``{"items": [...]}``."""
 
     items: list[T]
+
+
+class Page(Items[T], Generic[T]):
+    """One page of a list: ``items`` and the URL of the next page (None on the last)."""
+
     next: str | None = None
 
 
@@ -144,6 +155,10 @@ class Job(ApiModel):
     created_at: str = ""
     started_at: str | None = None
     finished_at: str | None = None
+    #: the worker holding the job's lease, and until when (the lease is renewed by heartbeats)
+    heartbeat_at: str | None = None
+    lease_owner: str | None = None
+    lease_expires_at: str | None = None
 
     @property
     def finished(self) -> bool:
@@ -183,6 +198,10 @@ class Version(ApiModel):
     tags: list[str] = Field(default_factory=list)
     lineage: Lineage = Field(default_factory=Lineage)
     metrics: dict[str, Any] = Field(default_factory=dict)
+    #: sent for one version (``get_version``, ``resolve_version``); empty in lists
+    diagnostics: dict[str, Any] = Field(default_factory=dict)
+    identified: dict[str, Any] = Field(default_factory=dict)
+    robot: dict[str, Any] | None = None
 
 
 class Alias(ApiModel):
@@ -196,11 +215,12 @@ class Alias(ApiModel):
     etag: str = ""
 
 
-class AliasList(ApiModel):
-    items: list[Alias]
+AliasList = Items[Alias]
 
 
 class Deployment(ApiModel):
+    """A push of a version to a controller (docs/deployments.md)."""
+
     id: int
     version_id: int
     controller: str
@@ -208,6 +228,20 @@ class Deployment(ApiModel):
     detail: str = ""
     created_at: str = ""
     created_by: int | None = None
+    #: field meanings: docs/deployments.md (the deployment record)
+    attempts: int = 0
+    tries: int = 0
+    nack_reason: str | None = None
+    model_hash: str | None = None
+    active_hash: str | None = None
+    previous_hash: str | None = None
+    transfer_id: int | None = None
+    version_label: str | None = None
+    move_alias: bool | None = None
+    started_at: str | None = None
+    finished_at: str | None = None
+    #: the gateway's report once the push has ended
+    outcome: dict[str, Any] = Field(default_factory=dict)
 
 
 class AuditRecord(ApiModel):
@@ -219,6 +253,14 @@ class AuditRecord(ApiModel):
     resource: str
     details: dict[str, Any] = Field(default_factory=dict)
     request_id: str | None = None
+
+
+class ScheduleRun(ApiModel):
+    """One due run of a schedule: the job it started, or why none."""
+
+    due_at: str | None = None
+    job_id: int | None = None
+    detail: str | None = None
 
 
 class Schedule(ApiModel):
@@ -238,10 +280,10 @@ class Schedule(ApiModel):
     last_run_at: str | None = None
     last_job_id: int | None = None
     last_error: str | None = None
+    recent_runs: list[ScheduleRun] = Field(default_factory=list)
 
 
-class ScheduleList(ApiModel):
-    items: list[Schedule]
+ScheduleList = Items[Schedule]
 
 
 class WorkflowStep(ApiModel):

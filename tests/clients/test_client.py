@@ -505,3 +505,68 @@ def test_models_keep_unknown_fields() -> None:
 def test_default_url_and_trailing_slash(tmp_path: Path) -> None:
     assert Client().base_url == "http://127.0.0.1:8000"
     assert Client("http://h:1/").base_url == "http://h:1"
+
+
+def _unlisted(model: Any, raw: Any, path: str = "") -> list[str]:
+    """The members of ``raw`` that the client model ``model`` does not name (recursively)."""
+    if not isinstance(model, m.ApiModel) or not isinstance(raw, dict):
+        return []
+    out: list[str] = []
+    for key, value in raw.items():
+        if key not in type(model).model_fields:
+            out.append(path + key)
+            continue
+        sub = getattr(model, key)
+        pairs = zip(sub, value, strict=False) if isinstance(sub, list) else [(sub, value)]
+        for i, (s, v) in enumerate(pairs):
+            where = f"{path}{key}[{i}]." if isinstance(sub, list) else f"{path}{key}."
+            out += _unlisted(s, v, where)
+    return out
+
+
+def test_models_name_every_field_the_server_sends(
+    admin: Client, calibrated: dict[str, Any]
+) -> None:
+    """Each record the server sends parses into a client model that names all its fields."""
+    cid, s1, j1 = calibrated["cid"], calibrated["s1"], calibrated["j1"]
+    v1 = admin.list_versions(cid).items[0]
+    # alias, deployment and schedule on a robot of this test's own (others list theirs)
+    own = admin.create_robot(_name("fields"), robot=thesis_robot_document())
+    assert own.configuration is not None
+    own_cid = own.configuration.id
+    own_v = admin.import_version(own_cid, {"robot": admin.export_version(v1.id)})
+    admin.set_alias(own_cid, "approved", own_v.label)
+    dep = admin.deploy(own_v.id, "hub:///tmp/nowhere.sock")
+    sched = admin.create_schedule(own_cid, {"method": "nonlinear", "interval_seconds": 3600})
+    calls = admin.calls
+    checked: list[cl.Call[Any]] = [
+        calls.health_ready(),
+        calls.me(),
+        calls.list_tokens(),
+        calls.get_robot(calibrated["robot"].id),
+        calls.list_robots(limit=5),
+        calls.get_configuration(cid),
+        calls.list_configurations(calibrated["robot"].id),
+        calls.get_session(s1.id),
+        calls.list_sessions(cid),
+        calls.get_job(j1.id),
+        calls.list_jobs(configuration_id=cid),
+        calls.job_progress(j1.id, limit=3),
+        calls.get_version(v1.id),
+        calls.list_versions(cid),
+        calls.get_alias(own_cid, "approved"),
+        calls.list_aliases(own_cid),
+        calls.get_deployment(dep.id),
+        calls.list_deployments(version_id=own_v.id),
+        calls.audit(limit=20),
+        calls.get_schedule(sched.id),
+        calls.list_schedules(own_cid),
+        calls.list_workflows(),
+    ]
+    missing: dict[str, list[str]] = {}
+    for call in checked:
+        r = admin.http.request(call.method, call.path, **call.request_kwargs())
+        assert r.status_code == 200, (call.path, r.text)
+        if gaps := _unlisted(call.parse(r), r.json()):
+            missing[f"{call.method} {call.path}"] = gaps
+    assert missing == {}, json.dumps(missing, indent=1)
