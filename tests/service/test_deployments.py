@@ -859,6 +859,7 @@ def test_a_live_push_longer_than_the_lease_is_not_taken_over(
             first = row()
             assert first.lease_expires_at is not None and first.started_at is not None
             seen["lease"] = (first.lease_expires_at - first.started_at).total_seconds()
+            seen["ahead"] = (first.lease_expires_at - utcnow()).total_seconds()
             t_end = _time.monotonic() + 60.0
             while _time.monotonic() < t_end:  # past the first expiry, just renewed
                 d, now = row(), utcnow()
@@ -878,7 +879,10 @@ def test_a_live_push_longer_than_the_lease_is_not_taken_over(
             yield SlowPush(gw)
 
     assert dsvc.run_deployment(b.db.write, did, factory, owner="worker-A") == "deployed"
-    assert seen["lease"] == pytest.approx(lease)  # the configured lease, renewed
+    # the configured lease: at least one lease from the claim (the heartbeat may already have
+    # renewed it, every lease / 4, on a slow host), and never more than one lease ahead of now
+    assert seen["lease"] >= lease - 1e-3
+    assert seen["ahead"] <= lease + 1e-3
     assert seen["renewed"] > row().started_at
     assert seen["other"] == "pushing"
     d = row()
