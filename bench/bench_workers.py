@@ -13,8 +13,8 @@ every 2 ms). Real worker processes:
   transports (the embedded candidates that were not chosen).
 
 The plain implementation (ratio column) is the same job run in the benchmark
-process: :func:`service.jobs.service.run_job` (the service's synchronous
-path), and the bare :func:`calibration.api.calibrate` call for reference.
+process: :func:`service.jobs.runner.execute` (the one job runner, called
+directly), and the bare :func:`calibration.api.calibrate` call for reference.
 ``--loss-check`` also SIGKILLs each worker mid-job with the reconciler
 switched off and reports whether the broker alone redelivers the job.
 
@@ -323,7 +323,7 @@ def plain(st: Setup, n: int) -> dict[str, float]:
     from calibration.api import calibrate
     from calibration.session import Session
     from kinematics.examples import thesis_robot
-    from service.jobs.service import run_job
+    from service.jobs.runner import execute
 
     r = thesis_robot()
     sess = Session.from_dict(_session_doc(), r)
@@ -337,9 +337,9 @@ def plain(st: Setup, n: int) -> dict[str, float]:
     for _ in range(n):
         j = st.create_job()
         t0 = time.perf_counter()
-        run_job(st.db.write, j, "bench")
+        execute(st.db, j, "bench")
         run.append(time.perf_counter() - t0)
-    return {"calibrate": float(np.median(cal)), "run_job": float(np.median(run))}
+    return {"calibrate": float(np.median(cal)), "execute": float(np.median(run))}
 
 
 def main() -> None:
@@ -376,16 +376,16 @@ def main() -> None:
     print(f"load average: {os.getloadavg()[0]:.2f} (2 cores)")
     print(
         f"plain: calibrate() {ref['calibrate'] * 1e3:.1f} ms, "
-        f"run_job() in-process {ref['run_job'] * 1e3:.1f} ms (median of 10)"
+        f"execute() in-process {ref['execute'] * 1e3:.1f} ms (median of 10)"
     )
     print(
         f"{'worker':<12} {'database':<11} {'p50 ms':>8} {'p95 ms':>8} "
-        f"{'p50/run_job':>12} {'2 workers jobs/s':>17}"
+        f"{'p50/execute':>12} {'2 workers jobs/s':>17}"
     )
     for kind, dbn, m in rows:
         print(
             f"{kind:<12} {dbn:<11} {m['p50'] * 1e3:8.1f} {m['p95'] * 1e3:8.1f} "
-            f"{m['p50'] / ref['run_job']:12.2f} {m['throughput']:17.2f}"
+            f"{m['p50'] / ref['execute']:12.2f} {m['throughput']:17.2f}"
         )
     for kind, res in losses.items():
         print(f"SIGKILL mid-job, reconciler off, {kind}: {res}")

@@ -1,10 +1,10 @@
-"""The Celery application ``workers.app``: calibration, validation, deployment, reconciler, beat.
+"""The Celery application ``workers.app``: calibration, workflows, validation, deployment, beat.
 
 Run: ``celery -A workers.app worker`` (or ``parcal worker``) and
 ``celery -A workers.app beat`` (or ``parcal beat``), with
 ``PARCAL_BROKER_URL=redis://...`` and ``PARCAL_DATABASE_URL`` set.
 
-Messages carry only ids; the database row decides (see :mod:`workers.executor`).
+Messages carry only ids; the database row decides (see :mod:`service.jobs.runner`).
 Tasks are acknowledged late and rejected (re-queued) when the pool child dies,
 one message is prefetched at a time, and every worker also runs the
 reconciler (at start and then every ``reconcile_interval_seconds``), so a
@@ -32,7 +32,11 @@ _wcfg = WorkerSettings()
 BROKER = _wcfg.broker_url or "redis://127.0.0.1:6379/0"
 RUN_JOB = "parcal.run_job"
 
-app = Celery("parcal", broker=BROKER, include=["workers.app", "workers.deploy_tasks"])
+app = Celery(
+    "parcal",
+    broker=BROKER,
+    include=["workers.app", "workers.deploy_tasks", "workers.workflow_tasks"],
+)
 app.conf.update(
     task_acks_late=True,
     task_reject_on_worker_lost=True,
@@ -132,7 +136,7 @@ def dispatch(job_id: int) -> None:
 @app.task(name=RUN_JOB, bind=True, acks_late=True, reject_on_worker_lost=True)
 def run_job(self: Any, job_id: int) -> str:
     """Claim and run calibration job ``job_id`` (a duplicate delivery does nothing)."""
-    from workers.executor import execute
+    from service.jobs.runner import execute
 
     outcome = execute(database(), int(job_id), owner_name(), WorkerSettings())
     log.info("job %s: %s", job_id, outcome)
@@ -141,9 +145,14 @@ def run_job(self: Any, job_id: int) -> str:
 
 @app.task(name="parcal.reconcile")
 def reconcile_task() -> dict[str, Any]:
+    """One reconciler round: jobs, then the workflows waiting for a worker."""
     from workers.reconciler import reconcile
+    from workers.workflow_tasks import resend, send_workflow
 
-    return reconcile(database(), WorkerSettings(), send_job)
+    cfg = WorkerSettings()
+    out = reconcile(database(), cfg, send_job)
+    out["workflows"] = resend(database(), cfg, send_workflow)
+    return out
 
 
 @app.task(name="parcal.run_schedules")
@@ -167,11 +176,13 @@ _stop = threading.Event()
 
 def _reconcile_loop() -> None:
     from workers.reconciler import reconcile
+    from workers.workflow_tasks import resend, send_workflow
 
     cfg = WorkerSettings()
     while not _stop.is_set():
         try:
             reconcile(database(), cfg, send_job)
+            resend(database(), cfg, send_workflow)
         except Exception:  # keep going: the database or broker may be back next round
             log.exception("reconciler round failed")
         _stop.wait(cfg.reconcile_interval_seconds)

@@ -7,8 +7,12 @@ message when the worker is SIGKILLed - so the reconciler is needed anyway.
 Here the ``jobs`` table IS the queue: the worker polls for the oldest
 claimable job every ``poll_interval_seconds`` (an indexed one-row query),
 claims it with the same atomic UPDATE as the Celery task
-(:func:`workers.executor.claim`) and runs the reconciler every
-``reconcile_interval_seconds`` to take back jobs of a killed worker.
+(:func:`service.jobs.runner.claim`) and runs the reconciler every
+``reconcile_interval_seconds`` to take back jobs of a killed worker. The
+``workflows`` table is a queue the same way: when no job waits, the worker
+advances the oldest runnable workflow by one step
+(:func:`workers.workflow_tasks.advance_workflow`: queued, or its lease
+expired because its worker died), so workflows never run in the API process.
 
 ``parcal serve`` starts it as a supervised child process (restarted when it
 dies; it exits when its parent does), so the API stays responsive while a job
@@ -32,8 +36,7 @@ from typing import Any
 from sqlalchemy import and_, exists, or_, select
 
 from service.db import Database, utcnow
-from service.jobs.models import Job
-from service.schedules.models import JobDispatch
+from service.jobs.models import Job, JobDispatch
 from service.settings import Settings
 from workers.settings import WorkerSettings
 
@@ -68,15 +71,19 @@ def run(
     parent_pid: int | None = None,
     wake_fd: int | None = None,
 ) -> None:
-    """Poll, claim and execute jobs until ``stop`` is set (or the parent process is gone).
+    """Poll, claim and execute jobs and workflow steps until ``stop`` is set (or the parent
+    process is gone).
 
-    ``wake_fd``: a pipe the parent writes a byte to for every new job (``parcal
-    serve``), so an idle worker starts at once instead of at its next poll; its
-    end of file means the parent is gone.
+    ``wake_fd``: a pipe the parent writes a byte to for every new job or workflow
+    (``parcal serve``), so an idle worker starts at once instead of at its next
+    poll; its end of file means the parent is gone.
     """
-    from workers.executor import execute
+    from service.jobs.runner import execute
+    from service.workflows.engine import next_runnable
     from workers.reconciler import reconcile
     from workers.scheduler import run_due
+    from workers.tasks_extra import deploy
+    from workers.workflow_tasks import advance_workflow
 
     next_reconcile = 0.0
     runner = _gateway_runner(db)
@@ -94,6 +101,10 @@ def run(
                     sweep(db, runner.deployment, runner.collection, cfg.requeue_after_seconds)
                 next_reconcile = time.monotonic() + cfg.reconcile_interval_seconds
             job_id = next_job(db)
+            if job_id is None and (wid := next_runnable(db)) is not None:
+                # the deploy step's deployment is pushed here, like the other steps' work
+                advance_workflow(db, wid, lambda dep_id: deploy(db, dep_id))
+                continue
             if job_id is None:
                 if wake_fd is None:
                     stop.wait(cfg.poll_interval_seconds)
@@ -259,8 +270,13 @@ def attach_dispatcher(app: Any, settings: Any) -> None:
 
         app.state.dispatch_job = dispatch
         app.state.dispatch_deployment = lambda dep_id: send_deploy(dep_id)
+        from workers.workflow_tasks import send_workflow
+
+        app.state.dispatch_workflow = send_workflow
     else:
         app.state.dispatch_job = lambda job_id: record_dispatch(db, job_id)
+        # the workflows table is the queue: the embedded worker polls it (woken by attach)
+        app.state.dispatch_workflow = lambda workflow_id: None
         app.state.dispatch_deployment = lambda dep_id: threading.Thread(
             target=_deploy_in_thread, args=(db, dep_id), daemon=True
         ).start()
@@ -297,6 +313,7 @@ def attach(app: Any, settings: Any) -> None:
             sup.wake()
 
         app.state.dispatch_job = dispatch
+        app.state.dispatch_workflow = lambda workflow_id: sup.wake()
 
 
 if __name__ == "__main__":

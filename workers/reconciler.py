@@ -24,9 +24,8 @@ from sqlalchemy.exc import IntegrityError
 
 from service.common.jsonutil import dumps
 from service.db import Database, utcnow
-from service.jobs.models import Job
-from service.schedules.models import JobDispatch
-from workers.executor import backoff_seconds
+from service.jobs.models import Job, JobDispatch
+from service.jobs.runner import backoff_seconds
 from workers.settings import WorkerSettings
 
 log = logging.getLogger("parcal.workers")

@@ -19,8 +19,9 @@ from kinematics.robot import Robot
 from service.audit.service import record
 from service.auth.models import Role
 from service.auth.service import Principal
+from service.common.jsonutil import jsonable
 from service.db import Database
-from service.jobs.service import _jsonable, _load_sessions
+from service.sessions.service import load_sessions
 from service.versions.models import ModelVersion
 
 SYSTEM = Principal(token_id=None, name="parcal-worker", role=Role.admin)  # type: ignore[arg-type]
@@ -36,7 +37,7 @@ def validate_version(db: Database, version_id: int, session_ids: list[int]) -> d
         if v is None:
             raise LookupError(f"version {version_id} does not exist")
         robot = Robot.from_dict(json.loads(v.robot_json))
-        metrics = _jsonable(evaluate(robot, _load_sessions(s, session_ids, robot)))
+        metrics = jsonable(evaluate(robot, load_sessions(s, session_ids, robot)))
         record(
             s,
             SYSTEM,

@@ -158,6 +158,9 @@ class ServerHandle:
     def stop(self) -> None:
         self.server.should_exit = True
         self.thread.join(10)
+        sup = getattr(self.app.state, "worker_supervisor", None)
+        if sup is not None:  # the embedded worker of start_server(worker=True)
+            sup.stop()
         self.app.state.db.dispose()
 
 
@@ -166,10 +169,13 @@ def start_server(
     token: str = DEMO_TOKEN,
     port: int | None = None,
     controllers: str | None = None,
+    worker: bool = False,
 ) -> ServerHandle:
     """Upgrade the database in ``data_dir`` and serve the API in a thread (127.0.0.1).
 
     ``controllers``: the PARCAL_CONTROLLERS allow-list (default: the environment's).
+    ``worker``: also start the embedded worker (a supervised child process, as
+    ``parcal serve`` does), which runs the jobs and the workflow steps.
     """
     import uvicorn
 
@@ -184,6 +190,10 @@ def start_server(
         settings = settings.model_copy(update={"controllers": controllers})
     upgrade(settings)
     app = create_app(settings)
+    if worker:  # jobs and workflow steps run in a worker process, never in the API
+        from workers.embedded import attach
+
+        attach(app, settings)
     port = port or free_port()
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
     server = uvicorn.Server(config)
@@ -224,7 +234,8 @@ def run_demo(
         sim = stack.enter_context(controller_sim(sock_dir / "controller.sock"))
         initial_hash = sim.active_hash()
         echo(f"controller simulator on {sim.bus_spec} (thesis robot with the Table 6.1-6.2 errors)")
-        srv = start_server(data_dir, controllers=sim.bus_spec)  # the demo's one controller
+        # the demo's one controller; a worker process runs the workflow
+        srv = start_server(data_dir, controllers=sim.bus_spec, worker=True)
         stack.callback(srv.stop)
         echo(f"API on {srv.url} (data in {data_dir})")
         client = stack.enter_context(Client(srv.url, DEMO_TOKEN))

@@ -143,6 +143,32 @@ def nan_to_none(x: Any) -> Any:
     return x
 
 
+def jsonable(x: Any) -> Any:
+    """``x`` as plain JSON data: numpy arrays and scalars to lists and numbers,
+    non-finite floats to None, dict keys to str, objects to their attributes.
+
+    Calibration results carry numpy values; stored documents (versions, job
+    timings, audit details) must be strict JSON.
+    """
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return jsonable(x.item())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if x is None or isinstance(x, bool | int | str):
+        return x
+    if hasattr(x, "__dict__"):
+        return jsonable(vars(x))
+    return str(x)
+
+
 class RawJSON(Response):
     """A response whose body is already JSON text."""
 

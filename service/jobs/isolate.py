@@ -4,7 +4,7 @@ A calibration can spend minutes inside one numpy call (the nonlinear model's
 SVD runs before its first iteration), so a flag checked at iterations cannot
 stop it promptly, and a Python thread cannot be stopped at all. The worker
 therefore forks a child for the computation and stays free itself: it renews
-the job's lease on a clock (the heartbeat, :func:`workers.executor.execute`),
+the job's lease on a clock (the heartbeat, :func:`service.jobs.runner.execute`),
 stores the progress events the child streams back, and SIGKILLs the child the
 moment the lease is lost, a cancel is requested or the time limit passes.
 

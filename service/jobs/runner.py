@@ -1,4 +1,4 @@
-"""Execute one calibration job exactly once, whatever happens to workers or the broker.
+"""The job runner: one calibration job runs exactly once, whatever workers or brokers do.
 
 The database row is the system of record; brokers carry only job ids, and a
 message may arrive twice, late, or never (the reconciler re-sends it):
@@ -20,12 +20,10 @@ message may arrive twice, late, or never (the reconciler re-sends it):
   put it back to ``queued`` with exponential backoff until ``max_attempts``;
   the per-job time limit and cancel requests are checked at every iteration.
 
-This re-implements the claim/progress/store steps of
-:func:`service.jobs.service.run_job` (reusing its loaders and
-:func:`service.versions.service.create_version`) because the workers need
-fencing tokens, configurable leases, retry classification and the acceptance
-rules inside the version transaction, which the synchronous service path does
-not have.
+This is the one job runner: the Celery task ``parcal.run_job``
+(:mod:`workers.app`), the embedded worker (:mod:`workers.embedded`) and the
+workflow's calibration steps (:mod:`service.workflows.steps`) all call
+:func:`execute`; its settings are :class:`service.jobs.settings.RunnerSettings`.
 """
 
 from __future__ import annotations
@@ -45,15 +43,14 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 from calibration.api import CalibrationError, Cancelled
 from calibration.session import Session as MeasSession
 from kinematics.robot import Robot
-from service.common.jsonutil import dumps
+from service.common.jsonutil import dumps, jsonable
 from service.db import Database, utcnow
-from service.jobs.models import Job, JobProgress
-from service.jobs.service import _jsonable, _load_sessions
+from service.jobs.models import Job, JobDispatch, JobProgress
+from service.jobs.settings import RunnerSettings
 from service.robots.service import configuration_robot, get_configuration
-from service.schedules.models import JobDispatch
+from service.sessions.service import load_sessions
 from service.versions.models import ModelVersion
 from service.versions.service import create_version
-from workers.settings import WorkerSettings
 
 log = logging.getLogger("parcal.workers")
 
@@ -81,14 +78,14 @@ class Claim:
     max_attempts: int
 
 
-def backoff_seconds(attempt: int, cfg: WorkerSettings) -> float:
+def backoff_seconds(attempt: int, cfg: RunnerSettings) -> float:
     """Delay before retry number ``attempt`` (1-based): base * 2^(attempt-1), capped."""
     return float(
         min(cfg.retry_backoff_max_seconds, cfg.retry_backoff_seconds * 2 ** max(attempt - 1, 0))
     )
 
 
-def claim(db: Database, job_id: int, owner: str, cfg: WorkerSettings) -> Claim | None:
+def claim(db: Database, job_id: int, owner: str, cfg: RunnerSettings) -> Claim | None:
     """Atomically take job ``job_id`` (None if it is not claimable: done, owned, backing off)."""
     now = utcnow()
     backing_off = exists().where(and_(JobDispatch.job_id == Job.id, JobDispatch.not_before > now))
@@ -152,9 +149,10 @@ class _Inputs:
     created_by: int | None
     configuration_id: int
     time_limit_s: float
+    queued_s: float
 
 
-def _load(db: Database, c: Claim, cfg: WorkerSettings) -> _Inputs:
+def _load(db: Database, c: Claim, cfg: RunnerSettings) -> _Inputs:
     with db.read() as s, s.begin():
         job = s.get(Job, c.job_id)
         assert job is not None
@@ -175,13 +173,17 @@ def _load(db: Database, c: Claim, cfg: WorkerSettings) -> _Inputs:
             method=job.method,
             options=options,
             hooks=hooks if (cfg.test_hooks or os.environ.get("PARCAL_TEST_HOOKS") == "1") else {},
-            sessions=_load_sessions(s, sids, robot),
-            validation=_load_sessions(s, vids, robot),
+            sessions=load_sessions(s, sids, robot),
+            validation=load_sessions(s, vids, robot),
             sids=sids,
             vids=vids,
             base_version_id=job.base_version_id,
             created_by=job.created_by_id,
             configuration_id=job.configuration_id,
+            # from the request to this attempt's claim (the job's first wait, or its retry's)
+            queued_s=(job.started_at - job.created_at).total_seconds()
+            if job.started_at is not None and job.created_at is not None
+            else 0.0,
             # a job may ask for less time than the worker's limit, never more
             time_limit_s=min(float(limit), cfg.job_time_limit_seconds)
             if isinstance(limit, int | float) and not isinstance(limit, bool) and limit > 0
@@ -202,7 +204,7 @@ def _finish(
         job.lease_expires_at = None
 
 
-def _requeue(db: Database, c: Claim, cfg: WorkerSettings, reason: str, timings: Any) -> str:
+def _requeue(db: Database, c: Claim, cfg: RunnerSettings, reason: str, timings: Any) -> str:
     """Put a transiently failed job back to ``queued`` with backoff, or fail it for good."""
     if c.attempt >= c.max_attempts:
         _finish(
@@ -260,11 +262,11 @@ def _compute(inp: _Inputs, sleep_s: float, block_s: float, emit: Any) -> tuple[A
         for name, sec in (result.timings or {}).items():
             if isinstance(sec, int | float) and math.isfinite(sec):
                 timings[name] = float(sec)
-        metrics = _jsonable(result.metrics) or {}
+        metrics = jsonable(result.metrics) or {}
         if inp.validation:
             from calibration.metrics import evaluate_before_after
 
-            metrics["validation"] = _jsonable(
+            metrics["validation"] = jsonable(
                 evaluate_before_after(inp.robot, result.robot, inp.validation)
             )
     except CalibrationError as exc:
@@ -275,7 +277,7 @@ def _compute(inp: _Inputs, sleep_s: float, block_s: float, emit: Any) -> tuple[A
 class _Heartbeat:
     """Lease renewal of one claim, by fenced UPDATE, plus the progress rows and the cancel flag."""
 
-    def __init__(self, db: Database, c: Claim, cfg: WorkerSettings) -> None:
+    def __init__(self, db: Database, c: Claim, cfg: RunnerSettings) -> None:
         self.db, self.c, self.cfg = db, c, cfg
         self.interval = cfg.heartbeat_interval()
         self.renewed_at = time.monotonic()  # the claim itself granted a full lease
@@ -330,7 +332,7 @@ class _Heartbeat:
         return cancel
 
 
-def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = None) -> str:
+def execute(db: Database, job_id: int, owner: str, cfg: RunnerSettings | None = None) -> str:
     """Claim and run job ``job_id``; returns the outcome.
 
     Outcomes: ``succeeded``, ``failed``, ``cancelled``, ``retry`` (queued again
@@ -338,15 +340,15 @@ def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = 
     owned by a live worker or backing off) and ``lost`` (the lease was taken
     over while running; nothing was written).
 
-    The computation runs in a forked child (:class:`workers.isolate.Isolated`);
+    The computation runs in a forked child (:class:`service.jobs.isolate.Isolated`);
     this process is the heartbeat: every ``heartbeat_interval()`` s, and at
     every progress event, it renews the lease by a fenced UPDATE, stores the
     events and reads the cancel flag. A lost lease, a cancel or the time limit
     SIGKILLs the child at once.
     """
-    from workers.isolate import ChildCrashed, ChildDied, Isolated
+    from service.jobs.isolate import ChildCrashed, ChildDied, Isolated
 
-    cfg = cfg or WorkerSettings()
+    cfg = cfg or RunnerSettings()
     c = claim(db, job_id, owner, cfg)
     if c is None:
         return "skipped"
@@ -356,6 +358,7 @@ def execute(db: Database, job_id: int, owner: str, cfg: WorkerSettings | None = 
     child: Isolated | None = None
     try:
         inp = _load(db, c, cfg)
+        timings["queued_s"] = inp.queued_s
         timings["load_s"] = time.perf_counter() - t_start
         deadline = time.monotonic() - (time.perf_counter() - t_start) + inp.time_limit_s
         sleep_s = float(inp.hooks.get("sleep_per_iteration_s", 0.0) or 0.0)
@@ -471,7 +474,7 @@ def _store(
     timings: dict[str, float],
     t_start: float,
 ) -> str:
-    from workers.acceptance import apply_rules
+    from service.versions.acceptance import apply_rules
 
     t_store = time.perf_counter()
     with db.transaction() as s:
@@ -494,8 +497,8 @@ def _store(
             session_ids=inp.sids,
             validation_session_ids=inp.vids,
             metrics=metrics,
-            diagnostics=_jsonable(result.diagnostics),
-            identified=_jsonable(result.identified),
+            diagnostics=jsonable(result.diagnostics),
+            identified=jsonable(result.identified),
             created_by_id=inp.created_by,
         )
         if inp.hooks.get("fail_after_version_write"):

@@ -1,30 +1,23 @@
-"""Calibration jobs: records, cancellation, and :func:`run_job`, the in-process executor.
+"""Calibration jobs: validation of a request, records, views and cancellation.
 
 The API creates a job in state ``queued`` and hands its id to the dispatcher
-hook (``app.state.dispatch_job``; the workers issue plugs Celery in).
-:func:`run_job` executes one job synchronously: it claims the job
-(``running``, attempt + 1, lease and heartbeat), runs
-:func:`calibration.api.calibrate` with a progress callback that stores one
-row per iteration and metric, refreshes the heartbeat and honours cancel
-requests, and on success stores the new model version and the job's final
-state in ONE transaction.
+hook (``app.state.dispatch_job``: a Celery message, or a dispatch record that
+the embedded worker polls). Every job is run by the one runner,
+:func:`service.jobs.runner.execute` (fenced claim, lease and heartbeat,
+cancel, time limit, retries, acceptance rules, the version stored in the same
+transaction as the job's end), whichever process calls it.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import json
-import math
-import time
-import traceback
 from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from calibration.session import Session as MeasSession
-from kinematics.robot import Robot
 from service.auth.service import Principal
 from service.common.jsonutil import dumps, require_finite
 from service.common.types import check_id, is_id
@@ -32,10 +25,9 @@ from service.db import utcnow
 from service.jobs.models import TERMINAL, Job, JobProgress
 from service.problems import Problem, invalid, not_found
 from service.robots.models import Configuration
-from service.robots.service import configuration_robot, get_configuration
+from service.robots.service import configuration_robot
 from service.sessions.models import MeasurementSession
 from service.versions.models import ModelVersion
-from service.versions.service import create_version
 
 SessionFactory = Callable[[], Session]
 LEASE_SECONDS = 300.0
@@ -252,188 +244,3 @@ def job_view(db: Session, job: Job) -> dict[str, Any]:
         "lease_owner": job.lease_owner,
         "lease_expires_at": _iso(job.lease_expires_at),
     }
-
-
-# ---------------------------------------------------------------------- run
-def _load_sessions(db: Session, ids: list[int], robot: Robot) -> list[MeasSession]:
-    out = []
-    for sid in ids:
-        row = db.get(MeasurementSession, sid)
-        if row is None:
-            raise LookupError(f"session {sid} vanished")
-        out.append(MeasSession.from_dict(json.loads(row.document_json), robot))
-    return out
-
-
-def _finish(
-    session_factory: SessionFactory,
-    job_id: int,
-    status: str,
-    error: dict[str, Any] | None,
-    timings: dict[str, float],
-) -> None:
-    with session_factory() as db, db.begin():
-        job = db.get(Job, job_id, with_for_update=True)
-        assert job is not None
-        job.status = status
-        job.error_json = dumps(error) if error else None
-        job.timings_json = dumps(timings)
-        job.finished_at = utcnow()
-        job.lease_owner = None
-        job.lease_expires_at = None
-
-
-def run_job(session_factory: SessionFactory, job_id: int, worker: str = "inline") -> str:
-    """Execute job ``job_id`` synchronously in this process; returns its final status.
-
-    ``session_factory`` makes sessions for write transactions (``Database.write``).
-    A job that is not ``queued`` is left alone (its status is returned). On
-    success the model version (number allocated under the configuration's
-    counter lock) and the job's ``succeeded`` state are committed together.
-    """
-    from calibration.api import CalibrationError, Cancelled, ProgressEvent, calibrate
-
-    t_start = time.perf_counter()
-    with session_factory() as db, db.begin():
-        job = db.get(Job, job_id, with_for_update=True)
-        if job is None:
-            raise LookupError(f"job {job_id} does not exist")
-        if job.status != "queued":
-            return job.status
-        now = utcnow()
-        queued_s = (now - job.created_at).total_seconds()
-        if job.cancel_requested:
-            job.status, job.finished_at = "cancelled", now
-            return "cancelled"
-        job.status = "running"
-        job.attempt += 1
-        job.started_at = now
-        job.heartbeat_at = now
-        job.lease_owner = worker
-        job.lease_expires_at = now + dt.timedelta(seconds=LEASE_SECONDS)
-        attempt = job.attempt
-        cfg = get_configuration(db, job.configuration_id)
-        if job.base_version_id is not None:
-            base = db.get(ModelVersion, job.base_version_id)
-            assert base is not None
-            robot = Robot.from_dict(json.loads(base.robot_json))
-        else:
-            robot = configuration_robot(cfg)
-        method = job.method
-        options = json.loads(job.options_json)
-        sids = json.loads(job.session_ids_json)
-        vids = json.loads(job.validation_session_ids_json)
-        base_version_id = job.base_version_id
-        created_by = job.created_by_id
-        sessions = _load_sessions(db, sids, robot)
-        validation = _load_sessions(db, vids, robot)
-    timings = {"queued_s": queued_s, "load_s": time.perf_counter() - t_start}
-
-    def progress(ev: ProgressEvent) -> bool:
-        value = float(ev.value)
-        with session_factory() as db, db.begin():
-            db.add(
-                JobProgress(
-                    job_id=job_id,
-                    attempt=attempt,
-                    iteration=int(ev.iteration),
-                    metric=str(ev.metric)[:100],
-                    value=value if math.isfinite(value) else None,
-                )
-            )
-            j = db.get(Job, job_id)
-            assert j is not None
-            now = utcnow()
-            j.heartbeat_at = now
-            j.lease_expires_at = now + dt.timedelta(seconds=LEASE_SECONDS)
-            return not j.cancel_requested
-
-    if validation:
-        options = {**options, "validation": validation}
-    t_cal = time.perf_counter()
-    try:
-        result = calibrate(robot, sessions, method, options, progress)
-    except Cancelled as exc:
-        timings["total_s"] = time.perf_counter() - t_start
-        _finish(
-            session_factory,
-            job_id,
-            "cancelled",
-            {"title": "Cancelled", "detail": str(exc)},
-            timings,
-        )
-        return "cancelled"
-    except CalibrationError as exc:
-        timings["total_s"] = time.perf_counter() - t_start
-        err = {"title": "Calibration failed", "detail": exc.reason, "field": exc.field}
-        _finish(session_factory, job_id, "failed", err, timings)
-        return "failed"
-    except Exception as exc:  # any other failure is recorded, not raised into the worker
-        timings["total_s"] = time.perf_counter() - t_start
-        err = {
-            "title": "Internal error",
-            "detail": f"{type(exc).__name__}: {exc}",
-            "trace": traceback.format_exc(limit=5)[-2000:],
-        }
-        _finish(session_factory, job_id, "failed", err, timings)
-        return "failed"
-    timings["calibrate_s"] = time.perf_counter() - t_cal
-    for name, sec in (result.timings or {}).items():
-        if isinstance(sec, int | float) and math.isfinite(sec):
-            timings[name] = float(sec)
-
-    t_store = time.perf_counter()
-    with session_factory() as db, db.begin():
-        job = db.get(Job, job_id, with_for_update=True)
-        assert job is not None
-        if job.cancel_requested:
-            timings["total_s"] = time.perf_counter() - t_start
-            job.status, job.finished_at = "cancelled", utcnow()
-            job.timings_json = dumps(timings)
-            job.error_json = dumps({"title": "Cancelled", "detail": "cancelled before storing"})
-            return "cancelled"
-        v = create_version(
-            db,
-            job.configuration_id,
-            result.robot,
-            method=method,
-            options={k: o for k, o in options.items() if k != "validation"},
-            parent_version_id=base_version_id,
-            job_id=job_id,
-            session_ids=sids,
-            validation_session_ids=vids,
-            metrics=_jsonable(result.metrics),
-            diagnostics=_jsonable(result.diagnostics),
-            identified=_jsonable(result.identified),
-            created_by_id=created_by,
-        )
-        timings["store_s"] = time.perf_counter() - t_store
-        timings["total_s"] = time.perf_counter() - t_start
-        job.status = "succeeded"
-        job.result_version_id = v.id
-        job.finished_at = utcnow()
-        job.timings_json = dumps(timings)
-        job.lease_owner = None
-        job.lease_expires_at = None
-    return "succeeded"
-
-
-def _jsonable(x: Any) -> Any:
-    """Numpy arrays/scalars to lists/floats, non-finite floats to None, keys to str."""
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return _jsonable(x.item())
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if x is None or isinstance(x, bool | int | str):
-        return x
-    if hasattr(x, "__dict__"):
-        return _jsonable(vars(x))
-    return str(x)

@@ -23,6 +23,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from calibration.session import SESSION_FORMAT
+from calibration.session import Session as MeasSession
+from kinematics.robot import Robot
 from service.auth.service import Principal
 from service.common.jsonutil import canonical_hash, dumps
 from service.problems import Problem, invalid, not_found
@@ -248,3 +250,15 @@ def session_view(row: MeasurementSession, robot_id: int | None = None) -> dict[s
 def session_document(row: MeasurementSession) -> dict[str, Any]:
     doc: dict[str, Any] = json.loads(row.document_json)
     return doc
+
+
+def load_sessions(db: Session, ids: list[int], robot: Robot) -> list[MeasSession]:
+    """The stored sessions ``ids`` as :class:`calibration.session.Session` objects on ``robot``
+    (in the order given); a LookupError names a session that no longer exists."""
+    out = []
+    for sid in ids:
+        row = db.get(MeasurementSession, sid)
+        if row is None:
+            raise LookupError(f"session {sid} vanished")
+        out.append(MeasSession.from_dict(json.loads(row.document_json), robot))
+    return out

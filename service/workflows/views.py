@@ -1,10 +1,13 @@
 """Routes of the factory reconfiguration workflow (``/workflows``), see docs/workflow.md.
 
-``POST /workflows/reconfigure`` stores the workflow and its steps and starts a
-runner (``app.state.dispatch_workflow(workflow_id)`` if set, else a thread of
-this process); ``GET /workflows/{id}`` shows every step's state and output;
+``POST /workflows/reconfigure`` stores the workflow and its steps and hands its
+id to the workers (``app.state.dispatch_workflow(workflow_id)``: a Celery
+message, or a wake-up of the embedded worker, which polls for runnable
+workflows); the API process never runs a step or opens a CAN bus.
+``GET /workflows/{id}`` shows every step's state and output;
 ``POST /workflows/{id}/resume`` takes back a failed or abandoned workflow;
-``POST /workflows/{id}/approve`` approves a validated model (approval ``manual``).
+``POST /workflows/{id}/approve`` is a deployer's approval of a validated model
+(approval ``manual``, or a workflow started without the deployer role).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from service.common.routing import StrictRoute
 from service.common.types import PathId
 from service.deployments.service import allowed_controllers, check_controller
 from service.deps import AppSettings, DbSession, Deployer, Operator, Pagination, Viewer
-from service.workflows import service as svc
+from service.workflows import engine as svc
 
 log = logging.getLogger("parcal.workflows")
 
@@ -63,12 +66,18 @@ _EXAMPLE = {
 
 
 def _dispatch_app(app: Any, workflow_id: int) -> None:
+    """Hand the workflow to the workers; without a dispatcher it waits in the queue
+    (``workflows`` is the queue: a worker polls it or its reconciler re-sends it)."""
     hook = getattr(app.state, "dispatch_workflow", None)
-    if hook is not None:
-        hook(workflow_id)
+    if hook is None:
+        log.info("workflow %s queued (no dispatcher: a worker picks it up)", workflow_id)
         return
-    settings = app.state.settings
-    svc.start_background(app.state.db, workflow_id, svc.Runtime(max_poses=settings.max_poses))
+    try:
+        hook(workflow_id)
+    except Exception:  # the row is queued; a worker's poll or reconciler runs it later
+        log.exception(
+            "workflow %s: sending to the workers failed; left to the reconciler", workflow_id
+        )
 
 
 def _dispatch(request: Request, workflow_id: int) -> None:
@@ -78,10 +87,12 @@ def _dispatch(request: Request, workflow_id: int) -> None:
 @router.post(
     "/workflows/reconfigure",
     status_code=202,
-    summary="Start a factory reconfiguration workflow (deployer; Idempotency-Key supported)",
+    summary="Start a factory reconfiguration workflow (operator; Idempotency-Key supported)",
+    description="Started without the deployer role, the workflow waits at its approval step "
+    "until a deployer approves it (POST /workflows/{id}/approve); it never deploys on its own.",
     responses={
         202: {"description": "queued; poll the Location"},
-        403: {"description": "needs the deployer role (the workflow deploys)"},
+        403: {"description": "needs the operator role"},
         422: {"description": "a field is missing or wrong"},
     },
     openapi_extra=body_schema(
@@ -102,7 +113,7 @@ def _dispatch(request: Request, workflow_id: int) -> None:
 def start(
     request: Request,
     db: DbSession,
-    who: Deployer,
+    who: Operator,
     settings: AppSettings,
     body: Annotated[dict[str, Any], Body(openapi_examples={"reconfigure": _EXAMPLE})],
     idempotency_key: Annotated[str | None, Header()] = None,
@@ -157,7 +168,12 @@ def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) 
     "/workflows/{workflow_id}/approve",
     status_code=202,
     summary="Approve the validated model of a workflow awaiting approval (deployer)",
-    responses={409: {"description": "the workflow does not await approval"}},
+    description="The deployer's approval is what lets the workflow deploy: its deploy step "
+    "then deploys as this deployer.",
+    responses={
+        403: {"description": "needs the deployer role"},
+        409: {"description": "the workflow does not await approval"},
+    },
     openapi_extra=body_schema({"reason": TEXT}),
 )
 def approve(

@@ -35,7 +35,9 @@ def sim() -> Iterator[ControllerSimHandle]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
-    from service.jobs.service import run_job
+    from service.jobs.runner import execute
+    from service.workflows import engine
+    from service.workflows.steps import STEP_FUNCS
     from workers.tasks_extra import deploy
 
     srv = start_server(tmp_path_factory.mktemp("cli-api"), ADMIN)
@@ -44,8 +46,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
     def in_thread(fn: Any, *args: Any) -> None:
         threading.Thread(target=fn, args=args, daemon=True).start()
 
-    srv.app.state.dispatch_job = lambda jid: in_thread(run_job, db.write, jid)
+    srv.app.state.dispatch_job = lambda jid: in_thread(execute, db, jid, "cli-test")
     srv.app.state.dispatch_deployment = lambda did: in_thread(deploy, db, did)
+    # stands in for the worker: advance each dispatched workflow step by step (the API
+    # itself never runs one)
+    srv.app.state.dispatch_workflow = lambda wid: in_thread(engine.run, db, wid, STEP_FUNCS)
     yield srv
     srv.stop()
 

@@ -32,13 +32,13 @@ ADMIN = "pcl_client-test-admin-token-0123456789"
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
-    from service.jobs.service import run_job
+    from service.jobs.runner import execute
 
     srv = start_server(tmp_path_factory.mktemp("client-api"), ADMIN)
     db = srv.app.state.db
     # stands in for the worker: run each new job in a thread of the server process
     srv.app.state.dispatch_job = lambda jid: threading.Thread(
-        target=run_job, args=(db.write, jid), daemon=True
+        target=execute, args=(db, jid, "client-test"), daemon=True
     ).start()
     yield srv
     srv.stop()
@@ -448,6 +448,14 @@ def test_async_client_same_methods_and_signatures() -> None:
         assert list(sync[name].parameters) == list(asyn[name].parameters), name
         if name in endpoint_names:
             assert inspect.iscoroutinefunction(getattr(AsyncClient, name)), name
+    # one table: the same signature, return type (T of the builder's Call[T]) and docstring
+    built = inspect.signature(cl.Calls.get_robot)
+    assert built.return_annotation == "Call[m.Robot]"  # as the table writes it
+    for f in (Client.get_robot, AsyncClient.get_robot):
+        assert inspect.signature(f) == built.replace(return_annotation=m.Robot)
+        assert f.__doc__ == cl.Calls.get_robot.__doc__ and "/robots/{robot_id}" in (f.__doc__ or "")
+    assert inspect.signature(Client.wait_job).return_annotation is m.Job
+    assert inspect.signature(AsyncClient.list_jobs).return_annotation == m.Page[m.Job]
 
 
 def test_async_client_against_the_server(server: ServerHandle, calibrated: dict[str, Any]) -> None:
@@ -481,6 +489,29 @@ def test_async_retry_on_503() -> None:
             return await ac.get_robot(1)
 
     assert asyncio.run(go()).id == 1 and len(rec.requests) == 2
+
+
+def test_async_waits_and_connection_failure_share_the_sync_logic() -> None:
+    job = {"id": 5, "configuration_id": 1, "method": "nonlinear", "status": "running"}
+    rec = Recorder([(200, job, {}), (200, job, {}), (200, {**job, "status": "succeeded"}, {})])
+    seen: list[str] = []
+    refused = Recorder([httpx.ConnectError("refused")])
+
+    async def go() -> tuple[m.Job, Exception]:
+        async with AsyncClient("http://parcal.test", transport=httpx.MockTransport(rec)) as ac:
+            done = await ac.wait_job(5, poll=0.001, on_update=lambda j: seen.append(j.status))
+        async with AsyncClient("http://parcal.test", transport=httpx.MockTransport(refused)) as ac2:
+            try:
+                await ac2.cancel_job(5)  # a POST without Idempotency-Key: sent once
+            except cl.ConnectionFailed as exc:
+                return done, exc
+        raise AssertionError("no ConnectionFailed")
+
+    done, exc = asyncio.run(go())
+    assert done.status == "succeeded" and seen == ["running", "running", "succeeded"]
+    assert [r.url.path for r in rec.requests] == ["/jobs/5"] * 3
+    assert isinstance(exc, cl.ConnectionFailed) and "refused" in exc.detail
+    assert len(refused.requests) == 1
 
 
 def test_wait_job_times_out(admin: Client, calibrated: dict[str, Any]) -> None:

@@ -1,4 +1,4 @@
-"""Calibration jobs through HTTP and :func:`service.jobs.service.run_job` directly."""
+"""Calibration jobs through HTTP and the one job runner, :func:`service.jobs.runner.execute`."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from sqlalchemy import select
 from calibration.api import CalibrationResult, ProgressEvent, register, report
 from kinematics.robot import Robot
 from service.jobs.models import JobProgress
-from service.jobs.service import run_job
+from service.jobs.runner import execute
+from service.jobs.settings import RunnerSettings
 from service.versions.models import ModelVersion
 from service.versions.service import create_version
 from tests.service.conftest import Backend, make_robot, robot_doc, session_doc, unique
@@ -90,7 +91,7 @@ def test_job_lifecycle_and_idempotency(backend: Backend) -> None:
     other = op.post("/jobs", json={**body, "options": {"dx": 1.0}}, headers=key)
     assert other.status_code == 409
     assert len(op.get(f"/jobs?configuration_id={cid}").json()["items"]) == 1
-    assert run_job(backend.db.write, job["id"]) == "succeeded"
+    assert execute(backend.db, job["id"], "inline") == "succeeded"
     done = op.get(loc).json()
     assert done["status"] == "succeeded" and done["result_version"] == "v1"
     assert done["progress"]["iteration"] == 2
@@ -108,7 +109,8 @@ def test_job_lifecycle_and_idempotency(backend: Backend) -> None:
     assert v["metrics"]["calibration"]["after"]["r"] == pytest.approx(1 / 3)
     # finished: cancel is a conflict, running it again changes nothing
     assert op.post(f"{loc}/cancel").status_code == 409
-    assert run_job(backend.db.write, job["id"]) == "succeeded"
+    assert execute(backend.db, job["id"], "inline") == "skipped"
+    assert op.get(loc).json()["status"] == "succeeded"
     assert op.get(f"/configurations/{cid}/versions").json()["items"][-1]["number"] == 1
 
 
@@ -117,7 +119,7 @@ def test_job_failure_and_cancel_queued(backend: Backend) -> None:
     cid, sids = _setup(backend)
     r = op.post("/jobs", json={"configuration_id": cid, "session_ids": sids, "method": "test-fail"})
     jid = r.json()["id"]
-    assert run_job(backend.db.write, jid) == "failed"
+    assert execute(backend.db, jid, "inline") == "failed"
     err = op.get(f"/jobs/{jid}").json()["error"]
     assert err["field"] == "sessions" and "rank deficient" in err["detail"]
     r = op.post(
@@ -126,7 +128,8 @@ def test_job_failure_and_cancel_queued(backend: Backend) -> None:
     jid = r.json()["id"]
     c = op.post(f"/jobs/{jid}/cancel")
     assert c.status_code == 202 and c.json()["status"] == "cancelled"
-    assert run_job(backend.db.write, jid) == "cancelled"
+    assert execute(backend.db, jid, "inline") == "skipped"  # a cancelled job is not claimed
+    assert op.get(f"/jobs/{jid}").json()["status"] == "cancelled"
     assert op.get(f"/configurations/{cid}/versions").json()["items"] == []
 
 
@@ -146,7 +149,8 @@ def test_cancel_running_job(backend: Backend) -> None:
     )
     jid = r.json()["id"]
     out: list[str] = []
-    t = threading.Thread(target=lambda: out.append(run_job(backend.db.write, jid, worker="t1")))
+    cfg = RunnerSettings(heartbeat_seconds=0.05)  # the cancel is read at every heartbeat
+    t = threading.Thread(target=lambda: out.append(execute(backend.db, jid, "t1", cfg)))
     t.start()
     for _ in range(100):
         if op.get(f"/jobs/{jid}").json()["status"] == "running":
@@ -218,13 +222,15 @@ def test_run_job_with_real_self_calibration_method(backend: Backend, method: str
         },
     )
     jid = r.json()["id"]
-    assert run_job(backend.db.write, jid) == "succeeded", op.get(f"/jobs/{jid}").json()["error"]
+    assert execute(backend.db, jid, "inline") == "succeeded", op.get(f"/jobs/{jid}").json()["error"]
     job = op.get(f"/jobs/{jid}").json()
     v = op.get(f"/versions/{job['result_version_id']}").json()
+    # the runner's held-out metrics (calibration.metrics.evaluate_before_after)
     held_out = v["metrics"]["validation"]
+    assert held_out["after"]["n_poses"] == 15
     assert (
-        held_out["after"]["mean_leg_end_distance_error_mm"]
-        < 0.1 * (held_out["before"]["mean_leg_end_distance_error_mm"])
+        held_out["after"]["leg_end_distance_error_mm"]["mean"]
+        < 0.1 * held_out["before"]["leg_end_distance_error_mm"]["mean"]
     )
     assert len(op.get(f"/jobs/{jid}/progress?limit=1000").json()["items"]) >= 1
     # the calibrated leg-end distances reproduce the true ones far better than the nominal
@@ -270,13 +276,13 @@ def test_two_workers_running_the_same_job_make_one_version(backend: Backend) -> 
     ).json()["id"]
     out: list[str] = []
     threads = [
-        threading.Thread(target=lambda w=w: out.append(run_job(backend.db.write, jid, worker=w)))
+        threading.Thread(target=lambda w=w: out.append(execute(backend.db, jid, w)))
         for w in ("w1", "w2")
     ]
     for t in threads:
         t.start()
     for t in threads:
         t.join(30)
-    assert "succeeded" in out and len(out) == 2
+    assert sorted(out) == ["skipped", "succeeded"]  # the fenced claim lets one win
     assert len(op.get(f"/configurations/{cid}/versions").json()["items"]) == 1
     assert op.get(f"/jobs/{jid}").json()["attempt"] == 1

@@ -1,8 +1,11 @@
 """The reconfiguration workflow end to end against the controller simulator; crash and resume.
 
 The controller simulator runs in this process behind a CAN hub on a Unix
-socket (the thesis robot with the Table 6.1-6.2 errors); the workflow talks to
-it through the PowerCube gateway exactly as ``parcal serve`` does.
+socket (the thesis robot with the Table 6.1-6.2 errors); the steps run in
+this process (:func:`_run`: the engine's advance, step after step, as one
+worker does) and talk to it through the PowerCube gateway exactly as a worker
+does. The real-process tests (worker SIGKILL in the middle of a step) are in
+tests/workers/test_workflow_kill.py.
 """
 
 from __future__ import annotations
@@ -35,8 +38,9 @@ from service.robots.service import create_configuration, create_robot
 from service.sessions.models import MeasurementSession
 from service.settings import Settings
 from service.versions.models import Alias, ModelVersion
-from service.workflows import service as wf
+from service.workflows import engine as wf
 from service.workflows.models import Workflow, WorkflowStep
+from service.workflows.steps import STEP_FUNCS
 
 ADMIN = "pcl_workflow-test-admin-token-0123456789"
 PLAN = {"calibration_poses": 20, "end_effector_poses": 8, "validation_poses": 6, "seed": 3}
@@ -95,6 +99,11 @@ def _new(db: Database, body: dict[str, Any]) -> int:
         return wf.create(s, body, WHO).id
 
 
+def _run(db: Database, wid: int, **kw: Any) -> str:
+    """Advance the workflow step by step until it stops being queued (as one worker)."""
+    return wf.run(db, wid, STEP_FUNCS, **kw)
+
+
 def _view(db: Database, wid: int) -> dict[str, Any]:
     with db.read() as s, s.begin():
         return wf.view(s, wf.get(s, wid))
@@ -124,7 +133,7 @@ def test_workflow_end_to_end_deploys_calibrated_model(
     db: Database, sim: ControllerSimHandle
 ) -> None:
     wid = _new(db, _body(_robot(db), sim))
-    assert wf.run(db, wid) == "succeeded"
+    assert _run(db, wid) == "succeeded"
     v = _view(db, wid)
     steps = {st["name"]: st for st in v["steps"]}
     assert [st["name"] for st in v["steps"]] == list(wf.STEPS)
@@ -171,21 +180,21 @@ def test_crash_after_a_step_resumes_without_repeating_it(
 ) -> None:
     wid = _new(db, _body(_robot(db), sim))
     with pytest.raises(wf.SimulatedCrash):
-        wf.run(db, wid, crash_after="collect")
+        _run(db, wid, crash_after="collect")
     steps = _steps(db, wid)
     assert steps["collect"]["status"] == "succeeded"
     assert steps["self_calibration"]["status"] == "pending"
     cid = steps["configure"]["output"]["configuration_id"]
     sessions_before = steps["collect"]["output"]["session_ids"]
     # the crashed runner still holds the lease: no second runner, no resume
-    assert wf.run(db, wid) == "running"
+    assert _run(db, wid) == "running"
     with db.transaction() as s, pytest.raises(Problem) as err:
         wf.resume(s, wid)
     assert err.value.status == 409 and "lease" in err.value.detail
     _expire_lease(db, wid)
     with db.transaction() as s:
         wf.resume(s, wid)
-    assert wf.run(db, wid) == "succeeded"
+    assert _run(db, wid) == "succeeded"
     steps = _steps(db, wid)
     assert steps["collect"]["attempt"] == 1  # not collected again
     assert steps["collect"]["output"]["session_ids"] == sessions_before
@@ -199,20 +208,20 @@ def test_crash_in_the_middle_of_a_step_reruns_it_once(
     rid = _robot(db)
     wid = _new(db, _body(rid, sim))
     with pytest.raises(wf.SimulatedCrash):
-        wf.run(db, wid, crash_during="configure")
+        _run(db, wid, crash_during="configure")
     steps = _steps(db, wid)
     assert steps["configure"]["status"] == "running"  # what a killed process leaves
     assert _count(db, Configuration, robot_id=rid) == 1  # rolled back with the step
     _expire_lease(db, wid)
     with pytest.raises(wf.SimulatedCrash):  # claim of the abandoned workflow, crash in collect
-        wf.run(db, wid, crash_during="collect")
+        _run(db, wid, crash_during="collect")
     steps = _steps(db, wid)
     assert steps["configure"]["attempt"] == 2 and steps["configure"]["status"] == "succeeded"
     assert steps["collect"]["status"] == "running"
     cid = steps["configure"]["output"]["configuration_id"]
     assert _count(db, MeasurementSession, configuration_id=cid) == 0
     _expire_lease(db, wid)
-    assert wf.run(db, wid) == "succeeded"
+    assert _run(db, wid) == "succeeded"
     assert _count(db, Configuration, robot_id=rid) == 2
     assert _count(db, MeasurementSession, configuration_id=cid) == 3
     assert _steps(db, wid)["collect"]["attempt"] == 2
@@ -223,21 +232,21 @@ def test_crash_during_deploy_pushes_the_same_deployment(
 ) -> None:
     wid = _new(db, _body(_robot(db), sim))
     with pytest.raises(wf.SimulatedCrash):
-        wf.run(db, wid, crash_during="deploy")
+        _run(db, wid, crash_during="deploy")
     dep_id = _steps(db, wid)["deploy"]["output"]["deployment_id"]
     with db.read() as s, s.begin():
         d = s.get(Deployment, dep_id)
         assert d is not None and d.status == "pending"
         vid = d.version_id
     _expire_lease(db, wid)
-    assert wf.run(db, wid) == "succeeded"
+    assert _run(db, wid) == "succeeded"
     assert _steps(db, wid)["deploy"]["output"]["deployment_id"] == dep_id
     assert _count(db, Deployment, version_id=vid) == 1
 
 
 def test_manual_approval_waits_then_deploys(db: Database, sim: ControllerSimHandle) -> None:
     wid = _new(db, _body(_robot(db), sim, approval="manual"))
-    assert wf.run(db, wid) == "awaiting-approval"
+    assert _run(db, wid) == "awaiting-approval"
     v = _view(db, wid)
     steps = {st["name"]: st for st in v["steps"]}
     assert steps["approval"]["status"] == "waiting"
@@ -249,10 +258,10 @@ def test_manual_approval_waits_then_deploys(db: Database, sim: ControllerSimHand
     # running it again does not pass the approval
     with db.transaction() as s:
         s.get(Workflow, wid).status = "queued"  # type: ignore[union-attr]
-    assert wf.run(db, wid) == "awaiting-approval"
+    assert _run(db, wid) == "awaiting-approval"
     with db.transaction() as s:
         wf.approve(s, wid, Principal(1, "jdoe", Role.deployer), "checked the report")
-    assert wf.run(db, wid) == "succeeded"
+    assert _run(db, wid) == "succeeded"
     steps = _steps(db, wid)
     assert steps["approval"]["output"]["approved_by"] == "jdoe"
     assert sim.active_hash() == steps["deploy"]["output"]["active_hash"]
@@ -267,7 +276,7 @@ def test_validation_that_fails_the_acceptance_stops_before_deploying(
     hash_before = sim.active_hash()
     body = _body(_robot(db), sim, acceptance={"max_tool_position_rms_mm": 1e-300})
     wid = _new(db, body)
-    assert wf.run(db, wid) == "failed"
+    assert _run(db, wid) == "failed"
     v = _view(db, wid)
     steps = {st["name"]: st for st in v["steps"]}
     assert steps["validation"]["status"] == "failed"
@@ -285,7 +294,7 @@ def test_unreachable_controller_fails_collect_and_resume_retries(
     sock = tmp_path / "later.sock"
     body = _body(_robot(db), None, controller=f"hub://{sock}")
     wid = _new(db, body)
-    assert wf.run(db, wid) == "failed"
+    assert _run(db, wid) == "failed"
     steps = _steps(db, wid)
     assert steps["collect"]["status"] == "failed"
     assert steps["plan"]["status"] == "succeeded"
@@ -294,7 +303,7 @@ def test_unreachable_controller_fails_collect_and_resume_retries(
         with db.transaction() as s:
             wf.resume(s, wid)
         plan_out = steps["plan"]["output"]
-        assert wf.run(db, wid) == "succeeded"
+        assert _run(db, wid) == "succeeded"
     steps = _steps(db, wid)
     assert steps["collect"]["attempt"] == 2
     assert steps["plan"]["attempt"] == 1 and steps["plan"]["output"] == plan_out
@@ -306,7 +315,7 @@ def test_bad_assembly_fails_configure_naming_the_field(
     asm = copy.deepcopy(thesis_assembly())
     asm["legs"][1]["parts"][0]["axis"] = "+w"
     wid = _new(db, _body(_robot(db), sim, assembly=asm))
-    assert wf.run(db, wid) == "failed"
+    assert _run(db, wid) == "failed"
     err = _steps(db, wid)["configure"]["error"]
     assert "legs[1].parts[0].axis" in err
 
@@ -321,7 +330,7 @@ def test_assembly_without_six_dof_is_refused_before_measuring(
     parts[k] = {"type": "revolute-actuator", "axis": parts[k]["axis"]}
     rid = _robot(db)
     wid = _new(db, _body(rid, sim, assembly=asm))
-    assert wf.run(db, wid) == "failed"
+    assert _run(db, wid) == "failed"
     steps = _steps(db, wid)
     assert steps["configure"]["status"] == "failed"
     assert "7 actuated joints" in steps["configure"]["error"]
@@ -356,7 +365,7 @@ def test_http_resource_start_inspect_resume(
     again = c.post("/workflows/reconfigure", json=body, headers={"Idempotency-Key": "wf-1"})
     assert again.json()["id"] == wid and again.headers.get("idempotent-replayed") == "true"
     with pytest.raises(wf.SimulatedCrash):
-        wf.run(db, wid, crash_after="plan")
+        _run(db, wid, crash_after="plan")
     got = c.get(f"/workflows/{wid}").json()
     assert got["status"] == "running" and got["current_step"] == "plan"
     assert c.post(f"/workflows/{wid}/resume").status_code == 409
@@ -364,7 +373,7 @@ def test_http_resource_start_inspect_resume(
     r = c.post(f"/workflows/{wid}/resume")
     assert r.status_code == 202 and r.json()["status"] == "queued"
     assert dispatched == [wid, wid]
-    assert wf.run(db, wid) == "succeeded"
+    assert _run(db, wid) == "succeeded"
     got = c.get(f"/workflows/{wid}").json()
     assert got["status"] == "succeeded"
     assert got["result"]["active_hash"] == sim.active_hash()
@@ -409,10 +418,54 @@ def test_http_unknown_robot_and_roles(http: tuple[TestClient, list[int]]) -> Non
     c, _ = http
     body = {"robot_id": 987654, "assembly": thesis_assembly(), "controller": "hub:///tmp/x.sock"}
     assert c.post("/workflows/reconfigure", json=body).status_code == 404
-    tok = c.post("/tokens", json={"name": "wf-operator", "role": "operator"}).json()["token"]
+    tok = c.post("/tokens", json={"name": "wf-viewer", "role": "viewer"}).json()["token"]
     r = c.post("/workflows/reconfigure", json=body, headers={"Authorization": f"Bearer {tok}"})
-    assert r.status_code == 403
+    assert r.status_code == 403  # starting one needs the operator role
     assert c.get("/workflows", headers={"Authorization": "Bearer nope"}).status_code == 401
+
+
+def test_http_workflow_of_an_operator_waits_for_a_deployers_approval(
+    http: tuple[TestClient, list[int]], db: Database, sim: ControllerSimHandle
+) -> None:
+    """Started without the deployer role, a workflow never deploys on its own (even with
+    approval "auto"): it waits at the approval step, an operator's approval is refused, and
+    the deploy step deploys as the deployer who approved."""
+    c, dispatched = http
+    tokens = {}
+    for role in ("operator", "deployer"):
+        r = c.post("/tokens", json={"name": f"wf-{role}-{next(_counter)}", "role": role})
+        assert r.status_code == 201, r.text
+        tokens[role] = (r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"})
+    r = c.post("/workflows/reconfigure", json=_body(_robot(db), sim), headers=tokens["operator"][1])
+    assert r.status_code == 202, r.text
+    wid = r.json()["id"]
+    assert dispatched[-1] == wid
+    assert _run(db, wid) == "awaiting-approval"
+    steps = _steps(db, wid)
+    assert steps["approval"]["status"] == "waiting" and steps["deploy"]["status"] == "pending"
+    cid = steps["configure"]["output"]["configuration_id"]
+    vid = steps["validation"]["output"]["version_id"]
+    assert _count(db, Deployment, version_id=vid) == 0
+    assert _run(db, wid) == "awaiting-approval"  # advancing again does not pass it
+    r = c.post(f"/workflows/{wid}/approve", headers=tokens["operator"][1])
+    assert r.status_code == 403
+    assert _view(db, wid)["status"] == "awaiting-approval"
+    r = c.post(f"/workflows/{wid}/approve", json={"reason": "ok"}, headers=tokens["deployer"][1])
+    assert r.status_code == 202, r.text
+    assert r.json()["status"] == "queued" and dispatched[-1] == wid
+    assert _run(db, wid) == "succeeded"
+    steps = _steps(db, wid)
+    assert steps["approval"]["output"]["approved_by_token_id"] == tokens["deployer"][0]
+    with db.read() as s, s.begin():
+        deps = list(s.scalars(select(Deployment).where(Deployment.version_id == vid)))
+        aliases = {
+            a.name: a.version_id
+            for a in s.scalars(select(Alias).where(Alias.configuration_id == cid))
+        }
+    assert len(deps) == 1 and deps[0].status == "deployed"
+    assert deps[0].created_by_id == tokens["deployer"][0]  # deployed as the approver
+    assert aliases == {"candidate": vid, "approved": vid, "deployed": vid}
+    assert sim.active_hash() == steps["deploy"]["output"]["active_hash"]
 
 
 def test_steps_table_has_one_row_per_step(db: Database, sim: ControllerSimHandle) -> None:
@@ -454,7 +507,7 @@ def test_server_start_resumes_workflows_of_a_dead_runner(
     assert wid in dispatched and live not in dispatched
     assert _view(db, wid)["status"] == "queued"
     assert _view(db, live)["status"] == "running"  # its runner (this process) still lives
-    assert wf.run(db, wid) == "succeeded"
+    assert _run(db, wid) == "succeeded"
     with db.transaction() as s:  # leave nothing half-running for other tests
         row = s.get(Workflow, live)
         assert row is not None
@@ -468,16 +521,18 @@ def test_drive_and_read_stays_on_the_assembly_mode_of_home() -> None:
     from calibration.simulation import default_home, sample_poses
     from devices.powercube.sim import simulated_link, thesis_true_robot
     from kinematics.examples import thesis_robot
+    from service.workflows.devices import drive_and_read
+    from service.workflows.steps import nearest_order
 
     nominal = thesis_robot()
     act = nominal.actuated_mask
     _, q_home = default_home(nominal)
     _, q_plan = sample_poses(nominal, 12, 5)
-    order = wf._nearest_order(q_plan[:, act], q_home[act])
+    order = nearest_order(q_plan[:, act], q_home[act])
     idx = [int(np.argmin(np.linalg.norm(q_plan[:, act] - x, axis=1))) for x in order]
     with simulated_link() as link:
         link.gateway.move_to(q_home[act])
-        q = wf.drive_and_read(link.gateway, nominal, q_home[act], order)
+        q = drive_and_read(link.gateway, nominal, q_home[act], order)
     assert q.shape == (12, 9)
     np.testing.assert_allclose(q[:, act], order, atol=1e-6)  # float32 module positions
     # the readings close the loops of the true robot (eq. 5.34 residual ~ 0) ...

@@ -1,6 +1,6 @@
 """The executor, reconciler, acceptance rules, drift, scheduler and event stream, in-process.
 
-These call :func:`workers.executor.execute` directly on a real SQLite
+These call :func:`service.jobs.runner.execute` directly on a real SQLite
 database (the real-process tests are in test_redis_workers / test_embedded).
 """
 
@@ -16,11 +16,11 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select, update
 
-from service.jobs.models import Job
-from service.schedules.models import AcceptanceRule, DriftFlag, JobDispatch, Schedule, ScheduleRun
+from service.jobs.models import Job, JobDispatch
+from service.jobs.runner import claim, execute
+from service.schedules.models import AcceptanceRule, DriftFlag, Schedule, ScheduleRun
 from service.versions.models import Alias
 from tests.workers.conftest import ADMIN, World
-from workers.executor import claim, execute
 from workers.reconciler import reconcile
 from workers.settings import WorkerSettings
 
@@ -210,7 +210,7 @@ def test_acceptance_rule_moves_alias_only_when_it_passes(sqlite_world: World) ->
 
 def test_tool_pose_change_matches_a_known_tool_offset() -> None:
     from kinematics.examples import thesis_robot
-    from workers.acceptance import tool_pose_change
+    from service.versions.acceptance import tool_pose_change
 
     r = thesis_robot()
     T = np.array(r.T_platform_tool, dtype=float).copy()
@@ -288,20 +288,6 @@ def test_schedule_two_beats_create_one_job_per_due_time(sqlite_world: World) -> 
     assert _alias(w, cid, "approved") == w.job(jobs[0]).result_version_id
 
 
-def test_cron_next_and_bad_cron() -> None:
-    from workers.scheduler import _cron_next, parse_cron
-
-    base = dt.datetime(2026, 12, 14, 5, 7, 30, tzinfo=dt.UTC)  # a Monday
-    assert _cron_next(parse_cron("*/15 * * * *"), base) == base.replace(minute=15, second=0)
-    assert _cron_next(parse_cron("0 3 * * 0"), base) == dt.datetime(
-        2026, 12, 20, 3, 0, tzinfo=dt.UTC
-    )
-    with pytest.raises(ValueError, match="5 fields"):
-        parse_cron("0 3 * *")
-    with pytest.raises(ValueError, match="not a valid"):
-        parse_cron("99 3 * * *")
-
-
 def test_schedule_api_and_event_stream(sqlite_world: World) -> None:
     from service.app import create_app
 
@@ -375,7 +361,7 @@ def test_auto_deploy_policy_requests_a_deployment(
     sqlite_world: World, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from service.audit.models import AuditEvent
-    from service.versions.models import Deployment
+    from service.deployments.models import Deployment
 
     w = sqlite_world
     cid = w.add_configuration()
@@ -701,7 +687,7 @@ def test_crashed_computation_fails_the_job_with_a_reason(
     import os
     import signal
 
-    import workers.executor as ex
+    import service.jobs.runner as ex
 
     def die(*_: Any) -> Any:
         os.kill(os.getpid(), signal.SIGKILL)  # e.g. the kernel's OOM killer
@@ -750,7 +736,6 @@ def test_record_dispatch_survives_a_reconciler_inserting_the_row_meanwhile(
     update-then-insert form deterministically."""
     from contextlib import contextmanager
 
-    from service.schedules.models import JobDispatch
     from workers.reconciler import record_dispatch
 
     w = sqlite_world

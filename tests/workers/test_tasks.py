@@ -11,8 +11,8 @@ import pytest
 from sqlalchemy import select
 
 from service.audit.models import AuditEvent
+from service.jobs.runner import execute
 from tests.workers.conftest import World
-from workers.executor import execute
 from workers.settings import WorkerSettings
 from workers.tasks_extra import validate_version
 
