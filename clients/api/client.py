@@ -434,8 +434,7 @@ class _Endpoints:
 
     @endpoint
     def health_ready(self) -> Call[m.Health]:
-        """``GET /health/ready``: database and broker checks (a 503 answer is returned, not
-        raised)."""
+        """``GET /health/ready``: the readiness checks (a 503 answer is returned, not raised)."""
         return Call("GET", "/health/ready", _model(m.Health), ok=(503,))
 
     @endpoint
@@ -528,7 +527,7 @@ class _Endpoints:
         label: str | None = None,
         valid_from: str | None = None,
     ) -> Call[m.Configuration]:
-        """``POST /robots/{robot_id}/configurations``: a reconfiguration."""
+        """``POST /robots/{robot_id}/configurations``: a new configuration of the robot."""
         body = _drop_none(
             {"robot": robot, "assembly": assembly, "label": label, "valid_from": valid_from}
         )
@@ -540,7 +539,7 @@ class _Endpoints:
     def list_configurations(
         self, robot_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Configuration]]:
-        """``GET /robots/{robot_id}/configurations``: one page, oldest first."""
+        """``GET /robots/{robot_id}/configurations``: one page of configurations."""
         return Call(
             "GET",
             f"/robots/{robot_id}/configurations",
@@ -557,7 +556,7 @@ class _Endpoints:
     def replace_configuration(
         self, config_id: int, body: dict[str, Any], if_match: str | None = None
     ) -> Call[m.Configuration]:
-        """``PUT /configurations/{config_id}``: replace the model of an unused configuration."""
+        """``PUT /configurations/{config_id}``: replace it (``if_match``: its ETag)."""
         return Call(
             "PUT",
             f"/configurations/{config_id}",
@@ -728,7 +727,7 @@ class _Endpoints:
     def list_versions(
         self, config_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Version]]:
-        """``GET /configurations/{config_id}/versions``: one page, oldest first."""
+        """``GET /configurations/{config_id}/versions``: one page of versions."""
         return Call(
             "GET",
             f"/configurations/{config_id}/versions",
@@ -902,7 +901,7 @@ class _Endpoints:
     def workspace_png(
         self, ident: int, body: dict[str, Any], on: str = "configurations"
     ) -> Call[bytes]:
-        """``POST /{on}/{ident}/workspace.png``: a rendered workspace section."""
+        """``POST /{on}/{ident}/workspace.png``: the positioning workspace as a PNG."""
         return Call("POST", f"/{_on(on)}/{ident}/workspace.png", _bytes, json=body)
 
     # audit
@@ -980,7 +979,7 @@ class _Endpoints:
 
     @endpoint
     def approve_workflow(self, workflow_id: int, reason: str | None = None) -> Call[m.Workflow]:
-        """``POST /workflows/{workflow_id}/approve``: approve the validated model (deployer)."""
+        """``POST /workflows/{workflow_id}/approve``: approve the validated model."""
         return Call(
             "POST",
             f"/workflows/{workflow_id}/approve",
