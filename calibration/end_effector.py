@@ -301,6 +301,27 @@ def _flag(rot: Array, pos: Array, opt: dict[str, Any]) -> NDArray[np.intp]:
     return np.flatnonzero(bad)
 
 
+def _identified(robot: Robot, Twb: Array, Tae: Array) -> dict[str, Any]:
+    """The identified errors as twists of the nominal transforms (eq. 5.59)."""
+    return {
+        "dt_world_base": se3.log(Twb @ se3.inv(robot.T_world_base)).tolist(),  # eq. 5.59
+        "dt_platform_tool": se3.log(Tae @ se3.inv(robot.T_platform_tool)).tolist(),
+    }
+
+
+def _add_platform_fit(diag: dict[str, Any], fit: Array, max_mm: float) -> None:
+    """Record the platform-fit residuals (mm) in ``diag``; warn above ``max_mm``."""
+    if not fit.size:
+        return
+    diag["platform_fit_residual_mm"] = {"mean": float(fit.mean()), "max": float(fit.max())}
+    if float(fit.max()) > max_mm:
+        # the robot's leg ends are not congruent with its platform points
+        diag["warnings"].append(
+            f"platform fit residual up to {float(fit.max()):.3g} mm: the robot does not "
+            "look self-calibrated; T_{B0,B} and T_{A,E} will absorb leg errors"
+        )
+
+
 @register(METHOD)
 @checks.single_threaded
 def calibrate_end_effector(
@@ -367,18 +388,7 @@ def calibrate_end_effector(
         "given" if all(s.T_base_platform is not None for s in sessions) else "forward_sensor"
     )
     diag["warnings"] = []
-    if fit.size:
-        diag["platform_fit_residual_mm"] = {"mean": float(fit.mean()), "max": float(fit.max())}
-        if float(fit.max()) > opt["max_fit_residual_mm"]:
-            # the robot's leg ends are not congruent with its platform points
-            diag["warnings"].append(
-                f"platform fit residual up to {float(fit.max()):.3g} mm: the robot does not "
-                "look self-calibrated; T_{B0,B} and T_{A,E} will absorb leg errors"
-            )
-    identified = {
-        "dt_world_base": se3.log(Twb @ se3.inv(robot.T_world_base)).tolist(),  # eq. 5.59
-        "dt_platform_tool": se3.log(Tae @ se3.inv(robot.T_platform_tool)).tolist(),
-    }
+    _add_platform_fit(diag, fit, float(opt["max_fit_residual_mm"]))
     return CalibrationResult(
         method=METHOD,
         robot=cal,
@@ -388,6 +398,6 @@ def calibrate_end_effector(
         diagnostics=diag,
         residuals=pos,
         outliers=[int(i) for i in outliers],
-        identified=identified,
+        identified=_identified(robot, Twb, Tae),
         timings={"identification_s": t_id},
     )

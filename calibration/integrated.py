@@ -373,6 +373,27 @@ def _sigmas(opt: dict[str, Any]) -> tuple[float, float, float]:
     )
 
 
+def _closure_everywhere(
+    robot: Robot, data: Data, start: Closure | None, tol: float, max_iter: int
+) -> Closure:
+    """The closure of ``robot`` at every pose of ``data`` (warm-started from ``start``).
+
+    Raises :class:`CalibrationError` naming the first pose where it fails.
+    """
+    q0 = data.q if start is None else start.q
+    cl = closure(
+        robot, q0, None if start is None else start.T_base_platform, tol=tol, max_iter=max_iter
+    )
+    if not np.all(cl.ok):
+        k = int(np.flatnonzero(~cl.ok)[0])
+        raise CalibrationError(
+            f"the model does not close at pose {k} (closure error {cl.residual[k]:.3g} mm; "
+            f"{int((~cl.ok).sum())} such poses): singular pose or a model far from the data",
+            field="sessions",
+        )
+    return cl
+
+
 def linearise(
     robot: Robot,
     data: Data,
@@ -402,17 +423,7 @@ def linearise(
         If the closure fails at some pose (singular or unreachable).
     """
     sp, st, sr = sigmas
-    q0 = data.q if start is None else start.q
-    cl = closure(
-        robot, q0, None if start is None else start.T_base_platform, tol=tol, max_iter=max_iter
-    )
-    if not np.all(cl.ok):
-        k = int(np.flatnonzero(~cl.ok)[0])
-        raise CalibrationError(
-            f"the model does not close at pose {k} (closure error {cl.residual[k]:.3g} mm; "
-            f"{int((~cl.ok).sum())} such poses): singular pose or a model far from the data",
-            field="sessions",
-        )
+    cl = _closure_everywhere(robot, data, start, tol, max_iter)
     pas = np.asarray(robot.passive_mask, dtype=bool)
     n_p = int(pas.sum())
     P = data.n_poses
@@ -645,28 +656,18 @@ def _scores(robot: Robot, data: Data, opt: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def _run(
+def _fit(
     robot: Robot,
-    sessions: Sequence[Session],
-    options: dict[str, Any],
+    data: Data,
+    opt: dict[str, Any],
     progress: ProgressCallback | None,
-) -> CalibrationResult:
-    opt = _options(dict(options), robot)
-    data = collect(robot, sessions)
-    if not data.has_tool.any():
-        raise CalibrationError(
-            "integrated calibration needs at least one end-effector session with measured "
-            "tool poses T_{B0,E} (they fix the scale, T_{B0,B} and T_{A,E})",
-            field="sessions",
-        )
-    val = opt.pop("validation")
-    val_data = None
-    if val is not None:
-        val_data = collect(
-            robot, [val] if isinstance(val, Session) else list(val), "options.validation"
-        )
-    history: list[ProgressEvent] = []
-    t0 = time.perf_counter()
+    history: list[ProgressEvent],
+) -> tuple[Fit, NDArray[np.intp]]:
+    """Identify on the poses ``robot`` closes at; re-identify without the outliers if asked.
+
+    Returns the fit and the indices of the poses left out or flagged (unclosed
+    ones included).
+    """
     # poses the starting model cannot close (beyond its workspace, singular) are left out
     cl0 = closure(robot, data.q, tol=float(opt["closure_tol_mm"]))
     keep = np.flatnonzero(cl0.ok)
@@ -686,19 +687,13 @@ def _run(
         if flagged.size and opt["remove_outliers"]:
             keep = np.setdiff1d(keep, flagged)
             fit = identify(fit.robot, data.subset(keep), opt, progress, history, len(history))
-    per_pose = _pose_rms(fit.robot, data, opt)
-    t_id = time.perf_counter() - t0
-    cal = _finish(robot, fit.robot)
-    cal = cal.replace(name=robot.name)
-    metrics: dict[str, Any] = {
-        "calibration": {"before": _scores(robot, data, opt), "after": _scores(cal, data, opt)},
-        "validation": {},
-    }
-    if val_data is not None:
-        metrics["validation"] = {
-            "before": _scores(robot, val_data, opt),
-            "after": _scores(cal, val_data, opt),
-        }
+    return fit, outliers
+
+
+def _diagnostics(
+    robot: Robot, cal: Robot, fit: Fit, data: Data, opt: dict[str, Any]
+) -> dict[str, Any]:
+    """The result's diagnostics: rank and gauge, noise, residuals by group, singular poses."""
     lin = fit.lin
     m = lin.r.size
     dof = max(m - fit.rank, 1)
@@ -748,6 +743,46 @@ def _run(
             f"{int(flag.sum())} calibration pose(s) near a singularity "
             f"(platform-Jacobian condition > {MAX_CONDITION:g}): {diag['near_singular_poses'][:10]}"
         )
+    return diag
+
+
+def _run(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    opt = _options(dict(options), robot)
+    data = collect(robot, sessions)
+    if not data.has_tool.any():
+        raise CalibrationError(
+            "integrated calibration needs at least one end-effector session with measured "
+            "tool poses T_{B0,E} (they fix the scale, T_{B0,B} and T_{A,E})",
+            field="sessions",
+        )
+    val = opt.pop("validation")
+    val_data = None
+    if val is not None:
+        val_data = collect(
+            robot, [val] if isinstance(val, Session) else list(val), "options.validation"
+        )
+    history: list[ProgressEvent] = []
+    t0 = time.perf_counter()
+    fit, outliers = _fit(robot, data, opt, progress, history)
+    per_pose = _pose_rms(fit.robot, data, opt)
+    t_id = time.perf_counter() - t0
+    cal = _finish(robot, fit.robot)
+    cal = cal.replace(name=robot.name)
+    metrics: dict[str, Any] = {
+        "calibration": {"before": _scores(robot, data, opt), "after": _scores(cal, data, opt)},
+        "validation": {},
+    }
+    if val_data is not None:
+        metrics["validation"] = {
+            "before": _scores(robot, val_data, opt),
+            "after": _scores(cal, val_data, opt),
+        }
+    diag = _diagnostics(robot, cal, fit, data, opt)
     return CalibrationResult(
         method=METHOD,
         robot=cal,

@@ -951,6 +951,22 @@ class _Engine:
             sub[:, self.model.passive_mask] += K @ dx + corr
             self.q_pred[w_idx] = sub
 
+    def _stopped(self, value: float, prev: float | None, dx: Array, steps: int) -> bool:
+        """The stopping rule of :meth:`converge`; sets ``stop_reason`` (and ``status``)."""
+        prob, o = self.prob, self.prob.opts
+        if value <= o["atol"]:
+            self.stop_reason = "metric_below_atol"
+        elif steps > 0 and np.max(np.abs(dx) / prob.gauge.scale) <= o["xtol"]:
+            self.stop_reason = "step_below_xtol"
+        elif prev is not None and abs(prev - value) <= o["ftol"] * max(prev, value):
+            self.stop_reason = "metric_change_below_ftol"
+        elif steps >= o["max_iterations"]:
+            self.status = "max_iterations"
+            self.stop_reason = "max_iterations"
+        else:
+            return False
+        return True
+
     def converge(self, inliers: Mask, trim: bool = False) -> Array:
         """Gauss-Newton on the inlier poses until the stopping rule; returns last residuals.
 
@@ -999,18 +1015,7 @@ class _Engine:
                 )
             value = self.metric(r)
             self.report(value)
-            if value <= o["atol"]:
-                self.stop_reason = "metric_below_atol"
-                break
-            if steps > 0 and np.max(np.abs(dx) / prob.gauge.scale) <= o["xtol"]:
-                self.stop_reason = "step_below_xtol"
-                break
-            if prev is not None and abs(prev - value) <= o["ftol"] * max(prev, value):
-                self.stop_reason = "metric_change_below_ftol"
-                break
-            if steps >= o["max_iterations"]:
-                self.status = "max_iterations"
-                self.stop_reason = "max_iterations"
+            if self._stopped(value, prev, dx, steps):
                 break
             rows = rows_of()
             if trim:
@@ -1018,17 +1023,7 @@ class _Engine:
                 w = np.zeros(idx.size)
                 w[ok] = ~gg.flag_outliers(e, k=2.0 * o["outlier_k"], floor=self.floor)
                 cost = float(np.sum(w[ok, None] * r[ok] ** 2))
-            if ok.all() and np.all(w == 1.0):  # the common case: no copies
-                J, rw = rows.reshape(-1, prob.layout.n_params), r.reshape(-1)
-            elif ok.all():  # trimmed poses only: weight in place (rows are not used after)
-                sw = np.sqrt(w)[:, None]
-                rows *= sw[:, :, None]
-                J = rows.reshape(-1, prob.layout.n_params)
-                rw = (r * sw).reshape(-1)
-            else:
-                sw = np.sqrt(w[ok])[:, None]
-                J = (rows[ok] * sw[:, :, None]).reshape(-1, prob.layout.n_params)
-                rw = (r[ok] * sw).reshape(-1)
+            J, rw = _weighted_system(rows, r, ok, w, prob.layout.n_params)
             step = self.solver.step(J, rw, damping=lam)
             if not np.all(np.isfinite(step.dx)):
                 raise CalibrationError("the identification step is not finite", "sessions")
@@ -1045,6 +1040,22 @@ class _Engine:
         return r
 
 
+def _weighted_system(rows: Array, r: Array, ok: Mask, w: Array, n: int) -> tuple[Array, Array]:
+    """The least-squares system ``(J, rw)`` of the usable poses ``ok`` with 0/1 weights ``w``.
+
+    ``rows`` (P, rows per pose, ``n`` parameters) may be scaled in place: the
+    caller does not use it afterwards.
+    """
+    if ok.all() and np.all(w == 1.0):  # the common case: no copies
+        return rows.reshape(-1, n), r.reshape(-1)
+    if ok.all():  # trimmed poses only: weight in place
+        sw = np.sqrt(w)[:, None]
+        rows *= sw[:, :, None]
+        return rows.reshape(-1, n), (r * sw).reshape(-1)
+    sw = np.sqrt(w[ok])[:, None]
+    return (rows[ok] * sw[:, :, None]).reshape(-1, n), (r[ok] * sw).reshape(-1)
+
+
 def _pose_residual(r: Array) -> Array:
     """Per-pose rms of the residual vector (NaN if the pose could not be evaluated)."""
     out = np.sqrt(np.mean(r**2, axis=1))
@@ -1052,25 +1063,15 @@ def _pose_residual(r: Array) -> Array:
     return out
 
 
-def _run(
-    name: str,
-    robot: Robot,
-    sessions: Sequence[Session],
-    options: dict[str, Any],
-    progress: ProgressCallback | None,
-) -> CalibrationResult:
-    t_start = time.perf_counter()
-    c_start = time.process_time()
-    prob = _setup(name, robot, sessions, options)
-    o = prob.opts
-    eng = _Engine(prob, progress)
-    P = prob.q.shape[0]
+def _fit_with_outliers(eng: _Engine, o: dict[str, Any], floor: float) -> tuple[Mask, int]:
+    """Converge, and with ``o["robust"]`` drop outlier poses and re-converge until stable.
+
+    Returns the outlier mask and the number of outlier rounds. Without
+    ``robust`` the outliers are the poses whose passive prediction failed.
+    """
+    P = eng.prob.q.shape[0]
     outliers: Mask = np.zeros(P, dtype=bool)
-    floor = o["outlier_floor"]
-    if floor is None:
-        floor = 1e-3 if name == "linear-distance" else 1e-5  # mm / rad: far above round-off
     rounds = 0
-    eng.floor = floor
     r_in = eng.converge(~outliers, trim=bool(o["robust"]))
     per_pose = np.full(P, np.nan)
     per_pose[~outliers] = _pose_residual(eng.exact(~outliers, r_in))
@@ -1095,6 +1096,27 @@ def _run(
     else:
         # poses whose passive prediction failed are unusable anyway
         outliers = ~np.isfinite(per_pose)
+    return outliers, rounds
+
+
+def _run(
+    name: str,
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    t_start = time.perf_counter()
+    c_start = time.process_time()
+    prob = _setup(name, robot, sessions, options)
+    o = prob.opts
+    eng = _Engine(prob, progress)
+    P = prob.q.shape[0]
+    floor = o["outlier_floor"]
+    if floor is None:
+        floor = 1e-3 if name == "linear-distance" else 1e-5  # mm / rad: far above round-off
+    eng.floor = floor
+    outliers, rounds = _fit_with_outliers(eng, o, floor)
     t_ident = time.perf_counter() - t_start
     c_ident = time.process_time() - c_start
 
@@ -1112,12 +1134,38 @@ def _run(
     per_pose = _pose_residual(r_all)
     inl = ~outliers
     metrics = _metrics(prob.robot, cal, prob.q[inl], o, prob.q_val)
-    step = eng.last_step
-    first = eng.solver.first
     ident = identified_errors(
         cal, prob.nominal.replace(leg_end_distances=np.asarray(prob.nominal.distances, dtype=float))
     )
-    diagnostics: dict[str, Any] = {
+    diagnostics = _diagnostics(name, eng, o, floor, rounds)
+    diagnostics.update(geom)
+    return CalibrationResult(
+        method=name,
+        robot=cal,
+        nominal=robot,
+        history=eng.history,
+        metrics=metrics,
+        diagnostics=diagnostics,
+        residuals=per_pose,
+        outliers=np.flatnonzero(outliers).tolist(),
+        identified=ident.to_dict(),
+        timings={
+            "identification_s": t_ident,
+            "identification_cpu_s": c_ident,
+            "total_s": time.perf_counter() - t_start,
+        },
+    )
+
+
+def _diagnostics(
+    name: str, eng: _Engine, o: dict[str, Any], floor: float, rounds: int
+) -> dict[str, Any]:
+    """The result's diagnostics: parameters, rank decisions, gauge, convergence, outlier rule."""
+    prob = eng.prob
+    P = prob.q.shape[0]
+    step = eng.last_step
+    first = eng.solver.first
+    return {
         "n_params": prob.layout.n_params,
         "parameter_names": list(prob.layout.names),
         "n_free": int(prob.gauge.Z.shape[1]),
@@ -1146,24 +1194,7 @@ def _run(
         "residual_units": "mm" if name == "linear-distance" else "rad",
         "fk_failed": np.flatnonzero(eng.fk_failed).tolist(),
         "n_poses": P,
-        **geom,
     }
-    return CalibrationResult(
-        method=name,
-        robot=cal,
-        nominal=robot,
-        history=eng.history,
-        metrics=metrics,
-        diagnostics=diagnostics,
-        residuals=per_pose,
-        outliers=np.flatnonzero(outliers).tolist(),
-        identified=ident.to_dict(),
-        timings={
-            "identification_s": t_ident,
-            "identification_cpu_s": c_ident,
-            "total_s": time.perf_counter() - t_start,
-        },
-    )
 
 
 def _metrics(

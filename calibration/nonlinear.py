@@ -319,15 +319,15 @@ def observable_basis(J: Array, expected_rank: int, rank_tol: float) -> tuple[Arr
     return Vt[: max(rank, expected_rank)].T, s, rank
 
 
-def _solve(
-    robot: Robot,
-    q: Array,
-    x0: Array,
-    opt: dict[str, Any],
-    history: list[ProgressEvent],
-    progress: ProgressCallback | None,
-    start_iteration: int = 0,
-) -> _Solution:
+def _observable_start(
+    robot: Robot, q: Array, x0: Array, opt: dict[str, Any]
+) -> tuple[Array, Array, int]:
+    """Basis of the observable directions at ``x0``, its singular values and rank.
+
+    Raises :class:`CalibrationError` when the poses give fewer distance
+    equations than observable parameters, the start is not finite, or the
+    poses excite fewer directions than the model has.
+    """
     lay = layout_for(robot)
     n = lay.n_params
     expected = n - expected_gauge_dim(robot)
@@ -351,6 +351,19 @@ def _solve(
             f"{s[0]:.3g}); use more, and more varied, poses",
             field="sessions",
         )
+    return B, s, rank
+
+
+def _solve(
+    robot: Robot,
+    q: Array,
+    x0: Array,
+    opt: dict[str, Any],
+    history: list[ProgressEvent],
+    progress: ProgressCallback | None,
+    start_iteration: int = 0,
+) -> _Solution:
+    B, s, rank = _observable_start(robot, q, x0, opt)
     cache: dict[str, Any] = {}
     it = [start_iteration]
 
@@ -463,6 +476,38 @@ def _check_solution(
     return check_geometry(robot, cal, q=None if q is None else q[:20])
 
 
+def _diagnostics(
+    robot: Robot,
+    sol: _Solution,
+    opt: dict[str, Any],
+    iterations: int,
+    geometry: dict[str, float],
+) -> dict[str, Any]:
+    """``identify``'s diagnostics: rank and gauge, solver outcome, geometry checks."""
+    lay = layout_for(robot)
+    n_gauge = expected_gauge_dim(robot)
+    return {
+        "n_parameters": lay.n_params,
+        "rank": sol.rank,
+        "expected_rank": lay.n_params - n_gauge,
+        "gauge_dimension": n_gauge,
+        "gauge": (
+            "update orthogonal to the null space of the nominal distance Jacobian "
+            "(base rigid motion; per dyad the motions commuting with its joint); "
+            "scale fixed by the nominal leg-end distances"
+        ),
+        "singular_values": sol.singular_values.tolist(),
+        "condition_number": sol.condition,
+        "iterations": iterations,
+        "function_evaluations": sol.nfev,
+        "status": "converged" if sol.status > 0 else "max_iterations",
+        "solver_message": sol.message,
+        "loss": opt["loss"],
+        "cost": sol.cost,
+        "geometry": geometry,
+    }
+
+
 def identify(
     robot: Robot,
     q: Array,
@@ -527,27 +572,7 @@ def identify(
             geometry = None
     if geometry is None:
         geometry = _check_solution(robot, sol, opt, q)
-    n_gauge = expected_gauge_dim(robot)
-    diag = {
-        "n_parameters": lay.n_params,
-        "rank": sol.rank,
-        "expected_rank": lay.n_params - n_gauge,
-        "gauge_dimension": n_gauge,
-        "gauge": (
-            "update orthogonal to the null space of the nominal distance Jacobian "
-            "(base rigid motion; per dyad the motions commuting with its joint); "
-            "scale fixed by the nominal leg-end distances"
-        ),
-        "singular_values": sol.singular_values.tolist(),
-        "condition_number": sol.condition,
-        "iterations": iterations,
-        "function_evaluations": sol.nfev,
-        "status": "converged" if sol.status > 0 else "max_iterations",
-        "solver_message": sol.message,
-        "loss": opt["loss"],
-        "cost": sol.cost,
-        "geometry": geometry,
-    }
+    diag = _diagnostics(robot, sol, opt, iterations, geometry)
     return sol.x, diag, per_pose, [int(i) for i in outliers]
 
 

@@ -901,6 +901,78 @@ def _newton_block(
     return code, iters, resid, q_out, p_out
 
 
+def _start_joints(
+    prep: _Prepared, n_joints: int, q_actuated: ArrayLike, q_passive0: ArrayLike | None
+) -> tuple[Array, tuple[int, ...]]:
+    """``forward``'s start: all joints as ``(n_joints, P)`` (passive: the guess), batch shape."""
+    qa = _as_batch(q_actuated, "q_actuated", prep.n_act)
+    lead = qa.shape[:-1]
+    qa2 = qa.reshape(-1, prep.n_act)
+    P, m = qa2.shape[0], prep.m
+    if q_passive0 is None:
+        q0 = np.zeros((P, m))
+    else:
+        q0a = _as_batch(q_passive0, "q_passive0", m)
+        try:
+            q0 = np.broadcast_to(q0a, (*lead, m)).reshape(P, m)
+        except ValueError:
+            raise ValueError(
+                f"q_passive0: shape {q0a.shape}, expected ({m},) or {(*lead, m)}"
+            ) from None
+    qT = np.empty((n_joints, P))
+    qT[prep.act_idx] = qa2.T
+    qT[prep.pas_idx] = q0.T
+    return qT, lead
+
+
+def _check_forward_options(tol: float, max_iter: int, singular_tol: float, method: str) -> None:
+    """Raise ``ValueError`` naming the first bad option of ``forward``."""
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol: {tol!r}, must be a positive number (mm)")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 0:
+        raise ValueError(f"max_iter: {max_iter!r}, must be an integer >= 0")
+    if not (0.0 <= singular_tol < 1.0):
+        raise ValueError(f"singular_tol: {singular_tol!r}, must be in [0, 1)")
+    if method not in ("auto", "general"):
+        raise ValueError(f"method: {method!r}, must be 'auto' or 'general'")
+
+
+def _solve_in_blocks(
+    prep: _Prepared,
+    qT: Array,
+    use_single: bool,
+    tol: float,
+    max_iter: int,
+    singular_tol: float,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], Array, Array, Array, Array]:
+    """Newton on blocks of poses, then the platform fit of the converged ones.
+
+    ``qT`` (n_joints, P) holds the actuated values and the passive start.
+    Returns status codes, iterations, residuals (P,), T_base_platform
+    (P, 4, 4; NaN unless converged), fit residuals (P,) and the joints
+    (n_joints, P).
+    """
+    P = qT.shape[1]
+    code = np.empty(P, dtype=np.int64)
+    iters = np.empty(P, dtype=np.int64)
+    resid = np.empty(P)
+    T = np.full((P, 4, 4), np.nan)
+    fit = np.full(P, np.nan)
+    q_res = qT.copy()
+    # Blocks of poses keep the working arrays in cache (about 2x faster than one 10^4 batch).
+    size = -(-P // max(1, -(-P // _BLOCK)))  # equal blocks of at most _BLOCK poses
+    for b0 in range(0, P, size):
+        sl = slice(b0, min(P, b0 + size))
+        c, it, res, qo, po = _newton_block(prep, qT[:, sl], use_single, tol, max_iter, singular_tol)
+        code[sl], iters[sl], resid[sl] = c, it, res
+        q_res[prep.pas_idx, sl] = qo
+        ok_b = c == _CONVERGED
+        if np.any(ok_b):
+            Tb, fb = _fit_pose_last(prep.points, po[:, :, ok_b])
+            T[sl][ok_b], fit[sl][ok_b] = Tb, fb
+    return code, iters, resid, T, fit, q_res
+
+
 def forward(
     robot: Robot,
     q_actuated: ArrayLike,
@@ -962,60 +1034,20 @@ def forward(
     """
     _check_robot(robot)
     prep = _Prepared.of(robot)
-    qa = _as_batch(q_actuated, "q_actuated", prep.n_act)
-    lead = qa.shape[:-1]
-    qa2 = qa.reshape(-1, prep.n_act)
-    P, m = qa2.shape[0], prep.m
-    if q_passive0 is None:
-        q0 = np.zeros((P, m))
-    else:
-        q0a = _as_batch(q_passive0, "q_passive0", m)
-        try:
-            q0 = np.broadcast_to(q0a, (*lead, m)).reshape(P, m)
-        except ValueError:
-            raise ValueError(
-                f"q_passive0: shape {q0a.shape}, expected ({m},) or {(*lead, m)}"
-            ) from None
-    if not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol: {tol!r}, must be a positive number (mm)")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 0:
-        raise ValueError(f"max_iter: {max_iter!r}, must be an integer >= 0")
-    if not (0.0 <= singular_tol < 1.0):
-        raise ValueError(f"singular_tol: {singular_tol!r}, must be in [0, 1)")
-    if method not in ("auto", "general"):
-        raise ValueError(f"method: {method!r}, must be 'auto' or 'general'")
-
-    qT = np.empty((robot.n_joints, P))
-    qT[prep.act_idx] = qa2.T
-    qT[prep.pas_idx] = q0.T
+    qT, lead = _start_joints(prep, robot.n_joints, q_actuated, q_passive0)
+    _check_forward_options(tol, max_iter, singular_tol, method)
     use_single = method == "auto" and prep.single
-    if m == 0:
+    if prep.m == 0:
         max_iter = 0  # nothing to solve: only the consistency of the actuated set is checked
-    code = np.empty(P, dtype=np.int64)
-    iters = np.empty(P, dtype=np.int64)
-    resid = np.empty(P)
-    T = np.full((P, 4, 4), np.nan)
-    fit = np.full(P, np.nan)
-    q_res = qT.copy()
-    # Blocks of poses keep the working arrays in cache (about 2x faster than one 10^4 batch).
-    size = -(-P // max(1, -(-P // _BLOCK)))  # equal blocks of at most _BLOCK poses
-    for b0 in range(0, P, size):
-        sl = slice(b0, min(P, b0 + size))
-        c, it, res, qo, po = _newton_block(prep, qT[:, sl], use_single, tol, max_iter, singular_tol)
-        code[sl], iters[sl], resid[sl] = c, it, res
-        q_res[prep.pas_idx, sl] = qo
-        ok_b = c == _CONVERGED
-        if np.any(ok_b):
-            Tb, fb = _fit_pose_last(prep.points, po[:, :, ok_b])
-            T[sl][ok_b], fit[sl][ok_b] = Tb, fb
-    ok = code == _CONVERGED
-    names = np.array(STATUSES)
+    code, iters, resid, T, fit, q_res = _solve_in_blocks(
+        prep, qT, use_single, tol, max_iter, singular_tol
+    )
     return FKResult(
         T_base_platform=T.reshape(*lead, 4, 4),
         q=q_res.T.reshape(*lead, robot.n_joints),
-        converged=ok.reshape(lead),
+        converged=(code == _CONVERGED).reshape(lead),
         iterations=iters.reshape(lead),
         residual=resid.reshape(lead),
-        status=names[code].reshape(lead),
+        status=np.array(STATUSES)[code].reshape(lead),
         fit_residual=fit.reshape(lead),
     )

@@ -590,43 +590,64 @@ def leg_ik(
         valid = np.logical_and(valid, in_lim)
         q = np.where(valid[..., None], q, np.nan)
     else:
-        n = len(robot.legs[i].dyads)
-        starts = _default_starts(robot, int(i), n_starts, seed)
-        starts = np.broadcast_to(starts, (P.shape[0], *starts.shape))
-        if q_start is not None:
-            qs = np.asarray(q_start, dtype=float)
-            if qs.ndim == 2:
-                qs = np.broadcast_to(qs, (P.shape[0], *qs.shape))
-            if qs.ndim != 3 or qs.shape[0] != P.shape[0] or qs.shape[2] != n:
-                raise ValueError(
-                    f"q_start: shape must be (K, {n}) or ({P.shape[0]}, K, {n}), "
-                    f"got {np.shape(q_start)}"
-                )
-            if not np.all(np.isfinite(qs)):
-                raise ValueError("q_start: contains NaN or inf")
-            starts = np.concatenate([qs, starts], axis=1)
-        # in chunks: the solver works on P x n_starts chains at once
-        parts = [
-            _numerical(
-                robot,
-                int(i),
-                P[a : a + _NUM_CHUNK],
-                starts[a : a + _NUM_CHUNK],
-                int(max_branches),
-                tol,
-                max_iter,
-            )
-            for a in range(0, P.shape[0], _NUM_CHUNK)
-        ]
-        if parts:
-            q = np.concatenate([p[0] for p in parts], axis=0)
-            valid = np.concatenate([p[1] for p in parts], axis=0)
-        else:
-            q = np.zeros((0, int(max_branches), n))
-            valid = np.zeros((0, int(max_branches)), dtype=bool)
+        q, valid = _numerical_all(
+            robot, int(i), P, n_starts, seed, q_start, int(max_branches), tol, max_iter
+        )
     if single:
         return LegIKResult(q[0], valid[0])
     return LegIKResult(q, valid)
+
+
+def _numerical_all(
+    robot: Robot,
+    i: int,
+    P: Array,
+    n_starts: int,
+    seed: int,
+    q_start: ArrayLike | None,
+    max_branches: int,
+    tol: float,
+    max_iter: int,
+) -> tuple[Array, NDArray[np.bool_]]:
+    """``leg_ik``'s numerical path: every start (defaults and ``q_start``), in chunks.
+
+    Returns ``q`` (P, max_branches, n_i) and ``valid`` (P, max_branches).
+    """
+    n = len(robot.legs[i].dyads)
+    starts = _default_starts(robot, i, n_starts, seed)
+    starts = np.broadcast_to(starts, (P.shape[0], *starts.shape))
+    if q_start is not None:
+        qs = np.asarray(q_start, dtype=float)
+        if qs.ndim == 2:
+            qs = np.broadcast_to(qs, (P.shape[0], *qs.shape))
+        if qs.ndim != 3 or qs.shape[0] != P.shape[0] or qs.shape[2] != n:
+            raise ValueError(
+                f"q_start: shape must be (K, {n}) or ({P.shape[0]}, K, {n}), "
+                f"got {np.shape(q_start)}"
+            )
+        if not np.all(np.isfinite(qs)):
+            raise ValueError("q_start: contains NaN or inf")
+        starts = np.concatenate([qs, starts], axis=1)
+    # in chunks: the solver works on P x n_starts chains at once
+    parts = [
+        _numerical(
+            robot,
+            i,
+            P[a : a + _NUM_CHUNK],
+            starts[a : a + _NUM_CHUNK],
+            max_branches,
+            tol,
+            max_iter,
+        )
+        for a in range(0, P.shape[0], _NUM_CHUNK)
+    ]
+    if parts:
+        q = np.concatenate([p[0] for p in parts], axis=0)
+        valid = np.concatenate([p[1] for p in parts], axis=0)
+    else:
+        q = np.zeros((0, max_branches, n))
+        valid = np.zeros((0, max_branches), dtype=bool)
+    return q, valid
 
 
 def _closed_exists(cl: _ClosedLeg, P: Array) -> NDArray[np.bool_]:

@@ -385,6 +385,19 @@ def section(
     return Section(float(z), x, y, inside.reshape(nx, ny), legs.reshape(nx, ny, robot.n_legs), cell)
 
 
+def _section_heights(ws: Workspace, section_z: ArrayLike | None) -> Array:
+    """The heights of ``render_png``'s sections: given, or four levels through the inside."""
+    if section_z is not None:
+        zs = np.atleast_1d(np.asarray(section_z, dtype=float))
+        if zs.ndim != 1 or not np.all(np.isfinite(zs)):
+            raise ValueError("section_z: must be a finite 1-D list of heights")
+        return zs
+    pts = ws.inside_points
+    if pts.shape[0]:
+        return np.linspace(pts[:, 2].min(), pts[:, 2].max(), 6)[1:-1]
+    return np.linspace(ws.lo[2], ws.hi[2], 6)[1:-1]
+
+
 def render_png(
     ws: Workspace,
     section_z: ArrayLike | None = None,
@@ -419,15 +432,7 @@ def render_png(
     from matplotlib.figure import Figure
 
     pts = ws.inside_points
-    if section_z is None:
-        if pts.shape[0]:
-            zs = np.linspace(pts[:, 2].min(), pts[:, 2].max(), 6)[1:-1]
-        else:
-            zs = np.linspace(ws.lo[2], ws.hi[2], 6)[1:-1]
-    else:
-        zs = np.atleast_1d(np.asarray(section_z, dtype=float))
-        if zs.ndim != 1 or not np.all(np.isfinite(zs)):
-            raise ValueError("section_z: must be a finite 1-D list of heights")
+    zs = _section_heights(ws, section_z)
     ns = len(zs)
     ncol = max(1, int(np.ceil(np.sqrt(ns))))
     nrow = max(1, int(np.ceil(ns / ncol)))

@@ -215,93 +215,98 @@ def allowed_methods(request: Request) -> list[str]:
     return sorted(methods, key=lambda m: (order.index(m) if m in order else len(order), m))
 
 
+async def _on_problem(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, Problem)
+    return problem_response(exc, request)
+
+
+async def _on_validation(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    errors = [
+        {"field": _loc_to_field(e.get("loc", ())), "reason": str(e.get("msg", "invalid"))}
+        for e in exc.errors()
+    ]
+    if not errors:
+        errors = [{"field": "body", "reason": "invalid request"}]
+    return problem_response(invalid_many(errors), request)
+
+
+async def _on_http(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    problem = getattr(exc, "problem", None)  # service.common.routing.BodyProblem
+    if isinstance(problem, Problem):
+        return problem_response(problem, request)
+    title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "HTTP error")
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405:
+        # the router answers from the first route whose path matches: list the methods
+        # of every route of this path
+        allowed = allowed_methods(request)
+        headers["Allow"] = ", ".join(allowed)
+        detail = f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"
+    else:
+        detail = str(exc.detail)
+    return problem_response(
+        Problem(
+            exc.status_code,
+            title,
+            detail,
+            slug=title.lower().replace(" ", "-"),
+            headers=headers,
+        ),
+        request,
+    )
+
+
+async def _on_data_error(request: Request, exc: Exception) -> Response:
+    # a backstop: the views bound ids, numbers and text, so this is a missed check
+    log.warning("database refused a value: %s", exc, extra={"path": request.url.path})
+    return problem_response(
+        Problem(
+            422,
+            "Invalid input",
+            "a value is out of range or not storable",
+            slug="invalid-input",
+            errors=[{"field": "body", "reason": "a value is out of range or not storable"}],
+        ),
+        request,
+    )
+
+
+async def _on_db_error(request: Request, exc: Exception) -> Response:
+    if db_connection_lost(exc):
+        # the engine invalidated the connection (service.db: handle_error), so the
+        # pool reconnects; the client retries after Retry-After
+        log.warning(
+            "database connection lost: %s",
+            str(exc).partition("\n")[0],
+            extra={"path": request.url.path},
+        )
+        return problem_response(db_unavailable(), request)
+    return await _on_error(request, exc)
+
+
+async def _on_error(request: Request, exc: Exception) -> Response:
+    if db_connection_lost(exc):  # a raw DBAPI error (not wrapped by SQLAlchemy)
+        return await _on_db_error(request, exc)
+    log.exception("unhandled error", extra={"path": request.url.path})
+    return problem_response(
+        Problem(500, "Internal server error", "an unexpected error occurred; see the logs"),
+        request,
+    )
+
+
 def install_handlers(app: FastAPI) -> None:
     """Render every error as problem+json."""
-
-    async def on_problem(request: Request, exc: Exception) -> Response:
-        assert isinstance(exc, Problem)
-        return problem_response(exc, request)
-
-    async def on_validation(request: Request, exc: Exception) -> Response:
-        assert isinstance(exc, RequestValidationError)
-        errors = [
-            {"field": _loc_to_field(e.get("loc", ())), "reason": str(e.get("msg", "invalid"))}
-            for e in exc.errors()
-        ]
-        if not errors:
-            errors = [{"field": "body", "reason": "invalid request"}]
-        return problem_response(invalid_many(errors), request)
-
-    async def on_http(request: Request, exc: Exception) -> Response:
-        assert isinstance(exc, StarletteHTTPException)
-        problem = getattr(exc, "problem", None)  # service.common.routing.BodyProblem
-        if isinstance(problem, Problem):
-            return problem_response(problem, request)
-        title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "HTTP error")
-        headers = dict(exc.headers or {})
-        if exc.status_code == 405:
-            # the router answers from the first route whose path matches: list the methods
-            # of every route of this path
-            allowed = allowed_methods(request)
-            headers["Allow"] = ", ".join(allowed)
-            detail = f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"
-        else:
-            detail = str(exc.detail)
-        return problem_response(
-            Problem(
-                exc.status_code,
-                title,
-                detail,
-                slug=title.lower().replace(" ", "-"),
-                headers=headers,
-            ),
-            request,
-        )
-
-    async def on_data_error(request: Request, exc: Exception) -> Response:
-        # a backstop: the views bound ids, numbers and text, so this is a missed check
-        log.warning("database refused a value: %s", exc, extra={"path": request.url.path})
-        return problem_response(
-            Problem(
-                422,
-                "Invalid input",
-                "a value is out of range or not storable",
-                slug="invalid-input",
-                errors=[{"field": "body", "reason": "a value is out of range or not storable"}],
-            ),
-            request,
-        )
-
-    async def on_db_error(request: Request, exc: Exception) -> Response:
-        if db_connection_lost(exc):
-            # the engine invalidated the connection (service.db: handle_error), so the
-            # pool reconnects; the client retries after Retry-After
-            log.warning(
-                "database connection lost: %s",
-                str(exc).partition("\n")[0],
-                extra={"path": request.url.path},
-            )
-            return problem_response(db_unavailable(), request)
-        return await on_error(request, exc)
-
-    async def on_error(request: Request, exc: Exception) -> Response:
-        if db_connection_lost(exc):  # a raw DBAPI error (not wrapped by SQLAlchemy)
-            return await on_db_error(request, exc)
-        log.exception("unhandled error", extra={"path": request.url.path})
-        return problem_response(
-            Problem(500, "Internal server error", "an unexpected error occurred; see the logs"),
-            request,
-        )
-
-    app.add_exception_handler(Problem, on_problem)
-    app.add_exception_handler(RequestValidationError, on_validation)
-    app.add_exception_handler(StarletteHTTPException, on_http)
-    app.add_exception_handler(DataError, on_data_error)
-    app.add_exception_handler(DBAPIError, on_db_error)
+    app.add_exception_handler(Problem, _on_problem)
+    app.add_exception_handler(RequestValidationError, _on_validation)
+    app.add_exception_handler(StarletteHTTPException, _on_http)
+    app.add_exception_handler(DataError, _on_data_error)
+    app.add_exception_handler(DBAPIError, _on_db_error)
     try:  # a raw driver error that escaped SQLAlchemy's wrapping
         import psycopg
     except ImportError:  # pragma: no cover - SQLite-only install
         pass
     else:
-        app.add_exception_handler(psycopg.Error, on_db_error)
-    app.add_exception_handler(Exception, on_error)
+        app.add_exception_handler(psycopg.Error, _on_db_error)
+    app.add_exception_handler(Exception, _on_error)

@@ -40,6 +40,22 @@ def _positive(v: Sequence[float]) -> list[float]:
     return [max(float(x), 1e-16) for x in v]
 
 
+def _convergence_axis(
+    ax: Any, thesis: Sequence[float], ylabel: str, title: str, small: bool = False
+) -> None:
+    """A per-iteration panel: the thesis's printed values over parcal's, on a log axis."""
+    ax.plot(range(len(thesis)), _positive(thesis), **THESIS_STYLE)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    if small:
+        ax.set_title(title, fontsize=9)
+    else:
+        ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7 if small else 8)
+
+
 def _fig_per_pose(st: Study, cond: str, title: str) -> plt.Figure:
     data = st.per_pose[cond]
     before = np.asarray(data["before"])
@@ -82,14 +98,7 @@ def _fig_convergence_leg(st: Study) -> plt.Figure:
                 color=METHOD_COLORS[method],
                 label=f"parcal {method} ({n} poses)",
             )
-        th = THESIS[key]
-        ax.plot(range(len(th)), _positive(th), **THESIS_STYLE)
-        ax.set_yscale("log")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel("mean leg-end distance error (mm), eq. 5.34")
-        ax.set_title(tag)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        _convergence_axis(ax, THESIS[key], "mean leg-end distance error (mm), eq. 5.34", tag)
     fig.suptitle("Fig. 6.5: linear model (i), convergence per iteration (nonlinear for reference)")
     fig.tight_layout()
     return fig
@@ -112,14 +121,7 @@ def _fig_convergence_residue(st: Study) -> plt.Figure:
                 color=METHOD_COLORS["linear-residue"],
                 label=f"parcal linear-residue, rms ({run['poses']} poses)",
             )
-        th = THESIS[key]
-        ax.plot(range(len(th)), _positive(th), **THESIS_STYLE)
-        ax.set_yscale("log")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel("passive-joint residue (rad), eq. 5.49")
-        ax.set_title(tag)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        _convergence_axis(ax, THESIS[key], "passive-joint residue (rad), eq. 5.49", tag)
     fig.suptitle("Fig. 6.7: linear model (ii), convergence per iteration")
     fig.tight_layout()
     return fig
@@ -210,14 +212,8 @@ def _fig_ee_convergence(st: Study) -> plt.Figure:
             ax = axes[row, col]
             h = run[hk]
             ax.plot(range(len(h)), _positive(h), "o-", ms=3, label=f"parcal ({n} poses)")
-            th = THESIS[tk]
-            ax.plot(range(len(th)), _positive(th), **THESIS_STYLE)
-            ax.set_yscale("log")
-            ax.set_xlabel("iteration")
-            ax.set_ylabel(f"quantified {ylab}")
-            ax.set_title(f"({'a' if cond == 'ideal' else 'b'}) {cond}", fontsize=9)
-            ax.grid(True, which="both", alpha=0.3)
-            ax.legend(fontsize=7)
+            title = f"({'a' if cond == 'ideal' else 'b'}) {cond}"
+            _convergence_axis(ax, THESIS[tk], f"quantified {ylab}", title, small=True)
     fig.suptitle(
         "Fig. 6.9: end-effector calibration convergence "
         "(orientation = eq. 5.61 as printed, sqrt(2) x angle)"

@@ -261,15 +261,19 @@ def _pair_max(st: Study, cond: str, which: str) -> float:
     return float(np.abs(np.asarray(st.per_pose[cond][which])).max())
 
 
+def _head(title: str, text: str) -> list[str]:
+    """A section's first lines: its heading and the paragraph that opens it."""
+    return [title, "", text, ""]
+
+
 def _section_fig6_3_4(st: Study) -> list[str]:
-    L = ["## Figs. 6.3 and 6.4: nonlinear model, leg-end distance errors per pose", ""]
-    L.append(
+    L = _head(
+        "## Figs. 6.3 and 6.4: nonlinear model, leg-end distance errors per pose",
         "**Thesis** (section 6.1.1, 60 poses): ideal data, 'the kinematic errors are reduced "
         "by at least two orders of magnitude, i.e., from about 20mm to less than 0.15mm for "
         "each set of leg-end error'; with encoder noise 'from about 25mm to 0.5mm'. The plots' "
-        "axes run to +-30 mm per leg pair and +-60 mm for the total."
+        "axes run to +-30 mm per leg pair and +-60 mm for the total.",
     )
-    L.append("")
     rows = []
     for cond in ("ideal", "noisy"):
         if cond not in st.per_pose:
@@ -321,14 +325,13 @@ def _section_fig6_3_4(st: Study) -> list[str]:
 
 
 def _section_fig6_5(st: Study) -> list[str]:
-    L = ["## Fig. 6.5: linear model (i), convergence per iteration", ""]
-    L.append(
+    L = _head(
+        "## Fig. 6.5: linear model (i), convergence per iteration",
         "**Thesis** (section 6.1.2, 120 poses): ideal 'reduced from about 29.538mm to nearly "
         "0mm within 4 iterations'; with noise 'reduced from 29.48mm to 0.469mm after 3 "
         "iterations and stabilized beyond that'. Value labels of Fig. 6.5: (a) "
-        f"{_q(THESIS['fig6_5a'])} mm; (b) {_q(THESIS['fig6_5b'])} mm."
+        f"{_q(THESIS['fig6_5a'])} mm; (b) {_q(THESIS['fig6_5b'])} mm.",
     )
-    L.append("")
     rows = []
     for m in ("linear-distance", "nonlinear"):
         for cond, key in (("ideal", "fig6_5a"), ("noisy", "fig6_5b")):
@@ -399,14 +402,13 @@ def _pose_rows(st: Study, method: str, keys: Sequence[tuple[str, str]]) -> list[
 
 def _section_fig6_6(st: Study) -> list[str]:
     cfg = st.config
-    L = ["## Fig. 6.6: linear model (i), error against the number of poses", ""]
-    L.append(
+    L = _head(
+        "## Fig. 6.6: linear model (i), error against the number of poses",
         "**Thesis**: 'the magnitude of the average leg-end distance error decreases with the "
         "increase of the measurement poses ... about 50 measurement poses are required for the "
         "calibration results to be stabilized'. The curve's values are not printed; its axes "
-        "run from 0.25 to 2 mm and from 20 to 120 poses; the check uses 120 arbitrary points."
+        "run from 0.25 to 2 mm and from 20 to 120 poses; the check uses 120 arbitrary points.",
     )
-    L.append("")
     keys = [("val_leg_mm", "held-out, noisy (mm)"), ("clean_leg_mm", "held-out, noise-free (mm)")]
     for m in cfg.methods:
         L.append(f"parcal `{m}`, mean (min-max) over seeds {list(cfg.seeds)}:")
@@ -444,14 +446,13 @@ def _section_fig6_6(st: Study) -> list[str]:
 
 
 def _section_fig6_7(st: Study) -> list[str]:
-    L = ["## Fig. 6.7: linear model (ii), convergence per iteration", ""]
-    L.append(
+    L = _head(
+        "## Fig. 6.7: linear model (ii), convergence per iteration",
         "**Thesis** (section 6.1.3): ideal 'full recovery of the passive joint angles' "
         "measurement residue'; noisy 'reduces by more than one order from 0.062rad to "
         f"0.00142rad'. Value labels: (a) {_q(THESIS['fig6_7a'])} rad; (b) "
-        f"{_q(THESIS['fig6_7b'])} rad ('Average Measurement Residue')."
+        f"{_q(THESIS['fig6_7b'])} rad ('Average Measurement Residue').",
     )
-    L.append("")
     rows = []
     for cond, key in (("ideal", "fig6_7a"), ("noisy", "fig6_7b")):
         run = st.convergence.get(f"linear-residue/{cond}")
@@ -491,14 +492,13 @@ def _section_fig6_7(st: Study) -> list[str]:
 
 def _section_fig6_8(st: Study) -> list[str]:
     cfg = st.config
-    L = ["## Fig. 6.8: linear model (ii), error against the number of poses", ""]
-    L.append(
+    L = _head(
+        "## Fig. 6.8: linear model (ii), error against the number of poses",
         "**Thesis**: 'about 50 measurement poses are adequate for the calibration result to "
         "stabilize. This is in line with the lower bound found using the previous calibration "
         "model.' (The caption says leg-end distance errors, the text residue; the axes are "
-        "those of Fig. 6.6, 0.25-2 over 20-120 poses; no values are printed.)"
+        "those of Fig. 6.6, 0.25-2 over 20-120 poses; no values are printed.)",
     )
-    L.append("")
     m = "linear-residue" if "linear-residue" in st.pose_study else next(iter(st.pose_study))
     keys = [
         ("val_residue_rms", "held-out rms residue, noisy (rad)"),
@@ -543,16 +543,15 @@ def _section_fig6_8(st: Study) -> list[str]:
 def _section_fig6_9(st: Study) -> list[str]:
     cfg = st.config
     e_i, e_n = st.ee["ideal"], st.ee["noisy"]
-    L = ["## Fig. 6.9: end-effector calibration convergence", ""]
-    L.append(
+    L = _head(
+        "## Fig. 6.9: end-effector calibration convergence",
         "**Thesis** (section 6.1.4): ideal, 3 poses, 'all the preset kinematic errors are fully "
         "recovered' (Table 6.2) and the deviations 'decreased from the initial magnitude of "
         "24.275 mm and 0.0142 radians to approximately zero within three iterations'. Value "
         f"labels: (a) orientation {_q(THESIS['fig6_9a_rot'])} rad, position "
         f"{_q(THESIS['fig6_9a_pos'])} mm; (b) with eq. 6.1 noise, orientation "
-        f"{_q(THESIS['fig6_9b_rot'])} rad, position {_q(THESIS['fig6_9b_pos'])} mm."
+        f"{_q(THESIS['fig6_9b_rot'])} rad, position {_q(THESIS['fig6_9b_pos'])} mm.",
     )
-    L.append("")
     rows = [
         [
             f"ideal, {cfg.ee_ideal_poses} poses",
@@ -626,17 +625,16 @@ def _section_fig6_9(st: Study) -> list[str]:
 
 def _section_fig6_10(st: Study) -> list[str]:
     cfg = st.config
-    L = ["## Fig. 6.10: end-effector deviation against the number of poses", ""]
-    L.append(
+    L = _head(
+        "## Fig. 6.10: end-effector deviation against the number of poses",
         "**Thesis**: 'two groups of 50 simulated end-effector's poses are employed. One group is "
         "used to calibrate the robot, while the other group is used to verify the results ... "
         "the lower bound where the quantified orientation and position deviations becomes "
         "stable is when the number of poses used for the calibration is greater than 10 ... "
         "the stable quantified orientation and position deviations are in the same order of "
         "magnitude as that of the injected noise.' Axes: 0.001-0.005 rad and 1-6 mm over "
-        "10-50 poses; no values are printed."
+        "10-50 poses; no values are printed.",
     )
-    L.append("")
     rows = []
     for n, rs in st.ee_pose_study.items():
         ro, po, ra = stats(rs, "rot_frob"), stats(rs, "pos_mm"), stats(rs, "rot_rad")
@@ -694,14 +692,13 @@ def _section_fig6_10(st: Study) -> list[str]:
 
 
 def _section_validation(st: Study) -> list[str]:
-    L = ["## Held-out validation of the self-calibration models", ""]
-    L.append(
+    L = _head(
+        "## Held-out validation of the self-calibration models",
         f"Each model calibrated on its data set (noisy: +-{_g(st.config.encoder_noise)} rad), "
         f"scored on the same {st.config.validation_poses} held-out poses (seed "
         f"{1000 + st.config.seed}). The thesis reports no held-out numbers for the simulation "
-        "beyond 'a large number (120) of arbitrary points are used for checking the results'."
+        "beyond 'a large number (120) of arbitrary points are used for checking the results'.",
     )
-    L.append("")
     rows = []
     for key, run in st.convergence.items():
         rows.append(
@@ -749,14 +746,13 @@ def _section_validation(st: Study) -> list[str]:
 
 def _section_sensitivity(st: Study) -> list[str]:
     cfg = st.config
-    L = ["## Sensitivity to the unknown pose distribution", ""]
-    L.append(
+    L = _head(
+        "## Sensitivity to the unknown pose distribution",
         "The thesis does not say how its poses were drawn. To show how much that matters, "
         f"the linear model (i) data set ({cfg.linear_poses} poses, seed {cfg.seed}, "
         f"+-{_g(cfg.encoder_noise)} rad encoder noise) is drawn again with the sampling box "
-        "around home scaled (1 = the default box of the set-up)."
+        "around home scaled (1 = the default box of the set-up).",
     )
-    L.append("")
     rows = []
     for r in st.sensitivity:
         if "before_leg_mm" not in r:
@@ -914,13 +910,12 @@ def _section_beyond(st: Study) -> list[str]:
 
 
 def _section_timings(st: Study) -> list[str]:
-    L = ["## Identification timings", ""]
-    L.append(
+    L = _head(
+        "## Identification timings",
         f"**Thesis** (section 6.2, for the experiment, not the simulation): nonlinear "
         f"{THESIS['timing_nonlinear']}; linear {THESIS['timing_linear']}. No timing is given "
-        "for the simulation study."
+        "for the simulation study.",
     )
-    L.append("")
     rows = []
     for key, run in st.convergence.items():
         rows.append(

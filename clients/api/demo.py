@@ -56,23 +56,16 @@ class ControllerSimHandle:
 @contextlib.contextmanager
 def controller_sim(socket_path: str | Path) -> Iterator[ControllerSimHandle]:
     """Run the thesis controller simulator (true robot with the thesis errors) on a socket."""
-    from devices.powercube.controller_sim import ControllerSim
+    from clients.api.device_cmds import start_controller_at_home
     from devices.powercube.hub import HubBus, HubServer
-    from devices.powercube.sim import home_joints, thesis_true_robot
+    from devices.powercube.sim import thesis_true_robot
     from kinematics.examples import thesis_robot
 
     nominal = thesis_robot()
     true = thesis_true_robot(nominal)
-    home = home_joints(nominal)
     hub = HubServer(str(socket_path), None).start()
     bus = HubBus(hub.address)
-    ctl = ControllerSim(
-        bus,
-        true,
-        nominal,
-        q_act0=home[nominal.actuated_mask],
-        q_passive0=home[nominal.passive_mask],
-    ).start()
+    ctl = start_controller_at_home(bus, true, nominal)
     h = ControllerSimHandle(str(socket_path), f"hub://{socket_path}", ctl, hub, bus)
     try:
         yield h

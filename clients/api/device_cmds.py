@@ -34,10 +34,79 @@ def _true_robot(nominal: Any, errors: str | None) -> Any:
         fail(f"--errors thesis: does not fit this robot: {exc}")
 
 
-def _home(robot: Any) -> Any:
+def start_controller_at_home(bus: Any, true: Any, nominal: Any, **kwargs: Any) -> Any:
+    """A started :class:`~devices.powercube.controller_sim.ControllerSim` of ``true``.
+
+    Its joints start at ``nominal``'s home pose; ``kwargs`` go to the simulator
+    (e.g. ``on_activate``). Raises ``ValueError`` for a robot it cannot drive.
+    """
+    from devices.powercube.controller_sim import ControllerSim
     from devices.powercube.sim import home_joints
 
-    return home_joints(robot)
+    home = home_joints(nominal)
+    return ControllerSim(
+        bus,
+        true,
+        nominal,
+        q_act0=home[nominal.actuated_mask],
+        q_passive0=home[nominal.passive_mask],
+        **kwargs,
+    ).start()
+
+
+def _link_faults(loss: float, corrupt: float, duplicate: float, delay_ms: float, seed: int) -> Any:
+    """The hub's link faults from the command's options; ``None`` without any."""
+    from devices.powercube.faults import FaultConfig
+
+    if not (0.0 <= delay_ms <= 10_000.0):
+        raise ValueError(f"--delay-ms: {delay_ms} is outside 0..10000")
+    if not (loss or corrupt or duplicate or delay_ms):
+        return None
+    d = delay_ms / 1000.0
+    return FaultConfig(
+        drop=loss,
+        corrupt=corrupt,
+        duplicate=duplicate,
+        delay=1.0 if d else 0.0,
+        delay_range=(d, d),
+        seed=seed,
+    )
+
+
+def _fault_note(faults: Any, delay_ms: float) -> str:
+    """The link faults as the ready line shows them."""
+    return (
+        f"loss {faults.drop:g}, corrupt {faults.corrupt:g}, duplicate {faults.duplicate:g}, "
+        f"delay {delay_ms:g} ms, seed {faults.seed}"
+    )
+
+
+def _nominal_robot(robot_path: Path | None) -> Any:
+    """The robot of ``--robot`` (a parcal.robot/1 file), or the thesis robot."""
+    from kinematics.examples import thesis_robot
+    from kinematics.io import load_robot
+    from kinematics.validation import ModelValidationError
+
+    if robot_path is None:
+        return thesis_robot()
+    doc = read_json(robot_path)
+    try:
+        return load_robot(doc)
+    except ModelValidationError as exc:
+        fail(f"{robot_path}: {exc}")
+
+
+def _wait_for_stop_signal() -> None:
+    """Block until SIGTERM or SIGINT."""
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    while not stop.wait(0.2):
+        pass
 
 
 def _activation_logger(path: Path) -> Any:
@@ -100,82 +169,41 @@ def controller_sim(
     every frame it forwards, in both directions (see docs/powercube.md).
     """
     from devices.powercube.bitrate import check_bitrate
-    from devices.powercube.controller_sim import ControllerSim
-    from devices.powercube.faults import FaultConfig
     from devices.powercube.hub import HubBus, HubServer, parse_address
-    from kinematics.examples import thesis_robot
 
-    faults: FaultConfig | None = None
     try:
         address = parse_address(socket_path, port)
         if bitrate is not None:
             check_bitrate(bitrate)
-        if not (0.0 <= delay_ms <= 10_000.0):
-            raise ValueError(f"--delay-ms: {delay_ms} is outside 0..10000")
-        if loss or corrupt or duplicate or delay_ms:
-            d = delay_ms / 1000.0
-            faults = FaultConfig(
-                drop=loss,
-                corrupt=corrupt,
-                duplicate=duplicate,
-                delay=1.0 if d else 0.0,
-                delay_range=(d, d),
-                seed=fault_seed,
-            )
+        faults = _link_faults(loss, corrupt, duplicate, delay_ms, fault_seed)
     except ValueError as exc:
         fail(str(exc).replace("faults.drop", "--loss").replace("faults.", "--"))
-    if robot_path is None:
-        nominal = thesis_robot()
-    else:
-        from kinematics.io import load_robot
-        from kinematics.validation import ModelValidationError
-
-        doc = read_json(robot_path)
-        try:
-            nominal = load_robot(doc)
-        except ModelValidationError as exc:
-            fail(f"{robot_path}: {exc}")
+    nominal = _nominal_robot(robot_path)
     true = _true_robot(nominal, errors)
-    home = _home(nominal)
     try:
         hub = HubServer(address, bitrate, faults).start()
     except OSError as exc:
         fail(f"{address}: cannot listen: {exc.strerror or exc}")
     bus = HubBus(hub.address)
     try:
-        ctl = ControllerSim(
+        ctl = start_controller_at_home(
             bus,
             true,
             nominal,
-            q_act0=home[nominal.actuated_mask],
-            q_passive0=home[nominal.passive_mask],
             on_activate=None if activation_log is None else _activation_logger(activation_log),
-        ).start()
+        )
     except ValueError as exc:
         hub.stop()
         fail(f"robot: {exc}")
-    stop = threading.Event()
-
-    def _on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
     where = hub.address if isinstance(hub.address, str) else f"127.0.0.1:{hub.address[1]}"
     n_act = len(ctl.module_ids)
-    link = ""
-    if faults is not None:
-        link = (
-            f"; link faults: loss {loss:g}, corrupt {corrupt:g}, duplicate {duplicate:g}, "
-            f"delay {delay_ms:g} ms, seed {fault_seed}"
-        )
+    link = "" if faults is None else f"; link faults: {_fault_note(faults, delay_ms)}"
     print(
         f"parcal controller-sim: ready on {where} (bitrate {bitrate or 'unlimited'}, "
         f"{n_act} modules, {nominal.n_joints - n_act} encoders{link})",
         flush=True,
     )
-    while not stop.wait(0.2):
-        pass
+    _wait_for_stop_signal()
     ctl.stop()
     bus.shutdown()
     hub.stop()

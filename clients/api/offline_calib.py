@@ -117,6 +117,36 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def _noise_model(noise: str, actuated_noise: str, cmm_noise: str) -> Any:
+    """The :class:`~calibration.simulation.NoiseModel` of ``simulate``'s noise options."""
+    from calibration.simulation import NoiseModel
+
+    return NoiseModel(
+        passive=_noise(noise, "--noise"),
+        actuated=_noise(actuated_noise, "--actuated-noise"),
+        cmm_position=_cmm_noise(cmm_noise)[0],
+        cmm_orientation=_cmm_noise(cmm_noise)[1],
+    )
+
+
+def _session_plan(
+    poses: int, sessions: int, validation_poses: int, seed: int
+) -> list[tuple[str, int, int]]:
+    """``(file name, poses, seed)`` of each session ``simulate`` writes (counts checked)."""
+    for name, v, lo in (("--poses", poses, 1), ("--sessions", sessions, 1)):
+        if v < lo:
+            fail(f"{name}: {v} must be >= {lo}")
+    if validation_poses < 0:
+        fail(f"--validation-poses: {validation_poses} must be >= 0")
+    plan = [
+        (f"session_{k + 1}.json" if sessions > 1 else "session.json", poses, seed + 1 + k)
+        for k in range(sessions)
+    ]
+    if validation_poses:
+        plan.append(("validation.json", validation_poses, seed + 1001))
+    return plan
+
+
 # ----------------------------------------------------------------- commands
 def simulate(
     robot_path: Annotated[Path, typer.Argument(metavar="ROBOT.json", help="Nominal robot.")],
@@ -152,7 +182,6 @@ def simulate(
 ) -> None:
     """Simulate measurement sessions on a virtual robot with kinematic errors."""
     from calibration.simulation import (
-        NoiseModel,
         default_home,
         make_true_robot,
         simulate_session,
@@ -161,30 +190,15 @@ def simulate(
 
     if kind not in KINDS:
         fail(f"--kind: {kind!r} must be one of {', '.join(KINDS)}")
-    for name, v, lo in (("--poses", poses, 1), ("--sessions", sessions, 1)):
-        if v < lo:
-            fail(f"{name}: {v} must be >= {lo}")
-    if validation_poses < 0:
-        fail(f"--validation-poses: {validation_poses} must be >= 0")
+    plan = _session_plan(poses, sessions, validation_poses, seed)
     nominal = _load_robot(robot_path)
-    model = NoiseModel(
-        passive=_noise(noise, "--noise"),
-        actuated=_noise(actuated_noise, "--actuated-noise"),
-        cmm_position=_cmm_noise(cmm_noise)[0],
-        cmm_orientation=_cmm_noise(cmm_noise)[1],
-    )
+    model = _noise_model(noise, actuated_noise, cmm_noise)
     err = _errors(errors, nominal, seed)
     true = make_true_robot(nominal, err)
     try:
         home = default_home(true)
     except ValueError as exc:
         fail(f"{robot_path}: {exc}")
-    plan = [
-        (f"session_{k + 1}.json" if sessions > 1 else "session.json", poses, seed + 1 + k)
-        for k in range(sessions)
-    ]
-    if validation_poses:
-        plan.append(("validation.json", validation_poses, seed + 1001))
     truth = truth_document(nominal, true, err)
     truth["seed"] = seed
     truth["errors_spec"] = errors

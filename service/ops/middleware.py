@@ -85,6 +85,79 @@ def _problem_408(timeout: float, rid: str) -> bytes:
     ).encode()
 
 
+def _request_id(scope: Scope) -> str:
+    """The client's ``X-Request-ID`` (at most 64 characters), or a new random one."""
+    for k, v in scope.get("headers", ()):
+        if k == b"x-request-id":
+            rid = v.decode("latin-1")[:64]
+            if rid:
+                return rid
+            break
+    return uuid.uuid4().hex[:16]
+
+
+def _declared_body(scope: Scope, max_body: int) -> tuple[bool, bool]:
+    """``(has_body, too_big)`` from the request's headers.
+
+    Only a declared body (``Transfer-Encoding`` or a non-zero ``Content-Length``)
+    is read against the deadline; a ``Content-Length`` above ``max_body`` is
+    refused at once. An unreadable ``Content-Length`` counts as a body of
+    unknown size (read and counted).
+    """
+    has_body = False
+    for k, v in scope.get("headers", ()):
+        if k == b"transfer-encoding":
+            has_body = True
+        elif k == b"content-length":
+            try:
+                if int(v) > max_body:
+                    return True, True
+                has_body = has_body or int(v) > 0
+            except ValueError:
+                has_body = True
+    return has_body, False
+
+
+class _BodyReader:
+    """The ASGI ``receive`` of one request, counting body bytes against a size and a deadline.
+
+    Raises :class:`_TooLarge` past ``limit`` bytes and :class:`_BodyTimeout` when
+    the body has not arrived ``timeout`` seconds after the request started; the
+    flags stay set so that the middleware answers 413 / 408 even when the app
+    catches the exception.
+    """
+
+    def __init__(self, receive: Any, limit: int, timeout: float, has_body: bool) -> None:
+        self._receive = receive
+        self._limit = limit
+        self._deadline = time.monotonic() + timeout
+        self._seen = 0
+        self._done = not has_body
+        self.too_large = False
+        self.timed_out = False
+
+    async def receive(self) -> Any:
+        if self._done:  # no body, or all of it (e.g. waiting for http.disconnect)
+            return await self._receive()
+        try:
+            msg = await asyncio.wait_for(
+                self._receive(), max(self._deadline - time.monotonic(), 0.0)
+            )
+        except TimeoutError:
+            self.timed_out = True
+            raise _BodyTimeout() from None
+        if msg["type"] == "http.request":
+            self._seen += len(msg.get("body", b""))
+            if self._seen > self._limit:
+                self.too_large = True
+                raise _TooLarge()
+            if not msg.get("more_body", False):
+                self._done = True
+        else:
+            self._done = True
+        return msg
+
+
 #: Headers on every response. The API serves JSON (and PNG, CSV, SSE): nothing on it may
 #: load, run or frame anything.
 SECURITY_HEADERS: tuple[tuple[bytes, bytes], ...] = (
@@ -155,13 +228,7 @@ class RequestMiddleware:
             await self.app(scope, receive, send)
             return
         t0 = time.perf_counter()
-        rid = ""
-        for k, v in scope.get("headers", ()):
-            if k == b"x-request-id":
-                rid = v.decode("latin-1")[:64]
-                break
-        if not rid:
-            rid = uuid.uuid4().hex[:16]
+        rid = _request_id(scope)
         scope.setdefault("state", {})["request_id"] = rid
         rid_header = (b"x-request-id", rid.encode("latin-1"))
         status = 500
@@ -169,53 +236,15 @@ class RequestMiddleware:
         console = is_console_path(scope.get("path", ""))
         extra_headers = [rid_header, *(self._console_headers if console else self._api_headers)]
 
-        has_body = False  # only a declared body is read against the deadline
-        for k, v in scope.get("headers", ()):
-            if k == b"transfer-encoding":
-                has_body = True
-            elif k == b"content-length":
-                try:
-                    too_big = int(v) > self.max_body
-                    has_body = has_body or int(v) > 0
-                except ValueError:
-                    too_big = False
-                    has_body = True
-                if too_big:
-                    await self._send_error(
-                        send, 413, _problem_413(self.max_body, rid), extra_headers
-                    )
-                    self._observe(scope, 413, t0, rid)
-                    return
-
-        seen = 0
-        limit = self.max_body
-        too_large = False
-        timed_out = False
-        body_done = not has_body
-        deadline = time.monotonic() + self.body_timeout
-
-        async def limited_receive() -> Any:
-            nonlocal seen, too_large, timed_out, body_done
-            if body_done:  # no body, or all of it (e.g. waiting for http.disconnect)
-                return await receive()
-            try:
-                msg = await asyncio.wait_for(receive(), max(deadline - time.monotonic(), 0.0))
-            except TimeoutError:
-                timed_out = True
-                raise _BodyTimeout() from None
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > limit:
-                    too_large = True
-                    raise _TooLarge()
-                if not msg.get("more_body", False):
-                    body_done = True
-            else:
-                body_done = True
-            return msg
+        has_body, too_big = _declared_body(scope, self.max_body)
+        if too_big:  # refused before a byte of the body is read
+            await self._send_error(send, 413, _problem_413(self.max_body, rid), extra_headers)
+            self._observe(scope, 413, t0, rid)
+            return
+        body = _BodyReader(receive, self.max_body, self.body_timeout, has_body)
 
         async def send_error() -> None:
-            if too_large:
+            if body.too_large:
                 await self._send_error(send, 413, _problem_413(self.max_body, rid), extra_headers)
             else:
                 await self._send_error(
@@ -226,7 +255,7 @@ class RequestMiddleware:
 
         async def send_wrapper(message: Any) -> None:
             nonlocal status, started, docs_start
-            if too_large or timed_out:
+            if body.too_large or body.timed_out:
                 # the app caught the overflow or timeout (e.g. FastAPI's "error parsing the
                 # body"): answer 413 / 408 instead of whatever it made of it
                 if message["type"] == "http.response.start" and not started:
@@ -253,15 +282,15 @@ class RequestMiddleware:
             await send(message)
 
         try:
-            await self.app(scope, limited_receive, send_wrapper)
+            await self.app(scope, body.receive, send_wrapper)
         except (_TooLarge, _BodyTimeout):
             if not started:
                 started = True
                 await send_error()
         finally:
-            if too_large:
+            if body.too_large:
                 status = 413
-            elif timed_out:
+            elif body.timed_out:
                 status = 408
             self._observe(scope, status, t0, rid)
 
