@@ -13,8 +13,8 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from sqlalchemy import inspect
 
-from service.audit.views import router as audit_router
 from service.auth.authn import Authenticator, FailureLimiter, TokenCache, install_bootstrap
+from service.auth.views import audit_router
 from service.auth.views import router as auth_router
 from service.compute.views import router as compute_router
 from service.console.views import mount_static as mount_console_static

@@ -30,7 +30,7 @@ from typing import Any
 
 import can
 
-from devices.powercube.transport import WrappedBus
+from devices.powercube.wrapped import WrappedBus
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,8 @@ is one of
   (no vcan, no AF_CAN) here;
 - either of them wrapped in :class:`devices.powercube.faults.FaultyBus`.
 
-:class:`WrappedBus` is the base of the wrappers: a real ``BusABC`` subclass
-(``_recv_internal`` / ``send``) that delegates to an inner bus, so that
-``can.Notifier`` and ``isotp.NotifierBasedCanStack`` accept it.
+:class:`devices.powercube.wrapped.WrappedBus` is the base of the wrappers: a real
+``BusABC`` subclass that delegates to an inner bus.
 """
 
 from __future__ import annotations
@@ -25,25 +24,7 @@ from typing import Any
 import can
 
 from devices.powercube.bitrate import BusMedium, hold_until
-
-
-class WrappedBus(can.BusABC):
-    """A bus that delegates to ``inner``; subclasses change what passes through."""
-
-    def __init__(self, inner: can.BusABC, **kwargs: Any) -> None:
-        self.inner = inner
-        self.channel_info = f"{type(self).__name__}({inner.channel_info})"
-        super().__init__(channel=str(getattr(inner, "channel_info", "")), **kwargs)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.inner.recv(timeout), False
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.inner.send(msg, timeout)
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self.inner.shutdown()
+from devices.powercube.wrapped import WrappedBus
 
 
 class TimedBus(WrappedBus):

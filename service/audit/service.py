@@ -3,19 +3,32 @@
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, Protocol
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.audit.models import AuditEvent
-from service.auth.service import Principal
 from service.db import dumps
+
+
+class Actor(Protocol):
+    """Who did it: what an audit record keeps of the caller.
+
+    :class:`service.auth.service.Principal` is one; a protocol here so that the
+    audit trail (written by every domain, auth included) depends on no domain.
+    """
+
+    @property
+    def token_id(self) -> int | None: ...
+
+    @property
+    def name(self) -> str: ...
 
 
 def record(
     db: Session,
-    who: Principal,
+    who: Actor,
     action: str,
     resource: str,
     details: dict[str, Any],

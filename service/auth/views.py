@@ -1,24 +1,30 @@
-"""Token management (admin) and ``/tokens/me``."""
+"""Token management (admin), ``/tokens/me`` and the audit trail (deployer and admin).
+
+The audit trail's route is here, not in :mod:`service.audit`: every domain writes
+audit records (:func:`service.audit.service.record`), so the audit package stays
+below all of them, the caller's role checks (:mod:`service.auth.deps`) included.
+"""
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Path, Request
+from fastapi import APIRouter, Body, Path, Query, Request
 from pydantic import BaseModel, Field
 from sqlalchemy import select
 from starlette.responses import Response
 
-from service.audit.service import record
+from service.audit.service import event_view, list_events, record
+from service.auth.deps import Admin, Deployer, Viewer
 from service.auth.models import ApiToken
 from service.auth.service import create_token, parse_role, revoke_token, token_view
-from service.common.http import page_response
+from service.common.http import DbSession, Pagination, RequestId, page_response
 from service.common.jsonutil import json_response
 from service.common.routing import StrictRoute
-from service.common.types import check_id
-from service.deps import Admin, DbSession, Pagination, RequestId, Viewer
+from service.common.types import Text, check_id
 
 router = APIRouter(tags=["tokens"], route_class=StrictRoute)
+audit_router = APIRouter(tags=["audit"], route_class=StrictRoute)
 
 #: A canonical positive integer id: no sign, no leading zero, no spaces or decimals
 #: (``1.0``, `` 1``, ``+1`` and ``01`` are not token 1).
@@ -82,3 +88,18 @@ def delete_token(
     db.commit()
     request.app.state.token_cache.clear()
     return Response(status_code=204)
+
+
+@audit_router.get("/audit", summary="Audit records: alias moves, deployments, token changes")
+def get_audit(
+    db: DbSession,
+    who: Deployer,
+    request: Request,
+    page: Pagination,
+    action: Annotated[Text | None, Query(examples=["alias.move"])] = None,
+    resource: Annotated[Text | None, Query(examples=["configurations/1/aliases/deployed"])] = None,
+) -> Response:
+    rows = list_events(db, page.after, page.limit, action, resource)
+    return page_response(
+        request, [event_view(e) for e in rows], page, rows[-1].id if rows else None
+    )

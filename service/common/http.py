@@ -1,27 +1,48 @@
-"""HTTP conventions shared by the views: ETags, If-Match, pagination, Idempotency-Key."""
+"""HTTP conventions shared by the views: ETags, If-Match, pagination, Idempotency-Key,
+and the request dependencies that do not depend on the caller (database session,
+settings, page, request id; the caller's are :mod:`service.auth.deps`)."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import Request
+from fastapi import Depends, Header, Query, Request
 from sqlalchemy.orm import Session
 from starlette.responses import Response
 
 from service.common.idempotency import IdempotentPost, request_fingerprint
 from service.common.jsonutil import RawJSON, dumps
-from service.problems import Problem
+from service.common.types import MAX_ID
+from service.db import Database
+from service.problems import Problem, db_connection_lost
+from service.settings import Settings
+
+log = logging.getLogger("parcal.service")
+_READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 __all__ = [
+    "AppSettings",
+    "DbSession",
+    "IdemKey",
     "Page",
+    "Pagination",
+    "RequestId",
     "check_if_match",
     "check_if_none_match_star",
     "etag",
+    "get_database",
+    "get_page",
+    "get_session",
+    "get_settings",
     "idempotent_replay",
     "idempotent_store",
     "page_response",
     "request_fingerprint",
+    "request_id",
 ]
 
 
@@ -113,3 +134,83 @@ def idempotent_store(
     IdempotentPost.with_fingerprint(db, request, token_id, key, fingerprint).store(
         status_code, body, location
     )
+
+
+# ---------------------------------------------------------------- request dependencies
+def get_database(request: Request) -> Database:
+    db: Database = request.app.state.db
+    return db
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    """A session per request: deferred read transaction for GET, write transaction otherwise.
+
+    Views commit explicitly when their work is done; anything left is rolled back.
+    An async generator on purpose: a sync one would need a threadpool thread for
+    its teardown, and under load every thread can be waiting for a pooled
+    connection that only that teardown would return (a deadlock until the pool
+    timeout). Creating a Session does no I/O; closing it returns the connection.
+    """
+    db = get_database(request)
+    factory = db.read if request.method in _READ_METHODS else db.write
+    session = factory()
+    try:
+        yield session
+    finally:
+        _close(session)
+
+
+def _close(session: Session) -> None:
+    """Close ``session``; a failure here must not escape.
+
+    The teardown runs after the response is sent: an error raised now (the rollback
+    of a connection that ``pg_terminate_backend`` cut after the commit) cannot become a
+    problem response, and uvicorn would close the keep-alive connection under the
+    client's next request instead (docs/chaos.md, finding 1). The connection is
+    invalidated, so the pool opens a fresh one.
+    """
+    try:
+        session.close()
+    except Exception as exc:
+        if db_connection_lost(exc):
+            log.warning("database connection lost at the end of a request: %s", exc)
+        else:
+            log.exception("closing a database session failed")
+        with contextlib.suppress(Exception):
+            session.invalidate()
+
+
+DbSession = Annotated[Session, Depends(get_session)]
+AppSettings = Annotated[Settings, Depends(get_settings)]
+
+
+def get_page(
+    request: Request,
+    limit: Annotated[int, Query(ge=1, le=1000, description="Page size.")] = 50,
+    after: Annotated[int, Query(ge=0, le=MAX_ID, description="Return items with id > after.")] = 0,
+) -> Page:
+    settings = get_settings(request)
+    return Page(limit=min(limit, settings.max_page_size), after=after)
+
+
+Pagination = Annotated[Page, Depends(get_page)]
+
+
+def request_id(request: Request) -> str | None:
+    rid: str | None = getattr(request.state, "request_id", None)
+    return rid
+
+
+RequestId = Annotated[str | None, Depends(request_id)]
+
+
+#: The Idempotency-Key header of the POSTs that start work (sessions, jobs, versions,
+#: deployments, workflows).
+IdemKey = Annotated[
+    str | None, Header(description="Retries with the same key return the first response")
+]

@@ -13,7 +13,7 @@ import datetime as dt
 import json
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import column, func, select, table
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -189,20 +189,27 @@ def list_configurations(db: Session, robot_id: int, after: int, limit: int) -> l
     return list(db.scalars(q))
 
 
+#: The tables whose rows refer to a configuration (``configuration_id``), by the name the
+#: API reports them under. Named as tables (lightweight ``table()`` constructs), not as
+#: the other domains' ORM classes: robots is below sessions, versions and jobs.
+REFERRING_TABLES = {
+    "sessions": "measurement_sessions",
+    "versions": "model_versions",
+    "jobs": "jobs",
+}
+
+
 def references(db: Session, config_id: int) -> dict[str, int]:
     """How many sessions, versions and jobs refer to the configuration."""
-    from service.jobs.models import Job
-    from service.sessions.models import MeasurementSession
-    from service.versions.models import ModelVersion
 
-    def count(model: Any) -> int:
-        return int(db.scalar(select(func.count()).where(model.configuration_id == config_id)) or 0)
+    def count(name: str) -> int:
+        t = table(name, column("configuration_id"))
+        return int(
+            db.scalar(select(func.count()).select_from(t).where(t.c.configuration_id == config_id))
+            or 0
+        )
 
-    return {
-        "sessions": count(MeasurementSession),
-        "versions": count(ModelVersion),
-        "jobs": count(Job),
-    }
+    return {key: count(name) for key, name in REFERRING_TABLES.items()}
 
 
 def replace_configuration(db: Session, row: Configuration, body: Any) -> Configuration:

@@ -54,7 +54,7 @@ def _number(body: dict[str, Any], key: str, *, positive: bool = False) -> float 
 
 
 def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> Schedule:
-    from service.jobs.service import known_methods
+    from calibration.api import methods as known_methods  # the calibration registry
 
     get_configuration(db, config_id)
     if not isinstance(body, dict):
