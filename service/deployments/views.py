@@ -135,7 +135,7 @@ def post_configuration_deployment(
         {"controller": {**TEXT, "minLength": 1, "maxLength": 200}}, ("controller",)
     ),
 )
-def post_version_deployment(
+def post_deployment(
     version_id: PathId,
     request: Request,
     db: DbSession,
