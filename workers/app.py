@@ -31,6 +31,7 @@ log = logging.getLogger("parcal.workers")
 _wcfg = WorkerSettings()
 BROKER = _wcfg.broker_url or "redis://127.0.0.1:6379/0"
 RUN_JOB = "parcal.run_job"
+ADVANCE_WORKFLOW = "parcal.advance_workflow"  # the task is in workers.workflow_tasks
 
 app = Celery(
     "parcal",
@@ -117,6 +118,11 @@ def send_job(job_id: int) -> None:
     app.send_task(RUN_JOB, args=[job_id])
 
 
+def send_workflow(workflow_id: int) -> None:
+    """Put workflow ``workflow_id`` on the broker: its next step (``parcal.advance_workflow``)."""
+    app.send_task(ADVANCE_WORKFLOW, args=[workflow_id])
+
+
 def send_deploy(deployment_id: int) -> None:
     """Put deployment ``deployment_id`` on the broker: the one deployment task,
     ``parcal.run_deployment`` (:mod:`workers.deploy_tasks`, retries with backoff)."""
@@ -146,12 +152,11 @@ def run_job(self: Any, job_id: int) -> str:
 @app.task(name="parcal.reconcile")
 def reconcile_task() -> dict[str, Any]:
     """One reconciler round: jobs, then the workflows waiting for a worker."""
-    from workers.reconciler import reconcile
-    from workers.workflow_tasks import resend, send_workflow
+    from workers.reconciler import reconcile, resend_workflows
 
     cfg = WorkerSettings()
     out = reconcile(database(), cfg, send_job)
-    out["workflows"] = resend(database(), cfg, send_workflow)
+    out["workflows"] = resend_workflows(database(), cfg, send_workflow)
     return out
 
 
@@ -175,14 +180,13 @@ _stop = threading.Event()
 
 
 def _reconcile_loop() -> None:
-    from workers.reconciler import reconcile
-    from workers.workflow_tasks import resend, send_workflow
+    from workers.reconciler import reconcile, resend_workflows
 
     cfg = WorkerSettings()
     while not _stop.is_set():
         try:
             reconcile(database(), cfg, send_job)
-            resend(database(), cfg, send_workflow)
+            resend_workflows(database(), cfg, send_workflow)
         except Exception:  # keep going: the database or broker may be back next round
             log.exception("reconciler round failed")
         _stop.wait(cfg.reconcile_interval_seconds)

@@ -270,7 +270,7 @@ def attach_dispatcher(app: Any, settings: Any) -> None:
 
         app.state.dispatch_job = dispatch
         app.state.dispatch_deployment = lambda dep_id: send_deploy(dep_id)
-        from workers.workflow_tasks import send_workflow
+        from workers.app import send_workflow
 
         app.state.dispatch_workflow = send_workflow
     else:

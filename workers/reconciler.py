@@ -195,3 +195,17 @@ def reconcile(
     if requeued or failed or sent:
         log.info("reconciler: requeued %s, failed %s, sent %s", requeued, failed, sent)
     return {"requeued": requeued, "failed": failed, "sent": sent}
+
+
+def resend_workflows(db: Database, cfg: WorkerSettings, send: Sender) -> list[int]:
+    """Send every workflow a worker may advance that has waited ``requeue_after_seconds``:
+    a lost ``parcal.advance_workflow`` message, or a worker that died in a step (its lease
+    expired), delays a workflow but never loses it. A duplicate is harmless (the claim)."""
+    from service.workflows.engine import runnable
+
+    ids = runnable(db, cfg.requeue_after_seconds)
+    for wid in ids:
+        send(wid)
+    if ids:
+        log.info("reconciler: sent workflows %s", ids)
+    return ids

@@ -4,8 +4,9 @@ The body is :func:`service.workflows.engine.advance` (claim, one step under a
 renewed lease, record, release) with the steps of
 :mod:`service.workflows.steps`. A message carries only the workflow id: a
 duplicate or late delivery finds the lease held (or the workflow finished) and
-does nothing. After a step the task sends the next one; the reconciler re-sends
-a workflow whose message was lost or whose worker died (expired lease). The
+does nothing. After a step the task sends the next one; the reconciler
+(:func:`workers.reconciler.resend_workflows`) re-sends a workflow whose message
+was lost or whose worker died (expired lease). The
 embedded worker (:mod:`workers.embedded`) calls :func:`advance_workflow` for the
 runnable workflows it polls.
 """
@@ -21,12 +22,10 @@ from service.db import Database
 from service.settings import Settings
 from service.workflows import engine
 from service.workflows.steps import STEP_FUNCS
-from workers.app import app, database
+from workers.app import ADVANCE_WORKFLOW, app, database, send_workflow
 from workers.settings import WorkerSettings
 
 log = logging.getLogger("parcal.workers")
-
-ADVANCE_WORKFLOW = "parcal.advance_workflow"
 
 
 def runtime(dispatch_deployment: Callable[[int], Any] | None) -> engine.Runtime:
@@ -51,11 +50,6 @@ def advance_workflow(
     return status
 
 
-def send_workflow(workflow_id: int) -> None:
-    """Put workflow ``workflow_id`` on the broker (its next step)."""
-    app.send_task(ADVANCE_WORKFLOW, args=[workflow_id])
-
-
 @app.task(name=ADVANCE_WORKFLOW, bind=True, acks_late=True, reject_on_worker_lost=True)
 def advance_workflow_task(self: Any, workflow_id: int) -> str:
     """One step of workflow ``workflow_id``; sends the next step when one is due."""
@@ -65,12 +59,3 @@ def advance_workflow_task(self: Any, workflow_id: int) -> str:
     if status == "queued":
         send_workflow(int(workflow_id))
     return status
-
-
-def resend(db: Database, cfg: WorkerSettings, send: Callable[[int], None]) -> list[int]:
-    """Send every workflow a worker may advance that has waited ``requeue_after_seconds``
-    (a lost message, or a worker that died in a step: its lease expired)."""
-    ids = engine.runnable(db, cfg.requeue_after_seconds)
-    for wid in ids:
-        send(wid)
-    return ids

@@ -474,6 +474,7 @@ def _store(
     timings: dict[str, float],
     t_start: float,
 ) -> str:
+    from service.deployments.service import create_deployment
     from service.versions.acceptance import apply_rules
 
     t_store = time.perf_counter()
@@ -503,7 +504,7 @@ def _store(
         )
         if inp.hooks.get("fail_after_version_write"):
             raise RuntimeError("test hook: failure after the version row was written")
-        apply_rules(s, job, v, result.robot, inp.sessions)
+        apply_rules(s, job, v, result.robot, inp.sessions, create_deployment)
         timings["store_s"] = time.perf_counter() - t_store
         timings["total_s"] = time.perf_counter() - t_start
         job.status = "succeeded"

@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import json
 import logging
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 from sqlalchemy import select
@@ -33,12 +34,24 @@ from kinematics.robot import Robot
 from service.audit.service import record
 from service.auth.models import Role
 from service.auth.service import Principal
-from service.jobs.models import Job
 from service.schedules.models import AcceptanceRule, DriftFlag, ScheduleRun
 from service.versions.models import Alias, ModelVersion
 from service.versions.service import set_alias
 
 log = logging.getLogger("parcal.workers")
+
+
+class Job(Protocol):
+    """What the rules read of the job that made the version (a ``service.jobs.models.Job``;
+    a protocol, so that versions does not import jobs, which imports versions)."""
+
+    @property
+    def id(self) -> int: ...
+
+    @property
+    def created_by_id(self) -> int | None: ...
+
+
 MAX_WORKING_POSES = 200
 
 
@@ -137,12 +150,17 @@ def _move(s: Session, job: Job, v: ModelVersion, alias: str, reason: str) -> Non
     )
 
 
-def _auto_deploy(s: Session, job: Job, v: ModelVersion) -> Any:
+#: Records a deployment: ``(db, version, controller, who, request_id) -> row`` - the one
+#: deployment service, :func:`service.deployments.service.create_deployment`, given by the
+#: caller (deployments imports versions, so versions does not import deployments).
+CreateDeployment = Callable[[Session, ModelVersion, str, Principal, str | None], Any]
+
+
+def _auto_deploy(s: Session, job: Job, v: ModelVersion, create: CreateDeployment) -> Any:
     """A pending deployment of ``v`` (pushed by the gateway workers, which move ``deployed``).
 
     Returns its id, or the reason in words when none could be made (no controller).
     """
-    from service.deployments.service import create_deployment as create_gateway_deployment
     from service.problems import Problem
     from service.settings import Settings
 
@@ -150,16 +168,22 @@ def _auto_deploy(s: Session, job: Job, v: ModelVersion) -> Any:
     if not controller:
         return "not deployed: PARCAL_CONTROLLER_URL is not set"
     try:
-        row = create_gateway_deployment(s, v, controller, _system(job, "auto-deploy"), None)
+        row = create(s, v, controller, _system(job, "auto-deploy"), None)
     except Problem as exc:  # an invalid controller address: keep the version, say why
         return f"not deployed: {exc.detail}"
     return int(row.id)
 
 
 def apply_rules(
-    s: Session, job: Job, v: ModelVersion, robot: Robot, sessions: list[MeasSession]
+    s: Session,
+    job: Job,
+    v: ModelVersion,
+    robot: Robot,
+    sessions: list[MeasSession],
+    create_deployment: CreateDeployment,
 ) -> list[dict[str, Any]]:
-    """Alias moves, deployment requests and drift flags for the new version ``v``."""
+    """Alias moves, deployment requests (``create_deployment``) and drift flags for the new
+    version ``v``."""
     decisions: list[dict[str, Any]] = []
     rule = s.get(AcceptanceRule, v.configuration_id)
     run = s.scalar(select(ScheduleRun).where(ScheduleRun.job_id == job.id))
@@ -193,7 +217,7 @@ def apply_rules(
             "aliases": targets,
         }
         if run.policy == "auto-deploy":
-            decision["deployment"] = _auto_deploy(s, job, v)
+            decision["deployment"] = _auto_deploy(s, job, v, create_deployment)
         decisions.append(decision)
     if rule is not None and (
         rule.drift_threshold_mm is not None or rule.drift_threshold_rad is not None
