@@ -20,6 +20,8 @@ from service.console.views import SESSION_COOKIE, SIGNIN_COOKIE
 from service.jobs.models import Job
 from tests.console.conftest import ConsoleServer, make_robot, unique
 
+pytestmark = pytest.mark.xdist_group(name="console")  # one live server for the console tests
+
 
 def _sign_in(srv: ConsoleServer, token: str, next_path: str = "/") -> httpx.Client:
     """A cookie-holding client signed in with ``token`` (the form's own CSRF round trip)."""
