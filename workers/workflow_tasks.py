@@ -52,10 +52,16 @@ def advance_workflow(
 
 @app.task(name=ADVANCE_WORKFLOW, bind=True, acks_late=True, reject_on_worker_lost=True)
 def advance_workflow_task(self: Any, workflow_id: int) -> str:
-    """One step of workflow ``workflow_id``; sends the next step when one is due."""
-    from workers.deploy_tasks import send_deployment
+    """One step of workflow ``workflow_id``; sends the next step when one is due.
 
-    status = advance_workflow(database(), int(workflow_id), send_deployment)
+    The deploy step pushes its deployment here, with the deployment task's body and
+    retries (:func:`workers.tasks_extra.deploy`): waiting for a ``parcal.run_deployment``
+    message instead would need a second free pool process (a deadlock at concurrency 1).
+    """
+    from workers.tasks_extra import deploy
+
+    db = database()
+    status = advance_workflow(db, int(workflow_id), lambda dep_id: deploy(db, dep_id))
     if status == "queued":
         send_workflow(int(workflow_id))
     return status

@@ -100,9 +100,10 @@ class StepFailed(RuntimeError):
 class Runtime:
     """What a worker running steps needs besides the database (injectable in tests).
 
-    ``dispatch_deployment``: how the deploy step hands its deployment to a
-    deployment worker (the dispatch the deployments API uses: a Celery message,
-    or, in the embedded worker, the push run in place); None runs it here.
+    ``dispatch_deployment``: how the deploy step has its deployment pushed (the
+    workers pass the deployment task's body with its retries,
+    :func:`workers.tasks_extra.deploy`, run in place); None: one
+    :func:`service.deployments.service.run_deployment` here.
     """
 
     gateway_factory: GatewayFactory | None = None

@@ -513,13 +513,14 @@ def _deploy(db: Database, wid: int, rt: Runtime, owner: str, crash: bool) -> str
 
 
 def _push(db: Database, deployment_id: int, rt: Runtime, owner: str) -> tuple[str, str | None]:
-    """Hand the deployment to a deployment worker and wait for its outcome.
+    """Have the deployment pushed and wait for its outcome.
 
-    ``rt.dispatch_deployment`` is the dispatch the deployments API uses (a
-    Celery message; the embedded worker pushes in place); without one the push
-    runs here (:func:`service.deployments.service.run_deployment`). The record's
-    claim lets one pusher win; a record held by a dead worker is handed out
-    again once per lease until its lease has expired and someone takes it.
+    ``rt.dispatch_deployment`` is what the workers give: the deployment task's
+    body with its retries, run in this worker; without one the push runs here
+    once (:func:`service.deployments.service.run_deployment`). The record's
+    claim lets one pusher win (a deployment worker's sweep may race this one);
+    a record held by a dead worker is tried again once per lease until its
+    lease has expired and someone takes it.
     """
     from service.deployments import service as dsvc
     from service.deployments.models import Deployment

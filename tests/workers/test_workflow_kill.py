@@ -149,6 +149,42 @@ def test_worker_sigkill_in_the_middle_of_a_step_then_a_second_worker_finishes(
     )
 
 
+def test_celery_worker_sigkill_in_collect_the_reconciler_resends_the_workflow(
+    redis_world: World, sim: ControllerSimHandle
+) -> None:
+    """The Celery transport: ``parcal.advance_workflow`` runs one step per message and sends
+    the next; after a SIGKILL mid-step nobody sends it again, so the second worker's
+    reconciler re-sends the workflow once its lease has expired."""
+    from celery import Celery
+
+    w = redis_world
+    w.add_configuration()
+    w.env.update(PAUSE)
+    first = w.start_celery("wf-a")
+    wid = _start_workflow(w, sim)
+    client = Celery("parcal-test-client", broker=w.env["PARCAL_BROKER_URL"])
+    client.send_task("parcal.advance_workflow", args=[wid], queue="parcal")
+    w.wait(lambda: _in_the_middle(w, wid, "collect"), 240, "worker 1 in the middle of collect")
+    w.kill_group(first)
+    w.env.update(NO_PAUSE)
+    w.start_celery("wf-b")
+    w.wait(
+        lambda: _view(w, wid)["status"] in ("succeeded", "failed", "awaiting-approval"),
+        300,
+        "worker 2 finishing the workflow",
+    )
+    v = _view(w, wid)
+    assert v["status"] == "succeeded", (v["error"], w.logs())
+    steps = {st["name"]: st for st in v["steps"]}
+    assert steps["collect"]["attempt"] == 2
+    assert all(st["attempt"] == 1 for n, st in steps.items() if n != "collect")
+    cid = steps["configure"]["output"]["configuration_id"]
+    assert _count(w, MeasurementSession, MeasurementSession.configuration_id == cid) == 3
+    vid = steps["end_effector"]["output"]["version_id"]
+    assert _count(w, Deployment, Deployment.version_id == vid) == 1
+    assert sim.active_hash() == v["result"]["active_hash"]
+
+
 _API_SCRIPT = """
 import json, sys, threading
 from fastapi.testclient import TestClient
