@@ -11,7 +11,9 @@ from __future__ import annotations
 import asyncio
 import inspect
 import json
+import re
 import threading
+import typing
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -601,3 +603,50 @@ def test_models_name_every_field_the_server_sends(
         if gaps := _unlisted(call.parse(r), r.json()):
             missing[f"{call.method} {call.path}"] = gaps
     assert missing == {}, json.dumps(missing, indent=1)
+
+
+def _sample_call(name: str) -> cl.Call[Any]:
+    """The request of endpoint ``name`` with a placeholder for each required argument."""
+    build = getattr(cl.Calls(), name)
+    hints = typing.get_type_hints(build)
+    samples = {int: 1, str: "x", bool: True, dict: {}, list: [1]}
+    args: dict[str, Any] = {}
+    for p in inspect.signature(build).parameters.values():
+        if p.default is inspect.Parameter.empty:
+            t = hints[p.name]
+            args[p.name] = samples[typing.get_origin(t) or t]
+    if name == "upload_session":
+        args["document"] = {}  # one of document or csv
+    call: cl.Call[Any] = build(**args)
+    return call
+
+
+def test_every_endpoint_of_the_table_is_a_route_of_the_server(server: ServerHandle) -> None:
+    """Method and path of each endpoint match a route of the server's OpenAPI document;
+    where the route declares its answer's properties, the client model names them all."""
+    doc = server.app.openapi()
+    routes = [
+        (re.compile("^" + "[^/]+".join(map(re.escape, re.split(r"\{[^/]+?\}", p))) + "$"), m_, op)
+        for p, ops in doc["paths"].items()
+        for m_, op in ((k.upper(), v) for k, v in ops.items())
+    ]
+    names = [n for n in dir(cl.Calls) if not n.startswith("_") and n != "auto_idempotency"]
+    assert len(names) > 50
+    unmatched: list[str] = []
+    unnamed: dict[str, list[str]] = {}
+    for name in names:
+        call = _sample_call(name)
+        ops = [op for rx, meth, op in routes if meth == call.method and rx.match(call.path)]
+        if not ops:
+            unmatched.append(f"{name}: {call.method} {call.path}")
+            continue
+        answer = typing.get_args(typing.get_type_hints(getattr(cl.Calls, name))["return"])[0]
+        for status, resp in ops[0]["responses"].items():
+            schema = resp.get("content", {}).get("application/json", {}).get("schema", {})
+            if "$ref" in schema:
+                schema = doc["components"]["schemas"][schema["$ref"].rsplit("/", 1)[-1]]
+            props = set(schema.get("properties", {}))
+            missing = props - set(getattr(answer, "model_fields", {}))
+            if status.startswith("2") and isinstance(answer, type) and missing:
+                unnamed[name] = sorted(missing)
+    assert unmatched == [] and unnamed == {}
