@@ -907,7 +907,8 @@ def workflow_reconfigure(
     token: Token = None,
 ) -> None:
     """New configuration from a module assembly -> checks -> plan -> collect -> calibrate
-    -> validate -> approve -> deploy (docs/workflow.md)."""
+    -> validate -> approve -> deploy (docs/workflow.md). The steps run in a worker; started
+    with a token without the deployer role, it waits for a deployer's approval."""
     asm = read_json(assembly)
     if not isinstance(asm, dict):
         fail(f"{assembly}: must be a JSON object (parcal.assembly/1)")
@@ -957,7 +958,7 @@ def _workflow_outcome(w: Any) -> None:
             f"(controller's active model {str(w.result.get('active_hash'))[:16]})"
         )
     elif w.status == "awaiting-approval":
-        print(f"workflow {w.id} awaits approval: parcal workflow approve {w.id}")
+        print(f"workflow {w.id} awaits approval by a deployer: parcal workflow approve {w.id}")
     else:
         print(f"workflow {w.id} {w.status}: {w.error}")
         raise typer.Exit(1)
@@ -1032,7 +1033,9 @@ def workflow_approve(
     url: Url = DEFAULT_URL,
     token: Token = None,
 ) -> None:
-    """Approve the validated model of a workflow awaiting approval; it then deploys."""
+    """Approve the validated model of a workflow awaiting approval (a deployer's token); it
+    then deploys, as this deployer. A workflow started without the deployer role always
+    waits for this."""
     with _client(url, token) as c:
         w = c.approve_workflow(workflow_id, reason)
         print(f"workflow {w.id} approved")
