@@ -277,6 +277,13 @@ def _page(cls: type[M]) -> Callable[[httpx.Response], m.Page[M]]:
     return lambda r: m.Page[cls].model_validate(r.json())  # type: ignore[valid-type]
 
 
+def _list(
+    path: str, cls: type[M], limit: int | None, after: int | None, **filters: Any
+) -> Call[m.Page[M]]:
+    """GET one page of a list: the list's filters, ``limit`` and ``after`` as the query."""
+    return Call("GET", path, _page(cls), params={**filters, "limit": limit, "after": after})
+
+
 def _json(r: httpx.Response) -> dict[str, Any]:
     out = r.json()
     if not isinstance(out, dict):
@@ -453,7 +460,7 @@ class _Endpoints:
         self, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Token]]:
         """``GET /tokens``: one page of tokens (admin)."""
-        return Call("GET", "/tokens", _page(m.Token), params={"limit": limit, "after": after})
+        return _list("/tokens", m.Token, limit, after)
 
     @endpoint
     def create_token(self, name: str, role: str) -> Call[m.TokenCreated]:
@@ -493,7 +500,7 @@ class _Endpoints:
         self, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Robot]]:
         """``GET /robots``: one page of robots."""
-        return Call("GET", "/robots", _page(m.Robot), params={"limit": limit, "after": after})
+        return _list("/robots", m.Robot, limit, after)
 
     @endpoint
     def get_robot(self, robot_id: int) -> Call[m.Robot]:
@@ -540,12 +547,7 @@ class _Endpoints:
         self, robot_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Configuration]]:
         """``GET /robots/{robot_id}/configurations``: one page of configurations."""
-        return Call(
-            "GET",
-            f"/robots/{robot_id}/configurations",
-            _page(m.Configuration),
-            params={"limit": limit, "after": after},
-        )
+        return _list(f"/robots/{robot_id}/configurations", m.Configuration, limit, after)
 
     @endpoint
     def get_configuration(self, config_id: int) -> Call[m.Configuration]:
@@ -624,12 +626,7 @@ class _Endpoints:
         self, config_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.SessionInfo]]:
         """``GET /configurations/{config_id}/sessions``: one page of sessions."""
-        return Call(
-            "GET",
-            f"/configurations/{config_id}/sessions",
-            _page(m.SessionInfo),
-            params={"limit": limit, "after": after},
-        )
+        return _list(f"/configurations/{config_id}/sessions", m.SessionInfo, limit, after)
 
     @endpoint
     def get_session(self, session_id: int) -> Call[m.SessionInfo]:
@@ -678,13 +675,7 @@ class _Endpoints:
         after: int | None = None,
     ) -> Call[m.Page[m.Job]]:
         """``GET /jobs``: one page of jobs, filtered by status and configuration."""
-        params = {
-            "status": status,
-            "configuration_id": configuration_id,
-            "limit": limit,
-            "after": after,
-        }
-        return Call("GET", "/jobs", _page(m.Job), params=params)
+        return _list("/jobs", m.Job, limit, after, status=status, configuration_id=configuration_id)
 
     @endpoint
     def get_job(self, job_id: int) -> Call[m.Job]:
@@ -696,12 +687,7 @@ class _Endpoints:
         self, job_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.ProgressRow]]:
         """``GET /jobs/{job_id}/progress``: one page of per-iteration rows."""
-        return Call(
-            "GET",
-            f"/jobs/{job_id}/progress",
-            _page(m.ProgressRow),
-            params={"limit": limit, "after": after},
-        )
+        return _list(f"/jobs/{job_id}/progress", m.ProgressRow, limit, after)
 
     @endpoint
     def cancel_job(self, job_id: int) -> Call[m.Job]:
@@ -728,12 +714,7 @@ class _Endpoints:
         self, config_id: int, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Version]]:
         """``GET /configurations/{config_id}/versions``: one page of versions."""
-        return Call(
-            "GET",
-            f"/configurations/{config_id}/versions",
-            _page(m.Version),
-            params={"limit": limit, "after": after},
-        )
+        return _list(f"/configurations/{config_id}/versions", m.Version, limit, after)
 
     @endpoint
     def get_version(self, version_id: int) -> Call[m.Version]:
@@ -867,14 +848,15 @@ class _Endpoints:
         after: int | None = None,
     ) -> Call[m.Page[m.Deployment]]:
         """``GET /deployments``: one page, filtered by version, configuration, status."""
-        params = {
-            "version_id": version_id,
-            "configuration_id": configuration_id,
-            "status": status,
-            "limit": limit,
-            "after": after,
-        }
-        return Call("GET", "/deployments", _page(m.Deployment), params=params)
+        return _list(
+            "/deployments",
+            m.Deployment,
+            limit,
+            after,
+            version_id=version_id,
+            configuration_id=configuration_id,
+            status=status,
+        )
 
     @endpoint
     def get_deployment(self, deployment_id: int) -> Call[m.Deployment]:
@@ -914,8 +896,7 @@ class _Endpoints:
         after: int | None = None,
     ) -> Call[m.Page[m.AuditRecord]]:
         """``GET /audit``: one page of audit records."""
-        params = {"action": action, "resource": resource, "limit": limit, "after": after}
-        return Call("GET", "/audit", _page(m.AuditRecord), params=params)
+        return _list("/audit", m.AuditRecord, limit, after, action=action, resource=resource)
 
     # schedules
     @endpoint
@@ -965,7 +946,7 @@ class _Endpoints:
         self, limit: int | None = None, after: int | None = None
     ) -> Call[m.Page[m.Workflow]]:
         """``GET /workflows``: one page of workflows."""
-        return Call("GET", "/workflows", _page(m.Workflow), params={"limit": limit, "after": after})
+        return _list("/workflows", m.Workflow, limit, after)
 
     @endpoint
     def get_workflow(self, workflow_id: int) -> Call[m.Workflow]:
