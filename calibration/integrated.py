@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration import checks
 from calibration.api import (
     CalibrationError,
     CalibrationResult,
@@ -75,7 +76,7 @@ from calibration.api import (
 from calibration.end_effector import _check_transforms, _log_fast, mean_deviations
 from calibration.error_model import ParameterLayout, apply, identified_errors, leg_end_jacobian
 from calibration.error_model import joint_jacobian as _joint_jacobian
-from calibration.gauge import Gauge, flag_outliers, single_threaded_blas, solve_step
+from calibration.gauge import Gauge, flag_outliers, solve_step
 from calibration.nonlinear import left_jacobian
 from calibration.session import Session
 from kinematics import se3
@@ -482,13 +483,7 @@ def tool_positions(robot: Robot, q: Array, tol: float = 1e-10) -> tuple[Array, N
 
 # ------------------------------------------------------------------ options
 def _options(options: dict[str, Any], robot: Robot) -> dict[str, Any]:
-    unknown = sorted(set(options) - set(_DEFAULTS))
-    if unknown:
-        raise CalibrationError(
-            f"unknown option {unknown[0]!r}; known: {', '.join(sorted(_DEFAULTS))}",
-            field=f"options.{unknown[0]}",
-        )
-    opt = {**_DEFAULTS, **options}
+    opt = checks.merge_options(options, _DEFAULTS)
     for key in (
         "sigma_passive",
         "sigma_position_mm",
@@ -610,6 +605,7 @@ def _finish(nominal: Robot, cal: Robot) -> Robot:
 
 # ------------------------------------------------------------------- method
 @register(METHOD)
+@checks.single_threaded
 def calibrate_integrated(
     robot: Robot,
     sessions: Sequence[Session],
@@ -617,8 +613,7 @@ def calibrate_integrated(
     progress: ProgressCallback | None,
 ) -> CalibrationResult:
     """The ``integrated`` method: all parameters from all sessions (module docstring)."""
-    with single_threaded_blas():
-        return _run(robot, sessions, options, progress)
+    return _run(robot, sessions, options, progress)
 
 
 def _pose_rms(robot: Robot, data: Data, opt: dict[str, Any]) -> Array:

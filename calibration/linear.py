@@ -117,13 +117,7 @@ _DEFAULTS: dict[str, Any] = {
 
 # ----------------------------------------------------------------- helpers
 def _options(options: dict[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(options) - set(_DEFAULTS))
-    if unknown:
-        raise CalibrationError(
-            f"unknown option(s) {unknown}; known: {sorted(_DEFAULTS)}",
-            field=f"options.{unknown[0]}",
-        )
-    out = {**_DEFAULTS, **options}
+    out = checks.merge_options(options, _DEFAULTS)
     for key in ("max_iterations", "max_outlier_rounds", "fk_max_iter"):
         checks.positive_int(out, key)
     for key in (
