@@ -25,9 +25,11 @@ from service.schedules.models import (
     Schedule,
     ScheduleRun,
 )
-from service.versions.models import ALIASES
 
 MIN_INTERVAL_S = 60.0
+#: The aliases an acceptance rule may move (``deployed`` needs a person or a schedule with
+#: policy auto-deploy). Spelled here: the versions domain reads the rules, not the reverse.
+RULE_ALIASES = ("candidate", "approved")
 #: At most one year between runs (larger values overflowed the due-time arithmetic: 500).
 MAX_INTERVAL_S = 366 * 86_400.0
 
@@ -239,7 +241,7 @@ def set_rule(db: Session, config_id: int, body: Any) -> AcceptanceRule:
     if unknown:
         raise invalid(sorted(unknown)[0], "unknown field")
     alias = body.get("alias", "candidate")
-    if alias not in ALIASES or alias == "deployed":
+    if alias not in RULE_ALIASES:
         raise invalid(
             "alias",
             "must be candidate or approved (deploying needs a person or a "
