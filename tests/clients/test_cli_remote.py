@@ -491,6 +491,38 @@ def test_workflow_manual_approval(
     assert again.stderr.startswith("parcal: 409")
 
 
+def test_workflow_of_an_operator_waits_for_a_deployer_to_approve(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], sim: ControllerSimHandle
+) -> None:
+    """Started with an operator's token (approval "auto"), the workflow does not deploy: it
+    waits; ``parcal workflow approve`` with the operator's token is refused (403), with a
+    deployer's it deploys."""
+    op = run_json(env, "tokens", "create", f"wf-op-{next(_n)}", "--role", "operator")
+    dep = run_json(env, "tokens", "create", f"wf-dep-{next(_n)}", "--role", "deployer")
+    as_op = {**env, "PARCAL_TOKEN": op["token"]}
+    before = sim.active_hash()
+    r = run(
+        as_op,
+        "workflow",
+        "reconfigure",
+        str(robot["id"]),
+        "--assembly",
+        str(files["assembly"]),
+        "--controller",
+        sim.bus_spec,
+        *PLAN_ARGS,
+    )
+    wid = int(re.search(r"workflow (\d+) awaits approval by a deployer", r.stdout).group(1))  # type: ignore[union-attr]
+    assert sim.active_hash() == before
+    refused = run(as_op, "workflow", "approve", str(wid), code=2)
+    assert refused.stderr.startswith("parcal: 403")
+    approved = run({**env, "PARCAL_TOKEN": dep["token"]}, "workflow", "approve", str(wid))
+    assert f"workflow {wid} succeeded" in approved.stdout
+    shown = run_json(env, "workflow", "show", str(wid))
+    assert shown["steps"][7]["output"]["approved_by"] == dep["name"]
+    assert sim.active_hash() == shown["result"]["active_hash"] != before
+
+
 def test_workflow_resume_after_failure(
     env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], tmp_path: Path
 ) -> None:
