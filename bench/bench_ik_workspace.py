@@ -19,13 +19,11 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-import scipy.linalg
 from scipy.spatial.transform import Rotation
 
 from kinematics import ik, se3
 from kinematics import workspace as ws_mod
-from kinematics.examples import thesis_errors, thesis_robot
-from kinematics.robot import Robot, with_T0
+from kinematics.examples import thesis_errors, thesis_robot, thesis_robot_with_frame_errors
 
 Timing = tuple[float, float]  # (wall s, CPU s)
 
@@ -59,18 +57,6 @@ def _poses(P: int, seed: int) -> np.ndarray:
     T[:, :3, :3] = Rotation.from_rotvec(rng.uniform(-0.2, 0.2, (P, 3))).as_matrix()
     T[:, :3, 3] += rng.uniform(-50, 50, (P, 3))
     return T
-
-
-def _calibrated() -> Robot:
-    rob = thesis_robot()
-    dt = thesis_errors()["dt"]
-    T0s = [
-        np.stack(
-            [scipy.linalg.expm(se3.hat(np.array(dt[i][j]))) @ d.T0 for j, d in enumerate(leg.dyads)]
-        )
-        for i, leg in enumerate(rob.legs)
-    ]
-    return with_T0(rob, T0s)
 
 
 def main() -> None:
@@ -112,7 +98,7 @@ def main() -> None:
     t_legs = _median_time(legs_only, repeat=15)
 
     # ---- IK, numerical fallback (calibrated robot), 200 poses
-    cal = _calibrated()
+    cal = thesis_robot_with_frame_errors()
     Tn = T[:200]
     rows.append(
         (

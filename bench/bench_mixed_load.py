@@ -64,6 +64,31 @@ def wait_up(base: str, procs: list[subprocess.Popen[bytes]]) -> None:
     raise RuntimeError("server did not start")
 
 
+def serve_env(data: Path, **extra: str) -> dict[str, str]:
+    """This environment without PARCAL_* settings, plus a fresh data dir, token and ``extra``."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
+    env.update(PARCAL_DATA_DIR=str(data), PARCAL_BOOTSTRAP_TOKEN=TOKEN, PARCAL_LOG_LEVEL="WARNING")
+    env.update(extra)
+    return env
+
+
+def spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
+    """``parcal ARGS`` in its own session (killed by group), stderr to ``log``."""
+    return subprocess.Popen(
+        [PARCAL, *args],
+        env=env,
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=open(log, "wb"),  # kept open for the child
+    )
+
+
+def serve_args(port: int, *extra: str) -> list[str]:
+    """``serve`` on 127.0.0.1:``port`` with ``extra`` options."""
+    return ["serve", *extra, "--host", "127.0.0.1", "--port", str(port)]
+
+
 def session_document(n_poses: int, seed: int) -> dict[str, Any]:
     from calibration.simulation import make_true_robot, simulate_session, thesis_true_errors
     from kinematics.examples import thesis_robot
@@ -193,17 +218,8 @@ def measure(base: str, args: argparse.Namespace, workers: int) -> dict[str, Any]
 def run_sqlite(args: argparse.Namespace) -> dict[str, Any]:
     data = Path(tempfile.mkdtemp(prefix="parcal-mixed-"))
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
-    env.update(PARCAL_DATA_DIR=str(data), PARCAL_BOOTSTRAP_TOKEN=TOKEN, PARCAL_LOG_LEVEL="WARNING")
-    env["PARCAL_COMPUTE_NICE"] = str(args.nice)
-    p = subprocess.Popen(
-        [PARCAL, "serve", "--host", "127.0.0.1", "--port", str(port)],
-        env=env,
-        cwd=ROOT,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=open(data / "serve.log", "wb"),  # noqa: SIM115
-    )
+    env = serve_env(data, PARCAL_COMPUTE_NICE=str(args.nice))
+    p = spawn(serve_args(port), env, data / "serve.log")
     try:
         base = f"http://127.0.0.1:{port}"
         wait_up(base, [p])
@@ -227,39 +243,19 @@ def run_pg(args: argparse.Namespace) -> dict[str, Any]:
     redis.Redis.from_url(REDIS).flushdb()
     data = Path(tempfile.mkdtemp(prefix="parcal-mixed-pg-"))
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
-    env.update(
-        PARCAL_DATA_DIR=str(data),
-        PARCAL_BOOTSTRAP_TOKEN=TOKEN,
-        PARCAL_LOG_LEVEL="WARNING",
+    env = serve_env(
+        data,
         PARCAL_DATABASE_URL=url,
         PARCAL_BROKER_URL=REDIS,
         PARCAL_COMPUTE_NICE=str(args.nice),
     )
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        procs.append(
-            subprocess.Popen(
-                [PARCAL, "serve", "--no-worker", "--host", "127.0.0.1", "--port", str(port)],
-                env=env,
-                cwd=ROOT,
-                start_new_session=True,
-                stdout=subprocess.DEVNULL,
-                stderr=open(data / "serve.log", "wb"),  # noqa: SIM115
-            )
-        )
+        procs.append(spawn(serve_args(port, "--no-worker"), env, data / "serve.log"))
         base = f"http://127.0.0.1:{port}"
         wait_up(base, procs)
-        procs.append(
-            subprocess.Popen(
-                [PARCAL, "worker", "--concurrency", "2", "--loglevel", "WARNING"],
-                env=env,
-                cwd=ROOT,
-                start_new_session=True,
-                stdout=subprocess.DEVNULL,
-                stderr=open(data / "worker.log", "wb"),  # noqa: SIM115
-            )
-        )
+        worker = ["worker", "--concurrency", "2", "--loglevel", "WARNING"]
+        procs.append(spawn(worker, env, data / "worker.log"))
         return measure(base, args, 2)
     finally:
         for p in procs:
@@ -275,16 +271,7 @@ def writes_during_workspace(args: argparse.Namespace) -> None:
     """Issue 11's finding: a viewer's workspace picture and three concurrent PATCH /robots."""
     data = Path(tempfile.mkdtemp(prefix="parcal-mixed-ws-"))
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
-    env.update(PARCAL_DATA_DIR=str(data), PARCAL_BOOTSTRAP_TOKEN=TOKEN, PARCAL_LOG_LEVEL="WARNING")
-    p = subprocess.Popen(
-        [PARCAL, "serve", "--no-worker", "--host", "127.0.0.1", "--port", str(port)],
-        env=env,
-        cwd=ROOT,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=open(data / "serve.log", "wb"),  # noqa: SIM115
-    )
+    p = spawn(serve_args(port, "--no-worker"), serve_env(data), data / "serve.log")
     try:
         base = f"http://127.0.0.1:{port}"
         wait_up(base, [p])

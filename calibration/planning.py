@@ -71,15 +71,14 @@ from calibration.session import Session
 from calibration.simulation import (
     NoiseModel,
     PoseRanges,
-    cmm_noise,
+    box_poses,
     default_home,
     make_true_robot,
+    noisy_readings,
     random_true_errors,
     sample_poses,
-    solve_legs,
 )
 from calibration.uncertainty import tool_jacobian
-from kinematics import se3
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 from kinematics.singularity import MAX_CONDITION, flag_poses
@@ -147,15 +146,7 @@ def _sample_box(
     its requirement that (almost) all draws be valid: in a box wider than the
     workspace most are not.
     """
-    T_home, q_home = home
-    lo, hi = robot.limits[:, 0], robot.limits[:, 1]
-    dp = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.position)
-    dr = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.rotation)
-    T = np.broadcast_to(T_home, (m, 4, 4)).copy()
-    T[:, :3, :3] = se3.exp_so3(dr) @ T_home[:3, :3]
-    T[:, :3, 3] += dp
-    q, ok = solve_legs(robot, T, q_home)
-    ok &= np.all((q >= lo) & (q <= hi), axis=1, where=np.isfinite(q))
+    T, q, ok = box_poses(robot, home, ranges, rng, m)
     return T[ok], q[ok]
 
 
@@ -627,16 +618,8 @@ def session_at(
     # a commanded pose the true robot cannot reach is skipped, as a controller would
     q_true = cl.q[cl.ok]
     T = cl.T_base_platform[cl.ok]
-    rng = np.random.default_rng([seed, 1])
-    q = q_true.copy()
-    act = np.asarray(true_robot.actuated_mask, dtype=bool)
+    q, T_tool = noisy_readings(true_robot, q_true, T, kind, noise, seed)
     P = q.shape[0]
-    q[:, ~act] += noise.passive.sample(rng, (P, int((~act).sum())))
-    q[:, act] += noise.actuated.sample(rng, (P, int(act.sum())))
-    T_tool = None
-    if kind == "end-effector":
-        T_exact = true_robot.T_world_base @ T @ true_robot.T_platform_tool
-        T_tool = cmm_noise(T_exact, rng, noise.cmm_position, noise.cmm_orientation)
     return Session(
         kind=kind,
         q=q,

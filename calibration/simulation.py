@@ -521,6 +521,30 @@ def _cond(M: Array) -> Array:
     return np.where(np.isfinite(c), c, np.inf)
 
 
+def box_poses(
+    robot: Robot,
+    home: tuple[Array, Array],
+    ranges: PoseRanges,
+    rng: np.random.Generator,
+    m: int,
+) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """``m`` platform poses uniform in the box ``ranges`` around ``home``, solved on ``robot``.
+
+    Returns the poses T_{B,A} (m, 4, 4), the joints (m, n_joints) and ``ok``
+    (m,): every leg solved within its joint limits.
+    """
+    T_home, q_home = home
+    lo, hi = robot.limits[:, 0], robot.limits[:, 1]
+    dp = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.position)
+    dr = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.rotation)
+    T = np.broadcast_to(T_home, (m, 4, 4)).copy()
+    T[:, :3, :3] = se3.exp_so3(dr) @ T_home[:3, :3]
+    T[:, :3, 3] += dp
+    q, ok = solve_legs(robot, T, q_home)
+    ok &= np.all((q >= lo) & (q <= hi), axis=1, where=np.isfinite(q))
+    return T, q, ok
+
+
 def sample_poses(
     robot: Robot,
     n_poses: int,
@@ -556,18 +580,11 @@ def sample_poses(
     T_home = np.asarray(T_home, dtype=float)
     q_home = np.asarray(q_home, dtype=float)
     rng = np.random.default_rng(seed)
-    lo, hi = robot.limits[:, 0], robot.limits[:, 1]
     Ts, qs = [], []
     have = 0
     for _ in range(max_rounds):
         m = max(2 * (n_poses - have), 8)
-        dp = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.position)
-        dr = rng.uniform(-1, 1, (m, 3)) * np.asarray(ranges.rotation)
-        T = np.broadcast_to(T_home, (m, 4, 4)).copy()
-        T[:, :3, :3] = se3.exp_so3(dr) @ T_home[:3, :3]
-        T[:, :3, 3] += dp
-        q, ok = solve_legs(robot, T, q_home)
-        ok &= np.all((q >= lo) & (q <= hi), axis=1, where=np.isfinite(q))
+        T, q, ok = box_poses(robot, (T_home, q_home), ranges, rng, m)
         ok[ok] &= _conditioning(robot, q[ok]) < max_cond
         Ts.append(T[ok])
         qs.append(q[ok])
@@ -583,6 +600,34 @@ def sample_poses(
 
 
 # -------------------------------------------------------------------- session
+def noisy_readings(
+    true_robot: Robot,
+    q_true: Array,
+    T_base_platform: Array,
+    kind: SessionKind,
+    noise: NoiseModel,
+    seed: int,
+) -> tuple[Array, Array | None]:
+    """What the sensors read at exact poses: ``(q, T_world_tool)``.
+
+    ``q`` is ``q_true`` (P, n_joints) with the passive-encoder and actuated
+    noise of ``noise``; end-effector sessions also get the CMM tool poses
+    T_{B0,E} with eq. 6.1's noise (None otherwise). The noise comes from its
+    own stream (``default_rng([seed, 1])``), so the poses do not depend on it.
+    """
+    rng = np.random.default_rng([seed, 1])
+    q = q_true.copy()
+    act: NDArray[np.bool_] = np.asarray(true_robot.actuated_mask, dtype=bool)
+    P = q.shape[0]
+    q[:, ~act] += noise.passive.sample(rng, (P, int((~act).sum())))
+    q[:, act] += noise.actuated.sample(rng, (P, int(act.sum())))
+    T_tool = None
+    if kind == "end-effector":
+        T_exact = true_robot.T_world_base @ T_base_platform @ true_robot.T_platform_tool
+        T_tool = cmm_noise(T_exact, rng, noise.cmm_position, noise.cmm_orientation)
+    return q, T_tool
+
+
 def simulate_session(
     true_robot: Robot,
     n_poses: int,
@@ -625,15 +670,7 @@ def simulate_session(
     noise = noise or NoiseModel()
     T, q_true = sample_poses(true_robot, n_poses, seed, home=home, ranges=ranges, max_cond=max_cond)
     # separate stream for the noise: the poses do not depend on the noise model
-    rng = np.random.default_rng([seed, 1])
-    q = q_true.copy()
-    act: NDArray[np.bool_] = np.asarray(true_robot.actuated_mask, dtype=bool)
-    q[:, ~act] += noise.passive.sample(rng, (n_poses, int((~act).sum())))
-    q[:, act] += noise.actuated.sample(rng, (n_poses, int(act.sum())))
-    T_tool = None
-    if kind == "end-effector":
-        T_exact = true_robot.T_world_base @ T @ true_robot.T_platform_tool
-        T_tool = cmm_noise(T_exact, rng, noise.cmm_position, noise.cmm_orientation)
+    q, T_tool = noisy_readings(true_robot, q_true, T, kind, noise, seed)
     return Session(
         kind=kind,
         q=q,

@@ -3,6 +3,8 @@
 - :func:`thesis_robot`: the 6-DOF R-R-R-S robot of section 6.1 (signs restored,
   see ``shared/reference-robot/README.md``), shipped as package data.
 - :func:`thesis_errors`: the preset errors of Tables 6.1-6.2 and a home pose.
+- :func:`thesis_robot_with_frame_errors`: the thesis robot with Table 6.1's
+  dyad-frame errors (legs no longer with a closed-form inverse).
 - :func:`section44_robot`: the workspace example of section 4.4 (signs restored,
   see ``docs/modules.md``).
 """
@@ -14,7 +16,11 @@ from functools import cache
 from importlib import resources
 from typing import Any
 
-from kinematics.robot import Robot
+import numpy as np
+import scipy.linalg
+
+from kinematics import se3
+from kinematics.robot import Robot, with_T0
 
 
 @cache
@@ -37,6 +43,23 @@ def thesis_robot() -> Robot:
 def thesis_errors() -> dict[str, Any]:
     """Preset errors of Tables 6.1-6.2 (``dt``, ``ds``, ``dq``, ``dp_*``) and the home pose."""
     return json.loads(json.dumps(_load("thesis_errors.json")))
+
+
+def thesis_robot_with_frame_errors() -> Robot:
+    """The thesis robot with the Table 6.1 dyad-frame errors: ``T0_true = expm(hat(dt)) @ T0``.
+
+    The frame errors tilt the joint axes, so axes 1-2 of a leg no longer
+    intersect: the inverse kinematics of this robot takes its numerical path.
+    """
+    rob = thesis_robot()
+    dt = thesis_errors()["dt"]
+    T0s = [
+        np.stack(
+            [scipy.linalg.expm(se3.hat(np.array(dt[i][j]))) @ d.T0 for j, d in enumerate(leg.dyads)]
+        )
+        for i, leg in enumerate(rob.legs)
+    ]
+    return with_T0(rob, T0s)
 
 
 def section44_robot() -> Robot:

@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from bench.thesis.reference import THESIS
-from bench.thesis.study import Study, stats
+from bench.thesis.study import LEG_H, RES_H, Study, stats
 
 PAIRS = ("legs 1-2", "legs 2-3", "legs 3-1")
 THESIS_STYLE: dict[str, Any] = {
@@ -78,58 +78,73 @@ def _fig_per_pose(st: Study, cond: str, title: str) -> plt.Figure:
     return fig
 
 
-def _fig_convergence_leg(st: Study) -> plt.Figure:
+def _fig_convergence(
+    st: Study,
+    methods: Sequence[str],
+    metric: str,
+    thesis_keys: tuple[str, str],
+    ylabel: str,
+    label: str,
+    title: str,
+) -> plt.Figure:
+    """Per-iteration history of ``metric`` (ideal | noisy panels) over the thesis's labels.
+
+    ``label`` is formatted with ``method`` and ``n`` (calibration poses).
+    """
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, cond, key, tag in (
-        (axes[0], "ideal", "fig6_5a", "(a) ideal"),
-        (axes[1], "noisy", "fig6_5b", "(b) encoder noise"),
+        (axes[0], "ideal", thesis_keys[0], "(a) ideal"),
+        (axes[1], "noisy", thesis_keys[1], "(b) encoder noise"),
     ):
-        for method in ("linear-distance", "nonlinear"):
+        for method in methods:
             run = st.convergence.get(f"{method}/{cond}")
             if run is None:
                 continue
-            h = run["history"].get("mean_leg_end_distance_error_mm", [])
-            n = run["poses"]
+            h = run["history"].get(metric, [])
             ax.plot(
                 range(len(h)),
                 _positive(h),
                 "o-",
                 ms=3,
                 color=METHOD_COLORS[method],
-                label=f"parcal {method} ({n} poses)",
+                label=label.format(method=method, n=run["poses"]),
             )
-        _convergence_axis(ax, THESIS[key], "mean leg-end distance error (mm), eq. 5.34", tag)
-    fig.suptitle("Fig. 6.5: linear model (i), convergence per iteration (nonlinear for reference)")
+        _convergence_axis(ax, THESIS[key], ylabel, tag)
+    fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def _fig_convergence_leg(st: Study) -> plt.Figure:
+    return _fig_convergence(
+        st,
+        ("linear-distance", "nonlinear"),
+        LEG_H,
+        ("fig6_5a", "fig6_5b"),
+        "mean leg-end distance error (mm), eq. 5.34",
+        "parcal {method} ({n} poses)",
+        "Fig. 6.5: linear model (i), convergence per iteration (nonlinear for reference)",
+    )
 
 
 def _fig_convergence_residue(st: Study) -> plt.Figure:
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, cond, key, tag in (
-        (axes[0], "ideal", "fig6_7a", "(a) ideal"),
-        (axes[1], "noisy", "fig6_7b", "(b) encoder noise"),
-    ):
-        run = st.convergence.get(f"linear-residue/{cond}")
-        if run is not None:
-            h = run["history"].get("rms_passive_residue_rad", [])
-            ax.plot(
-                range(len(h)),
-                _positive(h),
-                "o-",
-                ms=3,
-                color=METHOD_COLORS["linear-residue"],
-                label=f"parcal linear-residue, rms ({run['poses']} poses)",
-            )
-        _convergence_axis(ax, THESIS[key], "passive-joint residue (rad), eq. 5.49", tag)
-    fig.suptitle("Fig. 6.7: linear model (ii), convergence per iteration")
-    fig.tight_layout()
-    return fig
+    return _fig_convergence(
+        st,
+        ("linear-residue",),
+        RES_H,
+        ("fig6_7a", "fig6_7b"),
+        "passive-joint residue (rad), eq. 5.49",
+        "parcal {method}, rms ({n} poses)",
+        "Fig. 6.7: linear model (ii), convergence per iteration",
+    )
 
 
-def _band(ax: Any, st: Study, method: str, key: str, label: str, style: str = "o-") -> None:
+def _spread(
+    by_count: dict[int, list[dict[str, float] | str]], key: str
+) -> tuple[list[int], list[float], list[float], list[float]]:
+    """Pose counts with a success, and the mean, min and max of ``key`` over the seeds."""
     xs, mean, lo, hi = [], [], [], []
-    for n, rows in st.pose_study[method].items():
+    for n, rows in by_count.items():
         s = stats(rows, key)
         if s["n"] == 0:
             continue
@@ -137,6 +152,11 @@ def _band(ax: Any, st: Study, method: str, key: str, label: str, style: str = "o
         mean.append(s["mean"])
         lo.append(s["min"])
         hi.append(s["max"])
+    return xs, mean, lo, hi
+
+
+def _band(ax: Any, st: Study, method: str, key: str, label: str, style: str = "o-") -> None:
+    xs, mean, lo, hi = _spread(st.pose_study[method], key)
     color = METHOD_COLORS[method]
     ax.plot(xs, mean, style, ms=3, color=color, label=label)
     ax.fill_between(xs, lo, hi, color=color, alpha=0.15)
@@ -228,15 +248,7 @@ def _fig_ee_pose_study(st: Study) -> plt.Figure:
         (axes[0], "rot_frob", "rot_frob", "orientation deviation (eq. 5.61 as printed, rad)"),
         (axes[1], "pos_mm", "pos_mm", "position deviation (mm), eq. 5.62"),
     ):
-        xs, mean, lo, hi = [], [], [], []
-        for n, rows in st.ee_pose_study.items():
-            s = stats(rows, key)
-            if s["n"] == 0:
-                continue
-            xs.append(n)
-            mean.append(s["mean"])
-            lo.append(s["min"])
-            hi.append(s["max"])
+        xs, mean, lo, hi = _spread(st.ee_pose_study, key)
         ax.plot(xs, mean, "o-", ms=3, label="parcal, held-out")
         ax.fill_between(xs, lo, hi, alpha=0.15)
         ax.axhline(st.ee_floor[floor_key], color="k", ls="--", lw=1, label="true T's, held-out")

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 import typer
+
+T = TypeVar("T")
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
@@ -38,3 +41,68 @@ def write_json(path: Path, doc: Any) -> None:
         fail(f"{path}: cannot write: {exc.strerror or exc}")
     except ValueError as exc:
         fail(f"{path}: result contains NaN or inf ({exc})")
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` (e.g. a PNG) to ``path``, creating its folder; an error ends the command."""
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_bytes(data)
+    except OSError as exc:
+        fail(f"{path}: cannot write: {exc.strerror or exc}")
+
+
+def load_document(path: Path, validate: Callable[[Any], T], what: str) -> T:
+    """``validate`` the JSON document at ``path``; bad input ends the command with one line.
+
+    A validation error (model validation, a module assembly) is printed as it
+    is, ``<path>: <field>: <reason>``; a document of another shape (a
+    ``ValueError``, ``TypeError`` or ``KeyError`` in ``validate``) as not a
+    valid ``what`` document.
+    """
+    from kinematics.modules import AssemblyError
+    from kinematics.validation import ModelValidationError
+
+    doc = read_json(path)
+    try:
+        return validate(doc)
+    except (ModelValidationError, AssemblyError) as exc:
+        fail(f"{path}: {exc}")
+    except (ValueError, TypeError, KeyError) as exc:
+        fail(f"{path}: not a valid {what} document ({exc})")
+
+
+def load_robot_file(path: Path) -> Any:
+    """The robot of a ``parcal.robot/1`` or ``parcal.assembly/1`` file (validated)."""
+    from kinematics.modules import ASSEMBLY_FORMAT, compile_assembly
+    from kinematics.validation import validate_robot_document
+
+    def validate(doc: Any) -> Any:
+        if isinstance(doc, dict) and doc.get("format") == ASSEMBLY_FORMAT:
+            doc = compile_assembly(doc).to_dict()
+        return validate_robot_document(doc)
+
+    return load_document(path, validate, "parcal.robot/1")
+
+
+def load_session_file(path: Path, robot: Any) -> Any:
+    """The session of a ``parcal.session/1`` file, validated against ``robot``."""
+    from calibration.validation import validate_session_document
+
+    return load_document(
+        path, lambda doc: validate_session_document(doc, robot), "parcal.session/1"
+    )
+
+
+def parse_options(items: list[str]) -> dict[str, Any]:
+    """``--option KEY=VALUE`` items as a dict (VALUE parsed as JSON, else kept as text)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            fail(f"--option: {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out

@@ -24,7 +24,15 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from clients.api.cli_util import fail, read_json, write_json
+from clients.api.cli_util import (
+    fail,
+    load_document,
+    load_robot_file,
+    load_session_file,
+    read_json,
+    write_bytes,
+    write_json,
+)
 
 robot_app = typer.Typer(
     name="robot",
@@ -38,38 +46,10 @@ RobotArg = Annotated[Path, typer.Argument(metavar="ROBOT.json", help="parcal.rob
 
 
 # ------------------------------------------------------------------ loading
-def load_robot_file(path: Path) -> Any:
-    """Read and validate a robot file (``parcal.robot/1`` or ``parcal.assembly/1``)."""
-    from kinematics.modules import ASSEMBLY_FORMAT, AssemblyError, compile_assembly
-    from kinematics.validation import ModelValidationError, validate_robot_document
-
-    doc = read_json(path)
-    try:
-        if isinstance(doc, dict) and doc.get("format") == ASSEMBLY_FORMAT:
-            doc = compile_assembly(doc).to_dict()
-        return validate_robot_document(doc)
-    except (ModelValidationError, AssemblyError) as exc:
-        fail(f"{path}: {exc}")
-
-
-def _load_session(path: Path, robot: Any) -> Any:
-    from calibration.validation import ModelValidationError, validate_session_document
-
-    doc = read_json(path)
-    try:
-        return validate_session_document(doc, robot)
-    except ModelValidationError as exc:
-        fail(f"{path}: {exc}")
-
-
 def _load_poses(path: Path) -> Any:
-    from kinematics.validation import ModelValidationError, validate_poses_document
+    from kinematics.validation import validate_poses_document
 
-    doc = read_json(path)
-    try:
-        return validate_poses_document(doc)
-    except ModelValidationError as exc:
-        fail(f"{path}: {exc}")
+    return load_document(path, validate_poses_document, "parcal.poses/1")
 
 
 def _summary(robot: Any) -> str:
@@ -131,7 +111,7 @@ def fk(
     if start not in ("session", "zero"):
         fail(f"--start: {start!r}, must be 'session' or 'zero'")
     robot = load_robot_file(robot_path)
-    session = _load_session(session_path, robot)
+    session = load_session_file(session_path, robot)
     q = session.q
     q0 = q[:, robot.passive_mask] if start == "session" else None
     try:
@@ -236,11 +216,7 @@ def workspace(
         data = ws_mod.render_png(ws, title=f"{robot.name}: positioning workspace")
     except ValueError as exc:
         fail(f"{robot_path}: {exc}")
-    try:
-        png.parent.mkdir(parents=True, exist_ok=True)
-        png.write_bytes(data)
-    except OSError as exc:
-        fail(f"{png}: cannot write: {exc.strerror or exc}")
+    write_bytes(png, data)
     print(
         f"{png}: positioning workspace of {robot.name!r}: {int(ws.inside.sum())} of "
         f"{ws.inside.size} samples inside, volume {ws.volume / 1e9:.4g} m^3"

@@ -30,13 +30,16 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from clients.api.cli_util import fail, read_json, write_json
-from clients.api.offline_calib import (
-    _field_to_file,
-    _load_robot,
-    _load_session,
-    _parse_options,
+from clients.api.cli_util import (
+    fail,
+    load_robot_file,
+    load_session_file,
+    parse_options,
+    read_json,
+    write_bytes,
+    write_json,
 )
+from clients.api.offline_calib import field_to_file
 
 
 def identifiability(
@@ -58,13 +61,13 @@ def identifiability(
 
     if model not in ("integrated", "nonlinear"):
         fail(f"--model: {model!r} must be integrated or nonlinear")
-    robot = _load_robot(robot_path)
-    sessions = [_load_session(p, robot) for p in session_paths]
-    opts = _parse_options(list(option or []))
+    robot = load_robot_file(robot_path)
+    sessions = [load_session_file(p, robot) for p in session_paths]
+    opts = parse_options(list(option or []))
     try:
         rep = for_sessions(robot, sessions, model, opts)  # type: ignore[arg-type]
     except CalibrationError as exc:
-        fail(f"{_field_to_file(exc.field, robot_path, list(session_paths))}: {exc.reason}")
+        fail(f"{field_to_file(exc.field, robot_path, list(session_paths))}: {exc.reason}")
     except ValueError as exc:
         fail(f"{robot_path}: {exc}")
     doc = {"format": "parcal.identifiability/1", "model": model, **rep.to_dict()}
@@ -109,7 +112,7 @@ def plan(
         fail(f"--poses: {poses} must be between 1 and --candidates ({candidates})")
     if not np.isfinite(max_condition) or max_condition < 1:
         fail(f"--max-condition: {max_condition} must be a number >= 1")
-    robot = _load_robot(robot_path)
+    robot = load_robot_file(robot_path)
     try:
         c = make_candidates(robot, candidates, seed, max_condition=max_condition)
         p = make_plan(robot, c, poses, criterion=crit)  # type: ignore[arg-type]
@@ -155,7 +158,7 @@ def uncertainty(
 
     if not 0.0 < level < 1.0:
         fail(f"--level: {level} must be in (0, 1)")
-    robot = _load_robot(robot_path)
+    robot = load_robot_file(robot_path)
     doc = read_json(result_path)
     try:
         cal = from_result_document(doc)
@@ -165,16 +168,16 @@ def uncertainty(
         fail(f"{result_path}: method: {doc.get('method')!r}, must be 'integrated'")
     if tuple(cal.leg_sizes) != tuple(robot.leg_sizes):
         fail(f"{result_path}: calibrated_robot: legs do not match {robot_path}")
-    sessions = [_load_session(p, robot) for p in session_paths]
-    targets = [_load_session(at, robot)] if at is not None else sessions
-    opts = _parse_options(list(option or []))
+    sessions = [load_session_file(p, robot) for p in session_paths]
+    targets = [load_session_file(at, robot)] if at is not None else sessions
+    opts = parse_options(list(option or []))
     try:
         cv = covariance(cal, sessions, opts, posterior=posterior)
         q = np.concatenate([s.q for s in targets])
         tp = tool_prediction(cv, q, level)
         dp = distance_prediction(cv, q, level)
     except CalibrationError as exc:
-        fail(f"{_field_to_file(exc.field, robot_path, list(session_paths))}: {exc.reason}")
+        fail(f"{field_to_file(exc.field, robot_path, list(session_paths))}: {exc.reason}")
     except ValueError as exc:
         fail(f"{result_path}: {exc}")
     rep: dict[str, Any] = {
@@ -221,7 +224,7 @@ def singularity(
         fail(f"--extent: {extent} must be a positive number")
     if not np.isfinite(max_condition) or max_condition < 1:
         fail(f"--max-condition: {max_condition} must be a number >= 1")
-    robot = _load_robot(robot_path)
+    robot = load_robot_file(robot_path)
     try:
         T_home, q_home = default_home(robot)
     except ValueError as exc:
@@ -235,18 +238,14 @@ def singularity(
         image = render_png(maps, max_condition, title=robot.name or str(robot_path))
     except ValueError as exc:
         fail(f"{robot_path}: {exc}")
-    try:
-        png.parent.mkdir(parents=True, exist_ok=True)
-        png.write_bytes(image)
-    except OSError as exc:
-        fail(f"{png}: cannot write: {exc.strerror or exc}")
+    write_bytes(png, image)
     rep: dict[str, Any] = {
         "format": "parcal.singularity/1",
         "maps": [{"z": m.z, **m.summary(max_condition)} for m in maps],
     }
     flagged_msg = ""
     if session is not None:
-        s = _load_session(session, robot)
+        s = load_session_file(session, robot)
         flag, pj = flag_poses(robot, s.q, max_condition=max_condition)
         rep["session"] = {
             "condition": [float(x) if np.isfinite(x) else None for x in pj.condition],

@@ -17,7 +17,6 @@ and exit code 2 (:func:`clients.api.cli_util.fail`).
 
 from __future__ import annotations
 
-import json
 import re
 import time
 from pathlib import Path
@@ -25,36 +24,18 @@ from typing import Annotated, Any
 
 import typer
 
-from clients.api.cli_util import fail, read_json, write_json
+from clients.api.cli_util import (
+    fail,
+    load_robot_file,
+    load_session_file,
+    parse_options,
+    write_json,
+)
 
 KINDS = ("self-calibration", "end-effector")
 
 
-# ------------------------------------------------------------------ loading
-def _load_robot(path: Path) -> Any:
-    from kinematics.validation import ModelValidationError, validate_robot_document
-
-    doc = read_json(path)
-    try:
-        return validate_robot_document(doc)
-    except ModelValidationError as exc:
-        fail(f"{path}: {exc}")
-    except (ValueError, TypeError, KeyError) as exc:
-        fail(f"{path}: not a valid parcal.robot/1 document ({exc})")
-
-
-def _load_session(path: Path, robot: Any) -> Any:
-    from calibration.validation import ModelValidationError, validate_session_document
-
-    doc = read_json(path)
-    try:
-        return validate_session_document(doc, robot)
-    except ModelValidationError as exc:
-        fail(f"{path}: {exc}")
-    except (ValueError, TypeError, KeyError) as exc:
-        fail(f"{path}: not a valid parcal.session/1 document ({exc})")
-
-
+# ------------------------------------------------------------------ parsing
 def _noise(text: str, option: str) -> Any:
     from calibration.simulation import Noise
 
@@ -102,19 +83,6 @@ def _errors(spec: str, robot: Any, seed: int) -> Any:
         return random_true_errors(robot, seed=seed, scale=scale)
     except ValueError as exc:
         fail(f"--errors: {spec!r}: {exc}")
-
-
-def _parse_options(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            fail(f"--option: {item!r}: expected KEY=VALUE")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
 
 
 def _noise_model(noise: str, actuated_noise: str, cmm_noise: str) -> Any:
@@ -191,7 +159,7 @@ def simulate(
     if kind not in KINDS:
         fail(f"--kind: {kind!r} must be one of {', '.join(KINDS)}")
     plan = _session_plan(poses, sessions, validation_poses, seed)
-    nominal = _load_robot(robot_path)
+    nominal = load_robot_file(robot_path)
     model = _noise_model(noise, actuated_noise, cmm_noise)
     err = _errors(errors, nominal, seed)
     true = make_true_robot(nominal, err)
@@ -229,7 +197,7 @@ def simulate(
     print(f"wrote {len(plan)} session file(s) and truth.json to {out}")
 
 
-def _field_to_file(field: str, robot_path: Path, session_paths: list[Path]) -> str:
+def field_to_file(field: str, robot_path: Path, session_paths: list[Path]) -> str:
     """``sessions[k].x`` -> ``<file k>: x``; other fields are reported against ROBOT.json."""
     m = re.match(r"sessions\[(\d+)\]\.?(.*)", field)
     if m and int(m.group(1)) < len(session_paths):
@@ -269,16 +237,16 @@ def calibrate(
     known = methods()
     if method not in known:
         fail(f"--method: unknown method {method!r}; known: {', '.join(known) or '(none)'}")
-    robot = _load_robot(robot_path)
-    sessions = [_load_session(p, robot) for p in session_paths]
+    robot = load_robot_file(robot_path)
+    sessions = [load_session_file(p, robot) for p in session_paths]
     val_paths = list(validate or [])
-    val = [_load_session(p, robot) for p in val_paths]
-    opts = _parse_options(list(option or []))
+    val = [load_session_file(p, robot) for p in val_paths]
+    opts = parse_options(list(option or []))
     t0 = time.perf_counter()
     try:
         res = run(robot, sessions, method=method, options=opts)
     except CalibrationError as exc:
-        fail(f"{_field_to_file(exc.field, robot_path, list(session_paths))}: {exc.reason}")
+        fail(f"{field_to_file(exc.field, robot_path, list(session_paths))}: {exc.reason}")
     except Cancelled as exc:
         fail(f"{method}: {exc}")
     except (ValueError, ArithmeticError) as exc:

@@ -51,19 +51,12 @@ def worker(
         except KeyboardInterrupt:
             sup.stop()
         return
-    cmd = [
-        sys.executable,
-        "-m",
-        "celery",
-        "-A",
-        "workers.app",
-        "worker",
-        "--concurrency",
-        str(concurrency),
-        "--loglevel",
-        loglevel,
-    ]
-    _become(cmd)
+    _become(_celery("worker", "--concurrency", str(concurrency), "--loglevel", loglevel))
+
+
+def _celery(*args: str) -> list[str]:
+    """``celery -A workers.app ARGS...`` run by this Python."""
+    return [sys.executable, "-m", "celery", "-A", "workers.app", *args]
 
 
 def _become(cmd: list[str]) -> None:
@@ -82,19 +75,7 @@ def beat(
     if not WorkerSettings().broker_url:
         fail("beat: PARCAL_BROKER_URL is not set (the embedded worker runs schedules itself)")
     sched = os.path.join(os.environ.get("PARCAL_DATA_DIR", "."), "celerybeat-schedule")
-    cmd = [
-        sys.executable,
-        "-m",
-        "celery",
-        "-A",
-        "workers.app",
-        "beat",
-        "--loglevel",
-        loglevel,
-        "--schedule",
-        sched,
-    ]
-    _become(cmd)
+    _become(_celery("beat", "--loglevel", loglevel, "--schedule", sched))
 
 
 def register(app: typer.Typer) -> None:

@@ -26,7 +26,7 @@ from calibration.simulation import (
 from kinematics import se3
 from kinematics.examples import thesis_errors, thesis_robot
 from kinematics.robot import Robot
-from tests.conftest import SHARED
+from tests.calibration.result_schema import schema_checked_document
 
 ERR = thesis_errors()
 DT_WB = np.array(ERR["dt_world_base"])  # Table 6.2
@@ -345,23 +345,12 @@ def test_chain_nonlinear_then_end_effector_predicts_held_out_tool_poses() -> Non
 
 
 def test_result_document_is_schema_valid() -> None:
-    import json
-
-    import jsonschema
-
-    from calibration.result import from_result_document, to_result_document
+    from calibration.result import from_result_document
 
     nom, _, _ = _robots()
     cal, _ = _sessions()
     res = calibrate(nom, [cal], "end-effector")
-    path = SHARED / "formats" / "result.schema.json"
-    if not path.exists():
-        pytest.skip("shared formats not available")
-    schema = json.loads(path.read_text())
-    for full in (False, True):
-        doc = json.loads(json.dumps(to_result_document(res, full=full)))
-        jsonschema.validate(doc, schema)
-        assert doc["method"] == "end-effector"
+    doc = schema_checked_document(res, "end-effector")
     back = from_result_document(doc)
     np.testing.assert_allclose(back.T_platform_tool, res.robot.T_platform_tool, atol=0)
 

@@ -35,7 +35,7 @@ from kinematics.examples import thesis_robot
 from kinematics.fk import forward
 from kinematics.robot import Robot
 from kinematics.se3 import Array
-from tests.conftest import SHARED
+from tests.calibration.result_schema import schema_checked_document
 
 
 @cache
@@ -403,21 +403,10 @@ def test_data_of_another_robot_are_refused() -> None:
 
 
 def test_result_document_is_schema_valid() -> None:
-    import json
-
-    import jsonschema
-
-    from calibration.result import from_result_document, to_result_document
+    from calibration.result import from_result_document
 
     res = _ideal_result()
-    path = SHARED / "formats" / "result.schema.json"
-    if not path.exists():
-        pytest.skip("shared formats not available")
-    schema = json.loads(path.read_text())
-    for full in (False, True):
-        doc = json.loads(json.dumps(to_result_document(res, full=full)))
-        jsonschema.validate(doc, schema)
-        assert doc["method"] == "nonlinear"
+    doc = schema_checked_document(res, "nonlinear")
     back = from_result_document(doc)
     np.testing.assert_allclose(back.legs[2].dyads[1].T0, res.robot.legs[2].dyads[1].T0, atol=0)
 

@@ -32,6 +32,12 @@ def robot_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def simulated(robot_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("sim")
+    _simulate(robot_file, out)
+    return out
+
+
+def _simulate(robot_file: Path, out: Path) -> None:
+    """``parcal simulate``: 30 noisy poses and 20 held-out ones, seed 7, into ``out``."""
     r = runner.invoke(
         app,
         [
@@ -50,7 +56,6 @@ def simulated(robot_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
         ],
     )
     assert r.exit_code == 0, r.output
-    return out
 
 
 def _schema(name: str) -> dict[str, object] | None:
@@ -87,24 +92,7 @@ def test_simulate_writes_sessions_and_truth(simulated: Path, robot_file: Path) -
 
 
 def test_simulate_is_reproducible(robot_file: Path, simulated: Path, tmp_path: Path) -> None:
-    r = runner.invoke(
-        app,
-        [
-            "simulate",
-            str(robot_file),
-            "--poses",
-            "30",
-            "--noise",
-            "uniform:0.002",
-            "--seed",
-            "7",
-            "--validation-poses",
-            "20",
-            "--out",
-            str(tmp_path),
-        ],
-    )
-    assert r.exit_code == 0, r.output
+    _simulate(robot_file, tmp_path)
     assert (tmp_path / "session.json").read_text() == (simulated / "session.json").read_text()
 
 

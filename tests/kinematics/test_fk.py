@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from kinematics import fk, se3
 from kinematics.examples import thesis_errors, thesis_robot
 from kinematics.robot import Dyad, Leg, Robot
+from tests.kinematics.oracles import closed_configuration, leg_end_solution
 
 ROBOT = thesis_robot()
 Q_HOME = ROBOT.flatten_q(thesis_errors()["home"]["joint_values"])
@@ -293,20 +294,7 @@ def _singular_configuration() -> np.ndarray:
     """Platform level with the shoulders (z = 260): every shoulder-to-leg-end line is
     horizontal, so dp_i/dq_i2 is vertical, normal to the platform: J = 0 (eq. 4.19)."""
     T = se3.make_transform(np.eye(3), [0.0, 0.0, 260.0])
-    targets = se3.transform_points(T, ROBOT.platform_points)
-    q = Q_HOME.copy()
-    for i in range(3):
-        sl = ROBOT.leg_slice(i)
-        sol = least_squares(
-            lambda x, i=i: ROBOT.leg_end_position(i, x) - targets[i],
-            q[sl],
-            method="lm",
-            xtol=1e-15,
-            ftol=1e-15,
-        )
-        q[sl] = sol.x
-    np.testing.assert_allclose(ROBOT.leg_end_positions(q), targets, atol=1e-9)
-    return q
+    return closed_configuration(ROBOT, T, Q_HOME)
 
 
 def test_singular_configuration_is_reported() -> None:
@@ -352,14 +340,7 @@ def test_four_leg_robot_gauss_newton() -> None:
     rows = []
     for k in range(len(q3)):
         target = se3.transform_points(T[k], robot.platform_points[3])
-        sol = least_squares(
-            lambda x, target=target: robot.leg_end_position(3, x) - target,
-            Q_HOME[3:6],
-            method="lm",
-            xtol=1e-15,
-            ftol=1e-15,
-        )
-        rows.append(np.concatenate([q3[k], sol.x]))
+        rows.append(np.concatenate([q3[k], leg_end_solution(robot, 3, target, Q_HOME[3:6])]))
     q = np.array(rows)
     assert robot.n_joints == 12 and int(robot.passive_mask.sum()) == 4
     pas0 = np.concatenate([Q_HOME[PAS], Q_HOME[[4]]])

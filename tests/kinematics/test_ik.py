@@ -6,13 +6,12 @@ from functools import cache
 
 import numpy as np
 import pytest
-import scipy.linalg
 from scipy.spatial.transform import Rotation
 
 from kinematics import fk, ik, se3
-from kinematics.examples import thesis_errors, thesis_robot
+from kinematics.examples import thesis_errors, thesis_robot, thesis_robot_with_frame_errors
 from kinematics.paden_kahan import wrap
-from kinematics.robot import Dyad, Leg, Robot, with_T0
+from kinematics.robot import Dyad, Leg, Robot
 
 TOL_MM = 1e-9
 
@@ -25,15 +24,7 @@ def nominal() -> Robot:
 @cache
 def calibrated() -> Robot:
     """Thesis robot with the Table 6.1 frame errors: T0_true = expm(hat(dt)) @ T0."""
-    rob = thesis_robot()
-    dt = thesis_errors()["dt"]
-    T0s = [
-        np.stack(
-            [scipy.linalg.expm(se3.hat(np.array(dt[i][j]))) @ d.T0 for j, d in enumerate(leg.dyads)]
-        )
-        for i, leg in enumerate(rob.legs)
-    ]
-    return with_T0(rob, T0s)
+    return thesis_robot_with_frame_errors()
 
 
 @cache

@@ -31,6 +31,7 @@ from kinematics.modules import (
     thesis_assembly,
 )
 from kinematics.validation import ModelValidationError, validate_robot_document
+from tests.kinematics.jsonfuzz import json_values, node_paths, replaced
 
 
 def _dump(robot) -> str:
@@ -398,42 +399,14 @@ def test_section44_home_pose_is_an_fk_singularity() -> None:
     assert np.abs(d - d0).max() > 1e-3
 
 
-def _paths(x: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
-    out = [prefix]
-    if isinstance(x, dict):
-        for k, v in x.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(x, list):
-        for k, v in enumerate(x):
-            out += _paths(v, (*prefix, k))
-    return out
-
-
-_json_values = st.recursive(
-    st.none()
-    | st.booleans()
-    | st.integers(-(10**400), 10**400)
-    | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=3),
-    lambda children: (
-        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=3), children, max_size=3)
-    ),
-    max_leaves=8,
-)
+_json_values = json_values(10**400)
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.sampled_from(_paths(thesis_assembly())), _json_values)
+@given(st.sampled_from(node_paths(thesis_assembly())), _json_values)
 def test_fuzzed_assemblies_never_crash(path: tuple[Any, ...], value: Any) -> None:
     """Any node replaced by any JSON value: a Robot or an AssemblyError naming a field."""
-    doc: Any = thesis_assembly()
-    if path:
-        x = doc
-        for k in path[:-1]:
-            x = x[k]
-        x[path[-1]] = value
-    else:
-        doc = value
+    doc = replaced(thesis_assembly(), path, value)
     try:
         robot = compile_assembly(doc)
     except AssemblyError as exc:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import least_squares
 
 from kinematics import fk, se3
 from kinematics import singularity as sg
 from kinematics.examples import section44_robot, thesis_errors, thesis_robot
+from tests.kinematics.oracles import closed_configuration
 
 ROBOT = thesis_robot()
 Q_HOME = ROBOT.flatten_q(thesis_errors()["home"]["joint_values"])
@@ -17,20 +17,7 @@ ACT = ROBOT.actuated_mask
 
 def _closed(T: np.ndarray) -> np.ndarray:
     """Joints putting every leg end on T p''_i (leg-wise least squares from home)."""
-    targets = se3.transform_points(T, ROBOT.platform_points)
-    q = Q_HOME.copy()
-    for i in range(3):
-        sl = ROBOT.leg_slice(i)
-        sol = least_squares(
-            lambda x, i=i: ROBOT.leg_end_position(i, x) - targets[i],
-            q[sl],
-            method="lm",
-            xtol=1e-15,
-            ftol=1e-15,
-        )
-        q[sl] = sol.x
-    np.testing.assert_allclose(ROBOT.leg_end_positions(q), targets, atol=1e-9)
-    return q
+    return closed_configuration(ROBOT, T, Q_HOME)
 
 
 def test_platform_jacobian_matches_forward_kinematics_differences() -> None:

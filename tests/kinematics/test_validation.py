@@ -26,6 +26,7 @@ from kinematics.validation import (
     validate_robot_document,
 )
 from tests.conftest import SHARED
+from tests.kinematics.jsonfuzz import json_values, node_paths, replaced
 
 FORMATS = SHARED / "formats"
 NAN = float("nan")
@@ -378,43 +379,15 @@ def test_rotation_defect_threshold(i: int, j: int, r: int, c: int, log_eps: floa
         assert path not in _errors(doc)
 
 
-def _paths(x: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
-    out = [prefix]
-    if isinstance(x, dict):
-        for k, v in x.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(x, list):
-        for k, v in enumerate(x):
-            out += _paths(v, (*prefix, k))
-    return out
-
-
-_json_values = st.recursive(
-    st.none()
-    | st.booleans()
-    | st.integers(-5, 5)
-    | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=3),
-    lambda children: (
-        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=3), children, max_size=3)
-    ),
-    max_leaves=8,
-)
-_ALL_PATHS = _paths(thesis_robot_document())
+_json_values = json_values(5)
+_ALL_PATHS = node_paths(thesis_robot_document())
 
 
 @settings(max_examples=300, deadline=None)
 @given(st.sampled_from(_ALL_PATHS), _json_values)
 def test_fuzzed_robot_documents_never_crash(path: tuple[Any, ...], value: Any) -> None:
     """Any node replaced by any JSON value: a Robot or a ModelValidationError, nothing else."""
-    doc: Any = thesis_robot_document()
-    if path:
-        x = doc
-        for k in path[:-1]:
-            x = x[k]
-        x[path[-1]] = value
-    else:
-        doc = value
+    doc = replaced(thesis_robot_document(), path, value)
     try:
         robot = validate_robot_document(doc)
     except ModelValidationError as exc:
@@ -423,20 +396,13 @@ def test_fuzzed_robot_documents_never_crash(path: tuple[Any, ...], value: Any) -
         assert robot.n_legs == 3
 
 
-_SESSION_PATHS = _paths(_session_doc(P=2))
+_SESSION_PATHS = node_paths(_session_doc(P=2))
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.sampled_from(_SESSION_PATHS), _json_values)
 def test_fuzzed_session_documents_never_crash(path: tuple[Any, ...], value: Any) -> None:
-    doc: Any = _session_doc(P=2)
-    if path:
-        x = doc
-        for k in path[:-1]:
-            x = x[k]
-        x[path[-1]] = value
-    else:
-        doc = value
+    doc = replaced(_session_doc(P=2), path, value)
     try:
         validate_session_document(doc, thesis_robot())
     except ModelValidationError as exc:

@@ -7,8 +7,12 @@ migrations only. Tests use unique robot names, so they do not depend on order.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
+import socket
+import threading
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -16,6 +20,7 @@ from typing import Any
 
 import httpx
 import pytest
+import uvicorn
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
@@ -177,3 +182,34 @@ def make_robot(api: Api, doc: dict[str, Any] | None = None) -> tuple[int, int]:
     assert r.status_code == 201, r.text
     body = r.json()
     return body["id"], body["configuration"]["id"]
+
+
+@contextlib.contextmanager
+def uvicorn_app(settings: Settings) -> Iterator[tuple[str, Any]]:
+    """The app of ``settings`` (database migrated) served by uvicorn in a thread.
+
+    Yields ``(base URL, app)`` once the server accepts connections, on a free
+    127.0.0.1 port; on exit stops the server and disposes of the database
+    engine (a compute pool the app started is closed first).
+    """
+    upgrade(settings)
+    app = create_app(settings)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    try:
+        deadline = time.monotonic() + 120.0  # generous: the host may be loaded
+        while not server.started:
+            assert time.monotonic() < deadline and th.is_alive(), "server did not start"
+            time.sleep(0.05)
+        yield f"http://127.0.0.1:{port}", app
+    finally:
+        pool = getattr(app.state, "compute_pool", None)
+        if pool is not None:
+            pool.close()
+        server.should_exit = True
+        th.join(10)
+        app.state.db.dispose()

@@ -11,7 +11,6 @@ which the compute processes import), so nothing depends on the host's speed.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -21,12 +20,9 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 
-from service.app import create_app
-from service.db import upgrade
 from service.settings import Settings
-from tests.service.conftest import ADMIN, robot_doc
+from tests.service.conftest import ADMIN, robot_doc, uvicorn_app
 
 H = {"Authorization": f"Bearer {ADMIN}"}
 SLOW = "tests.service.test_compute_pool:slow_fk"
@@ -75,33 +71,12 @@ class Server:
 
 def _serve(tmp_path: Path, **settings: Any) -> Iterator[Server]:
     s = Settings(data_dir=tmp_path, bootstrap_token=ADMIN, log_level="WARNING", **settings)
-    upgrade(s)
-    app = create_app(s)
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    deadline = time.monotonic() + 120.0  # generous: the host may be loaded
-    while not server.started:
-        assert time.monotonic() < deadline and th.is_alive(), "server did not start"
-        time.sleep(0.05)
-    base = f"http://127.0.0.1:{port}"
-    r = httpx.post(
-        f"{base}/robots", json={"name": "pool", "robot": robot_doc()}, headers=H, timeout=30.0
-    )
-    assert r.status_code == 201, r.text
-    srv = Server(base, app, int(r.json()["configuration"]["id"]), int(r.json()["id"]))
-    try:
-        yield srv
-    finally:
-        pool = getattr(app.state, "compute_pool", None)
-        if pool is not None:
-            pool.close()
-        server.should_exit = True
-        th.join(10)
-        app.state.db.dispose()
+    with uvicorn_app(s) as (base, app):
+        r = httpx.post(
+            f"{base}/robots", json={"name": "pool", "robot": robot_doc()}, headers=H, timeout=30.0
+        )
+        assert r.status_code == 201, r.text
+        yield Server(base, app, int(r.json()["configuration"]["id"]), int(r.json()["id"]))
 
 
 @pytest.fixture

@@ -7,19 +7,13 @@ misses go through the threadpool.
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
-import uvicorn
 
-from service.app import create_app
-from service.db import upgrade
 from service.settings import Settings
-from tests.service.conftest import ADMIN, robot_doc
+from tests.service.conftest import ADMIN, robot_doc, uvicorn_app
 
 
 def test_concurrent_requests_with_a_small_pool_do_not_deadlock(tmp_path: Path) -> None:
@@ -32,21 +26,8 @@ def test_concurrent_requests_with_a_small_pool_do_not_deadlock(tmp_path: Path) -
         token_cache_seconds=0.0,
         version_labels_cache_seconds=0.0,
     )
-    upgrade(settings)
-    app = create_app(settings)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    base = f"http://127.0.0.1:{port}"
     h = {"Authorization": f"Bearer {ADMIN}"}
-    deadline = time.monotonic() + 120.0  # generous: the host may be loaded
-    while not server.started:
-        assert time.monotonic() < deadline and th.is_alive(), "server did not start"
-        time.sleep(0.05)
-    try:
+    with uvicorn_app(settings) as (base, _):
         r = httpx.post(
             f"{base}/robots", json={"name": "load", "robot": robot_doc()}, headers=h, timeout=30.0
         )
@@ -70,7 +51,3 @@ def test_concurrent_requests_with_a_small_pool_do_not_deadlock(tmp_path: Path) -
         # a deadlock shows as pool timeouts (PARCAL's pool waits 30 s, then errors), not
         # as a wall-clock bound that a loaded host could miss
         assert codes == [200] * len(urls)
-    finally:
-        server.should_exit = True
-        th.join(10)
-        app.state.db.dispose()
