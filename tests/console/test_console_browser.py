@@ -18,6 +18,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
+from selenium.common.exceptions import StaleElementReferenceException
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webelement import WebElement
 from selenium.webdriver.support.ui import WebDriverWait
@@ -123,7 +124,10 @@ def _sign_in(browser: Any, token: str) -> None:
 @pytest.fixture(scope="module")
 def wait(browser: Any) -> Iterator[WebDriverWait]:
     browser.get_log("browser")
-    yield WebDriverWait(browser, WAIT, poll_frequency=0.2)
+    # a page being replaced (a submit, a reload) leaves stale elements: look again
+    yield WebDriverWait(
+        browser, WAIT, poll_frequency=0.2, ignored_exceptions=(StaleElementReferenceException,)
+    )
     assert _errors(browser) == []  # nothing of the whole walk logged an error
 
 
@@ -270,10 +274,11 @@ def test_a_job_page_follows_the_job_live(
     finally:
         half.set()
         worker.join(WAIT)
-    # finished: the page reloads once and shows the final state
-    wait.until(lambda b: b.find_element(By.ID, "job-status").text == "succeeded")
-    wait.until(lambda b: b.find_element(By.ID, "job-progress").get_property("value") == 50)
-    wait.until(lambda b: "at iteration 15" in b.find_element(By.ID, "curves").text)
+    # finished: the page reloads once, replays the stream to its end and shows the result
+    wait.until(lambda b: b.find_elements(By.CSS_SELECTOR, "#job[data-stream=ended]"))
+    assert _text(browser, "#job-status") == "succeeded"
+    assert browser.find_element(By.ID, "job-progress").get_property("value") == 50
+    assert _text(browser, "#curves figcaption").endswith("at iteration 15")
     assert _absent(browser, "#cancel-form")
     assert browser.execute_script(CURVE_PIXELS) > 200
     browser.save_screenshot(str(screenshots / "job-succeeded.png"))

@@ -120,7 +120,8 @@
     const cancel = document.getElementById("cancel-form");
     if (cancel) cancel.hidden = true;
     // the finished job's page shows its result or error: load it once
-    if (!loadedTerminal) window.setTimeout(() => window.location.reload(), 400);
+    if (loadedTerminal) root.dataset.stream = "ended";
+    else window.setTimeout(() => window.location.reload(), 400);
   }
 
   const source = new EventSource(root.dataset.events);
