@@ -18,7 +18,7 @@ import secrets
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from service.auth.models import ApiToken
@@ -122,8 +122,10 @@ class FleetRow:
 def fleet(db: Session, after: int, search: str) -> tuple[list[FleetRow], int | None]:
     """One page of robots (id > ``after``, name containing ``search``) and the next cursor.
 
-    Three queries per page whatever its length: robots, their newest configurations,
-    then the deployed alias and newest version of those configurations.
+    The current configuration is the robots service's rule
+    (:func:`service.robots.service.current_configuration_id`, two indexed queries per
+    robot); the deployed versions and the newest versions of the page's configurations
+    take one query each, whatever the page's length.
     """
     q = select(RobotRecord).where(RobotRecord.id > after)
     if search:
@@ -147,15 +149,13 @@ def fleet(db: Session, after: int, search: str) -> tuple[list[FleetRow], int | N
             .where(Alias.configuration_id.in_(cids), Alias.name == "deployed")
         ):
             deployed[alias.configuration_id] = version
-        for cid in cids:
-            v = db.scalar(
-                select(ModelVersion)
-                .where(ModelVersion.configuration_id == cid)
-                .order_by(ModelVersion.id.desc())
-                .limit(1)
-            )
-            if v is not None:
-                newest[cid] = v
+        latest = (
+            select(func.max(ModelVersion.id))
+            .where(ModelVersion.configuration_id.in_(cids))
+            .group_by(ModelVersion.configuration_id)
+        )
+        for v in db.scalars(select(ModelVersion).where(ModelVersion.id.in_(latest))):
+            newest[v.configuration_id] = v
     out = []
     for r in rows:
         c = configs.get(r.id)

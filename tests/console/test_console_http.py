@@ -253,3 +253,37 @@ def test_vendored_assets_are_shipped_with_their_licences() -> None:
         assert hashlib.sha256((vendor / name).read_bytes()).hexdigest() == digest, name
     for folder in ("swagger-ui", "redoc"):
         assert (vendor / folder / "LICENSE").stat().st_size > 500
+
+
+def test_fleet_pages_and_searches_and_tells_deployed_from_newest(
+    console_server: ConsoleServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tests.console.conftest import robot_doc
+
+    prefix = unique("fleet")
+    ids = [make_robot(console_server, f"{prefix}-{i}") for i in range(3)]
+    config_id = ids[0][1]
+    with console_server.api() as admin:
+        versions = []
+        for _ in range(2):
+            r = admin.post(f"/configurations/{config_id}/versions", json={"robot": robot_doc()})
+            assert r.status_code == 201, r.text
+            versions.append(r.json()["id"])
+        r = admin.put(
+            f"/configurations/{config_id}/aliases/deployed", json={"version_id": versions[0]}
+        )
+        assert r.status_code in (200, 201), r.text
+    monkeypatch.setattr(console, "FLEET_PAGE", 2)
+    with console_server.db.read() as s:
+        page, cursor = console.fleet(s, 0, prefix)
+        assert [r.name for r in page] == [f"{prefix}-0", f"{prefix}-1"]
+        assert cursor == ids[1][0]
+        rest, end = console.fleet(s, cursor, prefix)
+        assert [r.name for r in rest] == [f"{prefix}-2"] and end is None
+        first = page[0]
+        assert first.configuration_id == config_id
+        assert first.deployed is not None and first.deployed.id == versions[0]
+        assert first.last_version is not None and first.last_version.id == versions[1]
+        assert page[1].deployed is None and page[1].last_version is None
+        assert console.fleet(s, 0, prefix + "-none")[0] == []
+        assert console.fleet(s, 0, "%")[0] == []  # LIKE wildcards are searched literally
