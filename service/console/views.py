@@ -26,6 +26,7 @@ from fastapi.templating import Jinja2Templates
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import HTMLResponse, RedirectResponse, Response
 
+from service.audit.service import record
 from service.auth.authn import Authenticator
 from service.auth.models import Role
 from service.common.types import MAX_ID, PathId
@@ -87,6 +88,11 @@ def _error(request: Request, me: svc.SignedIn | None, status: int, detail: str) 
     titles = {401: "Sign-in needed", 403: "Not allowed", 404: "Not found", 409: "Conflict"}
     ctx = {"status": status, "title": titles.get(status, "Error"), "detail": detail}
     return _page(request, "error.html", me, ctx, status)
+
+
+def _rid(request: Request) -> str | None:
+    rid: str | None = getattr(request.state, "request_id", None)
+    return rid
 
 
 def _signed_in(request: Request, db: Any) -> svc.SignedIn | None:
@@ -162,7 +168,8 @@ def sign_in(
         auth.limiter.failed(address)
         ctx = {"csrf": csrf_token, "next": target, "failed": True}
         return _page(request, "sign_in.html", None, ctx, 401)
-    cookie, _ = svc.open_session(db, principal)
+    cookie, me = svc.open_session(db, principal)
+    record(db, principal, "console.sign-in", f"console-sessions/{me.session_id}", {}, _rid(request))
     db.commit()
     resp = RedirectResponse(target, status_code=303)
     resp.set_cookie(
@@ -187,6 +194,9 @@ def sign_out(
         return refused
     assert me is not None
     svc.close_session(db, me.session_id)
+    record(
+        db, me.principal, "console.sign-out", f"console-sessions/{me.session_id}", {}, _rid(request)
+    )
     db.commit()
     resp = RedirectResponse("/console/sign-in", status_code=303)
     resp.delete_cookie(SESSION_COOKIE, path="/", httponly=True, samesite="strict")

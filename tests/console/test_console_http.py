@@ -190,6 +190,10 @@ def test_sign_out_ends_the_session_and_a_revoked_token_too(console_server: Conso
         console_server.url + "/", cookies={SESSION_COOKIE: cookie}, follow_redirects=False
     )
     assert replay.status_code == 303  # the kept cookie is worthless: its row is gone
+    with console_server.api() as admin:  # both are in the audit trail, by the viewer
+        events = admin.get("/audit", params={"limit": 1000}).json()["items"]
+    mine = [e for e in events if e["actor"] == "console-viewer"]
+    assert {"console.sign-in", "console.sign-out"} <= {e["action"] for e in mine}
 
     with console_server.api() as admin:
         r = admin.post("/tokens", json={"name": unique("short-lived"), "role": "operator"})
