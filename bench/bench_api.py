@@ -19,22 +19,19 @@ import argparse
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a file: bench/ is a namespace package of the repository
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import httpx
 
+from bench.common import free_port, start_serve
+
 TOKEN = "pcl_bench-bootstrap-token-0123456789abcdef"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start_server(data_dir: Path, port: int, database_url: str | None) -> subprocess.Popen[bytes]:
@@ -46,29 +43,7 @@ def start_server(data_dir: Path, port: int, database_url: str | None) -> subproc
     )
     if database_url:
         env["PARCAL_DATABASE_URL"] = database_url
-    cmd = [
-        sys.executable,
-        "-m",
-        "clients.api.cli",
-        "serve",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--no-worker",
-    ]
-    # clients.api.cli has no __main__ guard: call main() explicitly
-    cmd = [sys.executable, "-c", "from clients.api.cli import main; main()", *cmd[3:]]
-    proc = subprocess.Popen(cmd, env=env, cwd=Path(__file__).resolve().parent.parent)
-    for _ in range(200):
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/health/live", timeout=0.5).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.05)
-    proc.kill()
-    raise RuntimeError("server did not start")
+    return start_serve(port, env, tries=200)
 
 
 def seed(base: str) -> tuple[int, int]:

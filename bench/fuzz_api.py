@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,8 +31,9 @@ from typing import Any
 
 import httpx
 
+from bench.common import free_port, start_serve
+
 TOKEN = "pcl_fuzz-bootstrap-admin-token-0123456789abcdef"
-ROOT = Path(__file__).resolve().parent.parent
 CHECKS = (
     "not_a_server_error",
     "response_schema_conformance",
@@ -41,12 +41,6 @@ CHECKS = (
     "content_type_conformance",
 )
 EXCLUDED = ("DELETE /tokens/{token_id}",)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start_server(data_dir: Path, port: int, workers: int) -> subprocess.Popen[bytes]:
@@ -59,30 +53,10 @@ def start_server(data_dir: Path, port: int, workers: int) -> subprocess.Popen[by
     env.pop("PARCAL_DATABASE_URL", None)
     # one compute process more than concurrent requests: a 503 "busy" is not what we test
     env["PARCAL_COMPUTE_WORKERS"] = str(workers + 1)
-    cmd = [
-        sys.executable,
-        "-c",
-        "from clients.api.cli import main; main()",
-        "serve",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--no-worker",
-    ]
     log = open(data_dir / "server.log", "wb")  # noqa: SIM115 (kept open for the child)
-    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-    for _ in range(400):
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/health/live", timeout=0.5).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None:
-            break
-        time.sleep(0.05)
-    proc.kill()
-    raise RuntimeError(f"server did not start; see {data_dir / 'server.log'}")
+    return start_serve(
+        port, env, log=log, what=f"server did not start; see {data_dir / 'server.log'}"
+    )
 
 
 def seed(base: str) -> None:
