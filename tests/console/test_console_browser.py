@@ -19,7 +19,9 @@ from urllib.parse import urlsplit
 
 import pytest
 from selenium.common.exceptions import StaleElementReferenceException
+from selenium.webdriver.common.action_chains import ActionChains
 from selenium.webdriver.common.by import By
+from selenium.webdriver.common.keys import Keys
 from selenium.webdriver.remote.webelement import WebElement
 from selenium.webdriver.support.ui import WebDriverWait
 from sqlalchemy import update
@@ -40,6 +42,14 @@ const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
 let n = 0;
 for (let i = 0; i < d.length; i += 4) if (d[i] < 120 && d[i + 2] > 100) n++;
 return n;
+"""
+
+
+#: Form controls a screen reader could not name (no <label> and no aria-label).
+UNLABELLED = """
+return [...document.querySelectorAll('input:not([type=hidden]), select, textarea')]
+  .filter(e => !(e.labels && e.labels.length) && !e.getAttribute('aria-label'))
+  .map(e => e.outerHTML);
 """
 
 
@@ -136,6 +146,7 @@ def test_sign_in_with_a_token(
 ) -> None:
     browser.get(console_server.url + "/")
     assert _path(browser) == "/console/sign-in"  # redirected, with the way back kept
+    assert browser.execute_script(UNLABELLED) == []
     browser.save_screenshot(str(screenshots / "sign-in.png"))
     _sign_in(browser, "pcl_not-a-token")
     wait.until(lambda b: b.find_elements(By.ID, "sign-in-error"))
@@ -164,6 +175,7 @@ def test_fleet_shows_configuration_deployed_version_and_last_calibration(
     assert "legs" in cells[0] and "joints" in cells[0]
     assert cells[1] == "v1"
     assert cells[2].startswith("v1 nonlinear") and "UTC" in cells[2]
+    assert browser.execute_script(UNLABELLED) == []
     browser.save_screenshot(str(screenshots / "fleet.png"))
     # search with the form, as a person would
     box = browser.find_element(By.ID, "q")
@@ -218,7 +230,10 @@ def test_sign_out(browser: Any, wait: WebDriverWait, console_server: ConsoleServ
     assert browser.get_cookie("parcal_session") is None
     browser.get(console_server.url + "/")
     assert _path(browser) == "/console/sign-in"
-    _sign_in(browser, console_server.tokens["operator"])
+    # with the keyboard alone: the token field has the focus, Enter submits
+    focused = browser.switch_to.active_element
+    assert focused.get_attribute("id") == "token"
+    focused.send_keys(console_server.tokens["operator"] + Keys.ENTER)
     wait.until(lambda b: _path(b) == "/")
     assert _text(browser, "#who-role") == "operator"
 
@@ -288,7 +303,14 @@ def test_an_operator_cancels_a_job(
     browser: Any, wait: WebDriverWait, console_server: ConsoleServer, world: World
 ) -> None:
     browser.get(console_server.url + f"/console/jobs/{world.cancel_job}")
-    browser.find_element(By.ID, "cancel-job").click()
+    # with the keyboard alone: Tab to the button, Enter presses it
+    for _ in range(20):
+        ActionChains(browser).send_keys(Keys.TAB).perform()
+        if browser.switch_to.active_element.get_attribute("id") == "cancel-job":
+            break
+    else:
+        pytest.fail("Tab never reaches the cancel button")
+    browser.switch_to.active_element.send_keys(Keys.ENTER)
     wait.until(lambda b: b.find_element(By.ID, "job-status").text == "cancelled")
     assert _path(browser) == f"/console/jobs/{world.cancel_job}"
     assert _absent(browser, "#cancel-form")
