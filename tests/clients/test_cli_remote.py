@@ -427,7 +427,8 @@ def test_tokens_commands(env: dict[str, str]) -> None:
 
 
 # ------------------------------------------------------------------ workflow
-PLAN_ARGS = ("--calibration-poses", "20", "--end-effector-poses", "8", "--validation-poses", "6")
+# small plans keep the simulated collect short (the nonlinear minimum for this robot is 13)
+PLAN_ARGS = ("--calibration-poses", "14", "--end-effector-poses", "5", "--validation-poses", "4")
 
 
 def test_workflow_reconfigure_show_list(

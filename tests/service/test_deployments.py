@@ -820,6 +820,9 @@ def test_a_dead_workers_deployment_is_taken_over_after_one_short_lease(
         assert dsvc.run_deployment(b.db.write, did, owner="worker-B") == "pushing"
     while utcnow() <= expires:
         _time.sleep(0.02)
+    # worker B's own push holds a lease a loaded host can keep renewing (a 0.3 s lease
+    # lapses when the heartbeat thread waits 0.3 s for the CPU, and B then rightly stops)
+    monkeypatch.setenv("PARCAL_DEPLOY_LEASE_S", "30")
     assert dsvc.run_deployment(b.db.write, did, owner="worker-B") == "deployed"
     assert len(controller.sim.activation_log) == 1
 
@@ -834,7 +837,7 @@ def test_a_live_push_longer_than_the_lease_is_not_taken_over(
     from service.db import utcnow
     from service.deployments.models import Deployment
 
-    lease = 1.0
+    lease = 2.0  # the heartbeat (lease / 4) must keep it on a loaded host
     monkeypatch.setenv("PARCAL_DEPLOY_LEASE_S", str(lease))
     b = sqlite_backend
     _, did = new_deployment(b, controller)

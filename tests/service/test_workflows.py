@@ -43,7 +43,9 @@ from service.workflows.models import Workflow, WorkflowStep
 from service.workflows.steps import STEP_FUNCS
 
 ADMIN = "pcl_workflow-test-admin-token-0123456789"
-PLAN = {"calibration_poses": 20, "end_effector_poses": 8, "validation_poses": 6, "seed": 3}
+#: Small plans keep the simulated collect short: one pose above the nonlinear model's
+#: minimum for the thesis robot (13, service/jobs/poses.py), a few end-effector poses.
+PLAN = {"calibration_poses": 14, "end_effector_poses": 5, "validation_poses": 4, "seed": 3}
 WHO = Principal(1, "bootstrap", Role.admin)
 
 
@@ -140,12 +142,12 @@ def test_workflow_end_to_end_deploys_calibrated_model(
     assert all(st["status"] == "succeeded" and st["attempt"] == 1 for st in v["steps"])
     assert steps["check"]["output"]["mobility"] == 6  # eq. 3.1 for 3 RRR-S legs
     assert steps["check"]["output"]["workspace_volume_mm3"] > 0
-    assert steps["plan"]["output"]["n_poses"] == 34
+    assert steps["plan"]["output"]["n_poses"] == 14 + 5 + 4
     assert len(steps["plan"]["output"]["calibration"][0]) == 6  # actuated joints only
     assert steps["collect"]["output"]["n_poses"] == {
-        "calibration": 20,
-        "end_effector": 8,
-        "validation": 6,
+        "calibration": 14,
+        "end_effector": 5,
+        "validation": 4,
     }
     # accuracy on held-out poses: the nominal model is mm off, the calibrated one is not
     acc = v["result"]["accuracy"]
