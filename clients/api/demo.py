@@ -213,8 +213,14 @@ def run_demo(
     *,
     plan: dict[str, int] | None = None,
     echo: Any = print,
+    timeout: float = 1800.0,
 ) -> dict[str, Any]:
-    """Run the demo; returns a summary (accuracy, version, hashes, seconds)."""
+    """Run the demo; returns a summary (accuracy, version, hashes, seconds).
+
+    ``timeout`` (s) bounds the wait for the workflow: a hang guard, generous because a
+    loaded host only makes the simulated collect slower (every request retries within
+    its deadline).
+    """
     from clients.api.client import Client
     from kinematics.examples import thesis_robot_document
     from kinematics.modules import thesis_assembly
@@ -256,7 +262,7 @@ def run_demo(
                     note = _step_note(st.name, st.output, st.error)
                     echo(f"  [{st.status:>9}] {st.name:<17} {note}")
 
-        final = client.wait_workflow(wf.id, timeout=300, on_update=show)
+        final = client.wait_workflow(wf.id, timeout=timeout, on_update=show)
         show(final)
         if final.status != "succeeded":
             raise RuntimeError(f"workflow {wf.id} {final.status}: {final.error}")

@@ -1062,6 +1062,9 @@ def demo(
     data_dir: Annotated[
         Path | None, typer.Option(help="Keep the demo database here (default: temporary)")
     ] = None,
+    timeout: Annotated[
+        float, typer.Option(min=1.0, help="Give up waiting for the workflow after this (s)")
+    ] = 1800.0,
 ) -> None:
     """Reconfigure, calibrate and deploy a simulated robot end to end; prints the accuracy."""
     from clients.api.demo import run_demo
@@ -1075,8 +1078,9 @@ def demo(
                 "end_effector_poses": end_effector_poses,
                 "validation_poses": validation_poses,
             },
+            timeout=timeout,
         )
-    except RuntimeError as exc:
+    except (RuntimeError, TimeoutError) as exc:
         fail(f"demo: {exc} (after {time.perf_counter() - t0:.1f} s)", code=1)
 
 

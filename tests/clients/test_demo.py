@@ -110,3 +110,17 @@ def test_spawned_controller_sim_failure_is_reported(tmp_path: Path) -> None:
 
     with pytest.raises(RuntimeError, match="controller-sim exited"):
         spawn_controller_sim(tmp_path / "no-such-dir" / "c.sock")
+
+
+def test_demo_that_outlasts_its_timeout_fails_with_one_line() -> None:
+    """``--timeout`` bounds the wait for the workflow; giving up is one line, no traceback."""
+    r = CliRunner().invoke(
+        app, ["demo", "--timeout", "1"], env={"PARCAL_URL": "http://127.0.0.1:9"}
+    )
+    assert r.exit_code == 1, r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), r.exception
+    last = r.output.strip().splitlines()[-1]
+    assert re.fullmatch(r"parcal: demo: workflow 1: still \w+ after 1\.0 s \(after .* s\)", last), (
+        last
+    )
+    assert "Traceback" not in r.output
