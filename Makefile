@@ -44,12 +44,13 @@ lock: $(UV)
 test: $(VENV)/.dev lock-check
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-
+	$(BIN)/lint-imports
 	$(BIN)/pytest -n 4 --dist loadgroup -q
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 
 # Hypothesis at random with many examples (CI replays derandomised examples), plus a

@@ -31,6 +31,7 @@ log = logging.getLogger("parcal.workers")
 _wcfg = WorkerSettings()
 BROKER = _wcfg.broker_url or "redis://127.0.0.1:6379/0"
 RUN_JOB = "parcal.run_job"
+RUN_DEPLOYMENT = "parcal.run_deployment"
 ADVANCE_WORKFLOW = "parcal.advance_workflow"  # the task is in workers.workflow_tasks
 
 app = Celery(
@@ -126,9 +127,7 @@ def send_workflow(workflow_id: int) -> None:
 def send_deploy(deployment_id: int) -> None:
     """Put deployment ``deployment_id`` on the broker: the one deployment task,
     ``parcal.run_deployment`` (:mod:`workers.deploy_tasks`, retries with backoff)."""
-    from workers.deploy_tasks import send_deployment
-
-    send_deployment(deployment_id)
+    app.send_task(RUN_DEPLOYMENT, args=[deployment_id])
 
 
 def dispatch(job_id: int) -> None:

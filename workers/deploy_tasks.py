@@ -42,15 +42,15 @@ from typing import Any
 
 from celery import signals
 
+from kinematics.robot import Robot
 from service.db import Database, utcnow
 from service.deployments import service as dsvc
 from service.deployments.models import Collection, Deployment
-from workers.app import app, database, owner_name
+from workers.app import RUN_DEPLOYMENT, app, database, owner_name
 from workers.settings import WorkerSettings
 
 log = logging.getLogger("parcal.workers")
 
-RUN_DEPLOYMENT = "parcal.run_deployment"
 RUN_COLLECTION = "parcal.run_collection"
 MAX_RETRIES = 5
 
@@ -340,3 +340,21 @@ def _on_worker_ready(**_: Any) -> None:
 @signals.worker_shutdown.connect
 def _on_worker_shutdown(**_: Any) -> None:
     _stop.set()
+
+
+def deploy(
+    db: Database, deployment_id: int, gateway: Callable[[str, Robot], Any] | None = None
+) -> str:
+    """Push deployment ``deployment_id`` here, retrying transient failures; returns its status.
+
+    The body is :func:`service.deployments.service.run_deployment` (claim, push,
+    outcome with attempts / NACK reason / active hash, tool check, ``deployed``
+    alias, audit), run by :func:`workers.deploy_tasks.deploy_with_retries`: a
+    transient failure (controller silent, hub gone, push not verified by the
+    deadline) is retried with backoff, up to 5 times. Returns ``deployed``,
+    ``rejected`` or ``failed``, or the current status when another worker holds
+    the record. ``gateway`` is a plain ``(controller, robot) -> Gateway`` maker.
+    """
+    from service.deployments.service import open_gateway, plain_factory
+    factory = open_gateway if gateway is None else plain_factory(gateway)
+    return deploy_with_retries(db, deployment_id, factory)

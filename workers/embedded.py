@@ -80,9 +80,9 @@ def run(
     """
     from service.jobs.runner import execute
     from service.workflows.engine import next_runnable
+    from workers.deploy_tasks import deploy
     from workers.reconciler import reconcile
     from workers.scheduler import run_due
-    from workers.tasks_extra import deploy
     from workers.workflow_tasks import advance_workflow
 
     next_reconcile = 0.0
@@ -286,7 +286,7 @@ def attach_dispatcher(app: Any, settings: Any) -> None:
 
 
 def _deploy_in_thread(db: Database, deployment_id: int) -> None:
-    from workers.tasks_extra import deploy
+    from workers.deploy_tasks import deploy
 
     try:
         deploy(db, deployment_id)

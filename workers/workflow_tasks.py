@@ -55,10 +55,10 @@ def advance_workflow_task(self: Any, workflow_id: int) -> str:
     """One step of workflow ``workflow_id``; sends the next step when one is due.
 
     The deploy step pushes its deployment here, with the deployment task's body and
-    retries (:func:`workers.tasks_extra.deploy`): waiting for a ``parcal.run_deployment``
+    retries (:func:`workers.deploy_tasks.deploy`): waiting for a ``parcal.run_deployment``
     message instead would need a second free pool process (a deadlock at concurrency 1).
     """
-    from workers.tasks_extra import deploy
+    from workers.deploy_tasks import deploy
 
     db = database()
     status = advance_workflow(db, int(workflow_id), lambda dep_id: deploy(db, dep_id))

@@ -102,7 +102,7 @@ class Runtime:
 
     ``dispatch_deployment``: how the deploy step has its deployment pushed (the
     workers pass the deployment task's body with its retries,
-    :func:`workers.tasks_extra.deploy`, run in place); None: one
+    :func:`workers.deploy_tasks.deploy`, run in place); None: one
     :func:`service.deployments.service.run_deployment` here.
     """
 

@@ -38,7 +38,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
     from service.jobs.runner import execute
     from service.workflows import engine
     from service.workflows.steps import STEP_FUNCS
-    from workers.tasks_extra import deploy
+    from workers.deploy_tasks import deploy
 
     srv = start_server(tmp_path_factory.mktemp("cli-api"), ADMIN)
     db = srv.app.state.db

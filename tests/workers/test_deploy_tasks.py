@@ -295,7 +295,7 @@ class _DownThenUp:
         return self.real(self.url, layout)
 
 
-@pytest.mark.parametrize("via", ["deploy_with_retries", "tasks_extra.deploy", "ThreadRunner"])
+@pytest.mark.parametrize("via", ["deploy_with_retries", "deploy_tasks.deploy", "ThreadRunner"])
 def test_transient_failure_is_retried_until_deployed(
     sqlite_world: World, via: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -338,10 +338,10 @@ def test_transient_failure_is_retried_until_deployed(
                 w.db, did, factory, sleep=slept.append, cfg=cfg
             )
             assert len(slept) == 2 and 0.4 <= slept[0] <= 0.6 and 0.8 <= slept[1] <= 1.2
-        elif via == "tasks_extra.deploy":
+        elif via == "deploy_tasks.deploy":
             from contextlib import contextmanager
 
-            from workers.tasks_extra import deploy
+            from workers.deploy_tasks import deploy
 
             @contextmanager
             def plain(controller: str, layout: Robot) -> Iterator[Any]:
