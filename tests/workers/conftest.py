@@ -232,7 +232,10 @@ def _world(settings: Settings, broker: str | None) -> World:
 
 
 def redis_broker() -> str:
-    require_server("Redis", "127.0.0.1", 6379)
+    from urllib.parse import urlsplit
+
+    where = urlsplit(REDIS_URL)  # PARCAL_TEST_REDIS_URL may name another server
+    require_server("Redis", where.hostname or "127.0.0.1", where.port or 6379)
     import redis
 
     url = REDIS_URL.rsplit("/", 1)[0] + f"/{REDIS_DB}"
