@@ -11,7 +11,7 @@ export UV_PYTHON := $(PY)
 export UV_PYTHON_DOWNLOADS := never
 export UV_NO_PROGRESS := 1
 
-.PHONY: setup setup-runtime serve test lint lock lock-check fuzz chaos bench
+.PHONY: setup setup-runtime serve test test-all lint lock lock-check fuzz chaos bench
 
 $(UV): tools/uv.lock
 	$(PY) -m venv $(TOOLS)
@@ -42,6 +42,14 @@ lock: $(UV)
 	$(UV) pip compile tools/build.in --upgrade --generate-hashes --universal -q -o tools/build.lock
 
 test: $(VENV)/.dev lock-check
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+	$(BIN)/lint-imports
+	$(BIN)/pytest -n 4 --dist loadgroup -q -m "not extended"
+
+# Everything, the `extended` tests too (long checks that a bench or `make fuzz` also
+# measures: the Dockerfile build, compose processes, lossy-link and Monte Carlo studies).
+test-all: $(VENV)/.dev lock-check
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/lint-imports

@@ -215,6 +215,7 @@ def _heldout(robot: Robot, true: Robot, ho: object) -> float:
     return float(np.mean(np.linalg.norm(T[:, :3, 3] - T_true[:, :3, 3], axis=1)))
 
 
+@pytest.mark.extended  # a paired study (bench/beyond_thesis.py runs 40 draws)
 def test_recalibration_planned_20_beat_random_20() -> None:
     """Integrated re-calibrations on the true robot (6 paired noise draws and held-out sets).
 

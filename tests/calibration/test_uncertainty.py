@@ -86,6 +86,7 @@ def test_covariance_properties() -> None:
     np.testing.assert_allclose(big.cov, 4 * cv.cov, rtol=1e-6, atol=1e-12)
 
 
+@pytest.mark.extended  # a Monte Carlo study: minutes of CPU
 def test_prediction_bounds_hold_in_monte_carlo() -> None:
     """Issue 8 goal 4 (small version, see the module docstring)."""
     nom, true, sessions, ho, res = _setup()

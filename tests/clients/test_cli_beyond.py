@@ -66,7 +66,7 @@ def test_identifiability(files: dict[str, Path]) -> None:
     assert r.exit_code == 0 and "39 of 63" in r.output
 
 
-@pytest.mark.parametrize("criterion", [None, "D"])
+@pytest.mark.parametrize("criterion", [None, pytest.param("D", marks=pytest.mark.extended)])
 def test_plan(files: dict[str, Path], criterion: str | None) -> None:
     out = files["dir"] / f"poses-{criterion}.json"
     extra = [] if criterion is None else ["--criterion", criterion]

@@ -431,6 +431,7 @@ def test_tokens_commands(env: dict[str, str]) -> None:
 PLAN_ARGS = ("--calibration-poses", "14", "--end-effector-poses", "5", "--validation-poses", "4")
 
 
+@pytest.mark.extended  # the Quickstart test runs reconfigure, show and versions list too
 def test_workflow_reconfigure_show_list(
     env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], sim: ControllerSimHandle
 ) -> None:

@@ -60,7 +60,7 @@ OTHER_UID = 65534  # owner of the directories the image's user does not own
 STOP_GRACE = 10.0  # docker compose stop's default
 NO_DAC = ["setpriv", "--bounding-set=-dac_override,-dac_read_search,-fowner", "--"]
 
-pytestmark = [pytest.mark.slow, pytest.mark.postgres, pytest.mark.redis]
+pytestmark = [pytest.mark.slow, pytest.mark.extended, pytest.mark.postgres, pytest.mark.redis]
 
 
 def _free_port() -> int:

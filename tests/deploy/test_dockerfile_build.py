@@ -34,7 +34,7 @@ NETWORK_ERRORS = (
     "Network is unreachable",
 )
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.extended]
 
 
 def _copy(src: Path, dest: Path, patterns: list[str]) -> None:

@@ -20,6 +20,7 @@ from kinematics.robot import with_T0
 FAST = {"rx_flowcontrol_timeout": 5, "rx_consecutive_frame_timeout": 5}
 
 
+@pytest.mark.extended  # bench_deploy_lossy measures the same between processes
 def test_100_pushes_under_loss_and_corruption_end_verified_or_clearly_failed() -> None:
     base = thesis_true_robot()
     rng = np.random.default_rng(2026)

@@ -10,6 +10,8 @@ host cannot fail the test; where failures are allowed the issue's 10 s is used.
 
 from __future__ import annotations
 
+import pytest
+
 from bench.bench_deploy_lossy import run_lossy
 
 
@@ -20,6 +22,7 @@ def test_ten_deployments_at_5_percent_loss_all_verified() -> None:
     assert r.activations == 10 and r.unreported_activations == 0
 
 
+@pytest.mark.extended  # bench_deploy_lossy runs 50 of these
 def test_ten_deployments_at_10_percent_loss_verified_or_clearly_failed() -> None:
     r = run_lossy(10, 0.10, 0.02, seed=4, deadline_s=10.0)
     assert r.verified + r.clearly_failed == r.n == 10, r.statuses

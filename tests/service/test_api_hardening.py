@@ -499,6 +499,7 @@ def test_unique_helper_used() -> None:
 
 
 # ------------------------------------------------------------------ schemathesis
+@pytest.mark.extended  # `make fuzz` runs the larger pass (bench/fuzz_api.py)
 def test_schemathesis_bounded_pass(tmp_path: Any) -> None:
     """A few generated cases per operation (positive and negative), in-process, on a fresh
     SQLite app: no 500, every status code, content type and body as documented (about
