@@ -91,7 +91,7 @@ class ControllerSimProcess:
                 self.process.wait(timeout)
 
 
-def spawn_controller_sim(socket_path: str | Path, timeout: float = 30.0) -> ControllerSimProcess:
+def spawn_controller_sim(socket_path: str | Path, timeout: float = 120.0) -> ControllerSimProcess:
     """Start the controller simulator (thesis robot with the Table 6.1-6.2 errors) as a
     child process on a Unix socket; returns once it reports ready.
 

@@ -312,7 +312,10 @@ def test_concurrent_upgrades_on_postgresql(postgres_url: str) -> None:
             subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE)
             for _ in range(3)
         ]
-        results = [(p.wait(60), p.stderr.read().decode()[-500:] if p.stderr else "") for p in procs]
+        # a hang guard: three interpreters importing the app on a loaded host can take minutes
+        results = [
+            (p.wait(300), p.stderr.read().decode()[-500:] if p.stderr else "") for p in procs
+        ]
         assert all(rc == 0 for rc, _ in results), results
         assert current_revision(Settings(database_url=url)) == head_revision()
     finally:
