@@ -37,7 +37,7 @@ from typing import Annotated, Any
 import typer
 from pydantic import BaseModel
 
-from clients.api.cli_util import fail, read_json, write_json
+from clients.api.cli_util import fail, parse_options, read_json, write_json
 from clients.api.client import DEFAULT_URL, Client, ConnectionFailed, ParcalError, ServerError
 from clients.api.models import Job
 
@@ -110,19 +110,6 @@ def _doc_or_assembly(robot: Path | None, assembly: Path | None) -> dict[str, Any
         if not isinstance(doc, dict):
             fail(f"{assembly}: must be a JSON object (parcal.assembly/1)")
         out["assembly"] = doc
-    return out
-
-
-def _options(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            fail(f"--option: {item!r}: expected KEY=VALUE")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
     return out
 
 
@@ -424,7 +411,7 @@ def jobs_submit(
     token: Token = None,
 ) -> None:
     """Start a calibration job on the server (the remote `parcal calibrate`)."""
-    opts = _options(option or [])
+    opts = parse_options(option or [])
     with _client(url, token) as c:
         job = c.submit_job(
             config_id,
@@ -754,7 +741,7 @@ def schedules_create(
         if val is not None:
             body[key] = val
     if option:
-        body["options"] = _options(option)
+        body["options"] = parse_options(option)
     with _client(url, token) as c:
         _dump(c.create_schedule(config_id, body))
 

@@ -59,6 +59,17 @@ def dispatch(request: Request, hook: str, ident: int) -> None:
         log.exception("%s %s: sending to the workers failed; left to the sweep", hook, ident)
 
 
+def _accepted(request: Request, db: Any, idem: IdempotentPost, d: Any) -> Response:
+    """202 for a recorded deployment: store the idempotent answer, commit, then send it to
+    the workers (a broker outage is logged, not raised: the sweep sends it later)."""
+    out = dsvc.deployment_view(d)
+    location = f"/deployments/{d.id}"
+    idem.store(202, dumps(out), location)
+    db.commit()
+    dispatch(request, "dispatch_deployment", d.id)
+    return json_response(out, 202, headers={"Location": location})
+
+
 @router.post(
     "/configurations/{config_id}/deployments",
     status_code=202,
@@ -115,12 +126,7 @@ def post_configuration_deployment(
     allowed = dsvc.allowed_controllers(settings)
     controller = dsvc.resolve_controller(body.get("controller"), settings.controller_url)
     d = dsvc.create_deployment(db, v, controller, who, rid, move_alias=move_alias, allowed=allowed)
-    out = dsvc.deployment_view(d)
-    location = f"/deployments/{d.id}"
-    idem.store(202, dumps(out), location)
-    db.commit()
-    dispatch(request, "dispatch_deployment", d.id)
-    return json_response(out, 202, headers={"Location": location})
+    return _accepted(request, db, idem, d)
 
 
 @router.post(
@@ -159,12 +165,7 @@ def post_deployment(
     d = dsvc.create_deployment(
         db, v, body.get("controller"), who, rid, allowed=dsvc.allowed_controllers(settings)
     )
-    out = dsvc.deployment_view(d)
-    location = f"/deployments/{d.id}"
-    idem.store(202, dumps(out), location)
-    db.commit()
-    dispatch(request, "dispatch_deployment", d.id)  # a broker outage is logged, not raised
-    return json_response(out, 202, headers={"Location": location})
+    return _accepted(request, db, idem, d)
 
 
 @router.get("/deployments/{deployment_id}", summary="A deployment")
