@@ -548,8 +548,17 @@ class Gateway:
         q[robot.passive_mask] = self.read_encoders()
         return q
 
-    def move_to(self, q_act: Array, timeout: float = 10.0, poll: float = 0.01) -> Array:
-        """SET_MOTION (FRAMP) every module to ``q_act`` (n_act,) and wait until all stopped."""
+    def move_to(self, q_act: Array, timeout: float | None = None, poll: float = 0.01) -> Array:
+        """SET_MOTION (FRAMP) every module to ``q_act`` (n_act,) and wait until all stopped.
+
+        ``timeout`` (s) bounds the wait for the motion to end; by default it is the
+        time left in the open :meth:`deadline` block (one deadline for a whole
+        collection, so a host that starves the controller for a while delays the
+        motion without failing it), else the gateway's default deadline.
+        """
+        if timeout is None:
+            left = self.time_left()
+            timeout = self.default_deadline if left is None else left
         self._require_layout()
         q_act = np.asarray(q_act, dtype=float)
         if q_act.shape != (len(self.module_ids),):

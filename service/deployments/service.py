@@ -645,7 +645,7 @@ def collect_deadline(n_poses: int) -> float:
     return 10.0 + 5.0 * n_poses
 
 
-def _deadline(gw: Any, seconds: float) -> AbstractContextManager[Any]:
+def gateway_deadline(gw: Any, seconds: float) -> AbstractContextManager[Any]:
     """``gw.deadline(seconds)`` (a gateway without deadlines: no limit of ours)."""
     from contextlib import nullcontext
 
@@ -655,7 +655,7 @@ def _deadline(gw: Any, seconds: float) -> AbstractContextManager[Any]:
 
 def _deadline_until(gw: Any, until: float) -> AbstractContextManager[Any]:
     """:func:`_deadline` ending at ``until`` (``time.monotonic()`` clock)."""
-    return _deadline(gw, until - time.monotonic())
+    return gateway_deadline(gw, until - time.monotonic())
 
 
 #: Share of a deployment's deadline the tool pose before the push may take (a check: on a
@@ -753,7 +753,7 @@ def run_deployment(
             before = gw.query_active()
             fields["previous_hash"] = before.hash
             try:
-                with _deadline(gw, TOOL_BEFORE_SHARE * budget):
+                with gateway_deadline(gw, TOOL_BEFORE_SHARE * budget):
                     tool_before: Array | None = gw.query_tool()
             except Exception as exc:  # the tool pose is a check, not a precondition
                 tool_before, outcome["tool_before_error"] = None, str(exc)
@@ -1129,7 +1129,7 @@ def run_collection(
     try:
         check_controller(controller)
         budget = collect_deadline(plan.shape[0]) if deadline_s is None else float(deadline_s)
-        with hb, gateway_factory(controller, layout) as gw, _deadline(gw, budget):
+        with hb, gateway_factory(controller, layout) as gw, gateway_deadline(gw, budget):
             _fence_gateway(gw, hb)
             gw.connect()
             sess = gw.collect_session(plan, timeout_per_pose=timeout_per_pose)

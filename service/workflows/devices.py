@@ -69,6 +69,19 @@ def simulated_tracker(spec: str, nominal: Robot) -> Tracker:
     return measure
 
 
+def motion_steps(robot: Robot, start: np.ndarray, targets: Any) -> list[int]:
+    """Moves :func:`drive_and_read` makes to reach each of ``targets`` (P, n_act) in turn
+    from ``start`` (n_act,): steps of at most :data:`MAX_STEP` per joint (at least one)."""
+    act = np.asarray(robot.actuated_mask, dtype=bool)
+    twists = np.array([d.twist for leg in robot.legs for d in leg.dyads])[act]
+    revolute = np.linalg.norm(twists[:, 3:], axis=1) > 0.5
+    limit = np.where(revolute, MAX_STEP["revolute"], MAX_STEP["prismatic"])
+    tg = np.atleast_2d(np.asarray(targets, dtype=float))
+    prev = np.vstack([np.asarray(start, dtype=float)[None, :], tg[:-1]])
+    n = np.ceil(np.max(np.abs(tg - prev) / limit, axis=1)).astype(int)
+    return [max(1, int(k)) for k in n]
+
+
 def drive_and_read(gw: Any, robot: Robot, start: np.ndarray, targets: Any) -> np.ndarray:
     """Drive the robot from ``start`` through ``targets`` (P, n_act) and read every joint.
 
@@ -76,14 +89,10 @@ def drive_and_read(gw: Any, robot: Robot, start: np.ndarray, targets: Any) -> np
     joint, with an encoder reading after each (what a controller that follows the
     motion continuously does). Returns the joint readings (P, n_joints).
     """
-    act = np.asarray(robot.actuated_mask, dtype=bool)
-    twists = np.array([d.twist for leg in robot.legs for d in leg.dyads])[act]
-    revolute = np.linalg.norm(twists[:, 3:], axis=1) > 0.5
-    limit = np.where(revolute, MAX_STEP["revolute"], MAX_STEP["prismatic"])
     cur = np.asarray(start, dtype=float)
+    tg = np.asarray(targets, dtype=float)
     out = []
-    for target in np.asarray(targets, dtype=float):
-        n = max(1, int(np.ceil(np.max(np.abs(target - cur) / limit))))
+    for target, n in zip(tg, motion_steps(robot, cur, tg), strict=True):
         for k in range(1, n):
             gw.move_to(cur + (target - cur) * (k / n))
             gw.read_encoders()

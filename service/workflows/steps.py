@@ -51,7 +51,13 @@ import numpy as np
 
 from kinematics.robot import Robot
 from service.db import Database
-from service.workflows.devices import default_gateway, drive_and_read, simulated_tracker
+from service.deployments.service import collect_deadline, gateway_deadline
+from service.workflows.devices import (
+    default_gateway,
+    drive_and_read,
+    motion_steps,
+    simulated_tracker,
+)
 from service.workflows.engine import (
     NO_HEADERS,
     Runtime,
@@ -198,22 +204,27 @@ def _collect(db: Database, wid: int, rt: Runtime, owner: str, crash: bool) -> st
     plan = outs["plan"]
     tracker = (rt.tracker_factory or simulated_tracker)(params["tracker"], robot)
     t0 = time.perf_counter()
+    home = np.array(plan["home"])
+    # One deadline for the whole collection (PARCAL_COLLECT_DEADLINE_S, else 10 s + 5 s
+    # per move), as for a collection run: no request has a fixed deadline of its own.
+    parts = ("calibration", "end_effector", "validation")
+    n_moves = sum(1 + sum(motion_steps(robot, home, plan[p])) for p in parts)
     gw = (rt.gateway_factory or default_gateway)(params["controller"], robot)
     try:
-        home = np.array(plan["home"])
 
         def from_home(targets: list[list[float]]) -> Any:
             gw.robot = robot
             gw.move_to(home)
             return MeasSession("self-calibration", drive_and_read(gw, robot, home, targets))
 
-        s_cal = from_home(plan["calibration"])
-        s_ee = from_home(plan["end_effector"])
-        if rt.pause_s > 0:  # test hook: a window to kill the worker in the middle of the step
-            time.sleep(rt.pause_s)
-        if crash:
-            raise SimulatedCrash("simulated crash during collect")
-        s_val = from_home(plan["validation"])
+        with gateway_deadline(gw, collect_deadline(n_moves)):
+            s_cal = from_home(plan["calibration"])
+            s_ee = from_home(plan["end_effector"])
+            if rt.pause_s > 0:  # test hook: a window to kill the worker mid-step
+                time.sleep(rt.pause_s)
+            if crash:
+                raise SimulatedCrash("simulated crash during collect")
+            s_val = from_home(plan["validation"])
     finally:
         if hasattr(gw, "close"):
             gw.close()
@@ -484,7 +495,8 @@ def _deploy(db: Database, wid: int, rt: Runtime, owner: str, crash: bool) -> str
     status, detail = _push(db, dep_id, rt, owner)
     gw = (rt.gateway_factory or default_gateway)(params["controller"], robot)
     try:
-        active = gw.query_active()
+        with gateway_deadline(gw, dsvc.deploy_deadline()):
+            active = gw.query_active()
     finally:
         if hasattr(gw, "close"):
             gw.close()

@@ -133,6 +133,22 @@ def test_tow_error_during_motion_is_a_clear_error() -> None:
         np.testing.assert_allclose(gw.move_to(target), target, atol=1e-6)
 
 
+def test_a_slow_motion_is_waited_for_until_the_open_deadline() -> None:
+    """move_to's default wait is the open deadline block (one for a whole collection), not
+    the gateway's per-request default: a host that delays the motion does not fail it."""
+    with simulated_link(
+        controller_kwargs={"module_speed": 0.1}, gateway_kwargs={"deadline": 0.3}
+    ) as link:
+        gw = link.gateway
+        gw.connect()
+        target = gw.read_actuated() + 0.06  # 0.6 s at 0.1 rad/s: longer than 0.3 s
+        with pytest.raises(GatewayError, match=r"still in motion after 0\.3 s"):
+            gw.move_to(target)
+        target = target + 0.06
+        with gw.deadline(120.0):  # a hang guard, not a speed bound
+            np.testing.assert_allclose(gw.move_to(target), target, atol=1e-6)
+
+
 def test_slow_replies_are_waited_for_within_the_deadline() -> None:
     """A reply slower than the first try's timeout still counts: the request is resent with a
     growing timeout, and a late reply to an earlier copy is taken."""

@@ -543,6 +543,42 @@ def test_drive_and_read_stays_on_the_assembly_mode_of_home() -> None:
     assert np.abs(q[:, ~act] - q_plan[idx][:, ~act]).max() < 0.3
 
 
+def test_motion_steps_counts_the_moves_drive_and_read_makes() -> None:
+    """The collect step's one deadline is sized from :func:`motion_steps`: it must count
+    exactly the ``move_to`` calls of :func:`drive_and_read` (each at most MAX_STEP)."""
+    import numpy as np
+
+    from kinematics.examples import thesis_robot
+    from service.workflows.devices import MAX_STEP, drive_and_read, motion_steps
+
+    nominal = thesis_robot()
+    n_act = int(np.sum(nominal.actuated_mask))
+    rng = np.random.default_rng(3)
+    start = rng.uniform(-0.2, 0.2, n_act)
+    targets = start + rng.uniform(-0.5, 0.5, (4, n_act))
+    targets[1] = targets[0]  # no motion at all is still one move
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.moves: list[np.ndarray] = []
+
+        def move_to(self, q: np.ndarray) -> None:
+            self.moves.append(np.asarray(q))
+
+        def read_encoders(self) -> None:
+            pass
+
+        def read_joints(self) -> np.ndarray:
+            return np.zeros(nominal.n_joints)
+
+    gw = Recorder()
+    drive_and_read(gw, nominal, start, targets)
+    steps = motion_steps(nominal, start, targets)
+    assert steps[1] == 1 and len(gw.moves) == sum(steps)
+    path = np.vstack([start[None, :], *gw.moves])
+    assert np.abs(np.diff(path, axis=0)).max() <= MAX_STEP["revolute"] + 1e-12
+
+
 @pytest.mark.parametrize(
     ("methods", "poses", "need"),
     [({}, 12, 13), ({"self_calibration": "linear-distance"}, 21, 22)],
