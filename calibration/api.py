@@ -117,12 +117,15 @@ def register(name: str) -> Callable[[Method], Method]:
 
 def methods() -> list[str]:
     """Names of the registered methods."""
-    _load_builtin()
+    load_builtin_methods()
     return sorted(_METHODS)
 
 
-def _load_builtin() -> None:
-    # Import for the side effect of registration; each module registers itself.
+def load_builtin_methods() -> None:
+    """Import the built-in method modules, which register themselves (idempotent).
+
+    Workers call it once at start so the first job does not pay for the imports.
+    """
     import importlib
 
     for mod in (
@@ -146,7 +149,7 @@ def calibrate(
     progress: ProgressCallback | None = None,
 ) -> CalibrationResult:
     """Run identification method ``method`` on ``sessions`` starting from ``robot``."""
-    _load_builtin()
+    load_builtin_methods()
     if method not in _METHODS:
         raise CalibrationError(
             f"unknown method {method!r}; known: {', '.join(sorted(_METHODS))}", field="method"

@@ -116,7 +116,14 @@ _DEFAULTS: dict[str, Any] = {
 
 
 # ----------------------------------------------------------------- helpers
-def _options(options: dict[str, Any]) -> dict[str, Any]:
+def checked_options(options: dict[str, Any]) -> dict[str, Any]:
+    """The linear methods' options merged onto their defaults and checked.
+
+    Raises
+    ------
+    CalibrationError
+        Naming ``options.<key>`` for an unknown key or a bad value.
+    """
     out = checks.merge_options(options, _DEFAULTS)
     for key in ("max_iterations", "max_outlier_rounds", "fk_max_iter"):
         checks.positive_int(out, key)
@@ -169,7 +176,7 @@ def gather_joint_values(robot: Robot, sessions: Sequence[Session]) -> Array:
     return checks.joint_values(robot, sessions, style="pose-in-field")
 
 
-def _length_scale(robot: Robot) -> float:
+def length_scale(robot: Robot) -> float:
     """Median link length (|T0 translation|, |p'|), mm: the rad -> mm metric factor L."""
     lengths = [float(np.linalg.norm(d.T0[:3, 3])) for leg in robot.legs for d in leg.dyads]
     lengths += [float(np.linalg.norm(leg.leg_end)) for leg in robot.legs]
@@ -177,7 +184,7 @@ def _length_scale(robot: Robot) -> float:
     return float(np.median(pos)) if pos else 1.0
 
 
-def _metric_scale(layout: ParameterLayout, L: float) -> Array:
+def metric_scale(layout: ParameterLayout, L: float) -> Array:
     """Per-parameter metric: 1 for mm entries, L for rad entries (the w part of each dt)."""
     scale = np.ones(layout.n_params)
     for i, n in enumerate(layout.leg_sizes):
@@ -704,7 +711,7 @@ class _Problem:
 def _setup(
     name: str, robot: Robot, sessions: Sequence[Session], options: dict[str, Any]
 ) -> _Problem:
-    opts = _options(options)
+    opts = checked_options(options)
     q = gather_joint_values(robot, sessions)
     val = checks.validation_sessions(opts["validation"])
     q_val = (
@@ -714,8 +721,8 @@ def _setup(
     )
     start = robot.replace(leg_end_distances=np.asarray(robot.distances, dtype=float).copy())
     layout = ParameterLayout.for_robot(start, distances=True)
-    L = float(opts["length_scale"] or _length_scale(start))
-    scale = _metric_scale(layout, L)
+    L = float(opts["length_scale"] or length_scale(start))
+    scale = metric_scale(layout, L)
     C = None
     all_revolute = bool(np.all(start.revolute_mask))
     if opts["gauge"] == "scale" and all_revolute:
@@ -1261,9 +1268,12 @@ __all__ = [
     "METRIC_DISTANCE",
     "METRIC_RESIDUE",
     "PassivePrediction",
+    "checked_options",
     "distance_residuals",
     "gather_joint_values",
+    "length_scale",
     "linear_distance",
     "linear_residue",
+    "metric_scale",
     "predict_passive",
 ]

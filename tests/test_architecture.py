@@ -20,26 +20,10 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import check_imports  # noqa: E402  (tools/ is not a package)
 
-#: Private-name uses that are known and owned by work in progress (issue 12, item 3),
-#: as (importer, module, name). The test fails on any use not listed here, and on a
-#: listed one that is gone: delete its line when it is fixed, so the list only shrinks.
-KNOWN: set[tuple[str, str, str]] = {
-    # the pose planner reads the linear method's option parsing and scales
-    ("service.jobs.poses", "calibration.linear", "_options"),
-    ("service.jobs.poses", "calibration.linear", "_length_scale"),
-    ("service.jobs.poses", "calibration.linear", "_metric_scale"),
-    # the workers preload the built-in methods (calibration.api needs a public name)
-    ("workers.app", "calibration.api", "_load_builtin"),
-    ("workers.embedded", "calibration.api", "_load_builtin"),
-}
 
-
-def test_no_new_private_imports_across_packages() -> None:
+def test_no_private_imports_across_packages() -> None:
     found = check_imports.find_violations(ROOT)
-    seen = {(v.importer, v.module, v.name) for v in found}
-    new = [str(v) for v in found if (v.importer, v.module, v.name) not in KNOWN]
-    assert new == [], "\n".join(new)
-    assert KNOWN - seen == set(), f"fixed, delete from KNOWN: {sorted(KNOWN - seen)}"
+    assert [str(v) for v in found] == []
 
 
 def _tree(tmp_path: Path, files: dict[str, str]) -> Path:

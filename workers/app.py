@@ -210,4 +210,4 @@ def _on_child_start(**_: Any) -> None:
     _DB.clear()
     from calibration import api
 
-    api._load_builtin()  # import the methods once, not in the first job
+    api.load_builtin_methods()  # import the methods once, not in the first job

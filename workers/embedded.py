@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=os.environ.get("PARCAL_LOG_LEVEL", "INFO"))
     from calibration import api
 
-    api._load_builtin()
+    api.load_builtin_methods()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -42,18 +42,18 @@ def minimum_poses(robot: Robot, method: str, options: dict[str, Any] | None = No
 
 
 def _linear_counts(robot: Robot, method: str, options: dict[str, Any]) -> tuple[int, int]:
-    """(equations per pose, free parameters) as :func:`calibration.linear._setup` counts."""
+    """(equations per pose, free parameters) as the linear methods' set-up counts them."""
     import numpy as np
 
     from calibration import gauge as gg
     from calibration import linear
     from calibration.error_model import ParameterLayout
 
-    opts = linear._options({k: v for k, v in options.items() if k != "validation"})
+    opts = linear.checked_options({k: v for k, v in options.items() if k != "validation"})
     start = robot.replace(leg_end_distances=np.asarray(robot.distances, dtype=float).copy())
     layout = ParameterLayout.for_robot(start, distances=True)
-    L = float(opts["length_scale"] or linear._length_scale(start))
-    scale = linear._metric_scale(layout, L)
+    L = float(opts["length_scale"] or linear.length_scale(start))
+    scale = linear.metric_scale(layout, L)
     C = None
     if opts["gauge"] == "scale" and bool(np.all(start.revolute_mask)):
         ds = layout.distances_slice()
