@@ -175,15 +175,111 @@ def problem_response(problem: Problem, request: Request) -> Response:
     )
 
 
-def _loc_to_field(loc: tuple[Any, ...] | list[Any]) -> str:
-    parts = [str(p) for p in loc]
-    if parts and parts[0] in ("body", "query", "path", "header"):
-        where = parts[0]
-        rest = parts[1:]
-        if where == "body":
-            return ".".join(rest) or "body"
-        return f"{where}.{'.'.join(rest)}" if rest else where
-    return ".".join(parts)
+def _loc_to_field(loc: tuple[Any, ...] | list[Any], body: Any = None) -> str:
+    """The field a validation error's ``loc`` names, written as the hand-written checks do.
+
+    ``("body", "legs", 0, "dyads")`` is ``legs[0].dyads`` (no ``body.`` prefix, list
+    indices in brackets); ``("query", "after")`` is ``query.after``. The parts pydantic
+    adds for the member of a union (a tag such as ``fields``, a type such as ``int``) are
+    not in the request: walking ``body`` along the path drops them.
+    """
+    parts = list(loc)
+    where = str(parts[0]) if parts else ""
+    if where in ("query", "path", "header", "cookie"):
+        rest = ".".join(str(p) for p in parts[1:])
+        return f"{where}.{rest}" if rest else where
+    if where == "body":
+        parts = parts[1:]
+    out = ""
+    node = body
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        if isinstance(part, int):
+            out += f"[{part}]"
+            node = node[part] if isinstance(node, list) and 0 <= part < len(node) else None
+            continue
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif not (isinstance(node, dict) and last) and body is not None:
+            continue  # a union member's label: not a field of the request
+        else:
+            node = None
+        out += f".{part}" if out else str(part)
+    return out or "body"
+
+
+#: Readable reasons for pydantic's error types (``{}`` takes the error's context).
+_REASONS: dict[str, str] = {
+    "extra_forbidden": "unknown field",
+    "missing": "required",
+    "string_type": "must be a string",
+    "int_type": "must be an integer",
+    "int_parsing": "must be an integer",
+    "int_from_float": "must be an integer",
+    "float_type": "must be a number",
+    "float_parsing": "must be a number",
+    "bool_type": "must be true or false",
+    "bool_parsing": "must be true or false",
+    "dict_type": "must be a JSON object",
+    "model_type": "must be a JSON object",
+    "model_attributes_type": "must be a JSON object",
+    "list_type": "must be a list",
+    "greater_than": "must be greater than {gt}",
+    "greater_than_equal": "must be at least {ge}",
+    "less_than": "must be less than {lt}",
+    "less_than_equal": "must be at most {le}",
+    "string_too_short": "must have at least {min_length} characters",
+    "string_too_long": "at most {max_length} characters",
+    "too_short": "must have at least {min_length} items",
+    "too_long": "must have at most {max_length} items",
+    "literal_error": "must be {expected}",
+    "enum": "must be {expected}",
+    "string_pattern_mismatch": "must match {pattern}",
+    "datetime_type": "must be an ISO 8601 time",
+    "datetime_parsing": "not an ISO 8601 time",
+    "datetime_from_date_parsing": "not an ISO 8601 time",
+    "union_tag_invalid": "must be one of the documented shapes",
+}
+
+
+def _reason(error: dict[str, Any]) -> str:
+    kind = str(error.get("type", ""))
+    ctx = error.get("ctx") or {}
+    if kind == "parcal":  # service.common.schemas.field_error: the reason as written
+        return str(ctx.get("reason", error.get("msg", "invalid")))
+    if kind == "string_too_short" and ctx.get("min_length") == 1:
+        return "must not be empty"
+    template = _REASONS.get(kind)
+    if template is not None:
+        try:
+            return template.format(**ctx)
+        except (KeyError, IndexError):
+            pass
+    msg = str(error.get("msg", "invalid"))
+    return msg.removeprefix("Value error, ").removeprefix("Assertion failed, ")
+
+
+def validation_problem(
+    errors: list[Any], body: Any = None, *, loc_prefix: tuple[Any, ...] = ()
+) -> Problem:
+    """The 422 problem of pydantic's ``errors`` (one entry per error, each naming its field).
+
+    ``body`` is the validated input (the walk drops union labels from the paths);
+    an error raised by :func:`service.common.schemas.field_error` names its field
+    itself (``ctx["field"]``, below the error's location).
+    """
+    out: list[dict[str, str]] = []
+    for e in errors:
+        loc = (*loc_prefix, *tuple(e.get("loc", ())))
+        field = _loc_to_field(loc, body)
+        sub = (e.get("ctx") or {}).get("field") if e.get("type") == "parcal" else None
+        if sub:
+            sep = "" if str(sub).startswith("[") else "."
+            field = str(sub) if field == "body" else f"{field}{sep}{sub}"
+        item = {"field": field, "reason": _reason(e)}
+        if item not in out:
+            out.append(item)
+    return invalid_many(out or [{"field": "body", "reason": "invalid request"}])
 
 
 def allowed_methods(request: Request) -> list[str]:
@@ -221,14 +317,9 @@ async def _on_problem(request: Request, exc: Exception) -> Response:
 
 
 async def _on_validation(request: Request, exc: Exception) -> Response:
+    """The one handler of request validation errors (path, query, header and body models)."""
     assert isinstance(exc, RequestValidationError)
-    errors = [
-        {"field": _loc_to_field(e.get("loc", ())), "reason": str(e.get("msg", "invalid"))}
-        for e in exc.errors()
-    ]
-    if not errors:
-        errors = [{"field": "body", "reason": "invalid request"}]
-    return problem_response(invalid_many(errors), request)
+    return problem_response(validation_problem(list(exc.errors()), exc.body), request)
 
 
 async def _on_http(request: Request, exc: Exception) -> Response:

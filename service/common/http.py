@@ -28,9 +28,11 @@ __all__ = [
     "AppSettings",
     "DbSession",
     "IdemKey",
+    "IfMatch",
     "Page",
     "Pagination",
     "RequestId",
+    "check_etag",
     "check_if_match",
     "check_if_none_match_star",
     "etag",
@@ -57,10 +59,20 @@ def check_if_match(request: Request, current: str | None, *, what: str) -> None:
     ``current`` None means the resource does not exist: only ``If-Match: *``
     fails then (a create with ``If-None-Match: *`` is checked by the caller).
     """
-    header = request.headers.get("if-match")
-    if header is None:
+    check_etag(request.headers.get("if-match"), current, what=what)
+
+
+def check_etag(expected: str | None, current: str | None, *, what: str) -> None:
+    """412 unless ``expected`` (an If-Match value; None: no condition) matches ``current``.
+
+    The services call it with the row they are about to change, read in the
+    transaction that changes it (``SELECT ... FOR UPDATE``), so the comparison and the
+    change cannot be separated by another writer. ``current`` None: the resource
+    does not exist (any If-Match fails).
+    """
+    if expected is None:
         return
-    tags = [t.strip() for t in header.split(",")]
+    tags = [t.strip() for t in expected.split(",")]
     if current is None:
         raise Problem(
             412,
@@ -74,7 +86,7 @@ def check_if_match(request: Request, current: str | None, *, what: str) -> None:
     raise Problem(
         412,
         "Precondition failed",
-        f"{what} has changed: its ETag is {current}, the request's If-Match is {header}",
+        f"{what} has changed: its ETag is {current}, the request's If-Match is {expected}",
         slug="precondition-failed",
         current_etag=current,
         errors=[{"field": "header.If-Match", "reason": f"does not match the ETag {current}"}],
@@ -208,6 +220,16 @@ def request_id(request: Request) -> str | None:
 
 RequestId = Annotated[str | None, Depends(request_id)]
 
+
+#: The If-Match header of the changes that honour it (the view passes it to the service as
+#: ``expected_etag``; the service compares it with the row's ETag in its transaction).
+IfMatch = Annotated[
+    str | None,
+    Header(
+        alias="If-Match",
+        description="The ETag the change expects (412 if the resource has another)",
+    ),
+]
 
 #: The Idempotency-Key header of the POSTs that start work (sessions, jobs, versions,
 #: deployments, workflows).

@@ -1,30 +1,60 @@
 """Base classes of the typed HTTP boundary: every domain's ``schemas.py`` builds on these.
 
-- :class:`RequestBody` (``extra="forbid"``): a request body. An unknown field is a
-  422 problem naming it (``service.problems`` turns pydantic's errors into RFC 9457
-  problem+json, with the field paths the hand-written checks used: ``name``,
-  ``robot.legs.0.dyads``; no ``body.`` prefix).
+- :class:`RequestBody` (``extra="forbid"``, strict types): a request body. An unknown
+  field is a 422 problem naming it (``service.problems`` turns pydantic's errors into
+  RFC 9457 problem+json, with the field paths the hand-written checks used: ``name``,
+  ``robot.legs[0].dyads``; no ``body.`` prefix). Strict: ``"1"`` is not the number 1 and
+  ``1`` is not ``true``, as the hand-written checks had it (a field that takes a
+  string form, such as a time, says ``Field(strict=False)``).
 - :class:`ResponseBody`: a response body. The views keep building their dicts (and
   setting ``ETag``/``Location``); the model is the ``response_model`` of the route, so
   the OpenAPI document lists every field and schemathesis checks each response
   against it.
+- :func:`field_error`: a validator's error naming its field (and its reason as written).
 
 Exchange documents (``parcal.robot/1``, ``parcal.session/1`` ...) stay
 :data:`Document` (a JSON object): their own validators (calibration/, kinematics/)
-check them and name the field, and their schemas are in ../shared/formats.
+check them and name the field, and their schemas are in ../shared/formats. The
+OpenAPI document marks them ``x-parcal-document`` (the format in ``x-parcal-format``),
+the one kind of body field that is an object without listed properties.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic_core import PydanticCustomError
+
+__all__ = [
+    "AssemblyDocument",
+    "Document",
+    "DocumentBody",
+    "PageOut",
+    "RequestBody",
+    "ResponseBody",
+    "RobotDocument",
+    "SessionDocument",
+    "field_error",
+    "openapi_components",
+    "request_schema",
+]
 
 
 class RequestBody(BaseModel):
     """A request body: unknown fields are refused (422 naming the field)."""
 
-    model_config = ConfigDict(extra="forbid", str_strip_whitespace=False)
+    model_config = ConfigDict(extra="forbid", strict=True, str_strip_whitespace=False)
+
+
+class DocumentBody(BaseModel):
+    """A bare exchange document as a request body: its own validator checks every field.
+
+    The model declares only the fields the route itself reads (``format``, ``label``,
+    ``valid_from``); the document's fields pass through (``extra="allow"``).
+    """
+
+    model_config = ConfigDict(extra="allow", strict=True)
 
 
 class ResponseBody(BaseModel):
@@ -33,6 +63,65 @@ class ResponseBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def _document(fmt: str | None, description: str) -> Any:
+    extra: dict[str, Any] = {"type": "object", "x-parcal-document": True}
+    if fmt is not None:
+        extra["x-parcal-format"] = fmt
+    return Annotated[dict[str, Any], Field(json_schema_extra=extra, description=description)]
+
+
 #: An exchange document (parcal.robot/1, parcal.session/1, ...): a JSON object its own
 #: validator checks.
-Document = Annotated[dict[str, Any], Field(json_schema_extra={"type": "object"})]
+Document = _document(None, "an exchange document (docs/formats.md)")
+#: A ``parcal.robot/1`` dyad model.
+RobotDocument = _document("parcal.robot/1", "a parcal.robot/1 dyad model (docs/formats.md)")
+#: A ``parcal.assembly/1`` module assembly.
+AssemblyDocument = _document(
+    "parcal.assembly/1", "a parcal.assembly/1 module assembly (docs/formats.md)"
+)
+#: A ``parcal.session/1`` measurement session.
+SessionDocument = _document(
+    "parcal.session/1", "a parcal.session/1 measurement session (docs/formats.md)"
+)
+
+T = TypeVar("T")
+
+
+class PageOut(ResponseBody, Generic[T]):
+    """A page of a list: ``next`` is the URL of the next page (also in ``Link``), or null."""
+
+    items: list[T]
+    next: str | None
+
+
+def field_error(field: str, reason: str) -> PydanticCustomError:
+    """A validator's error for ``field`` (below the validated value) with ``reason`` as is.
+
+    Raise it from a pydantic validator; :func:`service.problems.validation_problem`
+    writes ``{"field": <location>.<field>, "reason": reason}``.
+    """
+    return PydanticCustomError("parcal", "{field}: {reason}", {"field": field, "reason": reason})
+
+
+# ------------------------------------------------------------------ raw-body routes
+#: Schemas of bodies that a view parses itself (a route that takes JSON or CSV):
+#: (TypeAdapter, name), registered by :func:`request_schema`, listed in the OpenAPI
+#: document's components by :func:`openapi_components`.
+_RAW_BODIES: dict[str, TypeAdapter[Any]] = {}
+_REF = "#/components/schemas/{model}"
+
+
+def request_schema(name: str, adapter: TypeAdapter[Any]) -> dict[str, Any]:
+    """A ``$ref`` to ``adapter``'s schema as the component ``name`` (for ``openapi_extra``)."""
+    _RAW_BODIES[name] = adapter
+    return {"$ref": _REF.format(model=name)}
+
+
+def openapi_components() -> dict[str, Any]:
+    """The component schemas of the bodies registered by :func:`request_schema`."""
+    out: dict[str, Any] = {}
+    for name, adapter in _RAW_BODIES.items():
+        schema = adapter.json_schema(ref_template=_REF, mode="validation")
+        out.update(schema.pop("$defs", {}))
+        out[name] = schema
+    return out
