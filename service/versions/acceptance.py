@@ -36,7 +36,7 @@ from service.auth.models import Role
 from service.auth.service import Principal
 from service.schedules.models import AcceptanceRule, DriftFlag, ScheduleRun
 from service.versions.models import Alias, ModelVersion
-from service.versions.service import set_alias
+from service.versions.service import move_alias
 
 log = logging.getLogger("parcal.workers")
 
@@ -53,13 +53,6 @@ class Job(Protocol):
 
 
 MAX_WORKING_POSES = 200
-
-
-class _NoHeaders:
-    """Stands in for a request without conditional headers (set_alias checks If-Match)."""
-
-    def __init__(self) -> None:
-        self.headers: dict[str, str] = {}
 
 
 def metric_value(metrics: dict[str, Any], path: str) -> float | None:
@@ -139,15 +132,7 @@ def _system(job: Job, why: str) -> Principal:
 
 def _move(s: Session, job: Job, v: ModelVersion, alias: str, reason: str) -> None:
     who = _system(job, reason)
-    set_alias(
-        s,
-        v.configuration_id,
-        alias,
-        {"version_id": v.id, "reason": reason},
-        who,
-        _NoHeaders(),
-        None,
-    )
+    move_alias(s, v.configuration_id, alias, who, None, version_id=v.id, reason=reason)
 
 
 #: Records a deployment: ``(db, version, controller, who, request_id) -> row`` - the one

@@ -27,14 +27,16 @@ from kinematics.robot import Robot
 from service.audit.service import record
 from service.auth.models import Role
 from service.auth.service import Principal
-from service.common.http import check_if_match, check_if_none_match_star, etag
-from service.common.jsonutil import canonical_hash, dumps
-from service.common.types import MAX_ID, check_id
+from service.common.http import check_etag, etag
+from service.common.jsonutil import canonical_hash, dumps, require_finite
+from service.common.types import MAX_ID, is_id
 from service.db import utcnow
 from service.problems import Problem, conflict, invalid, not_found
 from service.robots.models import Configuration
 from service.robots.service import get_configuration, robot_document
+from service.robots.validation import validate_robot
 from service.versions.models import ALIASES, Alias, ModelVersion, VersionTag
+from service.versions.schemas import VersionImport
 
 TAG_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,99}$")
 
@@ -106,6 +108,44 @@ def create_version(
     db.add(row)
     db.flush()
     return row
+
+
+def import_version(
+    db: Session, config_id: int, body: VersionImport, who: Principal
+) -> ModelVersion:
+    """Store a calibrated model from elsewhere as a new version of ``config_id``.
+
+    The request model has checked the types; this checks the model (kinematics
+    validation), that its structure is the configuration's, that ``metrics`` are finite
+    and that ``parent_version_id`` is a version of this configuration (422 naming the
+    field).
+    """
+    cfg = get_configuration(db, config_id)
+    robot = validate_robot(body.robot, "robot")
+    existing = [len(leg["dyads"]) for leg in json.loads(cfg.robot_json)["legs"]]
+    if existing != list(robot.leg_sizes):
+        raise invalid(
+            "robot.legs",
+            f"dyads per leg {list(robot.leg_sizes)} differ from configuration {config_id}'s "
+            f"{existing}; a new structure is a new configuration",
+        )
+    metrics = body.metrics or {}
+    require_finite(metrics, "metrics")
+    parent = body.parent_version_id
+    if parent is not None:
+        pv = db.get(ModelVersion, parent)
+        if pv is None or pv.configuration_id != config_id:
+            raise invalid("parent_version_id", f"configuration {config_id} has no version {parent}")
+    return create_version(
+        db,
+        config_id,
+        robot,
+        method=body.method,
+        parent_version_id=parent,
+        metrics=metrics,
+        note=body.note,
+        created_by_id=who.token_id,
+    )
 
 
 def get_version(db: Session, version_id: int) -> ModelVersion:
@@ -328,24 +368,7 @@ def alias_view(db: Session, a: Alias) -> dict[str, Any]:
     }
 
 
-def _version_for_alias(db: Session, config_id: int, body: Any) -> ModelVersion:
-    if not isinstance(body, dict):
-        raise invalid("body", "must be a JSON object with 'version' (number, 'v3') or 'version_id'")
-    if "version_id" in body:
-        vid = body["version_id"]
-        vid = check_id(vid, "version_id", "a version id")
-        v = db.get(ModelVersion, vid)
-        if v is None:
-            raise invalid("version_id", f"model version {vid} does not exist")
-        if v.configuration_id != config_id:
-            raise invalid(
-                "version_id",
-                f"version {vid} belongs to configuration {v.configuration_id}, not {config_id}",
-            )
-        return v
-    ref = body.get("version")
-    if isinstance(ref, bool) or not isinstance(ref, int | str):
-        raise invalid("version", "required: a version number (3) or label ('v3')")
+def _version_by_number(db: Session, config_id: int, ref: int | str) -> ModelVersion:
     m = re.fullmatch(r"v?(\d+)", str(ref))
     if not m:
         raise invalid("version", f"not a version number or label: {ref!r}")
@@ -361,23 +384,63 @@ def _version_for_alias(db: Session, config_id: int, body: Any) -> ModelVersion:
     return found
 
 
-def set_alias(
+def alias_target(
+    db: Session, config_id: int, version: int | str | None, version_id: int | None
+) -> ModelVersion:
+    """The version an alias move names: ``version_id``, else ``version`` (3 or 'v3').
+
+    The request model (:class:`service.versions.schemas.AliasMove`) has checked the types;
+    this checks that the version exists and belongs to ``config_id`` (422 naming the field).
+    """
+    if version_id is not None:
+        v = db.get(ModelVersion, version_id)
+        if v is None:
+            raise invalid("version_id", f"model version {version_id} does not exist")
+        if v.configuration_id != config_id:
+            raise invalid(
+                "version_id",
+                f"version {version_id} belongs to configuration {v.configuration_id}, "
+                f"not {config_id}",
+            )
+        return v
+    if version is None:
+        raise invalid("version", "required: a version number (3) or label ('v3')")
+    return _version_by_number(db, config_id, version)
+
+
+def move_alias(
     db: Session,
     config_id: int,
     name: str,
-    body: Any,
     who: Principal,
-    if_match_request: Any,
     request_id: str | None,
+    *,
+    version: int | str | None = None,
+    version_id: int | None = None,
+    reason: str | None = None,
+    expected_etag: str | None = None,
+    create_only: bool = False,
 ) -> tuple[Alias, bool]:
-    """Point alias ``name`` at a version (If-Match checked, audited). Returns (alias, created)."""
+    """Point alias ``name`` at a version (:func:`alias_target`), audited.
+
+    Returns (alias, created). ``expected_etag`` (the request's If-Match) and
+    ``create_only`` (If-None-Match: *) are compared with the alias row read under the
+    configuration's row lock, in the transaction that moves it: 412 when they fail.
+    """
     _check_alias_name(name)
     _check_alias_role(name, who)
     get_configuration(db, config_id, for_update=True)  # serialises moves of this config's aliases
-    v = _version_for_alias(db, config_id, body)
+    v = alias_target(db, config_id, version, version_id)
     row = db.scalar(select(Alias).where(Alias.configuration_id == config_id, Alias.name == name))
-    check_if_none_match_star(if_match_request, row is not None, what=f"alias {name}")
-    check_if_match(if_match_request, alias_etag(row) if row else None, what=f"alias {name}")
+    if create_only and row is not None:
+        raise Problem(
+            412,
+            "Precondition failed",
+            f"alias {name} already exists (If-None-Match: *)",
+            slug="precondition-failed",
+            errors=[{"field": "header.If-None-Match", "reason": f"alias {name} already exists"}],
+        )
+    check_etag(expected_etag, alias_etag(row) if row else None, what=f"alias {name}")
     before = row.version_id if row else None
     created = row is None
     if row is None:
@@ -402,20 +465,59 @@ def set_alias(
             "from": f"v{before_v.number}" if before_v else None,
             "to_version_id": v.id,
             "to": f"v{v.number}",
-            "reason": (body.get("reason") if isinstance(body.get("reason"), str) else None),
+            "reason": reason,
         },
         request_id,
     )
     return row, created
 
 
+def set_alias(
+    db: Session,
+    config_id: int,
+    name: str,
+    body: dict[str, Any],
+    who: Principal,
+    if_match_request: Any,
+    request_id: str | None,
+) -> tuple[Alias, bool]:
+    """:func:`move_alias` for a ``{"version" | "version_id", "reason"}`` dict and an object
+    with the request's ``headers`` (If-Match, If-None-Match).
+
+    Kept for the workflow steps, which still call it this way; new code calls
+    :func:`alias_target` and :func:`move_alias`.
+    """
+    vid = body.get("version_id")
+    headers = if_match_request.headers
+    reason = body.get("reason")
+    return move_alias(
+        db,
+        config_id,
+        name,
+        who,
+        request_id,
+        version=body.get("version"),
+        version_id=vid if is_id(vid) else None,
+        reason=reason if isinstance(reason, str) else None,
+        expected_etag=headers.get("if-match"),
+        create_only=headers.get("if-none-match", "").strip() == "*",
+    )
+
+
 def delete_alias(
-    db: Session, config_id: int, name: str, who: Principal, request: Any, request_id: str | None
+    db: Session,
+    config_id: int,
+    name: str,
+    who: Principal,
+    request_id: str | None,
+    *,
+    expected_etag: str | None = None,
 ) -> None:
+    """Remove alias ``name`` (audited); ``expected_etag`` as in :func:`move_alias`."""
     _check_alias_role(name, who)
     get_configuration(db, config_id, for_update=True)
     row = get_alias(db, config_id, name)
-    check_if_match(request, alias_etag(row), what=f"alias {name}")
+    check_etag(expected_etag, alias_etag(row), what=f"alias {name}")
     record(
         db,
         who,
@@ -429,7 +531,13 @@ def delete_alias(
 
 
 def rollback_alias(
-    db: Session, config_id: int, name: str, who: Principal, request: Any, request_id: str | None
+    db: Session,
+    config_id: int,
+    name: str,
+    who: Principal,
+    request_id: str | None,
+    *,
+    expected_etag: str | None = None,
 ) -> Alias:
     """Move the alias back to the version it pointed at before its last move."""
     from service.audit.models import AuditEvent
@@ -447,8 +555,15 @@ def rollback_alias(
     prev = json.loads(last.details_json).get("from_version_id") if last else None
     if prev is None:
         raise conflict(f"alias {name} has no earlier version to roll back to")
-    moved, _ = set_alias(
-        db, config_id, name, {"version_id": prev, "reason": "rollback"}, who, request, request_id
+    moved, _ = move_alias(
+        db,
+        config_id,
+        name,
+        who,
+        request_id,
+        version_id=prev,
+        reason="rollback",
+        expected_etag=expected_etag,
     )
     assert moved.id == row.id
     return moved
@@ -562,4 +677,3 @@ def diff(a: ModelVersion, b: ModelVersion) -> dict[str, Any]:
         "leg_end_distances_change": ([float(x) for x in rb.distances - ra.distances]),
         "metrics": metrics,
     }
-

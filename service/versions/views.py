@@ -9,28 +9,17 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Query, Request
+from fastapi import APIRouter, Body, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.common.examples import (
-    ALIAS_OUT,
-    DIFF_OUT,
-    ID,
-    OBJ,
-    TEXT,
-    VERSION_OUT,
-    VERSION_REF,
-    body_schema,
-    ex,
-    ok,
-    robot_doc,
-)
-from service.common.http import page_response
+from service.common.examples import ex, robot_doc
+from service.common.http import IfMatch, page_response
 from service.common.idempotency import IdempotentPost
-from service.common.jsonutil import RawJSON, json_response, require_finite
+from service.common.jsonutil import RawJSON, json_response
 from service.common.routing import StrictRoute
-from service.common.types import MAX_ID, PathId, Text, check_id
+from service.common.schemas import PageOut, RobotDocument
+from service.common.types import MAX_ID, PathId, Text
 from service.deps import (
     DbSession,
     IdemKey,
@@ -39,18 +28,25 @@ from service.deps import (
     RequestId,
     Viewer,
 )
-from service.problems import Problem, invalid
+from service.problems import Problem
 from service.robots.service import get_configuration
-from service.robots.validation import validate_robot
+from service.versions import schemas as sch
 from service.versions import service as svc
 
 router = APIRouter(tags=["versions"], route_class=StrictRoute)
+
+#: ``If-None-Match: *`` on an alias PUT: create it only if it does not exist yet (412 if it does).
+IfNoneMatch = Annotated[
+    str | None,
+    Header(alias="If-None-Match", description="'*': only if the alias does not exist yet"),
+]
 
 
 @router.get(
     "/versions/{version_id}",
     summary="A model version (ETag; If-None-Match gives 304)",
-    responses={**ok(VERSION_OUT), 304: {"description": "not modified"}},
+    response_model=sch.VersionOut,
+    responses={304: {"description": "not modified"}},
 )
 async def get_version(version_id: PathId, who: Viewer, request: Request) -> Response:
     # The hot path: async (no thread hop), immutable parts cached, one indexed query.
@@ -77,17 +73,8 @@ def _version_response(db: Any, v: Any, request: Request) -> Response:
     "/configurations/{config_id}/versions",
     status_code=201,
     summary="Import a model version (a calibrated model from elsewhere)",
+    response_model=sch.VersionOut,
     responses={422: {"description": "the model fails the kinematics validation"}},
-    openapi_extra=body_schema(
-        {
-            "robot": {**OBJ, "description": "parcal.robot/1 of the configuration's structure"},
-            "note": TEXT,
-            "metrics": {**OBJ, "additionalProperties": True},
-            "parent_version_id": ID,
-            "method": {**TEXT, "minLength": 1},
-        },
-        ("robot",),
-    ),
 )
 def import_version(
     config_id: PathId,
@@ -95,7 +82,7 @@ def import_version(
     db: DbSession,
     who: Operator,
     body: Annotated[
-        dict[str, Any],
+        sch.VersionImport,
         Body(
             openapi_examples={
                 "import": ex(
@@ -107,48 +94,10 @@ def import_version(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body.model_dump())
     if (replay := idem.replay()) is not None:
         return replay
-    cfg = get_configuration(db, config_id)
-    extra = set(body) - {"robot", "note", "metrics", "parent_version_id", "method"}
-    if extra:
-        raise invalid(sorted(extra)[0], "unknown field")
-    robot = validate_robot(body.get("robot"), "robot")
-    existing = json.loads(cfg.robot_json)
-    if [len(leg["dyads"]) for leg in existing["legs"]] != list(robot.leg_sizes):
-        raise invalid(
-            "robot.legs",
-            f"dyads per leg {list(robot.leg_sizes)} differ from configuration {config_id}'s "
-            f"{[len(leg['dyads']) for leg in existing['legs']]}; a new structure is a new "
-            "configuration",
-        )
-    metrics = body.get("metrics") or {}
-    if not isinstance(metrics, dict):
-        raise invalid("metrics", "must be an object")
-    require_finite(metrics, "metrics")
-    note = body.get("note", "")
-    if not isinstance(note, str):
-        raise invalid("note", "must be a string")
-    parent = body.get("parent_version_id")
-    if parent is not None:
-        parent = check_id(parent, "parent_version_id", "a version id of this configuration")
-        pv = db.get(svc.ModelVersion, parent)
-        if pv is None or pv.configuration_id != config_id:
-            raise invalid("parent_version_id", f"configuration {config_id} has no version {parent}")
-    method = body.get("method", "import")
-    if not isinstance(method, str) or not method:
-        raise invalid("method", "must be a string")
-    v = svc.create_version(
-        db,
-        config_id,
-        robot,
-        method=method,
-        parent_version_id=parent,
-        metrics=metrics,
-        note=note,
-        created_by_id=who.token_id,
-    )
+    v = svc.import_version(db, config_id, body, who)
     out = svc.version_json(db, v)
     location = f"/versions/{v.id}"
     idem.store(201, out, location)
@@ -156,7 +105,11 @@ def import_version(
     return RawJSON(out, status_code=201, headers={"Location": location})
 
 
-@router.get("/configurations/{config_id}/versions", summary="Versions of a configuration")
+@router.get(
+    "/configurations/{config_id}/versions",
+    summary="Versions of a configuration",
+    response_model=PageOut[sch.VersionOut],
+)
 def list_versions(
     config_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
@@ -169,6 +122,8 @@ def list_versions(
 @router.get(
     "/configurations/{config_id}/versions/{ref}",
     summary="A version by number (3, v3) or alias (candidate, approved, deployed)",
+    response_model=sch.VersionOut,
+    responses={304: {"description": "not modified"}},
 )
 def get_version_ref(
     config_id: PathId, ref: Text, db: DbSession, who: Viewer, request: Request
@@ -176,7 +131,12 @@ def get_version_ref(
     return _version_response(db, svc.resolve(db, config_id, ref), request)
 
 
-@router.get("/versions/{version_id}/export", summary="The version's model as parcal.robot/1")
+@router.get(
+    "/versions/{version_id}/export",
+    summary="The version's model as parcal.robot/1",
+    response_model=RobotDocument,
+    responses={200: {"description": "the parcal.robot/1 document, as a download"}},
+)
 def export_version(version_id: PathId, db: DbSession, who: Viewer) -> Response:
     v = svc.get_version(db, version_id)
     return RawJSON(
@@ -193,7 +153,7 @@ def export_version(version_id: PathId, db: DbSession, who: Viewer) -> Response:
 @router.get(
     "/versions/{version_id}/diff",
     summary="What changed from this version to another (T0 as twist coordinates, leg ends, ...)",
-    responses=ok(DIFF_OUT),
+    response_model=sch.VersionDiff,
 )
 def diff_versions(
     version_id: PathId,
@@ -239,8 +199,9 @@ def change_version(version_id: PathId, db: DbSession, who: Operator) -> Response
     "/versions/{version_id}/tags/{tag}",
     summary="Add a free tag",
     status_code=201,
+    response_model=sch.TagsOut,
     responses={
-        200: {"description": "the version had the tag already"},
+        200: {"description": "the version had the tag already", "model": sch.TagsOut},
         201: {"description": "added"},
     },
 )
@@ -267,14 +228,22 @@ def delete_tag(
 
 
 # ------------------------------------------------------------------- aliases
-@router.get("/configurations/{config_id}/aliases", summary="The configuration's aliases")
+@router.get(
+    "/configurations/{config_id}/aliases",
+    summary="The configuration's aliases",
+    response_model=sch.AliasList,
+)
 def list_aliases(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(
         {"items": [svc.alias_view(db, a) for a in svc.list_aliases(db, config_id)]}
     )
 
 
-@router.get("/configurations/{config_id}/aliases/{name}", summary="An alias (with its ETag)")
+@router.get(
+    "/configurations/{config_id}/aliases/{name}",
+    summary="An alias (with its ETag)",
+    response_model=sch.AliasOut,
+)
 def get_alias(config_id: PathId, name: Text, db: DbSession, who: Viewer) -> Response:
     a = svc.get_alias(db, config_id, name)
     return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
@@ -283,16 +252,13 @@ def get_alias(config_id: PathId, name: Text, db: DbSession, who: Viewer) -> Resp
 @router.put(
     "/configurations/{config_id}/aliases/{name}",
     summary="Point an alias at a version (If-Match; 'deployed' needs the deployer role)",
+    response_model=sch.AliasOut,
     responses={
-        **ok(ALIAS_OUT, 200, "moved"),
-        201: {"description": "created"},
+        200: {"description": "moved"},
+        201: {"description": "created", "model": sch.AliasOut},
         403: {"description": "moving 'deployed' needs deployer"},
         412: {"description": "If-Match does not match the alias's ETag"},
     },
-    openapi_extra=body_schema(
-        {"version": VERSION_REF, "version_id": ID, "reason": TEXT},
-        one_of=(("version",), ("version_id",)),
-    ),
 )
 def put_alias(
     config_id: PathId,
@@ -302,7 +268,7 @@ def put_alias(
     who: Operator,
     rid: RequestId,
     body: Annotated[
-        dict[str, Any],
+        sch.AliasMove,
         Body(
             openapi_examples={
                 "by-number": ex("Point at v3", {"version": "v3", "reason": "passed validation"}),
@@ -310,13 +276,22 @@ def put_alias(
             }
         ),
     ],
+    if_match: IfMatch = None,
+    if_none_match: IfNoneMatch = None,
 ) -> Response:
-    a, created = svc.set_alias(db, config_id, name, body, who, request, rid)
-    db.commit()
-    request.app.state.version_cache.invalidate_labels()
-    return json_response(
-        svc.alias_view(db, a), 201 if created else 200, headers={"ETag": svc.alias_etag(a)}
+    a, created = svc.move_alias(
+        db,
+        config_id,
+        name,
+        who,
+        rid,
+        version=body.version,
+        version_id=body.version_id,
+        reason=body.reason,
+        expected_etag=if_match,
+        create_only=(if_none_match or "").strip() == "*",
     )
+    return _alias_changed(request, db, a, 201 if created else 200)
 
 
 @router.delete(
@@ -326,9 +301,15 @@ def put_alias(
     responses={412: {"description": "If-Match does not match the alias's ETag"}},
 )
 def delete_alias(
-    config_id: PathId, name: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
+    config_id: PathId,
+    name: Text,
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    rid: RequestId,
+    if_match: IfMatch = None,
 ) -> Response:
-    svc.delete_alias(db, config_id, name, who, request, rid)
+    svc.delete_alias(db, config_id, name, who, rid, expected_etag=if_match)
     db.commit()
     request.app.state.version_cache.invalidate_labels()
     return Response(status_code=204)
@@ -337,16 +318,27 @@ def delete_alias(
 @router.post(
     "/configurations/{config_id}/aliases/{name}/rollback",
     summary="Move the alias back to where it pointed before its last move (If-Match honoured)",
+    response_model=sch.AliasOut,
     responses={
         409: {"description": "the alias has no earlier position"},
         412: {"description": "If-Match does not match the alias's ETag"},
     },
 )
 def rollback_alias(
-    config_id: PathId, name: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
+    config_id: PathId,
+    name: Text,
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    rid: RequestId,
+    if_match: IfMatch = None,
 ) -> Response:
-    a = svc.rollback_alias(db, config_id, name, who, request, rid)
+    a = svc.rollback_alias(db, config_id, name, who, rid, expected_etag=if_match)
+    return _alias_changed(request, db, a, 200)
+
+
+def _alias_changed(request: Request, db: Any, a: Any, status: int) -> Response:
+    """Commit an alias change, drop the cached labels, answer with the alias and its ETag."""
     db.commit()
     request.app.state.version_cache.invalidate_labels()
-    return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
-
+    return json_response(svc.alias_view(db, a), status, headers={"ETag": svc.alias_etag(a)})
