@@ -15,15 +15,16 @@ import json
 from collections.abc import Callable
 from typing import Any
 
+from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.auth.service import Principal
 from service.common.jsonutil import dumps, require_finite
-from service.common.types import check_id, is_id
 from service.db import utcnow
 from service.jobs.models import TERMINAL, Job, JobProgress
-from service.problems import Problem, invalid, not_found
+from service.jobs.schemas import JobCreate
+from service.problems import Problem, invalid, not_found, validation_problem
 from service.robots.models import Configuration
 from service.robots.service import configuration_robot
 from service.sessions.models import MeasurementSession
@@ -37,27 +38,6 @@ def known_methods() -> list[str]:
     from calibration.api import methods
 
     return methods()
-
-
-def _ids(value: Any, field: str, *, required: bool) -> list[int]:
-    if value is None:
-        if required:
-            raise invalid(field, "required: a non-empty list of session ids")
-        return []
-    if not isinstance(value, list) or (required and not value):
-        raise invalid(
-            field, "must be a non-empty list of session ids" if required else "must be a list"
-        )
-    if len(value) > 1000:
-        raise invalid(field, "at most 1000 sessions")
-    out = []
-    for k, x in enumerate(value):
-        if not is_id(x):
-            raise invalid(f"{field}[{k}]", "must be a session id (an integer from 1 to 2^31-1)")
-        out.append(x)
-    if len(set(out)) != len(out):
-        raise invalid(field, "contains duplicate ids")
-    return out
 
 
 def _check_enough_poses(
@@ -76,39 +56,34 @@ def _check_enough_poses(
         raise invalid("session_ids", reason)
 
 
-def create_job(db: Session, body: Any, who: Principal) -> Job:
-    """Validate a job request and store it as ``queued`` (the caller commits)."""
-    if not isinstance(body, dict):
-        raise invalid("body", "must be a JSON object")
-    unknown = set(body) - {
-        "configuration_id",
-        "session_ids",
-        "validation_session_ids",
-        "method",
-        "options",
-        "base_version_id",
-    }
-    if unknown:
-        raise invalid(sorted(unknown)[0], "unknown field")
-    cid = body.get("configuration_id")
-    cid = check_id(cid, "configuration_id", "a configuration id (required)")
+def create_job(db: Session, body: JobCreate | dict[str, Any], who: Principal) -> Job:
+    """Store a job request as ``queued`` (the caller commits).
+
+    The request model has checked the shape (a caller inside the service, such as a
+    workflow step, may pass the same fields as a dict: it is checked here the same
+    way); this checks the method, the options, that the configuration, sessions and
+    base version exist and belong together, and that the sessions have enough poses
+    (422 naming the field).
+    """
+    if not isinstance(body, JobCreate):
+        try:
+            body = JobCreate.model_validate(body)
+        except ValidationError as exc:
+            raise validation_problem(list(exc.errors()), body) from None
+    cid = body.configuration_id
     cfg = db.get(Configuration, cid)
     if cfg is None:
         raise invalid("configuration_id", f"configuration {cid} does not exist")
-    method = body.get("method")
-    if not isinstance(method, str) or not method:
-        raise invalid("method", "required: the name of a calibration method")
+    method = body.method
     known = known_methods()
     if method not in known:
         raise invalid("method", f"unknown method {method!r}; known: {', '.join(known) or 'none'}")
-    options = body.get("options") or {}
-    if not isinstance(options, dict):
-        raise invalid("options", "must be an object")
+    options = body.options or {}
     if "validation" in options:
         raise invalid("options.validation", "give validation data as validation_session_ids")
     require_finite(options, "options")
-    sids = _ids(body.get("session_ids"), "session_ids", required=True)
-    vids = _ids(body.get("validation_session_ids"), "validation_session_ids", required=False)
+    sids = body.session_ids
+    vids = body.validation_session_ids or []
     for field, ids in (("session_ids", sids), ("validation_session_ids", vids)):
         for k, sid in enumerate(ids):
             s = db.get(MeasurementSession, sid)
@@ -122,9 +97,8 @@ def create_job(db: Session, body: Any, who: Principal) -> Job:
     if set(sids) & set(vids):
         raise invalid("validation_session_ids", "must not repeat a calibration session")
     _check_enough_poses(db, cfg, method, options, sids)
-    base = body.get("base_version_id")
+    base = body.base_version_id
     if base is not None:
-        base = check_id(base, "base_version_id", "a version id")
         bv = db.get(ModelVersion, base)
         if bv is None or bv.configuration_id != cid:
             raise invalid("base_version_id", f"configuration {cid} has no version with id {base}")

@@ -3,22 +3,19 @@
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Body, Query, Request
 from starlette.responses import Response
 
-from service.common.examples import ID, IDS, JOB_OUT, OBJ, TEXT, body_schema, ok
-from service.common.http import (
-    idempotent_replay,
-    idempotent_store,
-    page_response,
-    request_fingerprint,
-)
-from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.common.http import page_response
+from service.common.idempotency import IdempotentPost
+from service.common.jsonutil import dumps, json_response
 from service.common.routing import StrictRoute
+from service.common.schemas import PageOut
 from service.common.types import PathId, QueryId, Text
 from service.deps import DbSession, IdemKey, Operator, Pagination, Viewer
+from service.jobs import schemas as sch
 from service.jobs import service as svc
 from service.jobs.models import JOB_STATUSES
 from service.problems import invalid
@@ -44,40 +41,29 @@ _JOB_EXAMPLES = {
     "/jobs",
     status_code=202,
     summary="Start a calibration job (202 with Location; Idempotency-Key supported)",
+    response_model=sch.JobOut,
     responses={
-        **ok({**JOB_OUT, "status": "queued"}, 202, "queued; poll the Location"),
+        202: {"description": "queued; poll the Location"},
         409: {"description": "Idempotency-Key reused for a different request"},
         422: {"description": "unknown method, sessions of another configuration, ..."},
     },
-    openapi_extra=body_schema(
-        {
-            "configuration_id": ID,
-            "session_ids": IDS,
-            "validation_session_ids": {**IDS, "minItems": 0},
-            "method": {**TEXT, "minLength": 1, "examples": ["nonlinear", "linear-distance"]},
-            "options": OBJ,
-            "base_version_id": ID,
-        },
-        ("configuration_id", "session_ids", "method"),
-    ),
 )
 def post_job(
     request: Request,
     db: DbSession,
     who: Operator,
-    body: Annotated[dict[str, Any], Body(openapi_examples=_JOB_EXAMPLES)],
+    body: Annotated[sch.JobCreate, Body(openapi_examples=_JOB_EXAMPLES)],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
-    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
-    if replay is not None:
+    idem = IdempotentPost(
+        db, request, who.token_id, idempotency_key, body.model_dump(exclude_unset=True)
+    )
+    if (replay := idem.replay()) is not None:
         return replay
     job = svc.create_job(db, body, who)
     out = svc.job_view(db, job)
     location = f"/jobs/{job.id}"
-    idempotent_store(
-        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
-    )
+    idem.store(202, dumps(out), location)
     db.commit()
     request.app.state.metrics.jobs_created.inc()
     dispatch = getattr(request.app.state, "dispatch_job", None)
@@ -89,7 +75,7 @@ def post_job(
     return json_response(out, 202, headers={"Location": location, "Retry-After": "1"})
 
 
-@router.get("/jobs", summary="List jobs")
+@router.get("/jobs", summary="List jobs", response_model=PageOut[sch.JobOut])
 def list_jobs(
     db: DbSession,
     who: Viewer,
@@ -109,13 +95,17 @@ def list_jobs(
 @router.get(
     "/jobs/{job_id}",
     summary="Job status, latest progress, timings, error, result",
-    responses=ok(JOB_OUT),
+    response_model=sch.JobOut,
 )
 def get_job(job_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.job_view(db, svc.get_job(db, job_id)))
 
 
-@router.get("/jobs/{job_id}/progress", summary="Progress per iteration")
+@router.get(
+    "/jobs/{job_id}/progress",
+    summary="Progress per iteration",
+    response_model=PageOut[sch.ProgressRow],
+)
 def get_progress(
     job_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
@@ -130,6 +120,7 @@ def get_progress(
     "/jobs/{job_id}/cancel",
     status_code=202,
     summary="Cancel: a queued job at once, a running one at its next iteration",
+    response_model=sch.JobOut,
     responses={409: {"description": "the job has already finished"}},
 )
 def cancel(job_id: PathId, db: DbSession, who: Operator) -> Response:

@@ -188,11 +188,29 @@ def test_job_request_validation(backend: Backend) -> None:
             "validation_session_ids",
         ),
     ]
+    ok = {"configuration_id": cid, "session_ids": sids, "method": "test-shift"}
+    # the shape, checked by the request model (service.jobs.schemas.JobCreate)
+    shape = [
+        ({**ok, "colour": "red"}, "colour", "unknown field"),
+        ({**ok, "configuration_id": str(cid)}, "configuration_id", "must be an integer"),
+        ({**ok, "session_ids": [sids[0], "x"]}, "session_ids[1]", "must be an integer"),
+        ({**ok, "session_ids": [sids[0], sids[0]]}, "session_ids", "contains duplicate ids"),
+        ({**ok, "options": [1]}, "options", "must be a JSON object"),
+        ({k: v for k, v in ok.items() if k != "method"}, "method", "required"),
+    ]
+    for body, field, reason in shape:
+        cases.append((body, field))
+        r = op.post("/jobs", json=body)
+        assert r.json()["errors"][0]["reason"] == reason, r.text
     for body, field in cases:
         r = op.post("/jobs", json=body)
         assert r.status_code == 422, (body, r.text)
         assert r.json()["errors"][0]["field"] == field
     assert backend.as_("viewer").post("/jobs", json=cases[0][0]).status_code == 403
+    # null is "none given" for the optional fields, as before
+    r = op.post("/jobs", json={**ok, "validation_session_ids": None, "options": None})
+    assert r.status_code == 202, r.text
+    assert r.json()["validation_session_ids"] == [] and r.json()["options"] == {}
 
 
 @pytest.mark.parametrize("method", ["nonlinear", "linear-distance", "linear-residue"])
