@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+from collections.abc import Mapping
 from typing import Any
 
 from sqlalchemy import column, func, select, table
@@ -18,7 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from kinematics.robot import ROBOT_FORMAT, Robot
-from service.common.http import etag
+from service.common.http import check_etag, etag
 from service.common.jsonutil import canonical_hash, dumps
 from service.db import utcnow
 from service.problems import Problem, conflict, invalid, not_found
@@ -53,8 +54,11 @@ def create_robot(db: Session, name: str, description: str = "") -> RobotRecord:
     return row
 
 
-def get_robot(db: Session, robot_id: int) -> RobotRecord:
-    row = db.get(RobotRecord, robot_id)
+def get_robot(db: Session, robot_id: int, *, for_update: bool = False) -> RobotRecord:
+    if for_update:
+        row = db.scalar(select(RobotRecord).where(RobotRecord.id == robot_id).with_for_update())
+    else:
+        row = db.get(RobotRecord, robot_id)
     if row is None:
         raise not_found("robot", robot_id)
     return row
@@ -65,7 +69,16 @@ def list_robots(db: Session, after: int, limit: int) -> list[RobotRecord]:
     return list(db.scalars(q))
 
 
-def update_robot(db: Session, row: RobotRecord, changes: dict[str, Any]) -> RobotRecord:
+def update_robot(
+    db: Session, robot_id: int, changes: Mapping[str, Any], *, expected_etag: str | None = None
+) -> RobotRecord:
+    """Rename or describe robot ``robot_id`` (``changes``: name, description; None keeps).
+
+    ``expected_etag`` is the request's If-Match: compared with the row, locked in this
+    transaction, before anything changes (412 on a mismatch).
+    """
+    row = get_robot(db, robot_id, for_update=True)
+    check_etag(expected_etag, robot_etag(row), what=f"robot {robot_id}")
     if "name" in changes and changes["name"] is not None:
         name = _check_name(changes["name"])
         other = db.scalar(select(RobotRecord.id).where(RobotRecord.name == name))
@@ -212,8 +225,16 @@ def references(db: Session, config_id: int) -> dict[str, int]:
     return {key: count(name) for key, name in REFERRING_TABLES.items()}
 
 
-def replace_configuration(db: Session, row: Configuration, body: Any) -> Configuration:
-    """Replace an unreferenced configuration's model (409 once anything refers to it)."""
+def replace_configuration(
+    db: Session, config_id: int, body: Any, *, expected_etag: str | None = None
+) -> Configuration:
+    """Replace an unreferenced configuration's model (409 once anything refers to it).
+
+    ``expected_etag`` (the request's If-Match) is compared with the row, locked in this
+    transaction (412 on a mismatch), before the references are counted.
+    """
+    row = get_configuration(db, config_id, for_update=True)
+    check_etag(expected_etag, configuration_etag(row), what=f"configuration {config_id}")
     refs = references(db, row.id)
     if any(refs.values()):
         used = ", ".join(f"{n} {k}" for k, n in refs.items() if n)

@@ -7,47 +7,26 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
-from service.common.examples import (
-    CONFIG_OUT,
-    OBJ,
-    ROBOT_OUT,
-    TEXT,
-    body_schema,
-    ex,
-    ok,
-    robot_doc,
-)
-from service.common.http import check_if_match, page_response
+from service.common.examples import CONFIG_OUT, ROBOT_OUT, ex, ok, robot_doc
+from service.common.http import IfMatch, page_response
 from service.common.jsonutil import RawJSON, json_response
 from service.common.routing import StrictRoute
+from service.common.schemas import PageOut, RobotDocument
 from service.common.types import PathId
 from service.deps import DbSession, Operator, Pagination, Viewer
-from service.problems import invalid
 from service.robots import service as svc
+from service.robots.schemas import (
+    BareRobotDocument,
+    ConfigurationIn,
+    ConfigurationOut,
+    ConfigurationSummary,
+    RobotCreated,
+    RobotIn,
+    RobotOut,
+    RobotPatch,
+)
 
 router = APIRouter(tags=["robots"], route_class=StrictRoute)
-
-_ROBOT_FIELDS = {
-    "name": {**TEXT, "minLength": 1, "description": "unique robot name"},
-    "description": TEXT,
-    "robot": {**OBJ, "description": "parcal.robot/1 (the first configuration)"},
-    "assembly": {**OBJ, "description": "parcal.assembly/1 (the first configuration)"},
-    "label": TEXT,
-    "valid_from": {**TEXT, "format": "date-time"},
-    "format": {"const": "parcal.robot/1", "description": "a bare parcal.robot/1 document"},
-}
-_CONFIG_BODY = body_schema(
-    {
-        "robot": {**OBJ, "description": "parcal.robot/1"},
-        "assembly": {**OBJ, "description": "parcal.assembly/1"},
-        "label": TEXT,
-        "valid_from": {**TEXT, "format": "date-time"},
-        "format": {"const": "parcal.robot/1", "description": "a bare parcal.robot/1 document"},
-    },
-    one_of=(("robot",), ("assembly",), ("format",)),
-    additional=True,
-    description="{robot}, {assembly} or a bare parcal.robot/1 document, with label, valid_from",
-)
 
 
 def _robot_examples() -> dict[str, Any]:
@@ -67,30 +46,24 @@ def _robot_examples() -> dict[str, Any]:
     "/robots",
     status_code=201,
     summary="Create a robot (optionally with its first configuration)",
+    response_model=RobotCreated,
     responses={**ok(ROBOT_OUT, 201, "created; Location names the robot"), 409: {}, 422: {}},
-    openapi_extra=body_schema(_ROBOT_FIELDS, ("name",), additional=True),
 )
 def create_robot(
     db: DbSession,
     who: Operator,
-    body: Annotated[dict[str, Any], Body(openapi_examples=_robot_examples())],
+    body: Annotated[RobotIn, Body(openapi_examples=_robot_examples())],
 ) -> Response:
     cfg_body: dict[str, Any] | None
-    if body.get("format") == "parcal.robot/1":
-        name, desc, cfg_body = body.get("name"), "", body
+    if isinstance(body, BareRobotDocument):
+        name, desc, cfg_body = body.name or "", "", body.model_dump(exclude_unset=True)
     else:
-        extra = set(body) - {"name", "description", "robot", "assembly", "label", "valid_from"}
-        if extra:
-            raise invalid(sorted(extra)[0], "unknown field")
-        name, desc = body.get("name"), body.get("description", "")
-        cfg_body = (
-            {k: body[k] for k in ("robot", "assembly", "label", "valid_from") if k in body}
-            if ("robot" in body or "assembly" in body)
-            else None
+        name, desc = body.name, body.description
+        fields = body.model_dump(
+            exclude_unset=True, include={"robot", "assembly", "label", "valid_from"}
         )
-    if not isinstance(desc, str):
-        raise invalid("description", "must be a string")
-    row = svc.create_robot(db, name if isinstance(name, str) else "", desc)
+        cfg_body = fields if ("robot" in fields or "assembly" in fields) else None
+    row = svc.create_robot(db, name, desc)
     cfg = svc.create_configuration(db, row, cfg_body) if cfg_body is not None else None
     db.commit()
     out = svc.robot_view(db, row)
@@ -101,7 +74,7 @@ def create_robot(
     )
 
 
-@router.get("/robots", summary="List robots")
+@router.get("/robots", summary="List robots", response_model=PageOut[RobotOut])
 def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
     rows = svc.list_robots(db, page.after, page.limit)
     return page_response(
@@ -109,7 +82,9 @@ def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) 
     )
 
 
-@router.get("/robots/{robot_id}", summary="A robot", responses=ok(ROBOT_OUT))
+@router.get(
+    "/robots/{robot_id}", summary="A robot", response_model=RobotOut, responses=ok(ROBOT_OUT)
+)
 def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_robot(db, robot_id)
     return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
@@ -118,27 +93,24 @@ def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
 @router.patch(
     "/robots/{robot_id}",
     summary="Rename or describe a robot (If-Match honoured)",
+    response_model=RobotOut,
     responses={
         409: {"description": "the name is taken"},
         412: {"description": "If-Match does not match the current ETag"},
     },
-    openapi_extra=body_schema({"name": {**TEXT, "minLength": 1}, "description": TEXT}),
 )
 def patch_robot(
     robot_id: PathId,
     db: DbSession,
     who: Operator,
-    request: Request,
     body: Annotated[
-        dict[str, Any], Body(openapi_examples={"rename": ex("Rename", {"name": "cell-3b"})})
+        RobotPatch, Body(openapi_examples={"rename": ex("Rename", {"name": "cell-3b"})})
     ],
+    if_match: IfMatch = None,
 ) -> Response:
-    row = svc.get_robot(db, robot_id)
-    check_if_match(request, svc.robot_etag(row), what=f"robot {robot_id}")
-    extra = set(body) - {"name", "description"}
-    if extra:
-        raise invalid(sorted(extra)[0], "unknown field; robots have name and description")
-    svc.update_robot(db, row, body)
+    row = svc.update_robot(
+        db, robot_id, body.model_dump(exclude_unset=True), expected_etag=if_match
+    )
     db.commit()
     return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
 
@@ -157,20 +129,20 @@ def _config_examples() -> dict[str, Any]:
     "/robots/{robot_id}/configurations",
     status_code=201,
     summary="Add a configuration (a reconfiguration is a new configuration)",
+    response_model=ConfigurationOut,
     responses={
         **ok(CONFIG_OUT, 201, "created"),
         422: {"description": "the model fails the kinematics validation"},
     },
-    openapi_extra=_CONFIG_BODY,
 )
 def create_configuration(
     robot_id: PathId,
     db: DbSession,
     who: Operator,
-    body: Annotated[dict[str, Any], Body(openapi_examples=_config_examples())],
+    body: Annotated[ConfigurationIn, Body(openapi_examples=_config_examples())],
 ) -> Response:
     robot = svc.get_robot(db, robot_id)
-    cfg = svc.create_configuration(db, robot, body)
+    cfg = svc.create_configuration(db, robot, body.model_dump(exclude_unset=True))
     db.commit()
     return json_response(
         svc.configuration_view(db, cfg),
@@ -179,7 +151,11 @@ def create_configuration(
     )
 
 
-@router.get("/robots/{robot_id}/configurations", summary="A robot's configurations")
+@router.get(
+    "/robots/{robot_id}/configurations",
+    summary="A robot's configurations",
+    response_model=PageOut[ConfigurationSummary],
+)
 def list_configurations(
     robot_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
@@ -196,6 +172,7 @@ def list_configurations(
 @router.get(
     "/configurations/{config_id}",
     summary="A configuration with its dyad model",
+    response_model=ConfigurationOut,
     responses=ok(CONFIG_OUT),
 )
 def get_configuration(config_id: PathId, db: DbSession, who: Viewer) -> Response:
@@ -206,7 +183,9 @@ def get_configuration(config_id: PathId, db: DbSession, who: Viewer) -> Response
 
 
 @router.get(
-    "/configurations/{config_id}/robot", summary="The configuration's model as parcal.robot/1"
+    "/configurations/{config_id}/robot",
+    summary="The configuration's model as parcal.robot/1",
+    response_model=RobotDocument,
 )
 def get_configuration_robot(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)
@@ -216,19 +195,19 @@ def get_configuration_robot(config_id: PathId, db: DbSession, who: Viewer) -> Re
 @router.put(
     "/configurations/{config_id}",
     summary="Replace an unreferenced configuration's model (If-Match honoured)",
+    response_model=ConfigurationOut,
     responses={409: {"description": "sessions, versions or jobs refer to it"}, 412: {}},
-    openapi_extra=_CONFIG_BODY,
 )
 def put_configuration(
     config_id: PathId,
     db: DbSession,
     who: Operator,
-    request: Request,
-    body: Annotated[dict[str, Any], Body(openapi_examples=_config_examples())],
+    body: Annotated[ConfigurationIn, Body(openapi_examples=_config_examples())],
+    if_match: IfMatch = None,
 ) -> Response:
-    cfg = svc.get_configuration(db, config_id, for_update=True)
-    check_if_match(request, svc.configuration_etag(cfg), what=f"configuration {config_id}")
-    svc.replace_configuration(db, cfg, body)
+    cfg = svc.replace_configuration(
+        db, config_id, body.model_dump(exclude_unset=True), expected_etag=if_match
+    )
     db.commit()
     return json_response(
         svc.configuration_view(db, cfg), headers={"ETag": svc.configuration_etag(cfg)}
