@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import math
 from typing import Any
 
 from sqlalchemy import select
@@ -18,126 +17,59 @@ from service.problems import Problem, invalid, not_found
 from service.robots.service import get_configuration
 from service.schedules.cron import cron_next, parse_cron
 from service.schedules.models import (
-    POLICIES,
-    SOURCES,
     AcceptanceRule,
     DriftFlag,
     Schedule,
     ScheduleRun,
 )
-
-MIN_INTERVAL_S = 60.0
-#: The aliases an acceptance rule may move (``deployed`` needs a person or a schedule with
-#: policy auto-deploy). Spelled here: the versions domain reads the rules, not the reverse.
-RULE_ALIASES = ("candidate", "approved")
-#: At most one year between runs (larger values overflowed the due-time arithmetic: 500).
-MAX_INTERVAL_S = 366 * 86_400.0
+from service.schedules.schemas import AcceptanceRuleSet, ScheduleCreate
 
 
 def _iso(t: dt.datetime | None) -> str | None:
     return t.isoformat() if t else None
 
 
-def _number(body: dict[str, Any], key: str, *, positive: bool = False) -> float | None:
-    v = body.get(key)
-    if v is None:
-        return None
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise invalid(key, "must be a finite number")
-    try:
-        finite = math.isfinite(v)
-    except OverflowError:  # an integer beyond float range
-        finite = False
-    if not finite:
-        raise invalid(key, "must be a finite number")
-    if positive and v <= 0:
-        raise invalid(key, "must be positive")
-    return float(v)
-
-
-def create_schedule(db: Session, config_id: int, body: Any, who: Principal) -> Schedule:
+def create_schedule(db: Session, config_id: int, body: ScheduleCreate, who: Principal) -> Schedule:
+    """Store a schedule; the request model has checked the shape, this the method, the cron
+    expression, the options and the role ``policy`` needs (the caller commits)."""
     from calibration.api import methods as known_methods  # the calibration registry
 
     get_configuration(db, config_id)
-    if not isinstance(body, dict):
-        raise invalid("body", "must be a JSON object")
-    unknown = set(body) - {
-        "name",
-        "interval_seconds",
-        "cron",
-        "method",
-        "options",
-        "source",
-        "policy",
-        "enabled",
-        "start_at",
-    }
-    if unknown:
-        raise invalid(sorted(unknown)[0], "unknown field")
-    interval = _number(body, "interval_seconds", positive=True)
-    cron = body.get("cron")
-    if (interval is None) == (cron is None):
-        raise invalid("interval_seconds", "give exactly one of interval_seconds and cron")
-    if interval is not None and not MIN_INTERVAL_S <= interval <= MAX_INTERVAL_S:
-        raise invalid(
-            "interval_seconds", f"must be between {MIN_INTERVAL_S:g} and {MAX_INTERVAL_S:g} s"
-        )
     now = utcnow()
-    if cron is not None:
-        if not isinstance(cron, str):
-            raise invalid("cron", "must be a string 'minute hour day-of-month month day-of-week'")
+    if body.cron is not None:
         try:
-            first = cron_next(parse_cron(cron), now)
+            first = cron_next(parse_cron(body.cron), now)
         except ValueError as exc:
             raise invalid("cron", str(exc).removeprefix("cron: ")) from None
     else:
-        assert interval is not None
-        first = now + dt.timedelta(seconds=interval)
-    start = body.get("start_at")
-    if start is not None:
-        try:
-            first = dt.datetime.fromisoformat(str(start))
-        except ValueError:
-            raise invalid("start_at", "must be an ISO 8601 date-time") from None
-        if first.tzinfo is None:
-            first = first.replace(tzinfo=dt.UTC)
-    method = body.get("method")
-    if method not in known_methods():
-        raise invalid("method", f"unknown method {method!r}; known: {', '.join(known_methods())}")
-    options = body.get("options") or {}
-    if not isinstance(options, dict):
-        raise invalid("options", "must be an object")
+        assert body.interval_seconds is not None  # one of the two (the model checks it)
+        first = now + dt.timedelta(seconds=body.interval_seconds)
+    if body.start_at is not None:
+        first = body.start_at
+    if body.method not in known_methods():
+        raise invalid(
+            "method", f"unknown method {body.method!r}; known: {', '.join(known_methods())}"
+        )
+    options = body.options or {}
     require_finite(options, "options")
-    source = body.get("source", "latest-session")
-    if source not in SOURCES:
-        raise invalid("source", f"must be one of {', '.join(SOURCES)}")
     if "collection" in options and (
-        source != "gateway" or not isinstance(options["collection"], dict)
+        body.source != "gateway" or not isinstance(options["collection"], dict)
     ):
         raise invalid(
             "options.collection",
             "only with source 'gateway': {'poses': [[...], ...]} or {'plan': {'n_poses': N}}",
         )
-    policy = body.get("policy", "propose")
-    if policy not in POLICIES:
-        raise invalid("policy", f"must be one of {', '.join(POLICIES)}")
-    require_policy_role(policy, who)
-    enabled = body.get("enabled", True)
-    if not isinstance(enabled, bool):
-        raise invalid("enabled", "must be true or false")
-    name = body.get("name", "")
-    if not isinstance(name, str) or len(name) > 200:
-        raise invalid("name", "must be a string of at most 200 characters")
+    require_policy_role(body.policy, who)
     row = Schedule(
         configuration_id=config_id,
-        name=name,
-        interval_seconds=interval,
-        cron=cron,
-        method=method,
+        name=body.name,
+        interval_seconds=body.interval_seconds,
+        cron=body.cron,
+        method=body.method,
         options_json=dumps(options),
-        source=source,
-        policy=policy,
-        enabled=enabled,
+        source=body.source,
+        policy=body.policy,
+        enabled=body.enabled,
         next_run_at=first,
         created_by_id=who.token_id,
     )
@@ -158,17 +90,11 @@ def require_policy_role(policy: str, who: Principal, action: str = "") -> None:
         )
 
 
-def set_enabled(db: Session, schedule_id: int, body: Any, who: Principal) -> Schedule:
-    """PATCH ``{"enabled": bool}``; the same role rule as creation (auto-deploy: deployer)."""
+def set_enabled(db: Session, schedule_id: int, enabled: bool, who: Principal) -> Schedule:
+    """Enable or disable; the same role rule as creation (auto-deploy: deployer)."""
     row = get_schedule(db, schedule_id)
-    if (
-        not isinstance(body, dict)
-        or set(body) - {"enabled"}
-        or not isinstance(body.get("enabled"), bool)
-    ):
-        raise invalid("enabled", "only {'enabled': true|false} can be changed")
     require_policy_role(row.policy, who, "changing")
-    row.enabled = body["enabled"]
+    row.enabled = enabled
     db.flush()
     return row
 
@@ -225,43 +151,17 @@ def schedule_view(db: Session, s: Schedule) -> dict[str, Any]:
     }
 
 
-def set_rule(db: Session, config_id: int, body: Any) -> AcceptanceRule:
+def set_rule(db: Session, config_id: int, body: AcceptanceRuleSet) -> AcceptanceRule:
+    """Create or replace the configuration's acceptance rule (the model checked the body)."""
     get_configuration(db, config_id)
-    if not isinstance(body, dict):
-        raise invalid("body", "must be a JSON object")
-    unknown = set(body) - {
-        "alias",
-        "metric",
-        "min_improvement",
-        "max_value",
-        "drift_threshold_mm",
-        "drift_threshold_rad",
-        "working_poses",
-    }
-    if unknown:
-        raise invalid(sorted(unknown)[0], "unknown field")
-    alias = body.get("alias", "candidate")
-    if alias not in RULE_ALIASES:
-        raise invalid(
-            "alias",
-            "must be candidate or approved (deploying needs a person or a "
-            "schedule with policy auto-deploy)",
-        )
-    metric = body.get("metric", "validation.after.leg_end_distance_error_mm.mean")
-    if not isinstance(metric, str) or not metric or len(metric) > 200:
-        raise invalid("metric", "must be a dotted path into the version's metrics")
-    poses = body.get("working_poses")
-    if poses is not None:
-        if not isinstance(poses, list) or not poses or not all(isinstance(p, list) for p in poses):
-            raise invalid("working_poses", "must be a non-empty list of actuated joint vectors")
-        require_finite(poses, "working_poses")
     row = db.get(AcceptanceRule, config_id) or AcceptanceRule(configuration_id=config_id)
-    row.alias = alias
-    row.metric = metric
-    row.min_improvement = _number(body, "min_improvement")
-    row.max_value = _number(body, "max_value")
-    row.drift_threshold_mm = _number(body, "drift_threshold_mm", positive=True)
-    row.drift_threshold_rad = _number(body, "drift_threshold_rad", positive=True)
+    row.alias = body.alias
+    row.metric = body.metric
+    row.min_improvement = body.min_improvement
+    row.max_value = body.max_value
+    row.drift_threshold_mm = body.drift_threshold_mm
+    row.drift_threshold_rad = body.drift_threshold_rad
+    poses = body.working_poses
     row.working_poses_json = dumps(poses) if poses is not None else None
     row.updated_at = utcnow()
     db.add(row)

@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-from fastapi import APIRouter, Body
+from fastapi import APIRouter
 from sqlalchemy import select
 from starlette.responses import Response
 
-from service.common.examples import OBJ, TEXT, body_schema
 from service.common.jsonutil import json_response
 from service.common.routing import StrictRoute
 from service.common.types import PathId
 from service.deps import DbSession, Operator, Viewer
 from service.problems import not_found
+from service.schedules import schemas as sch
 from service.schedules import service as svc
-from service.schedules.models import POLICIES, SOURCES, AcceptanceRule, DriftFlag
+from service.schedules.models import AcceptanceRule, DriftFlag
 
 router = APIRouter(tags=["schedules"], route_class=StrictRoute)
 
@@ -24,28 +22,10 @@ router = APIRouter(tags=["schedules"], route_class=StrictRoute)
     "/configurations/{config_id}/schedules",
     status_code=201,
     summary="Create a recalibration schedule (interval or cron; source; policy)",
-    openapi_extra=body_schema(
-        {
-            "name": {**TEXT, "maxLength": 200},
-            "interval_seconds": {
-                "type": "number",
-                "minimum": svc.MIN_INTERVAL_S,
-                "maximum": svc.MAX_INTERVAL_S,
-            },
-            "cron": {**TEXT, "description": "minute hour day-of-month month day-of-week"},
-            "method": TEXT,
-            "options": OBJ,
-            "source": {"enum": list(SOURCES)},
-            "policy": {"enum": list(POLICIES)},
-            "enabled": {"type": "boolean"},
-            "start_at": {**TEXT, "format": "date-time"},
-        },
-        ("method",),
-        one_of=(("interval_seconds",), ("cron",)),
-    ),
+    response_model=sch.ScheduleOut,
 )
 def create_schedule(
-    config_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+    config_id: PathId, db: DbSession, who: Operator, body: sch.ScheduleCreate
 ) -> Response:
     row = svc.create_schedule(db, config_id, body, who)
     db.commit()
@@ -54,13 +34,21 @@ def create_schedule(
     )
 
 
-@router.get("/configurations/{config_id}/schedules", summary="Schedules of a configuration")
+@router.get(
+    "/configurations/{config_id}/schedules",
+    summary="Schedules of a configuration",
+    response_model=sch.ScheduleList,
+)
 def list_schedules(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     rows = svc.list_schedules(db, config_id)
     return json_response({"items": [svc.schedule_view(db, r) for r in rows]})
 
 
-@router.get("/schedules/{schedule_id}", summary="A schedule and its recent runs")
+@router.get(
+    "/schedules/{schedule_id}",
+    summary="A schedule and its recent runs",
+    response_model=sch.ScheduleOut,
+)
 def get_schedule(schedule_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.schedule_view(db, svc.get_schedule(db, schedule_id)))
 
@@ -68,12 +56,12 @@ def get_schedule(schedule_id: PathId, db: DbSession, who: Viewer) -> Response:
 @router.patch(
     "/schedules/{schedule_id}",
     summary="Enable or disable a schedule (auto-deploy schedules: deployer role)",
-    openapi_extra=body_schema({"enabled": {"type": "boolean"}}, ("enabled",)),
+    response_model=sch.ScheduleOut,
 )
 def patch_schedule(
-    schedule_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+    schedule_id: PathId, db: DbSession, who: Operator, body: sch.SchedulePatch
 ) -> Response:
-    row = svc.set_enabled(db, schedule_id, body, who)
+    row = svc.set_enabled(db, schedule_id, body.enabled, who)
     db.commit()
     return json_response(svc.schedule_view(db, row))
 
@@ -82,6 +70,7 @@ def patch_schedule(
     "/schedules/{schedule_id}",
     status_code=204,
     summary="Delete a schedule (auto-deploy schedules: deployer role)",
+    response_model=None,
 )
 def delete_schedule(schedule_id: PathId, db: DbSession, who: Operator) -> Response:
     svc.delete_schedule(db, schedule_id, who)
@@ -92,27 +81,21 @@ def delete_schedule(schedule_id: PathId, db: DbSession, who: Operator) -> Respon
 @router.put(
     "/configurations/{config_id}/acceptance-rule",
     summary="Set the rule that moves an alias to a better new version",
-    openapi_extra=body_schema(
-        {
-            "alias": TEXT,
-            "metric": TEXT,
-            "min_improvement": {"type": "number"},
-            "max_value": {"type": "number"},
-            "drift_threshold_mm": {"type": "number", "exclusiveMinimum": 0},
-            "drift_threshold_rad": {"type": "number", "exclusiveMinimum": 0},
-            "working_poses": {"type": "array", "items": {"type": "array"}},
-        }
-    ),
+    response_model=sch.AcceptanceRuleOut,
 )
 def put_rule(
-    config_id: PathId, db: DbSession, who: Operator, body: dict[str, Any] = Body()
+    config_id: PathId, db: DbSession, who: Operator, body: sch.AcceptanceRuleSet
 ) -> Response:
     row = svc.set_rule(db, config_id, body)
     db.commit()
     return json_response(svc.rule_view(row))
 
 
-@router.get("/configurations/{config_id}/acceptance-rule", summary="The acceptance rule")
+@router.get(
+    "/configurations/{config_id}/acceptance-rule",
+    summary="The acceptance rule",
+    response_model=sch.AcceptanceRuleOut,
+)
 def get_rule(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = db.get(AcceptanceRule, config_id)
     if row is None:
@@ -123,6 +106,7 @@ def get_rule(config_id: PathId, db: DbSession, who: Viewer) -> Response:
 @router.get(
     "/configurations/{config_id}/drift-flags",
     summary="Drift flags: new calibrations that move the tool more than the threshold",
+    response_model=sch.DriftFlagList,
 )
 def list_flags(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     rows = db.scalars(
@@ -131,7 +115,11 @@ def list_flags(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response({"items": [svc.flag_view(f) for f in rows]})
 
 
-@router.post("/drift-flags/{flag_id}/acknowledge", summary="Acknowledge a drift flag")
+@router.post(
+    "/drift-flags/{flag_id}/acknowledge",
+    summary="Acknowledge a drift flag",
+    response_model=sch.DriftFlagOut,
+)
 def ack_flag(flag_id: PathId, db: DbSession, who: Operator) -> Response:
     row = db.get(DriftFlag, flag_id)
     if row is None:
