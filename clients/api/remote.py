@@ -26,13 +26,15 @@ request, 1 for a server or connection failure).
 
 from __future__ import annotations
 
+import inspect
 import json
 import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from operator import attrgetter
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 import typer
 from pydantic import BaseModel
@@ -113,6 +115,153 @@ def _doc_or_assembly(robot: Path | None, assembly: Path | None) -> dict[str, Any
     return out
 
 
+# ---------------------------------------------------------- command tables
+# Most remote commands are one client call whose answer is printed. Each group
+# is a table (``_group``) of such commands (``_show``, ``_list``, ``_export``,
+# ``_done``) and of the few that are functions of their own (``_command``); the
+# signature built for a command is the one typer reads, so every command keeps
+# its arguments, options, help and place in its group.
+Register = Callable[[typer.Typer], None]
+Call = Callable[..., Any]
+
+
+class _Rows(NamedTuple):
+    """How a list command prints a page: a table ``title`` (``{}``: the command's
+    arguments) with ``columns``, ``row(item)`` a line."""
+
+    title: str
+    columns: list[str]
+    row: Callable[[Any], list[Any]]
+
+
+def _param(name: str, annotation: Any, default: Any = inspect.Parameter.empty) -> inspect.Parameter:
+    return inspect.Parameter(
+        name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default
+    )
+
+
+def _ids(*names: str) -> list[inspect.Parameter]:
+    """Required integer arguments (``ROBOT_ID``, ...)."""
+    return [_param(n, int) for n in names]
+
+
+def _opt(name: str, kind: Any, *decls: str, default: Any = None, **info: Any) -> inspect.Parameter:
+    """Option ``name`` (``decls``, ``info``: what ``typer.Option`` takes)."""
+    return _param(name, Annotated[kind, typer.Option(*decls, **info)], default)
+
+
+def _texts(**helps: str) -> list[inspect.Parameter]:
+    """Optional text options, ``name=help`` each."""
+    return [_opt(name, str | None, help=text) for name, text in helps.items()]
+
+
+def _command(
+    name: str,
+    doc: str,
+    params: list[inspect.Parameter],
+    run: Call,
+    tail: list[inspect.Parameter] | None = None,
+) -> Register:
+    """Command ``name``: ``params``, ``--url``, ``--token``, ``tail``; it calls ``run`` with
+    their values by name."""
+
+    def command(**values: Any) -> None:
+        run(**values)
+
+    connection = [_param("url", Url, DEFAULT_URL), _param("token", Token, None)]
+    command.__signature__ = inspect.Signature([*params, *connection, *(tail or [])])  # type: ignore[attr-defined]
+    command.__doc__ = doc
+    command.__name__ = command.__qualname__ = name.replace("-", "_")
+    return _fn(name, command)
+
+
+def _show(name: str, doc: str, params: list[inspect.Parameter], call: Call) -> Register:
+    """A command that prints ``call(client, *arguments)`` as JSON."""
+
+    def run(url: str, token: str | None, **values: Any) -> None:
+        with _client(url, token) as c:
+            _dump(call(c, *(values[p.name] for p in params)))
+
+    return _command(name, doc, params, run)
+
+
+def _done(name: str, doc: str, said: str, call: Call) -> Register:
+    """A command on one id that prints ``said`` and the id once ``call(client, id)`` is done;
+    the id argument is named after the last word of ``said`` (``revoked token``: TOKEN_ID)."""
+    arg = f"{said.split()[-1]}_id"
+
+    def run(url: str, token: str | None, **values: Any) -> None:
+        with _client(url, token) as c:
+            call(c, values[arg])
+        print(f"{said} {values[arg]}")
+
+    return _command(name, doc, _ids(arg), run)
+
+
+def _export(name: str, doc: str, params: list[inspect.Parameter], call: Call) -> Register:
+    """A command on one id (``params``: it, then ``--out``) that writes the document
+    ``call(client, id)`` to ``--out``."""
+
+    def run(url: str, token: str | None, out: Path, **values: Any) -> None:
+        with _client(url, token) as c:
+            doc = call(c, values[params[0].name])
+        write_json(out, doc)
+        print(f"wrote {out}")
+
+    return _command(name, doc, params, run)
+
+
+def _out(fmt: str) -> inspect.Parameter:
+    """The ``--out`` option of a command that writes a ``fmt`` document."""
+    return _param("out", Annotated[Path, typer.Option("--out", help=f"Where to write {fmt}")])
+
+
+def _list(
+    fetch: Call,
+    doc: str,
+    rows: _Rows,
+    params: list[inspect.Parameter],
+    limit: int = 50,
+    name: str = "list",
+) -> Register:
+    """A paged list: ``fetch(client, *arguments, limit, after)`` printed as ``rows``."""
+
+    def run(url: str, token: str | None, as_json: bool, **values: Any) -> None:
+        args = [values.pop(p.name) for p in params]
+        with _client(url, token) as c:
+            page = fetch(c, *args, values["limit"], values["after"])
+        _page_out(page, as_json, rows.title.format(*args), rows.columns, rows.row)
+
+    paging = [_param("limit", Limit, limit), _param("after", After, 0)]
+    return _command(name, doc, params, run, [*paging, _param("as_json", AsJson, False)])
+
+
+def _fn(name: str, command: Callable[..., None]) -> Register:
+    """Command ``name`` of a group: ``command`` (its signature is what typer reads)."""
+
+    def register(app: typer.Typer) -> None:
+        app.command(name)(command)
+
+    return register
+
+
+def _group(app: typer.Typer, *commands: Register) -> None:
+    for register in commands:
+        register(app)
+
+
+# ------------------------------------------------------------ the groups
+robots_app = typer.Typer(help="Robots on the server.", no_args_is_help=True)
+configs_app = typer.Typer(help="Configurations (assemblies) of robots.", no_args_is_help=True)
+sessions_app = typer.Typer(help="Measurement sessions (immutable).", no_args_is_help=True)
+jobs_app = typer.Typer(help="Calibration jobs on the server.", no_args_is_help=True)
+versions_app = typer.Typer(help="The model registry: versions and aliases.", no_args_is_help=True)
+deploy_app = typer.Typer(help="Deploy versions to robot controllers.", no_args_is_help=True)
+schedules_app = typer.Typer(help="Recalibration schedules.", no_args_is_help=True)
+tokens_app = typer.Typer(help="API tokens (admin).", no_args_is_help=True)
+workflow_app = typer.Typer(help="Factory workflows (reconfiguration).", no_args_is_help=True)
+
+
 # ------------------------------------------------------------------- health
 def health(url: Url = DEFAULT_URL, token: Token = None) -> None:
     """Readiness of the server (database, broker); exit 1 when it is not ready."""
@@ -124,110 +273,70 @@ def health(url: Url = DEFAULT_URL, token: Token = None) -> None:
 
 
 # ------------------------------------------------------------------- robots
-robots_app = typer.Typer(help="Robots on the server.", no_args_is_help=True)
+IF_MATCH = "ETag the {} must still have"
+ROBOT_ROWS = _Rows(
+    "robots",
+    ["id", "name", "configuration", "description"],
+    lambda r: [r.id, r.name, r.current_configuration_id, r.description],
+)
 
 
-@robots_app.command("list")
-def robots_list(
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """List robots."""
-    with _client(url, token) as c:
-        page = c.list_robots(limit, after)
-    _page_out(
-        page,
-        as_json,
-        "robots",
-        ["id", "name", "configuration", "description"],
-        lambda r: [r.id, r.name, r.current_configuration_id, r.description],
-    )
+def _models(robot: str, assembly: str) -> list[inspect.Parameter]:
+    """The ``--robot`` and ``--assembly`` file options (with their help)."""
+    return [_opt("robot", Path | None, help=robot), _opt("assembly", Path | None, help=assembly)]
 
 
-@robots_app.command("show")
-def robots_show(robot_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show one robot."""
-    with _client(url, token) as c:
-        _dump(c.get_robot(robot_id))
-
-
-@robots_app.command("create")
-def robots_create(
+def _robots_create(
+    url: str,
+    token: str | None,
     name: str,
-    robot: Annotated[
-        Path | None, typer.Option(help="parcal.robot/1 JSON: first configuration")
-    ] = None,
-    assembly: Annotated[Path | None, typer.Option(help="parcal.assembly/1 JSON instead")] = None,
-    description: Annotated[str | None, typer.Option(help="Free text")] = None,
-    label: Annotated[str | None, typer.Option(help="Label of the first configuration")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
+    robot: Path | None,
+    assembly: Path | None,
+    description: str | None,
+    label: str | None,
 ) -> None:
-    """Create a robot, optionally with its first configuration."""
     body = _doc_or_assembly(robot, assembly)
     with _client(url, token) as c:
         _dump(c.create_robot(name, description=description, label=label, **body))
 
 
-@robots_app.command("rename")
-def robots_rename(
-    robot_id: int,
-    name: str,
-    if_match: Annotated[str | None, typer.Option(help="ETag the robot must still have")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Rename a robot (If-Match honoured)."""
-    with _client(url, token) as c:
-        _dump(c.update_robot(robot_id, name=name, if_match=if_match))
+_group(
+    robots_app,
+    _list(lambda c, *a: c.list_robots(*a), "List robots.", ROBOT_ROWS, []),
+    _show("show", "Show one robot.", _ids("robot_id"), lambda c, i: c.get_robot(i)),
+    _command(
+        "create",
+        "Create a robot, optionally with its first configuration.",
+        [
+            _param("name", str),
+            *_models("parcal.robot/1 JSON: first configuration", "parcal.assembly/1 JSON instead"),
+            *_texts(description="Free text", label="Label of the first configuration"),
+        ],
+        _robots_create,
+    ),
+    _show(
+        "rename",
+        "Rename a robot (If-Match honoured).",
+        [
+            *_ids("robot_id"),
+            _param("name", str),
+            _opt("if_match", str | None, help=IF_MATCH.format("robot")),
+        ],
+        lambda c, i, name, etag: c.update_robot(i, name=name, if_match=etag),
+    ),
+)
 
 
 # ----------------------------------------------------------- configurations
-configs_app = typer.Typer(help="Configurations (assemblies) of robots.", no_args_is_help=True)
-
-
-@configs_app.command("list")
-def configs_list(
+def _configs_create(
+    url: str,
+    token: str | None,
     robot_id: int,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
+    robot: Path | None,
+    assembly: Path | None,
+    label: str | None,
+    valid_from: str | None,
 ) -> None:
-    """List the configurations of robot ROBOT_ID."""
-    with _client(url, token) as c:
-        page = c.list_configurations(robot_id, limit, after)
-    _page_out(
-        page,
-        as_json,
-        f"configurations of robot {robot_id}",
-        ["id", "label", "source", "legs", "joints", "valid from", "immutable"],
-        lambda x: [x.id, x.label, x.source_kind, x.n_legs, x.n_joints, x.valid_from, x.immutable],
-    )
-
-
-@configs_app.command("show")
-def configs_show(config_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show one configuration with its dyad model."""
-    with _client(url, token) as c:
-        _dump(c.get_configuration(config_id))
-
-
-@configs_app.command("create")
-def configs_create(
-    robot_id: int,
-    robot: Annotated[Path | None, typer.Option(help="parcal.robot/1 JSON")] = None,
-    assembly: Annotated[Path | None, typer.Option(help="parcal.assembly/1 JSON")] = None,
-    label: Annotated[str | None, typer.Option(help="Label, e.g. 'after rebuild'")] = None,
-    valid_from: Annotated[str | None, typer.Option(help="ISO 8601 time it holds from")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Add a configuration to ROBOT_ID (a reconfiguration is a new configuration)."""
     body = _doc_or_assembly(robot, assembly)
     if not body:
         fail("--robot or --assembly: one is required")
@@ -235,122 +344,118 @@ def configs_create(
         _dump(c.create_configuration(robot_id, label=label, valid_from=valid_from, **body))
 
 
-@configs_app.command("export")
-def configs_export(
-    config_id: int,
-    out: Annotated[Path, typer.Option("--out", help="Where to write parcal.robot/1")],
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Write the configuration's model as parcal.robot/1."""
-    with _client(url, token) as c:
-        doc = c.configuration_robot(config_id)
-    write_json(out, doc)
-    print(f"wrote {out}")
+CONFIG_ROWS = _Rows(
+    "configurations of robot {}",
+    ["id", "label", "source", "legs", "joints", "valid from", "immutable"],
+    lambda x: [x.id, x.label, x.source_kind, x.n_legs, x.n_joints, x.valid_from, x.immutable],
+)
+
+_group(
+    configs_app,
+    _list(
+        lambda c, *a: c.list_configurations(*a),
+        "List the configurations of robot ROBOT_ID.",
+        CONFIG_ROWS,
+        _ids("robot_id"),
+    ),
+    _show(
+        "show",
+        "Show one configuration with its dyad model.",
+        _ids("config_id"),
+        lambda c, i: c.get_configuration(i),
+    ),
+    _command(
+        "create",
+        "Add a configuration to ROBOT_ID (a reconfiguration is a new configuration).",
+        [
+            *_ids("robot_id"),
+            *_models("parcal.robot/1 JSON", "parcal.assembly/1 JSON"),
+            *_texts(label="Label, e.g. 'after rebuild'", valid_from="ISO 8601 time it holds from"),
+        ],
+        _configs_create,
+    ),
+    _export(
+        "export",
+        "Write the configuration's model as parcal.robot/1.",
+        [*_ids("config_id"), _out("parcal.robot/1")],
+        lambda c, i: c.configuration_robot(i),
+    ),
+)
 
 
 # ----------------------------------------------------------------- sessions
-sessions_app = typer.Typer(help="Measurement sessions (immutable).", no_args_is_help=True)
-
-
-@sessions_app.command("upload")
-def sessions_upload(
-    config_id: int,
-    file: Annotated[Path, typer.Argument(help="parcal.session/1 JSON or CSV (by extension)")],
-    kind: Annotated[str | None, typer.Option(help="CSV: self-calibration or end-effector")] = None,
-    device: Annotated[str | None, typer.Option(help="Measuring device")] = None,
-    operator: Annotated[str | None, typer.Option(help="Who measured")] = None,
-    measured_at: Annotated[str | None, typer.Option(help="ISO 8601 time")] = None,
-    notes: Annotated[str | None, typer.Option(help="Free text")] = None,
-    idempotency_key: Annotated[str | None, typer.Option(help="Retry-safe key")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Upload a session to configuration CONFIG_ID."""
-    prov: dict[str, Any] = {
-        "device": device,
-        "operator": operator,
-        "measured_at": measured_at,
-        "notes": notes,
-    }
+def _sessions_upload(url: str, token: str | None, config_id: int, file: Path, **body: Any) -> None:
+    """Upload ``file`` (CSV or JSON by its extension); ``body``: kind, provenance, key."""
     if file.suffix.lower() == ".csv":
         try:
-            text = file.read_text(encoding="utf-8-sig")
+            body["csv"] = file.read_text(encoding="utf-8-sig")
         except OSError as exc:
             fail(f"{file}: cannot read: {exc.strerror or exc}")
         except UnicodeDecodeError:
             fail(f"{file}: CSV must be UTF-8")
-        with _client(url, token) as c:
-            _dump(
-                c.upload_session(
-                    config_id, csv=text, kind=kind, idempotency_key=idempotency_key, **prov
-                )
-            )
-        return
-    doc = read_json(file)
-    if not isinstance(doc, dict):
-        fail(f"{file}: must be a JSON object (parcal.session/1)")
+    else:
+        body["document"] = read_json(file)
+        if not isinstance(body["document"], dict):
+            fail(f"{file}: must be a JSON object (parcal.session/1)")
     with _client(url, token) as c:
-        _dump(
-            c.upload_session(
-                config_id, document=doc, kind=kind, idempotency_key=idempotency_key, **prov
-            )
-        )
+        _dump(c.upload_session(config_id, **body))
 
 
-@sessions_app.command("list")
-def sessions_list(
-    config_id: int,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """List the sessions of configuration CONFIG_ID."""
-    with _client(url, token) as c:
-        page = c.list_sessions(config_id, limit, after)
-    _page_out(
-        page,
-        as_json,
-        f"sessions of configuration {config_id}",
-        ["id", "kind", "poses", "device", "operator", "measured at"],
-        lambda s: [
-            s.id,
-            s.kind,
-            s.n_poses,
-            s.provenance.device,
-            s.provenance.operator,
-            s.provenance.measured_at,
+SESSION_ROWS = _Rows(
+    "sessions of configuration {}",
+    ["id", "kind", "poses", "device", "operator", "measured at"],
+    lambda s: [
+        s.id,
+        s.kind,
+        s.n_poses,
+        *attrgetter("device", "operator", "measured_at")(s.provenance),
+    ],
+)
+
+_group(
+    sessions_app,
+    _command(
+        "upload",
+        "Upload a session to configuration CONFIG_ID.",
+        [
+            *_ids("config_id"),
+            _param(
+                "file",
+                Annotated[Path, typer.Argument(help="parcal.session/1 JSON or CSV (by extension)")],
+            ),
+            *_texts(
+                kind="CSV: self-calibration or end-effector",
+                device="Measuring device",
+                operator="Who measured",
+                measured_at="ISO 8601 time",
+                notes="Free text",
+                idempotency_key="Retry-safe key",
+            ),
         ],
-    )
-
-
-@sessions_app.command("show")
-def sessions_show(session_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show a session's provenance and summary."""
-    with _client(url, token) as c:
-        _dump(c.get_session(session_id))
-
-
-@sessions_app.command("download")
-def sessions_download(
-    session_id: int,
-    out: Annotated[Path, typer.Option("--out", help="Where to write parcal.session/1")],
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Write a stored session as parcal.session/1 (usable by the offline commands)."""
-    with _client(url, token) as c:
-        doc = c.session_document(session_id)
-    write_json(out, doc)
-    print(f"wrote {out}")
+        _sessions_upload,
+    ),
+    _list(
+        lambda c, *a: c.list_sessions(*a),
+        "List the sessions of configuration CONFIG_ID.",
+        SESSION_ROWS,
+        _ids("config_id"),
+    ),
+    _show(
+        "show",
+        "Show a session's provenance and summary.",
+        _ids("session_id"),
+        lambda c, i: c.get_session(i),
+    ),
+    _export(
+        "download",
+        "Write a stored session as parcal.session/1 (usable by the offline commands).",
+        [*_ids("session_id"), _out("parcal.session/1")],
+        lambda c, i: c.session_document(i),
+    ),
+)
 
 
 # --------------------------------------------------------------------- jobs
-jobs_app = typer.Typer(help="Calibration jobs on the server.", no_args_is_help=True)
-
-
 def follow_job(c: Client, job: Job, poll: float = 0.2, timeout: float | None = None) -> Job:
     """Show a live progress bar (iteration, metric) until the job has finished."""
     from rich.console import Console
@@ -383,16 +488,28 @@ def follow_job(c: Client, job: Job, poll: float = 0.2, timeout: float | None = N
     return final
 
 
-def _job_summary(j: Job) -> None:
+JOB_ROWS = _Rows(
+    "jobs",
+    ["id", "configuration", "method", "status", "version", "created"],
+    lambda j: [j.id, j.configuration_id, j.method, j.status, j.result_version, j.created_at],
+)
+
+
+def _follow_to_the_end(c: Client, job: Job, timeout: float | None) -> None:
+    """Follow ``job``, then print how it ended; exit 1 unless it succeeded."""
+    try:
+        j = follow_job(c, job, timeout=timeout)
+    except TimeoutError as exc:
+        fail(str(exc), code=1)
     if j.status == "succeeded":
         print(f"job {j.id} succeeded: version {j.result_version} (id {j.result_version_id})")
-    else:
-        err = j.error
-        reason = f": {err.title}: {err.detail}" if err is not None else ""
-        print(f"job {j.id} {j.status}{reason}")
+        return
+    err = j.error
+    reason = f": {err.title}: {err.detail}" if err is not None else ""
+    print(f"job {j.id} {j.status}{reason}")
+    raise typer.Exit(1)
 
 
-@jobs_app.command("submit")
 def jobs_submit(
     config_id: Annotated[int, typer.Argument(help="Configuration id")],
     session: Annotated[list[int], typer.Option("--session", "-s", help="Session id (repeat)")],
@@ -425,66 +542,9 @@ def jobs_submit(
         if not wait:
             _dump(job)
             return
-        try:
-            final = follow_job(c, job, timeout=timeout)
-        except TimeoutError as exc:
-            fail(str(exc), code=1)
-    _job_summary(final)
-    if final.status != "succeeded":
-        raise typer.Exit(1)
+        _follow_to_the_end(c, job, timeout)
 
 
-@jobs_app.command("list")
-def jobs_list(
-    status: Annotated[str | None, typer.Option(help="queued, running, succeeded, ...")] = None,
-    config: Annotated[int | None, typer.Option("--config", help="Configuration id")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """List jobs."""
-    with _client(url, token) as c:
-        page = c.list_jobs(status, config, limit, after)
-    _page_out(
-        page,
-        as_json,
-        "jobs",
-        ["id", "configuration", "method", "status", "version", "created"],
-        lambda j: [j.id, j.configuration_id, j.method, j.status, j.result_version, j.created_at],
-    )
-
-
-@jobs_app.command("show")
-def jobs_show(job_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show a job: status, progress, timings, error, result version."""
-    with _client(url, token) as c:
-        _dump(c.get_job(job_id))
-
-
-@jobs_app.command("progress")
-def jobs_progress(
-    job_id: int,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 200,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """The job's progress rows (one per iteration and metric)."""
-    with _client(url, token) as c:
-        page = c.job_progress(job_id, limit, after)
-    _page_out(
-        page,
-        as_json,
-        f"progress of job {job_id}",
-        ["attempt", "iteration", "metric", "value"],
-        lambda p: [p.attempt, p.iteration, p.metric, p.value],
-    )
-
-
-@jobs_app.command("wait")
 def jobs_wait(
     job_id: int,
     timeout: Annotated[float | None, typer.Option(help="Give up after seconds")] = None,
@@ -493,86 +553,66 @@ def jobs_wait(
 ) -> None:
     """Follow a job with a live progress bar until it has finished."""
     with _client(url, token) as c:
-        try:
-            final = follow_job(c, c.get_job(job_id), timeout=timeout)
-        except TimeoutError as exc:
-            fail(str(exc), code=1)
-    _job_summary(final)
-    if final.status != "succeeded":
-        raise typer.Exit(1)
+        _follow_to_the_end(c, c.get_job(job_id), timeout)
 
 
-@jobs_app.command("cancel")
-def jobs_cancel(job_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Cancel a job (a running one stops at its next iteration)."""
-    with _client(url, token) as c:
-        _dump(c.cancel_job(job_id))
+PROGRESS_ROWS = _Rows(
+    "progress of job {}",
+    ["attempt", "iteration", "metric", "value"],
+    lambda p: [p.attempt, p.iteration, p.metric, p.value],
+)
+
+_group(
+    jobs_app,
+    _fn("submit", jobs_submit),
+    _list(
+        lambda c, *a: c.list_jobs(*a),
+        "List jobs.",
+        JOB_ROWS,
+        [
+            _opt("status", str | None, help="queued, running, succeeded, ..."),
+            _opt("config", int | None, "--config", help="Configuration id"),
+        ],
+    ),
+    _show(
+        "show",
+        "Show a job: status, progress, timings, error, result version.",
+        _ids("job_id"),
+        lambda c, i: c.get_job(i),
+    ),
+    _list(
+        lambda c, *a: c.job_progress(*a),
+        "The job's progress rows (one per iteration and metric).",
+        PROGRESS_ROWS,
+        _ids("job_id"),
+        limit=200,
+        name="progress",
+    ),
+    _fn("wait", jobs_wait),
+    _show(
+        "cancel",
+        "Cancel a job (a running one stops at its next iteration).",
+        _ids("job_id"),
+        lambda c, i: c.cancel_job(i),
+    ),
+)
 
 
 # ----------------------------------------------------------------- versions
-versions_app = typer.Typer(help="The model registry: versions and aliases.", no_args_is_help=True)
+def _version_row(v: Any) -> list[Any]:
+    after_m = v.metrics.get("calibration", {}).get("after", {})
+    first = next(iter(after_m.items()), None)
+    metric = f"{first[0]} = {first[1]:.4g}" if first and isinstance(first[1], float) else ""
+    return [v.id, v.label, v.lineage.method, ", ".join(v.aliases), metric, v.content_hash[:12]]
 
 
-@versions_app.command("list")
-def versions_list(
-    config_id: int,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """List the versions of configuration CONFIG_ID."""
-    with _client(url, token) as c:
-        page = c.list_versions(config_id, limit, after)
-
-    def row(v: Any) -> list[Any]:
-        after_m = v.metrics.get("calibration", {}).get("after", {})
-        first = next(iter(after_m.items()), None)
-        metric = f"{first[0]} = {first[1]:.4g}" if first and isinstance(first[1], float) else ""
-        return [v.id, v.label, v.lineage.method, ", ".join(v.aliases), metric, v.content_hash[:12]]
-
-    _page_out(
-        page,
-        as_json,
-        f"versions of configuration {config_id}",
-        ["id", "version", "method", "aliases", "after", "hash"],
-        row,
-    )
+VERSION_ROWS = _Rows(
+    "versions of configuration {}",
+    ["id", "version", "method", "aliases", "after", "hash"],
+    _version_row,
+)
 
 
-@versions_app.command("show")
-def versions_show(version_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show a version: lineage, metrics, aliases, tags."""
-    with _client(url, token) as c:
-        _dump(c.get_version(version_id))
-
-
-@versions_app.command("resolve")
-def versions_resolve(
-    config_id: int,
-    ref: Annotated[str, typer.Argument(help="3, v3 or an alias (candidate, approved, deployed)")],
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Show the version REF of a configuration."""
-    with _client(url, token) as c:
-        _dump(c.resolve_version(config_id, ref))
-
-
-@versions_app.command("diff")
-def versions_diff(
-    version_id: int,
-    other: int,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """What changed from VERSION_ID to OTHER (twist coordinates of T0, leg ends, metrics)."""
-    with _client(url, token) as c:
-        _dump(c.diff_versions(version_id, other))
-
-
-@versions_app.command("aliases")
 def versions_aliases(config_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
     """The aliases of configuration CONFIG_ID."""
     with _client(url, token) as c:
@@ -584,49 +624,6 @@ def versions_aliases(config_id: int, url: Url = DEFAULT_URL, token: Token = None
     )
 
 
-@versions_app.command("alias")
-def versions_alias(
-    config_id: int,
-    name: Annotated[str, typer.Argument(help="candidate, approved or deployed")],
-    version: Annotated[str, typer.Argument(help="v3, 3 or another alias")],
-    reason: Annotated[str | None, typer.Option(help="Why (audited)")] = None,
-    if_match: Annotated[str | None, typer.Option(help="ETag the alias must still have")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Point alias NAME of a configuration at VERSION."""
-    with _client(url, token) as c:
-        _dump(c.set_alias(config_id, name, version, reason=reason, if_match=if_match))
-
-
-@versions_app.command("rollback")
-def versions_rollback(
-    config_id: int,
-    name: str,
-    if_match: Annotated[str | None, typer.Option(help="ETag the alias must still have")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Move alias NAME back to where it pointed before its last move."""
-    with _client(url, token) as c:
-        _dump(c.rollback_alias(config_id, name, if_match=if_match))
-
-
-@versions_app.command("export")
-def versions_export(
-    version_id: int,
-    out: Annotated[Path, typer.Option("--out", help="Where to write parcal.robot/1")],
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Write the version's model as parcal.robot/1 (usable by the offline commands)."""
-    with _client(url, token) as c:
-        doc = c.export_version(version_id)
-    write_json(out, doc)
-    print(f"wrote {out}")
-
-
-@versions_app.command("tag")
 def versions_tag(
     version_id: int,
     tag: str,
@@ -644,17 +641,86 @@ def versions_tag(
             print(f"tagged version {version_id} {tag}")
 
 
+_group(
+    versions_app,
+    _list(
+        lambda c, *a: c.list_versions(*a),
+        "List the versions of configuration CONFIG_ID.",
+        VERSION_ROWS,
+        _ids("config_id"),
+    ),
+    _show(
+        "show",
+        "Show a version: lineage, metrics, aliases, tags.",
+        _ids("version_id"),
+        lambda c, i: c.get_version(i),
+    ),
+    _show(
+        "resolve",
+        "Show the version REF of a configuration.",
+        [
+            *_ids("config_id"),
+            _param(
+                "ref",
+                Annotated[
+                    str,
+                    typer.Argument(help="3, v3 or an alias (candidate, approved, deployed)"),
+                ],
+            ),
+        ],
+        lambda c, config_id, ref: c.resolve_version(config_id, ref),
+    ),
+    _show(
+        "diff",
+        "What changed from VERSION_ID to OTHER (twist coordinates of T0, leg ends, metrics).",
+        _ids("version_id", "other"),
+        lambda c, version_id, other: c.diff_versions(version_id, other),
+    ),
+    _fn("aliases", versions_aliases),
+    _show(
+        "alias",
+        "Point alias NAME of a configuration at VERSION.",
+        [
+            *_ids("config_id"),
+            _param("name", Annotated[str, typer.Argument(help="candidate, approved or deployed")]),
+            _param("version", Annotated[str, typer.Argument(help="v3, 3 or another alias")]),
+            _opt("reason", str | None, help="Why (audited)"),
+            _opt("if_match", str | None, help=IF_MATCH.format("alias")),
+        ],
+        lambda c, config_id, name, version, reason, if_match: c.set_alias(
+            config_id, name, version, reason=reason, if_match=if_match
+        ),
+    ),
+    _show(
+        "rollback",
+        "Move alias NAME back to where it pointed before its last move.",
+        [
+            *_ids("config_id"),
+            _param("name", str),
+            _opt("if_match", str | None, help=IF_MATCH.format("alias")),
+        ],
+        lambda c, config_id, name, if_match: c.rollback_alias(config_id, name, if_match=if_match),
+    ),
+    _export(
+        "export",
+        "Write the version's model as parcal.robot/1 (usable by the offline commands).",
+        [*_ids("version_id"), _out("parcal.robot/1")],
+        lambda c, i: c.export_version(i),
+    ),
+    _fn("tag", versions_tag),
+)
+
+
 # ------------------------------------------------------------------- deploy
-deploy_app = typer.Typer(help="Deploy versions to robot controllers.", no_args_is_help=True)
+Controller = Annotated[
+    str | None,
+    typer.Option(help="Controller bus, e.g. hub:///tmp/pc.sock (default: the server's)"),
+]
 
 
-@deploy_app.command("push")
 def deploy_push(
     version_id: int,
-    controller: Annotated[
-        str | None,
-        typer.Option(help="Controller bus, e.g. hub:///tmp/pc.sock (default: the server's)"),
-    ] = None,
+    controller: Controller = None,
     wait: Annotated[bool, typer.Option("--wait", help="Wait until it is pushed")] = False,
     timeout: Annotated[float, typer.Option(help="--wait: give up after seconds")] = 60.0,
     idempotency_key: Annotated[str | None, typer.Option(help="Retry-safe key")] = None,
@@ -682,41 +748,38 @@ def deploy_push(
         raise typer.Exit(1)
 
 
-@deploy_app.command("list")
-def deploy_list(
-    version: Annotated[int | None, typer.Option("--version", help="Version id")] = None,
-    config: Annotated[int | None, typer.Option("--config", help="Configuration id")] = None,
-    status: Annotated[str | None, typer.Option(help="pending, pushing, deployed, ...")] = None,
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """List deployments."""
-    with _client(url, token) as c:
-        page = c.list_deployments(version, config, status, limit, after)
-    _page_out(
-        page,
-        as_json,
-        "deployments",
-        ["id", "version", "controller", "status", "detail", "created"],
-        lambda d: [d.id, d.version_id, d.controller, d.status, d.detail[:60], d.created_at],
-    )
+DEPLOYMENT_ROWS = _Rows(
+    "deployments",
+    ["id", "version", "controller", "status", "detail", "created"],
+    lambda d: [d.id, d.version_id, d.controller, d.status, d.detail[:60], d.created_at],
+)
 
-
-@deploy_app.command("show")
-def deploy_show(deployment_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show a deployment and its status."""
-    with _client(url, token) as c:
-        _dump(c.get_deployment(deployment_id))
+_group(
+    deploy_app,
+    _fn("push", deploy_push),
+    _list(
+        lambda c, *a: c.list_deployments(*a),
+        "List deployments.",
+        DEPLOYMENT_ROWS,
+        [
+            _opt("version", int | None, "--version", help="Version id"),
+            _opt("config", int | None, "--config", help="Configuration id"),
+            _opt("status", str | None, help="pending, pushing, deployed, ..."),
+        ],
+    ),
+    _show(
+        "show",
+        "Show a deployment and its status.",
+        _ids("deployment_id"),
+        lambda c, i: c.get_deployment(i),
+    ),
+)
 
 
 # ---------------------------------------------------------------- schedules
-schedules_app = typer.Typer(help="Recalibration schedules.", no_args_is_help=True)
+SCHEDULE = _ids("schedule_id")
 
 
-@schedules_app.command("create")
 def schedules_create(
     config_id: int,
     method: Annotated[str, typer.Option(help="Calibration method")],
@@ -746,7 +809,6 @@ def schedules_create(
         _dump(c.create_schedule(config_id, body))
 
 
-@schedules_app.command("list")
 def schedules_list(
     config_id: int, url: Url = DEFAULT_URL, token: Token = None, as_json: AsJson = False
 ) -> None:
@@ -774,88 +836,51 @@ def schedules_list(
     )
 
 
-@schedules_app.command("show")
-def schedules_show(schedule_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show a schedule and its recent runs."""
-    with _client(url, token) as c:
-        _dump(c.get_schedule(schedule_id))
-
-
-@schedules_app.command("enable")
-def schedules_enable(schedule_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Enable a schedule."""
-    with _client(url, token) as c:
-        _dump(c.set_schedule_enabled(schedule_id, True))
-
-
-@schedules_app.command("disable")
-def schedules_disable(schedule_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Disable a schedule."""
-    with _client(url, token) as c:
-        _dump(c.set_schedule_enabled(schedule_id, False))
-
-
-@schedules_app.command("delete")
-def schedules_delete(schedule_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Delete a schedule."""
-    with _client(url, token) as c:
-        c.delete_schedule(schedule_id)
-    print(f"deleted schedule {schedule_id}")
+_group(
+    schedules_app,
+    _fn("create", schedules_create),
+    _fn("list", schedules_list),
+    _show("show", "Show a schedule and its recent runs.", SCHEDULE, lambda c, i: c.get_schedule(i)),
+    _show("enable", "Enable a schedule.", SCHEDULE, lambda c, i: c.set_schedule_enabled(i, True)),
+    _show(
+        "disable", "Disable a schedule.", SCHEDULE, lambda c, i: c.set_schedule_enabled(i, False)
+    ),
+    _done("delete", "Delete a schedule.", "deleted schedule", lambda c, i: c.delete_schedule(i)),
+)
 
 
 # ------------------------------------------------------------------- tokens
-tokens_app = typer.Typer(help="API tokens (admin).", no_args_is_help=True)
+TOKEN_ROWS = _Rows(
+    "tokens",
+    ["id", "name", "role", "prefix", "created", "revoked"],
+    lambda t: [t.id, t.name, t.role, t.prefix, t.created_at, t.revoked_at],
+)
 
-
-@tokens_app.command("me")
-def tokens_me(url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Which token this is (name, role)."""
-    with _client(url, token) as c:
-        _dump(c.me())
-
-
-@tokens_app.command("list")
-def tokens_list(
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """List tokens (never their secrets)."""
-    with _client(url, token) as c:
-        page = c.list_tokens(limit, after)
-    _page_out(
-        page,
-        as_json,
-        "tokens",
-        ["id", "name", "role", "prefix", "created", "revoked"],
-        lambda t: [t.id, t.name, t.role, t.prefix, t.created_at, t.revoked_at],
-    )
-
-
-@tokens_app.command("create")
-def tokens_create(
-    name: str,
-    role: Annotated[str, typer.Option(help="viewer, operator, deployer or admin")],
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-) -> None:
-    """Create a token; its secret is printed once."""
-    with _client(url, token) as c:
-        _dump(c.create_token(name, role))
-
-
-@tokens_app.command("revoke")
-def tokens_revoke(token_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Revoke a token."""
-    with _client(url, token) as c:
-        c.revoke_token(token_id)
-    print(f"revoked token {token_id}")
+_group(
+    tokens_app,
+    _show("me", "Which token this is (name, role).", [], lambda c: c.me()),
+    _list(lambda c, *a: c.list_tokens(*a), "List tokens (never their secrets).", TOKEN_ROWS, []),
+    _show(
+        "create",
+        "Create a token; its secret is printed once.",
+        [
+            _param("name", str),
+            _opt(
+                "role",
+                str,
+                default=inspect.Parameter.empty,
+                help="viewer, operator, deployer or admin",
+            ),
+        ],
+        lambda c, name, role: c.create_token(name, role),
+    ),
+    _done("revoke", "Revoke a token.", "revoked token", lambda c, i: c.revoke_token(i)),
+)
 
 
 # ----------------------------------------------------------------- workflow
-workflow_app = typer.Typer(help="Factory workflows (reconfiguration).", no_args_is_help=True)
+FollowSteps = Annotated[bool, typer.Option("--wait/--no-wait", help="Follow the steps")]
+WaitTimeout = Annotated[float, typer.Option(help="--wait: give up after seconds")]
 
 
 def _print_steps(w: Any, seen: set[tuple[str, str]]) -> None:
@@ -868,14 +893,58 @@ def _print_steps(w: Any, seen: set[tuple[str, str]]) -> None:
             print(f"  [{st.status:>9}] {st.name:<17} {_step_note(st.name, st.output, st.error)}")
 
 
-@workflow_app.command("reconfigure")
+WORKFLOW_ROWS = _Rows(
+    "workflows",
+    ["id", "kind", "robot", "status", "step", "error"],
+    lambda w: [w.id, w.kind, w.robot_id, w.status, w.current_step, w.error],
+)
+
+
+def _follow_workflow(
+    c: Client, w: Any, said: str, wait: bool, timeout: float, last_steps: bool, **until: Any
+) -> None:
+    """Print that workflow ``w`` was ``said``; with ``wait``, its steps until it stops, then
+    how it ended (``last_steps``: the steps of the final state too)."""
+    print(f"workflow {w.id} {said}")
+    if not wait:
+        return
+    seen: set[tuple[str, str]] = set()
+    try:
+        w = c.wait_workflow(
+            w.id, timeout=timeout, on_update=lambda x: _print_steps(x, seen), **until
+        )
+    except TimeoutError as exc:
+        fail(str(exc), code=1)
+    if last_steps:
+        _print_steps(w, seen)
+    _workflow_outcome(w)
+
+
+def _workflow_outcome(w: Any) -> None:
+    if w.status == "succeeded":
+        acc = w.result.get("accuracy") or {}
+        b = acc.get("before", {}).get("tool_position_deviation_mm", {})
+        a = acc.get("after", {}).get("tool_position_deviation_mm", {})
+        if a and b:
+            print(
+                f"accuracy on held-out poses: tool position rms {b['rms']:.4g} mm before, "
+                f"{a['rms']:.4g} mm after"
+            )
+        print(
+            f"workflow {w.id} succeeded: {w.result.get('version')} deployed "
+            f"(controller's active model {str(w.result.get('active_hash'))[:16]})"
+        )
+    elif w.status == "awaiting-approval":
+        print(f"workflow {w.id} awaits approval by a deployer: parcal workflow approve {w.id}")
+    else:
+        print(f"workflow {w.id} {w.status}: {w.error}")
+        raise typer.Exit(1)
+
+
 def workflow_reconfigure(
     robot_id: int,
     assembly: Annotated[Path, typer.Option(help="parcal.assembly/1 JSON of the new build")],
-    controller: Annotated[
-        str | None,
-        typer.Option(help="Controller bus, e.g. hub:///tmp/pc.sock (default: the server's)"),
-    ] = None,
+    controller: Controller = None,
     label: Annotated[str, typer.Option(help="Label of the new configuration")] = "reconfiguration",
     tracker: Annotated[
         str, typer.Option(help="Measuring device for tool poses")
@@ -888,8 +957,8 @@ def workflow_reconfigure(
     max_rms_mm: Annotated[
         float | None, typer.Option(help="Accept only if the held-out tool rms is below (mm)")
     ] = None,
-    wait: Annotated[bool, typer.Option("--wait/--no-wait", help="Follow the steps")] = True,
-    timeout: Annotated[float, typer.Option(help="--wait: give up after seconds")] = 600.0,
+    wait: FollowSteps = True,
+    timeout: WaitTimeout = 600.0,
     url: Url = DEFAULT_URL,
     token: Token = None,
 ) -> None:
@@ -918,40 +987,10 @@ def workflow_reconfigure(
         body["acceptance"] = {"max_tool_position_rms_mm": max_rms_mm}
     with _client(url, token) as c:
         w = c.start_reconfigure(body)
-        print(f"workflow {w.id} started (GET /workflows/{w.id})")
-        if not wait:
-            return
-        seen: set[tuple[str, str]] = set()
-        try:
-            w = c.wait_workflow(w.id, timeout=timeout, on_update=lambda x: _print_steps(x, seen))
-        except TimeoutError as exc:
-            fail(str(exc), code=1)
-        _print_steps(w, seen)
-    _workflow_outcome(w)
+        said = f"started (GET /workflows/{w.id})"
+        _follow_workflow(c, w, said, wait, timeout, last_steps=True)
 
 
-def _workflow_outcome(w: Any) -> None:
-    if w.status == "succeeded":
-        acc = w.result.get("accuracy") or {}
-        b = acc.get("before", {}).get("tool_position_deviation_mm", {})
-        a = acc.get("after", {}).get("tool_position_deviation_mm", {})
-        if a and b:
-            print(
-                f"accuracy on held-out poses: tool position rms {b['rms']:.4g} mm before, "
-                f"{a['rms']:.4g} mm after"
-            )
-        print(
-            f"workflow {w.id} succeeded: {w.result.get('version')} deployed "
-            f"(controller's active model {str(w.result.get('active_hash'))[:16]})"
-        )
-    elif w.status == "awaiting-approval":
-        print(f"workflow {w.id} awaits approval by a deployer: parcal workflow approve {w.id}")
-    else:
-        print(f"workflow {w.id} {w.status}: {w.error}")
-        raise typer.Exit(1)
-
-
-@workflow_app.command("example-assembly")
 def workflow_example_assembly(
     out: Annotated[Path, typer.Option("--out", help="Where to write parcal.assembly/1")],
 ) -> None:
@@ -962,61 +1001,24 @@ def workflow_example_assembly(
     print(f"wrote {out}")
 
 
-@workflow_app.command("show")
-def workflow_show(workflow_id: int, url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Show a workflow: every step's state, attempts and recorded output."""
-    with _client(url, token) as c:
-        _dump(c.get_workflow(workflow_id))
-
-
-@workflow_app.command("list")
-def workflow_list(
-    url: Url = DEFAULT_URL,
-    token: Token = None,
-    limit: Limit = 50,
-    after: After = 0,
-    as_json: AsJson = False,
-) -> None:
-    """List workflows."""
-    with _client(url, token) as c:
-        page = c.list_workflows(limit, after)
-    _page_out(
-        page,
-        as_json,
-        "workflows",
-        ["id", "kind", "robot", "status", "step", "error"],
-        lambda w: [w.id, w.kind, w.robot_id, w.status, w.current_step, w.error],
-    )
-
-
-@workflow_app.command("resume")
 def workflow_resume(
     workflow_id: int,
-    wait: Annotated[bool, typer.Option("--wait/--no-wait", help="Follow the steps")] = True,
-    timeout: Annotated[float, typer.Option(help="--wait: give up after seconds")] = 600.0,
+    wait: FollowSteps = True,
+    timeout: WaitTimeout = 600.0,
     url: Url = DEFAULT_URL,
     token: Token = None,
 ) -> None:
     """Resume a failed or abandoned workflow from its first unfinished step."""
     with _client(url, token) as c:
         w = c.resume_workflow(workflow_id)
-        print(f"workflow {w.id} resumed")
-        if not wait:
-            return
-        seen: set[tuple[str, str]] = set()
-        try:
-            w = c.wait_workflow(w.id, timeout=timeout, on_update=lambda x: _print_steps(x, seen))
-        except TimeoutError as exc:
-            fail(str(exc), code=1)
-    _workflow_outcome(w)
+        _follow_workflow(c, w, "resumed", wait, timeout, last_steps=False)
 
 
-@workflow_app.command("approve")
 def workflow_approve(
     workflow_id: int,
     reason: Annotated[str | None, typer.Option(help="Why (audited)")] = None,
     wait: Annotated[bool, typer.Option("--wait/--no-wait", help="Follow the deployment")] = True,
-    timeout: Annotated[float, typer.Option(help="--wait: give up after seconds")] = 600.0,
+    timeout: WaitTimeout = 600.0,
     url: Url = DEFAULT_URL,
     token: Token = None,
 ) -> None:
@@ -1025,20 +1027,23 @@ def workflow_approve(
     waits for this."""
     with _client(url, token) as c:
         w = c.approve_workflow(workflow_id, reason)
-        print(f"workflow {w.id} approved")
-        if not wait:
-            return
-        seen: set[tuple[str, str]] = set()
-        try:
-            w = c.wait_workflow(
-                w.id,
-                timeout=timeout,
-                on_update=lambda x: _print_steps(x, seen),
-                until_approval=False,
-            )
-        except TimeoutError as exc:
-            fail(str(exc), code=1)
-    _workflow_outcome(w)
+        _follow_workflow(c, w, "approved", wait, timeout, last_steps=False, until_approval=False)
+
+
+_group(
+    workflow_app,
+    _fn("reconfigure", workflow_reconfigure),
+    _fn("example-assembly", workflow_example_assembly),
+    _show(
+        "show",
+        "Show a workflow: every step's state, attempts and recorded output.",
+        _ids("workflow_id"),
+        lambda c, i: c.get_workflow(i),
+    ),
+    _list(lambda c, *a: c.list_workflows(*a), "List workflows.", WORKFLOW_ROWS, []),
+    _fn("resume", workflow_resume),
+    _fn("approve", workflow_approve),
+)
 
 
 # --------------------------------------------------------------------- demo
