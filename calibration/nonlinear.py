@@ -4,16 +4,24 @@ The kinematic errors are a left-multiplied se(3) error ``dt_ij`` on every
 dyad's initial pose, ``T0_c = exp(hat(dt_ij)) @ T0`` (expressed in the
 previous frame, frame B for a leg's first dyad, eq. 5.10), and a position
 error ``dp'_i`` of each leg end, ``p'_c = p' + dp'_i``: 6 per dyad plus 3 per
-leg, 63 parameters for the three-legged R-R-R-S robot of section 6.1.
+leg, 63 parameters for the three-legged R-R-R-S robot of section 6.1; and, by
+default (``options.distances = "identify"``), a position error ``dp''_i`` of
+every platform point, which sets the leg-end distances ``a_ij = |p''_i - p''_j|``
+(72 parameters on that robot).
 
 With all joints read (actuated: commanded values, passive: encoders), each
 leg end ``p_i`` in B is an explicit function of the parameters (eq. 5.10). The
 objective (eqs. 5.11-5.15) compares the leg-end distances ``|p_i - p_j|`` at
-every pose with the robot's nominal distances ``a_ij``: the residual per pose
-and leg pair is ``r = |p_i - p_j| - a_ij`` (mm). It has the same zero set as
-eq. 5.11's ``| |p_i - p_j|^2 - a_ij^2 |`` and is smooth there. Unlike the
-thesis (which uses the RMS distance over all poses), the distances are *not*
-free: the nominal distances fix the scale of the identified robot.
+every pose with the platform's distances ``a_ij``: the residual per pose and
+leg pair is ``r = |p_i - p_j| - a_ij`` (mm). It has the same zero set as eq.
+5.11's ``| |p_i - p_j|^2 - a_ij^2 |`` and is smooth there.
+
+Distances. A real platform is not exact: its points, hence the true leg-end
+distances, differ from nominal and from each other. With ``distances =
+"identify"`` (default) they are parameters (through the platform points, so that
+with more than three legs the leg ends stay a rigid set); ``"nominal"`` takes the
+nominal distances as exact (the model of the thesis's eq. 5.11, which can then not
+fit a robot whose platform has errors).
 
 Gauge. The distances are unchanged by
 
@@ -23,8 +31,16 @@ Gauge. The distances are unchanged by
   prismatic: the three translations and a rotation about the axis, 4),
   moved from one dyad's ``T0`` into the next one's (or into ``p'``).
 
+- with identified distances, a rigid motion of the platform points (6
+  directions), and when no joint is prismatic the uniform scale of every length
+  (1: joint angles do not see it). The scale is then fixed after the solve, by
+  an exact scaling of every length, so that the leg-end perimeter
+  ``sum a_{i,i+1}`` keeps its nominal value (as the linear models fix it), or so
+  that one distance has the value the user knows (``options.known_length``).
+
 These directions are the null space of the residual Jacobian at the nominal
-model (39 of the 63 parameters are observable on the thesis robot). The
+model (39 of the 63 parameters are observable on the thesis robot with the
+nominal distances, 41 of the 72 with identified ones). The
 solver works in the orthogonal complement: ``x = B z`` where the columns of
 ``B`` are the right singular vectors of the nominal Jacobian with non-zero
 singular values. The identified error is therefore the one with no component
@@ -45,10 +61,11 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from scipy.linalg import null_space
 from scipy.optimize import least_squares
 
 from calibration import checks
@@ -87,7 +104,11 @@ _DEFAULTS: dict[str, Any] = {
     "max_translation_mm": 100.0,  # identified |v| or |dp'| above this: refused as diverged
     "min_link_ratio": 0.05,  # a link shorter than this fraction of its nominal length: refused
     "validation": None,  # optional list of Session for held-out metrics
+    "distances": "identify",  # identify the leg-end distances, or take the nominal ones
+    "known_length": None,  # {"legs": [i, j] (1-based), "mm": a}: fixes the scale instead
 }
+
+_DISTANCES = ("identify", "nominal")
 
 _LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 
@@ -131,26 +152,30 @@ def left_jacobian(xi: Array, terms: int | None = None) -> Array:
 
 
 # ------------------------------------------------------------------- parameters
-def layout_for(robot: Robot) -> ParameterLayout:
-    """The 63-parameter layout of eq. 5.10 (dyad errors, then leg-end errors)."""
-    return ParameterLayout.for_robot(robot)
+def layout_for(robot: Robot, free_distances: bool = True) -> ParameterLayout:
+    """The layout of eq. 5.10 (dyad errors, leg-end errors: 63 on the thesis robot),
+    with ``free_distances`` also the platform-point errors (3 per leg: 72)."""
+    return ParameterLayout.for_robot(robot, platform_points=free_distances)
 
 
-def leg_pairs(robot: Robot) -> tuple[IntArray, IntArray, Array]:
-    """Leg pairs ``(i, j)`` of the objective and their nominal distances ``a_ij`` (mm).
+def leg_pairs(robot: Robot, free_distances: bool = False) -> tuple[IntArray, IntArray, Array]:
+    """Leg pairs ``(i, j)`` of the objective and their starting distances ``a_ij`` (mm).
 
-    Consecutive pairs (1-2, 2-3, ..., N-1) take :attr:`Robot.distances`; with more
-    than three legs the remaining pairs take the platform-point distances, so that
-    the leg ends of every pose are held to a rigid platform.
+    Consecutive pairs (1-2, 2-3, ..., N-1) come first; with more than three legs
+    the remaining pairs follow, so that the leg ends of every pose are held to a
+    rigid platform. The consecutive pairs take :attr:`Robot.distances` (the
+    identified distances of a linear model (i) result, if any) unless
+    ``free_distances``; the other pairs, and all with ``free_distances``, the
+    platform-point distances.
     """
     N = robot.n_legs
     ii, jj, aa = [], [], []
-    dist = robot.distances
+    P = robot.platform_points
+    dist = robot.platform_distances if free_distances else robot.distances
     for k in range(N):
         ii.append(k)
         jj.append((k + 1) % N)
         aa.append(float(dist[k]))
-    P = robot.platform_points
     for i in range(N):
         for j in range(i + 2, N):
             if i == 0 and j == N - 1:
@@ -221,20 +246,43 @@ def distance_residuals(
 ) -> tuple[Array, Array | None]:
     """Leg-end distance residuals ``|p_i - p_j| - a_ij`` (eqs. 5.11-5.13) and Jacobian.
 
+    Parameters
+    ----------
+    robot : Robot
+        Nominal robot.
+    x : array, shape (n_params,)
+        Errors in the order of :func:`layout_for`; its length says whether the
+        platform points are parameters (``a_ij = |p''_i + dp''_i - p''_j - dp''_j|``)
+        or the distances are those of :func:`leg_pairs`.
+    q : array, shape (P, n_joints)
+
     Returns
     -------
     r : array, shape (P, n_pairs), mm
     J : array, shape (P * n_pairs, n_params) or None (rows pose-major)
     """
-    ii, jj, aa = leg_pairs(robot)
+    x = np.asarray(x, dtype=float)
+    lay = layout_for(robot, True)
+    free = x.shape == (lay.n_params,)
+    if not free:
+        lay = layout_for(robot, False)
+        if x.shape != (lay.n_params,):
+            raise ValueError(
+                f"x: shape {x.shape}, expected ({lay.n_params},) or "
+                f"({layout_for(robot, True).n_params},) (with the platform points)"
+            )
+    ii, jj, aa = leg_pairs(robot, free)
     p, jl = leg_ends(robot, x, q, jacobian)
     d = p[:, ii] - p[:, jj]  # (P, K, 3)
     dist = np.linalg.norm(d, axis=-1)
+    if free:
+        Pp = robot.platform_points + x[lay.groups["platform_points"]].reshape(-1, 3)
+        dP = Pp[ii] - Pp[jj]  # (K, 3)
+        aa = np.linalg.norm(dP, axis=-1)
     r = dist - aa
     if not jacobian:
         return r, None
     assert jl is not None
-    lay = layout_for(robot)
     P, K = r.shape
     u = d / np.where(dist > 0, dist, 1.0)[..., None]
     J = np.zeros((P, K, lay.n_params))
@@ -245,19 +293,47 @@ def distance_residuals(
             s0 = lay.dyad_slice(leg, 0).start
             J[:, k, s0 : s0 + 6 * n] += g[:, : 6 * n]
             J[:, k, lay.leg_end_slice(leg)] += g[:, 6 * n :]
+    if free:  # d a_ij / d dp''_i = u_ij (unit vector p''_i - p''_j), - u_ij for j
+        uP = dP / np.where(aa > 0, aa, 1.0)[:, None]
+        s0 = lay.groups["platform_points"].start
+        for k in range(K):
+            i, j = int(ii[k]), int(jj[k])
+            J[:, k, s0 + 3 * i : s0 + 3 * i + 3] -= uP[k]
+            J[:, k, s0 + 3 * j : s0 + 3 * j + 3] += uP[k]
     return r, J.reshape(P * K, lay.n_params)
 
 
 def mean_distance_error(robot: Robot, q: Array) -> float:
     """Mean absolute leg-end distance error over poses and pairs (eq. 5.34), mm."""
-    x = np.zeros(layout_for(robot).n_params)
+    x = np.zeros(layout_for(robot, False).n_params)
     r, _ = distance_residuals(robot, x, q)
     return float(np.mean(np.abs(r)))
 
 
-def expected_gauge_dim(robot: Robot) -> int:
-    """Number of unobservable directions: 6 (base) + 2 per revolute / 4 per prismatic dyad."""
-    return 6 + sum(2 if d.revolute else 4 for leg in robot.legs for d in leg.dyads)
+def has_scale_gauge(robot: Robot) -> bool:
+    """True when every joint is revolute about an axis through its frame's origin (twist
+    ``(0, w)``): a uniform scale of every length then keeps every joint angle."""
+    return all(
+        d.revolute and float(np.abs(d.twist[:3]).max()) == 0.0
+        for leg in robot.legs
+        for d in leg.dyads
+    )
+
+
+def expected_gauge_dim(robot: Robot, free_distances: bool = True) -> int:
+    """Number of unobservable directions: 6 (base) + 2 per revolute / 4 per prismatic
+    dyad; with ``free_distances`` also 6 (platform rigid motion) + 1 (scale, when
+    :func:`has_scale_gauge`)."""
+    n = 6 + sum(2 if d.revolute else 4 for leg in robot.legs for d in leg.dyads)
+    if free_distances:
+        n += 6 + int(has_scale_gauge(robot))
+    return n
+
+
+def observable_count(robot: Robot, free_distances: bool = True) -> tuple[int, int]:
+    """(observable parameters, distance equations per pose) of the model on ``robot``."""
+    lay = layout_for(robot, free_distances)
+    return lay.n_params - expected_gauge_dim(robot, free_distances), len(leg_pairs(robot)[0])
 
 
 # ------------------------------------------------------------------ validation
@@ -284,7 +360,106 @@ def _options(options: dict[str, Any]) -> dict[str, Any]:
     checks.positive_int(opt, "max_iterations")
     for key in ("outlier_k", "outlier_min_mm", "min_link_ratio"):
         checks.non_negative_number(opt, key)
+    if opt["distances"] not in _DISTANCES:
+        raise CalibrationError(
+            f"{opt['distances']!r} is not one of {', '.join(_DISTANCES)}",
+            field="options.distances",
+        )
     return opt
+
+
+def _known_length(robot: Robot, opt: dict[str, Any]) -> tuple[int, int, float] | None:
+    """``options.known_length`` checked: (leg i, leg j, mm), 0-based; None if not given."""
+    known = opt["known_length"]
+    if known is None:
+        return None
+    field = "options.known_length"
+    if not isinstance(known, dict) or set(known) != {"legs", "mm"}:
+        raise CalibrationError('must be {"legs": [i, j], "mm": length}', field=field)
+    legs, mm = known["legs"], known["mm"]
+    N = robot.n_legs
+    if (
+        not isinstance(legs, list | tuple)
+        or len(legs) != 2
+        or not all(isinstance(k, int) and not isinstance(k, bool) and 1 <= k <= N for k in legs)
+        or legs[0] == legs[1]
+    ):
+        raise CalibrationError(f"two different legs 1..{N}, got {legs!r}", field=f"{field}.legs")
+    if isinstance(mm, bool) or not isinstance(mm, int | float) or not (0 < mm < float("inf")):
+        raise CalibrationError(f"a length > 0 in mm, got {mm!r}", field=f"{field}.mm")
+    if opt["distances"] != "identify" or not has_scale_gauge(robot):
+        raise CalibrationError(
+            "the scale is fixed by the nominal distances"
+            if opt["distances"] != "identify"
+            else "the prismatic joints (or joint axes off their frame origin) observe the scale",
+            field=field,
+        )
+    return legs[0] - 1, legs[1] - 1, float(mm)
+
+
+def _free(opt: dict[str, Any]) -> bool:
+    return bool(opt["distances"] == "identify")
+
+
+def _layout_of(robot: Robot, x: Array) -> ParameterLayout:
+    """The layout of ``x``: with the platform points when its length says so."""
+    lay = layout_for(robot, True)
+    return lay if np.shape(x) == (lay.n_params,) else layout_for(robot, False)
+
+
+def calibrated_robot(robot: Robot, x: Array) -> Robot:
+    """``robot`` with the errors ``x`` applied; with identified distances the platform
+    points carry them (``leg_end_distances`` cleared, so ``distances`` follows them)."""
+    lay = _layout_of(robot, x)
+    cal = apply(robot, x, lay)
+    return cal.replace(leg_end_distances=None) if lay.platform_points else cal
+
+
+def scale_direction(robot: Robot) -> Array:
+    """The uniform-scale direction at the nominal model, unit vector (n_params,).
+
+    Every length grows by the same factor: per dyad ``dt = (t0, 0)`` (``t0`` its
+    offset), ``dp' = p'``, ``dp'' = p''`` (:func:`layout_for` with the platform points).
+    The distance residuals ``r`` change along it by ``r`` itself: it is a direction
+    of the objective only where the data fit exactly (and there the fit shrinks
+    the robot, since ``|lambda r|`` falls with ``lambda``), so the solver does
+    not move along it; :func:`fix_scale` sets the scale afterwards.
+    """
+    lay = layout_for(robot, True)
+    s = lay.zeros()
+    for i, leg in enumerate(robot.legs):
+        for j, d in enumerate(leg.dyads):
+            s[lay.dyad_slice(i, j)][:3] = d.T0[:3, 3]
+        s[lay.leg_end_slice(i)] = leg.leg_end
+        s[lay.platform_point_slice(i)] = robot.platform_points[i]
+    return s / np.linalg.norm(s)
+
+
+def fix_scale(robot: Robot, x: Array, known: tuple[int, int, float] | None) -> Array:
+    """Move ``x`` along the scale gauge: every length times ``lambda`` (exact).
+
+    ``lambda`` makes the leg-end perimeter ``sum a_{i,i+1}`` equal to the nominal
+    ``sum(robot.distances)``, or the distance of legs ``known[:2]`` equal to
+    ``known[2]`` mm. Only for :func:`has_scale_gauge` robots, where the distance
+    residuals scale by ``lambda`` and the joint angles do not change.
+    """
+    lay = layout_for(robot, True)
+    cal = calibrated_robot(robot, x)
+    P = cal.platform_points
+    if known is None:
+        lam = float(np.sum(robot.distances) / np.sum(cal.platform_distances))
+    else:
+        lam = known[2] / float(np.linalg.norm(P[known[0]] - P[known[1]]))
+    legs = []
+    for leg in cal.legs:
+        dyads = []
+        for d in leg.dyads:
+            T0 = d.T0.copy()
+            T0[:3, 3] *= lam
+            dyads.append(replace(d, T0=T0))
+        legs.append(replace(leg, dyads=tuple(dyads), leg_end=leg.leg_end * lam))
+    scaled = cal.replace(legs=tuple(legs), platform_points=P * lam)
+    return lay.pack(identified_errors(scaled, robot))
 
 
 # -------------------------------------------------------------------- solver
@@ -328,12 +503,10 @@ def _observable_start(
     equations than observable parameters, the start is not finite, or the
     poses excite fewer directions than the model has.
     """
-    lay = layout_for(robot)
-    n = lay.n_params
-    expected = n - expected_gauge_dim(robot)
-    rows = q.shape[0] * len(leg_pairs(robot)[0])
+    expected, per_pose = observable_count(robot, _free(opt))
+    rows = q.shape[0] * per_pose
     if rows < expected:
-        need = int(np.ceil(expected / len(leg_pairs(robot)[0])))
+        need = int(np.ceil(expected / per_pose))
         raise CalibrationError(
             f"{q.shape[0]} poses give {rows} distance equations for {expected} observable "
             f"parameters; at least {need} poses are needed (30 or more recommended)",
@@ -344,6 +517,13 @@ def _observable_start(
     if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(J0)):
         raise CalibrationError("the nominal model gives non-finite leg ends", field="robot")
     B, s, rank = observable_basis(J0, expected, opt["rank_tol"])
+    if _free(opt) and has_scale_gauge(robot):
+        # No step along the scale (fix_scale sets it): drop from B the part of the scale
+        # direction the data see (zero where they fit the nominal robot exactly).
+        c = B[:, :rank].T @ scale_direction(robot)
+        if np.linalg.norm(c) > 1e-12:
+            B = B[:, :rank] @ null_space(c[None, :])
+            rank -= 1
     if rank < expected:
         raise CalibrationError(
             f"the poses excite only {rank} of the {expected} observable parameter "
@@ -388,7 +568,7 @@ def _solve(
         it[0] += 1
         return np.asarray(J @ B)
 
-    res = least_squares(
+    res = least_squares(  # stops on ftol / xtol / gtol or max_nfev: res.status says which
         fun,
         np.zeros(B.shape[1]),
         jac=jac,
@@ -402,6 +582,8 @@ def _solve(
         x_scale=1.0,
     )
     x = x0 + B @ res.x
+    if _free(opt) and has_scale_gauge(robot):
+        x = fix_scale(robot, x, _known_length(robot, opt))
     r, _ = distance_residuals(robot, x, q)
     sv = np.linalg.svd(res.jac, compute_uv=False) if np.all(np.isfinite(res.jac)) else s
     return _Solution(
@@ -429,8 +611,8 @@ def _check_solution(
     scale with :func:`calibration.gauge.check_geometry` (evaluated at poses ``q``).
     Returns the latter's ``scale_drift`` and ``min_length_ratio``.
     """
-    lay = layout_for(robot)
     x = sol.x
+    lay = _layout_of(robot, x)
     if not np.all(np.isfinite(x)) or not np.all(np.isfinite(sol.residuals)):
         raise CalibrationError("the identification diverged (non-finite parameters)", "result")
     for i, leg in enumerate(robot.legs):
@@ -457,8 +639,25 @@ def _check_solution(
                 f"(limit options.max_translation_mm = {opt['max_translation_mm']})",
                 "result",
             )
-    cal = apply(robot, x, layout_for(robot))
+        if (
+            lay.platform_points
+            and np.linalg.norm(x[lay.platform_point_slice(i)]) > opt["max_translation_mm"]
+        ):
+            raise CalibrationError(
+                f"the identification diverged: platform point {i + 1} would move by "
+                f"{np.linalg.norm(x[lay.platform_point_slice(i)]):.3g} mm "
+                f"(limit options.max_translation_mm = {opt['max_translation_mm']})",
+                "result",
+            )
+    cal = calibrated_robot(robot, x)
     ratio = opt["min_link_ratio"]
+    for k, (an, ac) in enumerate(zip(robot.distances, cal.distances, strict=True)):
+        if an > 1.0 and ac < ratio * an:
+            raise CalibrationError(
+                f"the solution shrinks the leg-end distance {k + 1}-{(k + 1) % robot.n_legs + 1} "
+                f"from {an:.4g} mm to {ac:.4g} mm; the data do not fit this robot",
+                "result",
+            )
     for i, (leg_n, leg_c) in enumerate(zip(robot.legs, cal.legs, strict=True)):
         # Link lengths: dyad-frame offsets (the first one includes the base offset) and p'.
         lengths_n = [np.linalg.norm(d.T0[:3, 3]) for d in leg_n.dyads]
@@ -484,8 +683,18 @@ def _diagnostics(
     geometry: dict[str, float],
 ) -> dict[str, Any]:
     """``identify``'s diagnostics: rank and gauge, solver outcome, geometry checks."""
-    lay = layout_for(robot)
-    n_gauge = expected_gauge_dim(robot)
+    free = _free(opt)
+    lay = layout_for(robot, free)
+    n_gauge = expected_gauge_dim(robot, free)
+    if not free:
+        scale = "scale fixed by the nominal leg-end distances"
+    elif not has_scale_gauge(robot):
+        scale = "leg-end distances identified; scale observed by the prismatic joints"
+    elif opt["known_length"] is not None:
+        legs = opt["known_length"]["legs"]
+        scale = f"leg-end distances identified; scale fixed by the known length {legs[0]}-{legs[1]}"
+    else:
+        scale = "leg-end distances identified; scale fixed by the nominal perimeter sum(a)"
     return {
         "n_parameters": lay.n_params,
         "rank": sol.rank,
@@ -493,9 +702,11 @@ def _diagnostics(
         "gauge_dimension": n_gauge,
         "gauge": (
             "update orthogonal to the null space of the nominal distance Jacobian "
-            "(base rigid motion; per dyad the motions commuting with its joint); "
-            "scale fixed by the nominal leg-end distances"
+            "(base rigid motion; per dyad the motions commuting with its joint"
+            + ("; platform rigid motion and scale); " if free else "); ")
+            + scale
         ),
+        "distances": opt["distances"],
         "singular_values": sol.singular_values.tolist(),
         "condition_number": sol.condition,
         "iterations": iterations,
@@ -537,8 +748,8 @@ def identify(
     """
     opt = _options(dict(options or {}))
     hist: list[ProgressEvent] = [] if history is None else history
-    lay = layout_for(robot)
-    x0 = np.zeros(lay.n_params)
+    _known_length(robot, opt)  # refused before any work
+    x0 = np.zeros(layout_for(robot, _free(opt)).n_params)
     k_out, floor = float(opt["outlier_k"]), float(opt["outlier_min_mm"])
 
     def pose_rms(x: Array) -> Array:
@@ -594,7 +805,7 @@ def calibrate_nonlinear(
     t0 = time.perf_counter()
     x, diag, per_pose, outliers = identify(robot, q, opt, progress, history)
     t_id = time.perf_counter() - t0
-    cal = apply(robot, x, layout_for(robot))
+    cal = calibrated_robot(robot, x)
 
     def metric_pair(q_: Array) -> tuple[dict[str, Any], dict[str, Any]]:
         return {METRIC: mean_distance_error(robot, q_)}, {METRIC: mean_distance_error(cal, q_)}

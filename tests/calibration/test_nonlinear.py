@@ -105,21 +105,26 @@ def test_left_jacobian_small_angle_and_identity() -> None:
 # ------------------------------------------------------------------- model
 def test_parameter_count_and_gauge_dimension_of_thesis_robot() -> None:
     nom = thesis_robot()
-    assert nl.layout_for(nom).n_params == 63
-    assert nl.expected_gauge_dim(nom) == 24  # 6 base + 2 x 9 revolute dyads
+    assert nl.layout_for(nom, free_distances=False).n_params == 63
+    assert nl.expected_gauge_dim(nom, free_distances=False) == 24  # 6 base + 2 x 9 dyads
+    # identified distances: + 9 platform-point errors, + 6 platform rigid motion + 1 scale
+    assert nl.layout_for(nom).n_params == 72
+    assert nl.expected_gauge_dim(nom) == 31
+    assert nl.observable_count(nom) == (41, 3)
 
 
 def test_analytic_jacobian_matches_finite_differences() -> None:
     nom, _, cal, _ = _data()
     rng = np.random.default_rng(3)
-    x = rng.normal(0.0, 1.0, 63) * np.tile([1, 1, 1, 0.01, 0.01, 0.01], 11)[:63]
+    x = rng.normal(0.0, 1.0, 72) * np.tile([1, 1, 1, 0.01, 0.01, 0.01], 12)[:72]
+    x[63:] = rng.normal(0.0, 2.0, 9)  # platform points (identified distances)
     q = cal.q[:15]
     _, J = nl.distance_residuals(nom, x, q, jacobian=True)
     assert J is not None
     h = 1e-6
     Jn = np.empty_like(J)
-    for k in range(63):
-        d = np.zeros(63)
+    for k in range(72):
+        d = np.zeros(72)
         d[k] = h
         rp, _ = nl.distance_residuals(nom, x + d, q)
         rm, _ = nl.distance_residuals(nom, x - d, q)
@@ -215,9 +220,9 @@ def test_ideal_result_fields() -> None:
     assert m["before"][nl.METRIC] > 10.0 and m["after"][nl.METRIC] < 1e-9
     assert res.metrics["validation"] == {}
     d = res.diagnostics
-    assert d["rank"] == 39 and d["expected_rank"] == 39 and d["gauge_dimension"] == 24
-    assert d["status"] == "converged"
-    assert len(d["singular_values"]) == 63
+    assert d["rank"] == 41 and d["expected_rank"] == 41 and d["gauge_dimension"] == 31
+    assert d["status"] == "converged" and d["distances"] == "identify"
+    assert len(d["singular_values"]) == 72
     assert np.isfinite(d["condition_number"]) and d["condition_number"] > 1
     assert res.outliers == []
     assert res.residuals.shape == (60,) and res.residuals.max() < 1e-9
@@ -236,17 +241,45 @@ def test_ideal_result_fields() -> None:
     np.testing.assert_array_equal(res.robot.T_world_base, nom.T_world_base)
 
 
+def _scaled(robot: Robot, lam: float) -> Robot:
+    """Every length of ``robot`` times ``lam`` (dyad offsets, leg ends, platform points)."""
+    from dataclasses import replace
+
+    legs = []
+    for leg in robot.legs:
+        dyads = []
+        for d in leg.dyads:
+            T0 = d.T0.copy()
+            T0[:3, 3] *= lam
+            dyads.append(replace(d, T0=T0))
+        legs.append(replace(leg, dyads=tuple(dyads), leg_end=leg.leg_end * lam))
+    return robot.replace(legs=tuple(legs), platform_points=robot.platform_points * lam)
+
+
 def test_identified_errors_have_no_gauge_component() -> None:
+    """Off the scale, the update has no component along the structural gauge (the null
+    space of the nominal Jacobian); the scale is fixed by the nominal perimeter."""
     nom, _, cal, _ = _data()
     res = _ideal_result()
-    x = ParameterLayout.for_robot(nom).pack(identified_errors(res.robot, nom))
-    _, J = nl.distance_residuals(nom, np.zeros(63), cal.q, jacobian=True)
+    lay = ParameterLayout.for_robot(nom, platform_points=True)
+    x = lay.pack(identified_errors(res.robot, nom))
+    _, J = nl.distance_residuals(nom, np.zeros(72), cal.q, jacobian=True)
     assert J is not None
-    _, _, Vt = np.linalg.svd(J)
-    null = Vt[39:]
-    assert np.abs(null @ x).max() < 1e-9 * np.linalg.norm(x)
-    # the distances of the calibrated robot are the nominal ones (scale fixed)
-    np.testing.assert_allclose(res.robot.distances, nom.distances, atol=0)
+    _, sv, Vt = np.linalg.svd(J)
+    # 41 directions seen, the scale only through the nominal model's misfit, 30 not at all
+    assert sv[40] > 1e-6 * sv[0] and sv[41] > 1e-9 * sv[0] and sv[42] < 1e-12 * sv[0]
+    null = Vt[42:]
+    # the scale direction at the solution, by central differences of an exact scaling
+    h = 1e-6
+    s_x = (
+        lay.pack(identified_errors(_scaled(res.robot, 1 + h), nom))
+        - lay.pack(identified_errors(_scaled(res.robot, 1 - h), nom))
+    ) / (2 * h)
+    g, c = null @ x, null @ s_x
+    off_scale = g - c * (g @ c) / (c @ c)
+    assert np.abs(off_scale).max() < 1e-9 * np.linalg.norm(x)
+    assert abs(np.sum(res.robot.distances) - np.sum(nom.distances)) < 1e-9  # scale fixed
+    assert res.robot.leg_end_distances is None  # the distances follow the platform points
 
 
 def test_true_errors_recovered_up_to_gauge() -> None:
@@ -328,7 +361,9 @@ def test_too_few_poses() -> None:
     nom, _, cal, _ = _data()
     with pytest.raises(CalibrationError) as ei:
         calibrate(nom, [cal.subset(slice(0, 5))], "nonlinear")
-    assert ei.value.field == "sessions" and "at least 13 poses" in str(ei.value)
+    assert ei.value.field == "sessions" and "at least 14 poses" in str(ei.value)
+    with pytest.raises(CalibrationError, match="at least 13 poses"):  # nominal distances
+        calibrate(nom, [cal.subset(slice(0, 5))], "nonlinear", {"distances": "nominal"})
 
 
 def test_nan_and_wrong_count_name_the_field() -> None:
@@ -423,7 +458,7 @@ def test_random_errors_and_another_robot(robot_name: str, seed: int) -> None:
     cal = simulate_session(true, 60, seed=100 + seed)
     val = simulate_session(true, 20, seed=200 + seed)
     res = calibrate(nom, [cal], "nonlinear")
-    assert res.diagnostics["rank"] == res.diagnostics["expected_rank"] == 39
+    assert res.diagnostics["rank"] == res.diagnostics["expected_rank"] == 41
     assert nl.mean_distance_error(nom, val.q) > 1.0
     assert nl.mean_distance_error(res.robot, val.q) <= 1e-9
     pas = nom.passive_mask

@@ -28,8 +28,9 @@ def test_the_count_agrees_with_the_calibration_code(method: str) -> None:
     assert pose_shortfall(robot, method, need) is None
 
 
-def test_thesis_robot_nonlinear_needs_13_poses() -> None:
-    assert minimum_poses(thesis_robot(), "nonlinear") == 13  # docs/chaos.md finding 4
+def test_thesis_robot_nonlinear_needs_14_poses() -> None:
+    # docs/chaos.md finding 4; 41 observable parameters with the leg-end distances identified
+    assert minimum_poses(thesis_robot(), "nonlinear") == 14
 
 
 def _upload(op: object, cid: int, n: int, seed: int = 0) -> int:
@@ -49,11 +50,11 @@ def test_post_job_with_too_few_poses_is_422_on_session_ids(backend: Backend) -> 
     assert r.json()["errors"] == [
         {
             "field": "session_ids",
-            "reason": "12 poses give 36 distance equations for 39 observable parameters; "
-            "at least 13 poses are needed (30 or more recommended)",
+            "reason": "12 poses give 36 distance equations for 41 observable parameters; "
+            "at least 14 poses are needed (30 or more recommended)",
         }
     ]
     assert op.get(f"/jobs?configuration_id={cid}").json()["items"] == []
-    s3 = _upload(op, cid, 1, 3)  # 13 poses across three sessions: enough
+    s3 = _upload(op, cid, 2, 3)  # 14 poses across three sessions: enough
     r = op.post("/jobs", json={**body, "session_ids": [s1, s2, s3]})
     assert r.status_code == 202, r.text

@@ -581,7 +581,7 @@ def test_motion_steps_counts_the_moves_drive_and_read_makes() -> None:
 
 @pytest.mark.parametrize(
     ("methods", "poses", "need"),
-    [({}, 12, 13), ({"self_calibration": "linear-distance"}, 21, 22)],
+    [({}, 13, 14), ({"self_calibration": "linear-distance"}, 21, 22)],
 )
 def test_http_plan_with_too_few_calibration_poses_is_refused(
     http: tuple[TestClient, list[int]],
