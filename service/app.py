@@ -264,7 +264,13 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
             for code, resp in responses.items():
                 if code[0] in "45" and isinstance(resp, dict):
                     resp.setdefault("description", "problem")
-                    resp["content"] = problem_ref
+                    # a declared body (the readiness report's 503) stays beside the problem
+                    declared = {
+                        media: body
+                        for media, body in resp.get("content", {}).items()
+                        if body.get("schema") and "HTTPValidationError" not in str(body["schema"])
+                    }
+                    resp["content"] = {**problem_ref, **declared}
                     if code in ("429", "503"):
                         resp.setdefault("headers", {})["Retry-After"] = retry_after
     for name in ("HTTPValidationError", "ValidationError"):  # replaced by Problem

@@ -10,17 +10,18 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Path, Query, Request
-from pydantic import BaseModel, Field
 from sqlalchemy import select
 from starlette.responses import Response
 
 from service.audit.service import event_view, list_events, record
 from service.auth.deps import Admin, Deployer, Viewer
 from service.auth.models import ApiToken
+from service.auth.schemas import AuditEventOut, TokenCreate, TokenCreated, TokenMe, TokenOut
 from service.auth.service import create_token, parse_role, revoke_token, token_view
 from service.common.http import DbSession, Pagination, RequestId, page_response
 from service.common.jsonutil import json_response
 from service.common.routing import StrictRoute
+from service.common.schemas import PageOut
 from service.common.types import Text, check_id
 
 router = APIRouter(tags=["tokens"], route_class=StrictRoute)
@@ -34,17 +35,12 @@ TokenId = Annotated[
 ]
 
 
-class TokenCreate(BaseModel):
-    name: str = Field(min_length=1, max_length=200, examples=["ci-pipeline"])
-    role: str = Field(examples=["operator"], description="viewer, operator, deployer or admin")
-
-
-@router.get("/tokens/me", summary="The calling token")
+@router.get("/tokens/me", summary="The calling token", response_model=TokenMe)
 def me(who: Viewer) -> dict[str, Any]:
     return {"id": who.token_id, "name": who.name, "role": who.role.name}
 
 
-@router.get("/tokens", summary="List tokens (admin)")
+@router.get("/tokens", summary="List tokens (admin)", response_model=PageOut[TokenOut])
 def list_tokens(db: DbSession, who: Admin, request: Request, page: Pagination) -> Response:
     rows = list(
         db.scalars(
@@ -56,7 +52,12 @@ def list_tokens(db: DbSession, who: Admin, request: Request, page: Pagination) -
     )
 
 
-@router.post("/tokens", status_code=201, summary="Create a token (admin); the secret is shown once")
+@router.post(
+    "/tokens",
+    status_code=201,
+    summary="Create a token (admin); the secret is shown once",
+    response_model=TokenCreated,
+)
 def post_token(
     db: DbSession,
     who: Admin,
@@ -79,6 +80,8 @@ def post_token(
     "/tokens/{token_id}",
     status_code=204,
     summary="Revoke a token (admin); the last active admin token cannot be revoked (409)",
+    response_model=None,
+    response_class=Response,
 )
 def delete_token(
     token_id: TokenId, db: DbSession, who: Admin, rid: RequestId, request: Request
@@ -90,7 +93,11 @@ def delete_token(
     return Response(status_code=204)
 
 
-@audit_router.get("/audit", summary="Audit records: alias moves, deployments, token changes")
+@audit_router.get(
+    "/audit",
+    summary="Audit records: alias moves, deployments, token changes",
+    response_model=PageOut[AuditEventOut],
+)
 def get_audit(
     db: DbSession,
     who: Deployer,

@@ -30,6 +30,7 @@ __all__ = [
     "AssemblyDocument",
     "Document",
     "DocumentBody",
+    "FreeForm",
     "PageOut",
     "RequestBody",
     "ResponseBody",
@@ -63,26 +64,47 @@ class ResponseBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-def _document(fmt: str | None, description: str) -> Any:
+def _doc(fmt: str | None = None) -> dict[str, Any]:
     extra: dict[str, Any] = {"type": "object", "x-parcal-document": True}
     if fmt is not None:
         extra["x-parcal-format"] = fmt
-    return Annotated[dict[str, Any], Field(json_schema_extra=extra, description=description)]
+    return extra
 
 
 #: An exchange document (parcal.robot/1, parcal.session/1, ...): a JSON object its own
 #: validator checks.
-Document = _document(None, "an exchange document (docs/formats.md)")
+Document = Annotated[
+    dict[str, Any],
+    Field(json_schema_extra=_doc(), description="an exchange document (docs/formats.md)"),
+]
 #: A ``parcal.robot/1`` dyad model.
-RobotDocument = _document("parcal.robot/1", "a parcal.robot/1 dyad model (docs/formats.md)")
+RobotDocument = Annotated[
+    dict[str, Any],
+    Field(
+        json_schema_extra=_doc("parcal.robot/1"),
+        description="a parcal.robot/1 dyad model (docs/formats.md)",
+    ),
+]
 #: A ``parcal.assembly/1`` module assembly.
-AssemblyDocument = _document(
-    "parcal.assembly/1", "a parcal.assembly/1 module assembly (docs/formats.md)"
-)
+AssemblyDocument = Annotated[
+    dict[str, Any],
+    Field(
+        json_schema_extra=_doc("parcal.assembly/1"),
+        description="a parcal.assembly/1 module assembly (docs/formats.md)",
+    ),
+]
 #: A ``parcal.session/1`` measurement session.
-SessionDocument = _document(
-    "parcal.session/1", "a parcal.session/1 measurement session (docs/formats.md)"
-)
+SessionDocument = Annotated[
+    dict[str, Any],
+    Field(
+        json_schema_extra=_doc("parcal.session/1"),
+        description="a parcal.session/1 measurement session (docs/formats.md)",
+    ),
+]
+#: A JSON object whose keys are data, not fields (audit details, a method's options):
+#: marked ``x-parcal-free-form`` in the OpenAPI document; describe it on the field.
+FreeForm = Annotated[dict[str, Any], Field(json_schema_extra={"x-parcal-free-form": True})]
+
 
 T = TypeVar("T")
 

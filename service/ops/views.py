@@ -12,11 +12,16 @@ from starlette.responses import Response
 from service.common.jsonutil import json_response
 from service.common.routing import StrictRoute
 from service.deps import Viewer
+from service.ops.schemas import LiveOut, ReadyOut
 
 router = APIRouter(tags=["operations"], route_class=StrictRoute)
 
 
-@router.get("/health/live", summary="Liveness: the process answers (no token needed)")
+@router.get(
+    "/health/live",
+    summary="Liveness: the process answers (no token needed)",
+    response_model=LiveOut,
+)
 async def live() -> dict[str, str]:
     return {"status": "ok"}
 
@@ -37,7 +42,8 @@ def _check_broker(url: str) -> dict[str, Any]:
 @router.get(
     "/health/ready",
     summary="Readiness: the database (and the broker, when configured) answer",
-    responses={503: {"description": "a dependency is down"}},
+    response_model=ReadyOut,
+    responses={503: {"description": "a dependency is down", "model": ReadyOut}},
 )
 def ready(request: Request) -> Response:
     db = request.app.state.db
@@ -60,7 +66,9 @@ def ready(request: Request) -> Response:
     )
 
 
-@router.get("/health", summary="Same as /health/live", include_in_schema=False)
+@router.get(
+    "/health", summary="Same as /health/live", include_in_schema=False, response_model=LiveOut
+)
 async def health() -> dict[str, str]:
     return {"status": "ok"}
 
@@ -69,6 +77,7 @@ async def health() -> dict[str, str]:
     "/metrics",
     summary="Prometheus metrics (viewer token)",
     response_class=Response,
+    response_model=None,
     responses={
         200: {
             "description": "Prometheus text exposition format",
