@@ -15,14 +15,17 @@ import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Query, Request
+from pydantic import BaseModel
 from starlette.responses import Response
 
-from service.common.examples import OBJ, TEXT, VERSION_REF, body_schema, ex
+from service.common.examples import ex
 from service.common.http import page_response
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
 from service.common.routing import StrictRoute
+from service.common.schemas import PageOut
 from service.common.types import PathId, QueryId, Text
+from service.deployments import schemas as sch
 from service.deployments import service as dsvc
 from service.deployments.models import COLLECTION_STATES, DEPLOYMENT_STATES
 from service.deps import (
@@ -59,6 +62,13 @@ def dispatch(request: Request, hook: str, ident: int) -> None:
         log.exception("%s %s: sending to the workers failed; left to the sweep", hook, ident)
 
 
+def _idempotent(
+    db: Any, request: Request, who: Any, key: str | None, body: BaseModel
+) -> IdempotentPost:
+    """The Idempotency-Key handling of a POST whose request is ``body`` (as sent)."""
+    return IdempotentPost(db, request, who.token_id, key, body.model_dump(exclude_unset=True))
+
+
 def _accepted(request: Request, db: Any, idem: IdempotentPost, d: Any) -> Response:
     """202 for a recorded deployment: store the idempotent answer, commit, then send it to
     the workers (a broker outage is logged, not raised: the sweep sends it later)."""
@@ -74,19 +84,11 @@ def _accepted(request: Request, db: Any, idem: IdempotentPost, d: Any) -> Respon
     "/configurations/{config_id}/deployments",
     status_code=202,
     summary="Deploy a version (number, 'v3' or alias) to a controller (deployer)",
+    response_model=sch.DeploymentOut,
     responses={
         202: {"description": "recorded; a worker pushes it (status at Location)"},
         403: {"description": "deploying needs the deployer role"},
     },
-    openapi_extra=body_schema(
-        {
-            "version": VERSION_REF,
-            "controller": {**TEXT, "minLength": 1, "maxLength": 200},
-            "move_alias": {"type": "boolean"},
-            "reason": TEXT,
-        },
-        ("version",),
-    ),
 )
 def post_configuration_deployment(
     config_id: PathId,
@@ -96,7 +98,7 @@ def post_configuration_deployment(
     rid: RequestId,
     settings: AppSettings,
     body: Annotated[
-        dict[str, Any],
+        sch.ReferenceDeploymentCreate,
         Body(
             openapi_examples={
                 "approved": ex(
@@ -109,23 +111,16 @@ def post_configuration_deployment(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    idem = _idempotent(db, request, who, idempotency_key, body)
     if (replay := idem.replay()) is not None:
         return replay
-    extra = set(body) - {"version", "controller", "move_alias", "reason"}
-    if extra:
-        raise invalid(sorted(extra)[0], "unknown field; known: version, controller, move_alias")
-    ref = body.get("version")
-    if isinstance(ref, bool) or not isinstance(ref, int | str):
-        raise invalid("version", "required: a version number (3), label ('v3') or alias")
     get_configuration(db, config_id)
-    v = vsvc.resolve(db, config_id, str(ref))
-    move_alias = body.get("move_alias", True)
-    if not isinstance(move_alias, bool):
-        raise invalid("move_alias", "must be true or false")
+    v = vsvc.resolve(db, config_id, str(body.version))
     allowed = dsvc.allowed_controllers(settings)
-    controller = dsvc.resolve_controller(body.get("controller"), settings.controller_url)
-    d = dsvc.create_deployment(db, v, controller, who, rid, move_alias=move_alias, allowed=allowed)
+    controller = dsvc.resolve_controller(body.controller, settings.controller_url)
+    d = dsvc.create_deployment(
+        db, v, controller, who, rid, move_alias=body.move_alias, allowed=allowed
+    )
     return _accepted(request, db, idem, d)
 
 
@@ -133,13 +128,11 @@ def post_configuration_deployment(
     "/versions/{version_id}/deployments",
     status_code=202,
     summary="Deploy a version to a robot controller (deployer; Idempotency-Key supported)",
+    response_model=sch.DeploymentOut,
     responses={
         202: {"description": "recorded; the gateway pushes it (status in Location)"},
         403: {"description": "deploying needs the deployer role"},
     },
-    openapi_extra=body_schema(
-        {"controller": {**TEXT, "minLength": 1, "maxLength": 200}}, ("controller",)
-    ),
 )
 def post_deployment(
     version_id: PathId,
@@ -149,7 +142,7 @@ def post_deployment(
     rid: RequestId,
     settings: AppSettings,
     body: Annotated[
-        dict[str, Any],
+        sch.DeploymentCreate,
         Body(
             openapi_examples={
                 "ctl": ex("To a controller", {"controller": "hub:///run/parcal/cell3.sock"})
@@ -158,23 +151,27 @@ def post_deployment(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    idem = _idempotent(db, request, who, idempotency_key, body)
     if (replay := idem.replay()) is not None:
         return replay
     v = vsvc.get_version(db, version_id)
     d = dsvc.create_deployment(
-        db, v, body.get("controller"), who, rid, allowed=dsvc.allowed_controllers(settings)
+        db, v, body.controller, who, rid, allowed=dsvc.allowed_controllers(settings)
     )
     return _accepted(request, db, idem, d)
 
 
-@router.get("/deployments/{deployment_id}", summary="A deployment")
+@router.get(
+    "/deployments/{deployment_id}", summary="A deployment", response_model=sch.DeploymentOut
+)
 def get_deployment(deployment_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(dsvc.deployment_view(dsvc.get_deployment(db, deployment_id)))
 
 
 @router.get(
-    "/deployments", summary="Deployments, newest last (filter by version, configuration, status)"
+    "/deployments",
+    summary="Deployments, newest last (filter by version, configuration, status)",
+    response_model=PageOut[sch.DeploymentOut],
 )
 def list_deployments(
     db: DbSession,
@@ -203,26 +200,8 @@ def list_deployments(
     "/configurations/{config_id}/collections",
     status_code=202,
     summary="Measure a session through the gateway: explicit poses or N planned poses (operator)",
+    response_model=sch.CollectionOut,
     responses={202: {"description": "recorded; a worker drives the robot (status at Location)"}},
-    openapi_extra=body_schema(
-        {
-            "controller": {**TEXT, "minLength": 1},
-            "poses": {
-                "type": "array",
-                "minItems": 1,
-                "items": {"type": "array", "items": {"type": "number"}},
-                "description": "actuated joint targets per pose",
-            },
-            "plan": {
-                **OBJ,
-                "properties": {
-                    "n_poses": {"type": "integer", "minimum": 1},
-                    "seed": {"type": "integer", "minimum": 0, "maximum": 2**31 - 1},
-                },
-            },
-        },
-        one_of=(("poses",), ("plan",)),
-    ),
 )
 def post_collection(
     config_id: PathId,
@@ -232,7 +211,7 @@ def post_collection(
     rid: RequestId,
     settings: AppSettings,
     body: Annotated[
-        dict[str, Any],
+        sch.CollectionCreate,
         Body(
             openapi_examples={
                 "planned": ex(
@@ -248,13 +227,13 @@ def post_collection(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body)
+    idem = _idempotent(db, request, who, idempotency_key, body)
     if (replay := idem.replay()) is not None:
         return replay
     c = dsvc.create_collection(
         db,
         config_id,
-        body,
+        body.model_dump(exclude_none=True),
         who,
         settings.controller_url,
         settings.max_poses,
@@ -269,7 +248,11 @@ def post_collection(
     return json_response(out, 202, headers={"Location": location})
 
 
-@router.get("/collections/{collection_id}", summary="A collection job (session_id once done)")
+@router.get(
+    "/collections/{collection_id}",
+    summary="A collection job (session_id once done)",
+    response_model=sch.CollectionOut,
+)
 def get_collection(
     collection_id: PathId,
     db: DbSession,
@@ -281,7 +264,11 @@ def get_collection(
     )
 
 
-@router.get("/collections", summary="Collection jobs, newest last")
+@router.get(
+    "/collections",
+    summary="Collection jobs, newest last",
+    response_model=PageOut[sch.CollectionOut],
+)
 def list_collections(
     db: DbSession,
     who: Viewer,
