@@ -17,22 +17,19 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, FastAPI, Header, Request
+from fastapi import APIRouter, Body, FastAPI, Request
 from starlette.responses import Response
 
-from service.common.examples import ID, OBJ, TEXT, body_schema
-from service.common.http import (
-    idempotent_replay,
-    idempotent_store,
-    page_response,
-    request_fingerprint,
-)
-from service.common.jsonutil import canonical_hash, dumps, json_response
+from service.common.http import page_response
+from service.common.idempotency import IdempotentPost
+from service.common.jsonutil import dumps, json_response
 from service.common.routing import StrictRoute
+from service.common.schemas import PageOut
 from service.common.types import PathId
 from service.deployments.service import allowed_controllers, check_controller
-from service.deps import AppSettings, DbSession, Deployer, Operator, Pagination, Viewer
+from service.deps import AppSettings, DbSession, Deployer, IdemKey, Operator, Pagination, Viewer
 from service.workflows import engine as svc
+from service.workflows import schemas as sch
 
 log = logging.getLogger("parcal.workflows")
 
@@ -90,55 +87,41 @@ def _dispatch(request: Request, workflow_id: int) -> None:
     summary="Start a factory reconfiguration workflow (operator; Idempotency-Key supported)",
     description="Started without the deployer role, the workflow waits at its approval step "
     "until a deployer approves it (POST /workflows/{id}/approve); it never deploys on its own.",
+    response_model=sch.WorkflowOut,
     responses={
         202: {"description": "queued; poll the Location"},
         403: {"description": "needs the operator role"},
         422: {"description": "a field is missing or wrong"},
     },
-    openapi_extra=body_schema(
-        {
-            "robot_id": ID,
-            "assembly": {**OBJ, "description": "parcal.assembly/1 of the rebuilt robot"},
-            "label": TEXT,
-            "controller": {**TEXT, "description": "default PARCAL_CONTROLLER_URL"},
-            "tracker": TEXT,
-            "plan": OBJ,
-            "methods": OBJ,
-            "approval": {"enum": ["auto", "manual"]},
-            "acceptance": OBJ,
-        },
-        ("robot_id", "assembly"),
-    ),
 )
 def start(
     request: Request,
     db: DbSession,
     who: Operator,
     settings: AppSettings,
-    body: Annotated[dict[str, Any], Body(openapi_examples={"reconfigure": _EXAMPLE})],
-    idempotency_key: Annotated[str | None, Header()] = None,
+    body: Annotated[sch.WorkflowStart, Body(openapi_examples={"reconfigure": _EXAMPLE})],
+    idempotency_key: IdemKey = None,
 ) -> Response:
-    fingerprint = request_fingerprint(request, canonical_hash(body).encode())
-    replay = idempotent_replay(db, request, who.token_id, idempotency_key, fingerprint)
-    if replay is not None:
+    sent = body.model_dump(exclude_unset=True)
+    idem = IdempotentPost(db, request, who.token_id, idempotency_key, sent)
+    if (replay := idem.replay()) is not None:
         return replay
-    if isinstance(body, dict) and "controller" not in body and settings.controller_url:
-        body = {**body, "controller": settings.controller_url}  # the server's controller
+    params = body.model_dump(exclude_none=True)  # null is "not given": the defaults
+    if "controller" not in params and settings.controller_url:
+        params["controller"] = settings.controller_url  # the server's controller
     allowed = allowed_controllers(settings)
-    if isinstance(body, dict) and allowed is not None and "controller" in body:
-        check_controller(body["controller"], "controller", allowed)  # PARCAL_CONTROLLERS
-    wf = svc.create(db, body, who)
+    if allowed is not None and "controller" in params:
+        check_controller(params["controller"], "controller", allowed)  # PARCAL_CONTROLLERS
+    wf = svc.create(db, params, who)
     out = svc.view(db, wf)
     location = f"/workflows/{wf.id}"
-    idempotent_store(
-        db, request, who.token_id, idempotency_key, fingerprint, 202, dumps(out), location
-    )
+    idem.store(202, dumps(out), location)
     db.commit()
     _dispatch(request, wf.id)
     return json_response(out, 202, headers={"Location": location, "Retry-After": "1"})
 
 
-@router.get("/workflows", summary="List workflows")
+@router.get("/workflows", summary="List workflows", response_model=PageOut[sch.WorkflowOut])
 def list_workflows(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
     rows = svc.list_workflows(db, page.after, page.limit)
     return page_response(
@@ -146,7 +129,11 @@ def list_workflows(db: DbSession, who: Viewer, request: Request, page: Paginatio
     )
 
 
-@router.get("/workflows/{workflow_id}", summary="A workflow with every step's state and output")
+@router.get(
+    "/workflows/{workflow_id}",
+    summary="A workflow with every step's state and output",
+    response_model=sch.WorkflowOut,
+)
 def get_workflow(workflow_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.view(db, svc.get(db, workflow_id)))
 
@@ -155,6 +142,7 @@ def get_workflow(workflow_id: PathId, db: DbSession, who: Viewer) -> Response:
     "/workflows/{workflow_id}/resume",
     status_code=202,
     summary="Resume a failed or abandoned workflow from its first unfinished step",
+    response_model=sch.WorkflowOut,
     responses={409: {"description": "running (its runner holds the lease) or finished"}},
 )
 def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) -> Response:
@@ -170,21 +158,20 @@ def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) 
     summary="Approve the validated model of a workflow awaiting approval (deployer)",
     description="The deployer's approval is what lets the workflow deploy: its deploy step "
     "then deploys as this deployer.",
+    response_model=sch.WorkflowOut,
     responses={
         403: {"description": "needs the deployer role"},
         409: {"description": "the workflow does not await approval"},
     },
-    openapi_extra=body_schema({"reason": TEXT}),
 )
 def approve(
     workflow_id: PathId,
     request: Request,
     db: DbSession,
     who: Deployer,
-    body: Annotated[dict[str, Any] | None, Body()] = None,
+    body: sch.WorkflowApprove | None = None,
 ) -> Response:
-    reason = (body or {}).get("reason")
-    wf = svc.approve(db, workflow_id, who, reason if isinstance(reason, str) else None)
+    wf = svc.approve(db, workflow_id, who, body.reason if body is not None else None)
     db.commit()
     _dispatch(request, wf.id)
     return json_response(svc.view(db, wf), 202)

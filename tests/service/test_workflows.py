@@ -397,6 +397,11 @@ def test_http_resource_start_inspect_resume(
         ({"approval": "later"}, "approval"),
         ({"acceptance": {"max_tool_position_rms_mm": -1}}, "acceptance.max_tool_position_rms_mm"),
         ({"colour": "red"}, "colour"),
+        ({"plan": {"calibration_poses": 30, "speed": 1}}, "plan.speed"),
+        ({"plan": [30]}, "plan"),
+        ({"methods": {"self_calibration": "nonlinear", "other": "x"}}, "methods.other"),
+        ({"label": "x" * 201}, "label"),
+        ({"acceptance": {"max_tool_position_rms_mm": "1"}}, "acceptance.max_tool_position_rms_mm"),
     ],
 )
 def test_http_bad_body_names_the_field(
@@ -452,6 +457,9 @@ def test_http_workflow_of_an_operator_waits_for_a_deployers_approval(
     r = c.post(f"/workflows/{wid}/approve", headers=tokens["operator"][1])
     assert r.status_code == 403
     assert _view(db, wid)["status"] == "awaiting-approval"
+    for bad, field in (({"reason": 5}, "reason"), ({"reason": "ok", "by": "me"}, "by")):
+        r = c.post(f"/workflows/{wid}/approve", json=bad, headers=tokens["deployer"][1])
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == field, r.text
     r = c.post(f"/workflows/{wid}/approve", json={"reason": "ok"}, headers=tokens["deployer"][1])
     assert r.status_code == 202, r.text
     assert r.json()["status"] == "queued" and dispatched[-1] == wid
