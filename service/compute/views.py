@@ -27,8 +27,8 @@ from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
 from kinematics.robot import Robot
-from service.common.examples import body_schema, ex
-from service.common.jsonutil import json_response, nan_to_none, require_finite
+from service.common.examples import ex
+from service.common.jsonutil import json_response, nan_to_none
 from service.common.routing import StrictRoute
 from service.common.types import PathId
 from service.compute.pool import (
@@ -38,6 +38,7 @@ from service.compute.pool import (
     PoolFull,
     pool_for,
 )
+from service.compute.schemas import FkIn, FkOut, IkIn, IkOut, WorkspaceIn
 from service.db import Database
 from service.deps import AppSettings, Viewer
 from service.problems import Problem, invalid, not_implemented, unavailable
@@ -142,7 +143,6 @@ def ik_job(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, A
 def workspace_job(robot_json: str, body: dict[str, Any]) -> bytes:
     """In a compute process: the workspace picture (PNG bytes)."""
     ws = _mod("kinematics.workspace")
-    require_finite(body, "")
     kwargs, section_z = _workspace_args(body)
     robot = Robot.from_dict(json.loads(robot_json))
     try:
@@ -158,26 +158,19 @@ def _field_from(msg: str, default: str) -> tuple[str, str]:
 
 
 def fk(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
+    """FK of ``body`` (an :class:`FkIn` as a dict): the shapes that depend on ``robot``
+    (legs, joints per leg) and the poses per request are checked here."""
     fkm = _mod("kinematics.fk")
-    require_finite(body, "")
     mode = body.get("mode", "numerical")
-    if mode not in ("numerical", "sensor"):
-        raise invalid("mode", "must be 'numerical' (from the actuated joints) or 'sensor'")
-    nested = body.get("joint_values")
-    if not isinstance(nested, list) or not nested:
-        raise invalid("joint_values", "required: [pose][leg][dyad] joint values")
+    nested = body["joint_values"]
     if len(nested) > max_poses:
         raise invalid("joint_values", f"{len(nested)} poses; at most {max_poses} per request")
     for p, pose in enumerate(nested):
-        if not isinstance(pose, list) or len(pose) != robot.n_legs:
+        if len(pose) != robot.n_legs:
             raise invalid(f"joint_values[{p}]", f"must list {robot.n_legs} legs")
         for i, leg in enumerate(pose):
             n = robot.leg_sizes[i]
-            if (
-                not isinstance(leg, list)
-                or len(leg) != n
-                or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in leg)
-            ):
+            if len(leg) != n:
                 raise invalid(f"joint_values[{p}][{i}]", f"must be {n} numbers (leg {i + 1})")
     q = robot.flatten_q(nested)
     q = np.atleast_2d(q)
@@ -205,35 +198,9 @@ def fk(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
     }
 
 
-def _is_pose(m: Any) -> bool:
-    return (
-        isinstance(m, list)
-        and len(m) == 4
-        and all(
-            isinstance(row, list)
-            and len(row) == 4
-            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in row)
-            for row in m
-        )
-    )
-
-
-def _ik_poses(body: dict[str, Any]) -> list[Any]:
-    """``T_base_platform``: one 4x4 pose or a non-empty list of them (a ragged one is a 422)."""
-    T = body.get("T_base_platform")
-    if not isinstance(T, list) or not T:
-        raise invalid("T_base_platform", "required: one 4x4 pose or a list of them")
-    if not _is_pose(T):
-        for p, pose in enumerate(T):
-            if not _is_pose(pose):
-                raise invalid(f"T_base_platform[{p}]", "must be a 4x4 matrix of numbers")
-    return T
-
-
 def ik(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
     ikm = _mod("kinematics.ik")
-    require_finite(body, "")
-    T = _ik_poses(body)
+    T = body["T_base_platform"]
     if np.ndim(T) == 3 and len(T) > max_poses:
         raise invalid("T_base_platform", f"{len(T)} poses; at most {max_poses} per request")
     try:
@@ -262,44 +229,6 @@ def _ik_examples() -> dict[str, Any]:
     return {"home": ex("The home pose", {"T_base_platform": [T.tolist()]})}
 
 
-_NUMBERS = {"type": "array", "items": {"type": "number"}}
-_FK_BODY = body_schema(
-    {
-        "joint_values": {
-            "type": "array",
-            "minItems": 1,
-            "items": {"type": "array", "items": _NUMBERS},
-            "description": "[pose][leg][dyad] joint values (rad, mm)",
-        },
-        "mode": {"enum": ["numerical", "sensor"]},
-    },
-    ("joint_values",),
-)
-_ROW4 = {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4}
-_POSE = {"type": "array", "items": _ROW4, "minItems": 4, "maxItems": 4}
-_IK_BODY = body_schema(
-    {
-        "T_base_platform": {
-            "oneOf": [_POSE, {"type": "array", "minItems": 1, "items": _POSE}],
-            "description": "one 4x4 pose or a list of them",
-        }
-    },
-    ("T_base_platform",),
-)
-_WORKSPACE_BODY = body_schema(
-    {
-        "R_base_platform": {
-            "type": "array",
-            "minItems": 3,
-            "maxItems": 3,
-            "items": {**_NUMBERS, "minItems": 3, "maxItems": 3},
-        },
-        "n_samples": {"type": "integer", "minimum": 100, "maximum": 50_000},
-        "seed": {"type": "integer", "minimum": 0, "maximum": 2**31 - 1},
-        "section_z": {**_NUMBERS, "minItems": 1, "maxItems": 8},
-    }
-)
-
 BUSY: dict[int | str, dict[str, Any]] = {
     503: {
         "description": "every compute process is busy, a compute process died, or the "
@@ -315,7 +244,7 @@ for target in ("configurations", "versions"):
             f"/{target}/{{ident}}/fk",
             summary=f"Forward kinematics on a {target[:-1]} (bounded batch)",
             name=f"fk_{target}",
-            openapi_extra=_FK_BODY,
+            response_model=FkOut,
             responses=BUSY,
         )
         def post_fk(
@@ -323,16 +252,17 @@ for target in ("configurations", "versions"):
             request: Request,
             who: Viewer,
             settings: AppSettings,
-            body: Annotated[dict[str, Any], Body(openapi_examples=_fk_examples())],
+            body: Annotated[FkIn, Body(openapi_examples=_fk_examples())],
         ) -> Response:
             doc = _read_robot(request, target, ident)
-            return json_response(_compute(request, "fk", doc, body, settings.max_kinematics_poses))
+            args = (doc, body.model_dump(), settings.max_kinematics_poses)
+            return json_response(_compute(request, "fk", *args))
 
         @router.post(
             f"/{target}/{{ident}}/ik",
             summary=f"Inverse kinematics on a {target[:-1]}: every branch (bounded batch)",
             name=f"ik_{target}",
-            openapi_extra=_IK_BODY,
+            response_model=IkOut,
             responses=BUSY,
         )
         def post_ik(
@@ -340,72 +270,43 @@ for target in ("configurations", "versions"):
             request: Request,
             who: Viewer,
             settings: AppSettings,
-            body: Annotated[dict[str, Any], Body(openapi_examples=_ik_examples())],
+            body: Annotated[IkIn, Body(openapi_examples=_ik_examples())],
         ) -> Response:
-            _ik_poses(body)  # bad input: 422 before a compute process is taken
             doc = _read_robot(request, target, ident)
-            return json_response(_compute(request, "ik", doc, body, settings.max_kinematics_poses))
+            args = (doc, body.model_dump(), settings.max_kinematics_poses)
+            return json_response(_compute(request, "ik", *args))
 
         @router.post(
             f"/{target}/{{ident}}/workspace.png",
             summary=f"Picture of the positioning workspace of a {target[:-1]}",
             name=f"workspace_{target}",
             response_class=Response,
+            response_model=None,
             responses={200: {"content": {"image/png": {"schema": {"type": "string"}}}}, **BUSY},
-            openapi_extra=_WORKSPACE_BODY,
         )
         def post_workspace(
             ident: PathId,
             request: Request,
             who: Viewer,
-            body: Annotated[dict[str, Any], Body(openapi_examples={"default": ex("Defaults", {})})],
+            body: Annotated[WorkspaceIn, Body(openapi_examples={"default": ex("Defaults", {})})],
         ) -> Response:
-            require_finite(body, "")
-            _workspace_args(body)  # bad input: 422 before a compute process is taken
             doc = _read_robot(request, target, ident)
-            return Response(_compute(request, "workspace", doc, body), media_type="image/png")
+            args = (doc, body.model_dump(exclude_none=True))
+            return Response(_compute(request, "workspace", *args), media_type="image/png")
 
     _make()
 
 
-MAX_WORKSPACE_SAMPLES = 50_000
 #: At most this many inside points are drawn in the 3-D view (drawing is most of the time).
 MAX_DRAWN_POINTS = 5_000
 
 
 def _workspace_args(body: dict[str, Any]) -> tuple[dict[str, Any], list[float] | None]:
-    """positioning_workspace keyword arguments and section heights, bounded."""
-    allowed = ("R_base_platform", "n_samples", "seed", "section_z")
-    out: dict[str, Any] = {"n_samples": 20_000}
-    section_z: list[float] | None = None
-    for k, v in body.items():
-        if k not in allowed:
-            raise invalid(k, f"unknown field; known: {', '.join(allowed)}")
-        if k == "R_base_platform":
-            if not (
-                isinstance(v, list)
-                and len(v) == 3
-                and all(
-                    isinstance(row, list)
-                    and len(row) == 3
-                    and all(isinstance(x, int | float) and not isinstance(x, bool) for x in row)
-                    for row in v
-                )
-            ):
-                raise invalid(k, "must be a 3x3 rotation matrix (3 lists of 3 numbers)")
-            out[k] = np.asarray(v, dtype=float)
-        elif k in ("n_samples", "seed"):
-            hi = MAX_WORKSPACE_SAMPLES if k == "n_samples" else 2**31 - 1
-            lo = 100 if k == "n_samples" else 0
-            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-                raise invalid(k, f"must be an integer from {lo} to {hi}")
-            out[k] = v
-        elif k == "section_z":
-            if (
-                not isinstance(v, list)
-                or not 1 <= len(v) <= 8
-                or not all(isinstance(z, int | float) and not isinstance(z, bool) for z in v)
-            ):
-                raise invalid(k, "must be a list of 1 to 8 heights in mm")
-            section_z = [float(z) for z in v]
-    return out, section_z
+    """positioning_workspace keyword arguments and section heights of a :class:`WorkspaceIn`."""
+    out: dict[str, Any] = {"n_samples": body.get("n_samples", 20_000)}
+    if body.get("R_base_platform") is not None:
+        out["R_base_platform"] = np.asarray(body["R_base_platform"], dtype=float)
+    if body.get("seed") is not None:
+        out["seed"] = body["seed"]
+    section_z = body.get("section_z")
+    return out, [float(z) for z in section_z] if section_z else None

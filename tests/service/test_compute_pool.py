@@ -28,23 +28,38 @@ H = {"Authorization": f"Bearer {ADMIN}"}
 SLOW = "tests.service.test_compute_pool:slow_fk"
 
 
+#: What :func:`bad_input_fk` raises, by the first joint value of the request (the route
+#: takes only FK bodies, so the injected computations read their orders from it).
+RAISES = ("calibration", "value-with-field", "value", "bug")
+
+
+def order(x: float) -> dict[str, Any]:
+    """A valid FK body whose first joint value is ``x`` (an order to the injected target)."""
+    return {"joint_values": [[[float(x)]]]}
+
+
+def _order(body: dict[str, Any]) -> float:
+    return float(body["joint_values"][0][0][0])
+
+
 def bad_input_fk(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
     """Runs in a compute process: the input errors the numerics raise."""
     from calibration.api import CalibrationError
 
-    if body["raise"] == "calibration":
+    kind = RAISES[int(_order(body))]
+    if kind == "calibration":
         raise CalibrationError("5 poses are too few", field="sessions")
-    if body["raise"] == "value-with-field":
+    if kind == "value-with-field":
         raise ValueError("joint_values[2][1]: outside the joint limits")
-    if body["raise"] == "value":
+    if kind == "value":
         raise ValueError("the leg cannot reach the platform")
     raise KeyError("a bug")
 
 
 def slow_fk(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
-    """Runs in a compute process: sleep ``body['sleep_s']``, then answer."""
-    time.sleep(float(body["sleep_s"]))
-    return {"slept": body["sleep_s"], "pid": __import__("os").getpid()}
+    """Runs in a compute process: sleep as many seconds as the order says, then answer."""
+    time.sleep(_order(body))
+    return {"slept": _order(body), "pid": __import__("os").getpid()}
 
 
 @dataclass
@@ -95,7 +110,7 @@ def _in_thread(fn: Any) -> tuple[threading.Thread, list[Any]]:
 
 
 def test_slow_compute_does_not_block_a_write_on_sqlite(server: Server) -> None:
-    t, out = _in_thread(lambda: server.post_fk({"sleep_s": 30}))
+    t, out = _in_thread(lambda: server.post_fk(order(30)))
     server.wait_busy(1)  # the computation runs now
     t0 = time.monotonic()
     r = httpx.patch(
@@ -111,9 +126,9 @@ def test_slow_compute_does_not_block_a_write_on_sqlite(server: Server) -> None:
 
 
 def test_full_pool_answers_503_with_retry_after(server: Server) -> None:
-    t, _ = _in_thread(lambda: server.post_fk({"sleep_s": 30}))
+    t, _ = _in_thread(lambda: server.post_fk(order(30)))
     server.wait_busy(1)
-    r = server.post_fk({"sleep_s": 0})
+    r = server.post_fk(order(0))
     assert r.status_code == 503, r.text
     assert r.headers["content-type"].startswith("application/problem+json")
     assert int(r.headers["retry-after"]) >= 1
@@ -133,12 +148,12 @@ def test_time_limit_kills_an_over_long_request(
 
     monkeypatch.setitem(views.TARGETS, "fk", SLOW)
     for srv in _serve(tmp_path, compute_workers=1, compute_timeout_s=600.0):
-        r = srv.post_fk({"sleep_s": 0})  # the process is up and has imported this module
+        r = srv.post_fk(order(0))  # the process is up and has imported this module
         assert r.status_code == 200, r.text
         first = r.json()["pid"]
         srv.app.state.compute_pool.timeout_s = 1.0  # now a short limit
         t0 = time.monotonic()
-        r = srv.post_fk({"sleep_s": 600})
+        r = srv.post_fk(order(600))
         took = time.monotonic() - t0
         assert r.status_code == 504, r.text
         assert "1 s" in r.json()["detail"]
@@ -147,7 +162,7 @@ def test_time_limit_kills_an_over_long_request(
         with pytest.raises(ProcessLookupError):
             __import__("os").kill(first, 0)
         srv.app.state.compute_pool.timeout_s = 600.0  # the fresh process imports this module
-        r = srv.post_fk({"sleep_s": 0})  # a fresh process serves the next request
+        r = srv.post_fk(order(0))  # a fresh process serves the next request
         assert r.status_code == 200 and r.json()["pid"] != first
 
 
@@ -166,8 +181,14 @@ def test_real_routes_through_the_pool(tmp_path: Path) -> None:
             timeout=30.0,
         )
         assert r.status_code == 422  # bounded before a process is taken
-        r = httpx.post(f"{srv.base}/configurations/999999/fk", json={}, headers=H, timeout=30.0)
+        r = httpx.post(
+            f"{srv.base}/configurations/999999/fk", json={"joint_values": q}, headers=H, timeout=30
+        )
         assert r.status_code == 404
+        r = httpx.post(f"{srv.base}/configurations/{srv.cid}/fk", json={}, headers=H, timeout=30)
+        assert r.status_code == 422 and r.json()["errors"] == [
+            {"field": "joint_values", "reason": "required"}
+        ]
 
 
 def test_pool_outlives_the_request_thread_that_started_it() -> None:
@@ -204,11 +225,11 @@ def test_input_errors_in_a_compute_process_are_422_naming_the_field(
             ("value-with-field", "joint_values[2][1]", "outside the joint limits"),
             ("value", "body", "the leg cannot reach the platform"),
         ]:
-            r = srv.post_fk({"raise": kind})
+            r = srv.post_fk(order(RAISES.index(kind)))
             assert r.status_code == 422, r.text  # before: RuntimeError -> 500
             assert r.headers["content-type"].startswith("application/problem+json")
             assert r.json()["errors"] == [{"field": field, "reason": reason}]
-        r = srv.post_fk({"raise": "bug"})  # genuinely unexpected: still a 500 problem
+        r = srv.post_fk(order(RAISES.index("bug")))  # genuinely unexpected: still a 500 problem
         assert r.status_code == 500, r.text
         assert r.headers["content-type"].startswith("application/problem+json")
         assert "KeyError" not in r.text  # the traceback goes to the log, not the client
