@@ -244,18 +244,17 @@ def for_sessions(
 
         if options:
             raise CalibrationError("the nonlinear analysis takes no options", field="options")
-        q = nl._collect_q(robot, sessions)
+        q = nl.joint_values(robot, sessions)
         layout = nl.layout_for(robot)
-        _, Jd = nl.distance_residuals(robot, np.zeros(layout.n_params), q, jacobian=True)
-        assert Jd is not None
         return analyse(
-            Jd,
+            nl.gauge_fixed_jacobian(robot, q),
             layout.names,
             expected_rank=layout.n_params - nl.expected_gauge_dim(robot),
             gauge=(
                 "update orthogonal to the null space of the nominal distance Jacobian "
-                "(base rigid motion; per dyad the motions commuting with its joint); "
-                "scale fixed by the nominal leg-end distances"
+                "(base rigid motion; per dyad the motions commuting with its joint; "
+                "platform rigid motion); leg-end distances identified, scale fixed by "
+                "the nominal perimeter"
             ),
         )
     raise CalibrationError(f"{model!r}: must be integrated or nonlinear", field="model")

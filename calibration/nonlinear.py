@@ -337,7 +337,8 @@ def observable_count(robot: Robot, free_distances: bool = True) -> tuple[int, in
 
 
 # ------------------------------------------------------------------ validation
-def _collect_q(robot: Robot, sessions: Sequence[Session], name: str = "sessions") -> Array:
+def joint_values(robot: Robot, sessions: Sequence[Session], name: str = "sessions") -> Array:
+    """All joint readings of ``sessions`` (P, n_joints), checked (errors name ``name``)."""
     return checks.joint_values(robot, sessions, name, detail=True)
 
 
@@ -494,6 +495,32 @@ def observable_basis(J: Array, expected_rank: int, rank_tol: float) -> tuple[Arr
     return Vt[: max(rank, expected_rank)].T, s, rank
 
 
+def _without_scale(robot: Robot, B: Array, rank: int) -> tuple[Array, int]:
+    """``B``'s first ``rank`` columns without the part of the scale direction they hold.
+
+    No step along the scale (:func:`fix_scale` sets it): the data see the scale only
+    through the nominal model's misfit (not at all where they fit it exactly).
+    """
+    c = B[:, :rank].T @ scale_direction(robot)
+    if np.linalg.norm(c) <= 1e-12:
+        return B, rank
+    return B[:, :rank] @ null_space(c[None, :]), rank - 1
+
+
+def gauge_fixed_jacobian(robot: Robot, q: Array, rank_tol: float = 1e-9) -> Array:
+    """The distance Jacobian at the nominal model (P * pairs, n_params) with the scale
+    fixed as the solver fixes it: what an identifiability analysis should look at."""
+    lay = layout_for(robot, True)
+    _, J = distance_residuals(robot, lay.zeros(), q, jacobian=True)
+    assert J is not None
+    if not has_scale_gauge(robot):
+        return J
+    B, _, rank = observable_basis(J, 0, rank_tol)
+    B, _ = _without_scale(robot, B, rank)
+    out: Array = (J @ B) @ B.T  # J restricted to the solver's subspace
+    return out
+
+
 def _observable_start(
     robot: Robot, q: Array, x0: Array, opt: dict[str, Any]
 ) -> tuple[Array, Array, int]:
@@ -518,12 +545,7 @@ def _observable_start(
         raise CalibrationError("the nominal model gives non-finite leg ends", field="robot")
     B, s, rank = observable_basis(J0, expected, opt["rank_tol"])
     if _free(opt) and has_scale_gauge(robot):
-        # No step along the scale (fix_scale sets it): drop from B the part of the scale
-        # direction the data see (zero where they fit the nominal robot exactly).
-        c = B[:, :rank].T @ scale_direction(robot)
-        if np.linalg.norm(c) > 1e-12:
-            B = B[:, :rank] @ null_space(c[None, :])
-            rank -= 1
+        B, rank = _without_scale(robot, B, rank)
     if rank < expected:
         raise CalibrationError(
             f"the poses excite only {rank} of the {expected} observable parameter "
@@ -798,9 +820,9 @@ def calibrate_nonlinear(
 ) -> CalibrationResult:
     """The ``nonlinear`` method (section 5.3): see the module docstring."""
     opt = _options(dict(options))
-    q = _collect_q(robot, sessions)
+    q = joint_values(robot, sessions)
     val = checks.validation_sessions(opt.pop("validation"))
-    q_val = None if val is None else _collect_q(robot, val, name="options.validation")
+    q_val = None if val is None else joint_values(robot, val, name="options.validation")
     history: list[ProgressEvent] = []
     t0 = time.perf_counter()
     x, diag, per_pose, outliers = identify(robot, q, opt, progress, history)

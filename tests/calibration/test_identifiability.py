@@ -26,14 +26,16 @@ def _setup() -> tuple[Robot, Session, Session]:
     return nom, sc, ee
 
 
-def test_nonlinear_layout_has_39_of_63() -> None:
+def test_nonlinear_layout_has_41_of_72() -> None:
+    """Leg-end distances identified (9 platform-point errors): 6 base + 18 dyad + 6
+    platform rigid-motion directions and the scale (fixed by the perimeter) unseen."""
     nom, sc, _ = _setup()
     rep = idf.for_sessions(nom, [sc], "nonlinear")
-    assert (rep.n_parameters, rep.rank, rep.expected_rank) == (63, 39, 39)
+    assert (rep.n_parameters, rep.rank, rep.expected_rank) == (72, 41, 41)
     assert rep.consistent
-    assert len(rep.base) == 39 and len(rep.null_space) == 24 and len(rep.regrouped) == 24
+    assert len(rep.base) == 41 and len(rep.null_space) == 31 and len(rep.regrouped) == 31
     # a clear gap: structural zeros at rounding level, genuine directions far above
-    assert rep.singular_values[38] > 1e-6 and rep.singular_values[39] < 1e-12
+    assert rep.singular_values[40] > 1e-6 and rep.singular_values[41] < 1e-12
 
 
 def test_integrated_layout_has_54_of_84_and_the_scale_needs_the_cmm() -> None:

@@ -63,7 +63,7 @@ def test_identifiability(files: dict[str, Path]) -> None:
     r = runner.invoke(
         app, ["identifiability", str(files["robot"]), str(files["session"]), "--model", "nonlinear"]
     )
-    assert r.exit_code == 0 and "39 of 63" in r.output
+    assert r.exit_code == 0 and "41 of 72" in r.output
 
 
 @pytest.mark.parametrize("criterion", [None, pytest.param("D", marks=pytest.mark.extended)])
