@@ -15,9 +15,9 @@ into the workers, following :mod:`workers.app`:
   task retries with exponential backoff and jitter, up to :data:`MAX_RETRIES`
   times; the last retry records ``failed`` with the reason. There is one
   deployment task, ``parcal.run_deployment``: the API's Celery dispatch
-  (:func:`send_deployment`, also behind ``workers.app.send_deploy``) sends it,
-  and the broker-less worker (:class:`ThreadRunner` in the embedded worker
-  process, :func:`deploy_with_retries`) runs the same retries in its thread;
+  (``workers.app.send_deploy``) sends it, and the broker-less worker
+  (:class:`ThreadRunner` in the embedded worker process,
+  :func:`deploy_with_retries`) runs the same retries in its threads;
 * every Celery worker also sweeps for pending or abandoned records (at start
   and then every ``reconcile_interval_seconds``) and re-sends them, so a lost
   message delays a deployment but never loses it; a record waiting out its
@@ -26,8 +26,9 @@ into the workers, following :mod:`workers.app`:
   record stays ``pending`` and the sweep sends it later.
 
 Without a broker (``parcal serve``'s embedded mode) the API only stores the
-record (:func:`left_to_worker`); the embedded worker process sweeps for pending
-records and runs them. The API process never opens a controller bus.
+record (:func:`left_to_worker`) and wakes the embedded worker process, which
+sweeps for pending records each round (:meth:`ThreadRunner.sweep`) and runs
+them. The API process never opens a controller bus.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from service.db import Database, utcnow
 from service.deployments import service as dsvc
 from service.deployments.models import Collection, Deployment
 from workers.app import RUN_DEPLOYMENT, app, database, owner_name
+from workers.app import send_deploy as send_deployment
 from workers.settings import WorkerSettings
 
 log = logging.getLogger("parcal.workers")
@@ -200,10 +202,6 @@ def run_collection_task(self: Any, collection_id: int) -> str:
     return status
 
 
-def send_deployment(deployment_id: int) -> None:
-    app.send_task(RUN_DEPLOYMENT, args=[deployment_id])
-
-
 def send_collection(collection_id: int) -> None:
     app.send_task(RUN_COLLECTION, args=[collection_id])
 
@@ -255,16 +253,21 @@ class ThreadRunner:
     """Runs deployments and collections in daemon threads of a worker process (no broker),
     with the Celery task's retries and backoff (:func:`deploy_with_retries`).
 
-    The embedded worker process (:mod:`workers.embedded`) feeds it from :func:`sweep`;
-    the API process never runs one (:func:`attach_dispatcher`).
+    The embedded worker process (:mod:`workers.embedded`) calls :meth:`sweep` each
+    round; a record that a thread here is already running (or retrying) is not
+    started twice. The API process never runs one (:func:`attach_dispatcher`).
     """
 
     def __init__(self, db: Database, gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway):
         self.db = db
         self.gateway_factory = gateway_factory
-        self.threads: list[threading.Thread] = []
+        self.threads: dict[tuple[str, int], threading.Thread] = {}
 
     def _start(self, fn: Callable[..., str], ident: int, what: str) -> None:
+        self.threads = {k: t for k, t in self.threads.items() if t.is_alive()}
+        if (what, ident) in self.threads:
+            return
+
         def body() -> None:
             try:
                 fn(self.db, ident, self.gateway_factory)
@@ -272,7 +275,7 @@ class ThreadRunner:
                 log.exception("%s %s: runner failed", what, ident)
 
         t = threading.Thread(target=body, name=f"parcal-{what}-{ident}", daemon=True)
-        self.threads = [x for x in self.threads if x.is_alive()] + [t]
+        self.threads[what, ident] = t
         t.start()
 
     def deployment(self, deployment_id: int) -> None:
@@ -281,8 +284,13 @@ class ThreadRunner:
     def collection(self, collection_id: int) -> None:
         self._start(collect_with_retries, collection_id, "collection")
 
+    def sweep(self, cfg: WorkerSettings | None = None) -> dict[str, list[int]]:
+        """Start every deployment and collection claimable now, however new (the
+        records are the queue), except those waiting out a retry's backoff."""
+        return sweep(self.db, self.deployment, self.collection, respect_backoff=True, cfg=cfg)
+
     def join(self, timeout: float = 30.0) -> None:
-        for t in list(self.threads):
+        for t in list(self.threads.values()):
             t.join(timeout)
 
 
@@ -296,18 +304,17 @@ def left_to_worker(ident: int) -> None:
 
 
 def attach_dispatcher(app_: Any, settings: Any) -> None:
-    """Set ``app.state.dispatch_collection`` (and ``dispatch_deployment`` unless set).
+    """Set ``app.state.dispatch_deployment`` and ``dispatch_collection``.
 
     With ``PARCAL_BROKER_URL``: Celery messages to the workers. Without:
     :func:`left_to_worker`; the record stays ``pending`` in the database until
     a worker process's :func:`sweep` runs it (long work never runs in the API).
     """
-    keep = getattr(app_.state, "dispatch_deployment", None)  # workers.embedded's, if set
     if WorkerSettings().broker_url:
-        app_.state.dispatch_deployment = keep or send_deployment
+        app_.state.dispatch_deployment = send_deployment
         app_.state.dispatch_collection = send_collection
         return
-    app_.state.dispatch_deployment = keep or left_to_worker
+    app_.state.dispatch_deployment = left_to_worker
     app_.state.dispatch_collection = left_to_worker
 
 
@@ -356,5 +363,6 @@ def deploy(
     the record. ``gateway`` is a plain ``(controller, robot) -> Gateway`` maker.
     """
     from service.deployments.service import open_gateway, plain_factory
+
     factory = open_gateway if gateway is None else plain_factory(gateway)
     return deploy_with_retries(db, deployment_id, factory)

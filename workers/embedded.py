@@ -13,6 +13,10 @@ claims it with the same atomic UPDATE as the Celery task
 advances the oldest runnable workflow by one step
 (:func:`workers.workflow_tasks.advance_workflow`: queued, or its lease
 expired because its worker died), so workflows never run in the API process.
+So are the ``deployments`` and ``collections`` tables: every round the worker
+starts each pending record in a thread of its own
+(:meth:`workers.deploy_tasks.ThreadRunner.sweep`, with the Celery task's
+retries), so the API process never opens a controller bus.
 
 ``parcal serve`` starts it as a supervised child process (restarted when it
 dies; it exits when its parent does), so the API stays responsive while a job
@@ -31,6 +35,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import and_, exists, or_, select
@@ -71,22 +76,19 @@ def run(
     parent_pid: int | None = None,
     wake_fd: int | None = None,
 ) -> None:
-    """Poll, claim and execute jobs and workflow steps until ``stop`` is set (or the parent
-    process is gone).
+    """Poll, claim and execute jobs, workflow steps, deployments and collections until
+    ``stop`` is set (or the parent process is gone).
 
-    ``wake_fd``: a pipe the parent writes a byte to for every new job or workflow
-    (``parcal serve``), so an idle worker starts at once instead of at its next
-    poll; its end of file means the parent is gone.
+    ``wake_fd``: a pipe the parent writes a byte to for every new job, workflow,
+    deployment or collection (``parcal serve``), so an idle worker starts at once
+    instead of at its next poll; its end of file means the parent is gone.
     """
     from service.jobs.runner import execute
-    from service.workflows.engine import next_runnable
-    from workers.deploy_tasks import deploy
     from workers.reconciler import reconcile
     from workers.scheduler import run_due
-    from workers.workflow_tasks import advance_workflow
 
     next_reconcile = 0.0
-    runner = _gateway_runner(db)
+    gateway = _gateway_runner(db)
     while not stop.is_set():
         if parent_pid is not None and os.getppid() != parent_pid:
             log.warning("embedded worker: parent %s is gone, exiting", parent_pid)
@@ -95,20 +97,14 @@ def run(
             if time.monotonic() >= next_reconcile:
                 reconcile(db, cfg, None)
                 run_due(db, cfg, None)
-                if runner is not None:  # deployments / collections left pending (auto-deploy)
-                    from workers.deploy_tasks import sweep
-
-                    sweep(db, runner.deployment, runner.collection, cfg.requeue_after_seconds)
                 next_reconcile = time.monotonic() + cfg.reconcile_interval_seconds
+            if gateway is not None:  # each round: the pending deployments and collections
+                gateway.sweep(cfg)
             job_id = next_job(db)
-            if job_id is None and (wid := next_runnable(db)) is not None:
-                # the deploy step's deployment is pushed here, like the other steps' work
-                advance_workflow(db, wid, lambda dep_id: deploy(db, dep_id))
+            if job_id is None and _advance_a_workflow(db):
                 continue
             if job_id is None:
-                if wake_fd is None:
-                    stop.wait(cfg.poll_interval_seconds)
-                elif not _wait_for_wake(wake_fd, cfg.poll_interval_seconds):
+                if not _idle(stop, cfg, wake_fd):
                     log.warning("embedded worker: the parent closed the wake pipe, exiting")
                     return
                 continue
@@ -117,6 +113,30 @@ def run(
         except Exception:  # database briefly gone: wait and try again
             log.exception("embedded worker round failed")
             stop.wait(1.0)
+
+
+def _advance_a_workflow(db: Database) -> bool:
+    """Advance the oldest runnable workflow by one step; False if none is runnable.
+
+    The deploy step's deployment is pushed here, like the other steps' work.
+    """
+    from service.workflows.engine import next_runnable
+    from workers.deploy_tasks import deploy
+    from workers.workflow_tasks import advance_workflow
+
+    wid = next_runnable(db)
+    if wid is None:
+        return False
+    advance_workflow(db, wid, lambda dep_id: deploy(db, dep_id))
+    return True
+
+
+def _idle(stop: threading.Event, cfg: WorkerSettings, wake_fd: int | None) -> bool:
+    """Wait one poll period, or until woken; False when the parent closed the wake pipe."""
+    if wake_fd is None:
+        stop.wait(cfg.poll_interval_seconds)
+        return True
+    return _wait_for_wake(wake_fd, cfg.poll_interval_seconds)
 
 
 def _wait_for_wake(fd: int, timeout: float) -> bool:
@@ -257,41 +277,30 @@ def worker_command(settings: Any) -> list[str]:
 
 
 def attach_dispatcher(app: Any, settings: Any) -> None:
-    """Set ``app.state.dispatch_job``: Celery send with a broker, else a dispatch record only."""
+    """Set the API's dispatch hooks: Celery sends with a broker, else records only.
+
+    Without a broker the ``jobs`` (a dispatch record), ``workflows``,
+    ``deployments`` and ``collections`` tables are the queue: the embedded
+    worker process polls them (:func:`attach` adds the wake-ups). Either way the
+    API process runs none of that work itself and never opens a controller bus.
+    """
+    from workers.deploy_tasks import attach_dispatcher as attach_gateway_dispatcher
     from workers.reconciler import record_dispatch
 
     db: Database = app.state.db
     if WorkerSettings().broker_url:
-        from workers.app import send_deploy, send_job
+        from workers.app import send_job, send_workflow
 
         def dispatch(job_id: int) -> None:
             record_dispatch(db, job_id)
             send_job(job_id)
 
         app.state.dispatch_job = dispatch
-        app.state.dispatch_deployment = lambda dep_id: send_deploy(dep_id)
-        from workers.app import send_workflow
-
         app.state.dispatch_workflow = send_workflow
     else:
         app.state.dispatch_job = lambda job_id: record_dispatch(db, job_id)
-        # the workflows table is the queue: the embedded worker polls it (woken by attach)
         app.state.dispatch_workflow = lambda workflow_id: None
-        app.state.dispatch_deployment = lambda dep_id: threading.Thread(
-            target=_deploy_in_thread, args=(db, dep_id), daemon=True
-        ).start()
-    from workers.deploy_tasks import attach_dispatcher as attach_gateway_dispatcher
-
-    attach_gateway_dispatcher(app, settings)  # collection jobs; sweeps pending records
-
-
-def _deploy_in_thread(db: Database, deployment_id: int) -> None:
-    from workers.deploy_tasks import deploy
-
-    try:
-        deploy(db, deployment_id)
-    except Exception:
-        log.exception("deployment %s failed", deployment_id)
+    attach_gateway_dispatcher(app, settings)  # deployments and collections
 
 
 def attach(app: Any, settings: Any) -> None:
@@ -305,15 +314,20 @@ def attach(app: Any, settings: Any) -> None:
     embedded = not WorkerSettings().broker_url
     sup = Supervisor(worker_command(settings), 1, env, wake=embedded).start()
     app.state.worker_supervisor = sup
-    if embedded:
-        record = app.state.dispatch_job
-
-        def dispatch(job_id: int) -> None:
-            record(job_id)
-            sup.wake()
-
-        app.state.dispatch_job = dispatch
+    if embedded:  # the records are stored: wake the worker so it takes them now
+        for hook in ("dispatch_job", "dispatch_deployment", "dispatch_collection"):
+            setattr(app.state, hook, _and_wake(getattr(app.state, hook), sup))
         app.state.dispatch_workflow = lambda workflow_id: sup.wake()
+
+
+def _and_wake(dispatch: Callable[[int], Any], sup: Supervisor) -> Callable[[int], None]:
+    """``dispatch`` (it records the id), then a wake byte to the worker children."""
+
+    def dispatch_and_wake(ident: int) -> None:
+        dispatch(ident)
+        sup.wake()
+
+    return dispatch_and_wake
 
 
 if __name__ == "__main__":

@@ -64,6 +64,28 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _robot_over_http(w: World, base: str, name: str) -> tuple[int, int]:
+    """Once the API at ``base`` is up: robot ``name`` and a session of it (config, session ids)."""
+    from kinematics.examples import thesis_robot_document
+
+    def up() -> bool:
+        try:
+            return httpx.get(f"{base}/health/live", timeout=5).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    w.wait(up, 120, "parcal serve listening")
+    h = {"Authorization": f"Bearer {ADMIN}"}
+    robot = {"name": name, "robot": thesis_robot_document()}
+    r = httpx.post(f"{base}/robots", json=robot, headers=h, timeout=30.0)
+    assert r.status_code == 201, r.text
+    cid = int(r.json()["configuration"]["id"])
+    sessions = f"{base}/configurations/{cid}/sessions"
+    r = httpx.post(sessions, json=session_document(), headers=h, timeout=30.0)
+    assert r.status_code == 201, r.text
+    return cid, int(r.json()["id"])
+
+
 def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     sqlite_world: World, tmp_path: Path
 ) -> None:
@@ -75,29 +97,7 @@ def test_parcal_serve_runs_api_and_worker_and_survives_worker_sigkill(
     )
     base = f"http://127.0.0.1:{port}"
     h = {"Authorization": f"Bearer {ADMIN}"}
-
-    def up() -> bool:
-        try:
-            return httpx.get(f"{base}/health/live", timeout=5).status_code == 200
-        except httpx.HTTPError:
-            return False
-
-    w.wait(up, 120, "parcal serve listening")
-    from kinematics.examples import thesis_robot_document
-
-    r = httpx.post(
-        f"{base}/robots",
-        json={"name": "serve-r", "robot": thesis_robot_document()},
-        headers=h,
-        timeout=30.0,
-    )
-    assert r.status_code == 201, r.text
-    cid = r.json()["configuration"]["id"]
-    r = httpx.post(
-        f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h, timeout=30.0
-    )
-    assert r.status_code == 201, r.text
-    sid = r.json()["id"]
+    cid, sid = _robot_over_http(w, base, "serve-r")
     body = {
         "configuration_id": cid,
         "session_ids": [sid],
@@ -146,27 +146,7 @@ def test_production_topology_serve_no_worker_celery_redis_postgresql(
     w.wait(lambda: b" ready." in log.read_bytes(), 60, "the Celery worker ready")
     base = f"http://127.0.0.1:{port}"
     h = {"Authorization": f"Bearer {ADMIN}"}
-
-    def up() -> bool:
-        try:
-            return httpx.get(f"{base}/health/live", timeout=5).status_code == 200
-        except httpx.HTTPError:
-            return False
-
-    w.wait(up, 120, "parcal serve listening")
-    from kinematics.examples import thesis_robot_document
-
-    r = httpx.post(
-        f"{base}/robots",
-        json={"name": "prod-r", "robot": thesis_robot_document()},
-        headers=h,
-        timeout=30.0,
-    )
-    cid = r.json()["configuration"]["id"]
-    r = httpx.post(
-        f"{base}/configurations/{cid}/sessions", json=session_document(), headers=h, timeout=30.0
-    )
-    sid = r.json()["id"]
+    cid, sid = _robot_over_http(w, base, "prod-r")
     body = {"configuration_id": cid, "session_ids": [sid], "method": "linear-distance"}
     t0 = time.monotonic()
     r = httpx.post(f"{base}/jobs", json=body, headers=h, timeout=30.0)
@@ -190,3 +170,87 @@ def test_production_topology_serve_no_worker_celery_redis_postgresql(
         assert d is not None and d.dispatch_count == 1  # sent once by the API
     r = httpx.get(f"{base}/jobs/{job_id}", headers=h, timeout=30.0)
     assert r.json()["result_version"] == "v1"
+
+
+_SERVE_DEPLOY_SCRIPT = """
+import json, sys, threading, time
+from fastapi.testclient import TestClient
+from service.app import create_app
+from service.db import upgrade
+from service.settings import Settings
+from workers.embedded import attach
+
+settings = Settings(data_dir=sys.argv[1], bootstrap_token=sys.argv[2], log_level="WARNING")
+upgrade(settings)
+app = create_app(settings)
+attach(app, settings)  # what parcal serve does: the dispatcher and the worker child
+h = {"Authorization": "Bearer " + sys.argv[2]}
+robot, true_robot, controller = json.loads(sys.argv[3]), json.loads(sys.argv[4]), sys.argv[5]
+with TestClient(app) as c:
+    r = c.post("/robots", json={"name": "emb-deploy", "robot": robot}, headers=h)
+    assert r.status_code == 201, r.text
+    cid = r.json()["configuration"]["id"]
+    r = c.post(f"/configurations/{cid}/versions", json={"robot": true_robot}, headers=h)
+    assert r.status_code == 201, r.text
+    body = {"version": "v1", "controller": controller}
+    r = c.post(f"/configurations/{cid}/deployments", json=body, headers=h)
+    assert r.status_code == 202, r.text
+    threads_after_post = sorted(t.name for t in threading.enumerate())
+    t_end = time.monotonic() + 180  # a hang guard for a loaded host
+    while (d := c.get(r.headers["location"], headers=h).json())["status"] in ("pending", "pushing"):
+        assert time.monotonic() < t_end, d
+        time.sleep(0.2)
+print(json.dumps({
+    "deployment": d,
+    "transport": "devices.powercube.transport" in sys.modules,
+    "devices": sorted(m for m in sys.modules if m.startswith("devices.")),
+    "threads": threads_after_post + sorted(t.name for t in threading.enumerate()),
+    "worker_pids": app.state.worker_supervisor.pids(),
+}))
+"""
+
+
+def test_serve_leaves_a_deployment_to_the_embedded_worker_process(tmp_path: Path) -> None:
+    """``parcal serve``'s hooks without a broker: the API stores the deployment and wakes the
+    worker child, which pushes it. The API process never imports the CAN transport nor
+    starts a deployment thread; the worker polls only every 600 s, so the wake started it."""
+    import json
+    import tempfile
+
+    from clients.api.demo import controller_sim
+    from devices.powercube.sim import thesis_true_robot
+    from kinematics.examples import thesis_robot, thesis_robot_document
+    from tests.workers.conftest import ROOT
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
+    env["PYTHONPATH"] = str(ROOT)
+    env["PARCAL_POLL_INTERVAL_SECONDS"] = "600"
+    env["PARCAL_RECONCILE_INTERVAL_SECONDS"] = "600"
+    env["PARCAL_DEPLOY_DEADLINE_S"] = "120"  # deployed, not failed, on a loaded host
+    with tempfile.TemporaryDirectory(prefix="pck-") as d, controller_sim(Path(d) / "c.sock") as sim:
+        env["PARCAL_CONTROLLERS"] = sim.bus_spec
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                _SERVE_DEPLOY_SCRIPT,
+                str(tmp_path),
+                "pcl_serve-deploy-test-admin-token-0123456789",
+                json.dumps(thesis_robot_document()),
+                json.dumps(thesis_true_robot(thesis_robot()).to_dict()),
+                sim.bus_spec,
+            ],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=400,
+        )
+        assert out.returncode == 0, out.stderr[-4000:]
+        got = json.loads(out.stdout.strip().splitlines()[-1])
+        dep = got["deployment"]
+        assert dep["status"] == "deployed", dep
+        assert dep["active_hash"] == dep["model_hash"] == sim.active_hash()
+    assert len(got["worker_pids"]) == 1
+    assert got["transport"] is False, got["devices"]
+    assert not [t for t in got["threads"] if "deploy" in t or "lease" in t], got["threads"]

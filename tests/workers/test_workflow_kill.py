@@ -10,9 +10,10 @@ the lease (2 s) has expired and finishes it. Every step's effect happens once:
 one set of three sessions, one version per job, one deployment, verified on
 the controller.
 
-The last test builds the API in a fresh interpreter and checks that it never
-imports the CAN transport (``devices.powercube.transport``) and starts no
-workflow thread, with and without a broker.
+The last test builds the API in a fresh interpreter, starts a workflow and a
+deployment through it, and checks that it never imports the CAN transport
+(``devices.powercube.transport``) and starts no workflow or deployment thread,
+with and without a broker.
 """
 
 from __future__ import annotations
@@ -201,17 +202,26 @@ h = {"Authorization": "Bearer " + sys.argv[2]}
 with TestClient(app) as c:  # the lifespan hands unfinished workflows to the workers
     r = c.post("/robots", json={"name": "api-only", "robot": json.loads(sys.argv[3])}, headers=h)
     assert r.status_code == 201, r.text
+    cid = r.json()["configuration"]["id"]
     body = {"robot_id": r.json()["id"], "assembly": json.loads(sys.argv[4]),
             "controller": "hub:///nonexistent/parcal.sock"}
     r = c.post("/workflows/reconfigure", json=body, headers=h)
     assert r.status_code == 202, r.text
     wid = r.json()["id"]
     status = c.get(f"/workflows/{wid}", headers=h).json()["status"]
+    r = c.post(f"/configurations/{cid}/versions", json={"robot": json.loads(sys.argv[3])},
+               headers=h)
+    assert r.status_code == 201, r.text
+    r = c.post(f"/configurations/{cid}/deployments", headers=h,
+               json={"version": "v1", "controller": "hub:///nonexistent/parcal.sock"})
+    assert r.status_code == 202, r.text
+    deployment = c.get(r.headers["location"], headers=h).json()["status"]
 print(json.dumps({
     "transport": "devices.powercube.transport" in sys.modules,
     "devices": sorted(m for m in sys.modules if m.startswith("devices.")),
     "threads": sorted(t.name for t in threading.enumerate()),
     "status": status,
+    "deployment": deployment,
 }))
 """
 
@@ -247,8 +257,10 @@ def test_api_process_never_imports_the_can_transport(tmp_path: Path, broker: str
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got["status"] == "queued"  # the API stored it; only a worker runs it
+    assert got["deployment"] == "pending"  # the same for a deployment
     assert got["transport"] is False, got["devices"]
-    assert not [t for t in got["threads"] if "workflow" in t], got["threads"]
+    busy = [t for t in got["threads"] if "workflow" in t or "deploy" in t or "lease" in t]
+    assert not busy, got["threads"]
     if broker:
         import redis
 
