@@ -37,10 +37,6 @@ ALLOWED: dict[str, str] = {
     # TODO(issue 12): owned elsewhere (other engineers' files; their owners split them)
     "devices/powercube/gateway.py::Gateway._push": OWNED_ELSEWHERE,
     "service/app.py::create_app": OWNED_ELSEWHERE,
-    "service/deployments/service.py::run_deployment": OWNED_ELSEWHERE,
-    "service/deployments/service.py::run_collection": OWNED_ELSEWHERE,
-    "service/jobs/runner.py::execute": OWNED_ELSEWHERE,
-    "service/schedules/service.py::create_schedule": OWNED_ELSEWHERE,
 }
 
 

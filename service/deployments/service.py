@@ -39,6 +39,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 from urllib.parse import urlsplit
 
@@ -665,6 +666,118 @@ TOOL_BEFORE_SHARE = 0.05
 FINISH_SHARE = 0.05
 
 
+class _Run:
+    """A deployment or collection this worker claimed: its lease, heartbeat and outcome.
+
+    :meth:`guard` turns what its gateway part raises into the run's outcome, the
+    same way for both kinds of record: a lost lease stops the run (:attr:`stopped`,
+    nothing written), a bad controller address or a failure is ``failed`` with a
+    reason, and with ``final=False`` a transient failure releases the claim and
+    raises :class:`DeploymentRetry`.
+    """
+
+    def __init__(
+        self,
+        session_factory: SessionFactory,
+        table: Any,
+        row_id: int,
+        busy: str,
+        owner: str | None,
+        lease_seconds: float | None,
+    ) -> None:
+        self.session_factory, self.table = session_factory, table
+        self.row_id, self.busy = row_id, busy
+        self.owner = owner or default_owner()
+        self.lease = deploy_lease() if lease_seconds is None else float(lease_seconds)
+        self.claimed_at = time.monotonic()
+        self.controller = ""
+        self.status, self.detail = "failed", ""
+        self.stopped: str | None = None  # the record's status when this worker stopped
+        self.hb: Heartbeat | None = None
+
+    @property
+    def what(self) -> str:
+        """``deployment 7`` / ``collection 7``."""
+        return f"{self.table.__tablename__[:-1]} {self.row_id}"
+
+    @contextmanager
+    def claimed(self) -> Iterator[tuple[Session, Any, bool]]:
+        """One transaction: the claim, then ``(session, row, taken)`` for reading the row."""
+        with self.session_factory() as s, s.begin():
+            taken = _claim(s, self.table, self.row_id, self.busy, self.owner, self.lease)
+            row = s.get(self.table, self.row_id)
+            if row is None:
+                raise LookupError(f"{self.what} does not exist")
+            yield s, row, taken
+
+    def heartbeat(self, controller: str, interval: float | None) -> Heartbeat:
+        """The lease's :class:`Heartbeat` for the run on ``controller`` (entered by the caller)."""
+        self.controller = controller
+        self.hb = Heartbeat(
+            self.session_factory,
+            self.table,
+            self.row_id,
+            self.busy,
+            self.owner,
+            self.lease,
+            claimed_at=self.claimed_at,
+            interval=interval,
+        )
+        return self.hb
+
+    @contextmanager
+    def guard(self, final: bool, failed: str) -> Iterator[None]:
+        """Record what the block raises as the outcome (``failed``: the reason's prefix)."""
+        assert self.hb is not None
+        try:
+            yield
+        except LeaseLost as exc:
+            self.stopped = _lease_lost(self.session_factory, self.table, self.row_id, exc)
+        except Problem as exc:
+            self.status, self.detail = "failed", f"controller: {exc.detail}"
+        except Exception as exc:
+            if self.hb.lost.is_set():  # the failure came after the lease was lost: not ours
+                self.stopped = _lease_lost(self.session_factory, self.table, self.row_id, exc)
+            elif not final and _transient(exc):
+                self.retry_later(str(exc), exc)
+            elif _connection_error(exc):  # one message for the API user; the reason in the log
+                self.status, self.detail = "failed", unreachable(self.what, self.controller, exc)
+            else:
+                self.status, self.detail = "failed", f"{failed}: {exc}"
+
+    def retry_later(self, reason: str, cause: BaseException | None = None) -> None:
+        """Release the claim (``pending`` again) and raise :class:`DeploymentRetry`."""
+        _release(self.session_factory, self.table, self.row_id, self.owner)
+        raise DeploymentRetry(f"{self.what}: {self.controller}: {reason}") from cause
+
+
+@dataclass
+class _DeploymentInputs:
+    model: Robot
+    layout: Robot
+    label: str
+    transfer_id: int
+    controller: str
+    config_id: int
+    version_id: int
+
+
+def _deployment_inputs(s: Session, d: Deployment) -> _DeploymentInputs:
+    v = s.get(ModelVersion, d.version_id)
+    assert v is not None
+    cfg = s.get(Configuration, v.configuration_id)
+    assert cfg is not None
+    return _DeploymentInputs(
+        model=Robot.from_dict(json.loads(v.robot_json)),
+        layout=configuration_robot(cfg),
+        label=d.version_label or version_label(v),
+        transfer_id=int(d.transfer_id if d.transfer_id is not None else d.id) & 0xFFFFFFFF,
+        controller=d.controller,
+        config_id=v.configuration_id,
+        version_id=v.id,
+    )
+
+
 def run_deployment(
     session_factory: SessionFactory,
     deployment_id: int,
@@ -704,107 +817,98 @@ def run_deployment(
     LookupError
         If the deployment does not exist.
     """
-    owner = owner or default_owner()
+    run = _Run(session_factory, Deployment, deployment_id, "pushing", owner, lease_seconds)
     budget = deploy_deadline() if deadline_s is None else float(deadline_s)
     if not (budget > 0 and math.isfinite(budget)):
         raise ValueError(f"deadline_s: {budget} is not a positive time")
     # The deadline counts from here: claiming, opening the gateway and writing the outcome
     # are part of the run (a share is kept for the outcome write).
-    lease = deploy_lease() if lease_seconds is None else float(lease_seconds)
-    claimed_at = time.monotonic()
-    until = claimed_at + budget - min(0.5, FINISH_SHARE * budget)
-    with session_factory() as s, s.begin():
-        taken = _claim(s, Deployment, deployment_id, "pushing", owner, lease)
-        d = s.get(Deployment, deployment_id)
-        if d is None:
-            raise LookupError(f"deployment {deployment_id} does not exist")
+    until = run.claimed_at + budget - min(0.5, FINISH_SHARE * budget)
+    with run.claimed() as (s, d, taken):
         if not taken:
-            return d.status
-        v = s.get(ModelVersion, d.version_id)
-        assert v is not None
-        cfg = s.get(Configuration, v.configuration_id)
-        assert cfg is not None
-        model = Robot.from_dict(json.loads(v.robot_json))
-        layout = configuration_robot(cfg)
-        label = d.version_label or version_label(v)
-        transfer_id = (
-            int(d.transfer_id if d.transfer_id is not None else deployment_id) & 0xFFFFFFFF
-        )
-        controller = d.controller
-        config_id, vid = v.configuration_id, v.id
-
-    fields: dict[str, Any] = {"version_label": label, "transfer_id": transfer_id}
-    outcome: dict[str, Any] = {}
-    not_verified: str | None = None
-    hb = Heartbeat(
-        session_factory,
-        Deployment,
-        deployment_id,
-        "pushing",
-        owner,
-        lease,
-        claimed_at=claimed_at,
-        interval=heartbeat_s,
-    )
-    try:
-        check_controller(controller)
-        with hb, gateway_factory(controller, layout) as gw, _deadline_until(gw, until):
+            return str(d.status)
+        inp = _deployment_inputs(s, d)
+    push = _Push({"version_label": inp.label, "transfer_id": inp.transfer_id})
+    hb = run.heartbeat(inp.controller, heartbeat_s)
+    with run.guard(final, f"could not push to {inp.controller}"):
+        check_controller(inp.controller)
+        with hb, gateway_factory(inp.controller, inp.layout) as gw, _deadline_until(gw, until):
             _fence_gateway(gw, hb)
-            before = gw.query_active()
-            fields["previous_hash"] = before.hash
-            try:
-                with gateway_deadline(gw, TOOL_BEFORE_SHARE * budget):
-                    tool_before: Array | None = gw.query_tool()
-            except Exception as exc:  # the tool pose is a check, not a precondition
-                tool_before, outcome["tool_before_error"] = None, str(exc)
-            hb.check()
-            out = gw.push_model(model, label, transfer_id=transfer_id, retries=push_retries)
-            outcome.update(
-                {k: out.to_dict()[k] for k in ("elapsed_s", "rounds", "bytes_sent", "detail")}
-            )
-            fields.update(
-                attempts=out.attempts, nack_reason=out.nack_reason, model_hash=out.model_hash
-            )
-            status = {"verified": "deployed", "rejected": "rejected"}.get(out.status, "failed")
-            active = out.active_hash
-            if out.status != "verified":
-                try:  # the controller's active model after a refusal (the previous one)
-                    active = gw.query_active().hash
-                except Exception as exc:
-                    outcome["active_query_error"] = str(exc)
-            fields["active_hash"] = active
-            detail = (
-                out.detail
-                if out.status == "verified"
-                else (f"{out.nack_reason}: {out.detail}" if out.nack_reason else out.detail)
-            )
-            if status == "deployed":
-                try:
-                    outcome.update(_tool_check(gw, model, tool_before))
-                except Exception as exc:
-                    outcome["tool_check_error"] = str(exc)
-            elif status == "failed":
-                not_verified = detail
-    except LeaseLost as exc:
-        return _lease_lost(session_factory, Deployment, deployment_id, exc)
-    except Problem as exc:
-        status, detail = "failed", f"controller: {exc.detail}"
-    except Exception as exc:
-        if hb.lost.is_set():  # the failure came after the lease was lost: not ours to record
-            return _lease_lost(session_factory, Deployment, deployment_id, exc)
-        if not final and _transient(exc):
-            _release(session_factory, Deployment, deployment_id, owner)
-            raise DeploymentRetry(f"deployment {deployment_id}: {controller}: {exc}") from exc
-        if _connection_error(exc):  # one message for the API user; the reason in the log
-            status, detail = "failed", unreachable(f"deployment {deployment_id}", controller, exc)
-        else:
-            status, detail = "failed", f"could not push to {controller}: {exc}"
-    if not_verified is not None and not final:  # retry: same transfer id, idempotent
-        _release(session_factory, Deployment, deployment_id, owner)
-        raise DeploymentRetry(f"deployment {deployment_id}: {controller}: {not_verified}")
+            _push_and_check(gw, hb, inp, push, budget, push_retries)
+            run.status, run.detail = push.status, push.detail
+    if run.stopped is not None:
+        return run.stopped
+    if push.not_verified is not None and not final:  # retry: same transfer id, idempotent
+        run.retry_later(push.not_verified)
     return _finish_deployment(
-        session_factory, deployment_id, owner, status, detail, fields, outcome, config_id, vid
+        session_factory,
+        deployment_id,
+        run.owner,
+        run.status,
+        run.detail,
+        push.fields,
+        push.outcome,
+        inp.config_id,
+        inp.version_id,
     )
+
+
+@dataclass
+class _Push:
+    """What a deployment's push found: the record's fields, the outcome document, the status."""
+
+    fields: dict[str, Any]
+    outcome: dict[str, Any] = field(default_factory=dict)
+    status: str = "failed"
+    detail: str = ""
+    not_verified: str | None = None  # a push without a verified answer: worth a retry
+
+
+def _push_and_check(
+    gw: Any,
+    hb: Heartbeat,
+    inp: _DeploymentInputs,
+    push: _Push,
+    budget: float,
+    push_retries: int | None,
+) -> None:
+    """The controller part of a deployment: active model and tool pose before, the push, the
+    active model after a refusal, the tool check after a verified activation (into ``push``)."""
+    before = gw.query_active()
+    push.fields["previous_hash"] = before.hash
+    try:
+        with gateway_deadline(gw, TOOL_BEFORE_SHARE * budget):
+            tool_before: Array | None = gw.query_tool()
+    except Exception as exc:  # the tool pose is a check, not a precondition
+        tool_before, push.outcome["tool_before_error"] = None, str(exc)
+    hb.check()
+    out = gw.push_model(inp.model, inp.label, transfer_id=inp.transfer_id, retries=push_retries)
+    push.outcome.update(
+        {k: out.to_dict()[k] for k in ("elapsed_s", "rounds", "bytes_sent", "detail")}
+    )
+    push.fields.update(
+        attempts=out.attempts, nack_reason=out.nack_reason, model_hash=out.model_hash
+    )
+    push.status = {"verified": "deployed", "rejected": "rejected"}.get(out.status, "failed")
+    active = out.active_hash
+    if out.status != "verified":
+        try:  # the controller's active model after a refusal (the previous one)
+            active = gw.query_active().hash
+        except Exception as exc:
+            push.outcome["active_query_error"] = str(exc)
+    push.fields["active_hash"] = active
+    push.detail = (
+        out.detail
+        if out.status == "verified"
+        else (f"{out.nack_reason}: {out.detail}" if out.nack_reason else out.detail)
+    )
+    if push.status == "deployed":
+        try:
+            push.outcome.update(_tool_check(gw, inp.model, tool_before))
+        except Exception as exc:
+            push.outcome["tool_check_error"] = str(exc)
+    elif push.status == "failed":
+        push.not_verified = push.detail
 
 
 def _lease_lost(
@@ -1100,82 +1204,44 @@ def run_collection(
     raise :class:`DeploymentRetry`. The lease and its heartbeat are those of
     :func:`run_deployment`; a worker that lost its lease stops and stores nothing.
     """
-    owner = owner or default_owner()
-    lease = deploy_lease() if lease_seconds is None else float(lease_seconds)
-    claimed_at = time.monotonic()
-    with session_factory() as s, s.begin():
-        taken = _claim(s, Collection, collection_id, "running", owner, lease)
-        c = s.get(Collection, collection_id)
-        if c is None:
-            raise LookupError(f"collection {collection_id} does not exist")
+    run = _Run(session_factory, Collection, collection_id, "running", owner, lease_seconds)
+    with run.claimed() as (s, c, taken):
         if not taken:
-            return c.status
+            return str(c.status)
         cfg = s.get(Configuration, c.configuration_id)
         assert cfg is not None
         layout = configuration_robot(cfg)
         plan = np.asarray(json.loads(c.plan_json), dtype=float)
         controller = c.controller
     sess = None
-    hb = Heartbeat(
-        session_factory,
-        Collection,
-        collection_id,
-        "running",
-        owner,
-        lease,
-        claimed_at=claimed_at,
-        interval=heartbeat_s,
-    )
-    try:
+    hb = run.heartbeat(controller, heartbeat_s)
+    with run.guard(final, f"collection on {controller} failed"):
         check_controller(controller)
         budget = collect_deadline(plan.shape[0]) if deadline_s is None else float(deadline_s)
         with hb, gateway_factory(controller, layout) as gw, gateway_deadline(gw, budget):
             _fence_gateway(gw, hb)
             gw.connect()
             sess = gw.collect_session(plan, timeout_per_pose=timeout_per_pose)
-        status, detail = "done", f"{plan.shape[0]} poses measured on {controller}"
-    except LeaseLost as exc:
-        return _lease_lost(session_factory, Collection, collection_id, exc)
-    except Problem as exc:
-        status, detail = "failed", f"controller: {exc.detail}"
-    except Exception as exc:
-        if hb.lost.is_set():
-            return _lease_lost(session_factory, Collection, collection_id, exc)
-        if not final and _transient(exc):
-            _release(session_factory, Collection, collection_id, owner)
-            raise DeploymentRetry(f"collection {collection_id}: {controller}: {exc}") from exc
-        if _connection_error(exc):  # one message for the API user; the reason in the log
-            status, detail = "failed", unreachable(f"collection {collection_id}", controller, exc)
-        else:
-            status, detail = "failed", f"collection on {controller} failed: {exc}"
-    with session_factory() as s, s.begin():
-        c = s.get(Collection, collection_id, with_for_update=True, populate_existing=True)
+        run.status, run.detail = "done", f"{plan.shape[0]} poses measured on {controller}"
+    if run.stopped is not None:
+        return run.stopped
+    return _finish_collection(run, sess, layout, max_poses)
+
+
+def _finish_collection(run: _Run, sess: Any, layout: Robot, max_poses: int) -> str:
+    """Store the readings as a session (if any) and the collection's outcome, fenced by the
+    lease owner (a worker that lost its lease stores nothing); returns the status."""
+    status, detail = run.status, run.detail
+    with run.session_factory() as s, s.begin():
+        c = s.get(Collection, run.row_id, with_for_update=True, populate_existing=True)
         assert c is not None
-        if c.lease_owner != owner or c.status != "running":
-            log.warning("collection %s: lease lost; readings dropped", collection_id)
-            return c.status
+        if c.lease_owner != run.owner or c.status != "running":
+            log.warning("collection %s: lease lost; readings dropped", run.row_id)
+            return str(c.status)
         who = _principal(s, c.created_by_id)
         if sess is not None:
-            cfg = s.get(Configuration, c.configuration_id)
-            assert cfg is not None
-            doc = sess.to_dict(layout)
-            doc["robot"] = layout.name
             try:
-                row = create_session(
-                    s,
-                    cfg,
-                    doc,
-                    {
-                        "device": f"powercube-gateway {controller}",
-                        "operator": who.name,
-                        "measured_at": utcnow(),
-                        "notes": f"collection {collection_id}: {c.plan_source} plan of "
-                        f"{c.n_poses} poses",
-                    },
-                    who,
-                    max_poses,
-                )
-                c.session_id = row.id
+                c.session_id = _store_readings(s, c, sess, layout, who, max_poses)
             except Problem as exc:
                 status, detail = "failed", f"the readings do not form a valid session: {exc.detail}"
         c.status, c.detail = status, detail[:2000]
@@ -1185,7 +1251,24 @@ def run_collection(
             s,
             who,
             "collection.finish",
-            f"collections/{collection_id}",
+            f"collections/{run.row_id}",
             {"status": status, "session_id": c.session_id, "detail": c.detail},
         )
     return status
+
+
+def _store_readings(
+    s: Session, c: Collection, sess: Any, layout: Robot, who: Principal, max_poses: int
+) -> int:
+    """The collected readings as an immutable self-calibration session; its id."""
+    cfg = s.get(Configuration, c.configuration_id)
+    assert cfg is not None
+    doc = sess.to_dict(layout)
+    doc["robot"] = layout.name
+    meta = {
+        "device": f"powercube-gateway {c.controller}",
+        "operator": who.name,
+        "measured_at": utcnow(),
+        "notes": f"collection {c.id}: {c.plan_source} plan of {c.n_poses} poses",
+    }
+    return int(create_session(s, cfg, doc, meta, who, max_poses).id)

@@ -34,7 +34,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import and_, exists, or_, select, update
@@ -346,105 +346,132 @@ def execute(db: Database, job_id: int, owner: str, cfg: RunnerSettings | None = 
     events and reads the cancel flag. A lost lease, a cancel or the time limit
     SIGKILLs the child at once.
     """
-    from service.jobs.isolate import ChildCrashed, ChildDied, Isolated
-
     cfg = cfg or RunnerSettings()
     c = claim(db, job_id, owner, cfg)
     if c is None:
         return "skipped"
-    t_start = time.perf_counter()
-    timings: dict[str, float] = {}
-    state = {"timed_out": False}
-    child: Isolated | None = None
+    run = _Attempt(db, c, cfg)
     try:
-        inp = _load(db, c, cfg)
-        timings["queued_s"] = inp.queued_s
-        timings["load_s"] = time.perf_counter() - t_start
-        deadline = time.monotonic() - (time.perf_counter() - t_start) + inp.time_limit_s
-        sleep_s = float(inp.hooks.get("sleep_per_iteration_s", 0.0) or 0.0)
-        block_s = float(inp.hooks.get("block_before_calibrate_s", 0.0) or 0.0)
-        fail_n = int(inp.hooks.get("transient_failures", 0) or 0)
-        if c.attempt <= fail_n:
-            raise ConnectionError(f"test hook: simulated outage on attempt {c.attempt}")
-
-        hb = _Heartbeat(db, c, cfg)
-        child = Isolated(lambda emit: _compute(inp, sleep_s, block_s, emit), cfg.compute_nice)
-        next_beat = time.monotonic() + hb.interval
-        answer: tuple[Any, ...] | None = None
-        while answer is None:
-            wait = min(next_beat, deadline) - time.monotonic()
-            msgs = child.receive(wait)
-            events = [m[1] for m in msgs if m[0] == "event"]
-            answer = next((m[1] for m in msgs if m[0] == "done"), None)
-            if events or time.monotonic() >= next_beat:
-                if hb.beat(events):
-                    child.kill()
-                    raise Cancelled("cancel requested")
-                next_beat = time.monotonic() + hb.interval
-            if answer is None and time.monotonic() > deadline:
-                child.kill()
-                state["timed_out"] = True
-                raise Cancelled("stopped at the time limit")
-        if hb.pending:
-            hb.beat([])
-        if answer[0] == "calibration_error":
-            raise CalibrationError(answer[1], answer[2])
-        _, result, metrics, child_timings = answer
-        timings.update(child_timings)
-        return _store(db, c, inp, result, metrics, timings, t_start)
+        inp = run.inp = _load(db, c, cfg)
+        run.timings["queued_s"] = inp.queued_s
+        run.timings["load_s"] = time.perf_counter() - run.t_start
+        result, metrics, child_timings = _compute_in_child(run, inp)
+        run.timings.update(child_timings)
+        return _store(db, c, inp, result, metrics, run.timings, run.t_start)
     except LeaseLost as exc:
         log.warning("%s; the computation was stopped", exc)
         return "lost"
-    except Cancelled as exc:
-        timings["total_s"] = time.perf_counter() - t_start
-        if state["timed_out"]:
-            limit = inp.time_limit_s
-            err = {
-                "title": "Time limit exceeded",
-                "detail": f"the job ran longer than its limit of {limit:g} s "
-                f"and was stopped ({exc})",
-            }
-            return _guard(lambda: _finish(db, c, "failed", err, timings), "failed")
-        err = {"title": "Cancelled", "detail": str(exc)}
-        return _guard(lambda: _finish(db, c, "cancelled", err, timings), "cancelled")
-    except CalibrationError as exc:  # bad data: no retry
-        timings["total_s"] = time.perf_counter() - t_start
-        err = {"title": "Calibration failed", "detail": exc.reason, "field": exc.field}
-        return _guard(lambda: _finish(db, c, "failed", err, timings), "failed")
-    except TRANSIENT as exc:
-        timings["total_s"] = time.perf_counter() - t_start
-        reason = f"{type(exc).__name__}: {exc}"
-        return _guard(lambda: _requeue(db, c, cfg, reason, timings), "retry")
-    except (ChildCrashed, ChildDied) as exc:
-        log.error("job %s: %s", job_id, exc)
-        timings["total_s"] = time.perf_counter() - t_start
-        err = {
-            "title": "Internal error",
-            "detail": "the calibration stopped on an unexpected error: " + str(exc).splitlines()[0],
-        }
-        return _guard(lambda: _finish(db, c, "failed", err, timings), "failed")
     except Exception as exc:
-        if _is_soft_time_limit(exc):
-            timings["total_s"] = time.perf_counter() - t_start
-            err = {
-                "title": "Time limit exceeded",
-                "detail": "the job exceeded the worker's time limit and was stopped",
-            }
-            return _guard(lambda: _finish(db, c, "failed", err, timings), "failed")
-        if isinstance(exc, DBAPIError) and exc.connection_invalidated:
-            why = str(exc)
-            return _guard(lambda: _requeue(db, c, cfg, why, timings), "retry")
-        log.exception("job %s failed", job_id)
-        timings["total_s"] = time.perf_counter() - t_start
-        err = {
-            "title": "Internal error",
-            "detail": "the calibration stopped on an unexpected error: "
-            f"{type(exc).__name__}: {exc}",
-        }
-        return _guard(lambda: _finish(db, c, "failed", err, timings), "failed")
+        return _failed(run, exc)
     finally:
-        if child is not None:
-            child.kill()  # never leave a computation running (soft time limit, any error)
+        if run.child is not None:
+            run.child.kill()  # never leave a computation running (soft time limit, any error)
+
+
+@dataclass
+class _Attempt:
+    """One claimed attempt of a job: its clock, timings and computation child."""
+
+    db: Database
+    c: Claim
+    cfg: RunnerSettings
+    t_start: float = field(default_factory=time.perf_counter)
+    timings: dict[str, float] = field(default_factory=dict)
+    inp: _Inputs | None = None
+    child: Any = None
+    timed_out: bool = False
+
+    def end(self, status: str, error: dict[str, Any]) -> str:
+        """Record the final ``status`` with ``error`` (the outcome, or ``lost``)."""
+        self.timings["total_s"] = time.perf_counter() - self.t_start
+        return _guard(lambda: _finish(self.db, self.c, status, error, self.timings), status)
+
+    def retry(self, reason: str, *, timed: bool = True) -> str:
+        """Queue the job again with backoff (or fail it after its last attempt)."""
+        if timed:
+            self.timings["total_s"] = time.perf_counter() - self.t_start
+        return _guard(lambda: _requeue(self.db, self.c, self.cfg, reason, self.timings), "retry")
+
+
+def _compute_in_child(run: _Attempt, inp: _Inputs) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """Run the computation in a forked child while this process beats the lease.
+
+    Returns ``(result, metrics, timings)``. Raises :class:`Cancelled` (cancel
+    requested, or the time limit: ``run.timed_out``), :class:`CalibrationError`
+    (the method's refusal) or :class:`LeaseLost`.
+    """
+    from service.jobs.isolate import Isolated
+
+    deadline = time.monotonic() - (time.perf_counter() - run.t_start) + inp.time_limit_s
+    sleep_s = float(inp.hooks.get("sleep_per_iteration_s", 0.0) or 0.0)
+    block_s = float(inp.hooks.get("block_before_calibrate_s", 0.0) or 0.0)
+    fail_n = int(inp.hooks.get("transient_failures", 0) or 0)
+    if run.c.attempt <= fail_n:
+        raise ConnectionError(f"test hook: simulated outage on attempt {run.c.attempt}")
+    hb = _Heartbeat(run.db, run.c, run.cfg)
+    child = Isolated(lambda emit: _compute(inp, sleep_s, block_s, emit), run.cfg.compute_nice)
+    run.child = child
+    next_beat = time.monotonic() + hb.interval
+    answer: tuple[Any, ...] | None = None
+    while answer is None:
+        msgs = child.receive(min(next_beat, deadline) - time.monotonic())
+        events = [m[1] for m in msgs if m[0] == "event"]
+        answer = next((m[1] for m in msgs if m[0] == "done"), None)
+        if events or time.monotonic() >= next_beat:
+            if hb.beat(events):
+                child.kill()
+                raise Cancelled("cancel requested")
+            next_beat = time.monotonic() + hb.interval
+        if answer is None and time.monotonic() > deadline:
+            child.kill()
+            run.timed_out = True
+            raise Cancelled("stopped at the time limit")
+    if hb.pending:
+        hb.beat([])
+    if answer[0] == "calibration_error":
+        raise CalibrationError(answer[1], answer[2])
+    _, result, metrics, child_timings = answer
+    return result, metrics, child_timings
+
+
+def _internal_error(what: str) -> dict[str, Any]:
+    return {
+        "title": "Internal error",
+        "detail": f"the calibration stopped on an unexpected error: {what}",
+    }
+
+
+def _failed(run: _Attempt, exc: Exception) -> str:
+    """The outcome of an attempt that raised ``exc``: recorded, or queued again if transient.
+
+    Called inside the ``except`` block (``log.exception`` logs the traceback).
+    """
+    from service.jobs.isolate import ChildCrashed, ChildDied
+
+    if isinstance(exc, Cancelled):
+        if run.timed_out:
+            assert run.inp is not None
+            detail = (
+                f"the job ran longer than its limit of {run.inp.time_limit_s:g} s "
+                f"and was stopped ({exc})"
+            )
+            return run.end("failed", {"title": "Time limit exceeded", "detail": detail})
+        return run.end("cancelled", {"title": "Cancelled", "detail": str(exc)})
+    if isinstance(exc, CalibrationError):  # bad data: no retry
+        err = {"title": "Calibration failed", "detail": exc.reason, "field": exc.field}
+        return run.end("failed", err)
+    if isinstance(exc, TRANSIENT):
+        return run.retry(f"{type(exc).__name__}: {exc}")
+    if isinstance(exc, ChildCrashed | ChildDied):
+        log.error("job %s: %s", run.c.job_id, exc)
+        return run.end("failed", _internal_error(str(exc).splitlines()[0]))
+    if _is_soft_time_limit(exc):
+        detail = "the job exceeded the worker's time limit and was stopped"
+        return run.end("failed", {"title": "Time limit exceeded", "detail": detail})
+    if isinstance(exc, DBAPIError) and exc.connection_invalidated:
+        return run.retry(str(exc), timed=False)
+    log.exception("job %s failed", run.c.job_id)
+    return run.end("failed", _internal_error(f"{type(exc).__name__}: {exc}"))
 
 
 def _guard(fn: Any, outcome: str) -> str:
