@@ -16,6 +16,7 @@ from sqlalchemy import inspect
 from service.auth.authn import Authenticator, FailureLimiter, TokenCache, install_bootstrap
 from service.auth.views import audit_router
 from service.auth.views import router as auth_router
+from service.common.schemas import openapi_components
 from service.compute.views import router as compute_router
 from service.console.views import mount_static as mount_console_static
 from service.console.views import router as console_router
@@ -215,7 +216,9 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         routes=app.routes,
         tags=app.openapi_tags,
     )
-    schema.setdefault("components", {})["securitySchemes"] = {
+    # the bodies the views parse themselves (sessions: JSON or CSV)
+    schema.setdefault("components", {}).setdefault("schemas", {}).update(openapi_components())
+    schema["components"]["securitySchemes"] = {
         "bearer": {"type": "http", "scheme": "bearer", "description": "parcal API token"}
     }
     schema["components"].setdefault("schemas", {})["Problem"] = {

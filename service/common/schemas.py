@@ -23,8 +23,10 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from pydantic_core import PydanticCustomError
+
+from service.problems import validation_problem
 
 __all__ = [
     "AssemblyDocument",
@@ -39,6 +41,7 @@ __all__ = [
     "field_error",
     "openapi_components",
     "request_schema",
+    "validated",
 ]
 
 
@@ -147,3 +150,12 @@ def openapi_components() -> dict[str, Any]:
         out.update(schema.pop("$defs", {}))
         out[name] = schema
     return out
+
+
+def validated(adapter: TypeAdapter[T], value: Any, *loc: str) -> T:
+    """``value`` validated by ``adapter`` (a body a view parsed itself); a 422 naming the
+    fields (below ``loc``), as the handler of FastAPI's validation errors writes them."""
+    try:
+        return adapter.validate_python(value)
+    except ValidationError as exc:
+        raise validation_problem(list(exc.errors()), value, loc_prefix=loc) from None

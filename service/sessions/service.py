@@ -32,64 +32,40 @@ from service.robots.models import Configuration, RobotRecord
 from service.robots.service import configuration_robot
 from service.robots.validation import validate_session
 from service.sessions.models import MeasurementSession
+from service.sessions.schemas import BareSession, Provenance, WrappedSession
 
 KINDS = ("self-calibration", "end-effector")
-PROVENANCE = ("device", "operator", "measured_at", "notes")
 
 
-def _provenance(raw: Any) -> dict[str, Any]:
-    if raw is None:
+def provenance(given: Provenance | None, field: str = "provenance") -> dict[str, Any]:
+    """The provenance to store (left-out and null fields dropped; ``measured_at`` a time).
+
+    ``field`` names the provenance in the request (``sessions[2].provenance``).
+    """
+    if given is None:
         return {}
-    if not isinstance(raw, dict):
-        raise invalid("provenance", "must be an object with device, operator, measured_at, notes")
-    out: dict[str, Any] = {}
-    for k, v in raw.items():
-        if k not in PROVENANCE:
-            raise invalid(f"provenance.{k}", f"unknown field; known: {', '.join(PROVENANCE)}")
-        if v is None:
-            continue
-        if not isinstance(v, str):
-            raise invalid(f"provenance.{k}", "must be a string")
-        limit = 10_000 if k == "notes" else 200
-        if len(v) > limit:
-            raise invalid(f"provenance.{k}", f"at most {limit} characters")
-        out[k] = v
+    out = given.model_dump(exclude_none=True)
     if "measured_at" in out:
         try:
             t = dt.datetime.fromisoformat(out["measured_at"].replace("Z", "+00:00"))
         except ValueError:
-            raise invalid("provenance.measured_at", "not an ISO 8601 time") from None
+            raise invalid(f"{field}.measured_at", "not an ISO 8601 time") from None
         out["measured_at"] = t if t.tzinfo else t.replace(tzinfo=dt.UTC)
     return out
 
 
-def split_body(body: Any, prefix: str = "") -> tuple[Any, dict[str, Any]]:
-    """(session document, provenance) from ``{"session":..., "provenance":...}`` or a bare doc.
+def session_input(
+    item: WrappedSession | BareSession, prefix: str = ""
+) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """(session document, provenance, where the document sits) of one uploaded session.
 
-    ``prefix`` names where the body sits in the request (``sessions[2]`` in a bulk upload).
+    ``prefix`` names where the item sits in the request (``sessions[2]`` in a bulk upload).
     """
-
-    def at(name: str) -> str:
-        return f"{prefix}.{name}" if prefix else name
-
-    if not isinstance(body, dict):
-        raise invalid(prefix or "body", "must be a JSON object")
-    if body.get("format") == SESSION_FORMAT:
-        return body, {}
-    if "session" not in body:
-        raise invalid(at("session"), "required: a parcal.session/1 document")
-    extra = set(body) - {"session", "provenance"}
-    if extra:
-        raise invalid(at(sorted(extra)[0]), "unknown field; expected 'session' and 'provenance'")
-    try:
-        prov = _provenance(body.get("provenance"))
-    except Problem as exc:
-        if prefix:
-            for e in exc.errors:
-                e["field"] = at(e["field"])
-            exc.detail = f"{prefix}.{exc.detail}"
-        raise
-    return body["session"], prov
+    if isinstance(item, BareSession):
+        return item.model_dump(), {}, prefix
+    at = f"{prefix}.session" if prefix else "session"
+    prov_field = f"{prefix}.provenance" if prefix else "provenance"
+    return item.session, provenance(item.provenance, prov_field), at
 
 
 def create_session(

@@ -13,22 +13,29 @@ from service.common.http import page_response
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
 from service.common.routing import StrictRoute
+from service.common.schemas import PageOut, SessionDocument, request_schema, validated
 from service.common.types import PathId, Text
 from service.deps import AppSettings, DbSession, Operator, Pagination, RequestId, Viewer
 from service.problems import Problem
 from service.robots.models import Configuration
 from service.robots.service import configuration_robot, get_configuration
 from service.sessions import service as svc
+from service.sessions.schemas import (
+    PROVENANCE,
+    UPLOAD,
+    SessionBatch,
+    SessionBatchOut,
+    SessionOut,
+)
 
 router = APIRouter(tags=["sessions"], route_class=StrictRoute)
-MAX_BULK = 100
 
 _UPLOAD_DOC = {
     "requestBody": {
         "required": True,
         "content": {
             "application/json": {
-                "schema": {"type": "object"},
+                "schema": request_schema("SessionUpload", UPLOAD),
                 "examples": {
                     "wrapped": {
                         "summary": "A session with provenance",
@@ -85,21 +92,22 @@ def _store(
         robot = configuration_robot(cfg)
         kind = params.get("kind") or ""
         doc: Any = svc.csv_to_document(text, robot.leg_sizes, kind, robot.name)
-        prov = svc._provenance({k: v for k, v in params.items() if k != "kind" and v is not None})
+        given = {k: v for k, v in params.items() if k != "kind" and v is not None}
+        prov = svc.provenance(validated(PROVENANCE, given, "provenance"))
         prefix = "csv"
     elif content_type.startswith("application/json") or not content_type:
         body = loads_strict(raw)
-        if isinstance(body, dict) and "sessions" in body:
-            return _store_many(db, cfg, body, who, max_poses, idem)
-        doc, prov = svc.split_body(body)
-        if params.get("kind") and isinstance(doc, dict) and doc.get("kind") != params["kind"]:
+        upload = validated(UPLOAD, body)
+        if isinstance(upload, SessionBatch):
+            return _store_many(db, cfg, upload, who, max_poses, idem)
+        doc, prov, prefix = svc.session_input(upload)
+        if params.get("kind") and doc.get("kind") != params["kind"]:
             raise Problem(
                 422,
                 "Invalid input",
                 "kind: the query's kind differs from the document's",
                 slug="invalid-input",
             )
-        prefix = "session" if isinstance(body, dict) and "session" in body else ""
     else:
         raise Problem(
             415,
@@ -118,34 +126,15 @@ def _store(
 def _store_many(
     db: Any,
     cfg: Configuration,
-    body: dict[str, Any],
+    body: SessionBatch,
     who: Any,
     max_poses: int,
     idem: IdempotentPost,
 ) -> Response:
     """Bulk upload: all sessions are stored in one transaction, or none (422 names which)."""
-    items = body["sessions"]
-    if set(body) != {"sessions"}:
-        raise Problem(
-            422,
-            "Invalid input",
-            "a bulk upload has only the field 'sessions'",
-            slug="invalid-input",
-            errors=[{"field": sorted(set(body) - {"sessions"})[0], "reason": "unknown field"}],
-        )
-    if not isinstance(items, list) or not 1 <= len(items) <= MAX_BULK:
-        raise Problem(
-            422,
-            "Invalid input",
-            f"sessions: a list of 1 to {MAX_BULK} sessions",
-            slug="invalid-input",
-            errors=[{"field": "sessions", "reason": f"must list 1 to {MAX_BULK} sessions"}],
-        )
     rows = []
-    for k, item in enumerate(items):
-        doc, prov = svc.split_body(item, prefix=f"sessions[{k}]")
-        inner = isinstance(item, dict) and "session" in item
-        prefix = f"sessions[{k}].session" if inner else f"sessions[{k}]"
+    for k, item in enumerate(body.sessions):
+        doc, prov, prefix = svc.session_input(item, prefix=f"sessions[{k}]")
         rows.append(svc.create_session(db, cfg, doc, prov, who, max_poses, prefix=prefix))
     out = {"items": [svc.session_view(r, cfg.robot_id) for r in rows]}
     idem.store(201, dumps(out))
@@ -158,6 +147,7 @@ def _store_many(
     status_code=201,
     summary="Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
     openapi_extra=_UPLOAD_DOC,
+    response_model=SessionOut | SessionBatchOut,
     responses={
         **ok(SESSION_OUT, 201, "stored; Location names the session"),
         415: {"description": "neither JSON nor CSV"},
@@ -202,7 +192,11 @@ async def upload_session(
     )
 
 
-@router.get("/configurations/{config_id}/sessions", summary="Sessions of a configuration")
+@router.get(
+    "/configurations/{config_id}/sessions",
+    summary="Sessions of a configuration",
+    response_model=PageOut[SessionOut],
+)
 def list_config_sessions(
     config_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
@@ -216,7 +210,11 @@ def list_config_sessions(
     )
 
 
-@router.get("/sessions/{session_id}", summary="A session's provenance and summary")
+@router.get(
+    "/sessions/{session_id}",
+    summary="A session's provenance and summary",
+    response_model=SessionOut,
+)
 def get_session(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_session(db, session_id)
     cfg = get_configuration(db, row.configuration_id)
@@ -225,7 +223,11 @@ def get_session(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     )
 
 
-@router.get("/sessions/{session_id}/document", summary="The session as parcal.session/1")
+@router.get(
+    "/sessions/{session_id}/document",
+    summary="The session as parcal.session/1",
+    response_model=SessionDocument,
+)
 def get_session_document(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_session(db, session_id)
     return RawJSON(row.document_json, headers={"ETag": f'"{row.content_hash[:24]}"'})
@@ -234,19 +236,28 @@ def get_session_document(session_id: PathId, db: DbSession, who: Viewer) -> Resp
 @router.put(
     "/sessions/{session_id}",
     summary="Sessions are immutable (always 409)",
-    responses={409: {}},
+    status_code=409,
+    response_description="sessions are immutable (problem+json)",
+    response_model=None,
+    response_class=Response,
     operation_id="put_session",
 )
 @router.patch(
     "/sessions/{session_id}",
     summary="Sessions are immutable (always 409)",
-    responses={409: {}},
+    status_code=409,
+    response_description="sessions are immutable (problem+json)",
+    response_model=None,
+    response_class=Response,
     operation_id="patch_session",
 )
 @router.delete(
     "/sessions/{session_id}",
     summary="Sessions are immutable (always 409)",
-    responses={409: {}},
+    status_code=409,
+    response_description="sessions are immutable (problem+json)",
+    response_model=None,
+    response_class=Response,
     operation_id="delete_session",
 )
 def change_session(session_id: PathId, db: DbSession, who: Operator) -> Response:
