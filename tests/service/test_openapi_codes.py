@@ -3,6 +3,10 @@ status_code_conformance: every status an operation can answer is declared)."""
 
 from __future__ import annotations
 
+from typing import Any
+
+import pytest
+
 from tests.service.conftest import Backend
 
 PUBLIC = ("/health", "/health/live", "/health/ready")
@@ -65,3 +69,131 @@ def test_which_database_errors_count_as_a_lost_connection() -> None:
     )
     assert not db_connection_lost(wrap(IntegrityError, Exception("duplicate key")))
     assert not db_connection_lost(ValueError("not a database error"))
+
+
+# ------------------------------------------------------------------ typed bodies
+#: Operations of the domains whose typed boundary is still being written (issue 12,
+#: item 6): their bare bodies are checked by test_pending_bodies_are_typed (xfail) until
+#: they land. Remove entries as they do. (The immutable versions answer 409 only: their
+#: "200" has no schema.)
+PENDING: frozenset[str] = frozenset(
+    {
+        "DELETE /versions/{version_id}",
+        "PATCH /versions/{version_id}",
+        "PUT /versions/{version_id}",
+    }
+)
+
+_MARKERS = ("x-parcal-document", "x-parcal-free-form")
+
+
+def _bare_parts(spec: dict[str, Any], schema: Any, where: str, seen: frozenset[str]) -> list[str]:
+    """Where ``schema`` (or a schema inside it) is an object or value without listed fields.
+
+    Exchange documents (``x-parcal-document``) and maps whose keys are data
+    (``x-parcal-free-form``) are objects on purpose; every other object lists its
+    ``properties`` (or types its ``additionalProperties``), every array its ``items``.
+    """
+    if not isinstance(schema, dict):
+        return [f"{where}: not a schema"]
+    ref = schema.get("$ref")
+    if ref is not None:
+        if ref in seen:
+            return []
+        target = spec["components"]["schemas"][ref.rsplit("/", 1)[1]]
+        return _bare_parts(spec, target, where, seen | {ref})
+    if any(schema.get(m) for m in _MARKERS):
+        return []
+    out: list[str] = []
+    for key in ("oneOf", "anyOf", "allOf"):
+        for k, sub in enumerate(schema.get(key, [])):
+            out += _bare_parts(spec, sub, f"{where}.{key}[{k}]", seen)
+    if any(key in schema for key in ("oneOf", "anyOf", "allOf")):
+        return out
+    kind = schema.get("type")
+    if kind is None and "const" not in schema and "enum" not in schema:
+        return [f"{where}: no type"]
+    if kind == "array":
+        items = schema.get("items")
+        if not items:
+            return [f"{where}: an array without items"]
+        return _bare_parts(spec, items, f"{where}[]", seen)
+    if kind == "object":
+        props = schema.get("properties") or {}
+        extra = schema.get("additionalProperties")
+        if not props and not isinstance(extra, dict):
+            return [f"{where}: an object without properties"]
+        for name, sub in props.items():
+            out += _bare_parts(spec, sub, f"{where}.{name}", seen)
+        if isinstance(extra, dict) and extra:
+            out += _bare_parts(spec, extra, f"{where}.*", seen)
+    return out
+
+
+def _untyped_bodies(spec: dict[str, Any]) -> dict[str, list[str]]:
+    """Per operation: its JSON request and success bodies' untyped parts."""
+    out: dict[str, list[str]] = {}
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            label = f"{method.upper()} {path}"
+            bodies = [("request", op.get("requestBody", {}).get("content", {}))]
+            bodies += [
+                (code, r.get("content", {}))
+                for code, r in op["responses"].items()
+                if code.startswith("2")
+            ]
+            found: list[str] = []
+            for name, content in bodies:
+                for media, body in content.items():
+                    if media == "application/json" or media.endswith("+json"):
+                        found += _bare_parts(spec, body.get("schema", {}), name, frozenset())
+            if found:
+                out[label] = found
+    return out
+
+
+def test_every_body_lists_its_fields(sqlite_backend: Backend) -> None:
+    """Every JSON request body and success response of every route has its fields in the
+    OpenAPI document (no bare ``object``, no untyped value), exchange documents aside."""
+    spec = sqlite_backend.client.get("/openapi.json").json()
+    untyped = _untyped_bodies(spec)
+    bad = {op: parts for op, parts in untyped.items() if op not in PENDING}
+    assert not bad, "\n".join(f"{op}: {parts}" for op, parts in sorted(bad.items()))
+    assert len(spec["paths"]) > 40
+
+
+@pytest.mark.xfail(reason="the typed bodies of these domains are being written", strict=False)
+def test_pending_bodies_are_typed(sqlite_backend: Backend) -> None:
+    spec = sqlite_backend.client.get("/openapi.json").json()
+    untyped = _untyped_bodies(spec)
+    assert not {op: untyped[op] for op in PENDING if op in untyped}
+
+
+def test_the_body_check_finds_bare_objects() -> None:
+    """The walk itself: a bare object, an untyped value and an item-less array are found,
+    a document, a free-form map and a typed object are not."""
+    spec = {
+        "components": {
+            "schemas": {
+                "Out": {
+                    "type": "object",
+                    "properties": {
+                        "ok": {"type": "integer"},
+                        "doc": {"type": "object", "x-parcal-document": True},
+                        "opts": {"type": "object", "x-parcal-free-form": True},
+                        "bare": {"type": "object", "additionalProperties": True},
+                        "any": {},
+                        "list": {"type": "array"},
+                        "map": {"type": "object", "additionalProperties": {"type": "number"}},
+                        "me": {"anyOf": [{"$ref": "#/components/schemas/Out"}, {"type": "null"}]},
+                    },
+                }
+            }
+        }
+    }
+    parts = _bare_parts(spec, {"$ref": "#/components/schemas/Out"}, "200", frozenset())
+    assert parts == [
+        "200.bare: an object without properties",
+        "200.any: no type",
+        "200.list: an array without items",
+    ]
