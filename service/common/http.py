@@ -14,7 +14,6 @@ from fastapi import Depends, Header, Query, Request
 from sqlalchemy.orm import Session
 from starlette.responses import Response
 
-from service.common.idempotency import IdempotentPost, request_fingerprint
 from service.common.jsonutil import RawJSON, dumps
 from service.common.types import MAX_ID
 from service.db import Database
@@ -33,17 +32,12 @@ __all__ = [
     "Pagination",
     "RequestId",
     "check_etag",
-    "check_if_match",
-    "check_if_none_match_star",
     "etag",
     "get_database",
     "get_page",
     "get_session",
     "get_settings",
-    "idempotent_replay",
-    "idempotent_store",
     "page_response",
-    "request_fingerprint",
     "request_id",
 ]
 
@@ -51,15 +45,6 @@ __all__ = [
 def etag(kind: str, ident: int, revision: int) -> str:
     """A strong ETag for a mutable resource at ``revision``."""
     return f'"{kind}{ident}.{revision}"'
-
-
-def check_if_match(request: Request, current: str | None, *, what: str) -> None:
-    """412 if the request has If-Match and it does not match ``current``.
-
-    ``current`` None means the resource does not exist: only ``If-Match: *``
-    fails then (a create with ``If-None-Match: *`` is checked by the caller).
-    """
-    check_etag(request.headers.get("if-match"), current, what=what)
 
 
 def check_etag(expected: str | None, current: str | None, *, what: str) -> None:
@@ -93,17 +78,6 @@ def check_etag(expected: str | None, current: str | None, *, what: str) -> None:
     )
 
 
-def check_if_none_match_star(request: Request, exists: bool, *, what: str) -> None:
-    if request.headers.get("if-none-match", "").strip() == "*" and exists:
-        raise Problem(
-            412,
-            "Precondition failed",
-            f"{what} already exists (If-None-Match: *)",
-            slug="precondition-failed",
-            errors=[{"field": "header.If-None-Match", "reason": f"{what} already exists"}],
-        )
-
-
 @dataclass(frozen=True)
 class Page:
     limit: int
@@ -120,32 +94,6 @@ def page_response(
         next_url = str(request.url.include_query_params(after=last_id, limit=page.limit))
         headers["Link"] = f'<{next_url}>; rel="next"'
     return RawJSON(dumps({"items": items, "next": next_url}), headers=headers)
-
-
-# ---------------------------------------------------------------- idempotency
-# The views of jobs and workflows still call these two; the others use
-# service.common.idempotency.IdempotentPost directly (which these delegate to).
-def idempotent_replay(
-    db: Session, request: Request, token_id: int, key: str | None, fingerprint: str
-) -> Response | None:
-    """:meth:`IdempotentPost.replay` for a precomputed ``fingerprint``."""
-    return IdempotentPost.with_fingerprint(db, request, token_id, key, fingerprint).replay()
-
-
-def idempotent_store(
-    db: Session,
-    request: Request,
-    token_id: int,
-    key: str | None,
-    fingerprint: str,
-    status_code: int,
-    body: str,
-    location: str | None,
-) -> None:
-    """:meth:`IdempotentPost.store` for a precomputed ``fingerprint``."""
-    IdempotentPost.with_fingerprint(db, request, token_id, key, fingerprint).store(
-        status_code, body, location
-    )
 
 
 # ---------------------------------------------------------------- request dependencies
