@@ -535,6 +535,23 @@ def test_models_keep_unknown_fields() -> None:
     ).finished
 
 
+def test_models_are_generated_from_the_service_schemas() -> None:
+    """The record models are what ``python -m clients.api.models`` writes from the service's
+    response models today (a changed server schema needs the models regenerated), and the
+    SDK does not load the server to use them."""
+    import subprocess
+    import sys
+
+    assert m.generated_section(Path(m.__file__).read_text()) == m.generate()
+    for name, (ref, _, _) in m.DERIVED.items():
+        module, cls = ref.split(":")
+        server = getattr(__import__(module, fromlist=[cls]), cls)
+        assert list(getattr(m, name).model_fields) == list(server.model_fields), name
+    probe = "import sys, clients.api.client as c; print({'fastapi', 'sqlalchemy'} & {*sys.modules})"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "set()"
+
+
 def test_default_url_and_trailing_slash(tmp_path: Path) -> None:
     assert Client().base_url == "http://127.0.0.1:8000"
     assert Client("http://h:1/").base_url == "http://h:1"
