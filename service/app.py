@@ -16,6 +16,7 @@ from sqlalchemy import inspect
 from service.auth.authn import Authenticator, FailureLimiter, TokenCache, install_bootstrap
 from service.auth.views import audit_router
 from service.auth.views import router as auth_router
+from service.common.examples import RESPONSE_EXAMPLES, STATUS_EXAMPLES
 from service.common.schemas import openapi_components
 from service.compute.views import router as compute_router
 from service.console.views import mount_static as mount_console_static
@@ -206,6 +207,19 @@ def _problem_codes(
     return codes
 
 
+def _add_examples(responses: dict[str, Any]) -> None:
+    """The model's example (:data:`RESPONSE_EXAMPLES`) on each success response of it."""
+    for code, resp in responses.items():
+        body = resp.get("content", {}).get("application/json") if code.startswith("2") else None
+        if not body or "example" in body:
+            continue
+        name = str(body.get("schema", {}).get("$ref", "")).rsplit("/", 1)[-1]
+        if (name, code) in STATUS_EXAMPLES:
+            body["example"] = STATUS_EXAMPLES[(name, code)]
+        elif name in RESPONSE_EXAMPLES:
+            body["example"] = RESPONSE_EXAMPLES[name]
+
+
 def _openapi(app: FastAPI) -> dict[str, Any]:
     if app.openapi_schema:
         return app.openapi_schema
@@ -260,6 +274,7 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
             if not isinstance(op, dict):
                 continue
             responses = op.setdefault("responses", {})
+            _add_examples(responses)
             for code, description in _problem_codes(path, method, op, roles):
                 responses.setdefault(code, {"description": description})
             if path not in PUBLIC_PATHS:

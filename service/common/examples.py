@@ -1,4 +1,4 @@
-"""Request examples for the OpenAPI document (built from the section 6.1 robot)."""
+"""Request and response examples for the OpenAPI document (built from the section 6.1 robot)."""
 
 from __future__ import annotations
 
@@ -25,13 +25,6 @@ def session_doc() -> dict[str, Any]:
 
 def ex(summary: str, value: Any) -> dict[str, Any]:
     return {"summary": summary, "value": value}
-
-
-def ok(example: Any, status: int = 200, description: str = "OK") -> dict[int | str, Any]:
-    """An OpenAPI ``responses`` entry with a JSON example."""
-    return {
-        status: {"description": description, "content": {"application/json": {"example": example}}}
-    }
 
 
 ROBOT_OUT = {
@@ -184,40 +177,30 @@ DIFF_OUT = {
 }
 
 
-# ------------------------------------------------------------------ request bodies
-#: JSON Schema pieces for the free-form (``dict[str, Any]``) request bodies.
-ID = {"type": "integer", "minimum": 1, "maximum": 2**31 - 1}
-IDS = {"type": "array", "items": ID, "minItems": 1, "maxItems": 1000, "uniqueItems": True}
-TEXT = {"type": "string"}
-OBJ = {"type": "object"}
-VERSION_REF = {
-    "oneOf": [
-        {"type": "integer", "minimum": 1, "maximum": 2**31 - 1},
-        {"type": "string", "minLength": 1, "description": "3, v3 or an alias"},
-    ]
+#: The example of each response model (by its OpenAPI component name): the app's OpenAPI
+#: document shows it on every success response of that model.
+RESPONSE_EXAMPLES: dict[str, Any] = {
+    "RobotOut": ROBOT_OUT,
+    "RobotCreated": ROBOT_OUT,
+    "ConfigurationOut": CONFIG_OUT,
+    "SessionOut": SESSION_OUT,
+    "JobOut": JOB_OUT,
+    "VersionOut": VERSION_OUT,
+    "AliasOut": ALIAS_OUT,
+    "VersionDiff": DIFF_OUT,
 }
-
-
-def body_schema(
-    properties: dict[str, Any],
-    required: tuple[str, ...] = (),
-    *,
-    one_of: tuple[tuple[str, ...], ...] = (),
-    additional: bool = False,
-    description: str = "",
-) -> dict[str, Any]:
-    """``openapi_extra`` declaring a ``dict[str, Any]`` body's top-level fields.
-
-    The views validate the body themselves (problems naming the field); this makes the
-    document say which fields exist and which are required, so that a client (or a
-    fuzzer) generating from the schema sends what the route expects.
-    """
-    schema: dict[str, Any] = {"type": "object", "properties": properties}
-    if required:
-        schema["required"] = list(required)
-    if one_of:
-        schema["oneOf"] = [{"required": list(r)} for r in one_of]
-    schema["additionalProperties"] = additional
-    if description:
-        schema["description"] = description
-    return {"requestBody": {"content": {"application/json": {"schema": schema}}}}
+#: Examples of a model for one status code: (component name, status) -> example.
+STATUS_EXAMPLES: dict[tuple[str, str], Any] = {
+    ("JobOut", "202"): {
+        **JOB_OUT,
+        "status": "queued",
+        "attempt": 0,
+        "progress": {"iteration": None, "metric": None, "value": None, "url": "/jobs/1/progress"},
+        "timings": {},
+        "result_version_id": None,
+        "result_version": None,
+        "started_at": None,
+        "finished_at": None,
+        "heartbeat_at": None,
+    },
+}

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
-from service.common.examples import CONFIG_OUT, ROBOT_OUT, ex, ok, robot_doc
+from service.common.examples import ex, robot_doc
 from service.common.http import IfMatch, page_response
 from service.common.jsonutil import RawJSON, json_response
 from service.common.routing import StrictRoute
@@ -47,7 +47,8 @@ def _robot_examples() -> dict[str, Any]:
     status_code=201,
     summary="Create a robot (optionally with its first configuration)",
     response_model=RobotCreated,
-    responses={**ok(ROBOT_OUT, 201, "created; Location names the robot"), 409: {}, 422: {}},
+    response_description="created; Location names the robot",
+    responses={409: {}, 422: {}},
 )
 def create_robot(
     db: DbSession,
@@ -82,9 +83,7 @@ def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) 
     )
 
 
-@router.get(
-    "/robots/{robot_id}", summary="A robot", response_model=RobotOut, responses=ok(ROBOT_OUT)
-)
+@router.get("/robots/{robot_id}", summary="A robot", response_model=RobotOut)
 def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_robot(db, robot_id)
     return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
@@ -130,10 +129,8 @@ def _config_examples() -> dict[str, Any]:
     status_code=201,
     summary="Add a configuration (a reconfiguration is a new configuration)",
     response_model=ConfigurationOut,
-    responses={
-        **ok(CONFIG_OUT, 201, "created"),
-        422: {"description": "the model fails the kinematics validation"},
-    },
+    response_description="created",
+    responses={422: {"description": "the model fails the kinematics validation"}},
 )
 def create_configuration(
     robot_id: PathId,
@@ -173,7 +170,6 @@ def list_configurations(
     "/configurations/{config_id}",
     summary="A configuration with its dyad model",
     response_model=ConfigurationOut,
-    responses=ok(CONFIG_OUT),
 )
 def get_configuration(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.common.examples import SESSION_OUT, ok, session_doc
+from service.common.examples import session_doc
 from service.common.http import page_response
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
@@ -148,8 +148,8 @@ def _store_many(
     summary="Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
     openapi_extra=_UPLOAD_DOC,
     response_model=SessionOut | SessionBatchOut,
+    response_description="stored; Location names the session",
     responses={
-        **ok(SESSION_OUT, 201, "stored; Location names the session"),
         415: {"description": "neither JSON nor CSV"},
         422: {"description": "the session fails the kinematics validation"},
     },

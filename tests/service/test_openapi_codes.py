@@ -197,3 +197,30 @@ def test_the_body_check_finds_bare_objects() -> None:
         "200.any: no type",
         "200.list: an array without items",
     ]
+
+
+def test_response_examples_conform_to_their_models(sqlite_backend: Backend) -> None:
+    """Each model's example (service.common.examples.RESPONSE_EXAMPLES) is shown on its
+    success responses and is valid against the model's schema (a changed model whose
+    example was not changed fails here)."""
+    from jsonschema import Draft202012Validator
+
+    from service.common.examples import RESPONSE_EXAMPLES, STATUS_EXAMPLES
+
+    spec = sqlite_backend.client.get("/openapi.json").json()
+    shown = set()
+    for ops in spec["paths"].values():
+        for op in ops.values():
+            for code, resp in op["responses"].items():
+                body = resp.get("content", {}).get("application/json", {})
+                if code.startswith("2") and "example" in body:
+                    shown.add(body["schema"].get("$ref", "").rsplit("/", 1)[-1])
+    assert shown >= set(RESPONSE_EXAMPLES) - {"RobotCreated"}, set(RESPONSE_EXAMPLES) - shown
+    examples = [*RESPONSE_EXAMPLES.items(), *((n, ex) for (n, _), ex in STATUS_EXAMPLES.items())]
+    for name, example in examples:
+        schema = {"$ref": f"#/components/schemas/{name}", "components": spec["components"]}
+        errors = [
+            f"{'.'.join(map(str, e.absolute_path))}: {e.message}"
+            for e in Draft202012Validator(schema).iter_errors(example)
+        ]
+        assert not errors, (name, errors)
