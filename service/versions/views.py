@@ -7,12 +7,15 @@ The deployment routes (``POST /versions/{id}/deployments`` among them) are
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Header, Query, Request
+from fastapi import APIRouter, Body, Depends, Header, Query, Request
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
+from service.auth.service import Principal
 from service.common.examples import ex, robot_doc
 from service.common.http import IfMatch, page_response
 from service.common.idempotency import IdempotentPost
@@ -166,24 +169,6 @@ def diff_versions(
     return json_response(svc.diff(a, b))
 
 
-@router.put(
-    "/versions/{version_id}",
-    summary="Versions are immutable (always 409)",
-    responses={409: {}},
-    operation_id="put_version",
-)
-@router.patch(
-    "/versions/{version_id}",
-    summary="Versions are immutable (always 409)",
-    responses={409: {}},
-    operation_id="patch_version",
-)
-@router.delete(
-    "/versions/{version_id}",
-    summary="Versions are immutable (always 409)",
-    responses={409: {}},
-    operation_id="delete_version",
-)
 def change_version(version_id: PathId, db: DbSession, who: Operator) -> Response:
     svc.get_version(db, version_id)
     raise Problem(
@@ -194,7 +179,50 @@ def change_version(version_id: PathId, db: DbSession, who: Operator) -> Response
     )
 
 
-# ------------------------------------------------------------------- tags
+for _method in ("PUT", "PATCH", "DELETE"):
+    router.add_api_route(
+        "/versions/{version_id}",
+        change_version,
+        methods=[_method],
+        summary="Versions are immutable (always 409)",
+        status_code=409,
+        response_description="versions are immutable (problem+json)",
+        response_model=None,
+        response_class=Response,
+        operation_id=f"{_method.lower()}_version",
+    )
+
+
+# ------------------------------------------------------------------- labels
+@dataclass
+class LabelChange:
+    """What a route that changes a tag or an alias gets: the session, the caller and the
+    request id; :meth:`done` commits and drops the cached labels."""
+
+    request: Request
+    db: Session
+    who: Principal
+    rid: str | None
+
+    def done(self) -> None:
+        self.db.commit()
+        self.request.app.state.version_cache.invalidate_labels()
+
+    def alias(self, a: Any, status: int = 200) -> Response:
+        """Commit, and answer with the alias and its ETag."""
+        self.done()
+        return json_response(
+            svc.alias_view(self.db, a), status, headers={"ETag": svc.alias_etag(a)}
+        )
+
+
+def _label_change(request: Request, db: DbSession, who: Operator, rid: RequestId) -> LabelChange:
+    return LabelChange(request, db, who, rid)
+
+
+Change = Annotated[LabelChange, Depends(_label_change)]
+
+
 @router.put(
     "/versions/{version_id}/tags/{tag}",
     summary="Add a free tag",
@@ -205,25 +233,18 @@ def change_version(version_id: PathId, db: DbSession, who: Operator) -> Response
         201: {"description": "added"},
     },
 )
-def put_tag(
-    version_id: PathId, tag: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
-) -> Response:
-    v = svc.get_version(db, version_id)
-    created = svc.add_tag(db, v, tag, who, rid)
-    db.commit()
-    request.app.state.version_cache.invalidate_labels()
-    _, tags = svc.version_labels(db, v)
+def put_tag(version_id: PathId, tag: Text, c: Change) -> Response:
+    v = svc.get_version(c.db, version_id)
+    created = svc.add_tag(c.db, v, tag, c.who, c.rid)
+    c.done()
+    _, tags = svc.version_labels(c.db, v)
     return json_response({"version_id": v.id, "tags": tags}, 201 if created else 200)
 
 
 @router.delete("/versions/{version_id}/tags/{tag}", status_code=204, summary="Remove a tag")
-def delete_tag(
-    version_id: PathId, tag: Text, request: Request, db: DbSession, who: Operator, rid: RequestId
-) -> Response:
-    v = svc.get_version(db, version_id)
-    svc.remove_tag(db, v, tag, who, rid)
-    db.commit()
-    request.app.state.version_cache.invalidate_labels()
+def delete_tag(version_id: PathId, tag: Text, c: Change) -> Response:
+    svc.remove_tag(c.db, svc.get_version(c.db, version_id), tag, c.who, c.rid)
+    c.done()
     return Response(status_code=204)
 
 
@@ -263,10 +284,7 @@ def get_alias(config_id: PathId, name: Text, db: DbSession, who: Viewer) -> Resp
 def put_alias(
     config_id: PathId,
     name: Text,
-    request: Request,
-    db: DbSession,
-    who: Operator,
-    rid: RequestId,
+    c: Change,
     body: Annotated[
         sch.AliasMove,
         Body(
@@ -280,18 +298,18 @@ def put_alias(
     if_none_match: IfNoneMatch = None,
 ) -> Response:
     a, created = svc.move_alias(
-        db,
+        c.db,
         config_id,
         name,
-        who,
-        rid,
+        c.who,
+        c.rid,
         version=body.version,
         version_id=body.version_id,
         reason=body.reason,
         expected_etag=if_match,
         create_only=(if_none_match or "").strip() == "*",
     )
-    return _alias_changed(request, db, a, 201 if created else 200)
+    return c.alias(a, 201 if created else 200)
 
 
 @router.delete(
@@ -300,18 +318,9 @@ def put_alias(
     summary="Remove an alias (If-Match honoured)",
     responses={412: {"description": "If-Match does not match the alias's ETag"}},
 )
-def delete_alias(
-    config_id: PathId,
-    name: Text,
-    request: Request,
-    db: DbSession,
-    who: Operator,
-    rid: RequestId,
-    if_match: IfMatch = None,
-) -> Response:
-    svc.delete_alias(db, config_id, name, who, rid, expected_etag=if_match)
-    db.commit()
-    request.app.state.version_cache.invalidate_labels()
+def delete_alias(config_id: PathId, name: Text, c: Change, if_match: IfMatch = None) -> Response:
+    svc.delete_alias(c.db, config_id, name, c.who, c.rid, expected_etag=if_match)
+    c.done()
     return Response(status_code=204)
 
 
@@ -324,21 +333,6 @@ def delete_alias(
         412: {"description": "If-Match does not match the alias's ETag"},
     },
 )
-def rollback_alias(
-    config_id: PathId,
-    name: Text,
-    request: Request,
-    db: DbSession,
-    who: Operator,
-    rid: RequestId,
-    if_match: IfMatch = None,
-) -> Response:
-    a = svc.rollback_alias(db, config_id, name, who, rid, expected_etag=if_match)
-    return _alias_changed(request, db, a, 200)
-
-
-def _alias_changed(request: Request, db: Any, a: Any, status: int) -> Response:
-    """Commit an alias change, drop the cached labels, answer with the alias and its ETag."""
-    db.commit()
-    request.app.state.version_cache.invalidate_labels()
-    return json_response(svc.alias_view(db, a), status, headers={"ETag": svc.alias_etag(a)})
+def rollback_alias(config_id: PathId, name: Text, c: Change, if_match: IfMatch = None) -> Response:
+    a = svc.rollback_alias(c.db, config_id, name, c.who, c.rid, expected_etag=if_match)
+    return c.alias(a)
