@@ -8,6 +8,7 @@ a list of ``{"field": ..., "reason": ...}`` naming what is wrong.
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 import re
@@ -112,6 +113,16 @@ def not_implemented(what: str) -> Problem:
         f"{what} is not available in this build yet",
         slug="not-implemented",
     )
+
+
+def import_feature(name: str, what: str | None = None) -> Any:
+    """The module ``name`` (a numerical part of parcal); a 501 problem if it is not installed."""
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name == name:
+            raise not_implemented(what or name) from None
+        raise
 
 
 def unavailable(detail: str, retry_after_s: int, title: str = "Service unavailable") -> Problem:

@@ -18,7 +18,7 @@ from service.auth.deps import Admin, Deployer, Viewer
 from service.auth.models import ApiToken
 from service.auth.schemas import AuditEventOut, TokenCreate, TokenCreated, TokenMe, TokenOut
 from service.auth.service import create_token, parse_role, revoke_token, token_view
-from service.common.http import DbSession, Pagination, RequestId, page_response
+from service.common.http import DbSession, Pagination, RequestId, page_of
 from service.common.jsonutil import json_response
 from service.common.routing import StrictRoute
 from service.common.schemas import PageOut
@@ -47,9 +47,7 @@ def list_tokens(db: DbSession, who: Admin, request: Request, page: Pagination) -
             select(ApiToken).where(ApiToken.id > page.after).order_by(ApiToken.id).limit(page.limit)
         )
     )
-    return page_response(
-        request, [token_view(r) for r in rows], page, rows[-1].id if rows else None
-    )
+    return page_of(request, page, rows, token_view)
 
 
 @router.post(
@@ -107,6 +105,4 @@ def get_audit(
     resource: Annotated[Text | None, Query(examples=["configurations/1/aliases/deployed"])] = None,
 ) -> Response:
     rows = list_events(db, page.after, page.limit, action, resource)
-    return page_response(
-        request, [event_view(e) for e in rows], page, rows[-1].id if rows else None
-    )
+    return page_of(request, page, rows, event_view)

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, Protocol, TypeVar
 
 from fastapi import Depends, Header, Query, Request
 from sqlalchemy.orm import Session
@@ -37,6 +37,7 @@ __all__ = [
     "get_page",
     "get_session",
     "get_settings",
+    "page_of",
     "page_response",
     "request_id",
 ]
@@ -94,6 +95,20 @@ def page_response(
         next_url = str(request.url.include_query_params(after=last_id, limit=page.limit))
         headers["Link"] = f'<{next_url}>; rel="next"'
     return RawJSON(dumps({"items": items, "next": next_url}), headers=headers)
+
+
+class _Row(Protocol):
+    id: int
+
+
+R = TypeVar("R", bound=_Row)
+
+
+def page_of(
+    request: Request, page: Page, rows: Sequence[R], view: Callable[[R], dict[str, Any]]
+) -> Response:
+    """:func:`page_response` of ``rows`` (ordered by id), each written by ``view``."""
+    return page_response(request, [view(r) for r in rows], page, rows[-1].id if rows else None)
 
 
 # ---------------------------------------------------------------- request dependencies

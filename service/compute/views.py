@@ -15,7 +15,6 @@ computed, and every writer of the service waited). All processes busy: 503 with
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import logging
 import re
@@ -41,7 +40,7 @@ from service.compute.pool import (
 from service.compute.schemas import FkIn, FkOut, IkIn, IkOut, WorkspaceIn
 from service.db import Database
 from service.deps import AppSettings, Viewer
-from service.problems import Problem, invalid, not_implemented, unavailable
+from service.problems import Problem, import_feature, invalid, unavailable
 from service.robots.service import get_configuration
 from service.versions.service import get_version
 
@@ -69,19 +68,6 @@ async def _prewarm(app: Any) -> AsyncIterator[None]:
 
 
 router = APIRouter(tags=["kinematics"], route_class=StrictRoute, lifespan=_prewarm)
-
-
-def _mod(name: str) -> Any:
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        if exc.name == name:
-            raise not_implemented(name) from None
-        raise
-
-
-def _robot(db: Any, target: str, ident: int) -> Robot:
-    return Robot.from_dict(json.loads(_robot_json(db, target, ident)))
 
 
 def _robot_json(db: Any, target: str, ident: int) -> str:
@@ -142,7 +128,7 @@ def ik_job(robot_json: str, body: dict[str, Any], max_poses: int) -> dict[str, A
 
 def workspace_job(robot_json: str, body: dict[str, Any]) -> bytes:
     """In a compute process: the workspace picture (PNG bytes)."""
-    ws = _mod("kinematics.workspace")
+    ws = import_feature("kinematics.workspace")
     kwargs, section_z = _workspace_args(body)
     robot = Robot.from_dict(json.loads(robot_json))
     try:
@@ -160,7 +146,7 @@ def _field_from(msg: str, default: str) -> tuple[str, str]:
 def fk(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
     """FK of ``body`` (an :class:`FkIn` as a dict): the shapes that depend on ``robot``
     (legs, joints per leg) and the poses per request are checked here."""
-    fkm = _mod("kinematics.fk")
+    fkm = import_feature("kinematics.fk")
     mode = body.get("mode", "numerical")
     nested = body["joint_values"]
     if len(nested) > max_poses:
@@ -199,7 +185,7 @@ def fk(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
 
 
 def ik(robot: Robot, body: dict[str, Any], max_poses: int) -> dict[str, Any]:
-    ikm = _mod("kinematics.ik")
+    ikm = import_feature("kinematics.ik")
     T = body["T_base_platform"]
     if np.ndim(T) == 3 and len(T) > max_poses:
         raise invalid("T_base_platform", f"{len(T)} poses; at most {max_poses} per request")

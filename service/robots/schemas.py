@@ -69,15 +69,11 @@ ConfigurationIn = Annotated[
 ]
 
 
-class RobotCreate(RequestBody):
+class RobotCreate(ConfigurationFields):
     """A robot, with its first configuration when ``robot`` or ``assembly`` is given."""
 
     name: Name
     description: str = ""
-    robot: RobotDocument | None = None
-    assembly: AssemblyDocument | None = None
-    label: Label | None = None
-    valid_from: ValidFrom | None = None
 
 
 #: The body of ``POST /robots``: the fields, or a bare parcal.robot/1 document.

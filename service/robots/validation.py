@@ -9,22 +9,20 @@ unchecked documents.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 from calibration.session import Session
 from kinematics.robot import Robot
 from service.common.jsonutil import require_finite
-from service.problems import invalid, invalid_many, not_implemented
+from service.problems import import_feature, invalid, invalid_many
 
 
-def _module(name: str, what: str) -> Any:
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        if exc.name == name:
-            raise not_implemented(what) from None
-        raise
+def _validator(doc: Any, prefix: str, fmt: str, module: str, what: str) -> Any:
+    """The validating module, once ``doc`` is a JSON object of finite numbers."""
+    if not isinstance(doc, dict):
+        raise invalid(prefix, f"must be a {fmt} JSON object")
+    require_finite(doc, prefix)
+    return import_feature(module, f"{what} ({module})")
 
 
 def _join(prefix: str, path: str) -> str:
@@ -54,10 +52,7 @@ def _as_problem(exc: Exception, prefix: str, title: str) -> Exception:
 
 def validate_robot(doc: Any, prefix: str = "robot") -> Robot:
     """A valid robot from a ``parcal.robot/1`` document, or a 422 naming the fields."""
-    if not isinstance(doc, dict):
-        raise invalid(prefix, "must be a parcal.robot/1 JSON object")
-    require_finite(doc, prefix)
-    mod = _module("kinematics.validation", "robot validation (kinematics.validation)")
+    mod = _validator(doc, prefix, "parcal.robot/1", "kinematics.validation", "robot validation")
     try:
         robot: Robot = mod.validate_robot_document(doc)
     except mod.ModelValidationError as exc:
@@ -67,10 +62,9 @@ def validate_robot(doc: Any, prefix: str = "robot") -> Robot:
 
 def validate_session(doc: Any, robot: Robot, prefix: str = "session") -> Session:
     """A valid session for ``robot`` from a ``parcal.session/1`` document, or a 422."""
-    if not isinstance(doc, dict):
-        raise invalid(prefix, "must be a parcal.session/1 JSON object")
-    require_finite(doc, prefix)
-    mod = _module("calibration.validation", "session validation (calibration.validation)")
+    mod = _validator(
+        doc, prefix, "parcal.session/1", "calibration.validation", "session validation"
+    )
     try:
         session: Session = mod.validate_session_document(doc, robot)
     except mod.ModelValidationError as exc:
@@ -83,10 +77,7 @@ def assembly_to_robot(doc: Any, prefix: str = "assembly") -> Robot:
 
     The compiled model goes through the same robot validation as a posted one.
     """
-    if not isinstance(doc, dict):
-        raise invalid(prefix, "must be a parcal.assembly/1 JSON object")
-    require_finite(doc, prefix)
-    mod = _module("kinematics.modules", "module assemblies (kinematics.modules)")
+    mod = _validator(doc, prefix, "parcal.assembly/1", "kinematics.modules", "module assemblies")
     try:
         robot: Robot = mod.compile_assembly(doc)
     except mod.AssemblyError as exc:

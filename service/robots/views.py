@@ -8,7 +8,7 @@ from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
 from service.common.examples import ex, robot_doc
-from service.common.http import IfMatch, page_response
+from service.common.http import IfMatch, page_of
 from service.common.jsonutil import RawJSON, json_response
 from service.common.routing import StrictRoute
 from service.common.schemas import PageOut, RobotDocument
@@ -78,9 +78,7 @@ def create_robot(
 @router.get("/robots", summary="List robots", response_model=PageOut[RobotOut])
 def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
     rows = svc.list_robots(db, page.after, page.limit)
-    return page_response(
-        request, [svc.robot_view(db, r) for r in rows], page, rows[-1].id if rows else None
-    )
+    return page_of(request, page, rows, lambda r: svc.robot_view(db, r))
 
 
 @router.get("/robots/{robot_id}", summary="A robot", response_model=RobotOut)
@@ -158,12 +156,7 @@ def list_configurations(
 ) -> Response:
     svc.get_robot(db, robot_id)
     rows = svc.list_configurations(db, robot_id, page.after, page.limit)
-    return page_response(
-        request,
-        [svc.configuration_view(db, c, full=False) for c in rows],
-        page,
-        rows[-1].id if rows else None,
-    )
+    return page_of(request, page, rows, lambda c: svc.configuration_view(db, c, full=False))
 
 
 @router.get(

@@ -9,7 +9,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from service.common.examples import session_doc
-from service.common.http import page_response
+from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
 from service.common.routing import StrictRoute
@@ -202,12 +202,7 @@ def list_config_sessions(
 ) -> Response:
     cfg = get_configuration(db, config_id)
     rows = svc.list_sessions(db, config_id, page.after, page.limit)
-    return page_response(
-        request,
-        [svc.session_view(r, cfg.robot_id) for r in rows],
-        page,
-        rows[-1].id if rows else None,
-    )
+    return page_of(request, page, rows, lambda r: svc.session_view(r, cfg.robot_id))
 
 
 @router.get(
