@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Coroutine
-from typing import Any
+from typing import Any, TypeVar
 
-from fastapi import HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.routing import APIRoute
 from starlette.responses import Response
 
@@ -61,3 +61,32 @@ class StrictRoute(APIRoute):
             return await handler(StrictRequest(request.scope, request.receive))
 
         return strict_handler
+
+
+E = TypeVar("E", bound=Callable[..., Any])
+
+
+def refuse_changes(router: APIRouter, path: str, what: str, summary: str) -> Callable[[E], E]:
+    """Route PUT, PATCH and DELETE of ``path`` (an immutable resource) to the endpoint.
+
+    The endpoint always raises the 409 problem, so the OpenAPI document gives 409 as the
+    operations' only outcome (no success body); their operation ids are
+    ``put_<what>``, ``patch_<what>`` and ``delete_<what>``.
+    """
+
+    def register(endpoint: E) -> E:
+        for method in ("PUT", "PATCH", "DELETE"):
+            router.add_api_route(
+                path,
+                endpoint,
+                methods=[method],
+                summary=summary,
+                status_code=409,
+                response_description=f"{what}s are immutable (problem+json)",
+                response_model=None,
+                response_class=Response,
+                operation_id=f"{method.lower()}_{what}",
+            )
+        return endpoint
+
+    return register

@@ -12,7 +12,7 @@ from service.common.examples import session_doc
 from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
-from service.common.routing import StrictRoute
+from service.common.routing import StrictRoute, refuse_changes
 from service.common.schemas import PageOut, SessionDocument, request_schema, validated
 from service.common.types import PathId, Text
 from service.deps import AppSettings, DbSession, Operator, Pagination, RequestId, Viewer
@@ -228,33 +228,7 @@ def get_session_document(session_id: PathId, db: DbSession, who: Viewer) -> Resp
     return RawJSON(row.document_json, headers={"ETag": f'"{row.content_hash[:24]}"'})
 
 
-@router.put(
-    "/sessions/{session_id}",
-    summary="Sessions are immutable (always 409)",
-    status_code=409,
-    response_description="sessions are immutable (problem+json)",
-    response_model=None,
-    response_class=Response,
-    operation_id="put_session",
-)
-@router.patch(
-    "/sessions/{session_id}",
-    summary="Sessions are immutable (always 409)",
-    status_code=409,
-    response_description="sessions are immutable (problem+json)",
-    response_model=None,
-    response_class=Response,
-    operation_id="patch_session",
-)
-@router.delete(
-    "/sessions/{session_id}",
-    summary="Sessions are immutable (always 409)",
-    status_code=409,
-    response_description="sessions are immutable (problem+json)",
-    response_model=None,
-    response_class=Response,
-    operation_id="delete_session",
-)
+@refuse_changes(router, "/sessions/{session_id}", "session", "Sessions are immutable (always 409)")
 def change_session(session_id: PathId, db: DbSession, who: Operator) -> Response:
     svc.get_session(db, session_id)
     raise svc.immutable()
