@@ -106,6 +106,18 @@ def conflict(detail: str, field: str | None = None) -> Problem:
     return Problem(409, "Conflict", detail, slug="conflict", errors=errors)
 
 
+def precondition_failed(detail: str, header: str, reason: str, **extra: Any) -> Problem:
+    """412: the request's ``header`` (If-Match, If-None-Match) does not hold."""
+    return Problem(
+        412,
+        "Precondition failed",
+        detail,
+        slug="precondition-failed",
+        errors=[{"field": f"header.{header}", "reason": reason}],
+        **extra,
+    )
+
+
 def not_implemented(what: str) -> Problem:
     return Problem(
         501,

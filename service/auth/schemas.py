@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field
 
 from service.common.schemas import FreeForm, RequestBody, ResponseBody
 
-RoleName = Annotated[str, Field(description="viewer, operator, deployer or admin")]
+#: A role's name (each includes the rights of the ones before it).
+RoleName = Annotated[
+    Literal["viewer", "operator", "deployer", "admin"],
+    Field(description="viewer, operator, deployer or admin"),
+]
 
 
 class TokenCreate(RequestBody):

@@ -103,19 +103,6 @@ def verify_row(row: ApiToken, secret: str) -> bool:
     return hmac.compare_digest(computed, row.token_hash)
 
 
-def parse_role(value: str) -> Role:
-    try:
-        return Role[value]
-    except KeyError:
-        raise Problem(
-            422,
-            "Invalid input",
-            f"role: must be one of {', '.join(r.name for r in Role)}",
-            slug="invalid-input",
-            errors=[{"field": "role", "reason": f"unknown role {value!r}"}],
-        ) from None
-
-
 def principal_of(row: ApiToken | None) -> Principal | None:
     if row is None or row.revoked_at is not None:
         return None

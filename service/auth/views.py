@@ -15,9 +15,9 @@ from starlette.responses import Response
 
 from service.audit.service import event_view, list_events, record
 from service.auth.deps import Admin, Deployer, Viewer
-from service.auth.models import ApiToken
+from service.auth.models import ApiToken, Role
 from service.auth.schemas import AuditEventOut, TokenCreate, TokenCreated, TokenMe, TokenOut
-from service.auth.service import create_token, parse_role, revoke_token, token_view
+from service.auth.service import create_token, revoke_token, token_view
 from service.common.http import DbSession, Pagination, RequestId, page_of
 from service.common.jsonutil import json_response
 from service.common.routing import StrictRoute
@@ -65,8 +65,7 @@ def post_token(
         Body(openapi_examples={"operator": {"value": {"name": "lab-pc", "role": "operator"}}}),
     ],
 ) -> Response:
-    role = parse_role(body.role)
-    row, secret = create_token(db, body.name, role, who)
+    row, secret = create_token(db, body.name, Role[body.role], who)
     record(db, who, "token.create", f"tokens/{row.id}", {"name": row.name, "role": row.role}, rid)
     db.commit()
     return json_response(

@@ -17,7 +17,7 @@ from starlette.responses import Response
 from service.common.jsonutil import RawJSON, dumps
 from service.common.types import MAX_ID
 from service.db import Database
-from service.problems import Problem, db_connection_lost
+from service.problems import db_connection_lost, precondition_failed
 from service.settings import Settings
 
 log = logging.getLogger("parcal.service")
@@ -60,22 +60,18 @@ def check_etag(expected: str | None, current: str | None, *, what: str) -> None:
         return
     tags = [t.strip() for t in expected.split(",")]
     if current is None:
-        raise Problem(
-            412,
-            "Precondition failed",
+        raise precondition_failed(
             f"{what} does not exist yet, If-Match cannot match",
-            slug="precondition-failed",
-            errors=[{"field": "header.If-Match", "reason": f"{what} does not exist"}],
+            "If-Match",
+            f"{what} does not exist",
         )
     if "*" in tags or current in tags or f"W/{current}" in tags:
         return
-    raise Problem(
-        412,
-        "Precondition failed",
+    raise precondition_failed(
         f"{what} has changed: its ETag is {current}, the request's If-Match is {expected}",
-        slug="precondition-failed",
+        "If-Match",
+        f"does not match the ETag {current}",
         current_etag=current,
-        errors=[{"field": "header.If-Match", "reason": f"does not match the ETag {current}"}],
     )
 
 
