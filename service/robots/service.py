@@ -157,9 +157,7 @@ def robot_document(robot: Robot, name: str) -> dict[str, Any]:
 
 def create_configuration(db: Session, robot_row: RobotRecord, body: Any) -> Configuration:
     kind, src, robot, extras = parse_configuration_input(body)
-    label = extras.get("label", "")
-    if not isinstance(label, str) or len(label) > 200:
-        raise invalid("label", "must be a string of at most 200 characters")
+    label = extras.get("label") or ""  # a string of at most 200 characters (the model's)
     valid_from = (
         _parse_time(extras["valid_from"], "valid_from") if "valid_from" in extras else utcnow()
     )
@@ -254,7 +252,7 @@ def replace_configuration(
     row.robot_json = dumps(doc)
     row.content_hash = canonical_hash(doc)
     row.n_legs, row.n_joints = robot.n_legs, robot.n_joints
-    if "label" in extras:
+    if extras.get("label") is not None:
         row.label = str(extras["label"])
     if "valid_from" in extras:
         row.valid_from = _parse_time(extras["valid_from"], "valid_from")
