@@ -39,6 +39,7 @@ from kinematics.robot import Robot
 from service.audit.models import AuditEvent
 from service.auth.models import Role
 from service.deployments import service as dsvc
+from service.deployments.schemas import CollectionOut, DeploymentOut
 from tests.service.conftest import Api, Backend, make_robot, robot_doc
 
 PARCAL = str(Path(sys.executable).with_name("parcal"))
@@ -429,6 +430,7 @@ def test_explicit_collection_and_bad_plans(sync: Backend, controller: Controller
     assert r.status_code == 202, r.text
     c = api.get(r.headers["location"]).json()
     assert c["status"] == "done" and c["plan_source"] == "explicit", c
+    CollectionOut.model_validate(api.get(r.headers["location"] + "?poses=true").json())
     doc = api.get(f"/sessions/{c['session_id']}/document").json()
     q = np.array([thesis_robot().flatten_q(p) for p in doc["joint_values"]])
     np.testing.assert_allclose(q[:, thesis_robot().actuated_mask], poses, atol=1e-6)
@@ -549,6 +551,7 @@ def test_lease_takeover_and_fenced_outcome(sqlite_backend: Backend, controller: 
     assert late == "deployed"
     got = api.get(f"/deployments/{did}").json()
     assert got["status"] == "deployed" and got["detail"] == "ACK"
+    DeploymentOut.model_validate(got)  # the documented answer (unknown fields refused)
     assert got["attempts"] == 1 and got["active_hash"] == controller.active_hash
     assert got["tries"] == 2  # A's claim and B's
     assert len(controller.sim.activation_log) == 1

@@ -304,3 +304,118 @@ def test_two_workers_running_the_same_job_make_one_version(backend: Backend) -> 
     assert sorted(out) == ["skipped", "succeeded"]  # the fenced claim lets one win
     assert len(op.get(f"/configurations/{cid}/versions").json()["items"]) == 1
     assert op.get(f"/jobs/{jid}").json()["attempt"] == 1
+
+
+def _conforms(r: Any, method: str, template: str) -> None:
+    """The answer ``r`` of route ``method template`` validates against the route's
+    response model (``response_model``, or the model of its status in ``responses``): the
+    document describes what the server really sends (unknown fields are refused)."""
+    from fastapi.routing import APIRoute
+    from pydantic import TypeAdapter
+
+    from service.jobs.views import router as jobs
+    from service.schedules.views import router as schedules
+    from service.versions.views import router as versions
+
+    route = next(
+        rt
+        for rt in (*jobs.routes, *versions.routes, *schedules.routes)
+        if isinstance(rt, APIRoute) and rt.path == template and method in (rt.methods or ())
+    )
+    model = route.responses.get(r.status_code, {}).get("model") or route.response_model
+    assert model is not None, (method, template)
+    TypeAdapter(model).validate_python(r.json(), strict=False)
+
+
+def test_answers_match_the_documented_response_models(backend: Backend) -> None:
+    """A job run to its version, the version's registry routes, aliases, tags, a schedule and
+    its rule: each answer is an instance of the route's response model."""
+    op = backend.as_("operator")
+    cid, sids = _setup(backend, 2)
+    body = {"configuration_id": cid, "session_ids": [sids[0]], "method": "test-shift"}
+    r = op.post("/jobs", json={**body, "validation_session_ids": [sids[1]]})
+    _conforms(r, "POST", "/jobs")
+    jid = r.json()["id"]
+    assert execute(backend.db, jid, "inline") == "succeeded"
+    failed = op.post("/jobs", json={**body, "method": "test-fail"}).json()["id"]
+    assert execute(backend.db, failed, "inline") == "failed"
+    queued = op.post("/jobs", json=body).json()["id"]
+    vid = op.get(f"/jobs/{jid}").json()["result_version_id"]
+    other = op.post(f"/configurations/{cid}/versions", json={"robot": robot_doc()}).json()["id"]
+    answers = [
+        ("GET", "/jobs/{job_id}", f"/jobs/{jid}", None),
+        ("GET", "/jobs/{job_id}", f"/jobs/{failed}", None),
+        ("GET", "/jobs", "/jobs?limit=3", None),
+        ("GET", "/jobs/{job_id}/progress", f"/jobs/{jid}/progress", None),
+        ("POST", "/jobs/{job_id}/cancel", f"/jobs/{queued}/cancel", None),
+        ("GET", "/versions/{version_id}", f"/versions/{vid}", None),
+        ("GET", "/configurations/{config_id}/versions", f"/configurations/{cid}/versions", None),
+        (
+            "GET",
+            "/configurations/{config_id}/versions/{ref}",
+            f"/configurations/{cid}/versions/v1",
+            None,
+        ),
+        ("GET", "/versions/{version_id}/export", f"/versions/{vid}/export", None),
+        ("GET", "/versions/{version_id}/diff", f"/versions/{vid}/diff?other={other}", None),
+        ("PUT", "/versions/{version_id}/tags/{tag}", f"/versions/{vid}/tags/ok", None),
+        ("PUT", "/versions/{version_id}/tags/{tag}", f"/versions/{vid}/tags/ok", None),
+        (
+            "PUT",
+            "/configurations/{config_id}/aliases/{name}",
+            f"/configurations/{cid}/aliases/candidate",
+            {"version_id": vid},
+        ),
+        (
+            "PUT",
+            "/configurations/{config_id}/aliases/{name}",
+            f"/configurations/{cid}/aliases/candidate",
+            {"version_id": other, "reason": "newer"},
+        ),
+        (
+            "POST",
+            "/configurations/{config_id}/aliases/{name}/rollback",
+            f"/configurations/{cid}/aliases/candidate/rollback",
+            None,
+        ),
+        (
+            "GET",
+            "/configurations/{config_id}/aliases/{name}",
+            f"/configurations/{cid}/aliases/candidate",
+            None,
+        ),
+        ("GET", "/configurations/{config_id}/aliases", f"/configurations/{cid}/aliases", None),
+        (
+            "POST",
+            "/configurations/{config_id}/schedules",
+            f"/configurations/{cid}/schedules",
+            {"method": "test-shift", "cron": "0 3 * * *", "options": {"dx": 1}},
+        ),
+        ("GET", "/configurations/{config_id}/schedules", f"/configurations/{cid}/schedules", None),
+        (
+            "PUT",
+            "/configurations/{config_id}/acceptance-rule",
+            f"/configurations/{cid}/acceptance-rule",
+            {"max_value": 1.0, "working_poses": [[0.0] * 9]},
+        ),
+        (
+            "GET",
+            "/configurations/{config_id}/acceptance-rule",
+            f"/configurations/{cid}/acceptance-rule",
+            None,
+        ),
+        (
+            "GET",
+            "/configurations/{config_id}/drift-flags",
+            f"/configurations/{cid}/drift-flags",
+            None,
+        ),
+    ]
+    for method, template, url, json in answers:
+        r = op.client.request(method, url, json=json, headers=op._h(None))
+        assert r.status_code < 300, (url, r.text)
+        _conforms(r, method, template)
+    sid = op.get(f"/configurations/{cid}/schedules").json()["items"][0]["id"]
+    for method, json in (("GET", None), ("PATCH", {"enabled": False})):
+        r = op.client.request(method, f"/schedules/{sid}", json=json, headers=op._h(None))
+        _conforms(r, method, "/schedules/{schedule_id}")

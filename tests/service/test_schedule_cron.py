@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
 
@@ -76,14 +77,15 @@ def test_schedule_and_rule_bodies_name_the_field(backend: Backend) -> None:
         assert r.status_code == 422, (patch, r.text)
     assert op.patch(f"/schedules/{s['id']}", json={"enabled": False}).json()["enabled"] is False
     rule = f"/configurations/{cid}/acceptance-rule"
-    for body, field in (
+    bad_rules: list[tuple[dict[str, Any], str]] = [
         ({"alias": "deployed"}, "alias"),
         ({"metric": ""}, "metric"),
         ({"drift_threshold_mm": 0}, "drift_threshold_mm"),
         ({"working_poses": []}, "working_poses"),
         ({"working_poses": [[0.1, "x"]]}, "working_poses[0][1]"),
         ({"max_value": "0.1"}, "max_value"),
-    ):
+    ]
+    for body, field in bad_rules:
         r = op.put(rule, json=body)
         assert r.status_code == 422, (body, r.text)
         assert r.json()["errors"][0]["field"] == field, (body, r.json())

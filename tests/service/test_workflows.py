@@ -40,6 +40,7 @@ from service.settings import Settings
 from service.versions.models import Alias, ModelVersion
 from service.workflows import engine as wf
 from service.workflows.models import Workflow, WorkflowStep
+from service.workflows.schemas import WorkflowOut
 from service.workflows.steps import STEP_FUNCS
 
 ADMIN = "pcl_workflow-test-admin-token-0123456789"
@@ -378,6 +379,7 @@ def test_http_resource_start_inspect_resume(
     assert _run(db, wid) == "succeeded"
     got = c.get(f"/workflows/{wid}").json()
     assert got["status"] == "succeeded"
+    WorkflowOut.model_validate(got)  # the documented answer (unknown fields refused)
     assert got["result"]["active_hash"] == sim.active_hash()
     listed = c.get("/workflows", params={"limit": 200}).json()["items"]
     assert wid in [w["id"] for w in listed]
