@@ -5,11 +5,12 @@ bootstrap token, seeds one robot (configuration, session, version) so that some
 generated ids exist, and warms the compute pool (one process more than schemathesis's
 workers, so that FK/IK/workspace do not answer 503 "busy" to our own load). Then it
 runs schemathesis 4's CLI (``st run``) on the served ``/openapi.json`` with the checks
-not_a_server_error, response_schema_conformance, status_code_conformance and
+not_a_server_error, response_schema_conformance (every response against the
+``response_model`` of its route), status_code_conformance and
 content_type_conformance, at most ``--max-examples`` cases per operation (phases
 examples, coverage and fuzzing; the whole run is cut at ``--timeout`` seconds). It
-prints the operations, cases and failures per check from schemathesis's JSON report
-and exits non-zero on any failure, error or timeout.
+prints the operations, cases, failures and the violations of each check from
+schemathesis's JSON report and exits non-zero on any failure, error or timeout.
 
 ``DELETE /tokens/{token_id}`` is left out: it would revoke the run's own token.
 
@@ -41,6 +42,19 @@ CHECKS = (
     "content_type_conformance",
 )
 EXCLUDED = ("DELETE /tokens/{token_id}",)
+#: The check behind each failure code of schemathesis 4's report (``failures[].code``).
+CHECK_OF_CODE = {
+    "ST101": "not_a_server_error",  # 5xx
+    "ST102": "not_a_server_error",  # 5xx with a malformed content type
+    "ST103": "status_code_conformance",  # a status the operation does not declare
+    "ST104": "content_type_conformance",  # no Content-Type
+    "ST105": "content_type_conformance",  # a media type the operation does not declare
+    "ST106": "content_type_conformance",  # a malformed media type
+    "ST108": "response_schema_conformance",  # a body that breaks the response schema
+    "ST109": "response_schema_conformance",  # a JSON response that is not JSON
+    "ST110": "response_schema_conformance",  # a body that cannot be deserialised
+    "ST111": "response_schema_conformance",  # a body that matches no member of a oneOf
+}
 
 
 def start_server(data_dir: Path, port: int, workers: int) -> subprocess.Popen[bytes]:
@@ -99,9 +113,19 @@ def summarize(report: dict[str, Any]) -> dict[str, Any]:
             }
             for f in report.get("failures", [])
         ],
+        "violations": violations(report),
         "errors": report.get("errors", []),
         "running_time_s": round(float(report.get("running_time", 0.0)), 1),
     }
+
+
+def violations(report: dict[str, Any]) -> dict[str, int]:
+    """Failures per check of :data:`CHECKS` (0 for a check without any; others by code)."""
+    out = dict.fromkeys(CHECKS, 0)
+    for f in report.get("failures", []):
+        check = CHECK_OF_CODE.get(str(f.get("code")), str(f.get("code")))
+        out[check] = out.get(check, 0) + int(f.get("count") or 0)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -180,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
             f"{cases['unique_failures']} unique failures in {cases['with_failures']} cases, "
             f"{len(figures['errors'])} errors, {elapsed:.0f} s"
         )
+        for check, n in figures["violations"].items():
+            print(f"fuzz_api: {check}: {n} violations")
         return 1 if failed else 0
     finally:
         proc.terminate()
