@@ -97,7 +97,8 @@ def import_version(
     ],
     idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = IdempotentPost(db, request, who.token_id, idempotency_key, body.model_dump())
+    sent = body.model_dump(exclude_unset=True)  # the body as sent
+    idem = IdempotentPost(db, request, who.token_id, idempotency_key, sent)
     if (replay := idem.replay()) is not None:
         return replay
     v = svc.import_version(db, config_id, body, who)
