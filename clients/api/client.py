@@ -1076,6 +1076,34 @@ class _Base(_Endpoints):
             yield self.retry.delay(attempt, r)
             attempt += 1
 
+    async def _drive(self, steps: Steps[T]) -> T:
+        """Run an operation's steps: send each :class:`Call` (:meth:`_request`), sleep each
+        pause (:meth:`_pause`), hand back the answer or the transport error. The one loop of
+        both clients: :class:`AsyncClient` awaits it, :class:`Client` drives it by hand (its
+        ``_request`` and ``_pause`` block and never suspend)."""
+        reply: httpx.Response | None = None
+        error: httpx.TransportError | None = None
+        while True:
+            try:
+                step = steps.send(reply) if error is None else steps.throw(error)
+            except StopIteration as stop:
+                result: T = stop.value
+                return result
+            reply, error = None, None
+            if isinstance(step, Call):
+                try:
+                    reply = await self._request(step)
+                except httpx.TransportError as exc:
+                    error = exc
+            else:
+                await self._pause(step)
+
+    async def _request(self, call: Call[Any]) -> httpx.Response:
+        raise NotImplementedError
+
+    async def _pause(self, seconds: float) -> None:
+        raise NotImplementedError
+
     def _poll(
         self,
         call: Call[S],
@@ -1207,23 +1235,22 @@ class Client(_Base):
         return self._run(self._exchange(call))
 
     def _run(self, steps: Steps[T]) -> T:
-        """Run an operation's steps with blocking I/O (``httpx.Client``, ``sleep``)."""
-        reply: httpx.Response | None = None
-        error: httpx.TransportError | None = None
-        while True:
-            try:
-                step = steps.send(reply) if error is None else steps.throw(error)
-            except StopIteration as stop:
-                result: T = stop.value
-                return result
-            reply, error = None, None
-            if isinstance(step, Call):
-                try:
-                    reply = self.http.request(step.method, step.path, **step.request_kwargs())
-                except httpx.TransportError as exc:
-                    error = exc
-            else:
-                self._sleep(step)
+        """Run an operation's steps with blocking I/O: :meth:`_Base._drive`, whose awaits
+        never suspend here (``httpx.Client``, ``sleep``), so no event loop is needed."""
+        coro = self._drive(steps)
+        try:
+            coro.send(None)
+        except StopIteration as stop:
+            result: T = stop.value
+            return result
+        coro.close()
+        raise RuntimeError("the blocking client's I/O suspended")  # pragma: no cover
+
+    async def _request(self, call: Call[Any]) -> httpx.Response:
+        return self.http.request(call.method, call.path, **call.request_kwargs())
+
+    async def _pause(self, seconds: float) -> None:
+        self._sleep(seconds)
 
 
 class AsyncClient(_Base):
@@ -1264,19 +1291,10 @@ class AsyncClient(_Base):
 
     async def _arun(self, steps: Steps[T]) -> T:
         """Run an operation's steps with awaited I/O (``httpx.AsyncClient``, ``asyncio.sleep``)."""
-        reply: httpx.Response | None = None
-        error: httpx.TransportError | None = None
-        while True:
-            try:
-                step = steps.send(reply) if error is None else steps.throw(error)
-            except StopIteration as stop:
-                result: T = stop.value
-                return result
-            reply, error = None, None
-            if isinstance(step, Call):
-                try:
-                    reply = await self.http.request(step.method, step.path, **step.request_kwargs())
-                except httpx.TransportError as exc:
-                    error = exc
-            else:
-                await asyncio.sleep(step)
+        return await self._drive(steps)
+
+    async def _request(self, call: Call[Any]) -> httpx.Response:
+        return await self.http.request(call.method, call.path, **call.request_kwargs())
+
+    async def _pause(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
