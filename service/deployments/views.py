@@ -12,12 +12,15 @@ commit (see :mod:`workers.deploy_tasks`).
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Query, Request
+from fastapi import APIRouter, Body, Depends, Query, Request
 from pydantic import BaseModel
+from sqlalchemy.orm import Session
 from starlette.responses import Response
 
+from service.auth.service import Principal
 from service.common.examples import ex
 from service.common.http import page_response
 from service.common.idempotency import IdempotentPost
@@ -40,6 +43,7 @@ from service.deps import (
 )
 from service.problems import invalid
 from service.robots.service import get_configuration
+from service.settings import Settings
 from service.versions import service as vsvc
 
 router = APIRouter(tags=["deployments"], route_class=StrictRoute)
@@ -62,21 +66,63 @@ def dispatch(request: Request, hook: str, ident: int) -> None:
         log.exception("%s %s: sending to the workers failed; left to the sweep", hook, ident)
 
 
-def _idempotent(
-    db: Any, request: Request, who: Any, key: str | None, body: BaseModel
-) -> IdempotentPost:
-    """The Idempotency-Key handling of a POST whose request is ``body`` (as sent)."""
-    return IdempotentPost(db, request, who.token_id, key, body.model_dump(exclude_unset=True))
+@dataclass
+class Start:
+    """What a POST that records work for the workers gets: the request, its session, the
+    caller, the request id, the settings and the Idempotency-Key."""
+
+    request: Request
+    db: Session
+    who: Principal
+    rid: str | None
+    settings: Settings
+    key: str | None
+
+    def idempotent(self, body: BaseModel) -> IdempotentPost:
+        """The Idempotency-Key handling of the POST whose request is ``body`` (as sent)."""
+        sent = body.model_dump(exclude_unset=True)
+        return IdempotentPost(self.db, self.request, self.who.token_id, self.key, sent)
+
+    def accepted(self, idem: IdempotentPost, out: dict[str, Any], location: str) -> None:
+        """Store the idempotent 202 answer ``out`` and commit the record with it."""
+        idem.store(202, dumps(out), location)
+        self.db.commit()
 
 
-def _accepted(request: Request, db: Any, idem: IdempotentPost, d: Any) -> Response:
+def _as_deployer(
+    request: Request,
+    db: DbSession,
+    who: Deployer,
+    rid: RequestId,
+    settings: AppSettings,
+    idempotency_key: IdemKey = None,
+) -> Start:
+    return Start(request, db, who, rid, settings, idempotency_key)
+
+
+def _as_operator(
+    request: Request,
+    db: DbSession,
+    who: Operator,
+    rid: RequestId,
+    settings: AppSettings,
+    idempotency_key: IdemKey = None,
+) -> Start:
+    return Start(request, db, who, rid, settings, idempotency_key)
+
+
+#: A deployment POST (the deployer role) and a collection POST (operator).
+DeployStart = Annotated[Start, Depends(_as_deployer)]
+CollectStart = Annotated[Start, Depends(_as_operator)]
+
+
+def _deployed(st: Start, idem: IdempotentPost, d: Any) -> Response:
     """202 for a recorded deployment: store the idempotent answer, commit, then send it to
     the workers (a broker outage is logged, not raised: the sweep sends it later)."""
     out = dsvc.deployment_view(d)
     location = f"/deployments/{d.id}"
-    idem.store(202, dumps(out), location)
-    db.commit()
-    dispatch(request, "dispatch_deployment", d.id)
+    st.accepted(idem, out, location)
+    dispatch(st.request, "dispatch_deployment", d.id)
     return json_response(out, 202, headers={"Location": location})
 
 
@@ -92,11 +138,7 @@ def _accepted(request: Request, db: Any, idem: IdempotentPost, d: Any) -> Respon
 )
 def post_configuration_deployment(
     config_id: PathId,
-    request: Request,
-    db: DbSession,
-    who: Deployer,
-    rid: RequestId,
-    settings: AppSettings,
+    st: DeployStart,
     body: Annotated[
         sch.ReferenceDeploymentCreate,
         Body(
@@ -109,19 +151,18 @@ def post_configuration_deployment(
             }
         ),
     ],
-    idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = _idempotent(db, request, who, idempotency_key, body)
+    idem = st.idempotent(body)
     if (replay := idem.replay()) is not None:
         return replay
-    get_configuration(db, config_id)
-    v = vsvc.resolve(db, config_id, str(body.version))
-    allowed = dsvc.allowed_controllers(settings)
-    controller = dsvc.resolve_controller(body.controller, settings.controller_url)
+    get_configuration(st.db, config_id)
+    v = vsvc.resolve(st.db, config_id, str(body.version))
+    controller = dsvc.resolve_controller(body.controller, st.settings.controller_url)
+    allowed = dsvc.allowed_controllers(st.settings)
     d = dsvc.create_deployment(
-        db, v, controller, who, rid, move_alias=body.move_alias, allowed=allowed
+        st.db, v, controller, st.who, st.rid, move_alias=body.move_alias, allowed=allowed
     )
-    return _accepted(request, db, idem, d)
+    return _deployed(st, idem, d)
 
 
 @router.post(
@@ -136,11 +177,7 @@ def post_configuration_deployment(
 )
 def post_deployment(
     version_id: PathId,
-    request: Request,
-    db: DbSession,
-    who: Deployer,
-    rid: RequestId,
-    settings: AppSettings,
+    st: DeployStart,
     body: Annotated[
         sch.DeploymentCreate,
         Body(
@@ -149,16 +186,14 @@ def post_deployment(
             }
         ),
     ],
-    idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = _idempotent(db, request, who, idempotency_key, body)
+    idem = st.idempotent(body)
     if (replay := idem.replay()) is not None:
         return replay
-    v = vsvc.get_version(db, version_id)
-    d = dsvc.create_deployment(
-        db, v, body.controller, who, rid, allowed=dsvc.allowed_controllers(settings)
-    )
-    return _accepted(request, db, idem, d)
+    v = vsvc.get_version(st.db, version_id)
+    allowed = dsvc.allowed_controllers(st.settings)
+    d = dsvc.create_deployment(st.db, v, body.controller, st.who, st.rid, allowed=allowed)
+    return _deployed(st, idem, d)
 
 
 @router.get(
@@ -205,11 +240,7 @@ def list_deployments(
 )
 def post_collection(
     config_id: PathId,
-    request: Request,
-    db: DbSession,
-    who: Operator,
-    rid: RequestId,
-    settings: AppSettings,
+    st: CollectStart,
     body: Annotated[
         sch.CollectionCreate,
         Body(
@@ -225,26 +256,24 @@ def post_collection(
             }
         ),
     ],
-    idempotency_key: IdemKey = None,
 ) -> Response:
-    idem = _idempotent(db, request, who, idempotency_key, body)
+    idem = st.idempotent(body)
     if (replay := idem.replay()) is not None:
         return replay
     c = dsvc.create_collection(
-        db,
+        st.db,
         config_id,
         body.model_dump(exclude_none=True),
-        who,
-        settings.controller_url,
-        settings.max_poses,
-        rid,
-        allowed=dsvc.allowed_controllers(settings),
+        st.who,
+        st.settings.controller_url,
+        st.settings.max_poses,
+        st.rid,
+        allowed=dsvc.allowed_controllers(st.settings),
     )
     out = dsvc.collection_view(c)
     location = f"/collections/{c.id}"
-    idem.store(202, dumps(out), location)
-    db.commit()
-    dispatch(request, "dispatch_collection", c.id)
+    st.accepted(idem, out, location)
+    dispatch(st.request, "dispatch_collection", c.id)
     return json_response(out, 202, headers={"Location": location})
 
 
