@@ -6,6 +6,7 @@ import datetime as dt
 import json
 from typing import Any
 
+from pydantic import BaseModel
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -22,11 +23,14 @@ from service.schedules.models import (
     Schedule,
     ScheduleRun,
 )
-from service.schedules.schemas import AcceptanceRuleSet, ScheduleCreate
-
-
-def _iso(t: dt.datetime | None) -> str | None:
-    return t.isoformat() if t else None
+from service.schedules.schemas import (
+    AcceptanceRuleOut,
+    AcceptanceRuleSet,
+    DriftFlagOut,
+    ScheduleCreate,
+    ScheduleOut,
+    ScheduleRunOut,
+)
 
 
 def create_schedule(db: Session, config_id: int, body: ScheduleCreate, who: Principal) -> Schedule:
@@ -123,6 +127,13 @@ def list_schedules(db: Session, config_id: int) -> list[Schedule]:
     )
 
 
+def record(model: type[BaseModel], row: Any, **computed: Any) -> dict[str, Any]:
+    """The answer of ``row`` for response model ``model``: each of the model's fields from
+    ``computed`` or else the row's attribute of that name (times as ISO 8601 text)."""
+    values = {k: computed[k] if k in computed else getattr(row, k) for k in model.model_fields}
+    return {k: v.isoformat() if isinstance(v, dt.datetime) else v for k, v in values.items()}
+
+
 def schedule_view(db: Session, s: Schedule) -> dict[str, Any]:
     runs = db.scalars(
         select(ScheduleRun)
@@ -130,25 +141,12 @@ def schedule_view(db: Session, s: Schedule) -> dict[str, Any]:
         .order_by(ScheduleRun.id.desc())
         .limit(10)
     )
-    return {
-        "id": s.id,
-        "configuration_id": s.configuration_id,
-        "name": s.name,
-        "interval_seconds": s.interval_seconds,
-        "cron": s.cron,
-        "method": s.method,
-        "options": json.loads(s.options_json),
-        "source": s.source,
-        "policy": s.policy,
-        "enabled": s.enabled,
-        "next_run_at": _iso(s.next_run_at),
-        "last_run_at": _iso(s.last_run_at),
-        "last_job_id": s.last_job_id,
-        "last_error": s.last_error,
-        "recent_runs": [
-            {"due_at": _iso(r.due_at), "job_id": r.job_id, "detail": r.detail} for r in runs
-        ],
-    }
+    return record(
+        ScheduleOut,
+        s,
+        options=json.loads(s.options_json),
+        recent_runs=[record(ScheduleRunOut, r) for r in runs],
+    )
 
 
 def set_rule(db: Session, config_id: int, body: AcceptanceRuleSet) -> AcceptanceRule:
@@ -170,29 +168,9 @@ def set_rule(db: Session, config_id: int, body: AcceptanceRuleSet) -> Acceptance
 
 
 def rule_view(r: AcceptanceRule) -> dict[str, Any]:
-    return {
-        "configuration_id": r.configuration_id,
-        "alias": r.alias,
-        "metric": r.metric,
-        "min_improvement": r.min_improvement,
-        "max_value": r.max_value,
-        "drift_threshold_mm": r.drift_threshold_mm,
-        "drift_threshold_rad": r.drift_threshold_rad,
-        "working_poses": json.loads(r.working_poses_json) if r.working_poses_json else None,
-        "updated_at": _iso(r.updated_at),
-    }
+    poses = json.loads(r.working_poses_json) if r.working_poses_json else None
+    return record(AcceptanceRuleOut, r, working_poses=poses)
 
 
 def flag_view(f: DriftFlag) -> dict[str, Any]:
-    return {
-        "id": f.id,
-        "configuration_id": f.configuration_id,
-        "version_id": f.version_id,
-        "deployed_version_id": f.deployed_version_id,
-        "max_translation_mm": f.max_translation_mm,
-        "max_rotation_rad": f.max_rotation_rad,
-        "n_poses": f.n_poses,
-        "detail": f.detail,
-        "acknowledged": f.acknowledged,
-        "created_at": _iso(f.created_at),
-    }
+    return record(DriftFlagOut, f)
