@@ -342,77 +342,42 @@ def test_answers_match_the_documented_response_models(backend: Backend) -> None:
     queued = op.post("/jobs", json=body).json()["id"]
     vid = op.get(f"/jobs/{jid}").json()["result_version_id"]
     other = op.post(f"/configurations/{cid}/versions", json={"robot": robot_doc()}).json()["id"]
-    answers = [
-        ("GET", "/jobs/{job_id}", f"/jobs/{jid}", None),
-        ("GET", "/jobs/{job_id}", f"/jobs/{failed}", None),
-        ("GET", "/jobs", "/jobs?limit=3", None),
-        ("GET", "/jobs/{job_id}/progress", f"/jobs/{jid}/progress", None),
-        ("POST", "/jobs/{job_id}/cancel", f"/jobs/{queued}/cancel", None),
-        ("GET", "/versions/{version_id}", f"/versions/{vid}", None),
-        ("GET", "/configurations/{config_id}/versions", f"/configurations/{cid}/versions", None),
+    alias = "/configurations/{config_id}/aliases/{name}"
+    rule = "/configurations/{config_id}/acceptance-rule"
+    # (route, its arguments, the JSON body): each answer against the route's model
+    answers: list[tuple[str, dict[str, Any], Any]] = [
+        ("GET /jobs/{job_id}", {"job_id": jid}, None),
+        ("GET /jobs/{job_id}", {"job_id": failed}, None),
+        ("GET /jobs", {}, None),
+        ("GET /jobs/{job_id}/progress", {"job_id": jid}, None),
+        ("POST /jobs/{job_id}/cancel", {"job_id": queued}, None),
+        ("GET /versions/{version_id}", {"version_id": vid}, None),
+        ("GET /configurations/{config_id}/versions", {}, None),
+        ("GET /configurations/{config_id}/versions/{ref}", {"ref": "v1"}, None),
+        ("GET /versions/{version_id}/export", {"version_id": vid}, None),
+        ("GET /versions/{version_id}/diff", {"version_id": vid, "other": other}, None),
+        ("PUT /versions/{version_id}/tags/{tag}", {"version_id": vid, "tag": "ok"}, None),
+        ("PUT /versions/{version_id}/tags/{tag}", {"version_id": vid, "tag": "ok"}, None),
+        (f"PUT {alias}", {}, {"version_id": vid}),
+        (f"PUT {alias}", {}, {"version_id": other, "reason": "newer"}),
+        (f"POST {alias}/rollback", {}, None),
+        (f"GET {alias}", {}, None),
+        ("GET /configurations/{config_id}/aliases", {}, None),
         (
-            "GET",
-            "/configurations/{config_id}/versions/{ref}",
-            f"/configurations/{cid}/versions/v1",
-            None,
+            "POST /configurations/{config_id}/schedules",
+            {},
+            {"method": "test-shift", "cron": "0 3 * * *"},
         ),
-        ("GET", "/versions/{version_id}/export", f"/versions/{vid}/export", None),
-        ("GET", "/versions/{version_id}/diff", f"/versions/{vid}/diff?other={other}", None),
-        ("PUT", "/versions/{version_id}/tags/{tag}", f"/versions/{vid}/tags/ok", None),
-        ("PUT", "/versions/{version_id}/tags/{tag}", f"/versions/{vid}/tags/ok", None),
-        (
-            "PUT",
-            "/configurations/{config_id}/aliases/{name}",
-            f"/configurations/{cid}/aliases/candidate",
-            {"version_id": vid},
-        ),
-        (
-            "PUT",
-            "/configurations/{config_id}/aliases/{name}",
-            f"/configurations/{cid}/aliases/candidate",
-            {"version_id": other, "reason": "newer"},
-        ),
-        (
-            "POST",
-            "/configurations/{config_id}/aliases/{name}/rollback",
-            f"/configurations/{cid}/aliases/candidate/rollback",
-            None,
-        ),
-        (
-            "GET",
-            "/configurations/{config_id}/aliases/{name}",
-            f"/configurations/{cid}/aliases/candidate",
-            None,
-        ),
-        ("GET", "/configurations/{config_id}/aliases", f"/configurations/{cid}/aliases", None),
-        (
-            "POST",
-            "/configurations/{config_id}/schedules",
-            f"/configurations/{cid}/schedules",
-            {"method": "test-shift", "cron": "0 3 * * *", "options": {"dx": 1}},
-        ),
-        ("GET", "/configurations/{config_id}/schedules", f"/configurations/{cid}/schedules", None),
-        (
-            "PUT",
-            "/configurations/{config_id}/acceptance-rule",
-            f"/configurations/{cid}/acceptance-rule",
-            {"max_value": 1.0, "working_poses": [[0.0] * 9]},
-        ),
-        (
-            "GET",
-            "/configurations/{config_id}/acceptance-rule",
-            f"/configurations/{cid}/acceptance-rule",
-            None,
-        ),
-        (
-            "GET",
-            "/configurations/{config_id}/drift-flags",
-            f"/configurations/{cid}/drift-flags",
-            None,
-        ),
+        ("GET /configurations/{config_id}/schedules", {}, None),
+        (f"PUT {rule}", {}, {"max_value": 1.0, "working_poses": [[0.0] * 9]}),
+        (f"GET {rule}", {}, None),
+        ("GET /configurations/{config_id}/drift-flags", {}, None),
     ]
-    for method, template, url, json in answers:
-        r = op.client.request(method, url, json=json, headers=op._h(None))
+    for route, args, json in answers:
+        method, template = route.split(" ")
+        url = template.format(**{"config_id": cid, "name": "candidate", **args})
+        query = {k: v for k, v in args.items() if "{" + k + "}" not in template}
+        r = op.client.request(method, url, params=query, json=json, headers=op._h(None))
         assert r.status_code < 300, (url, r.text)
         _conforms(r, method, template)
     sid = op.get(f"/configurations/{cid}/schedules").json()["items"][0]["id"]
