@@ -126,15 +126,21 @@ def _deployed(st: Start, idem: IdempotentPost, d: Any) -> Response:
     return json_response(out, 202, headers={"Location": location})
 
 
-@router.post(
-    "/configurations/{config_id}/deployments",
-    status_code=202,
-    summary="Deploy a version (number, 'v3' or alias) to a controller (deployer)",
-    response_model=sch.DeploymentOut,
-    responses={
+#: What the two deployment routes answer (both record the deployment for the workers).
+_DEPLOYMENT_ANSWERS: dict[str, Any] = {
+    "status_code": 202,
+    "response_model": sch.DeploymentOut,
+    "responses": {
         202: {"description": "recorded; a worker pushes it (status at Location)"},
         403: {"description": "deploying needs the deployer role"},
     },
+}
+
+
+@router.post(
+    "/configurations/{config_id}/deployments",
+    summary="Deploy a version (number, 'v3' or alias) to a controller (deployer)",
+    **_DEPLOYMENT_ANSWERS,
 )
 def post_configuration_deployment(
     config_id: PathId,
@@ -167,13 +173,8 @@ def post_configuration_deployment(
 
 @router.post(
     "/versions/{version_id}/deployments",
-    status_code=202,
     summary="Deploy a version to a robot controller (deployer; Idempotency-Key supported)",
-    response_model=sch.DeploymentOut,
-    responses={
-        202: {"description": "recorded; the gateway pushes it (status in Location)"},
-        403: {"description": "deploying needs the deployer role"},
-    },
+    **_DEPLOYMENT_ANSWERS,
 )
 def post_deployment(
     version_id: PathId,
