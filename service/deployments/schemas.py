@@ -8,11 +8,11 @@ configuration's robot.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from pydantic import Field, model_validator
 
-from service.common.schemas import RequestBody, ResponseBody, field_error
+from service.common.schemas import FreeForm, RequestBody, ResponseBody, field_error
 from service.common.types import MAX_ID
 from service.versions.schemas import VersionRef
 
@@ -90,7 +90,7 @@ class DeploymentOut(ResponseBody):
     started_at: str | None
     finished_at: str | None
     #: the gateway's report once the push has ended
-    outcome: dict[str, Any]
+    outcome: FreeForm
 
 
 class CollectionOut(ResponseBody):

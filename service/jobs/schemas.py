@@ -8,11 +8,11 @@ enough poses). The response models document ``job_view`` and ``progress_view``.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from pydantic import AfterValidator, Field
 
-from service.common.schemas import RequestBody, ResponseBody
+from service.common.schemas import FreeForm, RequestBody, ResponseBody
 from service.common.types import BodyId
 
 
@@ -35,7 +35,7 @@ class JobCreate(RequestBody):
         Annotated[list[BodyId], Field(max_length=1000), AfterValidator(_unique)] | None
     ) = None
     method: str = Field(min_length=1, examples=["nonlinear", "linear-distance"])
-    options: dict[str, Any] | None = None
+    options: FreeForm | None = None
     base_version_id: BodyId | None = None
 
 
@@ -62,7 +62,7 @@ class JobOut(ResponseBody):
     id: int
     configuration_id: int
     method: str
-    options: dict[str, Any]
+    options: FreeForm
     session_ids: list[int]
     validation_session_ids: list[int]
     base_version_id: int | None

@@ -14,7 +14,7 @@ from typing import Annotated, Any
 from pydantic import Field, PlainValidator, WithJsonSchema, model_validator
 from pydantic_core import core_schema
 
-from service.common.schemas import RequestBody, ResponseBody, field_error
+from service.common.schemas import FreeForm, RequestBody, ResponseBody, field_error
 from service.schedules.models import POLICIES, SOURCES
 
 MIN_INTERVAL_S = 60.0
@@ -73,7 +73,7 @@ class ScheduleCreate(RequestBody):
     interval_seconds: float | None = Field(None, ge=MIN_INTERVAL_S, le=MAX_INTERVAL_S)
     cron: str | None = Field(None, description="minute hour day-of-month month day-of-week")
     method: str
-    options: dict[str, Any] | None = None
+    options: FreeForm | None = None
     source: Source = "latest-session"
     policy: Policy = "propose"
     enabled: bool = True
@@ -132,7 +132,7 @@ class ScheduleOut(ResponseBody):
     interval_seconds: float | None
     cron: str | None
     method: str
-    options: dict[str, Any]
+    options: FreeForm
     source: str
     policy: str
     enabled: bool

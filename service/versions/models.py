@@ -64,4 +64,3 @@ class VersionTag(Base):
     )
     name: Mapped[str] = mapped_column(String(100), primary_key=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
-

@@ -14,7 +14,7 @@ from typing import Annotated, Any
 from pydantic import Field, PlainValidator, WithJsonSchema
 from pydantic_core import PydanticCustomError
 
-from service.common.schemas import Document, RequestBody, ResponseBody, RobotDocument
+from service.common.schemas import Document, FreeForm, RequestBody, ResponseBody, RobotDocument
 from service.common.types import MAX_ID, BodyId
 
 
@@ -71,7 +71,7 @@ class Lineage(ResponseBody):
     session_ids: list[int]
     validation_session_ids: list[int]
     method: str
-    options: dict[str, Any]
+    options: FreeForm
     parcal_version: str
 
 
@@ -90,9 +90,9 @@ class VersionOut(ResponseBody):
     aliases: list[str]
     tags: list[str]
     lineage: Lineage
-    metrics: dict[str, Any]
-    diagnostics: dict[str, Any] = Field(default_factory=dict)
-    identified: dict[str, Any] = Field(default_factory=dict)
+    metrics: FreeForm
+    diagnostics: FreeForm = Field(default_factory=dict)
+    identified: FreeForm = Field(default_factory=dict)
     robot: RobotDocument | None = None
 
 

@@ -7,11 +7,11 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import Field
 
-from service.common.schemas import AssemblyDocument, RequestBody, ResponseBody
+from service.common.schemas import AssemblyDocument, FreeForm, RequestBody, ResponseBody
 from service.common.types import MAX_ID, BodyId
 from service.workflows.engine import MAX_PLAN_POSES
 
@@ -66,7 +66,7 @@ class WorkflowStepOut(ResponseBody):
     attempt: int
     started_at: str | None
     finished_at: str | None
-    output: dict[str, Any]
+    output: FreeForm
     error: str | None
 
 
@@ -78,9 +78,9 @@ class WorkflowOut(ResponseBody):
     robot_id: int
     status: str
     current_step: str | None
-    params: dict[str, Any]
+    params: FreeForm
     steps: list[WorkflowStepOut]
-    result: dict[str, Any]
+    result: FreeForm
     error: str | None
     lease_owner: str | None
     lease_expires_at: str | None
