@@ -416,24 +416,36 @@ def calibrated_robot(robot: Robot, x: Array) -> Robot:
     return cal.replace(leg_end_distances=None) if lay.platform_points else cal
 
 
-def scale_direction(robot: Robot) -> Array:
-    """The uniform-scale direction at the nominal model, unit vector (n_params,).
+def scaled_robot(robot: Robot, lam: float) -> Robot:
+    """``robot`` with every length times ``lam``: dyad offsets, leg ends, platform points."""
+    legs = []
+    for leg in robot.legs:
+        dyads = []
+        for d in leg.dyads:
+            T0 = d.T0.copy()
+            T0[:3, 3] *= lam
+            dyads.append(replace(d, T0=T0))
+        legs.append(replace(leg, dyads=tuple(dyads), leg_end=leg.leg_end * lam))
+    return robot.replace(legs=tuple(legs), platform_points=robot.platform_points * lam)
 
-    Every length grows by the same factor: per dyad ``dt = (t0, 0)`` (``t0`` its
-    offset), ``dp' = p'``, ``dp'' = p''`` (:func:`layout_for` with the platform points).
+
+def scale_direction(robot: Robot, x: Array | None = None) -> Array:
+    """The uniform-scale direction at errors ``x`` (default 0), unit vector (n_params,).
+
+    The derivative of the errors of :func:`scaled_robot` at ``lambda = 1`` (central
+    differences of the exact map; at ``x = 0`` it is per dyad ``dt = (t0, 0)``,
+    ``dp' = p'``, ``dp'' = p''``), in :func:`layout_for` with the platform points.
     The distance residuals ``r`` change along it by ``r`` itself: it is a direction
     of the objective only where the data fit exactly (and there the fit shrinks
     the robot, since ``|lambda r|`` falls with ``lambda``), so the solver does
     not move along it; :func:`fix_scale` sets the scale afterwards.
     """
     lay = layout_for(robot, True)
-    s = lay.zeros()
-    for i, leg in enumerate(robot.legs):
-        for j, d in enumerate(leg.dyads):
-            s[lay.dyad_slice(i, j)][:3] = d.T0[:3, 3]
-        s[lay.leg_end_slice(i)] = leg.leg_end
-        s[lay.platform_point_slice(i)] = robot.platform_points[i]
-    return s / np.linalg.norm(s)
+    cal = calibrated_robot(robot, lay.zeros() if x is None else x)
+    h = 1e-6
+    d = lay.pack(identified_errors(scaled_robot(cal, 1 + h), robot))
+    d -= lay.pack(identified_errors(scaled_robot(cal, 1 - h), robot))
+    return d / np.linalg.norm(d)
 
 
 def fix_scale(robot: Robot, x: Array, known: tuple[int, int, float] | None) -> Array:
@@ -451,16 +463,7 @@ def fix_scale(robot: Robot, x: Array, known: tuple[int, int, float] | None) -> A
         lam = float(np.sum(robot.distances) / np.sum(cal.platform_distances))
     else:
         lam = known[2] / float(np.linalg.norm(P[known[0]] - P[known[1]]))
-    legs = []
-    for leg in cal.legs:
-        dyads = []
-        for d in leg.dyads:
-            T0 = d.T0.copy()
-            T0[:3, 3] *= lam
-            dyads.append(replace(d, T0=T0))
-        legs.append(replace(leg, dyads=tuple(dyads), leg_end=leg.leg_end * lam))
-    scaled = cal.replace(legs=tuple(legs), platform_points=P * lam)
-    return lay.pack(identified_errors(scaled, robot))
+    return lay.pack(identified_errors(scaled_robot(cal, lam), robot))
 
 
 # -------------------------------------------------------------------- solver
@@ -495,13 +498,13 @@ def observable_basis(J: Array, expected_rank: int, rank_tol: float) -> tuple[Arr
     return Vt[: max(rank, expected_rank)].T, s, rank
 
 
-def _without_scale(robot: Robot, B: Array, rank: int) -> tuple[Array, int]:
+def _without_scale(robot: Robot, B: Array, rank: int, x: Array | None = None) -> tuple[Array, int]:
     """``B``'s first ``rank`` columns without the part of the scale direction they hold.
 
     No step along the scale (:func:`fix_scale` sets it): the data see the scale only
     through the nominal model's misfit (not at all where they fit it exactly).
     """
-    c = B[:, :rank].T @ scale_direction(robot)
+    c = B[:, :rank].T @ scale_direction(robot, x)
     if np.linalg.norm(c) <= 1e-12:
         return B, rank
     return B[:, :rank] @ null_space(c[None, :]), rank - 1
@@ -545,7 +548,7 @@ def _observable_start(
         raise CalibrationError("the nominal model gives non-finite leg ends", field="robot")
     B, s, rank = observable_basis(J0, expected, opt["rank_tol"])
     if _free(opt) and has_scale_gauge(robot):
-        B, rank = _without_scale(robot, B, rank)
+        B, rank = _without_scale(robot, B, rank, x0)
     if rank < expected:
         raise CalibrationError(
             f"the poses excite only {rank} of the {expected} observable parameter "
@@ -565,6 +568,137 @@ def _solve(
     progress: ProgressCallback | None,
     start_iteration: int = 0,
 ) -> _Solution:
+    """Identify from ``x0``: Gauss-Newton (plain loss) or scipy's ``trf`` (robust loss)."""
+    if opt["loss"] == "linear":
+        return _gauss_newton(robot, q, x0, opt, history, progress, start_iteration)
+    return _solve_pass(robot, q, x0, opt, history, progress, start_iteration)
+
+
+def _gauss_newton(
+    robot: Robot,
+    q: Array,
+    x0: Array,
+    opt: dict[str, Any],
+    history: list[ProgressEvent],
+    progress: ProgressCallback | None,
+    start_iteration: int = 0,
+) -> _Solution:
+    """Gauss-Newton with minimum-norm steps on the observable directions at each iterate.
+
+    Every step is ``dx = B dz`` with ``dz`` the least-squares solution of
+    ``(J B) dz = -r``, ``B`` the right singular vectors of ``J`` at the current
+    iterate that are not gauge (the count of the start, the scale direction taken
+    out), halved until the cost falls. The gauge acts nonlinearly on the
+    parameters (rotations of frames), so a basis fixed at the start bends away
+    from the solutions when the errors are large: scipy's trust-region solver on
+    it crawled (measured: 150 iterations to 4e-5 mm on a robot with prismatic
+    legs and Table 6.1 errors), where these steps converge quadratically on
+    ideal data (12-16 iterations to 1e-13 mm on the same robots).
+
+    Stops when the cost changes by less than ``ftol`` relatively, the step by
+    less than ``xtol`` (relative to ``|x|``), no halving lowers the cost (the
+    floor of the data), or after ``max_iterations`` (status 0).
+    """
+    B, s, rank = _observable_start(robot, q, x0, opt)
+    k = B.shape[1]
+    scale = _free(opt) and has_scale_gauge(robot)
+    known = _known_length(robot, opt) if scale else None
+    if scale:  # the scale direction was taken out at the start: keep one more column
+        k += 1
+    x = x0.copy()
+    r, J = distance_residuals(robot, x, q, jacobian=True)
+    assert J is not None
+    cost = 0.5 * float(np.sum(r**2))
+    nfev, status, message = 1, 0, f"max_iterations ({opt['max_iterations']}) reached"
+    sv = np.ones(1)
+    moving = False
+    it = 0
+    for it in range(int(opt["max_iterations"])):
+        report(progress, history, ProgressEvent(METHOD, start_iteration + it, METRIC, _mean(r)))
+        if moving:  # the basis at this iterate (phase 2)
+            R = np.linalg.qr(J, mode="r") if J.shape[0] > J.shape[1] else J
+            Bx = np.linalg.svd(R, full_matrices=True)[2][:k].T
+            if scale:
+                Bx, _ = _without_scale(robot, Bx, k, x)
+        else:
+            Bx = B
+        dz, *_, sv = np.linalg.lstsq(J @ Bx, -r.ravel(), rcond=opt["rank_tol"])
+        xn, cn, tries = _line_search(robot, q, x, Bx @ dz, cost)
+        nfev += tries
+        done = xn is None or (
+            float(np.linalg.norm(xn - x)) <= opt["xtol"] * (1.0 + float(np.linalg.norm(x)))
+            or cost - cn <= opt["ftol"] * cost
+        )
+        if xn is not None:
+            x, cost = xn, cn
+            r, J = distance_residuals(robot, x, q, jacobian=True)
+            assert J is not None
+            nfev += 1
+        if done and not moving and cost > 0.0:
+            moving = True  # phase 1 stalled: go on with the basis at the iterate
+            continue
+        if done:
+            status, message = (
+                (2, "no step lowers the cost (the floor of the data)")
+                if xn is None
+                else (1, "the step or the cost change is below xtol / ftol")
+            )
+            break
+    else:
+        it = int(opt["max_iterations"]) - 1
+    if scale:  # the steps kept off the scale direction; set the scale now (exact)
+        x = fix_scale(robot, x, known)
+        r, _ = distance_residuals(robot, x, q)
+        cost = 0.5 * float(np.sum(r**2))
+    report(progress, history, ProgressEvent(METHOD, start_iteration + it + 1, METRIC, _mean(r)))
+    return _Solution(
+        x=x,
+        z=x - x0,
+        residuals=r,
+        nfev=nfev,
+        njev=it + 1,
+        status=status,
+        message=message,
+        cost=cost,
+        singular_values=s,
+        rank=rank,
+        condition=float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf"),
+    )
+
+
+def _line_search(
+    robot: Robot, q: Array, x: Array, dx: Array, cost: float
+) -> tuple[Array | None, float, int]:
+    """``x + t dx`` for the first ``t = 1, 1/2, ... >= 1/1024`` that lowers ``cost``.
+
+    Returns (x or None, its cost, residual evaluations)."""
+    t = 1.0
+    tries = 0
+    while t >= 1.0 / 1024:
+        xn = x + t * dx
+        rn, _ = distance_residuals(robot, xn, q)
+        tries += 1
+        cn = 0.5 * float(np.sum(rn**2))
+        if np.isfinite(cn) and cn < cost:
+            return xn, cn, tries
+        t /= 2
+    return None, cost, tries
+
+
+def _mean(r: Array) -> float:
+    return float(np.mean(np.abs(r)))
+
+
+def _solve_pass(
+    robot: Robot,
+    q: Array,
+    x0: Array,
+    opt: dict[str, Any],
+    history: list[ProgressEvent],
+    progress: ProgressCallback | None,
+    start_iteration: int = 0,
+) -> _Solution:
+    """scipy's ``trf`` on the observable directions at ``x0`` (robust losses)."""
     B, s, rank = _observable_start(robot, q, x0, opt)
     cache: dict[str, Any] = {}
     it = [start_iteration]

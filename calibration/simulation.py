@@ -409,7 +409,7 @@ def default_home(robot: Robot) -> tuple[Array, Array]:
     if not ok.any():
         raise ValueError("home: no consistent home pose found for this robot; give one")
     cond = np.full(len(q), np.inf)
-    cond[ok] = _conditioning(robot, q[ok])
+    cond[ok] = conditioning(robot, q[ok])
     k = int(np.argmin(cond))
     if not np.isfinite(cond[k]):
         raise ValueError("home: every home pose found is singular; give one")
@@ -487,7 +487,7 @@ def _solve_points(
     return q, ok
 
 
-def _conditioning(robot: Robot, q: Array) -> Array:
+def conditioning(robot: Robot, q: Array) -> Array:
     """Worst column-equilibrated condition number of the leg and closed-loop Jacobians, (P,).
 
     Closed loop: for every leg ``Jq_passive dq_p - [I, -hat(p_i)] xi = -Jq_act dq_a``,
@@ -585,7 +585,7 @@ def sample_poses(
     for _ in range(max_rounds):
         m = max(2 * (n_poses - have), 8)
         T, q, ok = box_poses(robot, (T_home, q_home), ranges, rng, m)
-        ok[ok] &= _conditioning(robot, q[ok]) < max_cond
+        ok[ok] &= conditioning(robot, q[ok]) < max_cond
         Ts.append(T[ok])
         qs.append(q[ok])
         have += int(ok.sum())

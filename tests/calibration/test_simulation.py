@@ -208,13 +208,13 @@ def test_simulated_session_end_effector() -> None:
 
 
 def test_joint_jacobian_conditioning_detects_singular_leg() -> None:
-    from calibration.simulation import _conditioning
+    from calibration.simulation import conditioning
 
     _, q = default_home(NOMINAL)
-    assert _conditioning(NOMINAL, q[None])[0] < 30
+    assert conditioning(NOMINAL, q[None])[0] < 30
     q_straight = q.copy()
     q_straight[2::3] = 0.0  # elbows straight: every leg Jacobian is singular
-    assert _conditioning(NOMINAL, q_straight[None])[0] > 1e6
+    assert conditioning(NOMINAL, q_straight[None])[0] > 1e6
     _, Jq = joint_jacobian(NOMINAL, q_straight)
     assert np.linalg.matrix_rank(Jq[0][:, :3], tol=1e-6) == 2
 

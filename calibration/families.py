@@ -1,0 +1,154 @@
+"""Random robots of the thesis's leg families, for property tests and studies.
+
+A 6-DOF dyad robot of N legs (3 <= N <= 6), each leg three 1-DOF joints and a
+spherical joint (the mobility count of eq. 3.1, ``M = 6 - 3N + sum n_i``, needs
+``sum n_i = 3N``), six of the joints actuated (section 3.2). Leg structures are
+drawn from the families of chapter 3 (``R`` revolute, ``P`` prismatic; upper
+case actuated, lower case passive with an encoder; passive joints are revolute):
+
+- two actuated joints: ``RrR`` (the section 6.1 leg), ``RRr``, ``PRr``, ``PrR``;
+- one actuated joint: ``rrP`` (a U-P-S leg with an encoder on each U axis),
+  ``rPr``, ``Rrr``.
+
+The geometry is drawn around a home pose that closes by construction: the
+platform parallel to the base at height ``H``; base sockets and platform points
+on circles (radii, azimuths and heights jittered); each leg's joints on a random
+path from its socket to its platform point, with random revolute axes (kept
+away from the links, so that no axis passes through the sphere centre) and
+prismatic axes along the leg. At the home, every joint value is 0. Robots whose
+legs do not have full rank (:func:`kinematics.modules.six_dof_problems`) or whose
+home is badly conditioned are drawn again.
+
+Written by hand: no library generates parallel-robot structures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinematics import se3
+from kinematics.modules import six_dof_problems
+from kinematics.robot import Dyad, Leg, Robot
+from kinematics.se3 import Array
+
+#: Leg structures by number of actuated joints (upper case: actuated).
+FAMILIES: dict[int, tuple[str, ...]] = {2: ("RrR", "RRr", "PRr", "PrR"), 1: ("rrP", "rPr", "Rrr")}
+
+#: Actuated joints per leg, by number of legs (six in all).
+ACTUATED: dict[int, tuple[int, ...]] = {
+    3: (2, 2, 2),
+    4: (2, 2, 1, 1),
+    5: (2, 1, 1, 1, 1),
+    6: (1, 1, 1, 1, 1, 1),
+}
+
+
+@dataclass(frozen=True)
+class RandomRobot:
+    """A drawn robot, its home (T_{B,A} (4, 4), joints (n_joints,)) and leg structures."""
+
+    robot: Robot
+    home: tuple[Array, Array]
+    structures: tuple[str, ...]
+
+
+def _frame_with_z(z: Array, rng: np.random.Generator) -> Array:
+    """A rotation matrix (3, 3) whose third column is the unit vector ``z``."""
+    a = rng.normal(size=3)
+    x = a - a.dot(z) * z
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _axis_off(d: Array, rng: np.random.Generator, min_angle: float = 0.6) -> Array:
+    """A random unit axis at least ``min_angle`` rad away from the line of ``d``."""
+    u = d / np.linalg.norm(d)
+    while True:
+        a = rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        if abs(a.dot(u)) < np.cos(min_angle):
+            return a
+
+
+def _leg(structure: str, socket: Array, target: Array, rng: np.random.Generator, name: str) -> Leg:
+    """One leg from ``socket`` to ``target`` (both in B, mm) closing at q = 0."""
+    reach = target - socket
+    L = float(np.linalg.norm(reach))
+    # joint positions: the socket, then two points on a bent path towards the target
+    side = _axis_off(reach, rng, 1.0)
+    side -= side.dot(reach) / L**2 * reach
+    side /= np.linalg.norm(side)
+    pts = [socket]
+    for f in (rng.uniform(0.15, 0.3), rng.uniform(0.5, 0.7)):
+        pts.append(socket + f * reach + rng.uniform(0.15, 0.35) * L * side)
+    pts.append(target)
+    F_prev = np.eye(4)
+    dyads = []
+    for j, kind in enumerate(structure):
+        link = pts[j + 1] - pts[j]
+        z = link / np.linalg.norm(link) if kind in "Pp" else _axis_off(link, rng)
+        F = se3.make_transform(_frame_with_z(z, rng), pts[j])
+        twist = np.array([0, 0, 1.0, 0, 0, 0]) if kind in "Pp" else np.array([0, 0, 0, 0, 0, 1.0])
+        lim = (-0.4 * L, 0.4 * L) if kind in "Pp" else (-np.pi, np.pi)
+        dyads.append(Dyad(T0=se3.inv(F_prev) @ F, twist=twist, actuated=kind.isupper(), limits=lim))
+        F_prev = F
+    leg_end = se3.transform_points(se3.inv(F_prev), target)
+    return Leg(dyads=tuple(dyads), leg_end=leg_end, name=name)
+
+
+def random_robot(seed: int, n_legs: int | None = None, max_cond: float = 200.0) -> RandomRobot:
+    """A random 6-DOF robot of the families above (seeded), with a closed home.
+
+    Parameters
+    ----------
+    seed : int
+    n_legs : int, optional
+        3 to 6; drawn when not given.
+    max_cond : float
+        Largest accepted conditioning of the home (see
+        ``calibration.simulation``'s closed-loop Jacobian).
+
+    Returns
+    -------
+    RandomRobot
+    """
+    from calibration.simulation import conditioning
+
+    rng = np.random.default_rng([seed, 14])
+    N = int(rng.integers(3, 7)) if n_legs is None else int(n_legs)
+    if N not in ACTUATED:
+        raise ValueError(f"n_legs: {N}, must be 3 to 6")
+    for _ in range(200):
+        structures = tuple(str(rng.choice(FAMILIES[k])) for k in ACTUATED[N])
+        R_base, R_plat = rng.uniform(250, 450), rng.uniform(120, 300)
+        H = rng.uniform(400, 800)
+        az0 = 2 * np.pi * np.arange(N) / N
+        az_b = az0 + rng.uniform(-0.25, 0.25, N) * (2 * np.pi / N)
+        az_p = az0 + rng.uniform(-0.25, 0.25, N) * (2 * np.pi / N)
+        sockets = np.column_stack(
+            [R_base * np.cos(az_b), R_base * np.sin(az_b), rng.uniform(0, 60, N)]
+        )
+        P = np.column_stack([R_plat * np.cos(az_p), R_plat * np.sin(az_p), rng.uniform(-20, 20, N)])
+        targets = P + np.array([0.0, 0.0, H])
+        legs = tuple(
+            _leg(s, sockets[i], targets[i], rng, f"leg{i + 1}") for i, s in enumerate(structures)
+        )
+        T_tool = se3.make_transform(None, np.array([0.0, 0.0, rng.uniform(50, 250)]))
+        T_wb = se3.make_transform(se3.exp_so3(rng.uniform(-0.3, 0.3, 3)), rng.uniform(-50, 50, 3))
+        robot = Robot(
+            legs=legs,
+            platform_points=P,
+            T_world_base=T_wb,
+            T_platform_tool=T_tool,
+            name=f"random-{seed}-{N}legs-{'-'.join(structures)}",
+        )
+        if six_dof_problems(robot):
+            continue
+        q_home = np.zeros(robot.n_joints)
+        if float(conditioning(robot, q_home[None])[0]) > max_cond:
+            continue
+        T_home = se3.make_transform(None, np.array([0.0, 0.0, H]))
+        return RandomRobot(robot, (T_home, q_home), structures)
+    raise ValueError(f"seed {seed}: no well-conditioned robot in 200 draws")
