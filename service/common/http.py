@@ -17,7 +17,7 @@ from starlette.responses import Response
 from service.common.jsonutil import RawJSON, dumps
 from service.common.types import MAX_ID
 from service.db import Database
-from service.problems import db_connection_lost, precondition_failed
+from service.problems import db_connection_lost, not_found, precondition_failed
 from service.settings import Settings
 
 log = logging.getLogger("parcal.service")
@@ -34,6 +34,7 @@ __all__ = [
     "check_etag",
     "etag",
     "get_database",
+    "get_or_404",
     "get_page",
     "get_session",
     "get_settings",
@@ -73,6 +74,19 @@ def check_etag(expected: str | None, current: str | None, *, what: str) -> None:
         f"does not match the ETag {current}",
         current_etag=current,
     )
+
+
+M = TypeVar("M")
+
+
+def get_or_404(
+    db: Session, model: type[M], ident: int, what: str, *, for_update: bool = False
+) -> M:
+    """The ``model`` row ``ident`` (locked ``FOR UPDATE`` if asked), or the 404 problem."""
+    row = db.get(model, ident, with_for_update=True if for_update else None)
+    if row is None:
+        raise not_found(what, ident)
+    return row
 
 
 @dataclass(frozen=True)

@@ -19,10 +19,10 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from kinematics.robot import ROBOT_FORMAT, Robot
-from service.common.http import check_etag, etag
+from service.common.http import check_etag, etag, get_or_404
 from service.common.jsonutil import canonical_hash, dumps
 from service.db import utcnow
-from service.problems import Problem, conflict, invalid, not_found
+from service.problems import Problem, conflict, invalid
 from service.robots.models import Configuration, RobotRecord
 from service.robots.validation import assembly_to_robot, validate_robot
 
@@ -55,13 +55,7 @@ def create_robot(db: Session, name: str, description: str = "") -> RobotRecord:
 
 
 def get_robot(db: Session, robot_id: int, *, for_update: bool = False) -> RobotRecord:
-    if for_update:
-        row = db.scalar(select(RobotRecord).where(RobotRecord.id == robot_id).with_for_update())
-    else:
-        row = db.get(RobotRecord, robot_id)
-    if row is None:
-        raise not_found("robot", robot_id)
-    return row
+    return get_or_404(db, RobotRecord, robot_id, "robot", for_update=for_update)
 
 
 def list_robots(db: Session, after: int, limit: int) -> list[RobotRecord]:
@@ -179,15 +173,7 @@ def create_configuration(db: Session, robot_row: RobotRecord, body: Any) -> Conf
 
 
 def get_configuration(db: Session, config_id: int, *, for_update: bool = False) -> Configuration:
-    if for_update:
-        row = db.scalar(
-            select(Configuration).where(Configuration.id == config_id).with_for_update()
-        )
-    else:
-        row = db.get(Configuration, config_id)
-    if row is None:
-        raise not_found("configuration", config_id)
-    return row
+    return get_or_404(db, Configuration, config_id, "configuration", for_update=for_update)
 
 
 def list_configurations(db: Session, robot_id: int, after: int, limit: int) -> list[Configuration]:

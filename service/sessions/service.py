@@ -26,8 +26,9 @@ from calibration.session import SESSION_FORMAT
 from calibration.session import Session as MeasSession
 from kinematics.robot import Robot
 from service.auth.service import Principal
+from service.common.http import get_or_404
 from service.common.jsonutil import canonical_hash, dumps
-from service.problems import Problem, invalid, not_found
+from service.problems import Problem, invalid
 from service.robots.models import Configuration, RobotRecord
 from service.robots.service import configuration_robot
 from service.robots.validation import validate_session
@@ -181,10 +182,7 @@ def csv_to_document(
 
 
 def get_session(db: Session, session_id: int) -> MeasurementSession:
-    row = db.get(MeasurementSession, session_id)
-    if row is None:
-        raise not_found("session", session_id)
-    return row
+    return get_or_404(db, MeasurementSession, session_id, "session")
 
 
 def list_sessions(
