@@ -18,6 +18,7 @@ import os
 import socket
 import threading
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 from celery import Celery, signals
@@ -178,22 +179,35 @@ def validate_task(version_id: int, session_ids: list[int]) -> dict[str, Any]:
 _stop = threading.Event()
 
 
-def _reconcile_loop() -> None:
+def _reconcile_round(cfg: WorkerSettings) -> None:
+    """Jobs, then the workflows waiting for a worker (:mod:`workers.reconciler`)."""
     from workers.reconciler import reconcile, resend_workflows
 
+    reconcile(database(), cfg, send_job)
+    resend_workflows(database(), cfg, send_workflow)
+
+
+#: What every Celery worker runs at its start and then every
+#: ``reconcile_interval_seconds``, in one thread: the rounds that re-send what a lost
+#: message or a killed worker left behind. Other task modules add theirs
+#: (:mod:`workers.deploy_tasks`: the pending deployments and collections).
+ROUNDS: list[Callable[[WorkerSettings], Any]] = [_reconcile_round]
+
+
+def _rounds_loop() -> None:
     cfg = WorkerSettings()
     while not _stop.is_set():
-        try:
-            reconcile(database(), cfg, send_job)
-            resend_workflows(database(), cfg, send_workflow)
-        except Exception:  # keep going: the database or broker may be back next round
-            log.exception("reconciler round failed")
+        for round_ in ROUNDS:
+            try:
+                round_(cfg)
+            except Exception:  # keep going: the database or broker may be back next round
+                log.exception("worker round %s failed", round_.__name__)
         _stop.wait(cfg.reconcile_interval_seconds)
 
 
 @signals.worker_ready.connect
 def _on_worker_ready(**_: Any) -> None:
-    threading.Thread(target=_reconcile_loop, name="parcal-reconciler", daemon=True).start()
+    threading.Thread(target=_rounds_loop, name="parcal-reconciler", daemon=True).start()
 
 
 @signals.worker_shutdown.connect

@@ -34,6 +34,7 @@ them. The API process never opens a controller bus.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import logging
 import random
 import threading
@@ -41,13 +42,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from celery import signals
-
 from kinematics.robot import Robot
 from service.db import Database, utcnow
 from service.deployments import service as dsvc
 from service.deployments.models import Collection, Deployment
-from workers.app import RUN_DEPLOYMENT, app, database, owner_name
+from workers.app import ROUNDS, RUN_DEPLOYMENT, app, database, owner_name
 from workers.app import send_deploy as send_deployment
 from workers.settings import WorkerSettings
 
@@ -88,21 +87,34 @@ def backing_off(row: Any, now: dt.datetime, deadline_s: float, cfg: WorkerSettin
     return bool(now < row.started_at + dt.timedelta(seconds=wait))
 
 
-def _with_retries(
-    fn: Callable[..., str],
+#: The body of each kind of record (claim, drive the gateway, record the outcome).
+RUNS: dict[str, Callable[..., str]] = {
+    "deployment": dsvc.run_deployment,
+    "collection": dsvc.run_collection,
+}
+
+
+def with_retries(
+    what: str,
     db: Database,
     ident: int,
-    gateway_factory: dsvc.GatewayFactory,
-    what: str,
+    gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway,
     *,
     max_retries: int = MAX_RETRIES,
     sleep: Callable[[float], Any] = time.sleep,
     cfg: WorkerSettings | None = None,
 ) -> str:
+    """Run ``what`` (``deployment`` or ``collection``) ``ident`` here, with the Celery
+    task's retries and backoff; returns its status.
+
+    For the paths without a broker (the embedded worker's threads, workflows): a
+    transient failure is retried after :func:`_backoff`, up to ``max_retries``
+    times; the last try records ``failed``.
+    """
     cfg = cfg or WorkerSettings()
     for retries in range(max_retries + 1):
         try:
-            return fn(
+            return RUNS[what](
                 db.write, ident, gateway_factory, owner=owner_name(), final=retries >= max_retries
             )
         except dsvc.DeploymentRetry as exc:
@@ -112,53 +124,27 @@ def _with_retries(
     raise AssertionError(f"{what} {ident}: the last try is final")  # pragma: no cover
 
 
-def deploy_with_retries(
-    db: Database,
-    deployment_id: int,
-    gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway,
-    *,
-    max_retries: int = MAX_RETRIES,
-    sleep: Callable[[float], Any] = time.sleep,
-    cfg: WorkerSettings | None = None,
-) -> str:
-    """Run deployment ``deployment_id`` here, with the Celery task's retries and backoff.
-
-    For the paths without a broker (``parcal serve``'s threads, workflows): a
-    transient failure is retried after :func:`_backoff`, up to ``max_retries``
-    times; the last try records ``failed``. Returns the status.
-    """
-    return _with_retries(
-        dsvc.run_deployment,
-        db,
-        deployment_id,
-        gateway_factory,
-        "deployment",
-        max_retries=max_retries,
-        sleep=sleep,
-        cfg=cfg,
-    )
+#: :func:`with_retries` of a deployment: ``(db, deployment_id, gateway_factory, ...)``.
+deploy_with_retries = functools.partial(with_retries, "deployment")
+#: :func:`with_retries` of a collection: ``(db, collection_id, gateway_factory, ...)``.
+collect_with_retries = functools.partial(with_retries, "collection")
 
 
-def collect_with_retries(
-    db: Database,
-    collection_id: int,
-    gateway_factory: dsvc.GatewayFactory = dsvc.open_gateway,
-    *,
-    max_retries: int = MAX_RETRIES,
-    sleep: Callable[[float], Any] = time.sleep,
-    cfg: WorkerSettings | None = None,
-) -> str:
-    """:func:`deploy_with_retries` for a collection."""
-    return _with_retries(
-        dsvc.run_collection,
-        db,
-        collection_id,
-        gateway_factory,
-        "collection",
-        max_retries=max_retries,
-        sleep=sleep,
-        cfg=cfg,
-    )
+def _run_task(task: Any, what: str, ident: int) -> str:
+    """The body of the Celery tasks: one try; a transient failure is retried by Celery
+    (countdown :func:`_backoff`), and the try after :data:`MAX_RETRIES` retries is final."""
+    cfg = WorkerSettings()
+    retries = int(task.request.retries or 0)
+    try:
+        status = RUNS[what](
+            database().write, int(ident), owner=owner_name(), final=retries >= MAX_RETRIES
+        )
+    except dsvc.DeploymentRetry as exc:
+        delay = _backoff(retries, cfg)
+        log.warning("%s; retry %d in %.1f s", exc, retries + 1, delay)
+        raise task.retry(exc=exc, countdown=delay) from exc
+    log.info("%s %s: %s", what, ident, status)
+    return status
 
 
 @app.task(
@@ -166,20 +152,7 @@ def collect_with_retries(
 )
 def run_deployment_task(self: Any, deployment_id: int) -> str:
     """Claim and push deployment ``deployment_id`` (a duplicate delivery does nothing)."""
-    cfg = WorkerSettings()
-    retries = int(self.request.retries or 0)
-    try:
-        status = dsvc.run_deployment(
-            database().write,
-            int(deployment_id),
-            owner=owner_name(),
-            final=retries >= MAX_RETRIES,
-        )
-    except dsvc.DeploymentRetry as exc:
-        log.warning("%s; retry %d in %.1f s", exc, retries + 1, _backoff(retries, cfg))
-        raise self.retry(exc=exc, countdown=_backoff(retries, cfg)) from exc
-    log.info("deployment %s: %s", deployment_id, status)
-    return status
+    return _run_task(self, "deployment", deployment_id)
 
 
 @app.task(
@@ -187,19 +160,7 @@ def run_deployment_task(self: Any, deployment_id: int) -> str:
 )
 def run_collection_task(self: Any, collection_id: int) -> str:
     """Claim collection ``collection_id``, drive the pose plan, store the session."""
-    cfg = WorkerSettings()
-    retries = int(self.request.retries or 0)
-    try:
-        status = dsvc.run_collection(
-            database().write,
-            int(collection_id),
-            owner=owner_name(),
-            final=retries >= MAX_RETRIES,
-        )
-    except dsvc.DeploymentRetry as exc:
-        raise self.retry(exc=exc, countdown=_backoff(retries, cfg)) from exc
-    log.info("collection %s: %s", collection_id, status)
-    return status
+    return _run_task(self, "collection", collection_id)
 
 
 def send_collection(collection_id: int) -> None:
@@ -263,14 +224,14 @@ class ThreadRunner:
         self.gateway_factory = gateway_factory
         self.threads: dict[tuple[str, int], threading.Thread] = {}
 
-    def _start(self, fn: Callable[..., str], ident: int, what: str) -> None:
+    def _start(self, what: str, ident: int) -> None:
         self.threads = {k: t for k, t in self.threads.items() if t.is_alive()}
         if (what, ident) in self.threads:
             return
 
         def body() -> None:
             try:
-                fn(self.db, ident, self.gateway_factory)
+                with_retries(what, self.db, ident, self.gateway_factory)
             except Exception:  # the record keeps the state; log what escaped
                 log.exception("%s %s: runner failed", what, ident)
 
@@ -279,10 +240,10 @@ class ThreadRunner:
         t.start()
 
     def deployment(self, deployment_id: int) -> None:
-        self._start(deploy_with_retries, deployment_id, "deployment")
+        self._start("deployment", deployment_id)
 
     def collection(self, collection_id: int) -> None:
-        self._start(collect_with_retries, collection_id, "collection")
+        self._start("collection", collection_id)
 
     def sweep(self, cfg: WorkerSettings | None = None) -> dict[str, list[int]]:
         """Start every deployment and collection claimable now, however new (the
@@ -319,34 +280,19 @@ def attach_dispatcher(app_: Any, settings: Any) -> None:
 
 
 # --------------------------------------------------------------- worker hooks
-_stop = threading.Event()
+def _sweep_round(cfg: WorkerSettings) -> None:
+    """Re-send the pending and abandoned deployments and collections (a worker round)."""
+    sweep(
+        database(),
+        send_deployment,
+        send_collection,
+        cfg.requeue_after_seconds,
+        respect_backoff=True,
+        cfg=cfg,
+    )
 
 
-def _sweep_loop() -> None:
-    cfg = WorkerSettings()
-    while not _stop.is_set():
-        try:
-            sweep(
-                database(),
-                send_deployment,
-                send_collection,
-                cfg.requeue_after_seconds,
-                respect_backoff=True,
-                cfg=cfg,
-            )
-        except Exception:  # the database or broker may be back next round
-            log.exception("deployment sweep failed")
-        _stop.wait(cfg.reconcile_interval_seconds)
-
-
-@signals.worker_ready.connect
-def _on_worker_ready(**_: Any) -> None:
-    threading.Thread(target=_sweep_loop, name="parcal-deploy-sweep", daemon=True).start()
-
-
-@signals.worker_shutdown.connect
-def _on_worker_shutdown(**_: Any) -> None:
-    _stop.set()
+ROUNDS.append(_sweep_round)
 
 
 def deploy(

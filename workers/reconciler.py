@@ -53,6 +53,28 @@ def record_dispatch(db: Database, job_id: int) -> None:
             s.execute(bump)
 
 
+def _set_job(s: Any, guard: Any, **values: Any) -> int:
+    """UPDATE the job row matched by ``guard``; the number of rows changed (0 or 1)."""
+    return int(
+        s.execute(
+            update(Job).where(guard).values(**values).execution_options(synchronize_session=False)
+        ).rowcount
+    )
+
+
+def _end_job(s: Any, guard: Any, status: str, err: dict[str, Any], now: dt.datetime) -> int:
+    """Finish the job matched by ``guard`` as ``status`` with ``err`` (its lease given up)."""
+    return _set_job(
+        s,
+        guard,
+        status=status,
+        error_json=dumps(err),
+        finished_at=now,
+        lease_owner=None,
+        lease_expires_at=None,
+    )
+
+
 def _expire_leases(db: Database, cfg: WorkerSettings, now: dt.datetime) -> tuple[int, int]:
     requeued = failed = 0
     with db.read() as s, s.begin():
@@ -74,18 +96,7 @@ def _expire_leases(db: Database, cfg: WorkerSettings, now: dt.datetime) -> tuple
                     "title": "Cancelled",
                     "detail": f"cancelled; the worker ({owner}) stopped before finishing",
                 }
-                s.execute(
-                    update(Job)
-                    .where(guard)
-                    .values(
-                        status="cancelled",
-                        error_json=dumps(err),
-                        finished_at=now,
-                        lease_owner=None,
-                        lease_expires_at=None,
-                    )
-                    .execution_options(synchronize_session=False)
-                )
+                _end_job(s, guard, "cancelled", err, now)
                 continue
             if attempt >= max_attempts:
                 err = {
@@ -96,26 +107,9 @@ def _expire_leases(db: Database, cfg: WorkerSettings, now: dt.datetime) -> tuple
                         f"giving up (last worker: {owner})"
                     ),
                 }
-                n = s.execute(
-                    update(Job)
-                    .where(guard)
-                    .values(
-                        status="failed",
-                        error_json=dumps(err),
-                        finished_at=now,
-                        lease_owner=None,
-                        lease_expires_at=None,
-                    )
-                    .execution_options(synchronize_session=False)
-                ).rowcount  # type: ignore[attr-defined]
-                failed += n
+                failed += _end_job(s, guard, "failed", err, now)
                 continue
-            n = s.execute(
-                update(Job)
-                .where(guard)
-                .values(status="queued", lease_owner=None, lease_expires_at=None)
-                .execution_options(synchronize_session=False)
-            ).rowcount  # type: ignore[attr-defined]
+            n = _set_job(s, guard, status="queued", lease_owner=None, lease_expires_at=None)
             if n == 1:
                 requeued += 1
                 d = s.get(JobDispatch, job_id) or JobDispatch(job_id=job_id, dispatch_count=0)

@@ -463,10 +463,25 @@ def create_deployment(
     return row
 
 
-def get_deployment(db: Session, deployment_id: int) -> Deployment:
-    row = db.get(Deployment, deployment_id)
+def _get(db: Session, table: Any, row_id: int) -> Any:
+    """The row ``row_id`` of ``table`` (404 problem naming it if there is none)."""
+    row = db.get(table, row_id)
     if row is None:
-        raise not_found("deployment", deployment_id)
+        raise not_found(table.__tablename__[:-1], row_id)
+    return row
+
+
+def _page(db: Session, q: Any, table: Any, limit: int) -> list[Any]:
+    """At most ``limit`` rows of ``q``, by id."""
+    return list(db.scalars(q.order_by(table.id).limit(limit)))
+
+
+def _claimable_ids(db: Session, table: Any, busy: str, now: dt.datetime | None) -> list[int]:
+    return list(db.scalars(select(table.id).where(_claimable(table, busy, now or utcnow()))))
+
+
+def get_deployment(db: Session, deployment_id: int) -> Deployment:
+    row: Deployment = _get(db, Deployment, deployment_id)
     return row
 
 
@@ -515,13 +530,12 @@ def list_deployments(
         )
     if status is not None:
         q = q.where(Deployment.status == status)
-    return list(db.scalars(q.order_by(Deployment.id).limit(limit)))
+    return _page(db, q, Deployment, limit)
 
 
 def pending_deployments(db: Session, now: dt.datetime | None = None) -> list[int]:
     """Ids of deployments a worker may claim now (pending, or pushing with an expired lease)."""
-    now = now or utcnow()
-    return list(db.scalars(select(Deployment.id).where(_claimable(Deployment, "pushing", now))))
+    return _claimable_ids(db, Deployment, "pushing", now)
 
 
 def _claimable(table: Any, busy: str, now: dt.datetime) -> Any:
@@ -1141,9 +1155,7 @@ def create_collection(
 
 
 def get_collection(db: Session, collection_id: int) -> Collection:
-    row = db.get(Collection, collection_id)
-    if row is None:
-        raise not_found("collection", collection_id)
+    row: Collection = _get(db, Collection, collection_id)
     return row
 
 
@@ -1153,12 +1165,12 @@ def list_collections(
     q = select(Collection).where(Collection.id > after)
     if configuration_id is not None:
         q = q.where(Collection.configuration_id == configuration_id)
-    return list(db.scalars(q.order_by(Collection.id).limit(limit)))
+    return _page(db, q, Collection, limit)
 
 
 def pending_collections(db: Session, now: dt.datetime | None = None) -> list[int]:
-    now = now or utcnow()
-    return list(db.scalars(select(Collection.id).where(_claimable(Collection, "running", now))))
+    """Ids of collections a worker may claim now (pending, or running with an expired lease)."""
+    return _claimable_ids(db, Collection, "running", now)
 
 
 def collection_view(c: Collection, *, with_plan: bool = False) -> dict[str, Any]:

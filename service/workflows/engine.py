@@ -38,7 +38,7 @@ import threading
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 from sqlalchemy import and_, or_, select, update
 from sqlalchemy.orm import Session
@@ -626,28 +626,25 @@ def _succeed(db: Database, workflow_id: int) -> str:
     return "succeeded"
 
 
+class AdvanceOptions(TypedDict, total=False):
+    """The keyword options of :func:`advance` (``run`` passes them on)."""
+
+    owner: str | None
+    crash_after: str | None
+    crash_during: str | None
+
+
 def run(
     db: Database,
     workflow_id: int,
     steps: dict[str, StepFunc],
     runtime: Runtime | None = None,
-    *,
-    owner: str | None = None,
-    crash_after: str | None = None,
-    crash_during: str | None = None,
+    **options: Unpack[AdvanceOptions],
 ) -> str:
     """:func:`advance` until the workflow stops being ``queued`` (one worker, step by step)."""
-    owner = owner or default_owner()
+    options["owner"] = options.get("owner") or default_owner()
     while True:
-        status = advance(
-            db,
-            workflow_id,
-            steps,
-            runtime,
-            owner=owner,
-            crash_after=crash_after,
-            crash_during=crash_during,
-        )
+        status = advance(db, workflow_id, steps, runtime, **options)
         if status != "queued":
             return status
 

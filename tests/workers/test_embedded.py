@@ -220,34 +220,19 @@ def test_serve_leaves_a_deployment_to_the_embedded_worker_process(tmp_path: Path
     from clients.api.demo import controller_sim
     from devices.powercube.sim import thesis_true_robot
     from kinematics.examples import thesis_robot, thesis_robot_document
-    from tests.workers.conftest import ROOT
+    from tests.workers.apiproc import run_api_script
 
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
-    env["PYTHONPATH"] = str(ROOT)
-    env["PARCAL_POLL_INTERVAL_SECONDS"] = "600"
-    env["PARCAL_RECONCILE_INTERVAL_SECONDS"] = "600"
-    env["PARCAL_DEPLOY_DEADLINE_S"] = "120"  # deployed, not failed, on a loaded host
+    env = {
+        "PARCAL_POLL_INTERVAL_SECONDS": "600",
+        "PARCAL_RECONCILE_INTERVAL_SECONDS": "600",
+        "PARCAL_DEPLOY_DEADLINE_S": "120",  # deployed, not failed, on a loaded host
+    }
     with tempfile.TemporaryDirectory(prefix="pck-") as d, controller_sim(Path(d) / "c.sock") as sim:
         env["PARCAL_CONTROLLERS"] = sim.bus_spec
-        out = subprocess.run(
-            [
-                sys.executable,
-                "-c",
-                _SERVE_DEPLOY_SCRIPT,
-                str(tmp_path),
-                "pcl_serve-deploy-test-admin-token-0123456789",
-                json.dumps(thesis_robot_document()),
-                json.dumps(thesis_true_robot(thesis_robot()).to_dict()),
-                sim.bus_spec,
-            ],
-            cwd=ROOT,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=400,
-        )
-        assert out.returncode == 0, out.stderr[-4000:]
-        got = json.loads(out.stdout.strip().splitlines()[-1])
+        args = [str(tmp_path), "pcl_serve-deploy-test-admin-token-0123456789"]
+        args += [json.dumps(thesis_robot_document())]
+        args += [json.dumps(thesis_true_robot(thesis_robot()).to_dict()), sim.bus_spec]
+        got = run_api_script(_SERVE_DEPLOY_SCRIPT, args, env)
         dep = got["deployment"]
         assert dep["status"] == "deployed", dep
         assert dep["active_hash"] == dep["model_hash"] == sim.active_hash()

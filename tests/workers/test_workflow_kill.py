@@ -19,8 +19,6 @@ with and without a broker.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -42,7 +40,8 @@ from service.sessions.models import MeasurementSession
 from service.versions.models import ModelVersion
 from service.workflows import engine
 from tests.conftest import require_server
-from tests.workers.conftest import ROOT, World
+from tests.workers.apiproc import run_api_script
+from tests.workers.conftest import World
 
 pytestmark = pytest.mark.slow
 PLAN = {"calibration_poses": 20, "end_effector_poses": 8, "validation_poses": 6, "seed": 3}
@@ -96,6 +95,18 @@ def _in_the_middle(w: World, wid: int, step: str) -> bool:
     return job_id is not None and _count(w, JobProgress, JobProgress.job_id == job_id) >= 2
 
 
+def _finished_by_worker_2(w: World, wid: int) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """Wait for the second worker to end the workflow; its view and its steps by name."""
+    w.wait(
+        lambda: _view(w, wid)["status"] in ("succeeded", "failed", "awaiting-approval"),
+        300,
+        "worker 2 finishing the workflow",
+    )
+    v = _view(w, wid)
+    assert v["status"] == "succeeded", (v["error"], w.logs())
+    return v, {st["name"]: st for st in v["steps"]}
+
+
 @pytest.mark.parametrize("step", ["collect", "self_calibration", "deploy"])
 def test_worker_sigkill_in_the_middle_of_a_step_then_a_second_worker_finishes(
     sqlite_world: World, sim: ControllerSimHandle, step: str
@@ -109,14 +120,7 @@ def test_worker_sigkill_in_the_middle_of_a_step_then_a_second_worker_finishes(
     killed = _view(w, wid)
     assert killed["status"] == "running" and killed["current_step"] == step
     w.start([sys.executable, "-m", "workers.embedded"], NO_PAUSE)
-    w.wait(
-        lambda: _view(w, wid)["status"] in ("succeeded", "failed", "awaiting-approval"),
-        300,
-        "worker 2 finishing the workflow",
-    )
-    v = _view(w, wid)
-    assert v["status"] == "succeeded", (v["error"], w.logs())
-    steps = {st["name"]: st for st in v["steps"]}
+    v, steps = _finished_by_worker_2(w, wid)
     # the killed step ran again once; completed steps were not repeated
     assert {n: st["attempt"] for n, st in steps.items()} == {
         n: 2 if n == step else 1 for n in engine.STEPS
@@ -169,14 +173,7 @@ def test_celery_worker_sigkill_in_collect_the_reconciler_resends_the_workflow(
     w.kill_group(first)
     w.env.update(NO_PAUSE)
     w.start_celery("wf-b")
-    w.wait(
-        lambda: _view(w, wid)["status"] in ("succeeded", "failed", "awaiting-approval"),
-        300,
-        "worker 2 finishing the workflow",
-    )
-    v = _view(w, wid)
-    assert v["status"] == "succeeded", (v["error"], w.logs())
-    steps = {st["name"]: st for st in v["steps"]}
+    v, steps = _finished_by_worker_2(w, wid)
     assert steps["collect"]["attempt"] == 2
     assert all(st["attempt"] == 1 for n, st in steps.items() if n != "collect")
     cid = steps["configure"]["output"]["configuration_id"]
@@ -232,30 +229,13 @@ API_ONLY_BROKER = "redis://127.0.0.1:6379/9"
 
 @pytest.mark.parametrize("broker", [None, API_ONLY_BROKER])
 def test_api_process_never_imports_the_can_transport(tmp_path: Path, broker: str | None) -> None:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCAL_")}
-    env["PYTHONPATH"] = str(ROOT)
-    env["PARCAL_CONTROLLERS"] = "hub:///nonexistent/parcal.sock"  # never opened here
+    env = {"PARCAL_CONTROLLERS": "hub:///nonexistent/parcal.sock"}  # never opened here
     if broker:  # Celery mode: the API sends parcal.advance_workflow and runs nothing
         require_server("Redis", "127.0.0.1", 6379)
         env["PARCAL_BROKER_URL"] = broker
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            _API_SCRIPT,
-            str(tmp_path),
-            "pcl_api-only-test-admin-token-0123456789",
-            json.dumps(thesis_robot_document()),
-            json.dumps(thesis_assembly()),
-        ],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    got = json.loads(out.stdout.strip().splitlines()[-1])
+    args = [str(tmp_path), "pcl_api-only-test-admin-token-0123456789"]
+    args += [json.dumps(thesis_robot_document()), json.dumps(thesis_assembly())]
+    got = run_api_script(_API_SCRIPT, args, env, timeout=300)
     assert got["status"] == "queued"  # the API stored it; only a worker runs it
     assert got["deployment"] == "pending"  # the same for a deployment
     assert got["transport"] is False, got["devices"]
