@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 from typing import Any
 
@@ -384,3 +385,41 @@ def test_answers_match_the_documented_response_models(backend: Backend) -> None:
     for method, json in (("GET", None), ("PATCH", {"enabled": False})):
         r = op.client.request(method, f"/schedules/{sid}", json=json, headers=op._h(None))
         _conforms(r, method, "/schedules/{schedule_id}")
+
+
+def test_the_document_types_every_body_of_these_domains(backend: Backend) -> None:
+    """Jobs, versions, aliases, tags, schedules, deployments, collections, workflows: every
+    JSON request body is a model with its properties listed (unknown ones refused), and
+    every 2xx JSON answer has a schema (204, 304 and the event stream have no body)."""
+    spec = backend.client.get("/openapi.json").json()
+    components = spec["components"]["schemas"]
+    mine = re.compile(
+        r"^/(jobs|versions|workflows|deployments|collections|schedules|drift-flags)"
+        r"|/(versions|aliases|schedules|acceptance-rule|drift-flags|deployments|collections)"
+    )
+
+    def resolved(schema: dict[str, Any]) -> dict[str, Any]:
+        for alt in schema.get("anyOf", [schema]):  # an optional body: the model or null
+            if "$ref" in alt:
+                out: dict[str, Any] = components[alt["$ref"].rsplit("/", 1)[1]]
+                return out
+        return schema
+
+    untyped: list[str] = []
+    n_bodies = 0
+    for path, ops in spec["paths"].items():
+        if not mine.search(path) or path.endswith(("/fk", "/ik", "/workspace.png")):
+            continue
+        for method, op in ops.items():
+            where = f"{method.upper()} {path}"
+            body = op.get("requestBody", {}).get("content", {}).get("application/json")
+            if body is not None:
+                n_bodies += 1
+                s = resolved(body["schema"])
+                if not s.get("properties") or s.get("additionalProperties") is not False:
+                    untyped.append(f"{where}: request body {s}")
+            for status, resp in op["responses"].items():
+                answer = resp.get("content", {}).get("application/json")
+                if status.startswith("2") and answer is not None and not answer.get("schema"):
+                    untyped.append(f"{where}: {status} has no schema")
+    assert n_bodies == 11 and untyped == [], untyped
