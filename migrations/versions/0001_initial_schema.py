@@ -4,56 +4,55 @@ The job <-> version foreign keys form a cycle; they are added after both tables
 exist (PostgreSQL). SQLite cannot add constraints to existing tables and keeps
 them implicit.
 
-Revision ID: 0001
-Revises:
 Create Date: 2026-12-14 04:29:44.792658
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import sqlalchemy as sa
 from alembic import op
 
+from migrations._columns import (
+    by_token,
+    configuration_id,
+    created,
+    created_by,
+    drop_indexes,
+    id_table,
+    method_and_options,
+    of_configuration,
+    ref,
+    run_times,
+    session_ids,
+)
+
 revision: str = "0001"
 down_revision: str | None = None
-branch_labels: str | Sequence[str] | None = None
-depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
-    op.create_table(
+    id_table(
         "api_tokens",
-        sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("name", sa.String(length=200), nullable=False),
         sa.Column("role", sa.String(length=20), nullable=False),
         sa.Column("token_hash", sa.String(length=64), nullable=False),
         sa.Column("prefix", sa.String(length=16), nullable=False),
-        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.Column("created_by_id", sa.Integer(), nullable=True),
+        *created(),
         sa.Column("revoked_at", sa.DateTime(timezone=True), nullable=True),
-        sa.ForeignKeyConstraint(
-            ["created_by_id"],
-            ["api_tokens.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
-        sa.UniqueConstraint("token_hash"),
+        refs=(by_token(),),
+        unique=(sa.UniqueConstraint("token_hash"),),
     )
-    op.create_table(
+    id_table(
         "robots",
-        sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("name", sa.String(length=200), nullable=False),
         sa.Column("description", sa.Text(), nullable=False),
         sa.Column("revision", sa.Integer(), nullable=False),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
-        sa.PrimaryKeyConstraint("id"),
-        sa.UniqueConstraint("name"),
+        unique=(sa.UniqueConstraint("name"),),
     )
-    op.create_table(
+    id_table(
         "audit_events",
-        sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("actor_token_id", sa.Integer(), nullable=True),
         sa.Column("actor", sa.String(length=200), nullable=False),
@@ -61,19 +60,11 @@ def upgrade() -> None:
         sa.Column("resource", sa.String(length=200), nullable=False),
         sa.Column("details_json", sa.Text(), nullable=False),
         sa.Column("request_id", sa.String(length=64), nullable=True),
-        sa.ForeignKeyConstraint(
-            ["actor_token_id"],
-            ["api_tokens.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
+        refs=(ref("actor_token_id", "api_tokens.id"),),
+        indexed=("action", "resource"),
     )
-    with op.batch_alter_table("audit_events", schema=None) as batch_op:
-        batch_op.create_index(batch_op.f("ix_audit_events_action"), ["action"], unique=False)
-        batch_op.create_index(batch_op.f("ix_audit_events_resource"), ["resource"], unique=False)
-
-    op.create_table(
+    id_table(
         "configurations",
-        sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("robot_id", sa.Integer(), nullable=False),
         sa.Column("label", sa.String(length=200), nullable=False),
         sa.Column("source_kind", sa.String(length=20), nullable=False),
@@ -87,18 +78,11 @@ def upgrade() -> None:
         sa.Column("next_version", sa.Integer(), nullable=False),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
-        sa.ForeignKeyConstraint(
-            ["robot_id"],
-            ["robots.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
+        refs=(ref("robot_id", "robots.id"),),
+        indexed=("robot_id",),
     )
-    with op.batch_alter_table("configurations", schema=None) as batch_op:
-        batch_op.create_index(batch_op.f("ix_configurations_robot_id"), ["robot_id"], unique=False)
-
-    op.create_table(
+    id_table(
         "idempotency_keys",
-        sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("token_id", sa.Integer(), nullable=False),
         sa.Column("key", sa.String(length=200), nullable=False),
         sa.Column("method", sa.String(length=10), nullable=False),
@@ -108,22 +92,15 @@ def upgrade() -> None:
         sa.Column("response_body", sa.Text(), nullable=False),
         sa.Column("location", sa.String(length=500), nullable=True),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.ForeignKeyConstraint(
-            ["token_id"],
-            ["api_tokens.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
-        sa.UniqueConstraint("token_id", "key", name="uq_idempotency_token_key"),
+        refs=(ref("token_id", "api_tokens.id"),),
+        unique=(sa.UniqueConstraint("token_id", "key", name="uq_idempotency_token_key"),),
     )
-    op.create_table(
+    id_table(
         "jobs",
-        sa.Column("id", sa.Integer(), nullable=False),
-        sa.Column("configuration_id", sa.Integer(), nullable=False),
+        configuration_id(),
         sa.Column("base_version_id", sa.Integer(), nullable=True),
-        sa.Column("method", sa.String(length=64), nullable=False),
-        sa.Column("options_json", sa.Text(), nullable=False),
-        sa.Column("session_ids_json", sa.Text(), nullable=False),
-        sa.Column("validation_session_ids_json", sa.Text(), nullable=False),
+        *method_and_options(),
+        *session_ids(),
         sa.Column("status", sa.String(length=16), nullable=False),
         sa.Column("cancel_requested", sa.Boolean(), nullable=False),
         sa.Column("error_json", sa.Text(), nullable=True),
@@ -135,38 +112,29 @@ def upgrade() -> None:
         sa.Column("lease_expires_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("heartbeat_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.Column("started_at", sa.DateTime(timezone=True), nullable=True),
-        sa.Column("finished_at", sa.DateTime(timezone=True), nullable=True),
-        sa.Column("created_by_id", sa.Integer(), nullable=True),
-        sa.ForeignKeyConstraint(
-            ["base_version_id"], ["model_versions.id"], name="fk_jobs_base_version", use_alter=True
+        *run_times(),
+        created_by(),
+        refs=(
+            ref(
+                "base_version_id",
+                "model_versions.id",
+                name="fk_jobs_base_version",
+                use_alter=True,
+            ),
+            of_configuration(),
+            by_token(),
+            ref(
+                "result_version_id",
+                "model_versions.id",
+                name="fk_jobs_result_version",
+                use_alter=True,
+            ),
         ),
-        sa.ForeignKeyConstraint(
-            ["configuration_id"],
-            ["configurations.id"],
-        ),
-        sa.ForeignKeyConstraint(
-            ["created_by_id"],
-            ["api_tokens.id"],
-        ),
-        sa.ForeignKeyConstraint(
-            ["result_version_id"],
-            ["model_versions.id"],
-            name="fk_jobs_result_version",
-            use_alter=True,
-        ),
-        sa.PrimaryKeyConstraint("id"),
+        indexed=("configuration_id", "status"),
     )
-    with op.batch_alter_table("jobs", schema=None) as batch_op:
-        batch_op.create_index(
-            batch_op.f("ix_jobs_configuration_id"), ["configuration_id"], unique=False
-        )
-        batch_op.create_index(batch_op.f("ix_jobs_status"), ["status"], unique=False)
-
-    op.create_table(
+    id_table(
         "measurement_sessions",
-        sa.Column("id", sa.Integer(), nullable=False),
-        sa.Column("configuration_id", sa.Integer(), nullable=False),
+        configuration_id(),
         sa.Column("kind", sa.String(length=32), nullable=False),
         sa.Column("device", sa.String(length=200), nullable=False),
         sa.Column("operator", sa.String(length=200), nullable=False),
@@ -175,146 +143,94 @@ def upgrade() -> None:
         sa.Column("n_poses", sa.Integer(), nullable=False),
         sa.Column("document_json", sa.Text(), nullable=False),
         sa.Column("content_hash", sa.String(length=64), nullable=False),
-        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.Column("created_by_id", sa.Integer(), nullable=True),
-        sa.ForeignKeyConstraint(
-            ["configuration_id"],
-            ["configurations.id"],
-        ),
-        sa.ForeignKeyConstraint(
-            ["created_by_id"],
-            ["api_tokens.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
+        *created(),
+        refs=(of_configuration(), by_token()),
+        indexed=("configuration_id",),
     )
-    with op.batch_alter_table("measurement_sessions", schema=None) as batch_op:
-        batch_op.create_index(
-            batch_op.f("ix_measurement_sessions_configuration_id"),
-            ["configuration_id"],
-            unique=False,
-        )
-
-    op.create_table(
+    id_table(
         "model_versions",
-        sa.Column("id", sa.Integer(), nullable=False),
-        sa.Column("configuration_id", sa.Integer(), nullable=False),
+        configuration_id(),
         sa.Column("number", sa.Integer(), nullable=False),
         sa.Column("robot_json", sa.Text(), nullable=False),
         sa.Column("content_hash", sa.String(length=64), nullable=False),
         sa.Column("parent_version_id", sa.Integer(), nullable=True),
         sa.Column("job_id", sa.Integer(), nullable=True),
-        sa.Column("session_ids_json", sa.Text(), nullable=False),
-        sa.Column("validation_session_ids_json", sa.Text(), nullable=False),
-        sa.Column("method", sa.String(length=64), nullable=False),
-        sa.Column("options_json", sa.Text(), nullable=False),
+        *session_ids(),
+        *method_and_options(),
         sa.Column("parcal_version", sa.String(length=40), nullable=False),
         sa.Column("metrics_json", sa.Text(), nullable=False),
         sa.Column("diagnostics_json", sa.Text(), nullable=False),
         sa.Column("identified_json", sa.Text(), nullable=False),
         sa.Column("note", sa.Text(), nullable=False),
-        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.Column("created_by_id", sa.Integer(), nullable=True),
-        sa.ForeignKeyConstraint(
-            ["configuration_id"],
-            ["configurations.id"],
+        *created(),
+        refs=(
+            of_configuration(),
+            by_token(),
+            ref("job_id", "jobs.id", name="fk_versions_job", use_alter=True),
+            ref("parent_version_id", "model_versions.id"),
         ),
-        sa.ForeignKeyConstraint(
-            ["created_by_id"],
-            ["api_tokens.id"],
-        ),
-        sa.ForeignKeyConstraint(["job_id"], ["jobs.id"], name="fk_versions_job", use_alter=True),
-        sa.ForeignKeyConstraint(
-            ["parent_version_id"],
-            ["model_versions.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
-        sa.UniqueConstraint("configuration_id", "number", name="uq_version_number"),
+        unique=(sa.UniqueConstraint("configuration_id", "number", name="uq_version_number"),),
+        indexed=("configuration_id",),
     )
-    with op.batch_alter_table("model_versions", schema=None) as batch_op:
-        batch_op.create_index(
-            batch_op.f("ix_model_versions_configuration_id"), ["configuration_id"], unique=False
-        )
-
-    op.create_table(
+    id_table(
         "aliases",
-        sa.Column("id", sa.Integer(), nullable=False),
-        sa.Column("configuration_id", sa.Integer(), nullable=False),
+        configuration_id(),
         sa.Column("name", sa.String(length=32), nullable=False),
         sa.Column("version_id", sa.Integer(), nullable=False),
         sa.Column("revision", sa.Integer(), nullable=False),
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("updated_by_id", sa.Integer(), nullable=True),
-        sa.ForeignKeyConstraint(
-            ["configuration_id"],
-            ["configurations.id"],
+        refs=(
+            of_configuration(),
+            ref("updated_by_id", "api_tokens.id"),
+            ref("version_id", "model_versions.id"),
         ),
-        sa.ForeignKeyConstraint(
-            ["updated_by_id"],
-            ["api_tokens.id"],
-        ),
-        sa.ForeignKeyConstraint(
-            ["version_id"],
-            ["model_versions.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
-        sa.UniqueConstraint("configuration_id", "name", name="uq_alias_name"),
+        unique=(sa.UniqueConstraint("configuration_id", "name", name="uq_alias_name"),),
+        indexed=("configuration_id",),
     )
-    with op.batch_alter_table("aliases", schema=None) as batch_op:
-        batch_op.create_index(
-            batch_op.f("ix_aliases_configuration_id"), ["configuration_id"], unique=False
-        )
-
-    op.create_table(
+    id_table(
         "deployments",
-        sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("version_id", sa.Integer(), nullable=False),
         sa.Column("controller", sa.String(length=200), nullable=False),
         sa.Column("status", sa.String(length=20), nullable=False),
         sa.Column("detail", sa.Text(), nullable=False),
-        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.Column("created_by_id", sa.Integer(), nullable=True),
-        sa.ForeignKeyConstraint(
-            ["created_by_id"],
-            ["api_tokens.id"],
-        ),
-        sa.ForeignKeyConstraint(
-            ["version_id"],
-            ["model_versions.id"],
-        ),
-        sa.PrimaryKeyConstraint("id"),
+        *created(),
+        refs=(by_token(), ref("version_id", "model_versions.id")),
+        indexed=("version_id",),
     )
-    with op.batch_alter_table("deployments", schema=None) as batch_op:
-        batch_op.create_index(batch_op.f("ix_deployments_version_id"), ["version_id"], unique=False)
-
-    op.create_table(
+    id_table(
         "job_progress",
-        sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("job_id", sa.Integer(), nullable=False),
         sa.Column("attempt", sa.Integer(), nullable=False),
         sa.Column("iteration", sa.Integer(), nullable=False),
         sa.Column("metric", sa.String(length=100), nullable=False),
         sa.Column("value", sa.Float(), nullable=True),
         sa.Column("at", sa.DateTime(timezone=True), nullable=False),
-        sa.ForeignKeyConstraint(["job_id"], ["jobs.id"], ondelete="CASCADE"),
-        sa.PrimaryKeyConstraint("id"),
+        refs=(ref("job_id", "jobs.id", ondelete="CASCADE"),),
+        indexed=("job_id",),
     )
-    with op.batch_alter_table("job_progress", schema=None) as batch_op:
-        batch_op.create_index(batch_op.f("ix_job_progress_job_id"), ["job_id"], unique=False)
-
     op.create_table(
         "version_tags",
         sa.Column("version_id", sa.Integer(), nullable=False),
         sa.Column("name", sa.String(length=100), nullable=False),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.ForeignKeyConstraint(["version_id"], ["model_versions.id"], ondelete="CASCADE"),
+        ref("version_id", "model_versions.id", ondelete="CASCADE"),
         sa.PrimaryKeyConstraint("version_id", "name"),
     )
     if op.get_bind().dialect.name != "sqlite":
         op.create_foreign_key(
-            "fk_jobs_base_version", "jobs", "model_versions", ["base_version_id"], ["id"]
+            "fk_jobs_base_version",
+            "jobs",
+            "model_versions",
+            ["base_version_id"],
+            ["id"],
         )
         op.create_foreign_key(
-            "fk_jobs_result_version", "jobs", "model_versions", ["result_version_id"], ["id"]
+            "fk_jobs_result_version",
+            "jobs",
+            "model_versions",
+            ["result_version_id"],
+            ["id"],
         )
         op.create_foreign_key("fk_versions_job", "model_versions", "jobs", ["job_id"], ["id"])
 
@@ -325,40 +241,22 @@ def downgrade() -> None:
         op.drop_constraint("fk_jobs_result_version", "jobs", type_="foreignkey")
         op.drop_constraint("fk_jobs_base_version", "jobs", type_="foreignkey")
     op.drop_table("version_tags")
-    with op.batch_alter_table("job_progress", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_job_progress_job_id"))
-
+    drop_indexes("job_progress", "job_id")
     op.drop_table("job_progress")
-    with op.batch_alter_table("deployments", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_deployments_version_id"))
-
+    drop_indexes("deployments", "version_id")
     op.drop_table("deployments")
-    with op.batch_alter_table("aliases", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_aliases_configuration_id"))
-
+    drop_indexes("aliases", "configuration_id")
     op.drop_table("aliases")
-    with op.batch_alter_table("model_versions", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_model_versions_configuration_id"))
-
+    drop_indexes("model_versions", "configuration_id")
     op.drop_table("model_versions")
-    with op.batch_alter_table("measurement_sessions", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_measurement_sessions_configuration_id"))
-
+    drop_indexes("measurement_sessions", "configuration_id")
     op.drop_table("measurement_sessions")
-    with op.batch_alter_table("jobs", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_jobs_status"))
-        batch_op.drop_index(batch_op.f("ix_jobs_configuration_id"))
-
+    drop_indexes("jobs", "status", "configuration_id")
     op.drop_table("jobs")
     op.drop_table("idempotency_keys")
-    with op.batch_alter_table("configurations", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_configurations_robot_id"))
-
+    drop_indexes("configurations", "robot_id")
     op.drop_table("configurations")
-    with op.batch_alter_table("audit_events", schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f("ix_audit_events_resource"))
-        batch_op.drop_index(batch_op.f("ix_audit_events_action"))
-
+    drop_indexes("audit_events", "resource", "action")
     op.drop_table("audit_events")
     op.drop_table("robots")
     op.drop_table("api_tokens")

@@ -1,21 +1,17 @@
 """Deployments through the PowerCube gateway: push outcome columns; collection jobs.
 
-Revision ID: 0003_deployments
-Revises: 0002
 Create Date: 2026-12-14 05:10:00
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import sqlalchemy as sa
 from alembic import op
 
+from migrations._columns import run_times
+
 revision: str = "0003_deployments"
 down_revision: str | None = "0002"
-branch_labels: str | Sequence[str] | None = None
-depends_on: str | Sequence[str] | None = None
 
 TS = sa.DateTime(timezone=True)
 
@@ -61,8 +57,7 @@ def upgrade() -> None:
         sa.Column("lease_expires_at", TS, nullable=True),
         sa.Column("created_at", TS, nullable=False),
         sa.Column("created_by_id", sa.Integer(), nullable=True),
-        sa.Column("started_at", TS, nullable=True),
-        sa.Column("finished_at", TS, nullable=True),
+        *run_times(),
         sa.ForeignKeyConstraint(["configuration_id"], ["configurations.id"]),
         sa.ForeignKeyConstraint(["session_id"], ["measurement_sessions.id"]),
         sa.ForeignKeyConstraint(["created_by_id"], ["api_tokens.id"]),

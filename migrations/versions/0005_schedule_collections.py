@@ -1,21 +1,15 @@
 """Schedules with source 'gateway': a run waits for its collection, then starts the job.
 
-Revision ID: 0005_schedule_collections
-Revises: 0004_workflows
 Create Date: 2026-12-14 05:30:00
 """
 
 from __future__ import annotations
-
-from collections.abc import Sequence
 
 import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0005_schedule_collections"
 down_revision: str | None = "0004_workflows"
-branch_labels: str | Sequence[str] | None = None
-depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:

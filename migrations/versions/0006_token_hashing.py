@@ -1,7 +1,5 @@
 """API tokens: O(1) lookup key, per-token salt and KDF, kind; no prefix of a chosen secret.
 
-Revision ID: 0006_token_hashing
-Revises: 0005_schedule_collections
 Create Date: 2026-12-21 14:30:00
 
 Tokens issued before this revision keep working: their old unsalted SHA-256
@@ -15,15 +13,11 @@ tokens issued after this revision stop working under the old code.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0006_token_hashing"
 down_revision: str | None = "0005_schedule_collections"
-branch_labels: str | Sequence[str] | None = None
-depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:

@@ -1,7 +1,5 @@
 """Console sign-in sessions: an opaque cookie id (stored hashed) per signed-in API token.
 
-Revision ID: 0007_console_sessions
-Revises: 0006_token_hashing
 Create Date: 2026-12-21 18:20:00
 
 The browser keeps only a random session id in an HttpOnly cookie; the row holds its
@@ -11,15 +9,11 @@ synchronizer CSRF token and the expiry. Deleting a token deletes its sessions.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0007_console_sessions"
 down_revision: str | None = "0006_token_hashing"
-branch_labels: str | Sequence[str] | None = None
-depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
