@@ -118,24 +118,9 @@ def _models(n: int, seed: int) -> list[Any]:
 
 
 def _spawn(sock: str, log: Path, loss: float, corrupt: float, seed: int) -> subprocess.Popen[str]:
-    cmd = [
-        PARCAL,
-        "controller-sim",
-        "--socket",
-        sock,
-        "--bitrate",
-        "1000000",
-        "--errors",
-        "thesis",
-        "--loss",
-        str(loss),
-        "--corrupt",
-        str(corrupt),
-        "--fault-seed",
-        str(seed),
-        "--activation-log",
-        str(log),
-    ]
+    faults = ["--loss", str(loss), "--corrupt", str(corrupt), "--fault-seed", str(seed)]
+    cmd = [PARCAL, "controller-sim", "--socket", sock, "--bitrate", "1000000", "--errors", "thesis"]
+    cmd += [*faults, "--activation-log", str(log)]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
     )

@@ -43,6 +43,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.common import CELERY_QUIET, CELERY_WORKER  # noqa: E402 (the root is on sys.path now)
+
 REDIS = "redis://127.0.0.1:6379/12"
 PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 
@@ -160,23 +162,8 @@ def start_workers(kind: str, st: Setup, n: int, **extra: str) -> list[subprocess
         if kind == "embedded":  # as `parcal serve` runs it: woken through stdin per job
             cmd = [sys.executable, "-m", "workers.embedded", "--wake-stdin"]
         else:
-            cmd = [
-                sys.executable,
-                "-m",
-                "celery",
-                "-A",
-                "workers.app",
-                "worker",
-                "-c",
-                "1",
-                "--loglevel",
-                "ERROR",
-                "-n",
-                f"bench{k}-{uuid.uuid4().hex[:4]}@%h",
-                "--without-gossip",
-                "--without-mingle",
-                "--without-heartbeat",
-            ]
+            node = f"bench{k}-{uuid.uuid4().hex[:4]}@%h"
+            cmd = [*CELERY_WORKER, "-c", "1", "--loglevel", "ERROR", "-n", node, *CELERY_QUIET]
         procs.append(
             subprocess.Popen(
                 cmd,
@@ -262,33 +249,26 @@ def stop(procs: list[subprocess.Popen[bytes]]) -> None:
 
 def measure(kind: str, st: Setup, n_jobs: int, n_tp: int) -> dict[str, float]:
     send = sender(kind, st)
+
+    def run(n: int, timeout: float) -> float:
+        """Seconds until ``n`` new jobs, sent at once, have finished."""
+        t0 = time.perf_counter()
+        ids = [st.create_job() for _ in range(n)]
+        for j in ids:
+            send(j)
+        wait_done(st, ids, timeout)
+        return time.perf_counter() - t0
+
     procs = start_workers(kind, st, 1)
     try:
-        warm = [st.create_job() for _ in range(3)]
-        for j in warm:
-            send(j)
-        wait_done(st, warm, 120)
-        lat = []
-        for _ in range(n_jobs):
-            t0 = time.perf_counter()
-            j = st.create_job()
-            send(j)
-            wait_done(st, [j], 60)
-            lat.append(time.perf_counter() - t0)
+        run(3, 120)  # warm-up
+        lat = [run(1, 60) for _ in range(n_jobs)]
     finally:
         stop(procs)
     procs = start_workers(kind, st, 2)
     try:
-        warm = [st.create_job() for _ in range(4)]
-        for j in warm:
-            send(j)
-        wait_done(st, warm, 120)
-        t0 = time.perf_counter()
-        ids = [st.create_job() for _ in range(n_tp)]
-        for j in ids:
-            send(j)
-        wait_done(st, ids, 600)
-        tp = n_tp / (time.perf_counter() - t0)
+        run(4, 120)  # warm-up
+        tp = n_tp / run(n_tp, 600)
     finally:
         stop(procs)
     q = statistics.quantiles(lat, n=20)

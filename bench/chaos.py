@@ -58,6 +58,11 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 ROOT = Path(__file__).resolve().parents[1]
+if __package__ in (None, ""):  # run as a file: bench/ is a namespace package of the repository
+    sys.path.insert(0, str(ROOT))
+
+from bench.common import CELERY_QUIET, CELERY_WORKER  # noqa: E402
+
 BIN = Path(sys.executable).parent
 PG_ADMIN_URL = os.environ.get(
     "PARCAL_CHAOS_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
@@ -80,8 +85,14 @@ HEALTH_ROUTES = ("GET /health/ready",)
 
 
 @dataclass(frozen=True)
-class JobRec:
+class _Row:
+    """A record of a database row, by its id."""
+
     id: int
+
+
+@dataclass(frozen=True)
+class JobRec(_Row):
     status: str
     configuration_id: int
     result_version_id: int | None = None
@@ -89,16 +100,14 @@ class JobRec:
 
 
 @dataclass(frozen=True)
-class VersionRec:
-    id: int
+class VersionRec(_Row):
     configuration_id: int
     number: int
     job_id: int | None = None
 
 
 @dataclass(frozen=True)
-class DeploymentRec:
-    id: int
+class DeploymentRec(_Row):
     status: str
     model_hash: str | None = None
     active_hash: str | None = None
@@ -118,8 +127,7 @@ class ActivationRec:
 
 
 @dataclass(frozen=True)
-class AuditRec:
-    id: int
+class AuditRec(_Row):
     action: str
     resource: str
     request_id: str | None = None
@@ -669,23 +677,9 @@ class Stack:
             Proc(
                 f"worker-{k}",
                 [
-                    sys.executable,
-                    "-m",
-                    "celery",
-                    "-A",
-                    "workers.app",
-                    "worker",
-                    "--concurrency",
-                    "1",
-                    "--pool",
-                    "prefork",
-                    "--loglevel",
-                    "WARNING",
-                    "-n",
-                    f"chaos-{k}-{uuid.uuid4().hex[:6]}@%h",
-                    "--without-gossip",
-                    "--without-mingle",
-                    "--without-heartbeat",
+                    *CELERY_WORKER,
+                    *("--concurrency", "1", "--pool", "prefork", "--loglevel", "WARNING"),
+                    *("-n", f"chaos-{k}-{uuid.uuid4().hex[:6]}@%h", *CELERY_QUIET),
                 ],
                 env,
                 self.logdir,
@@ -1046,13 +1040,8 @@ class Workload:
         api.call("GET", f"/versions/{v[1]}", "/versions/{id}", self.tokens["operator"])
 
     def op_refresh_versions(self, api: Api, rng: random.Random, cid: int) -> None:
-        r = api.call(
-            "GET",
-            f"/configurations/{cid}/versions",
-            "/configurations/{cid}/versions",
-            self.tokens["operator"],
-            params={"limit": 200},
-        )
+        route, operator = "/configurations/{cid}/versions", self.tokens["operator"]
+        r = api.call("GET", route.format(cid=cid), route, operator, params={"limit": 200})
         if r is not None and r.status_code == 200:
             items = r.json()["items"]
             with self.shared.lock:
@@ -1144,36 +1133,36 @@ class Workload:
             )
 
     def op_manual_version(self, api: Api, rng: random.Random, cid: int) -> None:
-        r = api.call(
-            "POST",
-            f"/configurations/{cid}/versions",
-            "/configurations/{cid}/versions",
-            self.tokens["operator"],
-            json_body={"robot": self.robot_doc, "note": "chaos manual upload"},
-            idem=True,
-        )
+        route, operator = "/configurations/{cid}/versions", self.tokens["operator"]
+        body = {"robot": self.robot_doc, "note": "chaos manual upload"}
+        r = api.call("POST", route.format(cid=cid), route, operator, json_body=body, idem=True)
         if r is not None and r.status_code in (200, 201):
             with self.rec.lock:
                 self.rec.manual_version_ids.add(int(r.json()["id"]))
+
+    def _accepted(
+        self, api: Api, route: str, path: str, body: dict[str, Any], started: list[int]
+    ) -> Any:
+        """POST ``body`` to ``path`` as the deployer (idempotently); on 202 the answer, its
+        id appended to ``started``; otherwise None."""
+        r = api.call("POST", path, route, self.tokens["deployer"], json_body=body, idem=True)
+        if r is None or r.status_code != 202:
+            return None
+        with self.shared.lock:
+            started.append(int(r.json()["id"]))
+        return r
 
     def op_deploy(self, api: Api, rng: random.Random, cid: int) -> None:
         v = self._pick_version(rng, cid)
         if v is None or self.workflow_waiting or not self.shared.gateway.acquire(blocking=False):
             return
         try:
-            r = api.call(
-                "POST",
-                f"/configurations/{cid}/deployments",
-                "/configurations/{cid}/deployments",
-                self.tokens["deployer"],
-                json_body={"version": f"v{v[0]}"},
-                idem=True,
-            )
-            if r is None or r.status_code != 202:
+            route = "/configurations/{cid}/deployments"
+            body = {"version": f"v{v[0]}"}
+            r = self._accepted(api, route, route.format(cid=cid), body, self.shared.deployments)
+            if r is None:
                 return
             dep = int(r.json()["id"])
-            with self.shared.lock:
-                self.shared.deployments.append(dep)
             self.rec.write(
                 WriteRec(
                     time.time(),
@@ -1232,19 +1221,11 @@ class Workload:
                 },
                 "approval": "auto",
             }
-            r = api.call(
-                "POST",
-                "/workflows/reconfigure",
-                "/workflows/reconfigure",
-                self.tokens["deployer"],
-                json_body=body,
-                idem=True,
-            )
-            if r is None or r.status_code != 202:
+            route = "/workflows/reconfigure"
+            r = self._accepted(api, route, route, body, self.shared.workflows)
+            if r is None:
                 return
             wid = int(r.json()["id"])
-            with self.shared.lock:
-                self.shared.workflows.append(wid)
             resumes = 0
             t_end = time.monotonic() + 200
             while time.monotonic() < t_end:
@@ -1368,9 +1349,14 @@ class Chaos:
         if self._pg is not None:
             self._pg.dispose()
 
-    def _sleep(self, lo: float, hi: float) -> float:
+    def _outage(
+        self, stop: Callable[[], Any], start: Callable[[], Any], lo: float, hi: float
+    ) -> float:
+        """``stop()``, a random ``lo``..``hi`` seconds, ``start()``: the seconds between."""
+        stop()
         d = self.rng.uniform(lo, hi)
         time.sleep(d)
+        start()
         return d
 
     def worker_kill(self) -> str:
@@ -1381,15 +1367,11 @@ class Chaos:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
             return f"{w.name}: SIGKILL of the pool child {kids} (main process restarts it)"
-        w.kill()
-        d = self._sleep(0.5, 4.0)
-        w.start()
+        d = self._outage(w.kill, w.start, 0.5, 4.0)
         return f"{w.name}: SIGKILL of the process group, restarted after {d:.1f} s"
 
     def redis_restart(self) -> str:
-        self.stack.redis.kill()
-        d = self._sleep(1.0, 5.0)
-        self.stack.start_redis()
+        d = self._outage(self.stack.redis.kill, self.stack.start_redis, 1.0, 5.0)
         return f"redis down {d:.1f} s (SIGKILL, no persistence)"
 
     def pg_terminate(self) -> str:
@@ -1429,15 +1411,13 @@ class Chaos:
         return f"controller restarted with {' '.join(desc)} (until the next can_degrade)"
 
     def can_freeze(self) -> str:
-        self.stack.sim.signal_group(signal.SIGSTOP)
-        d = self._sleep(2.0, 6.0)
-        self.stack.sim.signal_group(signal.SIGCONT)
+        sim = self.stack.sim
+        stop, cont = signal.SIGSTOP, signal.SIGCONT
+        d = self._outage(lambda: sim.signal_group(stop), lambda: sim.signal_group(cont), 2.0, 6.0)
         return f"controller frozen (SIGSTOP) {d:.1f} s"
 
     def can_restart(self) -> str:
-        self.stack.sim.kill()
-        d = self._sleep(1.0, 5.0)
-        self.stack.start_sim()
+        d = self._outage(self.stack.sim.kill, self.stack.start_sim, 1.0, 5.0)
         return f"controller killed, restarted after {d:.1f} s"
 
 

@@ -16,6 +16,10 @@ from typing import IO
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
+#: ``celery -A workers.app worker`` run by this interpreter (then its options).
+CELERY_WORKER = [sys.executable, "-m", "celery", "-A", "workers.app", "worker"]
+#: The Celery worker options that keep a benchmark's workers from talking to each other.
+CELERY_QUIET = ["--without-gossip", "--without-mingle", "--without-heartbeat"]
 
 
 def free_port() -> int:

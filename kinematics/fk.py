@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -140,21 +140,18 @@ def _quat_to_matrix(w: Array, x: Array, y: Array, z: Array) -> Array:
     )
 
 
+_COLUMN_PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+
+
 def _minors4(a: Any) -> tuple[Array, ...]:
-    """The twelve 2x2 minors of rows (0, 1) and rows (2, 3) of pose-last 4x4 matrices."""
-    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
-    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
-    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
-    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
-    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
-    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
-    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
-    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
-    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
-    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
-    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
-    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
-    return s0, s1, s2, s3, s4, s5, c0, c1, c2, c3, c4, c5
+    """The twelve 2x2 minors of rows (0, 1) and rows (2, 3) of pose-last 4x4 matrices.
+
+    ``s0..s5`` of rows (0, 1), then ``c0..c5`` of rows (2, 3), both over the
+    column pairs (0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3).
+    """
+    s = [a[0][i] * a[1][j] - a[1][i] * a[0][j] for i, j in _COLUMN_PAIRS]
+    c = [a[2][i] * a[3][j] - a[3][i] * a[2][j] for i, j in _COLUMN_PAIRS]
+    return (*s, *c)
 
 
 def _det4(a: Any) -> Array:
@@ -840,13 +837,17 @@ _CONVERGED, _MAXIT, _SINGULAR, _DIVERGED = range(4)
 _BLOCK = 4096
 
 
+class _Newton(NamedTuple):
+    """The settings of the Newton iteration (see :func:`forward`)."""
+
+    use_single: bool  # the one-matrix evaluation of single-passive-joint legs
+    tol: float
+    max_iter: int
+    singular_tol: float
+
+
 def _newton_block(
-    prep: _Prepared,
-    qT: Array,
-    use_single: bool,
-    tol: float,
-    max_iter: int,
-    singular_tol: float,
+    prep: _Prepared, qT: Array, newton: _Newton
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], Array, Array, Array]:
     """Newton/Gauss-Newton on one block of poses (pose-last), see :func:`forward`.
 
@@ -854,6 +855,7 @@ def _newton_block(
     (m, n) (NaN unless converged, revolute ones wrapped) and the leg ends
     (3, N, n) of the converged poses.
     """
+    use_single, tol, max_iter, singular_tol = newton
     P = qT.shape[1]
     ev: _SingleEval | _GeneralEval = _SingleEval(prep, qT) if use_single else _GeneralEval(prep, qT)
     div_limit = 1e3 * float(np.max(prep.a))
@@ -938,12 +940,7 @@ def _check_forward_options(tol: float, max_iter: int, singular_tol: float, metho
 
 
 def _solve_in_blocks(
-    prep: _Prepared,
-    qT: Array,
-    use_single: bool,
-    tol: float,
-    max_iter: int,
-    singular_tol: float,
+    prep: _Prepared, qT: Array, newton: _Newton
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], Array, Array, Array, Array]:
     """Newton on blocks of poses, then the platform fit of the converged ones.
 
@@ -963,7 +960,7 @@ def _solve_in_blocks(
     size = -(-P // max(1, -(-P // _BLOCK)))  # equal blocks of at most _BLOCK poses
     for b0 in range(0, P, size):
         sl = slice(b0, min(P, b0 + size))
-        c, it, res, qo, po = _newton_block(prep, qT[:, sl], use_single, tol, max_iter, singular_tol)
+        c, it, res, qo, po = _newton_block(prep, qT[:, sl], newton)
         code[sl], iters[sl], resid[sl] = c, it, res
         q_res[prep.pas_idx, sl] = qo
         ok_b = c == _CONVERGED
@@ -1040,7 +1037,7 @@ def forward(
     if prep.m == 0:
         max_iter = 0  # nothing to solve: only the consistency of the actuated set is checked
     code, iters, resid, T, fit, q_res = _solve_in_blocks(
-        prep, qT, use_single, tol, max_iter, singular_tol
+        prep, qT, _Newton(use_single, tol, max_iter, singular_tol)
     )
     return FKResult(
         T_base_platform=T.reshape(*lead, 4, 4),

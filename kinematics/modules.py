@@ -461,6 +461,21 @@ def _rrrs_leg(
     }
 
 
+def _three_leg_assembly(
+    name: str, legs: list[dict[str, Any]], radius: float, platform: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """A parcal.assembly/1 (mm, degrees) of three legs whose platform sockets lie at
+    ``radius`` and azimuths 120, 0, 240 degrees; ``platform``: more platform entries."""
+    sockets = {"radius": radius, "azimuths_deg": [120.0, 0.0, 240.0], "height": 0.0}
+    return {
+        "format": ASSEMBLY_FORMAT,
+        "name": name,
+        "units": {"length": "mm", "angle": "deg"},
+        "legs": legs,
+        "platform": {"sockets": sockets, **(platform or {})},
+    }
+
+
 def thesis_assembly() -> dict[str, Any]:
     """The section 6.1 robot (three R-R-R-S legs) as a module assembly.
 
@@ -485,27 +500,16 @@ def thesis_assembly() -> dict[str, Any]:
             {"type": "spherical"},
         ]
         legs.append(_rrrs_leg(f"leg{i + 1}", az, 350.0, 45.0, parts))
-    return {
-        "format": ASSEMBLY_FORMAT,
-        "name": "thesis-6.1-rrrs",
-        "units": {"length": "mm", "angle": "deg"},
-        "legs": legs,
-        "platform": {
-            "sockets": {"radius": 187.5, "azimuths_deg": [120.0, 0.0, 240.0], "height": 0.0},
-            "T_platform_tool": [
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, 1.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 200.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
-        },
-        "T_world_base": [
-            [1.0, 0.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-            [0.0, -1.0, 0.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-    }
+    tool = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 200.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+    base = [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+    doc = _three_leg_assembly("thesis-6.1-rrrs", legs, 187.5, {"T_platform_tool": tool})
+    doc["T_world_base"] = base
+    return doc
 
 
 def section44_assembly() -> dict[str, Any]:
@@ -534,12 +538,4 @@ def section44_assembly() -> dict[str, Any]:
             {"type": "spherical"},
         ]
         legs.append(_rrrs_leg(f"leg{i + 1}", az, 410.0, 80.0, parts))
-    return {
-        "format": ASSEMBLY_FORMAT,
-        "name": "thesis-4.4-workspace",
-        "units": {"length": "mm", "angle": "deg"},
-        "legs": legs,
-        "platform": {
-            "sockets": {"radius": 410.0, "azimuths_deg": [120.0, 0.0, 240.0], "height": 0.0}
-        },
-    }
+    return _three_leg_assembly("thesis-4.4-workspace", legs, 410.0)

@@ -3,8 +3,17 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from subprocess import PIPE
+from typing import Any
 
 import pytest
 
@@ -35,6 +44,94 @@ def require_server(name: str, host: str, port: int) -> None:
     if REQUIRE:
         pytest.fail(msg + " and PARCAL_REQUIRE_SERVICES=1")
     pytest.skip(msg)
+
+
+#: The ``parcal`` command of this interpreter's environment.
+PARCAL = str(Path(sys.executable).with_name("parcal"))
+
+
+@contextmanager
+def controller_sim_process(sock: str, *options: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    """``parcal controller-sim --socket SOCK OPTIONS`` in its own session, once it is ready:
+    the process and its ready line. SIGTERM to its group at the end."""
+    cmd = [PARCAL, "controller-sim", "--socket", sock, *options]
+    proc = subprocess.Popen(cmd, stdout=PIPE, stderr=PIPE, text=True, start_new_session=True)
+    try:
+        line = proc.stdout.readline() if proc.stdout is not None else ""
+        assert line.startswith("parcal controller-sim: ready on"), line
+        yield proc, line
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(10)
+
+
+def wait_ready(proc: subprocess.Popen[str], base: str, timeout: float) -> None:
+    """Poll ``base``/health/ready until it answers 200; fail with the output of ``proc`` if
+    it exits first."""
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if httpx.get(f"{base}/health/ready", timeout=5).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"{proc.args!r} exited with {proc.returncode} before ready:\n{out}\n{err}")
+        assert time.monotonic() < deadline, f"{base} not ready in {timeout:g} s"
+        time.sleep(0.2)
+
+
+@contextmanager
+def scratch_postgres(prefix: str) -> Iterator[str]:
+    """A new, empty PostgreSQL database named ``<prefix>_<random>``: its URL. Dropped at the end."""
+    from sqlalchemy import create_engine, text
+
+    require_server("PostgreSQL", "127.0.0.1", 5432)
+    name = f"{prefix}_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        yield POSTGRES_URL.rsplit("/", 1)[0] + f"/{name}"
+    finally:
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+def schema_drift(data_dir: Path) -> list[Any]:
+    """What Alembic's autogenerate finds between the models and a SQLite database in
+    ``data_dir`` migrated to head (nothing, when the migrations match the models)."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+    from sqlalchemy import create_engine
+
+    import service.models  # noqa: F401  (fills Base.metadata)
+    from service.db import Base, upgrade
+    from service.settings import Settings
+
+    settings = Settings(data_dir=data_dir)
+    upgrade(settings)
+    engine = create_engine(settings.resolved_database_url())
+    try:
+        with engine.connect() as conn:
+            return list(compare_metadata(MigrationContext.configure(conn), Base.metadata))
+    finally:
+        engine.dispose()
+
+
+def controller_sim_in_tmp(prefix: str) -> Iterator[Any]:
+    """The thesis controller simulator on a socket in a new temporary directory (named
+    ``prefix...``, short: a socket path is limited): its handle, stopped afterwards."""
+    import tempfile
+
+    from clients.api.demo import controller_sim
+
+    with tempfile.TemporaryDirectory(prefix=prefix) as d, controller_sim(Path(d) / "c.sock") as h:
+        yield h
 
 
 @pytest.fixture

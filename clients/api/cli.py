@@ -12,13 +12,9 @@ import importlib
 
 import typer
 
-app = typer.Typer(
-    name="parcal",
-    help="Calibration of modular reconfigurable parallel robots.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
+from clients.api.cli_util import command_group
+
+app = command_group("parcal", "Calibration of modular reconfigurable parallel robots.")
 
 # Modules that contribute commands; each defines register(app: typer.Typer).
 _GROUPS = (

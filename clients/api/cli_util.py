@@ -13,6 +13,18 @@ import typer
 T = TypeVar("T")
 
 
+def command_group(name: str, help: str) -> typer.Typer:
+    """A ``parcal`` command group (or the ``parcal`` command itself): bare, it shows its help;
+    no shell-completion commands, no rich tracebacks (bad input ends in one line)."""
+    return typer.Typer(
+        name=name,
+        help=help,
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+    )
+
+
 def fail(message: str, code: int = 2) -> NoReturn:
     """Print ``parcal: <message>`` as one line on stderr and exit with ``code``."""
     one_line = " ".join(str(message).split())

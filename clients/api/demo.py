@@ -56,9 +56,8 @@ class ControllerSimHandle:
 @contextlib.contextmanager
 def controller_sim(socket_path: str | Path) -> Iterator[ControllerSimHandle]:
     """Run the thesis controller simulator (true robot with the thesis errors) on a socket."""
-    from clients.api.device_cmds import start_controller_at_home
     from devices.powercube.hub import HubBus, HubServer
-    from devices.powercube.sim import thesis_true_robot
+    from devices.powercube.sim import start_controller_at_home, thesis_true_robot
     from kinematics.examples import thesis_robot
 
     nominal = thesis_robot()

@@ -34,26 +34,6 @@ def _true_robot(nominal: Any, errors: str | None) -> Any:
         fail(f"--errors thesis: does not fit this robot: {exc}")
 
 
-def start_controller_at_home(bus: Any, true: Any, nominal: Any, **kwargs: Any) -> Any:
-    """A started :class:`~devices.powercube.controller_sim.ControllerSim` of ``true``.
-
-    Its joints start at ``nominal``'s home pose; ``kwargs`` go to the simulator
-    (e.g. ``on_activate``). Raises ``ValueError`` for a robot it cannot drive.
-    """
-    from devices.powercube.controller_sim import ControllerSim
-    from devices.powercube.sim import home_joints
-
-    home = home_joints(nominal)
-    return ControllerSim(
-        bus,
-        true,
-        nominal,
-        q_act0=home[nominal.actuated_mask],
-        q_passive0=home[nominal.passive_mask],
-        **kwargs,
-    ).start()
-
-
 def _link_faults(loss: float, corrupt: float, duplicate: float, delay_ms: float, seed: int) -> Any:
     """The hub's link faults from the command's options; ``None`` without any."""
     from devices.powercube.faults import FaultConfig
@@ -186,6 +166,8 @@ def controller_sim(
         fail(f"{address}: cannot listen: {exc.strerror or exc}")
     bus = HubBus(hub.address)
     try:
+        from devices.powercube.sim import start_controller_at_home
+
         ctl = start_controller_at_home(
             bus,
             true,

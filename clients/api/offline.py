@@ -25,6 +25,7 @@ import numpy as np
 import typer
 
 from clients.api.cli_util import (
+    command_group,
     fail,
     load_document,
     load_robot_file,
@@ -34,15 +35,13 @@ from clients.api.cli_util import (
     write_json,
 )
 
-robot_app = typer.Typer(
-    name="robot",
-    help="Robot documents: validate, compile module assemblies.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
+robot_app = command_group("robot", "Robot documents: validate, compile module assemblies.")
 
 RobotArg = Annotated[Path, typer.Argument(metavar="ROBOT.json", help="parcal.robot/1 document.")]
+SessionArg = Annotated[
+    Path, typer.Argument(metavar="SESSION.json", help="parcal.session/1 document.")
+]
+PosesArg = Annotated[Path, typer.Argument(metavar="POSES.json", help="parcal.poses/1 document.")]
 
 
 # ------------------------------------------------------------------ loading
@@ -89,20 +88,17 @@ def robot_compile(
     print(f"{out}: parcal.robot/1 {robot.name!r}: {_summary(robot)}")
 
 
+_START_HELP = (
+    "Initial guess of the passive joints: 'session' (their encoder readings) "
+    "or 'zero' (the robot's q = 0 configuration)."
+)
+
+
 def fk(
     robot_path: RobotArg,
-    session_path: Annotated[
-        Path, typer.Argument(metavar="SESSION.json", help="parcal.session/1 document.")
-    ],
+    session_path: SessionArg,
     out: Annotated[Path, typer.Option("--out", help="Where to write parcal.fk/1.")],
-    start: Annotated[
-        str,
-        typer.Option(
-            "--start",
-            help="Initial guess of the passive joints: 'session' (their encoder readings) "
-            "or 'zero' (the robot's q = 0 configuration).",
-        ),
-    ] = "session",
+    start: Annotated[str, typer.Option("--start", help=_START_HELP)] = "session",
 ) -> None:
     """Numerical forward kinematics from the actuated values (eqs. 4.16-4.25)."""
     from kinematics.fk import forward
@@ -134,9 +130,7 @@ def fk(
 
 def ik(
     robot_path: RobotArg,
-    poses_path: Annotated[
-        Path, typer.Argument(metavar="POSES.json", help="parcal.poses/1 document.")
-    ],
+    poses_path: PosesArg,
     out: Annotated[Path, typer.Option("--out", help="Where to write parcal.ik/1.")],
 ) -> None:
     """Inverse kinematics of platform poses T_{B,A}: every branch (section 4.3)."""
@@ -182,17 +176,16 @@ def parse_orientation(text: str) -> np.ndarray:
     fail(f"--orientation: {len(vals)} numbers, expected 3 (rotation vector, rad) or 9 (matrix)")
 
 
+_ORIENTATION_HELP = (
+    "Platform orientation R_{B,A}: 'identity', 'rx,ry,rz' rotation vector (rad) "
+    "or 9 numbers (row-major matrix)."
+)
+
+
 def workspace(
     robot_path: RobotArg,
     png: Annotated[Path, typer.Option("--png", help="Where to write the picture.")],
-    orientation: Annotated[
-        str,
-        typer.Option(
-            "--orientation",
-            help="Platform orientation R_{B,A}: 'identity', 'rx,ry,rz' rotation vector (rad) "
-            "or 9 numbers (row-major matrix).",
-        ),
-    ] = "identity",
+    orientation: Annotated[str, typer.Option("--orientation", help=_ORIENTATION_HELP)] = "identity",
     samples: Annotated[
         int,
         typer.Option(

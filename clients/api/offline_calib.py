@@ -116,6 +116,14 @@ def _session_plan(
 
 
 # ----------------------------------------------------------------- commands
+_HELP = {
+    "errors": "thesis (Tables 6.1-6.2), none, or random[:SCALE].",
+    "noise": "Passive-encoder noise: none, uniform:A, gauss:SIGMA (rad).",
+    "cmm_noise": "CMM noise (eq. 6.1): none or KIND:POS_MM,ORIENT_RAD.",
+    "known_platform_poses": "Write the true T_base_platform (sec. 6.1.4).",
+}
+
+
 def simulate(
     robot_path: Annotated[Path, typer.Argument(metavar="ROBOT.json", help="Nominal robot.")],
     out: Annotated[Path, typer.Option("--out", help="Output directory.")],
@@ -128,23 +136,14 @@ def simulate(
     kind: Annotated[
         str, typer.Option("--kind", help="self-calibration or end-effector.")
     ] = "self-calibration",
-    errors: Annotated[
-        str, typer.Option("--errors", help="thesis (Tables 6.1-6.2), none, or random[:SCALE].")
-    ] = "thesis",
-    noise: Annotated[
-        str,
-        typer.Option("--noise", help="Passive-encoder noise: none, uniform:A, gauss:SIGMA (rad)."),
-    ] = "none",
+    errors: Annotated[str, typer.Option("--errors", help=_HELP["errors"])] = "thesis",
+    noise: Annotated[str, typer.Option("--noise", help=_HELP["noise"])] = "none",
     actuated_noise: Annotated[
         str, typer.Option("--actuated-noise", help="Noise on the actuated commands (rad).")
     ] = "none",
-    cmm_noise: Annotated[
-        str,
-        typer.Option("--cmm-noise", help="CMM noise (eq. 6.1): none or KIND:POS_MM,ORIENT_RAD."),
-    ] = "none",
+    cmm_noise: Annotated[str, typer.Option("--cmm-noise", help=_HELP["cmm_noise"])] = "none",
     known_platform_poses: Annotated[
-        bool,
-        typer.Option("--known-platform-poses", help="Write the true T_base_platform (sec. 6.1.4)."),
+        bool, typer.Option("--known-platform-poses", help=_HELP["known_platform_poses"])
     ] = False,
     seed: Annotated[int, typer.Option("--seed", help="Seed of errors, poses and noise.")] = 0,
 ) -> None:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,6 +85,14 @@ def check_isotp_ids(txid: int, rxid: int) -> None:
             )
     if txid == rxid:
         raise ValueError(f"txid, rxid: both are 0x{txid:03X}")
+
+
+def received(stack: isotp.NotifierBasedCanStack, stop: threading.Event) -> Iterator[bytearray]:
+    """The messages ``stack`` receives, until ``stop`` is set (looked at every 50 ms)."""
+    while not stop.is_set():
+        data = stack.recv(block=True, timeout=0.05)
+        if data is not None:
+            yield data
 
 
 def make_stack(
@@ -454,10 +462,7 @@ class ControllerSim:
     # -------------------------------------------------------------- protocol
     def _run(self) -> None:
         assert self.stack is not None
-        while not self._stop.is_set():
-            data = self.stack.recv(block=True, timeout=0.05)
-            if data is None:
-                continue
+        for data in received(self.stack, self._stop):
             try:
                 mtype, ident, body = ap.unpack(data)
                 out = self._handle(mtype, ident, body)

@@ -57,6 +57,7 @@ from devices.powercube.controller_sim import (
     check_isotp_ids,
     isotp_params,
     make_stack,
+    received,
 )
 from kinematics.robot import Robot
 from kinematics.se3 import Array
@@ -374,10 +375,7 @@ class Gateway:
                 self._cond.notify_all()
 
     def _rx_loop(self) -> None:
-        while not self._stop.is_set():
-            data = self.stack.recv(block=True, timeout=0.05)
-            if data is None:
-                continue
+        for data in received(self.stack, self._stop):
             try:
                 mtype, ident, body = ap.unpack(data)
             except ap.ProtocolError:
@@ -487,28 +485,20 @@ class Gateway:
         self.module_ids = found
         return found
 
+    def _get_extended(self, module_id: int, par: int, name: str) -> pc.Reply:
+        """The module's parameter ``par`` (GET_EXTENDED ``name``)."""
+        msg = pc.get_param(module_id, par)
+        return self._module_call(module_id, msg, pc.CMD_GET_EXTENDED, par, f"GET_EXTENDED {name}")
+
     def module_state(self, module_id: int) -> int:
-        r = self._module_call(
-            module_id,
-            pc.get_param(module_id, pc.PAR_ACT_STATE),
-            pc.CMD_GET_EXTENDED,
-            pc.PAR_ACT_STATE,
-            "GET_EXTENDED STATE",
-        )
-        return r.int_value() & 0xFFFFFFFF
+        return self._get_extended(module_id, pc.PAR_ACT_STATE, "STATE").int_value() & 0xFFFFFFFF
 
     def module_command(self, module_id: int, cmd: int) -> None:
         """RESET / HOME / HALT / WATCHDOG to one module, waiting for its acknowledgement."""
         self._module_call(module_id, pc.command(module_id, cmd), cmd, None, f"command 0x{cmd:02X}")
 
     def _pos_state(self, module_id: int) -> tuple[float, int]:
-        r = self._module_call(
-            module_id,
-            pc.get_param(module_id, pc.PAR_ACT_FPOSSTATEDIO),
-            pc.CMD_GET_EXTENDED,
-            pc.PAR_ACT_FPOSSTATEDIO,
-            "GET_EXTENDED FPOSSTATEDIO",
-        )
+        r = self._get_extended(module_id, pc.PAR_ACT_FPOSSTATEDIO, "FPOSSTATEDIO")
         if len(r.payload) < 6:
             raise GatewayError(f"module {module_id}: FPOSSTATEDIO reply of {len(r.payload)} bytes")
         pos, short, _ = r.fpos_state_dio()
@@ -677,6 +667,14 @@ class Gateway:
             with self._cond:
                 self._pending.pop(rid, None)
 
+    def _ask(
+        self, mtype: MsgType, body: bytes, expect: set[MsgType], until: float
+    ) -> tuple[tuple[MsgType, bytes] | None, str]:
+        """:meth:`_exchange` with the copies the link needs now: (reply, ``""``), or (None,
+        why there is none) for a push to note and try again."""
+        rep, n = self._exchange(mtype, body, expect, until, copies=self._copies())
+        return rep, "" if rep is not None else f"no reply to {mtype.name} ({_tries(n)})"
+
     def _copies(self) -> int:
         """On a link seen to lose frames or exchanges, requests and the last few chunks go
         twice (three times when most tries are lost): a duplicate costs a few frames, a
@@ -796,15 +794,9 @@ class Gateway:
 
         while time.monotonic() < push_until and (retries is None or res.attempts <= retries):
             res.attempts += 1
-            rep, n = self._exchange(
-                MsgType.BEGIN,
-                begin,
-                {MsgType.BEGIN_OK, MsgType.ACK},
-                push_until,
-                copies=self._copies(),
-            )
+            rep, why = self._ask(MsgType.BEGIN, begin, {MsgType.BEGIN_OK, MsgType.ACK}, push_until)
             if rep is None:
-                last_problem = f"no reply to BEGIN ({_tries(n)})"
+                last_problem = why
                 continue
             kind, body = rep
             if kind == MsgType.ACK:  # this transfer is already active (an earlier try)
@@ -821,15 +813,12 @@ class Gateway:
             while True:
                 res.rounds += 1
                 sent_chunks = self._send_ranges(blob, ranges, transfer_id, res)
-                rep, n = self._exchange(
-                    MsgType.COMMIT,
-                    ap.TRANSFER.pack(transfer_id),
-                    {MsgType.MISSING, MsgType.ACK},
-                    push_until,
-                    copies=self._copies(),
+                commit = ap.TRANSFER.pack(transfer_id)
+                rep, why = self._ask(
+                    MsgType.COMMIT, commit, {MsgType.MISSING, MsgType.ACK}, push_until
                 )
                 if rep is None:
-                    last_problem = f"no reply to COMMIT ({_tries(n)})"
+                    last_problem = why
                     break
                 kind, body = rep
                 if kind == MsgType.MISSING:

@@ -56,6 +56,41 @@ def home_joints(robot: Robot) -> Array:
         return np.zeros(robot.n_joints)
 
 
+def start_controller_at_home(bus: Any, true: Robot, nominal: Robot, **kwargs: Any) -> ControllerSim:
+    """A started :class:`~devices.powercube.controller_sim.ControllerSim` of ``true`` on ``bus``.
+
+    Its joints start at ``nominal``'s home pose; ``kwargs`` go to the simulator
+    (e.g. ``on_activate``, ``module_faults``). Raises ``ValueError`` for a robot it
+    cannot drive.
+    """
+    home = home_joints(nominal)
+    actuated, passive = home[nominal.actuated_mask], home[nominal.passive_mask]
+    return ControllerSim(bus, true, nominal, q_act0=actuated, q_passive0=passive, **kwargs).start()
+
+
+@contextmanager
+def virtual_controller(
+    true_robot: Robot | None = None, model: Robot | None = None, prefix: str = "parcal-ctl"
+) -> Iterator[tuple[ControllerSim, str]]:
+    """A controller simulator on a fresh in-process channel: (simulator, ``virtual://`` URL).
+
+    The true robot and the layout default as for :func:`simulated_link`; the
+    simulator is stopped and its bus closed afterwards.
+    """
+    from kinematics.examples import thesis_robot
+
+    nominal = model if model is not None else thesis_robot()
+    true = true_robot if true_robot is not None else thesis_true_robot(nominal)
+    channel = f"{prefix}-{uuid.uuid4().hex[:10]}"
+    bus = open_virtual_bus(channel)
+    sim = start_controller_at_home(bus, true, nominal)
+    try:
+        yield sim, f"virtual://{channel}"
+    finally:
+        sim.stop()
+        bus.shutdown()
+
+
 @dataclass
 class SimLink:
     controller: ControllerSim
@@ -83,7 +118,6 @@ def simulated_link(
 
     nominal = model if model is not None else thesis_robot()
     true = true_robot if true_robot is not None else thesis_true_robot(nominal)
-    home = home_joints(nominal)
     channel = f"parcal-sim-{uuid.uuid4().hex}"
     cbus: Any = open_virtual_bus(channel, bitrate)
     if controller_faults is not None:
@@ -92,15 +126,9 @@ def simulated_link(
     if gateway_faults is not None:
         gbus = FaultyBus(gbus, gateway_faults)
     gbus = CountingBus(gbus)
-    ctl = ControllerSim(
-        cbus,
-        true,
-        nominal,
-        q_act0=home[nominal.actuated_mask],
-        q_passive0=home[nominal.passive_mask],
-        module_faults=module_faults,
-        **(controller_kwargs or {}),
-    ).start()
+    ctl = start_controller_at_home(
+        cbus, true, nominal, module_faults=module_faults, **(controller_kwargs or {})
+    )
     gw: Gateway | None = None
     try:
         gw = Gateway(gbus, nominal, **(gateway_kwargs or {}))

@@ -11,6 +11,7 @@ gets 403 whatever the page offered.
 from __future__ import annotations
 
 import secrets
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import quote
@@ -222,18 +223,30 @@ def fleet_page(
     return _page(request, "fleet.html", me, ctx)
 
 
-@router.get("/console/jobs/{job_id}", response_class=HTMLResponse)
-def job_page(request: Request, db: DbSession, job_id: PathId) -> Response:
-    """A job: status, a live progress bar and residual curve, cancel (operator and up)."""
+def _record_page(
+    request: Request, db: Any, template: str, context: Callable[[], dict[str, Any]]
+) -> Response:
+    """The page ``template`` of one record for a signed-in browser, with ``context()`` (the
+    record looked up); an error page for a refused look-up (404, ...)."""
     me = _signed_in(request, db)
     if me is None:
         return _to_sign_in(request)
     try:
-        job = svc.job_page(db, job_id)
+        ctx = context()
     except Problem as p:
         return _error(request, me, p.status, p.detail)
-    ctx = {"job": job, "terminal": job["status"] in TERMINAL}
-    return _page(request, "job.html", me, ctx)
+    return _page(request, template, me, ctx)
+
+
+@router.get("/console/jobs/{job_id}", response_class=HTMLResponse)
+def job_page(request: Request, db: DbSession, job_id: PathId) -> Response:
+    """A job: status, a live progress bar and residual curve, cancel (operator and up)."""
+
+    def context() -> dict[str, Any]:
+        job = svc.job_page(db, job_id)
+        return {"job": job, "terminal": job["status"] in TERMINAL}
+
+    return _record_page(request, db, "job.html", context)
 
 
 @router.get("/console/jobs/{job_id}/events")
@@ -274,29 +287,31 @@ def job_cancel(
 @router.get("/console/versions/{version_id}", response_class=HTMLResponse)
 def version_page(request: Request, db: DbSession, version_id: PathId) -> Response:
     """A model version: metrics before and after calibration, identified parameters."""
-    me = _signed_in(request, db)
-    if me is None:
-        return _to_sign_in(request)
-    try:
+
+    def context() -> dict[str, Any]:
         version = svc.version_page(db, version_id)
-    except Problem as p:
-        return _error(request, me, p.status, p.detail)
-    ctx = {"v": version, "metric_rows": svc.metric_rows(version["metrics"])}
-    return _page(request, "version.html", me, ctx)
+        return {"v": version, "metric_rows": svc.metric_rows(version["metrics"])}
+
+    return _record_page(request, db, "version.html", context)
 
 
 # ---------------------------------------------------------------- API docs (offline)
+FAVICON = f"{VENDOR_URL}/swagger-ui/favicon-32x32.png"
+
+
+def _docs_page(request: Request, what: str) -> dict[str, Any]:
+    """The OpenAPI document and the title both documentation pages show."""
+    return {"openapi_url": request.app.openapi_url, "title": f"{request.app.title} - {what}"}
 
 
 @router.get("/docs", response_class=HTMLResponse)
 def swagger_ui(request: Request) -> HTMLResponse:
     """Swagger UI from the vendored files (no CDN: factory networks are air-gapped)."""
     return get_swagger_ui_html(
-        openapi_url=request.app.openapi_url,
-        title=f"{request.app.title} - API docs",
+        **_docs_page(request, "API docs"),
         swagger_js_url=f"{VENDOR_URL}/swagger-ui/swagger-ui-bundle.js",
         swagger_css_url=f"{VENDOR_URL}/swagger-ui/swagger-ui.css",
-        swagger_favicon_url=f"{VENDOR_URL}/swagger-ui/favicon-32x32.png",
+        swagger_favicon_url=FAVICON,
         oauth2_redirect_url=SWAGGER_REDIRECT,
         swagger_ui_parameters={"validatorUrl": None},  # the badge would call a public service
     )
@@ -311,9 +326,8 @@ def swagger_ui_redirect() -> HTMLResponse:
 def redoc(request: Request) -> HTMLResponse:
     """ReDoc from the vendored bundle, without web fonts (system fonts instead)."""
     return get_redoc_html(
-        openapi_url=request.app.openapi_url,
-        title=f"{request.app.title} - API reference",
+        **_docs_page(request, "API reference"),
         redoc_js_url=f"{VENDOR_URL}/redoc/redoc.standalone.js",
-        redoc_favicon_url=f"{VENDOR_URL}/swagger-ui/favicon-32x32.png",
+        redoc_favicon_url=FAVICON,
         with_google_fonts=False,
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from functools import cache
+from typing import Any
 
 import numpy as np
 import pytest
@@ -251,34 +252,39 @@ def test_progress_and_cancel() -> None:
 
 
 # -------------------------------------------------------------- bad input
+def _refused(
+    nom: Robot, sessions: list[Session], options: dict[str, Any] | None = None
+) -> CalibrationError:
+    """The error the end-effector method raises for ``sessions``."""
+    with pytest.raises(CalibrationError) as ei:
+        calibrate(nom, sessions, "end-effector", options)
+    return ei.value
+
+
 def test_missing_and_bad_tool_poses_name_the_field() -> None:
     nom, _, _ = _robots()
     cal, _ = _sessions()
     assert cal.T_world_tool is not None
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(nom, [Session("end-effector", cal.q)], "end-effector")
-    assert ei.value.field == "sessions[0].T_world_tool" and "missing" in str(ei.value)
+    err = _refused(nom, [Session("end-effector", cal.q)])
+    assert err.field == "sessions[0].T_world_tool" and "missing" in str(err)
     Tm = cal.T_world_tool.copy()
     Tm[3, 0, 0] = np.nan
     s = Session("end-effector", cal.q, T_world_tool=Tm, T_base_platform=cal.T_base_platform)
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(nom, [cal, s], "end-effector")
-    assert ei.value.field == "sessions[1].T_world_tool[3]" and "NaN" in str(ei.value)
+    err = _refused(nom, [cal, s])
+    assert err.field == "sessions[1].T_world_tool[3]" and "NaN" in str(err)
     Tm = cal.T_world_tool.copy()
     Tm[6, :3, :3] *= 1.1  # not a rotation
     s = Session("end-effector", cal.q, T_world_tool=Tm, T_base_platform=cal.T_base_platform)
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(nom, [s], "end-effector")
-    assert ei.value.field == "sessions[0].T_world_tool[6]" and "orthonormal" in str(ei.value)
+    err = _refused(nom, [s])
+    assert err.field == "sessions[0].T_world_tool[6]" and "orthonormal" in str(err)
     s = Session(
         "end-effector",
         cal.q,
         T_world_tool=cal.T_world_tool[:-1],
         T_base_platform=cal.T_base_platform,
     )
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(nom, [s], "end-effector")
-    assert ei.value.field == "sessions[0].T_world_tool" and "(50, 4, 4)" in str(ei.value)
+    err = _refused(nom, [s])
+    assert err.field == "sessions[0].T_world_tool" and "(50, 4, 4)" in str(err)
 
 
 def test_bad_joint_readings_name_the_field() -> None:
@@ -286,22 +292,17 @@ def test_bad_joint_readings_name_the_field() -> None:
     cal, _ = _sessions()
     q = cal.q.copy()
     q[2, 4] = np.inf
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(nom, [Session("end-effector", q, T_world_tool=cal.T_world_tool)], "end-effector")
-    assert ei.value.field == "sessions[0].joint_values" and "pose 2" in str(ei.value)
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(
-            nom, [Session("end-effector", q[:, :7], T_world_tool=cal.T_world_tool)], "end-effector"
-        )
-    assert ei.value.field == "sessions[0].joint_values"
+    err = _refused(nom, [Session("end-effector", q, T_world_tool=cal.T_world_tool)])
+    assert err.field == "sessions[0].joint_values" and "pose 2" in str(err)
+    err = _refused(nom, [Session("end-effector", q[:, :7], T_world_tool=cal.T_world_tool)])
+    assert err.field == "sessions[0].joint_values"
 
 
 def test_too_few_and_degenerate_poses() -> None:
     nom, _, _ = _robots()
     cal, _ = _sessions()
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(nom, [cal.subset(slice(0, 2))], "end-effector")
-    assert ei.value.field == "sessions" and "at least 3" in str(ei.value)
+    err = _refused(nom, [cal.subset(slice(0, 2))])
+    assert err.field == "sessions" and "at least 3" in str(err)
     # all platform poses with the same orientation: T_{A,E} rotation vs T_{B0,B}
     # translation cannot be told apart
     assert cal.T_base_platform is not None
@@ -310,9 +311,8 @@ def test_too_few_and_degenerate_poses() -> None:
     _, true, _ = _robots()
     Tm = true.T_world_base @ T_ba @ true.T_platform_tool
     s = Session("end-effector", cal.q, T_world_tool=Tm, T_base_platform=T_ba)
-    with pytest.raises(CalibrationError) as ei:
-        calibrate(nom, [s], "end-effector")
-    assert ei.value.field == "sessions" and "different platform orientations" in str(ei.value)
+    err = _refused(nom, [s])
+    assert err.field == "sessions" and "different platform orientations" in str(err)
 
 
 def test_bad_options() -> None:
@@ -324,9 +324,8 @@ def test_bad_options() -> None:
         ({"speed": "fast"}, "options.speed"),
         ({"outlier_k": -1}, "options.outlier_k"),
     ):
-        with pytest.raises(CalibrationError) as ei:
-            calibrate(nom, [cal], "end-effector", opts)
-        assert ei.value.field == fld
+        err = _refused(nom, [cal], opts)
+        assert err.field == fld
 
 
 def test_chain_nonlinear_then_end_effector_predicts_held_out_tool_poses() -> None:

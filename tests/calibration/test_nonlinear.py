@@ -241,21 +241,6 @@ def test_ideal_result_fields() -> None:
     np.testing.assert_array_equal(res.robot.T_world_base, nom.T_world_base)
 
 
-def _scaled(robot: Robot, lam: float) -> Robot:
-    """Every length of ``robot`` times ``lam`` (dyad offsets, leg ends, platform points)."""
-    from dataclasses import replace
-
-    legs = []
-    for leg in robot.legs:
-        dyads = []
-        for d in leg.dyads:
-            T0 = d.T0.copy()
-            T0[:3, 3] *= lam
-            dyads.append(replace(d, T0=T0))
-        legs.append(replace(leg, dyads=tuple(dyads), leg_end=leg.leg_end * lam))
-    return robot.replace(legs=tuple(legs), platform_points=robot.platform_points * lam)
-
-
 def test_identified_errors_have_no_gauge_component() -> None:
     """Off the scale, the update has no component along the structural gauge (the null
     space of the nominal Jacobian); the scale is fixed by the nominal perimeter."""
@@ -272,8 +257,8 @@ def test_identified_errors_have_no_gauge_component() -> None:
     # the scale direction at the solution, by central differences of an exact scaling
     h = 1e-6
     s_x = (
-        lay.pack(identified_errors(_scaled(res.robot, 1 + h), nom))
-        - lay.pack(identified_errors(_scaled(res.robot, 1 - h), nom))
+        lay.pack(identified_errors(nl.scaled_robot(res.robot, 1 + h), nom))
+        - lay.pack(identified_errors(nl.scaled_robot(res.robot, 1 - h), nom))
     ) / (2 * h)
     g, c = null @ x, null @ s_x
     off_scale = g - c * (g @ c) / (c @ c)

@@ -26,26 +26,18 @@ from scipy.optimize import minimize
 
 from calibration import integrated as ig
 from calibration import planning as pl
+from calibration import simulation as sim
 from calibration.api import calibrate
-from calibration.simulation import (
-    Noise,
-    NoiseModel,
-    PoseRanges,
-    make_true_robot,
-    sample_poses,
-    simulate_session,
-    thesis_true_errors,
-)
 from kinematics import fk
 from kinematics.examples import thesis_robot
 from kinematics.robot import Robot
 from kinematics.singularity import flag_poses, platform_jacobian
 
 N_CAND = 300
-FULL = NoiseModel(
-    passive=Noise("uniform", 0.002),
-    cmm_position=Noise("uniform", 1.0),
-    cmm_orientation=Noise("uniform", 0.001),
+FULL = sim.NoiseModel(
+    passive=sim.Noise("uniform", 0.002),
+    cmm_position=sim.Noise("uniform", 1.0),
+    cmm_orientation=sim.Noise("uniform", 0.001),
 )
 
 
@@ -54,7 +46,7 @@ def _setup() -> tuple[Robot, pl.Candidates, np.ndarray, np.ndarray, np.ndarray, 
     """Candidates, and 300 scenario-box poses (the random designs), in one reduced basis."""
     nom = thesis_robot()
     c = pl.candidates(nom, N_CAND, 5, n_reference=100)
-    T_box, q_box = sample_poses(nom, 300, 11)
+    T_box, q_box = sim.sample_poses(nom, 300, 11)
     both = pl.Candidates(
         np.concatenate([c.T_base_platform, T_box]),
         np.concatenate([c.q, q_box]),
@@ -224,16 +216,16 @@ def test_recalibration_planned_20_beat_random_20() -> None:
     random 20 is about -0.12 +- 0.1 mm, so 6 draws give a margin of about 3 standard errors.
     """
     nom, *_ = _setup()
-    true = make_true_robot(nom, thesis_true_errors())
+    true = sim.make_true_robot(nom, sim.thesis_true_errors())
     p = _plan("I", 20)
     diffs = []
     for r in range(6):
-        ho = simulate_session(true, 40, 5000 + r, kind="end-effector", noise=FULL)
+        ho = sim.simulate_session(true, 40, 5000 + r, kind="end-effector", noise=FULL)
         sp = pl.session_at(true, p.q, 500 + r, noise=FULL)
         # the true robot reaches most planned poses (3 % of the candidates are out of its
         # reach although 16 robots with 3 x the table errors reach them; skipped)
         assert sp.n_poses >= 17
-        sr = simulate_session(true, 20, 600 + r, kind="end-effector", noise=FULL)
+        sr = sim.simulate_session(true, 20, 600 + r, kind="end-effector", noise=FULL)
         e_p = _heldout(calibrate(nom, [sp], "integrated").robot, true, ho)
         e_r = _heldout(calibrate(nom, [sr], "integrated").robot, true, ho)
         diffs.append(e_p - e_r)
@@ -242,7 +234,7 @@ def test_recalibration_planned_20_beat_random_20() -> None:
 
 def test_session_at_planned_poses() -> None:
     nom, c, *_ = _setup()
-    true = make_true_robot(nom, thesis_true_errors())
+    true = sim.make_true_robot(nom, sim.thesis_true_errors())
     s = pl.session_at(true, c.q[:10], seed=3)
     assert s.kind == "end-effector" and s.T_world_tool is not None
     reached = [i for i in range(10) if i not in s.meta["unreachable"]]
@@ -271,5 +263,9 @@ def test_bad_input() -> None:
     with pytest.raises(ValueError, match="candidates"):
         # a box far outside the workspace: nothing reachable
         pl.candidates(
-            nom, 5, 1, ranges=PoseRanges((5000.0, 5000.0, 5000.0), (0.1, 0.1, 0.1)), max_rounds=2
+            nom,
+            5,
+            1,
+            ranges=sim.PoseRanges((5000.0, 5000.0, 5000.0), (0.1, 0.1, 0.1)),
+            max_rounds=2,
         )

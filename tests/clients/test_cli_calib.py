@@ -38,23 +38,18 @@ def simulated(robot_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
 
 def _simulate(robot_file: Path, out: Path) -> None:
     """``parcal simulate``: 30 noisy poses and 20 held-out ones, seed 7, into ``out``."""
-    r = runner.invoke(
-        app,
-        [
-            "simulate",
-            str(robot_file),
-            "--poses",
-            "30",
-            "--noise",
-            "uniform:0.002",
-            "--seed",
-            "7",
-            "--validation-poses",
-            "20",
-            "--out",
-            str(out),
-        ],
+    _parcal(
+        "simulate",
+        robot_file,
+        "--poses 30 --noise uniform:0.002 --seed 7 --validation-poses 20 --out",
+        out,
     )
+
+
+def _parcal(*parts: str | Path) -> None:
+    """``parcal`` with ``parts`` (a string: words; a path: one argument); it must succeed."""
+    args = [w for p in parts for w in (p.split() if isinstance(p, str) else [str(p)])]
+    r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
 
 
@@ -97,26 +92,13 @@ def test_simulate_is_reproducible(robot_file: Path, simulated: Path, tmp_path: P
 
 
 def test_simulate_end_effector(robot_file: Path, tmp_path: Path) -> None:
-    r = runner.invoke(
-        app,
-        [
-            "simulate",
-            str(robot_file),
-            "--poses",
-            "5",
-            "--kind",
-            "end-effector",
-            "--errors",
-            "random:0.5",
-            "--cmm-noise",
-            "uniform:1,0.001",
-            "--sessions",
-            "2",
-            "--out",
-            str(tmp_path),
-        ],
+    _parcal(
+        "simulate",
+        robot_file,
+        "--poses 5 --kind end-effector --errors random:0.5",
+        "--cmm-noise uniform:1,0.001 --sessions 2 --out",
+        tmp_path,
     )
-    assert r.exit_code == 0, r.output
     for name in ("session_1.json", "session_2.json"):
         doc = json.loads((tmp_path / name).read_text())
         assert doc["kind"] == "end-effector" and len(doc["T_world_tool"]) == 5
@@ -154,21 +136,17 @@ def _method() -> str:
 def test_calibrate_writes_valid_result(robot_file: Path, simulated: Path, tmp_path: Path) -> None:
     method = _method()
     out = tmp_path / "result.json"
-    r = runner.invoke(
-        app,
-        [
-            "calibrate",
-            str(robot_file),
-            str(simulated / "session.json"),
-            "--method",
-            method,
-            "--validate",
-            str(simulated / "validation.json"),
-            "--out",
-            str(out),
-        ],
+    _parcal(
+        "calibrate",
+        robot_file,
+        simulated / "session.json",
+        "--method",
+        method,
+        "--validate",
+        simulated / "validation.json",
+        "--out",
+        out,
     )
-    assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
     schema = _schema("result.schema.json")
     if schema is not None:
@@ -185,36 +163,21 @@ def test_calibrate_writes_valid_result(robot_file: Path, simulated: Path, tmp_pa
 def test_calibrate_end_effector_method(robot_file: Path, tmp_path: Path) -> None:
     if "end-effector" not in methods():
         pytest.skip("end-effector method not registered yet")
-    r = runner.invoke(
-        app,
-        [
-            "simulate",
-            str(robot_file),
-            "--poses",
-            "20",
-            "--kind",
-            "end-effector",
-            "--known-platform-poses",
-            "--out",
-            str(tmp_path),
-        ],
+    _parcal(
+        "simulate",
+        robot_file,
+        "--poses 20 --kind end-effector --known-platform-poses --out",
+        tmp_path,
     )
-    assert r.exit_code == 0, r.output
     out = tmp_path / "r.json"
-    r = runner.invoke(
-        app,
-        [
-            "calibrate",
-            str(robot_file),
-            str(tmp_path / "session.json"),
-            "--method",
-            "end-effector",
-            "--out",
-            str(out),
-            "--full",
-        ],
+    _parcal(
+        "calibrate",
+        robot_file,
+        tmp_path / "session.json",
+        "--method end-effector --out",
+        out,
+        "--full",
     )
-    assert r.exit_code == 0, r.output
     ev = json.loads(out.read_text())["metrics"]["calibration"]["evaluation"]
     assert ev["before"]["tool_position_deviation_mm"]["mean"] > 10.0
     assert ev["after"]["tool_position_deviation_mm"]["mean"] < 1e-6

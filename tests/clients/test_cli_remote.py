@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import re
-import tempfile
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,6 +21,8 @@ from clients.api.cli import app
 from clients.api.demo import ControllerSimHandle, ServerHandle, controller_sim, start_server
 from kinematics.examples import thesis_robot_document
 from kinematics.modules import thesis_assembly
+from service.workflows.engine import STEPS
+from tests.conftest import controller_sim_in_tmp
 
 ADMIN = "pcl_cli-remote-test-admin-token-0123456789"
 runner = CliRunner()
@@ -29,8 +30,7 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def sim() -> Iterator[ControllerSimHandle]:
-    with tempfile.TemporaryDirectory(prefix="pcr-") as d, controller_sim(Path(d) / "c.sock") as h:
-        yield h
+    yield from controller_sim_in_tmp("pcr-")
 
 
 @pytest.fixture(scope="module")
@@ -431,33 +431,26 @@ def test_tokens_commands(env: dict[str, str]) -> None:
 PLAN_ARGS = ("--calibration-poses", "14", "--end-effector-poses", "5", "--validation-poses", "4")
 
 
+def reconfigure(
+    env: dict[str, str],
+    robot: dict[str, Any],
+    assembly: Path,
+    controller: str,
+    *more: str,
+    code: int = 0,
+) -> Any:
+    """``parcal workflow reconfigure`` of ``robot``: ``--assembly``, ``--controller``, ``more``."""
+    where = ("--assembly", str(assembly), "--controller", controller)
+    return run(env, "workflow", "reconfigure", str(robot["id"]), *where, *more, code=code)
+
+
 @pytest.mark.extended  # the Quickstart test runs reconfigure, show and versions list too
 def test_workflow_reconfigure_show_list(
     env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], sim: ControllerSimHandle
 ) -> None:
-    r = run(
-        env,
-        "workflow",
-        "reconfigure",
-        str(robot["id"]),
-        "--assembly",
-        str(files["assembly"]),
-        "--controller",
-        sim.bus_spec,
-        *PLAN_ARGS,
-    )
+    r = reconfigure(env, robot, files["assembly"], sim.bus_spec, *PLAN_ARGS)
     out = r.stdout
-    for step in (
-        "configure",
-        "check",
-        "plan",
-        "collect",
-        "self_calibration",
-        "end_effector",
-        "validation",
-        "approval",
-        "deploy",
-    ):
+    for step in STEPS:  # each step of the engine's reconfiguration
         assert re.search(rf"\[succeeded\] {step}\b", out), out
     m = re.search(r"tool position rms ([0-9.e+-]+) mm before, ([0-9.e+-]+) mm after", out)
     assert m and float(m.group(1)) > 1.0 and float(m.group(2)) < 1e-3
@@ -470,19 +463,7 @@ def test_workflow_reconfigure_show_list(
 def test_workflow_manual_approval(
     env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], sim: ControllerSimHandle
 ) -> None:
-    r = run(
-        env,
-        "workflow",
-        "reconfigure",
-        str(robot["id"]),
-        "--assembly",
-        str(files["assembly"]),
-        "--controller",
-        sim.bus_spec,
-        "--approval",
-        "manual",
-        *PLAN_ARGS,
-    )
+    r = reconfigure(env, robot, files["assembly"], sim.bus_spec, "--approval", "manual", *PLAN_ARGS)
     wid = int(re.search(r"workflow (\d+) awaits approval", r.stdout).group(1))  # type: ignore[union-attr]
     assert "[  waiting] approval          v2 is the candidate, waiting for approval" in r.stdout
     before = sim.active_hash()
@@ -503,17 +484,7 @@ def test_workflow_of_an_operator_waits_for_a_deployer_to_approve(
     dep = run_json(env, "tokens", "create", f"wf-dep-{next(_n)}", "--role", "deployer")
     as_op = {**env, "PARCAL_TOKEN": op["token"]}
     before = sim.active_hash()
-    r = run(
-        as_op,
-        "workflow",
-        "reconfigure",
-        str(robot["id"]),
-        "--assembly",
-        str(files["assembly"]),
-        "--controller",
-        sim.bus_spec,
-        *PLAN_ARGS,
-    )
+    r = reconfigure(as_op, robot, files["assembly"], sim.bus_spec, *PLAN_ARGS)
     wid = int(re.search(r"workflow (\d+) awaits approval by a deployer", r.stdout).group(1))  # type: ignore[union-attr]
     assert sim.active_hash() == before
     refused = run(as_op, "workflow", "approve", str(wid), code=2)
@@ -529,18 +500,7 @@ def test_workflow_resume_after_failure(
     env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], tmp_path: Path
 ) -> None:
     sock = tmp_path / "late.sock"
-    r = run(
-        env,
-        "workflow",
-        "reconfigure",
-        str(robot["id"]),
-        "--assembly",
-        str(files["assembly"]),
-        "--controller",
-        f"hub://{sock}",
-        *PLAN_ARGS,
-        code=1,
-    )
+    r = reconfigure(env, robot, files["assembly"], f"hub://{sock}", *PLAN_ARGS, code=1)
     assert "[   failed] collect" in r.stdout
     wid = int(re.search(r"workflow (\d+) started", r.stdout).group(1))  # type: ignore[union-attr]
     with controller_sim(sock) as late:
@@ -558,29 +518,9 @@ def test_workflow_no_wait_and_bad_assembly(
 ) -> None:
     bad = tmp_path / "a.json"
     bad.write_text("[1, 2]")
-    r = run(
-        env,
-        "workflow",
-        "reconfigure",
-        str(robot["id"]),
-        "--assembly",
-        str(bad),
-        "--controller",
-        "hub:///x",
-        code=2,
-    )
+    r = reconfigure(env, robot, bad, "hub:///x", code=2)
     assert "must be a JSON object" in r.stderr
-    missing = run(
-        env,
-        "workflow",
-        "reconfigure",
-        str(robot["id"]),
-        "--assembly",
-        str(tmp_path / "no.json"),
-        "--controller",
-        "x",
-        code=2,
-    )
+    missing = reconfigure(env, robot, tmp_path / "no.json", "x", code=2)
     assert "cannot read" in missing.stderr
 
 

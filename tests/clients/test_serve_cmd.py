@@ -8,10 +8,11 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
+
+from tests.conftest import wait_ready
 
 PARCAL = Path(sys.executable).with_name("parcal")
 
@@ -36,16 +37,7 @@ def test_serve_with_controller_sim_first_start(tmp_path: Path) -> None:
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 180
-        while True:
-            try:
-                if httpx.get(f"{base}/health/ready", timeout=5).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            assert time.monotonic() < deadline, "server not ready in 180 s"
-            time.sleep(0.2)
+        wait_ready(proc, base, 180)
         # the first start made an admin token, readable only by its owner
         token_file = tmp_path / "data" / "admin-token"
         assert oct(token_file.stat().st_mode & 0o777) == "0o600"

@@ -13,9 +13,6 @@ from __future__ import annotations
 import copy
 import os
 import shutil
-import socket
-import threading
-import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -25,8 +22,7 @@ from typing import Any
 import httpx
 import pytest
 
-from service.app import create_app
-from service.db import Database, upgrade
+from service.db import Database
 from service.settings import Settings
 from tests.conftest import REQUIRE
 
@@ -55,13 +51,6 @@ class ConsoleServer:
         )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 def robot_doc() -> dict[str, Any]:
     from kinematics.examples import thesis_robot_document
 
@@ -70,34 +59,18 @@ def robot_doc() -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def console_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ConsoleServer]:
-    import uvicorn
+    from tests.service.conftest import uvicorn_app
 
-    settings = Settings(
-        data_dir=tmp_path_factory.mktemp("console"), bootstrap_token=ADMIN, log_level="WARNING"
-    )
-    upgrade(settings)
-    app = create_app(settings)
-    port = _free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
-    )
-    thread = threading.Thread(target=server.run, name="console-uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > deadline:
-            pytest.fail("the console's uvicorn server did not start")
-        time.sleep(0.05)
-    srv = ConsoleServer(f"http://127.0.0.1:{port}", app.state.db, {"admin": ADMIN})
-    with srv.api() as admin:
-        for role in ("viewer", "operator"):
-            r = admin.post("/tokens", json={"name": f"console-{role}", "role": role})
-            assert r.status_code == 201, r.text
-            srv.tokens[role] = r.json()["token"]
-    yield srv
-    server.should_exit = True
-    thread.join(timeout=30)
-    app.state.db.dispose()
+    data = tmp_path_factory.mktemp("console")
+    settings = Settings(data_dir=data, bootstrap_token=ADMIN, log_level="WARNING")
+    with uvicorn_app(settings) as (url, app):
+        srv = ConsoleServer(url, app.state.db, {"admin": ADMIN})
+        with srv.api() as admin:
+            for role in ("viewer", "operator"):
+                r = admin.post("/tokens", json={"name": f"console-{role}", "role": role})
+                assert r.status_code == 201, r.text
+                srv.tokens[role] = r.json()["token"]
+        yield srv
 
 
 def unique(prefix: str) -> str:

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import httpx
 import pytest
-from sqlalchemy import create_engine
 
 from service.console import service as console
 from service.console.views import SESSION_COOKIE, SIGNIN_COOKIE
@@ -218,20 +217,9 @@ def test_the_event_stream_is_the_apis(console_server: ConsoleServer) -> None:
 
 
 def test_the_migration_matches_the_model(tmp_path: Path) -> None:
-    from alembic.autogenerate import compare_metadata
-    from alembic.runtime.migration import MigrationContext
+    from tests.conftest import schema_drift
 
-    import service.models  # noqa: F401
-    from service.db import Base, upgrade
-    from service.settings import Settings
-
-    settings = Settings(data_dir=tmp_path)
-    upgrade(settings)
-    eng = create_engine(settings.resolved_database_url())
-    with eng.connect() as conn:
-        diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
-    eng.dispose()
-    assert [d for d in diffs if "console_sessions" in repr(d)] == []
+    assert [d for d in schema_drift(tmp_path) if "console_sessions" in repr(d)] == []
 
 
 @pytest.mark.parametrize("method", sorted(console.DEFAULT_ITERATIONS))

@@ -14,13 +14,12 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import httpx
 import pytest
 
 import kinematics
+from tests.conftest import wait_ready
 
 PARCAL = Path(sys.executable).with_name("parcal")
 TOKEN = "pcl_serve-shutdown-test-token-0123456789abcdef"
@@ -50,21 +49,6 @@ def _start(data: Path, port: int) -> subprocess.Popen[str]:
         text=True,
         start_new_session=True,
     )
-
-
-def _wait_ready(proc: subprocess.Popen[str], base: str) -> None:
-    deadline = time.monotonic() + 90
-    while True:
-        try:
-            if httpx.get(f"{base}/health/ready", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None:
-            out, err = proc.communicate()
-            pytest.fail(f"serve exited with {proc.returncode} before ready:\n{out}\n{err}")
-        assert time.monotonic() < deadline, "serve not ready in 90 s"
-        time.sleep(0.2)
 
 
 def _stop(proc: subprocess.Popen[str]) -> tuple[int, str]:
@@ -98,7 +82,7 @@ def test_sigterm_after_start_exits_cleanly(tmp_path: Path) -> None:
     port = _free_port()
     proc = _start(tmp_path / "data", port)
     try:
-        _wait_ready(proc, f"http://127.0.0.1:{port}")
+        wait_ready(proc, f"http://127.0.0.1:{port}", 90)
         code, out = _stop(proc)
     finally:
         _kill_group(proc)
@@ -120,7 +104,7 @@ def test_sigterm_after_a_workflow_leaves_no_bus_open(tmp_path: Path) -> None:
     base = f"http://127.0.0.1:{port}"
     proc = _start(tmp_path / "data", port)
     try:
-        _wait_ready(proc, base)
+        wait_ready(proc, base, 90)
         robot = Path(kinematics.__file__).parent / "data" / "thesis_robot.json"
         made = _cli(base, "robots", "create", "cell-3", "--robot", str(robot))
         assert made.returncode == 0, made.stderr
@@ -135,7 +119,7 @@ def test_sigterm_after_a_workflow_leaves_no_bus_open(tmp_path: Path) -> None:
             "--assembly",
             str(asm),
             "--calibration-poses",
-            "13",  # the fewest the nonlinear model of this assembly accepts
+            "14",  # the fewest the nonlinear model of this assembly accepts (41 parameters)
             "--end-effector-poses",
             "6",
             "--validation-poses",

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -19,8 +18,17 @@ from devices.powercube.gateway import Gateway
 from devices.powercube.hub import HubBus, HubServer, pack_frame, parse_address, unpack_frame
 from devices.powercube.sim import thesis_true_robot
 from kinematics.examples import thesis_robot
+from tests.conftest import PARCAL, controller_sim_process
 
-PARCAL = str(Path(sys.executable).with_name("parcal"))
+
+def _parcal(*args: str) -> subprocess.CompletedProcess[str]:
+    """``parcal ARGS``, its output captured."""
+    return subprocess.run([PARCAL, *args], capture_output=True, text=True, timeout=60)
+
+
+def _as(version: str, transfer_id: int) -> tuple[str, ...]:
+    """The options of ``parcal powercube push`` naming the version and the transfer."""
+    return ("--version", version, "--transfer-id", str(transfer_id))
 
 
 def test_frame_record_round_trip() -> None:
@@ -81,25 +89,8 @@ def test_address_parsing_is_strict() -> None:
 def test_controller_sim_process_accepts_a_push_over_the_hub() -> None:
     with tempfile.TemporaryDirectory() as d:
         sock = os.path.join(d, "pc.sock")
-        proc = subprocess.Popen(
-            [
-                PARCAL,
-                "controller-sim",
-                "--socket",
-                sock,
-                "--bitrate",
-                "1000000",
-                "--errors",
-                "thesis",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        try:
-            assert proc.stdout is not None
-            line = proc.stdout.readline()
-            assert line.startswith("parcal controller-sim: ready on"), line
+        sim_options = ("--bitrate", "1000000", "--errors", "thesis")
+        with controller_sim_process(sock, *sim_options) as (proc, line):
             assert "6 modules, 3 encoders" in line
             bus = HubBus(sock)
             gw = Gateway(bus, thesis_robot())
@@ -119,23 +110,7 @@ def test_controller_sim_process_accepts_a_push_over_the_hub() -> None:
             bad["legs"][0]["dyads"][1]["T0"][0][0] *= 1.01
             path = os.path.join(d, "bad.json")
             Path(path).write_text(json.dumps(bad))
-            r = subprocess.run(
-                [
-                    PARCAL,
-                    "powercube",
-                    "push",
-                    path,
-                    "--bus",
-                    f"hub://{sock}",
-                    "--version",
-                    "bad",
-                    "--transfer-id",
-                    "6",
-                ],
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
+            r = _parcal("powercube", "push", path, "--bus", f"hub://{sock}", *_as("bad", 6))
             # refused locally (the file is not a valid robot): one line, exit 2
             assert r.returncode == 2 and "legs[0].dyads[1].T0" in r.stderr, r.stderr
             wrong = true.to_dict()
@@ -143,59 +118,25 @@ def test_controller_sim_process_accepts_a_push_over_the_hub() -> None:
             wrong["legs"][0]["dyads"][1]["actuated"] = True
             wrong["legs"][0]["dyads"][2]["actuated"] = False
             Path(path).write_text(json.dumps(wrong))
-            r = subprocess.run(
-                [
-                    PARCAL,
-                    "powercube",
-                    "push",
-                    path,
-                    "--bus",
-                    f"hub://{sock}",
-                    "--version",
-                    "w",
-                    "--transfer-id",
-                    "7",
-                ],
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
+            r = _parcal("powercube", "push", path, "--bus", f"hub://{sock}", *_as("w", 7))
             assert r.returncode == 1, r.stderr
             doc = json.loads(r.stdout)
             assert doc["status"] == "rejected" and doc["nack_reason"] == "LAYOUT"
             assert "joint 1: actuated flag" in doc["detail"]
-            r = subprocess.run(
-                [PARCAL, "powercube", "active", "--bus", f"hub://{sock}"],
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
+            r = _parcal("powercube", "active", "--bus", f"hub://{sock}")
             assert r.returncode == 0, r.stderr
             active = json.loads(r.stdout)
             assert (active["hash"], active["version"]) == (out.model_hash, "cal-x")
-        finally:
-            proc.terminate()
-            proc.wait(10)
         assert proc.returncode == 0
 
 
 def test_controller_sim_bad_options_fail_with_one_line() -> None:
-    r = subprocess.run(
-        [PARCAL, "controller-sim", "--port", "0", "--bitrate", "5000000"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = _parcal("controller-sim", "--port", "0", "--bitrate", "5000000")
     assert r.returncode == 2
     assert r.stderr.strip().startswith("parcal: bitrate: 5000000") and "\n" not in r.stderr.strip()
-    r = subprocess.run([PARCAL, "controller-sim"], capture_output=True, text=True, timeout=60)
+    r = _parcal("controller-sim")
     assert r.returncode == 2 and "exactly one of --socket" in r.stderr
-    r = subprocess.run(
-        [PARCAL, "controller-sim", "--port", "0", "--errors", "table9"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = _parcal("controller-sim", "--port", "0", "--errors", "table9")
     assert r.returncode == 2 and "--errors: unknown error set" in r.stderr
 
 
@@ -261,17 +202,7 @@ def test_hub_link_faults_drop_corrupt_and_delay_per_receiver() -> None:
 
 
 def test_controller_sim_link_fault_options() -> None:
-    r = subprocess.run(
-        [PARCAL, "controller-sim", "--port", "0", "--loss", "1.5"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = _parcal("controller-sim", "--port", "0", "--loss", "1.5")
     assert r.returncode == 2 and "--loss: probability 1.5 is outside [0, 1]" in r.stderr, r.stderr
-    r = subprocess.run(
-        [PARCAL, "controller-sim", "--port", "0", "--delay-ms", "-1"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = _parcal("controller-sim", "--port", "0", "--delay-ms", "-1")
     assert r.returncode == 2 and "--delay-ms" in r.stderr

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import assume, example, given, settings
@@ -209,29 +211,23 @@ _unit_vec = st.tuples(*[st.floats(-1, 1) for _ in range(3)]).filter(
 )
 _angle = st.floats(-np.pi, np.pi)
 _pt = st.tuples(*[st.floats(-500, 500) for _ in range(3)])
+#: Axes and angles of a zero rotation (issue 11's double roots, below).
+_ZERO_ROTATION: dict[str, Any] = {
+    "w1": (0.0, -0.25, -1.0),
+    "w2": (0.0, 0.0, 1.0),
+    "t1": 0.0,
+    "t2": 0.0,
+    "p": (0.0, 0.0, 0.0),
+}
 
 
 @settings(max_examples=150, deadline=None)
 @given(_unit_vec, _unit_vec, _angle, _angle, _pt, _pt)
 # hypothesis finds (issue 11): a zero rotation with p - r in the plane of the axes is a
 # double root (gamma = 0); it was lost (g2c = -326 eps below a limit of 256 eps) ...
-@example(
-    w1=(0.0, -0.25, -1.0),
-    w2=(0.0, 0.0, 1.0),
-    t1=0.0,
-    t2=0.0,
-    p=(0.0, 0.0, 0.0),
-    r=(0.0, -18.0, -78.0),
-)
+@example(**_ZERO_ROTATION, r=(0.0, -18.0, -78.0))
 # ... or split into two roots +-6e-7 rad apart (neither the generating pair)
-@example(
-    w1=(0.0, -0.25, -1.0),
-    w2=(0.0, 0.0, 1.0),
-    t1=0.0,
-    t2=0.0,
-    p=(0.0, 0.0, 0.0),
-    r=(0.0, -19.0, -77.0),
-)
+@example(**_ZERO_ROTATION, r=(0.0, -19.0, -77.0))
 # fuzz find: p - r 6.8e-5 mm out of the plane of the axes, two roots 2e-6 rad apart; the
 # generating one comes back 2.6e-9 rad off, which is the problem's conditioning near a
 # double root (the property's fixed 1e-9 rad was wrong, see _sp2_angle_tol)

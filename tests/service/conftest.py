@@ -22,12 +22,11 @@ import httpx
 import pytest
 import uvicorn
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, text
 
 from service.app import create_app
 from service.db import Database, upgrade
 from service.settings import Settings
-from tests.conftest import POSTGRES_URL, require_server
+from tests.conftest import scratch_postgres
 
 ADMIN = "pcl_test-bootstrap-admin-token-0123456789"
 
@@ -106,16 +105,8 @@ def sqlite_backend(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Backend
 
 @pytest.fixture(scope="session")
 def postgres_database() -> Iterator[str]:
-    require_server("PostgreSQL", "127.0.0.1", 5432)
-    name = f"parcal_test_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    base = POSTGRES_URL.rsplit("/", 1)[0]
-    yield f"{base}/{name}"
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    with scratch_postgres("parcal_test") as url:
+        yield url
 
 
 @pytest.fixture(scope="session")

@@ -14,10 +14,8 @@ Two kinds of test on a PostgreSQL database of their own:
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
-import uuid
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,15 +23,14 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, event, text
 
 from service.app import create_app
 from service.db import upgrade
 from service.settings import Settings
-from tests.conftest import POSTGRES_URL, require_server
-from tests.service.conftest import ADMIN, robot_doc, session_doc, unique
+from tests.conftest import scratch_postgres
+from tests.service.conftest import ADMIN, robot_doc, session_doc, unique, uvicorn_app
 
 H = {"Authorization": f"Bearer {ADMIN}"}
 TIMEOUT = 60.0  # generous: the host is shared and loaded
@@ -41,15 +38,8 @@ TIMEOUT = 60.0  # generous: the host is shared and loaded
 
 @pytest.fixture
 def pg_url() -> Iterator[str]:
-    require_server("PostgreSQL", "127.0.0.1", 5432)
-    name = f"parcal_test_outage_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    yield f"{POSTGRES_URL.rsplit('/', 1)[0]}/{name}"
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    with scratch_postgres("parcal_test_outage") as url:
+        yield url
 
 
 def _settings(tmp_path: Path, url: str) -> Settings:
@@ -190,21 +180,7 @@ def test_openapi_declares_503_on_every_operation_that_touches_the_database(
 def test_terminated_backends_under_keep_alive_load_never_give_500(
     tmp_path: Path, pg_url: str
 ) -> None:
-    settings = _settings(tmp_path, pg_url)
-    upgrade(settings)
-    app = create_app(settings)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120.0
-    while not server.started:
-        assert time.monotonic() < deadline and th.is_alive(), "server did not start"
-        time.sleep(0.05)
-    try:
+    with uvicorn_app(_settings(tmp_path, pg_url)) as (base, _):
         with httpx.Client(base_url=base, headers=H, timeout=TIMEOUT) as c:
             cid = c.post("/robots", json={"name": unique(), "robot": robot_doc()}).json()[
                 "configuration"
@@ -259,7 +235,3 @@ def test_terminated_backends_under_keep_alive_load_never_give_500(
                 assert c.get("/jobs").status_code == 200
             r = c.post("/jobs", json=job, headers={"Idempotency-Key": unique("after")})
             assert r.status_code == 202, r.text
-    finally:
-        server.should_exit = True
-        th.join(TIMEOUT)
-        app.state.db.dispose()

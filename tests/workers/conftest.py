@@ -11,6 +11,7 @@ their group id at the end.
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import json
 import os
 import signal
@@ -24,17 +25,19 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlalchemy import create_engine, func, select, text
+from sqlalchemy import func, select
 
 from service.db import Database, upgrade
 from service.jobs.models import Job, JobProgress
 from service.settings import Settings
 from service.versions.models import ModelVersion
-from tests.conftest import POSTGRES_URL, REDIS_URL, require_server
+from tests.conftest import REDIS_URL, require_server, scratch_postgres
 
 ROOT = Path(__file__).resolve().parents[2]
 ADMIN = "pcl_workers-test-admin-token-0123456789abc"
 REDIS_DB = int(os.environ.get("PARCAL_TEST_WORKERS_REDIS_DB", "11"))
+#: ``celery -A workers.app`` run by this interpreter (then ``worker ...`` or ``beat ...``).
+CELERY = [sys.executable, "-m", "celery", "-A", "workers.app"]
 
 #: Short leases and reconciler periods so that recovery takes seconds, not minutes.
 FAST_ENV = {
@@ -114,6 +117,33 @@ class World:
             s.flush()
             return int(job.id)
 
+    def add_schedule(
+        self,
+        cid: int,
+        *,
+        source: str = "latest-session",
+        policy: str = "auto-approve",
+        options: dict[str, Any] | None = None,
+        due: dt.datetime | None = None,
+    ) -> int:
+        """An enabled hourly linear-distance schedule of ``cid``, due at ``due`` (default: now)."""
+        from service.schedules.models import Schedule
+
+        with self.db.transaction() as s:
+            sch = Schedule(
+                configuration_id=cid,
+                interval_seconds=3600.0,
+                method="linear-distance",
+                options_json=json.dumps(options or {}),
+                source=source,
+                policy=policy,
+                enabled=True,
+                next_run_at=due or dt.datetime.now(dt.UTC),
+            )
+            s.add(sch)
+            s.flush()
+            return int(sch.id)
+
     def job(self, job_id: int) -> Job:
         with self.db.read() as s:
             j = s.get(Job, job_id)
@@ -165,26 +195,10 @@ class World:
         return p
 
     def start_celery(self, name: str, concurrency: int = 1) -> subprocess.Popen[bytes]:
+        pool = ["--concurrency", str(concurrency), "--pool", "prefork", "--loglevel", "INFO"]
+        quiet = ["--without-gossip", "--without-mingle", "--without-heartbeat"]
         return self.start(
-            [
-                sys.executable,
-                "-m",
-                "celery",
-                "-A",
-                "workers.app",
-                "worker",
-                "--concurrency",
-                str(concurrency),
-                "--pool",
-                "prefork",
-                "--loglevel",
-                "INFO",
-                "-n",
-                f"{name}-{uuid.uuid4().hex[:6]}@%h",
-                "--without-gossip",
-                "--without-mingle",
-                "--without-heartbeat",
-            ]
+            [*CELERY, "worker", *pool, "-n", f"{name}-{uuid.uuid4().hex[:6]}@%h", *quiet]
         )
 
     def start_embedded(self) -> subprocess.Popen[bytes]:
@@ -217,6 +231,26 @@ class World:
         return "\n".join(out)
 
 
+def live_processes() -> Iterator[tuple[int, int, int]]:
+    """(pid, parent pid, process group) of every live (non-zombie) process, from /proc."""
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        if fields[0] != "Z":
+            yield int(d), int(fields[1]), int(fields[2])
+
+
+def child_pids(pid: int) -> list[int]:
+    """The children of process ``pid`` (as ``ps --ppid`` lists them)."""
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
+    return [int(x) for x in out.stdout.split()]
+
+
 def _world(settings: Settings, broker: str | None) -> World:
     upgrade(settings)
     db = Database(settings)
@@ -245,44 +279,38 @@ def redis_broker() -> str:
     return url
 
 
-@pytest.fixture
-def sqlite_world(tmp_path: Path) -> Iterator[World]:
-    w = _world(Settings(data_dir=tmp_path, bootstrap_token=ADMIN, log_level="WARNING"), None)
-    yield w
-    w.stop_all()
-    w.db.dispose()
-
-
-@pytest.fixture
-def redis_world(tmp_path: Path) -> Iterator[World]:
-    broker = redis_broker()
-    w = _world(Settings(data_dir=tmp_path, bootstrap_token=ADMIN, log_level="WARNING"), broker)
-    yield w
-    w.stop_all()
-    w.db.dispose()
-
-
-@pytest.fixture
-def pg_redis_world(tmp_path: Path) -> Iterator[World]:
-    require_server("PostgreSQL", "127.0.0.1", 5432)
-    broker = redis_broker()
-    name = f"parcal_wtest_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    url = POSTGRES_URL.rsplit("/", 1)[0] + f"/{name}"
-    settings = Settings(
-        data_dir=tmp_path, database_url=url, bootstrap_token=ADMIN, log_level="WARNING"
-    )
+@contextlib.contextmanager
+def _running(
+    tmp_path: Path, broker: str | None, database_url: str | None = None
+) -> Iterator[World]:
+    """A world on a fresh database in ``tmp_path`` (SQLite unless ``database_url``); its
+    processes are stopped afterwards."""
+    database: dict[str, Any] = {} if database_url is None else {"database_url": database_url}
+    settings = Settings(data_dir=tmp_path, bootstrap_token=ADMIN, log_level="WARNING", **database)
     w = _world(settings, broker)
     try:
         yield w
     finally:
         w.stop_all()
         w.db.dispose()
-        with admin.connect() as c:
-            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
+
+
+@pytest.fixture
+def sqlite_world(tmp_path: Path) -> Iterator[World]:
+    with _running(tmp_path, None) as w:
+        yield w
+
+
+@pytest.fixture
+def redis_world(tmp_path: Path) -> Iterator[World]:
+    with _running(tmp_path, redis_broker()) as w:
+        yield w
+
+
+@pytest.fixture
+def pg_redis_world(tmp_path: Path) -> Iterator[World]:
+    with scratch_postgres("parcal_wtest") as url, _running(tmp_path, redis_broker(), url) as w:
+        yield w
 
 
 def celery_sender(broker: str) -> Callable[[int], None]:

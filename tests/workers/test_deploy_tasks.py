@@ -11,13 +11,9 @@ process never runs one.
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import sys
 import time
-import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,36 +26,20 @@ from kinematics.examples import thesis_robot
 from kinematics.robot import Robot
 from service.app import create_app
 from service.deployments.models import Collection, Deployment
+from tests.conftest import controller_sim_process
 from tests.workers.conftest import ADMIN, World
 
 PARCAL = str(Path(sys.executable).with_name("parcal"))
 H = {"Authorization": f"Bearer {ADMIN}"}
 
 
-@contextmanager
-def controller_process(sock: str) -> Iterator[subprocess.Popen[str]]:
-    proc = subprocess.Popen(
-        [PARCAL, "controller-sim", "--socket", sock, "--errors", "thesis"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("parcal controller-sim: ready on"), line
-        yield proc
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(10)
-
-
 def client(w: World) -> TestClient:
     return TestClient(create_app(w.settings, database=w.db))
 
 
-def add_version(c: TestClient, cid: int, robot: dict[str, Any]) -> dict[str, Any]:
+def add_version(c: TestClient, cid: int, robot: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Import ``robot`` (default: the thesis robot with its true errors) as a version."""
+    robot = thesis_true_robot(thesis_robot()).to_dict() if robot is None else robot
     r = c.post(f"/configurations/{cid}/versions", json={"robot": robot}, headers=H)
     assert r.status_code == 201, r.text
     body: dict[str, Any] = r.json()
@@ -94,14 +74,19 @@ def sender(broker: str, task: str) -> Any:
     return lambda ident: app.send_task(task, args=[ident], queue="parcal")
 
 
-def test_worker_retries_until_the_controller_is_up_then_deploys(
-    redis_world: World, tmp_path: Path
-) -> None:
-    w = redis_world
-    cid = w.add_configuration(n_poses=10)
-    sock = str(tmp_path / "pc.sock")
+OnRedis = tuple[World, int, str]
+
+
+@pytest.fixture
+def on_redis(redis_world: World, tmp_path: Path) -> OnRedis:
+    """A world on Redis, a 10-pose configuration in it, and a socket path for a controller."""
+    return redis_world, redis_world.add_configuration(n_poses=10), str(tmp_path / "pc.sock")
+
+
+def test_worker_retries_until_the_controller_is_up_then_deploys(on_redis: OnRedis) -> None:
+    w, cid, sock = on_redis
     with client(w) as c:
-        v = add_version(c, cid, thesis_true_robot(thesis_robot()).to_dict())
+        v = add_version(c, cid)
         r = c.post(
             f"/configurations/{cid}/deployments",
             json={"version": "v1", "controller": f"hub://{sock}"},
@@ -116,7 +101,7 @@ def test_worker_retries_until_the_controller_is_up_then_deploys(
     # generous waits: a worker process on a loaded host starts and connects slowly
     w.wait(lambda: deployment(w, did).tries >= 2, 120.0, "two delivery attempts")
     assert deployment(w, did).status in ("pending", "pushing")
-    with controller_process(sock):
+    with controller_sim_process(sock, "--errors", "thesis"):
         w.wait(lambda: deployment(w, did).status == "deployed", 120.0, "deployed\n" + w.logs())
         d = deployment(w, did)
         assert d.active_hash == d.model_hash == want
@@ -129,15 +114,11 @@ def test_worker_retries_until_the_controller_is_up_then_deploys(
         assert deployment(w, did).status == "deployed"
 
 
-def test_worker_sweeps_pending_records_and_collects_a_session(
-    redis_world: World, tmp_path: Path
-) -> None:
+def test_worker_sweeps_pending_records_and_collects_a_session(on_redis: OnRedis) -> None:
     """Records whose message never arrived are found by the worker's sweep."""
-    w = redis_world
-    cid = w.add_configuration(n_poses=10)
-    sock = str(tmp_path / "pc.sock")
-    with controller_process(sock), client(w) as c:
-        add_version(c, cid, thesis_true_robot(thesis_robot()).to_dict())
+    w, cid, sock = on_redis
+    with controller_sim_process(sock, "--errors", "thesis"), client(w) as c:
+        add_version(c, cid)
         bad = thesis_true_robot(thesis_robot()).to_dict()
         bad["legs"][2]["dyads"][0]["actuated"] = False
         bad["legs"][2]["dyads"][1]["actuated"] = True
@@ -186,43 +167,30 @@ def test_without_a_broker_the_api_stores_and_a_worker_sweep_runs_the_records(
     pending until a worker process sweeps them (as the embedded worker does)."""
     import threading
 
-    from devices.powercube.controller_sim import ControllerSim
-    from devices.powercube.sim import home_joints
-    from devices.powercube.transport import open_virtual_bus
+    from devices.powercube.sim import virtual_controller
     from workers.deploy_tasks import ThreadRunner, attach_dispatcher, left_to_worker, sweep
 
     w = sqlite_world
     if os.environ.get("PARCAL_BROKER_URL"):
         pytest.skip("PARCAL_BROKER_URL is set: the dispatcher would use Celery")
     cid = w.add_configuration(n_poses=10)
-    nominal = thesis_robot()
-    home = home_joints(nominal)
-    channel = f"emb-{uuid.uuid4().hex[:8]}"
-    bus = open_virtual_bus(channel)
-    sim = ControllerSim(
-        bus,
-        thesis_true_robot(nominal),
-        nominal,
-        q_act0=home[nominal.actuated_mask],
-        q_passive0=home[nominal.passive_mask],
-    ).start()
-    try:
+    with virtual_controller(prefix="emb") as (sim, controller):
         app = create_app(w.settings, database=w.db)
         with TestClient(app) as c:
-            add_version(c, cid, thesis_true_robot(nominal).to_dict())
+            add_version(c, cid)
             attach_dispatcher(app, w.settings)
             assert app.state.dispatch_deployment is left_to_worker
             assert app.state.dispatch_collection is left_to_worker
             before = {t.name for t in threading.enumerate()}
             r = c.post(
                 f"/configurations/{cid}/deployments",
-                json={"version": "v1", "controller": f"virtual://{channel}"},
+                json={"version": "v1", "controller": controller},
                 headers=H,
             )
             assert r.status_code == 202, r.text
             r2 = c.post(
                 f"/configurations/{cid}/collections",
-                json={"plan": {"n_poses": 2, "seed": 5}, "controller": f"virtual://{channel}"},
+                json={"plan": {"n_poses": 2, "seed": 5}, "controller": controller},
                 headers=H,
             )
             assert r2.status_code == 202, r2.text
@@ -242,9 +210,6 @@ def test_without_a_broker_the_api_stores_and_a_worker_sweep_runs_the_records(
             col = c.get(r2.headers["location"], headers=H).json()
             assert col["status"] == "done", col
             assert c.get(f"/sessions/{col['session_id']}", headers=H).json()["n_poses"] == 2
-    finally:
-        sim.stop()
-        bus.shutdown()
 
 
 # --------------------------------------------------------------- one deployment task
@@ -300,34 +265,21 @@ def test_transient_failure_is_retried_until_deployed(
     sqlite_world: World, via: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Controller down for two tries, then up: the record ends deployed with tries = 3."""
-    from devices.powercube.controller_sim import ControllerSim
-    from devices.powercube.sim import home_joints
-    from devices.powercube.transport import open_virtual_bus
+    from devices.powercube.sim import virtual_controller
     from workers import deploy_tasks
     from workers.settings import WorkerSettings
 
     w = sqlite_world
     monkeypatch.setenv("PARCAL_RETRY_BACKOFF_SECONDS", "0.01")
     cid = w.add_configuration(n_poses=10)
-    nominal = thesis_robot()
-    home = home_joints(nominal)
-    channel = f"retry-{uuid.uuid4().hex[:8]}"
-    bus = open_virtual_bus(channel)
-    sim = ControllerSim(
-        bus,
-        thesis_true_robot(nominal),
-        nominal,
-        q_act0=home[nominal.actuated_mask],
-        q_passive0=home[nominal.passive_mask],
-    ).start()
-    factory = _DownThenUp(f"virtual://{channel}", down=2)
-    slept: list[float] = []
-    try:
+    with virtual_controller(prefix="retry") as (sim, controller):
+        factory = _DownThenUp(controller, down=2)
+        slept: list[float] = []
         with client(w) as c:
-            add_version(c, cid, thesis_true_robot(nominal).to_dict())
+            add_version(c, cid)
             r = c.post(
                 f"/configurations/{cid}/deployments",
-                json={"version": "v1", "controller": f"virtual://{channel}"},
+                json={"version": "v1", "controller": controller},
                 headers=H,
             )
             assert r.status_code == 202, r.text
@@ -360,9 +312,6 @@ def test_transient_failure_is_retried_until_deployed(
         assert d.tries == 3 and factory.calls == 3
         assert d.active_hash == d.model_hash == sim.active.hash.hex()
         assert len(sim.activation_log) == 1
-    finally:
-        sim.stop()
-        bus.shutdown()
 
 
 def test_retries_end_failed_with_the_reason_after_the_last(
@@ -374,7 +323,7 @@ def test_retries_end_failed_with_the_reason_after_the_last(
     w = sqlite_world
     cid = w.add_configuration(n_poses=10)
     with client(w) as c:
-        add_version(c, cid, thesis_true_robot(thesis_robot()).to_dict())
+        add_version(c, cid)
         r = c.post(
             f"/configurations/{cid}/deployments",
             json={"version": "v1", "controller": "virtual://never-up"},

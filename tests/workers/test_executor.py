@@ -9,6 +9,8 @@ from __future__ import annotations
 import datetime as dt
 import json
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -20,7 +22,7 @@ from service.jobs.models import Job, JobDispatch
 from service.jobs.runner import claim, execute
 from service.schedules.models import AcceptanceRule, DriftFlag, Schedule, ScheduleRun
 from service.versions.models import Alias
-from tests.workers.conftest import ADMIN, World
+from tests.workers.conftest import ADMIN, World, live_processes
 from workers.reconciler import reconcile
 from workers.settings import WorkerSettings
 
@@ -29,9 +31,48 @@ CFG = WorkerSettings(
 )
 
 
-def test_claim_is_exclusive_and_duplicates_do_nothing(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+Configured = tuple[World, int]
+
+
+@pytest.fixture
+def configured(sqlite_world: World) -> Configured:
+    """The world and a calibratable configuration in it."""
+    return sqlite_world, sqlite_world.add_configuration()
+
+
+@contextmanager
+def _api(w: World) -> Iterator[tuple[TestClient, dict[str, str]]]:
+    """The API on the world's database, and the admin's headers."""
+    from service.app import create_app
+
+    with TestClient(create_app(w.settings, database=w.db)) as c:
+        yield c, {"Authorization": f"Bearer {ADMIN}"}
+
+
+def _failure(w: World, job_id: int, cfg: WorkerSettings) -> dict[str, Any]:
+    """Execute the job, which must fail; its error (problem details)."""
+    assert execute(w.db, job_id, "w", cfg) == "failed"
+    return dict(json.loads(w.job(job_id).error_json or "{}"))
+
+
+def _execute_in_thread(
+    w: World, job_id: int, owner: str, cfg: WorkerSettings
+) -> tuple[threading.Thread, list[str]]:
+    """``execute`` the job as worker ``owner`` in a started thread; its outcome goes to the list."""
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, owner, cfg)))
+    t.start()
+    return t, out
+
+
+def _set_job(w: World, job_id: int, **values: Any) -> None:
+    """Change the job's row as another worker (or the API) would."""
+    with w.db.transaction() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(**values))
+
+
+def test_claim_is_exclusive_and_duplicates_do_nothing(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid)
     wins: list[Any] = []
     barrier = threading.Barrier(4)
@@ -50,9 +91,8 @@ def test_claim_is_exclusive_and_duplicates_do_nothing(sqlite_world: World) -> No
     assert execute(w.db, job_id, "late", CFG) == "skipped"  # owned, lease alive
 
 
-def test_success_writes_one_version_with_lineage_and_metrics(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_success_writes_one_version_with_lineage_and_metrics(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid)
     assert execute(w.db, job_id, "w", CFG) == "succeeded"
     assert execute(w.db, job_id, "w2", CFG) == "skipped"  # a second delivery
@@ -69,51 +109,31 @@ def test_success_writes_one_version_with_lineage_and_metrics(sqlite_world: World
     assert w.progress_attempts(job_id) == {1}
 
 
-def test_lease_taken_over_means_no_write(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_lease_taken_over_means_no_write(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid, {"test_hooks": {"sleep_per_iteration_s": 0.3}})
-    out: list[str] = []
-    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "old", CFG)))
-    t.start()
+    t, out = _execute_in_thread(w, job_id, "old", CFG)
     w.wait(lambda: w.job(job_id).status == "running", 60, "running")
     # another worker's reconciler decided the lease expired and a new owner took it
-    with w.db.transaction() as s:
-        s.execute(update(Job).where(Job.id == job_id).values(lease_owner="new", attempt=2))
+    _set_job(w, job_id, lease_owner="new", attempt=2)
     t.join(120)
     assert out == ["lost"]
     assert w.versions_of_job(job_id) == 0 and w.job(job_id).lease_owner == "new"
 
 
-def test_cancel_stops_at_next_iteration(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_cancel_stops_at_next_iteration(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid, {"test_hooks": {"sleep_per_iteration_s": 0.3}})
-    out: list[str] = []
-    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "w", CFG)))
-    t.start()
+    t, out = _execute_in_thread(w, job_id, "w", CFG)
     w.wait(lambda: len(w.progress_attempts(job_id)) > 0, 60, "first iteration")
-    with w.db.transaction() as s:
-        s.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
+    _set_job(w, job_id, cancel_requested=True)
     t.join(120)
     assert out == ["cancelled"] and w.job(job_id).status == "cancelled"
     assert w.versions_of_job(job_id) == 0
 
 
-def test_time_limit_fails_with_reason(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
-    opts = {"time_limit_s": 0.5, "test_hooks": {"sleep_per_iteration_s": 0.3}}
-    job_id = w.create_job(cid, opts)
-    assert execute(w.db, job_id, "w", CFG) == "failed"
-    err = json.loads(w.job(job_id).error_json or "{}")
-    assert err["title"] == "Time limit exceeded" and "0.5 s" in err["detail"]
-    assert w.versions_of_job(job_id) == 0
-
-
-def test_transient_failure_retries_with_backoff_then_succeeds(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_transient_failure_retries_with_backoff_then_succeeds(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid, {"test_hooks": {"transient_failures": 1}})
     slow = WorkerSettings(retry_backoff_seconds=30.0, test_hooks=True)
     assert execute(w.db, job_id, "w", slow) == "retry"
@@ -127,9 +147,8 @@ def test_transient_failure_retries_with_backoff_then_succeeds(sqlite_world: Worl
     assert w.job(job_id).attempt == 2 and w.versions_of_job(job_id) == 1
 
 
-def test_transient_failures_exhaust_attempts(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_transient_failures_exhaust_attempts(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid, {"test_hooks": {"transient_failures": 9}})
     outs = [execute(w.db, job_id, "w", CFG) for _ in range(3)]
     assert outs == ["retry", "retry", "failed"]
@@ -137,21 +156,15 @@ def test_transient_failures_exhaust_attempts(sqlite_world: World) -> None:
     assert "3 attempts" in err["detail"] and "simulated outage" in err["detail"]
 
 
-def test_reconciler_requeues_expired_lease_and_gives_up_after_max(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_reconciler_requeues_expired_lease_and_gives_up_after_max(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid)
     past = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=5)
     sent: list[int] = []
     for attempt in (1, 2):
-        with w.db.transaction() as s:
-            s.execute(
-                update(Job)
-                .where(Job.id == job_id)
-                .values(
-                    status="running", attempt=attempt, lease_owner="dead", lease_expires_at=past
-                )
-            )
+        _set_job(
+            w, job_id, status="running", attempt=attempt, lease_owner="dead", lease_expires_at=past
+        )
         r = reconcile(w.db, CFG, sent.append)
         assert r["requeued"] == 1 and w.job(job_id).status == "queued"
         assert job_id in r["sent"]
@@ -167,9 +180,8 @@ def test_reconciler_requeues_expired_lease_and_gives_up_after_max(sqlite_world: 
     assert sent.count(job_id) == 2
 
 
-def test_reconciler_resends_unsent_queued_jobs_once_per_period(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_reconciler_resends_unsent_queued_jobs_once_per_period(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid)  # never dispatched (e.g. the API crashed before sending)
     sent: list[int] = []
     reconcile(w.db, CFG, sent.append)
@@ -188,9 +200,8 @@ def _alias(w: World, cid: int, name: str) -> int | None:
         return a.version_id if a else None
 
 
-def test_acceptance_rule_moves_alias_only_when_it_passes(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_acceptance_rule_moves_alias_only_when_it_passes(configured: Configured) -> None:
+    w, cid = configured
     metric = "calibration.after.mean_leg_end_distance_error_mm"
     _rule(w, cid, alias="candidate", metric=metric, max_value=-1.0)  # unreachable: errors are >= 0
     j1 = w.create_job(cid)
@@ -226,9 +237,8 @@ def test_tool_pose_change_matches_a_known_tool_offset() -> None:
     assert same["max_translation_mm"] == pytest.approx(0.0, abs=1e-9)
 
 
-def test_drift_flag_against_deployed_version(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_drift_flag_against_deployed_version(configured: Configured) -> None:
+    w, cid = configured
     from kinematics.examples import thesis_robot
     from service.versions.service import create_version
 
@@ -245,26 +255,12 @@ def test_drift_flag_against_deployed_version(sqlite_world: World) -> None:
     assert "against the deployed v1" in flags[0].detail
 
 
-def test_schedule_two_beats_create_one_job_per_due_time(sqlite_world: World) -> None:
+def test_schedule_two_beats_create_one_job_per_due_time(configured: Configured) -> None:
     from workers.scheduler import run_due
 
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     due = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)
-    with w.db.transaction() as s:
-        sch = Schedule(
-            configuration_id=cid,
-            interval_seconds=3600.0,
-            method="linear-distance",
-            options_json="{}",
-            source="latest-session",
-            policy="auto-approve",
-            enabled=True,
-            next_run_at=due,
-        )
-        s.add(sch)
-        s.flush()
-        sid = sch.id
+    sid = w.add_schedule(cid, due=due)
     out: list[list[int]] = []
     barrier = threading.Barrier(2)
 
@@ -288,14 +284,9 @@ def test_schedule_two_beats_create_one_job_per_due_time(sqlite_world: World) -> 
     assert _alias(w, cid, "approved") == w.job(jobs[0]).result_version_id
 
 
-def test_schedule_api_and_event_stream(sqlite_world: World) -> None:
-    from service.app import create_app
-
-    w = sqlite_world
-    cid = w.add_configuration()
-    app = create_app(w.settings, database=w.db)
-    h = {"Authorization": f"Bearer {ADMIN}"}
-    with TestClient(app) as c:
+def test_schedule_api_and_event_stream(configured: Configured) -> None:
+    w, cid = configured
+    with _api(w) as (c, h):
         r = c.post(
             f"/configurations/{cid}/schedules",
             headers=h,
@@ -340,31 +331,18 @@ def test_schedule_api_and_event_stream(sqlite_world: World) -> None:
 def _scheduled_job(w: World, cid: int, policy: str) -> int:
     from workers.scheduler import run_due
 
-    with w.db.transaction() as s:
-        s.add(
-            Schedule(
-                configuration_id=cid,
-                interval_seconds=3600.0,
-                method="linear-distance",
-                options_json="{}",
-                source="latest-session",
-                policy=policy,
-                enabled=True,
-                next_run_at=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1),
-            )
-        )
+    w.add_schedule(cid, policy=policy, due=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1))
     (job_id,) = run_due(w.db, CFG)
     return job_id
 
 
 def test_auto_deploy_policy_requests_a_deployment(
-    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+    configured: Configured, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from service.audit.models import AuditEvent
     from service.deployments.models import Deployment
 
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     monkeypatch.delenv("PARCAL_CONTROLLER_URL", raising=False)
     j1 = _scheduled_job(w, cid, "auto-deploy")
     assert execute(w.db, j1, "w", CFG) == "succeeded"  # no controller: approved, not deployed
@@ -390,11 +368,10 @@ def test_auto_deploy_policy_requests_a_deployment(
     assert _alias(w, cid, "deployed") is None  # moved by the gateway worker after the ACK
 
 
-def test_event_stream_is_live_while_the_job_runs(sqlite_world: World) -> None:
+def test_event_stream_is_live_while_the_job_runs(configured: Configured) -> None:
     from service.app import create_app
 
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     job_id = w.create_job(cid, {"test_hooks": {"sleep_per_iteration_s": 0.25}})
     app = create_app(w.settings, database=w.db)
     t = threading.Thread(target=lambda: execute(w.db, job_id, "w", CFG))
@@ -422,28 +399,20 @@ def test_event_stream_is_live_while_the_job_runs(sqlite_world: World) -> None:
 
 
 def test_gateway_schedule_waits_for_its_collection_then_starts_one_job(
-    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+    configured: Configured, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from service.deployments.models import Collection
     from workers.scheduler import run_due
 
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     monkeypatch.setenv("PARCAL_CONTROLLER_URL", "hub://127.0.0.1:9")
-    with w.db.transaction() as s:
-        sch = Schedule(
-            configuration_id=cid,
-            interval_seconds=3600.0,
-            method="linear-distance",
-            options_json=json.dumps({"collection": {"plan": {"n_poses": 5}}}),
-            source="gateway",
-            policy="propose",
-            enabled=True,
-            next_run_at=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1),
-        )
-        s.add(sch)
-        s.flush()
-        sid = sch.id
+    sid = w.add_schedule(
+        cid,
+        source="gateway",
+        policy="propose",
+        options={"collection": {"plan": {"n_poses": 5}}},
+        due=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1),
+    )
     assert run_due(w.db, CFG) == []  # a collection is requested, no job yet
     with w.db.read() as s:
         (run,) = s.scalars(select(ScheduleRun).where(ScheduleRun.schedule_id == sid))
@@ -464,28 +433,14 @@ def test_gateway_schedule_waits_for_its_collection_then_starts_one_job(
 
 
 def test_gateway_schedule_without_controller_records_why(
-    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+    configured: Configured, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from workers.scheduler import run_due
 
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     monkeypatch.delenv("PARCAL_CONTROLLER_URL", raising=False)
     due = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)
-    with w.db.transaction() as s:
-        sch = Schedule(
-            configuration_id=cid,
-            interval_seconds=3600.0,
-            method="linear-distance",
-            options_json="{}",
-            source="gateway",
-            policy="propose",
-            enabled=True,
-            next_run_at=due,
-        )
-        s.add(sch)
-        s.flush()
-        sid = sch.id
+    sid = w.add_schedule(cid, source="gateway", policy="propose", due=due)
     assert run_due(w.db, CFG) == []
     with w.db.read() as s:
         sch2 = s.get(Schedule, sid)
@@ -493,23 +448,21 @@ def test_gateway_schedule_without_controller_records_why(
         assert sch2.next_run_at == due + dt.timedelta(hours=1)  # the next slot is kept
 
 
-def test_reconciler_cancels_a_dead_workers_job_with_a_pending_cancel(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_reconciler_cancels_a_dead_workers_job_with_a_pending_cancel(
+    configured: Configured,
+) -> None:
+    w, cid = configured
     job_id = w.create_job(cid)
     past = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=5)
-    with w.db.transaction() as s:
-        s.execute(
-            update(Job)
-            .where(Job.id == job_id)
-            .values(
-                status="running",
-                attempt=1,
-                lease_owner="dead",
-                lease_expires_at=past,
-                cancel_requested=True,
-            )
-        )
+    _set_job(
+        w,
+        job_id,
+        status="running",
+        attempt=1,
+        lease_owner="dead",
+        lease_expires_at=past,
+        cancel_requested=True,
+    )
     sent: list[int] = []
     reconcile(w.db, CFG, sent.append)
     job = w.job(job_id)
@@ -517,16 +470,12 @@ def test_reconciler_cancels_a_dead_workers_job_with_a_pending_cancel(sqlite_worl
     assert "stopped before finishing" in (job.error_json or "")
 
 
-def test_schedule_rule_and_drift_routes(sqlite_world: World) -> None:
+def test_schedule_rule_and_drift_routes(configured: Configured) -> None:
     from kinematics.examples import thesis_robot
-    from service.app import create_app
     from service.versions.service import create_version
 
-    w = sqlite_world
-    cid = w.add_configuration()
-    app = create_app(w.settings, database=w.db)
-    h = {"Authorization": f"Bearer {ADMIN}"}
-    with TestClient(app) as c:
+    w, cid = configured
+    with _api(w) as (c, h):
         assert c.get(f"/configurations/{cid}/acceptance-rule", headers=h).status_code == 404
         r = c.post(
             f"/configurations/{cid}/schedules",
@@ -571,19 +520,8 @@ HB = WorkerSettings(
 def _children() -> list[int]:
     """Live (non-zombie) child processes of this test process."""
     import os
-    from pathlib import Path
 
-    me, out = os.getpid(), []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                stat = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            fields = stat[stat.rindex(")") + 2 :].split()
-            if fields[0] != "Z" and int(fields[1]) == me:
-                out.append(int(d))
-    return out
+    return [pid for pid, parent, _ in live_processes() if parent == os.getpid()]
 
 
 def _slow_first_step(monkeypatch: pytest.MonkeyPatch, seconds: float) -> None:
@@ -602,20 +540,17 @@ def _slow_first_step(monkeypatch: pytest.MonkeyPatch, seconds: float) -> None:
 
 
 def test_compute_longer_than_the_lease_runs_once_and_succeeds(
-    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+    configured: Configured, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A step before iteration 0 lasting 3 leases: the heartbeat keeps the job; nobody steals it.
 
     Before: the lease was renewed only at iterations, so the reconciler re-queued the
     job, a second worker ran it at the same time and the first one lost it.
     """
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     _slow_first_step(monkeypatch, 3.0)
     job_id = w.create_job(cid)
-    out: list[str] = []
-    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "first", HB)))
-    t.start()
+    t, out = _execute_in_thread(w, job_id, "first", HB)
     w.wait(lambda: w.job(job_id).status == "running", 60, "running")
     others: list[str] = []
     while t.is_alive():  # other workers and their reconcilers, as fast as they like
@@ -630,24 +565,20 @@ def test_compute_longer_than_the_lease_runs_once_and_succeeds(
 
 
 def test_stolen_lease_kills_the_computation_within_a_heartbeat(
-    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+    configured: Configured, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The copy that lost its lease stops at once, even in a step before any iteration."""
     import time
 
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     _slow_first_step(monkeypatch, 600.0)
     job_id = w.create_job(cid)
     before = set(_children())
-    out: list[str] = []
-    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "old", HB)))
-    t.start()
+    t, out = _execute_in_thread(w, job_id, "old", HB)
     w.wait(lambda: w.job(job_id).status == "running", 60, "running")
     time.sleep(0.5)  # a few heartbeats
     assert w.job(job_id).lease_owner == "old"
-    with w.db.transaction() as s:  # another worker took it over
-        s.execute(update(Job).where(Job.id == job_id).values(lease_owner="new", attempt=2))
+    _set_job(w, job_id, lease_owner="new", attempt=2)  # another worker took it over
     t0 = time.monotonic()
     t.join(120)
     took = time.monotonic() - t0
@@ -657,32 +588,36 @@ def test_stolen_lease_kills_the_computation_within_a_heartbeat(
     assert w.versions_of_job(job_id) == 0 and w.job(job_id).lease_owner == "new"
 
 
-def test_cancel_kills_a_computation_between_iterations(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
+def test_cancel_kills_a_computation_between_iterations(configured: Configured) -> None:
+    w, cid = configured
     job_id = w.create_job(cid, {"test_hooks": {"block_before_calibrate_s": 600.0}})
-    out: list[str] = []
-    t = threading.Thread(target=lambda: out.append(execute(w.db, job_id, "w", HB)))
-    t.start()
+    t, out = _execute_in_thread(w, job_id, "w", HB)
     w.wait(lambda: w.job(job_id).status == "running", 60, "running")
-    with w.db.transaction() as s:
-        s.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
+    _set_job(w, job_id, cancel_requested=True)
     t.join(120)
     assert out == ["cancelled"] and w.job(job_id).status == "cancelled"
 
 
-def test_time_limit_kills_a_computation_between_iterations(sqlite_world: World) -> None:
-    w = sqlite_world
-    cid = w.add_configuration()
-    opts = {"time_limit_s": 1.0, "test_hooks": {"block_before_calibrate_s": 600.0}}
-    job_id = w.create_job(cid, opts)
-    assert execute(w.db, job_id, "w", HB) == "failed"
-    err = json.loads(w.job(job_id).error_json or "{}")
-    assert err["title"] == "Time limit exceeded" and "1 s" in err["detail"]
+@pytest.mark.parametrize(
+    ("limit", "hooks", "cfg", "said"),
+    [
+        (0.5, {"sleep_per_iteration_s": 0.3}, CFG, "0.5 s"),  # checked at an iteration
+        (1.0, {"block_before_calibrate_s": 600.0}, HB, "1 s"),  # kills the computation
+    ],
+    ids=["fails-with-reason", "kills-a-computation-between-iterations"],
+)
+def test_time_limit(
+    configured: Configured, limit: float, hooks: dict[str, Any], cfg: WorkerSettings, said: str
+) -> None:
+    w, cid = configured
+    job_id = w.create_job(cid, {"time_limit_s": limit, "test_hooks": hooks})
+    err = _failure(w, job_id, cfg)
+    assert err["title"] == "Time limit exceeded" and said in err["detail"]
+    assert w.versions_of_job(job_id) == 0
 
 
 def test_crashed_computation_fails_the_job_with_a_reason(
-    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+    configured: Configured, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import os
     import signal
@@ -693,16 +628,14 @@ def test_crashed_computation_fails_the_job_with_a_reason(
         os.kill(os.getpid(), signal.SIGKILL)  # e.g. the kernel's OOM killer
 
     monkeypatch.setattr(ex, "_compute", die)
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     job_id = w.create_job(cid)
-    assert execute(w.db, job_id, "w", HB) == "failed"
-    err = json.loads(w.job(job_id).error_json or "{}")
+    err = _failure(w, job_id, HB)
     assert "killed by signal 9" in err["detail"], err
 
 
 def test_computation_runs_at_a_lower_cpu_priority(
-    sqlite_world: World, monkeypatch: pytest.MonkeyPatch
+    configured: Configured, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Cheap API reads and heartbeats come before a long identification on a shared host."""
     import os
@@ -716,11 +649,9 @@ def test_computation_runs_at_a_lower_cpu_priority(
         raise api.CalibrationError(f"nice={os.nice(0)} group={group}")
 
     monkeypatch.setattr(api, "calibrate", report)
-    w = sqlite_world
-    cid = w.add_configuration()
+    w, cid = configured
     job_id = w.create_job(cid)
-    assert execute(w.db, job_id, "w", HB) == "failed"
-    err = json.loads(w.job(job_id).error_json or "{}")
+    err = _failure(w, job_id, HB)
     nice, group = err["detail"].split()
     assert nice == f"nice={min(os.nice(0) + HB.compute_nice, 19)}", err
     if os.path.exists("/proc/self/autogroup"):

@@ -9,7 +9,6 @@ short (1 s) and heartbeats shorter (0.2 s), so nothing here waits long.
 from __future__ import annotations
 
 import datetime as dt
-import subprocess
 import sys
 import time
 
@@ -17,16 +16,11 @@ import pytest
 from sqlalchemy import update
 
 from service.jobs.models import Job
-from tests.workers.conftest import World, celery_sender
+from tests.workers.conftest import World, celery_sender, child_pids
 from workers.reconciler import record_dispatch
 
 pytestmark = pytest.mark.slow
 SHORT = {"PARCAL_LEASE_SECONDS": "1", "PARCAL_HEARTBEAT_SECONDS": "0.2"}
-
-
-def _children(pid: int) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
-    return [int(x) for x in out.stdout.split()]
 
 
 def test_two_embedded_workers_first_step_longer_than_lease_runs_once(sqlite_world: World) -> None:
@@ -63,8 +57,8 @@ def test_embedded_worker_with_a_stolen_lease_stops_its_computation(sqlite_world:
     worker = w.start([sys.executable, "-m", "workers.embedded"], SHORT)
     job_id = w.create_job(cid, {"test_hooks": {"block_before_calibrate_s": 600.0}})
     w.wait(lambda: w.job(job_id).status == "running", 60, "running")
-    w.wait(lambda: bool(_children(worker.pid)), 30, "the computation process")
-    (compute,) = _children(worker.pid)
+    w.wait(lambda: bool(child_pids(worker.pid)), 30, "the computation process")
+    (compute,) = child_pids(worker.pid)
     time.sleep(1.0)  # several heartbeats: the job is still ours
     assert w.job(job_id).status == "running" and w.job(job_id).attempt == 1
     far = dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)
@@ -75,7 +69,7 @@ def test_embedded_worker_with_a_stolen_lease_stops_its_computation(sqlite_world:
             .values(lease_owner="thief", attempt=2, lease_expires_at=far)
         )
     t0 = time.monotonic()
-    w.wait(lambda: compute not in _children(worker.pid), 30, "the computation stopped")
+    w.wait(lambda: compute not in child_pids(worker.pid), 30, "the computation stopped")
     assert time.monotonic() - t0 < 10  # ~ a heartbeat (0.2 s); generous for a loaded host
     assert worker.poll() is None  # the worker itself goes on
     assert w.versions_of_job(job_id) == 0 and w.job(job_id).lease_owner == "thief"

@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from service.jobs.models import JobDispatch, JobProgress
-from tests.workers.conftest import World, celery_sender
+from service.jobs.models import Job, JobDispatch, JobProgress
+from tests.workers.conftest import CELERY, World, celery_sender, child_pids
 from workers.reconciler import record_dispatch
 
 pytestmark = pytest.mark.slow
@@ -39,23 +39,30 @@ def _progress_rows(w: World, job_id: int) -> int:
         return len(list(s.scalars(select(JobProgress.id).where(JobProgress.job_id == job_id))))
 
 
-def _children(pid: int) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
-    return [int(x) for x in out.stdout.split()]
+def _slow_job_underway(w: World, worker: str) -> tuple[int, subprocess.Popen[bytes], int]:
+    """A configuration, a Celery worker named ``worker`` and a slow job two iterations in."""
+    cid = w.add_configuration()
+    proc = w.start_celery(worker)
+    job_id = _submit(w, cid, SLOW)
+    w.wait(lambda: _progress_rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
+    return cid, proc, job_id
+
+
+def _succeeded(w: World, job_id: int) -> Job:
+    """The job once it has ended; it must have succeeded."""
+    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
+    assert job.status == "succeeded", (job.error_json, w.logs())
+    return job
 
 
 def test_sigkill_worker_group_mid_job_completes_exactly_once(redis_world: World) -> None:
     w = redis_world
-    cid = w.add_configuration()
-    first = w.start_celery("a")
-    job_id = _submit(w, cid, SLOW)
-    w.wait(lambda: _progress_rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
+    cid, first, job_id = _slow_job_underway(w, "a")
     w.kill_group(first)  # main process and pool child: SIGKILL
     assert w.job(job_id).status == "running"
     assert w.versions_of_job(job_id) == 0
     w.start_celery("b")
-    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
-    assert job.status == "succeeded", (job.error_json, w.logs())
+    job = _succeeded(w, job_id)
     assert w.versions_of_job(job_id) == 1
     assert job.attempt == 2
     assert w.progress_attempts(job_id) == {1, 2}
@@ -72,16 +79,12 @@ def test_sigkill_pool_child_on_postgresql(pg_redis_world: World) -> None:
 
 
 def _pool_child_case(w: World) -> None:
-    cid = w.add_configuration()
-    main = w.start_celery("c")
-    job_id = _submit(w, cid, SLOW)
-    w.wait(lambda: _progress_rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
-    kids = _children(main.pid)
+    cid, main, job_id = _slow_job_underway(w, "c")
+    kids = child_pids(main.pid)
     assert kids, "prefork pool child not found"
     for k in kids:
         os.kill(k, signal.SIGKILL)  # the main process survives and starts a new child
-    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
-    assert job.status == "succeeded", (job.error_json, w.logs())
+    job = _succeeded(w, job_id)
     assert main.poll() is None
     assert w.versions_of_job(job_id) == 1
     assert job.attempt == 2
@@ -91,15 +94,11 @@ def _pool_child_case(w: World) -> None:
 def test_sigkill_main_process_only_mid_job_completes_exactly_once(redis_world: World) -> None:
     """The orphaned pool child may finish the job or be fenced off: one version either way."""
     w = redis_world
-    cid = w.add_configuration()
-    main = w.start_celery("m")
-    job_id = _submit(w, cid, SLOW)
-    w.wait(lambda: _progress_rows(w, job_id) >= 2, 40, "two iterations of attempt 1")
+    cid, main, job_id = _slow_job_underway(w, "m")
     os.kill(main.pid, signal.SIGKILL)
     main.wait(10)
     w.start_celery("m2")
-    job = w.wait_status(job_id, ("succeeded", "failed"), 60)
-    assert job.status == "succeeded", (job.error_json, w.logs())
+    _succeeded(w, job_id)
     time.sleep(1.0)  # an orphan that lost its lease must not write afterwards
     assert w.versions_of_job(job_id) == 1
     assert w.numbers(cid) == [1]
@@ -233,42 +232,17 @@ def test_fifty_concurrent_jobs_on_postgresql_gapless_numbers(pg_redis_world: Wor
 
 
 def test_two_beats_and_a_worker_run_a_due_schedule_once(redis_world: World) -> None:
-    import datetime as dt
 
-    from service.schedules.models import Schedule, ScheduleRun
+    from service.schedules.models import ScheduleRun
     from service.versions.models import Alias
 
     w = redis_world
     cid = w.add_configuration()
-    with w.db.transaction() as s:
-        sch = Schedule(
-            configuration_id=cid,
-            interval_seconds=3600.0,
-            method="linear-distance",
-            options_json="{}",
-            source="latest-session",
-            policy="auto-approve",
-            enabled=True,
-            next_run_at=dt.datetime.now(dt.UTC),
-        )
-        s.add(sch)
-        s.flush()
-        sid = sch.id
+    sid = w.add_schedule(cid)
     fast = {"PARCAL_SCHEDULE_INTERVAL_SECONDS": "0.3"}
     w.start([str(Path(sys.executable).parent / "parcal"), "beat"], fast)  # the CLI
     w.start(
-        [
-            sys.executable,
-            "-m",
-            "celery",
-            "-A",
-            "workers.app",
-            "beat",
-            "--loglevel",
-            "INFO",
-            "--schedule",
-            str(w.settings.data_dir / "beat-2"),
-        ],
+        [*CELERY, "beat", "--loglevel", "INFO", "--schedule", str(w.settings.data_dir / "beat-2")],
         fast,
     )
     w.start_celery("sched", concurrency=2)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.workers.conftest import World
+from tests.workers.conftest import World, live_processes
 
 pytestmark = pytest.mark.slow
 PARCAL = str(Path(sys.executable).parent / "parcal")
@@ -24,18 +24,7 @@ PARCAL = str(Path(sys.executable).parent / "parcal")
 
 def _group(pgid: int) -> list[int]:
     """Live (non-zombie) processes of process group ``pgid``."""
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{d}/stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2 :].split()
-        if fields[0] != "Z" and int(fields[2]) == pgid:
-            out.append(int(d))
-    return out
+    return [pid for pid, _, group in live_processes() if group == pgid]
 
 
 def _cmdline(pid: int) -> str:
