@@ -192,28 +192,36 @@ with TestClient(app) as c:
     cid = r.json()["configuration"]["id"]
     r = c.post(f"/configurations/{cid}/versions", json={"robot": true_robot}, headers=h)
     assert r.status_code == 201, r.text
-    body = {"version": "v1", "controller": controller}
-    r = c.post(f"/configurations/{cid}/deployments", json=body, headers=h)
-    assert r.status_code == 202, r.text
-    threads_after_post = sorted(t.name for t in threading.enumerate())
-    t_end = time.monotonic() + 180  # a hang guard for a loaded host
-    while (d := c.get(r.headers["location"], headers=h).json())["status"] in ("pending", "pushing"):
-        assert time.monotonic() < t_end, d
-        time.sleep(0.2)
+    r = c.post(f"/configurations/{cid}/versions", json={"robot": robot}, headers=h)
+    assert r.status_code == 201, r.text
+    threads, done = [], []
+    for version in ("v1", "v2"):  # the worker is idle for the second: only a wake starts it
+        body = {"version": version, "controller": controller}
+        r = c.post(f"/configurations/{cid}/deployments", json=body, headers=h)
+        assert r.status_code == 202, r.text
+        threads += [t.name for t in threading.enumerate()]
+        t_end = time.monotonic() + 180  # a hang guard for a loaded host, < the 600 s poll
+        while (d := c.get(r.headers["location"], headers=h).json())["status"] in (
+            "pending", "pushing"
+        ):
+            assert time.monotonic() < t_end, d
+            time.sleep(0.2)
+        done.append(d)
 print(json.dumps({
-    "deployment": d,
+    "deployments": done,
     "transport": "devices.powercube.transport" in sys.modules,
     "devices": sorted(m for m in sys.modules if m.startswith("devices.")),
-    "threads": threads_after_post + sorted(t.name for t in threading.enumerate()),
+    "threads": threads + [t.name for t in threading.enumerate()],
     "worker_pids": app.state.worker_supervisor.pids(),
 }))
 """
 
 
 def test_serve_leaves_a_deployment_to_the_embedded_worker_process(tmp_path: Path) -> None:
-    """``parcal serve``'s hooks without a broker: the API stores the deployment and wakes the
+    """``parcal serve``'s hooks without a broker: the API stores each deployment and wakes the
     worker child, which pushes it. The API process never imports the CAN transport nor
-    starts a deployment thread; the worker polls only every 600 s, so the wake started it."""
+    starts a deployment thread. The worker polls only every 600 s: the second deployment,
+    posted while it is idle, is pushed within the 180 s guard only because of the wake."""
     import json
     import tempfile
 
@@ -233,9 +241,10 @@ def test_serve_leaves_a_deployment_to_the_embedded_worker_process(tmp_path: Path
         args += [json.dumps(thesis_robot_document())]
         args += [json.dumps(thesis_true_robot(thesis_robot()).to_dict()), sim.bus_spec]
         got = run_api_script(_SERVE_DEPLOY_SCRIPT, args, env)
-        dep = got["deployment"]
-        assert dep["status"] == "deployed", dep
-        assert dep["active_hash"] == dep["model_hash"] == sim.active_hash()
+        first, second = got["deployments"]
+        assert first["status"] == second["status"] == "deployed", got["deployments"]
+        assert first["active_hash"] == first["model_hash"] != second["model_hash"]
+        assert second["active_hash"] == second["model_hash"] == sim.active_hash()
     assert len(got["worker_pids"]) == 1
     assert got["transport"] is False, got["devices"]
     assert not [t for t in got["threads"] if "deploy" in t or "lease" in t], got["threads"]
