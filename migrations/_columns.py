@@ -43,6 +43,19 @@ def run_times() -> list[sa.Column[Any]]:
     return [sa.Column("started_at", TS, nullable=True), sa.Column("finished_at", TS, nullable=True)]
 
 
+def texts(*names: str) -> list[sa.Column[Any]]:
+    """Text columns ``names`` (not nullable)."""
+    return [sa.Column(name, sa.Text(), nullable=False) for name in names]
+
+
+def robot_document() -> list[sa.Column[Any]]:
+    """A stored parcal.robot/1 document and its content hash (configurations, versions)."""
+    return [
+        sa.Column("robot_json", sa.Text(), nullable=False),
+        sa.Column("content_hash", sa.String(length=64), nullable=False),
+    ]
+
+
 def floats(*names: str, nullable: bool) -> list[sa.Column[Any]]:
     """Float columns ``names``."""
     return [sa.Column(name, sa.Float(), nullable=nullable) for name in names]
