@@ -60,6 +60,7 @@ class World:
     deployed_version_id: int
     live_job: int
     cancel_job: int
+    server: ConsoleServer
 
 
 def _queued_job(srv: ConsoleServer, config_id: int) -> int:
@@ -101,6 +102,7 @@ def world(console_server: ConsoleServer) -> World:
         version_id,
         _queued_job(console_server, config_id),
         _queued_job(console_server, config_id),
+        console_server,
     )
 
 
@@ -162,13 +164,9 @@ def test_sign_in_with_a_token(
 
 
 def test_fleet_shows_configuration_deployed_version_and_last_calibration(
-    browser: Any,
-    wait: WebDriverWait,
-    console_server: ConsoleServer,
-    world: World,
-    screenshots: Path,
+    browser: Any, wait: WebDriverWait, world: World, screenshots: Path
 ) -> None:
-    browser.get(console_server.url + "/?q=" + world.deployed_robot)
+    browser.get(world.server.url + "/?q=" + world.deployed_robot)
     row = browser.find_element(By.CSS_SELECTOR, "#fleet tbody tr")
     assert row.find_element(By.CSS_SELECTOR, "th").text == world.deployed_robot
     cells = [c.text for c in row.find_elements(By.CSS_SELECTOR, "td")]
@@ -187,7 +185,7 @@ def test_fleet_shows_configuration_deployed_version_and_last_calibration(
     assert [r.find_element(By.CSS_SELECTOR, "th").text for r in rows] == [world.plain_robot]
     assert rows[0].find_elements(By.CSS_SELECTOR, "td")[1].text == "not deployed"
     # and to the deployed version's page through its link
-    browser.get(console_server.url + "/?q=" + world.deployed_robot)
+    browser.get(world.server.url + "/?q=" + world.deployed_robot)
     browser.find_element(By.CSS_SELECTOR, "#fleet td.deployed a").click()
     wait.until(lambda b: _path(b) == f"/console/versions/{world.deployed_version_id}")
     assert _text(browser, "h1").startswith("Model version v1")
@@ -262,19 +260,15 @@ def _play_worker(srv: ConsoleServer, job_id: int, half: threading.Event) -> None
 
 
 def test_a_job_page_follows_the_job_live(
-    browser: Any,
-    wait: WebDriverWait,
-    console_server: ConsoleServer,
-    world: World,
-    screenshots: Path,
+    browser: Any, wait: WebDriverWait, world: World, screenshots: Path
 ) -> None:
-    browser.get(console_server.url + f"/console/jobs/{world.live_job}")
+    browser.get(world.server.url + f"/console/jobs/{world.live_job}")
     assert _text(browser, "#job-status") == "queued"
     assert browser.find_element(By.ID, "cancel-job").is_displayed()
     bar = browser.find_element(By.ID, "job-progress")
     assert bar.get_property("max") == 50 and bar.get_property("value") == 0
     half = threading.Event()
-    worker = threading.Thread(target=_play_worker, args=(console_server, world.live_job, half))
+    worker = threading.Thread(target=_play_worker, args=(world.server, world.live_job, half))
     worker.start()
     try:
         # half-way: the bar, the status and the curve moved without a reload
