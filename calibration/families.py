@@ -36,6 +36,9 @@ from kinematics.se3 import Array
 #: Leg structures by number of actuated joints (upper case: actuated).
 FAMILIES: dict[int, tuple[str, ...]] = {2: ("RrR", "RRr", "PRr", "PrR"), 1: ("rrP", "rPr", "Rrr")}
 
+#: Platform-pose box around the home the drawn robots are checked to reach (mm, rad).
+RANGES = {"position": (40.0, 40.0, 30.0), "rotation": (0.12, 0.12, 0.15)}
+
 #: Actuated joints per leg, by number of legs (six in all).
 ACTUATED: dict[int, tuple[int, ...]] = {
     3: (2, 2, 2),
@@ -98,6 +101,26 @@ def _leg(structure: str, socket: Array, target: Array, rng: np.random.Generator,
     return Leg(dyads=tuple(dyads), leg_end=leg_end, name=name)
 
 
+def held_out_errors(robot: Robot, q_true: Array) -> tuple[float, float]:
+    """How well ``robot`` predicts exact joint readings ``q_true`` (P, n_joints).
+
+    Returns (largest loop-closure error over every leg pair, mm; largest error of
+    the passive joints its numerical FK (section 4.2.1) finds for the actuated
+    values, rad or mm). The FK starts 1e-4 off the true passive values (on their
+    assembly mode, and far enough that Newton's steps, not the start, make the
+    answer); a pose whose FK fails counts as ``inf``.
+    """
+    from calibration import nonlinear as nl
+    from kinematics.fk import forward
+
+    act = robot.actuated_mask
+    r, _ = nl.distance_residuals(robot, nl.layout_for(robot, False).zeros(), q_true)
+    fk = forward(robot, q_true[:, act], q_true[:, ~act] + 1e-4, tol=1e-12)
+    err = np.abs(fk.q[:, ~act] - q_true[:, ~act]).max(axis=1)
+    err[~fk.converged] = np.inf
+    return float(np.abs(r).max()), float(err.max())
+
+
 def random_robot(seed: int, n_legs: int | None = None, max_cond: float = 200.0) -> RandomRobot:
     """A random 6-DOF robot of the families above (seeded), with a closed home.
 
@@ -114,7 +137,7 @@ def random_robot(seed: int, n_legs: int | None = None, max_cond: float = 200.0) 
     -------
     RandomRobot
     """
-    from calibration.simulation import conditioning
+    from calibration.simulation import PoseRanges, box_poses, conditioning
 
     rng = np.random.default_rng([seed, 14])
     N = int(rng.integers(3, 7)) if n_legs is None else int(n_legs)
@@ -150,5 +173,10 @@ def random_robot(seed: int, n_legs: int | None = None, max_cond: float = 200.0) 
         if float(conditioning(robot, q_home[None])[0]) > max_cond:
             continue
         T_home = se3.make_transform(None, np.array([0.0, 0.0, H]))
+        # most of the pose box must be reachable and well conditioned (sessions sample it)
+        _, q, ok = box_poses(robot, (T_home, q_home), PoseRanges(**RANGES), rng, 40)
+        ok[ok] &= conditioning(robot, q[ok]) < 5 * max_cond
+        if ok.mean() < 0.8:
+            continue
         return RandomRobot(robot, (T_home, q_home), structures)
     raise ValueError(f"seed {seed}: no well-conditioned robot in 200 draws")

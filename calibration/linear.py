@@ -730,6 +730,14 @@ def _setup(
         C = gg.scale_constraint(layout.n_params, np.arange(ds.start, ds.stop))
     gauge = gg.Gauge.make(scale, C)
     n_p = int(start.passive_mask.sum())
+    if name == "linear-distance" and start.n_legs > 3:
+        # N ring distances hold three leg ends rigid, not more: the model (and the FK of
+        # its result) leaves the polygon of leg ends free to flex.
+        raise CalibrationError(
+            f"linear-distance identifies the {start.n_legs} ring distances a_i, which do not "
+            f"hold {start.n_legs} leg ends to a rigid platform (only 3); use nonlinear",
+            field="robot",
+        )
     if name == "linear-residue":
         if n_p == 0:
             raise CalibrationError("linear-residue needs passive joints with encoders", "robot")
