@@ -223,11 +223,15 @@ class ThreadRunner:
         self.db = db
         self.gateway_factory = gateway_factory
         self.threads: dict[tuple[str, int], threading.Thread] = {}
+        self._lock = threading.Lock()  # the worker's loop and its sweeper thread both start
 
     def _start(self, what: str, ident: int) -> None:
-        self.threads = {k: t for k, t in self.threads.items() if t.is_alive()}
-        if (what, ident) in self.threads:
-            return
+        with self._lock:
+            self.threads = {k: t for k, t in self.threads.items() if t.is_alive()}
+            if (what, ident) not in self.threads:
+                self._spawn(what, ident)
+
+    def _spawn(self, what: str, ident: int) -> None:
 
         def body() -> None:
             try:

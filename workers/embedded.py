@@ -13,8 +13,9 @@ claims it with the same atomic UPDATE as the Celery task
 advances the oldest runnable workflow by one step
 (:func:`workers.workflow_tasks.advance_workflow`: queued, or its lease
 expired because its worker died), so workflows never run in the API process.
-So are the ``deployments`` and ``collections`` tables: every round the worker
-starts each pending record in a thread of its own
+So are the ``deployments`` and ``collections`` tables: every round, and every
+poll period from a thread of its own while a job computes, the worker starts
+each pending record in a thread of its own
 (:meth:`workers.deploy_tasks.ThreadRunner.sweep`, with the Celery task's
 retries), so the API process never opens a controller bus.
 
@@ -89,6 +90,14 @@ def run(
 
     next_reconcile = 0.0
     gateway = _gateway_runner(db)
+    if gateway is not None:  # also while a job computes: a deployment never waits for one
+        sweeper = threading.Thread(
+            target=_sweep_while_busy,
+            args=(gateway, cfg, stop),
+            name="parcal-gateway-sweep",
+            daemon=True,
+        )
+        sweeper.start()
     while not stop.is_set():
         if parent_pid is not None and os.getppid() != parent_pid:
             log.warning("embedded worker: parent %s is gone, exiting", parent_pid)
@@ -112,6 +121,18 @@ def run(
             log.info("job %s: %s", job_id, outcome)
         except Exception:  # database briefly gone: wait and try again
             log.exception("embedded worker round failed")
+            stop.wait(1.0)
+
+
+def _sweep_while_busy(gateway: Any, cfg: WorkerSettings, stop: threading.Event) -> None:
+    """Start the claimable deployments and collections every poll period, so that they
+    start while the main loop runs a job or a workflow step too (the main loop also sweeps
+    at once when the API wakes it)."""
+    while not stop.wait(cfg.poll_interval_seconds):
+        try:
+            gateway.sweep(cfg)
+        except Exception:  # database briefly gone: wait and try again
+            log.exception("embedded worker: deployment sweep failed")
             stop.wait(1.0)
 
 

@@ -248,3 +248,47 @@ def test_serve_leaves_a_deployment_to_the_embedded_worker_process(tmp_path: Path
     assert len(got["worker_pids"]) == 1
     assert got["transport"] is False, got["devices"]
     assert not [t for t in got["threads"] if "deploy" in t or "lease" in t], got["threads"]
+
+
+def test_embedded_worker_pushes_a_deployment_while_a_job_computes(sqlite_world: World) -> None:
+    """The worker's main loop is inside a long job; its sweeper thread still starts the
+    deployment, which ends deployed before the job does."""
+    import tempfile
+
+    from fastapi.testclient import TestClient
+
+    from clients.api.demo import controller_sim
+    from devices.powercube.sim import thesis_true_robot
+    from kinematics.examples import thesis_robot
+    from service.app import create_app
+    from service.deployments.models import Deployment
+
+    w = sqlite_world
+    cid = w.add_configuration()
+    w.env["PARCAL_DEPLOY_DEADLINE_S"] = "40"  # deployed, not failed, on a loaded host
+    w.start_embedded()
+    job_id = w.create_job(cid, {"test_hooks": {"block_before_calibrate_s": 60}})
+    w.wait(lambda: w.job(job_id).status == "running", 60, "the job running")
+    h = {"Authorization": f"Bearer {ADMIN}"}
+    with tempfile.TemporaryDirectory(prefix="pck-") as d, controller_sim(Path(d) / "c.sock") as sim:
+        app = create_app(w.settings.model_copy(update={"controllers": sim.bus_spec}), database=w.db)
+        with TestClient(app) as c:
+            robot = thesis_true_robot(thesis_robot()).to_dict()
+            r = c.post(f"/configurations/{cid}/versions", json={"robot": robot}, headers=h)
+            assert r.status_code == 201, r.text
+            body = {"version": "v1", "controller": sim.bus_spec}
+            r = c.post(f"/configurations/{cid}/deployments", json=body, headers=h)
+            assert r.status_code == 202, r.text
+            did = r.json()["id"]
+
+        def finished() -> bool:
+            with w.db.read() as s:
+                dep = s.get(Deployment, did)
+                return dep is not None and dep.status not in ("pending", "pushing")
+
+        w.wait(finished, 50, "the deployment pushed while the job blocks")  # < the 60 s block
+        assert w.job(job_id).status == "running"
+        with w.db.read() as s:
+            dep = s.get(Deployment, did)
+            assert dep is not None and dep.status == "deployed", dep and dep.detail
+            assert dep.active_hash == sim.active_hash()
