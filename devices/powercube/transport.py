@@ -101,13 +101,24 @@ def open_bus(spec: str) -> can.BusABC:
 
     - ``hub:///path/to.sock``: a :class:`~devices.powercube.hub.HubBus` on a Unix socket;
     - ``hub://127.0.0.1:PORT``: the same over TCP on the loopback interface;
-    - ``virtual://CHANNEL`` or ``virtual://CHANNEL?bitrate=N``: the in-process virtual bus.
+    - ``virtual://CHANNEL`` or ``virtual://CHANNEL?bitrate=N``: the in-process virtual bus;
+    - ``can://INTERFACE/CHANNEL?bitrate=N&KEY=VALUE...``: any python-can interface
+      (``socketcan``, ``pcan``, ``kvaser``, ``ixxat``, ``vector``, ``slcan``, ``virtual``,
+      ...) through ``can.Bus(interface=INTERFACE, channel=CHANNEL, bitrate=N, KEY=VALUE)``,
+      e.g. ``can://socketcan/can0?bitrate=1000000``, ``can://pcan/PCAN_USBBUS1?bitrate=1000000``,
+      ``can://slcan//dev/ttyACM0?bitrate=1000000`` (integer and decimal values are passed
+      as numbers, ``true`` / ``false`` as booleans).
     """
-    from urllib.parse import parse_qs, urlsplit
+    from urllib.parse import urlsplit
 
     from devices.powercube.hub import HubBus
 
     u = urlsplit(spec)
+    if u.scheme == "can":
+        from devices.powercube.address import parse_can_url
+
+        interface, channel, kwargs = parse_can_url(spec)
+        return can.Bus(interface=interface, channel=channel, **kwargs)
     if u.scheme == "hub":
         if u.netloc and u.port is not None:
             if u.hostname not in ("127.0.0.1", "localhost"):
@@ -116,9 +127,12 @@ def open_bus(spec: str) -> can.BusABC:
         if u.path:
             return HubBus(u.path)
     if u.scheme == "virtual" and u.netloc:
+        from urllib.parse import parse_qs
+
         q = parse_qs(u.query)
         rate = int(q["bitrate"][0]) if "bitrate" in q else None
         return open_virtual_bus(u.netloc, rate)
     raise ValueError(
-        f"bus: {spec!r} is not hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL[?bitrate=N]"
+        f"bus: {spec!r} is not hub:///PATH, hub://127.0.0.1:PORT, "
+        "virtual://CHANNEL[?bitrate=N] or can://INTERFACE/CHANNEL[?bitrate=N]"
     )

@@ -245,7 +245,10 @@ class _Gateway(Protocol):  # the part of devices.powercube.gateway.Gateway used 
 
 
 # ------------------------------------------------------------------ controller address
-_ADDRESS_FORMS = "hub:///PATH, hub://127.0.0.1:PORT or virtual://CHANNEL[?bitrate=N]"
+_ADDRESS_FORMS = (
+    "hub:///PATH, hub://127.0.0.1:PORT, virtual://CHANNEL[?bitrate=N] "
+    "or can://INTERFACE/CHANNEL[?bitrate=N]"
+)
 #: Any API user error about a controller connection says only this (details: server log).
 UNREACHABLE = "controller unreachable"
 
@@ -303,6 +306,14 @@ def normalize_controller(value: str) -> str | None:
             return None
         return "hub://" + posixpath.normpath(path)
     if u.scheme == "virtual" and u.netloc and not u.path and not u.fragment:
+        return value
+    if u.scheme == "can":
+        from devices.powercube.address import parse_can_url
+
+        try:
+            parse_can_url(value)
+        except ValueError:
+            return None
         return value
     return None
 
