@@ -610,18 +610,12 @@ def _gauss_newton(
     assert J is not None
     cost = 0.5 * float(np.sum(r**2))
     nfev, status, message = 1, 0, f"max_iterations ({opt['max_iterations']}) reached"
-    sv = np.ones(1)
+    sv: Array = np.ones(1)
     moving = False
     it = 0
     for it in range(int(opt["max_iterations"])):
         report(progress, history, ProgressEvent(METHOD, start_iteration + it, METRIC, _mean(r)))
-        if moving:  # the basis at this iterate (phase 2)
-            R = np.linalg.qr(J, mode="r") if J.shape[0] > J.shape[1] else J
-            Bx = np.linalg.svd(R, full_matrices=True)[2][:k].T
-            if scale:
-                Bx, _ = _without_scale(robot, Bx, k, x)
-        else:
-            Bx = B
+        Bx = _basis_at(robot, J, x, k, scale) if moving else B
         dz, *_, sv = np.linalg.lstsq(J @ Bx, -r.ravel(), rcond=opt["rank_tol"])
         xn, cn, tries = _line_search(robot, q, x, Bx @ dz, cost)
         nfev += tries
@@ -651,19 +645,18 @@ def _gauss_newton(
         r, _ = distance_residuals(robot, x, q)
         cost = 0.5 * float(np.sum(r**2))
     report(progress, history, ProgressEvent(METHOD, start_iteration + it + 1, METRIC, _mean(r)))
-    return _Solution(
-        x=x,
-        z=x - x0,
-        residuals=r,
-        nfev=nfev,
-        njev=it + 1,
-        status=status,
-        message=message,
-        cost=cost,
-        singular_values=s,
-        rank=rank,
-        condition=float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf"),
-    )
+    cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
+    return _Solution(x, x - x0, r, nfev, it + 1, status, message, cost, s, rank, cond)
+
+
+def _basis_at(robot: Robot, J: Array, x: Array, k: int, scale: bool) -> Array:
+    """The first ``k`` right singular vectors of ``J`` (the observable directions at
+    ``x``), without the scale direction when ``scale``."""
+    R = np.linalg.qr(J, mode="r") if J.shape[0] > J.shape[1] else J
+    B = np.linalg.svd(R, full_matrices=True)[2][:k].T
+    if scale:
+        B, _ = _without_scale(robot, B, k, x)
+    return B
 
 
 def _line_search(
