@@ -616,7 +616,8 @@ def _gauss_newton(
     for it in range(int(opt["max_iterations"])):
         report(progress, history, ProgressEvent(METHOD, start_iteration + it, METRIC, _mean(r)))
         Bx = _basis_at(robot, J, x, k, scale) if moving else B
-        dz, *_, sv = np.linalg.lstsq(J @ Bx, -r.ravel(), rcond=opt["rank_tol"])
+        dz, _, _, sv_k = np.linalg.lstsq(J @ Bx, -r.ravel(), rcond=opt["rank_tol"])
+        sv = np.asarray(sv_k, dtype=float)
         xn, cn, tries = _line_search(robot, q, x, Bx @ dz, cost)
         nfev += tries
         done = xn is None or (
