@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import pytest
-
 from tests.service.conftest import Backend
 
 PUBLIC = ("/health", "/health/live", "/health/ready")
@@ -72,18 +70,6 @@ def test_which_database_errors_count_as_a_lost_connection() -> None:
 
 
 # ------------------------------------------------------------------ typed bodies
-#: Operations of the domains whose typed boundary is still being written (issue 12,
-#: item 6): their bare bodies are checked by test_pending_bodies_are_typed (xfail) until
-#: they land. Remove entries as they do. (The immutable versions answer 409 only: their
-#: "200" has no schema.)
-PENDING: frozenset[str] = frozenset(
-    {
-        "DELETE /versions/{version_id}",
-        "PATCH /versions/{version_id}",
-        "PUT /versions/{version_id}",
-    }
-)
-
 _MARKERS = ("x-parcal-document", "x-parcal-free-form")
 
 
@@ -156,17 +142,9 @@ def test_every_body_lists_its_fields(sqlite_backend: Backend) -> None:
     """Every JSON request body and success response of every route has its fields in the
     OpenAPI document (no bare ``object``, no untyped value), exchange documents aside."""
     spec = sqlite_backend.client.get("/openapi.json").json()
-    untyped = _untyped_bodies(spec)
-    bad = {op: parts for op, parts in untyped.items() if op not in PENDING}
+    bad = _untyped_bodies(spec)
     assert not bad, "\n".join(f"{op}: {parts}" for op, parts in sorted(bad.items()))
     assert len(spec["paths"]) > 40
-
-
-@pytest.mark.xfail(reason="the typed bodies of these domains are being written", strict=False)
-def test_pending_bodies_are_typed(sqlite_backend: Backend) -> None:
-    spec = sqlite_backend.client.get("/openapi.json").json()
-    untyped = _untyped_bodies(spec)
-    assert not {op: untyped[op] for op in PENDING if op in untyped}
 
 
 def test_the_body_check_finds_bare_objects() -> None:
