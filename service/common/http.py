@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Protocol, TypeVar
 
 from fastapi import Depends, Header, Query, Request
+from sqlalchemy import ColumnElement, select
+from sqlalchemy import inspect as sa_inspect
 from sqlalchemy.orm import Session
 from starlette.responses import Response
 
@@ -38,6 +40,7 @@ __all__ = [
     "get_page",
     "get_session",
     "get_settings",
+    "keyset_page",
     "page_of",
     "page_response",
     "request_id",
@@ -87,6 +90,14 @@ def get_or_404(
     if row is None:
         raise not_found(what, ident)
     return row
+
+
+def keyset_page(
+    db: Session, model: type[M], after: int, limit: int, *where: ColumnElement[bool]
+) -> list[M]:
+    """At most ``limit`` rows of ``model`` with an id above ``after`` (and ``where``), by id."""
+    pk = sa_inspect(model).primary_key[0]
+    return list(db.scalars(select(model).where(pk > after, *where).order_by(pk).limit(limit)))
 
 
 @dataclass(frozen=True)

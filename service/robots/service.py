@@ -19,7 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from kinematics.robot import ROBOT_FORMAT, Robot
-from service.common.http import check_etag, etag, get_or_404
+from service.common.http import check_etag, etag, get_or_404, keyset_page
 from service.common.jsonutil import canonical_hash, dumps
 from service.db import utcnow
 from service.problems import Problem, conflict, invalid
@@ -59,8 +59,7 @@ def get_robot(db: Session, robot_id: int, *, for_update: bool = False) -> RobotR
 
 
 def list_robots(db: Session, after: int, limit: int) -> list[RobotRecord]:
-    q = select(RobotRecord).where(RobotRecord.id > after).order_by(RobotRecord.id).limit(limit)
-    return list(db.scalars(q))
+    return keyset_page(db, RobotRecord, after, limit)
 
 
 def update_robot(
@@ -177,13 +176,7 @@ def get_configuration(db: Session, config_id: int, *, for_update: bool = False) 
 
 
 def list_configurations(db: Session, robot_id: int, after: int, limit: int) -> list[Configuration]:
-    q = (
-        select(Configuration)
-        .where(Configuration.robot_id == robot_id, Configuration.id > after)
-        .order_by(Configuration.id)
-        .limit(limit)
-    )
-    return list(db.scalars(q))
+    return keyset_page(db, Configuration, after, limit, Configuration.robot_id == robot_id)
 
 
 #: The tables whose rows refer to a configuration (``configuration_id``), by the name the

@@ -19,14 +19,13 @@ import json
 import math
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from calibration.session import SESSION_FORMAT
 from calibration.session import Session as MeasSession
 from kinematics.robot import Robot
 from service.auth.service import Principal
-from service.common.http import get_or_404
+from service.common.http import get_or_404, keyset_page
 from service.common.jsonutil import canonical_hash, dumps
 from service.problems import Problem, invalid
 from service.robots.models import Configuration, RobotRecord
@@ -188,10 +187,8 @@ def get_session(db: Session, session_id: int) -> MeasurementSession:
 def list_sessions(
     db: Session, config_id: int | None, after: int, limit: int
 ) -> list[MeasurementSession]:
-    q = select(MeasurementSession).where(MeasurementSession.id > after)
-    if config_id is not None:
-        q = q.where(MeasurementSession.configuration_id == config_id)
-    return list(db.scalars(q.order_by(MeasurementSession.id).limit(limit)))
+    where = [] if config_id is None else [MeasurementSession.configuration_id == config_id]
+    return keyset_page(db, MeasurementSession, after, limit, *where)
 
 
 def immutable() -> Problem:
