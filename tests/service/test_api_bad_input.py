@@ -186,3 +186,43 @@ def test_version_import_validated(backend: Backend) -> None:
     r = op.post(f"/configurations/{cid}/versions", json={"robot": short})
     assert r.status_code == 422
     assert op.get(f"/configurations/{cid}/versions").json()["items"] == []
+
+
+def test_model_errors_name_the_field_as_the_hand_written_checks_did(
+    sqlite_backend: Backend,
+) -> None:
+    """The one validation handler: no ``body.`` prefix, list indices in brackets, the
+    union's labels (which shape of body) left out, readable reasons, every error listed."""
+    op = sqlite_backend.as_("operator")
+    rid, cid = make_robot(op)
+
+    def errors(r: Any) -> list[dict[str, str]]:
+        body = _problem(r, 422)
+        assert body["type"].endswith("/invalid-input")
+        return list(body["errors"])
+
+    assert errors(op.post("/robots", json={})) == [{"field": "name", "reason": "required"}]
+    assert errors(op.post("/robots", json={"name": "x", "colour": "red", "description": 3})) == [
+        {"field": "description", "reason": "must be a string"},
+        {"field": "colour", "reason": "unknown field"},
+    ]
+    assert errors(op.post("/robots", json=[1])) == [
+        {"field": "body", "reason": "must be a JSON object"}
+    ]
+    assert errors(op.patch(f"/robots/{rid}", json={"name": ""})) == [
+        {"field": "name", "reason": "must not be empty"}
+    ]
+    r = op.post(f"/configurations/{cid}/fk", json={"joint_values": [[[0.0, "a", 0.5]]]})
+    assert errors(r) == [{"field": "joint_values[0][0][1]", "reason": "must be a number"}]
+    r = op.post(f"/configurations/{cid}/fk", json={"joint_values": [[[0.0]]], "mode": "x"})
+    assert errors(r) == [{"field": "mode", "reason": "must be 'numerical' or 'sensor'"}]
+    r = op.post(f"/configurations/{cid}/workspace.png", json={"n_samples": 10})
+    assert errors(r) == [{"field": "n_samples", "reason": "must be at least 100"}]
+    r = op.post(f"/configurations/{cid}/sessions", json={"sessions": [5, {"session": {}, "x": 1}]})
+    assert errors(r) == [
+        {"field": "sessions[0]", "reason": "must be a JSON object"},
+        {"field": "sessions[1].x", "reason": "unknown field"},
+    ]
+    r = op.post("/robots/0/configurations", json={"label": 5})
+    assert {"field": "path.robot_id", "reason": "must be at least 1"} in errors(r)
+    assert op.get(f"/configurations/{cid}/sessions").json()["items"] == []
