@@ -22,7 +22,7 @@ from starlette.responses import Response
 
 from service.auth.service import Principal
 from service.common.examples import ex
-from service.common.http import page_response
+from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
 from service.common.routing import StrictRoute
@@ -228,8 +228,7 @@ def list_deployments(
         configuration_id=configuration_id,
         status=status,
     )
-    items = [dsvc.deployment_view(d) for d in rows]
-    return page_response(request, items, page, rows[-1].id if rows else None)
+    return page_of(request, page, rows, dsvc.deployment_view)
 
 
 @router.post(
@@ -307,8 +306,7 @@ def list_collections(
     configuration_id: QueryId = None,
 ) -> Response:
     rows = dsvc.list_collections(db, page.after, page.limit, configuration_id)
-    items = [dsvc.collection_view(c) for c in rows]
-    return page_response(request, items, page, rows[-1].id if rows else None)
+    return page_of(request, page, rows, dsvc.collection_view)
 
 
 __all__ = ["COLLECTION_STATES", "router"]

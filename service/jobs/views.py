@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Query, Request
 from starlette.responses import Response
 
-from service.common.http import page_response
+from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
 from service.common.routing import StrictRoute
@@ -87,9 +87,7 @@ def list_jobs(
     if status is not None and status not in JOB_STATUSES:
         raise invalid("query.status", f"must be one of {', '.join(JOB_STATUSES)}")
     rows = svc.list_jobs(db, page.after, page.limit, status, configuration_id)
-    return page_response(
-        request, [svc.job_view(db, j) for j in rows], page, rows[-1].id if rows else None
-    )
+    return page_of(request, page, rows, lambda j: svc.job_view(db, j))
 
 
 @router.get(
@@ -111,9 +109,7 @@ def get_progress(
 ) -> Response:
     svc.get_job(db, job_id)
     rows = svc.progress_rows(db, job_id, page.after, page.limit)
-    return page_response(
-        request, [svc.progress_view(p) for p in rows], page, rows[-1].id if rows else None
-    )
+    return page_of(request, page, rows, svc.progress_view)
 
 
 @router.post(

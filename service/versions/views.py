@@ -17,7 +17,7 @@ from starlette.responses import Response
 
 from service.auth.service import Principal
 from service.common.examples import ex, robot_doc
-from service.common.http import IfMatch, page_response
+from service.common.http import IfMatch, page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, json_response
 from service.common.routing import StrictRoute
@@ -119,8 +119,7 @@ def list_versions(
 ) -> Response:
     get_configuration(db, config_id)
     rows = svc.list_versions(db, config_id, page.after, page.limit)
-    items = [json.loads(svc.version_json(db, v, full=False)) for v in rows]
-    return page_response(request, items, page, rows[-1].id if rows else None)
+    return page_of(request, page, rows, lambda v: json.loads(svc.version_json(db, v, full=False)))
 
 
 @router.get(

@@ -20,7 +20,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, FastAPI, Request
 from starlette.responses import Response
 
-from service.common.http import page_response
+from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
 from service.common.routing import StrictRoute
@@ -124,9 +124,7 @@ def start(
 @router.get("/workflows", summary="List workflows", response_model=PageOut[sch.WorkflowOut])
 def list_workflows(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
     rows = svc.list_workflows(db, page.after, page.limit)
-    return page_response(
-        request, [svc.view(db, w) for w in rows], page, rows[-1].id if rows else None
-    )
+    return page_of(request, page, rows, lambda w: svc.view(db, w))
 
 
 @router.get(
