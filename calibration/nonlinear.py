@@ -559,6 +559,19 @@ def _observable_start(
     return B, s, rank
 
 
+@dataclass
+class _Progress:
+    """Reports the iterations of one solve (numbered on from ``start``)."""
+
+    history: list[ProgressEvent]
+    callback: ProgressCallback | None
+    start: int = 0
+
+    def __call__(self, it: int, r: Array) -> None:
+        event = ProgressEvent(METHOD, self.start + it, METRIC, _mean(r))
+        report(self.callback, self.history, event)
+
+
 def _solve(
     robot: Robot,
     q: Array,
@@ -569,19 +582,12 @@ def _solve(
     start_iteration: int = 0,
 ) -> _Solution:
     """Identify from ``x0``: Gauss-Newton (plain loss) or scipy's ``trf`` (robust loss)."""
-    if opt["loss"] == "linear":
-        return _gauss_newton(robot, q, x0, opt, history, progress, start_iteration)
-    return _solve_pass(robot, q, x0, opt, history, progress, start_iteration)
+    solver = _gauss_newton if opt["loss"] == "linear" else _trf
+    return solver(robot, q, x0, opt, _Progress(history, progress, start_iteration))
 
 
 def _gauss_newton(
-    robot: Robot,
-    q: Array,
-    x0: Array,
-    opt: dict[str, Any],
-    history: list[ProgressEvent],
-    progress: ProgressCallback | None,
-    start_iteration: int = 0,
+    robot: Robot, q: Array, x0: Array, opt: dict[str, Any], tell: _Progress
 ) -> _Solution:
     """Gauss-Newton with minimum-norm steps on the observable directions at each iterate.
 
@@ -614,7 +620,7 @@ def _gauss_newton(
     moving = False
     it = 0
     for it in range(int(opt["max_iterations"])):
-        report(progress, history, ProgressEvent(METHOD, start_iteration + it, METRIC, _mean(r)))
+        tell(it, r)
         Bx = _basis_at(robot, J, x, k, scale) if moving else B
         dz, _, _, sv_k = np.linalg.lstsq(J @ Bx, -r.ravel(), rcond=opt["rank_tol"])
         sv = np.asarray(sv_k, dtype=float)
@@ -645,7 +651,7 @@ def _gauss_newton(
         x = fix_scale(robot, x, known)
         r, _ = distance_residuals(robot, x, q)
         cost = 0.5 * float(np.sum(r**2))
-    report(progress, history, ProgressEvent(METHOD, start_iteration + it + 1, METRIC, _mean(r)))
+    tell(it + 1, r)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
     return _Solution(x, x - x0, r, nfev, it + 1, status, message, cost, s, rank, cond)
 
@@ -683,19 +689,11 @@ def _mean(r: Array) -> float:
     return float(np.mean(np.abs(r)))
 
 
-def _solve_pass(
-    robot: Robot,
-    q: Array,
-    x0: Array,
-    opt: dict[str, Any],
-    history: list[ProgressEvent],
-    progress: ProgressCallback | None,
-    start_iteration: int = 0,
-) -> _Solution:
+def _trf(robot: Robot, q: Array, x0: Array, opt: dict[str, Any], tell: _Progress) -> _Solution:
     """scipy's ``trf`` on the observable directions at ``x0`` (robust losses)."""
     B, s, rank = _observable_start(robot, q, x0, opt)
     cache: dict[str, Any] = {}
-    it = [start_iteration]
+    it = [0]
 
     def fun(z: Array) -> Array:
         x = x0 + B @ z
@@ -710,11 +708,7 @@ def _solve_pass(
             fun(z)
         J = cache["J"]
         # least_squares evaluates the Jacobian once per iteration: report there.
-        report(
-            progress,
-            history,
-            ProgressEvent(METHOD, it[0], METRIC, float(np.mean(np.abs(cache["r"])))),
-        )
+        tell(it[0], cache["r"])
         it[0] += 1
         return np.asarray(J @ B)
 
