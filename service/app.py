@@ -49,6 +49,20 @@ class SchemaMissing(RuntimeError):
     """The database has no parcal schema: run ``parcal db upgrade`` first."""
 
 
+#: The OpenAPI document's tags, in the order the document lists them.
+OPENAPI_TAGS: list[dict[str, Any]] = [
+    {"name": "robots", "description": "Robots and configurations (assemblies)"},
+    {"name": "sessions", "description": "Measurement sessions (immutable)"},
+    {"name": "jobs", "description": "Calibration jobs"},
+    {"name": "versions", "description": "Model registry: versions, aliases, tags"},
+    {"name": "deployments", "description": "Deployments to controllers, collections"},
+    {"name": "kinematics", "description": "FK, IK and workspace on a model"},
+    {"name": "tokens", "description": "API tokens (admin)"},
+    {"name": "audit", "description": "Audit trail"},
+    {"name": "operations", "description": "Health, readiness, metrics"},
+]
+
+
 def create_app(
     settings: Settings | None = None,
     *,
@@ -83,17 +97,7 @@ def create_app(
         description=DESCRIPTION,
         docs_url=None,  # /docs and /redoc: the console's routes, from vendored assets
         redoc_url=None,
-        openapi_tags=[
-            {"name": "robots", "description": "Robots and configurations (assemblies)"},
-            {"name": "sessions", "description": "Measurement sessions (immutable)"},
-            {"name": "jobs", "description": "Calibration jobs"},
-            {"name": "versions", "description": "Model registry: versions, aliases, tags"},
-            {"name": "deployments", "description": "Deployments to controllers, collections"},
-            {"name": "kinematics", "description": "FK, IK and workspace on a model"},
-            {"name": "tokens", "description": "API tokens (admin)"},
-            {"name": "audit", "description": "Audit trail"},
-            {"name": "operations", "description": "Health, readiness, metrics"},
-        ],
+        openapi_tags=OPENAPI_TAGS,
     )
     app.state.settings = settings
     app.state.db = db

@@ -7,9 +7,8 @@ longer than :data:`LIMIT` lines in :data:`PACKAGES`; allowed ones carry their
 reason after the row. Exits 1 when one is not in :data:`ALLOWED`, 0 otherwise.
 
 Why: a function that long does several things; naming its steps as functions
-says what it does. The few exceptions are numerical kernels that read best as
-one sequence of equations (the reason says which) and, until their owners
-split them, functions marked ``TODO(issue 12)``.
+says what it does. The only exceptions are numerical kernels that read best as
+one sequence of equations (the reason says which).
 """
 
 from __future__ import annotations
@@ -23,7 +22,6 @@ from pathlib import Path
 LIMIT = 80
 PACKAGES = ("kinematics", "calibration", "devices", "service", "workers", "clients")
 
-OWNED_ELSEWHERE = "TODO(issue 12): owned elsewhere, to be split into named steps"
 
 # "path::qualified name" -> why it may stay longer than LIMIT lines.
 ALLOWED: dict[str, str] = {
@@ -34,9 +32,6 @@ ALLOWED: dict[str, str] = {
     "calibration/linear.py::predict_passive": "numerical kernel: one batched Gauss-Newton "
     "loop (eq. 5.40) whose per-pose bookkeeping (converged, stalled, Jacobians kept from the "
     "last evaluation) is shared by every step of the iteration",
-    # TODO(issue 12): owned elsewhere (other engineers' files; their owners split them)
-    "devices/powercube/gateway.py::Gateway._push": OWNED_ELSEWHERE,
-    "service/app.py::create_app": OWNED_ELSEWHERE,
 }
 
 

@@ -775,11 +775,7 @@ class Gateway:
         push_until: float,
     ) -> PushOutcome:
         res = PushOutcome("failed", 0, None, None, mhash.hex(), transfer_id)
-        if self._p_frame >= 0.99 and self._try_loss > 0.1:
-            # no chunk round yet, but the requests before were lost: a 1 KiB chunk (150
-            # frames) would not get through; start small and let _adapt find the size
-            first = 32 if self._try_loss > 0.4 else 64
-            self.chunk_size = min(self.chunk_size, max(self.min_chunk, first))
+        self._first_chunk_size()
         begin = ap.BEGIN.pack(transfer_id, len(blob), mhash) + ap.text(version)
         last_problem = "no reply"
 
@@ -841,12 +837,22 @@ class Gateway:
                     last_problem = f"NACK {code.name}: {detail}"
                     break
                 return finish("rejected", detail, None, code.name)
-        # No verified answer: the ACK may have been lost after activation (the time after
-        # push_until is kept for this query).
         head = (
             f"not verified after {res.attempts} attempts in {time.monotonic() - t0:.2f} s "
             f"(last: {last_problem})"
         )
+        return self._unverified(head, mhash, finish)
+
+    def _first_chunk_size(self) -> None:
+        """Before the first chunk round of a link whose requests were lost: start small
+        (a 1 KiB chunk is 150 frames and would not get through); _adapt finds the size."""
+        if self._p_frame >= 0.99 and self._try_loss > 0.1:
+            first = 32 if self._try_loss > 0.4 else 64
+            self.chunk_size = min(self.chunk_size, max(self.min_chunk, first))
+
+    def _unverified(self, head: str, mhash: bytes, finish: Any) -> PushOutcome:
+        """No verified answer in time: the ACK may have been lost after the activation
+        (the time after ``push_until`` is kept for this QUERY_ACTIVE)."""
         try:
             active = self.query_active()
         except GatewayError as exc:
