@@ -49,6 +49,7 @@ the relaxation, greedy and exchange algorithms are the textbook ones
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -97,6 +98,9 @@ __all__ = [
 ]
 
 Criterion = Literal["D", "A", "I"]
+
+#: ``(stage, done, total)``: how far :func:`candidates` / :func:`plan` are (for a progress bar).
+PlanProgress = Callable[[str, int, int], None]
 
 
 #: Candidate box around home: twice the scenario box (position mm, rotation vector rad).
@@ -162,6 +166,7 @@ def candidates(
     n_reference: int = 200,
     reference_ranges: PoseRanges | None = None,
     max_rounds: int = 64,
+    progress: PlanProgress | None = None,
 ) -> Candidates:
     """``n`` reachable, well-conditioned candidate poses (seeded) of the nominal ``robot``.
 
@@ -173,7 +178,8 @@ def candidates(
     boundary) is dropped, since its errors are not known yet. ``n_reference``
     reference poses are sampled in ``reference_ranges`` (default the scenario
     box, :class:`calibration.simulation.PoseRanges`) by
-    :func:`calibration.simulation.sample_poses`.
+    :func:`calibration.simulation.sample_poses`. ``progress`` is called with
+    ``("candidates", found, n)`` after every batch.
 
     Raises
     ------
@@ -208,6 +214,8 @@ def candidates(
         qs.append(q[~flag])
         conds.append(pj.condition[~flag])
         have += int((~flag).sum())
+        if progress is not None:
+            progress("candidates", min(have, int(n)), int(n))
         if have >= n:
             break
     T, q, cond = np.concatenate(Ts), np.concatenate(qs), np.concatenate(conds)
@@ -509,6 +517,28 @@ def predicted_rms(
     return float(np.sqrt(np.trace(W @ np.linalg.inv(Mx))))
 
 
+def _greedy(
+    M0: Array,
+    info: Array,
+    Jr: Array,
+    k: int,
+    criterion: Criterion,
+    W: Array | None,
+    tell: PlanProgress,
+) -> list[int]:
+    """Greedy forward selection of ``k`` candidates from the information ``M0``."""
+    chosen: list[int] = []
+    Mx = M0.copy()
+    for _ in range(k):
+        g = _gains(np.asarray(np.linalg.inv(Mx), dtype=float), Jr, criterion, W)
+        g[chosen] = -np.inf
+        j = int(np.argmax(g))
+        chosen.append(j)
+        Mx = Mx + info[j]
+        tell("greedy", len(chosen), k)
+    return chosen
+
+
 def plan(
     robot: Robot,
     cands: Candidates,
@@ -518,12 +548,15 @@ def plan(
     options: dict[str, Any] | None = None,
     max_passes: int = 10,
     prior_q: Array | None = None,
+    progress: PlanProgress | None = None,
 ) -> Plan:
     """Choose ``k`` of the candidates optimising the criterion (relaxation + greedy + exchange).
 
     ``prior_q`` (P0, n_joints): closed configurations of self-calibration poses
     taken in any case (encoder readings only, no CMM); their information is
     added before the choice, so the CMM poses go where the encoders see least.
+    ``progress`` is called with ``(stage, done, total)``: ``("information", 0, 1)``,
+    ``("greedy", i, k)`` per pick, ``("relaxation", 1, 1)``, ``("exchange", s, 2)`` per start.
 
     Raises
     ------
@@ -538,34 +571,28 @@ def plan(
     if int(k) != k or not 1 <= k <= M:
         raise ValueError(f"poses: {k!r} must be an integer in [1, {M}] (the candidates)")
     k = int(k)
+    tell: PlanProgress = progress or (lambda stage, done, total: None)
     with single_threaded_blas():
+        tell("information", 0, 1)
         Jr, info, Wref, prior, _ = design_matrices(robot, cands, options, prior_q)
         W = Wref if criterion == "I" else None
         r = Jr.shape[-1]
         # regularisation for the first picks, far below the information of one pose
         eps = 1e-9 * float(np.trace(info.sum(axis=0))) / r
         M0 = eps * np.eye(r) + prior
-        starts: list[list[int]] = []
-        # start 1: greedy forward selection
-        chosen: list[int] = []
-        Mx = M0.copy()
-        for _ in range(k):
-            g = _gains(np.linalg.inv(Mx), Jr, criterion, W)
-            g[chosen] = -np.inf
-            j = int(np.argmax(g))
-            chosen.append(j)
-            Mx = Mx + info[j]
-        starts.append(chosen)
+        starts = [_greedy(M0, info, Jr, k, criterion, W, tell)]  # start 1
         # start 2: the k largest weights of the continuous optimum
         w, bound, _ = relaxation(info, k, criterion, W, prior)
+        tell("relaxation", 1, 1)
         starts.append([int(i) for i in np.argsort(-w, kind="stable")[:k]])
         # exchange on the unregularised information once a design minus one pose has
         # full rank: eps can dominate the weakest direction of k poses and mislead D
         M1 = prior if (k - 1) * Jr.shape[1] >= r else M0
         best: tuple[float, list[int], Array, int] | None = None
-        for st in starts:
+        for n_start, st in enumerate(starts, 1):
             Ms = M1 + info[st].sum(axis=0)
             ch, Ms, sw = _exchange(st, Ms, info, Jr, criterion, W, max_passes)
+            tell("exchange", n_start, len(starts))
             sc = _score(Ms, criterion, W)
             if best is None or sc > best[0]:
                 best = (sc, ch, Ms, sw)

@@ -24,6 +24,9 @@ and exit code 2.
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -114,8 +117,9 @@ def plan(
         fail(f"--max-condition: {max_condition} must be a number >= 1")
     robot = load_robot_file(robot_path)
     try:
-        c = make_candidates(robot, candidates, seed, max_condition=max_condition)
-        p = make_plan(robot, c, poses, criterion=crit)  # type: ignore[arg-type]
+        with _plan_progress() as tell:
+            c = make_candidates(robot, candidates, seed, max_condition=max_condition, progress=tell)
+            p = make_plan(robot, c, poses, criterion=crit, progress=tell)  # type: ignore[arg-type]
     except ValueError as exc:
         fail(f"{robot_path}: {exc}")
     doc = p.to_document(robot)
@@ -129,6 +133,24 @@ def plan(
         f"predicted RMS tool error {p.predicted_rms_mm:.3g} mm; "
         f"O1 {ob['o1']:.4g}, condition {ob['condition']:.4g}; wrote {out}"
     )
+
+
+@contextmanager
+def _plan_progress() -> Iterator[Callable[[str, int, int], None]]:
+    """A progress bar on stderr, one row per stage of the planning (candidates, plan)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn("{task.description:<11}"), BarColumn(), MofNCompleteColumn())
+    with Progress(*columns, TimeElapsedColumn(), console=Console(file=sys.stderr)) as bar:
+        tasks: dict[str, Any] = {}
+
+        def tell(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        yield tell
 
 
 def uncertainty(

@@ -269,3 +269,24 @@ def test_bad_input() -> None:
             ranges=sim.PoseRanges((5000.0, 5000.0, 5000.0), (0.1, 0.1, 0.1)),
             max_rounds=2,
         )
+
+
+def test_candidates_and_plan_report_their_progress() -> None:
+    """``parcal plan``'s progress bar: every stage reported, counts rising to their totals."""
+    nom = thesis_robot()
+    seen: list[tuple[str, int, int]] = []
+
+    def tell(stage: str, done: int, total: int) -> None:
+        seen.append((stage, done, total))
+
+    c = pl.candidates(nom, 30, 5, n_reference=20, margin_models=2, progress=tell)
+    p = pl.plan(nom, c, 6, progress=tell)
+    assert p.indices.shape == (6,)
+    found = [(d, t) for s, d, t in seen if s == "candidates"]
+    assert seen[0][0] == "candidates" and found[-1] == (30, 30)
+    for stage in ("information", "greedy", "relaxation", "exchange"):
+        rows = [(d, t) for s, d, t in seen if s == stage]
+        assert rows, stage
+        assert [d for d, _ in rows] == sorted(d for d, _ in rows)  # never goes back
+        assert rows[-1][0] == rows[-1][1] or stage == "information"
+    assert [d for s, d, _ in seen if s == "greedy"] == list(range(1, 7))

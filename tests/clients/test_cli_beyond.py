@@ -85,6 +85,8 @@ def test_plan(files: dict[str, Path], criterion: str | None) -> None:
     assert len(doc["joint_values"]) == 12 and doc["plan"]["criterion"] == want
     assert 0 < doc["plan"]["predicted_rms_mm"] < 5.0
     assert "predicted RMS tool error" in r.output
+    for stage in ("candidates", "greedy", "exchange"):  # the progress bar (stderr)
+        assert stage in r.output, r.output
 
 
 def test_plan_bad_criterion(files: dict[str, Path]) -> None:
