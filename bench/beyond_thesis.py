@@ -565,7 +565,10 @@ def render(
         "`calibration.identifiability.for_sessions`, `calibration.planning.candidates / plan "
         "/ session_at`, `calibration.uncertainty.covariance / tool_prediction / "
         "distance_prediction / monte_carlo`, `kinematics.singularity.platform_jacobian / "
-        "flag_poses / condition_map / render_png`.",
+        "flag_poses / condition_map / render_png`. `parcal plan` shows a progress bar on "
+        "stderr (candidates found, then the greedy picks, the relaxation and the exchange "
+        "passes); `planning.candidates` and `planning.plan` take the same `progress` "
+        "callback, `(stage, done, total)`.",
         "",
         "## 1. Integrated calibration",
         "",
