@@ -6,8 +6,9 @@ fails: docs/chaos.md finding 4). :func:`pose_shortfall` makes the same count the
 way, from the model alone, so ``POST /jobs`` and ``POST /workflows/reconfigure``
 refuse such a request at once, with the calibration code's own words:
 
-* ``nonlinear`` (:func:`calibration.nonlinear._solve`): ``P`` poses give ``P`` x (leg
-  pairs) distance equations for ``n_params - expected_gauge_dim`` observable parameters;
+* ``nonlinear`` (:func:`calibration.nonlinear.observable_count`): ``P`` poses give ``P`` x
+  (leg pairs) distance equations for ``n_params - expected_gauge_dim`` observable
+  parameters (fewer with ``options.distances = "nominal"``);
 * ``linear-distance`` / ``linear-residue`` (:func:`calibration.linear._setup`): ``P`` x
   rows equations (legs, or passive joints) for the free parameters of the gauge;
 * ``end-effector``: ``options.min_poses`` (default 3).
@@ -28,10 +29,8 @@ def minimum_poses(robot: Robot, method: str, options: dict[str, Any] | None = No
     """The fewest poses ``method`` accepts on ``robot`` (None: not known in advance)."""
     options = options or {}
     if method == "nonlinear":
-        from calibration.nonlinear import expected_gauge_dim, layout_for, leg_pairs
-
-        expected = layout_for(robot).n_params - expected_gauge_dim(robot)
-        return max(1, math.ceil(expected / len(leg_pairs(robot)[0])))
+        expected, per_pose = _nonlinear_counts(robot, options)
+        return max(1, math.ceil(expected / per_pose))
     if method in ("linear-distance", "linear-residue"):
         rows, n_free = _linear_counts(robot, method, options)
         return None if rows <= 0 else max(1, math.ceil(n_free / rows))
@@ -39,6 +38,14 @@ def minimum_poses(robot: Robot, method: str, options: dict[str, Any] | None = No
         v = options.get("min_poses", 3)
         return v if isinstance(v, int) and not isinstance(v, bool) and v > 0 else None
     return None
+
+
+def _nonlinear_counts(robot: Robot, options: dict[str, Any]) -> tuple[int, int]:
+    """(observable parameters, distance equations per pose) as the nonlinear model counts
+    them: with the leg-end distances identified unless ``options.distances`` is nominal."""
+    from calibration.nonlinear import observable_count
+
+    return observable_count(robot, options.get("distances") != "nominal")
 
 
 def _linear_counts(robot: Robot, method: str, options: dict[str, Any]) -> tuple[int, int]:
@@ -74,10 +81,7 @@ def pose_shortfall(
     if need is None or n_poses >= need:
         return None
     if method == "nonlinear":
-        from calibration.nonlinear import expected_gauge_dim, layout_for, leg_pairs
-
-        per_pose = len(leg_pairs(robot)[0])
-        expected = layout_for(robot).n_params - expected_gauge_dim(robot)
+        expected, per_pose = _nonlinear_counts(robot, options or {})
         return (
             f"{n_poses} poses give {n_poses * per_pose} distance equations for {expected} "
             f"observable parameters; at least {need} poses are needed (30 or more recommended)"

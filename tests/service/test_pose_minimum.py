@@ -31,6 +31,8 @@ def test_the_count_agrees_with_the_calibration_code(method: str) -> None:
 def test_thesis_robot_nonlinear_needs_14_poses() -> None:
     # docs/chaos.md finding 4; 41 observable parameters with the leg-end distances identified
     assert minimum_poses(thesis_robot(), "nonlinear") == 14
+    # the model of eq. 5.11 (nominal distances): 39 observable parameters, 13 poses
+    assert minimum_poses(thesis_robot(), "nonlinear", {"distances": "nominal"}) == 13
 
 
 def _upload(op: object, cid: int, n: int, seed: int = 0) -> int:
