@@ -121,6 +121,22 @@ def held_out_errors(robot: Robot, q_true: Array) -> tuple[float, float]:
     return float(np.abs(r).max()), float(err.max())
 
 
+def tool_errors(robot: Robot, true: Robot, q_true: Array, T_base_platform_true: Array) -> float:
+    """Largest error (mm) of the tool position ``robot`` predicts for exact readings
+    ``q_true`` (P, n_joints) against ``true``'s (platform poses ``T_base_platform_true``):
+    numerical FK of the actuated values, then ``T_world_base T_base_platform T_platform_tool``;
+    ``inf`` where the FK fails."""
+    from kinematics.fk import forward
+
+    act = robot.actuated_mask
+    fk = forward(robot, q_true[:, act], q_true[:, ~act] + 1e-4, tol=1e-12)
+    T = robot.T_world_base @ fk.T_base_platform @ robot.T_platform_tool
+    Tt = true.T_world_base @ T_base_platform_true @ true.T_platform_tool
+    err = np.linalg.norm(T[:, :3, 3] - Tt[:, :3, 3], axis=1)
+    err[~fk.converged | ~np.isfinite(err)] = np.inf
+    return float(err.max())
+
+
 def random_robot(seed: int, n_legs: int | None = None, max_cond: float = 200.0) -> RandomRobot:
     """A random 6-DOF robot of the families above (seeded), with a closed home.
 

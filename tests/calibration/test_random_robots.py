@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from calibration import families
+from calibration import nonlinear as nl
 from calibration.api import CalibrationError, calibrate
-from calibration.families import held_out_errors, random_robot
+from calibration.families import held_out_errors, random_robot, tool_errors
 from calibration.session import Session
 from calibration.simulation import PoseRanges, make_true_robot, random_true_errors, simulate_session
 from kinematics.robot import Robot
@@ -29,6 +30,17 @@ RANGES = PoseRanges(**families.RANGES)
 FAST = (2, 11, 18)  # a 6-leg robot, 3 prismatic-revolute legs, 3 revolute legs
 GAUGE_REFUSED = (27,)
 SEEDS = [s if s in FAST else pytest.param(s, marks=pytest.mark.extended) for s in range(30)]
+
+
+@cache
+def _tool_sessions(seed: int) -> tuple[Session, Session]:
+    """Ideal end-effector sessions (tool poses) for calibration and held out."""
+    _, true, _, _ = _case(seed)
+    rr = random_robot(seed)
+    kw = {"home": rr.home, "ranges": RANGES, "max_cond": 1000.0, "kind": "end-effector"}
+    ee = simulate_session(true, 30, seed + 500, **kw)  # type: ignore[arg-type]
+    val = simulate_session(true, 20, seed + 1500, **kw)  # type: ignore[arg-type]
+    return ee, val
 
 
 @cache
@@ -93,3 +105,37 @@ def test_linear_models_are_exact_or_say_why_not(seed: int, method: str) -> None:
         # robots with prismatic legs (1 of 7); the nonlinear model is exact on all.
         pytest.xfail(f"{method}: held-out {closure:.1e} mm, {passive:.1e} (known defect)")
     assert closure <= 1e-9 and passive <= 1e-9, (closure, passive)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_self_then_end_effector_calibration_is_exact(seed: int) -> None:
+    """nonlinear, then end-effector on its result: the tool predicted exactly on held-out
+    poses. Joint angles cannot see a uniform scale of an all-revolute robot: there the user
+    gives one known length (a leg-end distance), as a real cell would measure it."""
+    nom, true, cal, _ = _case(seed)
+    ee, val = _tool_sessions(seed)
+    opts: dict[str, object] = {}
+    if nl.has_scale_gauge(nom):
+        opts = {"known_length": {"legs": [1, 2], "mm": float(true.distances[0])}}
+    if seed in GAUGE_REFUSED:
+        opts["max_rotation_rad"] = 3.0  # see test_nonlinear_is_exact_on_every_robot
+    self_cal = calibrate(nom, [cal], "nonlinear", opts)
+    res = calibrate(self_cal.robot, [ee], "end-effector")
+    err = tool_errors(res.robot, true, val.meta["q_true"], val.meta["T_base_platform_true"])
+    assert err <= 1e-8, err
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_integrated_calibration_is_exact_or_says_why_not(seed: int) -> None:
+    nom, true, cal, _ = _case(seed)
+    ee, val = _tool_sessions(seed)
+    try:
+        res = calibrate(nom, [cal, ee], "integrated")
+    except CalibrationError as exc:
+        assert exc.field and exc.reason  # refused, naming the field and the reason
+        pytest.xfail(f"integrated refuses: {exc}")  # known: issue 14 stays open
+    err = tool_errors(res.robot, true, val.meta["q_true"], val.meta["T_base_platform_true"])
+    if not err <= 1e-8:
+        # Known defect (issue 14 stays open): integrated can stop ("stalled") with a
+        # model whose FK fails on held-out poses, without refusing.
+        pytest.xfail(f"integrated: held-out tool error {err:.1e} mm, {res.diagnostics['status']}")
