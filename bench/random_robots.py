@@ -5,7 +5,9 @@ Run: ``.venv/bin/python -m bench.random_robots [--robots 30]``. For every robot 
 prismatic actuators, random dimensions), random errors of Tables 6.1-6.2's
 magnitudes on every parameter (platform points independent), 60 ideal calibration
 poses and 20 held-out ones: the held-out loop-closure error (mm) and passive-joint
-error (rad / mm) of each method's result, or its refusal, and its time. Prints a
+error (rad / mm) of each method's result, or its refusal, and its time; with 30 ideal
+end-effector poses (tool poses) more, the held-out tool-position error (mm) of nonlinear
+then end-effector calibration and of integrated calibration. Prints a
 Markdown table and the counts (docs/beyond-thesis.md keeps a run).
 """
 
@@ -13,15 +15,40 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 from calibration import families
 from calibration.api import CalibrationError, calibrate
-from calibration.families import held_out_errors, random_robot
+from calibration.families import held_out_errors, random_robot, tool_errors
+from calibration.nonlinear import has_scale_gauge
 from calibration.simulation import PoseRanges, make_true_robot, random_true_errors, simulate_session
 
 METHODS = ("nonlinear", "linear-distance", "linear-residue")
 RANGES = PoseRanges(**families.RANGES)
 EXACT = 1e-9
+
+
+TOOL_METHODS = ("nonlinear+end-effector", "integrated")
+
+
+def _tool(m: str, nom: Any, true: Any, cal: Any, ee: Any, val: Any) -> str:
+    """Held-out tool error of ``m`` ("exact" <= 1e-8 mm), or its refusal."""
+    t0 = time.perf_counter()
+    try:
+        if m == "integrated":
+            robot = calibrate(nom, [cal, ee], m).robot
+        else:  # a known length where the angles cannot see the scale (all-revolute)
+            opts: dict[str, Any] = {"max_rotation_rad": 3.0}
+            if has_scale_gauge(nom):
+                opts["known_length"] = {"legs": [1, 2], "mm": float(true.distances[0])}
+            robot = calibrate(
+                calibrate(nom, [cal], "nonlinear", opts).robot, [ee], "end-effector"
+            ).robot
+    except CalibrationError as exc:
+        return f"refused ({exc.field}: {str(exc.reason)[:48]}...)"
+    err = tool_errors(robot, true, val.meta["q_true"], val.meta["T_base_platform_true"])
+    tag = "exact" if err <= 1e-8 else "NOT exact"
+    return f"{tag} {err:.0e} mm ({time.perf_counter() - t0:.1f} s)"
 
 
 def one(seed: int) -> tuple[str, dict[str, str]]:
@@ -31,7 +58,10 @@ def one(seed: int) -> tuple[str, dict[str, str]]:
     true = make_true_robot(nom, random_true_errors(nom, seed, common_platform_shift=False))
     cal = simulate_session(true, 60, seed, home=rr.home, ranges=RANGES, max_cond=1000.0)
     val = simulate_session(true, 20, seed + 1000, home=rr.home, ranges=RANGES, max_cond=1000.0)
-    out: dict[str, str] = {}
+    kw: dict[str, Any] = {"home": rr.home, "ranges": RANGES, "max_cond": 1000.0}
+    ee = simulate_session(true, 30, seed + 500, kind="end-effector", **kw)
+    tool_val = simulate_session(true, 20, seed + 1500, kind="end-effector", **kw)
+    out: dict[str, str] = {m: _tool(m, nom, true, cal, ee, tool_val) for m in TOOL_METHODS}
     for m in METHODS:
         t0 = time.perf_counter()
         try:
@@ -50,15 +80,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--robots", type=int, default=30)
     n = ap.parse_args().robots
-    print("| seed / robot | " + " | ".join(METHODS) + " |")
-    print("|---|" + "---|" * len(METHODS))
-    counts = {m: {"exact": 0, "refused": 0, "NOT": 0} for m in METHODS}
+    cols = (*METHODS, *TOOL_METHODS)
+    print("| seed / robot | " + " | ".join(cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    counts = {m: {"exact": 0, "refused": 0, "NOT": 0} for m in cols}
     for seed in range(n):
         name, out = one(seed)
-        print(f"| {name} | " + " | ".join(out[m] for m in METHODS) + " |", flush=True)
-        for m in METHODS:
+        print(f"| {name} | " + " | ".join(out[m] for m in cols) + " |", flush=True)
+        for m in cols:
             counts[m][out[m].split()[0]] += 1
-    for m in METHODS:
+    for m in cols:
         c = counts[m]
         print(f"{m}: {c['exact']} exact, {c['refused']} refused, {c['NOT']} not exact of {n}")
 
