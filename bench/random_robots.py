@@ -17,14 +17,11 @@ import argparse
 import time
 from typing import Any
 
-from calibration import families
 from calibration.api import CalibrationError, calibrate
-from calibration.families import held_out_errors, random_robot, tool_errors
+from calibration.families import held_out_errors, ideal_case, tool_errors
 from calibration.nonlinear import has_scale_gauge
-from calibration.simulation import PoseRanges, make_true_robot, random_true_errors, simulate_session
 
 METHODS = ("nonlinear", "linear-distance", "linear-residue")
-RANGES = PoseRanges(**families.RANGES)
 EXACT = 1e-9
 
 
@@ -53,14 +50,10 @@ def _tool(m: str, nom: Any, true: Any, cal: Any, ee: Any, val: Any) -> str:
 
 def one(seed: int) -> tuple[str, dict[str, str]]:
     """The robot's name and, per method, ``"exact"``, the errors, or ``"refused: ..."``."""
-    rr = random_robot(seed)
-    nom = rr.robot
-    true = make_true_robot(nom, random_true_errors(nom, seed, common_platform_shift=False))
-    cal = simulate_session(true, 60, seed, home=rr.home, ranges=RANGES, max_cond=1000.0)
-    val = simulate_session(true, 20, seed + 1000, home=rr.home, ranges=RANGES, max_cond=1000.0)
-    kw: dict[str, Any] = {"home": rr.home, "ranges": RANGES, "max_cond": 1000.0}
-    ee = simulate_session(true, 30, seed + 500, kind="end-effector", **kw)
-    tool_val = simulate_session(true, 20, seed + 1500, kind="end-effector", **kw)
+    c = ideal_case(seed)
+    nom, true, cal, val, ee, tool_val = (
+        c.nominal, c.true, c.calibration, c.validation, c.end_effector, c.tool_validation
+    )  # fmt: skip
     out: dict[str, str] = {m: _tool(m, nom, true, cal, ee, tool_val) for m in TOOL_METHODS}
     for m in METHODS:
         t0 = time.perf_counter()

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.session import Session
 from kinematics import se3
 from kinematics.modules import six_dof_problems
 from kinematics.robot import Dyad, Leg, Robot
@@ -99,6 +100,55 @@ def _leg(structure: str, socket: Array, target: Array, rng: np.random.Generator,
         F_prev = F
     leg_end = se3.transform_points(se3.inv(F_prev), target)
     return Leg(dyads=tuple(dyads), leg_end=leg_end, name=name)
+
+
+@dataclass(frozen=True)
+class IdealCase:
+    """A drawn robot with errors and its ideal sessions (the random-robot study's case)."""
+
+    nominal: Robot
+    true: Robot
+    calibration: Session  # 60 self-calibration poses
+    validation: Session  # 20 held-out self-calibration poses
+    end_effector: Session  # 30 tool poses
+    tool_validation: Session  # 20 held-out tool poses
+
+
+def ideal_case(seed: int) -> IdealCase:
+    """:func:`random_robot` ``seed`` with random errors of Tables 6.1-6.2's magnitudes on
+    every parameter (platform points independent), and its noise-free sessions in the
+    :data:`RANGES` box around its home (seeds ``seed``, +1000, +500, +1500)."""
+    from calibration.simulation import (
+        PoseRanges,
+        make_true_robot,
+        random_true_errors,
+        simulate_session,
+    )
+
+    rr = random_robot(seed)
+    nom = rr.robot
+    true = make_true_robot(nom, random_true_errors(nom, seed, common_platform_shift=False))
+    box = PoseRanges(**RANGES)
+
+    def session(n: int, s: int, kind: str = "self-calibration") -> Session:
+        return simulate_session(
+            true,
+            n,
+            s,
+            home=rr.home,
+            ranges=box,
+            max_cond=1000.0,
+            kind=kind,  # type: ignore[arg-type]
+        )
+
+    return IdealCase(
+        nom,
+        true,
+        session(60, seed),
+        session(20, seed + 1000),
+        session(30, seed + 500, "end-effector"),
+        session(20, seed + 1500, "end-effector"),
+    )
 
 
 def held_out_errors(robot: Robot, q_true: Array) -> tuple[float, float]:

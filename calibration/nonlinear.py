@@ -470,7 +470,6 @@ def fix_scale(robot: Robot, x: Array, known: tuple[int, int, float] | None) -> A
 @dataclass
 class _Solution:
     x: Array
-    z: Array
     residuals: Array  # (P, K)
     nfev: int
     njev: int
@@ -653,7 +652,7 @@ def _gauss_newton(
         cost = 0.5 * float(np.sum(r**2))
     tell(it + 1, r)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
-    return _Solution(x, x - x0, r, nfev, it + 1, status, message, cost, s, rank, cond)
+    return _Solution(x, r, nfev, it + 1, status, message, cost, s, rank, cond)
 
 
 def _basis_at(robot: Robot, J: Array, x: Array, k: int, scale: bool) -> Array:
@@ -732,7 +731,6 @@ def _trf(robot: Robot, q: Array, x0: Array, opt: dict[str, Any], tell: _Progress
     sv = np.linalg.svd(res.jac, compute_uv=False) if np.all(np.isfinite(res.jac)) else s
     return _Solution(
         x=x,
-        z=res.x,
         residuals=r,
         nfev=int(res.nfev),
         njev=int(res.njev or 0),

@@ -393,14 +393,14 @@ def test_refuses_diverged_and_collapsed_solutions() -> None:
     # shrink the 260 mm link of leg 2 (dyad 3 offset) to 5 mm, within the translation limit
     x[lay.dyad_slice(1, 2)] = [-255.0, 0, 0, 0, 0, 0]
     r, _ = nl.distance_residuals(nom, x, cal.q)
-    sol = nl._Solution(x, x, r, 1, 1, 1, "", 0.0, np.ones(1), 39, 1.0)
+    sol = nl._Solution(x, r, 1, 1, 1, "", 0.0, np.ones(1), 39, 1.0)
     with pytest.raises(CalibrationError, match="shrinks the link of dyad 3 of leg 2"):
         nl._check_solution(nom, sol, {**opt, "max_translation_mm": 1000.0})
     with pytest.raises(CalibrationError, match="diverged"):
         nl._check_solution(nom, sol, opt)
     x2 = np.zeros(63)
     x2[lay.dyad_slice(2, 0)] = [0, 0, 0, 0.0, 0.9, 0.0]
-    sol2 = nl._Solution(x2, x2, r, 1, 1, 1, "", 0.0, np.ones(1), 39, 1.0)
+    sol2 = nl._Solution(x2, r, 1, 1, 1, "", 0.0, np.ones(1), 39, 1.0)
     with pytest.raises(CalibrationError, match=r"rotated by 0\.9 rad"):
         nl._check_solution(nom, sol2, opt)
 

@@ -18,40 +18,29 @@ from functools import cache
 import numpy as np
 import pytest
 
-from calibration import families
 from calibration import nonlinear as nl
 from calibration.api import CalibrationError, calibrate
-from calibration.families import held_out_errors, random_robot, tool_errors
+from calibration.families import held_out_errors, ideal_case, tool_errors
 from calibration.session import Session
-from calibration.simulation import PoseRanges, make_true_robot, random_true_errors, simulate_session
 from kinematics.robot import Robot
 
-RANGES = PoseRanges(**families.RANGES)
 FAST = (2, 11, 18)  # a 6-leg robot, 3 prismatic-revolute legs, 3 revolute legs
 GAUGE_REFUSED = (27,)
 SEEDS = [s if s in FAST else pytest.param(s, marks=pytest.mark.extended) for s in range(30)]
 
 
-@cache
+_ideal = cache(ideal_case)  # one simulation per robot for all the tests
+
+
+def _case(seed: int) -> tuple[Robot, Robot, Session, Session]:
+    c = _ideal(seed)
+    return c.nominal, c.true, c.calibration, c.validation
+
+
 def _tool_sessions(seed: int) -> tuple[Session, Session]:
     """Ideal end-effector sessions (tool poses) for calibration and held out."""
-    _, true, _, _ = _case(seed)
-    rr = random_robot(seed)
-    kw = {"home": rr.home, "ranges": RANGES, "max_cond": 1000.0, "kind": "end-effector"}
-    ee = simulate_session(true, 30, seed + 500, **kw)  # type: ignore[arg-type]
-    val = simulate_session(true, 20, seed + 1500, **kw)  # type: ignore[arg-type]
-    return ee, val
-
-
-@cache
-def _case(seed: int) -> tuple[Robot, Robot, Session, Session]:
-    rr = random_robot(seed)
-    nom = rr.robot
-    true = make_true_robot(nom, random_true_errors(nom, seed, common_platform_shift=False))
-    kw = {"home": rr.home, "ranges": RANGES, "max_cond": 1000.0}
-    cal = simulate_session(true, 60, seed, **kw)  # type: ignore[arg-type]
-    val = simulate_session(true, 20, seed + 1000, **kw)  # type: ignore[arg-type]
-    return nom, true, cal, val
+    c = _ideal(seed)
+    return c.end_effector, c.tool_validation
 
 
 def _errors(robot: Robot, val: Session) -> tuple[float, float]:
