@@ -19,6 +19,8 @@ from service.auth.views import router as auth_router
 from service.common.examples import RESPONSE_EXAMPLES, STATUS_EXAMPLES
 from service.common.schemas import openapi_components
 from service.compute.views import router as compute_router
+from service.console.ops_pages import router as console_ops_router
+from service.console.robot_pages import router as console_robot_router
 from service.console.views import mount_static as mount_console_static
 from service.console.views import router as console_router
 from service.db import Database
@@ -126,6 +128,8 @@ def create_app(
 
     app.include_router(workflows_router)
     app.include_router(console_router)  # the operator console at / and the API docs
+    app.include_router(console_robot_router)  # robots, configurations, sessions
+    app.include_router(console_ops_router)  # versions, deployments, workflows, schedules
     mount_console_static(app)
     app.add_middleware(
         RequestMiddleware,

@@ -25,6 +25,7 @@ _GROUPS = (
     "clients.api.worker_cmds",  # worker, beat (and the serve hooks)
     "clients.api.remote",  # commands that talk to the REST API
     "clients.api.device_cmds",  # controller-sim
+    "clients.api.tracker_cmds",  # tracker import (measured tool poses)
 )
 
 
