@@ -20,11 +20,12 @@ from service.auth.schemas import AuditEventOut, TokenCreate, TokenCreated, Token
 from service.auth.service import create_token, revoke_token, token_view
 from service.common.http import DbSession, Pagination, RequestId, page_of
 from service.common.jsonutil import json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut
 from service.common.types import Text, check_id
 
 router = APIRouter(tags=["tokens"], route_class=StrictRoute)
+api = Routes(router)
 audit_router = APIRouter(tags=["audit"], route_class=StrictRoute)
 
 #: A canonical positive integer id: no sign, no leading zero, no spaces or decimals
@@ -35,12 +36,12 @@ TokenId = Annotated[
 ]
 
 
-@router.get("/tokens/me", summary="The calling token", response_model=TokenMe)
+@api.get("/tokens/me", TokenMe, "The calling token")
 def me(who: Viewer) -> dict[str, Any]:
     return {"id": who.token_id, "name": who.name, "role": who.role.name}
 
 
-@router.get("/tokens", summary="List tokens (admin)", response_model=PageOut[TokenOut])
+@api.get("/tokens", PageOut[TokenOut], "List tokens (admin)")
 def list_tokens(db: DbSession, who: Admin, request: Request, page: Pagination) -> Response:
     rows = list(
         db.scalars(
@@ -50,11 +51,8 @@ def list_tokens(db: DbSession, who: Admin, request: Request, page: Pagination) -
     return page_of(request, page, rows, token_view)
 
 
-@router.post(
-    "/tokens",
-    status_code=201,
-    summary="Create a token (admin); the secret is shown once",
-    response_model=TokenCreated,
+@api.post(
+    "/tokens", TokenCreated, "Create a token (admin); the secret is shown once", status_code=201
 )
 def post_token(
     db: DbSession,
@@ -73,11 +71,11 @@ def post_token(
     )
 
 
-@router.delete(
+@api.delete(
     "/tokens/{token_id}",
+    None,
+    "Revoke a token (admin); the last active admin token cannot be revoked (409)",
     status_code=204,
-    summary="Revoke a token (admin); the last active admin token cannot be revoked (409)",
-    response_model=None,
     response_class=Response,
 )
 def delete_token(

@@ -90,3 +90,42 @@ def refuse_changes(router: APIRouter, path: str, what: str, summary: str) -> Cal
         return endpoint
 
     return register
+
+
+class Routes:
+    """The route decorators of a domain router, with the response model and summary first.
+
+    ``@api.get(path, Model, "summary", **kw)`` registers the same route as
+    ``@router.get(path, response_model=Model, summary="summary", **kw)``. Every API route
+    declares both (the OpenAPI document lists every body's fields and says what each
+    operation does: tests/service/test_openapi_codes.py), so they are not optional.
+    """
+
+    def __init__(self, router: APIRouter) -> None:
+        self.router = router
+
+    def _route(self, verb: str, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        decorator: Callable[[E], E] = getattr(self.router, verb)(
+            path, response_model=model, summary=summary, **kw
+        )
+        return decorator
+
+    def get(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        """``router.get`` (see the class docstring)."""
+        return self._route("get", path, model, summary, **kw)
+
+    def post(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        """``router.post`` (see the class docstring)."""
+        return self._route("post", path, model, summary, **kw)
+
+    def put(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        """``router.put`` (see the class docstring)."""
+        return self._route("put", path, model, summary, **kw)
+
+    def patch(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        """``router.patch`` (see the class docstring)."""
+        return self._route("patch", path, model, summary, **kw)
+
+    def delete(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        """``router.delete`` (see the class docstring)."""
+        return self._route("delete", path, model, summary, **kw)

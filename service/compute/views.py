@@ -28,7 +28,7 @@ from starlette.responses import Response
 from kinematics.robot import Robot
 from service.common.examples import ex
 from service.common.jsonutil import json_response, nan_to_none
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.types import PathId
 from service.compute.pool import (
     ComputeCrashed,
@@ -68,6 +68,7 @@ async def _prewarm(app: Any) -> AsyncIterator[None]:
 
 
 router = APIRouter(tags=["kinematics"], route_class=StrictRoute, lifespan=_prewarm)
+api = Routes(router)
 
 
 def _robot_json(db: Any, target: str, ident: int) -> str:
@@ -226,11 +227,11 @@ BUSY: dict[int | str, dict[str, Any]] = {
 for target in ("configurations", "versions"):
 
     def _make(target: str = target) -> None:
-        @router.post(
+        @api.post(
             f"/{target}/{{ident}}/fk",
-            summary=f"Forward kinematics on a {target[:-1]} (bounded batch)",
+            FkOut,
+            f"Forward kinematics on a {target[:-1]} (bounded batch)",
             name=f"fk_{target}",
-            response_model=FkOut,
             responses=BUSY,
         )
         def post_fk(
@@ -244,11 +245,11 @@ for target in ("configurations", "versions"):
             args = (doc, body.model_dump(), settings.max_kinematics_poses)
             return json_response(_compute(request, "fk", *args))
 
-        @router.post(
+        @api.post(
             f"/{target}/{{ident}}/ik",
-            summary=f"Inverse kinematics on a {target[:-1]}: every branch (bounded batch)",
+            IkOut,
+            f"Inverse kinematics on a {target[:-1]}: every branch (bounded batch)",
             name=f"ik_{target}",
-            response_model=IkOut,
             responses=BUSY,
         )
         def post_ik(
@@ -262,12 +263,12 @@ for target in ("configurations", "versions"):
             args = (doc, body.model_dump(), settings.max_kinematics_poses)
             return json_response(_compute(request, "ik", *args))
 
-        @router.post(
+        @api.post(
             f"/{target}/{{ident}}/workspace.png",
-            summary=f"Picture of the positioning workspace of a {target[:-1]}",
+            None,
+            f"Picture of the positioning workspace of a {target[:-1]}",
             name=f"workspace_{target}",
             response_class=Response,
-            response_model=None,
             responses={200: {"content": {"image/png": {"schema": {"type": "string"}}}}, **BUSY},
         )
         def post_workspace(

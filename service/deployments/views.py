@@ -25,7 +25,7 @@ from service.common.examples import ex
 from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut
 from service.common.types import PathId, QueryId, Text
 from service.deployments import schemas as sch
@@ -47,6 +47,7 @@ from service.settings import Settings
 from service.versions import service as vsvc
 
 router = APIRouter(tags=["deployments"], route_class=StrictRoute)
+api = Routes(router)
 log = logging.getLogger("parcal.deployments")
 
 
@@ -197,17 +198,15 @@ def post_deployment(
     return _deployed(st, idem, d)
 
 
-@router.get(
-    "/deployments/{deployment_id}", summary="A deployment", response_model=sch.DeploymentOut
-)
+@api.get("/deployments/{deployment_id}", sch.DeploymentOut, "A deployment")
 def get_deployment(deployment_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(dsvc.deployment_view(dsvc.get_deployment(db, deployment_id)))
 
 
-@router.get(
+@api.get(
     "/deployments",
-    summary="Deployments, newest last (filter by version, configuration, status)",
-    response_model=PageOut[sch.DeploymentOut],
+    PageOut[sch.DeploymentOut],
+    "Deployments, newest last (filter by version, configuration, status)",
 )
 def list_deployments(
     db: DbSession,
@@ -231,11 +230,11 @@ def list_deployments(
     return page_of(request, page, rows, dsvc.deployment_view)
 
 
-@router.post(
+@api.post(
     "/configurations/{config_id}/collections",
+    sch.CollectionOut,
+    "Measure a session through the gateway: explicit poses or N planned poses (operator)",
     status_code=202,
-    summary="Measure a session through the gateway: explicit poses or N planned poses (operator)",
-    response_model=sch.CollectionOut,
     responses={202: {"description": "recorded; a worker drives the robot (status at Location)"}},
 )
 def post_collection(
@@ -277,10 +276,8 @@ def post_collection(
     return json_response(out, 202, headers={"Location": location})
 
 
-@router.get(
-    "/collections/{collection_id}",
-    summary="A collection job (session_id once done)",
-    response_model=sch.CollectionOut,
+@api.get(
+    "/collections/{collection_id}", sch.CollectionOut, "A collection job (session_id once done)"
 )
 def get_collection(
     collection_id: PathId,
@@ -293,11 +290,7 @@ def get_collection(
     )
 
 
-@router.get(
-    "/collections",
-    summary="Collection jobs, newest last",
-    response_model=PageOut[sch.CollectionOut],
-)
+@api.get("/collections", PageOut[sch.CollectionOut], "Collection jobs, newest last")
 def list_collections(
     db: DbSession,
     who: Viewer,

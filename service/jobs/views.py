@@ -11,7 +11,7 @@ from starlette.responses import Response
 from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut
 from service.common.types import PathId, QueryId, Text
 from service.deps import DbSession, IdemKey, Operator, Pagination, Viewer
@@ -21,6 +21,7 @@ from service.jobs.models import JOB_STATUSES
 from service.problems import invalid
 
 router = APIRouter(tags=["jobs"], route_class=StrictRoute)
+api = Routes(router)
 log = logging.getLogger("parcal.service")
 
 _JOB_EXAMPLES = {
@@ -37,11 +38,11 @@ _JOB_EXAMPLES = {
 }
 
 
-@router.post(
+@api.post(
     "/jobs",
+    sch.JobOut,
+    "Start a calibration job (202 with Location; Idempotency-Key supported)",
     status_code=202,
-    summary="Start a calibration job (202 with Location; Idempotency-Key supported)",
-    response_model=sch.JobOut,
     responses={
         202: {"description": "queued; poll the Location"},
         409: {"description": "Idempotency-Key reused for a different request"},
@@ -75,7 +76,7 @@ def post_job(
     return json_response(out, 202, headers={"Location": location, "Retry-After": "1"})
 
 
-@router.get("/jobs", summary="List jobs", response_model=PageOut[sch.JobOut])
+@api.get("/jobs", PageOut[sch.JobOut], "List jobs")
 def list_jobs(
     db: DbSession,
     who: Viewer,
@@ -90,20 +91,12 @@ def list_jobs(
     return page_of(request, page, rows, lambda j: svc.job_view(db, j))
 
 
-@router.get(
-    "/jobs/{job_id}",
-    summary="Job status, latest progress, timings, error, result",
-    response_model=sch.JobOut,
-)
+@api.get("/jobs/{job_id}", sch.JobOut, "Job status, latest progress, timings, error, result")
 def get_job(job_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.job_view(db, svc.get_job(db, job_id)))
 
 
-@router.get(
-    "/jobs/{job_id}/progress",
-    summary="Progress per iteration",
-    response_model=PageOut[sch.ProgressRow],
-)
+@api.get("/jobs/{job_id}/progress", PageOut[sch.ProgressRow], "Progress per iteration")
 def get_progress(
     job_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
@@ -112,11 +105,11 @@ def get_progress(
     return page_of(request, page, rows, svc.progress_view)
 
 
-@router.post(
+@api.post(
     "/jobs/{job_id}/cancel",
+    sch.JobOut,
+    "Cancel: a queued job at once, a running one at its next iteration",
     status_code=202,
-    summary="Cancel: a queued job at once, a running one at its next iteration",
-    response_model=sch.JobOut,
     responses={409: {"description": "the job has already finished"}},
 )
 def cancel(job_id: PathId, db: DbSession, who: Operator) -> Response:

@@ -10,18 +10,15 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.responses import Response
 
 from service.common.jsonutil import json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.deps import Viewer
 from service.ops.schemas import LiveOut, ReadyOut
 
 router = APIRouter(tags=["operations"], route_class=StrictRoute)
+api = Routes(router)
 
 
-@router.get(
-    "/health/live",
-    summary="Liveness: the process answers (no token needed)",
-    response_model=LiveOut,
-)
+@api.get("/health/live", LiveOut, "Liveness: the process answers (no token needed)")
 async def live() -> dict[str, str]:
     return {"status": "ok"}
 
@@ -39,10 +36,10 @@ def _check_broker(url: str) -> dict[str, Any]:
     return {"status": "ok", "latency_ms": round((time.perf_counter() - t0) * 1000, 2)}
 
 
-@router.get(
+@api.get(
     "/health/ready",
-    summary="Readiness: the database (and the broker, when configured) answer",
-    response_model=ReadyOut,
+    ReadyOut,
+    "Readiness: the database (and the broker, when configured) answer",
     responses={503: {"description": "a dependency is down", "model": ReadyOut}},
 )
 def ready(request: Request) -> Response:
@@ -66,18 +63,16 @@ def ready(request: Request) -> Response:
     )
 
 
-@router.get(
-    "/health", summary="Same as /health/live", include_in_schema=False, response_model=LiveOut
-)
+@api.get("/health", LiveOut, "Same as /health/live", include_in_schema=False)
 async def health() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get(
+@api.get(
     "/metrics",
-    summary="Prometheus metrics (viewer token)",
+    None,
+    "Prometheus metrics (viewer token)",
     response_class=Response,
-    response_model=None,
     responses={
         200: {
             "description": "Prometheus text exposition format",

@@ -10,7 +10,7 @@ from starlette.responses import Response
 from service.common.examples import ex, robot_doc
 from service.common.http import IfMatch, page_of
 from service.common.jsonutil import RawJSON, json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut, RobotDocument
 from service.common.types import PathId
 from service.deps import DbSession, Operator, Pagination, Viewer
@@ -27,6 +27,7 @@ from service.robots.schemas import (
 )
 
 router = APIRouter(tags=["robots"], route_class=StrictRoute)
+api = Routes(router)
 
 
 def _robot_examples() -> dict[str, Any]:
@@ -42,11 +43,11 @@ def _robot_examples() -> dict[str, Any]:
     }
 
 
-@router.post(
+@api.post(
     "/robots",
+    RobotCreated,
+    "Create a robot (optionally with its first configuration)",
     status_code=201,
-    summary="Create a robot (optionally with its first configuration)",
-    response_model=RobotCreated,
     response_description="created; Location names the robot",
     responses={409: {}, 422: {}},
 )
@@ -75,22 +76,22 @@ def create_robot(
     )
 
 
-@router.get("/robots", summary="List robots", response_model=PageOut[RobotOut])
+@api.get("/robots", PageOut[RobotOut], "List robots")
 def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
     rows = svc.list_robots(db, page.after, page.limit)
     return page_of(request, page, rows, lambda r: svc.robot_view(db, r))
 
 
-@router.get("/robots/{robot_id}", summary="A robot", response_model=RobotOut)
+@api.get("/robots/{robot_id}", RobotOut, "A robot")
 def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_robot(db, robot_id)
     return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
 
 
-@router.patch(
+@api.patch(
     "/robots/{robot_id}",
-    summary="Rename or describe a robot (If-Match honoured)",
-    response_model=RobotOut,
+    RobotOut,
+    "Rename or describe a robot (If-Match honoured)",
     responses={
         409: {"description": "the name is taken"},
         412: {"description": "If-Match does not match the current ETag"},
@@ -122,11 +123,11 @@ def _config_examples() -> dict[str, Any]:
     }
 
 
-@router.post(
+@api.post(
     "/robots/{robot_id}/configurations",
+    ConfigurationOut,
+    "Add a configuration (a reconfiguration is a new configuration)",
     status_code=201,
-    summary="Add a configuration (a reconfiguration is a new configuration)",
-    response_model=ConfigurationOut,
     response_description="created",
     responses={422: {"description": "the model fails the kinematics validation"}},
 )
@@ -146,10 +147,8 @@ def create_configuration(
     )
 
 
-@router.get(
-    "/robots/{robot_id}/configurations",
-    summary="A robot's configurations",
-    response_model=PageOut[ConfigurationSummary],
+@api.get(
+    "/robots/{robot_id}/configurations", PageOut[ConfigurationSummary], "A robot's configurations"
 )
 def list_configurations(
     robot_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
@@ -159,11 +158,7 @@ def list_configurations(
     return page_of(request, page, rows, lambda c: svc.configuration_view(db, c, full=False))
 
 
-@router.get(
-    "/configurations/{config_id}",
-    summary="A configuration with its dyad model",
-    response_model=ConfigurationOut,
-)
+@api.get("/configurations/{config_id}", ConfigurationOut, "A configuration with its dyad model")
 def get_configuration(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)
     return json_response(
@@ -171,20 +166,20 @@ def get_configuration(config_id: PathId, db: DbSession, who: Viewer) -> Response
     )
 
 
-@router.get(
+@api.get(
     "/configurations/{config_id}/robot",
-    summary="The configuration's model as parcal.robot/1",
-    response_model=RobotDocument,
+    RobotDocument,
+    "The configuration's model as parcal.robot/1",
 )
 def get_configuration_robot(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)
     return RawJSON(cfg.robot_json)
 
 
-@router.put(
+@api.put(
     "/configurations/{config_id}",
-    summary="Replace an unreferenced configuration's model (If-Match honoured)",
-    response_model=ConfigurationOut,
+    ConfigurationOut,
+    "Replace an unreferenced configuration's model (If-Match honoured)",
     responses={409: {"description": "sessions, versions or jobs refer to it"}, 412: {}},
 )
 def put_configuration(

@@ -7,7 +7,7 @@ from sqlalchemy import select
 from starlette.responses import Response
 
 from service.common.jsonutil import json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.types import PathId
 from service.deps import DbSession, Operator, Viewer
 from service.problems import not_found
@@ -16,13 +16,14 @@ from service.schedules import service as svc
 from service.schedules.models import AcceptanceRule, DriftFlag
 
 router = APIRouter(tags=["schedules"], route_class=StrictRoute)
+api = Routes(router)
 
 
-@router.post(
+@api.post(
     "/configurations/{config_id}/schedules",
+    sch.ScheduleOut,
+    "Create a recalibration schedule (interval or cron; source; policy)",
     status_code=201,
-    summary="Create a recalibration schedule (interval or cron; source; policy)",
-    response_model=sch.ScheduleOut,
 )
 def create_schedule(
     config_id: PathId, db: DbSession, who: Operator, body: sch.ScheduleCreate
@@ -34,29 +35,21 @@ def create_schedule(
     )
 
 
-@router.get(
-    "/configurations/{config_id}/schedules",
-    summary="Schedules of a configuration",
-    response_model=sch.ScheduleList,
-)
+@api.get("/configurations/{config_id}/schedules", sch.ScheduleList, "Schedules of a configuration")
 def list_schedules(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     rows = svc.list_schedules(db, config_id)
     return json_response({"items": [svc.schedule_view(db, r) for r in rows]})
 
 
-@router.get(
-    "/schedules/{schedule_id}",
-    summary="A schedule and its recent runs",
-    response_model=sch.ScheduleOut,
-)
+@api.get("/schedules/{schedule_id}", sch.ScheduleOut, "A schedule and its recent runs")
 def get_schedule(schedule_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.schedule_view(db, svc.get_schedule(db, schedule_id)))
 
 
-@router.patch(
+@api.patch(
     "/schedules/{schedule_id}",
-    summary="Enable or disable a schedule (auto-deploy schedules: deployer role)",
-    response_model=sch.ScheduleOut,
+    sch.ScheduleOut,
+    "Enable or disable a schedule (auto-deploy schedules: deployer role)",
 )
 def patch_schedule(
     schedule_id: PathId, db: DbSession, who: Operator, body: sch.SchedulePatch
@@ -66,11 +59,11 @@ def patch_schedule(
     return json_response(svc.schedule_view(db, row))
 
 
-@router.delete(
+@api.delete(
     "/schedules/{schedule_id}",
+    None,
+    "Delete a schedule (auto-deploy schedules: deployer role)",
     status_code=204,
-    summary="Delete a schedule (auto-deploy schedules: deployer role)",
-    response_model=None,
 )
 def delete_schedule(schedule_id: PathId, db: DbSession, who: Operator) -> Response:
     svc.delete_schedule(db, schedule_id, who)
@@ -78,10 +71,10 @@ def delete_schedule(schedule_id: PathId, db: DbSession, who: Operator) -> Respon
     return Response(status_code=204)
 
 
-@router.put(
+@api.put(
     "/configurations/{config_id}/acceptance-rule",
-    summary="Set the rule that moves an alias to a better new version",
-    response_model=sch.AcceptanceRuleOut,
+    sch.AcceptanceRuleOut,
+    "Set the rule that moves an alias to a better new version",
 )
 def put_rule(
     config_id: PathId, db: DbSession, who: Operator, body: sch.AcceptanceRuleSet
@@ -91,10 +84,8 @@ def put_rule(
     return json_response(svc.rule_view(row))
 
 
-@router.get(
-    "/configurations/{config_id}/acceptance-rule",
-    summary="The acceptance rule",
-    response_model=sch.AcceptanceRuleOut,
+@api.get(
+    "/configurations/{config_id}/acceptance-rule", sch.AcceptanceRuleOut, "The acceptance rule"
 )
 def get_rule(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = db.get(AcceptanceRule, config_id)
@@ -103,10 +94,10 @@ def get_rule(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.rule_view(row))
 
 
-@router.get(
+@api.get(
     "/configurations/{config_id}/drift-flags",
-    summary="Drift flags: new calibrations that move the tool more than the threshold",
-    response_model=sch.DriftFlagList,
+    sch.DriftFlagList,
+    "Drift flags: new calibrations that move the tool more than the threshold",
 )
 def list_flags(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     rows = db.scalars(
@@ -115,11 +106,7 @@ def list_flags(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response({"items": [svc.flag_view(f) for f in rows]})
 
 
-@router.post(
-    "/drift-flags/{flag_id}/acknowledge",
-    summary="Acknowledge a drift flag",
-    response_model=sch.DriftFlagOut,
-)
+@api.post("/drift-flags/{flag_id}/acknowledge", sch.DriftFlagOut, "Acknowledge a drift flag")
 def ack_flag(flag_id: PathId, db: DbSession, who: Operator) -> Response:
     row = db.get(DriftFlag, flag_id)
     if row is None:

@@ -12,7 +12,7 @@ from service.common.examples import session_doc
 from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, dumps, json_response, loads_strict
-from service.common.routing import StrictRoute, refuse_changes
+from service.common.routing import Routes, StrictRoute, refuse_changes
 from service.common.schemas import PageOut, SessionDocument, request_schema, validated
 from service.common.types import PathId, Text
 from service.deps import AppSettings, DbSession, Operator, Pagination, RequestId, Viewer
@@ -29,6 +29,7 @@ from service.sessions.schemas import (
 )
 
 router = APIRouter(tags=["sessions"], route_class=StrictRoute)
+api = Routes(router)
 
 _UPLOAD_DOC = {
     "requestBody": {
@@ -142,12 +143,12 @@ def _store_many(
     return json_response(out, 201)
 
 
-@router.post(
+@api.post(
     "/configurations/{config_id}/sessions",
+    SessionOut | SessionBatchOut,
+    "Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
     status_code=201,
-    summary="Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
     openapi_extra=_UPLOAD_DOC,
-    response_model=SessionOut | SessionBatchOut,
     response_description="stored; Location names the session",
     responses={
         415: {"description": "neither JSON nor CSV"},
@@ -192,11 +193,7 @@ async def upload_session(
     )
 
 
-@router.get(
-    "/configurations/{config_id}/sessions",
-    summary="Sessions of a configuration",
-    response_model=PageOut[SessionOut],
-)
+@api.get("/configurations/{config_id}/sessions", PageOut[SessionOut], "Sessions of a configuration")
 def list_config_sessions(
     config_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
@@ -205,11 +202,7 @@ def list_config_sessions(
     return page_of(request, page, rows, lambda r: svc.session_view(r, cfg.robot_id))
 
 
-@router.get(
-    "/sessions/{session_id}",
-    summary="A session's provenance and summary",
-    response_model=SessionOut,
-)
+@api.get("/sessions/{session_id}", SessionOut, "A session's provenance and summary")
 def get_session(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_session(db, session_id)
     cfg = get_configuration(db, row.configuration_id)
@@ -218,11 +211,7 @@ def get_session(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     )
 
 
-@router.get(
-    "/sessions/{session_id}/document",
-    summary="The session as parcal.session/1",
-    response_model=SessionDocument,
-)
+@api.get("/sessions/{session_id}/document", SessionDocument, "The session as parcal.session/1")
 def get_session_document(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_session(db, session_id)
     return RawJSON(row.document_json, headers={"ETag": f'"{row.content_hash[:24]}"'})

@@ -20,7 +20,7 @@ from service.common.examples import ex, robot_doc
 from service.common.http import IfMatch, page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import RawJSON, json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut, RobotDocument
 from service.common.types import MAX_ID, PathId, Text
 from service.deps import (
@@ -37,6 +37,7 @@ from service.versions import schemas as sch
 from service.versions import service as svc
 
 router = APIRouter(tags=["versions"], route_class=StrictRoute)
+api = Routes(router)
 
 #: ``If-None-Match: *`` on an alias PUT: create it only if it does not exist yet (412 if it does).
 IfNoneMatch = Annotated[
@@ -45,10 +46,10 @@ IfNoneMatch = Annotated[
 ]
 
 
-@router.get(
+@api.get(
     "/versions/{version_id}",
-    summary="A model version (ETag; If-None-Match gives 304)",
-    response_model=sch.VersionOut,
+    sch.VersionOut,
+    "A model version (ETag; If-None-Match gives 304)",
     responses={304: {"description": "not modified"}},
 )
 async def get_version(version_id: PathId, who: Viewer, request: Request) -> Response:
@@ -72,11 +73,11 @@ def _version_response(db: Any, v: Any, request: Request) -> Response:
     return RawJSON(body, headers={"ETag": tag})
 
 
-@router.post(
+@api.post(
     "/configurations/{config_id}/versions",
+    sch.VersionOut,
+    "Import a model version (a calibrated model from elsewhere)",
     status_code=201,
-    summary="Import a model version (a calibrated model from elsewhere)",
-    response_model=sch.VersionOut,
     responses={422: {"description": "the model fails the kinematics validation"}},
 )
 def import_version(
@@ -109,10 +110,8 @@ def import_version(
     return RawJSON(out, status_code=201, headers={"Location": location})
 
 
-@router.get(
-    "/configurations/{config_id}/versions",
-    summary="Versions of a configuration",
-    response_model=PageOut[sch.VersionOut],
+@api.get(
+    "/configurations/{config_id}/versions", PageOut[sch.VersionOut], "Versions of a configuration"
 )
 def list_versions(
     config_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
@@ -122,10 +121,10 @@ def list_versions(
     return page_of(request, page, rows, lambda v: json.loads(svc.version_json(db, v, full=False)))
 
 
-@router.get(
+@api.get(
     "/configurations/{config_id}/versions/{ref}",
-    summary="A version by number (3, v3) or alias (candidate, approved, deployed)",
-    response_model=sch.VersionOut,
+    sch.VersionOut,
+    "A version by number (3, v3) or alias (candidate, approved, deployed)",
     responses={304: {"description": "not modified"}},
 )
 def get_version_ref(
@@ -134,10 +133,10 @@ def get_version_ref(
     return _version_response(db, svc.resolve(db, config_id, ref), request)
 
 
-@router.get(
+@api.get(
     "/versions/{version_id}/export",
-    summary="The version's model as parcal.robot/1",
-    response_model=RobotDocument,
+    RobotDocument,
+    "The version's model as parcal.robot/1",
     responses={200: {"description": "the parcal.robot/1 document, as a download"}},
 )
 def export_version(version_id: PathId, db: DbSession, who: Viewer) -> Response:
@@ -153,10 +152,10 @@ def export_version(version_id: PathId, db: DbSession, who: Viewer) -> Response:
     )
 
 
-@router.get(
+@api.get(
     "/versions/{version_id}/diff",
-    summary="What changed from this version to another (T0 as twist coordinates, leg ends, ...)",
-    response_model=sch.VersionDiff,
+    sch.VersionDiff,
+    "What changed from this version to another (T0 as twist coordinates, leg ends, ...)",
 )
 def diff_versions(
     version_id: PathId,
@@ -223,11 +222,11 @@ def _label_change(request: Request, db: DbSession, who: Operator, rid: RequestId
 Change = Annotated[LabelChange, Depends(_label_change)]
 
 
-@router.put(
+@api.put(
     "/versions/{version_id}/tags/{tag}",
-    summary="Add a free tag",
+    sch.TagsOut,
+    "Add a free tag",
     status_code=201,
-    response_model=sch.TagsOut,
     responses={
         200: {"description": "the version had the tag already", "model": sch.TagsOut},
         201: {"description": "added"},
@@ -249,31 +248,23 @@ def delete_tag(version_id: PathId, tag: Text, c: Change) -> Response:
 
 
 # ------------------------------------------------------------------- aliases
-@router.get(
-    "/configurations/{config_id}/aliases",
-    summary="The configuration's aliases",
-    response_model=sch.AliasList,
-)
+@api.get("/configurations/{config_id}/aliases", sch.AliasList, "The configuration's aliases")
 def list_aliases(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(
         {"items": [svc.alias_view(db, a) for a in svc.list_aliases(db, config_id)]}
     )
 
 
-@router.get(
-    "/configurations/{config_id}/aliases/{name}",
-    summary="An alias (with its ETag)",
-    response_model=sch.AliasOut,
-)
+@api.get("/configurations/{config_id}/aliases/{name}", sch.AliasOut, "An alias (with its ETag)")
 def get_alias(config_id: PathId, name: Text, db: DbSession, who: Viewer) -> Response:
     a = svc.get_alias(db, config_id, name)
     return json_response(svc.alias_view(db, a), headers={"ETag": svc.alias_etag(a)})
 
 
-@router.put(
+@api.put(
     "/configurations/{config_id}/aliases/{name}",
-    summary="Point an alias at a version (If-Match; 'deployed' needs the deployer role)",
-    response_model=sch.AliasOut,
+    sch.AliasOut,
+    "Point an alias at a version (If-Match; 'deployed' needs the deployer role)",
     responses={
         200: {"description": "moved"},
         201: {"description": "created", "model": sch.AliasOut},
@@ -324,10 +315,10 @@ def delete_alias(config_id: PathId, name: Text, c: Change, if_match: IfMatch = N
     return Response(status_code=204)
 
 
-@router.post(
+@api.post(
     "/configurations/{config_id}/aliases/{name}/rollback",
-    summary="Move the alias back to where it pointed before its last move (If-Match honoured)",
-    response_model=sch.AliasOut,
+    sch.AliasOut,
+    "Move the alias back to where it pointed before its last move (If-Match honoured)",
     responses={
         409: {"description": "the alias has no earlier position"},
         412: {"description": "If-Match does not match the alias's ETag"},

@@ -23,7 +23,7 @@ from starlette.responses import Response
 from service.common.http import page_of
 from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
-from service.common.routing import StrictRoute
+from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut
 from service.common.types import PathId
 from service.deployments.service import allowed_controllers, check_controller
@@ -47,6 +47,7 @@ async def _resume_on_start(app: FastAPI) -> AsyncIterator[None]:
 
 
 router = APIRouter(tags=["workflows"], lifespan=_resume_on_start, route_class=StrictRoute)
+api = Routes(router)
 
 _EXAMPLE = {
     "summary": "Rebuild cell 3 and deploy its calibrated model",
@@ -81,13 +82,13 @@ def _dispatch(request: Request, workflow_id: int) -> None:
     _dispatch_app(request.app, workflow_id)
 
 
-@router.post(
+@api.post(
     "/workflows/reconfigure",
+    sch.WorkflowOut,
+    "Start a factory reconfiguration workflow (operator; Idempotency-Key supported)",
     status_code=202,
-    summary="Start a factory reconfiguration workflow (operator; Idempotency-Key supported)",
     description="Started without the deployer role, the workflow waits at its approval step "
     "until a deployer approves it (POST /workflows/{id}/approve); it never deploys on its own.",
-    response_model=sch.WorkflowOut,
     responses={
         202: {"description": "queued; poll the Location"},
         403: {"description": "needs the operator role"},
@@ -121,26 +122,24 @@ def start(
     return json_response(out, 202, headers={"Location": location, "Retry-After": "1"})
 
 
-@router.get("/workflows", summary="List workflows", response_model=PageOut[sch.WorkflowOut])
+@api.get("/workflows", PageOut[sch.WorkflowOut], "List workflows")
 def list_workflows(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
     rows = svc.list_workflows(db, page.after, page.limit)
     return page_of(request, page, rows, lambda w: svc.view(db, w))
 
 
-@router.get(
-    "/workflows/{workflow_id}",
-    summary="A workflow with every step's state and output",
-    response_model=sch.WorkflowOut,
+@api.get(
+    "/workflows/{workflow_id}", sch.WorkflowOut, "A workflow with every step's state and output"
 )
 def get_workflow(workflow_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.view(db, svc.get(db, workflow_id)))
 
 
-@router.post(
+@api.post(
     "/workflows/{workflow_id}/resume",
+    sch.WorkflowOut,
+    "Resume a failed or abandoned workflow from its first unfinished step",
     status_code=202,
-    summary="Resume a failed or abandoned workflow from its first unfinished step",
-    response_model=sch.WorkflowOut,
     responses={409: {"description": "running (its runner holds the lease) or finished"}},
 )
 def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) -> Response:
@@ -150,13 +149,13 @@ def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) 
     return json_response(svc.view(db, wf), 202)
 
 
-@router.post(
+@api.post(
     "/workflows/{workflow_id}/approve",
+    sch.WorkflowOut,
+    "Approve the validated model of a workflow awaiting approval (deployer)",
     status_code=202,
-    summary="Approve the validated model of a workflow awaiting approval (deployer)",
     description="The deployer's approval is what lets the workflow deploy: its deploy step "
     "then deploys as this deployer.",
-    response_model=sch.WorkflowOut,
     responses={
         403: {"description": "needs the deployer role"},
         409: {"description": "the workflow does not await approval"},
