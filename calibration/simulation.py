@@ -51,6 +51,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from calibration.error_model import joint_jacobian
 from calibration.session import Session, SessionKind
+from calibration.tracker.noise import TrackerNoise
 from kinematics import se3
 from kinematics.examples import thesis_errors
 from kinematics.fk import rigid_fit
@@ -331,20 +332,28 @@ class NoiseModel:
     cmm_position, cmm_orientation : Noise
         Per component of eq. 6.1's ``t = (x, y, z, a, b, g)``, mm and rad
         (section 6.1.4: uniform 1 mm and 0.001 rad).
+    tracker : TrackerNoise or None
+        A realistic tracker on top (:class:`calibration.tracker.TrackerNoise`:
+        distance-dependent noise along and across the line of sight, orientation
+        noise, dropouts); None: none (the default, eq. 6.1 only).
     """
 
     passive: Noise = field(default_factory=Noise)
     actuated: Noise = field(default_factory=Noise)
     cmm_position: Noise = field(default_factory=Noise)
     cmm_orientation: Noise = field(default_factory=Noise)
+    tracker: TrackerNoise | None = None
 
     def to_dict(self) -> dict[str, str]:
-        return {
+        out = {
             "passive": str(self.passive),
             "actuated": str(self.actuated),
             "cmm_position": str(self.cmm_position),
             "cmm_orientation": str(self.cmm_orientation),
         }
+        if self.tracker is not None:
+            out["tracker"] = str(self.tracker)
+        return out
 
 
 def cmm_noise(
@@ -612,8 +621,9 @@ def noisy_readings(
 
     ``q`` is ``q_true`` (P, n_joints) with the passive-encoder and actuated
     noise of ``noise``; end-effector sessions also get the CMM tool poses
-    T_{B0,E} with eq. 6.1's noise (None otherwise). The noise comes from its
-    own stream (``default_rng([seed, 1])``), so the poses do not depend on it.
+    T_{B0,E} with eq. 6.1's noise (None otherwise), then ``noise.tracker``'s if
+    set (NaN rows: poses the tracker lost). The noise comes from its own stream
+    (``default_rng([seed, 1])``), so the poses do not depend on it.
     """
     rng = np.random.default_rng([seed, 1])
     q = q_true.copy()
@@ -625,6 +635,8 @@ def noisy_readings(
     if kind == "end-effector":
         T_exact = true_robot.T_world_base @ T_base_platform @ true_robot.T_platform_tool
         T_tool = cmm_noise(T_exact, rng, noise.cmm_position, noise.cmm_orientation)
+        if noise.tracker is not None:
+            T_tool = noise.tracker.measure(T_tool, rng)
     return q, T_tool
 
 
@@ -663,7 +675,9 @@ def simulate_session(
     Session
         ``q`` holds the readings (commands + encoder values, with noise);
         ``meta`` holds ``simulated`` (seed, noise), ``T_base_platform_true``
-        (P, 4, 4) and ``q_true`` (P, n_joints), the noise-free readings.
+        (P, 4, 4) and ``q_true`` (P, n_joints), the noise-free readings. Poses a
+        ``noise.tracker`` lost are left out (fewer than ``n_poses``), their indices
+        among the sampled poses in ``meta["tracker_dropouts"]``.
     """
     if kind not in ("self-calibration", "end-effector"):
         raise ValueError(f"kind: {kind!r} must be self-calibration or end-effector")
@@ -671,6 +685,11 @@ def simulate_session(
     T, q_true = sample_poses(true_robot, n_poses, seed, home=home, ranges=ranges, max_cond=max_cond)
     # separate stream for the noise: the poses do not depend on the noise model
     q, T_tool = noisy_readings(true_robot, q_true, T, kind, noise, seed)
+    extra: dict[str, Any] = {}
+    if T_tool is not None and noise.tracker is not None:
+        seen = np.all(np.isfinite(T_tool), axis=(1, 2))
+        extra["tracker_dropouts"] = [int(k) for k in np.flatnonzero(~seen)]
+        q, q_true, T, T_tool = q[seen], q_true[seen], T[seen], T_tool[seen]
     return Session(
         kind=kind,
         q=q,
@@ -681,6 +700,7 @@ def simulate_session(
             "simulated": {"seed": int(seed), "noise": noise.to_dict(), "n_poses": int(n_poses)},
             "T_base_platform_true": T,
             "q_true": q_true,
+            **extra,
         },
     )
 
