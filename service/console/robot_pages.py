@@ -1,7 +1,161 @@
-"""Console pages (being written): see docs/console.md."""
+"""The console's robot, configuration and measurement-session pages (docs/console-robots.md).
+
+Permanent URLs, mirroring the API's resources (``/robots/{id}``,
+``/configurations/{id}``, ``/sessions/{id}``):
+
+- ``/console/robots?q=&after=``: the robots, 50 a page, searched by name;
+- ``/console/robots/{id}?before=``: a robot, its current configuration in 3-D, its
+  modules and its history of configurations (newest first, 20 a page);
+- ``/console/configurations/{id}?version=&sessions_after=&versions_before=``: one
+  configuration in 3-D (nominal against the deployed, newest or chosen version), its
+  modules, versions and sessions, and the session upload form (operator and up);
+- ``POST /console/configurations/{id}/sessions``: the upload (JSON or CSV), with the
+  CSRF token and role check of every console form;
+- ``/console/sessions/{id}``: a session's pose coverage, plots and outliers.
+
+Pages are the templates ``robots.html``, ``robot.html``, ``configuration.html`` and
+``session.html`` with the scripts ``static/robot3d.js`` (three.js) and
+``static/session.js`` (uPlot); the data a script draws is embedded in the page as JSON.
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from typing import Annotated, Any
+
+from fastapi import APIRouter, File, Form, Query, Request, UploadFile
+from starlette.responses import HTMLResponse, RedirectResponse, Response
+
+from service.auth.models import Role
+from service.common.types import MAX_ID, PathId
+from service.console import robot_service as rs
+from service.console.views import (
+    CsrfField,
+    _authorize,
+    _error,
+    _page,
+    _record_page,
+    _signed_in,
+    _to_sign_in,
+)
+from service.deps import DbSession
+from service.problems import Problem
+from service.robots.service import get_configuration
+from service.sessions.service import KINDS
 
 router = APIRouter(include_in_schema=False)
+
+Cursor = Annotated[int, Query(ge=0, le=MAX_ID)]
+#: The form's text fields (provenance), as long as the API's ``Text``.
+FormText = Annotated[str, Form(max_length=2000)]
+
+
+@router.get("/console/robots", response_class=HTMLResponse)
+def robots_list(
+    request: Request,
+    db: DbSession,
+    q: Annotated[str, Query(max_length=200, description="name contains")] = "",
+    after: Cursor = 0,
+) -> Response:
+    """The robots, :data:`robot_service.ROBOTS_PAGE` a page, by id; ``q`` searches names."""
+    me = _signed_in(request, db)
+    if me is None:
+        return _to_sign_in(request)
+    rows, next_after = rs.robots_page(db, after, q.strip())
+    ctx = {"rows": rows, "q": q.strip(), "after": after, "next_after": next_after}
+    return _page(request, "robots.html", me, ctx)
+
+
+@router.get("/console/robots/{robot_id}", response_class=HTMLResponse)
+def robot_page(request: Request, db: DbSession, robot_id: PathId, before: Cursor = 0) -> Response:
+    """A robot: its current configuration in 3-D, modules, history of configurations."""
+    return _record_page(request, db, "robot.html", lambda: rs.robot_page(db, robot_id, before))
+
+
+def _configuration_context(
+    db: Any,
+    config_id: int,
+    version: int | None = None,
+    sessions_after: int = 0,
+    versions_before: int = 0,
+    **extra: Any,
+) -> dict[str, Any]:
+    """The configuration page's data (see :func:`robot_service.configuration_page`)."""
+    ctx = rs.configuration_page(db, config_id, version, sessions_after, versions_before)
+    return {"kinds": KINDS, "upload": {}, "upload_errors": [], **ctx, **extra}
+
+
+@router.get("/console/configurations/{config_id}", response_class=HTMLResponse)
+def configuration_page(
+    request: Request,
+    db: DbSession,
+    config_id: PathId,
+    version: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+    sessions_after: Cursor = 0,
+    versions_before: Cursor = 0,
+) -> Response:
+    """A configuration: 3-D view (nominal and calibrated), modules, versions, sessions and
+    the session upload form."""
+    return _record_page(
+        request,
+        db,
+        "configuration.html",
+        lambda: _configuration_context(db, config_id, version, sessions_after, versions_before),
+    )
+
+
+@router.post("/console/configurations/{config_id}/sessions", response_class=HTMLResponse)
+def upload_session(
+    request: Request,
+    db: DbSession,
+    config_id: PathId,
+    file: Annotated[UploadFile | None, File()] = None,
+    kind: Annotated[str, Form(max_length=40)] = "",
+    device: FormText = "",
+    operator: FormText = "",
+    measured_at: Annotated[str, Form(max_length=100)] = "",
+    notes: FormText = "",
+    csrf_token: CsrfField = None,
+) -> Response:
+    """Upload a session file (operator and up, as ``POST /configurations/{id}/sessions``).
+
+    Stored: 303 to the session's page (the configuration's, for several). Refused: the
+    configuration page again with the errors at their line and column, and the status
+    the API would answer (400, 422).
+    """
+    me, refused = _authorize(request, db, Role.operator, csrf_token)
+    if refused is not None:
+        return refused
+    assert me is not None
+    given = {"device": device, "operator": operator, "measured_at": measured_at, "notes": notes}
+    form = rs.UploadForm(file.filename or "" if file else "", kind, given)
+    try:
+        cfg = get_configuration(db, config_id)
+        raw = file.file.read() if file is not None else b""
+        if not raw:
+            raise rs.UploadRefused(
+                422, "Invalid input", [rs.Located("file", "choose a non-empty JSON or CSV file")]
+            )
+        ids = rs.upload(db, cfg, raw, form, me.principal, request.app.state.settings.max_poses)
+    except Problem as p:
+        return _error(request, me, p.status, p.detail)
+    except rs.UploadRefused as r:
+        db.rollback()
+        upload = {"kind": kind, "filename": form.filename, **given}
+        extra: dict[str, Any] = {
+            "upload": upload,
+            "upload_errors": r.errors,
+            "upload_title": r.title,
+        }
+        ctx = _configuration_context(db, config_id, **extra)
+        return _page(request, "configuration.html", me, ctx, r.status)
+    db.commit()
+    target = (
+        f"/console/sessions/{ids[0]}" if len(ids) == 1 else f"/console/configurations/{config_id}"
+    )
+    return RedirectResponse(target, status_code=303)
+
+
+@router.get("/console/sessions/{session_id}", response_class=HTMLResponse)
+def session_page(request: Request, db: DbSession, session_id: PathId) -> Response:
+    """A measurement session: pose coverage, joint and platform plots, outliers."""
+    return _record_page(request, db, "session.html", lambda: rs.session_page(db, session_id))
