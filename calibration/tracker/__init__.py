@@ -31,6 +31,7 @@ from calibration.tracker.importer import (
     import_tool_poses,
     match_poses,
     parse_pose_times,
+    parse_pose_times_text,
 )
 from calibration.tracker.noise import PRESETS, TrackerNoise
 from calibration.tracker.registration import (
@@ -59,6 +60,7 @@ __all__ = [
     "import_tool_poses",
     "match_poses",
     "parse_pose_times",
+    "parse_pose_times_text",
     "parse_time",
     "parse_tracker",
     "predicted_tool_poses",

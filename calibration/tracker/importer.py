@@ -37,7 +37,14 @@ from calibration.tracker.registration import (
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
-__all__ = ["PoseMatch", "TrackerImport", "import_tool_poses", "match_poses", "parse_pose_times"]
+__all__ = [
+    "PoseMatch",
+    "TrackerImport",
+    "import_tool_poses",
+    "match_poses",
+    "parse_pose_times",
+    "parse_pose_times_text",
+]
 
 #: Default largest time difference (s) between a tracker row and the pose it measures.
 TIME_TOLERANCE_S = 0.05
@@ -89,6 +96,27 @@ def parse_pose_times(values: Sequence[str | float], field: str = "pose_times") -
     if len(kinds) > 1:
         raise TrackerError("mixes seconds and ISO 8601 times", field=field)
     return np.array(out, dtype=float), (kinds.pop() if kinds else "")
+
+
+def parse_pose_times_text(text: str) -> tuple[Array, str]:
+    """Time stamps of the session's poses from text: one per line (seconds or ISO 8601),
+    ``#`` lines and blank lines skipped -> (seconds (P,), kind). Errors name the line."""
+    out, kinds = [], set()
+    for n, raw in enumerate(text.splitlines(), start=1):
+        cell = raw.strip()
+        if not cell or cell.startswith("#"):
+            continue
+        try:
+            t, kind = parse_time(cell)
+        except ValueError as exc:
+            raise TrackerError(str(exc), line=n, column=1, field="time") from None
+        kinds.add(kind)
+        if len(kinds) > 1:
+            raise TrackerError("mixes seconds and ISO 8601 times", line=n, column=1, field="time")
+        out.append(t)
+    if not out:
+        raise TrackerError("no time stamps", field="pose times")
+    return np.array(out, dtype=float), kinds.pop()
 
 
 def _match_index(data: TrackerData, n_poses: int) -> NDArray[np.intp]:
@@ -243,6 +271,7 @@ def import_tool_poses(
     robot: Robot,
     *,
     registration: Array | Literal["estimate"] | None = None,
+    registration_method: Literal["poses", "positions"] = "poses",
     pose_times: Array | None = None,
     pose_time_kind: str = "",
     time_tolerance: float = TIME_TOLERANCE_S,
@@ -261,6 +290,8 @@ def import_tool_poses(
         The nominal model (for an estimated registration).
     registration : array (4, 4), "estimate" or None
         T_{B0,K}; None: the tracker measures in B0 already (identity).
+    registration_method : "poses" or "positions"
+        How an estimated registration is fitted (:func:`estimate_registration`).
     pose_times : array (P,), optional
         Time stamps of the session's poses (s), for ``fmt.match == "time"``.
     min_poses : int
@@ -291,7 +322,8 @@ def import_tool_poses(
     if isinstance(registration, str):
         if registration != "estimate":
             raise ValueError(f"registration: {registration!r}, must be 'estimate' or a 4x4 matrix")
-        reg = estimate_registration(m.T_tracker_tool, predicted_tool_poses(robot, sub))
+        pred = predicted_tool_poses(robot, sub)
+        reg = estimate_registration(m.T_tracker_tool, pred, registration_method)
     else:
         reg = given_registration(np.eye(4) if registration is None else registration)
     T_wt = reg.T_world_tracker @ m.T_tracker_tool

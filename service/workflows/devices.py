@@ -53,18 +53,38 @@ def default_gateway(controller: str, robot: Robot) -> Any:
 
 
 def simulated_tracker(spec: str, nominal: Robot) -> Tracker:
-    """``simulated:thesis``: a noise-free tracker on the thesis true robot (Tables 6.1-6.2),
-    the robot that ``parcal controller-sim --errors thesis`` simulates."""
-    from calibration.simulation import fit_platform, make_true_robot, thesis_true_errors
+    """A tracker on the thesis true robot (Tables 6.1-6.2), the robot that
+    ``parcal controller-sim --errors thesis`` simulates.
 
-    if spec != "simulated:thesis":
-        raise StepFailed(f"tracker: unknown simulated tracker {spec!r} (known: simulated:thesis)")
+    ``simulated:thesis``: noise-free. ``simulated:thesis:NOISE``: with the noise and
+    dropouts of :meth:`calibration.tracker.TrackerNoise.parse` (a preset such as
+    ``laser-tracker`` and/or ``key=value`` items, ``seed=N`` for the noise stream,
+    default 0), e.g. ``simulated:thesis:laser-tracker,dropout=0.05,seed=3``. A pose the
+    tracker lost is NaN in the result.
+    """
+    from calibration.simulation import fit_platform, make_true_robot, thesis_true_errors
+    from calibration.tracker import TrackerNoise
+
+    name, _, noise_spec = spec.partition(":")[2].partition(":")
+    if spec.partition(":")[0] != "simulated" or name != "thesis":
+        raise StepFailed(
+            f"tracker: unknown simulated tracker {spec!r} "
+            "(known: simulated:thesis, simulated:thesis:NOISE)"
+        )
+    items = [t for t in noise_spec.split(",") if not t.strip().startswith("seed=")]
+    seeds = [t.strip()[5:] for t in noise_spec.split(",") if t.strip().startswith("seed=")]
+    try:
+        noise = TrackerNoise.parse(",".join(items))
+        seed = int(seeds[-1]) if seeds else 0
+    except ValueError as exc:
+        raise StepFailed(f"tracker: {spec!r}: {exc}") from None
     true = make_true_robot(nominal, thesis_true_errors())
+    rng = np.random.default_rng([seed, 2])
 
     def measure(q: np.ndarray) -> np.ndarray:
         T_bp = fit_platform(true, true.leg_end_positions(q))
-        out: np.ndarray = true.T_world_base @ T_bp @ true.T_platform_tool
-        return out
+        exact: np.ndarray = true.T_world_base @ T_bp @ true.T_platform_tool
+        return noise.measure(exact, rng)
 
     return measure
 
