@@ -33,15 +33,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration import checks
-from calibration.api import (
-    CalibrationError,
-    CalibrationResult,
-    ProgressCallback,
-    ProgressEvent,
-    register,
-    report,
-)
+from calibration import api, checks
+from calibration.api import CalibrationError, CalibrationResult, ProgressCallback, ProgressEvent
 from calibration.gauge import flag_outliers
 from calibration.session import Session
 from kinematics import se3
@@ -258,8 +251,8 @@ def identify(
         rot = np.sqrt(2.0) * np.linalg.norm(Y[:, 3:], axis=-1)
         pos = np.linalg.norm(T_world_tool[:, :3, 3] - T_pred[:, :3, 3], axis=-1)
         k = start_iteration + it
-        report(progress, hist, ProgressEvent(METHOD, k, POS_METRIC, float(np.mean(pos))))
-        report(progress, hist, ProgressEvent(METHOD, k, ROT_METRIC, float(np.mean(rot))))
+        api.report(progress, hist, ProgressEvent(METHOD, k, POS_METRIC, float(np.mean(pos))))
+        api.report(progress, hist, ProgressEvent(METHOD, k, ROT_METRIC, float(np.mean(rot))))
         J[:, :, 6:] = se3.adjoint(T_wa)
         Jt = J.reshape(6 * P, 12)
         X, _, rank, s_ = np.linalg.lstsq(Jt, Y.reshape(6 * P), rcond=None)  # eq. 5.57
@@ -322,7 +315,7 @@ def _add_platform_fit(diag: dict[str, Any], fit: Array, max_mm: float) -> None:
         )
 
 
-@register(METHOD)
+@api.register(METHOD)
 @checks.single_threaded
 def calibrate_end_effector(
     robot: Robot,

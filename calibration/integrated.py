@@ -64,15 +64,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration import checks
-from calibration.api import (
-    CalibrationError,
-    CalibrationResult,
-    ProgressCallback,
-    ProgressEvent,
-    register,
-    report,
-)
+from calibration import api, checks
+from calibration.api import CalibrationError, CalibrationResult, ProgressCallback, ProgressEvent
 from calibration.end_effector import _check_transforms, _log_fast, mean_deviations
 from calibration.error_model import ParameterLayout, apply, identified_errors, leg_end_jacobian
 from calibration.error_model import joint_jacobian as _joint_jacobian
@@ -560,7 +553,7 @@ def identify(
     cur = robot
     for it in range(int(opt["max_iterations"])):
         rms = float(np.sqrt(np.mean(lin.r**2)))
-        report(progress, hist, ProgressEvent(METHOD, start_iteration + it, METRIC, rms))
+        api.report(progress, hist, ProgressEvent(METHOD, start_iteration + it, METRIC, rms))
         if it > 0:
             step = solve_step(lin.J, lin.r, gauge, rtol=float(opt["rank_rtol"]))
         t = 1.0
@@ -604,7 +597,7 @@ def _finish(nominal: Robot, cal: Robot) -> Robot:
 
 
 # ------------------------------------------------------------------- method
-@register(METHOD)
+@api.register(METHOD)
 @checks.single_threaded
 def calibrate_integrated(
     robot: Robot,

@@ -70,16 +70,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration import checks
+from calibration import api, checks
 from calibration import gauge as gg
-from calibration.api import (
-    CalibrationError,
-    CalibrationResult,
-    ProgressCallback,
-    ProgressEvent,
-    register,
-    report,
-)
+from calibration.api import CalibrationError, CalibrationResult, ProgressCallback, ProgressEvent
 from calibration.error_model import ParameterLayout, identified_errors
 from calibration.session import Session
 from kinematics import se3
@@ -931,7 +924,7 @@ class _Engine:
         return float(np.sqrt(np.mean(r**2)))  # eq. 5.49
 
     def report(self, value: float) -> None:
-        report(
+        api.report(
             self.progress,
             self.history,
             ProgressEvent(self.prob.name, self.iteration, self.prob.metric, value),
@@ -1228,7 +1221,7 @@ def _metrics(
     return checks.before_after(pair(q), None if q_val is None else pair(q_val))
 
 
-@register("linear-distance")
+@api.register("linear-distance")
 @checks.single_threaded
 def linear_distance(
     robot: Robot,
@@ -1256,7 +1249,7 @@ def linear_distance(
     return _run("linear-distance", robot, sessions, options, progress)
 
 
-@register("linear-residue")
+@api.register("linear-residue")
 @checks.single_threaded
 def linear_residue(
     robot: Robot,

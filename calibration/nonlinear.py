@@ -68,15 +68,8 @@ import numpy as np
 from scipy.linalg import null_space
 from scipy.optimize import least_squares
 
-from calibration import checks
-from calibration.api import (
-    CalibrationError,
-    CalibrationResult,
-    ProgressCallback,
-    ProgressEvent,
-    register,
-    report,
-)
+from calibration import api, checks
+from calibration.api import CalibrationError, CalibrationResult, ProgressCallback, ProgressEvent
 from calibration.error_model import ParameterLayout, apply, identified_errors
 from calibration.gauge import check_geometry, flag_outliers
 from calibration.session import Session
@@ -568,7 +561,7 @@ class _Progress:
 
     def __call__(self, it: int, r: Array) -> None:
         event = ProgressEvent(METHOD, self.start + it, METRIC, _mean(r))
-        report(self.callback, self.history, event)
+        api.report(self.callback, self.history, event)
 
 
 def _solve(
@@ -930,7 +923,7 @@ def identify(
 
 
 # ------------------------------------------------------------------- method
-@register(METHOD)
+@api.register(METHOD)
 @checks.single_threaded
 def calibrate_nonlinear(
     robot: Robot,
