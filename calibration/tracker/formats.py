@@ -477,14 +477,20 @@ def _frame_problem(p1: Array, p2: Array, p3: Array) -> str | None:
     return None
 
 
+def _span(cols: list[int], names: list[str]) -> str:
+    """The field of a group of columns: ``qw,qx,qy,qz``; ``r11..r33`` for more than four."""
+    if len(cols) <= 4:
+        return ",".join(names[c] for c in cols)
+    return f"{names[cols[0]]}..{names[cols[-1]]}"
+
+
 def _rotations(
     V: Array, fmt: TrackerFormat, lines: list[int], cols: list[int], names: list[str]
 ) -> Array:
     """Rotation matrices (M, 3, 3) of the orientation values V (M, k)."""
 
     def fail(m: int, reason: str) -> TrackerError:
-        span = ",".join(names[c] for c in cols)
-        return TrackerError(reason, line=lines[m], column=cols[0] + 1, field=span)
+        return TrackerError(reason, line=lines[m], column=cols[0] + 1, field=_span(cols, names))
 
     if fmt.orientation.startswith("quat"):
         q = V if fmt.orientation == "quat-xyzw" else V[:, [1, 2, 3, 0]]
@@ -523,7 +529,7 @@ def _point_frames(
     for m in range(P.shape[0]):
         problem = _frame_problem(P[m, 0], P[m, 1], P[m, 2])
         if problem is not None:
-            raise TrackerError(problem, line=lines[m], column=cols[0] + 1, field="p1,p2,p3")
+            raise TrackerError(problem, line=lines[m], column=cols[0] + 1, field=_span(cols, names))
     if fmt.markers is not None:
         T, rms = rigid_fit(np.asarray(fmt.markers, dtype=float), P)
         bad = np.flatnonzero(rms > fmt.max_marker_residual_mm)
@@ -534,7 +540,7 @@ def _point_frames(
                 f"{fmt.max_marker_residual_mm:g} mm (point order or units?)",
                 line=lines[m],
                 column=cols[0] + 1,
-                field="p1,p2,p3",
+                field=_span(cols, names),
             )
         out: Array = T
         return out
