@@ -497,6 +497,8 @@ def workflow_list(db: Session, before: int | None) -> tuple[list[dict[str, Any]]
 
 def summarise(value: Any, depth: int = 0) -> str:
     """A step output value in one short line (long lists become their length)."""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
     if isinstance(value, float):
         return f"{value:.4g}"
     if isinstance(value, list):

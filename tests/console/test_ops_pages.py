@@ -451,3 +451,419 @@ def test_a_viewer_or_a_forged_request_moves_nothing(world: World, http_app: Any)
     op2, csrf2 = client(http_app, world.srv.tokens["operator"])
     r = op2.post(f"/console/versions/{world.v1}/aliases/nonsense", data={"csrf_token": csrf2})
     assert r.status_code == 404 and "aliases are candidate, approved, deployed" in _text(r.text)
+
+
+def test_deployments_show_the_outcome_and_hashes_per_controller(
+    world: World, http_app: Any
+) -> None:
+    c, _ = client(http_app, world.srv.tokens["viewer"])
+    r = c.get("/console/deployments")
+    assert r.status_code == 200
+    assert world.controller in r.text
+    rows = {
+        int(m[1]): _text(m[2])
+        for m in re.finditer(r'<tr id="deployment-(\d+)"[^>]*>(.*?)</tr>', r.text, re.S)
+    }
+    assert "verified" in rows[world.deployed_v1] and "= pushed" in rows[world.deployed_v1]
+    rejected = rows[world.rejected_v2]
+    assert "rejected (crc)" in rejected and "checksum mismatch" in rejected
+    assert "≠ pushed" in rejected  # the controller kept the old model active
+    assert "b2b2b2b2b2b2" in rejected and "a1a1a1a1a1a1" in rejected
+    # newest first, and what runs now is the newest verified one
+    order = [int(m) for m in re.findall(r'<tr id="deployment-(\d+)"', r.text)]
+    assert order.index(world.deployed_v2) < order.index(world.deployed_v1)
+    assert f"Active now: {world.robot} v2 (deployment {world.deployed_v2}" in _text(r.text)
+    assert "Rolling back needs the deployer role" in _text(r.text)  # viewer: no button
+    one = c.get("/console/deployments", params={"controller": world.controller})
+    assert one.status_code == 200 and f'id="deployment-{world.deployed_v1}"' in one.text
+
+
+def test_a_deployers_rollback_records_a_deployment_and_others_get_403(
+    world: World, http_app: Any
+) -> None:
+    def count() -> int:
+        with world.srv.db.read() as s:
+            return len(list(s.scalars(select(Deployment.id))))
+
+    n = count()
+    for role in ("viewer", "operator"):
+        c, csrf = client(http_app, world.srv.tokens[role])
+        r = c.post(
+            "/console/deployments/rollback",
+            data={"csrf_token": csrf, "deployment_id": world.deployed_v1},
+        )
+        assert r.status_code == 403 and f"the token has {role}" in _text(r.text)
+    c, csrf = client(http_app, world.srv.tokens["deployer"])
+    page = c.get("/console/deployments").text
+    assert f'id="rollback-{world.deployed_v1}"' in page and "Roll back to" in page
+    assert f'id="rollback-{world.deployed_v2}"' not in page  # what is active now
+    r = c.post("/console/deployments/rollback", data={"deployment_id": world.deployed_v1})
+    assert r.status_code == 403  # no CSRF token
+    r = c.post(
+        "/console/deployments/rollback",
+        data={"csrf_token": csrf, "deployment_id": world.rejected_v2},
+    )
+    assert r.status_code == 409 and "only a verified deployment" in _text(r.text)
+    assert count() == n
+    r = c.post(
+        "/console/deployments/rollback",
+        data={"csrf_token": csrf, "deployment_id": world.deployed_v1},
+        follow_redirects=False,
+    )
+    assert r.status_code == 303
+    assert count() == n + 1
+    new_id = int(r.headers["location"].rsplit("#deployment-", 1)[1])
+    with world.srv.api("viewer") as api:
+        d = api.get(f"/deployments/{new_id}").json()
+    assert (d["version_id"], d["controller"], d["status"]) == (
+        world.v1, world.controller, "pending"
+    )  # recorded for the workers, not pushed by the API process
+    with world.srv.api() as admin:
+        audit = admin.get("/audit", params={"action": "deployment.create", "limit": 1000})
+    assert any(a["details"]["deployment_id"] == new_id for a in audit.json()["items"])
+    assert f'id="deployment-{new_id}"' in c.get(r.headers["location"]).text
+
+
+def test_deployment_pages_are_bounded(
+    world: World, http_app: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(ops, "PAGE", 2)
+    c, _ = client(http_app, world.srv.tokens["viewer"])
+    first = c.get("/console/deployments", params={"controller": world.controller}).text
+    ids = [int(m) for m in re.findall(r'<tr id="deployment-(\d+)"', first)]
+    assert len(ids) == 2 and ids == sorted(ids, reverse=True)
+    older = re.search(r'id="older-page" href="([^"]+)"', first)
+    assert older is not None
+    second = c.get(older[1].replace("&amp;", "&")).text
+    more = [int(m) for m in re.findall(r'<tr id="deployment-(\d+)"', second)]
+    assert more and max(more) < min(ids)
+
+
+def test_workflow_pages_show_the_steps_and_offer_resume_and_approve(
+    world: World, http_app: Any
+) -> None:
+    c, csrf = client(http_app, world.srv.tokens["viewer"])
+    listing = c.get("/console/workflows")
+    assert listing.status_code == 200
+    assert f'href="/console/workflows/{world.wf_failed}"' in listing.text
+    r = c.get(f"/console/workflows/{world.wf_failed}")
+    page = _text(r.text)
+    assert "Workflow" in page and "failed" in page and "the gateway did not answer" in page
+    steps = re.findall(r'<li class="step-(\w[\w-]*)" id="step-(\w+)"', r.text)
+    assert [name for _, name in steps] == list(engine.STEPS)
+    assert dict((n, s) for s, n in steps)["collect"] == "failed"
+    assert "This step drives the robot through the poses" in page
+    assert "Resuming needs the operator role" in page
+    r = c.post(f"/console/workflows/{world.wf_failed}/resume", data={"csrf_token": csrf})
+    assert r.status_code == 403
+    waiting = c.get(f"/console/workflows/{world.wf_waiting}").text
+    assert "waits for a deployer" in _text(waiting)
+    assert f'href="/console/versions/{world.v2}"' in waiting  # the step's version, linked
+    op, ocsrf = client(http_app, world.srv.tokens["operator"])
+    assert 'id="resume-workflow"' in op.get(f"/console/workflows/{world.wf_failed}").text
+    r = op.post(f"/console/workflows/{world.wf_waiting}/approve", data={"csrf_token": ocsrf})
+    assert r.status_code == 403 and "deployer" in _text(r.text)
+    r = op.post(f"/console/workflows/{world.wf_waiting}/resume", data={"csrf_token": ocsrf})
+    assert r.status_code == 409 and "awaiting-approval" in _text(r.text)  # engine's rule
+    with world.srv.api("viewer") as api:
+        assert api.get(f"/workflows/{world.wf_waiting}").json()["status"] == "awaiting-approval"
+
+
+def test_schedules_list_and_accuracy_series(world: World, http_app: Any) -> None:
+    c, _ = client(http_app, world.srv.tokens["viewer"])
+    r = c.get("/console/schedules")
+    assert r.status_code == 200
+    page = _text(r.text)
+    assert "nightly" in page and "every 24 h" in page and world.robot in page
+    assert "0.42" in page and "1.2" in page  # the drift flag: mm and mrad
+    assert f'data-src="/console/schedules/accuracy.json?configuration_id={world.config_id}"' in r.text
+    doc = c.get(f"/console/schedules/accuracy.json?configuration_id={world.config_id}").json()
+    pts = {p["version"]: p for p in doc["points"]}
+    assert pts["v1"]["value"] == 0.9 and pts["v1"]["set"] == "calibration"
+    held_out = world.metrics["validation"]["after"]["leg_end_distance_error_mm"]["mean"]
+    assert pts["v2"] == {**pts["v2"], "value": held_out, "set": "held-out"}
+    assert [p["t"] for p in doc["points"]] == sorted(p["t"] for p in doc["points"])
+    assert [f["id"] for f in doc["flags"]] == [world.flag]
+    assert doc["unit"] == "mm"
+    assert c.get("/console/schedules/accuracy.json?configuration_id=999999").status_code == 404
+    assert c.get("/console/schedules?configuration_id=999999").status_code == 404
+    anon = TestClient(http_app).get(f"/console/schedules/accuracy.json?configuration_id=1")
+    assert anon.status_code == 401
+
+
+def test_pages_without_a_session_send_to_sign_in(world: World, http_app: Any) -> None:
+    anon = TestClient(http_app)
+    for path in (
+        f"/console/versions/{world.v2}",
+        f"/console/versions/{world.v2}/export",
+        "/console/deployments",
+        "/console/workflows",
+        f"/console/workflows/{world.wf_failed}",
+        "/console/schedules",
+    ):
+        r = anon.get(path, follow_redirects=False)
+        assert r.status_code == 303 and r.headers["location"].startswith("/console/sign-in?next=")
+    r = anon.post("/console/deployments/rollback", data={"deployment_id": 1})
+    assert r.status_code == 401
+    c, _ = client(http_app, world.srv.tokens["viewer"])
+    assert c.get("/console/versions/999999").status_code == 404
+    assert c.get("/console/workflows/999999").status_code == 404
+
+
+# ---------------------------------------------------------------- in the browser
+
+#: Per canvas under a selector: [reddish pixels (before, alarms), bluish pixels (after)].
+SERIES_PIXELS = """
+return [...document.querySelectorAll(arguments[0] + ' canvas')].map(c => {
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let red = 0, blue = 0;
+  for (let i = 0; i < d.length; i += 4) {
+    if (d[i + 3] < 100) continue;
+    if (d[i] > 120 && d[i + 1] < 100 && d[i + 2] < 110) red++;
+    if (d[i] < 90 && d[i + 2] > 100) blue++;
+  }
+  return [red, blue];
+});
+"""
+
+#: Form controls a screen reader could not name (no <label> and no aria-label).
+UNLABELLED = """
+return [...document.querySelectorAll('input:not([type=hidden]), select, textarea')]
+  .filter(e => !(e.labels && e.labels.length) && !e.getAttribute('aria-label'))
+  .map(e => e.outerHTML);
+"""
+
+#: POST ``arguments[0]`` with the page's CSRF token and form fields ``arguments[1]``.
+FORGED_POST = """
+const done = arguments[arguments.length - 1];
+const body = new URLSearchParams(arguments[1]);
+body.set('csrf_token', document.querySelector('input[name=csrf_token]').value);
+fetch(arguments[0], {method: 'POST', body, redirect: 'manual'})
+  .then(r => done(r.status), e => done(String(e)));
+"""
+
+
+@pytest.fixture(scope="module")
+def shots(screenshots: Path) -> Any:
+    """Save a screenshot under the test's folder (and docs/img/console/ when
+    ``PARCAL_SCREENSHOTS=1``, to refresh the documentation's pictures)."""
+
+    def save(browser: Any, name: str) -> None:
+        browser.save_screenshot(str(screenshots / f"{name}.png"))
+        if os.environ.get("PARCAL_SCREENSHOTS") == "1":
+            DOC_SHOTS.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(screenshots / f"{name}.png", DOC_SHOTS / f"{name}.png")
+
+    return save
+
+
+@pytest.fixture(scope="module")
+def wait(browser: Any) -> Iterator[Any]:
+    from selenium.common.exceptions import StaleElementReferenceException
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    browser.get_log("browser")
+    yield WebDriverWait(
+        browser, WAIT, poll_frequency=0.2, ignored_exceptions=(StaleElementReferenceException,)
+    )
+    assert _errors(browser) == []  # nothing of the whole walk logged an error
+
+
+def _errors(browser: Any) -> list[str]:
+    return [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+
+
+def _path(browser: Any) -> str:
+    return urlsplit(browser.current_url).path
+
+
+def _see(browser: Any, css: str) -> str:
+    from selenium.webdriver.common.by import By
+
+    el = browser.find_element(By.CSS_SELECTOR, css)
+    assert el.is_displayed(), css
+    return str(el.text)
+
+
+def _sign_in_as(browser: Any, wait: Any, srv: ConsoleServer, role: str, path: str) -> None:
+    """Sign in with the keyboard alone: the token field has the focus, Enter submits."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    if browser.find_elements(By.ID, "sign-out"):
+        browser.find_element(By.ID, "sign-out").click()
+        wait.until(lambda b: _path(b) == "/console/sign-in")
+    browser.get(srv.url + path)
+    assert _path(browser) == "/console/sign-in"
+    focused = browser.switch_to.active_element
+    assert focused.get_attribute("id") == "token"
+    focused.send_keys(srv.tokens[role] + Keys.ENTER)
+    wait.until(lambda b: _path(b) == urlsplit(path).path)
+    assert _see(browser, "#who-role") == role
+
+
+def _tab_to(browser: Any, element_id: str, tabs: int = 80) -> None:
+    """Move the focus with Tab until ``element_id`` has it, then press Enter there."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    for _ in range(tabs):
+        ActionChains(browser).send_keys(Keys.TAB).perform()
+        if browser.switch_to.active_element.get_attribute("id") == element_id:
+            browser.switch_to.active_element.send_keys(Keys.ENTER)
+            return
+    pytest.fail(f"Tab never reaches #{element_id}")
+
+
+def test_browser_version_page_draws_the_residuals(
+    browser: Any, wait: Any, world: World, shots: Any
+) -> None:
+    from selenium.webdriver.common.by import By
+
+    _sign_in_as(browser, wait, world.srv, "viewer", f"/console/versions/{world.v2}")
+    assert _see(browser, "h1").startswith("Model version v2")
+    wait.until(lambda b: b.find_element(By.ID, "residuals").get_attribute("data-loaded"))
+    assert browser.find_element(By.ID, "residuals").get_attribute("data-loaded") == "yes"
+    captions = [e.text for e in browser.find_elements(By.CSS_SELECTOR, "#residual-plots figcaption")]
+    assert captions[0].startswith("Residual per pose, calibration sessions (30 poses")
+    assert "held-out sessions (12 poses" in captions[2] and captions[3].startswith("Histogram")
+    pixels = browser.execute_script(SERIES_PIXELS, "#residual-plots")
+    assert len(pixels) == 4 and all(red > 50 and blue > 50 for red, blue in pixels), pixels
+    legend = _see(browser, "#residuals-calibration .u-legend")
+    assert "before (mm)" in legend and "after (mm)" in legend
+    assert browser.execute_script(SERIES_PIXELS, "#singular-values")[0][1] > 50
+    assert browser.execute_script(UNLABELLED) == []
+    shots(browser, "version")
+    browser.find_element(By.ID, "diff").location_once_scrolled_into_view
+    shots(browser, "version-diff")
+    # every script and style came from the service itself (no CDN)
+    hosts = browser.execute_script(
+        "return performance.getEntriesByType('resource').map(e => new URL(e.name).host)"
+    )
+    assert set(hosts) == {urlsplit(world.srv.url).netloc}
+
+
+def test_browser_a_viewers_forged_rollback_is_refused(
+    browser: Any, wait: Any, world: World, shots: Any
+) -> None:
+    browser.get(world.srv.url + "/console/deployments")
+    assert "Rolling back needs the deployer role" in _see(browser, "main")
+    with world.srv.db.read() as s:
+        n = len(list(s.scalars(select(Deployment.id))))
+    status = browser.execute_async_script(
+        FORGED_POST, "/console/deployments/rollback", {"deployment_id": str(world.deployed_v1)}
+    )
+    assert status == 403
+    browser.get_log("browser")  # the refused fetch is logged as a failed request: expected
+    with world.srv.db.read() as s:
+        assert len(list(s.scalars(select(Deployment.id)))) == n
+
+
+def test_browser_a_stale_alias_move_shows_the_conflict(
+    browser: Any, wait: Any, world: World, shots: Any
+) -> None:
+    from selenium.webdriver.common.by import By
+
+    _sign_in_as(browser, wait, world.srv, "deployer", f"/console/versions/{world.v1}")
+    assert _see(browser, "#alias-candidate .target") == "v2"
+    # someone else moves 'candidate' while the page is open
+    seen = _alias(world, "candidate")["etag"]
+    with world.srv.api("operator") as api:
+        r = api.put(
+            f"/configurations/{world.config_id}/aliases/candidate",
+            json={"version_id": world.v2, "reason": "touched elsewhere"},
+            headers={"If-Match": seen},
+        )
+        assert r.status_code == 200
+    browser.find_element(By.ID, "reason-candidate").send_keys("retest the old model")
+    browser.find_element(By.ID, "move-candidate-button").click()
+    wait.until(lambda b: b.find_elements(By.ID, "alias-conflict"))
+    text = _see(browser, "#alias-conflict")
+    assert "Conflict: “candidate” was not moved (412)" in text and "has changed" in text
+    assert browser.switch_to.active_element.get_attribute("id") == "alias-conflict"
+    browser.get_log("browser")  # the 412 answer is logged as a failed load: expected
+    shots(browser, "version-conflict")
+    assert _alias(world, "candidate")["version_id"] == world.v2
+    # the page now holds the current ETag: moving again works, with the keyboard alone
+    browser.find_element(By.ID, "reason-candidate").send_keys("retest the old model")
+    _tab_to(browser, "move-candidate-button", tabs=5)
+    wait.until(lambda b: b.find_elements(By.ID, "alias-moved"))
+    assert "“candidate” now points at v1" in _see(browser, "#alias-moved")
+    assert _see(browser, "#alias-candidate td").startswith("points here") or (
+        _alias(world, "candidate")["version_id"] == world.v1
+    )
+    assert _alias(world, "candidate")["version_id"] == world.v1
+
+
+def test_browser_a_deployer_rolls_back(browser: Any, wait: Any, world: World, shots: Any) -> None:
+    from selenium.webdriver.common.by import By
+
+    browser.get(world.srv.url + "/console/deployments?controller=" + world.controller)
+    assert world.controller in _see(browser, "h1")
+    assert "rejected (crc)" in _see(browser, f"#deployment-{world.rejected_v2}")
+    assert "= pushed" in _see(browser, f"#deployment-{world.deployed_v2}")
+    assert browser.execute_script(UNLABELLED) == []
+    shots(browser, "deployments")
+    with world.srv.db.read() as s:
+        before = set(s.scalars(select(Deployment.id)))
+    _tab_to(browser, f"rollback-{world.deployed_v1}-button")
+    wait.until(lambda b: "#deployment-" in b.current_url)
+    new_id = int(browser.current_url.rsplit("#deployment-", 1)[1])
+    assert new_id not in before
+    row = _see(browser, f"#deployment-{new_id}")
+    assert "waiting for the gateway" in row and "v1" in row
+    with world.srv.api("viewer") as api:
+        d = api.get(f"/deployments/{new_id}").json()
+    assert (d["version_id"], d["controller"]) == (world.v1, world.controller)
+    shots(browser, "deployments-rollback")
+
+
+def test_browser_workflows_resume_and_approve(
+    browser: Any, wait: Any, world: World, shots: Any
+) -> None:
+    from selenium.webdriver.common.by import By
+
+    browser.get(world.srv.url + "/console/workflows")
+    browser.find_element(By.CSS_SELECTOR, f'a[href="/console/workflows/{world.wf_failed}"]').click()
+    wait.until(lambda b: _path(b) == f"/console/workflows/{world.wf_failed}")
+    assert _see(browser, "#workflow-status") == "failed"
+    assert "the gateway did not answer" in _see(browser, "#step-collect")
+    shots(browser, "workflow-failed")
+    browser.find_element(By.ID, "resume-workflow").click()
+    wait.until(lambda b: b.find_element(By.ID, "workflow-status").text == "queued")
+    with world.srv.api("viewer") as api:
+        assert api.get(f"/workflows/{world.wf_failed}").json()["status"] == "queued"
+    browser.get(world.srv.url + f"/console/workflows/{world.wf_waiting}")
+    assert _see(browser, "#workflow-status") == "awaiting-approval"
+    assert browser.execute_script(UNLABELLED) == []
+    shots(browser, "workflow-approval")
+    browser.find_element(By.ID, "approve-reason").send_keys("checked on the floor")
+    browser.find_element(By.ID, "approve-workflow").click()
+    wait.until(lambda b: b.find_element(By.ID, "workflow-status").text == "queued")
+    assert _see(browser, "#step-approval .step-status") == "succeeded"
+    assert "approved by\nops-deployer" in _see(browser, "#step-approval")
+    assert _alias(world, "approved")["version_id"] == world.v2
+    with world.srv.api("viewer") as api:
+        wf = api.get(f"/workflows/{world.wf_waiting}").json()
+    assert wf["status"] == "queued" and wf["current_step"] == "deploy"
+
+
+def test_browser_schedules_chart_accuracy_and_drift(
+    browser: Any, wait: Any, world: World, shots: Any
+) -> None:
+    from selenium.webdriver.common.by import By
+
+    browser.get(world.srv.url + "/console/schedules")
+    assert "nightly" in _see(browser, "#schedules")
+    wait.until(lambda b: b.find_element(By.ID, "accuracy-chart").get_attribute("data-drawn"))
+    assert browser.find_element(By.ID, "accuracy-chart").get_attribute("data-drawn") == "yes"
+    caption = _see(browser, "#accuracy-caption")
+    assert f"Accuracy of {world.robot} over time: 2 versions" in caption
+    assert "1 drift alarm marked in red" in caption
+    red, blue = browser.execute_script(SERIES_PIXELS, "#accuracy-chart")[0]
+    assert red > 50 and blue > 50  # the accuracy line and the alarm marker
+    legend = _see(browser, "#accuracy-chart .u-legend")
+    assert "held-out accuracy (mm)" in legend and "drift alarm" in legend
+    assert "0.42" in _see(browser, f"#drift-{world.flag}")
+    assert browser.execute_script(UNLABELLED) == []
+    shots(browser, "schedules")
