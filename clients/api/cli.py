@@ -4,6 +4,11 @@ Each command group lives in its own module with a ``register(app)`` function;
 this module only assembles them, so that groups can be developed separately.
 Bad input ends the command with a one-line reason on stderr and exit code 2
 (see :func:`clients.api.cli_util.fail`), never a traceback.
+
+Importing this module imports typer and the command modules only: numpy, scipy,
+httpx, pydantic and the API client are imported inside the commands that use
+them, so that ``parcal --help`` starts fast (docs/cli.md, "Start-up time";
+tests/clients/test_cli_startup.py checks the import set).
 """
 
 from __future__ import annotations
@@ -51,6 +56,13 @@ def _assemble() -> None:
 _assemble()
 
 
+def _where(ctx: object) -> str:
+    """``identifiability: `` for a usage error of ``parcal identifiability`` (the command
+    path without the leading ``parcal``, which the line already starts with)."""
+    path = str(getattr(ctx, "command_path", "") or "").split()
+    return f"{' '.join(path[1:])}: " if len(path) > 1 else ""
+
+
 def main() -> None:
     """Console entry point: usage errors become one line on stderr, exit code 2."""
     import sys
@@ -70,8 +82,7 @@ def main() -> None:
         if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:
             print(ctx.get_help())
             sys.exit(2)
-        where = f"{ctx.command_path}: " if ctx is not None else ""
-        print(f"parcal: {where}{' '.join(exc.format_message().split())}", file=sys.stderr)
+        print(f"parcal: {_where(ctx)}{' '.join(exc.format_message().split())}", file=sys.stderr)
         sys.exit(exc.exit_code)
     except click_exc.ClickException as exc:
         print(f"parcal: {' '.join(exc.format_message().split())}", file=sys.stderr)

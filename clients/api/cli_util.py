@@ -15,13 +15,16 @@ T = TypeVar("T")
 
 def command_group(name: str, help: str) -> typer.Typer:
     """A ``parcal`` command group (or the ``parcal`` command itself): bare, it shows its help;
-    no shell-completion commands, no rich tracebacks (bad input ends in one line)."""
+    no shell-completion commands, no rich tracebacks (bad input ends in one line), and
+    plain help text: rich-formatted help would import rich, markdown-it and pygments
+    (0.2-0.3 s) before ``--help`` prints anything (docs/cli.md, "Start-up time")."""
     return typer.Typer(
         name=name,
         help=help,
         no_args_is_help=True,
         add_completion=False,
         pretty_exceptions_enable=False,
+        rich_markup_mode=None,
     )
 
 
@@ -30,6 +33,29 @@ def fail(message: str, code: int = 2) -> NoReturn:
     one_line = " ".join(str(message).split())
     print(f"parcal: {one_line}", file=sys.stderr)
     raise typer.Exit(code)
+
+
+def fail_all(where: str, reasons: list[str], code: int = 2) -> NoReturn:
+    """Print every reason as its own line ``parcal: <where>: <reason>`` on stderr (up to a
+    screenful, then how many more), and exit with ``code``. Each line stands alone (file,
+    field, reason), so the first one is the one-line reason of the exchange-format contract.
+    """
+    import shutil
+
+    room = max(10, shutil.get_terminal_size((80, 24)).lines - 4)
+    shown = reasons if len(reasons) <= room else reasons[: room - 1]
+    for reason in shown:
+        print(f"parcal: {where}: {' '.join(str(reason).split())}", file=sys.stderr)
+    if len(shown) < len(reasons):
+        print(f"parcal: {where}: ... and {len(reasons) - len(shown)} more", file=sys.stderr)
+    raise typer.Exit(code)
+
+
+def json_error(exc: json.JSONDecodeError) -> str:
+    """``Expecting ',' delimiter at line 3 column 9``; json's own ``Unterminated string
+    starting at`` is followed by the place without a second ``at``."""
+    place = f"line {exc.lineno} column {exc.colno}"
+    return f"{exc.msg} {place}" if exc.msg.endswith(" at") else f"{exc.msg} at {place}"
 
 
 def read_json(path: Path) -> Any:
@@ -41,7 +67,7 @@ def read_json(path: Path) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        fail(f"{path}: not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}")
+        fail(f"{path}: not valid JSON: {json_error(exc)}")
 
 
 def write_json(path: Path, doc: Any) -> None:
@@ -78,7 +104,9 @@ def load_document(path: Path, validate: Callable[[Any], T], what: str) -> T:
     doc = read_json(path)
     try:
         return validate(doc)
-    except (ModelValidationError, AssemblyError) as exc:
+    except ModelValidationError as exc:
+        fail_all(str(path), [str(e) for e in exc.errors] or [str(exc)])
+    except AssemblyError as exc:
         fail(f"{path}: {exc}")
     except (ValueError, TypeError, KeyError) as exc:
         fail(f"{path}: not a valid {what} document ({exc})")

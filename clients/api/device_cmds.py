@@ -18,7 +18,7 @@ from typing import Any
 
 import typer
 
-from clients.api.cli_util import fail, read_json
+from clients.api.cli_util import command_group, fail, read_json
 
 
 def _true_robot(nominal: Any, errors: str | None) -> Any:
@@ -192,9 +192,8 @@ def controller_sim(
     print("parcal controller-sim: stopped", file=sys.stderr, flush=True)
 
 
-powercube_app = typer.Typer(
-    help="Talk to a PowerCube controller over CAN (e.g. a running controller-sim).",
-    no_args_is_help=True,
+powercube_app = command_group(
+    "powercube", "Talk to a PowerCube controller over CAN (e.g. a running controller-sim)."
 )
 
 _BUS_HELP = "Bus: hub:///PATH, hub://127.0.0.1:PORT (see docs/powercube.md)."

@@ -19,10 +19,12 @@ from __future__ import annotations
 import importlib
 import math
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
 import typer
+
+if TYPE_CHECKING:
+    import numpy as np
 
 from clients.api.cli_util import (
     command_group,
@@ -52,6 +54,8 @@ def _load_poses(path: Path) -> Any:
 
 
 def _summary(robot: Any) -> str:
+    import numpy as np
+
     from kinematics.modules import mobility
 
     n_act = int(np.sum(robot.actuated_mask))
@@ -101,6 +105,8 @@ def fk(
     start: Annotated[str, typer.Option("--start", help=_START_HELP)] = "session",
 ) -> None:
     """Numerical forward kinematics from the actuated values (eqs. 4.16-4.25)."""
+    import numpy as np
+
     from kinematics.fk import forward
     from kinematics.io import fk_document
 
@@ -134,6 +140,8 @@ def ik(
     out: Annotated[Path, typer.Option("--out", help="Where to write parcal.ik/1.")],
 ) -> None:
     """Inverse kinematics of platform poses T_{B,A}: every branch (section 4.3)."""
+    import numpy as np
+
     from kinematics.ik import inverse
     from kinematics.io import ik_document
 
@@ -154,6 +162,8 @@ def ik(
 
 def parse_orientation(text: str) -> np.ndarray:
     """``--orientation``: 'identity', 'rx,ry,rz' (rotation vector, rad) or 9 numbers (row-major)."""
+    import numpy as np
+
     from kinematics import se3
 
     t = text.strip().lower()

@@ -30,7 +30,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 import typer
 
 from clients.api.cli_util import (
@@ -51,8 +50,15 @@ def identifiability(
         list[Path], typer.Argument(metavar="SESSION.json...", help="Measurement sessions.")
     ],
     model: Annotated[
-        str, typer.Option("--model", help="integrated (84 parameters) or nonlinear (63).")
-    ] = "integrated",
+        str | None,
+        typer.Option(
+            "--method",
+            "--model",
+            help="nonlinear (the self-calibration model, 63 parameters) or integrated (84, "
+            "needs measured tool poses). Default: nonlinear when every session is a "
+            "self-calibration, else integrated.",
+        ),
+    ] = None,
     option: Annotated[
         list[str] | None, typer.Option("--option", help="Integrated-method option KEY=VALUE.")
     ] = None,
@@ -62,10 +68,13 @@ def identifiability(
     from calibration.api import CalibrationError
     from calibration.identifiability import for_sessions
 
-    if model not in ("integrated", "nonlinear"):
-        fail(f"--model: {model!r} must be integrated or nonlinear")
+    if model is not None and model not in ("integrated", "nonlinear"):
+        fail(f"--method/--model: {model!r} must be nonlinear or integrated")
     robot = load_robot_file(robot_path)
     sessions = [load_session_file(p, robot) for p in session_paths]
+    if model is None:
+        self_cal = all(s.kind == "self-calibration" for s in sessions)
+        model = "nonlinear" if self_cal else "integrated"
     opts = parse_options(list(option or []))
     try:
         rep = for_sessions(robot, sessions, model, opts)  # type: ignore[arg-type]
@@ -103,6 +112,8 @@ def plan(
     ] = 100.0,
 ) -> None:
     """Plan measurement poses maximising an observability criterion."""
+    import numpy as np
+
     from calibration.planning import candidates as make_candidates
     from calibration.planning import plan as make_plan
 
@@ -174,6 +185,8 @@ def uncertainty(
     ] = None,
 ) -> None:
     """Parameter covariance and predicted accuracy of an integrated calibration."""
+    import numpy as np
+
     from calibration.api import CalibrationError
     from calibration.result import from_result_document, jsonable
     from calibration.uncertainty import covariance, distance_prediction, tool_prediction
@@ -237,6 +250,8 @@ def singularity(
     out: Annotated[Path | None, typer.Option("--out", help="REPORT.json to write.")] = None,
 ) -> None:
     """Condition of the platform Jacobian over the workspace; near-singular poses flagged."""
+    import numpy as np
+
     from calibration.simulation import default_home
     from kinematics.singularity import condition_map, flag_poses, render_png
 

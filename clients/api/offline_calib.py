@@ -197,11 +197,14 @@ def simulate(
 
 
 def field_to_file(field: str, robot_path: Path, session_paths: list[Path]) -> str:
-    """``sessions[k].x`` -> ``<file k>: x``; other fields are reported against ROBOT.json."""
+    """``sessions[k].x`` -> ``<file k>: x``; ``sessions`` (all of them: too few poses, ...)
+    -> the session files; other fields are reported against ROBOT.json."""
     m = re.match(r"sessions\[(\d+)\]\.?(.*)", field)
     if m and int(m.group(1)) < len(session_paths):
         rest = m.group(2) or "(document)"
         return f"{session_paths[int(m.group(1))]}: {rest}"
+    if field == "sessions" and session_paths:
+        return ", ".join(str(p) for p in session_paths)
     if field.startswith("method"):
         return "--method"
     if field.startswith("options"):
@@ -233,6 +236,7 @@ def calibrate(
     from calibration.metrics import evaluate
     from calibration.result import jsonable, to_result_document
 
+    t_start = time.perf_counter()
     known = methods()
     if method not in known:
         fail(f"--method: unknown method {method!r}; known: {', '.join(known) or '(none)'}")
@@ -268,7 +272,47 @@ def calibrate(
     except ValueError as exc:
         fail(f"{method}: result: {exc}")
     write_json(out, jsonable(doc))
-    print(f"{method}: wrote {out}")
+    val_ev = res.metrics.get("validation", {}).get("evaluation")
+    print(accuracy_table(cal_m["evaluation"], val_ev))
+    ident = float(res.timings.get("identification_s", wall))
+    print(
+        f"{method}: identification {ident:.3g} s, {time.perf_counter() - t_start:.3g} s in all "
+        f"(reading, identification, evaluation); wrote {out}"
+    )
+
+
+#: The rows of ``calibrate``'s accuracy table: metric of calibration.metrics.evaluate, label.
+TABLE_ROWS = (
+    ("leg_end_distance_error_mm", "leg-end distance error (mm)"),
+    ("tool_position_deviation_mm", "tool position deviation (mm)"),
+    ("tool_orientation_deviation_rad", "tool orientation deviation (rad)"),
+    ("passive_residue", "passive-joint residue (rad)"),
+)
+
+
+def accuracy_table(cal: dict[str, Any], val: dict[str, Any] | None) -> str:
+    """The before/after table that ``calibrate`` prints: mean and max of each metric of
+    :func:`calibration.metrics.evaluate` on the calibration poses and (``val``) the held-out
+    ones. ``cal`` and ``val`` are ``{"before": ..., "after": ...}`` evaluations."""
+    parts = [("calibration", cal)] + ([("held-out", val)] if val else [])
+    head = ["", ""] + [f"{name} ({ev['after'].get('n_poses', '?')} poses)" for name, ev in parts]
+    rows = [
+        ["", ""] + [x for _ in parts for x in ("before", "after")],
+    ]
+    for key, label in TABLE_ROWS:
+        if not all(
+            isinstance(ev[w].get(key), dict) for _, ev in parts for w in ("before", "after")
+        ):
+            continue
+        for stat in ("mean", "max"):
+            cells = [f"{ev[w][key][stat]:.4g}" for _, ev in parts for w in ("before", "after")]
+            rows.append([label if stat == "mean" else "", stat, *cells])
+    lw = max(len(r[0]) for r in rows)
+    cw = max(10, *(len(c) for r in rows for c in r[2:]))
+    group = 2 * cw + 2
+    lines = [f"{'':<{lw}}  {'':<4}  " + "  ".join(f"{h:>{group}}" for h in head[2:])]
+    lines += [f"{r[0]:<{lw}}  {r[1]:<4}  " + "  ".join(f"{c:>{cw}}" for c in r[2:]) for r in rows]
+    return "\n".join(line.rstrip() for line in lines)
 
 
 def register(app: typer.Typer) -> None:

@@ -34,14 +34,20 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from operator import attrgetter
 from pathlib import Path
-from typing import Annotated, Any, NamedTuple
+from typing import TYPE_CHECKING, Annotated, Any, NamedTuple
 
 import typer
-from pydantic import BaseModel
 
-from clients.api.cli_util import fail, parse_options, read_json, write_json
-from clients.api.client import DEFAULT_URL, Client, ConnectionFailed, ParcalError, ServerError
-from clients.api.models import Job
+from clients.api import remote_say as say
+from clients.api.cli_util import command_group, fail, parse_options, read_json, write_json
+
+if TYPE_CHECKING:  # the client (httpx, pydantic) is imported by the commands that run
+    from clients.api.client import Client
+    from clients.api.models import Job
+
+#: The server of ``--url`` by default: :data:`clients.api.client.DEFAULT_URL` (a test
+#: checks they agree), spelled out here so that ``parcal --help`` needs no httpx.
+DEFAULT_URL = "http://127.0.0.1:8000"
 
 Url = Annotated[
     str, typer.Option("--url", envvar="PARCAL_URL", help="Server URL (env PARCAL_URL).")
@@ -51,6 +57,9 @@ Token = Annotated[
     typer.Option("--token", envvar="PARCAL_TOKEN", help="API token (env PARCAL_TOKEN)."),
 ]
 AsJson = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
+AsRecord = Annotated[
+    bool, typer.Option("--json", help="Print the record as JSON instead of a one-line summary.")
+]
 Limit = Annotated[int, typer.Option("--limit", min=1, help="Page size.")]
 After = Annotated[int, typer.Option("--after", min=0, help="Start after this id.")]
 
@@ -59,6 +68,8 @@ After = Annotated[int, typer.Option("--after", min=0, help="Start after this id.
 @contextmanager
 def _client(url: str, token: str | None) -> Iterator[Client]:
     """A client for the command; an API error ends the command with one line."""
+    from clients.api.client import Client, ConnectionFailed, ParcalError, ServerError
+
     try:
         with Client(url, token) as c:
             yield c
@@ -66,11 +77,18 @@ def _client(url: str, token: str | None) -> Iterator[Client]:
         fail(f"{url}: cannot connect ({exc.detail.split(': ', 1)[-1]})", code=1)
     except ParcalError as exc:
         fields = f" [{exc.field}]" if exc.field and exc.field not in exc.detail else ""
-        fail(exc.one_line() + fields, code=1 if isinstance(exc, ServerError) else 2)
+        fail(_flags(exc.one_line() + fields), code=1 if isinstance(exc, ServerError) else 2)
+
+
+def _flags(message: str) -> str:
+    """A server's ``query.measured_at`` is the command's ``--measured-at``: name the flag."""
+    import re
+
+    return re.sub(r"\bquery\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"), message)
 
 
 def _dump(obj: Any) -> None:
-    if isinstance(obj, BaseModel):
+    if hasattr(obj, "model_dump"):  # a pydantic record of clients.api.models
         obj = obj.model_dump(mode="json")
     print(json.dumps(obj, indent=1, allow_nan=False))
 
@@ -175,14 +193,30 @@ def _command(
     return _fn(name, command)
 
 
-def _show(name: str, doc: str, params: list[inspect.Parameter], call: Call) -> Register:
-    """A command that prints ``call(client, *arguments)`` as JSON."""
+def _show(
+    name: str,
+    doc: str,
+    params: list[inspect.Parameter],
+    call: Call,
+    said: Callable[[Any], str] | None = None,
+) -> Register:
+    """A command that prints ``call(client, *arguments)`` as JSON, or, given ``said``
+    (a command that changes something), the line ``said(record)`` (``--json``: the JSON)."""
 
-    def run(url: str, token: str | None, **values: Any) -> None:
+    def run(url: str, token: str | None, as_json: bool = True, **values: Any) -> None:
         with _client(url, token) as c:
-            _dump(call(c, *(values[p.name] for p in params)))
+            _say(call(c, *(values[p.name] for p in params)), as_json, said)
 
-    return _command(name, doc, params, run)
+    tail = [_param("as_json", AsRecord, False)] if said is not None else None
+    return _command(name, doc, params, run, tail)
+
+
+def _say(record: Any, as_json: bool, said: Callable[[Any], str] | None) -> None:
+    """Print ``record`` as JSON (``as_json``, or no ``said``), else as ``said(record)``."""
+    if as_json or said is None:
+        _dump(record)
+    else:
+        print(said(record))
 
 
 def _done(name: str, doc: str, said: str, call: Call) -> Register:
@@ -251,25 +285,60 @@ def _group(app: typer.Typer, *commands: Register) -> None:
 
 
 # ------------------------------------------------------------ the groups
-robots_app = typer.Typer(help="Robots on the server.", no_args_is_help=True)
-configs_app = typer.Typer(help="Configurations (assemblies) of robots.", no_args_is_help=True)
-sessions_app = typer.Typer(help="Measurement sessions (immutable).", no_args_is_help=True)
-jobs_app = typer.Typer(help="Calibration jobs on the server.", no_args_is_help=True)
-versions_app = typer.Typer(help="The model registry: versions and aliases.", no_args_is_help=True)
-deploy_app = typer.Typer(help="Deploy versions to robot controllers.", no_args_is_help=True)
-schedules_app = typer.Typer(help="Recalibration schedules.", no_args_is_help=True)
-tokens_app = typer.Typer(help="API tokens (admin).", no_args_is_help=True)
-workflow_app = typer.Typer(help="Factory workflows (reconfiguration).", no_args_is_help=True)
+robots_app = command_group("robots", "Robots on the server.")
+configs_app = command_group("configs", "Configurations (assemblies) of robots.")
+sessions_app = command_group("sessions", "Measurement sessions (immutable).")
+jobs_app = command_group("jobs", "Calibration jobs on the server.")
+versions_app = command_group("versions", "The model registry: versions and aliases.")
+deploy_app = command_group("deploy", "Deploy versions to robot controllers.")
+schedules_app = command_group("schedules", "Recalibration schedules.")
+tokens_app = command_group("tokens", "API tokens (admin).")
+workflow_app = command_group("workflow", "Factory workflows (reconfiguration).")
 
 
 # ------------------------------------------------------------------- health
-def health(url: Url = DEFAULT_URL, token: Token = None) -> None:
+def health(url: Url = DEFAULT_URL, token: Token = None, as_json: AsRecord = False) -> None:
     """Readiness of the server (database, broker); exit 1 when it is not ready."""
-    with _client(url, token) as c:
-        h = c.health_ready()
-    _dump(h)
-    if h.status != "ok":
+    doc = _get_json(url, "/health/ready", token, ok=(200, 503))
+    _say(doc, as_json, say.health)
+    if doc.get("status") != "ok":
         raise typer.Exit(1)
+
+
+def _get_json(url: str, path: str, token: str | None, ok: tuple[int, ...] = (200,)) -> Any:
+    """``GET url+path`` with the standard library: the JSON answer of a status in ``ok``;
+    another answer (problem+json) or no connection ends the command as :func:`_client` does.
+
+    ``parcal health`` is a probe that scripts and operators run often: without httpx and
+    the typed client it starts in half the time (docs/cli.md, "Start-up time"); it is one
+    GET, with no retry (a probe reports what it finds).
+    """
+    import urllib.error
+    import urllib.request
+
+    headers = {"Accept": "application/json"}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    req = urllib.request.Request(url.rstrip("/") + path, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=30) as answer:
+            status, body = answer.status, answer.read()
+    except urllib.error.HTTPError as exc:
+        status, body = exc.code, exc.read()
+    except (urllib.error.URLError, OSError, ValueError) as exc:
+        fail(f"{url}: cannot connect ({getattr(exc, 'reason', exc)})", code=1)
+    try:
+        doc = json.loads(body)
+    except ValueError:
+        fail(f"{url}{path}: {status}: the answer is not JSON", code=1)
+    if status not in ok:
+        problem = doc if isinstance(doc, dict) else {}
+        title, detail = problem.get("title", "error"), problem.get("detail", "")
+        fail(
+            f"{status} {title}: {detail}" if detail else f"{status} {title}",
+            code=1 if status >= 500 else 2,
+        )
+    return doc
 
 
 # ------------------------------------------------------------------- robots
@@ -294,10 +363,15 @@ def _robots_create(
     assembly: Path | None,
     description: str | None,
     label: str | None,
+    as_json: bool,
 ) -> None:
     body = _doc_or_assembly(robot, assembly)
     with _client(url, token) as c:
-        _dump(c.create_robot(name, description=description, label=label, **body))
+        _say(
+            c.create_robot(name, description=description, label=label, **body),
+            as_json,
+            say.robot_created,
+        )
 
 
 _group(
@@ -313,6 +387,7 @@ _group(
             *_texts(description="Free text", label="Label of the first configuration"),
         ],
         _robots_create,
+        [_param("as_json", AsRecord, False)],
     ),
     _show(
         "rename",
@@ -323,6 +398,7 @@ _group(
             _opt("if_match", str | None, help=IF_MATCH.format("robot")),
         ],
         lambda c, i, name, etag: c.update_robot(i, name=name, if_match=etag),
+        say.robot_renamed,
     ),
 )
 
@@ -336,12 +412,14 @@ def _configs_create(
     assembly: Path | None,
     label: str | None,
     valid_from: str | None,
+    as_json: bool,
 ) -> None:
     body = _doc_or_assembly(robot, assembly)
     if not body:
         fail("--robot or --assembly: one is required")
     with _client(url, token) as c:
-        _dump(c.create_configuration(robot_id, label=label, valid_from=valid_from, **body))
+        made = c.create_configuration(robot_id, label=label, valid_from=valid_from, **body)
+    _say(made, as_json, say.configuration_created)
 
 
 CONFIG_ROWS = _Rows(
@@ -373,6 +451,7 @@ _group(
             *_texts(label="Label, e.g. 'after rebuild'", valid_from="ISO 8601 time it holds from"),
         ],
         _configs_create,
+        [_param("as_json", AsRecord, False)],
     ),
     _export(
         "export",
@@ -384,9 +463,19 @@ _group(
 
 
 # ----------------------------------------------------------------- sessions
-def _sessions_upload(url: str, token: str | None, config_id: int, file: Path, **body: Any) -> None:
+SESSION_KINDS = ("self-calibration", "end-effector")
+
+
+def _sessions_upload(
+    url: str, token: str | None, config_id: int, file: Path, as_json: bool, **body: Any
+) -> None:
     """Upload ``file`` (CSV or JSON by its extension); ``body``: kind, provenance, key."""
+    kind = body.get("kind")
+    if kind is not None and kind not in SESSION_KINDS:
+        fail(f"--kind: {kind!r} must be one of {', '.join(SESSION_KINDS)}")
     if file.suffix.lower() == ".csv":
+        if kind is None:
+            fail(f"--kind: required for a CSV file ({file}): {' or '.join(SESSION_KINDS)}")
         try:
             body["csv"] = file.read_text(encoding="utf-8-sig")
         except OSError as exc:
@@ -398,7 +487,7 @@ def _sessions_upload(url: str, token: str | None, config_id: int, file: Path, **
         if not isinstance(body["document"], dict):
             fail(f"{file}: must be a JSON object (parcal.session/1)")
     with _client(url, token) as c:
-        _dump(c.upload_session(config_id, **body))
+        _say(c.upload_session(config_id, **body), as_json, say.session_uploaded)
 
 
 SESSION_ROWS = _Rows(
@@ -433,6 +522,7 @@ _group(
             ),
         ],
         _sessions_upload,
+        [_param("as_json", AsRecord, False)],
     ),
     _list(
         lambda c, *a: c.list_sessions(*a),
@@ -456,33 +546,72 @@ _group(
 
 
 # --------------------------------------------------------------------- jobs
-def follow_job(c: Client, job: Job, poll: float = 0.2, timeout: float | None = None) -> Job:
-    """Show a live progress bar (iteration, metric) until the job has finished."""
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+#: The iteration limit of each method by default (its ``max_iterations`` option): the total
+#: of the progress bar of ``jobs submit --wait`` / ``jobs wait`` (a method that converges
+#: stops sooner, and the bar then fills). A test checks them against the methods' defaults.
+ITERATION_LIMITS = {
+    "nonlinear": 50,
+    "linear-distance": 30,
+    "linear-residue": 30,
+    "end-effector": 30,
+    "integrated": 30,
+}
 
-    console = Console(file=sys.stderr)
-    with Progress(
+
+def _iteration_limit(job: Job) -> int | None:
+    """The job's ``max_iterations`` option, else its method's default; None if unknown."""
+    limit = job.options.get("max_iterations", ITERATION_LIMITS.get(job.method))
+    return int(limit) if isinstance(limit, int | float) and limit > 0 else None
+
+
+def job_progress_bar(console: Any) -> Any:
+    """The live bar of a job on ``console``: ``job 3 running  ━━━━━━━━  12/50  0:00:04
+    mean_leg_end_distance_error_mm 0.0123``; the metric comes last and is cut with an
+    ellipsis when the line is too narrow, so the count and the elapsed time always show."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+    from rich.table import Column
+
+    return Progress(
         SpinnerColumn(),
         TextColumn("[bold]job {task.fields[job]}[/] {task.fields[status]:<9}"),
-        BarColumn(),
-        TextColumn("iteration {task.fields[iteration]}"),
-        TextColumn("{task.fields[metric]}"),
+        BarColumn(bar_width=24),
+        MofNCompleteColumn(),
         TimeElapsedColumn(),
+        TextColumn(
+            "{task.fields[metric]}",
+            table_column=Column(no_wrap=True, overflow="ellipsis", min_width=8, ratio=1),
+        ),
         console=console,
         transient=False,
-    ) as bar:
-        task = bar.add_task(
-            "job", total=None, job=job.id, status=job.status, iteration="-", metric=""
-        )
+    )
+
+
+def follow_job(
+    c: Client, job: Job, poll: float = 0.2, timeout: float | None = None, console: Any = None
+) -> Job:
+    """Show a live progress bar (iterations of the method's limit, metric, elapsed time) on
+    ``console`` (default: stderr) until the job has finished."""
+    from rich.console import Console
+
+    with job_progress_bar(console or Console(file=sys.stderr)) as bar:
+        limit = _iteration_limit(job)
+        task = bar.add_task("job", total=limit, job=job.id, status=job.status, metric="")
 
         def update(j: Job) -> None:
             p = j.progress
-            metric = f"{p.metric} = {p.value:.6g}" if p.metric and p.value is not None else ""
-            it = "-" if p.iteration is None else str(p.iteration)
-            bar.update(task, status=j.status, iteration=it, metric=metric)
-            if j.finished:
-                bar.update(task, total=1, completed=1)
+            metric = f"{p.metric} {p.value:.6g}" if p.metric and p.value is not None else ""
+            done = p.iteration or 0  # iteration 0 is the start, before the first step
+            total = max(limit, done) if limit is not None else None
+            bar.update(task, status=j.status, completed=done, total=total, metric=metric)
+            if j.finished and j.status == "succeeded":
+                bar.update(task, total=done or 1, completed=done or 1)
 
         final = c.wait_job(job.id, poll=poll, timeout=timeout, on_update=update)
     return final
@@ -526,6 +655,7 @@ def jobs_submit(
     timeout: Annotated[float | None, typer.Option(help="--wait: give up after seconds")] = None,
     url: Url = DEFAULT_URL,
     token: Token = None,
+    as_json: AsRecord = False,
 ) -> None:
     """Start a calibration job on the server (the remote `parcal calibrate`)."""
     opts = parse_options(option or [])
@@ -540,7 +670,7 @@ def jobs_submit(
             idempotency_key=idempotency_key,
         )
         if not wait:
-            _dump(job)
+            _say(job, as_json, say.job_submitted)
             return
         _follow_to_the_end(c, job, timeout)
 
@@ -594,6 +724,7 @@ _group(
         "Cancel a job (a running one stops at its next iteration).",
         _ids("job_id"),
         lambda c, i: c.cancel_job(i),
+        say.job_cancelled,
     ),
 )
 
@@ -690,6 +821,7 @@ _group(
         lambda c, config_id, name, version, reason, if_match: c.set_alias(
             config_id, name, version, reason=reason, if_match=if_match
         ),
+        say.alias_moved,
     ),
     _show(
         "rollback",
@@ -700,6 +832,7 @@ _group(
             _opt("if_match", str | None, help=IF_MATCH.format("alias")),
         ],
         lambda c, config_id, name, if_match: c.rollback_alias(config_id, name, if_match=if_match),
+        say.alias_moved,
     ),
     _export(
         "export",
@@ -726,6 +859,7 @@ def deploy_push(
     idempotency_key: Annotated[str | None, typer.Option(help="Retry-safe key")] = None,
     url: Url = DEFAULT_URL,
     token: Token = None,
+    as_json: AsRecord = False,
 ) -> None:
     """Deploy version VERSION_ID to a controller (a worker pushes it).
 
@@ -743,7 +877,7 @@ def deploy_push(
                 d = c.wait_deployment(d.id, timeout=timeout)
             except TimeoutError as exc:
                 fail(f"{exc} (is a worker running?)", code=1)
-        _dump(d)
+        _say(d, as_json, say.deployment)
     if wait and d.status != "deployed":
         raise typer.Exit(1)
 
@@ -791,6 +925,7 @@ def schedules_create(
     option: Annotated[list[str] | None, typer.Option("--option", help="KEY=VALUE")] = None,
     url: Url = DEFAULT_URL,
     token: Token = None,
+    as_json: AsRecord = False,
 ) -> None:
     """Create a recalibration schedule on configuration CONFIG_ID."""
     body: dict[str, Any] = {"method": method}
@@ -806,7 +941,8 @@ def schedules_create(
     if option:
         body["options"] = parse_options(option)
     with _client(url, token) as c:
-        _dump(c.create_schedule(config_id, body))
+        made = c.create_schedule(config_id, body)
+    _say(made, as_json, lambda s: say.schedule(s, "created"))
 
 
 def schedules_list(
@@ -841,9 +977,19 @@ _group(
     _fn("create", schedules_create),
     _fn("list", schedules_list),
     _show("show", "Show a schedule and its recent runs.", SCHEDULE, lambda c, i: c.get_schedule(i)),
-    _show("enable", "Enable a schedule.", SCHEDULE, lambda c, i: c.set_schedule_enabled(i, True)),
     _show(
-        "disable", "Disable a schedule.", SCHEDULE, lambda c, i: c.set_schedule_enabled(i, False)
+        "enable",
+        "Enable a schedule.",
+        SCHEDULE,
+        lambda c, i: c.set_schedule_enabled(i, True),
+        say.schedule,
+    ),
+    _show(
+        "disable",
+        "Disable a schedule.",
+        SCHEDULE,
+        lambda c, i: c.set_schedule_enabled(i, False),
+        say.schedule,
     ),
     _done("delete", "Delete a schedule.", "deleted schedule", lambda c, i: c.delete_schedule(i)),
 )
@@ -858,7 +1004,7 @@ TOKEN_ROWS = _Rows(
 
 _group(
     tokens_app,
-    _show("me", "Which token this is (name, role).", [], lambda c: c.me()),
+    _show("me", "Which token this is (name, role).", [], lambda c: c.me(), say.me),
     _list(lambda c, *a: c.list_tokens(*a), "List tokens (never their secrets).", TOKEN_ROWS, []),
     _show(
         "create",
@@ -873,6 +1019,7 @@ _group(
             ),
         ],
         lambda c, name, role: c.create_token(name, role),
+        say.token_created,
     ),
     _done("revoke", "Revoke a token.", "revoked token", lambda c, i: c.revoke_token(i)),
 )

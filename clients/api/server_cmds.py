@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
-from clients.api.cli_util import fail
+from clients.api.cli_util import command_group, fail
 
 #: Hook for the workers issue: a callable ``(app, settings) -> None`` that starts an
 #: in-process worker (and sets ``app.state.dispatch_job``) when ``serve`` runs without
@@ -22,7 +22,7 @@ EMBEDDED_WORKER: Callable[[Any, Any], None] | None = None
 #: ``app.state.dispatch_job`` (e.g. Celery send to PARCAL_BROKER_URL for external workers).
 DISPATCHER: Callable[[Any, Any], None] | None = None
 
-db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
+db_app = command_group("db", "Database schema (Alembic migrations).")
 
 
 def _settings(data_dir: Path | None) -> Any:
@@ -139,6 +139,38 @@ def _start_controller_sim(settings: Any) -> tuple[Any, Any]:
     return proc, settings.model_copy(update={"controller_url": url})
 
 
+#: Exit code of ``parcal serve`` when it cannot listen on its address (uvicorn's own code
+#: for a failed start-up, docs/cli.md "Exit codes").
+EXIT_CANNOT_LISTEN = 3
+
+
+def _bind(host: str, port: int) -> Any:
+    """A listening socket on ``host``:``port`` (as uvicorn makes it: SO_REUSEADDR, backlog
+    2048), so that ``serve`` announces its address only once it holds it; an address in use
+    ends the command with one line and exit code 3."""
+    import socket
+
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
+    except (socket.gaierror, UnicodeError, OverflowError) as exc:
+        fail(f"--host {host} --port {port}: not an address to listen on ({exc})")
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        import errno
+
+        why = "already in use" if exc.errno == errno.EADDRINUSE else exc.strerror or str(exc)
+        hint = " (another parcal serve? choose another with --port)" if "use" in why else ""
+        fail(f"--port {port}: cannot listen on {host}:{port}: {why}{hint}", EXIT_CANNOT_LISTEN)
+    return sock
+
+
 def serve(
     host: Annotated[str, typer.Option(help="Bind address")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port")] = 8000,
@@ -166,6 +198,7 @@ def serve(
     from service.app import create_app
     from service.db import upgrade
 
+    sock = _bind(host, port)  # first: a busy port is refused before anything is done
     settings = _settings(data_dir)
     if data_dir is not None:
         os.environ["PARCAL_DATA_DIR"] = str(data_dir)  # children (worker, simulator) agree
@@ -190,8 +223,10 @@ def serve(
             import sys
 
             signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
-        uvicorn.run(app, host=host, port=port, log_level=log_level, access_log=False)
+        config = uvicorn.Config(app, log_level=log_level, access_log=False)
+        uvicorn.Server(config).run(sockets=[sock])
     finally:
+        sock.close()
         if sim is not None:
             sim.terminate()
             try:

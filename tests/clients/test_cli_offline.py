@@ -74,8 +74,11 @@ def _one_line_error(result: Any, *words: str) -> str:
     assert result.exit_code == 2, (result.exit_code, result.output)
     out = result.stderr if hasattr(result, "stderr") else result.output
     lines = [ln for ln in out.splitlines() if ln.strip()]
-    assert len(lines) == 1, out
-    assert lines[0].startswith("parcal: ")
+    # one line per problem of the document (several when it has several), each naming the
+    # same file; the first is the whole reason of the first problem
+    assert lines and lines[0].startswith("parcal: "), out
+    where = lines[0].split(": ")[1]
+    assert all(ln.startswith(f"parcal: {where}: ") for ln in lines), out
     assert "Traceback" not in out
     for w in words:
         assert w in lines[0], (w, lines[0])

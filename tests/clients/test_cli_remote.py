@@ -101,7 +101,7 @@ def run_json(env: dict[str, str], *args: str) -> Any:
 @pytest.fixture(scope="module")
 def robot(env: dict[str, str], files: dict[str, Path]) -> dict[str, Any]:
     out: dict[str, Any] = run_json(
-        env, "robots", "create", f"cli-{next(_n)}", "--robot", str(files["robot"])
+        env, "robots", "create", f"cli-{next(_n)}", "--robot", str(files["robot"]), "--json"
     )
     return out
 
@@ -111,8 +111,10 @@ def calibrated(
     env: dict[str, str], robot: dict[str, Any], files: dict[str, Path]
 ) -> dict[str, Any]:
     cid = robot["configuration"]["id"]
-    s1 = run_json(env, "sessions", "upload", str(cid), str(files["s1"]), "--device", "sim")
-    s2 = run_json(env, "sessions", "upload", str(cid), str(files["s2"]))
+    s1 = run_json(
+        env, "sessions", "upload", str(cid), str(files["s1"]), "--device", "sim", "--json"
+    )
+    s2 = run_json(env, "sessions", "upload", str(cid), str(files["s2"]), "--json")
     r = run(env, "jobs", "submit", str(cid), "-s", str(s1["id"]), "--method", "nonlinear", "--wait")
     m = re.search(r"job (\d+) succeeded: version v1 \(id (\d+)\)", r.stdout)
     assert m, r.output
@@ -129,6 +131,7 @@ def calibrated(
         "nonlinear",
         "--option",
         "max_iterations=50",
+        "--json",
     )
     run(env, "jobs", "wait", str(j2["id"]))
     return {
@@ -143,12 +146,12 @@ def calibrated(
 
 # -------------------------------------------------------------------- basics
 def test_health(env: dict[str, str]) -> None:
-    out = run_json(env, "health")
+    out = run_json(env, "health", "--json")
     assert out["status"] == "ok" and out["checks"]["database"]["status"] == "ok"
 
 
 def test_url_and_token_options_override_env(server: ServerHandle) -> None:
-    r = runner.invoke(app, ["tokens", "me", "--url", server.url, "--token", ADMIN], env={})
+    r = runner.invoke(app, ["tokens", "me", "--json", "--url", server.url, "--token", ADMIN], env={})
     assert r.exit_code == 0 and json.loads(r.stdout)["role"] == "admin"
 
 
@@ -181,7 +184,15 @@ def test_offline_commands_need_no_server(tmp_path: Path) -> None:
 def test_robots_commands(env: dict[str, str], files: dict[str, Path]) -> None:
     name = f"cli-r-{next(_n)}"
     made = run_json(
-        env, "robots", "create", name, "--assembly", str(files["assembly"]), "--description", "d"
+        env,
+        "robots",
+        "create",
+        name,
+        "--assembly",
+        str(files["assembly"]),
+        "--description",
+        "d",
+        "--json",
     )
     assert made["name"] == name and made["configuration"]["source_kind"] == "module-assembly"
     assert run_json(env, "robots", "show", str(made["id"]))["description"] == "d"
@@ -190,7 +201,7 @@ def test_robots_commands(env: dict[str, str], files: dict[str, Path]) -> None:
     page = run_json(env, "robots", "list", "--json", "--limit", "200")
     assert made["id"] in [x["id"] for x in page["items"]]
     renamed = run_json(
-        env, "robots", "rename", str(made["id"]), name + "-b", "--if-match", made["etag"]
+        env, "robots", "rename", str(made["id"]), name + "-b", "--if-match", made["etag"], "--json"
     )
     assert renamed["name"] == name + "-b"
     stale = run(
@@ -225,6 +236,7 @@ def test_configs_commands(
         str(files["assembly"]),
         "--label",
         "rebuilt",
+        "--json",
     )
     assert c["label"] == "rebuilt" and c["robot_id"] == rid
     assert "rebuilt" in run(env, "configs", "list", str(rid)).stdout
@@ -253,6 +265,7 @@ def test_sessions_commands(
         "self-calibration",
         "--operator",
         "jdoe",
+        "--json",
     )
     assert csv["n_poses"] == 5 and csv["provenance"]["operator"] == "jdoe"
     listing = run(env, "sessions", "list", str(cid)).stdout
@@ -325,11 +338,11 @@ def test_versions_commands(env: dict[str, str], calibrated: dict[str, Any], tmp_
     assert run_json(env, "versions", "resolve", cid, "v2")["id"] == v2
     d = run_json(env, "versions", "diff", str(v1), str(v2))
     assert isinstance(d, dict) and d
-    a = run_json(env, "versions", "alias", cid, "candidate", "v1", "--reason", "first")
+    a = run_json(env, "versions", "alias", cid, "candidate", "v1", "--reason", "first", "--json")
     assert a["version"] == "v1"
-    run_json(env, "versions", "alias", cid, "candidate", "v2", "--if-match", a["etag"])
+    run_json(env, "versions", "alias", cid, "candidate", "v2", "--if-match", a["etag"], "--json")
     assert "candidate" in run(env, "versions", "aliases", cid).stdout
-    back = run_json(env, "versions", "rollback", cid, "candidate")
+    back = run_json(env, "versions", "rollback", cid, "candidate", "--json")
     assert back["version"] == "v1"
     out = tmp_path / "v1.robot.json"
     run(env, "versions", "export", str(v1), "--out", str(out))
@@ -351,7 +364,16 @@ def test_deploy_commands(
 
     v1 = calibrated["v1"]
     d = run_json(
-        env, "deploy", "push", str(v1), "--controller", sim.bus_spec, "--wait", "--timeout", "30"
+        env,
+        "deploy",
+        "push",
+        str(v1),
+        "--controller",
+        sim.bus_spec,
+        "--wait",
+        "--timeout",
+        "30",
+        "--json",
     )
     assert d["status"] == "deployed", d
     assert run_json(env, "deploy", "show", str(d["id"]))["status"] == "deployed"
@@ -360,7 +382,7 @@ def test_deploy_commands(
     robot_doc = json.loads((tmp_path / "v.json").read_text())
     expected = codec.model_hash(codec.encode(Robot.from_dict(robot_doc), label)).hex()
     assert sim.active_hash() == expected
-    nowait = run_json(env, "deploy", "push", str(v1), "--controller", sim.bus_spec)
+    nowait = run_json(env, "deploy", "push", str(v1), "--controller", sim.bus_spec, "--json")
     assert nowait["status"] in ("pending", "pushing", "deployed")
     listed = run_json(env, "deploy", "list", "--version", str(v1), "--json")["items"]
     assert {d["id"], nowait["id"]} <= {x["id"] for x in listed}
@@ -377,7 +399,7 @@ def test_deploy_push_to_the_servers_controller(
     assert refused.stderr.startswith("parcal: 422") and "controller" in refused.stderr
     settings.controller_url = sim.bus_spec  # what parcal serve --with-controller-sim sets
     try:
-        d = run_json(env, "deploy", "push", str(v2["id"]), "--wait", "--timeout", "30")
+        d = run_json(env, "deploy", "push", str(v2["id"]), "--wait", "--timeout", "30", "--json")
     finally:
         settings.controller_url = None
     assert d["status"] == "deployed" and d["controller"] == sim.bus_spec
@@ -400,13 +422,14 @@ def test_schedules_commands(env: dict[str, str], calibrated: dict[str, Any]) -> 
         "3600",
         "--name",
         "hourly",
+        "--json",
     )
     assert s["interval_seconds"] == 3600 and s["enabled"] is True
     assert "hourly" in run(env, "schedules", "list", cid).stdout
     assert s["id"] in [x["id"] for x in run_json(env, "schedules", "list", cid, "--json")["items"]]
     assert run_json(env, "schedules", "show", str(s["id"]))["name"] == "hourly"
-    assert run_json(env, "schedules", "disable", str(s["id"]))["enabled"] is False
-    assert run_json(env, "schedules", "enable", str(s["id"]))["enabled"] is True
+    assert run_json(env, "schedules", "disable", str(s["id"]), "--json")["enabled"] is False
+    assert run_json(env, "schedules", "enable", str(s["id"]), "--json")["enabled"] is True
     assert "deleted" in run(env, "schedules", "delete", str(s["id"])).stdout
     assert run(env, "schedules", "show", str(s["id"]), code=2).stderr.startswith("parcal: 404")
     both = run(env, "schedules", "create", cid, "--method", "nonlinear", code=2)
@@ -415,12 +438,12 @@ def test_schedules_commands(env: dict[str, str], calibrated: dict[str, Any]) -> 
 
 # -------------------------------------------------------------------- tokens
 def test_tokens_commands(env: dict[str, str]) -> None:
-    assert run_json(env, "tokens", "me")["name"] == "bootstrap"
-    t = run_json(env, "tokens", "create", f"lab-{next(_n)}", "--role", "viewer")
+    assert run_json(env, "tokens", "me", "--json")["name"] == "bootstrap"
+    t = run_json(env, "tokens", "create", f"lab-{next(_n)}", "--role", "viewer", "--json")
     assert t["token"].startswith("pcl_")
     assert t["name"] in run(env, "tokens", "list", "--limit", "200").stdout
     viewer = {**env, "PARCAL_TOKEN": t["token"]}
-    assert run_json(viewer, "tokens", "me")["role"] == "viewer"
+    assert run_json(viewer, "tokens", "me", "--json")["role"] == "viewer"
     assert run(viewer, "tokens", "list", code=2).stderr.startswith("parcal: 403")
     assert "revoked" in run(env, "tokens", "revoke", str(t["id"])).stdout
     assert run(viewer, "tokens", "me", code=2).stderr.startswith("parcal: 401")
@@ -480,8 +503,8 @@ def test_workflow_of_an_operator_waits_for_a_deployer_to_approve(
     """Started with an operator's token (approval "auto"), the workflow does not deploy: it
     waits; ``parcal workflow approve`` with the operator's token is refused (403), with a
     deployer's it deploys."""
-    op = run_json(env, "tokens", "create", f"wf-op-{next(_n)}", "--role", "operator")
-    dep = run_json(env, "tokens", "create", f"wf-dep-{next(_n)}", "--role", "deployer")
+    op = run_json(env, "tokens", "create", f"wf-op-{next(_n)}", "--role", "operator", "--json")
+    dep = run_json(env, "tokens", "create", f"wf-dep-{next(_n)}", "--role", "deployer", "--json")
     as_op = {**env, "PARCAL_TOKEN": op["token"]}
     before = sim.active_hash()
     r = reconfigure(as_op, robot, files["assembly"], sim.bus_spec, *PLAN_ARGS)
@@ -606,7 +629,10 @@ def test_serve_with_controller_sim_runs_the_quickstart(tmp_path: Path) -> None:
                     time.sleep(0.2)
         env = {"PARCAL_URL": url, "PARCAL_TOKEN": token}
         robot_json = Path(kinematics.__file__).parent / "data" / "thesis_robot.json"
-        assert run_json(env, "robots", "create", "cell-3", "--robot", str(robot_json))["id"] == 1
+        assert (
+            run_json(env, "robots", "create", "cell-3", "--robot", str(robot_json), "--json")["id"]
+            == 1
+        )
         asm = tmp_path / "cell-3.assembly.json"
         run(env, "workflow", "example-assembly", "--out", str(asm))
         r = run(env, "workflow", "reconfigure", "1", "--assembly", str(asm), *PLAN_ARGS)
