@@ -151,7 +151,9 @@ def test_health(env: dict[str, str]) -> None:
 
 
 def test_url_and_token_options_override_env(server: ServerHandle) -> None:
-    r = runner.invoke(app, ["tokens", "me", "--json", "--url", server.url, "--token", ADMIN], env={})
+    r = runner.invoke(
+        app, ["tokens", "me", "--json", "--url", server.url, "--token", ADMIN], env={}
+    )
     assert r.exit_code == 0 and json.loads(r.stdout)["role"] == "admin"
 
 
