@@ -19,11 +19,14 @@ import hmac
 import re
 import secrets
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.auth.models import ApiToken, Role
+from service.auth.schemas import TokenOut
+from service.common.schemas import answer
 from service.db import utcnow
 from service.problems import Problem, conflict, not_found
 
@@ -209,14 +212,6 @@ def revoke_token(db: Session, token_id: int) -> ApiToken:
     return row
 
 
-def token_view(row: ApiToken) -> dict[str, object]:
-    return {
-        "id": row.id,
-        "name": row.name,
-        "role": row.role,
-        "kind": row.kind,
-        "prefix": row.prefix,
-        "created_at": row.created_at.isoformat(),
-        "created_by": row.created_by_id,
-        "revoked_at": row.revoked_at.isoformat() if row.revoked_at else None,
-    }
+def token_view(row: ApiToken) -> dict[str, Any]:
+    """The API's JSON of a token (:class:`TokenOut`; never its secret)."""
+    return answer(TokenOut, row, created_by=row.created_by_id)

@@ -21,6 +21,7 @@ the one kind of body field that is an object without listed properties.
 
 from __future__ import annotations
 
+import datetime as dt
 from typing import Annotated, Any, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
@@ -159,3 +160,15 @@ def validated(adapter: TypeAdapter[T], value: Any, *loc: str) -> T:
         return adapter.validate_python(value)
     except ValidationError as exc:
         raise validation_problem(list(exc.errors()), value, loc_prefix=loc) from None
+
+
+def answer(model: type[BaseModel], row: Any, **computed: Any) -> dict[str, Any]:
+    """The JSON answer of ORM ``row`` for response model ``model``.
+
+    Each of the model's fields comes from ``computed`` when given there, else from the
+    row's attribute of that name; datetimes become ISO 8601 text. The response model is
+    the one list of a response's fields (the OpenAPI document shows it, the views
+    serialise through it).
+    """
+    values = {k: computed[k] if k in computed else getattr(row, k) for k in model.model_fields}
+    return {k: v.isoformat() if isinstance(v, dt.datetime) else v for k, v in values.items()}

@@ -52,8 +52,10 @@ from kinematics.se3 import Array
 from service.audit.service import record
 from service.auth.models import ApiToken, Role
 from service.auth.service import Principal
+from service.common.schemas import answer
 from service.db import dumps, utcnow
 from service.deployments.models import Collection, Deployment
+from service.deployments.schemas import DeploymentOut
 from service.problems import Problem, invalid, not_found
 from service.robots.models import Configuration
 from service.robots.service import configuration_robot, get_configuration
@@ -498,27 +500,14 @@ def get_deployment(db: Session, deployment_id: int) -> Deployment:
 
 def deployment_view(d: Deployment) -> dict[str, Any]:
     """The API's JSON of a deployment record (with the gateway's outcome once there is one)."""
-    return {
-        "id": d.id,
-        "version_id": d.version_id,
-        "controller": d.controller,
-        "status": d.status,
-        "detail": d.detail,
-        "created_at": d.created_at.isoformat(),
-        "created_by": d.created_by_id,
-        "attempts": d.attempts or 0,
-        "tries": d.tries or 0,
-        "nack_reason": d.nack_reason,
-        "model_hash": d.model_hash,
-        "active_hash": d.active_hash,
-        "previous_hash": d.previous_hash,
-        "transfer_id": d.transfer_id,
-        "version_label": d.version_label,
-        "move_alias": d.move_alias,
-        "started_at": d.started_at.isoformat() if d.started_at else None,
-        "finished_at": d.finished_at.isoformat() if d.finished_at else None,
-        "outcome": json.loads(d.outcome_json or "{}"),
-    }
+    return answer(
+        DeploymentOut,
+        d,
+        created_by=d.created_by_id,
+        attempts=d.attempts or 0,
+        tries=d.tries or 0,
+        outcome=json.loads(d.outcome_json or "{}"),
+    )
 
 
 def list_deployments(

@@ -6,13 +6,13 @@ import datetime as dt
 import json
 from typing import Any
 
-from pydantic import BaseModel
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.auth.models import Role
 from service.auth.service import Principal
 from service.common.jsonutil import dumps, require_finite
+from service.common.schemas import answer
 from service.db import utcnow
 from service.problems import Problem, invalid, not_found
 from service.robots.service import get_configuration
@@ -127,13 +127,6 @@ def list_schedules(db: Session, config_id: int) -> list[Schedule]:
     )
 
 
-def record(model: type[BaseModel], row: Any, **computed: Any) -> dict[str, Any]:
-    """The answer of ``row`` for response model ``model``: each of the model's fields from
-    ``computed`` or else the row's attribute of that name (times as ISO 8601 text)."""
-    values = {k: computed[k] if k in computed else getattr(row, k) for k in model.model_fields}
-    return {k: v.isoformat() if isinstance(v, dt.datetime) else v for k, v in values.items()}
-
-
 def schedule_view(db: Session, s: Schedule) -> dict[str, Any]:
     runs = db.scalars(
         select(ScheduleRun)
@@ -141,11 +134,11 @@ def schedule_view(db: Session, s: Schedule) -> dict[str, Any]:
         .order_by(ScheduleRun.id.desc())
         .limit(10)
     )
-    return record(
+    return answer(
         ScheduleOut,
         s,
         options=json.loads(s.options_json),
-        recent_runs=[record(ScheduleRunOut, r) for r in runs],
+        recent_runs=[answer(ScheduleRunOut, r) for r in runs],
     )
 
 
@@ -169,8 +162,8 @@ def set_rule(db: Session, config_id: int, body: AcceptanceRuleSet) -> Acceptance
 
 def rule_view(r: AcceptanceRule) -> dict[str, Any]:
     poses = json.loads(r.working_poses_json) if r.working_poses_json else None
-    return record(AcceptanceRuleOut, r, working_poses=poses)
+    return answer(AcceptanceRuleOut, r, working_poses=poses)
 
 
 def flag_view(f: DriftFlag) -> dict[str, Any]:
-    return record(DriftFlagOut, f)
+    return answer(DriftFlagOut, f)
