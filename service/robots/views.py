@@ -14,17 +14,8 @@ from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut, RobotDocument
 from service.common.types import PathId
 from service.deps import DbSession, Operator, Pagination, Viewer
+from service.robots import schemas as sch
 from service.robots import service as svc
-from service.robots.schemas import (
-    BareRobotDocument,
-    ConfigurationIn,
-    ConfigurationOut,
-    ConfigurationSummary,
-    RobotCreated,
-    RobotIn,
-    RobotOut,
-    RobotPatch,
-)
 
 router = APIRouter(tags=["robots"], route_class=StrictRoute)
 api = Routes(router)
@@ -45,7 +36,7 @@ def _robot_examples() -> dict[str, Any]:
 
 @api.post(
     "/robots",
-    RobotCreated,
+    sch.RobotCreated,
     "Create a robot (optionally with its first configuration)",
     status_code=201,
     response_description="created; Location names the robot",
@@ -54,10 +45,10 @@ def _robot_examples() -> dict[str, Any]:
 def create_robot(
     db: DbSession,
     who: Operator,
-    body: Annotated[RobotIn, Body(openapi_examples=_robot_examples())],
+    body: Annotated[sch.RobotIn, Body(openapi_examples=_robot_examples())],
 ) -> Response:
     cfg_body: dict[str, Any] | None
-    if isinstance(body, BareRobotDocument):
+    if isinstance(body, sch.BareRobotDocument):
         name, desc, cfg_body = body.name or "", "", body.model_dump(exclude_unset=True)
     else:
         name, desc = body.name, body.description
@@ -76,13 +67,13 @@ def create_robot(
     )
 
 
-@api.get("/robots", PageOut[RobotOut], "List robots")
+@api.get("/robots", PageOut[sch.RobotOut], "List robots")
 def list_robots(db: DbSession, who: Viewer, request: Request, page: Pagination) -> Response:
     rows = svc.list_robots(db, page.after, page.limit)
     return page_of(request, page, rows, lambda r: svc.robot_view(db, r))
 
 
-@api.get("/robots/{robot_id}", RobotOut, "A robot")
+@api.get("/robots/{robot_id}", sch.RobotOut, "A robot")
 def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_robot(db, robot_id)
     return json_response(svc.robot_view(db, row), headers={"ETag": svc.robot_etag(row)})
@@ -90,7 +81,7 @@ def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
 
 @api.patch(
     "/robots/{robot_id}",
-    RobotOut,
+    sch.RobotOut,
     "Rename or describe a robot (If-Match honoured)",
     responses={
         409: {"description": "the name is taken"},
@@ -102,7 +93,7 @@ def patch_robot(
     db: DbSession,
     who: Operator,
     body: Annotated[
-        RobotPatch, Body(openapi_examples={"rename": ex("Rename", {"name": "cell-3b"})})
+        sch.RobotPatch, Body(openapi_examples={"rename": ex("Rename", {"name": "cell-3b"})})
     ],
     if_match: IfMatch = None,
 ) -> Response:
@@ -125,7 +116,7 @@ def _config_examples() -> dict[str, Any]:
 
 @api.post(
     "/robots/{robot_id}/configurations",
-    ConfigurationOut,
+    sch.ConfigurationOut,
     "Add a configuration (a reconfiguration is a new configuration)",
     status_code=201,
     response_description="created",
@@ -135,7 +126,7 @@ def create_configuration(
     robot_id: PathId,
     db: DbSession,
     who: Operator,
-    body: Annotated[ConfigurationIn, Body(openapi_examples=_config_examples())],
+    body: Annotated[sch.ConfigurationIn, Body(openapi_examples=_config_examples())],
 ) -> Response:
     robot = svc.get_robot(db, robot_id)
     cfg = svc.create_configuration(db, robot, body.model_dump(exclude_unset=True))
@@ -148,7 +139,9 @@ def create_configuration(
 
 
 @api.get(
-    "/robots/{robot_id}/configurations", PageOut[ConfigurationSummary], "A robot's configurations"
+    "/robots/{robot_id}/configurations",
+    PageOut[sch.ConfigurationSummary],
+    "A robot's configurations",
 )
 def list_configurations(
     robot_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
@@ -158,7 +151,7 @@ def list_configurations(
     return page_of(request, page, rows, lambda c: svc.configuration_view(db, c, full=False))
 
 
-@api.get("/configurations/{config_id}", ConfigurationOut, "A configuration with its dyad model")
+@api.get("/configurations/{config_id}", sch.ConfigurationOut, "A configuration with its dyad model")
 def get_configuration(config_id: PathId, db: DbSession, who: Viewer) -> Response:
     cfg = svc.get_configuration(db, config_id)
     return json_response(
@@ -178,7 +171,7 @@ def get_configuration_robot(config_id: PathId, db: DbSession, who: Viewer) -> Re
 
 @api.put(
     "/configurations/{config_id}",
-    ConfigurationOut,
+    sch.ConfigurationOut,
     "Replace an unreferenced configuration's model (If-Match honoured)",
     responses={409: {"description": "sessions, versions or jobs refer to it"}, 412: {}},
 )
@@ -186,7 +179,7 @@ def put_configuration(
     config_id: PathId,
     db: DbSession,
     who: Operator,
-    body: Annotated[ConfigurationIn, Body(openapi_examples=_config_examples())],
+    body: Annotated[sch.ConfigurationIn, Body(openapi_examples=_config_examples())],
     if_match: IfMatch = None,
 ) -> Response:
     cfg = svc.replace_configuration(

@@ -19,14 +19,8 @@ from service.deps import AppSettings, DbSession, Operator, Pagination, RequestId
 from service.problems import Problem
 from service.robots.models import Configuration
 from service.robots.service import configuration_robot, get_configuration
+from service.sessions import schemas as sch
 from service.sessions import service as svc
-from service.sessions.schemas import (
-    PROVENANCE,
-    UPLOAD,
-    SessionBatch,
-    SessionBatchOut,
-    SessionOut,
-)
 
 router = APIRouter(tags=["sessions"], route_class=StrictRoute)
 api = Routes(router)
@@ -36,7 +30,7 @@ _UPLOAD_DOC = {
         "required": True,
         "content": {
             "application/json": {
-                "schema": request_schema("SessionUpload", UPLOAD),
+                "schema": request_schema("SessionUpload", sch.UPLOAD),
                 "examples": {
                     "wrapped": {
                         "summary": "A session with provenance",
@@ -94,12 +88,12 @@ def _store(
         kind = params.get("kind") or ""
         doc: Any = svc.csv_to_document(text, robot.leg_sizes, kind, robot.name)
         given = {k: v for k, v in params.items() if k != "kind" and v is not None}
-        prov = svc.provenance(validated(PROVENANCE, given, "provenance"))
+        prov = svc.provenance(validated(sch.PROVENANCE, given, "provenance"))
         prefix = "csv"
     elif content_type.startswith("application/json") or not content_type:
         body = loads_strict(raw)
-        upload = validated(UPLOAD, body)
-        if isinstance(upload, SessionBatch):
+        upload = validated(sch.UPLOAD, body)
+        if isinstance(upload, sch.SessionBatch):
             return _store_many(db, cfg, upload, who, max_poses, idem)
         doc, prov, prefix = svc.session_input(upload)
         if params.get("kind") and doc.get("kind") != params["kind"]:
@@ -127,7 +121,7 @@ def _store(
 def _store_many(
     db: Any,
     cfg: Configuration,
-    body: SessionBatch,
+    body: sch.SessionBatch,
     who: Any,
     max_poses: int,
     idem: IdempotentPost,
@@ -145,7 +139,7 @@ def _store_many(
 
 @api.post(
     "/configurations/{config_id}/sessions",
-    SessionOut | SessionBatchOut,
+    sch.SessionOut | sch.SessionBatchOut,
     "Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
     status_code=201,
     openapi_extra=_UPLOAD_DOC,
@@ -193,7 +187,9 @@ async def upload_session(
     )
 
 
-@api.get("/configurations/{config_id}/sessions", PageOut[SessionOut], "Sessions of a configuration")
+@api.get(
+    "/configurations/{config_id}/sessions", PageOut[sch.SessionOut], "Sessions of a configuration"
+)
 def list_config_sessions(
     config_id: PathId, db: DbSession, who: Viewer, request: Request, page: Pagination
 ) -> Response:
@@ -202,7 +198,7 @@ def list_config_sessions(
     return page_of(request, page, rows, lambda r: svc.session_view(r, cfg.robot_id))
 
 
-@api.get("/sessions/{session_id}", SessionOut, "A session's provenance and summary")
+@api.get("/sessions/{session_id}", sch.SessionOut, "A session's provenance and summary")
 def get_session(session_id: PathId, db: DbSession, who: Viewer) -> Response:
     row = svc.get_session(db, session_id)
     cfg = get_configuration(db, row.configuration_id)

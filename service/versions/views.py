@@ -23,14 +23,7 @@ from service.common.jsonutil import RawJSON, json_response
 from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut, RobotDocument
 from service.common.types import MAX_ID, PathId, Text
-from service.deps import (
-    DbSession,
-    IdemKey,
-    Operator,
-    Pagination,
-    RequestId,
-    Viewer,
-)
+from service.deps import DbSession, IdemKey, Operator, Pagination, RequestId, Viewer
 from service.problems import Problem
 from service.robots.service import get_configuration
 from service.versions import schemas as sch
