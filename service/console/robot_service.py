@@ -33,6 +33,8 @@ from json.decoder import scanstring  # type: ignore[attr-defined]
 from typing import Any
 
 import numpy as np
+from jinja2.utils import htmlsafe_json_dumps
+from markupsafe import Markup
 from numpy.typing import NDArray
 from sqlalchemy import Row, func, select
 from sqlalchemy.orm import Session
@@ -427,9 +429,30 @@ def suggested_factor(nominal: dict[str, Any], difference_mm: float) -> float:
     return float(10 ** min(6, max(0, round(np.log10(0.05 * size / difference_mm)))))
 
 
-_GEOMETRY: OrderedDict[tuple[str, str], dict[str, Any]] = OrderedDict()
-_GEOMETRY_LOCK = threading.Lock()
-_GEOMETRY_SIZE = 256
+class Lru:
+    """A small thread-safe least-recently-used cache of page data (immutable contents)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: OrderedDict[Any, Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: Any) -> Any:
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is not None:
+                self._items.move_to_end(key)
+            return hit
+
+    def put(self, key: Any, value: Any) -> Any:
+        with self._lock:
+            self._items[key] = value
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return value
+
+
+_GEOMETRY = Lru(256)
 
 
 def geometry_of(
@@ -442,11 +465,9 @@ def geometry_of(
     replaced configuration gets a new hash), so a page view reads it in microseconds.
     """
     key = (nominal_hash, calibrated[1] if calibrated else "")
-    with _GEOMETRY_LOCK:
-        hit = _GEOMETRY.get(key)
-        if hit is not None:
-            _GEOMETRY.move_to_end(key)
-            return hit
+    hit: dict[str, Any] | None = _GEOMETRY.get(key)
+    if hit is not None:
+        return hit
     nominal = Robot.from_dict(json.loads(nominal_json))
     q, closed = home_pose(nominal)
     geo: dict[str, Any] = {"nominal": assembly_points(nominal, q), "closed": closed}
@@ -456,10 +477,7 @@ def geometry_of(
         geo["calibrated"] = assembly_points(robot, qc if closed_c else q)
         geo["difference"] = _largest_difference(geo["nominal"], geo["calibrated"])
         geo["factor"] = suggested_factor(geo["nominal"], geo["difference"]["mm"])
-    with _GEOMETRY_LOCK:
-        _GEOMETRY[key] = geo
-        while len(_GEOMETRY) > _GEOMETRY_SIZE:
-            _GEOMETRY.popitem(last=False)
+    _GEOMETRY.put(key, geo)
     return geo
 
 
@@ -518,17 +536,6 @@ def modules(source_kind: str, source: Any, nominal: dict[str, Any]) -> list[dict
 # ---------------------------------------------------------------- session page
 
 
-def _reference_model(db: Session, cfg: Configuration) -> tuple[Robot, str]:
-    """The model a session's residuals are taken under: the configuration's deployed
-    (else newest) version, else the nominal model; and a phrase naming it."""
-    shown = _shown_version(db, cfg.id, None)
-    if shown is None:
-        return Robot.from_dict(json.loads(cfg.robot_json)), "the nominal model"
-    v = shown[0]
-    name = f"model version v{v.number} ({v.why}, {v.method})"
-    return Robot.from_dict(json.loads(shown[1])), name
-
-
 def _residuals(robot: Robot, sess: MeasSession) -> tuple[dict[str, Array], NDArray[np.bool_]]:
     """Per-pose residuals ({name: (P,)}) and the outlier mask (P,) of the MAD rule.
 
@@ -575,29 +582,20 @@ def _coverage(robot: Robot, q: Array) -> list[dict[str, Any]]:
     return out
 
 
-def session_page(db: Session, session_id: int) -> dict[str, Any]:
-    """A session: provenance, per-joint coverage, the plots' data (joint readings,
-    platform positions, per-pose residuals) and its outliers."""
-    row = sessions.get_session(db, session_id)
-    cfg = db.get(Configuration, row.configuration_id)
-    assert cfg is not None  # a foreign key
-    robot_name = db.scalar(select(RobotRecord.name).where(RobotRecord.id == cfg.robot_id))
-    nominal = Robot.from_dict(json.loads(cfg.robot_json))
-    sess = MeasSession.from_dict(sessions.session_document(row), nominal)
-    model, model_name = _reference_model(db, cfg)
+def _analysis(nominal: Robot, model: Robot, model_name: str, doc: dict[str, Any]) -> dict[str, Any]:
+    """What the session page shows of a session document: coverage, the plots' data (as
+    HTML-safe JSON), the outliers under ``model``."""
+    sess = MeasSession.from_dict(doc, nominal)
     residuals, mask = _residuals(model, sess)
     positions = metrics.platform_poses(model, sess)[:, :3, 3]
-    labels = [c["label"] for c in _coverage(nominal, sess.q[:1])]
+    coverage = _coverage(nominal, sess.q)
     plot = {
         "joints": {
-            "labels": labels,
-            "units": ["rad" if r else "mm" for r in nominal.revolute_mask],
+            "labels": [c["label"] for c in coverage],
+            "units": [c["unit"] for c in coverage],
             "values": np.round(sess.q.T, 6).tolist(),
         },
-        "platform": {
-            "labels": ["x", "y", "z"],
-            "values": np.round(positions.T, 4).tolist(),
-        },
+        "platform": {"labels": ["x", "y", "z"], "values": np.round(positions.T, 4).tolist()},
         "residuals": {
             "labels": list(residuals),
             "values": [np.round(v, 9).tolist() for v in residuals.values()],
@@ -610,15 +608,67 @@ def session_page(db: Session, session_id: int) -> dict[str, Any]:
         for p in np.flatnonzero(mask)
     ]
     return {
-        "s": row,
-        "config": cfg,
-        "robot_name": robot_name,
-        "coverage": _coverage(nominal, sess.q),
-        "plot": plot,
+        "coverage": coverage,
+        "plot_json": Markup(htmlsafe_json_dumps(plot)),
         "outliers": outliers,
         "model_name": model_name,
         "residual_names": list(residuals),
     }
+
+
+_ANALYSES = Lru(64)
+
+
+def session_page(db: Session, session_id: int) -> dict[str, Any]:
+    """A session: provenance, per-joint coverage, the plots' data (joint readings,
+    platform positions, per-pose residuals) and its outliers.
+
+    The analysis is cached by the contents (session, configuration and reference model
+    hashes: sessions are immutable), so a repeated view reads neither the session's
+    document nor the models.
+    """
+    row = db.execute(
+        select(
+            MeasurementSession.id,
+            MeasurementSession.configuration_id,
+            MeasurementSession.kind,
+            MeasurementSession.n_poses,
+            MeasurementSession.device,
+            MeasurementSession.operator,
+            MeasurementSession.measured_at,
+            MeasurementSession.notes,
+            MeasurementSession.content_hash,
+            MeasurementSession.created_at,
+        ).where(MeasurementSession.id == session_id)
+    ).first()
+    if row is None:
+        raise not_found("session", session_id)
+    cfg = db.execute(
+        select(
+            Configuration.id,
+            Configuration.robot_id,
+            Configuration.label,
+            Configuration.content_hash,
+        ).where(Configuration.id == row.configuration_id)
+    ).one()
+    robot_name = db.scalar(select(RobotRecord.name).where(RobotRecord.id == cfg.robot_id))
+    shown = _shown_version(db, cfg.id, None)
+    key = (row.content_hash, cfg.content_hash, shown[2] if shown else "")
+    analysis = _ANALYSES.get(key)
+    if analysis is None:
+        nominal_json = db.scalar(select(Configuration.robot_json).where(Configuration.id == cfg.id))
+        doc = db.scalar(
+            select(MeasurementSession.document_json).where(MeasurementSession.id == row.id)
+        )
+        nominal = Robot.from_dict(json.loads(str(nominal_json)))
+        if shown is None:
+            model, name = nominal, "the nominal model"
+        else:
+            v = shown[0]
+            model = Robot.from_dict(json.loads(shown[1]))
+            name = f"model version v{v.number} ({v.why}, {v.method})"
+        analysis = _ANALYSES.put(key, _analysis(nominal, model, name, json.loads(str(doc))))
+    return {"s": row, "config": cfg, "robot_name": robot_name, **analysis}
 
 
 # ---------------------------------------------------------------- upload
@@ -650,6 +700,7 @@ class UploadRefused(Exception):
 
 KEY_RE = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
 CSV_FIELD_RE = re.compile(r"^csv line (\d+)(?:, column (.+))?$")
+CELLS_RE = re.compile(r"^(\d+) cells, the header has (\d+)$")
 
 
 def _keys(path: str) -> list[str | int]:
@@ -760,6 +811,8 @@ def _csv_located(text: str, err: dict[str, str]) -> Located:
                 r, c = [*ix, 0, 0][:2]
                 name = f"{keys[0]}_{min(r, 2)}{c}"
     col = header.index(name) + 1 if name in header else None
+    if (cells := CELLS_RE.match(reason)) and line:  # the first cell without a column, or missing
+        col = min(int(cells[1]), int(cells[2])) + 1
     excerpt = rows[line - 1] if line and line <= len(rows) else None
     return Located(f, reason, line, col, name, ",".join(excerpt)[:200] if excerpt else None)
 

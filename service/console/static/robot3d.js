@@ -140,7 +140,7 @@ function main() {
 
   const camera = new THREE.PerspectiveCamera(40, 1, size / 100, size * 20);
   camera.up.set(0, 0, 1);
-  const home = { azimuth: -Math.PI / 3, elevation: Math.PI / 7, distance: size * 1.6 };
+  const home = { azimuth: -Math.PI / 3, elevation: Math.PI / 7, distance: size * 1.25 };
   const view = { ...home };
 
   const showNominal = document.getElementById("show-nominal");

@@ -62,11 +62,12 @@
   const resSeries = data.residuals.labels.map((label, k) => ({ label, values: data.residuals.values[k] }));
   // two residuals (end-effector: mm and rad) would not share an axis: the first is plotted
   // with the outliers, the second as a chart of its own
-  plots.push(chart(residualEl, `Residual per pose (${data.model})`, resSeries[0].label, resSeries.slice(0, 1), { series: outlierSeries, values: marks }));
+  const unit = (label) => "residual (" + ((label.match(/\(([^)]+)\)$/) || [])[1] || "") + ")";
+  plots.push(chart(residualEl, `Residual per pose (${data.model})`, unit(resSeries[0].label), resSeries.slice(0, 1), { series: outlierSeries, values: marks }));
   if (resSeries.length > 1) {
     const el = document.createElement("div");
     residualEl.appendChild(el);
-    plots.push(chart(el, "Residual per pose", resSeries[1].label, resSeries.slice(1)));
+    plots.push(chart(el, "Residual per pose", unit(resSeries[1].label), resSeries.slice(1)));
   }
   statusLine.textContent = `${plots.length} plots of ${n} poses; ${flagged.size} flagged as outliers.`;
   window.addEventListener("resize", () => {
