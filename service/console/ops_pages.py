@@ -70,11 +70,7 @@ def _json_signed_in(request: Request, db: Any) -> None:
 
 def _version_ctx(db: Any, version_id: int) -> dict[str, Any]:
     summary = svc.version_page(db, version_id)
-    return {
-        "v": summary,
-        "metric_rows": svc.metric_rows(summary["metrics"]),
-        **ops.version_context(db, summary),
-    }
+    return {"v": summary, **ops.version_context(db, summary)}
 
 
 @router.get("/console/versions/{version_id}")

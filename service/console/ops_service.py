@@ -169,6 +169,38 @@ def parent_diff(db: Session, v: ModelVersion) -> dict[str, Any] | None:
         return {"error": p.detail}
 
 
+_STAT_PREFIXES = ("mean", "max", "rms")
+
+
+def metric_rows(metrics: Any, path: str = "") -> list[tuple[str, dict[str, float]]]:
+    """:func:`service.console.service.metric_rows` plus the plain-number statistics some
+    methods store (``calibration.after.mean_leg_end_distance_error_mm``: the mean of
+    ``calibration.after.leg_end_distance_error_mm``), merged into the same rows."""
+    rows: dict[str, dict[str, float]] = {}
+
+    def walk(doc: Any, at: str) -> None:
+        if not isinstance(doc, dict):
+            return
+        if "mean" in doc or "max" in doc:
+            stats = {k: float(doc[k]) for k in _STAT_PREFIXES if _is_float(doc.get(k))}
+            rows.setdefault(at or "value", {}).update(stats)
+            return
+        for key, value in doc.items():
+            stat, _, rest = str(key).partition("_")
+            if _is_float(value) and stat in _STAT_PREFIXES and rest:
+                rows.setdefault(f"{at}.{rest}" if at else rest, {})[stat] = float(value)
+            else:
+                walk(value, f"{at}.{key}" if at else str(key))
+
+    walk(metrics, path)
+    return list(rows.items())
+
+
+def _is_float(x: Any) -> bool:
+    """A finite number (bools are not numbers here)."""
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
 def version_context(db: Session, summary: dict[str, Any]) -> dict[str, Any]:
     """What the version page adds to :func:`service.console.service.version_page`'s
     ``summary``: aliases with their ETags, lineage, identified rows, diagnostics and the
@@ -176,6 +208,7 @@ def version_context(db: Session, summary: dict[str, Any]) -> dict[str, Any]:
     v = versions.get_version(db, summary["id"])
     diag = json.loads(v.diagnostics_json)
     return {
+        "metric_rows": metric_rows(summary["metrics"]),
         "alias_states": alias_states(db, v.configuration_id),
         "lineage": lineage(db, v),
         "identified_rows": identified_rows(summary["identified"]),

@@ -268,6 +268,27 @@ def world(ops_server: tuple[ConsoleServer, Any]) -> World:
                  wf_failed, wf_waiting, flag, metrics)
 
 
+def test_metric_rows_merge_plain_statistics_into_their_quantity() -> None:
+    metrics = {
+        "calibration": {
+            "before": {"mean_leg_end_distance_error_mm": 2.5, "n_poses": 30},
+            "after": {
+                "mean_leg_end_distance_error_mm": 0.01,
+                "leg_end_distance_error_mm": {"mean": 0.5, "max": 0.04, "rms": 2},
+            },
+        },
+        "validation": {"after": {"passive_residue": {"mean": 0.1, "max": True}}},
+    }
+    assert ops.metric_rows(metrics) == [
+        ("calibration.before.leg_end_distance_error_mm", {"mean": 2.5}),
+        ("calibration.after.leg_end_distance_error_mm", {"mean": 0.5, "max": 0.04, "rms": 2.0}),
+        ("validation.after.passive_residue", {"mean": 0.1}),
+    ]
+    # what the first version page showed, for the documents it read
+    plain = {"a": {"x": {"mean": 1.0, "max": 2.0, "rms": 1.5}}}
+    assert ops.metric_rows(plain) == console.metric_rows(plain)
+
+
 # ---------------------------------------------------------------- HTTP (TestClient)
 
 
@@ -339,6 +360,10 @@ def test_version_page_shows_aliases_lineage_parameters_and_the_diff(
     assert f'{first["rotation_rad"] * 1000:.4g}' in diff
     assert f'{d["legs"][2]["leg_end_change_mm"]:.4g}' in diff
     assert "Rank" in page and "Singular values" in page
+    # the calibration's own statistics (stored as plain numbers) are in the accuracy table
+    mean_after = world.metrics["calibration"]["after"]["mean_leg_end_distance_error_mm"]
+    table = _text(r.text.split('id="metrics"')[1].split("</table>")[0])
+    assert f"calibration.after.leg_end_distance_error_mm {mean_after:.4g}" in table
 
 
 def test_residuals_are_those_of_the_stored_metrics(world: World, http_app: Any) -> None:
@@ -649,7 +674,12 @@ def shots(screenshots: Path) -> Any:
     ``PARCAL_SCREENSHOTS=1``, to refresh the documentation's pictures)."""
 
     def save(browser: Any, name: str) -> None:
-        browser.save_screenshot(str(screenshots / f"{name}.png"))
+        height = browser.execute_script("return document.documentElement.scrollHeight")
+        browser.set_window_size(1280, min(max(900, int(height) + 120), 5000))  # the whole page
+        try:
+            browser.save_screenshot(str(screenshots / f"{name}.png"))
+        finally:
+            browser.set_window_size(1280, 900)
         if os.environ.get("PARCAL_SCREENSHOTS") == "1":
             DOC_SHOTS.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(screenshots / f"{name}.png", DOC_SHOTS / f"{name}.png")
@@ -734,8 +764,6 @@ def test_browser_version_page_draws_the_residuals(
     assert browser.execute_script(SERIES_PIXELS, "#singular-values")[0][1] > 50
     assert browser.execute_script(UNLABELLED) == []
     shots(browser, "version")
-    browser.find_element(By.ID, "diff").location_once_scrolled_into_view
-    shots(browser, "version-diff")
     # every script and style came from the service itself (no CDN)
     hosts = browser.execute_script(
         "return performance.getEntriesByType('resource').map(e => new URL(e.name).host)"

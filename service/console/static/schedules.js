@@ -14,13 +14,17 @@
       fig.dataset.drawn = "empty";
       return;
     }
-    // one x axis: version times and alarm times, merged and sorted
-    const times = Array.from(new Set(pts.map((p) => p.t).concat(doc.flags.map((f) => f.t)))).sort((a, b) => a - b);
+    // one x axis: version times and alarm times; an alarm sits on the version it flags
+    const byId = new Map(pts.map((p) => [p.id, p]));
+    const marks = doc.flags.map((f) => (byId.has(f.version_id)
+      ? { t: byId.get(f.version_id).t, v: byId.get(f.version_id).value }
+      : { t: f.t, v: null }));
+    const times = Array.from(new Set(pts.map((p) => p.t).concat(marks.map((m) => m.t)))).sort((a, b) => a - b);
     const at = new Map(pts.map((p) => [p.t, p.value]));
     const top = Math.max(...pts.map((p) => p.value), 0);
-    const alarms = new Set(doc.flags.map((f) => f.t));
+    const alarmAt = new Map(marks.map((m) => [m.t, m.v === null ? top : m.v]));
     const acc = times.map((t) => (at.has(t) ? at.get(t) : null));
-    const alarm = times.map((t) => (alarms.has(t) ? (at.has(t) ? at.get(t) : top) : null));
+    const alarm = times.map((t) => (alarmAt.has(t) ? alarmAt.get(t) : null));
     const opts = {
       width: Math.max(360, Math.min(960, (fig.parentNode.clientWidth || 800) - 24)),
       height: 300,

@@ -23,51 +23,72 @@
     return fig;
   }
 
-  function axes(xLabel, yLabel) {
-    return [
-      { label: xLabel, stroke: "#1b1f24", grid: { stroke: "#e4e7eb" } },
-      { label: yLabel, stroke: "#1b1f24", grid: { stroke: "#e4e7eb" }, size: 60 },
-    ];
+  // Tick labels that stay readable on a log axis (0.001, 0.01, ..., 1e+4).
+  function logTicks(u, vals) {
+    return vals.map((v) => (v == null ? "" : (v >= 1e4 || v < 1e-3 ? v.toExponential(0) : String(+v.toPrecision(3)))));
   }
 
-  function perPose(fig, set) {
+  function axes(xLabel, yLabel, xLog, yLog) {
+    const x = { label: xLabel, stroke: "#1b1f24", grid: { stroke: "#e4e7eb" } };
+    const y = { label: yLabel, stroke: "#1b1f24", grid: { stroke: "#e4e7eb" }, size: 64 };
+    if (xLog) x.values = logTicks;
+    if (yLog) y.values = logTicks;
+    return [x, y];
+  }
+
+  // Before and after often differ by decades (mm before, um after): a log axis then.
+  function positive(vals) {
+    return vals.filter((v) => Number.isFinite(v) && v > 0);
+  }
+
+  function wantsLog(set) {
+    const all = positive(set.before.concat(set.after));
+    return all.length > 1 && Math.max(...all) / Math.min(...all) > 20;
+  }
+
+  function perPose(fig, set, log) {
     const x = set.before.map((_, i) => i + 1);
+    const clean = (vals) => vals.map((v) => (log && !(v > 0) ? null : v));
     const opts = {
       width: width(fig.parentNode), height: 240,
-      scales: { x: { time: false } },
-      axes: axes("pose", "residual (mm)"),
+      scales: { x: { time: false }, y: log ? { distr: 3 } : {} },
+      axes: axes("pose", log ? "residual (mm, log)" : "residual (mm)", false, log),
       series: [
         { label: "pose" },
         { label: "before (mm)", stroke: BEFORE, width: 1.5, points: { show: x.length <= 60 } },
         { label: "after (mm)", stroke: AFTER, width: 1.5, points: { show: x.length <= 60 } },
       ],
     };
-    return new uPlot(opts, [x, set.before, set.after], fig);
+    return new uPlot(opts, [x, clean(set.before), clean(set.after)], fig);
   }
 
-  // Common bins for before and after: Freedman-Diaconis-like count, 8..40 bins.
-  function histogram(before, after) {
-    const all = before.concat(after).filter(Number.isFinite);
-    const lo = 0;
-    const hi = Math.max(...all, 1e-9);
-    const n = Math.max(8, Math.min(40, Math.ceil(Math.sqrt(all.length / 2))));
+  // Common bins for before and after (8..40 of them), equal in log space on a log axis.
+  function histogram(before, after, log) {
+    const all = log ? positive(before.concat(after)) : before.concat(after).filter(Number.isFinite);
+    const n = Math.max(8, Math.min(40, Math.ceil(Math.sqrt(all.length))));
+    const f = log ? Math.log10 : (v) => v;
+    const lo = log ? f(Math.min(...all)) : 0;
+    const hi = f(Math.max(...all, 1e-9)) + 1e-9;
     const step = (hi - lo) / n;
     const count = (vals) => {
       const c = new Array(n + 1).fill(0);
-      for (const v of vals) if (Number.isFinite(v)) c[Math.min(n - 1, Math.floor((v - lo) / step))]++;
+      for (const v of vals) {
+        if (!Number.isFinite(v) || (log && !(v > 0))) continue;
+        c[Math.max(0, Math.min(n - 1, Math.floor((f(v) - lo) / step)))]++;
+      }
       return c;
     };
-    const edges = Array.from({ length: n + 1 }, (_, i) => lo + i * step);
+    const edges = Array.from({ length: n + 1 }, (_, i) => (log ? 10 ** (lo + i * step) : lo + i * step));
     return [edges, count(before), count(after)];
   }
 
-  function histo(fig, set) {
-    const data = histogram(set.before, set.after);
+  function histo(fig, set, log) {
+    const data = histogram(set.before, set.after, log);
     const step = uPlot.paths.stepped({ align: 1 });
     const opts = {
       width: width(fig.parentNode), height: 240,
-      scales: { x: { time: false } },
-      axes: axes("residual (mm)", "poses"),
+      scales: { x: log ? { time: false, distr: 3 } : { time: false } },
+      axes: axes(log ? "residual (mm, log)" : "residual (mm)", "poses", log, false),
       series: [
         { label: "residual (mm)" },
         { label: "before (poses)", stroke: BEFORE, fill: "rgba(164,38,44,0.25)", paths: step, points: { show: false } },
@@ -94,8 +115,9 @@
           if (!set) { notes.push(`no ${words}`); continue; }
           if (set.error) { notes.push(`${words}: ${set.error}`); continue; }
           const m = `mean before ${mean(set.before).toFixed(4)} mm, after ${mean(set.after).toFixed(4)} mm`;
-          perPose(figure(box, `residuals-${key}`, `Residual per pose, ${words} (${set.n_poses} poses; ${m})`), set);
-          histo(figure(box, `histogram-${key}`, `Histogram of the residuals, ${words} (mm)`), set);
+          const log = wantsLog(set);
+          perPose(figure(box, `residuals-${key}`, `Residual per pose, ${words} (${set.n_poses} poses; ${m})`), set, log);
+          histo(figure(box, `histogram-${key}`, `Histogram of the residuals, ${words} (mm${log ? ", log bins" : ""})`), set, log);
           drawn++;
         }
         status.textContent = drawn
@@ -118,7 +140,7 @@
     new uPlot({
       width: width(fig.parentNode), height: 220,
       scales: { x: { time: false }, y: { distr: 3 } },
-      axes: axes("index (largest first)", "singular value (scaled, log)"),
+      axes: axes("index (largest first)", "singular value (log)", false, true),
       series: [{ label: "index" }, { label: "singular value", stroke: AFTER, width: 1.5 }],
     }, [x, y], fig);
   }
