@@ -264,6 +264,22 @@ class TrackerImport:
         }
 
 
+def _register(
+    registration: Array | str | None,
+    method: Literal["poses", "positions"],
+    T_tracker_tool: Array,
+    robot: Robot,
+    measured: Session,
+) -> Registration:
+    """The registration of :func:`import_tool_poses`: given (None: identity) or estimated."""
+    if isinstance(registration, str):
+        if registration != "estimate":
+            raise ValueError(f"registration: {registration!r}, must be 'estimate' or a 4x4 matrix")
+        pred = predicted_tool_poses(robot, measured)
+        return estimate_registration(T_tracker_tool, pred, method)
+    return given_registration(np.eye(4) if registration is None else registration)
+
+
 def import_tool_poses(
     text: str,
     fmt: TrackerFormat,
@@ -319,13 +335,7 @@ def import_tool_poses(
             f"at least {min_poses} are needed"
         )
     sub = session.subset(m.pose)
-    if isinstance(registration, str):
-        if registration != "estimate":
-            raise ValueError(f"registration: {registration!r}, must be 'estimate' or a 4x4 matrix")
-        pred = predicted_tool_poses(robot, sub)
-        reg = estimate_registration(m.T_tracker_tool, pred, registration_method)
-    else:
-        reg = given_registration(np.eye(4) if registration is None else registration)
+    reg = _register(registration, registration_method, m.T_tracker_tool, robot, sub)
     T_wt = reg.T_world_tracker @ m.T_tracker_tool
     meta = dict(session.meta)
     meta["tracker"] = {"poses": m.pose.tolist(), "missing": m.missing.tolist()}

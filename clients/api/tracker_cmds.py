@@ -122,53 +122,62 @@ def _registration(spec: str) -> Any:
     return A
 
 
+_Tracker = Annotated[
+    Path, typer.Argument(metavar="TRACKER.csv", help="The tracker's CSV/TSV export.")
+]
+_Robot = Annotated[Path, typer.Option("--robot", help="Nominal robot (ROBOT.json).")]
+_Session = Annotated[Path, typer.Option("--session", help="The session whose poses were measured.")]
+_Out = Annotated[Path, typer.Option("--out", "-o", help="End-effector session to write.")]
+_Orient = Annotated[
+    str, typer.Option("--format", help="quat-wxyz, quat-xyzw, euler, matrix or points.")
+]
+_Euler = Annotated[
+    str | None, typer.Option("--euler", help="Euler sequence: XYZ intrinsic, xyz extrinsic.")
+]
+_Units = Annotated[str, typer.Option("--units", help="mm, m or in.")]
+_Angles = Annotated[str, typer.Option("--angles", help="deg or rad (Euler).")]
+_Match = Annotated[str, typer.Option("--match", help="index, time or order.")]
+_Base = Annotated[int, typer.Option("--index-base", help="0 or 1.")]
+_Column = Annotated[
+    list[str] | None, typer.Option("--column", help="ROLE=NAME[,NAME...]: other column names.")
+]
+_Delim = Annotated[str, typer.Option("--delimiter", help="auto, tab, ';' or ','.")]
+_Decimal = Annotated[str, typer.Option("--decimal", help="'.' or ','.")]
+_Markers = Annotated[str | None, typer.Option("--markers", help="points: JSON 3x3, tool mm.")]
+_Times = Annotated[
+    Path | None, typer.Option("--pose-times", help="--match time: one time per pose.")
+]
+_Tol = Annotated[float, typer.Option("--time-tolerance", help="Seconds (--match time).")]
+_Reg = Annotated[str, typer.Option("--registration", help="identity, estimate or REG.json.")]
+_RegMethod = Annotated[str, typer.Option("--registration-method", help="poses or positions.")]
+_RegOut = Annotated[
+    Path | None, typer.Option("--registration-out", help="Write T_world_tracker here.")
+]
+
+
 def import_cmd(
-    tracker_path: Annotated[
-        Path, typer.Argument(metavar="TRACKER.csv", help="The tracker's CSV/TSV export.")
-    ],
-    robot_path: Annotated[Path, typer.Option("--robot", help="Nominal robot (ROBOT.json).")],
-    session_path: Annotated[
-        Path, typer.Option("--session", help="The session whose poses were measured.")
-    ],
-    out: Annotated[Path, typer.Option("--out", "-o", help="End-effector session to write.")],
-    orientation: Annotated[
-        str, typer.Option("--format", help="quat-wxyz, quat-xyzw, euler, matrix or points.")
-    ] = "quat-wxyz",
-    euler: Annotated[
-        str | None,
-        typer.Option("--euler", help="Euler sequence: XYZ-style intrinsic, xyz extrinsic."),
-    ] = None,
-    units: Annotated[str, typer.Option("--units", help="mm, m or in.")] = "mm",
-    angles: Annotated[str, typer.Option("--angles", help="deg or rad (Euler).")] = "deg",
-    match: Annotated[str, typer.Option("--match", help="index, time or order.")] = "index",
-    index_base: Annotated[int, typer.Option("--index-base", help="0 or 1.")] = 0,
-    column: Annotated[
-        list[str] | None,
-        typer.Option("--column", help="ROLE=NAME[,NAME...]: other column names."),
-    ] = None,
-    delimiter: Annotated[str, typer.Option("--delimiter", help="auto, tab, ';' or ','.")] = "auto",
-    decimal: Annotated[str, typer.Option("--decimal", help="'.' or ','.")] = ".",
-    markers: Annotated[
-        str | None, typer.Option("--markers", help="points: JSON 3x3, tool-frame mm.")
-    ] = None,
-    pose_times: Annotated[
-        Path | None, typer.Option("--pose-times", help="--match time: one time per pose.")
-    ] = None,
-    time_tolerance: Annotated[
-        float, typer.Option("--time-tolerance", help="Seconds (--match time).")
-    ] = 0.05,
-    registration: Annotated[
-        str, typer.Option("--registration", help="identity, estimate or REG.json.")
-    ] = "identity",
-    registration_method: Annotated[
-        str, typer.Option("--registration-method", help="poses or positions.")
-    ] = "poses",
-    registration_out: Annotated[
-        Path | None, typer.Option("--registration-out", help="Write T_world_tracker here.")
-    ] = None,
+    tracker_path: _Tracker,
+    robot_path: _Robot,
+    session_path: _Session,
+    out: _Out,
+    orientation: _Orient = "quat-wxyz",
+    euler: _Euler = None,
+    units: _Units = "mm",
+    angles: _Angles = "deg",
+    match: _Match = "index",
+    index_base: _Base = 0,
+    column: _Column = None,
+    delimiter: _Delim = "auto",
+    decimal: _Decimal = ".",
+    markers: _Markers = None,
+    pose_times: _Times = None,
+    time_tolerance: _Tol = 0.05,
+    registration: _Reg = "identity",
+    registration_method: _RegMethod = "poses",
+    registration_out: _RegOut = None,
 ) -> None:
     """Merge measured tool poses from a tracker export into a session (end-effector)."""
-    from calibration.tracker import TrackerError, import_tool_poses, parse_pose_times_text
+    from calibration.tracker import TrackerError, import_tool_poses
 
     fmt = _format(
         {
@@ -191,12 +200,7 @@ def import_cmd(
     robot = load_robot_file(robot_path)
     session = load_session_file(session_path, robot)
     reg = _registration(registration)
-    times, kind = None, ""
-    if pose_times is not None:
-        try:
-            times, kind = parse_pose_times_text(_read_text(pose_times))
-        except TrackerError as exc:
-            fail(f"{pose_times}: {exc}")
+    times, kind = _pose_times(pose_times)
     text = _read_text(tracker_path)
     try:
         res = import_tool_poses(
@@ -216,6 +220,18 @@ def import_cmd(
     except ValueError as exc:
         fail(str(exc))
     _report(res, tracker_path, out, robot, registration_out)
+
+
+def _pose_times(path: Path | None) -> tuple[Any, str]:
+    """The pose times of ``--pose-times`` (None: none); errors name the file and line."""
+    from calibration.tracker import TrackerError, parse_pose_times_text
+
+    if path is None:
+        return None, ""
+    try:
+        return parse_pose_times_text(_read_text(path))
+    except TrackerError as exc:
+        fail(f"{path}: {exc}")
 
 
 def _report(res: Any, tracker_path: Path, out: Path, robot: Any, reg_out: Path | None) -> None:

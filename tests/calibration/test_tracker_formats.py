@@ -297,7 +297,7 @@ def test_estimated_registration_recovers_the_tracker_frame_and_flags_mistakes() 
     G = se3.exp(np.array([1800.0, 400.0, -100.0, 0.1, 0.2, -1.9]))
     T_k = se3.inv(G) @ T_wt
     for method in ("poses", "positions"):
-        reg = estimate_registration(T_k, T_wt, method)  # type: ignore[arg-type]
+        reg = estimate_registration(T_k, T_wt, method)
         np.testing.assert_allclose(reg.T_world_tracker, G, atol=1e-9)
         assert reg.rms_mm < 1e-9 and reg.rotation_rms_rad < 1e-9 and not reg.warnings
         assert reg.scale == pytest.approx(1.0, abs=1e-12)

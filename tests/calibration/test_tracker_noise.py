@@ -118,6 +118,7 @@ def test_simulate_session_default_is_unchanged_and_tracker_drops_poses(true_robo
     lost = noisy.meta["tracker_dropouts"]
     assert 0 < len(lost) < 20 and noisy.n_poses == 20 - len(lost)
     keep = np.setdiff1d(np.arange(20), lost)
+    assert noisy.T_world_tool is not None and plain.T_world_tool is not None
     np.testing.assert_array_equal(noisy.q, plain.q[keep])  # same poses, same readings
     np.testing.assert_array_equal(noisy.meta["q_true"], plain.meta["q_true"][keep])
     dev = np.linalg.norm(noisy.T_world_tool[:, :3, 3] - plain.T_world_tool[keep, :3, 3], axis=1)

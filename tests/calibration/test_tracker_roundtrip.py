@@ -195,6 +195,11 @@ class Measured:
 
 @pytest.fixture(scope="module")
 def data() -> Measured:
+    return measured_data()
+
+
+def measured_data() -> Measured:
+    """24 simulated poses with laser-tracker noise, three of them lost, in frame K."""
     robot = thesis_robot()
     true = make_true_robot(robot, thesis_true_errors())
     tracker = PRESETS["laser-tracker"]
@@ -205,6 +210,7 @@ def data() -> Measured:
     # dropouts chosen here so that every convention sees the same ones
     measured = np.ones(sess.n_poses, dtype=bool)
     measured[[3, 10, 17]] = False
+    assert sess.T_world_tool is not None
     T_k = se3.inv(T_WORLD_TRACKER) @ sess.T_world_tool
     bare = Session("self-calibration", sess.q, T_base_platform=sess.T_base_platform)
     return Measured(robot, bare, T_k, measured, sess.subset(measured))
@@ -240,6 +246,7 @@ def test_each_convention_gives_the_same_calibration(data: Measured, conv: Conven
     np.testing.assert_array_equal(res.match.missing, np.flatnonzero(~data.measured))
     assert res.session.kind == "end-effector"
     assert res.session.n_poses == int(data.measured.sum())
+    assert data.reference.T_world_tool is not None
     np.testing.assert_allclose(
         res.session.T_world_tool, data.reference.T_world_tool, rtol=0, atol=1e-9
     )

@@ -94,7 +94,7 @@ def test_import_and_calibrate_equals_the_original(files: dict[str, Path]) -> Non
     ref["T_base_platform"] = np.array(sess["T_base_platform"])[measured].tolist()
     (d / "ref.json").write_text(json.dumps(ref))
     want = _calibration(files["robot"], d / "ref.json", d / "ref_result.json")
-    runs = [
+    runs: list[tuple[Path, list[str], list[str | Path]]] = [
         (
             files["tsv"],
             ["--format", "quat-xyzw", "--units", "in", "--match", "time"],
@@ -211,7 +211,8 @@ def test_bad_input_is_one_line(
 
 
 def test_missing_files_and_bad_pose_times(files: dict[str, Path], tmp_path: Path) -> None:
-    base = ["tracker", "import", "--robot", files["robot"], "--session", files["joints"]]
+    base: list[str | Path] = ["tracker", "import", "--robot", files["robot"]]
+    base += ["--session", files["joints"]]
     code, _o, err = _run(*base, tmp_path / "none.csv", "-o", tmp_path / "o.json")
     assert code == 2 and "none.csv: cannot read" in err
     times = tmp_path / "times.txt"

@@ -64,6 +64,7 @@ def stored(backend: Backend) -> Stored:
     doc.pop("robot")
     r = op.post(f"/configurations/{cid}/sessions", json=doc)
     assert r.status_code == 201, r.text
+    assert sim.T_world_tool is not None
     T_k = se3.inv(G) @ sim.T_world_tool
     return Stored(op, r.json()["id"], sim.T_world_tool, T_k, sim.n_poses)
 
@@ -185,6 +186,7 @@ def test_workflow_simulated_tracker_default_and_noisy() -> None:
     true = make_true_robot(robot, thesis_true_errors())
     sim = simulate_session(true, 30, 5, kind="end-effector")
     exact = simulated_tracker("simulated:thesis", robot)(sim.q)
+    assert sim.T_world_tool is not None
     np.testing.assert_allclose(exact, sim.T_world_tool, rtol=0, atol=1e-9)
     spec = "simulated:thesis:laser-tracker,dropout=0.2,seed=4"
     noisy = simulated_tracker(spec, robot)(sim.q)
