@@ -92,6 +92,14 @@ def refuse_changes(router: APIRouter, path: str, what: str, summary: str) -> Cal
     return register
 
 
+def _answer(value: str | tuple[str, Any] | dict[str, Any]) -> dict[str, Any]:
+    if isinstance(value, str):
+        return {"description": value}
+    if isinstance(value, tuple):
+        return {"description": value[0], "model": value[1]}
+    return value
+
+
 class Routes:
     """The route decorators of a domain router, with the response model and summary first.
 
@@ -99,12 +107,16 @@ class Routes:
     ``@router.get(path, response_model=Model, summary="summary", **kw)``. Every API route
     declares both (the OpenAPI document lists every body's fields and says what each
     operation does: tests/service/test_openapi_codes.py), so they are not optional.
+    ``responses`` maps a status code to its description, to ``(description, model)``, or
+    to FastAPI's own response dict.
     """
 
     def __init__(self, router: APIRouter) -> None:
         self.router = router
 
     def _route(self, verb: str, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        if "responses" in kw:
+            kw["responses"] = {k: _answer(v) for k, v in kw["responses"].items()}
         decorator: Callable[[E], E] = getattr(self.router, verb)(
             path, response_model=model, summary=summary, **kw
         )

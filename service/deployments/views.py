@@ -235,7 +235,7 @@ def list_deployments(
     sch.CollectionOut,
     "Measure a session through the gateway: explicit poses or N planned poses (operator)",
     status_code=202,
-    responses={202: {"description": "recorded; a worker drives the robot (status at Location)"}},
+    responses={202: "recorded; a worker drives the robot (status at Location)"},
 )
 def post_collection(
     config_id: PathId,

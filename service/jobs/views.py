@@ -44,9 +44,9 @@ _JOB_EXAMPLES = {
     "Start a calibration job (202 with Location; Idempotency-Key supported)",
     status_code=202,
     responses={
-        202: {"description": "queued; poll the Location"},
-        409: {"description": "Idempotency-Key reused for a different request"},
-        422: {"description": "unknown method, sessions of another configuration, ..."},
+        202: "queued; poll the Location",
+        409: "Idempotency-Key reused for a different request",
+        422: "unknown method, sessions of another configuration, ...",
     },
 )
 def post_job(
@@ -110,7 +110,7 @@ def get_progress(
     sch.JobOut,
     "Cancel: a queued job at once, a running one at its next iteration",
     status_code=202,
-    responses={409: {"description": "the job has already finished"}},
+    responses={409: "the job has already finished"},
 )
 def cancel(job_id: PathId, db: DbSession, who: Operator) -> Response:
     job = svc.cancel_job(db, job_id)

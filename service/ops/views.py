@@ -40,7 +40,7 @@ def _check_broker(url: str) -> dict[str, Any]:
     "/health/ready",
     ReadyOut,
     "Readiness: the database (and the broker, when configured) answer",
-    responses={503: {"description": "a dependency is down", "model": ReadyOut}},
+    responses={503: ("a dependency is down", ReadyOut)},
 )
 def ready(request: Request) -> Response:
     db = request.app.state.db

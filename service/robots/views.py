@@ -83,10 +83,7 @@ def get_robot(robot_id: PathId, db: DbSession, who: Viewer) -> Response:
     "/robots/{robot_id}",
     sch.RobotOut,
     "Rename or describe a robot (If-Match honoured)",
-    responses={
-        409: {"description": "the name is taken"},
-        412: {"description": "If-Match does not match the current ETag"},
-    },
+    responses={409: "the name is taken", 412: "If-Match does not match the current ETag"},
 )
 def patch_robot(
     robot_id: PathId,
@@ -120,7 +117,7 @@ def _config_examples() -> dict[str, Any]:
     "Add a configuration (a reconfiguration is a new configuration)",
     status_code=201,
     response_description="created",
-    responses={422: {"description": "the model fails the kinematics validation"}},
+    responses={422: "the model fails the kinematics validation"},
 )
 def create_configuration(
     robot_id: PathId,
@@ -173,7 +170,7 @@ def get_configuration_robot(config_id: PathId, db: DbSession, who: Viewer) -> Re
     "/configurations/{config_id}",
     sch.ConfigurationOut,
     "Replace an unreferenced configuration's model (If-Match honoured)",
-    responses={409: {"description": "sessions, versions or jobs refer to it"}, 412: {}},
+    responses={409: "sessions, versions or jobs refer to it", 412: {}},
 )
 def put_configuration(
     config_id: PathId,

@@ -144,10 +144,7 @@ def _store_many(
     status_code=201,
     openapi_extra=_UPLOAD_DOC,
     response_description="stored; Location names the session",
-    responses={
-        415: {"description": "neither JSON nor CSV"},
-        422: {"description": "the session fails the kinematics validation"},
-    },
+    responses={415: "neither JSON nor CSV", 422: "the session fails the kinematics validation"},
 )
 async def upload_session(
     config_id: PathId,

@@ -43,7 +43,7 @@ IfNoneMatch = Annotated[
     "/versions/{version_id}",
     sch.VersionOut,
     "A model version (ETag; If-None-Match gives 304)",
-    responses={304: {"description": "not modified"}},
+    responses={304: "not modified"},
 )
 async def get_version(version_id: PathId, who: Viewer, request: Request) -> Response:
     # The hot path: async (no thread hop), immutable parts cached, one indexed query.
@@ -71,7 +71,7 @@ def _version_response(db: Any, v: Any, request: Request) -> Response:
     sch.VersionOut,
     "Import a model version (a calibrated model from elsewhere)",
     status_code=201,
-    responses={422: {"description": "the model fails the kinematics validation"}},
+    responses={422: "the model fails the kinematics validation"},
 )
 def import_version(
     config_id: PathId,
@@ -118,7 +118,7 @@ def list_versions(
     "/configurations/{config_id}/versions/{ref}",
     sch.VersionOut,
     "A version by number (3, v3) or alias (candidate, approved, deployed)",
-    responses={304: {"description": "not modified"}},
+    responses={304: "not modified"},
 )
 def get_version_ref(
     config_id: PathId, ref: Text, db: DbSession, who: Viewer, request: Request
@@ -130,7 +130,7 @@ def get_version_ref(
     "/versions/{version_id}/export",
     RobotDocument,
     "The version's model as parcal.robot/1",
-    responses={200: {"description": "the parcal.robot/1 document, as a download"}},
+    responses={200: "the parcal.robot/1 document, as a download"},
 )
 def export_version(version_id: PathId, db: DbSession, who: Viewer) -> Response:
     v = svc.get_version(db, version_id)
@@ -220,10 +220,7 @@ Change = Annotated[LabelChange, Depends(_label_change)]
     sch.TagsOut,
     "Add a free tag",
     status_code=201,
-    responses={
-        200: {"description": "the version had the tag already", "model": sch.TagsOut},
-        201: {"description": "added"},
-    },
+    responses={200: ("the version had the tag already", sch.TagsOut), 201: "added"},
 )
 def put_tag(version_id: PathId, tag: Text, c: Change) -> Response:
     v = svc.get_version(c.db, version_id)
@@ -259,10 +256,10 @@ def get_alias(config_id: PathId, name: Text, db: DbSession, who: Viewer) -> Resp
     sch.AliasOut,
     "Point an alias at a version (If-Match; 'deployed' needs the deployer role)",
     responses={
-        200: {"description": "moved"},
-        201: {"description": "created", "model": sch.AliasOut},
-        403: {"description": "moving 'deployed' needs deployer"},
-        412: {"description": "If-Match does not match the alias's ETag"},
+        200: "moved",
+        201: ("created", sch.AliasOut),
+        403: "moving 'deployed' needs deployer",
+        412: "If-Match does not match the alias's ETag",
     },
 )
 def put_alias(
@@ -313,8 +310,8 @@ def delete_alias(config_id: PathId, name: Text, c: Change, if_match: IfMatch = N
     sch.AliasOut,
     "Move the alias back to where it pointed before its last move (If-Match honoured)",
     responses={
-        409: {"description": "the alias has no earlier position"},
-        412: {"description": "If-Match does not match the alias's ETag"},
+        409: "the alias has no earlier position",
+        412: "If-Match does not match the alias's ETag",
     },
 )
 def rollback_alias(config_id: PathId, name: Text, c: Change, if_match: IfMatch = None) -> Response:

@@ -90,9 +90,9 @@ def _dispatch(request: Request, workflow_id: int) -> None:
     description="Started without the deployer role, the workflow waits at its approval step "
     "until a deployer approves it (POST /workflows/{id}/approve); it never deploys on its own.",
     responses={
-        202: {"description": "queued; poll the Location"},
-        403: {"description": "needs the operator role"},
-        422: {"description": "a field is missing or wrong"},
+        202: "queued; poll the Location",
+        403: "needs the operator role",
+        422: "a field is missing or wrong",
     },
 )
 def start(
@@ -140,7 +140,7 @@ def get_workflow(workflow_id: PathId, db: DbSession, who: Viewer) -> Response:
     sch.WorkflowOut,
     "Resume a failed or abandoned workflow from its first unfinished step",
     status_code=202,
-    responses={409: {"description": "running (its runner holds the lease) or finished"}},
+    responses={409: "running (its runner holds the lease) or finished"},
 )
 def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) -> Response:
     wf = svc.resume(db, workflow_id)
@@ -156,10 +156,7 @@ def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) 
     status_code=202,
     description="The deployer's approval is what lets the workflow deploy: its deploy step "
     "then deploys as this deployer.",
-    responses={
-        403: {"description": "needs the deployer role"},
-        409: {"description": "the workflow does not await approval"},
-    },
+    responses={403: "needs the deployer role", 409: "the workflow does not await approval"},
 )
 def approve(
     workflow_id: PathId,
