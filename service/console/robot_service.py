@@ -536,12 +536,18 @@ def modules(source_kind: str, source: Any, nominal: dict[str, Any]) -> list[dict
 # ---------------------------------------------------------------- session page
 
 
-def _residuals(robot: Robot, sess: MeasSession) -> tuple[dict[str, Array], NDArray[np.bool_]]:
+def _residuals(
+    robot: Robot, sess: MeasSession, ends: Array
+) -> tuple[dict[str, Array], NDArray[np.bool_]]:
     """Per-pose residuals ({name: (P,)}) and the outlier mask (P,) of the MAD rule.
 
-    Self-calibration: the RMS over the loops of the leg-end distance errors (eq. 5.34's
-    terms, mm). End-effector: the tool position (eq. 5.62, mm) and orientation (rad)
-    deviations; a pose is an outlier on either, as in the end-effector method.
+    ``ends``: the model's leg ends at the session's readings, (P, N, 3) mm.
+    Self-calibration: the RMS over the loops of the leg-end distance errors
+    ``|p_{i+1} - p_i| - a_i`` (eq. 5.34's terms, as
+    :func:`calibration.metrics.leg_end_distance_errors`, from ``ends`` computed once for
+    the platform plot too), mm. End-effector: the tool position (eq. 5.62, mm) and
+    orientation (rad) deviations (:func:`calibration.metrics.tool_deviations`); a pose
+    is an outlier on either, as in the end-effector method.
     """
     if sess.kind == "end-effector" and sess.T_world_tool is not None:
         dev = metrics.tool_deviations(robot, sess)
@@ -550,7 +556,7 @@ def _residuals(robot: Robot, sess: MeasSession) -> tuple[dict[str, Array], NDArr
             rot, OUTLIER_K, OUTLIER_FLOOR_RAD
         )
         return {"tool position (mm)": pos, "tool orientation (rad)": rot}, mask
-    e = metrics.leg_end_distance_errors(robot, sess.q)
+    e = np.linalg.norm(np.roll(ends, -1, axis=1) - ends, axis=-1) - robot.distances
     rms = np.sqrt(np.mean(e * e, axis=1))
     return {"leg-end distance error, RMS (mm)": rms}, flag_outliers(
         rms, OUTLIER_K, OUTLIER_FLOOR_MM
@@ -586,8 +592,12 @@ def _analysis(nominal: Robot, model: Robot, model_name: str, doc: dict[str, Any]
     """What the session page shows of a session document: coverage, the plots' data (as
     HTML-safe JSON), the outliers under ``model``."""
     sess = MeasSession.from_dict(doc, nominal)
-    residuals, mask = _residuals(model, sess)
-    positions = metrics.platform_poses(model, sess)[:, :3, 3]
+    ends = model.leg_end_positions(sess.q)
+    residuals, mask = _residuals(model, sess, ends)
+    if sess.T_base_platform is not None:  # known platform poses (metrics.platform_poses)
+        positions = np.asarray(sess.T_base_platform, dtype=float)[:, :3, 3]
+    else:
+        positions = fit_platform(model, ends)[:, :3, 3]
     coverage = _coverage(nominal, sess.q)
     plot = {
         "joints": {

@@ -29,6 +29,7 @@ import httpx
 import numpy as np
 import pytest
 
+from calibration import metrics
 from calibration.simulation import simulate_session
 from kinematics import fk
 from kinematics.examples import thesis_robot
@@ -275,6 +276,13 @@ def test_the_session_page_flags_the_spoiled_pose(fleet: Fleet, viewer: httpx.Cli
     assert all(len(v) == N_POSES for v in plot["joints"]["values"])
     assert len(plot["platform"]["values"]) == 3
     assert "model version v1 (newest, nonlinear)" in _text(r.text)
+    # the residual is eq. 5.34's terms under that version, as calibration.metrics has them
+    doc = _session_doc()
+    q = thesis_robot().flatten_q(doc["joint_values"])
+    e = metrics.leg_end_distance_errors(Robot.from_dict(fleet.calibrated), q)
+    np.testing.assert_allclose(
+        plot["residuals"]["values"][0], np.sqrt(np.mean(e * e, axis=1)), atol=1e-8
+    )
 
 
 def _upload(
@@ -422,6 +430,76 @@ def test_a_stored_upload_opens_its_session_page(fleet: Fleet, operator: httpx.Cl
     assert _session_count(fleet.server, fleet.config_id) == before + 1
     page = operator.get(r.headers["location"]).text
     assert "AT960" in page and f"{N_POSES} poses" in _text(page)
+
+
+def _end_effector_doc(spoil_mm: float = 0.0) -> dict[str, Any]:
+    """A simulated end-effector session on the nominal model (tool poses measured), the
+    tool of pose :data:`OUTLIER_POSE` moved by ``spoil_mm`` along x."""
+    robot = thesis_robot()
+    doc = simulate_session(robot, N_POSES, 4, kind="end-effector").to_dict(robot)
+    doc["T_world_tool"][OUTLIER_POSE - 1][0][3] += spoil_mm
+    return doc
+
+
+def _assembly_config(fleet: Fleet) -> int:
+    with fleet.server.api() as admin:
+        cid: int = admin.get(f"/robots/{fleet.assembly_robot_id}").json()[
+            "current_configuration_id"
+        ]
+        return cid
+
+
+def test_an_end_effector_session_is_checked_on_the_tool_pose(
+    fleet: Fleet, viewer: httpx.Client
+) -> None:
+    cid = _assembly_config(fleet)
+    with fleet.server.api() as admin:
+        r = admin.post(f"/configurations/{cid}/sessions", json=_end_effector_doc(5.0))
+        assert r.status_code == 201, r.text
+    page = viewer.get(f"/console/sessions/{r.json()['id']}").text
+    plot = _embedded(page, "session-plot")
+    assert plot["residuals"]["labels"] == ["tool position (mm)", "tool orientation (rad)"]
+    assert plot["outliers"] == [OUTLIER_POSE - 1]
+    assert plot["model"] == "the nominal model"  # no version yet on this configuration
+    spoiled = plot["residuals"]["values"][0][OUTLIER_POSE - 1]
+    assert spoiled == pytest.approx(5.0, abs=0.5)  # the 5 mm shift, over the CMM noise
+
+
+def test_a_csv_tool_pose_error_is_located_at_its_row_and_matrix_column(
+    fleet: Fleet, operator: httpx.Client
+) -> None:
+    doc = _end_effector_doc()
+    names = [f"T_world_tool_{r}{c}" for r in range(3) for c in range(4)]
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    q_names = [f"q{i + 1}_{j + 1}" for i in range(3) for j in range(3)]
+    w.writerow(q_names + names)
+    for pose, T in zip(doc["joint_values"], doc["T_world_tool"], strict=True):
+        w.writerow(
+            [repr(x) for leg in pose for x in leg]
+            + [repr(T[r][c]) for r in range(3) for c in range(4)]
+        )
+    lines = out.getvalue().splitlines()
+    cells = lines[3].split(",")  # pose 3
+    cells[9] = "2.0"  # T_world_tool_00: no longer a rotation
+    lines[3] = ",".join(cells)
+    cid = _assembly_config(fleet)
+    r = _upload(operator, cid, "tool.csv", "\n".join(lines), "end-effector")
+    assert r.status_code == 422
+    (err,) = _errors(r.text)
+    assert err["where"] == "line 4, column 10 (T_world_tool_00)"
+    assert err["field"] == "csv.T_world_tool[2]"
+    assert err["reason"].startswith("rotation is not orthonormal")
+
+
+def test_unknown_records_get_a_404_page(viewer: httpx.Client) -> None:
+    for path in (
+        "/console/robots/999999",
+        "/console/configurations/999999",
+        "/console/sessions/999999",
+    ):
+        r = viewer.get(path)
+        assert r.status_code == 404 and "Not found" in r.text
 
 
 @pytest.mark.parametrize(
@@ -593,6 +671,10 @@ def test_browser_robot_page_draws_the_assembly_in_3d(
     b.find_element(By.CSS_SELECTOR, "button[data-turn=top]").send_keys(Keys.ENTER)
     assert "elevation 89°" in b.find_element(By.ID, "view3d-status").text
     b.find_element(By.CSS_SELECTOR, "button[data-turn=reset]").send_keys(Keys.ENTER)
+    assert "azimuth -60°" in b.find_element(By.ID, "view3d-status").text
+    # Tab goes from the view to its controls, in reading order
+    view.send_keys(Keys.TAB)
+    assert b.switch_to.active_element.get_attribute("id") == "show-nominal"
     history = [e.text for e in b.find_elements(By.CSS_SELECTOR, "#history tbody th")]
     assert history == [f"#{fleet.config_id} rebuilt current", f"#{fleet.old_config_id} unlabelled"]
     assert b.execute_script(UNLABELLED) == []
