@@ -575,7 +575,7 @@ def parse_tracker(text: str, fmt: TrackerFormat | None = None) -> TrackerData:
         Naming the line, column and field of the first problem.
     """
     fmt = fmt or TrackerFormat()
-    rows, cols, names = _read_rows(text, fmt)
+    rows, cols, names = _read_rows(text.removeprefix("\ufeff"), fmt)
     V = np.array(rows.values, dtype=float).reshape(len(rows.values), -1)
     scale = LENGTH_UNITS[fmt.units]
     T = np.broadcast_to(np.eye(4), (V.shape[0], 4, 4)).copy()

@@ -120,7 +120,7 @@ def test_layout_tsv_semicolons_comments_extra_columns_and_case() -> None:
     np.testing.assert_array_equal(T[:3, 3], [1.5, 2.0, 3.0])
     T = _one("pose;x;y;z;qw;qx;qy;qz\n0;1,5;2;3;1;0;0;0\n", decimal=",")
     np.testing.assert_array_equal(T[:3, 3], [1.5, 2.0, 3.0])
-    T = _one('"pose","x","y","z","qw","qx","qy","qz"\n"0","4","5","6","1","0","0","0"\n')
+    T = _one('\ufeff"pose","x","y","z","qw","qx","qy","qz"\r\n"0","4","5","6","1","0","0","0"\r\n')
     np.testing.assert_array_equal(T[:3, 3], [4.0, 5.0, 6.0])
 
 

@@ -203,3 +203,49 @@ def test_workflow_simulated_tracker_default_and_noisy() -> None:
     ):
         with pytest.raises(StepFailed, match="tracker"):
             simulated_tracker(bad, robot)
+
+
+def test_workflow_with_a_noisy_laser_tracker_calibrates_to_its_noise_level(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """The whole workflow (controller simulator, gateway, jobs) with the laser-tracker
+    preset: the held-out tool error after calibration is at the tracker's noise level,
+    not at the noise-free tracker's."""
+    import tempfile
+    from pathlib import Path
+
+    from clients.api.demo import controller_sim
+    from tests.service.test_workflows import ADMIN as WF_ADMIN
+    from tests.service.test_workflows import _body, _new, _robot, _run, _view
+
+    settings = Settings(
+        data_dir=tmp_path_factory.mktemp("wf-tracker"),
+        bootstrap_token=WF_ADMIN,
+        log_level="WARNING",
+    )
+    from service.app import create_app
+    from service.db import upgrade
+
+    upgrade(settings)
+    app = create_app(settings)
+    db = app.state.db
+    try:
+        with (
+            tempfile.TemporaryDirectory(prefix="pct-") as d,
+            controller_sim(Path(d) / "c.sock") as h,
+        ):
+            body = _body(_robot(db), h, tracker="simulated:thesis:laser-tracker,dropout=0,seed=2")
+            wid = _new(db, body)
+            assert _run(db, wid) == "succeeded"
+            v = _view(db, wid)
+    finally:
+        db.dispose()
+    acc = v["result"]["accuracy"]
+    before = acc["before"]["tool_position_deviation_mm"]["rms"]
+    after = acc["after"]["tool_position_deviation_mm"]["rms"]
+    assert before > 1.0
+    # the noise-free tracker gets below 1e-3 * before (test_workflows); with ~10 um and
+    # ~1e-4 rad of tracker noise on 5 end-effector poses the held-out error is tens of um
+    assert 1e-3 * before < after < 0.2
+    collect = {st["name"]: st for st in v["steps"]}["collect"]["output"]
+    assert collect["n_poses"]["end_effector"] == 5
