@@ -842,8 +842,13 @@ class UploadForm:
 
 
 def _provenance(form: UploadForm) -> dict[str, Any]:
+    """The form's provenance, checked as the API checks a CSV upload's (the errors name
+    the form field, not a place in the file)."""
     given = {k: v for k, v in form.provenance.items() if v}
-    return sessions.provenance(validated(PROVENANCE, given, "provenance"))
+    try:
+        return sessions.provenance(validated(PROVENANCE, given, "provenance"))
+    except Problem as p:
+        raise _refused(p, lambda e: Located(e["field"], e["reason"])) from None
 
 
 def _decode(raw: bytes) -> str:
@@ -877,6 +882,7 @@ def upload(
     """Store the uploaded sessions as ``POST /configurations/{id}/sessions`` does (the
     same parsers, schema and validation); their ids, or :class:`UploadRefused`."""
     text = _decode(raw)
+    prov = _provenance(form)
     if is_csv(form, text):
         if form.kind not in sessions.KINDS:
             reason = f"a CSV file needs its kind: one of {', '.join(sessions.KINDS)}"
@@ -884,9 +890,7 @@ def upload(
         try:
             robot = Robot.from_dict(json.loads(cfg.robot_json))
             doc = sessions.csv_to_document(text, robot.leg_sizes, form.kind, robot.name)
-            row = sessions.create_session(
-                db, cfg, doc, _provenance(form), who, max_poses, prefix="csv"
-            )
+            row = sessions.create_session(db, cfg, doc, prov, who, max_poses, prefix="csv")
         except Problem as p:
             raise _refused(p, lambda e: _csv_located(text, e)) from None
         return [row.id]
@@ -898,7 +902,7 @@ def upload(
     except RecursionError:
         raise UploadRefused(400, "Bad request", [Located("file", "JSON nested too deep")]) from None
     try:
-        return _store_json(db, cfg, body, form, who, max_poses)
+        return _store_json(db, cfg, body, form, prov, who, max_poses)
     except Problem as p:
         raise _refused(p, lambda e: _json_located(text, body, e)) from None
 
@@ -910,8 +914,16 @@ def _with_excerpt(loc: Located, text: str) -> Located:
 
 
 def _store_json(
-    db: Session, cfg: Configuration, body: Any, form: UploadForm, who: Principal, max_poses: int
+    db: Session,
+    cfg: Configuration,
+    body: Any,
+    form: UploadForm,
+    form_prov: dict[str, Any],
+    who: Principal,
+    max_poses: int,
 ) -> list[int]:
+    """The JSON upload's sessions stored (``form_prov``: the form's provenance, for a
+    bare document)."""
     check_tree(body)
     upload_ = validated(UPLOAD, body)
     items = list(upload_.sessions) if isinstance(upload_, SessionBatch) else [upload_]
@@ -923,7 +935,7 @@ def _store_json(
             reason = f"the form says {form.kind}, the document {doc.get('kind')!r}"
             raise UploadRefused(422, "Invalid input", [Located("kind", reason)])
         if not prov and not isinstance(upload_, SessionBatch):
-            prov = _provenance(form)
+            prov = form_prov
         row = sessions.create_session(db, cfg, doc, prov, who, max_poses, prefix=at or "session")
         ids.append(row.id)
     return ids

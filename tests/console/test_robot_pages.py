@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import hashlib
 import html
 import io
 import json
@@ -422,6 +423,21 @@ def test_a_json_value_error_is_shown_at_the_values_line_and_column(
     assert shown == flat[at - rs.EXCERPT : at + rs.EXCERPT] and caret == " " * rs.EXCERPT + "^"
 
 
+def test_a_bad_form_field_is_named_without_a_place_in_the_file(
+    fleet: Fleet, operator: httpx.Client
+) -> None:
+    csrf = _csrf(operator.get(f"/console/configurations/{fleet.config_id}").text)
+    r = operator.post(
+        f"/console/configurations/{fleet.config_id}/sessions",
+        data={"csrf_token": csrf, "measured_at": "yesterday"},
+        files={"file": ("s.json", json.dumps(_session_doc()).encode(), "application/json")},
+    )
+    assert r.status_code == 422
+    assert _errors(r.text) == [
+        {"field": "provenance.measured_at", "reason": "not an ISO 8601 time"}
+    ]
+
+
 def test_a_stored_upload_opens_its_session_page(fleet: Fleet, operator: httpx.Client) -> None:
     before = _session_count(fleet.server, fleet.config_id)
     r = _upload(operator, fleet.config_id, "s.csv", _csv_of(_session_doc()), "self-calibration")
@@ -514,6 +530,19 @@ def test_unknown_records_get_a_404_page(viewer: httpx.Client) -> None:
 )
 def test_json_offset_points_at_the_value(text: str, keys: list[Any], expected: str) -> None:
     assert text[rs.json_offset(text, keys) :] == expected
+
+
+def test_three_js_is_shipped_unmodified_with_its_licence() -> None:
+    folder = Path(rs.__file__).parent / "static" / "vendor" / "three"
+    readme = (folder / "README.md").read_text()
+    listed = re.findall(r"^([0-9a-f]{64})  (\S+)$", readme, re.M)
+    assert {name for _, name in listed} == {"LICENSE", "three.core.min.js", "three.module.min.js"}
+    for digest, name in listed:
+        assert hashlib.sha256((folder / name).read_bytes()).hexdigest() == digest, name
+    assert "The MIT License" in (folder / "LICENSE").read_text()
+    # the module imports nothing but its sibling: no CDN, no bare specifier
+    imports = set(re.findall(r'from"([^"]+)"', (folder / "three.module.min.js").read_text()))
+    assert imports == {"./three.core.min.js"}
 
 
 def test_line_column_are_one_based() -> None:
