@@ -12,6 +12,7 @@ commit (see :mod:`workers.deploy_tasks`).
 from __future__ import annotations
 
 import logging
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -20,6 +21,8 @@ from pydantic import BaseModel
 from sqlalchemy.orm import Session
 from starlette.responses import Response
 
+from service.auth.deps import require
+from service.auth.models import Role
 from service.auth.service import Principal
 from service.common.examples import ex
 from service.common.http import page_of
@@ -34,9 +37,7 @@ from service.deployments.models import COLLECTION_STATES, DEPLOYMENT_STATES
 from service.deps import (
     AppSettings,
     DbSession,
-    Deployer,
     IdemKey,
-    Operator,
     Pagination,
     RequestId,
     Viewer,
@@ -90,31 +91,24 @@ class Start:
         self.db.commit()
 
 
-def _as_deployer(
-    request: Request,
-    db: DbSession,
-    who: Deployer,
-    rid: RequestId,
-    settings: AppSettings,
-    idempotency_key: IdemKey = None,
-) -> Start:
-    return Start(request, db, who, rid, settings, idempotency_key)
+def _start_as(role: Role) -> Callable[..., Awaitable[Start]]:
+    """The :class:`Start` dependency of a POST that needs ``role`` (403 below it)."""
+    check = require(role)
+
+    async def start(
+        request: Request,
+        db: DbSession,
+        rid: RequestId,
+        settings: AppSettings,
+        idempotency_key: IdemKey = None,
+    ) -> Start:
+        return Start(request, db, await check(request), rid, settings, idempotency_key)
+
+    return start
 
 
-def _as_operator(
-    request: Request,
-    db: DbSession,
-    who: Operator,
-    rid: RequestId,
-    settings: AppSettings,
-    idempotency_key: IdemKey = None,
-) -> Start:
-    return Start(request, db, who, rid, settings, idempotency_key)
-
-
-#: A deployment POST (the deployer role) and a collection POST (operator).
-DeployStart = Annotated[Start, Depends(_as_deployer)]
-CollectStart = Annotated[Start, Depends(_as_operator)]
+DeployStart = Annotated[Start, Depends(_start_as(Role.deployer))]
+CollectStart = Annotated[Start, Depends(_start_as(Role.operator))]
 
 
 def _deployed(st: Start, idem: IdempotentPost, d: Any) -> Response:
