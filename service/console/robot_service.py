@@ -471,8 +471,10 @@ def geometry_of(
     nominal = Robot.from_dict(json.loads(nominal_json))
     q, closed = home_pose(nominal)
     geo: dict[str, Any] = {"nominal": assembly_points(nominal, q), "closed": closed}
-    if calibrated is not None:
-        robot = Robot.from_dict(json.loads(calibrated[0]))
+    robot = Robot.from_dict(json.loads(calibrated[0])) if calibrated is not None else None
+    if robot is not None and robot.leg_sizes != nominal.leg_sizes:
+        geo["mismatch"] = True  # not the configuration's structure: nothing to compare
+    elif robot is not None:
         qc, closed_c = home_pose(robot, q[nominal.passive_mask]) if closed else (q, False)
         geo["calibrated"] = assembly_points(robot, qc if closed_c else q)
         geo["difference"] = _largest_difference(geo["nominal"], geo["calibrated"])

@@ -198,6 +198,21 @@ def test_robots_list_searches_and_pages(
     assert "No robot name contains" in _text(r.text)
 
 
+def test_a_robot_without_a_configuration_says_so(
+    console_server: ConsoleServer, viewer: httpx.Client
+) -> None:
+    name = unique("rp-bare")
+    with console_server.api() as admin:
+        r = admin.post("/robots", json={"name": name})
+        assert r.status_code == 201, r.text
+    page = viewer.get(f"/console/robots/{r.json()['id']}")
+    assert page.status_code == 200
+    assert "This robot has no configuration yet" in _text(page.text)
+    assert 'id="robot3d"' not in page.text
+    listed = viewer.get("/console/robots", params={"q": name}).text
+    assert "none yet" in _text(listed)
+
+
 def test_robot_page_shows_the_current_configuration_and_the_history(
     fleet: Fleet, viewer: httpx.Client, monkeypatch: pytest.MonkeyPatch
 ) -> None:
