@@ -85,11 +85,22 @@ def identifiability(
     doc = {"format": "parcal.identifiability/1", "model": model, **rep.to_dict()}
     if out is not None:
         write_json(out, doc)
+    hint = ""
+    if (
+        not rep.consistent
+        and model == "integrated"
+        and all(s.kind == "self-calibration" for s in sessions)
+    ):
+        hint = (
+            " (self-calibration sessions only: the integrated model needs measured tool "
+            "poses; --method nonlinear analyses the self-calibration model)"
+        )
     print(
         f"{model}: {rep.rank} of {rep.n_parameters} parameters identifiable "
         f"(expected {rep.expected_rank}, gauge {rep.n_parameters - rep.rank}); "
         f"condition {rep.indices['condition']:.3g}; "
         + ("consistent with the gauge" if rep.consistent else "POSES TOO POOR")
+        + hint
     )
 
 
@@ -155,13 +166,21 @@ def _plan_progress() -> Iterator[Callable[[str, int, int], None]]:
     columns = (TextColumn("{task.description:<11}"), BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TimeElapsedColumn(), console=Console(file=sys.stderr)) as bar:
         tasks: dict[str, Any] = {}
+        totals: dict[str, int] = {}
+
+        def finish() -> None:
+            for name, task in tasks.items():
+                bar.update(task, completed=totals[name])
 
         def tell(stage: str, done: int, total: int) -> None:
             if stage not in tasks:
+                finish()  # a stage is over when the next one starts
                 tasks[stage] = bar.add_task(stage, total=total)
+            totals[stage] = total
             bar.update(tasks[stage], completed=done, total=total)
 
         yield tell
+        finish()  # the planning is done: so is every stage
 
 
 def uncertainty(

@@ -193,12 +193,13 @@ def serve(
     """Upgrade the database, then serve the API (PARCAL_* environment variables configure it)."""
     import os
 
+    sock = _bind(host, port)  # first: a busy port is refused before anything is done
+
     import uvicorn
 
     from service.app import create_app
     from service.db import upgrade
 
-    sock = _bind(host, port)  # first: a busy port is refused before anything is done
     settings = _settings(data_dir)
     if data_dir is not None:
         os.environ["PARCAL_DATA_DIR"] = str(data_dir)  # children (worker, simulator) agree
