@@ -564,10 +564,15 @@ def _iteration_limit(job: Job) -> int | None:
     return int(limit) if isinstance(limit, int | float) and limit > 0 else None
 
 
+#: Columns of the job bar before the metric: spinner, ``job N status``, bar, count, time.
+_BAR_FIXED = 2 + 15 + 25 + 8 + 8
+
+
 def job_progress_bar(console: Any) -> Any:
     """The live bar of a job on ``console``: ``job 3 running  ━━━━━━━━  12/50  0:00:04
     mean_leg_end_distance_error_mm 0.0123``; the metric comes last and is cut with an
-    ellipsis when the line is too narrow, so the count and the elapsed time always show."""
+    ellipsis (:func:`fit_metric`) when the line is too narrow, so that the count and the
+    elapsed time always show."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -584,13 +589,17 @@ def job_progress_bar(console: Any) -> Any:
         BarColumn(bar_width=24),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
-        TextColumn(
-            "{task.fields[metric]}",
-            table_column=Column(no_wrap=True, overflow="ellipsis", min_width=8, ratio=1),
-        ),
+        TextColumn("{task.fields[metric]}", table_column=Column(no_wrap=True)),
         console=console,
         transient=False,
     )
+
+
+def fit_metric(text: str, job_id: int, width: int) -> str:
+    """``text`` cut with an ellipsis to what is left of a ``width``-column line after the
+    fixed columns of :func:`job_progress_bar` (at least 12 characters)."""
+    room = max(12, width - _BAR_FIXED - len(str(job_id)))
+    return text if len(text) <= room else text[: room - 1] + "…"
 
 
 def follow_job(
@@ -600,13 +609,15 @@ def follow_job(
     ``console`` (default: stderr) until the job has finished."""
     from rich.console import Console
 
-    with job_progress_bar(console or Console(file=sys.stderr)) as bar:
+    console = console or Console(file=sys.stderr)
+    with job_progress_bar(console) as bar:
         limit = _iteration_limit(job)
         task = bar.add_task("job", total=limit, job=job.id, status=job.status, metric="")
 
         def update(j: Job) -> None:
             p = j.progress
             metric = f"{p.metric} {p.value:.6g}" if p.metric and p.value is not None else ""
+            metric = fit_metric(metric, j.id, console.width)
             done = p.iteration or 0  # iteration 0 is the start, before the first step
             total = max(limit, done) if limit is not None else None
             bar.update(task, status=j.status, completed=done, total=total, metric=metric)
