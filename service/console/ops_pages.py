@@ -172,6 +172,7 @@ def deployments_page(
         "before": before,
         "older": older,
         "per_controller": ops.DEPLOYMENTS_PER_CONTROLLER,
+        "controllers_shown": ops.CONTROLLERS_SHOWN,
     }
     return _page(request, "deployments.html", me, ctx)
 

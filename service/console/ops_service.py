@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import literal, select
 from sqlalchemy.orm import Session
 
 from calibration.metrics import leg_end_distance_errors
@@ -52,7 +52,8 @@ from service.workflows.models import Workflow
 LINEAGE_DEPTH = 6
 #: Deployments looked at for the overview (newest first), and shown per controller there.
 DEPLOYMENT_WINDOW = 200
-DEPLOYMENTS_PER_CONTROLLER = 8
+CONTROLLERS_SHOWN = 20
+DEPLOYMENTS_PER_CONTROLLER = 6
 #: One controller's timeline, workflows and schedules: rows per page.
 PAGE = 25
 #: Versions on one accuracy-over-time chart (newest), and drift flags marked on it.
@@ -118,26 +119,32 @@ def alias_states(db: Session, config_id: int) -> list[AliasState]:
 
 
 def lineage(db: Session, v: ModelVersion) -> dict[str, Any]:
-    """Up to :data:`LINEAGE_DEPTH` ancestors (oldest first) and children of ``v``."""
-    ancestors: list[dict[str, Any]] = []
-    parent = v.parent_version_id
-    while parent is not None and len(ancestors) < LINEAGE_DEPTH:
-        p = db.get(ModelVersion, parent)
-        if p is None:
-            break
-        ancestors.insert(0, {"id": p.id, "label": f"v{p.number}", "method": p.method})
-        parent = p.parent_version_id
+    """Up to :data:`LINEAGE_DEPTH` ancestors (oldest first) and children of ``v``.
+
+    Two queries: the ancestors by a recursive CTE along ``parent_version_id`` (id,
+    number and method only: no model text is read), the children by the configuration's
+    index.
+    """
+    mv = ModelVersion
+    cols = (mv.id, mv.number, mv.method, mv.parent_version_id)
+    up = select(*cols, literal(1).label("depth")).where(mv.id == v.parent_version_id)
+    chain = up.cte("chain", recursive=True)
+    chain = chain.union_all(
+        select(*cols, (chain.c.depth + 1).label("depth"))
+        .join(chain, mv.id == chain.c.parent_version_id)
+        .where(chain.c.depth < LINEAGE_DEPTH)
+    )
+    found = list(db.execute(select(chain).order_by(chain.c.depth.desc())))
+    ancestors = [{"id": r.id, "label": f"v{r.number}", "method": r.method} for r in found]
+    more = bool(found) and len(found) >= LINEAGE_DEPTH and found[0].parent_version_id is not None
     q = (
-        select(ModelVersion.id, ModelVersion.number, ModelVersion.method)
-        .where(
-            ModelVersion.configuration_id == v.configuration_id,
-            ModelVersion.parent_version_id == v.id,
-        )
-        .order_by(ModelVersion.id)
+        select(mv.id, mv.number, mv.method)
+        .where(mv.configuration_id == v.configuration_id, mv.parent_version_id == v.id)
+        .order_by(mv.id)
         .limit(LINEAGE_DEPTH)
     )
     children = [{"id": i, "label": f"v{n}", "method": m} for i, n, m in db.execute(q)]
-    return {"ancestors": ancestors, "children": children, "more_ancestors": parent is not None}
+    return {"ancestors": ancestors, "children": children, "more_ancestors": more}
 
 
 def identified_rows(identified: dict[str, Any]) -> list[dict[str, Any]]:
@@ -388,8 +395,26 @@ class DeploymentRow:
         return self.model_hash == self.active_hash
 
 
-def _deployment_rows(db: Session, found: list[Deployment]) -> list[DeploymentRow]:
-    labels = _labels_of(db, sorted({d.version_id for d in found}))
+#: The columns a timeline shows (plain rows: no ORM objects for a page of history).
+_DEPLOYMENT_COLUMNS = (
+    Deployment.id,
+    Deployment.version_id,
+    Deployment.version_label,
+    Deployment.controller,
+    Deployment.status,
+    Deployment.detail,
+    Deployment.nack_reason,
+    Deployment.model_hash,
+    Deployment.active_hash,
+    Deployment.attempts,
+    Deployment.created_at,
+    Deployment.finished_at,
+)
+
+
+def _deployment_rows(found: list[Any], labels: dict[int, tuple[str, int]]) -> list[DeploymentRow]:
+    """Timeline rows of the deployment rows ``found`` (:data:`_DEPLOYMENT_COLUMNS`), with the
+    robot and version label of each (``labels``: :func:`_labels_of`)."""
     out = []
     for d in found:
         label, cid = labels.get(d.version_id, (d.version_label or f"version {d.version_id}", None))
@@ -439,17 +464,19 @@ class ControllerTimeline:
 
 
 def deployment_overview(db: Session) -> list[ControllerTimeline]:
-    """The controllers of the newest :data:`DEPLOYMENT_WINDOW` deployments, most recently
-    active first, each with its newest :data:`DEPLOYMENTS_PER_CONTROLLER` deployments."""
-    found = list(
-        db.scalars(select(Deployment).order_by(Deployment.id.desc()).limit(DEPLOYMENT_WINDOW))
-    )
-    groups: dict[str, list[Deployment]] = {}
-    for d in found:
+    """The :data:`CONTROLLERS_SHOWN` controllers most recently deployed to (among the
+    newest :data:`DEPLOYMENT_WINDOW` deployments), each with its newest
+    :data:`DEPLOYMENTS_PER_CONTROLLER` deployments: two queries."""
+    q = select(*_DEPLOYMENT_COLUMNS).order_by(Deployment.id.desc()).limit(DEPLOYMENT_WINDOW)
+    groups: dict[str, list[Any]] = {}
+    for d in db.execute(q):
+        if d.controller not in groups and len(groups) >= CONTROLLERS_SHOWN:
+            continue
         rows = groups.setdefault(d.controller, [])
         if len(rows) < DEPLOYMENTS_PER_CONTROLLER:
             rows.append(d)
-    return [ControllerTimeline(c, _deployment_rows(db, rows)) for c, rows in groups.items()]
+    labels = _labels_of(db, sorted({d.version_id for rows in groups.values() for d in rows}))
+    return [ControllerTimeline(c, _deployment_rows(rows, labels)) for c, rows in groups.items()]
 
 
 def controller_timeline(
@@ -457,13 +484,14 @@ def controller_timeline(
 ) -> tuple[ControllerTimeline, int | None]:
     """One page (:data:`PAGE`, newest first, id < ``before``) of a controller's deployments
     and the cursor of the next (older) page."""
-    q = select(Deployment).where(Deployment.controller == controller)
+    q = select(*_DEPLOYMENT_COLUMNS).where(Deployment.controller == controller)
     if before is not None:
         q = q.where(Deployment.id < before)
-    found = list(db.scalars(q.order_by(Deployment.id.desc()).limit(PAGE + 1)))
+    found = list(db.execute(q.order_by(Deployment.id.desc()).limit(PAGE + 1)))
     more = len(found) > PAGE
     found = found[:PAGE]
-    timeline = ControllerTimeline(controller, _deployment_rows(db, found))
+    labels = _labels_of(db, sorted({d.version_id for d in found}))
+    timeline = ControllerTimeline(controller, _deployment_rows(found, labels))
     return timeline, (found[-1].id if more else None)
 
 
@@ -612,6 +640,18 @@ def _epoch(t: dt.datetime) -> float:
     return (t if t.tzinfo else t.replace(tzinfo=dt.UTC)).timestamp()
 
 
+_FLAG_COLUMNS = (
+    DriftFlag.id,
+    DriftFlag.created_at,
+    DriftFlag.version_id,
+    DriftFlag.deployed_version_id,
+    DriftFlag.max_translation_mm,
+    DriftFlag.max_rotation_rad,
+    DriftFlag.acknowledged,
+    DriftFlag.detail,
+)
+
+
 def accuracy_series(db: Session, config_id: int) -> dict[str, Any]:
     """The accuracy over time of a configuration (404 if unknown), for the drift chart.
 
@@ -645,7 +685,7 @@ def accuracy_series(db: Session, config_id: int) -> dict[str, Any]:
             )
     points.reverse()
     fq = (
-        select(DriftFlag)
+        select(*_FLAG_COLUMNS)
         .where(DriftFlag.configuration_id == config_id)
         .order_by(DriftFlag.id.desc())
         .limit(DRIFT_FLAGS)
@@ -661,7 +701,7 @@ def accuracy_series(db: Session, config_id: int) -> dict[str, Any]:
             "acknowledged": f.acknowledged,
             "detail": f.detail,
         }
-        for f in reversed(list(db.scalars(fq)))
+        for f in reversed(list(db.execute(fq)))
     ]
     name = robot.name if robot else f"robot {cfg.robot_id}"
     return {

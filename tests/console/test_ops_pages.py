@@ -27,10 +27,10 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
-from markupsafe import escape
 import pytest
 from fastapi import APIRouter
 from fastapi.testclient import TestClient
+from markupsafe import escape
 from sqlalchemy import select
 
 from service.console import ops_pages
@@ -43,7 +43,6 @@ from service.deployments.models import Deployment
 from service.schedules.models import DriftFlag
 from service.settings import Settings
 from service.workflows import engine
-from service.workflows.models import Workflow, WorkflowStep
 from tests.console.conftest import ADMIN, ConsoleServer, robot_doc, unique
 
 pytestmark = pytest.mark.xdist_group(name="console")
@@ -142,7 +141,9 @@ def _calibrated(srv: ConsoleServer, config_id: int) -> tuple[list[int], list[int
     return [ids[0]], [ids[1]], calibrate(nominal, [cal], "nonlinear"), (nominal, val)
 
 
-def _store_version(srv: ConsoleServer, config_id: int, parent: int) -> tuple[int, list[int], list[int], dict[str, Any]]:
+def _store_version(
+    srv: ConsoleServer, config_id: int, parent: int
+) -> tuple[int, list[int], list[int], dict[str, Any]]:
     """A version as the job runner stores it: model, sessions, metrics, diagnostics."""
     from calibration.metrics import evaluate_before_after
     from calibration.result import jsonable
@@ -167,7 +168,9 @@ def _store_version(srv: ConsoleServer, config_id: int, parent: int) -> tuple[int
         return v.id, sids, vids, metrics
 
 
-def _deployment(srv: ConsoleServer, version_id: int, controller: str, status: str, **kw: Any) -> int:
+def _deployment(
+    srv: ConsoleServer, version_id: int, controller: str, status: str, **kw: Any
+) -> int:
     """A deployment row with the gateway's outcome, as the deploy worker leaves it."""
     with srv.db.transaction() as s:
         d = Deployment(
@@ -186,14 +189,20 @@ def _deployment(srv: ConsoleServer, version_id: int, controller: str, status: st
 
 def _workflow(srv: ConsoleServer, robot_id: int, status: str, outputs: dict[str, Any]) -> int:
     """A workflow stopped at the step after ``outputs``' (as its runner leaves it)."""
-    from service.auth.service import Principal
     from service.auth.models import Role
+    from service.auth.service import Principal
 
     with srv.db.transaction() as s:
         wf = engine.create(
             s,
-            {"robot_id": robot_id, "assembly": robot_doc(), "label": "rebuilt", "approval": "manual",
-             "controller": "hub:///tmp/ops-ctl.sock", "tracker": "simulated:thesis"},
+            {
+                "robot_id": robot_id,
+                "assembly": robot_doc(),
+                "label": "rebuilt",
+                "approval": "manual",
+                "controller": "hub:///tmp/ops-ctl.sock",
+                "tracker": "simulated:thesis",
+            },
             Principal(1, "admin", Role.admin),
         )
         for step in engine.steps_of(s, wf.id):
@@ -235,19 +244,39 @@ def world(ops_server: tuple[ConsoleServer, Any]) -> World:
             assert r.status_code == 201, r.text
     controller = f"hub://{(Path(srv.db.settings.data_dir) / 'can.sock').resolve()}"
     h1, h2 = "a1" * 32, "b2" * 32
-    d1 = _deployment(srv, v1, controller, "deployed", model_hash=h1, active_hash=h1, version_label="v1")
-    d2 = _deployment(
-        srv, v2, controller, "rejected", model_hash=h2, active_hash=h1, nack_reason="crc",
-        detail="the controller refused the model: checksum mismatch", version_label="v2",
+    d1 = _deployment(
+        srv, v1, controller, "deployed", model_hash=h1, active_hash=h1, version_label="v1"
     )
-    d3 = _deployment(srv, v2, controller, "deployed", model_hash=h2, active_hash=h2, version_label="v2")
+    d2 = _deployment(
+        srv,
+        v2,
+        controller,
+        "rejected",
+        model_hash=h2,
+        active_hash=h1,
+        nack_reason="crc",
+        detail="the controller refused the model: checksum mismatch",
+        version_label="v2",
+    )
+    d3 = _deployment(
+        srv, v2, controller, "deployed", model_hash=h2, active_hash=h2, version_label="v2"
+    )
     done = {n: {"ok": True} for n in ("configure", "check", "plan")}
     failed = {**done, "collect": {"_status": "failed", "_error": "the gateway did not answer"}}
     waiting = {
         **{n: {"ok": True} for n in engine.STEPS[:7]},
-        "self_calibration": {"job_id": None, "version_id": v2, "version": "v2", "method": "nonlinear"},
-        "approval": {"_status": "waiting", "configuration_id": config_id, "version": "v2",
-                     "version_id": v2},
+        "self_calibration": {
+            "job_id": None,
+            "version_id": v2,
+            "version": "v2",
+            "method": "nonlinear",
+        },
+        "approval": {
+            "_status": "waiting",
+            "configuration_id": config_id,
+            "version": "v2",
+            "version_id": v2,
+        },
     }
     wf_failed = _workflow(srv, robot_id, "failed", failed)
     wf_waiting = _workflow(srv, robot_id, "awaiting-approval", waiting)
@@ -258,14 +287,36 @@ def world(ops_server: tuple[ConsoleServer, Any]) -> World:
         )
         assert r.status_code == 201, r.text
     with srv.db.transaction() as s:
-        f = DriftFlag(configuration_id=config_id, version_id=v2, deployed_version_id=v1,
-                      max_translation_mm=0.42, max_rotation_rad=0.0012, n_poses=20,
-                      detail="tool moved")
+        f = DriftFlag(
+            configuration_id=config_id,
+            version_id=v2,
+            deployed_version_id=v1,
+            max_translation_mm=0.42,
+            max_rotation_rad=0.0012,
+            n_poses=20,
+            detail="tool moved",
+        )
         s.add(f)
         s.flush()
         flag = f.id
-    return World(srv, app, name, config_id, v1, v2, sids, vids, controller, d1, d2, d3,
-                 wf_failed, wf_waiting, flag, metrics)
+    return World(
+        srv,
+        app,
+        name,
+        config_id,
+        v1,
+        v2,
+        sids,
+        vids,
+        controller,
+        d1,
+        d2,
+        d3,
+        wf_failed,
+        wf_waiting,
+        flag,
+        metrics,
+    )
 
 
 def test_metric_rows_merge_plain_statistics_into_their_quantity() -> None:
@@ -346,7 +397,9 @@ def test_version_page_shows_aliases_lineage_parameters_and_the_diff(
     assert "needs the operator role" in page  # a viewer is offered no move
     # lineage: the parent v1, then this version
     lineage = r.text.split('id="lineage"')[1].split("</ol>")[0]
-    assert f'href="/console/versions/{world.v1}">v1<' in lineage and "<strong>v2</strong>" in lineage
+    assert (
+        f'href="/console/versions/{world.v1}">v1<' in lineage and "<strong>v2</strong>" in lineage
+    )
     # identified parameters: 3 legs x (3 dyads + leg end); diff against v1 the same
     ident = r.text.split('id="identified"')[1].split("</table>")[0]
     assert ident.count("<tr>") - 1 == 9 and ident.count('class="leg-end"') == 3
@@ -356,14 +409,47 @@ def test_version_page_shows_aliases_lineage_parameters_and_the_diff(
     with world.srv.api("viewer") as api:
         d = api.get(f"/versions/{world.v1}/diff", params={"other": world.v2}).json()
     first = d["legs"][0]["dyads"][0]
-    assert f'{first["translation_mm"]:.4g}' in diff
-    assert f'{first["rotation_rad"] * 1000:.4g}' in diff
-    assert f'{d["legs"][2]["leg_end_change_mm"]:.4g}' in diff
+    assert f"{first['translation_mm']:.4g}" in diff
+    assert f"{first['rotation_rad'] * 1000:.4g}" in diff
+    assert f"{d['legs'][2]['leg_end_change_mm']:.4g}" in diff
     assert "Rank" in page and "Singular values" in page
     # the calibration's own statistics (stored as plain numbers) are in the accuracy table
     mean_after = world.metrics["calibration"]["after"]["mean_leg_end_distance_error_mm"]
     table = _text(r.text.split('id="metrics"')[1].split("</table>")[0])
     assert f"calibration.after.leg_end_distance_error_mm {mean_after:.4g}" in table
+
+
+def test_lineage_walks_a_bounded_chain_of_parents(world: World) -> None:
+    from kinematics.examples import thesis_robot
+    from service.versions.service import create_version
+
+    srv = world.srv
+    with srv.api() as admin:
+        r = admin.post("/robots", json={"name": unique("chain"), "robot": robot_doc()})
+        config_id = r.json()["configuration"]["id"]
+    ids: list[int] = []
+    with srv.db.transaction() as s:
+        for _ in range(ops.LINEAGE_DEPTH + 3):
+            parent = ids[-1] if ids else None
+            v = create_version(
+                s, config_id, thesis_robot(), method="nonlinear", parent_version_id=parent
+            )
+            ids.append(v.id)
+        sibling = create_version(
+            s, config_id, thesis_robot(), method="linear-distance", parent_version_id=ids[2]
+        ).id
+    with srv.db.read() as s:
+        from service.versions.service import get_version
+
+        tip = ops.lineage(s, get_version(s, ids[-1]))
+        assert [a["id"] for a in tip["ancestors"]] == ids[-1 - ops.LINEAGE_DEPTH : -1]
+        assert tip["more_ancestors"] is True and tip["children"] == []
+        mid = ops.lineage(s, get_version(s, ids[2]))
+        assert [a["label"] for a in mid["ancestors"]] == ["v1", "v2"]
+        assert mid["more_ancestors"] is False
+        assert [c["id"] for c in mid["children"]] == [ids[3], sibling]
+        root = ops.lineage(s, get_version(s, ids[0]))
+        assert root["ancestors"] == [] and root["more_ancestors"] is False
 
 
 def test_residuals_are_those_of_the_stored_metrics(world: World, http_app: Any) -> None:
@@ -441,8 +527,11 @@ def test_alias_moves_send_if_match_and_a_stale_one_is_a_conflict(
     assert _alias(world, "approved")["version_id"] == world.v1
     # with the current ETag it moves, and the audit trail says who and why
     current = _alias(world, "approved")["etag"]
-    r = c.post(url, data={"csrf_token": csrf, "if_match": current, "reason": "passed"},
-               follow_redirects=False)
+    r = c.post(
+        url,
+        data={"csrf_token": csrf, "if_match": current, "reason": "passed"},
+        follow_redirects=False,
+    )
     assert r.status_code == 303 and r.headers["location"].endswith("?moved=approved")
     assert _alias(world, "approved")["version_id"] == world.v2
     with world.srv.api() as admin:
@@ -453,8 +542,11 @@ def test_alias_moves_send_if_match_and_a_stale_one_is_a_conflict(
     assert d.status_code == 403 and "needs the deployer role" in _text(d.text)  # API's rule
     cd, dcsrf = client(http_app, world.srv.tokens["deployer"])
     with world.srv.api("deployer") as api:
-        api.put(f"/configurations/{world.config_id}/aliases/deployed",
-                json={"version_id": world.v1}, headers={"If-None-Match": "*"})
+        api.put(
+            f"/configurations/{world.config_id}/aliases/deployed",
+            json={"version_id": world.v1},
+            headers={"If-None-Match": "*"},
+        )
     r = cd.post(f"/console/versions/{world.v2}/aliases/deployed", data={"csrf_token": dcsrf})
     assert r.status_code == 412 and "already exists" in _text(r.text)
     assert _alias(world, "deployed")["version_id"] == world.v1
@@ -471,8 +563,12 @@ def test_a_viewer_or_a_forged_request_moves_nothing(world: World, http_app: Any)
         r = op.post(url, data={**bad, "if_match": state["etag"]})
         assert r.status_code == 403 and "CSRF" in _text(r.text)
     assert _alias(world, "candidate") == state
-    assert c.post(f"/console/versions/{world.v1}/aliases/nonsense",
-                  data={"csrf_token": csrf}).status_code == 403  # the role check comes first
+    assert (
+        c.post(
+            f"/console/versions/{world.v1}/aliases/nonsense", data={"csrf_token": csrf}
+        ).status_code
+        == 403
+    )  # the role check comes first
     op2, csrf2 = client(http_app, world.srv.tokens["operator"])
     r = op2.post(f"/console/versions/{world.v1}/aliases/nonsense", data={"csrf_token": csrf2})
     assert r.status_code == 404 and "aliases are candidate, approved, deployed" in _text(r.text)
@@ -541,7 +637,9 @@ def test_a_deployers_rollback_records_a_deployment_and_others_get_403(
     with world.srv.api("viewer") as api:
         d = api.get(f"/deployments/{new_id}").json()
     assert (d["version_id"], d["controller"], d["status"]) == (
-        world.v1, world.controller, "pending"
+        world.v1,
+        world.controller,
+        "pending",
     )  # recorded for the workers, not pushed by the API process
     with world.srv.api() as admin:
         audit = admin.get("/audit", params={"action": "deployment.create", "limit": 1000})
@@ -601,7 +699,9 @@ def test_schedules_list_and_accuracy_series(world: World, http_app: Any) -> None
     page = _text(r.text)
     assert "nightly" in page and "every 24 h" in page and world.robot in page
     assert "0.42" in page and "1.2" in page  # the drift flag: mm and mrad
-    assert f'data-src="/console/schedules/accuracy.json?configuration_id={world.config_id}"' in r.text
+    assert (
+        f'data-src="/console/schedules/accuracy.json?configuration_id={world.config_id}"' in r.text
+    )
     doc = c.get(f"/console/schedules/accuracy.json?configuration_id={world.config_id}").json()
     pts = {p["version"]: p for p in doc["points"]}
     assert pts["v1"]["value"] == 0.9 and pts["v1"]["set"] == "calibration"
@@ -612,7 +712,7 @@ def test_schedules_list_and_accuracy_series(world: World, http_app: Any) -> None
     assert doc["unit"] == "mm"
     assert c.get("/console/schedules/accuracy.json?configuration_id=999999").status_code == 404
     assert c.get("/console/schedules?configuration_id=999999").status_code == 404
-    anon = TestClient(http_app).get(f"/console/schedules/accuracy.json?configuration_id=1")
+    anon = TestClient(http_app).get("/console/schedules/accuracy.json?configuration_id=1")
     assert anon.status_code == 401
 
 
@@ -754,7 +854,9 @@ def test_browser_version_page_draws_the_residuals(
     assert _see(browser, "h1").startswith("Model version v2")
     wait.until(lambda b: b.find_element(By.ID, "residuals").get_attribute("data-loaded"))
     assert browser.find_element(By.ID, "residuals").get_attribute("data-loaded") == "yes"
-    captions = [e.text for e in browser.find_elements(By.CSS_SELECTOR, "#residual-plots figcaption")]
+    captions = [
+        e.text for e in browser.find_elements(By.CSS_SELECTOR, "#residual-plots figcaption")
+    ]
     assert captions[0].startswith("Residual per pose, calibration sessions (30 poses")
     assert "held-out sessions (12 poses" in captions[2] and captions[3].startswith("Histogram")
     pixels = browser.execute_script(SERIES_PIXELS, "#residual-plots")
@@ -824,7 +926,6 @@ def test_browser_a_stale_alias_move_shows_the_conflict(
 
 
 def test_browser_a_deployer_rolls_back(browser: Any, wait: Any, world: World, shots: Any) -> None:
-    from selenium.webdriver.common.by import By
 
     browser.get(world.srv.url + "/console/deployments?controller=" + world.controller)
     assert world.controller in _see(browser, "h1")
