@@ -14,12 +14,21 @@ tests and the CLI's one-line errors rely on them), hence the two styles of
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
-from calibration.api import CalibrationError, CalibrationResult, Method, ProgressCallback
+from calibration.api import (
+    CalibrationError,
+    CalibrationResult,
+    Method,
+    ProgressCallback,
+    ProgressEvent,
+)
 from calibration.gauge import single_threaded_blas
 from calibration.session import Session
 from kinematics.robot import Robot
@@ -195,3 +204,51 @@ def before_after(
     if validation is not None:
         out["validation"] = {"before": validation[0], "after": validation[1]}
     return out
+
+
+@dataclass
+class Run:
+    """What every method keeps while it runs: its progress history and its clock.
+
+    ``history`` collects the :class:`ProgressEvent` of every iteration (the method's
+    ``progress`` callback sees them too); :meth:`identified` stops the identification
+    clock; :meth:`result` builds the :class:`CalibrationResult` with both.
+    """
+
+    method: str
+    nominal: Robot
+    history: list[ProgressEvent] = field(default_factory=list)
+    t0: float = field(default_factory=time.perf_counter)
+    identification_s: float | None = None
+
+    def identified(self) -> None:
+        """Stop the identification clock (the metrics computed after it do not count)."""
+        self.identification_s = time.perf_counter() - self.t0
+
+    def result(
+        self,
+        robot: Robot,
+        metrics: dict[str, Any],
+        diagnostics: dict[str, Any],
+        residuals: Array,
+        outliers: Sequence[int] | NDArray[np.integer[Any]],
+        identified: dict[str, Any],
+    ) -> CalibrationResult:
+        """The result of this run: calibrated ``robot`` (the nominal one is ``self.nominal``),
+        ``metrics`` (:func:`before_after`), per-pose ``residuals``, the indices of the
+        ``outliers`` and the ``identified`` parameters."""
+        seconds = self.identification_s
+        if seconds is None:
+            seconds = time.perf_counter() - self.t0
+        return CalibrationResult(
+            method=self.method,
+            robot=robot,
+            nominal=self.nominal,
+            history=self.history,
+            metrics=metrics,
+            diagnostics=diagnostics,
+            residuals=residuals,
+            outliers=[int(i) for i in outliers],
+            identified=identified,
+            timings={"identification_s": seconds},
+        )

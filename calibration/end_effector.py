@@ -26,7 +26,6 @@ a few lines and written out because it is the thesis's algorithm.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -335,10 +334,9 @@ def calibrate_end_effector(
             "(more than 10 with measurement noise, section 6.1.4)",
             field="sessions",
         )
-    history: list[ProgressEvent] = []
-    t0 = time.perf_counter()
+    run = checks.Run(METHOD, robot)
 
-    def run(T_ba_: Array, T_meas_: Array, start: int) -> tuple[Array, Array, dict[str, Any]]:
+    def solve(T_ba_: Array, T_meas_: Array, start: int) -> tuple[Array, Array, dict[str, Any]]:
         return identify(
             robot.T_world_base,
             robot.T_platform_tool,
@@ -348,11 +346,11 @@ def calibrate_end_effector(
             tol=float(opt["tol"]),
             rank_tol=float(opt["rank_tol"]),
             progress=progress,
-            history=history,
+            history=run.history,
             start_iteration=start,
         )
 
-    Twb, Tae, diag = run(T_ba, T_meas, 0)
+    Twb, Tae, diag = solve(T_ba, T_meas, 0)
     rot, pos = deviations(T_meas, Twb @ T_ba @ Tae)
     outliers = _flag(rot, pos, opt)
     if outliers.size and opt["remove_outliers"]:
@@ -362,10 +360,10 @@ def calibrate_end_effector(
                 f"{outliers.size} of {P} poses are outliers; too few are left", field="sessions"
             )
         n_it = diag["iterations"]
-        Twb, Tae, diag = run(T_ba[keep], T_meas[keep], n_it)
+        Twb, Tae, diag = solve(T_ba[keep], T_meas[keep], n_it)
         diag["iterations"] += n_it
         rot, pos = deviations(T_meas, Twb @ T_ba @ Tae)
-    t_id = time.perf_counter() - t0
+    run.identified()
     cal = robot.replace(T_world_base=Twb, T_platform_tool=Tae)
 
     def deviation_pair(T_ba_: Array, T_meas_: Array) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -382,15 +380,4 @@ def calibrate_end_effector(
     )
     diag["warnings"] = []
     _add_platform_fit(diag, fit, float(opt["max_fit_residual_mm"]))
-    return CalibrationResult(
-        method=METHOD,
-        robot=cal,
-        nominal=robot,
-        history=history,
-        metrics=metrics,
-        diagnostics=diag,
-        residuals=pos,
-        outliers=[int(i) for i in outliers],
-        identified=_identified(robot, Twb, Tae),
-        timings={"identification_s": t_id},
-    )
+    return run.result(cal, metrics, diag, pos, outliers, _identified(robot, Twb, Tae))

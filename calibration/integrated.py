@@ -56,7 +56,6 @@ through NumPy, the gauge handling :mod:`calibration.gauge`.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -754,11 +753,10 @@ def _run(
         val_data = collect(
             robot, [val] if isinstance(val, Session) else list(val), "options.validation"
         )
-    history: list[ProgressEvent] = []
-    t0 = time.perf_counter()
-    fit, outliers = _fit(robot, data, opt, progress, history)
+    run = checks.Run(METHOD, robot)
+    fit, outliers = _fit(robot, data, opt, progress, run.history)
     per_pose = _pose_rms(fit.robot, data, opt)
-    t_id = time.perf_counter() - t0
+    run.identified()
     cal = _finish(robot, fit.robot)
     cal = cal.replace(name=robot.name)
     metrics: dict[str, Any] = {
@@ -771,15 +769,6 @@ def _run(
             "after": _scores(cal, val_data, opt),
         }
     diag = _diagnostics(robot, cal, fit, data, opt)
-    return CalibrationResult(
-        method=METHOD,
-        robot=cal,
-        nominal=robot,
-        history=history,
-        metrics=metrics,
-        diagnostics=diag,
-        residuals=per_pose,
-        outliers=[int(i) for i in outliers],
-        identified=identified_errors(cal, robot).to_dict(),
-        timings={"identification_s": time.perf_counter() - t0 if t_id is None else t_id},
+    return run.result(
+        cal, metrics, diag, per_pose, outliers, identified_errors(cal, robot).to_dict()
     )

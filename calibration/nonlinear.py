@@ -59,7 +59,6 @@ numpy/scipy/pytransform3d offers it batched.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -936,10 +935,9 @@ def calibrate_nonlinear(
     q = joint_values(robot, sessions)
     val = checks.validation_sessions(opt.pop("validation"))
     q_val = None if val is None else joint_values(robot, val, name="options.validation")
-    history: list[ProgressEvent] = []
-    t0 = time.perf_counter()
-    x, diag, per_pose, outliers = identify(robot, q, opt, progress, history)
-    t_id = time.perf_counter() - t0
+    run = checks.Run(METHOD, robot)
+    x, diag, per_pose, outliers = identify(robot, q, opt, progress, run.history)
+    run.identified()
     cal = calibrated_robot(robot, x)
 
     def metric_pair(q_: Array) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -947,15 +945,6 @@ def calibrate_nonlinear(
 
     # same layout as the linear models: {"calibration": {"before": {...}, "after": {...}}, ...}
     metrics = checks.before_after(metric_pair(q), None if q_val is None else metric_pair(q_val))
-    return CalibrationResult(
-        method=METHOD,
-        robot=cal,
-        nominal=robot,
-        history=history,
-        metrics=metrics,
-        diagnostics=diag,
-        residuals=per_pose,
-        outliers=outliers,
-        identified=identified_errors(cal, robot).to_dict(),
-        timings={"identification_s": t_id},
+    return run.result(
+        cal, metrics, diag, per_pose, outliers, identified_errors(cal, robot).to_dict()
     )
