@@ -218,6 +218,19 @@ def _workflow(srv: ConsoleServer, robot_id: int, status: str, outputs: dict[str,
         return wf.id
 
 
+def _step_outputs(config_id: int, v2: int) -> dict[str, dict[str, Any]]:
+    """What the steps of a reconfiguration write (service/workflows/steps.py), in short."""
+    return {
+        "configure": {"configuration_id": config_id, "n_legs": 3, "n_joints": 9},
+        "check": {"mobility": 6, "six_dof_problems": [], "workspace_fraction": 0.41},
+        "plan": {"seed": 0, "n_poses": 55, "calibration": [[0.1] * 6] * 30},
+        "collect": {"session_ids": {"calibration": 1, "validation": 2}, "collect_s": 41.5},
+        "self_calibration": {"job_id": None, "version_id": v2, "version": "v2"},
+        "end_effector": {"job_id": None, "version_id": v2, "version": "v2"},
+        "validation": {"version_id": v2, "improved": True, "within_limit": True, "passed": True},
+    }
+
+
 @pytest.fixture(scope="module")
 def world(ops_server: tuple[ConsoleServer, Any]) -> World:
     srv, app = ops_server
@@ -261,16 +274,13 @@ def world(ops_server: tuple[ConsoleServer, Any]) -> World:
     d3 = _deployment(
         srv, v2, controller, "deployed", model_hash=h2, active_hash=h2, version_label="v2"
     )
-    done = {n: {"ok": True} for n in ("configure", "check", "plan")}
-    failed = {**done, "collect": {"_status": "failed", "_error": "the gateway did not answer"}}
+    done = _step_outputs(config_id, v2)
+    failed = {
+        **{k: done[k] for k in ("configure", "check", "plan")},
+        "collect": {"_status": "failed", "_error": "the gateway did not answer"},
+    }
     waiting = {
-        **{n: {"ok": True} for n in engine.STEPS[:7]},
-        "self_calibration": {
-            "job_id": None,
-            "version_id": v2,
-            "version": "v2",
-            "method": "nonlinear",
-        },
+        **{k: done[k] for k in engine.STEPS[:7]},
         "approval": {
             "_status": "waiting",
             "configuration_id": config_id,
