@@ -30,6 +30,7 @@ from service.ops.middleware import Metrics, RequestMiddleware, configure_logging
 from service.ops.views import router as ops_router
 from service.problems import install_handlers
 from service.robots.views import router as robots_router
+from service.sessions.tracker_views import router as tracker_router
 from service.sessions.views import router as sessions_router
 from service.settings import Settings
 from service.versions.service import VersionCache
@@ -117,6 +118,7 @@ def create_app(
         auth_router,
         robots_router,
         sessions_router,
+        tracker_router,
         jobs_router,
         compute_router,
         audit_router,

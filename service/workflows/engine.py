@@ -158,7 +158,11 @@ def _check_fields(body: dict[str, Any]) -> None:
         )
     tracker = body.get("tracker", "simulated:thesis")
     if not isinstance(tracker, str) or not tracker.startswith("simulated:"):
-        raise invalid("tracker", "only simulated trackers are available: 'simulated:thesis'")
+        raise invalid(
+            "tracker",
+            "only simulated trackers are available: 'simulated:thesis', or "
+            "'simulated:thesis:NOISE' with tracker noise (docs/tracker-import.md)",
+        )
 
 
 def _check_plan(body: dict[str, Any]) -> dict[str, Any]:

@@ -229,15 +229,20 @@ def _collect(db: Database, wid: int, rt: Runtime, owner: str, crash: bool) -> st
         if hasattr(gw, "close"):
             gw.close()
     collect_s = time.perf_counter() - t0
-    sessions = {
-        "calibration": MeasSession("self-calibration", s_cal.q, robot=robot.name),
-        "end_effector": MeasSession(
-            "end-effector", s_ee.q, T_world_tool=tracker(s_ee.q), robot=robot.name
-        ),
-        "validation": MeasSession(
-            "end-effector", s_val.q, T_world_tool=tracker(s_val.q), robot=robot.name
-        ),
-    }
+    sessions = {"calibration": MeasSession("self-calibration", s_cal.q, robot=robot.name)}
+    dropouts: dict[str, list[int]] = {}
+    for part, read in (("end_effector", s_ee), ("validation", s_val)):
+        T = tracker(read.q)
+        seen = np.all(np.isfinite(T), axis=(1, 2))  # a lost pose comes back as NaN
+        dropouts[part] = [int(i) for i in np.flatnonzero(~seen)]
+        if int(seen.sum()) < 3:
+            raise StepFailed(
+                f"collect: the tracker saw {int(seen.sum())} of {len(seen)} {part} poses; "
+                "at least 3 are needed"
+            )
+        sessions[part] = MeasSession(
+            "end-effector", read.q[seen], T_world_tool=T[seen], robot=robot.name
+        )
     ids: dict[str, int] = {}
     with db.transaction() as s:
         cfg = get_configuration(s, cid)
@@ -257,6 +262,7 @@ def _collect(db: Database, wid: int, rt: Runtime, owner: str, crash: bool) -> st
             {
                 "session_ids": ids,
                 "n_poses": {k: int(v.n_poses) for k, v in sessions.items()},
+                "tracker_dropouts": dropouts,
                 "collect_s": collect_s,
             },
         )
