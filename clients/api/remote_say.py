@@ -69,12 +69,19 @@ def job_cancelled(j: Any) -> str:
 
 def deployment(d: Any) -> str:
     """How deployment ``d`` stands, e.g. ``deployment 3: v2 deployed to hub:///pc.sock;
-    controller's active model 1a2b3c4d5e6f (was 0f9e8d7c6b5a)``."""
+    controller's active model 1a2b3c4d5e6f (was 0f9e8d7c6b5a)``, ``deployment 4: v2 to
+    hub:///pc.sock: pending; follow it with: parcal deploy show 4`` or ``deployment 5: v2 to
+    hub:///pc.sock: rejected: <reason>``."""
     what = d.version_label or f"version {d.version_id}"
-    head = f"deployment {d.id}: {what} {d.status} to {d.controller}"
     if d.status == "deployed":
         was = f" (was {d.previous_hash[:12]})" if d.previous_hash else ""
-        return f"{head}; controller's active model {str(d.active_hash)[:12]}{was}"
+        return (
+            f"deployment {d.id}: {what} deployed to {d.controller}; controller's active model "
+            f"{str(d.active_hash)[:12]}{was}"
+        )
+    head = f"deployment {d.id}: {what} to {d.controller}: {d.status}"
+    if d.status in ("pending", "pushing"):
+        return f"{head}; follow it with: parcal deploy show {d.id}"
     why = d.nack_reason or d.detail
     return f"{head}: {why}" if why else head
 

@@ -346,7 +346,11 @@ def test_summaries_say_what_happened() -> None:
         "111111111111 (was 000000000000)"
     )
     d = d.model_copy(update={"status": "rejected", "nack_reason": "hash mismatch"})
-    assert say.deployment(d).endswith("v2 rejected to hub:///pc.sock: hash mismatch")
+    assert say.deployment(d) == "deployment 5: v2 to hub:///pc.sock: rejected: hash mismatch"
+    d = d.model_copy(update={"status": "pending", "nack_reason": None})
+    assert say.deployment(d) == (
+        "deployment 5: v2 to hub:///pc.sock: pending; follow it with: parcal deploy show 5"
+    )
     t = m.TokenCreated.model_validate({"id": 2, "name": "ci", "role": "viewer", "token": "pcl_s"})
     assert "pcl_s" in say.token_created(t) and "only this once" in say.token_created(t)
     health = {"status": "ok", "checks": {"database": {"status": "ok", "dialect": "sqlite",
