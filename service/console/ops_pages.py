@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Form, Header, Query, Request
+from fastapi import APIRouter, Form, Header, Path, Query, Request
 from starlette.responses import RedirectResponse, Response
 
 from service.auth.models import Role
@@ -115,7 +115,7 @@ def version_move_alias(
     request: Request,
     db: DbSession,
     version_id: PathId,
-    name: str,
+    name: Annotated[str, Path(max_length=32)],
     csrf_token: CsrfField = None,
     x_csrf: CsrfHeader = None,
     if_match: Annotated[str | None, Form(max_length=100)] = None,

@@ -544,6 +544,9 @@ def test_alias_moves_send_if_match_and_a_stale_one_is_a_conflict(
     )
     assert r.status_code == 303 and r.headers["location"].endswith("?moved=approved")
     assert _alias(world, "approved")["version_id"] == world.v2
+    # a script sends the same as headers (If-Match, X-CSRF-Token)
+    r = c.post(url, headers={"If-Match": current, "X-CSRF-Token": csrf})
+    assert r.status_code == 412 and "has changed" in _text(r.text)
     with world.srv.api() as admin:
         audit = admin.get("/audit", params={"action": "alias.move", "limit": 1000}).json()["items"]
     assert any(a["details"].get("reason") == "passed" for a in audit)
