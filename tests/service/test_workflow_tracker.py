@@ -1,8 +1,9 @@
-"""The workflow's collect step with a tracker that loses poses (issue 14 item 4).
+"""The reconfiguration workflow with a noisy, lossy simulated tracker (issue 14 item 4).
 
-Lost poses come back from the simulated tracker as NaN; the collect step leaves them
-out of the stored end-effector sessions, says which were lost, and fails the step with
-a clear reason when fewer than 3 poses are left.
+With the laser-tracker preset the held-out tool error after calibration is at the
+tracker's noise level. Lost poses come back from the simulated tracker as NaN; the
+collect step leaves them out of the stored end-effector sessions, says which were
+lost, and fails the step with a clear reason when fewer than 3 poses are left.
 """
 
 from __future__ import annotations
@@ -45,6 +46,21 @@ def _run_with(db: Any, tracker: str) -> dict[str, Any]:
         _run(db, wid)
         view: dict[str, Any] = _view(db, wid)
     return view
+
+
+def test_a_noisy_laser_tracker_calibrates_to_its_noise_level(wf_db: Any) -> None:
+    v = _run_with(wf_db, "simulated:thesis:laser-tracker,dropout=0,seed=2")
+    assert v["status"] == "succeeded", v
+    acc = v["result"]["accuracy"]
+    before = acc["before"]["tool_position_deviation_mm"]["rms"]
+    after = acc["after"]["tool_position_deviation_mm"]["rms"]
+    assert before > 1.0
+    # the noise-free tracker gets below 1e-3 * before (test_workflows); with ~10 um and
+    # ~1e-4 rad of tracker noise on 5 end-effector poses the held-out error is tens of um
+    assert 1e-3 * before < after < 0.2
+    collect = {st["name"]: st for st in v["steps"]}["collect"]["output"]
+    assert collect["n_poses"]["end_effector"] == 5
+    assert collect["tracker_dropouts"] == {"end_effector": [], "validation": []}
 
 
 def test_lost_poses_are_left_out_and_listed(wf_db: Any) -> None:
