@@ -565,7 +565,7 @@ def _iteration_limit(job: Job) -> int | None:
 
 
 #: Columns of the job bar before the metric: spinner, ``job N status``, bar, count, time.
-_BAR_FIXED = 2 + 15 + 25 + 8 + 8
+_BAR_FIXED = 2 + 15 + 17 + 8 + 8
 
 
 def job_progress_bar(console: Any) -> Any:
@@ -586,7 +586,7 @@ def job_progress_bar(console: Any) -> Any:
     return Progress(
         SpinnerColumn(),
         TextColumn("[bold]job {task.fields[job]}[/] {task.fields[status]:<9}"),
-        BarColumn(bar_width=24),
+        BarColumn(bar_width=16),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         TextColumn("{task.fields[metric]}", table_column=Column(no_wrap=True)),
@@ -595,11 +595,14 @@ def job_progress_bar(console: Any) -> Any:
     )
 
 
-def fit_metric(text: str, job_id: int, width: int) -> str:
-    """``text`` cut with an ellipsis to what is left of a ``width``-column line after the
-    fixed columns of :func:`job_progress_bar` (at least 12 characters)."""
-    room = max(12, width - _BAR_FIXED - len(str(job_id)))
-    return text if len(text) <= room else text[: room - 1] + "…"
+def fit_metric(name: str, value: float | None, job_id: int, width: int) -> str:
+    """``NAME VALUE`` in what is left of a ``width``-column line after the fixed columns of
+    :func:`job_progress_bar`: the name is cut with an ellipsis, never the value."""
+    if not name or value is None:
+        return ""
+    shown = f"{value:.4g}"
+    room = max(8, width - _BAR_FIXED - len(str(job_id)) - len(shown) - 1)
+    return f"{name if len(name) <= room else name[: room - 1] + '…'} {shown}"
 
 
 def follow_job(
@@ -616,8 +619,7 @@ def follow_job(
 
         def update(j: Job) -> None:
             p = j.progress
-            metric = f"{p.metric} {p.value:.6g}" if p.metric and p.value is not None else ""
-            metric = fit_metric(metric, j.id, console.width)
+            metric = fit_metric(p.metric or "", p.value, j.id, console.width)
             done = p.iteration or 0  # iteration 0 is the start, before the first step
             total = max(limit, done) if limit is not None else None
             bar.update(task, status=j.status, completed=done, total=total, metric=metric)

@@ -11,9 +11,11 @@ refuse such a request at once, with the calibration code's own words:
   parameters (fewer with ``options.distances = "nominal"``);
 * ``linear-distance`` / ``linear-residue`` (:func:`calibration.linear._setup`): ``P`` x
   rows equations (legs, or passive joints) for the free parameters of the gauge;
-* ``end-effector``: ``options.min_poses`` (default 3).
+* ``end-effector``: ``options.min_poses`` (default 3);
+* ``integrated``: at least one end-effector session (:func:`kind_shortfall`; how many
+  poses it needs depends on the poses themselves, so that is checked when it runs).
 
-Other methods (``integrated``, plug-ins) are checked when they run. The count is an
+Other methods (plug-ins) are checked when they run. The count is an
 upper bound on what the data can give: degenerate poses still fail at run time.
 """
 
@@ -96,3 +98,18 @@ def pose_shortfall(
         f"{n_poses} poses; end-effector calibration needs at least {need} "
         "(more than 10 with measurement noise, section 6.1.4)"
     )
+
+
+#: :func:`calibration.integrated`'s refusal of sessions without measured tool poses.
+NO_TOOL_POSES = (
+    "integrated calibration needs at least one end-effector session with measured "
+    "tool poses T_{B0,E} (they fix the scale, T_{B0,B} and T_{A,E})"
+)
+
+
+def kind_shortfall(method: str, kinds: list[str]) -> str | None:
+    """The calibration code's refusal of sessions of these ``kinds`` for ``method``, or None:
+    ``integrated`` needs an end-effector session (its tool poses fix the scale)."""
+    if method == "integrated" and "end-effector" not in kinds:
+        return NO_TOOL_POSES
+    return None

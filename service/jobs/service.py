@@ -44,14 +44,18 @@ def _check_enough_poses(
     db: Session, cfg: Configuration, method: str, options: dict[str, Any], sids: list[int]
 ) -> None:
     """422 on ``session_ids`` when the sessions have too few poses for ``method`` on this
-    robot: the refusal the calibration would give after running (service.jobs.poses)."""
-    from service.jobs.poses import pose_shortfall
+    robot, or not the kind it needs (``integrated``: an end-effector session): the refusal
+    the calibration would give after running (service.jobs.poses)."""
+    from service.jobs.poses import kind_shortfall, pose_shortfall
 
-    n = 0
+    n, kinds = 0, []
     for sid in sids:  # each one exists (checked by the caller)
         row = db.get(MeasurementSession, sid)
         n += int(row.n_poses) if row is not None else 0
-    reason = pose_shortfall(configuration_robot(cfg), method, n, options)
+        kinds += [str(row.kind)] if row is not None else []
+    reason = kind_shortfall(method, kinds) or pose_shortfall(
+        configuration_robot(cfg), method, n, options
+    )
     if reason is not None:
         raise invalid("session_ids", reason)
 

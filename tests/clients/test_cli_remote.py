@@ -279,8 +279,8 @@ def test_sessions_commands(
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     assert "not valid JSON" in run(env, "sessions", "upload", str(cid), str(bad), code=2).stderr
-    wrong_kind = run(env, "sessions", "upload", str(cid), str(files["csv"]), code=2)
-    assert wrong_kind.stderr.startswith("parcal: 422")
+    no_kind = run(env, "sessions", "upload", str(cid), str(files["csv"]), code=2)
+    assert no_kind.stderr.startswith("parcal: --kind: required for a CSV file")  # not sent
 
 
 # ---------------------------------------------------------------------- jobs
@@ -325,7 +325,8 @@ def test_jobs_submit_wait_shows_live_progress(
         "--wait",
     )
     assert re.search(r"job \d+ succeeded: version v\d+", r.stdout)
-    assert "iteration" in r.stderr and "mean_leg_end_distance_error_mm" in r.stderr  # the bar
+    # the bar: iterations out of the total (full once it succeeded), time, metric, value
+    assert re.search(r" (\d+)/\1 +\d+:\d\d:\d\d mean_leg_end_dist\S* \S+\n", r.stderr), r.stderr
 
 
 # ------------------------------------------------------------------ versions

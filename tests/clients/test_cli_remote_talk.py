@@ -163,3 +163,16 @@ def test_schedule_create_and_disable_say_what_happened(
     assert m, said
     said = one_line(env, "schedules", "disable", m.group(1))
     assert said.startswith(f"schedule {m.group(1)} 'hourly'") and said.endswith("disabled")
+
+
+def test_integrated_without_tool_poses_is_refused_at_submit_as_it_would_fail(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path]
+) -> None:
+    cid = str(robot["cid"])
+    said = one_line(env, "sessions", "upload", cid, str(files["sc"]))
+    sid = re.search(r"uploaded session (\d+)", said).group(1)  # type: ignore[union-attr]
+    r = run(env, "jobs", "submit", cid, "-s", sid, "--method", "integrated", code=2)
+    server_reason = r.stderr.strip().split("session_ids: ", 1)[1]
+    offline = run(env, "calibrate", str(ROBOT), str(files["sc"]), "--method", "integrated",
+                  "--out", str(files["dir"] / "y.json"), code=2)  # fmt: skip
+    assert offline.stderr.strip() == f"parcal: {files['sc']}: {server_reason}"

@@ -231,7 +231,7 @@ def test_job_bar_has_a_total_and_keeps_the_time_on_the_line() -> None:
     long = "mean_leg_end_distance_error_mm_over_every_pair_of_legs_and_every_pose"
     console = _console(80)
     bar = remote.job_progress_bar(console)
-    metric = remote.fit_metric(f"{long} 0.0123", 7, console.width)
+    metric = remote.fit_metric(long, 0.0123, 7, console.width)
     task = bar.add_task("job", total=50, job=7, status="running", metric=metric)
     bar.update(task, completed=12)
     console.print(bar.get_renderable())
@@ -239,7 +239,7 @@ def test_job_bar_has_a_total_and_keeps_the_time_on_the_line() -> None:
     assert len(lines) == 1, lines
     assert len(lines[0]) <= 80
     assert re.search(r"12/50 +0:00:0\d ", lines[0]), lines[0]
-    assert lines[0].rstrip().endswith("…")  # the metric is cut, not the time
+    assert lines[0].rstrip().endswith("… 0.0123")  # the metric's name is cut, not its value
 
 
 def test_follow_job_counts_to_the_methods_limit() -> None:
