@@ -18,10 +18,12 @@ The offline commands (``parcal calibrate ROBOT SESSION --method M --out``,
 ``fk``, ``ik``, ...) need no server; the remote calibration is ``parcal jobs
 submit ... --wait``. Server and token come from ``--url`` / ``--token`` or the
 environment (``PARCAL_URL``, default ``http://127.0.0.1:8000``, and
-``PARCAL_TOKEN``). Records are printed as JSON (``show``) or as tables
-(``list``; ``--json`` prints the JSON page). An error answer ends the command
-with one line ``parcal: <status> <title>: <detail>`` (exit 2 for a refused
-request, 1 for a server or connection failure).
+``PARCAL_TOKEN``). A command that changes something prints one line saying what
+happened (:mod:`clients.api.remote_say`; ``--json``: the record); ``show`` prints
+the record as JSON, ``list`` a table (``--json``: the JSON page). An error answer
+ends the command with one line ``parcal: <status> <title>: <detail>`` (exit 2 for
+a refused request, 1 for a server or connection failure). ``health`` uses the
+standard library, not the client, so that it starts fast (docs/cli.md).
 """
 
 from __future__ import annotations
@@ -637,12 +639,18 @@ JOB_ROWS = _Rows(
 )
 
 
-def _follow_to_the_end(c: Client, job: Job, timeout: float | None) -> None:
-    """Follow ``job``, then print how it ended; exit 1 unless it succeeded."""
+def _follow_to_the_end(c: Client, job: Job, timeout: float | None, as_json: bool = False) -> None:
+    """Follow ``job``, then print how it ended (``as_json``: the final record); exit 1 unless
+    it succeeded."""
     try:
         j = follow_job(c, job, timeout=timeout)
     except TimeoutError as exc:
         fail(str(exc), code=1)
+    if as_json:
+        _dump(j)
+        if j.status != "succeeded":
+            raise typer.Exit(1)
+        return
     if j.status == "succeeded":
         print(f"job {j.id} succeeded: version {j.result_version} (id {j.result_version_id})")
         return
@@ -685,7 +693,7 @@ def jobs_submit(
         if not wait:
             _say(job, as_json, say.job_submitted)
             return
-        _follow_to_the_end(c, job, timeout)
+        _follow_to_the_end(c, job, timeout, as_json)
 
 
 def jobs_wait(
@@ -693,10 +701,11 @@ def jobs_wait(
     timeout: Annotated[float | None, typer.Option(help="Give up after seconds")] = None,
     url: Url = DEFAULT_URL,
     token: Token = None,
+    as_json: AsRecord = False,
 ) -> None:
     """Follow a job with a live progress bar until it has finished."""
     with _client(url, token) as c:
-        _follow_to_the_end(c, c.get_job(job_id), timeout)
+        _follow_to_the_end(c, c.get_job(job_id), timeout, as_json)
 
 
 PROGRESS_ROWS = _Rows(
