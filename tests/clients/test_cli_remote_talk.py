@@ -176,3 +176,15 @@ def test_integrated_without_tool_poses_is_refused_at_submit_as_it_would_fail(
     offline = run(env, "calibrate", str(ROBOT), str(files["sc"]), "--method", "integrated",
                   "--out", str(files["dir"] / "y.json"), code=2)  # fmt: skip
     assert offline.stderr.strip() == f"parcal: {files['sc']}: {server_reason}"
+
+
+def test_submit_wait_json_prints_the_final_record(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path]
+) -> None:
+    cid = str(robot["cid"])
+    s = json.loads(run(env, "sessions", "upload", cid, str(files["sc"]), "--json").stdout)
+    r = run(env, "jobs", "submit", cid, "-s", str(s["id"]), "--method", "nonlinear", "--wait",
+            "--json")  # fmt: skip
+    job = json.loads(r.stdout)
+    assert job["status"] == "succeeded" and job["session_ids"] == [s["id"]]
+    assert json.loads(run(env, "jobs", "wait", str(job["id"]), "--json").stdout) == job
