@@ -34,8 +34,7 @@ from service.console.views import (
     _error,
     _page,
     _record_page,
-    _signed_in,
-    _to_sign_in,
+    _search_page,
 )
 from service.deps import DbSession
 from service.problems import Problem
@@ -57,12 +56,7 @@ def robots_list(
     after: Cursor = 0,
 ) -> Response:
     """The robots, :data:`robot_service.ROBOTS_PAGE` a page, by id; ``q`` searches names."""
-    me = _signed_in(request, db)
-    if me is None:
-        return _to_sign_in(request)
-    rows, next_after = rs.robots_page(db, after, q.strip())
-    ctx = {"rows": rows, "q": q.strip(), "after": after, "next_after": next_after}
-    return _page(request, "robots.html", me, ctx)
+    return _search_page(request, db, "robots.html", rs.robots_page, q, after)
 
 
 @router.get("/console/robots/{robot_id}", response_class=HTMLResponse)

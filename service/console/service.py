@@ -215,20 +215,3 @@ def version_page(db: Session, version_id: int) -> dict[str, Any]:
         "metrics": json.loads(v.metrics_json),
         "identified": json.loads(v.identified_json),
     }
-
-
-def metric_rows(metrics: Any, path: str = "") -> list[tuple[str, dict[str, float | None]]]:
-    """The ``{"mean", "max", "rms"}`` leaves of a version's metrics, with their dotted paths.
-
-    A version's metrics nest by data set, before/after and quantity (see
-    :mod:`calibration.metrics`); the page shows one row per leaf, in document order.
-    """
-    if not isinstance(metrics, dict):
-        return []
-    if "mean" in metrics or "max" in metrics:
-        stats = {k: metrics.get(k) for k in ("mean", "max", "rms")}
-        return [(path or "value", {k: v for k, v in stats.items() if isinstance(v, float | int)})]
-    out: list[tuple[str, dict[str, float | None]]] = []
-    for key, value in metrics.items():
-        out += metric_rows(value, f"{path}.{key}" if path else str(key))
-    return out

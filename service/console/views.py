@@ -1,4 +1,5 @@
-"""The console's routes: sign-in/out, fleet overview, job and version pages, offline API docs.
+"""The console's routes: sign-in/out, fleet overview, job page, offline API docs (see also
+robot_pages.py and ops_pages.py).
 
 Pages are server-rendered Jinja2 templates; the only script is a static file per
 page that needs one (``static/job.js``: the live progress). Every state-changing
@@ -125,6 +126,24 @@ def _authorize(
     return me, None
 
 
+def _search_page(
+    request: Request,
+    db: Any,
+    name: str,
+    query: Callable[[Any, int, str], tuple[list[Any], int | None]],
+    q: str,
+    after: int,
+) -> Response:
+    """A list page searched by robot name: template ``name`` with one page of
+    ``query(db, after, q)`` (its rows and the next page's cursor) and the pager."""
+    me = _signed_in(request, db)
+    if me is None:
+        return _to_sign_in(request)
+    rows, next_after = query(db, after, q.strip())
+    ctx = {"rows": rows, "q": q.strip(), "after": after, "next_after": next_after}
+    return _page(request, name, me, ctx)
+
+
 # ---------------------------------------------------------------- sign-in / sign-out
 
 
@@ -215,12 +234,7 @@ def fleet_page(
     after: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
 ) -> Response:
     """The fleet overview: every robot, its configuration, deployed version, last calibration."""
-    me = _signed_in(request, db)
-    if me is None:
-        return _to_sign_in(request)
-    rows, next_after = svc.fleet(db, after, q.strip())
-    ctx = {"rows": rows, "q": q.strip(), "after": after, "next_after": next_after}
-    return _page(request, "fleet.html", me, ctx)
+    return _search_page(request, db, "fleet.html", svc.fleet, q, after)
 
 
 def _record_page(
@@ -282,17 +296,6 @@ def job_cancel(
     except Problem as p:
         return _error(request, me, p.status, p.detail)
     return RedirectResponse(f"/console/jobs/{job_id}", status_code=303)
-
-
-@router.get("/console/versions/{version_id}", response_class=HTMLResponse)
-def version_page(request: Request, db: DbSession, version_id: PathId) -> Response:
-    """A model version: metrics before and after calibration, identified parameters."""
-
-    def context() -> dict[str, Any]:
-        version = svc.version_page(db, version_id)
-        return {"v": version, "metric_rows": svc.metric_rows(version["metrics"])}
-
-    return _record_page(request, db, "version.html", context)
 
 
 # ---------------------------------------------------------------- API docs (offline)

@@ -28,16 +28,13 @@ from urllib.parse import urlsplit
 
 import numpy as np
 import pytest
-from fastapi import APIRouter
 from fastapi.testclient import TestClient
 from markupsafe import escape
 from sqlalchemy import select
 
-from service.console import ops_pages
 from service.console import ops_service as ops
 from service.console import service as console
 from service.console.views import SESSION_COOKIE, SIGNIN_COOKIE
-from service.console.views import version_page as old_version_page
 from service.db import utcnow
 from service.deployments.models import Deployment
 from service.schedules.models import DriftFlag
@@ -49,27 +46,6 @@ pytestmark = pytest.mark.xdist_group(name="console")
 WAIT = 90  # s: a loaded 2-core host
 ROOT = Path(__file__).resolve().parents[2]
 DOC_SHOTS = ROOT / "docs" / "img" / "console"
-
-
-def drop_shadowing_route(app: Any) -> None:
-    """Serve this module's version page at ``/console/versions/{id}`` in ``app`` although
-    views.py's first version page is registered before it (a no-op once that is deleted).
-
-    The page's GET route is included once more, in front of every other route: the
-    app's routers stay as they are (other apps in this process share them).
-    """
-    if not any(_serves_old_page(r) for r in app.router.routes):
-        return
-    front = APIRouter(include_in_schema=False)
-    front.add_api_route("/console/versions/{version_id}", ops_pages.version_page, methods=["GET"])
-    app.include_router(front)
-    app.router.routes.insert(0, app.router.routes.pop())
-
-
-def _serves_old_page(route: Any) -> bool:
-    inner = getattr(route, "original_router", None)
-    routes = inner.routes if inner is not None else [route]
-    return any(getattr(r, "endpoint", None) is old_version_page for r in routes)
 
 
 # ---------------------------------------------------------------- the world
@@ -104,7 +80,6 @@ def ops_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Conso
     data = tmp_path_factory.mktemp("ops-console")
     settings = Settings(data_dir=data, bootstrap_token=ADMIN, log_level="WARNING")
     with uvicorn_app(settings) as (url, app):
-        drop_shadowing_route(app)
         srv = ConsoleServer(url, app.state.db, {"admin": ADMIN})
         with srv.api() as admin:
             for role in ("viewer", "operator", "deployer"):
@@ -345,9 +320,8 @@ def test_metric_rows_merge_plain_statistics_into_their_quantity() -> None:
         ("calibration.after.leg_end_distance_error_mm", {"mean": 0.5, "max": 0.04, "rms": 2.0}),
         ("validation.after.passive_residue", {"mean": 0.1}),
     ]
-    # what the first version page showed, for the documents it read
     plain = {"a": {"x": {"mean": 1.0, "max": 2.0, "rms": 1.5}}}
-    assert ops.metric_rows(plain) == console.metric_rows(plain)
+    assert ops.metric_rows(plain) == [("a.x", {"mean": 1.0, "max": 2.0, "rms": 1.5})]
 
 
 # ---------------------------------------------------------------- HTTP (TestClient)
@@ -358,7 +332,6 @@ def http_app(world: World) -> Any:
     from service.app import create_app
 
     app = create_app(world.srv.db.settings, database=world.srv.db)
-    drop_shadowing_route(app)
     return app
 
 
