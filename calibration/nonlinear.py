@@ -144,10 +144,20 @@ def left_jacobian(xi: Array, terms: int | None = None) -> Array:
 
 
 # ------------------------------------------------------------------- parameters
+_LAYOUTS: dict[tuple[tuple[int, ...], bool], ParameterLayout] = {}
+
+
 def layout_for(robot: Robot, free_distances: bool = True) -> ParameterLayout:
     """The layout of eq. 5.10 (dyad errors, leg-end errors: 63 on the thesis robot),
-    with ``free_distances`` also the platform-point errors (3 per leg: 72)."""
-    return ParameterLayout.for_robot(robot, platform_points=free_distances)
+    with ``free_distances`` also the platform-point errors (3 per leg: 72).
+
+    Layouts are immutable and depend on the leg sizes only: built once per shape.
+    """
+    key = (tuple(robot.leg_sizes), bool(free_distances))
+    lay = _LAYOUTS.get(key)
+    if lay is None:
+        lay = _LAYOUTS[key] = ParameterLayout.for_robot(robot, platform_points=free_distances)
+    return lay
 
 
 def leg_pairs(robot: Robot, free_distances: bool = False) -> tuple[IntArray, IntArray, Array]:
@@ -202,35 +212,102 @@ def leg_ends(
         Leg ends in B, mm.
     J : list of arrays or None
     """
-    lay = layout_for(robot)
-    q = np.asarray(q, dtype=float)
-    P = q.shape[0]
-    ends = np.empty((P, robot.n_legs, 3))
-    jacs: list[Array] = []
-    for i, leg in enumerate(robot.legs):
-        n = len(leg.dyads)
-        dts = np.stack([x[lay.dyad_slice(i, j)] for j in range(n)])  # (n, 6)
-        T0c = se3.exp(dts) @ leg.T0s  # (n, 4, 4)
-        qi = q[:, robot.leg_slice(i)]
-        local = T0c @ se3.exp(leg.twists * qi[..., None])  # (P, n, 4, 4)
-        frames = [np.broadcast_to(np.eye(4), (P, 4, 4))]  # F_0 = I, F_j = F_{j-1} local_j
-        for j in range(n):
-            frames.append(frames[-1] @ local[:, j])
-        pend = leg.leg_end + x[lay.leg_end_slice(i)]
-        p = se3.transform_points(frames[-1], pend)
-        ends[:, i] = p
-        if jacobian:
-            Jl = left_jacobian(dts)  # (n, 6, 6)
-            Ji = np.empty((P, 3, 6 * n + 3))
+    return _Evaluator(robot, q, _layout_of(robot, x)).leg_ends(x, jacobian)
+
+
+class _Evaluator:
+    """The distance model at fixed joint readings ``q``: what does not change with ``x``.
+
+    The joint exponentials ``exp(hat(s_ij) q_ij)`` depend on the readings and the
+    (fixed) twists only, so a solve computes them once; every evaluation then
+    costs the chain products, the leg ends and (with the Jacobian) the rows.
+    """
+
+    def __init__(self, robot: Robot, q: Array, lay: ParameterLayout) -> None:
+        self.robot = robot
+        self.q = np.asarray(q, dtype=float)
+        self.lay = lay
+        self.free = lay.platform_points
+        self.pairs = leg_pairs(robot, self.free)
+        self.E = [
+            se3.exp(leg.twists * self.q[:, robot.leg_slice(i)][..., None])
+            for i, leg in enumerate(robot.legs)
+        ]  # (P, n_i, 4, 4) per leg
+        self.dyads = [lay.dyad_slice(i, 0).start for i in range(robot.n_legs)]
+        self.ends = [lay.leg_end_slice(i) for i in range(robot.n_legs)]
+
+    def take(self, keep: Array) -> _Evaluator:
+        """The evaluator of the poses ``keep`` (indices)."""
+        out = object.__new__(_Evaluator)
+        out.__dict__.update(self.__dict__)
+        out.q = self.q[keep]
+        out.E = [E[keep] for E in self.E]
+        return out
+
+    def leg_ends(self, x: Array, jacobian: bool = False) -> tuple[Array, list[Array] | None]:
+        """:func:`leg_ends` at errors ``x``."""
+        robot = self.robot
+        P = self.q.shape[0]
+        ends = np.empty((P, robot.n_legs, 3))
+        jacs: list[Array] = []
+        for i, leg in enumerate(robot.legs):
+            n = len(leg.dyads)
+            s0 = self.dyads[i]
+            dts = x[s0 : s0 + 6 * n].reshape(n, 6)  # (n, 6)
+            T0c = se3.exp(dts) @ leg.T0s  # (n, 4, 4)
+            local = T0c @ self.E[i]  # (P, n, 4, 4)
+            frames = [np.broadcast_to(np.eye(4), (P, 4, 4))]  # F_0 = I, F_j = F_{j-1} local_j
             for j in range(n):
-                # d p / d(left twist on T0_j) = [R_{j-1}, -hat(p - t_{j-1}) R_{j-1}]
-                R = frames[j][:, :3, :3]
-                y = p - frames[j][:, :3, 3]
-                G = np.concatenate([R, -se3.hat3(y) @ R], axis=-1)  # (P, 3, 6)
-                Ji[:, :, 6 * j : 6 * j + 6] = G @ Jl[j]
-            Ji[:, :, 6 * n :] = frames[-1][:, :3, :3]
-            jacs.append(Ji)
-    return ends, (jacs if jacobian else None)
+                frames.append(frames[-1] @ local[:, j])
+            pend = leg.leg_end + x[self.ends[i]]
+            p = se3.transform_points(frames[-1], pend)
+            ends[:, i] = p
+            if jacobian:
+                Jl = left_jacobian(dts)  # (n, 6, 6)
+                Ji = np.empty((P, 3, 6 * n + 3))
+                for j in range(n):
+                    # d p / d(left twist on T0_j) = [R_{j-1}, -hat(p - t_{j-1}) R_{j-1}]
+                    R = frames[j][:, :3, :3]
+                    y = p - frames[j][:, :3, 3]
+                    G = np.concatenate([R, -se3.hat3(y) @ R], axis=-1)  # (P, 3, 6)
+                    Ji[:, :, 6 * j : 6 * j + 6] = G @ Jl[j]
+                Ji[:, :, 6 * n :] = frames[-1][:, :3, :3]
+                jacs.append(Ji)
+        return ends, (jacs if jacobian else None)
+
+    def __call__(self, x: Array, jacobian: bool = False) -> tuple[Array, Array | None]:
+        """:func:`distance_residuals` at errors ``x``."""
+        robot, lay, free = self.robot, self.lay, self.free
+        ii, jj, aa = self.pairs
+        p, jl = self.leg_ends(x, jacobian)
+        d = p[:, ii] - p[:, jj]  # (P, K, 3)
+        dist = np.linalg.norm(d, axis=-1)
+        if free:
+            Pp = robot.platform_points + x[lay.groups["platform_points"]].reshape(-1, 3)
+            dP = Pp[ii] - Pp[jj]  # (K, 3)
+            aa = np.linalg.norm(dP, axis=-1)
+        r = dist - aa
+        if not jacobian:
+            return r, None
+        assert jl is not None
+        P, K = r.shape
+        u = d / np.where(dist > 0, dist, 1.0)[..., None]
+        J = np.zeros((P, K, lay.n_params))
+        for k in range(K):
+            for leg, sign in ((int(ii[k]), 1.0), (int(jj[k]), -1.0)):
+                n = robot.leg_sizes[leg]
+                g = sign * np.einsum("pc,pcm->pm", u[:, k], jl[leg])  # (P, 6 n + 3)
+                s0 = self.dyads[leg]
+                J[:, k, s0 : s0 + 6 * n] += g[:, : 6 * n]
+                J[:, k, self.ends[leg]] += g[:, 6 * n :]
+        if free:  # d a_ij / d dp''_i = u_ij (unit vector p''_i - p''_j), - u_ij for j
+            uP = dP / np.where(aa > 0, aa, 1.0)[:, None]
+            s0 = lay.groups["platform_points"].start
+            for k in range(K):
+                i, j = int(ii[k]), int(jj[k])
+                J[:, k, s0 + 3 * i : s0 + 3 * i + 3] -= uP[k]
+                J[:, k, s0 + 3 * j : s0 + 3 * j + 3] += uP[k]
+        return r, J.reshape(P * K, lay.n_params)
 
 
 def distance_residuals(
@@ -255,44 +332,14 @@ def distance_residuals(
     """
     x = np.asarray(x, dtype=float)
     lay = layout_for(robot, True)
-    free = x.shape == (lay.n_params,)
-    if not free:
+    if x.shape != (lay.n_params,):
         lay = layout_for(robot, False)
         if x.shape != (lay.n_params,):
             raise ValueError(
                 f"x: shape {x.shape}, expected ({lay.n_params},) or "
                 f"({layout_for(robot, True).n_params},) (with the platform points)"
             )
-    ii, jj, aa = leg_pairs(robot, free)
-    p, jl = leg_ends(robot, x, q, jacobian)
-    d = p[:, ii] - p[:, jj]  # (P, K, 3)
-    dist = np.linalg.norm(d, axis=-1)
-    if free:
-        Pp = robot.platform_points + x[lay.groups["platform_points"]].reshape(-1, 3)
-        dP = Pp[ii] - Pp[jj]  # (K, 3)
-        aa = np.linalg.norm(dP, axis=-1)
-    r = dist - aa
-    if not jacobian:
-        return r, None
-    assert jl is not None
-    P, K = r.shape
-    u = d / np.where(dist > 0, dist, 1.0)[..., None]
-    J = np.zeros((P, K, lay.n_params))
-    for k in range(K):
-        for leg, sign in ((int(ii[k]), 1.0), (int(jj[k]), -1.0)):
-            n = robot.leg_sizes[leg]
-            g = sign * np.einsum("pc,pcm->pm", u[:, k], jl[leg])  # (P, 6 n + 3)
-            s0 = lay.dyad_slice(leg, 0).start
-            J[:, k, s0 : s0 + 6 * n] += g[:, : 6 * n]
-            J[:, k, lay.leg_end_slice(leg)] += g[:, 6 * n :]
-    if free:  # d a_ij / d dp''_i = u_ij (unit vector p''_i - p''_j), - u_ij for j
-        uP = dP / np.where(aa > 0, aa, 1.0)[:, None]
-        s0 = lay.groups["platform_points"].start
-        for k in range(K):
-            i, j = int(ii[k]), int(jj[k])
-            J[:, k, s0 + 3 * i : s0 + 3 * i + 3] -= uP[k]
-            J[:, k, s0 + 3 * j : s0 + 3 * j + 3] += uP[k]
-    return r, J.reshape(P * K, lay.n_params)
+    return _Evaluator(robot, q, lay)(x, jacobian)
 
 
 def mean_distance_error(robot: Robot, q: Array) -> float:
@@ -433,11 +480,37 @@ def scale_direction(robot: Robot, x: Array | None = None) -> Array:
     not move along it; :func:`fix_scale` sets the scale afterwards.
     """
     lay = layout_for(robot, True)
-    cal = calibrated_robot(robot, lay.zeros() if x is None else x)
+    cal = _calibrated_arrays(robot, lay.zeros() if x is None else x)
     h = 1e-6
-    d = lay.pack(identified_errors(scaled_robot(cal, 1 + h), robot))
-    d -= lay.pack(identified_errors(scaled_robot(cal, 1 - h), robot))
+    d = _scaled_errors(robot, cal, 1 + h) - _scaled_errors(robot, cal, 1 - h)
     return d / np.linalg.norm(d)
+
+
+def _calibrated_arrays(robot: Robot, x: Array) -> tuple[Array, Array, Array]:
+    """Dyad frames (all legs stacked), leg ends and platform points of
+    :func:`calibrated_robot` (``x`` with the platform points): the arrays only."""
+    lay = layout_for(robot, True)
+    n = 6 * sum(robot.leg_sizes)
+    T0 = se3.exp(x[:n].reshape(-1, 6)) @ np.concatenate([leg.T0s for leg in robot.legs])
+    ends = np.stack([leg.leg_end for leg in robot.legs])
+    ends = ends + x[lay.groups["leg_ends"]].reshape(-1, 3)
+    plat = robot.platform_points + x[lay.groups["platform_points"]].reshape(-1, 3)
+    return T0, ends, plat
+
+
+def _scaled_errors(robot: Robot, cal: tuple[Array, Array, Array], lam: float) -> Array:
+    """The errors (:func:`layout_for` with the platform points) of the calibrated
+    geometry ``cal`` (:func:`_calibrated_arrays`) with every length times ``lam``, as
+    ``identified_errors(scaled_robot(calibrated_robot(robot, x), lam), robot)`` packed."""
+    T0, ends, plat = cal
+    T = T0.copy()
+    T[:, :3, 3] *= lam
+    T0n = np.concatenate([leg.T0s for leg in robot.legs])
+    ends_n = np.stack([leg.leg_end for leg in robot.legs])
+    dt = se3.log(T @ se3.inv(T0n))  # eq. 5.59, all dyads at once
+    return np.concatenate(
+        [dt.ravel(), (ends * lam - ends_n).ravel(), (plat * lam - robot.platform_points).ravel()]
+    )
 
 
 def fix_scale(robot: Robot, x: Array, known: tuple[int, int, float] | None) -> Array:
@@ -448,14 +521,14 @@ def fix_scale(robot: Robot, x: Array, known: tuple[int, int, float] | None) -> A
     ``known[2]`` mm. Only for :func:`has_scale_gauge` robots, where the distance
     residuals scale by ``lambda`` and the joint angles do not change.
     """
-    lay = layout_for(robot, True)
-    cal = calibrated_robot(robot, x)
-    P = cal.platform_points
+    cal = _calibrated_arrays(robot, x)
+    P = cal[2]
     if known is None:
-        lam = float(np.sum(robot.distances) / np.sum(cal.platform_distances))
+        ring = np.linalg.norm(np.roll(P, -1, axis=0) - P, axis=1)
+        lam = float(np.sum(robot.distances) / np.sum(ring))
     else:
         lam = known[2] / float(np.linalg.norm(P[known[0]] - P[known[1]]))
-    return lay.pack(identified_errors(scaled_robot(cal, lam), robot))
+    return _scaled_errors(robot, cal, lam)
 
 
 # -------------------------------------------------------------------- solver
@@ -516,14 +589,15 @@ def gauge_fixed_jacobian(robot: Robot, q: Array, rank_tol: float = 1e-9) -> Arra
 
 
 def _observable_start(
-    robot: Robot, q: Array, x0: Array, opt: dict[str, Any]
-) -> tuple[Array, Array, int]:
+    ev: _Evaluator, x0: Array, opt: dict[str, Any]
+) -> tuple[Array, Array, int, Array, Array]:
     """Basis of the observable directions at ``x0``, its singular values and rank.
 
     Raises :class:`CalibrationError` when the poses give fewer distance
     equations than observable parameters, the start is not finite, or the
     poses excite fewer directions than the model has.
     """
+    robot, q = ev.robot, ev.q
     expected, per_pose = observable_count(robot, _free(opt))
     rows = q.shape[0] * per_pose
     if rows < expected:
@@ -533,7 +607,7 @@ def _observable_start(
             f"parameters; at least {need} poses are needed (30 or more recommended)",
             field="sessions",
         )
-    r0, J0 = distance_residuals(robot, x0, q, jacobian=True)
+    r0, J0 = ev(x0, jacobian=True)
     assert J0 is not None
     if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(J0)):
         raise CalibrationError("the nominal model gives non-finite leg ends", field="robot")
@@ -547,7 +621,7 @@ def _observable_start(
             f"{s[0]:.3g}); use more, and more varied, poses",
             field="sessions",
         )
-    return B, s, rank
+    return B, s, rank, r0, J0
 
 
 @dataclass
@@ -574,12 +648,11 @@ def _solve(
 ) -> _Solution:
     """Identify from ``x0``: Gauss-Newton (plain loss) or scipy's ``trf`` (robust loss)."""
     solver = _gauss_newton if opt["loss"] == "linear" else _trf
-    return solver(robot, q, x0, opt, _Progress(history, progress, start_iteration))
+    ev = _Evaluator(robot, q, layout_for(robot, _free(opt)))
+    return solver(ev, x0, opt, _Progress(history, progress, start_iteration))
 
 
-def _gauss_newton(
-    robot: Robot, q: Array, x0: Array, opt: dict[str, Any], tell: _Progress
-) -> _Solution:
+def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progress) -> _Solution:
     """Gauss-Newton with minimum-norm steps on the observable directions at each iterate.
 
     Every step is ``dx = B dz`` with ``dz`` the least-squares solution of
@@ -596,15 +669,14 @@ def _gauss_newton(
     less than ``xtol`` (relative to ``|x|``), no halving lowers the cost (the
     floor of the data), or after ``max_iterations`` (status 0).
     """
-    B, s, rank = _observable_start(robot, q, x0, opt)
+    robot = ev.robot
+    B, s, rank, r, J = _observable_start(ev, x0, opt)
     k = B.shape[1]
     scale = _free(opt) and has_scale_gauge(robot)
     known = _known_length(robot, opt) if scale else None
     if scale:  # the scale direction was taken out at the start: keep one more column
         k += 1
     x = x0.copy()
-    r, J = distance_residuals(robot, x, q, jacobian=True)
-    assert J is not None
     cost = 0.5 * float(np.sum(r**2))
     nfev, status, message = 1, 0, f"max_iterations ({opt['max_iterations']}) reached"
     sv: Array = np.ones(1)
@@ -615,7 +687,7 @@ def _gauss_newton(
         Bx = _basis_at(robot, J, x, k, scale) if moving else B
         dz, _, _, sv_k = np.linalg.lstsq(J @ Bx, -r.ravel(), rcond=opt["rank_tol"])
         sv = np.asarray(sv_k, dtype=float)
-        xn, cn, tries = _line_search(robot, q, x, Bx @ dz, cost)
+        xn, cn, tries, rJ = _line_search(ev, x, Bx @ dz, cost)
         nfev += tries
         done = xn is None or (
             float(np.linalg.norm(xn - x)) <= opt["xtol"] * (1.0 + float(np.linalg.norm(x)))
@@ -623,9 +695,8 @@ def _gauss_newton(
         )
         if xn is not None:
             x, cost = xn, cn
-            r, J = distance_residuals(robot, x, q, jacobian=True)
+            r, J = rJ
             assert J is not None
-            nfev += 1
         if done and not moving and cost > 0.0:
             moving = True  # phase 1 stalled: go on with the basis at the iterate
             continue
@@ -640,7 +711,7 @@ def _gauss_newton(
         it = int(opt["max_iterations"]) - 1
     if scale:  # the steps kept off the scale direction; set the scale now (exact)
         x = fix_scale(robot, x, known)
-        r, _ = distance_residuals(robot, x, q)
+        r, _ = ev(x)
         cost = 0.5 * float(np.sum(r**2))
     tell(it + 1, r)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
@@ -658,37 +729,44 @@ def _basis_at(robot: Robot, J: Array, x: Array, k: int, scale: bool) -> Array:
 
 
 def _line_search(
-    robot: Robot, q: Array, x: Array, dx: Array, cost: float
-) -> tuple[Array | None, float, int]:
+    ev: _Evaluator, x: Array, dx: Array, cost: float
+) -> tuple[Array | None, float, int, tuple[Array, Array | None]]:
     """``x + t dx`` for the first ``t = 1, 1/2, ... >= 1/1024`` that lowers ``cost``.
 
-    Returns (x or None, its cost, residual evaluations)."""
+    Returns (x or None, its cost, residual evaluations, its residuals and Jacobian).
+    The full step is evaluated with the Jacobian (it is taken almost always: the
+    next iteration needs it); a shorter accepted one gets it in one more evaluation.
+    """
     t = 1.0
     tries = 0
     while t >= 1.0 / 1024:
         xn = x + t * dx
-        rn, _ = distance_residuals(robot, xn, q)
+        rn, Jn = ev(xn, jacobian=tries == 0)
         tries += 1
         cn = 0.5 * float(np.sum(rn**2))
         if np.isfinite(cn) and cn < cost:
-            return xn, cn, tries
+            if Jn is None:
+                rn, Jn = ev(xn, jacobian=True)
+                tries += 1
+            return xn, cn, tries, (rn, Jn)
         t /= 2
-    return None, cost, tries
+    return None, cost, tries, (np.zeros(0), None)
 
 
 def _mean(r: Array) -> float:
     return float(np.mean(np.abs(r)))
 
 
-def _trf(robot: Robot, q: Array, x0: Array, opt: dict[str, Any], tell: _Progress) -> _Solution:
+def _trf(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progress) -> _Solution:
     """scipy's ``trf`` on the observable directions at ``x0`` (robust losses)."""
-    B, s, rank = _observable_start(robot, q, x0, opt)
+    robot = ev.robot
+    B, s, rank, _, _ = _observable_start(ev, x0, opt)
     cache: dict[str, Any] = {}
     it = [0]
 
     def fun(z: Array) -> Array:
         x = x0 + B @ z
-        r, J = distance_residuals(robot, x, q, jacobian=True)
+        r, J = ev(x, jacobian=True)
         cache["z"] = z.copy()
         cache["r"] = r
         cache["J"] = J
@@ -719,7 +797,7 @@ def _trf(robot: Robot, q: Array, x0: Array, opt: dict[str, Any], tell: _Progress
     x = x0 + B @ res.x
     if _free(opt) and has_scale_gauge(robot):
         x = fix_scale(robot, x, _known_length(robot, opt))
-    r, _ = distance_residuals(robot, x, q)
+    r, _ = ev(x)
     sv = np.linalg.svd(res.jac, compute_uv=False) if np.all(np.isfinite(res.jac)) else s
     return _Solution(
         x=x,
