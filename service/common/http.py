@@ -85,8 +85,14 @@ M = TypeVar("M")
 def get_or_404(
     db: Session, model: type[M], ident: int, what: str, *, for_update: bool = False
 ) -> M:
-    """The ``model`` row ``ident`` (locked ``FOR UPDATE`` if asked), or the 404 problem."""
-    row = db.get(model, ident, with_for_update=True if for_update else None)
+    """The ``model`` row ``ident`` (locked ``FOR UPDATE`` if asked), or the 404 problem.
+
+    A locked row is read again from the database (``populate_existing``): what the
+    session holds from before the lock may be stale.
+    """
+    row = db.get(
+        model, ident, with_for_update=True if for_update else None, populate_existing=for_update
+    )
     if row is None:
         raise not_found(what, ident)
     return row

@@ -50,14 +50,7 @@ def parcal_version() -> str:
 
 def allocate_number(db: Session, config_id: int) -> int:
     """The next version number of a configuration, taken under a row lock."""
-    cfg = db.scalar(
-        select(Configuration)
-        .where(Configuration.id == config_id)
-        .with_for_update()
-        .execution_options(populate_existing=True)
-    )
-    if cfg is None:
-        raise not_found("configuration", config_id)
+    cfg = get_configuration(db, config_id, for_update=True)
     number = cfg.next_version
     cfg.next_version = number + 1
     db.flush()
