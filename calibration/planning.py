@@ -50,7 +50,7 @@ the relaxation, greedy and exchange algorithms are the textbook ones
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -72,16 +72,16 @@ from calibration.session import Session
 from calibration.simulation import (
     NoiseModel,
     PoseRanges,
-    box_poses,
     default_home,
     make_true_robot,
     noisy_readings,
     random_true_errors,
     sample_poses,
+    solve_legs,
 )
 from calibration.uncertainty import tool_jacobian
 from kinematics.robot import Robot
-from kinematics.se3 import Array
+from kinematics.se3 import Array, exp_so3
 from kinematics.singularity import MAX_CONDITION, flag_poses
 
 __all__ = [
@@ -106,6 +106,13 @@ PlanProgress = Callable[[str, int, int], None]
 #: Candidate box around home: twice the scenario box (position mm, rotation vector rad).
 WIDE_RANGES = PoseRanges(position=(160.0, 160.0, 120.0), rotation=(0.5, 0.5, 0.8))
 
+#: Poses drawn per batch of :func:`candidates` (large batches: numpy's per-call cost is paid once).
+BATCH = 1024
+#: Newton steps of a margin robot's closure check (a pose it does not close in as many is dropped).
+MARGIN_ITERATIONS = 16
+#: Newton steps of the leg solve of a proposal.
+LEG_ITERATIONS = 20
+
 
 @dataclass(eq=False)
 class Candidates:
@@ -124,6 +131,10 @@ class Candidates:
     reference_q : array, shape (R, n_joints), optional
         Reference poses of the working region (the I criterion averages the
         predicted tool-position variance over them); ``None``: the candidates.
+    work : dict
+        Work spent finding them: ``rounds``, ``leg_solves`` (poses proposed and
+        solved on the nominal robot), ``closure_checks`` (pose x margin-robot
+        closures).
     """
 
     T_base_platform: Array
@@ -131,27 +142,87 @@ class Candidates:
     condition: Array
     dropped: int
     reference_q: Array | None = None
+    work: dict[str, int] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
         return int(self.q.shape[0])
 
 
-def _sample_box(
-    robot: Robot,
-    m: int,
-    rng: np.random.Generator,
-    ranges: PoseRanges,
-    home: tuple[Array, Array],
-) -> tuple[Array, Array]:
-    """``m`` platform poses uniform in the box around home, solved on ``robot``; the valid ones.
+@dataclass(eq=False)
+class _Pool:
+    """Candidates found so far, in the order found (normalised box coordinates and poses)."""
 
-    Same distribution as :func:`calibration.simulation.sample_poses`, without
-    its requirement that (almost) all draws be valid: in a box wider than the
-    workspace most are not.
+    u: list[Array]
+    T: list[Array]
+    q: list[Array]
+    cond: list[Array]
+
+    def n(self) -> int:
+        return sum(len(x) for x in self.u)
+
+
+def _poses_at(u: Array, home: tuple[Array, Array], ranges: PoseRanges) -> Array:
+    """T_{B,A} (m, 4, 4) at normalised box coordinates ``u`` (m, 6) in [-1, 1] around home.
+
+    Same map as :func:`calibration.simulation.box_poses`: position home + ``u_p``
+    times the half-widths, rotation ``exp(u_r * half-widths) R_home``.
     """
-    T, q, ok = box_poses(robot, home, ranges, rng, m)
-    return T[ok], q[ok]
+    T_home = np.asarray(home[0], dtype=float)
+    T = np.broadcast_to(T_home, (u.shape[0], 4, 4)).copy()
+    T[:, :3, :3] = exp_so3(u[:, 3:] * np.asarray(ranges.rotation)) @ T_home[:3, :3]
+    T[:, :3, 3] += u[:, :3] * np.asarray(ranges.position)
+    return T
+
+
+def _margin_ok(
+    others: list[Robot], q: Array, rejected: NDArray[np.intp], work: dict[str, int]
+) -> NDArray[np.bool_]:
+    """Poses every margin robot closes at (within :data:`MARGIN_ITERATIONS` Newton steps).
+
+    The robots are tried in the order of the poses they rejected so far (most
+    first), and a pose is dropped at its first failure: the checks are spent on
+    poses that may survive. ``rejected`` (per robot) and ``work["closure_checks"]``
+    (pose x robot closure solves) are updated in place.
+    """
+    ok = np.ones(q.shape[0], dtype=bool)
+    for m in np.argsort(-rejected, kind="stable"):
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            break
+        work["closure_checks"] += int(idx.size)
+        good = closure(others[m], q[idx], max_iter=MARGIN_ITERATIONS).ok
+        ok[idx[~good]] = False
+        rejected[m] += int(np.count_nonzero(~good))
+    return ok
+
+
+def _round(
+    robot: Robot,
+    pool: _Pool,
+    rng: np.random.Generator,
+    ctx: tuple[tuple[Array, Array], PoseRanges, float, list[Robot]],
+    rejected: NDArray[np.intp],
+    work: dict[str, int],
+) -> None:
+    """One batch of :data:`BATCH` proposals; the valid ones are appended to ``pool``."""
+    home, ranges, max_condition, others = ctx
+    u = rng.uniform(-1.0, 1.0, (BATCH, 6))
+    T = _poses_at(u, home, ranges)
+    work["leg_solves"] += BATCH
+    q, ok = solve_legs(robot, T, home[1], max_iter=LEG_ITERATIONS)
+    lo, hi = robot.limits[:, 0], robot.limits[:, 1]
+    ok &= np.all((q >= lo) & (q <= hi), axis=1, where=np.isfinite(q))
+    idx = np.flatnonzero(ok)
+    flag, pj = flag_poses(robot, q[idx], max_condition=max_condition)
+    cond = pj.condition[~flag]
+    idx = idx[~flag]
+    keep = _margin_ok(others, q[idx], rejected, work)
+    idx, cond = idx[keep], cond[keep]
+    pool.u.append(u[idx])
+    pool.T.append(T[idx])
+    pool.q.append(q[idx])
+    pool.cond.append(cond)
 
 
 def candidates(
@@ -162,24 +233,30 @@ def candidates(
     ranges: PoseRanges | None = None,
     max_condition: float = MAX_CONDITION,
     margin_models: int = 16,
-    margin_scale: float = 3.0,
+    margin_scale: float = 1.5,
     n_reference: int = 200,
     reference_ranges: PoseRanges | None = None,
     max_rounds: int = 64,
+    home: tuple[Array, Array] | None = None,
     progress: PlanProgress | None = None,
 ) -> Candidates:
     """``n`` reachable, well-conditioned candidate poses (seeded) of the nominal ``robot``.
 
-    Poses are drawn uniformly in ``ranges`` (default :data:`WIDE_RANGES`) around
-    the home pose. ``margin_models`` robots with random errors of
-    ``margin_scale`` times the magnitudes of Tables 6.1-6.2
-    (:func:`calibration.simulation.random_true_errors`) must also close at the
-    commanded joints: a pose the real robot may not reach (near the workspace
-    boundary) is dropped, since its errors are not known yet. ``n_reference``
-    reference poses are sampled in ``reference_ranges`` (default the scenario
-    box, :class:`calibration.simulation.PoseRanges`) by
-    :func:`calibration.simulation.sample_poses`. ``progress`` is called with
-    ``("candidates", found, n)`` after every batch.
+    Poses are drawn uniformly in the box ``ranges`` (default :data:`WIDE_RANGES`)
+    around ``home`` (default :func:`calibration.simulation.default_home`), in
+    batches of :data:`BATCH`. A pose is kept if the legs reach it
+    (:func:`calibration.simulation.solve_legs`) within the joint limits, away
+    from singularities (:func:`kinematics.singularity.flag_poses`), and if
+    ``margin_models`` robots with random errors of ``margin_scale`` times
+    the magnitudes of Tables 6.1-6.2 (:func:`calibration.simulation.random_true_errors`)
+    also close at its commanded joints: the real robot's errors are not known
+    yet. ``n_reference`` reference poses are sampled in ``reference_ranges``
+    (default the scenario box) by :func:`calibration.simulation.sample_poses`.
+    The default margin, 1.5 x the table errors, lets the true robots of the
+    bench (table errors, random signs) reach the plans about as often as
+    3 x does (bench/planning.py), with five times the candidates per pose drawn.
+    ``progress`` is called with ``("candidates", found, n)`` after every batch.
+    ``Candidates.work`` counts the leg solves and closure checks spent.
 
     Raises
     ------
@@ -197,36 +274,33 @@ def candidates(
         )
         for m in range(int(margin_models))
     ]
-    home = default_home(robot)
+    home = default_home(robot) if home is None else home
     rng = np.random.default_rng([seed, 7919])
-    Ts, qs, conds, dropped = [], [], [], 0
-    have = 0
-    for _ in range(int(max_rounds)):  # draw batches of 256 until enough survive
-        m = 256
-        T, q = _sample_box(robot, m, rng, ranges, home)
-        dropped += m - T.shape[0]
-        flag, pj = flag_poses(robot, q, max_condition=max_condition)
-        for other in others:
-            idx = np.flatnonzero(~flag)
-            flag[idx[~closure(other, q[idx]).ok]] = True
-        dropped += int(flag.sum())
-        Ts.append(T[~flag])
-        qs.append(q[~flag])
-        conds.append(pj.condition[~flag])
-        have += int((~flag).sum())
-        if progress is not None:
-            progress("candidates", min(have, int(n)), int(n))
-        if have >= n:
-            break
-    T, q, cond = np.concatenate(Ts), np.concatenate(qs), np.concatenate(conds)
-    if T.shape[0] < n:
+    pool = _Pool([], [], [], [])
+    work = {"rounds": 0, "leg_solves": 0, "closure_checks": 0}
+    rejected = np.zeros(len(others), dtype=np.intp)
+    ctx = (home, ranges, float(max_condition), others)
+    with single_threaded_blas():  # small matrices: threads only contend
+        for _ in range(int(max_rounds)):
+            work["rounds"] += 1
+            _round(robot, pool, rng, ctx, rejected, work)
+            if progress is not None:
+                progress("candidates", min(pool.n(), int(n)), int(n))
+            if pool.n() >= n:
+                break
+    found = pool.n()
+    if found < n:
         raise ValueError(
-            f"candidates: only {T.shape[0]} of {n} poses are reachable, away from "
+            f"candidates: only {found} of {n} poses are reachable, away from "
             "singularities and the workspace boundary; narrow the ranges or raise max_condition"
         )
-    _, q_ref = sample_poses(robot, int(n_reference), seed + 104_729, ranges=reference_ranges)
+    T, q, cond = np.concatenate(pool.T), np.concatenate(pool.q), np.concatenate(pool.cond)
+    _, q_ref = sample_poses(
+        robot, int(n_reference), seed + 104_729, home=home, ranges=reference_ranges
+    )
     k = int(n)
-    return Candidates(T[:k], q[:k], cond[:k], dropped, q_ref)
+    dropped = work["leg_solves"] - found
+    return Candidates(T[:k], q[:k], cond[:k], dropped, q_ref, work)
 
 
 def _prior_information(
@@ -303,17 +377,19 @@ def _score(Mx: Array, criterion: Criterion, W: Array | None) -> float:
 
 def _gains(Minv: Array, Jr: Array, criterion: Criterion, W: Array | None) -> Array:
     """Criterion gain of adding each candidate to the design with inverse information Minv."""
-    S = Jr @ Minv @ np.swapaxes(Jr, 1, 2)  # (M, rows, rows)
-    eye = np.eye(S.shape[-1])
+    m, rows, r = Jr.shape
+    K = (Jr.reshape(m * rows, r) @ Minv).reshape(m, rows, r)  # one BLAS product
+    S = K @ np.swapaxes(Jr, 1, 2)  # (M, rows, rows), J M^-1 J^T
+    IS = S + np.eye(S.shape[-1])
     if criterion == "D":
-        sign, ld = np.linalg.slogdet(eye + S)
+        sign, ld = np.linalg.slogdet(IS)
         return np.asarray(np.where(sign > 0, ld, -np.inf))
     # A / I: decrease of tr(W M^-1) by Sherman-Morrison-Woodbury,
     # tr((I + S)^-1 K W K^T) with K = J M^-1 (W = I for A)
-    K = Jr @ Minv  # (M, rows, r)
-    X = np.linalg.solve(eye + S, K)
-    KW = K if W is None else K @ W
-    return np.asarray(np.einsum("mrk,mrk->m", X, KW))
+    KW = K if W is None else (K.reshape(m * rows, r) @ W).reshape(m, rows, r)
+    KWK = K @ np.swapaxes(KW, 1, 2)  # (M, rows, rows)
+    X = np.linalg.solve(IS, KWK)
+    return np.asarray(np.trace(X, axis1=1, axis2=2))
 
 
 def relaxation(
@@ -361,23 +437,23 @@ def relaxation(
     m, r = info.shape[0], info.shape[-1]
     P = np.zeros((r, r)) if prior is None else np.asarray(prior, dtype=float)
     rho = 1.0 if criterion == "D" else 0.5
-    w = np.full(m, 1.0 / m)
-    gap = np.inf
-    for _ in range(int(max_iter)):
-        Mx = P + k * np.einsum("m,mkl->kl", w, info)
+    flat = info.reshape(m, r * r)  # BLAS products instead of per-candidate einsums
+    Wm = np.eye(r) if W is None else np.asarray(W, dtype=float)
+
+    def derivative(w: Array) -> tuple[Array, Array]:
+        Mx = P + k * (w @ flat).reshape(r, r)
         Minv = np.linalg.inv(Mx)
-        A = Minv if criterion == "D" else Minv @ (np.eye(r) if W is None else W) @ Minv
-        d = np.maximum(np.einsum("mkl,lk->m", info, A), 0.0)
-        wd = float(w @ d)
-        gap = float(d.max() / wd)
-        if gap < 1.0 + tol:
+        A = Minv if criterion == "D" else Minv @ Wm @ Minv
+        return Mx, np.maximum(flat @ A.reshape(r * r), 0.0)  # tr(I_i A), A symmetric
+
+    w = np.full(m, 1.0 / m)
+    for _ in range(int(max_iter)):
+        _, d = derivative(w)
+        if float(d.max() / (w @ d)) < 1.0 + tol:
             break
         w = w * d**rho
         w /= w.sum()
-    Mx = P + k * np.einsum("m,mkl->kl", w, info)
-    Minv = np.linalg.inv(Mx)
-    A = Minv if criterion == "D" else Minv @ (np.eye(r) if W is None else W) @ Minv
-    d = np.maximum(np.einsum("mkl,lk->m", info, A), 0.0)
+    Mx, d = derivative(w)
     # concavity: f(w*) <= f(w) + max_i df/dw_i - w . grad f (the Frank-Wolfe gap)
     bound = _score(Mx, criterion, W) + k * float(d.max() - w @ d)
     return w, bound, float(d.max() / (w @ d))
@@ -437,6 +513,11 @@ class Plan:
     predicted_rms_mm : float
         ``sqrt(trace(W M^-1))``: predicted RMS tool-position error (mm) over the
         reference poses, the noise sigmas of the options.
+    bound_rms_mm : float
+        Lowest predicted RMS tool-position error (mm) any ``k`` of the candidates
+        can reach (``sqrt(-bound)`` of the I relaxation, whatever the criterion):
+        printed beside ``predicted_rms_mm``, it says how close the plan is to
+        the best possible.
     """
 
     indices: NDArray[np.intp]
@@ -448,6 +529,12 @@ class Plan:
     swaps: int
     bound: float = float("nan")
     predicted_rms_mm: float = float("nan")
+    bound_rms_mm: float = float("nan")
+
+    @property
+    def efficiency(self) -> float:
+        """``bound_rms_mm / predicted_rms_mm`` (<= 1; 1: no design of the candidates is better)."""
+        return float(self.bound_rms_mm / self.predicted_rms_mm)
 
     def to_document(self, robot: Robot) -> dict[str, Any]:
         """A ``parcal.poses/1``-style document: platform poses and nominal joints."""
@@ -462,6 +549,8 @@ class Plan:
                 "value": self.value,
                 "bound": self.bound,
                 "predicted_rms_mm": self.predicted_rms_mm,
+                "bound_rms_mm": self.bound_rms_mm,
+                "efficiency": self.efficiency,
                 "indices": self.indices_observability,
                 "candidate_indices": [int(i) for i in self.indices],
             },
@@ -601,6 +690,9 @@ def plan(
         idx = np.array(chosen, dtype=np.intp)
         spec = _spectrum(Jr, idx)
         rms = predicted_rms(info, Wref, idx, prior)
+        # the same certificate in mm: the I relaxation bounds the predicted RMS of every design
+        bound_i = bound if criterion == "I" else relaxation(info, k, "I", Wref, prior)[1]
+        rms_bound = float(np.sqrt(max(-bound_i, 0.0)))
     return Plan(
         indices=idx,
         T_base_platform=cands.T_base_platform[idx],
@@ -611,6 +703,7 @@ def plan(
         swaps=swaps,
         bound=bound,
         predicted_rms_mm=rms,
+        bound_rms_mm=rms_bound,
     )
 
 

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import stats
+from scipy import special  # not scipy.stats: its import costs seconds (parcal plan)
 
 from calibration.api import CalibrationError
 from calibration.error_model import ParameterLayout, leg_end_jacobian
@@ -197,7 +197,7 @@ class Prediction:
     def inside_ellipsoid(self, truth: Array) -> NDArray[np.bool_]:
         """Truth inside the ``level`` confidence ellipsoid (chi-square, k dof), (P,)."""
         k = self.value.shape[-1]
-        out: NDArray[np.bool_] = self.mahalanobis2(truth) <= stats.chi2.ppf(self.level, k)
+        out: NDArray[np.bool_] = self.mahalanobis2(truth) <= special.chdtri(k, 1.0 - self.level)
         return out
 
 
@@ -233,7 +233,7 @@ def tool_prediction(cov: Covariance, q: Array, level: float = 0.95) -> Predictio
     value = np.where(ok[:, None], pE, np.nan)
     C[~ok] = np.nan
     std = np.sqrt(np.clip(np.diagonal(C, axis1=-2, axis2=-1), 0.0, None))
-    z = float(stats.norm.ppf(0.5 + level / 2))
+    z = float(special.ndtri(0.5 + level / 2))
     return Prediction(value, C, std, z * std, level, ok)
 
 
@@ -288,7 +288,7 @@ def distance_prediction(cov: Covariance, q: Array, level: float = 0.95) -> Predi
     G = np.einsum("pkc,pkcn->pkn", u, J[:, i] - J[:, j])
     C = G @ cov.cov @ np.swapaxes(G, -1, -2)
     std = np.sqrt(np.clip(np.diagonal(C, axis1=-2, axis2=-1), 0.0, None))
-    z = float(stats.norm.ppf(0.5 + level / 2))
+    z = float(special.ndtri(0.5 + level / 2))
     return Prediction(dist, C, std, z * std, level, np.ones(q.shape[0], dtype=bool))
 
 
