@@ -107,6 +107,12 @@ def _run(db: Database, wid: int, **kw: Any) -> str:
     return wf.run(db, wid, STEP_FUNCS, **kw)
 
 
+def _crash(db: Database, wid: int, **where: str) -> None:
+    """Run the workflow until the simulated crash ``where`` says (crash_after/crash_during)."""
+    with pytest.raises(wf.SimulatedCrash):
+        _run(db, wid, **where)
+
+
 def _view(db: Database, wid: int) -> dict[str, Any]:
     with db.read() as s, s.begin():
         return wf.view(s, wf.get(s, wid))
@@ -182,8 +188,7 @@ def test_crash_after_a_step_resumes_without_repeating_it(
     db: Database, sim: ControllerSimHandle
 ) -> None:
     wid = _new(db, _body(_robot(db), sim))
-    with pytest.raises(wf.SimulatedCrash):
-        _run(db, wid, crash_after="collect")
+    _crash(db, wid, crash_after="collect")
     steps = _steps(db, wid)
     assert steps["collect"]["status"] == "succeeded"
     assert steps["self_calibration"]["status"] == "pending"
@@ -210,14 +215,12 @@ def test_crash_in_the_middle_of_a_step_reruns_it_once(
 ) -> None:
     rid = _robot(db)
     wid = _new(db, _body(rid, sim))
-    with pytest.raises(wf.SimulatedCrash):
-        _run(db, wid, crash_during="configure")
+    _crash(db, wid, crash_during="configure")
     steps = _steps(db, wid)
     assert steps["configure"]["status"] == "running"  # what a killed process leaves
     assert _count(db, Configuration, robot_id=rid) == 1  # rolled back with the step
     _expire_lease(db, wid)
-    with pytest.raises(wf.SimulatedCrash):  # claim of the abandoned workflow, crash in collect
-        _run(db, wid, crash_during="collect")
+    _crash(db, wid, crash_during="collect")  # claim of the abandoned workflow, crash in collect
     steps = _steps(db, wid)
     assert steps["configure"]["attempt"] == 2 and steps["configure"]["status"] == "succeeded"
     assert steps["collect"]["status"] == "running"
@@ -234,8 +237,7 @@ def test_crash_during_deploy_pushes_the_same_deployment(
     db: Database, sim: ControllerSimHandle
 ) -> None:
     wid = _new(db, _body(_robot(db), sim))
-    with pytest.raises(wf.SimulatedCrash):
-        _run(db, wid, crash_during="deploy")
+    _crash(db, wid, crash_during="deploy")
     dep_id = _steps(db, wid)["deploy"]["output"]["deployment_id"]
     with db.read() as s, s.begin():
         d = s.get(Deployment, dep_id)
@@ -367,8 +369,7 @@ def test_http_resource_start_inspect_resume(
     assert dispatched == [wid]
     again = c.post("/workflows/reconfigure", json=body, headers={"Idempotency-Key": "wf-1"})
     assert again.json()["id"] == wid and again.headers.get("idempotent-replayed") == "true"
-    with pytest.raises(wf.SimulatedCrash):
-        _run(db, wid, crash_after="plan")
+    _crash(db, wid, crash_after="plan")
     got = c.get(f"/workflows/{wid}").json()
     assert got["status"] == "running" and got["current_step"] == "plan"
     assert c.post(f"/workflows/{wid}/resume").status_code == 409
