@@ -224,45 +224,42 @@ BUSY: dict[int | str, dict[str, Any]] = {
     504: {"description": "the computation was stopped at PARCAL_COMPUTE_TIMEOUT_S"},
 }
 
+
+def _kinematics_route(
+    target: str, kind: str, body_model: type[Any], examples: dict[str, Any], summary: str
+) -> None:
+    """POST /{target}/{ident}/{kind} (fk or ik): the batch on the stored model, in the pool."""
+
+    def post(
+        ident: PathId, request: Request, who: Viewer, settings: AppSettings, body: Any
+    ) -> Response:
+        doc = _read_robot(request, target, ident)
+        args = (doc, body.model_dump(), settings.max_kinematics_poses)
+        return json_response(_compute(request, kind, *args))
+
+    # the body's model is this route's: FastAPI reads it from the annotation
+    post.__annotations__["body"] = Annotated[body_model, Body(openapi_examples=examples)]
+    post.__name__ = f"post_{kind}"
+    out = FkOut if kind == "fk" else IkOut
+    api.post(f"/{target}/{{ident}}/{kind}", out, summary, name=f"{kind}_{target}", responses=BUSY)(
+        post
+    )
+
+
 for target in ("configurations", "versions"):
+    what = target[:-1]
+    _kinematics_route(
+        target, "fk", FkIn, _fk_examples(), f"Forward kinematics on a {what} (bounded batch)"
+    )
+    _kinematics_route(
+        target,
+        "ik",
+        IkIn,
+        _ik_examples(),
+        f"Inverse kinematics on a {what}: every branch (bounded batch)",
+    )
 
     def _make(target: str = target) -> None:
-        @api.post(
-            f"/{target}/{{ident}}/fk",
-            FkOut,
-            f"Forward kinematics on a {target[:-1]} (bounded batch)",
-            name=f"fk_{target}",
-            responses=BUSY,
-        )
-        def post_fk(
-            ident: PathId,
-            request: Request,
-            who: Viewer,
-            settings: AppSettings,
-            body: Annotated[FkIn, Body(openapi_examples=_fk_examples())],
-        ) -> Response:
-            doc = _read_robot(request, target, ident)
-            args = (doc, body.model_dump(), settings.max_kinematics_poses)
-            return json_response(_compute(request, "fk", *args))
-
-        @api.post(
-            f"/{target}/{{ident}}/ik",
-            IkOut,
-            f"Inverse kinematics on a {target[:-1]}: every branch (bounded batch)",
-            name=f"ik_{target}",
-            responses=BUSY,
-        )
-        def post_ik(
-            ident: PathId,
-            request: Request,
-            who: Viewer,
-            settings: AppSettings,
-            body: Annotated[IkIn, Body(openapi_examples=_ik_examples())],
-        ) -> Response:
-            doc = _read_robot(request, target, ident)
-            args = (doc, body.model_dump(), settings.max_kinematics_poses)
-            return json_response(_compute(request, "ik", *args))
-
         @api.post(
             f"/{target}/{{ident}}/workspace.png",
             None,
