@@ -51,9 +51,7 @@ def list_tokens(db: DbSession, who: Admin, request: Request, page: Pagination) -
     return page_of(request, page, rows, token_view)
 
 
-@api.post(
-    "/tokens", TokenCreated, "Create a token (admin); the secret is shown once", status_code=201
-)
+@api.created("/tokens", TokenCreated, "Create a token (admin); the secret is shown once")
 def post_token(
     db: DbSession,
     who: Admin,

@@ -130,6 +130,14 @@ class Routes:
         """``router.post`` (see the class docstring)."""
         return self._route("post", path, model, summary, **kw)
 
+    def accepted(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        """A POST that records work for the workers and answers 202 Accepted."""
+        return self._route("post", path, model, summary, status_code=202, **kw)
+
+    def created(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
+        """A POST that creates a resource and answers 201 Created."""
+        return self._route("post", path, model, summary, status_code=201, **kw)
+
     def put(self, path: str, model: Any, summary: str, **kw: Any) -> Callable[[E], E]:
         """``router.put`` (see the class docstring)."""
         return self._route("put", path, model, summary, **kw)

@@ -224,11 +224,10 @@ def list_deployments(
     return page_of(request, page, rows, dsvc.deployment_view)
 
 
-@api.post(
+@api.accepted(
     "/configurations/{config_id}/collections",
     sch.CollectionOut,
     "Measure a session through the gateway: explicit poses or N planned poses (operator)",
-    status_code=202,
     responses={202: "recorded; a worker drives the robot (status at Location)"},
 )
 def post_collection(

@@ -38,11 +38,10 @@ _JOB_EXAMPLES = {
 }
 
 
-@api.post(
+@api.accepted(
     "/jobs",
     sch.JobOut,
     "Start a calibration job (202 with Location; Idempotency-Key supported)",
-    status_code=202,
     responses={
         202: "queued; poll the Location",
         409: "Idempotency-Key reused for a different request",
@@ -105,11 +104,10 @@ def get_progress(
     return page_of(request, page, rows, svc.progress_view)
 
 
-@api.post(
+@api.accepted(
     "/jobs/{job_id}/cancel",
     sch.JobOut,
     "Cancel: a queued job at once, a running one at its next iteration",
-    status_code=202,
     responses={409: "the job has already finished"},
 )
 def cancel(job_id: PathId, db: DbSession, who: Operator) -> Response:

@@ -34,11 +34,10 @@ def _robot_examples() -> dict[str, Any]:
     }
 
 
-@api.post(
+@api.created(
     "/robots",
     sch.RobotCreated,
     "Create a robot (optionally with its first configuration)",
-    status_code=201,
     response_description="created; Location names the robot",
     responses={409: {}, 422: {}},
 )
@@ -111,11 +110,10 @@ def _config_examples() -> dict[str, Any]:
     }
 
 
-@api.post(
+@api.created(
     "/robots/{robot_id}/configurations",
     sch.ConfigurationOut,
     "Add a configuration (a reconfiguration is a new configuration)",
-    status_code=201,
     response_description="created",
     responses={422: "the model fails the kinematics validation"},
 )

@@ -19,11 +19,10 @@ router = APIRouter(tags=["schedules"], route_class=StrictRoute)
 api = Routes(router)
 
 
-@api.post(
+@api.created(
     "/configurations/{config_id}/schedules",
     sch.ScheduleOut,
     "Create a recalibration schedule (interval or cron; source; policy)",
-    status_code=201,
 )
 def create_schedule(
     config_id: PathId, db: DbSession, who: Operator, body: sch.ScheduleCreate

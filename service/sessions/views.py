@@ -137,11 +137,10 @@ def _store_many(
     return json_response(out, 201)
 
 
-@api.post(
+@api.created(
     "/configurations/{config_id}/sessions",
     sch.SessionOut | sch.SessionBatchOut,
     "Upload a measurement session (parcal.session/1 JSON or CSV); immutable once stored",
-    status_code=201,
     openapi_extra=_UPLOAD_DOC,
     response_description="stored; Location names the session",
     responses={415: "neither JSON nor CSV", 422: "the session fails the kinematics validation"},

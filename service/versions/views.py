@@ -66,11 +66,10 @@ def _version_response(db: Any, v: Any, request: Request) -> Response:
     return RawJSON(body, headers={"ETag": tag})
 
 
-@api.post(
+@api.created(
     "/configurations/{config_id}/versions",
     sch.VersionOut,
     "Import a model version (a calibrated model from elsewhere)",
-    status_code=201,
     responses={422: "the model fails the kinematics validation"},
 )
 def import_version(

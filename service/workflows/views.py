@@ -82,11 +82,10 @@ def _dispatch(request: Request, workflow_id: int) -> None:
     _dispatch_app(request.app, workflow_id)
 
 
-@api.post(
+@api.accepted(
     "/workflows/reconfigure",
     sch.WorkflowOut,
     "Start a factory reconfiguration workflow (operator; Idempotency-Key supported)",
-    status_code=202,
     description="Started without the deployer role, the workflow waits at its approval step "
     "until a deployer approves it (POST /workflows/{id}/approve); it never deploys on its own.",
     responses={
@@ -135,11 +134,10 @@ def get_workflow(workflow_id: PathId, db: DbSession, who: Viewer) -> Response:
     return json_response(svc.view(db, svc.get(db, workflow_id)))
 
 
-@api.post(
+@api.accepted(
     "/workflows/{workflow_id}/resume",
     sch.WorkflowOut,
     "Resume a failed or abandoned workflow from its first unfinished step",
-    status_code=202,
     responses={409: "running (its runner holds the lease) or finished"},
 )
 def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) -> Response:
@@ -149,11 +147,10 @@ def resume(workflow_id: PathId, request: Request, db: DbSession, who: Operator) 
     return json_response(svc.view(db, wf), 202)
 
 
-@api.post(
+@api.accepted(
     "/workflows/{workflow_id}/approve",
     sch.WorkflowOut,
     "Approve the validated model of a workflow awaiting approval (deployer)",
-    status_code=202,
     description="The deployer's approval is what lets the workflow deploy: its deploy step "
     "then deploys as this deployer.",
     responses={403: "needs the deployer role", 409: "the workflow does not await approval"},
