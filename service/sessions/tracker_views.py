@@ -72,18 +72,11 @@ def _format(body: TrackerUpload) -> Any:
 
     f = body.format
     cols = {} if f.columns is None else f.columns.model_dump(exclude_none=True)
+    # the request model's fields are TrackerFormat's, by name (tracker_schemas.py)
     return TrackerFormat(
-        orientation=f.orientation,
-        units=f.units,
-        angles=f.angles,
-        euler=f.euler,
-        match=f.match,
-        index_base=f.index_base,
+        **f.model_dump(exclude={"columns", "markers"}),
         columns={k: tuple(v) for k, v in cols.items()},
-        delimiter=f.delimiter,
-        decimal=f.decimal,
         markers=None if f.markers is None else np.array(f.markers, dtype=float),
-        max_marker_residual_mm=f.max_marker_residual_mm,
     )
 
 
