@@ -192,32 +192,22 @@ def _apply(base: TrackerNoise, item: str) -> TrackerNoise:
     )
 
 
-#: Data-sheet instruments as 1-sigma models (MPE / 2), distances from the head in mm.
+#: Data-sheet instruments as 1-sigma models (MPE / 2), distances from the head in mm,
+#: written in the syntax of :meth:`TrackerNoise.parse` (what a user types).
 PRESETS: dict[str, TrackerNoise] = {
     # laser tracker with a 6-DOF probe (Leica AT960 + T-Mac class): angular ±(15 µm +
     # 6 µm/m) across the beam, ADM ±10 µm along it, probe orientation ±0.01 degrees,
     # 2 % of the poses lost (beam broken), 20 m range
-    "laser-tracker": TrackerNoise(
-        radial=(0.005, 0.0),
-        transverse=(0.0075, 0.003),
-        orientation=(8.7e-5, 8.7e-5, 8.7e-5),
-        dropout=0.02,
-        max_range_mm=20_000.0,
+    "laser-tracker": TrackerNoise.parse(
+        "radial=0.005,transverse=0.0075+0.003,orientation=8.7e-5,dropout=0.02,range=20000"
     ),
     # optical (camera) tracker, active markers (NDI Optotrak class): 0.1 mm RMS across,
     # 0.15 mm along the viewing axis at 2.25 m, growing with the distance; 5 % lost
-    "optical-tracker": TrackerNoise(
-        radial=(0.05, 0.045),
-        transverse=(0.03, 0.03),
-        orientation=(5e-4, 5e-4, 5e-4),
-        dropout=0.05,
-        max_range_mm=6_000.0,
+    "optical-tracker": TrackerNoise.parse(
+        "radial=0.05+0.045,transverse=0.03+0.03,orientation=5e-4,dropout=0.05,range=6000"
     ),
     # CMM probing three points of the tool: MPE_E = ±(1.5 µm + L/333), no dropouts
-    "cmm": TrackerNoise(
-        radial=(0.00075, 0.0015),
-        transverse=(0.00075, 0.0015),
-        orientation=(1e-5, 1e-5, 1e-5),
-        position=(0.0, 0.0, 0.0),
+    "cmm": TrackerNoise.parse(
+        "radial=0.00075+0.0015,transverse=0.00075+0.0015,orientation=1e-5,at=0:0:0"
     ),
 }
