@@ -43,6 +43,7 @@ from bench.peers.end_effector import end_effector as peer_end_effector
 from bench.peers.linear import linear_distance as peer_linear_distance
 from bench.peers.linear import linear_residue as peer_linear_residue
 from bench.peers.nonlinear import nonlinear as peer_nonlinear
+from bench.peers.nonlinear import nonlinear_least_squares as peer_nonlinear_least_squares
 from calibration import metrics
 from calibration.api import calibrate
 from calibration.session import Session
@@ -76,6 +77,24 @@ class Row:
     max_difference: float
     unit: str
     goal: float | None
+
+
+def _row(
+    case: str,
+    poses: int,
+    t: list[float],
+    steps: tuple[int, int],
+    held: tuple[float, float],
+    diff: float,
+    unit: str,
+    goal: float | None,
+) -> Row:
+    """A :class:`Row` from best times ``t`` (s: parcal wall, CPU, peer wall, CPU)."""
+    ms = [1e3 * x for x in t]
+    return Row(
+        case, poses, ms[0], ms[1], ms[2], ms[3], t[2] / t[0], t[3] / t[1],
+        steps[0], steps[1], held[0], held[1], diff, unit, goal,
+    )  # fmt: skip
 
 
 def held_out_passive(robot: Robot, q: np.ndarray) -> np.ndarray:
@@ -129,10 +148,9 @@ def self_calibration_row(
     )
     truth = held.meta["q_true"][:, nominal.passive_mask]
     a, b = held_out_passive(res.robot, held.q), held_out_passive(pr.robot, held.q)
-    return Row(
-        case, sess.q.shape[0], *(1e3 * x for x in t), t[2] / t[0], t[3] / t[1],
-        int(res.diagnostics["iterations"]), int(pr.iterations),
-        float(np.sqrt(np.mean((a - truth) ** 2))), float(np.sqrt(np.mean((b - truth) ** 2))),
+    return _row(
+        case, sess.q.shape[0], t, (int(res.diagnostics["iterations"]), int(pr.iterations)),
+        (float(np.sqrt(np.mean((a - truth) ** 2))), float(np.sqrt(np.mean((b - truth) ** 2)))),
         float(np.abs(a - b).max()), "rad", goal,
     )  # fmt: skip
 
@@ -154,12 +172,10 @@ def end_effector_row(nominal: Robot, true: Robot, repeat: int) -> Row:
     a = res.robot.T_world_base @ T_ba @ res.robot.T_platform_tool
     b = pr[0] @ T_ba @ pr[1]
     truth = held.T_world_tool
-    return Row(
-        "end-effector (CMM noise)", 50, *(1e3 * x for x in t), t[2] / t[0], t[3] / t[1],
-        int(res.diagnostics["iterations"]), int(pr[2]),
-        float(np.mean(np.linalg.norm(a[:, :3, 3] - truth[:, :3, 3], axis=1))),
-        float(np.mean(np.linalg.norm(b[:, :3, 3] - truth[:, :3, 3], axis=1))),
-        float(np.abs(a - b).max()), "mm", 5.0,
+    err = [float(np.mean(np.linalg.norm(m[:, :3, 3] - truth[:, :3, 3], axis=1))) for m in (a, b)]
+    return _row(
+        "end-effector (CMM noise)", 50, t, (int(res.diagnostics["iterations"]), int(pr[2])),
+        (err[0], err[1]), float(np.abs(a - b).max()), "mm", 5.0,
     )  # fmt: skip
 
 
@@ -174,13 +190,26 @@ def run(repeat: int) -> list[Row]:
     ideal60 = simulate_session(true, 60, seed=7)
     noisy60 = simulate_session(true, 60, seed=7, noise=noise)
     ld, lr, nl = peer_linear_distance, peer_linear_residue, peer_nonlinear
+
+    def lm(robot: Robot, q: np.ndarray) -> Any:
+        return peer_nonlinear_least_squares(robot, q, method="lm")
+
     cases: list[tuple[str, str, Session, Callable[..., Any], float | None, bool]] = [
         ("linear-distance", "linear-distance", s50, ld, 4.0, False),
         ("linear-distance, converged", "linear-distance", s50, ld, None, True),
         ("linear-residue", "linear-residue", s120, lr, 4.0, False),
         ("linear-residue, converged", "linear-residue", s120, lr, None, True),
-        ("nonlinear (ideal data)", "nonlinear", ideal60, nl, 10.0, False),
-        ("nonlinear (encoder noise)", "nonlinear", noisy60, nl, None, False),
+        ("nonlinear, ideal (peer: Gauss-Newton)", "nonlinear", ideal60, nl, 10.0, False),
+        ("nonlinear, ideal (peer: least_squares lm)", "nonlinear", ideal60, lm, 10.0, False),
+        ("nonlinear, noisy (peer: Gauss-Newton)", "nonlinear", noisy60, nl, None, False),
+        (
+            "nonlinear, noisy (peer: least_squares lm)",
+            "nonlinear",
+            noisy60,
+            lm,
+            None,
+            False,
+        ),
     ]
     rows = [
         self_calibration_row(case, method, nominal, sess, held, peer, repeat, goal, conv)

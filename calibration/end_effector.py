@@ -105,10 +105,20 @@ def deviations(T_measured: Array, T_model: Array) -> tuple[Array, Array]:
     """
     Ra = T_measured[..., :3, :3]
     Rc = T_model[..., :3, :3]
-    w = se3.log_so3(Ra @ np.swapaxes(Rc, -1, -2))
-    rot = np.sqrt(2.0) * np.linalg.norm(w, axis=-1)
+    rot = np.sqrt(2.0) * _angle(Ra @ np.swapaxes(Rc, -1, -2))
     pos = np.linalg.norm(T_measured[..., :3, 3] - T_model[..., :3, 3], axis=-1)
     return rot, pos
+
+
+def _angle(R: Array) -> Array:
+    """Rotation angle in [0, pi] of rotation matrices (..., 3, 3): |log(R)^vee|.
+
+    ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)``: accurate at every angle (no
+    ``arccos``), without building scipy ``Rotation`` objects.
+    """
+    sn = np.linalg.norm(se3.vee3(R), axis=-1)  # vee3 = vee((R - R^T) / 2) = sin(theta) axis
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.asarray(np.arctan2(sn, c))
 
 
 def mean_deviations(T_measured: Array, T_model: Array) -> dict[str, float]:
@@ -295,10 +305,10 @@ def _flag(rot: Array, pos: Array, opt: dict[str, Any]) -> NDArray[np.intp]:
 
 def _identified(robot: Robot, Twb: Array, Tae: Array) -> dict[str, Any]:
     """The identified errors as twists of the nominal transforms (eq. 5.59)."""
-    return {
-        "dt_world_base": se3.log(Twb @ se3.inv(robot.T_world_base)).tolist(),  # eq. 5.59
-        "dt_platform_tool": se3.log(Tae @ se3.inv(robot.T_platform_tool)).tolist(),
-    }
+    dt = _log_fast(
+        np.stack([Twb, Tae]) @ se3.inv(np.stack([robot.T_world_base, robot.T_platform_tool]))
+    )
+    return {"dt_world_base": dt[0].tolist(), "dt_platform_tool": dt[1].tolist()}  # eq. 5.59
 
 
 def _add_platform_fit(diag: dict[str, Any], fit: Array, max_mm: float) -> None:
@@ -370,9 +380,12 @@ def calibrate_end_effector(
         nominal = robot.T_world_base @ T_ba_ @ robot.T_platform_tool
         return mean_deviations(T_meas_, nominal), mean_deviations(T_meas_, Twb @ T_ba_ @ Tae)
 
-    # same layout as the self-calibration methods
+    # same layout as the self-calibration methods; the calibration poses' "after" are
+    # the deviations just computed at the solution (all poses)
+    before = mean_deviations(T_meas, robot.T_world_base @ T_ba @ robot.T_platform_tool)
+    after = {ROT_METRIC: float(np.mean(rot)), POS_METRIC: float(np.mean(pos))}
     metrics = checks.before_after(
-        deviation_pair(T_ba, T_meas),
+        (before, after),
         None if val_data is None else deviation_pair(val_data[0], val_data[1]),
     )
     diag["platform_poses"] = (

@@ -431,10 +431,14 @@ def identified_errors(calibrated: Robot, nominal: Robot) -> ModelErrors:
             f"calibrated: leg sizes {tuple(calibrated.leg_sizes)} differ from the nominal "
             f"{tuple(nominal.leg_sizes)}"
         )
-    dt = [
-        se3.log(lc.T0s @ se3.inv(ln.T0s))
-        for lc, ln in zip(calibrated.legs, nominal.legs, strict=True)
-    ]
+    # one batched log for every dyad and the two end transforms (eq. 5.59)
+    Tc = [*(leg.T0s for leg in calibrated.legs), calibrated.T_world_base[None]]
+    Tn = [*(leg.T0s for leg in nominal.legs), nominal.T_world_base[None]]
+    Tc.append(calibrated.T_platform_tool[None])
+    Tn.append(nominal.T_platform_tool[None])
+    logs = se3.log(np.concatenate(Tc) @ se3.inv(np.concatenate(Tn)))
+    ends = np.cumsum([0, *calibrated.leg_sizes])
+    dt = [logs[ends[i] : ends[i + 1]] for i in range(calibrated.n_legs)]
     dp = np.stack(
         [lc.leg_end - ln.leg_end for lc, ln in zip(calibrated.legs, nominal.legs, strict=True)]
     )
@@ -445,8 +449,8 @@ def identified_errors(calibrated: Robot, nominal: Robot) -> ModelErrors:
         - np.asarray(nominal.distances, dtype=float),
         dp_platform=np.asarray(calibrated.platform_points, dtype=float)
         - np.asarray(nominal.platform_points, dtype=float),
-        dt_world_base=se3.log(calibrated.T_world_base @ se3.inv(nominal.T_world_base)),
-        dt_platform_tool=se3.log(calibrated.T_platform_tool @ se3.inv(nominal.T_platform_tool)),
+        dt_world_base=logs[-2],
+        dt_platform_tool=logs[-1],
     )
 
 

@@ -65,6 +65,7 @@ from kinematics.se3 import Array
 RANK_RTOL = 1e-9
 
 _CONTROLLER: list[ThreadpoolController] = []
+_BLAS: list[Any] = []  # the controller's BLAS libraries (threadpoolctl LibController)
 
 
 @contextmanager
@@ -80,7 +81,11 @@ def single_threaded_blas() -> Iterator[None]:
     try:
         if not _CONTROLLER:
             _CONTROLLER.append(ThreadpoolController())
-        ctx = _CONTROLLER[0].limit(limits=1, user_api="blas")
+            _BLAS.extend(_CONTROLLER[0].select(user_api="blas").lib_controllers)
+        if _BLAS and all(lib.num_threads == 1 for lib in _BLAS):
+            ctx = nullcontext()  # already one thread (a caller's limit, OMP_NUM_THREADS=1)
+        else:
+            ctx = _CONTROLLER[0].limit(limits=1, user_api="blas")
     except Exception:  # no controllable BLAS found: run as is
         ctx = nullcontext()
     with ctx:
@@ -433,19 +438,21 @@ def invariant_lengths(robot: Robot, q: Array | None = None) -> tuple[list[str], 
     for i, leg in enumerate(robot.legs):
         frames = robot.leg_chain(i, qa[:, robot.leg_slice(i)])  # (P, n_i, 4, 4)
         end = np.einsum("pab,b->pa", frames[:, -1, :3, :3], leg.leg_end) + frames[:, -1, :3, 3]
-        for j, d in enumerate(leg.dyads):
-            if not d.revolute:
-                continue
-            w, v = d.twist[3:], d.twist[:3]
-            wn = w / np.linalg.norm(w)
-            q_local = np.cross(w, v) / float(np.dot(w, w))  # a point on the axis
-            R, o = frames[:, j, :3, :3], frames[:, j, :3, 3]
-            point = R @ q_local + o
-            direc = R @ wn
-            rel = end - point
-            perp = rel - np.sum(rel * direc, axis=1)[:, None] * direc
-            names.append(f"legs[{i}].leg_end-axis{j + 1}")
-            vals.append(float(np.mean(np.linalg.norm(perp, axis=1))))
+        rev = [j for j, d in enumerate(leg.dyads) if d.revolute]
+        if not rev:
+            continue
+        S = leg.twists[rev]  # all revolute axes of the leg at once: (k, 6)
+        w, v = S[:, 3:], S[:, :3]
+        wn = w / np.linalg.norm(w, axis=1)[:, None]
+        q_local = np.cross(w, v) / np.sum(w * w, axis=1)[:, None]  # a point on each axis
+        F = frames[:, rev]
+        R, o = F[..., :3, :3], F[..., :3, 3]  # (P, k, 3, 3), (P, k, 3)
+        point = (R @ q_local[..., None])[..., 0] + o
+        direc = (R @ wn[..., None])[..., 0]
+        rel = end[:, None, :] - point
+        perp = rel - np.sum(rel * direc, axis=-1)[..., None] * direc
+        names += [f"legs[{i}].leg_end-axis{j + 1}" for j in rev]
+        vals += np.mean(np.linalg.norm(perp, axis=-1), axis=0).tolist()
     for k, a in enumerate(robot.distances):
         names.append(f"leg_end_distances[{k}]")
         vals.append(float(a))

@@ -235,26 +235,32 @@ class _Model:
     def _bounds(self, i: int) -> tuple[int, int]:
         return int(self.offsets[i]), int(self.offsets[i + 1])
 
-    def local(self, q: Array) -> Array:
-        """exp(hat(s_ij) q_ij) for every joint: (P, n_joints) -> (P, n_joints, 4, 4) (eq. 4.5)."""
+    def local(self, q: Array, cols: Index | None = None) -> Array:
+        """exp(hat(s_ij) q_ij) for every joint: (P, n_joints) -> (P, n_joints, 4, 4) (eq. 4.5).
+
+        ``cols``: only these joints (flat indices; ``q`` then has their columns only).
+        """
+        sel: Index | slice = slice(None) if cols is None else cols
+        rev, v = self.rev[sel], self.v[sel]
         if not self.unit:
-            return se3.exp(self.twists * q[..., None])
+            return se3.exp(self.twists[sel] * q[..., None])
         P, n = q.shape
         E = np.zeros((P, n, 4, 4))
         E[..., 3, 3] = 1.0
-        qr = np.where(self.rev, q, 0.0)
+        qr = np.where(rev, q, 0.0)
         R = (
             np.eye(3)
-            + np.sin(qr)[..., None, None] * self.W
-            + (1.0 - np.cos(qr))[..., None, None] * self.W2
+            + np.sin(qr)[..., None, None] * self.W[sel]
+            + (1.0 - np.cos(qr))[..., None, None] * self.W2[sel]
         )
         E[..., :3, :3] = R
         # revolute: (I - R)(w x v) + w (w . v) q; prismatic: v q
         if self.offset_axes:
-            t = self.wxv - (R @ self.wxv[:, :, None])[..., 0] + self.wwv * qr[..., None]
-            E[..., :3, 3] = np.where(self.rev[:, None], t, self.v * q[..., None])
+            wxv = self.wxv[sel]
+            t = wxv - (R @ wxv[:, :, None])[..., 0] + self.wwv[sel] * qr[..., None]
+            E[..., :3, 3] = np.where(rev[:, None], t, v * q[..., None])
         elif not np.all(self.rev):
-            E[..., :3, 3] = np.where(self.rev[:, None], 0.0, self.v * q[..., None])
+            E[..., :3, 3] = np.where(rev[:, None], 0.0, v * q[..., None])
         return E
 
     def chains(self, q: Array) -> list[Array]:
@@ -468,7 +474,7 @@ def _state_gq(model: _Model, st: _LoopState) -> Array:
 
 
 def _loop_terms(
-    model: _Model, q: Array, layout: ParameterLayout | None, passive: bool
+    model: _Model, q: Array, layout: ParameterLayout | None, passive: bool, E: Array | None = None
 ) -> tuple[Array, Array | None, Array | None]:
     """Loop-closure terms of the ring of leg-end distances at joint values ``q``.
 
@@ -481,9 +487,10 @@ def _loop_terms(
     :func:`~calibration.error_model.joint_jacobian` contracted with the unit
     vectors u_k (a left-multiplied error in frame i(j-1) moves the leg end by
     ``R v + (R w) x (p - o)``; ``u^T hat(a) R = (u x a)^T R``), without the
-    (P, N, 3, n) intermediate: it is the inner loop of both models.
+    (P, N, 3, n) intermediate: it is the inner loop of both models. ``E``: the
+    joint exponentials ``model.local(q)`` if known (uniform legs only).
     """
-    st = _loop_state(model, q)
+    st = _loop_state(model, q, E)
     rows = None if layout is None else _state_rows(model, st, layout)
     Gq = _state_gq(model, st) if passive else None
     return st.y, rows, Gq
@@ -516,6 +523,9 @@ class PassivePrediction:
     Gx, Gq : arrays (P, N, n) and (P, N, n_passive), or None
         With a ``layout``: the loop-closure Jacobians of :func:`_loop_terms` at
         the converged prediction (NaN for poses that did not converge).
+    y0 : array, shape (P, N), or None
+        ``a_k - |p_{k+1} - p_k|`` at the starting values (the first evaluation),
+        mm: :func:`distance_residuals` of the readings when started from them.
     """
 
     q: Array
@@ -524,6 +534,7 @@ class PassivePrediction:
     iterations: int
     Gx: Array | None = None
     Gq: Array | None = None
+    y0: Array | None = None
 
 
 def predict_passive(
@@ -579,6 +590,10 @@ def predict_passive(
     Gx_all = None if layout is None else np.full((P, model.n_legs, layout.n_params), np.nan)
     Gq_all = np.full((P, model.n_legs, int(pm.sum())), np.nan)
     have = np.zeros(P, dtype=bool)  # Jacobians stored at the final point
+    # the actuated joints do not move: their exponentials once, the passive ones per step
+    E_all = model.local(q) if model.uniform else None
+    p_cols = np.flatnonzero(pm)
+    y0: Array | None = None
     it = 0
     for it in range(1, max_iter + 1):
         idx = np.flatnonzero(active)
@@ -587,8 +602,15 @@ def predict_passive(
         # near the solution (quadratic convergence) the next evaluation is the last:
         # compute the parameter Jacobian with it
         want = layout is not None and bool(np.all(res[idx] < 1e-4))
-        y, Gx, Gp = _loop_terms(model, q[idx], layout if want else None, True)
+        qi = q[idx]
+        E = None
+        if E_all is not None:
+            E = E_all[idx]
+            E[:, p_cols] = model.local(qi[:, p_cols], p_cols)
+        y, Gx, Gp = _loop_terms(model, qi, layout if want else None, True, E)
         assert Gp is not None
+        if it == 1:
+            y0 = y.copy()
         prev = res[idx]
         res[idx] = np.abs(y).max(axis=1)
         done = res[idx] <= tol
@@ -625,7 +647,7 @@ def predict_passive(
     qn = q.copy()
     qn[np.ix_(~conv, np.flatnonzero(pm))] = np.nan
     return PassivePrediction(
-        q=qn, converged=conv, residual=res, iterations=it, Gx=Gx_all, Gq=Gq_all
+        q=qn, converged=conv, residual=res, iterations=it, Gx=Gx_all, Gq=Gq_all, y0=y0
     )
 
 
@@ -1131,8 +1153,12 @@ def _run(
         max_scale_drift=o["max_scale_drift"],
         min_length_ratio=o["min_length_ratio"],
     )
-    # final per-pose residuals on every pose
-    r_all, _ = eng.linearise(np.arange(P), need_rows=False)
+    # final per-pose residuals on every pose (model (i): from the evaluation that stopped
+    # the iteration when it covered them)
+    if name == "linear-distance":
+        r_all = eng._distance_state(np.arange(P)).y
+    else:
+        r_all, _ = eng.linearise(np.arange(P), need_rows=False)
     per_pose = _pose_residual(r_all)
     inl = ~outliers
     metrics = _metrics(prob.robot, cal, prob.q[inl], o, prob.q_val)
@@ -1205,17 +1231,22 @@ def _metrics(
     """Eqs. 5.34 and 5.49 before / after on the (inlier) calibration poses and, when
     validation sessions are given, on those held-out poses."""
 
+    models = {"before": _Model(start), "after": _Model(cal)}  # built once for both pairs
+
     def pair(qq: Array) -> tuple[dict[str, float], dict[str, float]]:
         out: dict[str, dict[str, float]] = {}
         for key, rob in (("before", start), ("after", cal)):
-            dist = distance_residuals(rob, qq)
-            m: dict[str, float] = {METRIC_DISTANCE: float(np.mean(np.abs(dist)))}
+            m: dict[str, float] = {}
+            dist = None
             if rob.passive_mask.any() and rob.passive_mask.sum() <= rob.n_legs:
-                pred = predict_passive(rob, qq, tol=o["fk_tol"], max_iter=o["fk_max_iter"])
+                pred = predict_passive(models[key], qq, tol=o["fk_tol"], max_iter=o["fk_max_iter"])
+                dist = pred.y0  # its first evaluation is at the readings
                 ok = pred.converged
                 res = qq[ok][:, rob.passive_mask] - pred.q[ok][:, rob.passive_mask]
                 m[METRIC_RESIDUE] = float(np.sqrt(np.mean(res**2))) if ok.any() else float("nan")
-            out[key] = m
+            if dist is None:
+                dist = distance_residuals(models[key], qq)
+            out[key] = {METRIC_DISTANCE: float(np.mean(np.abs(dist))), **m}
         return out["before"], out["after"]
 
     return checks.before_after(pair(q), None if q_val is None else pair(q_val))

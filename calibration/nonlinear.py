@@ -215,6 +215,36 @@ def leg_ends(
     return _Evaluator(robot, q, _layout_of(robot, x)).leg_ends(x, jacobian)
 
 
+_EXP_CACHE: dict[tuple[bytes, ...], list[Array]] = {}
+
+
+def _joint_exponentials(robot: Robot, q: Array) -> list[Array]:
+    """``exp(hat(s_ij) q_ij)`` per leg, (P, n_i, 4, 4) each (read-only arrays).
+
+    A method evaluates the same readings with the nominal and the calibrated robot
+    (same twists): the last few results are kept, keyed by the readings' and the
+    twists' bytes, for sessions of up to 1,000 poses (about 1 MB per entry at most).
+    """
+    if q.shape[0] > 1000:
+        return [
+            se3.exp(leg.twists * q[:, robot.leg_slice(i)][..., None])
+            for i, leg in enumerate(robot.legs)
+        ]
+    key = (q.tobytes(), str(q.shape).encode(), *(leg.twists.tobytes() for leg in robot.legs))
+    E = _EXP_CACHE.get(key)
+    if E is None:
+        E = [
+            se3.exp(leg.twists * q[:, robot.leg_slice(i)][..., None])
+            for i, leg in enumerate(robot.legs)
+        ]
+        for e in E:
+            e.flags.writeable = False
+        if len(_EXP_CACHE) >= 4:
+            del _EXP_CACHE[next(iter(_EXP_CACHE))]
+        _EXP_CACHE[key] = E
+    return E
+
+
 class _Evaluator:
     """The distance model at fixed joint readings ``q``: what does not change with ``x``.
 
@@ -229,23 +259,48 @@ class _Evaluator:
         self.lay = lay
         self.free = lay.platform_points
         self.pairs = leg_pairs(robot, self.free)
-        self.E = [
-            se3.exp(leg.twists * self.q[:, robot.leg_slice(i)][..., None])
-            for i, leg in enumerate(robot.legs)
-        ]  # (P, n_i, 4, 4) per leg
+        self.E = _joint_exponentials(robot, self.q)  # (P, n_i, 4, 4) per leg
         self.dyads = [lay.dyad_slice(i, 0).start for i in range(robot.n_legs)]
         self.ends = [lay.leg_end_slice(i) for i in range(robot.n_legs)]
+        # every leg with n dyads: all legs in one batched evaluation (same numbers)
+        self.uniform = len(set(robot.leg_sizes)) == 1
+        if self.uniform:
+            self.T0n = np.stack([leg.T0s for leg in robot.legs])  # (N, n, 4, 4)
+            self.Eu = np.stack(self.E, axis=1)  # (P, N, n, 4, 4)
+            self.pend = np.stack([leg.leg_end for leg in robot.legs])  # (N, 3)
 
-    def take(self, keep: Array) -> _Evaluator:
-        """The evaluator of the poses ``keep`` (indices)."""
-        out = object.__new__(_Evaluator)
-        out.__dict__.update(self.__dict__)
-        out.q = self.q[keep]
-        out.E = [E[keep] for E in self.E]
-        return out
+    def _uniform_leg_ends(self, x: Array, jacobian: bool) -> tuple[Array, list[Array] | None]:
+        """:meth:`leg_ends` with every leg evaluated in the same batched products."""
+        N, n = self.T0n.shape[:2]
+        P = self.q.shape[0]
+        dts = x[: 6 * N * n].reshape(N, n, 6)  # the dyad group, leg by leg
+        local = (se3.exp(dts) @ self.T0n)[None] @ self.Eu  # (P, N, n, 4, 4)
+        F = np.empty((P, N, n + 1, 4, 4))  # F_0 = I, F_j = F_{j-1} local_j
+        F[:, :, 0] = np.eye(4)
+        F[:, :, 1] = local[:, :, 0]
+        for j in range(1, n):
+            F[:, :, j + 1] = F[:, :, j] @ local[:, :, j]
+        pend = self.pend + x[self.ends[0].start : self.ends[0].start + 3 * N].reshape(N, 3)
+        ends = np.einsum("...ij,...j->...i", F[:, :, n, :3, :3], pend) + F[:, :, n, :3, 3]
+        if not jacobian:
+            return ends, None
+        terms = {14 if float(np.linalg.norm(d[:, 3:], axis=-1).max()) <= 0.25 else 30 for d in dts}
+        if len(terms) == 1:
+            Jl = left_jacobian(dts, terms.pop())  # (N, n, 6, 6)
+        else:
+            Jl = np.stack([left_jacobian(d) for d in dts])
+        R = F[:, :, :n, :3, :3]  # frame before each dyad
+        y = ends[:, :, None, :] - F[:, :, :n, :3, 3]
+        G = np.concatenate([R, -se3.hat3(y) @ R], axis=-1) @ Jl  # (P, N, n, 3, 6)
+        J = np.empty((P, N, 3, 6 * n + 3))
+        J[..., : 6 * n] = G.transpose(0, 1, 3, 2, 4).reshape(P, N, 3, 6 * n)
+        J[..., 6 * n :] = F[:, :, n, :3, :3]
+        return ends, [J[:, i] for i in range(N)]
 
     def leg_ends(self, x: Array, jacobian: bool = False) -> tuple[Array, list[Array] | None]:
         """:func:`leg_ends` at errors ``x``."""
+        if self.uniform:
+            return self._uniform_leg_ends(x, jacobian)
         robot = self.robot
         P = self.q.shape[0]
         ends = np.empty((P, robot.n_legs, 3))
@@ -667,9 +722,12 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
 
     Stops when the cost changes by less than ``ftol`` relatively, the step by
     less than ``xtol`` (relative to ``|x|``), no halving lowers the cost (the
-    floor of the data), or after ``max_iterations`` (status 0).
+    floor of the data), the residuals are at the round-off floor of the model
+    (rms below 1e-14 times the leg-end perimeter: ideal data fitted exactly; the
+    steps beyond only trade round-off), or after ``max_iterations`` (status 0).
     """
     robot = ev.robot
+    exact = 0.5 * ev.pairs[0].size * ev.q.shape[0] * (1e-14 * float(np.sum(robot.distances))) ** 2
     B, s, rank, r, J = _observable_start(ev, x0, opt)
     k = B.shape[1]
     scale = _free(opt) and has_scale_gauge(robot)
@@ -695,8 +753,12 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
         )
         if xn is not None:
             x, cost = xn, cn
-            r, J = rJ
-            assert J is not None
+            r, Jn = rJ
+            assert Jn is not None
+            J = Jn
+            if cost <= exact:
+                status, message = 1, "the residuals are at the round-off floor (exact fit)"
+                break
         if done and not moving and cost > 0.0:
             moving = True  # phase 1 stalled: go on with the basis at the iterate
             continue

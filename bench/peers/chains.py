@@ -13,10 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import NDArray
 
 from kinematics import se3
 from kinematics.robot import Robot, with_T0
 from kinematics.se3 import Array
+
+Index = NDArray[np.intp]
 
 
 @dataclass
@@ -165,7 +168,7 @@ def leg_ends(
 
 
 def pair_rows(
-    geom: Geometry, p: Array, Jx: list[Array], ii: Array, jj: Array, n_params: int
+    geom: Geometry, p: Array, Jx: list[Array], ii: Index, jj: Index, n_params: int
 ) -> tuple[Array, Array]:
     """Distances ``|p_j - p_i|`` of the leg pairs and their rows in the leg parameters.
 
@@ -196,3 +199,15 @@ def metric(geom: Geometry, n_params: int) -> Array:
         for j in range(geom.sizes[i]):
             scale[cols.start + 6 * j + 3 : cols.start + 6 * j + 6] = L
     return scale
+
+
+def left_jacobian(xi: Array, terms: int = 20) -> Array:
+    """Left Jacobian of SE(3), ``exp(hat(xi + d)) ~ exp(hat(J d)) exp(hat(xi))``:
+    (..., 6) -> (..., 6, 6), the series ``sum_k ad(xi)^k / (k + 1)!`` (Horner)."""
+    A = np.zeros((*xi.shape[:-1], 6, 6))
+    A[..., :3, :3] = A[..., 3:, 3:] = se3.hat3(xi[..., 3:])
+    A[..., :3, 3:] = se3.hat3(xi[..., :3])
+    M = np.broadcast_to(np.eye(6), A.shape).copy()
+    for k in range(terms, 0, -1):
+        M = np.eye(6) + (A @ M) / (k + 1)
+    return M

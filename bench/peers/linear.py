@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from bench.peers.chains import Geometry, leg_ends, metric, pair_rows
+from bench.peers.chains import Geometry, Index, leg_ends, metric, pair_rows
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
@@ -41,7 +41,8 @@ class _Ring:
         self.geom = Geometry.of(robot)
         self.a = np.array(robot.distances, dtype=float)
         N = robot.n_legs
-        self.ii, self.jj = np.arange(N), (np.arange(N) + 1) % N
+        self.ii: Index = np.arange(N, dtype=np.intp)
+        self.jj: Index = (self.ii + 1) % N
         self.nl = self.geom.n_leg_params
         self.n = self.nl + N
         self.scale = metric(self.geom, self.n)
@@ -107,7 +108,7 @@ def linear_distance(robot: Robot, q: Array, **options: float) -> LinearResult:
 
 
 def predict_passive(
-    ring: _Ring, q: Array, passive: Array, tol: float = 1e-11, max_iter: int = 15
+    ring: _Ring, q: Array, passive: Index, tol: float = 1e-11, max_iter: int = 15
 ) -> tuple[Array, Array, Array]:
     """Passive joints closing the ring at the actuated values of ``q`` (batched Newton).
 
@@ -163,7 +164,7 @@ def linear_residue(robot: Robot, q: Array, **options: float) -> LinearResult:
         value = float(np.sqrt(np.mean(r**2)))  # eq. 5.49
         if _stop(value, prev, dx, ring.scale, o) or it >= o["max_iterations"]:
             break
-        K = -np.linalg.solve(Gq, Gx)  # d q_pred / dx, (P, n_passive, n)
+        K = np.asarray(-np.linalg.solve(Gq, Gx), dtype=float)  # d q_pred / dx, (P, n_p, n)
         dx = ring.step(K, r, o["rcond"])
         ring.take(dx)
         prev, it = value, it + 1
