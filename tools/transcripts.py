@@ -261,14 +261,19 @@ _NORMAL = (
     (r"127\.0\.0\.1:\d+", "127.0.0.1:<port>"),
     (r"\d{4}-\d\d-\d\dT[\d:.]+(Z|[+-]\d\d:\d\d)?", "<time>"),
     (r"\b\d+:\d\d:\d\d\b", "<elapsed>"),
-    (r"-?\d+(\.\d+)?e-(0[7-9]|[1-9]\d)\b", "<round-off>"),
+    # round-off: its digits differ from run to run, and so does the padding of a
+    # right-aligned table cell holding it
+    (r" *-?\d+(\.\d+)?e-(0[7-9]|[1-9]\d)\b", " <round-off>"),
+    # a full bar: how many iterations a noise-free calibration takes to reach round-off
+    (r"\b(\d+)/\1\b", "<n>/<n>"),
     (r"\b\d+(\.\d+)?(e[-+]?\d+)? (s|ms)\b", r"<t> \3"),
 )
 
 
 def normalise(text: str) -> str:
     """``text`` without what changes from run to run: tokens, hashes, temporary paths,
-    ports, clock times, elapsed and measured times, numbers at round-off level."""
+    ports, clock times, elapsed and measured times, numbers at round-off level (and how
+    many iterations it took to reach it)."""
     for pattern, repl in _NORMAL:
         text = re.sub(pattern, repl, text)
     return text

@@ -32,7 +32,7 @@ def test_every_transcript_has_its_block_in_the_docs() -> None:
 
 def test_normalise_keeps_what_a_run_decides() -> None:
     a = "deployment 1: v2 deployed; active model 1740f5ea3862 (55 poses, 71.7 s) 0:00:04 1.7e-11"
-    b = "deployment 1: v2 deployed; active model 0123456789ab (55 poses, 8.2 s) 0:01:00 3e-12"
+    b = "deployment 1: v2 deployed; active model 0123456789ab (55 poses, 8.2 s) 0:01:00  3e-12"
     assert transcripts.normalise(a) == transcripts.normalise(b)
     for other in (
         a.replace("v2", "v3"),
@@ -41,6 +41,10 @@ def test_normalise_keeps_what_a_run_decides() -> None:
         a.replace("1.7e-11", "1.7e-3"),  # a real error, not round-off
     ):
         assert transcripts.normalise(other) != transcripts.normalise(a), other
+    # a full bar's count is how many iterations reached round-off; a partial one is kept
+    full, part = "job 1 succeeded ━━━ 7/7", "job 1 failed ━━ 3/7"
+    assert transcripts.normalise(full) == transcripts.normalise("job 1 succeeded ━━━ 5/5")
+    assert transcripts.normalise(part) != transcripts.normalise("job 1 failed ━━ 3/5")
 
 
 def test_check_reports_a_stale_transcript(monkeypatch: pytest.MonkeyPatch) -> None:
