@@ -106,12 +106,32 @@ PlanProgress = Callable[[str, int, int], None]
 #: Candidate box around home: twice the scenario box (position mm, rotation vector rad).
 WIDE_RANGES = PoseRanges(position=(160.0, 160.0, 120.0), rotation=(0.5, 0.5, 0.8))
 
-#: Poses drawn per batch of :func:`candidates` (large batches: numpy's per-call cost is paid once).
+#: Poses drawn in the first batch of :func:`candidates` (large batches: numpy's per-call cost
+#: is paid once; the later batches are sized by the acceptance of the first).
 BATCH = 1024
 #: Newton steps of a margin robot's closure check (a pose it does not close in as many is dropped).
 MARGIN_ITERATIONS = 16
+#: Equivalence-theorem gap at which :func:`plan` stops the relaxation: the bound is then
+#: within about this fraction of the continuous optimum (half of it in RMS).
+RELAXATION_TOL = 5e-3
+#: Poses :func:`plan` draws around each chosen one to refine the choice.
+REFINE_PROPOSALS = 12
+#: Standard deviation of those draws, in box half-widths.
+REFINE_STEP = 0.08
 #: Newton steps of the leg solve of a proposal.
 LEG_ITERATIONS = 20
+
+
+@dataclass(eq=False)
+class _Search:
+    """How :func:`candidates` found its poses, for :func:`plan`'s refinement."""
+
+    seed: int
+    home: tuple[Array, Array]
+    ranges: PoseRanges
+    max_condition: float
+    others: list[Robot]
+    u: Array  # (M, 6) normalised box coordinates of the candidates
 
 
 @dataclass(eq=False)
@@ -133,8 +153,9 @@ class Candidates:
         predicted tool-position variance over them); ``None``: the candidates.
     work : dict
         Work spent finding them: ``rounds``, ``leg_solves`` (poses proposed and
-        solved on the nominal robot), ``closure_checks`` (pose x margin-robot
-        closures).
+        solved on the nominal robot), ``margin_tested`` (poses that reached the
+        margin robots), ``closure_checks`` (pose x margin-robot closures; a pose
+        leaves at its first failure).
     """
 
     T_base_platform: Array
@@ -143,6 +164,7 @@ class Candidates:
     dropped: int
     reference_q: Array | None = None
     work: dict[str, int] = field(default_factory=dict)
+    search: _Search | None = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -186,6 +208,7 @@ def _margin_ok(
     (pose x robot closure solves) are updated in place.
     """
     ok = np.ones(q.shape[0], dtype=bool)
+    work["margin_tested"] += int(q.shape[0])
     for m in np.argsort(-rejected, kind="stable"):
         idx = np.flatnonzero(ok)
         if idx.size == 0:
@@ -204,13 +227,20 @@ def _round(
     ctx: tuple[tuple[Array, Array], PoseRanges, float, list[Robot]],
     rejected: NDArray[np.intp],
     work: dict[str, int],
+    m: int,
+    near: tuple[Array, Array] | None = None,
 ) -> None:
-    """One batch of :data:`BATCH` proposals; the valid ones are appended to ``pool``."""
+    """One batch of ``m`` proposals; the valid ones are appended to ``pool``.
+
+    Uniform in the box, or with ``near = (u (m, 6), q0 (m, n_joints))`` at the
+    given box coordinates, the legs solved from ``q0``.
+    """
     home, ranges, max_condition, others = ctx
-    u = rng.uniform(-1.0, 1.0, (BATCH, 6))
+    u = rng.uniform(-1.0, 1.0, (m, 6)) if near is None else near[0]
     T = _poses_at(u, home, ranges)
-    work["leg_solves"] += BATCH
-    q, ok = solve_legs(robot, T, home[1], max_iter=LEG_ITERATIONS)
+    work["leg_solves"] += m
+    q0 = home[1] if near is None else near[1]
+    q, ok = solve_legs(robot, T, q0, max_iter=LEG_ITERATIONS)
     lo, hi = robot.limits[:, 0], robot.limits[:, 1]
     ok &= np.all((q >= lo) & (q <= hi), axis=1, where=np.isfinite(q))
     idx = np.flatnonzero(ok)
@@ -244,7 +274,8 @@ def candidates(
 
     Poses are drawn uniformly in the box ``ranges`` (default :data:`WIDE_RANGES`)
     around ``home`` (default :func:`calibration.simulation.default_home`), in
-    batches of :data:`BATCH`. A pose is kept if the legs reach it
+    batches (:data:`BATCH`, then sized by the acceptance so far).
+    A pose is kept if the legs reach it
     (:func:`calibration.simulation.solve_legs`) within the joint limits, away
     from singularities (:func:`kinematics.singularity.flag_poses`), and if
     ``margin_models`` robots with random errors of ``margin_scale`` times
@@ -277,13 +308,17 @@ def candidates(
     home = default_home(robot) if home is None else home
     rng = np.random.default_rng([seed, 7919])
     pool = _Pool([], [], [], [])
-    work = {"rounds": 0, "leg_solves": 0, "closure_checks": 0}
+    work = {"rounds": 0, "leg_solves": 0, "margin_tested": 0, "closure_checks": 0}
     rejected = np.zeros(len(others), dtype=np.intp)
     ctx = (home, ranges, float(max_condition), others)
     with single_threaded_blas():  # small matrices: threads only contend
         for _ in range(int(max_rounds)):
             work["rounds"] += 1
-            _round(robot, pool, rng, ctx, rejected, work)
+            # first batch BATCH; then what the acceptance so far says is missing, + 20 %
+            have, tried = pool.n(), work["leg_solves"]
+            rate = max(have / tried, 1.0 / 64.0) if tried else 0.0
+            m = BATCH if not tried else int(np.clip(1.2 * (n - have) / rate, 64, 4 * BATCH))
+            _round(robot, pool, rng, ctx, rejected, work, m)
             if progress is not None:
                 progress("candidates", min(pool.n(), int(n)), int(n))
             if pool.n() >= n:
@@ -300,7 +335,10 @@ def candidates(
     )
     k = int(n)
     dropped = work["leg_solves"] - found
-    return Candidates(T[:k], q[:k], cond[:k], dropped, q_ref, work)
+    search = _Search(
+        int(seed), home, ranges, float(max_condition), others, np.concatenate(pool.u)[:k]
+    )
+    return Candidates(T[:k], q[:k], cond[:k], dropped, q_ref, work, search)
 
 
 def _prior_information(
@@ -518,6 +556,9 @@ class Plan:
         can reach (``sqrt(-bound)`` of the I relaxation, whatever the criterion):
         printed beside ``predicted_rms_mm``, it says how close the plan is to
         the best possible.
+    candidates : Candidates, optional
+        The candidates ``indices`` refer to (with :func:`plan`'s refinement, more
+        than it was given).
     """
 
     indices: NDArray[np.intp]
@@ -530,6 +571,7 @@ class Plan:
     bound: float = float("nan")
     predicted_rms_mm: float = float("nan")
     bound_rms_mm: float = float("nan")
+    candidates: Candidates | None = field(default=None, repr=False)
 
     @property
     def efficiency(self) -> float:
@@ -553,6 +595,7 @@ class Plan:
                 "efficiency": self.efficiency,
                 "indices": self.indices_observability,
                 "candidate_indices": [int(i) for i in self.indices],
+                "refined_candidates": None if self.candidates is None else self.candidates.n,
             },
         }
 
@@ -628,6 +671,39 @@ def _greedy(
     return chosen
 
 
+def _refine(robot: Robot, cands: Candidates, chosen: NDArray[np.intp]) -> Candidates:
+    """``cands`` plus valid poses drawn around the ``chosen`` ones (see :func:`plan`)."""
+    sr = cands.search
+    assert sr is not None
+    rng = np.random.default_rng([sr.seed, 7927])
+    parent = np.repeat(np.asarray(chosen, dtype=np.intp), REFINE_PROPOSALS)
+    u = sr.u[parent] + REFINE_STEP * rng.standard_normal((parent.size, 6))
+    u = np.clip(np.where(u > 1.0, 2.0 - u, np.where(u < -1.0, -2.0 - u, u)), -1.0, 1.0)
+    pool = _Pool([], [], [], [])
+    work = dict.fromkeys(("rounds", "leg_solves", "margin_tested", "closure_checks"), 0)
+    ctx = (sr.home, sr.ranges, sr.max_condition, sr.others)
+    rejected = np.zeros(len(sr.others), dtype=np.intp)
+    with single_threaded_blas():
+        _round(robot, pool, rng, ctx, rejected, work, parent.size, (u, cands.q[parent]))
+    work = {key: cands.work.get(key, 0) + v for key, v in work.items()}
+    return Candidates(
+        np.concatenate([cands.T_base_platform, *pool.T]),
+        np.concatenate([cands.q, *pool.q]),
+        np.concatenate([cands.condition, *pool.cond]),
+        cands.dropped + parent.size - pool.n(),
+        cands.reference_q,
+        work,
+        _Search(
+            sr.seed,
+            sr.home,
+            sr.ranges,
+            sr.max_condition,
+            sr.others,
+            np.concatenate([sr.u, *pool.u]),
+        ),
+    )
+
+
 def plan(
     robot: Robot,
     cands: Candidates,
@@ -637,6 +713,7 @@ def plan(
     options: dict[str, Any] | None = None,
     max_passes: int = 10,
     prior_q: Array | None = None,
+    refine: bool = False,
     progress: PlanProgress | None = None,
 ) -> Plan:
     """Choose ``k`` of the candidates optimising the criterion (relaxation + greedy + exchange).
@@ -644,8 +721,17 @@ def plan(
     ``prior_q`` (P0, n_joints): closed configurations of self-calibration poses
     taken in any case (encoder readings only, no CMM); their information is
     added before the choice, so the CMM poses go where the encoders see least.
+    ``refine`` (candidates of :func:`candidates` only): then
+    :data:`REFINE_PROPOSALS` poses are drawn around each chosen one (Gaussian
+    steps of :data:`REFINE_STEP` box half-widths, the same checks as the
+    candidates) and the choice is made again among all: the optimum lies on the
+    edge of the valid region, which uniform draws reach only sparsely. The plan's
+    ``candidates`` are then the enlarged set, and its bound is theirs. Off by
+    default: on the section 6.1 robot it lowers the predicted RMS by 1-1.6 % for
+    about three times the planning time (bench/planning.py).
     ``progress`` is called with ``(stage, done, total)``: ``("information", 0, 1)``,
-    ``("greedy", i, k)`` per pick, ``("relaxation", 1, 1)``, ``("exchange", s, 2)`` per start.
+    ``("greedy", i, k)`` per pick, ``("relaxation", 1, 1)``, ``("exchange", s, 2)`` per start,
+    ``("refine", 0 or 1, 1)``.
 
     Raises
     ------
@@ -661,6 +747,28 @@ def plan(
         raise ValueError(f"poses: {k!r} must be an integer in [1, {M}] (the candidates)")
     k = int(k)
     tell: PlanProgress = progress or (lambda stage, done, total: None)
+    args = (criterion, options, max_passes, prior_q)
+    p = _choose(robot, cands, k, args, tell, [])
+    if not refine or cands.search is None:
+        return p
+    tell("refine", 0, 1)
+    more = _refine(robot, cands, p.indices)
+    p = _choose(robot, more, k, args, lambda stage, done, total: None, [list(p.indices)])
+    tell("refine", 1, 1)
+    return p
+
+
+def _choose(
+    robot: Robot,
+    cands: Candidates,
+    k: int,
+    args: tuple[Criterion, dict[str, Any] | None, int, Array | None],
+    tell: PlanProgress,
+    extra: list[list[int]],
+) -> Plan:
+    """The choice of :func:`plan` among ``cands``: greedy, relaxation and ``extra`` starts,
+    each improved by exchange; the best, with the bounds."""
+    criterion, options, max_passes, prior_q = args
     with single_threaded_blas():
         tell("information", 0, 1)
         Jr, info, Wref, prior, _ = design_matrices(robot, cands, options, prior_q)
@@ -671,9 +779,10 @@ def plan(
         M0 = eps * np.eye(r) + prior
         starts = [_greedy(M0, info, Jr, k, criterion, W, tell)]  # start 1
         # start 2: the k largest weights of the continuous optimum
-        w, bound, _ = relaxation(info, k, criterion, W, prior)
+        w, bound, _ = relaxation(info, k, criterion, W, prior, tol=RELAXATION_TOL)
         tell("relaxation", 1, 1)
         starts.append([int(i) for i in np.argsort(-w, kind="stable")[:k]])
+        starts += [[int(i) for i in st] for st in extra]
         # exchange on the unregularised information once a design minus one pose has
         # full rank: eps can dominate the weakest direction of k poses and mislead D
         M1 = prior if (k - 1) * Jr.shape[1] >= r else M0
@@ -681,7 +790,7 @@ def plan(
         for n_start, st in enumerate(starts, 1):
             Ms = M1 + info[st].sum(axis=0)
             ch, Ms, sw = _exchange(st, Ms, info, Jr, criterion, W, max_passes)
-            tell("exchange", n_start, len(starts))
+            tell("exchange", min(n_start, 2), 2)
             sc = _score(Ms, criterion, W)
             if best is None or sc > best[0]:
                 best = (sc, ch, Ms, sw)
@@ -691,7 +800,11 @@ def plan(
         spec = _spectrum(Jr, idx)
         rms = predicted_rms(info, Wref, idx, prior)
         # the same certificate in mm: the I relaxation bounds the predicted RMS of every design
-        bound_i = bound if criterion == "I" else relaxation(info, k, "I", Wref, prior)[1]
+        bound_i = (
+            bound
+            if criterion == "I"
+            else relaxation(info, k, "I", Wref, prior, tol=RELAXATION_TOL)[1]
+        )
         rms_bound = float(np.sqrt(max(-bound_i, 0.0)))
     return Plan(
         indices=idx,
@@ -704,6 +817,7 @@ def plan(
         bound=bound,
         predicted_rms_mm=rms,
         bound_rms_mm=rms_bound,
+        candidates=cands,
     )
 
 
