@@ -17,11 +17,11 @@ import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from sqlalchemy import DateTime, Engine, create_engine, event, text
+from sqlalchemy import DateTime, Engine, ForeignKey, Integer, create_engine, event, text
 from sqlalchemy.engine import ExceptionContext
-from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.orm import DeclarativeBase, Session, mapped_column, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
 from service.settings import Settings
@@ -56,6 +56,17 @@ class Base(DeclarativeBase):
 
 def utcnow() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
+
+
+# Column declarations that most tables share (SQLAlchemy 2's Annotated type map):
+# ``id: Mapped[IntPk]`` is ``id: Mapped[int] = mapped_column(Integer, primary_key=True)``.
+IntPk = Annotated[int, mapped_column(Integer, primary_key=True)]
+#: when the row was created (UTC)
+Created = Annotated[dt.datetime, mapped_column(UTCDateTime, default=utcnow)]
+#: the API token that created the row, if any
+CreatedBy = Annotated[int | None, mapped_column(ForeignKey("api_tokens.id"), nullable=True)]
+#: a moment that may not have happened yet (started_at, finished_at, revoked_at, ...)
+MaybeTime = Annotated[dt.datetime | None, mapped_column(UTCDateTime, nullable=True)]
 
 
 def dumps(doc: Any) -> str:

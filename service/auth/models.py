@@ -22,13 +22,12 @@ Columns (migration 0006_token_hashing):
 
 from __future__ import annotations
 
-import datetime as dt
 import enum
 
-from sqlalchemy import ForeignKey, Integer, String, UniqueConstraint
+from sqlalchemy import String, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, UTCDateTime, utcnow
+from service.db import Base, Created, CreatedBy, IntPk, MaybeTime
 
 
 class Role(enum.IntEnum):
@@ -44,7 +43,7 @@ class ApiToken(Base):
     __tablename__ = "api_tokens"
     __table_args__ = (UniqueConstraint("lookup_key", name="uq_api_tokens_lookup_key"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     name: Mapped[str] = mapped_column(String(200))
     role: Mapped[str] = mapped_column(String(20))
     kind: Mapped[str] = mapped_column(String(20), default="generated")
@@ -53,6 +52,6 @@ class ApiToken(Base):
     salt: Mapped[str | None] = mapped_column(String(64), nullable=True)
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     prefix: Mapped[str | None] = mapped_column(String(32), nullable=True)
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
-    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
-    revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    created_at: Mapped[Created]
+    created_by_id: Mapped[CreatedBy]
+    revoked_at: Mapped[MaybeTime]

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import ForeignKey, Integer, String, UniqueConstraint
+from sqlalchemy import ForeignKey, String, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, UTCDateTime, utcnow
+from service.db import Base, Created, IntPk, UTCDateTime
 
 
 class ConsoleSession(Base):
@@ -22,11 +22,11 @@ class ConsoleSession(Base):
     __tablename__ = "console_sessions"
     __table_args__ = (UniqueConstraint("session_hash", name="uq_console_sessions_session_hash"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     session_hash: Mapped[str] = mapped_column(String(64))
     token_id: Mapped[int] = mapped_column(
         ForeignKey("api_tokens.id", ondelete="CASCADE"), index=True
     )
     csrf_token: Mapped[str] = mapped_column(String(64))
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[Created]
     expires_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, index=True)

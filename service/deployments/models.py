@@ -12,7 +12,7 @@ import datetime as dt
 from sqlalchemy import BigInteger, Boolean, ForeignKey, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, UTCDateTime, utcnow
+from service.db import Base, Created, CreatedBy, IntPk, MaybeTime, UTCDateTime
 
 __all__ = ["COLLECTION_STATES", "DEPLOYMENT_STATES", "Collection", "Deployment"]
 
@@ -27,7 +27,7 @@ class Collection(Base):
 
     __tablename__ = "collections"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), index=True)
     controller: Mapped[str] = mapped_column(String(200))
     status: Mapped[str] = mapped_column(String(20), default="pending", index=True)
@@ -41,10 +41,10 @@ class Collection(Base):
     detail: Mapped[str] = mapped_column(Text, default="")
     tries: Mapped[int] = mapped_column(Integer, default=0)
     lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
-    lease_expires_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
-    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
-    started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    lease_expires_at: Mapped[MaybeTime]
+    created_at: Mapped[Created]
+    created_by_id: Mapped[CreatedBy]
+    started_at: Mapped[MaybeTime]
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
 
@@ -53,13 +53,13 @@ class Deployment(Base):
 
     __tablename__ = "deployments"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     version_id: Mapped[int] = mapped_column(ForeignKey("model_versions.id"), index=True)
     controller: Mapped[str] = mapped_column(String(200))
     status: Mapped[str] = mapped_column(String(20), default="pending")
     detail: Mapped[str] = mapped_column(Text, default="")
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
-    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
+    created_at: Mapped[Created]
+    created_by_id: Mapped[CreatedBy]
     # The gateway's outcome (migration 0003_deployments; written by service.py here).
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     tries: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
@@ -71,7 +71,7 @@ class Deployment(Base):
     version_label: Mapped[str | None] = mapped_column(String(100), nullable=True)
     move_alias: Mapped[bool] = mapped_column(Boolean, default=True, server_default="1")
     lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
-    lease_expires_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    lease_expires_at: Mapped[MaybeTime]
     started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    finished_at: Mapped[MaybeTime]
     outcome_json: Mapped[str] = mapped_column(Text, default="{}", server_default="{}")

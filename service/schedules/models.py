@@ -18,7 +18,7 @@ import datetime as dt
 from sqlalchemy import Boolean, Float, ForeignKey, Integer, String, Text, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, UTCDateTime, utcnow
+from service.db import Base, Created, CreatedBy, IntPk, MaybeTime, UTCDateTime
 
 SOURCES = ("latest-session", "gateway")
 POLICIES = ("propose", "auto-approve", "auto-deploy")
@@ -27,7 +27,7 @@ POLICIES = ("propose", "auto-approve", "auto-deploy")
 class Schedule(Base):
     __tablename__ = "schedules"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), index=True)
     name: Mapped[str] = mapped_column(String(200), default="")
     interval_seconds: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -38,18 +38,18 @@ class Schedule(Base):
     policy: Mapped[str] = mapped_column(String(20), default="propose")
     enabled: Mapped[bool] = mapped_column(Boolean, default=True)
     next_run_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, index=True)
-    last_run_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    last_run_at: Mapped[MaybeTime]
     last_job_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     last_error: Mapped[str | None] = mapped_column(Text, nullable=True)
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
-    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
+    created_at: Mapped[Created]
+    created_by_id: Mapped[CreatedBy]
 
 
 class ScheduleRun(Base):
     __tablename__ = "schedule_runs"
     __table_args__ = (UniqueConstraint("schedule_id", "due_at", name="uq_schedule_run_due"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     schedule_id: Mapped[int] = mapped_column(ForeignKey("schedules.id", ondelete="CASCADE"))
     due_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
     job_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
@@ -57,7 +57,7 @@ class ScheduleRun(Base):
     collection_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     policy: Mapped[str] = mapped_column(String(20))
     detail: Mapped[str] = mapped_column(Text, default="")
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[Created]
 
 
 class AcceptanceRule(Base):
@@ -82,13 +82,13 @@ class AcceptanceRule(Base):
     drift_threshold_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
     drift_threshold_rad: Mapped[float | None] = mapped_column(Float, nullable=True)
     working_poses_json: Mapped[str | None] = mapped_column(Text, nullable=True)
-    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    updated_at: Mapped[Created]
 
 
 class DriftFlag(Base):
     __tablename__ = "drift_flags"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), index=True)
     version_id: Mapped[int] = mapped_column(ForeignKey("model_versions.id"))
     deployed_version_id: Mapped[int] = mapped_column(ForeignKey("model_versions.id"))
@@ -97,4 +97,4 @@ class DriftFlag(Base):
     n_poses: Mapped[int] = mapped_column(Integer)
     detail: Mapped[str] = mapped_column(Text, default="")
     acknowledged: Mapped[bool] = mapped_column(Boolean, default=False)
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[Created]

@@ -5,12 +5,10 @@ A deployment of a version is :class:`service.deployments.models.Deployment`.
 
 from __future__ import annotations
 
-import datetime as dt
-
 from sqlalchemy import ForeignKey, Integer, String, Text, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, UTCDateTime, utcnow
+from service.db import Base, Created, CreatedBy, IntPk
 
 ALIASES = ("candidate", "approved", "deployed")
 
@@ -19,7 +17,7 @@ class ModelVersion(Base):
     __tablename__ = "model_versions"
     __table_args__ = (UniqueConstraint("configuration_id", "number", name="uq_version_number"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), index=True)
     number: Mapped[int] = mapped_column(Integer)
     robot_json: Mapped[str] = mapped_column(Text)
@@ -39,21 +37,21 @@ class ModelVersion(Base):
     diagnostics_json: Mapped[str] = mapped_column(Text, default="{}")
     identified_json: Mapped[str] = mapped_column(Text, default="{}")
     note: Mapped[str] = mapped_column(Text, default="")
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
-    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
+    created_at: Mapped[Created]
+    created_by_id: Mapped[CreatedBy]
 
 
 class Alias(Base):
     __tablename__ = "aliases"
     __table_args__ = (UniqueConstraint("configuration_id", "name", name="uq_alias_name"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     configuration_id: Mapped[int] = mapped_column(ForeignKey("configurations.id"), index=True)
     name: Mapped[str] = mapped_column(String(32))
     version_id: Mapped[int] = mapped_column(ForeignKey("model_versions.id"))
     revision: Mapped[int] = mapped_column(Integer, default=1)
-    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
-    updated_by_id: Mapped[int | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
+    updated_at: Mapped[Created]
+    updated_by_id: Mapped[CreatedBy]
 
 
 class VersionTag(Base):
@@ -63,4 +61,4 @@ class VersionTag(Base):
         ForeignKey("model_versions.id", ondelete="CASCADE"), primary_key=True
     )
     name: Mapped[str] = mapped_column(String(100), primary_key=True)
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[Created]
