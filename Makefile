@@ -72,3 +72,8 @@ chaos: $(VENV)/.dev
 
 bench: $(VENV)/.dev
 	$(BIN)/python -m bench.run_all
+
+# The console's screenshots in docs/img/console/, taken by its browser tests.
+.PHONY: screenshots
+screenshots: $(VENV)/.dev
+	$(BIN)/python tools/console_screenshots.py

@@ -22,7 +22,6 @@ URLs (permanent; see docs/console-operations.md):
 
 from __future__ import annotations
 
-import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Form, Header, Path, Query, Request
@@ -31,6 +30,7 @@ from starlette.responses import RedirectResponse, Response
 from service.auth.models import Role
 from service.common.jsonutil import RawJSON, json_response
 from service.common.types import MAX_ID, PathId
+from service.console import actions
 from service.console import ops_service as ops
 from service.console import service as svc
 from service.console.views import (
@@ -52,7 +52,6 @@ from service.versions import service as versions
 from service.workflows import engine as workflows
 
 router = APIRouter(include_in_schema=False)
-log = logging.getLogger("parcal.console")
 
 Cursor = Annotated[int | None, Query(ge=1, le=MAX_ID)]
 After = Annotated[int, Query(ge=0, le=MAX_ID)]
@@ -68,16 +67,20 @@ def _json_signed_in(request: Request, db: Any) -> None:
 # ---------------------------------------------------------------- model version
 
 
-def _version_ctx(db: Any, version_id: int) -> dict[str, Any]:
+def _version_ctx(request: Request, db: Any, version_id: int, **extra: Any) -> dict[str, Any]:
     summary = svc.version_page(db, version_id)
-    return {"v": summary, **ops.version_context(db, summary)}
+    controllers = actions.controller_choices(request.app.state.settings)
+    base = {"v": summary, "controllers": controllers, "deploy": {}, "deploy_errors": []}
+    return {**base, **ops.version_context(db, summary), **extra}
 
 
 @router.get("/console/versions/{version_id}")
 def version_page(request: Request, db: DbSession, version_id: PathId) -> Response:
     """A model version: accuracy, residual plots, identified parameters, diff against the
     parent, lineage, alias moves and export."""
-    return _record_page(request, db, "version_page.html", lambda: _version_ctx(db, version_id))
+    return _record_page(
+        request, db, "version_page.html", lambda: _version_ctx(request, db, version_id)
+    )
 
 
 @router.get("/console/versions/{version_id}/residuals.json")
@@ -137,13 +140,49 @@ def version_move_alias(
         if p.status not in (409, 412):
             return _error(request, me, p.status, p.detail)
         try:
-            ctx = _version_ctx(db, version_id)
+            ctx = _version_ctx(request, db, version_id)
         except Problem as again:
             return _error(request, me, again.status, again.detail)
         ctx["conflict"] = {"alias": name, "status": p.status, "detail": p.detail}
         return _page(request, "version_page.html", me, ctx, p.status)
     request.app.state.version_cache.invalidate_labels()
     return RedirectResponse(f"/console/versions/{version_id}?moved={name}", status_code=303)
+
+
+@router.post("/console/versions/{version_id}/deployments")
+def version_deploy(
+    request: Request,
+    db: DbSession,
+    version_id: PathId,
+    controller: Annotated[str, Form(max_length=500)] = "",
+    csrf_token: CsrfField = None,
+    x_csrf: CsrfHeader = None,
+) -> Response:
+    """Deploy this version to a controller (deployer, as ``POST /versions/{id}/deployments``):
+    recorded here, pushed and verified by a worker after the commit; 303 to the
+    controller's timeline, or the version page with the refusal."""
+    me, refused = _authorize(request, db, Role.deployer, csrf_token or x_csrf)
+    if refused is not None:
+        return refused
+    assert me is not None
+    settings = request.app.state.settings
+    try:
+        d = actions.deploy(db, version_id, controller, me.principal, _rid(request), settings)
+    except Problem as p:
+        return _error(request, me, p.status, p.detail)
+    except actions.FormRefused as r:
+        db.rollback()
+        extra = {"deploy": {"controller": controller}, "deploy_errors": r.errors}
+        ctx = _version_ctx(request, db, version_id, **extra)
+        return _page(request, "version_page.html", me, ctx, r.status)
+    db.commit()
+    dispatch(request, "dispatch_deployment", d.id)
+    return RedirectResponse(_timeline_url(d), status_code=303)
+
+
+def _timeline_url(d: Any) -> str:
+    """The deployments page of ``d``'s controller, at ``d``."""
+    return f"/console/deployments?controller={_q(d.controller)}#deployment-{d.id}"
 
 
 # ---------------------------------------------------------------- deployments
@@ -173,6 +212,7 @@ def deployments_page(
         "older": older,
         "per_controller": ops.DEPLOYMENTS_PER_CONTROLLER,
         "controllers_shown": ops.CONTROLLERS_SHOWN,
+        "in_flight": any(r.status in ("pending", "pushing") for t in timelines for r in t.rows),
     }
     return _page(request, "deployments.html", me, ctx)
 
@@ -198,8 +238,7 @@ def deployments_rollback(
         return _error(request, me, p.status, p.detail)
     db.commit()
     dispatch(request, "dispatch_deployment", d.id)
-    target = f"/console/deployments?controller={_q(d.controller)}#deployment-{d.id}"
-    return RedirectResponse(target, status_code=303)
+    return RedirectResponse(_timeline_url(d), status_code=303)
 
 
 def _q(text: str) -> str:
@@ -259,22 +298,8 @@ def _workflow_action(
         return _error(request, me, p.status, p.detail)
     db.commit()
     request.app.state.version_cache.invalidate_labels()  # approve moves 'approved'
-    _dispatch_workflow(request, wf.id)
+    dispatch(request, "dispatch_workflow", wf.id)  # the row is the queue: a failed send waits
     return RedirectResponse(f"/console/workflows/{workflow_id}", status_code=303)
-
-
-def _dispatch_workflow(request: Request, workflow_id: int) -> None:
-    """``app.state.dispatch_workflow`` as the API's routes call it (the row is the queue:
-    a failed send is logged, a worker's poll or reconciler runs it later)."""
-    hook = getattr(request.app.state, "dispatch_workflow", None)
-    if hook is None:
-        return
-    try:
-        hook(workflow_id)
-    except Exception:
-        log.exception(
-            "workflow %s: sending to the workers failed; left to the reconciler", workflow_id
-        )
 
 
 @router.post("/console/workflows/{workflow_id}/resume")

@@ -69,7 +69,8 @@ OUTLIER_FLOOR_MM = 1e-6
 OUTLIER_FLOOR_RAD = 1e-9
 
 
-def _like(search: str) -> str:
+def like_pattern(search: str) -> str:
+    """A LIKE pattern matching names that contain ``search`` literally (escape ``\\``)."""
     return "%" + search.replace("\\", "\\\\").replace("%", r"\%").replace("_", r"\_") + "%"
 
 
@@ -88,7 +89,7 @@ class RobotRow:
     current: Row[Any] | None  # id, label, n_legs, n_joints, valid_from
 
 
-def _current_config_subquery() -> Any:
+def current_config_subquery() -> Any:
     """The robots service's rule for the current configuration (newest valid_from, then
     id: :func:`service.robots.service.current_configuration_id`) as a correlated subquery."""
     return (
@@ -120,16 +121,16 @@ def robots_page(db: Session, after: int, search: str) -> tuple[list[RobotRow], i
         RobotRecord.name,
         RobotRecord.description,
         RobotRecord.created_at,
-        _current_config_subquery().label("cid"),
+        current_config_subquery().label("cid"),
         count.label("n"),
     ).where(RobotRecord.id > after)
     if search:
-        q = q.where(RobotRecord.name.ilike(_like(search), escape="\\"))
+        q = q.where(RobotRecord.name.ilike(like_pattern(search), escape="\\"))
     rows = list(db.execute(q.order_by(RobotRecord.id).limit(ROBOTS_PAGE + 1)))
     more = len(rows) > ROBOTS_PAGE
     rows = rows[:ROBOTS_PAGE]
     cids = [r.cid for r in rows if r.cid is not None]
-    configs = {c.id: c for c in _config_summaries(db, Configuration.id.in_(cids))} if cids else {}
+    configs = {c.id: c for c in config_summaries(db, Configuration.id.in_(cids))} if cids else {}
     out = [
         RobotRow(r.id, r.name, r.description, r.created_at, int(r.n or 0), configs.get(r.cid))
         for r in rows
@@ -137,7 +138,7 @@ def robots_page(db: Session, after: int, search: str) -> tuple[list[RobotRow], i
     return out, (rows[-1].id if more else None)
 
 
-def _config_summaries(db: Session, *where: Any, limit: int | None = None) -> list[Row[Any]]:
+def config_summaries(db: Session, *where: Any, limit: int | None = None) -> list[Row[Any]]:
     q = select(
         Configuration.id,
         Configuration.robot_id,
@@ -166,7 +167,7 @@ def robot_page(db: Session, robot_id: int, before: int) -> dict[str, Any]:
             RobotRecord.description,
             RobotRecord.created_at,
             RobotRecord.updated_at,
-            _current_config_subquery().label("cid"),
+            current_config_subquery().label("cid"),
         ).where(RobotRecord.id == robot_id)
     ).first()
     if r is None:
@@ -174,7 +175,7 @@ def robot_page(db: Session, robot_id: int, before: int) -> dict[str, Any]:
     where = [Configuration.robot_id == robot_id]
     if before:
         where.append(Configuration.id < before)
-    history = _config_summaries(db, *where, limit=HISTORY_PAGE + 1)
+    history = config_summaries(db, *where, limit=HISTORY_PAGE + 1)
     more = len(history) > HISTORY_PAGE
     history = history[:HISTORY_PAGE]
     deployed = _deployed_numbers(db, [c.id for c in history])
@@ -787,16 +788,22 @@ def _excerpt(text: str, line: int, column: int) -> tuple[str, int]:
     return lines[line - 1][start : column - 1 + EXCERPT], column - 1 - start
 
 
-def _json_located(text: str, doc: Any, err: dict[str, str]) -> Located:
+def locate_json(text: str, doc: Any, err: dict[str, str], drop: tuple[str, ...] = ()) -> Located:
+    """Where error ``err`` (``field``: a path such as ``body.robot.legs[0].T0``) is in the
+    JSON ``text`` of ``doc``: its line, column and the text around them. A leading key in
+    ``drop`` that the document does not have is the request's wrapping (``body``, the
+    service's name for a bare document), not a key of the file."""
     keys = _keys(err["field"])
-    if keys and keys[0] == "body":
+    while keys and keys[0] in drop and not (isinstance(doc, dict) and keys[0] in doc):
         keys = keys[1:]
-    if keys and keys[0] == "session" and isinstance(doc, dict) and "session" not in doc:
-        keys = keys[1:]  # the service names a bare document "session"
     if not keys:
         return Located(err["field"], err["reason"])
     line, col = line_column(text, json_offset(text, keys))
     return _with_excerpt(Located(err["field"], err["reason"], line, col), text)
+
+
+def _json_located(text: str, doc: Any, err: dict[str, str]) -> Located:
+    return locate_json(text, doc, err, drop=("body", "session"))
 
 
 def _csv_located(text: str, err: dict[str, str]) -> Located:
@@ -853,7 +860,7 @@ def _provenance(form: UploadForm) -> dict[str, Any]:
         raise _refused(p, lambda e: Located(e["field"], e["reason"])) from None
 
 
-def _decode(raw: bytes) -> str:
+def decode(raw: bytes) -> str:
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -883,7 +890,7 @@ def upload(
 ) -> list[int]:
     """Store the uploaded sessions as ``POST /configurations/{id}/sessions`` does (the
     same parsers, schema and validation); their ids, or :class:`UploadRefused`."""
-    text = _decode(raw)
+    text = decode(raw)
     prov = _provenance(form)
     if is_csv(form, text):
         if form.kind not in sessions.KINDS:

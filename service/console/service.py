@@ -18,16 +18,18 @@ import secrets
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import Row, delete, func, select
 from sqlalchemy.orm import Session
 
 from service.auth.models import ApiToken
 from service.auth.service import Principal, principal_of
+from service.console import robot_service as rs
 from service.console.models import ConsoleSession
+from service.console.ops_service import accuracy_of
 from service.db import utcnow
 from service.jobs import service as jobs
-from service.robots import service as robots
 from service.robots.models import Configuration, RobotRecord
+from service.schedules.models import DriftFlag, Schedule
 from service.versions import service as versions
 from service.versions.models import Alias, ModelVersion
 
@@ -109,56 +111,88 @@ def csrf_ok(expected: str, presented: str | None) -> bool:
 
 @dataclass(frozen=True)
 class FleetRow:
-    """One robot on the fleet overview."""
+    """One robot on the fleet overview: its current configuration, the deployed and the
+    newest version (id, number, method, created_at, job_id), the deployed version's
+    accuracy (mm, and on which data), unacknowledged drift alarms, next scheduled run."""
 
     robot_id: int
     name: str
     configuration_id: int | None
     configuration: str
-    deployed: ModelVersion | None
-    last_version: ModelVersion | None
+    deployed: Row[Any] | None
+    last_version: Row[Any] | None
+    accuracy: tuple[float, str] | None = None
+    drift_alarms: int = 0
+    next_run: dt.datetime | None = None
+
+
+_VERSION_COLUMNS = (
+    ModelVersion.id,
+    ModelVersion.configuration_id,
+    ModelVersion.number,
+    ModelVersion.method,
+    ModelVersion.created_at,
+    ModelVersion.job_id,
+)
+
+
+def _per_config(db: Session, cids: list[int]) -> dict[str, dict[int, Any]]:
+    """For configurations ``cids``: the deployed version (with its metrics), the newest
+    version, the number of unacknowledged drift flags and the next enabled schedule's
+    time; one grouped or indexed query each, whatever the page's length."""
+    out: dict[str, dict[int, Any]] = {"deployed": {}, "newest": {}, "drift": {}, "next": {}}
+    if not cids:
+        return out
+    for row in db.execute(
+        select(*_VERSION_COLUMNS, ModelVersion.metrics_json)
+        .join(Alias, Alias.version_id == ModelVersion.id)
+        .where(Alias.configuration_id.in_(cids), Alias.name == "deployed")
+    ):
+        out["deployed"][row.configuration_id] = row
+    latest = (
+        select(func.max(ModelVersion.id))
+        .where(ModelVersion.configuration_id.in_(cids))
+        .group_by(ModelVersion.configuration_id)
+    )
+    for row in db.execute(select(*_VERSION_COLUMNS).where(ModelVersion.id.in_(latest))):
+        out["newest"][row.configuration_id] = row
+    for cid, n in db.execute(
+        select(DriftFlag.configuration_id, func.count(DriftFlag.id))
+        .where(DriftFlag.configuration_id.in_(cids), DriftFlag.acknowledged.is_(False))
+        .group_by(DriftFlag.configuration_id)
+    ):
+        out["drift"][cid] = int(n)
+    for cid, t in db.execute(
+        select(Schedule.configuration_id, func.min(Schedule.next_run_at))
+        .where(Schedule.configuration_id.in_(cids), Schedule.enabled.is_(True))
+        .group_by(Schedule.configuration_id)
+    ):
+        out["next"][cid] = t
+    return out
 
 
 def fleet(db: Session, after: int, search: str) -> tuple[list[FleetRow], int | None]:
     """One page of robots (id > ``after``, name containing ``search``) and the next cursor.
 
-    The current configuration is the robots service's rule
-    (:func:`service.robots.service.current_configuration_id`, two indexed queries per
-    robot); the deployed versions and the newest versions of the page's configurations
-    take one query each, whatever the page's length.
+    The current configuration is the robots service's rule (newest ``valid_from``, then
+    id) as a correlated subquery; with the page's configurations and
+    :func:`_per_config`, six queries whatever the page's length (none reads a model or a
+    session document).
     """
-    q = select(RobotRecord).where(RobotRecord.id > after)
+    q = select(RobotRecord.id, RobotRecord.name, rs.current_config_subquery().label("cid"))
+    q = q.where(RobotRecord.id > after)
     if search:
-        pattern = "%" + search.replace("\\", "\\\\").replace("%", r"\%").replace("_", r"\_") + "%"
-        q = q.where(RobotRecord.name.ilike(pattern, escape="\\"))
-    rows = list(db.scalars(q.order_by(RobotRecord.id).limit(FLEET_PAGE + 1)))
+        q = q.where(RobotRecord.name.ilike(rs.like_pattern(search), escape="\\"))
+    rows = list(db.execute(q.order_by(RobotRecord.id).limit(FLEET_PAGE + 1)))
     more = len(rows) > FLEET_PAGE
     rows = rows[:FLEET_PAGE]
-    configs: dict[int, Configuration] = {}
-    for r in rows:  # the current configuration is the robots service's rule
-        cid = robots.current_configuration_id(db, r.id)
-        if cid is not None:
-            configs[r.id] = robots.get_configuration(db, cid)
-    cids = [c.id for c in configs.values()]
-    deployed: dict[int, ModelVersion] = {}
-    newest: dict[int, ModelVersion] = {}
-    if cids:
-        for alias, version in db.execute(
-            select(Alias, ModelVersion)
-            .join(ModelVersion, ModelVersion.id == Alias.version_id)
-            .where(Alias.configuration_id.in_(cids), Alias.name == "deployed")
-        ):
-            deployed[alias.configuration_id] = version
-        latest = (
-            select(func.max(ModelVersion.id))
-            .where(ModelVersion.configuration_id.in_(cids))
-            .group_by(ModelVersion.configuration_id)
-        )
-        for v in db.scalars(select(ModelVersion).where(ModelVersion.id.in_(latest))):
-            newest[v.configuration_id] = v
+    cids = [r.cid for r in rows if r.cid is not None]
+    configs = {c.id: c for c in rs.config_summaries(db, Configuration.id.in_(cids))} if cids else {}
+    per = _per_config(db, cids)
     out = []
     for r in rows:
-        c = configs.get(r.id)
+        c = configs.get(r.cid)
+        d = per["deployed"].get(r.cid)
         out.append(
             FleetRow(
                 robot_id=r.id,
@@ -169,8 +203,11 @@ def fleet(db: Session, after: int, search: str) -> tuple[list[FleetRow], int | N
                     if c
                     else "none yet"
                 ),
-                deployed=deployed.get(c.id) if c else None,
-                last_version=newest.get(c.id) if c else None,
+                deployed=d,
+                last_version=per["newest"].get(r.cid),
+                accuracy=accuracy_of(json.loads(d.metrics_json)) if d is not None else None,
+                drift_alarms=per["drift"].get(r.cid, 0),
+                next_run=per["next"].get(r.cid),
             )
         )
     return out, (rows[-1].id if more else None)

@@ -133,15 +133,18 @@ def _search_page(
     query: Callable[[Any, int, str], tuple[list[Any], int | None]],
     q: str,
     after: int,
+    extra: dict[str, Any] | None = None,
+    status: int = 200,
 ) -> Response:
     """A list page searched by robot name: template ``name`` with one page of
-    ``query(db, after, q)`` (its rows and the next page's cursor) and the pager."""
+    ``query(db, after, q)`` (its rows and the next page's cursor), the pager and
+    ``extra`` (a refused form's errors, answered with ``status``)."""
     me = _signed_in(request, db)
     if me is None:
         return _to_sign_in(request)
     rows, next_after = query(db, after, q.strip())
-    ctx = {"rows": rows, "q": q.strip(), "after": after, "next_after": next_after}
-    return _page(request, name, me, ctx)
+    ctx = {"rows": rows, "q": q.strip(), "after": after, "next_after": next_after, **(extra or {})}
+    return _page(request, name, me, ctx, status)
 
 
 # ---------------------------------------------------------------- sign-in / sign-out

@@ -124,6 +124,8 @@
           ? `${doc.quantity}, in ${doc.unit}.` + (notes.length ? ` Not shown: ${notes.join("; ")}.` : "")
           : `No residuals to plot: ${notes.join("; ")}.`;
         section.dataset.loaded = "yes";
+        // when the page became useful: bench/console_fleet.py reads it (time to interactive)
+        if (window.performance && performance.mark) performance.mark("parcal:residuals-drawn");
       })
       .catch((e) => {
         status.textContent = `The residuals could not be loaded: ${e.message}.`;
