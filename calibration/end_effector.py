@@ -272,8 +272,9 @@ def identify(
                 "parameters; use poses with different platform orientations",
                 field="sessions",
             )
-        Twb = se3.exp(X[:6]) @ Twb  # eq. 5.58
-        Tae = se3.exp(X[6:]) @ Tae
+        E = se3.exp(X.reshape(2, 6))  # eq. 5.58, both updates in one call
+        Twb = E[0] @ Twb
+        Tae = E[1] @ Tae
         step = float(np.linalg.norm(X))
         if not np.isfinite(step):
             raise CalibrationError("the identification diverged (non-finite step)", "result")
