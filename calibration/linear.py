@@ -791,6 +791,9 @@ class _Engine:
         self.fk_failed = np.zeros(prob.q.shape[0], dtype=bool)
         self._warm: tuple[Index, Array, Array] | None = None
         self._primed = False
+        # model (ii): the passive prediction at the starting model from the readings
+        # (poses, prediction): the "before" metric of the calibration poses
+        self.start_prediction: tuple[Index, PassivePrediction] | None = None
         # model (i): the last evaluation (model version, poses, state), so that a
         # re-solve on a subset of those poses at the same model does not repeat it
         self._version = 0
@@ -874,6 +877,8 @@ class _Engine:
             max_iter=prob.opts["fk_max_iter"],
             layout=prob.layout if need_rows else None,
         )
+        if self._version == 0 and self.start_prediction is None:
+            self.start_prediction = (idx.copy(), pred)
         self.q_pred[idx] = pred.q
         self.fk_failed[idx] = ~pred.converged
         r = np.full((len(idx), int(pm.sum())), np.nan)
@@ -1161,7 +1166,9 @@ def _run(
         r_all, _ = eng.linearise(np.arange(P), need_rows=False)
     per_pose = _pose_residual(r_all)
     inl = ~outliers
-    metrics = _metrics(prob.robot, cal, prob.q[inl], o, prob.q_val)
+    sp = eng.start_prediction  # the same prediction the metric would repeat, if all poses
+    first = sp[1] if sp is not None and np.array_equal(sp[0], np.flatnonzero(inl)) else None
+    metrics = _metrics(prob.robot, cal, prob.q[inl], o, prob.q_val, first)
     ident = identified_errors(
         cal, prob.nominal.replace(leg_end_distances=np.asarray(prob.nominal.distances, dtype=float))
     )
@@ -1226,20 +1233,34 @@ def _diagnostics(
 
 
 def _metrics(
-    start: Robot, cal: Robot, q: Array, o: dict[str, Any], q_val: Array | None = None
+    start: Robot,
+    cal: Robot,
+    q: Array,
+    o: dict[str, Any],
+    q_val: Array | None = None,
+    first: PassivePrediction | None = None,
 ) -> dict[str, Any]:
     """Eqs. 5.34 and 5.49 before / after on the (inlier) calibration poses and, when
-    validation sessions are given, on those held-out poses."""
+    validation sessions are given, on those held-out poses. ``first``: the passive
+    prediction of ``start`` at ``q`` from the readings, if already made."""
 
     models = {"before": _Model(start), "after": _Model(cal)}  # built once for both pairs
 
-    def pair(qq: Array) -> tuple[dict[str, float], dict[str, float]]:
+    Pair = tuple[dict[str, float], dict[str, float]]
+
+    def pair(qq: Array, known: PassivePrediction | None) -> Pair:
         out: dict[str, dict[str, float]] = {}
         for key, rob in (("before", start), ("after", cal)):
             m: dict[str, float] = {}
             dist = None
             if rob.passive_mask.any() and rob.passive_mask.sum() <= rob.n_legs:
-                pred = predict_passive(models[key], qq, tol=o["fk_tol"], max_iter=o["fk_max_iter"])
+                pred = (
+                    known
+                    if key == "before" and known is not None
+                    else predict_passive(
+                        models[key], qq, tol=o["fk_tol"], max_iter=o["fk_max_iter"]
+                    )
+                )
                 dist = pred.y0  # its first evaluation is at the readings
                 ok = pred.converged
                 res = qq[ok][:, rob.passive_mask] - pred.q[ok][:, rob.passive_mask]
@@ -1249,7 +1270,7 @@ def _metrics(
             out[key] = {METRIC_DISTANCE: float(np.mean(np.abs(dist))), **m}
         return out["before"], out["after"]
 
-    return checks.before_after(pair(q), None if q_val is None else pair(q_val))
+    return checks.before_after(pair(q, first), None if q_val is None else pair(q_val, None))
 
 
 @api.register("linear-distance")
