@@ -207,14 +207,23 @@ def _fmt(acc: dict[str, Any], key: str) -> str:
     return f"mean {d['mean']:.4g}  rms {d['rms']:.4g}  max {d['max']:.4g}"
 
 
+#: The demo's tool-pose tracker: a laser tracker's noise and 2 % dropouts, seeded.
+DEMO_TRACKER = "simulated:thesis:laser-tracker,seed=1"
+
+
 def run_demo(
     data_dir: Path | None = None,
     *,
     plan: dict[str, int] | None = None,
+    tracker: str = DEMO_TRACKER,
     echo: Any = print,
     timeout: float = 1800.0,
 ) -> dict[str, Any]:
     """Run the demo; returns a summary (accuracy, version, hashes, seconds).
+
+    ``tracker`` measures the tool poses: by default a simulated laser tracker with its
+    data-sheet noise and dropouts (docs/tracker-import.md), so the held-out accuracy
+    after calibration is at the tracker's noise level; ``simulated:thesis`` is exact.
 
     ``timeout`` (s) bounds the wait for the workflow: a hang guard, generous because a
     loaded host only makes the simulated collect slower (every request retries within
@@ -246,7 +255,7 @@ def run_demo(
                 "assembly": thesis_assembly(),
                 "label": "after reconfiguration",
                 "controller": sim.bus_spec,
-                "tracker": "simulated:thesis",
+                "tracker": tracker,
                 "plan": plan
                 or {"calibration_poses": 30, "end_effector_poses": 15, "validation_poses": 10},
                 "approval": "auto",
@@ -305,8 +314,11 @@ def _step_note(name: str, out: dict[str, Any], error: str | None) -> str:
             return f"{out['n_poses']} poses inside the workspace"
         if name == "collect":
             n = out["n_poses"]
+            lost = sum(len(v) for v in out.get("tracker_dropouts", {}).values())
+            note = f"; the tracker lost {lost}" if lost else ""
             return (
-                f"sessions {out['session_ids']} ({sum(n.values())} poses, {out['collect_s']:.1f} s)"
+                f"sessions {out['session_ids']} ({sum(n.values())} poses{note}, "
+                f"{out['collect_s']:.1f} s)"
             )
         if name in ("self_calibration", "end_effector"):
             return f"job {out['job_id']} ({out['method']}) -> {out['version']}"

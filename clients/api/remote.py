@@ -1226,6 +1226,13 @@ def demo(
     timeout: Annotated[
         float, typer.Option(min=1.0, help="Give up waiting for the workflow after this (s)")
     ] = 1800.0,
+    tracker: Annotated[
+        str,
+        typer.Option(
+            help="Tool-pose tracker: simulated:thesis (exact) or simulated:thesis:NOISE "
+            "(docs/tracker-import.md)"
+        ),
+    ] = "simulated:thesis:laser-tracker,seed=1",
 ) -> None:
     """Reconfigure, calibrate and deploy a simulated robot end to end; prints the accuracy."""
     from clients.api.demo import run_demo
@@ -1239,6 +1246,7 @@ def demo(
                 "end_effector_poses": end_effector_poses,
                 "validation_poses": validation_poses,
             },
+            tracker=tracker,
             timeout=timeout,
         )
     except (RuntimeError, TimeoutError) as exc:

@@ -38,7 +38,9 @@ def test_parcal_demo_command_runs_the_whole_workflow() -> None:
     after = re.search(r"after  \(calibrated model\):\s+mean \S+\s+rms (\S+)", out)
     assert before and after, out
     assert float(before.group(1)) > 1.0  # the thesis errors move the tool by mm
-    assert float(after.group(1)) < 1e-3 * float(before.group(1))
+    # the demo's laser tracker (about 10 um and 1e-4 rad of noise) sets the floor: tens
+    # of um on the held-out poses where the nominal model is off by mm
+    assert float(after.group(1)) < min(0.2, 0.01 * float(before.group(1)))
     assert "deployed v2 to the simulated controller" in out
     assert "matches the workflow's record: True" in out
     for step in ("configure", "collect", "self_calibration", "end_effector", "deploy"):
@@ -54,6 +56,7 @@ def test_demo_deployment_confirmed_by_the_controller(
     res = run_demo(
         tmp_path,
         plan={"calibration_poses": 20, "end_effector_poses": 8, "validation_poses": 6},
+        tracker="simulated:thesis",  # exact tool poses: the calibration reaches round-off
         echo=lines.append,
     )
     assert res["active_hash"] != res["initial_hash"]
