@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import re
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -18,10 +17,11 @@ import pytest
 from typer.testing import CliRunner
 
 from clients.api.cli import app
-from clients.api.demo import ControllerSimHandle, ServerHandle, controller_sim, start_server
+from clients.api.demo import ControllerSimHandle, ServerHandle, controller_sim
 from kinematics.examples import thesis_robot_document
 from kinematics.modules import thesis_assembly
 from service.workflows.engine import STEPS
+from tests.clients.live import threaded_server
 from tests.conftest import controller_sim_in_tmp
 
 ADMIN = "pcl_cli-remote-test-admin-token-0123456789"
@@ -35,22 +35,7 @@ def sim() -> Iterator[ControllerSimHandle]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
-    from service.jobs.runner import execute
-    from service.workflows import engine
-    from service.workflows.steps import STEP_FUNCS
-    from workers.deploy_tasks import deploy
-
-    srv = start_server(tmp_path_factory.mktemp("cli-api"), ADMIN)
-    db = srv.app.state.db
-
-    def in_thread(fn: Any, *args: Any) -> None:
-        threading.Thread(target=fn, args=args, daemon=True).start()
-
-    srv.app.state.dispatch_job = lambda jid: in_thread(execute, db, jid, "cli-test")
-    srv.app.state.dispatch_deployment = lambda did: in_thread(deploy, db, did)
-    # stands in for the worker: advance each dispatched workflow step by step (the API
-    # itself never runs one)
-    srv.app.state.dispatch_workflow = lambda wid: in_thread(engine.run, db, wid, STEP_FUNCS)
+    srv = threaded_server(tmp_path_factory.mktemp("cli-api"), ADMIN, "cli-test")
     yield srv
     srv.stop()
 

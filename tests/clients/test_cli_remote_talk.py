@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import re
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,8 @@ import pytest
 from typer.testing import CliRunner
 
 from clients.api.cli import app
-from clients.api.demo import ControllerSimHandle, ServerHandle, start_server
+from clients.api.demo import ControllerSimHandle, ServerHandle
+from tests.clients.live import threaded_server
 from tests.conftest import controller_sim_in_tmp
 
 ADMIN = "pcl_cli-talk-test-admin-token-0123456789ab"
@@ -32,17 +32,7 @@ def sim() -> Iterator[ControllerSimHandle]:
 def server(
     tmp_path_factory: pytest.TempPathFactory, sim: ControllerSimHandle
 ) -> Iterator[ServerHandle]:
-    from service.jobs.runner import execute
-    from workers.deploy_tasks import deploy
-
-    srv = start_server(tmp_path_factory.mktemp("talk-api"), ADMIN)
-    db = srv.app.state.db
-
-    def in_thread(fn: Any, *args: Any) -> None:
-        threading.Thread(target=fn, args=args, daemon=True).start()
-
-    srv.app.state.dispatch_job = lambda jid: in_thread(execute, db, jid, "cli-talk")
-    srv.app.state.dispatch_deployment = lambda did: in_thread(deploy, db, did)
+    srv = threaded_server(tmp_path_factory.mktemp("talk-api"), ADMIN, "cli-talk")
     srv.app.state.settings.controller_url = sim.bus_spec
     yield srv
     srv.stop()
