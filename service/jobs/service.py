@@ -20,6 +20,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.auth.service import Principal
+from service.common.http import keyset_page
 from service.common.jsonutil import dumps, require_finite
 from service.db import utcnow
 from service.jobs.models import TERMINAL, Job, JobProgress
@@ -162,13 +163,7 @@ def cancel_job(db: Session, job_id: int) -> Job:
 
 
 def progress_rows(db: Session, job_id: int, after: int, limit: int) -> list[JobProgress]:
-    q = (
-        select(JobProgress)
-        .where(JobProgress.job_id == job_id, JobProgress.id > after)
-        .order_by(JobProgress.id)
-        .limit(limit)
-    )
-    return list(db.scalars(q))
+    return keyset_page(db, JobProgress, after, limit, JobProgress.job_id == job_id)
 
 
 def progress_view(p: JobProgress) -> dict[str, Any]:

@@ -27,7 +27,7 @@ from kinematics.robot import Robot
 from service.audit.service import record
 from service.auth.models import Role
 from service.auth.service import Principal
-from service.common.http import check_etag, etag
+from service.common.http import check_etag, etag, keyset_page
 from service.common.jsonutil import canonical_hash, dumps, require_finite
 from service.common.types import MAX_ID, is_id
 from service.db import utcnow
@@ -172,13 +172,7 @@ def resolve(db: Session, config_id: int, ref: str) -> ModelVersion:
 
 
 def list_versions(db: Session, config_id: int, after: int, limit: int) -> list[ModelVersion]:
-    q = (
-        select(ModelVersion)
-        .where(ModelVersion.configuration_id == config_id, ModelVersion.id > after)
-        .order_by(ModelVersion.id)
-        .limit(limit)
-    )
-    return list(db.scalars(q))
+    return keyset_page(db, ModelVersion, after, limit, ModelVersion.configuration_id == config_id)
 
 
 def version_labels(db: Session, v: ModelVersion) -> tuple[list[str], list[str]]:
