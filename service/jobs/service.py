@@ -22,9 +22,10 @@ from sqlalchemy.orm import Session
 from service.auth.service import Principal
 from service.common.http import keyset_page
 from service.common.jsonutil import dumps, require_finite
+from service.common.schemas import answer
 from service.db import utcnow
 from service.jobs.models import TERMINAL, Job, JobProgress
-from service.jobs.schemas import JobCreate
+from service.jobs.schemas import JobCreate, ProgressRow
 from service.problems import Problem, invalid, not_found, validation_problem
 from service.robots.models import Configuration
 from service.robots.service import configuration_robot
@@ -167,14 +168,8 @@ def progress_rows(db: Session, job_id: int, after: int, limit: int) -> list[JobP
 
 
 def progress_view(p: JobProgress) -> dict[str, Any]:
-    return {
-        "id": p.id,
-        "attempt": p.attempt,
-        "iteration": p.iteration,
-        "metric": p.metric,
-        "value": p.value,
-        "at": p.at.isoformat(),
-    }
+    """The API's JSON of one progress row (:class:`ProgressRow`)."""
+    return answer(ProgressRow, p)
 
 
 def _iso(t: dt.datetime | None) -> str | None:
