@@ -207,7 +207,9 @@ def _fmt(acc: dict[str, Any], key: str) -> str:
     return f"mean {d['mean']:.4g}  rms {d['rms']:.4g}  max {d['max']:.4g}"
 
 
-#: The demo's tool-pose tracker: a laser tracker's noise and 2 % dropouts, seeded.
+#: The demo's tool-pose tracker: a simulated laser tracker with its data-sheet noise and
+#: 2 % dropouts, seeded (docs/tracker-import.md), so the held-out accuracy after
+#: calibration is at the tracker's noise level.
 DEMO_TRACKER = "simulated:thesis:laser-tracker,seed=1"
 
 
@@ -221,13 +223,8 @@ def run_demo(
 ) -> dict[str, Any]:
     """Run the demo; returns a summary (accuracy, version, hashes, seconds).
 
-    ``tracker`` measures the tool poses: by default a simulated laser tracker with its
-    data-sheet noise and dropouts (docs/tracker-import.md), so the held-out accuracy
-    after calibration is at the tracker's noise level; ``simulated:thesis`` is exact.
-
-    ``timeout`` (s) bounds the wait for the workflow: a hang guard, generous because a
-    loaded host only makes the simulated collect slower (every request retries within
-    its deadline).
+    ``tracker`` measures the tool poses (:data:`DEMO_TRACKER`). ``timeout`` (s) bounds the
+    wait for the workflow: a hang guard (a loaded host only makes the collect slower).
     """
     from clients.api.client import Client
     from kinematics.examples import thesis_robot_document
