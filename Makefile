@@ -71,7 +71,7 @@ chaos: $(VENV)/.dev
 	$(BIN)/python -m bench.chaos
 
 bench: $(VENV)/.dev
-	$(BIN)/python -m bench.run_all
+	$(BIN)/python bench/speed_vs_peers.py
 
 # The console's screenshots in docs/img/console/, taken by its browser tests.
 .PHONY: screenshots
