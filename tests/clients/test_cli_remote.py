@@ -35,9 +35,8 @@ def sim() -> Iterator[ControllerSimHandle]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
-    srv = threaded_server(tmp_path_factory.mktemp("cli-api"), ADMIN, "cli-test")
-    yield srv
-    srv.stop()
+    with threaded_server(tmp_path_factory.mktemp("cli-api"), ADMIN, "cli-test") as srv:
+        yield srv
 
 
 @pytest.fixture(scope="module")

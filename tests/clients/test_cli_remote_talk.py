@@ -32,10 +32,9 @@ def sim() -> Iterator[ControllerSimHandle]:
 def server(
     tmp_path_factory: pytest.TempPathFactory, sim: ControllerSimHandle
 ) -> Iterator[ServerHandle]:
-    srv = threaded_server(tmp_path_factory.mktemp("talk-api"), ADMIN, "cli-talk")
-    srv.app.state.settings.controller_url = sim.bus_spec
-    yield srv
-    srv.stop()
+    with threaded_server(tmp_path_factory.mktemp("talk-api"), ADMIN, "cli-talk") as srv:
+        srv.app.state.settings.controller_url = sim.bus_spec
+        yield srv
 
 
 @pytest.fixture(scope="module")
