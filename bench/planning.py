@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from calibration import planning as pl  # noqa: E402
 from calibration import simulation as sim  # noqa: E402
-from calibration.api import calibrate  # noqa: E402
+from calibration.api import CalibrationError, calibrate  # noqa: E402
 from calibration.families import RANGES, random_robot  # noqa: E402
 from kinematics import fk  # noqa: E402
 from kinematics.io import load_robot  # noqa: E402
@@ -53,7 +53,9 @@ FULL = sim.NoiseModel(
 #: dimensions and leg structures, and a 6-leg robot with prismatic actuators (U-P-S type legs).
 #: Robots mixing prismatic and revolute actuators are not used: kinematics.singularity's
 #: platform-Jacobian condition mixes mm and rad and flags all their poses (condition ~1e5).
-OTHERS = ((0, 3), (6, None))
+#: The third number: largest conditioning of the scenario poses (sample_poses' max_cond); the
+#: 6-leg robot needs 1000 (as calibration.families.ideal_case), the 3-leg one works with 30.
+OTHERS = ((0, 3, 30.0), (6, None, 1000.0))
 
 
 def _scaled(r: sim.PoseRanges, f: float) -> sim.PoseRanges:
@@ -72,10 +74,11 @@ def robots() -> list[dict[str, Any]]:
             "robot": thesis,
             "home": sim.default_home(thesis),
             "box": sim.PoseRanges(),
+            "max_cond": 30.0,
             "errors": lambda nom, s: sim.thesis_true_errors(),
         }
     ]
-    for seed, legs in OTHERS:
+    for seed, legs, max_cond in OTHERS:
         rr = random_robot(seed, n_legs=legs)
         out.append(
             {
@@ -84,7 +87,8 @@ def robots() -> list[dict[str, Any]]:
                 + ")",
                 "robot": rr.robot,
                 "home": rr.home,
-                "box": sim.PoseRanges(**RANGES),  # type: ignore[arg-type]
+                "box": sim.PoseRanges(**RANGES),
+                "max_cond": max_cond,
                 "errors": lambda nom, s: sim.random_true_errors(nom, seed=700 + s),
             }
         )
@@ -102,12 +106,27 @@ def heldout(robot: Robot, true: Robot, ho: Any) -> float:
     return float(np.mean(err))
 
 
+def calibrated_error(nom: Robot, session: Any, true: Robot, ho: Any) -> float:
+    """Held-out error after an integrated calibration; ``inf`` if the calibration refuses."""
+    try:
+        return heldout(calibrate(nom, [session], "integrated").robot, true, ho)
+    except CalibrationError as exc:
+        print(f"  calibration refused: {exc}", flush=True)
+        return float("inf")
+
+
 def timed_plan(case: dict[str, Any]) -> tuple[pl.Candidates, pl.Plan, dict[str, Any]]:
     """Candidates (400, seed 0) and the 20-pose I plan, timed."""
     nom, box = case["robot"], case["box"]
     t0, c0 = time.perf_counter(), time.process_time()
     cands = pl.candidates(
-        nom, 400, 0, ranges=_scaled(box, 2.0), reference_ranges=box, home=case["home"]
+        nom,
+        400,
+        0,
+        ranges=_scaled(box, 2.0),
+        reference_ranges=box,
+        reference_max_cond=case["max_cond"],
+        home=case["home"],
     )
     t1, c1 = time.perf_counter(), time.process_time()
     p = pl.plan(nom, cands, 20)
@@ -132,21 +151,30 @@ def worth(case: dict[str, Any], p: pl.Plan, seeds: int) -> dict[str, Any]:
     for s in range(seeds):
         true = sim.make_true_robot(nom, case["errors"](nom, s))
         kw: dict[str, Any] = {"kind": "end-effector", "noise": FULL, "home": home, "ranges": box}
+        kw["max_cond"] = case["max_cond"]
         ho = sim.simulate_session(true, 50, 5000 + s, **kw)
         sp = pl.session_at(true, p.q, 500 + s, noise=FULL)
         sr = sim.simulate_session(true, 40, 600 + s, **kw)
         lost.append(len(sp.meta["unreachable"]))
-        planned.append(heldout(calibrate(nom, [sp], "integrated").robot, true, ho))
-        random40.append(heldout(calibrate(nom, [sr], "integrated").robot, true, ho))
+        planned.append(calibrated_error(nom, sp, true, ho))
+        random40.append(calibrated_error(nom, sr, true, ho))
         print(f"  seed {s}: planned {planned[-1]:.4g}, random 40 {random40[-1]:.4g}", flush=True)
     med_p, med_r = float(np.median(planned)), float(np.median(random40))
+    both = np.isfinite(planned) & np.isfinite(random40)  # seeds where both calibrated
     return {
         "planned_20": planned,
         "random_40": random40,
         "median_planned_20": med_p,
         "median_random_40": med_r,
         "planned_wins": int(np.sum(np.array(planned) <= np.array(random40))),
+        "refused": {
+            "planned_20": int(np.isinf(planned).sum()),
+            "random_40": int(np.isinf(random40).sum()),
+        },
         "lost_poses": lost,
+        "both_calibrated": int(both.sum()),
+        "median_planned_20_both": float(np.median(np.asarray(planned)[both])),
+        "median_random_40_both": float(np.median(np.asarray(random40)[both])),
         "goal_met": med_p <= med_r,
     }
 
@@ -172,7 +200,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/parcal-bench-planning.json"))
     ap.add_argument("--robots", type=int, nargs="*", default=[0, 1, 2], help="0: thesis, 1, 2")
     args = ap.parse_args()
-    report: dict[str, Any] = {"cli": cli_time(), "robots": []}
+    report: dict[str, Any] = {"cli": cli_time() if 0 in args.robots else None, "robots": []}
     print(f"parcal plan: {report['cli']}", flush=True)
     for i, case in enumerate(robots()):
         if i not in args.robots:
@@ -184,7 +212,8 @@ def main() -> None:
         report["robots"].append(info)
         print(
             f"  median planned 20 {info['median_planned_20']:.4g} mm, "
-            f"random 40 {info['median_random_40']:.4g} mm, lost {sum(info['lost_poses'])}",
+            f"random 40 {info['median_random_40']:.4g} mm, lost {sum(info['lost_poses'])}, "
+            f"planned better in {info['planned_wins']} of {args.seeds}, refused {info['refused']}",
             flush=True,
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)

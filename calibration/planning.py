@@ -255,6 +255,33 @@ def _round(
     pool.cond.append(cond)
 
 
+def _draw(
+    robot: Robot,
+    n: int,
+    rng: np.random.Generator,
+    ctx: tuple[tuple[Array, Array], PoseRanges, float, list[Robot]],
+    max_rounds: int,
+    progress: PlanProgress | None,
+) -> tuple[_Pool, dict[str, int]]:
+    """Batches of :func:`_round` until ``n`` candidates are found (or ``max_rounds``)."""
+    pool = _Pool([], [], [], [])
+    work = {"rounds": 0, "leg_solves": 0, "margin_tested": 0, "closure_checks": 0}
+    rejected = np.zeros(len(ctx[3]), dtype=np.intp)
+    with single_threaded_blas():  # small matrices: threads only contend
+        for _ in range(int(max_rounds)):
+            work["rounds"] += 1
+            # first batch BATCH; then what the acceptance so far says is missing, + 20 %
+            have, tried = pool.n(), work["leg_solves"]
+            rate = max(have / tried, 1.0 / 64.0) if tried else 0.0
+            m = BATCH if not tried else int(np.clip(1.2 * (n - have) / rate, 64, 4 * BATCH))
+            _round(robot, pool, rng, ctx, rejected, work, m)
+            if progress is not None:
+                progress("candidates", min(pool.n(), n), n)
+            if pool.n() >= n:
+                break
+    return pool, work
+
+
 def candidates(
     robot: Robot,
     n: int,
@@ -266,6 +293,7 @@ def candidates(
     margin_scale: float = 1.5,
     n_reference: int = 200,
     reference_ranges: PoseRanges | None = None,
+    reference_max_cond: float = 30.0,
     max_rounds: int = 64,
     home: tuple[Array, Array] | None = None,
     progress: PlanProgress | None = None,
@@ -282,7 +310,8 @@ def candidates(
     the magnitudes of Tables 6.1-6.2 (:func:`calibration.simulation.random_true_errors`)
     also close at its commanded joints: the real robot's errors are not known
     yet. ``n_reference`` reference poses are sampled in ``reference_ranges``
-    (default the scenario box) by :func:`calibration.simulation.sample_poses`.
+    (default the scenario box) by :func:`calibration.simulation.sample_poses`
+    (its conditioning below ``reference_max_cond``).
     The default margin, 1.5 x the table errors, lets the true robots of the
     bench (table errors, random signs) reach the plans about as often as
     3 x does (bench/planning.py), with five times the candidates per pose drawn.
@@ -306,23 +335,10 @@ def candidates(
         for m in range(int(margin_models))
     ]
     home = default_home(robot) if home is None else home
-    rng = np.random.default_rng([seed, 7919])
-    pool = _Pool([], [], [], [])
-    work = {"rounds": 0, "leg_solves": 0, "margin_tested": 0, "closure_checks": 0}
-    rejected = np.zeros(len(others), dtype=np.intp)
     ctx = (home, ranges, float(max_condition), others)
-    with single_threaded_blas():  # small matrices: threads only contend
-        for _ in range(int(max_rounds)):
-            work["rounds"] += 1
-            # first batch BATCH; then what the acceptance so far says is missing, + 20 %
-            have, tried = pool.n(), work["leg_solves"]
-            rate = max(have / tried, 1.0 / 64.0) if tried else 0.0
-            m = BATCH if not tried else int(np.clip(1.2 * (n - have) / rate, 64, 4 * BATCH))
-            _round(robot, pool, rng, ctx, rejected, work, m)
-            if progress is not None:
-                progress("candidates", min(pool.n(), int(n)), int(n))
-            if pool.n() >= n:
-                break
+    pool, work = _draw(
+        robot, int(n), np.random.default_rng([seed, 7919]), ctx, max_rounds, progress
+    )
     found = pool.n()
     if found < n:
         raise ValueError(
@@ -331,7 +347,12 @@ def candidates(
         )
     T, q, cond = np.concatenate(pool.T), np.concatenate(pool.q), np.concatenate(pool.cond)
     _, q_ref = sample_poses(
-        robot, int(n_reference), seed + 104_729, home=home, ranges=reference_ranges
+        robot,
+        int(n_reference),
+        seed + 104_729,
+        home=home,
+        ranges=reference_ranges,
+        max_cond=reference_max_cond,
     )
     k = int(n)
     dropped = work["leg_solves"] - found

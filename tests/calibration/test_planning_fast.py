@@ -65,7 +65,7 @@ def test_deterministic_for_a_seed() -> None:
     nom, c = _cands()
     c2 = pl.candidates(nom, N, 3, n_reference=30, margin_models=MARGIN)
     np.testing.assert_array_equal(c.q, c2.q)
-    np.testing.assert_array_equal(c.reference_q, c2.reference_q)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(c.reference_q, c2.reference_q)
     assert c.work == c2.work and c.dropped == c2.dropped
     p2 = pl.plan(nom, c2, 8)
     np.testing.assert_array_equal(p2.indices, _plan("I").indices)
@@ -105,6 +105,38 @@ def test_work_is_counted_and_bounded() -> None:
     assert w["closure_checks"] <= MARGIN * kept + 2 * rejected
 
 
+@cache
+def _default() -> tuple[Robot, pl.Candidates]:
+    nom = thesis_robot()
+    return nom, pl.candidates(nom, 400, 0)
+
+
+def test_planned_20_predict_better_than_random_40() -> None:
+    """The covariance proxy of bench/planning.py's goal on the thesis robot (default search).
+
+    Predicted held-out RMS tool error (section 4's linearised covariance, validated
+    by its Monte-Carlo test) of the 20-pose plan against the mean over 20 draws of
+    40 random scenario poses, in one reduced basis.
+    """
+    nom, c = _default()
+    p = pl.plan(nom, c, 20)
+    T_box, q_box = sim.sample_poses(nom, 200, 11)
+    both = pl.Candidates(
+        np.concatenate([c.T_base_platform, T_box]),
+        np.concatenate([c.q, q_box]),
+        np.zeros(c.n + 200),
+        0,
+        c.reference_q,
+    )
+    _, info, W, _, _ = pl.design_matrices(nom, both)
+    planned = pl.predicted_rms(info, W, p.indices)
+    assert planned == pytest.approx(p.predicted_rms_mm, rel=1e-6)
+    rng = np.random.default_rng(0)
+    r40 = [pl.predicted_rms(info, W, c.n + rng.choice(200, 40, replace=False)) for _ in range(20)]
+    assert planned < float(np.mean(r40))
+    assert p.bound_rms_mm < planned < 1.05 * p.bound_rms_mm
+
+
 def test_thesis_default_search_work() -> None:
     """``parcal plan``'s default search (400 candidates, 16 margin robots) on the thesis robot.
 
@@ -112,8 +144,7 @@ def test_thesis_default_search_work() -> None:
     each of the 16 margin robots (3 x the table errors) on every pose that passed
     the flags; this one draws at most 4,096 in at most 3 rounds.
     """
-    nom = thesis_robot()
-    c = pl.candidates(nom, 400, 0)
+    _, c = _default()
     assert c.n == 400
     assert c.work["rounds"] <= 3 and c.work["leg_solves"] <= 4 * pl.BATCH
     w = c.work
