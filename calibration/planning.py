@@ -118,7 +118,7 @@ RELAXATION_TOL = 5e-3
 REFINE_PROPOSALS = 12
 #: Standard deviation of those draws, in box half-widths.
 REFINE_STEP = 0.08
-#: Newton steps of the leg solve of a proposal (14 and 50 give the same candidates on the
+#: Newton steps of the leg solve of a proposal (14 and 20 give the same candidates on the
 #: three robots of bench/planning.py; the poses that need more are out of reach).
 LEG_ITERATIONS = 14
 
