@@ -152,7 +152,8 @@ def plan(
     ob = p.indices_observability
     print(
         f"plan: {poses} of {c.n} candidates ({crit}-optimal, {p.swaps} exchanges); "
-        f"predicted RMS tool error {p.predicted_rms_mm:.3g} mm; "
+        f"predicted RMS tool error {p.predicted_rms_mm:.3g} mm (the best {poses} of the "
+        f"candidates: {p.bound_rms_mm:.3g} mm at least, efficiency {p.efficiency:.2f}); "
         f"O1 {ob['o1']:.4g}, condition {ob['condition']:.4g}; wrote {out}"
     )
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +85,16 @@ def test_plan(files: dict[str, Path], criterion: str | None) -> None:
     want = "I" if criterion is None else criterion.upper()  # default: I-optimal
     assert len(doc["joint_values"]) == 12 and doc["plan"]["criterion"] == want
     assert 0 < doc["plan"]["predicted_rms_mm"] < 5.0
-    assert "predicted RMS tool error" in r.output
+    m = re.search(
+        r"predicted RMS tool error (\S+) mm \(the best 12 of the candidates: (\S+) mm at "
+        r"least, efficiency (\S+)\)",
+        r.output,
+    )
+    assert m, r.output
+    # the bound printed beside the result: no 12 of the candidates predict better
+    assert float(m.group(2)) <= float(m.group(1)) + 1e-3
+    assert float(m.group(3)) == pytest.approx(float(m.group(2)) / float(m.group(1)), abs=0.02)
+    assert doc["plan"]["bound_rms_mm"] == pytest.approx(float(m.group(2)), rel=1e-2)
     for stage in ("candidates", "greedy", "exchange"):  # the progress bar (stderr)
         assert stage in r.output, r.output
 
