@@ -65,7 +65,6 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import null_space
-from scipy.optimize import least_squares
 
 from calibration import api, checks
 from calibration.api import CalibrationError, CalibrationResult, ProgressCallback, ProgressEvent
@@ -842,6 +841,8 @@ def _trf(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progress) -> _So
         tell(it[0], cache["r"])
         it[0] += 1
         return np.asarray(J @ B)
+
+    from scipy.optimize import least_squares  # lazy: scipy.optimize is slow to import
 
     res = least_squares(  # stops on ftol / xtol / gtol or max_nfev: res.status says which
         fun,

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 Array = NDArray[np.float64]
 
@@ -106,6 +105,8 @@ def log_so3(R: ArrayLike) -> Array:
     """
     R = np.asarray(R, dtype=float)
     flat = R.reshape(-1, 3, 3)
+    from scipy.spatial.transform import Rotation  # lazy: scipy.spatial is slow to import
+
     rv = Rotation.from_matrix(flat).as_rotvec()
     return rv.reshape(*R.shape[:-2], 3)
 
