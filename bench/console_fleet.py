@@ -9,19 +9,23 @@ with the Table 6.1-6.2 errors), a 'deployed' alias per configuration, 400 deploy
 on 20 controllers, 30 workflows, 50 schedules and 20 drift flags.
 
 Server time: the app in this process (Starlette's TestClient: no network, no separate
-server), ``REPEAT`` requests per page after ``WARM`` warm-ups, p50 and p95 of the wall
-time of each request. Peers: for each page the API's own JSON route for the same
-record or list (``GET /robots``, ``GET /versions/{id}``, ...): competent FastAPI routes
-with the same authentication; the fleet overview has no API route, so the bench adds a
-plain one (``/bench/fleet``: the robots page with each robot's current configuration
-and deployed version, by the obvious ORM queries). The ratio is console / peer.
+server), ``REPEAT`` requests per page after ``WARM`` warm-ups, p50 and p95 of the time
+from the ASGI call to the response's last byte (:class:`ServerTimer`: the app with all
+its middleware, without the test client's own thread hops). Peers: for each page the
+API's own JSON route for the same record or list (``GET /robots``,
+``GET /versions/{id}``, ...): competent FastAPI routes with the same authentication;
+the fleet overview has no API route, so the bench adds a plain one (``/bench/fleet``:
+the robots page with each robot's current configuration and deployed version, by the
+obvious ORM queries). The ratio is console / peer.
 
 Time to interactive: Chromium loads the version page of the 2,000-pose version and
 ``static/version.js`` marks ``parcal:residuals-drawn`` once the residual plots are drawn;
 the mark's ``startTime`` is measured from the navigation start (performance API), over
-``TTI_RUNS`` loads (the first one also fills the residual cache).
+``TTI_RUNS`` loads after one of another version (the first counted load computes the
+2,000 poses' residuals, the others find them cached).
 
-Run: ``python bench/console_fleet.py [--postgres URL] [--repeat N] [--no-browser]``;
+Run: ``python bench/console_fleet.py [--postgres URL] [--repeat N] [--no-browser]
+[--no-sqlite] [--json FILE]``;
 ``--postgres`` (default ``postgresql+psycopg://postgres@127.0.0.1:5432/test``, skipped if
 unreachable) creates a scratch database ``parcal_bench_console_<random>`` and drops it.
 """
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import statistics
 import sys
@@ -190,7 +195,12 @@ def seed(app: Any, client: Any) -> dict[str, Any]:
     for k in range(50):
         r = client.post(
             f"/configurations/{configs[k]}/schedules",
-            json={"name": f"nightly-{k}", "interval_seconds": 86400, "method": "nonlinear"},
+            json={
+                "name": f"nightly-{k}",
+                "interval_seconds": 86400,
+                "method": "nonlinear",
+                "start_at": "2027-01-04T02:00:00Z",  # nothing falls due during the bench
+            },
         )
         assert r.status_code == 201, r.text
     return {
@@ -250,17 +260,48 @@ def add_plain_fleet(app: Any) -> None:
 # ---------------------------------------------------------------- measuring
 
 
-def _time(client: Any, url: str, headers: dict[str, str] | None = None) -> list[float]:
-    """Wall times (ms) of ``REPEAT`` GETs of ``url`` after ``WARM`` warm-ups (200 each)."""
-    out = []
+class ServerTimer:
+    """ASGI wrapper around the app: the server time of the last HTTP request (s), from the
+    call to the last body message sent (what the app and its middleware spend; the
+    client's thread hops are left out), and the CPU time the process spent meanwhile
+    (``last_cpu``, s: all threads; the client only waits), which a loaded host inflates
+    far less than the wall time."""
+
+    def __init__(self, app: Any) -> None:
+        self.app, self.last, self.last_cpu = app, 0.0, 0.0
+
+    def __getattr__(self, name: str) -> Any:  # app.state etc. for TestClient's lifespan
+        return getattr(self.app, name)
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0, c0 = time.perf_counter(), time.process_time()
+
+        async def timed_send(message: Any) -> None:
+            await send(message)
+            if message["type"] == "http.response.body" and not message.get("more_body"):
+                self.last = time.perf_counter() - t0
+                self.last_cpu = time.process_time() - c0
+
+        await self.app(scope, receive, timed_send)
+
+
+def _time(
+    client: Any, url: str, headers: dict[str, str] | None = None
+) -> tuple[list[float], list[float]]:
+    """Server and CPU times (ms, :class:`ServerTimer`) of ``REPEAT`` GETs of ``url`` after
+    ``WARM`` warm-ups (each must answer 200)."""
+    timer: ServerTimer = client.app
+    wall, cpu = [], []
     for k in range(WARM + REPEAT):
-        t0 = time.perf_counter()
         r = client.get(url, headers=headers or {})
-        dt_ms = (time.perf_counter() - t0) * 1000
         assert r.status_code == 200, (url, r.status_code, r.text[:300])
         if k >= WARM:
-            out.append(dt_ms)
-    return out
+            wall.append(timer.last * 1000)
+            cpu.append(timer.last_cpu * 1000)
+    return wall, cpu
 
 
 def _p(xs: list[float], q: float) -> float:
@@ -334,17 +375,23 @@ def sign_in(client: Any) -> None:
 
 def measure(client: Any, ids: dict[str, Any]) -> list[dict[str, Any]]:
     auth = {"Authorization": f"Bearer {ADMIN}"}
-    first = time.perf_counter()
     r = client.get(f"/console/versions/{ids['big_version']}/residuals.json")
     assert r.status_code == 200, r.text
-    first_ms = (time.perf_counter() - first) * 1000
+    first_ms = client.app.last * 1000
+    for _, url, peer in pages(ids):  # one pass over everything first: imports, caches, plans
+        for u, h in ((url, {}), (peer, auth)):
+            if u is not None:
+                assert client.get(u, headers=h).status_code == 200, u
+    gc.collect()
     rows = []
     for what, url, peer in pages(ids):
-        xs = _time(client, url)
+        xs, cs = _time(client, url)
         row: dict[str, Any] = {"page": what, "url": url, "p50": _p(xs, 50), "p95": _p(xs, 95)}
+        row.update(cpu_p50=_p(cs, 50), cpu_p95=_p(cs, 95))
         if peer is not None:
-            ys = _time(client, peer, auth)
+            ys, ds = _time(client, peer, auth)
             row.update(peer=peer, peer_p50=_p(ys, 50), peer_p95=_p(ys, 95))
+            row.update(peer_cpu_p50=_p(ds, 50), peer_cpu_p95=_p(ds, 95))
         if "residuals" in url:
             row["first"] = first_ms
         rows.append(row)
@@ -353,16 +400,17 @@ def measure(client: Any, ids: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _line(r: dict[str, Any]) -> str:
-    s = f"{r['page']:<46} p50 {r['p50']:7.1f} ms  p95 {r['p95']:7.1f} ms"
+    s = f"{r['page']:<46} p50 {r['p50']:6.1f} p95 {r['p95']:6.1f} cpu {r['cpu_p50']:5.1f} ms"
     if "peer" in r:
-        s += f"  | peer {r['peer_p50']:6.1f} / {r['peer_p95']:6.1f} ms"
-        s += f"  ratio p50 {r['p50'] / r['peer_p50']:.2f}"
+        s += f" | peer {r['peer_p50']:6.1f} / {r['peer_p95']:6.1f} cpu {r['peer_cpu_p50']:5.1f}"
+        s += f" ratio {r['p50'] / r['peer_p50']:.2f} (cpu {r['cpu_p50'] / r['peer_cpu_p50']:.2f})"
     return s
 
 
-def time_to_interactive(url: str, version_id: int) -> list[float]:
+def time_to_interactive(url: str, version_id: int, warm_id: int) -> list[float]:
     """Navigation start -> residual plots drawn (ms) of the version page, ``TTI_RUNS`` loads
-    in headless Chromium (a fresh sign-in first)."""
+    in headless Chromium (a fresh sign-in first, then the page of version ``warm_id``, not
+    counted, so that the first counted load pays for the residuals and nothing else)."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.keys import Keys
@@ -380,6 +428,8 @@ def time_to_interactive(url: str, version_id: int) -> list[float]:
         driver.switch_to.active_element.send_keys(ADMIN + Keys.ENTER)
         WebDriverWait(driver, 60).until(lambda d: "/console/sign-in" not in d.current_url)
         mark = "return performance.getEntriesByName('parcal:residuals-drawn')"
+        driver.get(f"{url}/console/versions/{warm_id}")  # templates compiled, imports done
+        WebDriverWait(driver, 60).until(lambda d: d.execute_script(mark))
         for _ in range(TTI_RUNS):
             driver.get(f"{url}/console/versions/{version_id}")
             WebDriverWait(driver, 60).until(lambda d: d.execute_script(mark))
@@ -436,7 +486,7 @@ def run(database_url: str | None, browser: bool) -> dict[str, Any]:
             t0 = time.perf_counter()
             ids = seed(app, seeder)
             print(f"seeded in {time.perf_counter() - t0:.0f} s: {ids}", flush=True)
-        with TestClient(app) as client:
+        with TestClient(ServerTimer(app)) as client:
             sign_in(client)
             rows = measure(client, ids)
         tti: list[float] = []
@@ -447,7 +497,7 @@ def run(database_url: str | None, browser: bool) -> dict[str, Any]:
             srv = start_server(Path(d), token=ADMIN) if database_url is None else None
             if srv is not None:
                 try:
-                    tti = time_to_interactive(srv.url, ids["big_version"])
+                    tti = time_to_interactive(srv.url, ids["big_version"], ids["last_version"])
                 finally:
                     srv.stop()
         return {"rows": rows, "tti_ms": tti}
@@ -459,6 +509,7 @@ def main() -> None:
     ap.add_argument("--postgres", default=PG_DEFAULT, help="admin URL ('' to skip)")
     ap.add_argument("--repeat", type=int, default=REPEAT)
     ap.add_argument("--no-browser", action="store_true")
+    ap.add_argument("--no-sqlite", action="store_true", help="PostgreSQL only")
     ap.add_argument("--json", type=Path, help="write the numbers here")
     ap.add_argument("--smoke", action="store_true", help="a tiny fleet, to try the script")
     a = ap.parse_args()
@@ -466,11 +517,12 @@ def main() -> None:
     if a.smoke:
         N_ROBOTS, VERSIONS_PER_CONFIG, BIG_POSES, REPEAT = 60, 2, (60, 20), 5
     results: dict[str, Any] = {}
-    print("== SQLite")
-    results["sqlite"] = run(None, not a.no_browser)
-    if results["sqlite"]["tti_ms"]:
+    if not a.no_sqlite:
+        print("== SQLite")
+        results["sqlite"] = run(None, not a.no_browser)
         tti = results["sqlite"]["tti_ms"]
-        print(f"version page time to interactive: {', '.join(f'{x:.0f}' for x in tti)} ms")
+        if tti:
+            print(f"version page time to interactive: {', '.join(f'{x:.0f}' for x in tti)} ms")
     if a.postgres:
         with scratch_postgres(a.postgres) as url:
             if url is not None:

@@ -34,8 +34,7 @@ from service.console import actions
 from service.console import ops_service as ops
 from service.console import service as svc
 from service.console.views import (
-    CsrfField,
-    CsrfHeader,
+    Csrf,
     _authorize,
     _error,
     _page,
@@ -117,17 +116,16 @@ def version_export(
 def version_move_alias(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     version_id: PathId,
     name: Annotated[str, Path(max_length=32)],
-    csrf_token: CsrfField = None,
-    x_csrf: CsrfHeader = None,
     if_match: Annotated[str | None, Form(max_length=100)] = None,
     if_match_header: Annotated[str | None, Header(alias="If-Match", max_length=100)] = None,
     reason: ReasonField = "",
 ) -> Response:
     """Point alias ``name`` at this version, with If-Match (the alias's ETag as the page
     showed it). A stale ETag shows the page again with the conflict (412)."""
-    me, refused = _authorize(request, db, Role.operator, csrf_token or x_csrf)
+    me, refused = _authorize(request, db, Role.operator, csrf)
     if refused is not None:
         return refused
     assert me is not None
@@ -153,15 +151,14 @@ def version_move_alias(
 def version_deploy(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     version_id: PathId,
     controller: Annotated[str, Form(max_length=500)] = "",
-    csrf_token: CsrfField = None,
-    x_csrf: CsrfHeader = None,
 ) -> Response:
     """Deploy this version to a controller (deployer, as ``POST /versions/{id}/deployments``):
     recorded here, pushed and verified by a worker after the commit; 303 to the
     controller's timeline, or the version page with the refusal."""
-    me, refused = _authorize(request, db, Role.deployer, csrf_token or x_csrf)
+    me, refused = _authorize(request, db, Role.deployer, csrf)
     if refused is not None:
         return refused
     assert me is not None
@@ -221,13 +218,12 @@ def deployments_page(
 def deployments_rollback(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     deployment_id: Annotated[int, Form(ge=1, le=MAX_ID)],
-    csrf_token: CsrfField = None,
-    x_csrf: CsrfHeader = None,
 ) -> Response:
     """Deploy again what a verified deployment put on its controller (deployer role, as
     ``POST /versions/{id}/deployments``); the workers push it after the commit."""
-    me, refused = _authorize(request, db, Role.deployer, csrf_token or x_csrf)
+    me, refused = _authorize(request, db, Role.deployer, csrf)
     if refused is not None:
         return refused
     assert me is not None
@@ -306,9 +302,8 @@ def _workflow_action(
 def workflow_resume(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     workflow_id: PathId,
-    csrf_token: CsrfField = None,
-    x_csrf: CsrfHeader = None,
 ) -> Response:
     """Resume a failed or abandoned workflow (operator, as ``POST /workflows/{id}/resume``)."""
     return _workflow_action(
@@ -316,7 +311,7 @@ def workflow_resume(
         db,
         workflow_id,
         Role.operator,
-        csrf_token or x_csrf,
+        csrf,
         lambda who: workflows.resume(db, workflow_id),
     )
 
@@ -325,9 +320,8 @@ def workflow_resume(
 def workflow_approve(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     workflow_id: PathId,
-    csrf_token: CsrfField = None,
-    x_csrf: CsrfHeader = None,
     reason: ReasonField = "",
 ) -> Response:
     """Approve the pending deploy (deployer, as ``POST /workflows/{id}/approve``)."""
@@ -336,7 +330,7 @@ def workflow_approve(
         db,
         workflow_id,
         Role.deployer,
-        csrf_token or x_csrf,
+        csrf,
         lambda who: workflows.approve(db, workflow_id, who, reason.strip() or None),
     )
 

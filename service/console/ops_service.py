@@ -22,8 +22,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,6 +33,7 @@ from calibration.metrics import leg_end_distance_errors
 from calibration.session import Session as MeasSession
 from kinematics.robot import Robot
 from service.auth.service import Principal
+from service.console.robot_service import Lru
 from service.db import utcnow
 from service.deployments import service as deployments
 from service.deployments.models import Deployment
@@ -263,28 +262,10 @@ def move_alias(
     db.commit()
 
 
-class _ResidualCache:
-    """The residual documents of the last :data:`RESIDUAL_CACHE` versions (LRU)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._docs: OrderedDict[int, dict[str, Any]] = OrderedDict()
-
-    def get(self, version_id: int) -> dict[str, Any] | None:
-        with self._lock:
-            doc = self._docs.get(version_id)
-            if doc is not None:
-                self._docs.move_to_end(version_id)
-            return doc
-
-    def put(self, version_id: int, doc: dict[str, Any]) -> None:
-        with self._lock:
-            self._docs[version_id] = doc
-            while len(self._docs) > RESIDUAL_CACHE:
-                self._docs.popitem(last=False)
-
-
-RESIDUALS = _ResidualCache()
+#: The residual documents of the last :data:`RESIDUAL_CACHE` versions, keyed by the
+#: database's URL and the version id (one process may serve several databases: tests,
+#: benches), so a version id never finds another database's document.
+RESIDUALS = Lru(RESIDUAL_CACHE)
 
 
 def _starting_model(db: Session, v: ModelVersion) -> Robot:
@@ -333,7 +314,8 @@ def residuals(db: Session, version_id: int) -> dict[str, Any]:
     ``{"version_id", "quantity", "unit", "calibration": {...} | None, "validation": ...}``
     with per data set ``n_poses``, ``before`` and ``after`` (lists of P floats, mm).
     """
-    cached = RESIDUALS.get(version_id)
+    key = (db.get_bind().engine.url.render_as_string(hide_password=True), version_id)
+    cached: dict[str, Any] | None = RESIDUALS.get(key)
     if cached is not None:
         return cached
     v = versions.get_version(db, version_id)
@@ -346,7 +328,7 @@ def residuals(db: Session, version_id: int) -> dict[str, Any]:
         "calibration": _data_set(db, json.loads(v.session_ids_json), before, after),
         "validation": _data_set(db, json.loads(v.validation_session_ids_json), before, after),
     }
-    RESIDUALS.put(version_id, doc)
+    RESIDUALS.put(key, doc)
     return doc
 
 

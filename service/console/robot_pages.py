@@ -33,7 +33,7 @@ from service.common.types import MAX_ID, PathId
 from service.console import actions
 from service.console import robot_service as rs
 from service.console.views import (
-    CsrfField,
+    Csrf,
     _authorize,
     _error,
     _page,
@@ -65,7 +65,7 @@ def robots_list(
     after: Cursor = 0,
 ) -> Response:
     """The robots, :data:`robot_service.ROBOTS_PAGE` a page, by id; ``q`` searches names."""
-    extra = {"create": {}, "create_errors": []}
+    extra: dict[str, Any] = {"create": {}, "create_errors": []}
     return _search_page(request, db, "robots.html", rs.robots_page, q, after, extra)
 
 
@@ -73,17 +73,17 @@ def robots_list(
 def robot_create(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     file: Annotated[UploadFile | None, File()] = None,
     document: PastedDoc = "",
     name: Annotated[str, Form(max_length=200)] = "",
     description: FormText = "",
     label: Annotated[str, Form(max_length=200)] = "",
-    csrf_token: CsrfField = None,
 ) -> Response:
     """Create a robot with its first configuration from a model file or pasted text
     (operator and up, as ``POST /robots``): 303 to the new robot's page, or the robots
     page again with the errors (at their line and column in the file)."""
-    _, refused = _authorize(request, db, Role.operator, csrf_token)
+    _, refused = _authorize(request, db, Role.operator, csrf)
     if refused is not None:
         return refused
     raw = (file.file.read() if file is not None else b"") or document.encode()
@@ -154,6 +154,7 @@ def configuration_page(
 def upload_session(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     config_id: PathId,
     file: Annotated[UploadFile | None, File()] = None,
     kind: Annotated[str, Form(max_length=40)] = "",
@@ -161,7 +162,6 @@ def upload_session(
     operator: FormText = "",
     measured_at: Annotated[str, Form(max_length=100)] = "",
     notes: FormText = "",
-    csrf_token: CsrfField = None,
 ) -> Response:
     """Upload a session file (operator and up, as ``POST /configurations/{id}/sessions``).
 
@@ -169,7 +169,7 @@ def upload_session(
     configuration page again with the errors at their line and column, and the status
     the API would answer (400, 422).
     """
-    me, refused = _authorize(request, db, Role.operator, csrf_token)
+    me, refused = _authorize(request, db, Role.operator, csrf)
     if refused is not None:
         return refused
     assert me is not None
@@ -214,16 +214,16 @@ def session_page(request: Request, db: DbSession, session_id: PathId) -> Respons
 def start_job(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     config_id: PathId,
     method: Annotated[str, Form(max_length=40)] = "",
     session_ids: Annotated[list[int], Form(max_length=1000)] = [],  # noqa: B006
     validation_session_ids: Annotated[list[int], Form(max_length=1000)] = [],  # noqa: B006
     max_iterations: Annotated[str, Form(max_length=10)] = "",
-    csrf_token: CsrfField = None,
 ) -> Response:
     """Start a calibration job on this configuration (operator and up, as ``POST /jobs``):
     303 to the job's live page, or the configuration page with the refusal."""
-    me, refused = _authorize(request, db, Role.operator, csrf_token)
+    me, refused = _authorize(request, db, Role.operator, csrf)
     if refused is not None:
         return refused
     assert me is not None

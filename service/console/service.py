@@ -154,8 +154,8 @@ def _per_config(db: Session, cids: list[int]) -> dict[str, dict[int, Any]]:
         .where(ModelVersion.configuration_id.in_(cids))
         .group_by(ModelVersion.configuration_id)
     )
-    for row in db.execute(select(*_VERSION_COLUMNS).where(ModelVersion.id.in_(latest))):
-        out["newest"][row.configuration_id] = row
+    for newest in db.execute(select(*_VERSION_COLUMNS).where(ModelVersion.id.in_(latest))):
+        out["newest"][newest.configuration_id] = newest
     for cid, n in db.execute(
         select(DriftFlag.configuration_id, func.count(DriftFlag.id))
         .where(DriftFlag.configuration_id.in_(cids), DriftFlag.acknowledged.is_(False))

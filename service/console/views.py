@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import quote
 
-from fastapi import APIRouter, Form, Header, Query, Request
+from fastapi import APIRouter, Depends, Form, Header, Query, Request
 from fastapi.openapi.docs import (
     get_redoc_html,
     get_swagger_ui_html,
@@ -104,6 +104,16 @@ def _signed_in(request: Request, db: Any) -> svc.SignedIn | None:
 #: The CSRF token of a state-changing request: the form field, or the header (scripts).
 CsrfField = Annotated[str | None, Form(max_length=100)]
 CsrfHeader = Annotated[str | None, Header(alias="X-CSRF-Token", max_length=100)]
+
+
+async def _presented_csrf(csrf_token: CsrfField = None, x_csrf: CsrfHeader = None) -> str | None:
+    """The CSRF token a state-changing request presents: the form field, else the header
+    (a coroutine: FastAPI runs it on the loop, no thread hop)."""
+    return csrf_token or x_csrf
+
+
+#: A state-changing route's CSRF token (form field ``csrf_token`` or ``X-CSRF-Token``).
+Csrf = Annotated[str | None, Depends(_presented_csrf)]
 
 
 def _authorize(
@@ -209,10 +219,8 @@ def sign_in(
 
 
 @router.post("/console/sign-out")
-def sign_out(
-    request: Request, db: DbSession, csrf_token: CsrfField = None, x_csrf: CsrfHeader = None
-) -> Response:
-    me, refused = _authorize(request, db, Role.viewer, csrf_token or x_csrf)
+def sign_out(request: Request, db: DbSession, csrf: Csrf) -> Response:
+    me, refused = _authorize(request, db, Role.viewer, csrf)
     if refused is not None:
         return refused
     assert me is not None
@@ -286,12 +294,11 @@ async def job_page_events(request: Request, db: DbSession, job_id: PathId) -> Re
 def job_cancel(
     request: Request,
     db: DbSession,
+    csrf: Csrf,
     job_id: PathId,
-    csrf_token: CsrfField = None,
-    x_csrf: CsrfHeader = None,
 ) -> Response:
     """Cancel a job (operator and up, as ``POST /jobs/{id}/cancel``), back to its page."""
-    me, refused = _authorize(request, db, Role.operator, csrf_token or x_csrf)
+    me, refused = _authorize(request, db, Role.operator, csrf)
     if refused is not None:
         return refused
     try:

@@ -22,6 +22,10 @@ from selenium.webdriver.common.keys import Keys
 ROOT = Path(__file__).resolve().parents[2]
 DOC_SHOTS = ROOT / "docs" / "img" / "console"
 
+#: ReDoc's sidebar always asks for its vendor's logo from a CDN (no option turns it off);
+#: the docs' CSP blocks it before any request is made, and ReDoc then hides the image.
+REDOC_LOGO = "https://cdn.redoc.ly/redoc/logo-mini.svg"
+
 #: Form controls a screen reader could not name (no <label> and no aria-label).
 UNLABELLED = """
 return [...document.querySelectorAll('input:not([type=hidden]), select, textarea')]
@@ -34,7 +38,9 @@ def save_shot(browser: Any, folder: Path, name: str, docs: bool = True) -> Path:
     """A screenshot of the whole page (the window stretched to its height) as
     ``folder/name.png``; copied to docs/img/console/ when ``docs`` and
     ``PARCAL_SCREENSHOTS=1``."""
-    height = browser.execute_script("return document.documentElement.scrollHeight")
+    height = browser.execute_script(
+        "window.scrollTo(0, 0); return document.documentElement.scrollHeight"
+    )
     browser.set_window_size(1280, min(max(900, int(height) + 120), 5000))
     out = folder / f"{name}.png"
     try:

@@ -28,6 +28,8 @@ from sqlalchemy import update
 
 from service.db import utcnow
 from service.jobs.models import Job, JobProgress
+from tests.console.browsing import UNLABELLED
+from tests.console.browsing import errors as _errors
 from tests.console.conftest import ConsoleServer, make_robot, robot_doc, unique
 
 pytestmark = pytest.mark.xdist_group(name="console")
@@ -46,11 +48,6 @@ return n;
 
 
 #: Form controls a screen reader could not name (no <label> and no aria-label).
-UNLABELLED = """
-return [...document.querySelectorAll('input:not([type=hidden]), select, textarea')]
-  .filter(e => !(e.labels && e.labels.length) && !e.getAttribute('aria-label'))
-  .map(e => e.outerHTML);
-"""
 
 
 @dataclass
@@ -120,10 +117,6 @@ def _absent(browser: Any, css: str) -> bool:
     return not [e for e in browser.find_elements(By.CSS_SELECTOR, css) if e.is_displayed()]
 
 
-def _errors(browser: Any) -> list[str]:
-    return [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
-
-
 def _sign_in(browser: Any, token: str) -> None:
     field = browser.find_element(By.ID, "token")
     label = browser.find_element(By.CSS_SELECTOR, "label[for=token]")
@@ -172,7 +165,11 @@ def test_fleet_shows_configuration_deployed_version_and_last_calibration(
     cells = [c.text for c in row.find_elements(By.CSS_SELECTOR, "td")]
     assert "legs" in cells[0] and "joints" in cells[0]
     assert cells[1] == "v1"
-    assert cells[2].startswith("v1 nonlinear") and "UTC" in cells[2]
+    # the deployed version's accuracy (calibration.after: the world has no held-out data)
+    assert cells[2] == "0.0125 calibration"
+    assert cells[3] == "ok"  # no drift alarm
+    assert cells[4].startswith("v1 nonlinear") and "UTC" in cells[4]
+    assert cells[5] == "none scheduled"
     assert browser.execute_script(UNLABELLED) == []
     browser.save_screenshot(str(screenshots / "fleet.png"))
     # search with the form, as a person would

@@ -9,13 +9,12 @@ import pytest
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import WebDriverWait
 
+from tests.console.browsing import REDOC_LOGO
+from tests.console.browsing import errors as _errors
 from tests.console.conftest import ConsoleServer
 
 # one worker runs every console module: one server, and one browser per module
 pytestmark = pytest.mark.xdist_group(name="console")
-#: ReDoc's sidebar always asks for its vendor's logo from a CDN (no option turns it off);
-#: the docs' CSP blocks it before any request is made, and ReDoc then hides the image.
-REDOC_LOGO = "https://cdn.redoc.ly/redoc/logo-mini.svg"
 
 
 def _external_requests(browser: Any, base: str) -> list[str]:
@@ -24,11 +23,6 @@ def _external_requests(browser: Any, base: str) -> list[str]:
         "return performance.getEntriesByType('resource').map(e => e.name)"
     )
     return [n for n in names if not n.startswith(base) and not n.startswith(("data:", "blob:"))]
-
-
-def _errors(browser: Any) -> list[str]:
-    """The console's errors since the last call."""
-    return [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
 
 
 def _absent(browser: Any, css: str) -> bool:

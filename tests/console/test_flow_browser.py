@@ -38,6 +38,7 @@ from selenium.webdriver.common.keys import Keys
 from selenium.webdriver.support.ui import Select, WebDriverWait
 
 from tests.console.browsing import (
+    REDOC_LOGO,
     UNLABELLED,
     errors,
     path,
@@ -119,7 +120,9 @@ def wait(browser: Any) -> Iterator[WebDriverWait[Any]]:
     yield WebDriverWait(
         browser, WAIT, poll_frequency=0.25, ignored_exceptions=(StaleElementReferenceException,)
     )
-    assert errors(browser) == []  # nothing of the whole walk logged a script error
+    # nothing of the whole walk logged an error, but ReDoc's one attempt at its vendor's
+    # logo, which the CSP refuses before any request (test_docs_browser.py checks it)
+    assert [e for e in errors(browser) if REDOC_LOGO not in e] == []
 
 
 class Walk:

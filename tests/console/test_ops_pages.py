@@ -17,9 +17,7 @@ once it is gone), so the URL tested is the permanent one.
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,12 +38,14 @@ from service.deployments.models import Deployment
 from service.schedules.models import DriftFlag
 from service.settings import Settings
 from service.workflows import engine
+from tests.console.browsing import UNLABELLED, save_shot, sign_in_as, tab_to
+from tests.console.browsing import errors as _errors
+from tests.console.browsing import path as _path
+from tests.console.browsing import see as _see
 from tests.console.conftest import ADMIN, ConsoleServer, robot_doc, unique
 
 pytestmark = pytest.mark.xdist_group(name="console")
 WAIT = 90  # s: a loaded 2-core host
-ROOT = Path(__file__).resolve().parents[2]
-DOC_SHOTS = ROOT / "docs" / "img" / "console"
 
 
 # ---------------------------------------------------------------- the world
@@ -737,13 +737,6 @@ return [...document.querySelectorAll(arguments[0] + ' canvas')].map(c => {
 });
 """
 
-#: Form controls a screen reader could not name (no <label> and no aria-label).
-UNLABELLED = """
-return [...document.querySelectorAll('input:not([type=hidden]), select, textarea')]
-  .filter(e => !(e.labels && e.labels.length) && !e.getAttribute('aria-label'))
-  .map(e => e.outerHTML);
-"""
-
 #: POST ``arguments[0]`` with the page's CSRF token and form fields ``arguments[1]``.
 FORGED_POST = """
 const done = arguments[arguments.length - 1];
@@ -758,19 +751,7 @@ fetch(arguments[0], {method: 'POST', body, redirect: 'manual'})
 def shots(screenshots: Path) -> Any:
     """Save a screenshot under the test's folder (and docs/img/console/ when
     ``PARCAL_SCREENSHOTS=1``, to refresh the documentation's pictures)."""
-
-    def save(browser: Any, name: str) -> None:
-        height = browser.execute_script("return document.documentElement.scrollHeight")
-        browser.set_window_size(1280, min(max(900, int(height) + 120), 5000))  # the whole page
-        try:
-            browser.save_screenshot(str(screenshots / f"{name}.png"))
-        finally:
-            browser.set_window_size(1280, 900)
-        if os.environ.get("PARCAL_SCREENSHOTS") == "1":
-            DOC_SHOTS.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(screenshots / f"{name}.png", DOC_SHOTS / f"{name}.png")
-
-    return save
+    return lambda browser, name: save_shot(browser, screenshots, name)
 
 
 @pytest.fixture(scope="module")
@@ -785,50 +766,9 @@ def wait(browser: Any) -> Iterator[Any]:
     assert _errors(browser) == []  # nothing of the whole walk logged an error
 
 
-def _errors(browser: Any) -> list[str]:
-    return [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
-
-
-def _path(browser: Any) -> str:
-    return urlsplit(browser.current_url).path
-
-
-def _see(browser: Any, css: str) -> str:
-    from selenium.webdriver.common.by import By
-
-    el = browser.find_element(By.CSS_SELECTOR, css)
-    assert el.is_displayed(), css
-    return str(el.text)
-
-
 def _sign_in_as(browser: Any, wait: Any, srv: ConsoleServer, role: str, path: str) -> None:
-    """Sign in with the keyboard alone: the token field has the focus, Enter submits."""
-    from selenium.webdriver.common.by import By
-    from selenium.webdriver.common.keys import Keys
-
-    if browser.find_elements(By.ID, "sign-out"):
-        browser.find_element(By.ID, "sign-out").click()
-        wait.until(lambda b: _path(b) == "/console/sign-in")
-    browser.get(srv.url + path)
-    assert _path(browser) == "/console/sign-in"
-    focused = browser.switch_to.active_element
-    assert focused.get_attribute("id") == "token"
-    focused.send_keys(srv.tokens[role] + Keys.ENTER)
-    wait.until(lambda b: _path(b) == urlsplit(path).path)
-    assert _see(browser, "#who-role") == role
-
-
-def _tab_to(browser: Any, element_id: str, tabs: int = 80) -> None:
-    """Move the focus with Tab until ``element_id`` has it, then press Enter there."""
-    from selenium.webdriver.common.action_chains import ActionChains
-    from selenium.webdriver.common.keys import Keys
-
-    for _ in range(tabs):
-        ActionChains(browser).send_keys(Keys.TAB).perform()
-        if browser.switch_to.active_element.get_attribute("id") == element_id:
-            browser.switch_to.active_element.send_keys(Keys.ENTER)
-            return
-    pytest.fail(f"Tab never reaches #{element_id}")
+    """Sign in as ``role`` with the keyboard alone and land on ``path``."""
+    sign_in_as(browser, wait, srv.url, srv.tokens[role], role, path)
 
 
 def test_browser_version_page_draws_the_residuals(
@@ -902,7 +842,7 @@ def test_browser_a_stale_alias_move_shows_the_conflict(
     assert _alias(world, "candidate")["version_id"] == world.v2
     # the page now holds the current ETag: moving again works, with the keyboard alone
     browser.find_element(By.ID, "reason-candidate").send_keys("retest the old model")
-    _tab_to(browser, "move-candidate-button", tabs=5)
+    tab_to(browser, "move-candidate-button", tabs=5)
     wait.until(lambda b: b.find_elements(By.ID, "alias-moved"))
     assert "“candidate” now points at v1" in _see(browser, "#alias-moved")
     assert _see(browser, "#alias-candidate td").startswith("points here") or (
@@ -921,7 +861,7 @@ def test_browser_a_deployer_rolls_back(browser: Any, wait: Any, world: World, sh
     shots(browser, "deployments")
     with world.srv.db.read() as s:
         before = set(s.scalars(select(Deployment.id)))
-    _tab_to(browser, f"rollback-{world.deployed_v1}-button")
+    tab_to(browser, f"rollback-{world.deployed_v1}-button")
     wait.until(lambda b: "#deployment-" in b.current_url)
     new_id = int(browser.current_url.rsplit("#deployment-", 1)[1])
     assert new_id not in before

@@ -18,7 +18,6 @@ import hashlib
 import html
 import io
 import json
-import os
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -38,11 +37,11 @@ from kinematics.modules import thesis_assembly
 from kinematics.robot import Robot
 from service.console import robot_service as rs
 from service.console.views import SESSION_COOKIE, SIGNIN_COOKIE
+from tests.console.browsing import UNLABELLED, errors, save_shot
 from tests.console.conftest import ConsoleServer, robot_doc, unique
 
 pytestmark = pytest.mark.xdist_group(name="console")  # one live server for the console tests
 
-DOCS_IMG = Path(__file__).resolve().parents[2] / "docs" / "img" / "console"
 OUTLIER_POSE = 7  # 1-based: the pose whose passive encoder reads 0.05 rad off
 N_POSES = 40
 
@@ -598,32 +597,13 @@ return [...document.querySelectorAll('.uplot canvas')].map(c => {
   return n;
 });
 """
-UNLABELLED = """
-return [...document.querySelectorAll('input:not([type=hidden]), select, textarea')]
-  .filter(e => !(e.labels && e.labels.length) && !e.getAttribute('aria-label'))
-  .map(e => e.outerHTML);
-"""
 WAIT = 90
 
 
 def _shot(browser: Any, folder: Path, name: str, docs: bool = False) -> None:
     """A screenshot of the whole page under ``folder`` (and docs/img/console/ if asked and
     ``PARCAL_SCREENSHOTS=1``)."""
-    height = browser.execute_script(
-        "window.scrollTo(0, 0); return document.documentElement.scrollHeight"
-    )
-    browser.set_window_size(1280, min(max(900, int(height) + 40), 4000))
-    try:
-        browser.save_screenshot(str(folder / f"{name}.png"))
-        if docs and os.environ.get("PARCAL_SCREENSHOTS") == "1":
-            DOCS_IMG.mkdir(parents=True, exist_ok=True)
-            browser.save_screenshot(str(DOCS_IMG / f"{name}.png"))
-    finally:
-        browser.set_window_size(1280, 900)
-
-
-def _severe(browser: Any) -> list[str]:
-    return [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    save_shot(browser, folder, name, docs)
 
 
 @pytest.fixture(scope="module")
@@ -668,7 +648,7 @@ def test_browser_robots_list(signed_in_browser: Any, fleet: Fleet, screenshots: 
     assert current.startswith(f"#{fleet.config_id} rebuilt") and "3 legs, 9 joints" in current
     assert b.execute_script(UNLABELLED) == []
     _shot(b, screenshots, "robots", docs=True)
-    assert _severe(b) == []
+    assert errors(b) == []
 
 
 def _pixels(b: Any) -> dict[str, int]:
@@ -723,7 +703,7 @@ def test_browser_robot_page_draws_the_assembly_in_3d(
     assert history == [f"#{fleet.config_id} rebuilt current", f"#{fleet.old_config_id} unlabelled"]
     assert b.execute_script(UNLABELLED) == []
     _shot(b, screenshots, "robot")
-    assert _severe(b) == []
+    assert errors(b) == []
 
 
 def test_browser_configuration_page_upload_errors_then_a_stored_session(
@@ -740,7 +720,7 @@ def test_browser_configuration_page_upload_errors_then_a_stored_session(
     assert f"session {fleet.session_id}" in [e.text for e in sessions]
     assert b.execute_script(UNLABELLED) == []
     _shot(b, screenshots, "configuration", docs=True)
-    assert _severe(b) == []
+    assert errors(b) == []
     # a CSV with a bad cell, uploaded through the form
     lines = _csv_of(_session_doc()).splitlines()
     cells = lines[2].split(",")
@@ -765,7 +745,7 @@ def test_browser_configuration_page_upload_errors_then_a_stored_session(
     b.find_element(By.ID, "upload-submit").click()
     _wait(b).until(lambda d: re.fullmatch(r"/console/sessions/\d+", urlsplit(d.current_url).path))
     assert b.find_element(By.ID, "session-poses").text == str(N_POSES)
-    assert _severe(b) == []
+    assert errors(b) == []
 
 
 def test_browser_session_page_plots_and_outliers(
@@ -790,4 +770,4 @@ def test_browser_session_page_plots_and_outliers(
     assert len(coverage) == 9 and "rad" in coverage[0].text
     assert b.execute_script(UNLABELLED) == []
     _shot(b, screenshots, "session", docs=True)
-    assert _severe(b) == []
+    assert errors(b) == []
