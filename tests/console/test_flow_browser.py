@@ -132,9 +132,9 @@ class Walk:
         self.b, self.wait, self.flow, self.shots = browser, wait, flow, shots
         self.seen: list[str] = []
 
-    def look(self, name: str) -> None:
+    def look(self, name: str, docs: bool = True) -> None:
         assert self.b.execute_script(UNLABELLED) == [], f"{name}: a form control has no label"
-        save_shot(self.b, self.shots, name)
+        save_shot(self.b, self.shots, name, docs)
         self.seen.append(name)
 
     def until_text(self, css: str, pattern: str, reload: bool = False, timeout: float = RUN) -> str:
@@ -234,7 +234,7 @@ def test_the_whole_flow_through_the_console(
     assert path(b) == "/console/sign-in"
     w.look("sign-in")
     sign_in_as(b, wait, flow.url, flow.tokens["deployer"], "deployer", "/")
-    w.look("fleet-empty" if "fleet-empty" in b.page_source else "fleet-start")
+    w.look("fleet-start", docs=False)
 
     # create the robot from its model file
     robot_id = _create_robot(w, model, name)
@@ -314,7 +314,7 @@ def test_the_whole_flow_through_the_console(
     b.get(flow.url + "/console/workflows")
     w.look("workflows")
     b.get(flow.url + "/console/schedules")
-    w.look("schedules-flow")
+    w.look("schedules-flow", docs=False)
     b.get(flow.url + "/docs")
     wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, ".swagger-ui .opblock"))
     w.look("api-docs")
