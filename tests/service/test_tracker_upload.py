@@ -24,20 +24,13 @@ G = se3.exp(np.array([2000.0, 300.0, -100.0, 0.1, -0.2, 2.2]))  # T_{B0,K}
 
 @pytest.fixture(scope="module")
 def backend(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Backend]:
-    """The app on its own SQLite file, with the tracker router included if app.py does not
-    include it yet."""
-    from service.sessions.tracker_views import router
-
+    """The app on its own SQLite file."""
     settings = Settings(
         data_dir=tmp_path_factory.mktemp("parcal-tracker"),
         bootstrap_token=ADMIN,
         log_level="WARNING",
     )
     b = _make_backend("sqlite", settings)
-    paths = {getattr(r, "path", "") for r in b.app.routes}
-    if "/sessions/{session_id}/tracker" not in paths:
-        b.app.include_router(router)
-        b.app.openapi_schema = None
     yield b
     b.db.dispose()
 
