@@ -359,6 +359,9 @@ def pages(ids: dict[str, Any]) -> list[tuple[str, str, str | None]]:
             f"/console/schedules/accuracy.json?configuration_id={ids['config']}",
             None,
         ),
+        # the first page measured again last: what the database did right after the bulk
+        # inserts (autovacuum, statistics) no longer weighs on it
+        ("fleet overview (again, last)", "/", "/bench/fleet"),
     ]
 
 
