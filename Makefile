@@ -10,6 +10,11 @@ export UV_PROJECT_ENVIRONMENT := $(VENV)
 export UV_PYTHON := $(PY)
 export UV_PYTHON_DOWNLOADS := never
 export UV_NO_PROGRESS := 1
+# Byte-compile what uv installs: this machine (and many CI images) sets
+# PYTHONDONTWRITEBYTECODE, so without it every process compiles every module again
+# (~0.25 s of each CLI call).
+export UV_COMPILE_BYTECODE := 1
+PKGS := kinematics calibration devices service workers clients migrations
 
 .PHONY: setup setup-runtime serve test test-all lint lock lock-check fuzz chaos bench
 
@@ -22,13 +27,19 @@ $(VENV)/.dev: $(UV) uv.lock pyproject.toml
 	$(UV) sync --locked --extra dev -q
 	touch $@
 
-setup: $(VENV)/.dev
+# The project's own modules, compiled afresh when their sources change (see above).
+.PHONY: bytecode
+bytecode: $(VENV)/.dev
+	$(BIN)/python -m compileall -q $(PKGS)
+
+setup: bytecode
+
 
 # Runtime dependencies only (what the Dockerfile installs too).
 setup-runtime: $(UV)
 	$(UV) sync --locked -q
 
-serve: $(VENV)/.dev
+serve: bytecode
 	$(BIN)/parcal serve --with-controller-sim
 
 # Fails when pyproject.toml and uv.lock disagree.
@@ -41,7 +52,7 @@ lock: $(UV)
 	$(UV) pip compile tools/uv.in --upgrade --generate-hashes --universal -q -o tools/uv.lock
 	$(UV) pip compile tools/build.in --upgrade --generate-hashes --universal -q -o tools/build.lock
 
-test: $(VENV)/.dev lock-check
+test: bytecode lock-check
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/lint-imports
@@ -49,7 +60,7 @@ test: $(VENV)/.dev lock-check
 
 # Everything, the `extended` tests too (long checks that a bench or `make fuzz` also
 # measures: the Dockerfile build, compose processes, lossy-link and Monte Carlo studies).
-test-all: $(VENV)/.dev lock-check
+test-all: bytecode lock-check
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/lint-imports

@@ -27,5 +27,11 @@ class WorkerSettings(RunnerSettings):
         default=30.0, gt=0, description="How often beat looks for due recalibration schedules."
     )
     poll_interval_seconds: float = Field(
-        default=0.05, gt=0, description="Embedded worker: database poll period when idle."
+        default=1.0,
+        gt=0,
+        # The API wakes the embedded worker through its stdin pipe the moment it stores a
+        # job, deployment, collection or workflow, so the poll only catches what no request
+        # announced (leases that ran out, schedules). At 0.05 s an idle worker spent a
+        # quarter of a core on its queries.
+        description="Embedded worker: database poll period when idle (the API wakes it at once).",
     )

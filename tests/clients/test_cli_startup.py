@@ -116,3 +116,19 @@ def test_default_url_is_the_clients() -> None:
     from clients.api.remote import DEFAULT_URL as CLI_DEFAULT
 
     assert CLI_DEFAULT == DEFAULT_URL
+
+
+def test_the_installed_packages_are_byte_compiled() -> None:
+    """``make setup`` compiles what it installs (UV_COMPILE_BYTECODE) and the project's own
+    packages (``make bytecode``): with PYTHONDONTWRITEBYTECODE set, as on the CI host, each
+    ``parcal`` call otherwise compiled typer, click and pydantic from source (~0.25 s)."""
+    import importlib.util
+
+    import typer
+
+    for name in ("typer", "clients.api.cli"):
+        spec = importlib.util.find_spec(name)
+        assert spec is not None and spec.origin is not None
+        cached = importlib.util.cache_from_source(spec.origin)
+        assert Path(cached).is_file(), f"{name} has no compiled bytecode at {cached}"
+    assert typer.__file__ is not None
