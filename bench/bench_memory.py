@@ -56,17 +56,9 @@ def _child(method: str, data: str) -> None:
 
 
 def _make(method: str, n: int, path: Path) -> None:
-    from calibration.simulation import (
-        Noise,
-        NoiseModel,
-        make_true_robot,
-        simulate_session,
-        thesis_true_errors,
-    )
-    from kinematics.examples import thesis_robot
+    from calibration.simulation import Noise, NoiseModel, simulate_session, thesis_case
 
-    nominal = thesis_robot()
-    true = make_true_robot(nominal, thesis_true_errors())
+    nominal, true = thesis_case()
     noise = NoiseModel(passive=Noise("uniform", 0.002))
     if method == "end-effector":
         sessions = [simulate_session(true, n, seed=3, kind="end-effector", noise=noise)]

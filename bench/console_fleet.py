@@ -40,7 +40,6 @@ import statistics
 import sys
 import tempfile
 import time
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -445,25 +444,19 @@ def time_to_interactive(url: str, version_id: int, warm_id: int) -> list[float]:
 @contextlib.contextmanager
 def scratch_postgres(url: str) -> Iterator[str | None]:
     """A new PostgreSQL database for the bench (dropped at the end); None if unreachable."""
-    from sqlalchemy import create_engine, text
     from sqlalchemy.exc import OperationalError
 
-    name = f"parcal_bench_console_{uuid.uuid4().hex[:8]}"
-    admin = create_engine(url, isolation_level="AUTOCOMMIT")
-    try:
-        with admin.connect() as c:
-            c.execute(text(f'CREATE DATABASE "{name}"'))
+    from service.db import scratch_database
+
+    stack = contextlib.ExitStack()
+    try:  # only the creation may find the server unreachable; the bench's errors propagate
+        scratch = stack.enter_context(scratch_database(url, "parcal_bench_console"))
     except OperationalError as exc:
         print(f"PostgreSQL not reachable ({str(exc).splitlines()[0]}): skipped")
-        admin.dispose()
         yield None
         return
-    try:
-        yield url.rsplit("/", 1)[0] + f"/{name}"
-    finally:
-        with admin.connect() as c:
-            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
+    with stack:
+        yield scratch
 
 
 def run(database_url: str | None, browser: bool) -> dict[str, Any]:

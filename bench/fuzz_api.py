@@ -33,6 +33,7 @@ from typing import Any
 import httpx
 
 from bench.common import free_port, start_serve
+from clients.api.demo import stop_process
 
 TOKEN = "pcl_fuzz-bootstrap-admin-token-0123456789abcdef"
 CHECKS = (
@@ -208,11 +209,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"fuzz_api: {check}: {n} violations")
         return 1 if failed else 0
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)
         if not args.keep:
             shutil.rmtree(data_dir, ignore_errors=True)
         else:

@@ -356,6 +356,15 @@ class NoiseModel:
         return out
 
 
+def thesis_case() -> tuple[Robot, Robot]:
+    """The section 6.1 robot (nominal) and the same robot with the preset errors of Tables
+    6.1-6.2 (the true robot of the simulation study, chapter 6)."""
+    from kinematics.examples import thesis_robot
+
+    nominal = thesis_robot()
+    return nominal, make_true_robot(nominal, thesis_true_errors())
+
+
 def cmm_noise(
     T_world_tool: ArrayLike, rng: np.random.Generator, position: Noise, orientation: Noise
 ) -> Array:

@@ -8,7 +8,6 @@ import socket
 import subprocess
 import sys
 import time
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -87,19 +86,11 @@ def wait_ready(proc: subprocess.Popen[str], base: str, timeout: float) -> None:
 @contextmanager
 def scratch_postgres(prefix: str) -> Iterator[str]:
     """A new, empty PostgreSQL database named ``<prefix>_<random>``: its URL. Dropped at the end."""
-    from sqlalchemy import create_engine, text
+    from service.db import scratch_database
 
     require_server("PostgreSQL", "127.0.0.1", 5432)
-    name = f"{prefix}_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield POSTGRES_URL.rsplit("/", 1)[0] + f"/{name}"
-    finally:
-        with admin.connect() as c:
-            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
+    with scratch_database(POSTGRES_URL, prefix) as url:
+        yield url
 
 
 def schema_drift(data_dir: Path) -> list[Any]:

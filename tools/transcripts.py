@@ -44,6 +44,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from clients.api.demo import stop_process
+
 ROOT = Path(__file__).resolve().parents[1]
 PARCAL = Path(sys.executable).with_name("parcal")
 ROBOT = ROOT / "kinematics" / "data" / "thesis_robot.json"
@@ -168,11 +170,7 @@ def served(s: Session) -> Iterator[list[str]]:
     try:
         yield _wait_for(proc, "API on", 300.0)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 30.0)
 
 
 def remote() -> str:

@@ -81,13 +81,19 @@ class ControllerSimProcess:
     bus_spec: str
 
     def stop(self, timeout: float = 10.0) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout)
+        stop_process(self.process, timeout)
+
+
+def stop_process(proc: subprocess.Popen[Any], timeout: float = 10.0) -> None:
+    """SIGTERM ``proc`` and wait up to ``timeout`` s, then SIGKILL it (a child left behind
+    would hold its port, socket or database)."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
 
 
 def spawn_controller_sim(socket_path: str | Path, timeout: float = 120.0) -> ControllerSimProcess:

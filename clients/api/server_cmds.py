@@ -229,11 +229,9 @@ def serve(
     finally:
         sock.close()
         if sim is not None:
-            sim.terminate()
-            try:
-                sim.wait(10)
-            except Exception:
-                sim.kill()
+            from clients.api.demo import stop_process
+
+            stop_process(sim)
 
 
 def register(app: typer.Typer) -> None:

@@ -272,3 +272,13 @@ def test_solved_joints_are_an_ik_branch_of_kinematics_ik() -> None:
         assert len(branches) >= 1
         gap = np.abs(wrap(branches - q[k])).max(axis=1).min()
         assert gap < 1e-6
+
+
+def test_thesis_case_is_the_nominal_robot_and_the_table_errors() -> None:
+    from calibration.simulation import make_true_robot, thesis_case, thesis_true_errors
+    from kinematics.examples import thesis_robot
+
+    nominal, true = thesis_case()
+    assert nominal.to_dict() == thesis_robot().to_dict()
+    assert true.to_dict() == make_true_robot(thesis_robot(), thesis_true_errors()).to_dict()
+    assert true.to_dict() != nominal.to_dict()

@@ -22,26 +22,15 @@ from kinematics.examples import thesis_robot_document
 from kinematics.modules import thesis_assembly
 from service.workflows.engine import STEPS
 from tests.clients.live import threaded_server
-from tests.conftest import controller_sim_in_tmp
 
 ADMIN = "pcl_cli-remote-test-admin-token-0123456789"
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def sim() -> Iterator[ControllerSimHandle]:
-    yield from controller_sim_in_tmp("pcr-")
-
-
-@pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerHandle]:
     with threaded_server(tmp_path_factory.mktemp("cli-api"), ADMIN, "cli-test") as srv:
         yield srv
-
-
-@pytest.fixture(scope="module")
-def env(server: ServerHandle) -> dict[str, str]:
-    return {"PARCAL_URL": server.url, "PARCAL_TOKEN": ADMIN}
 
 
 @pytest.fixture(scope="module")

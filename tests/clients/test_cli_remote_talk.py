@@ -16,16 +16,10 @@ from typer.testing import CliRunner
 from clients.api.cli import app
 from clients.api.demo import ControllerSimHandle, ServerHandle
 from tests.clients.live import threaded_server
-from tests.conftest import controller_sim_in_tmp
 
 ADMIN = "pcl_cli-talk-test-admin-token-0123456789ab"
 ROBOT = Path(__file__).resolve().parents[2] / "kinematics" / "data" / "thesis_robot.json"
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def sim() -> Iterator[ControllerSimHandle]:
-    yield from controller_sim_in_tmp("pct-")
 
 
 @pytest.fixture(scope="module")
@@ -35,11 +29,6 @@ def server(
     with threaded_server(tmp_path_factory.mktemp("talk-api"), ADMIN, "cli-talk") as srv:
         srv.app.state.settings.controller_url = sim.bus_spec
         yield srv
-
-
-@pytest.fixture(scope="module")
-def env(server: ServerHandle) -> dict[str, str]:
-    return {"PARCAL_URL": server.url, "PARCAL_TOKEN": ADMIN}
 
 
 @pytest.fixture(scope="module")
