@@ -27,6 +27,13 @@ ellipsoid ``e^T C^-1 e <= chi2_3(level)`` (scipy's chi-square quantile).
 re-calibrates every trial and counts how often the true value is inside the
 bounds; ``bench/beyond_thesis.py`` runs it at scale.
 
+Per-parameter standard deviations of a finished calibration (any self-calibration
+method and ``integrated``) are :func:`parameter_uncertainty`'s: the covariance of the
+linearised least-squares estimate (Gauss-Markov, ``Cov = sigma0^2 (J^T J)^+``) at the
+calibrated model, restricted to the method's scale convention, with every parameter
+that has a component along the remaining null space (the gauge) reported as not
+identifiable instead of with the meaningless (minimum-norm) sigma.
+
 The linear algebra is NumPy's; nothing here is specific enough for a library.
 """
 
@@ -48,6 +55,7 @@ from calibration.integrated import (
     _closure_matrices,
     _metric_scale,
     _options,
+    _sigmas,
     _solve_z,
     closure,
     collect,
@@ -64,10 +72,12 @@ from kinematics.se3 import Array
 __all__ = [
     "Covariance",
     "MonteCarlo",
+    "ParameterUncertainty",
     "Prediction",
     "covariance",
     "distance_prediction",
     "monte_carlo",
+    "parameter_uncertainty",
     "tool_jacobian",
     "tool_prediction",
 ]
@@ -455,3 +465,325 @@ def monte_carlo(
         level=level,
         mahalanobis2=np.asarray(d2s),
     )
+
+
+# ------------------------------------------------------- per-parameter sigmas
+#: A parameter is identifiable when its unit vector (metric coordinates) has a component
+#: at most this along the orthonormal null-space basis of the (constrained) Jacobian.
+#: Exactly identifiable parameters sit at ~1e-11 (round-off), those the calibrated axes
+#: tilt slightly into the gauge at 1e-8-1e-6, structurally free ones at 1e-3-1. Measured
+#: on the thesis robot (linear model (i), 30 poses): at g <= 1e-6 the sigma is the same
+#: (within 2 %) in another metric, i.e. another gauge; at g ~ 1.6e-5 it differs up to
+#: 14-fold, so such a sigma would describe the gauge convention, not the data.
+GAUGE_TOL = 1e-6
+
+_SELF_CALIBRATION = ("linear-distance", "linear-residue", "nonlinear")
+_SIGMA_OPTIONS = ("sigma_passive", "sigma_position_mm", "sigma_orientation_rad")
+
+
+@dataclass(eq=False)
+class ParameterUncertainty:
+    """Standard deviation of every identified parameter, honest about the gauge.
+
+    Attributes
+    ----------
+    names : tuple of str
+        Parameter names (:class:`calibration.error_model.ParameterLayout` order).
+    value : array, shape (n,)
+        Identified error of each parameter against the starting model (mm, rad).
+    std : array, shape (n,)
+        1-sigma standard deviation (mm for translations and points, rad for the
+        rotation part ``dt[3:6]`` of twists); NaN where not identifiable or fixed.
+    gauge_fraction : array, shape (n,)
+        Norm of the parameter's unit vector (metric coordinates) along the null space:
+        0 identifiable, 1 entirely a gauge direction.
+    status : list of str
+        ``"identified"``, ``"not identifiable"`` (gauge_fraction > :data:`GAUGE_TOL`)
+        or ``"fixed"`` (held by the method's options).
+    combination_std : array, shape (rank,)
+        ``sigma0 / s_k``: standard deviations of the identifiable combinations (right
+        singular vectors of the metric-scaled Jacobian; mm, rad x ``length_scale_mm``).
+    sigma0 : float
+        Variance factor used; ``sigma0_source`` says a-priori or a-posteriori.
+    rank, dof : int
+        Numerical rank (after the scale convention) and residuals minus rank.
+    model, scale_convention : str
+        The residual model linearised and how its scale gauge is fixed.
+    """
+
+    names: tuple[str, ...]
+    value: Array
+    std: Array
+    gauge_fraction: Array
+    status: list[str]
+    combination_std: Array
+    sigma0: float
+    sigma0_source: str
+    rank: int
+    dof: int
+    length_scale_mm: float
+    model: str
+    scale_convention: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (NaN sigmas as None), the form stored with a model version."""
+
+        def num(x: float) -> float | None:
+            return float(x) if np.isfinite(x) else None
+
+        params = [
+            {
+                "name": n,
+                "value": float(v),
+                "std": num(sd),
+                "status": st,
+                "gauge_fraction": float(g),
+            }
+            for n, v, sd, st, g in zip(
+                self.names, self.value, self.std, self.status, self.gauge_fraction, strict=True
+            )
+        ]
+        return {
+            "available": True,
+            "model": self.model,
+            "sigma0": self.sigma0,
+            "sigma0_source": self.sigma0_source,
+            "rank": self.rank,
+            "n_parameters": len(self.names),
+            "n_identified": sum(s == "identified" for s in self.status),
+            "n_not_identifiable": sum(s == "not identifiable" for s in self.status),
+            "dof": self.dof,
+            "length_scale_mm": self.length_scale_mm,
+            "scale_convention": self.scale_convention,
+            "gauge_tolerance": GAUGE_TOL,
+            "combination_std": [float(x) for x in self.combination_std],
+            "parameters": params,
+        }
+
+
+@dataclass(eq=False)
+class _Linear:
+    """One linearised residual model at the calibrated robot (see :func:`parameter_uncertainty`)."""
+
+    J: Array  # (m, n), residual units per parameter unit
+    r: Array  # (m,)
+    layout: ParameterLayout
+    scale: Array  # (n,) metric: 1 for mm, L for rad
+    constraint: Array | None  # (n,) exact constraint c^T dx = 0 (scale convention)
+    model: str
+    scale_convention: str
+    sigma0: float | None  # a-priori, or None: a-posteriori
+
+
+def _distance_model(robot: Robot, q: Array, method: str, options: dict[str, Any]) -> _Linear:
+    """Leg-end distance residuals ``|p_i - p_j| - a_ij`` (eqs. 5.11-5.13, 5.22), mm."""
+    from calibration import linear, nonlinear
+
+    free = method == "nonlinear" and options.get("distances", "identify") == "identify"
+    revolute = bool(np.all(robot.revolute_mask))
+    if free:  # the nonlinear model's 72: distances through the platform points
+        layout = nonlinear.layout_for(robot, True)
+        r, J = nonlinear.distance_residuals(robot, layout.zeros(), q, jacobian=True)
+        assert J is not None
+        r = r.reshape(-1)
+        c: Array | None = None
+        if nonlinear.has_scale_gauge(robot):  # perimeter sum |P''_k - P''_k+1| held
+            P = np.asarray(robot.platform_points, dtype=float)
+            k = np.arange(robot.n_legs)
+            u = P[(k + 1) % robot.n_legs] - P[k]
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+            g = np.zeros_like(P)
+            np.add.at(g, (k + 1) % robot.n_legs, u)
+            np.add.at(g, k, -u)
+            c = np.zeros(layout.n_params)
+            c[layout.platform_point_slice(0).start :][: g.size] = g.reshape(-1)
+        conv = "perimeter of the leg-end polygon held" if c is not None else "observed"
+    elif method == "nonlinear":  # nominal distances: exact, no distance parameters
+        layout = nonlinear.layout_for(robot, False)
+        r, J = nonlinear.distance_residuals(robot, layout.zeros(), q, jacobian=True)
+        assert J is not None
+        r, c, conv = r.reshape(-1), None, "nominal leg-end distances held"
+    else:  # linear models (i)/(ii): 63 dyad / leg-end errors and the N ring distances
+        layout = ParameterLayout.for_robot(robot, distances=True)
+        p, Jp = leg_end_jacobian(robot, q, layout)  # (P, N, 3), (P, N, 3, n)
+        N = robot.n_legs
+        k = np.arange(N)
+        d = p[:, (k + 1) % N] - p[:, k]
+        dist = np.linalg.norm(d, axis=-1)
+        u = d / dist[..., None]
+        Jd = np.einsum("pkc,pkcn->pkn", u, Jp[:, (k + 1) % N] - Jp[:, k])
+        Jd[:, k, layout.distances_slice().start + k] -= 1.0
+        r = (dist - np.asarray(robot.distances, dtype=float)[None]).reshape(-1)
+        J = Jd.reshape(-1, layout.n_params)
+        gauge = dict(options).get("gauge", "scale")
+        c = None
+        if gauge == "scale" and revolute:
+            c = np.zeros(layout.n_params)
+            c[layout.distances_slice()] = 1.0
+        conv = "sum of the leg-end distances held" if c is not None else "none (gauge='none')"
+    scale = linear.metric_scale(layout, linear.length_scale(robot))
+    return _Linear(J, r, layout, scale, c, "leg-end distance residuals (mm)", conv, None)
+
+
+def _integrated_model(
+    robot: Robot, sessions: Sequence[Session], options: dict[str, Any]
+) -> _Linear:
+    """The integrated model's whitened residuals (its noise model, eq. 6.1)."""
+    opt = _options(dict(options), robot)
+    opt.pop("validation", None)
+    layout = layout_for(robot, opt["fixed"])
+    lin = linearise(robot, collect(robot, sessions), layout, _sigmas(opt))
+    given = any(k in options for k in _SIGMA_OPTIONS)
+    return _Linear(
+        lin.J,
+        lin.r,
+        layout,
+        _metric_scale(robot, layout),
+        None,
+        "whitened joint and tool-pose residuals (integrated noise model)",
+        "fixed by the measured tool poses",
+        1.0 if given else None,
+    )
+
+
+def _sigmas_of(lin: _Linear, values: Array, rtol: float) -> ParameterUncertainty:
+    """SVD of the metric-scaled Jacobian on the constraint's complement; see the caller."""
+    active = np.asarray(lin.layout.active, dtype=bool)
+    n = lin.layout.n_params
+    A = lin.J * lin.scale[None, :]
+    A[:, ~active] = 0.0
+    # orthonormal basis Q of the allowed steps: active, and c^T S y = 0 (the scale convention)
+    rows = [np.eye(n)[~active]]
+    if lin.constraint is not None:
+        rows.append((lin.constraint * lin.scale)[None])
+    B = np.concatenate(rows) if any(x.size for x in rows) else np.zeros((0, n))
+    if B.shape[0]:
+        _, sb, Vb = np.linalg.svd(B, full_matrices=True)
+        nb = int(np.count_nonzero(sb > 1e-12 * max(sb[0], 1.0)))
+        Q = Vb[nb:].T
+    else:
+        Q = np.eye(n)
+    _, s, Vt = np.linalg.svd(A @ Q, full_matrices=True)
+    if s.size == 0 or s[0] <= 0:
+        raise CalibrationError("the Jacobian is zero: nothing is identifiable", field="sessions")
+    rank = int(np.count_nonzero(s > rtol * s[0]))
+    V = Q @ Vt[:rank].T  # identifiable directions (metric coordinates)
+    Nul = Q @ Vt[rank:].T  # gauge directions allowed by the constraints
+    dof = max(lin.r.size - rank, 1)
+    s0 = float(np.sqrt(lin.r @ lin.r / dof)) if lin.sigma0 is None else float(lin.sigma0)
+    var_y = np.einsum("ik,k->i", V**2, 1.0 / s[:rank] ** 2)
+    g = np.linalg.norm(Nul, axis=1) if Nul.size else np.zeros(n)
+    ident = active & (g <= GAUGE_TOL)
+    std = np.where(ident, s0 * lin.scale * np.sqrt(var_y), np.nan)
+    status = [
+        "fixed" if not a else ("identified" if i else "not identifiable")
+        for a, i in zip(active, ident, strict=True)
+    ]
+    return ParameterUncertainty(
+        names=tuple(lin.layout.names),
+        value=np.asarray(values, dtype=float),
+        std=std,
+        gauge_fraction=np.where(active, g, 0.0),
+        status=status,
+        combination_std=s0 / s[:rank],
+        sigma0=s0,
+        sigma0_source="a-priori (the given noise levels)"
+        if lin.sigma0 is not None
+        else "a-posteriori: sqrt(r^T r / (m - rank))",
+        rank=rank,
+        dof=dof,
+        length_scale_mm=float(np.max(lin.scale)),
+        model=lin.model,
+        scale_convention=lin.scale_convention,
+    )
+
+
+def parameter_uncertainty(
+    start: Robot,
+    calibrated: Robot,
+    sessions: Sequence[Session],
+    method: str,
+    options: dict[str, Any] | None = None,
+    outliers: Sequence[int] = (),
+) -> ParameterUncertainty:
+    """Standard deviations of the parameters a calibration identified.
+
+    The method's residuals are linearised at the calibrated model, ``r(dx) ~ r + J dx``
+    on the poses it kept (``outliers`` left out), and the least-squares estimate has the
+    Gauss-Markov covariance ``Cov = sigma0^2 S (S J^T J S)^+ S`` (``S`` the metric:
+    1 for mm, the length scale for rad), the pseudo-inverse truncated to the numerical
+    rank (relative threshold :data:`calibration.gauge.RANK_RTOL`) and taken on the
+    steps that keep the method's scale convention (the perimeter of the leg-end
+    polygon, an exact constraint ``c^T dx = 0``) and its fixed parameters.
+
+    - self-calibration (``linear-distance``, ``linear-residue``, ``nonlinear``): the
+      leg-end distance residuals of eqs. 5.11-5.13 (linear model (i), eq. 5.22: 66
+      parameters on the thesis robot with the ring distances; the nonlinear model's 72
+      with the platform points). No measurement sigma enters these methods, so
+      ``sigma0^2 = r^T r / (m - rank)`` (a-posteriori: the residual-based estimate of
+      the distance noise, mm). For ``linear-residue`` this is the distance model's
+      covariance on the same data, not that of its residue objective (rad).
+    - ``integrated``: its whitened residuals (noise model of eq. 6.1, :func:`covariance`);
+      ``sigma0 = 1`` when the options give a noise level ``sigma_*``, else a-posteriori.
+
+    Gauge: a parameter whose unit vector has a component above :data:`GAUGE_TOL` along
+    the remaining null space (rigid motions of the base / platform, per dyad the
+    motions commuting with its joint) is ``"not identifiable"``: its value is a
+    convention of the solver and any sigma would be meaningless (the minimum-norm one
+    is near 0). ``combination_std`` gives the sigmas of the identifiable combinations.
+
+    Parameters
+    ----------
+    start : Robot
+        The model the calibration started from (values are errors against it).
+    calibrated : Robot
+        The result (the linearisation point).
+    sessions : list of Session
+        The calibration sessions, in the order the method concatenated them.
+    method : str
+    options : dict
+        The method's options (``gauge``, ``distances``, ``sigma_*``, ``fixed``).
+    outliers : list of int
+        Indices of the concatenated poses the method left out.
+
+    Raises
+    ------
+    CalibrationError
+        For a method without a residual model here (``end-effector``), or degenerate data.
+    """
+    from calibration import checks
+    from calibration.error_model import identified_errors
+
+    opt = dict(options or {})
+    opt.pop("validation", None)
+    with single_threaded_blas():
+        if method in _SELF_CALIBRATION:
+            q = checks.joint_values(calibrated, sessions, "sessions")
+            keep = np.setdiff1d(np.arange(q.shape[0]), np.asarray(list(outliers), dtype=int))
+            lin = _distance_model(calibrated, q[keep], method, opt)
+        elif method == "integrated":
+            kept = _without_outliers(sessions, outliers)
+            lin = _integrated_model(calibrated, kept, opt)
+        else:
+            raise CalibrationError(
+                f"no per-parameter uncertainty for method {method!r} (only "
+                f"{', '.join((*_SELF_CALIBRATION, 'integrated'))})",
+                field="method",
+            )
+        values = lin.layout.pack(identified_errors(calibrated, start))
+        return _sigmas_of(lin, values, float(opt.get("rank_rtol", RANK_RTOL)))
+
+
+def _without_outliers(sessions: Sequence[Session], outliers: Sequence[int]) -> list[Session]:
+    """The sessions without the poses ``outliers`` (indices into their concatenation)."""
+    drop = set(int(i) for i in outliers)
+    out, k0 = [], 0
+    for s in sessions:
+        n = s.q.shape[0]
+        keep = np.array([k0 + k not in drop for k in range(n)], dtype=bool)
+        k0 += n
+        if keep.all():
+            out.append(s)
+        elif keep.any():
+            out.append(s.subset(np.flatnonzero(keep)))
+    return out

@@ -144,3 +144,113 @@ def test_bad_input() -> None:
         un.distance_prediction(cv, np.full((2, 9), np.nan))
     with pytest.raises(ValueError, match="trials"):
         un.monte_carlo(nom, true, sessions, ho.q, np.eye(4)[None], trials=0, seed=0)
+
+
+# ------------------------------------------- per-parameter sigmas (issue 13 item 3)
+def distance_sigmas_by_finite_differences(
+    calibrated: Robot, q: np.ndarray, h: float = 1e-5
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Linear model (i)'s sigmas computed another way: (std, not identifiable, rank).
+
+    Central finite differences of the ring distance residuals ``|p_k+1 - p_k| - a_k``
+    of ``error_model.apply``'d robots (66 parameters, no analytic Jacobian), the scale
+    convention ``sum(da) = 0`` by a basis of its null space (scipy), columns equilibrated
+    by their norms (not the module's metric: identifiable sigmas must not depend on it),
+    numpy's pinv, ``sigma0^2 = r^T r / (m - rank)``.
+    """
+    import scipy.linalg
+
+    from calibration.error_model import ParameterLayout, leg_end_jacobian
+
+    base = calibrated.replace(leg_end_distances=np.asarray(calibrated.distances, float).copy())
+    lay = ParameterLayout.for_robot(base, distances=True)
+    N = base.n_legs
+
+    def res(x: np.ndarray) -> np.ndarray:
+        rob = apply(base, x, lay)
+        p = leg_end_jacobian(rob, q, lay)[0]
+        d = np.linalg.norm(p[:, (np.arange(N) + 1) % N] - p, axis=-1)
+        return np.asarray((d - rob.distances[None]).reshape(-1))
+
+    n = lay.n_params
+    J = np.stack([(res(h * e) - res(-h * e)) / (2 * h) for e in np.eye(n)], axis=1)
+    c = np.zeros((1, n))
+    c[0, lay.distances_slice()] = 1.0
+    Z = scipy.linalg.null_space(c)  # (n, n-1)
+    A = J @ Z
+    D = 1.0 / np.linalg.norm(A, axis=0)
+    s = np.linalg.svd(A * D, compute_uv=False)
+    rank = int(np.count_nonzero(s > 1e-7 * s[0]))
+    r = res(np.zeros(n))
+    s0sq = r @ r / (r.size - rank)
+    Ai = np.linalg.pinv(A * D, rcond=1e-7)
+    cov = s0sq * (Z * D) @ Ai @ Ai.T @ (Z * D).T
+    _, _, Vt = np.linalg.svd(A * D)
+    null = Z @ (D[:, None] * Vt[rank:].T)  # gauge directions in the parameters
+    null /= np.linalg.norm(null, axis=0)
+    # a parameter moves along some gauge direction: not identifiable
+    moves = np.abs(null).max(axis=1) > 1e-3
+    return np.sqrt(np.diag(cov)), moves, rank
+
+
+@cache
+def _linear_distance() -> tuple[Robot, Session, CalibrationResult]:
+    nom = thesis_robot()
+    true = make_true_robot(nom, thesis_true_errors())
+    s = simulate_session(true, 30, 5, noise=NoiseModel(passive=Noise("gauss", 1e-3)))
+    return nom, s, calibrate(nom, [s], "linear-distance")
+
+
+def test_parameter_sigmas_match_finite_differences_and_numpy() -> None:
+    nom, s, res = _linear_distance()
+    u = un.parameter_uncertainty(nom, res.robot, [s], "linear-distance", {}, res.outliers)
+    keep = np.setdiff1d(np.arange(s.q.shape[0]), res.outliers)
+    std, moves, rank = distance_sigmas_by_finite_differences(res.robot, s.q[keep])
+    assert u.rank == rank == res.diagnostics["rank"] == 41  # of 66 (linear model (i))
+    ident = np.array([st == "identified" for st in u.status])
+    # every parameter the gauge moves is reported not identifiable, with no sigma
+    assert not np.any(ident & moves)
+    assert np.all(np.isnan(u.std[~ident])) and 6 <= ident.sum() <= 30
+    # the identifiable ones: the same sigma in another metric (so another gauge): 3 %
+    # (measured <= 2 %; parameters coupled to the gauge at 1e-5 differ up to 14-fold)
+    assert np.all(u.std[ident] > 0)
+    np.testing.assert_allclose(u.std[ident], std[ident], rtol=0.03)
+    # sigma0 is the distance noise found in the residuals: ~ 1e-3 rad x lever arms (mm)
+    assert 0.01 < u.sigma0 < 1.0 and u.sigma0_source.startswith("a-posteriori")
+    # the values are the identified errors of the result
+    k = u.names.index("legs[1].dp[2]")
+    assert u.value[k] == pytest.approx(res.identified["dp"][1][2], abs=1e-12)
+    d = u.to_dict()
+    assert d["n_identified"] == ident.sum() and len(d["combination_std"]) == rank
+    assert all(p["std"] is None for p in d["parameters"] if p["status"] != "identified")
+
+
+def test_gauge_parameters_are_not_identifiable_for_every_method() -> None:
+    """The rank deficiency is reported, never hidden in tiny sigmas."""
+    nom, s, _ = _linear_distance()
+    for method, n, rank in (("nonlinear", 72, 41), ("linear-residue", 66, 41)):
+        res = calibrate(nom, [s], method)
+        u = un.parameter_uncertainty(nom, res.robot, [s], method, {}, res.outliers)
+        assert (len(u.names), u.rank) == (n, rank), method
+        assert u.status.count("not identifiable") >= n - rank
+        ok = np.array([st == "identified" for st in u.status])
+        assert np.all(u.gauge_fraction[ok] <= un.GAUGE_TOL) and np.all(u.std[ok] > 0)
+    nom_i, _, sessions, _, res_i = _setup()
+    u = un.parameter_uncertainty(nom_i, res_i.robot, sessions, "integrated", {}, res_i.outliers)
+    assert u.rank == res_i.diagnostics["rank"] and len(u.names) == 84
+    # integrated without sigma options: a-posteriori; with them, a-priori (sigma0 = 1)
+    assert u.sigma0_source.startswith("a-posteriori")
+    opt = {"sigma_passive": 0.002 / np.sqrt(3)}
+    u1 = un.parameter_uncertainty(nom_i, res_i.robot, sessions, "integrated", opt, res_i.outliers)
+    assert u1.sigma0 == 1.0
+    ok = np.array([st == "identified" for st in u.status])
+    np.testing.assert_allclose(u.std[ok], u1.std[ok] * u.sigma0, rtol=1e-9)
+
+
+def test_parameter_uncertainty_refuses_a_method_it_has_no_model_for() -> None:
+    from calibration.api import CalibrationError
+
+    nom, s, res = _linear_distance()
+    with pytest.raises(CalibrationError, match="end-effector") as exc:
+        un.parameter_uncertainty(nom, res.robot, [s], "end-effector")
+    assert exc.value.field == "method"
