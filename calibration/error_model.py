@@ -35,10 +35,10 @@ library models local-POE error parameters of parallel robots.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
-from typing import Any
+from typing import Any, ClassVar, Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -180,9 +180,13 @@ class ParameterLayout:
 
     def leg_end_slice(self, i: int) -> slice:
         """Slice of dp'_i (3 entries, mm, frame of the last dyad of leg i)."""
+        return self._leg_point("leg_ends", i)
+
+    def _leg_point(self, group: str, i: int) -> slice:
+        """The 3 entries of leg i's point in ``group`` (leg ends or platform points)."""
         if not 0 <= i < self.n_legs:
             raise IndexError(f"no leg legs[{i}]")
-        k = self._group("leg_ends").start + 3 * i
+        k = self._group(group).start + 3 * i
         return slice(k, k + 3)
 
     def distances_slice(self) -> slice:
@@ -191,10 +195,7 @@ class ParameterLayout:
 
     def platform_point_slice(self, i: int) -> slice:
         """Slice of dp''_i (3 entries, mm, frame A)."""
-        if not 0 <= i < self.n_legs:
-            raise IndexError(f"no leg legs[{i}]")
-        k = self._group("platform_points").start + 3 * i
-        return slice(k, k + 3)
+        return self._leg_point("platform_points", i)
 
     def world_base_slice(self) -> slice:
         """Slice of the T_{B0,B} error (6 entries, ``(v, w)``, frame B0)."""
@@ -322,8 +323,59 @@ class ParameterLayout:
             )
 
 
+Shapes = Mapping[str, tuple[int, ...]]
+
+
+def arrays_to_lists(errors: Any) -> dict[str, Any]:
+    """A dataclass whose fields are arrays or lists of arrays (per leg) as JSON-ready nested
+    lists of floats, keyed by field name (the ``to_dict`` of the error sets)."""
+    out: dict[str, Any] = {}
+    for f in fields(errors):
+        v = getattr(errors, f.name)
+        if isinstance(v, list | tuple):
+            out[f.name] = [np.asarray(a, dtype=float).tolist() for a in v]
+        else:
+            out[f.name] = np.asarray(v, dtype=float).tolist()
+    return out
+
+
+def lists_to_arrays(cls: type, doc: dict[str, Any], shapes: Shapes) -> dict[str, Any]:
+    """Inverse of :func:`arrays_to_lists`: the constructor arguments of dataclass ``cls``
+    from ``doc``, each array reshaped to ``shapes[name]`` where given (a ``list[...]``
+    field: each of its arrays)."""
+    out: dict[str, Any] = {}
+    for f in fields(cls):
+        shape = shapes.get(f.name)
+        if str(f.type).startswith("list"):
+            out[f.name] = [_array(a, shape) for a in doc[f.name]]
+        else:
+            out[f.name] = _array(doc[f.name], shape)
+    return out
+
+
+def _array(value: Any, shape: tuple[int, ...] | None) -> Array:
+    a = np.array(value, dtype=float)
+    return a if shape is None else a.reshape(shape)
+
+
+class ArrayRecord:
+    """``to_dict`` / ``from_dict`` of a dataclass of float arrays and per-leg lists of them
+    (the error sets): nested lists keyed by field name, reshaped by ``SHAPES`` on the way in."""
+
+    SHAPES: ClassVar[Shapes] = {}
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready nested lists, keyed by field name."""
+        return arrays_to_lists(self)
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any]) -> Self:
+        """Inverse of :meth:`to_dict`."""
+        return cls(**lists_to_arrays(cls, doc, cls.SHAPES))
+
+
 @dataclass(eq=False)
-class ModelErrors:
+class ModelErrors(ArrayRecord):
     """Structured kinematic errors (all groups), mm and rad.
 
     Attributes
@@ -347,28 +399,8 @@ class ModelErrors:
     dt_world_base: Array
     dt_platform_tool: Array
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready nested lists (keys as the attribute names)."""
-        return {
-            "dt": [np.asarray(d, dtype=float).tolist() for d in self.dt],
-            "dp": np.asarray(self.dp, dtype=float).tolist(),
-            "d_distances": np.asarray(self.d_distances, dtype=float).tolist(),
-            "dp_platform": np.asarray(self.dp_platform, dtype=float).tolist(),
-            "dt_world_base": np.asarray(self.dt_world_base, dtype=float).tolist(),
-            "dt_platform_tool": np.asarray(self.dt_platform_tool, dtype=float).tolist(),
-        }
-
-    @classmethod
-    def from_dict(cls, doc: dict[str, Any]) -> ModelErrors:
-        """Inverse of :meth:`to_dict`."""
-        return cls(
-            dt=[np.array(d, dtype=float).reshape(-1, 6) for d in doc["dt"]],
-            dp=np.array(doc["dp"], dtype=float).reshape(-1, 3),
-            d_distances=np.array(doc["d_distances"], dtype=float),
-            dp_platform=np.array(doc["dp_platform"], dtype=float).reshape(-1, 3),
-            dt_world_base=np.array(doc["dt_world_base"], dtype=float),
-            dt_platform_tool=np.array(doc["dt_platform_tool"], dtype=float),
-        )
+    #: The shapes ``from_dict`` gives the arrays (JSON keys as the attribute names).
+    SHAPES: ClassVar[Shapes] = {"dt": (-1, 6), "dp": (-1, 3), "dp_platform": (-1, 3)}
 
 
 def apply(robot: Robot, dx: ArrayLike, layout: ParameterLayout | None = None) -> Robot:

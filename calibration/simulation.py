@@ -44,12 +44,12 @@ platform fit is :func:`kinematics.fk.rigid_fit` (:func:`fit_platform`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calibration.error_model import joint_jacobian
+from calibration.error_model import ArrayRecord, Shapes, joint_jacobian
 from calibration.session import Session, SessionKind
 from calibration.tracker.noise import TrackerNoise
 from kinematics import se3
@@ -79,7 +79,7 @@ TRUTH_FORMAT = "parcal.truth/1"
 
 # --------------------------------------------------------------------- errors
 @dataclass(eq=False)
-class TrueErrors:
+class TrueErrors(ArrayRecord):
     """Kinematic errors of a virtual robot (conventions of ``thesis_errors.json``).
 
     Attributes
@@ -106,30 +106,11 @@ class TrueErrors:
     dt_world_base: Array
     dt_platform_tool: Array
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form with the keys of ``thesis_errors.json``."""
-        return {
-            "dt": [np.asarray(a, dtype=float).tolist() for a in self.dt],
-            "ds": [np.asarray(a, dtype=float).tolist() for a in self.ds],
-            "dq": [np.asarray(a, dtype=float).tolist() for a in self.dq],
-            "dp_leg_end": np.asarray(self.dp_leg_end, dtype=float).tolist(),
-            "dp_platform": np.asarray(self.dp_platform, dtype=float).tolist(),
-            "dt_world_base": np.asarray(self.dt_world_base, dtype=float).tolist(),
-            "dt_platform_tool": np.asarray(self.dt_platform_tool, dtype=float).tolist(),
-        }
-
-    @classmethod
-    def from_dict(cls, doc: dict[str, Any]) -> TrueErrors:
-        """Build from a dict with the keys of ``thesis_errors.json``."""
-        return cls(
-            dt=[np.array(a, dtype=float).reshape(-1, 6) for a in doc["dt"]],
-            ds=[np.array(a, dtype=float).reshape(-1, 6) for a in doc["ds"]],
-            dq=[np.array(a, dtype=float).reshape(-1) for a in doc["dq"]],
-            dp_leg_end=np.array(doc["dp_leg_end"], dtype=float).reshape(-1, 3),
-            dp_platform=np.array(doc["dp_platform"], dtype=float).reshape(-1, 3),
-            dt_world_base=np.array(doc["dt_world_base"], dtype=float).reshape(6),
-            dt_platform_tool=np.array(doc["dt_platform_tool"], dtype=float).reshape(6),
-        )
+    #: The shapes ``from_dict`` gives the arrays (the keys of ``thesis_errors.json``).
+    SHAPES: ClassVar[Shapes] = {
+        **{"dt": (-1, 6), "ds": (-1, 6), "dq": (-1,), "dp_leg_end": (-1, 3)},
+        **{"dp_platform": (-1, 3), "dt_world_base": (6,), "dt_platform_tool": (6,)},
+    }
 
     @classmethod
     def zeros(cls, robot: Robot) -> TrueErrors:

@@ -104,19 +104,24 @@ def test_upload_submit_wait_and_deploy_say_what_happened(
     assert d["status"] == "deployed" and d["active_hash"].startswith(m.group(3))
 
 
-def test_a_two_pose_session_is_refused_at_submit_as_the_job_would_fail(
-    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path]
+@pytest.mark.parametrize(
+    ("session", "method"),
+    [("two", "nonlinear"), ("sc", "integrated")],
+    ids=["a two-pose session", "integrated without tool poses"],
+)
+def test_a_session_the_job_would_fail_on_is_refused_at_submit_with_the_offline_reason(
+    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path], session: str, method: str
 ) -> None:
     cid = str(robot["cid"])
-    said = one_line(env, "sessions", "upload", cid, str(files["two"]))
+    said = one_line(env, "sessions", "upload", cid, str(files[session]))
     sid = re.search(r"uploaded session (\d+)", said).group(1)  # type: ignore[union-attr]
     before = json.loads(run(env, "jobs", "list", "--json", "--limit", "200").stdout)["items"]
-    r = run(env, "jobs", "submit", cid, "-s", sid, "--method", "nonlinear", code=2)
+    r = run(env, "jobs", "submit", cid, "-s", sid, "--method", method, code=2)
     assert r.stderr.startswith("parcal: 422 Invalid input: session_ids: ")
     server_reason = r.stderr.strip().split("session_ids: ", 1)[1]
-    offline = run(env, "calibrate", str(ROBOT), str(files["two"]), "--method", "nonlinear",
-                  "--out", str(files["dir"] / "x.json"), code=2)  # fmt: skip
-    assert offline.stderr.strip() == f"parcal: {files['two']}: {server_reason}"
+    offline = run(env, "calibrate", str(ROBOT), str(files[session]), "--method", method,
+                  "--out", str(files["dir"] / f"{session}.json"), code=2)  # fmt: skip
+    assert offline.stderr.strip() == f"parcal: {files[session]}: {server_reason}"
     after = json.loads(run(env, "jobs", "list", "--json", "--limit", "200").stdout)["items"]
     assert len(after) == len(before)  # no job was queued
 
@@ -141,19 +146,6 @@ def test_schedule_create_and_disable_say_what_happened(
     assert m, said
     said = one_line(env, "schedules", "disable", m.group(1))
     assert said.startswith(f"schedule {m.group(1)} 'hourly'") and said.endswith("disabled")
-
-
-def test_integrated_without_tool_poses_is_refused_at_submit_as_it_would_fail(
-    env: dict[str, str], robot: dict[str, Any], files: dict[str, Path]
-) -> None:
-    cid = str(robot["cid"])
-    said = one_line(env, "sessions", "upload", cid, str(files["sc"]))
-    sid = re.search(r"uploaded session (\d+)", said).group(1)  # type: ignore[union-attr]
-    r = run(env, "jobs", "submit", cid, "-s", sid, "--method", "integrated", code=2)
-    server_reason = r.stderr.strip().split("session_ids: ", 1)[1]
-    offline = run(env, "calibrate", str(ROBOT), str(files["sc"]), "--method", "integrated",
-                  "--out", str(files["dir"] / "y.json"), code=2)  # fmt: skip
-    assert offline.stderr.strip() == f"parcal: {files['sc']}: {server_reason}"
 
 
 def test_submit_wait_json_prints_the_final_record(
