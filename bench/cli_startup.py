@@ -1,10 +1,11 @@
 """Start-up time of the ``parcal`` command line (issue 13, item 6).
 
 Runs ``parcal --help`` and ``parcal health`` (against a ``parcal serve`` it starts on a
-scratch data folder) ``--runs`` times each, interleaved, and prints the best and the
-median wall time. The peer is the interpreter itself: ``python -c pass`` in the same
-loop, the floor any Python command line pays before its first import (the machine's
-load moves every row together; the ratios to it move less).
+scratch data folder, without its worker: the probe needs none) ``--runs`` times each,
+interleaved, and prints the best and the median wall time. The peer is the interpreter
+itself: ``python -c pass`` in the same loop, the floor any Python command line pays
+before its first import (the machine's load moves every row together; the ratios to it
+move less).
 
     python bench/cli_startup.py [--runs 15]
 """
@@ -46,7 +47,7 @@ def main() -> None:
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     server = subprocess.Popen(
-        [str(BIN / "parcal"), "serve", "--port", str(port)],
+        [str(BIN / "parcal"), "serve", "--port", str(port), "--no-worker"],
         env={**env, "PARCAL_DATA_DIR": str(data)},
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -58,6 +59,7 @@ def main() -> None:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
             time.sleep(0.2)
+        time.sleep(2.0)  # let the server finish starting: it would share the cores
         cases = {
             "python -c pass (floor)": [sys.executable, "-c", "pass"],
             "parcal --help": [str(BIN / "parcal"), "--help"],
