@@ -107,6 +107,8 @@ DERIVED: dict[str, tuple[str, tuple[str, ...], str]] = {
     ),
     "ProgressRow": ("service.jobs.schemas:ProgressRow", ("id", "iteration", "metric", "value"), ""),
     "Lineage": ("service.versions.schemas:Lineage", (), ""),
+    "ParameterSigma": ("service.versions.schemas:ParameterSigma", ("name",), ""),
+    "ParameterUncertainty": ("service.versions.schemas:ParameterUncertainty", ("available",), ""),
     "Version": (
         "service.versions.schemas:VersionOut",
         ("id", "configuration_id", "number", "label", "content_hash"),
@@ -298,9 +300,46 @@ class Lineage(ApiModel):
     parcal_version: str = ""
 
 
+class ParameterSigma(ApiModel):
+    """One identified parameter and its standard deviation."""
+
+    name: str
+    value: float = 0.0
+    std: float | None = None
+    status: str = ""
+    gauge_fraction: float = 0.0
+
+
+class ParameterUncertainty(ApiModel):
+    """Per-parameter uncertainty of a calibrated version (see docs/console.md).
+
+    The Gauss-Markov covariance ``sigma0^2 S (S J^T J S)^+ S`` of the linearised
+    least-squares estimate at the calibrated model (rank-truncated pseudo-inverse, the
+    method's scale convention held), from :func:`calibration.uncertainty.parameter_uncertainty`.
+    ``available`` is false (with ``reason``) for methods it does not cover.
+    """
+
+    available: bool
+    reason: str | None = None
+    model: str | None = None
+    sigma0: float | None = None
+    sigma0_source: str | None = None
+    rank: int | None = None
+    n_parameters: int | None = None
+    n_identified: int | None = None
+    n_not_identifiable: int | None = None
+    dof: int | None = None
+    length_scale_mm: float | None = None
+    scale_convention: str | None = None
+    gauge_tolerance: float | None = None
+    combination_std: list[float] = Field(default_factory=list)
+    parameters: list[ParameterSigma] = Field(default_factory=list)
+    poses_left_out: list[int] = Field(default_factory=list)
+
+
 class Version(ApiModel):
-    """A model version. ``diagnostics``, ``identified`` and ``robot`` are sent for one
-    version (``GET /versions/{id}``, by reference, import), not in lists.
+    """A model version. ``diagnostics``, ``uncertainty``, ``identified`` and ``robot`` are
+    sent for one version (``GET /versions/{id}``, by reference, import), not in lists.
     """
 
     id: int
@@ -317,6 +356,7 @@ class Version(ApiModel):
     metrics: dict[str, Any] = Field(default_factory=dict)
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     identified: dict[str, Any] = Field(default_factory=dict)
+    uncertainty: ParameterUncertainty | None = None
     robot: dict[str, Any] | None = None
 
 

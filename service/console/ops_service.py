@@ -22,6 +22,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -162,6 +163,63 @@ def identified_rows(identified: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+_UNC_ROW = re.compile(
+    r"^(?:legs\[(?P<leg>\d+)\](?:\.dyads\[(?P<dyad>\d+)\])?|(?P<group>\w+)(?:\[(?P<i>\d+)\])?)"
+    r"(?:\.(?:dt|dp))?\[(?P<k>\d+)\]$"
+)
+_GROUP_LABELS = {
+    "platform_points": "platform point p″",
+    "T_world_base": "T_B0,B (base frame)",
+    "T_platform_tool": "T_A,E (tool)",
+}
+
+
+def _unc_label(m: re.Match[str]) -> tuple[str, str]:
+    """(row label, the cells' kind: twist (v mm, ω rad) or point (mm)) of a parameter name."""
+    if m["leg"] is not None:
+        leg = int(m["leg"]) + 1
+        if m["dyad"] is not None:
+            return f"Leg {leg}, dyad {int(m['dyad']) + 1}", "twist"
+        return f"Leg {leg}, leg end p′", "point"
+    group = m["group"] or ""
+    label = _GROUP_LABELS.get(group, group.replace("_", " "))
+    if m["i"] is not None and group != "leg_end_distances":
+        label = f"{label} {int(m['i']) + 1}"
+    return label, "twist" if group.startswith("T_") else "point"
+
+
+def uncertainty_rows(unc: Any) -> list[dict[str, Any]]:
+    """The rows of the version page's uncertainty table, one per dyad, leg end, platform
+    point or frame, from the stored :func:`service.jobs.runner.uncertainty`.
+
+    Every cell holds ``value`` and ``std`` in the unit shown (mm; rotations in mrad) and
+    the parameter's ``status`` (``identified``, ``not identifiable`` (gauge), ``fixed``).
+    """
+    rows: dict[str, dict[str, Any]] = {}
+    if not isinstance(unc, dict):
+        return []
+    for p in unc.get("parameters") or []:
+        m = _UNC_ROW.match(str(p.get("name", "")))
+        if m is None or not _is_float(p.get("value")):
+            continue
+        label, kind = _unc_label(m)
+        if m["group"] == "leg_end_distances":
+            label, k = "leg-end distances a", int(m["i"] or m["k"])
+        else:
+            k = int(m["k"])
+        row = rows.setdefault(label, {"label": label, "kind": kind, "cells": [None] * 6})
+        f = 1000.0 if kind == "twist" and k >= 3 else 1.0  # rad -> mrad
+        std = p.get("std")
+        if k < 6:
+            row["cells"][k] = {
+                "name": p["name"],
+                "value": float(p["value"]) * f,
+                "std": float(std) * f if _is_float(std) else None,
+                "status": str(p.get("status", "")),
+            }
+    return list(rows.values())
+
+
 def parent_diff(db: Session, v: ModelVersion) -> dict[str, Any] | None:
     """:func:`service.versions.service.diff` from the parent to ``v``, None without parent."""
     if v.parent_version_id is None:
@@ -213,7 +271,10 @@ def version_context(db: Session, summary: dict[str, Any]) -> dict[str, Any]:
     diff against the parent (a handful of indexed queries, none over the poses)."""
     v = versions.get_version(db, summary["id"])
     diag = json.loads(v.diagnostics_json)
+    unc = diag.pop("uncertainty", None) if isinstance(diag, dict) else None
     return {
+        "uncertainty": unc if isinstance(unc, dict) else None,
+        "uncertainty_rows": uncertainty_rows(unc),
         "metric_rows": metric_rows(summary["metrics"]),
         "alias_states": alias_states(db, v.configuration_id),
         "lineage": lineage(db, v),

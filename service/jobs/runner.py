@@ -262,6 +262,10 @@ def _compute(inp: _Inputs, sleep_s: float, block_s: float, emit: Any) -> tuple[A
         for name, sec in (result.timings or {}).items():
             if isinstance(sec, int | float) and math.isfinite(sec):
                 timings[name] = float(sec)
+        t_unc = time.perf_counter()
+        unc = uncertainty(inp.robot, inp.sessions, inp.method, inp.options, result)
+        result.diagnostics = {**(result.diagnostics or {}), "uncertainty": unc}
+        timings["uncertainty_s"] = time.perf_counter() - t_unc
         metrics = jsonable(result.metrics) or {}
         if inp.validation:
             from calibration.metrics import evaluate_before_after
@@ -272,6 +276,39 @@ def _compute(inp: _Inputs, sleep_s: float, block_s: float, emit: Any) -> tuple[A
     except CalibrationError as exc:
         return ("calibration_error", exc.reason, exc.field)
     return ("ok", result, metrics, timings)
+
+
+def uncertainty(
+    start: Robot,
+    sessions: list[MeasSession],
+    method: str,
+    options: dict[str, Any],
+    result: Any,
+) -> dict[str, Any]:
+    """Per-parameter standard deviations of a finished calibration, stored with its version.
+
+    :func:`calibration.uncertainty.parameter_uncertainty` at the calibrated model on the
+    calibration sessions without the method's outliers: the Gauss-Markov covariance
+    ``sigma0^2 S (S J^T J S)^+ S`` of the linearised least-squares estimate, rank-truncated
+    and restricted to the method's scale convention, with ``sigma0^2 = r^T r / (m - rank)``
+    (a-posteriori) when the method has no measurement sigma (the self-calibration
+    methods, ``integrated`` without ``sigma_*`` options). Gauge parameters are marked
+    ``not identifiable`` (no sigma). A method without a model here (``end-effector``) or
+    degenerate data give ``{"available": false, "reason": ...}``: the job still succeeds.
+    ``start`` is the model the job started from, ``result`` the method's
+    :class:`calibration.api.CalibrationResult`.
+    """
+    from calibration.uncertainty import parameter_uncertainty
+
+    try:
+        u = parameter_uncertainty(start, result.robot, sessions, method, options, result.outliers)
+    except CalibrationError as exc:
+        return {"available": False, "reason": exc.reason}
+    except (ValueError, ArithmeticError) as exc:  # numpy's LinAlgError is a ValueError
+        return {"available": False, "reason": f"{type(exc).__name__}: {exc}"}
+    out: dict[str, Any] = jsonable(u.to_dict())
+    out["poses_left_out"] = [int(i) for i in result.outliers]
+    return out
 
 
 class _Heartbeat:

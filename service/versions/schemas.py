@@ -9,7 +9,7 @@ models are derived from (``clients/api/models.py``).
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, PlainValidator, WithJsonSchema
 from pydantic_core import PydanticCustomError
@@ -75,9 +75,62 @@ class Lineage(ResponseBody):
     parcal_version: str
 
 
+class ParameterSigma(ResponseBody):
+    """One identified parameter and its standard deviation."""
+
+    name: str = Field(description="e.g. legs[0].dyads[1].dt[3], legs[2].dp[0]")
+    value: float = Field(
+        description="identified error against the starting model: mm, or rad for dt[3:6]"
+    )
+    std: float | None = Field(
+        description="1-sigma standard deviation (same unit); null unless status is identified"
+    )
+    status: Literal["identified", "not identifiable", "fixed"] = Field(
+        description="not identifiable: a gauge (unobservable) direction, its value is a "
+        "convention of the solver; fixed: held by the method's options"
+    )
+    gauge_fraction: float = Field(
+        description="component of the parameter along the null space (0 identifiable, 1 gauge)"
+    )
+
+
+class ParameterUncertainty(ResponseBody):
+    """Per-parameter uncertainty of a calibrated version (see docs/console.md).
+
+    The Gauss-Markov covariance ``sigma0^2 S (S J^T J S)^+ S`` of the linearised
+    least-squares estimate at the calibrated model (rank-truncated pseudo-inverse, the
+    method's scale convention held), from :func:`calibration.uncertainty.parameter_uncertainty`.
+    ``available`` is false (with ``reason``) for methods it does not cover.
+    """
+
+    available: bool
+    reason: str | None = None
+    model: str | None = None
+    sigma0: float | None = Field(None, description="variance factor used")
+    sigma0_source: str | None = Field(None, description="a-priori or a-posteriori")
+    rank: int | None = None
+    n_parameters: int | None = None
+    n_identified: int | None = None
+    n_not_identifiable: int | None = None
+    dof: int | None = None
+    length_scale_mm: float | None = None
+    scale_convention: str | None = None
+    gauge_tolerance: float | None = None
+    combination_std: list[float] = Field(
+        default_factory=list,
+        description="sigma0 / s_k of the identifiable combinations (mm; rad x length_scale_mm)",
+    )
+    parameters: list[ParameterSigma] = Field(default_factory=list)
+    poses_left_out: list[int] = Field(
+        default_factory=list,
+        description="the method's outliers (indices into the concatenated calibration poses), "
+        "not used here either",
+    )
+
+
 class VersionOut(ResponseBody):
-    """A model version. ``diagnostics``, ``identified`` and ``robot`` are sent for one
-    version (``GET /versions/{id}``, by reference, import), not in lists."""
+    """A model version. ``diagnostics``, ``uncertainty``, ``identified`` and ``robot`` are
+    sent for one version (``GET /versions/{id}``, by reference, import), not in lists."""
 
     id: int
     configuration_id: int
@@ -93,6 +146,11 @@ class VersionOut(ResponseBody):
     metrics: FreeForm
     diagnostics: FreeForm = Field(default_factory=dict)
     identified: FreeForm = Field(default_factory=dict)
+    uncertainty: ParameterUncertainty | None = Field(
+        None,
+        description="standard deviation of every identified parameter, with the gauge "
+        "(not identifiable) ones marked; null for a version without it (imported, older)",
+    )
     robot: RobotDocument | None = None
 
 

@@ -223,9 +223,12 @@ def static_parts(v: ModelVersion, *, full: bool = True) -> tuple[dict[str, Any],
     )
     parts = [',"lineage":', lineage, ',"metrics":', v.metrics_json]
     if full:
+        diagnostics, uncertainty = split_uncertainty(v.diagnostics_json)
         parts += [
             ',"diagnostics":',
-            v.diagnostics_json,
+            diagnostics,
+            ',"uncertainty":',
+            uncertainty,
             ',"identified":',
             v.identified_json,
             ',"robot":',
@@ -233,6 +236,20 @@ def static_parts(v: ModelVersion, *, full: bool = True) -> tuple[dict[str, Any],
         ]
     parts.append("}")
     return head, "".join(parts)
+
+
+def split_uncertainty(diagnostics_json: str) -> tuple[str, str]:
+    """(diagnostics without ``uncertainty``, the uncertainty or ``null``) as JSON texts.
+
+    The job runner stores the per-parameter standard deviations
+    (:func:`service.jobs.runner.uncertainty`) in the version's diagnostics; the read model
+    sends them as their own field. The stored text is parsed only when it holds them.
+    """
+    if '"uncertainty"' not in diagnostics_json:
+        return diagnostics_json, "null"
+    diag = json.loads(diagnostics_json)
+    unc = diag.pop("uncertainty", None)
+    return dumps(diag), dumps(unc)
 
 
 def compose(head: dict[str, Any], tail: str, aliases: list[str], tags: list[str]) -> str:

@@ -101,6 +101,7 @@ def _calibrated(srv: ConsoleServer, config_id: int) -> tuple[list[int], list[int
         thesis_true_errors,
     )
     from kinematics.examples import thesis_robot
+    from service.jobs.runner import uncertainty
 
     nominal = thesis_robot()
     true = make_true_robot(nominal, thesis_true_errors())
@@ -113,7 +114,11 @@ def _calibrated(srv: ConsoleServer, config_id: int) -> tuple[list[int], list[int
             r = api.post(f"/configurations/{config_id}/sessions", json=s.to_dict(nominal))
             assert r.status_code == 201, r.text
             ids.append(r.json()["id"])
-    return [ids[0]], [ids[1]], calibrate(nominal, [cal], "nonlinear"), (nominal, val)
+    result = calibrate(nominal, [cal], "nonlinear")
+    # the per-parameter standard deviations, as the job runner adds them to the diagnostics
+    unc = uncertainty(nominal, [cal], "nonlinear", {}, result)
+    result.diagnostics = {**result.diagnostics, "uncertainty": unc}
+    return [ids[0]], [ids[1]], result, (nominal, val)
 
 
 def _store_version(
@@ -396,6 +401,22 @@ def test_version_page_shows_aliases_lineage_parameters_and_the_diff(
     assert f"{first['rotation_rad'] * 1000:.4g}" in diff
     assert f"{d['legs'][2]['leg_end_change_mm']:.4g}" in diff
     assert "Rank" in page and "Singular values" in page
+    # identified parameters with their sigma per dyad, gauge ones marked, not given a sigma
+    unc = r.text.split('id="uncertainty"')[1].split("</table>")[0].split("<tbody>")[1]
+    assert unc.count("<tr class=") == 3 * 3 + 3 + 3  # dyads, leg ends, platform points
+    with world.srv.api("viewer") as api:
+        stored = api.get(f"/versions/{world.v2}").json()["uncertainty"]
+    by_status = {
+        s: [p for p in stored["parameters"] if p["status"] == s]
+        for s in ("identified", "not identifiable")
+    }
+    assert unc.count('data-status="identified"') == len(by_status["identified"]) > 0
+    assert unc.count('data-status="not identifiable"') == len(by_status["not identifiable"]) > 0
+    assert unc.count("± ") == len(by_status["identified"])
+    first = by_status["identified"][0]
+    k = int(first["name"][-2])
+    unit = 1000.0 if ".dt[" in first["name"] and k >= 3 else 1.0  # rotations in mrad
+    assert f"± {first['std'] * unit:.2g}" in unc
     # the calibration's own statistics (stored as plain numbers) are in the accuracy table
     mean_after = world.metrics["calibration"]["after"]["mean_leg_end_distance_error_mm"]
     table = _text(r.text.split('id="metrics"')[1].split("</table>")[0])
@@ -790,6 +811,21 @@ def test_browser_version_page_draws_the_residuals(
     legend = _see(browser, "#residuals-calibration .u-legend")
     assert "before (mm)" in legend and "after (mm)" in legend
     assert browser.execute_script(SERIES_PIXELS, "#singular-values")[0][1] > 50
+    # the parameter table with value ± sigma, the gauge ones said to be not identifiable
+    table = browser.find_element(By.ID, "uncertainty")
+    browser.execute_script("arguments[0].scrollIntoView()", table)
+    assert table.is_displayed()
+    sigmas = [e.text for e in table.find_elements(By.CSS_SELECTOR, 'td[data-status="identified"]')]
+    assert sigmas and all(re.fullmatch(r"-?[\d.e+-]+ ± [\d.e+-]+", t) for t in sigmas), sigmas
+    assert any(float(t.split(" ± ")[1]) > 0 for t in sigmas)
+    gauge = table.find_elements(By.CSS_SELECTOR, 'td[data-status="not identifiable"]')
+    assert gauge and all("not identifiable" in e.text for e in gauge)
+    assert "Leg 1, dyad 1" in table.text and "standard deviation" in _see(
+        browser, "#uncertainty caption"
+    )
+    browser.execute_script("window.scrollTo(0, 0); document.activeElement.blur()")
+    region = tab_to(browser, "uncertainty-region", tabs=150, press=None)  # keyboard alone
+    assert region.get_attribute("role") == "region"
     assert browser.execute_script(UNLABELLED) == []
     shots(browser, "version")
     # every script and style came from the service itself (no CDN)
