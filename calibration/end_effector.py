@@ -216,6 +216,7 @@ def identify(
     T_platform_tool: Array,
     T_base_platform: Array,
     T_world_tool: Array,
+    *,
     max_iterations: int = 30,
     tol: float = 1e-12,
     rank_tol: float = 1e-10,
@@ -233,6 +234,10 @@ def identify(
         Platform poses T_{B,A}.
     T_world_tool : array, shape (P, 4, 4)
         Measured tool poses T^a_{B0,E}.
+    max_iterations, tol, rank_tol : keyword-only
+        Options of the method (``_DEFAULTS``).
+    progress, history, start_iteration : keyword-only
+        Progress reporting (:func:`calibration.api.report`).
 
     Returns
     -------

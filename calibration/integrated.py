@@ -63,16 +63,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration import api, checks
+from calibration import api, checks, nonlinear
 from calibration.api import CalibrationError, CalibrationResult, ProgressCallback, ProgressEvent
-from calibration.end_effector import _check_transforms, _log_fast, mean_deviations
+from calibration.end_effector import _check_transforms, _log_fast, mean_deviations, platform_poses
+from calibration.end_effector import identify as end_effector_identify
 from calibration.error_model import ParameterLayout, apply, identified_errors, leg_end_jacobian
 from calibration.error_model import joint_jacobian as _joint_jacobian
 from calibration.gauge import Gauge, flag_outliers, solve_step
-from calibration.nonlinear import left_jacobian
 from calibration.session import Session
 from kinematics import se3
-from kinematics.fk import forward_sensor
+from kinematics.fk import forward_sensor, rigid_fit
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 from kinematics.singularity import MAX_CONDITION, flag_poses
@@ -106,8 +106,13 @@ _DEFAULTS: dict[str, Any] = {
     "outlier_k": 5.0,  # MAD rule on the per-pose weighted RMS residual; 0 disables
     "remove_outliers": True,
     "fixed": [],  # parameter names held at their nominal values
+    # start of the iteration: "self-calibration" (nonlinear model on all joint readings,
+    # then end-effector calibration of T_{B0,B}, T_{A,E}) or "nominal" (the given robot)
+    "start": "self-calibration",
     "validation": None,  # optional list of Session for held-out metrics
 }
+
+_STARTS = ("self-calibration", "nominal")
 
 
 # ------------------------------------------------------------------ layout
@@ -453,7 +458,7 @@ def linearise(
         if layout.platform_tool:
             Jt[:, :, layout.platform_tool_slice()] += se3.adjoint(robot.T_world_base @ T_ba[tool])
         # Y(dx) = log(exp(Y0) exp(-Jt dx)) ~ Y0 - Jr^-1(Y0) Jt dx (right Jacobian of SE(3))
-        Jr = left_jacobian(-Y_raw)
+        Jr = nonlinear.left_jacobian(-Y_raw)
         Jt = np.linalg.solve(Jr, Jt)
         Jt[:, :3] /= st
         Jt[:, 3:] /= sr
@@ -494,6 +499,10 @@ def _options(options: dict[str, Any], robot: Robot) -> dict[str, Any]:
     v = opt["outlier_k"]
     if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
         raise CalibrationError(f"must be a non-negative number, got {v!r}", "options.outlier_k")
+    if opt["start"] not in _STARTS:
+        raise CalibrationError(
+            f"{opt['start']!r} is not one of {', '.join(_STARTS)}", field="options.start"
+        )
     fixed = opt["fixed"]
     if not isinstance(fixed, list | tuple) or not all(isinstance(n, str) for n in fixed):
         raise CalibrationError("must be a list of parameter names", field="options.fixed")
@@ -516,6 +525,29 @@ class Fit:
     condition: float
     iterations: int
     status: str
+    message: str = ""
+
+
+#: Whitened RMS residual below which a fit is exact to round-off (ideal data; the
+#: closure is solved to ``closure_tol_mm`` = 1e-10 mm, ~1e-12 rad on a 100 mm link).
+_EXACT_RMS = 1e-8
+
+
+def _stop_status(lin: Linearisation, dx: Array) -> str:
+    """Why no step along ``dx`` lowered the cost: ``converged`` or ``stalled``.
+
+    Converged when the iterate is a first-order optimum to working precision:
+    the fit is exact to round-off (whitened RMS <= :data:`_EXACT_RMS`), or the
+    Gauss-Newton model itself predicts a decrease ``|J dx|^2 / 2`` below 1e-9 of
+    the cost (the residual is orthogonal to the range of ``J``, ``J^T r ~ 0``).
+    Otherwise the iteration stalled away from an optimum (line search failed:
+    poses stopped closing along the step, or the model is far from linear).
+    """
+    rms = float(np.sqrt(np.mean(lin.r**2))) if lin.r.size else 0.0
+    pred = lin.J @ dx
+    if rms <= _EXACT_RMS or 0.5 * float(pred @ pred) <= 1e-9 * lin.cost:
+        return "converged"
+    return "stalled"
 
 
 def identify(
@@ -547,6 +579,8 @@ def identify(
             field="sessions",
         )
     status = "max_iterations"
+    message = f"options.max_iterations = {int(opt['max_iterations'])} reached"
+    L = _length_scale(robot)
     it = 0
     step = first
     cur = robot
@@ -569,13 +603,26 @@ def identify(
                 break
             t *= 0.5
         if not accepted:
-            status = "converged" if lin.cost < 1e-20 else "stalled"
+            status = _stop_status(lin, step.dx)
+            message = (
+                "no step along the Gauss-Newton direction lowers the cost, and the iterate "
+                "is a first-order optimum (exact fit, or J^T r ~ 0)"
+                if status == "converged"
+                else "no step along the Gauss-Newton direction lowers the cost although "
+                "the linear model predicts a decrease (poses stop closing along the step, "
+                "or the model is far from linear): the result is not an optimum"
+            )
             break
         dec = (lin.cost - new.cost) / max(lin.cost, 1e-300)
         small = float(np.linalg.norm(t * step.dx / gauge.scale))
         cur, lin = cand, new
-        if dec < float(opt["tol"]) or small < float(opt["tol"]) * _length_scale(robot):
+        # only a full step says the iteration is done; a halved one only that it is slow
+        if t == 1.0 and (dec < float(opt["tol"]) or small < float(opt["tol"]) * L):
             status = "converged"
+            message = (
+                f"relative cost decrease {dec:.1e} or scaled step {small:.1e} mm below "
+                f"options.tol = {float(opt['tol']):g}"
+            )
             break
     final = solve_step(lin.J, lin.r, gauge, rtol=float(opt["rank_rtol"]))
     return Fit(
@@ -586,6 +633,7 @@ def identify(
         condition=final.condition,
         iterations=it + 1,
         status=status,
+        message=message,
     )
 
 
@@ -627,6 +675,8 @@ def _scores(robot: Robot, data: Data, opt: dict[str, Any]) -> dict[str, float]:
     """
     layout = layout_for(robot)
     ok = np.flatnonzero(closure(robot, data.q).ok)
+    if ok.size == 0:
+        return {"passive_residue_rad": float("nan"), "closing_poses": 0.0}
     data = data.subset(ok)
     try:
         lin = linearise(robot, data, layout, (1.0, 1.0, 1.0), jacobian=False)
@@ -643,14 +693,111 @@ def _scores(robot: Robot, data: Data, opt: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def platform_from_leg_ends(robot: Robot, q: Array, iterations: int = 3) -> Array:
+    """Platform points p''_i (N, 3) that are the rigid shape of the leg ends at ``q``.
+
+    The leg ends ``p_i(q)`` (eq. 4.8, in B) of every pose, brought into frame A
+    by the rigid fit (eqs. 4.22-4.25) of the current shape onto them and
+    averaged (a generalised Procrustes mean, ``iterations`` rounds); frame A
+    starts as the fit of ``robot``'s own platform points onto the first pose.
+
+    Distances alone fix a point set only up to a reflection: on a nearly planar
+    platform the distance fit of :mod:`calibration.nonlinear` can end at the
+    mirror image of the platform (random robot 8: every leg-end distance right
+    to 2e-11 mm, yet no rigid motion puts the points on the leg ends, 3.8 mm
+    off at every pose). Proper rotations only here, so the shape keeps the
+    chirality of the leg ends.
+    """
+    p = np.asarray(robot.leg_end_positions(np.asarray(q, dtype=float)), dtype=float)
+    T0, _ = rigid_fit(np.asarray(robot.platform_points, dtype=float), p[0])
+    pts = se3.transform_points(se3.inv(T0), p[0])
+    for _ in range(iterations):
+        T, _ = rigid_fit(pts, p)
+        pts = np.mean(se3.transform_points(se3.inv(T)[:, None], p), axis=0)
+    return np.asarray(pts)
+
+
+def _n_closing(robot: Robot, data: Data, opt: dict[str, Any]) -> int:
+    return int(closure(robot, data.q, tol=float(opt["closure_tol_mm"])).ok.sum())
+
+
+def start_robot(robot: Robot, data: Data, opt: dict[str, Any]) -> tuple[Robot, dict[str, Any]]:
+    """The robot the iteration starts from, and how it was obtained (``diagnostics["start"]``).
+
+    The integrated model predicts every pose from its actuated joints, so the
+    start must close (have a forward-kinematics solution) at the poses. The
+    nominal robot often does not: with errors of Tables 6.1-6.2's size the
+    actuated readings of a 4- to 6-leg robot lie outside the nominal model's
+    reach at most poses (its closure Newton diverges; on random robot 15, 59 of
+    60 poses, and 4 of 60 already with 5 % of the errors). With ``options.start``
+    ``"self-calibration"`` (default) the start is the nonlinear self-calibration
+    of all joint readings (:mod:`calibration.nonlinear`, which needs no closure:
+    its residuals use every reading) followed by end-effector calibration of
+    T_{B0,B} and T_{A,E} on the tool poses (:func:`calibration.end_effector.identify`,
+    platform poses from the readings, eqs. 4.22-4.25). On ideal data that start
+    is already exact up to the scale of all-revolute robots, which the measured
+    tool poses then fix. The nominal robot is kept when ``options.start`` is
+    ``"nominal"``, when parameters are ``fixed`` (the self-calibration would move
+    them), when a stage refuses, or when it closes at more poses than the
+    self-calibrated one.
+    """
+    n_nom = None
+
+    def nominal(reason: str) -> tuple[Robot, dict[str, Any]]:
+        n = _n_closing(robot, data, opt) if n_nom is None else n_nom
+        return robot, {"model": "nominal", "reason": reason, "closing_poses": n}
+
+    if opt["start"] == "nominal":
+        return nominal("options.start")
+    if opt["fixed"]:
+        return nominal("options.fixed holds parameters at their nominal values")
+    try:
+        # only a start: any rotation the gauge representative takes is accepted here (its
+        # minimum-norm representative can turn a dyad about its own axis by more than pi)
+        x, d, _, _ = nonlinear.identify(
+            robot,
+            data.q,
+            {
+                "max_rotation_rad": 1e3,
+                "max_translation_mm": 1e6,
+                "outlier_k": float(opt["outlier_k"]),
+            },
+        )
+        sc = nonlinear.calibrated_robot(robot, x)
+        sc = sc.replace(platform_points=platform_from_leg_ends(sc, data.q))
+        tool = np.flatnonzero(data.has_tool)
+        T_ba, _ = platform_poses(sc, data.q[tool])
+        Twb, Tae, _ = end_effector_identify(
+            sc.T_world_base, sc.T_platform_tool, T_ba, data.T_world_tool[tool]
+        )
+    except CalibrationError as exc:
+        return nominal(f"self-calibration refused: {exc}")
+    start = sc.replace(T_world_base=Twb, T_platform_tool=Tae)
+    n_sc = _n_closing(start, data, opt)
+    if n_sc < data.n_poses:
+        n_nom = _n_closing(robot, data, opt)
+        if n_nom > n_sc:
+            return nominal(f"the self-calibrated robot closes at {n_sc} poses only")
+    info = {
+        "model": "self-calibration",
+        "reason": "nonlinear self-calibration, then end-effector calibration",
+        "closing_poses": n_sc,
+        "self_calibration_status": d.get("status"),
+    }
+    return start, info
+
+
 def _fit(
     robot: Robot,
     data: Data,
     opt: dict[str, Any],
     progress: ProgressCallback | None,
     history: list[ProgressEvent],
+    start: str = "nominal",
 ) -> tuple[Fit, NDArray[np.intp]]:
     """Identify on the poses ``robot`` closes at; re-identify without the outliers if asked.
+
+    ``robot`` is the start (:func:`start_robot`), ``start`` names it in errors.
 
     Returns the fit and the indices of the poses left out or flagged (unclosed
     ones included).
@@ -661,8 +808,9 @@ def _fit(
     unclosed = np.flatnonzero(~cl0.ok)
     if unclosed.size > 0.1 * data.n_poses:
         raise CalibrationError(
-            f"the model does not close at {unclosed.size} of {data.n_poses} poses (first: "
-            f"{int(unclosed[0])}); the robot does not fit the data or the poses are singular",
+            f"the {start} model does not close at {unclosed.size} of {data.n_poses} poses "
+            f"(first: {int(unclosed[0])}): its forward kinematics has no solution at those "
+            "actuated readings; the robot does not fit the data or the poses are singular",
             field="sessions",
         )
     fit = identify(robot, data.subset(keep), opt, progress, history)
@@ -705,6 +853,7 @@ def _diagnostics(
         "condition_number": fit.condition,
         "iterations": fit.iterations,
         "status": fit.status,
+        "solver_message": fit.message,
         "noise": {
             "sigma_passive": float(opt["sigma_passive"]),
             "sigma_position_mm": float(opt["sigma_position_mm"]),
@@ -730,6 +879,14 @@ def _diagnostics(
             f"{int(flag.sum())} calibration pose(s) near a singularity "
             f"(platform-Jacobian condition > {MAX_CONDITION:g}): {diag['near_singular_poses'][:10]}"
         )
+    if not cl_all.ok.all():
+        diag["warnings"].append(
+            f"the calibrated model does not close (no forward kinematics) at "
+            f"{int((~cl_all.ok).sum())} of {data.n_poses} calibration poses: "
+            f"{[int(i) for i in np.flatnonzero(~cl_all.ok)[:10]]}"
+        )
+    if fit.status != "converged":
+        diag["warnings"].append(f"the iteration ended {fit.status}: {fit.message}")
     return diag
 
 
@@ -754,7 +911,8 @@ def _run(
             robot, [val] if isinstance(val, Session) else list(val), "options.validation"
         )
     run = checks.Run(METHOD, robot)
-    fit, outliers = _fit(robot, data, opt, progress, run.history)
+    start, start_info = start_robot(robot, data, opt)
+    fit, outliers = _fit(start, data, opt, progress, run.history, start_info["model"])
     per_pose = _pose_rms(fit.robot, data, opt)
     run.identified()
     cal = _finish(robot, fit.robot)
@@ -769,6 +927,14 @@ def _run(
             "after": _scores(cal, val_data, opt),
         }
     diag = _diagnostics(robot, cal, fit, data, opt)
+    diag["start"] = start_info
+    if val_data is not None:
+        n_val = int(metrics["validation"]["after"].get("closing_poses", 0))
+        if n_val < val_data.n_poses:
+            diag["warnings"].append(
+                f"the calibrated model does not close (no forward kinematics) at "
+                f"{val_data.n_poses - n_val} of {val_data.n_poses} validation poses"
+            )
     return run.result(
         cal, metrics, diag, per_pose, outliers, identified_errors(cal, robot).to_dict()
     )

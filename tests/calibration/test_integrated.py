@@ -150,10 +150,19 @@ def test_progress_and_cancel() -> None:
     nom, _ = _robots()
     sc, ee, _ = _scenario(True)
     seen: list[ProgressEvent] = []
-    res = calibrate(nom, [sc, ee], "integrated", progress=seen.append)
+    # from the nominal robot the weighted RMS falls from ~56 to ~0.93
+    res = calibrate(nom, [sc, ee], "integrated", {"start": "nominal"}, progress=seen.append)
     assert seen and all(e.method == "integrated" for e in seen)
     assert seen[-1].value < seen[0].value / 20
     assert res.diagnostics["sigma0"] == pytest.approx(1.0, abs=0.15)  # sigmas describe the data
+    assert res.diagnostics["start"]["model"] == "nominal"
+    # the default start (self-calibration, then end-effector) is nearer; same optimum
+    seen2: list[ProgressEvent] = []
+    res2 = calibrate(nom, [sc, ee], "integrated", progress=seen2.append)
+    assert res2.diagnostics["start"]["model"] == "self-calibration"
+    assert seen[0].value > 10 * seen2[0].value > seen2[-1].value
+    assert seen2[-1].value == pytest.approx(seen[-1].value, rel=1e-9)
+    assert res2.diagnostics["status"] == res.diagnostics["status"] == "converged"
     with pytest.raises(Cancelled):
         calibrate(nom, [sc, ee], "integrated", progress=lambda e: e.iteration < 1)
 
@@ -196,6 +205,7 @@ def test_fixed_parameters_stay_nominal() -> None:
         ("ok", {"bogus": 1}, "options.bogus"),
         ("ok", {"fixed": ["nope"]}, "options.fixed"),
         ("ok", {"max_iterations": 0}, "options.max_iterations"),
+        ("ok", {"start": "true"}, "options.start"),
         ("nan", {}, "sessions[0].joint_values"),
         ("few", {}, "sessions"),
     ],
@@ -229,8 +239,38 @@ def test_near_singular_calibration_pose_is_flagged() -> None:
             lambda x, i=i: true.leg_end_position(i, x) - targets[i], q[sl], method="lm"
         ).x
     s2 = Session("self-calibration", np.vstack([sc.q, q]))
-    res = calibrate(nom, [s2, ee], "integrated", {"outlier_k": 0.0})
+    # the nominal robot does not close there: the pose is left out (an outlier) ...
+    res = calibrate(nom, [s2, ee], "integrated", {"outlier_k": 0.0, "start": "nominal"})
     assert 50 in res.diagnostics["near_singular_poses"] and 50 in res.outliers
     assert any("singularity" in w for w in res.diagnostics["warnings"])
+    # ... the self-calibrated start closes there: the pose is kept, flagged, and harmless
+    res = calibrate(nom, [s2, ee], "integrated", {"outlier_k": 0.0})
+    assert 50 in res.diagnostics["near_singular_poses"] and 50 not in res.outliers
+    assert any("singularity" in w for w in res.diagnostics["warnings"])
+    assert _heldout_error(res.robot, _scenario(False)[2]) < 1e-6
     clean = calibrate(nom, [sc, ee], "integrated")
     assert clean.diagnostics["near_singular_poses"] == []
+
+
+def test_platform_from_leg_ends_undoes_a_mirrored_platform() -> None:
+    """Distances fix the platform only up to a reflection (the nonlinear fit of random
+    robot 8 ended there); the start rebuilds the points from the leg ends, chirality
+    included."""
+    from calibration.families import RANGES, random_robot
+    from calibration.simulation import PoseRanges
+    from kinematics.fk import rigid_fit
+
+    rr = random_robot(15)  # 4 legs: a mirror image is not a rigid motion
+    rob = rr.robot
+    q = simulate_session(rob, 6, 0, home=rr.home, ranges=PoseRanges(**RANGES), max_cond=1000.0).q
+    mirrored = rob.replace(platform_points=rob.platform_points * np.array([1.0, 1.0, -1.0]))
+
+    def dist(x: np.ndarray) -> np.ndarray:
+        return np.asarray(np.linalg.norm(x[:, None] - x[None], axis=2))
+
+    np.testing.assert_allclose(dist(mirrored.platform_points), dist(rob.platform_points))
+    p = rob.leg_end_positions(q)
+    assert rigid_fit(mirrored.platform_points, p)[1].min() > 1.0  # mm: not congruent
+    pts = ig.platform_from_leg_ends(mirrored, q)
+    assert rigid_fit(pts, p)[1].max() < 1e-9
+    np.testing.assert_allclose(dist(pts), dist(rob.platform_points), atol=1e-9)
