@@ -501,8 +501,9 @@ class ParameterUncertainty:
         ``"identified"``, ``"not identifiable"`` (gauge_fraction > :data:`GAUGE_TOL`)
         or ``"fixed"`` (held by the method's options).
     combination_std : array, shape (rank,)
-        ``sigma0 / s_k``: standard deviations of the identifiable combinations (right
-        singular vectors of the metric-scaled Jacobian; mm, rad x ``length_scale_mm``).
+        ``sigma0 / s_k``: standard deviations of the identifiable combinations ``v_k^T y``
+        (right singular vectors of ``J S Q``, in the metric coordinates ``y = dx / S``:
+        mm for translations, rad / ``length_scale_mm`` for rotations).
     sigma0 : float
         Variance factor used; ``sigma0_source`` says a-priori or a-posteriori.
     rank, dof : int
@@ -587,17 +588,28 @@ def _distance_model(robot: Robot, q: Array, method: str, options: dict[str, Any]
         assert J is not None
         r = r.reshape(-1)
         c: Array | None = None
-        if nonlinear.has_scale_gauge(robot):  # perimeter sum |P''_k - P''_k+1| held
+        conv = "observed by the joints"
+        if nonlinear.has_scale_gauge(robot):
+            # the length held: the perimeter sum |P''_k - P''_k+1|, or options.known_length
+            known = options.get("known_length")
+            N = robot.n_legs
+            if isinstance(known, dict) and isinstance(known.get("legs"), list | tuple):
+                ii, jj = (
+                    np.array([int(known["legs"][0]) - 1]),
+                    np.array([int(known["legs"][1]) - 1]),
+                )
+                conv = f"known length of legs {ii[0] + 1}-{jj[0] + 1} held"
+            else:
+                ii, jj = np.arange(N), (np.arange(N) + 1) % N
+                conv = "perimeter of the leg-end polygon held"
             P = np.asarray(robot.platform_points, dtype=float)
-            k = np.arange(robot.n_legs)
-            u = P[(k + 1) % robot.n_legs] - P[k]
+            u = P[jj] - P[ii]
             u /= np.linalg.norm(u, axis=1, keepdims=True)
             g = np.zeros_like(P)
-            np.add.at(g, (k + 1) % robot.n_legs, u)
-            np.add.at(g, k, -u)
+            np.add.at(g, jj, u)
+            np.add.at(g, ii, -u)
             c = np.zeros(layout.n_params)
             c[layout.platform_point_slice(0).start :][: g.size] = g.reshape(-1)
-        conv = "perimeter of the leg-end polygon held" if c is not None else "observed"
     elif method == "nonlinear":  # nominal distances: exact, no distance parameters
         layout = nonlinear.layout_for(robot, False)
         r, J = nonlinear.distance_residuals(robot, layout.zeros(), q, jacobian=True)
@@ -663,10 +675,15 @@ def _sigmas_of(lin: _Linear, values: Array, rtol: float) -> ParameterUncertainty
         Q = Vb[nb:].T
     else:
         Q = np.eye(n)
-    _, s, Vt = np.linalg.svd(A @ Q, full_matrices=True)
+    AQ = A @ Q
+    _, s, Vt = np.linalg.svd(AQ, full_matrices=True)
     if s.size == 0 or s[0] <= 0:
         raise CalibrationError("the Jacobian is zero: nothing is identifiable", field="sessions")
-    rank = int(np.count_nonzero(s > rtol * s[0]))
+    # the rank is decided on unit columns (as calibration.gauge.solve_step does): mm and
+    # rad columns differ by the lever arms, which would eat the relative threshold
+    norms = np.linalg.norm(AQ, axis=0)
+    s_e = np.linalg.svd(AQ / np.where(norms > 0, norms, 1.0)[None], compute_uv=False)
+    rank = int(np.count_nonzero(s_e > rtol * s_e[0]))
     V = Q @ Vt[:rank].T  # identifiable directions (metric coordinates)
     Nul = Q @ Vt[rank:].T  # gauge directions allowed by the constraints
     dof = max(lin.r.size - rank, 1)

@@ -118,7 +118,8 @@ class ParameterUncertainty(ResponseBody):
     gauge_tolerance: float | None = None
     combination_std: list[float] = Field(
         default_factory=list,
-        description="sigma0 / s_k of the identifiable combinations (mm; rad x length_scale_mm)",
+        description="sigma0 / s_k of the identifiable combinations, in the metric "
+        "coordinates dx / scale (mm; rotations in rad / length_scale_mm)",
     )
     parameters: list[ParameterSigma] = Field(default_factory=list)
     poses_left_out: list[int] = Field(

@@ -254,3 +254,28 @@ def test_parameter_uncertainty_refuses_a_method_it_has_no_model_for() -> None:
     with pytest.raises(CalibrationError, match="end-effector") as exc:
         un.parameter_uncertainty(nom, res.robot, [s], "end-effector")
     assert exc.value.field == "method"
+
+
+def test_the_scale_convention_is_the_methods() -> None:
+    """Nonlinear holds the perimeter, or ``options.known_length``; rotations do not see
+    the scale, so their sigmas are the same under either convention."""
+    nom, s, _ = _linear_distance()
+    res = calibrate(nom, [s], "nonlinear")
+    known = {"known_length": {"legs": [1, 2], "mm": float(nom.distances[0])}}
+    per = un.parameter_uncertainty(nom, res.robot, [s], "nonlinear", {}, res.outliers)
+    kno = un.parameter_uncertainty(nom, res.robot, [s], "nonlinear", known, res.outliers)
+    assert "perimeter" in per.scale_convention and "legs 1-2" in kno.scale_convention
+    assert per.rank == kno.rank == 41 and per.status == kno.status
+    rot = np.array(
+        [
+            st == "identified" and ".dt[" in n and int(n[-2]) >= 3
+            for n, st in zip(per.names, per.status, strict=True)
+        ]
+    )
+    assert rot.sum() >= 6
+    # equal up to their ~1e-7 coupling to the gauge (measured 4e-6 relative)
+    np.testing.assert_allclose(per.std[rot], kno.std[rot], rtol=1e-4)
+    free = un.parameter_uncertainty(nom, res.robot, [s], "linear-distance", {"gauge": "none"})
+    # unheld, the scale looks observable at a non-zero residual (d r / d scale = r): the
+    # 42 of the linear model's 66 without its constraint
+    assert free.scale_convention.startswith("none") and free.rank == 42
