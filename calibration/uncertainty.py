@@ -676,7 +676,9 @@ def _sigmas_of(lin: _Linear, values: Array, rtol: float) -> ParameterUncertainty
     else:
         Q = np.eye(n)
     AQ = A @ Q
-    _, s, Vt = np.linalg.svd(AQ, full_matrices=True)
+    if AQ.shape[0] < AQ.shape[1]:  # fewer residuals than parameters: pad, for the whole V
+        AQ = np.concatenate([AQ, np.zeros((AQ.shape[1] - AQ.shape[0], AQ.shape[1]))])
+    _, s, Vt = np.linalg.svd(AQ, full_matrices=False)  # never the (m, m) U
     if s.size == 0 or s[0] <= 0:
         raise CalibrationError("the Jacobian is zero: nothing is identifiable", field="sessions")
     # the rank is decided on unit columns (as calibration.gauge.solve_step does): mm and
