@@ -194,7 +194,9 @@ def distance_sigmas_by_finite_differences(
 
 
 @cache
-def _linear_distance() -> tuple[Robot, Session, CalibrationResult]:
+def linear_distance_case() -> tuple[Robot, Session, CalibrationResult]:
+    """The thesis robot, one session of 30 poses with 1e-3 rad Gaussian encoder noise, and
+    its linear-distance calibration."""
     nom = thesis_robot()
     true = make_true_robot(nom, thesis_true_errors())
     s = simulate_session(true, 30, 5, noise=NoiseModel(passive=Noise("gauss", 1e-3)))
@@ -202,7 +204,7 @@ def _linear_distance() -> tuple[Robot, Session, CalibrationResult]:
 
 
 def test_parameter_sigmas_match_finite_differences_and_numpy() -> None:
-    nom, s, res = _linear_distance()
+    nom, s, res = linear_distance_case()
     u = un.parameter_uncertainty(nom, res.robot, [s], "linear-distance", {}, res.outliers)
     keep = np.setdiff1d(np.arange(s.q.shape[0]), res.outliers)
     std, moves, rank = distance_sigmas_by_finite_differences(res.robot, s.q[keep])
@@ -227,7 +229,7 @@ def test_parameter_sigmas_match_finite_differences_and_numpy() -> None:
 
 def test_gauge_parameters_are_not_identifiable_for_every_method() -> None:
     """The rank deficiency is reported, never hidden in tiny sigmas."""
-    nom, s, _ = _linear_distance()
+    nom, s, _ = linear_distance_case()
     for method, n, rank in (("nonlinear", 72, 41), ("linear-residue", 66, 41)):
         res = calibrate(nom, [s], method)
         u = un.parameter_uncertainty(nom, res.robot, [s], method, {}, res.outliers)
@@ -250,7 +252,7 @@ def test_gauge_parameters_are_not_identifiable_for_every_method() -> None:
 def test_parameter_uncertainty_refuses_a_method_it_has_no_model_for() -> None:
     from calibration.api import CalibrationError
 
-    nom, s, res = _linear_distance()
+    nom, s, res = linear_distance_case()
     with pytest.raises(CalibrationError, match="end-effector") as exc:
         un.parameter_uncertainty(nom, res.robot, [s], "end-effector")
     assert exc.value.field == "method"
@@ -259,7 +261,7 @@ def test_parameter_uncertainty_refuses_a_method_it_has_no_model_for() -> None:
 def test_the_scale_convention_is_the_methods() -> None:
     """Nonlinear holds the perimeter, or ``options.known_length``; rotations do not see
     the scale, so their sigmas are the same under either convention."""
-    nom, s, _ = _linear_distance()
+    nom, s, _ = linear_distance_case()
     res = calibrate(nom, [s], "nonlinear")
     known = {"known_length": {"legs": [1, 2], "mm": float(nom.distances[0])}}
     per = un.parameter_uncertainty(nom, res.robot, [s], "nonlinear", {}, res.outliers)

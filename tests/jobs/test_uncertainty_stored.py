@@ -10,7 +10,10 @@ from __future__ import annotations
 from calibration.session import Session
 from kinematics.robot import Robot
 from service.jobs.runner import execute
-from tests.calibration.test_uncertainty import distance_sigmas_by_finite_differences
+from tests.calibration.test_uncertainty import (
+    distance_sigmas_by_finite_differences,
+    linear_distance_case,
+)
 from tests.service.conftest import Backend, make_robot, sqlite_backend
 
 __all__ = ["sqlite_backend"]  # the fixture, imported for this folder
@@ -19,18 +22,7 @@ __all__ = ["sqlite_backend"]  # the fixture, imported for this folder
 def test_a_finished_job_stores_the_sigmas_and_the_version_read_sends_them(
     sqlite_backend: Backend,
 ) -> None:
-    from calibration.simulation import (
-        Noise,
-        NoiseModel,
-        make_true_robot,
-        simulate_session,
-        thesis_true_errors,
-    )
-    from kinematics.examples import thesis_robot
-
-    nominal = thesis_robot()
-    true = make_true_robot(nominal, thesis_true_errors())
-    s = simulate_session(true, 30, 5, noise=NoiseModel(passive=Noise("gauss", 1e-3)))
+    nominal, s, _ = linear_distance_case()  # 30 poses of the thesis robot, joint noise
     op = sqlite_backend.as_("operator")
     _, cid = make_robot(op)
     r = op.post(f"/configurations/{cid}/sessions", json=s.to_dict(nominal))
