@@ -15,9 +15,11 @@ is peer time / parcal time (> 1: parcal is faster).
 joints from the actuated ones (self-calibration; Gauss-Newton from the readings
 moved by 0.05 rad, :func:`calibration.metrics.predict_passive`) or the tool poses
 from the platform poses (end-effector). The largest difference between the two
-predictions is printed beside the held-out error of each. The linear methods stop
-by default when their metric changes by less than 1e-3 relatively (about 4 steps),
-before the two iterations meet; they are also run converged (``ftol`` 1e-12 on both
+predictions is printed beside the held-out error of each, and their ratio (issue
+14, item 2: within 1.1x of the plain solve of the same model on noisy data). The
+linear methods stop by default when their metric changes by less than 1e-3
+relatively (about 4 steps), before the two iterations meet; they are also run
+converged (``ftol`` 1e-12 on both
 sides), where the predictions must agree to 1e-8 rad.
 """
 
@@ -222,16 +224,19 @@ def table(rows: list[Row]) -> str:
     """The rows as a markdown table."""
     out = [
         "| case | poses | parcal wall / CPU ms | peer wall / CPU ms | ratio wall / CPU | goal "
-        "| steps parcal / peer | held-out error parcal / peer | max difference |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| steps parcal / peer | held-out error parcal / peer | held-out ratio (goal ≤ 1.1×) "
+        "| max difference |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         goal = f"≥ {r.goal:g}×" if r.goal else "–"
+        # issue 14 item 2: within 1.1x of the plain solve held out (meaningful on noisy data)
+        held = r.held_out_parcal / r.held_out_peer if r.held_out_peer > 0 else float("nan")
         out.append(
             f"| {r.case} | {r.poses} | {r.parcal_wall_ms:.2f} / {r.parcal_cpu_ms:.2f} "
             f"| {r.peer_wall_ms:.2f} / {r.peer_cpu_ms:.2f} | {r.ratio_wall:.2f}× / "
             f"{r.ratio_cpu:.2f}× | {goal} | {r.steps_parcal} / {r.steps_peer} "
-            f"| {r.held_out_parcal:.3g} / {r.held_out_peer:.3g} {r.unit} "
+            f"| {r.held_out_parcal:.3g} / {r.held_out_peer:.3g} {r.unit} | {held:.4f}× "
             f"| {r.max_difference:.2g} {r.unit} |"
         )
     return "\n".join(out)

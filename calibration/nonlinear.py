@@ -33,22 +33,32 @@ Gauge. The distances are unchanged by
 
 - with identified distances, a rigid motion of the platform points (6
   directions), and when no joint is prismatic the uniform scale of every length
-  (1: joint angles do not see it). The scale is then fixed after the solve, by
-  an exact scaling of every length, so that the leg-end perimeter
-  ``sum a_{i,i+1}`` keeps its nominal value (as the linear models fix it), or so
-  that one distance has the value the user knows (``options.known_length``).
+  (1: joint angles do not see it). The scale is fixed by a length: the leg-end
+  perimeter ``sum a_{i,i+1}`` keeps its nominal value (as the linear models fix
+  it), or one distance has the value the user knows (``options.known_length``).
+  The Gauss-Newton solve minimises the cost among the models of that length: its
+  residuals are those of the model scaled to it, ``lam(x) r(x)`` with ``lam =
+  length_n / length(x)``, exactly invariant under the scale (``r`` scales with the
+  lengths), and the solution is scaled to the length (exactly) at the end. This is
+  the constrained least-squares solution, the one a plain Gauss-Newton solve with
+  the length held fixed reaches (``bench/peers/nonlinear.py``); minimising ``r``
+  off the scale direction and scaling afterwards is not (the cost shrinks with the
+  robot) and was 10 % worse on held-out poses with encoder noise
+  (docs/nonlinear-gauge.md).
 
-These directions are the null space of the residual Jacobian at the nominal
-model (39 of the 63 parameters are observable on the thesis robot with the
-nominal distances, 41 of the 72 with identified ones). The
-solver works in the orthogonal complement: ``x = B z`` where the columns of
-``B`` are the right singular vectors of the nominal Jacobian with non-zero
-singular values. The identified error is therefore the one with no component
-along the nominal null space. The expected rank follows from the joint types;
-data that reach a lower numerical rank are refused.
+These directions are the null space of the (scaled) residual Jacobian at the
+nominal model (39 of the 63 parameters are observable on the thesis robot with
+the nominal distances, 41 of the 72 with identified ones). The solver works in
+the complement: ``x = B z`` where the columns of ``B`` span the directions
+orthogonal to the null space in the metric ``|M x|`` (1 for mm, the median link
+length ``L`` for rad: 1 rad counts as ``L`` mm; :func:`metric`). The identified
+error is therefore, to first order, the gauge-equivalent one closest to the
+nominal model in that metric. The expected rank follows from the joint types;
+data that reach a lower numerical rank (decided on unit columns) are refused.
 
-The problem is solved by :func:`scipy.optimize.least_squares` (``trf``,
-optional robust loss) with an analytic Jacobian: the derivative of a leg end
+The problem is solved by Gauss-Newton (plain loss; :func:`_gauss_newton`) or
+:func:`scipy.optimize.least_squares` (``trf``, robust losses) with an analytic
+Jacobian: the derivative of a leg end
 with respect to a left-multiplied twist error, times the left Jacobian of
 SE(3) because the parameters enter through ``exp(hat(dt))``. The left
 Jacobian is summed as the series ``sum ad^k / (k+1)!`` (30 terms, exact to
@@ -70,6 +80,7 @@ from calibration import api, checks
 from calibration.api import CalibrationError, CalibrationResult, ProgressCallback, ProgressEvent
 from calibration.error_model import ParameterLayout, apply, identified_errors
 from calibration.gauge import check_geometry, flag_outliers
+from calibration.linear import length_scale, metric_scale
 from calibration.session import Session
 from kinematics import se3
 from kinematics.robot import Robot
@@ -252,12 +263,21 @@ class _Evaluator:
     costs the chain products, the leg ends and (with the Jacobian) the rows.
     """
 
-    def __init__(self, robot: Robot, q: Array, lay: ParameterLayout) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        q: Array,
+        lay: ParameterLayout,
+        gauge: tuple[IntArray, float] | None = None,
+    ) -> None:
         self.robot = robot
         self.q = np.asarray(q, dtype=float)
         self.lay = lay
         self.free = lay.platform_points
         self.pairs = leg_pairs(robot, self.free)
+        # (pairs whose distances sum to the gauge length, its value in mm): the residuals
+        # are then those of the model scaled to that length (see scale_invariant)
+        self.gauge = gauge if self.free else None
         self.E = _joint_exponentials(robot, self.q)  # (P, n_i, 4, 4) per leg
         self.dyads = [lay.dyad_slice(i, 0).start for i in range(robot.n_legs)]
         self.ends = [lay.leg_end_slice(i) for i in range(robot.n_legs)]
@@ -342,6 +362,8 @@ class _Evaluator:
             aa = np.linalg.norm(dP, axis=-1)
         r = dist - aa
         if not jacobian:
+            if self.gauge is not None:
+                r = r * (self.gauge[1] / float(np.sum(aa[self.gauge[0]])))
             return r, None
         assert jl is not None
         P, K = r.shape
@@ -361,7 +383,17 @@ class _Evaluator:
                 i, j = int(ii[k]), int(jj[k])
                 J[:, k, s0 + 3 * i : s0 + 3 * i + 3] -= uP[k]
                 J[:, k, s0 + 3 * j : s0 + 3 * j + 3] += uP[k]
-        return r, J.reshape(P * K, lay.n_params)
+        Jf = J.reshape(P * K, lay.n_params)
+        if self.gauge is None:
+            return r, Jf
+        # F = lam r, lam = length_n / length(x): dF = lam (J - r g^T / length) dx,
+        # g = d length / dx = sum over the gauge pairs of -(d a_ij / dx) (rows of J)
+        ks, target = self.gauge
+        length = float(np.sum(aa[ks]))
+        g = -J[0, ks].sum(axis=0)
+        g[: lay.groups["platform_points"].start] = 0.0
+        lam = target / length
+        return lam * r, lam * (Jf - np.outer(r.ravel(), g / length))
 
 
 def distance_residuals(
@@ -530,8 +562,8 @@ def scale_direction(robot: Robot, x: Array | None = None) -> Array:
     ``dp' = p'``, ``dp'' = p''``), in :func:`layout_for` with the platform points.
     The distance residuals ``r`` change along it by ``r`` itself: it is a direction
     of the objective only where the data fit exactly (and there the fit shrinks
-    the robot, since ``|lambda r|`` falls with ``lambda``), so the solver does
-    not move along it; :func:`fix_scale` sets the scale afterwards.
+    the robot, since ``|lambda r|`` falls with ``lambda``): the solver fixes it by
+    a length (:func:`gauge_length`, :func:`fix_scale`).
     """
     lay = layout_for(robot, True)
     cal = _calibrated_arrays(robot, lay.zeros() if x is None else x)
@@ -642,10 +674,45 @@ def gauge_fixed_jacobian(robot: Robot, q: Array, rank_tol: float = 1e-9) -> Arra
     return out
 
 
+def metric(robot: Robot, lay: ParameterLayout) -> Array:
+    """The parameter metric ``M`` of the solve (n_params,): the norm of an error ``dx``
+    is ``|M dx|``, 1 for the mm entries, ``L`` for the rad ones (the rotation part of
+    every ``dt``: 1 rad counts as ``L`` mm), ``L`` the median link length (mm,
+    :func:`calibration.linear.length_scale`).
+
+    Among the gauge-equivalent solutions the solver returns the one with no
+    component along the nominal null space in this metric (``|M dx|`` minimal to
+    first order): counting 1 rad as 1 mm instead let the gauge trade a few mm of
+    translation for a turn of a dyad by more than a radian (issue 14, random robot
+    27: 1.24 rad, refused by ``max_rotation_rad``).
+    """
+    return metric_scale(lay, length_scale(robot))
+
+
+def gauge_length(robot: Robot, opt: dict[str, Any]) -> tuple[IntArray, float] | None:
+    """The length that fixes the scale gauge in the solve: (pairs of :func:`leg_pairs`
+    whose distances sum to it, its value in mm), or None where there is no scale gauge.
+
+    The leg-end perimeter ``sum a_{i,i+1}`` (the first ``N`` pairs) at its nominal
+    value ``sum(robot.distances)``, or the distance of ``options.known_length``.
+    """
+    if not (_free(opt) and has_scale_gauge(robot)):
+        return None
+    known = _known_length(robot, opt)
+    if known is None:
+        return np.arange(robot.n_legs, dtype=np.intp), float(np.sum(robot.distances))
+    ii, jj, _ = leg_pairs(robot, True)
+    i, j, mm = known
+    k = np.flatnonzero(((ii == i) & (jj == j)) | ((ii == j) & (jj == i)))
+    return k[:1], mm
+
+
 def _observable_start(
-    ev: _Evaluator, x0: Array, opt: dict[str, Any]
+    ev: _Evaluator, x0: Array, opt: dict[str, Any], M: Array
 ) -> tuple[Array, Array, int, Array, Array]:
-    """Basis of the observable directions at ``x0``, its singular values and rank.
+    """Basis of the observable directions at ``x0`` in the metric ``M``
+    (:func:`_basis_at`), the singular values of ``J`` with unit columns and its
+    numerical rank (plus the residuals and Jacobian at ``x0``).
 
     Raises :class:`CalibrationError` when the poses give fewer distance
     equations than observable parameters, the start is not finite, or the
@@ -665,9 +732,8 @@ def _observable_start(
     assert J0 is not None
     if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(J0)):
         raise CalibrationError("the nominal model gives non-finite leg ends", field="robot")
-    B, s, rank = observable_basis(J0, expected, opt["rank_tol"])
-    if _free(opt) and has_scale_gauge(robot):
-        B, rank = _without_scale(robot, B, rank, x0)
+    # the rank on unit columns (the metric spreads the spectrum over ~9 decades)
+    _, s, rank = observable_basis(J0 / _col_norms(J0), expected, opt["rank_tol"])
     if rank < expected:
         raise CalibrationError(
             f"the poses excite only {rank} of the {expected} observable parameter "
@@ -675,7 +741,23 @@ def _observable_start(
             f"{s[0]:.3g}); use more, and more varied, poses",
             field="sessions",
         )
-    return B, s, rank, r0, J0
+    return _basis_at(J0, M, expected), s, rank, r0, J0
+
+
+def _col_norms(A: Array) -> Array:
+    """Euclidean norms of the columns of ``A`` (n,), 1 where a column is zero."""
+    c = np.sqrt(np.einsum("ij,ij->j", A, A))
+    c[c == 0] = 1.0
+    return c
+
+
+def _step(A: Array, r: Array, rcond: float) -> tuple[Array, Array]:
+    """Least-squares ``A dz = -r`` on unit columns (``A = J B``: the metric's rad x L
+    columns would otherwise put genuine directions below ``rcond``); returns ``dz`` and
+    the singular values of the equilibrated matrix."""
+    c = _col_norms(A)
+    dz, _, _, sv = np.linalg.lstsq(A / c, -r, rcond=rcond)
+    return dz / c, np.asarray(sv, dtype=float)
 
 
 @dataclass
@@ -700,50 +782,71 @@ def _solve(
     progress: ProgressCallback | None,
     start_iteration: int = 0,
 ) -> _Solution:
-    """Identify from ``x0``: Gauss-Newton (plain loss) or scipy's ``trf`` (robust loss)."""
+    """Identify from ``x0``: Gauss-Newton (plain loss) or scipy's ``trf`` (robust loss).
+
+    Where the uniform scale is a gauge (identified distances, every joint revolute
+    about an axis through its frame origin) both minimise the residuals of the model
+    scaled to the gauge length (:func:`gauge_length`): ``F(x) = lam(x) r(x)``, ``lam =
+    length_n / length(x)``. ``F`` is exactly invariant under the scale (``r`` scales
+    with the lengths), so the scale is a null direction like the others, and its
+    minima, scaled to the gauge length by :func:`fix_scale`, are the minima of the
+    cost among the models of that length -- the constrained least-squares solution.
+    Minimising ``r`` itself off the scale direction and scaling afterwards is not
+    (the cost shrinks with the robot): on noisy data it was 10 % worse held out.
+    """
     solver = _gauss_newton if opt["loss"] == "linear" else _trf
-    ev = _Evaluator(robot, q, layout_for(robot, _free(opt)))
+    lay = layout_for(robot, _free(opt))
+    ev = _Evaluator(robot, q, lay, gauge_length(robot, opt))
     return solver(ev, x0, opt, _Progress(history, progress, start_iteration))
+
+
+def _on_gauge(ev: _Evaluator, x: Array, opt: dict[str, Any]) -> Array:
+    """``x`` scaled to the gauge length (:func:`fix_scale`; unchanged without a gauge)."""
+    if ev.gauge is None:
+        return x
+    return fix_scale(ev.robot, x, _known_length(ev.robot, opt))
 
 
 def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progress) -> _Solution:
     """Gauss-Newton with minimum-norm steps on the observable directions at each iterate.
 
     Every step is ``dx = B dz`` with ``dz`` the least-squares solution of
-    ``(J B) dz = -r``, ``B`` the right singular vectors of ``J`` at the current
-    iterate that are not gauge (the count of the start, the scale direction taken
-    out), halved until the cost falls. The gauge acts nonlinearly on the
-    parameters (rotations of frames), so a basis fixed at the start bends away
-    from the solutions when the errors are large: scipy's trust-region solver on
-    it crawled (measured: 150 iterations to 4e-5 mm on a robot with prismatic
-    legs and Table 6.1 errors), where these steps converge quadratically on
-    ideal data (12-16 iterations to 1e-13 mm on the same robots).
+    ``(J B) dz = -r``, ``B`` the observable directions at the current iterate in the
+    metric of :func:`metric` (:func:`_basis_at`; the count of the start), halved until
+    the cost falls. The gauge acts
+    nonlinearly on the parameters (rotations of frames), so a basis fixed at the
+    start bends away from the solutions when the errors are large: scipy's
+    trust-region solver on it crawled (measured: 150 iterations to 4e-5 mm on a
+    robot with prismatic legs and Table 6.1 errors), where these steps converge
+    quadratically on ideal data (12-16 iterations to 1e-13 mm on the same robots).
+    The residuals are those of :func:`_solve` (scale invariant where the scale is a
+    gauge); the result is scaled to the gauge length at the end.
 
     Stops when the cost changes by less than ``ftol`` relatively, the step by
     less than ``xtol`` (relative to ``|x|``), no halving lowers the cost (the
     floor of the data), the residuals are at the round-off floor of the model
-    (rms below 1e-14 times the leg-end perimeter: ideal data fitted exactly; the
-    steps beyond only trade round-off), or after ``max_iterations`` (status 0).
+    (rms below 1e-14 times the leg-end perimeter: ideal data fitted exactly) and
+    one more step was taken (the step that reaches that level leaves an error of
+    about the square root of the cost's in the parameters, and a robot with a
+    weakly observed direction, random robot 8 of issue 14, then predicted the tool
+    to 3e-8 mm; the steps beyond only trade round-off), or after
+    ``max_iterations`` (status 0).
     """
     robot = ev.robot
     exact = 0.5 * ev.pairs[0].size * ev.q.shape[0] * (1e-14 * float(np.sum(robot.distances))) ** 2
-    B, s, rank, r, J = _observable_start(ev, x0, opt)
+    M = metric(robot, ev.lay)
+    B, s, rank, r, J = _observable_start(ev, x0, opt, M)
     k = B.shape[1]
-    scale = _free(opt) and has_scale_gauge(robot)
-    known = _known_length(robot, opt) if scale else None
-    if scale:  # the scale direction was taken out at the start: keep one more column
-        k += 1
     x = x0.copy()
     cost = 0.5 * float(np.sum(r**2))
     nfev, status, message = 1, 0, f"max_iterations ({opt['max_iterations']}) reached"
     sv: Array = np.ones(1)
-    moving = False
+    moving = floor = False
     it = 0
     for it in range(int(opt["max_iterations"])):
         tell(it, r)
-        Bx = _basis_at(robot, J, x, k, scale) if moving else B
-        dz, _, _, sv_k = np.linalg.lstsq(J @ Bx, -r.ravel(), rcond=opt["rank_tol"])
-        sv = np.asarray(sv_k, dtype=float)
+        Bx = _basis_at(J, M, k) if moving else B
+        dz, sv = _step(J @ Bx, r.ravel(), opt["rank_tol"])
         xn, cn, tries, rJ = _line_search(ev, x, Bx @ dz, cost)
         nfev += tries
         done = xn is None or (
@@ -755,9 +858,12 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
             r, Jn = rJ
             assert Jn is not None
             J = Jn
-            if cost <= exact:
+        if cost <= exact:
+            if floor or xn is None:
                 status, message = 1, "the residuals are at the round-off floor (exact fit)"
                 break
+            floor = True  # one more step: the error in x is the square root of the cost's
+            continue
         if done and not moving and cost > 0.0:
             moving = True  # phase 1 stalled: go on with the basis at the iterate
             continue
@@ -770,8 +876,8 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
             break
     else:
         it = int(opt["max_iterations"]) - 1
-    if scale:  # the steps kept off the scale direction; set the scale now (exact)
-        x = fix_scale(robot, x, known)
+    if ev.gauge is not None:  # the steps did not move along the scale: set it now (exact)
+        x = _on_gauge(ev, x, opt)
         r, _ = ev(x)
         cost = 0.5 * float(np.sum(r**2))
     tell(it + 1, r)
@@ -779,14 +885,13 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
     return _Solution(x, r, nfev, it + 1, status, message, cost, s, rank, cond)
 
 
-def _basis_at(robot: Robot, J: Array, x: Array, k: int, scale: bool) -> Array:
-    """The first ``k`` right singular vectors of ``J`` (the observable directions at
-    ``x``), without the scale direction when ``scale``."""
-    R = np.linalg.qr(J, mode="r") if J.shape[0] > J.shape[1] else J
-    B = np.linalg.svd(R, full_matrices=True)[2][:k].T
-    if scale:
-        B, _ = _without_scale(robot, B, k, x)
-    return B
+def _basis_at(J: Array, M: Array, k: int) -> Array:
+    """The observable directions at the iterate of ``J`` in the metric ``|M dx|``:
+    ``diag(1/M)`` times the first ``k`` right singular vectors of ``J diag(1/M)``
+    (orthogonal, in the metric, to the null space of ``J``)."""
+    Jm = J / M
+    R = np.linalg.qr(Jm, mode="r") if Jm.shape[0] > Jm.shape[1] else Jm
+    return np.asarray(np.linalg.svd(R, full_matrices=True)[2][:k].T / M[:, None])
 
 
 def _line_search(
@@ -819,47 +924,29 @@ def _mean(r: Array) -> float:
 
 
 def _trf(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progress) -> _Solution:
-    """scipy's ``trf`` on the observable directions at ``x0`` (robust losses)."""
-    robot = ev.robot
-    B, s, rank, _, _ = _observable_start(ev, x0, opt)
-    cache: dict[str, Any] = {}
-    it = [0]
+    """scipy's ``trf`` on the observable directions at ``x0`` (robust losses).
 
-    def fun(z: Array) -> Array:
-        x = x0 + B @ z
-        r, J = ev(x, jacobian=True)
-        cache["z"] = z.copy()
-        cache["r"] = r
-        cache["J"] = J
-        return r.ravel()
-
-    def jac(z: Array) -> Array:
-        if "z" not in cache or not np.array_equal(cache["z"], z):
-            fun(z)
-        J = cache["J"]
-        # least_squares evaluates the Jacobian once per iteration: report there.
-        tell(it[0], cache["r"])
-        it[0] += 1
-        return np.asarray(J @ B)
-
-    from scipy.optimize import least_squares  # lazy: scipy.optimize is slow to import
-
-    res = least_squares(  # stops on ftol / xtol / gtol or max_nfev: res.status says which
-        fun,
-        np.zeros(B.shape[1]),
-        jac=jac,
-        method="trf",
-        loss=opt["loss"],
-        f_scale=float(opt["f_scale"]),
-        ftol=float(opt["ftol"]),
-        xtol=float(opt["xtol"]),
-        gtol=float(opt["gtol"]),
-        max_nfev=int(opt["max_iterations"]) * 2,
-        x_scale=1.0,
-    )
-    x = x0 + B @ res.x
-    if _free(opt) and has_scale_gauge(robot):
-        x = fix_scale(robot, x, _known_length(robot, opt))
+    Where the scale is a gauge, on the residuals ``r`` themselves (not those of
+    :func:`_solve`) and the directions without the scale one, the scale set
+    afterwards: not the minimum among the models of the gauge length, but the robust
+    fit stays in the basin of the data. On the scale-invariant residuals, from the
+    nominal model or from this solution, three gross encoder glitches in 60 poses
+    drew it to a degenerate robot that fits every pose exactly (a leg end collapsed
+    onto a joint axis), so no outlier could be found.
+    """
+    M = metric(ev.robot, ev.lay)
+    B, s, rank, _, _ = _observable_start(ev, x0, opt, M)
+    if ev.gauge is not None:
+        ev = _Evaluator(ev.robot, ev.q, ev.lay)
+        _, Jr = ev(x0, jacobian=True)
+        assert Jr is not None
+        k = B.shape[1] + 1
+        B, _ = _without_scale(ev.robot, _basis_at(Jr, M, k), k, x0)
+        res = _least_squares(ev, x0, B, opt, tell)
+        x = fix_scale(ev.robot, x0 + B @ res.x, _known_length(ev.robot, opt))
+    else:
+        res = _least_squares(ev, x0, B, opt, tell)
+        x = x0 + B @ res.x
     r, _ = ev(x)
     sv = np.linalg.svd(res.jac, compute_uv=False) if np.all(np.isfinite(res.jac)) else s
     return _Solution(
@@ -873,6 +960,44 @@ def _trf(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progress) -> _So
         singular_values=s,
         rank=rank,
         condition=float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
+    )
+
+
+def _least_squares(
+    ev: _Evaluator, x0: Array, B: Array, opt: dict[str, Any], tell: _Progress
+) -> Any:
+    """:func:`scipy.optimize.least_squares` (``trf``, the options' loss) of the residuals
+    of ``ev`` at ``x0 + B z`` over ``z``; its result (``x`` is ``z``)."""
+    cache: dict[str, Any] = {}
+
+    def fun(z: Array) -> Array:
+        r, J = ev(x0 + B @ z, jacobian=True)
+        cache["z"] = z.copy()
+        cache["r"] = r
+        cache["J"] = J
+        return r.ravel()
+
+    def jac(z: Array) -> Array:
+        if "z" not in cache or not np.array_equal(cache["z"], z):
+            fun(z)
+        # least_squares evaluates the Jacobian once per iteration: report there.
+        tell(len(tell.history) - tell.start, cache["r"])
+        return np.asarray(cache["J"] @ B)
+
+    from scipy.optimize import least_squares  # lazy: scipy.optimize is slow to import
+
+    return least_squares(  # stops on ftol / xtol / gtol or max_nfev: res.status says which
+        fun,
+        np.zeros(B.shape[1]),
+        jac=jac,
+        method="trf",
+        loss=opt["loss"],
+        f_scale=float(opt["f_scale"]),
+        ftol=float(opt["ftol"]),
+        xtol=float(opt["xtol"]),
+        gtol=float(opt["gtol"]),
+        max_nfev=int(opt["max_iterations"]) * 2,
+        x_scale=1.0,
     )
 
 
@@ -970,6 +1095,12 @@ def _diagnostics(
         scale = f"leg-end distances identified; scale fixed by the known length {legs[0]}-{legs[1]}"
     else:
         scale = "leg-end distances identified; scale fixed by the nominal perimeter sum(a)"
+    if gauge_length(robot, opt) is not None:
+        scale += (
+            " (plain loss: the cost minimised among the models of that length)"
+            if opt["loss"] == "linear"
+            else " (robust loss: minimised off the scale direction, then scaled to it)"
+        )
     return {
         "n_parameters": lay.n_params,
         "rank": sol.rank,
@@ -977,7 +1108,8 @@ def _diagnostics(
         "gauge_dimension": n_gauge,
         "gauge": (
             "update orthogonal to the null space of the nominal distance Jacobian "
-            "(base rigid motion; per dyad the motions commuting with its joint"
+            "in the metric mm, rad x L (base rigid motion; per dyad the motions "
+            "commuting with its joint"
             + ("; platform rigid motion and scale); " if free else "); ")
             + scale
         ),
@@ -1015,7 +1147,8 @@ def identify(
     Returns
     -------
     x : array, shape (n_params,)
-        Identified errors (:func:`layout_for`), gauge: orthogonal to the nominal null space.
+        Identified errors (:func:`layout_for`), gauge: orthogonal to the nominal null
+        space in the metric of :func:`metric`, the scale fixed by :func:`gauge_length`.
     diagnostics : dict
     residuals : array, shape (P,)
         Per-pose RMS distance residual (mm) at the solution, all poses.

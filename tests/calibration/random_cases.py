@@ -22,7 +22,6 @@ from calibration.session import Session
 from kinematics.robot import Robot
 
 FAST = (2, 11, 18)  # a 6-leg robot, 3 prismatic-revolute legs, 3 revolute legs
-GAUGE_REFUSED = (27,)
 SEEDS = [s if s in FAST else pytest.param(s, marks=pytest.mark.extended) for s in range(30)]
 
 

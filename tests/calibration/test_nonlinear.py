@@ -243,17 +243,23 @@ def test_ideal_result_fields() -> None:
 
 def test_identified_errors_have_no_gauge_component() -> None:
     """Off the scale, the update has no component along the structural gauge (the null
-    space of the nominal Jacobian); the scale is fixed by the nominal perimeter."""
+    space of the nominal Jacobian) in the metric ``|M dx|`` (1 rad counted as the median
+    link length); the scale is fixed by the nominal perimeter."""
     nom, _, cal, _ = _data()
     res = _ideal_result()
     lay = ParameterLayout.for_robot(nom, platform_points=True)
     x = lay.pack(identified_errors(res.robot, nom))
     _, J = nl.distance_residuals(nom, np.zeros(72), cal.q, jacobian=True)
     assert J is not None
-    _, sv, Vt = np.linalg.svd(J)
+    sv = np.linalg.svd(J, compute_uv=False)
     # 41 directions seen, the scale only through the nominal model's misfit, 30 not at all
     assert sv[40] > 1e-6 * sv[0] and sv[41] > 1e-9 * sv[0] and sv[42] < 1e-12 * sv[0]
-    null = Vt[42:]
+    M = nl.metric(nom, lay)
+    assert M.max() > 100 and M.min() == 1.0  # rad x L, L = median link length (mm)
+    # the null space in the metric coordinates M x: the 30 smallest of J diag(1/M)
+    sm, Vt = np.linalg.svd(J / M, full_matrices=True)[1:]
+    assert sm[42] < 1e-12 * sm[0]
+    null = Vt[42:] * M  # rows: n with n . (M x) = 0 for the metric-orthogonal update x
     # the scale direction at the solution, by central differences of an exact scaling
     h = 1e-6
     s_x = (

@@ -72,6 +72,25 @@ def test_nonlinear_agrees_with_the_peers_on_ideal_data(peer: Any) -> None:
     assert _agree(res, peer(nominal, sess.q).robot, held, nominal) <= 1e-9
 
 
+def test_nonlinear_is_the_plain_gauss_newton_solution_on_noisy_data() -> None:
+    """Issue 14, item 2: on noisy data the nonlinear model gives the plain Gauss-Newton
+    solution of its own model (the cost minimised among the models of the nominal
+    leg-end perimeter). Minimising off the scale direction and scaling afterwards, as
+    parcal did, ended 8.8e-4 rad away in its predictions and 10 % worse held out."""
+    nominal, true, held = _robots()
+    sess = simulate_session(true, 40, seed=7, noise=ENCODERS)
+    res = calibrate(nominal, [sess], "nonlinear")
+    peer = nonlinear(nominal, sess.q).robot
+    truth = held.meta["q_true"][:, nominal.passive_mask]
+    a, b = held_out_passive(res.robot, held.q), held_out_passive(peer, held.q)
+    ours, theirs = (float(np.sqrt(np.mean((m - truth) ** 2))) for m in (a, b))
+    assert ours <= 1.1 * theirs, (ours, theirs)
+    # the same point: predictions within the solvers' stopping tolerance (ftol 1e-12)
+    assert np.abs(a - b).max() <= 1e-3 * theirs, (np.abs(a - b).max(), theirs)
+    assert abs(res.robot.distances.sum() - peer.distances.sum()) < 1e-9
+    assert res.diagnostics["status"] == "converged"
+
+
 def test_end_effector_agrees_with_the_peer_on_noisy_tool_poses() -> None:
     nominal, true, _ = _robots()
     noise = NoiseModel(cmm_position=Noise("uniform", 0.05), cmm_orientation=Noise("uniform", 1e-4))

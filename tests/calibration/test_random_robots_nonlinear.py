@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from calibration import nonlinear as nl
-from calibration.api import CalibrationError, calibrate
+from calibration.api import calibrate
 from calibration.families import tool_errors
-from tests.calibration.random_cases import GAUGE_REFUSED, SEEDS, case, errors, tool_sessions
+from tests.calibration.random_cases import SEEDS, case, errors, tool_sessions
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -19,16 +19,6 @@ def test_nonlinear_is_exact_on_every_robot(seed: int) -> None:
     nom, true, cal, val = case(seed)
     assert np.abs(true.distances - nom.distances).max() > 0.1  # the platform has errors
     before = errors(nom, val)
-    if seed in GAUGE_REFUSED:
-        # Known defect (issue 14 stays open): the fit is exact, but the representative
-        # the gauge picks (minimum norm, 1 rad counted as 1 mm) turns a dyad by 1.24 rad
-        # and the divergence guard (max_rotation_rad 0.5) refuses it; a norm in the
-        # metric (rad x length, as the linear models use) is the fix.
-        with pytest.raises(CalibrationError, match="diverged"):
-            calibrate(nom, [cal], "nonlinear")
-        res = calibrate(nom, [cal], "nonlinear", {"max_rotation_rad": 3.0})
-        assert max(errors(res.robot, val)) <= 1e-9
-        pytest.xfail("minimum-norm gauge representative beyond the divergence guard")
     res = calibrate(nom, [cal], "nonlinear")
     d = res.diagnostics
     assert d["status"] == "converged", d["solver_message"]
@@ -47,8 +37,6 @@ def test_self_then_end_effector_calibration_is_exact(seed: int) -> None:
     opts: dict[str, object] = {}
     if nl.has_scale_gauge(nom):
         opts = {"known_length": {"legs": [1, 2], "mm": float(true.distances[0])}}
-    if seed in GAUGE_REFUSED:
-        opts["max_rotation_rad"] = 3.0  # see test_nonlinear_is_exact_on_every_robot
     self_cal = calibrate(nom, [cal], "nonlinear", opts)
     res = calibrate(self_cal.robot, [ee], "end-effector")
     err = tool_errors(res.robot, true, val.meta["q_true"], val.meta["T_base_platform_true"])
