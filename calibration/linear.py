@@ -32,20 +32,48 @@ Both iterate per Figs. 5.4 / 5.5: solve (gauge-fixed SVD step, see
 update ``T0 <- exp(hat(dt)) T0``, ``p' <- p' + dp``, ``a <- a + da`` (eqs.
 5.33 / 5.48), recompute, until the stopping rule:
 
-* converged when the step is below ``xtol`` in the parameter metric
-  (``max |dx_k / scale_k| <= xtol``, mm and rad x L), or when the tracked
-  metric changed by less than ``ftol`` relatively between two iterations
-  (the noise floor, Fig. 6.5b), or when the metric is below ``atol``;
-* ``status = "max_iterations"`` after ``max_iterations`` steps.
+* the step is below ``xtol`` in the parameter metric (``max |dx_k / scale_k|
+  <= xtol``, mm and rad x L), or the tracked metric changed by less than
+  ``ftol`` relatively between two iterations (the noise floor, Fig. 6.5b),
+  confirmed by the Gauss-Newton step's predicted decrease (below ``gtol``);
+  or the metric is below ``atol``: ``status = "converged"``;
+* ``status = "max_iterations"`` after ``max_iterations`` steps, ``"stalled"``
+  when no step decreases the cost (see "Stopping and status" below).
 
 Gauge (see :mod:`calibration.gauge`): steps are minimum-norm in the metric
-(mm, rad x L with L the median link length) so they have no component along
+(mm, rad x L with L the median link length, :func:`step_metric`) so they have no component along
 the unobservable directions (rigid base motion, slides / turns along joint
 axes); when every joint is revolute, the global scale is fixed by keeping
 ``sum(a_i)`` -- the perimeter of the leg-end polygon -- at its starting value
 (constraint ``sum(da_i) = 0`` on every step). ``gauge="none"`` drops that
 constraint (for demonstrations: model (i) then shrinks the robot and the
 geometry guard refuses the result).
+
+Where the models cannot represent the robot (refused, ``field="robot"``):
+
+* ``linear-distance`` with N > 3 legs. Model (i) constrains the N ring
+  distances ``|p_{k+1} - p_k| = a_k``; N points in space are held rigid by
+  3N - 6 independent distances, so for N > 3 the ring leaves the leg-end
+  polygon 2N - 6 degrees of freedom (N = 4: the quadrilateral folds about a
+  diagonal). The identified ring is satisfied by platforms that are not the
+  robot's, and the forward kinematics of the result is not defined.
+* ``linear-residue`` with more passive joints than ring constraints,
+  ``n_p > N`` (every random robot of 4-6 legs of :mod:`calibration.families`:
+  ``n_p = 3N - 6 > N``). The prediction solves ``g(q_p) = 0``, N equations
+  for ``n_p`` unknowns per pose; ``G_q`` is N x ``n_p``, of rank at most N,
+  so ``n_p - N`` passive angles are not determined by the actuated ones.
+* ``linear-residue`` without passive joints (no residue to measure).
+
+Stopping and status (``diagnostics["status"]``, ``stop_reason``, ``message``):
+``converged`` only when the metric is below ``atol``, or the step is below
+``xtol`` / the metric changed by less than ``ftol`` *and* the undamped
+Gauss-Newton step at the last point promises less than ``gtol`` relative
+decrease of the cost (or a change of the residuals at round-off level);
+``max_iterations``; ``stalled`` when no damped step decreases the cost (the
+model is then the last accepted one). ``linear-residue`` that does not
+converge from the starting robot is restarted from the ``linear-distance``
+estimate (``options.start = "auto"``, :func:`_restart_from_distance`;
+``diagnostics["start"]`` says so).
 
 Outliers: per-pose residual (rms over the pose's equations, mm or rad);
 poses above ``median + k * 1.4826 * MAD`` (and above a floor) are left out of
@@ -85,10 +113,24 @@ Mask = NDArray[np.bool_]
 METRIC_DISTANCE = "mean_leg_end_distance_error_mm"
 METRIC_RESIDUE = "rms_passive_residue_rad"
 
+#: Largest accepted gradient component outside the cached observable subspace after
+#: a step, relative to the gradient before it (see :meth:`_Engine._solve`).
+_SUBSPACE_GRAD_RTOL = 1e-3
+
+#: Residuals and residual changes below these (mm, rad) are round-off (residuals of
+#: ideal data at the solution: ~5e-13 mm, ~3e-15 rad on the section 6.1 robot): a
+#: Gauss-Newton step promising no more is no evidence of an unfinished iteration, and
+#: no step lowering a metric this small is no stall.
+_ROUNDOFF = {"linear-distance": 1e-11, "linear-residue": 1e-13}
+
+#: Rejected steps (each with 10x the damping) before an iteration counts as stalled.
+_MAX_REJECTIONS = 8
+
 _DEFAULTS: dict[str, Any] = {
     "max_iterations": 30,
     "xtol": 1e-9,
     "ftol": 1e-3,
+    "gtol": 1e-4,
     "atol": 1e-13,
     "rank_rtol": gg.RANK_RTOL,
     "length_scale": None,
@@ -104,6 +146,7 @@ _DEFAULTS: dict[str, Any] = {
     "fk_max_iter": 15,
     "damping": 1e-2,
     "passive_update": "one-step",
+    "start": "auto",  # linear-residue: "auto" restarts from linear-distance if not converged
     "validation": None,  # optional list of Session for held-out metrics
 }
 
@@ -123,6 +166,7 @@ def checked_options(options: dict[str, Any]) -> dict[str, Any]:
     for key in (
         "xtol",
         "ftol",
+        "gtol",
         "atol",
         "rank_rtol",
         "outlier_k",
@@ -146,6 +190,10 @@ def checked_options(options: dict[str, Any]) -> dict[str, Any]:
     if out["gauge"] not in ("scale", "none"):
         raise CalibrationError(
             f"must be 'scale' or 'none', got {out['gauge']!r}", field="options.gauge"
+        )
+    if out["start"] not in ("auto", "nominal"):
+        raise CalibrationError(
+            f"must be 'auto' or 'nominal', got {out['start']!r}", field="options.start"
         )
     if out["passive_update"] not in ("one-step", "newton"):
         raise CalibrationError(
@@ -177,14 +225,46 @@ def length_scale(robot: Robot) -> float:
     return float(np.median(pos)) if pos else 1.0
 
 
-def metric_scale(layout: ParameterLayout, L: float) -> Array:
-    """Per-parameter metric: 1 for mm entries, L for rad entries (the w part of each dt)."""
-    scale = np.ones(layout.n_params)
+def _rotation_entries(layout: ParameterLayout) -> Mask:
+    """True for the rad entries of ``layout`` (the w part of each dyad's dt)."""
+    rot = np.zeros(layout.n_params, dtype=bool)
     for i, n in enumerate(layout.leg_sizes):
         for j in range(n):
             s = layout.dyad_slice(i, j)
-            scale[s.start + 3 : s.stop] = L
-    return scale
+            rot[s.start + 3 : s.stop] = True
+    return rot
+
+
+def metric_scale(layout: ParameterLayout, L: float) -> Array:
+    """Per-parameter metric: 1 for mm entries, L for rad entries (the w part of each dt).
+
+    Kept for :mod:`calibration.nonlinear` and :mod:`calibration.uncertainty`; as a
+    :class:`calibration.gauge.Gauge` scale it weighs rotations as rad / L, not
+    rad x L (see :func:`step_metric`, which the linear models use).
+    """
+    return np.where(_rotation_entries(layout), L, 1.0)
+
+
+def step_metric(layout: ParameterLayout, L: float) -> Array:
+    """The gauge metric of the linear models' steps: 1 for mm entries, 1/L for rad entries.
+
+    :class:`calibration.gauge.Gauge` measures parameter k in units of
+    ``scale[k]`` (gauge coordinates ``z = dx / scale``) and takes the step of
+    least ``||z||`` among the least-squares solutions. For a rotation to weigh
+    like the displacement it causes at the lever arm L (rad x L comparable
+    to mm), its unit must be 1/L rad: ``z = w L``.
+
+    :func:`metric_scale` (``scale = L`` for rad) weighs a rotation L^2 times
+    less than that instead (~7e4 on a 270 mm robot), so the least-norm step
+    bought its null-space part (the slides and turns of the frames along the
+    joint axes, exact only to first order) with rotations of up to 1.7 rad:
+    on random robots with prismatic legs (three translation null directions
+    per slide) the first Gauss-Newton step multiplied the residual by 30,
+    Levenberg-Marquardt then crawled, and ``linear-distance`` stopped at 10 mm
+    on ideal data (seed 29 of the random-robot study); with this metric the
+    same iteration reaches 1e-12 mm in 5 steps.
+    """
+    return np.where(_rotation_entries(layout), 1.0 / L, 1.0)
 
 
 def _ring(n: int) -> Index:
@@ -720,6 +800,7 @@ class _Problem:
     gauge: gg.Gauge
     opts: dict[str, Any]
     rows_per_pose: int
+    length_scale: float  # L, mm: rad x L weighs like mm in the step metric
     q_val: Array | None = None  # held-out joint readings (options.validation)
 
 
@@ -737,7 +818,7 @@ def _setup(
     start = robot.replace(leg_end_distances=np.asarray(robot.distances, dtype=float).copy())
     layout = ParameterLayout.for_robot(start, distances=True)
     L = float(opts["length_scale"] or length_scale(start))
-    scale = metric_scale(layout, L)
+    scale = step_metric(layout, L)
     C = None
     all_revolute = bool(np.all(start.revolute_mask))
     if opts["gauge"] == "scale" and all_revolute:
@@ -745,21 +826,24 @@ def _setup(
         C = gg.scale_constraint(layout.n_params, np.arange(ds.start, ds.stop))
     gauge = gg.Gauge.make(scale, C)
     n_p = int(start.passive_mask.sum())
-    if name == "linear-distance" and start.n_legs > 3:
-        # N ring distances hold three leg ends rigid, not more: the model (and the FK of
-        # its result) leaves the polygon of leg ends free to flex.
+    N = start.n_legs
+    if name == "linear-distance" and N > 3:
+        # see the module docstring, "Where the models cannot represent the robot"
         raise CalibrationError(
-            f"linear-distance identifies the {start.n_legs} ring distances a_i, which do not "
-            f"hold {start.n_legs} leg ends to a rigid platform (only 3); use nonlinear",
+            f"linear-distance identifies the {N} ring distances a_i (one per neighbouring "
+            f"leg pair); a rigid platform holding {N} leg ends needs 3N - 6 = {3 * N - 6} "
+            f"distances, so the model leaves the leg-end polygon {2 * N - 6} degrees of "
+            "freedom to flex and cannot represent the robot; use nonlinear",
             field="robot",
         )
     if name == "linear-residue":
         if n_p == 0:
             raise CalibrationError("linear-residue needs passive joints with encoders", "robot")
-        if n_p > start.n_legs:
+        if n_p > N:
             raise CalibrationError(
-                f"{n_p} passive joints but only {start.n_legs} leg-end distance constraints: "
-                "the passive angles cannot be predicted",
+                f"{n_p} passive joints but only {N} leg-end distance constraints (the ring): "
+                f"G_q is {N} x {n_p}, of rank <= {N}, so {n_p - N} passive angles per pose "
+                "are left free and cannot be predicted from the actuated ones; use nonlinear",
                 field="robot",
             )
     rows = start.n_legs if name == "linear-distance" else n_p
@@ -772,22 +856,26 @@ def _setup(
             field="sessions",
         )
     metric = METRIC_DISTANCE if name == "linear-distance" else METRIC_RESIDUE
-    return _Problem(name, metric, start, robot, q, layout, gauge, opts, rows, q_val)
+    return _Problem(name, metric, start, robot, q, layout, gauge, opts, rows, L, q_val)
 
 
 class _Engine:
     """Iterate linearise -> gauge-fixed step -> update (Figs. 5.4 / 5.5)."""
 
-    def __init__(self, prob: _Problem, progress: ProgressCallback | None) -> None:
+    def __init__(
+        self, prob: _Problem, progress: ProgressCallback | None, iteration: int = 0
+    ) -> None:
         self.prob = prob
         self.progress = progress
         self.history: list[ProgressEvent] = []
-        self.iteration = 0
+        self.iteration = iteration  # numbering continues across restarts (see _run)
         self.model = _Model(prob.robot)
         self.q_pred: Array | None = None  # model (ii): last passive prediction (all poses)
         self.last_step: gg.StepResult | None = None
         self.status = "converged"
         self.stop_reason = ""
+        self.message = ""
+        self.predicted_decrease: float | None = None
         self.fk_failed = np.zeros(prob.q.shape[0], dtype=bool)
         self._warm: tuple[Index, Array, Array] | None = None
         self._primed = False
@@ -802,6 +890,8 @@ class _Engine:
         self._rows_buf: Array | None = None  # model (i): Jacobian rows, see linearise_lazy
         self.floor = 0.0
         self.solver = gg.SubspaceSolver(prob.gauge, rtol=prob.opts["rank_rtol"])
+        self._basis: tuple[Array, Array] | None = None  # (solver.M, its orthonormal z basis)
+        self.subspace_resets = 0
 
     def _distance_state(self, idx: Index) -> _LoopState:
         """Model (i) state at poses ``idx`` (sorted), from the cache when it covers them."""
@@ -980,28 +1070,77 @@ class _Engine:
             sub[:, self.model.passive_mask] += K @ dx + corr
             self.q_pred[w_idx] = sub
 
-    def _stopped(self, value: float, prev: float | None, dx: Array, steps: int) -> bool:
-        """The stopping rule of :meth:`converge`; sets ``stop_reason`` (and ``status``)."""
+    def _solve(self, J: Array, r: Array, lam: float) -> gg.StepResult:
+        """A gauge-fixed step; a cached-subspace step that misses descent directions is redone.
+
+        :class:`calibration.gauge.SubspaceSolver` keeps the observable subspace of
+        its last rank decision and solves inside it. The unobservable directions
+        (slides / turns of the dyad frames along their axes, eq. 5.31's gauge)
+        depend on the current ``T0``, so the kept subspace tilts away from the
+        current observable one as the model moves; when it misses part of it the
+        restricted step cannot reduce the residual along that part, and the
+        iteration crawls or stalls (measured: random 3-leg robots with prismatic
+        legs, seed 29 of the random-robot study, stalled at 10 mm). Test: the
+        gradient of the linearised cost after the step, ``g = Z^T diag(scale)
+        J^T (r - J dx)`` (gauge coordinates), has no component outside the kept
+        subspace for a step of the current subspace (the numerical null space has
+        ``J n ~ 0``); a component above ``_SUBSPACE_GRAD_RTOL`` of the gradient
+        before the step, ``Z^T diag(scale) J^T r``, means the subspace is stale:
+        decide the rank again (QR + SVD) and redo the step.
+        """
+        step = self.solver.step(J, r, damping=lam)
+        if step.method != "gram" or self.solver.M is None:
+            return step
+        gauge = self.prob.gauge
+        M = self.solver.M
+        if self._basis is None or self._basis[0] is not M:
+            Bz = gauge.Z.T @ (M / gauge.scale[:, None])  # the kept subspace in z coordinates
+            self._basis = (M, np.linalg.qr(Bz)[0])
+        Q = self._basis[1]
+        g0 = gauge.Z.T @ (gauge.scale * (J.T @ r))
+        g = gauge.Z.T @ (gauge.scale * (J.T @ (r - J @ step.dx)))
+        out = g - Q @ (Q.T @ g)
+        ratio = float(np.linalg.norm(out) / max(float(np.linalg.norm(g0)), 1e-300))
+        if ratio <= _SUBSPACE_GRAD_RTOL:
+            return step
+        self.solver.reset()
+        self.subspace_resets += 1
+        return self.solver.step(J, r, damping=lam)
+
+    def _criterion(self, value: float, prev: float | None, dx: Array, steps: int) -> str | None:
+        """Which stopping test the iteration meets at ``value`` (None: none yet)."""
         prob, o = self.prob, self.prob.opts
         if value <= o["atol"]:
-            self.stop_reason = "metric_below_atol"
-        elif steps > 0 and np.max(np.abs(dx) / prob.gauge.scale) <= o["xtol"]:
-            self.stop_reason = "step_below_xtol"
-        elif prev is not None and abs(prev - value) <= o["ftol"] * max(prev, value):
-            self.stop_reason = "metric_change_below_ftol"
-        elif steps >= o["max_iterations"]:
-            self.status = "max_iterations"
-            self.stop_reason = "max_iterations"
-        else:
-            return False
-        return True
+            return "metric_below_atol"
+        if steps > 0 and np.max(np.abs(dx) / prob.gauge.scale) <= o["xtol"]:
+            return "step_below_xtol"
+        if prev is not None and abs(prev - value) <= o["ftol"] * max(prev, value):
+            return "metric_change_below_ftol"
+        return None
+
+    def _stop(self, status: str, reason: str, message: str) -> None:
+        self.status, self.stop_reason, self.message = status, reason, message
 
     def converge(self, inliers: Mask, trim: bool = False) -> Array:
         """Gauss-Newton on the inlier poses until the stopping rule; returns last residuals.
 
         Steps that increase the (weighted) sum of squared residuals, or lose
-        poses to a failing forward kinematics, are halved up to 8 times
-        (backtracking): plain Gauss-Newton diverges on data with gross outliers.
+        poses to a failing forward kinematics, are rejected and retried with
+        10x the Levenberg-Marquardt damping, up to ``_MAX_REJECTIONS`` times;
+        when none of them decreases the cost the model goes back to the last
+        accepted point and the iteration ends ``stalled`` (it used to accept
+        the last, worse step and carry on).
+
+        Stopping rule (status, ``stop_reason``):
+
+        * ``converged``: the metric is below ``atol``; or the step was below
+          ``xtol`` or the metric changed by less than ``ftol`` *and* the
+          undamped Gauss-Newton step at the current point predicts less than
+          ``gtol`` relative further decrease of the cost (first-order
+          optimality: a point where the damped steps only got small, or the
+          metric crept, does not pass);
+        * ``max_iterations``: ``max_iterations`` steps taken;
+        * ``stalled``: no damped step decreases the cost.
 
         With ``trim``, every step leaves out the poses that the MAD rule
         (:func:`calibration.gauge.flag_outliers`) flags at the current model
@@ -1022,17 +1161,42 @@ class _Engine:
         rw = np.zeros(0)
         prev_cost, prev_ok = np.inf, 0
         w = np.ones(idx.size)
+        self._stop("converged", "", "")
         while True:
             r, rows_of = self.linearise_lazy(idx)
             ok = np.all(np.isfinite(r), axis=1)
             cost, n_ok = float(np.sum(w[ok, None] * r[ok] ** 2)), int(ok.sum())
             worse = n_ok < prev_ok or cost > prev_cost * (1.0 + 1e-10)
-            if saved is not None and worse and halvings < 8:
+            if saved is not None and worse:
                 # reject: back to the saved model, more damping (Levenberg-Marquardt)
                 self._restore(saved)
+                if (
+                    halvings >= _MAX_REJECTIONS
+                    and prev is not None
+                    and prev <= _ROUNDOFF[prob.name]
+                ):
+                    # ideal data at the solution: the cost is round-off, no step lowers it
+                    self._stop(
+                        "converged",
+                        "metric_at_roundoff",
+                        f"metric {prev:.3g} at round-off level (<= {_ROUNDOFF[prob.name]:.0e}); "
+                        "no step lowers it further",
+                    )
+                    r, _ = self.linearise_lazy(idx)
+                    break
+                if halvings >= _MAX_REJECTIONS:
+                    self._stop(
+                        "stalled",
+                        "no_decrease",
+                        f"no step decreased the cost after {halvings} increases of the "
+                        f"damping (to {lam:.3g}) at iteration {self.iteration}; the model "
+                        "is the last accepted one",
+                    )
+                    r, _ = self.linearise_lazy(idx)
+                    break
                 halvings += 1
                 lam = max(10.0 * lam, 1e-6)
-                step = self.solver.step(J, rw, damping=lam)
+                step = self._solve(J, rw, lam)
                 dx = step.dx
                 self._take(dx, warm)
                 continue
@@ -1044,7 +1208,17 @@ class _Engine:
                 )
             value = self.metric(r)
             self.report(value)
-            if self._stopped(value, prev, dx, steps):
+            reason = self._criterion(value, prev, dx, steps)
+            if reason == "metric_below_atol":
+                self._stop("converged", reason, f"metric {value:.3g} <= atol {o['atol']:.3g}")
+                break
+            if reason is None and steps >= o["max_iterations"]:
+                self._stop(
+                    "max_iterations",
+                    "max_iterations",
+                    f"{steps} steps taken (options.max_iterations), metric {value:.3g} "
+                    "still changing",
+                )
                 break
             rows = rows_of()
             if trim:
@@ -1053,9 +1227,29 @@ class _Engine:
                 w[ok] = ~gg.flag_outliers(e, k=2.0 * o["outlier_k"], floor=self.floor)
                 cost = float(np.sum(w[ok, None] * r[ok] ** 2))
             J, rw = _weighted_system(rows, r, ok, w, prob.layout.n_params)
-            step = self.solver.step(J, rw, damping=lam)
+            step = self._solve(J, rw, lam)
             if not np.all(np.isfinite(step.dx)):
                 raise CalibrationError("the identification step is not finite", "sessions")
+            if reason is not None:
+                gn = step if lam == 0.0 else self._solve(J, rw, 0.0)
+                rho, change = _predicted_decrease(J, rw, gn.dx)
+                self.predicted_decrease = rho
+                if rho <= o["gtol"] or change <= _ROUNDOFF[prob.name]:
+                    self._stop(
+                        "converged",
+                        reason,
+                        f"{reason.replace('_', ' ')}; a Gauss-Newton step would lower the "
+                        f"cost by {rho:.2g} (relative, gtol {o['gtol']:.2g})",
+                    )
+                    break
+                if steps >= o["max_iterations"]:
+                    self._stop(
+                        "max_iterations",
+                        "max_iterations",
+                        f"{steps} steps taken (options.max_iterations); {reason.replace('_', ' ')}"
+                        f" but a Gauss-Newton step would still lower the cost by {rho:.2g}",
+                    )
+                    break
             saved, warm, dx = self._save(), self._warm, step.dx
             self._warm = None
             halvings = 0
@@ -1067,6 +1261,19 @@ class _Engine:
             steps += 1
             prev = value
         return r
+
+
+def _predicted_decrease(J: Array, r: Array, dx: Array) -> tuple[float, float]:
+    """What the linearised step ``dx`` promises: the relative decrease of the cost
+    ``1 - ||r - J dx||^2 / ||r||^2`` and the rms change of the residuals ``||J dx|| / sqrt(m)``
+    (mm or rad)."""
+    Jdx = J @ dx
+    change = float(np.sqrt(np.mean(Jdx**2))) if Jdx.size else 0.0
+    c0 = float(r @ r)
+    if c0 == 0.0:
+        return 0.0, change
+    e = r - Jdx
+    return max(0.0, (c0 - float(e @ e)) / c0), change
 
 
 def _weighted_system(rows: Array, r: Array, ok: Mask, w: Array, n: int) -> tuple[Array, Array]:
@@ -1128,6 +1335,69 @@ def _fit_with_outliers(eng: _Engine, o: dict[str, Any], floor: float) -> tuple[M
     return outliers, rounds
 
 
+def _fit(
+    prob: _Problem, progress: ProgressCallback | None, iteration: int = 0
+) -> tuple[_Engine, Mask, int, float]:
+    """Run one engine on ``prob``: (engine, outlier mask, outlier rounds, outlier floor)."""
+    eng = _Engine(prob, progress, iteration)
+    floor = prob.opts["outlier_floor"]
+    if floor is None:
+        floor = 1e-3 if prob.name == "linear-distance" else 1e-5  # mm / rad: above round-off
+    eng.floor = floor
+    outliers, rounds = _fit_with_outliers(eng, prob.opts, floor)
+    return eng, outliers, rounds, floor
+
+
+def _restart_from_distance(
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+    failed: _Engine,
+) -> tuple[dict[str, Any], tuple[_Engine, Mask, int, float, list[ProgressEvent]] | None]:
+    """Model (ii) again, started from model (i)'s estimate on the same readings.
+
+    Why: model (ii)'s residual is the passive angles *predicted* through the
+    loop closure (eq. 5.40). Far from the solution -- errors of Tables
+    6.1-6.2's size on a robot whose leg-end distances are then 10 mm off --
+    the residues are 0.1-0.5 rad, the closure of some poses has no solution
+    or sits on a badly conditioned branch (``G_q`` condition numbers of 1e3),
+    and the linearisation ``K = -G_q^+ G_x`` at the nominal prediction does
+    not describe the step: measured on random robots (seeds 11 and 28 of the
+    random-robot study), Levenberg-Marquardt either found no decreasing step
+    or crept at 1 % per iteration, and returned a model 2-12 mm off on
+    held-out poses. Model (i) is linear in the leg-end geometry (eq. 5.30) and
+    converges from the same start; on ideal data both models vanish at the
+    same parameters (the true robot; gauge apart), and on noisy data the
+    second run converges to model (ii)'s own least-squares solution, only
+    from a closer start. Used only when the first run did not converge
+    (``options.start = "auto"``), so converging runs are unchanged.
+
+    Returns the ``start`` diagnostics and, when model (i) converged, the
+    second model (ii) run (engine, outliers, rounds, floor, history of both runs).
+    """
+    why = f"from the starting robot: {failed.status} ({failed.message})"
+    try:
+        dprob = _setup("linear-distance", robot, sessions, options)
+    except CalibrationError as e:
+        return {"model": "starting robot", "restart_refused": f"{why}; linear-distance: {e}"}, None
+    deng, *_ = _fit(dprob, progress, failed.iteration)
+    if deng.status != "converged":
+        return {
+            "model": "starting robot",
+            "restart_refused": f"{why}; linear-distance {deng.status} ({deng.message})",
+        }, None
+    start_robot = deng.model.to_robot()
+    rprob = _setup("linear-residue", start_robot, sessions, options)
+    eng, outliers, rounds, floor = _fit(rprob, progress, deng.iteration)
+    note = {
+        "model": "linear-distance estimate",
+        "reason": why,
+        "linear_distance_iterations": deng.iteration - failed.iteration,
+    }
+    return note, (eng, outliers, rounds, floor, deng.history + eng.history)
+
+
 def _run(
     name: str,
     robot: Robot,
@@ -1139,18 +1409,22 @@ def _run(
     c_start = time.process_time()
     prob = _setup(name, robot, sessions, options)
     o = prob.opts
-    eng = _Engine(prob, progress)
     P = prob.q.shape[0]
-    floor = o["outlier_floor"]
-    if floor is None:
-        floor = 1e-3 if name == "linear-distance" else 1e-5  # mm / rad: far above round-off
-    eng.floor = floor
-    outliers, rounds = _fit_with_outliers(eng, o, floor)
+    eng, outliers, rounds, floor = _fit(prob, progress)
+    first_eng = eng
+    history = list(eng.history)
+    start: dict[str, Any] = {"model": "starting robot"}
+    if name == "linear-residue" and eng.status != "converged" and o["start"] == "auto":
+        restart = _restart_from_distance(robot, sessions, options, progress, eng)
+        start = restart[0]
+        if restart[1] is not None:
+            eng, outliers, rounds, floor, extra = restart[1]
+            history += extra
     t_ident = time.perf_counter() - t_start
     c_ident = time.process_time() - c_start
 
     cal = eng.model.to_robot()
-    cal = cal.replace(platform_points=_platform_from_distances(cal, np.asarray(cal.distances)))
+    # the guard first: a collapsed leg-end polygon is "degenerate", not a bad triangle
     geom = gg.check_geometry(
         prob.robot,
         cal,
@@ -1158,6 +1432,7 @@ def _run(
         max_scale_drift=o["max_scale_drift"],
         min_length_ratio=o["min_length_ratio"],
     )
+    cal = cal.replace(platform_points=_platform_from_distances(cal, np.asarray(cal.distances)))
     # final per-pose residuals on every pose (model (i): from the evaluation that stopped
     # the iteration when it covered them)
     if name == "linear-distance":
@@ -1166,7 +1441,7 @@ def _run(
         r_all, _ = eng.linearise(np.arange(P), need_rows=False)
     per_pose = _pose_residual(r_all)
     inl = ~outliers
-    sp = eng.start_prediction  # the same prediction the metric would repeat, if all poses
+    sp = first_eng.start_prediction  # the same prediction the metric would repeat, if all poses
     first = sp[1] if sp is not None and np.array_equal(sp[0], np.flatnonzero(inl)) else None
     metrics = _metrics(prob.robot, cal, prob.q[inl], o, prob.q_val, first)
     ident = identified_errors(
@@ -1174,11 +1449,12 @@ def _run(
     )
     diagnostics = _diagnostics(name, eng, o, floor, rounds)
     diagnostics.update(geom)
+    diagnostics["start"] = start
     return CalibrationResult(
         method=name,
         robot=cal,
         nominal=robot,
-        history=eng.history,
+        history=history,
         metrics=metrics,
         diagnostics=diagnostics,
         residuals=per_pose,
@@ -1219,11 +1495,13 @@ def _diagnostics(
             if prob.gauge.constraints.shape[0]
             else "min-norm steps in the metric (mm, rad x L); scale not fixed"
         ),
-        "length_scale_mm": float(prob.gauge.scale.max()),
+        "length_scale_mm": prob.length_scale,
         "fixed_sum_leg_end_distances_mm": float(np.sum(prob.robot.distances)),
         "iterations": eng.iteration,
         "status": eng.status,
         "stop_reason": eng.stop_reason,
+        "message": eng.message,
+        "predicted_decrease": eng.predicted_decrease,
         "outlier_rounds": rounds,
         "outlier_rule": f"per-pose rms > median + {o['outlier_k']} * 1.4826 * MAD and > {floor}",
         "residual_units": "mm" if name == "linear-distance" else "rad",

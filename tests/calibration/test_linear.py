@@ -241,13 +241,14 @@ def test_without_scale_gauge_model_i_shrinks_and_is_refused(data: Data) -> None:
         calibrate(data.nominal, [data.noisy], "linear-distance", {"gauge": "none"})
     assert exc.value.field == "robot"
     assert "degenerate" in str(exc.value)
-    # with the guard relaxed the "converged" robot is visibly shrunken
-    res = calibrate(
-        data.nominal,
-        [data.noisy],
-        "linear-distance",
-        {"gauge": "none", "max_scale_drift": 10.0, "min_length_ratio": 1e-6},
-    )
+    # left to run, the iteration shrinks the leg-end polygon to a point: even a relaxed
+    # guard refuses that
+    relaxed = {"gauge": "none", "max_scale_drift": 10.0, "min_length_ratio": 1e-6}
+    with pytest.raises(CalibrationError, match="collapsed"):
+        calibrate(data.nominal, [data.noisy], "linear-distance", relaxed)
+    # stopped on its way there, the robot is visibly shrunken ...
+    res = calibrate(data.nominal, [data.noisy], "linear-distance", {**relaxed, "max_iterations": 4})
+    assert res.diagnostics["status"] == "max_iterations"
     assert gg.scale_drift(data.true, res.robot, data.held.q[:20]) < -0.2
     assert res.robot.distances.sum() < 0.8 * data.nominal.distances.sum()
     # ... while its own objective looks better than the honest fit's: why it must be refused
@@ -416,9 +417,17 @@ def test_residue_passive_update_modes_agree(data: Data) -> None:
         assert res.history[-1].value == pytest.approx(
             res.metrics["calibration"]["after"][METRIC_RESIDUE], rel=1e-6
         )
+    # run to convergence (not to the default ftol, where the two paths stop at different
+    # points ~1e-6 rad apart), both reach the same model (ii) solution
+    tight = {"ftol": 1e-12}
+    one = calibrate(data.nominal, [data.noisy], "linear-residue", tight)
+    newton = calibrate(
+        data.nominal, [data.noisy], "linear-residue", {"passive_update": "newton", **tight}
+    )
+    assert one.diagnostics["status"] == newton.diagnostics["status"] == "converged"
     a = metrics.passive_residue(one.robot, data.held.q)[0]
     b = metrics.passive_residue(newton.robot, data.held.q)[0]
-    np.testing.assert_allclose(a, b, atol=1e-7)
+    np.testing.assert_allclose(a, b, atol=1e-9)
     with pytest.raises(CalibrationError) as exc:
         calibrate(data.nominal, [data.noisy], "linear-residue", {"passive_update": "exact"})
     assert exc.value.field == "options.passive_update"
