@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 from typing import Any, Protocol
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.audit.models import AuditEvent
+from service.common.http import given, keyset_page
 from service.db import dumps
 
 
@@ -50,12 +50,8 @@ def record(
 def list_events(
     db: Session, after: int, limit: int, action: str | None = None, resource: str | None = None
 ) -> list[AuditEvent]:
-    q = select(AuditEvent).where(AuditEvent.id > after)
-    if action:
-        q = q.where(AuditEvent.action == action)
-    if resource:
-        q = q.where(AuditEvent.resource == resource)
-    return list(db.scalars(q.order_by(AuditEvent.id).limit(limit)))
+    where = given((AuditEvent.action, action), (AuditEvent.resource, resource))
+    return keyset_page(db, AuditEvent, after, limit, *where)
 
 
 def event_view(ev: AuditEvent) -> dict[str, Any]:

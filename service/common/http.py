@@ -13,7 +13,7 @@ from typing import Annotated, Any, Protocol, TypeVar
 from fastapi import Depends, Header, Query, Request
 from sqlalchemy import ColumnElement, select
 from sqlalchemy import inspect as sa_inspect
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import QueryableAttribute, Session
 from starlette.responses import Response
 
 from service.common.jsonutil import RawJSON, dumps
@@ -40,7 +40,9 @@ __all__ = [
     "get_page",
     "get_session",
     "get_settings",
+    "given",
     "keyset_page",
+    "newest",
     "page_of",
     "page_response",
     "request_id",
@@ -104,6 +106,20 @@ def keyset_page(
     """At most ``limit`` rows of ``model`` with an id above ``after`` (and ``where``), by id."""
     pk = sa_inspect(model).primary_key[0]
     return list(db.scalars(select(model).where(pk > after, *where).order_by(pk).limit(limit)))
+
+
+def newest(db: Session, model: type[M], limit: int, *where: ColumnElement[bool]) -> list[M]:
+    """At most ``limit`` rows of ``model`` (with ``where``), the highest ids first."""
+    pk = sa_inspect(model).primary_key[0]
+    return list(db.scalars(select(model).where(*where).order_by(pk.desc()).limit(limit)))
+
+
+def given(*filters: tuple[QueryableAttribute[Any], object]) -> list[ColumnElement[bool]]:
+    """``column == value`` for each ``(column, value)`` filter whose value was given.
+
+    A value of None or ``""`` (an empty query parameter) is no filter; ``0`` is one.
+    """
+    return [column == value for column, value in filters if value is not None and value != ""]
 
 
 @dataclass(frozen=True)

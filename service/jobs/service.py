@@ -20,7 +20,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.auth.service import Principal
-from service.common.http import keyset_page
+from service.common.http import given, keyset_page, newest
 from service.common.jsonutil import dumps, require_finite
 from service.common.schemas import answer
 from service.db import utcnow
@@ -133,12 +133,8 @@ def get_job(db: Session, job_id: int) -> Job:
 def list_jobs(
     db: Session, after: int, limit: int, status: str | None = None, config_id: int | None = None
 ) -> list[Job]:
-    q = select(Job).where(Job.id > after)
-    if status:
-        q = q.where(Job.status == status)
-    if config_id is not None:
-        q = q.where(Job.configuration_id == config_id)
-    return list(db.scalars(q.order_by(Job.id).limit(limit)))
+    where = given((Job.status, status), (Job.configuration_id, config_id))
+    return keyset_page(db, Job, after, limit, *where)
 
 
 def cancel_job(db: Session, job_id: int) -> Job:
@@ -177,12 +173,8 @@ def _iso(t: dt.datetime | None) -> str | None:
 
 
 def job_view(db: Session, job: Job) -> dict[str, Any]:
-    last = db.scalar(
-        select(JobProgress)
-        .where(JobProgress.job_id == job.id)
-        .order_by(JobProgress.id.desc())
-        .limit(1)
-    )
+    latest = newest(db, JobProgress, 1, JobProgress.job_id == job.id)
+    last = latest[0] if latest else None
     version = db.get(ModelVersion, job.result_version_id) if job.result_version_id else None
     return {
         "id": job.id,

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from service.auth.models import Role
 from service.auth.service import Principal
+from service.common.http import newest
 from service.common.jsonutil import dumps, require_finite
 from service.common.schemas import answer
 from service.db import utcnow
@@ -128,12 +129,7 @@ def list_schedules(db: Session, config_id: int) -> list[Schedule]:
 
 
 def schedule_view(db: Session, s: Schedule) -> dict[str, Any]:
-    runs = db.scalars(
-        select(ScheduleRun)
-        .where(ScheduleRun.schedule_id == s.id)
-        .order_by(ScheduleRun.id.desc())
-        .limit(10)
-    )
+    runs = newest(db, ScheduleRun, 10, ScheduleRun.schedule_id == s.id)
     return answer(
         ScheduleOut,
         s,

@@ -27,7 +27,7 @@ from kinematics.robot import Robot
 from service.audit.service import record
 from service.auth.models import Role
 from service.auth.service import Principal
-from service.common.http import check_etag, etag, keyset_page
+from service.common.http import check_etag, etag, keyset_page, newest
 from service.common.jsonutil import canonical_hash, dumps, require_finite
 from service.common.types import MAX_ID, is_id
 from service.db import utcnow
@@ -547,15 +547,14 @@ def rollback_alias(
     from service.audit.models import AuditEvent
 
     row = get_alias(db, config_id, name)
-    last = db.scalar(
-        select(AuditEvent)
-        .where(
-            AuditEvent.action == "alias.move",
-            AuditEvent.resource == alias_resource(config_id, name),
-        )
-        .order_by(AuditEvent.id.desc())
-        .limit(1)
+    moves = newest(
+        db,
+        AuditEvent,
+        1,
+        AuditEvent.action == "alias.move",
+        AuditEvent.resource == alias_resource(config_id, name),
     )
+    last = moves[0] if moves else None
     prev = json.loads(last.details_json).get("from_version_id") if last else None
     if prev is None:
         raise conflict(f"alias {name} has no earlier version to roll back to")
