@@ -10,7 +10,8 @@
   setting ``ETag``/``Location``); the model is the ``response_model`` of the route, so
   the OpenAPI document lists every field and schemathesis checks each response
   against it.
-- :func:`field_error`: a validator's error naming its field (and its reason as written).
+- :func:`field_error`: a validator's error naming its field (and its reason as written);
+  :func:`exactly_one`: the validator of two fields of which a body gives one.
 
 Exchange documents (``parcal.robot/1``, ``parcal.session/1`` ...) stay
 :data:`Document` (a JSON object): their own validators (calibration/, kinematics/)
@@ -24,7 +25,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
 from service.problems import validation_problem
@@ -39,6 +40,7 @@ __all__ = [
     "ResponseBody",
     "RobotDocument",
     "SessionDocument",
+    "exactly_one",
     "field_error",
     "openapi_components",
     "request_schema",
@@ -127,6 +129,21 @@ def field_error(field: str, reason: str) -> PydanticCustomError:
     writes ``{"field": <location>.<field>, "reason": reason}``.
     """
     return PydanticCustomError("parcal", "{field}: {reason}", {"field": field, "reason": reason})
+
+
+def exactly_one(first: str, second: str, reason: str) -> Any:
+    """A model validator: exactly one of the fields ``first`` and ``second`` is not None.
+
+    Assign it in the class body (``_one_plan = exactly_one("poses", "plan", "...")``);
+    otherwise the body is refused with :func:`field_error` naming ``first``.
+    """
+
+    def check(self: BaseModel) -> BaseModel:
+        if (getattr(self, first) is None) == (getattr(self, second) is None):
+            raise field_error(first, reason)
+        return self
+
+    return model_validator(mode="after")(check)
 
 
 # ------------------------------------------------------------------ raw-body routes

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
-from service.common.schemas import FreeForm, RequestBody, ResponseBody, field_error
+from service.common.schemas import FreeForm, RequestBody, ResponseBody, exactly_one
 from service.common.types import MAX_ID
 from service.versions.schemas import VersionRef
 
@@ -60,11 +60,9 @@ class CollectionCreate(RequestBody):
     )
     plan: PosePlan | None = None
 
-    @model_validator(mode="after")
-    def _one_plan(self) -> CollectionCreate:
-        if (self.poses is None) == (self.plan is None):
-            raise field_error("poses", "give exactly one of 'poses' (actuated targets) or 'plan'")
-        return self
+    _one_plan = exactly_one(
+        "poses", "plan", "give exactly one of 'poses' (actuated targets) or 'plan'"
+    )
 
 
 # ------------------------------------------------------------------ responses

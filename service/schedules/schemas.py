@@ -11,10 +11,10 @@ import datetime as dt
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from pydantic import Field, PlainValidator, WithJsonSchema, model_validator
+from pydantic import Field, PlainValidator, WithJsonSchema
 from pydantic_core import core_schema
 
-from service.common.schemas import FreeForm, RequestBody, ResponseBody, field_error
+from service.common.schemas import FreeForm, RequestBody, ResponseBody, exactly_one
 from service.schedules.models import POLICIES, SOURCES
 
 MIN_INTERVAL_S = 60.0
@@ -79,11 +79,9 @@ class ScheduleCreate(RequestBody):
     enabled: bool = True
     start_at: IsoTime | None = None
 
-    @model_validator(mode="after")
-    def _one_timing(self) -> ScheduleCreate:
-        if (self.interval_seconds is None) == (self.cron is None):
-            raise field_error("interval_seconds", "give exactly one of interval_seconds and cron")
-        return self
+    _one_timing = exactly_one(
+        "interval_seconds", "cron", "give exactly one of interval_seconds and cron"
+    )
 
 
 class SchedulePatch(RequestBody):
