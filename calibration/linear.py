@@ -311,6 +311,10 @@ class _Model:
             for k in range(*self._bounds(i))
             if self.passive_mask[k]
         ]
+        # the same, as index arrays for _state_gq: leg, joint within the leg, twist
+        self.passive_leg = np.array([i for i, _ in self.passive], dtype=np.intp)
+        self.passive_loc = np.array([k - self.offsets[i] for i, k in self.passive], dtype=np.intp)
+        self.passive_twists = self.twists[[k for _, k in self.passive]]  # (n_p, 6)
 
     def _bounds(self, i: int) -> tuple[int, int]:
         return int(self.offsets[i]), int(self.offsets[i + 1])
@@ -396,11 +400,16 @@ def _as_model(robot: Robot | _Model) -> _Model:
     return robot if isinstance(robot, _Model) else _Model(robot)
 
 
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
 def _cross(a: Array, b: Array) -> Array:
-    """Broadcasting cross product over the last axis (np.cross without its axis juggling)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    """Broadcasting cross product over the last axis (np.cross without its axis juggling).
+
+    Component c is ``a[c+1] b[c+2] - a[c+2] b[c+1]`` (indices mod 3), in four
+    gathers and three array operations (the arrays are small: call count is the cost).
+    """
+    return np.asarray(a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT])
 
 
 @dataclass
@@ -538,10 +547,11 @@ def _state_gq(model: _Model, st: _LoopState) -> Array:
     n_p = len(model.passive)
     Gq = np.zeros((P, N, n_p))
     if n_p:
-        leg_of = np.array([i for i, _ in model.passive])
-        loc = [k - model.offsets[i] for i, k in model.passive]
-        F = np.stack([chains[i][:, j] for i, j in zip(leg_of, loc, strict=True)], axis=1)
-        tw = model.twists[[k for _, k in model.passive]]  # (n_p, 6)
+        leg_of, loc, tw = model.passive_leg, model.passive_loc, model.passive_twists
+        if st.C is not None:
+            F = st.C[:, leg_of, loc]  # (P, n_p, 4, 4)
+        else:
+            F = np.stack([chains[i][:, j] for i, j in zip(leg_of, loc, strict=True)], axis=1)
         R, o = F[..., :3, :3], F[..., :3, 3]
         dpdq = (R @ tw[:, :3, None])[..., 0] + _cross(
             (R @ tw[:, 3:, None])[..., 0], p[:, leg_of] - o
@@ -735,6 +745,10 @@ def _batched_lstsq(A: Array, b: Array) -> Array:
     """Solve A x = b per pose (least squares if not square): (P, m, n), (P, m) -> (P, n)."""
     m, n = A.shape[-2:]
     if m == n:
+        try:  # the common case, one batched LU; a singular pose sends it the long way
+            return np.asarray(np.linalg.solve(A, b[..., None])[..., 0])
+        except np.linalg.LinAlgError:
+            pass
         out = np.full((A.shape[0], n), np.nan)
         det_ok = np.abs(np.linalg.det(A)) > 1e-300
         if det_ok.any():
