@@ -74,6 +74,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 from scipy.linalg import null_space
 
 from calibration import api, checks
@@ -732,8 +733,12 @@ def _observable_start(
     assert J0 is not None
     if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(J0)):
         raise CalibrationError("the nominal model gives non-finite leg ends", field="robot")
-    # the rank on unit columns (the metric spreads the spectrum over ~9 decades)
-    _, s, rank = observable_basis(J0 / _col_norms(J0), expected, opt["rank_tol"])
+    # the rank on unit columns (the metric spreads the spectrum over ~9 decades); the
+    # singular values only (of the triangular factor: memory linear in the poses)
+    Je = J0 / _col_norms(J0)
+    Re = np.linalg.qr(Je, mode="r") if Je.shape[0] > Je.shape[1] else Je
+    s: Array = np.asarray(np.linalg.svd(Re, compute_uv=False), dtype=float)
+    rank = int(np.sum(s > opt["rank_tol"] * s[0])) if s.size else 0
     if rank < expected:
         raise CalibrationError(
             f"the poses excite only {rank} of the {expected} observable parameter "
@@ -753,11 +758,24 @@ def _col_norms(A: Array) -> Array:
 
 def _step(A: Array, r: Array, rcond: float) -> tuple[Array, Array]:
     """Least-squares ``A dz = -r`` on unit columns (``A = J B``: the metric's rad x L
-    columns would otherwise put genuine directions below ``rcond``); returns ``dz`` and
-    the singular values of the equilibrated matrix."""
+    columns would otherwise put genuine directions below ``rcond``).
+
+    ``A`` has full column rank (``B`` holds the observable directions only): solved by
+    the triangular factor of ``[A_e | r]`` (a quarter of the time of an SVD-based
+    ``lstsq``); if a pivot of that factor falls below ``rcond`` times the largest, by
+    the minimum-norm ``lstsq`` with ``rcond``. Returns ``dz`` and the triangular factor
+    of ``A_e`` (its singular values are those of ``A_e``).
+    """
     c = _col_norms(A)
-    dz, _, _, sv = np.linalg.lstsq(A / c, -r, rcond=rcond)
-    return dz / c, np.asarray(sv, dtype=float)
+    Ae = A / c
+    k = Ae.shape[1]
+    R: Array = np.asarray(np.linalg.qr(np.column_stack([Ae, r]), mode="r"))
+    d = np.abs(np.diag(R[:k, :k]))
+    if Ae.shape[0] > k and d.size == k and float(d.min()) > rcond * float(d.max()):
+        dz = scipy.linalg.solve_triangular(R[:k, :k], -R[:k, k])
+        return dz / c, R[:k, :k]
+    dz = np.linalg.lstsq(Ae, -r, rcond=rcond)[0]
+    return dz / c, np.asarray(np.linalg.qr(Ae, mode="r"))
 
 
 @dataclass
@@ -840,14 +858,15 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
     x = x0.copy()
     cost = 0.5 * float(np.sum(r**2))
     nfev, status, message = 1, 0, f"max_iterations ({opt['max_iterations']}) reached"
-    sv: Array = np.ones(1)
+    Rk: Array = np.ones((1, 1))
     moving = floor = False
     it = 0
     for it in range(int(opt["max_iterations"])):
         tell(it, r)
         Bx = _basis_at(J, M, k) if moving else B
-        dz, sv = _step(J @ Bx, r.ravel(), opt["rank_tol"])
-        xn, cn, tries, rJ = _line_search(ev, x, Bx @ dz, cost)
+        dz, Rk = _step(J @ Bx, r.ravel(), opt["rank_tol"])
+        # at the floor only the full step is tried (halvings would only trade round-off)
+        xn, cn, tries, rJ = _line_search(ev, x, Bx @ dz, cost, 1.0 if floor else 1.0 / 1024)
         nfev += tries
         done = xn is None or (
             float(np.linalg.norm(xn - x)) <= opt["xtol"] * (1.0 + float(np.linalg.norm(x)))
@@ -881,6 +900,7 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
         r, _ = ev(x)
         cost = 0.5 * float(np.sum(r**2))
     tell(it + 1, r)
+    sv = np.linalg.svd(Rk, compute_uv=False)  # of the last step's equilibrated J B
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
     return _Solution(x, r, nfev, it + 1, status, message, cost, s, rank, cond)
 
@@ -895,9 +915,9 @@ def _basis_at(J: Array, M: Array, k: int) -> Array:
 
 
 def _line_search(
-    ev: _Evaluator, x: Array, dx: Array, cost: float
+    ev: _Evaluator, x: Array, dx: Array, cost: float, t_min: float = 1.0 / 1024
 ) -> tuple[Array | None, float, int, tuple[Array, Array | None]]:
-    """``x + t dx`` for the first ``t = 1, 1/2, ... >= 1/1024`` that lowers ``cost``.
+    """``x + t dx`` for the first ``t = 1, 1/2, ... >= t_min`` that lowers ``cost``.
 
     Returns (x or None, its cost, residual evaluations, its residuals and Jacobian).
     The full step is evaluated with the Jacobian (it is taken almost always: the
@@ -905,7 +925,7 @@ def _line_search(
     """
     t = 1.0
     tries = 0
-    while t >= 1.0 / 1024:
+    while t >= t_min:
         xn = x + t * dx
         rn, Jn = ev(xn, jacobian=tries == 0)
         tries += 1
