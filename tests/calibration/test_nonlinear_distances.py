@@ -18,7 +18,13 @@ from calibration import nonlinear as nl
 from calibration.api import CalibrationError, calibrate
 from calibration.metrics import passive_residue
 from calibration.session import Session
-from calibration.simulation import make_true_robot, random_true_errors, simulate_session
+from calibration.simulation import (
+    Noise,
+    NoiseModel,
+    make_true_robot,
+    random_true_errors,
+    simulate_session,
+)
 from kinematics.examples import section44_robot, thesis_robot
 from kinematics.robot import Robot
 
@@ -103,3 +109,42 @@ def test_scale_direction_is_an_exact_symmetry_of_the_angles() -> None:
         r, _ = nl.distance_residuals(nom, xs, cal.q)
         cal_s = nl.calibrated_robot(nom, xs)
         assert abs(cal_s.distances[0] - mm) < 1e-9 and np.abs(r).max() < 1e-9 * mm
+
+
+@pytest.mark.parametrize("known", [False, True], ids=["perimeter", "known-length"])
+def test_noisy_solution_is_the_minimum_among_the_models_of_the_gauge_length(known: bool) -> None:
+    """Issue 14, item 2: the solve is constrained to the gauge, not scaled afterwards.
+
+    At the minimum of the cost ``|r|^2 / 2`` among the models whose gauge length (the
+    leg-end perimeter, or the known distance) has its value, the gradient ``J^T r`` is
+    parallel to the gradient ``g`` of that length (Lagrange). Minimising off the scale
+    direction and scaling afterwards gives a point where it is not (measured on these
+    data: the part of ``J^T r`` off ``g`` was 0.94 / 0.97 of ``|J^T r|``; 2e-6 / 1.2e-5
+    with the constrained solve, the level of its stop at ``ftol`` 1e-12).
+    """
+    nom = thesis_robot()
+    true = make_true_robot(nom, random_true_errors(nom, 7, common_platform_shift=False))
+    noise = NoiseModel(passive=Noise("uniform", 0.002))
+    cal = simulate_session(true, 50, seed=11, noise=noise)
+    a31 = float(true.distances[2])  # legs 3-1, the third ring pair
+    opts = {"known_length": {"legs": [1, 3], "mm": a31}} if known else {}
+    res = calibrate(nom, [cal], "nonlinear", opts)
+    lay = nl.layout_for(nom)
+    x = lay.pack(nl.identified_errors(res.robot, nom))
+    r, J = nl.distance_residuals(nom, x, cal.q, jacobian=True)
+    assert J is not None and np.abs(r).max() > 1e-2  # noisy: far from an exact fit
+
+    def length(y: np.ndarray) -> float:
+        a = nl.calibrated_robot(nom, y).distances
+        return float(a[2]) if known else float(a.sum())
+
+    target = a31 if known else float(nom.distances.sum())
+    assert abs(length(x) - target) < 1e-9
+    g = np.zeros_like(x)
+    for k in range(lay.groups["platform_points"].start, x.size):
+        e = np.zeros_like(x)
+        e[k] = 1e-6
+        g[k] = (length(x + e) - length(x - e)) / 2e-6
+    grad = J.T @ r.ravel()
+    off = grad - g * (g @ grad) / (g @ g)
+    assert np.linalg.norm(off) <= 1e-3 * np.linalg.norm(grad), np.linalg.norm(off)
