@@ -32,8 +32,15 @@ closed-loop Jacobian, singular exactly at the forward singularities). The
 solver is a Gauss-Newton iteration on the manifold (every step is applied with
 :func:`calibration.error_model.apply`, i.e. left-multiplied twists, and the
 next linearisation is about the updated robot), each step the gauge-fixed
-minimum-norm solution of :func:`calibration.gauge.solve_step` with step halving
-when the cost rises.
+minimum-norm solution of :func:`calibration.gauge.solve_step`, halved while
+it raises the cost or some pose stops closing along it. It stops ``converged``
+at a first-order optimum (a full step below ``options.tol``, or no step lowers
+the cost while ``J^T r ~ 0``), else ``stalled`` or ``max_iterations``, with the
+reason in ``diagnostics["solver_message"]`` and a warning.
+
+Start. The nominal robot of a 4- to 6-leg robot does not close at most actuated
+readings of the real one (:func:`start_robot`), so by default the iteration
+starts from a nonlinear self-calibration followed by end-effector calibration.
 
 Gauge. Unobservable from any data of this kind: a rigid motion of the base
 frame B (6, absorbed by T_{B0,B}), of the platform frame A (6, absorbed by
@@ -106,6 +113,8 @@ _DEFAULTS: dict[str, Any] = {
     "outlier_k": 5.0,  # MAD rule on the per-pose weighted RMS residual; 0 disables
     "remove_outliers": True,
     "fixed": [],  # parameter names held at their nominal values
+    # poses that may stop closing along the iteration (left out, listed as outliers)
+    "max_dropped_fraction": 0.1,
     # start of the iteration: "self-calibration" (nonlinear model on all joint readings,
     # then end-effector calibration of T_{B0,B}, T_{A,E}) or "nominal" (the given robot)
     "start": "self-calibration",
@@ -496,6 +505,11 @@ def _options(options: dict[str, Any], robot: Robot) -> dict[str, Any]:
         v = opt[key]
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise CalibrationError(f"must be a positive integer, got {v!r}", f"options.{key}")
+    v = opt["max_dropped_fraction"]
+    if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < 1:
+        raise CalibrationError(
+            f"must be a number in [0, 1), got {v!r}", field="options.max_dropped_fraction"
+        )
     v = opt["outlier_k"]
     if not isinstance(v, int | float) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
         raise CalibrationError(f"must be a non-negative number, got {v!r}", "options.outlier_k")
@@ -526,7 +540,12 @@ class Fit:
     iterations: int
     status: str
     message: str = ""
+    kept: NDArray[np.intp] | None = None  # poses of the data in ``lin`` (None: all)
+    readmitted: tuple[int, ...] = ()  # poses left out, then taken back (:func:`_fit`)
 
+
+#: Step halvings along a Gauss-Newton direction before the iteration gives up.
+_MAX_HALVINGS = 8
 
 #: Whitened RMS residual below which a fit is exact to round-off (ideal data; the
 #: closure is solved to ``closure_tol_mm`` = 1e-10 mm, ~1e-12 rad on a 100 mm link).
@@ -582,26 +601,28 @@ def identify(
     message = f"options.max_iterations = {int(opt['max_iterations'])} reached"
     L = _length_scale(robot)
     it = 0
-    step = first
     cur = robot
+    rtol = float(opt["rank_rtol"])
+    act = np.arange(data.n_poses)  # the poses in the fit (indices into data)
+    max_drop = int(float(opt["max_dropped_fraction"]) * data.n_poses)
     for it in range(int(opt["max_iterations"])):
         rms = float(np.sqrt(np.mean(lin.r**2)))
         api.report(progress, hist, ProgressEvent(METHOD, start_iteration + it, METRIC, rms))
-        if it > 0:
-            step = solve_step(lin.J, lin.r, gauge, rtol=float(opt["rank_rtol"]))
-        t = 1.0
+        step = first if it == 0 else solve_step(lin.J, lin.r, gauge, rtol=rtol)
         accepted = False
-        for _ in range(8):  # step halving
+        # halve the step while it raises the cost or a pose stops closing along it; if the
+        # first halvings do not help, let up to options.max_dropped_fraction of the poses
+        # stop closing (left out, the cost compared on the others) and halve again
+        tries = [(0.5**k, 0) for k in range(3)]
+        tries += [(0.5**k, max_drop - (data.n_poses - act.size)) for k in range(_MAX_HALVINGS)]
+        for t, can_drop in tries:
             cand = apply(cur, t * step.dx, layout)
-            try:
-                new = linearise(cand, data, layout, sig, lin.closure, ctol, cit)
-            except CalibrationError:
-                t *= 0.5
-                continue
-            if new.cost <= lin.cost * (1 + 1e-12):
-                accepted = True
+            new, ok = _candidate(cand, data, act, lin, layout, sig, ctol, cit, can_drop)
+            if new is not None and ok is not None:
+                old = 0.5 * float(np.sum(lin.r[np.isin(lin.pose, ok)] ** 2))
+                accepted = new.cost <= old * (1 + 1e-12)
+            if accepted:
                 break
-            t *= 0.5
         if not accepted:
             status = _stop_status(lin, step.dx)
             message = (
@@ -613,9 +634,10 @@ def identify(
                 "or the model is far from linear): the result is not an optimum"
             )
             break
+        assert new is not None and ok is not None
         dec = (lin.cost - new.cost) / max(lin.cost, 1e-300)
         small = float(np.linalg.norm(t * step.dx / gauge.scale))
-        cur, lin = cand, new
+        cur, lin, act = cand, new, act[ok]
         # only a full step says the iteration is done; a halved one only that it is slow
         if t == 1.0 and (dec < float(opt["tol"]) or small < float(opt["tol"]) * L):
             status = "converged"
@@ -634,7 +656,36 @@ def identify(
         iterations=it + 1,
         status=status,
         message=message,
+        kept=act,
     )
+
+
+def _candidate(
+    cand: Robot,
+    data: Data,
+    act: NDArray[np.intp],
+    lin: Linearisation,
+    layout: ParameterLayout,
+    sig: tuple[float, float, float],
+    ctol: float,
+    cit: int,
+    can_drop: int,
+) -> tuple[Linearisation | None, NDArray[np.intp] | None]:
+    """Linearisation of ``cand`` at the poses ``act`` of ``data`` that still close.
+
+    The closure is warm-started from ``lin``'s. Returns ``(lin, ok)`` with ``ok``
+    the positions (into ``act``) of the closing poses, or ``(None, None)`` when
+    more than ``can_drop`` poses do not close.
+    """
+    cl = closure(cand, lin.closure.q, lin.closure.T_base_platform, tol=ctol, max_iter=cit)
+    ok = np.flatnonzero(cl.ok)
+    if act.size - ok.size > max(can_drop, 0):
+        return None, None
+    start = Closure(cl.q[ok], cl.T_base_platform[ok], cl.ok[ok], cl.residual[ok])
+    try:
+        return linearise(cand, data.subset(act[ok]), layout, sig, start, ctol, cit), ok
+    except CalibrationError:
+        return None, None
 
 
 def _finish(nominal: Robot, cal: Robot) -> Robot:
@@ -806,23 +857,59 @@ def _fit(
     cl0 = closure(robot, data.q, tol=float(opt["closure_tol_mm"]))
     keep = np.flatnonzero(cl0.ok)
     unclosed = np.flatnonzero(~cl0.ok)
-    if unclosed.size > 0.1 * data.n_poses:
+    if unclosed.size > float(opt["max_dropped_fraction"]) * data.n_poses:
         raise CalibrationError(
             f"the {start} model does not close at {unclosed.size} of {data.n_poses} poses "
             f"(first: {int(unclosed[0])}): its forward kinematics has no solution at those "
             "actuated readings; the robot does not fit the data or the poses are singular",
             field="sessions",
         )
-    fit = identify(robot, data.subset(keep), opt, progress, history)
-    outliers = unclosed
+    every = np.arange(data.n_poses)
+    fit, keep = _identify_readmitting(robot, data, keep, every, opt, progress, history)
+    outliers = np.setdiff1d(every, keep)
     if float(opt["outlier_k"]) > 0 and keep.size >= 8:
         rms = fit.lin.pose_rms(keep.size)
         flagged = keep[flag_outliers(rms, float(opt["outlier_k"]), 1e-9)]
-        outliers = np.union1d(unclosed, flagged)
+        outliers = np.union1d(outliers, flagged)
         if flagged.size and opt["remove_outliers"]:
             keep = np.setdiff1d(keep, flagged)
-            fit = identify(fit.robot, data.subset(keep), opt, progress, history, len(history))
+            ok = np.setdiff1d(every, flagged)
+            first = fit.readmitted
+            fit, keep = _identify_readmitting(fit.robot, data, keep, ok, opt, progress, history)
+            fit.readmitted = tuple(sorted(set(first) | set(fit.readmitted)))
+            outliers = np.setdiff1d(every, keep)
     return fit, outliers
+
+
+def _identify_readmitting(
+    robot: Robot,
+    data: Data,
+    keep: NDArray[np.intp],
+    allowed: NDArray[np.intp],
+    opt: dict[str, Any],
+    progress: ProgressCallback | None,
+    history: list[ProgressEvent],
+    rounds: int = 3,
+) -> tuple[Fit, NDArray[np.intp]]:
+    """:func:`identify` on the poses ``keep``, then again with the poses of ``allowed``
+    that were left out (not closing at the start or along the iteration) but close at
+    the result, up to ``rounds`` times. Returns the fit and its poses (into ``data``)."""
+    fit = identify(robot, data.subset(keep), opt, progress, history, len(history))
+    kept = keep if fit.kept is None else keep[fit.kept]
+    readmitted: list[int] = []
+    for _ in range(rounds):
+        out = np.setdiff1d(allowed, kept)
+        if out.size == 0:
+            break
+        back = out[closure(fit.robot, data.q[out], tol=float(opt["closure_tol_mm"])).ok]
+        if back.size == 0:
+            break
+        readmitted += [int(i) for i in back]
+        keep = np.union1d(kept, back)
+        fit = identify(fit.robot, data.subset(keep), opt, progress, history, len(history))
+        kept = keep if fit.kept is None else keep[fit.kept]
+    fit.readmitted = tuple(sorted(set(readmitted)))
+    return fit, kept
 
 
 def _diagnostics(
@@ -854,6 +941,8 @@ def _diagnostics(
         "iterations": fit.iterations,
         "status": fit.status,
         "solver_message": fit.message,
+        # poses left out (not closing at the start or along a step), then taken back
+        "readmitted_poses": list(fit.readmitted),
         "noise": {
             "sigma_passive": float(opt["sigma_passive"]),
             "sigma_position_mm": float(opt["sigma_position_mm"]),
@@ -913,6 +1002,21 @@ def _run(
     run = checks.Run(METHOD, robot)
     start, start_info = start_robot(robot, data, opt)
     fit, outliers = _fit(start, data, opt, progress, run.history, start_info["model"])
+    if fit.status != "converged" and start is not robot:
+        # second chance from the nominal robot; kept only if it ends better
+        try:
+            alt, alt_out = _fit(robot, data, opt, progress, run.history, "nominal")
+        except CalibrationError:
+            pass
+        else:
+            better = (alt.status == "converged", -alt_out.size, -alt.lin.cost)
+            if better > (False, -outliers.size, -fit.lin.cost):
+                start_info = {
+                    **start_info,
+                    "model": "nominal",
+                    "reason": f"the self-calibrated start ended {fit.status}",
+                }
+                fit, outliers = alt, alt_out
     per_pose = _pose_rms(fit.robot, data, opt)
     run.identified()
     cal = _finish(robot, fit.robot)

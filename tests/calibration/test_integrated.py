@@ -239,15 +239,15 @@ def test_near_singular_calibration_pose_is_flagged() -> None:
             lambda x, i=i: true.leg_end_position(i, x) - targets[i], q[sl], method="lm"
         ).x
     s2 = Session("self-calibration", np.vstack([sc.q, q]))
-    # the nominal robot does not close there: the pose is left out (an outlier) ...
-    res = calibrate(nom, [s2, ee], "integrated", {"outlier_k": 0.0, "start": "nominal"})
-    assert 50 in res.diagnostics["near_singular_poses"] and 50 in res.outliers
-    assert any("singularity" in w for w in res.diagnostics["warnings"])
-    # ... the self-calibrated start closes there: the pose is kept, flagged, and harmless
-    res = calibrate(nom, [s2, ee], "integrated", {"outlier_k": 0.0})
-    assert 50 in res.diagnostics["near_singular_poses"] and 50 not in res.outliers
-    assert any("singularity" in w for w in res.diagnostics["warnings"])
-    assert _heldout_error(res.robot, _scenario(False)[2]) < 1e-6
+    # the nominal robot does not close there: the pose is left out at first, and taken
+    # back once the model closes there; the self-calibrated start closes there at once
+    for start in ("nominal", "self-calibration"):
+        res = calibrate(nom, [s2, ee], "integrated", {"outlier_k": 0.0, "start": start})
+        assert 50 in res.diagnostics["near_singular_poses"] and 50 not in res.outliers
+        assert any("singularity" in w for w in res.diagnostics["warnings"])
+        assert res.diagnostics["status"] == "converged"
+        assert _heldout_error(res.robot, _scenario(False)[2]) < 1e-6
+    assert not ig.closure(nom, q[None]).ok[0]
     clean = calibrate(nom, [sc, ee], "integrated")
     assert clean.diagnostics["near_singular_poses"] == []
 
@@ -274,3 +274,24 @@ def test_platform_from_leg_ends_undoes_a_mirrored_platform() -> None:
     pts = ig.platform_from_leg_ends(mirrored, q)
     assert rigid_fit(pts, p)[1].max() < 1e-9
     np.testing.assert_allclose(dist(pts), dist(rob.platform_points), atol=1e-9)
+
+
+def test_a_pose_that_stops_closing_along_a_step_is_left_out_then_taken_back() -> None:
+    """Random robot 18 (3 legs RrR-PRr-PrR), noisy: along the Gauss-Newton direction pose 63
+    has no forward kinematics at any step length down to 1/128 (the iterate sits near its
+    fold), and the iteration stalled at 75 x the optimal cost. Left out, the fit goes on;
+    at the result the pose closes again and is taken back: the optimum of all poses."""
+    from calibration.families import RANGES, random_robot
+    from calibration.simulation import PoseRanges, random_true_errors
+
+    rr = random_robot(18, n_legs=3)
+    nom = rr.robot
+    true = make_true_robot(nom, random_true_errors(nom, 18, common_platform_shift=False))
+    kw: dict[str, object] = {"home": rr.home, "ranges": PoseRanges(**RANGES), "max_cond": 1000.0}
+    sc = simulate_session(true, 50, 7, noise=ENC, **kw)  # type: ignore[arg-type]
+    ee = simulate_session(true, 50, 107, kind="end-effector", noise=FULL, **kw)  # type: ignore[arg-type]
+    res = calibrate(nom, [sc, ee], "integrated")
+    d = res.diagnostics
+    assert d["status"] == "converged", d["solver_message"]
+    assert 63 in d["readmitted_poses"] and res.outliers == []
+    assert d["sigma0"] == pytest.approx(1.0, abs=0.1)  # the optimum: residuals at the noise
