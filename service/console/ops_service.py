@@ -34,6 +34,7 @@ from calibration.metrics import leg_end_distance_errors
 from calibration.session import Session as MeasSession
 from kinematics.robot import Robot
 from service.auth.service import Principal
+from service.common.http import newest
 from service.console.robot_service import Lru
 from service.db import utcnow
 from service.deployments import service as deployments
@@ -460,24 +461,16 @@ def _deployment_rows(found: list[Any], labels: dict[int, tuple[str, int]]) -> li
     robot and version label of each (``labels``: :func:`_labels_of`)."""
     out = []
     for d in found:
-        label, cid = labels.get(d.version_id, (d.version_label or f"version {d.version_id}", None))
-        out.append(
-            DeploymentRow(
-                id=d.id,
-                version_id=d.version_id,
-                version=label,
-                configuration_id=cid,
-                controller=d.controller,
-                status=d.status,
-                detail=d.detail or "",
-                nack_reason=d.nack_reason,
-                model_hash=d.model_hash,
-                active_hash=d.active_hash,
-                attempts=d.attempts or 0,
-                created_at=d.created_at,
-                finished_at=d.finished_at,
-            )
+        fields = d._asdict()  # the other columns carry over by name
+        stored = fields.pop("version_label") or f"version {d.version_id}"
+        label, cid = labels.get(d.version_id, (stored, None))
+        fields.update(
+            version=label,
+            configuration_id=cid,
+            detail=d.detail or "",
+            attempts=d.attempts or 0,
         )
+        out.append(DeploymentRow(**fields))
     return out
 
 
@@ -765,10 +758,4 @@ def robot_name(db: Session, config_id: int) -> str:
 
 def drift_flags(db: Session, config_id: int, limit: int = 20) -> list[DriftFlag]:
     """The newest ``limit`` drift flags of a configuration (newest first)."""
-    q = (
-        select(DriftFlag)
-        .where(DriftFlag.configuration_id == config_id)
-        .order_by(DriftFlag.id.desc())
-        .limit(limit)
-    )
-    return list(db.scalars(q))
+    return newest(db, DriftFlag, limit, DriftFlag.configuration_id == config_id)

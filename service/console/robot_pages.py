@@ -107,16 +107,10 @@ def robot_page(request: Request, db: DbSession, robot_id: PathId, before: Cursor
     return _record_page(request, db, "robot.html", lambda: rs.robot_page(db, robot_id, before))
 
 
-def _configuration_context(
-    db: Any,
-    config_id: int,
-    version: int | None = None,
-    sessions_after: int = 0,
-    versions_before: int = 0,
-    **extra: Any,
-) -> dict[str, Any]:
-    """The configuration page's data (see :func:`robot_service.configuration_page`)."""
-    ctx = rs.configuration_page(db, config_id, version, sessions_after, versions_before)
+def _configuration_context(ctx: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    """The configuration page's template context: its data ``ctx`` (from
+    :func:`robot_service.configuration_page`) and the state of its forms (empty, or a
+    refused form's values and errors in ``extra``)."""
     base = {"kinds": KINDS, "methods": known_methods(), "upload": {}, "upload_errors": []}
     return {**base, "job": {}, "job_errors": [], **ctx, **extra}
 
@@ -127,7 +121,7 @@ def _configuration_refused(
     """The configuration page again after a refused form (``extra``: its errors), with
     the status the API would answer."""
     db.rollback()
-    ctx = _configuration_context(db, config_id, **extra)
+    ctx = _configuration_context(rs.configuration_page(db, config_id, None, 0, 0), **extra)
     return _page(request, "configuration.html", me, ctx, status)
 
 
@@ -146,7 +140,9 @@ def configuration_page(
         request,
         db,
         "configuration.html",
-        lambda: _configuration_context(db, config_id, version, sessions_after, versions_before),
+        lambda: _configuration_context(
+            rs.configuration_page(db, config_id, version, sessions_after, versions_before)
+        ),
     )
 
 
