@@ -1354,12 +1354,17 @@ def _fit(
 ) -> tuple[_Engine, Mask, int, float]:
     """Run one engine on ``prob``: (engine, outlier mask, outlier rounds, outlier floor)."""
     eng = _Engine(prob, progress, iteration)
-    floor = prob.opts["outlier_floor"]
+    return (eng, *_fit_engine(eng))
+
+
+def _fit_engine(eng: _Engine) -> tuple[Mask, int, float]:
+    """:func:`_fit_with_outliers` with the method's outlier floor: (outliers, rounds, floor)."""
+    floor = eng.prob.opts["outlier_floor"]
     if floor is None:
-        floor = 1e-3 if prob.name == "linear-distance" else 1e-5  # mm / rad: above round-off
+        floor = 1e-3 if eng.prob.name == "linear-distance" else 1e-5  # mm / rad: > round-off
     eng.floor = floor
-    outliers, rounds = _fit_with_outliers(eng, prob.opts, floor)
-    return eng, outliers, rounds, floor
+    outliers, rounds = _fit_with_outliers(eng, eng.prob.opts, floor)
+    return outliers, rounds, floor
 
 
 def _restart_from_distance(
@@ -1367,7 +1372,8 @@ def _restart_from_distance(
     sessions: Sequence[Session],
     options: dict[str, Any],
     progress: ProgressCallback | None,
-    failed: _Engine,
+    why: str,
+    iteration: int,
 ) -> tuple[dict[str, Any], tuple[_Engine, Mask, int, float, list[ProgressEvent]] | None]:
     """Model (ii) again, started from model (i)'s estimate on the same readings.
 
@@ -1384,18 +1390,20 @@ def _restart_from_distance(
     converges from the same start; on ideal data both models vanish at the
     same parameters (the true robot; gauge apart), and on noisy data the
     second run converges to model (ii)'s own least-squares solution, only
-    from a closer start. Used only when the first run did not converge
-    (``options.start = "auto"``), so converging runs are unchanged.
+    from a closer start. Used only when the first run did not converge, or
+    gave up on the data (a ``sessions`` error: too many poses looking like
+    outliers or without a closure -- on ideal data a symptom of the far start,
+    random robot 75), with ``options.start = "auto"``; converging runs are
+    unchanged. ``why``: what the first run ended with; ``iteration``: its count.
 
     Returns the ``start`` diagnostics and, when model (i) converged, the
     second model (ii) run (engine, outliers, rounds, floor, history of both runs).
     """
-    why = f"from the starting robot: {failed.status} ({failed.message})"
     try:
         dprob = _setup("linear-distance", robot, sessions, options)
     except CalibrationError as e:
         return {"model": "starting robot", "restart_refused": f"{why}; linear-distance: {e}"}, None
-    deng, *_ = _fit(dprob, progress, failed.iteration)
+    deng, *_ = _fit(dprob, progress, iteration)
     if deng.status != "converged":
         return {
             "model": "starting robot",
@@ -1407,7 +1415,7 @@ def _restart_from_distance(
     note = {
         "model": "linear-distance estimate",
         "reason": why,
-        "linear_distance_iterations": deng.iteration - failed.iteration,
+        "linear_distance_iterations": deng.iteration - iteration,
     }
     return note, (eng, outliers, rounds, floor, deng.history + eng.history)
 
@@ -1424,12 +1432,27 @@ def _run(
     prob = _setup(name, robot, sessions, options)
     o = prob.opts
     P = prob.q.shape[0]
-    eng, outliers, rounds, floor = _fit(prob, progress)
+    eng = _Engine(prob, progress)
     first_eng = eng
+    restartable = name == "linear-residue" and o["start"] == "auto"
+    gave_up: CalibrationError | None = None
+    try:
+        outliers, rounds, floor = _fit_engine(eng)
+    except CalibrationError as e:
+        if not (restartable and e.field == "sessions"):
+            raise
+        gave_up = e
     history = list(eng.history)
     start: dict[str, Any] = {"model": "starting robot"}
-    if name == "linear-residue" and eng.status != "converged" and o["start"] == "auto":
-        restart = _restart_from_distance(robot, sessions, options, progress, eng)
+    if restartable and (gave_up is not None or eng.status != "converged"):
+        why = (
+            f"from the starting robot: {gave_up}"
+            if gave_up is not None
+            else f"from the starting robot: {eng.status} ({eng.message})"
+        )
+        restart = _restart_from_distance(robot, sessions, options, progress, why, eng.iteration)
+        if restart[1] is None and gave_up is not None:
+            raise gave_up
         start = restart[0]
         if restart[1] is not None:
             eng, outliers, rounds, floor, extra = restart[1]

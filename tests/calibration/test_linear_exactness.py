@@ -88,3 +88,17 @@ def test_new_options_are_checked(key: str, value: object) -> None:
     with pytest.raises(CalibrationError) as ei:
         calibrate(nominal, [sess], "linear-residue", {key: value})
     assert ei.value.field == f"options.{key}"
+
+
+def test_residue_that_gives_up_on_ideal_data_restarts() -> None:
+    # random robot 75 (3 x RRr, outside the 30 of the property test): from the nominal
+    # model the residues of 18 of 60 ideal poses look like outliers
+    nom, _, cal, val = case(75)
+    with pytest.raises(CalibrationError, match="look like outliers") as ei:
+        calibrate(nom, [cal], "linear-residue", {"start": "nominal"})
+    assert ei.value.field == "sessions"
+    res = calibrate(nom, [cal], "linear-residue")
+    assert res.diagnostics["status"] == "converged"
+    assert res.diagnostics["start"]["model"] == "linear-distance estimate"
+    assert "look like outliers" in res.diagnostics["start"]["reason"]
+    assert max(errors(res.robot, val)) <= 1e-9
