@@ -56,6 +56,11 @@ _DEFAULTS: dict[str, Any] = {
     "min_poses": 3,  # the thesis's lower bound (section 6.1.4)
     "max_fit_residual_mm": 0.5,  # warn when forward_sensor's platform fit is worse
     "validation": None,  # optional list of Session for held-out metrics
+    # noise of the measured tool poses per twist component of eq. 6.1 (mm, rad): when both
+    # are given every row of eq. 5.56 is divided by its sigma (weighted least squares, the
+    # maximum-likelihood estimate for that noise); None: eq. 5.57 as the thesis, unweighted
+    "sigma_position_mm": None,
+    "sigma_orientation_rad": None,
 }
 
 
@@ -149,7 +154,24 @@ def _options(options: dict[str, Any]) -> dict[str, Any]:
         checks.non_negative_number(opt, key)
     for key in ("max_iterations", "min_poses"):
         checks.positive_int(opt, key)
+    given = [opt[k] is not None for k in ("sigma_position_mm", "sigma_orientation_rad")]
+    if any(given):
+        for key in ("sigma_position_mm", "sigma_orientation_rad"):
+            if opt[key] is None:
+                raise CalibrationError(
+                    "give both sigma_position_mm and sigma_orientation_rad, or neither",
+                    field=f"options.{key}",
+                )
+            checks.positive_number(opt, key)
     return opt
+
+
+def _weights(opt: dict[str, Any]) -> Array | None:
+    """Row weights (6,) ``1 / sigma`` of the twist components (v: mm, w: rad), or None."""
+    if opt["sigma_position_mm"] is None:
+        return None
+    sp, sr = float(opt["sigma_position_mm"]), float(opt["sigma_orientation_rad"])
+    return np.array([1 / sp] * 3 + [1 / sr] * 3)
 
 
 def _check_transforms(T: Any, P: int, fld: str) -> Array:
@@ -220,6 +242,7 @@ def identify(
     max_iterations: int = 30,
     tol: float = 1e-12,
     rank_tol: float = 1e-10,
+    weights: Array | None = None,
     progress: ProgressCallback | None = None,
     history: list[ProgressEvent] | None = None,
     start_iteration: int = 0,
@@ -236,6 +259,9 @@ def identify(
         Measured tool poses T^a_{B0,E}.
     max_iterations, tol, rank_tol : keyword-only
         Options of the method (``_DEFAULTS``).
+    weights : array, shape (6,), keyword-only, optional
+        ``1 / sigma`` of the twist components ``(v, w)`` of eq. 5.54: weighted least
+        squares (rows of eq. 5.56 and ``Y`` scaled); None: eq. 5.57 unweighted.
     progress, history, start_iteration : keyword-only
         Progress reporting (:func:`calibration.api.report`).
 
@@ -268,8 +294,12 @@ def identify(
         api.report(progress, hist, ProgressEvent(METHOD, k, POS_METRIC, float(np.mean(pos))))
         api.report(progress, hist, ProgressEvent(METHOD, k, ROT_METRIC, float(np.mean(rot))))
         J[:, :, 6:] = se3.adjoint(T_wa)
-        Jt = J.reshape(6 * P, 12)
-        X, _, rank, s_ = np.linalg.lstsq(Jt, Y.reshape(6 * P), rcond=None)  # eq. 5.57
+        if weights is None:
+            Jt, Yt = J.reshape(6 * P, 12), Y.reshape(6 * P)
+        else:
+            Jt = (J * weights[None, :, None]).reshape(6 * P, 12)
+            Yt = (Y * weights[None, :]).reshape(6 * P)
+        X, _, rank, s_ = np.linalg.lstsq(Jt, Yt, rcond=None)  # eq. 5.57
         sv = np.asarray(s_, dtype=float)
         if rank < 12 or sv[-1] < rank_tol * sv[0]:
             raise CalibrationError(
@@ -361,6 +391,7 @@ def calibrate_end_effector(
             max_iterations=int(opt["max_iterations"]),
             tol=float(opt["tol"]),
             rank_tol=float(opt["rank_tol"]),
+            weights=_weights(opt),
             progress=progress,
             history=run.history,
             start_iteration=start,
@@ -396,6 +427,12 @@ def calibrate_end_effector(
     )
     diag["platform_poses"] = (
         "given" if all(s.T_base_platform is not None for s in sessions) else "forward_sensor"
+    )
+    w = _weights(opt)
+    diag["weighting"] = (
+        "none (eq. 5.57: mm and rad rows alike)"
+        if w is None
+        else f"1/sigma: {opt['sigma_position_mm']:g} mm, {opt['sigma_orientation_rad']:g} rad"
     )
     diag["warnings"] = []
     _add_platform_fit(diag, fit, float(opt["max_fit_residual_mm"]))

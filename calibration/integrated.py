@@ -50,8 +50,12 @@ Every step has no component along the numerical null space (metric: mm, and
 rad times a characteristic length). The scale is fixed by the CMM: unlike the
 self-calibration methods no nominal distance is held.
 
-Poses the starting model cannot close are left out (listed as outliers;
-more than 10 % refuse the data); poses with a large weighted residual are
+Poses the starting model cannot close, or that stop closing along a step
+(the iterate near the fold of their forward kinematics), are left out, at most
+``options.max_dropped_fraction`` (10 %) of them, more refuse the data; those
+that close at the result are taken back and the fit repeated
+(``diagnostics["readmitted_poses"]``), the others are listed as outliers with a
+warning. Poses with a large weighted residual are
 flagged by the MAD rule and the fit is repeated without them; calibration
 poses near a singularity (:func:`kinematics.singularity.flag_poses` at the
 solution) are listed in ``diagnostics["near_singular_poses"]`` with a warning.
@@ -818,8 +822,13 @@ def start_robot(robot: Robot, data: Data, opt: dict[str, Any]) -> tuple[Robot, d
         sc = sc.replace(platform_points=platform_from_leg_ends(sc, data.q))
         tool = np.flatnonzero(data.has_tool)
         T_ba, _ = platform_poses(sc, data.q[tool])
+        _, sp, sr = _sigmas(opt)
         Twb, Tae, _ = end_effector_identify(
-            sc.T_world_base, sc.T_platform_tool, T_ba, data.T_world_tool[tool]
+            sc.T_world_base,
+            sc.T_platform_tool,
+            T_ba,
+            data.T_world_tool[tool],
+            weights=np.array([1 / sp] * 3 + [1 / sr] * 3),
         )
     except CalibrationError as exc:
         return nominal(f"self-calibration refused: {exc}")

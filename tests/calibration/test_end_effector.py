@@ -323,6 +323,8 @@ def test_bad_options() -> None:
         ({"max_iterations": 2.5}, "options.max_iterations"),
         ({"speed": "fast"}, "options.speed"),
         ({"outlier_k": -1}, "options.outlier_k"),
+        ({"sigma_position_mm": 0.5}, "options.sigma_orientation_rad"),
+        ({"sigma_position_mm": -1, "sigma_orientation_rad": 1e-3}, "options.sigma_position_mm"),
     ):
         err = _refused(nom, [cal], opts)
         assert err.field == fld
@@ -403,3 +405,31 @@ def test_converges_from_a_far_initial_world_frame(start: list[float]) -> None:
     assert diag["status"] == "converged"
     np.testing.assert_allclose(Twb, true.T_world_base, atol=1e-9)
     np.testing.assert_allclose(Tae, true.T_platform_tool, atol=1e-9)
+
+
+def test_weighted_rows_are_the_linear_best_estimate() -> None:
+    """options.sigma_*: rows of eq. 5.56 divided by their noise. Exact on ideal data; on
+    noisy data the estimate is the weighted least-squares solution of the linearised
+    problem about the truth (Gauss-Markov) to first order, and differs from eq. 5.57's."""
+    _, true, selfcal = _robots()
+    sig = {"sigma_position_mm": 1 / np.sqrt(3), "sigma_orientation_rad": 1e-3 / np.sqrt(3)}
+    ideal, _ = _sessions()
+    res = calibrate(selfcal, [ideal], "end-effector", sig)
+    np.testing.assert_allclose(res.robot.T_world_base, true.T_world_base, atol=1e-9)
+    assert res.diagnostics["weighting"].startswith("1/sigma")
+    cal, _ = _sessions(noise=True)
+    assert cal.T_base_platform is not None and cal.T_world_tool is not None
+    w = calibrate(selfcal, [cal], "end-effector", {**sig, "outlier_k": 0})
+    u = calibrate(selfcal, [cal], "end-effector", {"outlier_k": 0})
+    # one Gauss-Markov step about the truth: J = [I, Ad(T_{B0,A})], Y the noise twists
+    T_wa = true.T_world_base @ cal.T_base_platform
+    J = np.zeros((50, 6, 12))
+    J[:, :, :6] = np.eye(6)
+    J[:, :, 6:] = se3.adjoint(T_wa)
+    Y = ee._log_fast(cal.T_world_tool @ se3.inv(T_wa @ true.T_platform_tool))
+    wt = np.array([1 / sig["sigma_position_mm"]] * 3 + [1 / sig["sigma_orientation_rad"]] * 3)
+    x = np.linalg.lstsq((J * wt[None, :, None]).reshape(-1, 12), (Y * wt).ravel(), rcond=None)[0]
+    got = ee._log_fast((w.robot.T_world_base @ se3.inv(true.T_world_base))[None])[0]
+    assert np.abs(got - x[:6]).max() < 1e-2 * np.abs(x[:6]).max()
+    other = ee._log_fast((u.robot.T_world_base @ se3.inv(true.T_world_base))[None])[0]
+    assert np.abs(other - x[:6]).max() > 0.1 * np.abs(x[:6]).max()

@@ -295,3 +295,35 @@ def test_a_pose_that_stops_closing_along_a_step_is_left_out_then_taken_back() ->
     assert d["status"] == "converged", d["solver_message"]
     assert 63 in d["readmitted_poses"] and res.outliers == []
     assert d["sigma0"] == pytest.approx(1.0, abs=0.1)  # the optimum: residuals at the noise
+
+
+def test_the_weighted_floor_uses_information_integrated_calibration_lacks() -> None:
+    """Issue 14.2, from the Fisher information (bench/integrated_floor.py, one pose set):
+    exact platform poses make the weighted end-effector floor ~1.2 x better than any
+    unbiased estimate from the readings can be, while the thesis's unweighted floor
+    (eq. 5.57) is above the integrated bound."""
+    from bench.integrated_floor import floor_bounds, integrated_bound
+
+    _, true = _robots()
+    sc, ee, ho = _scenario(True)
+    b_int = integrated_bound(true, sc, ee, ho)
+    b_weighted, b_thesis = floor_bounds(true, ee, ho)
+    assert 1.15 < b_int / b_weighted < 1.3
+    assert b_int / b_thesis < 0.95
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize("robot", ["section 6.1", "random 18"])
+def test_integrated_reaches_its_bound_and_the_thesis_floor(robot: str) -> None:
+    """Issue 14.2 measured (20 noise seeds, 50 + 50 calibration and 50 held-out poses):
+    held-out RMS tool error within 10 % of the floor of eq. 5.57 with exact platform
+    poses, and within 10 % of the integrated model's own Cramer-Rao bound."""
+    from bench.integrated_floor import run, scenarios
+
+    sc_ = {s.name.split(" (")[0]: s for s in scenarios()}[
+        "section 6.1 robot" if robot == "section 6.1" else "random robot 18"
+    ]
+    r = run(sc_, list(range(1, 21)))
+    assert all(w["status"] == "converged" for w in r["rows"])
+    assert r["integrated_rms"] <= 1.10 * r["floor_rms"], r
+    assert r["integrated_rms"] <= 1.10 * r["bound_integrated"], r
