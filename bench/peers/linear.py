@@ -45,7 +45,9 @@ class _Ring:
         self.jj: Index = (self.ii + 1) % N
         self.nl = self.geom.n_leg_params
         self.n = self.nl + N
-        self.scale = metric(self.geom, self.n)
+        # gauge coordinates z = dx / scale: a rotation counts as rad x L (scale 1/L),
+        # as in calibration.linear.step_metric
+        self.scale = 1.0 / metric(self.geom, self.n)
         C = np.zeros((1, self.n))
         C[0, self.nl :] = 1.0  # sum(da) = 0
         self.Z = scipy.linalg.null_space(C * self.scale)
