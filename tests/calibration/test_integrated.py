@@ -8,14 +8,13 @@ from functools import cache
 import numpy as np
 import pytest
 
+from bench.integrated_floor import ENC, FULL  # the thesis noise (section 6.1)
 from calibration import integrated as ig
 from calibration.api import CalibrationError, Cancelled, ProgressEvent, calibrate, methods
 from calibration.error_model import apply
 from calibration.result import to_result_document
 from calibration.session import Session
 from calibration.simulation import (
-    Noise,
-    NoiseModel,
     make_true_robot,
     simulate_session,
     thesis_true_errors,
@@ -23,13 +22,6 @@ from calibration.simulation import (
 from kinematics import fk, se3
 from kinematics.examples import thesis_robot
 from kinematics.robot import Robot
-
-ENC = NoiseModel(passive=Noise("uniform", 0.002))
-FULL = NoiseModel(
-    passive=Noise("uniform", 0.002),
-    cmm_position=Noise("uniform", 1.0),
-    cmm_orientation=Noise("uniform", 0.001),
-)
 
 
 @cache
