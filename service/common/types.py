@@ -15,6 +15,7 @@ and :func:`service.common.jsonutil.parse_json` to every string of a JSON body.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from typing import Annotated, Any
 
 from fastapi import Path, Query
@@ -63,6 +64,19 @@ def check_id(value: Any, field: str, what: str = "an id") -> int:
     if not is_id(value):
         raise invalid(field, f"must be {what}: an integer from 1 to {MAX_ID}")
     return int(value)
+
+
+def one_of(choices: Sequence[str]) -> Any:
+    """The query parameter of a text filter that takes one of ``choices`` (listed as its
+    description): ``status: Annotated[Text | None, one_of(STATES)] = None``; the view
+    checks the value with :func:`check_one_of`."""
+    return Query(description=", ".join(choices))
+
+
+def check_one_of(value: str | None, choices: Sequence[str], field: str) -> None:
+    """Nothing if ``value`` is None or one of ``choices``; else a 422 naming ``field``."""
+    if value is not None and value not in choices:
+        raise invalid(field, f"must be one of {', '.join(choices)}")
 
 
 #: A string parameter or field with the text check (NUL, lone surrogates).

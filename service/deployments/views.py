@@ -30,7 +30,7 @@ from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
 from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut
-from service.common.types import PathId, QueryId, Text
+from service.common.types import PathId, QueryId, Text, check_one_of, one_of
 from service.deployments import schemas as sch
 from service.deployments import service as dsvc
 from service.deployments.models import COLLECTION_STATES, DEPLOYMENT_STATES
@@ -42,7 +42,6 @@ from service.deps import (
     RequestId,
     Viewer,
 )
-from service.problems import invalid
 from service.robots.service import get_configuration
 from service.settings import Settings
 from service.versions import service as vsvc
@@ -209,10 +208,9 @@ def list_deployments(
     page: Pagination,
     version_id: QueryId = None,
     configuration_id: QueryId = None,
-    status: Annotated[Text | None, Query(description=", ".join(DEPLOYMENT_STATES))] = None,
+    status: Annotated[Text | None, one_of(DEPLOYMENT_STATES)] = None,
 ) -> Response:
-    if status is not None and status not in DEPLOYMENT_STATES:
-        raise invalid("query.status", f"must be one of {', '.join(DEPLOYMENT_STATES)}")
+    check_one_of(status, DEPLOYMENT_STATES, "query.status")
     rows = dsvc.list_deployments(
         db,
         page.after,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query, Request
+from fastapi import APIRouter, Body, Request
 from starlette.responses import Response
 
 from service.common.http import page_of
@@ -13,12 +13,11 @@ from service.common.idempotency import IdempotentPost
 from service.common.jsonutil import dumps, json_response
 from service.common.routing import Routes, StrictRoute
 from service.common.schemas import PageOut
-from service.common.types import PathId, QueryId, Text
+from service.common.types import PathId, QueryId, Text, check_one_of, one_of
 from service.deps import DbSession, IdemKey, Operator, Pagination, Viewer
 from service.jobs import schemas as sch
 from service.jobs import service as svc
 from service.jobs.models import JOB_STATUSES
-from service.problems import invalid
 
 router = APIRouter(tags=["jobs"], route_class=StrictRoute)
 api = Routes(router)
@@ -81,11 +80,10 @@ def list_jobs(
     who: Viewer,
     request: Request,
     page: Pagination,
-    status: Annotated[Text | None, Query(description=", ".join(JOB_STATUSES))] = None,
+    status: Annotated[Text | None, one_of(JOB_STATUSES)] = None,
     configuration_id: QueryId = None,
 ) -> Response:
-    if status is not None and status not in JOB_STATUSES:
-        raise invalid("query.status", f"must be one of {', '.join(JOB_STATUSES)}")
+    check_one_of(status, JOB_STATUSES, "query.status")
     rows = svc.list_jobs(db, page.after, page.limit, status, configuration_id)
     return page_of(request, page, rows, lambda j: svc.job_view(db, j))
 
