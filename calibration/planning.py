@@ -436,20 +436,26 @@ def _score(Mx: Array, criterion: Criterion, W: Array | None) -> float:
 
 
 def _gains(Minv: Array, Jr: Array, criterion: Criterion, W: Array | None) -> Array:
-    """Criterion gain of adding each candidate to the design with inverse information Minv."""
+    """Criterion gain of adding each candidate to the design with inverse information Minv.
+
+    ``Jr`` (M, rows, r), ``Minv`` (r, r); returns (M,). D: ``log det(I + S)`` with
+    ``S = J M^-1 J^T`` (matrix determinant lemma); A / I: the decrease of
+    ``tr(W M^-1)`` by Sherman-Morrison-Woodbury, ``tr((I + S)^-1 J M^-1 W M^-1 J^T)``
+    (W = I for A). One BLAS product ``J [M^-1, M^-1 W M^-1]`` for all candidates.
+    """
     m, rows, r = Jr.shape
-    K = (Jr.reshape(m * rows, r) @ Minv).reshape(m, rows, r)  # one BLAS product
-    S = K @ np.swapaxes(Jr, 1, 2)  # (M, rows, rows), J M^-1 J^T
-    IS = S + np.eye(S.shape[-1])
+    if criterion == "D":
+        X = Minv
+    else:  # J M^-1 and J M^-1 W M^-1 (A: W = I) in one product
+        X = np.concatenate([Minv, Minv @ Minv if W is None else Minv @ W @ Minv], axis=1)
+    KX = (Jr.reshape(m * rows, r) @ X).reshape(m, rows, X.shape[1])  # one BLAS product
+    Jt = np.swapaxes(Jr, 1, 2)
+    IS = KX[..., :r] @ Jt + np.eye(rows)  # (M, rows, rows), I + J M^-1 J^T
     if criterion == "D":
         sign, ld = np.linalg.slogdet(IS)
         return np.asarray(np.where(sign > 0, ld, -np.inf))
-    # A / I: decrease of tr(W M^-1) by Sherman-Morrison-Woodbury,
-    # tr((I + S)^-1 K W K^T) with K = J M^-1 (W = I for A)
-    KW = K if W is None else (K.reshape(m * rows, r) @ W).reshape(m, rows, r)
-    KWK = K @ np.swapaxes(KW, 1, 2)  # (M, rows, rows)
-    X = np.linalg.solve(IS, KWK)
-    return np.asarray(np.trace(X, axis1=1, axis2=2))
+    KWK = KX[..., r:] @ Jt  # (M, rows, rows), J M^-1 W M^-1 J^T, symmetric
+    return np.asarray(np.einsum("mij,mij->m", np.linalg.inv(IS), KWK))  # tr((I+S)^-1 KWK)
 
 
 def relaxation(
@@ -528,25 +534,33 @@ def _exchange(
     W: Array | None,
     max_passes: int,
 ) -> tuple[list[int], Array, int]:
-    """Fedorov exchange: swap a chosen pose for the best other candidate while it improves."""
+    """Fedorov exchange: swap a chosen pose for the best other candidate while it improves.
+
+    Passes over the positions of ``chosen`` (at most ``max_passes``); stops once
+    ``k`` positions in a row gave no swap: the design has not changed since each
+    of them was tried, so the rest of a full pass would find no swap either (the
+    same result as ending at a pass without swaps, fewer gain evaluations).
+    """
     chosen = list(chosen)
+    k = len(chosen)
     swaps = 0
-    for _ in range(max_passes):
-        improved = False
-        for pos in range(len(chosen)):
-            base = Mx - info[chosen[pos]]
-            cur = _score(Mx, criterion, W)
-            g = _gains(np.linalg.inv(base), Jr, criterion, W)
-            g[chosen] = -np.inf
-            j = int(np.argmax(g))
-            cand = base + info[j]
-            if _score(cand, criterion, W) > cur + 1e-9 * abs(cur):
-                chosen[pos] = j
-                Mx = cand
-                swaps += 1
-                improved = True
-        if not improved:
+    since_swap = 0
+    for step in range(max_passes * k):
+        if since_swap >= k:
             break
+        pos = step % k
+        base = Mx - info[chosen[pos]]
+        cur = _score(Mx, criterion, W)
+        g = _gains(np.linalg.inv(base), Jr, criterion, W)
+        g[chosen] = -np.inf
+        j = int(np.argmax(g))
+        cand = base + info[j]
+        since_swap += 1
+        if _score(cand, criterion, W) > cur + 1e-9 * abs(cur):
+            chosen[pos] = j
+            Mx = cand
+            swaps += 1
+            since_swap = 0
     return chosen, Mx, swaps
 
 

@@ -180,3 +180,48 @@ def test_refinement_never_worse_and_bounded() -> None:
     assert ig.closure(nom, added).ok.all() and np.all(p.candidates.condition < 100)
     again = pl.plan(nom, c, 20, refine=True)
     np.testing.assert_array_equal(again.indices, p.indices)  # deterministic
+
+
+def _exchange_full_passes(
+    chosen: list[int], Mx: np.ndarray, info: np.ndarray, Jr: np.ndarray, criterion: str, W: object
+) -> tuple[list[int], np.ndarray, int]:
+    """Textbook Fedorov exchange (Atkinson-Donev-Tobias 2007 ch. 12), written independently:
+    whole passes over the positions until a pass swaps nothing; per position every other
+    candidate's criterion is computed directly (no Woodbury), the best one taken if it
+    improves."""
+    chosen = list(chosen)
+    swaps = 0
+    for _ in range(10):
+        improved = False
+        for pos in range(len(chosen)):
+            base = Mx - info[chosen[pos]]
+            cur = pl._score(Mx, criterion, W)  # type: ignore[arg-type]
+            scores = np.array(
+                [pl._score(base + info[j], criterion, W) for j in range(info.shape[0])]  # type: ignore[arg-type]
+            )
+            scores[chosen] = -np.inf
+            j = int(np.argmax(scores))
+            if scores[j] > cur + 1e-9 * abs(cur):
+                chosen[pos], Mx = j, base + info[j]
+                swaps += 1
+                improved = True
+        if not improved:
+            break
+    return chosen, Mx, swaps
+
+
+@pytest.mark.parametrize("criterion", ["I", "D", "A"])
+def test_exchange_matches_the_textbook_passes(criterion: str) -> None:
+    """:func:`calibration.planning._exchange` (batched gains, stops after k positions in a row
+    without a swap) gives the same design as full passes of direct criterion evaluations."""
+    nom, c = _cands()
+    Jr, info, W, _, _ = pl.design_matrices(nom, c)
+    Wc = W if criterion == "I" else None
+    rng = np.random.default_rng(11)
+    for k in (10, 14):
+        start = [int(i) for i in rng.choice(N, k, replace=False)]  # a poor start: many swaps
+        M0 = info[start].sum(axis=0)
+        ch, Mx, sw = pl._exchange(start, M0, info, Jr, criterion, Wc, 10)  # type: ignore[arg-type]
+        ref_ch, ref_Mx, ref_sw = _exchange_full_passes(start, M0, info, Jr, criterion, Wc)
+        assert sw > 0 and ch == ref_ch and sw == ref_sw
+        np.testing.assert_allclose(Mx, ref_Mx, rtol=1e-12, atol=0.0)
