@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
+from selenium.common.exceptions import StaleElementReferenceException
 from selenium.webdriver.common.action_chains import ActionChains
 from selenium.webdriver.common.by import By
 from selenium.webdriver.common.keys import Keys
+from selenium.webdriver.support.ui import WebDriverWait
 
 ROOT = Path(__file__).resolve().parents[2]
 DOC_SHOTS = ROOT / "docs" / "img" / "console"
@@ -56,6 +60,26 @@ def save_shot(browser: Any, folder: Path, name: str, docs: bool = True) -> Path:
 def errors(browser: Any) -> list[str]:
     """The JavaScript console's errors since the last call."""
     return [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+
+
+def page_wait(browser: Any, timeout: float, poll: float = 0.2) -> WebDriverWait[Any]:
+    """A wait of at most ``timeout`` s that looks again (every ``poll`` s) when an element
+    went stale: a page being replaced (a submit, a reload) leaves stale elements."""
+    return WebDriverWait(
+        browser, timeout, poll_frequency=poll, ignored_exceptions=(StaleElementReferenceException,)
+    )
+
+
+@contextmanager
+def watched_walk(
+    browser: Any, timeout: float, poll: float = 0.2, allowed: tuple[str, ...] = ()
+) -> Iterator[WebDriverWait[Any]]:
+    """A module's :func:`page_wait`; at the end, asserts that nothing of the whole walk
+    logged an error on the JavaScript console (but errors containing one of ``allowed``)."""
+    browser.get_log("browser")
+    yield page_wait(browser, timeout, poll)
+    logged = [e for e in errors(browser) if not any(a in e for a in allowed)]
+    assert logged == [], logged
 
 
 def path(browser: Any) -> str:

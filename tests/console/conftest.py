@@ -50,6 +50,14 @@ class ConsoleServer:
             timeout=60.0,
         )
 
+    def insert(self, row: Any) -> int:
+        """Store the ORM object ``row`` (as a worker would write it) in a transaction of
+        its own; its id."""
+        with self.db.transaction() as s:
+            s.add(row)
+            s.flush()
+            return int(row.id)
+
 
 def robot_doc() -> dict[str, Any]:
     from kinematics.examples import thesis_robot_document

@@ -18,7 +18,6 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
-from selenium.common.exceptions import StaleElementReferenceException
 from selenium.webdriver.common.action_chains import ActionChains
 from selenium.webdriver.common.by import By
 from selenium.webdriver.common.keys import Keys
@@ -28,8 +27,7 @@ from sqlalchemy import update
 
 from service.db import utcnow
 from service.jobs.models import Job, JobProgress
-from tests.console.browsing import UNLABELLED
-from tests.console.browsing import errors as _errors
+from tests.console.browsing import UNLABELLED, watched_walk
 from tests.console.conftest import ConsoleServer, make_robot, robot_doc, unique
 
 pytestmark = pytest.mark.xdist_group(name="console")
@@ -61,11 +59,9 @@ class World:
 
 
 def _queued_job(srv: ConsoleServer, config_id: int) -> int:
-    with srv.db.transaction() as s:
-        job = Job(configuration_id=config_id, method="nonlinear", session_ids_json="[1, 2]")
-        s.add(job)
-        s.flush()
-        return job.id
+    return srv.insert(
+        Job(configuration_id=config_id, method="nonlinear", session_ids_json="[1, 2]")
+    )
 
 
 @pytest.fixture(scope="module")
@@ -128,12 +124,8 @@ def _sign_in(browser: Any, token: str) -> None:
 
 @pytest.fixture(scope="module")
 def wait(browser: Any) -> Iterator[WebDriverWait]:
-    browser.get_log("browser")
-    # a page being replaced (a submit, a reload) leaves stale elements: look again
-    yield WebDriverWait(
-        browser, WAIT, poll_frequency=0.2, ignored_exceptions=(StaleElementReferenceException,)
-    )
-    assert _errors(browser) == []  # nothing of the whole walk logged an error
+    with watched_walk(browser, WAIT) as w:
+        yield w
 
 
 def test_sign_in_with_a_token(

@@ -46,11 +46,7 @@ def _csrf(srv: ConsoleServer, db_cookie: str) -> str:
 
 def _queued_job(srv: ConsoleServer) -> int:
     _, config_id = make_robot(srv, unique("http-job"))
-    with srv.db.transaction() as s:
-        job = Job(configuration_id=config_id, method="nonlinear", session_ids_json="[1]")
-        s.add(job)
-        s.flush()
-        return job.id
+    return srv.insert(Job(configuration_id=config_id, method="nonlinear", session_ids_json="[1]"))
 
 
 def test_session_cookie_is_httponly_strict_and_opaque(console_server: ConsoleServer) -> None:

@@ -40,12 +40,12 @@ from selenium.webdriver.support.ui import Select, WebDriverWait
 from tests.console.browsing import (
     REDOC_LOGO,
     UNLABELLED,
-    errors,
     path,
     save_shot,
     see,
     sign_in_as,
     tab_to,
+    watched_walk,
 )
 from tests.console.conftest import ADMIN, robot_doc, unique
 
@@ -116,13 +116,10 @@ def _session_files(folder: Path) -> tuple[Path, Path]:
 
 @pytest.fixture(scope="module")
 def wait(browser: Any) -> Iterator[WebDriverWait[Any]]:
-    browser.get_log("browser")
-    yield WebDriverWait(
-        browser, WAIT, poll_frequency=0.25, ignored_exceptions=(StaleElementReferenceException,)
-    )
-    # nothing of the whole walk logged an error, but ReDoc's one attempt at its vendor's
-    # logo, which the CSP refuses before any request (test_docs_browser.py checks it)
-    assert [e for e in errors(browser) if REDOC_LOGO not in e] == []
+    # allowed: ReDoc's one attempt at its vendor's logo, which the CSP refuses before any
+    # request (test_docs_browser.py checks it)
+    with watched_walk(browser, WAIT, poll=0.25, allowed=(REDOC_LOGO,)) as w:
+        yield w
 
 
 class Walk:

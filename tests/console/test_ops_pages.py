@@ -38,8 +38,7 @@ from service.deployments.models import Deployment
 from service.schedules.models import DriftFlag
 from service.settings import Settings
 from service.workflows import engine
-from tests.console.browsing import UNLABELLED, save_shot, sign_in_as, tab_to
-from tests.console.browsing import errors as _errors
+from tests.console.browsing import UNLABELLED, save_shot, sign_in_as, tab_to, watched_walk
 from tests.console.browsing import path as _path
 from tests.console.browsing import see as _see
 from tests.console.conftest import ADMIN, ConsoleServer, robot_doc, unique
@@ -152,8 +151,8 @@ def _deployment(
     srv: ConsoleServer, version_id: int, controller: str, status: str, **kw: Any
 ) -> int:
     """A deployment row with the gateway's outcome, as the deploy worker leaves it."""
-    with srv.db.transaction() as s:
-        d = Deployment(
+    return srv.insert(
+        Deployment(
             version_id=version_id,
             controller=controller,
             status=status,
@@ -162,9 +161,7 @@ def _deployment(
             finished_at=utcnow(),
             **kw,
         )
-        s.add(d)
-        s.flush()
-        return d.id
+    )
 
 
 def _workflow(srv: ConsoleServer, robot_id: int, status: str, outputs: dict[str, Any]) -> int:
@@ -276,8 +273,8 @@ def world(ops_server: tuple[ConsoleServer, Any]) -> World:
             json={"name": "nightly", "interval_seconds": 86400, "method": "nonlinear"},
         )
         assert r.status_code == 201, r.text
-    with srv.db.transaction() as s:
-        f = DriftFlag(
+    flag = srv.insert(
+        DriftFlag(
             configuration_id=config_id,
             version_id=v2,
             deployed_version_id=v1,
@@ -286,9 +283,7 @@ def world(ops_server: tuple[ConsoleServer, Any]) -> World:
             n_poses=20,
             detail="tool moved",
         )
-        s.add(f)
-        s.flush()
-        flag = f.id
+    )
     return World(
         srv,
         app,
@@ -358,6 +353,15 @@ def client(app: Any, token: str) -> tuple[TestClient, str]:
         return c, me.csrf_token
 
 
+def viewed(world: World, app: Any, url: str) -> tuple[TestClient, Any]:
+    """A viewer's client (signed in through the form) and its answer to ``GET url``,
+    which must be 200."""
+    c, _ = client(app, world.srv.tokens["viewer"])
+    r = c.get(url)
+    assert r.status_code == 200, r.text
+    return c, r
+
+
 def _text(html: str) -> str:
     """The visible text of an HTML page, tags dropped and spaces collapsed."""
     return re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", html))
@@ -373,9 +377,7 @@ def _alias(world: World, name: str) -> dict[str, Any]:
 def test_version_page_shows_aliases_lineage_parameters_and_the_diff(
     world: World, http_app: Any
 ) -> None:
-    c, _ = client(http_app, world.srv.tokens["viewer"])
-    r = c.get(f"/console/versions/{world.v2}")
-    assert r.status_code == 200
+    _, r = viewed(world, http_app, f"/console/versions/{world.v2}")
     page = _text(r.text)
     assert "Model version v2" in page and "configuration #" in page
     # the three aliases with their current ETags (what a move sends as If-Match)
@@ -461,9 +463,7 @@ def test_residuals_are_those_of_the_stored_metrics(world: World, http_app: Any) 
     from calibration.session import Session as MeasSession
     from kinematics.robot import Robot
 
-    c, _ = client(http_app, world.srv.tokens["viewer"])
-    r = c.get(f"/console/versions/{world.v2}/residuals.json")
-    assert r.status_code == 200
+    _, r = viewed(world, http_app, f"/console/versions/{world.v2}/residuals.json")
     doc = r.json()
     cal, val = doc["calibration"], doc["validation"]
     assert (cal["n_poses"], len(cal["before"]), len(cal["after"])) == (30, 30, 30)
@@ -492,9 +492,7 @@ def test_residuals_are_those_of_the_stored_metrics(world: World, http_app: Any) 
 
 
 def test_export_downloads_the_exchange_documents(world: World, http_app: Any) -> None:
-    c, _ = client(http_app, world.srv.tokens["viewer"])
-    r = c.get(f"/console/versions/{world.v2}/export")
-    assert r.status_code == 200
+    c, r = viewed(world, http_app, f"/console/versions/{world.v2}/export")
     assert r.headers["content-disposition"] == (
         f'attachment; filename="config{world.config_id}-v2.robot.json"'
     )
@@ -584,9 +582,7 @@ def test_a_viewer_or_a_forged_request_moves_nothing(world: World, http_app: Any)
 def test_deployments_show_the_outcome_and_hashes_per_controller(
     world: World, http_app: Any
 ) -> None:
-    c, _ = client(http_app, world.srv.tokens["viewer"])
-    r = c.get("/console/deployments")
-    assert r.status_code == 200
+    c, r = viewed(world, http_app, "/console/deployments")
     assert world.controller in r.text
     rows = {
         int(m[1]): _text(m[2])
@@ -700,9 +696,7 @@ def test_workflow_pages_show_the_steps_and_offer_resume_and_approve(
 
 
 def test_schedules_list_and_accuracy_series(world: World, http_app: Any) -> None:
-    c, _ = client(http_app, world.srv.tokens["viewer"])
-    r = c.get("/console/schedules")
-    assert r.status_code == 200
+    c, r = viewed(world, http_app, "/console/schedules")
     page = _text(r.text)
     assert "nightly" in page and "every 24 h" in page and world.robot in page
     assert "0.42" in page and "1.2" in page  # the drift flag: mm and mrad
@@ -777,14 +771,8 @@ def shots(screenshots: Path) -> Any:
 
 @pytest.fixture(scope="module")
 def wait(browser: Any) -> Iterator[Any]:
-    from selenium.common.exceptions import StaleElementReferenceException
-    from selenium.webdriver.support.ui import WebDriverWait
-
-    browser.get_log("browser")
-    yield WebDriverWait(
-        browser, WAIT, poll_frequency=0.2, ignored_exceptions=(StaleElementReferenceException,)
-    )
-    assert _errors(browser) == []  # nothing of the whole walk logged an error
+    with watched_walk(browser, WAIT) as w:
+        yield w
 
 
 def _sign_in_as(browser: Any, wait: Any, srv: ConsoleServer, role: str, path: str) -> None:

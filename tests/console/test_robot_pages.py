@@ -37,7 +37,7 @@ from kinematics.modules import thesis_assembly
 from kinematics.robot import Robot
 from service.console import robot_service as rs
 from service.console.views import SESSION_COOKIE, SIGNIN_COOKIE
-from tests.console.browsing import UNLABELLED, errors, save_shot
+from tests.console.browsing import UNLABELLED, errors, page_wait, save_shot
 from tests.console.conftest import ConsoleServer, robot_doc, unique
 
 pytestmark = pytest.mark.xdist_group(name="console")  # one live server for the console tests
@@ -623,12 +623,7 @@ def signed_in_browser(browser: Any, console_server: ConsoleServer) -> Any:
 
 
 def _wait(browser: Any) -> Any:
-    from selenium.common.exceptions import StaleElementReferenceException
-    from selenium.webdriver.support.ui import WebDriverWait
-
-    return WebDriverWait(
-        browser, WAIT, poll_frequency=0.2, ignored_exceptions=(StaleElementReferenceException,)
-    )
+    return page_wait(browser, WAIT)
 
 
 def test_browser_robots_list(signed_in_browser: Any, fleet: Fleet, screenshots: Path) -> None:
