@@ -873,6 +873,24 @@ def _setup(
     return _Problem(name, metric, start, robot, q, layout, gauge, opts, rows, L, q_val)
 
 
+@dataclass
+class _Iteration:
+    """The Gauss-Newton iteration's state between steps (:meth:`_Engine.converge`)."""
+
+    dx: Array  # the last step taken
+    lam: float  # Levenberg-Marquardt damping
+    J: Array  # the weighted system of the last accepted point
+    rw: Array
+    w: Array  # pose weights (0/1 when trimming)
+    prev: float | None = None  # metric at the last accepted point
+    steps: int = 0
+    halvings: int = 0  # rejected steps in a row
+    saved: tuple[Array, Array, Array, Array | None] | None = None
+    warm: tuple[Index, Array, Array] | None = None
+    prev_cost: float = np.inf
+    prev_ok: int = 0
+
+
 class _Engine:
     """Iterate linearise -> gauge-fixed step -> update (Figs. 5.4 / 5.5)."""
 
@@ -1135,6 +1153,101 @@ class _Engine:
     def _stop(self, status: str, reason: str, message: str) -> None:
         self.status, self.stop_reason, self.message = status, reason, message
 
+    def _reject(self, st: _Iteration) -> bool:
+        """The last step raised the cost: back to the saved model and retry with 10x the
+        damping; True when the iteration ends there (round-off reached, or stalled)."""
+        prob = self.prob
+        assert st.saved is not None
+        self._restore(st.saved)
+        if st.halvings >= _MAX_REJECTIONS:
+            floor = _ROUNDOFF[prob.name]
+            if st.prev is not None and st.prev <= floor:
+                # ideal data at the solution: the cost is round-off, no step lowers it
+                self._stop(
+                    "converged",
+                    "metric_at_roundoff",
+                    f"metric {st.prev:.3g} at round-off level (<= {floor:.0e}); "
+                    "no step lowers it further",
+                )
+            else:
+                self._stop(
+                    "stalled",
+                    "no_decrease",
+                    f"no step decreased the cost after {st.halvings} increases of the "
+                    f"damping (to {st.lam:.3g}) at iteration {self.iteration}; the model "
+                    "is the last accepted one",
+                )
+            return True
+        st.halvings += 1
+        st.lam = max(10.0 * st.lam, 1e-6)
+        st.dx = self._solve(st.J, st.rw, st.lam).dx
+        self._take(st.dx, st.warm)
+        return False
+
+    def _stops_before_step(self, reason: str | None, value: float, steps: int) -> bool:
+        """The stops that need no step: metric below ``atol``, or the iteration budget spent
+        with no stopping test met."""
+        o = self.prob.opts
+        if reason == "metric_below_atol":
+            self._stop("converged", reason, f"metric {value:.3g} <= atol {o['atol']:.3g}")
+            return True
+        if reason is None and steps >= o["max_iterations"]:
+            self._stop(
+                "max_iterations",
+                "max_iterations",
+                f"{steps} steps taken (options.max_iterations), metric {value:.3g} still changing",
+            )
+            return True
+        return False
+
+    def _stops_at_optimum(self, reason: str, step: gg.StepResult, st: _Iteration) -> bool:
+        """``xtol`` / ``ftol`` met: converged only if the undamped Gauss-Newton step promises
+        less than ``gtol`` relative decrease (first-order optimality); else go on, unless the
+        iteration budget is spent."""
+        o = self.prob.opts
+        gn = step if st.lam == 0.0 else self._solve(st.J, st.rw, 0.0)
+        rho, change = _predicted_decrease(st.J, st.rw, gn.dx)
+        self.predicted_decrease = rho
+        if rho <= o["gtol"] or change <= _ROUNDOFF[self.prob.name]:
+            self._stop(
+                "converged",
+                reason,
+                f"{reason.replace('_', ' ')}; a Gauss-Newton step would lower the "
+                f"cost by {rho:.2g} (relative, gtol {o['gtol']:.2g})",
+            )
+            return True
+        if st.steps >= o["max_iterations"]:
+            self._stop(
+                "max_iterations",
+                "max_iterations",
+                f"{st.steps} steps taken (options.max_iterations); {reason.replace('_', ' ')}"
+                f" but a Gauss-Newton step would still lower the cost by {rho:.2g}",
+            )
+            return True
+        return False
+
+    def _trim(self, st: _Iteration, r: Array, ok: Mask) -> float:
+        """0/1 weights from the MAD rule at the current model; the weighted cost."""
+        e = np.sqrt(np.mean(r[ok] ** 2, axis=1))
+        st.w = np.zeros(st.w.size)
+        st.w[ok] = ~gg.flag_outliers(e, k=2.0 * self.prob.opts["outlier_k"], floor=self.floor)
+        return float(np.sum(st.w[ok, None] * r[ok] ** 2))
+
+    def _accept(
+        self, st: _Iteration, step: gg.StepResult, cost: float, n_ok: int, value: float
+    ) -> None:
+        """Save the current model, take ``step`` and relax the damping."""
+        st.saved, st.warm, st.dx = self._save(), self._warm, step.dx
+        self._warm = None
+        st.halvings = 0
+        st.lam = st.lam / 100.0 if st.lam > 1e-9 else 0.0
+        st.prev_cost, st.prev_ok = cost, n_ok
+        self._take(st.dx, st.warm)
+        self.last_step = step
+        self.iteration += 1
+        st.steps += 1
+        st.prev = value
+
     def converge(self, inliers: Mask, trim: bool = False) -> Array:
         """Gauss-Newton on the inlier poses until the stopping rule; returns last residuals.
 
@@ -1162,57 +1275,24 @@ class _Engine:
         systematic errors hide all but the worst gross errors, so trimming only
         after convergence would let the others bend the model first.
         """
-        prob, o = self.prob, self.prob.opts
+        prob = self.prob
         idx = np.flatnonzero(inliers)
-        prev: float | None = None
-        steps = 0
-        saved: tuple[Array, Array, Array, Array | None] | None = None
-        warm: tuple[Index, Array, Array] | None = None
-        dx = np.zeros(prob.layout.n_params)
-        halvings = 0
-        lam = float(o["damping"])
-        J = np.zeros((0, prob.layout.n_params))
-        rw = np.zeros(0)
-        prev_cost, prev_ok = np.inf, 0
-        w = np.ones(idx.size)
+        st = _Iteration(
+            dx=np.zeros(prob.layout.n_params),
+            lam=float(prob.opts["damping"]),
+            J=np.zeros((0, prob.layout.n_params)),
+            rw=np.zeros(0),
+            w=np.ones(idx.size),
+        )
         self._stop("converged", "", "")
         while True:
             r, rows_of = self.linearise_lazy(idx)
             ok = np.all(np.isfinite(r), axis=1)
-            cost, n_ok = float(np.sum(w[ok, None] * r[ok] ** 2)), int(ok.sum())
-            worse = n_ok < prev_ok or cost > prev_cost * (1.0 + 1e-10)
-            if saved is not None and worse:
-                # reject: back to the saved model, more damping (Levenberg-Marquardt)
-                self._restore(saved)
-                if (
-                    halvings >= _MAX_REJECTIONS
-                    and prev is not None
-                    and prev <= _ROUNDOFF[prob.name]
-                ):
-                    # ideal data at the solution: the cost is round-off, no step lowers it
-                    self._stop(
-                        "converged",
-                        "metric_at_roundoff",
-                        f"metric {prev:.3g} at round-off level (<= {_ROUNDOFF[prob.name]:.0e}); "
-                        "no step lowers it further",
-                    )
+            cost, n_ok = float(np.sum(st.w[ok, None] * r[ok] ** 2)), int(ok.sum())
+            if st.saved is not None and (n_ok < st.prev_ok or cost > st.prev_cost * (1.0 + 1e-10)):
+                if self._reject(st):  # stopped: the model is the last accepted one
                     r, _ = self.linearise_lazy(idx)
                     break
-                if halvings >= _MAX_REJECTIONS:
-                    self._stop(
-                        "stalled",
-                        "no_decrease",
-                        f"no step decreased the cost after {halvings} increases of the "
-                        f"damping (to {lam:.3g}) at iteration {self.iteration}; the model "
-                        "is the last accepted one",
-                    )
-                    r, _ = self.linearise_lazy(idx)
-                    break
-                halvings += 1
-                lam = max(10.0 * lam, 1e-6)
-                step = self._solve(J, rw, lam)
-                dx = step.dx
-                self._take(dx, warm)
                 continue
             if n_ok * prob.rows_per_pose < prob.gauge.n_free:
                 raise CalibrationError(
@@ -1222,58 +1302,18 @@ class _Engine:
                 )
             value = self.metric(r)
             self.report(value)
-            reason = self._criterion(value, prev, dx, steps)
-            if reason == "metric_below_atol":
-                self._stop("converged", reason, f"metric {value:.3g} <= atol {o['atol']:.3g}")
+            reason = self._criterion(value, st.prev, st.dx, st.steps)
+            if self._stops_before_step(reason, value, st.steps):
                 break
-            if reason is None and steps >= o["max_iterations"]:
-                self._stop(
-                    "max_iterations",
-                    "max_iterations",
-                    f"{steps} steps taken (options.max_iterations), metric {value:.3g} "
-                    "still changing",
-                )
-                break
-            rows = rows_of()
             if trim:
-                e = np.sqrt(np.mean(r[ok] ** 2, axis=1))
-                w = np.zeros(idx.size)
-                w[ok] = ~gg.flag_outliers(e, k=2.0 * o["outlier_k"], floor=self.floor)
-                cost = float(np.sum(w[ok, None] * r[ok] ** 2))
-            J, rw = _weighted_system(rows, r, ok, w, prob.layout.n_params)
-            step = self._solve(J, rw, lam)
+                cost = self._trim(st, r, ok)
+            st.J, st.rw = _weighted_system(rows_of(), r, ok, st.w, prob.layout.n_params)
+            step = self._solve(st.J, st.rw, st.lam)
             if not np.all(np.isfinite(step.dx)):
                 raise CalibrationError("the identification step is not finite", "sessions")
-            if reason is not None:
-                gn = step if lam == 0.0 else self._solve(J, rw, 0.0)
-                rho, change = _predicted_decrease(J, rw, gn.dx)
-                self.predicted_decrease = rho
-                if rho <= o["gtol"] or change <= _ROUNDOFF[prob.name]:
-                    self._stop(
-                        "converged",
-                        reason,
-                        f"{reason.replace('_', ' ')}; a Gauss-Newton step would lower the "
-                        f"cost by {rho:.2g} (relative, gtol {o['gtol']:.2g})",
-                    )
-                    break
-                if steps >= o["max_iterations"]:
-                    self._stop(
-                        "max_iterations",
-                        "max_iterations",
-                        f"{steps} steps taken (options.max_iterations); {reason.replace('_', ' ')}"
-                        f" but a Gauss-Newton step would still lower the cost by {rho:.2g}",
-                    )
-                    break
-            saved, warm, dx = self._save(), self._warm, step.dx
-            self._warm = None
-            halvings = 0
-            lam = lam / 100.0 if lam > 1e-9 else 0.0
-            prev_cost, prev_ok = cost, n_ok
-            self._take(dx, warm)
-            self.last_step = step
-            self.iteration += 1
-            steps += 1
-            prev = value
+            if reason is not None and self._stops_at_optimum(reason, step, st):
+                break
+            self._accept(st, step, cost, n_ok, value)
         return r
 
 
@@ -1420,22 +1460,18 @@ def _restart_from_distance(
     return note, (eng, outliers, rounds, floor, deng.history + eng.history)
 
 
-def _run(
-    name: str,
-    robot: Robot,
-    sessions: Sequence[Session],
-    options: dict[str, Any],
-    progress: ProgressCallback | None,
-) -> CalibrationResult:
-    t_start = time.perf_counter()
-    c_start = time.process_time()
-    prob = _setup(name, robot, sessions, options)
-    o = prob.opts
-    P = prob.q.shape[0]
-    eng = _Engine(prob, progress)
-    first_eng = eng
+def _identify(
+    eng: _Engine, robot: Robot, sessions: Sequence[Session], options: dict[str, Any]
+) -> tuple[_Engine, Mask, int, float, list[ProgressEvent], dict[str, Any]]:
+    """Run ``eng`` (outlier rounds included); linear-residue that does not converge from
+    the starting robot restarts from the linear-distance estimate (``options.start``
+    "auto"). Returns the engine that ended, outliers, rounds, noise floor, the whole
+    history and where the iteration started."""
+    name, o, progress = eng.prob.name, eng.prob.opts, eng.progress
     restartable = name == "linear-residue" and o["start"] == "auto"
     gave_up: CalibrationError | None = None
+    outliers: Mask = np.zeros(eng.prob.q.shape[0], dtype=bool)
+    rounds, floor = 0, 0.0
     try:
         outliers, rounds, floor = _fit_engine(eng)
     except CalibrationError as e:
@@ -1457,6 +1493,23 @@ def _run(
         if restart[1] is not None:
             eng, outliers, rounds, floor, extra = restart[1]
             history += extra
+    return eng, outliers, rounds, floor, history, start
+
+
+def _run(
+    name: str,
+    robot: Robot,
+    sessions: Sequence[Session],
+    options: dict[str, Any],
+    progress: ProgressCallback | None,
+) -> CalibrationResult:
+    t_start = time.perf_counter()
+    c_start = time.process_time()
+    prob = _setup(name, robot, sessions, options)
+    o = prob.opts
+    P = prob.q.shape[0]
+    first_eng = _Engine(prob, progress)
+    eng, outliers, rounds, floor, history, start = _identify(first_eng, robot, sessions, options)
     t_ident = time.perf_counter() - t_start
     c_ident = time.process_time() - c_start
 
