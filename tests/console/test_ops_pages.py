@@ -799,6 +799,13 @@ def test_browser_version_page_draws_the_residuals(
     legend = _see(browser, "#residuals-calibration .u-legend")
     assert "before (mm)" in legend and "after (mm)" in legend
     assert browser.execute_script(SERIES_PIXELS, "#singular-values")[0][1] > 50
+    # singular values at round-off (zeros of the gauge) are counted, not drawn
+    sv = json.loads(browser.find_element(By.ID, "singular-values").get_attribute("data-values"))
+    zeros = sum(1 for v in sv if not v > 1e-16 * max(sv))
+    notes = browser.find_elements(By.ID, "singular-values-zeros")
+    assert len(notes) == (1 if zeros else 0)
+    if zeros:
+        assert notes[0].text.startswith(f"{zeros} of {len(sv)} singular values are below round-off")
     # the parameter table with value ± sigma, the gauge ones said to be not identifiable
     table = browser.find_element(By.ID, "uncertainty")
     browser.execute_script("arguments[0].scrollIntoView()", table)

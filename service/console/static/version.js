@@ -138,7 +138,22 @@
     const sv = JSON.parse(fig.dataset.values || "[]");
     if (!sv.length) return;
     const x = sv.map((_, i) => i + 1);
-    const y = sv.map((v) => (v > 0 ? v : null));
+    // Values below round-off of the largest are numerical zeros (the gauge directions of
+    // a rank-deficient model): not drawn, counted in the caption. A log axis over dozens
+    // of decades (1e-49 seen) would also make uPlot build a tick array it cannot allocate.
+    const top = Math.max(...sv.filter((v) => Number.isFinite(v)));
+    const floor = top * 1e-16;
+    const y = sv.map((v) => (Number.isFinite(v) && v > floor ? v : null));
+    const hidden = y.filter((v) => v === null).length;
+    if (hidden) {
+      const note = document.createElement("p");
+      note.className = "muted";
+      note.id = "singular-values-zeros";
+      note.textContent = `${hidden} of ${sv.length} singular values are below round-off ` +
+        `(< 1e-16 of the largest, numerically zero: directions the data do not see) and are not drawn.`;
+      fig.appendChild(note);
+    }
+    if (hidden === sv.length) return;
     new uPlot({
       width: width(fig.parentNode), height: 220,
       scales: { x: { time: false }, y: { distr: 3 } },
