@@ -287,26 +287,9 @@ def identify(
         T_wa = Twb @ T_base_platform  # T_{B0,A}(q)
         T_pred = T_wa @ Tae
         Y = _log_fast(T_world_tool @ se3.inv(T_pred))  # eq. 5.54, (P, 6)
-        # eqs. 5.61-5.62 from the same log: its rotation part is log(R_a R_c^T)
-        rot = np.sqrt(2.0) * np.linalg.norm(Y[:, 3:], axis=-1)
-        pos = np.linalg.norm(T_world_tool[:, :3, 3] - T_pred[:, :3, 3], axis=-1)
-        k = start_iteration + it
-        api.report(progress, hist, ProgressEvent(METHOD, k, POS_METRIC, float(np.mean(pos))))
-        api.report(progress, hist, ProgressEvent(METHOD, k, ROT_METRIC, float(np.mean(rot))))
+        _report(progress, hist, start_iteration + it, Y, T_world_tool, T_pred)
         J[:, :, 6:] = se3.adjoint(T_wa)
-        if weights is None:
-            Jt, Yt = J.reshape(6 * P, 12), Y.reshape(6 * P)
-        else:
-            Jt = (J * weights[None, :, None]).reshape(6 * P, 12)
-            Yt = (Y * weights[None, :]).reshape(6 * P)
-        X, _, rank, s_ = np.linalg.lstsq(Jt, Yt, rcond=None)  # eq. 5.57
-        sv = np.asarray(s_, dtype=float)
-        if rank < 12 or sv[-1] < rank_tol * sv[0]:
-            raise CalibrationError(
-                f"the poses determine only {int(np.sum(sv > rank_tol * sv[0]))} of the 12 "
-                "parameters; use poses with different platform orientations",
-                field="sessions",
-            )
+        X, sv = _solve(J, Y, weights, rank_tol)
         E = se3.exp(X.reshape(2, 6))  # eq. 5.58, both updates in one call
         Twb = E[0] @ Twb
         Tae = E[1] @ Tae
@@ -326,6 +309,43 @@ def identify(
         "step_norm": step,
     }
     return Twb, Tae, diag
+
+
+def _report(
+    progress: ProgressCallback | None,
+    hist: list[ProgressEvent],
+    k: int,
+    Y: Array,
+    T_world_tool: Array,
+    T_pred: Array,
+) -> None:
+    """Iteration ``k``'s mean position and rotation deviations (eqs. 5.61-5.62; the rotation
+    from the same log ``Y`` (P, 6): its rotation part is log(R_a R_c^T))."""
+    rot = np.sqrt(2.0) * np.linalg.norm(Y[:, 3:], axis=-1)
+    pos = np.linalg.norm(T_world_tool[:, :3, 3] - T_pred[:, :3, 3], axis=-1)
+    api.report(progress, hist, ProgressEvent(METHOD, k, POS_METRIC, float(np.mean(pos))))
+    api.report(progress, hist, ProgressEvent(METHOD, k, ROT_METRIC, float(np.mean(rot))))
+
+
+def _solve(J: Array, Y: Array, weights: Array | None, rank_tol: float) -> tuple[Array, Array]:
+    """The least-squares step of eq. 5.57 (rows scaled by ``weights``, the ``1 / sigma`` of
+    the twist components, where given) and the singular values; refuses a rank-deficient
+    system. ``J`` (P, 6, 12), ``Y`` (P, 6); returns ``X`` (12,) and ``sv`` (12,)."""
+    P = J.shape[0]
+    if weights is None:
+        Jt, Yt = J.reshape(6 * P, 12), Y.reshape(6 * P)
+    else:
+        Jt = (J * weights[None, :, None]).reshape(6 * P, 12)
+        Yt = (Y * weights[None, :]).reshape(6 * P)
+    X, _, rank, s_ = np.linalg.lstsq(Jt, Yt, rcond=None)  # eq. 5.57
+    sv = np.asarray(s_, dtype=float)
+    if rank < 12 or sv[-1] < rank_tol * sv[0]:
+        raise CalibrationError(
+            f"the poses determine only {int(np.sum(sv > rank_tol * sv[0]))} of the 12 "
+            "parameters; use poses with different platform orientations",
+            field="sessions",
+        )
+    return X, sv
 
 
 def _flag(rot: Array, pos: Array, opt: dict[str, Any]) -> NDArray[np.intp]:

@@ -594,13 +594,7 @@ def identify(
     lin = linearise(robot, data, layout, sig, tol=ctol, max_iter=cit)
     expected = layout.n_active - expected_gauge_dim(robot)
     first = solve_step(lin.J, lin.r, gauge, rtol=float(opt["rank_rtol"]))
-    if first.rank < min(expected, lin.J.shape[0]) or lin.J.shape[0] < expected:
-        raise CalibrationError(
-            f"the poses determine only {first.rank} of the {expected} identifiable parameter "
-            f"combinations ({data.n_poses} poses, {int(data.has_tool.sum())} with tool "
-            "poses); use more and more varied poses, and at least one end-effector session",
-            field="sessions",
-        )
+    _check_rank(first.rank, expected, lin.J.shape[0], data)
     status = "max_iterations"
     message = f"options.max_iterations = {int(opt['max_iterations'])} reached"
     L = _length_scale(robot)
@@ -613,32 +607,12 @@ def identify(
         rms = float(np.sqrt(np.mean(lin.r**2)))
         api.report(progress, hist, ProgressEvent(METHOD, start_iteration + it, METRIC, rms))
         step = first if it == 0 else solve_step(lin.J, lin.r, gauge, rtol=rtol)
-        accepted = False
-        # halve the step while it raises the cost or a pose stops closing along it; if the
-        # first halvings do not help, let up to options.max_dropped_fraction of the poses
-        # stop closing (left out, the cost compared on the others) and halve again
-        tries = [(0.5**k, 0) for k in range(3)]
-        tries += [(0.5**k, max_drop - (data.n_poses - act.size)) for k in range(_MAX_HALVINGS)]
-        for t, can_drop in tries:
-            cand = apply(cur, t * step.dx, layout)
-            new, ok = _candidate(cand, data, act, lin, layout, sig, ctol, cit, can_drop)
-            if new is not None and ok is not None:
-                old = 0.5 * float(np.sum(lin.r[np.isin(lin.pose, ok)] ** 2))
-                accepted = new.cost <= old * (1 + 1e-12)
-            if accepted:
-                break
-        if not accepted:
+        found = _line_search(cur, step.dx, data, act, lin, layout, (sig, ctol, cit), max_drop)
+        if found is None:
             status = _stop_status(lin, step.dx)
-            message = (
-                "no step along the Gauss-Newton direction lowers the cost, and the iterate "
-                "is a first-order optimum (exact fit, or J^T r ~ 0)"
-                if status == "converged"
-                else "no step along the Gauss-Newton direction lowers the cost although "
-                "the linear model predicts a decrease (poses stop closing along the step, "
-                "or the model is far from linear): the result is not an optimum"
-            )
+            message = _NO_DECREASE[status == "converged"]
             break
-        assert new is not None and ok is not None
+        t, cand, new, ok = found
         dec = (lin.cost - new.cost) / max(lin.cost, 1e-300)
         small = float(np.linalg.norm(t * step.dx / gauge.scale))
         cur, lin, act = cand, new, act[ok]
@@ -662,6 +636,57 @@ def identify(
         message=message,
         kept=act,
     )
+
+
+#: Why the iteration stopped when no step lowers the cost (key: at a first-order optimum).
+_NO_DECREASE = {
+    True: "no step along the Gauss-Newton direction lowers the cost, and the iterate "
+    "is a first-order optimum (exact fit, or J^T r ~ 0)",
+    False: "no step along the Gauss-Newton direction lowers the cost although "
+    "the linear model predicts a decrease (poses stop closing along the step, "
+    "or the model is far from linear): the result is not an optimum",
+}
+
+
+def _check_rank(rank: int, expected: int, rows: int, data: Data) -> None:
+    """Refuse poses that do not determine the identifiable combinations."""
+    if rank < min(expected, rows) or rows < expected:
+        raise CalibrationError(
+            f"the poses determine only {rank} of the {expected} identifiable parameter "
+            f"combinations ({data.n_poses} poses, {int(data.has_tool.sum())} with tool "
+            "poses); use more and more varied poses, and at least one end-effector session",
+            field="sessions",
+        )
+
+
+def _line_search(
+    cur: Robot,
+    dx: Array,
+    data: Data,
+    act: NDArray[np.intp],
+    lin: Linearisation,
+    layout: ParameterLayout,
+    closing: tuple[tuple[float, float, float], float, int],
+    max_drop: int,
+) -> tuple[float, Robot, Linearisation, NDArray[np.intp]] | None:
+    """The first fraction ``t`` of the step ``dx`` that does not raise the cost:
+    ``(t, robot, its linearisation, positions of the closing poses in act)``, or None.
+
+    Halves the step while it raises the cost or a pose stops closing along it; if the
+    first halvings do not help, lets up to options.max_dropped_fraction of the poses stop
+    closing (left out, the cost compared on the others) and halves again.
+    """
+    sig, ctol, cit = closing
+    tries = [(0.5**k, 0) for k in range(3)]
+    tries += [(0.5**k, max_drop - (data.n_poses - act.size)) for k in range(_MAX_HALVINGS)]
+    for t, can_drop in tries:
+        cand = apply(cur, t * dx, layout)
+        new, ok = _candidate(cand, data, act, lin, layout, sig, ctol, cit, can_drop)
+        if new is not None and ok is not None:
+            old = 0.5 * float(np.sum(lin.r[np.isin(lin.pose, ok)] ** 2))
+            if new.cost <= old * (1 + 1e-12):
+                return t, cand, new, ok
+    return None
 
 
 def _candidate(
