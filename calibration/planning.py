@@ -121,6 +121,12 @@ REFINE_STEP = 0.08
 #: Newton steps of the leg solve of a proposal (14 and 20 give the same candidates on the
 #: three robots of bench/planning.py; the poses that need more are out of reach).
 LEG_ITERATIONS = 14
+#: Poses :func:`candidates` draws after the first batch: this times what the acceptance so
+#: far says is missing. The candidates are the first ``n`` valid poses of the seeded stream
+#: whatever the batches, so this only trades poses solved beyond the n-th valid one (1.2:
+#: ~18 % of the search's work on the thesis robot) against a third round (1.05: 8 % less
+#: CPU over seeds 0-5, no third round; 0.95: as fast, third rounds in 2 of 6).
+OVERSHOOT = 1.05
 
 
 @dataclass(eq=False)
@@ -271,10 +277,10 @@ def _draw(
     with single_threaded_blas():  # small matrices: threads only contend
         for _ in range(int(max_rounds)):
             work["rounds"] += 1
-            # first batch BATCH; then what the acceptance so far says is missing, + 20 %
+            # first batch BATCH; then what the acceptance so far says is missing, x OVERSHOOT
             have, tried = pool.n(), work["leg_solves"]
             rate = max(have / tried, 1.0 / 64.0) if tried else 0.0
-            m = BATCH if not tried else int(np.clip(1.2 * (n - have) / rate, 64, 4 * BATCH))
+            m = BATCH if not tried else int(np.clip(OVERSHOOT * (n - have) / rate, 64, 4 * BATCH))
             _round(robot, pool, rng, ctx, rejected, work, m)
             if progress is not None:
                 progress("candidates", min(pool.n(), n), n)

@@ -225,3 +225,22 @@ def test_exchange_matches_the_textbook_passes(criterion: str) -> None:
         ref_ch, ref_Mx, ref_sw = _exchange_full_passes(start, M0, info, Jr, criterion, Wc)
         assert sw > 0 and ch == ref_ch and sw == ref_sw
         np.testing.assert_allclose(Mx, ref_Mx, rtol=1e-12, atol=0.0)
+
+
+def test_candidates_do_not_depend_on_the_batches(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The candidates are the first n valid poses of the seeded stream: batch sizes (the first
+    batch, the overshoot of the later ones) change only the work, never the poses."""
+    nom = thesis_robot()
+    monkeypatch.setattr(pl, "BATCH", 4096)  # one batch: the plain first-n-valid reference
+    one = pl.candidates(nom, N, 5, n_reference=10, margin_models=MARGIN)
+    assert one.work["rounds"] == 1
+    rounds = []
+    for batch, overshoot in ((128, 0.5), (128, 3.0), (256, 1.05)):
+        monkeypatch.setattr(pl, "BATCH", batch)
+        monkeypatch.setattr(pl, "OVERSHOOT", overshoot)
+        c = pl.candidates(nom, N, 5, n_reference=10, margin_models=MARGIN)
+        np.testing.assert_array_equal(c.q, one.q)
+        np.testing.assert_array_equal(c.T_base_platform, one.T_base_platform)
+        assert c.work["leg_solves"] < one.work["leg_solves"]
+        rounds.append(c.work["rounds"])
+    assert rounds[0] >= 2  # the small batches did split the stream
