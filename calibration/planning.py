@@ -124,7 +124,7 @@ LEG_ITERATIONS = 14
 #: Poses :func:`candidates` draws after the first batch: this times what the acceptance so
 #: far says is missing. The candidates are the first ``n`` valid poses of the seeded stream
 #: whatever the batches, so this only trades poses solved beyond the n-th valid one (1.2:
-#: ~18 % of the search's work on the thesis robot) against a third round (1.05: 8 % less
+#: ~17 % of the search's work on the thesis robot) against a third round (1.05: 8 % less
 #: CPU over seeds 0-5, no third round; 0.95: as fast, third rounds in 2 of 6).
 OVERSHOOT = 1.05
 
