@@ -756,15 +756,14 @@ def _col_norms(A: Array) -> Array:
     return c
 
 
-def _step(A: Array, r: Array, rcond: float) -> tuple[Array, Array]:
+def _step(A: Array, r: Array, rcond: float) -> Array:
     """Least-squares ``A dz = -r`` on unit columns (``A = J B``: the metric's rad x L
     columns would otherwise put genuine directions below ``rcond``).
 
     ``A`` has full column rank (``B`` holds the observable directions only): solved by
     the triangular factor of ``[A_e | r]`` (a quarter of the time of an SVD-based
     ``lstsq``); if a pivot of that factor falls below ``rcond`` times the largest, by
-    the minimum-norm ``lstsq`` with ``rcond``. Returns ``dz`` and the triangular factor
-    of ``A_e`` (its singular values are those of ``A_e``).
+    the minimum-norm ``lstsq`` with ``rcond``. Returns ``dz``.
     """
     c = _col_norms(A)
     Ae = A / c
@@ -773,9 +772,9 @@ def _step(A: Array, r: Array, rcond: float) -> tuple[Array, Array]:
     d = np.abs(np.diag(R[:k, :k]))
     if Ae.shape[0] > k and d.size == k and float(d.min()) > rcond * float(d.max()):
         dz = scipy.linalg.solve_triangular(R[:k, :k], -R[:k, k])
-        return dz / c, R[:k, :k]
+        return np.asarray(dz / c)
     dz = np.linalg.lstsq(Ae, -r, rcond=rcond)[0]
-    return dz / c, np.asarray(np.linalg.qr(Ae, mode="r"))
+    return np.asarray(dz / c)
 
 
 @dataclass
@@ -858,13 +857,12 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
     x = x0.copy()
     cost = 0.5 * float(np.sum(r**2))
     nfev, status, message = 1, 0, f"max_iterations ({opt['max_iterations']}) reached"
-    Rk: Array = np.ones((1, 1))
     moving = floor = False
     it = 0
     for it in range(int(opt["max_iterations"])):
         tell(it, r)
         Bx = _basis_at(J, M, k) if moving else B
-        dz, Rk = _step(J @ Bx, r.ravel(), opt["rank_tol"])
+        dz = _step(J @ Bx, r.ravel(), opt["rank_tol"])
         # at the floor only the full step is tried (halvings would only trade round-off)
         xn, cn, tries, rJ = _line_search(ev, x, Bx @ dz, cost, 1.0 if floor else 1.0 / 1024)
         nfev += tries
@@ -900,8 +898,10 @@ def _gauss_newton(ev: _Evaluator, x0: Array, opt: dict[str, Any], tell: _Progres
         r, _ = ev(x)
         cost = 0.5 * float(np.sum(r**2))
     tell(it + 1, r)
-    sv = np.linalg.svd(Rk, compute_uv=False)  # of the last step's equilibrated J B
-    cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
+    # The condition of the observable part of the spectrum that is reported (``s``, on
+    # unit columns): the steps' own J B has orthogonal columns (B holds right singular
+    # vectors), so its equilibrated factor always has condition 1 and says nothing.
+    cond = float(s[0] / s[rank - 1]) if rank > 0 and s[rank - 1] > 0 else float("inf")
     return _Solution(x, r, nfev, it + 1, status, message, cost, s, rank, cond)
 
 
