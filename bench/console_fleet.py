@@ -77,20 +77,34 @@ def _metrics(mean_mm: float) -> dict[str, Any]:
 
 
 def _big_sessions(client: Any, config_id: int) -> tuple[int, int, Any, Any]:
-    """The 2,000 poses (two sessions) stored through the API; (ids, nominal, true)."""
+    """The 2,000 poses (two sessions) stored through the API; (ids, nominal, the big
+    version's calibration: what the job runner stores, per-parameter uncertainty included)."""
     from calibration import simulation as sim
     from kinematics.examples import thesis_robot
 
     nominal = thesis_robot()
     true = sim.make_true_robot(nominal, sim.thesis_true_errors())
     noise = sim.NoiseModel(passive=sim.Noise("gauss", 1e-3), actuated=sim.Noise("gauss", 1e-3))
-    ids = []
+    from calibration.api import calibrate
+    from calibration.metrics import evaluate_before_after
+    from service.common.jsonutil import jsonable
+    from service.jobs.runner import uncertainty
+
+    ids, sessions = [], []
     for n, seed in zip(BIG_POSES, (1, 2), strict=True):
-        doc = sim.simulate_session(true, n, seed, noise=noise).to_dict(nominal)
-        r = client.post(f"/configurations/{config_id}/sessions", json=doc)
+        sessions.append(sim.simulate_session(true, n, seed, noise=noise))
+        r = client.post(f"/configurations/{config_id}/sessions", json=sessions[-1].to_dict(nominal))
         assert r.status_code == 201, r.text
         ids.append(r.json()["id"])
-    return ids[0], ids[1], nominal, true
+    result = calibrate(nominal, [sessions[0]], "nonlinear")
+    unc = uncertainty(nominal, [sessions[0]], "nonlinear", {}, result)
+    result.diagnostics = jsonable({**result.diagnostics, "uncertainty": unc})
+    result.identified = jsonable(result.identified)
+    result.metrics = {
+        **(jsonable(result.metrics) or {}),
+        "validation": jsonable(evaluate_before_after(nominal, result.robot, [sessions[1]])),
+    }
+    return ids[0], ids[1], nominal, result
 
 
 def seed(app: Any, client: Any) -> dict[str, Any]:
@@ -110,7 +124,7 @@ def seed(app: Any, client: Any) -> dict[str, Any]:
         assert r.status_code == 201, r.text
         robots.append(r.json()["id"])
         configs.append(r.json()["configuration"]["id"])
-    s1, s2, nominal, true = _big_sessions(client, configs[0])
+    s1, s2, nominal, big_result = _big_sessions(client, configs[0])
     db = app.state.db
     versions: dict[int, list[int]] = {}
     with db.transaction() as s:
@@ -121,12 +135,14 @@ def seed(app: Any, client: Any) -> dict[str, Any]:
                 v = create_version(
                     s,
                     cid,
-                    true if big else nominal,
+                    big_result.robot if big else nominal,
                     method="nonlinear",
                     parent_version_id=parent,
                     session_ids=[s1] if big else [],
                     validation_session_ids=[s2] if big else [],
-                    metrics=_metrics(0.5 + 0.01 * j + 0.001 * k),
+                    metrics=big_result.metrics if big else _metrics(0.5 + 0.01 * j + 0.001 * k),
+                    diagnostics=big_result.diagnostics if big else None,
+                    identified=big_result.identified if big else None,
                 )
                 parent = v.id
                 versions.setdefault(cid, []).append(v.id)
