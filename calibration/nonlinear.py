@@ -84,6 +84,7 @@ from calibration.gauge import check_geometry, flag_outliers
 from calibration.linear import length_scale, metric_scale
 from calibration.session import Session
 from kinematics import se3
+from kinematics.fk import rigid_fit
 from kinematics.robot import Robot
 from kinematics.se3 import Array
 
@@ -1216,6 +1217,36 @@ def identify(
 
 
 # ------------------------------------------------------------------- method
+def proper_platform(cal: Robot, q: Array) -> Robot:
+    """``cal`` with its platform points reflected if their mirror image is the shape of the
+    leg ends (section 4.2.1: the platform pose is the rigid fit of the points onto them).
+
+    Leg-end distances (eq. 5.11) fix a point set only up to a reflection, so the distance
+    fit can end at the mirror image of a non-planar platform: every distance right, yet no
+    proper rigid motion puts the points on the leg ends (random robots 8 and 14: 3.8 and
+    4.5 mm off at every pose). The reflection through the points' best-fit plane keeps
+    every distance, so the cost and the passive predictions are unchanged; only the
+    platform pose and the tool frame, which rest on the points, become right.
+
+    Parameters
+    ----------
+    cal : Robot
+        The calibrated robot (platform points p''_i (N, 3), mm, frame A).
+    q : array, shape (P, n_joints)
+        Joint values of the poses used (all joints read).
+    """
+    pts = np.asarray(cal.platform_points, dtype=float)
+    if pts.shape[0] < 4:  # a planar set is congruent to its mirror image
+        return cal
+    ends = np.asarray(cal.leg_end_positions(q), dtype=float)  # (P, N, 3), B
+    c = pts.mean(axis=0)
+    n = np.linalg.svd(pts - c)[2][-1]  # normal of the best-fit plane
+    mirror = pts - 2.0 * ((pts - c) @ n)[:, None] * n
+    if float(np.mean(rigid_fit(mirror, ends)[1])) < float(np.mean(rigid_fit(pts, ends)[1])):
+        return cal.replace(platform_points=mirror)
+    return cal
+
+
 @api.register(METHOD)
 @checks.single_threaded
 def calibrate_nonlinear(
@@ -1233,6 +1264,8 @@ def calibrate_nonlinear(
     x, diag, per_pose, outliers = identify(robot, q, opt, progress, run.history)
     run.identified()
     cal = calibrated_robot(robot, x)
+    if _free(opt):  # the platform points were identified: keep the leg ends' chirality
+        cal = proper_platform(cal, np.delete(q, np.asarray(outliers, dtype=int), axis=0))
 
     def metric_pair(q_: Array) -> tuple[dict[str, Any], dict[str, Any]]:
         return {METRIC: mean_distance_error(robot, q_)}, {METRIC: mean_distance_error(cal, q_)}

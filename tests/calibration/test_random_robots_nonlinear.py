@@ -11,6 +11,7 @@ import pytest
 from calibration import nonlinear as nl
 from calibration.api import calibrate
 from calibration.families import tool_errors
+from kinematics.fk import rigid_fit
 from tests.calibration.random_cases import SEEDS, case, errors, tool_sessions
 
 
@@ -25,6 +26,10 @@ def test_nonlinear_is_exact_on_every_robot(seed: int) -> None:
     assert d["rank"] == d["expected_rank"]
     closure, passive = errors(res.robot, val)
     assert before[0] > 0.1 and closure <= 1e-9 and passive <= 1e-9, (before, closure, passive)
+    # the platform points are the rigid shape of the leg ends, not its mirror image (the
+    # distances alone allow both: robots 8 and 14 ended mirrored, 3.8 / 4.5 mm off)
+    ends = res.robot.leg_end_positions(np.asarray(val.meta["q_true"]))
+    assert rigid_fit(res.robot.platform_points, ends)[1].max() <= 1e-9
 
 
 @pytest.mark.parametrize("seed", SEEDS)
