@@ -574,6 +574,7 @@ class _Linear:
     model: str
     scale_convention: str
     sigma0: float | None  # a-priori, or None: a-posteriori
+    source: str | None = None  # sigma0_source when it is neither of the above
 
 
 def _distance_model(robot: Robot, q: Array, method: str, options: dict[str, Any]) -> _Linear:
@@ -658,6 +659,83 @@ def _integrated_model(
     )
 
 
+def _end_effector_model(
+    robot: Robot, sessions: Sequence[Session], options: dict[str, Any]
+) -> _Linear:
+    """The end-effector method's stacked tool-pose twists (eqs. 5.54-5.56), its weighting.
+
+    Per pose ``Y = log(T^a_{B0,E} T_{B0,E}^-1)^vee`` (mm, rad) with the Jacobian
+    ``[I, Ad(T_{B0,A})]`` of ``(dt_{B0,B}, dt_{A,E})`` (eq. 5.55), rows divided by
+    ``sigma_position_mm`` / ``sigma_orientation_rad`` when the options give them (then
+    ``sigma0 = 1``), as :func:`calibration.end_effector.identify` weights them. A
+    rank-deficient system is refused as the method refuses it (``_solve``).
+    """
+    from calibration import end_effector as ee
+
+    opt = ee._options(dict(options))
+    T_ba, T_meas, _ = ee.collect(robot, sessions)
+    T_wa = robot.T_world_base @ T_ba  # T_{B0,A}, (P, 4, 4)
+    Y = ee._log_fast(T_meas @ se3.inv(T_wa @ robot.T_platform_tool))  # eq. 5.54, (P, 6)
+    J = np.zeros((Y.shape[0], 6, 12))
+    J[:, :, :6] = np.eye(6)
+    J[:, :, 6:] = se3.adjoint(T_wa)  # eq. 5.55
+    w = ee._weights(opt)
+    ee._solve(J, Y, w, float(opt["rank_tol"]))  # the method's refusal of too few orientations
+    layout = ParameterLayout.for_robot(
+        robot, dyads=False, leg_ends=False, world_base=True, platform_tool=True
+    )
+    lin = _Linear(
+        (J if w is None else J * w[None, :, None]).reshape(-1, 12),
+        (Y if w is None else Y * w[None, :]).reshape(-1),
+        layout,
+        _metric_scale(robot, layout),
+        None,
+        "tool-pose twist residuals of eq. 5.54 (mm, rad; rows / sigma)",
+        "fixed by the measured tool poses",
+        1.0,
+    )
+    if w is None:
+        _unweighted_sandwich(lin, np.tile(np.arange(6) < 3, Y.shape[0]))
+    return lin
+
+
+def _unweighted_sandwich(lin: _Linear, position_rows: NDArray[np.bool_]) -> None:
+    """Make ``lin`` describe the unweighted estimate of eq. 5.57 under unequal row noise.
+
+    ``X = (J^T J)^-1 J^T Y`` mixes mm and rad rows, so its covariance is the sandwich
+    ``(J^T J)^-1 J^T Sigma J (J^T J)^-1`` with ``Sigma = diag(sigma_v^2, sigma_w^2)`` per
+    twist component, not ``sigma0^2 (J^T J)^-1`` with one sigma0 (that one is wrong by the
+    ratio of the mm and rad noise: 50- to 80-fold on the rotations of T_{B0,B} at 0.05 mm
+    / 1e-4 rad). ``sigma_v^2, sigma_w^2`` are the unbiased a-posteriori estimates from the
+    residuals of the two row groups: with the residual projector ``M = I - Q Q^T``,
+    ``E[r_g^T r_g] = sum_h sigma_h^2 tr(D_g M D_h M)``, ``tr(D_g M D_h M) = delta_gh (m_g
+    - 2 tr G_g) + tr(G_g G_h)``, ``G_g = Q^T D_g Q`` (12 x 12). ``lin.J`` becomes the
+    equivalent ``B = (J^T Sigma' J)^(-1/2) J^T J`` (``(B^T B)^-1`` is the sandwich over
+    ``sigma0^2``, ``Sigma' = Sigma / sigma0^2``, ``sigma0`` the larger sigma).
+    ``position_rows`` (m,) marks the v rows (mm).
+    """
+    J, r = lin.J, lin.r
+    Q = np.linalg.qr(J)[0]  # (m, 12)
+    groups = [position_rows, ~position_rows]
+    G = [Q[g].T @ Q[g] for g in groups]
+    A = np.array([[np.trace(Gg @ Gh) for Gh in G] for Gg in G])
+    A += np.diag([g.sum() - 2.0 * np.trace(Gg) for g, Gg in zip(groups, G, strict=True)])
+    var = np.clip(np.linalg.solve(A, [r[g] @ r[g] for g in groups]), 0.0, None)
+    s0 = float(np.sqrt(var.max()))
+    rel = var / s0**2 if s0 > 0 else np.ones(2)
+    rel = np.maximum(rel, 1e-12)  # a noise-free group: floor, keeps J^T Sigma' J invertible
+    d = np.where(position_rows, rel[0], rel[1])
+    JtJ = J.T @ J
+    ev, U = np.linalg.eigh(J.T @ (J * d[:, None]))
+    lin.J = (U / np.sqrt(ev)[None, :]) @ U.T @ JtJ
+    lin.sigma0 = s0
+    lin.model = "tool-pose twist residuals of eq. 5.54 (mm, rad; unweighted, eq. 5.57)"
+    lin.source = (
+        f"a-posteriori per row group: {np.sqrt(var[0]):.3g} mm, {np.sqrt(var[1]):.3g} rad "
+        "(sandwich covariance of the unweighted estimate)"
+    )
+
+
 def _sigmas_of(lin: _Linear, values: Array, rtol: float) -> ParameterUncertainty:
     """SVD of the metric-scaled Jacobian on the constraint's complement; see the caller."""
     active = np.asarray(lin.layout.active, dtype=bool)
@@ -706,9 +784,12 @@ def _sigmas_of(lin: _Linear, values: Array, rtol: float) -> ParameterUncertainty
         status=status,
         combination_std=s0 / s[:rank],
         sigma0=s0,
-        sigma0_source="a-priori (the given noise levels)"
-        if lin.sigma0 is not None
-        else "a-posteriori: sqrt(r^T r / (m - rank))",
+        sigma0_source=lin.source
+        or (
+            "a-priori (the given noise levels)"
+            if lin.sigma0 is not None
+            else "a-posteriori: sqrt(r^T r / (m - rank))"
+        ),
         rank=rank,
         dof=dof,
         length_scale_mm=float(np.max(lin.scale)),
@@ -783,10 +864,13 @@ def parameter_uncertainty(
         elif method == "integrated":
             kept = _without_outliers(sessions, outliers)
             lin = _integrated_model(calibrated, kept, opt)
+        elif method == "end-effector":
+            kept = _without_outliers(sessions, outliers)
+            lin = _end_effector_model(calibrated, kept, opt)
         else:
             raise CalibrationError(
                 f"no per-parameter uncertainty for method {method!r} (only "
-                f"{', '.join((*_SELF_CALIBRATION, 'integrated'))})",
+                f"{', '.join((*_SELF_CALIBRATION, 'integrated', 'end-effector'))})",
                 field="method",
             )
         values = lin.layout.pack(identified_errors(calibrated, start))

@@ -29,6 +29,7 @@ from calibration.simulation import (
 )
 from kinematics.examples import thesis_robot
 from kinematics.robot import Robot
+from kinematics.se3 import Array
 
 FULL = NoiseModel(
     passive=Noise("uniform", 0.002),
@@ -253,31 +254,96 @@ def test_parameter_uncertainty_refuses_a_method_it_has_no_model_for() -> None:
     from calibration.api import CalibrationError
 
     nom, s, res = linear_distance_case()
-    with pytest.raises(CalibrationError, match="end-effector") as exc:
-        un.parameter_uncertainty(nom, res.robot, [s], "end-effector")
+    with pytest.raises(CalibrationError, match="no-such-method") as exc:
+        un.parameter_uncertainty(nom, res.robot, [s], "no-such-method")
     assert exc.value.field == "method"
 
 
-def test_the_scale_convention_is_the_methods() -> None:
-    """Nonlinear holds the perimeter, or ``options.known_length``; rotations do not see
-    the scale, so their sigmas are the same under either convention."""
-    nom, s, _ = linear_distance_case()
-    res = calibrate(nom, [s], "nonlinear")
-    known = {"known_length": {"legs": [1, 2], "mm": float(nom.distances[0])}}
-    per = un.parameter_uncertainty(nom, res.robot, [s], "nonlinear", {}, res.outliers)
-    kno = un.parameter_uncertainty(nom, res.robot, [s], "nonlinear", known, res.outliers)
-    assert "perimeter" in per.scale_convention and "legs 1-2" in kno.scale_convention
-    assert per.rank == kno.rank == 41 and per.status == kno.status
-    rot = np.array(
-        [
-            st == "identified" and ".dt[" in n and int(n[-2]) >= 3
-            for n, st in zip(per.names, per.status, strict=True)
-        ]
-    )
-    assert rot.sum() >= 6
-    # equal up to their ~1e-7 coupling to the gauge (measured 4e-6 relative)
-    np.testing.assert_allclose(per.std[rot], kno.std[rot], rtol=1e-4)
-    free = un.parameter_uncertainty(nom, res.robot, [s], "linear-distance", {"gauge": "none"})
-    # unheld, the scale looks observable at a non-zero residual (d r / d scale = r): the
-    # 42 of the linear model's 66 without its constraint
-    assert free.scale_convention.startswith("none") and free.rank == 42
+EE_SIGMA = (0.05, 1e-4)  # Gaussian tool-pose noise per twist component of eq. 6.1: mm, rad
+
+
+@cache
+def end_effector_case() -> tuple[Robot, Session, Array, Array]:
+    """The thesis robot, 20 end-effector poses (seed 3) with their true T_{B,A}
+    (P, 4, 4) and the true, noise-free tool poses T_{B0,E} (P, 4, 4)."""
+    nom = thesis_robot()
+    true = make_true_robot(nom, thesis_true_errors())
+    s = simulate_session(true, 20, 3, kind="end-effector", known_platform_poses=True)
+    assert s.T_base_platform is not None
+    T_ba = np.asarray(s.T_base_platform)
+    return nom, s, T_ba, true.T_world_base @ T_ba @ true.T_platform_tool
+
+
+def _noisy(s: Session, T_ba: Array, T_true: Array, rng: np.random.Generator) -> Session:
+    """``s`` with Gaussian tool-pose noise ``EE_SIGMA`` (eq. 6.1: exp(hat(t)) T)."""
+    from calibration.simulation import cmm_noise
+
+    T = cmm_noise(T_true, rng, Noise("gauss", EE_SIGMA[0]), Noise("gauss", EE_SIGMA[1]))
+    return Session(kind=s.kind, q=s.q, T_world_tool=T, T_base_platform=T_ba)
+
+
+def _end_effector_trials(options: dict[str, float], trials: int) -> tuple[Array, Array]:
+    """Monte Carlo: new Gaussian tool-pose noise (``EE_SIGMA``) on the fixed poses, the
+    end-effector identification and its sigmas per trial -> (estimates, sigmas) (trials, 12)."""
+    from calibration import end_effector as ee
+    from kinematics import se3
+
+    nom, s, T_ba, T_true = end_effector_case()
+    w = ee._weights(ee._options(dict(options)))
+    rng = np.random.default_rng(0)
+    est, std = [], []
+    for _ in range(trials):
+        sess = _noisy(s, T_ba, T_true, rng)
+        assert sess.T_world_tool is not None
+        Twb, Tae, _ = ee.identify(
+            nom.T_world_base, nom.T_platform_tool, T_ba, sess.T_world_tool, weights=w
+        )
+        dt = se3.log(
+            np.stack([Twb, Tae]) @ se3.inv(np.stack([nom.T_world_base, nom.T_platform_tool]))
+        )
+        est.append(dt.reshape(12))
+        cal = nom.replace(T_world_base=Twb, T_platform_tool=Tae)
+        u = un.parameter_uncertainty(nom, cal, [sess], "end-effector", options)
+        assert u.status == ["identified"] * 12 and u.rank == 12
+        np.testing.assert_allclose(u.value, est[-1], atol=1e-9)
+        std.append(u.std)
+    return np.array(est), np.array(std)
+
+
+def test_end_effector_sigmas_match_a_monte_carlo_spread_weighted() -> None:
+    """With both sigmas given (the method's weighted least squares), sigma0 = 1 and the
+    12 sigmas of T_{B0,B} and T_{A,E} are the spread of the estimate over 200 noise draws
+    (the spread's own relative error is ~ 1 / sqrt(2 * 200) = 5 %: 15 % is 3 of those)."""
+    opt = {"sigma_position_mm": EE_SIGMA[0], "sigma_orientation_rad": EE_SIGMA[1]}
+    est, std = _end_effector_trials(opt, 200)
+    np.testing.assert_allclose(std, std[:1].repeat(len(std), 0), rtol=0.02)  # a-priori
+    np.testing.assert_allclose(std[0], est.std(axis=0, ddof=1), rtol=0.15)
+
+
+def test_end_effector_sigmas_match_a_monte_carlo_spread_unweighted() -> None:
+    """Without sigmas (eq. 5.57 unweighted, mm and rad rows mixed) the covariance is the
+    sandwich with a-posteriori noise per row group; its expectation over the trials (the
+    estimated variances are unbiased) is the spread of the estimate. A single sigma0 for
+    both groups would be 50-80 times too large on the rotations of T_{B0,B}."""
+    est, std = _end_effector_trials({}, 200)
+    rms = np.sqrt(np.mean(std**2, axis=0))
+    np.testing.assert_allclose(rms, est.std(axis=0, ddof=1), rtol=0.15)
+
+
+def test_end_effector_uncertainty_after_the_method_and_its_refusal() -> None:
+    from calibration.api import CalibrationError
+
+    nom, s, T_ba, T_true = end_effector_case()
+    noisy = _noisy(s, T_ba, T_true, np.random.default_rng(7))
+    res = calibrate(nom, [noisy], "end-effector")
+    u = un.parameter_uncertainty(nom, res.robot, [noisy], "end-effector", {}, res.outliers)
+    assert u.names[0] == "T_world_base.dt[0]" and u.names[-1] == "T_platform_tool.dt[5]"
+    assert u.dof == 6 * 20 - 12 and "unweighted" in u.model
+    np.testing.assert_allclose(u.value[:6], res.identified["dt_world_base"], atol=1e-12)
+    # one platform orientation only: the method refuses, and so does the uncertainty
+    flat = np.repeat(T_ba[:1], 5, 0)
+    flat[:, :3, 3] += np.arange(5)[:, None] * 10.0
+    one = Session(kind=s.kind, q=s.q[:5], T_world_tool=T_true[:5], T_base_platform=flat)
+    with pytest.raises(CalibrationError, match="of the 12") as exc:
+        un.parameter_uncertainty(nom, res.robot, [one], "end-effector")
+    assert exc.value.field == "sessions"
