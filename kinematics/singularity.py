@@ -16,11 +16,30 @@ passive joint and does not reach the platform; the leg is at the boundary of
 its workspace). Where ``A`` is invertible the platform
 Jacobian is ``J = -(A^-1 B)[n_p:]`` (6 x n_a, actuator rates to platform
 twist). parcal takes the twist about the platform centre ``c`` (``v_c = v + w
-x c``) and scales the angular rows by a characteristic length L (the platform
-radius), so that ``J_s`` maps rad/s to mm/s throughout; the condition number
-``kappa = cond(J_s)`` is infinite at both kinds of singularity (and 1 / kappa,
-the local conditioning index, goes to 0). Poses with ``kappa`` above a
-threshold or a column-equilibrated ``cond(A)`` above another are flagged.
+x c``) and makes it dimensionless with a characteristic length L (mm, the mean
+distance of the platform points from their centroid): a revolute actuator rate
+(rad/s) and a prismatic one expressed per L (mm/s / L) are one unit, and so are
+``v_c / L`` and ``w`` (rad/s). The scaled Jacobian is
+
+    J_s = diag(I_3, L I_3) J diag(s_1 .. s_na),   s_k = 1 (revolute), L (prismatic),
+
+(units: mm per rad, or per L mm, throughout; this is ``L`` times the
+dimensionless ``diag(I/L, I) J diag(s)``, the same condition number) and
+``kappa = cond(J_s) = sigma_max / sigma_min``, infinite at both kinds of
+singularity (1 / kappa, the local conditioning index, goes to 0). The closure
+matrix gets the same column units (``A``'s platform-translation and prismatic
+columns times L, ``B``'s prismatic columns times L).
+
+A pose is flagged *near a singularity* when ``kappa`` exceeds
+``max(max_condition, max_ratio * kappa_ref)`` or ``cond(A)`` exceeds
+``max(max_closure_condition, max_ratio * cond(A_ref))``, where ``_ref`` is a
+reference configuration of the robot (its home, ``q_ref``) when one is given:
+the condition number of a well-built robot away from singularities depends on
+its design (how anisotropic its velocity map is, how L compares to its lever
+arms), so a fixed threshold alone flags every pose of a robot whose home is
+already at kappa ~ 100, while near a singularity kappa grows without bound
+whatever the robot (see docs/beyond-thesis.md, section 5, for the measured
+shares).
 
 :func:`condition_map` evaluates ``kappa`` on a grid of platform positions at a
 fixed orientation (joints from :func:`kinematics.ik.inverse`, every leg on the
@@ -58,6 +77,9 @@ __all__ = [
 #: column-equilibrated condition number of the closure matrix A.
 MAX_CONDITION = 100.0
 MAX_CLOSURE_CONDITION = 1e4
+#: With a reference configuration (home), also the factor by which a pose's condition
+#: numbers must exceed the reference's to be flagged.
+MAX_CONDITION_RATIO = 10.0
 
 
 def characteristic_length(robot: Robot) -> float:
@@ -73,10 +95,12 @@ class PlatformJacobian:
     Attributes
     ----------
     J : array, shape (P, 6, n_a)
-        Actuator rates -> platform twist (v_c, w) about the platform centre, mm/rad, 1;
+        Actuator rates -> platform twist (v_c, w) about the platform centre (unscaled:
+        mm/rad and rad/rad for revolute actuators, mm/mm and rad/mm for prismatic ones);
         NaN at forward singularities.
     condition : array, shape (P,)
-        ``cond(diag(I, L I) J)``; inf where singular.
+        ``kappa = cond(diag(I, L I) J diag(s))``, ``s_k = 1`` for a revolute actuator,
+        ``L`` for a prismatic one (module docstring); inf where singular.
     closure_condition : array, shape (P,)
         Condition number of A (forward singularity measure), columns in mm per rad
         (platform translation columns times L, prismatic joints times L).
@@ -180,7 +204,7 @@ def platform_jacobian(robot: Robot, q: ArrayLike) -> PlatformJacobian:
     Jc[:, :3] = Jx[:, :3] - se3.hat3(c) @ Jx[:, 3:]  # v_c = v + w x c = v - c x w
     Js = Jc.copy()
     Js[:, 3:] *= L
-    Js = Js / jscale[act][None, None, :]  # prismatic actuators in mm / L
+    Js = Js * jscale[act][None, None, :]  # prismatic actuator rates per L: column times L
     kappa = _cond(Js, equilibrate=False)
     sing = ~np.isfinite(cA) | (cA > 1e12) | ~np.isfinite(cB) | (cB > 1e12)
     kappa = np.where(sing, np.inf, kappa)
@@ -193,21 +217,58 @@ def flag_poses(
     q: ArrayLike,
     max_condition: float = MAX_CONDITION,
     max_closure_condition: float = MAX_CLOSURE_CONDITION,
+    q_ref: ArrayLike | None = None,
+    max_ratio: float = MAX_CONDITION_RATIO,
 ) -> tuple[NDArray[np.bool_], PlatformJacobian]:
-    """Poses near a singularity: ``kappa > max_condition`` or closure condition above its limit.
+    """Poses near a singularity (chapter 7).
 
-    Returns ``(flag (P,) bool, PlatformJacobian)``.
+    Flagged: ``kappa > max(max_condition, max_ratio * kappa_ref)`` or
+    ``cond(A) > max(max_closure_condition, max_ratio * cond(A_ref))`` (both
+    dimensionless, column units of the module docstring); without ``q_ref``
+    the reference terms are absent (absolute thresholds only).
+
+    Parameters
+    ----------
+    robot : Robot
+    q : array, shape (P, n_joints) or (n_joints,)
+        Closed configurations, rad / mm.
+    max_condition, max_closure_condition : float
+        Absolute thresholds (>= 1).
+    q_ref : array, shape (n_joints,), optional
+        A well-conditioned closed configuration of the same robot (its home).
+    max_ratio : float
+        Factor over the reference's condition numbers (>= 1).
+
+    Returns
+    -------
+    flag : array, shape (P,) bool
+    PlatformJacobian
+        At ``q``.
+
+    Raises
+    ------
+    ValueError
+        A threshold not finite or below 1; bad ``q`` or ``q_ref``; ``q_ref`` singular.
     """
     for name, v in (
         ("max_condition", max_condition),
         ("max_closure_condition", max_closure_condition),
+        ("max_ratio", max_ratio),
     ):
         if not isinstance(v, int | float) or not np.isfinite(v) or v < 1:
             raise ValueError(f"{name}: {v!r} must be a finite number >= 1")
     pj = platform_jacobian(robot, q)
-    flag: NDArray[np.bool_] = (pj.condition > max_condition) | (
-        pj.closure_condition > max_closure_condition
-    )
+    lim_k, lim_a = float(max_condition), float(max_closure_condition)
+    if q_ref is not None:
+        qr = np.asarray(q_ref, dtype=float)
+        if qr.shape != (robot.n_joints,):
+            raise ValueError(f"q_ref: shape {qr.shape}, must be ({robot.n_joints},)")
+        ref = platform_jacobian(robot, qr)
+        k_ref, a_ref = float(ref.condition[0]), float(ref.closure_condition[0])
+        if not (np.isfinite(k_ref) and np.isfinite(a_ref)):
+            raise ValueError("q_ref: singular (infinite condition); give a well-conditioned home")
+        lim_k, lim_a = max(lim_k, max_ratio * k_ref), max(lim_a, max_ratio * a_ref)
+    flag: NDArray[np.bool_] = (pj.condition > lim_k) | (pj.closure_condition > lim_a)
     return flag, pj
 
 
