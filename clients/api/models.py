@@ -316,7 +316,7 @@ class ParameterUncertainty(ApiModel):
     The Gauss-Markov covariance ``sigma0^2 S (S J^T J S)^+ S`` of the linearised
     least-squares estimate at the calibrated model (rank-truncated pseudo-inverse, the
     method's scale convention held), from :func:`calibration.uncertainty.parameter_uncertainty`.
-    ``available`` is false (with ``reason``) for methods it does not cover.
+    ``available`` is false (with ``reason``) where the data do not determine the estimate.
     """
 
     available: bool

@@ -293,8 +293,11 @@ def uncertainty(
     and restricted to the method's scale convention, with ``sigma0^2 = r^T r / (m - rank)``
     (a-posteriori) when the method has no measurement sigma (the self-calibration
     methods, ``integrated`` without ``sigma_*`` options). Gauge parameters are marked
-    ``not identifiable`` (no sigma). A method without a model here (``end-effector``) or
-    degenerate data give ``{"available": false, "reason": ...}``: the job still succeeds.
+    ``not identifiable`` (no sigma). ``end-effector`` without ``sigma_*`` options (the
+    unweighted eq. 5.57, mm and rad rows mixed) uses the covariance of that estimate itself,
+    ``(J^T J)^-1 J^T Sigma J (J^T J)^-1`` with a position and an orientation noise level
+    estimated from the residuals. Degenerate data give ``{"available": false, "reason":
+    ...}``: the job still succeeds.
     ``start`` is the model the job started from, ``result`` the method's
     :class:`calibration.api.CalibrationResult`.
     """
