@@ -86,7 +86,12 @@ from kinematics import se3
 from kinematics.fk import forward_sensor, rigid_fit
 from kinematics.robot import Robot
 from kinematics.se3 import Array
-from kinematics.singularity import MAX_CONDITION, flag_poses
+from kinematics.singularity import (
+    MAX_CONDITION,
+    MAX_CONDITION_RATIO,
+    flag_poses,
+    platform_jacobian,
+)
 
 __all__ = [
     "Closure",
@@ -773,6 +778,25 @@ def _scores(robot: Robot, data: Data, opt: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def _home_joints(robot: Robot) -> Array | None:
+    """The home joints of ``robot`` (:func:`calibration.simulation.default_home`), the
+    reference of the singularity flags; None where no home is found (fixed thresholds)."""
+    from calibration.simulation import default_home
+
+    try:
+        return default_home(robot)[1]
+    except ValueError:
+        return None
+
+
+def _threshold(robot: Robot, q_ref: Array | None) -> float:
+    """The platform-Jacobian condition above which :func:`flag_poses` flags a pose."""
+    if q_ref is None:
+        return MAX_CONDITION
+    ref = float(platform_jacobian(robot, q_ref).condition[0])
+    return max(MAX_CONDITION, MAX_CONDITION_RATIO * ref)
+
+
 def platform_from_leg_ends(robot: Robot, q: Array, iterations: int = 3) -> Array:
     """Platform points p''_i (N, 3) that are the rigid shape of the leg ends at ``q``.
 
@@ -990,7 +1014,8 @@ def _diagnostics(
     }
     # poses near a singularity (chapter 7): kappa of the platform Jacobian at the solution
     cl_all = closure(cal, data.q)
-    flag, pj = flag_poses(cal, np.where(cl_all.ok[:, None], cl_all.q, data.q))
+    q_ref = _home_joints(cal)
+    flag, pj = flag_poses(cal, np.where(cl_all.ok[:, None], cl_all.q, data.q), q_ref=q_ref)
     flag |= ~cl_all.ok
     diag["near_singular_poses"] = [int(i) for i in np.flatnonzero(flag)]
     diag["platform_condition"] = {
@@ -1000,7 +1025,8 @@ def _diagnostics(
     if flag.any():
         diag["warnings"].append(
             f"{int(flag.sum())} calibration pose(s) near a singularity "
-            f"(platform-Jacobian condition > {MAX_CONDITION:g}): {diag['near_singular_poses'][:10]}"
+            f"(platform-Jacobian condition > {_threshold(cal, q_ref):g}): "
+            f"{diag['near_singular_poses'][:10]}"
         )
     if not cl_all.ok.all():
         diag["warnings"].append(

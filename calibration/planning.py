@@ -251,7 +251,9 @@ def _round(
     lo, hi = robot.limits[:, 0], robot.limits[:, 1]
     ok &= np.all((q >= lo) & (q <= hi), axis=1, where=np.isfinite(q))
     idx = np.flatnonzero(ok)
-    flag, pj = flag_poses(robot, q[idx], max_condition=max_condition)
+    # thresholds relative to the home's own conditioning (a robot whose home is at 76 is
+    # not near a singularity at 100)
+    flag, pj = flag_poses(robot, q[idx], max_condition=max_condition, q_ref=home[1])
     cond = pj.condition[~flag]
     idx = idx[~flag]
     keep = _margin_ok(others, q[idx], rejected, work)
