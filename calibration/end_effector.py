@@ -270,8 +270,8 @@ def identify(
     T_world_base, T_platform_tool : array, shape (4, 4)
         Calibrated transforms.
     diagnostics : dict
-        ``iterations``, ``status``, ``rank``, ``singular_values``, ``condition_number``,
-        ``step_norm``.
+        ``iterations``, ``status`` (converged / max_iterations), ``solver_message`` (why
+        it stopped), ``rank``, ``singular_values``, ``condition_number``, ``step_norm``.
     """
     hist: list[ProgressEvent] = [] if history is None else history
     P = T_base_platform.shape[0]
@@ -299,16 +299,28 @@ def identify(
         if step < tol:
             status = "converged"
             break
-    diag = {
+    diag = _diagnostics(sv, it + 1, status, step, tol, max_iterations)
+    return Twb, Tae, diag
+
+
+def _diagnostics(
+    sv: Array, iterations: int, status: str, step: float, tol: float, max_iterations: int
+) -> dict[str, Any]:
+    """``identify``'s diagnostics: the 12 singular values, the outcome and why it stopped."""
+    return {
         "n_parameters": 12,
         "rank": 12,
         "singular_values": [float(s) for s in sv],
         "condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
-        "iterations": it + 1,
+        "iterations": iterations,
         "status": status,
+        "solver_message": (
+            f"step norm {step:.2g} below options.tol = {tol:g}"
+            if status == "converged"
+            else f"options.max_iterations = {max_iterations} reached, last step norm {step:.2g}"
+        ),
         "step_norm": step,
     }
-    return Twb, Tae, diag
 
 
 def _report(

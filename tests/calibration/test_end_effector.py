@@ -433,3 +433,24 @@ def test_weighted_rows_are_the_linear_best_estimate() -> None:
     assert np.abs(got - x[:6]).max() < 1e-2 * np.abs(x[:6]).max()
     other = ee._log_fast((u.robot.T_world_base @ se3.inv(true.T_world_base))[None])[0]
     assert np.abs(other - x[:6]).max() > 0.1 * np.abs(x[:6]).max()
+
+
+@pytest.mark.parametrize("max_iterations", [1, 30])
+def test_the_solver_says_why_it_stopped(max_iterations: int) -> None:
+    """``status`` and ``solver_message``: converged below the step tolerance, or the
+    iteration budget spent (issue 14, item 1: every solver reports why it stopped)."""
+    from calibration.api import calibrate
+    from calibration.simulation import simulate_session, thesis_case
+
+    nominal, true = thesis_case()
+    ee = simulate_session(true, 20, 4, kind="end-effector")
+    d = calibrate(nominal, [ee], "end-effector", {"max_iterations": max_iterations}).diagnostics
+    if max_iterations == 1:
+        assert d["status"] == "max_iterations"
+        assert d["solver_message"].startswith("options.max_iterations = 1 reached")
+    else:
+        assert d["status"] == "converged" and d["iterations"] < max_iterations
+        assert (
+            d["solver_message"].startswith("step norm ")
+            and "below options.tol" in d["solver_message"]
+        )
