@@ -86,12 +86,7 @@ from kinematics import se3
 from kinematics.fk import forward_sensor, rigid_fit
 from kinematics.robot import Robot
 from kinematics.se3 import Array
-from kinematics.singularity import (
-    MAX_CONDITION,
-    MAX_CONDITION_RATIO,
-    flag_poses,
-    platform_jacobian,
-)
+from kinematics.singularity import PlatformJacobian, flag_thresholds, platform_jacobian
 
 __all__ = [
     "Closure",
@@ -778,23 +773,23 @@ def _scores(robot: Robot, data: Data, opt: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def _home_joints(robot: Robot) -> Array | None:
-    """The home joints of ``robot`` (:func:`calibration.simulation.default_home`), the
-    reference of the singularity flags; None where no home is found (fixed thresholds)."""
+def _singularity_limits(robot: Robot, pj: PlatformJacobian) -> tuple[float, float]:
+    """The limits of :func:`kinematics.singularity.flag_poses` for ``robot``'s poses.
+
+    Relative to the conditioning at the robot's home
+    (:func:`calibration.simulation.default_home`), which only raises the absolute limits:
+    the home (0.3 s to find on a generic robot) is looked up only when a pose exceeds
+    them, and where none is found, or it is singular, the absolute limits stay.
+    """
+    limits = flag_thresholds(robot)
+    if not (np.any(pj.condition > limits[0]) or np.any(pj.closure_condition > limits[1])):
+        return limits
     from calibration.simulation import default_home
 
     try:
-        return default_home(robot)[1]
+        return flag_thresholds(robot, q_ref=default_home(robot)[1])
     except ValueError:
-        return None
-
-
-def _threshold(robot: Robot, q_ref: Array | None) -> float:
-    """The platform-Jacobian condition above which :func:`flag_poses` flags a pose."""
-    if q_ref is None:
-        return MAX_CONDITION
-    ref = float(platform_jacobian(robot, q_ref).condition[0])
-    return max(MAX_CONDITION, MAX_CONDITION_RATIO * ref)
+        return limits
 
 
 def platform_from_leg_ends(robot: Robot, q: Array, iterations: int = 3) -> Array:
@@ -1014,9 +1009,9 @@ def _diagnostics(
     }
     # poses near a singularity (chapter 7): kappa of the platform Jacobian at the solution
     cl_all = closure(cal, data.q)
-    q_ref = _home_joints(cal)
-    flag, pj = flag_poses(cal, np.where(cl_all.ok[:, None], cl_all.q, data.q), q_ref=q_ref)
-    flag |= ~cl_all.ok
+    pj = platform_jacobian(cal, np.where(cl_all.ok[:, None], cl_all.q, data.q))
+    lim_k, lim_a = _singularity_limits(cal, pj)
+    flag = (pj.condition > lim_k) | (pj.closure_condition > lim_a) | ~cl_all.ok
     diag["near_singular_poses"] = [int(i) for i in np.flatnonzero(flag)]
     diag["platform_condition"] = {
         "median": float(np.median(pj.condition)),
@@ -1025,7 +1020,7 @@ def _diagnostics(
     if flag.any():
         diag["warnings"].append(
             f"{int(flag.sum())} calibration pose(s) near a singularity "
-            f"(platform-Jacobian condition > {_threshold(cal, q_ref):g}): "
+            f"(platform-Jacobian condition > {lim_k:g}): "
             f"{diag['near_singular_poses'][:10]}"
         )
     if not cl_all.ok.all():

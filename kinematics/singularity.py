@@ -69,6 +69,7 @@ __all__ = [
     "characteristic_length",
     "condition_map",
     "flag_poses",
+    "flag_thresholds",
     "platform_jacobian",
     "render_png",
 ]
@@ -250,6 +251,25 @@ def flag_poses(
     ValueError
         A threshold not finite or below 1; bad ``q`` or ``q_ref``; ``q_ref`` singular.
     """
+    lim_k, lim_a = flag_thresholds(robot, max_condition, max_closure_condition, q_ref, max_ratio)
+    pj = platform_jacobian(robot, q)
+    flag: NDArray[np.bool_] = (pj.condition > lim_k) | (pj.closure_condition > lim_a)
+    return flag, pj
+
+
+def flag_thresholds(
+    robot: Robot,
+    max_condition: float = MAX_CONDITION,
+    max_closure_condition: float = MAX_CLOSURE_CONDITION,
+    q_ref: ArrayLike | None = None,
+    max_ratio: float = MAX_CONDITION_RATIO,
+) -> tuple[float, float]:
+    """The limits :func:`flag_poses` applies: ``(kappa limit, cond(A) limit)``.
+
+    ``max(max_condition, max_ratio * kappa_ref)`` and the same for the closure
+    condition; the absolute thresholds alone without ``q_ref``. Parameters and
+    errors as :func:`flag_poses`.
+    """
     for name, v in (
         ("max_condition", max_condition),
         ("max_closure_condition", max_closure_condition),
@@ -257,19 +277,17 @@ def flag_poses(
     ):
         if not isinstance(v, int | float) or not np.isfinite(v) or v < 1:
             raise ValueError(f"{name}: {v!r} must be a finite number >= 1")
-    pj = platform_jacobian(robot, q)
     lim_k, lim_a = float(max_condition), float(max_closure_condition)
-    if q_ref is not None:
-        qr = np.asarray(q_ref, dtype=float)
-        if qr.shape != (robot.n_joints,):
-            raise ValueError(f"q_ref: shape {qr.shape}, must be ({robot.n_joints},)")
-        ref = platform_jacobian(robot, qr)
-        k_ref, a_ref = float(ref.condition[0]), float(ref.closure_condition[0])
-        if not (np.isfinite(k_ref) and np.isfinite(a_ref)):
-            raise ValueError("q_ref: singular (infinite condition); give a well-conditioned home")
-        lim_k, lim_a = max(lim_k, max_ratio * k_ref), max(lim_a, max_ratio * a_ref)
-    flag: NDArray[np.bool_] = (pj.condition > lim_k) | (pj.closure_condition > lim_a)
-    return flag, pj
+    if q_ref is None:
+        return lim_k, lim_a
+    qr = np.asarray(q_ref, dtype=float)
+    if qr.shape != (robot.n_joints,):
+        raise ValueError(f"q_ref: shape {qr.shape}, must be ({robot.n_joints},)")
+    ref = platform_jacobian(robot, qr)
+    k_ref, a_ref = float(ref.condition[0]), float(ref.closure_condition[0])
+    if not (np.isfinite(k_ref) and np.isfinite(a_ref)):
+        raise ValueError("q_ref: singular (infinite condition); give a well-conditioned home")
+    return max(lim_k, max_ratio * k_ref), max(lim_a, max_ratio * a_ref)
 
 
 # ------------------------------------------------------------------- maps
