@@ -590,27 +590,21 @@ def _distance_model(robot: Robot, q: Array, method: str, options: dict[str, Any]
         r = r.reshape(-1)
         c: Array | None = None
         conv = "observed by the joints"
-        if nonlinear.has_scale_gauge(robot):
-            # the length held: the perimeter sum |P''_k - P''_k+1|, or options.known_length
-            known = options.get("known_length")
-            N = robot.n_legs
-            if isinstance(known, dict) and isinstance(known.get("legs"), list | tuple):
-                ii, jj = (
-                    np.array([int(known["legs"][0]) - 1]),
-                    np.array([int(known["legs"][1]) - 1]),
-                )
-                conv = f"known length of legs {ii[0] + 1}-{jj[0] + 1} held"
-            else:
-                ii, jj = np.arange(N), (np.arange(N) + 1) % N
-                conv = "perimeter of the leg-end polygon held"
-            P = np.asarray(robot.platform_points, dtype=float)
-            u = P[jj] - P[ii]
-            u /= np.linalg.norm(u, axis=1, keepdims=True)
-            g = np.zeros_like(P)
-            np.add.at(g, jj, u)
-            np.add.at(g, ii, -u)
-            c = np.zeros(layout.n_params)
-            c[layout.platform_point_slice(0).start :][: g.size] = g.reshape(-1)
+        opt = nonlinear._options(dict(options))
+        held = nonlinear.gauge_length(robot, opt)
+        if held is not None:
+            # the length the solve holds (the perimeter, or options.known_length), and its
+            # gradient as the solve takes it: d length / dx = -(the gauge pairs' rows of J
+            # at any pose), platform-point columns only (nonlinear._Evaluator)
+            ks = held[0]
+            c = -J[ks].sum(axis=0)
+            c[: layout.groups["platform_points"].start] = 0.0
+            known = nonlinear._known_length(robot, opt)
+            conv = (
+                "perimeter of the leg-end polygon held"
+                if known is None
+                else f"known length of legs {known[0] + 1}-{known[1] + 1} held"
+            )
     elif method == "nonlinear":  # nominal distances: exact, no distance parameters
         layout = nonlinear.layout_for(robot, False)
         r, J = nonlinear.distance_residuals(robot, layout.zeros(), q, jacobian=True)
