@@ -800,12 +800,12 @@ def platform_from_leg_ends(robot: Robot, q: Array, iterations: int = 3) -> Array
     averaged (a generalised Procrustes mean, ``iterations`` rounds); frame A
     starts as the fit of ``robot``'s own platform points onto the first pose.
 
-    Distances alone fix a point set only up to a reflection: on a nearly planar
-    platform the distance fit of :mod:`calibration.nonlinear` can end at the
-    mirror image of the platform (random robot 8: every leg-end distance right
-    to 2e-11 mm, yet no rigid motion puts the points on the leg ends, 3.8 mm
-    off at every pose). Proper rotations only here, so the shape keeps the
-    chirality of the leg ends.
+    Proper rotations only, so the shape keeps the chirality of the leg ends
+    (distances alone fix a point set only up to a reflection; the nonlinear fit
+    that the start comes from now reflects a mirrored platform itself,
+    :func:`calibration.nonlinear.proper_platform`). The start keeps this mean
+    of the leg ends rather than the identified points: it is the platform the
+    start robot's own legs describe.
     """
     p = np.asarray(robot.leg_end_positions(np.asarray(q, dtype=float)), dtype=float)
     T0, _ = rigid_fit(np.asarray(robot.platform_points, dtype=float), p[0])
